@@ -1,0 +1,166 @@
+"""The robot-model interface and the dynamics shared by every rail-actuated layout.
+
+A layout implements the kinematics (``inverse_kinematics``, ``inverse_jacobian``,
+``inverse_jacobian_dot``, ``jacobians``); this base class builds on them the forward and inverse
+dynamics of the paper (eqs. 4-5, with the correction of GEOMETRY.md), the regressor (eq. 19), the
+projector (eq. 23), forward kinematics by Gauss-Newton and the workspace checks.
+
+Array conventions: a pose ``X`` is (x, y, z, theta) in m and rad.  Most methods accept a batch, i.e.
+arrays of shape ``(..., 4)``, and return ``(..., 6)``, ``(..., 6, 4)`` and so on.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from arrowd.errors import KinematicsError, WorkspaceError
+
+THETA_NAMES = ("m_as", "m_ap", "m_p", "I_p")
+
+
+class RobotModel(ABC):
+    """Kinematics and rigid-body dynamics of a redundantly actuated platform.
+
+    Subclasses set ``n_joints``, ``gravity``, ``joint_mass_masks`` (S and P of GEOMETRY.md: which
+    joint carries which mass parameter), ``theta_true`` and the workspace attributes.
+    """
+
+    n_joints: int
+    gravity: float
+    #: (2, n) masks: row 0 selects joints with mass m_as (S), row 1 joints with m_ap (P)
+    joint_mass_masks: np.ndarray
+    #: Theta = (m_as, m_ap, m_p, I_p) of the model's own configuration (kg, kg m^2)
+    theta_true: np.ndarray
+    home_pose: np.ndarray
+
+    # ------------------------------------------------------------ kinematics (layout-specific)
+    @abstractmethod
+    def inverse_kinematics(self, X: np.ndarray) -> np.ndarray:
+        """q = IK(X); raises KinematicsError when an arm cannot reach."""
+
+    @abstractmethod
+    def inverse_jacobian(self, X: np.ndarray) -> np.ndarray:
+        """J_m (n, 4) with qdot = J_m Xdot (eq. 3: J_m = J_q^-1 J_x)."""
+
+    @abstractmethod
+    def inverse_jacobian_dot(self, X: np.ndarray, Xdot: np.ndarray) -> np.ndarray:
+        """dJ_m/dt along the motion (X, Xdot)."""
+
+    @abstractmethod
+    def jacobians(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J_q (n, n) diagonal, J_x (n, 4)) of eq. 3."""
+
+    # ------------------------------------------------------------ derived kinematics
+    def joint_velocity(self, X: np.ndarray, Xdot: np.ndarray) -> np.ndarray:
+        return np.einsum("...ij,...j->...i", self.inverse_jacobian(X), Xdot)
+
+    def joint_acceleration(self, X, Xdot, Xddot) -> np.ndarray:
+        """qddot = J_m Xddot + Jdot_m Xdot."""
+        Jm = self.inverse_jacobian(X)
+        Jd = self.inverse_jacobian_dot(X, Xdot)
+        return np.einsum("...ij,...j->...i", Jm, Xddot) + np.einsum("...ij,...j->...i", Jd, Xdot)
+
+    def forward_kinematics(self, q: np.ndarray, guess: np.ndarray | None = None, *,
+                           tol: float = 1e-13, max_iter: int = 50) -> np.ndarray:
+        """X from q by Gauss-Newton on q - IK(X) (least squares for the redundant joints).
+
+        Raises KinematicsError when it does not converge within ``max_iter`` steps.
+        """
+        q = np.asarray(q, dtype=float)
+        X = np.array(self.home_pose if guess is None else guess, dtype=float)
+        for _ in range(max_iter):
+            try:
+                residual = q - self.inverse_kinematics(X)
+            except KinematicsError as exc:
+                raise KinematicsError(f"forward kinematics left the reachable set: {exc}") from exc
+            step = np.linalg.lstsq(self.inverse_jacobian(X), residual, rcond=None)[0]
+            X += step
+            if np.max(np.abs(step)) < tol:
+                return X
+        raise KinematicsError(f"forward kinematics did not converge in {max_iter} iterations "
+                              f"for q = {np.array2string(q, precision=6)}")
+
+    # ------------------------------------------------------------ dynamics
+    def mass_matrices(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(diagonal of M_a (n,), diagonal of M_p (4,)) for Theta = (m_as, m_ap, m_p, I_p)."""
+        th = self.theta_true if theta is None else np.asarray(theta, dtype=float)
+        ma = th[0] * self.joint_mass_masks[0] + th[1] * self.joint_mass_masks[1]
+        mp = np.array([th[2], th[2], th[2], th[3]])
+        return ma, mp
+
+    def gravity_vector(self) -> np.ndarray:
+        """G of eq. 2: (0, 0, -g, 0)."""
+        return np.array([0.0, 0.0, -self.gravity, 0.0])
+
+    def forward_dynamics(self, X, Xdot, force, theta=None, platform_force=None) -> np.ndarray:
+        """Xddot = H Gamma - Lambda Xdot + A_G (eq. 4, Lambda corrected, Lambda_c = 0).
+
+        ``platform_force`` is an optional generalised force (4,) acting on the platform.
+        """
+        ma, mp = self.mass_matrices(theta)
+        Jm = self.inverse_jacobian(X)
+        Jd = self.inverse_jacobian_dot(X, Xdot)
+        W = np.diag(mp) + Jm.T @ (ma[:, None] * Jm)
+        rhs = Jm.T @ (np.asarray(force, dtype=float) - ma * (Jd @ Xdot)) + mp[2] * self.gravity_vector()
+        if platform_force is not None:
+            rhs = rhs + platform_force
+        return np.linalg.solve(W, rhs)
+
+    def inverse_dynamics(self, X, Xdot, Xddot, theta=None) -> np.ndarray:
+        """Minimum-norm Gamma producing Xddot (eq. 5):
+        Gamma = (J_m^T)^+ [J_m^T M_a qddot + M_p Xddot - m_p G]."""
+        return self.regressor(X, Xdot, Xddot) @ (self.theta_true if theta is None else np.asarray(theta))
+
+    def regressor(self, X, Xdot, Xddot) -> np.ndarray:
+        """Y (..., n, 4) with Y Theta = inverse dynamics (eq. 19); columns R S qddot, R P qddot,
+        (J_m^T)^+ (xddot, yddot, zddot + g, 0), (J_m^T)^+ (0, 0, 0, thetaddot)."""
+        X = np.asarray(X, dtype=float)
+        Xddot = np.asarray(Xddot, dtype=float)
+        Jm = self.inverse_jacobian(X)
+        qdd = (np.einsum("...ij,...j->...i", Jm, Xddot)
+               + np.einsum("...ij,...j->...i", self.inverse_jacobian_dot(X, Xdot), Xdot))
+        JmT_pinv = self._jmt_pinv(Jm)                                     # (..., n, 4)
+        R = np.einsum("...ik,...jk->...ij", JmT_pinv, Jm)                 # (J_m^T)^+ J_m^T
+        S, P = self.joint_mass_masks
+        out = np.empty(X.shape[:-1] + (self.n_joints, 4))
+        out[..., 0] = np.einsum("...ij,...j->...i", R, S * qdd)
+        out[..., 1] = np.einsum("...ij,...j->...i", R, P * qdd)
+        a = Xddot.copy()
+        a[..., 2] += self.gravity
+        out[..., 2] = np.einsum("...ij,...j->...i", JmT_pinv[..., :3], a[..., :3])
+        out[..., 3] = JmT_pinv[..., 3] * Xddot[..., 3:4]
+        return out
+
+    @staticmethod
+    def _jmt_pinv(Jm: np.ndarray) -> np.ndarray:
+        """(J_m^T)^+ = J_m (J_m^T J_m)^-1, batched."""
+        JtJ = np.einsum("...ki,...kj->...ij", Jm, Jm)
+        return np.swapaxes(np.linalg.solve(JtJ, np.swapaxes(Jm, -1, -2)), -1, -2)
+
+    def projector(self, X: np.ndarray) -> np.ndarray:
+        """R = (J_m^T)^+ J_m^T (eq. 23), (..., n, n): symmetric, idempotent, J_m^T R = J_m^T."""
+        Jm = self.inverse_jacobian(X)
+        return np.einsum("...ik,...jk->...ij", self._jmt_pinv(Jm), Jm)
+
+    def joint_to_cartesian_error(self, X: np.ndarray, e_q: np.ndarray) -> np.ndarray:
+        """e_c = J_m^+ e_q (eq. 25), batched."""
+        Jm = self.inverse_jacobian(X)
+        JtJ = np.einsum("...ki,...kj->...ij", Jm, Jm)
+        return np.linalg.solve(JtJ, np.einsum("...ki,...k->...i", Jm, e_q)[..., None])[..., 0]
+
+    # ------------------------------------------------------------ workspace
+    @abstractmethod
+    def pose_violations(self, X: np.ndarray) -> list[tuple[str, str]]:
+        """Every limit the pose breaks, as (limit name, sentence); empty when the pose is fine."""
+
+    def check_pose(self, X: np.ndarray) -> None:
+        """Raise WorkspaceError naming the first limit the pose breaks."""
+        v = self.pose_violations(X)
+        if v:
+            limit, message = v[0]
+            raise WorkspaceError(message, limit)
+
+    def is_pose_valid(self, X: np.ndarray) -> bool:
+        return not self.pose_violations(X)

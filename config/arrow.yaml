@@ -1,0 +1,59 @@
+# ARROW reference robot (../shared/design/GEOMETRY.md) and its controller.
+# Units: SI everywhere (m, rad unless a key says _deg, s, N, kg).  Pose X = (x, y, z, theta).
+# Replace the robot section with the real cell's numbers; no code changes are needed.
+
+robot:
+  kinematics: rail_arms          # carriages on rails parallel to x, fixed-length arms to the platform
+  gravity_m_s2: 9.81
+  home_pose: [0.0, 0.0, -0.30, 0.0]   # X0: x, y, z in m, theta in rad
+  rails:                              # rail lines parallel to x, at (y, z)
+    left:  {y_m: -0.35, z_m: 0.0}
+    right: {y_m: 0.35, z_m: 0.0}
+  rail_travel_m: [-1.35, 1.35]        # soft limits of every carriage along its rail
+  carriage_length_m: 0.12             # body length of one carriage along x
+  carriage_min_gap_m: 0.20            # minimum centre-to-centre distance of neighbours on a rail
+  chains:                             # actuator i = chains[i-1]; attach_m in the platform frame
+    - {rail: left,  arm: simple,        length_m: 0.96, attach_m: [ 0.10, -0.10, 0.00], branch: +1}
+    - {rail: left,  arm: simple,        length_m: 0.96, attach_m: [-0.10, -0.10, 0.00], branch: -1}
+    - {rail: left,  arm: parallelogram, length_m: 0.61, attach_m: [ 0.00, -0.10, 0.05], branch: +1}
+    - {rail: right, arm: parallelogram, length_m: 0.61, attach_m: [ 0.00,  0.10, 0.05], branch: +1}
+    - {rail: right, arm: simple,        length_m: 0.96, attach_m: [ 0.10,  0.10, 0.00], branch: +1}
+    - {rail: right, arm: simple,        length_m: 0.96, attach_m: [-0.10,  0.10, 0.00], branch: -1}
+  masses:                             # paper Table 1 (our reading); arm masses split in halves (hyp. 2)
+    carriage_kg: 9.7                  # actuator moving part + carriage
+    platform_kg: 9.2
+    platform_inertia_kg_m2: 0.15      # bare platform about z; arm half-masses are added at their radius
+    simple_arm_kg: 1.4
+    parallelogram_kg: 2.2
+  workspace:
+    x_m: [-0.40, 0.40]
+    y_m: [-0.08, 0.08]
+    z_m: [-0.40, -0.22]
+    theta_deg: [-20.0, 20.0]
+    max_condition: 12.0               # cond(J_m), theta in rad; 9.2..10.1 inside the box
+
+control:
+  # One controller output unit is output_unit_n newtons (PAPER.md "Units of the gains": an inference,
+  # not a statement of the paper; with 10 N the Table 2 gains reproduce the paper's L1 row).
+  output_unit_n: 10.0
+  controller: extended_l1             # pd | l1 | extended_l1
+  force_limit_n: 600.0                # saturation per drive after the projection (eq. 24)
+  projection: true                    # eq. 24: remove internal forces
+  pd:                                 # the baseline; A_m r of Table 2 as a PD (in output units)
+    kp: 170375.0                      # 235 * 725
+    kd: 235.0
+  l1:                                 # Table 2
+    lambda: 725.0
+    a_m: -235.0                       # A_m = a_m * I6
+    theta_b: 35.0
+    sigma_b: 35.0
+    adaptation_gain: 1.0e6            # Sigma
+    k: 5765.0                         # K = k * I6
+    q: 1.0                            # Q = q * I6; P solves A_m^T P + P A_m = -Q
+    filter_omega_n: 12.0              # C(s) = w^2 / (s^2 + 2 zeta w s + w^2) = 144/(s^2 + 16.8 s + 144)
+    filter_zeta: 0.7
+    rt_norm: current                  # current | running_max | window (see README)
+    rt_window_s: 0.05                 # used by rt_norm: window
+    projection_epsilon: 0.1           # smooth projection's boundary layer (not in the paper)
+  extended_l1:
+    xi: [50.0, 100.0, 20.0, 50.0]     # tuned (README); Table 2 prints diag(1, 1, 1, 0.005)
