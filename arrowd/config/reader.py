@@ -154,7 +154,13 @@ class Section:
             self._used.add(key)
             return self._data[key]
         if default is _REQUIRED:
-            raise self.error(None, f"missing required key {key!r}")
+            import difflib
+
+            unused = [str(k) for k in self._data if k not in self._used]
+            near = [k for k in unused if k.startswith(key) or key.startswith(k)] or \
+                difflib.get_close_matches(key, unused, n=1, cutoff=0.6)
+            hint = f" (found {near[0]!r}: a typo?)" if near else ""
+            raise ConfigError(f"{self.where()}: {self.key_path(key)}: missing required key {key!r}{hint}")
         return default
 
     def check_unused(self) -> None:
