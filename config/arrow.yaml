@@ -10,6 +10,9 @@ robot:
     left:  {y_m: -0.35, z_m: 0.0}
     right: {y_m: 0.35, z_m: 0.0}
   rail_travel_m: [-1.35, 1.35]        # soft limits of every carriage along its rail
+  # where each carriage's home switch rises (true position, moving +x): 5 mm beyond q(X0), with
+  # the scatter of a real mounting; the soft plant and the homing sequence both read this one value
+  home_switch_m: [-0.77200, 0.78230, -0.49239, -0.49199, -0.77210, 0.78218]
   carriage_length_m: 0.12             # body length of one carriage along x
   carriage_min_gap_m: 0.20            # minimum centre-to-centre distance of neighbours on a rail
   chains:                             # actuator i = chains[i-1]; attach_m in the platform frame

@@ -53,6 +53,8 @@ class RobotConfig:
     carriage_min_gap_m: float
     masses: MassConfig
     workspace: WorkspaceConfig
+    #: (n,) true carriage positions where each home switch (0x60FD bit 2) rises, moving +x
+    home_switch_m: np.ndarray
 
     @property
     def n_joints(self) -> int:
@@ -111,7 +113,8 @@ def parse_robot(sec: Section) -> RobotConfig:
         max_condition=w.float("max_condition", above=1.0),
     )
     w.check_unused()
+    home_switch = sec.vector("home_switch_m", len(chains), minval=travel[0], maxval=travel[1])
     sec.check_unused()
-    return RobotConfig(kinematics=kinematics, gravity_m_s2=gravity, home_pose=home,
+    return RobotConfig(home_switch_m=home_switch, kinematics=kinematics, gravity_m_s2=gravity, home_pose=home,
                        chains=tuple(chains), rail_travel_m=travel, carriage_length_m=carriage_len,
                        carriage_min_gap_m=gap, masses=masses, workspace=workspace)
