@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from arrowd.config.control import ControlConfig, parse_control
+from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_safety
 from arrowd.config.reader import Section, load_yaml, parse_yaml
 from arrowd.config.robot import RobotConfig, parse_robot
 from arrowd.errors import ConfigError
@@ -21,7 +22,14 @@ from arrowd.errors import ConfigError
 SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
     "robot": (parse_robot, True),
     "control": (parse_control, True),
+    "loop": (parse_loop, False),
+    "safety": (parse_safety, False),
+    "homing": (parse_homing, False),
+    "daemon": (parse_daemon, False),
 }
+
+#: optional sections that take their defaults when absent
+DEFAULTED = {"loop", "safety", "homing", "daemon"}
 
 
 @dataclass(frozen=True)
@@ -45,6 +53,8 @@ def _build(root: Section) -> Config:
             parsed[name] = parser(root.section(name))
         elif required:
             raise root.error(None, f"missing required section {name!r}")
+        elif name in DEFAULTED:
+            parsed[name] = parser(root.section(name, None))
         else:
             parsed[name] = None
     for key in root.keys():

@@ -1,0 +1,125 @@
+"""The daemon's sections: ``loop`` (the cycle), ``safety`` (limits and reactions), ``homing`` and
+``daemon`` (socket, files)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from arrowd.config.reader import Section
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float
+    pacing: str                  #: "realtime" or "lockstep"
+    spin_s: float                #: spin this long before each deadline (real time)
+    priority: int                #: SCHED_FIFO priority, 0 = leave the policy alone
+    cpus: tuple[int, ...]        #: CPU affinity of the cycle process; empty = leave alone
+    lock_memory: bool            #: mlockall
+    soft_plant: str              #: "in_process": the simulated robot runs inside the cycle process
+    telemetry_rows: int          #: ring buffer rows (cycles) between the cycle and the writer
+    status_every: int            #: cycles between updates of the shared status block
+    command_every: int           #: cycles between polls of the command pipe
+    feedback_timeout_s: float    #: how long the cycle waits for the TPDOs after SYNC
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    following_error_m: float             #: window at rest
+    following_error_per_speed_s: float   #: added window per m/s of desired speed (LinuxCNC style)
+    saturation_time_s: float             #: force saturation sustained this long is a fault
+    feedback_missing_cycles: int         #: this many cycles in a row without a TPDO is a fault
+    overrun_limit: int                   #: this many overruns ...
+    overrun_window_cycles: int           #: ... within this many cycles is a fault
+    max_joint_speed_m_s: float
+    max_joint_accel_m_s2: float
+    stop_decel_m_s2: float               #: controlled stop: deceleration of the reference
+    start_tolerance_m: float             #: a trajectory's first sample must be this close to the pose
+
+
+@dataclass(frozen=True)
+class HomingConfig:
+    search_speed_m_s: float
+    latch_speed_m_s: float
+    backoff_m: float
+    max_travel_m: float
+    timeout_s: float
+    accel_m_s2: float
+    home_move_s: float                   #: duration of the planned move to X0 after homing
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    socket: str
+    runs_dir: str
+    socket_mode: int
+
+
+def parse_loop(sec: Section) -> LoopConfig:
+    cpus = sec.raw("cpus", [])
+    if not isinstance(cpus, list) or not all(isinstance(c, int) and c >= 0 for c in cpus):
+        raise sec.error("cpus", f"expected a list of CPU numbers, got {cpus!r}")
+    cfg = LoopConfig(
+        rate_hz=sec.float("rate_hz", 5000.0, above=0.0, maxval=20000.0),
+        pacing=sec.str("pacing", "realtime", choices=("realtime", "lockstep")),
+        spin_s=sec.float("spin_us", 80.0, minval=0.0) * 1e-6,
+        priority=sec.int("priority", 80, minval=0, maxval=99),
+        cpus=tuple(cpus),
+        lock_memory=sec.bool("lock_memory", True),
+        soft_plant=sec.str("soft_plant", "none", choices=("none", "in_process")),
+        telemetry_rows=sec.int("telemetry_rows", 1 << 16, minval=1024),
+        status_every=sec.int("status_every", 25, minval=1),
+        command_every=sec.int("command_every", 5, minval=1),
+        feedback_timeout_s=sec.float("feedback_timeout_us", 150.0, above=0.0) * 1e-6,
+    )
+    sec.check_unused()
+    return cfg
+
+
+def parse_safety(sec: Section) -> SafetyConfig:
+    cfg = SafetyConfig(
+        following_error_m=sec.float("following_error_m", 0.002, above=0.0),
+        following_error_per_speed_s=sec.float("following_error_per_speed_s", 0.005, minval=0.0),
+        saturation_time_s=sec.float("saturation_time_s", 0.05, above=0.0),
+        feedback_missing_cycles=sec.int("feedback_missing_cycles", 5, minval=1),
+        overrun_limit=sec.int("overrun_limit", 250, minval=1),
+        overrun_window_cycles=sec.int("overrun_window_cycles", 5000, minval=1),
+        max_joint_speed_m_s=sec.float("max_joint_speed_m_s", 2.0, above=0.0),
+        max_joint_accel_m_s2=sec.float("max_joint_accel_m_s2", 40.0, above=0.0),
+        stop_decel_m_s2=sec.float("stop_decel_m_s2", 4.0, above=0.0),
+        start_tolerance_m=sec.float("start_tolerance_m", 0.001, above=0.0),
+    )
+    sec.check_unused()
+    return cfg
+
+
+def parse_homing(sec: Section) -> HomingConfig:
+    cfg = HomingConfig(
+        search_speed_m_s=sec.float("search_speed_m_s", 0.005, above=0.0),
+        latch_speed_m_s=sec.float("latch_speed_m_s", 0.0004, above=0.0),
+        backoff_m=sec.float("backoff_m", 0.001, above=0.0),
+        max_travel_m=sec.float("max_travel_m", 0.03, above=0.0),
+        timeout_s=sec.float("timeout_s", 60.0, above=0.0),
+        accel_m_s2=sec.float("accel_m_s2", 0.05, above=0.0),
+        home_move_s=sec.float("home_move_s", 1.0, above=0.0),
+    )
+    if cfg.latch_speed_m_s > cfg.search_speed_m_s:
+        raise sec.error("latch_speed_m_s", f"must not exceed search_speed_m_s ({cfg.search_speed_m_s})")
+    sec.check_unused()
+    return cfg
+
+
+def parse_daemon(sec: Section) -> DaemonConfig:
+    mode = sec.str("socket_mode", "0660")
+    try:
+        mode_int = int(mode, 8)
+    except ValueError:
+        raise sec.error("socket_mode", f"expected an octal mode such as '0660', got {mode!r}") from None
+    cfg = DaemonConfig(socket=sec.str("socket", "/run/arrowd/arrowd.sock"),
+                       runs_dir=sec.str("runs_dir", "/var/lib/arrowd/runs"), socket_mode=mode_int)
+    sec.check_unused()
+    return cfg

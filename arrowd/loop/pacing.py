@@ -1,0 +1,139 @@
+"""Pacers: when the next cycle starts.  One cycle body, two clocks (ARCHITECTURE.md).
+
+``RealTimePacer`` sleeps to an absolute deadline and spins the last ``spin_s``; it measures the
+wake-up latency (how late the cycle started) and counts overruns (a cycle whose work ran past the
+next deadline; the missed deadlines are skipped, not caught up).  ``LockstepPacer`` never waits: the
+soft plant advances by exactly one period per SYNC, so the run is deterministic.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import logging
+import os
+import time
+
+log = logging.getLogger(__name__)
+
+MCL_CURRENT = 1
+MCL_FUTURE = 2
+
+
+class LockstepPacer:
+    """Simulated time: cycle k starts at k * period, immediately."""
+
+    realtime = False
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self.cycle = 0
+
+    def start(self) -> None:
+        self.cycle = 0
+
+    def wait(self) -> float:
+        """Start the next cycle; returns its wake-up latency in seconds (always 0)."""
+        self.cycle += 1
+        return 0.0
+
+    def finish(self) -> bool:
+        """End of the cycle's work; True if the cycle overran (never in lockstep)."""
+        return False
+
+    @property
+    def now_s(self) -> float:
+        return self.cycle * self.period_s
+
+
+class RealTimePacer:
+    """Monotonic clock, absolute deadlines, sleep then spin."""
+
+    realtime = True
+
+    def __init__(self, period_s: float, spin_s: float = 80e-6):
+        self.period_s = period_s
+        self.spin_s = spin_s
+        self._period_ns = int(round(period_s * 1e9))
+        self._spin_ns = int(spin_s * 1e9)
+        self._next_ns = 0
+        self._t0_ns = 0
+        self.cycle = 0
+        self.skipped = 0
+
+    def start(self) -> None:
+        self._t0_ns = time.monotonic_ns()
+        self._next_ns = self._t0_ns + self._period_ns
+        self.cycle = 0
+
+    def wait(self) -> float:
+        mono = time.monotonic_ns
+        target = self._next_ns
+        remaining = target - mono() - self._spin_ns
+        if remaining > 0:
+            time.sleep(remaining * 1e-9)
+        now = mono()
+        while now < target:
+            now = mono()
+        self.cycle += 1
+        self._next_ns = target + self._period_ns
+        return (now - target) * 1e-9
+
+    def finish(self) -> bool:
+        """True when the work ran past the next deadline; missed deadlines are skipped."""
+        now = time.monotonic_ns()
+        if now <= self._next_ns:
+            return False
+        missed = (now - self._next_ns) // self._period_ns + 1
+        self.skipped += missed
+        self._next_ns += missed * self._period_ns
+        return True
+
+    @property
+    def now_s(self) -> float:
+        return (time.monotonic_ns() - self._t0_ns) * 1e-9
+
+
+def make_pacer(kind: str, period_s: float, spin_s: float = 80e-6):
+    if kind == "lockstep":
+        return LockstepPacer(period_s)
+    if kind == "realtime":
+        return RealTimePacer(period_s, spin_s)
+    raise ValueError(f"pacing must be 'lockstep' or 'realtime', got {kind!r}")
+
+
+def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_memory: bool) -> list[str]:
+    """SCHED_FIFO, CPU affinity and mlockall where the process may; a warning (returned and logged)
+    for each that it may not.  Never raises."""
+    warnings: list[str] = []
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except (OSError, ValueError) as exc:
+            warnings.append(f"cannot pin the cycle to CPUs {cpus}: {exc}")
+    if priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError) as exc:
+            warnings.append(f"cannot set SCHED_FIFO priority {priority} ({exc}); running with the "
+                            f"default policy: expect wake-up latencies of 100 us and more")
+    if lock_memory:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+                err = ctypes.get_errno()
+                warnings.append(f"mlockall failed: {os.strerror(err)}; page faults may stall the cycle")
+        except OSError as exc:
+            warnings.append(f"mlockall unavailable: {exc}")
+    for w in warnings:
+        log.warning(w)
+    return warnings
+
+
+def freeze_gc() -> None:
+    """Move every object allocated so far out of the collector's reach and stop automatic GC,
+    so no collection pause lands in the cycle."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
