@@ -1,0 +1,21 @@
+"""The command socket of arrowd: JSON-RPC 2.0 on a Unix domain socket (see ``core``).
+
+Standard library only (no numpy), so that ``arrowctl`` imports it fast.
+"""
+
+from arrowd.server.client import Client, Unreachable
+from arrowd.server.core import DEFAULT_SOCKET, DEFAULT_TOPICS, STREAM_TOPICS, Server, encode
+from arrowd.server.errors import (CODE_NAMES, FAILED, FAULT_ACTIVE, INTERNAL_ERROR, INVALID_PARAMS,
+                                  INVALID_REQUEST, METHOD_NOT_FOUND, PARSE_ERROR, STATE_REFUSED,
+                                  TRAJECTORY_REFUSED, UNAVAILABLE, Failed, FaultActive,
+                                  InvalidParams, InvalidRequest, MethodNotFound, RpcError,
+                                  StateRefused, TrajectoryRefused, error_from_exception)
+from arrowd.server.request import Request
+
+__all__ = [
+    "Server", "Client", "Unreachable", "Request", "encode", "DEFAULT_SOCKET", "DEFAULT_TOPICS",
+    "STREAM_TOPICS", "RpcError", "InvalidParams", "InvalidRequest", "MethodNotFound", "StateRefused",
+    "FaultActive", "TrajectoryRefused", "Failed", "error_from_exception", "CODE_NAMES",
+    "PARSE_ERROR", "INVALID_REQUEST", "METHOD_NOT_FOUND", "INVALID_PARAMS", "INTERNAL_ERROR",
+    "STATE_REFUSED", "FAULT_ACTIVE", "TRAJECTORY_REFUSED", "FAILED", "UNAVAILABLE",
+]
