@@ -60,3 +60,18 @@ control:
     projection_epsilon: 0.1           # smooth projection's boundary layer (not in the paper)
   extended_l1:
     xi: [50.0, 100.0, 20.0, 50.0]     # tuned (README); Table 2 prints diag(1, 1, 1, 0.005)
+
+plant:                                # the software plant (sim_plant.dynamics); every key optional
+  # defaults: PAPER.md "What the software plant must add"; each effect can be switched off
+  seed: 1                             # encoder noise and random offsets
+  initial_pose: null                  # null: robot.home_pose
+  substeps: 1                         # RK4 steps per 200 us plant step (2 changes RMS by < 1 %)
+  viscous_friction: {enabled: true, n_s_per_m: 20.0}
+  coulomb_friction: {enabled: true, force_n: 5.0, smoothing_m_s: 1.0e-3}   # F_c tanh(qdot / v_s)
+  force_ripple: {enabled: true, amplitude_n: 2.0, period_m: 0.024}
+  current_loop: {enabled: true, time_constant_s: 2.0e-4}                  # first-order lag
+  force_quantisation: {enabled: true, rated_force_n: 200.0}               # 1 unit = rated / 1000
+  encoder: {quantisation: true, resolution_m: 1.0e-7, noise_counts: 0.0, offsets_m: random,
+            offset_range_m: 0.03}     # offsets_m: random (seeded) | zero | [6 values]
+  brake: {force_n: 300.0, stiffness_n_per_m: 1.0e6, damping_n_s_per_m: 5.0e3}
+  payload: {mass_kg: 0.0, at_s: 0.0}  # platform mass step (0: none)

@@ -14,6 +14,7 @@ from typing import Any, Callable
 
 from arrowd.config.control import ControlConfig, parse_control
 from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_safety
+from arrowd.config.plant import parse_plant
 from arrowd.config.reader import Section, load_yaml, parse_yaml
 from arrowd.config.robot import RobotConfig, parse_robot
 from arrowd.errors import ConfigError
@@ -26,10 +27,11 @@ SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
     "safety": (parse_safety, False),
     "homing": (parse_homing, False),
     "daemon": (parse_daemon, False),
+    "plant": (parse_plant, False),
 }
 
 #: optional sections that take their defaults when absent
-DEFAULTED = {"loop", "safety", "homing", "daemon"}
+DEFAULTED = {"loop", "safety", "homing", "daemon", "plant"}
 
 
 @dataclass(frozen=True)

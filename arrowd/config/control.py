@@ -32,6 +32,7 @@ class L1Gains:
     rt_norm: str                #: how ||r_t||_Linf is computed
     rt_window_s: float
     projection_epsilon: float
+    filter_method: str = "zoh"  #: discretisation of C(s): zoh (exact for held inputs) | tustin
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class ControlConfig:
     pd: PDGains
     l1: L1Gains
     xi: np.ndarray              #: (4,) Xi of eq. 22, in output units
+    velocity_cutoff_hz: float | None = 1000.0   #: VelocityEstimator low-pass; None: raw difference
 
 
 def parse_control(sec: Section) -> ControlConfig:
@@ -63,6 +65,7 @@ def parse_control(sec: Section) -> ControlConfig:
         rt_norm=s.str("rt_norm", "current", choices=RT_NORMS),
         rt_window_s=s.float("rt_window_s", 0.05, above=0.0),
         projection_epsilon=s.float("projection_epsilon", 0.1, above=0.0),
+        filter_method=s.str("filter_method", "zoh", choices=("zoh", "tustin")),
     )
     s.check_unused()
     e = sec.section("extended_l1")
@@ -74,6 +77,7 @@ def parse_control(sec: Section) -> ControlConfig:
         force_limit_n=sec.float("force_limit_n", above=0.0),
         projection=sec.bool("projection", True),
         pd=pd_gains, l1=l1, xi=xi,
+        velocity_cutoff_hz=sec.float("velocity_cutoff_hz", 1000.0, above=0.0),
     )
     sec.check_unused()
     return cfg

@@ -1,0 +1,119 @@
+"""The optional ``plant`` section: the software plant's unmodelled effects (PAPER.md, "What the
+software plant must add").
+
+Every effect has an ``enabled`` switch; the defaults are PAPER.md's table.  ``PlantConfig()`` without
+arguments is the default plant (used when the section is absent).  Units in the key names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from arrowd.config.reader import Section
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    seed: int = 1                                #: seeds the encoder noise and the random offsets
+    initial_pose: np.ndarray | None = None       #: (4,) start pose; None: the robot's home pose X0
+    substeps: int = 1                            #: RK4 steps per plant step (halving test: 2)
+    # friction per rail, on each carriage
+    viscous_enabled: bool = True
+    viscous_n_s_per_m: float = 20.0
+    coulomb_enabled: bool = True
+    coulomb_force_n: float = 5.0
+    coulomb_smoothing_m_s: float = 1.0e-3        #: F_c tanh(qdot / smoothing)
+    # linear-motor force ripple: amplitude sin(2 pi q / period)
+    ripple_enabled: bool = True
+    ripple_amplitude_n: float = 2.0
+    ripple_period_m: float = 0.024
+    # current loop: first-order lag of the force behind the (quantised) command
+    lag_enabled: bool = True
+    lag_time_constant_s: float = 2.0e-4
+    # force command quantisation: one drive unit = rated_force_n / 1000 (per mille of rated force)
+    quantisation_enabled: bool = True
+    rated_force_n: float = 200.0
+    # encoder
+    encoder_quantisation_enabled: bool = True
+    encoder_resolution_m: float = 1.0e-7
+    encoder_noise_counts: float = 0.0            #: std of Gaussian noise in counts, before quantising
+    encoder_offsets_m: np.ndarray | None = None  #: (6,) given offsets; None: seeded random
+    encoder_offset_range_m: float = 0.03         #: random offsets are uniform in +-range
+    # home switches: the machine's robot.home_switch_m (TEAM.md); only a model without that value
+    # falls back to q_i(X0) + offset + step * i
+    home_switch_offset_m: float = 0.010
+    home_switch_step_m: float = 0.002
+    # holding brakes of disabled drives: spring-damper toward the engage position, saturated
+    brake_force_n: float = 300.0
+    brake_stiffness_n_per_m: float = 1.0e6
+    brake_damping_n_s_per_m: float = 5.0e3
+    # payload step on the platform (0 kg: none)
+    payload_kg: float = 0.0
+    payload_at_s: float = 0.0
+
+    @property
+    def force_quantum_n(self) -> float:
+        return self.rated_force_n / 1000.0
+
+
+def parse_plant(sec: Section) -> PlantConfig:
+    """Parse the ``plant`` section; every key is optional and defaults to PAPER.md's table."""
+    d = PlantConfig()
+    kw: dict = {}
+    kw["seed"] = sec.int("seed", d.seed, minval=0)
+    if sec.has("initial_pose") and sec.raw("initial_pose") is not None:
+        kw["initial_pose"] = sec.vector("initial_pose", 4)
+    else:
+        sec.raw("initial_pose", None)
+    kw["substeps"] = sec.int("substeps", d.substeps, minval=1, maxval=64)
+
+    s = sec.section("viscous_friction", None)
+    kw["viscous_enabled"] = s.bool("enabled", True)
+    kw["viscous_n_s_per_m"] = s.float("n_s_per_m", d.viscous_n_s_per_m, minval=0.0)
+    s.check_unused()
+    s = sec.section("coulomb_friction", None)
+    kw["coulomb_enabled"] = s.bool("enabled", True)
+    kw["coulomb_force_n"] = s.float("force_n", d.coulomb_force_n, minval=0.0)
+    kw["coulomb_smoothing_m_s"] = s.float("smoothing_m_s", d.coulomb_smoothing_m_s, above=0.0)
+    s.check_unused()
+    s = sec.section("force_ripple", None)
+    kw["ripple_enabled"] = s.bool("enabled", True)
+    kw["ripple_amplitude_n"] = s.float("amplitude_n", d.ripple_amplitude_n, minval=0.0)
+    kw["ripple_period_m"] = s.float("period_m", d.ripple_period_m, above=0.0)
+    s.check_unused()
+    s = sec.section("current_loop", None)
+    kw["lag_enabled"] = s.bool("enabled", True)
+    kw["lag_time_constant_s"] = s.float("time_constant_s", d.lag_time_constant_s, above=0.0)
+    s.check_unused()
+    s = sec.section("force_quantisation", None)
+    kw["quantisation_enabled"] = s.bool("enabled", True)
+    kw["rated_force_n"] = s.float("rated_force_n", d.rated_force_n, above=0.0)
+    s.check_unused()
+    s = sec.section("encoder", None)
+    kw["encoder_quantisation_enabled"] = s.bool("quantisation", True)
+    kw["encoder_resolution_m"] = s.float("resolution_m", d.encoder_resolution_m, above=0.0)
+    kw["encoder_noise_counts"] = s.float("noise_counts", d.encoder_noise_counts, minval=0.0)
+    offsets = s.raw("offsets_m", "random")
+    if offsets == "random":
+        pass
+    elif offsets == "zero":
+        kw["encoder_offsets_m"] = np.zeros(6)
+    elif isinstance(offsets, list):
+        kw["encoder_offsets_m"] = s.vector("offsets_m", 6)
+    else:
+        raise s.error("offsets_m", f"expected 'random', 'zero' or a list of 6 numbers, got {offsets!r}")
+    kw["encoder_offset_range_m"] = s.float("offset_range_m", d.encoder_offset_range_m, minval=0.0)
+    s.check_unused()
+    s = sec.section("brake", None)
+    kw["brake_force_n"] = s.float("force_n", d.brake_force_n, above=0.0)
+    kw["brake_stiffness_n_per_m"] = s.float("stiffness_n_per_m", d.brake_stiffness_n_per_m, above=0.0)
+    kw["brake_damping_n_s_per_m"] = s.float("damping_n_s_per_m", d.brake_damping_n_s_per_m, minval=0.0)
+    s.check_unused()
+    s = sec.section("payload", None)
+    kw["payload_kg"] = s.float("mass_kg", d.payload_kg, minval=0.0)
+    kw["payload_at_s"] = s.float("at_s", d.payload_at_s, minval=0.0)
+    s.check_unused()
+    sec.check_unused()
+    return PlantConfig(**kw)

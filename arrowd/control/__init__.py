@@ -1,0 +1,21 @@
+"""Controllers over numpy arrays, pure (no I/O, no clocks, no globals): PD, L1, extended L1.
+
+Use from the cycle::
+
+    ctrl = make_controller(cfg.control.controller, cfg.control, dt)
+    vel = VelocityEstimator(dt, 6, cfg.control.velocity_cutoff_hz)
+    ctrl.reset(q); vel.reset(q)
+    ...  # every period:
+    qdot = vel.update(q)
+    out = ctrl.step(q, qdot, q_d, qdot_d, qddot_d, Y_d, R)   # SI in, N out; out reused next step
+    send(out.force_n)
+"""
+
+from arrowd.control.controllers import (CONTROLLERS, ControlOutput, ExtendedL1Controller, L1Controller,
+                                        PDController, make_controller)
+from arrowd.control.filters import Biquad, VelocityEstimator, lowpass2_coefficients
+from arrowd.control.projection import projected_euler_step, smooth_projection
+
+__all__ = ["CONTROLLERS", "make_controller", "PDController", "L1Controller", "ExtendedL1Controller",
+           "ControlOutput", "VelocityEstimator", "Biquad", "lowpass2_coefficients",
+           "smooth_projection", "projected_euler_step"]

@@ -1,0 +1,274 @@
+"""PD, L1 adaptive (eqs. 8-17) and extended L1 (eqs. 20-22) controllers, discrete time, pure.
+
+Units: arguments and outputs are SI (m, m/s, N).  Inside, a controller works in *output units* of
+``output_unit_n`` newtons (PAPER.md "Units of the gains": Table 2's gains read with 1 unit = 10 N):
+A_m r, Gamma_AD, theta_hat, sigma_hat and the bounds theta_b, sigma_b are in output units, and so is
+Theta_hat internally (Y_d Theta_hat_u is a force in output units, Theta_hat_si = unit * Theta_hat_u);
+``estimates()`` reports Theta_hat in kg and kg m^2.  The conversion to newtons happens once, at the
+end of ``step``, followed by the projection of eq. 24 (when ``cfg.projection``) and the saturation to
+``force_limit_n``.
+
+Signs (PAPER.md): the combined error is built as in eq. 8, r = (qdot - qdot_d) + lambda (q - q_d), so
+with a Hurwitz A_m the feedback A_m r pushes back; eq. 25's e_q = q_d - q is for reporting only.
+With r of eq. 8 the paper's adaptation laws are consistent as printed: the predictor subtracts the
+estimate, so theta_hat_dot = +Sigma Proj(theta_hat, P rtilde ||r_t||), and
+Theta_hat_dot = -Xi Y_d^T r is the Slotine-Li law for that r.
+
+Discretisation at dt: the predictor is updated exactly (zero-order hold: its error pole A_m - K is at
+-6000 rad/s, where Euler would ring with a factor -0.2), C(s) is an exact ZOH biquad per axis, and the
+adaptation laws are explicit Euler steps (projection, then clip to the bounds).
+
+``step`` returns a preallocated :class:`ControlOutput` that the next ``step`` overwrites.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from arrowd.control.filters import Biquad, lowpass2_coefficients
+from arrowd.control.projection import smooth_projection
+
+
+class ControlOutput:
+    """One step's command and its parts, in N.  Reused: valid until the next ``step``.
+
+    - ``force_n`` (n,): the command sent to the drives: (feedback + adaptive + feedforward), projected
+      by R of eq. 24 when enabled, then saturated to +-force_limit_n;
+    - ``feedback_n``, ``adaptive_n``, ``feedforward_n`` (n,): the parts before projection;
+    - ``saturated`` bool (n,): True where the saturation clipped the command;
+    - ``r`` (n,): the combined error of eq. 8 (m/s), for telemetry.
+    """
+
+    __slots__ = ("force_n", "feedback_n", "adaptive_n", "feedforward_n", "saturated", "r")
+
+    def __init__(self, n: int):
+        self.force_n = np.zeros(n)
+        self.feedback_n = np.zeros(n)
+        self.adaptive_n = np.zeros(n)
+        self.feedforward_n = np.zeros(n)
+        self.saturated = np.zeros(n, dtype=bool)
+        self.r = np.zeros(n)
+
+
+class _Base:
+    name = "base"
+
+    def __init__(self, cfg, dt: float, n_joints: int = 6):
+        self.cfg = cfg
+        self.dt = float(dt)
+        self.n = n_joints
+        self.unit_n = float(cfg.output_unit_n)
+        self.force_limit_n = float(cfg.force_limit_n)
+        self.projection = bool(cfg.projection)
+        self.out = ControlOutput(n_joints)
+        self._gamma = np.zeros(n_joints)
+
+    def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
+        """Start a run: estimates to their initial values, r_hat(0) = r_0 at the first step."""
+
+    def estimates(self) -> dict:
+        return {}
+
+    def _finish(self, gamma_units: np.ndarray, R: np.ndarray | None) -> ControlOutput:
+        """Units -> N, projection (eq. 24), saturation."""
+        out = self.out
+        g = self._gamma
+        np.multiply(gamma_units, self.unit_n, out=g)
+        f = out.force_n
+        if self.projection and R is not None:
+            np.matmul(R, g, out=f)
+        else:
+            f[:] = g
+        lim = self.force_limit_n
+        np.greater(np.abs(f), lim, out=out.saturated)
+        np.clip(f, -lim, lim, out=f)
+        return out
+
+
+class PDController(_Base):
+    """Gamma = -Kp (q - q_d) - Kd (qdot - qdot_d) (gains in output units), then projection and
+    saturation as for the adaptive controllers.  Table 2's A_m r is this PD with Kp = 235 * 725."""
+
+    name = "pd"
+
+    def __init__(self, cfg, dt: float, n_joints: int = 6):
+        super().__init__(cfg, dt, n_joints)
+        self.kp = float(cfg.pd.kp)
+        self.kd = float(cfg.pd.kd)
+        self._u = np.zeros(n_joints)
+
+    def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
+        out = self.out
+        u = self._u
+        np.subtract(q, q_d, out=u)
+        u *= -self.kp
+        u -= self.kd * (qdot - qdot_d)
+        np.multiply(u, self.unit_n, out=out.feedback_n)
+        out.r[:] = (qdot - qdot_d) + (self.kp / max(self.kd, 1e-300)) * (q - q_d)
+        return self._finish(u, R)
+
+
+class L1Controller(_Base):
+    """L1 adaptive control, eqs. 8-17 of the paper (see the module docstring for units and signs).
+
+    ||r_t||_Linf (``cfg.l1.rt_norm``): ``current`` = max_i |r_i(t)|; ``running_max`` = the paper's
+    truncated norm, the largest ``current`` since reset; ``window`` = the largest over the last
+    ``rt_window_s``.
+    """
+
+    name = "l1"
+
+    def __init__(self, cfg, dt: float, n_joints: int = 6):
+        super().__init__(cfg, dt, n_joints)
+        from scipy.linalg import solve_continuous_lyapunov
+
+        g = cfg.l1
+        n = n_joints
+        self.lam = float(g.lam)
+        self.a_m = float(g.a_m)
+        self.k = float(g.k)
+        A_m = self.a_m * np.eye(n)
+        #: P solves A_m^T P + P A_m = -Q (eqs. 15-16)
+        self.P = solve_continuous_lyapunov(A_m.T, -float(g.q) * np.eye(n))
+        if not np.allclose(self.P, np.diag(np.diag(self.P))):
+            raise ValueError("this implementation needs a diagonal P (A_m and Q multiples of I)")
+        self._p = np.diag(self.P).copy()
+        self.adaptation_gain = float(g.adaptation_gain)
+        self.eps = float(g.projection_epsilon)
+        self._bounds = np.array([[g.theta_b], [g.sigma_b]])      # (2, 1): theta, sigma
+        # exact ZOH of rhat_dot = (A_m - K) rhat + (Gamma_AD - eta_hat + K r)
+        a = self.a_m - self.k
+        self._pred_a = math.exp(a * self.dt)
+        self._pred_b = (self._pred_a - 1.0) / a
+        b, a_ = lowpass2_coefficients(g.filter_omega_n, g.filter_zeta, self.dt, g.filter_method)
+        self.c_filter = Biquad(b, a_, n)
+        self.rt_norm = g.rt_norm
+        self._window = max(1, int(round(g.rt_window_s / self.dt)))
+        self._est = np.zeros((2, n))                             # rows: theta_hat, sigma_hat
+        self._y = np.zeros((2, n))
+        self.r_hat = np.zeros(n)
+        self._r = np.zeros(n)
+        self._rn_max = 0.0
+        self._rn_hist: deque = deque()
+        self._started = False
+
+    # ------------------------------------------------------------------ state
+    def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
+        self._est[:] = 0.0
+        self.c_filter.reset(0.0)
+        self.r_hat[:] = 0.0
+        self._rn_max = 0.0
+        self._rn_hist.clear()
+        self._started = False   # r_hat(0) = r_0 is set from the first step's r
+
+    def estimates(self) -> dict:
+        return {"theta_hat": self._est[0].copy(), "sigma_hat": self._est[1].copy()}
+
+    def _rt(self, rn: float) -> float:
+        mode = self.rt_norm
+        if mode == "current":
+            return rn
+        if mode == "running_max":
+            if rn > self._rn_max:
+                self._rn_max = rn
+            return self._rn_max
+        h = self._rn_hist          # monotone deque of (k, value): sliding-window maximum, O(1)
+        k = self._k
+        while h and h[-1][1] <= rn:
+            h.pop()
+        h.append((k, rn))
+        if h[0][0] <= k - self._window:
+            h.popleft()
+        return h[0][1]
+
+    # ------------------------------------------------------------------ step
+    def _l1(self, q, qdot, q_d, qdot_d) -> np.ndarray:
+        """Advance the L1 part; returns A_m r + Gamma_AD in output units (a reused buffer)."""
+        r = self._r
+        np.subtract(q, q_d, out=r)
+        r *= self.lam
+        r += qdot
+        r -= qdot_d
+        self.out.r[:] = r
+        if not self._started:
+            self.r_hat[:] = r
+            self._started = True
+            self._k = 0
+        else:
+            self._k += 1
+        rn = self._rt(float(np.max(np.abs(r))))
+        rtilde = self.r_hat - r
+        est = self._est
+        y = self._y
+        # eqs. 15-16: y = Sigma P rtilde (||r_t||, 1)
+        np.multiply(rtilde, self.adaptation_gain * self._p, out=y[1])
+        np.multiply(y[1], rn, out=y[0])
+        est += self.dt * smooth_projection(est, y, self._bounds, self.eps)
+        np.clip(est, -self._bounds, self._bounds, out=est)
+        eta = est[0] * rn + est[1]
+        gad = self.c_filter.y            # ZOH C(z): output from past inputs, then update with eta
+        self.out.adaptive_n[:] = gad
+        self.out.adaptive_n *= self.unit_n
+        gm = self.a_m * r
+        self.out.feedback_n[:] = gm
+        self.out.feedback_n *= self.unit_n
+        # eq. 14, exact ZOH with the inputs held over the step
+        self.r_hat *= self._pred_a
+        self.r_hat += self._pred_b * (gad - eta + self.k * r)
+        gm += gad
+        self.c_filter.step(eta)          # advances c_filter.y to the next step's Gamma_AD
+        return gm
+
+    def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
+        g = self._l1(q, qdot, q_d, qdot_d)
+        return self._finish(g, R)
+
+
+class ExtendedL1Controller(L1Controller):
+    """Extended L1 (eqs. 20-22): L1 plus the adaptive feedforward Y_d Theta_hat,
+    Theta_hat_dot = -Xi Y_d^T r, Theta_hat(0) = 0 (Xi and Theta_hat in output units)."""
+
+    name = "extended_l1"
+
+    def __init__(self, cfg, dt: float, n_joints: int = 6):
+        super().__init__(cfg, dt, n_joints)
+        self.xi = np.array(cfg.xi, dtype=float)
+        self._xi_dt = self.xi * self.dt
+        self.Theta_hat_u = np.zeros(self.xi.shape[0])
+
+    def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
+        super().reset(q, qdot)
+        self.Theta_hat_u[:] = 0.0
+
+    def estimates(self) -> dict:
+        d = super().estimates()
+        d["Theta_hat"] = self.Theta_hat_u * self.unit_n
+        return d
+
+    def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
+        g = self._l1(q, qdot, q_d, qdot_d)
+        ff = Y_d @ self.Theta_hat_u
+        np.multiply(ff, self.unit_n, out=self.out.feedforward_n)
+        g += ff
+        # eq. 22, explicit Euler (Theta_hat of this step was used above)
+        self.Theta_hat_u -= self._xi_dt * (self._r @ Y_d)
+        return self._finish(g, R)
+
+
+#: controller name (config ``control.controller``) -> class
+CONTROLLERS = {"pd": PDController, "l1": L1Controller, "extended_l1": ExtendedL1Controller}
+
+
+def make_controller(name: str, control_cfg, dt: float, n_joints: int = 6):
+    """Build the controller ``name`` ("pd", "l1", "extended_l1") from a ControlConfig.
+
+    :raises ValueError: unknown name
+    """
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r} (expected one of {', '.join(CONTROLLERS)})") from None
+    return cls(control_cfg, dt, n_joints)

@@ -1,0 +1,103 @@
+"""Discrete filters of the controllers: C(s) of L1 (eq. 17) and the velocity estimator."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def lowpass2_coefficients(omega_n: float, zeta: float, dt: float, method: str = "zoh"):
+    """(b, a) of the discrete C(z) for C(s) = w^2 / (s^2 + 2 zeta w s + w^2), each (3,), a[0] = 1.
+
+    ``zoh``: exact discretisation for inputs held over the step (the step response equals C(s)'s at
+    every sample; b[0] = 0, one sample of delay).  ``tustin``: bilinear, without prewarping.
+    """
+    from scipy.signal import cont2discrete
+
+    num = [omega_n ** 2]
+    den = [1.0, 2.0 * zeta * omega_n, omega_n ** 2]
+    method = {"zoh": "zoh", "tustin": "bilinear"}[method]
+    bd, ad, _ = cont2discrete((num, den), dt, method=method)
+    b = np.zeros(3)
+    bd = np.ravel(bd)
+    b[3 - bd.size:] = bd
+    ad = np.asarray(ad, dtype=float)
+    return b / ad[0], ad / ad[0]
+
+
+class Biquad:
+    """A second-order section per axis in float64, transposed direct form II.
+
+    ``step(x)`` filters one sample of the (n,) input and returns the (n,) output (a view of an internal
+    buffer, valid until the next step).
+    """
+
+    def __init__(self, b, a, n: int):
+        self.b0, self.b1, self.b2 = (float(v) for v in b)
+        self.a1, self.a2 = float(a[1]), float(a[2])
+        self.z1 = np.zeros(n)
+        self.z2 = np.zeros(n)
+        self.y = np.zeros(n)
+
+    def reset(self, value: np.ndarray | float = 0.0) -> None:
+        """Set the state to the steady state of a constant input ``value``."""
+        x = np.broadcast_to(np.asarray(value, dtype=float), self.z1.shape)
+        gain = (self.b0 + self.b1 + self.b2) / (1.0 + self.a1 + self.a2)
+        y = gain * x
+        self.z2[:] = self.b2 * x - self.a2 * y
+        self.z1[:] = self.b1 * x - self.a1 * y + self.z2
+        self.y[:] = y
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        y = self.y
+        np.multiply(x, self.b0, out=y)
+        y += self.z1
+        self.z1[:] = self.b1 * x - self.a1 * y + self.z2
+        self.z2[:] = self.b2 * x - self.a2 * y
+        return y
+
+
+class VelocityEstimator:
+    """Joint velocity from the quantised positions: backward difference, then a first-order low-pass.
+
+    v_raw[k] = (q[k] - q[k-1]) / dt;  v[k] = v[k-1] + alpha (v_raw[k] - v[k-1]),
+    alpha = 1 - exp(-2 pi f_c dt) (exact discretisation of 1 / (1 + s / (2 pi f_c)) for the held
+    difference).  A first-order filter was chosen over a biquad: at f_c = 1 kHz it adds only about
+    2 deg of phase at the loop's 60 Hz crossover, and it cuts the difference quantum (one encoder
+    count per period, 0.5 mm/s at 0.1 um and 5 kHz) by the factor the tracking needs.
+    ``cutoff_hz = None`` (or inf) gives the raw difference.
+
+    ``update(q)`` returns an (n,) array owned by the estimator (valid until the next update).
+    """
+
+    def __init__(self, dt: float, n: int = 6, cutoff_hz: float | None = 1000.0):
+        self.dt = float(dt)
+        self.n = n
+        self.cutoff_hz = cutoff_hz
+        if cutoff_hz is None or not math.isfinite(cutoff_hz):
+            self.alpha = 1.0
+        else:
+            self.alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * self.dt)
+        self._q_prev = np.zeros(n)
+        self._raw = np.zeros(n)
+        self.v = np.zeros(n)
+        self._started = False
+
+    def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
+        self._q_prev[:] = q
+        self.v[:] = 0.0 if qdot is None else qdot
+        self._started = True
+
+    def update(self, q: np.ndarray) -> np.ndarray:
+        if not self._started:
+            self.reset(q)
+            return self.v
+        raw = self._raw
+        np.subtract(q, self._q_prev, out=raw)
+        raw *= 1.0 / self.dt
+        self._q_prev[:] = q
+        raw -= self.v
+        raw *= self.alpha
+        self.v += raw
+        return self.v

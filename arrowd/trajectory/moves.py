@@ -1,0 +1,116 @@
+"""Cartesian point-to-point moves with a quintic time law, and PAPER.md's reference trajectory."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from arrowd.errors import TrajectoryError
+from arrowd.trajectory.joint import JointTrajectory, joint_trajectory
+
+
+@dataclass(frozen=True)
+class Move:
+    """A straight move of the pose to ``target`` (x, y, z m, theta rad) in ``duration_s``, then a rest
+    of ``rest_after_s`` (None: the planner's default)."""
+
+    target: tuple[float, float, float, float]
+    duration_s: float
+    rest_after_s: float | None = None
+
+
+def quintic(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """s, ds/dtau, d2s/dtau2 of s = 10 tau^3 - 15 tau^4 + 6 tau^5 (zero velocity and acceleration at
+    both ends), tau in [0, 1]."""
+    tau = np.clip(tau, 0.0, 1.0)
+    t2 = tau * tau
+    s = t2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+    ds = 30.0 * t2 * (1.0 - tau) ** 2
+    dds = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau)
+    return s, ds, dds
+
+
+def cartesian_moves(start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
+                    rest_between_s: float = 0.25, rest_after_s: float = 1.0):
+    """(t, X, Xdot, Xddot) sampled at ``dt`` for a sequence of moves.
+
+    The motion starts with ``rest_before_s`` at ``start_pose``; each move is followed by its own
+    ``rest_after_s``, or by ``rest_between_s`` (``rest_after_s`` for the last move).  Segment boundaries
+    need not fall on the grid: each sample is evaluated exactly from the time law.
+    """
+    X0 = np.asarray(start_pose, dtype=float)
+    if X0.shape != (4,):
+        raise TrajectoryError(f"start pose must have 4 components, got shape {X0.shape}")
+    segs = []                      # (t_start, duration, from, to)
+    tcur = rest_before_s
+    cur = X0
+    for i, mv in enumerate(moves):
+        target = np.asarray(mv.target, dtype=float)
+        if target.shape != (4,):
+            raise TrajectoryError(f"move {i + 1}: target must have 4 components, got {target.shape}")
+        if not mv.duration_s > 0:
+            raise TrajectoryError(f"move {i + 1}: duration must be above 0 s, got {mv.duration_s}")
+        segs.append((tcur, mv.duration_s, cur, target))
+        rest = mv.rest_after_s
+        if rest is None:
+            rest = rest_after_s if i == len(moves) - 1 else rest_between_s
+        tcur += mv.duration_s + rest
+        cur = target
+    total = tcur if moves else rest_before_s
+    n = int(round(total / dt)) + 1
+    t = dt * np.arange(n)
+    X = np.tile(X0, (n, 1))
+    Xd = np.zeros((n, 4))
+    Xdd = np.zeros((n, 4))
+    for (ts, T, a, b) in segs:
+        tau = (t - ts) / T
+        s, ds, dds = quintic(tau)
+        after = t >= ts
+        delta = b - a
+        X[after] = a + s[after, None] * delta
+        inside = after & (tau <= 1.0)
+        Xd[inside] = (ds[inside, None] / T) * delta
+        Xdd[inside] = (dds[inside, None] / T ** 2) * delta
+    return t, X, Xd, Xdd
+
+
+def plan_moves(model, start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
+               rest_between_s: float = 0.25, rest_after_s: float = 1.0,
+               check: bool = True) -> JointTrajectory:
+    """Plan point-to-point moves (see :func:`cartesian_moves`) and convert them to joint space.
+
+    :raises TrajectoryError: a sample breaks a workspace limit (names the sample)
+    """
+    t, X, Xd, Xdd = cartesian_moves(start_pose, moves, dt, rest_before_s=rest_before_s,
+                                    rest_between_s=rest_between_s, rest_after_s=rest_after_s)
+    return joint_trajectory(model, t, X, Xd, Xdd, dt, check=check)
+
+
+#: PAPER.md's reference moves: (x, y, z) m, theta deg, duration s
+REFERENCE_MOVES = (
+    ((0.20, 0.00, -0.30), 0.0, 0.6),
+    ((0.20, 0.06, -0.25), 0.0, 0.5),
+    ((-0.20, 0.06, -0.25), 0.0, 0.9),
+    ((-0.20, -0.06, -0.35), 0.0, 0.5),
+    ((0.00, 0.00, -0.30), 0.0, 0.6),
+    ((0.00, 0.00, -0.30), 15.0, 0.6),
+    ((0.15, 0.03, -0.28), -15.0, 0.9),
+    ((-0.15, -0.03, -0.32), 10.0, 0.9),
+    ((0.00, 0.00, -0.30), 0.0, 0.6),
+)
+
+
+def reference_trajectory(n_moves: int | None = None) -> tuple[np.ndarray, list[Move], dict]:
+    """PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of plan_moves).
+
+    0.5 s of rest at X0, 0.25 s after each move but the last, 1.0 s after it: 9.6 s, rotations from
+    4.85 s.  ``n_moves`` keeps only the first moves (shorter runs for tests).
+
+    Use: ``plan_moves(model, *reference_trajectory()[:2], dt, **reference_trajectory()[2])``.
+    """
+    moves = [Move((x, y, z, float(np.radians(th))), T) for (x, y, z), th, T in REFERENCE_MOVES]
+    if n_moves is not None:
+        moves = moves[:n_moves]
+    start = np.array([0.0, 0.0, -0.30, 0.0])
+    return start, moves, {"rest_before_s": 0.5, "rest_between_s": 0.25, "rest_after_s": 1.0}

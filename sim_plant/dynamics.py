@@ -1,0 +1,231 @@
+"""The true robot: forward dynamics (paper eq. 4, corrected in GEOMETRY.md) plus unmodelled effects.
+
+The plant integrates the platform state (X, Xdot) with fixed-step RK4 (``cfg.substeps`` RK4 steps per
+plant step).  The joint force acting on carriage i during a step is
+
+    f_i = F_i(t) - c_v qdot_i - F_c tanh(qdot_i / v_c) + A_r sin(2 pi q_i / p_r) + brake_i
+
+where F(t) is the current loop's output: a first-order lag (time constant tau) behind the command,
+quantised to the drive unit (rated force / 1000) and held over the step.  With the command u held,
+F(t0 + s) = u + (F(t0) - u) exp(-s / tau) is evaluated exactly at each RK4 stage time, so the lag
+costs no accuracy.  Every effect has a switch in :class:`arrowd.config.plant.PlantConfig`.
+
+The platform's true masses are the robot model's ``theta_true`` (GEOMETRY.md) plus any payload
+(added to m_p, a point mass at the reference point).  For the rail-and-arm layout the kinematics are
+evaluated by a lean in-module routine (about 4x faster than the model's general batched methods, and
+checked against them by the tests); any other layout falls back to ``model.forward_dynamics``.
+
+Encoder: ``measured_positions()`` returns q + offset (+ Gaussian noise in counts), quantised to the
+resolution.  Velocity is not measured: controllers difference the quantised position.
+
+Deterministic for a given seed: the only randomness (offsets, noise) comes from one
+``numpy.random.Generator`` seeded at construction.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from arrowd.config.plant import PlantConfig
+
+
+class RobotPlant:
+    """The true robot: integrates eq. 4 with true masses plus unmodelled effects (fixed step,
+    deterministic per seed).
+
+    :param model: a :class:`arrowd.model.RobotModel` (geometry and true masses)
+    :param cfg: the plant's effects (:class:`PlantConfig`; ``PlantConfig()`` for PAPER.md's defaults)
+    :param dt: plant step in s (one controller period)
+    :param seed: overrides ``cfg.seed`` when given
+    :param X0: initial pose (4,); default ``cfg.initial_pose`` or the model's home pose.  The robot
+        starts at rest with zero motor force.
+    """
+
+    def __init__(self, model, cfg: PlantConfig | None = None, dt: float = 2e-4, seed: int | None = None,
+                 X0=None):
+        self.model = model
+        self.cfg = cfg = PlantConfig() if cfg is None else cfg
+        self.dt = float(dt)
+        self.t = 0.0
+        self.n = n = model.n_joints
+        self._rng = np.random.default_rng(cfg.seed if seed is None else seed)
+        if X0 is None:
+            X0 = cfg.initial_pose if cfg.initial_pose is not None else model.home_pose
+        self.X = np.array(X0, dtype=float)
+        self.Xdot = np.zeros(4)
+        self.theta = np.array(model.theta_true, dtype=float)
+        self._set_masses()
+        self.force_act_n = np.zeros(n)        #: current-loop output (force acting), N
+        self.force_cmd_n = np.zeros(n)        #: last command after quantisation, N
+        if cfg.encoder_offsets_m is not None:
+            self.encoder_offsets_m = np.array(cfg.encoder_offsets_m, dtype=float)
+        else:
+            r = cfg.encoder_offset_range_m
+            self.encoder_offsets_m = self._rng.uniform(-r, r, n)
+        q0 = model.inverse_kinematics(self.X)
+        robot_cfg = getattr(model, "config", None)
+        if getattr(robot_cfg, "home_switch_m", None) is not None:
+            #: true carriage positions of the home switches: the machine's robot.home_switch_m
+            self.home_switch_m = np.array(robot_cfg.home_switch_m, dtype=float)
+        else:
+            self.home_switch_m = q0 + cfg.home_switch_offset_m + cfg.home_switch_step_m * np.arange(n)
+        self._brake_pos = np.full(n, np.nan)  # engage positions; NaN where released
+        self._braked = np.zeros(n, dtype=bool)
+        self._payload_pending = cfg.payload_kg > 0.0
+        self.payload_kg = 0.0
+        self._h = self.dt / cfg.substeps
+        self._fast = hasattr(model, "rail_y") and hasattr(model, "attach") and hasattr(model, "branch")
+        if self._fast:
+            self._ry = model.rail_y
+            self._rz = model.rail_z
+            self._bx, self._by, self._bz = (np.array(model.attach[:, k]) for k in range(3))
+            self._L2 = model.length ** 2
+            self._br = model.branch
+        self._g_vec = model.gravity_vector()
+        self._update_joint_state()
+
+    # ------------------------------------------------------------------ masses
+    def _set_masses(self) -> None:
+        self._ma, self._mp = self.model.mass_matrices(self.theta)
+
+    def add_payload(self, mass_kg: float) -> None:
+        """Add a point mass to the platform (at its reference point) from now on."""
+        self.theta[2] += float(mass_kg)
+        self.payload_kg += float(mass_kg)
+        self._set_masses()
+
+    # ------------------------------------------------------------------ kinematics and dynamics
+    def _kin(self, X, Xdot):
+        """(q, qdot, Jm (n,4), Jdot_m Xdot (n,)) for the rail-and-arm layout, lean."""
+        th = X[3]
+        c, s = math.cos(th), math.sin(th)
+        bx, by = self._bx, self._by
+        rbx = c * bx - s * by
+        rby = s * bx + c * by
+        dy = (X[1] - self._ry) + rby
+        dz = (X[2] - self._rz) + self._bz
+        dx = self._br * np.sqrt(self._L2 - dy * dy - dz * dz)
+        q = X[0] + rbx - dx
+        # dRz/dtheta b = (-rby, rbx, 0); d2Rz/dtheta2 b = (-rbx, -rby, 0)
+        w3 = dy * rbx - dx * rby
+        inv = 1.0 / dx
+        Jm = np.empty((self.n, 4))
+        Jm[:, 0] = 1.0
+        Jm[:, 1] = dy * inv
+        Jm[:, 2] = dz * inv
+        Jm[:, 3] = w3 * inv
+        qdot = Jm @ Xdot
+        thd = Xdot[3]
+        ddx = Xdot[0] - rby * thd - qdot
+        ddy = Xdot[1] + rbx * thd
+        ddz = Xdot[2]
+        wd3 = ddx * -rby + ddy * rbx - (dx * rbx + dy * rby) * thd
+        # Jdot = wd / dx - w ddx / dx^2 ; (Jdot Xdot)_i
+        wdX = ddx * Xdot[0] + ddy * Xdot[1] + ddz * Xdot[2] + wd3 * thd
+        wX = dx * Xdot[0] + dy * Xdot[1] + dz * Xdot[2] + w3 * thd
+        jdx = (wdX - wX * ddx * inv) * inv
+        return q, qdot, Jm, jdx
+
+    def _accel(self, X, Xdot, f_motor):
+        """Xddot and (q, qdot) for the motor force f_motor (n,) plus friction, ripple and brakes."""
+        cfg = self.cfg
+        if self._fast:
+            q, qdot, Jm, jdx = self._kin(X, Xdot)
+        else:
+            Jm = self.model.inverse_jacobian(X)
+            q = self.model.inverse_kinematics(X)
+            qdot = Jm @ Xdot
+            jdx = self.model.inverse_jacobian_dot(X, Xdot) @ Xdot
+        f = f_motor.copy()
+        if cfg.viscous_enabled:
+            f -= cfg.viscous_n_s_per_m * qdot
+        if cfg.coulomb_enabled:
+            f -= cfg.coulomb_force_n * np.tanh(qdot / cfg.coulomb_smoothing_m_s)
+        if cfg.ripple_enabled:
+            f += cfg.ripple_amplitude_n * np.sin((2.0 * math.pi / cfg.ripple_period_m) * q)
+        if self._braked.any():
+            fb = -cfg.brake_stiffness_n_per_m * (q - self._brake_pos) - cfg.brake_damping_n_s_per_m * qdot
+            fb = np.clip(fb, -cfg.brake_force_n, cfg.brake_force_n)
+            f += np.where(self._braked, fb, 0.0)
+        ma = self._ma
+        W = (Jm.T * ma) @ Jm
+        W[np.diag_indices(4)] += self._mp
+        rhs = Jm.T @ (f - ma * jdx) + self._mp[2] * self._g_vec
+        return np.linalg.solve(W, rhs)
+
+    def _update_joint_state(self) -> None:
+        if self._fast:
+            self.q, self.qdot, _, _ = self._kin(self.X, self.Xdot)
+        else:
+            self.q = self.model.inverse_kinematics(self.X)
+            self.qdot = self.model.joint_velocity(self.X, self.Xdot)
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, force_n: np.ndarray, brakes: np.ndarray | None = None) -> None:
+        """Advance by dt with the commanded motor forces (N, held constant over the step).
+
+        :param brakes: bool (n,), True where a drive is not enabled and its brake holds the carriage:
+            that drive produces no force, and a spring-damper toward the position where the brake
+            engaged (saturating at ``cfg.brake_force_n``) holds it, so a fully braked robot stays put.
+        """
+        cfg = self.cfg
+        if self._payload_pending and self.t + 0.5 * self.dt >= cfg.payload_at_s:
+            self._payload_pending = False
+            self.add_payload(cfg.payload_kg)
+        u = np.array(force_n, dtype=float)
+        if brakes is not None:
+            brakes = np.asarray(brakes, dtype=bool)
+            newly = brakes & ~self._braked
+            if newly.any():
+                self._brake_pos[newly] = self.q[newly]
+            self._brake_pos[~brakes] = np.nan
+            self._braked = brakes.copy()
+            u[brakes] = 0.0
+        elif self._braked.any():
+            self._braked[:] = False
+            self._brake_pos[:] = np.nan
+        if cfg.quantisation_enabled:
+            qn = cfg.force_quantum_n
+            u = np.round(u / qn) * qn
+        self.force_cmd_n = u
+        h = self._h
+        for _ in range(cfg.substeps):
+            F0 = self.force_act_n
+            if cfg.lag_enabled:
+                tau = cfg.lag_time_constant_s
+                dF = F0 - u
+                f1 = u + dF * math.exp(-0.5 * h / tau)
+                f2 = u + dF * math.exp(-h / tau)
+            else:
+                f1 = f2 = u
+            X, V = self.X, self.Xdot
+            a1 = self._accel(X, V, F0 if cfg.lag_enabled else u)
+            k2x = V + 0.5 * h * a1
+            a2 = self._accel(X + 0.5 * h * V, k2x, f1)
+            k3x = V + 0.5 * h * a2
+            a3 = self._accel(X + 0.5 * h * k2x, k3x, f1)
+            k4x = V + h * a3
+            a4 = self._accel(X + h * k3x, k4x, f2)
+            self.X = X + (h / 6.0) * (V + 2.0 * k2x + 2.0 * k3x + k4x)
+            self.Xdot = V + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            self.force_act_n = f2
+        self.t += self.dt
+        self._update_joint_state()
+
+    # ------------------------------------------------------------------ sensors
+    def measured_positions(self) -> np.ndarray:
+        """Encoder reading (n,) in m: q + offset (+ noise), quantised to the resolution."""
+        cfg = self.cfg
+        m = self.q + self.encoder_offsets_m
+        res = cfg.encoder_resolution_m
+        if cfg.encoder_noise_counts > 0.0:
+            m = m + self._rng.normal(0.0, cfg.encoder_noise_counts * res, self.n)
+        if cfg.encoder_quantisation_enabled:
+            m = np.round(m / res) * res
+        return m
+
+    def home_switches(self) -> np.ndarray:
+        """bool (n,): True where carriage i's true q is above its home switch position."""
+        return self.q > self.home_switch_m
