@@ -1,0 +1,456 @@
+"""Trajectory files: CSV samples or YAML moves, parsed for arrowctl (to send) and the daemon (to check).
+
+**CSV** (``.csv``): a header line then one sample per line; blank lines and lines starting with ``#``
+are skipped.  Columns ``t,x,y,z,theta`` (s, m, m, m, rad) are required, in any order; the velocity
+columns ``vx,vy,vz,vtheta`` (m/s, rad/s) and then the acceleration columns ``ax,ay,az,atheta``
+(m/s^2, rad/s^2) are optional, each set all or nothing (accelerations need velocities).
+
+Missing derivatives come from a quintic interpolating B-spline through the samples
+(``scipy.interpolate.make_interp_spline(k=5)``) with zero velocity and zero acceleration at both ends:
+a run starts and ends at rest (the daemon holds the pose before and after), the quintic is C4 so the
+acceleration that feeds the adaptive feedforward is smooth and its jerk continuous, where a cubic
+spline's acceleration is piecewise linear with a kink at every sample.  With velocities but no
+accelerations, the accelerations are the second derivative of the cubic Hermite interpolant of
+(X, Xdot) (consistent with both).
+
+**YAML** (``.yaml``/``.yml``): ``moves:`` (or a bare top-level list), each
+``{to: [x, y, z, theta_deg], duration: s, rest: s}`` (``rest`` optional: the planner's default).
+theta is in degrees in the file and converted to radians when read; everything returned is SI.
+
+Every refusal is a :class:`TrajectoryFileError` naming the file and line:
+``traj.csv:14: sample 12 (t = 0.24 s): pose z = -0.45 m is outside the workspace [-0.4, -0.22] m``.
+
+The JSON shape of the ``run`` method is made by :func:`samples_to_params` / :func:`moves_to_params`
+and read back (and checked again) by :func:`params_to_samples` / :func:`params_to_moves`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from arrowd.errors import ConfigError, TrajectoryError
+
+POSE_COLUMNS = ("x", "y", "z", "theta")
+VELOCITY_COLUMNS = ("vx", "vy", "vz", "vtheta")
+ACCELERATION_COLUMNS = ("ax", "ay", "az", "atheta")
+ALL_COLUMNS = ("t",) + POSE_COLUMNS + VELOCITY_COLUMNS + ACCELERATION_COLUMNS
+MOVE_KEYS = ("to", "duration", "rest")
+
+
+class TrajectoryFileError(TrajectoryError):
+    """A refused trajectory; ``index`` (sample or move, 0-based), ``line`` and ``limit`` when known."""
+
+    def __init__(self, message: str, *, index: int | None = None, line: int | None = None,
+                 limit: str | None = None):
+        super().__init__(message)
+        self.index = index
+        self.line = line
+        self.limit = limit
+
+
+@dataclass
+class Samples:
+    """A sampled trajectory: ``t`` (N,) s and ``X``, ``Xdot``, ``Xddot`` (N, 4) in SI.
+
+    ``given`` says which derivatives came from the source (``"X"``, ``"Xdot"``, ``"Xddot"``);
+    ``lines[k]`` is the file line of sample k (None for samples from JSON).
+    """
+
+    t: np.ndarray
+    X: np.ndarray
+    Xdot: np.ndarray
+    Xddot: np.ndarray
+    given: tuple[str, ...] = ("X",)
+    source: str = "<samples>"
+    lines: list | None = None
+
+    kind = "samples"
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    def line_of(self, index: int) -> int | None:
+        return self.lines[index] if self.lines and 0 <= index < len(self.lines) else None
+
+
+@dataclass
+class Moves:
+    """A list of moves, each ``{"to": [x, y, z, theta_rad], "duration": s, "rest": s | None}``."""
+
+    moves: list[dict]
+    source: str = "<moves>"
+    lines: list | None = None
+
+    kind = "moves"
+
+    def __len__(self) -> int:
+        return len(self.moves)
+
+    def line_of(self, index: int) -> int | None:
+        return self.lines[index] if self.lines and 0 <= index < len(self.lines) else None
+
+    def to_moves(self) -> list:
+        """The moves as :class:`arrowd.trajectory.Move` for the planner."""
+        from arrowd.trajectory import Move
+
+        return [Move(tuple(m["to"]), m["duration"], m.get("rest")) for m in self.moves]
+
+    def targets(self) -> np.ndarray:
+        return np.array([m["to"] for m in self.moves], dtype=float).reshape(-1, 4)
+
+
+Trajectory = Samples | Moves
+
+
+# ------------------------------------------------------------------ loading
+def load_trajectory(path: str | Path, model: Any = None) -> Samples | Moves:
+    """Read a ``.csv`` (samples) or ``.yaml``/``.yml`` (moves) file.
+
+    :param model: when given, every sample (or move target) is checked with
+        ``model.first_violation`` and an unreachable one is refused naming its line.
+    :raises TrajectoryFileError: the file cannot be read or is refused (file and line named).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".csv", ".yaml", ".yml"):
+        raise TrajectoryFileError(f"{path}: unknown trajectory file type {suffix or '(none)'!r} "
+                                  f"(expected .csv samples or .yaml moves)")
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
+    if suffix == ".csv":
+        traj: Samples | Moves = parse_csv(text, str(path))
+    else:
+        traj = parse_moves_yaml(text, str(path))
+    if model is not None:
+        check_reachable(traj, model)
+    return traj
+
+
+def parse_csv(text: str, source: str = "<csv>") -> Samples:
+    header: list[str] | None = None
+    header_line = 0
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if header is None:
+            header, header_line = _check_header(cells, source, lineno), lineno
+            continue
+        if len(cells) != len(header):
+            raise TrajectoryFileError(f"{source}:{lineno}: expected {len(header)} columns "
+                                      f"({','.join(header)}), got {len(cells)}",
+                                      index=len(rows), line=lineno)
+        values = []
+        for name, cell in zip(header, cells):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise TrajectoryFileError(f"{source}:{lineno}: column {name}: not a number: {cell!r}",
+                                          index=len(rows), line=lineno) from None
+            if not math.isfinite(v):
+                raise TrajectoryFileError(f"{source}:{lineno}: column {name}: {cell} is not a finite "
+                                          f"number", index=len(rows), line=lineno)
+            values.append(v)
+        rows.append(values)
+        lines.append(lineno)
+    if header is None:
+        raise TrajectoryFileError(f"{source}: empty file (expected a header t,x,y,z,theta and samples)")
+    if len(rows) < 2:
+        raise TrajectoryFileError(f"{source}:{header_line}: at least 2 samples are needed, got {len(rows)}",
+                                  line=header_line)
+    data = np.array(rows)
+    col = {name: data[:, i] for i, name in enumerate(header)}
+    t = col["t"]
+    X = np.stack([col[c] for c in POSE_COLUMNS], axis=1)
+    Xdot = np.stack([col[c] for c in VELOCITY_COLUMNS], axis=1) if "vx" in col else None
+    Xddot = np.stack([col[c] for c in ACCELERATION_COLUMNS], axis=1) if "ax" in col else None
+    return make_samples(t, X, Xdot, Xddot, source=source, lines=lines)
+
+
+def _check_header(cells: list[str], source: str, lineno: int) -> list[str]:
+    where = f"{source}:{lineno}"
+    names = [c.lower() for c in cells]
+    for name in names:
+        if name not in ALL_COLUMNS:
+            try:
+                float(name)
+                hint = " (the first line must be the header t,x,y,z,theta)"
+            except ValueError:
+                hint = ""
+            raise TrajectoryFileError(f"{where}: bad header: unknown column {name!r}{hint}; expected "
+                                      f"t,x,y,z,theta[,vx,vy,vz,vtheta[,ax,ay,az,atheta]]", line=lineno)
+    dup = [n for n in names if names.count(n) > 1]
+    if dup:
+        raise TrajectoryFileError(f"{where}: bad header: column {dup[0]!r} appears twice", line=lineno)
+    missing = [c for c in ("t",) + POSE_COLUMNS if c not in names]
+    if missing:
+        raise TrajectoryFileError(f"{where}: bad header: missing column {missing[0]!r} "
+                                  f"(t,x,y,z,theta are required)", line=lineno)
+    for group in (VELOCITY_COLUMNS, ACCELERATION_COLUMNS):
+        present = [c for c in group if c in names]
+        if present and len(present) != 4:
+            absent = [c for c in group if c not in names]
+            raise TrajectoryFileError(f"{where}: bad header: {','.join(group)} go together; "
+                                      f"missing {absent[0]!r}", line=lineno)
+    if "ax" in names and "vx" not in names:
+        raise TrajectoryFileError(f"{where}: bad header: acceleration columns need the velocity "
+                                  f"columns vx,vy,vz,vtheta", line=lineno)
+    return names
+
+
+def make_samples(t, X, Xdot=None, Xddot=None, *, source: str = "<samples>",
+                 lines: list | None = None) -> Samples:
+    """Check samples (times strictly increasing, shapes, finite) and fill missing derivatives."""
+    t = np.asarray(t, dtype=float)
+    X = np.asarray(X, dtype=float)
+
+    def where(k: int) -> str:
+        ln = lines[k] if lines else None
+        return f"{source}:{ln}" if ln else f"{source}: sample {k}"
+
+    if t.ndim != 1 or t.shape[0] < 2:
+        raise TrajectoryFileError(f"{source}: at least 2 samples are needed, got {t.size}")
+    if X.shape != (t.shape[0], 4):
+        raise TrajectoryFileError(f"{source}: X must have shape ({t.shape[0]}, 4), got {X.shape}")
+    given = ["X"]
+    Xdot = None if Xdot is None else np.asarray(Xdot, dtype=float)
+    Xddot = None if Xddot is None else np.asarray(Xddot, dtype=float)
+    for name, a in (("t", t[:, None]), ("X", X), ("Xdot", Xdot), ("Xddot", Xddot)):
+        if a is None:
+            continue
+        if name != "t" and a.shape != X.shape:
+            raise TrajectoryFileError(f"{source}: {name} must have shape {X.shape}, got {a.shape}")
+        bad = ~np.all(np.isfinite(a), axis=1)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise TrajectoryFileError(f"{where(k)}: {name} is not finite (NaN or Inf)", index=k,
+                                      line=lines[k] if lines else None)
+    steps = np.diff(t)
+    if not np.all(steps > 0):
+        k = int(np.argmax(~(steps > 0))) + 1
+        raise TrajectoryFileError(f"{where(k)}: time must increase strictly: t = {t[k]:.9g} s after "
+                                  f"{t[k - 1]:.9g} s", index=k, line=lines[k] if lines else None)
+    if Xddot is not None and Xdot is None:
+        raise TrajectoryFileError(f"{source}: accelerations need velocities")
+    if Xdot is not None:
+        given.append("Xdot")
+        if Xddot is not None:
+            given.append("Xddot")
+        else:
+            from scipy.interpolate import CubicHermiteSpline
+
+            Xddot = CubicHermiteSpline(t, X, Xdot, axis=0).derivative(2)(t)
+    else:
+        Xdot, Xddot = spline_derivatives(t, X)
+    return Samples(t, X, Xdot, Xddot, tuple(given), source, lines)
+
+
+def spline_derivatives(t: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Xdot, Xddot) at the samples from a quintic interpolating spline at rest at both ends."""
+    from scipy.interpolate import make_interp_spline
+
+    zero = np.zeros(X.shape[1])
+    ends = [(1, zero), (2, zero)]
+    spl = make_interp_spline(t, X, k=5, bc_type=(ends, ends), axis=0)
+    return spl.derivative(1)(t), spl.derivative(2)(t)
+
+
+def parse_moves_yaml(text: str, source: str = "<yaml>") -> Moves:
+    import yaml
+
+    from arrowd.config.reader import Section, _Loader
+
+    loader = _Loader(text)
+    loader.name = source
+    try:
+        data = loader.get_single_data()
+    except ConfigError as exc:
+        raise TrajectoryFileError(str(exc)) from exc
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{source}:{mark.line + 1}" if mark is not None else source
+        raise TrajectoryFileError(f"{where}: not valid YAML: {getattr(exc, 'problem', exc)}") from exc
+    finally:
+        loader.dispose()
+    if isinstance(data, list):
+        root = Section({"moves": data}, "", source, getattr(data, "line", None))
+    elif isinstance(data, dict):
+        root = Section(data, "", source)
+    else:
+        raise TrajectoryFileError(f"{source}: expected a list of moves or a mapping with 'moves:'")
+    moves: list[dict] = []
+    lines: list[int] = []
+    try:
+        for sec in root.sections("moves", min_len=1):
+            to = sec.vector("to", 4)
+            move = {"to": [float(to[0]), float(to[1]), float(to[2]), math.radians(float(to[3]))],
+                    "duration": sec.float("duration", above=0.0)}
+            rest = sec.float("rest", None, minval=0.0)
+            if rest is not None:
+                move["rest"] = rest
+            sec.check_unused()
+            moves.append(move)
+            lines.append(int(sec.where().rsplit(":", 1)[-1]) if ":" in sec.where() else None)
+        root.check_unused()
+    except ConfigError as exc:
+        msg = str(exc)
+        raise TrajectoryFileError(msg, index=len(moves), line=_line_in(msg, source)) from exc
+    return Moves(moves, source, lines)
+
+
+def _line_in(message: str, source: str) -> int | None:
+    head = message[len(source) + 1:].split(":", 1)[0] if message.startswith(source + ":") else ""
+    return int(head) if head.isdigit() else None
+
+
+# ------------------------------------------------------------------ checks
+def check_reachable(traj: Samples | Moves, model: Any) -> None:
+    """Refuse the first sample (or move target) ``model.first_violation`` rejects, naming its line."""
+    if isinstance(traj, Samples):
+        Xs, what = traj.X, "sample"
+    else:
+        Xs, what = traj.targets(), "move"
+    bad = model.first_violation(Xs)
+    if bad is None:
+        return
+    k, limit, message = bad
+    ln = traj.line_of(k)
+    where = f"{traj.source}:{ln}" if ln else traj.source
+    if isinstance(traj, Samples):
+        label = f"sample {k} (t = {traj.t[k]:.6g} s)"
+    else:
+        label = f"move {k + 1} (target)"
+    raise TrajectoryFileError(f"{where}: {label}: {message}", index=k, line=ln, limit=limit)
+
+
+def locate(traj: Samples | Moves, index: int | None) -> str | None:
+    """``file:line`` of sample/move ``index`` (to annotate a refusal the daemon names by index)."""
+    if index is None:
+        return None
+    ln = traj.line_of(int(index))
+    return f"{traj.source}:{ln}" if ln else None
+
+
+# ------------------------------------------------------------------ the JSON shape of `run`
+def samples_to_params(traj: Samples, *, derivatives: bool | None = None) -> dict:
+    """``{"t": [...], "x": [...], ..., "theta": [...]}`` plus ``vx..vtheta``/``ax..atheta``.
+
+    :param derivatives: send the derivatives too; by default only those the source gave (the
+        daemon fills the others with the same spline, so both sides see the same trajectory).
+    """
+    out: dict[str, list] = {"t": traj.t.tolist()}
+    for j, c in enumerate(POSE_COLUMNS):
+        out[c] = traj.X[:, j].tolist()
+    send_v = derivatives if derivatives is not None else "Xdot" in traj.given
+    send_a = derivatives if derivatives is not None else "Xddot" in traj.given
+    if send_v:
+        for j, c in enumerate(VELOCITY_COLUMNS):
+            out[c] = traj.Xdot[:, j].tolist()
+    if send_a:
+        for j, c in enumerate(ACCELERATION_COLUMNS):
+            out[c] = traj.Xddot[:, j].tolist()
+    return out
+
+
+def params_to_samples(params: Any, source: str = "samples") -> Samples:
+    """Check the ``samples`` object of ``run`` and rebuild :class:`Samples` (derivatives filled).
+
+    :raises TrajectoryFileError: a missing, unknown or non-numeric column, lengths that differ,
+        times not increasing, NaN (the message names the column and the sample index).
+    """
+    if not isinstance(params, dict):
+        raise TrajectoryFileError(f"{source}: expected an object of columns, got {type(params).__name__}")
+    for key in params:
+        if key not in ALL_COLUMNS:
+            raise TrajectoryFileError(f"{source}: unknown column {key!r}")
+    for c in ("t",) + POSE_COLUMNS:
+        if c not in params:
+            raise TrajectoryFileError(f"{source}: missing column {c!r}")
+    n = None
+    cols: dict[str, np.ndarray] = {}
+    for key, values in params.items():
+        if not isinstance(values, list):
+            raise TrajectoryFileError(f"{source}.{key}: expected a list of numbers")
+        for i, v in enumerate(values):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise TrajectoryFileError(f"{source}.{key}[{i}]: not a number: {v!r}", index=i)
+        if n is None:
+            n = len(values)
+        elif len(values) != n:
+            raise TrajectoryFileError(f"{source}.{key}: {len(values)} values, but t has {n}")
+        cols[key] = np.array(values, dtype=float)
+    for group in (VELOCITY_COLUMNS, ACCELERATION_COLUMNS):
+        present = [c for c in group if c in cols]
+        if present and len(present) != 4:
+            raise TrajectoryFileError(f"{source}: {','.join(group)} go together")
+    X = np.stack([cols[c] for c in POSE_COLUMNS], axis=1)
+    Xdot = np.stack([cols[c] for c in VELOCITY_COLUMNS], axis=1) if "vx" in cols else None
+    Xddot = np.stack([cols[c] for c in ACCELERATION_COLUMNS], axis=1) if "ax" in cols else None
+    return make_samples(cols["t"], X, Xdot, Xddot, source=source)
+
+
+def moves_to_params(traj: Moves) -> list[dict]:
+    return [dict(m, to=list(m["to"])) for m in traj.moves]
+
+
+def params_to_moves(params: Any, source: str = "moves") -> Moves:
+    """Check the ``moves`` list of ``run`` (theta in rad) and rebuild :class:`Moves`."""
+    if not isinstance(params, list) or not params:
+        raise TrajectoryFileError(f"{source}: expected a non-empty list of moves")
+    moves = []
+    for i, m in enumerate(params):
+        where = f"{source}[{i}]"
+        if not isinstance(m, dict):
+            raise TrajectoryFileError(f"{where}: expected an object {{to, duration, rest}}", index=i)
+        for key in m:
+            if key not in MOVE_KEYS:
+                raise TrajectoryFileError(f"{where}: unknown key {key!r} (expected to, duration, rest)",
+                                          index=i)
+        for key in ("to", "duration"):
+            if key not in m:
+                raise TrajectoryFileError(f"{where}: missing key {key!r}", index=i)
+        to = m["to"]
+        if (not isinstance(to, list) or len(to) != 4
+                or not all(_finite_number(v) for v in to)):
+            raise TrajectoryFileError(f"{where}.to: expected 4 finite numbers [x, y, z, theta_rad], "
+                                      f"got {to!r}", index=i)
+        if not _finite_number(m["duration"]) or not m["duration"] > 0:
+            raise TrajectoryFileError(f"{where}.duration: must be a number above 0, got {m['duration']!r}",
+                                      index=i)
+        move = {"to": [float(v) for v in to], "duration": float(m["duration"])}
+        if m.get("rest") is not None:
+            if not _finite_number(m["rest"]) or m["rest"] < 0:
+                raise TrajectoryFileError(f"{where}.rest: must be a number at least 0, got {m['rest']!r}",
+                                          index=i)
+            move["rest"] = float(m["rest"])
+        moves.append(move)
+    return Moves(moves, source)
+
+
+def _finite_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def to_run_params(traj: Samples | Moves) -> dict:
+    """The trajectory part of the ``run`` parameters: ``{"samples": ...}`` or ``{"moves": ...}``."""
+    if isinstance(traj, Samples):
+        return {"samples": samples_to_params(traj)}
+    return {"moves": moves_to_params(traj)}
+
+
+__all__ = ["Samples", "Moves", "TrajectoryFileError", "load_trajectory", "parse_csv",
+           "parse_moves_yaml", "make_samples", "spline_derivatives", "check_reachable", "locate",
+           "samples_to_params", "params_to_samples", "moves_to_params", "params_to_moves",
+           "to_run_params"]
