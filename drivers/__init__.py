@@ -1,1 +1,29 @@
-"""CANopen (CiA 301 + CiA 402) master for linear-motor drives. Knows CAN, not the robot."""
+"""CANopen (CiA 301 + CiA 402) master for linear-motor drives. Knows CAN, not the robot.
+
+Public API::
+
+    from drivers import Master, NetworkSettings, BusSettings, DriveSettings, PdoSettings, State
+    master = Master(net, pump=None, clock=None)   # opens the buses
+    master.start()                                # boot, SDO configuration (read back), NMT start
+    master.enable()                               # 402 state machine to OPERATION ENABLED
+    # the cycle:
+    master.send_sync(); master.send_commands(cw, force_n); fb = master.collect_feedback(deadline_s)
+    events = master.poll_events()
+
+It never imports arrowd.
+"""
+
+from drivers.busload import bus_load, load_table, max_feasible_rate_hz, network_load
+from drivers.cia402 import State, decode_statusword, transition
+from drivers.errors import (BusError, BusUnavailableError, CanopenError, ConfigurationMismatchError,
+                            DriveError, DriveFaultError, DriveTimeoutError, SdoAbortError)
+from drivers.master import DriveEvent, Feedback, Master
+from drivers.settings import BusSettings, DriveSettings, NetworkSettings, PdoSettings
+
+__all__ = [
+    "Master", "Feedback", "DriveEvent", "State", "decode_statusword", "transition",
+    "BusSettings", "DriveSettings", "NetworkSettings", "PdoSettings",
+    "bus_load", "network_load", "load_table", "max_feasible_rate_hz",
+    "CanopenError", "BusError", "BusUnavailableError", "DriveError", "DriveTimeoutError",
+    "SdoAbortError", "ConfigurationMismatchError", "DriveFaultError",
+]

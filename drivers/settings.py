@@ -1,0 +1,178 @@
+"""The drivers' own settings: plain frozen dataclasses, no YAML (arrowd.config.bus builds them).
+
+Units: SI in every field name that carries one (``_m``, ``_n``, ``_s``, ``_ms``, ``_hz``); drive
+units (counts, per mille of rated force, mN) appear only inside the drivers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+#: objects the cyclic codec knows: index -> (struct code, name)
+PDO_OBJECTS: dict[int, tuple[str, str]] = {
+    0x6040: ("H", "controlword"),
+    0x6071: ("h", "target torque"),
+    0x6041: ("H", "statusword"),
+    0x6064: ("i", "position actual value"),
+    0x606C: ("i", "velocity actual value"),
+    0x6077: ("h", "torque actual value"),
+    0x60FD: ("I", "digital inputs"),
+}
+RPDO_OBJECTS = (0x6040, 0x6071)
+TPDO_OBJECTS = (0x6041, 0x6064, 0x606C, 0x6077, 0x60FD)
+
+#: 0x6007 abort connection option code by name
+ABORT_CONNECTION = {"none": 0, "fault": 1, "disable_voltage": 2, "quick_stop": 3}
+
+CAN_FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def object_size(index: int) -> int:
+    import struct
+    return struct.calcsize("<" + PDO_OBJECTS[index][0])
+
+
+@dataclass(frozen=True)
+class BusSettings:
+    name: str                       #: the name drives refer to
+    interface: str = "virtual"      #: python-can interface: virtual, socketcan, udp_multicast, ...
+    channel: str = "arrow0"         #: python-can channel: can0, vcan0, a virtual channel name, ...
+    bitrate: int = 1_000_000        #: nominal (arbitration) bit rate, bit/s
+    fd: bool = False                #: PDOs as CAN FD frames with bit-rate switch
+    data_bitrate: int = 5_000_000   #: CAN FD data-phase bit rate, bit/s
+    record: str | None = None       #: a bus recording (.blf, .asc or .log by suffix), or None
+
+    @property
+    def has_wire(self) -> bool:
+        """False for python-can's ``virtual`` interface: no wire, no bit-rate limit."""
+        return self.interface != "virtual"
+
+
+@dataclass(frozen=True)
+class PdoSettings:
+    number: int                     #: 1..4 (RPDOn / TPDOn)
+    objects: tuple[int, ...]        #: mapped object indexes (sub-index 0, full length)
+    every: int = 1                  #: transmission type 1..240: every n-th SYNC (TPDO); RPDO: 1
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.number <= 4:
+            raise ValueError(f"PDO number must be 1..4, got {self.number}")
+        if not 1 <= self.every <= 240:
+            raise ValueError(f"PDO transmission type must be 1..240, got {self.every}")
+        unknown = [i for i in self.objects if i not in PDO_OBJECTS]
+        if unknown:
+            raise ValueError(f"objects {', '.join(f'0x{i:04X}' for i in unknown)} are not mappable "
+                             f"(known: {', '.join(f'0x{i:04X}' for i in PDO_OBJECTS)})")
+
+    @property
+    def size(self) -> int:
+        return sum(object_size(i) for i in self.objects)
+
+
+@dataclass(frozen=True)
+class DriveSettings:
+    name: str                               #: e.g. "q1"
+    node_id: int                            #: 1..127
+    bus: str                                #: BusSettings.name
+    counts_per_m: float = 1.0e6             #: encoder resolution (0x6064 counts per metre)
+    direction: int = 1                      #: +1 or -1: sign between drive and joint axis
+    rated_force_n: float = 300.0            #: 0x6076 (written in mN)
+    max_force_n: float = 600.0              #: 0x6072 (per mille of rated)
+    position_limits_m: tuple[float, float] = (-1.35, 1.35)   #: 0x607D:01/02 (active once homed)
+    quick_stop_decel_m_s2: float = 20.0     #: 0x6085 (counts/s^2)
+    quick_stop_option: int = 6              #: 0x605A (6: quick-stop ramp, stay in QUICK STOP)
+    following_error_window_m: float = 0.005  #: 0x6065 (counts)
+    homing_method: int = 37                 #: 0x6098 (35/37: home on the current position)
+    homing_speeds_m_s: tuple[float, float] = (0.02, 0.005)   #: 0x6099:01/02 (counts/s)
+    homing_accel_m_s2: float = 0.5          #: 0x609A (counts/s^2)
+    home_offset_m: float = 0.0              #: 0x607C (counts)
+    heartbeat_ms: int = 50                  #: 0x1017, the drive's heartbeat period
+    heartbeat_timeout_ms: int = 150         #: the master's timeout for this drive's heartbeat
+    master_timeout_ms: int = 100            #: 0x1016:01, the drive's timeout for the master's heartbeat
+    abort_connection: str = "quick_stop"    #: 0x6007 on losing the master: none|fault|disable_voltage|quick_stop
+    rpdos: tuple[PdoSettings, ...] = (PdoSettings(1, (0x6040, 0x6071)),)
+    tpdos: tuple[PdoSettings, ...] = (PdoSettings(1, (0x6041, 0x6064)),)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.node_id <= 127:
+            raise ValueError(f"drive {self.name}: node_id must be 1..127, got {self.node_id}")
+        if self.direction not in (1, -1):
+            raise ValueError(f"drive {self.name}: direction must be +1 or -1, got {self.direction}")
+        if self.abort_connection not in ABORT_CONNECTION:
+            raise ValueError(f"drive {self.name}: abort_connection must be one of "
+                             f"{', '.join(ABORT_CONNECTION)}, got {self.abort_connection!r}")
+        if not 0 < self.max_force_n / self.rated_force_n * 1000 <= 32767:
+            raise ValueError(f"drive {self.name}: max_force_n / rated_force_n out of range")
+        mapped_r = [i for p in self.rpdos for i in p.objects]
+        if sorted(mapped_r) != sorted(RPDO_OBJECTS):
+            raise ValueError(f"drive {self.name}: the RPDOs must map 0x6040 and 0x6071 once each, "
+                             f"got {', '.join(f'0x{i:04X}' for i in mapped_r)}")
+        mapped_t = [i for p in self.tpdos for i in p.objects]
+        for i in mapped_t:
+            if i not in TPDO_OBJECTS:
+                raise ValueError(f"drive {self.name}: 0x{i:04X} cannot be mapped into a TPDO")
+        if len(set(mapped_t)) != len(mapped_t):
+            raise ValueError(f"drive {self.name}: an object is mapped into two TPDOs")
+        if 0x6041 not in mapped_t or 0x6064 not in mapped_t:
+            raise ValueError(f"drive {self.name}: the TPDOs must map 0x6041 and 0x6064")
+        for p in self.rpdos + self.tpdos:
+            if p.size > 64:
+                raise ValueError(f"drive {self.name}: PDO {p.number} has {p.size} bytes (max 64)")
+        feedback = [p for p in self.tpdos if 0x6064 in p.objects][0]
+        if feedback.every != 1:
+            raise ValueError(f"drive {self.name}: the TPDO with 0x6064 must go on every SYNC")
+
+    # unit conversions, once, here
+    @property
+    def permille_per_n(self) -> float:
+        return 1000.0 / self.rated_force_n
+
+    @property
+    def max_torque_permille(self) -> int:
+        return int(round(self.max_force_n * self.permille_per_n))
+
+    def counts(self, metres: float) -> int:
+        return int(round(metres * self.counts_per_m * self.direction))
+
+    def rpdo_cob_id(self, number: int) -> int:
+        return 0x100 + 0x100 * number + self.node_id       # 0x200, 0x300, ... + node
+
+    def tpdo_cob_id(self, number: int) -> int:
+        return 0x080 + 0x100 * number + self.node_id       # 0x180, 0x280, ... + node
+
+
+@dataclass(frozen=True)
+class NetworkSettings:
+    buses: tuple[BusSettings, ...]
+    drives: tuple[DriveSettings, ...]
+    cycle_rate_hz: float = 5000.0           #: SYNC rate (= the daemon's cycle rate; 0x1006)
+    master_node_id: int = 127               #: the master's heartbeat is 0x700 + this
+    master_heartbeat_ms: int = 20           #: the master's heartbeat period
+    load_warning: float = 0.8               #: warn above this bus load (fraction)
+    eds: str | None = None                  #: the drives' EDS (None: config/arrow-drive.eds)
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        names = [b.name for b in self.buses]
+        if len(set(names)) != len(names):
+            raise ValueError("two buses have the same name")
+        for d in self.drives:
+            if d.bus not in names:
+                raise ValueError(f"drive {d.name}: unknown bus {d.bus!r} (buses: {', '.join(names)})")
+        seen = set()
+        for d in self.drives:
+            if (d.bus, d.node_id) in seen:
+                raise ValueError(f"drive {d.name}: node_id {d.node_id} used twice on bus {d.bus!r}")
+            seen.add((d.bus, d.node_id))
+            if d.node_id == self.master_node_id:
+                raise ValueError(f"drive {d.name}: node_id {d.node_id} is the master's")
+
+    @property
+    def period_us(self) -> int:
+        return int(round(1e6 / self.cycle_rate_hz))
+
+    def bus(self, name: str) -> BusSettings:
+        return next(b for b in self.buses if b.name == name)
+
+    def drives_on(self, name: str) -> tuple[DriveSettings, ...]:
+        return tuple(d for d in self.drives if d.bus == name)
