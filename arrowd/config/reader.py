@@ -48,6 +48,8 @@ def _construct_mapping(loader: _Loader, node: yaml.MappingNode) -> _LineDict:
     loader.flatten_mapping(node)
     out = _LineDict()
     out.key_lines = {}
+    out.key_sources = {}
+    out.source = loader.name
     out.line = node.start_mark.line + 1
     for key_node, value_node in node.value:
         key = loader.construct_object(key_node, deep=True)
@@ -69,14 +71,47 @@ _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _constru
 _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_SEQUENCE_TAG, _construct_sequence)
 
 
-def load_yaml(path: str | Path) -> "Section":
-    """Read a YAML file into a root :class:`Section`; syntax errors name file and line."""
+def load_yaml(path: str | Path, _depth: int = 0) -> "Section":
+    """Read a YAML file into a root :class:`Section`; syntax errors name file and line.
+
+    A top-level ``include: OTHER.yaml`` (relative to this file) loads OTHER first; this file's
+    mappings are merged over it key by key (lists and scalars replace), and every error still names
+    the file and line the value came from.
+    """
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read configuration: {exc.strerror}") from exc
-    return parse_yaml(text, str(path))
+    root = parse_yaml(text, str(path))
+    data = root._data
+    if "include" in data:
+        inc = data.pop("include")
+        line = data.key_lines.pop("include", None)
+        if not isinstance(inc, str):
+            raise ConfigError(f"{path}:{line}: include: expected a file name, got {_fmt(inc)}")
+        if _depth > 4:
+            raise ConfigError(f"{path}:{line}: include: nested too deeply")
+        base = load_yaml(path.parent / inc, _depth + 1)._data
+        data = _merge(base, data)
+        root = Section(data, "", str(path))
+    return root
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = _LineDict(base)
+    out.key_lines = dict(base.key_lines)
+    out.key_sources = {k: base.key_sources.get(k, base.source) for k in base}
+    out.source = base.source
+    out.line = base.line
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            out[k] = _merge(base[k], v)
+        else:
+            out[k] = v
+        out.key_lines[k] = over.key_lines.get(k)
+        out.key_sources[k] = over.source
+    return out
 
 
 def parse_yaml(text: str, source: str = "<string>") -> "Section":
@@ -133,11 +168,13 @@ class Section:
 
     def where(self, key: str | None = None) -> str:
         line = None
+        source = getattr(self._data, "source", None) or self._source
         if key is not None:
             line = getattr(self._data, "key_lines", {}).get(key)
+            source = getattr(self._data, "key_sources", {}).get(key, source)
         if line is None:
             line = self._line
-        return f"{self._source}:{line}" if line else self._source
+        return f"{source}:{line}" if line else source
 
     def error(self, key: str | None, message: str) -> ConfigError:
         name = self.key_path(key) if key is not None else (self._path or "<top>")

@@ -1,0 +1,162 @@
+"""Coordinated homing of coupled carriages (CANOPEN.md "Homing a parallel robot").
+
+All carriages translate together along +x (a pure x translation of the platform moves every
+carriage by the same amount s), so the reference is q_d = q_start + s, one scalar motion:
+
+1. ``clear``: if a home switch is already on, move -x until all are off, then one backoff further;
+2. ``search``: +x at the search speed until every switch has risen once (or ``max_travel_m``);
+3. ``backoff``: back to ``backoff_m`` before the first rising edge;
+4. ``latch``: +x at the latch speed; at each axis's rising edge the offset is captured as
+   switch position - mean of the raw positions of the two samples around the edge
+   (error at most latch speed * dt / 2);
+5. ``settle``: decelerate to rest; then ``done``.
+
+Pure: no I/O, no clock; ``step`` is called once per cycle with the raw positions and the switches.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from arrowd.config.daemon import HomingConfig
+
+
+class HomingError(Exception):
+    def __init__(self, message: str, drive: int | None = None):
+        super().__init__(message)
+        self.drive = drive
+
+
+class CoordinatedHoming:
+    def __init__(self, cfg: HomingConfig, switch_positions_m: np.ndarray, dt: float):
+        self.cfg = cfg
+        self.switch_m = np.asarray(switch_positions_m, dtype=float)
+        self.n = self.switch_m.size
+        self.dt = dt
+        self.phase = "idle"
+        self.s = self.v = self.a = 0.0
+        self.q_start = np.zeros(self.n)
+        self.q_d = np.zeros(self.n)
+        self.qdot_d = np.zeros(self.n)
+        self.qddot_d = np.zeros(self.n)
+        self.offsets_m = np.full(self.n, np.nan)
+        self._edge_s = np.full(self.n, np.nan)
+        self._prev_sw = np.zeros(self.n, dtype=bool)
+        self._prev_q = np.zeros(self.n)
+        self._t = 0.0
+        self._target_s = 0.0
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    @property
+    def progress(self) -> float:
+        return {"idle": 0.0, "clear": 0.05, "search": 0.1 + 0.4 * float(np.mean(np.isfinite(self._edge_s))),
+                "backoff": 0.5, "latch": 0.55 + 0.4 * float(np.mean(np.isfinite(self.offsets_m))),
+                "settle": 0.95, "done": 1.0, "abort": 1.0}[self.phase]
+
+    def start(self, q_raw: np.ndarray, switches: np.ndarray) -> None:
+        self.q_start[:] = q_raw
+        self.s = self.v = self.a = 0.0
+        self._t = 0.0
+        self.offsets_m[:] = np.nan
+        self._edge_s[:] = np.nan
+        self._prev_sw[:] = switches
+        self._prev_q[:] = q_raw
+        self.phase = "clear" if switches.any() else "search"
+        self._update_reference()
+
+    def abort(self) -> None:
+        """Decelerate to rest and stop (``stop`` during homing)."""
+        if self.phase not in ("done", "idle"):
+            self.phase = "abort"
+
+    def _ramp(self, v_target: float) -> None:
+        dv = self.cfg.accel_m_s2 * self.dt
+        v_new = min(max(v_target, self.v - dv), self.v + dv)
+        self.a = (v_new - self.v) / self.dt
+        self.s += 0.5 * (self.v + v_new) * self.dt
+        self.v = v_new
+
+    def _toward(self, target: float, v_max: float) -> bool:
+        """Trapezoidal approach of s to target; True once there at rest."""
+        rem = target - self.s
+        if abs(rem) < 1e-9 and abs(self.v) < 1e-9:
+            self.v = self.a = 0.0
+            return True
+        v_cmd = math.copysign(min(v_max, math.sqrt(2.0 * self.cfg.accel_m_s2 * abs(rem))), rem)
+        self._ramp(v_cmd)
+        if abs(target - self.s) < 0.5 * self.cfg.accel_m_s2 * self.dt ** 2 + 1e-12 and abs(self.v) <= self.cfg.accel_m_s2 * self.dt:
+            self.s, self.v, self.a = target, 0.0, 0.0
+            return True
+        return False
+
+    def _update_reference(self) -> None:
+        np.add(self.q_start, self.s, out=self.q_d)
+        self.qdot_d.fill(self.v)
+        self.qddot_d.fill(self.a)
+
+    def step(self, q_raw: np.ndarray, switches: np.ndarray) -> None:
+        """Advance one cycle.  Raises HomingError (naming the axis) on failure."""
+        cfg = self.cfg
+        self._t += self.dt
+        if self._t > cfg.timeout_s and self.phase not in ("done", "abort"):
+            missing = [i + 1 for i in range(self.n) if not np.isfinite(self.offsets_m[i])]
+            raise HomingError(f"homing timed out after {cfg.timeout_s:.1f} s in phase {self.phase}; "
+                              f"axes without a latched switch: {missing}", missing[0] if missing else None)
+        rising = switches & ~self._prev_sw
+        ph = self.phase
+        if ph == "clear":
+            if switches.any():
+                self._ramp(-cfg.search_speed_m_s)
+                if -self.s > cfg.max_travel_m:
+                    i = int(np.argmax(switches))
+                    raise HomingError(f"axis {i + 1}: home switch still on after {cfg.max_travel_m * 1e3:.1f}"
+                                      f" mm of travel in -x", i + 1)
+            else:
+                self._target_s = self.s - cfg.backoff_m
+                self.phase = "clear_backoff"
+        elif ph == "clear_backoff":
+            if self._toward(self._target_s, cfg.search_speed_m_s):
+                self.phase = "search"
+        elif ph == "search":
+            new = rising & ~np.isfinite(self._edge_s)
+            self._edge_s[new] = self.s
+            if np.isfinite(self._edge_s).all():
+                self._target_s = float(np.min(self._edge_s)) - cfg.backoff_m
+                self.phase = "backoff"
+            else:
+                self._ramp(cfg.search_speed_m_s)
+                if self.s > cfg.max_travel_m:
+                    missing = [i + 1 for i in range(self.n) if not np.isfinite(self._edge_s[i])]
+                    raise HomingError(f"axis {missing[0]}: no home switch found within "
+                                      f"{cfg.max_travel_m * 1e3:.1f} mm of travel (axes without a "
+                                      f"switch: {missing})", missing[0])
+        elif ph == "backoff":
+            if self._toward(self._target_s, cfg.search_speed_m_s) and not switches.any():
+                self.phase = "latch"
+        elif ph == "latch":
+            new = rising & ~np.isfinite(self.offsets_m)
+            if new.any():
+                mid = 0.5 * (q_raw + self._prev_q)
+                self.offsets_m[new] = self.switch_m[new] - mid[new]
+            if np.isfinite(self.offsets_m).all():
+                self.phase = "settle"
+            else:
+                self._ramp(cfg.latch_speed_m_s)
+                limit = float(np.max(self._edge_s)) + 2.0 * cfg.backoff_m + 0.001
+                if self.s > limit:
+                    missing = [i + 1 for i in range(self.n) if not np.isfinite(self.offsets_m[i])]
+                    raise HomingError(f"axis {missing[0]}: home switch did not rise again during the "
+                                      f"slow latch pass (axes: {missing})", missing[0])
+        if self.phase in ("settle", "abort"):
+            self._ramp(0.0)
+            if self.v == 0.0:
+                self.a = 0.0
+                self.phase = "done" if self.phase == "settle" else "aborted"
+        self._prev_sw[:] = switches
+        self._prev_q[:] = q_raw
+        self._update_reference()

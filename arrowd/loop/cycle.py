@@ -1,0 +1,637 @@
+"""The cycle: SYNC, feedback, safety, controller, projection, saturation, commands (ARCHITECTURE.md).
+
+``Cycle.step()`` runs one period; the pacer and the process around it live in ``arrowd.loop.process``
+(real time) or in the caller (lockstep tests).  Requests (``submit``) are taken at the top of a cycle
+and answered in ``replies``; state changes, faults and progress go to ``events``.  Both are deques
+read by the supervisor (or a test) between cycles.
+
+Reference sources, one active at a time:
+``hold`` (a fixed pose, with its regressor and projector computed once), ``traj`` (a precomputed
+:class:`JointTrajectory`), ``homing`` (joint-space synchronous translation, see ``arrowd.homing``).
+A controlled stop is a short trajectory planned from the current reference to rest.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+
+import numpy as np
+
+from arrowd.control import make_controller
+from arrowd.control.filters import VelocityEstimator
+from arrowd.errors import KinematicsError, TrajectoryError
+from arrowd.hardware import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP,
+                             CW_SHUTDOWN, CW_SWITCH_ON, Hardware)
+from arrowd.homing import CoordinatedHoming, HomingError
+from arrowd.loop.shared import CONTROLLER_NAMES, STATES, StatusBlock
+from arrowd.safety import Fault, SafetyMonitor
+from arrowd.trajectory import joint_trajectory
+
+log = logging.getLogger(__name__)
+
+#: statusword (mask 0x6F, fault with mask 0x4F) -> CiA 402 state name
+def drive_state(sw: int) -> str:
+    if sw & 0x4F == 0x08:
+        return "fault"
+    if sw & 0x4F == 0x0F:
+        return "fault_reaction_active"
+    if sw & 0x4F == 0x40:
+        return "switch_on_disabled"
+    if sw & 0x4F == 0x00:
+        return "not_ready_to_switch_on"
+    return {0x21: "ready_to_switch_on", 0x23: "switched_on", 0x27: "operation_enabled",
+            0x07: "quick_stop_active"}.get(sw & 0x6F, f"unknown(0x{sw:04x})")
+
+
+def enable_controlword(sw: int) -> int:
+    """Next controlword on the way to OPERATION ENABLED from the state in ``sw``."""
+    st = sw & 0x6F
+    if sw & 0x4F == 0x08:
+        return CW_FAULT_RESET
+    if st == 0x27 or st == 0x23:
+        return CW_ENABLE_OPERATION
+    if st == 0x21:
+        return CW_SWITCH_ON
+    if st == 0x07:
+        return CW_DISABLE_VOLTAGE
+    return CW_SHUTDOWN
+
+
+TELEMETRY_FIELDS = ("t", "state", "q", "q_d", "force", "feedback", "adaptive", "feedforward",
+                    "Theta_hat", "compute_us", "latency_us")
+
+
+class Cycle:
+    """One robot's cycle: states, safety, homing, reference and controller.
+
+    :param config: :class:`arrowd.config.Config`
+    :param model: the robot model
+    :param hardware: a :class:`arrowd.hardware.Hardware` (opened by :meth:`open`)
+    :param status: shared status block (a local one when None)
+    :param telemetry: optional object with ``push(row)`` taking a float64 row (``telemetry_layout``)
+    """
+
+    def __init__(self, config, model, hardware: Hardware, *, status: StatusBlock | None = None,
+                 telemetry=None):
+        self.cfg = config
+        self.model = model
+        self.hw = hardware
+        self.n = n = model.n_joints
+        self.dt = dt = config.loop.period_s
+        self.status = status or StatusBlock(local=True, ring=1024)
+        self.telemetry = telemetry
+        cc = config.control
+        self.controllers = {name: make_controller(name, cc, dt, n) for name in CONTROLLER_NAMES}
+        self.homing_controller = make_controller("pd", cc, dt, n)
+        self.controller_name = cc.controller
+        self.velocity = VelocityEstimator(dt, n)
+        lo, hi = config.robot.rail_travel_m
+        self.safety = SafetyMonitor(config.safety, n, dt, lo, hi)
+        self.homing = CoordinatedHoming(config.homing, config.robot.home_switch_m, dt)
+        self.offsets = np.zeros(n)
+        self.homed = False
+        self.state = "init"
+        self.fault: Fault | None = None
+        self.requests: deque = deque()
+        self.replies: deque = deque()
+        self.events: deque = deque()
+        self._next_id = 1
+        # reference buffers
+        self.mode = "none"             #: none | hold | traj | homing
+        self.q_d = np.zeros(n)
+        self.qdot_d = np.zeros(n)
+        self.qddot_d = np.zeros(n)
+        self.Y_d = np.zeros((n, 4))
+        self.R = np.eye(n)
+        self.X_d = np.array(model.home_pose, dtype=float)
+        self.traj = None
+        self.traj_k = 0
+        self.traj_state = "running"    #: state shown while the trajectory runs
+        self.traj_stopping = False
+        self._after_traj = "ready"
+        # drive targets
+        self.drive_target = "disabled"   #: disabled | enabled | quick_stop
+        self.controlword = np.full(n, CW_SHUTDOWN, dtype=np.uint16)
+        self.force = np.zeros(n)
+        self.zero = np.zeros(n)
+        self.q = np.zeros(n)
+        self.qdot = np.zeros(n)
+        self.cycles = 0
+        self.overruns = 0
+        self.missed_feedback = 0
+        self._enable_deadline = 0
+        self._pending_enable_then = None
+        self.pose = np.array(model.home_pose, dtype=float)
+        self._last_latency = 0.0
+        self._last_compute = 0.0
+        self.out = None
+        self._parts = [np.zeros(n), np.zeros(n), np.zeros(n)]
+        self.row = np.zeros(telemetry_width(n))
+        self._progress_total = 0
+        self._homing_fault_reported = False
+
+    # ------------------------------------------------------------------ public
+    @property
+    def controller(self):
+        return self.controllers[self.controller_name]
+
+    def submit(self, method: str, **params) -> int:
+        rid = self._next_id
+        self._next_id += 1
+        self.requests.append((rid, method, params))
+        return rid
+
+    def open(self) -> None:
+        self.hw.open()
+        self._set_state("configured")
+
+    def shutdown(self) -> None:
+        """Disable the drives and close the hardware (every exit path)."""
+        try:
+            self.controlword.fill(CW_DISABLE_VOLTAGE)
+            self.force.fill(0.0)
+            for _ in range(3):
+                self.hw.begin_cycle()
+                self.hw.read(self.cfg.loop.feedback_timeout_s)
+                self.hw.write(self.controlword, self.force)
+        except Exception:  # noqa: BLE001 - closing must go on
+            log.exception("while disabling the drives at shutdown")
+        finally:
+            self.hw.close()
+
+    # ------------------------------------------------------------------ the cycle
+    def step(self, latency_s: float = 0.0, overran: bool = False) -> None:
+        t0 = time.perf_counter()
+        hw = self.hw
+        hw.begin_cycle()
+        fb = hw.read(self.cfg.loop.feedback_timeout_s)
+        self.cycles += 1
+        if overran:
+            self.overruns += 1
+        if not fb.fresh.all():
+            self.missed_feedback += int(self.n - np.count_nonzero(fb.fresh))
+        np.add(fb.position_m, self.offsets, out=self.q)
+        self.qdot[:] = self.velocity.update(self.q)
+        if self.requests:
+            self._take_request()
+        fault = None
+        if self.state != "init":
+            fault = self.safety.count_feedback(fb.fresh)
+            if fault is None:
+                fault = self._check_events()
+            if fault is None and overran:
+                fault = self.safety.count_overrun(True)
+            elif fault is None:
+                self.safety.count_overrun(False)
+        if self.state == "configured" and fb.fresh.all():
+            self._set_state("disabled")
+        enabled = self._drives_enabled(fb.statusword)
+        if fault is None and self.drive_target == "enabled":
+            fault = self._check_drive_states(fb.statusword, enabled)
+        try:
+            if fault is None:
+                self._update_reference(fb)
+            if enabled and self.mode != "none" and self.drive_target == "enabled":
+                ctrl = self.homing_controller if self.mode == "homing" else self.controller
+                out = ctrl.step(self.q, self.qdot, self.q_d, self.qdot_d, self.qddot_d, self.Y_d, self.R)
+                np.copyto(self.force, out.force_n)
+                self.out = out
+                if fault is None:
+                    fault = self.safety.check(self.q, self.q_d, self.qdot_d, self.force, out.saturated, True)
+            else:
+                self.force.fill(0.0)
+                self.out = None
+                if fault is None:
+                    fault = self.safety.check(self.q, self.q, self.zero, self.force,
+                                              self.zero.astype(bool), False)
+        except Exception as exc:  # noqa: BLE001 - any error in a cycle is a fault with its cause
+            log.exception("exception in the cycle")
+            fault = Fault("cycle_exception", f"{type(exc).__name__}: {exc}")
+            self.force.fill(0.0)
+        if fault is not None:
+            self._enter_fault(fault)
+        self._controlwords(fb.statusword)
+        hw.write(self.controlword, self.force)
+        compute = time.perf_counter() - t0
+        self._publish(latency_s, compute)
+
+    # ------------------------------------------------------------------ drives
+    def _drives_enabled(self, sw: np.ndarray) -> bool:
+        return bool(np.all(sw & 0x6F == 0x27))
+
+    def _check_drive_states(self, sw: np.ndarray, enabled: bool) -> Fault | None:
+        faulted = (sw & 0x4F) == 0x08
+        if faulted.any() and self.state not in ("fault", "estop"):
+            i = int(np.argmax(faulted))
+            return Fault("drive_fault", f"drive {i + 1}: statusword 0x{int(sw[i]):04x} reports FAULT",
+                         i + 1, {"statusword": int(sw[i])})
+        if not enabled and self.mode != "none" and self._enable_deadline == 0:
+            # was enabled, one dropped out
+            i = int(np.argmax((sw & 0x6F) != 0x27))
+            return Fault("drive_fault", f"drive {i + 1} left OPERATION ENABLED (now "
+                         f"{drive_state(int(sw[i]))}, statusword 0x{int(sw[i]):04x})", i + 1,
+                         {"statusword": int(sw[i])})
+        if not enabled and self._enable_deadline and self.cycles > self._enable_deadline:
+            i = int(np.argmax((sw & 0x6F) != 0x27))
+            return Fault("drive_fault", f"drive {i + 1} did not reach OPERATION ENABLED: stuck in "
+                         f"{drive_state(int(sw[i]))} (statusword 0x{int(sw[i]):04x})", i + 1,
+                         {"statusword": int(sw[i])})
+        if enabled and self._enable_deadline:
+            self._enable_deadline = 0
+            self._on_enabled()
+        return None
+
+    def _controlwords(self, sw: np.ndarray) -> None:
+        cw = self.controlword
+        if self.drive_target == "enabled":
+            for i in range(self.n):
+                cw[i] = enable_controlword(int(sw[i]))
+        elif self.drive_target == "quick_stop":
+            for i in range(self.n):
+                s = int(sw[i]) & 0x6F
+                cw[i] = CW_QUICK_STOP if s in (0x27, 0x07) else CW_DISABLE_VOLTAGE
+        elif self.drive_target == "fault_reset":
+            for i in range(self.n):
+                cw[i] = CW_FAULT_RESET if (int(sw[i]) & 0x4F) == 0x08 else CW_SHUTDOWN
+            if not ((sw & 0x4F) == 0x08).any():
+                self.drive_target = "disabled"
+        else:
+            cw.fill(CW_SHUTDOWN)
+
+    def _check_events(self) -> Fault | None:
+        ev = self.hw.poll_events()
+        if ev is None:
+            return None
+        return Fault(ev.kind, ev.message, ev.drive, ev.values)
+
+    def _enable(self, then: str) -> None:
+        """Ask the drives for OPERATION ENABLED; ``then`` (hold | homing) once they are."""
+        self.drive_target = "enabled"
+        self._pending_enable_then = then
+        self._enable_deadline = self.cycles + max(10, int(1.0 / self.dt))
+        self.mode = "none"
+
+    def _on_enabled(self) -> None:
+        then = self._pending_enable_then
+        self._pending_enable_then = None
+        self.velocity.reset(self.q)
+        if then == "homing":
+            self.homing.start(self.q - self.offsets, self.hw.read(0).home_switch)
+            self.q_d[:] = self.homing.q_d
+            self.qdot_d.fill(0.0)
+            self.qddot_d.fill(0.0)
+            self.Y_d.fill(0.0)
+            self.R[:] = np.eye(self.n)
+            self.homing_controller.reset(self.q, self.qdot)
+            self.mode = "homing"
+        else:
+            self._hold_here()
+            self._set_state("ready")
+
+    # ------------------------------------------------------------------ reference
+    def _hold_pose(self, X: np.ndarray) -> None:
+        self.X_d[:] = X
+        self.q_d[:] = self.model.inverse_kinematics(X)
+        self.qdot_d.fill(0.0)
+        self.qddot_d.fill(0.0)
+        self.Y_d[:] = self.model.regressor(X, np.zeros(4), np.zeros(4))
+        self.R[:] = self.model.projector(X)
+        self.mode = "hold"
+
+    def _hold_here(self) -> None:
+        X = self.model.forward_kinematics(self.q, guess=self.pose)
+        self.pose[:] = X
+        self.controller.reset(self.q, self.qdot)
+        self._hold_pose(X)
+
+    def _update_reference(self, fb) -> None:
+        if self.mode == "traj":
+            if self.traj_k < len(self.traj):
+                self._load_sample()
+            else:
+                self._trajectory_finished()
+        elif self.mode == "homing":
+            h = self.homing
+            try:
+                h.step(fb.position_m, fb.home_switch)
+            except HomingError as exc:
+                self._enter_fault(Fault("homing_failed", str(exc), exc.drive))
+                return
+            self.q_d[:] = h.q_d
+            self.qdot_d[:] = h.qdot_d
+            self.qddot_d[:] = h.qddot_d
+            if h.phase == "done":
+                self._homing_finished()
+            elif h.phase == "aborted":
+                self.mode = "none"
+                self.drive_target = "disabled"
+                self._set_state("disabled")
+
+    def _load_sample(self) -> None:
+        k = self.traj_k
+        tr = self.traj
+        self.q_d[:] = tr.q[k]
+        self.qdot_d[:] = tr.qdot[k]
+        self.qddot_d[:] = tr.qddot[k]
+        self.Y_d[:] = tr.Y[k]
+        self.R[:] = tr.R[k]
+        self.X_d[:] = tr.X[k]
+        self.traj_k = k + 1
+
+    def _homing_finished(self) -> None:
+        self.offsets[:] = self.homing.offsets_m
+        self.homed = True
+        self.safety.check_limits = True
+        np.add(self.hw.read(0).position_m, self.offsets, out=self.q)
+        self.velocity.reset(self.q)
+        X = self.model.forward_kinematics(self.q, guess=self.model.home_pose)
+        self.pose[:] = X
+        self.events.append(("homed", {"offsets_m": self.offsets.tolist(), "pose": X.tolist()}))
+        try:
+            move = self._plan_move(X, self.model.home_pose, self.cfg.homing.home_move_s)
+        except (TrajectoryError, KinematicsError) as exc:
+            self._enter_fault(Fault("homing_failed", f"cannot move to the home pose: {exc}"))
+            return
+        self.controller.reset(self.q, self.qdot)
+        self._start_trajectory(move, state="homing")
+
+    def _plan_move(self, X_from, X_to, duration: float, rest_s: float = 0.05):
+        from arrowd.trajectory import plan_moves
+        from arrowd.trajectory.moves import Move
+
+        X_to = np.asarray(X_to, dtype=float)
+        return plan_moves(self.model, X_from, [Move(tuple(X_to), duration)], self.dt,
+                          rest_before_s=0.0, rest_after_s=rest_s)
+
+    def _start_trajectory(self, traj, state: str = "running") -> None:
+        self.traj = traj
+        self.traj_k = 0
+        self.traj_state = state
+        self.traj_stopping = False
+        self.mode = "traj"
+        self._progress_total = len(traj)
+        self._load_sample()
+        if state != self.state:
+            self._set_state(state)
+
+    def _trajectory_finished(self) -> None:
+        tr = self.traj
+        X_end = np.array(tr.X[-1])
+        self.traj = None
+        self._hold_pose(X_end)
+        self.pose[:] = X_end
+        self.events.append(("trajectory_done", {"stopped": self.traj_stopping}))
+        if self.state in ("running", "homing"):
+            self._set_state("ready")
+
+    def _controlled_stop(self) -> None:
+        """Decelerate the reference to rest from where it is now, then hold."""
+        if self.mode == "homing":
+            self.homing.abort()
+            return
+        if self.mode != "traj" or self.traj is None:
+            return
+        k = max(self.traj_k - 1, 0)
+        tr = self.traj
+        X0, V0, A0 = np.array(tr.X[k]), np.array(tr.Xdot[k]), np.array(tr.Xddot[k])
+        qd_max = float(np.max(np.abs(tr.qdot[k])))
+        T = max(1.5 * qd_max / self.cfg.safety.stop_decel_m_s2, 0.02)
+        T = math.ceil(T / self.dt) * self.dt
+        stop = stop_trajectory(self.model, X0, V0, A0, T, self.dt)
+        self.traj = stop
+        self.traj_k = 1
+        self.traj_stopping = True
+        self._progress_total = len(stop)
+        self._load_sample()
+
+    # ------------------------------------------------------------------ states and faults
+    def _set_state(self, state: str) -> None:
+        if state != self.state:
+            old = self.state
+            self.state = state
+            self.events.append(("state", {"state": state, "previous": old}))
+            log.info("state %s -> %s", old, state)
+
+    def _enter_fault(self, fault: Fault) -> None:
+        if self.state in ("fault", "estop"):
+            return
+        self.fault = fault
+        log.error("fault %s: %s", fault.kind, fault.message)
+        self.events.append(("fault", fault.as_dict()))
+        if fault.drives_healthy and self.drive_target == "enabled" and self.mode != "none":
+            if self.mode == "traj":
+                self._controlled_stop()
+            elif self.mode == "homing":
+                self._hold_here_joint()
+            # hold stays as it is
+        else:
+            self.drive_target = "quick_stop"
+            self.mode = "none"
+        self._set_state("fault")
+
+    def _hold_here_joint(self) -> None:
+        """Hold the current joint reference at rest (homing faults: the pose is not known)."""
+        self.homing.phase = "idle"
+        self.qdot_d.fill(0.0)
+        self.qddot_d.fill(0.0)
+        self.mode = "hold"
+
+    # ------------------------------------------------------------------ requests
+    def _reply(self, rid, ok: bool, result) -> None:
+        self.replies.append((rid, ok, result))
+
+    def _take_request(self) -> None:
+        rid, method, params = self.requests.popleft()
+        try:
+            result = getattr(self, "_rq_" + method)(**params)
+        except StateRefused as exc:
+            self._reply(rid, False, {"code": "refused", "message": str(exc)})
+        except (TrajectoryError, KinematicsError) as exc:
+            self._reply(rid, False, {"code": "trajectory", "message": str(exc)})
+        except AttributeError:
+            self._reply(rid, False, {"code": "unknown", "message": f"unknown request {method!r}"})
+        else:
+            self._reply(rid, True, result)
+
+    def _refuse_unless(self, *states: str, reason: str | None = None) -> None:
+        if self.state not in states:
+            raise StateRefused(reason or f"refused in state {self.state} (needs {' or '.join(states)})")
+
+    def _rq_enable(self):
+        if self.state == "ready":
+            return {"state": self.state}
+        self._refuse_unless("disabled")
+        if not self.homed:
+            raise StateRefused("not homed: use home, which enables the drives and homes")
+        self._enable("hold")
+        return {"state": self.state}
+
+    def _rq_disable(self):
+        if self.state in ("running", "homing"):
+            raise StateRefused(f"refused while {self.state}: stop first")
+        if self.state in ("fault", "estop"):
+            raise StateRefused(f"refused in state {self.state}: reset first")
+        self.mode = "none"
+        self.drive_target = "disabled"
+        self._set_state("disabled")
+        return {"state": self.state}
+
+    def _rq_home(self):
+        self._refuse_unless("disabled", "ready", reason=f"cannot home in state {self.state}")
+        self.homed = False
+        self.offsets[:] = 0.0
+        self.safety.check_limits = False
+        self._set_state("homing")
+        if self._drives_enabled(self.hw.read(0).statusword) and self.drive_target == "enabled":
+            self._pending_enable_then = "homing"
+            self._on_enabled()
+        else:
+            self._enable("homing")
+        return {"state": self.state}
+
+    def _rq_run(self, trajectory, state: str = "running"):
+        if not self.homed:
+            raise StateRefused("not homed")
+        if self.state == "running":
+            raise StateRefused("a trajectory is running: stop it first or wait until it ends")
+        self._refuse_unless("ready")
+        err = np.max(np.abs(np.asarray(trajectory.q[0]) - self.q))
+        if err > self.cfg.safety.start_tolerance_m:
+            raise TrajectoryError(f"sample 0 is {err * 1e3:.3f} mm (joint space) from the current pose; "
+                                  f"the first sample must be within "
+                                  f"{self.cfg.safety.start_tolerance_m * 1e3:.3f} mm (use approach)")
+        self._start_trajectory(trajectory, state)
+        return {"state": self.state, "samples": len(trajectory)}
+
+    def _rq_stop(self):
+        if self.state == "running" or (self.state == "homing" and self.mode in ("traj", "homing")):
+            self._controlled_stop()
+        return {"state": self.state}
+
+    def _rq_estop(self):
+        self.drive_target = "quick_stop"
+        self.mode = "none"
+        self.traj = None
+        if self.state != "estop":
+            self.events.append(("fault", {"kind": "estop", "drive": None,
+                                          "message": "emergency stop requested", "values": {}}))
+        self._set_state("estop")
+        return {"state": self.state}
+
+    def _rq_reset(self):
+        self._refuse_unless("fault", "estop", "disabled", reason=f"nothing to reset in state {self.state}")
+        self.fault = None
+        self.mode = "none"
+        self.traj = None
+        self.drive_target = "fault_reset"
+        self.safety.reset()
+        self._set_state("disabled")
+        return {"state": self.state}
+
+    def _rq_set_controller(self, name: str):
+        if name not in self.controllers:
+            raise StateRefused(f"unknown controller {name!r} (pd, l1, extended_l1)")
+        if self.state in ("running", "homing"):
+            raise StateRefused(f"cannot change the controller while {self.state}")
+        self.controller_name = name
+        self.controllers[name].reset(self.q, self.qdot)
+        return {"controller": name}
+
+    def _rq_estimates(self):
+        return {k: np.asarray(v).tolist() for k, v in self.controller.estimates().items()}
+
+    def _rq_inject(self, **kw):
+        """Test hook for the soft plant (no effect on real hardware)."""
+        return getattr(self.hw, "inject", lambda **_: None)(**kw)
+
+    # ------------------------------------------------------------------ status and telemetry
+    def _publish(self, latency_s: float, compute_s: float) -> None:
+        st = self.status
+        st.record_timing(compute_s, latency_s)
+        if self.telemetry is not None:
+            self._fill_row(compute_s, latency_s)
+            self.telemetry.push(self.row)
+        if self.cycles % self.cfg.loop.status_every and self.events == deque():
+            return
+        v = st.views
+        st.begin()
+        v["state"][0] = STATES.index(self.state)
+        v["homed"][0] = self.homed
+        v["controller"][0] = CONTROLLER_NAMES.index(self.controller_name)
+        v["pose"][:] = self.X_d if self.mode in ("traj", "hold") else self.pose
+        v["q"][:] = self.q
+        v["force"][:] = self.force
+        v["cycles"][0] = self.cycles
+        v["overruns"][0] = self.overruns
+        v["missed_feedback"][0] = self.missed_feedback
+        v["rate_hz"][0] = 1.0 / self.dt
+        v["t_s"][0] = self.cycles * self.dt
+        if self.mode == "traj":
+            v["progress_done"][0] = self.traj_k
+            v["progress_total"][0] = self._progress_total
+        elif self.mode == "homing":
+            v["progress_done"][0] = self.homing.progress * 100
+            v["progress_total"][0] = 100
+        v["heartbeat"][0] = self.cycles
+        v["offsets"][:] = self.offsets
+        est = self.controller.estimates()
+        if "theta_hat" in est:
+            v["theta_hat"][:] = est["theta_hat"]
+            v["sigma_hat"][:] = est["sigma_hat"]
+        if "Theta_hat" in est:
+            v["Theta_hat"][:] = est["Theta_hat"]
+        st.end()
+
+    def _fill_row(self, compute_s: float, latency_s: float) -> None:
+        r = self.row
+        n = self.n
+        r[0] = self.cycles * self.dt
+        r[1] = STATES.index(self.state)
+        r[2:2 + n] = self.q
+        r[2 + n:2 + 2 * n] = self.q_d
+        r[2 + 2 * n:2 + 3 * n] = self.force
+        o = 2 + 3 * n
+        if self.out is not None:
+            r[o:o + n] = self.out.feedback_n
+            r[o + n:o + 2 * n] = self.out.adaptive_n
+            r[o + 2 * n:o + 3 * n] = self.out.feedforward_n
+        else:
+            r[o:o + 3 * n] = 0.0
+        o += 3 * n
+        r[o:o + 4] = self.X_d
+        o += 4
+        th = self.controller.estimates().get("Theta_hat")
+        r[o:o + 4] = th if th is not None else 0.0
+        o += 4
+        r[o] = compute_s * 1e6
+        r[o + 1] = latency_s * 1e6
+
+
+class StateRefused(Exception):
+    """A request refused in the current state (the message is the reason)."""
+
+
+def telemetry_width(n: int) -> int:
+    return 2 + 6 * n + 8 + 2
+
+
+def stop_trajectory(model, X0, V0, A0, T: float, dt: float):
+    """A rest-to-rest stop: quintic per axis from (X0, V0, A0) to rest at X0 + V0 T / 2 + A0 T^2 / 12."""
+    X1 = X0 + V0 * T / 2 + A0 * T * T / 12
+    low, high = getattr(model, "box_low", None), getattr(model, "box_high", None)
+    if low is not None:
+        X1 = np.clip(X1, low, high)
+    N = int(round(T / dt)) + 1
+    t = np.arange(N) * dt
+    # p(t) = c0 + c1 t + ... + c5 t^5 with p(0)=X0, p'(0)=V0, p''(0)=A0, p(T)=X1, p'(T)=p''(T)=0
+    M = np.array([[T ** 3, T ** 4, T ** 5], [3 * T ** 2, 4 * T ** 3, 5 * T ** 4], [6 * T, 12 * T ** 2, 20 * T ** 3]])
+    rhs = np.stack([X1 - X0 - V0 * T - A0 * T * T / 2, -V0 - A0 * T, -A0])
+    c345 = np.linalg.solve(M, rhs)
+    tt = t[:, None]
+    X = X0 + V0 * tt + A0 / 2 * tt ** 2 + c345[0] * tt ** 3 + c345[1] * tt ** 4 + c345[2] * tt ** 5
+    Xd = V0 + A0 * tt + 3 * c345[0] * tt ** 2 + 4 * c345[1] * tt ** 3 + 5 * c345[2] * tt ** 4
+    Xdd = A0 + 6 * c345[0] * tt + 12 * c345[1] * tt ** 2 + 20 * c345[2] * tt ** 3
+    return joint_trajectory(model, t, X, Xd, Xdd, dt, check=False)

@@ -1,0 +1,110 @@
+"""The status block the cycle publishes for the supervisor, in shared memory.
+
+One float64 array: a header of named scalars and vectors written under a sequence lock (odd while
+writing), and two rings of per-cycle timing (compute and wake-up latency, in us) written every cycle
+without a lock (percentiles tolerate a torn sample).  No allocation on the writer side.
+"""
+
+from __future__ import annotations
+
+from multiprocessing import shared_memory
+
+import numpy as np
+
+STATES = ("init", "configured", "disabled", "homing", "ready", "running", "fault", "estop")
+CONTROLLER_NAMES = ("pd", "l1", "extended_l1")
+
+#: header layout: name -> (offset, length)
+_FIELDS = [
+    ("seq", 1), ("state", 1), ("homed", 1), ("controller", 1), ("pose", 4), ("q", 6), ("force", 6),
+    ("cycles", 1), ("overruns", 1), ("missed_feedback", 1), ("rate_hz", 1), ("t_s", 1),
+    ("progress_done", 1), ("progress_total", 1), ("theta_hat", 6), ("sigma_hat", 6),
+    ("Theta_hat", 4), ("timing_count", 1), ("heartbeat", 1), ("offsets", 6), ("fault_seq", 1),
+]
+LAYOUT: dict[str, tuple[int, int]] = {}
+_o = 0
+for _name, _len in _FIELDS:
+    LAYOUT[_name] = (_o, _len)
+    _o += _len
+HEADER = 64
+assert _o <= HEADER
+
+
+class StatusBlock:
+    """Writer (cycle) and reader (supervisor) of the shared status.
+
+    :param name: attach to an existing block; None creates one (its ``name`` is passed on)
+    """
+
+    def __init__(self, name: str | None = None, ring: int = 8192, *, local: bool = False):
+        self.ring = ring
+        size = (HEADER + 2 * ring) * 8
+        self._shm = None
+        if local:
+            buf = np.zeros(HEADER + 2 * ring)
+        else:
+            self._shm = shared_memory.SharedMemory(name=name, create=name is None, size=size)
+            buf = np.ndarray((HEADER + 2 * ring,), dtype=np.float64, buffer=self._shm.buf)
+            if name is None:
+                buf[:] = 0.0
+        self._buf = buf
+        self.header = buf[:HEADER]
+        self.compute_us = buf[HEADER:HEADER + ring]
+        self.latency_us = buf[HEADER + ring:]
+        self.views = {k: self.header[o:o + n] for k, (o, n) in LAYOUT.items()}
+        self._k = 0
+
+    @property
+    def name(self) -> str | None:
+        return self._shm.name if self._shm is not None else None
+
+    # ---------------------------------------------------------------- writer (the cycle)
+    def begin(self) -> None:
+        self.header[0] += 1.0
+
+    def end(self) -> None:
+        self.header[0] += 1.0
+
+    def record_timing(self, compute_s: float, latency_s: float) -> None:
+        i = self._k % self.ring
+        self.compute_us[i] = compute_s * 1e6
+        self.latency_us[i] = latency_s * 1e6
+        self._k += 1
+        self.header[LAYOUT["timing_count"][0]] = self._k
+
+    # ---------------------------------------------------------------- reader (the supervisor)
+    def snapshot(self) -> dict:
+        for _ in range(1000):
+            s1 = self.header[0]
+            copy = self.header.copy()
+            if s1 == self.header[0] and int(s1) % 2 == 0:
+                break
+        out = {}
+        for k, (o, n) in LAYOUT.items():
+            out[k] = float(copy[o]) if n == 1 else copy[o:o + n].tolist()
+        count = int(copy[LAYOUT["timing_count"][0]])
+        m = min(count, self.ring)
+        out["compute_us"] = _percentiles(self.compute_us[:m] if count <= self.ring else self.compute_us)
+        out["latency_us"] = _percentiles(self.latency_us[:m] if count <= self.ring else self.latency_us)
+        out["state_name"] = STATES[int(out["state"])]
+        out["controller_name"] = CONTROLLER_NAMES[int(out["controller"])]
+        return out
+
+    def close(self, unlink: bool = False) -> None:
+        if self._shm is not None:
+            self.header = self.compute_us = self.latency_us = self._buf = None
+            self.views = {}
+            self._shm.close()
+            if unlink:
+                try:
+                    self._shm.unlink()
+                except FileNotFoundError:
+                    pass
+            self._shm = None
+
+
+def _percentiles(a: np.ndarray) -> dict:
+    if a.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "max": round(float(a.max()), 1)}
