@@ -42,6 +42,7 @@ control:
   controller: extended_l1             # pd | l1 | extended_l1
   force_limit_n: 600.0                # saturation per drive after the projection (eq. 24)
   projection: true                    # eq. 24: remove internal forces
+  velocity_cutoff_hz: 1000.0          # qdot = low-passed difference of the quantised positions
   pd:                                 # the baseline; A_m r of Table 2 as a PD (in output units)
     kp: 170375.0                      # 235 * 725
     kd: 235.0
@@ -58,8 +59,9 @@ control:
     rt_norm: current                  # current | running_max | window (see README)
     rt_window_s: 0.05                 # used by rt_norm: window
     projection_epsilon: 0.1           # smooth projection's boundary layer (not in the paper)
+    filter_method: zoh                # C(s) discretisation: zoh (exact for held inputs) | tustin
   extended_l1:
-    xi: [50.0, 100.0, 20.0, 50.0]     # tuned (README); Table 2 prints diag(1, 1, 1, 0.005)
+    xi: [60.0, 100.0, 25.0, 60.0]     # tuned on the plant (README); Table 2 prints diag(1, 1, 1, 0.005)
 
 plant:                                # the software plant (sim_plant.dynamics); every key optional
   # defaults: PAPER.md "What the software plant must add"; each effect can be switched off
