@@ -182,6 +182,12 @@ class TelemetryRing:
 
     @classmethod
     def attach(cls, name: str, *, producer: bool = False) -> "TelemetryRing":
+        """Attach to a ring created by another process.
+
+        Start that process with ``multiprocessing`` from the creator, so both share one resource
+        tracker (Python < 3.13 registers attached blocks too; a separate tracker would unlink the
+        block when the attaching process exits).
+        """
         shm = shared_memory.SharedMemory(name=name, create=False)
         try:
             return cls(shm, owner=False, producer=producer)
