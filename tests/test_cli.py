@@ -349,3 +349,28 @@ def test_report_plots_and_bad_file(tmp_path):
     assert all((tmp_path / "plots" / n).read_bytes()[:4] == b"\x89PNG" for n in names)
     r = arrowctl("report", tmp_path / "missing.npz")
     assert r.returncode == 1 and "cannot read the run" in r.stderr
+
+
+def test_progress_bar_only_on_a_terminal(daemon, tmp_path):
+    import pty
+
+    daemon.homed, daemon.state = True, "ready"
+    master, slave = pty.openpty()
+    cmd = [sys.executable, "-m", "arrowd.cli", "--socket", str(daemon.path), "run",
+           str(_csv(tmp_path, [-0.3, -0.31, -0.3]))]
+    p = subprocess.Popen(cmd, stdout=slave, stderr=subprocess.PIPE, cwd=ROOT,
+                         env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
+    os.close(slave)
+    out = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:
+            break
+        if not chunk:
+            break
+        out += chunk
+    assert p.wait(30) == 0
+    os.close(master)
+    text = out.decode()
+    assert "\rrun [" in text and "100.0 %" in text and text.rstrip().endswith("run: done (ready)")

@@ -397,3 +397,45 @@ def test_slow_client_drops_oldest_and_counts_without_blocking_notify(server, soc
         assert received[-1] == total - 1
         assert received == sorted(received)
         assert len(received) + slow_info["dropped"] == total
+
+
+def test_nan_in_a_result_becomes_null(sock_path):
+    with Server(sock_path) as srv:
+        srv.register("figures", lambda req: {"p99": float("nan"), "max": 3.0, "v": [float("inf"), 1.0]})
+        with Client(sock_path) as c:
+            assert c.call("figures") == {"p99": None, "max": 3.0, "v": [None, 1.0]}
+
+
+def test_unserialisable_result_is_internal_error(sock_path):
+    with Server(sock_path) as srv:
+        srv.register("obj", lambda req: {"x": object()})
+        with Client(sock_path) as c:
+            with pytest.raises(RpcError) as ei:
+                c.call("obj")
+            assert ei.value.code == INTERNAL_ERROR and "could not be encoded as JSON" in ei.value.message
+            assert c.call("server_info")["methods"] == ["obj", "server_info", "subscribe", "unsubscribe"]
+
+
+def test_overlong_line_refused_and_connection_closed(sock_path):
+    with Server(sock_path, max_line_bytes=1000) as srv:
+        srv.register("ping", lambda req: "pong")
+        reply = _raw(sock_path, b"x" * 5000)
+        assert reply["error"]["code"] == INVALID_REQUEST and "longer than 1000 bytes" in reply["error"]["message"]
+        with Client(sock_path) as c:
+            assert c.call("ping") == "pong"
+
+
+def test_request_without_final_newline_answered_at_eof(server, sock_path):
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5)
+        s.connect(str(sock_path))
+        s.sendall(b'{"jsonrpc": "2.0", "id": 9, "method": "slow"}')
+        s.shutdown(socket.SHUT_WR)
+        server.release.set()
+        buf = b""
+        while True:
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            buf += chunk
+    assert json.loads(buf) == {"jsonrpc": "2.0", "id": 9, "result": "slow done"}

@@ -60,9 +60,26 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+def _no_nan(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if obj == obj and obj not in (float("inf"), float("-inf")) else None
+    if isinstance(obj, dict):
+        return {k: _no_nan(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_no_nan(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return _no_nan(obj.tolist())
+    return obj
+
+
 def encode(message: dict) -> bytes:
-    return json.dumps(message, default=_json_default, allow_nan=False,
-                      separators=(",", ":")).encode() + b"\n"
+    """One line of JSON; NaN and Inf (not JSON) become null."""
+    try:
+        text = json.dumps(message, default=_json_default, allow_nan=False, separators=(",", ":"))
+    except ValueError:
+        text = json.dumps(_no_nan(message), default=_json_default, allow_nan=False,
+                          separators=(",", ":"))
+    return text.encode() + b"\n"
 
 
 class _Endpoint:
@@ -189,7 +206,8 @@ class Server:
         self._thread.join(timeout)
         assert self._pool is not None
         self._pool.shutdown(wait=False, cancel_futures=True)
-        for fd in (self._wake_r, self._wake_w):
+        fds, self._wake_r, self._wake_w = (self._wake_r, self._wake_w), -1, -1
+        for fd in fds:   # never write to a closed (maybe reused) descriptor from notify()
             try:
                 os.close(fd)
             except OSError:
@@ -264,7 +282,11 @@ class Server:
                 if n % conn.decimation:
                     continue
             if data is None:
-                data = encode({"jsonrpc": "2.0", "method": topic, "params": params})
+                try:
+                    data = encode({"jsonrpc": "2.0", "method": topic, "params": params})
+                except (TypeError, ValueError) as exc:
+                    log.error("notification %r not serialisable: %s", topic, exc)
+                    return 0
             with conn.lock:
                 if len(conn.notes) == conn.notes.maxlen:
                     conn.dropped += 1
@@ -308,8 +330,11 @@ class Server:
 
     # ------------------------------------------------------------ I/O thread
     def _wake(self) -> None:
+        fd = self._wake_w
+        if fd < 0:
+            return
         try:
-            os.write(self._wake_w, b"\0")
+            os.write(fd, b"\0")
         except (BlockingIOError, OSError):
             pass
 
@@ -323,7 +348,7 @@ class Server:
                         try:
                             while os.read(self._wake_r, 4096):
                                 pass
-                        except BlockingIOError:
+                        except OSError:   # drained (EAGAIN), or closed by stop()
                             pass
                     elif key.data == "listen":
                         self._accept()
