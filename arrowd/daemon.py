@@ -1,8 +1,11 @@
-"""``arrowd``: the controller daemon's entry point."""
+"""``arrowd``: the controller daemon's entry point (foreground, logs to stderr, systemd style)."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import os
+import signal
 import sys
 
 from arrowd import __version__
@@ -14,8 +17,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"arrowd {__version__}")
     p.add_argument("--config", required=True, metavar="FILE", help="configuration file (YAML)")
     p.add_argument("--check", action="store_true",
-                   help="validate the configuration, print the model at the home pose and exit")
+                   help="validate the configuration, print the model at the home pose and each "
+                        "bus's load, and exit (non-zero when a bus cannot carry the cycle)")
     p.add_argument("--socket", metavar="PATH", help="command socket path (overrides the config)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
 
@@ -40,8 +45,42 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.check:
         return check(args.config)
-    print("arrowd: the daemon's cycle is not built yet; use --check", file=sys.stderr)
-    return 1
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s arrowd %(levelname)s %(name)s: %(message)s")
+    log = logging.getLogger("arrowd")
+    from arrowd.errors import ArrowdError
+    from arrowd.supervisor import Supervisor
+
+    try:
+        sup = Supervisor(args.config, args.socket)
+    except ArrowdError as exc:
+        print(f"arrowd: {exc}", file=sys.stderr)
+        return 1
+
+    def on_signal(signum, _frame):
+        log.info("%s received", signal.Signals(signum).name)
+        threading_stop()
+
+    def threading_stop():
+        import threading
+
+        threading.Thread(target=sup.stop, name="arrowd-stop", daemon=True).start()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        sup.start()
+    except (ArrowdError, RuntimeError, OSError) as exc:
+        log.error("start-up failed: %s", exc)
+        sup.stop()
+        return 1
+    try:
+        sup.serve_forever()
+    finally:
+        sup.stop()
+    log.info("stopped")
+    return 0
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from arrowd.hardware import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_R
 from arrowd.homing import CoordinatedHoming, HomingError
 from arrowd.loop.shared import CONTROLLER_NAMES, STATES, StatusBlock
 from arrowd.safety import Fault, SafetyMonitor
+from arrowd.telemetry import TelemetryLayout
 from arrowd.trajectory import joint_trajectory
 
 log = logging.getLogger(__name__)
@@ -60,10 +61,6 @@ def enable_controlword(sw: int) -> int:
     return CW_SHUTDOWN
 
 
-TELEMETRY_FIELDS = ("t", "state", "q", "q_d", "force", "feedback", "adaptive", "feedforward",
-                    "Theta_hat", "compute_us", "latency_us")
-
-
 class Cycle:
     """One robot's cycle: states, safety, homing, reference and controller.
 
@@ -71,7 +68,8 @@ class Cycle:
     :param model: the robot model
     :param hardware: a :class:`arrowd.hardware.Hardware` (opened by :meth:`open`)
     :param status: shared status block (a local one when None)
-    :param telemetry: optional object with ``push(row)`` taking a float64 row (``telemetry_layout``)
+    :param telemetry: optional :class:`arrowd.telemetry.TelemetryRing` (producer side); one row
+        per cycle in the layout of :class:`arrowd.telemetry.TelemetryLayout`
     """
 
     def __init__(self, config, model, hardware: Hardware, *, status: StatusBlock | None = None,
@@ -129,7 +127,7 @@ class Cycle:
         self._last_compute = 0.0
         self.out = None
         self._parts = [np.zeros(n), np.zeros(n), np.zeros(n)]
-        self.row = np.zeros(telemetry_width(n))
+        self.layout = TelemetryLayout(n)
         self._progress_total = 0
         self._homing_fault_reported = False
 
@@ -383,7 +381,8 @@ class Cycle:
         self.traj = None
         self._hold_pose(X_end)
         self.pose[:] = X_end
-        self.events.append(("trajectory_done", {"stopped": self.traj_stopping}))
+        self.events.append(("trajectory_done", {"stopped": self.traj_stopping,
+                                                "row_index": self._row_index()}))
         if self.state in ("running", "homing"):
             self._set_state("ready")
 
@@ -504,7 +503,7 @@ class Cycle:
                                   f"the first sample must be within "
                                   f"{self.cfg.safety.start_tolerance_m * 1e3:.3f} mm (use approach)")
         self._start_trajectory(trajectory, state)
-        return {"state": self.state, "samples": len(trajectory)}
+        return {"state": self.state, "samples": len(trajectory), "row_index": self._row_index()}
 
     def _rq_stop(self):
         if self.state == "running" or (self.state == "homing" and self.mode in ("traj", "homing")):
@@ -548,12 +547,16 @@ class Cycle:
         return getattr(self.hw, "inject", lambda **_: None)(**kw)
 
     # ------------------------------------------------------------------ status and telemetry
+    def _row_index(self) -> int:
+        """Index in the telemetry ring of this cycle's row (written at the end of the cycle)."""
+        return self.telemetry.write_count if self.telemetry is not None else self.cycles - 1
+
     def _publish(self, latency_s: float, compute_s: float) -> None:
         st = self.status
         st.record_timing(compute_s, latency_s)
         if self.telemetry is not None:
-            self._fill_row(compute_s, latency_s)
-            self.telemetry.push(self.row)
+            self._fill_row(self.telemetry.slot(), compute_s, latency_s)
+            self.telemetry.commit()
         if self.cycles % self.cfg.loop.status_every and self.events == deque():
             return
         v = st.views
@@ -585,37 +588,32 @@ class Cycle:
             v["Theta_hat"][:] = est["Theta_hat"]
         st.end()
 
-    def _fill_row(self, compute_s: float, latency_s: float) -> None:
-        r = self.row
-        n = self.n
-        r[0] = self.cycles * self.dt
-        r[1] = STATES.index(self.state)
-        r[2:2 + n] = self.q
-        r[2 + n:2 + 2 * n] = self.q_d
-        r[2 + 2 * n:2 + 3 * n] = self.force
-        o = 2 + 3 * n
+    def _fill_row(self, r: np.ndarray, compute_s: float, latency_s: float) -> None:
+        L = self.layout
+        r[L["t"]] = self.cycles * self.dt
+        r[L["q"]] = self.q
+        r[L["qd"]] = self.q_d
+        r[L["f"]] = self.force
         if self.out is not None:
-            r[o:o + n] = self.out.feedback_n
-            r[o + n:o + 2 * n] = self.out.adaptive_n
-            r[o + 2 * n:o + 3 * n] = self.out.feedforward_n
+            r[L["fb"]] = self.out.feedback_n
+            r[L["ad"]] = self.out.adaptive_n
+            r[L["ff"]] = self.out.feedforward_n
         else:
-            r[o:o + 3 * n] = 0.0
-        o += 3 * n
-        r[o:o + 4] = self.X_d
-        o += 4
-        th = self.controller.estimates().get("Theta_hat")
-        r[o:o + 4] = th if th is not None else 0.0
-        o += 4
-        r[o] = compute_s * 1e6
-        r[o + 1] = latency_s * 1e6
+            r[L["fb"]] = 0.0
+            r[L["ad"]] = 0.0
+            r[L["ff"]] = 0.0
+        r[L["xd"]] = self.X_d
+        est = self.controller.estimates()
+        r[L["est"]] = est.get("Theta_hat", 0.0)
+        r[L["theta_hat"]] = est.get("theta_hat", 0.0)
+        r[L["sigma_hat"]] = est.get("sigma_hat", 0.0)
+        r[L["compute_us"]] = compute_s * 1e6
+        r[L["latency_us"]] = latency_s * 1e6
+        r[L["cycle"]] = self.cycles
 
 
 class StateRefused(Exception):
     """A request refused in the current state (the message is the reason)."""
-
-
-def telemetry_width(n: int) -> int:
-    return 2 + 6 * n + 8 + 2
 
 
 def stop_trajectory(model, X0, V0, A0, T: float, dt: float):

@@ -1,0 +1,96 @@
+"""The CiA 402 drives as the cycle's :class:`~arrowd.hardware.Hardware`, through ``drivers.Master``.
+
+With ``loop.soft_plant: in_process`` the simulated robot (``sim_plant.plant.SimPlant``) runs in the
+same thread, on the far end of the same virtual buses: in lockstep the cycle lets it handle its
+pending frames between the SYNC and the feedback (ARCHITECTURE.md "Two clocks"), so every frame still
+crosses the bus and the run is deterministic.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+
+from arrowd.errors import ConfigError
+from arrowd.hardware import Hardware, HardwareEvent
+
+log = logging.getLogger(__name__)
+
+#: drivers' event kinds -> arrowd fault kinds (None: not a fault)
+EVENT_FAULTS = {"heartbeat_lost": "heartbeat_lost", "emcy": "emcy", "boot_up": "drive_fault",
+                "nmt_state": "drive_fault", "emcy_reset": None}
+
+
+class CanopenHardware(Hardware):
+    def __init__(self, master, plant=None):
+        self.master = master
+        self.plant = plant
+        self.n = master.n
+        self._events: deque = deque()
+        self._closed = False
+
+    @classmethod
+    def from_config(cls, cfg, model=None) -> "CanopenHardware":
+        from arrowd.config.bus import network_settings
+        from drivers.master import Master
+
+        if cfg.sections.get("drives") is None:
+            raise ConfigError(f"{cfg.source}: the daemon needs the buses and drives sections")
+        net = network_settings(cfg)
+        plant = None
+        if cfg.loop.soft_plant == "in_process":
+            from sim_plant.plant import plant_from_config
+
+            for b in net.buses:
+                if b.interface != "virtual":
+                    raise ConfigError(f"{cfg.source}: loop.soft_plant: in_process needs virtual buses; "
+                                      f"bus {b.name!r} is {b.interface!r}")
+            plant = plant_from_config(cfg, lockstep=cfg.loop.pacing == "lockstep")
+            master = Master(net, pump=plant.process_pending, clock=lambda: plant.t)
+        else:
+            master = Master(net)
+        return cls(master, plant)
+
+    def open(self) -> None:
+        if self.plant is not None:
+            self.plant.start()
+        self.master.start()
+
+    def begin_cycle(self) -> None:
+        self.master.send_sync()
+        if self.plant is not None:
+            self.plant.process_pending()
+
+    def read(self, timeout_s: float):
+        return self.master.collect_feedback(timeout_s)
+
+    def write(self, controlword, force_n) -> None:
+        self.master.send_commands(controlword, force_n)
+
+    def poll_events(self) -> HardwareEvent | None:
+        if not self._events:
+            for ev in self.master.poll_events():
+                kind = EVENT_FAULTS.get(ev.kind, "drive_fault")
+                if kind is None:
+                    continue
+                values = {"node_id": ev.node_id}
+                if ev.kind == "emcy":
+                    values.update(code=f"0x{ev.code:04x}", register=f"0x{ev.register:02x}")
+                self._events.append(HardwareEvent(kind, ev.drive + 1, ev.message, values))
+        return self._events.popleft() if self._events else None
+
+    def inject(self, **kw):
+        """Soft-plant test hooks (``arrowd.loop.cycle`` request ``inject``)."""
+        if self.plant is None:
+            raise ValueError("inject works on the soft plant only")
+        return self.plant.inject(**kw) if hasattr(self.plant, "inject") else None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.master.close()
+        finally:
+            if self.plant is not None:
+                self.plant.close()

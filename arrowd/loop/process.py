@@ -1,0 +1,119 @@
+"""The cycle process: owns the buses (and, for the soft plant, the simulated robot) and runs the
+cycle under its pacer.  It talks to the supervisor only through shared memory (status block,
+telemetry ring, trajectories) and one pipe of small messages, polled every ``command_every`` cycles.
+
+Messages supervisor -> cycle: ``("req", id, method, params)``, ``("shutdown",)``.
+Messages cycle -> supervisor: ``("reply", id, ok, result)``, ``("event", topic, payload)``,
+``("up", info)`` once running, ``("exit", info)`` last.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import traceback
+
+log = logging.getLogger("arrowd.cycle")
+
+
+def build_hardware(cfg, model):
+    """The Hardware the configuration names: CANopen drives, with the soft plant in this process
+    when ``loop.soft_plant: in_process``."""
+    from arrowd.canopen_hw import CanopenHardware
+
+    return CanopenHardware.from_config(cfg, model)
+
+
+def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_level: int = logging.INFO) -> None:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    logging.basicConfig(level=log_level, stream=sys.stderr,
+                        format="%(asctime)s arrowd[cycle] %(levelname)s %(name)s: %(message)s")
+    signal.signal(signal.SIGINT, signal.SIG_IGN)     # the supervisor decides how to stop
+    stop = {"requested": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("requested", True))
+    cycle = None
+    try:
+        from arrowd.config import load_config
+        from arrowd.loop.cycle import Cycle
+        from arrowd.loop.pacing import apply_realtime_settings, freeze_gc, make_pacer
+        from arrowd.loop.shared import StatusBlock
+        from arrowd.loop.transfer import attach_trajectory
+        from arrowd.model import load_model
+        from arrowd.telemetry import TelemetryRing
+
+        cfg = load_config(config_path)
+        model = load_model(cfg)
+        status = StatusBlock(name=status_name)
+        ring = TelemetryRing.attach(ring_name, producer=True)
+        hw = build_hardware(cfg, model)
+        cycle = Cycle(cfg, model, hw, status=status, telemetry=ring)
+        cycle.open()
+        lc = cfg.loop
+        warnings = []
+        if lc.pacing == "realtime":
+            warnings = apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
+        pacer = make_pacer(lc.pacing, lc.period_s, lc.spin_s)
+        conn.send(("up", {"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing}))
+        freeze_gc()
+        shms = {}
+        pending_ids = {}
+        every = lc.command_every
+        shutting_down = False
+        pacer.start()
+        overran = False
+        while True:
+            latency = pacer.wait()
+            cycle.step(latency, overran)
+            overran = pacer.finish()
+            if cycle.cycles % every:
+                continue
+            while conn.poll():
+                msg = conn.recv()
+                if msg[0] == "shutdown":
+                    stop["requested"] = True
+                elif msg[0] == "req":
+                    _, rid, method, params = msg
+                    if method == "run" and "shared" in params:
+                        desc = params.pop("shared")
+                        shm, traj = attach_trajectory(desc)
+                        shms[desc["shm"]] = (shm, traj)
+                        params["trajectory"] = traj
+                    local = cycle.submit(method, **params)
+                    pending_ids[local] = rid
+            while cycle.replies:
+                local, ok, result = cycle.replies.popleft()
+                conn.send(("reply", pending_ids.pop(local, None), ok, result))
+            while cycle.events:
+                topic, payload = cycle.events.popleft()
+                conn.send(("event", topic, payload))
+            if shms:
+                _release_finished(cycle, shms)
+            if stop["requested"] and not shutting_down:
+                shutting_down = True
+                cycle.submit("stop")
+            if shutting_down and cycle.state not in ("running", "homing"):
+                break
+        conn.send(("exit", {"cycles": cycle.cycles, "state": cycle.state}))
+    except Exception as exc:  # noqa: BLE001 - reported to the supervisor, then the drives go off
+        log.exception("cycle process failed")
+        try:
+            conn.send(("exit", {"error": f"{type(exc).__name__}: {exc}",
+                                "traceback": traceback.format_exc()}))
+        except Exception:  # noqa: BLE001
+            pass
+    finally:
+        if cycle is not None:
+            cycle.shutdown()
+
+
+def _release_finished(cycle, shms: dict) -> None:
+    """Unmap trajectory blocks the cycle no longer runs (name -> (block, trajectory))."""
+    for name in [k for k, (_, traj) in shms.items() if traj is not cycle.traj]:
+        shm, traj = shms.pop(name)
+        del traj
+        try:
+            shm.close()
+        except BufferError:      # a view is still alive somewhere: try again later
+            shms[name] = (shm, None)

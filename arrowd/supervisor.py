@@ -1,0 +1,443 @@
+"""The supervising process: command socket, trajectory preparation, telemetry files, sd_notify.
+
+It starts the cycle process (``arrowd.loop.process``) and talks to it through the status block,
+the telemetry ring and a pipe.  Nothing here runs in the cycle; RPC handlers queue requests for the
+cycle and wait (briefly) for its reply.  Long operations (``home``, ``run``) return once accepted;
+with ``wait: true`` the handler blocks until they end (another client's ``status`` still answers).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import multiprocessing as mp
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from arrowd.errors import TrajectoryError
+from arrowd.loop.shared import StatusBlock
+from arrowd.server import (Failed, FaultActive, InvalidParams, RpcError, Server, StateRefused,
+                           TrajectoryRefused)
+from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter
+
+log = logging.getLogger("arrowd")
+
+REPLY_TIMEOUT_S = 5.0
+STARTUP_TIMEOUT_S = 60.0
+SHUTDOWN_TIMEOUT_S = 30.0
+TELEMETRY_EVERY = 50          #: publish every 50th telemetry row (100 Hz at 5 kHz) to subscribers
+
+
+class Supervisor:
+    def __init__(self, config_path: str, socket_path: str | None = None):
+        from arrowd.config import load_config
+        from arrowd.model import load_model
+        from arrowd.sdnotify import Notifier
+
+        self.config_path = str(config_path)
+        self.cfg = load_config(config_path)
+        self.model = load_model(self.cfg)
+        self.dt = self.cfg.loop.period_s
+        self.socket_path = socket_path or self.cfg.daemon.socket
+        self.runs_dir = Path(self.cfg.daemon.runs_dir)
+        self.layout = TelemetryLayout(self.model.n_joints)
+        self.notifier = Notifier()
+        self._ids = itertools.count(1)
+        self._waiting: dict[int, list] = {}
+        self._lock = threading.Lock()
+        self._state_cv = threading.Condition()
+        self.state = "init"
+        self.fault: dict | None = None
+        self.last_record: dict | None = None
+        self._run_record: dict | None = None
+        self._process: mp.Process | None = None
+        self._conn = None
+        self._stopping = threading.Event()
+        self._exit_info: dict | None = None
+        self.server: Server | None = None
+
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> None:
+        self.status_block = StatusBlock()
+        self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
+        self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows).start_thread()
+        self._start_cycle()
+        self.server = Server(self.socket_path, mode=self.cfg.daemon.socket_mode)
+        self._register()
+        self.server.start()
+        threading.Thread(target=self._progress_loop, name="arrowd-progress", daemon=True).start()
+        log.info("serving on %s", self.socket_path)
+        self.notifier.ready(f"state {self.state}")
+
+    def _start_cycle(self) -> None:
+        from arrowd.loop.process import cycle_main
+
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe()
+        self._conn = parent
+        self._exit_info = None
+        self._process = ctx.Process(target=cycle_main, name="arrowd-cycle",
+                                    args=(self.config_path, self.status_block.name, self.ring.name,
+                                          child, logging.getLogger().level or logging.INFO))
+        self._process.start()
+        child.close()
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if parent.poll(0.1):
+                msg = parent.recv()
+                if msg[0] == "up":
+                    for w in msg[1].get("warnings", []):
+                        log.warning("cycle: %s", w)
+                    break
+                if msg[0] == "exit":
+                    raise RuntimeError(f"the cycle process failed to start: {msg[1].get('error')}\n"
+                                       f"{msg[1].get('traceback', '')}")
+                self._handle_message(msg)
+            elif not self._process.is_alive():
+                raise RuntimeError(f"the cycle process exited during start-up (code {self._process.exitcode})")
+        else:
+            raise RuntimeError("the cycle process did not start in time")
+        threading.Thread(target=self._reader, name="arrowd-pipe", daemon=True).start()
+        self._wait_state(lambda s: s not in ("init", "configured"), 10.0)
+
+    def stop(self) -> None:
+        """Controlled stop of motion, drives disabled, cycle process joined, socket removed."""
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        self.notifier.stopping()
+        log.info("stopping: ending motion and disabling the drives")
+        try:
+            if self._process is not None and self._process.is_alive():
+                self._send(("shutdown",))
+                self._process.join(SHUTDOWN_TIMEOUT_S)
+                if self._process.is_alive():
+                    log.error("the cycle process did not stop in %.0f s; terminating it", SHUTDOWN_TIMEOUT_S)
+                    self._process.terminate()
+                    self._process.join(5)
+        finally:
+            if self.server is not None:
+                self.server.stop()
+            if self.writer.recording:
+                self.writer.stop()
+            self.writer.close()
+            self.ring.close()
+            self.status_block.close(unlink=True)
+
+    def serve_forever(self) -> None:
+        """Block until stop() is called (by a signal handler) or the cycle process dies."""
+        interval = self.notifier.watchdog_interval_s or 1.0
+        last_beat = -1.0
+        while not self._stopping.wait(min(interval, 0.5)):
+            beat = self.status_block.views["heartbeat"][0]
+            if beat != last_beat:
+                self.notifier.watchdog()
+                last_beat = beat
+            if self._process is not None and not self._process.is_alive() and not self._stopping.is_set():
+                self._cycle_died()
+
+    # ------------------------------------------------------------------ pipe
+    def _send(self, msg) -> None:
+        with self._lock:
+            self._conn.send(msg)
+
+    def _reader(self) -> None:
+        conn = self._conn
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                break
+            try:
+                self._handle_message(msg)
+            except Exception:  # noqa: BLE001 - keep reading
+                log.exception("handling %r", msg[:2])
+            if msg[0] == "exit":
+                break
+
+    def _handle_message(self, msg) -> None:
+        kind = msg[0]
+        if kind == "reply":
+            _, rid, ok, result = msg
+            slot = self._waiting.get(rid)
+            if slot is not None:
+                slot[1] = (ok, result)
+                slot[0].set()
+        elif kind == "event":
+            _, topic, payload = msg
+            self._on_event(topic, payload)
+        elif kind == "exit":
+            self._exit_info = msg[1]
+            if "error" in msg[1]:
+                log.error("cycle process failed: %s\n%s", msg[1]["error"], msg[1].get("traceback", ""))
+
+    def _on_event(self, topic: str, payload: dict) -> None:
+        if topic == "state":
+            with self._state_cv:
+                self.state = payload["state"]
+                self._state_cv.notify_all()
+            self.notifier.status(f"state {self.state}")
+            if self.server is not None:
+                self.server.notify("state", payload)
+            if payload["state"] == "disabled" and payload.get("previous") in ("fault", "estop"):
+                self.fault = None
+        elif topic == "fault":
+            self.fault = {k: payload.get(k) for k in ("kind", "drive", "message")}
+            log.error("FAULT %s (drive %s): %s", payload.get("kind"), payload.get("drive"), payload.get("message"))
+            result = self.writer.flush_fault(self.fault)
+            if result is not None:
+                self.last_record = result.to_json()
+                log.info("recording flushed on fault: %s (%d rows)", result.path, result.rows)
+            self._run_record = None
+            if self.server is not None:
+                self.server.notify("fault", self.fault)
+        elif topic == "trajectory_done":
+            rec = self._run_record
+            if rec is not None and self.writer.recording:
+                result = self.writer.stop(until_index=payload.get("row_index"))
+                self.last_record = result.to_json()
+                self._run_record = None
+            if self.server is not None:
+                self.server.notify("progress", {"done": True, **payload})
+        elif topic == "homed":
+            log.info("homed: offsets %s", np.round(payload["offsets_m"], 7).tolist())
+            if self.server is not None:
+                self.server.notify("progress", {"homed": True, **payload})
+
+    def _cycle_died(self) -> None:
+        info = self._exit_info or {}
+        message = info.get("error") or f"the cycle process exited (code {self._process.exitcode})"
+        if self.state not in ("fault",) or not self.fault or self.fault.get("kind") != "cycle_process_died":
+            self._on_event("fault", {"kind": "cycle_process_died", "drive": None, "message": message})
+            self._on_event("state", {"state": "fault", "previous": self.state})
+
+    def _request(self, method: str, params: dict | None = None, timeout: float = REPLY_TIMEOUT_S):
+        if self._process is None or not self._process.is_alive():
+            raise FaultActive("the cycle process is not running (see the fault); reset restarts it")
+        rid = next(self._ids)
+        slot = [threading.Event(), None]
+        self._waiting[rid] = slot
+        try:
+            self._send(("req", rid, method, params or {}))
+            if not slot[0].wait(timeout):
+                raise Failed(f"the cycle did not answer {method!r} within {timeout:.0f} s")
+        finally:
+            self._waiting.pop(rid, None)
+        ok, result = slot[1]
+        if ok:
+            return result
+        code = result.get("code")
+        if code == "trajectory":
+            raise TrajectoryRefused(result["message"])
+        if self.state in ("fault", "estop") and code == "refused":
+            raise FaultActive(result["message"])
+        raise StateRefused(result["message"])
+
+    def _wait_state(self, pred, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        with self._state_cv:
+            while not pred(self.state):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._state_cv.wait(left)
+            return self.state
+
+    # ------------------------------------------------------------------ telemetry
+    def _on_rows(self, rows: np.ndarray, first: int) -> None:
+        if self.server is None:
+            return
+        L = self.layout
+        start = (-first) % TELEMETRY_EVERY
+        for row in rows[start::TELEMETRY_EVERY]:
+            self.server.notify("telemetry", {"t": float(row[L["t"]][0]), "q": row[L["q"]].tolist(),
+                                             "qd": row[L["qd"]].tolist(), "f": row[L["f"]].tolist()})
+
+    def _progress_loop(self) -> None:
+        while not self._stopping.wait(0.2):
+            if self.server is not None and self.state in ("homing", "running"):
+                snap = self.status_block.snapshot()
+                self.server.notify("progress", {"state": self.state, "done": snap["progress_done"],
+                                                "total": snap["progress_total"]})
+
+    def _record_path(self, path: str) -> Path:
+        p = Path(path)
+        if not p.is_absolute():
+            p = self.runs_dir / p
+        if p.suffix.lower() not in (".csv", ".npz", ".mat"):
+            raise InvalidParams(f"parameter 'record': {path!r} must end in .csv, .npz or .mat", "record")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    # ------------------------------------------------------------------ RPC methods
+    def _register(self) -> None:
+        s = self.server
+        s.register("status", self.rpc_status, params=())
+        s.register("enable", lambda req: self._request("enable"), params=())
+        s.register("disable", lambda req: self._request("disable"), params=())
+        s.register("home", self.rpc_home, params=("wait",))
+        s.register("move_to", self.rpc_move_to, params=("pose", "duration", "wait", "record"))
+        s.register("run", self.rpc_run, params=("samples", "moves", "record", "approach", "wait"))
+        s.register("stop", lambda req: self._request("stop"), params=())
+        s.register("estop", lambda req: self._request("estop"), params=())
+        s.register("reset", self.rpc_reset, params=())
+        s.register("set_controller", self.rpc_set_controller, params=("name",))
+        s.register("get_estimates", lambda req: self._request("estimates"), params=())
+        s.register("record", self.rpc_record, params=("action", "path"))
+
+    def rpc_status(self, req) -> dict:
+        snap = self.status_block.snapshot()
+        state = self.state
+        progress = None
+        if state in ("homing", "running") and snap["progress_total"]:
+            progress = {"done": int(snap["progress_done"]), "total": int(snap["progress_total"])}
+        return {
+            "state": state,
+            "homed": bool(snap["homed"]),
+            "controller": snap["controller_name"],
+            "pose": snap["pose"],
+            "q": snap["q"],
+            "force_n": snap["force"],
+            "fault": self.fault,
+            "progress": progress,
+            "recording": self.writer.recording,
+            "last_record": self.last_record,
+            "cycle": {"rate_hz": snap["rate_hz"], "cycles": int(snap["cycles"]),
+                      "overruns": int(snap["overruns"]), "missed_feedback": int(snap["missed_feedback"]),
+                      "compute_us": snap["compute_us"], "latency_us": snap["latency_us"],
+                      "pacing": self.cfg.loop.pacing},
+            "telemetry_dropped_rows": int(self.ring.lost) if hasattr(self.ring, "lost") else 0,
+        }
+
+    def _wait_done(self, busy: str, timeout: float) -> dict:
+        state = self._wait_state(lambda st: st != busy, timeout)
+        if state == busy:
+            raise Failed(f"still {busy} after {timeout:.0f} s")
+        if state in ("fault", "estop"):
+            f = self.fault or {}
+            raise Failed(f"{busy} ended in {state}: {f.get('message', 'estop')}", data={"fault": f})
+        return self.rpc_status(None)
+
+    def rpc_home(self, req) -> dict:
+        wait = req.bool("wait", False)
+        if self.state in ("fault", "estop"):
+            raise FaultActive(f"a fault is latched ({(self.fault or {}).get('message', self.state)}): reset first")
+        result = self._request("home")
+        self._wait_state(lambda st: st == "homing", 2.0)
+        if wait:
+            return self._wait_done("homing", self.cfg.homing.timeout_s + 30.0)
+        return result
+
+    def _current_pose(self) -> np.ndarray:
+        return np.array(self.status_block.snapshot()["pose"])
+
+    def _check_can_move(self) -> None:
+        if self.state in ("fault", "estop"):
+            raise FaultActive(f"a fault is latched ({(self.fault or {}).get('message', self.state)}): reset first")
+        snap = self.status_block.snapshot()
+        if not snap["homed"]:
+            raise StateRefused("not homed")
+        if self.state == "running":
+            raise StateRefused("a trajectory is running: stop it first or wait until it ends")
+        if self.state != "ready":
+            raise StateRefused(f"refused in state {self.state} (needs ready)")
+
+    def _submit_trajectory(self, traj, record: str | None, wait: bool, meta: dict) -> dict:
+        from arrowd.loop.transfer import share_trajectory
+        from arrowd.planner import check_limits
+
+        try:
+            check_limits(self.model, traj, self.cfg.safety, self.cfg.control.force_limit_n)
+        except TrajectoryError as exc:
+            raise TrajectoryRefused(str(exc)) from exc
+        shm, desc = share_trajectory(traj)
+        rec_path = self._record_path(record) if record else None
+        try:
+            result = self._request("run", {"shared": desc})
+        finally:
+            shm.close()
+            shm.unlink()
+        if rec_path is not None:
+            if self.writer.recording:
+                self.writer.stop()
+            self.writer.start(rec_path, dict(meta, config=self.config_path, dt=self.dt,
+                                             controller=self.status_block.snapshot()["controller_name"]),
+                              from_index=result.get("row_index"))
+            self._run_record = {"path": str(rec_path)}
+            result["record"] = str(rec_path)
+        if wait:
+            self._wait_state(lambda st: st == "running", 1.0)
+            status = self._wait_done("running", len(traj) * self.dt * 10 + 60)
+            status["record"] = self.last_record if rec_path else None
+            return status
+        return result
+
+    def rpc_move_to(self, req) -> dict:
+        from arrowd.planner import plan_move_to
+
+        pose = req.pose("pose")
+        duration = req.float("duration", 2.0, above=0.0)
+        wait = req.bool("wait", False)
+        record = req.str("record", None)
+        self._check_can_move()
+        try:
+            traj = plan_move_to(self.model, self._current_pose(), pose, duration, self.dt)
+        except TrajectoryError as exc:
+            raise TrajectoryRefused(str(exc)) from exc
+        return self._submit_trajectory(traj, record, wait, {"method": "move_to", "pose": pose})
+
+    def rpc_run(self, req) -> dict:
+        from arrowd import trajfile
+        from arrowd.planner import approach_duration, prepare_moves, prepare_samples
+
+        has_s, has_m = req.has("samples"), req.has("moves")
+        if has_s == has_m:
+            raise InvalidParams("give exactly one of 'samples' and 'moves'", "samples")
+        record = req.str("record", None)
+        approach = req.bool("approach", False)
+        wait = req.bool("wait", False)
+        self._check_can_move()
+        start = self._current_pose()
+        try:
+            if has_m:
+                moves = trajfile.params_to_moves(req.raw("moves"))
+                traj = prepare_moves(self.model, start, moves.to_moves(), self.dt)
+            else:
+                samples = trajfile.params_to_samples(req.raw("samples"))
+                T = approach_duration(self.model, start, samples.X[0]) if approach else None
+                traj = prepare_samples(self.model, samples, self.dt, start if approach else None, T)
+        except TrajectoryError as exc:
+            raise TrajectoryRefused(str(exc)) from exc
+        return self._submit_trajectory(traj, record, wait, {"method": "run"})
+
+    def rpc_reset(self, req) -> dict:
+        if self._process is None or not self._process.is_alive():
+            log.info("reset: restarting the cycle process")
+            self._start_cycle()
+            self.fault = None
+            return {"state": self.state, "restarted": True}
+        result = self._request("reset")
+        self.fault = None
+        return result
+
+    def rpc_set_controller(self, req) -> dict:
+        name = req.str("name", choices=("pd", "l1", "extended_l1"))
+        return self._request("set_controller", {"name": name})
+
+    def rpc_record(self, req) -> dict:
+        action = req.str("action", choices=("start", "stop"))
+        if action == "start":
+            path = self._record_path(req.str("path"))
+            if self.writer.recording:
+                raise StateRefused("already recording")
+            self.writer.start(path, {"method": "record", "config": self.config_path, "dt": self.dt})
+            return {"recording": True, "path": str(path)}
+        req.str("path", None)
+        if not self.writer.recording:
+            raise StateRefused("not recording")
+        result = self.writer.stop()
+        self.last_record = result.to_json()
+        return self.last_record
