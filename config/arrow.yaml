@@ -77,3 +77,34 @@ plant:                                # the software plant (sim_plant.dynamics);
             offset_range_m: 0.03}     # offsets_m: random (seeded) | zero | [6 values]
   brake: {force_n: 300.0, stiffness_n_per_m: 1.0e6, damping_n_s_per_m: 5.0e3}
   payload: {mass_kg: 0.0, at_s: 0.0}  # platform mass step (0: none)
+
+buses:                                # CAN buses of the CANopen path (drivers/, README "CANopen")
+  master_node_id: 127                 # the master's heartbeat: 0x77F, watched by every drive (0x1016)
+  master_heartbeat_ms: 20
+  load_warning: 0.8                   # arrowd --check warns above 80 % (refuses above 100 %)
+  channels:                           # interface: virtual | socketcan (can0, vcan0) | udp_multicast
+    - {name: arrow0, interface: virtual, channel: arrow0, bitrate: 1000000, fd: false, record: null}
+
+drives:                               # six CiA 402 linear-motor drives (config/arrow-drive.eds)
+  eds: arrow-drive.eds                # relative to this file; a real drive's EDS replaces it
+  defaults:
+    counts_per_m: 1.0e7               # encoder: 0.1 um per count (plant.encoder.resolution_m)
+    rated_force_n: 200.0              # 0x6076 (mN); 0x6071 target force is per mille of it
+    max_force_n: 650.0                # 0x6072, above control.force_limit_n
+    position_limits_m: [-1.35, 1.35]  # 0x607D, active once the drive is homed
+    quick_stop_option: 6              # 0x605A: stop, stay in QUICK STOP ACTIVE
+    abort_connection: quick_stop      # 0x6007: on losing the master's heartbeat
+    heartbeat_ms: 50                  # 0x1017
+    heartbeat_timeout_ms: 150         # the master declares a drive lost after this
+    master_timeout_ms: 100            # 0x1016: the drive declares the master lost after this
+    homing_method: 37                 # 0x6098: home on the current position
+    rpdos: [{number: 1, objects: [0x6040, 0x6071]}]        # controlword + target force: 4 bytes
+    tpdos: [{number: 1, objects: [0x6041, 0x6064]},        # statusword + position: 6 bytes
+            {number: 2, objects: [0x60FD]}]                 # digital inputs (home switch): 4 bytes
+  axes:
+    - {name: q1, node_id: 1, bus: arrow0}
+    - {name: q2, node_id: 2, bus: arrow0}
+    - {name: q3, node_id: 3, bus: arrow0}
+    - {name: q4, node_id: 4, bus: arrow0}
+    - {name: q5, node_id: 5, bus: arrow0}
+    - {name: q6, node_id: 6, bus: arrow0}

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from arrowd.config.bus import parse_buses, parse_drives
 from arrowd.config.control import ControlConfig, parse_control
 from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_safety
 from arrowd.config.plant import parse_plant
@@ -28,6 +29,8 @@ SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
     "homing": (parse_homing, False),
     "daemon": (parse_daemon, False),
     "plant": (parse_plant, False),
+    "buses": (parse_buses, False),      # CAN buses (arrowd.config.bus); absent: no CANopen path
+    "drives": (parse_drives, False),    # CiA 402 drives on those buses
 }
 
 #: optional sections that take their defaults when absent

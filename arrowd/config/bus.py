@@ -1,0 +1,204 @@
+"""The optional ``buses`` and ``drives`` sections: CAN buses and CiA 402 drives, parsed into the
+drivers' own settings (:mod:`drivers.settings`). :func:`network_settings` joins them with
+``loop.rate_hz`` (the SYNC rate) into a :class:`drivers.settings.NetworkSettings`.
+
+::
+
+    buses:
+      master_node_id: 127          # the master's heartbeat is 0x700 + this
+      master_heartbeat_ms: 20
+      load_warning: 0.8            # --check warns above this load
+      channels:
+        - {name: arrow0, interface: virtual, channel: arrow0, bitrate: 1000000, fd: false,
+           data_bitrate: 5000000, record: null}        # record: a .blf/.asc/.log bus recording
+    drives:
+      eds: arrow-drive.eds         # relative to this file; a real drive's EDS replaces it
+      defaults: {counts_per_m: 1.0e7, rated_force_n: 200.0, ...}   # any DriveSettings key
+      axes:
+        - {name: q1, node_id: 1, bus: arrow0}          # any default may be overridden here
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from arrowd.config.reader import Section
+from arrowd.errors import ConfigError
+from drivers.settings import (ABORT_CONNECTION, PDO_OBJECTS, BusSettings, DriveSettings,
+                              NetworkSettings, PdoSettings)
+
+
+@dataclass(frozen=True)
+class BusesConfig:
+    buses: tuple[BusSettings, ...]
+    master_node_id: int
+    master_heartbeat_ms: int
+    load_warning: float
+
+
+@dataclass(frozen=True)
+class DrivesConfig:
+    drives: tuple[DriveSettings, ...]
+    eds: str | None
+    bus_where: tuple[str, ...]       #: "file:line: drives.axes[i].bus" per drive, for later errors
+
+
+def parse_buses(sec: Section) -> BusesConfig:
+    out = []
+    for b in sec.sections("channels", min_len=1):
+        name = b.str("name")
+        try:
+            bus = BusSettings(
+                name=name,
+                interface=b.str("interface", "virtual"),
+                channel=b.str("channel", name),
+                bitrate=b.int("bitrate", 1_000_000, minval=10_000, maxval=1_000_000),
+                fd=b.bool("fd", False),
+                data_bitrate=b.int("data_bitrate", 5_000_000, minval=1_000_000, maxval=12_000_000),
+                record=b.str("record", None),
+            )
+        except ValueError as exc:
+            if isinstance(exc, ConfigError):
+                raise
+            raise b.error(None, str(exc)) from None
+        if bus.record is not None and Path(bus.record).suffix.lower() not in (".blf", ".asc", ".log", ".csv", ".trc"):
+            raise b.error("record", f"a recording must end in .blf, .asc or .log, got {bus.record!r}")
+        b.check_unused()
+        out.append(bus)
+    names = [b.name for b in out]
+    for k, name in enumerate(names):
+        if name in names[:k]:
+            raise sec.error("channels", f"bus name {name!r} used twice")
+    cfg = BusesConfig(
+        buses=tuple(out),
+        master_node_id=sec.int("master_node_id", 127, minval=1, maxval=127),
+        master_heartbeat_ms=sec.int("master_heartbeat_ms", 20, minval=1, maxval=65535),
+        load_warning=sec.float("load_warning", 0.8, above=0.0, maxval=1.0),
+    )
+    sec.check_unused()
+    return cfg
+
+
+def _objects(sec: Section, key: str, allowed: tuple[int, ...]) -> tuple[int, ...]:
+    value = sec.raw(key)
+    if not isinstance(value, list) or not value or not all(isinstance(v, int) and not isinstance(v, bool)
+                                                           for v in value):
+        raise sec.error(key, f"expected a list of object indexes such as [0x6041, 0x6064], got {value!r}")
+    for v in value:
+        if v not in allowed:
+            raise sec.error(key, f"0x{v:04X} cannot be mapped here (allowed: "
+                                 f"{', '.join(f'0x{a:04X} {PDO_OBJECTS[a][1]}' for a in allowed)})")
+    return tuple(value)
+
+
+def _pdos(sec: Section, key: str, allowed: tuple[int, ...]) -> tuple[PdoSettings, ...]:
+    out = []
+    for p in sec.sections(key, min_len=1):
+        pdo = PdoSettings(number=p.int("number", minval=1, maxval=4), objects=_objects(p, "objects", allowed),
+                          every=p.int("every", 1, minval=1, maxval=240))
+        p.check_unused()
+        out.append(pdo)
+    return tuple(out)
+
+
+def _drive_fields(sec: Section, base: dict[str, Any]) -> dict[str, Any]:
+    f = dict(base)
+    if sec.has("counts_per_m"):
+        f["counts_per_m"] = sec.float("counts_per_m", above=0.0)
+    if sec.has("direction"):
+        f["direction"] = sec.int("direction", minval=-1, maxval=1)
+        if f["direction"] == 0:
+            raise sec.error("direction", "must be +1 or -1, got 0")
+    if sec.has("rated_force_n"):
+        f["rated_force_n"] = sec.float("rated_force_n", above=0.0)
+    if sec.has("max_force_n"):
+        f["max_force_n"] = sec.float("max_force_n", above=0.0)
+    if sec.has("position_limits_m"):
+        f["position_limits_m"] = sec.range("position_limits_m")
+    if sec.has("quick_stop_decel_m_s2"):
+        f["quick_stop_decel_m_s2"] = sec.float("quick_stop_decel_m_s2", above=0.0)
+    if sec.has("quick_stop_option"):
+        f["quick_stop_option"] = sec.int("quick_stop_option", minval=0, maxval=8)
+    if sec.has("following_error_window_m"):
+        f["following_error_window_m"] = sec.float("following_error_window_m", above=0.0)
+    if sec.has("homing_method"):
+        f["homing_method"] = sec.int("homing_method", minval=-128, maxval=127)
+    if sec.has("homing_speeds_m_s"):
+        v = sec.vector("homing_speeds_m_s", 2, above=0.0)
+        f["homing_speeds_m_s"] = (float(v[0]), float(v[1]))
+    if sec.has("homing_accel_m_s2"):
+        f["homing_accel_m_s2"] = sec.float("homing_accel_m_s2", above=0.0)
+    if sec.has("home_offset_m"):
+        f["home_offset_m"] = sec.float("home_offset_m")
+    for key in ("heartbeat_ms", "heartbeat_timeout_ms", "master_timeout_ms"):
+        if sec.has(key):
+            f[key] = sec.int(key, minval=1, maxval=65535)
+    if sec.has("abort_connection"):
+        f["abort_connection"] = sec.str("abort_connection", choices=ABORT_CONNECTION)
+    if sec.has("rpdos"):
+        f["rpdos"] = _pdos(sec, "rpdos", (0x6040, 0x6071))
+    if sec.has("tpdos"):
+        f["tpdos"] = _pdos(sec, "tpdos", (0x6041, 0x6064, 0x606C, 0x6077, 0x60FD))
+    return f
+
+
+def parse_drives(sec: Section) -> DrivesConfig:
+    defaults: dict[str, Any] = {}
+    if sec.has("defaults"):
+        d = sec.section("defaults")
+        defaults = _drive_fields(d, {})
+        d.check_unused()
+    drives, wheres = [], []
+    for k, axis in enumerate(sec.sections("axes", min_len=1)):
+        fields = _drive_fields(axis, defaults)
+        fields.update(name=axis.str("name", f"q{k + 1}"),
+                      node_id=axis.int("node_id", k + 1, minval=1, maxval=127),
+                      bus=axis.str("bus"))
+        axis.check_unused()
+        try:
+            drives.append(DriveSettings(**fields))
+        except ValueError as exc:
+            raise axis.error(None, str(exc)) from None
+        wheres.append(f"{axis.where('bus')}: {axis.key_path('bus')}")
+    eds = sec.str("eds", None)
+    if eds is not None:
+        path = Path(eds)
+        if not path.is_absolute():
+            path = Path(sec.source).resolve().parent / path
+        if not path.is_file():
+            raise sec.error("eds", f"no such EDS file: {path}")
+        eds = str(path)
+    sec.check_unused()
+    return DrivesConfig(drives=tuple(drives), eds=eds, bus_where=tuple(wheres))
+
+
+def network_settings(cfg: Any) -> NetworkSettings:
+    """The drivers' settings from a loaded configuration (``buses``, ``drives``, ``loop.rate_hz``).
+
+    :raises ConfigError: if a section is missing or a drive names an unknown bus / a used node-ID.
+    """
+    buses, drives = cfg.buses, cfg.drives
+    if buses is None or drives is None:
+        raise ConfigError(f"{cfg.source}: the CANopen path needs both the 'buses' and 'drives' sections")
+    loop = getattr(cfg, "loop", None)
+    rate = float(loop.rate_hz) if loop is not None else 5000.0
+    names = [b.name for b in buses.buses]
+    seen: dict[tuple[str, int], str] = {}
+    for d, where in zip(drives.drives, drives.bus_where):
+        if d.bus not in names:
+            raise ConfigError(f"{where}: unknown bus {d.bus!r} (buses: {', '.join(names)})")
+        if (d.bus, d.node_id) in seen:
+            raise ConfigError(f"{where}: node_id {d.node_id} of {d.name} is used by {seen[(d.bus, d.node_id)]} "
+                              f"on bus {d.bus!r}")
+        if d.node_id == buses.master_node_id:
+            raise ConfigError(f"{where}: node_id {d.node_id} of {d.name} is the master's (buses.master_node_id)")
+        seen[(d.bus, d.node_id)] = d.name
+    try:
+        return NetworkSettings(buses=buses.buses, drives=drives.drives, cycle_rate_hz=rate,
+                               master_node_id=buses.master_node_id,
+                               master_heartbeat_ms=buses.master_heartbeat_ms,
+                               load_warning=buses.load_warning, eds=drives.eds)
+    except ValueError as exc:
+        raise ConfigError(f"{cfg.source}: {exc}") from None

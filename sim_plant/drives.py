@@ -1,0 +1,414 @@
+"""Simulated CiA 402 linear-motor drives built from ``config/arrow-drive.eds``.
+
+Each :class:`SimDrive` is a CANopen slave: canopen's ``LocalNode`` holds the object dictionary and
+answers SDO requests; NMT (boot-up, start/stop/pre-operational/reset), the heartbeat producer and the
+consumer of the master's heartbeat (0x1016, reaction 0x6007), EMCY, the CiA 402 state machine,
+cyclic synchronous torque (mode 10), homing on the current position (mode 6, methods 35/37) and the
+PDOs are written here, driven by frames handed in by :class:`sim_plant.plant.SimPlant` (no threads).
+
+Timing: an RPDO received between two SYNCs is latched at the next SYNC and applied then; TPDOs sample
+the state at the SYNC. A drive that is not in OPERATION ENABLED in mode 10 holds its carriage with
+its brake (:attr:`SimDrive.braked`). Faults: over-current (force saturated at 0x6072 for
+``OVERCURRENT_TIME_S``), following error (carriage pushed more than 0x6065 off the held position
+in homing mode), software position limit (0x607D, once homed), lost master heartbeat (0x6007 = 1).
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Callable
+
+import can
+import canopen
+from canopen.objectdictionary import ODVariable
+from canopen.sdo.exceptions import SdoAbortedError
+
+from drivers.cia402 import State
+from drivers.settings import DriveSettings
+
+_FMT = {0x1: "?", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
+
+_SW = {
+    State.NOT_READY_TO_SWITCH_ON: 0x00, State.SWITCH_ON_DISABLED: 0x40,
+    State.READY_TO_SWITCH_ON: 0x31, State.SWITCHED_ON: 0x33, State.OPERATION_ENABLED: 0x37,
+    State.QUICK_STOP_ACTIVE: 0x17, State.FAULT_REACTION_ACTIVE: 0x1F, State.FAULT: 0x08,
+}
+
+NMT_BOOT, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
+
+EMCY_OVER_CURRENT = 0x2310
+EMCY_HEARTBEAT = 0x8130
+EMCY_FOLLOWING_ERROR = 0x8611
+EMCY_POSITION_LIMIT = 0x8612
+
+ER_GENERIC, ER_CURRENT, ER_COMMUNICATION, ER_PROFILE = 0x01, 0x02, 0x10, 0x20
+
+
+class _Net:
+    def __init__(self, send: Callable[[can.Message], None]):
+        self._send = send
+
+    def send_message(self, can_id: int, data, remote: bool = False) -> None:
+        self._send(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False))
+
+    def check(self) -> None:
+        pass
+
+
+class SimDrive:
+    """One simulated drive. ``settings`` gives its node-ID and physics (encoder resolution, sign)."""
+
+    OVERCURRENT_TIME_S = 0.5      # seconds of saturation at 0x6072 before an over-current fault
+
+    def __init__(self, settings: DriveSettings, eds: str, send: Callable[[can.Message], None],
+                 fd: bool = False):
+        self.settings = settings
+        self.node_id = nid = settings.node_id
+        self._send = send
+        self.fd = fd
+        self.node = canopen.LocalNode(nid, canopen.import_od(eds, nid))
+        # canopen's NmtSlave would start a python-can periodic thread for 0x1017: NMT is ours
+        self.node._write_callbacks.remove(self.node.nmt.on_write)
+        self.node.sdo.network = _Net(send)  # type: ignore[assignment]
+        self.node.add_write_callback(self._on_write)
+        self.node.add_read_callback(self._on_read)
+        self.od = self.node.object_dictionary
+        self.nmt_state = NMT_BOOT
+        self._reset_application()
+
+    # ------------------------------------------------------------------ object dictionary
+    def _var(self, index: int, sub: int) -> ODVariable:
+        obj = self.od[index]
+        return obj if isinstance(obj, ODVariable) else obj[sub]
+
+    def get(self, index: int, sub: int = 0):
+        """A parameter's current value (written by SDO or the EDS default)."""
+        var = self._var(index, sub)
+        raw = self.node.data_store.get(index, {}).get(sub)
+        if raw is None:
+            return var.default if var.default is not None else 0
+        return var.decode_raw(raw)
+
+    def _on_read(self, index: int, subindex: int, od: ODVariable, **_: object):
+        live = self._live.get(index)
+        return live() if live is not None else None
+
+    def _on_write(self, index: int, subindex: int, od: ODVariable, data: bytes, **_: object) -> None:
+        if od.data_type in _FMT and len(data) == struct.calcsize("<" + _FMT[od.data_type]):
+            value = od.decode_raw(data)
+            if od.max is not None and value > od.max:
+                raise SdoAbortedError(0x06090031)
+            if od.min is not None and value < od.min:
+                raise SdoAbortedError(0x06090032)
+        else:
+            return
+        if 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
+            if subindex == 0:
+                bits = sum(self.get(index, k) & 0xFF for k in range(1, value + 1))
+                if bits > (512 if self.fd else 64):
+                    raise SdoAbortedError(0x06040042)
+            elif value:
+                obj_index, obj_sub = value >> 16, value >> 8 & 0xFF
+                try:
+                    var = self._var(obj_index, obj_sub)
+                except KeyError:
+                    raise SdoAbortedError(0x06020000) from None
+                if not var.pdo_mappable or len(var) != value & 0xFF:
+                    raise SdoAbortedError(0x06040041)
+        elif index == 0x6040:
+            self.controlword_sdo = value
+            self._apply_controlword(value)
+        elif index == 0x6071:
+            self.target_torque = value
+        elif index == 0x6060:
+            if value not in (6, 10):
+                raise SdoAbortedError(0x06090030)
+            if value != self.mode:
+                self.mode = value
+                self._homing = 0
+                self._hold_counts = self.position_counts
+        elif index == 0x1016 and subindex == 1:
+            self._master_id, self._master_timeout_s = value >> 16 & 0x7F, (value & 0xFFFF) * 1e-3
+        elif index == 0x1017:
+            self._hb_period_s = value * 1e-3
+
+    # ------------------------------------------------------------------ live values
+    @property
+    def statusword(self) -> int:
+        sw = _SW[self.state] | 0x0200
+        if self.mode == 6 and self.state is State.OPERATION_ENABLED:
+            if self._homing == 1:
+                sw |= 0x1400                 # homing attained, target reached
+            elif self._homing == -1:
+                sw |= 0x2000                 # homing error
+        return sw
+
+    @property
+    def position_counts(self) -> int:
+        return self._raw_counts + self._shift
+
+    @property
+    def braked(self) -> bool:
+        return not (self.state is State.OPERATION_ENABLED and self.mode == 10)
+
+    @property
+    def force_n(self) -> float:
+        """The force the drive applies to its carriage along the joint axis, N."""
+        return self._applied_permille * self._rated_n * 1e-3 * self.settings.direction
+
+    def _reset_application(self) -> None:
+        self.state = State.SWITCH_ON_DISABLED
+        self.mode = int(self.get(0x6060))
+        self.controlword = 0
+        self.controlword_sdo = 0
+        self.target_torque = 0
+        self._applied_permille = 0
+        self._raw_counts = 0
+        self._prev_counts = 0
+        self._velocity = 0
+        self._shift = 0
+        self.homed = False
+        self._homing = 0
+        self._hold_counts = 0
+        self._sat_s = 0.0
+        self.error_code = 0
+        self.error_register = 0
+        self.inputs = 0
+        self._pending: dict[int, bytes] = {}
+        self._latched: dict[int, bytes] = {}
+        self._sync_count = 0
+        self._rpdo: dict[int, tuple] = {}
+        self._tpdo: list[tuple] = []
+        self._rated_n = float(self.get(0x6076)) * 1e-3
+        self._max_permille = int(self.get(0x6072))
+        self._master_id, self._master_timeout_s = 0, 0.0
+        self._master_seen = None
+        self._hb_period_s = int(self.get(0x1017)) * 1e-3
+        self._hb_next = 0.0
+        self._live = {
+            0x6041: lambda: self.statusword, 0x6064: lambda: self.position_counts,
+            0x606C: lambda: self._velocity, 0x6077: lambda: self._applied_permille,
+            0x60FD: lambda: self.inputs, 0x6061: lambda: self.mode, 0x1001: lambda: self.error_register,
+            0x603F: lambda: self.error_code, 0x6040: lambda: self.controlword,
+        }
+
+    # ------------------------------------------------------------------ NMT
+    def boot(self, now: float) -> None:
+        """Power-on or NMT reset: boot-up message, PRE-OPERATIONAL."""
+        self.nmt_state = NMT_PRE_OPERATIONAL
+        self._send(can.Message(arbitration_id=0x700 + self.node_id, data=b"\x00", is_extended_id=False))
+        self._hb_next = now + self._hb_period_s
+
+    def on_nmt(self, data: bytes, now: float) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        cmd = data[0]
+        if cmd == 0x01 and self.nmt_state in (NMT_PRE_OPERATIONAL, NMT_STOPPED):
+            self._compile_pdos()
+            self.nmt_state = NMT_OPERATIONAL
+        elif cmd == 0x02:
+            self.nmt_state = NMT_STOPPED
+        elif cmd == 0x80:
+            self.nmt_state = NMT_PRE_OPERATIONAL
+        elif cmd == 0x81:
+            self.node.data_store.clear()
+            self._reset_application()
+            self.boot(now)
+        elif cmd == 0x82:
+            for index in [i for i in self.node.data_store if 0x1000 <= i <= 0x1FFF]:
+                del self.node.data_store[index]
+            self._master_id, self._master_timeout_s = 0, 0.0
+            self._hb_period_s = int(self.get(0x1017)) * 1e-3
+            self.boot(now)
+
+    def _compile_pdos(self) -> None:
+        self._rpdo, self._tpdo = {}, []
+        self._rated_n = float(self.get(0x6076)) * 1e-3
+        self._max_permille = int(self.get(0x6072))
+        for n in range(4):
+            if 0x1400 + n in self.od:
+                cob = int(self.get(0x1400 + n, 1))
+                if not cob & 0x80000000:
+                    objs = self._mapping(0x1600 + n)
+                    self._rpdo[cob & 0x7FF] = (struct.Struct("<" + "".join(f for _, f in objs)),
+                                               tuple(i for i, _ in objs))
+            if 0x1800 + n in self.od:
+                cob = int(self.get(0x1800 + n, 1))
+                if not cob & 0x80000000:
+                    objs = self._mapping(0x1A00 + n)
+                    st = struct.Struct("<" + "".join(f for _, f in objs))
+                    size = st.size
+                    if self.fd:
+                        from drivers.busload import fd_length
+                        size = fd_length(size)
+                    self._tpdo.append((cob & 0x7FF, int(self.get(0x1800 + n, 2)), st,
+                                       tuple(self._live[i] for i, _ in objs), size))
+
+    def _mapping(self, index: int) -> list[tuple[int, str]]:
+        out = []
+        for k in range(1, int(self.get(index, 0)) + 1):
+            entry = int(self.get(index, k))
+            var = self._var(entry >> 16, entry >> 8 & 0xFF)
+            out.append((entry >> 16, _FMT[var.data_type]))
+        return out
+
+    # ------------------------------------------------------------------ frames
+    def on_sdo(self, data: bytes) -> None:
+        if self.nmt_state in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL):
+            self.node.sdo.on_request(0x600 + self.node_id, data, 0.0)
+
+    def on_rpdo(self, cob: int, data: bytes) -> None:
+        if self.nmt_state == NMT_OPERATIONAL and cob in self._rpdo:
+            self._pending[cob] = bytes(data)
+
+    def handles_rpdo(self, cob: int) -> bool:
+        return cob in self._rpdo
+
+    def on_master_heartbeat(self, now: float) -> None:
+        self._master_seen = now
+
+    def latch(self) -> None:
+        """At SYNC: the RPDOs received since the last SYNC become the ones to apply."""
+        if self._pending:
+            self._latched, self._pending = self._pending, {}
+
+    def on_sync(self, now: float, dt: float, measured_m: float, home_switch: bool) -> None:
+        """Apply the latched RPDOs, run the state machine and monitoring, send the TPDOs."""
+        if self.nmt_state != NMT_OPERATIONAL:
+            return
+        for cob, data in self._latched.items():
+            st, objs = self._rpdo[cob]
+            if len(data) < st.size:
+                continue
+            for index, value in zip(objs, st.unpack_from(data)):
+                if index == 0x6040:
+                    self._apply_controlword(value)
+                elif index == 0x6071:
+                    self.target_torque = value
+        self._latched = {}
+        if self.state is State.FAULT_REACTION_ACTIVE:
+            self.state = State.FAULT
+        elif self.state is State.QUICK_STOP_ACTIVE and self.get(0x605A) in (1, 2):
+            self.state = State.SWITCH_ON_DISABLED
+        d = self.settings
+        self._prev_counts = self.position_counts
+        self._raw_counts = int(round(measured_m * d.counts_per_m * d.direction))
+        self._velocity = int(round((self.position_counts - self._prev_counts) / dt)) if dt > 0 else 0
+        self.inputs = 0x4 if home_switch else 0
+        self._monitor(dt)
+        if self.state is State.OPERATION_ENABLED and self.mode == 10:
+            tq = max(-self._max_permille, min(self._max_permille, int(self.target_torque)))
+            saturated = abs(int(self.target_torque)) >= self._max_permille
+            self._sat_s = self._sat_s + dt if saturated else 0.0
+            if self._sat_s > self.OVERCURRENT_TIME_S:
+                self._fault(EMCY_OVER_CURRENT, ER_CURRENT)
+                tq = 0
+            self._applied_permille = tq if self.state is State.OPERATION_ENABLED else 0
+        else:
+            self._applied_permille = 0
+            self._sat_s = 0.0
+        self._sync_count += 1
+        for cob, every, st, getters, size in self._tpdo:
+            if self._sync_count % every:
+                continue
+            data = bytearray(size)
+            st.pack_into(data, 0, *[g() for g in getters])
+            self._send(can.Message(arbitration_id=cob, data=data, is_extended_id=False,
+                                   is_fd=self.fd, bitrate_switch=self.fd))
+
+    def _monitor(self, dt: float) -> None:
+        if self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            return
+        pos = self.position_counts
+        lo, hi = int(self.get(0x607D, 1)), int(self.get(0x607D, 2))
+        if self.homed and lo < hi and not lo <= pos <= hi and self.state is State.OPERATION_ENABLED:
+            self._fault(EMCY_POSITION_LIMIT, ER_PROFILE)
+        elif self.mode == 6 and self.state is State.OPERATION_ENABLED \
+                and abs(pos - self._hold_counts) > int(self.get(0x6065)):
+            self._fault(EMCY_FOLLOWING_ERROR, ER_PROFILE)
+
+    def tick(self, now: float) -> None:
+        """Heartbeat producer and the watch on the master's heartbeat."""
+        if self.nmt_state == NMT_BOOT:
+            return
+        if self._hb_period_s > 0 and now >= self._hb_next:
+            self._hb_next = max(self._hb_next + self._hb_period_s, now)
+            self._send(can.Message(arbitration_id=0x700 + self.node_id, data=bytes([self.nmt_state]),
+                                   is_extended_id=False))
+        if self._master_timeout_s > 0 and self._master_seen is not None \
+                and now - self._master_seen > self._master_timeout_s:
+            self._master_seen = None               # re-armed by the next heartbeat
+            self.error_register |= ER_COMMUNICATION | ER_GENERIC
+            self._emcy(EMCY_HEARTBEAT)
+            option = int(self.get(0x6007))
+            if option == 1:
+                self._fault(EMCY_HEARTBEAT, ER_COMMUNICATION, emcy=False)
+            elif option == 2 and self.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                self.state = State.SWITCH_ON_DISABLED
+            elif option == 3:
+                if self.state is State.OPERATION_ENABLED:
+                    self.state = State.QUICK_STOP_ACTIVE
+                elif self.state in (State.READY_TO_SWITCH_ON, State.SWITCHED_ON):
+                    self.state = State.SWITCH_ON_DISABLED
+
+    # ------------------------------------------------------------------ CiA 402
+    def _apply_controlword(self, cw: int) -> None:
+        edge_reset = bool(cw & 0x80) and not self.controlword & 0x80
+        edge_homing = bool(cw & 0x10) and not self.controlword & 0x10
+        self.controlword = cw
+        s = self.state
+        S = State
+        if s is S.FAULT:
+            if edge_reset:
+                self.state = S.SWITCH_ON_DISABLED
+                self.error_code = 0
+                self.error_register = 0
+                self._sat_s = 0.0
+                self._emcy(0x0000)
+            return
+        if s in (S.FAULT_REACTION_ACTIVE, S.NOT_READY_TO_SWITCH_ON):
+            return
+        if cw & 0x02 == 0:                                   # disable voltage
+            self.state = S.SWITCH_ON_DISABLED
+        elif cw & 0x06 == 0x02:                              # quick stop
+            if s is S.OPERATION_ENABLED:
+                self.state = S.QUICK_STOP_ACTIVE if self.get(0x605A) != 0 else S.SWITCH_ON_DISABLED
+            elif s in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON):
+                self.state = S.SWITCH_ON_DISABLED
+        elif cw & 0x87 == 0x06:                              # shutdown
+            if s in (S.SWITCH_ON_DISABLED, S.SWITCHED_ON, S.OPERATION_ENABLED):
+                self.state = S.READY_TO_SWITCH_ON
+        elif cw & 0x8F == 0x07:                              # switch on / disable operation
+            if s in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED):
+                self.state = S.SWITCHED_ON
+        elif cw & 0x8F == 0x0F:                              # enable operation
+            if s is S.READY_TO_SWITCH_ON:
+                self.state = S.SWITCHED_ON
+            elif s is S.SWITCHED_ON:
+                self.state = S.OPERATION_ENABLED
+                self._hold_counts = self.position_counts
+            elif s is S.QUICK_STOP_ACTIVE and 5 <= self.get(0x605A) <= 8:
+                self.state = S.OPERATION_ENABLED
+        if self.state is S.OPERATION_ENABLED and self.mode == 6 and edge_homing:
+            method = int(self.get(0x6098))
+            if method in (35, 37):
+                self._shift = int(self.get(0x607C)) - self._raw_counts
+                self._hold_counts = self.position_counts
+                self.homed = True
+                self._homing = 1
+            else:
+                self._homing = -1
+
+    def _fault(self, code: int, register: int, emcy: bool = True) -> None:
+        if self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            return
+        self.state = State.FAULT_REACTION_ACTIVE
+        self._applied_permille = 0
+        self.error_code = code
+        self.error_register |= register | ER_GENERIC
+        if emcy:
+            self._emcy(code)
+
+    def _emcy(self, code: int) -> None:
+        data = struct.pack("<HB5x", code, self.error_register if code else 0)
+        self._send(can.Message(arbitration_id=0x080 + self.node_id, data=data, is_extended_id=False))
