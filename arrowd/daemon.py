@@ -38,7 +38,14 @@ def check(config_path: str) -> int:
         return 1
     print(f"{config_path}: configuration valid")
     print(model_summary(model))
-    return 0
+    from arrowd.config.bus import bus_load_report   # CANopen bus budget (issue 4)
+    try:
+        text, rc = bus_load_report(cfg)
+    except ArrowdError as exc:
+        print(f"arrowd: {exc}", file=sys.stderr)
+        return 1
+    print(text, file=sys.stderr if rc else sys.stdout)
+    return rc
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,15 @@
-"""``arrow-sim``: the soft plant as a process of its own."""
+"""``arrow-sim``: the soft plant (robot dynamics + six simulated CiA 402 drives) as its own process.
+
+``arrow-sim --config FILE --channel NAME --interface NAME [--lockstep|--realtime] [--log FILE]``
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
+import threading
 
 from arrowd import __version__
 
@@ -12,23 +18,50 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arrow-sim", description="Simulated ARROW with six CiA 402 drives.")
     p.add_argument("--version", action="version", version=f"arrow-sim {__version__}")
     p.add_argument("--config", required=True, metavar="FILE")
-    p.add_argument("--channel", default="arrow0")
-    p.add_argument("--interface", default="virtual")
+    p.add_argument("--channel", default=None,
+                   help="python-can channel(s), comma-separated per bus (default: the config's)")
+    p.add_argument("--interface", default=None, help="python-can interface (default: the config's)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                      help="step the dynamics once per SYNC (default)")
+    mode.add_argument("--realtime", dest="lockstep", action="store_false",
+                      help="step the dynamics on the wall clock")
+    p.add_argument("--log", metavar="FILE", help="record the first bus (.blf, .asc or .log)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S wall seconds")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     args = build_parser().parse_args(argv)
     from arrowd.config import load_config
     from arrowd.errors import ArrowdError
+    from drivers.errors import CanopenError
+    from sim_plant.plant import plant_from_config
 
     try:
-        load_config(args.config)
-    except ArrowdError as exc:
+        cfg = load_config(args.config)
+        plant = plant_from_config(cfg, lockstep=args.lockstep,
+                                  channels=args.channel.split(",") if args.channel else None,
+                                  interface=args.interface, seed=args.seed, record=args.log)
+    except (ArrowdError, CanopenError) as exc:
         print(f"arrow-sim: {exc}", file=sys.stderr)
         return 1
-    print("arrow-sim: the simulated drives are not built yet", file=sys.stderr)
-    return 1
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    mode = "lockstep" if args.lockstep else "real time"
+    buses = ", ".join(f"{p.settings.interface}:{p.settings.channel}" for p in plant.ports)
+    print(f"arrow-sim: {len(plant.drives)} drives on {buses}, {mode}", file=sys.stderr, flush=True)
+    try:
+        plant.run_forever(stop, args.duration)
+    except CanopenError as exc:
+        print(f"arrow-sim: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        plant.close()
+    return 0
 
 
 if __name__ == "__main__":

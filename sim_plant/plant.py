@@ -45,6 +45,7 @@ class SimPlant:
         buses = buses or {}
         record = record or {}
         self.ports: list[CanPort] = []
+        self._closed = False
         try:
             for b in net.buses:
                 if net.drives_on(b.name):
@@ -73,7 +74,6 @@ class SimPlant:
         self._t0 = time.monotonic()
         self.syncs = 0
         self.frames = 0
-        self._closed = False
         self._started = False
 
     # ------------------------------------------------------------------ clock

@@ -202,3 +202,30 @@ def network_settings(cfg: Any) -> NetworkSettings:
                                load_warning=buses.load_warning, eds=drives.eds)
     except ValueError as exc:
         raise ConfigError(f"{cfg.source}: {exc}") from None
+
+
+def bus_load_report(cfg: Any) -> tuple[str, int]:
+    """The bus-load table of ``arrowd --check`` and its exit status: 1 when a bus with a wire is
+    over 100 % (worst-case stuffing) at ``loop.rate_hz``, naming the highest rate that fits."""
+    from drivers.busload import load_table, max_feasible_rate_hz, network_load
+
+    if cfg.buses is None and cfg.drives is None:
+        return "bus load: no CAN buses configured (no buses/drives sections)", 0
+    net = network_settings(cfg)
+    loads = network_load(net)
+    lines = [f"bus load at {net.cycle_rate_hz:g} Hz (SYNC + RPDOs + TPDOs per cycle, heartbeats; "
+             "frame lengths of CANOPEN.md, without and with worst-case bit stuffing):",
+             load_table(loads)]
+    rc = 0
+    over = [b for b in loads if b.over]
+    if over:
+        rc = 1
+        lines.append(f"error: bus {', '.join(repr(b.bus.name) for b in over)} over 100 % at "
+                     f"{net.cycle_rate_hz:g} Hz; the highest feasible cycle rate is "
+                     f"{max_feasible_rate_hz(loads):.0f} Hz (loop.rate_hz), or use more buses, "
+                     "CAN FD or smaller PDOs")
+    for b in loads:
+        if b.limited and not b.over and b.load_worst > net.load_warning:
+            lines.append(f"warning: bus {b.bus.name!r} at {100 * b.load_worst:.0f} % (worst case), above "
+                         f"buses.load_warning {100 * net.load_warning:.0f} %")
+    return "\n".join(lines), rc
