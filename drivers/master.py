@@ -412,6 +412,7 @@ class Master:
         if not reset:
             self.nmt(NMT_PRE_OPERATIONAL)
         else:
+            self._drain()                        # boot-ups from before the reset do not count
             self._booted = [False] * self.n
             self.nmt(NMT_RESET_NODE)
             deadline = time.monotonic() + self.BOOT_TIMEOUT_S
@@ -492,6 +493,8 @@ class Master:
         for i in range(self.n):
             self.configure(i)
         self.nmt(NMT_START)
+        if self.pump is not None:
+            self.pump()
         now = self.clock()
         for i in range(self.n):
             self._hb_deadline[i] = now + self._hb_timeout[i]
@@ -541,7 +544,7 @@ class Master:
         chosen = set(range(self.n) if drives is None else drives)
         timeout = self.STATE_TIMEOUT_S if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout
-        cw = np.zeros(self.n, dtype=np.uint16)
+        cw = self._last_cw.astype(np.uint16)     # first cycle: repeat what was last sent
         fb = self._mini_cycle(cw)
         while True:
             states = self.states()
