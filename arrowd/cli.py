@@ -26,6 +26,9 @@ DEFAULT_CONFIG = "config/arrow.yaml"
 #: daemon states during which a motion command is still in progress
 WAIT_STATES = ("homing", "running")
 POLL_S = 0.1
+#: extra reply time for motion calls, in case a daemon answers only when the motion is over
+HOMING_ALLOWANCE_S = 300.0
+MOVE_ALLOWANCE_S = 30.0
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_UNREACHABLE = 0, 1, 2, 3
 
@@ -184,11 +187,11 @@ def _connect(args):
     return Client(args.socket, timeout=args.timeout)
 
 
-def _call(client, method: str, params: dict | None = None) -> Any:
+def _call(client, method: str, params: dict | None = None, timeout: float | None = None) -> Any:
     from arrowd.server.errors import RpcError
 
     try:
-        return client.call(method, params or {})
+        return client.call(method, params or {}, timeout=timeout)
     except RpcError as exc:
         raise CommandFailed(exc.message, {"code": exc.code, "message": exc.message,
                                           "data": exc.data}) from None
@@ -273,7 +276,7 @@ def cmd_status(client, args) -> int:
 
 
 def cmd_home(client, args) -> int:
-    result = _call(client, "home")
+    result = _call(client, "home", timeout=args.timeout + HOMING_ALLOWANCE_S)
     return _finish_motion(client, args, "home", result, need_homed=True)
 
 
@@ -281,7 +284,8 @@ def cmd_move(client, args) -> int:
     params: dict[str, Any] = {"pose": [args.x, args.y, args.z, math.radians(args.theta_deg)]}
     if args.duration is not None:
         params["duration"] = args.duration
-    result = _call(client, "move_to", params)
+    result = _call(client, "move_to", params,
+                   timeout=args.timeout + 2 * (args.duration or MOVE_ALLOWANCE_S))
     return _finish_motion(client, args, "move", result)
 
 
@@ -306,7 +310,7 @@ def cmd_run(client, args) -> int:
     if args.record:
         params["record"] = os.path.abspath(args.record)
     try:
-        result = _call(client, "run", params)
+        result = _call(client, "run", params, timeout=args.timeout + 2 * _duration_s(traj))
     except CommandFailed as exc:
         data = (exc.error or {}).get("data") or {}
         where = trajfile.locate(traj, data.get("index")) if isinstance(data, dict) else None
@@ -314,6 +318,12 @@ def cmd_run(client, args) -> int:
             raise CommandFailed(f"{exc} ({where})", exc.error) from None
         raise
     return _finish_motion(client, args, "run", result)
+
+
+def _duration_s(traj) -> float:
+    if traj.kind == "samples":
+        return float(traj.t[-1] - traj.t[0])
+    return float(sum(m["duration"] + m.get("rest", 1.0) for m in traj.moves))
 
 
 def cmd_controller(client, args) -> int:

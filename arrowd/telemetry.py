@@ -99,6 +99,14 @@ class TelemetryLayout:
     def __eq__(self, other: object) -> bool:
         return isinstance(other, TelemetryLayout) and other.columns == self.columns
 
+    def row_dict(self, row: np.ndarray) -> dict:
+        """A row as ``{group: value or list}`` (for telemetry notifications)."""
+        out = {}
+        for g, s in self.groups.items():
+            v = row[s]
+            out[g] = float(v[0]) if s.stop - s.start == 1 else v.tolist()
+        return out
+
     @property
     def header(self) -> str:
         return ",".join(self.columns)

@@ -353,7 +353,7 @@ def test_notifications_by_topic_with_decimation(server, sock_path):
     with Client(sock_path) as a, Client(sock_path) as b:
         a.call("subscribe", topics=["telemetry", "state"], decimation=10)
         b.call("subscribe", topics=["state"])
-        for i in range(100):
+        for i in range(50):   # 5 after decimation + 1 event: within the queue of 8 even unread
             server.notify("telemetry", {"i": i})
         server.notify("state", {"state": "ready"})
         server.notify("fault", {"kind": "x"})   # nobody subscribed
@@ -363,7 +363,7 @@ def test_notifications_by_topic_with_decimation(server, sock_path):
             if n is None:
                 break
             got.append(n)
-        assert got[:-1] == [("telemetry", {"i": i}) for i in range(0, 100, 10)]
+        assert got[:-1] == [("telemetry", {"i": i}) for i in range(0, 50, 10)]
         assert got[-1] == ("state", {"state": "ready"})   # events are never decimated
         assert b.next_notification(timeout=2) == ("state", {"state": "ready"})
         assert b.next_notification(timeout=0.2) is None
@@ -377,11 +377,12 @@ def test_slow_client_drops_oldest_and_counts_without_blocking_notify(server, soc
     with Client(sock_path) as slow, Client(sock_path) as fast:
         slow.call("subscribe", topics=["telemetry"])
         total = 2000
-        t0 = time.monotonic()
-        for i in range(total):
-            assert server.notify("telemetry", {"i": i, "pad": payload}) == 1
-        elapsed = time.monotonic() - t0
-        assert elapsed < 5   # notify returned although nobody reads (a block would hang here)
+        queued = []
+        pusher = threading.Thread(target=lambda: queued.extend(
+            server.notify("telemetry", {"i": i, "pad": payload}) for i in range(total)))
+        pusher.start()
+        pusher.join(60)   # a deadlock guard, not a speed figure: notify must return though nobody reads
+        assert not pusher.is_alive() and queued == [1] * total
         assert fast.call("status")["state"] == "disabled"
         info = {c["id"]: c for c in fast.call("server_info")["clients"]}
         me = fast.call("server_info")["you"]

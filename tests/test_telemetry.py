@@ -24,6 +24,9 @@ def test_layout_slices_and_header():
     assert extra.columns[extra["r"]] == ("r1", "r2") and extra.width == 62
     assert TelemetryLayout.from_columns(extra.columns, extra.groups_json()).groups == extra.groups
     assert TelemetryLayout.from_columns(L.columns).groups == L.groups     # found from the names
+    row = np.arange(L.width, dtype=float)
+    d = L.row_dict(row)
+    assert d["t"] == 0.0 and d["q"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] and d["cycle"] == 59.0
     with pytest.raises(ValueError, match="defined twice"):
         TelemetryLayout(extra=[("q", ["a"])])
 

@@ -82,8 +82,13 @@ class Client:
                 raise Unreachable(f"arrowd at {self.path} closed the connection")
             self._buf += data
 
-    def call(self, method: str, params: dict | None = None, **kw: Any) -> Any:
-        """Call ``method`` and return its result; raise RpcError for an error reply."""
+    def call(self, method: str, params: dict | None = None, *, timeout: float | None = None,
+             **kw: Any) -> Any:
+        """Call ``method`` and return its result; raise RpcError for an error reply.
+
+        :param timeout: seconds to wait for this reply (default: the client's timeout).
+        :raises Unreachable: no reply in time, or the connection is lost.
+        """
         if params is None:
             params = kw
         rid = self._next_id
@@ -92,9 +97,12 @@ class Client:
         if params:
             msg["params"] = params
         self.send_raw(json.dumps(msg, separators=(",", ":")).encode() + b"\n")
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
-            reply = self.read_message()
-            assert reply is not None
+            reply = self.read_message(max(0.0, deadline - time.monotonic()))
+            if reply is None:
+                raise Unreachable(f"arrowd at {self.path} did not answer {method!r} within "
+                                  f"{self.timeout if timeout is None else timeout:g} s")
             if "method" in reply and "id" not in reply:
                 self._notes.append((reply["method"], reply.get("params")))
                 continue
