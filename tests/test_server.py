@@ -440,3 +440,21 @@ def test_request_without_final_newline_answered_at_eof(server, sock_path):
                 break
             buf += chunk
     assert json.loads(buf) == {"jsonrpc": "2.0", "id": 9, "result": "slow done"}
+
+
+def test_half_closed_client_waiting_for_a_slow_reply_does_not_spin(server, sock_path):
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5)
+        s.connect(str(sock_path))
+        s.sendall(b'{"jsonrpc": "2.0", "id": 1, "method": "slow"}\n')
+        s.shutdown(socket.SHUT_WR)
+        time.sleep(0.1)
+        r0 = server.rounds
+        time.sleep(0.3)
+        # the I/O thread sleeps in select instead of reading the EOF again and again
+        assert server.rounds - r0 < 50
+        with Client(sock_path) as c:
+            assert c.call("status")["state"] == "disabled"
+        server.release.set()
+        assert json.loads(s.recv(4096))["result"] == "slow done"
+        assert s.recv(4096) == b""

@@ -109,6 +109,7 @@ class Connection:
         self.dropped = 0
         self.sent_notifications = 0
         self.pending = 0                 #: requests handed to the pool, not answered yet
+        self.registered = True           #: in the selector
         self.closed = False
         self.close_after_write = False   #: stop reading; close once every reply is out
 
@@ -151,6 +152,8 @@ class Server:
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
         self._inode: tuple[int, int] | None = None
+        #: select rounds of the I/O thread (a busy loop would show here)
+        self.rounds = 0
         #: an exception that ended the I/O thread (python-can Notifier style), else None
         self.exception: BaseException | None = None
         self.register("subscribe", self._subscribe, params=("topics", "decimation"), inline=True)
@@ -343,6 +346,7 @@ class Server:
         assert sel is not None
         try:
             while not self._stopping.is_set():
+                self.rounds += 1
                 for key, events in sel.select(timeout=1.0):
                     if key.data is None:
                         try:
@@ -399,7 +403,13 @@ class Server:
         if events == 0:
             if conn.pending == 0:
                 self._close(conn)
+            elif conn.registered:   # half-closed, replies pending: do not spin on the EOF
+                self._sel.unregister(conn.sock)
+                conn.registered = False
             return
+        if not conn.registered:
+            self._sel.register(conn.sock, events, conn)
+            conn.registered = True
             return
         key = self._sel.get_key(conn.sock)
         if key.events != events:
