@@ -20,7 +20,7 @@ FAULT_KINDS = {
     "joint_limit": True,
     "following_error": True,
     "force_saturation": True,
-    "non_finite": True,
+    "non_finite": False,        # the measurement or the controller is broken: quick stop
     "overruns": True,
     "trajectory": True,
     "homing_failed": True,

@@ -166,7 +166,7 @@ def parse_drives(sec: Section) -> DrivesConfig:
     if eds is not None:
         path = Path(eds)
         if not path.is_absolute():
-            path = Path(sec.source).resolve().parent / path
+            path = Path(sec.file_of("eds")).resolve().parent / path
         if not path.is_file():
             raise sec.error("eds", f"no such EDS file: {path}")
         eds = str(path)

@@ -101,7 +101,7 @@ def parse_homing(sec: Section) -> HomingConfig:
     cfg = HomingConfig(
         search_speed_m_s=sec.float("search_speed_m_s", 0.005, above=0.0),
         latch_speed_m_s=sec.float("latch_speed_m_s", 0.0004, above=0.0),
-        backoff_m=sec.float("backoff_m", 0.001, above=0.0),
+        backoff_m=sec.float("backoff_m", 0.0004, above=0.0),
         max_travel_m=sec.float("max_travel_m", 0.03, above=0.0),
         timeout_s=sec.float("timeout_s", 60.0, above=0.0),
         accel_m_s2=sec.float("accel_m_s2", 0.05, above=0.0),

@@ -166,6 +166,13 @@ class Section:
             return f"{self._path}[{key}]"
         return f"{self._path}.{key}" if self._path else str(key)
 
+    def file_of(self, key: str | None = None) -> str:
+        """The file a key (or this section) was read from (differs from ``source`` with include)."""
+        source = getattr(self._data, "source", None) or self._source
+        if key is not None:
+            source = getattr(self._data, "key_sources", {}).get(key, source)
+        return source
+
     def where(self, key: str | None = None) -> str:
         line = None
         source = getattr(self._data, "source", None) or self._source

@@ -211,6 +211,8 @@ class Cycle:
             self.force.fill(0.0)
         if fault is not None:
             self._enter_fault(fault)
+        if self.drive_target != "enabled" or not np.isfinite(self.force).all():
+            self.force.fill(0.0)
         self._controlwords(fb.statusword)
         hw.write(self.controlword, self.force)
         compute = time.perf_counter() - t0

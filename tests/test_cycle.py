@@ -1,0 +1,267 @@
+"""The cycle in lockstep on the software plant (ideal drives, no bus): states, homing, holding,
+trajectories, and each safety fault with its reaction."""
+
+import numpy as np
+import pytest
+
+from cyclehelp import assume_homed, enable_and_hold, plant_cycle, reply, run_until
+
+
+def test_configured_then_disabled_with_brakes_holding():
+    cyc, plant, hw = plant_cycle()
+    assert cyc.state == "disabled"
+    X0 = plant.X.copy()
+    for _ in range(2000):
+        cyc.step()
+    X1 = plant.X.copy()
+    for _ in range(2000):
+        cyc.step()
+    # braked: the brakes' compliance takes up the load (< 0.3 mm), then nothing moves
+    assert np.max(np.abs(X1 - X0)) < 3e-4
+    assert np.max(np.abs(plant.X - X1)) < 1e-7
+    assert np.all(cyc.force == 0.0)
+
+
+def test_motion_refused_before_homing():
+    cyc, plant, hw = plant_cycle()
+    rid = cyc.submit("enable")
+    cyc.step()
+    ok, result = reply(cyc, rid)[1:]
+    assert not ok and "not homed" in result["message"]
+    from arrowd.trajectory import plan_moves, Move
+    tr = plan_moves(cyc.model, cyc.model.home_pose, [Move((0.01, 0, -0.3, 0), 0.2)], cyc.dt)
+    rid = cyc.submit("run", trajectory=tr)
+    cyc.step()
+    ok, result = reply(cyc, rid)[1:]
+    assert not ok and result["message"] == "not homed"
+
+
+def test_homing_finds_the_true_offsets_and_moves_to_home():
+    cyc, plant, hw = plant_cycle(seed=11)
+    assert np.max(np.abs(plant.encoder_offsets_m)) > 1e-3    # the plant starts with unknown offsets
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.state == "homing", 5)
+    n = run_until(cyc, lambda c: c.state in ("ready", "fault"), 60000)
+    assert cyc.state == "ready", cyc.fault
+    res = plant.cfg.encoder_resolution_m
+    # homed positions equal the plant's true ones within the encoder resolution
+    np.testing.assert_allclose(cyc.offsets, -plant.encoder_offsets_m, atol=res)
+    for _ in range(200):
+        cyc.step()
+    np.testing.assert_allclose(cyc.q, plant.q, atol=res + 1e-7)
+    np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=2e-5)
+    assert n * cyc.dt < cyc.cfg.homing.timeout_s
+
+
+def test_homing_fails_naming_the_axis_without_switch():
+    cyc, plant, hw = plant_cycle("homing:\n  max_travel_m: 0.012\n")
+    plant.home_switch_m[3] += 0.05        # switch 4 is out of reach
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.state == "fault", 60000)
+    assert cyc.fault.kind == "homing_failed" and cyc.fault.drive == 4
+    assert "axis 4" in cyc.fault.message
+    # the six carriages stop together and hold: no further motion
+    for _ in range(2000):
+        cyc.step()
+    q = plant.q.copy()
+    for _ in range(500):
+        cyc.step()
+    assert np.max(np.abs(plant.q - q)) < 2e-6
+
+
+def test_holding_keeps_the_pose_under_gravity():
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    held = cyc.pose.copy()                  # the pose it was left in (on its brakes)
+    np.testing.assert_allclose(held, plant.X, atol=2e-5)
+    for _ in range(5000):
+        cyc.step()
+    assert cyc.state == "ready"
+    # the estimates start from zero at enable: gravity is taken over by the adaptation within tens of um
+    np.testing.assert_allclose(plant.X[:3], held[:3], atol=5e-5)
+    assert abs(plant.X[3] - held[3]) < 2e-4
+
+
+def run_move(cyc, to=(0.1, 0.02, -0.28, 0.1), T=0.5):
+    from arrowd.trajectory import Move, plan_moves
+
+    tr = plan_moves(cyc.model, cyc.pose, [Move(to, T)], cyc.dt, rest_before_s=0.0, rest_after_s=0.05)
+    rid = cyc.submit("run", trajectory=tr)
+    cyc.step()
+    assert reply(cyc, rid)[1], reply(cyc, rid)
+    return tr
+
+
+def test_trajectory_runs_and_a_second_is_refused_while_running():
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    tr = run_move(cyc)
+    assert cyc.state == "running"
+    rid = cyc.submit("run", trajectory=tr)
+    cyc.step()
+    ok, result = reply(cyc, rid)[1:]
+    assert not ok and "running" in result["message"]
+    run_until(cyc, lambda c: c.state == "ready", len(tr) + 10)
+    np.testing.assert_allclose(plant.X, [0.1, 0.02, -0.28, 0.1], atol=5e-5)
+
+
+def test_first_sample_must_be_at_the_current_pose():
+    from arrowd.trajectory import Move, plan_moves
+
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    tr = plan_moves(cyc.model, np.array([0.05, 0, -0.3, 0]), [Move((0.1, 0, -0.3, 0), 0.3)], cyc.dt)
+    rid = cyc.submit("run", trajectory=tr)
+    cyc.step()
+    ok, result = reply(cyc, rid)[1:]
+    assert not ok and "sample 0" in result["message"] and "approach" in result["message"]
+
+
+def test_stop_decelerates_to_rest_and_holds():
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    tr = run_move(cyc, to=(0.3, 0.0, -0.30, 0.0), T=0.8)
+    for _ in range(int(0.4 / cyc.dt)):         # mid-move, at speed
+        cyc.step()
+    speed = np.max(np.abs(plant.qdot))
+    assert speed > 0.2
+    cyc.submit("stop")
+    n = run_until(cyc, lambda c: c.state == "ready", 5000)
+    assert n * cyc.dt < 0.5
+    for _ in range(500):
+        cyc.step()
+    assert np.max(np.abs(plant.qdot)) < 1e-3
+    assert plant.X[0] < 0.3 - 0.01            # it did not finish the move
+
+
+def fault_scenario(cause, extra="", cycles=3000, moving=False):
+    cyc, plant, hw = plant_cycle(extra)
+    enable_and_hold(cyc, plant)
+    if moving:
+        run_move(cyc, to=(0.2, 0.0, -0.30, 0.0), T=0.6)
+        for _ in range(500):
+            cyc.step()
+    cause(cyc, plant, hw)
+    n = run_until(cyc, lambda c: c.state == "fault", cycles)
+    return cyc, plant, hw, n
+
+
+def assert_no_further_motion(cyc, plant, settle=3000, window=1000, tol=5e-6):
+    for _ in range(settle):
+        cyc.step()
+    q = plant.q.copy()
+    for _ in range(window):
+        cyc.step()
+    assert np.max(np.abs(plant.q - q)) < tol
+
+
+def test_following_error_from_a_seized_carriage_stops_in_control():
+    def seize(cyc, plant, hw):
+        hw.fail_brake = True
+        plant.brake_force_n_override = None
+        hw.seized = 2
+
+    def cause(cyc, plant, hw):
+        plant.encoder_offsets_m[2] += 0.004    # carriage 3's encoder slips by 4 mm
+    cyc, plant, hw, n = fault_scenario(cause)
+    assert cyc.fault.kind == "following_error" and cyc.fault.drive == 3
+    assert n <= 2
+    assert cyc.drive_target == "enabled"       # controlled: the drives hold the robot
+    assert "window" in cyc.fault.message
+
+
+def test_joint_limit():
+    def cause(cyc, plant, hw):
+        plant.encoder_offsets_m[0] -= 1.0       # reads beyond the rail travel
+    cyc, plant, hw, n = fault_scenario(cause)
+    assert cyc.fault.kind == "joint_limit" and cyc.fault.drive == 1 and n <= 2
+
+
+def test_sustained_saturation_from_a_heavy_payload():
+    def cause(cyc, plant, hw):
+        plant.add_payload(150.0)
+    cyc, plant, hw, n = fault_scenario(cause, "safety:\n  saturation_time_s: 0.004\n"
+                                              "  following_error_m: 0.05\n")
+    assert cyc.fault.kind == "force_saturation"
+    assert n >= int(0.004 / cyc.dt)
+
+
+def test_missing_feedback():
+    def cause(cyc, plant, hw):
+        hw.fail_feedback[4] = True
+    cyc, plant, hw, n = fault_scenario(cause, moving=True)
+    assert cyc.fault.kind == "feedback_missing" and cyc.fault.drive == 5
+    assert n == cyc.cfg.safety.feedback_missing_cycles
+    assert cyc.drive_target == "quick_stop"     # feedback lost: CiA 402 quick stop
+    assert_no_further_motion(cyc, plant)
+
+
+def test_drive_fault_in_statusword():
+    def cause(cyc, plant, hw):
+        hw.inject_fault(1)
+    cyc, plant, hw, n = fault_scenario(cause, moving=True)
+    assert cyc.fault.kind == "drive_fault" and cyc.fault.drive == 2 and n <= 2
+    assert cyc.drive_target == "quick_stop"
+    assert_no_further_motion(cyc, plant)
+
+
+def test_nan_in_the_cycle():
+    def cause(cyc, plant, hw):
+        orig = plant.measured_positions
+
+        def broken():
+            q = orig()
+            q[5] = np.nan
+            return q
+        plant.measured_positions = broken
+    cyc, plant, hw, n = fault_scenario(cause)
+    assert cyc.fault.kind == "non_finite" and n <= 2
+    assert np.all(np.isfinite(cyc.force))
+
+
+def test_too_many_overruns():
+    cyc, plant, hw = plant_cycle("safety:\n  overrun_limit: 20\n  overrun_window_cycles: 100\n")
+    enable_and_hold(cyc, plant)
+    for k in range(19):
+        cyc.step(overran=True)
+    assert cyc.state == "ready"
+    cyc.step(overran=True)
+    assert cyc.state == "fault" and cyc.fault.kind == "overruns"
+
+
+def test_fault_latches_until_reset_then_disabled():
+    def cause(cyc, plant, hw):
+        plant.encoder_offsets_m[2] += 0.004
+    cyc, plant, hw, n = fault_scenario(cause)
+    rid = cyc.submit("enable")
+    cyc.step()
+    assert not reply(cyc, rid)[1]
+    cyc.submit("reset")
+    run_until(cyc, lambda c: c.state == "disabled", 10)
+    assert cyc.fault is None
+
+
+def test_estop_from_running_quick_stops():
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    run_move(cyc, to=(0.3, 0.0, -0.30, 0.0), T=0.8)
+    for _ in range(1500):
+        cyc.step()
+    cyc.submit("estop")
+    cyc.step()
+    assert cyc.state == "estop"
+    cyc.step()
+    assert np.all(cyc.controlword == 0x0002)
+    assert_no_further_motion(cyc, plant)
+
+
+def test_controller_switch_refused_while_running():
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    rid = cyc.submit("set_controller", name="l1")
+    cyc.step()
+    assert reply(cyc, rid)[1] and cyc.controller_name == "l1"
+    run_move(cyc)
+    rid = cyc.submit("set_controller", name="pd")
+    cyc.step()
+    assert not reply(cyc, rid)[1] and cyc.controller_name == "l1"
