@@ -121,10 +121,14 @@ def payload_report(traj, Q, at_s: float) -> dict:
     wr = windowed_rms(e, int(round(0.02 / DT)))
     ka = int(np.argmax(after))
     peak_k = ka + int(np.argmax(wr[ka:ka + int(round(1.0 / DT))]))
-    below = np.flatnonzero(wr[peak_k:] < 2.0 * pre)
-    rec = float(t[peak_k + below[0]] - at_s) if below.size else float("nan")
+    if wr[peak_k] < 2.0 * pre:
+        rec = 0.0                     # never left the band
+    else:
+        below = np.flatnonzero(wr[peak_k:] < 2.0 * pre)
+        rec = float(t[peak_k + below[0]] - at_s) if below.size else float("nan")
     return {"rms_j_before_mm": pre * 1e3, "rms_j_after_mm": post * 1e3,
-            "peak_windowed_mm": float(wr[peak_k]) * 1e3, "recovery_s": rec}
+            "peak_windowed_mm": float(wr[peak_k]) * 1e3, "peak_over_pre": float(wr[peak_k]) / pre,
+            "recovery_s": rec}
 
 
 def plots(directory: Path, traj, res: dict, theta_true) -> list[str]:
@@ -273,7 +277,7 @@ def main(argv=None) -> int:
               " time until the 20 ms RMS is back under twice the pre-step level")
         for k, p in pay.items():
             print(f"  {k:12s} {p['rms_j_before_mm']:.4f} / {p['rms_j_after_mm']:.4f}   peak {p['peak_windowed_mm']:.4f}"
-                  f"   recovery {p['recovery_s'] * 1e3:.1f} ms")
+                  f" ({p['peak_over_pre']:.2f} x pre)   recovery {p['recovery_s'] * 1e3:.1f} ms")
     print()
     print(f"cost of one plant step + controller step: {step_us:.1f} us (controller alone: "
           + ", ".join(f"{k} {v:.1f} us" for k, v in ctrl_us.items()) + ")")
