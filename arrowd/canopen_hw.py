@@ -9,6 +9,7 @@ crosses the bus and the run is deterministic.
 from __future__ import annotations
 
 import logging
+import time
 from collections import deque
 
 from arrowd.errors import ConfigError
@@ -62,7 +63,7 @@ class CanopenHardware(Hardware):
             self.plant.process_pending()
 
     def read(self, timeout_s: float):
-        return self.master.collect_feedback(timeout_s)
+        return self.master.collect_feedback(time.monotonic() + timeout_s)
 
     def write(self, controlword, force_n) -> None:
         self.master.send_commands(controlword, force_n)

@@ -7,6 +7,7 @@ import pytest
 
 from arrowd.config import config_from_text, load_config
 from arrowd.errors import ConfigError
+from conftest import ROOT
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +24,8 @@ def line_of(text, needle):
 
 def refuse(text, *expected):
     with pytest.raises(ConfigError) as err:
-        config_from_text(text, "cell.yaml")
+        # a source beside config/arrow.yaml, so relative paths in the file (the EDS) resolve
+        config_from_text(text, str(ROOT / "config" / "cell.yaml"))
     msg = str(err.value)
     for piece in expected:
         assert piece in msg, msg
@@ -41,7 +43,7 @@ def test_shipped_config_loads(config_path):
 def test_wrong_type_names_key_and_line(text):
     bad = text.replace("lambda: 725.0", "lambda: fast")
     msg = refuse(bad, "control.l1.lambda", "expected a number", "'fast'")
-    assert msg.startswith(f"cell.yaml:{line_of(bad, 'lambda: fast')}:")
+    assert f"cell.yaml:{line_of(bad, 'lambda: fast')}:" in msg.split(" ")[0]
 
 
 def test_missing_key(text):

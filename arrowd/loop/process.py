@@ -45,6 +45,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
 
         cfg = load_config(config_path)
         model = load_model(cfg)
+        logging.getLogger("canopen").setLevel(logging.WARNING)
         status = StatusBlock(name=status_name)
         ring = TelemetryRing.attach(ring_name, producer=True)
         hw = build_hardware(cfg, model)
@@ -58,6 +59,8 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         conn.send(("up", {"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing}))
         freeze_gc()
         shms = {}
+        shm_of_request = {}
+        refused = set()
         pending_ids = {}
         every = lc.command_every
         shutting_down = False
@@ -78,18 +81,26 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                     if method == "run" and "shared" in params:
                         desc = params.pop("shared")
                         shm, traj = attach_trajectory(desc)
-                        shms[desc["shm"]] = (shm, traj)
+                        shms[desc["shm"]] = [shm, traj, False]
+                        shm_of_request[rid] = desc["shm"]
                         params["trajectory"] = traj
+                        del traj, shm
                     local = cycle.submit(method, **params)
                     pending_ids[local] = rid
             while cycle.replies:
                 local, ok, result = cycle.replies.popleft()
-                conn.send(("reply", pending_ids.pop(local, None), ok, result))
+                rid = pending_ids.pop(local, None)
+                name = shm_of_request.pop(rid, None)
+                if name is not None and not ok:
+                    refused.add(name)
+                elif name is not None and name in shms:
+                    shms[name][2] = True          # started: release once the cycle moves on
+                conn.send(("reply", rid, ok, result))
             while cycle.events:
                 topic, payload = cycle.events.popleft()
                 conn.send(("event", topic, payload))
             if shms:
-                _release_finished(cycle, shms)
+                _release_finished(cycle, shms, refused)
             if stop["requested"] and not shutting_down:
                 shutting_down = True
                 cycle.submit("stop")
@@ -108,12 +119,26 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
             cycle.shutdown()
 
 
-def _release_finished(cycle, shms: dict) -> None:
-    """Unmap trajectory blocks the cycle no longer runs (name -> (block, trajectory))."""
-    for name in [k for k, (_, traj) in shms.items() if traj is not cycle.traj]:
-        shm, traj = shms.pop(name)
-        del traj
+def _release_finished(cycle, shms: dict, refused: set) -> None:
+    """Unmap trajectory blocks the cycle is done with.
+
+    ``shms``: name -> [block, trajectory, seen]; a block is released once the cycle has run its
+    trajectory (``seen``) and moved on, or its run request was refused.  Closing a block while a
+    view into it is alive would leave dangling arrays (a crash), so the trajectory reference is
+    dropped first and nothing else in the cycle keeps one.
+    """
+    for name in list(shms):
+        entry = shms[name]
+        if entry[1] is not None and entry[1] is cycle.traj:
+            entry[2] = True
+            continue
+        if not (entry[2] or name in refused):
+            continue
+        refused.discard(name)
+        entry[1] = None
+        shm = entry[0]
         try:
             shm.close()
         except BufferError:      # a view is still alive somewhere: try again later
-            shms[name] = (shm, None)
+            continue
+        del shms[name]
