@@ -178,7 +178,7 @@ def test_carriages_too_close_are_reported(config_path):
     from arrowd.model import load_model
 
     text = config_path.read_text().replace("carriage_min_gap_m: 0.20", "carriage_min_gap_m: 0.26")
-    tight = load_model(config_from_text(text, "tight.yaml"))
+    tight = load_model(config_from_text(text, str(config_path.parent / "tight.yaml")))
     X = np.array([0.2, -0.08, -0.22, 0.175])
     v = dict(tight.pose_violations(X))
     assert list(v) == ["carriage_gap"]
