@@ -205,6 +205,8 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
     from sim_plant.dynamics import RobotPlant
 
     net = network_settings(cfg)
+    # buses[].record is the master's (the daemon's) recording; the plant records only with ``record``
+    net = replace(net, buses=tuple(replace(b, record=None) for b in net.buses))
     if channels or interface:
         new = []
         for k, b in enumerate(net.buses):
