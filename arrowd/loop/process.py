@@ -87,6 +87,11 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                         del traj, shm
                     local = cycle.submit(method, **params)
                     pending_ids[local] = rid
+            # events first: the state a request entered (e.g. running) reaches the supervisor
+            # before the reply, so a client that asks for status after the reply sees it
+            while cycle.events:
+                topic, payload = cycle.events.popleft()
+                conn.send(("event", topic, payload))
             while cycle.replies:
                 local, ok, result = cycle.replies.popleft()
                 rid = pending_ids.pop(local, None)
@@ -96,9 +101,6 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                 elif name is not None and name in shms:
                     shms[name][2] = True          # started: release once the cycle moves on
                 conn.send(("reply", rid, ok, result))
-            while cycle.events:
-                topic, payload = cycle.events.popleft()
-                conn.send(("event", topic, payload))
             if shms:
                 _release_finished(cycle, shms, refused)
             if stop["requested"] and not shutting_down:
