@@ -404,13 +404,17 @@ class Supervisor:
         try:
             if has_m:
                 moves = trajfile.params_to_moves(req.raw("moves"))
+                trajfile.check_reachable(moves, self.model)   # names the move, not a grid sample
                 traj = prepare_moves(self.model, start, moves.to_moves(), self.dt)
             else:
                 samples = trajfile.params_to_samples(req.raw("samples"))
+                trajfile.check_reachable(samples, self.model)  # names the given sample
                 T = approach_duration(self.model, start, samples.X[0]) if approach else None
                 traj = prepare_samples(self.model, samples, self.dt, start if approach else None, T)
         except TrajectoryError as exc:
-            raise TrajectoryRefused(str(exc)) from exc
+            # index/limit of the given sample or move, so that arrowctl can name the file's line
+            data = {k: getattr(exc, k) for k in ("index", "limit") if getattr(exc, k, None) is not None}
+            raise TrajectoryRefused(str(exc), data=data or None) from exc
         return self._submit_trajectory(traj, record, wait, {"method": "run"})
 
     def rpc_reset(self, req) -> dict:
