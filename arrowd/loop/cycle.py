@@ -107,6 +107,7 @@ class Cycle:
         self.X_d = np.array(model.home_pose, dtype=float)
         self.traj = None
         self.traj_k = 0
+        self._loaded_this_cycle = False
         self.traj_state = "running"    #: state shown while the trajectory runs
         self.traj_stopping = False
         self._after_traj = "ready"
@@ -309,7 +310,9 @@ class Cycle:
 
     def _update_reference(self, fb) -> None:
         if self.mode == "traj":
-            if self.traj_k < len(self.traj):
+            if self._loaded_this_cycle:
+                self._loaded_this_cycle = False    # started (or a stop planned) in this cycle
+            elif self.traj_k < len(self.traj):
                 self._load_sample()
             else:
                 self._trajectory_finished()
@@ -330,7 +333,10 @@ class Cycle:
                 self.drive_target = "disabled"
                 self._set_state("disabled")
 
-    def _load_sample(self) -> None:
+    def _load_sample(self, fresh: bool = False) -> None:
+        """Load sample ``traj_k`` into the reference buffers; ``fresh``: loaded outside the
+        reference update of this cycle (a new trajectory), so that update must not advance."""
+        self._loaded_this_cycle = fresh
         k = self.traj_k
         tr = self.traj
         self.q_d[:] = tr.q[k]
@@ -357,6 +363,7 @@ class Cycle:
             return
         self.controller.reset(self.q, self.qdot)
         self._start_trajectory(move, state="homing")
+        self._loaded_this_cycle = False      # planned inside this cycle's reference update
 
     def _plan_move(self, X_from, X_to, duration: float, rest_s: float = 0.05):
         from arrowd.trajectory import plan_moves
@@ -373,7 +380,7 @@ class Cycle:
         self.traj_stopping = False
         self.mode = "traj"
         self._progress_total = len(traj)
-        self._load_sample()
+        self._load_sample(fresh=True)
         if state != self.state:
             self._set_state(state)
 
@@ -406,7 +413,7 @@ class Cycle:
         self.traj_k = 1
         self.traj_stopping = True
         self._progress_total = len(stop)
-        self._load_sample()
+        self._load_sample(fresh=True)
 
     # ------------------------------------------------------------------ states and faults
     def _set_state(self, state: str) -> None:
