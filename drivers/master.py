@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import struct
 import time
+from copy import deepcopy
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -76,6 +77,40 @@ def emcy_meaning(code: int, register: int = 0) -> str:
     return text + (f" [error register 0x{register:02X}: {', '.join(bits)}]" if register else "")
 
 
+class CopyableMessage(can.Message):
+    """A ``can.Message`` whose deep copy is cheap.
+
+    python-can's ``virtual`` bus deep-copies every frame it delivers; ``Message.__deepcopy__`` runs
+    the full constructor and deep-copies the data through ``copy``'s reduce protocol (about 5 us
+    per frame here, 19 frames per cycle).  This one copies the slots directly: the same frame, with
+    its own data buffer, so a sender that packs its preallocated frames in place never changes a
+    frame already sent.  Used for the frames of the cyclic path (SYNC, RPDOs, heartbeat; the
+    simulated drives' TPDOs).
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo=None) -> "CopyableMessage":
+        new = _new_message(CopyableMessage)
+        new.timestamp = self.timestamp
+        new.arbitration_id = self.arbitration_id
+        new.is_extended_id = self.is_extended_id
+        new.is_remote_frame = self.is_remote_frame
+        new.is_error_frame = self.is_error_frame
+        ch = self.channel
+        new.channel = ch if ch is None or type(ch) in (str, int) else deepcopy(ch, memo)
+        new.dlc = self.dlc
+        new.data = bytearray(self.data)
+        new.is_fd = self.is_fd
+        new.is_rx = self.is_rx
+        new.bitrate_switch = self.bitrate_switch
+        new.error_state_indicator = self.error_state_indicator
+        return new
+
+
+_new_message = object.__new__
+
+
 @dataclass
 class DriveEvent:
     """Something a drive reported outside the cyclic data."""
@@ -114,7 +149,7 @@ class _Port:
         self.tpdos: dict[int, tuple] = {}                  # can_id -> (drive, Struct, targets, is_feedback)
         self.n_feedback = 0
         self.missing = 0
-        self.sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+        self.sync = CopyableMessage(arbitration_id=0x080, data=b"", is_extended_id=False)
         self.heartbeat: can.Message | None = None
 
 
@@ -192,13 +227,13 @@ class Master:
             for r in d.rpdos:
                 st = struct.Struct("<" + "".join(PDO_OBJECTS[o][0] for o in r.objects))
                 size = fd_length(st.size) if p.fd else st.size
-                msg = can.Message(arbitration_id=d.rpdo_cob_id(r.number), data=bytearray(size),
+                msg = CopyableMessage(arbitration_id=d.rpdo_cob_id(r.number), data=bytearray(size),
                                   is_extended_id=False, is_fd=p.fd, bitrate_switch=p.fd)
                 kinds = tuple(0 if o == 0x6040 else 1 for o in r.objects)
                 self._rpdo.append((p.port, msg, st, kinds, i))
         for p in self._ports:
-            p.heartbeat = can.Message(arbitration_id=0x700 + net.master_node_id, data=bytearray([0x05]),
-                                      is_extended_id=False)
+            p.heartbeat = CopyableMessage(arbitration_id=0x700 + net.master_node_id,
+                                          data=bytearray([0x05]), is_extended_id=False)
         self._hb_period = net.master_heartbeat_ms * 1e-3
         self._hb_next = 0.0
         self._hb_timeout = [d.heartbeat_timeout_ms * 1e-3 for d in self.drives]
