@@ -24,6 +24,7 @@ from canopen.objectdictionary import ODVariable
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.cia402 import State
+from drivers.master import CopyableMessage
 from drivers.settings import DriveSettings
 
 _FMT = {0x1: "?", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
@@ -56,7 +57,11 @@ class _Net:
 
 
 class SimDrive:
-    """One simulated drive. ``settings`` gives its node-ID and physics (encoder resolution, sign)."""
+    """One simulated drive. ``settings`` gives its node-ID and physics (encoder resolution, sign).
+
+    ``send`` must copy or serialise a frame before it returns, as every python-can bus does: the
+    TPDO frames are preallocated and packed in place on every SYNC (as the master's RPDOs are).
+    """
 
     OVERCURRENT_TIME_S = 0.5      # seconds of saturation at 0x6072 before an over-current fault
 
@@ -73,6 +78,17 @@ class SimDrive:
         self.node.add_write_callback(self._on_write)
         self.node.add_read_callback(self._on_read)
         self.od = self.node.object_dictionary
+        #: decoded parameter values by (index, sub), read on every SYNC (0x607D, 0x6065, 0x605A):
+        #: emptied whenever the data store changes (SDO download, NMT reset)
+        self._param_cache: dict[tuple[int, int], object] = {}
+        set_data = self.node.set_data
+
+        def set_data_and_forget(*args, **kwargs):
+            try:
+                set_data(*args, **kwargs)
+            finally:
+                self._param_cache.clear()
+        self.node.set_data = set_data_and_forget  # type: ignore[method-assign]
         self.nmt_state = NMT_BOOT
         self._reset_application()
 
@@ -83,11 +99,19 @@ class SimDrive:
 
     def get(self, index: int, sub: int = 0):
         """A parameter's current value (written by SDO or the EDS default)."""
+        key = (index, sub)
+        try:
+            return self._param_cache[key]
+        except KeyError:
+            pass
         var = self._var(index, sub)
         raw = self.node.data_store.get(index, {}).get(sub)
         if raw is None:
-            return var.default if var.default is not None else 0
-        return var.decode_raw(raw)
+            value = var.default if var.default is not None else 0
+        else:
+            value = var.decode_raw(raw)
+        self._param_cache[key] = value
+        return value
 
     def _on_read(self, index: int, subindex: int, od: ODVariable, **_: object):
         live = self._live.get(index)
@@ -212,11 +236,13 @@ class SimDrive:
             self.nmt_state = NMT_PRE_OPERATIONAL
         elif cmd == 0x81:
             self.node.data_store.clear()
+            self._param_cache.clear()
             self._reset_application()
             self.boot(now)
         elif cmd == 0x82:
             for index in [i for i in self.node.data_store if 0x1000 <= i <= 0x1FFF]:
                 del self.node.data_store[index]
+            self._param_cache.clear()
             self._master_id, self._master_timeout_s = 0, 0.0
             self._hb_period_s = int(self.get(0x1017)) * 1e-3
             self.boot(now)
@@ -241,8 +267,10 @@ class SimDrive:
                     if self.fd:
                         from drivers.busload import fd_length
                         size = fd_length(size)
+                    msg = CopyableMessage(arbitration_id=cob & 0x7FF, data=bytearray(size),
+                                          is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
                     self._tpdo.append((cob & 0x7FF, int(self.get(0x1800 + n, 2)), st,
-                                       tuple(self._live[i] for i, _ in objs), size))
+                                       tuple(self._live[i] for i, _ in objs), size, msg))
 
     def _mapping(self, index: int) -> list[tuple[int, str]]:
         out = []
@@ -308,13 +336,13 @@ class SimDrive:
             self._applied_permille = 0
             self._sat_s = 0.0
         self._sync_count += 1
-        for cob, every, st, getters, size in self._tpdo:
+        for cob, every, st, getters, size, msg in self._tpdo:
             if self._sync_count % every:
                 continue
-            data = bytearray(size)
-            st.pack_into(data, 0, *[g() for g in getters])
-            self._send(can.Message(arbitration_id=cob, data=data, is_extended_id=False,
-                                   is_fd=self.fd, bitrate_switch=self.fd))
+            # one preallocated frame per TPDO, packed in place: every bus copies or serialises a
+            # frame when it is sent (python-can's virtual bus deep-copies it)
+            st.pack_into(msg.data, 0, *[g() for g in getters])
+            self._send(msg)
 
     def _monitor(self, dt: float) -> None:
         if self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
