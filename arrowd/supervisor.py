@@ -42,7 +42,7 @@ class Supervisor:
         self.model = load_model(self.cfg)
         self.dt = self.cfg.loop.period_s
         self.socket_path = socket_path or self.cfg.daemon.socket
-        self.runs_dir = Path(self.cfg.daemon.runs_dir)
+        self.runs_dir = Path(self.cfg.daemon.runs_dir).absolute()   # record paths are reported absolute
         self.layout = TelemetryLayout(self.model.n_joints)
         self.notifier = Notifier()
         self._ids = itertools.count(1)
@@ -56,6 +56,7 @@ class Supervisor:
         self._process: mp.Process | None = None
         self._conn = None
         self._stopping = threading.Event()
+        self._stopped = threading.Event()
         self._exit_info: dict | None = None
         self.server: Server | None = None
 
@@ -106,6 +107,10 @@ class Supervisor:
     def stop(self) -> None:
         """Controlled stop of motion, drives disabled, cycle process joined, socket removed."""
         if self._stopping.is_set():
+            # a second caller (main's finally after the SIGTERM thread began) waits for the first:
+            # returning at once let the process exit before the drives were disabled and the
+            # socket and shared memory were removed
+            self._stopped.wait(SHUTDOWN_TIMEOUT_S + 15)
             return
         self._stopping.set()
         self.notifier.stopping()
@@ -119,13 +124,16 @@ class Supervisor:
                     self._process.terminate()
                     self._process.join(5)
         finally:
-            if self.server is not None:
-                self.server.stop()
-            if self.writer.recording:
-                self.writer.stop()
-            self.writer.close()
-            self.ring.close()
-            self.status_block.close(unlink=True)
+            try:
+                if self.server is not None:
+                    self.server.stop()
+                if self.writer.recording:
+                    self.writer.stop()
+                self.writer.close()
+                self.ring.close()
+                self.status_block.close(unlink=True)
+            finally:
+                self._stopped.set()
 
     def serve_forever(self) -> None:
         """Block until stop() is called (by a signal handler) or the cycle process dies."""
