@@ -81,10 +81,7 @@ def test_sign_of_eq_25_error_destabilises_the_loop(model, cfg, short_traj):
     """Eq. 25 reports e_q = q_d - q while eq. 8 builds r from q - q_d; building r from eq. 25's
     error turns A_m r into positive feedback: the robot runs away within a few milliseconds."""
     n = int(0.2 / DT)
-    from arrowd.trajectory.joint import JointTrajectory
-
-    sub = JointTrajectory(DT, *(getattr(short_traj, f)[:n] for f in
-                                ("t", "X", "Xdot", "Xddot", "q", "qdot", "qddot", "Y", "R", "Jm")))
+    sub = short_traj.head(n)
     good, _ = run(model, sub, "l1", cfg.control, cfg.plant)
     bad, _ = run(model, sub, "l1", cfg.control, cfg.plant, swap_error_sign=True, stop_at_m=5e-3)
     assert np.nanmax(np.abs(good - sub.q)) < 2e-4

@@ -120,6 +120,7 @@ def test_first_sample_must_be_at_the_current_pose():
 def test_stop_decelerates_to_rest_and_holds():
     cyc, plant, hw = plant_cycle()
     enable_and_hold(cyc, plant)
+    start = cyc.pose.copy()
     tr = run_move(cyc, to=(0.3, 0.0, -0.30, 0.0), T=0.8)
     for _ in range(int(0.4 / cyc.dt)):         # mid-move, at speed
         cyc.step()
@@ -132,6 +133,12 @@ def test_stop_decelerates_to_rest_and_holds():
         cyc.step()
     assert np.max(np.abs(plant.qdot)) < 1e-3
     assert plant.X[0] < 0.3 - 0.01            # it did not finish the move
+    # it stopped on the planned (checked) path: the straight segment from start to target
+    u = (np.array([0.3, 0.0, -0.30, 0.0]) - start) / np.linalg.norm(np.array([0.3, 0.0, -0.30, 0.0]) - start)
+    d = cyc.X_d - start
+    assert np.linalg.norm(d - (d @ u) * u) < 1e-9 and 0 < d @ u
+    np.testing.assert_allclose(plant.X[:3], cyc.X_d[:3], atol=3e-5)
+    assert abs(plant.X[3] - cyc.X_d[3]) < 1e-4
 
 
 def fault_scenario(cause, extra="", cycles=3000, moving=False):
@@ -168,6 +175,20 @@ def test_following_error_from_a_seized_carriage_stops_in_control():
     assert n <= 2
     assert cyc.drive_target == "enabled"       # controlled: the drives hold the robot
     assert "window" in cyc.fault.message
+
+
+def test_following_error_during_motion_decelerates_along_the_path_and_holds():
+    def cause(cyc, plant, hw):
+        plant.add_payload(30.0)                   # picked up a heavy part while moving
+    cyc, plant, hw, n = fault_scenario(cause, "safety:\n  following_error_m: 0.0001\n"
+                                              "  following_error_per_speed_s: 0.0\n", moving=True)
+    assert cyc.fault.kind == "following_error"
+    assert cyc.drive_target == "enabled" and cyc.traj_stopping
+    speed = np.max(np.abs(plant.qdot))
+    assert speed > 0.1                            # it was moving fast when the fault came
+    run_until(cyc, lambda c: c.mode == "hold", 3000)
+    assert cyc.state == "fault"                   # latched, holding
+    assert_no_further_motion(cyc, plant, settle=1000)
 
 
 def test_joint_limit():

@@ -72,3 +72,18 @@ def test_refuses_poses_outside_the_workspace(model):
         plan_moves(model, model.home_pose, [Move((0.6, 0.0, -0.30, 0.0), 0.5)], DT)
     with pytest.raises(TrajectoryError, match="increase strictly"):
         from_samples(model, [0.0, 0.1, 0.1], np.tile(model.home_pose, (3, 1)))
+
+
+def test_time_scaled_regressor_parts_are_exact(model):
+    """Yg + sigma^2 (Y - Yg) + sigma' Ya equals the regressor of the path run at time scale sigma."""
+    from arrowd.trajectory import Move, plan_moves
+
+    tr = plan_moves(model, model.home_pose, [Move((0.1, 0.03, -0.27, 0.2), 0.4)], 2e-4,
+                    rest_before_s=0.0, rest_after_s=0.0)
+    for k in (100, 700, 1500):
+        for sigma, sigma_dot in ((0.7, -3.0), (0.2, -1.0), (1.0, 0.0)):
+            V = sigma * tr.Xdot[k]
+            A = sigma ** 2 * tr.Xddot[k] + sigma_dot * tr.Xdot[k]
+            exact = model.regressor(tr.X[k], V, A)
+            parts = tr.Yg[k] + sigma ** 2 * (tr.Y[k] - tr.Yg[k]) + sigma_dot * tr.Ya[k]
+            np.testing.assert_allclose(parts, exact, atol=1e-10)

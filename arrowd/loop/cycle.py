@@ -14,7 +14,6 @@ A controlled stop is a short trajectory planned from the current reference to re
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections import deque
 
@@ -29,7 +28,6 @@ from arrowd.homing import CoordinatedHoming, HomingError
 from arrowd.loop.shared import CONTROLLER_NAMES, STATES, StatusBlock
 from arrowd.safety import Fault, SafetyMonitor
 from arrowd.telemetry import TelemetryLayout
-from arrowd.trajectory import joint_trajectory
 
 log = logging.getLogger(__name__)
 
@@ -312,6 +310,8 @@ class Cycle:
         if self.mode == "traj":
             if self._loaded_this_cycle:
                 self._loaded_this_cycle = False    # started (or a stop planned) in this cycle
+            elif self.traj_stopping:
+                self._load_stop_sample()
             elif self.traj_k < len(self.traj):
                 self._load_sample()
             else:
@@ -384,9 +384,10 @@ class Cycle:
         if state != self.state:
             self._set_state(state)
 
-    def _trajectory_finished(self) -> None:
+    def _trajectory_finished(self, X_end=None) -> None:
         tr = self.traj
-        X_end = np.array(tr.X[-1])
+        X_end = np.array(tr.X[-1] if X_end is None else X_end)
+        del tr
         self.traj = None
         self._hold_pose(X_end)
         self.pose[:] = X_end
@@ -396,24 +397,51 @@ class Cycle:
             self._set_state("ready")
 
     def _controlled_stop(self) -> None:
-        """Decelerate the reference to rest from where it is now, then hold."""
+        """Decelerate to rest along the planned (and checked) path: the rest of the trajectory is
+        replayed on a time scale sigma(t) falling smoothly from 1 to 0 over T, so velocity
+        sigma qdot, acceleration sigma^2 qddot + sigma' qdot, and the regressor from the
+        precomputed parts (JointTrajectory.Yg, .Ya): nothing is planned or evaluated in the cycle.
+        T = 1.875 v / stop_decel (the time law's peak |sigma'| is 1.875 / T), at least 20 ms."""
         if self.mode == "homing":
             self.homing.abort()
             return
-        if self.mode != "traj" or self.traj is None:
+        if self.mode != "traj" or self.traj is None or self.traj_stopping:
             return
         k = max(self.traj_k - 1, 0)
-        tr = self.traj
-        X0, V0, A0 = np.array(tr.X[k]), np.array(tr.Xdot[k]), np.array(tr.Xddot[k])
-        qd_max = float(np.max(np.abs(tr.qdot[k])))
-        T = max(1.5 * qd_max / self.cfg.safety.stop_decel_m_s2, 0.02)
-        T = math.ceil(T / self.dt) * self.dt
-        stop = stop_trajectory(self.model, X0, V0, A0, T, self.dt)
-        self.traj = stop
-        self.traj_k = 1
+        v = float(np.max(np.abs(self.traj.qdot[k])))
+        self._stop_T = max(1.875 * v / self.cfg.safety.stop_decel_m_s2, 0.02)
+        self._stop_t = 0.0
+        self._stop_s = float(k)
         self.traj_stopping = True
-        self._progress_total = len(stop)
-        self._load_sample(fresh=True)
+        self._progress_total = len(self.traj)
+
+    def _load_stop_sample(self) -> None:
+        tr = self.traj
+        self._stop_t += self.dt
+        tau = min(self._stop_t / self._stop_T, 1.0)
+        t2 = tau * tau
+        sigma = 1.0 - t2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+        sigma_dot = -30.0 * t2 * (1.0 - tau) ** 2 / self._stop_T
+        self._stop_s = min(self._stop_s + sigma, len(tr) - 1.0)
+        k = min(int(self._stop_s), len(tr) - 2)
+        f = self._stop_s - k
+        q_d, qdot_d, qddot_d = self.q_d, self.qdot_d, self.qddot_d
+        np.subtract(tr.q[k + 1], tr.q[k], out=q_d)
+        q_d *= f
+        q_d += tr.q[k]
+        np.multiply(tr.qdot[k], sigma, out=qdot_d)
+        np.multiply(tr.qddot[k], sigma * sigma, out=qddot_d)
+        qddot_d += sigma_dot * tr.qdot[k]
+        Y = self.Y_d
+        np.subtract(tr.Y[k], tr.Yg[k], out=Y)
+        Y *= sigma * sigma
+        Y += tr.Yg[k]
+        Y += sigma_dot * tr.Ya[k]
+        self.R[:] = tr.R[k]
+        self.X_d[:] = tr.X[k] + f * (tr.X[k + 1] - tr.X[k])
+        self.traj_k = k + 1
+        if tau >= 1.0:
+            self._trajectory_finished(self.X_d)
 
     # ------------------------------------------------------------------ states and faults
     def _set_state(self, state: str) -> None:
@@ -623,22 +651,3 @@ class Cycle:
 
 class StateRefused(Exception):
     """A request refused in the current state (the message is the reason)."""
-
-
-def stop_trajectory(model, X0, V0, A0, T: float, dt: float):
-    """A rest-to-rest stop: quintic per axis from (X0, V0, A0) to rest at X0 + V0 T / 2 + A0 T^2 / 12."""
-    X1 = X0 + V0 * T / 2 + A0 * T * T / 12
-    low, high = getattr(model, "box_low", None), getattr(model, "box_high", None)
-    if low is not None:
-        X1 = np.clip(X1, low, high)
-    N = int(round(T / dt)) + 1
-    t = np.arange(N) * dt
-    # p(t) = c0 + c1 t + ... + c5 t^5 with p(0)=X0, p'(0)=V0, p''(0)=A0, p(T)=X1, p'(T)=p''(T)=0
-    M = np.array([[T ** 3, T ** 4, T ** 5], [3 * T ** 2, 4 * T ** 3, 5 * T ** 4], [6 * T, 12 * T ** 2, 20 * T ** 3]])
-    rhs = np.stack([X1 - X0 - V0 * T - A0 * T * T / 2, -V0 - A0 * T, -A0])
-    c345 = np.linalg.solve(M, rhs)
-    tt = t[:, None]
-    X = X0 + V0 * tt + A0 / 2 * tt ** 2 + c345[0] * tt ** 3 + c345[1] * tt ** 4 + c345[2] * tt ** 5
-    Xd = V0 + A0 * tt + 3 * c345[0] * tt ** 2 + 4 * c345[1] * tt ** 3 + 5 * c345[2] * tt ** 4
-    Xdd = A0 + 6 * c345[0] * tt + 12 * c345[1] * tt ** 2 + 20 * c345[2] * tt ** 3
-    return joint_trajectory(model, t, X, Xd, Xdd, dt, check=False)

@@ -12,12 +12,13 @@ import numpy as np
 
 from arrowd.trajectory import JointTrajectory
 
-_ARRAYS = ("t", "X", "Xdot", "Xddot", "q", "qdot", "qddot", "Y", "R", "Jm")
+_ARRAYS = ("t", "X", "Xdot", "Xddot", "q", "qdot", "qddot", "Y", "R", "Jm", "Yg", "Ya")
 
 
 def _shapes(N: int, n: int) -> dict:
     return {"t": (N,), "X": (N, 4), "Xdot": (N, 4), "Xddot": (N, 4), "q": (N, n), "qdot": (N, n),
-            "qddot": (N, n), "Y": (N, n, 4), "R": (N, n, n), "Jm": (N, n, 4)}
+            "qddot": (N, n), "Y": (N, n, 4), "R": (N, n, n), "Jm": (N, n, 4), "Yg": (N, n, 4),
+            "Ya": (N, n, 4)}
 
 
 def share_trajectory(traj: JointTrajectory) -> tuple[shared_memory.SharedMemory, dict]:

@@ -19,7 +19,12 @@ class JointTrajectory:
     - ``q``, ``qdot``, ``qddot`` (N, n): q = IK(X), qdot = J_m Xdot, qddot = J_m Xddot + Jdot_m Xdot;
     - ``Y`` (N, n, 4): regressor Y(q_d, qdot_d, qddot_d) of eq. 19 (extended L1's feedforward);
     - ``R`` (N, n, n): projector (J_m^T)^+ J_m^T of eq. 23 at the desired pose;
-    - ``Jm`` (N, n, 4): inverse Jacobian at the desired pose.
+    - ``Jm`` (N, n, 4): inverse Jacobian at the desired pose;
+    - ``Yg`` (N, n, 4): the regressor at rest, Y(X, 0, 0) (gravity only), and ``Ya`` (N, n, 4):
+      Y(X, 0, Xdot) - Yg.  With them the regressor of the same path run on a time scale sigma(t)
+      (velocity sigma Xdot, acceleration sigma^2 Xddot + sigma' Xdot: a controlled stop along the
+      path) is ``Yg + sigma^2 (Y - Yg) + sigma' Ya``, exactly (Y is linear in the acceleration,
+      quadratic in the velocity, affine through gravity), so no regressor is evaluated in the cycle.
 
     The arrays are read-only views meant to be indexed in the cycle: ``sample(k)`` returns the
     per-step arguments of a controller's ``step`` without copying.
@@ -36,9 +41,17 @@ class JointTrajectory:
     Y: np.ndarray
     R: np.ndarray
     Jm: np.ndarray
+    Yg: np.ndarray
+    Ya: np.ndarray
 
     def __len__(self) -> int:
         return self.t.shape[0]
+
+    def head(self, n: int) -> "JointTrajectory":
+        """The first ``n`` samples (views)."""
+        from dataclasses import fields
+
+        return JointTrajectory(self.dt, *(getattr(self, f.name)[:n] for f in fields(self)[1:]))
 
     @property
     def duration_s(self) -> float:
@@ -87,7 +100,10 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
     qddot = np.einsum("kij,kj->ki", Jm, Xddot) + np.einsum("kij,kj->ki", Jd, Xdot)
     Y = model.regressor(X, Xdot, Xddot)
     R = model.projector(X)
-    arrays = [t, X, Xdot, Xddot, q, qdot, qddot, Y, R, Jm]
+    zero = np.zeros_like(X)
+    Yg = model.regressor(X, zero, zero)
+    Ya = model.regressor(X, zero, Xdot) - Yg
+    arrays = [t, X, Xdot, Xddot, q, qdot, qddot, Y, R, Jm, Yg, Ya]
     for a in arrays:
         a.flags.writeable = False
     return JointTrajectory(float(dt), *arrays)
