@@ -9,13 +9,75 @@ crosses the bus and the run is deterministic.
 from __future__ import annotations
 
 import logging
+import queue
 import time
 from collections import deque
+
+from can.interfaces.virtual import VirtualBus
 
 from arrowd.errors import ConfigError
 from arrowd.hardware import Hardware, HardwareEvent
 
 log = logging.getLogger(__name__)
+
+
+class LockstepVirtualBus(VirtualBus):
+    """python-can's ``virtual`` bus with a faster path for the lockstep soft plant.
+
+    It joins the same channel as any other ``virtual`` bus of that name (frames go both ways, each
+    receiver gets its own copy, as with ``VirtualBus``).  Two shortcuts:
+    ``recv`` takes a waiting frame straight from the receive queue's deque (an unbounded
+    ``queue.Queue``: no sender ever waits for room, and this bus is its only consumer), falling back
+    to ``VirtualBus.recv`` when the queue is empty; ``send`` calls the frame's ``__deepcopy__``
+    directly (``drivers.master.CopyableMessage`` makes that cheap).  About 2 us less per frame
+    each way; 19 frames per cycle.  Python-can's trace-level "Received" log line is skipped on the
+    fast path.
+    """
+
+    def recv(self, timeout: float | None = None):
+        dq = self.queue.queue
+        while dq:
+            self._check_if_open()
+            msg = dq.popleft()
+            if self._matches_filters(msg):
+                return msg
+        return super().recv(timeout)
+
+    def send(self, msg, timeout: float | None = None) -> None:
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        all_sent = True
+        own = self.queue
+        for bus_queue in self.channel:
+            if bus_queue is own and not self.receive_own_messages:
+                continue
+            c = msg.__deepcopy__({})
+            c.timestamp = timestamp
+            c.channel = self.channel_id
+            c.is_rx = bus_queue is not own
+            try:
+                bus_queue.put(c, True, timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            from can import CanOperationError
+
+            raise CanOperationError("Could not send message to one or more recipients")
+
+
+def _lockstep_buses(net) -> tuple[dict, dict]:
+    """(master's, plant's) :class:`LockstepVirtualBus` per bus name, on the configured channels."""
+    master, plant = {}, {}
+    try:
+        for b in net.buses:
+            if net.drives_on(b.name):
+                master[b.name] = LockstepVirtualBus(channel=b.channel)
+                plant[b.name] = LockstepVirtualBus(channel=b.channel)
+    except BaseException:
+        for bus in list(master.values()) + list(plant.values()):
+            bus.shutdown()
+        raise
+    return master, plant
 
 #: drivers' event kinds -> arrowd fault kinds (None: not a fault)
 EVENT_FAULTS = {"heartbeat_lost": "heartbeat_lost", "emcy": "emcy", "boot_up": "drive_fault",
@@ -46,8 +108,21 @@ class CanopenHardware(Hardware):
                 if b.interface != "virtual":
                     raise ConfigError(f"{cfg.source}: loop.soft_plant: in_process needs virtual buses; "
                                       f"bus {b.name!r} is {b.interface!r}")
-            plant = plant_from_config(cfg, lockstep=cfg.loop.pacing == "lockstep")
-            master = Master(net, pump=plant.process_pending, clock=lambda: plant.t)
+            lockstep = cfg.loop.pacing == "lockstep"
+            mbuses, pbuses = _lockstep_buses(net) if lockstep else ({}, {})
+            try:
+                plant = plant_from_config(cfg, lockstep=lockstep, buses=pbuses)
+            except BaseException:
+                for bus in list(mbuses.values()) + list(pbuses.values()):
+                    bus.shutdown()
+                raise
+            try:
+                master = Master(net, buses=mbuses, pump=plant.process_pending, clock=lambda: plant.t)
+            except BaseException:
+                plant.close()
+                for bus in mbuses.values():
+                    bus.shutdown()
+                raise
         else:
             master = Master(net)
         return cls(master, plant)
