@@ -210,10 +210,36 @@ class Supervisor:
                 self._run_record = None
             if self.server is not None:
                 self.server.notify("progress", {"done": True, **payload})
+        elif topic == "home_move":
+            threading.Thread(target=self._home_move, args=(payload,), name="arrowd-home-move",
+                             daemon=True).start()
         elif topic == "homed":
             log.info("homed: offsets %s", np.round(payload["offsets_m"], 7).tolist())
             if self.server is not None:
                 self.server.notify("progress", {"homed": True, **payload})
+
+    def _home_move(self, payload: dict) -> None:
+        """The last step of homing: the planned move from where the switches left the robot to X0."""
+        from arrowd.loop.transfer import share_trajectory
+        from arrowd.planner import plan_move_to
+
+        try:
+            traj = plan_move_to(self.model, payload["pose"], self.model.home_pose,
+                                payload["duration_s"], self.dt)
+            shm, desc = share_trajectory(traj)
+            try:
+                self._request("run", {"shared": desc, "state": "homing"})
+            finally:
+                shm.close()
+                shm.unlink()
+        except Exception as exc:  # noqa: BLE001 - homing must not hang silently
+            if self.state != "homing":
+                return                          # stopped meanwhile: nothing to finish
+            log.error("the move to the home pose failed: %s", exc)
+            try:
+                self._request("abort_homing", {"message": f"cannot move to the home pose: {exc}"})
+            except Exception:  # noqa: BLE001
+                log.exception("abort_homing")
 
     def _cycle_died(self) -> None:
         info = self._exit_info or {}

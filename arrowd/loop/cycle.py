@@ -129,6 +129,9 @@ class Cycle:
         self.layout = TelemetryLayout(n)
         self._progress_total = 0
         self._homing_fault_reported = False
+        #: plan the move to X0 that ends homing inside the cycle (in-process use); the cycle
+        #: process sets False and the supervisor plans it
+        self.plan_home_move_in_cycle = True
 
     # ------------------------------------------------------------------ public
     @property
@@ -348,6 +351,10 @@ class Cycle:
         self.traj_k = k + 1
 
     def _homing_finished(self) -> None:
+        """Offsets captured: positions are absolute now.  Hold where the robot is, then move to X0:
+        planned here when ``plan_home_move_in_cycle`` (in-process, lockstep: a one-off ~60 ms of
+        planning), else requested from the supervisor by the ``home_move`` event, which answers
+        with ``run(..., state="homing")`` so nothing is planned inside a real-time cycle."""
         self.offsets[:] = self.homing.offsets_m
         self.homed = True
         self.safety.check_limits = True
@@ -355,13 +362,17 @@ class Cycle:
         self.velocity.reset(self.q)
         X = self.model.forward_kinematics(self.q, guess=self.model.home_pose)
         self.pose[:] = X
+        self.controller.reset(self.q, self.qdot)
+        self._hold_pose(X)
         self.events.append(("homed", {"offsets_m": self.offsets.tolist(), "pose": X.tolist()}))
+        if not self.plan_home_move_in_cycle:
+            self.events.append(("home_move", {"pose": X.tolist(), "duration_s": self.cfg.homing.home_move_s}))
+            return
         try:
             move = self._plan_move(X, self.model.home_pose, self.cfg.homing.home_move_s)
         except (TrajectoryError, KinematicsError) as exc:
             self._enter_fault(Fault("homing_failed", f"cannot move to the home pose: {exc}"))
             return
-        self.controller.reset(self.q, self.qdot)
         self._start_trajectory(move, state="homing")
         self._loaded_this_cycle = False      # planned inside this cycle's reference update
 
@@ -533,7 +544,11 @@ class Cycle:
             raise StateRefused("not homed")
         if self.state == "running":
             raise StateRefused("a trajectory is running: stop it first or wait until it ends")
-        self._refuse_unless("ready")
+        if state == "homing":           # the supervisor's move to X0 that ends homing
+            if not (self.state == "homing" and self.mode == "hold"):
+                raise StateRefused(f"no homing move expected in state {self.state}")
+        else:
+            self._refuse_unless("ready")
         err = np.max(np.abs(np.asarray(trajectory.q[0]) - self.q))
         if err > self.cfg.safety.start_tolerance_m:
             raise TrajectoryError(f"sample 0 is {err * 1e3:.3f} mm (joint space) from the current pose; "
@@ -545,6 +560,14 @@ class Cycle:
     def _rq_stop(self):
         if self.state == "running" or (self.state == "homing" and self.mode in ("traj", "homing")):
             self._controlled_stop()
+        elif self.state == "homing" and self.mode == "hold" and self.homed:
+            self._set_state("ready")          # homed, waiting for the move to X0: stay here
+        return {"state": self.state}
+
+    def _rq_abort_homing(self, message: str):
+        """The supervisor could not plan or send the move to X0 that ends homing."""
+        if self.state == "homing":
+            self._enter_fault(Fault("homing_failed", message))
         return {"state": self.state}
 
     def _rq_estop(self):

@@ -50,6 +50,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         ring = TelemetryRing.attach(ring_name, producer=True)
         hw = build_hardware(cfg, model)
         cycle = Cycle(cfg, model, hw, status=status, telemetry=ring)
+        cycle.plan_home_move_in_cycle = False        # the supervisor plans it: no stall in the cycle
         cycle.open()
         lc = cfg.loop
         warnings = []
