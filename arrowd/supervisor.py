@@ -389,18 +389,26 @@ class Supervisor:
             raise TrajectoryRefused(str(exc)) from exc
         shm, desc = share_trajectory(traj)
         rec_path = self._record_path(record) if record else None
+        if rec_path is not None:
+            # armed before the cycle starts the trajectory, trimmed to its first row below: started
+            # after the reply, the writer had already drained (and lost) the first rows
+            if self.writer.recording:
+                self.writer.stop()
+            self.writer.start(rec_path, dict(meta, config=self.config_path, dt=self.dt,
+                                             controller=self.status_block.snapshot()["controller_name"]))
+            self._run_record = {"path": str(rec_path)}
         try:
             result = self._request("run", {"shared": desc})
+        except BaseException:
+            if rec_path is not None:
+                self._run_record = None
+                self.writer.cancel()
+            raise
         finally:
             shm.close()
             shm.unlink()
         if rec_path is not None:
-            if self.writer.recording:
-                self.writer.stop()
-            self.writer.start(rec_path, dict(meta, config=self.config_path, dt=self.dt,
-                                             controller=self.status_block.snapshot()["controller_name"]),
-                              from_index=result.get("row_index"))
-            self._run_record = {"path": str(rec_path)}
+            self.writer.keep_from(result.get("row_index"))
             result["record"] = str(rec_path)
         if wait:
             self._wait_state(lambda st: st == "running", 1.0)

@@ -526,6 +526,35 @@ class TelemetryWriter:
             self._rec = {"path": path, "meta": dict(meta or {}), "chunks": [], "rows": 0, "lost": 0,
                          "first": None, "from": from_index, "started": time.time()}
 
+    def keep_from(self, index: int) -> None:
+        """Keep only rows from ring index ``index`` on in the open recording.
+
+        For a recording armed (``start`` without ``from_index``) before the cycle was asked to start
+        something, once its first row index is known: rows the writer drained before ``start`` was
+        called would otherwise be gone uncounted.  Rows before ``index`` already kept are dropped;
+        if ``index`` precedes the first kept row, the missing rows are counted as lost.
+        """
+        with self._lock:
+            rec = self._rec
+            if rec is None:
+                return
+            rec["from"] = int(index)
+            if rec["first"] is None:
+                return
+            if index < rec["first"]:
+                rec["lost"] += rec["first"] - int(index)
+                return
+            data = np.concatenate(rec["chunks"]) if rec["chunks"] else np.empty((0, self.layout.width))
+            data = data[int(index) - rec["first"]:]
+            rec["chunks"] = [data] if data.shape[0] else []
+            rec["rows"] = int(data.shape[0])
+            rec["first"] = int(index) if data.shape[0] else None
+
+    def cancel(self) -> None:
+        """Drop the open recording without writing a file (a run the cycle refused)."""
+        with self._lock:
+            self._rec = None
+
     def stop(self, *, fault: Any = None, until_index: int | None = None) -> RecordResult:
         """Drain, write the file, return what was written.
 
