@@ -1,0 +1,433 @@
+#!/usr/bin/env python3
+"""The real-time cycle's figures on this machine (issue 5: compute time, wake-up latency, overruns,
+missed feedback).
+
+Three cases, each in a fresh process paced by ``arrowd.loop.pacing.RealTimePacer`` at
+``loop.rate_hz`` with the daemon's real-time settings (SCHED_FIFO, mlockall, CPU affinity where
+permitted, a warning otherwise; GC frozen), one after the other in the same run:
+
+- ``floor``: an empty loop with the same pacer: the machine's own floor;
+- ``plant``: the daemon's ``Cycle`` with the soft plant stepped in process without a bus
+  (``arrowd.hardware.PlantHardware``);
+- ``can``: the daemon's ``Cycle`` over CANopen (``CanopenHardware``, ``drivers.Master``) against
+  ``arrow-sim --realtime`` in ANOTHER process, on python-can's ``udp_multicast`` inside a private
+  network namespace (ARCHITECTURE.md: the timing benchmark uses real time with the plant in its own
+  process).  The bench re-executes itself under ``unshare -n`` (lo up, 224.0.0.0/4 routed to lo);
+  never multicast in the host namespace.  Where namespaces are not permitted the case is skipped
+  with the reason.
+
+In ``plant`` and ``can`` the robot is enabled without homing (the plant's encoder offsets are known,
+as ``tests/cyclehelp.assume_homed`` does) and holds its pose under the configured controller for
+``--seconds`` (default 10); the figures cover that hold only.  The daemon's overrun fault
+(``safety.overrun_limit`` in ``overrun_window_cycles``) is lifted so the hold goes on however
+often the cycle overruns, and so is the missing-feedback fault (``safety.feedback_missing_cycles``):
+the worst window's overrun count is printed against the configured limit, missed TPDOs are counted.
+
+Compute time is ``Cycle.step``'s own measurement: from SYNC to the last RPDO sent, so over CAN it
+includes waiting for the six TPDOs from the other process.  Wake-up latency is how late the pacer
+started the cycle.  An overrun is a cycle whose work ran past the next deadline (that deadline is
+skipped).
+
+    bench/cycle_timing.py [--config FILE] [--seconds S] [--cases floor,plant,can] [--cpu N]
+                          [--sim-cpu N] [--json FILE]
+
+A benchmark: prints figures, never fails on a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+GROUP = "239.74.163.2"
+INSIDE_ENV = "ARROW_CYCLE_TIMING_NETNS"
+CASES = ("floor", "plant", "can")
+
+
+# ---------------------------------------------------------------------------------------------- config
+def bench_config(base: str, cpu: int | None, interface: str, rate_hz: float | None = None) -> str:
+    """A temporary configuration over ``base``: real-time pacing, no plant in process, zero encoder
+    offsets (known to the bench, so no homing), the overrun fault lifted, the bus on ``interface``."""
+    from arrowd.config import load_config
+
+    cfg = load_config(base)
+    win = cfg.safety.overrun_window_cycles
+    buses = cfg.buses.buses if cfg.buses is not None else ()
+    chans = ", ".join(f"{{name: {b.name}, interface: {interface}, channel: '{GROUP}', bitrate: {b.bitrate}, "
+                      f"fd: {str(b.fd).lower()}, record: null}}" for b in buses)
+    cpus = f", cpus: [{cpu}]" if cpu is not None else ""
+    rate = f", rate_hz: {rate_hz}" if rate_hz else ""
+    text = f"include: {Path(base).resolve()}\nloop: {{pacing: realtime, soft_plant: none{cpus}{rate}}}\n"
+    text += (f"safety: {{overrun_limit: {win + 1}, overrun_window_cycles: {win}, "
+             f"feedback_missing_cycles: 1000000000}}\n")
+    text += "plant: {encoder: {offsets_m: zero}}\n"
+    if chans:
+        text += f"buses: {{channels: [{chans}]}}\n"
+    f = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="cycle-timing-", delete=False)
+    f.write(text)
+    f.close()
+    return f.name
+
+
+# ---------------------------------------------------------------------------------------------- one case
+def _pct(a) -> dict:
+    import numpy as np
+
+    if len(a) == 0:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "max": round(float(np.max(a)), 1)}
+
+
+def _worst_window(flags, window: int) -> int:
+    import numpy as np
+
+    if len(flags) == 0:
+        return 0
+    c = np.concatenate([[0], np.cumsum(flags.astype(np.int64))])
+    if len(flags) <= window:
+        return int(c[-1])
+    return int(np.max(c[window:] - c[:-window]))
+
+
+def run_case(case: str, config: str, seconds: float, base_cfg) -> dict:
+    """Runs in its own process: the real-time settings apply to it alone."""
+    import logging
+
+    import numpy as np
+
+    from arrowd.config import load_config
+    from arrowd.loop.pacing import RealTimePacer, apply_realtime_settings, freeze_gc
+
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format="cycle_timing[%(process)d] %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("canopen").setLevel(logging.ERROR)
+    cfg = load_config(config)
+    lc = cfg.loop
+    period = lc.period_s
+    n = int(round(seconds / period))
+    out: dict = {"case": case, "rate_hz": lc.rate_hz, "seconds": seconds}
+    cyc = None
+    try:
+        if case != "floor":
+            from arrowd.loop.cycle import Cycle
+            from arrowd.loop.shared import StatusBlock
+            from arrowd.model import load_model
+
+            model = load_model(cfg)
+            if case == "plant":
+                from arrowd.hardware import PlantHardware
+                from sim_plant.dynamics import RobotPlant
+
+                plant = RobotPlant(model, cfg.plant, period)
+                hw = PlantHardware(plant)
+                offsets = -plant.encoder_offsets_m
+            else:
+                from arrowd.canopen_hw import CanopenHardware
+
+                hw = CanopenHardware.from_config(cfg, model)
+                offsets = np.zeros(model.n_joints)       # plant.encoder.offsets_m: zero (bench config)
+            status = StatusBlock(local=True, ring=n + int(5.0 / period))
+            cyc = Cycle(cfg, model, hw, status=status)
+            cyc.open()
+        warnings = apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
+        out["warnings"] = warnings
+        out["policy"] = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_OTHER: "SCHED_OTHER"}.get(
+            os.sched_getscheduler(0), str(os.sched_getscheduler(0)))
+        out["cpus"] = sorted(os.sched_getaffinity(0))
+        flags = np.zeros(n, dtype=bool)
+        pacer = RealTimePacer(period, lc.spin_s)
+        freeze_gc()
+        perf = time.perf_counter
+        if cyc is None:
+            lat = np.zeros(n)
+            comp = np.zeros(n)
+            pacer.start()
+            overran = False
+            for k in range(n):
+                latency = pacer.wait()
+                t0 = perf()
+                comp[k] = perf() - t0
+                lat[k] = latency
+                flags[k] = overran = pacer.finish()
+            out.update(cycles=n, missed_feedback=0, state="-")
+        else:
+            pacer.start()
+            overran = False
+
+            def run(cycles: int, until=None) -> int:
+                nonlocal overran
+                for k in range(cycles):
+                    latency = pacer.wait()
+                    cyc.step(latency, overran)
+                    overran = pacer.finish()
+                    if until is not None and until():
+                        return k + 1
+                return cycles
+
+            run(int(2.0 / period), lambda: cyc.state == "disabled")
+            if cyc.state != "disabled":
+                raise RuntimeError(f"the drives did not report in (state {cyc.state}, fault "
+                                   f"{cyc.fault and cyc.fault.message})")
+            cyc.offsets[:] = offsets
+            cyc.homed = True
+            cyc.safety.check_limits = True
+            cyc.submit("enable")
+            run(int(3.0 / period), lambda: cyc.state == "ready")
+            if cyc.state != "ready":
+                raise RuntimeError(f"the drives did not enable (state {cyc.state}, fault "
+                                   f"{cyc.fault and cyc.fault.message})")
+            run(int(0.2 / period))                          # settle the hold
+            k0, miss0, over0 = status._k, cyc.missed_feedback, cyc.overruns
+            bus = np.zeros((n, 2))        # per cycle: sending (SYNC + RPDOs), collecting the TPDOs
+            acc = [0.0, 0.0]
+            if case == "can":
+                m = hw.master
+                for name, slot in (("send_sync", 0), ("send_commands", 0), ("collect_feedback", 1)):
+                    fn = getattr(m, name)
+
+                    def timed(*a, _fn=fn, _slot=slot):
+                        t0 = perf()
+                        try:
+                            return _fn(*a)
+                        finally:
+                            acc[_slot] += perf() - t0
+                    setattr(m, name, timed)
+            for k in range(n):
+                latency = pacer.wait()
+                cyc.step(latency, overran)
+                flags[k] = overran = pacer.finish()
+                bus[k] = acc
+                acc[0] = acc[1] = 0.0
+            if case == "can":
+                out["send_us"] = _pct(bus[:, 0] * 1e6)
+                out["collect_feedback_us"] = _pct(bus[:, 1] * 1e6)
+            k1 = status._k
+            comp = status.compute_us[k0:k1] * 1e-6
+            lat = status.latency_us[k0:k1] * 1e-6
+            out.update(cycles=k1 - k0, missed_feedback=cyc.missed_feedback - miss0, state=cyc.state,
+                       fault=cyc.fault and cyc.fault.message, overruns_counted=cyc.overruns - over0,
+                       hold_error_um=float(np.max(np.abs(cyc.q - cyc.q_d)) * 1e6))
+            if case == "can":
+                m = hw.master
+                out["stale_frames"] = m.stale_frames
+        out["compute_us"] = _pct(np.asarray(comp) * 1e6)
+        out["latency_us"] = _pct(np.asarray(lat) * 1e6)
+        out["overruns"] = int(flags.sum())
+        out["skipped_deadlines"] = pacer.skipped
+        out["overrun_rate"] = float(flags.mean()) if n else 0.0
+        win = base_cfg["overrun_window_cycles"]
+        out["worst_window_overruns"] = _worst_window(flags, win)
+        out["overrun_window_cycles"] = win
+        out["overrun_limit_configured"] = base_cfg["overrun_limit"]
+    except Exception as exc:  # noqa: BLE001 - reported as the case's result, the run goes on
+        out["error"] = f"{type(exc).__name__}: {exc}"
+    finally:
+        if cyc is not None:
+            try:
+                cyc.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- orchestration
+def _netns_problem() -> str | None:
+    if not shutil.which("unshare") or not shutil.which("ip"):
+        return "unshare or ip not installed"
+    r = subprocess.run(["unshare", "-n", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"private network namespaces not permitted here: {r.stderr.strip()}"
+    try:
+        import msgpack  # noqa: F401
+    except ImportError:
+        return "msgpack not installed (python-can's udp_multicast needs it)"
+    return None
+
+
+def _child(case: str, args, config: str, base_cfg: dict) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--run-case", case, "--config-file", config,
+           "--seconds", str(args.seconds), "--base-safety", json.dumps(base_cfg)]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
+                       timeout=args.seconds * 3 + 120)
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("CASE ")]
+    if not lines:
+        return {"case": case, "error": f"no result (rc {r.returncode}): {r.stderr.strip()[-1500:]}"}
+    res = json.loads(lines[-1][5:])
+    if r.stderr.strip():
+        res["stderr"] = r.stderr.strip()[-1500:]
+    return res
+
+
+def _can_case(args, config: str, base_cfg: dict) -> dict:
+    """arrow-sim --realtime in its own process (pinned to --sim-cpu), then the cycle."""
+    sim = subprocess.Popen([sys.executable, "-m", "sim_plant.cli", "--config", config, "--interface",
+                            "udp_multicast", "--channel", GROUP, "--realtime"],
+                           cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    sim_info: dict = {}
+    try:
+        sim_info["banner"] = sim.stderr.readline().strip()
+        if args.sim_cpu is not None:
+            try:
+                os.sched_setaffinity(sim.pid, {args.sim_cpu})
+                sim_info["cpus"] = [args.sim_cpu]
+            except OSError as exc:
+                sim_info["warning"] = f"cannot pin arrow-sim to CPU {args.sim_cpu}: {exc}"
+        if args.sim_priority:
+            try:
+                os.sched_setscheduler(sim.pid, os.SCHED_FIFO, os.sched_param(args.sim_priority))
+                sim_info["policy"] = f"SCHED_FIFO {args.sim_priority}"
+            except OSError as exc:
+                sim_info["policy"] = f"default ({exc})"
+        if sim.poll() is not None:
+            return {"case": "can", "error": f"arrow-sim exited: {sim.stderr.read()[-1500:]}"}
+        res = _child("can", args, config, base_cfg)
+    finally:
+        sim.terminate()
+        try:
+            _, err = sim.communicate(timeout=5)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            _, err = sim.communicate()
+        if err and err.strip():
+            sim_info["stderr"] = err.strip()[-800:]
+    res["arrow_sim"] = sim_info
+    return res
+
+
+def orchestrate(args) -> dict:
+    from arrowd.config import load_config
+
+    base = load_config(args.config)
+    base_cfg = {"overrun_limit": base.safety.overrun_limit,
+                "overrun_window_cycles": base.safety.overrun_window_cycles}
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    results = {"config": args.config, "seconds": args.seconds, "cases": {}, "host": os.uname().nodename,
+               "cpus_online": os.cpu_count(), "netns": bool(os.environ.get(INSIDE_ENV))}
+    config = bench_config(args.config, args.cpu, "udp_multicast", args.rate)
+    try:
+        for case in cases:
+            if case == "can":
+                if not os.environ.get(INSIDE_ENV):
+                    results["cases"]["can"] = {"case": "can", "skipped": args.can_skip_reason or
+                                               "not inside a private network namespace"}
+                    continue
+                results["cases"]["can"] = _can_case(args, config, base_cfg)
+            else:
+                results["cases"][case] = _child(case, args, config, base_cfg)
+    finally:
+        os.unlink(config)
+    return results
+
+
+def print_table(res: dict) -> None:
+    rate = next((r["rate_hz"] for r in res["cases"].values() if "rate_hz" in r), float("nan"))
+    print(f"cycle timing at {rate:g} Hz, {res['seconds']:g} s per case, "
+          f"{res['cpus_online']} CPUs; config {res['config']}")
+    head = (f"{'case':<7}{'cycles':>8}  {'compute us p50/p99/max':>24}  {'latency us p50/p99/max':>24}"
+            f"{'overruns':>10}{'rate':>8}{'worst 1 win':>12}{'missed fb':>10}")
+    print(head)
+    for name, r in res["cases"].items():
+        if "skipped" in r or "error" in r:
+            print(f"{name:<7}  {'skipped: ' + r['skipped'] if 'skipped' in r else 'error: ' + r['error']}")
+            continue
+        c, lt = r["compute_us"], r["latency_us"]
+        print(f"{name:<7}{r['cycles']:>8}  {c['p50']:>8.1f}/{c['p99']:>7.1f}/{c['max']:>7.0f}  "
+              f"{lt['p50']:>8.1f}/{lt['p99']:>7.1f}/{lt['max']:>7.0f}{r['overruns']:>10}"
+              f"{100 * r['overrun_rate']:>7.2f}%{r['worst_window_overruns']:>12}{r['missed_feedback']:>10}")
+    for name, r in res["cases"].items():
+        notes = []
+        if r.get("policy"):
+            notes.append(f"{r['policy']} on CPUs {r.get('cpus')}")
+        for w in r.get("warnings", []):
+            notes.append("warning: " + w)
+        if r.get("state") not in (None, "-"):
+            notes.append(f"end state {r['state']}" + (f" (fault: {r['fault']})" if r.get("fault") else "")
+                         + f", hold error {r.get('hold_error_um', float('nan')):.2f} um")
+        if "worst_window_overruns" in r:
+            notes.append(f"worst {r['overrun_window_cycles']}-cycle window {r['worst_window_overruns']} overruns "
+                         f"(the daemon faults at {r['overrun_limit_configured']})")
+        if "collect_feedback_us" in r:
+            a, b = r["send_us"], r["collect_feedback_us"]
+            notes.append(f"in compute: sending SYNC + RPDOs p50 {a['p50']} us, waiting for and reading the "
+                         f"TPDOs p50 {b['p50']} us (p99 {b['p99']})")
+        if "stale_frames" in r:
+            notes.append(f"late TPDOs (stale) {r['stale_frames']}")
+        if "arrow_sim" in r:
+            notes.append(f"arrow-sim: {r['arrow_sim'].get('policy', 'default policy')}, CPUs "
+                         f"{r['arrow_sim'].get('cpus', 'any')}")
+        if notes:
+            print(f"  {name}: " + "; ".join(notes))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", default=str(ROOT / "config" / "arrow.yaml"))
+    p.add_argument("--seconds", type=float, default=10.0, help="hold time measured per case")
+    p.add_argument("--cases", default=",".join(CASES))
+    p.add_argument("--rate", type=float, default=None, help="loop.rate_hz override (default: the config's)")
+    p.add_argument("--cpu", type=int, default=1, help="CPU the cycle is pinned to (-1: no pinning)")
+    p.add_argument("--sim-cpu", type=int, default=0, help="CPU arrow-sim is pinned to (-1: no pinning)")
+    p.add_argument("--sim-priority", type=int, default=70,
+                   help="SCHED_FIFO priority of arrow-sim (0: default policy), below the cycle's")
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--run-case", help=argparse.SUPPRESS)
+    p.add_argument("--config-file", help=argparse.SUPPRESS)
+    p.add_argument("--base-safety", help=argparse.SUPPRESS)
+    p.add_argument("--can-skip-reason", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.cpu is not None and args.cpu < 0:
+        args.cpu = None
+    if args.sim_cpu is not None and args.sim_cpu < 0:
+        args.sim_cpu = None
+
+    if args.run_case:
+        res = run_case(args.run_case, args.config_file, args.seconds, json.loads(args.base_safety))
+        print("CASE " + json.dumps(res), flush=True)
+        return 0
+
+    if args.json:
+        args.json = str(Path(args.json).resolve())
+    args.config = str(Path(args.config).resolve())
+    wants_can = "can" in args.cases.split(",")
+    if wants_can and not os.environ.get(INSIDE_ENV) and not args.can_skip_reason:
+        problem = _netns_problem()
+        if problem is None:
+            fwd = ["--config", args.config, "--seconds", str(args.seconds), "--cases", args.cases,
+                   "--cpu", str(-1 if args.cpu is None else args.cpu),
+                   "--sim-cpu", str(-1 if args.sim_cpu is None else args.sim_cpu),
+                   "--sim-priority", str(args.sim_priority)] + (["--json", args.json] if args.json else []) \
+                + (["--rate", str(args.rate)] if args.rate else [])
+            inner = " ".join(_quote(a) for a in [sys.executable, str(Path(__file__).resolve())] + fwd)
+            cmd = f"ip link set lo up; ip route add 224.0.0.0/4 dev lo; exec {inner}"
+            env = dict(os.environ, **{INSIDE_ENV: "1"})
+            return subprocess.call(["unshare", "-n", "sh", "-c", cmd], env=env, cwd=ROOT)
+        args.can_skip_reason = problem
+    res = orchestrate(args)
+    print_table(res)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+def _quote(s: str) -> str:
+    import shlex
+
+    return shlex.quote(s)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
