@@ -94,8 +94,9 @@ class Supervisor:
                         log.warning("cycle: %s", w)
                     break
                 if msg[0] == "exit":
-                    raise RuntimeError(f"the cycle process failed to start: {msg[1].get('error')}\n"
-                                       f"{msg[1].get('traceback', '')}")
+                    tb = msg[1].get("traceback")
+                    raise RuntimeError(f"the cycle process failed to start: {msg[1].get('error')}"
+                                       + (f"\n{tb}" if tb else ""))
                 self._handle_message(msg)
             elif not self._process.is_alive():
                 raise RuntimeError(f"the cycle process exited during start-up (code {self._process.exitcode})")

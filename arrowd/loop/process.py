@@ -111,10 +111,17 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                 break
         conn.send(("exit", {"cycles": cycle.cycles, "state": cycle.state}))
     except Exception as exc:  # noqa: BLE001 - reported to the supervisor, then the drives go off
-        log.exception("cycle process failed")
+        from arrowd.errors import ArrowdError
+        from drivers.errors import CanopenError
+
+        expected = isinstance(exc, (ArrowdError, CanopenError))
+        if expected:            # a bus that cannot open, a drive that does not boot: one clear line
+            log.error("%s", exc)
+        else:
+            log.exception("cycle process failed")
         try:
-            conn.send(("exit", {"error": f"{type(exc).__name__}: {exc}",
-                                "traceback": traceback.format_exc()}))
+            conn.send(("exit", {"error": str(exc) if expected else f"{type(exc).__name__}: {exc}",
+                                "traceback": "" if expected else traceback.format_exc()}))
         except Exception:  # noqa: BLE001
             pass
     finally:
