@@ -65,6 +65,7 @@ def prepare_samples(model, samples, dt: float, start=None, approach_s: float | N
 
 
 def approach_duration(model, start, target, speed_m_s: float = 0.1, minimum_s: float = 0.5) -> float:
-    """A gentle duration for a planned approach: the largest joint travel at ``speed_m_s`` average."""
+    """A gentle duration for a planned approach: the largest joint travel covered at an average
+    ``speed_m_s`` (the quintic's peak is 1.875 times its average), at least ``minimum_s``."""
     dq = np.abs(model.inverse_kinematics(np.asarray(target)) - model.inverse_kinematics(np.asarray(start)))
-    return float(max(minimum_s, 1.875 * dq.max() / speed_m_s / 1.875 * 1.0))
+    return float(max(minimum_s, dq.max() / speed_m_s))
