@@ -286,3 +286,19 @@ def test_controller_switch_refused_while_running():
     rid = cyc.submit("set_controller", name="pd")
     cyc.step()
     assert not reply(cyc, rid)[1] and cyc.controller_name == "l1"
+
+
+def test_an_exception_in_the_cycle_is_a_fault_with_quick_stop():
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+
+    def broken(*a, **k):
+        raise ZeroDivisionError("controller blew up")
+    cyc.controllers[cyc.controller_name].step = broken
+    cyc.step()
+    assert cyc.state == "fault" and cyc.fault.kind == "cycle_exception"
+    assert "ZeroDivisionError: controller blew up" in cyc.fault.message
+    assert np.all(cyc.force == 0.0)
+    cyc.step()
+    assert np.all(cyc.controlword == 0x0002)          # quick stop to every drive
+    assert_no_further_motion(cyc, plant)
