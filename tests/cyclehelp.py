@@ -64,3 +64,13 @@ def reply(cyc, rid):
         if r[0] == rid:
             return r
     raise AssertionError(f"no reply to request {rid}")
+
+
+def assert_no_further_motion(cyc, plant, settle=3000, window=1000, tol=5e-6):
+    """After ``settle`` cycles, the carriages move less than ``tol`` over ``window`` cycles."""
+    for _ in range(settle):
+        cyc.step()
+    q = plant.q.copy()
+    for _ in range(window):
+        cyc.step()
+    assert np.max(np.abs(plant.q - q)) < tol

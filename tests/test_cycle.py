@@ -4,7 +4,8 @@ trajectories, and each safety fault with its reaction."""
 import numpy as np
 import pytest
 
-from cyclehelp import assume_homed, enable_and_hold, plant_cycle, reply, run_until
+from cyclehelp import (assert_no_further_motion, assume_homed, enable_and_hold, plant_cycle,
+                       reply, run_until)
 
 
 def test_configured_then_disabled_with_brakes_holding():
@@ -153,21 +154,7 @@ def fault_scenario(cause, extra="", cycles=3000, moving=False):
     return cyc, plant, hw, n
 
 
-def assert_no_further_motion(cyc, plant, settle=3000, window=1000, tol=5e-6):
-    for _ in range(settle):
-        cyc.step()
-    q = plant.q.copy()
-    for _ in range(window):
-        cyc.step()
-    assert np.max(np.abs(plant.q - q)) < tol
-
-
-def test_following_error_from_a_seized_carriage_stops_in_control():
-    def seize(cyc, plant, hw):
-        hw.fail_brake = True
-        plant.brake_force_n_override = None
-        hw.seized = 2
-
+def test_following_error_from_a_slipped_encoder_at_rest_holds_in_control():
     def cause(cyc, plant, hw):
         plant.encoder_offsets_m[2] += 0.004    # carriage 3's encoder slips by 4 mm
     cyc, plant, hw, n = fault_scenario(cause)

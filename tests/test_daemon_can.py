@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from cyclehelp import assume_homed, reply, run_until, sim_config
+from cyclehelp import assert_no_further_motion, assume_homed, reply, run_until, sim_config
 
 sys.path.insert(0, str(ROOT / "bench"))
 
@@ -80,15 +80,6 @@ def enabled_can_cycle(extra: str = ""):
     return cyc, hw, plant
 
 
-def settle_and_check_still(cyc, plant, settle=1500, window=1000, tol=5e-6):
-    for _ in range(settle):
-        cyc.step()
-    q = plant.q.copy()
-    for _ in range(window):
-        cyc.step()
-    assert np.max(np.abs(plant.q - q)) < tol
-
-
 def test_lost_drive_heartbeat_is_a_fault_with_quick_stop():
     cyc, hw, plant = enabled_can_cycle()
     try:
@@ -102,7 +93,7 @@ def test_lost_drive_heartbeat_is_a_fault_with_quick_stop():
         cyc.step()
         cyc.step()
         assert all(d.braked for d in hw.plant.drives)
-        settle_and_check_still(cyc, plant)
+        assert_no_further_motion(cyc, plant, settle=1500)
     finally:
         cyc.shutdown()
 
@@ -122,7 +113,7 @@ def test_emcy_from_a_drive_is_a_fault_naming_drive_and_code(monkeypatch):
         assert "over-current" in events[0][1]["message"]
         assert events[0][1]["values"]["code"] == "0x2310"
         assert cyc.drive_target == "quick_stop"
-        settle_and_check_still(cyc, plant, tol=2e-5)
+        assert_no_further_motion(cyc, plant, settle=1500, tol=2e-5)
     finally:
         cyc.shutdown()
 
