@@ -205,6 +205,7 @@ class Master:
         self._max_permille = np.array([float(d.max_torque_permille) for d in self.drives])
         self._torque_f = np.zeros(n)
         self._torque = np.zeros(n, dtype=np.int64)
+        self._nan = np.zeros(n, dtype=bool)
         self._last_cw = np.zeros(n, dtype=np.int64)
         self._has_velocity = any(0x606C in p.objects for d in self.drives for p in d.tpdos)
         self._has_inputs = any(0x60FD in p.objects for d in self.drives for p in d.tpdos)
@@ -362,12 +363,14 @@ class Master:
         clipped to 0x6072 and packed as i16. The drives apply them at the next SYNC."""
         tq = self._torque_f
         np.multiply(force_n, self._permille_per_n, out=tq)
-        np.nan_to_num(tq, copy=False, nan=0.0)
+        nan = np.isnan(tq, out=self._nan)
+        if nan.any():                      # NaN -> 0; +-Inf are clipped to 0x6072 below
+            tq[nan] = 0.0
         np.clip(tq, -self._max_permille, self._max_permille, out=tq)
         np.rint(tq, out=tq)
         self._torque[:] = tq
         self._last_cw[:] = controlword
-        cw, t = self._last_cw, self._torque
+        cw, t = self._last_cw.tolist(), self._torque.tolist()
         for port, msg, st, kinds, i in self._rpdo:
             if kinds == (0, 1):
                 st.pack_into(msg.data, 0, cw[i], t[i])
