@@ -18,7 +18,9 @@ Two passes over the same scenario (same seed, same cycles):
 2. **cProfile**: the same run under cProfile, the top functions by own time (cProfile's own
    overhead inflates small functions: read it for the ranking, pass 1 for the figures).
 
-Also prints simulated seconds per wall second (pass 1, cycles only, homing included).
+Also prints simulated seconds per wall second (pass 1, cycles only, homing included) and a
+fingerprint of the run (sha256 of every cycle's measured q and commanded force): a change that
+only makes the run faster leaves it unchanged.
 
     bench/lockstep_profile.py [--config FILE] [--traj-s S] [--telemetry|--no-telemetry]
                               [--no-cprofile] [--top N] [--json FILE]
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import hashlib
 import json
 import os
 import pstats
@@ -152,6 +155,7 @@ def timed_pass(args) -> dict:
     # send_sync runs inside hw.begin_cycle before process_pending; the master timer covers it only
     perf = time.perf_counter
     wall = [0.0]
+    digest = hashlib.sha256()
 
     def step():
         t0 = perf()
@@ -159,6 +163,8 @@ def timed_pass(args) -> dict:
         dt = perf() - t0
         wall[0] += dt
         T.close_cycle(dt)
+        digest.update(cyc.q.tobytes())
+        digest.update(cyc.force.tobytes())
 
     try:
         n_home, n_traj = scenario(cyc, model, args.traj_s, step)
@@ -172,6 +178,9 @@ def timed_pass(args) -> dict:
     for phase, sl in (("all", slice(0, k)), ("trajectory", slice(max(k - n_traj, 0), k))):
         out[phase] = {s: {"median_us": float(np.median(T.rows[s][sl]) * 1e6),
                           "mean_us": float(np.mean(T.rows[s][sl]) * 1e6)} for s in STAGES + ("total",)}
+    #: sha256 of every cycle's measured q and commanded force: equal before and after a change
+    #: that only makes the run faster
+    out["fingerprint"] = digest.hexdigest()[:16]
     out["final_q"] = cyc.q.tolist()
     out["final_force"] = cyc.force.tolist()
     return out
@@ -219,7 +228,8 @@ def main(argv=None) -> int:
     res["timed"] = t = timed_pass(args)
     print(f"lockstep over CAN, in process: {t['cycles']} cycles ({t['homing_cycles']} homing, "
           f"{t['trajectory_cycles']} reference trajectory), {t['wall_s']:.2f} s wall, "
-          f"{t['sim_s_per_wall_s']:.3f} simulated s per wall s")
+          f"{t['sim_s_per_wall_s']:.3f} simulated s per wall s; run fingerprint {t['fingerprint']} "
+          f"(q and force of every cycle)")
     print(f"{'stage (us per cycle)':<22}{'median all':>12}{'mean all':>10}{'median traj':>13}{'mean traj':>11}")
     for s in STAGES + ("total",):
         a, b = t["all"][s], t["trajectory"][s]
