@@ -57,7 +57,8 @@ CASES = ("floor", "plant", "can")
 
 
 # ---------------------------------------------------------------------------------------------- config
-def bench_config(base: str, cpu: int | None, interface: str, rate_hz: float | None = None) -> str:
+def bench_config(base: str, cpu: int | None, interface: str, rate_hz: float | None = None,
+                 feedback_timeout_us: float | None = None) -> str:
     """A temporary configuration over ``base``: real-time pacing, no plant in process, zero encoder
     offsets (known to the bench, so no homing), the overrun fault lifted, the bus on ``interface``."""
     from arrowd.config import load_config
@@ -69,6 +70,7 @@ def bench_config(base: str, cpu: int | None, interface: str, rate_hz: float | No
                       f"fd: {str(b.fd).lower()}, record: null}}" for b in buses)
     cpus = f", cpus: [{cpu}]" if cpu is not None else ""
     rate = f", rate_hz: {rate_hz}" if rate_hz else ""
+    rate += f", feedback_timeout_us: {feedback_timeout_us}" if feedback_timeout_us else ""
     text = f"include: {Path(base).resolve()}\nloop: {{pacing: realtime, soft_plant: none{cpus}{rate}}}\n"
     text += (f"safety: {{overrun_limit: {win + 1}, overrun_window_cycles: {win}, "
              f"feedback_missing_cycles: 1000000000}}\n")
@@ -118,7 +120,9 @@ def run_case(case: str, config: str, seconds: float, base_cfg) -> dict:
     lc = cfg.loop
     period = lc.period_s
     n = int(round(seconds / period))
-    out: dict = {"case": case, "rate_hz": lc.rate_hz, "seconds": seconds}
+    out: dict = {"case": case, "rate_hz": lc.rate_hz, "seconds": seconds,
+                 "feedback_timeout_us": lc.feedback_timeout_s * 1e6, "spin_us": lc.spin_s * 1e6,
+                 "priority": lc.priority, "lock_memory": lc.lock_memory}
     cyc = None
     try:
         if case != "floor":
@@ -317,7 +321,7 @@ def orchestrate(args) -> dict:
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     results = {"config": args.config, "seconds": args.seconds, "cases": {}, "host": os.uname().nodename,
                "cpus_online": os.cpu_count(), "netns": bool(os.environ.get(INSIDE_ENV))}
-    config = bench_config(args.config, args.cpu, "udp_multicast", args.rate)
+    config = bench_config(args.config, args.cpu, "udp_multicast", args.rate, args.feedback_timeout_us)
     try:
         for case in cases:
             if case == "can":
@@ -379,6 +383,8 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=10.0, help="hold time measured per case")
     p.add_argument("--cases", default=",".join(CASES))
     p.add_argument("--rate", type=float, default=None, help="loop.rate_hz override (default: the config's)")
+    p.add_argument("--feedback-timeout-us", type=float, default=None,
+                   help="loop.feedback_timeout_us override (default: the config's)")
     p.add_argument("--cpu", type=int, default=1, help="CPU the cycle is pinned to (-1: no pinning)")
     p.add_argument("--sim-cpu", type=int, default=0, help="CPU arrow-sim is pinned to (-1: no pinning)")
     p.add_argument("--sim-priority", type=int, default=70,
@@ -410,7 +416,8 @@ def main(argv=None) -> int:
                    "--cpu", str(-1 if args.cpu is None else args.cpu),
                    "--sim-cpu", str(-1 if args.sim_cpu is None else args.sim_cpu),
                    "--sim-priority", str(args.sim_priority)] + (["--json", args.json] if args.json else []) \
-                + (["--rate", str(args.rate)] if args.rate else [])
+                + (["--rate", str(args.rate)] if args.rate else []) \
+                + (["--feedback-timeout-us", str(args.feedback_timeout_us)] if args.feedback_timeout_us else [])
             inner = " ".join(_quote(a) for a in [sys.executable, str(Path(__file__).resolve())] + fwd)
             cmd = f"ip link set lo up; ip route add 224.0.0.0/4 dev lo; exec {inner}"
             env = dict(os.environ, **{INSIDE_ENV: "1"})
