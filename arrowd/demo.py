@@ -28,6 +28,7 @@ REFERENCE = ROOT / "examples" / "reference.yaml"
 START_TIMEOUT_S = 120.0
 MOTION_TIMEOUT_S = 600.0
 RUNS = (("extended_l1", "extended L1"), ("l1", "L1"))
+SETTLE_S = 2.0          #: simulated seconds a controller holds X0 before its run
 
 
 class DemoError(Exception):
@@ -124,6 +125,19 @@ def wait_motion(client, busy: str, bar: Progress) -> dict:
         f = st.get("fault") or {}
         raise DemoError(f"{busy} ended in state {st['state']}: {f.get('kind')}: {f.get('message')}")
     return st
+
+
+def hold_cycles(client, seconds: float, bar: Progress) -> None:
+    """Wait until the cycle counter has advanced by ``seconds`` of simulated time."""
+    st = client.call("status")
+    rate, c0 = st["cycle"]["rate_hz"], st["cycle"]["cycles"]
+    need = int(round(seconds * rate))
+    deadline = time.monotonic() + MOTION_TIMEOUT_S
+    while (done := client.call("status")["cycle"]["cycles"] - c0) < need:
+        bar.update(done / need)
+        if time.monotonic() > deadline:
+            raise DemoError(f"the cycle did not advance {seconds:g} s in {MOTION_TIMEOUT_S:.0f} s")
+        time.sleep(0.1)
 
 
 # ------------------------------------------------------------------ the runs
@@ -237,6 +251,11 @@ def main(argv: list[str] | None = None) -> int:
 
         for name, label in RUNS:
             client.call("set_controller", {"name": name})
+            # the new controller takes over at rest; let it settle for a fixed simulated time so
+            # that each run starts from the same state whatever the wall clock did meanwhile
+            bar = Progress(f"{label} holds X0")
+            hold_cycles(client, SETTLE_S, bar)
+            bar.done(f"{SETTLE_S:g} s (simulated)")
             path = out / f"{name}.npz"
             bar = Progress(f"run, {label}")
             res = client.call("run", dict(params, record=str(path)))
