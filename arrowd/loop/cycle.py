@@ -222,9 +222,14 @@ class Cycle:
 
     # ------------------------------------------------------------------ drives
     def _drives_enabled(self, sw: np.ndarray) -> bool:
-        return bool(np.all(sw & 0x6F == 0x27))
+        for s in sw.tolist():          # six Python ints: cheaper than three numpy temporaries
+            if s & 0x6F != 0x27:
+                return False
+        return True
 
     def _check_drive_states(self, sw: np.ndarray, enabled: bool) -> Fault | None:
+        if enabled and not self._enable_deadline:
+            return None                # every drive in OPERATION ENABLED: none in FAULT, nothing to do
         faulted = (sw & 0x4F) == 0x08
         if faulted.any() and self.state not in ("fault", "estop"):
             i = int(np.argmax(faulted))
@@ -617,7 +622,7 @@ class Cycle:
         if self.telemetry is not None:
             self._fill_row(self.telemetry.slot(), compute_s, latency_s)
             self.telemetry.commit()
-        if self.cycles % self.cfg.loop.status_every and self.events == deque():
+        if self.cycles % self.cfg.loop.status_every and not self.events:
             return
         v = st.views
         st.begin()
@@ -649,7 +654,7 @@ class Cycle:
         st.end()
 
     def _fill_row(self, r: np.ndarray, compute_s: float, latency_s: float) -> None:
-        L = self.layout
+        L = self.layout.groups     # name -> slice (a plain dict: no method call per column)
         r[L["t"]] = self.cycles * self.dt
         r[L["q"]] = self.q
         r[L["qd"]] = self.q_d
