@@ -14,7 +14,8 @@ Two passes over the same scenario (same seed, same cycles):
    (``send_sync``, ``collect_feedback``, ``send_commands``, ``poll_events``), controller
    (``step`` of the active controller and the velocity estimator), safety (``SafetyMonitor``), status
    and telemetry (``Cycle._publish``), and the rest of ``Cycle.step`` (bookkeeping: reference,
-   state machine, controlwords).  Medians and means per cycle, in us.
+   state machine, controlwords).  Medians and means per cycle, in us.  Replies and events are
+   drained every ``loop.command_every`` cycles, outside the timing, as the cycle process does.
 2. **cProfile**: the same run under cProfile, the top functions by own time (cProfile's own
    overhead inflates small functions: read it for the ranking, pass 1 for the figures).
 
@@ -99,6 +100,14 @@ def scenario(cyc, model, traj_s: float, step):
     return k + 5, n
 
 
+def drain(cyc) -> None:
+    """What the cycle process does between cycles (``arrowd.loop.process``): every
+    ``loop.command_every`` cycles it hands replies and events to the supervisor."""
+    if cyc.cycles % cyc.cfg.loop.command_every == 0:
+        cyc.replies.clear()
+        cyc.events.clear()
+
+
 class Timers:
     """Per-cycle accumulators; wrappers add their elapsed time into the current cycle's slot."""
 
@@ -165,6 +174,7 @@ def timed_pass(args) -> dict:
         T.close_cycle(dt)
         digest.update(cyc.q.tobytes())
         digest.update(cyc.force.tobytes())
+        drain(cyc)
 
     try:
         n_home, n_traj = scenario(cyc, model, args.traj_s, step)
@@ -194,6 +204,7 @@ def cprofile_pass(args) -> dict:
         prof.enable()
         cyc.step()
         prof.disable()
+        drain(cyc)
 
     try:
         n_home, n_traj = scenario(cyc, model, args.traj_s, step)
