@@ -57,6 +57,7 @@ class Supervisor:
         self._conn = None
         self._stopping = threading.Event()
         self._stopped = threading.Event()
+        self._reader_thread: threading.Thread | None = None
         self._exit_info: dict | None = None
         self.server: Server | None = None
 
@@ -102,7 +103,8 @@ class Supervisor:
                 raise RuntimeError(f"the cycle process exited during start-up (code {self._process.exitcode})")
         else:
             raise RuntimeError("the cycle process did not start in time")
-        threading.Thread(target=self._reader, name="arrowd-pipe", daemon=True).start()
+        self._reader_thread = threading.Thread(target=self._reader, name="arrowd-pipe", daemon=True)
+        self._reader_thread.start()
         self._wait_state(lambda s: s not in ("init", "configured"), 10.0)
 
     def stop(self) -> None:
@@ -124,6 +126,11 @@ class Supervisor:
                     log.error("the cycle process did not stop in %.0f s; terminating it", SHUTDOWN_TIMEOUT_S)
                     self._process.terminate()
                     self._process.join(5)
+            # the cycle's last events (trajectory_done: a recording to write) are handled by the
+            # pipe reader; it ends at the exit message or EOF.  Without this join the process
+            # could exit while the reader was still writing the run file (it never appeared).
+            if self._reader_thread is not None:
+                self._reader_thread.join(SHUTDOWN_TIMEOUT_S)
         finally:
             try:
                 if self.server is not None:
