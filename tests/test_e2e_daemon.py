@@ -794,6 +794,8 @@ def test_watch(homed):
 def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
     go_home_pose(homed)
     out = tmp_path / "estop.csv"
+    sub = Client(homed.socket, timeout=10)
+    sub.call("subscribe", {"topics": ["fault"]})
     p = ctl(homed, "run", EXAMPLES / "reference.yaml", "--record", out, "--no-wait")
     assert p.returncode == 0 and p.stdout.strip() == "run: accepted"
     # let it record a little (still in the file's first 0.5 s at rest), then emergency stop
@@ -804,7 +806,11 @@ def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
     p = ctl(homed, "estop")
     assert p.returncode == 0 and p.stdout.strip() == "estop: state estop"
     st = assert_serving(homed, "estop")
-    assert st["fault"]["kind"] == "estop" and st["homed"] is True
+    assert st["fault"] == {"kind": "estop", "drive": None, "message": "emergency stop requested"}
+    assert st["homed"] is True
+    note = sub.next_notification(10.0)
+    assert note == ("fault", st["fault"]), note
+    sub.close()
     p, err = ctl_json(homed, "move", 0, 0, -0.3, 0)
     assert p.returncode == 1 and err["error"]["code"] == -32001 and "reset first" in p.stderr
     p = ctl(homed, "home")
@@ -830,9 +836,52 @@ def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
     assert p.returncode == 0 and p.stdout.strip() == "reset: state disabled"
     st = assert_serving(homed, "disabled")
     assert st["fault"] is None and st["homed"] is True
-    p = ctl(homed, "enable")
+    # home again with wait: the call returns the final status when homing is over, while other
+    # connections are answered meanwhile
+    box: dict = {}
+
+    def home_wait():
+        try:
+            box["result"] = rpc(homed, "home", {"wait": True}, timeout=MOTION_TIMEOUT_S)
+        except Exception as exc:  # noqa: BLE001 - reported below
+            box["error"] = exc
+
+    th = threading.Thread(target=home_wait)
+    th.start()
+    seen = set()
+    while th.is_alive():
+        seen.add(status(homed)["state"])
+        time.sleep(0.1)
+    th.join()
+    assert "error" not in box, box
+    assert "homing" in seen, seen
+    st = box["result"]
+    assert st["state"] == "ready" and st["homed"] is True and st["fault"] is None
+    assert st["pose"] == pytest.approx(X0, abs=2e-5)
+    assert assert_serving(homed, "ready")["homed"] is True
+
+
+def test_sigterm_while_running_stops_and_writes_the_recording(homed, tmp_path):
+    """The last test: SIGTERM during a recorded run ends the motion, writes the file, exits 0."""
+    out = tmp_path / "sigterm.csv"
+    p, res = ctl_json(homed, "run", EXAMPLES / "reference.yaml", "--record", out, "--no-wait")
     assert p.returncode == 0, p.stderr
-    st = wait_state(homed, lambda s: s == "ready", 30)
-    # back where the estop left it, and able to move again
-    go_home_pose(homed)
-    assert assert_serving(homed, "ready")["pose"] == pytest.approx(X0, abs=2e-4)
+    deadline = time.monotonic() + 60
+    while ((status(homed).get("progress") or {}).get("done") or 0) < 5000:   # into move 1
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    rc = homed.terminate()
+    assert rc == 0, homed.log()[-3000:]
+    log = homed.log()
+    tail = log[log.index("SIGTERM received"):]
+    assert "running -> ready" in tail and "arrowd: stopped" in tail
+    from arrowd.telemetry import load_run
+
+    run = load_run(out)
+    n = len(run["t"])
+    assert 5000 <= n < res["samples"] == 48001
+    assert np.all(np.diff(run["cycle"]) == 1) and run.meta["dropped_rows"] == 0
+    # the controlled stop brought the reference to rest before the file was closed
+    xd_rate = np.abs(np.diff(run["xd"][-3:], axis=0)).max() / DT
+    assert xd_rate < 1e-3, xd_rate
+    assert not os.path.exists(homed.socket)
