@@ -26,7 +26,9 @@ the worst window's overrun count is printed against the configured limit, missed
 Compute time is ``Cycle.step``'s own measurement: from SYNC to the last RPDO sent, so over CAN it
 includes waiting for the six TPDOs from the other process.  Wake-up latency is how late the pacer
 started the cycle.  An overrun is a cycle whose work ran past the next deadline (that deadline is
-skipped).
+skipped).  Also printed: the share of the period the work takes and the cycles over 1 ms late or
+long (host stalls: with the work near the period the sleep-then-spin loop never sleeps, and the
+kernel's RT throttling, ``sched_rt_runtime_us``, stops a SCHED_FIFO task for the rest of each period).
 
     bench/cycle_timing.py [--config FILE] [--seconds S] [--cases floor,plant,can] [--cpu N]
                           [--sim-cpu N] [--json FILE]
@@ -209,12 +211,17 @@ def run_case(case: str, config: str, seconds: float, base_cfg) -> dict:
                         finally:
                             acc[_slot] += perf() - t0
                     setattr(m, name, timed)
+            fault_at = -1 if cyc.fault is not None else None      # -1: during the 0.2 s settling
             for k in range(n):
                 latency = pacer.wait()
                 cyc.step(latency, overran)
                 flags[k] = overran = pacer.finish()
                 bus[k] = acc
                 acc[0] = acc[1] = 0.0
+                if fault_at is None and cyc.fault is not None:
+                    fault_at = k
+            out["fault_after_s"] = None if fault_at is None else round(fault_at * period, 4)
+            out["state_at_start"] = "fault" if fault_at == -1 else "ready"
             if case == "can":
                 out["send_us"] = _pct(bus[:, 0] * 1e6)
                 out["collect_feedback_us"] = _pct(bus[:, 1] * 1e6)
@@ -227,8 +234,13 @@ def run_case(case: str, config: str, seconds: float, base_cfg) -> dict:
             if case == "can":
                 m = hw.master
                 out["stale_frames"] = m.stale_frames
-        out["compute_us"] = _pct(np.asarray(comp) * 1e6)
-        out["latency_us"] = _pct(np.asarray(lat) * 1e6)
+        comp, lat = np.asarray(comp), np.asarray(lat)
+        out["compute_us"] = _pct(comp * 1e6)
+        out["latency_us"] = _pct(lat * 1e6)
+        #: share of the cycle's CPU taken by the work (the pacer spins up to spin_us more)
+        out["busy_fraction"] = float(comp.mean() / period) if len(comp) else 0.0
+        #: cycles that started or ran more than 1 ms late: host stalls (RT throttling, the hypervisor)
+        out["stalls_over_1ms"] = int(np.count_nonzero((lat > 1e-3) | (comp > 1e-3)))
         out["overruns"] = int(flags.sum())
         out["skipped_deadlines"] = pacer.skipped
         out["overrun_rate"] = float(flags.mean()) if n else 0.0
@@ -299,6 +311,7 @@ def _can_case(args, config: str, base_cfg: dict) -> dict:
         if sim.poll() is not None:
             return {"case": "can", "error": f"arrow-sim exited: {sim.stderr.read()[-1500:]}"}
         res = _child("can", args, config, base_cfg)
+        sim_info["exit_code"] = sim.poll()       # None: still running at the end of the case
     finally:
         sim.terminate()
         try:
@@ -308,6 +321,7 @@ def _can_case(args, config: str, base_cfg: dict) -> dict:
             _, err = sim.communicate()
         if err and err.strip():
             sim_info["stderr"] = err.strip()[-800:]
+            sim_info["last_error"] = err.strip().splitlines()[-1]
     res["arrow_sim"] = sim_info
     return res
 
@@ -339,10 +353,15 @@ def orchestrate(args) -> dict:
 
 def print_table(res: dict) -> None:
     rate = next((r["rate_hz"] for r in res["cases"].values() if "rate_hz" in r), float("nan"))
+    rt = _rt_throttle()
+    if rt:
+        res["rt_throttle"] = rt
     print(f"cycle timing at {rate:g} Hz, {res['seconds']:g} s per case, "
           f"{res['cpus_online']} CPUs; config {res['config']}")
     head = (f"{'case':<7}{'cycles':>8}  {'compute us p50/p99/max':>24}  {'latency us p50/p99/max':>24}"
             f"{'overruns':>10}{'rate':>8}{'worst 1 win':>12}{'missed fb':>10}")
+    if res.get("rt_throttle"):
+        print(res["rt_throttle"])
     print(head)
     for name, r in res["cases"].items():
         if "skipped" in r or "error" in r:
@@ -359,8 +378,16 @@ def print_table(res: dict) -> None:
         for w in r.get("warnings", []):
             notes.append("warning: " + w)
         if r.get("state") not in (None, "-"):
-            notes.append(f"end state {r['state']}" + (f" (fault: {r['fault']})" if r.get("fault") else "")
-                         + f", hold error {r.get('hold_error_um', float('nan')):.2f} um")
+            if r.get("fault"):
+                when = ("within 0.2 s of enabling, before the measured hold"
+                        if r.get("state_at_start") == "fault" else f"after {r.get('fault_after_s')} s of the hold")
+                notes.append(f"FAULT {when}: {r['fault']}; end state {r['state']}")
+            else:
+                notes.append(f"held to the end (state {r['state']}), |q - q_d| at the end "
+                             f"{r.get('hold_error_um', float('nan')):.2f} um")
+        if "busy_fraction" in r:
+            notes.append(f"work takes {100 * r['busy_fraction']:.0f} % of the period; "
+                         f"{r['stalls_over_1ms']} cycles over 1 ms late or long")
         if "worst_window_overruns" in r:
             notes.append(f"worst {r['overrun_window_cycles']}-cycle window {r['worst_window_overruns']} overruns "
                          f"(the daemon faults at {r['overrun_limit_configured']})")
@@ -371,10 +398,25 @@ def print_table(res: dict) -> None:
         if "stale_frames" in r:
             notes.append(f"late TPDOs (stale) {r['stale_frames']}")
         if "arrow_sim" in r:
-            notes.append(f"arrow-sim: {r['arrow_sim'].get('policy', 'default policy')}, CPUs "
-                         f"{r['arrow_sim'].get('cpus', 'any')}")
+            a = r["arrow_sim"]
+            notes.append(f"arrow-sim: {a.get('policy', 'default policy')}, CPUs {a.get('cpus', 'any')}"
+                         + (f", exited {a['exit_code']} before the end: {a.get('last_error')}"
+                            if a.get("exit_code") is not None else ""))
         if notes:
             print(f"  {name}: " + "; ".join(notes))
+
+
+def _rt_throttle() -> str | None:
+    """The kernel's real-time throttling (a SCHED_FIFO task that never sleeps is stopped for
+    period - runtime every period)."""
+    try:
+        run = int(Path("/proc/sys/kernel/sched_rt_runtime_us").read_text())
+        per = int(Path("/proc/sys/kernel/sched_rt_period_us").read_text())
+    except (OSError, ValueError):
+        return None
+    if run < 0:
+        return "RT throttling off"
+    return f"RT throttling: SCHED_FIFO may use {run / 1e3:g} ms of every {per / 1e3:g} ms"
 
 
 def main(argv=None) -> int:
