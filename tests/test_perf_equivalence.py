@@ -49,3 +49,89 @@ def test_fused_stage_equals_accel(model):
         f = rng.normal(size=6) * 100
         a = p._stage(X.tolist(), V.tolist(), f.tolist(), p._effects())
         np.testing.assert_allclose(a, p._accel(X, V, f), rtol=1e-11, atol=1e-9)
+
+
+def test_copyable_message_deep_copy_is_an_independent_equal_frame():
+    import copy
+
+    from drivers.master import CopyableMessage
+
+    m = CopyableMessage(arbitration_id=0x181, data=bytearray(b"\x27\x02\x10\x00\x00\x00"),
+                        is_extended_id=False, is_fd=True, bitrate_switch=True, channel="arrow0")
+    c = copy.deepcopy(m)
+    assert type(c) is CopyableMessage and c.equals(m, timestamp_delta=None)
+    assert (c.is_fd, c.bitrate_switch, c.is_extended_id, c.dlc, c.channel) == (True, True, False, 6, "arrow0")
+    m.data[0] = 0
+    assert c.data[0] == 0x27                       # its own buffer
+
+
+def test_lockstep_virtual_bus_talks_to_plain_virtual_buses():
+    import can
+
+    from arrowd.canopen_hw import LockstepVirtualBus
+    from drivers.master import CopyableMessage
+
+    fast = LockstepVirtualBus(channel="perf-eq")
+    plain = can.Bus(interface="virtual", channel="perf-eq")
+    other = can.Bus(interface="virtual", channel="perf-eq")
+    try:
+        msg = CopyableMessage(arbitration_id=0x201, data=bytearray(b"\x0f\x00\x10\x00"), is_extended_id=False)
+        fast.send(msg)
+        msg.data[0] = 0                              # packed in place after sending
+        got = [plain.recv(0.1), other.recv(0.1)]
+        assert all(g is not None and g.arbitration_id == 0x201 and bytes(g.data) == b"\x0f\x00\x10\x00"
+                   for g in got)
+        assert got[0] is not got[1] and fast.recv(0.0) is None          # no own echo
+        plain.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+        back = fast.recv(0.1)
+        assert back is not None and back.arbitration_id == 0x181 and back.is_rx
+        fast.set_filters([{"can_id": 0x700, "can_mask": 0x780}])
+        plain.send(can.Message(arbitration_id=0x181, data=b"\x02", is_extended_id=False))
+        plain.send(can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False))
+        assert fast.recv(0.1).arbitration_id == 0x701                  # filtered like VirtualBus
+    finally:
+        for b in (fast, plain, other):
+            b.shutdown()
+
+
+def _can_hold_run(fast_bus: bool, cycles: int = 400):
+    """Enable and hold on the soft plant over CAN in lockstep; q and force of every cycle."""
+    from cyclehelp import sim_config
+
+    from arrowd.canopen_hw import CanopenHardware
+    from arrowd.config.bus import network_settings
+    from arrowd.loop.cycle import Cycle
+    from arrowd.model import load_model
+    from drivers.master import Master
+    from sim_plant.plant import plant_from_config
+
+    cfg = sim_config()
+    model = load_model(cfg)
+    if fast_bus:
+        hw = CanopenHardware.from_config(cfg, model)
+    else:                                            # python-can's own virtual buses
+        plant = plant_from_config(cfg, lockstep=True)
+        hw = CanopenHardware(Master(network_settings(cfg), pump=plant.process_pending,
+                                    clock=lambda: plant.t), plant)
+    cyc = Cycle(cfg, model, hw)
+    cyc.open()
+    rows = []
+    try:
+        for k in range(cycles):
+            if k == 5:
+                cyc.offsets[:] = -hw.plant.dynamics.encoder_offsets_m
+                cyc.homed = True
+                cyc.safety.check_limits = True
+                cyc.submit("enable")
+            cyc.step()
+            rows.append(np.r_[cyc.q, cyc.force])
+        assert cyc.state == "ready"
+    finally:
+        cyc.shutdown()
+    return np.array(rows)
+
+
+def test_lockstep_bus_gives_the_same_run_as_python_can_virtual_buses():
+    a, b = _can_hold_run(False), _can_hold_run(True)
+    assert np.ptp(a[:, 6:], axis=0).max() > 1.0        # the controller worked
+    assert np.array_equal(a, b)
