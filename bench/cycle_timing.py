@@ -288,8 +288,21 @@ def _child(case: str, args, config: str, base_cfg: dict) -> dict:
     return res
 
 
+def _private_netns() -> bool:
+    """True when this process sees no network interface but lo (the namespace unshare -n made)."""
+    import socket
+
+    try:
+        return [name for _, name in socket.if_nameindex()] == ["lo"]
+    except OSError:
+        return False
+
+
 def _can_case(args, config: str, base_cfg: dict) -> dict:
     """arrow-sim --realtime in its own process (pinned to --sim-cpu), then the cycle."""
+    if not _private_netns():
+        return {"case": "can", "skipped": "refusing udp_multicast: this is not a private network "
+                                          "namespace (interfaces other than lo are present)"}
     sim = subprocess.Popen([sys.executable, "-m", "sim_plant.cli", "--config", config, "--interface",
                             "udp_multicast", "--channel", GROUP, "--realtime"],
                            cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
