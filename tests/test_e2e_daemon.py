@@ -684,7 +684,13 @@ def test_run_rpc_samples_and_moves(homed):
             ({"moves": [{"to": X0, "duration": 0.3}, {"to": [0.0, 0.0, -0.6, 0.0], "duration": 0.3}]},
              1, "outside the workspace"),
             ({"moves": [{"to": X0, "duration": -0.3}]}, 0, "duration"),
-            ({"moves": [{"to": X0, "duration": 0.3, "speed": 2}]}, 0, "speed")):
+            ({"moves": [{"to": X0, "duration": 0.3, "speed": 2}]}, 0, "speed"),
+            # wrong shapes of the trajectory itself are trajectory refusals too (README: -32002)
+            ({"samples": "abc"}, None, "expected an object"),
+            ({"samples": {"t": [0.0, 0.1], "x": [0.0, 0.0], "y": [0.0, 0.0], "z": [-0.3, -0.3]}},
+             None, "missing column 'theta'"),
+            ({"moves": {"to": X0, "duration": 0.3}}, None, None),
+            ({"moves": [{"to": "X0", "duration": 0.3}]}, 0, None)):
         err = rpc_error(homed, "run", params)
         assert err.code == -32002, (params, err.code, err.message)
         assert (err.data or {}).get("index") == index, (params, err.message, err.data)
