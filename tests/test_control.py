@@ -175,3 +175,28 @@ def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model):
     big = c.step(e * 100, np.zeros(6), np.zeros(6), np.zeros(6), None, None, R)
     assert np.max(np.abs(big.force_n)) == ccfg.force_limit_n
     assert big.saturated.any()
+
+
+def test_estimates_into_matches_estimates():
+    from arrowd.config import load_config
+    from arrowd.control import make_controller
+    from conftest import CONFIG
+
+    cfg = load_config(CONFIG)
+    rng = np.random.default_rng(4)
+    for name in ("pd", "l1", "extended_l1"):
+        c = make_controller(name, cfg.control, 2e-4, 6)
+        q = rng.normal(size=6) * 1e-3
+        c.reset(q)
+        Y = rng.normal(size=(6, 4))
+        for _ in range(50):
+            c.step(q + rng.normal(size=6) * 1e-5, rng.normal(size=6) * 1e-3, q, np.zeros(6), np.zeros(6),
+                   Y, np.eye(6))
+        th, sg, TH = np.full(6, 7.0), np.full(6, 7.0), np.full(4, 7.0)
+        c.estimates_into(th, sg, TH)
+        e = c.estimates()
+        np.testing.assert_array_equal(th, e.get("theta_hat", np.zeros(6)))
+        np.testing.assert_array_equal(sg, e.get("sigma_hat", np.zeros(6)))
+        np.testing.assert_array_equal(TH, e.get("Theta_hat", np.zeros(4)))
+        if name == "extended_l1":
+            assert np.any(TH != 0)

@@ -72,6 +72,13 @@ class _Base:
     def estimates(self) -> dict:
         return {}
 
+    def estimates_into(self, theta_hat: np.ndarray, sigma_hat: np.ndarray, Theta_hat: np.ndarray) -> None:
+        """Write the estimates into preallocated arrays (zeros where this controller has none):
+        the cycle's telemetry and status use this, so no dict or array is made per cycle."""
+        theta_hat.fill(0.0)
+        sigma_hat.fill(0.0)
+        Theta_hat.fill(0.0)
+
     def _finish(self, gamma_units: np.ndarray, R: np.ndarray | None) -> ControlOutput:
         """Units -> N, projection (eq. 24), saturation."""
         out = self.out
@@ -167,6 +174,11 @@ class L1Controller(_Base):
     def estimates(self) -> dict:
         return {"theta_hat": self._est[0].copy(), "sigma_hat": self._est[1].copy()}
 
+    def estimates_into(self, theta_hat: np.ndarray, sigma_hat: np.ndarray, Theta_hat: np.ndarray) -> None:
+        np.copyto(theta_hat, self._est[0])
+        np.copyto(sigma_hat, self._est[1])
+        Theta_hat.fill(0.0)
+
     def _rt(self, rn: float) -> float:
         mode = self.rt_norm
         if mode == "current":
@@ -247,6 +259,10 @@ class ExtendedL1Controller(L1Controller):
         d = super().estimates()
         d["Theta_hat"] = self.Theta_hat_u * self.unit_n
         return d
+
+    def estimates_into(self, theta_hat: np.ndarray, sigma_hat: np.ndarray, Theta_hat: np.ndarray) -> None:
+        super().estimates_into(theta_hat, sigma_hat, Theta_hat)
+        np.multiply(self.Theta_hat_u, self.unit_n, out=Theta_hat)
 
     def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
         g = self._l1(q, qdot, q_d, qdot_d)

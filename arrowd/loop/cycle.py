@@ -645,12 +645,7 @@ class Cycle:
             v["progress_total"][0] = 100
         v["heartbeat"][0] = self.cycles
         v["offsets"][:] = self.offsets
-        est = self.controller.estimates()
-        if "theta_hat" in est:
-            v["theta_hat"][:] = est["theta_hat"]
-            v["sigma_hat"][:] = est["sigma_hat"]
-        if "Theta_hat" in est:
-            v["Theta_hat"][:] = est["Theta_hat"]
+        self.controller.estimates_into(v["theta_hat"], v["sigma_hat"], v["Theta_hat"])
         st.end()
 
     def _fill_row(self, r: np.ndarray, compute_s: float, latency_s: float) -> None:
@@ -668,10 +663,7 @@ class Cycle:
             r[L["ad"]] = 0.0
             r[L["ff"]] = 0.0
         r[L["xd"]] = self.X_d
-        est = self.controller.estimates()
-        r[L["est"]] = est.get("Theta_hat", 0.0)
-        r[L["theta_hat"]] = est.get("theta_hat", 0.0)
-        r[L["sigma_hat"]] = est.get("sigma_hat", 0.0)
+        self.controller.estimates_into(r[L["theta_hat"]], r[L["sigma_hat"]], r[L["est"]])
         r[L["compute_us"]] = compute_s * 1e6
         r[L["latency_us"]] = latency_s * 1e6
         r[L["cycle"]] = self.cycles
