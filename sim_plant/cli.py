@@ -51,12 +51,14 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
+    from sim_plant.plant import PlantDiverged
+
     mode = "lockstep" if args.lockstep else "real time"
     buses = ", ".join(f"{p.settings.interface}:{p.settings.channel}" for p in plant.ports)
     print(f"arrow-sim: {len(plant.drives)} drives on {buses}, {mode}", file=sys.stderr, flush=True)
     try:
         plant.run_forever(stop, args.duration)
-    except CanopenError as exc:
+    except (CanopenError, PlantDiverged) as exc:
         print(f"arrow-sim: {exc}", file=sys.stderr)
         return 1
     finally:

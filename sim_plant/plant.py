@@ -28,6 +28,10 @@ from drivers.settings import NetworkSettings
 from sim_plant.drives import SimDrive
 
 
+class PlantDiverged(RuntimeError):
+    """The plant's state is no longer finite (a robot that ran away under its commands)."""
+
+
 class SimPlant:
     """The drives of ``net`` on their buses, stepping ``dynamics``.
 
@@ -119,6 +123,10 @@ class SimPlant:
     def _on_sync(self, k: int, now: float) -> None:
         dyn = self.dynamics
         measured = dyn.measured_positions()
+        if not np.isfinite(measured).all():
+            raise PlantDiverged(f"the simulated robot diverged at t = {dyn.t:.4f} s (pose "
+                                f"{np.array2string(np.asarray(dyn.X), precision=4)}): it ran away under the "
+                                f"commanded forces; restart the plant")
         switches = dyn.home_switches()
         dt = dyn.dt
         for d, i in zip(self._port_drives[k], self._port_index[k]):

@@ -134,3 +134,19 @@ def test_plant_section_parses_and_rejects_typos(config_path):
         config_from_text(base + "\nplant:\n  viscous_friction: {n_s_per_mm: 3}\n", src)
     with pytest.raises(ConfigError, match="offsets_m"):
         config_from_text(base + "\nplant:\n  encoder: {offsets_m: [1, 2]}\n", src)
+
+
+def test_a_diverged_plant_is_a_clear_error_not_a_nan_frame():
+    from arrowd.config import load_config
+    from conftest import CONFIG
+    from sim_plant.plant import PlantDiverged, plant_from_config
+
+    cfg = load_config(CONFIG)
+    sim = plant_from_config(cfg, lockstep=True)
+    try:
+        sim.start()
+        sim.dynamics.q[0] = float("nan")             # what a run-away integration leaves
+        with pytest.raises(PlantDiverged, match="diverged"):
+            sim._on_sync(0, 0.0)
+    finally:
+        sim.close()
