@@ -229,7 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     params = trajfile.to_run_params(traj)
     sockdir = tempfile.mkdtemp(prefix="arrowd-demo-")
     socket_path = os.path.join(sockdir, "arrowd.sock")
-    print(f"arrowd demo: the reference trajectory ({args.moves}) with extended L1 and with L1")
+    what = ("the reference trajectory" if Path(args.moves).resolve() == REFERENCE.resolve()
+            else Path(args.moves).name)
+    print(f"arrowd demo: {what} ({args.moves}) with extended L1 and with L1")
     print(f"  config {args.config}, socket {socket_path}, output {out}")
     proc = start_daemon(Path(args.config).absolute(), socket_path, out)
     client = None
@@ -279,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         bar.done("exit code 0")
 
         print()
-        print(f"Tracking on the reference trajectory ({results['l1']['rows']} cycles at "
+        print(f"Tracking on {what} ({results['l1']['rows']} cycles at "
               f"{1 / results['l1']['run'].meta['dt']:.0f} Hz, soft plant over CAN, arrowd.metrics):")
         print(table(results))
         th = results["extended_l1"]["run"]["est"][-1]
