@@ -103,8 +103,9 @@ def daemon(tmp_path_factory):
         rc = d.terminate()
     log = d.log()
     assert rc == 0, f"arrowd exited with {rc} after SIGTERM:\n{log[-3000:]}"
-    assert "stopped" in log.splitlines()[-1] or "stopped" in log[-500:]
+    assert "arrowd: stopped" in log.splitlines()[-1], log[-2000:]
     assert "Traceback" not in log, log
+    assert "leaked shared_memory" not in log, log[-2000:]     # status block and ring unlinked
     assert not os.path.exists(d.socket), "the socket was not removed at exit"
 
 
@@ -364,8 +365,7 @@ def test_home_with_subscription(daemon):
     stop = threading.Event()
     sub = Client(daemon.socket, timeout=10)
     result = sub.call("subscribe", {"topics": ["state", "progress", "telemetry"], "decimation": 5})
-    assert result == {"topics": ["progress", "state", "telemetry"], "decimation": 5} or (
-        sorted(result["topics"]) == ["progress", "state", "telemetry"] and result["decimation"] == 5)
+    assert sorted(result["topics"]) == ["progress", "state", "telemetry"] and result["decimation"] == 5
 
     def drain():
         while not stop.is_set():
