@@ -396,7 +396,7 @@ def cmd_report(args) -> int:
     out.update({"rows": n, "duration_s": float(run["t"][-1] - run["t"][0]),
                 "dropped_rows": run.meta.get("dropped_rows", 0), "fault": run.meta.get("fault"),
                 "controller": run.meta.get("controller"), "config": config})
-    if "est" in run:
+    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: extended L1 runs only
         from arrowd.model import THETA_NAMES
 
         out["estimates_final"] = dict(zip(THETA_NAMES, run["est"][-1].tolist()))
@@ -454,7 +454,7 @@ def _plots(directory: str, run, model, cartesian_errors, np) -> list[str]:
          "Cartesian error")
     if "f" in run:
         save("forces.png", [(f"f{i + 1}", run["f"][:, i]) for i in range(run["f"].shape[1])], "force (N)")
-    if "est" in run:
+    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: extended L1 runs only
         from arrowd.model import THETA_NAMES
 
         save("estimates.png", [(f"{n}_hat", run["est"][:, i]) for i, n in enumerate(THETA_NAMES)]

@@ -433,6 +433,10 @@ class Supervisor:
         wait = req.bool("wait", False)
         record = req.str("record", None)
         self._check_can_move()
+        violations = self.model.pose_violations(np.asarray(pose, dtype=float))
+        if violations:                  # name the target, not a sample of the planned move
+            limit, message = violations[0]
+            raise TrajectoryRefused(f"target pose refused: {message}", data={"limit": limit})
         try:
             traj = plan_move_to(self.model, self._current_pose(), pose, duration, self.dt)
         except TrajectoryError as exc:

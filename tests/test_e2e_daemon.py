@@ -478,7 +478,8 @@ def test_move_refusals(homed):
     go_home_pose(homed)
     p, out = ctl_json(homed, "move", 0, 0, -0.5, 0)
     assert p.returncode == 1 and out["error"]["code"] == -32002
-    assert "box.z limit" in p.stderr and "outside the workspace [-0.4, -0.22] m" in p.stderr
+    assert out["error"]["data"] == {"limit": "box.z"}
+    assert "target pose refused" in p.stderr and "outside the workspace [-0.4, -0.22] m" in p.stderr
     p, out = ctl_json(homed, "move", 0.1, 0, -0.3, 0, "--duration", 0.01)
     assert p.returncode == 1 and out["error"]["code"] == -32002
     assert "joint speed" in p.stderr or "joint acceleration" in p.stderr
