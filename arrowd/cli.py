@@ -460,6 +460,11 @@ def _plots(directory: str, run, model, cartesian_errors, np) -> list[str]:
         save("estimates.png", [(f"{n}_hat", run["est"][:, i]) for i, n in enumerate(THETA_NAMES)]
              + [(f"{n} model", np.full_like(t, v)) for n, v in zip(THETA_NAMES, model.theta_true)],
              "estimate (kg, kg m^2)")
+    elif "theta_hat" in run and "sigma_hat" in run:   # L1's own estimates (output units)
+        n_j = run["theta_hat"].shape[1]
+        save("estimates.png", [(f"theta_hat{i + 1}", run["theta_hat"][:, i]) for i in range(n_j)]
+             + [(f"sigma_hat{i + 1}", run["sigma_hat"][:, i]) for i in range(n_j)],
+             "L1 estimate (output units)")
     return figs
 
 
