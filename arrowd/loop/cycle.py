@@ -114,6 +114,7 @@ class Cycle:
         self.controlword = np.full(n, CW_SHUTDOWN, dtype=np.uint16)
         self.force = np.zeros(n)
         self.zero = np.zeros(n)
+        self._no_saturation = np.zeros(n, dtype=bool)
         self.q = np.zeros(n)
         self.qdot = np.zeros(n)
         self.cycles = 0
@@ -206,7 +207,7 @@ class Cycle:
                 self.out = None
                 if fault is None:
                     fault = self.safety.check(self.q, self.q, self.zero, self.force,
-                                              self.zero.astype(bool), False)
+                                              self._no_saturation, False)
         except Exception as exc:  # noqa: BLE001 - any error in a cycle is a fault with its cause
             log.exception("exception in the cycle")
             fault = Fault("cycle_exception", f"{type(exc).__name__}: {exc}")

@@ -9,6 +9,7 @@ Messages cycle -> supervisor: ``("reply", id, ok, result)``, ``("event", topic, 
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -59,6 +60,8 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         pacer = make_pacer(lc.pacing, lc.period_s, lc.spin_s)
         conn.send(("up", {"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing}))
         freeze_gc()
+        gc_every = int(10.0 * lc.rate_hz)       # at most one collection per 10 s of cycles
+        next_gc = gc_every
         shms = {}
         shm_of_request = {}
         refused = set()
@@ -104,6 +107,11 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                 conn.send(("reply", rid, ok, result))
             if shms:
                 _release_finished(cycle, shms, refused)
+            if cycle.cycles >= next_gc and cycle.drive_target != "enabled":
+                # the collector is off in the cycle; with the drives off a pause costs nothing,
+                # so reclaim reference cycles here (never while the drives carry the robot)
+                gc.collect()
+                next_gc = cycle.cycles + gc_every
             if stop["requested"] and not shutting_down:
                 shutting_down = True
                 cycle.submit("stop")
