@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -52,6 +51,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from sim_plant import netns  # noqa: E402
 
 GROUP = "239.74.163.2"
 INSIDE_ENV = "ARROW_CYCLE_TIMING_NETNS"
@@ -260,20 +261,6 @@ def run_case(case: str, config: str, seconds: float, base_cfg) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- orchestration
-def _netns_problem() -> str | None:
-    if not shutil.which("unshare") or not shutil.which("ip"):
-        return "unshare or ip not installed"
-    r = subprocess.run(["unshare", "-n", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo"],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        return f"private network namespaces not permitted here: {r.stderr.strip()}"
-    try:
-        import msgpack  # noqa: F401
-    except ImportError:
-        return "msgpack not installed (python-can's udp_multicast needs it)"
-    return None
-
-
 def _child(case: str, args, config: str, base_cfg: dict) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--run-case", case, "--config-file", config,
            "--seconds", str(args.seconds), "--base-safety", json.dumps(base_cfg)]
@@ -288,19 +275,9 @@ def _child(case: str, args, config: str, base_cfg: dict) -> dict:
     return res
 
 
-def _private_netns() -> bool:
-    """True when this process sees no network interface but lo (the namespace unshare -n made)."""
-    import socket
-
-    try:
-        return [name for _, name in socket.if_nameindex()] == ["lo"]
-    except OSError:
-        return False
-
-
 def _can_case(args, config: str, base_cfg: dict) -> dict:
     """arrow-sim --realtime in its own process (pinned to --sim-cpu), then the cycle."""
-    if not _private_netns():
+    if not netns.inside_private_namespace():
         return {"case": "can", "skipped": "refusing udp_multicast: this is not a private network "
                                           "namespace (interfaces other than lo are present)"}
     sim = subprocess.Popen([sys.executable, "-m", "sim_plant.cli", "--config", config, "--interface",
@@ -465,7 +442,7 @@ def main(argv=None) -> int:
     args.config = str(Path(args.config).resolve())
     wants_can = "can" in args.cases.split(",")
     if wants_can and not os.environ.get(INSIDE_ENV) and not args.can_skip_reason:
-        problem = _netns_problem()
+        problem = netns.problem()
         if problem is None:
             fwd = ["--config", args.config, "--seconds", str(args.seconds), "--cases", args.cases,
                    "--cpu", str(-1 if args.cpu is None else args.cpu),
@@ -473,22 +450,15 @@ def main(argv=None) -> int:
                    "--sim-priority", str(args.sim_priority)] + (["--json", args.json] if args.json else []) \
                 + (["--rate", str(args.rate)] if args.rate else []) \
                 + (["--feedback-timeout-us", str(args.feedback_timeout_us)] if args.feedback_timeout_us else [])
-            inner = " ".join(_quote(a) for a in [sys.executable, str(Path(__file__).resolve())] + fwd)
-            cmd = f"ip link set lo up; ip route add 224.0.0.0/4 dev lo; exec {inner}"
             env = dict(os.environ, **{INSIDE_ENV: "1"})
-            return subprocess.call(["unshare", "-n", "sh", "-c", cmd], env=env, cwd=ROOT)
+            return subprocess.call(netns.command([sys.executable, str(Path(__file__).resolve())] + fwd),
+                                   env=env, cwd=ROOT)
         args.can_skip_reason = problem
     res = orchestrate(args)
     print_table(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     return 0
-
-
-def _quote(s: str) -> str:
-    import shlex
-
-    return shlex.quote(s)
 
 
 if __name__ == "__main__":

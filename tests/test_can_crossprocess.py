@@ -3,7 +3,6 @@ private network namespace (``unshare -n``): never multicast in the host namespac
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -66,29 +65,15 @@ def _child() -> None:
     print("RESULT " + json.dumps(out), flush=True)
 
 
-def _netns_available() -> str | None:
-    if not shutil.which("unshare") or not shutil.which("ip"):
-        return "unshare or ip not installed"
-    r = subprocess.run(["unshare", "-n", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo"],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        return f"private network namespaces not permitted here: {r.stderr.strip()}"
-    try:
-        import msgpack  # noqa: F401  (udp_multicast needs it)
-    except ImportError:
-        return "msgpack not installed (python-can's udp_multicast needs it)"
-    return None
-
-
 def test_arrow_sim_in_its_own_process():
-    reason = _netns_available()
+    from sim_plant import netns
+
+    reason = netns.problem()
     if reason:
         pytest.skip(reason)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT / "tests"))
-    cmd = (f"ip link set lo up; ip route add 224.0.0.0/4 dev lo; "
-           f"exec {sys.executable} {Path(__file__).resolve()} --child")
-    r = subprocess.run(["unshare", "-n", "sh", "-c", cmd], capture_output=True, text=True, timeout=120,
-                       cwd=ROOT, env=env)
+    r = subprocess.run(netns.command([sys.executable, str(Path(__file__).resolve()), "--child"]),
+                       capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
     assert lines, f"no result; rc={r.returncode}\nstdout:{r.stdout}\nstderr:{r.stderr[-3000:]}"
     out = json.loads(lines[0][7:])
