@@ -273,7 +273,7 @@ class Supervisor:
             return result
         code = result.get("code")
         if code == "trajectory":
-            raise TrajectoryRefused(result["message"])
+            raise TrajectoryRefused(result["message"], data=result.get("data"))
         if self.state in ("fault", "estop") and code == "refused":
             raise FaultActive(result["message"])
         raise StateRefused(result["message"])

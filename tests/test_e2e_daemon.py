@@ -555,6 +555,7 @@ def test_run_csv_with_approach_recorded_and_reported(homed, tmp_path):
     f = write(tmp_path / "short.csv", SHORT_CSV)
     p = ctl(homed, "run", f)
     assert p.returncode == 1 and "(use approach)" in p.stderr
+    assert f"{f}:3" in p.stderr                         # the first sample's line, named by arrowctl
     out_csv = tmp_path / "run.csv"
     p, out = ctl_json(homed, "run", f, "--approach", "--record", out_csv)
     assert p.returncode == 0, p.stderr

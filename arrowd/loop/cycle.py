@@ -503,7 +503,8 @@ class Cycle:
         except StateRefused as exc:
             self._reply(rid, False, {"code": "refused", "message": str(exc)})
         except (TrajectoryError, KinematicsError) as exc:
-            self._reply(rid, False, {"code": "trajectory", "message": str(exc)})
+            self._reply(rid, False, {"code": "trajectory", "message": str(exc),
+                                     "data": getattr(exc, "data", None)})
         except AttributeError:
             self._reply(rid, False, {"code": "unknown", "message": f"unknown request {method!r}"})
         else:
@@ -557,9 +558,11 @@ class Cycle:
             self._refuse_unless("ready")
         err = np.max(np.abs(np.asarray(trajectory.q[0]) - self.q))
         if err > self.cfg.safety.start_tolerance_m:
-            raise TrajectoryError(f"sample 0 is {err * 1e3:.3f} mm (joint space) from the current pose; "
+            exc = TrajectoryError(f"sample 0 is {err * 1e3:.3f} mm (joint space) from the current pose; "
                                   f"the first sample must be within "
                                   f"{self.cfg.safety.start_tolerance_m * 1e3:.3f} mm (use approach)")
+            exc.data = {"index": 0, "limit": "start_pose"}
+            raise exc
         self._start_trajectory(trajectory, state)
         return {"state": self.state, "samples": len(trajectory), "row_index": self._row_index()}
 
