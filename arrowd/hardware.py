@@ -92,7 +92,7 @@ class Hardware(ABC):
 class PlantHardware(Hardware):
     """The software plant stepped directly, one period per cycle, with ideal drives.
 
-    Same timing as the CAN path (docs/TEAM.md): the force written in cycle k acts over
+    Same timing as the CAN path (docs/CONVENTIONS.md): the force written in cycle k acts over
     [t_k+1, t_k+2].  Brakes hold every carriage whose drive is not in OPERATION ENABLED.
     """
 

@@ -1,6 +1,6 @@
 """Closed loops on the software plant at reduced length: ordering, convergence, signs, reproducibility.
 
-Each loop has the cycle's one-period transport delay (TEAM.md): the force computed from the
+Each loop has the cycle's one-period transport delay (docs/CONVENTIONS.md): the force computed from the
 measurement at t_k acts over [t_k+1, t_k+2].
 """
 

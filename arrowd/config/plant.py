@@ -41,7 +41,7 @@ class PlantConfig:
     encoder_noise_counts: float = 0.0            #: std of Gaussian noise in counts, before quantising
     encoder_offsets_m: np.ndarray | None = None  #: (6,) given offsets; None: seeded random
     encoder_offset_range_m: float = 0.03         #: random offsets are uniform in +-range
-    # home switches: the machine's robot.home_switch_m (TEAM.md); only a model without that value
+    # home switches: the machine's robot.home_switch_m (docs/CONVENTIONS.md); only a model without that value
     # falls back to q_i(X0) + offset + step * i
     home_switch_offset_m: float = 0.010
     home_switch_step_m: float = 0.002
