@@ -1,0 +1,77 @@
+"""The supervisor survives its cycle process: a killed cycle is a reported fault, and `reset`
+starts a new one."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from arrowd.server import Client, RpcError
+from conftest import ROOT
+
+
+def children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def cycle_pid(pid: int) -> int:
+    for c in children(pid):
+        try:
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ")
+        except OSError:
+            continue
+        if b"spawn_main" in cmd:
+            return c
+    raise AssertionError("no cycle process found")
+
+
+def wait_for(pred, timeout=60.0, what=""):
+    deadline = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v:
+            return v
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.1)
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc")
+def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
+    sock = tmp_path / "d.sock"
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(ROOT / "config" / "sim.yaml"),
+                             "--socket", str(sock)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env=env, cwd=str(tmp_path))
+    try:
+        wait_for(sock.exists, what="the socket")
+        c = Client(str(sock))
+        wait_for(lambda: c.call("status")["state"] == "disabled", what="disabled")
+        first = cycle_pid(proc.pid)
+        os.kill(first, signal.SIGKILL)
+        st = wait_for(lambda: (s := c.call("status"))["state"] == "fault" and s, what="the fault")
+        assert st["fault"]["kind"] == "cycle_process_died"
+        assert "exited" in st["fault"]["message"]
+        with pytest.raises(RpcError) as err:                 # no motion without a cycle
+            c.call("home")
+        assert err.value.code == -32001
+        r = c.call("reset")
+        assert r.get("restarted") is True
+        st = wait_for(lambda: (s := c.call("status"))["state"] == "disabled" and s, what="disabled again")
+        assert st["fault"] is None
+        assert cycle_pid(proc.pid) != first
+        c.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
