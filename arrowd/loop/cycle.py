@@ -123,13 +123,9 @@ class Cycle:
         self._enable_deadline = 0
         self._pending_enable_then = None
         self.pose = np.array(model.home_pose, dtype=float)
-        self._last_latency = 0.0
-        self._last_compute = 0.0
         self.out = None
-        self._parts = [np.zeros(n), np.zeros(n), np.zeros(n)]
         self.layout = TelemetryLayout(n)
         self._progress_total = 0
-        self._homing_fault_reported = False
         #: plan the move to X0 that ends homing inside the cycle (in-process use); the cycle
         #: process sets False and the supervisor plans it
         self.plan_home_move_in_cycle = True
@@ -375,20 +371,14 @@ class Cycle:
             self.events.append(("home_move", {"pose": X.tolist(), "duration_s": self.cfg.homing.home_move_s}))
             return
         try:
-            move = self._plan_move(X, self.model.home_pose, self.cfg.homing.home_move_s)
+            from arrowd.planner import plan_move_to
+
+            move = plan_move_to(self.model, X, self.model.home_pose, self.cfg.homing.home_move_s, self.dt)
         except (TrajectoryError, KinematicsError) as exc:
             self._enter_fault(Fault("homing_failed", f"cannot move to the home pose: {exc}"))
             return
         self._start_trajectory(move, state="homing")
         self._loaded_this_cycle = False      # planned inside this cycle's reference update
-
-    def _plan_move(self, X_from, X_to, duration: float, rest_s: float = 0.05):
-        from arrowd.trajectory import plan_moves
-        from arrowd.trajectory.moves import Move
-
-        X_to = np.asarray(X_to, dtype=float)
-        return plan_moves(self.model, X_from, [Move(tuple(X_to), duration)], self.dt,
-                          rest_before_s=0.0, rest_after_s=rest_s)
 
     def _start_trajectory(self, traj, state: str = "running") -> None:
         self.traj = traj
