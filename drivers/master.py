@@ -346,12 +346,7 @@ class Master:
             self._hb_next = max(self._hb_next + self._hb_period, now)
             for p in self._ports:
                 p.port.send(p.heartbeat)  # type: ignore[arg-type]
-        for p in self._ports:
-            while True:
-                msg = p.port.recv(0.0)
-                if msg is None:
-                    break
-                self._handle(p, msg)
+        self._drain()
         self.feedback.fresh[:] = False
         for p in self._ports:
             p.missing = p.n_feedback
