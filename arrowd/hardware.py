@@ -145,6 +145,8 @@ class PlantHardware(Hardware):
                 self._state[i] = SW_READY_TO_SWITCH_ON
             elif c & 0x000F == CW_SWITCH_ON and s in (SW_READY_TO_SWITCH_ON, SW_OPERATION_ENABLED, SW_SWITCHED_ON):
                 self._state[i] = SW_SWITCHED_ON
+            elif c & 0x000F == CW_ENABLE_OPERATION and s == SW_READY_TO_SWITCH_ON:
+                self._state[i] = SW_SWITCHED_ON          # 3, then 4 at the next SYNC
             elif c & 0x000F == CW_ENABLE_OPERATION and s in (SW_SWITCHED_ON, SW_OPERATION_ENABLED):
                 self._state[i] = SW_OPERATION_ENABLED
 

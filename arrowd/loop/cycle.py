@@ -22,41 +22,44 @@ import numpy as np
 from arrowd.control import make_controller
 from arrowd.control.filters import VelocityEstimator
 from arrowd.errors import KinematicsError, TrajectoryError
-from arrowd.hardware import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP,
-                             CW_SHUTDOWN, CW_SWITCH_ON, Hardware)
+from arrowd.hardware import Hardware
 from arrowd.homing import CoordinatedHoming, HomingError
 from arrowd.loop.shared import CONTROLLER_NAMES, STATES, StatusBlock
 from arrowd.safety import Fault, SafetyMonitor
 from arrowd.telemetry import TelemetryLayout
+from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, State, decode_statusword,
+                            transition)
 
 log = logging.getLogger(__name__)
 
-#: statusword (mask 0x6F, fault with mask 0x4F) -> CiA 402 state name
 def drive_state(sw: int) -> str:
-    if sw & 0x4F == 0x08:
-        return "fault"
-    if sw & 0x4F == 0x0F:
-        return "fault_reaction_active"
-    if sw & 0x4F == 0x40:
-        return "switch_on_disabled"
-    if sw & 0x4F == 0x00:
-        return "not_ready_to_switch_on"
-    return {0x21: "ready_to_switch_on", 0x23: "switched_on", 0x27: "operation_enabled",
-            0x07: "quick_stop_active"}.get(sw & 0x6F, f"unknown(0x{sw:04x})")
+    """The CiA 402 state a statusword reports, by name."""
+    return str(decode_statusword(sw))
 
 
-def enable_controlword(sw: int) -> int:
-    """Next controlword on the way to OPERATION ENABLED from the state in ``sw``."""
-    st = sw & 0x6F
-    if sw & 0x4F == 0x08:
-        return CW_FAULT_RESET
-    if st == 0x27 or st == 0x23:
-        return CW_ENABLE_OPERATION
-    if st == 0x21:
-        return CW_SWITCH_ON
-    if st == 0x07:
-        return CW_DISABLE_VOLTAGE
-    return CW_SHUTDOWN
+def _controlword_table(target: State | None) -> tuple[int, ...]:
+    """Controlword toward ``target`` for every value of statusword & 0x7F (drivers.cia402's
+    transition; built once, indexed in the cycle).  A drive in FAULT stays there (disable voltage)
+    until ``reset``, whose table (``target`` None) sends the fault-reset edge to faulted drives."""
+    out = []
+    for v in range(0x80):
+        state = decode_statusword(v)
+        if target is None:
+            out.append(CW_FAULT_RESET if state is State.FAULT else CW_SHUTDOWN)
+        elif state is State.FAULT:
+            out.append(CW_DISABLE_VOLTAGE)
+        else:
+            out.append(transition(state, target))
+    return tuple(out)
+
+
+#: Cycle.drive_target -> controlword per statusword & 0x7F
+CONTROLWORDS = {
+    "disabled": _controlword_table(State.READY_TO_SWITCH_ON),
+    "enabled": _controlword_table(State.OPERATION_ENABLED),
+    "quick_stop": _controlword_table(State.QUICK_STOP_ACTIVE),
+    "fault_reset": _controlword_table(None),
+}
 
 
 class Cycle:
@@ -250,20 +253,13 @@ class Cycle:
 
     def _controlwords(self, sw: np.ndarray) -> None:
         cw = self.controlword
-        if self.drive_target == "enabled":
-            for i in range(self.n):
-                cw[i] = enable_controlword(int(sw[i]))
-        elif self.drive_target == "quick_stop":
-            for i in range(self.n):
-                s = int(sw[i]) & 0x6F
-                cw[i] = CW_QUICK_STOP if s in (0x27, 0x07) else CW_DISABLE_VOLTAGE
-        elif self.drive_target == "fault_reset":
-            for i in range(self.n):
-                cw[i] = CW_FAULT_RESET if (int(sw[i]) & 0x4F) == 0x08 else CW_SHUTDOWN
-            if not ((sw & 0x4F) == 0x08).any():
-                self.drive_target = "disabled"
-        else:
-            cw.fill(CW_SHUTDOWN)
+        table = CONTROLWORDS[self.drive_target]
+        faulted = False
+        for i, s in enumerate(sw.tolist()):
+            cw[i] = table[s & 0x7F]
+            faulted |= s & 0x4F == 0x08
+        if self.drive_target == "fault_reset" and not faulted:
+            self.drive_target = "disabled"
 
     def _check_events(self) -> Fault | None:
         ev = self.hw.poll_events()
