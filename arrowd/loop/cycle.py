@@ -119,6 +119,7 @@ class Cycle:
         self.zero = np.zeros(n)
         self._no_saturation = np.zeros(n, dtype=bool)
         self.q = np.zeros(n)
+        self.fb = None                  #: this cycle's feedback (the hardware's preallocated object)
         self.qdot = np.zeros(n)
         self.cycles = 0
         self.overruns = 0
@@ -167,7 +168,7 @@ class Cycle:
         t0 = time.perf_counter()
         hw = self.hw
         hw.begin_cycle()
-        fb = hw.read(self.cfg.loop.feedback_timeout_s)
+        fb = self.fb = hw.read(self.cfg.loop.feedback_timeout_s)
         self.cycles += 1
         if overran:
             self.overruns += 1
@@ -279,7 +280,7 @@ class Cycle:
         self._pending_enable_then = None
         self.velocity.reset(self.q)
         if then == "homing":
-            self.homing.start(self.q - self.offsets, self.hw.read(0).home_switch)
+            self.homing.start(self.fb.position_m, self.fb.home_switch)
             self.q_d[:] = self.homing.q_d
             self.qdot_d.fill(0.0)
             self.qddot_d.fill(0.0)
@@ -356,7 +357,7 @@ class Cycle:
         self.offsets[:] = self.homing.offsets_m
         self.homed = True
         self.safety.check_limits = True
-        np.add(self.hw.read(0).position_m, self.offsets, out=self.q)
+        np.add(self.fb.position_m, self.offsets, out=self.q)
         self.velocity.reset(self.q)
         X = self.model.forward_kinematics(self.q, guess=self.model.home_pose)
         self.pose[:] = X
@@ -525,7 +526,7 @@ class Cycle:
         self.offsets[:] = 0.0
         self.safety.check_limits = False
         self._set_state("homing")
-        if self._drives_enabled(self.hw.read(0).statusword) and self.drive_target == "enabled":
+        if self._drives_enabled(self.fb.statusword) and self.drive_target == "enabled":
             self._pending_enable_then = "homing"
             self._on_enabled()
         else:
