@@ -93,7 +93,9 @@ class CanopenHardware(Hardware):
         self._closed = False
 
     @classmethod
-    def from_config(cls, cfg, model=None) -> "CanopenHardware":
+    def from_config(cls, cfg, model=None, *, seed: int | None = None) -> "CanopenHardware":
+        """The drives of ``cfg``; with ``loop.soft_plant: in_process`` the soft plant too
+        (``seed`` overrides ``plant.seed``)."""
         from arrowd.config.bus import network_settings
         from drivers.master import Master
 
@@ -111,7 +113,7 @@ class CanopenHardware(Hardware):
             lockstep = cfg.loop.pacing == "lockstep"
             mbuses, pbuses = _lockstep_buses(net) if lockstep else ({}, {})
             try:
-                plant = plant_from_config(cfg, lockstep=lockstep, buses=pbuses)
+                plant = plant_from_config(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
             except BaseException:
                 for bus in list(mbuses.values()) + list(pbuses.values()):
                     bus.shutdown()

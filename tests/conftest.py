@@ -19,3 +19,14 @@ def model():
     from arrowd.model import load_model
 
     return load_model(CONFIG)
+
+
+@pytest.fixture(autouse=True)
+def _close_cycles():
+    """Shut down every cycle a test opened with cyclehelp.plant_cycle (buses, plant)."""
+    yield
+    import sys
+
+    helper = sys.modules.get("cyclehelp")
+    if helper is not None:
+        helper.close_all()

@@ -1,13 +1,13 @@
-"""Helpers for in-process cycle tests: a Cycle on the software plant, lockstep."""
+"""Helpers for in-process cycle tests: the daemon's Cycle on the soft plant (six simulated CiA 402
+drives and the robot, every frame over a virtual CAN bus through the driver), lockstep."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from arrowd.hardware import PlantHardware
+from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
 from arrowd.model import load_model
-from sim_plant.dynamics import RobotPlant
 
 from conftest import ROOT
 
@@ -24,16 +24,25 @@ def sim_config(extra: str = "", base: str = "sim.yaml"):
 
 
 def plant_cycle(extra: str = "", seed: int = 7):
-    """(cycle, plant, hardware) with ideal drives stepping the plant directly."""
+    """(cycle, plant dynamics, hardware): the cycle over CAN, opened, drives configured, disabled."""
     cfg = sim_config(extra)
     model = load_model(cfg)
-    plant = RobotPlant(model, cfg.plant, cfg.loop.period_s, seed=seed)
-    hw = PlantHardware(plant)
+    hw = CanopenHardware.from_config(cfg, model, seed=seed)
     cyc = Cycle(cfg, model, hw)
+    OPEN.append(cyc)
     cyc.open()
-    for _ in range(3):
-        cyc.step()
-    return cyc, plant, hw
+    run_until(cyc, lambda c: c.state == "disabled", 10)
+    return cyc, hw.plant.dynamics, hw
+
+
+#: cycles opened by plant_cycle; conftest closes them after each test, so no bus of an earlier
+#: test stays on the shared virtual channel
+OPEN: list = []
+
+
+def close_all() -> None:
+    while OPEN:
+        OPEN.pop().shutdown()
 
 
 def run_until(cyc, pred, max_cycles: int) -> int:

@@ -1,5 +1,5 @@
-"""The cycle in lockstep on the software plant (ideal drives, no bus): states, homing, holding,
-trajectories, and each safety fault with its reaction."""
+"""The cycle in lockstep on the soft plant (simulated CiA 402 drives over a virtual CAN bus): states,
+homing, holding, trajectories, and each safety fault, from a plant-side cause, with its reaction."""
 
 import numpy as np
 import pytest
@@ -196,7 +196,7 @@ def test_sustained_saturation_from_a_heavy_payload():
 
 def test_missing_feedback():
     def cause(cyc, plant, hw):
-        hw.fail_feedback[4] = True
+        hw.plant.drives[4].on_nmt(bytes([0x02, 5]), hw.plant.t)     # drive 5 drops to STOPPED: no PDOs
     cyc, plant, hw, n = fault_scenario(cause, moving=True)
     assert cyc.fault.kind == "feedback_missing" and cyc.fault.drive == 5
     assert n == cyc.cfg.safety.feedback_missing_cycles
@@ -206,7 +206,7 @@ def test_missing_feedback():
 
 def test_drive_fault_in_statusword():
     def cause(cyc, plant, hw):
-        hw.inject_fault(1)
+        hw.plant.drives[1]._fault(0x5000, 0x01, emcy=False)   # drive 2 faults (hardware) without an EMCY
     cyc, plant, hw, n = fault_scenario(cause, moving=True)
     assert cyc.fault.kind == "drive_fault" and cyc.fault.drive == 2 and n <= 2
     assert cyc.drive_target == "quick_stop"
@@ -215,13 +215,15 @@ def test_drive_fault_in_statusword():
 
 def test_nan_in_the_cycle():
     def cause(cyc, plant, hw):
-        orig = plant.measured_positions
+        # positions cross the bus as integer counts, so a NaN can only arise inside the cycle:
+        # a numerical failure of the velocity estimate on axis 6
+        orig = cyc.velocity.update
 
-        def broken():
-            q = orig()
-            q[5] = np.nan
-            return q
-        plant.measured_positions = broken
+        def broken(q):
+            v = orig(q)
+            v[5] = np.nan
+            return v
+        cyc.velocity.update = broken
     cyc, plant, hw, n = fault_scenario(cause)
     assert cyc.fault.kind == "non_finite" and n <= 2
     assert np.all(np.isfinite(cyc.force))

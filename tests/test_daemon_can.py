@@ -11,23 +11,14 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from cyclehelp import assert_no_further_motion, assume_homed, reply, run_until, sim_config
+from cyclehelp import assert_no_further_motion, assume_homed, plant_cycle, reply, run_until
 
 sys.path.insert(0, str(ROOT / "bench"))
 
 
 def can_cycle(extra: str = ""):
-    from arrowd.canopen_hw import CanopenHardware
-    from arrowd.loop.cycle import Cycle
-    from arrowd.model import load_model
-
-    cfg = sim_config(extra)
-    model = load_model(cfg)
-    hw = CanopenHardware.from_config(cfg, model)
-    cyc = Cycle(cfg, model, hw)
-    cyc.open()
-    run_until(cyc, lambda c: c.state == "disabled", 10)
-    return cyc, hw, hw.plant.dynamics
+    cyc, plant, hw = plant_cycle(extra)
+    return cyc, hw, plant
 
 
 def test_homing_then_reference_trajectory_over_can_matches_the_bench():

@@ -119,6 +119,7 @@ class Cycle:
         self.zero = np.zeros(n)
         self._no_saturation = np.zeros(n, dtype=bool)
         self.q = np.zeros(n)
+        self._shut_down = False
         self.fb = None                  #: this cycle's feedback (the hardware's preallocated object)
         self.qdot = np.zeros(n)
         self.cycles = 0
@@ -150,7 +151,10 @@ class Cycle:
         self._set_state("configured")
 
     def shutdown(self) -> None:
-        """Disable the drives and close the hardware (every exit path)."""
+        """Disable the drives and close the hardware (every exit path); safe to call twice."""
+        if self._shut_down:
+            return
+        self._shut_down = True
         try:
             self.controlword.fill(CW_DISABLE_VOLTAGE)
             self.force.fill(0.0)
