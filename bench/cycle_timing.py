@@ -8,7 +8,7 @@ permitted, a warning otherwise; GC frozen), one after the other in the same run:
 
 - ``floor``: an empty loop with the same pacer: the machine's own floor;
 - ``plant``: the daemon's ``Cycle`` with the soft plant stepped in process without a bus
-  (``arrowd.hardware.PlantHardware``);
+  (``PlantHardware`` below);
 - ``can``: the daemon's ``Cycle`` over CANopen (``CanopenHardware``, ``drivers.Master``) against
   ``arrow-sim --realtime`` in ANOTHER process, on python-can's ``udp_multicast`` inside a private
   network namespace (ARCHITECTURE.md: the timing benchmark uses real time with the plant in its own
@@ -52,11 +52,98 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import numpy as np  # noqa: E402
+
+from arrowd.hardware import Hardware  # noqa: E402
+from drivers.cia402 import (CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_SHUTDOWN,  # noqa: E402
+                            CW_SWITCH_ON)
 from sim_plant import netns  # noqa: E402
+
+# statusword values of the ideal drives (mask 0x6F)
+SW_SWITCH_ON_DISABLED, SW_READY_TO_SWITCH_ON, SW_SWITCHED_ON = 0x0040, 0x0021, 0x0023
+SW_OPERATION_ENABLED, SW_QUICK_STOP_ACTIVE, SW_FAULT = 0x0027, 0x0007, 0x0008
 
 GROUP = "239.74.163.2"
 INSIDE_ENV = "ARROW_CYCLE_TIMING_NETNS"
 CASES = ("floor", "plant", "can")
+
+
+# ---------------------------------------------------------------------------------------------- no-bus hardware
+class Feedback:
+    """Preallocated feedback of one cycle (the fields of drivers.master.Feedback the cycle reads)."""
+
+    def __init__(self, n: int):
+        self.position_m = np.zeros(n)
+        self.statusword = np.zeros(n, dtype=np.uint16)
+        self.fresh = np.zeros(n, dtype=bool)
+        self.home_switch = np.zeros(n, dtype=bool)
+
+
+class PlantHardware(Hardware):
+    """The software plant stepped directly, one period per cycle, with ideal drives: the no-bus
+    comparison case of this bench (the daemon and its tests use the simulated CiA 402 drives).
+
+    Same timing as the CAN path (docs/CONVENTIONS.md): the force written in cycle k acts over
+    [t_k+1, t_k+2].  Brakes hold every carriage whose drive is not in OPERATION ENABLED.
+    """
+
+    def __init__(self, plant):
+        self.plant = plant
+        self.n = plant.n
+        self.fb = Feedback(self.n)
+        self._state = np.full(self.n, SW_SWITCH_ON_DISABLED, dtype=np.uint16)
+        self._latched_force = np.zeros(self.n)
+        self._pending_force = np.zeros(self.n)
+        self._pending_cw = np.zeros(self.n, dtype=np.uint16)
+        self._braked = np.ones(self.n, dtype=bool)
+        self.fail_feedback = np.zeros(self.n, dtype=bool)   #: test hook: drives whose TPDO is lost
+
+    def open(self) -> None:
+        pass
+
+    def begin_cycle(self) -> None:
+        # SYNC: latch the commands received since the last SYNC, report, then integrate one period
+        self._apply_controlwords(self._pending_cw)
+        np.copyto(self._latched_force, self._pending_force)
+        enabled = self._state == SW_OPERATION_ENABLED
+        np.logical_not(enabled, out=self._braked)
+        self.fb.position_m[:] = self.plant.measured_positions()
+        self.fb.home_switch[:] = self.plant.home_switches()
+        self.fb.statusword[:] = self._state
+        np.logical_not(self.fail_feedback, out=self.fb.fresh)
+        self._latched_force[~enabled] = 0.0
+        self.plant.step(self._latched_force, self._braked)
+
+    def read(self, timeout_s: float) -> Feedback:
+        return self.fb
+
+    def write(self, controlword: np.ndarray, force_n: np.ndarray) -> None:
+        np.copyto(self._pending_cw, controlword)
+        np.copyto(self._pending_force, force_n)
+
+    def _apply_controlwords(self, cw: np.ndarray) -> None:
+        for i in range(self.n):
+            s, c = int(self._state[i]), int(cw[i])
+            if s == SW_FAULT:
+                if c & CW_FAULT_RESET:
+                    self._state[i] = SW_SWITCH_ON_DISABLED
+                continue
+            if c & 0x0002 == 0:                      # disable voltage
+                self._state[i] = SW_SWITCH_ON_DISABLED
+            elif c & 0x0004 == 0:                    # quick stop
+                self._state[i] = SW_QUICK_STOP_ACTIVE if s == SW_OPERATION_ENABLED else SW_SWITCH_ON_DISABLED
+            elif c & 0x000F == CW_SHUTDOWN:
+                self._state[i] = SW_READY_TO_SWITCH_ON
+            elif c & 0x000F == CW_SWITCH_ON and s in (SW_READY_TO_SWITCH_ON, SW_OPERATION_ENABLED, SW_SWITCHED_ON):
+                self._state[i] = SW_SWITCHED_ON
+            elif c & 0x000F == CW_ENABLE_OPERATION and s == SW_READY_TO_SWITCH_ON:
+                self._state[i] = SW_SWITCHED_ON          # 3, then 4 at the next SYNC
+            elif c & 0x000F == CW_ENABLE_OPERATION and s in (SW_SWITCHED_ON, SW_OPERATION_ENABLED):
+                self._state[i] = SW_OPERATION_ENABLED
+
+    def inject_fault(self, drive_index: int) -> None:
+        """Test hook: drive i (0-based) goes to FAULT."""
+        self._state[drive_index] = SW_FAULT
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -135,7 +222,6 @@ def run_case(case: str, config: str, seconds: float, base_cfg) -> dict:
 
             model = load_model(cfg)
             if case == "plant":
-                from arrowd.hardware import PlantHardware
                 from sim_plant.dynamics import RobotPlant
 
                 plant = RobotPlant(model, cfg.plant, period)
