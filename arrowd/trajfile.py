@@ -268,22 +268,12 @@ def spline_derivatives(t: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def parse_moves_yaml(text: str, source: str = "<yaml>") -> Moves:
-    import yaml
+    from arrowd.config.reader import Section, load_yaml_data
 
-    from arrowd.config.reader import Section, _Loader
-
-    loader = _Loader(text)
-    loader.name = source
     try:
-        data = loader.get_single_data()
+        data = load_yaml_data(text, source)
     except ConfigError as exc:
         raise TrajectoryFileError(str(exc)) from exc
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"{source}:{mark.line + 1}" if mark is not None else source
-        raise TrajectoryFileError(f"{where}: not valid YAML: {getattr(exc, 'problem', exc)}") from exc
-    finally:
-        loader.dispose()
     if isinstance(data, list):
         root = Section({"moves": data}, "", source, getattr(data, "line", None))
     elif isinstance(data, dict):

@@ -114,17 +114,23 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
-def parse_yaml(text: str, source: str = "<string>") -> "Section":
+def load_yaml_data(text: str, source: str = "<string>"):
+    """Parse YAML text into plain data whose mappings and lists remember their lines (the
+    ``Section`` getters read them); syntax errors and duplicate keys are ConfigErrors naming the line."""
     loader = _Loader(text)
     loader.name = source
     try:
-        data = loader.get_single_data()
+        return loader.get_single_data()
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{source}:{mark.line + 1}" if mark is not None else source
         raise ConfigError(f"{where}: not valid YAML: {getattr(exc, 'problem', exc)}") from exc
     finally:
         loader.dispose()
+
+
+def parse_yaml(text: str, source: str = "<string>") -> "Section":
+    data = load_yaml_data(text, source)
     if data is None:
         data = _LineDict()
         data.key_lines = {}
