@@ -9,6 +9,7 @@ heartbeat or missing feedback does not.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,7 +50,11 @@ class Fault:
 
 
 class SafetyMonitor:
-    """Per-cycle limits on feedback and commands."""
+    """Per-cycle limits on feedback and commands.
+
+    Six values per check: the common path works on Python floats (``tolist()`` once per array is
+    cheaper than a dozen numpy calls on 6-vectors); numpy appears only where a fault is described.
+    """
 
     def __init__(self, cfg: SafetyConfig, n: int, dt: float, joint_low_m: float, joint_high_m: float):
         self.cfg = cfg
@@ -58,40 +63,42 @@ class SafetyMonitor:
         self.low = joint_low_m
         self.high = joint_high_m
         self.sat_limit_cycles = max(1, int(round(cfg.saturation_time_s / dt)))
-        self.sat_cycles = np.zeros(n, dtype=np.int64)
-        self.missing_cycles = np.zeros(n, dtype=np.int64)
-        self._err = np.zeros(n)
-        self._win = np.zeros(n)
-        self._overrun_ring = np.zeros(cfg.overrun_window_cycles, dtype=np.int8)
+        self.sat_cycles = [0] * n              #: cycles in a row each drive has been saturated
+        self.missing_cycles = [0] * n          #: cycles in a row without each drive's TPDO
+        self._overrun_ring = [False] * cfg.overrun_window_cycles
         self._overrun_sum = 0
         self._k = 0
         self.check_limits = True        #: joint limits only mean something once homed
 
     def reset(self) -> None:
-        self.sat_cycles[:] = 0
-        self.missing_cycles[:] = 0
-        self._overrun_ring[:] = 0
+        self.sat_cycles = [0] * self.n
+        self.missing_cycles = [0] * self.n
+        self._overrun_ring = [False] * len(self._overrun_ring)
         self._overrun_sum = 0
 
     def count_feedback(self, fresh: np.ndarray) -> Fault | None:
         """Count cycles without a TPDO per drive; N in a row is a fault."""
-        self.missing_cycles += 1
-        self.missing_cycles[fresh] = 0
-        worst = int(np.argmax(self.missing_cycles))
-        if self.missing_cycles[worst] >= self.cfg.feedback_missing_cycles:
-            return Fault("feedback_missing", f"drive {worst + 1}: no feedback (TPDO) for "
-                         f"{int(self.missing_cycles[worst])} cycles in a row", worst + 1,
-                         {"cycles": int(self.missing_cycles[worst])})
+        m = self.missing_cycles
+        limit = self.cfg.feedback_missing_cycles
+        for i, ok in enumerate(fresh.tolist()):
+            if ok:
+                m[i] = 0
+                continue
+            m[i] += 1
+            if m[i] >= limit:
+                return Fault("feedback_missing", f"drive {i + 1}: no feedback (TPDO) for "
+                             f"{m[i]} cycles in a row", i + 1, {"cycles": m[i]})
         return None
 
     def count_overrun(self, overran: bool) -> Fault | None:
-        i = self._k % self._overrun_ring.size
-        self._overrun_sum += int(overran) - int(self._overrun_ring[i])
-        self._overrun_ring[i] = overran
+        ring = self._overrun_ring
+        i = self._k % len(ring)
+        self._overrun_sum += int(overran) - int(ring[i])
+        ring[i] = overran
         self._k += 1
         if self._overrun_sum >= self.cfg.overrun_limit:
             return Fault("overruns", f"{self._overrun_sum} cycle overruns within the last "
-                         f"{self._overrun_ring.size} cycles (limit {self.cfg.overrun_limit})",
+                         f"{len(ring)} cycles (limit {self.cfg.overrun_limit})",
                          None, {"overruns": self._overrun_sum})
         return None
 
@@ -99,35 +106,44 @@ class SafetyMonitor:
               saturated: np.ndarray, motion: bool) -> Fault | None:
         """Joint limits, following error (window grows with desired speed), sustained saturation
         and NaN/Inf.  ``motion`` is False while the drives are not enabled (no following error)."""
-        if not (np.isfinite(q).all() and np.isfinite(force).all() and np.isfinite(q_d).all()):
-            bad = [i + 1 for i in range(self.n)
-                   if not (np.isfinite(q[i]) and np.isfinite(force[i]) and np.isfinite(q_d[i]))]
-            return Fault("non_finite", f"NaN or Inf in the cycle at drive(s) {bad}",
-                         bad[0] if bad else None, {"q": q.tolist(), "force": force.tolist()})
+        qs, qds, fs = q.tolist(), q_d.tolist(), force.tolist()
+        isfinite = math.isfinite
+        for i in range(self.n):
+            if not (isfinite(qs[i]) and isfinite(fs[i]) and isfinite(qds[i])):
+                bad = [j + 1 for j in range(self.n)
+                       if not (isfinite(qs[j]) and isfinite(fs[j]) and isfinite(qds[j]))]
+                return Fault("non_finite", f"NaN or Inf in the cycle at drive(s) {bad}", bad[0],
+                             {"q": qs, "force": fs})
         if self.check_limits:
-            if q.min() < self.low or q.max() > self.high:
-                i = int(np.argmin(q)) if q.min() < self.low else int(np.argmax(q))
-                return Fault("joint_limit", f"drive {i + 1}: position {q[i]:.6f} m outside the soft "
-                             f"limits [{self.low}, {self.high}] m", i + 1, {"q_m": float(q[i])})
-        if motion:
-            np.subtract(q_d, q, out=self._err)
-            np.abs(self._err, out=self._err)
-            np.abs(qdot_d, out=self._win)
-            self._win *= self.cfg.following_error_per_speed_s
-            self._win += self.cfg.following_error_m
-            if (self._err > self._win).any():
-                i = int(np.argmax(self._err - self._win))
-                return Fault("following_error", f"drive {i + 1}: following error "
-                             f"{self._err[i] * 1e3:.3f} mm exceeds the window {self._win[i] * 1e3:.3f} mm",
-                             i + 1, {"error_m": float(self._err[i]), "window_m": float(self._win[i])})
-            self.sat_cycles += 1
-            self.sat_cycles[~saturated] = 0
-            i = int(np.argmax(self.sat_cycles))
-            if self.sat_cycles[i] >= self.sat_limit_cycles:
-                return Fault("force_saturation", f"drive {i + 1}: force saturated at {force[i]:.1f} N "
-                             f"for {self.sat_cycles[i] * self.dt * 1e3:.1f} ms (limit "
-                             f"{self.cfg.saturation_time_s * 1e3:.1f} ms)", i + 1,
-                             {"force_n": float(force[i])})
-        else:
-            self.sat_cycles[:] = 0
+            lo, hi = self.low, self.high
+            for i in range(self.n):
+                if not lo <= qs[i] <= hi:
+                    return Fault("joint_limit", f"drive {i + 1}: position {qs[i]:.6f} m outside the soft "
+                                 f"limits [{lo}, {hi}] m", i + 1, {"q_m": qs[i]})
+        sat = self.sat_cycles
+        if not motion:
+            for i in range(self.n):
+                sat[i] = 0
+            return None
+        base = self.cfg.following_error_m
+        per_speed = self.cfg.following_error_per_speed_s
+        worst, worst_i = 0.0, -1
+        for i, v in enumerate(qdot_d.tolist()):
+            excess = abs(qds[i] - qs[i]) - (base + per_speed * abs(v))
+            if excess > worst:
+                worst, worst_i = excess, i
+        if worst_i >= 0:
+            i = worst_i
+            err = abs(qds[i] - qs[i])
+            win = err - worst
+            return Fault("following_error", f"drive {i + 1}: following error "
+                         f"{err * 1e3:.3f} mm exceeds the window {win * 1e3:.3f} mm",
+                         i + 1, {"error_m": err, "window_m": win})
+        limit = self.sat_limit_cycles
+        for i, on in enumerate(saturated.tolist()):
+            sat[i] = sat[i] + 1 if on else 0
+            if sat[i] >= limit:
+                return Fault("force_saturation", f"drive {i + 1}: force saturated at {fs[i]:.1f} N "
+                             f"for {sat[i] * self.dt * 1e3:.1f} ms (limit "
+                             f"{self.cfg.saturation_time_s * 1e3:.1f} ms)", i + 1, {"force_n": fs[i]})
         return None
