@@ -109,9 +109,7 @@ class Cycle:
         self.traj = None
         self.traj_k = 0
         self._loaded_this_cycle = False
-        self.traj_state = "running"    #: state shown while the trajectory runs
         self.traj_stopping = False
-        self._after_traj = "ready"
         # drive targets
         self.drive_target = "disabled"   #: disabled | enabled | quick_stop
         self.controlword = np.full(n, CW_SHUTDOWN, dtype=np.uint16)
@@ -384,7 +382,6 @@ class Cycle:
     def _start_trajectory(self, traj, state: str = "running") -> None:
         self.traj = traj
         self.traj_k = 0
-        self.traj_state = state
         self.traj_stopping = False
         self.mode = "traj"
         self._progress_total = len(traj)

@@ -161,6 +161,3 @@ class RobotModel(ABC):
         if v:
             limit, message = v[0]
             raise WorkspaceError(message, limit)
-
-    def is_pose_valid(self, X: np.ndarray) -> bool:
-        return not self.pose_violations(X)
