@@ -148,7 +148,10 @@ class _Port:
         self.handlers: dict[int, tuple[int, int]] = {}     # can_id -> (kind, drive index)
         self.tpdos: dict[int, tuple] = {}                  # can_id -> (drive, Struct, targets, is_feedback)
         self.n_feedback = 0
-        self.missing = 0
+        self.missing = 0                                   # feedback TPDOs (0x6064) not in yet
+        self.n_every_sync = 0                              # TPDOs sent on every SYNC
+        self.pending = 0                                   # of those, not in yet this cycle
+        self.seen: list[int] = []                          # per every-SYNC TPDO: cycle last seen
         self.sync = CopyableMessage(arbitration_id=0x080, data=b"", is_extended_id=False)
         self.heartbeat: can.Message | None = None
 
@@ -222,7 +225,13 @@ class Master:
             for t in d.tpdos:
                 st = struct.Struct("<" + "".join(PDO_OBJECTS[o][0] for o in t.objects))
                 feedback = 0x6064 in t.objects
-                p.tpdos[d.tpdo_cob_id(t.number)] = (i, st, tuple(targets_of[o] for o in t.objects), feedback)
+                slot = -1
+                if t.every == 1:             # due on every SYNC: the cycle waits for it too
+                    slot = p.n_every_sync
+                    p.n_every_sync += 1
+                    p.seen.append(-1)
+                p.tpdos[d.tpdo_cob_id(t.number)] = (i, st, tuple(targets_of[o] for o in t.objects),
+                                                    feedback, slot)
                 p.handlers[d.tpdo_cob_id(t.number)] = (_K_TPDO, i)
                 p.n_feedback += feedback
             for r in d.rpdos:
@@ -290,7 +299,7 @@ class Master:
             self.sdo[i].client.on_response(msg.arbitration_id, msg.data, msg.timestamp)
 
     def _decode_tpdo(self, p: _Port, msg: can.Message, stale: bool) -> None:
-        i, st, targets, feedback = p.tpdos[msg.arbitration_id]
+        i, st, targets, feedback, slot = p.tpdos[msg.arbitration_id]
         data = msg.data
         if len(data) < st.size:
             self.bad_frames += 1
@@ -298,12 +307,16 @@ class Master:
         values = st.unpack_from(data)
         for k in range(len(targets)):
             targets[k][i] = values[k]
-        if feedback:
-            if stale:
+        if stale:
+            if feedback:
                 self.stale_frames += 1
-            elif not self.feedback.fresh[i]:
-                self.feedback.fresh[i] = True
-                p.missing -= 1
+            return
+        if slot >= 0 and p.seen[slot] != self.cycles:
+            p.seen[slot] = self.cycles
+            p.pending -= 1
+        if feedback and not self.feedback.fresh[i]:
+            self.feedback.fresh[i] = True
+            p.missing -= 1
 
     def _on_heartbeat(self, i: int, data: bytearray) -> None:
         state = data[0] & 0x7F if data else 0
@@ -350,6 +363,7 @@ class Master:
         self.feedback.fresh[:] = False
         for p in self._ports:
             p.missing = p.n_feedback
+            p.pending = p.n_every_sync
             p.port.send(p.sync)
         self.cycles += 1
 
@@ -378,13 +392,14 @@ class Master:
             port.send(msg)
 
     def collect_feedback(self, deadline_s: float) -> Feedback:
-        """Read the buses until every drive's feedback TPDO is in or ``deadline_s``
+        """Read the buses until every TPDO due on this SYNC is in (not only the position TPDO: a
+        digital-input TPDO left queued would reach the cycle one SYNC late) or ``deadline_s``
         (``time.monotonic()`` seconds) passes; returns :attr:`feedback` (updated in place)."""
         fb = self.feedback
         for p in self._ports:
             port = p.port
             handlers, tpdos = p.handlers, p.tpdos
-            while p.missing > 0:
+            while p.pending > 0 or p.missing > 0:
                 remaining = deadline_s - time.monotonic()
                 msg = port.recv(remaining if remaining > 0.0 else 0.0)
                 if msg is None:

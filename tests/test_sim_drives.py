@@ -181,3 +181,17 @@ def test_boot_timeout_names_the_silent_drive():
             r.master.start()
     finally:
         r.close()
+
+
+def test_every_tpdo_of_a_sync_is_that_cycles_feedback(rig):
+    """The digital-input TPDO of the last drive is sent after its position TPDO; the cycle must
+    still see it at the same SYNC (a home switch a cycle late shifts homing by v dt)."""
+    rig.dyn.switch_m[:] = 10.0                        # every switch off
+    rig.master.start()
+    rig.master.enable()
+    rig.cycle([0x0F] * 6)
+    assert not rig.master.feedback.home_switch.any()
+    rig.dyn.switch_m[:] = -10.0                       # every switch on from now on
+    fb = rig.cycle([0x0F] * 6)                        # this SYNC samples the switches
+    assert fb.home_switch.tolist() == [True] * 6
+    assert rig.master.stale_frames == 0
