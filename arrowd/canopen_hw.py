@@ -1,5 +1,11 @@
 """The CiA 402 drives as the cycle's :class:`~arrowd.hardware.Hardware`, through ``drivers.Master``.
 
+Below this line the cycle's power requests become controlwords: one table per
+:class:`~arrowd.hardware.DriveRequest`, indexed by statusword & 0x7F and built once from
+``drivers.cia402.transition``; the statuswords become the feedback's ``enabled`` and ``faulted``
+flags.  A drive in FAULT stays there (disable voltage) until ``reset_faults``, whose table sends the
+fault-reset edge to the faulted drives; once none is faulted the request falls back to DISABLED.
+
 With ``loop.soft_plant: in_process`` the simulated robot (``sim_plant.plant.SimPlant``) runs in the
 same thread, on the far end of the same virtual buses: in lockstep the cycle lets it handle its
 pending frames between the SYNC and the feedback (ARCHITECTURE.md "Two clocks"), so every frame still
@@ -15,8 +21,12 @@ from collections import deque
 
 from can.interfaces.virtual import VirtualBus
 
+import numpy as np
+
 from arrowd.errors import ConfigError
-from arrowd.hardware import Hardware, HardwareEvent
+from arrowd.hardware import DriveRequest, Feedback, Hardware, HardwareEvent
+from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, State, decode_statusword,
+                            transition)
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +89,33 @@ def _lockstep_buses(net) -> tuple[dict, dict]:
         raise
     return master, plant
 
+def _controlword_table(target: State | None) -> tuple[int, ...]:
+    """Controlword toward ``target`` for every value of statusword & 0x7F (``target`` None: the
+    fault-reset table, the reset edge to faulted drives and shutdown to the others)."""
+    out = []
+    for v in range(0x80):
+        state = decode_statusword(v)
+        if target is None:
+            out.append(CW_FAULT_RESET if state is State.FAULT else CW_SHUTDOWN)
+        elif state is State.FAULT:
+            out.append(CW_DISABLE_VOLTAGE)
+        else:
+            out.append(transition(state, target))
+    return tuple(out)
+
+
+#: DriveRequest -> controlword per statusword & 0x7F
+CONTROLWORDS = {
+    DriveRequest.OFF: _controlword_table(State.SWITCH_ON_DISABLED),
+    DriveRequest.DISABLED: _controlword_table(State.READY_TO_SWITCH_ON),
+    DriveRequest.ENABLED: _controlword_table(State.OPERATION_ENABLED),
+    DriveRequest.QUICK_STOP: _controlword_table(State.QUICK_STOP_ACTIVE),
+    DriveRequest.FAULT_RESET: _controlword_table(None),
+}
+#: statusword masks (CiA 402): operation enabled, fault
+SW_ENABLED_MASK, SW_ENABLED = 0x6F, 0x27
+SW_FAULT_MASK, SW_FAULT = 0x4F, 0x08
+
 #: drivers' event kinds -> arrowd fault kinds (None: not a fault)
 EVENT_FAULTS = {"heartbeat_lost": "heartbeat_lost", "emcy": "emcy", "boot_up": "drive_fault",
                 "nmt_state": "drive_fault", "emcy_reset": None}
@@ -88,7 +125,10 @@ class CanopenHardware(Hardware):
     def __init__(self, master, plant=None):
         self.master = master
         self.plant = plant
-        self.n = master.n
+        self.n = n = master.n
+        self.request = DriveRequest.DISABLED
+        self.feedback = Feedback(n)
+        self._controlword = np.zeros(n, dtype=np.uint16)
         self._events: deque = deque()
         self._closed = False
 
@@ -139,11 +179,40 @@ class CanopenHardware(Hardware):
         if self.plant is not None:
             self.plant.process_pending()
 
-    def read(self, timeout_s: float):
-        return self.master.collect_feedback(time.monotonic() + timeout_s)
+    def read(self, timeout_s: float) -> Feedback:
+        raw = self.master.collect_feedback(time.monotonic() + timeout_s)
+        fb = self.feedback
+        np.copyto(fb.position_m, raw.position_m)
+        np.copyto(fb.fresh, raw.fresh)
+        np.copyto(fb.home_switch, raw.home_switch)
+        en, flt = fb.enabled, fb.faulted
+        all_en, any_flt = True, False
+        for i, s in enumerate(raw.statusword.tolist()):   # six ints: cheaper than numpy temporaries
+            e = s & SW_ENABLED_MASK == SW_ENABLED
+            f = s & SW_FAULT_MASK == SW_FAULT
+            en[i] = e
+            flt[i] = f
+            all_en &= e
+            any_flt |= f
+        fb.all_enabled = all_en
+        fb.any_faulted = any_flt
+        fb.all_fresh = bool(fb.fresh.all())
+        return fb
 
-    def write(self, controlword, force_n) -> None:
-        self.master.send_commands(controlword, force_n)
+    def write(self, force_n) -> None:
+        table = CONTROLWORDS[self.request]
+        cw = self._controlword
+        faulted = False
+        for i, s in enumerate(self.master.feedback.statusword.tolist()):
+            cw[i] = table[s & 0x7F]
+            faulted |= s & SW_FAULT_MASK == SW_FAULT
+        if self.request is DriveRequest.FAULT_RESET and not faulted:
+            self.request = DriveRequest.DISABLED
+        self.master.send_commands(cw, force_n)
+
+    def drive_state(self, i: int) -> str:
+        sw = int(self.master.feedback.statusword[i])
+        return f"{decode_statusword(sw)} (statusword 0x{sw:04x})"
 
     def poll_events(self) -> HardwareEvent | None:
         if not self._events:

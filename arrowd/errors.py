@@ -7,7 +7,7 @@
      +-- KinematicsError (ValueError)    a pose the model cannot reach or solve
      |    +-- WorkspaceError             a pose outside a workspace limit (names the limit)
      +-- TrajectoryError (ValueError)    a trajectory refused before anything moves (names the sample)
-     +-- StateError                      a command refused in the current daemon state
+     +-- StateRefused                    a command refused in the current daemon state
      +-- SafetyFault                     a fault raised by the cycle (kind, drive, values)
 
 Errors of the CAN layer live in ``drivers.errors``; they are wrapped once, where arrowd calls drivers.
@@ -40,8 +40,9 @@ class TrajectoryError(ArrowdError, ValueError):
     """A trajectory is refused; the message names the sample (and the file line when known)."""
 
 
-class StateError(ArrowdError):
-    """A command is refused in the current state; the message gives the reason."""
+class StateRefused(ArrowdError):
+    """A command is refused in the current state; the message gives the reason.  The cycle, the
+    supervisor and the command socket (JSON-RPC -32000) all use this one class."""
 
 
 class SafetyFault(ArrowdError):

@@ -1,15 +1,48 @@
 """Hardware interfaces of the cycle (ros2_control style): ``read`` feedback, ``write`` commands.
 
-The cycle never talks CAN itself: it calls a :class:`Hardware`.  ``CanopenHardware`` (in
-``arrowd.canopen_hw``) drives real or simulated CiA 402 drives through ``drivers``; the tests run
-the cycle that way against the soft plant.  (``bench/cycle_timing.py`` has a bus-free Hardware for
-its no-bus comparison.)  A feedback object has ``position_m``, ``statusword``, ``fresh`` and
-``home_switch`` arrays, overwritten in place every cycle (``drivers.master.Feedback``).
+The cycle never talks CAN or CiA 402 itself.  It asks the hardware for a power state of the drives
+(:meth:`Hardware.activate`, :meth:`~Hardware.deactivate`, :meth:`~Hardware.quick_stop`,
+:meth:`~Hardware.reset_faults`, :meth:`~Hardware.power_off`) and reads per-drive ``enabled`` and
+``faulted`` flags in the feedback; how a drive gets there (controlwords, statusword masks) is the
+hardware's business (``arrowd.canopen_hw`` over ``drivers``).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from enum import StrEnum
+
+import numpy as np
+
+
+class DriveRequest(StrEnum):
+    """The power state the cycle asks of every drive."""
+
+    OFF = "off"                  #: power stage off, voltage disabled (the daemon is stopping)
+    DISABLED = "disabled"        #: power stage off, ready to be enabled; brakes hold
+    ENABLED = "enabled"          #: operation enabled: the drives apply the commanded forces
+    QUICK_STOP = "quick_stop"    #: the drives' own quick stop
+    FAULT_RESET = "fault_reset"  #: clear drive faults, then DISABLED
+
+
+class Feedback:
+    """One cycle's feedback, overwritten in place by every :meth:`Hardware.read`.
+
+    Arrays of the drives (n,): ``position_m`` (raw encoder position, m), ``fresh`` (a new sample
+    arrived this cycle), ``home_switch``, ``enabled`` (the drive applies forces), ``faulted`` (the
+    drive reports a fault).  Scalars: ``all_fresh``, ``all_enabled``, ``any_faulted``.
+    """
+
+    def __init__(self, n: int):
+        self.position_m = np.zeros(n)
+        self.fresh = np.zeros(n, dtype=bool)
+        self.home_switch = np.zeros(n, dtype=bool)
+        self.enabled = np.zeros(n, dtype=bool)
+        self.faulted = np.zeros(n, dtype=bool)
+        self.all_fresh = False
+        self.all_enabled = False
+        self.any_faulted = False
+
 
 class HardwareEvent:
     """Something the drives reported outside the cyclic data: a lost heartbeat, an EMCY."""
@@ -17,7 +50,7 @@ class HardwareEvent:
     __slots__ = ("kind", "drive", "message", "values")
 
     def __init__(self, kind: str, drive: int | None, message: str, values: dict | None = None):
-        self.kind = kind          #: "heartbeat_lost" | "emcy" | ...
+        self.kind = kind          #: an arrowd.states.FaultKind value
         self.drive = drive        #: 1-based
         self.message = message
         self.values = values or {}
@@ -27,6 +60,8 @@ class Hardware(ABC):
     """What the cycle needs from the drives.  ``open`` and ``close`` run outside the cycle."""
 
     n: int
+    #: the power state asked of the drives; :meth:`write` works toward it
+    request: DriveRequest = DriveRequest.DISABLED
 
     @abstractmethod
     def open(self) -> None:
@@ -37,12 +72,33 @@ class Hardware(ABC):
         """Start a cycle: SYNC (the drives latch and send feedback)."""
 
     @abstractmethod
-    def read(self, timeout_s: float):
+    def read(self, timeout_s: float) -> Feedback:
         """Collect this cycle's feedback, waiting at most ``timeout_s``."""
 
     @abstractmethod
-    def write(self, controlword: np.ndarray, force_n: np.ndarray) -> None:
-        """Send this cycle's commands (applied by the drives at the next SYNC)."""
+    def write(self, force_n: np.ndarray) -> None:
+        """Send this cycle's commands: forces in N and whatever moves the drives toward
+        :attr:`request` (applied by the drives at the next SYNC)."""
+
+    @abstractmethod
+    def drive_state(self, i: int) -> str:
+        """Drive ``i``'s (0-based) state in words, for messages (e.g. its CiA 402 state and
+        statusword)."""
+
+    def activate(self) -> None:
+        self.request = DriveRequest.ENABLED
+
+    def deactivate(self) -> None:
+        self.request = DriveRequest.DISABLED
+
+    def quick_stop(self) -> None:
+        self.request = DriveRequest.QUICK_STOP
+
+    def reset_faults(self) -> None:
+        self.request = DriveRequest.FAULT_RESET
+
+    def power_off(self) -> None:
+        self.request = DriveRequest.OFF
 
     def poll_events(self) -> HardwareEvent | None:
         """One pending event, or None (non-blocking)."""

@@ -21,6 +21,12 @@ import math
 import numpy as np
 
 from arrowd.config.daemon import HomingConfig
+from arrowd.states import HomingPhase as P
+
+
+#: progress (0..1) of the phases without a measure of their own
+_PROGRESS = {P.IDLE: 0.0, P.CLEAR: 0.03, P.CLEAR_BACKOFF: 0.07, P.BACKOFF: 0.5, P.SETTLE: 0.95,
+             P.DONE: 1.0, P.ABORT: 1.0, P.ABORTED: 1.0}
 
 
 class HomingError(Exception):
@@ -35,7 +41,7 @@ class CoordinatedHoming:
         self.switch_m = np.asarray(switch_positions_m, dtype=float)
         self.n = self.switch_m.size
         self.dt = dt
-        self.phase = "idle"
+        self.phase = P.IDLE
         self.s = self.v = self.a = 0.0
         self.q_start = np.zeros(self.n)
         self.q_d = np.zeros(self.n)
@@ -50,13 +56,16 @@ class CoordinatedHoming:
 
     @property
     def done(self) -> bool:
-        return self.phase == "done"
+        return self.phase == P.DONE
 
     @property
     def progress(self) -> float:
-        return {"idle": 0.0, "clear": 0.05, "search": 0.1 + 0.4 * float(np.mean(np.isfinite(self._edge_s))),
-                "backoff": 0.5, "latch": 0.55 + 0.4 * float(np.mean(np.isfinite(self.offsets_m))),
-                "settle": 0.95, "done": 1.0, "abort": 1.0}[self.phase]
+        ph = self.phase
+        if ph is P.SEARCH:
+            return 0.1 + 0.4 * float(np.mean(np.isfinite(self._edge_s)))
+        if ph is P.LATCH:
+            return 0.55 + 0.4 * float(np.mean(np.isfinite(self.offsets_m)))
+        return _PROGRESS[ph]
 
     def start(self, q_raw: np.ndarray, switches: np.ndarray) -> None:
         self.q_start[:] = q_raw
@@ -66,13 +75,13 @@ class CoordinatedHoming:
         self._edge_s[:] = np.nan
         self._prev_sw[:] = switches
         self._prev_q[:] = q_raw
-        self.phase = "clear" if switches.any() else "search"
+        self.phase = P.CLEAR if switches.any() else P.SEARCH
         self._update_reference()
 
     def abort(self) -> None:
         """Decelerate to rest and stop (``stop`` during homing)."""
-        if self.phase not in ("done", "idle"):
-            self.phase = "abort"
+        if self.phase not in (P.DONE, P.IDLE):
+            self.phase = P.ABORT
 
     def _ramp(self, v_target: float) -> None:
         dv = self.cfg.accel_m_s2 * self.dt
@@ -103,13 +112,13 @@ class CoordinatedHoming:
         """Advance one cycle.  Raises HomingError (naming the axis) on failure."""
         cfg = self.cfg
         self._t += self.dt
-        if self._t > cfg.timeout_s and self.phase not in ("done", "abort"):
+        if self._t > cfg.timeout_s and self.phase not in (P.DONE, P.ABORT):
             missing = [i + 1 for i in range(self.n) if not np.isfinite(self.offsets_m[i])]
             raise HomingError(f"homing timed out after {cfg.timeout_s:.1f} s in phase {self.phase}; "
                               f"axes without a latched switch: {missing}", missing[0] if missing else None)
         rising = switches & ~self._prev_sw
         ph = self.phase
-        if ph == "clear":
+        if ph == P.CLEAR:
             if switches.any():
                 self._ramp(-cfg.search_speed_m_s)
                 if -self.s > cfg.max_travel_m:
@@ -118,16 +127,16 @@ class CoordinatedHoming:
                                       f" mm of travel in -x", i + 1)
             else:
                 self._target_s = self.s - cfg.backoff_m
-                self.phase = "clear_backoff"
-        elif ph == "clear_backoff":
+                self.phase = P.CLEAR_BACKOFF
+        elif ph == P.CLEAR_BACKOFF:
             if self._toward(self._target_s, cfg.search_speed_m_s):
-                self.phase = "search"
-        elif ph == "search":
+                self.phase = P.SEARCH
+        elif ph == P.SEARCH:
             new = rising & ~np.isfinite(self._edge_s)
             self._edge_s[new] = self.s
             if np.isfinite(self._edge_s).all():
                 self._target_s = float(np.min(self._edge_s)) - cfg.backoff_m
-                self.phase = "backoff"
+                self.phase = P.BACKOFF
             else:
                 self._ramp(cfg.search_speed_m_s)
                 if self.s > cfg.max_travel_m:
@@ -135,16 +144,16 @@ class CoordinatedHoming:
                     raise HomingError(f"axis {missing[0]}: no home switch found within "
                                       f"{cfg.max_travel_m * 1e3:.1f} mm of travel (axes without a "
                                       f"switch: {missing})", missing[0])
-        elif ph == "backoff":
+        elif ph == P.BACKOFF:
             if self._toward(self._target_s, cfg.search_speed_m_s) and not switches.any():
-                self.phase = "latch"
-        elif ph == "latch":
+                self.phase = P.LATCH
+        elif ph == P.LATCH:
             new = rising & ~np.isfinite(self.offsets_m)
             if new.any():
                 mid = 0.5 * (q_raw + self._prev_q)
                 self.offsets_m[new] = self.switch_m[new] - mid[new]
             if np.isfinite(self.offsets_m).all():
-                self.phase = "settle"
+                self.phase = P.SETTLE
             else:
                 self._ramp(cfg.latch_speed_m_s)
                 limit = float(np.max(self._edge_s)) + 2.0 * cfg.backoff_m + 0.001
@@ -152,11 +161,11 @@ class CoordinatedHoming:
                     missing = [i + 1 for i in range(self.n) if not np.isfinite(self.offsets_m[i])]
                     raise HomingError(f"axis {missing[0]}: home switch did not rise again during the "
                                       f"slow latch pass (axes: {missing})", missing[0])
-        if self.phase in ("settle", "abort"):
+        if self.phase in (P.SETTLE, P.ABORT):
             self._ramp(0.0)
             if self.v == 0.0:
                 self.a = 0.0
-                self.phase = "done" if self.phase == "settle" else "aborted"
+                self.phase = P.DONE if self.phase == P.SETTLE else P.ABORTED
         self._prev_sw[:] = switches
         self._prev_q[:] = q_raw
         self._update_reference()

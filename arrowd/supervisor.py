@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from arrowd.errors import TrajectoryError
+from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.shared import StatusBlock
+from arrowd.states import BUSY, LATCHED, DaemonState as S, FaultKind, motion_refusal
 from arrowd.server import (Failed, FaultActive, InvalidParams, RpcError, Server, StateRefused,
                            TrajectoryRefused)
 from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter
@@ -90,13 +92,13 @@ class Supervisor:
         while time.monotonic() < deadline:
             if parent.poll(0.1):
                 msg = parent.recv()
-                if msg[0] == "up":
-                    for w in msg[1].get("warnings", []):
+                if isinstance(msg, Up):
+                    for w in msg.info.get("warnings", []):
                         log.warning("cycle: %s", w)
                     break
-                if msg[0] == "exit":
-                    tb = msg[1].get("traceback")
-                    raise RuntimeError(f"the cycle process failed to start: {msg[1].get('error')}"
+                if isinstance(msg, Exit):
+                    tb = msg.info.get("traceback")
+                    raise RuntimeError(f"the cycle process failed to start: {msg.info.get('error')}"
                                        + (f"\n{tb}" if tb else ""))
                 self._handle_message(msg)
             elif not self._process.is_alive():
@@ -105,7 +107,7 @@ class Supervisor:
             raise RuntimeError("the cycle process did not start in time")
         self._reader_thread = threading.Thread(target=self._reader, name="arrowd-pipe", daemon=True)
         self._reader_thread.start()
-        self._wait_state(lambda s: s not in ("init", "configured"), 10.0)
+        self._wait_state(lambda s: s not in (S.INIT, S.CONFIGURED), 10.0)
 
     def stop(self) -> None:
         """Controlled stop of motion, drives disabled, cycle process joined, socket removed."""
@@ -120,7 +122,7 @@ class Supervisor:
         log.info("stopping: ending motion and disabling the drives")
         try:
             if self._process is not None and self._process.is_alive():
-                self._send(("shutdown",))
+                self._send(Shutdown())
                 self._process.join(SHUTDOWN_TIMEOUT_S)
                 if self._process.is_alive():
                     log.error("the cycle process did not stop in %.0f s; terminating it", SHUTDOWN_TIMEOUT_S)
@@ -170,25 +172,22 @@ class Supervisor:
             try:
                 self._handle_message(msg)
             except Exception:  # noqa: BLE001 - keep reading
-                log.exception("handling %r", msg[:2])
-            if msg[0] == "exit":
+                log.exception("handling %r", type(msg).__name__)
+            if isinstance(msg, Exit):
                 break
 
     def _handle_message(self, msg) -> None:
-        kind = msg[0]
-        if kind == "reply":
-            _, rid, ok, result = msg
-            slot = self._waiting.get(rid)
+        if isinstance(msg, Reply):
+            slot = self._waiting.get(msg.id)
             if slot is not None:
-                slot[1] = (ok, result)
+                slot[1] = (msg.ok, msg.result)
                 slot[0].set()
-        elif kind == "event":
-            _, topic, payload = msg
-            self._on_event(topic, payload)
-        elif kind == "exit":
-            self._exit_info = msg[1]
-            if "error" in msg[1]:
-                log.error("cycle process failed: %s\n%s", msg[1]["error"], msg[1].get("traceback", ""))
+        elif isinstance(msg, Event):
+            self._on_event(msg.topic, msg.payload)
+        elif isinstance(msg, Exit):
+            self._exit_info = msg.info
+            if "error" in msg.info:
+                log.error("cycle process failed: %s\n%s", msg.info["error"], msg.info.get("traceback", ""))
 
     def _on_event(self, topic: str, payload: dict) -> None:
         if topic == "state":
@@ -198,7 +197,7 @@ class Supervisor:
             self.notifier.status(f"state {self.state}")
             if self.server is not None:
                 self.server.notify("state", payload)
-            if payload["state"] == "disabled" and payload.get("previous") in ("fault", "estop"):
+            if payload["state"] == S.DISABLED and payload.get("previous") in LATCHED:
                 self.fault = None
         elif topic == "fault":
             self.fault = {k: payload.get(k) for k in ("kind", "drive", "message")}
@@ -241,7 +240,7 @@ class Supervisor:
                 shm.close()
                 shm.unlink()
         except Exception as exc:  # noqa: BLE001 - homing must not hang silently
-            if self.state != "homing":
+            if self.state != S.HOMING:
                 return                          # stopped meanwhile: nothing to finish
             log.error("the move to the home pose failed: %s", exc)
             try:
@@ -252,9 +251,10 @@ class Supervisor:
     def _cycle_died(self) -> None:
         info = self._exit_info or {}
         message = info.get("error") or f"the cycle process exited (code {self._process.exitcode})"
-        if self.state not in ("fault",) or not self.fault or self.fault.get("kind") != "cycle_process_died":
-            self._on_event("fault", {"kind": "cycle_process_died", "drive": None, "message": message})
-            self._on_event("state", {"state": "fault", "previous": self.state})
+        if self.state != S.FAULT or not self.fault or self.fault.get("kind") != FaultKind.CYCLE_PROCESS_DIED:
+            self._on_event("fault", {"kind": str(FaultKind.CYCLE_PROCESS_DIED), "drive": None,
+                                     "message": message})
+            self._on_event("state", {"state": str(S.FAULT), "previous": self.state})
 
     def _request(self, method: str, params: dict | None = None, timeout: float = REPLY_TIMEOUT_S):
         if self._process is None or not self._process.is_alive():
@@ -263,7 +263,7 @@ class Supervisor:
         slot = [threading.Event(), None]
         self._waiting[rid] = slot
         try:
-            self._send(("req", rid, method, params or {}))
+            self._send(Request(rid, method, params or {}))
             if not slot[0].wait(timeout):
                 raise Failed(f"the cycle did not answer {method!r} within {timeout:.0f} s")
         finally:
@@ -274,7 +274,7 @@ class Supervisor:
         code = result.get("code")
         if code == "trajectory":
             raise TrajectoryRefused(result["message"], data=result.get("data"))
-        if self.state in ("fault", "estop") and code == "refused":
+        if self.state in LATCHED and code == "refused":
             raise FaultActive(result["message"])
         raise StateRefused(result["message"])
 
@@ -300,7 +300,7 @@ class Supervisor:
 
     def _progress_loop(self) -> None:
         while not self._stopping.wait(0.2):
-            if self.server is not None and self.state in ("homing", "running"):
+            if self.server is not None and self.state in BUSY:
                 snap = self.status_block.snapshot()
                 self.server.notify("progress", {"state": self.state, "done": snap["progress_done"],
                                                 "total": snap["progress_total"]})
@@ -334,7 +334,7 @@ class Supervisor:
         snap = self.status_block.snapshot()
         state = self.state
         progress = None
-        if state in ("homing", "running") and snap["progress_total"]:
+        if state in BUSY and snap["progress_total"]:
             progress = {"done": int(snap["progress_done"]), "total": int(snap["progress_total"])}
         return {
             "state": state,
@@ -358,14 +358,14 @@ class Supervisor:
         state = self._wait_state(lambda st: st != busy, timeout)
         if state == busy:
             raise Failed(f"still {busy} after {timeout:.0f} s")
-        if state in ("fault", "estop"):
+        if state in LATCHED:
             f = self.fault or {}
             raise Failed(f"{busy} ended in {state}: {f.get('message', 'estop')}", data={"fault": f})
         return self.rpc_status(None)
 
     def rpc_home(self, req) -> dict:
         wait = req.bool("wait", False)
-        if self.state in ("fault", "estop"):
+        if self.state in LATCHED:
             raise FaultActive(f"a fault is latched ({(self.fault or {}).get('message', self.state)}): reset first")
         result = self._request("home")
         self._wait_state(lambda st: st == "homing", 2.0)
@@ -377,15 +377,12 @@ class Supervisor:
         return np.array(self.status_block.snapshot()["pose"])
 
     def _check_can_move(self) -> None:
-        if self.state in ("fault", "estop"):
+        """The cycle's own rule (``arrowd.states.motion_refusal``), checked before any planning."""
+        if self.state in LATCHED:
             raise FaultActive(f"a fault is latched ({(self.fault or {}).get('message', self.state)}): reset first")
-        snap = self.status_block.snapshot()
-        if not snap["homed"]:
-            raise StateRefused("not homed")
-        if self.state == "running":
-            raise StateRefused("a trajectory is running: stop it first or wait until it ends")
-        if self.state != "ready":
-            raise StateRefused(f"refused in state {self.state} (needs ready)")
+        why = motion_refusal(self.state, bool(self.status_block.snapshot()["homed"]))
+        if why is not None:
+            raise StateRefused(why)
 
     def _submit_trajectory(self, traj, record: str | None, wait: bool, meta: dict) -> dict:
         from arrowd.loop.transfer import share_trajectory
@@ -482,7 +479,9 @@ class Supervisor:
         return result
 
     def rpc_set_controller(self, req) -> dict:
-        name = req.str("name", choices=("pd", "l1", "extended_l1"))
+        from arrowd.control import CONTROLLERS
+
+        name = req.str("name", choices=tuple(CONTROLLERS))
         return self._request("set_controller", {"name": name})
 
     def rpc_record(self, req) -> dict:

@@ -160,7 +160,7 @@ def timed_pass(args) -> dict:
     T.wrap(cyc.velocity, "update", "controller")
     for name in ("check", "count_feedback", "count_overrun"):
         T.wrap(cyc.safety, name, "safety")
-    T.wrap(cyc, "_publish", "publish")
+    T.wrap(cyc.publisher, "publish", "publish")
     # send_sync runs inside hw.begin_cycle before process_pending; the master timer covers it only
     perf = time.perf_counter
     wall = [0.0]

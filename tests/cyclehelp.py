@@ -69,9 +69,10 @@ def enable_and_hold(cyc, plant):
 
 
 def reply(cyc, rid):
+    """(id, ok, result) of the reply to request ``rid``."""
     for r in cyc.replies:
-        if r[0] == rid:
-            return r
+        if r.id == rid:
+            return r.id, r.ok, r.result
     raise AssertionError(f"no reply to request {rid}")
 
 

@@ -136,10 +136,10 @@ def test_stop_decelerates_to_rest_and_holds():
     assert plant.X[0] < 0.3 - 0.01            # it did not finish the move
     # it stopped on the planned (checked) path: the straight segment from start to target
     u = (np.array([0.3, 0.0, -0.30, 0.0]) - start) / np.linalg.norm(np.array([0.3, 0.0, -0.30, 0.0]) - start)
-    d = cyc.X_d - start
+    d = cyc.reference.X_d - start
     assert np.linalg.norm(d - (d @ u) * u) < 1e-9 and 0 < d @ u
-    np.testing.assert_allclose(plant.X[:3], cyc.X_d[:3], atol=3e-5)
-    assert abs(plant.X[3] - cyc.X_d[3]) < 1e-4
+    np.testing.assert_allclose(plant.X[:3], cyc.reference.X_d[:3], atol=3e-5)
+    assert abs(plant.X[3] - cyc.reference.X_d[3]) < 1e-4
 
 
 def fault_scenario(cause, extra="", cycles=3000, moving=False):
@@ -160,7 +160,7 @@ def test_following_error_from_a_slipped_encoder_at_rest_holds_in_control():
     cyc, plant, hw, n = fault_scenario(cause)
     assert cyc.fault.kind == "following_error" and cyc.fault.drive == 3
     assert n <= 2
-    assert cyc.drive_target == "enabled"       # controlled: the drives hold the robot
+    assert cyc.drive_request == "enabled"       # controlled: the drives hold the robot
     assert "window" in cyc.fault.message
 
 
@@ -170,10 +170,10 @@ def test_following_error_during_motion_decelerates_along_the_path_and_holds():
     cyc, plant, hw, n = fault_scenario(cause, "safety:\n  following_error_m: 0.0001\n"
                                               "  following_error_per_speed_s: 0.0\n", moving=True)
     assert cyc.fault.kind == "following_error"
-    assert cyc.drive_target == "enabled" and cyc.traj_stopping
+    assert cyc.drive_request == "enabled" and cyc.reference.mode == "stopping"
     speed = np.max(np.abs(plant.qdot))
     assert speed > 0.1                            # it was moving fast when the fault came
-    run_until(cyc, lambda c: c.mode == "hold", 3000)
+    run_until(cyc, lambda c: c.reference.mode == "hold", 3000)
     assert cyc.state == "fault"                   # latched, holding
     assert_no_further_motion(cyc, plant, settle=1000)
 
@@ -200,7 +200,7 @@ def test_missing_feedback():
     cyc, plant, hw, n = fault_scenario(cause, moving=True)
     assert cyc.fault.kind == "feedback_missing" and cyc.fault.drive == 5
     assert n == cyc.cfg.safety.feedback_missing_cycles
-    assert cyc.drive_target == "quick_stop"     # feedback lost: CiA 402 quick stop
+    assert cyc.drive_request == "quick_stop"     # feedback lost: CiA 402 quick stop
     assert_no_further_motion(cyc, plant)
 
 
@@ -209,7 +209,7 @@ def test_drive_fault_in_statusword():
         hw.plant.drives[1]._fault(0x5000, 0x01, emcy=False)   # drive 2 faults (hardware) without an EMCY
     cyc, plant, hw, n = fault_scenario(cause, moving=True)
     assert cyc.fault.kind == "drive_fault" and cyc.fault.drive == 2 and n <= 2
-    assert cyc.drive_target == "quick_stop"
+    assert cyc.drive_request == "quick_stop"
     assert_no_further_motion(cyc, plant)
 
 
@@ -261,7 +261,9 @@ def test_estop_from_running_quick_stops():
     cyc.step()
     assert cyc.state == "estop"
     cyc.step()
-    assert np.all(cyc.controlword == 0x0002)
+    cyc.step()                 # the drives latch the RPDO at the next SYNC
+    assert [d.controlword for d in hw.plant.drives] == [0x0002] * 6
+    assert all(d.state.name == "QUICK_STOP_ACTIVE" for d in hw.plant.drives)
     assert_no_further_motion(cyc, plant)
 
 
@@ -289,5 +291,6 @@ def test_an_exception_in_the_cycle_is_a_fault_with_quick_stop():
     assert "ZeroDivisionError: controller blew up" in cyc.fault.message
     assert np.all(cyc.force == 0.0)
     cyc.step()
-    assert np.all(cyc.controlword == 0x0002)          # quick stop to every drive
+    cyc.step()                 # the drives latch the RPDO at the next SYNC
+    assert [d.controlword for d in hw.plant.drives] == [0x0002] * 6   # quick stop to every drive
     assert_no_further_motion(cyc, plant)

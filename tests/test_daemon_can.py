@@ -46,7 +46,7 @@ def test_homing_then_reference_trajectory_over_can_matches_the_bench():
         for k in range(N):
             Q[k] = plant.q                 # the state this cycle's SYNC samples
             cyc.step()
-            Qd[k] = cyc.q_d
+            Qd[k] = cyc.reference.q_d
         assert reply(cyc, rid)[1]
         run_until(cyc, lambda c: c.state == "ready", 10)
         np.testing.assert_array_equal(Qd, traj.q)       # every sample ran, in order
@@ -80,7 +80,7 @@ def test_lost_drive_heartbeat_is_a_fault_with_quick_stop():
         timeout_cycles = cyc.cfg.sections["drives"][4].heartbeat_timeout_ms * 1e-3 / cyc.dt \
             if isinstance(cyc.cfg.sections["drives"], (list, tuple)) else 150e-3 / cyc.dt
         assert n <= timeout_cycles + 300               # within the timeout plus one heartbeat period
-        assert cyc.drive_target == "quick_stop"
+        assert cyc.drive_request == "quick_stop"
         cyc.step()
         cyc.step()
         assert all(d.braked for d in hw.plant.drives)
@@ -99,11 +99,11 @@ def test_emcy_from_a_drive_is_a_fault_naming_drive_and_code(monkeypatch):
         plant.add_payload(15.0)           # drive 2 needs ~180 N to hold: it saturates
         run_until(cyc, lambda c: c.state == "fault", 500)
         assert cyc.fault.kind in ("emcy", "drive_fault"), cyc.fault
-        events = [e for e in cyc.events if e[0] == "fault"]
-        assert events[0][1]["kind"] == "emcy"
-        assert "over-current" in events[0][1]["message"]
-        assert events[0][1]["values"]["code"] == "0x2310"
-        assert cyc.drive_target == "quick_stop"
+        events = [e.payload for e in cyc.events if e.topic == "fault"]
+        assert events[0]["kind"] == "emcy"
+        assert "over-current" in events[0]["message"]
+        assert events[0]["values"]["code"] == "0x2310"
+        assert cyc.drive_request == "quick_stop"
         assert_no_further_motion(cyc, plant, settle=1500, tol=2e-5)
     finally:
         cyc.shutdown()

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from arrowd.errors import SafetyFault, StateError, TrajectoryError
+from arrowd.errors import SafetyFault, TrajectoryError
 from arrowd.server import (FAULT_ACTIVE, INTERNAL_ERROR, INVALID_PARAMS, INVALID_REQUEST,
                            METHOD_NOT_FOUND, PARSE_ERROR, STATE_REFUSED, TRAJECTORY_REFUSED,
                            Client, RpcError, Server, StateRefused)
@@ -52,7 +52,7 @@ def _handlers(server: Server, release: threading.Event) -> None:
     def refuse(req):
         kind = req.str("kind")
         if kind == "state":
-            raise StateError("a trajectory is running")
+            raise StateRefused("a trajectory is running")
         if kind == "fault":
             raise SafetyFault("following_error", "drive 3: following error 4.1 mm > 2 mm", drive=3)
         err = TrajectoryError("sample 12 (t = 0.24 s): pose z outside the workspace")

@@ -2,9 +2,7 @@
 cycle under its pacer.  It talks to the supervisor only through shared memory (status block,
 telemetry ring, trajectories) and one pipe of small messages, polled every ``command_every`` cycles.
 
-Messages supervisor -> cycle: ``("req", id, method, params)``, ``("shutdown",)``.
-Messages cycle -> supervisor: ``("reply", id, ok, result)``, ``("event", topic, payload)``,
-``("up", info)`` once running, ``("exit", info)`` last.
+The messages are the dataclasses of ``arrowd.loop.messages``.
 """
 
 from __future__ import annotations
@@ -37,11 +35,14 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
     cycle = None
     try:
         from arrowd.config import load_config
+        from arrowd.hardware import DriveRequest
         from arrowd.loop.cycle import Cycle
+        from arrowd.loop.messages import Exit, Reply, Request, Shutdown, Up
         from arrowd.loop.pacing import apply_realtime_settings, freeze_gc, make_pacer
         from arrowd.loop.shared import StatusBlock
         from arrowd.loop.transfer import attach_trajectory
         from arrowd.model import load_model
+        from arrowd.states import BUSY
         from arrowd.telemetry import TelemetryRing
 
         cfg = load_config(config_path)
@@ -58,7 +59,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         if lc.pacing == "realtime":
             warnings = apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
         pacer = make_pacer(lc.pacing, lc.period_s, lc.spin_s)
-        conn.send(("up", {"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing}))
+        conn.send(Up({"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing}))
         freeze_gc()
         gc_every = int(10.0 * lc.rate_hz)       # at most one collection per 10 s of cycles
         next_gc = gc_every
@@ -78,10 +79,10 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                 continue
             while conn.poll():
                 msg = conn.recv()
-                if msg[0] == "shutdown":
+                if isinstance(msg, Shutdown):
                     stop["requested"] = True
-                elif msg[0] == "req":
-                    _, rid, method, params = msg
+                elif isinstance(msg, Request):
+                    rid, method, params = msg.id, msg.method, msg.params
                     if method == "run" and "shared" in params:
                         desc = params.pop("shared")
                         shm, traj = attach_trajectory(desc)
@@ -94,20 +95,19 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
             # events first: the state a request entered (e.g. running) reaches the supervisor
             # before the reply, so a client that asks for status after the reply sees it
             while cycle.events:
-                topic, payload = cycle.events.popleft()
-                conn.send(("event", topic, payload))
+                conn.send(cycle.events.popleft())
             while cycle.replies:
-                local, ok, result = cycle.replies.popleft()
-                rid = pending_ids.pop(local, None)
+                r = cycle.replies.popleft()
+                rid = pending_ids.pop(r.id, None)
                 name = shm_of_request.pop(rid, None)
-                if name is not None and not ok:
+                if name is not None and not r.ok:
                     refused.add(name)
                 elif name is not None and name in shms:
                     shms[name][2] = True          # started: release once the cycle moves on
-                conn.send(("reply", rid, ok, result))
+                conn.send(Reply(rid, r.ok, r.result))
             if shms:
                 _release_finished(cycle, shms, refused)
-            if cycle.cycles >= next_gc and cycle.drive_target != "enabled":
+            if cycle.cycles >= next_gc and cycle.hw.request is not DriveRequest.ENABLED:
                 # the collector is off in the cycle; with the drives off a pause costs nothing,
                 # so reclaim reference cycles here (never while the drives carry the robot)
                 gc.collect()
@@ -115,9 +115,9 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
             if stop["requested"] and not shutting_down:
                 shutting_down = True
                 cycle.submit("stop")
-            if shutting_down and cycle.state not in ("running", "homing"):
+            if shutting_down and cycle.state not in BUSY:
                 break
-        conn.send(("exit", {"cycles": cycle.cycles, "state": cycle.state}))
+        conn.send(Exit({"cycles": cycle.cycles, "state": str(cycle.state)}))
     except Exception as exc:  # noqa: BLE001 - reported to the supervisor, then the drives go off
         from arrowd.errors import ArrowdError
         from drivers.errors import CanopenError
@@ -128,8 +128,10 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         else:
             log.exception("cycle process failed")
         try:
-            conn.send(("exit", {"error": str(exc) if expected else f"{type(exc).__name__}: {exc}",
-                                "traceback": "" if expected else traceback.format_exc()}))
+            from arrowd.loop.messages import Exit
+
+            conn.send(Exit({"error": str(exc) if expected else f"{type(exc).__name__}: {exc}",
+                            "traceback": "" if expected else traceback.format_exc()}))
         except Exception:  # noqa: BLE001
             pass
     finally:
@@ -147,7 +149,7 @@ def _release_finished(cycle, shms: dict, refused: set) -> None:
     """
     for name in list(shms):
         entry = shms[name]
-        if entry[1] is not None and entry[1] is cycle.traj:
+        if entry[1] is not None and entry[1] is cycle.reference.traj:
             entry[2] = True
             continue
         if not (entry[2] or name in refused):

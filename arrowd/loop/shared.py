@@ -11,8 +11,12 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-STATES = ("init", "configured", "disabled", "homing", "ready", "running", "fault", "estop")
-CONTROLLER_NAMES = ("pd", "l1", "extended_l1")
+from arrowd.control import CONTROLLERS
+from arrowd.states import DaemonState
+
+#: the status block stores a state and a controller by their index in these
+STATES = tuple(DaemonState)
+CONTROLLER_NAMES = tuple(CONTROLLERS)
 
 #: header layout: name -> (offset, length)
 _FIELDS = [

@@ -14,7 +14,7 @@ Standard codes (JSON-RPC 2.0) and arrowd's application codes (-32000 and below):
     -32004 UNAVAILABLE          the server is shutting down
 
 Handlers raise :class:`RpcError` (or a subclass); :func:`error_from_exception` also maps arrowd's
-own errors (``StateError`` -> -32000, ``SafetyFault`` -> -32001, ``TrajectoryError`` and
+own errors (``StateRefused`` -> -32000, ``SafetyFault`` -> -32001, ``TrajectoryError`` and
 ``KinematicsError`` -> -32002) so handlers may simply let those propagate.
 """
 
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from arrowd.errors import KinematicsError, SafetyFault, StateError, TrajectoryError
+from arrowd.errors import KinematicsError, SafetyFault, StateRefused, TrajectoryError
 
 PARSE_ERROR = -32700
 INVALID_REQUEST = -32600
@@ -88,10 +88,6 @@ class InvalidParams(RpcError):
         self.param = param
 
 
-class StateRefused(RpcError):
-    code = STATE_REFUSED
-
-
 class FaultActive(RpcError):
     code = FAULT_ACTIVE
 
@@ -111,8 +107,8 @@ def error_from_exception(exc: BaseException) -> RpcError | None:
     if isinstance(exc, SafetyFault):
         data = {"kind": exc.kind, "drive": exc.drive}
         return FaultActive(str(exc), data=data)
-    if isinstance(exc, StateError):
-        return StateRefused(str(exc))
+    if isinstance(exc, StateRefused):
+        return RpcError(str(exc), STATE_REFUSED)
     if isinstance(exc, (TrajectoryError, KinematicsError)):
         data = {k: getattr(exc, k) for k in ("index", "limit", "line") if getattr(exc, k, None) is not None}
         return TrajectoryRefused(str(exc), data=data or None)

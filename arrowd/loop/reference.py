@@ -1,0 +1,200 @@
+"""The cycle's reference: what the robot should do this cycle (q_d, qdot_d, qddot_d, Y_d, R, X_d).
+
+One source at a time (:class:`arrowd.states.ReferenceMode`): ``hold`` a pose (its regressor and
+projector computed once), a precomputed ``trajectory`` (one sample per cycle), ``stopping`` (the rest
+of that trajectory on a time scale falling to zero: the controlled stop) or ``homing`` (the
+coordinated motion of :mod:`arrowd.homing`).  :meth:`Reference.advance` is the cycle's reference
+phase; it reports what ended in that cycle as a :class:`Advance`.  Nothing here is planned or
+evaluated per cycle beyond indexing and the stop's time scale; ``hold`` runs the model once (a
+one-off, when a motion ends or the drives come on).
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+
+from arrowd.homing import CoordinatedHoming
+from arrowd.states import HomingPhase, ReferenceMode
+
+
+class Advance(Enum):
+    """What :meth:`Reference.advance` saw end in this cycle."""
+
+    NOTHING = 0
+    TRAJECTORY_DONE = 1     #: the trajectory (or its controlled stop) reached its end: now holding
+    HOMING_DONE = 2         #: every home switch latched, at rest: offsets known
+    HOMING_ABORTED = 3      #: a stop during homing came to rest
+
+
+class Reference:
+    """Reference buffers of one robot, overwritten in place every cycle.
+
+    :param model: the robot model (``inverse_kinematics``, ``regressor``, ``projector``)
+    :param homing: the homing sequence
+    :param dt: cycle period, s
+    :param stop_decel_m_s2: deceleration of the controlled stop's reference
+    """
+
+    def __init__(self, model, homing: CoordinatedHoming, dt: float, stop_decel_m_s2: float):
+        n = model.n_joints
+        self.model = model
+        self.homing = homing
+        self.dt = dt
+        self.stop_decel_m_s2 = stop_decel_m_s2
+        self.mode = ReferenceMode.NONE
+        self.q_d = np.zeros(n)
+        self.qdot_d = np.zeros(n)
+        self.qddot_d = np.zeros(n)
+        self.Y_d = np.zeros((n, 4))
+        self.R = np.eye(n)
+        self.X_d = np.array(model.home_pose, dtype=float)
+        self.traj = None
+        self.k = 0                     #: next sample of ``traj``
+        self.total = 0                 #: samples of the running trajectory (progress)
+        self._fresh = False            #: sample 0 loaded outside this cycle's advance
+        self._stop_T = self._stop_t = self._stop_s = 0.0
+        self._zero4 = np.zeros(4)
+
+    @property
+    def active(self) -> bool:
+        return self.mode is not ReferenceMode.NONE
+
+    @property
+    def moving(self) -> bool:
+        """A trajectory (or its stop) is being followed."""
+        return self.mode in (ReferenceMode.TRAJECTORY, ReferenceMode.STOPPING)
+
+    # ------------------------------------------------------------------ sources
+    def clear(self) -> None:
+        """No reference (the drives are off or quick-stopping)."""
+        self.mode = ReferenceMode.NONE
+        self.traj = None
+
+    def hold(self, X: np.ndarray) -> None:
+        """Hold pose ``X`` at rest (the model runs once here)."""
+        self.X_d[:] = X
+        self.q_d[:] = self.model.inverse_kinematics(X)
+        self.qdot_d.fill(0.0)
+        self.qddot_d.fill(0.0)
+        self.Y_d[:] = self.model.regressor(X, self._zero4, self._zero4)
+        self.R[:] = self.model.projector(X)
+        self.traj = None
+        self.mode = ReferenceMode.HOLD
+
+    def hold_joints(self) -> None:
+        """Hold the current joint reference at rest (a homing fault: the pose is not known)."""
+        self.homing.phase = HomingPhase.IDLE
+        self.qdot_d.fill(0.0)
+        self.qddot_d.fill(0.0)
+        self.mode = ReferenceMode.HOLD
+
+    def start_trajectory(self, traj, *, in_advance: bool = False) -> None:
+        """Follow ``traj`` from its sample 0, which is loaded now: this cycle's advance keeps it,
+        or, ``in_advance`` (started by what this cycle's advance reported), the next one moves on."""
+        self.traj = traj
+        self.k = 0
+        self.total = len(traj)
+        self.mode = ReferenceMode.TRAJECTORY
+        self._load(0)
+        self._fresh = not in_advance
+
+    def start_homing(self, q_raw: np.ndarray, switches: np.ndarray) -> None:
+        self.homing.start(q_raw, switches)
+        self.q_d[:] = self.homing.q_d
+        self.qdot_d.fill(0.0)
+        self.qddot_d.fill(0.0)
+        self.Y_d.fill(0.0)
+        self.R[:] = np.eye(self.q_d.size)
+        self.mode = ReferenceMode.HOMING
+
+    def stop(self) -> None:
+        """Controlled stop: decelerate to rest along the planned (and checked) path.
+
+        The rest of the trajectory is replayed on a time scale sigma(t) falling smoothly from 1 to 0
+        over T: velocity sigma qdot, acceleration sigma^2 qddot + sigma' qdot, the regressor from the
+        precomputed parts (``JointTrajectory.Yg``, ``.Ya``).  T = 1.875 v / stop_decel (the time
+        law's peak |sigma'| is 1.875 / T), at least 20 ms.  During homing: the homing decelerates.
+        """
+        if self.mode is ReferenceMode.HOMING:
+            self.homing.abort()
+            return
+        if self.mode is not ReferenceMode.TRAJECTORY:
+            return
+        k = max(self.k - 1, 0)
+        v = float(np.max(np.abs(self.traj.qdot[k])))
+        self._stop_T = max(1.875 * v / self.stop_decel_m_s2, 0.02)
+        self._stop_t = 0.0
+        self._stop_s = float(k)
+        self.mode = ReferenceMode.STOPPING
+
+    # ------------------------------------------------------------------ the phase
+    def advance(self, q_raw: np.ndarray, switches: np.ndarray) -> Advance:
+        """One cycle of the reference.  :raises arrowd.homing.HomingError: homing failed."""
+        mode = self.mode
+        if mode is ReferenceMode.TRAJECTORY:
+            if self._fresh:
+                self._fresh = False
+            elif self.k < len(self.traj):
+                self._load(self.k)
+            else:
+                self.hold(np.array(self.traj.X[-1]))
+                return Advance.TRAJECTORY_DONE
+        elif mode is ReferenceMode.STOPPING:
+            if self._stop_sample():
+                self.hold(self.X_d.copy())
+                return Advance.TRAJECTORY_DONE
+        elif mode is ReferenceMode.HOMING:
+            h = self.homing
+            h.step(q_raw, switches)
+            self.q_d[:] = h.q_d
+            self.qdot_d[:] = h.qdot_d
+            self.qddot_d[:] = h.qddot_d
+            if h.phase is HomingPhase.DONE:
+                return Advance.HOMING_DONE
+            if h.phase is HomingPhase.ABORTED:
+                self.clear()
+                return Advance.HOMING_ABORTED
+        return Advance.NOTHING
+
+    # ------------------------------------------------------------------ samples
+    def _load(self, k: int) -> None:
+        tr = self.traj
+        self.q_d[:] = tr.q[k]
+        self.qdot_d[:] = tr.qdot[k]
+        self.qddot_d[:] = tr.qddot[k]
+        self.Y_d[:] = tr.Y[k]
+        self.R[:] = tr.R[k]
+        self.X_d[:] = tr.X[k]
+        self.k = k + 1
+
+    def _stop_sample(self) -> bool:
+        """Load the next sample of the controlled stop; True once at rest."""
+        tr = self.traj
+        self._stop_t += self.dt
+        tau = min(self._stop_t / self._stop_T, 1.0)
+        t2 = tau * tau
+        sigma = 1.0 - t2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+        sigma_dot = -30.0 * t2 * (1.0 - tau) ** 2 / self._stop_T
+        self._stop_s = min(self._stop_s + sigma, len(tr) - 1.0)
+        k = min(int(self._stop_s), len(tr) - 2)
+        f = self._stop_s - k
+        q_d, qdot_d, qddot_d = self.q_d, self.qdot_d, self.qddot_d
+        np.subtract(tr.q[k + 1], tr.q[k], out=q_d)
+        q_d *= f
+        q_d += tr.q[k]
+        np.multiply(tr.qdot[k], sigma, out=qdot_d)
+        np.multiply(tr.qddot[k], sigma * sigma, out=qddot_d)
+        qddot_d += sigma_dot * tr.qdot[k]
+        Y = self.Y_d
+        np.subtract(tr.Y[k], tr.Yg[k], out=Y)
+        Y *= sigma * sigma
+        Y += tr.Yg[k]
+        Y += sigma_dot * tr.Ya[k]
+        self.R[:] = tr.R[k]
+        np.subtract(tr.X[k + 1], tr.X[k], out=self.X_d)
+        self.X_d *= f
+        self.X_d += tr.X[k]
+        self.k = k + 1
+        return tau >= 1.0
