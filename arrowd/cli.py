@@ -20,6 +20,7 @@ import time
 from typing import Any
 
 from arrowd import __version__
+from arrowd.states import CONTROLLER_NAMES
 
 DEFAULT_SOCKET = "/run/arrowd/arrowd.sock"
 DEFAULT_CONFIG = "config/arrow.yaml"
@@ -78,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: $ARROWD_CONFIG; the daemon checks again anyway)")
     _wait_args(r)
     c = sub.add_parser("controller", help="choose the controller (not while running)")
-    c.add_argument("name", choices=("pd", "l1", "extended_l1"))
+    c.add_argument("name", choices=CONTROLLER_NAMES)
     rec = sub.add_parser("record", help="start or stop recording telemetry")
     rec.add_argument("action", choices=("start", "stop"))
     rec.add_argument("path", nargs="?", metavar="OUT", help="file for start (.csv, .npz or .mat)")

@@ -20,7 +20,7 @@ import numpy as np
 from arrowd.errors import TrajectoryError
 from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.shared import StatusBlock
-from arrowd.states import BUSY, LATCHED, DaemonState as S, FaultKind, motion_refusal
+from arrowd.states import BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, FaultKind, motion_refusal
 from arrowd.server import (Failed, FaultActive, InvalidParams, RpcError, Server, StateRefused,
                            TrajectoryRefused)
 from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter
@@ -479,9 +479,7 @@ class Supervisor:
         return result
 
     def rpc_set_controller(self, req) -> dict:
-        from arrowd.control import CONTROLLERS
-
-        name = req.str("name", choices=tuple(CONTROLLERS))
+        name = req.str("name", choices=CONTROLLER_NAMES)
         return self._request("set_controller", {"name": name})
 
     def rpc_record(self, req) -> dict:

@@ -21,6 +21,7 @@ class LoopConfig:
     status_every: int            #: cycles between updates of the shared status block
     command_every: int           #: cycles between polls of the command pipe
     feedback_timeout_s: float    #: how long the cycle waits for the TPDOs after SYNC
+    numba_cache_dir: str | None = None  #: where numba keeps compiled kernels; None: beside the sources
 
     @property
     def period_s(self) -> float:
@@ -75,6 +76,7 @@ def parse_loop(sec: Section) -> LoopConfig:
         status_every=sec.int("status_every", 25, minval=1),
         command_every=sec.int("command_every", 5, minval=1),
         feedback_timeout_s=sec.float("feedback_timeout_us", 150.0, above=0.0) * 1e-6,
+        numba_cache_dir=sec.str("numba_cache_dir", None),
     )
     sec.check_unused()
     return cfg

@@ -11,12 +11,10 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-from arrowd.control import CONTROLLERS
-from arrowd.states import DaemonState
+from arrowd.states import CONTROLLER_NAMES, DaemonState
 
 #: the status block stores a state and a controller by their index in these
 STATES = tuple(DaemonState)
-CONTROLLER_NAMES = tuple(CONTROLLERS)
 
 #: header layout: name -> (offset, length)
 _FIELDS = [
