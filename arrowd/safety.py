@@ -54,25 +54,40 @@ class SafetyMonitor:
 
     Six values per check: the common path works on Python floats (``tolist()`` once per array is
     cheaper than a dozen numpy calls on 6-vectors); numpy appears only where a fault is described.
+    ``compiled`` runs ``check`` and ``count_feedback`` as numba kernels (kernels.safety_check,
+    kernels.count_feedback) that return a code and a drive; the fault is described here as without.
+    The counters are then int64 arrays instead of lists.
     """
 
-    def __init__(self, cfg: SafetyConfig, n: int, dt: float, joint_low_m: float, joint_high_m: float):
+    def __init__(self, cfg: SafetyConfig, n: int, dt: float, joint_low_m: float, joint_high_m: float,
+                 compiled: bool = True):
         self.cfg = cfg
         self.n = n
         self.dt = dt
         self.low = joint_low_m
         self.high = joint_high_m
         self.sat_limit_cycles = max(1, int(round(cfg.saturation_time_s / dt)))
-        self.sat_cycles = [0] * n              #: cycles in a row each drive has been saturated
-        self.missing_cycles = [0] * n          #: cycles in a row without each drive's TPDO
+        self.compiled = bool(compiled)
+        if self.compiled:
+            from arrowd.control import jit, kernels
+
+            jit.warm_up()
+            self._kern = kernels
+            self._limits = (float(joint_low_m), float(joint_high_m), float(cfg.following_error_m),
+                            float(cfg.following_error_per_speed_s), self.sat_limit_cycles)
+        self.sat_cycles = self._counters()      #: cycles in a row each drive has been saturated
+        self.missing_cycles = self._counters()  #: cycles in a row without each drive's TPDO
         self._overrun_ring = [False] * cfg.overrun_window_cycles
         self._overrun_sum = 0
         self._k = 0
         self.check_limits = True        #: joint limits only mean something once homed
 
+    def _counters(self):
+        return np.zeros(self.n, dtype=np.int64) if self.compiled else [0] * self.n
+
     def reset(self) -> None:
-        self.sat_cycles = [0] * self.n
-        self.missing_cycles = [0] * self.n
+        self.sat_cycles = self._counters()
+        self.missing_cycles = self._counters()
         self._overrun_ring = [False] * len(self._overrun_ring)
         self._overrun_sum = 0
 
@@ -80,15 +95,22 @@ class SafetyMonitor:
         """Count cycles without a TPDO per drive; N in a row is a fault."""
         m = self.missing_cycles
         limit = self.cfg.feedback_missing_cycles
+        if self.compiled:
+            i = self._kern.count_feedback(fresh, m, limit)
+            return None if i < 0 else self._missing(i, int(m[i]))
         for i, ok in enumerate(fresh.tolist()):
             if ok:
                 m[i] = 0
                 continue
             m[i] += 1
             if m[i] >= limit:
-                return Fault("feedback_missing", f"drive {i + 1}: no feedback (TPDO) for "
-                             f"{m[i]} cycles in a row", i + 1, {"cycles": m[i]})
+                return self._missing(i, m[i])
         return None
+
+    @staticmethod
+    def _missing(i: int, cycles: int) -> Fault:
+        return Fault("feedback_missing", f"drive {i + 1}: no feedback (TPDO) for "
+                     f"{cycles} cycles in a row", i + 1, {"cycles": cycles})
 
     def count_overrun(self, overran: bool) -> Fault | None:
         ring = self._overrun_ring
@@ -106,20 +128,18 @@ class SafetyMonitor:
               saturated: np.ndarray, motion: bool) -> Fault | None:
         """Joint limits, following error (window grows with desired speed), sustained saturation
         and NaN/Inf.  ``motion`` is False while the drives are not enabled (no following error)."""
+        if self.compiled:
+            return self._check_compiled(q, q_d, qdot_d, force, saturated, motion)
         qs, qds, fs = q.tolist(), q_d.tolist(), force.tolist()
         isfinite = math.isfinite
         for i in range(self.n):
             if not (isfinite(qs[i]) and isfinite(fs[i]) and isfinite(qds[i])):
-                bad = [j + 1 for j in range(self.n)
-                       if not (isfinite(qs[j]) and isfinite(fs[j]) and isfinite(qds[j]))]
-                return Fault("non_finite", f"NaN or Inf in the cycle at drive(s) {bad}", bad[0],
-                             {"q": qs, "force": fs})
+                return self._non_finite(qs, qds, fs)
         if self.check_limits:
             lo, hi = self.low, self.high
             for i in range(self.n):
                 if not lo <= qs[i] <= hi:
-                    return Fault("joint_limit", f"drive {i + 1}: position {qs[i]:.6f} m outside the soft "
-                                 f"limits [{lo}, {hi}] m", i + 1, {"q_m": qs[i]})
+                    return self._joint_limit(i, qs[i])
         sat = self.sat_cycles
         if not motion:
             for i in range(self.n):
@@ -133,17 +153,50 @@ class SafetyMonitor:
             if excess > worst:
                 worst, worst_i = excess, i
         if worst_i >= 0:
-            i = worst_i
-            err = abs(qds[i] - qs[i])
-            win = err - worst
-            return Fault("following_error", f"drive {i + 1}: following error "
-                         f"{err * 1e3:.3f} mm exceeds the window {win * 1e3:.3f} mm",
-                         i + 1, {"error_m": err, "window_m": win})
+            return self._following_error(worst_i, qds[worst_i], qs[worst_i], worst)
         limit = self.sat_limit_cycles
         for i, on in enumerate(saturated.tolist()):
             sat[i] = sat[i] + 1 if on else 0
             if sat[i] >= limit:
-                return Fault("force_saturation", f"drive {i + 1}: force saturated at {fs[i]:.1f} N "
-                             f"for {sat[i] * self.dt * 1e3:.1f} ms (limit "
-                             f"{self.cfg.saturation_time_s * 1e3:.1f} ms)", i + 1, {"force_n": fs[i]})
+                return self._saturation(i, fs[i], sat[i])
         return None
+
+    def _check_compiled(self, q, q_d, qdot_d, force, saturated, motion) -> Fault | None:
+        k = self._kern
+        lo, hi, base, per_speed, limit = self._limits
+        code, i = k.safety_check(q, q_d, qdot_d, force, saturated, bool(motion), bool(self.check_limits),
+                                 lo, hi, base, per_speed, limit, self.sat_cycles)
+        if code == k.OK:
+            return None
+        if code == k.NON_FINITE:
+            return self._non_finite(q.tolist(), q_d.tolist(), force.tolist())
+        if code == k.JOINT_LIMIT:
+            return self._joint_limit(i, float(q[i]))
+        qd, qi = float(q_d[i]), float(q[i])
+        if code == k.FOLLOWING_ERROR:     # the kernel's excess, recomputed with the same operations
+            worst = abs(qd - qi) - (base + per_speed * abs(float(qdot_d[i])))
+            return self._following_error(i, qd, qi, worst)
+        return self._saturation(i, float(force[i]), int(self.sat_cycles[i]))
+
+    # ------------------------------------------------------------------ fault descriptions
+    def _non_finite(self, qs: list, qds: list, fs: list) -> Fault:
+        isfinite = math.isfinite
+        bad = [j + 1 for j in range(self.n) if not (isfinite(qs[j]) and isfinite(fs[j]) and isfinite(qds[j]))]
+        return Fault("non_finite", f"NaN or Inf in the cycle at drive(s) {bad}", bad[0], {"q": qs, "force": fs})
+
+    def _joint_limit(self, i: int, q_m: float) -> Fault:
+        return Fault("joint_limit", f"drive {i + 1}: position {q_m:.6f} m outside the soft "
+                     f"limits [{self.low}, {self.high}] m", i + 1, {"q_m": q_m})
+
+    @staticmethod
+    def _following_error(i: int, q_d: float, q: float, worst: float) -> Fault:
+        err = abs(q_d - q)
+        win = err - worst
+        return Fault("following_error", f"drive {i + 1}: following error "
+                     f"{err * 1e3:.3f} mm exceeds the window {win * 1e3:.3f} mm",
+                     i + 1, {"error_m": err, "window_m": win})
+
+    def _saturation(self, i: int, force_n: float, cycles: int) -> Fault:
+        return Fault("force_saturation", f"drive {i + 1}: force saturated at {force_n:.1f} N "
+                     f"for {cycles * self.dt * 1e3:.1f} ms (limit "
+                     f"{self.cfg.saturation_time_s * 1e3:.1f} ms)", i + 1, {"force_n": force_n})

@@ -45,6 +45,7 @@ class ControlConfig:
     l1: L1Gains
     xi: np.ndarray              #: (4,) Xi of eq. 22, in output units
     velocity_cutoff_hz: float | None = 1000.0   #: VelocityEstimator low-pass; None: raw difference
+    compiled: bool = True       #: the cycle's math as numba kernels (False: the numpy reference)
 
 
 def parse_control(sec: Section) -> ControlConfig:
@@ -78,6 +79,7 @@ def parse_control(sec: Section) -> ControlConfig:
         projection=sec.bool("projection", True),
         pd=pd_gains, l1=l1, xi=xi,
         velocity_cutoff_hz=sec.float("velocity_cutoff_hz", 1000.0, above=0.0),
+        compiled=sec.bool("compiled", True),
     )
     sec.check_unused()
     return cfg

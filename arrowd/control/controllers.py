@@ -19,6 +19,10 @@ Discretisation at dt: the predictor is updated exactly (zero-order hold: its err
 adaptation laws are explicit Euler steps (projection, then clip to the bounds).
 
 ``step`` returns a preallocated :class:`ControlOutput` that the next ``step`` overwrites.
+
+``compiled`` (constructor, default ``cfg.compiled``): True runs the step as a numba kernel
+(kernels.py) on the object's state arrays, False the numpy code below, which is the reference the
+kernels are tested against; both keep their state in the same arrays (estimates, r_hat, C(z)).
 """
 
 from __future__ import annotations
@@ -40,31 +44,41 @@ class ControlOutput:
     - ``feedback_n``, ``adaptive_n``, ``feedforward_n`` (n,): the parts before projection;
     - ``saturated`` bool (n,): True where the saturation clipped the command;
     - ``r`` (n,): the combined error of eq. 8 (m/s), for telemetry.
+
+    The float parts are rows of one (5, n) array ``buf`` (force, feedback, adaptive, feedforward, r),
+    which the compiled step writes.
     """
 
-    __slots__ = ("force_n", "feedback_n", "adaptive_n", "feedforward_n", "saturated", "r")
+    __slots__ = ("buf", "force_n", "feedback_n", "adaptive_n", "feedforward_n", "saturated", "r")
 
     def __init__(self, n: int):
-        self.force_n = np.zeros(n)
-        self.feedback_n = np.zeros(n)
-        self.adaptive_n = np.zeros(n)
-        self.feedforward_n = np.zeros(n)
+        self.buf = np.zeros((5, n))
+        self.force_n, self.feedback_n, self.adaptive_n, self.feedforward_n, self.r = self.buf
         self.saturated = np.zeros(n, dtype=bool)
-        self.r = np.zeros(n)
 
 
 class _Base:
     name = "base"
 
-    def __init__(self, cfg, dt: float, n_joints: int = 6):
+    def __init__(self, cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
         self.cfg = cfg
         self.dt = float(dt)
         self.n = n_joints
         self.unit_n = float(cfg.output_unit_n)
         self.force_limit_n = float(cfg.force_limit_n)
         self.projection = bool(cfg.projection)
+        self.compiled = bool(cfg.compiled if compiled is None else compiled)
         self.out = ControlOutput(n_joints)
         self._gamma = np.zeros(n_joints)
+        self._eye = np.eye(n_joints)             # stands for R when there is no projection
+
+    @staticmethod
+    def _kernels():
+        """The kernels module, compiled or loaded from the cache now rather than in a cycle."""
+        from arrowd.control import jit, kernels
+
+        jit.warm_up()
+        return kernels
 
     def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
         """Start a run: estimates to their initial values, r_hat(0) = r_0 at the first step."""
@@ -101,14 +115,23 @@ class PDController(_Base):
 
     name = "pd"
 
-    def __init__(self, cfg, dt: float, n_joints: int = 6):
-        super().__init__(cfg, dt, n_joints)
+    def __init__(self, cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
+        super().__init__(cfg, dt, n_joints, compiled)
         self.kp = float(cfg.pd.kp)
         self.kd = float(cfg.pd.kd)
         self._u = np.zeros(n_joints)
+        self._r_gain = self.kp / max(self.kd, 1e-300)
+        if self.compiled:
+            self._kernel = self._kernels().pd_step
 
     def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
         out = self.out
+        if self.compiled:
+            use_r = self.projection and R is not None
+            self._kernel(q, qdot, q_d, qdot_d, R if use_r else self._eye, use_r, self.kp, self.kd,
+                         self._r_gain, self.unit_n, self.force_limit_n, out.buf, out.saturated,
+                         self._gamma)
+            return out
         u = self._u
         np.subtract(q, q_d, out=u)
         u *= -self.kp
@@ -128,8 +151,8 @@ class L1Controller(_Base):
 
     name = "l1"
 
-    def __init__(self, cfg, dt: float, n_joints: int = 6):
-        super().__init__(cfg, dt, n_joints)
+    def __init__(self, cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
+        super().__init__(cfg, dt, n_joints, compiled)
         from scipy.linalg import solve_continuous_lyapunov
 
         g = cfg.l1
@@ -161,6 +184,28 @@ class L1Controller(_Base):
         self._rn_max = 0.0
         self._rn_hist: deque = deque()
         self._started = False
+        if self.compiled:
+            self._init_compiled(n)
+
+    def _init_compiled(self, n: int) -> None:
+        """Parameters and the state only the kernel uses (layouts: kernels.py)."""
+        kern = self._kernels()
+        self._kernel = kern.l1_step
+        f = self.c_filter
+        self._par = np.array([self.lam, self.a_m, self.k, self.eps, self._bounds[0, 0], self._bounds[1, 0],
+                              self._pred_a, self._pred_b, f.b0, f.b1, f.b2, f.a1, f.a2, self.dt,
+                              self.unit_n, self.force_limit_n])
+        assert self._par.size == kern.N_L1_PAR
+        self._ipar = np.array([kern.RT_MODES[self.rt_norm], self._window, 0], dtype=np.int64)
+        self._gp = self.adaptation_gain * self._p
+        self._ist = np.zeros(4, dtype=np.int64)           # started, k, ring head, ring size
+        self._fst = np.zeros(1)                           # running max of ||r||
+        cap = self._window + 1 if self.rt_norm == "window" else 1
+        self._ring_k = np.zeros(cap, dtype=np.int64)
+        self._ring_v = np.zeros(cap)
+        self._Y0 = np.zeros((n, 4))                       # stand-ins where L1 has no feedforward
+        self._theta_arg = np.zeros(4)
+        self._xi_arg = np.zeros(4)
 
     # ------------------------------------------------------------------ state
     def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
@@ -170,6 +215,9 @@ class L1Controller(_Base):
         self._rn_max = 0.0
         self._rn_hist.clear()
         self._started = False   # r_hat(0) = r_0 is set from the first step's r
+        if self.compiled:
+            self._ist.fill(0)
+            self._fst.fill(0.0)
 
     def estimates(self) -> dict:
         return {"theta_hat": self._est[0].copy(), "sigma_hat": self._est[1].copy()}
@@ -234,7 +282,18 @@ class L1Controller(_Base):
         self.c_filter.step(eta)          # advances c_filter.y to the next step's Gamma_AD
         return gm
 
+    def _step_compiled(self, q, qdot, q_d, qdot_d, Y_d, R) -> ControlOutput:
+        out = self.out
+        use_r = self.projection and R is not None
+        self._kernel(q, qdot, q_d, qdot_d, self._Y0 if Y_d is None else Y_d, R if use_r else self._eye,
+                     use_r, self._par, self._ipar, self._gp, self._ist, self._fst, self._ring_k,
+                     self._ring_v, self._est, self.r_hat, self.c_filter.state, self._theta_arg,
+                     self._xi_arg, out.buf, out.saturated, self._gamma)
+        return out
+
     def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
+        if self.compiled:
+            return self._step_compiled(q, qdot, q_d, qdot_d, None, R)
         g = self._l1(q, qdot, q_d, qdot_d)
         return self._finish(g, R)
 
@@ -245,11 +304,15 @@ class ExtendedL1Controller(L1Controller):
 
     name = "extended_l1"
 
-    def __init__(self, cfg, dt: float, n_joints: int = 6):
-        super().__init__(cfg, dt, n_joints)
+    def __init__(self, cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
+        super().__init__(cfg, dt, n_joints, compiled)
         self.xi = np.array(cfg.xi, dtype=float)
         self._xi_dt = self.xi * self.dt
         self.Theta_hat_u = np.zeros(self.xi.shape[0])
+        if self.compiled:
+            self._ipar[2] = 1
+            self._theta_arg = self.Theta_hat_u
+            self._xi_arg = self._xi_dt
 
     def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
         super().reset(q, qdot)
@@ -265,6 +328,8 @@ class ExtendedL1Controller(L1Controller):
         np.multiply(self.Theta_hat_u, self.unit_n, out=Theta_hat)
 
     def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
+        if self.compiled:
+            return self._step_compiled(q, qdot, q_d, qdot_d, Y_d, R)
         g = self._l1(q, qdot, q_d, qdot_d)
         ff = Y_d @ self.Theta_hat_u
         np.multiply(ff, self.unit_n, out=self.out.feedforward_n)
@@ -278,8 +343,9 @@ class ExtendedL1Controller(L1Controller):
 CONTROLLERS = {"pd": PDController, "l1": L1Controller, "extended_l1": ExtendedL1Controller}
 
 
-def make_controller(name: str, control_cfg, dt: float, n_joints: int = 6):
-    """Build the controller ``name`` ("pd", "l1", "extended_l1") from a ControlConfig.
+def make_controller(name: str, control_cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
+    """Build the controller ``name`` ("pd", "l1", "extended_l1") from a ControlConfig;
+    ``compiled`` None takes ``control_cfg.compiled``.
 
     :raises ValueError: unknown name
     """
@@ -287,4 +353,4 @@ def make_controller(name: str, control_cfg, dt: float, n_joints: int = 6):
         cls = CONTROLLERS[name]
     except KeyError:
         raise ValueError(f"unknown controller {name!r} (expected one of {', '.join(CONTROLLERS)})") from None
-    return cls(control_cfg, dt, n_joints)
+    return cls(control_cfg, dt, n_joints, compiled)

@@ -30,15 +30,15 @@ class Biquad:
     """A second-order section per axis in float64, transposed direct form II.
 
     ``step(x)`` filters one sample of the (n,) input and returns the (n,) output (a view of an internal
-    buffer, valid until the next step).
+    buffer, valid until the next step).  ``state`` (3, n) holds z1, z2 and y as rows (the compiled L1
+    step advances it in place).
     """
 
     def __init__(self, b, a, n: int):
         self.b0, self.b1, self.b2 = (float(v) for v in b)
         self.a1, self.a2 = float(a[1]), float(a[2])
-        self.z1 = np.zeros(n)
-        self.z2 = np.zeros(n)
-        self.y = np.zeros(n)
+        self.state = np.zeros((3, n))
+        self.z1, self.z2, self.y = self.state
 
     def reset(self, value: np.ndarray | float = 0.0) -> None:
         """Set the state to the steady state of a constant input ``value``."""
@@ -69,9 +69,10 @@ class VelocityEstimator:
     ``cutoff_hz = None`` (or inf) gives the raw difference.
 
     ``update(q)`` returns an (n,) array owned by the estimator (valid until the next update).
+    ``compiled`` runs ``update`` as a numba kernel (kernels.velocity_update) on the same state.
     """
 
-    def __init__(self, dt: float, n: int = 6, cutoff_hz: float | None = 1000.0):
+    def __init__(self, dt: float, n: int = 6, cutoff_hz: float | None = 1000.0, compiled: bool = True):
         self.dt = float(dt)
         self.n = n
         self.cutoff_hz = cutoff_hz
@@ -83,13 +84,26 @@ class VelocityEstimator:
         self._raw = np.zeros(n)
         self.v = np.zeros(n)
         self._started = False
+        self.compiled = bool(compiled)
+        if self.compiled:
+            from arrowd.control import jit, kernels
+
+            jit.warm_up()
+            self._kernel = kernels.velocity_update
+            self._inv_dt = 1.0 / self.dt
+            self._ist = np.zeros(1, dtype=np.int64)      # started
 
     def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
         self._q_prev[:] = q
         self.v[:] = 0.0 if qdot is None else qdot
         self._started = True
+        if self.compiled:
+            self._ist[0] = 1
 
     def update(self, q: np.ndarray) -> np.ndarray:
+        if self.compiled:
+            self._kernel(q, self._q_prev, self.v, self._ist, self._inv_dt, self.alpha)
+            return self.v
         if not self._started:
             self.reset(q)
             return self.v

@@ -1,0 +1,289 @@
+"""Compiled (numba) kernels of the cycle's math: the same float64 arithmetic, in the same order, as
+the numpy classes (controllers.py, filters.py, projection.py, arrowd/safety.py), which stay the
+tested reference.
+
+Every kernel works on arrays it is given (the objects' state, preallocated outputs and scratch) and
+creates none.  Importing this module imports numba but compiles nothing: a kernel is compiled (or
+loaded from numba's cache) at its first call; :func:`warm_up` does that for all of them.  The cache
+lives in ``__pycache__`` beside this file unless ``arrowd.control.jit.configure_cache`` set
+``NUMBA_CACHE_DIR`` before this module was first imported.
+
+Layouts (the objects build them, see ``_Base._kernel_args``):
+
+- ``out`` (5, n): rows force_n, feedback_n, adaptive_n, feedforward_n, r (ControlOutput's views);
+- L1 ``par`` float64: lam, a_m, k, eps, theta_b, sigma_b, pred_a, pred_b, b0, b1, b2, a1, a2, dt,
+  unit_n, force_limit_n; ``ipar`` int64: rt_norm mode (RT_CURRENT, RT_RUNNING_MAX, RT_WINDOW),
+  window length, feedforward on; ``ist`` int64: started, k, ring head, ring size; ``fst``: running max.
+
+Arguments must be float64 (bool for flags, int64 for counters), C-contiguous and writable: another
+layout or dtype is not an error but makes numba compile a new specialisation at that call.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numba
+import numpy as np
+
+RT_CURRENT, RT_RUNNING_MAX, RT_WINDOW = 0, 1, 2
+RT_MODES = {"current": RT_CURRENT, "running_max": RT_RUNNING_MAX, "window": RT_WINDOW}
+
+#: SafetyMonitor.check codes
+OK, NON_FINITE, JOINT_LIMIT, FOLLOWING_ERROR, FORCE_SATURATION = 0, 1, 2, 3, 4
+
+_jit = numba.njit(cache=True)
+
+# L1 parameter indices
+_LAM, _AM, _K, _EPS, _TB, _SB, _PA, _PB, _B0, _B1, _B2, _A1, _A2, _DT, _UNIT, _LIM = range(16)
+N_L1_PAR = 16
+
+
+@_jit
+def finish(g, R, use_R, unit, lim, out, sat):
+    """Units -> N in g (n,), projection R g of eq. 24 (``use_R``), saturation: out[0], sat."""
+    n = g.shape[0]
+    f = out[0]
+    for i in range(n):
+        g[i] = g[i] * unit
+    if use_R:
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += R[i, j] * g[j]
+            f[i] = s
+    else:
+        for i in range(n):
+            f[i] = g[i]
+    for i in range(n):
+        x = f[i]
+        sat[i] = abs(x) > lim
+        if x < -lim:
+            f[i] = -lim
+        elif x > lim:
+            f[i] = lim
+
+
+@_jit
+def pd_step(q, qdot, q_d, qdot_d, R, use_R, kp, kd, r_gain, unit, lim, out, sat, g):
+    """Gamma = -Kp (q - q_d) - Kd (qdot - qdot_d), then :func:`finish`; g (n,) scratch."""
+    for i in range(q.shape[0]):
+        e = q[i] - q_d[i]
+        ed = qdot[i] - qdot_d[i]
+        u = e * -kp
+        u = u - kd * ed
+        out[1, i] = u * unit
+        out[4, i] = ed + r_gain * e
+        g[i] = u
+    finish(g, R, use_R, unit, lim, out, sat)
+
+
+@_jit
+def smooth_projection(x, y, bound, eps):
+    """Proj(x, y) of one component (projection.smooth_projection)."""
+    b2 = bound * bound
+    f = ((eps + 1.0) * x * x - b2) / (eps * b2)
+    if f > 0.0 and x * y > 0.0:
+        return y * (1.0 - f)
+    return y
+
+
+@_jit
+def projected_euler(x, y, dt, bound, eps):
+    """x + dt Proj(x, y) clipped to [-bound, bound], one component."""
+    x = x + dt * smooth_projection(x, y, bound, eps)
+    if x < -bound:
+        return -bound
+    if x > bound:
+        return bound
+    return x
+
+
+@_jit
+def window_max(rn, k, window, ist, ring_k, ring_v):
+    """Largest rn over the last ``window`` steps: a monotone deque in a ring of window + 1 slots
+    (head ist[2], size ist[3])."""
+    cap = ring_k.shape[0]
+    h = ist[2]
+    s = ist[3]
+    while s > 0 and ring_v[(h + s - 1) % cap] <= rn:
+        s -= 1
+    pos = (h + s) % cap
+    ring_k[pos] = k
+    ring_v[pos] = rn
+    s += 1
+    if ring_k[h] <= k - window:
+        h = (h + 1) % cap
+        s -= 1
+    ist[2] = h
+    ist[3] = s
+    return ring_v[h]
+
+
+@_jit
+def rt_norm(rn, ipar, ist, fst, ring_k, ring_v):
+    """||r_t||_Linf from rn = max_i |r_i(t)| in the configured mode."""
+    mode = ipar[0]
+    if mode == RT_CURRENT:
+        return rn
+    if mode == RT_RUNNING_MAX:
+        if rn > fst[0]:
+            fst[0] = rn
+        return fst[0]
+    return window_max(rn, ist[1], ipar[1], ist, ring_k, ring_v)
+
+
+@_jit
+def l1_step(q, qdot, q_d, qdot_d, Y_d, R, use_R, par, ipar, gp, ist, fst, ring_k, ring_v,
+            est, r_hat, filt, theta, xi_dt, out, sat, g):
+    """L1 (eqs. 8-17) and, with ipar[2], extended L1 (eqs. 20-22), then :func:`finish`.
+
+    State mutated in place: est (2, n) theta_hat/sigma_hat, r_hat, filt (3, n) C(z)'s z1, z2, y,
+    theta (m,) Theta_hat in output units, ist, fst, the ring; gp = Sigma diag(P); g (n,) scratch.
+    """
+    n = q.shape[0]
+    lam = par[_LAM]
+    r = out[4]
+    for i in range(n):                        # eq. 8
+        r[i] = (q[i] - q_d[i]) * lam + qdot[i] - qdot_d[i]
+    if ist[0] == 0:
+        for i in range(n):
+            r_hat[i] = r[i]
+        ist[0] = 1
+        ist[1] = 0
+    else:
+        ist[1] += 1
+    rn = abs(r[0])
+    for i in range(1, n):                     # np.max: NaN propagates
+        a = abs(r[i])
+        if a > rn or a != a:
+            rn = a
+    rn = rt_norm(rn, ipar, ist, fst, ring_k, ring_v)
+    a_m, kk, eps, dt, unit = par[_AM], par[_K], par[_EPS], par[_DT], par[_UNIT]
+    b0, b1, b2, a1, a2 = par[_B0], par[_B1], par[_B2], par[_A1], par[_A2]
+    for i in range(n):
+        ri = r[i]
+        y1 = (r_hat[i] - ri) * gp[i]          # eqs. 15-16
+        y0 = y1 * rn
+        th = projected_euler(est[0, i], y0, dt, par[_TB], eps)
+        sg = projected_euler(est[1, i], y1, dt, par[_SB], eps)
+        est[0, i] = th
+        est[1, i] = sg
+        eta = th * rn + sg
+        gad = filt[2, i]                      # ZOH C(z): output from past inputs
+        out[2, i] = gad * unit
+        gm = a_m * ri
+        out[1, i] = gm * unit
+        r_hat[i] = r_hat[i] * par[_PA] + par[_PB] * (gad - eta + kk * ri)     # eq. 14, ZOH
+        g[i] = gm + gad
+        y = eta * b0 + filt[0, i]             # C(z) step with eta (transposed DF II)
+        filt[0, i] = b1 * eta - a1 * y + filt[1, i]
+        filt[1, i] = b2 * eta - a2 * y
+        filt[2, i] = y
+    if ipar[2]:
+        m = theta.shape[0]
+        for i in range(n):                    # Y_d Theta_hat (eq. 20)
+            ff = 0.0
+            for j in range(m):
+                ff += Y_d[i, j] * theta[j]
+            out[3, i] = ff * unit
+            g[i] = g[i] + ff
+        for j in range(m):                    # eq. 22, explicit Euler
+            s = 0.0
+            for i in range(n):
+                s += r[i] * Y_d[i, j]
+            theta[j] = theta[j] - xi_dt[j] * s
+    finish(g, R, use_R, unit, par[_LIM], out, sat)
+
+
+@_jit
+def velocity_update(q, q_prev, v, ist, inv_dt, alpha):
+    """VelocityEstimator.update: backward difference, first-order low-pass; ist[0] = started."""
+    n = q.shape[0]
+    if ist[0] == 0:
+        for i in range(n):
+            q_prev[i] = q[i]
+            v[i] = 0.0
+        ist[0] = 1
+        return
+    for i in range(n):
+        raw = (q[i] - q_prev[i]) * inv_dt
+        q_prev[i] = q[i]
+        v[i] = v[i] + (raw - v[i]) * alpha
+
+
+@_jit
+def safety_check(q, q_d, qdot_d, force, saturated, motion, check_limits, low, high, base, per_speed,
+                 sat_limit, sat_cycles):
+    """SafetyMonitor.check's tests in its order: (code, 0-based index), (OK, -1) when none fails."""
+    n = q.shape[0]
+    for i in range(n):
+        if not (math.isfinite(q[i]) and math.isfinite(force[i]) and math.isfinite(q_d[i])):
+            return NON_FINITE, i
+    if check_limits:
+        for i in range(n):
+            if not low <= q[i] <= high:
+                return JOINT_LIMIT, i
+    if not motion:
+        for i in range(n):
+            sat_cycles[i] = 0
+        return OK, -1
+    worst = 0.0
+    worst_i = -1
+    for i in range(n):
+        excess = abs(q_d[i] - q[i]) - (base + per_speed * abs(qdot_d[i]))
+        if excess > worst:
+            worst = excess
+            worst_i = i
+    if worst_i >= 0:
+        return FOLLOWING_ERROR, worst_i
+    for i in range(n):
+        if saturated[i]:
+            sat_cycles[i] += 1
+        else:
+            sat_cycles[i] = 0
+        if sat_cycles[i] >= sat_limit:
+            return FORCE_SATURATION, i
+    return OK, -1
+
+
+@_jit
+def count_feedback(fresh, missing, limit):
+    """SafetyMonitor.count_feedback: the 0-based drive with ``limit`` cycles in a row without a
+    TPDO, else -1."""
+    for i in range(fresh.shape[0]):
+        if fresh[i]:
+            missing[i] = 0
+            continue
+        missing[i] += 1
+        if missing[i] >= limit:
+            return i
+    return -1
+
+
+KERNELS = (finish, pd_step, smooth_projection, projected_euler, window_max, rt_norm, l1_step,
+           velocity_update, safety_check, count_feedback)
+
+
+def warm_up(n: int = 6, m: int = 4) -> float:
+    """Compile (or load from the cache) every kernel for the argument types the objects pass, and
+    run each once on dummy data.  Returns the seconds it took."""
+    t0 = time.perf_counter()
+    z = np.zeros(n)
+    zi = np.zeros(4, dtype=np.int64)
+    sat = np.zeros(n, dtype=bool)
+    out = np.zeros((5, n))
+    R = np.eye(n)
+    pd_step(z, z.copy(), z.copy(), z.copy(), R, True, 1.0, 1.0, 1.0, 1.0, 1.0, out, sat, z.copy())
+    par = np.ones(N_L1_PAR)
+    for use_ff in (0, 1):
+        ipar = np.array([RT_WINDOW, 2, use_ff], dtype=np.int64)
+        l1_step(z, z.copy(), z.copy(), z.copy(), np.zeros((n, m)), R, False, par, ipar, z.copy(),
+                np.zeros(4, dtype=np.int64), np.zeros(1), np.zeros(3, dtype=np.int64), np.zeros(3),
+                np.zeros((2, n)), z.copy(), np.zeros((3, n)), np.zeros(m), np.zeros(m), out, sat,
+                z.copy())
+    velocity_update(z, z.copy(), z.copy(), zi, 1.0, 1.0)
+    safety_check(z, z, z, z, sat, True, True, -1.0, 1.0, 1.0, 1.0, 1, np.zeros(n, dtype=np.int64))
+    count_feedback(sat, np.zeros(n, dtype=np.int64), 3)
+    return time.perf_counter() - t0
