@@ -15,8 +15,10 @@ Layouts (the objects build them, see ``_Base._kernel_args``):
   unit_n, force_limit_n; ``ipar`` int64: rt_norm mode (RT_CURRENT, RT_RUNNING_MAX, RT_WINDOW),
   window length, feedforward on; ``ist`` int64: started, k, ring head, ring size; ``fst``: running max.
 
-Arguments must be float64 (bool for flags, int64 for counters), C-contiguous and writable: another
-layout or dtype is not an error but makes numba compile a new specialisation at that call.
+:func:`warm_up` compiles each kernel of ``SIGNATURES`` for one signature whose inputs are read-only
+float64 arrays of any layout, then disables further compilation: writable, read-only (trajectory
+samples) and strided inputs all convert to that one specialisation, so no call compiles; another
+dtype raises TypeError.  State and outputs are the objects' own C-contiguous arrays.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import time
 
 import numba
 import numpy as np
+from numba import types as nt
 
 RT_CURRENT, RT_RUNNING_MAX, RT_WINDOW = 0, 1, 2
 RT_MODES = {"current": RT_CURRENT, "running_max": RT_RUNNING_MAX, "window": RT_WINDOW}
@@ -262,14 +265,30 @@ def count_feedback(fresh, missing, limit):
     return -1
 
 
-KERNELS = (finish, pd_step, smooth_projection, projected_euler, window_max, rt_norm, l1_step,
-           velocity_update, safety_check, count_feedback)
+_F, _B, _I = nt.float64, nt.boolean, nt.int64
+_IN1, _IN2 = nt.Array(_F, 1, "A", readonly=True), nt.Array(_F, 2, "A", readonly=True)
+_INB = nt.Array(_B, 1, "A", readonly=True)
+_W1, _W2, _WI, _WB = nt.Array(_F, 1, "C"), nt.Array(_F, 2, "C"), nt.Array(_I, 1, "C"), nt.Array(_B, 1, "C")
+
+#: the kernels the objects call -> their one argument signature
+SIGNATURES = {
+    pd_step: (_IN1, _IN1, _IN1, _IN1, _IN2, _B, _F, _F, _F, _F, _F, _W2, _WB, _W1),
+    l1_step: (_IN1, _IN1, _IN1, _IN1, _IN2, _IN2, _B, _IN1, _WI, _IN1, _WI, _W1, _WI, _W1,
+              _W2, _W1, _W2, _W1, _IN1, _W2, _WB, _W1),
+    velocity_update: (_IN1, _W1, _W1, _WI, _F, _F),
+    safety_check: (_IN1, _IN1, _IN1, _IN1, _INB, _B, _B, _F, _F, _F, _F, _I, _WI),
+    count_feedback: (_INB, _WI, _I),
+}
 
 
 def warm_up(n: int = 6, m: int = 4) -> float:
-    """Compile (or load from the cache) every kernel for the argument types the objects pass, and
-    run each once on dummy data.  Returns the seconds it took."""
+    """Compile (or load from the cache) every kernel of ``SIGNATURES`` and run each once on dummy
+    data, so that no cycle compiles.  Returns the seconds it took."""
     t0 = time.perf_counter()
+    for kernel, sig in SIGNATURES.items():
+        if not kernel.signatures:
+            kernel.compile(sig)
+            kernel.disable_compile()     # calls convert their arguments to this signature
     z = np.zeros(n)
     zi = np.zeros(4, dtype=np.int64)
     sat = np.zeros(n, dtype=bool)
