@@ -141,12 +141,13 @@ def test_velocity_estimator_converges_on_a_quantised_ramp():
     assert est.alpha == pytest.approx(1 - math.exp(-2 * math.pi * 1000 * DT))
 
 
-def test_make_controller_table_and_output_parts(ccfg):
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_make_controller_table_and_output_parts(ccfg, compiled):
     assert set(CONTROLLERS) == {"pd", "l1", "extended_l1"}
     with pytest.raises(ValueError, match="unknown controller"):
         make_controller("pid", ccfg, DT)
-    c = make_controller("extended_l1", ccfg, DT)
-    assert isinstance(c, ExtendedL1Controller)
+    c = make_controller("extended_l1", ccfg, DT, compiled=compiled)
+    assert isinstance(c, ExtendedL1Controller) and c.compiled is compiled
     c.reset(np.zeros(6))
     q = np.full(6, 1e-5)
     Y = np.arange(24.0).reshape(6, 4) / 10
@@ -163,8 +164,9 @@ def test_make_controller_table_and_output_parts(ccfg):
     assert np.all(est["Theta_hat"] < 0)
 
 
-def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model):
-    c = make_controller("pd", ccfg, DT)
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model, compiled):
+    c = make_controller("pd", ccfg, DT, compiled=compiled)
     X = model.home_pose
     R = model.projector(X)
     e = np.array([1e-4, -2e-4, 0.0, 3e-4, 0.0, 1e-4])
@@ -177,7 +179,8 @@ def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model):
     assert big.saturated.any()
 
 
-def test_estimates_into_matches_estimates():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_estimates_into_matches_estimates(compiled):
     from arrowd.config import load_config
     from arrowd.control import make_controller
     from conftest import CONFIG
@@ -185,7 +188,7 @@ def test_estimates_into_matches_estimates():
     cfg = load_config(CONFIG)
     rng = np.random.default_rng(4)
     for name in ("pd", "l1", "extended_l1"):
-        c = make_controller(name, cfg.control, 2e-4, 6)
+        c = make_controller(name, cfg.control, 2e-4, 6, compiled=compiled)
         q = rng.normal(size=6) * 1e-3
         c.reset(q)
         Y = rng.normal(size=(6, 4))

@@ -1,4 +1,4 @@
-"""SafetyMonitor on its own: each limit at its boundary."""
+"""SafetyMonitor on its own: each limit at its boundary, with the numpy and the compiled checks."""
 
 import numpy as np
 import pytest
@@ -11,16 +11,21 @@ Q = np.array([-0.77, 0.77, -0.5, -0.5, -0.77, 0.77])
 NOSAT = np.zeros(N, dtype=bool)
 
 
-def monitor(**kw):
+@pytest.fixture(params=[False, True], ids=["numpy", "compiled"])
+def monitor(request):
+    return lambda **kw: make_monitor(request.param, **kw)
+
+
+def make_monitor(compiled, **kw):
     base = dict(following_error_m=0.002, following_error_per_speed_s=0.005, saturation_time_s=0.001,
                 feedback_missing_cycles=3, overrun_limit=3, overrun_window_cycles=10,
                 max_joint_speed_m_s=2.0, max_joint_accel_m_s2=40.0, stop_decel_m_s2=4.0,
                 start_tolerance_m=0.001)
     base.update(kw)
-    return SafetyMonitor(SafetyConfig(**base), N, 2e-4, -1.35, 1.35)
+    return SafetyMonitor(SafetyConfig(**base), N, 2e-4, -1.35, 1.35, compiled=compiled)
 
 
-def test_following_error_window_grows_with_speed():
+def test_following_error_window_grows_with_speed(monitor):
     s = monitor()
     qd = Q.copy()
     qd[2] += 0.0039                                   # 3.9 mm behind
@@ -32,7 +37,7 @@ def test_following_error_window_grows_with_speed():
     assert s.check(Q, qd, slow, np.zeros(N), NOSAT, False) is None      # drives off: no window
 
 
-def test_saturation_must_last_in_a_row():
+def test_saturation_must_last_in_a_row(monitor):
     s = monitor()                                     # 1 ms = 5 cycles
     sat = NOSAT.copy()
     sat[4] = True
@@ -45,7 +50,7 @@ def test_saturation_must_last_in_a_row():
     assert f.kind == "force_saturation" and f.drive == 5
 
 
-def test_joint_limits_only_once_homed_and_nan():
+def test_joint_limits_only_once_homed_and_nan(monitor):
     s = monitor()
     q = Q.copy()
     q[1] = 1.4
@@ -58,7 +63,7 @@ def test_joint_limits_only_once_homed_and_nan():
     assert fault.kind == "non_finite" and fault.drive == 4
 
 
-def test_missing_feedback_in_a_row_and_overruns_in_a_window():
+def test_missing_feedback_in_a_row_and_overruns_in_a_window(monitor):
     s = monitor()
     fresh = np.ones(N, dtype=bool)
     fresh[0] = False
