@@ -21,7 +21,7 @@ from conftest import ROOT
 from sim_plant.dynamics import RobotPlant
 
 DT = 2e-4
-CYCLES = 2500              # 0.5 s: rest, then the first move at up to 0.6 m/s
+CYCLES = 3000              # 0.6 s: rest, then the first move at up to 0.6 m/s
 
 
 def assert_close(got, ref, what):

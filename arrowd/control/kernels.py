@@ -1,6 +1,7 @@
 """Compiled (numba) kernels of the cycle's math: the same float64 arithmetic, in the same order, as
 the numpy classes (controllers.py, filters.py, projection.py, arrowd/safety.py), which stay the
-tested reference.
+tested reference.  Only the matrix products (R g, Y_d Theta_hat, r Y_d) are plain loops here where
+numpy calls BLAS, so results agree to rounding (about 1e-14 relative over a closed loop), not bitwise.
 
 Every kernel works on arrays it is given (the objects' state, preallocated outputs and scratch) and
 creates none.  Importing this module imports numba but compiles nothing: a kernel is compiled (or
@@ -8,7 +9,7 @@ loaded from numba's cache) at its first call; :func:`warm_up` does that for all 
 lives in ``__pycache__`` beside this file unless ``arrowd.control.jit.configure_cache`` set
 ``NUMBA_CACHE_DIR`` before this module was first imported.
 
-Layouts (the objects build them, see ``_Base._kernel_args``):
+Layouts (the objects build them, see ``L1Controller._init_compiled``):
 
 - ``out`` (5, n): rows force_n, feedback_n, adaptive_n, feedforward_n, r (ControlOutput's views);
 - L1 ``par`` float64: lam, a_m, k, eps, theta_b, sigma_b, pred_a, pred_b, b0, b1, b2, a1, a2, dt,
