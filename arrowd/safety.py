@@ -1,10 +1,10 @@
 """Safety checks of the cycle: each limit is a named fault with its cause, drive and values.
 
 ``SafetyMonitor.check`` runs once per cycle on preallocated buffers and returns ``None`` or a
-:class:`Fault`.  Reactions (controlled stop or quick stop) are chosen by the cycle from
-``Fault.drives_healthy``: a limit broken by the motion (following error, joint limit, saturation,
-NaN, overruns) leaves the drives able to decelerate the robot; a drive fault, an EMCY, a lost
-heartbeat or missing feedback does not.
+:class:`Fault`.  Each kind's reaction (``arrowd.states.FaultKind.reaction``) is chosen by the cycle:
+a limit broken by the motion (following error, joint limit, saturation, overruns) leaves the drives
+able to decelerate the robot; NaN, a drive fault, an EMCY, a lost heartbeat or missing feedback
+does not.
 """
 
 from __future__ import annotations
@@ -15,35 +15,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from arrowd.config.daemon import SafetyConfig
+from arrowd.states import FaultKind, FaultReaction
 
-#: fault kind -> True when the drives can still execute a controlled stop
-FAULT_KINDS = {
-    "joint_limit": True,
-    "following_error": True,
-    "force_saturation": True,
-    "non_finite": False,        # the measurement or the controller is broken: quick stop
-    "overruns": True,
-    "trajectory": True,
-    "homing_failed": True,
-    "feedback_missing": False,
-    "heartbeat_lost": False,
-    "emcy": False,
-    "drive_fault": False,
-    "cycle_exception": False,
-    "cycle_process_died": False,
-}
 
 
 @dataclass
 class Fault:
-    kind: str
+    kind: str                             #: a FaultKind value
     message: str
     drive: int | None = None              #: 1-based drive number, None when not one drive's
     values: dict = field(default_factory=dict)
 
     @property
-    def drives_healthy(self) -> bool:
-        return FAULT_KINDS.get(self.kind, False)
+    def reaction(self) -> FaultReaction:
+        return FaultKind(self.kind).reaction
 
     def as_dict(self) -> dict:
         return {"kind": self.kind, "drive": self.drive, "message": self.message, "values": self.values}

@@ -141,10 +141,8 @@ def measure(config: str, min_cycles: int, compiled: bool | None) -> dict:
 
 
 def _warm_up() -> float:
-    try:
-        from arrowd.control.kernels import warm_up
-    except ImportError:
-        return 0.0
+    from arrowd.control.jit import warm_up
+
     return float(warm_up())
 
 

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from arrowd.config.reader import Section
+from arrowd.states import CONTROLLER_NAMES as CONTROLLERS
 
-CONTROLLERS = ("pd", "l1", "extended_l1")
 RT_NORMS = ("current", "running_max", "window")
 
 

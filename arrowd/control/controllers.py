@@ -34,6 +34,7 @@ import numpy as np
 
 from arrowd.control.filters import Biquad, lowpass2_coefficients
 from arrowd.control.projection import smooth_projection
+from arrowd.states import CONTROLLER_NAMES
 
 
 class ControlOutput:
@@ -339,8 +340,9 @@ class ExtendedL1Controller(L1Controller):
         return self._finish(g, R)
 
 
-#: controller name (config ``control.controller``) -> class
-CONTROLLERS = {"pd": PDController, "l1": L1Controller, "extended_l1": ExtendedL1Controller}
+#: controller name (config ``control.controller``) -> class, in ``arrowd.states.CONTROLLER_NAMES``'s order
+CONTROLLERS = {cls.name: cls for cls in (PDController, L1Controller, ExtendedL1Controller)}
+assert tuple(CONTROLLERS) == CONTROLLER_NAMES
 
 
 def make_controller(name: str, control_cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):

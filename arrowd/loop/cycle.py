@@ -69,9 +69,9 @@ class Cycle:
         self.controllers = {name: make_controller(name, cc, dt, n) for name in CONTROLLERS}
         self.homing_controller = make_controller("pd", cc, dt, n)
         self.controller_name = cc.controller
-        self.velocity = VelocityEstimator(dt, n, cc.velocity_cutoff_hz)
+        self.velocity = VelocityEstimator(dt, n, cc.velocity_cutoff_hz, compiled=cc.compiled)
         lo, hi = config.robot.rail_travel_m
-        self.safety = SafetyMonitor(config.safety, n, dt, lo, hi)
+        self.safety = SafetyMonitor(config.safety, n, dt, lo, hi, compiled=cc.compiled)
         homing = CoordinatedHoming(config.homing, config.robot.home_switch_m, dt)
         self.reference = Reference(model, homing, dt, config.safety.stop_decel_m_s2)
         self.handlers = RequestHandlers(self)
@@ -361,7 +361,7 @@ class Cycle:
         log.error("fault %s: %s", fault.kind, fault.message)
         self.emit("fault", fault.as_dict())
         ref = self.reference
-        controlled = FaultKind(fault.kind).reaction is FaultReaction.CONTROLLED_STOP
+        controlled = fault.reaction is FaultReaction.CONTROLLED_STOP
         if controlled and self.hw.request is DriveRequest.ENABLED and ref.active:
             if ref.mode is ReferenceMode.TRAJECTORY:
                 ref.stop()

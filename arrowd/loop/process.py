@@ -25,6 +25,21 @@ def build_hardware(cfg, model):
     return CanopenHardware.from_config(cfg, model)
 
 
+def _compile(cfg) -> float:
+    """Compile (or load from numba's cache) every kernel the cycle and an in-process plant use,
+    before the drives are brought up: nothing compiles inside a cycle.  Returns the seconds taken."""
+    from arrowd.control.jit import configure_cache
+
+    configure_cache(cfg.loop.numba_cache_dir)
+    seconds = 0.0
+    if cfg.control.compiled:
+        from arrowd.control.jit import warm_up
+
+        seconds += warm_up()
+    log.info("numba kernels ready in %.2f s", seconds)
+    return seconds
+
+
 def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_level: int = logging.INFO) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     logging.basicConfig(level=log_level, stream=sys.stderr,
@@ -46,6 +61,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         from arrowd.telemetry import TelemetryRing
 
         cfg = load_config(config_path)
+        warm_s = _compile(cfg)
         model = load_model(cfg)
         logging.getLogger("canopen").setLevel(logging.WARNING)
         status = StatusBlock(name=status_name)
@@ -59,7 +75,8 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         if lc.pacing == "realtime":
             warnings = apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
         pacer = make_pacer(lc.pacing, lc.period_s, lc.spin_s)
-        conn.send(Up({"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing}))
+        conn.send(Up({"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing,
+                      "warm_up_s": warm_s}))
         freeze_gc()
         gc_every = int(10.0 * lc.rate_hz)       # at most one collection per 10 s of cycles
         next_gc = gc_every

@@ -1,0 +1,35 @@
+# The real-time soft-plant cell: arrowd and arrow-sim as two processes on this 2-core machine, 5 kHz
+# against the clock.  Both read this file:
+#   arrow-sim --config config/sim-rt.yaml --realtime     (the plant: CPU 0, SCHED_FIFO 70)
+#   arrowd    --config config/sim-rt.yaml                (the cycle process: CPU 1, SCHED_FIFO 80)
+# The bus is udp_can: SocketCAN's own frames as UDP multicast on loopback, so the cycle's raw-socket
+# path costs what it would on vcan.  Multicast must stay on this machine: run both inside one private
+# network namespace (README, "The real-time soft-plant cell").
+include: arrow.yaml
+
+loop:
+  rate_hz: 5000
+  pacing: realtime
+  soft_plant: none              # the plant is its own process (arrow-sim)
+  cpus: [1]                     # the cycle alone on CPU 1; the supervisor and arrow-sim share CPU 0
+  priority: 80                  # SCHED_FIFO, above the plant's
+  lock_memory: true
+  spin_us: 60                   # sleep until 60 us before each deadline, then spin
+  feedback_timeout_us: 120      # TPDOs later than this count as missed
+
+plant:
+  realtime: {cpus: [0], priority: 70}   # arrow-sim --realtime: where and how it runs
+
+buses:
+  channels:                     # one bus, no wire: FD framing so each drive's feedback is one frame
+    - {name: arrow0, interface: udp_can, channel: arrow0, bitrate: 1000000, fd: true,
+       data_bitrate: 5000000, record: null}
+
+drives:
+  defaults:
+    # statusword + position + digital inputs (home switch) in one 12-byte FD frame per drive
+    tpdos: [{number: 1, objects: [0x6041, 0x6064, 0x60FD]}]
+
+daemon:
+  socket: /tmp/arrowd-rt.sock
+  runs_dir: runs
