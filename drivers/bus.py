@@ -48,8 +48,10 @@ def _check_socketcan(settings: BusSettings) -> None:
 def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> can.BusABC:
     """A python-can bus for ``settings``.
 
+    ``udp_can`` (:mod:`drivers.udpcan`) is opened directly, installed entry point or not.
+
     :raises BusUnavailableError: if the interface cannot work here (no SocketCAN in the kernel,
-        missing network interface, missing python-can backend).
+        missing network interface, missing python-can backend, udp_can without a loopback route).
     :raises BusError: for any other python-can error while opening.
     """
     kwargs: dict[str, Any] = {"interface": settings.interface, "channel": settings.channel}
@@ -58,6 +60,8 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
         kwargs["fd"] = settings.fd
     elif settings.interface == "virtual":
         kwargs["receive_own_messages"] = receive_own_messages
+    elif settings.interface == "udp_can":
+        kwargs["fd"] = settings.fd
     elif settings.interface == "udp_multicast":
         kwargs["fd"] = True
         if settings.channel in ("", "default", "ipv4"):
@@ -67,7 +71,16 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
         if settings.fd:
             kwargs.update(fd=True, data_bitrate=settings.data_bitrate)
     try:
+        if settings.interface == "udp_can":      # no need for the entry point to be installed
+            from drivers.udpcan import UdpCanBus
+
+            return UdpCanBus(**{k: v for k, v in kwargs.items() if k != "interface"},
+                             receive_own_messages=receive_own_messages)
         return can.Bus(**kwargs)
+    except can.CanInitializationError as exc:
+        if settings.interface == "udp_can":
+            raise BusUnavailableError(settings.name, str(exc)) from None
+        raise BusError(settings.name, f"cannot open {settings.interface}:{settings.channel}: {exc}") from exc
     except can.CanInterfaceNotImplementedError as exc:
         raise BusUnavailableError(settings.name, f"interface {settings.interface!r}: {exc}") from None
     except (can.CanError, OSError, ValueError, ImportError) as exc:

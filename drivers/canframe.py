@@ -29,6 +29,7 @@ CAN_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
 
 CANFD_BRS = 0x01              #: bit-rate switch (second bit rate for the payload)
 CANFD_ESI = 0x02              #: error state indicator of the transmitting node
+CANFD_FDF = 0x04              #: "this canfd_frame is CAN FD" (Linux 6.0; set on send, like python-can)
 
 CAN_MTU = 16                  #: sizeof(struct can_frame)
 CANFD_MTU = 72                #: sizeof(struct canfd_frame)
@@ -74,7 +75,7 @@ def pack_message(msg: can.Message) -> bytes:
     if msg.is_fd:
         if len(data) > CANFD_MAX_DLEN:
             raise ValueError(f"a CAN FD frame carries at most 64 bytes, got {len(data)}")
-        flags = (CANFD_BRS if msg.bitrate_switch else 0) | (CANFD_ESI if msg.error_state_indicator else 0)
+        flags = CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0) | (CANFD_ESI if msg.error_state_indicator else 0)
         return CANFD_FRAME.pack(can_id_of(msg), len(data), flags, data)
     if len(data) > CAN_MAX_DLEN:
         raise ValueError(f"a classic CAN frame carries at most 8 bytes, got {len(data)}")

@@ -37,7 +37,7 @@ import numpy as np
 
 from drivers.bus import CanPort
 from drivers.busload import fd_length
-from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CAN_RAW_FILTER, CAN_RTR_FLAG, CANFD_BRS,
+from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CAN_RAW_FILTER, CANFD_BRS, CANFD_FDF,
                               CANFD_MTU, DATA_OFFSET, FD_HEADER, HEADER, SOL_CAN_RAW, can_id_of,
                               exact_filters, filter_bytes)
 from drivers.errors import BusError
@@ -137,7 +137,7 @@ class RawFramePort:
         """A preallocated frame for ``can_id`` with ``size`` data bytes: (frame, buffer to pack
         the data into, offset of the data)."""
         buf = bytearray(CANFD_MTU if fd else CAN_MTU)
-        FD_HEADER.pack_into(buf, 0, can_id, size, CANFD_BRS if fd else 0)
+        FD_HEADER.pack_into(buf, 0, can_id, size, CANFD_FDF | CANFD_BRS if fd else 0)
         return buf, buf, DATA_OFFSET
 
     def send(self, frame: bytearray) -> None:
@@ -445,4 +445,4 @@ class CyclicCodec:
 
 
 __all__ = ["CyclicCodec", "Feedback", "CopyableMessage", "RawFramePort", "PythonCanFramePort",
-           "frame_port", "K_TPDO", "K_HEARTBEAT", "K_EMCY", "K_SDO", "CAN_RTR_FLAG"]
+           "frame_port", "K_TPDO", "K_HEARTBEAT", "K_EMCY", "K_SDO"]
