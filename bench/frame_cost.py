@@ -207,7 +207,7 @@ def main() -> int:
     result = {"per_frame": per_frame(args.frames), "per_cycle": per_cycle(args.cycles),
               "kernel_filter": kernel_filter(args.cycles)}
     for section, rows in result.items():
-        print(f"{section.replace("_", " "):54s}   median     p99  (us)")
+        print(f"{section.replace('_', ' '):54s}   median     p99  (us)")
         for k, v in rows.items():
             print(f"  {k:54s} {v['median_us']:8.2f} {v['p99_us']:8.2f}")
     if args.json:
