@@ -10,6 +10,10 @@ Public API::
     master.send_sync(); master.send_commands(cw, force_n); fb = master.collect_feedback(deadline_s)
     events = master.poll_events()
 
+Parts: drivers.cyclic (the cyclic codec on raw SocketCAN frames or python-can), drivers.events,
+drivers.configuration, drivers.statewalk; drivers.canframe (SocketCAN's frame layout) and
+drivers.udpcan (the ``udp_can`` python-can interface: SocketCAN frames over loopback multicast).
+
 It never imports arrowd.
 """
 
