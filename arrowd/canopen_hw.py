@@ -116,6 +116,9 @@ CONTROLWORDS = {
 SW_ENABLED_MASK, SW_ENABLED = 0x6F, 0x27
 SW_FAULT_MASK, SW_FAULT = 0x4F, 0x08
 
+#: bus interfaces the in-process soft plant can share with the master
+IN_PROCESS_INTERFACES = ("virtual", "udp_can")
+
 #: drivers' event kinds -> arrowd fault kinds (None: not a fault)
 EVENT_FAULTS = {"heartbeat_lost": "heartbeat_lost", "emcy": "emcy", "boot_up": "drive_fault",
                 "nmt_state": "drive_fault", "emcy_reset": None}
@@ -147,11 +150,15 @@ class CanopenHardware(Hardware):
             from sim_plant.plant import plant_from_config
 
             for b in net.buses:
-                if b.interface != "virtual":
-                    raise ConfigError(f"{cfg.source}: loop.soft_plant: in_process needs virtual buses; "
-                                      f"bus {b.name!r} is {b.interface!r}")
+                if b.interface not in IN_PROCESS_INTERFACES:
+                    raise ConfigError(f"{cfg.source}: loop.soft_plant: in_process needs "
+                                      f"{' or '.join(IN_PROCESS_INTERFACES)} buses; bus {b.name!r} is "
+                                      f"{b.interface!r}")
             lockstep = cfg.loop.pacing == "lockstep"
-            mbuses, pbuses = _lockstep_buses(net) if lockstep else ({}, {})
+            virtual = all(b.interface == "virtual" for b in net.buses)
+            # on virtual buses the lockstep pair takes frames straight from the queues; on udp_can
+            # each side opens its own sockets (the raw path, as across processes)
+            mbuses, pbuses = _lockstep_buses(net) if lockstep and virtual else ({}, {})
             try:
                 plant = plant_from_config(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
             except BaseException:
