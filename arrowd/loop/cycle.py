@@ -261,8 +261,11 @@ class Cycle:
         return self.safety.check(self.q, self.q, self._zero, self.force, self._no_saturation, False)
 
     def _write_outputs(self) -> None:
+        """Forces only while the drives are asked to be enabled.  A non-finite force never gets
+        here unnoticed: the control phase's safety check latches ``non_finite`` (quick stop, so
+        zero force), and the codec sends NaN as zero."""
         f = self.force
-        if self.hw.request is not DriveRequest.ENABLED or not np.isfinite(f).all():
+        if self.hw.request is not DriveRequest.ENABLED:
             f.fill(0.0)
         self.hw.write(f)
 
