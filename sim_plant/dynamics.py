@@ -24,6 +24,12 @@ resolution.  Velocity is not measured: controllers difference the quantised posi
 
 Deterministic for a given seed: the only randomness (offsets, noise) comes from one
 ``numpy.random.Generator`` seeded at construction.
+
+``RobotPlant(..., compiled=True)`` steps the rail-and-arm layout with the numba kernels of
+:mod:`sim_plant.kernels` (one call per step, the same formulas as ``_stage``; equal to the Python
+paths to rounding, ``tests/test_perf_equivalence.py``).  Then ``X``, ``Xdot``, ``q``, ``qdot``,
+``force_act_n`` and ``force_cmd_n`` are views of one state array, updated in place by each step
+(an attribute rebound from outside is copied back in before the next step).
 """
 
 from __future__ import annotations
@@ -33,6 +39,24 @@ import math
 import numpy as np
 
 from arrowd.config.plant import PlantConfig
+
+
+class PlantDiverged(RuntimeError):
+    """The plant's state is no longer finite (a robot that ran away under its commands)."""
+
+
+def diverged(plant) -> PlantDiverged:
+    """The error for a plant whose state is no longer finite."""
+    return PlantDiverged(f"the simulated robot diverged at t = {plant.t:.4f} s (pose "
+                         f"{np.array2string(np.asarray(plant.X), precision=4)}): it ran away under the "
+                         f"commanded forces; restart the plant")
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the plant's kernels now, not inside a step."""
+    from sim_plant import kernels
+
+    kernels.warm_up()
 
 
 class RobotPlant:
@@ -45,10 +69,12 @@ class RobotPlant:
     :param seed: overrides ``cfg.seed`` when given
     :param X0: initial pose (4,); default ``cfg.initial_pose`` or the model's home pose.  The robot
         starts at rest with zero motor force.
+    :param compiled: step with the numba kernels (rail-and-arm layout only; any other layout keeps
+        the numpy path).  The kernels are compiled (or loaded from cache) here.
     """
 
     def __init__(self, model, cfg: PlantConfig | None = None, dt: float = 2e-4, seed: int | None = None,
-                 X0=None):
+                 X0=None, compiled: bool = False):
         self.model = model
         self.cfg = cfg = PlantConfig() if cfg is None else cfg
         self.dt = float(dt)
@@ -94,13 +120,75 @@ class RobotPlant:
                             zip(self._bx, self._by, self._bz, self._ry, self._rz, self._L2, self._br)]
         self._g_vec = model.gravity_vector()
         self._g_list = [float(v) for v in self._g_vec]
+        #: stepping with the numba kernels (:mod:`sim_plant.kernels`)
+        self.compiled = bool(compiled) and self._fast
+        if self.compiled:
+            self._init_compiled()
         self._update_joint_state()
+
+    def _init_compiled(self) -> None:
+        from sim_plant import kernels
+
+        warm_up()
+        self._kernels = kernels
+        n, cfg = self.n, self.cfg
+        lay = kernels.layout(n)
+        ls, lp = lay["S"], lay["P"]
+        self._S = S = np.zeros(ls["S_size"].stop)
+        self._P = P = np.zeros(lp["P_size"].stop)
+        S[ls["X"]] = self.X
+        S[ls["bpos"]] = np.nan
+        P[lp["joints"]] = np.array(self._joints, dtype=float).ravel()
+        P[lp["g"]] = self._g_vec
+        P[lp["offsets"]] = self.encoder_offsets_m
+        self._P_ma, self._P_mp = P[lp["ma"]], P[lp["mp"]]
+        self._P_offsets = P[lp["offsets"]]
+        h = self._h
+        tau = cfg.lag_time_constant_s
+        k = kernels
+        sc = P[lp["scalars"]]
+        sc[k._CV] = cfg.viscous_n_s_per_m if cfg.viscous_enabled else 0.0
+        sc[k._FC] = cfg.coulomb_force_n if cfg.coulomb_enabled else 0.0
+        sc[k._IVC] = 1.0 / cfg.coulomb_smoothing_m_s if cfg.coulomb_enabled else 0.0
+        sc[k._AR] = cfg.ripple_amplitude_n if cfg.ripple_enabled else 0.0
+        sc[k._KR] = 2.0 * math.pi / cfg.ripple_period_m if cfg.ripple_enabled else 0.0
+        sc[k._KB], sc[k._DB] = cfg.brake_stiffness_n_per_m, cfg.brake_damping_n_s_per_m
+        sc[k._FBMAX] = cfg.brake_force_n
+        sc[k._LAG] = 1.0 if cfg.lag_enabled else 0.0
+        if cfg.lag_enabled:
+            sc[k._E1], sc[k._E2] = math.exp(-0.5 * h / tau), math.exp(-h / tau)
+        sc[k._H], sc[k._SUB] = h, cfg.substeps
+        sc[k._QUANT], sc[k._QN] = (1.0 if cfg.quantisation_enabled else 0.0), cfg.force_quantum_n
+        sc[k._RES] = cfg.encoder_resolution_m
+        sc[k._EQUANT] = 1.0 if cfg.encoder_quantisation_enabled else 0.0
+        self._set_masses()
+        self.X, self.Xdot = S[ls["X"]], S[ls["V"]]
+        self.force_act_n, self.force_cmd_n = S[ls["F"]], S[ls["cmd"]]
+        self.q, self.qdot = S[ls["q"]], S[ls["qd"]]
+        self._brake_pos = S[ls["bpos"]]
+        self._braked_f = S[ls["braked"]]
+        self._meas = S[ls["meas"]]
+        self._views = (self.X, self.Xdot, self.force_act_n, self.q, self.qdot)
+        self._no_brakes = np.zeros(n, dtype=bool)
+        self.encoder_offsets_m = self._P_offsets
+
+    def _sync_views(self) -> None:
+        """Copy attributes rebound from outside back into the state array (compiled mode)."""
+        names = ("X", "Xdot", "force_act_n", "q", "qdot")
+        for name, view in zip(names, self._views):
+            cur = getattr(self, name)
+            if cur is not view:
+                view[:] = cur
+                setattr(self, name, view)
 
     # ------------------------------------------------------------------ masses
     def _set_masses(self) -> None:
         self._ma, self._mp = self.model.mass_matrices(self.theta)
         self._ma_list = [float(v) for v in self._ma]
         self._mp_list = [float(v) for v in self._mp]
+        if getattr(self, "compiled", False):
+            self._P_ma[:] = self._ma
+            self._P_mp[:] = self._mp
 
     def add_payload(self, mass_kg: float) -> None:
         """Add a point mass to the platform (at its reference point) from now on."""
@@ -278,7 +366,9 @@ class RobotPlant:
                 cfg.brake_stiffness_n_per_m, cfg.brake_damping_n_s_per_m, cfg.brake_force_n)
 
     def _update_joint_state(self) -> None:
-        if self._fused:
+        if self.compiled:
+            self._kernels.joint_state(self._S, self._P, self.n)
+        elif self._fused:
             x, y, z, th = self.X.tolist()
             v0, v1, v2, v3 = self.Xdot.tolist()
             c, s = math.cos(th), math.sin(th)
@@ -312,6 +402,9 @@ class RobotPlant:
         if self._payload_pending and self.t + 0.5 * self.dt >= cfg.payload_at_s:
             self._payload_pending = False
             self.add_payload(cfg.payload_kg)
+        if self.compiled:
+            self._step_compiled(force_n, brakes)
+            return
         u = np.array(force_n, dtype=float)
         if brakes is not None:
             brakes = np.asarray(brakes, dtype=bool)
@@ -355,6 +448,21 @@ class RobotPlant:
         self.t += self.dt
         self._update_joint_state()
 
+    def _step_compiled(self, force_n, brakes) -> None:
+        if self.X is not self._views[0] or self.q is not self._views[3] or self.Xdot is not self._views[1] \
+                or self.qdot is not self._views[4] or self.force_act_n is not self._views[2]:
+            self._sync_views()
+        if type(force_n) is not np.ndarray or force_n.dtype != np.float64 or force_n.ndim != 1:
+            force_n = np.ascontiguousarray(force_n, dtype=float)
+        if brakes is None:
+            brakes = self._no_brakes
+        elif type(brakes) is not np.ndarray or brakes.dtype != np.bool_:
+            brakes = np.ascontiguousarray(brakes, dtype=bool)
+        ok = self._kernels.step(self._S, self._P, force_n, brakes, self.n)
+        self.t += self.dt
+        if not ok:
+            raise diverged(self)
+
     def _integrate_fast(self, u: np.ndarray) -> None:
         """The substeps of :meth:`step` on floats with :meth:`_stage` (rail-and-arm layout)."""
         cfg = self.cfg
@@ -397,6 +505,9 @@ class RobotPlant:
     def measured_positions(self) -> np.ndarray:
         """Encoder reading (n,) in m: q + offset (+ noise), quantised to the resolution."""
         cfg = self.cfg
+        if self.compiled and cfg.encoder_noise_counts <= 0.0:
+            self._measure()
+            return self._meas.copy()
         m = self.q + self.encoder_offsets_m
         res = cfg.encoder_resolution_m
         if cfg.encoder_noise_counts > 0.0:
@@ -404,6 +515,25 @@ class RobotPlant:
         if cfg.encoder_quantisation_enabled:
             m = np.round(m / res) * res
         return m
+
+    def _measure(self) -> bool:
+        """Compiled encoder reading (no noise) into ``_meas``; True when finite."""
+        q = self.q
+        if q is not self._views[3]:
+            self._sync_views()
+            q = self.q
+        if self.encoder_offsets_m is not self._P_offsets:
+            self._P_offsets[:] = self.encoder_offsets_m
+            self.encoder_offsets_m = self._P_offsets
+        return self._kernels.measure(q, self._S, self._P, self.n)
+
+    def sample(self) -> tuple[list[float], list[bool], bool]:
+        """What a SYNC samples: (encoder readings, home switches, all readings finite), as lists."""
+        if self.compiled and self.cfg.encoder_noise_counts <= 0.0:
+            ok = self._measure()
+            return self._meas.tolist(), (self.q > self.home_switch_m).tolist(), ok
+        m = self.measured_positions()
+        return m.tolist(), self.home_switches().tolist(), bool(np.isfinite(m).all())
 
     def home_switches(self) -> np.ndarray:
         """bool (n,): True where carriage i's true q is above its home switch position."""
