@@ -37,6 +37,17 @@ _SW = {
 
 NMT_BOOT, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
 
+# the states as module constants: an Enum class attribute costs about 150 ns per lookup on 3.11
+_NRTSO, _SOD, _RTSO, _SO = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED,
+                            State.READY_TO_SWITCH_ON, State.SWITCHED_ON)
+_OE, _QS, _FRA, _FAULT = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE,
+                          State.FAULT)
+
+#: RPDO objects the drive acts on: 1 controlword, 2 target torque (anything else: 0, ignored)
+_RPDO_KIND = {0x6040: 1, 0x6071: 2}
+#: TPDO mappings packed without the generic readers
+_SW_POS, _INPUTS = (0x6041, 0x6064), (0x60FD,)
+
 EMCY_OVER_CURRENT = 0x2310
 EMCY_HEARTBEAT = 0x8130
 EMCY_FOLLOWING_ERROR = 0x8611
@@ -159,8 +170,11 @@ class SimDrive:
     # ------------------------------------------------------------------ live values
     @property
     def statusword(self) -> int:
-        sw = _SW[self.state] | 0x0200
-        if self.mode == 6 and self.state is State.OPERATION_ENABLED:
+        state = self.state
+        if state is not self._sw_state:                # Enum hashing is slow: one lookup per change
+            self._sw_state, self._sw_base = state, _SW[state] | 0x0200
+        sw = self._sw_base
+        if self.mode == 6 and state is _OE:
             if self._homing == 1:
                 sw |= 0x1400                 # homing attained, target reached
             elif self._homing == -1:
@@ -173,7 +187,7 @@ class SimDrive:
 
     @property
     def braked(self) -> bool:
-        return not (self.state is State.OPERATION_ENABLED and self.mode == 10)
+        return not (self.state is _OE and self.mode == 10)
 
     @property
     def force_n(self) -> float:
@@ -198,11 +212,14 @@ class SimDrive:
         self.error_code = 0
         self.error_register = 0
         self.inputs = 0
+        self._sw_state, self._sw_base = None, 0
+        # RPDO data by COB-ID: received since the last SYNC / latched at it (two dicts, swapped)
         self._pending: dict[int, bytes] = {}
         self._latched: dict[int, bytes] = {}
         self._sync_count = 0
         self._rpdo: dict[int, tuple] = {}
         self._tpdo: list[tuple] = []
+        self._counts_per_m = self.settings.counts_per_m * self.settings.direction
         self._rated_n = float(self.get(0x6076)) * 1e-3
         self._max_permille = int(self.get(0x6072))
         self._master_id, self._master_timeout_s = 0, 0.0
@@ -256,8 +273,8 @@ class SimDrive:
                 cob = int(self.get(0x1400 + n, 1))
                 if not cob & 0x80000000:
                     objs = self._mapping(0x1600 + n)
-                    self._rpdo[cob & 0x7FF] = (struct.Struct("<" + "".join(f for _, f in objs)),
-                                               tuple(i for i, _ in objs))
+                    st = struct.Struct("<" + "".join(f for _, f in objs))
+                    self._rpdo[cob & 0x7FF] = (st, st.size, tuple(_RPDO_KIND.get(i, 0) for i, _ in objs))
             if 0x1800 + n in self.od:
                 cob = int(self.get(0x1800 + n, 1))
                 if not cob & 0x80000000:
@@ -269,8 +286,8 @@ class SimDrive:
                         size = fd_length(size)
                     msg = CopyableMessage(arbitration_id=cob & 0x7FF, data=bytearray(size),
                                           is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
-                    self._tpdo.append((cob & 0x7FF, int(self.get(0x1800 + n, 2)), st,
-                                       tuple(self._live[i] for i, _ in objs), size, msg))
+                    self._tpdo.append((int(self.get(0x1800 + n, 2)), st.pack_into, msg.data,
+                                       tuple(i for i, _ in objs), msg))
 
     def _mapping(self, index: int) -> list[tuple[int, str]]:
         out = []
@@ -298,61 +315,78 @@ class SimDrive:
     def latch(self) -> None:
         """At SYNC: the RPDOs received since the last SYNC become the ones to apply."""
         if self._pending:
-            self._latched, self._pending = self._pending, {}
+            self._latched.clear()
+            self._latched, self._pending = self._pending, self._latched
 
     def on_sync(self, now: float, dt: float, measured_m: float, home_switch: bool) -> None:
         """Apply the latched RPDOs, run the state machine and monitoring, send the TPDOs."""
         if self.nmt_state != NMT_OPERATIONAL:
             return
-        for cob, data in self._latched.items():
-            st, objs = self._rpdo[cob]
-            if len(data) < st.size:
-                continue
-            for index, value in zip(objs, st.unpack_from(data)):
-                if index == 0x6040:
-                    self._apply_controlword(value)
-                elif index == 0x6071:
-                    self.target_torque = value
-        self._latched = {}
-        if self.state is State.FAULT_REACTION_ACTIVE:
-            self.state = State.FAULT
-        elif self.state is State.QUICK_STOP_ACTIVE and self.get(0x605A) in (1, 2):
-            self.state = State.SWITCH_ON_DISABLED
-        d = self.settings
-        self._prev_counts = self.position_counts
-        self._raw_counts = int(round(measured_m * d.counts_per_m * d.direction))
-        self._velocity = int(round((self.position_counts - self._prev_counts) / dt)) if dt > 0 else 0
+        latched = self._latched
+        if latched:
+            rpdo = self._rpdo
+            for cob, data in latched.items():
+                st, size, kinds = rpdo[cob]
+                if len(data) < size:
+                    continue
+                for kind, value in zip(kinds, st.unpack_from(data)):
+                    if kind == 1:
+                        self._apply_controlword(value)
+                    elif kind == 2:
+                        self.target_torque = value
+            latched.clear()
+        state = self.state
+        if state is _FRA:
+            self.state = state = _FAULT
+        elif state is _QS and self.get(0x605A) in (1, 2):
+            self.state = state = _SOD
+        shift = self._shift
+        prev = self._raw_counts + shift
+        self._prev_counts = prev
+        raw = self._raw_counts = int(round(measured_m * self._counts_per_m))
+        pos = raw + shift
+        self._velocity = int(round((pos - prev) / dt)) if dt > 0 else 0
         self.inputs = 0x4 if home_switch else 0
-        self._monitor(dt)
-        if self.state is State.OPERATION_ENABLED and self.mode == 10:
-            tq = max(-self._max_permille, min(self._max_permille, int(self.target_torque)))
-            saturated = abs(int(self.target_torque)) >= self._max_permille
-            self._sat_s = self._sat_s + dt if saturated else 0.0
+        if state is not _FAULT:
+            self._monitor(dt)
+            state = self.state
+        if state is _OE and self.mode == 10:
+            target = int(self.target_torque)
+            mx = self._max_permille
+            tq = mx if target > mx else (-mx if target < -mx else target)
+            self._sat_s = self._sat_s + dt if (target if target >= 0 else -target) >= mx else 0.0
             if self._sat_s > self.OVERCURRENT_TIME_S:
                 self._fault(EMCY_OVER_CURRENT, ER_CURRENT)
                 tq = 0
-            self._applied_permille = tq if self.state is State.OPERATION_ENABLED else 0
+            self._applied_permille = tq if self.state is _OE else 0
         else:
             self._applied_permille = 0
             self._sat_s = 0.0
-        self._sync_count += 1
-        for cob, every, st, getters, size, msg in self._tpdo:
-            if self._sync_count % every:
+        self._sync_count = count = self._sync_count + 1
+        # one preallocated frame per TPDO, packed in place: every bus copies or serialises a
+        # frame when it is sent (python-can's virtual bus deep-copies it)
+        for every, pack_into, buf, objs, msg in self._tpdo:
+            if every != 1 and count % every:
                 continue
-            # one preallocated frame per TPDO, packed in place: every bus copies or serialises a
-            # frame when it is sent (python-can's virtual bus deep-copies it)
-            st.pack_into(msg.data, 0, *[g() for g in getters])
+            if objs == _SW_POS:
+                pack_into(buf, 0, self.statusword, self._raw_counts + self._shift)
+            elif objs == _INPUTS:
+                pack_into(buf, 0, self.inputs)
+            else:
+                pack_into(buf, 0, *[self._live[i]() for i in objs])
             self._send(msg)
 
     def _monitor(self, dt: float) -> None:
-        if self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+        state = self.state
+        if state is _FAULT or state is _FRA or state is not _OE:
             return
-        pos = self.position_counts
-        lo, hi = int(self.get(0x607D, 1)), int(self.get(0x607D, 2))
-        if self.homed and lo < hi and not lo <= pos <= hi and self.state is State.OPERATION_ENABLED:
-            self._fault(EMCY_POSITION_LIMIT, ER_PROFILE)
-        elif self.mode == 6 and self.state is State.OPERATION_ENABLED \
-                and abs(pos - self._hold_counts) > int(self.get(0x6065)):
+        pos = self._raw_counts + self._shift
+        if self.homed:
+            lo, hi = int(self.get(0x607D, 1)), int(self.get(0x607D, 2))
+            if lo < hi and not lo <= pos <= hi:
+                self._fault(EMCY_POSITION_LIMIT, ER_PROFILE)
+                return
+        if self.mode == 6 and abs(pos - self._hold_counts) > int(self.get(0x6065)):
             self._fault(EMCY_FOLLOWING_ERROR, ER_PROFILE)
 
     def tick(self, now: float) -> None:
@@ -385,39 +419,38 @@ class SimDrive:
         edge_homing = bool(cw & 0x10) and not self.controlword & 0x10
         self.controlword = cw
         s = self.state
-        S = State
-        if s is S.FAULT:
+        if s is _FAULT:
             if edge_reset:
-                self.state = S.SWITCH_ON_DISABLED
+                self.state = _SOD
                 self.error_code = 0
                 self.error_register = 0
                 self._sat_s = 0.0
                 self._emcy(0x0000)
             return
-        if s in (S.FAULT_REACTION_ACTIVE, S.NOT_READY_TO_SWITCH_ON):
+        if s in (_FRA, _NRTSO):
             return
         if cw & 0x02 == 0:                                   # disable voltage
-            self.state = S.SWITCH_ON_DISABLED
+            self.state = _SOD
         elif cw & 0x06 == 0x02:                              # quick stop
-            if s is S.OPERATION_ENABLED:
-                self.state = S.QUICK_STOP_ACTIVE if self.get(0x605A) != 0 else S.SWITCH_ON_DISABLED
-            elif s in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON):
-                self.state = S.SWITCH_ON_DISABLED
+            if s is _OE:
+                self.state = _QS if self.get(0x605A) != 0 else _SOD
+            elif s in (_RTSO, _SO):
+                self.state = _SOD
         elif cw & 0x87 == 0x06:                              # shutdown
-            if s in (S.SWITCH_ON_DISABLED, S.SWITCHED_ON, S.OPERATION_ENABLED):
-                self.state = S.READY_TO_SWITCH_ON
+            if s in (_SOD, _SO, _OE):
+                self.state = _RTSO
         elif cw & 0x8F == 0x07:                              # switch on / disable operation
-            if s in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED):
-                self.state = S.SWITCHED_ON
+            if s in (_RTSO, _OE):
+                self.state = _SO
         elif cw & 0x8F == 0x0F:                              # enable operation
-            if s is S.READY_TO_SWITCH_ON:
-                self.state = S.SWITCHED_ON
-            elif s is S.SWITCHED_ON:
-                self.state = S.OPERATION_ENABLED
+            if s is _RTSO:
+                self.state = _SO
+            elif s is _SO:
+                self.state = _OE
                 self._hold_counts = self.position_counts
-            elif s is S.QUICK_STOP_ACTIVE and 5 <= self.get(0x605A) <= 8:
-                self.state = S.OPERATION_ENABLED
-        if self.state is S.OPERATION_ENABLED and self.mode == 6 and edge_homing:
+            elif s is _QS and 5 <= self.get(0x605A) <= 8:
+                self.state = _OE
+        if self.state is _OE and self.mode == 6 and edge_homing:
             method = int(self.get(0x6098))
             if method in (35, 37):
                 self._shift = int(self.get(0x607C)) - self._raw_counts

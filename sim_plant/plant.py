@@ -26,10 +26,9 @@ from drivers.bus import CanPort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
 from sim_plant.drives import SimDrive
+from sim_plant.dynamics import PlantDiverged, diverged
 
-
-class PlantDiverged(RuntimeError):
-    """The plant's state is no longer finite (a robot that ran away under its commands)."""
+__all__ = ["PlantDiverged", "SimPlant", "plant_from_config"]
 
 
 class SimPlant:
@@ -122,15 +121,17 @@ class SimPlant:
 
     def _on_sync(self, k: int, now: float) -> None:
         dyn = self.dynamics
-        measured = dyn.measured_positions()
-        if not np.isfinite(measured).all():
-            raise PlantDiverged(f"the simulated robot diverged at t = {dyn.t:.4f} s (pose "
-                                f"{np.array2string(np.asarray(dyn.X), precision=4)}): it ran away under the "
-                                f"commanded forces; restart the plant")
-        switches = dyn.home_switches()
+        sample = getattr(dyn, "sample", None)
+        if sample is not None:
+            measured, switches, ok = sample()
+        else:
+            m = dyn.measured_positions()
+            measured, switches, ok = m.tolist(), dyn.home_switches().tolist(), bool(np.isfinite(m).all())
+        if not ok:
+            raise diverged(dyn)
         dt = dyn.dt
         for d, i in zip(self._port_drives[k], self._port_index[k]):
-            d.on_sync(now, dt, float(measured[i]), bool(switches[i]))
+            d.on_sync(now, dt, measured[i], switches[i])
         if k == 0:
             self.syncs += 1
             if self.lockstep:
@@ -199,12 +200,13 @@ class SimPlant:
 
 def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | None = None,
                       interface: str | None = None, seed: int | None = None,
-                      record: str | None = None, buses: dict[str, can.BusABC] | None = None) -> SimPlant:
+                      record: str | None = None, buses: dict[str, can.BusABC] | None = None,
+                      compiled: bool = True) -> SimPlant:
     """A :class:`SimPlant` for an arrowd configuration (``arrowd.config.load_config``): the
     ``buses``/``drives`` sections, ``loop.rate_hz`` and the ``plant`` section for the dynamics.
 
     ``channels``/``interface`` override the configured buses' (one channel per bus, in order);
-    ``record`` records the first bus.
+    ``record`` records the first bus; ``compiled`` steps the dynamics with the numba kernels.
     """
     from dataclasses import replace
 
@@ -222,6 +224,6 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
             new.append(replace(b, channel=ch, interface=interface or b.interface))
         net = replace(net, buses=tuple(new))
     model = model_from_robot_config(cfg.robot)
-    dyn = RobotPlant(model, cfg.plant, dt=1.0 / net.cycle_rate_hz, seed=seed)
+    dyn = RobotPlant(model, cfg.plant, dt=1.0 / net.cycle_rate_hz, seed=seed, compiled=compiled)
     rec = {net.buses[0].name: record} if record else None
     return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses)
