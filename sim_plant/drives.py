@@ -15,6 +15,7 @@ in homing mode), software position limit (0x607D, once homed), lost master heart
 
 from __future__ import annotations
 
+import math
 import struct
 from typing import Callable
 
@@ -75,6 +76,9 @@ class SimDrive:
     """
 
     OVERCURRENT_TIME_S = 0.5      # seconds of saturation at 0x6072 before an over-current fault
+
+    #: called (no arguments) whenever the RPDO COB-IDs change (NMT start, reset): the plant's routing
+    on_pdo_change: Callable[[], None] | None = None
 
     def __init__(self, settings: DriveSettings, eds: str, send: Callable[[can.Message], None],
                  fd: bool = False):
@@ -220,6 +224,8 @@ class SimDrive:
         self._rpdo: dict[int, tuple] = {}
         self._tpdo: list[tuple] = []
         self._counts_per_m = self.settings.counts_per_m * self.settings.direction
+        if self.on_pdo_change is not None:
+            self.on_pdo_change()
         self._rated_n = float(self.get(0x6076)) * 1e-3
         self._max_permille = int(self.get(0x6072))
         self._master_id, self._master_timeout_s = 0, 0.0
@@ -288,6 +294,8 @@ class SimDrive:
                                           is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
                     self._tpdo.append((int(self.get(0x1800 + n, 2)), st.pack_into, msg.data,
                                        tuple(i for i, _ in objs), msg))
+        if self.on_pdo_change is not None:
+            self.on_pdo_change()
 
     def _mapping(self, index: int) -> list[tuple[int, str]]:
         out = []
@@ -308,6 +316,19 @@ class SimDrive:
 
     def handles_rpdo(self, cob: int) -> bool:
         return cob in self._rpdo
+
+    def rpdo_cobs(self) -> list[int]:
+        """The COB-IDs of the RPDOs mapped at the last NMT start."""
+        return list(self._rpdo)
+
+    def next_deadline(self) -> float:
+        """When :meth:`tick` next has work (heartbeat due, master heartbeat timeout), or inf."""
+        if self.nmt_state == NMT_BOOT:
+            return math.inf
+        t = self._hb_next if self._hb_period_s > 0 else math.inf
+        if self._master_timeout_s > 0 and self._master_seen is not None:
+            t = min(t, self._master_seen + self._master_timeout_s)
+        return t
 
     def on_master_heartbeat(self, now: float) -> None:
         self._master_seen = now

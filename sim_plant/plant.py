@@ -6,15 +6,23 @@ every frame to its drives and steps the dynamics:
 - **lockstep**: once per SYNC on the first bus, by exactly one period, so a run is deterministic.
   :meth:`SimPlant.process_pending` drains the buses without blocking and reacts (SDO, NMT, RPDO,
   SYNC -> TPDOs + one step); a single-threaded loop calls it between its sends and its receives.
-- **real time**: the dynamics step on the wall clock; SYNC only samples and applies PDOs.
+- **real time**: at each SYNC on the first bus the dynamics catch up with the wall clock in whole
+  periods (with the forces held since the last SYNC), then the RPDOs are latched and the TPDOs
+  sent; with no SYNC the drives' timers (heartbeats) still wake the plant and advance it.
 
-:meth:`SimPlant.run_forever` is the stand-alone process (``arrow-sim``). The dynamics object needs
-``dt``, ``t``, ``step(force_n, brakes)``, ``measured_positions()`` and ``home_switches()``
-(:class:`sim_plant.dynamics.RobotPlant`).
+:meth:`SimPlant.run_forever` is the stand-alone process (``arrow-sim``): its only wait is one
+blocking receive on the first bus, with a timeout up to the drives' next timer, so the process
+sleeps between frames.  Frame I/O goes through two methods, the seam for another transport:
+:meth:`SimPlant._receive` (one frame or None) and :meth:`SimPlant._sender` (what a drive calls to
+send); frames in between are ``(arbitration_id, data)`` handed to :meth:`SimPlant._frame`.
+
+The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_positions()`` and
+``home_switches()`` (:class:`sim_plant.dynamics.RobotPlant`; its ``sample()`` is used when present).
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Any
@@ -61,23 +69,46 @@ class SimPlant:
         self.drives: list[SimDrive] = []
         self._port_drives: list[list[SimDrive]] = [[] for _ in self.ports]
         self._port_index: list[list[int]] = [[] for _ in self.ports]
+        #: per port, COB-ID -> (kind, drive): 1 SDO request, 2 master heartbeat, 3 RPDO
         self._tables: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
+        self._fixed: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
         for d in net.drives:
             k = index[d.bus]
-            drive = SimDrive(d, eds, self.ports[k].send, fd=self.ports[k].settings.fd)
+            drive = SimDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd)
+            drive.on_pdo_change = lambda k=k: self._route_rpdos(k)
             self.drives.append(drive)
             self._port_drives[k].append(drive)
             self._port_index[k].append(len(self.drives) - 1)
-            self._tables[k][0x600 + d.node_id] = (1, drive)
+            self._fixed[k][0x600 + d.node_id] = (1, drive)
         for k in range(len(self.ports)):
-            self._tables[k][0x700 + net.master_node_id] = (2, None)
+            self._fixed[k][0x700 + net.master_node_id] = (2, None)
+            self._route_rpdos(k)
         self._force = np.zeros(self.n)
         self._brakes = np.ones(self.n, dtype=bool)
         self._steps_due = 0
         self._t0 = time.monotonic()
+        self._deadline = 0.0
         self.syncs = 0
         self.frames = 0
         self._started = False
+
+    # ------------------------------------------------------------------ frame I/O (the seam)
+    def _receive(self, k: int, timeout: float | None) -> can.Message | None:
+        """One frame from port k, waiting up to ``timeout`` s (0: none waiting -> None)."""
+        return self.ports[k].recv(timeout)
+
+    def _sender(self, k: int):
+        """What the drives of port k call to send a frame (a ``can.Message``)."""
+        return self.ports[k].send
+
+    def _route_rpdos(self, k: int) -> None:
+        """Rebuild port k's COB-ID table (a drive's PDOs changed): SDO and heartbeat first, then
+        each RPDO to the first drive that maps it, as the frames were dispatched before."""
+        table = dict(self._fixed[k])
+        for d in self._port_drives[k]:
+            for cob in d.rpdo_cobs():
+                table.setdefault(cob, (3, d))
+        self._tables[k] = table
 
     # ------------------------------------------------------------------ clock
     @property
@@ -94,30 +125,35 @@ class SimPlant:
 
     # ------------------------------------------------------------------ frames
     def _handle(self, k: int, msg: can.Message, now: float) -> None:
-        cid = msg.arbitration_id
+        self._frame(k, msg.arbitration_id, msg.data, now)
+
+    def _frame(self, k: int, cid: int, data, now: float) -> None:
+        """React to one frame of port k."""
         self.frames += 1
         if cid == 0x080:
+            if not self.lockstep and k == 0:
+                self._advance(now)
             for d in self._port_drives[k]:
                 d.latch()
             self._on_sync(k, now)
             return
         if cid == 0x000:
+            self._deadline = 0.0           # timers may have moved: recompute before waiting
             for d in self._port_drives[k]:
-                d.on_nmt(msg.data, now)
+                d.on_nmt(data, now)
             return
         entry = self._tables[k].get(cid)
         if entry is not None:
             kind, drive = entry
+            if kind == 3:
+                drive.on_rpdo(cid, data)   # type: ignore[union-attr]
+                return
+            self._deadline = 0.0
             if kind == 1:
-                drive.on_sdo(msg.data)   # type: ignore[union-attr]
+                drive.on_sdo(data)   # type: ignore[union-attr]
             else:
                 for d in self._port_drives[k]:
                     d.on_master_heartbeat(now)
-            return
-        for d in self._port_drives[k]:
-            if d.handles_rpdo(cid):
-                d.on_rpdo(cid, msg.data)
-                return
 
     def _on_sync(self, k: int, now: float) -> None:
         dyn = self.dynamics
@@ -137,11 +173,33 @@ class SimPlant:
             if self.lockstep:
                 self._steps_due += 1
 
-    def _step(self) -> None:
-        for i, d in enumerate(self.drives):
-            self._force[i] = d.force_n
-            self._brakes[i] = d.braked
-        self.dynamics.step(self._force, self._brakes)
+    def _step(self, n: int = 1) -> None:
+        """n plant steps with the drives' present forces and brakes."""
+        drives = self.drives
+        self._force[:] = [d.force_n for d in drives]
+        self._brakes[:] = [d.braked for d in drives]
+        step = self.dynamics.step
+        for _ in range(n):
+            step(self._force, self._brakes)
+
+    def _advance(self, now: float) -> None:
+        """Real time: step the dynamics up to ``now`` in whole periods."""
+        dyn = self.dynamics
+        n = int((now - dyn.t) / dyn.dt + 1e-9)
+        if n > 0:
+            self._step(n)
+
+    def _drain(self, now: float) -> None:
+        for k in range(len(self.ports)):
+            while True:
+                msg = self._receive(k, 0.0)
+                if msg is None:
+                    break
+                self._frame(k, msg.arbitration_id, msg.data, now)
+
+    def _tick(self, now: float) -> None:
+        for d in self.drives:
+            d.tick(now)
 
     def process_pending(self) -> int:
         """Handle every frame waiting on the buses without blocking; in lockstep step the dynamics
@@ -149,39 +207,60 @@ class SimPlant:
         if not self._started:
             self.start()
         before = self.frames
-        now = self.t
-        for k, port in enumerate(self.ports):
-            while True:
-                msg = port.recv(0.0)
-                if msg is None:
-                    break
-                self._handle(k, msg, now)
+        self._drain(self.t)
         while self._steps_due:
             self._steps_due -= 1
             self._step()
         now = self.t
-        for d in self.drives:
-            d.tick(now)
+        if not self.lockstep:
+            self._advance(now)
+        self._tick(now)
         return self.frames - before
 
     poll = process_pending
 
+    #: longest single wait of :meth:`run_forever`, s (how soon it sees ``stop``)
+    STOP_POLL_S = 0.05
+
+    def _next_deadline(self, now: float) -> float:
+        """Plant time of the drives' next timer (heartbeat due, master heartbeat timeout)."""
+        t = min((d.next_deadline() for d in self.drives), default=math.inf)
+        return t if t > now else now
+
     def run_forever(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
-        """The stand-alone plant: block on the first bus, handle frames, and in real time step the
-        dynamics on the wall clock. Returns when ``stop`` is set or after ``duration_s``."""
+        """The stand-alone plant: block on the first bus until a frame or the drives' next timer,
+        handle it and whatever else is waiting. Returns when ``stop`` is set or after ``duration_s``."""
         if not self._started:
             self.start()
-        end = None if duration_s is None else time.monotonic() + duration_s
-        first = self.ports[0]
-        dyn = self.dynamics
-        while not (stop is not None and stop.is_set()) and not (end is not None and time.monotonic() > end):
-            msg = first.recv(min(dyn.dt, 0.001) if not self.lockstep else 0.05)
-            if msg is not None:
-                self._handle(0, msg, self.t)
-            self.process_pending()
-            if not self.lockstep:
-                while dyn.t + dyn.dt <= self.t:
+        mono = time.monotonic
+        end = math.inf if duration_s is None else mono() + duration_s
+        stopped = stop.is_set if stop is not None else (lambda: False)
+        lockstep = self.lockstep
+        frame, receive, drain = self._frame, self._receive, self._drain
+        self._deadline = 0.0
+        while True:
+            wall = mono()
+            if wall >= end or stopped():
+                return
+            now = self.t
+            if now >= self._deadline:
+                if not lockstep:
+                    self._advance(now)
+                self._tick(now)
+                self._deadline = self._next_deadline(now)
+            # lockstep: plant time stands still between SYNCs, so only the stop poll bounds the wait
+            wait = self.STOP_POLL_S if lockstep else min(self._deadline - now, self.STOP_POLL_S)
+            msg = receive(0, min(wait, end - wall))
+            if msg is None:
+                continue
+            now = self.t
+            frame(0, msg.arbitration_id, msg.data, now)
+            drain(now)
+            if lockstep:
+                while self._steps_due:
+                    self._steps_due -= 1
                     self._step()
+                self._tick(self.t)
 
     def close(self) -> None:
         """Close the buses (and recordings); safe to call twice."""
