@@ -1,6 +1,10 @@
 """``arrow-sim``: the soft plant (robot dynamics + six simulated CiA 402 drives) as its own process.
 
-``arrow-sim --config FILE --channel NAME --interface NAME [--lockstep|--realtime] [--log FILE]``
+``arrow-sim --config FILE --channel NAME --interface NAME [--lockstep|--realtime] [--log FILE]
+[--python-dynamics] [--cpu-report]``
+
+``--cpu-report`` prints, at exit, the process's CPU time (user + system) over the wall time of the
+run: its share of one core.
 """
 
 from __future__ import annotations
@@ -29,7 +33,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="FILE", help="record the first bus (.blf, .asc or .log)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S wall seconds")
+    p.add_argument("--python-dynamics", dest="compiled", action="store_false", default=True,
+                   help="step the dynamics in Python (the reference) instead of the numba kernels")
+    p.add_argument("--cpu-report", action="store_true",
+                   help="at exit, print the CPU share of one core used while running (user+system / wall)")
     return p
+
+
+def cpu_report(t0: os.times_result, wall0: float, plant) -> str:
+    """The CPU share since ``t0``/``wall0`` (``os.times()``, ``time.monotonic()``), as a line."""
+    import time
+
+    t1, wall = os.times(), time.monotonic() - wall0
+    user, system = t1.user - t0.user, t1.system - t0.system
+    share = (user + system) / wall if wall > 0 else 0.0
+    return (f"arrow-sim: CPU {100.0 * share:.1f} % of one core over {wall:.2f} s wall (user {user:.2f} s, "
+            f"system {system:.2f} s); {plant.syncs} SYNCs, {plant.frames} frames, "
+            f"plant time {plant.dynamics.t:.3f} s")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config)
         plant = plant_from_config(cfg, lockstep=args.lockstep,
                                   channels=args.channel.split(",") if args.channel else None,
-                                  interface=args.interface, seed=args.seed, record=args.log)
+                                  interface=args.interface, seed=args.seed, record=args.log,
+                                  compiled=args.compiled)
     except (ArrowdError, CanopenError) as exc:
         print(f"arrow-sim: {exc}", file=sys.stderr)
         return 1
@@ -56,12 +77,17 @@ def main(argv: list[str] | None = None) -> int:
     mode = "lockstep" if args.lockstep else "real time"
     buses = ", ".join(f"{p.settings.interface}:{p.settings.channel}" for p in plant.ports)
     print(f"arrow-sim: {len(plant.drives)} drives on {buses}, {mode}", file=sys.stderr, flush=True)
+    import time
+
+    t0, wall0 = os.times(), time.monotonic()
     try:
         plant.run_forever(stop, args.duration)
     except (CanopenError, PlantDiverged) as exc:
         print(f"arrow-sim: {exc}", file=sys.stderr)
         return 1
     finally:
+        if args.cpu_report:
+            print(cpu_report(t0, wall0, plant), file=sys.stderr, flush=True)
         plant.close()
     return 0
 

@@ -229,14 +229,16 @@ class SimPlant:
 
     def run_forever(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
         """The stand-alone plant: block on the first bus until a frame or the drives' next timer,
-        handle it and whatever else is waiting. Returns when ``stop`` is set or after ``duration_s``."""
+        handle it (and what waits on the other buses), step in lockstep, tick the drives when a
+        timer is due. Returns when ``stop`` is set or after ``duration_s``."""
         if not self._started:
             self.start()
         mono = time.monotonic
         end = math.inf if duration_s is None else mono() + duration_s
         stopped = stop.is_set if stop is not None else (lambda: False)
         lockstep = self.lockstep
-        frame, receive, drain = self._frame, self._receive, self._drain
+        frame, receive = self._frame, self._receive
+        others = range(1, len(self.ports))
         self._deadline = 0.0
         while True:
             wall = mono()
@@ -255,12 +257,13 @@ class SimPlant:
                 continue
             now = self.t
             frame(0, msg.arbitration_id, msg.data, now)
-            drain(now)
-            if lockstep:
-                while self._steps_due:
-                    self._steps_due -= 1
-                    self._step()
-                self._tick(self.t)
+            # the next frame of the first bus is the next blocking receive (no empty poll per frame)
+            for k in others:
+                while (msg := receive(k, 0.0)) is not None:
+                    frame(k, msg.arbitration_id, msg.data, now)
+            while self._steps_due:
+                self._steps_due -= 1
+                self._step()
 
     def close(self) -> None:
         """Close the buses (and recordings); safe to call twice."""
