@@ -3,6 +3,7 @@
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from arrowd.config import load_config
 from sim_plant.dynamics import RobotPlant
@@ -135,3 +136,101 @@ def test_lockstep_bus_gives_the_same_run_as_python_can_virtual_buses():
     a, b = _can_hold_run(False), _can_hold_run(True)
     assert np.ptp(a[:, 6:], axis=0).max() > 1.0        # the controller worked
     assert np.array_equal(a, b)
+
+
+def _closed_run(model, plant_cfg, compiled: bool, n: int = 4000, fused: bool = True):
+    """A closed loop on the plant (joint PD on the encoder plus a push), every brake engaging and
+    releasing; every step's q, qdot, X, Xdot, actual force, command and encoder reading."""
+    p = RobotPlant(model, plant_cfg, DT, seed=3, compiled=compiled)
+    if not fused:
+        p._fused = False
+    q0 = p.measured_positions()
+    prev = q0.copy()
+    push = np.array([40.0, -30.0, 60.0, 55.0, 35.0, -45.0])
+    rows = []
+    for k in range(n):
+        m = p.measured_positions()
+        force = -2e4 * (m - q0) - 2e2 * (m - prev) / DT + push * np.sin(k * 0.01)
+        prev = m
+        brakes = np.array([k < 150 or 2000 < k < 2300] * 3 + [k < 250 or k > 3300] * 3)
+        p.step(force, brakes)
+        rows.append(np.r_[p.q, p.qdot, p.X, p.Xdot, p.force_act_n, p.force_cmd_n, m])
+    return np.array(rows), p
+
+
+def _assert_close(a, b, rtol=1e-12):
+    """Equal to rtol relative to each column's scale (columns near zero: to the scale of the run)."""
+    scale = np.maximum(np.max(np.abs(a), axis=0), 1e-9)
+    assert np.all(np.abs(a - b) <= rtol * scale), np.max(np.abs(a - b) / scale)
+
+
+def test_compiled_kernels_equal_the_python_stages(model, config_path):
+    """The numba step (brakes, quantisation, lag, friction, ripple, payload step, substeps) follows
+    the fused Python stages to 1e-12 relative over a closed run of 4000 steps."""
+    cfg = load_config(config_path).plant
+    cases = (replace(cfg, payload_kg=1.5, payload_at_s=0.3),
+             replace(cfg, substeps=3, payload_kg=0.5, payload_at_s=0.05),
+             replace(cfg, viscous_enabled=False, coulomb_enabled=False, ripple_enabled=False,
+                     lag_enabled=False, quantisation_enabled=False, encoder_quantisation_enabled=False),
+             replace(cfg, encoder_noise_counts=0.7))
+    for pc in cases:
+        (ref, pr), (fast, pf) = _closed_run(model, pc, False), _closed_run(model, pc, True)
+        assert pf.compiled and not pr.compiled
+        assert np.ptp(ref[:, :6], axis=0).max() > 1e-3                  # it moved
+        assert np.max(np.abs(ref[:, 6:12])) > 1e-3
+        _assert_close(ref, fast)
+        assert pf.payload_kg == pr.payload_kg == pc.payload_kg and pf.t == pr.t
+        assert np.array_equal(pf._P_ma, pr._ma) and np.array_equal(pf._P_mp, pr._mp)
+
+
+def test_compiled_kernels_equal_the_numpy_reference(model, config_path):
+    cfg = replace(load_config(config_path).plant, payload_kg=1.0, payload_at_s=0.1)
+    ref, _ = _closed_run(model, cfg, False, n=2500, fused=False)
+    fast, _ = _closed_run(model, cfg, True, n=2500)
+    scale = np.maximum(np.max(np.abs(ref), axis=0), 1e-9)
+    assert np.max(np.abs(ref - fast) / scale) < 1e-9                   # numpy's solve vs Cholesky
+    assert np.array_equal(ref[:, -6:], fast[:, -6:])                    # encoder counts
+
+
+def test_compiled_plant_never_compiles_inside_a_step(model):
+    """The kernels are compiled at construction; lists, int arrays and None brakes reuse them."""
+    from sim_plant import kernels
+
+    p = RobotPlant(model, None, DT, compiled=True)
+    sigs = {k: len(getattr(kernels, k).signatures) for k in ("step", "joint_state", "measure")}
+    assert all(v >= 1 for v in sigs.values())
+    p.step([1, 2, 3, 4, 5, 6])
+    p.step(np.arange(6), [True] * 6)
+    p.step(np.zeros(6, dtype=np.float32), np.zeros(6, dtype=np.int64))
+    p.sample()
+    p.measured_positions()
+    assert sigs == {k: len(getattr(kernels, k).signatures) for k in sigs}
+
+
+def test_compiled_plant_takes_rebound_state_and_offsets(model):
+    """An attribute rebound from outside (a teleported robot, new offsets) is used by the next step
+    as the Python path uses it."""
+    ps = [RobotPlant(model, None, DT, compiled=c) for c in (False, True)]
+    X = model.home_pose + np.array([0.05, 0.01, -0.02, 0.1])
+    for p in ps:
+        p.X = X.copy()
+        p.Xdot = np.array([0.1, 0.0, 0.05, -0.2])
+        p.encoder_offsets_m = np.full(6, 0.002)
+        for _ in range(50):
+            p.step(np.full(6, 20.0))
+    assert ps[1].X is ps[1]._views[0]
+    _assert_close(np.r_[ps[0].X, ps[0].q], np.r_[ps[1].X, ps[1].q])
+    assert np.array_equal(ps[0].measured_positions(), ps[1].measured_positions())
+    assert ps[0].sample()[:2] == ps[1].sample()[:2]
+
+
+def test_compiled_plant_raises_plant_diverged_on_a_non_finite_state(model):
+    from sim_plant.plant import PlantDiverged
+
+    p = RobotPlant(model, None, DT, compiled=True)
+    p.step(np.zeros(6))
+    p.q[2] = np.nan
+    assert p.sample()[2] is False and np.isnan(p.measured_positions()[2])
+    p.X[0] = np.inf
+    with pytest.raises(PlantDiverged, match="diverged"):
+        p.step(np.zeros(6))
