@@ -94,11 +94,13 @@ class SimPlant:
 
     # ------------------------------------------------------------------ frame I/O (the seam)
     def _receive(self, k: int, timeout: float | None) -> can.Message | None:
-        """One frame from port k, waiting up to ``timeout`` s (0: none waiting -> None)."""
+        """One frame from port k, waiting up to ``timeout`` s (0: none waiting -> None); any
+        object with ``arbitration_id`` and ``data`` will do."""
         return self.ports[k].recv(timeout)
 
     def _sender(self, k: int):
-        """What the drives of port k call to send a frame (a ``can.Message``)."""
+        """What the drives of port k call to send a frame (a ``can.Message``; the callee copies
+        or serialises it before returning: TPDO frames are packed in place)."""
         return self.ports[k].send
 
     def _route_rpdos(self, k: int) -> None:
@@ -119,6 +121,7 @@ class SimPlant:
     def start(self) -> None:
         """Power on: every drive sends its boot-up."""
         self._t0 = time.monotonic()
+        self._deadline = 0.0
         for d in self.drives:
             d.boot(self.t)
         self._started = True
@@ -214,7 +217,9 @@ class SimPlant:
         now = self.t
         if not self.lockstep:
             self._advance(now)
-        self._tick(now)
+        if now >= self._deadline:
+            self._tick(now)
+            self._deadline = self._next_deadline(now)
         return self.frames - before
 
     poll = process_pending
