@@ -10,7 +10,8 @@
    enabled in cyclic synchronous torque, and held by a PD on the true joint positions; per cycle the
    master sends SYNC + 6 RPDOs (untimed) and ``SimPlant.process_pending`` is timed: total
    (the lockstep plant cost), the dynamics inside it, the SYNC's drive work (``SimPlant._on_sync``:
-   sample, six ``SimDrive.on_sync``, the TPDOs sent) and the rest (frame reception and dispatch).
+   sample, six ``SimDrive.on_sync``, the TPDOs sent) and the rest (frame reception and dispatch);
+   then the six drives' ``on_sync`` alone with a no-op send (the drive logic without the bus).
 
     bench/plant_cost.py [--cycles N] [--config FILE] [--python-dynamics] [--json FILE]
 
@@ -42,7 +43,12 @@ def stats(ts) -> dict:
 def dynamics_step(cfg, model, n: int, mode: str) -> dict:
     from sim_plant.dynamics import RobotPlant
 
-    p = RobotPlant(model, cfg.plant, 1.0 / cfg.loop.rate_hz, seed=3, compiled=mode == "compiled")
+    try:
+        p = RobotPlant(model, cfg.plant, 1.0 / cfg.loop.rate_hz, seed=3, compiled=mode == "compiled")
+    except TypeError:                       # a tree before the compiled kernels
+        if mode == "compiled":
+            return {}
+        p = RobotPlant(model, cfg.plant, 1.0 / cfg.loop.rate_hz, seed=3)
     if mode == "numpy":
         p._fused = False
     q0 = p.q.copy()
@@ -55,7 +61,7 @@ def dynamics_step(cfg, model, n: int, mode: str) -> dict:
         t0 = perf()
         p.step(f, brakes)
         t1 = perf()
-        p.sample()
+        p.sample() if hasattr(p, "sample") else (p.measured_positions(), p.home_switches())
         t2 = perf()
         ts.append(t1 - t0)
         tm.append(t2 - t1)
@@ -74,7 +80,10 @@ def lockstep_plant(cfg, model, cycles: int, compiled: bool) -> dict:
     logging.getLogger("canopen").setLevel(logging.WARNING)
     net = network_settings(cfg)
     mbuses, pbuses = _lockstep_buses(net)
-    plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled=compiled)
+    try:
+        plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled=compiled)
+    except TypeError:                       # a tree before the compiled kernels
+        plant = plant_from_config(cfg, lockstep=True, buses=pbuses)
     master = Master(net, buses=mbuses, pump=plant.process_pending, clock=lambda: plant.t)
     dyn = plant.dynamics
     perf = time.perf_counter
@@ -119,12 +128,29 @@ def lockstep_plant(cfg, model, cycles: int, compiled: bool) -> dict:
         states = master.states()
         if any(s is not State.OPERATION_ENABLED for s in states):
             raise SystemExit(f"drives not enabled: {states}")
+        # the six drives' SYNC logic alone: on_sync with a no-op send (no bus)
+        sends = [d._send for d in plant.drives]
+        measured = dyn.measured_positions().tolist()
+        no_bus = []
+        try:
+            for d in plant.drives:
+                d._send = lambda msg: None
+            for _ in range(cycles):
+                t0 = perf()
+                for i, d in enumerate(plant.drives):
+                    d.on_sync(plant.t, dyn.dt, measured[i], False)
+                no_bus.append(perf() - t0)
+        finally:
+            for d, s in zip(plant.drives, sends):
+                d._send = s
     finally:
         master.close()
         plant.close()
     out = {k: stats(v) for k, v in rows.items()}
+    out["six_on_sync_no_bus"] = stats(no_bus)
     out["drives_per_cycle"] = stats(np.asarray(rows["total"]) - np.asarray(rows["dynamics"]))
     out["max_q_error_m"] = float(np.max(np.abs(dyn.q - q0)))
+    out["compiled"] = bool(getattr(dyn, "compiled", False))
     return out
 
 
@@ -139,30 +165,34 @@ def main(argv=None) -> int:
 
     from arrowd.config import load_config
     from arrowd.model import load_model
-    from sim_plant.dynamics import warm_up
-
     cfg = load_config(args.config)
     model = load_model(cfg)
     t0 = time.perf_counter()
-    warm_up()
+    try:
+        from sim_plant.dynamics import warm_up
+        warm_up()
+    except ImportError:                     # a tree before the compiled kernels
+        pass
     res: dict = {"config": args.config, "cycles": args.cycles, "warm_up_s": time.perf_counter() - t0}
     print(f"warm_up (numba kernels compiled or loaded from cache): {res['warm_up_s']:.2f} s")
     print(f"{'(us)':<44}{'median':>9}{'p99':>9}")
     res["dynamics"] = {}
     for mode, n in (("numpy", min(args.cycles, 1000)), ("fused", args.cycles), ("compiled", args.cycles)):
         r = res["dynamics"][mode] = dynamics_step(cfg, model, n, mode)
+        if not r:
+            continue
         print(f"{'dynamics step, ' + mode:<44}{r['step']['median_us']:>9.2f}{r['step']['p99_us']:>9.2f}")
         print(f"{'  SYNC sample (encoders, switches), ' + mode:<44}"
               f"{r['sample']['median_us']:>9.2f}{r['sample']['p99_us']:>9.2f}")
     compiled = not args.python_dynamics
     r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, compiled)
-    res["lockstep"]["compiled"] = compiled
-    print(f"lockstep plant per cycle ({'compiled' if compiled else 'Python'} dynamics), "
+    print(f"lockstep plant per cycle ({'compiled' if r['compiled'] else 'Python'} dynamics), "
           f"{args.cycles} cycles enabled and held:")
     for k, label in (("total", "process_pending (lockstep plant cost)"), ("dynamics", "  dynamics step"),
                      ("drives_per_cycle", "  drives (all but the dynamics)"),
                      ("sync_drives", "    SYNC: sample + 6 on_sync + TPDOs"),
-                     ("dispatch", "    frame reception and dispatch")):
+                     ("dispatch", "    frame reception and dispatch"),
+                     ("six_on_sync_no_bus", "six SimDrive.on_sync, no bus (no-op send)")):
         print(f"{label:<44}{r[k]['median_us']:>9.2f}{r[k]['p99_us']:>9.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
