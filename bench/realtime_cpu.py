@@ -11,10 +11,11 @@ counted, not made up).  Measured over the
   python-can's ``udp_multicast``, both inside a private network namespace (``sim_plant.netns``;
   multicast never leaves it); the plant's CPU is read from ``/proc/<pid>/stat``.
 - ``--mode thread``: ``SimPlant.run_forever`` in a thread of this process on python-can
-  ``virtual`` buses; its CPU is read from ``/proc/self/task/<tid>/stat`` (the GIL is shared with
-  the master thread).
+  ``virtual`` buses (``--bus lockstep``: ``arrowd.canopen_hw.LockstepVirtualBus``); its CPU is
+  read from ``/proc/self/task/<tid>/stat`` (the GIL is shared with the master thread).
 
-    bench/realtime_cpu.py [--mode netns|thread] [--seconds S] [--config FILE] [--json FILE]
+    bench/realtime_cpu.py [--mode netns|thread] [--bus virtual|lockstep] [--seconds S] [--config FILE]
+                          [--json FILE]
 
 A benchmark: prints figures, never fails on a time.
 """
@@ -48,13 +49,13 @@ def cpu_s(stat_path: str) -> float:
     return (int(fields[11]) + int(fields[12])) / TICK
 
 
-def run_master(net, seconds: float, plant_stat: str) -> dict:
+def run_master(net, seconds: float, plant_stat: str, buses=None) -> dict:
     """Bring up, enable, then ``seconds`` of 5 kHz cycles; the plant's CPU over that window."""
     import numpy as np
 
     from drivers.master import Master
 
-    master = Master(net, clock=time.monotonic)
+    master = Master(net, buses=buses, clock=time.monotonic)
     try:
         master.start()
         master.enable()
@@ -136,7 +137,14 @@ def in_thread(args) -> dict:
     ch = "realtime-cpu"
     net = network_settings(cfg)
     net = replace(net, buses=tuple(replace(b, interface="virtual", channel=ch) for b in net.buses))
-    pbus = {b.name: can.Bus(interface="virtual", channel=ch) for b in net.buses}
+    if args.bus == "lockstep":                 # arrowd's VirtualBus with the cheaper send and receive
+        from arrowd.canopen_hw import LockstepVirtualBus
+
+        pbus = {b.name: LockstepVirtualBus(channel=ch) for b in net.buses}
+        mbus = {b.name: LockstepVirtualBus(channel=ch) for b in net.buses}
+    else:
+        pbus = {b.name: can.Bus(interface="virtual", channel=ch) for b in net.buses}
+        mbus = None
     plant = plant_from_config(cfg, lockstep=False, buses=pbus, channels=[ch] * len(net.buses),
                               interface="virtual")
     stop = threading.Event()
@@ -151,7 +159,7 @@ def in_thread(args) -> dict:
     while not tid:
         time.sleep(0.001)
     try:
-        out = run_master(net, args.seconds, f"/proc/self/task/{tid[0]}/stat")
+        out = run_master(net, args.seconds, f"/proc/self/task/{tid[0]}/stat", mbus)
     finally:
         stop.set()
         th.join(5)
@@ -163,6 +171,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--mode", choices=("netns", "thread"), default="netns")
     p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--bus", choices=("virtual", "lockstep"), default="virtual",
+                   help="--mode thread: python-can's VirtualBus or arrowd's LockstepVirtualBus")
     p.add_argument("--config", default=str(ROOT / "config" / "arrow.yaml"))
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
@@ -188,12 +198,13 @@ def main(argv=None) -> int:
         return 0
     else:
         res = in_thread(args)
-    res["mode"] = args.mode
-    print(f"real-time plant ({args.mode}): {res['cycles']} cycles in {res['wall_s']:.2f} s "
+    res["mode"] = args.mode if args.mode == "netns" else f"thread, {args.bus} buses"
+    res["per_sync_cpu_us"] = 1e6 * res["plant_cpu_s"] / max(res["cycles"], 1)
+    print(f"real-time plant ({res['mode']}): {res['cycles']} cycles in {res['wall_s']:.2f} s "
           f"({res['sync_rate_hz']:.0f} SYNC/s, {res['late_cycles']} late, "
           f"{res['cycles_with_all_feedback']} with every TPDO in time); plant CPU {res['plant_cpu_s']:.2f} s "
           f"= {100 * res['plant_cpu_share']:.1f} % of one core; robot held to "
-          f"{res['max_position_error_m'] * 1e3:.3f} mm")
+          f"{res['max_position_error_m'] * 1e3:.3f} mm; {res['per_sync_cpu_us']:.0f} us of plant CPU per SYNC")
     for line in res.get("arrow_sim_report", []):
         print(f"  {line}")
     if args.json:
