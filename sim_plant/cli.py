@@ -74,6 +74,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     from sim_plant.plant import PlantDiverged
 
+    if not args.lockstep:
+        # plant.realtime: its CPU and SCHED_FIFO priority (a warning, not a failure, where not allowed)
+        from arrowd.loop.pacing import apply_realtime_settings
+
+        for w in apply_realtime_settings(cfg.plant.realtime_priority, list(cfg.plant.realtime_cpus), False):
+            print(f"arrow-sim: {w}", file=sys.stderr)
     mode = "lockstep" if args.lockstep else "real time"
     buses = ", ".join(f"{p.settings.interface}:{p.settings.channel}" for p in plant.ports)
     print(f"arrow-sim: {len(plant.drives)} drives on {buses}, {mode}", file=sys.stderr, flush=True)

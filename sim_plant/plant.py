@@ -12,9 +12,11 @@ every frame to its drives and steps the dynamics:
 
 :meth:`SimPlant.run_forever` is the stand-alone process (``arrow-sim``): its only wait is one
 blocking receive on the first bus, with a timeout up to the drives' next timer, so the process
-sleeps between frames.  Frame I/O goes through two methods, the seam for another transport:
-:meth:`SimPlant._receive` (one frame or None) and :meth:`SimPlant._sender` (what a drive calls to
-send); frames in between are ``(arbitration_id, data)`` handed to :meth:`SimPlant._frame`.
+sleeps between frames.  Frame I/O goes through two methods: :meth:`SimPlant._receive` (one frame
+as ``(can_id, data)``, or None) and :meth:`SimPlant._sender` (what a drive calls to send).  On a bus
+with a raw socket (``udp_can``, SocketCAN) both use the socket directly with SocketCAN's frame
+layout (``drivers.cyclic.RawFramePort``), as the master's cycle does; other buses go through
+python-can.
 
 The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_positions()`` and
 ``home_switches()`` (:class:`sim_plant.dynamics.RobotPlant`; its ``sample()`` is used when present).
@@ -31,6 +33,8 @@ import can
 import numpy as np
 
 from drivers.bus import CanPort
+from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER
+from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
 from sim_plant.drives import SimDrive
@@ -64,6 +68,8 @@ class SimPlant:
         except BaseException:
             self.close()
             raise
+        #: per port, its raw socket (None: python-can)
+        self._raw: list[RawFramePort | None] = [RawFramePort.of(p) for p in self.ports]
         index = {p.name: k for k, p in enumerate(self.ports)}
         eds = eds or net.eds or DEFAULT_EDS
         self.drives: list[SimDrive] = []
@@ -93,15 +99,44 @@ class SimPlant:
         self._started = False
 
     # ------------------------------------------------------------------ frame I/O (the seam)
-    def _receive(self, k: int, timeout: float | None) -> can.Message | None:
-        """One frame from port k, waiting up to ``timeout`` s (0: none waiting -> None); any
-        object with ``arbitration_id`` and ``data`` will do."""
-        return self.ports[k].recv(timeout)
+    def _receive(self, k: int, timeout: float | None) -> tuple[int, bytes] | None:
+        """One frame from port k as ``(can_id, data)``, waiting up to ``timeout`` s (0: none
+        waiting -> None).  On a raw socket ``can_id`` keeps SocketCAN's flags, so an extended,
+        remote or error frame never matches a COB-ID."""
+        raw = self._raw[k]
+        if raw is not None:
+            f = raw.recv(timeout if timeout is not None else self.STOP_POLL_S)
+            if f is None:
+                return None
+            cid, buf, off, n = f
+            return cid, bytes(buf[off:off + n])
+        msg = self.ports[k].recv(timeout)
+        return None if msg is None else (msg.arbitration_id, msg.data)
 
     def _sender(self, k: int):
-        """What the drives of port k call to send a frame (a ``can.Message``; the callee copies
-        or serialises it before returning: TPDO frames are packed in place)."""
-        return self.ports[k].send
+        """What the drives of port k call to send a frame (a ``can.Message``, serialised before the
+        call returns: TPDO frames are packed in place).  On a raw socket: packed into one
+        preallocated ``can_frame``/``canfd_frame`` and sent as it is."""
+        raw = self._raw[k]
+        if raw is None:
+            return self.ports[k].send
+        buf = bytearray(CANFD_MTU)
+        classic, fd = memoryview(buf)[:CAN_MTU], memoryview(buf)[:CANFD_MTU]
+        pack_header, send = FD_HEADER.pack_into, raw.send
+
+        def send_raw(msg: can.Message) -> None:
+            data = msg.data
+            n = len(data)
+            if msg.is_fd:
+                pack_header(buf, 0, msg.arbitration_id, n, CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0))
+                buf[DATA_OFFSET:DATA_OFFSET + n] = data
+                send(fd)
+            else:
+                pack_header(buf, 0, msg.arbitration_id, n, 0)
+                buf[DATA_OFFSET:DATA_OFFSET + n] = data
+                buf[DATA_OFFSET + n:CAN_MTU] = bytes(8 - n)
+                send(classic)
+        return send_raw
 
     def _route_rpdos(self, k: int) -> None:
         """Rebuild port k's COB-ID table (a drive's PDOs changed): SDO and heartbeat first, then
@@ -127,9 +162,6 @@ class SimPlant:
         self._started = True
 
     # ------------------------------------------------------------------ frames
-    def _handle(self, k: int, msg: can.Message, now: float) -> None:
-        self._frame(k, msg.arbitration_id, msg.data, now)
-
     def _frame(self, k: int, cid: int, data, now: float) -> None:
         """React to one frame of port k."""
         self.frames += 1
@@ -195,10 +227,10 @@ class SimPlant:
     def _drain(self, now: float) -> None:
         for k in range(len(self.ports)):
             while True:
-                msg = self._receive(k, 0.0)
-                if msg is None:
+                f = self._receive(k, 0.0)
+                if f is None:
                     break
-                self._frame(k, msg.arbitration_id, msg.data, now)
+                self._frame(k, f[0], f[1], now)
 
     def _tick(self, now: float) -> None:
         for d in self.drives:
@@ -257,15 +289,15 @@ class SimPlant:
                 self._deadline = self._next_deadline(now)
             # lockstep: plant time stands still between SYNCs, so only the stop poll bounds the wait
             wait = self.STOP_POLL_S if lockstep else min(self._deadline - now, self.STOP_POLL_S)
-            msg = receive(0, min(wait, end - wall))
-            if msg is None:
+            f = receive(0, min(wait, end - wall))
+            if f is None:
                 continue
             now = self.t
-            frame(0, msg.arbitration_id, msg.data, now)
+            frame(0, f[0], f[1], now)
             # the next frame of the first bus is the next blocking receive (no empty poll per frame)
             for k in others:
-                while (msg := receive(k, 0.0)) is not None:
-                    frame(k, msg.arbitration_id, msg.data, now)
+                while (f := receive(k, 0.0)) is not None:
+                    frame(k, f[0], f[1], now)
             while self._steps_due:
                 self._steps_due -= 1
                 self._step()

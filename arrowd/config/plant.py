@@ -52,6 +52,9 @@ class PlantConfig:
     # payload step on the platform (0 kg: none)
     payload_kg: float = 0.0
     payload_at_s: float = 0.0
+    # arrow-sim --realtime: its CPU affinity (empty: leave alone) and SCHED_FIFO priority (0: leave alone)
+    realtime_cpus: tuple[int, ...] = ()
+    realtime_priority: int = 0
 
     @property
     def force_quantum_n(self) -> float:
@@ -114,6 +117,14 @@ def parse_plant(sec: Section) -> PlantConfig:
     s = sec.section("payload", None)
     kw["payload_kg"] = s.float("mass_kg", d.payload_kg, minval=0.0)
     kw["payload_at_s"] = s.float("at_s", d.payload_at_s, minval=0.0)
+    s.check_unused()
+    s = sec.section("realtime", None)
+    cpus = s.raw("cpus", [])
+    if not isinstance(cpus, list) or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0
+                                             for c in cpus):
+        raise s.error("cpus", f"expected a list of CPU numbers, got {cpus!r}")
+    kw["realtime_cpus"] = tuple(cpus)
+    kw["realtime_priority"] = s.int("priority", d.realtime_priority, minval=0, maxval=99)
     s.check_unused()
     sec.check_unused()
     return PlantConfig(**kw)
