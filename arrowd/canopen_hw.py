@@ -6,6 +6,11 @@ Below this line the cycle's power requests become controlwords: one table per
 flags.  A drive in FAULT stays there (disable voltage) until ``reset_faults``, whose table sends the
 fault-reset edge to the faulted drives; once none is faulted the request falls back to DISABLED.
 
+The SYNC goes out at the end of :meth:`CanopenHardware.write`, right after the RPDOs: the drives
+apply those commands at that SYNC, latch their feedback and answer while the cycle sleeps, and the
+next cycle's :meth:`~CanopenHardware.read` finds the TPDOs already in (docs/CONVENTIONS.md: still one
+period from measurement to force).  The cycle never waits for the bus's round trip.
+
 With ``loop.soft_plant: in_process`` the simulated robot (``sim_plant.plant.SimPlant``) runs in the
 same thread, on the far end of the same virtual buses: in lockstep the cycle lets it handle its
 pending frames between the SYNC and the feedback (ARCHITECTURE.md "Two clocks"), so every frame still
@@ -130,7 +135,9 @@ class CanopenHardware(Hardware):
         self.plant = plant
         self.n = n = master.n
         self.request = DriveRequest.DISABLED
-        self.feedback = Feedback(n)
+        self.feedback = fb = Feedback(n)
+        raw = master.feedback                # overwritten in place by the master: shared, not copied
+        fb.position_m, fb.fresh, fb.home_switch = raw.position_m, raw.fresh, raw.home_switch
         self._controlword = np.zeros(n, dtype=np.uint16)
         self._events: deque = deque()
         self._closed = False
@@ -180,18 +187,18 @@ class CanopenHardware(Hardware):
         if self.plant is not None:
             self.plant.start()
         self.master.start()
+        self.master.send_sync()          # the first cycle reads the answer to this SYNC
 
     def begin_cycle(self) -> None:
-        self.master.send_sync()
+        """In lockstep the plant in this thread answers the SYNC of the last :meth:`write` now."""
         if self.plant is not None:
             self.plant.process_pending()
 
     def read(self, timeout_s: float) -> Feedback:
+        """The TPDOs answering the SYNC sent at the end of the last cycle (normally in already;
+        waiting at most ``timeout_s`` for the rest)."""
         raw = self.master.collect_feedback(time.monotonic() + timeout_s)
         fb = self.feedback
-        np.copyto(fb.position_m, raw.position_m)
-        np.copyto(fb.fresh, raw.fresh)
-        np.copyto(fb.home_switch, raw.home_switch)
         en, flt = fb.enabled, fb.faulted
         all_en, any_flt = True, False
         for i, s in enumerate(raw.statusword.tolist()):   # six ints: cheaper than numpy temporaries
@@ -216,6 +223,7 @@ class CanopenHardware(Hardware):
         if self.request is DriveRequest.FAULT_RESET and not faulted:
             self.request = DriveRequest.DISABLED
         self.master.send_commands(cw, force_n)
+        self.master.send_sync()
 
     def drive_state(self, i: int) -> str:
         sw = int(self.master.feedback.statusword[i])

@@ -69,16 +69,18 @@ class Hardware(ABC):
 
     @abstractmethod
     def begin_cycle(self) -> None:
-        """Start a cycle: SYNC (the drives latch and send feedback)."""
+        """Start a cycle (before :meth:`read`)."""
 
     @abstractmethod
     def read(self, timeout_s: float) -> Feedback:
-        """Collect this cycle's feedback, waiting at most ``timeout_s``."""
+        """This cycle's feedback (the drives' answer to the last SYNC), waiting at most
+        ``timeout_s`` for what is not in yet."""
 
     @abstractmethod
     def write(self, force_n: np.ndarray) -> None:
         """Send this cycle's commands: forces in N and whatever moves the drives toward
-        :attr:`request` (applied by the drives at the next SYNC)."""
+        :attr:`request`; they act from the SYNC that ends the cycle, which also latches the
+        next cycle's feedback."""
 
     @abstractmethod
     def drive_state(self, i: int) -> str:

@@ -152,6 +152,12 @@ def run_cell(config: Path, seconds: float, workdir: Path) -> dict:
     daemon_log = open(workdir / "arrowd.log", "w")
     sim = subprocess.Popen([sys.executable, "-m", "sim_plant.cli", "--config", str(config), "--realtime",
                             "--cpu-report"], stdout=sim_log, stderr=subprocess.STDOUT, env=env)
+    # the drives power up (boot-up frames) before the master resets them, as in a cell
+    deadline = time.monotonic() + 120
+    while "drives on" not in (workdir / "arrow-sim.log").read_text():
+        if sim.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit(f"arrow-sim did not start; see {workdir}/arrow-sim.log")
+        time.sleep(0.05)
     daemon = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(config),
                                "--socket", str(sock)], stdout=daemon_log, stderr=subprocess.STDOUT,
                               env=env, cwd=str(workdir))

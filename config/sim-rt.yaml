@@ -15,7 +15,7 @@ loop:
   priority: 80                  # SCHED_FIFO, above the plant's
   lock_memory: true
   spin_us: 60                   # sleep until 60 us before each deadline, then spin
-  feedback_timeout_us: 120      # TPDOs later than this count as missed
+  feedback_timeout_us: 40       # the TPDOs answer the SYNC sent a period ago: wait this long for late ones
 
 plant:
   realtime: {cpus: [0], priority: 70}   # arrow-sim --realtime: where and how it runs

@@ -6,9 +6,13 @@ every frame to its drives and steps the dynamics:
 - **lockstep**: once per SYNC on the first bus, by exactly one period, so a run is deterministic.
   :meth:`SimPlant.process_pending` drains the buses without blocking and reacts (SDO, NMT, RPDO,
   SYNC -> TPDOs + one step); a single-threaded loop calls it between its sends and its receives.
-- **real time**: at each SYNC on the first bus the dynamics catch up with the wall clock in whole
-  periods (with the forces held since the last SYNC), then the RPDOs are latched and the TPDOs
-  sent; with no SYNC the drives' timers (heartbeats) still wake the plant and advance it.
+- **real time**: the same sequence on the wall clock.  At each SYNC on the first bus the RPDOs are
+  latched and the TPDOs sent at once from the state at that instant (integrated during the previous
+  period with the forces held then), and only then the dynamics integrate one period ahead with the
+  forces just latched, so a TPDO answers its SYNC within the drives' own work, never after a
+  dynamics step.  SYNCs that did not come (an overrun of the master) are caught up in whole periods
+  of the wall clock; with no SYNC at all the drives' timers (heartbeats) still wake the plant and
+  advance it.
 
 :meth:`SimPlant.run_forever` is the stand-alone process (``arrow-sim``): its only wait is one
 blocking receive on the first bus, with a timeout up to the drives' next timer, so the process
@@ -205,8 +209,7 @@ class SimPlant:
             d.on_sync(now, dt, measured[i], switches[i])
         if k == 0:
             self.syncs += 1
-            if self.lockstep:
-                self._steps_due += 1
+            self._steps_due += 1           # the period after this SYNC, with the forces just latched
 
     def _step(self, n: int = 1) -> None:
         """n plant steps with the drives' present forces and brakes."""
@@ -218,7 +221,8 @@ class SimPlant:
             step(self._force, self._brakes)
 
     def _advance(self, now: float) -> None:
-        """Real time: step the dynamics up to ``now`` in whole periods."""
+        """Real time: step the dynamics up to ``now`` in whole periods (nothing while they are
+        ahead: each SYNC integrates its period right after its TPDOs)."""
         dyn = self.dynamics
         n = int((now - dyn.t) / dyn.dt + 1e-9)
         if n > 0:
@@ -243,9 +247,9 @@ class SimPlant:
             self.start()
         before = self.frames
         self._drain(self.t)
-        while self._steps_due:
-            self._steps_due -= 1
-            self._step()
+        if self._steps_due:
+            self._step(self._steps_due)
+            self._steps_due = 0
         now = self.t
         if not self.lockstep:
             self._advance(now)
@@ -298,9 +302,9 @@ class SimPlant:
             for k in others:
                 while (f := receive(k, 0.0)) is not None:
                     frame(k, f[0], f[1], now)
-            while self._steps_due:
-                self._steps_due -= 1
-                self._step()
+            if self._steps_due:
+                self._step(self._steps_due)
+                self._steps_due = 0
 
     def close(self) -> None:
         """Close the buses (and recordings); safe to call twice."""

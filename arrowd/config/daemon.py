@@ -20,7 +20,7 @@ class LoopConfig:
     telemetry_rows: int          #: ring buffer rows (cycles) between the cycle and the writer
     status_every: int            #: cycles between updates of the shared status block
     command_every: int           #: cycles between polls of the command pipe
-    feedback_timeout_s: float    #: how long the cycle waits for the TPDOs after SYNC
+    feedback_timeout_s: float    #: how long a cycle waits for TPDOs not in yet (the SYNC went out a period ago)
     numba_cache_dir: str | None = None  #: where numba keeps compiled kernels; None: beside the sources
 
     @property
@@ -75,7 +75,7 @@ def parse_loop(sec: Section) -> LoopConfig:
         telemetry_rows=sec.int("telemetry_rows", 1 << 16, minval=1024),
         status_every=sec.int("status_every", 25, minval=1),
         command_every=sec.int("command_every", 5, minval=1),
-        feedback_timeout_s=sec.float("feedback_timeout_us", 150.0, above=0.0) * 1e-6,
+        feedback_timeout_s=sec.float("feedback_timeout_us", 50.0, above=0.0) * 1e-6,
         numba_cache_dir=sec.str("numba_cache_dir", None),
     )
     sec.check_unused()
