@@ -133,6 +133,16 @@ class DriveEvents:
                                        f"({emcy_meaning(code, register)})",
                                        code=code, register=register, data=raw[3:8]))
 
+    def overdue(self) -> bool:
+        """A drive's heartbeat deadline has passed (its heartbeat may still be waiting on the bus)."""
+        if not self.started:
+            return False
+        now = self.clock()
+        for deadline, lost in zip(self._hb_deadline, self._hb_lost):
+            if now > deadline and not lost:
+                return True
+        return False
+
     def poll(self) -> Sequence[DriveEvent]:
         """Heartbeat timeouts and EMCYs since the last call (an empty tuple in the common case)."""
         if self.started:

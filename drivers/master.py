@@ -191,7 +191,13 @@ class Master:
         return self.codec.collect(deadline_s)
 
     def poll_events(self) -> Sequence[DriveEvent]:
-        """Heartbeat timeouts and EMCYs since the last call (an empty tuple in the common case)."""
+        """Heartbeat timeouts and EMCYs since the last call (an empty tuple in the common case).
+
+        A heartbeat is lost only when none is waiting either: before a deadline counts, the frames
+        queued behind the cycle's TPDOs are handled (the cycle reads only until its TPDOs are in).
+        """
+        if self.events.overdue():
+            self._drain()
         return self.events.poll()
 
     def states(self) -> list[State]:

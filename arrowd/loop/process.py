@@ -69,15 +69,15 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         hw = build_hardware(cfg, model)
         cycle = Cycle(cfg, model, hw, status=status, telemetry=ring)
         cycle.plan_home_move_in_cycle = False        # the supervisor plans it: no stall in the cycle
-        cycle.open()
         lc = cfg.loop
         warnings = []
-        if lc.pacing == "realtime":
+        if lc.pacing == "realtime":       # before the drives start: they watch our heartbeat from then on
             warnings = apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
         pacer = make_pacer(lc.pacing, lc.period_s, lc.spin_s)
+        freeze_gc()
+        cycle.open()
         conn.send(Up({"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing,
                       "warm_up_s": warm_s}))
-        freeze_gc()
         gc_every = int(10.0 * lc.rate_hz)       # at most one collection per 10 s of cycles
         next_gc = gc_every
         shms = {}
