@@ -1,19 +1,24 @@
 """The cycle's own work, per phase and in total, on the reference trajectory.
 
 ``Cycle.step`` (``arrowd.loop.cycle``) records the start of each of its phases (``Cycle.phase_ns``).
-This script runs the daemon's cycle in lockstep against the soft plant in the same process: homing,
-then the reference trajectory (``arrowd.trajectory.reference_trajectory``, 9.6 s) back to back until
-at least ``--cycles`` cycles of trajectory have run, and reports p50 / p99 / max in us of every
-phase and of the whole step.  The plant's own work (it answers the SYNC inside ``read_inputs``, in
-lockstep) is timed apart and taken out of ``read_inputs`` and the total: what is left is what the
-cycle costs on a real cell, where the drives answer on their own.
+This script runs the daemon's cycle (the same ``Cycle`` over ``CanopenHardware`` and the real codec)
+through homing and then the reference trajectory (``arrowd.trajectory.reference_trajectory``, 9.6 s)
+back to back until at least ``--cycles`` cycles of trajectory have run, and reports p50 / p99 / max
+in us of every phase and of the whole step.
 
-Frames go through the daemon's real codec: ``--interface virtual`` on python-can's virtual bus
-(its python-can fallback), ``--interface udp_can`` on the raw-socket path over ``drivers.udpcan``
-(SocketCAN's frame layout on UDP multicast), for which the script re-executes itself inside a
-private network namespace (multicast never leaves it).
+``--plant process`` (default): as on a cell.  The soft plant is ``arrow-sim --realtime`` in its own
+process on CPU 0, the cycle runs at 5 kHz on the real-time pacer pinned to CPU 1 (SCHED_FIFO 80,
+mlockall, GC frozen), both on ``udp_can`` (SocketCAN's frames on loopback multicast, the raw-socket
+path) inside a private network namespace this script makes for itself.  The plant answers each SYNC
+while the cycle sleeps, so the step is the cycle's own work (a TPDO not in yet is waited for in
+``read_inputs``, at most ``loop.feedback_timeout_us``; such cycles are counted).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/cycle_cost.py [--cycles 100000] [--interface udp_can] [--json FILE]
+``--plant inline``: lockstep, the plant in the same thread (``config/sim.yaml``'s arrangement); its
+work (it answers the SYNC inside ``read_inputs``) is timed apart and taken out.  The plant's Python
+then shares the caches with the cycle, so the figures are higher than a cell's.
+``--interface virtual`` (inline only) uses python-can's virtual bus (the codec's python-can path).
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/cycle_cost.py [--cycles 100000] [--plant process|inline] [--json FILE]
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -34,28 +40,32 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _config(interface: str, base: str) -> str:
-    """A lockstep in-process config on ``interface`` (a temporary file including ``base``)."""
-    if interface == "virtual":
-        return base
-    text = (f"include: {Path(base).resolve()}\n"
-            "buses:\n  channels:\n"
-            f"    - {{name: arrow0, interface: {interface}, channel: arrow0, bitrate: 1000000, "
-            "fd: true, data_bitrate: 5000000, record: null}\n"
-            "drives:\n  defaults:\n    tpdos: [{number: 1, objects: [0x6041, 0x6064, 0x60FD]}]\n")
+def _config(plant: str, interface: str) -> str:
+    """The configuration of the run (a temporary file next to the shipped ones)."""
+    if plant == "process":
+        text = (f"include: {ROOT / 'config' / 'sim-rt.yaml'}\n"
+                "safety:\n  overrun_limit: 1000000\n  feedback_missing_cycles: 1000000\n")
+    elif interface == "virtual":
+        return str(ROOT / "config" / "sim.yaml")
+    else:
+        text = (f"include: {ROOT / 'config' / 'sim.yaml'}\n"
+                "buses:\n  channels:\n"
+                f"    - {{name: arrow0, interface: {interface}, channel: arrow0, bitrate: 1000000, "
+                "fd: true, data_bitrate: 5000000, record: null}\n"
+                "drives:\n  defaults:\n    tpdos: [{number: 1, objects: [0x6041, 0x6064, 0x60FD]}]\n")
     f = tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False, dir=str(ROOT / "config"))
     f.write(text)
     f.close()
     return f.name
 
 
-def measure(config: str, min_cycles: int, compiled: bool | None) -> dict:
+def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
     import logging
 
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_config
     from arrowd.loop.cycle import PHASES, Cycle
-    from arrowd.loop.pacing import freeze_gc
+    from arrowd.loop.pacing import apply_realtime_settings, freeze_gc, make_pacer
     from arrowd.model import load_model
     from arrowd.telemetry import TelemetryLayout, TelemetryRing
     from arrowd.trajectory import plan_moves, reference_trajectory
@@ -65,33 +75,55 @@ def measure(config: str, min_cycles: int, compiled: bool | None) -> dict:
     cfg = load_config(config)
     model = load_model(cfg)
     warm = _warm_up()
+    sim = None
+    if plant_mode == "process":
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        sim = subprocess.Popen([sys.executable, "-m", "sim_plant.cli", "--config", config, "--realtime"],
+                               stderr=subprocess.PIPE, text=True, env=env)
+        line = sim.stderr.readline()           # its banner: the drives are powered and listening
+        if "drives on" not in line:
+            raise SystemExit(f"arrow-sim did not start: {line}{sim.stderr.read()}")
+        lc = cfg.loop
+        apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
+        pacer = make_pacer("realtime", lc.period_s, lc.spin_s)
+    else:
+        pacer = make_pacer("lockstep", cfg.loop.period_s)
     hw = CanopenHardware.from_config(cfg, model)
     ring = TelemetryRing.create(TelemetryLayout(model.n_joints), capacity=1 << 16)
     cyc = Cycle(cfg, model, hw, telemetry=ring)
-    plant = hw.plant
     plant_ns = [0]
-    inner = plant.process_pending
-    perf_ns = time.perf_counter_ns
+    if hw.plant is not None:
+        plant = hw.plant
+        inner = plant.process_pending
+        perf_ns = time.perf_counter_ns
 
-    def timed_pending():
-        t = perf_ns()
-        try:
-            return inner()
-        finally:
-            plant_ns[0] += perf_ns() - t
-    plant.process_pending = timed_pending
-    if hasattr(hw.master, "pump"):
-        hw.master.pump = timed_pending
+        def timed_pending():
+            t = perf_ns()
+            try:
+                return inner()
+            finally:
+                plant_ns[0] += perf_ns() - t
+        plant.process_pending = timed_pending
+        if hasattr(hw.master, "pump"):
+            hw.master.pump = timed_pending
+    freeze_gc()
     cyc.open()
+    pacer.start()
+    waited = [0]
+    overran = [False]
 
     def step():
-        cyc.step()
+        latency = pacer.wait()
+        cyc.step(latency, overran[0])
+        overran[0] = pacer.finish()
         if cyc.cycles % cyc.cfg.loop.command_every == 0:   # what the cycle process does
             cyc.replies.clear()
             cyc.events.clear()
             ring.read()                  # the supervisor's telemetry writer
         if cyc.state == "fault":
             raise SystemExit(f"fault: {cyc.fault.kind}: {cyc.fault.message}")
+        if not cyc.fb.all_fresh:
+            waited[0] += 1
 
     for _ in range(5):
         step()
@@ -107,7 +139,8 @@ def measure(config: str, min_cycles: int, compiled: bool | None) -> dict:
     n_phase = len(PHASES)
     rows = np.zeros((min_cycles + len(traj) + 10, n_phase + 1))
     done = 0
-    freeze_gc()
+    waited[0] = 0
+    overruns0 = cyc.overruns
     try:
         while done < min_cycles:
             cyc.submit("run", trajectory=traj)
@@ -130,6 +163,9 @@ def measure(config: str, min_cycles: int, compiled: bool | None) -> dict:
         gc.enable()
         cyc.shutdown()
         ring.close()
+        if sim is not None:
+            sim.terminate()
+            sim.wait(30)
     rows = rows[:done] * 1e-3
     stats = {}
     for i, name in enumerate(PHASES + ("total",)):
@@ -137,7 +173,8 @@ def measure(config: str, min_cycles: int, compiled: bool | None) -> dict:
         stats[name] = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
                        "max": float(a.max())}
     return {"parts": {k: v for k, v in stats.items() if k != "total"}, "total": stats["total"],
-            "cycles": done, "warm_up_s": warm}
+            "cycles": done, "warm_up_s": warm, "late_feedback_cycles": waited[0],
+            "overruns": cyc.overruns - overruns0, "plant": plant_mode}
 
 
 def _warm_up() -> float:
@@ -148,35 +185,38 @@ def _warm_up() -> float:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--config", default=str(ROOT / "config" / "sim.yaml"))
-    p.add_argument("--interface", default="virtual", choices=("virtual", "udp_can"))
+    p.add_argument("--plant", default="process", choices=("process", "inline"))
+    p.add_argument("--interface", default="udp_can", choices=("virtual", "udp_can"))
     p.add_argument("--cycles", type=int, default=100000)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--inside-namespace", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.plant == "process" and args.interface != "udp_can":
+        raise SystemExit("--plant process runs on udp_can")
     if args.interface == "udp_can" and not args.inside_namespace:
         from sim_plant import netns
 
         why = netns.problem()
         if why:
             raise SystemExit(f"cannot run on udp_can: {why}")
-        import subprocess
-
         cmd = [sys.executable, str(Path(__file__).resolve()), *(argv if argv is not None else sys.argv[1:]),
                "--inside-namespace"]
         return subprocess.call(netns.command(cmd))
-    config = _config(args.interface, args.config)
+    config = _config(args.plant, args.interface)
     try:
-        res = measure(config, args.cycles, None)
+        res = measure(config, args.cycles, args.plant)
     finally:
-        if config != args.config:
+        if Path(config).parent == ROOT / "config" and Path(config).name.startswith("tmp"):
             os.unlink(config)
     res["interface"] = args.interface
+    where = ("arrow-sim --realtime in its own process, cycle at 5 kHz real time" if args.plant == "process"
+             else "lockstep, plant in the same thread (its work excluded)")
     print(f"cycle's own work over {res['cycles']} cycles of the reference trajectory "
-          f"({args.interface}; plant work excluded), us:")
+          f"({args.interface}; {where}), us:")
     print(f"  {'phase':16s} {'p50':>8s} {'p99':>8s} {'max':>9s}")
     for name, s in list(res["parts"].items()) + [("total", res["total"])]:
         print(f"  {name:16s} {s['p50']:8.2f} {s['p99']:8.2f} {s['max']:9.1f}")
+    print(f"  cycles with a TPDO not in at the start: {res['late_feedback_cycles']}; overruns {res['overruns']}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     return 0
