@@ -110,6 +110,7 @@ class RawFramePort:
     def __init__(self, name: str, tx: socket.socket, rx: socket.socket,
                  set_filter_bytes: Callable[[bytes], None]):
         self.name = name
+        self.tx_socket, self.rx_socket = tx, rx
         self._send = tx.send
         self._recv_into = rx.recv_into
         self._readable = [rx]
@@ -173,6 +174,8 @@ class RawFramePort:
         cid, length = HEADER.unpack_from(buf)
         if n < CAN_MTU:                      # never from the kernel; a short datagram carries nothing
             length = 0
+        elif length > n - DATA_OFFSET:       # a len beyond the datagram: only what arrived
+            length = n - DATA_OFFSET
         return cid, buf, DATA_OFFSET, length
 
     def set_filters(self, cob_ids: Sequence[int]) -> None:
@@ -255,19 +258,31 @@ class CyclicCodec:
     """SYNC, RPDOs and TPDOs of ``drives`` on ``ports`` (one per bus, ``drive_port[i]`` is drive
     i's); frames of other kinds go to ``on_frame(kind, drive, can_id, data, timestamp)``.
 
+    The buses with a raw port (:class:`RawFramePort`) take the batched, compiled path of
+    :mod:`drivers.batchio` (one ``sendmmsg`` for their RPDOs, ``recvmmsg`` and one compiled decode
+    for their TPDOs) unless ``batched`` is False (default :attr:`BATCHED`); the others (python-can
+    ports) go frame by frame.  The batched path's kernels are compiled (or loaded from numba's
+    cache) and run once here, in the constructor (:func:`drivers.batchio.warm_up`), never in a
+    cycle.  Both paths give the same feedback and counters, frame by frame.
+
     :param master_node_id: the master's heartbeat frame is 0x700 + this, data 0x05 (operational).
     """
 
+    BATCHED = True      #: default of ``batched``: raw buses take the batched path
+
     def __init__(self, drives: Sequence[DriveSettings], ports: Sequence, drive_port: Sequence[int],
                  fds: Sequence[bool], on_frame: Callable[[int, int, int, bytes, float], None],
-                 master_node_id: int = 127):
+                 master_node_id: int = 127, *, batched: bool | None = None):
         self.drives = tuple(drives)
         self.n = n = len(drives)
         self.on_frame = on_frame
         self.feedback = fb = Feedback(n)
         self.lanes = [_Lane(p, fd) for p, fd in zip(ports, fds)]
-        self._pos_counts = np.zeros(n, dtype=np.int64)
-        self._vel_counts = np.zeros(n, dtype=np.int64)
+        # stale, bad, error frames first, then the batched path's call results (drivers.batchio)
+        self._st = np.zeros(8, dtype=np.int64)
+        self._counts = np.zeros((2, n), dtype=np.int64)     # position, velocity counts
+        self._pos_counts = self._counts[0]
+        self._vel_counts = self._counts[1]
         self._m_per_count = np.array([d.direction / d.counts_per_m for d in drives])
         self._permille_per_n = np.array([d.direction * d.permille_per_n for d in drives])
         self._max_permille = np.array([float(d.max_torque_permille) for d in drives])
@@ -278,11 +293,19 @@ class CyclicCodec:
         self._has_velocity = any(0x606C in p.objects for d in drives for p in d.tpdos)
         self._has_inputs = any(0x60FD in p.objects for d in drives for p in d.tpdos)
         self._din_bit = np.zeros(n, dtype=np.uint32)
+        if batched is None:
+            batched = self.BATCHED
+        batch_lanes = [k for k, lane in enumerate(self.lanes)
+                       if batched and isinstance(lane.port, RawFramePort)]
+        batch_index = {k: j for j, k in enumerate(batch_lanes)}
         targets_of = {0x6041: fb.statusword, 0x6064: self._pos_counts, 0x606C: self._vel_counts,
                       0x6077: fb.torque_permille, 0x60FD: fb.digital_inputs}
         self._rpdo: list[tuple] = []        # (send, frame, buffer, offset, struct, kinds, drive)
+        b_tpdos, b_rpdos = [], []           # the batched buses' PDOs (drivers.batchio.BatchedLanes)
+        b_slots = 0
         for i, d in enumerate(drives):
             lane = self.lanes[drive_port[i]]
+            b = batch_index.get(drive_port[i])
             nid = d.node_id
             lane.handlers[0x700 + nid] = (K_HEARTBEAT, i)
             lane.handlers[0x080 + nid] = (K_EMCY, i)
@@ -299,9 +322,16 @@ class CyclicCodec:
                                                        feedback, slot)
                 lane.handlers[d.tpdo_cob_id(t.number)] = (K_TPDO, i)
                 lane.n_feedback += feedback
+                if b is not None:
+                    b_tpdos.append((b, d.tpdo_cob_id(t.number), i, st.size, _offsets(t.objects), feedback,
+                                    b_slots if slot >= 0 else -1))
+                    b_slots += slot >= 0
             for r in d.rpdos:
                 st = struct.Struct("<" + "".join(PDO_OBJECTS[o][0] for o in r.objects))
                 size = fd_length(st.size) if lane.fd else st.size
+                if b is not None:
+                    b_rpdos.append((b, d.rpdo_cob_id(r.number), i, size, _offsets(r.objects)))
+                    continue
                 frame, buf, off = lane.port.frame(d.rpdo_cob_id(r.number), size, lane.fd)
                 kinds = tuple(0 if o == 0x6040 else 1 for o in r.objects)
                 self._rpdo.append((lane.port.send, frame, buf, off, st, kinds, i))
@@ -309,28 +339,77 @@ class CyclicCodec:
             lane.heartbeat, buf, off = lane.port.frame(0x700 + master_node_id, 1, False)
             buf[off] = 0x05
             lane.port.set_filters(list(lane.handlers))
+        self._batch = None
+        self._batch_lanes = batch_lanes
+        self._frame_lanes = [lane for k, lane in enumerate(self.lanes) if k not in batch_index]
+        if batch_lanes:
+            from drivers.batchio import BatchedLanes
+
+            blanes = [self.lanes[k] for k in batch_lanes]
+            self._batch = BatchedLanes(
+                [ln.port.name for ln in blanes], [ln.port.tx_socket for ln in blanes],
+                [ln.port.rx_socket for ln in blanes], [ln.fd for ln in blanes], n=n, tpdos=b_tpdos,
+                rpdos=b_rpdos,
+                others=[[c for c, (kind, _) in ln.handlers.items() if kind != K_TPDO] for ln in blanes],
+                lane_init=[(ln.n_every_sync, ln.n_feedback) for ln in blanes], feedback=fb,
+                counts=self._counts, m_per_count=self._m_per_count,
+                permille_per_n=self._permille_per_n, max_permille=self._max_permille,
+                last_cw=self.last_cw, torque=self._torque, st=self._st,
+                on_other=self._batched_other, has_velocity=self._has_velocity,
+                has_inputs=self._has_inputs)
+        self._all_batched = self._batch is not None and not self._frame_lanes
         self.cycles = 0
-        self.stale_frames = 0   #: TPDOs that arrived after their cycle's collect
-        self.bad_frames = 0     #: TPDOs too short for their mapping
-        self.error_frames = 0   #: error frames (CAN_ERR_FLAG) seen, never decoded
+
+    # ------------------------------------------------------------------ counters
+    @property
+    def stale_frames(self) -> int:
+        """TPDOs that arrived after their cycle's collect."""
+        return int(self._st[0])
+
+    @stale_frames.setter
+    def stale_frames(self, value: int) -> None:
+        self._st[0] = value
+
+    @property
+    def bad_frames(self) -> int:
+        """TPDOs too short for their mapping."""
+        return int(self._st[1])
+
+    @bad_frames.setter
+    def bad_frames(self, value: int) -> None:
+        self._st[1] = value
+
+    @property
+    def error_frames(self) -> int:
+        """Error frames (CAN_ERR_FLAG) seen, never decoded."""
+        return int(self._st[2])
+
+    @error_frames.setter
+    def error_frames(self, value: int) -> None:
+        self._st[2] = value
 
     @property
     def raw(self) -> list[bool]:
         """Per bus: True when the codec reads and writes the raw socket."""
         return [lane.port.raw for lane in self.lanes]
 
+    @property
+    def batched(self) -> list[bool]:
+        """Per bus: True when the codec takes the batched path (:mod:`drivers.batchio`) there."""
+        return [k in self._batch_lanes for k in range(len(self.lanes))]
+
     # ------------------------------------------------------------------ receiving
     def _tpdo(self, lane: _Lane, entry: tuple, buf, off: int, length: int, stale: bool) -> None:
         i, st, targets, feedback, slot = entry
         if length < st.size:
-            self.bad_frames += 1
+            self._st[1] += 1
             return
         values = st.unpack_from(buf, off)
         for k in range(len(targets)):
             targets[k][i] = values[k]
         if stale:
             if feedback:
-                self.stale_frames += 1
+                self._st[0] += 1
             return
         if slot >= 0 and lane.seen[slot] != self.cycles:
             lane.seen[slot] = self.cycles
@@ -343,10 +422,15 @@ class CyclicCodec:
         entry = lane.handlers.get(cid)
         if entry is None:
             if cid & CAN_ERR_FLAG:
-                self.error_frames += 1
+                self._st[2] += 1
             return
         kind, i = entry
         self.on_frame(kind, i, cid, bytes(buf[off:off + length]), time.time())
+
+    def _batched_other(self, b: int, cid: int, data: bytes) -> None:
+        """A frame the batched path hands over (heartbeat, EMCY, SDO reply) of its bus ``b``."""
+        kind, i = self.lanes[self._batch_lanes[b]].handlers[cid]
+        self.on_frame(kind, i, cid, data, time.time())
 
     def handle(self, k: int, frame) -> None:
         """One frame ``(can_id, buffer, offset, length)`` received outside the cycle on bus ``k``
@@ -365,14 +449,20 @@ class CyclicCodec:
 
     def drain(self) -> int:
         """Handle every frame waiting on every bus without blocking; the number handled."""
-        count = 0
-        for k, lane in enumerate(self.lanes):
+        count = self._batch.drain() if self._batch is not None else 0
+        for lane in self._frame_lanes:
             recv = lane.port.recv
+            tpdos = lane.tpdos
             while True:
                 frame = recv(0.0)
                 if frame is None:
                     break
-                self.handle(k, frame)
+                cid, buf, off, length = frame
+                entry = tpdos.get(cid)
+                if entry is not None:
+                    self._tpdo(lane, entry, buf, off, length, stale=True)
+                else:
+                    self._other(lane, cid, buf, off, length)
                 count += 1
         return count
 
@@ -383,8 +473,11 @@ class CyclicCodec:
 
     def send_sync(self) -> None:
         """SYNC on every bus; from now on the TPDOs due on it are awaited by :meth:`collect`."""
-        self.feedback.fresh[:] = False
-        for lane in self.lanes:
+        if self._batch is not None:
+            self._batch.send_sync()            # fresh cleared there
+        else:
+            self.feedback.fresh[:] = False
+        for lane in self._frame_lanes:
             lane.missing = lane.n_feedback
             lane.pending = lane.n_every_sync
             lane.port.send(lane.sync)
@@ -393,15 +486,20 @@ class CyclicCodec:
     def send_commands(self, controlword: np.ndarray, force_n: np.ndarray) -> None:
         """RPDOs: controlwords (uint16) and forces in N, as per mille of rated force clipped to
         0x6072 (NaN: 0) and packed as i16."""
-        tq = self._torque_f
-        np.multiply(force_n, self._permille_per_n, out=tq)
-        nan = np.isnan(tq, out=self._nan)
-        if nan.any():                      # NaN -> 0; +-Inf are clipped to 0x6072 below
-            tq[nan] = 0.0
-        np.clip(tq, -self._max_permille, self._max_permille, out=tq)
-        np.rint(tq, out=tq)
-        self._torque[:] = tq
-        self.last_cw[:] = controlword
+        if self._batch is not None:
+            self._batch.send_commands(controlword, force_n)     # last_cw and _torque set there
+            if not self._rpdo:
+                return
+        else:
+            tq = self._torque_f
+            np.multiply(force_n, self._permille_per_n, out=tq)
+            nan = np.isnan(tq, out=self._nan)
+            if nan.any():                      # NaN -> 0; +-Inf are clipped to 0x6072 below
+                tq[nan] = 0.0
+            np.clip(tq, -self._max_permille, self._max_permille, out=tq)
+            np.rint(tq, out=tq)
+            self._torque[:] = tq
+            self.last_cw[:] = controlword
         cw, t = self.last_cw.tolist(), self._torque.tolist()
         for send, frame, buf, off, st, kinds, i in self._rpdo:
             if kinds == (0, 1):
@@ -418,8 +516,13 @@ class CyclicCodec:
         """Read the buses until every TPDO due on this SYNC is in or ``deadline_s``
         (``time.monotonic()`` seconds) passes; :attr:`feedback`, updated in place."""
         fb = self.feedback
+        if self._all_batched:
+            self._batch.collect(deadline_s, self.cycles, True)   # the SI feedback there too
+            return fb
+        if self._batch is not None:
+            self._batch.collect(deadline_s, self.cycles, False)
         monotonic = time.monotonic
-        for lane in self.lanes:
+        for lane in self._frame_lanes:
             recv = lane.port.recv
             tpdos = lane.tpdos
             while lane.pending > 0 or lane.missing > 0:
@@ -442,6 +545,15 @@ class CyclicCodec:
         fb.missed += 1
         fb.missed[fb.fresh] = 0
         return fb
+
+
+def _offsets(objects: Sequence[int]) -> list[tuple[int, int]]:
+    """(object, offset in the PDO's data) of each mapped object, little-endian, packed."""
+    out, at = [], 0
+    for o in objects:
+        out.append((o, at))
+        at += struct.calcsize("<" + PDO_OBJECTS[o][0])
+    return out
 
 
 __all__ = ["CyclicCodec", "Feedback", "CopyableMessage", "RawFramePort", "PythonCanFramePort",

@@ -1,0 +1,700 @@
+"""The batched, compiled raw path of the cyclic codec: one ``sendmmsg`` for a bus's RPDOs, one
+``recvmmsg`` per read of its TPDOs, and numba kernels that pack and decode every frame.
+
+:class:`BatchedLanes` serves the buses of a :class:`drivers.cyclic.CyclicCodec` that have a raw
+socket (:class:`drivers.cyclic.RawFramePort`: python-can's ``socketcan``, ``udp_can``).  Each
+cycle operation is one compiled call for all those buses, and that call makes the system calls
+itself (libc's ``send``, ``sendmmsg``, ``recvmmsg``, ``ppoll``, ``clock_gettime`` declared as
+external symbols, so the compiled code is cacheable; errno from ``__errno_location``):
+
+- :func:`sync_kernel`: clears ``fresh``, arms the per-bus pending/missing counters, ``send`` of
+  the one preallocated SYNC frame per bus;
+- :func:`commands_kernel`: force -> per mille (``force_n * permille_per_n``, NaN -> 0, clipped to
+  0x6072, ``rint``, i16) and controlword + torque packed into the RPDO rows of one contiguous
+  buffer (per bus a run of 16-byte ``can_frame`` or 72-byte ``canfd_frame`` rows), then one
+  ``sendmmsg`` per bus (msg_name NULL: the udp_can socket is connected, a CAN_RAW socket bound);
+- :func:`collect_kernel`: per bus, ``recvmmsg(MSG_DONTWAIT)`` of at most the number of TPDOs
+  still due into a (K, 72) buffer, every frame decoded through a table ``can_id`` -> TPDO entry
+  (the table is indexed only by a ``can_id`` without flags, so an extended, remote or error frame
+  never matches), ``ppoll`` on the socket for the time left until every TPDO due on this SYNC is
+  in or the deadline passes; then the feedback in SI units.  Frames that are not TPDOs (heartbeat,
+  EMCY, SDO reply) are returned as row indices: Python hands them to ``on_frame`` and calls again;
+- :func:`drain_kernel`: everything queued, TPDOs decoded as stale.
+
+Reading at most ``max(pending, missing)`` frames per ``recvmmsg`` in :func:`collect_kernel` makes
+the batched path consume exactly the frames the per-frame path would: a frame clears at most one
+pending and one missing TPDO, so the per-frame loop reads at least that many more before it stops.
+
+Everything is allocated once, in :class:`BatchedLanes`; :func:`warm_up` compiles (or loads from
+numba's cache) each kernel for its one signature and runs it once, and is called when a
+:class:`BatchedLanes` is built (so when the codec is), never in a cycle.
+
+Layouts (Linux, LP64: x86_64 and arm64; :data:`MMSGHDR` is checked against ctypes' layout of the
+same structs, :class:`Mmsghdr`, in the tests)::
+
+    struct iovec   { void *iov_base; size_t iov_len; }                                16 bytes
+    struct msghdr  { void *msg_name; socklen_t msg_namelen; struct iovec *msg_iov;
+                     size_t msg_iovlen; void *msg_control; size_t msg_controllen;
+                     int msg_flags; }                                                 56 bytes
+    struct mmsghdr { struct msghdr msg_hdr; unsigned int msg_len; }                    64 bytes
+    struct pollfd  { int fd; short events; short revents; }                            8 bytes
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno as _errno
+import os
+import sys
+import time
+from typing import Callable, Sequence
+
+import numba
+import numpy as np
+from numba import types as nt
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER
+from drivers.errors import BusError
+
+# ---------------------------------------------------------------------- layouts
+
+
+class Iovec(ctypes.Structure):
+    _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
+
+
+class Msghdr(ctypes.Structure):
+    _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32),
+                ("msg_iov", ctypes.c_void_p), ("msg_iovlen", ctypes.c_size_t),
+                ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
+                ("msg_flags", ctypes.c_int)]
+
+
+class Mmsghdr(ctypes.Structure):
+    _fields_ = [("msg_hdr", Msghdr), ("msg_len", ctypes.c_uint)]
+
+
+#: ``struct iovec``
+IOVEC = np.dtype({"names": ["iov_base", "iov_len"], "formats": [np.uint64, np.uint64],
+                  "offsets": [0, 8], "itemsize": 16})
+#: ``struct mmsghdr``, the ``msghdr`` fields flattened
+MMSGHDR = np.dtype({"names": ["msg_name", "msg_namelen", "msg_iov", "msg_iovlen", "msg_control",
+                              "msg_controllen", "msg_flags", "msg_len"],
+                    "formats": [np.uint64, np.uint32, np.uint64, np.uint64, np.uint64, np.uint64,
+                                np.int32, np.uint32],
+                    "offsets": [0, 8, 16, 24, 32, 40, 48, 56], "itemsize": 64})
+MSG_LEN_WORD = 56 // 4            #: msg_len as a uint32 index within one mmsghdr
+MMSGHDR_WORDS = 64 // 4
+
+MSG_DONTWAIT = 0x40
+POLLIN = 0x001
+CLOCK_MONOTONIC = 1
+EAGAIN, EINTR = _errno.EAGAIN, _errno.EINTR
+
+#: frames read by one recvmmsg at most (rows of the receive buffer)
+RX_ROWS = 64
+
+# collect_kernel / drain_kernel results
+DONE, OTHERS, INTERRUPTED, FAILED = 0, 1, 2, -1
+# the status array: codec counters first (CyclicCodec.stale_frames, ...), then call results
+ST_STALE, ST_BAD, ST_ERROR, ST_ERRNO, ST_LANE, ST_NOTHER, ST_HANDLED, ST_INDEX = range(8)
+ST_SIZE = 8
+# TPDO entry table columns: drive, feedback (maps 0x6064), slot (every-SYNC slot or -1), size in
+# bytes, number of objects, then per object (kind, data offset)
+E_DRIVE, E_FEEDBACK, E_SLOT, E_SIZE, E_NOBJ, E_OBJ = range(6)
+E_COLS = E_OBJ + 2 * 5
+# object kinds of a TPDO entry
+O_STATUSWORD, O_POSITION, O_VELOCITY, O_TORQUE, O_INPUTS = range(5)
+TPDO_KIND = {0x6041: O_STATUSWORD, 0x6064: O_POSITION, 0x606C: O_VELOCITY, 0x6077: O_TORQUE,
+             0x60FD: O_INPUTS}
+# RPDO table columns: drive, byte offset of the frame's data in the frame buffer, number of
+# objects, then per object (kind, offset): kind 0 controlword (u16), 1 target torque (i16)
+R_DRIVE, R_DATA, R_NOBJ, R_OBJ = range(4)
+R_COLS = R_OBJ + 2 * 2
+RPDO_KIND = {0x6040: 0, 0x6071: 1}
+# lookup table values besides an entry index
+LUT_NONE, LUT_OTHER = -1, -2
+
+
+def layout_supported() -> str | None:
+    """Why the batched path cannot run here (None when it can): Linux, LP64, little-endian, the
+    struct layouts above, and libc's ``sendmmsg``/``recvmmsg``."""
+    if not sys.platform.startswith("linux"):
+        return f"sendmmsg/recvmmsg are Linux calls (this is {sys.platform})"
+    if sys.byteorder != "little" or ctypes.sizeof(ctypes.c_void_p) != 8:
+        return "the layouts here are those of a little-endian LP64 Linux"
+    if (ctypes.sizeof(Iovec), ctypes.sizeof(Msghdr), ctypes.sizeof(Mmsghdr)) != (16, 56, 64):
+        return "unexpected struct iovec/msghdr/mmsghdr sizes"
+    libc = ctypes.CDLL(None, use_errno=True)
+    for name in ("sendmmsg", "recvmmsg", "ppoll", "__errno_location"):
+        if not hasattr(libc, name):
+            return f"libc has no {name}"
+    return None
+
+
+# ---------------------------------------------------------------------- kernels
+# Module level (numba caches module-level functions only); this module is imported by the codec
+# only when a bus has a raw port, so the virtual path never imports numba.
+
+
+@intrinsic
+def _ptr(typingctx, address):
+    """An integer address as ``void *``."""
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+    return nt.voidptr(nt.intp), codegen
+
+
+c_send = nt.ExternalFunction("send", nt.intp(nt.intc, nt.voidptr, nt.uintp, nt.intc))
+c_sendmmsg = nt.ExternalFunction("sendmmsg", nt.intc(nt.intc, nt.voidptr, nt.uintc, nt.intc))
+c_recvmmsg = nt.ExternalFunction("recvmmsg", nt.intc(nt.intc, nt.voidptr, nt.uintc, nt.intc,
+                                                     nt.voidptr))
+c_ppoll = nt.ExternalFunction("ppoll", nt.intc(nt.voidptr, nt.uintp, nt.voidptr, nt.voidptr))
+c_clock_gettime = nt.ExternalFunction("clock_gettime", nt.intc(nt.intc, nt.voidptr))
+c_errno_location = nt.ExternalFunction("__errno_location", nt.voidptr())
+
+
+_jit = numba.njit(cache=True)
+
+
+@_jit
+def get_errno():
+    return numba.carray(c_errno_location(), (1,), np.int32)[0]
+
+
+@_jit
+def monotonic(scratch):
+    """CLOCK_MONOTONIC in seconds (time.monotonic's clock); scratch[0:2] is the timespec."""
+    c_clock_gettime(CLOCK_MONOTONIC, _ptr(scratch.ctypes.data))
+    return scratch[0] + scratch[1] * 1e-9
+
+
+@_jit
+def wait_readable(fd, seconds, scratch):
+    """ppoll ``fd`` for POLLIN at most ``seconds``: 1 readable, 0 timed out, -errno."""
+    sec = np.int64(seconds)
+    scratch[0] = sec
+    scratch[1] = np.int64((seconds - sec) * 1e9)
+    scratch[2] = (fd & 0xFFFFFFFF) | (POLLIN << 32)        # struct pollfd, little-endian
+    r = c_ppoll(_ptr(scratch.ctypes.data + 16), 1, _ptr(scratch.ctypes.data), _ptr(0))
+    if r < 0:
+        return -get_errno()
+    return 1 if r > 0 else 0
+
+
+@_jit
+def torque_permille(force, ppn, maxp):
+    t = force * ppn
+    if t != t:                              # NaN -> 0; +-Inf are clipped below
+        t = 0.0
+    if t < -maxp:
+        t = -maxp
+    if t > maxp:
+        t = maxp
+    return np.rint(t)
+
+
+@_jit
+def put16(buf, at, v):
+    buf[at] = v & 0xFF
+    buf[at + 1] = (v >> 8) & 0xFF
+
+
+@_jit
+def send_all(fd, hdr_address, first, count, st):
+    """sendmmsg of ``count`` mmsghdrs from index ``first``: 0, or -1 with st[ST_ERRNO] and
+    st[ST_INDEX] (the first frame not sent)."""
+    sent = 0
+    while sent < count:
+        r = c_sendmmsg(fd, _ptr(hdr_address + (first + sent) * 64), count - sent, MSG_DONTWAIT)
+        if r < 0:
+            e = get_errno()
+            if e == EINTR:
+                continue
+            st[ST_ERRNO] = e
+            st[ST_INDEX] = first + sent
+            return -1
+        sent += r
+    return 0
+
+
+@_jit
+def decode(row, length, entry, etab, statusword, counts, torque, inputs):
+    """Decode one TPDO of ``length`` data bytes into the targets; False when it is too short."""
+    if length < etab[entry, E_SIZE]:
+        return False
+    i = etab[entry, E_DRIVE]
+    for j in range(etab[entry, E_NOBJ]):
+        kind = etab[entry, E_OBJ + 2 * j]
+        at = DATA_OFFSET + etab[entry, E_OBJ + 2 * j + 1]
+        if kind == O_STATUSWORD:
+            statusword[i] = np.uint16(np.int64(row[at]) | (np.int64(row[at + 1]) << 8))
+        elif kind == O_TORQUE:
+            v = np.int64(row[at]) | (np.int64(row[at + 1]) << 8)
+            torque[i] = np.int16(v - 65536 if v >= 32768 else v)
+        else:
+            v = (np.int64(row[at]) | (np.int64(row[at + 1]) << 8) | (np.int64(row[at + 2]) << 16)
+                 | (np.int64(row[at + 3]) << 24))
+            if kind == O_INPUTS:
+                inputs[i] = np.uint32(v)
+            else:
+                if v >= 2147483648:
+                    v -= 4294967296
+                counts[kind - O_POSITION, i] = v
+    return True
+
+
+@_jit
+def frame_fields(rx, hdr, k):
+    """(can_id, data length) of received row ``k`` (the length clipped to what arrived)."""
+    n = np.int64(hdr[k * MMSGHDR_WORDS + MSG_LEN_WORD])
+    row = rx[k]
+    cid = (np.int64(row[0]) | (np.int64(row[1]) << 8) | (np.int64(row[2]) << 16)
+           | (np.int64(row[3]) << 24))
+    length = np.int64(row[4])
+    if n < CAN_MTU:                         # never from the kernel: a short datagram carries nothing
+        length = 0
+    elif length > n - DATA_OFFSET:
+        length = n - DATA_OFFSET
+    return cid, length
+
+
+@_jit
+def sync_kernel(fds, sync_frame, fresh, lane_state, lane_init, st):
+    """SYNC on every bus; fresh cleared, pending/missing armed.  0, or -1 (st: errno, bus)."""
+    fresh[:] = False
+    for lane in range(fds.shape[0]):
+        lane_state[lane, 0] = lane_init[lane, 0]
+        lane_state[lane, 1] = lane_init[lane, 1]
+        while True:
+            r = c_send(fds[lane], _ptr(sync_frame.ctypes.data), CAN_MTU, MSG_DONTWAIT)
+            if r >= 0:
+                break
+            e = get_errno()
+            if e != EINTR:
+                st[ST_ERRNO] = e
+                st[ST_LANE] = lane
+                return -1
+    return 0
+
+
+@_jit
+def commands_kernel(fds, hdr, lane_first, frames, rtab, controlword, force, ppn, maxp,
+                    last_cw, torque, st):
+    """RPDOs of every drive packed and sent, one sendmmsg per bus.  0, or -1 (st: errno, bus,
+    first frame not sent)."""
+    for i in range(ppn.shape[0]):
+        torque[i] = np.int64(torque_permille(force[i], ppn[i], maxp[i]))
+        last_cw[i] = controlword[i]
+    for r in range(rtab.shape[0]):
+        i = rtab[r, R_DRIVE]
+        at = rtab[r, R_DATA]
+        for j in range(rtab[r, R_NOBJ]):
+            v = last_cw[i] if rtab[r, R_OBJ + 2 * j] == 0 else torque[i]
+            put16(frames, at + rtab[r, R_OBJ + 2 * j + 1], v)
+    address = hdr.ctypes.data
+    for lane in range(fds.shape[0]):
+        first = lane_first[lane]
+        count = lane_first[lane + 1] - first
+        if count > 0 and send_all(fds[lane], address, first, count, st) < 0:
+            st[ST_LANE] = lane
+            return -1
+    return 0
+
+
+@_jit
+def finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity, inputs,
+                    home_switch, has_inputs, fresh, missed):
+    for i in range(m_per_count.shape[0]):
+        position_m[i] = counts[0, i] * m_per_count[i]
+        if has_velocity:
+            velocity_m_s[i] = counts[1, i] * m_per_count[i]
+        if has_inputs:
+            home_switch[i] = (inputs[i] & np.uint32(4)) != 0
+        missed[i] = 0 if fresh[i] else missed[i] + 1
+
+
+@_jit
+def collect_kernel(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, st, others,
+                   statusword, counts, torque, inputs, fresh, scratch, finish, m_per_count,
+                   position_m, velocity_m_s, has_velocity, home_switch, has_inputs, missed):
+    """Read the buses from bus st[ST_LANE] on until every TPDO due is in or ``deadline``.
+
+    DONE (st[ST_LANE] = number of buses; the feedback finished when ``finish``), OTHERS
+    (st[ST_NOTHER] rows in ``others`` of bus st[ST_LANE] for Python: call again), INTERRUPTED
+    (a signal: call again) or FAILED (st[ST_ERRNO], bus st[ST_LANE]).
+    """
+    address = hdr.ctypes.data
+    rows = rx.shape[0]
+    for lane in range(st[ST_LANE], fds.shape[0]):
+        st[ST_LANE] = lane
+        fd = fds[lane]
+        while lane_state[lane, 0] > 0 or lane_state[lane, 1] > 0:
+            want = max(lane_state[lane, 0], lane_state[lane, 1])
+            r = c_recvmmsg(fd, _ptr(address), min(want, rows), MSG_DONTWAIT, _ptr(0))
+            if r < 0:
+                e = get_errno()
+                if e == EINTR:
+                    return INTERRUPTED
+                if e != EAGAIN:
+                    st[ST_ERRNO] = e
+                    return FAILED
+                remaining = deadline - monotonic(scratch)
+                if remaining <= 0.0:
+                    break
+                w = wait_readable(fd, remaining, scratch)
+                if w == 0:
+                    break
+                if w == -EINTR:
+                    return INTERRUPTED
+                if w < 0:
+                    st[ST_ERRNO] = -w
+                    return FAILED
+                continue
+            nother = 0
+            for k in range(r):
+                cid, length = frame_fields(rx, hdr, k)
+                if cid < 0x800:
+                    entry = lut[lane, cid]
+                    if entry >= 0:
+                        if not decode(rx[k], length, entry, etab, statusword, counts, torque,
+                                      inputs):
+                            st[ST_BAD] += 1
+                            continue
+                        slot = etab[entry, E_SLOT]
+                        if slot >= 0 and seen[slot] != cycle:
+                            seen[slot] = cycle
+                            lane_state[lane, 0] -= 1
+                        i = etab[entry, E_DRIVE]
+                        if etab[entry, E_FEEDBACK] and not fresh[i]:
+                            fresh[i] = True
+                            lane_state[lane, 1] -= 1
+                    elif entry == LUT_OTHER:
+                        others[nother] = k
+                        nother += 1
+                elif cid & 0x20000000:
+                    st[ST_ERROR] += 1
+            if nother > 0:
+                st[ST_NOTHER] = nother
+                return OTHERS
+    st[ST_LANE] = fds.shape[0]
+    if finish:
+        finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity, inputs,
+                        home_switch, has_inputs, fresh, missed)
+    return DONE
+
+
+@_jit
+def drain_kernel(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque, inputs):
+    """Everything queued on the buses from bus st[ST_LANE] on, TPDOs decoded as stale;
+    st[ST_HANDLED] counts the frames read.  DONE, OTHERS, INTERRUPTED or FAILED as
+    :func:`collect_kernel`."""
+    address = hdr.ctypes.data
+    rows = rx.shape[0]
+    for lane in range(st[ST_LANE], fds.shape[0]):
+        st[ST_LANE] = lane
+        while True:
+            r = c_recvmmsg(fds[lane], _ptr(address), rows, MSG_DONTWAIT, _ptr(0))
+            if r < 0:
+                e = get_errno()
+                if e == EAGAIN:
+                    break
+                if e == EINTR:
+                    return INTERRUPTED
+                st[ST_ERRNO] = e
+                return FAILED
+            st[ST_HANDLED] += r
+            nother = 0
+            for k in range(r):
+                cid, length = frame_fields(rx, hdr, k)
+                if cid < 0x800:
+                    entry = lut[lane, cid]
+                    if entry >= 0:
+                        if not decode(rx[k], length, entry, etab, statusword, counts, torque,
+                                      inputs):
+                            st[ST_BAD] += 1
+                        elif etab[entry, E_FEEDBACK]:
+                            st[ST_STALE] += 1
+                    elif entry == LUT_OTHER:
+                        others[nother] = k
+                        nother += 1
+                elif cid & 0x20000000:
+                    st[ST_ERROR] += 1
+            if nother > 0:
+                st[ST_NOTHER] = nother
+                return OTHERS
+            if r < rows:
+                break
+    st[ST_LANE] = fds.shape[0]
+    return DONE
+
+
+def _arr(dtype, ndim, readonly=False, layout="C"):
+    return nt.Array(dtype, ndim, layout, readonly=readonly)
+
+_i64, _i16, _u8, _u16, _u32, _f64, _b1 = (nt.int64, nt.int16, nt.uint8, nt.uint16, nt.uint32,
+                                         nt.float64, nt.boolean)
+SIGNATURES = {
+    sync_kernel: (_arr(_i64, 1), _arr(_u8, 1), _arr(_b1, 1), _arr(_i64, 2), _arr(_i64, 2), _arr(_i64, 1)),
+    commands_kernel: (_arr(_i64, 1), _arr(_u32, 1), _arr(_i64, 1), _arr(_u8, 1), _arr(_i64, 2),
+                      _arr(_u16, 1, True, "A"), _arr(_f64, 1, True, "A"), _arr(_f64, 1), _arr(_f64, 1),
+                      _arr(_i64, 1), _arr(_i64, 1), _arr(_i64, 1)),
+    collect_kernel: (_arr(_i64, 1), _arr(_u32, 1), _arr(_u8, 2), _arr(_i64, 2), _arr(_i64, 2), _arr(_i64, 1),
+                     _arr(_i64, 2), _i64, _f64, _arr(_i64, 1), _arr(_i64, 1),
+                     _arr(_u16, 1), _arr(_i64, 2), _arr(_i16, 1), _arr(_u32, 1), _arr(_b1, 1),
+                     _arr(_i64, 1), _b1, _arr(_f64, 1), _arr(_f64, 1), _arr(_f64, 1), _b1, _arr(_b1, 1), _b1,
+                     _arr(_i64, 1)),
+    drain_kernel: (_arr(_i64, 1), _arr(_u32, 1), _arr(_u8, 2), _arr(_i64, 2), _arr(_i64, 2), _arr(_i64, 1),
+                   _arr(_i64, 1), _arr(_u16, 1), _arr(_i64, 2), _arr(_i16, 1), _arr(_u32, 1)),
+}
+
+KERNELS = {"sync": sync_kernel, "commands": commands_kernel, "collect": collect_kernel,
+           "drain": drain_kernel}
+_warm = False
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) each kernel for its one signature, disable further
+    compilation (another argument type raises TypeError instead of compiling in a cycle) and run
+    each once on dummy buses (fd -1: every call fails with EBADF, nothing is sent).  Seconds taken;
+    a second call costs nothing."""
+    t0 = time.perf_counter()
+    global _warm
+    if _warm:
+        return 0.0
+    for kernel, sig in SIGNATURES.items():
+        if not kernel.signatures:
+            kernel.compile(sig)
+            kernel.disable_compile()
+    dummy = BatchedLanes(["warm-up"], [None], [None], [False], n=1, tpdos=[(0, 0x181, 0, 6, [(0x6041, 0), (0x6064, 2)], True, 0)],
+                         rpdos=[(0, 0x201, 0, 4, [(0x6040, 0), (0x6071, 2)])], others=[[0x701]],
+                         lane_init=[(1, 1)], feedback=_DummyFeedback(1), counts=np.zeros((2, 1), np.int64),
+                         m_per_count=np.ones(1), permille_per_n=np.ones(1), max_permille=np.ones(1),
+                         last_cw=np.zeros(1, np.int64), torque=np.zeros(1, np.int64),
+                         st=np.zeros(ST_SIZE, np.int64), on_other=lambda *a: None, warm=False)
+    for call in (dummy.send_sync, lambda: dummy.send_commands(np.zeros(1, np.uint16), np.zeros(1)),
+                 lambda: dummy.collect(0.0, 1, True), dummy.drain):
+        try:
+            call()
+        except BusError:
+            pass
+    _warm = True
+    return time.perf_counter() - t0
+
+
+class _DummyFeedback:
+    def __init__(self, n: int):
+        self.statusword = np.zeros(n, dtype=np.uint16)
+        self.position_m = np.zeros(n)
+        self.velocity_m_s = np.zeros(n)
+        self.torque_permille = np.zeros(n, dtype=np.int16)
+        self.digital_inputs = np.zeros(n, dtype=np.uint32)
+        self.home_switch = np.zeros(n, dtype=bool)
+        self.fresh = np.zeros(n, dtype=bool)
+        self.missed = np.zeros(n, dtype=np.int64)
+
+
+# ---------------------------------------------------------------------- the buses
+
+
+class BatchedLanes:
+    """The raw buses of a codec, with their preallocated buffers and tables.
+
+    :param names: bus names (for :class:`BusError`); ``tx``/``rx``: per bus the sending and the
+        receiving socket (their ``fileno()`` is read at every call: a closed socket fails with
+        EBADF, never writes to a reused descriptor).
+    :param tpdos: ``(bus, cob_id, drive, size, [(object, offset)], feedback, slot)`` per TPDO.
+    :param rpdos: ``(bus, cob_id, drive, size, [(object, offset)])`` per RPDO, buses in order.
+    :param others: per bus the COB-IDs that go to ``on_other(bus, can_id, data)`` (heartbeat,
+        EMCY, SDO reply).
+    :param lane_init: per bus (TPDOs on every SYNC, TPDOs mapping 0x6064).
+    :param feedback: the codec's :class:`drivers.cyclic.Feedback`; ``counts``: (2, n) int64,
+        position and velocity counts; ``st``: the status array (codec counters first).
+    """
+
+    def __init__(self, names: Sequence[str], tx: Sequence, rx: Sequence, fds: Sequence[bool], *,
+                 n: int, tpdos, rpdos, others, lane_init, feedback, counts: np.ndarray,
+                 m_per_count: np.ndarray, permille_per_n: np.ndarray, max_permille: np.ndarray,
+                 last_cw: np.ndarray, torque: np.ndarray, st: np.ndarray,
+                 on_other: Callable[[int, int, bytes], None], has_velocity: bool = False,
+                 has_inputs: bool = False, warm: bool = True):
+        problem = layout_supported()
+        if problem:
+            raise RuntimeError(f"the batched raw path cannot run here: {problem}")
+        if warm:
+            warm_up()
+        self._sync_k, self._commands_k = sync_kernel, commands_kernel
+        self._collect_k, self._drain_k = collect_kernel, drain_kernel
+        self.names = list(names)
+        self.L = L = len(names)
+        self._tx, self._rx = list(tx), list(rx)
+        self._tx_fds = np.full(L, -1, dtype=np.int64)
+        self._rx_fds = np.full(L, -1, dtype=np.int64)
+        self.on_other = on_other
+        # ---- SYNC
+        self.sync_frame = np.zeros(CAN_MTU, dtype=np.uint8)
+        FD_HEADER.pack_into(self.sync_frame, 0, 0x080, 0, 0)
+        self.lane_init = np.array(lane_init, dtype=np.int64).reshape(L, 2)
+        self.lane_state = np.zeros((L, 2), dtype=np.int64)
+        # ---- RPDOs: one contiguous buffer, per bus a run of 16- or 72-byte rows
+        rpdos = sorted(rpdos, key=lambda r: r[0])
+        R = len(rpdos)
+        self.lane_first = np.zeros(L + 1, dtype=np.int64)
+        sizes = [CANFD_MTU if fds[r[0]] else CAN_MTU for r in rpdos]
+        self.tx_frames = np.zeros(max(sum(sizes), 1), dtype=np.uint8)
+        self.rtab = np.zeros((R, R_COLS), dtype=np.int64)
+        self.tx_hdr = np.zeros(max(R, 1), dtype=MMSGHDR)
+        self.tx_iov = np.zeros(max(R, 1), dtype=IOVEC)
+        base = self.tx_frames.ctypes.data
+        at = 0
+        for j, (lane, cob_id, drive, size, objects) in enumerate(rpdos):
+            fd = fds[lane]
+            FD_HEADER.pack_into(self.tx_frames, at, cob_id, size, CANFD_FDF | CANFD_BRS if fd else 0)
+            self.rtab[j, R_DRIVE], self.rtab[j, R_DATA], self.rtab[j, R_NOBJ] = drive, at + DATA_OFFSET, len(objects)
+            for q, (obj, off) in enumerate(objects):
+                self.rtab[j, R_OBJ + 2 * q] = RPDO_KIND[obj]
+                self.rtab[j, R_OBJ + 2 * q + 1] = off
+            self.tx_iov[j] = (base + at, sizes[j])
+            self.lane_first[lane + 1:] += 1
+            at += sizes[j]
+        self.tx_hdr["msg_iov"] = self.tx_iov.ctypes.data + np.arange(len(self.tx_iov), dtype=np.uint64) * 16
+        self.tx_hdr["msg_iovlen"] = 1
+        self.tx_hdr32 = self.tx_hdr.view(np.uint32)
+        # ---- TPDOs: (K, 72) receive rows, lookup tables, entries
+        K = RX_ROWS
+        self.rx = np.zeros((K, CANFD_MTU), dtype=np.uint8)
+        self.rx_iov = np.zeros(K, dtype=IOVEC)
+        self.rx_iov["iov_base"] = self.rx.ctypes.data + np.arange(K, dtype=np.uint64) * CANFD_MTU
+        self.rx_iov["iov_len"] = CANFD_MTU
+        self.rx_hdr = np.zeros(K, dtype=MMSGHDR)
+        self.rx_hdr["msg_iov"] = self.rx_iov.ctypes.data + np.arange(K, dtype=np.uint64) * 16
+        self.rx_hdr["msg_iovlen"] = 1
+        self.rx_hdr32 = self.rx_hdr.view(np.uint32)
+        self.lut = np.full((L, 0x800), LUT_NONE, dtype=np.int64)
+        for lane, ids in enumerate(others):
+            for cid in ids:
+                self.lut[lane, cid] = LUT_OTHER
+        self.etab = np.zeros((max(len(tpdos), 1), E_COLS), dtype=np.int64)
+        slots = 0
+        for e, (lane, cob_id, drive, size, objects, fb_entry, slot) in enumerate(tpdos):
+            self.lut[lane, cob_id] = e
+            row = self.etab[e]
+            row[E_DRIVE], row[E_FEEDBACK], row[E_SLOT], row[E_SIZE], row[E_NOBJ] = (
+                drive, int(fb_entry), slot, size, len(objects))
+            for q, (obj, off) in enumerate(objects):
+                row[E_OBJ + 2 * q], row[E_OBJ + 2 * q + 1] = TPDO_KIND[obj], off
+            slots = max(slots, slot + 1)
+        self.seen = np.full(max(slots, 1), -1, dtype=np.int64)
+        self.others = np.zeros(K, dtype=np.int64)
+        self.scratch = np.zeros(4, dtype=np.int64)
+        # ---- the codec's arrays
+        self.fb = feedback
+        self.counts = counts
+        self.m_per_count, self.ppn, self.maxp = m_per_count, permille_per_n, max_permille
+        self.last_cw, self.torque = last_cw, torque
+        self.st = st
+        self.has_velocity, self.has_inputs = bool(has_velocity), bool(has_inputs)
+        self._cw_in = np.zeros(n, dtype=np.uint16)
+        self._force_in = np.zeros(n)
+
+    # ------------------------------------------------------------------ helpers
+    def _fail(self, what: str) -> BusError:
+        e = int(self.st[ST_ERRNO])
+        lane = int(self.st[ST_LANE])
+        exc = BusError(self.names[lane] if 0 <= lane < self.L else "?",
+                       f"{what} failed: [Errno {e}] {os.strerror(e)}")
+        exc.__cause__ = OSError(e, os.strerror(e))
+        return exc
+
+    def _hand_over(self) -> None:
+        """The frames the kernel left for Python (rows in ``others`` of bus st[ST_LANE])."""
+        st, rx, on_other = self.st, self.rx, self.on_other
+        lane = int(st[ST_LANE])
+        hdr = self.rx_hdr32
+        for j in range(int(st[ST_NOTHER])):
+            k = int(self.others[j])
+            n = int(hdr[k * MMSGHDR_WORDS + MSG_LEN_WORD])
+            row = rx[k]
+            cid = int(row[0]) | int(row[1]) << 8 | int(row[2]) << 16 | int(row[3]) << 24
+            length = 0 if n < CAN_MTU else min(int(row[4]), n - DATA_OFFSET)
+            on_other(lane, cid, row[DATA_OFFSET:DATA_OFFSET + length].tobytes())
+        st[ST_NOTHER] = 0
+
+    # ------------------------------------------------------------------ the cycle
+    def send_sync(self) -> None:
+        """:raises BusError: a bus refused the SYNC (naming the bus and the errno)."""
+        fds = self._tx_fds
+        for lane, s in enumerate(self._tx):
+            fds[lane] = s.fileno() if s is not None else -1
+        if self._sync_k(fds, self.sync_frame, self.fb.fresh, self.lane_state, self.lane_init, self.st):
+            raise self._fail("send 0x080 (SYNC)")
+
+    def send_commands(self, controlword, force_n) -> None:
+        """:raises BusError: a bus refused an RPDO (naming the bus, the COB-ID and the errno)."""
+        cw = controlword
+        if type(cw) is not np.ndarray or cw.dtype != np.uint16 or cw.ndim != 1:
+            cw = self._cw_in
+            cw[:] = controlword
+        f = force_n
+        if type(f) is not np.ndarray or f.dtype != np.float64 or f.ndim != 1:
+            f = self._force_in
+            f[:] = force_n
+        fds = self._tx_fds
+        for lane, s in enumerate(self._tx):
+            fds[lane] = s.fileno() if s is not None else -1
+        if self._commands_k(fds, self.tx_hdr32, self.lane_first, self.tx_frames, self.rtab, cw, f,
+                            self.ppn, self.maxp, self.last_cw, self.torque, self.st):
+            at = int(self.rtab[int(self.st[ST_INDEX]), R_DATA]) - DATA_OFFSET
+            cid = int.from_bytes(self.tx_frames[at:at + 4].tobytes(), "little")
+            raise self._fail(f"sendmmsg of the RPDOs from 0x{cid:03X}")
+
+    def collect(self, deadline_s: float, cycle: int, finish: bool) -> None:
+        """Read until every TPDO due is in or ``deadline_s``; the feedback finished if ``finish``.
+
+        :raises BusError: a socket failed (naming the bus and the errno).
+        """
+        fds = self._rx_fds
+        for lane, s in enumerate(self._rx):
+            fds[lane] = s.fileno() if s is not None else -1
+        st, fb = self.st, self.fb
+        st[ST_LANE] = 0
+        while True:
+            r = self._collect_k(fds, self.rx_hdr32, self.rx, self.lut, self.etab, self.seen,
+                                self.lane_state, cycle, deadline_s, st, self.others, fb.statusword,
+                                self.counts, fb.torque_permille, fb.digital_inputs, fb.fresh,
+                                self.scratch, finish, self.m_per_count, fb.position_m,
+                                fb.velocity_m_s, self.has_velocity, fb.home_switch, self.has_inputs,
+                                fb.missed)
+            if r == DONE:
+                return
+            if r == OTHERS:
+                self._hand_over()
+            elif r == FAILED:
+                raise self._fail("receive (recvmmsg)")
+
+    def drain(self) -> int:
+        """Handle everything queued (TPDOs stale); the number of frames read.
+
+        :raises BusError: a socket failed (naming the bus and the errno).
+        """
+        fds = self._rx_fds
+        for lane, s in enumerate(self._rx):
+            fds[lane] = s.fileno() if s is not None else -1
+        st, fb = self.st, self.fb
+        st[ST_LANE] = 0
+        st[ST_HANDLED] = 0
+        while True:
+            r = self._drain_k(fds, self.rx_hdr32, self.rx, self.lut, self.etab, st, self.others,
+                              fb.statusword, self.counts, fb.torque_permille, fb.digital_inputs)
+            if r == DONE:
+                return int(st[ST_HANDLED])
+            if r == OTHERS:
+                self._hand_over()
+            elif r == FAILED:
+                raise self._fail("receive (recvmmsg)")
+
+
+__all__ = ["BatchedLanes", "warm_up", "layout_supported", "Iovec", "Msghdr", "Mmsghdr", "IOVEC",
+           "MMSGHDR", "RX_ROWS"]
