@@ -262,7 +262,7 @@ def frame_fields(rx, hdr, k):
 
 
 @_jit
-def sync_kernel(fds, sync_frame, fresh, lane_state, lane_init, st):
+def sync_frames(fds, sync_frame, fresh, lane_state, lane_init, st):
     """SYNC on every bus; fresh cleared, pending/missing armed.  0, or -1 (st: errno, bus)."""
     fresh[:] = False
     for lane in range(fds.shape[0]):
@@ -281,7 +281,7 @@ def sync_kernel(fds, sync_frame, fresh, lane_state, lane_init, st):
 
 
 @_jit
-def commands_kernel(fds, hdr, lane_first, frames, rtab, controlword, force, ppn, maxp,
+def commands_frames(fds, hdr, lane_first, frames, rtab, controlword, force, ppn, maxp,
                     last_cw, torque, st):
     """RPDOs of every drive packed and sent, one sendmmsg per bus.  0, or -1 (st: errno, bus,
     first frame not sent)."""
@@ -317,7 +317,7 @@ def finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity,
 
 
 @_jit
-def collect_kernel(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, st, others,
+def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, st, others,
                    statusword, counts, torque, inputs, fresh, scratch, finish, m_per_count,
                    position_m, velocity_m_s, has_velocity, home_switch, has_inputs, missed):
     """Read the buses from bus st[ST_LANE] on until every TPDO due is in or ``deadline``.
@@ -387,10 +387,10 @@ def collect_kernel(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
 
 
 @_jit
-def drain_kernel(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque, inputs):
+def drain_frames(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque, inputs):
     """Everything queued on the buses from bus st[ST_LANE] on, TPDOs decoded as stale;
     st[ST_HANDLED] counts the frames read.  DONE, OTHERS, INTERRUPTED or FAILED as
-    :func:`collect_kernel`."""
+    :func:`collect_frames`."""
     address = hdr.ctypes.data
     rows = rx.shape[0]
     for lane in range(st[ST_LANE], fds.shape[0]):
@@ -431,27 +431,136 @@ def drain_kernel(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque
     return DONE
 
 
-def _arr(dtype, ndim, readonly=False, layout="C"):
-    return nt.Array(dtype, ndim, layout, readonly=readonly)
-
-_i64, _i16, _u8, _u16, _u32, _f64, _b1 = (nt.int64, nt.int16, nt.uint8, nt.uint16, nt.uint32,
-                                         nt.float64, nt.boolean)
-SIGNATURES = {
-    sync_kernel: (_arr(_i64, 1), _arr(_u8, 1), _arr(_b1, 1), _arr(_i64, 2), _arr(_i64, 2), _arr(_i64, 1)),
-    commands_kernel: (_arr(_i64, 1), _arr(_u32, 1), _arr(_i64, 1), _arr(_u8, 1), _arr(_i64, 2),
-                      _arr(_u16, 1, True, "A"), _arr(_f64, 1, True, "A"), _arr(_f64, 1), _arr(_f64, 1),
-                      _arr(_i64, 1), _arr(_i64, 1), _arr(_i64, 1)),
-    collect_kernel: (_arr(_i64, 1), _arr(_u32, 1), _arr(_u8, 2), _arr(_i64, 2), _arr(_i64, 2), _arr(_i64, 1),
-                     _arr(_i64, 2), _i64, _f64, _arr(_i64, 1), _arr(_i64, 1),
-                     _arr(_u16, 1), _arr(_i64, 2), _arr(_i16, 1), _arr(_u32, 1), _arr(_b1, 1),
-                     _arr(_i64, 1), _b1, _arr(_f64, 1), _arr(_f64, 1), _arr(_f64, 1), _b1, _arr(_b1, 1), _b1,
-                     _arr(_i64, 1)),
-    drain_kernel: (_arr(_i64, 1), _arr(_u32, 1), _arr(_u8, 2), _arr(_i64, 2), _arr(_i64, 2), _arr(_i64, 1),
-                   _arr(_i64, 1), _arr(_u16, 1), _arr(_i64, 2), _arr(_i16, 1), _arr(_u32, 1)),
+# ---- the entry points: one context array (sizes, then the addresses of every array) instead of
+# some 25 array arguments, since numba's dispatcher takes about 50 ns to check each one.
+C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS = range(8)
+(A_TX_FDS, A_RX_FDS, A_SYNC, A_FRESH, A_LANE_STATE, A_LANE_INIT, A_ST, A_TX_HDR, A_LANE_FIRST,
+ A_TX_FRAMES, A_RTAB, A_PPN, A_MAXP, A_LAST_CW, A_TORQUE, A_RX_HDR, A_RX, A_LUT, A_ETAB, A_SEEN,
+ A_OTHERS, A_STATUSWORD, A_COUNTS, A_TORQUE_FB, A_INPUTS, A_SCRATCH, A_M_PER_COUNT, A_POSITION_M,
+ A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED) = range(8, 8 + 31)
+C_SIZE = 8 + 31
+#: the context's arrays: (slot, attribute of BatchedLanes, dtype, C-contiguous shape check)
+CONTEXT_ARRAYS = {
+    A_TX_FDS: ("_tx_fds", np.int64), A_RX_FDS: ("_rx_fds", np.int64), A_SYNC: ("sync_frame", np.uint8),
+    A_FRESH: ("fresh", np.bool_), A_LANE_STATE: ("lane_state", np.int64),
+    A_LANE_INIT: ("lane_init", np.int64), A_ST: ("st", np.int64), A_TX_HDR: ("tx_hdr32", np.uint32),
+    A_LANE_FIRST: ("lane_first", np.int64), A_TX_FRAMES: ("tx_frames", np.uint8),
+    A_RTAB: ("rtab", np.int64), A_PPN: ("ppn", np.float64), A_MAXP: ("maxp", np.float64),
+    A_LAST_CW: ("last_cw", np.int64), A_TORQUE: ("torque", np.int64), A_RX_HDR: ("rx_hdr32", np.uint32),
+    A_RX: ("rx", np.uint8), A_LUT: ("lut", np.int64), A_ETAB: ("etab", np.int64),
+    A_SEEN: ("seen", np.int64), A_OTHERS: ("others", np.int64), A_STATUSWORD: ("statusword", np.uint16),
+    A_COUNTS: ("counts", np.int64), A_TORQUE_FB: ("torque_permille", np.int16),
+    A_INPUTS: ("digital_inputs", np.uint32), A_SCRATCH: ("scratch", np.int64),
+    A_M_PER_COUNT: ("m_per_count", np.float64), A_POSITION_M: ("position_m", np.float64),
+    A_VELOCITY_M_S: ("velocity_m_s", np.float64), A_HOME_SWITCH: ("home_switch", np.bool_),
+    A_MISSED: ("missed", np.int64),
 }
 
-KERNELS = {"sync": sync_kernel, "commands": commands_kernel, "collect": collect_kernel,
-           "drain": drain_kernel}
+
+@_jit
+def _i64(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.int64)
+
+
+@_jit
+def _i64x2(ctx, a, n, m):
+    return numba.carray(_ptr(ctx[a]), (n, m), np.int64)
+
+
+@_jit
+def _f64(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.float64)
+
+
+@_jit
+def _bool(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.bool_)
+
+
+@_jit
+def _u8(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.uint8)
+
+
+@_jit
+def _u16(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.uint16)
+
+
+@_jit
+def _u32(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.uint32)
+
+
+@_jit
+def _i16(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.int16)
+
+
+@_jit
+def sync_kernel(ctx):
+    """:func:`sync_frames` on the context's arrays."""
+    L = ctx[C_L]
+    return sync_frames(_i64(ctx, A_TX_FDS, L), _u8(ctx, A_SYNC, CAN_MTU), _bool(ctx, A_FRESH, ctx[C_N]),
+                       _i64x2(ctx, A_LANE_STATE, L, 2), _i64x2(ctx, A_LANE_INIT, L, 2),
+                       _i64(ctx, A_ST, ST_SIZE))
+
+
+@_jit
+def commands_kernel(ctx, controlword, force):
+    """:func:`commands_frames` on the context's arrays."""
+    L, R, N = ctx[C_L], ctx[C_R], ctx[C_N]
+    return commands_frames(_i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, max(R, 1) * MMSGHDR_WORDS),
+                           _i64(ctx, A_LANE_FIRST, L + 1), _u8(ctx, A_TX_FRAMES, max(R, 1) * CANFD_MTU),
+                           _i64x2(ctx, A_RTAB, R, R_COLS), controlword, force, _f64(ctx, A_PPN, N),
+                           _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N), _i64(ctx, A_TORQUE, N),
+                           _i64(ctx, A_ST, ST_SIZE))
+
+
+@_jit
+def collect_kernel(ctx, cycle, deadline, finish, resume):
+    """:func:`collect_frames` on the context's arrays, from the first bus unless ``resume``."""
+    L, N, K, E = ctx[C_L], ctx[C_N], ctx[C_K], ctx[C_E]
+    st = _i64(ctx, A_ST, ST_SIZE)
+    if not resume:
+        st[ST_LANE] = 0
+    return collect_frames(
+        _i64(ctx, A_RX_FDS, L), _u32(ctx, A_RX_HDR, K * MMSGHDR_WORDS),
+        numba.carray(_ptr(ctx[A_RX]), (K, CANFD_MTU), np.uint8), _i64x2(ctx, A_LUT, L, 0x800),
+        _i64x2(ctx, A_ETAB, E, E_COLS), _i64(ctx, A_SEEN, ctx[C_S]), _i64x2(ctx, A_LANE_STATE, L, 2),
+        cycle, deadline, _i64(ctx, A_ST, ST_SIZE), _i64(ctx, A_OTHERS, K), _u16(ctx, A_STATUSWORD, N),
+        _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N), _u32(ctx, A_INPUTS, N),
+        _bool(ctx, A_FRESH, N), _i64(ctx, A_SCRATCH, 4), finish, _f64(ctx, A_M_PER_COUNT, N),
+        _f64(ctx, A_POSITION_M, N), _f64(ctx, A_VELOCITY_M_S, N), ctx[C_HAS_VELOCITY] != 0,
+        _bool(ctx, A_HOME_SWITCH, N), ctx[C_HAS_INPUTS] != 0, _i64(ctx, A_MISSED, N))
+
+
+@_jit
+def drain_kernel(ctx, resume):
+    """:func:`drain_frames` on the context's arrays, from the first bus unless ``resume``."""
+    L, N, K, E = ctx[C_L], ctx[C_N], ctx[C_K], ctx[C_E]
+    st = _i64(ctx, A_ST, ST_SIZE)
+    if not resume:
+        st[ST_LANE] = 0
+        st[ST_HANDLED] = 0
+    return drain_frames(
+        _i64(ctx, A_RX_FDS, L), _u32(ctx, A_RX_HDR, K * MMSGHDR_WORDS),
+        numba.carray(_ptr(ctx[A_RX]), (K, CANFD_MTU), np.uint8), _i64x2(ctx, A_LUT, L, 0x800),
+        _i64x2(ctx, A_ETAB, E, E_COLS), _i64(ctx, A_ST, ST_SIZE), _i64(ctx, A_OTHERS, K),
+        _u16(ctx, A_STATUSWORD, N), _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N),
+        _u32(ctx, A_INPUTS, N))
+
+
+_CTX = nt.Array(nt.int64, 1, "C", readonly=True)
+_IN_U16 = nt.Array(nt.uint16, 1, "A", readonly=True)
+_IN_F64 = nt.Array(nt.float64, 1, "A", readonly=True)
+#: the one signature each entry point is compiled for (warm_up)
+SIGNATURES = {
+    sync_kernel: (_CTX,),
+    commands_kernel: (_CTX, _IN_U16, _IN_F64),
+    collect_kernel: (_CTX, nt.int64, nt.float64, nt.boolean, nt.boolean),
+    drain_kernel: (_CTX, nt.boolean),
+}
 _warm = False
 
 
@@ -468,7 +577,7 @@ def warm_up() -> float:
         if not kernel.signatures:
             kernel.compile(sig)
             kernel.disable_compile()
-    dummy = BatchedLanes(["warm-up"], [None], [None], [False], n=1, tpdos=[(0, 0x181, 0, 6, [(0x6041, 0), (0x6064, 2)], True, 0)],
+    dummy = BatchedLanes(["warm-up"], [_NoSocket()], [_NoSocket()], [False], n=1, tpdos=[(0, 0x181, 0, 6, [(0x6041, 0), (0x6064, 2)], True, 0)],
                          rpdos=[(0, 0x201, 0, 4, [(0x6040, 0), (0x6071, 2)])], others=[[0x701]],
                          lane_init=[(1, 1)], feedback=_DummyFeedback(1), counts=np.zeros((2, 1), np.int64),
                          m_per_count=np.ones(1), permille_per_n=np.ones(1), max_permille=np.ones(1),
@@ -482,6 +591,11 @@ def warm_up() -> float:
             pass
     _warm = True
     return time.perf_counter() - t0
+
+
+class _NoSocket:
+    def fileno(self) -> int:
+        return -1
 
 
 class _DummyFeedback:
@@ -598,6 +712,21 @@ class BatchedLanes:
         self.has_velocity, self.has_inputs = bool(has_velocity), bool(has_inputs)
         self._cw_in = np.zeros(n, dtype=np.uint16)
         self._force_in = np.zeros(n)
+        # ---- the context the entry points take (drivers.batchio.CONTEXT_ARRAYS)
+        for name in ("statusword", "torque_permille", "digital_inputs", "position_m", "velocity_m_s",
+                     "home_switch", "missed", "fresh"):
+            setattr(self, name, getattr(feedback, name))
+        self.ctx = ctx = np.zeros(C_SIZE, dtype=np.int64)
+        ctx[C_N], ctx[C_L], ctx[C_R], ctx[C_E], ctx[C_S], ctx[C_K] = n, L, R, len(tpdos), len(self.seen), K
+        ctx[C_HAS_VELOCITY], ctx[C_HAS_INPUTS] = self.has_velocity, self.has_inputs
+        self._keep = []                      # every array the context points into, kept alive here
+        for slot, (name, dtype) in CONTEXT_ARRAYS.items():
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.dtype != dtype or not a.flags.c_contiguous:
+                raise TypeError(f"{name}: a C-contiguous {np.dtype(dtype)} array is needed")
+            self._keep.append(a)
+            ctx[slot] = a.ctypes.data
+        assert self.counts.shape == (2, n) and self.rtab.shape == (R, R_COLS)
 
     # ------------------------------------------------------------------ helpers
     def _fail(self, what: str) -> BusError:
@@ -626,9 +755,9 @@ class BatchedLanes:
     def send_sync(self) -> None:
         """:raises BusError: a bus refused the SYNC (naming the bus and the errno)."""
         fds = self._tx_fds
-        for lane, s in enumerate(self._tx):
-            fds[lane] = s.fileno() if s is not None else -1
-        if self._sync_k(fds, self.sync_frame, self.fb.fresh, self.lane_state, self.lane_init, self.st):
+        for lane, sock in enumerate(self._tx):
+            fds[lane] = sock.fileno()
+        if self._sync_k(self.ctx):
             raise self._fail("send 0x080 (SYNC)")
 
     def send_commands(self, controlword, force_n) -> None:
@@ -642,10 +771,9 @@ class BatchedLanes:
             f = self._force_in
             f[:] = force_n
         fds = self._tx_fds
-        for lane, s in enumerate(self._tx):
-            fds[lane] = s.fileno() if s is not None else -1
-        if self._commands_k(fds, self.tx_hdr32, self.lane_first, self.tx_frames, self.rtab, cw, f,
-                            self.ppn, self.maxp, self.last_cw, self.torque, self.st):
+        for lane, sock in enumerate(self._tx):
+            fds[lane] = sock.fileno()
+        if self._commands_k(self.ctx, cw, f):
             at = int(self.rtab[int(self.st[ST_INDEX]), R_DATA]) - DATA_OFFSET
             cid = int.from_bytes(self.tx_frames[at:at + 4].tobytes(), "little")
             raise self._fail(f"sendmmsg of the RPDOs from 0x{cid:03X}")
@@ -656,23 +784,15 @@ class BatchedLanes:
         :raises BusError: a socket failed (naming the bus and the errno).
         """
         fds = self._rx_fds
-        for lane, s in enumerate(self._rx):
-            fds[lane] = s.fileno() if s is not None else -1
-        st, fb = self.st, self.fb
-        st[ST_LANE] = 0
-        while True:
-            r = self._collect_k(fds, self.rx_hdr32, self.rx, self.lut, self.etab, self.seen,
-                                self.lane_state, cycle, deadline_s, st, self.others, fb.statusword,
-                                self.counts, fb.torque_permille, fb.digital_inputs, fb.fresh,
-                                self.scratch, finish, self.m_per_count, fb.position_m,
-                                fb.velocity_m_s, self.has_velocity, fb.home_switch, self.has_inputs,
-                                fb.missed)
-            if r == DONE:
-                return
+        for lane, sock in enumerate(self._rx):
+            fds[lane] = sock.fileno()
+        r = self._collect_k(self.ctx, cycle, deadline_s, finish, False)
+        while r != DONE:
             if r == OTHERS:
                 self._hand_over()
             elif r == FAILED:
                 raise self._fail("receive (recvmmsg)")
+            r = self._collect_k(self.ctx, cycle, deadline_s, finish, True)
 
     def drain(self) -> int:
         """Handle everything queued (TPDOs stale); the number of frames read.
@@ -680,20 +800,16 @@ class BatchedLanes:
         :raises BusError: a socket failed (naming the bus and the errno).
         """
         fds = self._rx_fds
-        for lane, s in enumerate(self._rx):
-            fds[lane] = s.fileno() if s is not None else -1
-        st, fb = self.st, self.fb
-        st[ST_LANE] = 0
-        st[ST_HANDLED] = 0
-        while True:
-            r = self._drain_k(fds, self.rx_hdr32, self.rx, self.lut, self.etab, st, self.others,
-                              fb.statusword, self.counts, fb.torque_permille, fb.digital_inputs)
-            if r == DONE:
-                return int(st[ST_HANDLED])
+        for lane, sock in enumerate(self._rx):
+            fds[lane] = sock.fileno()
+        r = self._drain_k(self.ctx, False)
+        while r != DONE:
             if r == OTHERS:
                 self._hand_over()
             elif r == FAILED:
                 raise self._fail("receive (recvmmsg)")
+            r = self._drain_k(self.ctx, True)
+        return int(self.st[ST_HANDLED])
 
 
 __all__ = ["BatchedLanes", "warm_up", "layout_supported", "Iovec", "Msghdr", "Mmsghdr", "IOVEC",

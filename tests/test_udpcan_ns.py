@@ -149,11 +149,15 @@ def test_kernel_filter_keeps_other_frames_off_the_socket(buses, channel):
     assert not got.is_error_frame and bytes(got.data) == b"\x43"
 
 
-def test_master_raw_path_over_udp_can_against_the_simulated_drives(channel):
+def test_master_raw_path_over_udp_can_against_the_simulated_drives(channel, monkeypatch):
     """Master and SimPlant on udp_can in one process (lockstep): the cycle on the raw sockets,
     every TPDO fresh; an intruder's frames with another COB-ID, an extended or a remote frame
-    with a TPDO's low bits never reach the codec; an error frame does, and is never decoded."""
+    with a TPDO's low bits never reach the codec; an error frame does, and is never decoded.
+    (Frame by frame, so that the spy on ``recv_into`` sees every frame read; the batched path,
+    tests/test_batchio_ns.py.)"""
+    from drivers.cyclic import CyclicCodec
     from drivers.master import Master
+    monkeypatch.setattr(CyclicCodec, "BATCHED", False)
     from drivers.udpcan import UdpCanBus
     from sim_plant.plant import SimPlant
     from test_can_support import Carriages, network
