@@ -517,9 +517,10 @@ def commands_kernel(ctx, controlword, force):
                            _i64(ctx, A_ST, ST_SIZE))
 
 
-@_jit
+@numba.njit(cache=True, nogil=True)
 def collect_kernel(ctx, cycle, deadline, finish, resume):
-    """:func:`collect_frames` on the context's arrays, from the first bus unless ``resume``."""
+    """:func:`collect_frames` on the context's arrays, from the first bus unless ``resume``.
+    Without the GIL: it may wait in ppoll, where other threads must run (as in ``select``)."""
     L, N, K, E = ctx[C_L], ctx[C_N], ctx[C_K], ctx[C_E]
     st = _i64(ctx, A_ST, ST_SIZE)
     if not resume:
