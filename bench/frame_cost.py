@@ -131,6 +131,8 @@ def per_cycle(cycles: int) -> dict:
                     port = PythonCanFramePort(CanPort(BusSettings("a", interface=name), a))
                     label = name
                 codec = CyclicCodec(drives, [port], [0] * 6, [False], lambda *args: None)
+                if codec.batched[0]:
+                    label += " batched"
                 # the peer's TPDOs, prebuilt
                 frames = []
                 for i, d in enumerate(drives):
@@ -339,12 +341,36 @@ def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
                         samples["cycle"].append((t2 - t0) + (t5 - t3))
             done += block
         out = {}
+        # the system calls alone (ctypes, prebuilt frames): what no user-space batching removes
+        codec, ops, peer, b, tpdos, _ = variants["batched (syscalls via ctypes)"]
+        alt = ops["send_commands"].__self__
+        floor = {"sendmmsg of the 6 RPDOs": [], "recvmmsg of 6 queued TPDOs": []}
+        rx_peer = b.raw_frame_sockets()[1]
+        for k in range(cycles // 2):
+            t0 = pc()
+            alt._sendmmsg(alt.tx_fd, alt.tx_addr, alt.n_rpdo, 0x40)
+            t1 = pc()
+            for f in tpdos:
+                peer.send(f)
+            t2 = pc()
+            got = alt._recvmmsg(alt.rx_fd, alt.rx_addr, 6, 0x40, None)
+            t3 = pc()
+            assert got == 6
+            try:
+                while True:
+                    rx_peer.recv(72, 0x40)
+            except BlockingIOError:
+                pass
+            floor["sendmmsg of the 6 RPDOs"].append(t1 - t0)
+            floor["recvmmsg of 6 queued TPDOs"].append(t3 - t2)
         for label, (codec, ops, peer, b, tpdos, samples) in variants.items():
             assert codec.stale_frames == codec.bad_frames == 0
             for name, ns in samples.items():
                 if label.endswith("ctypes)") and name in ("drain", "send_sync"):
                     continue                                 # the same calls as "syscalls in numba"
                 out[f"{label}: {name}"] = stats(ns)
+        for name, ns in floor.items():
+            out[f"syscall alone (ctypes): {name}"] = stats(ns)
         return out
     finally:
         for bus in opened:

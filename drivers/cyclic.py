@@ -18,6 +18,14 @@ Two frame ports, one codec:
   buses (the recorder sees python-can messages).  No filters are set there: python-can filters a
   virtual bus in Python, on every frame; the codec's table lookup does the same job.
 
+On a raw port the cycle itself (``send_sync``, ``send_commands``, ``collect``, ``drain``) takes the
+batched, compiled path of :mod:`drivers.batchio` (default :attr:`CyclicCodec.BATCHED`; per codec
+``batched=``): the RPDOs of a bus packed by a numba kernel into one buffer and sent with one
+``sendmmsg``, its TPDOs read with ``recvmmsg`` and decoded by one kernel through a ``can_id`` table,
+the syscalls made from inside the kernels.  The port's per-frame ``send``/``recv`` stay for what is
+not the cycle (heartbeat, SDO waits through :meth:`CyclicCodec.recv`/:meth:`CyclicCodec.handle`).
+Both paths give the same feedback and counters frame by frame (tests/test_batchio.py).
+
 Either way a frame reaches the codec as ``(can_id, buffer, offset, length)``; ``can_id`` carries the
 SocketCAN flags, so an extended, remote or error frame never matches an 11-bit COB-ID of the tables
 and is never decoded as a TPDO (error frames are counted in :attr:`CyclicCodec.error_frames`).
@@ -297,6 +305,8 @@ class CyclicCodec:
             batched = self.BATCHED
         batch_lanes = [k for k, lane in enumerate(self.lanes)
                        if batched and isinstance(lane.port, RawFramePort)]
+        if batch_lanes and _batch_problem() is not None:      # not Linux LP64, or no numba
+            batch_lanes = []
         batch_index = {k: j for j, k in enumerate(batch_lanes)}
         targets_of = {0x6041: fb.statusword, 0x6064: self._pos_counts, 0x606C: self._vel_counts,
                       0x6077: fb.torque_permille, 0x60FD: fb.digital_inputs}
@@ -545,6 +555,15 @@ class CyclicCodec:
         fb.missed += 1
         fb.missed[fb.fresh] = 0
         return fb
+
+
+def _batch_problem() -> str | None:
+    """Why the batched path cannot run here (None when it can)."""
+    try:
+        from drivers.batchio import layout_supported
+    except ImportError as exc:                 # numba missing
+        return str(exc)
+    return layout_supported()
 
 
 def _offsets(objects: Sequence[int]) -> list[tuple[int, int]]:

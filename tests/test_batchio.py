@@ -268,7 +268,8 @@ def test_heartbeats_emcy_and_sdo_replies_reach_on_frame_in_order():
     try:
         c = rig.codec
         c.send_sync()
-        sent = [(0, frame(0x701, b"\x05")), (0, frame(0x082, bytes(range(8)))), (0, frame(0x181, struct.pack("<Hi", 0x237, 5))),
+        sent = [(0, frame(0x701, b"\x05")), (0, frame(0x082, bytes(range(8)))),
+                (0, frame(0x181, struct.pack("<Hi", 0x237, 5))),
                 (1, frame(0x583, b"\x60\x00\x10\x00\x00\x00\x00\x00")), (1, frame(0x704, b"\x7f")),
                 (0, frame(0x702, b"\x00"))]
         for bus, f in sent:
