@@ -29,6 +29,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -38,6 +39,10 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+
+class Faulted(SystemExit):
+    """The cycle latched a fault: the measurement ends there."""
 
 
 def _config(plant: str, interface: str) -> str:
@@ -84,13 +89,17 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
         if "drives on" not in line:
             raise SystemExit(f"arrow-sim did not start: {line}{sim.stderr.read()}")
         lc = cfg.loop
-        apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
+        apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory, lc.idle_latency_us)
         pacer = make_pacer("realtime", lc.period_s, lc.spin_s)
     else:
         pacer = make_pacer("lockstep", cfg.loop.period_s)
     hw = CanopenHardware.from_config(cfg, model)
     ring = TelemetryRing.create(TelemetryLayout(model.n_joints), capacity=1 << 16)
+    X0, moves, rests = reference_trajectory()
+    reference = plan_moves(model, model.home_pose, moves, cfg.loop.period_s, **rests)   # before the drives start
     cyc = Cycle(cfg, model, hw, telemetry=ring)
+    if plant_mode == "process":
+        cyc.plan_home_move_in_cycle = False       # planned here, between cycles, as the supervisor does
     plant_ns = [0]
     if hw.plant is not None:
         plant = hw.plant
@@ -111,6 +120,19 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
     pacer.start()
     waited = [0]
     overran = [False]
+    done = [0]
+    fault = None
+    planned: list = []
+
+    def plan_home_move(payload):
+        """In a thread of normal priority on the other CPU (a SCHED_FIFO thread beside the cycle's
+        would starve it), as the supervisor's process does it."""
+        from arrowd.planner import plan_move_to
+
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setaffinity(0, {0})
+
+        planned.append(plan_move_to(model, payload["pose"], model.home_pose, payload["duration_s"], cyc.dt))
 
     def step():
         latency = pacer.wait()
@@ -118,10 +140,16 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
         overran[0] = pacer.finish()
         if cyc.cycles % cyc.cfg.loop.command_every == 0:   # what the cycle process does
             cyc.replies.clear()
+            for ev in cyc.events:
+                if ev.topic == "home_move":         # planned beside the cycle, as the supervisor does
+                    threading.Thread(target=plan_home_move, args=(ev.payload,), daemon=True).start()
             cyc.events.clear()
+        if planned:
+            cyc.submit("run", trajectory=planned.pop(), state="homing")
             ring.read()                  # the supervisor's telemetry writer
         if cyc.state == "fault":
-            raise SystemExit(f"fault: {cyc.fault.kind}: {cyc.fault.message}")
+            raise Faulted(f"fault at cycle {cyc.cycles} ({done[0]} cycles measured): {cyc.fault.kind}: "
+                          f"{cyc.fault.message}")
         if not cyc.fb.all_fresh:
             waited[0] += 1
 
@@ -134,29 +162,29 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
         k += 1
         if k > 400000:
             raise SystemExit(f"homing did not finish: state {cyc.state}")
-    X0, moves, rests = reference_trajectory()
-    traj = plan_moves(model, cyc.pose.copy(), moves, cyc.dt, **rests)
+    traj = reference
     n_phase = len(PHASES)
     rows = np.zeros((min_cycles + len(traj) + 10, n_phase + 1))
-    done = 0
     waited[0] = 0
     overruns0 = cyc.overruns
     try:
-        while done < min_cycles:
+        while done[0] < min_cycles:
             cyc.submit("run", trajectory=traj)
             step()
             while cyc.state == "running":
                 plant_ns[0] = 0
                 step()
                 ns = cyc.phase_ns
-                r = rows[done]
+                r = rows[done[0]]
                 for i in range(n_phase):
                     r[i] = ns[i + 1] - ns[i]
                 r[0] -= plant_ns[0]
                 r[n_phase] = ns[n_phase] - ns[0] - plant_ns[0]
-                done += 1
+                done[0] += 1
             for _ in range(10):          # the trajectory ends at X0: settle, then run it again
                 step()
+    except Faulted as exc:
+        fault = str(exc)
     finally:
         import gc
 
@@ -166,6 +194,9 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
         if sim is not None:
             sim.terminate()
             sim.wait(30)
+    done = done[0]
+    if done == 0:
+        raise SystemExit(fault or "nothing measured")
     rows = rows[:done] * 1e-3
     stats = {}
     for i, name in enumerate(PHASES + ("total",)):
@@ -174,7 +205,7 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
                        "max": float(a.max())}
     return {"parts": {k: v for k, v in stats.items() if k != "total"}, "total": stats["total"],
             "cycles": done, "warm_up_s": warm, "late_feedback_cycles": waited[0],
-            "overruns": cyc.overruns - overruns0, "plant": plant_mode}
+            "overruns": cyc.overruns - overruns0, "plant": plant_mode, "fault": fault}
 
 
 def _warm_up() -> float:
@@ -217,6 +248,8 @@ def main(argv=None) -> int:
     for name, s in list(res["parts"].items()) + [("total", res["total"])]:
         print(f"  {name:16s} {s['p50']:8.2f} {s['p99']:8.2f} {s['max']:9.1f}")
     print(f"  cycles with a TPDO not in at the start: {res['late_feedback_cycles']}; overruns {res['overruns']}")
+    if res["fault"]:
+        print(f"  the run ended early: {res['fault']}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     return 0

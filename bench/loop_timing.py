@@ -61,7 +61,7 @@ def floor_main(config: str, seconds: float, out: str) -> None:
     from arrowd.loop.pacing import apply_realtime_settings, freeze_gc, make_pacer
 
     lc = load_config(config).loop
-    apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
+    apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory, lc.idle_latency_us)
     pacer = make_pacer("realtime", lc.period_s, lc.spin_s)
     n = int(seconds * lc.rate_hz)
     lat = np.zeros(n)

@@ -14,6 +14,7 @@ loop:
   cpus: [1]                     # the cycle alone on CPU 1; the supervisor and arrow-sim share CPU 0
   priority: 80                  # SCHED_FIFO, above the plant's
   lock_memory: true
+  idle_latency_us: 0            # idle CPUs poll instead of halting the vCPU (a halted vCPU wakes slowly)
   spin_us: 60                   # sleep until 60 us before each deadline, then spin
   feedback_timeout_us: 40       # the TPDOs answer the SYNC sent a period ago: wait this long for late ones
 

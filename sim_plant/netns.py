@@ -2,7 +2,7 @@
 
 Multicast must never leave this machine, so cross-process runs happen only inside a private network
 namespace made for them (``unshare -n``, then lo up and 224.0.0.0/4 routed to lo).  Used by the
-cross-process test and by ``bench/cycle_timing.py``.
+cross-process tests and by the real-time benches (``bench/cycle_cost.py``, ``bench/loop_timing.py``).
 """
 
 from __future__ import annotations

@@ -219,8 +219,8 @@ def test_nan_in_the_cycle():
         # a numerical failure of the velocity estimate on axis 6
         orig = cyc.velocity.update
 
-        def broken(q):
-            v = orig(q)
+        def broken(q, periods=1):
+            v = orig(q, periods)
             v[5] = np.nan
             return v
         cyc.velocity.update = broken
@@ -294,3 +294,30 @@ def test_an_exception_in_the_cycle_is_a_fault_with_quick_stop():
     cyc.step()                 # the drives latch the RPDO at the next SYNC
     assert [d.controlword for d in hw.plant.drives] == [0x0002] * 6   # quick stop to every drive
     assert_no_further_motion(cyc, plant)
+
+
+def test_after_an_overrun_the_reference_follows_the_clock():
+    """A cycle that starts 1 + m periods after the last (the pacer skipped m deadlines) takes the
+    trajectory's sample of that time, not the next one: the robot did not wait for the cycle."""
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    run_move(cyc, to=(0.05, 0.0, -0.30, 0.0), T=0.5)
+    for _ in range(100):
+        cyc.step()
+    k = cyc.reference.k
+    cyc.step(overran=3)
+    assert cyc.reference.k == k + 4
+    np.testing.assert_array_equal(cyc.reference.q_d, cyc.reference.traj.q[k + 3])
+    cyc.step()
+    assert cyc.reference.k == k + 5
+
+
+def test_velocity_estimate_divides_by_the_time_that_passed():
+    from arrowd.control.filters import VelocityEstimator
+
+    for compiled in (False, True):
+        a = VelocityEstimator(2e-4, 6, None, compiled=compiled)
+        q = np.zeros(6)
+        a.update(q)
+        v = a.update(q + 0.3e-4 * np.arange(6), periods=3)      # 3 periods of 0.05 m/s per joint index
+        np.testing.assert_allclose(v, 0.05 * np.arange(6), rtol=1e-12)

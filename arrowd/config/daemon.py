@@ -16,6 +16,7 @@ class LoopConfig:
     priority: int                #: SCHED_FIFO priority, 0 = leave the policy alone
     cpus: tuple[int, ...]        #: CPU affinity of the cycle process; empty = leave alone
     lock_memory: bool            #: mlockall
+    idle_latency_us: int | None  #: /dev/cpu_dma_latency request while the cycle runs; None: leave alone
     soft_plant: str              #: "in_process": the simulated robot runs inside the cycle process
     telemetry_rows: int          #: ring buffer rows (cycles) between the cycle and the writer
     status_every: int            #: cycles between updates of the shared status block
@@ -71,6 +72,7 @@ def parse_loop(sec: Section) -> LoopConfig:
         priority=sec.int("priority", 80, minval=0, maxval=99),
         cpus=tuple(cpus),
         lock_memory=sec.bool("lock_memory", True),
+        idle_latency_us=sec.int("idle_latency_us", None, minval=0),
         soft_plant=sec.str("soft_plant", "none", choices=("none", "in_process")),
         telemetry_rows=sec.int("telemetry_rows", 1 << 16, minval=1024),
         status_every=sec.int("status_every", 25, minval=1),

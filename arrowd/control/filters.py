@@ -68,7 +68,9 @@ class VelocityEstimator:
     count per period, 0.5 mm/s at 0.1 um and 5 kHz) by the factor the tracking needs.
     ``cutoff_hz = None`` (or inf) gives the raw difference.
 
-    ``update(q)`` returns an (n,) array owned by the estimator (valid until the next update).
+    ``update(q, periods)`` returns an (n,) array owned by the estimator (valid until the next
+    update); ``periods`` > 1 when the last sample is that many periods old (the cycle overran and
+    the pacer skipped deadlines), so the difference is divided by the time that really passed.
     ``compiled`` runs ``update`` as a numba kernel (kernels.velocity_update) on the same state.
     """
 
@@ -100,16 +102,17 @@ class VelocityEstimator:
         if self.compiled:
             self._ist[0] = 1
 
-    def update(self, q: np.ndarray) -> np.ndarray:
+    def update(self, q: np.ndarray, periods: int = 1) -> np.ndarray:
         if self.compiled:
-            self._kernel(q, self._q_prev, self.v, self._ist, self._inv_dt, self.alpha)
+            self._kernel(q, self._q_prev, self.v, self._ist,
+                         self._inv_dt if periods == 1 else self._inv_dt / periods, self.alpha)
             return self.v
         if not self._started:
             self.reset(q)
             return self.v
         raw = self._raw
         np.subtract(q, self._q_prev, out=raw)
-        raw *= 1.0 / self.dt
+        raw *= 1.0 / (self.dt * periods)
         self._q_prev[:] = q
         raw -= self.v
         raw *= self.alpha

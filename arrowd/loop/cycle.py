@@ -145,7 +145,10 @@ class Cycle:
             hw.close()
 
     # ------------------------------------------------------------------ the cycle
-    def step(self, latency_s: float = 0.0, overran: bool = False) -> None:
+    def step(self, latency_s: float = 0.0, overran: int = 0) -> None:
+        """One cycle.  ``overran``: the deadlines the last cycle ran past (the pacer skipped them),
+        so this cycle starts ``1 + overran`` periods after the last: the reference and the
+        velocity estimate follow the clock, not the count of cycles."""
         ns = self.phase_ns
         ns[0] = perf_counter_ns()
         fb = self._read_inputs(overran)
@@ -159,7 +162,7 @@ class Cycle:
         ns[3] = ns[4] = perf_counter_ns()
         try:
             if fault is None:
-                self._advance_reference(fb)
+                self._advance_reference(fb, 1 + overran)
             ns[4] = perf_counter_ns()
             fault = self._control(fb)
         except Exception as exc:  # noqa: BLE001 - any error in a cycle is a fault with its cause
@@ -184,7 +187,7 @@ class Cycle:
         if not fb.all_fresh:
             self.missed_feedback += int(self.n - np.count_nonzero(fb.fresh))
         np.add(fb.position_m, self.offsets, out=self.q)
-        np.copyto(self.qdot, self.velocity.update(self.q))
+        np.copyto(self.qdot, self.velocity.update(self.q, 1 + overran))
         return fb
 
     def _check_faults(self, fb, overran: bool) -> Fault | None:
@@ -228,11 +231,11 @@ class Cycle:
             self._on_enabled()
         return None
 
-    def _advance_reference(self, fb) -> None:
+    def _advance_reference(self, fb, periods: int) -> None:
         ref = self.reference
         was = ref.mode
         try:
-            what = ref.advance(fb.position_m, fb.home_switch)
+            what = ref.advance(fb.position_m, fb.home_switch, periods)
         except HomingError as exc:
             self.enter_fault(self.fault_of(FaultKind.HOMING_FAILED, str(exc), exc.drive))
             return

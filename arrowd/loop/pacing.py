@@ -38,9 +38,9 @@ class LockstepPacer:
         self.cycle += 1
         return 0.0
 
-    def finish(self) -> bool:
-        """End of the cycle's work; True if the cycle overran (never in lockstep)."""
-        return False
+    def finish(self) -> int:
+        """End of the cycle's work; the deadlines it overran (never in lockstep: 0)."""
+        return 0
 
     @property
     def now_s(self) -> float:
@@ -80,15 +80,16 @@ class RealTimePacer:
         self._next_ns = target + self._period_ns
         return (now - target) * 1e-9
 
-    def finish(self) -> bool:
-        """True when the work ran past the next deadline; missed deadlines are skipped."""
+    def finish(self) -> int:
+        """The deadlines the work ran past (0: none); they are skipped, not caught up, so the next
+        cycle starts that many periods late."""
         now = time.monotonic_ns()
         if now <= self._next_ns:
-            return False
+            return 0
         missed = (now - self._next_ns) // self._period_ns + 1
         self.skipped += missed
         self._next_ns += missed * self._period_ns
-        return True
+        return int(missed)
 
     @property
     def now_s(self) -> float:
@@ -103,9 +104,19 @@ def make_pacer(kind: str, period_s: float, spin_s: float = 80e-6):
     raise ValueError(f"pacing must be 'lockstep' or 'realtime', got {kind!r}")
 
 
-def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_memory: bool) -> list[str]:
-    """SCHED_FIFO, CPU affinity and mlockall where the process may; a warning (returned and logged)
-    for each that it may not.  Never raises."""
+#: the open /dev/cpu_dma_latency of this process: the request holds while it stays open
+_IDLE_LATENCY_FD: list[int] = []
+
+
+def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_memory: bool,
+                            idle_latency_us: int | None = None) -> list[str]:
+    """SCHED_FIFO, CPU affinity, mlockall and (``idle_latency_us``) the deepest idle state the
+    CPUs may enter, where the process may; a warning (returned and logged) for each that it may
+    not.  Never raises.
+
+    ``idle_latency_us`` is a PM QoS request on ``/dev/cpu_dma_latency``, held for the life of the
+    process (cyclictest does the same): 0 keeps idle CPUs polling instead of halting, which on a
+    virtual machine saves the exit from a halted vCPU at every wake-up of the cycle."""
     warnings: list[str] = []
     if cpus:
         try:
@@ -126,6 +137,14 @@ def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_m
                 warnings.append(f"mlockall failed: {os.strerror(err)}; page faults may stall the cycle")
         except OSError as exc:
             warnings.append(f"mlockall unavailable: {exc}")
+    if idle_latency_us is not None and not _IDLE_LATENCY_FD:
+        try:
+            fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+            os.write(fd, int(idle_latency_us).to_bytes(4, "little", signed=True))
+            _IDLE_LATENCY_FD.append(fd)
+        except OSError as exc:
+            warnings.append(f"cannot hold the CPUs' idle latency at {idle_latency_us} us "
+                            f"(/dev/cpu_dma_latency: {exc.strerror or exc})")
     for w in warnings:
         log.warning(w)
     return warnings

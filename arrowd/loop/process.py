@@ -72,7 +72,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         lc = cfg.loop
         warnings = []
         if lc.pacing == "realtime":       # before the drives start: they watch our heartbeat from then on
-            warnings = apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory)
+            warnings = apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory, lc.idle_latency_us)
         pacer = make_pacer(lc.pacing, lc.period_s, lc.spin_s)
         freeze_gc()
         cycle.open()

@@ -130,19 +130,24 @@ class Reference:
         self.mode = ReferenceMode.STOPPING
 
     # ------------------------------------------------------------------ the phase
-    def advance(self, q_raw: np.ndarray, switches: np.ndarray) -> Advance:
-        """One cycle of the reference.  :raises arrowd.homing.HomingError: homing failed."""
+    def advance(self, q_raw: np.ndarray, switches: np.ndarray, periods: int = 1) -> Advance:
+        """One cycle of the reference, ``periods`` periods after the last (more than one after an
+        overrun: a trajectory skips the samples whose time has passed, as the robot did not wait).
+
+        :raises arrowd.homing.HomingError: homing failed."""
         mode = self.mode
         if mode is ReferenceMode.TRAJECTORY:
             if self._fresh:
                 self._fresh = False
-            elif self.k < len(self.traj):
-                self._load(self.k)
             else:
-                self.hold(np.array(self.traj.X[-1]))
-                return Advance.TRAJECTORY_DONE
+                k = self.k + periods - 1
+                if k < len(self.traj):
+                    self._load(k)
+                else:
+                    self.hold(np.array(self.traj.X[-1]))
+                    return Advance.TRAJECTORY_DONE
         elif mode is ReferenceMode.STOPPING:
-            if self._stop_sample():
+            if self._stop_sample(periods):
                 self.hold(self.X_d.copy())
                 return Advance.TRAJECTORY_DONE
         elif mode is ReferenceMode.HOMING:
@@ -169,15 +174,15 @@ class Reference:
         self.X_d[:] = tr.X[k]
         self.k = k + 1
 
-    def _stop_sample(self) -> bool:
-        """Load the next sample of the controlled stop; True once at rest."""
+    def _stop_sample(self, periods: int = 1) -> bool:
+        """Load the next sample of the controlled stop, ``periods`` periods on; True once at rest."""
         tr = self.traj
-        self._stop_t += self.dt
+        self._stop_t += self.dt * periods
         tau = min(self._stop_t / self._stop_T, 1.0)
         t2 = tau * tau
         sigma = 1.0 - t2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
         sigma_dot = -30.0 * t2 * (1.0 - tau) ** 2 / self._stop_T
-        self._stop_s = min(self._stop_s + sigma, len(tr) - 1.0)
+        self._stop_s = min(self._stop_s + sigma * periods, len(tr) - 1.0)
         k = min(int(self._stop_s), len(tr) - 2)
         f = self._stop_s - k
         q_d, qdot_d, qddot_d = self.q_d, self.qdot_d, self.qddot_d
