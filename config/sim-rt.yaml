@@ -16,7 +16,7 @@ loop:
   lock_memory: true
   idle_latency_us: 0            # idle CPUs poll instead of halting the vCPU (a halted vCPU wakes slowly)
   spin_us: 60                   # sleep until 60 us before each deadline, then spin
-  feedback_timeout_us: 40       # the TPDOs answer the SYNC sent a period ago: wait this long for late ones
+  feedback_timeout_us: 80       # the TPDOs answer the SYNC sent a period ago: wait this long for late ones
 
 plant:
   realtime: {cpus: [0], priority: 70}   # arrow-sim --realtime: where and how it runs

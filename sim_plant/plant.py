@@ -38,6 +38,7 @@ import numpy as np
 
 from drivers.bus import CanPort
 from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER
+from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
@@ -72,8 +73,10 @@ class SimPlant:
         except BaseException:
             self.close()
             raise
-        #: per port, its raw socket (None: python-can)
+        #: per port, its raw socket (None: python-can) and the frames queued on it
         self._raw: list[RawFramePort | None] = [RawFramePort.of(p) for p in self.ports]
+        self._batches = [None if r is None else _RawBatch(p) for r, p in zip(self._raw, self.ports)]
+        self._any_raw = any(b is not None for b in self._batches)
         index = {p.name: k for k, p in enumerate(self.ports)}
         eds = eds or net.eds or DEFAULT_EDS
         self.drives: list[SimDrive] = []
@@ -119,28 +122,18 @@ class SimPlant:
 
     def _sender(self, k: int):
         """What the drives of port k call to send a frame (a ``can.Message``, serialised before the
-        call returns: TPDO frames are packed in place).  On a raw socket: packed into one
-        preallocated ``can_frame``/``canfd_frame`` and sent as it is."""
-        raw = self._raw[k]
-        if raw is None:
+        call returns: TPDO frames are packed in place).  On a raw socket the frame is packed into
+        the port's :class:`_RawBatch` and goes out with the others of the same frame handling, in
+        one ``sendmmsg`` (:meth:`_flush`): the six TPDOs of a SYNC cost one system call."""
+        if self._raw[k] is None:
             return self.ports[k].send
-        buf = bytearray(CANFD_MTU)
-        classic, fd = memoryview(buf)[:CAN_MTU], memoryview(buf)[:CANFD_MTU]
-        pack_header, send = FD_HEADER.pack_into, raw.send
+        return self._batches[k].add
 
-        def send_raw(msg: can.Message) -> None:
-            data = msg.data
-            n = len(data)
-            if msg.is_fd:
-                pack_header(buf, 0, msg.arbitration_id, n, CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0))
-                buf[DATA_OFFSET:DATA_OFFSET + n] = data
-                send(fd)
-            else:
-                pack_header(buf, 0, msg.arbitration_id, n, 0)
-                buf[DATA_OFFSET:DATA_OFFSET + n] = data
-                buf[DATA_OFFSET + n:CAN_MTU] = bytes(8 - n)
-                send(classic)
-        return send_raw
+    def _flush(self) -> None:
+        """Send what the drives queued on the raw sockets."""
+        for b in self._batches:
+            if b is not None and b.count:
+                b.flush()
 
     def _route_rpdos(self, k: int) -> None:
         """Rebuild port k's COB-ID table (a drive's PDOs changed): SDO and heartbeat first, then
@@ -163,11 +156,18 @@ class SimPlant:
         self._deadline = 0.0
         for d in self.drives:
             d.boot(self.t)
+        if self._any_raw:
+            self._flush()
         self._started = True
 
     # ------------------------------------------------------------------ frames
     def _frame(self, k: int, cid: int, data, now: float) -> None:
-        """React to one frame of port k."""
+        """React to one frame of port k (what the drives send in answer goes out at once)."""
+        self._react(k, cid, data, now)
+        if self._any_raw:
+            self._flush()
+
+    def _react(self, k: int, cid: int, data, now: float) -> None:
         self.frames += 1
         if cid == 0x080:
             if not self.lockstep and k == 0:
@@ -239,6 +239,8 @@ class SimPlant:
     def _tick(self, now: float) -> None:
         for d in self.drives:
             d.tick(now)
+        if self._any_raw:
+            self._flush()
 
     def process_pending(self) -> int:
         """Handle every frame waiting on the buses without blocking; in lockstep step the dynamics
@@ -319,6 +321,61 @@ class SimPlant:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class _RawBatch:
+    """Frames queued for one raw socket, sent with one ``sendmmsg`` (``drivers.batchio``'s)."""
+
+    ROWS = 64
+
+    def __init__(self, port: CanPort):
+        from drivers import batchio
+
+        batchio.warm_up()
+        self.name = port.name
+        self._sock = port.bus.raw_frame_sockets()[0] if hasattr(port.bus, "raw_frame_sockets") else port.bus.socket
+        self._send_all = batchio.send_all
+        self.rows = np.zeros((self.ROWS, CANFD_MTU), dtype=np.uint8)
+        self._iov = np.zeros(self.ROWS, dtype=batchio.IOVEC)
+        self._iov["iov_base"] = self.rows.ctypes.data + np.arange(self.ROWS, dtype=np.uint64) * CANFD_MTU
+        self._hdr = np.zeros(self.ROWS, dtype=batchio.MMSGHDR)
+        self._hdr["msg_iov"] = self._iov.ctypes.data + np.arange(self.ROWS, dtype=np.uint64) * 16
+        self._hdr["msg_iovlen"] = 1
+        self._hdr_address = self._hdr.ctypes.data
+        self._iov_len = self._iov["iov_len"]
+        self._st = np.zeros(batchio.ST_SIZE, dtype=np.int64)
+        self._buf = memoryview(self.rows.reshape(-1))
+        self.count = 0
+
+    def add(self, msg: can.Message) -> None:
+        """Queue ``msg`` (serialised now: the caller may pack its frame again at once)."""
+        if self.count == self.ROWS:
+            self.flush()
+        k = self.count
+        at = k * CANFD_MTU
+        data = msg.data
+        n = len(data)
+        buf = self._buf
+        if msg.is_fd:
+            FD_HEADER.pack_into(buf, at, msg.arbitration_id, n, CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0))
+            self._iov_len[k] = CANFD_MTU
+        else:
+            FD_HEADER.pack_into(buf, at, msg.arbitration_id, n, 0)
+            buf[at + DATA_OFFSET + n:at + CAN_MTU] = bytes(8 - n)
+            self._iov_len[k] = CAN_MTU
+        buf[at + DATA_OFFSET:at + DATA_OFFSET + n] = data
+        self.count = k + 1
+
+    def flush(self) -> None:
+        """:raises BusError: the socket refused a frame (naming the bus and the errno)."""
+        count, self.count = self.count, 0
+        if self._send_all(self._sock.fileno(), self._hdr_address, 0, count, self._st) < 0:
+            import os
+
+            from drivers.errors import BusError
+
+            e = int(self._st[ST_ERRNO_INDEX])
+            raise BusError(self.name, f"sendmmsg of {count} frames failed: [Errno {e}] {os.strerror(e)}")
 
 
 def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | None = None,
