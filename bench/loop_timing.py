@@ -176,19 +176,20 @@ def run_cell(config: Path, seconds: float, workdir: Path) -> dict:
         poller.start()
         cfg = load_config(config)
         t_start = time.monotonic()
-        client.call("home")
-        st = _wait_done(client, "homing", cfg.homing.timeout_s + 60)
-        if st["state"] != "ready":
-            raise SystemExit(f"homing ended in {st['state']}: {st['fault']}")
-        params = trajfile.to_run_params(trajfile.load_trajectory(str(ROOT / "examples" / "reference.yaml")))
+        from arrowd.server import RpcError
+
         runs = []
-        while time.monotonic() - t_start < seconds:
+        try:
+            client.call("home")
+            st = _wait_done(client, "homing", cfg.homing.timeout_s + 60)
+        except RpcError as exc:            # a fault before homing could start: reported below
+            st = {"state": "fault", "fault": str(exc)}
+        params = trajfile.to_run_params(trajfile.load_trajectory(str(ROOT / "examples" / "reference.yaml")))
+        while st["state"] == "ready" and time.monotonic() - t_start < seconds:
             rec = workdir / f"run{len(runs)}.npz"
             client.call("run", dict(params, record=str(rec)))
             st = _wait_done(client, "running", 60)
-            if st["state"] != "ready":
-                break
-            runs.append(rec)
+            runs.append(rec)                # a faulted run still leaves its recording
         for th in (listener, poller):
             th.stop.set()
         final = client.call("status")

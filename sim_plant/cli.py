@@ -80,6 +80,13 @@ def main(argv: list[str] | None = None) -> int:
 
         for w in apply_realtime_settings(cfg.plant.realtime_priority, list(cfg.plant.realtime_cpus), False):
             print(f"arrow-sim: {w}", file=sys.stderr)
+        # everything allocated so far (modules, the object dictionaries, numba) out of the
+        # collector's reach: a collection then walks only what the loop allocates (short-lived
+        # frames), not the whole heap (measured: SYNCs answered 9 ms late at a full collection)
+        import gc
+
+        gc.collect()
+        gc.freeze()
     mode = "lockstep" if args.lockstep else "real time"
     buses = ", ".join(f"{p.settings.interface}:{p.settings.channel}" for p in plant.ports)
     print(f"arrow-sim: {len(plant.drives)} drives on {buses}, {mode}", file=sys.stderr, flush=True)

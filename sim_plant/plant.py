@@ -264,6 +264,8 @@ class SimPlant:
 
     #: longest single wait of :meth:`run_forever`, s (how soon it sees ``stop``)
     STOP_POLL_S = 0.05
+    #: real time: the longest the dynamics may lag the wall clock between SYNCs, s
+    CATCH_UP_S = 0.002
 
     def _next_deadline(self, now: float) -> float:
         """Plant time of the drives' next timer (heartbeat due, master heartbeat timeout)."""
@@ -288,13 +290,17 @@ class SimPlant:
             if wall >= end or stopped():
                 return
             now = self.t
+            if not lockstep and now - self.dynamics.t > self.CATCH_UP_S:
+                self._advance(now)            # no SYNC for a while: the robot moves on regardless
             if now >= self._deadline:
                 if not lockstep:
                     self._advance(now)
                 self._tick(now)
                 self._deadline = self._next_deadline(now)
-            # lockstep: plant time stands still between SYNCs, so only the stop poll bounds the wait
-            wait = self.STOP_POLL_S if lockstep else min(self._deadline - now, self.STOP_POLL_S)
+            # lockstep: plant time stands still between SYNCs, so only the stop poll bounds the wait;
+            # real time: the dynamics never lag the clock by more than CATCH_UP_S (a first SYNC after
+            # a quiet bus would otherwise wait for a long catch-up before its TPDOs)
+            wait = self.STOP_POLL_S if lockstep else min(self._deadline - now, self.CATCH_UP_S)
             f = receive(0, min(wait, end - wall))
             if f is None:
                 continue
