@@ -137,7 +137,9 @@ class CanopenHardware(Hardware):
         self.request = DriveRequest.DISABLED
         self.feedback = fb = Feedback(n)
         raw = master.feedback                # overwritten in place by the master: shared, not copied
-        fb.position_m, fb.fresh, fb.home_switch = raw.position_m, raw.fresh, raw.home_switch
+        fb.position_m, fb.home_switch = raw.position_m, raw.home_switch
+        # fresh is copied: the SYNC at the end of the cycle clears the master's flags, and this
+        # cycle's stay valid until the next read
         self._controlword = np.zeros(n, dtype=np.uint16)
         self._events: deque = deque()
         self._closed = False
@@ -199,6 +201,7 @@ class CanopenHardware(Hardware):
         waiting at most ``timeout_s`` for the rest)."""
         raw = self.master.collect_feedback(time.monotonic() + timeout_s)
         fb = self.feedback
+        np.copyto(fb.fresh, raw.fresh)
         en, flt = fb.enabled, fb.faulted
         all_en, any_flt = True, False
         for i, s in enumerate(raw.statusword.tolist()):   # six ints: cheaper than numpy temporaries

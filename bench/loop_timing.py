@@ -199,10 +199,9 @@ def run_cell(config: Path, seconds: float, workdir: Path) -> dict:
             while not rec.exists() and time.monotonic() < deadline:
                 time.sleep(0.1)
             run = load_run(rec)
-            d, L = run.data, run.layout
-            compute.append(d[:, L["compute_us"]].ravel())
-            latency.append(d[:, L["latency_us"]].ravel())
-            rms.append(rms_j(d[:, L["qd"]], d[:, L["q"]]) * 1e3)
+            compute.append(np.ravel(run["compute_us"]))
+            latency.append(np.ravel(run["latency_us"]))
+            rms.append(rms_j(run["qd"], run["q"]) * 1e3)
         cyc = final["cycle"]
         result = {"rate_hz": cyc["rate_hz"], "cycles": cyc["cycles"], "overruns": cyc["overruns"],
                   "missed_feedback": cyc["missed_feedback"], "fault": final["fault"],

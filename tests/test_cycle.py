@@ -321,3 +321,26 @@ def test_velocity_estimate_divides_by_the_time_that_passed():
         a.update(q)
         v = a.update(q + 0.3e-4 * np.arange(6), periods=3)      # 3 periods of 0.05 m/s per joint index
         np.testing.assert_allclose(v, 0.05 * np.arange(6), rtol=1e-12)
+
+
+def test_a_missing_tpdo_is_bridged_by_the_velocity_not_read_as_a_stop():
+    """In motion, a drive whose TPDO does not come keeps moving in the cycle's eyes (last position
+    plus velocity times the period) instead of standing still for a cycle and then jumping."""
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    run_move(cyc, to=(0.3, 0.0, -0.30, 0.0), T=0.8)
+    for _ in range(int(0.4 / cyc.dt)):          # mid-move, at speed
+        cyc.step()
+    q, qdot = cyc.q.copy(), cyc.qdot.copy()
+    assert abs(qdot[2]) > 0.2
+    drive = hw.plant.drives[2]
+    sent = drive._send
+    drive._send = lambda msg: None if (msg.arbitration_id & 0x780) == 0x180 else sent(msg)   # TPDO lost
+    cyc.step()
+    drive._send = sent
+    assert not cyc.fb.fresh[2] and cyc.missed_feedback >= 1
+    assert cyc.q[2] == pytest.approx(q[2] + qdot[2] * cyc.dt, abs=1e-12)
+    assert cyc.qdot[2] == pytest.approx(qdot[2], rel=1e-9)
+    cyc.step()
+    assert cyc.fb.fresh[2], cyc.fb.fresh
+    assert abs(cyc.qdot[2] - qdot[2]) < 0.05 * abs(qdot[2]), (cyc.qdot[2], qdot[2])

@@ -184,10 +184,19 @@ class Cycle:
         self.cycles += 1
         if overran:
             self.overruns += 1
-        if not fb.all_fresh:
-            self.missed_feedback += int(self.n - np.count_nonzero(fb.fresh))
-        np.add(fb.position_m, self.offsets, out=self.q)
-        np.copyto(self.qdot, self.velocity.update(self.q, 1 + overran))
+        periods = 1 + overran
+        if fb.all_fresh:
+            np.add(fb.position_m, self.offsets, out=self.q)
+        else:
+            # a drive's TPDO did not come: its position is the last one, not a measurement of now;
+            # bridge it by the velocity estimate (a stale value would read as a stop, then a jump:
+            # a force spike of Kd times the speed), counted, and N in a row is a fault
+            stale = ~fb.fresh
+            self.missed_feedback += int(np.count_nonzero(stale))
+            q_bridged = self.q + self.qdot * (self.dt * periods)
+            np.add(fb.position_m, self.offsets, out=self.q)
+            np.copyto(self.q, q_bridged, where=stale)
+        np.copyto(self.qdot, self.velocity.update(self.q, periods))
         return fb
 
     def _check_faults(self, fb, overran: bool) -> Fault | None:
