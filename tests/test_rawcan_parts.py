@@ -156,3 +156,29 @@ def test_homing_method_must_home_on_the_current_position():
     with pytest.raises(ValueError, match="method 35 or 37, got 1"):
         w.home_on_current_position([0.0], None, 1, 1.0)
     assert writes == []
+
+
+def test_a_heartbeat_waiting_behind_the_tpdos_is_not_lost():
+    """The cycle reads only until its TPDOs are in; a heartbeat queued behind them must be seen
+    before a deadline counts (at start-up the first cycle's TPDOs come before the heartbeats)."""
+    import can
+
+    from drivers.master import Master
+
+    net = network(2)
+    clock = Clock()
+    master_bus = can.Bus(interface="virtual", channel=net.buses[0].channel)
+    drive_bus = can.Bus(interface="virtual", channel=net.buses[0].channel)
+    m = Master(net, buses={"can0": master_bus}, clock=clock)
+    try:
+        m.events.arm()
+        clock.t = 0.1
+        for node in (1, 2):                     # both drives' heartbeats, not read yet
+            drive_bus.send(can.Message(arbitration_id=0x700 + node, data=b"\x05", is_extended_id=False))
+        clock.t = 0.2                           # past the 150 ms timeout from the arming
+        assert [e.kind for e in m.poll_events()] == []
+        clock.t = 0.4                           # now they really are silent
+        assert [e.kind for e in m.poll_events()] == ["heartbeat_lost", "heartbeat_lost"]
+    finally:
+        m.close()
+        drive_bus.shutdown()
