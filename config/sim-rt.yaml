@@ -16,7 +16,13 @@ loop:
   lock_memory: true
   idle_latency_us: 0            # idle CPUs poll instead of halting the vCPU (a halted vCPU wakes slowly)
   spin_us: 60                   # sleep until 60 us before each deadline, then spin
-  feedback_timeout_us: 80       # the TPDOs answer the SYNC sent a period ago: wait this long for late ones
+  feedback_timeout_us: 20       # the TPDOs answer the SYNC sent a period ago; a later one is bridged
+                                # by the velocity estimate (counted as missed), not waited for
+
+safety:
+  # udp_can on this VM's loopback stalls about 1 ms every 50 ms (README, Performance): five cycles
+  # of bridged feedback are not yet a lost drive; ten are
+  feedback_missing_cycles: 10
 
 plant:
   realtime: {cpus: [0], priority: 70}   # arrow-sim --realtime: where and how it runs
