@@ -66,7 +66,8 @@ class BusLoad:
 
     @property
     def limited(self) -> bool:
-        """False for a virtual bus: no wire, the numbers are what a real bus would carry."""
+        """False for a bus with no wire (``virtual``, ``udp_can``): the numbers are what a real
+        bus would carry."""
         return self.bus.has_wire
 
     @property
@@ -125,7 +126,7 @@ def load_table(loads: list[BusLoad]) -> str:
                 else f"{b.bus.bitrate / 1e6:g} Mbit/s")
         load = f"{100 * b.load:.0f}-{100 * b.load_worst:.0f} % @ {b.rate_hz:g} Hz"
         if not b.limited:
-            load += " (virtual: no wire)"
+            load += f" ({b.bus.interface}: no wire)"
         rows.append((b.bus.name, f"{b.bus.interface}:{b.bus.channel}", rate, str(len(b.drives)),
                      f"{b.frames_per_cycle:g}",
                      f"{1e6 * b.cycle_time_s:.0f}-{1e6 * b.cycle_time_worst_s:.0f}",

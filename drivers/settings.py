@@ -32,6 +32,10 @@ def object_size(index: int) -> int:
     return struct.calcsize("<" + PDO_OBJECTS[index][0])
 
 
+#: interfaces with no wire (no bit-rate limit; the bus load is what a real bus would carry)
+WIRELESS_INTERFACES = ("virtual", "udp_can")
+
+
 @dataclass(frozen=True)
 class BusSettings:
     name: str                       #: the name drives refer to
@@ -44,8 +48,9 @@ class BusSettings:
 
     @property
     def has_wire(self) -> bool:
-        """False for python-can's ``virtual`` interface: no wire, no bit-rate limit."""
-        return self.interface != "virtual"
+        """False for the interfaces with no wire and no bit-rate limit: python-can's ``virtual``
+        and ``udp_can`` (frames as datagrams on loopback)."""
+        return self.interface not in WIRELESS_INTERFACES
 
 
 @dataclass(frozen=True)

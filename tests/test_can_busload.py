@@ -54,3 +54,16 @@ def test_check_shipped_configs(name, rc):
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == rc, r.stderr
     assert "frames/cycle" in r.stdout
+
+
+def test_udp_can_has_no_wire_and_is_never_refused():
+    """udp_can carries frames as datagrams on loopback: its load is shown, not enforced."""
+    from arrowd.config import load_config
+    from arrowd.config.bus import network_settings
+    from drivers.busload import network_load
+
+    from conftest import ROOT
+
+    loads = network_load(network_settings(load_config(ROOT / "config" / "sim-rt.yaml")))
+    (b,) = loads
+    assert b.load_worst > 1.0 and not b.limited and not b.over
