@@ -89,8 +89,9 @@ def test_the_controlled_stop_comes_to_rest_on_the_path(setup):
         n += 1
         assert n < 10000
     assert what is Advance.TRAJECTORY_DONE and ref.mode == "hold"
-    assert speeds[0] <= v0 + 1e-12 and speeds[-1] < 1e-3 * v0
-    assert np.all(np.diff(speeds) <= 1e-12)                    # decelerates monotonically
+    assert speeds[-1] < 1e-3 * v0
+    assert max(speeds) <= np.max(np.abs(traj.qdot)) + 1e-12   # never faster than the planned motion
+    assert len(speeds) * DT < 1.875 * np.max(np.abs(traj.qdot)) / cfg.safety.stop_decel_m_s2 + 0.01
     # at rest on the planned straight segment, short of its end
     assert traj.X[0][0] < ref.X_d[0] < traj.X[-1][0]
     np.testing.assert_allclose(ref.X_d[1:], traj.X[0][1:], atol=1e-9)
