@@ -344,3 +344,18 @@ def test_a_missing_tpdo_is_bridged_by_the_velocity_not_read_as_a_stop():
     cyc.step()
     assert cyc.fb.fresh[2], cyc.fb.fresh
     assert abs(cyc.qdot[2] - qdot[2]) < 0.05 * abs(qdot[2]), (cyc.qdot[2], qdot[2])
+
+
+def test_homing_again_from_ready_does_not_slam_the_drives():
+    """The offsets are zeroed when homing starts; the q of that cycle was built with them and must
+    not reach the homing controller as a 30 mm error (it did: +-600 N, a following error)."""
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)
+    assert np.max(np.abs(cyc.offsets)) > 1e-3            # the plant's random encoder offsets
+    cyc.submit("home")
+    peak = 0.0
+    for _ in range(200):
+        cyc.step()
+        peak = max(peak, float(np.max(np.abs(cyc.force))))
+    assert cyc.state == "homing" and cyc.fault is None
+    assert peak < 200.0, peak                            # holding the robot: ~100 N, not 600 N
