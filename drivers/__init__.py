@@ -6,11 +6,12 @@ Public API::
     master = Master(net, pump=None, clock=None)   # opens the buses
     master.start()                                # boot, SDO configuration (read back), NMT start
     master.enable()                               # 402 state machine to OPERATION ENABLED
-    # the cycle:
-    master.send_sync(); master.send_commands(cw, force_n); fb = master.collect_feedback(deadline_s)
-    events = master.poll_events()
+    # the cycle (the answer to a SYNC is collected in the next cycle):
+    fb = master.collect_feedback(deadline_s); events = master.poll_events()
+    master.send_commands(cw, force_n); master.send_sync()
 
-Parts: drivers.cyclic (the cyclic codec on raw SocketCAN frames or python-can), drivers.events,
+Parts: drivers.cyclic (the cyclic codec on raw SocketCAN frames or python-can; drivers.batchio, its
+compiled sendmmsg/recvmmsg path), drivers.events,
 drivers.configuration, drivers.statewalk; drivers.canframe (SocketCAN's frame layout) and
 drivers.udpcan (the ``udp_can`` python-can interface: SocketCAN frames over loopback multicast).
 

@@ -14,7 +14,9 @@ In the cycle (non-blocking, no SDO, no thread): :meth:`send_sync`, :meth:`send_c
 The cyclic path per bus: when python-can's bus has a raw socket (``socketcan``: its ``socket``;
 ``udp_can``: :meth:`drivers.udpcan.UdpCanBus.raw_frame_sockets`) and the bus is not recorded, the
 codec sends and receives SocketCAN structs on that socket with kernel filters set to the COB-IDs
-of this master's drives (:class:`drivers.cyclic.RawFramePort`); otherwise (``virtual``, recorded
+of this master's drives (:class:`drivers.cyclic.RawFramePort`), batched: every RPDO of a bus in
+one ``sendmmsg``, every queued frame in one ``recvmmsg``, packed and decoded by the numba kernels
+of :mod:`drivers.batchio`; otherwise (``virtual``, recorded
 buses, other interfaces) it goes through python-can ``send``/``recv``
 (:class:`drivers.cyclic.PythonCanFramePort`).  Everything else (NMT, SDO requests, recording) is
 python-can on the same bus object.  Why not canopen's PDO classes: canopen delivers PDOs through
@@ -24,7 +26,8 @@ protocol (:mod:`drivers.sdo`), its abort-code and EMCY tables.
 
 Lockstep: ``pump`` (a callable, e.g. a soft plant's ``process_pending``) is called whenever the
 master waits outside the cycle, so a plant in the same thread can answer. In the cycle the caller
-runs the plant between the sends and :meth:`collect_feedback`.
+runs the plant between the sends and :meth:`collect_feedback` (arrowd sends the RPDOs and then the
+SYNC at the end of its cycle, and collects the answer at the start of the next).
 
 Units: SI at the interface (m, N, s); counts and per mille of rated force only inside.
 """
