@@ -12,19 +12,18 @@ next cycle's :meth:`~CanopenHardware.read` finds the TPDOs already in (docs/CONV
 period from measurement to force).  The cycle never waits for the bus's round trip.
 
 With ``loop.soft_plant: in_process`` the simulated robot (``sim_plant.plant.SimPlant``) runs in the
-same thread, on the far end of the same virtual buses: in lockstep the cycle lets it handle its
-pending frames between the SYNC and the feedback (ARCHITECTURE.md "Two clocks"), so every frame still
-crosses the bus and the run is deterministic.
+same thread, at the far end of the bus: in lockstep the cycle lets it handle its pending frames
+before it reads the feedback, so every frame still crosses the bus and the run is deterministic.
+A configured ``virtual`` bus becomes the two ends of a :func:`drivers.pairbus.bus_pair` (SocketCAN
+frames on an AF_UNIX socket pair: the master's raw, batched path, as on a cell); a ``udp_can`` bus
+is opened by each side.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import time
 from collections import deque
-
-from can.interfaces.virtual import VirtualBus
 
 import numpy as np
 
@@ -36,62 +35,15 @@ from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, Sta
 log = logging.getLogger(__name__)
 
 
-class LockstepVirtualBus(VirtualBus):
-    """python-can's ``virtual`` bus with a faster path for the lockstep soft plant.
-
-    It joins the same channel as any other ``virtual`` bus of that name (frames go both ways, each
-    receiver gets its own copy, as with ``VirtualBus``).  Two shortcuts:
-    ``recv`` takes a waiting frame straight from the receive queue's deque (an unbounded
-    ``queue.Queue``: no sender ever waits for room, and this bus is its only consumer), falling back
-    to ``VirtualBus.recv`` when the queue is empty; ``send`` calls the frame's ``__deepcopy__``
-    directly (``drivers.master.CopyableMessage`` makes that cheap).  About 2 us less per frame
-    each way; 19 frames per cycle.  Python-can's trace-level "Received" log line is skipped on the
-    fast path.
-    """
-
-    def recv(self, timeout: float | None = None):
-        dq = self.queue.queue
-        while dq:
-            self._check_if_open()
-            msg = dq.popleft()
-            if self._matches_filters(msg):
-                return msg
-        return super().recv(timeout)
-
-    def send(self, msg, timeout: float | None = None) -> None:
-        self._check_if_open()
-        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
-        all_sent = True
-        own = self.queue
-        for bus_queue in self.channel:
-            if bus_queue is own and not self.receive_own_messages:
-                continue
-            c = msg.__deepcopy__({})
-            c.timestamp = timestamp
-            c.channel = self.channel_id
-            c.is_rx = bus_queue is not own
-            try:
-                bus_queue.put(c, True, timeout)
-            except queue.Full:
-                all_sent = False
-        if not all_sent:
-            from can import CanOperationError
-
-            raise CanOperationError("Could not send message to one or more recipients")
-
-
 def _lockstep_buses(net) -> tuple[dict, dict]:
-    """(master's, plant's) :class:`LockstepVirtualBus` per bus name, on the configured channels."""
+    """(master's, plant's) bus per bus name: the two ends of a :func:`drivers.pairbus.bus_pair`
+    (SocketCAN frames on an AF_UNIX socket pair: the master's raw, batched path and the plant's)."""
+    from drivers.pairbus import bus_pair
+
     master, plant = {}, {}
-    try:
-        for b in net.buses:
-            if net.drives_on(b.name):
-                master[b.name] = LockstepVirtualBus(channel=b.channel)
-                plant[b.name] = LockstepVirtualBus(channel=b.channel)
-    except BaseException:
-        for bus in list(master.values()) + list(plant.values()):
-            bus.shutdown()
-        raise
+    for b in net.buses:
+        if net.drives_on(b.name):
+            master[b.name], plant[b.name] = bus_pair(b.channel, fd=True)
     return master, plant
 
 def _controlword_table(target: State | None) -> tuple[int, ...]:

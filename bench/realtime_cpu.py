@@ -11,7 +11,7 @@ counted, not made up).  Measured over the
   python-can's ``udp_multicast``, both inside a private network namespace (``sim_plant.netns``;
   multicast never leaves it); the plant's CPU is read from ``/proc/<pid>/stat``.
 - ``--mode thread``: ``SimPlant.run_forever`` in a thread of this process on python-can
-  ``virtual`` buses (``--bus lockstep``: ``arrowd.canopen_hw.LockstepVirtualBus``); its CPU is
+  ``virtual`` buses (``--bus lockstep``: the in-process pair of ``drivers.pairbus``); its CPU is
   read from ``/proc/self/task/<tid>/stat`` (the GIL is shared with the master thread).
 
     bench/realtime_cpu.py [--mode netns|thread] [--bus virtual|lockstep] [--seconds S] [--config FILE]
@@ -137,11 +137,12 @@ def in_thread(args) -> dict:
     ch = "realtime-cpu"
     net = network_settings(cfg)
     net = replace(net, buses=tuple(replace(b, interface="virtual", channel=ch) for b in net.buses))
-    if args.bus == "lockstep":                 # arrowd's VirtualBus with the cheaper send and receive
-        from arrowd.canopen_hw import LockstepVirtualBus
+    if args.bus == "lockstep":                 # the in-process lockstep pair (raw SocketCAN frames)
+        from drivers.pairbus import bus_pair
 
-        pbus = {b.name: LockstepVirtualBus(channel=ch) for b in net.buses}
-        mbus = {b.name: LockstepVirtualBus(channel=ch) for b in net.buses}
+        pairs = {b.name: bus_pair(ch) for b in net.buses}
+        mbus = {name: ends[0] for name, ends in pairs.items()}
+        pbus = {name: ends[1] for name, ends in pairs.items()}
     else:
         pbus = {b.name: can.Bus(interface="virtual", channel=ch) for b in net.buses}
         mbus = None
@@ -172,7 +173,7 @@ def main(argv=None) -> int:
     p.add_argument("--mode", choices=("netns", "thread"), default="netns")
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--bus", choices=("virtual", "lockstep"), default="virtual",
-                   help="--mode thread: python-can's VirtualBus or arrowd's LockstepVirtualBus")
+                   help="--mode thread: python-can's VirtualBus or the in-process pair (drivers.pairbus)")
     p.add_argument("--config", default=str(ROOT / "config" / "arrow.yaml"))
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)

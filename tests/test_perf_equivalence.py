@@ -66,33 +66,31 @@ def test_copyable_message_deep_copy_is_an_independent_equal_frame():
     assert c.data[0] == 0x27                       # its own buffer
 
 
-def test_lockstep_virtual_bus_talks_to_plain_virtual_buses():
+def test_a_pair_bus_carries_socketcan_frames_to_the_other_end_only():
     import can
 
-    from arrowd.canopen_hw import LockstepVirtualBus
-    from drivers.master import CopyableMessage
+    from drivers.canframe import CAN_MTU, CANFD_MTU, exact_filters, filter_bytes
+    from drivers.pairbus import bus_pair
 
-    fast = LockstepVirtualBus(channel="perf-eq")
-    plain = can.Bus(interface="virtual", channel="perf-eq")
-    other = can.Bus(interface="virtual", channel="perf-eq")
+    a, b = bus_pair("perf-eq")
     try:
-        msg = CopyableMessage(arbitration_id=0x201, data=bytearray(b"\x0f\x00\x10\x00"), is_extended_id=False)
-        fast.send(msg)
-        msg.data[0] = 0                              # packed in place after sending
-        got = [plain.recv(0.1), other.recv(0.1)]
-        assert all(g is not None and g.arbitration_id == 0x201 and bytes(g.data) == b"\x0f\x00\x10\x00"
-                   for g in got)
-        assert got[0] is not got[1] and fast.recv(0.0) is None          # no own echo
-        plain.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
-        back = fast.recv(0.1)
-        assert back is not None and back.arbitration_id == 0x181 and back.is_rx
-        fast.set_filters([{"can_id": 0x700, "can_mask": 0x780}])
-        plain.send(can.Message(arbitration_id=0x181, data=b"\x02", is_extended_id=False))
-        plain.send(can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False))
-        assert fast.recv(0.1).arbitration_id == 0x701                  # filtered like VirtualBus
+        a.send(can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10\x00", is_extended_id=False))
+        got = b.recv(0.1)
+        assert got.arbitration_id == 0x201 and bytes(got.data) == b"\x0f\x00\x10\x00" and not got.is_fd
+        assert a.recv(0.0) is None                                       # no own echo
+        b.send(can.Message(arbitration_id=0x181, data=bytes(10), is_fd=True, is_extended_id=False))
+        tx, rx = b.raw_frame_sockets()
+        buf = bytearray(CANFD_MTU)
+        assert a.socket.recv_into(buf) == CANFD_MTU                      # the struct canfd_frame itself
+        assert int.from_bytes(buf[:4], "little") == 0x181 and buf[4] == 10
+        a.set_can_filter_bytes(filter_bytes(exact_filters([0x701])))
+        b.send(can.Message(arbitration_id=0x182, data=b"\x02", is_extended_id=False))
+        b.send(can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False))
+        assert a.recv(0.1).arbitration_id == 0x701                       # filtered
+        tx.send(bytes(CAN_MTU))                                          # raw classic frame, id 0
     finally:
-        for b in (fast, plain, other):
-            b.shutdown()
+        for bus in (a, b):
+            bus.shutdown()
 
 
 def _can_hold_run(fast_bus: bool, cycles: int = 400):

@@ -1,0 +1,99 @@
+"""A point-to-point CAN bus inside one process: the two ends of an AF_UNIX datagram socket pair.
+
+:func:`bus_pair` returns two python-can buses; a frame sent on one is received by the other (never
+by itself), one datagram per frame in SocketCAN's own layout (``struct can_frame`` 16 bytes,
+``struct canfd_frame`` 72 bytes, :mod:`drivers.canframe`), so the cycle's raw, batched path
+(:mod:`drivers.cyclic`, :mod:`drivers.batchio`) and the soft plant's use the socket directly, as on
+a SocketCAN or ``udp_can`` socket.  It is what the in-process lockstep soft plant runs on: no
+network stack and no softirq between the two ends (an AF_UNIX datagram is in the peer's queue when
+``send`` returns), so a lockstep run is deterministic and cheaper per frame than python-can's
+``virtual`` bus.  Two ends only: a third listener (a spy) needs a ``virtual`` or ``udp_can`` bus.
+
+Filters: ``can_filters`` and :meth:`PairBus.set_can_filter_bytes` are applied in user space (the
+codec's tables drop frames of other COB-IDs anyway); there is no kernel filter on this socket.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+
+import can
+from can import BusABC, CanProtocol
+
+from drivers.canframe import CANFD_MTU, filter_pairs, pack_message, parse_filter_bytes, passes, unpack_message
+
+#: socket buffer of each end, bytes (a lockstep cycle queues a few dozen frames at most)
+BUFFER_BYTES = 1 << 20
+
+
+class PairBus(BusABC):
+    """One end of a :func:`bus_pair`.  ``fd``: send and receive CAN FD frames."""
+
+    def __init__(self, sock: socket.socket, channel: str = "pair", fd: bool = True, **kwargs):
+        self.socket = sock
+        self.fd = fd
+        self.channel = channel
+        self.channel_info = f"pair bus {channel!r}"
+        self._rx_buf = bytearray(CANFD_MTU)
+        self._pairs: list[tuple[int, int]] | None = None
+        self._protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        super().__init__(channel=channel, **kwargs)
+
+    def raw_frame_sockets(self) -> tuple[socket.socket, socket.socket]:
+        """(send, receive) sockets: ``send(frame)`` / ``recv_into(buf)`` of raw SocketCAN frames."""
+        return self.socket, self.socket
+
+    def set_can_filter_bytes(self, data: bytes) -> None:
+        """CAN_RAW_FILTER semantics (a ``struct can_filter`` array), applied to :meth:`recv`."""
+        self._pairs = parse_filter_bytes(data)
+
+    def _apply_filters(self, filters) -> None:
+        self._pairs = filter_pairs(filters) or None
+
+    def _recv_internal(self, timeout: float | None):
+        sock, buf = self.socket, self._rx_buf
+        while True:
+            try:
+                n = sock.recv_into(buf, CANFD_MTU, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                if timeout is not None and timeout <= 0.0:
+                    return None, True
+                try:
+                    if not select.select([sock], [], [], timeout)[0]:
+                        return None, True
+                except (OSError, ValueError) as exc:
+                    raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+                continue
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+            msg = unpack_message(buf, n, channel=self.channel)
+            if msg.is_fd and not self.fd:
+                continue
+            if self._pairs is not None and not passes(self._pairs, int.from_bytes(buf[:4], "little")):
+                continue
+            return msg, True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd and not self.fd:
+            raise can.CanOperationError(f"{self.channel_info}: a CAN FD frame on a bus opened without fd")
+        try:
+            self.socket.send(pack_message(msg), socket.MSG_DONTWAIT)
+        except (OSError, ValueError) as exc:
+            raise can.CanOperationError(f"{self.channel_info}: send failed: {exc}") from exc
+
+    def fileno(self) -> int:
+        return self.socket.fileno()
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.socket.close()
+
+
+def bus_pair(channel: str = "pair", fd: bool = True) -> tuple[PairBus, PairBus]:
+    """Two connected ends: what one sends, the other receives."""
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    for s in (a, b):
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, BUFFER_BYTES)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, BUFFER_BYTES)
+    return PairBus(a, channel, fd), PairBus(b, channel, fd)
