@@ -93,6 +93,8 @@ class CanopenHardware(Hardware):
         # fresh is copied: the SYNC at the end of the cycle clears the master's flags, and this
         # cycle's stay valid until the next read
         self._controlword = np.zeros(n, dtype=np.uint16)
+        self._sws: list[int] = []            #: the statuswords of the last read (a list: compared whole)
+        self._cw_request = self._cw_sws = None  # what the controlwords were last computed from
         self._events: deque = deque()
         self._closed = False
 
@@ -154,29 +156,34 @@ class CanopenHardware(Hardware):
         raw = self.master.collect_feedback(time.monotonic() + timeout_s)
         fb = self.feedback
         np.copyto(fb.fresh, raw.fresh)
-        en, flt = fb.enabled, fb.faulted
-        all_en, any_flt = True, False
-        for i, s in enumerate(raw.statusword.tolist()):   # six ints: cheaper than numpy temporaries
-            e = s & SW_ENABLED_MASK == SW_ENABLED
-            f = s & SW_FAULT_MASK == SW_FAULT
-            en[i] = e
-            flt[i] = f
-            all_en &= e
-            any_flt |= f
-        fb.all_enabled = all_en
-        fb.any_faulted = any_flt
+        sws = raw.statusword.tolist()
+        if sws != self._sws:                         # the flags change only with a statusword
+            self._sws = sws
+            en, flt = fb.enabled, fb.faulted
+            all_en, any_flt = True, False
+            for i, s in enumerate(sws):                # six ints: cheaper than numpy temporaries
+                e = s & SW_ENABLED_MASK == SW_ENABLED
+                f = s & SW_FAULT_MASK == SW_FAULT
+                en[i] = e
+                flt[i] = f
+                all_en &= e
+                any_flt |= f
+            fb.all_enabled = all_en
+            fb.any_faulted = any_flt
         fb.all_fresh = bool(fb.fresh.all())
         return fb
 
     def write(self, force_n) -> None:
-        table = CONTROLWORDS[self.request]
+        req = self.request
+        if req is not self._cw_request or self._sws is not self._cw_sws:   # else the same words
+            table = CONTROLWORDS[req]
+            cw = self._controlword
+            for i, s in enumerate(self._sws):
+                cw[i] = table[s & 0x7F]
+            if req is DriveRequest.FAULT_RESET and not self.feedback.any_faulted:
+                self.request = DriveRequest.DISABLED
+            self._cw_request, self._cw_sws = req, self._sws
         cw = self._controlword
-        faulted = False
-        for i, s in enumerate(self.master.feedback.statusword.tolist()):
-            cw[i] = table[s & 0x7F]
-            faulted |= s & SW_FAULT_MASK == SW_FAULT
-        if self.request is DriveRequest.FAULT_RESET and not faulted:
-            self.request = DriveRequest.DISABLED
         self.master.send_commands(cw, force_n)
         self.master.send_sync()
 

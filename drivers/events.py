@@ -72,6 +72,8 @@ class DriveEvents:
         self._hb_timeout = [d.heartbeat_timeout_ms * 1e-3 for d in drives]
         self._hb_deadline = [float("inf")] * n
         self._hb_lost = [False] * n
+        #: the earliest heartbeat deadline of a drive not yet lost (one comparison per cycle)
+        self._watch_until = float("inf")
         self.nmt_state = ["UNKNOWN"] * n
         self.booted = [False] * n
         self.started = False
@@ -100,6 +102,7 @@ class DriveEvents:
             self._hb_deadline[i] = now + self._hb_timeout[i]
             self._hb_lost[i] = False
             self.nmt_state[i] = "OPERATIONAL"
+        self._rewatch()
         self._hb_next = now
         self.started = True
 
@@ -121,6 +124,7 @@ class DriveEvents:
                                            data=bytes(data)))
         if self._hb_lost[i]:
             self._hb_lost[i] = False
+        self._rewatch()
         self.nmt_state[i] = name
 
     def on_emcy(self, i: int, data) -> None:
@@ -133,19 +137,17 @@ class DriveEvents:
                                        f"({emcy_meaning(code, register)})",
                                        code=code, register=register, data=raw[3:8]))
 
+    def _rewatch(self) -> None:
+        self._watch_until = min((d for d, lost in zip(self._hb_deadline, self._hb_lost) if not lost),
+                                default=float("inf"))
+
     def overdue(self) -> bool:
         """A drive's heartbeat deadline has passed (its heartbeat may still be waiting on the bus)."""
-        if not self.started:
-            return False
-        now = self.clock()
-        for deadline, lost in zip(self._hb_deadline, self._hb_lost):
-            if now > deadline and not lost:
-                return True
-        return False
+        return self.started and self.clock() > self._watch_until
 
     def poll(self) -> Sequence[DriveEvent]:
         """Heartbeat timeouts and EMCYs since the last call (an empty tuple in the common case)."""
-        if self.started:
+        if self.started and self.clock() > self._watch_until:
             now = self.clock()
             for i in range(self.n):
                 if now > self._hb_deadline[i] and not self._hb_lost[i]:
@@ -156,6 +158,7 @@ class DriveEvents:
                         f"drive {d.name} (node {d.node_id}): no heartbeat for "
                         f"{now - self._hb_deadline[i] + self._hb_timeout[i]:.3f} s "
                         f"(timeout {self._hb_timeout[i]:.3f} s)"))
+            self._rewatch()
         if not self._events:
             return self._NO_EVENTS
         events, self._events = self._events, []
