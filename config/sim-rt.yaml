@@ -20,7 +20,7 @@ loop:
                                 # by the velocity estimate (counted as missed), not waited for
 
 safety:
-  # on this VM a sleeping process wakes about 1 ms late every 50 ms (README, Performance): five cycles
+  # on this VM the receiving side gets nothing for about 1 ms every 50 ms (README, Performance): five cycles
   # of bridged feedback are not yet a lost drive; ten are
   feedback_missing_cycles: 10
 
