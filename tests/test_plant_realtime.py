@@ -31,13 +31,20 @@ def test_a_sync_steps_the_dynamics_to_its_time_in_whole_periods():
         assert round(dyn.t / dyn.dt) == 52 and plant.syncs == 1
         tpdo = [m for m in sent if m.arbitration_id == 0x181][-1]
         sw, pos = struct.unpack("<Hi", tpdo.data)
-        assert pos == round(dyn.measured_positions()[0] * 1e7)       # sampled after stepping
-        plant._frame(0, 0x080, b"", 0.01051)             # 0.02 ms later: still period 52
-        assert round(dyn.t / dyn.dt) == 52
+        assert pos == round(dyn.measured_positions()[0] * 1e7)       # sampled after catching up
+        # the TPDOs went out first; the period after this SYNC is integrated next, with the forces
+        # latched at it (run_forever and process_pending step what is due)
+        assert plant._steps_due == 1
+        plant._step(plant._steps_due)
+        plant._steps_due = 0
+        assert round(dyn.t / dyn.dt) == 53
+        plant._frame(0, 0x080, b"", 0.01051)             # 0.02 ms later: ahead of the clock, no step
+        assert round(dyn.t / dyn.dt) == 53
+        plant._steps_due = 0
         # an RPDO is latched at the next SYNC, which applies it after stepping with the old force
         plant._frame(0, 0x201, struct.pack("<Hh", 0x06, 0), 0.0106)
         assert plant.drives[0].controlword == 0
-        plant._frame(0, 0x080, b"", 0.0108)
+        plant._frame(0, 0x080, b"", 0.0108)             # 54 periods: one caught up
         assert round(dyn.t / dyn.dt) == 54 and plant.drives[0].controlword == 0x06
 
 
