@@ -29,6 +29,7 @@ The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_p
 from __future__ import annotations
 
 import math
+import socket
 import threading
 import time
 from typing import Any
@@ -37,7 +38,7 @@ import can
 import numpy as np
 
 from drivers.bus import CanPort
-from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER
+from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER, HEADER
 from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
@@ -46,6 +47,8 @@ from sim_plant.drives import SimDrive
 from sim_plant.dynamics import PlantDiverged, diverged
 
 __all__ = ["PlantDiverged", "SimPlant", "plant_from_config"]
+
+_DONTWAIT = socket.MSG_DONTWAIT
 
 
 class SimPlant:
@@ -229,12 +232,27 @@ class SimPlant:
             self._step(n)
 
     def _drain(self, now: float) -> None:
+        """Handle every frame waiting on every port; the answers go out together at the end."""
+        react = self._react
         for k in range(len(self.ports)):
+            raw = self._raw[k]
+            if raw is not None:                  # the raw socket read directly (the lockstep pair)
+                recv_into, buf = raw._recv_into, raw.rx_buf
+                while True:
+                    try:
+                        n = recv_into(buf, CANFD_MTU, _DONTWAIT)
+                    except BlockingIOError:
+                        break
+                    cid, length = HEADER.unpack_from(buf)
+                    react(k, cid, bytes(buf[DATA_OFFSET:DATA_OFFSET + (length if n >= CAN_MTU else 0)]), now)
+                continue
             while True:
                 f = self._receive(k, 0.0)
                 if f is None:
                     break
-                self._frame(k, f[0], f[1], now)
+                react(k, f[0], f[1], now)
+        if self._any_raw:
+            self._flush()
 
     def _tick(self, now: float) -> None:
         for d in self.drives:
