@@ -2,7 +2,8 @@
 """Where the time of one in-process lockstep CAN cycle goes.
 
 Builds the daemon's cycle as the tests and ``make demo`` do (``config/sim.yaml``: lockstep pacing,
-the soft plant in process on a python-can ``virtual`` bus, ``arrowd.canopen_hw.CanopenHardware``),
+the soft plant in process on the lockstep pair of ``drivers.pairbus`` that a configured ``virtual``
+bus becomes, ``arrowd.canopen_hw.CanopenHardware``),
 homes, then runs the first seconds of PAPER.md's reference trajectory
 (``arrowd.trajectory.reference_trajectory``) under extended L1.
 
@@ -13,7 +14,7 @@ Two passes over the same scenario (same seed, same cycles):
    rest of ``SimPlant.process_pending``: frame dispatch, 402 logic, TPDO packing), master
    (``send_sync``, ``collect_feedback``, ``send_commands``, ``poll_events``), controller
    (``step`` of the active controller and the velocity estimator), safety (``SafetyMonitor``), status
-   and telemetry (``Cycle._publish``), and the rest of ``Cycle.step`` (bookkeeping: reference,
+   and telemetry (``Publisher.publish``), and the rest of ``Cycle.step`` (bookkeeping: reference,
    state machine, controlwords).  Medians and means per cycle, in us.  Replies and events are
    drained every ``loop.command_every`` cycles, outside the timing, as the cycle process does.
 2. **cProfile**: the same run under cProfile, the top functions by own time (cProfile's own

@@ -1,5 +1,6 @@
 # The built-in soft plant: the reference robot of arrow.yaml, simulated in the cycle process and
-# stepped in lockstep (one period per SYNC), on a python-can virtual bus.
+# stepped in lockstep (one period per SYNC), on the in-process pair bus a `virtual` bus becomes
+# (drivers.pairbus: SocketCAN frames on an AF_UNIX socket pair, the cycle's raw path).
 include: arrow.yaml
 
 loop:
