@@ -21,7 +21,7 @@ from arrowd.errors import TrajectoryError
 from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.shared import StatusBlock
 from arrowd.states import BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, FaultKind, motion_refusal
-from arrowd.server import (Failed, FaultActive, InvalidParams, RpcError, Server, StateRefused,
+from arrowd.server import (Failed, FaultActive, InvalidParams, Server, StateRefused,
                            TrajectoryRefused)
 from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter
 

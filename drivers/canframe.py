@@ -15,6 +15,8 @@ hence ``=`` in the structs below (little-endian on x86 and arm64).
 
 from __future__ import annotations
 
+import select
+import socket
 import struct
 from typing import Iterable, Sequence
 
@@ -148,3 +150,22 @@ def passes(pairs: Sequence[tuple[int, int]], can_id: int) -> bool:
     if not pairs:
         return True
     return any((can_id & m) == (i & m) for i, m in pairs)
+
+
+def recv_datagram(sock: socket.socket, buf, timeout: float | None) -> int | None:
+    """One datagram (a frame) into ``buf``: its size in bytes, or None when none comes within
+    ``timeout`` seconds (None: wait as long as it takes; 0 or less: do not wait).
+
+    :raises OSError, ValueError: the socket failed (the caller names its bus).
+    """
+    try:
+        return sock.recv_into(buf, len(buf), socket.MSG_DONTWAIT)
+    except BlockingIOError:
+        if timeout is not None and timeout <= 0.0:
+            return None
+    if not select.select((sock,), (), (), timeout)[0]:
+        return None
+    try:
+        return sock.recv_into(buf, len(buf), socket.MSG_DONTWAIT)
+    except BlockingIOError:
+        return None

@@ -33,7 +33,6 @@ and is never decoded as a TPDO (error frames are counted in :attr:`CyclicCodec.e
 
 from __future__ import annotations
 
-import select
 import socket
 import struct
 import time
@@ -47,7 +46,7 @@ from drivers.bus import CanPort
 from drivers.busload import fd_length
 from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CAN_RAW_FILTER, CANFD_BRS, CANFD_FDF,
                               CANFD_MTU, DATA_OFFSET, FD_HEADER, HEADER, SOL_CAN_RAW, can_id_of,
-                              exact_filters, filter_bytes)
+                              exact_filters, filter_bytes, recv_datagram)
 from drivers.errors import BusError
 from drivers.settings import PDO_OBJECTS, DriveSettings
 
@@ -121,7 +120,7 @@ class RawFramePort:
         self.tx_socket, self.rx_socket = tx, rx
         self._send = tx.send
         self._recv_into = rx.recv_into
-        self._readable = [rx]
+        self._rx = rx
         self._set_filter_bytes = set_filter_bytes
         self.rx_buf = bytearray(CANFD_MTU)
 
@@ -165,20 +164,11 @@ class RawFramePort:
         """
         buf = self.rx_buf
         try:
-            n = self._recv_into(buf, CANFD_MTU, _DONTWAIT)
-        except BlockingIOError:
-            if timeout <= 0.0:
-                return None
-            try:
-                if not select.select(self._readable, (), (), timeout)[0]:
-                    return None
-                n = self._recv_into(buf, CANFD_MTU, _DONTWAIT)
-            except BlockingIOError:
-                return None
-            except (OSError, ValueError) as exc:
-                raise BusError(self.name, f"receive failed: {exc}") from exc
+            n = recv_datagram(self._rx, buf, timeout)
         except (OSError, ValueError) as exc:
             raise BusError(self.name, f"receive failed: {exc}") from exc
+        if n is None:
+            return None
         cid, length = HEADER.unpack_from(buf)
         if n < CAN_MTU:                      # never from the kernel; a short datagram carries nothing
             length = 0

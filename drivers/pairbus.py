@@ -15,13 +15,13 @@ codec's tables drop frames of other COB-IDs anyway); there is no kernel filter o
 
 from __future__ import annotations
 
-import select
 import socket
 
 import can
 from can import BusABC, CanProtocol
 
-from drivers.canframe import CANFD_MTU, filter_pairs, pack_message, parse_filter_bytes, passes, unpack_message
+from drivers.canframe import (CANFD_MTU, filter_pairs, pack_message, parse_filter_bytes, passes,
+                              recv_datagram, unpack_message)
 
 #: socket buffer of each end, bytes (a lockstep cycle queues a few dozen frames at most)
 BUFFER_BYTES = 1 << 20
@@ -52,21 +52,14 @@ class PairBus(BusABC):
         self._pairs = filter_pairs(filters) or None
 
     def _recv_internal(self, timeout: float | None):
-        sock, buf = self.socket, self._rx_buf
+        buf = self._rx_buf
         while True:
             try:
-                n = sock.recv_into(buf, CANFD_MTU, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                if timeout is not None and timeout <= 0.0:
-                    return None, True
-                try:
-                    if not select.select([sock], [], [], timeout)[0]:
-                        return None, True
-                except (OSError, ValueError) as exc:
-                    raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
-                continue
+                n = recv_datagram(self.socket, buf, timeout)
             except (OSError, ValueError) as exc:
                 raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+            if n is None:
+                return None, True
             msg = unpack_message(buf, n, channel=self.channel)
             if msg.is_fd and not self.fd:
                 continue

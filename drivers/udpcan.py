@@ -52,8 +52,8 @@ from typing import Any
 import can
 from can import BusABC, CanProtocol
 
-from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CANFD_MTU, filter_bytes, filter_pairs,
-                              pack_message, parse_filter_bytes, unpack_message)
+from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CANFD_MTU, filter_pairs,
+                              pack_message, parse_filter_bytes, recv_datagram, unpack_message)
 
 SO_ATTACH_FILTER = 26         #: linux/asm-generic/socket.h
 UDP_HEADER = 8                #: a UDP socket's filter sees the UDP header, then the payload
@@ -245,23 +245,13 @@ class UdpCanBus(BusABC):
 
     # ------------------------------------------------------------------ python-can API
     def _recv_internal(self, timeout: float | None):
-        sock, buf = self.socket, self._rx_buf
+        buf = self._rx_buf
         try:
-            n = sock.recv_into(buf, CANFD_MTU, socket.MSG_DONTWAIT)
-        except BlockingIOError:
-            if timeout is not None and timeout <= 0.0:
-                return None, True
-            try:
-                ready, _, _ = select.select([sock], [], [], timeout)
-                if not ready:
-                    return None, True
-                n = sock.recv_into(buf, CANFD_MTU, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                return None, True
-            except (OSError, ValueError) as exc:
-                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+            n = recv_datagram(self.socket, buf, timeout)
         except (OSError, ValueError) as exc:
             raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+        if n is None:
+            return None, True
         return unpack_message(buf, n, time.time(), self.channel), True
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:

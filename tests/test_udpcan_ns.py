@@ -153,7 +153,7 @@ def test_master_raw_path_over_udp_can_against_the_simulated_drives(channel, monk
     """Master and SimPlant on udp_can in one process (lockstep): the cycle on the raw sockets,
     every TPDO fresh; an intruder's frames with another COB-ID, an extended or a remote frame
     with a TPDO's low bits never reach the codec; an error frame does, and is never decoded.
-    (Frame by frame, so that the spy on ``recv_into`` sees every frame read; the batched path,
+    (Frame by frame, so that the spy on ``recv_datagram`` sees every frame read; the batched path,
     tests/test_batchio_ns.py.)"""
     from drivers.cyclic import CyclicCodec
     from drivers.master import Master
@@ -169,12 +169,14 @@ def test_master_raw_path_over_udp_can_against_the_simulated_drives(channel, monk
     m = Master(net, pump=plant.process_pending, clock=lambda: dyn.t)
     intruder = UdpCanBus(channel=channel)
     seen: list[int] = []
-    port = m.codec.lanes[0].port
-    recv_into = port._recv_into
+    import drivers.cyclic as cyclic
 
-    def spy(buf, n, flags):
-        k = recv_into(buf, n, flags)
-        seen.append(cf.HEADER.unpack_from(buf)[0])
+    receive = cyclic.recv_datagram
+
+    def spy(sock, buf, timeout):
+        k = receive(sock, buf, timeout)
+        if k is not None:
+            seen.append(cf.HEADER.unpack_from(buf)[0])
         return k
 
     try:
@@ -182,7 +184,7 @@ def test_master_raw_path_over_udp_can_against_the_simulated_drives(channel, monk
         plant.start()
         m.start()
         m.enable()
-        port._recv_into = spy
+        monkeypatch.setattr(cyclic, "recv_datagram", spy)
         cw = np.full(6, 0x0F, dtype=np.uint16)
         bogus = [msg(0x181, b"\x00\x00\x99\x99\x99\x00", is_extended_id=True),
                  msg(0x181, data=None, is_remote_frame=True), msg(0x183, b"\x00" * 6), msg(0x7E5, b"\x05"),
