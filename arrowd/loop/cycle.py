@@ -77,8 +77,6 @@ class Cycle:
         self.handlers = RequestHandlers(self)
         self.publisher = Publisher(status or StatusBlock(local=True, ring=1024), telemetry, n,
                                    config.loop.status_every, dt)
-        self.status = self.publisher.status
-        self.telemetry = telemetry
         self.offsets = np.zeros(n)
         self.homed = False
         self.state = S.INIT
@@ -92,6 +90,8 @@ class Cycle:
         self._no_saturation = np.zeros(n, dtype=bool)
         self.q = np.zeros(n)
         self.qdot = np.zeros(n)
+        self._stale = np.zeros(n, dtype=bool)       # the bridging of a missing TPDO, preallocated
+        self._bridged = np.zeros(n)
         self.pose = np.array(model.home_pose, dtype=float)
         self.fb = None                  #: this cycle's feedback (the hardware's preallocated object)
         self.out = None                 #: this cycle's ControlOutput, None while not controlling
@@ -108,6 +108,14 @@ class Cycle:
         self.plan_home_move_in_cycle = True
 
     # ------------------------------------------------------------------ public
+    @property
+    def status(self) -> StatusBlock:
+        return self.publisher.status
+
+    @property
+    def telemetry(self):
+        return self.publisher.telemetry
+
     @property
     def controller(self):
         return self.controllers[self.controller_name]
@@ -191,11 +199,13 @@ class Cycle:
             # a drive's TPDO did not come: its position is the last one, not a measurement of now;
             # bridge it by the velocity estimate (a stale value would read as a stop, then a jump:
             # a force spike of Kd times the speed), counted, and N in a row is a fault
-            stale = ~fb.fresh
+            stale, bridged = self._stale, self._bridged
+            np.logical_not(fb.fresh, out=stale)
             self.missed_feedback += int(np.count_nonzero(stale))
-            q_bridged = self.q + self.qdot * (self.dt * periods)
+            np.multiply(self.qdot, self.dt * periods, out=bridged)
+            bridged += self.q
             np.add(fb.position_m, self.offsets, out=self.q)
-            np.copyto(self.q, q_bridged, where=stale)
+            np.copyto(self.q, bridged, where=stale)
         np.copyto(self.qdot, self.velocity.update(self.q, periods))
         return fb
 
