@@ -34,6 +34,20 @@ def layout(n: int) -> dict[str, slice]:
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
+def _arm(P, j, c, s, x, y, z):
+    """The inverse kinematics of joint j's arm at pose (x, y, z, theta = atan2(s, c)):
+    (rbx, rby, dy, dz, dx) with q = x + rbx - dx (RailArmsModel; NaN past the arm's reach)."""
+    bx, by, bz, ry, rz, L2, br = P[j], P[j + 1], P[j + 2], P[j + 3], P[j + 4], P[j + 5], P[j + 6]
+    rbx = c * bx - s * by
+    rby = s * bx + c * by
+    dy = (y - ry) + rby
+    dz = (z - rz) + bz
+    rad = L2 - dy * dy - dz * dz
+    dx = br * (math.sqrt(rad) if rad >= 0.0 else math.nan)
+    return rbx, rby, dy, dz, dx
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _stage(x, y, z, th, v0, v1, v2, v3, S, fo, P, n, anyb):
     """Xddot for pose (x..th), velocity (v0..v3) and motor forces S[fo:fo+n]."""
     c, s = math.cos(th), math.sin(th)
@@ -45,15 +59,8 @@ def _stage(x, y, z, th, v0, v1, v2, v3, S, fo, P, n, anyb):
     w00 = w01 = w02 = w03 = w11 = w12 = w13 = w22 = w23 = w33 = 0.0
     r0 = r1 = r2 = r3 = 0.0
     for i in range(n):
-        j = 7 * i
-        bx, by, bz, ry, rz, L2, br = P[j], P[j + 1], P[j + 2], P[j + 3], P[j + 4], P[j + 5], P[j + 6]
         ma = P[7 * n + i]
-        rbx = c * bx - s * by
-        rby = s * bx + c * by
-        dy = (y - ry) + rby
-        dz = (z - rz) + bz
-        rad = L2 - dy * dy - dz * dz
-        dx = br * (math.sqrt(rad) if rad >= 0.0 else math.nan)
+        rbx, rby, dy, dz, dx = _arm(P, 7 * i, c, s, x, y, z)
         q = x + rbx - dx
         w3 = dy * rbx - dx * rby
         inv = 1.0 / dx
@@ -134,14 +141,7 @@ def _joint_state(S, P, n):
     c, s = math.cos(th), math.sin(th)
     qo, qdo = 8 + n, 8 + 2 * n
     for i in range(n):
-        j = 7 * i
-        bx, by, bz, ry, rz, L2, br = P[j], P[j + 1], P[j + 2], P[j + 3], P[j + 4], P[j + 5], P[j + 6]
-        rbx = c * bx - s * by
-        rby = s * bx + c * by
-        dy = (y - ry) + rby
-        dz = (z - rz) + bz
-        rad = L2 - dy * dy - dz * dz
-        dx = br * (math.sqrt(rad) if rad >= 0.0 else math.nan)
+        rbx, rby, dy, dz, dx = _arm(P, 7 * i, c, s, x, y, z)
         inv = 1.0 / dx
         S[qo + i] = x + rbx - dx
         S[qdo + i] = v0 + dy * inv * v1 + dz * inv * v2 + (dy * rbx - dx * rby) * inv * v3
