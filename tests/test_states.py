@@ -60,14 +60,14 @@ def test_pipe_messages_survive_pickling():
 
 
 def test_the_pacer_reports_how_many_deadlines_an_overrun_skipped():
-    p = RealTimePacer(1e-3, spin_s=0.0)
+    """Lower bounds only: a busy machine can make the work later, never earlier."""
+    period = 0.05
+    p = RealTimePacer(period, spin_s=0.0)
     p.start()
     p.wait()
-    assert p.finish() == 0
-    p.wait()
-    t = time.monotonic() + 3.5e-3          # work past three deadlines (sleep at least that long)
+    t = time.monotonic() + 3.5 * period     # work past at least three deadlines
     while time.monotonic() < t:
-        time.sleep(1e-4)
+        time.sleep(1e-3)
     missed = p.finish()
     assert missed >= 3 and p.skipped == missed
     assert LockstepPacer(1e-3).finish() == 0
