@@ -17,8 +17,6 @@ import os
 import random
 import socket
 import struct
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import replace
@@ -26,13 +24,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from nshelp import run_in_namespace
 from drivers import batchio as bio
 from drivers import canframe as cf
 from drivers.cyclic import K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec, RawFramePort
 from drivers.errors import BusError
 from drivers.settings import DriveSettings, PdoSettings
-from sim_plant import netns
 
 pytestmark = pytest.mark.skipif(bio.layout_supported() is not None, reason=str(bio.layout_supported()))
 
@@ -428,13 +425,4 @@ def test_the_lockstep_plant_over_udp_sockets_batched_and_per_frame():
 
 def test_batched_path_over_udp_can_in_a_private_network_namespace():
     """Runs tests/test_batchio_ns.py inside ``unshare -n`` with 224.0.0.0/4 routed to lo."""
-    reason = netns.problem()
-    if reason:
-        pytest.skip(reason)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT), ARROW_UDPCAN_NS="1")
-    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-           str(ROOT / "tests" / "test_batchio_ns.py")]
-    r = subprocess.run(netns.command(cmd), capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
-    tail = (r.stdout + r.stderr)[-6000:]
-    assert r.returncode == 0, f"namespaced batchio tests failed (rc {r.returncode}):\n{tail}"
-    assert " passed" in r.stdout and "skipped" not in r.stdout.splitlines()[-1], tail
+    run_in_namespace("test_batchio_ns.py")

@@ -11,17 +11,12 @@ from dataclasses import replace
 
 import can
 import numpy as np
-import pytest
 
-from sim_plant import netns
+from nshelp import WAIT_S, only_in_namespace
 
-pytestmark = pytest.mark.skipif(
-    os.environ.get("ARROW_UDPCAN_NS") != "1" or not netns.inside_private_namespace(),
-    reason="multicast only inside a private network namespace: run by "
-           "tests/test_batchio.py::test_batched_path_over_udp_can_in_a_private_network_namespace")
+pytestmark = only_in_namespace("tests/test_batchio.py::test_batched_path_over_udp_can_in_a_private_network_namespace")
 
 _names = itertools.count()
-WAIT_S = 10.0          # generous upper bound for a frame that is sent (both cores may be busy)
 
 
 def _run(batched: bool, cycles: int = 300):

@@ -4,17 +4,14 @@ a private network namespace this test creates (multicast never in the host names
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 
 import pytest
 
 from conftest import ROOT
+from nshelp import run_in_namespace
 from drivers import canframe as cf
 from drivers.udpcan import (UDP_HEADER, UdpCanBus, compile_filter, loopback_route_problem,
                             resolve_channel)
-from sim_plant import netns
 
 
 def test_channels_resolve_to_groups_on_this_host():
@@ -63,13 +60,4 @@ def test_pyproject_registers_the_python_can_plugin():
 
 def test_udp_can_in_a_private_network_namespace():
     """Runs tests/test_udpcan_ns.py inside ``unshare -n`` with 224.0.0.0/4 routed to lo."""
-    reason = netns.problem()
-    if reason:
-        pytest.skip(reason)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT), ARROW_UDPCAN_NS="1")
-    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-           str(ROOT / "tests" / "test_udpcan_ns.py")]
-    r = subprocess.run(netns.command(cmd), capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
-    tail = (r.stdout + r.stderr)[-6000:]
-    assert r.returncode == 0, f"namespaced udp_can tests failed (rc {r.returncode}):\n{tail}"
-    assert " passed" in r.stdout and "skipped" not in r.stdout.splitlines()[-1], tail
+    run_in_namespace("test_udpcan_ns.py")

@@ -22,15 +22,11 @@ import pytest
 
 from conftest import ROOT
 from drivers import canframe as cf
-from sim_plant import netns
+from nshelp import WAIT_S, only_in_namespace
 
-pytestmark = pytest.mark.skipif(
-    os.environ.get("ARROW_UDPCAN_NS") != "1" or not netns.inside_private_namespace(),
-    reason="multicast only inside a private network namespace: run by "
-           "tests/test_udpcan.py::test_udp_can_in_a_private_network_namespace")
+pytestmark = only_in_namespace("tests/test_udpcan.py::test_udp_can_in_a_private_network_namespace")
 
 _names = itertools.count()
-WAIT_S = 10.0          # generous upper bound for a frame that is sent (both cores may be busy)
 
 
 @pytest.fixture
