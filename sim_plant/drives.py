@@ -57,6 +57,10 @@ EMCY_POSITION_LIMIT = 0x8612
 ER_GENERIC, ER_CURRENT, ER_COMMUNICATION, ER_PROFILE = 0x01, 0x02, 0x10, 0x20
 
 
+def _drop(msg) -> None:
+    """What a muted drive sends with."""
+
+
 class _Net:
     def __init__(self, send: Callable[[can.Message], None]):
         self._send = send
@@ -105,6 +109,15 @@ class SimDrive:
                 self._param_cache.clear()
         self.node.set_data = set_data_and_forget  # type: ignore[method-assign]
         self.nmt_state = NMT_BOOT
+        # injected faults (sim_plant.faults): they survive an NMT reset, as a broken part would
+        self.heartbeat_silent = False
+        self.sdo_silent = False
+        self.switch_dead = False
+        self._faulty = False           # a TPDO fault below is active (one check per SYNC otherwise)
+        self._drop_count = 0
+        self._drop_rate = 0.0
+        self._drop_rng = None
+        self._frozen_counts: int | None = None
         self._reset_application()
 
     # ------------------------------------------------------------------ object dictionary
@@ -307,7 +320,7 @@ class SimDrive:
 
     # ------------------------------------------------------------------ frames
     def on_sdo(self, data: bytes) -> None:
-        if self.nmt_state in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL):
+        if self.nmt_state in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL) and not self.sdo_silent:
             self.node.sdo.on_request(0x600 + self.node_id, data, 0.0)
 
     def on_rpdo(self, cob: int, data: bytes) -> None:
@@ -365,9 +378,11 @@ class SimDrive:
         prev = self._raw_counts + shift
         self._prev_counts = prev
         raw = self._raw_counts = int(round(measured_m * self._counts_per_m))
+        if self._faulty and self._frozen_counts is not None:
+            self._shift = shift = self._frozen_counts - raw     # the encoder reads what it read
         pos = raw + shift
         self._velocity = int(round((pos - prev) / dt)) if dt > 0 else 0
-        self.inputs = 0x4 if home_switch else 0
+        self.inputs = 0x4 if home_switch and not self.switch_dead else 0
         if state is not _FAULT:
             self._monitor(dt)
             state = self.state
@@ -384,6 +399,8 @@ class SimDrive:
             self._applied_permille = 0
             self._sat_s = 0.0
         self._sync_count = count = self._sync_count + 1
+        if self._faulty and self._drop_this_sync():
+            return
         # one preallocated frame per TPDO, packed in place: every bus copies or serialises a
         # frame when it is sent (python-can's virtual bus deep-copies it)
         for every, pack_into, buf, objs, msg in self._tpdo:
@@ -396,6 +413,53 @@ class SimDrive:
             else:
                 pack_into(buf, 0, *[self._live[i]() for i in objs])
             self._send(msg)
+
+    # ------------------------------------------------------------------ injected faults
+    def inject_emcy(self, code: int) -> None:
+        """A drive fault: FAULT, with its EMCY (the error register from the code's class)."""
+        register = {0x2: ER_CURRENT, 0x3: 0x04, 0x4: 0x08, 0x8: ER_COMMUNICATION}.get(code >> 12, 0)
+        self._fault(code, register)
+
+    def drop_tpdos(self, count: int = 0, rate: float = 0.0, rng=None) -> None:
+        """Leave the next ``count`` SYNCs unanswered, or each SYNC with probability ``rate``."""
+        self._drop_count, self._drop_rate, self._drop_rng = int(count), float(rate), rng
+        self._faulty = True
+
+    def freeze_position(self) -> None:
+        """The encoder reads its present value from now on."""
+        self._frozen_counts = self._raw_counts + self._shift
+        self._faulty = True
+
+    def jump_position(self, metres: float) -> None:
+        """The encoder reading jumps by ``metres`` (in the drive's direction of the joint axis)."""
+        self._shift += int(round(metres * self._counts_per_m))
+        if self._frozen_counts is not None:
+            self._frozen_counts += int(round(metres * self._counts_per_m))
+
+    def mute(self, muted: bool = True) -> None:
+        """Nothing this drive sends reaches the bus (its bus is off), or again from now on."""
+        if muted:
+            if not hasattr(self, "_unmuted"):
+                self._unmuted = self._send
+            self._send = self.node.sdo.network._send = _drop
+        elif hasattr(self, "_unmuted"):
+            self._send = self.node.sdo.network._send = self._unmuted
+            del self._unmuted
+
+    def clear_faults(self) -> None:
+        """Every injected fault of this drive undone (a latched FAULT stays until its reset)."""
+        self.heartbeat_silent = self.sdo_silent = self.switch_dead = False
+        self._faulty = False
+        self._drop_count, self._drop_rate, self._drop_rng = 0, 0.0, None
+        self._frozen_counts = None
+
+    def _drop_this_sync(self) -> bool:
+        if self._drop_count > 0:
+            self._drop_count -= 1
+            return True
+        if self._drop_rate > 0.0:
+            return self._drop_rng.random() < self._drop_rate
+        return False
 
     def _monitor(self, dt: float) -> None:
         state = self.state
@@ -416,8 +480,9 @@ class SimDrive:
             return
         if self._hb_period_s > 0 and now >= self._hb_next:
             self._hb_next = max(self._hb_next + self._hb_period_s, now)
-            self._send(can.Message(arbitration_id=0x700 + self.node_id, data=bytes([self.nmt_state]),
-                                   is_extended_id=False))
+            if not self.heartbeat_silent:
+                self._send(can.Message(arbitration_id=0x700 + self.node_id, data=bytes([self.nmt_state]),
+                                       is_extended_id=False))
         if self._master_timeout_s > 0 and self._master_seen is not None \
                 and now - self._master_seen > self._master_timeout_s:
             self._master_seen = None               # re-armed by the next heartbeat

@@ -103,6 +103,7 @@ class RobotPlant:
             self.home_switch_m = q0 + cfg.home_switch_offset_m + cfg.home_switch_step_m * np.arange(n)
         self._brake_pos = np.full(n, np.nan)  # engage positions; NaN where released
         self._braked = np.zeros(n, dtype=bool)
+        self._brake_scale = np.ones(n)        # saturation of each brake in brake_force_n (a jam: more)
         self._payload_pending = cfg.payload_kg > 0.0
         self.payload_kg = 0.0
         self._h = self.dt / cfg.substeps
@@ -190,6 +191,22 @@ class RobotPlant:
             self._P_ma[:] = self._ma
             self._P_mp[:] = self._mp
 
+    def jam(self, i: int, force_n: float) -> None:
+        """Joint i stuck where it is now: a stop that holds it up to ``force_n`` (the brake's
+        spring-damper with that saturation).  It lasts while the caller passes ``brakes[i]`` True
+        to :meth:`step` (the motor force of a jammed carriage is taken by the stop)."""
+        scale = float(force_n) / self.cfg.brake_force_n
+        if self.compiled:
+            from sim_plant import kernels
+
+            ls = kernels.layout(self.n)["S"]
+            self._S[ls["bpos"].start + i] = self.q[i]
+            self._S[ls["braked"].start + i] = scale
+            return
+        self._brake_pos[i] = self.q[i]
+        self._braked[i] = True
+        self._brake_scale[i] = scale
+
     def add_payload(self, mass_kg: float) -> None:
         """Add a point mass to the platform (at its reference point) from now on."""
         self.theta[2] += float(mass_kg)
@@ -247,7 +264,8 @@ class RobotPlant:
             f += cfg.ripple_amplitude_n * np.sin((2.0 * math.pi / cfg.ripple_period_m) * q)
         if self._braked.any():
             fb = -cfg.brake_stiffness_n_per_m * (q - self._brake_pos) - cfg.brake_damping_n_s_per_m * qdot
-            fb = np.clip(fb, -cfg.brake_force_n, cfg.brake_force_n)
+            fbm = cfg.brake_force_n * self._brake_scale
+            fb = np.clip(fb, -fbm, fbm)
             f += np.where(self._braked, fb, 0.0)
         ma = self._ma
         W = (Jm.T * ma) @ Jm
@@ -262,7 +280,7 @@ class RobotPlant:
         :param X, V: pose and velocity, sequences of 4 floats
         :param fm: motor force per joint (sequence of n floats)
         :param ef: effects ``(cv, fc, inv_vc, ar, kr, braked, brake_pos, kb, db, fbmax)``; cv, fc, ar
-            are 0.0 where an effect is off; braked a sequence of bools or None
+            are 0.0 where an effect is off; braked a sequence of bools or None; fbmax per joint
         :param joint_out: when a list, (q, qdot) of every joint are appended to it
         """
         x, y, z, th = X
@@ -302,7 +320,8 @@ class RobotPlant:
                 f += ar * sin(kr * q)
             if braked is not None and braked[i]:
                 fb = -kb * (q - bpos[i]) - db * qd
-                f += fbmax if fb > fbmax else (-fbmax if fb < -fbmax else fb)
+                fbm = fbmax[i]
+                f += fbm if fb > fbm else (-fbm if fb < -fbm else fb)
             if joint_out is not None:
                 joint_out.append((q, qd))
             g = f - ma * jdx
@@ -363,7 +382,8 @@ class RobotPlant:
                 cfg.ripple_amplitude_n if cfg.ripple_enabled else 0.0,
                 2.0 * math.pi / cfg.ripple_period_m if cfg.ripple_enabled else 0.0,
                 braked, self._brake_pos.tolist() if braked is not None else None,
-                cfg.brake_stiffness_n_per_m, cfg.brake_damping_n_s_per_m, cfg.brake_force_n)
+                cfg.brake_stiffness_n_per_m, cfg.brake_damping_n_s_per_m,
+                (cfg.brake_force_n * self._brake_scale).tolist())
 
     def _update_joint_state(self) -> None:
         if self.compiled:
@@ -412,6 +432,7 @@ class RobotPlant:
             if newly.any():
                 self._brake_pos[newly] = self.q[newly]
             self._brake_pos[~brakes] = np.nan
+            self._brake_scale[~brakes] = 1.0
             self._braked = brakes.copy()
             u[brakes] = 0.0
         elif self._braked.any():

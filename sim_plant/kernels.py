@@ -83,7 +83,8 @@ def _stage(x, y, z, th, v0, v1, v2, v3, S, fo, P, n, anyb):
             f += ar * math.sin(kr * q)
         if anyb and S[fb_o + i] != 0.0:
             fb = -kb * (q - S[bo + i]) - db * qd
-            f += fbmax if fb > fbmax else (-fbmax if fb < -fbmax else fb)
+            fbm = fbmax * S[fb_o + i]
+            f += fbm if fb > fbm else (-fbm if fb < -fbm else fb)
         g = f - ma * jdx
         r0 += g
         r1 += j1 * g
@@ -165,9 +166,9 @@ def step(S, P, force, brakes, n):
     for i in range(n):
         u = force[i]
         if brakes[i]:
-            if S[bfo + i] == 0.0:
+            if S[bfo + i] == 0.0:          # engages now (a value above 1 is a jam: RobotPlant.jam)
                 S[bo + i] = S[qo + i]
-            S[bfo + i] = 1.0
+                S[bfo + i] = 1.0
             u = 0.0
             anyb = True
         else:

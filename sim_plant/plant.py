@@ -45,6 +45,7 @@ from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
 from sim_plant.drives import SimDrive
 from sim_plant.dynamics import PlantDiverged, diverged
+from sim_plant.faults import FaultInjector, make_fault
 
 __all__ = ["PlantDiverged", "SimPlant", "plant_from_config"]
 
@@ -107,6 +108,12 @@ class SimPlant:
         self.syncs = 0
         self.frames = 0
         self._started = False
+        self._bus_off = [False] * len(self.ports)
+        self._jammed = np.zeros(self.n, dtype=bool)
+        self._any_jam = False
+        cfg = getattr(dynamics, "cfg", None)
+        self.faults = FaultInjector(self, getattr(cfg, "faults", ()))
+        self._next_fault = self.faults.next_sync
 
     # ------------------------------------------------------------------ frame I/O (the seam)
     def _receive(self, k: int, timeout: float | None) -> tuple[int, bytes] | None:
@@ -157,11 +164,59 @@ class SimPlant:
         """Power on: every drive sends its boot-up."""
         self._t0 = time.monotonic()
         self._deadline = 0.0
+        self.faults.apply_power_on()
+        self._next_fault = self.faults.next_sync
         for d in self.drives:
             d.boot(self.t)
         if self._any_raw:
             self._flush()
         self._started = True
+
+    # ------------------------------------------------------------------ injected faults (sim_plant.faults)
+    def add_fault(self, kind: str, drive: int = 0, at: float | None = None, **extra) -> None:
+        """Inject a fault as a ``plant.faults`` entry would (same checks); ``at`` None: at the
+        next SYNC."""
+        fault = make_fault(kind, drive, 0.0 if at is None else at, **extra)
+        self.faults.schedule(fault, self.syncs if at is None else None)
+        self._next_fault = self.faults.next_sync
+
+    def clear_faults(self) -> None:
+        """Undo every injected fault (buses back on, jams released, drives' faults cleared; a
+        payload stays, and a drive's latched FAULT waits for its reset as always)."""
+        for d in self.drives:
+            d.clear_faults()
+            d.mute(False)
+        self._bus_off = [False] * len(self.ports)
+        self._jammed[:] = False
+        self._any_jam = False
+
+    def port_of(self, drive_index: int) -> int:
+        """The port (bus) index of drive ``drive_index`` (0-based)."""
+        d = self.drives[drive_index]
+        return next(k for k, ds in enumerate(self._port_drives) if d in ds)
+
+    def bus_off(self, k: int) -> None:
+        """Port k loses every frame, both ways."""
+        self._bus_off[k] = True
+        for d in self._port_drives[k]:
+            d.mute()
+
+    def jam(self, i: int, force_n: float) -> None:
+        """Carriage i stuck where it is (``RobotPlant.jam``): its drive's force goes into the stop."""
+        self._jammed[i] = True
+        self._any_jam = True
+        self.dynamics.jam(i, force_n)
+
+    def run_alone(self, seconds: float) -> None:
+        """Lockstep: advance ``seconds`` of plant time with no master on the bus (the daemon died):
+        the drives keep their last command until their watch of the master's heartbeat (0x1016)
+        fires and 0x6007 decides; heartbeats and EMCYs still go out."""
+        if not self.lockstep:
+            raise RuntimeError("run_alone is for a lockstep plant (a real-time one runs on its own)")
+        for _ in range(int(round(seconds / self.dynamics.dt))):
+            self._drain(self.t)
+            self._step(1)
+            self._tick(self.t)
 
     # ------------------------------------------------------------------ frames
     def _frame(self, k: int, cid: int, data, now: float) -> None:
@@ -172,6 +227,8 @@ class SimPlant:
 
     def _react(self, k: int, cid: int, data, now: float) -> None:
         self.frames += 1
+        if self._bus_off[k]:
+            return
         if cid == 0x080:
             if not self.lockstep and k == 0:
                 self._advance(now)
@@ -198,6 +255,9 @@ class SimPlant:
                     d.on_master_heartbeat(now)
 
     def _on_sync(self, k: int, now: float) -> None:
+        if k == 0 and self.syncs >= self._next_fault:     # this SYNC's index is self.syncs
+            self.faults.apply_due(self.syncs)
+            self._next_fault = self.faults.next_sync
         dyn = self.dynamics
         sample = getattr(dyn, "sample", None)
         if sample is not None:
@@ -219,6 +279,8 @@ class SimPlant:
         drives = self.drives
         self._force[:] = [d.force_n for d in drives]
         self._brakes[:] = [d.braked for d in drives]
+        if self._any_jam:
+            self._brakes |= self._jammed
         step = self.dynamics.step
         for _ in range(n):
             step(self._force, self._brakes)

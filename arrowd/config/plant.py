@@ -55,10 +55,78 @@ class PlantConfig:
     # arrow-sim --realtime: its CPU affinity (empty: leave alone) and SCHED_FIFO priority (0: leave alone)
     realtime_cpus: tuple[int, ...] = ()
     realtime_priority: int = 0
+    #: faults injected by the soft plant (``sim_plant.faults``), in the order of their time
+    faults: tuple["PlantFault", ...] = ()
 
     @property
     def force_quantum_n(self) -> float:
         return self.rated_force_n / 1000.0
+
+
+#: the fault kinds of ``plant.faults`` and the extra keys each takes (README, "Fault injection")
+FAULT_KINDS: dict[str, tuple[str, ...]] = {
+    "emcy": ("code",),                 # the drive faults and sends its EMCY (code default 0x1000)
+    "heartbeat_stop": (),              # the drive's heartbeat stops (its PDOs go on)
+    "tpdo_drop": ("count", "rate"),    # the next `count` SYNCs unanswered, or each with probability `rate`
+    "position_freeze": (),             # the position in the TPDO stays at its value at `at`
+    "encoder_jump": ("metres",),       # the position jumps by `metres` (a miscount)
+    "sdo_silent": (),                  # SDO requests go unanswered
+    "bus_off": (),                     # every frame of the drive's bus lost, both ways
+    "blocked": ("force_n",),           # the carriage jams where it is (a stop up to force_n, default 1e5 N)
+    "payload": ("kg",),                # a mass added to the platform (no drive)
+    "home_switch_dead": (),            # the drive's home switch never rises
+}
+
+
+@dataclass(frozen=True)
+class PlantFault:
+    """One injected fault: at plant time ``at_s`` (s after the first SYNC), on drive ``drive``
+    (1-based; 0 for ``payload``), of ``kind`` with its extra values."""
+
+    at_s: float
+    drive: int
+    kind: str
+    code: int = 0x1000
+    count: int = 0
+    rate: float = 0.0
+    metres: float = 0.0
+    force_n: float = 1.0e5
+    kg: float = 0.0
+
+
+def parse_fault(sec: Section, n_drives: int = 6) -> PlantFault:
+    """One entry of ``plant.faults`` (``{at, drive, kind, ...}``), every key checked."""
+    kind = sec.str("kind", choices=FAULT_KINDS)
+    at = sec.float("at", minval=0.0)
+    if kind == "payload":
+        drive = sec.int("drive", 0, minval=0, maxval=n_drives)
+    else:
+        drive = sec.int("drive", minval=1, maxval=n_drives)
+    kw: dict = {}
+    extra = FAULT_KINDS[kind]
+    for key in sec.keys():
+        if key not in ("kind", "at", "drive") and key not in extra:
+            raise sec.error(key, f"not a key of kind {kind!r} (it takes "
+                                 f"{', '.join(('at', 'drive') + extra)})")
+    if kind == "emcy":
+        kw["code"] = sec.int("code", 0x1000, minval=0x1000, maxval=0xFFFF)
+    elif kind == "tpdo_drop":
+        if sec.has("count") == sec.has("rate"):
+            raise sec.error(None, "tpdo_drop takes exactly one of 'count' and 'rate'")
+        if sec.has("count"):
+            kw["count"] = sec.int("count", minval=1)
+        else:
+            kw["rate"] = sec.float("rate", above=0.0, maxval=1.0)
+    elif kind == "encoder_jump":
+        kw["metres"] = sec.float("metres", minval=-1.0, maxval=1.0)
+        if kw["metres"] == 0.0:
+            raise sec.error("metres", "must not be 0")
+    elif kind == "blocked":
+        kw["force_n"] = sec.float("force_n", 1.0e5, above=0.0)
+    elif kind == "payload":
+        kw["kg"] = sec.float("kg", above=0.0)
+    sec.check_unused()
+    return PlantFault(at_s=at, drive=drive, kind=kind, **kw)
 
 
 def parse_plant(sec: Section) -> PlantConfig:
@@ -126,5 +194,7 @@ def parse_plant(sec: Section) -> PlantConfig:
     kw["realtime_cpus"] = tuple(cpus)
     kw["realtime_priority"] = s.int("priority", d.realtime_priority, minval=0, maxval=99)
     s.check_unused()
+    faults = [parse_fault(f) for f in sec.sections("faults", [])]
+    kw["faults"] = tuple(sorted(faults, key=lambda f: f.at_s))
     sec.check_unused()
     return PlantConfig(**kw)
