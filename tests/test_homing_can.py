@@ -1,0 +1,51 @@
+"""Homing from any start, over CAN on the simulated drives (lockstep): every home switch on at
+power-up, some on and some off, and a switch that never comes (a fault naming its axis)."""
+
+import numpy as np
+import pytest
+
+from cyclehelp import plant_cycle, run_until
+
+#: cycles for a whole homing sequence (the sequence's own timeout is 60 s = 300000 cycles)
+HOMING_CYCLES = 150000
+
+
+def _switches(cyc, plant):
+    return plant.q > plant.home_switch_m
+
+
+@pytest.mark.parametrize("pose, on", [
+    ([0.02, 0.0, -0.30, 0.0], [1, 2, 3, 4, 5, 6]),          # 15 mm along +x: every switch on
+    ([0.00515, 0.0, -0.30, 0.0], [1, 3, 4, 5]),             # 0.05-0.45 mm past four, short of two
+], ids=["all_on", "some_on"])
+def test_homing_from_a_start_with_switches_on_ends_at_x0_with_the_true_offsets(pose, on):
+    cyc, plant, hw = plant_cycle(f"plant:\n  initial_pose: {pose}\n")
+    assert (np.flatnonzero(_switches(cyc, plant)) + 1).tolist() == on      # the start is what it says
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.state in ("ready", "fault"), HOMING_CYCLES)
+    assert cyc.state == "ready", cyc.fault
+    assert cyc.homed
+    res = cyc.cfg.plant.encoder_resolution_m
+    np.testing.assert_allclose(cyc.offsets, -plant.encoder_offsets_m, atol=res)
+    np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=2e-5)
+
+
+def test_a_home_switch_that_never_comes_is_a_homing_fault_naming_its_axis():
+    # drive 4's switch is dead from power-on; the others are found
+    cyc, plant, hw = plant_cycle("plant:\n  faults:\n    - {at: 0, drive: 4, kind: home_switch_dead}\n")
+    q0 = plant.q.copy()
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.state in ("ready", "fault"), HOMING_CYCLES)
+    assert cyc.state == "fault"
+    assert cyc.fault.kind == "homing_failed" and cyc.fault.drive == 4, cyc.fault
+    assert "axis 4" in cyc.fault.message and "no home switch" in cyc.fault.message
+    assert not cyc.homed
+    # the search went as far as homing.max_travel_m allows, no further than its stop
+    travel = float(np.max(plant.q - q0))
+    assert cyc.cfg.homing.max_travel_m <= travel <= cyc.cfg.homing.max_travel_m + 0.002, travel
+    q = plant.q.copy()
+    for _ in range(3000):
+        cyc.step()
+    assert np.max(np.abs(plant.q - q)) < 1e-3        # stopped: only the deceleration after the fault
+    rid = cyc.submit("reset")
+    run_until(cyc, lambda c: c.state == "disabled", 2000)
