@@ -4,7 +4,8 @@ The cycle process (single producer) writes one row per cycle into a preallocated
 ``multiprocessing.shared_memory``; a writer thread in the supervising process (single consumer)
 drains it and records runs to CSV, NPZ or MATLAB ``.mat`` by the file's extension.
 
-Shared block: a 64-byte header of uint64 counters, then ``capacity`` rows of ``width`` float64::
+Shared block: a 64-byte header of uint64 counters, ``capacity`` uint64 sequence words (one per
+slot), then ``capacity`` rows of ``width`` float64::
 
     hdr[0] write count   rows committed by the producer since creation (only the producer writes it)
     hdr[1] read count    rows consumed (only the consumer writes it; the producer may read it)
@@ -12,13 +13,17 @@ Shared block: a 64-byte header of uint64 counters, then ``capacity`` rows of ``w
     hdr[3] width         float64 per row
     hdr[4] magic         RING_MAGIC
 
-Row ``i`` lives in slot ``i % capacity``.  The producer fills the slot, then publishes it by storing
-``i + 1`` in the write count; it never waits for the consumer and never allocates (it fills
-preallocated slot views).  The consumer copies rows ``[read, write)``, then reads the write count
-again: rows the producer may have overwritten meanwhile (index < write' - capacity + 1) are thrown
-away and **counted** as lost, never returned torn.  (The ordering of the slot stores before the
-counter store relies on x86's store order and CPython's plain stores; a weakly ordered CPU would
-need a barrier there.)
+Row ``i`` lives in slot ``i % capacity``.  The producer marks the slot's sequence word ``2 i + 1``
+(being written), fills the slot, marks it ``2 i + 2`` (row i complete) and only then stores ``i + 1``
+in the write count; it never waits for the consumer and never allocates (it fills preallocated slot
+views).  The consumer copies rows ``[read, write)`` and takes a row only if its slot's sequence word
+read **before and after** the copy is ``2 i + 2``: a row the producer overwrote meanwhile (a larger
+word) is thrown away and **counted** as lost, a row not complete yet (a smaller word: its stores not
+seen yet) is left for the next read; a torn row is never returned.  (The check does not depend on
+the order in which another CPU sees the stores of the write count; it does assume that the
+row's values become visible no later than its sequence word, which holds on x86.  On a weakly
+ordered CPU (ARM) that is a store-store barrier Python cannot issue; the sequence word still
+catches every overwrite and every row read before it was committed.)
 
 Column layout (:class:`TelemetryLayout`), defined here once; the cycle fills rows by slice::
 
@@ -165,8 +170,10 @@ class TelemetryRing:
             raise ValueError(f"shared memory {shm.name!r} is not a telemetry ring")
         self.capacity = int(self._hdr[2])
         self.width = int(self._hdr[3])
+        #: per slot, 2 i + 1 while row i is written, 2 i + 2 once it is complete
+        self.seq = np.ndarray((self.capacity,), dtype=np.uint64, buffer=shm.buf, offset=HEADER_BYTES)
         self.data = np.ndarray((self.capacity, self.width), dtype=np.float64, buffer=shm.buf,
-                               offset=HEADER_BYTES)
+                               offset=HEADER_BYTES + 8 * self.capacity)
         self._w = int(self._hdr[0])
         self._r = int(self._hdr[1])
         self.lost = 0
@@ -180,7 +187,7 @@ class TelemetryRing:
             width = width.width
         if capacity < 2 or width < 1:
             raise ValueError("a telemetry ring needs capacity >= 2 and width >= 1")
-        size = HEADER_BYTES + capacity * width * 8
+        size = HEADER_BYTES + capacity * 8 + capacity * width * 8
         shm = shared_memory.SharedMemory(name=name, create=True, size=size)
         hdr = np.ndarray((8,), dtype=np.uint64, buffer=shm.buf, offset=0)
         hdr[:] = 0
@@ -217,26 +224,32 @@ class TelemetryRing:
 
     # ---------------------------------------------------------------- producer
     def slot(self) -> np.ndarray:
-        """The row to fill for the next commit (a preallocated view; fill it by slices)."""
-        return self._slots[self._w % self.capacity]
+        """The row to fill for the next commit (a preallocated view; fill it by slices).  Marks
+        the slot as being written until :meth:`commit`."""
+        w = self._w
+        k = w % self.capacity
+        self.seq[k] = 2 * w + 1
+        return self._slots[k]
 
     def commit(self) -> None:
         """Publish the row filled through :meth:`slot`."""
-        self._w += 1
+        w = self._w
+        self.seq[w % self.capacity] = 2 * w + 2
+        self._w = w + 1
         self._hdr[0] = self._w
 
     def write(self, row: np.ndarray) -> None:
         """Copy a whole row in and publish it."""
-        np.copyto(self._slots[self._w % self.capacity], row)
-        self._w += 1
-        self._hdr[0] = self._w
+        np.copyto(self.slot(), row)
+        self.commit()
 
     # ---------------------------------------------------------------- consumer
     def read(self, max_rows: int | None = None) -> tuple[np.ndarray, int, int]:
         """Copy out the rows not read yet: ``(rows (k, width), first row index, rows lost)``.
 
         Rows the producer overwrote before they could be copied are skipped and counted
-        (``lost``, also accumulated in ``self.lost``).
+        (``lost``, also accumulated in ``self.lost``); a row whose sequence word says it is not
+        complete is left for the next call.
         """
         cap = self.capacity
         w = int(self._hdr[0])
@@ -248,24 +261,36 @@ class TelemetryRing:
         if max_rows is not None and w - r > max_rows:
             w = r + max_rows
         n = w - r
-        out = np.empty((n, self.width))
-        if n:
-            a = r % cap
-            first = min(n, cap - a)
-            out[:first] = self.data[a:a + first]
-            if first < n:
-                out[first:] = self.data[:n - first]
-        w2 = int(self._hdr[0])
-        unsafe = w2 - cap + 1 - r           # rows whose slot the producer may be rewriting
-        if unsafe > 0:
-            k = min(unsafe, n)
-            out = out[k:]
+        if n == 0:
+            self._account(r, lost)
+            return np.empty((0, self.width)), r, lost
+        idx = np.arange(r, w, dtype=np.uint64)
+        slots = (idx % np.uint64(cap)).astype(np.intp)
+        expect = 2 * idx + np.uint64(2)
+        before = self.seq[slots]
+        out = self.data[slots]                       # a copy (fancy indexing)
+        after = self.seq[slots]
+        good = (before == expect) & (after == expect)
+        if not good.all():
+            over = (before > expect) | (after > expect)
+            k = 0
+            while k < n and over[k]:                 # overwritten before or while copied: lost
+                k += 1
+            end = k
+            while end < n and good[end]:             # the complete rows after them
+                end += 1
             lost += k
+            out = out[k:end]
             r += k
         self._r = r + out.shape[0]
         self._hdr[1] = self._r
         self.lost += lost
         return out, r, lost
+
+    def _account(self, r: int, lost: int) -> None:
+        self._r = r
+        self._hdr[1] = r
+        self.lost += lost
 
     def skip(self) -> int:
         """Discard everything published so far; returns the new read index."""
@@ -279,6 +304,7 @@ class TelemetryRing:
             return
         self._slots = None
         self.data = None   # type: ignore[assignment]
+        self.seq = None    # type: ignore[assignment]
         self._hdr = None   # type: ignore[assignment]
         shm, self._shm = self._shm, None
         try:

@@ -68,13 +68,36 @@ def test_ring_overrun_drops_oldest_and_counts_them():
         for i in range(20):
             ring.write(_row(i))
         rows, first, lost = ring.read()
-        # the oldest surviving slot might be under rewrite, so it is counted as lost too
-        assert (first, lost) == (13, 13)
-        np.testing.assert_array_equal(rows[:, 0], np.arange(13, 20))
-        assert len(rows) + lost == 20 and ring.lost == 13
+        # the last 8 rows are complete (their sequence words say so): only the 12 before are lost
+        assert (first, lost) == (12, 12)
+        np.testing.assert_array_equal(rows[:, 0], np.arange(12, 20))
+        assert len(rows) + lost == 20 and ring.lost == 12
         ring.write(_row(20))
         rows, first, lost = ring.read()
         assert (first, lost, rows[:, 0].tolist()) == (20, 0, [20.0])
+
+
+def test_ring_never_returns_a_row_being_written_or_overwritten():
+    with TelemetryRing.create(3, capacity=8) as ring:
+        for i in range(3):
+            ring.write(_row(i))
+        slot = ring.slot()                     # row 3 half written ...
+        slot[0] = 3.0
+        ring._hdr[0] = 4                       # ... while its write count is already visible
+        rows, first, lost = ring.read()
+        assert (first, lost, rows[:, 0].tolist()) == (0, 0, [0.0, 1.0, 2.0])   # row 3 not taken
+        slot[1:] = 3.0
+        ring._w = 3
+        ring.commit()                          # now complete: taken on the next read, whole
+        rows, first, lost = ring.read()
+        assert (first, lost, rows.tolist()) == (3, 0, [[3.0, 3.0, 3.0]])
+        # the producer laps the reader while it copies: row 4's slot already holds row 12
+        for i in range(4, 13):
+            ring.write(_row(i))
+        ring._hdr[0] = 12                      # the reader saw the count before row 12's commit
+        rows, first, lost = ring.read()
+        assert 4 not in rows[:, 0] and lost == 1 and first == 5
+        np.testing.assert_array_equal(rows[:, 0], np.arange(5, 12))
 
 
 def _produce(name, n):
@@ -175,10 +198,10 @@ def test_writer_records_every_row_and_reports_drops(tmp_path):
             row[L["cycle"]] = i
             ring.write(row)
         res = w.stop()
-        assert res.rows + res.dropped_rows == 200 and res.dropped_rows == 137
+        assert res.rows + res.dropped_rows == 200 and res.dropped_rows == 136
         run = load_run(res.path)
-        assert run.meta["dropped_rows"] == 137 and run.meta["rows"] == 63
-        np.testing.assert_array_equal(run["cycle"], np.arange(137, 200))
+        assert run.meta["dropped_rows"] == 136 and run.meta["rows"] == 64
+        np.testing.assert_array_equal(run["cycle"], np.arange(136, 200))
 
 
 def test_fault_flushes_what_was_recorded(tmp_path):
