@@ -8,8 +8,10 @@ with ``wait: true`` the handler blocks until they end (another client's ``status
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import logging
+import os
 import multiprocessing as mp
 import threading
 import time
@@ -33,6 +35,27 @@ SHUTDOWN_TIMEOUT_S = 30.0
 TELEMETRY_EVERY = 50          #: publish every 50th telemetry row (100 Hz at 5 kHz) to subscribers
 
 
+def config_in_use(path: str | Path) -> tuple[str, str]:
+    """The text of a configuration file with the files it includes (the included first, each
+    headed by its path) and its SHA-256: what the daemon logs at start and records in run files."""
+    import yaml
+
+    parts: list[str] = []
+    p = Path(path)
+    for _ in range(6):                      # arrowd.config.reader allows 4 levels of include
+        text = p.read_text()
+        parts.insert(0, f"# --- {p}\n{text}")
+        try:
+            inc = (yaml.safe_load(text) or {}).get("include")
+        except yaml.YAMLError:
+            inc = None
+        if not isinstance(inc, str):
+            break
+        p = p.parent / inc
+    text = "".join(t if t.endswith("\n") else t + "\n" for t in parts)
+    return text, hashlib.sha256(text.encode()).hexdigest()
+
+
 class Supervisor:
     def __init__(self, config_path: str, socket_path: str | None = None):
         from arrowd.config import load_config
@@ -41,6 +64,7 @@ class Supervisor:
 
         self.config_path = str(config_path)
         self.cfg = load_config(config_path)
+        self.config_text, self.config_sha256 = config_in_use(config_path)
         self.model = load_model(self.cfg)
         self.dt = self.cfg.loop.period_s
         self.socket_path = socket_path or self.cfg.daemon.socket
@@ -65,9 +89,12 @@ class Supervisor:
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
+        log.info("config %s, sha256 %s:\n%s", self.config_path, self.config_sha256, self.config_text)
         self.status_block = StatusBlock()
         self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
-        self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows).start_thread()
+        self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows,
+                                      flight_rows=int(round(self.cfg.daemon.flight_recorder_s / self.dt)),
+                                      flight_dir=self.runs_dir / "flight").start_thread()
         self._start_cycle()
         self.server = Server(self.socket_path, mode=self.cfg.daemon.socket_mode)
         self._register()
@@ -202,10 +229,12 @@ class Supervisor:
         elif topic == "fault":
             self.fault = {k: payload.get(k) for k in ("kind", "drive", "message")}
             log.error("FAULT %s (drive %s): %s", payload.get("kind"), payload.get("drive"), payload.get("message"))
-            result = self.writer.flush_fault(self.fault)
+            result, flight = self.writer.on_fault(self.fault, payload.get("row_index"))
             if result is not None:
                 self.last_record = result.to_json()
                 log.info("recording flushed on fault: %s (%d rows)", result.path, result.rows)
+            if flight is not None:
+                self.fault["flight_record"] = str(flight)
             self._run_record = None
             if self.server is not None:
                 self.server.notify("fault", self.fault)
@@ -305,14 +334,48 @@ class Supervisor:
                 self.server.notify("progress", {"state": self.state, "done": snap["progress_done"],
                                                 "total": snap["progress_total"]})
 
-    def _record_path(self, path: str) -> Path:
+    def _record_path(self, path: str, param: str) -> Path:
+        """Where a recording asked for as ``path`` goes: a new file under ``daemon.runs_dir``
+        (relative paths are taken from there).  Refused with -32602 naming ``param``: another
+        extension, a ``..``, a path or a symlink leading out of runs_dir, an existing file.  Nothing
+        is created for a refused path; missing directories under runs_dir are made for a good one."""
         p = Path(path)
-        if not p.is_absolute():
-            p = self.runs_dir / p
         if p.suffix.lower() not in (".csv", ".npz", ".mat"):
-            raise InvalidParams(f"parameter 'record': {path!r} must end in .csv, .npz or .mat", "record")
-        p.parent.mkdir(parents=True, exist_ok=True)
-        return p
+            raise InvalidParams(f"parameter {param!r}: {path!r} must end in .csv, .npz or .mat", param)
+        if ".." in p.parts:
+            raise InvalidParams(f"parameter {param!r}: {path!r}: '..' is not allowed in a record path", param)
+        root = self.runs_dir.resolve()
+        full = p if p.is_absolute() else self.runs_dir / p
+        try:
+            rel = full.relative_to(self.runs_dir)
+        except ValueError:
+            try:
+                rel = full.relative_to(root)
+            except ValueError:
+                raise InvalidParams(f"parameter {param!r}: {path!r} is outside the daemon's runs "
+                                    f"directory {root}", param) from None
+        target = root / rel
+        # every existing component must stay inside runs_dir once symlinks are followed
+        if not target.parent.resolve().is_relative_to(root) or \
+                (os.path.lexists(target) and os.path.islink(target)):
+            raise InvalidParams(f"parameter {param!r}: {path!r} leads out of the daemon's runs "
+                                f"directory {root} (a symlink)", param)
+        if os.path.lexists(target):
+            raise InvalidParams(f"parameter {param!r}: {target} exists (a recording never replaces a file)",
+                                param)
+        return target
+
+    def _start_recording(self, target: Path, meta: dict, param: str) -> None:
+        """Open the recording (its directories under runs_dir first); refusals as RPC errors."""
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if not target.parent.resolve().is_relative_to(self.runs_dir.resolve()):
+                raise InvalidParams(f"parameter {param!r}: {target} leads out of the runs directory", param)
+            self.writer.start(target, meta)
+        except FileExistsError as exc:
+            raise InvalidParams(f"parameter {param!r}: {exc}", param) from None
+        except OSError as exc:
+            raise Failed(f"cannot record to {target}: {exc.strerror or exc}") from None
 
     # ------------------------------------------------------------------ RPC methods
     def _register(self) -> None:
@@ -346,6 +409,7 @@ class Supervisor:
             "fault": self.fault,
             "progress": progress,
             "recording": self.writer.recording,
+            "recording_error": self.writer.error,
             "last_record": self.last_record,
             "cycle": {"rate_hz": snap["rate_hz"], "cycles": int(snap["cycles"]),
                       "overruns": int(snap["overruns"]), "missed_feedback": int(snap["missed_feedback"]),
@@ -392,16 +456,24 @@ class Supervisor:
             check_limits(self.model, traj, self.cfg.safety, self.cfg.control.force_limit_n)
         except TrajectoryError as exc:
             raise TrajectoryRefused(str(exc)) from exc
-        shm, desc = share_trajectory(traj)
-        rec_path = self._record_path(record) if record else None
+        rec_path = self._record_path(record, "record") if record else None   # before any shared block
         if rec_path is not None:
             # armed before the cycle starts the trajectory, trimmed to its first row below: started
             # after the reply, the writer had already drained (and lost) the first rows
             if self.writer.recording:
-                self.writer.stop()
-            self.writer.start(rec_path, dict(meta, config=self.config_path, dt=self.dt,
-                                             controller=self.status_block.snapshot()["controller_name"]))
+                self.last_record = self.writer.stop().to_json()
+            self._start_recording(rec_path, dict(meta, config=self.config_path, config_sha256=self.config_sha256,
+                                                 dt=self.dt,
+                                                 controller=self.status_block.snapshot()["controller_name"]),
+                                  "record")
             self._run_record = {"path": str(rec_path)}
+        try:
+            shm, desc = share_trajectory(traj)
+        except BaseException:
+            if rec_path is not None:
+                self._run_record = None
+                self.writer.cancel()
+            raise
         try:
             result = self._request("run", {"shared": desc})
         except BaseException:
@@ -485,14 +557,17 @@ class Supervisor:
     def rpc_record(self, req) -> dict:
         action = req.str("action", choices=("start", "stop"))
         if action == "start":
-            path = self._record_path(req.str("path"))
+            path = self._record_path(req.str("path"), "path")
             if self.writer.recording:
                 raise StateRefused("already recording")
-            self.writer.start(path, {"method": "record", "config": self.config_path, "dt": self.dt})
+            self._start_recording(path, {"method": "record", "config": self.config_path,
+                                         "config_sha256": self.config_sha256, "dt": self.dt}, "path")
             return {"recording": True, "path": str(path)}
         req.str("path", None)
         if not self.writer.recording:
             raise StateRefused("not recording")
         result = self.writer.stop()
         self.last_record = result.to_json()
+        if result.error:
+            raise Failed(f"recording {result.path}: {result.error}", data=self.last_record)
         return self.last_record

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -342,45 +343,6 @@ def _meta(layout: TelemetryLayout, rows: int, meta: dict | None) -> dict:
     return out
 
 
-def save_run(path: str | Path, data: np.ndarray, layout: TelemetryLayout = DEFAULT_LAYOUT,
-             meta: dict | None = None) -> Path:
-    """Write rows (N, width) to ``.csv``, ``.npz`` or ``.mat`` by the extension.
-
-    CSV: ``# key: json`` metadata lines, then the header line, then rows (``%.17g``, exact).
-    NPZ: ``data``, ``columns``, ``meta_json``.  MAT: the same plus one variable per group (``q`` N x 6).
-    :raises ValueError: an unknown extension or a width that does not match the layout.
-    """
-    path = Path(path)
-    data = np.asarray(data, dtype=float).reshape(-1, layout.width)
-    md = _meta(layout, data.shape[0], meta)
-    ext = path.suffix.lower()
-    if ext not in (".csv", ".npz", ".mat"):
-        raise ValueError(f"{path}: unknown run file type {ext or '(none)'!r} (expected .csv, .npz or .mat)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part" + ext)
-    if ext == ".csv":
-        with open(tmp, "w") as fh:
-            for k, v in md.items():
-                fh.write(f"# {k}: {json.dumps(v, default=_jsonable)}\n")
-            fh.write(layout.header + "\n")
-            np.savetxt(fh, data, fmt="%.17g", delimiter=",")
-    elif ext == ".npz":
-        with open(tmp, "wb") as fh:
-            np.savez(fh, data=data, columns=np.array(layout.columns),
-                     meta_json=np.array(json.dumps(md, default=_jsonable)))
-    else:
-        from scipy.io import savemat
-
-        mat = {"data": data, "columns": ",".join(layout.columns),
-               "meta_json": json.dumps(md, default=_jsonable)}
-        for g, s in layout.groups.items():
-            if g not in mat:
-                mat[g] = data[:, s]
-        savemat(tmp, mat, do_compression=False, oned_as="column")
-    tmp.replace(path)
-    return path
-
-
 def _jsonable(obj: Any) -> Any:
     if hasattr(obj, "tolist"):
         return obj.tolist()
@@ -448,7 +410,7 @@ def load_run(path: str | Path) -> RunData:
 # ------------------------------------------------------------------ the recorder
 @dataclass
 class RecordResult:
-    """What a finished recording wrote."""
+    """What a finished recording wrote (``error``: why nothing or not everything was written)."""
 
     path: str
     rows: int
@@ -456,25 +418,136 @@ class RecordResult:
     fault: Any = None
     first_index: int | None = None
     meta: dict = field(default_factory=dict)
+    error: str | None = None
 
     def to_json(self) -> dict:
         return {"path": self.path, "rows": self.rows, "dropped_rows": self.dropped_rows,
-                "fault": self.fault, "first_index": self.first_index}
+                "fault": self.fault, "first_index": self.first_index, "error": self.error}
+
+
+_EXCL = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+
+
+def open_new(path: str | Path, binary: bool = True):
+    """Open a file that must not exist yet (never follows a symlink, never truncates)."""
+    fd = os.open(path, _EXCL, 0o644)
+    return os.fdopen(fd, "wb" if binary else "w")
+
+
+def _write_run_file(path: Path, data: np.ndarray, layout: TelemetryLayout, md: dict) -> None:
+    """``data`` (N, width; an array or a memory map) into the new file ``path`` by its extension."""
+    ext = path.suffix.lower()
+    if ext == ".csv":
+        with open_new(path, binary=False) as fh:
+            for k, v in md.items():
+                fh.write(f"# {k}: {json.dumps(v, default=_jsonable)}\n")
+            fh.write(layout.header + "\n")
+            for a in range(0, data.shape[0], 4096):          # bounded memory for a long run
+                np.savetxt(fh, np.asarray(data[a:a + 4096]), fmt="%.17g", delimiter=",")
+    elif ext == ".npz":
+        with open_new(path) as fh:
+            np.savez(fh, data=data, columns=np.array(layout.columns),
+                     meta_json=np.array(json.dumps(md, default=_jsonable)))
+    else:
+        from scipy.io import savemat
+
+        mat = {"data": np.asarray(data), "columns": ",".join(layout.columns),
+               "meta_json": json.dumps(md, default=_jsonable)}
+        for g, s in layout.groups.items():
+            if g not in mat:
+                mat[g] = mat["data"][:, s]
+        with open_new(path) as fh:
+            savemat(fh, mat, do_compression=False, oned_as="column")
+
+
+def _check_ext(path: Path) -> str:
+    ext = path.suffix.lower()
+    if ext not in (".csv", ".npz", ".mat"):
+        raise ValueError(f"{path}: unknown run file type {ext or '(none)'!r} (expected .csv, .npz or .mat)")
+    return ext
+
+
+def save_run(path: str | Path, data: np.ndarray, layout: TelemetryLayout = DEFAULT_LAYOUT,
+             meta: dict | None = None, *, overwrite: bool = True) -> Path:
+    """Write rows (N, width) to ``.csv``, ``.npz`` or ``.mat`` by the extension.
+
+    CSV: ``# key: json`` metadata lines, then the header line, then rows (``%.17g``, exact).
+    NPZ: ``data``, ``columns``, ``meta_json``.  MAT: the same plus one variable per group (``q`` N x 6).
+    The file is written as ``NAME.part.EXT`` (created new, never through a symlink) and then renamed
+    (``overwrite``) or linked (never replacing an existing file: FileExistsError).
+    :raises ValueError: an unknown extension or a width that does not match the layout.
+    """
+    path = Path(path)
+    data = np.asarray(data, dtype=float).reshape(-1, layout.width)
+    ext = _check_ext(path)
+    md = _meta(layout, data.shape[0], meta)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part" + ext)
+    _write_run_file(tmp, data, layout, md)
+    _publish(tmp, path, overwrite)
+    return path
+
+
+def _publish(tmp: Path, path: Path, overwrite: bool) -> None:
+    try:
+        if overwrite:
+            tmp.replace(path)
+        else:
+            os.link(tmp, path)                 # FileExistsError: an existing file is never replaced
+            tmp.unlink()
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+class FlightRecorder:
+    """The last ``rows`` telemetry rows, always kept (preallocated; nothing allocated per row), so
+    that a fault can be written with the seconds before it even when nothing was recording."""
+
+    def __init__(self, rows: int, width: int):
+        self.rows = int(rows)
+        self.buf = np.zeros((max(self.rows, 1), width))
+        self.first = 0              #: ring index of the oldest row held
+        self.end = 0                #: ring index after the newest row held
+
+    def add(self, block: np.ndarray, first: int) -> None:
+        """Rows ``block`` of ring indices ``first``... (a gap since the last block starts over)."""
+        n = block.shape[0]
+        if not self.rows or not n:
+            return
+        if first != self.end:
+            self.first = first
+        if n > self.rows:
+            block, first, n = block[-self.rows:], first + n - self.rows, self.rows
+        self.buf[np.arange(first, first + n) % self.rows] = block
+        self.end = first + n
+        self.first = max(self.first, self.end - self.rows)
+
+    def last(self, until: int | None = None) -> tuple[np.ndarray, int]:
+        """(rows in order, index of the first) held, up to ring index ``until`` (exclusive)."""
+        end = self.end if until is None else max(self.first, min(self.end, until))
+        idx = np.arange(self.first, end) % max(self.rows, 1)
+        return self.buf[idx], self.first
 
 
 class TelemetryWriter:
-    """The consumer thread: drains the ring every ``poll_s`` and keeps the rows of a recording.
+    """The consumer thread: drains the ring every ``poll_s`` and streams a recording to disk.
 
-    ``start(path)`` begins a recording, ``stop()`` writes the file and returns a
-    :class:`RecordResult`; ``flush_fault(fault)`` does the same marking the fault (what was recorded
-    is kept).  Rows are drained (and lost rows counted) also while nothing records.
+    ``start(path)`` begins a recording: the rows go, as they are drained, to a spool file beside
+    the run file (``.NAME.EXT.rows``, raw float64 rows; memory stays bounded however long it runs);
+    ``stop()`` writes the run file from the spool and returns a :class:`RecordResult`.  A spool that
+    cannot be written (a full or read-only disk) is an ``error`` in the result and in
+    :attr:`error`; rows from then on are counted as dropped, and the thread goes on draining.  Run
+    files are created new, never through a symlink, and never replace an existing file.
+
+    ``flight_rows`` rows are always kept (:class:`FlightRecorder`); :meth:`on_fault` ends a recording
+    at the fault's row and writes those rows to ``flight_dir`` (``flight-TIME-KIND.npz``).
     ``on_rows(rows, first_index)`` is called in the writer thread with each drained block (to
     publish telemetry notifications); an exception there or in the thread ends up in
     ``self.exception`` and is logged.
     """
 
     def __init__(self, ring: TelemetryRing, layout: TelemetryLayout = DEFAULT_LAYOUT, *,
-                 poll_s: float = 0.01, on_rows: Callable[[np.ndarray, int], None] | None = None):
+                 poll_s: float = 0.01, on_rows: Callable[[np.ndarray, int], None] | None = None,
+                 flight_rows: int = 0, flight_dir: str | Path | None = None):
         if ring.width != layout.width:
             raise ValueError(f"ring rows have {ring.width} values, the layout {layout.width}")
         self.ring = ring
@@ -482,6 +555,8 @@ class TelemetryWriter:
         self.poll_s = poll_s
         self.on_rows = on_rows
         self.exception: BaseException | None = None
+        self.flight = FlightRecorder(flight_rows, layout.width)
+        self.flight_dir = Path(flight_dir) if flight_dir is not None else None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._rec: dict | None = None
@@ -513,76 +588,97 @@ class TelemetryWriter:
         """Consume what the ring holds now (also called by the thread); returns rows read."""
         with self._lock:
             rows, first, lost = self.ring.read()
+            self.flight.add(rows, first)
             rec = self._rec
             if rec is not None:
-                rec["lost"] += lost
-                keep, kfirst = rows, first
-                if rec["from"] is not None and first < rec["from"]:
-                    keep = rows[max(0, rec["from"] - first):]
-                    kfirst = max(first, rec["from"])
-                if keep.shape[0]:
-                    if rec["first"] is None:
-                        rec["first"] = kfirst
-                    rec["chunks"].append(keep)
-                    rec["rows"] += keep.shape[0]
+                self._spool(rec, rows, first, lost)
         if self.on_rows is not None and rows.shape[0]:
             self.on_rows(rows, first)
         return rows.shape[0]
+
+    def _spool(self, rec: dict, rows: np.ndarray, first: int, lost: int) -> None:
+        rec["lost"] += lost
+        keep, kfirst = rows, first
+        if rec["from"] is not None and first < rec["from"]:
+            keep = rows[max(0, rec["from"] - first):]
+            kfirst = max(first, rec["from"])
+        if not keep.shape[0]:
+            return
+        if rec["error"] is not None:
+            rec["lost"] += keep.shape[0]
+            return
+        if rec["first"] is None:
+            rec["first"] = kfirst
+        try:
+            rec["fh"].write(np.ascontiguousarray(keep).tobytes())
+        except OSError as exc:                     # ENOSPC, EROFS, EIO: reported, never fatal
+            rec["error"] = f"cannot write {rec['spool']}: {exc.strerror or exc}"
+            rec["lost"] += keep.shape[0]
+            log.error("recording %s: %s; its rows are dropped from now on", rec["path"], rec["error"])
+            return
+        rec["rows"] += keep.shape[0]
 
     # ---------------------------------------------------------------- recordings
     @property
     def recording(self) -> bool:
         return self._rec is not None
 
+    @property
+    def error(self) -> str | None:
+        """Why the open recording stopped keeping rows (None: it keeps them)."""
+        rec = self._rec
+        return None if rec is None else rec["error"]
+
     def start(self, path: str | Path, meta: dict | None = None, *, from_index: int | None = None) -> None:
-        """Begin recording to ``path`` (``.csv``, ``.npz`` or ``.mat``).
+        """Begin recording to ``path`` (``.csv``, ``.npz`` or ``.mat``), which must not exist.
 
         :param from_index: keep rows from this ring index on (default: rows published from now).
         :raises ValueError: an unknown extension, or a recording already open.
+        :raises FileExistsError: ``path`` (or its spool) exists.
+        :raises OSError: the spool cannot be created (a read-only or full disk, no directory).
         """
         path = Path(path)
-        if path.suffix.lower() not in (".csv", ".npz", ".mat"):
-            raise ValueError(f"{path}: unknown run file type {path.suffix or '(none)'!r} "
-                             f"(expected .csv, .npz or .mat)")
+        _check_ext(path)
         with self._lock:
             if self._rec is not None:
                 raise ValueError(f"already recording to {self._rec['path']}")
+            if os.path.lexists(path):
+                raise FileExistsError(f"{path} exists (a recording never replaces a file)")
+            spool = path.with_name(f".{path.name}.rows")
+            fh = open_new(spool)
             if from_index is None:
                 self.ring.skip()
-            self._rec = {"path": path, "meta": dict(meta or {}), "chunks": [], "rows": 0, "lost": 0,
-                         "first": None, "from": from_index, "started": time.time()}
+            self._rec = {"path": path, "spool": spool, "fh": fh, "meta": dict(meta or {}), "rows": 0,
+                         "lost": 0, "first": None, "from": from_index, "started": time.time(),
+                         "error": None}
 
     def keep_from(self, index: int) -> None:
         """Keep only rows from ring index ``index`` on in the open recording.
 
         For a recording armed (``start`` without ``from_index``) before the cycle was asked to start
         something, once its first row index is known: rows the writer drained before ``start`` was
-        called would otherwise be gone uncounted.  Rows before ``index`` already kept are dropped;
-        if ``index`` precedes the first kept row, the missing rows are counted as lost.
+        called would otherwise be gone uncounted.  Rows before ``index`` already spooled are left out
+        of the file; if ``index`` precedes the first kept row, the missing rows are counted as lost.
         """
         with self._lock:
             rec = self._rec
             if rec is None:
                 return
             rec["from"] = int(index)
-            if rec["first"] is None:
-                return
-            if index < rec["first"]:
+            if rec["first"] is not None and index < rec["first"]:
                 rec["lost"] += rec["first"] - int(index)
-                return
-            data = np.concatenate(rec["chunks"]) if rec["chunks"] else np.empty((0, self.layout.width))
-            data = data[int(index) - rec["first"]:]
-            rec["chunks"] = [data] if data.shape[0] else []
-            rec["rows"] = int(data.shape[0])
-            rec["first"] = int(index) if data.shape[0] else None
 
     def cancel(self) -> None:
         """Drop the open recording without writing a file (a run the cycle refused)."""
         with self._lock:
-            self._rec = None
+            rec, self._rec = self._rec, None
+        if rec is not None:
+            rec["fh"].close()
+            rec["spool"].unlink(missing_ok=True)
 
     def stop(self, *, fault: Any = None, until_index: int | None = None) -> RecordResult:
-        """Drain, write the file, return what was written.
+        """Drain, write the file from the spool, return what was written (its ``error`` says why
+        the file or some of its rows are missing).
 
         :param until_index: keep rows before this ring index only (default: all published so far).
         :raises ValueError: nothing is being recorded.
@@ -592,23 +688,79 @@ class TelemetryWriter:
             rec, self._rec = self._rec, None
         if rec is None:
             raise ValueError("not recording")
-        data = np.concatenate(rec["chunks"]) if rec["chunks"] else np.empty((0, self.layout.width))
-        if until_index is not None and rec["first"] is not None:
-            data = data[:max(0, until_index - rec["first"])]
+        error = rec["error"]
+        try:
+            rec["fh"].close()
+        except OSError as exc:
+            error = error or f"cannot write {rec['spool']}: {exc.strerror or exc}"
+        first, n = rec["first"], rec["rows"]
+        skip = max(0, rec["from"] - first) if first is not None and rec["from"] is not None else 0
+        end = n if until_index is None or first is None else max(skip, min(n, until_index - first))
+        rows = max(0, end - skip)
         meta = dict(rec["meta"])
-        meta.update({"dropped_rows": rec["lost"], "fault": fault,
-                     "started_unix": rec["started"], "first_index": rec["first"]})
-        save_run(rec["path"], data, self.layout, meta)
+        meta.update({"dropped_rows": rec["lost"], "fault": fault, "started_unix": rec["started"],
+                     "first_index": None if first is None else first + skip})
+        if error is not None:
+            meta["error"] = error
+        path = rec["path"]
+        try:
+            width = self.layout.width
+            if rows:
+                data = np.memmap(rec["spool"], dtype=np.float64, mode="r", shape=(n, width))[skip:end]
+            else:
+                data = np.empty((0, width))
+            tmp = path.with_name(path.name + ".part" + path.suffix.lower())
+            _write_run_file(tmp, data, self.layout, _meta(self.layout, rows, meta))
+            del data
+            _publish(tmp, path, overwrite=False)
+            rec["spool"].unlink(missing_ok=True)
+        except OSError as exc:
+            error = f"cannot write {path}: {exc.strerror or exc}" + (f" (after: {error})" if error else "")
+            log.error("recording %s: %s; its rows stay in %s", path, error, rec["spool"])
         if rec["lost"]:
-            log.warning("%s: %d telemetry rows were lost (the writer fell behind)", rec["path"], rec["lost"])
-        return RecordResult(str(rec["path"]), int(data.shape[0]), int(rec["lost"]), fault, rec["first"], meta)
+            log.warning("%s: %d telemetry rows were lost", path, rec["lost"])
+        return RecordResult(str(path), int(rows), int(rec["lost"]), fault, meta["first_index"], meta, error)
 
-    def flush_fault(self, fault: Any) -> RecordResult | None:
-        """On a fault: write what was recorded, marked with the fault; None when not recording."""
+    def flush_fault(self, fault: Any, row_index: int | None = None) -> RecordResult | None:
+        """On a fault: write what was recorded up to the fault's row, marked with the fault; None
+        when not recording."""
         if not self.recording:
             return None
-        return self.stop(fault=fault)
+        return self.stop(fault=fault, until_index=None if row_index is None else row_index + 1)
+
+    def on_fault(self, fault: dict, row_index: int | None = None) -> tuple[RecordResult | None, Path | None]:
+        """A fault latched at ring row ``row_index``: the recording ends there (written), and the
+        flight recorder's rows up to it go to ``flight_dir``.  Returns (record, flight file)."""
+        self.drain()
+        result = self.flush_fault(fault, row_index)
+        return result, self.write_flight(fault, row_index)
+
+    def write_flight(self, fault: dict, row_index: int | None = None) -> Path | None:
+        """The flight recorder's rows up to ``row_index`` (inclusive) as a run file; None when
+        there is none to write (no directory, no rows) or it cannot be written (logged)."""
+        if self.flight_dir is None or not self.flight.rows:
+            return None
+        with self._lock:
+            data, first = self.flight.last(None if row_index is None else row_index + 1)
+        if not data.shape[0]:
+            return None
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        kind = "".join(c if c.isalnum() or c == "_" else "-" for c in str((fault or {}).get("kind", "fault")))
+        try:
+            self.flight_dir.mkdir(parents=True, exist_ok=True)
+            for k in range(100):
+                path = self.flight_dir / f"flight-{stamp}-{kind}{f'-{k}' if k else ''}.npz"
+                if not os.path.lexists(path):
+                    break
+            meta = {"method": "flight_recorder", "fault": fault, "first_index": first,
+                    "dropped_rows": 0}
+            save_run(path, data, self.layout, meta, overwrite=False)
+        except OSError as exc:
+            log.error("flight recorder: cannot write %s: %s", self.flight_dir, exc.strerror or exc)
+            return None
+        log.info("flight recorder: %d rows before the fault in %s", data.shape[0], path)
+        return path
 
 
-__all__ = ["TelemetryLayout", "DEFAULT_LAYOUT", "TelemetryRing", "TelemetryWriter", "RecordResult",
+__all__ = ["TelemetryLayout", "DEFAULT_LAYOUT", "TelemetryRing", "TelemetryWriter", "RecordResult", "FlightRecorder",
            "RunData", "save_run", "load_run", "ESTIMATE_NAMES"]

@@ -384,7 +384,7 @@ class Cycle:
             return
         self.fault = fault
         log.error("fault %s: %s", fault.kind, fault.message)
-        self.emit("fault", fault.as_dict())
+        self.emit("fault", dict(fault.as_dict(), row_index=self.publisher.row_index(self.cycles)))
         ref = self.reference
         controlled = fault.reaction is FaultReaction.CONTROLLED_STOP
         if controlled and self.hw.request is DriveRequest.ENABLED and ref.active:
