@@ -118,6 +118,8 @@ class SimDrive:
         self._drop_rate = 0.0
         self._drop_rng = None
         self._frozen_counts: int | None = None
+        self._shift_at_freeze = 0
+        self._jumped = 0               # counts added by encoder jumps
         self._reset_application()
 
     # ------------------------------------------------------------------ object dictionary
@@ -428,13 +430,16 @@ class SimDrive:
     def freeze_position(self) -> None:
         """The encoder reads its present value from now on."""
         self._frozen_counts = self._raw_counts + self._shift
+        self._shift_at_freeze = self._shift
         self._faulty = True
 
     def jump_position(self, metres: float) -> None:
         """The encoder reading jumps by ``metres`` (in the drive's direction of the joint axis)."""
-        self._shift += int(round(metres * self._counts_per_m))
+        counts = int(round(metres * self._counts_per_m))
+        self._shift += counts
+        self._jumped += counts
         if self._frozen_counts is not None:
-            self._frozen_counts += int(round(metres * self._counts_per_m))
+            self._frozen_counts += counts
 
     def mute(self, muted: bool = True) -> None:
         """Nothing this drive sends reaches the bus (its bus is off), or again from now on."""
@@ -449,6 +454,10 @@ class SimDrive:
     def clear_faults(self) -> None:
         """Every injected fault of this drive undone (a latched FAULT stays until its reset)."""
         self.heartbeat_silent = self.sdo_silent = self.switch_dead = False
+        if self._frozen_counts is not None:
+            self._shift = self._shift_at_freeze + self._jumped
+        self._shift -= self._jumped
+        self._jumped = 0
         self._faulty = False
         self._drop_count, self._drop_rate, self._drop_rng = 0, 0.0, None
         self._frozen_counts = None

@@ -228,6 +228,9 @@ class SimPlant:
     def _react(self, k: int, cid: int, data, now: float) -> None:
         self.frames += 1
         if self._bus_off[k]:
+            if cid == 0x080 and k == 0:        # lost, but the plant's time goes on in lockstep
+                self.syncs += 1
+                self._steps_due += 1 if self.lockstep else 0
             return
         if cid == 0x080:
             if not self.lockstep and k == 0:
