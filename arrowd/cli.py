@@ -17,6 +17,7 @@ import math
 import os
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from arrowd import __version__
@@ -82,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("name", choices=CONTROLLER_NAMES)
     rec = sub.add_parser("record", help="start or stop recording telemetry")
     rec.add_argument("action", choices=("start", "stop"))
-    rec.add_argument("path", nargs="?", metavar="OUT", help="file for start (.csv, .npz or .mat)")
+    rec.add_argument("path", nargs="?", metavar="OUT",
+                     help="file for start (.csv, .npz or .mat), under the daemon's runs_dir")
     w = sub.add_parser("watch", help="a live view of the status")
     w.add_argument("--interval", type=float, default=0.5, metavar="S")
     w.add_argument("--count", type=int, default=0, metavar="N", help="stop after N refreshes")
@@ -220,10 +222,12 @@ def _wait(client, args, label: str) -> dict:
         bar.done()
 
 
-def _finish_motion(client, args, label: str, result: Any, need_homed: bool = False) -> int:
+def _finish_motion(client, args, label: str, result: Any, need_homed: bool = False, after=None) -> int:
     if args.no_wait:
         return _emit(args, result, f"{label}: accepted")
     st = _wait(client, args, label)
+    if after is not None:
+        after(st)                         # what the end of the motion left (a recording) first
     fault = st.get("fault")
     ok = st.get("state") == "ready" and not fault and (st.get("homed", True) or not need_homed)
     if not ok:
@@ -308,8 +312,12 @@ def cmd_run(client, args) -> int:
         raise CommandFailed(str(exc)) from None
     params = trajfile.to_run_params(traj)
     params["approach"] = bool(args.approach)
+    out = None
     if args.record:
-        params["record"] = os.path.abspath(args.record)
+        out = Path(args.record).absolute()
+        if out.suffix.lower() not in (".csv", ".npz", ".mat"):
+            raise CommandFailed(f"--record {args.record}: must end in .csv, .npz or .mat")
+        params["record"] = daemon_record_name(out)
     try:
         result = _call(client, "run", params, timeout=args.timeout + 2 * _duration_s(traj))
     except CommandFailed as exc:
@@ -318,7 +326,44 @@ def cmd_run(client, args) -> int:
         if where:
             raise CommandFailed(f"{exc} ({where})", exc.error) from None
         raise
-    return _finish_motion(client, args, "run", result)
+    if out is not None and args.no_wait and not args.json:
+        print(f"run: recording to the daemon's {result.get('record')} (with --no-wait it stays there)")
+    after = None if out is None else (lambda st: fetch_record(result, st, out))
+    return _finish_motion(client, args, "run", result, after=after)
+
+
+def daemon_record_name(out: Path) -> str:
+    """The name ``run --record OUT`` asks the daemon to record to: a new file under its runs_dir
+    (the daemon writes nowhere else), copied to OUT afterwards with this user's permissions."""
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+    return f"arrowctl/{out.stem}-{stamp}-{os.getpid()}{out.suffix.lower()}"
+
+
+def fetch_record(result: dict, st: dict, out: Path) -> None:
+    """Copy the daemon's recording of this run to ``out`` (through ``OUT.part``: an existing OUT
+    is replaced whole or not at all); ``result`` then names OUT, and the daemon's file."""
+    import shutil
+
+    theirs = result.get("record") if isinstance(result, dict) else None
+    last = st.get("last_record") or {}
+    if not theirs or last.get("path") != theirs:
+        raise CommandFailed(f"the run was not recorded (last recording: {last.get('path')})")
+    if last.get("error"):
+        raise CommandFailed(f"recording {theirs}: {last['error']}")
+    tmp = out.with_name(out.name + ".part")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(theirs, tmp)
+        os.replace(tmp, out)
+    except OSError as exc:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise CommandFailed(f"cannot copy the recording {theirs} to {out}: {exc.strerror or exc} "
+                            f"(the daemon's copy stays)") from None
+    result["record"] = str(out)
+    result["daemon_record"] = theirs
 
 
 def _duration_s(traj) -> float:
@@ -337,7 +382,7 @@ def cmd_record(client, args) -> int:
     if args.action == "start":
         if not args.path:
             raise UsageError("record start needs a file: arrowctl record start OUT.csv")
-        params["path"] = os.path.abspath(args.path)
+        params["path"] = args.path        # a name under the daemon's runs_dir (or a path inside it)
     result = _call(client, "record", params)
     return _emit(args, result, f"record {args.action}: {_summary(result)}")
 

@@ -260,11 +260,14 @@ def main(argv: list[str] | None = None) -> int:
             bar.done(f"{SETTLE_S:g} s (simulated)")
             path = out / f"{name}.npz"
             bar = Progress(f"run, {label}")
-            res = client.call("run", dict(params, record=str(path)))
+            # the daemon records only under its runs_dir (DIR/runs here): a new name there, then
+            # the file is moved to DIR
+            res = client.call("run", dict(params, record=f"demo-{name}-{os.getpid()}-{time.time_ns()}.npz"))
             st = wait_motion(client, "running", bar)
             rec = st.get("last_record") or {}
-            if rec.get("path") != str(path):
+            if rec.get("path") != res.get("record") or rec.get("error") or not os.path.exists(rec["path"]):
                 raise DemoError(f"the run with {label} was not recorded: {rec}")
+            os.replace(rec["path"], path)
             bar.done(f"{rec['rows']} rows of {res['samples']} samples, "
                      f"{rec['dropped_rows']} dropped -> {path.name}")
             run, model, rms = evaluate(path)

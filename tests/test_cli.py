@@ -8,7 +8,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -33,6 +32,8 @@ class FakeDaemon:
         self.progress = None
         self.calls = []
         self.fail_next_run = False
+        self.last_record = None
+        self.runs_dir = Path(tempfile.mkdtemp(prefix="arc-runs", dir="/tmp"))
 
     def register(self, srv: Server) -> None:
         r = srv.register
@@ -50,8 +51,10 @@ class FakeDaemon:
         r("record", self.record, params=("action", "path"))
 
     def status(self, req):
+        self._advance()
         return {"state": self.state, "homed": self.homed, "controller": self.controller,
                 "pose": self.pose, "fault": self.fault, "progress": self.progress,
+                "last_record": self.last_record,
                 "cycle": {"rate_hz": 5000.0, "cycles": 1234, "overruns": 0, "missed_feedback": 0,
                           "compute_us": {"p50": 39.0, "p99": 69.0, "max": 90.0},
                           "latency_us": {"p50": 20.0, "p99": 30.0, "max": 41.0}}}
@@ -74,20 +77,24 @@ class FakeDaemon:
         return {"state": "disabled"}
 
     def _motion(self, state, steps, then, fault=None):
+        """A motion of ``steps`` steps that advances one step per ``status`` call (what a waiting
+        arrowctl polls), never by the clock: it lasts as long as its client watches it."""
         self.state = state
         self.progress = {"done": 0, "total": steps}
+        self._moving = [0, steps, then, fault]
 
-        def go():
-            for i in range(steps):
-                time.sleep(0.02)
-                self.progress = {"done": i + 1, "total": steps}
-                if fault and i == steps // 2:
-                    self.fault = fault
-                    self.state = "fault"
-                    return
+    def _advance(self):
+        m = getattr(self, "_moving", None)
+        if m is None:
+            return
+        m[0] += 1
+        done, steps, then, fault = m
+        self.progress = {"done": done, "total": steps}
+        if fault and done == steps // 2:
+            self.fault, self.state, self._moving = fault, "fault", None
+        elif done >= steps:
             then()
-            self.state = "ready"
-        threading.Thread(target=go, daemon=True).start()
+            self.state, self._moving = "ready", None
 
     def home(self, req):
         self.calls.append(("home", {}))
@@ -115,8 +122,19 @@ class FakeDaemon:
         fault = None
         if self.fail_next_run:
             fault = {"kind": "following_error", "drive": 3, "message": "following error 4.1 mm > 2 mm"}
-        self._motion("running", 6, lambda: None, fault)
-        return {"started": True, "samples": len(samples["t"]) if samples else None}
+        result = {"started": True, "samples": len(samples["t"]) if samples else None}
+        if params.get("record"):                  # the daemon writes under its runs_dir only
+            theirs = self.runs_dir / params["record"]
+            result["record"] = str(theirs)
+
+            def recorded():
+                theirs.parent.mkdir(parents=True, exist_ok=True)
+                theirs.write_text("t,q1\n0,0\n")
+                self.last_record = {"path": str(theirs), "rows": 1, "dropped_rows": 0, "error": None}
+        else:
+            recorded = lambda: None  # noqa: E731
+        self._motion("running", 6, recorded, fault)
+        return result
 
     def set_controller(self, req):
         self.controller = req.str("name", choices=("pd", "l1", "extended_l1"))
@@ -221,12 +239,16 @@ def _csv(tmp_path, zs):
 def test_run_csv_sends_samples_records_and_waits(daemon, tmp_path):
     daemon.homed, daemon.state = True, "ready"
     path = _csv(tmp_path, [-0.3, -0.31, -0.32, -0.3])
-    r = arrowctl("run", path, "--approach", "--record", "out/run.npz", sock=daemon.path)
+    out = tmp_path / "out" / "run.csv"
+    r = arrowctl("run", path, "--approach", "--record", out, sock=daemon.path)
     assert r.returncode == 0, r.stderr
     assert r.stdout == "run: done (ready)\n" and "\r" not in r.stdout
     name, params = daemon.calls[-1]
     assert name == "run" and params["approach"] is True
-    assert params["record"] == str(ROOT / "out" / "run.npz")
+    # the daemon was asked for a new name under its runs_dir; arrowctl copied its file to OUT
+    assert params["record"].startswith("arrowctl/run-") and params["record"].endswith(".csv")
+    assert out.read_text() == "t,q1\n0,0\n"
+    assert (daemon.runs_dir / params["record"]).exists()
     assert params["samples"]["z"] == [-0.3, -0.31, -0.32, -0.3]
     assert params["samples"]["t"] == pytest.approx([0.0, 0.1, 0.2, 0.3])
 
@@ -291,8 +313,8 @@ def test_watch_non_tty_prints_one_line_per_refresh(daemon):
 def test_record_start_needs_a_path(daemon, tmp_path):
     r = arrowctl("record", "start", sock=daemon.path)
     assert r.returncode == 2 and "record start needs a file" in r.stderr
-    r = arrowctl("--json", "record", "start", "x.csv", sock=daemon.path)
-    assert r.returncode == 0 and json.loads(r.stdout) == {"action": "start", "path": str(ROOT / "x.csv")}
+    r = arrowctl("--json", "record", "start", "x.csv", sock=daemon.path)     # a name under runs_dir
+    assert r.returncode == 0 and json.loads(r.stdout) == {"action": "start", "path": "x.csv"}
 
 
 def test_status_imports_no_numpy(daemon):
