@@ -236,3 +236,122 @@ def test_writer_thread_drains_and_publishes(tmp_path):
         assert sum(n for _, n in blocks) == 25 and w.exception is None
         with pytest.raises(ValueError, match="unknown run file type"):
             w.start(tmp_path / "t.json")
+
+
+def test_a_recording_streams_to_disk_while_it_runs(tmp_path):
+    """The rows are on disk (the spool beside the run file) as they are drained, nothing kept in
+    memory; the run file is assembled from the spool at the end, and the spool is gone."""
+    L = DEFAULT_LAYOUT
+    with TelemetryRing.create(L, capacity=256) as ring:
+        w = TelemetryWriter(ring, L)
+        w.start(tmp_path / "s.npz")
+        spool = tmp_path / ".s.npz.rows"
+        row = np.zeros(L.width)
+        for block in range(10):
+            for i in range(100):
+                row[L["cycle"]] = block * 100 + i
+                ring.write(row)
+            w.drain()
+            assert spool.stat().st_size == (block + 1) * 100 * L.width * 8
+        assert "chunks" not in w._rec
+        res = w.stop()
+        assert (res.rows, res.dropped_rows, res.error) == (1000, 0, None)
+        np.testing.assert_array_equal(load_run(tmp_path / "s.npz")["cycle"], np.arange(1000))
+        assert not spool.exists()
+
+
+def test_a_recording_never_replaces_a_file_nor_follows_a_symlink(tmp_path):
+    L = DEFAULT_LAYOUT
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    (tmp_path / "old.csv").write_text("old")
+    with TelemetryRing.create(L, capacity=64) as ring:
+        w = TelemetryWriter(ring, L)
+        with pytest.raises(FileExistsError):
+            w.start(tmp_path / "old.csv")
+        (tmp_path / "link.csv").symlink_to(victim)
+        with pytest.raises(FileExistsError):
+            w.start(tmp_path / "link.csv")
+        # a symlink planted where the file is assembled (NAME.part.EXT) is not followed
+        (tmp_path / "r.csv.part.csv").symlink_to(victim)
+        w.start(tmp_path / "r.csv")
+        ring.write(np.zeros(L.width))
+        res = w.stop()
+        assert res.error and "File exists" in res.error and not (tmp_path / "r.csv").exists()
+        assert (tmp_path / ".r.csv.rows").stat().st_size == L.width * 8     # the rows are kept
+    assert victim.read_text() == "keep me" and (tmp_path / "old.csv").read_text() == "old"
+
+
+_FULL_DISK = r"""
+import os, sys, numpy as np
+from arrowd.telemetry import DEFAULT_LAYOUT as L, TelemetryRing, TelemetryWriter, load_run
+d = sys.argv[1]
+with TelemetryRing.create(L, capacity=4096) as ring:
+    w = TelemetryWriter(ring, L)
+    w.start(d + "/full.npz")
+    row = np.zeros(L.width)
+    for i in range(3000):                      # 1.4 MB of rows into a 256 kB file system
+        row[-1] = i
+        ring.write(row)
+        if i % 100 == 99:
+            w.drain()
+    assert w.error and "No space left on device" in w.error, w.error
+    res = w.stop()
+    print("full", res.rows, res.dropped_rows, res.error is not None)
+    # the writer goes on: a new recording on a disk with room works at once
+    w.start(sys.argv[2])
+    ring.write(row)
+    print("after", w.stop().rows)
+    os.system("mount -o remount,ro " + d)
+    try:
+        w.start(d + "/ro.csv")
+    except OSError as exc:
+        print("readonly", exc.strerror)
+"""
+
+
+def test_a_full_or_read_only_disk_is_a_reported_error_and_the_writer_goes_on(tmp_path):
+    """On a 256 kB tmpfs (a private mount namespace): the rows that do not fit are counted as
+    dropped and the error is reported, the writer keeps working; a read-only disk refuses the start."""
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("unshare") is None or subprocess.run(["unshare", "-m", "true"]).returncode:
+        pytest.skip("needs unshare -m (a private mount namespace)")
+    d = tmp_path / "small"
+    d.mkdir()
+    script = tmp_path / "full.py"
+    script.write_text(_FULL_DISK)
+    r = subprocess.run(["unshare", "-m", "sh", "-c",
+                        f"mount -t tmpfs -o size=256k tmpfs {d} && exec {sys.executable} {script} {d} {tmp_path / 'ok.csv'}"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    lines = dict(ln.split(" ", 1) for ln in r.stdout.splitlines())
+    rows, dropped, has_error = lines["full"].split()
+    assert int(rows) + int(dropped) == 3000 and 0 < int(rows) < 600 and has_error == "True"
+    assert lines["after"] == "1"
+    assert lines["readonly"] == "Read-only file system"
+    assert load_run(tmp_path / "ok.csv").data.shape == (1, DEFAULT_LAYOUT.width)
+
+
+def test_the_flight_recorder_writes_the_rows_before_a_fault(tmp_path):
+    L = DEFAULT_LAYOUT
+    with TelemetryRing.create(L, capacity=256) as ring:
+        w = TelemetryWriter(ring, L, flight_rows=100, flight_dir=tmp_path / "flight")
+        row = np.zeros(L.width)
+        for i in range(450):
+            row[L["cycle"]] = i
+            ring.write(row)
+            if i % 50 == 0:
+                w.drain()
+        w.start(tmp_path / "rec.csv", from_index=400)
+        record, flight = w.on_fault({"kind": "emcy", "drive": 2, "message": "x"}, row_index=420)
+        assert record.rows == 21                                # rows 400..420, the fault's last
+        np.testing.assert_array_equal(load_run(tmp_path / "rec.csv")["cycle"], np.arange(400, 421))
+        run = load_run(flight)
+        assert flight.parent == tmp_path / "flight" and "emcy" in flight.name
+        np.testing.assert_array_equal(run["cycle"], np.arange(321, 421))
+        assert run.meta["fault"]["kind"] == "emcy"
+        _, flight2 = w.on_fault({"kind": "emcy"})                # a second one: a new file
+        assert flight2 != flight and flight.exists()
