@@ -345,10 +345,10 @@ def test_the_flight_recorder_writes_the_rows_before_a_fault(tmp_path):
             ring.write(row)
             if i % 50 == 0:
                 w.drain()
-        w.start(tmp_path / "rec.csv", from_index=400)
+        w.start(tmp_path / "rec.csv", from_index=410)
         record, flight = w.on_fault({"kind": "emcy", "drive": 2, "message": "x"}, row_index=420)
-        assert record.rows == 21                                # rows 400..420, the fault's last
-        np.testing.assert_array_equal(load_run(tmp_path / "rec.csv")["cycle"], np.arange(400, 421))
+        assert record.rows == 11                                # rows 410..420, the fault's last
+        np.testing.assert_array_equal(load_run(tmp_path / "rec.csv")["cycle"], np.arange(410, 421))
         run = load_run(flight)
         assert flight.parent == tmp_path / "flight" and "emcy" in flight.name
         np.testing.assert_array_equal(run["cycle"], np.arange(321, 421))
