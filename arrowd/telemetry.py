@@ -504,7 +504,9 @@ class FlightRecorder:
 
     def __init__(self, rows: int, width: int):
         self.rows = int(rows)
-        self.buf = np.zeros((max(self.rows, 1), width))
+        #: twice the length: the rows drained after a fault before it is handled push none out
+        self.size = 2 * self.rows
+        self.buf = np.zeros((max(self.size, 1), width))
         self.first = 0              #: ring index of the oldest row held
         self.end = 0                #: ring index after the newest row held
 
@@ -515,17 +517,19 @@ class FlightRecorder:
             return
         if first != self.end:
             self.first = first
-        if n > self.rows:
-            block, first, n = block[-self.rows:], first + n - self.rows, self.rows
-        self.buf[np.arange(first, first + n) % self.rows] = block
+        if n > self.size:
+            block, first, n = block[-self.size:], first + n - self.size, self.size
+        self.buf[np.arange(first, first + n) % self.size] = block
         self.end = first + n
-        self.first = max(self.first, self.end - self.rows)
+        self.first = max(self.first, self.end - self.size)
 
     def last(self, until: int | None = None) -> tuple[np.ndarray, int]:
-        """(rows in order, index of the first) held, up to ring index ``until`` (exclusive)."""
+        """(the last ``rows`` rows in order, index of the first) up to ring index ``until``
+        (exclusive; default: the newest)."""
         end = self.end if until is None else max(self.first, min(self.end, until))
-        idx = np.arange(self.first, end) % max(self.rows, 1)
-        return self.buf[idx], self.first
+        start = max(self.first, end - self.rows)
+        idx = np.arange(start, end) % max(self.size, 1)
+        return self.buf[idx], start
 
 
 class TelemetryWriter:
