@@ -78,6 +78,7 @@ class Supervisor:
         self.state = "init"
         self.fault: dict | None = None
         self.last_record: dict | None = None
+        self.last_flight_record: str | None = None     #: the flight recorder's file of the last fault
         self._run_record: dict | None = None
         self._process: mp.Process | None = None
         self._conn = None
@@ -234,7 +235,7 @@ class Supervisor:
                 self.last_record = result.to_json()
                 log.info("recording flushed on fault: %s (%d rows)", result.path, result.rows)
             if flight is not None:
-                self.fault["flight_record"] = str(flight)
+                self.last_flight_record = str(flight)
             self._run_record = None
             if self.server is not None:
                 self.server.notify("fault", self.fault)
@@ -411,6 +412,7 @@ class Supervisor:
             "recording": self.writer.recording,
             "recording_error": self.writer.error,
             "last_record": self.last_record,
+            "last_flight_record": self.last_flight_record,
             "cycle": {"rate_hz": snap["rate_hz"], "cycles": int(snap["cycles"]),
                       "overruns": int(snap["overruns"]), "missed_feedback": int(snap["missed_feedback"]),
                       "compute_us": snap["compute_us"], "latency_us": snap["latency_us"],

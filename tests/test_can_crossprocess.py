@@ -13,6 +13,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUP = "239.74.163.2"
+#: the longest the master waits for one SYNC's TPDOs (a bound, never a figure: lockstep answers all)
+TPDO_WAIT_S = 10.0
 
 
 def _child() -> None:
@@ -45,7 +47,9 @@ def _child() -> None:
             t0 = time.monotonic()
             for _ in range(n):
                 master.send_sync()
-                fb = master.collect_feedback(time.monotonic() + 0.05)
+                # lockstep: the plant answers every SYNC; wait for it however loaded the machine
+                # is (collect returns as soon as every TPDO is in)
+                fb = master.collect_feedback(time.monotonic() + TPDO_WAIT_S)
                 fresh += int(fb.fresh.sum())
                 master.send_commands(cw, np.zeros(6))
             wall = time.monotonic() - t0

@@ -394,7 +394,12 @@ def test_home_with_subscription(daemon):
         assert home.returncode == 0, err
         assert out.strip() == "home: done (ready)"
     finally:
-        time.sleep(0.5)
+        # wait for the notification of the state the status already shows (it is queued after
+        # the state changes; a loaded machine may deliver it late), generously bounded
+        deadline = time.monotonic() + 60
+        while not any(t == "state" and p["state"] in ("ready", "fault") for t, p in list(notes)) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
         stop.set()
         reader.join(5)
     states = [p["state"] for t, p in notes if t == "state"]
@@ -561,7 +566,10 @@ def test_run_csv_with_approach_recorded_and_reported(homed, tmp_path):
     assert p.returncode == 0, p.stderr
     res, st = out["result"], out["status"]
     assert res["record"] == str(out_csv) and st["state"] == "ready"
-    assert st["last_record"]["path"] == str(out_csv) and st["last_record"]["dropped_rows"] == 0
+    # the daemon wrote under its runs_dir, arrowctl copied the file to OUT
+    assert st["last_record"]["path"] == res["daemon_record"] and st["last_record"]["dropped_rows"] == 0
+    assert Path(res["daemon_record"]).parent == homed.runs / "arrowctl"
+    assert Path(res["daemon_record"]).read_bytes() == out_csv.read_bytes()
     samples = res["samples"]
     assert samples > 0.4 / DT + 1                                 # the approach came first
     run = _check_recording(out_csv, samples, "extended_l1")
@@ -641,11 +649,11 @@ def test_run_yaml_recorded_npz_with_l1_and_estimates(homed, tmp_path):
 
 
 def test_record_start_stop_mat(homed, tmp_path):
-    out = tmp_path / "idle.mat"
-    p = ctl(homed, "record", "start", out)
+    out = homed.runs / "idle.mat"                  # record start names a file under runs_dir
+    p = ctl(homed, "record", "start", "idle.mat")
     assert p.returncode == 0, p.stderr
     assert status(homed)["recording"] is True
-    p = ctl(homed, "record", "start", tmp_path / "second.csv")
+    p = ctl(homed, "record", "start", "second.csv")
     assert p.returncode == 1 and "already recording" in p.stderr
     p = ctl(homed, "move", 0.0, 0.01, -0.3, 0, "--duration", 0.2)
     assert p.returncode == 0, p.stderr
@@ -660,6 +668,43 @@ def test_record_start_stop_mat(homed, tmp_path):
     assert run["q"].shape == (rec["rows"], 6)
     assert status(homed)["recording"] is False
     go_home_pose(homed)
+
+
+def _shm_blocks() -> set:
+    return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+
+
+def test_record_paths_stay_under_runs_dir(homed, tmp_path):
+    """The daemon writes recordings only under daemon.runs_dir: a path outside it, a '..', a
+    symlink out of it or an existing file is refused with -32602 naming the parameter, and a
+    refused request creates nothing (no directory, no file, no shared memory)."""
+    runs = homed.runs
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (runs / "out-link").symlink_to(outside)                    # a directory link leading out
+    (runs / "file-link.csv").symlink_to(outside / "victim.csv")
+    (runs / "exists.csv").write_text("keep")
+    cases = [str(tmp_path / "x.csv"), "/etc/arrowd-x.csv", "../x.csv", "sub/../../x.csv",
+             "out-link/x.csv", "file-link.csv", "exists.csv", str(runs / ".." / "y.csv"),
+             str(tmp_path / "newdir" / "sub" / "x.csv")]
+    before = _shm_blocks()
+    for path in cases:
+        err = rpc_error(homed, "record", {"action": "start", "path": path})
+        assert (err.code, (err.data or {}).get("param")) == (-32602, "path"), (path, err)
+        err = rpc_error(homed, "run", {"moves": [{"to": X0, "duration": 0.3}], "record": path})
+        assert (err.code, (err.data or {}).get("param")) == (-32602, "record"), (path, err)
+    assert status(homed)["recording"] is False and status(homed)["state"] == "ready"
+    assert list(outside.iterdir()) == [] and not (tmp_path / "newdir").exists()
+    assert not (tmp_path / "x.csv").exists() and not os.path.exists("/etc/arrowd-x.csv")
+    assert (runs / "exists.csv").read_text() == "keep" and not (runs / "sub").exists()
+    assert _shm_blocks() <= before                              # no shared block left behind
+    # inside runs_dir, absolute or relative, new directories made: accepted
+    p = ctl(homed, "record", "start", str(runs / "deep" / "a.csv"))
+    assert p.returncode == 0, p.stderr
+    p, rec = ctl_json(homed, "record", "stop")
+    assert p.returncode == 0 and rec["path"] == str(runs / "deep" / "a.csv") and rec["error"] is None
+    err = rpc_error(homed, "record", {"action": "start", "path": "deep/a.csv"})     # never overwrite
+    assert err.code == -32602 and "exists" in err.message
 
 
 def test_run_rpc_samples_and_moves(homed):
@@ -783,7 +828,9 @@ def test_watch(homed):
         words = ln[9:].split()
         assert words[:2] == ["ready", "pose"] and words[5].endswith("deg"), ln
         assert [float(w) for w in words[2:5]] == pytest.approx(X0[:3], abs=1e-4), ln
-    p = ctl(homed, "--json", "watch", "--count", 2, "--interval", 0.05)
+    # two refreshes a second apart: the daemon cycled between them (a second is a bound a loaded
+    # machine keeps; the cycle process runs all the time in lockstep)
+    p = ctl(homed, "--json", "watch", "--count", 2, "--interval", 1.0)
     assert p.returncode == 0
     rows = [json.loads(ln) for ln in p.stdout.splitlines()]
     assert len(rows) == 2 and all(r["state"] == "ready" for r in rows)
@@ -805,7 +852,8 @@ def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
     sub = Client(homed.socket, timeout=10)
     sub.call("subscribe", {"topics": ["fault"]})
     p = ctl(homed, "run", EXAMPLES / "reference.yaml", "--record", out, "--no-wait")
-    assert p.returncode == 0 and p.stdout.strip() == "run: accepted"
+    assert p.returncode == 0 and p.stdout.splitlines()[-1] == "run: accepted", p.stdout
+    assert f"run: recording to the daemon's {homed.runs / 'arrowctl'}/estop-" in p.stdout
     # let it record a little (still in the file's first 0.5 s at rest), then emergency stop
     deadline = time.monotonic() + 60
     while ((status(homed).get("progress") or {}).get("done") or 0) < 1000:
@@ -832,9 +880,10 @@ def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
     # the recording was flushed at the fault: contiguous, the fault in its metadata
     from arrowd.telemetry import load_run
 
-    rec = st["last_record"]
-    assert rec["path"] == str(out) and rec["dropped_rows"] == 0
-    run = load_run(out)
+    rec = st["last_record"]                          # --no-wait: the daemon's file, under runs_dir
+    assert Path(rec["path"]).parent == homed.runs / "arrowctl" and rec["dropped_rows"] == 0
+    assert not out.exists()
+    run = load_run(rec["path"])
     n = len(run["t"])
     assert n == rec["rows"] and 1000 <= n < 48001
     assert np.all(np.diff(run["cycle"]) == 1)
@@ -885,7 +934,8 @@ def test_sigterm_while_running_stops_and_writes_the_recording(homed, tmp_path):
     assert "running -> ready" in tail and "arrowd: stopped" in tail
     from arrowd.telemetry import load_run
 
-    run = load_run(out)
+    assert not out.exists()                      # --no-wait: the file stays in the daemon's runs_dir
+    run = load_run(res["record"])
     n = len(run["t"])
     assert 5000 <= n < res["samples"] == 48001
     assert np.all(np.diff(run["cycle"]) == 1) and run.meta["dropped_rows"] == 0

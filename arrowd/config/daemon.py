@@ -59,7 +59,7 @@ class DaemonConfig:
     socket: str
     runs_dir: str
     socket_mode: int
-    flight_recorder_s: float = 5.0       #: telemetry kept for a fault (runs_dir/flight/), s; 0: off
+    flight_recorder_s: float = 3.0       #: telemetry kept for a fault (runs_dir/flight/), s; 0: off
 
 
 def parse_loop(sec: Section) -> LoopConfig:
@@ -126,6 +126,6 @@ def parse_daemon(sec: Section) -> DaemonConfig:
         raise sec.error("socket_mode", f"expected an octal mode such as '0660', got {mode!r}") from None
     cfg = DaemonConfig(socket=sec.str("socket", "/run/arrowd/arrowd.sock"),
                        runs_dir=sec.str("runs_dir", "/var/lib/arrowd/runs"), socket_mode=mode_int,
-                       flight_recorder_s=sec.float("flight_recorder_s", 5.0, minval=0.0, maxval=600.0))
+                       flight_recorder_s=sec.float("flight_recorder_s", 3.0, minval=0.0, maxval=600.0))
     sec.check_unused()
     return cfg
