@@ -11,8 +11,8 @@ from __future__ import annotations
 import hashlib
 import itertools
 import logging
-import os
 import multiprocessing as mp
+import os
 import threading
 import time
 from pathlib import Path

@@ -47,5 +47,5 @@ def test_a_home_switch_that_never_comes_is_a_homing_fault_naming_its_axis():
     for _ in range(3000):
         cyc.step()
     assert np.max(np.abs(plant.q - q)) < 1e-3        # stopped: only the deceleration after the fault
-    rid = cyc.submit("reset")
+    cyc.submit("reset")
     run_until(cyc, lambda c: c.state == "disabled", 2000)
