@@ -48,15 +48,20 @@ class PumpedSdoClient(SdoClient):
 
     def read_response(self) -> bytes:
         deadline = time.monotonic() + self.RESPONSE_TIMEOUT
+        last_look = False
         while True:
             try:
                 response = self.responses.get_nowait()
                 break
             except queue.Empty:
                 pass
+            if last_look:
+                raise SdoCommunicationError("No SDO response received")
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
-                raise SdoCommunicationError("No SDO response received")
+                # one more look before giving up: a process descheduled past the deadline (a loaded
+                # machine) still finds a reply that came, or that a lockstep plant gives at once
+                last_look, remaining = True, 0.0
             self._wait(remaining)
         (command,) = struct.unpack_from("B", response)
         if command == RESPONSE_ABORTED:
