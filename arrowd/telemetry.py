@@ -613,6 +613,8 @@ class TelemetryWriter:
             return
         if rec["first"] is None:
             rec["first"] = kfirst
+        if rec["kept"] is None:
+            rec["kept"] = kfirst         # the ring index of the file's first row (spool row ``skip``)
         try:
             rec["fh"].write(np.ascontiguousarray(keep).tobytes())
         except OSError as exc:                     # ENOSPC, EROFS, EIO: reported, never fatal
@@ -653,7 +655,8 @@ class TelemetryWriter:
             if from_index is None:
                 self.ring.skip()
             self._rec = {"path": path, "spool": spool, "fh": fh, "meta": dict(meta or {}), "rows": 0,
-                         "lost": 0, "first": None, "from": from_index, "started": time.time(),
+                         "lost": 0, "first": None, "from": from_index, "skip": 0, "kept": None,
+                         "started": time.time(),
                          "error": None}
 
     def keep_from(self, index: int) -> None:
@@ -668,9 +671,18 @@ class TelemetryWriter:
             rec = self._rec
             if rec is None:
                 return
-            rec["from"] = int(index)
-            if rec["first"] is not None and index < rec["first"]:
-                rec["lost"] += rec["first"] - int(index)
+            index = int(index)
+            rec["from"] = index
+            first, n = rec["first"], rec["rows"]
+            if first is None:                          # nothing spooled yet
+                return
+            if index <= first:
+                rec["lost"] += first - index           # rows before the first one drained
+                rec["skip"], rec["kept"] = 0, first
+            elif index < first + n:                    # inside what is spooled: skip up to it
+                rec["skip"], rec["kept"] = index - first, index
+            else:                                      # after it: the file starts with the next rows
+                rec["skip"], rec["kept"] = n, None
 
     def cancel(self) -> None:
         """Drop the open recording without writing a file (a run the cycle refused)."""
@@ -697,13 +709,12 @@ class TelemetryWriter:
             rec["fh"].close()
         except OSError as exc:
             error = error or f"cannot write {rec['spool']}: {exc.strerror or exc}"
-        first, n = rec["first"], rec["rows"]
-        skip = max(0, rec["from"] - first) if first is not None and rec["from"] is not None else 0
-        end = n if until_index is None or first is None else max(skip, min(n, until_index - first))
+        n, skip, kept = rec["rows"], rec["skip"], rec["kept"]
+        end = n if until_index is None or kept is None else max(skip, min(n, skip + until_index - kept))
         rows = max(0, end - skip)
         meta = dict(rec["meta"])
         meta.update({"dropped_rows": rec["lost"], "fault": fault, "started_unix": rec["started"],
-                     "first_index": None if first is None else first + skip})
+                     "first_index": kept})
         if error is not None:
             meta["error"] = error
         path = rec["path"]

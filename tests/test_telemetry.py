@@ -355,3 +355,35 @@ def test_the_flight_recorder_writes_the_rows_before_a_fault(tmp_path):
         assert run.meta["fault"]["kind"] == "emcy"
         _, flight2 = w.on_fault({"kind": "emcy"})                # a second one: a new file
         assert flight2 != flight and flight.exists()
+
+
+def test_keep_from_after_idle_rows_were_spooled_keeps_every_row_from_there(tmp_path):
+    """Armed before the run, the writer spools idle rows; the run's first row comes later (a gap):
+    the file holds exactly the rows from it to the end, none lost."""
+    L = DEFAULT_LAYOUT
+    with TelemetryRing.create(L, capacity=256) as ring:
+        w = TelemetryWriter(ring, L)
+        w.start(tmp_path / "gap.csv")
+        row = np.zeros(L.width)
+
+        def publish(a, b):
+            for i in range(a, b):
+                row[L["cycle"]] = i
+                ring.write(row)
+
+        publish(0, 30)
+        w.drain()                         # 30 idle rows spooled
+        publish(30, 48)                   # 18 more, not drained yet
+        w.keep_from(40)                   # the run starts at row 40: after what is spooled
+        publish(48, 100)
+        w.drain()
+        res = w.stop(until_index=90)
+        np.testing.assert_array_equal(load_run(tmp_path / "gap.csv")["cycle"], np.arange(40, 90))
+        assert (res.rows, res.dropped_rows, res.first_index) == (50, 0, 40)
+        # inside what is spooled
+        w.start(tmp_path / "inside.csv", from_index=ring.write_count)
+        publish(100, 130)
+        w.drain()
+        w.keep_from(110)
+        res = w.stop()
+        np.testing.assert_array_equal(load_run(tmp_path / "inside.csv")["cycle"], np.arange(110, 130))
