@@ -10,7 +10,11 @@ Timing: an RPDO received between two SYNCs is latched at the next SYNC and appli
 the state at the SYNC. A drive that is not in OPERATION ENABLED in mode 10 holds its carriage with
 its brake (:attr:`SimDrive.braked`). Faults: over-current (force saturated at 0x6072 for
 ``OVERCURRENT_TIME_S``), following error (carriage pushed more than 0x6065 off the held position
-in homing mode), software position limit (0x607D, once homed), lost master heartbeat (0x6007 = 1).
+in homing mode), software position limit (0x607D, once homed), lost master heartbeat (0x1016:01,
+then 0x6007: none, fault, disable voltage or quick stop).  Injected faults (``sim_plant.faults``):
+:meth:`SimDrive.inject_emcy`, ``heartbeat_silent``, :meth:`SimDrive.drop_tpdos`,
+:meth:`SimDrive.freeze_position`, :meth:`SimDrive.jump_position`, ``sdo_silent``, :meth:`SimDrive.mute`
+(its bus off), ``switch_dead``; :meth:`SimDrive.clear_faults` undoes them.
 """
 
 from __future__ import annotations

@@ -64,7 +64,7 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
         with pytest.raises(RpcError) as err:                 # no motion without a cycle
             c.call("home")
         assert err.value.code == -32001
-        r = c.call("reset")
+        r = c.call("reset", timeout=120)   # restarts the cycle process: seconds on a loaded machine
         assert r.get("restarted") is True
         st = wait_for(lambda: (s := c.call("status"))["state"] == "disabled" and s, what="disabled again")
         assert st["fault"] is None
