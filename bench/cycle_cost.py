@@ -58,7 +58,7 @@ def _config(plant: str, interface: str) -> str:
                 f"    - {{name: arrow0, interface: {interface}, channel: arrow0, bitrate: 1000000, "
                 "fd: true, data_bitrate: 5000000, record: null}\n"
                 "drives:\n  defaults:\n    tpdos: [{number: 1, objects: [0x6041, 0x6064, 0x60FD]}]\n")
-    f = tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False, dir=str(ROOT / "config"))
+    f = tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False)
     f.write(text)
     f.close()
     return f.name
@@ -237,7 +237,7 @@ def main(argv=None) -> int:
     try:
         res = measure(config, args.cycles, args.plant)
     finally:
-        if Path(config).parent == ROOT / "config" and Path(config).name.startswith("tmp"):
+        if Path(config).parent != ROOT / "config":      # a temporary file of _config
             os.unlink(config)
     res["interface"] = args.interface
     where = ("arrow-sim --realtime in its own process, cycle at 5 kHz real time" if args.plant == "process"

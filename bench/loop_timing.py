@@ -247,7 +247,7 @@ def lockstep_rms(config: Path) -> float:
     text = (f"include: {config}\nloop:\n  pacing: lockstep\n  soft_plant: in_process\n  priority: 0\n"
             "  lock_memory: false\n  cpus: []\nbuses:\n  channels:\n    - {name: arrow0, interface: virtual, "
             "channel: lockstep-ref, bitrate: 1000000, fd: true, data_bitrate: 5000000, record: null}\n")
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", dir=str(ROOT / "config"), delete=False) as f:
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
         f.write(text)
     try:
         cfg = load_config(f.name)
