@@ -77,6 +77,7 @@ class FaultKind(StrEnum):
     NON_FINITE = "non_finite"
     OVERRUNS = "overruns"
     TRAJECTORY = "trajectory"
+    REFERENCE_UNDERRUN = "reference_underrun"   #: a streamed trajectory's block was not ready in time
     HOMING_FAILED = "homing_failed"
     FEEDBACK_MISSING = "feedback_missing"
     HEARTBEAT_LOST = "heartbeat_lost"
@@ -99,6 +100,7 @@ _REACTIONS = {
     FaultKind.NON_FINITE: _QS,            # the measurement or the controller is broken
     FaultKind.OVERRUNS: _CS,
     FaultKind.TRAJECTORY: _CS,
+    FaultKind.REFERENCE_UNDERRUN: _CS,    # along the path still in the ring (longer than any stop)
     FaultKind.HOMING_FAILED: _CS,
     FaultKind.FEEDBACK_MISSING: _QS,
     FaultKind.HEARTBEAT_LOST: _QS,

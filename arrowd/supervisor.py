@@ -20,7 +20,8 @@ import numpy as np
 from arrowd.errors import TrajectoryError
 from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.shared import StatusBlock
-from arrowd.states import BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, FaultKind, motion_refusal
+from arrowd.states import (BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, FaultKind, FaultReaction,
+                           motion_refusal)
 from arrowd.server import (Failed, FaultActive, InvalidParams, Server, StateRefused,
                            TrajectoryRefused)
 from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter
@@ -61,6 +62,7 @@ class Supervisor:
         self._stopped = threading.Event()
         self._reader_thread: threading.Thread | None = None
         self._exit_info: dict | None = None
+        self._streams: list[threading.Event] = []     #: stop events of the trajectory producers
         self.server: Server | None = None
 
     # ------------------------------------------------------------------ life cycle
@@ -190,6 +192,8 @@ class Supervisor:
                 log.error("cycle process failed: %s\n%s", msg.info["error"], msg.info.get("traceback", ""))
 
     def _on_event(self, topic: str, payload: dict) -> None:
+        if self._streams and self._run_ended(topic, payload):
+            self._end_streams()
         if topic == "state":
             with self._state_cv:
                 self.state = payload["state"]
@@ -227,18 +231,11 @@ class Supervisor:
 
     def _home_move(self, payload: dict) -> None:
         """The last step of homing: the planned move from where the switches left the robot to X0."""
-        from arrowd.loop.transfer import share_trajectory
-        from arrowd.planner import plan_move_to
+        from arrowd.planner import move_to_plan
 
         try:
-            traj = plan_move_to(self.model, payload["pose"], self.model.home_pose,
-                                payload["duration_s"], self.dt)
-            shm, desc = share_trajectory(traj)
-            try:
-                self._request("run", {"shared": desc, "state": "homing"})
-            finally:
-                shm.close()
-                shm.unlink()
+            plan = move_to_plan(payload["pose"], self.model.home_pose, payload["duration_s"], self.dt)
+            self._start_stream(plan, {"state": "homing"})
         except Exception as exc:  # noqa: BLE001 - homing must not hang silently
             if self.state != S.HOMING:
                 return                          # stopped meanwhile: nothing to finish
@@ -247,6 +244,88 @@ class Supervisor:
                 self._request("abort_homing", {"message": f"cannot move to the home pose: {exc}"})
             except Exception:  # noqa: BLE001
                 log.exception("abort_homing")
+
+    # ------------------------------------------------------------------ trajectories in blocks
+    def _check_block(self, block, first_sample: int) -> None:
+        from arrowd.planner import check_limits
+
+        check_limits(self.model, block, self.cfg.safety, self.cfg.control.force_limit_n, first_sample)
+
+    def _prepare_stream(self, plan):
+        """A streamer for ``plan`` with its start check done (:mod:`arrowd.streaming`).
+        :raises TrajectoryError: refused before anything moved."""
+        from arrowd.streaming import TrajectoryStreamer
+
+        tc = self.cfg.trajectory
+        streamer = TrajectoryStreamer(self.model, plan, self._check_block,
+                                      block_samples=tc.block_samples(self.dt), slots=tc.slots,
+                                      start_budget_s=tc.start_budget_s, ahead_margin=tc.ahead_margin)
+        try:
+            streamer.prepare()
+        except BaseException:
+            streamer.close()
+            raise
+        return streamer
+
+    def _start_stream(self, plan_or_streamer, params: dict, before_run=None) -> dict:
+        """Send the run to the cycle with the ring of ``plan``'s first blocks, then keep filling it
+        from a thread until the run ends (:meth:`_end_streams`)."""
+        streamer = plan_or_streamer
+        if not hasattr(streamer, "ring"):
+            streamer = self._prepare_stream(plan_or_streamer)
+        ring = streamer.ring
+        stop = threading.Event()            # before the run: its end may come before the reply
+        with self._lock:
+            self._streams.append(stop)
+        try:
+            result = self._request("run", {"ring": ring.descriptor(), **params})
+        except BaseException:
+            with self._lock:
+                self._streams.remove(stop)
+            streamer.close()
+            raise
+        try:
+            ring.shm.unlink()               # the cycle has it mapped: the name is not needed any more
+        except FileNotFoundError:
+            pass
+
+        def body():
+            try:
+                streamer.run(stop, self._refused_while_running)
+            finally:
+                with self._lock:
+                    if stop in self._streams:
+                        self._streams.remove(stop)
+                streamer.ring.close(unlink=False)
+
+        threading.Thread(target=body, name="arrowd-trajectory", daemon=True).start()
+        result["prepare"] = streamer.report.to_json()
+        return result
+
+    def _refused_while_running(self, exc: TrajectoryError) -> None:
+        try:
+            self._request("refuse_run", {"message": f"trajectory refused while running: {exc}"})
+        except Exception:  # noqa: BLE001 - the block never reaches the ring: the cycle stops anyway
+            log.exception("refuse_run")
+
+    @staticmethod
+    def _run_ended(topic: str, payload: dict) -> bool:
+        """Does this event end the running trajectory (its producer may stop)?"""
+        if topic == "trajectory_done":
+            return True
+        if topic == "state":
+            return payload["state"] not in (*BUSY, S.FAULT)
+        if topic == "fault":
+            try:
+                return FaultKind(payload.get("kind")).reaction is FaultReaction.QUICK_STOP
+            except ValueError:
+                return True
+        return False
+
+    def _end_streams(self) -> None:
+        with self._lock:
+            for stop in self._streams:
+                stop.set()
 
     def _cycle_died(self) -> None:
         info = self._exit_info or {}
@@ -384,16 +463,16 @@ class Supervisor:
         if why is not None:
             raise StateRefused(why)
 
-    def _submit_trajectory(self, traj, record: str | None, wait: bool, meta: dict) -> dict:
-        from arrowd.loop.transfer import share_trajectory
-        from arrowd.planner import check_limits
-
+    def _submit_plan(self, plan, record: str | None, wait: bool, meta: dict) -> dict:
         try:
-            check_limits(self.model, traj, self.cfg.safety, self.cfg.control.force_limit_n)
+            streamer = self._prepare_stream(plan)
         except TrajectoryError as exc:
             raise TrajectoryRefused(str(exc)) from exc
-        shm, desc = share_trajectory(traj)
-        rec_path = self._record_path(record) if record else None
+        try:
+            rec_path = self._record_path(record) if record else None
+        except BaseException:
+            streamer.close()
+            raise
         if rec_path is not None:
             # armed before the cycle starts the trajectory, trimmed to its first row below: started
             # after the reply, the writer had already drained (and lost) the first rows
@@ -403,27 +482,24 @@ class Supervisor:
                                              controller=self.status_block.snapshot()["controller_name"]))
             self._run_record = {"path": str(rec_path)}
         try:
-            result = self._request("run", {"shared": desc})
+            result = self._start_stream(streamer, {})
         except BaseException:
             if rec_path is not None:
                 self._run_record = None
                 self.writer.cancel()
             raise
-        finally:
-            shm.close()
-            shm.unlink()
         if rec_path is not None:
             self.writer.keep_from(result.get("row_index"))
             result["record"] = str(rec_path)
         if wait:
             self._wait_state(lambda st: st == "running", 1.0)
-            status = self._wait_done("running", len(traj) * self.dt * 10 + 60)
+            status = self._wait_done("running", plan.n_samples * self.dt * 10 + 60)
             status["record"] = self.last_record if rec_path else None
             return status
         return result
 
     def rpc_move_to(self, req) -> dict:
-        from arrowd.planner import plan_move_to
+        from arrowd.planner import move_to_plan
 
         pose = req.pose("pose")
         duration = req.float("duration", 2.0, above=0.0)
@@ -435,14 +511,14 @@ class Supervisor:
             limit, message = violations[0]
             raise TrajectoryRefused(f"target pose refused: {message}", data={"limit": limit})
         try:
-            traj = plan_move_to(self.model, self._current_pose(), pose, duration, self.dt)
+            plan = move_to_plan(self._current_pose(), pose, duration, self.dt)
         except TrajectoryError as exc:
             raise TrajectoryRefused(str(exc)) from exc
-        return self._submit_trajectory(traj, record, wait, {"method": "move_to", "pose": pose})
+        return self._submit_plan(plan, record, wait, {"method": "move_to", "pose": pose})
 
     def rpc_run(self, req) -> dict:
         from arrowd import trajfile
-        from arrowd.planner import approach_duration, prepare_moves, prepare_samples
+        from arrowd.planner import approach_duration, moves_plan, samples_plan
 
         has_s, has_m = req.has("samples"), req.has("moves")
         if has_s == has_m:
@@ -456,17 +532,17 @@ class Supervisor:
             if has_m:
                 moves = trajfile.params_to_moves(req.raw("moves"))
                 trajfile.check_reachable(moves, self.model)   # names the move, not a grid sample
-                traj = prepare_moves(self.model, start, moves.to_moves(), self.dt)
+                plan = moves_plan(start, moves.to_moves(), self.dt)
             else:
                 samples = trajfile.params_to_samples(req.raw("samples"))
                 trajfile.check_reachable(samples, self.model)  # names the given sample
                 T = approach_duration(self.model, start, samples.X[0]) if approach else None
-                traj = prepare_samples(self.model, samples, self.dt, start if approach else None, T)
+                plan = samples_plan(samples, self.dt, start if approach else None, T)
         except TrajectoryError as exc:
             # index/limit of the given sample or move, so that arrowctl can name the file's line
             data = {k: getattr(exc, k) for k in ("index", "limit") if getattr(exc, k, None) is not None}
             raise TrajectoryRefused(str(exc), data=data or None) from exc
-        return self._submit_trajectory(traj, record, wait, {"method": "run"})
+        return self._submit_plan(plan, record, wait, {"method": "run"})
 
     def rpc_reset(self, req) -> dict:
         if self._process is None or not self._process.is_alive():

@@ -18,6 +18,7 @@ from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_s
 from arrowd.config.plant import parse_plant
 from arrowd.config.reader import Section, load_yaml, parse_yaml
 from arrowd.config.robot import RobotConfig, parse_robot
+from arrowd.config.trajectory import parse_trajectory
 from arrowd.errors import ConfigError
 
 #: section name -> (parser, required)
@@ -29,12 +30,13 @@ SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
     "homing": (parse_homing, False),
     "daemon": (parse_daemon, False),
     "plant": (parse_plant, False),
+    "trajectory": (parse_trajectory, False),   # preparation in blocks (arrowd.config.trajectory)
     "buses": (parse_buses, False),      # CAN buses (arrowd.config.bus); absent: no CANopen path
     "drives": (parse_drives, False),    # CiA 402 drives on those buses
 }
 
 #: optional sections that take their defaults when absent
-DEFAULTED = {"loop", "safety", "homing", "daemon", "plant"}
+DEFAULTED = {"loop", "safety", "homing", "daemon", "plant", "trajectory"}
 
 
 @dataclass(frozen=True)

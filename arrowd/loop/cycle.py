@@ -34,6 +34,7 @@ from arrowd.loop.messages import Event, Request
 from arrowd.loop.publish import Publisher
 from arrowd.loop.reference import Advance, Reference
 from arrowd.loop.requests import RequestHandlers
+from arrowd.loop.transfer import ReferenceUnderrun
 from arrowd.loop.shared import StatusBlock
 from arrowd.safety import Fault, SafetyMonitor
 from arrowd.states import LATCHED, DaemonState as S, FaultKind, FaultReaction, ReferenceMode
@@ -258,7 +259,16 @@ class Cycle:
         except HomingError as exc:
             self.enter_fault(self.fault_of(FaultKind.HOMING_FAILED, str(exc), exc.drive))
             return
-        if what is Advance.TRAJECTORY_DONE:
+        except ReferenceUnderrun as exc:
+            self.enter_fault(self.fault_of(FaultKind.REFERENCE_UNDERRUN, str(exc), None,
+                                           {"sample": exc.sample, "block": exc.block}))
+            return
+        if what is Advance.REFERENCE_LATE:
+            b = (ref.k - 1) // ref.traj.B + 1
+            self.enter_fault(self.fault_of(FaultKind.REFERENCE_UNDERRUN, f"trajectory block {b} (from "
+                                           f"sample {b * ref.traj.B}) was not prepared in time",
+                                           None, {"sample": b * ref.traj.B, "block": b}))
+        elif what is Advance.TRAJECTORY_DONE:
             self.pose[:] = ref.X_d
             self.emit("trajectory_done", {"stopped": was is ReferenceMode.STOPPING,
                                           "row_index": self.publisher.row_index(self.cycles)})

@@ -55,7 +55,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         from arrowd.loop.messages import Exit, Reply, Request, Shutdown, Up
         from arrowd.loop.pacing import apply_realtime_settings, freeze_gc, make_pacer
         from arrowd.loop.shared import StatusBlock
-        from arrowd.loop.transfer import attach_trajectory
+        from arrowd.loop.transfer import RingTrajectory
         from arrowd.model import load_model
         from arrowd.states import BUSY
         from arrowd.telemetry import TelemetryRing
@@ -100,13 +100,13 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                     stop["requested"] = True
                 elif isinstance(msg, Request):
                     rid, method, params = msg.id, msg.method, msg.params
-                    if method == "run" and "shared" in params:
-                        desc = params.pop("shared")
-                        shm, traj = attach_trajectory(desc)
-                        shms[desc["shm"]] = [shm, traj, False]
+                    if method == "run" and "ring" in params:
+                        desc = params.pop("ring")
+                        traj = RingTrajectory.attach(desc)
+                        shms[desc["shm"]] = [traj, traj, False]
                         shm_of_request[rid] = desc["shm"]
                         params["trajectory"] = traj
-                        del traj, shm
+                        del traj
                     local = cycle.submit(method, **params)
                     pending_ids[local] = rid
             # events first: the state a request entered (e.g. running) reaches the supervisor
@@ -157,9 +157,9 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
 
 
 def _release_finished(cycle, shms: dict, refused: set) -> None:
-    """Unmap trajectory blocks the cycle is done with.
+    """Unmap trajectory rings the cycle is done with.
 
-    ``shms``: name -> [block, trajectory, seen]; a block is released once the cycle has run its
+    ``shms``: name -> [ring, trajectory, seen]; a ring is released once the cycle has run its
     trajectory (``seen``) and moved on, or its run request was refused.  Closing a block while a
     view into it is alive would leave dangling arrays (a crash), so the trajectory reference is
     dropped first and nothing else in the cycle keeps one.
@@ -173,9 +173,8 @@ def _release_finished(cycle, shms: dict, refused: set) -> None:
             continue
         refused.discard(name)
         entry[1] = None
-        shm = entry[0]
         try:
-            shm.close()
+            entry[0].close()
         except BufferError:      # a view is still alive somewhere: try again later
             continue
         del shms[name]

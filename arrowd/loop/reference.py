@@ -26,6 +26,7 @@ class Advance(Enum):
     TRAJECTORY_DONE = 1     #: the trajectory (or its controlled stop) reached its end: now holding
     HOMING_DONE = 2         #: every home switch latched, at rest: offsets known
     HOMING_ABORTED = 3      #: a stop during homing came to rest
+    REFERENCE_LATE = 4      #: a streamed trajectory's next block was not ready (the sample was loaded)
 
 
 class Reference:
@@ -123,7 +124,8 @@ class Reference:
         if self.mode is not ReferenceMode.TRAJECTORY:
             return
         k = max(self.k - 1, 0)
-        v = float(np.max(np.abs(self.traj.qdot[k])))
+        blk, j, _ = self.traj.locate(k)
+        v = float(np.max(np.abs(blk.qdot[j])))
         self._stop_T = max(1.875 * v / self.stop_decel_m_s2, 0.02)
         self._stop_t = 0.0
         self._stop_s = float(k)
@@ -142,9 +144,10 @@ class Reference:
             else:
                 k = self.k + periods - 1
                 if k < len(self.traj):
-                    self._load(k)
+                    if self._load(k):
+                        return Advance.REFERENCE_LATE
                 else:
-                    self.hold(np.array(self.traj.X[-1]))
+                    self.hold(np.array(self.traj.final_pose))
                     return Advance.TRAJECTORY_DONE
         elif mode is ReferenceMode.STOPPING:
             if self._stop_sample(periods):
@@ -164,15 +167,19 @@ class Reference:
         return Advance.NOTHING
 
     # ------------------------------------------------------------------ samples
-    def _load(self, k: int) -> None:
-        tr = self.traj
-        self.q_d[:] = tr.q[k]
-        self.qdot_d[:] = tr.qdot[k]
-        self.qddot_d[:] = tr.qddot[k]
-        self.Y_d[:] = tr.Y[k]
-        self.R[:] = tr.R[k]
-        self.X_d[:] = tr.X[k]
+    def _load(self, k: int) -> bool:
+        """Sample k into the buffers; True when it came late (see :meth:`RingTrajectory.locate`).
+        :raises arrowd.loop.transfer.ReferenceUnderrun: sample k is not in the ring."""
+        blk, j, late = self.traj.locate(k)
+        self.q_d[:] = blk.q[j]
+        self.qdot_d[:] = blk.qdot[j]
+        self.qddot_d[:] = blk.qddot[j]
+        self.Y_d[:] = blk.Y[j]
+        self.R[:] = blk.R[j]
+        self.X_d[:] = blk.X[j]
+        self.traj.check(k)
         self.k = k + 1
+        return late
 
     def _stop_sample(self, periods: int = 1) -> bool:
         """Load the next sample of the controlled stop, ``periods`` periods on; True once at rest."""
@@ -182,24 +189,27 @@ class Reference:
         t2 = tau * tau
         sigma = 1.0 - t2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
         sigma_dot = -30.0 * t2 * (1.0 - tau) ** 2 / self._stop_T
-        self._stop_s = min(self._stop_s + sigma * periods, len(tr) - 1.0)
-        k = min(int(self._stop_s), len(tr) - 2)
+        end = tr.available_end(int(self._stop_s))      # a ring: the blocks ready from here on
+        self._stop_s = min(self._stop_s + sigma * periods, end - 1.0)
+        k = min(int(self._stop_s), end - 2)
         f = self._stop_s - k
+        blk, j, _ = tr.locate(k)                  # rows j and j + 1 are in one block
         q_d, qdot_d, qddot_d = self.q_d, self.qdot_d, self.qddot_d
-        np.subtract(tr.q[k + 1], tr.q[k], out=q_d)
+        np.subtract(blk.q[j + 1], blk.q[j], out=q_d)
         q_d *= f
-        q_d += tr.q[k]
-        np.multiply(tr.qdot[k], sigma, out=qdot_d)
-        np.multiply(tr.qddot[k], sigma * sigma, out=qddot_d)
-        qddot_d += sigma_dot * tr.qdot[k]
+        q_d += blk.q[j]
+        np.multiply(blk.qdot[j], sigma, out=qdot_d)
+        np.multiply(blk.qddot[j], sigma * sigma, out=qddot_d)
+        qddot_d += sigma_dot * blk.qdot[j]
         Y = self.Y_d
-        np.subtract(tr.Y[k], tr.Yg[k], out=Y)
+        np.subtract(blk.Y[j], blk.Yg[j], out=Y)
         Y *= sigma * sigma
-        Y += tr.Yg[k]
-        Y += sigma_dot * tr.Ya[k]
-        self.R[:] = tr.R[k]
-        np.subtract(tr.X[k + 1], tr.X[k], out=self.X_d)
+        Y += blk.Yg[j]
+        Y += sigma_dot * blk.Ya[j]
+        self.R[:] = blk.R[j]
+        np.subtract(blk.X[j + 1], blk.X[j], out=self.X_d)
         self.X_d *= f
-        self.X_d += tr.X[k]
+        self.X_d += blk.X[j]
+        tr.check(k)
         self.k = k + 1
         return tau >= 1.0

@@ -28,7 +28,7 @@ class RequestHandlers:
             "enable": self.enable, "disable": self.disable, "home": self.home, "run": self.run,
             "stop": self.stop, "abort_homing": self.abort_homing, "estop": self.estop,
             "reset": self.reset, "set_controller": self.set_controller,
-            "estimates": self.estimates, "inject": self.inject,
+            "estimates": self.estimates, "inject": self.inject, "refuse_run": self.refuse_run,
         }
 
     def take_one(self) -> None:
@@ -94,7 +94,8 @@ class RequestHandlers:
             why = motion_refusal(c.state, c.homed)
             if why is not None:
                 raise StateRefused(why)
-        err = float(np.max(np.abs(np.asarray(trajectory.q[0]) - c.q)))
+        blk, j, _ = trajectory.locate(0)
+        err = float(np.max(np.abs(np.asarray(blk.q[j]) - c.q)))
         tol = c.cfg.safety.start_tolerance_m
         if err > tol:
             exc = TrajectoryError(f"sample 0 is {err * 1e3:.3f} mm (joint space) from the current pose; "
@@ -119,6 +120,14 @@ class RequestHandlers:
         c = self.cycle
         if c.state == S.HOMING:
             c.enter_fault(c.fault_of(FaultKind.HOMING_FAILED, message))
+        return {"state": c.state}
+
+    def refuse_run(self, message: str):
+        """The supervisor's ahead-check refused a sample of the running trajectory: controlled stop
+        (the refused block never reaches the ring, so the stop stays on the checked path)."""
+        c = self.cycle
+        if c.reference.moving:
+            c.enter_fault(c.fault_of(FaultKind.TRAJECTORY, message))
         return {"state": c.state}
 
     def estop(self):

@@ -1,7 +1,22 @@
-"""Hand a precomputed trajectory from the supervisor to the cycle process through shared memory.
+"""The trajectory's way from the supervisor to the cycle process: a ring of blocks in shared memory.
 
-The supervisor plans and precomputes (IK, Jacobians, Y_d, R: the expensive part) and copies the
-arrays into one shared block; the cycle maps it and indexes views, so nothing heavy runs in the cycle.
+The supervisor prepares a trajectory in blocks of ``B`` samples (IK, Jacobians, Y_d, R: the expensive
+part, :func:`arrowd.trajectory.plan.joint_block`) and writes each into a slot of a ring of ``S``
+slots; the cycle maps the ring once and reads sample k from the slot of block ``k // B``, so the
+memory is ``S`` blocks whatever the trajectory's length, and nothing heavy runs in the cycle.
+
+Layout of the block: a header of int64 (``N``, ``B``, ``S``, the cycle's current block, then one tag
+per slot: the block it holds, -1 while empty or being written), the final pose (4 float64), then per
+slot the arrays of :class:`arrowd.trajectory.JointTrajectory` with ``B + 1`` rows (a block shares its
+last sample with the next one, so a sample and its successor are always in one slot).
+
+Protocol: the producer writes a slot only when the cycle's current block is past the block the slot
+held (``block - S < current``); it clears the tag, writes the arrays, then sets the tag.  The cycle
+takes a sample only from a slot whose tag is its block, and checks the tag again after copying (a
+torn copy is then a missing block, never a mixed sample).  A block missing when the cycle needs it
+raises :class:`ReferenceUnderrun`; the next block missing when the cycle enters a block is reported
+as late (the cycle stops along the path it has: a block is longer than any controlled stop).  Both
+are the fault ``reference_underrun``.
 """
 
 from __future__ import annotations
@@ -10,41 +25,175 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
+from arrowd.errors import ArrowdError
 from arrowd.trajectory import JointTrajectory
 
 _ARRAYS = ("t", "X", "Xdot", "Xddot", "q", "qdot", "qddot", "Y", "R", "Jm", "Yg", "Ya")
+_H_N, _H_B, _H_S, _H_CURRENT, _H_TAGS = 0, 1, 2, 3, 4
 
 
-def _shapes(N: int, n: int) -> dict:
-    return {"t": (N,), "X": (N, 4), "Xdot": (N, 4), "Xddot": (N, 4), "q": (N, n), "qdot": (N, n),
-            "qddot": (N, n), "Y": (N, n, 4), "R": (N, n, n), "Jm": (N, n, 4), "Yg": (N, n, 4),
-            "Ya": (N, n, 4)}
+class ReferenceUnderrun(ArrowdError):
+    """The block holding a sample the cycle needs is not in the ring (the preparation fell behind)."""
+
+    def __init__(self, sample: int, block: int):
+        super().__init__(f"trajectory block {block} (from sample {sample}) was not prepared in time")
+        self.sample = sample
+        self.block = block
 
 
-def share_trajectory(traj: JointTrajectory) -> tuple[shared_memory.SharedMemory, dict]:
-    """Copy ``traj`` into a new shared block; returns (block, descriptor to send)."""
-    N, n = traj.q.shape
-    shapes = _shapes(N, n)
-    size = sum(int(np.prod(s)) for s in shapes.values()) * 8
-    shm = shared_memory.SharedMemory(create=True, size=size)
-    off = 0
-    for name in _ARRAYS:
-        cnt = int(np.prod(shapes[name]))
-        view = np.ndarray(shapes[name], dtype=np.float64, buffer=shm.buf, offset=off)
-        view[...] = getattr(traj, name)
-        off += cnt * 8
-    return shm, {"shm": shm.name, "N": N, "n": n, "dt": traj.dt}
+def _row_shapes(n: int) -> dict:
+    return {"t": (), "X": (4,), "Xdot": (4,), "Xddot": (4,), "q": (n,), "qdot": (n,), "qddot": (n,),
+            "Y": (n, 4), "R": (n, n), "Jm": (n, 4), "Yg": (n, 4), "Ya": (n, 4)}
 
 
-def attach_trajectory(desc: dict) -> tuple[shared_memory.SharedMemory, JointTrajectory]:
-    """Map a shared trajectory (cycle side); the arrays are read-only views into the block."""
-    shm = shared_memory.SharedMemory(name=desc["shm"])
-    shapes = _shapes(desc["N"], desc["n"])
-    off = 0
-    arrays = []
-    for name in _ARRAYS:
-        view = np.ndarray(shapes[name], dtype=np.float64, buffer=shm.buf, offset=off)
-        view.flags.writeable = False
-        arrays.append(view)
-        off += int(np.prod(shapes[name])) * 8
-    return shm, JointTrajectory(desc["dt"], *arrays)
+def _row_size(n: int) -> int:
+    return sum(int(np.prod(s)) for s in _row_shapes(n).values())
+
+
+def ring_bytes(n_joints: int, block_samples: int, slots: int) -> int:
+    """Size of the shared block of a ring."""
+    return 8 * (_H_TAGS + slots + 4 + slots * (block_samples + 1) * _row_size(n_joints))
+
+
+class _Ring:
+    """The views shared by both sides."""
+
+    def __init__(self, shm: shared_memory.SharedMemory, N: int, n: int, B: int, S: int, dt: float):
+        self.shm = shm
+        self.N, self.n, self.B, self.S, self.dt = N, n, B, S, dt
+        self.header = np.ndarray((_H_TAGS + S,), dtype=np.int64, buffer=shm.buf)
+        self.tags = self.header[_H_TAGS:]
+        off = self.header.nbytes
+        self.final_X = np.ndarray((4,), dtype=np.float64, buffer=shm.buf, offset=off)
+        off += 32
+        shapes = _row_shapes(n)
+        self.slots: list[dict] = []
+        for _ in range(S):
+            arrays = {}
+            for name in _ARRAYS:
+                shape = (B + 1,) + shapes[name]
+                arrays[name] = np.ndarray(shape, dtype=np.float64, buffer=shm.buf, offset=off)
+                off += 8 * int(np.prod(shape))
+            self.slots.append(arrays)
+
+    def descriptor(self) -> dict:
+        return {"shm": self.shm.name, "N": self.N, "n": self.n, "B": self.B, "S": self.S, "dt": self.dt}
+
+    def block_range(self, b: int) -> tuple[int, int]:
+        k0 = b * self.B
+        return k0, min(k0 + self.B + 1, self.N)
+
+    @property
+    def n_blocks(self) -> int:
+        return max(1, -(-(self.N - 1) // self.B))
+
+
+class TrajectoryRing(_Ring):
+    """Producer side (the supervisor): create, :meth:`free` tells whether block b's slot may be
+    written, :meth:`put` writes it."""
+
+    @classmethod
+    def create(cls, n_samples: int, n_joints: int, dt: float, final_pose, block_samples: int,
+               slots: int) -> "TrajectoryRing":
+        if slots < 2:
+            raise ValueError(f"a trajectory ring needs at least 2 slots, got {slots}")
+        B = int(block_samples)
+        S = int(min(slots, max(1, -(-(n_samples - 1) // B))))
+        S = max(S, 1)
+        shm = shared_memory.SharedMemory(create=True, size=ring_bytes(n_joints, B, S))
+        ring = cls(shm, int(n_samples), int(n_joints), B, S, float(dt))
+        ring.header[:] = -1
+        ring.header[_H_N], ring.header[_H_B], ring.header[_H_S] = ring.N, B, S
+        ring.header[_H_CURRENT] = 0
+        ring.final_X[:] = final_pose
+        return ring
+
+    @property
+    def current_block(self) -> int:
+        """The block the cycle is in (0 until it starts)."""
+        return int(self.header[_H_CURRENT])
+
+    def free(self, b: int) -> bool:
+        """May block b be written now: the block its slot held is behind the cycle."""
+        return b - self.S < self.current_block
+
+    def put(self, b: int, block: JointTrajectory) -> None:
+        k0, k1 = self.block_range(b)
+        if len(block) != k1 - k0:
+            raise ValueError(f"block {b} must have {k1 - k0} samples, got {len(block)}")
+        slot = b % self.S
+        self.tags[slot] = -1
+        arrays = self.slots[slot]
+        for name in _ARRAYS:
+            arrays[name][:k1 - k0] = getattr(block, name)
+        self.tags[slot] = b
+
+    def close(self, unlink: bool = True) -> None:
+        for name in ("header", "tags", "final_X", "slots"):
+            self.__dict__.pop(name, None)
+        self.shm.close()
+        if unlink:
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+class RingTrajectory(_Ring):
+    """Cycle side: a trajectory read from the ring, for :class:`arrowd.loop.reference.Reference`.
+
+    ``len()`` is the whole trajectory's; :meth:`locate` gives the block view and row of a sample.
+    """
+
+    streamed = True
+
+    @classmethod
+    def attach(cls, desc: dict) -> "RingTrajectory":
+        shm = shared_memory.SharedMemory(name=desc["shm"])
+        ring = cls(shm, desc["N"], desc["n"], desc["B"], desc["S"], desc["dt"])
+        ring._views = [JointTrajectory(ring.dt, *(slot[name] for name in _ARRAYS)) for slot in ring.slots]
+        ring._block = -1
+        return ring
+
+    def __len__(self) -> int:
+        return self.N
+
+    @property
+    def final_pose(self) -> np.ndarray:
+        return self.final_X
+
+    def ready(self, b: int) -> bool:
+        return int(self.tags[b % self.S]) == b
+
+    def locate(self, k: int) -> tuple[JointTrajectory, int, bool]:
+        """(view of the slot holding sample k, its row, late): ``late`` when k entered a new block
+        and the next block is not ready (a controlled stop needs the path ahead).  The block of k
+        itself missing raises :class:`ReferenceUnderrun`."""
+        b = min(k // self.B, self.n_blocks - 1)
+        if not self.ready(b):
+            raise ReferenceUnderrun(k, b)
+        late = False
+        if b != self._block:
+            self._block = b
+            self.header[_H_CURRENT] = b
+            late = b + 1 < self.n_blocks and not self.ready(b + 1)
+        return self._views[b % self.S], k - b * self.B, late
+
+    def check(self, k: int) -> None:
+        """After copying sample k: its slot still holds its block (else the copy may be torn)."""
+        b = min(k // self.B, self.n_blocks - 1)
+        if not self.ready(b):
+            raise ReferenceUnderrun(k, b)
+
+    def available_end(self, k: int) -> int:
+        """One past the last sample reachable from k through ready blocks (the stop's horizon)."""
+        b = min(k // self.B, self.n_blocks - 1)
+        while b + 1 < self.n_blocks and self.ready(b + 1):
+            b += 1
+        return self.block_range(b)[1]
+
+    def close(self) -> None:
+        self._views = []
+        for name in ("header", "tags", "final_X", "slots"):
+            self.__dict__.pop(name, None)
+        self.shm.close()

@@ -57,18 +57,36 @@ class JointTrajectory:
     def duration_s(self) -> float:
         return float(self.t[-1] - self.t[0])
 
+    # the interface of a trajectory the cycle follows (a ring of blocks has the same)
+    streamed = False
+
+    @property
+    def final_pose(self) -> np.ndarray:
+        return self.X[-1]
+
+    def locate(self, k: int) -> tuple["JointTrajectory", int, bool]:
+        """(arrays holding sample k, its row, late): the whole trajectory, row k, never late."""
+        return self, k, False
+
+    def check(self, k: int) -> None:
+        """Nothing to check: the arrays do not change."""
+
+    def available_end(self, k: int) -> int:
+        return self.t.shape[0]
+
     def sample(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, qdot_d, qddot_d, Y_d, R) of sample k (views, no copies)."""
         return self.q[k], self.qdot[k], self.qddot[k], self.Y[k], self.R[k]
 
 
 def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
-                     check: bool = True) -> JointTrajectory:
+                     check: bool = True, first_sample: int = 0) -> JointTrajectory:
     """Joint-space trajectory from Cartesian samples already on the controller grid.
 
     :param t: (N,) sample times, spaced by ``dt`` (inferred from t when not given)
     :param X, Xdot, Xddot: (N, 4) desired pose, velocity, acceleration
     :param check: refuse the whole trajectory when a sample breaks a workspace limit
+    :param first_sample: the index of row 0 in the whole trajectory (a block of it), for messages
     :raises TrajectoryError: a sample is outside the workspace, unreachable or near a singularity
         (the message names the sample index and time)
     """
@@ -82,14 +100,14 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
             raise TrajectoryError(f"{name} must have shape ({N}, 4), got {a.shape}")
         if not np.all(np.isfinite(a)):
             k = int(np.argmax(~np.all(np.isfinite(a), axis=1)))
-            raise TrajectoryError(f"sample {k} (t = {t[k]:.6g} s): {name} is not finite")
+            raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s): {name} is not finite")
     if dt is None:
         dt = float(t[1] - t[0]) if N > 1 else 0.0
     if check and hasattr(model, "first_violation"):
         bad = model.first_violation(X)
         if bad is not None:
             k, limit, message = bad
-            raise TrajectoryError(f"sample {k} (t = {t[k]:.6g} s) breaks the {limit} limit: {message}")
+            raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s) breaks the {limit} limit: {message}")
     try:
         q = model.inverse_kinematics(X)
         Jm = model.inverse_jacobian(X)
@@ -121,39 +139,7 @@ def from_samples(model, t, X, Xdot=None, Xddot=None, dt: float = 2e-4, *,
     :raises TrajectoryError: times not strictly increasing, shapes wrong, or a sample refused by
         :func:`joint_trajectory`
     """
-    from scipy.interpolate import BPoly, CubicHermiteSpline, CubicSpline
+    from arrowd.trajectory.plan import SamplesPlan, joint_block
 
-    t = np.asarray(t, dtype=float)
-    X = np.asarray(X, dtype=float)
-    if t.ndim != 1 or t.shape[0] < 2:
-        raise TrajectoryError(f"t must be a 1-D array of at least 2 times, got shape {t.shape}")
-    if X.shape != (t.shape[0], 4):
-        raise TrajectoryError(f"X must have shape ({t.shape[0]}, 4), got {X.shape}")
-    steps = np.diff(t)
-    if not np.all(steps > 0):
-        k = int(np.argmax(~(steps > 0))) + 1
-        raise TrajectoryError(f"sample {k}: times must increase strictly (t = {t[k - 1]:.6g}, {t[k]:.6g} s)")
-    n = int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
-    tg = t[0] + dt * np.arange(n)
-    if Xdot is not None:
-        Xdot = np.asarray(Xdot, dtype=float)
-        if Xdot.shape != X.shape:
-            raise TrajectoryError(f"Xdot must have shape {X.shape}, got {Xdot.shape}")
-    if Xddot is not None:
-        if Xdot is None:
-            raise TrajectoryError("Xddot needs Xdot")
-        Xddot = np.asarray(Xddot, dtype=float)
-        if Xddot.shape != X.shape:
-            raise TrajectoryError(f"Xddot must have shape {X.shape}, got {Xddot.shape}")
-    out = np.empty((3, n, 4))
-    for j in range(4):
-        if Xddot is not None:
-            f = BPoly.from_derivatives(t, np.stack([X[:, j], Xdot[:, j], Xddot[:, j]], axis=1))
-        elif Xdot is not None:
-            f = CubicHermiteSpline(t, X[:, j], Xdot[:, j])
-        else:
-            f = CubicSpline(t, X[:, j])
-        out[0, :, j] = f(tg)
-        out[1, :, j] = f.derivative(1)(tg)
-        out[2, :, j] = f.derivative(2)(tg)
-    return joint_trajectory(model, tg, out[0], out[1], out[2], dt, check=check)
+    plan = SamplesPlan(t, X, Xdot, Xddot, dt)
+    return joint_block(model, plan, 0, plan.n_samples, check=check)

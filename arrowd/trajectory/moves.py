@@ -39,40 +39,11 @@ def cartesian_moves(start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
     ``rest_after_s``, or by ``rest_between_s`` (``rest_after_s`` for the last move).  Segment boundaries
     need not fall on the grid: each sample is evaluated exactly from the time law.
     """
-    X0 = np.asarray(start_pose, dtype=float)
-    if X0.shape != (4,):
-        raise TrajectoryError(f"start pose must have 4 components, got shape {X0.shape}")
-    segs = []                      # (t_start, duration, from, to)
-    tcur = rest_before_s
-    cur = X0
-    for i, mv in enumerate(moves):
-        target = np.asarray(mv.target, dtype=float)
-        if target.shape != (4,):
-            raise TrajectoryError(f"move {i + 1}: target must have 4 components, got {target.shape}")
-        if not mv.duration_s > 0:
-            raise TrajectoryError(f"move {i + 1}: duration must be above 0 s, got {mv.duration_s}")
-        segs.append((tcur, mv.duration_s, cur, target))
-        rest = mv.rest_after_s
-        if rest is None:
-            rest = rest_after_s if i == len(moves) - 1 else rest_between_s
-        tcur += mv.duration_s + rest
-        cur = target
-    total = tcur if moves else rest_before_s
-    n = int(round(total / dt)) + 1
-    t = dt * np.arange(n)
-    X = np.tile(X0, (n, 1))
-    Xd = np.zeros((n, 4))
-    Xdd = np.zeros((n, 4))
-    for (ts, T, a, b) in segs:
-        tau = (t - ts) / T
-        s, ds, dds = quintic(tau)
-        after = t >= ts
-        delta = b - a
-        X[after] = a + s[after, None] * delta
-        inside = after & (tau <= 1.0)
-        Xd[inside] = (ds[inside, None] / T) * delta
-        Xdd[inside] = (dds[inside, None] / T ** 2) * delta
-    return t, X, Xd, Xdd
+    from arrowd.trajectory.plan import MovesPlan
+
+    plan = MovesPlan(start_pose, moves, dt, rest_before_s=rest_before_s, rest_between_s=rest_between_s,
+                     rest_after_s=rest_after_s)
+    return plan.cartesian(0, plan.n_samples)
 
 
 def plan_moves(model, start_pose, moves, dt: float, *, rest_before_s: float = 0.5,

@@ -1,0 +1,151 @@
+"""Streamed trajectory preparation (supervisor side): check every sample, keep only a ring of blocks.
+
+A run is a :class:`arrowd.trajectory.plan.CartesianPlan` (small whatever its length).  The
+:class:`TrajectoryStreamer` prepares it in blocks (:func:`arrowd.trajectory.plan.joint_block`: IK,
+Jacobians, Y_d, R, the workspace limits) and checks each with the run's limit check; the blocks the
+cycle will follow go into an :class:`arrowd.loop.transfer.TrajectoryRing`, the others are dropped
+once checked, so memory is a few blocks for any length.
+
+**Start** (:meth:`TrajectoryStreamer.prepare`): blocks are checked from sample 0 until the whole
+trajectory is checked or ``start_budget_s`` has passed (the first ``slots`` blocks go into the ring
+on the way).  If the rest is left, the rate of that check decides: the rest is checked *ahead of the
+motion* only when the check, even ``ahead_margin`` times slower than measured, gains on the robot
+(it covers more samples per second than the cycle takes, and the part already checked is longer
+than the ring); otherwise the whole trajectory is checked before the start, and the report says how
+long that took.
+
+**While running** (:meth:`TrajectoryStreamer.run`, a thread): the next block of the ring is written
+as soon as the cycle has left the slot's previous block; in between, the ahead-check goes on to the
+end.  A sample found out of limits stops the producer (no block past it ever reaches the ring) and
+is reported by ``on_refused``: the supervisor turns it into a controlled stop.  A block that does
+not reach the ring in time is the cycle's ``reference_underrun`` fault, a stop along the checked
+path, never a stale or unchecked sample.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from arrowd.errors import TrajectoryError
+from arrowd.loop.transfer import TrajectoryRing
+from arrowd.trajectory.plan import CartesianPlan, block_ranges, joint_block
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StartReport:
+    """What :meth:`TrajectoryStreamer.prepare` did before the start."""
+
+    samples: int                 #: samples of the whole trajectory
+    checked: int                 #: samples checked before the start
+    check_s: float               #: wall time of that check
+    ahead: bool                  #: the rest is checked ahead of the motion
+    rate_x_real_time: float      #: seconds of motion checked per wall second
+
+    def to_json(self) -> dict:
+        return {"samples": self.samples, "checked_before_start": self.checked,
+                "check_s": round(self.check_s, 4), "checked_ahead": self.ahead,
+                "check_rate_x_real_time": round(self.rate_x_real_time, 1)}
+
+
+class TrajectoryStreamer:
+    """Prepare ``plan`` for the cycle in blocks.
+
+    :param check: the run's limit check of one block (:func:`arrowd.planner.check_limits` bound to
+        the model and config); raises :class:`TrajectoryError`
+    :param block_samples, slots: the ring's shape (:class:`arrowd.config.trajectory.TrajectoryConfig`)
+    """
+
+    def __init__(self, model, plan: CartesianPlan, check: Callable, *, block_samples: int, slots: int,
+                 start_budget_s: float = 0.5, ahead_margin: float = 4.0, clock=time.monotonic):
+        self.model = model
+        self.plan = plan
+        self.check = check
+        self.B = int(block_samples)
+        self.start_budget_s = start_budget_s
+        self.ahead_margin = ahead_margin
+        self.clock = clock
+        self.blocks = list(block_ranges(plan.n_samples, self.B))
+        self.ring = TrajectoryRing.create(plan.n_samples, model.n_joints, plan.dt, plan.final_pose,
+                                          self.B, slots)
+        self.next_ring_block = 0         #: the next block to write into the ring
+        self.checked_blocks = 0          #: blocks [0, checked_blocks) checked
+        self.report: StartReport | None = None
+        self.error: TrajectoryError | None = None
+        self.done = threading.Event()
+
+    def _block(self, b: int):
+        _, k0, k1 = self.blocks[b]
+        blk = joint_block(self.model, self.plan, k0, k1)
+        self.check(blk, k0)
+        return blk
+
+    def prepare(self) -> StartReport:
+        """Check before the start (see the module), fill the ring's first slots.
+
+        :raises TrajectoryError: a sample checked here is refused (nothing moved)."""
+        t0 = self.clock()
+        nb, S = len(self.blocks), self.ring.S
+        while self.checked_blocks < nb:
+            b = self.checked_blocks
+            blk = self._block(b)
+            self.checked_blocks = b + 1
+            if b < S:
+                self.ring.put(b, blk)
+                self.next_ring_block = b + 1
+            if self.checked_blocks >= S and self.clock() - t0 >= self.start_budget_s:
+                break
+        elapsed = max(self.clock() - t0, 1e-9)
+        checked = self.blocks[self.checked_blocks - 1][2]
+        rate = checked / elapsed
+        ahead = False
+        if self.checked_blocks < nb:
+            # the check must gain on the robot even ahead_margin times slower, and the checked part
+            # must be longer than the ring (the robot never waits for a block it may reach)
+            ahead = rate / self.ahead_margin > 1.0 / self.plan.dt and checked > S * self.B
+            if not ahead:
+                log.info("checking the whole trajectory before the start (%.1f times real time, "
+                         "margin %.1f)", rate * self.plan.dt, self.ahead_margin)
+                while self.checked_blocks < nb:
+                    self._block(self.checked_blocks)
+                    self.checked_blocks += 1
+                elapsed = self.clock() - t0
+                checked = self.plan.n_samples
+        self.report = StartReport(self.plan.n_samples, checked, elapsed, ahead,
+                                  checked * self.plan.dt / max(elapsed, 1e-9))
+        return self.report
+
+    def run(self, stop: threading.Event, on_refused: Callable[[TrajectoryError], None],
+            poll_s: float = 0.005) -> None:
+        """Thread body: fill the ring as the cycle frees slots, check ahead in between; returns when
+        every block is in the ring and checked, on ``stop``, or after a refusal."""
+        nb = len(self.blocks)
+        try:
+            while not stop.is_set():
+                b = self.next_ring_block
+                if b < nb and self.ring.free(b):
+                    blk = self._block(b)
+                    self.ring.put(b, blk)
+                    self.next_ring_block = b + 1
+                    self.checked_blocks = max(self.checked_blocks, b + 1)
+                elif self.checked_blocks < nb:
+                    self._block(self.checked_blocks)
+                    self.checked_blocks += 1
+                elif b >= nb:
+                    return
+                else:
+                    stop.wait(poll_s)
+        except TrajectoryError as exc:
+            self.error = exc
+            log.error("trajectory refused while running: %s", exc)
+            on_refused(exc)
+        finally:
+            self.done.set()
+
+    def close(self) -> None:
+        self.ring.close(unlink=True)

@@ -1,0 +1,216 @@
+"""Trajectory plans: a desired motion that can be evaluated on any range of its controller samples.
+
+A plan is small (the moves, or the interpolants of a sampled path) whatever the motion's length;
+:meth:`CartesianPlan.cartesian` gives (t, X, Xdot, Xddot) of samples ``k0 .. k1 - 1`` and
+:func:`joint_block` turns such a range into a :class:`JointTrajectory` with every per-sample term.
+Evaluating a range gives exactly the samples of the whole (each sample is computed from its own
+time only), so a trajectory prepared in blocks is the trajectory prepared whole.
+
+- :class:`MovesPlan`: quintic point-to-point moves with rests (:func:`cartesian_moves`);
+- :class:`SamplesPlan`: a sampled path resampled on the controller grid (:func:`from_samples`);
+- :class:`ConcatPlan`: plans one after the other (a planned approach, then a sampled path).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from arrowd.errors import TrajectoryError
+
+
+class CartesianPlan:
+    """The interface: ``dt``, ``n_samples``, ``final_pose`` and :meth:`cartesian`."""
+
+    dt: float
+    n_samples: int
+
+    def cartesian(self, k0: int, k1: int):
+        """(t, X, Xdot, Xddot) of samples ``k0 <= k < k1`` (arrays of k1 - k0 rows)."""
+        raise NotImplementedError
+
+    @property
+    def duration_s(self) -> float:
+        return (self.n_samples - 1) * self.dt
+
+    @property
+    def final_pose(self) -> np.ndarray:
+        return self.cartesian(self.n_samples - 1, self.n_samples)[1][0]
+
+    def _range(self, k0: int, k1: int) -> tuple[int, int]:
+        if not 0 <= k0 <= k1 <= self.n_samples:
+            raise IndexError(f"samples {k0}..{k1} outside 0..{self.n_samples}")
+        return k0, k1
+
+
+class MovesPlan(CartesianPlan):
+    """Straight moves with a quintic time law (zero velocity and acceleration at both ends), each
+    followed by its rest; samples at ``k dt`` from the start of ``rest_before_s``."""
+
+    def __init__(self, start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
+                 rest_between_s: float = 0.25, rest_after_s: float = 1.0):
+        X0 = np.asarray(start_pose, dtype=float)
+        if X0.shape != (4,):
+            raise TrajectoryError(f"start pose must have 4 components, got shape {X0.shape}")
+        self.dt = float(dt)
+        self.start = X0
+        segs = []                      # (t_start, duration, from, to)
+        tcur = rest_before_s
+        cur = X0
+        for i, mv in enumerate(moves):
+            target = np.asarray(mv.target, dtype=float)
+            if target.shape != (4,):
+                raise TrajectoryError(f"move {i + 1}: target must have 4 components, got {target.shape}")
+            if not mv.duration_s > 0:
+                raise TrajectoryError(f"move {i + 1}: duration must be above 0 s, got {mv.duration_s}")
+            segs.append((tcur, mv.duration_s, cur, target))
+            rest = mv.rest_after_s
+            if rest is None:
+                rest = rest_after_s if i == len(moves) - 1 else rest_between_s
+            tcur += mv.duration_s + rest
+            cur = target
+        self.segments = segs
+        total = tcur if moves else rest_before_s
+        self.n_samples = int(round(total / dt)) + 1
+
+    def cartesian(self, k0: int, k1: int):
+        from arrowd.trajectory.moves import quintic
+
+        k0, k1 = self._range(k0, k1)
+        n = k1 - k0
+        t = self.dt * np.arange(k0, k1)
+        X = np.tile(self.start, (n, 1))
+        Xd = np.zeros((n, 4))
+        Xdd = np.zeros((n, 4))
+        for ts, T, a, b in self.segments:
+            if n and ts > t[-1]:
+                break                   # this move and the rest start after the range
+            tau = (t - ts) / T
+            if n and tau[0] > 1.0:       # over before the range: at its end (a + 1.0 delta, as below)
+                X[:] = a + (b - a)
+                continue
+            s, ds, dds = quintic(tau)
+            after = t >= ts
+            delta = b - a
+            X[after] = a + s[after, None] * delta
+            inside = after & (tau <= 1.0)
+            Xd[inside] = (ds[inside, None] / T) * delta
+            Xdd[inside] = (dds[inside, None] / T ** 2) * delta
+        return t, X, Xd, Xdd
+
+
+class SamplesPlan(CartesianPlan):
+    """Samples given at times ``t`` resampled onto the grid ``t[0] + k dt``, per pose component: a
+    quintic Hermite with X, Xdot and Xddot (exact for quintic moves), a cubic Hermite with X and
+    Xdot, a not-a-knot cubic spline with X only; derivatives from the interpolant."""
+
+    def __init__(self, t, X, Xdot=None, Xddot=None, dt: float = 2e-4):
+        from scipy.interpolate import BPoly, CubicHermiteSpline, CubicSpline
+
+        t = np.asarray(t, dtype=float)
+        X = np.asarray(X, dtype=float)
+        if t.ndim != 1 or t.shape[0] < 2:
+            raise TrajectoryError(f"t must be a 1-D array of at least 2 times, got shape {t.shape}")
+        if X.shape != (t.shape[0], 4):
+            raise TrajectoryError(f"X must have shape ({t.shape[0]}, 4), got {X.shape}")
+        steps = np.diff(t)
+        if not np.all(steps > 0):
+            k = int(np.argmax(~(steps > 0))) + 1
+            raise TrajectoryError(f"sample {k}: times must increase strictly (t = {t[k - 1]:.6g}, {t[k]:.6g} s)")
+        if Xdot is not None:
+            Xdot = np.asarray(Xdot, dtype=float)
+            if Xdot.shape != X.shape:
+                raise TrajectoryError(f"Xdot must have shape {X.shape}, got {Xdot.shape}")
+        if Xddot is not None:
+            if Xdot is None:
+                raise TrajectoryError("Xddot needs Xdot")
+            Xddot = np.asarray(Xddot, dtype=float)
+            if Xddot.shape != X.shape:
+                raise TrajectoryError(f"Xddot must have shape {X.shape}, got {Xddot.shape}")
+        self.dt = float(dt)
+        self.t0 = float(t[0])
+        self.n_samples = int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
+        self._f = []
+        for j in range(4):
+            if Xddot is not None:
+                f = BPoly.from_derivatives(t, np.stack([X[:, j], Xdot[:, j], Xddot[:, j]], axis=1))
+            elif Xdot is not None:
+                f = CubicHermiteSpline(t, X[:, j], Xdot[:, j])
+            else:
+                f = CubicSpline(t, X[:, j])
+            self._f.append((f, f.derivative(1), f.derivative(2)))
+
+    def cartesian(self, k0: int, k1: int):
+        k0, k1 = self._range(k0, k1)
+        tg = self.t0 + self.dt * np.arange(k0, k1)
+        out = np.empty((3, k1 - k0, 4))
+        for j, fs in enumerate(self._f):
+            for d, f in enumerate(fs):
+                out[d, :, j] = f(tg)
+        return tg, out[0], out[1], out[2]
+
+
+class ConcatPlan(CartesianPlan):
+    """``parts`` one after the other on one grid: part i's sample 0 follows part i-1's last sample
+    by ``dt``; ``drop_last[i]``: part i's last sample is left out (it equals the next part's first)."""
+
+    def __init__(self, parts: list, drop_last: list[bool] | None = None):
+        if not parts:
+            raise TrajectoryError("no trajectory to join")
+        self.dt = parts[0].dt
+        self.parts = parts
+        drop = drop_last or [False] * len(parts)
+        self._counts = [p.n_samples - (1 if d else 0) for p, d in zip(parts, drop)]
+        self._first = np.concatenate([[0], np.cumsum(self._counts)]).astype(int)
+        self.n_samples = int(self._first[-1])
+        # each part's times shifted to follow the previous part's last kept sample by dt
+        self._t_first = [p.cartesian(0, 1)[0][0] for p in parts]
+        self._offset = []
+        t0 = 0.0
+        for p, c in zip(parts, self._counts):
+            self._offset.append(t0)
+            t0 = p.cartesian(c - 1, c)[0][0] - p.cartesian(0, 1)[0][0] + t0 + self.dt
+
+    def cartesian(self, k0: int, k1: int):
+        k0, k1 = self._range(k0, k1)
+        pieces = []
+        for i, p in enumerate(self.parts):
+            a, b = int(self._first[i]), int(self._first[i + 1])
+            lo, hi = max(k0, a), min(k1, b)
+            if lo >= hi:
+                continue
+            t, X, Xd, Xdd = p.cartesian(lo - a, hi - a)
+            pieces.append((t - self._t_first[i] + self._offset[i], X, Xd, Xdd))
+        if not pieces:
+            return np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4)), np.zeros((0, 4))
+        if len(pieces) == 1:
+            return pieces[0]
+        return tuple(np.concatenate(c) for c in zip(*pieces))
+
+
+def joint_block(model, plan: CartesianPlan, k0: int, k1: int, *, check: bool = True):
+    """Samples ``k0 .. k1 - 1`` of ``plan`` as a :class:`JointTrajectory` (IK, Jacobians, Y_d, R:
+    :func:`arrowd.trajectory.joint_trajectory`); refusals name the sample by its index in the plan."""
+    from arrowd.trajectory.joint import joint_trajectory
+
+    t, X, Xd, Xdd = plan.cartesian(k0, k1)
+    return joint_trajectory(model, t, X, Xd, Xdd, plan.dt, check=check, first_sample=k0)
+
+
+def block_ranges(n_samples: int, block_samples: int):
+    """(b, k0, k1) of the blocks of a plan: block b holds samples ``b B .. b B + B`` (B + 1 samples:
+    one in common with the next block, so a block holds every pair of neighbours it starts)."""
+    B = int(block_samples)
+    if B < 1:
+        raise ValueError(f"block_samples must be at least 1, got {block_samples}")
+    b = 0
+    while True:
+        k0 = b * B
+        k1 = min(k0 + B + 1, n_samples)
+        yield b, k0, k1
+        if k1 >= n_samples:
+            return
+        b += 1
+
+
+def n_blocks(n_samples: int, block_samples: int) -> int:
+    return max(1, -(-(n_samples - 1) // int(block_samples)))
