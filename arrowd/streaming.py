@@ -120,25 +120,33 @@ class TrajectoryStreamer:
                                   checked * self.plan.dt / max(elapsed, 1e-9))
         return self.report
 
+    def step(self) -> bool | None:
+        """One unit of work: the next ring block if its slot is free, else one block of the
+        ahead-check.  True: did something; False: waiting for the cycle; None: all done.
+        :raises TrajectoryError: a block is refused (it is not written)."""
+        nb = len(self.blocks)
+        b = self.next_ring_block
+        if b < nb and self.ring.free(b):
+            self.ring.put(b, self._block(b))
+            self.next_ring_block = b + 1
+            self.checked_blocks = max(self.checked_blocks, b + 1)
+            return True
+        if self.checked_blocks < nb:
+            self._block(self.checked_blocks)
+            self.checked_blocks += 1
+            return True
+        return None if b >= nb else False
+
     def run(self, stop: threading.Event, on_refused: Callable[[TrajectoryError], None],
             poll_s: float = 0.005) -> None:
-        """Thread body: fill the ring as the cycle frees slots, check ahead in between; returns when
-        every block is in the ring and checked, on ``stop``, or after a refusal."""
-        nb = len(self.blocks)
+        """Thread body: :meth:`step` until every block is in the ring and checked, ``stop`` is set,
+        or a block is refused (``on_refused`` is told)."""
         try:
             while not stop.is_set():
-                b = self.next_ring_block
-                if b < nb and self.ring.free(b):
-                    blk = self._block(b)
-                    self.ring.put(b, blk)
-                    self.next_ring_block = b + 1
-                    self.checked_blocks = max(self.checked_blocks, b + 1)
-                elif self.checked_blocks < nb:
-                    self._block(self.checked_blocks)
-                    self.checked_blocks += 1
-                elif b >= nb:
+                did = self.step()
+                if did is None:
                     return
-                else:
+                if not did:
                     stop.wait(poll_s)
         except TrajectoryError as exc:
             self.error = exc

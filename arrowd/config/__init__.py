@@ -67,8 +67,21 @@ def _build(root: Section) -> Config:
     for key in root.keys():
         if key not in SECTIONS:
             raise root.error(key, f"unknown section (expected one of {', '.join(SECTIONS)})")
+    _check_block_length(root, parsed)
     return Config(source=root.source, robot=parsed["robot"], control=parsed["control"],
                   sections=parsed)
+
+
+def _check_block_length(root: Section, parsed: dict) -> None:
+    """A trajectory block must hold the path of the longest controlled stop (the cycle stops on the
+    blocks it has when the next one is late): at the fastest joint speed v the stop lasts
+    T = 1.875 v / stop_decel and covers T / 2 of the path's time (``arrowd.loop.reference``)."""
+    tc, sc = parsed["trajectory"], parsed["safety"]
+    path_s = 0.5 * max(1.875 * sc.max_joint_speed_m_s / sc.stop_decel_m_s2, 0.02)
+    if tc.block_s < path_s:
+        sec = root.section("trajectory", None)
+        raise sec.error("block_s", f"{tc.block_s:g} s is shorter than the path of the longest controlled "
+                                   f"stop, {path_s:.3g} s (safety.max_joint_speed_m_s / stop_decel_m_s2)")
 
 
 def load_config(path: str | Path) -> Config:

@@ -87,6 +87,10 @@ class _Ring:
     def n_blocks(self) -> int:
         return max(1, -(-(self.N - 1) // self.B))
 
+    def ready(self, b: int) -> bool:
+        """Does block b's slot hold block b (written completely)?"""
+        return int(self.tags[b % self.S]) == b
+
 
 class TrajectoryRing(_Ring):
     """Producer side (the supervisor): create, :meth:`free` tells whether block b's slot may be
@@ -161,9 +165,6 @@ class RingTrajectory(_Ring):
     @property
     def final_pose(self) -> np.ndarray:
         return self.final_X
-
-    def ready(self, b: int) -> bool:
-        return int(self.tags[b % self.S]) == b
 
     def locate(self, k: int) -> tuple[JointTrajectory, int, bool]:
         """(view of the slot holding sample k, its row, late): ``late`` when k entered a new block

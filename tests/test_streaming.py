@@ -1,0 +1,313 @@
+"""Trajectories in blocks: plans evaluated by range, the ring of blocks between supervisor and cycle,
+the start check and the ahead-check (arrowd.trajectory.plan, arrowd.loop.transfer, arrowd.streaming),
+and the cycle following a streamed trajectory on the soft plant."""
+
+import threading
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from arrowd.config import load_config
+from arrowd.errors import TrajectoryError
+from arrowd.homing import CoordinatedHoming
+from arrowd.loop.reference import Advance, Reference
+from arrowd.loop.transfer import ReferenceUnderrun, RingTrajectory, TrajectoryRing
+from arrowd.model import load_model
+from arrowd.planner import check_limits, moves_plan, samples_plan
+from arrowd.streaming import TrajectoryStreamer
+from arrowd.trajectory import Move, reference_trajectory
+from arrowd.trajectory.plan import MovesPlan, block_ranges, joint_block, n_blocks
+from arrowd import trajfile
+
+from conftest import ROOT
+
+DT = 2e-4
+NAMES = [f.name for f in fields(__import__("arrowd.trajectory", fromlist=["JointTrajectory"]).JointTrajectory)][1:]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = load_config(ROOT / "config" / "sim.yaml")
+    return cfg, load_model(cfg)
+
+
+def reference_plan():
+    X0, moves, rests = reference_trajectory()
+    return MovesPlan(X0, moves, DT, **rests)
+
+
+def test_blocks_of_a_plan_are_the_whole_trajectory_exactly(setup):
+    cfg, model = setup
+    samples = trajfile.load_trajectory(ROOT / "examples" / "short.csv")
+    start = np.asarray(samples.X[0]) + np.array([0.01, 0.0, 0.0, 0.0])
+    for plan in (reference_plan(), samples_plan(samples, DT, start, 0.3)):
+        whole = joint_block(model, plan, 0, plan.n_samples)
+        B = 1777                                  # blocks that end anywhere, not on a move boundary
+        seen = 0
+        for b, k0, k1 in block_ranges(plan.n_samples, B):
+            blk = joint_block(model, plan, k0, k1)
+            assert k0 == b * B and len(blk) == k1 - k0
+            for name in NAMES:
+                np.testing.assert_array_equal(getattr(blk, name), getattr(whole, name)[k0:k1], err_msg=name)
+            seen = k1
+        assert seen == plan.n_samples
+        assert b + 1 == n_blocks(plan.n_samples, B)
+        np.testing.assert_array_equal(plan.final_pose, whole.X[-1])
+
+
+def test_a_refusal_in_a_block_names_the_sample_of_the_whole_trajectory(setup):
+    cfg, model = setup
+    X0 = np.array(model.home_pose)
+    plan = MovesPlan(X0, [Move((0.0, 0.0, -0.30, 0.0), 0.5), Move((0.0, 0.0, -0.45, 0.0), 0.5)], DT,
+                     rest_before_s=0.0, rest_between_s=0.0, rest_after_s=0.0)
+    with pytest.raises(TrajectoryError) as whole:
+        joint_block(model, plan, 0, plan.n_samples)
+    k_bad = int(str(whole.value).split()[1])
+    assert k_bad > 2500                            # in the second move
+    with pytest.raises(TrajectoryError) as part:
+        joint_block(model, plan, 2000, plan.n_samples)
+    assert str(part.value) == str(whole.value)
+
+
+def fill(ring, model, plan, blocks):
+    for b in blocks:
+        _, k0, k1 = list(block_ranges(plan.n_samples, ring.B))[b]
+        ring.put(b, joint_block(model, plan, k0, k1))
+
+
+def test_ring_hands_every_sample_over_and_refuses_a_missing_block(setup):
+    cfg, model = setup
+    plan = MovesPlan(model.home_pose, [Move((0.05, 0.01, -0.29, 0.05), 0.3)], DT,
+                     rest_before_s=0.0, rest_after_s=0.0)
+    whole = joint_block(model, plan, 0, plan.n_samples)
+    ring = TrajectoryRing.create(plan.n_samples, 6, DT, plan.final_pose, 400, 3)
+    try:
+        cyc = RingTrajectory.attach(ring.descriptor())
+        assert len(cyc) == plan.n_samples and ring.S == 3
+        nb = n_blocks(plan.n_samples, 400)
+        fill(ring, model, plan, [0, 1])
+        assert not ring.free(3)                   # slot of block 0, which the cycle has not left
+        blk, j, late = cyc.locate(0)
+        assert not late and j == 0
+        np.testing.assert_array_equal(blk.q[j], whole.q[0])
+        with pytest.raises(ReferenceUnderrun):
+            cyc.locate(2 * 400)                   # block 2 not written
+        fill(ring, model, plan, [2])
+        for k in range(0, plan.n_samples):
+            b = min(k // 400, nb - 1)
+            if b >= 3 and not ring.ready(b):
+                assert ring.free(b)               # the cycle left block b - 3
+                fill(ring, model, plan, [b])
+            blk, j, late = cyc.locate(k)
+            assert not late or b + 1 < nb
+            for name in ("q", "qdot", "Y", "R", "X", "Ya"):
+                np.testing.assert_array_equal(getattr(blk, name)[j], getattr(whole, name)[k])
+            cyc.check(k)
+            if k + 1 < plan.n_samples and j + 1 <= 400:
+                np.testing.assert_array_equal(blk.q[j + 1], whole.q[k + 1])   # the neighbour too
+        np.testing.assert_array_equal(cyc.final_pose, whole.X[-1])
+        cyc.close()
+    finally:
+        ring.close()
+
+
+def test_entering_a_block_whose_successor_is_missing_is_late(setup):
+    cfg, model = setup
+    plan = MovesPlan(model.home_pose, [Move((0.05, 0.0, -0.30, 0.0), 0.3)], DT, rest_before_s=0.0,
+                     rest_after_s=0.0)
+    ring = TrajectoryRing.create(plan.n_samples, 6, DT, plan.final_pose, 300, 3)
+    try:
+        cyc = RingTrajectory.attach(ring.descriptor())
+        fill(ring, model, plan, [0, 1])
+        assert cyc.locate(299)[2] is False        # block 0; block 1 is there
+        blk, j, late = cyc.locate(300)            # enters block 1, block 2 missing
+        assert late and j == 0
+        assert cyc.available_end(300) == 601      # the stop's horizon: the end of block 1
+        cyc.close()
+    finally:
+        ring.close()
+
+
+def limits(model, cfg):
+    return lambda blk, k0: check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0)
+
+
+class SteppedClock:
+    """A clock that advances ``per_call`` s each time it is read."""
+
+    def __init__(self, per_call: float):
+        self.t = 0.0
+        self.per_call = per_call
+
+    def __call__(self) -> float:
+        self.t += self.per_call
+        return self.t
+
+
+def long_plan(model, seconds: float):
+    X0 = np.array(model.home_pose)
+    moves = [Move((0.1 * (-1) ** i, 0.02, -0.30, 0.0), 1.0) for i in range(int(seconds / 1.25))]
+    return moves_plan(X0, moves, DT)
+
+
+def test_start_check_goes_ahead_only_when_a_slower_check_still_gains(setup):
+    cfg, model = setup
+    plan = long_plan(model, 40.0)
+    # each block (1000 samples = 0.2 s of motion) checked in 0.01 s of this clock: 20 x real time
+    fast = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=4,
+                              start_budget_s=0.05, ahead_margin=4.0, clock=SteppedClock(0.005))
+    slow = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=4,
+                              start_budget_s=0.05, ahead_margin=4.0, clock=SteppedClock(0.2))
+    try:
+        r = fast.prepare()
+        assert r.ahead and r.checked < plan.n_samples and fast.next_ring_block == 4
+        assert r.rate_x_real_time > 4.0
+        r = slow.prepare()                      # 2 x real time: a 4 x slower check would fall behind
+        assert not r.ahead and r.checked == plan.n_samples
+        assert slow.checked_blocks == n_blocks(plan.n_samples, 1000) and slow.next_ring_block == 4
+    finally:
+        fast.close()
+        slow.close()
+
+
+def test_a_refusal_found_ahead_never_reaches_the_ring(setup):
+    cfg, model = setup
+    X0 = np.array(model.home_pose)
+    moves = [Move((0.1 * (-1) ** i, 0.0, -0.30, 0.0), 1.0) for i in range(8)]
+    moves.append(Move((0.3, 0.0, -0.30, 0.0), 0.05))        # far too fast: speed and force limits
+    plan = moves_plan(X0, moves, DT)
+    st = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=3,
+                            start_budget_s=0.01, ahead_margin=1.0, clock=SteppedClock(0.001))
+    try:
+        r = st.prepare()
+        assert r.ahead
+        refused = []
+        stop = threading.Event()
+        st.run(stop, refused.append, poll_s=0.001)            # the cycle never moves: ring stays full
+        assert len(refused) == 1 and "above the limit" in str(refused[0])
+        k_bad = int(str(refused[0]).split()[1])
+        b_bad = k_bad // 1000
+        assert st.checked_blocks == b_bad
+        assert all(int(t) < b_bad for t in st.ring.tags)
+    finally:
+        st.close()
+
+
+def test_the_whole_check_refuses_before_anything_moves(setup):
+    cfg, model = setup
+    X0 = np.array(model.home_pose)
+    plan = moves_plan(X0, [Move((0.1, 0.0, -0.30, 0.0), 1.0), Move((0.3, 0.0, -0.30, 0.0), 0.05)], DT)
+    st = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=4,
+                            start_budget_s=10.0, ahead_margin=4.0)
+    try:
+        with pytest.raises(TrajectoryError, match="above the limit"):
+            st.prepare()
+    finally:
+        st.close()
+
+
+def reference_of(cfg, model):
+    homing = CoordinatedHoming(cfg.homing, cfg.robot.home_switch_m, DT)
+    return Reference(model, homing, DT, cfg.safety.stop_decel_m_s2)
+
+
+def test_reference_follows_a_ring_as_the_whole_trajectory_and_stops_on_a_late_block(setup):
+    cfg, model = setup
+    plan = MovesPlan(model.home_pose, [Move((0.08, 0.02, -0.28, 0.05), 0.6)], DT, rest_before_s=0.0,
+                     rest_after_s=0.0)
+    whole = joint_block(model, plan, 0, plan.n_samples)
+    ring = TrajectoryRing.create(plan.n_samples, 6, DT, plan.final_pose, 500, 3)
+    try:
+        tr = RingTrajectory.attach(ring.descriptor())
+        fill(ring, model, plan, [0, 1, 2])
+        a, b = reference_of(cfg, model), reference_of(cfg, model)
+        a.start_trajectory(whole)
+        b.start_trajectory(tr)
+        q0, sw = np.zeros(6), np.zeros(6, dtype=bool)
+        for k in range(1300):
+            assert a.advance(q0, sw) is Advance.NOTHING
+            what = b.advance(q0, sw)
+            if what is Advance.REFERENCE_LATE:
+                break
+            for name in ("q_d", "qdot_d", "qddot_d", "Y_d", "R", "X_d"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{name} at {k}")
+        # blocks 0..2 hold samples 0..1500; entering block 2 at sample 1000 needs block 3: late
+        assert what is Advance.REFERENCE_LATE and b.k == 1001
+        b.stop()                                       # the controlled stop on what the ring has
+        v0 = np.max(np.abs(b.qdot_d))
+        for _ in range(20000):
+            if b.advance(q0, sw) is Advance.TRAJECTORY_DONE:
+                break
+            assert b.k <= 1501
+        else:
+            raise AssertionError("the stop did not end")
+        assert v0 > 0.05 and b.mode == "hold" and np.all(b.qdot_d == 0.0)
+        b.traj = None
+        tr.close()
+    finally:
+        ring.close()
+
+
+# ------------------------------------------------------------------ the cycle on the soft plant
+def test_cycle_follows_a_streamed_trajectory_as_the_whole_one_and_stops_on_an_underrun():
+    """The same moves, prepared whole and streamed through a 3-slot ring of 0.05 s blocks (the
+    producer stepped between cycles), give the same commanded forces cycle for cycle; a producer
+    that stops makes the cycle fault reference_underrun and stop along the path, at rest after."""
+    from cyclehelp import assert_no_further_motion, enable_and_hold, plant_cycle, run_until
+
+
+    runs = {}
+    for mode in ("whole", "streamed", "starved"):
+        cyc, plant, hw = plant_cycle(seed=3)
+        enable_and_hold(cyc, plant)
+        cfg, model = cyc.cfg, cyc.model
+        target = [0.04, 0.01, -0.29, 0.03]
+        plan = moves_plan(cyc.pose.copy(), [Move(tuple(target), 0.4)], cyc.dt)
+        forces = []
+        if mode == "whole":
+            cyc.submit("run", trajectory=joint_block(model, plan, 0, plan.n_samples))
+            step_producer = lambda: None  # noqa: E731
+        else:
+            st = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=250, slots=3,
+                                    start_budget_s=0.0, ahead_margin=1.0)
+            st.prepare()
+            tr = RingTrajectory.attach(st.ring.descriptor())
+            cyc.submit("run", trajectory=tr)
+            stop_after = 5 if mode == "starved" else 10 ** 9
+            step_producer = lambda: st.next_ring_block < stop_after and st.step()  # noqa: E731
+        for _ in range(plan.n_samples + 400):
+            cyc.step()
+            forces.append(cyc.force.copy())
+            if cyc.cycles % 5 == 0:
+                step_producer()
+            if cyc.state in ("ready", "fault") and cyc.reference.mode == "hold":
+                break
+        runs[mode] = (np.array(forces), cyc.state, cyc.fault)
+        if mode == "starved":
+            assert cyc.state == "fault" and cyc.fault.kind == "reference_underrun", cyc.fault
+            assert cyc.fault.values["block"] == 5
+            assert_no_further_motion(cyc, plant)
+        else:
+            assert cyc.state == "ready", cyc.fault
+        if mode != "whole":
+            cyc.reference.traj = None
+            tr.close()
+            st.close()
+    whole, streamed = runs["whole"][0], runs["streamed"][0]
+    assert whole.shape == streamed.shape
+    np.testing.assert_array_equal(whole, streamed)
+    starved = runs["starved"][0]
+    k_fault = 4 * 250             # entering block 4 with block 5 missing
+    np.testing.assert_array_equal(starved[:k_fault], whole[:k_fault])
+
+
+def test_a_block_shorter_than_the_longest_stop_is_refused_at_load():
+    from cyclehelp import sim_config
+
+    from arrowd.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"trajectory\.block_s: 0\.2 s is shorter than .* 0\.469 s"):
+        sim_config("trajectory:\n  block_s: 0.2")
+    cfg = sim_config("trajectory:\n  block_s: 0.5")
+    assert cfg.trajectory.block_samples(cfg.loop.period_s) == 2500
