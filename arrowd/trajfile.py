@@ -108,8 +108,45 @@ Trajectory = Samples | Moves
 
 
 # ------------------------------------------------------------------ loading
-def load_trajectory(path: str | Path, model: Any = None) -> Samples | Moves:
-    """Read a ``.csv`` (samples) or ``.yaml``/``.yml`` (moves) file.
+#: a trajectory file larger than this is refused before it is read (config: trajectory.max_file_mb)
+MAX_FILE_BYTES = 256 * 2 ** 20
+
+
+def read_bounded(path: Path, max_bytes: int = MAX_FILE_BYTES) -> str:
+    """The text of ``path``, read in chunks and never more than ``max_bytes`` (a regular file's size
+    is checked first; a device or pipe such as ``/dev/zero`` is cut off at the limit).
+
+    :raises TrajectoryFileError: unreadable, larger than the limit, or not UTF-8 text."""
+    limit_mb = f"{max_bytes / 2 ** 20:.4g} MiB"
+    try:
+        with open(path, "rb") as f:
+            import os
+            import stat
+
+            st = os.fstat(f.fileno())
+            if stat.S_ISREG(st.st_mode) and st.st_size > max_bytes:
+                raise TrajectoryFileError(f"{path}: {st.st_size / 2 ** 20:.4g} MiB is larger than the "
+                                          f"limit for a trajectory file, {limit_mb}")
+            chunks, total = [], 0
+            while True:
+                chunk = f.read(min(1 << 20, max_bytes + 1 - total))
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                total += len(chunk)
+                if total > max_bytes:
+                    raise TrajectoryFileError(f"{path}: more than {limit_mb} (the limit for a trajectory "
+                                              f"file): not read further")
+    except OSError as exc:
+        raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
+
+
+def load_trajectory(path: str | Path, model: Any = None, *, max_bytes: int = MAX_FILE_BYTES) -> Samples | Moves:
+    """Read a ``.csv`` (samples) or ``.yaml``/``.yml`` (moves) file of at most ``max_bytes``.
 
     :param model: when given, every sample (or move target) is checked with
         ``model.first_violation`` and an unreachable one is refused naming its line.
@@ -120,12 +157,7 @@ def load_trajectory(path: str | Path, model: Any = None) -> Samples | Moves:
     if suffix not in (".csv", ".yaml", ".yml"):
         raise TrajectoryFileError(f"{path}: unknown trajectory file type {suffix or '(none)'!r} "
                                   f"(expected .csv samples or .yaml moves)")
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
-    except UnicodeDecodeError as exc:
-        raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
+    text = read_bounded(path, max_bytes)
     if suffix == ".csv":
         traj: Samples | Moves = parse_csv(text, str(path))
     else:

@@ -311,3 +311,22 @@ def test_a_block_shorter_than_the_longest_stop_is_refused_at_load():
         sim_config("trajectory:\n  block_s: 0.2")
     cfg = sim_config("trajectory:\n  block_s: 0.5")
     assert cfg.trajectory.block_samples(cfg.loop.period_s) == 2500
+
+
+def test_trajectory_files_are_read_within_a_size_limit(tmp_path):
+    import os
+
+    zero = tmp_path / "zero.csv"
+    os.symlink("/dev/zero", zero)
+    with pytest.raises(trajfile.TrajectoryFileError, match=r"zero\.csv: more than 1 MiB .* not read further"):
+        trajfile.load_trajectory(zero, max_bytes=2 ** 20)
+    big = tmp_path / "big.csv"
+    with open(big, "wb") as f:
+        f.truncate(3 * 2 ** 30)                        # 3 GiB, sparse: refused by its size, unread
+    with pytest.raises(trajfile.TrajectoryFileError, match=r"big\.csv: 3072 MiB is larger than the limit .* 256 MiB"):
+        trajfile.load_trajectory(big)
+    small = tmp_path / "ok.csv"
+    small.write_text("t,x,y,z,theta\n0,0,0,-0.3,0\n0.5,0.01,0,-0.3,0\n")
+    assert len(trajfile.load_trajectory(small, max_bytes=small.stat().st_size)) == 2
+    with pytest.raises(trajfile.TrajectoryFileError, match="larger than the limit"):
+        trajfile.load_trajectory(small, max_bytes=small.stat().st_size - 1)
