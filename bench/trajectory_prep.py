@@ -1,0 +1,169 @@
+#!/usr/bin/env python3
+"""Trajectory preparation: time to check a whole trajectory, time to first motion, peak memory.
+
+For moves (a YAML file of point-to-point moves) and sample files (CSV, 50 samples per second with
+velocities and accelerations) of 2 s, 60 s and 600 s, each case in a fresh process (its peak
+resident memory is then the case's own), with the daemon's own code (``config/sim.yaml``):
+
+- ``prepare_s``: the whole trajectory prepared and checked in blocks (IK, Jacobians, Y_d, R, every
+  limit), as the supervisor does when it cannot check ahead of the motion; ``x_real_time`` is the
+  trajectory's duration over that time;
+- ``start_s``: from reading the file to the ring of the first blocks ready for the cycle, with the
+  daemon's start rule (``trajectory.start_budget_s``, ``ahead_margin``): what a run request waits
+  before the robot moves (the socket and the pipe add milliseconds);
+- ``peak_mb``: the process's peak resident memory over the whole case: the file, the start, then
+  every block of the trajectory through the ring (a consumer that takes each block as soon as it
+  is written, so the producer runs flat out), then the whole check.
+
+    bench/trajectory_prep.py [--durations 2 60 600] [--json FILE]
+
+A benchmark: prints figures, never fails on a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _moves(duration_s: float):
+    """Point-to-point moves across the workspace (1.0 s each, 0.25 s rests), at least ``duration_s``."""
+    import numpy as np
+
+    rng = np.random.default_rng(1)
+    out, t = [], 0.0
+    while t < duration_s - 0.25:
+        x, y, z, th = rng.uniform([-0.25, -0.05, -0.34, -0.2], [0.25, 0.05, -0.26, 0.2])
+        out.append((float(x), float(y), float(z), float(np.degrees(th))))
+        t += 1.25
+    return out
+
+
+def write_case(kind: str, duration_s: float, directory: Path) -> Path:
+    import numpy as np
+
+    from arrowd.config import load_config
+    from arrowd.model import load_model
+    from arrowd.planner import moves_plan
+    from arrowd.trajectory import Move
+
+    targets = _moves(duration_s)
+    if kind == "moves":
+        p = directory / f"moves_{duration_s:g}s.yaml"
+        lines = ["moves:"] + [f"  - {{to: [{x:.4f}, {y:.4f}, {z:.4f}, {th:.3f}], duration: 1.0, rest: 0.25}}"
+                              for x, y, z, th in targets]
+        p.write_text("\n".join(lines) + "\n")
+        return p
+    cfg = load_config(ROOT / "config" / "sim.yaml")
+    model = load_model(cfg)
+    X0 = np.array(model.home_pose)
+    plan = moves_plan(X0, [Move((x, y, z, float(np.radians(th))), 1.0, 0.25) for x, y, z, th in targets],
+                      0.02)
+    t, X, Xd, Xdd = plan.cartesian(0, plan.n_samples)
+    p = directory / f"samples_{duration_s:g}s.csv"
+    with open(p, "w") as f:
+        f.write("t,x,y,z,theta,vx,vy,vz,vtheta,ax,ay,az,atheta\n")
+        for row in np.column_stack([t, X, Xd, Xdd]):
+            f.write(",".join(f"{v:.9g}" for v in row) + "\n")
+    return p
+
+
+def run_case(path: str) -> dict:
+    """One case in this process (see the module)."""
+    import numpy as np
+
+    from arrowd import trajfile
+    from arrowd.config import load_config
+    from arrowd.model import load_model
+    from arrowd.planner import check_limits, moves_plan, samples_plan
+    from arrowd.streaming import TrajectoryStreamer
+
+    cfg = load_config(ROOT / "config" / "sim.yaml")
+    model = load_model(cfg)
+    dt = cfg.loop.period_s
+    tc = cfg.trajectory
+    X0 = np.array(model.home_pose)
+
+    def check(blk, k0):
+        check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0)
+
+    def streamer(plan, budget):
+        return TrajectoryStreamer(model, plan, check, block_samples=tc.block_samples(dt), slots=tc.slots,
+                                  start_budget_s=budget, ahead_margin=tc.ahead_margin)
+
+    def plan_of(traj):
+        if traj.kind == "moves":
+            return moves_plan(X0, traj.to_moves(), dt)
+        return samples_plan(traj, dt, X0, 1.0)
+
+    plan_of(trajfile.load_trajectory(path))          # imports and first calls out of the figures
+    t0 = time.perf_counter()
+    traj = trajfile.load_trajectory(path, model)
+    plan = plan_of(traj)
+    st = streamer(plan, tc.start_budget_s)
+    report = st.prepare()
+    start_s = time.perf_counter() - t0
+    # every block through the ring: a consumer that leaves each block as soon as the next is in
+    while True:
+        did = st.step()
+        if did is None:
+            break
+        st.ring.header[3] = max(st.next_ring_block - 1, 0)
+    st.close()
+    whole = streamer(plan, float("inf"))
+    t1 = time.perf_counter()
+    whole.prepare()
+    prepare_s = time.perf_counter() - t1
+    whole.close()
+    duration = plan.duration_s
+    return {"duration_s": round(duration, 3), "samples": plan.n_samples, "prepare_s": round(prepare_s, 3),
+            "x_real_time": round(duration / prepare_s, 1), "start_s": round(start_s, 3),
+            "checked_ahead": report.ahead, "checked_before_start_s": round(report.checked * dt, 2),
+            "peak_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--durations", type=float, nargs="+", default=[2.0, 60.0, 600.0])
+    ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--case", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.case:
+        print(json.dumps(run_case(args.case)))
+        return 0
+    cases = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in ("moves", "samples"):
+            for d in args.durations:
+                path = write_case(kind, d, Path(tmp))
+                env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+                out = subprocess.run([sys.executable, __file__, "--case", str(path)], env=env,
+                                     capture_output=True, text=True, check=True).stdout
+                res = json.loads(out.strip().splitlines()[-1])
+                res["file_mb"] = round(path.stat().st_size / 2 ** 20, 2)
+                cases[f"{kind}_{d:g}s"] = res
+    print("trajectory preparation (config/sim.yaml, 5 kHz; each case in a fresh process)")
+    print(f"{'case':16s} {'samples':>9s} {'prepare_s':>9s} {'x RT':>6s} {'start_s':>8s} {'ahead':>6s} "
+          f"{'peak_mb':>8s} {'file_mb':>8s}")
+    for name, r in cases.items():
+        print(f"{name:16s} {r['samples']:9d} {r['prepare_s']:9.3f} {r['x_real_time']:6.1f} {r['start_s']:8.3f} "
+              f"{str(r['checked_ahead']):>6s} {r['peak_mb']:8.1f} {r['file_mb']:8.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(cases, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
