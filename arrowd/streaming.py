@@ -30,6 +30,8 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
 from arrowd.errors import TrajectoryError
 from arrowd.loop.transfer import TrajectoryRing
 from arrowd.trajectory.plan import CartesianPlan, block_ranges, joint_block
@@ -59,16 +61,19 @@ class TrajectoryStreamer:
     :param check: the run's limit check of one block (:func:`arrowd.planner.check_limits` bound to
         the model and config); raises :class:`TrajectoryError`
     :param block_samples, slots: the ring's shape (:class:`arrowd.config.trajectory.TrajectoryConfig`)
+    :param compiled: the per-sample terms by the model's compiled kernel (see :func:`warm_up`)
     """
 
     def __init__(self, model, plan: CartesianPlan, check: Callable, *, block_samples: int, slots: int,
-                 start_budget_s: float = 0.5, ahead_margin: float = 4.0, clock=time.monotonic):
+                 start_budget_s: float = 0.5, ahead_margin: float = 4.0, compiled: bool = False,
+                 clock=time.monotonic):
         self.model = model
         self.plan = plan
         self.check = check
         self.B = int(block_samples)
         self.start_budget_s = start_budget_s
         self.ahead_margin = ahead_margin
+        self.compiled = compiled
         self.clock = clock
         self.blocks = list(block_ranges(plan.n_samples, self.B))
         self.ring = TrajectoryRing.create(plan.n_samples, model.n_joints, plan.dt, plan.final_pose,
@@ -81,7 +86,7 @@ class TrajectoryStreamer:
 
     def _block(self, b: int):
         _, k0, k1 = self.blocks[b]
-        blk = joint_block(self.model, self.plan, k0, k1)
+        blk = joint_block(self.model, self.plan, k0, k1, compiled=self.compiled)
         self.check(blk, k0)
         return blk
 
@@ -157,3 +162,14 @@ class TrajectoryStreamer:
 
     def close(self) -> None:
         self.ring.close(unlink=True)
+
+
+def warm_up(model) -> float:
+    """Compile (or load from numba's cache) the model's trajectory kernel and run it once, so that
+    no run request waits for a compilation; seconds taken (0 for a model without one)."""
+    if not hasattr(model, "compiled_trajectory_terms"):
+        return 0.0
+    t0 = time.perf_counter()
+    X = np.tile(np.asarray(model.home_pose, dtype=float), (2, 1))
+    model.compiled_trajectory_terms(X, np.zeros_like(X), np.zeros_like(X))
+    return time.perf_counter() - t0

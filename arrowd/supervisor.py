@@ -67,6 +67,8 @@ class Supervisor:
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
+        if self.cfg.control.compiled:
+            self._warm_up_preparation()
         self.status_block = StatusBlock()
         self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
         self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows).start_thread()
@@ -77,6 +79,17 @@ class Supervisor:
         threading.Thread(target=self._progress_loop, name="arrowd-progress", daemon=True).start()
         log.info("serving on %s", self.socket_path)
         self.notifier.ready(f"state {self.state}")
+
+    def _warm_up_preparation(self) -> None:
+        """The trajectory kernel compiled (or loaded from the cache) before the first run request."""
+        from arrowd.control.jit import configure_cache
+        from arrowd.streaming import warm_up
+
+        try:
+            configure_cache(self.cfg.loop.numba_cache_dir)
+        except RuntimeError:            # numba already set up in this process (tests)
+            pass
+        log.info("trajectory kernel ready in %.2f s", warm_up(self.model))
 
     def _start_cycle(self) -> None:
         from arrowd.loop.process import cycle_main
@@ -259,7 +272,8 @@ class Supervisor:
         tc = self.cfg.trajectory
         streamer = TrajectoryStreamer(self.model, plan, self._check_block,
                                       block_samples=tc.block_samples(self.dt), slots=tc.slots,
-                                      start_budget_s=tc.start_budget_s, ahead_margin=tc.ahead_margin)
+                                      start_budget_s=tc.start_budget_s, ahead_margin=tc.ahead_margin,
+                                      compiled=self.cfg.control.compiled)
         try:
             streamer.prepare()
         except BaseException:

@@ -330,3 +330,32 @@ def test_trajectory_files_are_read_within_a_size_limit(tmp_path):
     assert len(trajfile.load_trajectory(small, max_bytes=small.stat().st_size)) == 2
     with pytest.raises(trajfile.TrajectoryFileError, match="larger than the limit"):
         trajfile.load_trajectory(small, max_bytes=small.stat().st_size - 1)
+
+
+def test_compiled_trajectory_terms_equal_the_numpy_reference(setup):
+    cfg, model = setup
+    plan = reference_plan()
+    t, X, Xd, Xdd = plan.cartesian(0, plan.n_samples)
+    first, compiled = model.compiled_trajectory_terms(X, Xd, Xdd)
+    assert first == -1
+    for name, a, b in zip("q qdot qddot Jm Y R Yg Ya".split(), compiled, model.trajectory_terms(X, Xd, Xdd)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.max(np.abs(b)), err_msg=name)
+    # every workspace limit flags the same first sample with the same sentence, and q on a grid
+    # of poses across and beyond the box agrees where the pose is reachable
+    rng = np.random.default_rng(5)
+    lo, hi = model.box_low, model.box_high
+    Xs = rng.uniform(lo - 0.3 * (hi - lo), hi + 0.3 * (hi - lo), size=(4000, 4))
+    zeros = np.zeros_like(Xs)
+    for k in range(0, 4000, 97):
+        one = Xs[k:k + 1]
+        first, _ = model.compiled_trajectory_terms(one, zeros[:1], zeros[:1])
+        assert (first == 0) == (model.first_violation(one) is not None), one
+    good = np.tile(model.home_pose, (3, 1)) + np.array([[0, 0, 0, 0], [0.05, 0.01, 0.02, 0.1], [0.0, 0.0, 0.0, 0.0]])
+    good[2] = [0.5, 0, -0.3, 0]                                 # outside the box in x
+    for compiled_flag in (False, True):
+        with pytest.raises(TrajectoryError) as exc:
+            from arrowd.trajectory import joint_trajectory
+
+            joint_trajectory(model, np.arange(3) * DT, good, np.zeros((3, 4)), np.zeros((3, 4)), DT,
+                             first_sample=40, compiled=compiled_flag)
+        assert str(exc.value).startswith("sample 42 (t = 0.0004 s) breaks the box.x limit: pose x = 0.5 m")

@@ -123,8 +123,12 @@ class RobotModel(ABC):
                + np.einsum("...ij,...j->...i", self.inverse_jacobian_dot(X, Xdot), Xdot))
         JmT_pinv = self._jmt_pinv(Jm)                                     # (..., n, 4)
         R = np.einsum("...ik,...jk->...ij", JmT_pinv, Jm)                 # (J_m^T)^+ J_m^T
+        return self._regressor_columns(JmT_pinv, R, qdd, Xddot)
+
+    def _regressor_columns(self, JmT_pinv, R, qdd, Xddot) -> np.ndarray:
+        """The columns of eq. 19 from (J_m^T)^+, R and the joint acceleration."""
         S, P = self.joint_mass_masks
-        out = np.empty(X.shape[:-1] + (self.n_joints, 4))
+        out = np.empty(Xddot.shape[:-1] + (self.n_joints, 4))
         out[..., 0] = np.einsum("...ij,...j->...i", R, S * qdd)
         out[..., 1] = np.einsum("...ij,...j->...i", R, P * qdd)
         a = Xddot.copy()
@@ -132,6 +136,25 @@ class RobotModel(ABC):
         out[..., 2] = np.einsum("...ij,...j->...i", JmT_pinv[..., :3], a[..., :3])
         out[..., 3] = JmT_pinv[..., 3] * Xddot[..., 3:4]
         return out
+
+    def trajectory_terms(self, X, Xdot, Xddot) -> tuple[np.ndarray, ...]:
+        """(q, qdot, qddot, J_m, Y, R, Y_g, Y_a) of a desired motion (N, 4), each kinematic term
+        evaluated once: q = IK(X), qdot = J_m Xdot, qddot = J_m Xddot + Jdot_m Xdot, Y (eq. 19), R
+        (eq. 23), Y_g = Y(X, 0, 0), Y_a = Y(X, 0, Xdot) - Y_g (see
+        :class:`arrowd.trajectory.JointTrajectory`); the same numbers as the separate methods."""
+        q = self.inverse_kinematics(X)
+        Jm = self.inverse_jacobian(X)
+        Jd = self.inverse_jacobian_dot(X, Xdot)
+        qdot = np.einsum("kij,kj->ki", Jm, Xdot)
+        qddot = np.einsum("kij,kj->ki", Jm, Xddot) + np.einsum("kij,kj->ki", Jd, Xdot)
+        JmT_pinv = self._jmt_pinv(Jm)
+        R = np.einsum("...ik,...jk->...ij", JmT_pinv, Jm)
+        qdd = np.einsum("...ij,...j->...i", Jm, Xddot) + np.einsum("...ij,...j->...i", Jd, Xdot)
+        Y = self._regressor_columns(JmT_pinv, R, qdd, Xddot)
+        zero = np.zeros_like(X)
+        Yg = self._regressor_columns(JmT_pinv, R, np.zeros_like(q), zero)
+        Ya = self._regressor_columns(JmT_pinv, R, np.einsum("...ij,...j->...i", Jm, Xdot) + 0.0, Xdot) - Yg
+        return q, qdot, qddot, Jm, Y, R, Yg, Ya
 
     @staticmethod
     def _jmt_pinv(Jm: np.ndarray) -> np.ndarray:

@@ -130,6 +130,29 @@ class RailArmsModel(RobotModel):
                       + np.einsum("...k,...k->...", d, ddrb) * thd[..., 0])
         return wd / dx - w * (dd[..., 0, None] / dx ** 2)
 
+    def compiled_trajectory_terms(self, X, Xdot, Xddot):
+        """:meth:`trajectory_terms` by the compiled kernel (:mod:`arrowd.model.kernels`), with the
+        first sample that breaks a workspace limit (or -1): ``(first, terms)``, the terms of a bad
+        sample left undefined."""
+        from arrowd.model.kernels import rail_arms_terms
+
+        X = np.ascontiguousarray(X, dtype=float)
+        Xdot = np.ascontiguousarray(Xdot, dtype=float)
+        Xddot = np.ascontiguousarray(Xddot, dtype=float)
+        N, n = X.shape[0], self.n_joints
+        q, qdot, qddot = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
+        Jm, Y, Yg, Ya = (np.empty((N, n, 4)) for _ in range(4))
+        R = np.empty((N, n, n))
+        bad = np.empty(N, dtype=np.uint8)
+        S, P = self.joint_mass_masks
+        lo, hi = self.rail_travel
+        first = rail_arms_terms(X, Xdot, Xddot, self.rail_y, self.rail_z, self.attach, self.length,
+                                self.branch, np.ascontiguousarray(S), np.ascontiguousarray(P),
+                                float(self.gravity), self.box_low, self.box_high, float(self.max_condition),
+                                float(lo), float(hi), self.neighbour_pairs, float(self.min_gap),
+                                q, qdot, qddot, Jm, Y, R, Yg, Ya, bad)
+        return int(first), (q, qdot, qddot, Jm, Y, R, Yg, Ya)
+
     # ------------------------------------------------------------ workspace
     def pose_violations(self, X):
         X = np.asarray(X, dtype=float)

@@ -80,13 +80,15 @@ class JointTrajectory:
 
 
 def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
-                     check: bool = True, first_sample: int = 0) -> JointTrajectory:
+                     check: bool = True, first_sample: int = 0, compiled: bool = False) -> JointTrajectory:
     """Joint-space trajectory from Cartesian samples already on the controller grid.
 
     :param t: (N,) sample times, spaced by ``dt`` (inferred from t when not given)
     :param X, Xdot, Xddot: (N, 4) desired pose, velocity, acceleration
     :param check: refuse the whole trajectory when a sample breaks a workspace limit
     :param first_sample: the index of row 0 in the whole trajectory (a block of it), for messages
+    :param compiled: the model's compiled kernel where it has one (``compiled_trajectory_terms``;
+        the numpy path is the reference and gives the same terms to 1e-12)
     :raises TrajectoryError: a sample is outside the workspace, unreachable or near a singularity
         (the message names the sample index and time)
     """
@@ -103,24 +105,28 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
             raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s): {name} is not finite")
     if dt is None:
         dt = float(t[1] - t[0]) if N > 1 else 0.0
-    if check and hasattr(model, "first_violation"):
-        bad = model.first_violation(X)
-        if bad is not None:
-            k, limit, message = bad
-            raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s) breaks the {limit} limit: {message}")
-    try:
-        q = model.inverse_kinematics(X)
-        Jm = model.inverse_jacobian(X)
-        Jd = model.inverse_jacobian_dot(X, Xdot)
-    except KinematicsError as exc:
-        raise TrajectoryError(f"trajectory cannot be converted to joint space: {exc}") from exc
-    qdot = np.einsum("kij,kj->ki", Jm, Xdot)
-    qddot = np.einsum("kij,kj->ki", Jm, Xddot) + np.einsum("kij,kj->ki", Jd, Xdot)
-    Y = model.regressor(X, Xdot, Xddot)
-    R = model.projector(X)
-    zero = np.zeros_like(X)
-    Yg = model.regressor(X, zero, zero)
-    Ya = model.regressor(X, zero, Xdot) - Yg
+    terms = None
+    if compiled and hasattr(model, "compiled_trajectory_terms"):
+        first, terms = model.compiled_trajectory_terms(X, Xdot, Xddot)
+        if first >= 0:
+            terms = None            # refused below, or (unchecked) the numpy path says why
+            violations = model.pose_violations(X[first]) if check else None
+            if violations:          # (none: a sample on a limit's edge, the numpy check decides)
+                limit, message = violations[0]
+                raise TrajectoryError(f"sample {first + first_sample} (t = {t[first]:.6g} s) breaks the "
+                                      f"{limit} limit: {message}")
+    if terms is None:
+        if check and hasattr(model, "first_violation"):
+            bad = model.first_violation(X)
+            if bad is not None:
+                k, limit, message = bad
+                raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s) breaks the {limit} "
+                                      f"limit: {message}")
+        try:
+            terms = model.trajectory_terms(X, Xdot, Xddot)
+        except KinematicsError as exc:
+            raise TrajectoryError(f"trajectory cannot be converted to joint space: {exc}") from exc
+    q, qdot, qddot, Jm, Y, R, Yg, Ya = terms
     arrays = [t, X, Xdot, Xddot, q, qdot, qddot, Y, R, Jm, Yg, Ya]
     for a in arrays:
         a.flags.writeable = False

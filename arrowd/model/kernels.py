@@ -1,0 +1,155 @@
+"""Compiled (numba) per-sample terms of a desired motion for the rail-and-arm layout.
+
+:func:`rail_arms_terms` evaluates, sample by sample, what :meth:`RobotModel.trajectory_terms`
+computes batched with numpy (the reference, held equal by ``tests/test_streaming.py`` to 1e-12):
+the arm vectors d_i = B_i - A_i, q, J_m and its time derivative (GEOMETRY's rows [d, d . dRz b] / d_x),
+qdot, qddot, (J_m^T)^+ = J_m (J_m^T J_m)^-1 by a 4x4 Cholesky solve, R = (J_m^T)^+ J_m^T (eq. 23),
+the regressor (eq. 19) and its parts Y_g, Y_a, and a flag per sample for the workspace limits of
+:meth:`RailArmsModel.first_violation` (box, reach, condition of J_m, rail travel, carriage gap).
+Imported only when used: importing the model does not import numba.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def rail_arms_terms(X, Xd, Xdd, rail_y, rail_z, attach, length, branch, S, P, g,
+                    box_low, box_high, max_cond, rail_lo, rail_hi, pairs, min_gap,
+                    q, qdot, qddot, Jm, Y, R, Yg, Ya, bad):
+    """Fill q, qdot, qddot (N, n), Jm, Y, Yg, Ya (N, n, 4), R (N, n, n); ``bad[k]`` = 1 where
+    sample k breaks a workspace limit (its other terms are then not computed).  Returns the first
+    bad sample, or -1."""
+    N = X.shape[0]
+    n = attach.shape[0]
+    w = np.empty((n, 4))
+    wd = np.empty((n, 4))
+    Jd = np.empty((n, 4))
+    JtJ = np.empty((4, 4))
+    L = np.zeros((4, 4))
+    pinv = np.empty((n, 4))
+    z = np.empty(4)
+    first = -1
+    for k in range(N):
+        bad[k] = 0
+        for j in range(4):
+            if not (box_low[j] <= X[k, j] <= box_high[j]):
+                bad[k] = 1
+        th = X[k, 3]
+        c = math.cos(th)
+        s = math.sin(th)
+        thd = Xd[k, 3]
+        for i in range(n):
+            bx, by, bz = attach[i, 0], attach[i, 1], attach[i, 2]
+            rb0 = c * bx - s * by
+            rb1 = s * bx + c * by
+            drb0 = -s * bx - c * by
+            drb1 = c * bx - s * by
+            dy = X[k, 1] + rb1 - rail_y[i]
+            dz = X[k, 2] + bz - rail_z[i]
+            rad = length[i] * length[i] - dy * dy - dz * dz
+            if rad <= 0.0:
+                bad[k] = 1
+                continue
+            dx = branch[i] * math.sqrt(rad)
+            q[k, i] = X[k, 0] + rb0 - dx
+            w[i, 0] = dx
+            w[i, 1] = dy
+            w[i, 2] = dz
+            w[i, 3] = dx * drb0 + dy * drb1
+            qd = 0.0
+            for j in range(4):
+                Jm[k, i, j] = w[i, j] / dx
+                qd += Jm[k, i, j] * Xd[k, j]
+            qdot[k, i] = qd
+            dd0 = Xd[k, 0] + drb0 * thd - qd
+            dd1 = Xd[k, 1] + drb1 * thd
+            dd2 = Xd[k, 2]
+            wd[i, 0] = dd0
+            wd[i, 1] = dd1
+            wd[i, 2] = dd2
+            # d . ddRz b with ddRz b = (-rb0, -rb1, 0)
+            wd[i, 3] = dd0 * drb0 + dd1 * drb1 + (-dx * rb0 - dy * rb1) * thd
+            qdd = 0.0
+            for j in range(4):
+                Jd[i, j] = wd[i, j] / dx - w[i, j] * (dd0 / (dx * dx))
+                qdd += Jm[k, i, j] * Xdd[k, j] + Jd[i, j] * Xd[k, j]
+            qddot[k, i] = qdd
+        if bad[k]:
+            if first < 0:
+                first = k
+            continue
+        for a in range(pairs.shape[0]):
+            if q[k, pairs[a, 1]] - q[k, pairs[a, 0]] < min_gap:
+                bad[k] = 1
+        for i in range(n):
+            if not (rail_lo <= q[k, i] <= rail_hi):
+                bad[k] = 1
+        # J_m^T J_m, its condition (ratio of singular values of J_m) and its Cholesky factor
+        for a in range(4):
+            for b in range(4):
+                acc = 0.0
+                for i in range(n):
+                    acc += Jm[k, i, a] * Jm[k, i, b]
+                JtJ[a, b] = acc
+        ev = np.linalg.eigvalsh(JtJ)
+        if not (ev[0] > 0.0 and math.sqrt(ev[3] / ev[0]) <= max_cond):
+            bad[k] = 1
+        if bad[k]:
+            if first < 0:
+                first = k
+            continue
+        for a in range(4):
+            for b in range(a + 1):
+                acc = JtJ[a, b]
+                for m in range(b):
+                    acc -= L[a, m] * L[b, m]
+                if a == b:
+                    L[a, a] = math.sqrt(acc)
+                else:
+                    L[a, b] = acc / L[b, b]
+        # (J_m^T)^+ = J_m (J_m^T J_m)^-1: row i solves (J_m^T J_m) z = J_m[i]
+        for i in range(n):
+            for a in range(4):
+                acc = Jm[k, i, a]
+                for m in range(a):
+                    acc -= L[a, m] * z[m]
+                z[a] = acc / L[a, a]
+            for a in range(3, -1, -1):
+                acc = z[a]
+                for m in range(a + 1, 4):
+                    acc -= L[m, a] * pinv[i, m]
+                pinv[i, a] = acc / L[a, a]
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for a in range(4):
+                    acc += pinv[i, a] * Jm[k, j, a]
+                R[k, i, j] = acc
+        for i in range(n):
+            y0 = 0.0
+            y1 = 0.0
+            a0 = 0.0
+            a1 = 0.0
+            for j in range(n):
+                y0 += R[k, i, j] * (S[j] * qddot[k, j])
+                y1 += R[k, i, j] * (P[j] * qddot[k, j])
+                a0 += R[k, i, j] * (S[j] * qdot[k, j])
+                a1 += R[k, i, j] * (P[j] * qdot[k, j])
+            Y[k, i, 0] = y0
+            Y[k, i, 1] = y1
+            Y[k, i, 2] = pinv[i, 0] * Xdd[k, 0] + pinv[i, 1] * Xdd[k, 1] + pinv[i, 2] * (Xdd[k, 2] + g)
+            Y[k, i, 3] = pinv[i, 3] * Xdd[k, 3]
+            Yg[k, i, 0] = 0.0
+            Yg[k, i, 1] = 0.0
+            Yg[k, i, 2] = pinv[i, 2] * g
+            Yg[k, i, 3] = 0.0
+            Ya[k, i, 0] = a0
+            Ya[k, i, 1] = a1
+            Ya[k, i, 2] = pinv[i, 0] * Xd[k, 0] + pinv[i, 1] * Xd[k, 1] + pinv[i, 2] * Xd[k, 2]
+            Ya[k, i, 3] = pinv[i, 3] * Xd[k, 3]
+    return first
