@@ -15,7 +15,14 @@ resident memory is then the case's own), with the daemon's own code (``config/si
   every block of the trajectory through the ring (a consumer that takes each block as soon as it
   is written, so the producer runs flat out), then the whole check.
 
-    bench/trajectory_prep.py [--durations 2 60 600] [--json FILE]
+- with ``--daemon``: the same moves through a real ``arrowd`` on the soft plant (``config/sim.yaml``,
+  homed first): ``start_s`` from the ``run`` request to its reply (the robot is moving then), and
+  the peak resident memory of the supervisor and the cycle process (``VmHWM``) after a few seconds
+  of the motion, as ``daemon_peak_mb`` (sum of both; the libraries both map, numpy, scipy, numba and
+  LLVM, count twice there), and ``daemon_pss_mb``: their proportional set size at that moment
+  (shared pages counted once).
+
+    bench/trajectory_prep.py [--durations 2 60 600] [--daemon] [--json FILE]
 
 A benchmark: prints figures, never fails on a time.
 """
@@ -101,13 +108,17 @@ def run_case(path: str) -> dict:
 
     def streamer(plan, budget):
         return TrajectoryStreamer(model, plan, check, block_samples=tc.block_samples(dt), slots=tc.slots,
-                                  start_budget_s=budget, ahead_margin=tc.ahead_margin)
+                                  start_budget_s=budget, ahead_margin=tc.ahead_margin,
+                                  compiled=cfg.control.compiled)
 
     def plan_of(traj):
         if traj.kind == "moves":
             return moves_plan(X0, traj.to_moves(), dt)
         return samples_plan(traj, dt, X0, 1.0)
 
+    from arrowd.streaming import warm_up
+
+    warm_up(model)                                   # as the supervisor does before it serves
     plan_of(trajfile.load_trajectory(path))          # imports and first calls out of the figures
     t0 = time.perf_counter()
     traj = trajfile.load_trajectory(path, model)
@@ -134,16 +145,74 @@ def run_case(path: str) -> dict:
             "peak_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
 
+def _vm(pid: int, key: str, where: str = "status") -> float:
+    """A ``kB`` field of /proc/PID/status (or smaps_rollup), in MiB."""
+    for line in Path(f"/proc/{pid}/{where}").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return float(line.split()[1]) / 1024
+    return 0.0
+
+
+def daemon_cases(paths: dict, motion_s: float = 3.0) -> dict:
+    """Each moves file through a real daemon (see the module); one daemon, homed once."""
+    from arrowd import trajfile
+    from arrowd.server.client import Client
+
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        sock = str(Path(tmp) / "arrowd.sock")
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+        log = open(Path(tmp) / "arrowd.log", "wb")
+        proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(ROOT / "config" / "sim.yaml"),
+                                 "--socket", sock], cwd=tmp, env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 300
+            while not os.path.exists(sock):
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise SystemExit(f"arrowd did not start: {(Path(tmp) / 'arrowd.log').read_text()[-2000:]}")
+                time.sleep(0.2)
+            with Client(sock, timeout=600) as c:
+                while c.call("status")["state"] != "disabled":
+                    time.sleep(0.2)
+                c.call("home", {"wait": True})
+                for name, path in paths.items():
+                    params = trajfile.to_run_params(trajfile.load_trajectory(path))
+                    t0 = time.perf_counter()
+                    reply = c.call("run", params)
+                    start_s = time.perf_counter() - t0
+                    t_end = time.monotonic() + motion_s
+                    while time.monotonic() < t_end:
+                        time.sleep(0.2)
+                    kids = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+                    mb = {"supervisor": _vm(proc.pid, "VmHWM")}
+                    pss = _vm(proc.pid, "Pss", "smaps_rollup")
+                    for k in kids:           # the cycle process (spawn), not multiprocessing's tracker
+                        if b"resource_tracker" not in Path(f"/proc/{k}/cmdline").read_bytes():
+                            mb["cycle"] = _vm(int(k), "VmHWM")
+                            pss += _vm(int(k), "Pss", "smaps_rollup")
+                    c.call("stop")
+                    while c.call("status")["state"] not in ("ready", "fault"):
+                        time.sleep(0.1)
+                    out[name] = {"start_s": round(start_s, 3), "prepare": reply.get("prepare"),
+                                 "daemon_peak_mb": round(sum(mb.values()), 1), "daemon_pss_mb": round(pss, 1),
+                                 "processes_mb": {k: round(v, 1) for k, v in mb.items()}}
+        finally:
+            proc.send_signal(15)
+            proc.wait(120)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--durations", type=float, nargs="+", default=[2.0, 60.0, 600.0])
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--daemon", action="store_true", help="also the moves through a real daemon")
     ap.add_argument("--case", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.case:
         print(json.dumps(run_case(args.case)))
         return 0
-    cases = {}
+    cases, moves = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for kind in ("moves", "samples"):
             for d in args.durations:
@@ -154,12 +223,24 @@ def main(argv=None) -> int:
                 res = json.loads(out.strip().splitlines()[-1])
                 res["file_mb"] = round(path.stat().st_size / 2 ** 20, 2)
                 cases[f"{kind}_{d:g}s"] = res
+                if kind == "moves":
+                    moves[f"{kind}_{d:g}s"] = path
+        daemon = daemon_cases(moves) if args.daemon else {}
     print("trajectory preparation (config/sim.yaml, 5 kHz; each case in a fresh process)")
     print(f"{'case':16s} {'samples':>9s} {'prepare_s':>9s} {'x RT':>6s} {'start_s':>8s} {'ahead':>6s} "
           f"{'peak_mb':>8s} {'file_mb':>8s}")
     for name, r in cases.items():
         print(f"{name:16s} {r['samples']:9d} {r['prepare_s']:9.3f} {r['x_real_time']:6.1f} {r['start_s']:8.3f} "
               f"{str(r['checked_ahead']):>6s} {r['peak_mb']:8.1f} {r['file_mb']:8.2f}")
+    if daemon:
+        print("through arrowd (config/sim.yaml, homed; start_s: run request to reply, memory: VmHWM after "
+              "3 s of motion, supervisor + cycle process)")
+        for name, r in daemon.items():
+            p = r["prepare"] or {}
+            print(f"{name:16s} start_s {r['start_s']:.3f}  checked ahead {p.get('checked_ahead')}  "
+                  f"daemon_peak_mb {r['daemon_peak_mb']:.1f} {r['processes_mb']}, "
+                  f"PSS of both now {r['daemon_pss_mb']:.1f}")
+            cases[name]["daemon"] = r
     if args.json:
         Path(args.json).write_text(json.dumps(cases, indent=2))
     return 0

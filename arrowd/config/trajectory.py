@@ -23,7 +23,7 @@ def parse_trajectory(sec: Section) -> TrajectoryConfig:
     cfg = TrajectoryConfig(
         block_s=sec.float("block_s", 1.0, above=0.0, maxval=60.0),
         slots=sec.int("slots", 4, minval=2, maxval=64),
-        start_budget_s=sec.float("start_budget_s", 0.5, above=0.0),
+        start_budget_s=sec.float("start_budget_s", 0.25, above=0.0),
         ahead_margin=sec.float("ahead_margin", 4.0, minval=1.0),
         max_file_bytes=int(sec.float("max_file_mb", 256.0, above=0.0) * 2 ** 20),
     )

@@ -104,7 +104,7 @@ class SamplesPlan(CartesianPlan):
     Xdot, a not-a-knot cubic spline with X only; derivatives from the interpolant."""
 
     def __init__(self, t, X, Xdot=None, Xddot=None, dt: float = 2e-4):
-        from scipy.interpolate import BPoly, CubicHermiteSpline, CubicSpline
+        from scipy.interpolate import CubicHermiteSpline, CubicSpline
 
         t = np.asarray(t, dtype=float)
         X = np.asarray(X, dtype=float)
@@ -129,24 +129,38 @@ class SamplesPlan(CartesianPlan):
         self.dt = float(dt)
         self.t0 = float(t[0])
         self.n_samples = int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
-        self._f = []
-        for j in range(4):
-            if Xddot is not None:
-                f = BPoly.from_derivatives(t, np.stack([X[:, j], Xdot[:, j], Xddot[:, j]], axis=1))
-            elif Xdot is not None:
-                f = CubicHermiteSpline(t, X[:, j], Xdot[:, j])
-            else:
-                f = CubicSpline(t, X[:, j])
-            self._f.append((f, f.derivative(1), f.derivative(2)))
+        if Xddot is not None:
+            f = quintic_hermite(t, X, Xdot, Xddot)
+        elif Xdot is not None:
+            f = CubicHermiteSpline(t, X, Xdot, axis=0)
+        else:
+            f = CubicSpline(t, X, axis=0)
+        self._f = (f, f.derivative(1), f.derivative(2))
 
     def cartesian(self, k0: int, k1: int):
         k0, k1 = self._range(k0, k1)
         tg = self.t0 + self.dt * np.arange(k0, k1)
-        out = np.empty((3, k1 - k0, 4))
-        for j, fs in enumerate(self._f):
-            for d, f in enumerate(fs):
-                out[d, :, j] = f(tg)
-        return tg, out[0], out[1], out[2]
+        f, fd, fdd = self._f
+        return tg, f(tg), fd(tg), fdd(tg)
+
+
+def quintic_hermite(t, y, yd, ydd):
+    """The piecewise quintic through values, first and second derivatives at the knots ``t``
+    (scipy's ``BPoly.from_derivatives`` with orders 0-2 at both ends of every interval, its
+    Bernstein coefficients written directly: one vectorised step instead of a loop per interval).
+    ``y``, ``yd``, ``ydd``: (N, ...) arrays; the polynomial is vector valued over the trailing axes."""
+    from scipy.interpolate import BPoly
+
+    h = np.diff(t).reshape((-1,) + (1,) * (np.ndim(y) - 1))
+    y0, y1 = y[:-1], y[1:]
+    c = np.empty((6,) + y0.shape)
+    c[0] = y0
+    c[1] = y0 + h * yd[:-1] / 5.0
+    c[2] = y0 + 2.0 * h * yd[:-1] / 5.0 + h * h * ydd[:-1] / 20.0
+    c[3] = y1 - 2.0 * h * yd[1:] / 5.0 + h * h * ydd[1:] / 20.0
+    c[4] = y1 - h * yd[1:] / 5.0
+    c[5] = y1
+    return BPoly(c, t)
 
 
 class ConcatPlan(CartesianPlan):
