@@ -106,8 +106,10 @@ class Client:
             if "method" in reply and "id" not in reply:
                 self._notes.append((reply["method"], reply.get("params")))
                 continue
-            if reply.get("id") != rid:
+            if reply.get("id") != rid and not (reply.get("id") is None and "error" in reply):
                 continue
+            # an error without an id: the server refused the connection or could not read the
+            # request (too many clients, a line too long): it is this call's answer
             if "error" in reply:
                 err = reply["error"]
                 raise RpcError(err.get("message", "error"), err.get("code"), err.get("data"))

@@ -12,6 +12,8 @@ Standard codes (JSON-RPC 2.0) and arrowd's application codes (-32000 and below):
     -32002 TRAJECTORY_REFUSED   a trajectory or target failed validation (data: index, limit)
     -32003 FAILED               an accepted command failed while running (homing found no switch)
     -32004 UNAVAILABLE          the server is shutting down
+    -32005 OVERLOADED           too many clients connected, or the daemon is out of file descriptors
+    -32006 FORBIDDEN            this client (a member of daemon.readonly_group) may not call that method
 
 Handlers raise :class:`RpcError` (or a subclass); :func:`error_from_exception` also maps arrowd's
 own errors (``StateRefused`` -> -32000, ``SafetyFault`` -> -32001, ``TrajectoryError`` and
@@ -35,6 +37,8 @@ FAULT_ACTIVE = -32001
 TRAJECTORY_REFUSED = -32002
 FAILED = -32003
 UNAVAILABLE = -32004
+OVERLOADED = -32005
+FORBIDDEN = -32006
 
 #: code -> short name, for logs and the CLI
 CODE_NAMES = {
@@ -48,6 +52,8 @@ CODE_NAMES = {
     TRAJECTORY_REFUSED: "trajectory refused",
     FAILED: "failed",
     UNAVAILABLE: "unavailable",
+    OVERLOADED: "overloaded",
+    FORBIDDEN: "forbidden",
 }
 
 
