@@ -30,11 +30,23 @@ class Client:
         self.timeout = timeout
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self._sock.settimeout(timeout)
-        try:
-            self._sock.connect(self.path)
-        except OSError as exc:
-            self._sock.close()
-            raise Unreachable(f"cannot reach arrowd at {self.path}: {exc.strerror or exc}") from exc
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self._sock.connect(self.path)
+                break
+            except BlockingIOError:
+                # the listen backlog is full (many clients connecting at once): a Unix socket
+                # with a timeout says EAGAIN at once instead of waiting; wait a little and retry
+                if time.monotonic() < deadline:
+                    time.sleep(0.01)
+                    continue
+                self._sock.close()
+                raise Unreachable(f"cannot reach arrowd at {self.path}: its connection queue stayed "
+                                  f"full for {timeout:g} s") from None
+            except OSError as exc:
+                self._sock.close()
+                raise Unreachable(f"cannot reach arrowd at {self.path}: {exc.strerror or exc}") from exc
         self._buf = bytearray()
         self._next_id = 1
         self._notes: collections.deque = collections.deque()
