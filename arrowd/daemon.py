@@ -48,6 +48,19 @@ def check(config_path: str) -> int:
     return rc
 
 
+def _start_resource_tracker_ignoring_sighup() -> None:
+    """multiprocessing's resource tracker (it unlinks the shared memory of a process that dies)
+    ignores SIGINT and SIGTERM but not SIGHUP: sent to the process group, SIGHUP killed it and
+    the shared memory's clean-up failed.  Started here with SIGHUP ignored, which it inherits."""
+    from multiprocessing import resource_tracker
+
+    old = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        signal.signal(signal.SIGHUP, old)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.check:
@@ -74,8 +87,12 @@ def main(argv: list[str] | None = None) -> int:
 
         threading.Thread(target=sup.stop, name="arrowd-stop", daemon=True).start()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    # SIGHUP (the terminal or the session going away, or sent to the whole process group) is a
+    # controlled stop like SIGTERM: there is no configuration reload, and a cell expects the robot
+    # stopped and the drives disabled rather than a daemon killed mid-motion
+    _start_resource_tracker_ignoring_sighup()
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, on_signal)
     try:
         sup.start()
     except (ArrowdError, RuntimeError, OSError) as exc:
@@ -87,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         sup.stop()
     log.info("stopped")
-    return 0
+    return sup.exit_code
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import logging
 import multiprocessing as mp
+import os
 import threading
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ from arrowd.loop.shared import StatusBlock
 from arrowd.states import BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, FaultKind, motion_refusal
 from arrowd.server import (Failed, FaultActive, InvalidParams, Server, StateRefused,
                            TrajectoryRefused)
+from arrowd.server.lock import CellLock, InheritedFd
 from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter
 
 log = logging.getLogger("arrowd")
@@ -62,14 +64,40 @@ class Supervisor:
         self._reader_thread: threading.Thread | None = None
         self._exit_info: dict | None = None
         self.server: Server | None = None
+        self.lock = CellLock(self.socket_path)
+        self.writer = None
+        #: the exit code main returns: 1 when the command socket's thread died (a deaf daemon
+        #: must not go on moving a robot nobody can stop)
+        self.exit_code = 0
+
+    def _make_server(self) -> Server:
+        """The command socket as configured (``daemon.*``), its path checked: nothing bound yet."""
+        from arrowd.errors import ConfigError
+        from arrowd.server.access import group_id
+
+        d = self.cfg.daemon
+        try:
+            server = Server(self.socket_path, mode=d.socket_mode,
+                            group=group_id(d.socket_group, "daemon.socket_group"),
+                            readonly_gid=group_id(d.readonly_group, "daemon.readonly_group"),
+                            max_clients=d.max_clients, max_line_bytes=d.max_line_bytes)
+        except ValueError as exc:
+            raise ConfigError(f"{self.config_path}: daemon: {exc}") from None
+        server.check_path()
+        return server
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
+        # one daemon per cell, decided before anything else exists: a second daemon stops here
+        # (CellLocked), before its cycle process could configure (NMT-reset) any drive
+        self.lock.acquire()
+        log.info("holding %s", self.lock.path)
+        server = self._make_server()      # the socket's path and settings, checked before the bus
         self.status_block = StatusBlock()
         self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
         self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows).start_thread()
         self._start_cycle()
-        self.server = Server(self.socket_path, mode=self.cfg.daemon.socket_mode)
+        self.server = server
         self._register()
         self.server.start()
         threading.Thread(target=self._progress_loop, name="arrowd-progress", daemon=True).start()
@@ -85,7 +113,8 @@ class Supervisor:
         self._exit_info = None
         self._process = ctx.Process(target=cycle_main, name="arrowd-cycle",
                                     args=(self.config_path, self.status_block.name, self.ring.name,
-                                          child, logging.getLogger().level or logging.INFO))
+                                          child, logging.getLogger().level or logging.INFO,
+                                          InheritedFd(self.lock.fd)))
         self._process.start()
         child.close()
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
@@ -95,6 +124,7 @@ class Supervisor:
                 if isinstance(msg, Up):
                     for w in msg.info.get("warnings", []):
                         log.warning("cycle: %s", w)
+                    self.lock.note(os.getpid(), msg.info.get("pid", self._process.pid))
                     break
                 if isinstance(msg, Exit):
                     tb = msg.info.get("traceback")
@@ -137,12 +167,16 @@ class Supervisor:
             try:
                 if self.server is not None:
                     self.server.stop()
-                if self.writer.recording:
-                    self.writer.stop()
-                self.writer.close()
-                self.ring.close()
-                self.status_block.close(unlink=True)
+                if self.writer is not None:
+                    if self.writer.recording:
+                        self.writer.stop()
+                    self.writer.close()
+                    self.ring.close()
+                    self.status_block.close(unlink=True)
             finally:
+                # last: the cell is free only once the cycle process is gone (it shares the lock)
+                if self._process is None or not self._process.is_alive():
+                    self.lock.release()
                 self._stopped.set()
 
     def serve_forever(self) -> None:
@@ -150,6 +184,13 @@ class Supervisor:
         interval = self.notifier.watchdog_interval_s or 1.0
         last_beat = -1.0
         while not self._stopping.wait(min(interval, 0.5)):
+            if self.server is not None and not self.server.running:
+                # never expected (every client error is contained), but a deaf daemon must not
+                # go on: no estop could reach it and the watchdog would stay happy
+                log.critical("the command socket's thread ended (%r): stopping the robot and exiting",
+                             self.server.exception)
+                self.exit_code = 1
+                return
             beat = self.status_block.views["heartbeat"][0]
             if beat != last_beat:
                 self.notifier.watchdog()
@@ -317,18 +358,22 @@ class Supervisor:
     # ------------------------------------------------------------------ RPC methods
     def _register(self) -> None:
         s = self.server
-        s.register("status", self.rpc_status, params=())
-        s.register("enable", lambda req: self._request("enable"), params=())
-        s.register("disable", lambda req: self._request("disable"), params=())
-        s.register("home", self.rpc_home, params=("wait",))
-        s.register("move_to", self.rpc_move_to, params=("pose", "duration", "wait", "record"))
-        s.register("run", self.rpc_run, params=("samples", "moves", "record", "approach", "wait"))
-        s.register("stop", lambda req: self._request("stop"), params=())
-        s.register("estop", lambda req: self._request("estop"), params=())
-        s.register("reset", self.rpc_reset, params=())
-        s.register("set_controller", self.rpc_set_controller, params=("name",))
-        s.register("get_estimates", lambda req: self._request("estimates"), params=())
-        s.register("record", self.rpc_record, params=("action", "path"))
+        # status reads shared memory only: answered in the I/O thread, never queued; stop and
+        # estop have a pool of their own; every command that moves or powers the robot is logged
+        # with the caller's pid, uid and gid
+        s.register("status", self.rpc_status, params=(), inline=True, readonly=True)
+        s.register("enable", lambda req: self._request("enable"), params=(), audit=True)
+        s.register("disable", lambda req: self._request("disable"), params=(), audit=True)
+        s.register("home", self.rpc_home, params=("wait",), audit=True)
+        s.register("move_to", self.rpc_move_to, params=("pose", "duration", "wait", "record"), audit=True)
+        s.register("run", self.rpc_run, params=("samples", "moves", "record", "approach", "wait"),
+                   audit=True)
+        s.register("stop", lambda req: self._request("stop"), params=(), priority=True, audit=True)
+        s.register("estop", lambda req: self._request("estop"), params=(), priority=True, audit=True)
+        s.register("reset", self.rpc_reset, params=(), audit=True)
+        s.register("set_controller", self.rpc_set_controller, params=("name",), audit=True)
+        s.register("get_estimates", lambda req: self._request("estimates"), params=(), readonly=True)
+        s.register("record", self.rpc_record, params=("action", "path"), audit=True)
 
     def rpc_status(self, req) -> dict:
         snap = self.status_block.snapshot()

@@ -59,6 +59,10 @@ class DaemonConfig:
     socket: str
     runs_dir: str
     socket_mode: int
+    socket_group: str | None = None      #: the socket file's group (name or gid); None: the daemon's
+    readonly_group: str | None = None    #: members may call status, subscribe, get_estimates only
+    max_clients: int = 256               #: connections served at once (past it: status/stop/estop only)
+    max_line_bytes: int = 1 << 20        #: longest request line (a longer one gets -32600)
 
 
 def parse_loop(sec: Section) -> LoopConfig:
@@ -123,7 +127,16 @@ def parse_daemon(sec: Section) -> DaemonConfig:
         mode_int = int(mode, 8)
     except ValueError:
         raise sec.error("socket_mode", f"expected an octal mode such as '0660', got {mode!r}") from None
+    groups = {}
+    for key in ("socket_group", "readonly_group"):
+        value = sec.raw(key, None)
+        if value is not None and not (isinstance(value, str) and value) and not (
+                isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+            raise sec.error(key, f"expected a group name or number, got {value!r}")
+        groups[key] = None if value is None else str(value)
     cfg = DaemonConfig(socket=sec.str("socket", "/run/arrowd/arrowd.sock"),
-                       runs_dir=sec.str("runs_dir", "/var/lib/arrowd/runs"), socket_mode=mode_int)
+                       runs_dir=sec.str("runs_dir", "/var/lib/arrowd/runs"), socket_mode=mode_int,
+                       max_clients=sec.int("max_clients", 256, minval=1, maxval=10000),
+                       max_line_bytes=sec.int("max_line_bytes", 1 << 20, minval=1024), **groups)
     sec.check_unused()
     return cfg

@@ -16,6 +16,24 @@ import traceback
 
 log = logging.getLogger("arrowd.cycle")
 
+#: simulated seconds (cycles / rate) a stop may take before the drives are quick-stopped anyway
+STOP_LIMIT_S = 20.0
+#: once the reference is at rest, the drives hold until every joint is slower than this...
+SETTLE_SPEED_M_S = 2e-4
+#: ...or this long (s of cycles), then they are disabled
+SETTLE_LIMIT_S = 0.5
+
+
+class SupervisorGone(Exception):
+    """The pipe to the supervisor closed, or this process was re-parented: nobody supervises it."""
+
+
+def _at_rest(cycle) -> bool:
+    """Nothing moves the reference: holding, or no reference at all; and no homing or run."""
+    from arrowd.states import BUSY, ReferenceMode
+
+    return cycle.reference.mode in (ReferenceMode.HOLD, ReferenceMode.NONE) and cycle.state not in BUSY
+
 
 def build_hardware(cfg, model):
     """The Hardware the configuration names: CANopen drives, with the soft plant in this process
@@ -40,11 +58,25 @@ def _compile(cfg) -> float:
     return seconds
 
 
-def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_level: int = logging.INFO) -> None:
+def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_level: int = logging.INFO,
+               lock_fd: int | None = None) -> None:
+    """The cycle process.  ``lock_fd``: the supervisor's cell lock (``arrowd.server.lock``), the
+    same open file, held here until this process exits (so no second daemon starts while this one
+    still stops the robot after its supervisor died).
+
+    Stopping: SIGTERM or a ``Shutdown`` message is a controlled stop (a run or homing decelerates
+    along its path, a fault's stop completes), the drives hold until the robot is still
+    (SETTLE_SPEED_M_S, at most SETTLE_LIMIT_S) and then they are disabled; SIGINT and SIGHUP
+    are ignored (the supervisor decides: it gets them too when they go to the process group).  A
+    supervisor that dies (the pipe closes, or this process is re-parented) is noticed at the next
+    poll and treated the same way: controlled stop, drives disabled, exit; no orphan cycles on.
+    A stop that takes longer than STOP_LIMIT_S of cycles quick-stops the drives."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     logging.basicConfig(level=log_level, stream=sys.stderr,
                         format="%(asctime)s arrowd[cycle] %(levelname)s %(name)s: %(message)s")
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the supervisor decides how to stop
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    parent = os.getppid()
     stop = {"requested": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("requested", True))
     cycle = None
@@ -57,7 +89,6 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         from arrowd.loop.shared import StatusBlock
         from arrowd.loop.transfer import attach_trajectory
         from arrowd.model import load_model
-        from arrowd.states import BUSY
         from arrowd.telemetry import TelemetryRing
 
         cfg = load_config(config_path)
@@ -86,6 +117,9 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         pending_ids = {}
         every = lc.command_every
         shutting_down = False
+        orphan = False
+        stop_by = 0
+        settle_by = None
         pacer.start()
         overran = False
         while True:
@@ -94,34 +128,17 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
             overran = pacer.finish()
             if cycle.cycles % every:
                 continue
-            while conn.poll():
-                msg = conn.recv()
-                if isinstance(msg, Shutdown):
-                    stop["requested"] = True
-                elif isinstance(msg, Request):
-                    rid, method, params = msg.id, msg.method, msg.params
-                    if method == "run" and "shared" in params:
-                        desc = params.pop("shared")
-                        shm, traj = attach_trajectory(desc)
-                        shms[desc["shm"]] = [shm, traj, False]
-                        shm_of_request[rid] = desc["shm"]
-                        params["trajectory"] = traj
-                        del traj, shm
-                    local = cycle.submit(method, **params)
-                    pending_ids[local] = rid
-            # events first: the state a request entered (e.g. running) reaches the supervisor
-            # before the reply, so a client that asks for status after the reply sees it
-            while cycle.events:
-                conn.send(cycle.events.popleft())
-            while cycle.replies:
-                r = cycle.replies.popleft()
-                rid = pending_ids.pop(r.id, None)
-                name = shm_of_request.pop(rid, None)
-                if name is not None and not r.ok:
-                    refused.add(name)
-                elif name is not None and name in shms:
-                    shms[name][2] = True          # started: release once the cycle moves on
-                conn.send(Reply(rid, r.ok, r.result))
+            if not orphan:
+                try:
+                    if os.getppid() != parent:
+                        raise SupervisorGone(f"re-parented to pid {os.getppid()}")
+                    _exchange(conn, cycle, stop, shms, shm_of_request, refused, pending_ids,
+                              attach_trajectory, Request, Reply, Shutdown)
+                except SupervisorGone as exc:
+                    orphan = stop["requested"] = True
+                    log.error("the supervisor is gone (%s): stopping the robot (state %s, "
+                              "reference %s, max joint speed %.4f m/s), then disabling the drives",
+                              exc, cycle.state, cycle.reference.mode, float(abs(cycle.qdot).max()))
             if shms:
                 _release_finished(cycle, shms, refused)
             if cycle.cycles >= next_gc and cycle.hw.request is not DriveRequest.ENABLED:
@@ -131,10 +148,26 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                 next_gc = cycle.cycles + gc_every
             if stop["requested"] and not shutting_down:
                 shutting_down = True
+                stop_by = cycle.cycles + int(STOP_LIMIT_S * lc.rate_hz)
                 cycle.submit("stop")
-            if shutting_down and cycle.state not in BUSY:
-                break
-        conn.send(Exit({"cycles": cycle.cycles, "state": str(cycle.state)}))
+            if shutting_down:
+                if _at_rest(cycle):
+                    if settle_by is None:
+                        settle_by = cycle.cycles + int(SETTLE_LIMIT_S * lc.rate_hz)
+                    if float(abs(cycle.qdot).max()) < SETTLE_SPEED_M_S or cycle.cycles >= settle_by:
+                        break
+                if cycle.cycles >= stop_by:
+                    log.error("the stop did not come to rest within %.0f s: quick stop", STOP_LIMIT_S)
+                    cycle.hw.quick_stop()
+                    break
+        log.info("disabling the drives at cycle %d: state %s, reference %s, max joint speed %.6f m/s%s",
+                 cycle.cycles, cycle.state, cycle.reference.mode, float(abs(cycle.qdot).max()),
+                 " (no supervisor)" if orphan else "")
+        if not orphan:
+            try:
+                conn.send(Exit({"cycles": cycle.cycles, "state": str(cycle.state)}))
+            except OSError:
+                pass
     except Exception as exc:  # noqa: BLE001 - reported to the supervisor, then the drives go off
         from arrowd.errors import ArrowdError
         from drivers.errors import CanopenError
@@ -154,6 +187,43 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
     finally:
         if cycle is not None:
             cycle.shutdown()
+
+
+def _exchange(conn, cycle, stop, shms, shm_of_request, refused, pending_ids, attach_trajectory,
+              Request, Reply, Shutdown) -> None:
+    """The pipe's turn: take the supervisor's messages, send the cycle's events and replies.
+    :raises SupervisorGone: the pipe is closed (EOF, or a send that finds nobody)."""
+    try:
+        while conn.poll():
+            msg = conn.recv()
+            if isinstance(msg, Shutdown):
+                stop["requested"] = True
+            elif isinstance(msg, Request):
+                rid, method, params = msg.id, msg.method, msg.params
+                if method == "run" and "shared" in params:
+                    desc = params.pop("shared")
+                    shm, traj = attach_trajectory(desc)
+                    shms[desc["shm"]] = [shm, traj, False]
+                    shm_of_request[rid] = desc["shm"]
+                    params["trajectory"] = traj
+                    del traj, shm
+                local = cycle.submit(method, **params)
+                pending_ids[local] = rid
+        # events first: the state a request entered (e.g. running) reaches the supervisor
+        # before the reply, so a client that asks for status after the reply sees it
+        while cycle.events:
+            conn.send(cycle.events.popleft())
+        while cycle.replies:
+            r = cycle.replies.popleft()
+            rid = pending_ids.pop(r.id, None)
+            name = shm_of_request.pop(rid, None)
+            if name is not None and not r.ok:
+                refused.add(name)
+            elif name is not None and name in shms:
+                shms[name][2] = True          # started: release once the cycle moves on
+            conn.send(Reply(rid, r.ok, r.result))
+    except (EOFError, BrokenPipeError, ConnectionResetError) as exc:
+        raise SupervisorGone(f"its pipe closed: {type(exc).__name__}") from None
 
 
 def _release_finished(cycle, shms: dict, refused: set) -> None:

@@ -353,7 +353,10 @@ class Server:
                             "accept may run out of descriptors (it is survived)", new,
                             self.max_clients, need)
 
-    def _bind(self) -> socket.socket:
+    def check_path(self) -> None:
+        """Make way for the socket: create its directory, remove a stale socket of ours; refuse
+        (OSError) a live one, a regular file, a symlink or another user's socket.  The daemon
+        calls it before it touches any bus; :meth:`start` calls it again."""
         path = self.path
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.exists() or path.is_symlink():
@@ -374,6 +377,10 @@ class Server:
                 raise OSError(errno.EADDRINUSE, f"{path}: another server is listening there")
             finally:
                 probe.close()
+
+    def _bind(self) -> socket.socket:
+        path = self.path
+        self.check_path()
         # bound under a temporary name, given its mode and group, then renamed: no client ever
         # sees the socket with other permissions than the configured ones
         tmp = path.with_name(f".{path.name}.{os.getpid()}.new")
