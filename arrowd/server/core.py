@@ -103,6 +103,15 @@ def _no_nan(obj: Any) -> Any:
     return obj
 
 
+MAX_INT_DIGITS = 300     #: longer integers are refused while parsing (float() of them overflows)
+
+
+def _parse_int(text: str) -> int:
+    if len(text) > MAX_INT_DIGITS:
+        raise ValueError(f"an integer of {len(text)} digits (at most {MAX_INT_DIGITS})")
+    return int(text)
+
+
 def encode(message: dict) -> bytes:
     """One line of JSON; NaN and Inf (not JSON) become null."""
     try:
@@ -847,7 +856,7 @@ class Server:
 
     def _dispatch_line(self, conn: Connection, line: bytes) -> None:
         try:
-            msg = json.loads(line)
+            msg = json.loads(line, parse_int=_parse_int)
         except RecursionError:
             self.counters["bad_requests"] += 1
             self._reply_error(conn, None, PARSE_ERROR, "JSON nested too deeply")

@@ -25,6 +25,14 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def _finite(value: Any) -> bool:
+    """A number that is a finite float (an int too large for a float is not)."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 class Request:
     """One call: ``method``, ``params`` (a dict), ``id`` (None for a notification) and the
     ``connection`` it came on (used by ``subscribe``)."""
@@ -74,9 +82,9 @@ class Request:
             return value
         if not _is_number(value):
             raise self.error(name, f"expected a number, got {_fmt(value)}")
+        if not _finite(value):
+            raise self.error(name, f"expected a finite number, got {_fmt(value)}")
         value = float(value)
-        if not math.isfinite(value):
-            raise self.error(name, f"expected a finite number, got {value}")
         self._bounds(name, value, above, below, minval, maxval)
         return value
 
@@ -124,7 +132,7 @@ class Request:
             raise self.error(name, f"expected {n} numbers, got {len(value)}")
         out = []
         for i, v in enumerate(value):
-            if not _is_number(v) or not math.isfinite(v):
+            if not _is_number(v) or not _finite(v):
                 raise self.error(name, f"element {i} must be a finite number, got {_fmt(v)}")
             out.append(float(v))
         return out
