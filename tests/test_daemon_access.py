@@ -119,3 +119,25 @@ def test_socket_group_and_read_only_group_of_a_daemon(tmp_path):
     finally:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0
+
+
+def test_a_supervisor_whose_command_socket_thread_ended_stops_and_exits_1(tmp_path, caplog):
+    """A deaf daemon must not go on moving a robot nobody can stop (the watchdog would stay happy)."""
+    from arrowd.loop.shared import StatusBlock
+    from arrowd.server import Server
+    from arrowd.supervisor import Supervisor
+
+    sup = Supervisor(str(write_config(tmp_path, "runs_dir: runs\n")), str(tmp_path / "s.sock"))
+    sup.status_block = StatusBlock(local=True, ring=16)
+    sup.server = Server(tmp_path / "s.sock").start()
+    sup.server._stopping.set()                   # the I/O thread ends (as if it had died)
+    sup.server._wake()
+    sup.server._thread.join(10)
+    assert not sup.server.running
+    import threading
+
+    t = threading.Thread(target=sup.serve_forever, daemon=True)
+    t.start()
+    t.join(WAIT_S)                               # returns instead of serving deaf
+    assert not t.is_alive() and sup.exit_code == 1
+    assert "command socket's thread ended" in caplog.text

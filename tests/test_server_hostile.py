@@ -197,6 +197,13 @@ def test_two_hundred_clients_connecting_at_once_are_all_served(sock_path, robot)
 
 
 def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, robot):
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < 2200:
+        if hard != resource.RLIM_INFINITY and hard < 2200:
+            pytest.skip(f"needs 2200 descriptors for both ends of 1000 connections (hard limit {hard})")
+        resource.setrlimit(resource.RLIMIT_NOFILE, (2200, hard))
     limit = 40
     with serve(sock_path, robot, max_clients=limit) as srv:
         socks = [connect(sock_path) for _ in range(1000)]
