@@ -173,6 +173,7 @@ def test_a_second_daemon_stops_before_any_bus_naming_the_lock_and_its_holders(pl
     assert "one daemon per cell" in text and "Traceback" not in text
     assert "arrowd[cycle]" not in text and "numba" not in text     # no cycle process, no bus opened
 
+    assert lock.read_text().split() == [str(a.proc.pid), str(a_cycle)]    # left as it was
     st = a.wait_state("disabled")                  # the first daemon never noticed
     assert st["fault"] is None and st["cycle"]["cycles"] > first["cycle"]["cycles"]
     assert os.stat(a.socket).st_ino == inode
