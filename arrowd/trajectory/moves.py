@@ -6,7 +6,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arrowd.errors import TrajectoryError
 from arrowd.trajectory.joint import JointTrajectory, joint_trajectory
 
 
