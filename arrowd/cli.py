@@ -290,6 +290,10 @@ def cmd_move(client, args) -> int:
     return _finish_motion(client, args, "move", result)
 
 
+#: samples per ``upload`` request: about 0.3 MB of JSON, well inside the daemon's line limit
+UPLOAD_CHUNK_SAMPLES = 1000
+
+
 def cmd_run(client, args) -> int:
     from arrowd import trajfile
 
@@ -307,6 +311,13 @@ def cmd_run(client, args) -> int:
     except trajfile.TrajectoryFileError as exc:
         raise CommandFailed(str(exc)) from None
     params = trajfile.to_run_params(traj)
+    if "samples" in params and len(params["samples"]["t"]) > UPLOAD_CHUNK_SAMPLES:
+        # longer than one request line may be: sent in pieces, then run by its token
+        token = None
+        for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+            token = _call(client, "upload", {"samples": chunk} if token is None
+                          else {"upload": token, "samples": chunk})["upload"]
+        params["upload"] = token
     params["approach"] = bool(args.approach)
     if args.record:
         params["record"] = os.path.abspath(args.record)

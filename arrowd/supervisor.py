@@ -65,6 +65,10 @@ class Supervisor:
         self._reader_thread: threading.Thread | None = None
         self._exit_info: dict | None = None
         self._streams: list[threading.Event] = []     #: stop events of the trajectory producers
+        from arrowd.uploads import Uploads
+
+        #: sampled trajectories sent in pieces (arrowd.uploads)
+        self.uploads = Uploads(max_samples=self.cfg.trajectory.max_upload_samples)
         self.server: Server | None = None
         self.lock = CellLock(self.socket_path)
         self.writer = None
@@ -459,7 +463,8 @@ class Supervisor:
         s.register("disable", lambda req: self._request("disable"), params=(), audit=True)
         s.register("home", self.rpc_home, params=("wait",), audit=True)
         s.register("move_to", self.rpc_move_to, params=("pose", "duration", "wait", "record"), audit=True)
-        s.register("run", self.rpc_run, params=("samples", "moves", "record", "approach", "wait"),
+        s.register("upload", self.rpc_upload, params=("samples", "upload"), audit=True)
+        s.register("run", self.rpc_run, params=("samples", "moves", "upload", "record", "approach", "wait"),
                    audit=True)
         s.register("stop", lambda req: self._request("stop"), params=(), priority=True, audit=True)
         s.register("estop", lambda req: self._request("estop"), params=(), priority=True, audit=True)
@@ -575,13 +580,30 @@ class Supervisor:
             raise TrajectoryRefused(str(exc)) from exc
         return self._submit_plan(plan, record, wait, {"method": "move_to", "pose": pose})
 
+    def rpc_upload(self, req) -> dict:
+        """Append a chunk of samples to an upload (a new one without ``upload``): see
+        :mod:`arrowd.uploads`; ``run {upload: TOKEN}`` runs it."""
+        from arrowd import trajfile
+        from arrowd.uploads import UploadError
+
+        token = req.str("upload", None)
+        try:
+            cols = trajfile.params_to_columns(req.raw("samples"), first=self.uploads.count(token))
+            token, n = self.uploads.append(token, cols)
+        except trajfile.TrajectoryFileError as exc:
+            raise InvalidParams(str(exc), "samples") from exc
+        except UploadError as exc:
+            raise InvalidParams(str(exc), "upload") from exc
+        return {"upload": token, "samples": n}
+
     def rpc_run(self, req) -> dict:
         from arrowd import trajfile
         from arrowd.planner import approach_duration, moves_plan, samples_plan
+        from arrowd.uploads import UploadError
 
-        has_s, has_m = req.has("samples"), req.has("moves")
-        if has_s == has_m:
-            raise InvalidParams("give exactly one of 'samples' and 'moves'", "samples")
+        has_s, has_m, has_u = req.has("samples"), req.has("moves"), req.has("upload")
+        if has_s + has_m + has_u != 1:
+            raise InvalidParams("give exactly one of 'samples', 'moves' and 'upload'", "samples")
         record = req.str("record", None)
         approach = req.bool("approach", False)
         wait = req.bool("wait", False)
@@ -593,7 +615,13 @@ class Supervisor:
                 trajfile.check_reachable(moves, self.model)   # names the move, not a grid sample
                 plan = moves_plan(start, moves.to_moves(), self.dt)
             else:
-                samples = trajfile.params_to_samples(req.raw("samples"))
+                if has_u:
+                    try:
+                        samples = trajfile.columns_to_samples(self.uploads.take(req.str("upload")), "upload")
+                    except UploadError as exc:
+                        raise InvalidParams(str(exc), "upload") from exc
+                else:
+                    samples = trajfile.params_to_samples(req.raw("samples"))
                 trajfile.check_reachable(samples, self.model)  # names the given sample
                 T = approach_duration(self.model, start, samples.X[0]) if approach else None
                 plan = samples_plan(samples, self.dt, start if approach else None, T)

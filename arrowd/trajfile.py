@@ -392,6 +392,13 @@ def params_to_samples(params: Any, source: str = "samples") -> Samples:
     :raises TrajectoryFileError: a missing, unknown or non-numeric column, lengths that differ,
         times not increasing, NaN (the message names the column and the sample index).
     """
+    return columns_to_samples(params_to_columns(params, source), source)
+
+
+def params_to_columns(params: Any, source: str = "samples", first: int = 0) -> dict[str, np.ndarray]:
+    """The checked columns of a ``samples`` object (or one chunk of it: ``first`` is the index of
+    its sample 0, for messages): every column a list of numbers of one length, the pose columns
+    present, velocities and accelerations all or nothing."""
     if not isinstance(params, dict):
         raise TrajectoryFileError(f"{source}: expected an object of columns, got {type(params).__name__}")
     for key in params:
@@ -407,20 +414,35 @@ def params_to_samples(params: Any, source: str = "samples") -> Samples:
             raise TrajectoryFileError(f"{source}.{key}: expected a list of numbers")
         for i, v in enumerate(values):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise TrajectoryFileError(f"{source}.{key}[{i}]: not a number: {v!r}", index=i)
+                raise TrajectoryFileError(f"{source}.{key}[{first + i}]: not a number: {v!r}", index=first + i)
         if n is None:
             n = len(values)
         elif len(values) != n:
             raise TrajectoryFileError(f"{source}.{key}: {len(values)} values, but t has {n}")
-        cols[key] = np.array(values, dtype=float)
+        try:
+            cols[key] = np.array(values, dtype=float)
+        except OverflowError:
+            raise TrajectoryFileError(f"{source}.{key}: a number too large for a float") from None
     for group in (VELOCITY_COLUMNS, ACCELERATION_COLUMNS):
         present = [c for c in group if c in cols]
         if present and len(present) != 4:
             raise TrajectoryFileError(f"{source}: {','.join(group)} go together")
+    return cols
+
+
+def columns_to_samples(cols: dict[str, np.ndarray], source: str = "samples") -> Samples:
+    """:class:`Samples` from checked columns (:func:`params_to_columns`), derivatives filled."""
     X = np.stack([cols[c] for c in POSE_COLUMNS], axis=1)
     Xdot = np.stack([cols[c] for c in VELOCITY_COLUMNS], axis=1) if "vx" in cols else None
     Xddot = np.stack([cols[c] for c in ACCELERATION_COLUMNS], axis=1) if "ax" in cols else None
     return make_samples(cols["t"], X, Xdot, Xddot, source=source)
+
+
+def chunk_params(params: dict, samples_per_chunk: int) -> list[dict]:
+    """A ``samples`` object cut into objects of at most ``samples_per_chunk`` samples each (the
+    ``upload`` method takes a long trajectory that would not fit in one request line)."""
+    n = len(params["t"])
+    return [{k: v[a:a + samples_per_chunk] for k, v in params.items()} for a in range(0, n, samples_per_chunk)]
 
 
 def moves_to_params(traj: Moves) -> list[dict]:

@@ -596,6 +596,34 @@ def test_run_csv_with_approach_recorded_and_reported(homed, tmp_path):
     go_home_pose(homed)
 
 
+def test_run_long_csv_sent_in_pieces(homed, tmp_path):
+    """A sample file longer than one request may carry goes up in chunks (``upload``) and runs as
+    one trajectory: the recording's desired pose is the file's path through every chunk."""
+    from arrowd.cli import UPLOAD_CHUNK_SAMPLES
+
+    go_home_pose(homed)
+    n = 2 * UPLOAD_CHUNK_SAMPLES + 500
+    t = np.linspace(0.0, 0.8, n)
+    s = 0.5 - 0.5 * np.cos(np.pi * t / 0.8)                  # at rest at both ends
+    lines = ["t,x,y,z,theta"] + [f"{ti:.9f},{0.015 * si:.9f},{0.004 * si:.9f},-0.30,0.0" for ti, si in zip(t, s)]
+    f = write(tmp_path / "long.csv", "\n".join(lines) + "\n")
+    out_npz = tmp_path / "long.npz"
+    p, out = ctl_json(homed, "run", f, "--record", out_npz)
+    assert p.returncode == 0, p.stderr
+    assert out["status"]["state"] == "ready"
+    run = _check_recording(out_npz, out["result"]["samples"], "extended_l1")
+    assert out["result"]["samples"] == int(round(0.8 / DT)) + 1
+    assert run["xd"][-1] == pytest.approx([0.015, 0.004, -0.30, 0.0], abs=1e-9)
+    k = int(round(0.4 / DT))                                  # mid-path, in the second chunk
+    assert run["xd"][k][0] == pytest.approx(0.015 * 0.5, abs=1e-6)
+    # an unknown or used token is refused naming the parameter
+    with Client(homed.socket, timeout=30) as c:
+        with pytest.raises(RpcError) as exc:
+            c.call("run", {"upload": "0123456789abcdef"})
+        assert exc.value.code == -32602 and "no open upload" in exc.value.message
+    go_home_pose(homed)
+
+
 SHORT_YAML = """# two short moves from X0 and back (theta in degrees)
 moves:
   - {to: [0.02, 0.0, -0.30, 3], duration: 0.25}

@@ -359,3 +359,43 @@ def test_compiled_trajectory_terms_equal_the_numpy_reference(setup):
             joint_trajectory(model, np.arange(3) * DT, good, np.zeros((3, 4)), np.zeros((3, 4)), DT,
                              first_sample=40, compiled=compiled_flag)
         assert str(exc.value).startswith("sample 42 (t = 0.0004 s) breaks the box.x limit: pose x = 0.5 m")
+
+
+def test_uploads_join_checked_chunks_within_their_bounds():
+    from arrowd.uploads import UploadError, Uploads
+
+    clock = SteppedClock(0.0)
+    up = Uploads(max_samples=25, max_open=2, idle_s=10.0, clock=clock)
+    params = {"t": [0.01 * k for k in range(20)], "x": [0.0] * 20, "y": [0.0] * 20, "z": [-0.3] * 20,
+              "theta": [0.0] * 20}
+    chunks = trajfile.chunk_params(params, 8)
+    assert [len(c["t"]) for c in chunks] == [8, 8, 4]
+    token = None
+    for c in chunks:
+        token, n = up.append(token, trajfile.params_to_columns(c))
+    assert n == 20 and up.count(token) == 20
+    cols = up.take(token)
+    np.testing.assert_array_equal(cols["t"], params["t"])
+    samples = trajfile.columns_to_samples(cols)
+    assert len(samples) == 20 and samples.Xdot.shape == (20, 4)
+    with pytest.raises(UploadError, match="no open upload"):
+        up.take(token)                                          # used
+    a, _ = up.append(None, trajfile.params_to_columns(chunks[0]))
+    with pytest.raises(UploadError, match="columns"):
+        up.append(a, trajfile.params_to_columns(dict(chunks[1], vx=[0.0] * 8, vy=[0.0] * 8, vz=[0.0] * 8,
+                                                                 vtheta=[0.0] * 8)))
+    up.append(None, trajfile.params_to_columns(chunks[0]))
+    with pytest.raises(UploadError, match="2 uploads are open"):
+        up.append(None, trajfile.params_to_columns(chunks[0]))
+    assert up.append(a, trajfile.params_to_columns(chunks[1]))[1] == 16
+    assert up.append(a, trajfile.params_to_columns(chunks[2]))[1] == 20
+    with pytest.raises(UploadError, match="more than 25 samples"):
+        up.append(a, trajfile.params_to_columns(chunks[1]))    # 28: refused, and the upload dropped
+    with pytest.raises(UploadError, match="no open upload"):
+        up.take(a)
+    b, _ = up.append(None, trajfile.params_to_columns(chunks[0]))
+    clock.t += 11.0                                             # idle: dropped
+    with pytest.raises(UploadError, match="no open upload"):
+        up.take(b)
+    with pytest.raises(trajfile.TrajectoryFileError, match=r"samples.x\[13\]: not a number"):
+        trajfile.params_to_columns(dict(chunks[1], x=[0.0] * 5 + ["a"] + [0.0] * 2), first=8)

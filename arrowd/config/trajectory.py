@@ -14,6 +14,7 @@ class TrajectoryConfig:
     start_budget_s: float    #: checking before the start goes on this long at most, then ahead of the motion
     ahead_margin: float      #: ... only when a check this many times slower would still stay ahead
     max_file_bytes: int      #: a trajectory file larger than this is refused before it is read
+    max_upload_samples: int  #: samples of one ``upload`` (about 104 bytes each in memory)
 
     def block_samples(self, dt: float) -> int:
         return max(2, int(round(self.block_s / dt)))
@@ -26,6 +27,7 @@ def parse_trajectory(sec: Section) -> TrajectoryConfig:
         start_budget_s=sec.float("start_budget_s", 0.25, above=0.0),
         ahead_margin=sec.float("ahead_margin", 4.0, minval=1.0),
         max_file_bytes=int(sec.float("max_file_mb", 256.0, above=0.0) * 2 ** 20),
+        max_upload_samples=sec.int("max_upload_samples", 1_000_000, minval=2),
     )
     sec.check_unused()
     return cfg
