@@ -5,6 +5,8 @@ Below this line the cycle's power requests become controlwords: one table per
 ``drivers.cia402.transition``; the statuswords become the feedback's ``enabled`` and ``faulted``
 flags.  A drive in FAULT stays there (disable voltage) until ``reset_faults``, whose table sends the
 fault-reset edge to the faulted drives; once none is faulted the request falls back to DISABLED.
+When a statusword turns to FAULT the drive's error code (0x603F) and error register (0x1001) are
+read without blocking (``Master.inquire_fault``): logged, and a ``drive_fault`` event with both.
 
 The SYNC goes out at the end of :meth:`CanopenHardware.write`, right after the RPDOs: the drives
 apply those commands at that SYNC, latch their feedback and answer while the cycle sleeps, and the
@@ -164,6 +166,8 @@ class CanopenHardware(Hardware):
             for i, s in enumerate(sws):                # six ints: cheaper than numpy temporaries
                 e = s & SW_ENABLED_MASK == SW_ENABLED
                 f = s & SW_FAULT_MASK == SW_FAULT
+                if f and not flt[i]:                   # why: 0x603F and 0x1001, read without waiting
+                    self.master.inquire_fault(i)
                 en[i] = e
                 flt[i] = f
                 all_en &= e
@@ -198,7 +202,7 @@ class CanopenHardware(Hardware):
                 if kind is None:
                     continue
                 values = {"node_id": ev.node_id}
-                if ev.kind == "emcy":
+                if ev.kind in ("emcy", "drive_fault"):
                     values.update(code=f"0x{ev.code:04x}", register=f"0x{ev.register:02x}")
                 self._events.append(HardwareEvent(kind, ev.drive + 1, ev.message, values))
         return self._events.popleft() if self._events else None

@@ -15,12 +15,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arrowd", description="ARROW real-time controller daemon "
                                 "(extended L1 adaptive control over CANopen CiA 402).")
     p.add_argument("--version", action="version", version=f"arrowd {__version__}")
-    p.add_argument("--config", required=True, metavar="FILE", help="configuration file (YAML)")
+    p.add_argument("--config", metavar="FILE", help="configuration file (YAML; required but for --print-config)")
     p.add_argument("--check", action="store_true",
                    help="validate the configuration, print the model at the home pose and each "
                         "bus's load, and exit (non-zero when a bus cannot carry the cycle)")
     p.add_argument("--socket", metavar="PATH", help="command socket path (overrides the config)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--print-config", nargs="?", const="", metavar="NAME",
+                   help="write the shipped configuration NAME (e.g. arrow.yaml) to stdout, to start a "
+                        "cell's own; without NAME list the shipped ones")
+    p.add_argument("--dump-drives", metavar="DIR",
+                   help="boot the drives of --config, read every readable object of each and write one "
+                        "DCF per drive into DIR, then exit")
     return p
 
 
@@ -62,12 +68,24 @@ def _start_resource_tracker_ignoring_sighup() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.print_config is not None:
+        from arrowd.commissioning import print_config
+
+        return print_config(args.print_config)
+    if args.config is None:
+        parser.error("the following arguments are required: --config")
     if args.check:
         return check(args.config)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
-                        format="%(asctime)s arrowd %(levelname)s %(name)s: %(message)s")
+    from arrowd.logsetup import configure_logging
+
+    configure_logging(getattr(logging, args.log_level))
+    if args.dump_drives is not None:
+        from arrowd.commissioning import dump_drives_main
+
+        return dump_drives_main(args.config, args.dump_drives)
     log = logging.getLogger("arrowd")
     from arrowd.errors import ArrowdError
     from arrowd.supervisor import Supervisor

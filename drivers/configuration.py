@@ -2,25 +2,33 @@
 
 :func:`configuration` lists every object written to a drive (pure: settings in, objects out);
 :class:`Configurator` boots the drives (NMT reset node, wait for every boot-up, check the device
-type) and writes each configuration, reading every value back.  It talks to the bus through a
-:class:`Link` (the master): NMT commands, draining and waiting for frames.
+type, the identity 0x1018 and the supported modes 0x6502) and writes each configuration, reading
+every value back and logging it, then the drive's vendor parameters (:mod:`drivers.commissioning`).
+It talks to the bus through a :class:`Link` (the master): NMT commands, draining and waiting for
+frames.
 """
 
 from __future__ import annotations
 
+import logging
 import struct
 import time
+from pathlib import Path
 from typing import Protocol, Sequence
 
 from canopen.objectdictionary import ObjectDictionary
 
-from drivers.errors import ConfigurationMismatchError, DriveError, DriveTimeoutError
+from drivers.commissioning import (apply_parameters, check_cst_supported, check_identity, parameters_od,
+                                   write_verified)
+from drivers.errors import DriveError, DriveTimeoutError
 from drivers.events import DriveEvents
 from drivers.sdo import SdoAccess
 from drivers.settings import ABORT_CONNECTION, PDO_OBJECTS, DriveSettings, NetworkSettings
 
 NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL, NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x01, 0x02, 0x80, 0x81, 0x82
 MODE_HOMING, MODE_CST = 6, 10
+
+log = logging.getLogger(__name__)
 
 
 class Link(Protocol):
@@ -78,8 +86,9 @@ class Configurator:
     """Boot and configure ``net.drives`` through ``link``, ``sdo`` (one per drive) and ``events``."""
 
     def __init__(self, net: NetworkSettings, od: Sequence[ObjectDictionary], sdo: Sequence[SdoAccess],
-                 events: DriveEvents, link: Link):
+                 events: DriveEvents, link: Link, eds: str | None = None):
         self.net = net
+        self.eds = eds or net.eds      #: the drives' EDS file (a parameter list is read against it)
         self.drives = net.drives
         self.od = od
         self.sdo = sdo
@@ -116,18 +125,24 @@ class Configurator:
             device_type = int(self.sdo[i].read(0x1000))
             if device_type & 0xFFFF != 402:
                 raise DriveError(d.node_id, f"device type 0x{device_type:08X} is not a CiA 402 drive")
+            check_identity(self.sdo[i], d)
+            check_cst_supported(self.sdo[i], d)
             ev.nmt_state[i] = "PRE-OPERATIONAL"
 
     def configure(self, i: int) -> None:
-        """Write drive ``i``'s configuration by SDO and read every value back.
+        """Write drive ``i``'s configuration by SDO and read every value back, then its vendor
+        parameters (``drives.*.dcf``, :func:`drivers.commissioning.apply_parameters`); each write
+        is logged at INFO.
 
         :raises SdoAbortError: naming the drive, the object and the abort code's meaning.
         :raises ConfigurationMismatchError: when a value read back differs.
         """
         sdo = self.sdo[i]
-        for index, sub, value, what in self.configuration(i):
-            sdo.write(index, sub, value)
-            back = sdo.read(index, sub)
-            if back != value:
-                raise ConfigurationMismatchError(
-                    self.drives[i].node_id, f"0x{index:04X}:{sub:02X} ({what}): wrote {value}, read back {back}")
+        own = self.configuration(i)
+        for index, sub, value, what in own:
+            write_verified(sdo, index, sub, value)
+        d = self.drives[i]
+        if d.dcf is not None:
+            params = parameters_od(d.dcf, self.eds, d.node_id)
+            written = apply_parameters(sdo, params, Path(d.dcf).name, [(i_, s_, v) for i_, s_, v, _ in own])
+            log.info("node %d: %d vendor parameters from %s applied", d.node_id, len(written), d.dcf)

@@ -9,6 +9,7 @@
           +-- DriveTimeoutError (TimeoutError)   no boot-up / no SDO reply / stuck in a 402 state
           +-- SdoAbortError               the drive aborted an SDO transfer (object, code, meaning)
           +-- ConfigurationMismatchError  a value read back differs from the value written
+          +-- CommissioningError          the drive is not the configured one (0x1018) or lacks CST (0x6502)
           +-- DriveFaultError             the drive is in FAULT, sent an EMCY, or went silent
 
 Values out of range in the settings are ``ValueError`` (arrowd's config layer reports them with
@@ -62,8 +63,8 @@ class SdoAbortError(DriveError):
     """``node 3: SDO abort 0x06090030 (Value range of parameter exceeded) writing 0x6072:00``."""
 
     def __init__(self, node_id: int, index: int, subindex: int, code: int, action: str,
-                 name: str = ""):
-        what = f"0x{index:04X}:{subindex:02X}" + (f" ({name})" if name else "")
+                 name: str = "", detail: str = ""):
+        what = f"0x{index:04X}:{subindex:02X}" + (f" ({name})" if name else "") + (f" {detail}" if detail else "")
         super().__init__(node_id, f"SDO abort 0x{code:08X} ({abort_meaning(code)}) {action} {what}")
         self.index = index
         self.subindex = subindex
@@ -72,6 +73,11 @@ class SdoAbortError(DriveError):
 
 class ConfigurationMismatchError(DriveError):
     """A configuration object read back differs from what was written."""
+
+
+class CommissioningError(DriveError):
+    """The drive on the bus is not the one the configuration names (identity 0x1018), does not
+    announce cyclic synchronous torque (0x6502), or a vendor parameter file does not fit it."""
 
 
 class DriveFaultError(DriveError):

@@ -35,7 +35,7 @@ Units: SI at the interface (m, N, s); counts and per mille of rated force only i
 from __future__ import annotations
 
 import time
-from pathlib import Path
+from importlib.resources import files
 from typing import Callable, Sequence
 
 import can
@@ -43,6 +43,7 @@ import canopen
 import numpy as np
 
 from drivers.bus import CanPort
+from drivers.commissioning import dump_drive
 from drivers.cia402 import State, decode_statusword
 from drivers.configuration import (MODE_CST, MODE_HOMING, NMT_PRE_OPERATIONAL,  # noqa: F401 (re-exported)
                                    NMT_RESET_COMMUNICATION, NMT_RESET_NODE, NMT_START, NMT_STOP,
@@ -50,14 +51,16 @@ from drivers.configuration import (MODE_CST, MODE_HOMING, NMT_PRE_OPERATIONAL,  
 from drivers.cyclic import (K_EMCY, K_HEARTBEAT, CopyableMessage, CyclicCodec, Feedback,  # noqa: F401
                             frame_port)
 from drivers.errors import DriveFaultError
+from drivers.faultinfo import FaultInquiries
 from drivers.events import (EMCY_MEANINGS, ERROR_REGISTER_BITS, NMT_STATES, DriveEvent,  # noqa: F401
                             DriveEvents, emcy_meaning)
 from drivers.sdo import PumpedSdoClient, SdoAccess
 from drivers.settings import DriveSettings, NetworkSettings
 from drivers.statewalk import StateWalker
 
-#: the EDS of the simulated drive (a real drive's EDS replaces it via NetworkSettings.eds)
-DEFAULT_EDS = str(Path(__file__).resolve().parent.parent / "config" / "arrow-drive.eds")
+#: the EDS of the simulated drive, shipped inside this package (a real drive's EDS replaces it via
+#: NetworkSettings.eds); in the repository drivers/arrow-drive.eds links to config/arrow-drive.eds
+DEFAULT_EDS = str(files("drivers") / "arrow-drive.eds")
 
 
 class Master:
@@ -111,10 +114,14 @@ class Master:
         self.sdo = [SdoAccess(PumpedSdoClient(d.node_id, self.od[i], self._ports[self._drive_port[i]].send,
                                               self._waiter(i), self.SDO_TIMEOUT_S), self.od[i])
                     for i, d in enumerate(self.drives)]
-        self.configurator = Configurator(net, self.od, self.sdo, self.events, self)
+        self.eds = eds
+        self.configurator = Configurator(net, self.od, self.sdo, self.events, self, eds)
         self.feedback: Feedback = self.codec.feedback
         self._last_cw = self.codec.last_cw
         self.walker = StateWalker(self.drives, self._mini_cycle, self._last_cw, self.write_object)
+        self.fault_inquiries = FaultInquiries(
+            self.drives, [s.client.responses for s in self.sdo],
+            [self._ports[self._drive_port[i]].send for i in range(n)], self.clock)
 
     # ------------------------------------------------------------------ parts' state
     @property
@@ -194,14 +201,26 @@ class Master:
         return self.codec.collect(deadline_s)
 
     def poll_events(self) -> Sequence[DriveEvent]:
-        """Heartbeat timeouts and EMCYs since the last call (an empty tuple in the common case).
+        """Heartbeat timeouts, EMCYs and finished fault inquiries (:meth:`inquire_fault`) since
+        the last call (an empty tuple in the common case).
 
         A heartbeat is lost only when none is waiting either: before a deadline counts, the frames
         queued behind the cycle's TPDOs are handled (the cycle reads only until its TPDOs are in).
         """
         if self.events.overdue():
             self._drain()
-        return self.events.poll()
+        events = self.events.poll()
+        if self.fault_inquiries.pending:
+            done = self.fault_inquiries.poll()
+            if done:
+                events = [*events, *done]
+        return events
+
+    def inquire_fault(self, i: int) -> None:
+        """Start reading drive ``i``'s error code 0x603F and error register 0x1001 without blocking
+        (:mod:`drivers.faultinfo`); :meth:`poll_events` returns the ``drive_fault`` event with
+        both once they are in.  Call it when the drive's statusword turns to FAULT."""
+        self.fault_inquiries.start(i)
 
     def states(self) -> list[State]:
         return [decode_statusword(int(s)) for s in self.feedback.statusword]
@@ -245,6 +264,11 @@ class Master:
         self.events.arm()
 
     # ------------------------------------------------------------------ SDO outside the cycle
+    def dump_drive(self, i: int, path) -> tuple[int, list[str]]:
+        """Every readable object of drive ``i`` into a DCF at ``path``
+        (:func:`drivers.commissioning.dump_drive`): (objects read, refusals)."""
+        return dump_drive(self.sdo[i], self.eds, path)
+
     def read_object(self, i: int, index: int, subindex: int = 0):
         return self.sdo[i].read(index, subindex)
 

@@ -21,6 +21,10 @@ PDO_OBJECTS: dict[int, tuple[str, str]] = {
 RPDO_OBJECTS = (0x6040, 0x6071)
 TPDO_OBJECTS = (0x6041, 0x6064, 0x606C, 0x6077, 0x60FD)
 
+#: 0x1018 sub-index -> (configuration key, CiA 301 name) of the identity entries arrowd checks
+IDENTITY_OBJECTS: dict[int, tuple[str, str]] = {1: ("vendor_id", "Vendor-ID"), 2: ("product_code", "Product code"),
+                                                3: ("revision", "Revision number")}
+
 #: 0x6007 abort connection option code by name
 ABORT_CONNECTION = {"none": 0, "fault": 1, "disable_voltage": 2, "quick_stop": 3}
 
@@ -97,8 +101,15 @@ class DriveSettings:
     abort_connection: str = "quick_stop"    #: 0x6007 on losing the master: none|fault|disable_voltage|quick_stop
     rpdos: tuple[PdoSettings, ...] = (PdoSettings(1, (0x6040, 0x6071)),)
     tpdos: tuple[PdoSettings, ...] = (PdoSettings(1, (0x6041, 0x6064)),)
+    #: the drive's expected identity, checked against 0x1018 at boot: (sub-index, value) pairs,
+    #: 1 vendor-ID, 2 product code, 3 revision number (any subset; empty: not checked)
+    identity: tuple[tuple[int, int], ...] = ()
+    dcf: str | None = None                  #: vendor parameters (a DCF, or lines "0xIIII[:SS] = value")
 
     def __post_init__(self) -> None:
+        for sub, value in self.identity:
+            if sub not in IDENTITY_OBJECTS or not 0 <= value <= 0xFFFFFFFF:
+                raise ValueError(f"drive {self.name}: identity entry (0x1018:{sub:02X}, {value}) out of range")
         if not 1 <= self.node_id <= 127:
             raise ValueError(f"drive {self.name}: node_id must be 1..127, got {self.node_id}")
         if self.direction not in (1, -1):
@@ -154,7 +165,7 @@ class NetworkSettings:
     master_node_id: int = 127               #: the master's heartbeat is 0x700 + this
     master_heartbeat_ms: int = 20           #: the master's heartbeat period
     load_warning: float = 0.8               #: warn above this bus load (fraction)
-    eds: str | None = None                  #: the drives' EDS (None: config/arrow-drive.eds)
+    eds: str | None = None                  #: the drives' EDS (None: drivers.master.DEFAULT_EDS, the simulated drive's)
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:

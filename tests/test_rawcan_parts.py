@@ -84,11 +84,15 @@ class FakeLink:
 
 
 class FakeSdo:
+    """Device type 0x1000 and supported drive modes 0x6502 (homing and CST) of a CiA 402 drive."""
+
+    od = (0x1000, 0x6502)
+
     def __init__(self, device_type=0x00020192):
-        self.device_type = device_type
+        self.values = {0x1000: device_type, 0x6502: 0x220}
 
     def read(self, index, sub=0):
-        return self.device_type
+        return self.values[index]
 
 
 def test_configurator_boot_names_the_silent_drives():

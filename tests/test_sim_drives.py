@@ -34,7 +34,9 @@ def test_boot_configuration_and_start_frames(rig):
     downloads = [m for m in frames if m.arbitration_id == 0x603 and m.data[0] & 0xE0 == 0x20]
     uploads = [m for m in frames if m.arbitration_id == 0x603 and m.data[0] == 0x40]
     assert len(downloads) == n_objects
-    assert len(uploads) == n_objects + 1          # + device type 0x1000 after boot
+    assert len(uploads) == n_objects + 2          # + device type 0x1000 and supported modes 0x6502 at boot
+    boot_reads = [struct.unpack_from("<HB", m.data, 1) for m in uploads[:2]]
+    assert boot_reads == [(0x1000, 0), (0x6502, 0)]
     # the CST mode is the first write, then TPDO1 mapping: statusword + position
     assert bytes(downloads[0].data[:5]) == bytes([0x2F, 0x60, 0x60, 0x00, 10])
     mapped = [struct.unpack_from("<I", m.data, 4)[0] for m in downloads

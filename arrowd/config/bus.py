@@ -12,10 +12,13 @@ drivers' own settings (:mod:`drivers.settings`). :func:`network_settings` joins 
         - {name: arrow0, interface: virtual, channel: arrow0, bitrate: 1000000, fd: false,
            data_bitrate: 5000000, record: null}        # record: a .blf/.asc/.log bus recording
     drives:
-      eds: arrow-drive.eds         # relative to this file; a real drive's EDS replaces it
+      eds: arrow-drive.eds         # next to this file, else the shipped one; a real drive's EDS replaces it
       defaults: {counts_per_m: 1.0e7, rated_force_n: 200.0, ...}   # any DriveSettings key
       axes:
         - {name: q1, node_id: 1, bus: arrow0}          # any default may be overridden here
+        - {name: q2, node_id: 2, bus: arrow0,
+           identity: {vendor_id: 0x00000A77, product_code: 0x00415257, revision: 0x00010000},  # 0x1018, any subset
+           dcf: q2.dcf}                                # vendor parameters: a DCF or "0xIIII[:SS] = value" lines
 """
 
 from __future__ import annotations
@@ -24,10 +27,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from arrowd import shipped
 from arrowd.config.reader import Section
 from arrowd.errors import ConfigError
-from drivers.settings import (ABORT_CONNECTION, PDO_OBJECTS, BusSettings, DriveSettings,
+from drivers.settings import (ABORT_CONNECTION, IDENTITY_OBJECTS, PDO_OBJECTS, BusSettings, DriveSettings,
                               NetworkSettings, PdoSettings)
+
+
+#: the simulated drive's EDS, shipped with arrowd (``drives.eds`` when the file names none)
+DEFAULT_EDS_NAME = "arrow-drive.eds"
+
+
+def shipped_or_local(sec: Section, key: str, what: str) -> str:
+    """The file ``sec[key]`` names: relative to the configuration file that holds the key, or, for
+    a bare name not found there, the shipped file of that name (:func:`arrowd.shipped.resolve`)."""
+    name = sec.str(key)
+    found = shipped.resolve(name, sec.file_of(key))
+    if found is None or not found.is_file():
+        raise sec.error(key, f"no such {what} file: {name!r} (neither next to "
+                             f"{sec.file_of(key)} nor a shipped file)")
+    return str(found)
 
 
 @dataclass(frozen=True)
@@ -141,6 +160,19 @@ def _drive_fields(sec: Section, base: dict[str, Any]) -> dict[str, Any]:
         f["rpdos"] = _pdos(sec, "rpdos", (0x6040, 0x6071))
     if sec.has("tpdos"):
         f["tpdos"] = _pdos(sec, "tpdos", (0x6041, 0x6064, 0x606C, 0x6077, 0x60FD))
+    if sec.has("identity"):
+        ident = sec.section("identity")
+        f["identity"] = tuple((sub, ident.int(key, minval=0, maxval=0xFFFFFFFF))
+                              for sub, (key, _) in IDENTITY_OBJECTS.items() if ident.has(key))
+        ident.check_unused()
+    if sec.has("dcf"):
+        path = Path(sec.str("dcf"))
+        if not path.is_absolute():
+            path = Path(sec.file_of("dcf")).resolve().parent / path
+        if not path.is_file():
+            raise sec.error("dcf", f"no such parameter file: {path}")
+        f["dcf"] = str(path)
+        f["_dcf_where"] = f"{sec.where('dcf')}: {sec.key_path('dcf')}"
     return f
 
 
@@ -150,28 +182,37 @@ def parse_drives(sec: Section) -> DrivesConfig:
         d = sec.section("defaults")
         defaults = _drive_fields(d, {})
         d.check_unused()
-    drives, wheres = [], []
+    drives, wheres, dcf_wheres = [], [], []
     for k, axis in enumerate(sec.sections("axes", min_len=1)):
         fields = _drive_fields(axis, defaults)
         fields.update(name=axis.str("name", f"q{k + 1}"),
                       node_id=axis.int("node_id", k + 1, minval=1, maxval=127),
                       bus=axis.str("bus"))
+        dcf_wheres.append(fields.pop("_dcf_where", None))
         axis.check_unused()
         try:
             drives.append(DriveSettings(**fields))
         except ValueError as exc:
             raise axis.error(None, str(exc)) from None
         wheres.append(f"{axis.where('bus')}: {axis.key_path('bus')}")
-    eds = sec.str("eds", None)
-    if eds is not None:
-        path = Path(eds)
-        if not path.is_absolute():
-            path = Path(sec.file_of("eds")).resolve().parent / path
-        if not path.is_file():
-            raise sec.error("eds", f"no such EDS file: {path}")
-        eds = str(path)
+    eds = shipped_or_local(sec, "eds", "EDS") if sec.has("eds") else str(shipped.path(DEFAULT_EDS_NAME))
     sec.check_unused()
+    _check_parameter_files(drives, dcf_wheres, eds)
     return DrivesConfig(drives=tuple(drives), eds=eds, bus_where=tuple(wheres))
+
+
+def _check_parameter_files(drives: list[DriveSettings], wheres: list[str | None], eds: str) -> None:
+    """Read each drive's vendor parameter file against the EDS now, so that a typo stops
+    ``--check`` and start-up with its file and line (the drive itself judges the values)."""
+    from drivers.commissioning import parameters_od
+
+    for d, where in zip(drives, wheres):
+        if d.dcf is None:
+            continue
+        try:
+            parameters_od(d.dcf, eds, d.node_id)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
 
 
 def network_settings(cfg: Any) -> NetworkSettings:

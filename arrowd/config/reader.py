@@ -74,7 +74,8 @@ _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_SEQUENCE_TAG, _constr
 def load_yaml(path: str | Path, _depth: int = 0) -> "Section":
     """Read a YAML file into a root :class:`Section`; syntax errors name file and line.
 
-    A top-level ``include: OTHER.yaml`` (relative to this file) loads OTHER first; this file's
+    A top-level ``include: OTHER.yaml`` (relative to this file; a bare name that is not there is
+    the shipped configuration of that name, :func:`arrowd.shipped.resolve`) loads OTHER first; this file's
     mappings are merged over it key by key (lists and scalars replace), and every error still names
     the file and line the value came from.
     """
@@ -92,7 +93,13 @@ def load_yaml(path: str | Path, _depth: int = 0) -> "Section":
             raise ConfigError(f"{path}:{line}: include: expected a file name, got {_fmt(inc)}")
         if _depth > 4:
             raise ConfigError(f"{path}:{line}: include: nested too deeply")
-        base = load_yaml(path.parent / inc, _depth + 1)._data
+        from arrowd.shipped import resolve
+
+        found = resolve(inc, path)
+        if found is None:
+            raise ConfigError(f"{path}:{line}: include: no such file {inc!r} (neither next to this file "
+                              "nor a shipped configuration)")
+        base = load_yaml(found, _depth + 1)._data
         data = _merge(base, data)
         root = Section(data, "", str(path))
     return root

@@ -11,7 +11,6 @@ import gc
 import logging
 import os
 import signal
-import sys
 import traceback
 
 log = logging.getLogger("arrowd.cycle")
@@ -72,8 +71,9 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
     poll and treated the same way: controlled stop, drives disabled, exit; no orphan cycles on.
     A stop that takes longer than STOP_LIMIT_S of cycles quick-stops the drives."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    logging.basicConfig(level=log_level, stream=sys.stderr,
-                        format="%(asctime)s arrowd[cycle] %(levelname)s %(name)s: %(message)s")
+    from arrowd.logsetup import configure_logging
+
+    configure_logging(log_level, "arrowd[cycle]")
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the supervisor decides how to stop
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
     parent = os.getppid()
