@@ -23,7 +23,7 @@ from arrowd import __version__
 from arrowd.states import CONTROLLER_NAMES
 
 DEFAULT_SOCKET = "/run/arrowd/arrowd.sock"
-DEFAULT_CONFIG = "config/arrow.yaml"
+DEFAULT_CONFIG = "arrow.yaml"        #: the shipped robot (config/arrow.yaml in the repository)
 #: daemon states during which a motion command is still in progress
 WAIT_STATES = ("homing", "running")
 POLL_S = 0.1
@@ -89,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="RMS tracking errors of a recorded run (eqs. 25-28)")
     rp.add_argument("run_file", metavar="RUN_FILE")
     rp.add_argument("--config", metavar="FILE",
-                    help="robot configuration (default: the one the run names, else config/arrow.yaml)")
+                    help="robot configuration (default: the one the run names, else the shipped arrow.yaml)")
     rp.add_argument("--plot", metavar="DIR", help="write PNG plots here (needs matplotlib)")
     return p
 
@@ -384,7 +384,9 @@ def cmd_report(args) -> int:
     if not config or not os.path.exists(config):
         if args.config:
             raise CommandFailed(f"{args.config}: no such configuration file")
-        config = DEFAULT_CONFIG
+        from arrowd.shipped import path as shipped_path
+
+        config = str(shipped_path(DEFAULT_CONFIG))
     try:
         model = load_model(config)
     except (ArrowdError, OSError) as exc:

@@ -1,10 +1,12 @@
 """``make demo``: the paper's comparison on the soft plant, through the daemon as a user drives it.
 
-Starts ``arrowd`` on ``config/sim.yaml`` (the built-in soft plant, lockstep over a virtual CAN bus)
+Starts ``arrowd`` on the shipped ``sim.yaml`` (``config/sim.yaml`` in the repository: the built-in
+soft plant, lockstep over a virtual CAN bus)
 with its socket in a temporary directory, homes, runs the reference trajectory
-(``examples/reference.yaml``, 9.6 s) with extended L1 and then with L1, records both runs, prints
+(the shipped ``examples/reference.yaml``, 9.6 s) with extended L1 and then with L1, records both runs, prints
 their RMS_J, RMS_T and RMS_R (eqs. 25-28, computed as ``arrowctl report`` does) side by side with
 the improvement, writes PNG plots when matplotlib is there, and stops the daemon with SIGTERM.
+It runs from an installed wheel in any directory.
 
 ``python -m arrowd.demo [--out DIR] [--config FILE] [--moves N]``; everything goes to DIR (default
 ``runs/demo``): the two runs (``.npz``), ``plots/``, ``arrowd.log``.  Exit code 0 when all went well.
@@ -22,9 +24,11 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-CONFIG = ROOT / "config" / "sim.yaml"
-REFERENCE = ROOT / "examples" / "reference.yaml"
+from arrowd import shipped
+
+#: the shipped soft-plant configuration and reference trajectory (in the tree: config/, examples/)
+CONFIG = shipped.path("sim.yaml")
+REFERENCE = shipped.path("reference.yaml", "examples")
 START_TIMEOUT_S = 120.0
 MOTION_TIMEOUT_S = 600.0
 RUNS = (("extended_l1", "extended L1"), ("l1", "L1"))
