@@ -1,4 +1,4 @@
-"""Coordinated homing of coupled carriages (CANOPEN.md "Homing a parallel robot").
+"""Coordinated homing of coupled carriages (docs/CANOPEN.md "Homing a parallel robot").
 
 All carriages translate together along +x (a pure x translation of the platform moves every
 carriage by the same amount s), so the reference is q_d = q_start + s, one scalar motion:

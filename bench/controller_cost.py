@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Cost per call of the cycle's math, numpy reference against the numba kernels.
 
-A closed loop of extended L1 on the software plant (config/arrow.yaml, PAPER.md's reference
+A closed loop of extended L1 on the software plant (config/arrow.yaml, docs/PAPER.md's reference
 trajectory) records each cycle's inputs; every target then replays them, one timed call per cycle
 (time.perf_counter_ns around the call, the inputs copied into the cycle's kind of buffers
 beforehand), with the garbage collector frozen and disabled as in the cycle process.  Targets: each

@@ -4,7 +4,7 @@
 Builds the daemon's cycle as the tests and ``make demo`` do (``config/sim.yaml``: lockstep pacing,
 the soft plant in process on the lockstep pair of ``drivers.pairbus`` that a configured ``virtual``
 bus becomes, ``arrowd.canopen_hw.CanopenHardware``),
-homes, then runs the first seconds of PAPER.md's reference trajectory
+homes, then runs the first seconds of docs/PAPER.md's reference trajectory
 (``arrowd.trajectory.reference_trajectory``) under extended L1.
 
 Two passes over the same scenario (same seed, same cycles):

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The paper's comparison (Table 3) reproduced on the software plant, without CAN.
 
-PD, L1 and extended L1 run at 5 kHz on PAPER.md's reference trajectory against
+PD, L1 and extended L1 run at 5 kHz on docs/PAPER.md's reference trajectory against
 ``sim_plant.dynamics.RobotPlant``; controller and plant are stepped in one loop with the cycle's
 transport delay of docs/CONVENTIONS.md (measure at t_k, compute, the drives apply the previous cycle's force over
 [t_k, t_k+1], the new one is kept for the next step).  The encoder offsets are taken as found by

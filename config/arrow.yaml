@@ -1,4 +1,4 @@
-# ARROW reference robot (../shared/design/GEOMETRY.md) and its controller.
+# ARROW reference robot (docs/GEOMETRY.md) and its controller.
 # Units: SI everywhere (m, rad unless a key says _deg, s, N, kg).  Pose X = (x, y, z, theta).
 # Replace the robot section with the real cell's numbers; no code changes are needed.
 
@@ -36,7 +36,7 @@ robot:
     max_condition: 12.0               # cond(J_m), theta in rad; 9.2..10.1 inside the box
 
 control:
-  # One controller output unit is output_unit_n newtons (PAPER.md "Units of the gains": an inference,
+  # One controller output unit is output_unit_n newtons (docs/PAPER.md "Units of the gains": an inference,
   # not a statement of the paper; with 10 N the Table 2 gains reproduce the paper's L1 row).
   output_unit_n: 10.0
   controller: extended_l1             # pd | l1 | extended_l1
@@ -64,7 +64,7 @@ control:
     xi: [60.0, 100.0, 25.0, 60.0]     # tuned on the plant (README); Table 2 prints diag(1, 1, 1, 0.005)
 
 plant:                                # the software plant (sim_plant.dynamics); every key optional
-  # defaults: PAPER.md "What the software plant must add"; each effect can be switched off
+  # defaults: docs/PAPER.md "What the software plant must add"; each effect can be switched off
   seed: 1                             # encoder noise and random offsets
   initial_pose: null                  # null: robot.home_pose
   substeps: 1                         # RK4 steps per 200 us plant step (2 changes RMS by < 1 %)

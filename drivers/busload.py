@@ -1,6 +1,6 @@
 """Bus load from the PDO mapping, bit rates, CAN FD setting and cycle rate.
 
-Frame lengths (CANOPEN.md, Linux ``can/length.h``), classic CAN 2.0A with n data bytes:
+Frame lengths (docs/CANOPEN.md, Linux ``can/length.h``), classic CAN 2.0A with n data bytes:
 ``47 + 8n`` bits without stuffing, ``(35 + 8n) + floor((34 + 8n) / 4) + 12`` worst case.
 
 CAN FD (base format, bit-rate switch): the arbitration phase (SOF, 11-bit ID, RRS, IDE, FDF, res,
@@ -10,7 +10,7 @@ go at the nominal rate; ESI + DLC + data (5 + 8n bits, up to 1 + 2n stuff bits) 
 go at the data rate. n is the FD length the payload is padded to (12, 16, 20, ... bytes).
 
 SYNC (no data), NMT, heartbeat, EMCY and SDO stay classic frames on an FD bus; only PDOs use FD.
-With these lengths the figures of CANOPEN.md's budget table come out (tests/test_can_busload.py).
+With these lengths the figures of docs/CANOPEN.md's budget table come out (tests/test_can_busload.py).
 """
 
 from __future__ import annotations

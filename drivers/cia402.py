@@ -25,7 +25,7 @@ class State(Enum):
         return self.value
 
 
-#: statusword (mask, value) per state (CiA 402 / CANOPEN.md)
+#: statusword (mask, value) per state (CiA 402 / docs/CANOPEN.md)
 STATUSWORD_PATTERNS: tuple[tuple[int, int, State], ...] = (
     (0x4F, 0x00, State.NOT_READY_TO_SWITCH_ON),
     (0x4F, 0x40, State.SWITCH_ON_DISABLED),

@@ -1,4 +1,4 @@
-# The reference trajectory of the paper comparison (PAPER.md "Reference trajectory"): nine
+# The reference trajectory of the paper comparison (docs/PAPER.md "Reference trajectory"): nine
 # point-to-point moves with quintic time laws, 9.6 s in all (rotations from 4.85 s).
 # theta in degrees; `rest` is the pause after a move (default 0.25 s, 0.05 s after the last).
 # arrowd plans from the current pose, which must be X0 = (0, 0, -0.30, 0) (where homing ends):

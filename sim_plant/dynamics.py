@@ -1,4 +1,4 @@
-"""The true robot: forward dynamics (paper eq. 4, corrected in GEOMETRY.md) plus unmodelled effects.
+"""The true robot: forward dynamics (paper eq. 4, corrected in docs/GEOMETRY.md) plus unmodelled effects.
 
 The plant integrates the platform state (X, Xdot) with fixed-step RK4 (``cfg.substeps`` RK4 steps per
 plant step).  The joint force acting on carriage i during a step is
@@ -10,7 +10,7 @@ quantised to the drive unit (rated force / 1000) and held over the step.  With t
 F(t0 + s) = u + (F(t0) - u) exp(-s / tau) is evaluated exactly at each RK4 stage time, so the lag
 costs no accuracy.  Every effect has a switch in :class:`arrowd.config.plant.PlantConfig`.
 
-The platform's true masses are the robot model's ``theta_true`` (GEOMETRY.md) plus any payload
+The platform's true masses are the robot model's ``theta_true`` (docs/GEOMETRY.md) plus any payload
 (added to m_p, a point mass at the reference point).  For the rail-and-arm layout the kinematics are
 evaluated by a lean in-module routine (about 4x faster than the model's general batched methods, and
 checked against them by the tests); any other layout falls back to ``model.forward_dynamics``.
@@ -64,7 +64,7 @@ class RobotPlant:
     deterministic per seed).
 
     :param model: a :class:`arrowd.model.RobotModel` (geometry and true masses)
-    :param cfg: the plant's effects (:class:`PlantConfig`; ``PlantConfig()`` for PAPER.md's defaults)
+    :param cfg: the plant's effects (:class:`PlantConfig`; ``PlantConfig()`` for docs/PAPER.md's defaults)
     :param dt: plant step in s (one controller period)
     :param seed: overrides ``cfg.seed`` when given
     :param X0: initial pose (4,); default ``cfg.initial_pose`` or the model's home pose.  The robot

@@ -1,4 +1,4 @@
-"""Bus load against CANOPEN.md's budget table, and ``arrowd --check``."""
+"""Bus load against docs/CANOPEN.md's budget table, and ``arrowd --check``."""
 
 import subprocess
 import sys

@@ -90,7 +90,7 @@ def test_p_solves_the_lyapunov_equation(ccfg):
 
 def test_sigma_hat_follows_a_constant_disturbance_with_the_expected_time_constant(ccfg):
     """Open loop on eq. 12's error model: r_dot = A_m r + Gamma_AD - d with a constant d; sigma_hat
-    approaches d with the rate Sigma P / (|A_m| + K) = 0.355 /s (PAPER.md)."""
+    approaches d with the rate Sigma P / (|A_m| + K) = 0.355 /s (docs/PAPER.md)."""
     from dataclasses import replace
 
     cfg = replace(ccfg, projection=False)

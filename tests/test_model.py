@@ -5,7 +5,7 @@ import pytest
 
 from arrowd.errors import KinematicsError, WorkspaceError
 
-# GEOMETRY.md's table of q at X0
+# docs/GEOMETRY.md's table of q at X0
 Q_AT_X0 = np.array([-0.7770, 0.7770, -0.4971, -0.4971, -0.7770, 0.7770])
 
 
@@ -138,7 +138,7 @@ def test_cartesian_error_inverts_a_pose_error(model):
 
 def test_condition_number_over_the_box(model):
     conds = [np.linalg.cond(model.inverse_jacobian(X)) for X in random_poses(model, 200, seed=9)]
-    assert 9.1 < min(conds) and max(conds) < 10.2   # GEOMETRY.md: 9.2 .. 10.1
+    assert 9.1 < min(conds) and max(conds) < 10.2   # docs/GEOMETRY.md: 9.2 .. 10.1
 
 
 def test_home_pose_is_valid(model):
@@ -172,7 +172,7 @@ def test_near_singularity_is_reported(model):
 
 
 def test_carriages_too_close_are_reported(config_path):
-    """Inside the box the closest neighbours are 0.2565 m apart (GEOMETRY.md: about 0.256), so a
+    """Inside the box the closest neighbours are 0.2565 m apart (docs/GEOMETRY.md: about 0.256), so a
     cell with a 0.26 m minimum gap must refuse that pose and name the two carriages."""
     from arrowd.config import config_from_text
     from arrowd.model import load_model

@@ -255,7 +255,7 @@ def bus_load_report(cfg: Any) -> tuple[str, int]:
     net = network_settings(cfg)
     loads = network_load(net)
     lines = [f"bus load at {net.cycle_rate_hz:g} Hz (SYNC + RPDOs + TPDOs per cycle, heartbeats; "
-             "frame lengths of CANOPEN.md, without and with worst-case bit stuffing):",
+             "frame lengths of Linux can/length.h, without and with worst-case bit stuffing):",
              load_table(loads)]
     rc = 0
     over = [b for b in loads if b.over]

@@ -37,7 +37,7 @@ class L1Gains:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    output_unit_n: float        #: newtons per controller output unit (PAPER.md)
+    output_unit_n: float        #: newtons per controller output unit (docs/PAPER.md)
     controller: str
     force_limit_n: float
     projection: bool

@@ -1,7 +1,7 @@
-"""The optional ``plant`` section: the software plant's unmodelled effects (PAPER.md, "What the
+"""The optional ``plant`` section: the software plant's unmodelled effects (docs/PAPER.md, "What the
 software plant must add").
 
-Every effect has an ``enabled`` switch; the defaults are PAPER.md's table.  ``PlantConfig()`` without
+Every effect has an ``enabled`` switch; the defaults are docs/PAPER.md's table.  ``PlantConfig()`` without
 arguments is the default plant (used when the section is absent).  Units in the key names.
 """
 
@@ -62,7 +62,7 @@ class PlantConfig:
 
 
 def parse_plant(sec: Section) -> PlantConfig:
-    """Parse the ``plant`` section; every key is optional and defaults to PAPER.md's table."""
+    """Parse the ``plant`` section; every key is optional and defaults to docs/PAPER.md's table."""
     d = PlantConfig()
     kw: dict = {}
     kw["seed"] = sec.int("seed", d.seed, minval=0)

@@ -1,14 +1,14 @@
 """PD, L1 adaptive (eqs. 8-17) and extended L1 (eqs. 20-22) controllers, discrete time, pure.
 
 Units: arguments and outputs are SI (m, m/s, N).  Inside, a controller works in *output units* of
-``output_unit_n`` newtons (PAPER.md "Units of the gains": Table 2's gains read with 1 unit = 10 N):
+``output_unit_n`` newtons (docs/PAPER.md "Units of the gains": Table 2's gains read with 1 unit = 10 N):
 A_m r, Gamma_AD, theta_hat, sigma_hat and the bounds theta_b, sigma_b are in output units, and so is
 Theta_hat internally (Y_d Theta_hat_u is a force in output units, Theta_hat_si = unit * Theta_hat_u);
 ``estimates()`` reports Theta_hat in kg and kg m^2.  The conversion to newtons happens once, at the
 end of ``step``, followed by the projection of eq. 24 (when ``cfg.projection``) and the saturation to
 ``force_limit_n``.
 
-Signs (PAPER.md): the combined error is built as in eq. 8, r = (qdot - qdot_d) + lambda (q - q_d), so
+Signs (docs/PAPER.md): the combined error is built as in eq. 8, r = (qdot - qdot_d) + lambda (q - q_d), so
 with a Hurwitz A_m the feedback A_m r pushes back; eq. 25's e_q = q_d - q is for reporting only.
 With r of eq. 8 the paper's adaptation laws are consistent as printed: the predictor subtracts the
 estimate, so theta_hat_dot = +Sigma Proj(theta_hat, P rtilde ||r_t||), and

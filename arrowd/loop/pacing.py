@@ -1,4 +1,4 @@
-"""Pacers: when the next cycle starts.  One cycle body, two clocks (ARCHITECTURE.md).
+"""Pacers: when the next cycle starts.  One cycle body, two clocks (docs/ARCHITECTURE.md).
 
 ``RealTimePacer`` sleeps to an absolute deadline and spins the last ``spin_s``; it measures the
 wake-up latency (how late the cycle started) and counts overruns (a cycle whose work ran past the

@@ -2,7 +2,7 @@
 
 A layout implements the kinematics (``inverse_kinematics``, ``inverse_jacobian``,
 ``inverse_jacobian_dot``, ``jacobians``); this base class builds on them the forward and inverse
-dynamics of the paper (eqs. 4-5, with the correction of GEOMETRY.md), the regressor (eq. 19), the
+dynamics of the paper (eqs. 4-5, with the correction of docs/GEOMETRY.md), the regressor (eq. 19), the
 projector (eq. 23), forward kinematics by Gauss-Newton and the workspace checks.
 
 Array conventions: a pose ``X`` is (x, y, z, theta) in m and rad.  Most methods accept a batch, i.e.
@@ -23,7 +23,7 @@ THETA_NAMES = ("m_as", "m_ap", "m_p", "I_p")
 class RobotModel(ABC):
     """Kinematics and rigid-body dynamics of a redundantly actuated platform.
 
-    Subclasses set ``n_joints``, ``gravity``, ``joint_mass_masks`` (S and P of GEOMETRY.md: which
+    Subclasses set ``n_joints``, ``gravity``, ``joint_mass_masks`` (S and P of docs/GEOMETRY.md: which
     joint carries which mass parameter), ``theta_true`` and the workspace attributes.
     """
 

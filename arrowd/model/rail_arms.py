@@ -1,7 +1,7 @@
 """Rail-and-arm layout (ARROW): carriages on rails parallel to x, fixed-length arms to the platform.
 
 Chain i: carriage at A_i = (q_i, y_i, z_i), platform point B_i = p + Rz(theta) b_i, constraint
-|B_i - A_i| = L_i, so q_i = B_ix - s_i sqrt(L_i^2 - (B_iy - y_i)^2 - (B_iz - z_i)^2) (GEOMETRY.md).
+|B_i - A_i| = L_i, so q_i = B_ix - s_i sqrt(L_i^2 - (B_iy - y_i)^2 - (B_iz - z_i)^2) (docs/GEOMETRY.md).
 Differentiating gives J_q qdot = J_x Xdot (eq. 3) with J_q = diag(d_x) and
 J_x rows [d_x, d_y, d_z, d . (dRz/dtheta b_i)], d = B_i - A_i.
 """

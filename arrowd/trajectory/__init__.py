@@ -6,7 +6,7 @@ differentiation), and the terms that depend only on the desired motion, computed
 ``Y`` (regressor, eq. 19), ``R`` (projector, eq. 23) and ``Jm`` (inverse Jacobian).
 
 Build one with :func:`plan_moves` (quintic point-to-point moves with rests; :func:`reference_trajectory`
-gives PAPER.md's reference run) or :func:`from_samples` (arrays t, X and optionally Xdot, Xddot).
+gives docs/PAPER.md's reference run) or :func:`from_samples` (arrays t, X and optionally Xdot, Xddot).
 """
 
 from arrowd.trajectory.joint import JointTrajectory, from_samples, joint_trajectory

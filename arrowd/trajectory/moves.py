@@ -1,4 +1,4 @@
-"""Cartesian point-to-point moves with a quintic time law, and PAPER.md's reference trajectory."""
+"""Cartesian point-to-point moves with a quintic time law, and docs/PAPER.md's reference trajectory."""
 
 from __future__ import annotations
 
@@ -87,7 +87,7 @@ def plan_moves(model, start_pose, moves, dt: float, *, rest_before_s: float = 0.
     return joint_trajectory(model, t, X, Xd, Xdd, dt, check=check)
 
 
-#: PAPER.md's reference moves: (x, y, z) m, theta deg, duration s
+#: docs/PAPER.md's reference moves: (x, y, z) m, theta deg, duration s
 REFERENCE_MOVES = (
     ((0.20, 0.00, -0.30), 0.0, 0.6),
     ((0.20, 0.06, -0.25), 0.0, 0.5),
@@ -102,7 +102,7 @@ REFERENCE_MOVES = (
 
 
 def reference_trajectory(n_moves: int | None = None) -> tuple[np.ndarray, list[Move], dict]:
-    """PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of plan_moves).
+    """docs/PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of plan_moves).
 
     0.5 s of rest at X0, 0.25 s after each move but the last, 1.0 s after it: 9.6 s, rotations from
     4.85 s.  ``n_moves`` keeps only the first moves (shorter runs for tests).
