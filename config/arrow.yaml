@@ -86,7 +86,9 @@ buses:                                # CAN buses of the CANopen path (drivers/,
     - {name: arrow0, interface: virtual, channel: arrow0, bitrate: 1000000, fd: false, record: null}
 
 drives:                               # six CiA 402 linear-motor drives (config/arrow-drive.eds)
-  eds: arrow-drive.eds                # relative to this file; a real drive's EDS replaces it
+  eds: arrow-drive.eds                # next to this file, else the shipped one; a real drive's EDS replaces it
+  # a real cell also names, per axis or in defaults, identity: {vendor_id, product_code, revision}
+  # (checked against 0x1018) and dcf: FILE (vendor parameters), README "Commissioning real drives"
   defaults:
     counts_per_m: 1.0e7               # encoder: 0.1 um per count (plant.encoder.resolution_m)
     rated_force_n: 200.0              # 0x6076 (mN); 0x6071 target force is per mille of it
