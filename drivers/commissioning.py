@@ -63,7 +63,7 @@ def write_verified(sdo: SdoAccess, index: int, subindex: int, value: int | float
         detail = f"= {format_value(value, index)}" + (f" from {source}" if source else "")
         raise SdoAbortError(exc.node_id, index, subindex, exc.code, "writing", var.name, detail) from None
     back = sdo.read(index, subindex)
-    if back != value:
+    if back != value and var.encode_raw(back) != var.encode_raw(value):   # a REAL32 reads back rounded
         raise ConfigurationMismatchError(
             sdo.node_id, f"0x{index:04X}:{subindex:02X} ({var.name}): wrote {format_value(value, index)}, "
                          f"read back {format_value(back, index)}" + (f" ({source})" if source else ""))
@@ -214,9 +214,9 @@ def apply_parameters(sdo: SdoAccess, od: ObjectDictionary, source: str,
     :meth:`RemoteNode.load_configuration` (every writable object with a value), each write read
     back and logged; returns the (index, subindex) written, in order.
 
-    Left out: the PDO objects (0x1400-0x1BFF) and the objects in ``own`` (``(index, subindex,
-    value)`` the master has written itself); an own object the file sets to another value is
-    named in a warning.
+    Left out (removed from ``od``): the PDO objects (0x1400-0x1BFF) and the objects in ``own``
+    (``(index, subindex, value)`` the master has written itself); an own object the file sets to
+    another value is named in a warning.
 
     :raises SdoAbortError: naming node, object, value and ``source``.
     :raises ConfigurationMismatchError: a value read back differs.
