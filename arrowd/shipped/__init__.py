@@ -29,7 +29,7 @@ def _dir(kind: str) -> Traversable:
 def names(kind: str = "config") -> list[str]:
     """The shipped files of ``kind`` (``config``: ``*.yaml`` and ``*.eds``; ``examples``)."""
     return sorted(p.name for p in _dir(kind).iterdir()
-                  if p.is_file() and not p.name.startswith((".", "tmp")))
+                  if p.is_file() and not p.name.startswith("."))
 
 
 def configs() -> list[str]:
