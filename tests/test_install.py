@@ -1,6 +1,7 @@
 """The shipped files and an installed wheel working outside the repository.
 
-The install test follows the README's "Installing" section: build the wheel (``pip wheel``), install
+The install test follows the README's "Installing" section: build the wheel (``pip wheel``) from a
+copy of the repository's files as a fresh clone has them, install
 it into a fresh virtual environment, write a cell's configuration with ``arrowd --print-config``,
 ``arrowd --check`` it and run the demo, all in a directory outside the tree.  The fresh venv gets
 only the wheel (``pip install --no-deps --no-index``); its dependencies (numpy, scipy, numba,
@@ -16,6 +17,7 @@ from __future__ import annotations
 import importlib
 import os
 import re
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -108,12 +110,30 @@ def _dependency_dirs() -> list[str]:
     return dirs
 
 
+def _fresh_copy(dest: Path) -> Path:
+    """The repository's files as a fresh clone has them (tracked and new ones, links kept as links),
+    so the wheel is built from nothing but them (no build/ left over in the tree)."""
+    names = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split("\n")
+    for name in filter(None, names):
+        src, dst = ROOT / name, dest / name
+        if not (src.is_symlink() or src.is_file()):
+            continue                                   # deleted in the work tree
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_symlink():
+            os.symlink(os.readlink(src), dst)
+        else:
+            shutil.copy2(src, dst)
+    return dest
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     """(venv python, venv bin, work directory outside the tree) with the wheel of this tree installed."""
     base = tmp_path_factory.mktemp("install")
     wheels = base / "wheels"
-    p = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
+    src = _fresh_copy(base / "src")
+    p = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(src)],
                        capture_output=True, text=True, timeout=600, env=_env())
     assert p.returncode == 0, p.stdout + p.stderr
     (wheel,) = wheels.glob("arrowd-*.whl")
