@@ -12,18 +12,75 @@ from arrowd.trajectory.moves import cartesian_moves
 
 def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float) -> None:
     """Raise TrajectoryError naming the first sample that exceeds a joint speed, acceleration or
-    force limit (the force by the model's inverse dynamics with its configured masses)."""
+    force limit (the force by the model's inverse dynamics with its configured masses).
+
+    Two sets of values are checked against each limit: the trajectory's own derivatives, and those
+    of the reference **as the cycle commands it** (:func:`sampled_reference`): one sample per period,
+    held at rest before the first sample and after the last.  A motion shorter than a period, or
+    samples that jump, have smooth (even zero) derivatives at the grid points but a sampled
+    reference that steps; the second set sees the step whatever the stated duration.
+    """
+    force = np.abs(np.einsum("kij,j->ki", traj.Y, model.theta_true))
     checks = [
         ("joint speed", np.abs(traj.qdot), safety_cfg.max_joint_speed_m_s, "m/s"),
         ("joint acceleration", np.abs(traj.qddot), safety_cfg.max_joint_accel_m_s2, "m/s^2"),
-        ("force", np.abs(np.einsum("kij,j->ki", traj.Y, model.theta_true)), force_limit_n, "N"),
+        ("force", force, force_limit_n, "N"),
     ]
     for what, values, limit, unit in checks:
-        over = values > limit
-        if over.any():
-            k, i = np.unravel_index(int(np.argmax(over)), over.shape)
-            raise TrajectoryError(f"sample {k} (t = {traj.t[k]:.4f} s): {what} of joint {i + 1} is "
-                                  f"{values[k, i]:.4g} {unit}, above the limit {limit:.4g} {unit}")
+        _refuse_first_over(traj, what, values, limit, unit, "")
+    v, a, Y = sampled_reference(model, traj)
+    rate = f" in the reference as the cycle samples it at {1.0 / traj.dt:.0f} Hz"
+    end_hint = " (the reference holds the last sample at rest: end the trajectory at rest)"
+    start_hint = " (the reference starts from rest at the first sample: start it at rest)"
+    sampled = [
+        ("joint speed", np.abs(v), safety_cfg.max_joint_speed_m_s, "m/s"),
+        ("joint acceleration", np.abs(a), safety_cfg.max_joint_accel_m_s2, "m/s^2"),
+        ("force", np.abs(np.einsum("kij,j->ki", Y, model.theta_true)), force_limit_n, "N"),
+    ]
+    for what, values, limit, unit in sampled:
+        _refuse_first_over(traj, what, values, limit, unit, rate, start_hint, end_hint)
+
+
+def sampled_reference(model, traj: JointTrajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the cycle commands, differentiated at its own rate: (joint speed (N, n), joint
+    acceleration (N, n), regressor (N, n, 4)) of the sample sequence q[0], q[0], q[1], ..., q[N-1],
+    q[N-1] (the hold before the first sample and after the last).
+
+    Sample k's speed is the backward difference (q[k] - q[k-1]) / dt, its acceleration the second
+    difference (q[k+1] - 2 q[k] + q[k-1]) / dt^2 (at the last sample, the stop into the hold); the regressor is evaluated at X[k] with the
+    central and second differences of the poses.  For a motion that is smooth at the cycle rate
+    these equal the analytic derivatives to O(dt^2); a step of the reference shows as what it is.
+    """
+    dt = traj.dt
+    q = np.concatenate([traj.q[:1], traj.q, traj.q[-1:]])
+    X = np.concatenate([traj.X[:1], traj.X, traj.X[-1:]])
+    speed = np.diff(q[:-1], axis=0) / dt
+    accel = (q[2:] - 2.0 * q[1:-1] + q[:-2]) / (dt * dt)
+    Xdot = (X[2:] - X[:-2]) / (2.0 * dt)
+    Xddot = (X[2:] - 2.0 * X[1:-1] + X[:-2]) / (dt * dt)
+    return speed, accel, model.regressor(traj.X, Xdot, Xddot)
+
+
+def _refuse_first_over(traj, what, values, limit, unit, how, start_hint="", end_hint=""):
+    over = values > limit
+    if not over.any():
+        return
+    k, i = np.unravel_index(int(np.argmax(over)), over.shape)
+    hint = end_hint if k == len(traj) - 1 else start_hint if k == 0 else ""
+    raise TrajectoryError(f"sample {k} (t = {traj.t[k]:.4f} s): {what} of joint {i + 1}{how} is "
+                          f"{values[k, i]:.4g} {unit}, above the limit {limit:.4g} {unit}{hint}")
+
+
+def size_refusal(safety_cfg, *, duration_s: float | None = None, samples: int | None = None,
+                 what: str = "samples") -> str | None:
+    """Why a trajectory of this planned duration or this many given samples is refused before it
+    is planned (memory and time of the preparation grow with both), or None."""
+    if duration_s is not None and not duration_s <= safety_cfg.max_trajectory_s:
+        return (f"the trajectory would last {duration_s:.6g} s, above safety.max_trajectory_s = "
+                f"{safety_cfg.max_trajectory_s:g} s")
+    if samples is not None and samples > safety_cfg.max_samples:
+        return f"{samples} {what}, above safety.max_samples = {safety_cfg.max_samples}"
+    return None
 
 
 def plan_move_to(model, start, target, duration: float, dt: float) -> JointTrajectory:

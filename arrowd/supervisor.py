@@ -425,10 +425,15 @@ class Supervisor:
     def rpc_move_to(self, req) -> dict:
         from arrowd.planner import plan_move_to
 
+        from arrowd.planner import size_refusal
+
         pose = req.pose("pose")
         duration = req.float("duration", 2.0, above=0.0)
         wait = req.bool("wait", False)
         record = req.str("record", None)
+        why = size_refusal(self.cfg.safety, duration_s=duration)
+        if why is not None:              # before planning: preparation grows with the duration
+            raise InvalidParams(f"parameter 'duration': {why}", "duration")
         self._check_can_move()
         violations = self.model.pose_violations(np.asarray(pose, dtype=float))
         if violations:                  # name the target, not a sample of the planned move
@@ -450,6 +455,7 @@ class Supervisor:
         record = req.str("record", None)
         approach = req.bool("approach", False)
         wait = req.bool("wait", False)
+        self._check_size(req, "moves" if has_m else "samples")
         self._check_can_move()
         start = self._current_pose()
         try:
@@ -467,6 +473,30 @@ class Supervisor:
             data = {k: getattr(exc, k) for k in ("index", "limit") if getattr(exc, k, None) is not None}
             raise TrajectoryRefused(str(exc), data=data or None) from exc
         return self._submit_trajectory(traj, record, wait, {"method": "run"})
+
+    def _check_size(self, req, name: str) -> None:
+        """Refuse (-32602 naming ``name``) a ``run`` whose given samples or planned duration exceed
+        ``safety.max_samples`` / ``max_trajectory_s``, before anything is built from it."""
+        from arrowd.planner import size_refusal
+
+        raw = req.raw(name)
+        why = None
+        try:
+            if name == "samples" and isinstance(raw, dict) and isinstance(raw.get("t"), list):
+                t = raw["t"]
+                why = size_refusal(self.cfg.safety, samples=len(t))
+                if why is None and len(t) >= 2 and all(isinstance(v, (int, float)) for v in (t[0], t[-1])):
+                    why = size_refusal(self.cfg.safety, duration_s=float(t[-1]) - float(t[0]))
+            elif name == "moves" and isinstance(raw, list):
+                why = size_refusal(self.cfg.safety, samples=len(raw), what="moves")
+                if why is None:
+                    total = sum(float(m.get("duration", 0.0)) + float(m.get("rest") or 0.25)
+                                for m in raw if isinstance(m, dict))
+                    why = size_refusal(self.cfg.safety, duration_s=total)
+        except (TypeError, ValueError):
+            return                       # malformed: the full check names what is wrong
+        if why is not None:
+            raise InvalidParams(f"parameter {name!r}: {why}", name)
 
     def rpc_reset(self, req) -> dict:
         if self._process is None or not self._process.is_alive():

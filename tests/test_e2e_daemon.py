@@ -486,6 +486,34 @@ def test_move_refusals(homed):
     assert assert_serving(homed, "ready")["pose"] == pytest.approx(X0, abs=2e-5)
 
 
+def test_motion_faster_than_the_cycle_or_too_long_is_refused(homed):
+    """The limits hold for the reference as the cycle samples it: 1.5 mm in 0.1 ms is one step of
+    7.5 m/s (it used to pass every check and hit the drives at 600 N for 159 cycles); sizes have
+    bounds checked before anything is planned."""
+    go_home_pose(homed)
+    err = rpc_error(homed, "move_to", {"pose": [0.0015, 0.0, -0.3, 0.0], "duration": 1e-4})
+    assert err.code == -32002, err.message
+    assert "joint speed" in err.message and "as the cycle samples it at 5000 Hz" in err.message
+    # samples that jump: 2 mm between two samples 0.2 ms apart, given with zero derivatives (so
+    # every grid point is at rest)
+    jump = {"t": [0.0, 0.0002, 0.0004], "x": [0.0, 0.002, 0.002], "y": [0.0] * 3, "z": [-0.3] * 3,
+            "theta": [0.0] * 3, **{c: [0.0] * 3 for c in ("vx", "vy", "vz", "vtheta",
+                                                            "ax", "ay", "az", "atheta")}}
+    err = rpc_error(homed, "run", {"samples": jump})
+    assert err.code == -32002 and "as the cycle samples it" in err.message, err.message
+    err = rpc_error(homed, "move_to", {"pose": [0.01, 0.0, -0.3, 0.0], "duration": 1e5})
+    assert err.code == -32602 and err.data == {"param": "duration"}, err.message
+    assert "safety.max_trajectory_s = 60 s" in err.message
+    n = 100001
+    many = {"t": list(range(n)), "x": [0.0] * n, "y": [0.0] * n, "z": [-0.3] * n, "theta": [0.0] * n}
+    err = rpc_error(homed, "run", {"samples": many})
+    assert err.code == -32602 and err.data == {"param": "samples"}, err.message
+    assert "100001 samples, above safety.max_samples = 100000" in err.message
+    err = rpc_error(homed, "run", {"moves": [{"to": X0, "duration": 50.0}, {"to": X0, "duration": 50.0}]})
+    assert err.code == -32602 and err.data == {"param": "moves"}, err.message
+    assert assert_serving(homed, "ready")["pose"] == pytest.approx(X0, abs=2e-5)
+
+
 def test_state_violations_while_running_and_stop(homed):
     go_home_pose(homed)
     # a slow move (4 s simulated) so that every check below happens while it runs; stop ends it

@@ -58,3 +58,59 @@ def test_approach_prepends_a_move_to_the_first_sample(model):
     np.testing.assert_allclose(tr.X[n_app], X[0], atol=1e-9)
     assert np.all(np.diff(tr.t) > 0)
     np.testing.assert_allclose(np.diff(tr.t), 2e-4, rtol=1e-9)
+
+
+def test_sampled_reference_equals_the_derivatives_of_a_smooth_move(model):
+    from arrowd.planner import sampled_reference
+
+    tr = plan_move_to(model, model.home_pose, [0.1, 0.02, -0.28, 0.1], 0.5, 2e-4)
+    v, a, Y = sampled_reference(model, tr)
+    assert np.max(np.abs(v - tr.qdot)) < 0.6 * 2e-4 * np.abs(tr.qddot).max()   # backward: half a period
+    assert np.max(np.abs(a - tr.qddot)) < 1e-3 * np.abs(tr.qddot).max()
+    F, Fs = np.einsum("kij,j->ki", tr.Y, model.theta_true), np.einsum("kij,j->ki", Y, model.theta_true)
+    assert np.max(np.abs(Fs - F)) < 1e-3 * np.abs(F).max()
+
+
+@pytest.mark.parametrize("duration", [1e-4, 2e-4])
+def test_a_move_shorter_than_the_limits_allow_is_refused_whatever_its_duration(model, cfg, duration):
+    """1.5 mm in 0.1 ms: every grid sample is at rest (the quintic is over between two samples),
+    so the analytic derivatives pass; the reference the cycle steps through does not."""
+    tr = plan_move_to(model, model.home_pose, [0.0015, 0.0, -0.30, 0.0], duration, 2e-4)
+    assert np.abs(tr.qdot).max() == 0.0 and np.abs(tr.qddot).max() == 0.0
+    with pytest.raises(TrajectoryError, match="as the cycle samples it at 5000 Hz") as err:
+        check_limits(model, tr, cfg.safety, cfg.control.force_limit_n)
+    assert "joint speed" in str(err.value) or "joint acceleration" in str(err.value)
+
+
+def test_samples_that_end_at_speed_are_refused_at_the_stop(model, cfg):
+    """The cycle holds the last sample: a trajectory that ends moving stops in one period."""
+    from arrowd.trajectory import from_samples
+
+    t = np.array([0.0, 0.5, 1.0])
+    X = np.tile(model.home_pose, (3, 1))
+    X[:, 0] = [0.0, 0.01, 0.02]
+    Xd = np.zeros((3, 4))
+    Xd[:, 0] = [0.0, 0.02, 0.02]                 # from rest, 20 mm/s still at the end
+    tr = from_samples(model, t, X, Xd, np.zeros((3, 4)), 2e-4)
+    # 20 mm/s in one period is about 100 m/s^2 at the carriages
+    with pytest.raises(TrajectoryError, match="end the trajectory at rest") as err:
+        check_limits(model, tr, cfg.safety, cfg.control.force_limit_n)
+    assert f"sample {len(tr) - 1} " in str(err.value) and "joint acceleration" in str(err.value)
+
+
+def test_the_sampled_force_is_checked_too(model, cfg):
+    from dataclasses import replace
+
+    tr = plan_move_to(model, model.home_pose, [0.0015, 0.0, -0.30, 0.0], 1e-4, 2e-4)
+    relaxed = replace(cfg.safety, max_joint_speed_m_s=1e3, max_joint_accel_m_s2=1e6)
+    with pytest.raises(TrajectoryError, match="force of joint .* as the cycle samples it"):
+        check_limits(model, tr, relaxed, cfg.control.force_limit_n)
+
+
+def test_sizes_are_bounded_before_planning(cfg):
+    from arrowd.planner import size_refusal
+
+    assert size_refusal(cfg.safety, duration_s=9.6, samples=1000) is None
+    assert "above safety.max_trajectory_s = 60 s" in size_refusal(cfg.safety, duration_s=100.0)
+    assert "above safety.max_trajectory_s" in size_refusal(cfg.safety, duration_s=float("nan"))
+    assert size_refusal(cfg.safety, samples=100001) == "100001 samples, above safety.max_samples = 100000"

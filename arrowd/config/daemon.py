@@ -41,6 +41,8 @@ class SafetyConfig:
     max_joint_accel_m_s2: float
     stop_decel_m_s2: float               #: controlled stop: deceleration of the reference
     start_tolerance_m: float             #: a trajectory's first sample must be this close to the pose
+    max_trajectory_s: float = 60.0       #: longest trajectory prepared (about 6.5 MB per second at 5 kHz)
+    max_samples: int = 100000            #: most samples a `run` may give
 
 
 @dataclass(frozen=True)
@@ -96,6 +98,8 @@ def parse_safety(sec: Section) -> SafetyConfig:
         max_joint_accel_m_s2=sec.float("max_joint_accel_m_s2", 40.0, above=0.0),
         stop_decel_m_s2=sec.float("stop_decel_m_s2", 4.0, above=0.0),
         start_tolerance_m=sec.float("start_tolerance_m", 0.001, above=0.0),
+        max_trajectory_s=sec.float("max_trajectory_s", 60.0, above=0.0, maxval=3600.0),
+        max_samples=sec.int("max_samples", 100000, minval=2, maxval=10_000_000),
     )
     sec.check_unused()
     return cfg
