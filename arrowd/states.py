@@ -13,7 +13,7 @@ from enum import Enum, StrEnum
 
 #: the controllers by name, in the order the status block numbers them; the registry
 #: (``arrowd.control.CONTROLLERS``) holds one class per name.  Here, without numpy, for arrowctl.
-CONTROLLER_NAMES = ("pd", "l1", "extended_l1")
+CONTROLLER_NAMES = ("pd", "l1", "extended_l1", "extended_l1_friction")
 
 
 class DaemonState(StrEnum):

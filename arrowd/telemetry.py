@@ -25,7 +25,8 @@ Column layout (:class:`TelemetryLayout`), defined here once; the cycle fills row
     t | q1..q6 (measured, m) | qd1..qd6 (desired, m) | f1..f6 (command, N)
       | ff1..ff6, ad1..ad6, fb1..fb6 (feedforward, adaptive, feedback parts before projection, N)
       | xd, yd, zd, thetad (desired pose, m, rad)
-      | est_m_as, est_m_ap, est_m_p, est_I_p (extended L1's Theta_hat: kg, kg m^2)
+      | est_m_as, est_m_ap, est_m_p, est_I_p, est_viscous, est_coulomb (the extended controllers'
+        Theta_hat: kg, kg m^2, N s/m, N; the friction pair is 0 for extended_l1)
       | theta_hat1..6, sigma_hat1..6 (L1 estimates, output units)
       | compute_us, latency_us (cycle timing) | cycle (cycle counter)
 """
@@ -49,7 +50,7 @@ RING_MAGIC = 0x41525257_54454C31   # "ARRWTEL1"
 HEADER_BYTES = 64
 RUN_FORMAT = "arrowd-run"
 RUN_FORMAT_VERSION = 1
-ESTIMATE_NAMES = ("m_as", "m_ap", "m_p", "I_p")
+ESTIMATE_NAMES = ("m_as", "m_ap", "m_p", "I_p", "viscous", "coulomb")
 
 
 class TelemetryLayout:

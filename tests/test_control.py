@@ -143,25 +143,31 @@ def test_velocity_estimator_converges_on_a_quantised_ramp():
 
 @pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
 def test_make_controller_table_and_output_parts(ccfg, compiled):
-    assert set(CONTROLLERS) == {"pd", "l1", "extended_l1"}
+    assert set(CONTROLLERS) == {"pd", "l1", "extended_l1", "extended_l1_friction"}
     with pytest.raises(ValueError, match="unknown controller"):
         make_controller("pid", ccfg, DT)
     c = make_controller("extended_l1", ccfg, DT, compiled=compiled)
     assert isinstance(c, ExtendedL1Controller) and c.compiled is compiled
     c.reset(np.zeros(6))
-    q = np.full(6, 1e-5)
+    q = np.full(6, -1e-5)
     Y = np.arange(24.0).reshape(6, 4) / 10
     R = np.eye(6)
     out = c.step(q, np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), Y, R)
     # first step: Theta_hat = 0, Gamma_AD = 0 (ZOH filter), feedback = A_m lambda e in newtons
-    assert np.allclose(out.feedback_n, -235.0 * 725.0 * 1e-5 * 10.0)
+    assert np.allclose(out.feedback_n, 235.0 * 725.0 * 1e-5 * 10.0)
     assert np.all(out.adaptive_n == 0) and np.all(out.feedforward_n == 0)
     assert np.allclose(out.force_n, out.feedback_n)
     assert out is c.step(q, np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), Y, R)   # reused
     est = c.estimates()
     assert set(est) == {"theta_hat", "sigma_hat", "Theta_hat"}
-    # Theta_hat_dot = -Xi Y^T r: r > 0 here, so each estimate with a positive regressor column falls
-    assert np.all(est["Theta_hat"] < 0)
+    # Theta_hat_dot = -Xi Y^T r: r < 0 here, so each estimate with a positive regressor column rises
+    assert np.all(est["Theta_hat"] > 0)
+    # r > 0 would push them below 0: the masses' lower bound holds them there
+    c.reset(np.zeros(6))
+    for _ in range(3):
+        c.step(-q, np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), Y, R)
+    est = c.estimates()["Theta_hat"]
+    assert np.all(est >= 0.0) and np.all(est < 1e-12)
 
 
 @pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])

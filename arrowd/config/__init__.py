@@ -65,6 +65,9 @@ def _build(root: Section) -> Config:
     for key in root.keys():
         if key not in SECTIONS:
             raise root.error(key, f"unknown section (expected one of {', '.join(SECTIONS)})")
+    from arrowd.config.checks import check_across_sections
+
+    parsed["control"] = check_across_sections(root, parsed)
     return Config(source=root.source, robot=parsed["robot"], control=parsed["control"],
                   sections=parsed)
 

@@ -36,6 +36,23 @@ class L1Gains:
 
 
 @dataclass(frozen=True)
+class EstimateBounds:
+    """The interval each Theta_hat component of the extended controllers is kept in (SI)."""
+
+    mass_factor: float          #: masses and inertia in [0, mass_factor x the model's value]
+    viscous_max_n_s_per_m: float
+    coulomb_max_n: float
+
+
+@dataclass(frozen=True)
+class FrictionGains:
+    """extended_l1_friction: the paper's regressor plus a viscous and a Coulomb column."""
+
+    xi: np.ndarray              #: (6,) adaptation gains, output units (the paper's four, viscous, Coulomb)
+    smoothing_m_s: float        #: the Coulomb column is tanh(qdot_d / smoothing_m_s)
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     output_unit_n: float        #: newtons per controller output unit (PAPER.md)
     controller: str
@@ -46,6 +63,22 @@ class ControlConfig:
     xi: np.ndarray              #: (4,) Xi of eq. 22, in output units
     velocity_cutoff_hz: float | None = 1000.0   #: VelocityEstimator low-pass; None: raw difference
     compiled: bool = True       #: the cycle's math as numba kernels (False: the numpy reference)
+    bounds: EstimateBounds = EstimateBounds(3.0, 100.0, 25.0)
+    friction: FrictionGains | None = None
+    #: (4,) the model's Theta = (m_as, m_ap, m_p, I_p), kg and kg m^2: set by ``load_config`` from
+    #: the robot section (the mass bounds are multiples of it)
+    theta_nominal: np.ndarray | None = None
+
+    def theta_bounds_si(self, n_params: int) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of Theta_hat's first ``n_params`` components (4: the paper's, 6: with
+        viscous and Coulomb friction), SI."""
+        if self.theta_nominal is None:
+            raise ValueError("control.theta_nominal is not set: load the configuration with "
+                             "arrowd.config.load_config (it takes the masses from the robot section)")
+        b = self.bounds
+        high = np.concatenate([b.mass_factor * np.asarray(self.theta_nominal, dtype=float),
+                               [b.viscous_max_n_s_per_m, b.coulomb_max_n]])
+        return np.zeros(n_params), high[:n_params]
 
 
 def parse_control(sec: Section) -> ControlConfig:
@@ -72,6 +105,16 @@ def parse_control(sec: Section) -> ControlConfig:
     e = sec.section("extended_l1")
     xi = e.vector("xi", 4, minval=0.0)
     e.check_unused()
+    f = sec.section("extended_l1_friction", None)
+    friction = FrictionGains(xi=f.vector("xi", 6, minval=0.0) if f.has("xi")
+                             else np.concatenate([xi, [1000.0, 30.0]]),
+                             smoothing_m_s=f.float("smoothing_m_s", 1e-3, above=0.0))
+    f.check_unused()
+    b = sec.section("estimate_bounds", None)
+    bounds = EstimateBounds(mass_factor=b.float("mass_factor", 3.0, above=1.0, maxval=100.0),
+                            viscous_max_n_s_per_m=b.float("viscous_max_n_s_per_m", 100.0, above=0.0),
+                            coulomb_max_n=b.float("coulomb_max_n", 25.0, above=0.0))
+    b.check_unused()
     cfg = ControlConfig(
         output_unit_n=sec.float("output_unit_n", above=0.0),
         controller=sec.str("controller", "extended_l1", choices=CONTROLLERS),
@@ -80,6 +123,7 @@ def parse_control(sec: Section) -> ControlConfig:
         pd=pd_gains, l1=l1, xi=xi,
         velocity_cutoff_hz=sec.float("velocity_cutoff_hz", 1000.0, above=0.0),
         compiled=sec.bool("compiled", True),
+        bounds=bounds, friction=friction,
     )
     sec.check_unused()
     return cfg

@@ -1,4 +1,5 @@
-"""Controllers over numpy arrays, pure (no I/O, no clocks, no globals): PD, L1, extended L1.
+"""Controllers over numpy arrays, pure (no I/O, no clocks, no globals): PD, L1, extended L1 and
+extended L1 with friction columns.
 
 Use from the cycle::
 
@@ -15,12 +16,13 @@ True): the step runs as a numba kernel (kernels.py) or as the numpy reference.  
 package imports no numba; call :func:`configure_cache` first, then :func:`warm_up` at start-up.
 """
 
-from arrowd.control.controllers import (CONTROLLERS, ControlOutput, ExtendedL1Controller, L1Controller,
-                                        PDController, make_controller)
+from arrowd.control.controllers import (CONTROLLERS, ControlOutput, ExtendedL1Controller,
+                                        ExtendedL1FrictionController, L1Controller, PDController,
+                                        make_controller)
 from arrowd.control.filters import Biquad, VelocityEstimator, lowpass2_coefficients
 from arrowd.control.jit import configure_cache, warm_up
 from arrowd.control.projection import projected_euler_step, smooth_projection
 
 __all__ = ["CONTROLLERS", "make_controller", "PDController", "L1Controller", "ExtendedL1Controller",
-           "ControlOutput", "VelocityEstimator", "Biquad", "lowpass2_coefficients",
+           "ExtendedL1FrictionController", "ControlOutput", "VelocityEstimator", "Biquad", "lowpass2_coefficients",
            "smooth_projection", "projected_euler_step", "configure_cache", "warm_up"]

@@ -34,6 +34,7 @@ import numpy as np
 
 from arrowd.control.filters import Biquad, lowpass2_coefficients
 from arrowd.control.projection import smooth_projection
+from arrowd.model.base import friction_columns
 from arrowd.states import CONTROLLER_NAMES
 
 
@@ -87,9 +88,14 @@ class _Base:
     def estimates(self) -> dict:
         return {}
 
+    def freeze(self, frozen: bool) -> None:
+        """Hold the parameter estimates Theta_hat where they are (True: the daemon is in a fault)
+        or let them adapt again; a controller without them ignores it."""
+
     def estimates_into(self, theta_hat: np.ndarray, sigma_hat: np.ndarray, Theta_hat: np.ndarray) -> None:
         """Write the estimates into preallocated arrays (zeros where this controller has none):
-        the cycle's telemetry and status use this, so no dict or array is made per cycle."""
+        the cycle's telemetry and status use this, so no dict or array is made per cycle.
+        ``Theta_hat`` may be longer than this controller's (the rest is zeroed)."""
         theta_hat.fill(0.0)
         sigma_hat.fill(0.0)
         Theta_hat.fill(0.0)
@@ -195,9 +201,9 @@ class L1Controller(_Base):
         f = self.c_filter
         self._par = np.array([self.lam, self.a_m, self.k, self.eps, self._bounds[0, 0], self._bounds[1, 0],
                               self._pred_a, self._pred_b, f.b0, f.b1, f.b2, f.a1, f.a2, self.dt,
-                              self.unit_n, self.force_limit_n])
+                              self.unit_n, self.force_limit_n, 1.0])
         assert self._par.size == kern.N_L1_PAR
-        self._ipar = np.array([kern.RT_MODES[self.rt_norm], self._window, 0], dtype=np.int64)
+        self._ipar = np.array([kern.RT_MODES[self.rt_norm], self._window, kern.FF_NONE, 0], dtype=np.int64)
         self._gp = self.adaptation_gain * self._p
         self._ist = np.zeros(4, dtype=np.int64)           # started, k, ring head, ring size
         self._fst = np.zeros(1)                           # running max of ||r||
@@ -206,7 +212,7 @@ class L1Controller(_Base):
         self._ring_v = np.zeros(cap)
         self._Y0 = np.zeros((n, 4))                       # stand-ins where L1 has no feedforward
         self._theta_arg = np.zeros(4)
-        self._xi_arg = np.zeros(4)
+        self._tpar = np.zeros((5, 4))
 
     # ------------------------------------------------------------------ state
     def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
@@ -289,7 +295,7 @@ class L1Controller(_Base):
         self._kernel(q, qdot, q_d, qdot_d, self._Y0 if Y_d is None else Y_d, R if use_r else self._eye,
                      use_r, self._par, self._ipar, self._gp, self._ist, self._fst, self._ring_k,
                      self._ring_v, self._est, self.r_hat, self.c_filter.state, self._theta_arg,
-                     self._xi_arg, out.buf, out.saturated, self._gamma)
+                     self._tpar, out.buf, out.saturated, self._gamma)
         return out
 
     def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
@@ -301,23 +307,54 @@ class L1Controller(_Base):
 
 class ExtendedL1Controller(L1Controller):
     """Extended L1 (eqs. 20-22): L1 plus the adaptive feedforward Y_d Theta_hat,
-    Theta_hat_dot = -Xi Y_d^T r, Theta_hat(0) = 0 (Xi and Theta_hat in output units)."""
+    Theta_hat_dot = -Xi Y_d^T r, Theta_hat(0) = 0 (Xi and Theta_hat in output units).
+
+    Beyond the paper, the estimates are bounded and can be frozen: each component of Theta_hat is
+    kept in its interval of ``cfg.theta_bounds_si`` (masses and inertia in [0, k x the model's
+    value]) by the projection L1's estimates have (the smooth projection about the interval's
+    middle, then a clip), and Theta_hat does not move in a step whose command saturated a drive
+    or while :meth:`freeze` holds it (the daemon in a fault).  Inside its interval and unsaturated,
+    the update is eq. 22's.
+    """
 
     name = "extended_l1"
+    #: Theta_hat = (m_as, m_ap, m_p, I_p): eq. 19's columns
+    n_params = 4
 
     def __init__(self, cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
         super().__init__(cfg, dt, n_joints, compiled)
-        self.xi = np.array(cfg.xi, dtype=float)
+        self.xi = np.array(self._gains(cfg), dtype=float)
+        m = self.n_params
+        if self.xi.shape != (m,):
+            raise ValueError(f"{self.name} needs {m} adaptation gains, got {self.xi.shape}")
         self._xi_dt = self.xi * self.dt
-        self.Theta_hat_u = np.zeros(self.xi.shape[0])
+        low, high = cfg.theta_bounds_si(m)
+        #: Theta_hat's interval in output units
+        self.theta_low_u, self.theta_high_u = low / self.unit_n, high / self.unit_n
+        self._mid = 0.5 * (self.theta_low_u + self.theta_high_u)
+        self._half = 0.5 * (self.theta_high_u - self.theta_low_u)
+        self.Theta_hat_u = np.zeros(m)
+        self.frozen = False
+        self._Y = np.zeros((n_joints, m))
+        self._x = np.zeros(m)
         if self.compiled:
-            self._ipar[2] = 1
+            kern = self._kernels()
+            self._ipar[2] = kern.FF_PAPER
             self._theta_arg = self.Theta_hat_u
-            self._xi_arg = self._xi_dt
+            self._tpar = np.stack([self._xi_dt, self.theta_low_u, self.theta_high_u, self._mid, self._half])
+
+    @staticmethod
+    def _gains(cfg) -> np.ndarray:
+        return cfg.xi
 
     def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
         super().reset(q, qdot)
         self.Theta_hat_u[:] = 0.0
+
+    def freeze(self, frozen: bool) -> None:
+        self.frozen = bool(frozen)
+        if self.compiled:
+            self._ipar[3] = int(self.frozen)
 
     def estimates(self) -> dict:
         d = super().estimates()
@@ -326,27 +363,74 @@ class ExtendedL1Controller(L1Controller):
 
     def estimates_into(self, theta_hat: np.ndarray, sigma_hat: np.ndarray, Theta_hat: np.ndarray) -> None:
         super().estimates_into(theta_hat, sigma_hat, Theta_hat)
-        np.multiply(self.Theta_hat_u, self.unit_n, out=Theta_hat)
+        np.multiply(self.Theta_hat_u, self.unit_n, out=Theta_hat[:self.n_params])
+
+    def _regressor(self, Y_d: np.ndarray, qdot_d: np.ndarray) -> np.ndarray:
+        """The regressor Theta_hat multiplies: Y_d of eq. 19 itself."""
+        return Y_d
 
     def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
         if self.compiled:
             return self._step_compiled(q, qdot, q_d, qdot_d, Y_d, R)
         g = self._l1(q, qdot, q_d, qdot_d)
-        ff = Y_d @ self.Theta_hat_u
+        Y = self._regressor(Y_d, qdot_d)
+        ff = Y @ self.Theta_hat_u
         np.multiply(ff, self.unit_n, out=self.out.feedforward_n)
         g += ff
-        # eq. 22, explicit Euler (Theta_hat of this step was used above)
-        self.Theta_hat_u -= self._xi_dt * (self._r @ Y_d)
-        return self._finish(g, R)
+        out = self._finish(g, R)
+        if not self.frozen and not out.saturated.any():
+            self._adapt(Y)
+        return out
+
+    def _adapt(self, Y: np.ndarray) -> None:
+        """Eq. 22 by explicit Euler (Theta_hat of this step was used above), projected: the step
+        y = -Xi dt Y^T r through the smooth projection about the interval's middle, then a clip
+        to the interval."""
+        x = self._x
+        step = self._r @ Y
+        np.multiply(step, -self._xi_dt, out=step)
+        np.subtract(self.Theta_hat_u, self._mid, out=x)
+        self.Theta_hat_u += smooth_projection(x, step, self._half, self.eps)
+        np.clip(self.Theta_hat_u, self.theta_low_u, self.theta_high_u, out=self.Theta_hat_u)
+
+
+class ExtendedL1FrictionController(ExtendedL1Controller):
+    """Extended L1 with friction in the adaptive feedforward (beyond the paper): the regressor is
+    eq. 19's with two columns after it, the model's friction columns at the desired joint velocity
+    (:func:`arrowd.model.friction_columns`: qdot_d for a viscous coefficient shared by the rails,
+    tanh(qdot_d / ``cfg.friction.smoothing_m_s``) for a Coulomb force), so Theta_hat = (m_as, m_ap,
+    m_p, I_p, b, F_c) with its own gains ``cfg.friction.xi`` and bounds (friction in [0, max])."""
+
+    name = "extended_l1_friction"
+    n_params = 6
+
+    def __init__(self, cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
+        super().__init__(cfg, dt, n_joints, compiled)
+        self.smoothing_m_s = float(cfg.friction.smoothing_m_s)
+        if self.compiled:
+            kern = self._kernels()
+            self._ipar[2] = kern.FF_FRICTION
+            self._par[kern._VS] = self.smoothing_m_s
+
+    @staticmethod
+    def _gains(cfg) -> np.ndarray:
+        return cfg.friction.xi
+
+    def _regressor(self, Y_d: np.ndarray, qdot_d: np.ndarray) -> np.ndarray:
+        Y = self._Y
+        Y[:, :4] = Y_d
+        friction_columns(qdot_d, self.smoothing_m_s, out=Y[:, 4:])
+        return Y
 
 
 #: controller name (config ``control.controller``) -> class, in ``arrowd.states.CONTROLLER_NAMES``'s order
-CONTROLLERS = {cls.name: cls for cls in (PDController, L1Controller, ExtendedL1Controller)}
+CONTROLLERS = {cls.name: cls for cls in (PDController, L1Controller, ExtendedL1Controller,
+                                         ExtendedL1FrictionController)}
 assert tuple(CONTROLLERS) == CONTROLLER_NAMES
 
 
 def make_controller(name: str, control_cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
-    """Build the controller ``name`` ("pd", "l1", "extended_l1") from a ControlConfig;
+    """Build the controller ``name`` ("pd", "l1", "extended_l1", "extended_l1_friction") from a ControlConfig;
     ``compiled`` None takes ``control_cfg.compiled``.
 
     :raises ValueError: unknown name

@@ -13,8 +13,10 @@ Layouts (the objects build them, see ``L1Controller._init_compiled``):
 
 - ``out`` (5, n): rows force_n, feedback_n, adaptive_n, feedforward_n, r (ControlOutput's views);
 - L1 ``par`` float64: lam, a_m, k, eps, theta_b, sigma_b, pred_a, pred_b, b0, b1, b2, a1, a2, dt,
-  unit_n, force_limit_n; ``ipar`` int64: rt_norm mode (RT_CURRENT, RT_RUNNING_MAX, RT_WINDOW),
-  window length, feedforward on; ``ist`` int64: started, k, ring head, ring size; ``fst``: running max.
+  unit_n, force_limit_n, friction smoothing velocity; ``ipar`` int64: rt_norm mode (RT_CURRENT,
+  RT_RUNNING_MAX, RT_WINDOW), window length, feedforward mode (FF_NONE, FF_PAPER, FF_FRICTION),
+  adaptation frozen; ``ist`` int64: started, k, ring head, ring size; ``fst``: running max;
+  ``tpar`` (5, m): Xi dt, low, high, middle and half width of each Theta_hat component's interval.
 
 :func:`warm_up` compiles each kernel of ``SIGNATURES`` for one signature whose inputs are read-only
 float64 arrays of any layout, then disables further compilation: writable, read-only (trajectory
@@ -39,9 +41,12 @@ OK, NON_FINITE, JOINT_LIMIT, FOLLOWING_ERROR, FORCE_SATURATION = 0, 1, 2, 3, 4
 
 _jit = numba.njit(cache=True)
 
+#: l1_step's feedforward modes (ipar[2])
+FF_NONE, FF_PAPER, FF_FRICTION = 0, 1, 2
+
 # L1 parameter indices
-_LAM, _AM, _K, _EPS, _TB, _SB, _PA, _PB, _B0, _B1, _B2, _A1, _A2, _DT, _UNIT, _LIM = range(16)
-N_L1_PAR = 16
+_LAM, _AM, _K, _EPS, _TB, _SB, _PA, _PB, _B0, _B1, _B2, _A1, _A2, _DT, _UNIT, _LIM, _VS = range(17)
+N_L1_PAR = 17
 
 
 @_jit
@@ -140,11 +145,14 @@ def rt_norm(rn, ipar, ist, fst, ring_k, ring_v):
 
 @_jit
 def l1_step(q, qdot, q_d, qdot_d, Y_d, R, use_R, par, ipar, gp, ist, fst, ring_k, ring_v,
-            est, r_hat, filt, theta, xi_dt, out, sat, g):
-    """L1 (eqs. 8-17) and, with ipar[2], extended L1 (eqs. 20-22), then :func:`finish`.
+            est, r_hat, filt, theta, tpar, out, sat, g):
+    """L1 (eqs. 8-17) and, with ipar[2] FF_PAPER or FF_FRICTION, extended L1 (eqs. 20-22) with
+    eq. 19's regressor or with the friction columns beside it, then :func:`finish`; Theta_hat
+    adapts after the command is known, unless ipar[3] (frozen) or a drive saturated.
 
     State mutated in place: est (2, n) theta_hat/sigma_hat, r_hat, filt (3, n) C(z)'s z1, z2, y,
-    theta (m,) Theta_hat in output units, ist, fst, the ring; gp = Sigma diag(P); g (n,) scratch.
+    theta (m,) Theta_hat in output units, ist, fst, the ring; gp = Sigma diag(P); tpar (5, m):
+    Xi dt, low, high, middle and half width of Theta_hat's interval; g (n,) scratch.
     """
     n = q.shape[0]
     lam = par[_LAM]
@@ -185,20 +193,43 @@ def l1_step(q, qdot, q_d, qdot_d, Y_d, R, use_R, par, ipar, gp, ist, fst, ring_k
         filt[0, i] = b1 * eta - a1 * y + filt[1, i]
         filt[1, i] = b2 * eta - a2 * y
         filt[2, i] = y
-    if ipar[2]:
+    mode = ipar[2]
+    if mode != FF_NONE:
         m = theta.shape[0]
-        for i in range(n):                    # Y_d Theta_hat (eq. 20)
+        for i in range(n):                    # Y_d Theta_hat (eq. 20), the friction columns after eq. 19's
             ff = 0.0
             for j in range(m):
-                ff += Y_d[i, j] * theta[j]
+                ff += regressor_entry(Y_d, qdot_d, par[_VS], mode, i, j) * theta[j]
             out[3, i] = ff * unit
             g[i] = g[i] + ff
-        for j in range(m):                    # eq. 22, explicit Euler
-            s = 0.0
-            for i in range(n):
-                s += r[i] * Y_d[i, j]
-            theta[j] = theta[j] - xi_dt[j] * s
     finish(g, R, use_R, unit, par[_LIM], out, sat)
+    if mode == FF_NONE or ipar[3]:            # no feedforward, or adaptation frozen (a fault)
+        return
+    for i in range(n):
+        if sat[i]:                            # frozen while any drive saturates
+            return
+    for j in range(theta.shape[0]):           # eq. 22, explicit Euler, projected into [low, high]
+        s = 0.0
+        for i in range(n):
+            s += r[i] * regressor_entry(Y_d, qdot_d, par[_VS], mode, i, j)
+        y = -tpar[0, j] * s
+        x = theta[j] + smooth_projection(theta[j] - tpar[3, j], y, tpar[4, j], eps)
+        if x < tpar[1, j]:
+            x = tpar[1, j]
+        elif x > tpar[2, j]:
+            x = tpar[2, j]
+        theta[j] = x
+
+
+@_jit
+def regressor_entry(Y_d, qdot_d, smoothing, mode, i, j):
+    """Row i, column j of the extended regressor: Y_d's (eq. 19), then with FF_FRICTION
+    (qdot_d_i, tanh(qdot_d_i / smoothing)) (arrowd.model.friction_columns)."""
+    if j < 4:
+        return Y_d[i, j]
+    if j == 4:
+        return qdot_d[i]
+    return math.tanh(qdot_d[i] / smoothing)
 
 
 @_jit
@@ -275,7 +306,7 @@ _W1, _W2, _WI, _WB = nt.Array(_F, 1, "C"), nt.Array(_F, 2, "C"), nt.Array(_I, 1,
 SIGNATURES = {
     pd_step: (_IN1, _IN1, _IN1, _IN1, _IN2, _B, _F, _F, _F, _F, _F, _W2, _WB, _W1),
     l1_step: (_IN1, _IN1, _IN1, _IN1, _IN2, _IN2, _B, _IN1, _WI, _IN1, _WI, _W1, _WI, _W1,
-              _W2, _W1, _W2, _W1, _IN1, _W2, _WB, _W1),
+              _W2, _W1, _W2, _W1, _IN2, _W2, _WB, _W1),
     velocity_update: (_IN1, _W1, _W1, _WI, _F, _F),
     safety_check: (_IN1, _IN1, _IN1, _IN1, _INB, _B, _B, _F, _F, _F, _F, _I, _WI),
     count_feedback: (_INB, _WI, _I),
@@ -297,11 +328,13 @@ def warm_up(n: int = 6, m: int = 4) -> float:
     R = np.eye(n)
     pd_step(z, z.copy(), z.copy(), z.copy(), R, True, 1.0, 1.0, 1.0, 1.0, 1.0, out, sat, z.copy())
     par = np.ones(N_L1_PAR)
-    for use_ff in (0, 1):
-        ipar = np.array([RT_WINDOW, 2, use_ff], dtype=np.int64)
+    for mode, m_ in ((FF_NONE, m), (FF_PAPER, m), (FF_FRICTION, m + 2)):
+        ipar = np.array([RT_WINDOW, 2, mode, 0], dtype=np.int64)
+        tpar = np.zeros((5, m_))
+        tpar[2] = tpar[4] = 1.0
         l1_step(z, z.copy(), z.copy(), z.copy(), np.zeros((n, m)), R, False, par, ipar, z.copy(),
                 np.zeros(4, dtype=np.int64), np.zeros(1), np.zeros(3, dtype=np.int64), np.zeros(3),
-                np.zeros((2, n)), z.copy(), np.zeros((3, n)), np.zeros(m), np.zeros(m), out, sat,
+                np.zeros((2, n)), z.copy(), np.zeros((3, n)), np.zeros(m_), tpar, out, sat,
                 z.copy())
     velocity_update(z, z.copy(), z.copy(), zi, 1.0, 1.0)
     safety_check(z, z, z, z, sat, True, True, -1.0, 1.0, 1.0, 1.0, 1, np.zeros(n, dtype=np.int64))

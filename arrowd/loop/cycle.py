@@ -370,6 +370,11 @@ class Cycle:
         if state != self.state:
             old = self.state
             self.state = state
+            if (state in LATCHED) != (old in LATCHED):
+                # no adaptation in a fault (the controlled stop, the hold after it): what the
+                # robot does then is no information about its masses
+                for ctrl in self.controllers.values():
+                    ctrl.freeze(state in LATCHED)
             self.emit("state", {"state": str(state), "previous": str(old)})
             log.info("state %s -> %s", old, state)
 

@@ -139,6 +139,8 @@ class RequestHandlers:
         c.reference.clear()
         c.hw.reset_faults()
         c.safety.reset()
+        for ctrl in c.controllers.values():      # the estimates start again from their initial values
+            ctrl.reset(c.q, c.qdot)
         c.set_state(S.DISABLED)
         return {"state": c.state}
 

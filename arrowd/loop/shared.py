@@ -21,7 +21,7 @@ _FIELDS = [
     ("seq", 1), ("state", 1), ("homed", 1), ("controller", 1), ("pose", 4), ("q", 6), ("force", 6),
     ("cycles", 1), ("overruns", 1), ("missed_feedback", 1), ("rate_hz", 1), ("t_s", 1),
     ("progress_done", 1), ("progress_total", 1), ("theta_hat", 6), ("sigma_hat", 6),
-    ("Theta_hat", 4), ("timing_count", 1), ("heartbeat", 1), ("offsets", 6), ("fault_seq", 1),
+    ("Theta_hat", 6), ("timing_count", 1), ("heartbeat", 1), ("offsets", 6), ("fault_seq", 1),
 ]
 LAYOUT: dict[str, tuple[int, int]] = {}
 _o = 0

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from arrowd.model.base import THETA_NAMES, RobotModel
+from arrowd.model.base import FRICTION_NAMES, THETA_NAMES, RobotModel, friction_columns
 
 #: robot.kinematics name -> (module, class), imported when used
 KINEMATICS = {"rail_arms": ("arrowd.model.rail_arms", "RailArmsModel")}
@@ -35,4 +35,4 @@ def load_model(source) -> RobotModel:
     return model_from_robot_config(source)
 
 
-__all__ = ["load_model", "RobotModel", "THETA_NAMES", "KINEMATICS"]
+__all__ = ["load_model", "RobotModel", "THETA_NAMES", "FRICTION_NAMES", "friction_columns", "KINEMATICS"]

@@ -18,6 +18,20 @@ import numpy as np
 from arrowd.errors import KinematicsError, WorkspaceError
 
 THETA_NAMES = ("m_as", "m_ap", "m_p", "I_p")
+#: the friction parameters that ``friction_regressor``'s columns multiply: N s/m and N
+FRICTION_NAMES = ("viscous_n_s_per_m", "coulomb_n")
+
+
+def friction_columns(qdot: np.ndarray, smoothing_m_s: float, out: np.ndarray | None = None) -> np.ndarray:
+    """(..., n, 2): per joint (qdot_i, tanh(qdot_i / smoothing_m_s)): one viscous coefficient and
+    one Coulomb force shared by the rails, F_i = b qdot_i + F_c tanh(qdot_i / v_s).  ``out``: a
+    preallocated (n, 2) array for one sample (the controller's step)."""
+    qdot = np.asarray(qdot, dtype=float)
+    if out is None:
+        out = np.empty(qdot.shape + (2,))
+    out[..., 0] = qdot
+    np.tanh(qdot / smoothing_m_s, out=out[..., 1])
+    return out
 
 
 class RobotModel(ABC):
@@ -132,6 +146,13 @@ class RobotModel(ABC):
         out[..., 2] = np.einsum("...ij,...j->...i", JmT_pinv[..., :3], a[..., :3])
         out[..., 3] = JmT_pinv[..., 3] * Xddot[..., 3:4]
         return out
+
+    def friction_regressor(self, X, Xdot, smoothing_m_s: float) -> np.ndarray:
+        """Y_f (..., n, 2), the friction columns beside eq. 19's regressor: Y_f (b, F_c) is the
+        force of viscous (b, N s/m) and smoothed Coulomb (F_c, N) friction on every joint at the
+        joint velocity J_m Xdot (:func:`friction_columns`).  A layout whose joints feel friction
+        otherwise overrides this."""
+        return friction_columns(self.joint_velocity(X, Xdot), smoothing_m_s)
 
     @staticmethod
     def _jmt_pinv(Jm: np.ndarray) -> np.ndarray:
