@@ -135,3 +135,25 @@ def test_a_following_error_during_the_reference_run_freezes_the_bounded_estimate
     assert reply(cyc, rid)[1] and cyc.state == "disabled"
     assert np.all(ctrl.estimates()["Theta_hat"] == 0.0)
     assert not ctrl.frozen
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_the_friction_feedforward_is_the_models_friction_regressor(ccfg, model, compiled):
+    """extended_l1_friction's feedforward is [Y_d | Y_f] Theta_hat with Y_f the model's friction
+    columns at the desired motion (RobotModel.friction_regressor)."""
+    from arrowd.trajectory import Move, plan_moves
+
+    tr = plan_moves(model, model.home_pose, [Move((0.1, 0.02, -0.28, 0.1), 0.4)], DT,
+                    rest_before_s=0.0, rest_after_s=0.0)
+    Yf = model.friction_regressor(tr.X, tr.Xdot, ccfg.friction.smoothing_m_s)
+    np.testing.assert_allclose(Yf[..., 0], tr.qdot, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(Yf[..., 1], np.tanh(tr.qdot / 1e-3), rtol=1e-12, atol=1e-15)
+    c = make_controller("extended_l1_friction", ccfg, DT, compiled=compiled)
+    c.reset(tr.q[0])
+    theta_si = np.array([10.0, 11.0, 14.0, 0.2, 20.0, 5.0])
+    c.Theta_hat_u[:] = theta_si / c.unit_n
+    k = len(tr) // 3
+    out = c.step(tr.q[k], tr.qdot[k], tr.q[k], tr.qdot[k], tr.qddot[k], tr.Y[k], tr.R[k])
+    expected = tr.Y[k] @ theta_si[:4] + Yf[k] @ theta_si[4:]
+    np.testing.assert_allclose(out.feedforward_n, expected, rtol=1e-12)
+    assert np.abs(Yf[k] @ theta_si[4:]).max() > 20.0     # the friction part is there

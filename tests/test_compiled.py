@@ -56,7 +56,8 @@ def _stack(model, cfg, ccfg, traj, name, compiled):
 L1_MODES = {"l1": "current", "l1_running_max": "running_max", "l1_window": "window"}
 
 
-@pytest.mark.parametrize("case", ["pd", "l1", "l1_running_max", "l1_window", "extended_l1"])
+@pytest.mark.parametrize("case", ["pd", "l1", "l1_running_max", "l1_window", "extended_l1",
+                                  "extended_l1_friction"])
 def test_closed_loop_compiled_equals_numpy(model, cfg, traj, case):
     """Two loops side by side, each a plant, velocity estimator and controller (numpy | numba):
     forces, their parts, r, saturation, r_hat and every estimate agree to 1e-12 at every cycle."""
@@ -68,7 +69,7 @@ def test_closed_loop_compiled_equals_numpy(model, cfg, traj, case):
     fast = _stack(model, cfg, ccfg, traj, name, True)
     assert not ref[1].compiled and fast[1].compiled and fast[2].compiled
     pending = {id(ref): np.zeros(6), id(fast): np.zeros(6)}
-    est = {id(s): (np.zeros(6), np.zeros(6), np.zeros(4)) for s in (ref, fast)}
+    est = {id(s): (np.zeros(6), np.zeros(6), np.zeros(6)) for s in (ref, fast)}
     outs = {}
     peak = 0.0
     for k in range(len(traj)):
@@ -97,8 +98,10 @@ def test_closed_loop_compiled_equals_numpy(model, cfg, traj, case):
     th, sg, TH = est[id(ref)]
     if name != "pd":
         assert np.any(sg != 0) and np.any(th != 0)
-    if name == "extended_l1":
+    if name.startswith("extended_l1"):
         assert np.all(TH[:3] > 1.0)
+    if name == "extended_l1_friction":
+        assert np.all(TH[4:] > 0.5)           # the friction estimates adapted too
 
 
 # ---------------------------------------------------------------------- kernels one by one
@@ -159,7 +162,7 @@ def test_l1_rt_norm_modes_through_the_compiled_step(cfg):
         assert np.any(ref._est[0] != 0)
 
 
-@pytest.mark.parametrize("name", ["pd", "l1", "extended_l1"])
+@pytest.mark.parametrize("name", ["pd", "l1", "extended_l1", "extended_l1_friction"])
 @pytest.mark.parametrize("projection", [True, False])
 def test_saturation_flags_and_projection(cfg, model, name, projection):
     ccfg = replace(cfg.control, projection=projection)
@@ -184,7 +187,7 @@ def test_saturation_flags_and_projection(cfg, model, name, projection):
 
 
 def test_non_finite_input_propagates_as_in_numpy(cfg):
-    for name in ("pd", "extended_l1"):
+    for name in ("pd", "extended_l1", "extended_l1_friction"):
         ref, fast = (make_controller(name, cfg.control, DT, compiled=c) for c in (False, True))
         z = np.zeros(6)
         q = np.full(6, 1e-5)
@@ -318,7 +321,8 @@ def test_kernels_allocate_nothing(cfg, model):
 
     z = np.zeros(6)
     Y, R = np.ones((6, 4)), model.projector(model.home_pose)
-    ctrls = [make_controller(n, cfg.control, DT, compiled=True) for n in ("pd", "l1", "extended_l1")]
+    ctrls = [make_controller(n, cfg.control, DT, compiled=True)
+             for n in ("pd", "l1", "extended_l1", "extended_l1_friction")]
     vel = VelocityEstimator(DT, 6, 1000.0, compiled=True)
     mon = _monitors()[1]
     fresh = np.ones(6, dtype=bool)
