@@ -156,4 +156,4 @@ def test_the_friction_feedforward_is_the_models_friction_regressor(ccfg, model, 
     out = c.step(tr.q[k], tr.qdot[k], tr.q[k], tr.qdot[k], tr.qddot[k], tr.Y[k], tr.R[k])
     expected = tr.Y[k] @ theta_si[:4] + Yf[k] @ theta_si[4:]
     np.testing.assert_allclose(out.feedforward_n, expected, rtol=1e-12)
-    assert np.abs(Yf[k] @ theta_si[4:]).max() > 20.0     # the friction part is there
+    assert np.abs(Yf[k] @ theta_si[4:]).min() > 10.0     # the friction part is there (N)
