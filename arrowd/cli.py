@@ -114,10 +114,11 @@ def format_status(st: dict) -> str:
     lines.append(f"state       {state}" + ("" if homed is None else (" (homed)" if homed else " (not homed)")))
     if "controller" in st:
         lines.append(f"controller  {st['controller']}")
-    pose = st.get("pose")
-    if isinstance(pose, list) and len(pose) == 4 and all(isinstance(v, (int, float)) for v in pose):
-        lines.append(f"pose        x {pose[0]:+.4f} m  y {pose[1]:+.4f} m  z {pose[2]:+.4f} m  "
-                     f"theta {math.degrees(pose[3]):+.3f} deg")
+    for key, label, what in (("pose", "pose", "desired"), ("pose_measured", "measured", "from the joints")):
+        pose = st.get(key)
+        if isinstance(pose, list) and len(pose) == 4 and all(isinstance(v, (int, float)) for v in pose):
+            lines.append(f"{label:<11} x {pose[0]:+.4f} m  y {pose[1]:+.4f} m  z {pose[2]:+.4f} m  "
+                         f"theta {math.degrees(pose[3]):+.3f} deg  ({what})")
     fault = st.get("fault")
     if fault:
         drive = fault.get("drive")
@@ -397,11 +398,10 @@ def cmd_report(args) -> int:
     out.update({"rows": n, "duration_s": float(run["t"][-1] - run["t"][0]),
                 "dropped_rows": run.meta.get("dropped_rows", 0), "fault": run.meta.get("fault"),
                 "controller": run.meta.get("controller"), "config": config})
-    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: extended L1 runs only
-        from arrowd.model import THETA_NAMES
-
-        out["estimates_final"] = dict(zip(THETA_NAMES, run["est"][-1].tolist()))
-        out["estimates_model"] = dict(zip(THETA_NAMES, model.theta_true.tolist()))
+    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: the extended controllers' runs only
+        names = _estimate_names(run)
+        out["estimates_final"] = dict(zip(names, run["est"][-1, :len(names)].tolist()))
+        out["estimates_model"] = dict(zip(names, model.theta_true.tolist()))
     if args.plot:
         out["plots"] = _plots(args.plot, run, model, cartesian_errors, np)
     if args.json:
@@ -415,11 +415,31 @@ def cmd_report(args) -> int:
     print(f"RMS_T (27)  {rms['rms_t_mm']:.4f} mm")
     print(f"RMS_R (28)  {rms['rms_r_deg']:.4g} deg")
     if "estimates_final" in out:
-        print("estimates   " + ", ".join(f"{k} {v:.4g} (model {out['estimates_model'][k]:.4g})"
-                                         for k, v in out["estimates_final"].items()))
+        model_values = out["estimates_model"]
+        print("estimates   " + ", ".join(
+            f"{_ESTIMATE_LABELS[k][0]} {v:.4g} {_ESTIMATE_LABELS[k][1]}"
+            + (f" (model {model_values[k]:.4g})" if k in model_values else "")
+            for k, v in out["estimates_final"].items()))
     for p in out.get("plots", []):
         print(f"plot        {p}")
     return EXIT_OK
+
+
+#: Theta_hat's names in a report (SI) -> (label, unit); the model knows the first four
+_ESTIMATE_LABELS = {"m_as": ("m_as", "kg"), "m_ap": ("m_ap", "kg"), "m_p": ("m_p", "kg"),
+                    "I_p": ("I_p", "kg m^2"), "viscous_n_s_per_m": ("viscous", "N s/m"),
+                    "coulomb_n": ("coulomb", "N")}
+
+
+def _estimate_names(run) -> tuple[str, ...]:
+    """The names of a run's Theta_hat columns: the paper's four, and the friction pair when the
+    run adapted it (extended_l1_friction)."""
+    import numpy as np
+
+    from arrowd.model import FRICTION_NAMES, THETA_NAMES
+
+    est = run["est"]
+    return THETA_NAMES + FRICTION_NAMES if est.shape[1] > 4 and np.any(est[:, 4:] != 0) else THETA_NAMES
 
 
 def _plots(directory: str, run, model, cartesian_errors, np) -> list[str]:
@@ -455,12 +475,11 @@ def _plots(directory: str, run, model, cartesian_errors, np) -> list[str]:
          "Cartesian error")
     if "f" in run:
         save("forces.png", [(f"f{i + 1}", run["f"][:, i]) for i in range(run["f"].shape[1])], "force (N)")
-    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: extended L1 runs only
-        from arrowd.model import THETA_NAMES
-
-        save("estimates.png", [(f"{n}_hat", run["est"][:, i]) for i, n in enumerate(THETA_NAMES)]
-             + [(f"{n} model", np.full_like(t, v)) for n, v in zip(THETA_NAMES, model.theta_true)],
-             "estimate (kg, kg m^2)")
+    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: the extended controllers' runs only
+        names = _estimate_names(run)
+        save("estimates.png", [(f"{_ESTIMATE_LABELS[n][0]}_hat", run["est"][:, i]) for i, n in enumerate(names)]
+             + [(f"{n} model", np.full_like(t, v)) for n, v in zip(names, model.theta_true)],
+             "estimate (kg, kg m^2" + (", N s/m, N)" if len(names) > 4 else ")"))
     elif "theta_hat" in run and "sigma_hat" in run:   # L1's own estimates (output units)
         n_j = run["theta_hat"].shape[1]
         save("estimates.png", [(f"theta_hat{i + 1}", run["theta_hat"][:, i]) for i in range(n_j)]

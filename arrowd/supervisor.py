@@ -341,6 +341,7 @@ class Supervisor:
             "homed": bool(snap["homed"]),
             "controller": snap["controller_name"],
             "pose": snap["pose"],
+            "pose_measured": self._measured_pose(snap),
             "q": snap["q"],
             "force_n": snap["force"],
             "fault": self.fault,
@@ -353,6 +354,20 @@ class Supervisor:
                       "pacing": self.cfg.loop.pacing},
             "telemetry_dropped_rows": int(self.ring.lost) if hasattr(self.ring, "lost") else 0,
         }
+
+    def _measured_pose(self, snap: dict) -> list | None:
+        """Forward kinematics of the measured joints (the status block's q), from the desired pose
+        as the first guess; None before homing (q is then relative to unknown offsets) or when
+        the measured joints fit no pose.  Computed here, per status request, not in the cycle."""
+        from arrowd.errors import KinematicsError
+
+        if not snap["homed"]:
+            return None
+        try:
+            X = self.model.forward_kinematics(np.asarray(snap["q"]), guess=np.asarray(snap["pose"]))
+        except KinematicsError:
+            return None
+        return X.tolist() if np.all(np.isfinite(X)) else None
 
     def _wait_done(self, busy: str, timeout: float) -> dict:
         state = self._wait_state(lambda st: st != busy, timeout)

@@ -303,7 +303,7 @@ def test_status_imports_no_numpy(daemon):
     assert r.stdout.strip().splitlines()[-1] == "[] 0"
 
 
-def _recorded_run(tmp_path, ext=".npz"):
+def _recorded_run(tmp_path, ext=".npz", friction=False):
     """A fake recording: the robot lags a quintic move by a known joint error."""
     from arrowd.model import load_model
 
@@ -320,8 +320,12 @@ def _recorded_run(tmp_path, ext=".npz"):
     data[:, L["qd"]] = qd
     data[:, L["q"]] = qd - 1e-5          # every joint 0.01 mm behind
     data[:, L["f"]] = 10.0
-    data[:, L["est"]] = model.theta_true
-    return save_run(tmp_path / f"run{ext}", data, L, {"controller": "extended_l1",
+    est = data[:, L["est"]]
+    est[:, :4] = model.theta_true
+    if friction:
+        est[:, 4:] = (19.5, 4.8)
+    return save_run(tmp_path / f"run{ext}", data, L, {"controller": "extended_l1_friction" if friction
+                                                      else "extended_l1",
                                                       "config": str(ROOT / "config/arrow.yaml")}), model
 
 
@@ -337,6 +341,21 @@ def test_report_prints_rms_from_a_run_file(tmp_path):
     assert out["rms_t_mm"] == pytest.approx(0.01, rel=1e-3)
     assert out["rms_r_deg"] == pytest.approx(0.0, abs=1e-9)
     assert out["rows"] == 500 and out["controller"] == "extended_l1"
+    assert out["estimates_final"] == pytest.approx(dict(zip(("m_as", "m_ap", "m_p", "I_p"),
+                                                             model.theta_true)))
+
+
+def test_report_shows_the_friction_estimates_in_si(tmp_path):
+    path, model = _recorded_run(tmp_path, friction=True)
+    r = arrowctl("report", path)
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("estimates"))
+    assert f"m_p {model.theta_true[2]:.4g} kg (model {model.theta_true[2]:.4g})" in line
+    assert "viscous 19.5 N s/m" in line and "coulomb 4.8 N" in line
+    out = json.loads(arrowctl("--json", "report", path).stdout)
+    assert out["estimates_final"]["viscous_n_s_per_m"] == pytest.approx(19.5)
+    assert out["estimates_final"]["coulomb_n"] == pytest.approx(4.8)
+    assert out["controller"] == "extended_l1_friction"
 
 
 def test_report_plots_and_bad_file(tmp_path):

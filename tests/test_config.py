@@ -117,3 +117,75 @@ def test_check_command_validates(config_path, tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text(config_path.read_text().replace("simple_arm_kg: 1.4", "simple_arm_kg: heavy"))
     assert main(["--config", str(bad), "--check"]) == 1
+
+
+# ------------------------------------------------------------------ gaps that used to load silently
+@pytest.mark.parametrize("mode, words", [
+    ("'0777'", "never be world-writable"), ("'0662'", "never be world-writable"),
+    ("'-1'", "from '0000' to '0777'"), ("'1777'", "from '0000' to '0777'"),
+    ("'0440'", "read and write"), ("'rw'", "octal mode")])
+def test_socket_mode_is_never_world_writable(text, mode, words):
+    bad = text + f"\ndaemon:\n  socket_mode: {mode}\n"
+    msg = refuse(bad, "daemon.socket_mode", words)
+    assert f"cell.yaml:{line_of(bad, 'socket_mode')}:" in msg
+
+
+def test_socket_mode_owner_and_group_loads(text):
+    cfg = config_from_text(text + "\ndaemon:\n  socket_mode: '0640'\n", str(ROOT / "config" / "cell.yaml"))
+    assert cfg.daemon.socket_mode == 0o640
+
+
+def test_home_pose_outside_the_workspace(text):
+    bad = text.replace("home_pose: [0.0, 0.0, -0.30, 0.0]", "home_pose: [0.0, 0.0, -0.45, 0.0]")
+    msg = refuse(bad, "robot.home_pose", "inside the workspace", "z = -0.45 m is outside the workspace")
+    assert f"cell.yaml:{line_of(bad, 'home_pose:')}:" in msg
+
+
+def test_home_pose_the_arms_cannot_reach(text):
+    bad = text.replace("home_pose: [0.0, 0.0, -0.30, 0.0]", "home_pose: [0.0, 0.0, -1.50, 0.0]")
+    refuse(bad, "robot.home_pose", "cannot reach its home pose")
+
+
+def test_drive_force_below_the_controller_limit(text):
+    bad = text.replace("max_force_n: 650.0", "max_force_n: 500.0")
+    msg = refuse(bad, "drives.defaults.max_force_n", "500 N of q1 is below control.force_limit_n 600 N")
+    assert f"cell.yaml:{line_of(bad, 'max_force_n: 500.0')}:" in msg
+    bad = text.replace("{name: q4, node_id: 4, bus: arrow0}", "{name: q4, node_id: 4, bus: arrow0, max_force_n: 550}")
+    refuse(bad, "drives.axes[3].max_force_n", "550 N of q4")
+
+
+def test_duplicate_axis_names(text):
+    bad = text.replace("{name: q4, node_id: 4", "{name: q2, node_id: 4")
+    msg = refuse(bad, "drives.axes[3].name", "'q2' is already used by drives.axes[1]")
+    assert f"cell.yaml:{line_of(bad, 'name: q2, node_id: 4')}:" in msg
+
+
+def test_one_drive_per_chain(text, config_path, tmp_path):
+    """Five axes for six chains used to pass --check and fail when the cycle started."""
+    from arrowd.daemon import main
+
+    bad = text.replace("    - {name: q6, node_id: 6, bus: arrow0}\n", "")
+    refuse(bad, "drives.axes", "5 axes, but the robot has 6 chains")
+    f = tmp_path / "five.yaml"
+    f.write_text(bad.replace("eds: arrow-drive.eds", f"eds: {config_path.parent / 'arrow-drive.eds'}"))
+    assert main(["--config", str(f), "--check"]) == 1
+
+
+@pytest.mark.parametrize("loop, key, words", [
+    ("command_every: 1000000000", "loop.command_every", "at most 50 ms (250 cycles)"),
+    ("command_every: 300", "loop.command_every", "60 ms"),
+    ("status_every: 1000", "loop.status_every", "at most 100 ms (500 cycles)"),
+    ("rate_hz: 1", "loop.rate_hz", "100"),
+    ("rate_hz: 50000", "loop.rate_hz", "20000"),
+    ("telemetry_rows: 100000000000", "loop.telemetry_rows", "16777216")])
+def test_absurd_loop_settings(text, loop, key, words):
+    bad = text + f"\nloop:\n  {loop}\n"
+    msg = refuse(bad, key, words)
+    assert f"cell.yaml:{line_of(bad, loop.split(':')[0] + ':')}:" in msg
+
+
+def test_estimate_bounds_and_friction_gains_are_checked(text):
+    refuse(text.replace("control:\n", "control:\n  estimate_bounds: {mass_factor: 0.5}\n", 1),
+           "control.estimate_bounds.mass_factor", "above 1.0")
+    refuse(text.replace("control:\n", "control:\n  extended_l1_friction: {xi: [1, 2, 3]}\n", 1),
+           "control.extended_l1_friction.xi")

@@ -175,7 +175,12 @@ def test_following_error_during_motion_decelerates_along_the_path_and_holds():
     assert speed > 0.1                            # it was moving fast when the fault came
     run_until(cyc, lambda c: c.reference.mode == "hold", 3000)
     assert cyc.state == "fault"                   # latched, holding
-    assert_no_further_motion(cyc, plant, settle=1000)
+    # Theta_hat is frozen in a fault, so the 30 kg the model does not know are taken up by L1's
+    # estimates alone: the robot creeps back towards the held pose (about 5 um per 0.2 s, the
+    # error falling) instead of settling within 0.2 s as the adapting feedforward let it
+    err0 = np.max(np.abs(cyc.reference.q_d - plant.q))
+    assert_no_further_motion(cyc, plant, settle=1000, tol=1.5e-5)
+    assert np.max(np.abs(cyc.reference.q_d - plant.q)) < err0 < 2e-4
 
 
 def test_joint_limit():

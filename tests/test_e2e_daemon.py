@@ -216,7 +216,8 @@ def test_status_before_homing(daemon):
     lines = p.stdout.splitlines()
     assert lines[0] == "state       disabled (not homed)"
     assert "controller  extended_l1" in lines
-    assert "pose        x +0.0000 m  y +0.0000 m  z -0.3000 m  theta +0.000 deg" in lines
+    assert "pose        x +0.0000 m  y +0.0000 m  z -0.3000 m  theta +0.000 deg  (desired)" in lines
+    assert not any(ln.startswith("measured") for ln in lines)    # not homed: no measured pose
     assert "fault       none" in lines
     assert any(ln.startswith("cycle       5000.0 Hz, ") for ln in lines)
     assert any(ln.startswith("compute_us  p50 ") for ln in lines)
@@ -227,7 +228,7 @@ def test_status_before_homing(daemon):
     for st in (st1, st2):
         assert st["state"] == "disabled" and st["homed"] is False
         assert st["controller"] == "extended_l1"
-        assert st["pose"] == pytest.approx(X0, abs=1e-12)
+        assert st["pose"] == pytest.approx(X0, abs=1e-12) and st["pose_measured"] is None
         assert st["fault"] is None and st["progress"] is None
         assert st["recording"] is False
         cyc = st["cycle"]
@@ -452,6 +453,15 @@ def test_move_and_move_to(homed):
     st = assert_serving(homed, "ready")
     assert np.max(np.abs(np.subtract(st["pose"][:3], target[:3]))) < 2e-4
     assert abs(st["pose"][3] - target[3]) < math.radians(0.02)
+    # the measured pose: forward kinematics of the measured joints, beside the desired one
+    from arrowd.model import load_model
+
+    q_fk = load_model(SIM).inverse_kinematics(np.array(st["pose_measured"]))
+    np.testing.assert_allclose(q_fk, st["q"], atol=1e-6)   # FK of q (redundant: least squares)
+    assert np.max(np.abs(np.subtract(st["pose_measured"][:3], target[:3]))) < 1e-4
+    p = ctl(homed, "status")
+    assert any(ln.startswith("measured    x +0.02") and ln.endswith("(from the joints)")
+               for ln in p.stdout.splitlines()), p.stdout
     # --json: the accepted result and the final status
     p, out = ctl_json(homed, "move", 0, 0, -0.3, 0, "--duration", 0.3)
     assert p.returncode == 0, p.stderr

@@ -18,15 +18,16 @@ def test_layout_slices_and_header():
     assert L.header.endswith(",compute_us,latency_us,cycle")
     assert (L["t"], L["q"], L["qd"], L["f"]) == (slice(0, 1), slice(1, 7), slice(7, 13), slice(13, 19))
     assert L.columns[L["xd"]] == ("xd", "yd", "zd", "thetad")
-    assert L.columns[L["est"]] == ("est_m_as", "est_m_ap", "est_m_p", "est_I_p")
-    assert L.width == 60 and L.column("cycle") == 59
+    assert L.columns[L["est"]] == ("est_m_as", "est_m_ap", "est_m_p", "est_I_p", "est_viscous",
+                                   "est_coulomb")
+    assert L.width == 62 and L.column("cycle") == 61
     extra = TelemetryLayout(extra=[("r", ["r1", "r2"])])
-    assert extra.columns[extra["r"]] == ("r1", "r2") and extra.width == 62
+    assert extra.columns[extra["r"]] == ("r1", "r2") and extra.width == 64
     assert TelemetryLayout.from_columns(extra.columns, extra.groups_json()).groups == extra.groups
     assert TelemetryLayout.from_columns(L.columns).groups == L.groups     # found from the names
     row = np.arange(L.width, dtype=float)
     d = L.row_dict(row)
-    assert d["t"] == 0.0 and d["q"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] and d["cycle"] == 59.0
+    assert d["t"] == 0.0 and d["q"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] and d["cycle"] == 61.0
     with pytest.raises(ValueError, match="defined twice"):
         TelemetryLayout(extra=[("q", ["a"])])
 
@@ -59,7 +60,7 @@ def test_ring_slot_fill_by_slices_then_commit():
         s[L["cycle"]] = 7
         ring.commit()
         rows, first, lost = ring.read()
-        assert rows.shape == (1, 60) and rows[0, 0] == 0.5 and rows[0, 59] == 7
+        assert rows.shape == (1, 62) and rows[0, 0] == 0.5 and rows[0, 61] == 7
         np.testing.assert_array_equal(rows[0, 1:7], np.arange(6))
 
 

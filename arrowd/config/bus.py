@@ -43,6 +43,10 @@ class DrivesConfig:
     drives: tuple[DriveSettings, ...]
     eds: str | None
     bus_where: tuple[str, ...]       #: "file:line: drives.axes[i].bus" per drive, for later errors
+    #: "file:line: <key path>" where each drive's max_force_n was set (axis, defaults, or the axis
+    #: itself when the drivers' default applies), for the checks against control.force_limit_n
+    force_where: tuple[str, ...] = ()
+    axes_where: str = ""             #: "file:line: drives.axes"
 
 
 def parse_buses(sec: Section) -> BusesConfig:
@@ -150,13 +154,25 @@ def parse_drives(sec: Section) -> DrivesConfig:
         d = sec.section("defaults")
         defaults = _drive_fields(d, {})
         d.check_unused()
-    drives, wheres = [], []
+    drives, wheres, force_wheres = [], [], []
+    names: dict[str, int] = {}
     for k, axis in enumerate(sec.sections("axes", min_len=1)):
         fields = _drive_fields(axis, defaults)
         fields.update(name=axis.str("name", f"q{k + 1}"),
                       node_id=axis.int("node_id", k + 1, minval=1, maxval=127),
                       bus=axis.str("bus"))
         axis.check_unused()
+        if fields["name"] in names:
+            raise axis.error("name", f"axis name {fields['name']!r} is already used by "
+                                     f"drives.axes[{names[fields['name']]}] (each axis needs its own)")
+        names[fields["name"]] = k
+        if axis.has("max_force_n"):
+            force_wheres.append(f"{axis.where('max_force_n')}: {axis.key_path('max_force_n')}")
+        elif "max_force_n" in defaults:
+            force_wheres.append(f"{d.where('max_force_n')}: {d.key_path('max_force_n')}")
+        else:
+            force_wheres.append(f"{axis.where()}: {axis.key_path('max_force_n')} (default "
+                                f"{DriveSettings.max_force_n} N)")
         try:
             drives.append(DriveSettings(**fields))
         except ValueError as exc:
@@ -171,7 +187,8 @@ def parse_drives(sec: Section) -> DrivesConfig:
             raise sec.error("eds", f"no such EDS file: {path}")
         eds = str(path)
     sec.check_unused()
-    return DrivesConfig(drives=tuple(drives), eds=eds, bus_where=tuple(wheres))
+    return DrivesConfig(drives=tuple(drives), eds=eds, bus_where=tuple(wheres),
+                        force_where=tuple(force_wheres), axes_where=f"{sec.where('axes')}: {sec.key_path('axes')}")
 
 
 def network_settings(cfg: Any) -> NetworkSettings:

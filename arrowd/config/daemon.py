@@ -68,7 +68,7 @@ def parse_loop(sec: Section) -> LoopConfig:
     if not isinstance(cpus, list) or not all(isinstance(c, int) and c >= 0 for c in cpus):
         raise sec.error("cpus", f"expected a list of CPU numbers, got {cpus!r}")
     cfg = LoopConfig(
-        rate_hz=sec.float("rate_hz", 5000.0, above=0.0, maxval=20000.0),
+        rate_hz=sec.float("rate_hz", 5000.0, minval=100.0, maxval=20000.0),
         pacing=sec.str("pacing", "realtime", choices=("realtime", "lockstep")),
         spin_s=sec.float("spin_us", 80.0, minval=0.0) * 1e-6,
         priority=sec.int("priority", 80, minval=0, maxval=99),
@@ -76,12 +76,19 @@ def parse_loop(sec: Section) -> LoopConfig:
         lock_memory=sec.bool("lock_memory", True),
         idle_latency_us=sec.int("idle_latency_us", None, minval=0),
         soft_plant=sec.str("soft_plant", "none", choices=("none", "in_process")),
-        telemetry_rows=sec.int("telemetry_rows", 1 << 16, minval=1024),
+        telemetry_rows=sec.int("telemetry_rows", 1 << 16, minval=1024, maxval=1 << 24),
         status_every=sec.int("status_every", 25, minval=1),
         command_every=sec.int("command_every", 5, minval=1),
         feedback_timeout_s=sec.float("feedback_timeout_us", 50.0, above=0.0) * 1e-6,
         numba_cache_dir=sec.str("numba_cache_dir", None),
     )
+    # the supervisor hears of a request, and sees the status, only this often: a command must
+    # reach the cycle within 50 ms (estop, stop), the status within 100 ms
+    for key, every, limit_s in (("command_every", cfg.command_every, 0.05),
+                                ("status_every", cfg.status_every, 0.1)):
+        if every / cfg.rate_hz > limit_s:
+            raise sec.error(key, f"{every} cycles at {cfg.rate_hz:g} Hz are {every / cfg.rate_hz * 1e3:.4g} ms; "
+                                 f"at most {limit_s * 1e3:.0f} ms ({int(limit_s * cfg.rate_hz)} cycles)")
     sec.check_unused()
     return cfg
 
@@ -127,6 +134,14 @@ def parse_daemon(sec: Section) -> DaemonConfig:
         mode_int = int(mode, 8)
     except ValueError:
         raise sec.error("socket_mode", f"expected an octal mode such as '0660', got {mode!r}") from None
+    if not 0 <= mode_int <= 0o777 or mode.strip().startswith(("-", "+")):
+        raise sec.error("socket_mode", f"expected permission bits from '0000' to '0777', got {mode!r}")
+    if mode_int & 0o002:
+        raise sec.error("socket_mode", f"{mode!r} lets every user on the machine command the robot; "
+                                       "the socket may never be world-writable (e.g. '0660': owner and group)")
+    if not mode_int & 0o600 == 0o600:
+        raise sec.error("socket_mode", f"{mode!r} does not let the daemon's own user read and write it "
+                                       "(needs 0600 at least)")
     cfg = DaemonConfig(socket=sec.str("socket", "/run/arrowd/arrowd.sock"),
                        runs_dir=sec.str("runs_dir", "/var/lib/arrowd/runs"), socket_mode=mode_int)
     sec.check_unused()
