@@ -262,7 +262,8 @@ def cmd_simple(client, args) -> int:
         return _emit(args, result)
     if args.command == "estimates" and isinstance(result, dict):
         for k, v in result.items():
-            vals = " ".join(f"{x:.6g}" for x in v) if isinstance(v, list) else str(v)
+            vals = (" ".join(f"{x:.6g}" if isinstance(x, (int, float)) else str(x) for x in v)
+                    if isinstance(v, list) else str(v))
             print(f"{k:<12} {vals}")
         return EXIT_OK
     print(f"{args.command}: {_summary(result)}")

@@ -2,12 +2,12 @@
 
 Starts ``arrowd`` on ``config/sim.yaml`` (the built-in soft plant, lockstep over a virtual CAN bus)
 with its socket in a temporary directory, homes, runs the reference trajectory
-(``examples/reference.yaml``, 9.6 s) with extended L1 and then with L1, records both runs, prints
-their RMS_J, RMS_T and RMS_R (eqs. 25-28, computed as ``arrowctl report`` does) side by side with
-the improvement, writes PNG plots when matplotlib is there, and stops the daemon with SIGTERM.
+(``examples/reference.yaml``, 9.6 s) with extended L1, with extended L1 + friction and then with
+L1, records the runs, prints their RMS_J, RMS_T and RMS_R (eqs. 25-28, computed as ``arrowctl
+report`` does) side by side with the improvements over L1, writes PNG plots when matplotlib is there, and stops the daemon with SIGTERM.
 
 ``python -m arrowd.demo [--out DIR] [--config FILE] [--moves N]``; everything goes to DIR (default
-``runs/demo``): the two runs (``.npz``), ``plots/``, ``arrowd.log``.  Exit code 0 when all went well.
+``runs/demo``): the three runs (``.npz``), ``plots/``, ``arrowd.log``.  Exit code 0 when all went well.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ CONFIG = ROOT / "config" / "sim.yaml"
 REFERENCE = ROOT / "examples" / "reference.yaml"
 START_TIMEOUT_S = 120.0
 MOTION_TIMEOUT_S = 600.0
-RUNS = (("extended_l1", "extended L1"), ("l1", "L1"))
+RUNS = (("extended_l1", "extended L1"), ("extended_l1_friction", "extended L1 + friction"), ("l1", "L1"))
 SETTLE_S = 2.0          #: simulated seconds a controller holds X0 before its run
 
 
@@ -153,16 +153,20 @@ def evaluate(path: Path):
 
 
 def table(results: dict) -> str:
+    """RMS figures of L1, extended L1 (the paper's) and extended L1 with friction, each extended
+    controller's improvement over L1."""
     from arrowd.metrics import improvement_pct
 
-    ext, l1 = results["extended_l1"]["rms"], results["l1"]["rms"]
+    l1 = results["l1"]["rms"]
+    ext, fri = results["extended_l1"]["rms"], results["extended_l1_friction"]["rms"]
     rows = [("RMS_J (26)", "rms_j_mm", "mm", "{:.4f}"), ("RMS_T (27)", "rms_t_mm", "mm", "{:.4f}"),
             ("RMS_R (28)", "rms_r_deg", "deg", "{:.3e}")]
-    lines = [f"  {'':<16}{'L1':>12}{'extended L1':>14}{'improvement':>14}",
-             f"  {'-' * 56}"]
+    lines = [f"  {'':<16}{'L1':>12}{'extended L1':>14}{'improvement':>14}{'+ friction':>14}{'improvement':>14}",
+             f"  {'-' * 84}"]
     for label, key, unit, fmt in rows:
         lines.append(f"  {label + ' ' + unit:<16}{fmt.format(l1[key]):>12}{fmt.format(ext[key]):>14}"
-                     f"{improvement_pct(l1[key], ext[key]):>12.1f} %")
+                     f"{improvement_pct(l1[key], ext[key]):>12.1f} %{fmt.format(fri[key]):>14}"
+                     f"{improvement_pct(l1[key], fri[key]):>12.1f} %")
     return "\n".join(lines)
 
 
@@ -199,7 +203,7 @@ def write_plots(out: Path, results: dict) -> list[Path]:
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
-    fig.suptitle("Reference trajectory on the soft plant: L1 against extended L1")
+    fig.suptitle("Reference trajectory on the soft plant: L1 against the extended controllers")
     fig.tight_layout()
     path = out / "plots" / "comparison.png"
     fig.savefig(path, dpi=110)
@@ -231,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     socket_path = os.path.join(sockdir, "arrowd.sock")
     what = ("the reference trajectory" if Path(args.moves).resolve() == REFERENCE.resolve()
             else Path(args.moves).name)
-    print(f"arrowd demo: {what} ({args.moves}) with extended L1 and with L1")
+    print(f"arrowd demo: {what} ({args.moves}) with extended L1, extended L1 + friction and L1")
     print(f"  config {args.config}, socket {socket_path}, output {out}")
     proc = start_daemon(Path(args.config).absolute(), socket_path, out)
     client = None
@@ -284,12 +288,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Tracking on {what} ({results['l1']['rows']} cycles at "
               f"{1 / results['l1']['run'].meta['dt']:.0f} Hz, soft plant over CAN, arrowd.metrics):")
         print(table(results))
-        th = results["extended_l1"]["run"]["est"][-1]
-        true = results["extended_l1"]["model"].theta_true
         names = ("m_as", "m_ap", "m_p", "I_p")
-        print("  extended L1's Theta_hat at the end: "
-              + ", ".join(f"{n} {v:.3g} / {t:.3g}" for n, v, t in zip(names, th, true))
-              + " (estimate / model)")
+        for name, label in RUNS[:2]:
+            th = results[name]["run"]["est"][-1]
+            true = results[name]["model"].theta_true
+            friction = (f", viscous {th[4]:.3g} N s/m, Coulomb {th[5]:.3g} N"
+                        if name == "extended_l1_friction" else "")
+            print(f"  {label}'s Theta_hat at the end: "
+                  + ", ".join(f"{n} {v:.3g} / {t:.3g}" for n, v, t in zip(names, th, true))
+                  + " (estimate / model)" + friction)
         plots = write_plots(out, results)
         print()
         for name, _ in RUNS:

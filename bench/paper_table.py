@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The paper's comparison (Table 3) reproduced on the software plant, without CAN.
 
-PD, L1 and extended L1 run at 5 kHz on PAPER.md's reference trajectory against
+PD, L1, extended L1 and extended L1 with friction columns run at 5 kHz on PAPER.md's reference
+trajectory against
 ``sim_plant.dynamics.RobotPlant``; controller and plant are stepped in one loop with the cycle's
 transport delay of docs/CONVENTIONS.md (measure at t_k, compute, the drives apply the previous cycle's force over
 [t_k, t_k+1], the new one is kept for the next step).  The encoder offsets are taken as found by
@@ -9,7 +10,8 @@ homing (subtracted from the reading); velocity comes from the quantised position
 ``arrowd.control.VelocityEstimator``.
 
 Prints Table 3 (RMS_J, RMS_T, RMS_R of eqs. 25-28 and extended L1's improvement over L1), the row of
-Table 2's Xi, the final Theta_hat against the plant's true values, the RMS of the internal forces
+Table 2's Xi, the row of extended L1 + friction and its improvement, the final Theta_hat of both
+against the plant's true values, the RMS of the internal forces
 (I - R) Gamma with and without the projection of eq. 24, the cost of one plant step plus controller
 step, and simulated seconds per wall second.
 
@@ -37,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 from arrowd.config import load_config  # noqa: E402
 from arrowd.control import VelocityEstimator, make_controller  # noqa: E402
 from arrowd.metrics import improvement_pct, tracking_rms_paper_units  # noqa: E402
-from arrowd.model import THETA_NAMES, load_model  # noqa: E402
+from arrowd.model import FRICTION_NAMES, THETA_NAMES, load_model  # noqa: E402
 from arrowd.trajectory import plan_moves, reference_trajectory  # noqa: E402
 from sim_plant.dynamics import RobotPlant  # noqa: E402
 
@@ -59,7 +61,7 @@ def simulate(name: str, control_cfg, plant_cfg, model, traj, *, record_theta: bo
     Q = np.empty((N, n))
     F = np.empty((N, n))          # command sent (after projection and saturation)
     G = np.empty((N, n))          # the same before projection
-    TH = np.empty((N, 4)) if record_theta else None
+    TH = np.empty((N, ctrl.n_params)) if record_theta else None
     offsets = plant.encoder_offsets_m          # what homing finds
     q0 = plant.measured_positions() - offsets
     ctrl.reset(q0)
@@ -204,6 +206,7 @@ def main(argv=None) -> int:
     no_proj = replace(cc, projection=False)
     specs = [
         ("extended_l1", "extended_l1", cc, pc, True),
+        ("extended_l1_friction", "extended_l1_friction", cc, pc, True),
         ("table2", "extended_l1", replace(cc, xi=TABLE2_XI), pc, True),
         ("l1", "l1", cc, pc, False),
         ("pd", "pd", cc, pc, False),
@@ -228,13 +231,21 @@ def main(argv=None) -> int:
     theta_true = model.theta_true.copy()
     if args.payload > 0:
         theta_true[2] += args.payload
+    imp_f = {m: improvement_pct(rows["l1"][f"{m}_{u}"], rows["extended_l1_friction"][f"{m}_{u}"])
+             for m, u in (("rms_j", "mm"), ("rms_t", "mm"), ("rms_r", "deg"))}
     th = res["extended_l1"]["estimates"]["Theta_hat"]
     th2 = res["table2"]["estimates"]["Theta_hat"]
+    thf = res["extended_l1_friction"]["estimates"]["Theta_hat"]
+    # the plant's friction, as the model's friction columns read it (one coefficient for every rail)
+    pc_true = pc
+    friction_true = np.array([pc_true.viscous_n_s_per_m if pc_true.viscous_enabled else 0.0,
+                              pc_true.coulomb_force_n if pc_true.coulomb_enabled else 0.0])
+    theta_true_f = np.concatenate([theta_true, friction_true])
     internal = {k: internal_rms_n(traj.R, res[k]["F"]) for k in res}
     internal_pre = {k: internal_rms_n(traj.R, res[k]["G"]) for k in res}
     sim_s = traj.duration_s
     step_us = float(np.median([r["step_us"] for r in res.values()]))
-    ctrl_us = {k: res[k]["ctrl_us"] for k in ("pd", "l1", "extended_l1")}
+    ctrl_us = {k: res[k]["ctrl_us"] for k in ("pd", "l1", "extended_l1", "extended_l1_friction")}
     sim_per_wall = sim_s / float(np.median([r["wall_s"] for r in res.values()]))
 
     xi = cc.xi
@@ -246,12 +257,14 @@ def main(argv=None) -> int:
     print(f"{'':34s} {'RMS_J (mm)':>11s} {'RMS_T (mm)':>11s} {'RMS_R (deg)':>12s}")
     labels = [("pd", "PD (A_m r of Table 2)"), ("l1", "L1 adaptive control"),
               ("extended_l1", f"extended L1, Xi = {np.array2string(xi, separator=', ')}"),
-              ("table2", "extended L1, Table 2 Xi")]
+              ("table2", "extended L1, Table 2 Xi"),
+              ("extended_l1_friction", "extended L1 + friction columns")]
     for k, lab in labels:
         r = rows[k]
         print(f"{lab:34s} {r['rms_j_mm']:11.4f} {r['rms_t_mm']:11.4f} {r['rms_r_deg']:12.2e}")
     print(f"{'improvement (tuned Xi)':34s} {imp['rms_j']:10.1f}% {imp['rms_t']:10.1f}% {imp['rms_r']:11.1f}%")
     print(f"{'improvement (Table 2 Xi)':34s} {imp2['rms_j']:10.1f}% {imp2['rms_t']:10.1f}% {imp2['rms_r']:11.1f}%")
+    print(f"{'improvement (+ friction)':34s} {imp_f['rms_j']:10.1f}% {imp_f['rms_t']:10.1f}% {imp_f['rms_r']:11.1f}%")
     for k in ("l1", "extended_l1"):
         pj, pt, pr = PAPER[k]
         print(f"{'paper: ' + k:34s} {pj:11.4f} {pt:11.4f} {pr:12.2e}")
@@ -261,6 +274,13 @@ def main(argv=None) -> int:
     for j, nm in enumerate(THETA_NAMES):
         print(f"{nm:8s} {theta_true[j]:8.4f} {th[j]:10.4f} {th[j] / theta_true[j]:7.3f} "
               f"{th2[j]:11.4f} {th2[j] / theta_true[j]:7.3f}")
+    print()
+    xif = cc.friction.xi
+    print(f"extended L1 + friction, Xi = {np.array2string(xif, separator=', ')}, Coulomb smoothing "
+          f"{cc.friction.smoothing_m_s * 1e3:g} mm/s:")
+    print(f"{'Theta':18s} {'true':>8s} {'estimate':>10s} {'ratio':>7s}")
+    for j, nm in enumerate(THETA_NAMES + FRICTION_NAMES):
+        print(f"{nm:18s} {theta_true_f[j]:8.4f} {thf[j]:10.4f} {thf[j] / theta_true_f[j]:7.3f}")
     print()
     print("internal forces RMS ||(I - R) Gamma|| (N): command sent / before the projection")
     for k, lab in (("l1", "L1, projection on"), ("l1_noproj", "L1, projection off"),
@@ -293,8 +313,12 @@ def main(argv=None) -> int:
             print("plots: matplotlib is not installed (pip install arrowd[plot])")
     if args.json:
         data = {
-            "controllers": {k: rows[k] for k in ("pd", "l1", "extended_l1")},
+            "controllers": {k: rows[k] for k in ("pd", "l1", "extended_l1", "extended_l1_friction")},
             "improvement_pct": imp,
+            "improvement_pct_friction": imp_f,
+            "theta_hat_friction": dict(zip(THETA_NAMES + FRICTION_NAMES, map(float, thf))),
+            "theta_true_friction": dict(zip(THETA_NAMES + FRICTION_NAMES, map(float, theta_true_f))),
+            "xi_friction": list(map(float, xif)),
             "theta_hat": dict(zip(THETA_NAMES, map(float, th))),
             "theta_true": dict(zip(THETA_NAMES, map(float, theta_true))),
             "sim_seconds_per_wall_second": sim_per_wall,

@@ -39,7 +39,7 @@ control:
   # One controller output unit is output_unit_n newtons (PAPER.md "Units of the gains": an inference,
   # not a statement of the paper; with 10 N the Table 2 gains reproduce the paper's L1 row).
   output_unit_n: 10.0
-  controller: extended_l1             # pd | l1 | extended_l1
+  controller: extended_l1             # pd | l1 | extended_l1 | extended_l1_friction
   force_limit_n: 600.0                # saturation per drive after the projection (eq. 24)
   projection: true                    # eq. 24: remove internal forces
   velocity_cutoff_hz: 1000.0          # qdot = low-passed difference of the quantised positions
@@ -62,6 +62,14 @@ control:
     filter_method: zoh                # C(s) discretisation: zoh (exact for held inputs) | tustin
   extended_l1:
     xi: [60.0, 100.0, 25.0, 60.0]     # tuned on the plant (README); Table 2 prints diag(1, 1, 1, 0.005)
+  extended_l1_friction:               # beyond the paper: eq. 19's regressor + viscous and Coulomb columns
+    xi: [50.0, 100.0, 25.0, 60.0, 3000.0, 100.0]  # m_as, m_ap, m_p, I_p, viscous, Coulomb (output units;
+                                                  # from bench/tune_xi.py, README)
+    smoothing_m_s: 1.0e-3             # the Coulomb column is tanh(qdot_d / smoothing_m_s)
+  estimate_bounds:                    # Theta_hat of both extended controllers, kept inside by projection
+    mass_factor: 3.0                  # masses and inertia in [0, 3 x the model's value]
+    viscous_max_n_s_per_m: 100.0      # viscous friction in [0, 100] N s/m
+    coulomb_max_n: 25.0               # Coulomb friction in [0, 25] N
 
 plant:                                # the software plant (sim_plant.dynamics); every key optional
   # defaults: PAPER.md "What the software plant must add"; each effect can be switched off

@@ -185,7 +185,8 @@ def test_absurd_loop_settings(text, loop, key, words):
 
 
 def test_estimate_bounds_and_friction_gains_are_checked(text):
-    refuse(text.replace("control:\n", "control:\n  estimate_bounds: {mass_factor: 0.5}\n", 1),
+    refuse(text.replace("mass_factor: 3.0", "mass_factor: 0.5"),
            "control.estimate_bounds.mass_factor", "above 1.0")
-    refuse(text.replace("control:\n", "control:\n  extended_l1_friction: {xi: [1, 2, 3]}\n", 1),
+    refuse(text.replace("xi: [50.0, 100.0, 25.0, 60.0, 3000.0, 100.0]", "xi: [1, 2, 3]"),
            "control.extended_l1_friction.xi")
+    refuse(text.replace("coulomb_max_n: 25.0", "coulomb_max_n: -1"), "control.estimate_bounds.coulomb_max_n")

@@ -159,7 +159,8 @@ def test_make_controller_table_and_output_parts(ccfg, compiled):
     assert np.allclose(out.force_n, out.feedback_n)
     assert out is c.step(q, np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), Y, R)   # reused
     est = c.estimates()
-    assert set(est) == {"theta_hat", "sigma_hat", "Theta_hat"}
+    assert set(est) == {"theta_hat", "sigma_hat", "Theta_hat", "Theta_names"}
+    assert est["Theta_names"] == ["m_as", "m_ap", "m_p", "I_p"]
     # Theta_hat_dot = -Xi Y^T r: r < 0 here, so each estimate with a positive regressor column rises
     assert np.all(est["Theta_hat"] > 0)
     # r > 0 would push them below 0: the masses' lower bound holds them there

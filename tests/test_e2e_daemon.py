@@ -678,6 +678,32 @@ def test_run_yaml_recorded_npz_with_l1_and_estimates(homed, tmp_path):
     assert len(est["Theta_hat"]) == 4 and all(math.isfinite(v) for v in est["Theta_hat"])
 
 
+def test_friction_controller_through_arrowctl(homed, tmp_path):
+    """extended_l1_friction as a user selects it: arrowctl controller, a recorded run, its six
+    estimates in SI from get_estimates, the telemetry and arrowctl report."""
+    go_home_pose(homed)
+    p = ctl(homed, "controller", "extended_l1_friction")
+    assert p.returncode == 0 and p.stdout.strip() == "controller: extended_l1_friction", p.stderr
+    assert status(homed)["controller"] == "extended_l1_friction"
+    f = write(tmp_path / "short.yaml", SHORT_YAML)
+    out = tmp_path / "runs" / "friction.npz"
+    p, res = ctl_json(homed, "run", f, "--record", out)
+    assert p.returncode == 0, p.stderr
+    run = _check_recording(out, res["result"]["samples"], "extended_l1_friction")
+    est = rpc(homed, "get_estimates")
+    assert est["Theta_names"] == ["m_as", "m_ap", "m_p", "I_p", "viscous_n_s_per_m", "coulomb_n"]
+    assert len(est["Theta_hat"]) == 6 and all(0.0 <= v for v in est["Theta_hat"])
+    assert est["Theta_hat"][4] > 0.0 and est["Theta_hat"][5] > 0.0       # the friction adapted
+    assert run["est"][-1] == pytest.approx(est["Theta_hat"], rel=0.05)    # telemetry: the same, in SI
+    p = ctl(homed, "report", out)
+    assert p.returncode == 0 and "controller extended_l1_friction" in p.stdout
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("estimates"))
+    assert " N s/m" in line and "coulomb" in line and "m_p" in line
+    p = ctl(homed, "estimates")
+    assert p.returncode == 0 and "viscous_n_s_per_m" in p.stdout, p.stderr
+    assert ctl(homed, "controller", "extended_l1").returncode == 0
+
+
 def test_record_start_stop_mat(homed, tmp_path):
     out = tmp_path / "idle.mat"
     p = ctl(homed, "record", "start", out)

@@ -45,7 +45,7 @@ def test_demo_runs_both_controllers_and_stops_the_daemon(demo):
     assert re.search(r"stopping arrowd\s+exit code 0", text)
     # 0.25 s move, 0.25 s rest, 0.25 s move, 0.1 s rest at 5 kHz: every cycle recorded, none dropped
     samples = round(0.85 / 2e-4) + 1
-    for label in ("extended L1", "L1"):
+    for label in ("extended L1", "extended L1 \\+ friction", "L1"):
         assert re.search(rf"run, {label}\s+{samples} rows of {samples} samples, 0 dropped", text), text
     # the daemon is gone: its socket (and the temporary directory holding it) removed
     sock = re.search(r"socket (\S+), output", text).group(1)
@@ -61,27 +61,31 @@ def test_demo_table_is_arrowd_metrics_of_the_recorded_runs(demo):
 
     p, out = demo
     rms = {}
-    for name in ("extended_l1", "l1"):
+    for name in ("extended_l1", "extended_l1_friction", "l1"):
         run = load_run(out / f"{name}.npz")
         assert run.meta["controller"] == name and run.meta["dropped_rows"] == 0
         assert np.all(np.diff(run["cycle"]) == 1)
         rms[name] = tracking_rms_paper_units(load_model(run.meta["config"]), run["xd"], run["qd"], run["q"])
     rows = {m.group(1): m.groups()[1:] for m in
-            re.finditer(r"^\s+(RMS_[JTR]) \(\d\d\) (?:mm|deg)\s+(\S+)\s+(\S+)\s+(-?[\d.]+) %$", p.stdout, re.M)}
+            re.finditer(r"^\s+(RMS_[JTR]) \(\d\d\) (?:mm|deg)\s+(\S+)\s+(\S+)\s+(-?[\d.]+) %"
+                        r"\s+(\S+)\s+(-?[\d.]+) %$", p.stdout, re.M)}
     assert set(rows) == {"RMS_J", "RMS_T", "RMS_R"}, p.stdout
     for key, col, fmt in (("RMS_J", "rms_j_mm", "{:.4f}"), ("RMS_T", "rms_t_mm", "{:.4f}"),
                           ("RMS_R", "rms_r_deg", "{:.3e}")):
-        l1, ext, imp = rows[key]
+        l1, ext, imp, fri, imp_f = rows[key]
         assert l1 == fmt.format(rms["l1"][col]) and ext == fmt.format(rms["extended_l1"][col])
         assert imp == f"{improvement_pct(rms['l1'][col], rms['extended_l1'][col]):.1f}"
-        assert 0 < rms["l1"][col] and 0 < rms["extended_l1"][col]
+        assert fri == fmt.format(rms["extended_l1_friction"][col])
+        assert imp_f == f"{improvement_pct(rms['l1'][col], rms['extended_l1_friction'][col]):.1f}"
+        assert 0 < rms["l1"][col] and 0 < rms["extended_l1"][col] and 0 < rms["extended_l1_friction"][col]
+    assert "extended L1 + friction's Theta_hat at the end: m_as" in p.stdout
 
 
 def test_demo_plots(demo):
     pytest.importorskip("matplotlib")
     p, out = demo
     pngs = [out / "plots" / "comparison.png"] + [
-        out / "plots" / n / f for n in ("extended_l1", "l1")
+        out / "plots" / n / f for n in ("extended_l1", "extended_l1_friction", "l1")
         for f in ("joint_errors.png", "cartesian_errors.png", "forces.png", "estimates.png")]
     for png in pngs:
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png

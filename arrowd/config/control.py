@@ -10,6 +10,8 @@ from arrowd.config.reader import Section
 from arrowd.states import CONTROLLER_NAMES as CONTROLLERS
 
 RT_NORMS = ("current", "running_max", "window")
+#: extended_l1_friction's Xi when the config gives none (bench/tune_xi.py on the reference run)
+FRICTION_XI = (50.0, 100.0, 25.0, 60.0, 3000.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -106,8 +108,7 @@ def parse_control(sec: Section) -> ControlConfig:
     xi = e.vector("xi", 4, minval=0.0)
     e.check_unused()
     f = sec.section("extended_l1_friction", None)
-    friction = FrictionGains(xi=f.vector("xi", 6, minval=0.0) if f.has("xi")
-                             else np.concatenate([xi, [1000.0, 30.0]]),
+    friction = FrictionGains(xi=f.vector("xi", 6, minval=0.0) if f.has("xi") else np.array(FRICTION_XI),
                              smoothing_m_s=f.float("smoothing_m_s", 1e-3, above=0.0))
     f.check_unused()
     b = sec.section("estimate_bounds", None)

@@ -34,7 +34,7 @@ import numpy as np
 
 from arrowd.control.filters import Biquad, lowpass2_coefficients
 from arrowd.control.projection import smooth_projection
-from arrowd.model.base import friction_columns
+from arrowd.model.base import FRICTION_NAMES, THETA_NAMES, friction_columns
 from arrowd.states import CONTROLLER_NAMES
 
 
@@ -320,6 +320,7 @@ class ExtendedL1Controller(L1Controller):
     name = "extended_l1"
     #: Theta_hat = (m_as, m_ap, m_p, I_p): eq. 19's columns
     n_params = 4
+    theta_names = THETA_NAMES
 
     def __init__(self, cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
         super().__init__(cfg, dt, n_joints, compiled)
@@ -357,8 +358,11 @@ class ExtendedL1Controller(L1Controller):
             self._ipar[3] = int(self.frozen)
 
     def estimates(self) -> dict:
+        """L1's estimates (output units) and Theta_hat in SI (kg, kg m^2, then N s/m and N for the
+        friction pair) with the names of its components."""
         d = super().estimates()
         d["Theta_hat"] = self.Theta_hat_u * self.unit_n
+        d["Theta_names"] = list(self.theta_names)
         return d
 
     def estimates_into(self, theta_hat: np.ndarray, sigma_hat: np.ndarray, Theta_hat: np.ndarray) -> None:
@@ -403,6 +407,7 @@ class ExtendedL1FrictionController(ExtendedL1Controller):
 
     name = "extended_l1_friction"
     n_params = 6
+    theta_names = THETA_NAMES + FRICTION_NAMES
 
     def __init__(self, cfg, dt: float, n_joints: int = 6, compiled: bool | None = None):
         super().__init__(cfg, dt, n_joints, compiled)
