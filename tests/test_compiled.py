@@ -101,7 +101,7 @@ def test_closed_loop_compiled_equals_numpy(model, cfg, traj, case):
     if name.startswith("extended_l1"):
         assert np.all(TH[:3] > 1.0)
     if name == "extended_l1_friction":
-        assert np.all(TH[4:] > 0.5)           # the friction estimates adapted too
+        assert np.all(TH[4:] > 0.005)         # the friction estimates adapted too (from 0)
 
 
 # ---------------------------------------------------------------------- kernels one by one

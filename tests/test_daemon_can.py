@@ -93,8 +93,10 @@ def test_emcy_from_a_drive_is_a_fault_naming_drive_and_code(monkeypatch):
     from sim_plant.drives import SimDrive
 
     monkeypatch.setattr(SimDrive, "OVERCURRENT_TIME_S", 0.002)
-    # drives that saturate at 150 N (the controller's own limit is 600 N) and a heavy payload
-    cyc, hw, plant = enabled_can_cycle("drives:\n  defaults:\n    max_force_n: 150.0\n")
+    # drives that saturate at 150 N (the controller's limit with them: a drive's max_force_n below
+    # control.force_limit_n is refused at load) and a heavy payload
+    cyc, hw, plant = enabled_can_cycle("drives:\n  defaults:\n    max_force_n: 150.0\n"
+                                       "control:\n  force_limit_n: 150.0\n")
     try:
         plant.add_payload(15.0)           # drive 2 needs ~180 N to hold: it saturates
         run_until(cyc, lambda c: c.state == "fault", 500)
