@@ -505,7 +505,8 @@ class Supervisor:
             elif name == "moves" and isinstance(raw, list):
                 why = size_refusal(self.cfg.safety, samples=len(raw), what="moves")
                 if why is None:
-                    total = sum(float(m.get("duration", 0.0)) + float(m.get("rest") or 0.25)
+                    total = sum(float(m.get("duration", 0.0))
+                                + float(0.25 if m.get("rest") is None else m["rest"])
                                 for m in raw if isinstance(m, dict))
                     why = size_refusal(self.cfg.safety, duration_s=total)
         except (TypeError, ValueError):
