@@ -403,16 +403,23 @@ class Supervisor:
     def _measured_pose(self, snap: dict) -> list | None:
         """Forward kinematics of the measured joints (the status block's q), from the desired pose
         as the first guess; None before homing (q is then relative to unknown offsets) or when
-        the measured joints fit no pose.  Computed here, per status request, not in the cycle."""
+        the measured joints fit no pose.  Computed here, per status request, not in the cycle
+        (about 1 ms; kept for as long as q does not change)."""
         from arrowd.errors import KinematicsError
 
         if not snap["homed"]:
             return None
+        key = tuple(snap["q"])
+        cached = getattr(self, "_fk_cache", None)
+        if cached is not None and cached[0] == key:    # at rest the encoders do not change: no work
+            return cached[1]
         try:
             X = self.model.forward_kinematics(np.asarray(snap["q"]), guess=np.asarray(snap["pose"]))
         except KinematicsError:
-            return None
-        return X.tolist() if np.all(np.isfinite(X)) else None
+            X = None
+        pose = X.tolist() if X is not None and np.all(np.isfinite(X)) else None
+        self._fk_cache = (key, pose)
+        return pose
 
     def _wait_done(self, busy: str, timeout: float) -> dict:
         state = self._wait_state(lambda st: st != busy, timeout)
