@@ -58,8 +58,9 @@ class StartReport:
 class TrajectoryStreamer:
     """Prepare ``plan`` for the cycle in blocks.
 
-    :param check: the run's limit check of one block (:func:`arrowd.planner.check_limits` bound to
-        the model and config); raises :class:`TrajectoryError`
+    :param check: ``check(block, first_sample, hold_before, hold_after)``: the run's limit check of
+        one block (:func:`arrowd.planner.check_limits` bound to the model and config); raises
+        :class:`TrajectoryError`
     :param block_samples, slots: the ring's shape (:class:`arrowd.config.trajectory.TrajectoryConfig`)
     :param compiled: the per-sample terms by the model's compiled kernel (see :func:`warm_up`)
     """
@@ -85,10 +86,19 @@ class TrajectoryStreamer:
         self.done = threading.Event()
 
     def _block(self, b: int):
+        """Block b, prepared and checked.  After block 0 the block is prepared from one sample
+        earlier, so the check of the reference as the cycle samples it (differences with both
+        neighbours) covers the sample the block shares with its predecessor; that extra row is not
+        part of the block."""
         _, k0, k1 = self.blocks[b]
-        blk = joint_block(self.model, self.plan, k0, k1, compiled=self.compiled)
-        self.check(blk, k0)
-        return blk
+        last = k1 >= self.plan.n_samples
+        if b == 0:
+            blk = joint_block(self.model, self.plan, k0, k1, compiled=self.compiled)
+            self.check(blk, k0, True, last)
+            return blk
+        ext = joint_block(self.model, self.plan, k0 - 1, k1, compiled=self.compiled)
+        self.check(ext, k0 - 1, False, last)
+        return ext.rows(1, len(ext))
 
     def prepare(self) -> StartReport:
         """Check before the start (see the module), fill the ring's first slots.

@@ -68,7 +68,7 @@ class Supervisor:
         from arrowd.uploads import Uploads
 
         #: sampled trajectories sent in pieces (arrowd.uploads)
-        self.uploads = Uploads(max_samples=self.cfg.trajectory.max_upload_samples)
+        self.uploads = Uploads(max_samples=self.cfg.safety.max_samples)
         self.server: Server | None = None
         self.lock = CellLock(self.socket_path)
         self.writer = None
@@ -307,10 +307,11 @@ class Supervisor:
                 log.exception("abort_homing")
 
     # ------------------------------------------------------------------ trajectories in blocks
-    def _check_block(self, block, first_sample: int) -> None:
+    def _check_block(self, block, first_sample: int, hold_before: bool, hold_after: bool) -> None:
         from arrowd.planner import check_limits
 
-        check_limits(self.model, block, self.cfg.safety, self.cfg.control.force_limit_n, first_sample)
+        check_limits(self.model, block, self.cfg.safety, self.cfg.control.force_limit_n, first_sample,
+                     hold_before=hold_before, hold_after=hold_after)
 
     def _prepare_stream(self, plan):
         """A streamer for ``plan`` with its start check done (:mod:`arrowd.streaming`).
@@ -487,6 +488,7 @@ class Supervisor:
             "homed": bool(snap["homed"]),
             "controller": snap["controller_name"],
             "pose": snap["pose"],
+            "pose_measured": self._measured_pose(snap),
             "q": snap["q"],
             "force_n": snap["force"],
             "fault": self.fault,
@@ -499,6 +501,27 @@ class Supervisor:
                       "pacing": self.cfg.loop.pacing},
             "telemetry_dropped_rows": int(self.ring.lost) if hasattr(self.ring, "lost") else 0,
         }
+
+    def _measured_pose(self, snap: dict) -> list | None:
+        """Forward kinematics of the measured joints (the status block's q), from the desired pose
+        as the first guess; None before homing (q is then relative to unknown offsets) or when
+        the measured joints fit no pose.  Computed here, per status request, not in the cycle
+        (about 1 ms; kept for as long as q does not change)."""
+        from arrowd.errors import KinematicsError
+
+        if not snap["homed"]:
+            return None
+        key = tuple(snap["q"])
+        cached = getattr(self, "_fk_cache", None)
+        if cached is not None and cached[0] == key:    # at rest the encoders do not change: no work
+            return cached[1]
+        try:
+            X = self.model.forward_kinematics(np.asarray(snap["q"]), guess=np.asarray(snap["pose"]))
+        except KinematicsError:
+            X = None
+        pose = X.tolist() if X is not None and np.all(np.isfinite(X)) else None
+        self._fk_cache = (key, pose)
+        return pose
 
     def _wait_done(self, busy: str, timeout: float) -> dict:
         state = self._wait_state(lambda st: st != busy, timeout)
@@ -566,12 +589,15 @@ class Supervisor:
         return result
 
     def rpc_move_to(self, req) -> dict:
-        from arrowd.planner import move_to_plan
+        from arrowd.planner import move_to_plan, size_refusal
 
         pose = req.pose("pose")
         duration = req.float("duration", 2.0, above=0.0)
         wait = req.bool("wait", False)
         record = req.str("record", None)
+        why = size_refusal(self.cfg.safety, duration_s=duration)
+        if why is not None:              # before planning: preparation grows with the duration
+            raise InvalidParams(f"parameter 'duration': {why}", "duration")
         self._check_can_move()
         violations = self.model.pose_violations(np.asarray(pose, dtype=float))
         if violations:                  # name the target, not a sample of the planned move
@@ -610,6 +636,7 @@ class Supervisor:
         record = req.str("record", None)
         approach = req.bool("approach", False)
         wait = req.bool("wait", False)
+        self._check_size(req, "moves" if has_m else "samples")
         self._check_can_move()
         start = self._current_pose()
         try:
@@ -620,9 +647,11 @@ class Supervisor:
             else:
                 if has_u:
                     try:
-                        samples = trajfile.columns_to_samples(self.uploads.take(req.str("upload")), "upload")
+                        cols = self.uploads.take(req.str("upload"))
                     except UploadError as exc:
                         raise InvalidParams(str(exc), "upload") from exc
+                    self._check_size_of({"t": [float(cols["t"][0]), float(cols["t"][-1])]}, "upload")
+                    samples = trajfile.columns_to_samples(cols, "upload")
                 else:
                     samples = trajfile.params_to_samples(req.raw("samples"))
                 trajfile.check_reachable(samples, self.model)  # names the given sample
@@ -633,6 +662,33 @@ class Supervisor:
             data = {k: getattr(exc, k) for k in ("index", "limit") if getattr(exc, k, None) is not None}
             raise TrajectoryRefused(str(exc), data=data or None) from exc
         return self._submit_plan(plan, record, wait, {"method": "run"})
+
+    def _check_size(self, req, name: str) -> None:
+        """Refuse (-32602 naming ``name``) a ``run`` whose given samples or planned duration exceed
+        ``safety.max_samples`` / ``max_trajectory_s``, before anything is built from it."""
+        self._check_size_of(req.raw(name), name)
+
+    def _check_size_of(self, raw, name: str) -> None:
+        from arrowd.planner import size_refusal
+
+        why = None
+        try:
+            if name in ("samples", "upload") and isinstance(raw, dict) and isinstance(raw.get("t"), list):
+                t = raw["t"]
+                why = size_refusal(self.cfg.safety, samples=len(t))
+                if why is None and len(t) >= 2 and all(isinstance(v, (int, float)) for v in (t[0], t[-1])):
+                    why = size_refusal(self.cfg.safety, duration_s=float(t[-1]) - float(t[0]))
+            elif name == "moves" and isinstance(raw, list):
+                why = size_refusal(self.cfg.safety, samples=len(raw), what="moves")
+                if why is None:
+                    total = sum(float(m.get("duration", 0.0))
+                                + float(0.25 if m.get("rest") is None else m["rest"])
+                                for m in raw if isinstance(m, dict))
+                    why = size_refusal(self.cfg.safety, duration_s=total)
+        except (TypeError, ValueError):
+            return                       # malformed: the full check names what is wrong
+        if why is not None:
+            raise InvalidParams(f"parameter {name!r}: {why}", name)
 
     def rpc_reset(self, req) -> dict:
         if self._process is None or not self._process.is_alive():

@@ -103,8 +103,9 @@ def run_case(path: str) -> dict:
     tc = cfg.trajectory
     X0 = np.array(model.home_pose)
 
-    def check(blk, k0):
-        check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0)
+    def check(blk, k0, before, after):
+        check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0, hold_before=before,
+                     hold_after=after)
 
     def streamer(plan, budget):
         return TrajectoryStreamer(model, plan, check, block_samples=tc.block_samples(dt), slots=tc.slots,

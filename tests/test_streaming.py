@@ -130,7 +130,8 @@ def test_entering_a_block_whose_successor_is_missing_is_late(setup):
 
 
 def limits(model, cfg):
-    return lambda blk, k0: check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0)
+    return lambda blk, k0, before, after: check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0,
+                                                       hold_before=before, hold_after=after)
 
 
 class SteppedClock:

@@ -62,6 +62,10 @@ class DrivesConfig:
     drives: tuple[DriveSettings, ...]
     eds: str | None
     bus_where: tuple[str, ...]       #: "file:line: drives.axes[i].bus" per drive, for later errors
+    #: "file:line: <key path>" where each drive's max_force_n was set (axis, defaults, or the axis
+    #: itself when the drivers' default applies), for the checks against control.force_limit_n
+    force_where: tuple[str, ...] = ()
+    axes_where: str = ""             #: "file:line: drives.axes"
 
 
 def parse_buses(sec: Section) -> BusesConfig:
@@ -182,7 +186,8 @@ def parse_drives(sec: Section) -> DrivesConfig:
         d = sec.section("defaults")
         defaults = _drive_fields(d, {})
         d.check_unused()
-    drives, wheres, dcf_wheres = [], [], []
+    drives, wheres, dcf_wheres, force_wheres = [], [], [], []
+    names: dict[str, int] = {}
     for k, axis in enumerate(sec.sections("axes", min_len=1)):
         fields = _drive_fields(axis, defaults)
         fields.update(name=axis.str("name", f"q{k + 1}"),
@@ -190,6 +195,17 @@ def parse_drives(sec: Section) -> DrivesConfig:
                       bus=axis.str("bus"))
         dcf_wheres.append(fields.pop("_dcf_where", None))
         axis.check_unused()
+        if fields["name"] in names:
+            raise axis.error("name", f"axis name {fields['name']!r} is already used by "
+                                     f"drives.axes[{names[fields['name']]}] (each axis needs its own)")
+        names[fields["name"]] = k
+        if axis.has("max_force_n"):
+            force_wheres.append(f"{axis.where('max_force_n')}: {axis.key_path('max_force_n')}")
+        elif "max_force_n" in defaults:
+            force_wheres.append(f"{d.where('max_force_n')}: {d.key_path('max_force_n')}")
+        else:
+            force_wheres.append(f"{axis.where()}: {axis.key_path('max_force_n')} (default "
+                                f"{DriveSettings.max_force_n} N)")
         try:
             drives.append(DriveSettings(**fields))
         except ValueError as exc:
@@ -198,7 +214,8 @@ def parse_drives(sec: Section) -> DrivesConfig:
     eds = shipped_or_local(sec, "eds", "EDS") if sec.has("eds") else str(shipped.path(DEFAULT_EDS_NAME))
     sec.check_unused()
     _check_parameter_files(drives, dcf_wheres, eds)
-    return DrivesConfig(drives=tuple(drives), eds=eds, bus_where=tuple(wheres))
+    return DrivesConfig(drives=tuple(drives), eds=eds, bus_where=tuple(wheres),
+                        force_where=tuple(force_wheres), axes_where=f"{sec.where('axes')}: {sec.key_path('axes')}")
 
 
 def _check_parameter_files(drives: list[DriveSettings], wheres: list[str | None], eds: str) -> None:

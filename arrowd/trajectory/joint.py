@@ -49,9 +49,13 @@ class JointTrajectory:
 
     def head(self, n: int) -> "JointTrajectory":
         """The first ``n`` samples (views)."""
+        return self.rows(0, n)
+
+    def rows(self, a: int, b: int) -> "JointTrajectory":
+        """Samples ``a .. b - 1`` (views)."""
         from dataclasses import fields
 
-        return JointTrajectory(self.dt, *(getattr(self, f.name)[:n] for f in fields(self)[1:]))
+        return JointTrajectory(self.dt, *(getattr(self, f.name)[a:b] for f in fields(self)[1:]))
 
     @property
     def duration_s(self) -> float:
