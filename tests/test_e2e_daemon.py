@@ -513,14 +513,13 @@ def test_motion_faster_than_the_cycle_or_too_long_is_refused(homed):
     assert err.code == -32002 and "as the cycle samples it" in err.message, err.message
     err = rpc_error(homed, "move_to", {"pose": [0.01, 0.0, -0.3, 0.0], "duration": 1e5})
     assert err.code == -32602 and err.data == {"param": "duration"}, err.message
-    assert "safety.max_trajectory_s = 60 s" in err.message
-    # two samples 100 s apart: a 500001-sample trajectory, refused before it is interpolated
-    # (safety.max_samples, 100000 given samples, is past the server's 1 MiB line limit here)
-    long = {"t": [0.0, 100.0], "x": [0.0, 0.001], "y": [0.0] * 2, "z": [-0.3] * 2, "theta": [0.0] * 2}
+    assert "safety.max_trajectory_s = 3600 s" in err.message
+    # two samples 4000 s apart: refused before anything is interpolated
+    long = {"t": [0.0, 4000.0], "x": [0.0, 0.001], "y": [0.0] * 2, "z": [-0.3] * 2, "theta": [0.0] * 2}
     err = rpc_error(homed, "run", {"samples": long})
     assert err.code == -32602 and err.data == {"param": "samples"}, err.message
-    assert "would last 100 s, above safety.max_trajectory_s = 60 s" in err.message
-    err = rpc_error(homed, "run", {"moves": [{"to": X0, "duration": 50.0}, {"to": X0, "duration": 50.0}]})
+    assert "would last 4000 s, above safety.max_trajectory_s = 3600 s" in err.message
+    err = rpc_error(homed, "run", {"moves": [{"to": X0, "duration": 1800.0}, {"to": X0, "duration": 1800.0}]})
     assert err.code == -32602 and err.data == {"param": "moves"}, err.message
     assert assert_serving(homed, "ready")["pose"] == pytest.approx(X0, abs=2e-5)
 

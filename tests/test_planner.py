@@ -111,6 +111,7 @@ def test_sizes_are_bounded_before_planning(cfg):
     from arrowd.planner import size_refusal
 
     assert size_refusal(cfg.safety, duration_s=9.6, samples=1000) is None
-    assert "above safety.max_trajectory_s = 60 s" in size_refusal(cfg.safety, duration_s=100.0)
+    assert size_refusal(cfg.safety, duration_s=3600.0) is None
+    assert "above safety.max_trajectory_s = 3600 s" in size_refusal(cfg.safety, duration_s=3600.5)
     assert "above safety.max_trajectory_s" in size_refusal(cfg.safety, duration_s=float("nan"))
-    assert size_refusal(cfg.safety, samples=100001) == "100001 samples, above safety.max_samples = 100000"
+    assert size_refusal(cfg.safety, samples=1000001) == "1000001 samples, above safety.max_samples = 1000000"
