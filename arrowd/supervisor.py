@@ -636,7 +636,8 @@ class Supervisor:
         record = req.str("record", None)
         approach = req.bool("approach", False)
         wait = req.bool("wait", False)
-        self._check_size(req, "moves" if has_m else "samples")
+        if not has_u:                    # an upload's size was bounded as it came
+            self._check_size(req, "moves" if has_m else "samples")
         self._check_can_move()
         start = self._current_pose()
         try:
