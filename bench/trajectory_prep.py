@@ -15,8 +15,9 @@ resident memory is then the case's own), with the daemon's own code (``config/si
   every block of the trajectory through the ring (a consumer that takes each block as soon as it
   is written, so the producer runs flat out), then the whole check.
 
-- with ``--daemon``: the same moves through a real ``arrowd`` on the soft plant (``config/sim.yaml``,
-  homed first): ``start_s`` from the ``run`` request to its reply (the robot is moving then), and
+- with ``--daemon``: the same files through a real ``arrowd`` on the soft plant (``config/sim.yaml``,
+  homed first; sample files uploaded in chunks as arrowctl does, ``upload_s``, then run with an
+  approach): ``start_s`` from the ``run`` request to its reply (the robot is moving then), and
   the peak resident memory of the supervisor and the cycle process (``VmHWM``) after a few seconds
   of the motion, as ``daemon_peak_mb`` (sum of both; the libraries both map, numpy, scipy, numba and
   LLVM, count twice there), and ``daemon_pss_mb``: their proportional set size at that moment
@@ -179,6 +180,16 @@ def daemon_cases(paths: dict, motion_s: float = 3.0) -> dict:
                 for name, path in paths.items():
                     params = trajfile.to_run_params(trajfile.load_trajectory(path))
                     t0 = time.perf_counter()
+                    if "samples" in params:                  # as arrowctl sends a long file
+                        from arrowd.cli import UPLOAD_CHUNK_SAMPLES
+
+                        token = None
+                        for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+                            token = c.call("upload", {"samples": chunk} if token is None
+                                           else {"upload": token, "samples": chunk})["upload"]
+                        params.update(upload=token, approach=True)
+                    upload_s = time.perf_counter() - t0
+                    t0 = time.perf_counter()
                     reply = c.call("run", params)
                     start_s = time.perf_counter() - t0
                     t_end = time.monotonic() + motion_s
@@ -194,7 +205,8 @@ def daemon_cases(paths: dict, motion_s: float = 3.0) -> dict:
                     c.call("stop")
                     while c.call("status")["state"] not in ("ready", "fault"):
                         time.sleep(0.1)
-                    out[name] = {"start_s": round(start_s, 3), "prepare": reply.get("prepare"),
+                    out[name] = {"start_s": round(start_s, 3), "upload_s": round(upload_s, 3),
+                                 "prepare": reply.get("prepare"),
                                  "daemon_peak_mb": round(sum(mb.values()), 1), "daemon_pss_mb": round(pss, 1),
                                  "processes_mb": {k: round(v, 1) for k, v in mb.items()}}
         finally:
@@ -224,8 +236,7 @@ def main(argv=None) -> int:
                 res = json.loads(out.strip().splitlines()[-1])
                 res["file_mb"] = round(path.stat().st_size / 2 ** 20, 2)
                 cases[f"{kind}_{d:g}s"] = res
-                if kind == "moves":
-                    moves[f"{kind}_{d:g}s"] = path
+                moves[f"{kind}_{d:g}s"] = path
         daemon = daemon_cases(moves) if args.daemon else {}
     print("trajectory preparation (config/sim.yaml, 5 kHz; each case in a fresh process)")
     print(f"{'case':16s} {'samples':>9s} {'prepare_s':>9s} {'x RT':>6s} {'start_s':>8s} {'ahead':>6s} "
@@ -238,7 +249,8 @@ def main(argv=None) -> int:
               "3 s of motion, supervisor + cycle process)")
         for name, r in daemon.items():
             p = r["prepare"] or {}
-            print(f"{name:16s} start_s {r['start_s']:.3f}  checked ahead {p.get('checked_ahead')}  "
+            print(f"{name:16s} start_s {r['start_s']:.3f} (upload {r['upload_s']:.3f})  checked ahead "
+                  f"{p.get('checked_ahead')}  "
                   f"daemon_peak_mb {r['daemon_peak_mb']:.1f} {r['processes_mb']}, "
                   f"PSS of both now {r['daemon_pss_mb']:.1f}")
             cases[name]["daemon"] = r
