@@ -11,7 +11,7 @@ from arrowd.trajectory.plan import joint_block
 
 
 def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float, first_sample: int = 0, *,
-                 hold_before: bool = True, hold_after: bool = True) -> None:
+                 hold_before: bool = True, hold_after: bool = True, compiled: bool = False) -> None:
     """Raise TrajectoryError naming the first sample that exceeds a joint speed, acceleration or
     force limit (the force by the model's inverse dynamics with its configured masses).
 
@@ -24,6 +24,7 @@ def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
     A block of a longer trajectory (:mod:`arrowd.streaming`): ``first_sample`` is the index of its
     row 0 in the whole, ``hold_before``/``hold_after`` False where the trajectory goes on before
     or after it (the rows without both neighbours are then left to the neighbouring block).
+    ``compiled``: the sampled reference's regressor by the model's kernel (as the block's terms).
     """
     force = np.abs(np.einsum("kij,j->ki", traj.Y, model.theta_true))
     checks = [
@@ -33,7 +34,7 @@ def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
     ]
     for what, values, limit, unit in checks:
         _refuse_first_over(traj, what, values, limit, unit, "", first_sample)
-    v, a, Y = sampled_reference(model, traj, hold_before, hold_after)
+    v, a, Y = sampled_reference(model, traj, hold_before, hold_after, compiled)
     rate = f" in the reference as the cycle samples it at {1.0 / traj.dt:.0f} Hz"
     end_hint = " (the reference holds the last sample at rest: end the trajectory at rest)" if hold_after else ""
     start_hint = " (the reference starts from rest at the first sample: start it at rest)" if hold_before else ""
@@ -46,8 +47,8 @@ def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
         _refuse_first_over(traj, what, values, limit, unit, rate, first_sample, start_hint, end_hint)
 
 
-def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True,
-                      hold_after: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True, hold_after: bool = True,
+                      compiled: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """What the cycle commands, differentiated at its own rate: (joint speed (N, n), joint
     acceleration (N, n), regressor (N, n, 4)) of the sample sequence q[0], q[0], q[1], ..., q[N-1],
     q[N-1] (the hold before the first sample and after the last; without ``hold_before`` or
@@ -80,6 +81,10 @@ def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True,
     Xddot = np.array(traj.Xddot)
     Xdot[both] = (X[j + 1] - X[j - 1]) / (2.0 * dt)
     Xddot[both] = (X[j + 1] - 2.0 * X[j] + X[j - 1]) / (dt * dt)
+    if compiled and hasattr(model, "compiled_trajectory_terms"):
+        first, terms = model.compiled_trajectory_terms(traj.X, Xdot, Xddot, check_condition=False)
+        if first < 0:                   # (the poses passed the workspace check already)
+            return speed, accel, terms[4]
     return speed, accel, model.regressor(traj.X, Xdot, Xddot)
 
 

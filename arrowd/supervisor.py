@@ -311,7 +311,7 @@ class Supervisor:
         from arrowd.planner import check_limits
 
         check_limits(self.model, block, self.cfg.safety, self.cfg.control.force_limit_n, first_sample,
-                     hold_before=hold_before, hold_after=hold_after)
+                     hold_before=hold_before, hold_after=hold_after, compiled=self.cfg.control.compiled)
 
     def _prepare_stream(self, plan):
         """A streamer for ``plan`` with its start check done (:mod:`arrowd.streaming`).

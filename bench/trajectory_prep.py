@@ -106,7 +106,7 @@ def run_case(path: str) -> dict:
 
     def check(blk, k0, before, after):
         check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0, hold_before=before,
-                     hold_after=after)
+                     hold_after=after, compiled=cfg.control.compiled)
 
     def streamer(plan, budget):
         return TrajectoryStreamer(model, plan, check, block_samples=tc.block_samples(dt), slots=tc.slots,

@@ -400,3 +400,30 @@ def test_uploads_join_checked_chunks_within_their_bounds():
         up.take(b)
     with pytest.raises(trajfile.TrajectoryFileError, match=r"samples.x\[13\]: not a number"):
         trajfile.params_to_columns(dict(chunks[1], x=[0.0] * 5 + ["a"] + [0.0] * 2), first=8)
+
+
+def test_the_sampled_reference_check_is_the_same_compiled(setup):
+    from arrowd.planner import sampled_reference
+
+    cfg, model = setup
+    plan = reference_plan()
+    blk = joint_block(model, plan, 20000, 26000)
+    for before, after in ((True, True), (False, False), (False, True)):
+        a = sampled_reference(model, blk, before, after)
+        b = sampled_reference(model, blk, before, after, compiled=True)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        np.testing.assert_allclose(b[2], a[2], rtol=0, atol=1e-12 * np.max(np.abs(a[2])))
+
+
+def test_the_condition_by_jacobi_rotations_is_numpy_s():
+    from arrowd.model.kernels import symmetric_eigenvalue_range
+
+    rng = np.random.default_rng(2)
+    W = np.empty((4, 4))
+    for _ in range(200):
+        J = rng.normal(size=(6, 4)) * rng.uniform(0.01, 10.0, size=4)
+        A = J.T @ J
+        lo, hi = symmetric_eigenvalue_range(A, W)
+        ev = np.linalg.eigvalsh(A)
+        assert lo == pytest.approx(ev[0], rel=1e-10) and hi == pytest.approx(ev[-1], rel=1e-12)

@@ -18,12 +18,58 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
+def symmetric_eigenvalue_range(A, W):
+    """(smallest, largest) eigenvalue of the symmetric matrix A by cyclic Jacobi rotations (W: a
+    work matrix of A's shape); a 4x4 in a few sweeps, without a LAPACK call per sample."""
+    m = A.shape[0]
+    for a in range(m):
+        for b in range(m):
+            W[a, b] = A[a, b]
+    for _ in range(50):
+        off = 0.0
+        scale = 0.0
+        for a in range(m):
+            scale += W[a, a] * W[a, a]
+            for b in range(a + 1, m):
+                off += W[a, b] * W[a, b]
+        if off <= 1e-32 * scale:
+            break
+        for p in range(m - 1):
+            for q in range(p + 1, m):
+                apq = W[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (W[q, q] - W[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(m):
+                    wkp = W[k, p]
+                    wkq = W[k, q]
+                    W[k, p] = c * wkp - s * wkq
+                    W[k, q] = s * wkp + c * wkq
+                for k in range(m):
+                    wpk = W[p, k]
+                    wqk = W[q, k]
+                    W[p, k] = c * wpk - s * wqk
+                    W[q, k] = s * wpk + c * wqk
+    lo = W[0, 0]
+    hi = W[0, 0]
+    for a in range(1, m):
+        lo = min(lo, W[a, a])
+        hi = max(hi, W[a, a])
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
 def rail_arms_terms(X, Xd, Xdd, rail_y, rail_z, attach, length, branch, S, P, g,
                     box_low, box_high, max_cond, rail_lo, rail_hi, pairs, min_gap,
                     q, qdot, qddot, Jm, Y, R, Yg, Ya, bad):
     """Fill q, qdot, qddot (N, n), Jm, Y, Yg, Ya (N, n, 4), R (N, n, n); ``bad[k]`` = 1 where
-    sample k breaks a workspace limit (its other terms are then not computed).  Returns the first
-    bad sample, or -1."""
+    sample k breaks a workspace limit (its other terms are then not computed; ``max_cond`` 0 skips
+    the condition, the dearest of them).  Returns the first bad sample, or -1."""
     N = X.shape[0]
     n = attach.shape[0]
     w = np.empty((n, 4))
@@ -33,6 +79,7 @@ def rail_arms_terms(X, Xd, Xdd, rail_y, rail_z, attach, length, branch, S, P, g,
     L = np.zeros((4, 4))
     pinv = np.empty((n, 4))
     z = np.empty(4)
+    work = np.empty((4, 4))
     first = -1
     for k in range(N):
         bad[k] = 0
@@ -96,9 +143,10 @@ def rail_arms_terms(X, Xd, Xdd, rail_y, rail_z, attach, length, branch, S, P, g,
                 for i in range(n):
                     acc += Jm[k, i, a] * Jm[k, i, b]
                 JtJ[a, b] = acc
-        ev = np.linalg.eigvalsh(JtJ)
-        if not (ev[0] > 0.0 and math.sqrt(ev[3] / ev[0]) <= max_cond):
-            bad[k] = 1
+        if max_cond > 0.0:          # (0: the caller checked the workspace already)
+            lo_ev, hi_ev = symmetric_eigenvalue_range(JtJ, work)
+            if not (lo_ev > 0.0 and math.sqrt(hi_ev / lo_ev) <= max_cond):
+                bad[k] = 1
         if bad[k]:
             if first < 0:
                 first = k

@@ -130,10 +130,10 @@ class RailArmsModel(RobotModel):
                       + np.einsum("...k,...k->...", d, ddrb) * thd[..., 0])
         return wd / dx - w * (dd[..., 0, None] / dx ** 2)
 
-    def compiled_trajectory_terms(self, X, Xdot, Xddot):
+    def compiled_trajectory_terms(self, X, Xdot, Xddot, *, check_condition: bool = True):
         """:meth:`trajectory_terms` by the compiled kernel (:mod:`arrowd.model.kernels`), with the
         first sample that breaks a workspace limit (or -1): ``(first, terms)``, the terms of a bad
-        sample left undefined."""
+        sample left undefined; ``check_condition`` False skips cond(J_m) (poses checked before)."""
         from arrowd.model.kernels import rail_arms_terms
 
         X = np.ascontiguousarray(X, dtype=float)
@@ -148,7 +148,8 @@ class RailArmsModel(RobotModel):
         lo, hi = self.rail_travel
         first = rail_arms_terms(X, Xdot, Xddot, self.rail_y, self.rail_z, self.attach, self.length,
                                 self.branch, np.ascontiguousarray(S), np.ascontiguousarray(P),
-                                float(self.gravity), self.box_low, self.box_high, float(self.max_condition),
+                                float(self.gravity), self.box_low, self.box_high,
+                                float(self.max_condition) if check_condition else 0.0,
                                 float(lo), float(hi), self.neighbour_pairs, float(self.min_gap),
                                 q, qdot, qddot, Jm, Y, R, Yg, Ya, bad)
         return int(first), (q, qdot, qddot, Jm, Y, R, Yg, Ya)
