@@ -24,7 +24,7 @@ from arrowd import __version__
 from arrowd.states import CONTROLLER_NAMES
 
 DEFAULT_SOCKET = "/run/arrowd/arrowd.sock"
-DEFAULT_CONFIG = "config/arrow.yaml"
+DEFAULT_CONFIG = "arrow.yaml"        #: the shipped robot (config/arrow.yaml in the repository)
 #: daemon states during which a motion command is still in progress
 WAIT_STATES = ("homing", "running")
 POLL_S = 0.1
@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="RMS tracking errors of a recorded run (eqs. 25-28)")
     rp.add_argument("run_file", metavar="RUN_FILE")
     rp.add_argument("--config", metavar="FILE",
-                    help="robot configuration (default: the one the run names, else config/arrow.yaml)")
+                    help="robot configuration (default: the one the run names, else the shipped arrow.yaml)")
     rp.add_argument("--plot", metavar="DIR", help="write PNG plots here (needs matplotlib)")
     return p
 
@@ -116,10 +116,11 @@ def format_status(st: dict) -> str:
     lines.append(f"state       {state}" + ("" if homed is None else (" (homed)" if homed else " (not homed)")))
     if "controller" in st:
         lines.append(f"controller  {st['controller']}")
-    pose = st.get("pose")
-    if isinstance(pose, list) and len(pose) == 4 and all(isinstance(v, (int, float)) for v in pose):
-        lines.append(f"pose        x {pose[0]:+.4f} m  y {pose[1]:+.4f} m  z {pose[2]:+.4f} m  "
-                     f"theta {math.degrees(pose[3]):+.3f} deg")
+    for key, label, what in (("pose", "pose", "desired"), ("pose_measured", "measured", "from the joints")):
+        pose = st.get(key)
+        if isinstance(pose, list) and len(pose) == 4 and all(isinstance(v, (int, float)) for v in pose):
+            lines.append(f"{label:<11} x {pose[0]:+.4f} m  y {pose[1]:+.4f} m  z {pose[2]:+.4f} m  "
+                         f"theta {math.degrees(pose[3]):+.3f} deg  ({what})")
     fault = st.get("fault")
     if fault:
         drive = fault.get("drive")
@@ -265,7 +266,8 @@ def cmd_simple(client, args) -> int:
         return _emit(args, result)
     if args.command == "estimates" and isinstance(result, dict):
         for k, v in result.items():
-            vals = " ".join(f"{x:.6g}" for x in v) if isinstance(v, list) else str(v)
+            vals = (" ".join(f"{x:.6g}" if isinstance(x, (int, float)) else str(x) for x in v)
+                    if isinstance(v, list) else str(v))
             print(f"{k:<12} {vals}")
         return EXIT_OK
     print(f"{args.command}: {_summary(result)}")
@@ -294,6 +296,10 @@ def cmd_move(client, args) -> int:
     return _finish_motion(client, args, "move", result)
 
 
+#: samples per ``upload`` request: about 0.3 MB of JSON, well inside the daemon's line limit
+UPLOAD_CHUNK_SAMPLES = 1000
+
+
 def cmd_run(client, args) -> int:
     from arrowd import trajfile
 
@@ -311,6 +317,13 @@ def cmd_run(client, args) -> int:
     except trajfile.TrajectoryFileError as exc:
         raise CommandFailed(str(exc)) from None
     params = trajfile.to_run_params(traj)
+    if "samples" in params and len(params["samples"]["t"]) > UPLOAD_CHUNK_SAMPLES:
+        # longer than one request line may be: sent in pieces, then run by its token
+        token = None
+        for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+            token = _call(client, "upload", {"samples": chunk} if token is None
+                          else {"upload": token, "samples": chunk})["upload"]
+        params["upload"] = token
     params["approach"] = bool(args.approach)
     out = None
     if args.record:
@@ -429,7 +442,9 @@ def cmd_report(args) -> int:
     if not config or not os.path.exists(config):
         if args.config:
             raise CommandFailed(f"{args.config}: no such configuration file")
-        config = DEFAULT_CONFIG
+        from arrowd.shipped import path as shipped_path
+
+        config = str(shipped_path(DEFAULT_CONFIG))
     try:
         model = load_model(config)
     except (ArrowdError, OSError) as exc:
@@ -442,11 +457,10 @@ def cmd_report(args) -> int:
     out.update({"rows": n, "duration_s": float(run["t"][-1] - run["t"][0]),
                 "dropped_rows": run.meta.get("dropped_rows", 0), "fault": run.meta.get("fault"),
                 "controller": run.meta.get("controller"), "config": config})
-    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: extended L1 runs only
-        from arrowd.model import THETA_NAMES
-
-        out["estimates_final"] = dict(zip(THETA_NAMES, run["est"][-1].tolist()))
-        out["estimates_model"] = dict(zip(THETA_NAMES, model.theta_true.tolist()))
+    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: the extended controllers' runs only
+        names = _estimate_names(run)
+        out["estimates_final"] = dict(zip(names, run["est"][-1, :len(names)].tolist()))
+        out["estimates_model"] = dict(zip(names, model.theta_true.tolist()))
     if args.plot:
         out["plots"] = _plots(args.plot, run, model, cartesian_errors, np)
     if args.json:
@@ -460,11 +474,31 @@ def cmd_report(args) -> int:
     print(f"RMS_T (27)  {rms['rms_t_mm']:.4f} mm")
     print(f"RMS_R (28)  {rms['rms_r_deg']:.4g} deg")
     if "estimates_final" in out:
-        print("estimates   " + ", ".join(f"{k} {v:.4g} (model {out['estimates_model'][k]:.4g})"
-                                         for k, v in out["estimates_final"].items()))
+        model_values = out["estimates_model"]
+        print("estimates   " + ", ".join(
+            f"{_ESTIMATE_LABELS[k][0]} {v:.4g} {_ESTIMATE_LABELS[k][1]}"
+            + (f" (model {model_values[k]:.4g})" if k in model_values else "")
+            for k, v in out["estimates_final"].items()))
     for p in out.get("plots", []):
         print(f"plot        {p}")
     return EXIT_OK
+
+
+#: Theta_hat's names in a report (SI) -> (label, unit); the model knows the first four
+_ESTIMATE_LABELS = {"m_as": ("m_as", "kg"), "m_ap": ("m_ap", "kg"), "m_p": ("m_p", "kg"),
+                    "I_p": ("I_p", "kg m^2"), "viscous_n_s_per_m": ("viscous", "N s/m"),
+                    "coulomb_n": ("coulomb", "N")}
+
+
+def _estimate_names(run) -> tuple[str, ...]:
+    """The names of a run's Theta_hat columns: the paper's four, and the friction pair when the
+    run adapted it (extended_l1_friction)."""
+    import numpy as np
+
+    from arrowd.model import FRICTION_NAMES, THETA_NAMES
+
+    est = run["est"]
+    return THETA_NAMES + FRICTION_NAMES if est.shape[1] > 4 and np.any(est[:, 4:] != 0) else THETA_NAMES
 
 
 def _plots(directory: str, run, model, cartesian_errors, np) -> list[str]:
@@ -500,12 +534,11 @@ def _plots(directory: str, run, model, cartesian_errors, np) -> list[str]:
          "Cartesian error")
     if "f" in run:
         save("forces.png", [(f"f{i + 1}", run["f"][:, i]) for i in range(run["f"].shape[1])], "force (N)")
-    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: extended L1 runs only
-        from arrowd.model import THETA_NAMES
-
-        save("estimates.png", [(f"{n}_hat", run["est"][:, i]) for i, n in enumerate(THETA_NAMES)]
-             + [(f"{n} model", np.full_like(t, v)) for n, v in zip(THETA_NAMES, model.theta_true)],
-             "estimate (kg, kg m^2)")
+    if "est" in run and np.any(run["est"] != 0):      # Theta_hat: the extended controllers' runs only
+        names = _estimate_names(run)
+        save("estimates.png", [(f"{_ESTIMATE_LABELS[n][0]}_hat", run["est"][:, i]) for i, n in enumerate(names)]
+             + [(f"{n} model", np.full_like(t, v)) for n, v in zip(names, model.theta_true)],
+             "estimate (kg, kg m^2" + (", N s/m, N)" if len(names) > 4 else ")"))
     elif "theta_hat" in run and "sigma_hat" in run:   # L1's own estimates (output units)
         n_j = run["theta_hat"].shape[1]
         save("estimates.png", [(f"theta_hat{i + 1}", run["theta_hat"][:, i]) for i in range(n_j)]

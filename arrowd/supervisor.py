@@ -22,9 +22,11 @@ import numpy as np
 from arrowd.errors import TrajectoryError
 from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.shared import StatusBlock
-from arrowd.states import BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, FaultKind, motion_refusal
+from arrowd.states import (BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, FaultKind, FaultReaction,
+                           motion_refusal)
 from arrowd.server import (Failed, FaultActive, InvalidParams, Server, StateRefused,
                            TrajectoryRefused)
+from arrowd.server.lock import CellLock, InheritedFd
 from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter
 
 log = logging.getLogger("arrowd")
@@ -86,23 +88,70 @@ class Supervisor:
         self._stopped = threading.Event()
         self._reader_thread: threading.Thread | None = None
         self._exit_info: dict | None = None
+        self._streams: list[threading.Event] = []     #: stop events of the trajectory producers
+        from arrowd.uploads import Uploads
+
+        #: sampled trajectories sent in pieces (arrowd.uploads)
+        self.uploads = Uploads(max_samples=self.cfg.safety.max_samples)
         self.server: Server | None = None
+        self.lock = CellLock(self.socket_path)
+        self.writer = None
+        #: the exit code main returns: 1 when the command socket's thread died (a deaf daemon
+        #: must not go on moving a robot nobody can stop)
+        self.exit_code = 0
+
+    def _make_server(self) -> Server:
+        """The command socket as configured (``daemon.*``), its path checked: nothing bound yet."""
+        from arrowd.errors import ConfigError
+        from arrowd.server.access import group_id
+
+        d = self.cfg.daemon
+        try:
+            server = Server(self.socket_path, mode=d.socket_mode,
+                            group=group_id(d.socket_group, "daemon.socket_group"),
+                            readonly_gid=group_id(d.readonly_group, "daemon.readonly_group"),
+                            max_clients=d.max_clients, max_line_bytes=d.max_line_bytes)
+        except ValueError as exc:
+            raise ConfigError(f"{self.config_path}: daemon: {exc}") from None
+        server.check_path()
+        return server
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
         log.info("config %s, sha256 %s:\n%s", self.config_path, self.config_sha256, self.config_text)
+        # one daemon per cell, decided before anything else exists: a second daemon stops here
+        # (CellLocked), before its cycle process could configure (NMT-reset) any drive
+        self.lock.acquire()
+        log.info("holding %s", self.lock.path)
+        server = self._make_server()      # the socket's path and settings, checked before the bus
+        if self.cfg.control.compiled:
+            self._warm_up_preparation()
         self.status_block = StatusBlock()
         self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
         self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows,
                                       flight_rows=int(round(self.cfg.daemon.flight_recorder_s / self.dt)),
                                       flight_dir=self.runs_dir / "flight").start_thread()
         self._start_cycle()
-        self.server = Server(self.socket_path, mode=self.cfg.daemon.socket_mode)
+        self.server = server
         self._register()
         self.server.start()
         threading.Thread(target=self._progress_loop, name="arrowd-progress", daemon=True).start()
         log.info("serving on %s", self.socket_path)
         self.notifier.ready(f"state {self.state}")
+
+    def _warm_up_preparation(self) -> None:
+        """The trajectory kernel compiled (or loaded from the cache) and the interpolation imported
+        before the first run request (either took about a second in the first request)."""
+        import scipy.interpolate  # noqa: F401 - the sampled trajectories' splines
+
+        from arrowd.control.jit import configure_cache
+        from arrowd.streaming import warm_up
+
+        try:
+            configure_cache(self.cfg.loop.numba_cache_dir)
+        except RuntimeError:            # numba already set up in this process (tests)
+            pass
+        log.info("trajectory kernel ready in %.2f s", warm_up(self.model))
 
     def _start_cycle(self) -> None:
         from arrowd.loop.process import cycle_main
@@ -113,7 +162,8 @@ class Supervisor:
         self._exit_info = None
         self._process = ctx.Process(target=cycle_main, name="arrowd-cycle",
                                     args=(self.config_path, self.status_block.name, self.ring.name,
-                                          child, logging.getLogger().level or logging.INFO))
+                                          child, logging.getLogger().level or logging.INFO,
+                                          InheritedFd(self.lock.fd)))
         self._process.start()
         child.close()
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
@@ -123,6 +173,7 @@ class Supervisor:
                 if isinstance(msg, Up):
                     for w in msg.info.get("warnings", []):
                         log.warning("cycle: %s", w)
+                    self.lock.note(os.getpid(), msg.info.get("pid", self._process.pid))
                     break
                 if isinstance(msg, Exit):
                     tb = msg.info.get("traceback")
@@ -165,12 +216,16 @@ class Supervisor:
             try:
                 if self.server is not None:
                     self.server.stop()
-                if self.writer.recording:
-                    self.writer.stop()
-                self.writer.close()
-                self.ring.close()
-                self.status_block.close(unlink=True)
+                if self.writer is not None:
+                    if self.writer.recording:
+                        self.writer.stop()
+                    self.writer.close()
+                    self.ring.close()
+                    self.status_block.close(unlink=True)
             finally:
+                # last: the cell is free only once the cycle process is gone (it shares the lock)
+                if self._process is None or not self._process.is_alive():
+                    self.lock.release()
                 self._stopped.set()
 
     def serve_forever(self) -> None:
@@ -178,6 +233,13 @@ class Supervisor:
         interval = self.notifier.watchdog_interval_s or 1.0
         last_beat = -1.0
         while not self._stopping.wait(min(interval, 0.5)):
+            if self.server is not None and not self.server.running:
+                # never expected (every client error is contained), but a deaf daemon must not
+                # go on: no estop could reach it and the watchdog would stay happy
+                log.critical("the command socket's thread ended (%r): stopping the robot and exiting",
+                             self.server.exception)
+                self.exit_code = 1
+                return
             beat = self.status_block.views["heartbeat"][0]
             if beat != last_beat:
                 self.notifier.watchdog()
@@ -218,6 +280,8 @@ class Supervisor:
                 log.error("cycle process failed: %s\n%s", msg.info["error"], msg.info.get("traceback", ""))
 
     def _on_event(self, topic: str, payload: dict) -> None:
+        if self._streams and self._run_ended(topic, payload):
+            self._end_streams()
         if topic == "state":
             with self._state_cv:
                 self.state = payload["state"]
@@ -257,18 +321,11 @@ class Supervisor:
 
     def _home_move(self, payload: dict) -> None:
         """The last step of homing: the planned move from where the switches left the robot to X0."""
-        from arrowd.loop.transfer import share_trajectory
-        from arrowd.planner import plan_move_to
+        from arrowd.planner import move_to_plan
 
         try:
-            traj = plan_move_to(self.model, payload["pose"], self.model.home_pose,
-                                payload["duration_s"], self.dt)
-            shm, desc = share_trajectory(traj)
-            try:
-                self._request("run", {"shared": desc, "state": "homing"})
-            finally:
-                shm.close()
-                shm.unlink()
+            plan = move_to_plan(payload["pose"], self.model.home_pose, payload["duration_s"], self.dt)
+            self._start_stream(plan, {"state": "homing"})
         except Exception as exc:  # noqa: BLE001 - homing must not hang silently
             if self.state != S.HOMING:
                 return                          # stopped meanwhile: nothing to finish
@@ -277,6 +334,90 @@ class Supervisor:
                 self._request("abort_homing", {"message": f"cannot move to the home pose: {exc}"})
             except Exception:  # noqa: BLE001
                 log.exception("abort_homing")
+
+    # ------------------------------------------------------------------ trajectories in blocks
+    def _check_block(self, block, first_sample: int, hold_before: bool, hold_after: bool) -> None:
+        from arrowd.planner import check_limits
+
+        check_limits(self.model, block, self.cfg.safety, self.cfg.control.force_limit_n, first_sample,
+                     hold_before=hold_before, hold_after=hold_after, compiled=self.cfg.control.compiled)
+
+    def _prepare_stream(self, plan):
+        """A streamer for ``plan`` with its start check done (:mod:`arrowd.streaming`).
+        :raises TrajectoryError: refused before anything moved."""
+        from arrowd.streaming import TrajectoryStreamer
+
+        tc = self.cfg.trajectory
+        streamer = TrajectoryStreamer(self.model, plan, self._check_block,
+                                      block_samples=tc.block_samples(self.dt), slots=tc.slots,
+                                      start_budget_s=tc.start_budget_s, ahead_margin=tc.ahead_margin,
+                                      compiled=self.cfg.control.compiled)
+        try:
+            streamer.prepare()
+        except BaseException:
+            streamer.close()
+            raise
+        return streamer
+
+    def _start_stream(self, plan_or_streamer, params: dict, before_run=None) -> dict:
+        """Send the run to the cycle with the ring of ``plan``'s first blocks, then keep filling it
+        from a thread until the run ends (:meth:`_end_streams`)."""
+        streamer = plan_or_streamer
+        if not hasattr(streamer, "ring"):
+            streamer = self._prepare_stream(plan_or_streamer)
+        ring = streamer.ring
+        stop = threading.Event()            # before the run: its end may come before the reply
+        with self._lock:
+            self._streams.append(stop)
+        try:
+            result = self._request("run", {"ring": ring.descriptor(), **params})
+        except BaseException:
+            with self._lock:
+                self._streams.remove(stop)
+            streamer.close()
+            raise
+        try:
+            ring.shm.unlink()               # the cycle has it mapped: the name is not needed any more
+        except FileNotFoundError:
+            pass
+
+        def body():
+            try:
+                streamer.run(stop, self._refused_while_running)
+            finally:
+                with self._lock:
+                    if stop in self._streams:
+                        self._streams.remove(stop)
+                streamer.ring.close(unlink=False)
+
+        threading.Thread(target=body, name="arrowd-trajectory", daemon=True).start()
+        result["prepare"] = streamer.report.to_json()
+        return result
+
+    def _refused_while_running(self, exc: TrajectoryError) -> None:
+        try:
+            self._request("refuse_run", {"message": f"trajectory refused while running: {exc}"})
+        except Exception:  # noqa: BLE001 - the block never reaches the ring: the cycle stops anyway
+            log.exception("refuse_run")
+
+    @staticmethod
+    def _run_ended(topic: str, payload: dict) -> bool:
+        """Does this event end the running trajectory (its producer may stop)?"""
+        if topic == "trajectory_done":
+            return True
+        if topic == "state":
+            return payload["state"] not in (*BUSY, S.FAULT)
+        if topic == "fault":
+            try:
+                return FaultKind(payload.get("kind")).reaction is FaultReaction.QUICK_STOP
+            except ValueError:
+                return True
+        return False
+
+    def _end_streams(self) -> None:
+        with self._lock:
+            for stop in self._streams:
+                stop.set()
 
     def _cycle_died(self) -> None:
         info = self._exit_info or {}
@@ -381,18 +522,23 @@ class Supervisor:
     # ------------------------------------------------------------------ RPC methods
     def _register(self) -> None:
         s = self.server
-        s.register("status", self.rpc_status, params=())
-        s.register("enable", lambda req: self._request("enable"), params=())
-        s.register("disable", lambda req: self._request("disable"), params=())
-        s.register("home", self.rpc_home, params=("wait",))
-        s.register("move_to", self.rpc_move_to, params=("pose", "duration", "wait", "record"))
-        s.register("run", self.rpc_run, params=("samples", "moves", "record", "approach", "wait"))
-        s.register("stop", lambda req: self._request("stop"), params=())
-        s.register("estop", lambda req: self._request("estop"), params=())
-        s.register("reset", self.rpc_reset, params=())
-        s.register("set_controller", self.rpc_set_controller, params=("name",))
-        s.register("get_estimates", lambda req: self._request("estimates"), params=())
-        s.register("record", self.rpc_record, params=("action", "path"))
+        # status reads shared memory only: answered in the I/O thread, never queued; stop and
+        # estop have a pool of their own; every command that moves or powers the robot is logged
+        # with the caller's pid, uid and gid
+        s.register("status", self.rpc_status, params=(), inline=True, readonly=True)
+        s.register("enable", lambda req: self._request("enable"), params=(), audit=True)
+        s.register("disable", lambda req: self._request("disable"), params=(), audit=True)
+        s.register("home", self.rpc_home, params=("wait",), audit=True)
+        s.register("move_to", self.rpc_move_to, params=("pose", "duration", "wait", "record"), audit=True)
+        s.register("upload", self.rpc_upload, params=("samples", "upload"), audit=True)
+        s.register("run", self.rpc_run, params=("samples", "moves", "upload", "record", "approach", "wait"),
+                   audit=True)
+        s.register("stop", lambda req: self._request("stop"), params=(), priority=True, audit=True)
+        s.register("estop", lambda req: self._request("estop"), params=(), priority=True, audit=True)
+        s.register("reset", self.rpc_reset, params=(), audit=True)
+        s.register("set_controller", self.rpc_set_controller, params=("name",), audit=True)
+        s.register("get_estimates", lambda req: self._request("estimates"), params=(), readonly=True)
+        s.register("record", self.rpc_record, params=("action", "path"), audit=True)
 
     def rpc_status(self, req) -> dict:
         snap = self.status_block.snapshot()
@@ -405,6 +551,7 @@ class Supervisor:
             "homed": bool(snap["homed"]),
             "controller": snap["controller_name"],
             "pose": snap["pose"],
+            "pose_measured": self._measured_pose(snap),
             "q": snap["q"],
             "force_n": snap["force"],
             "fault": self.fault,
@@ -419,6 +566,27 @@ class Supervisor:
                       "pacing": self.cfg.loop.pacing},
             "telemetry_dropped_rows": int(self.ring.lost) if hasattr(self.ring, "lost") else 0,
         }
+
+    def _measured_pose(self, snap: dict) -> list | None:
+        """Forward kinematics of the measured joints (the status block's q), from the desired pose
+        as the first guess; None before homing (q is then relative to unknown offsets) or when
+        the measured joints fit no pose.  Computed here, per status request, not in the cycle
+        (about 1 ms; kept for as long as q does not change)."""
+        from arrowd.errors import KinematicsError
+
+        if not snap["homed"]:
+            return None
+        key = tuple(snap["q"])
+        cached = getattr(self, "_fk_cache", None)
+        if cached is not None and cached[0] == key:    # at rest the encoders do not change: no work
+            return cached[1]
+        try:
+            X = self.model.forward_kinematics(np.asarray(snap["q"]), guess=np.asarray(snap["pose"]))
+        except KinematicsError:
+            X = None
+        pose = X.tolist() if X is not None and np.all(np.isfinite(X)) else None
+        self._fk_cache = (key, pose)
+        return pose
 
     def _wait_done(self, busy: str, timeout: float) -> dict:
         state = self._wait_state(lambda st: st != busy, timeout)
@@ -450,97 +618,145 @@ class Supervisor:
         if why is not None:
             raise StateRefused(why)
 
-    def _submit_trajectory(self, traj, record: str | None, wait: bool, meta: dict) -> dict:
-        from arrowd.loop.transfer import share_trajectory
-        from arrowd.planner import check_limits
-
+    def _submit_plan(self, plan, record: str | None, wait: bool, meta: dict) -> dict:
         try:
-            check_limits(self.model, traj, self.cfg.safety, self.cfg.control.force_limit_n)
+            streamer = self._prepare_stream(plan)
         except TrajectoryError as exc:
             raise TrajectoryRefused(str(exc)) from exc
-        rec_path = self._record_path(record, "record") if record else None   # before any shared block
-        if rec_path is not None:
-            # armed before the cycle starts the trajectory, trimmed to its first row below: started
-            # after the reply, the writer had already drained (and lost) the first rows
-            if self.writer.recording:
-                self.last_record = self.writer.stop().to_json()
-            self._start_recording(rec_path, dict(meta, config=self.config_path, config_sha256=self.config_sha256,
-                                                 dt=self.dt,
-                                                 controller=self.status_block.snapshot()["controller_name"]),
-                                  "record")
-            self._run_record = {"path": str(rec_path)}
         try:
-            shm, desc = share_trajectory(traj)
+            rec_path = self._record_path(record, "record") if record else None
+            if rec_path is not None:
+                # armed before the cycle starts the trajectory, trimmed to its first row below: started
+                # after the reply, the writer had already drained (and lost) the first rows
+                if self.writer.recording:
+                    self.last_record = self.writer.stop().to_json()
+                self._start_recording(rec_path, dict(meta, config=self.config_path,
+                                                     config_sha256=self.config_sha256, dt=self.dt,
+                                                     controller=self.status_block.snapshot()["controller_name"]),
+                                      "record")
+                self._run_record = {"path": str(rec_path)}
+        except BaseException:
+            streamer.close()                   # a refused record path leaves no shared block
+            raise
+        try:
+            result = self._start_stream(streamer, {})
         except BaseException:
             if rec_path is not None:
                 self._run_record = None
                 self.writer.cancel()
             raise
-        try:
-            result = self._request("run", {"shared": desc})
-        except BaseException:
-            if rec_path is not None:
-                self._run_record = None
-                self.writer.cancel()
-            raise
-        finally:
-            shm.close()
-            shm.unlink()
         if rec_path is not None:
             self.writer.keep_from(result.get("row_index"))
             result["record"] = str(rec_path)
         if wait:
             self._wait_state(lambda st: st == "running", 1.0)
-            status = self._wait_done("running", len(traj) * self.dt * 10 + 60)
+            status = self._wait_done("running", plan.n_samples * self.dt * 10 + 60)
             status["record"] = self.last_record if rec_path else None
             return status
         return result
 
     def rpc_move_to(self, req) -> dict:
-        from arrowd.planner import plan_move_to
+        from arrowd.planner import move_to_plan, size_refusal
 
         pose = req.pose("pose")
         duration = req.float("duration", 2.0, above=0.0)
         wait = req.bool("wait", False)
         record = req.str("record", None)
+        why = size_refusal(self.cfg.safety, duration_s=duration)
+        if why is not None:              # before planning: preparation grows with the duration
+            raise InvalidParams(f"parameter 'duration': {why}", "duration")
         self._check_can_move()
         violations = self.model.pose_violations(np.asarray(pose, dtype=float))
         if violations:                  # name the target, not a sample of the planned move
             limit, message = violations[0]
             raise TrajectoryRefused(f"target pose refused: {message}", data={"limit": limit})
         try:
-            traj = plan_move_to(self.model, self._current_pose(), pose, duration, self.dt)
+            plan = move_to_plan(self._current_pose(), pose, duration, self.dt)
         except TrajectoryError as exc:
             raise TrajectoryRefused(str(exc)) from exc
-        return self._submit_trajectory(traj, record, wait, {"method": "move_to", "pose": pose})
+        return self._submit_plan(plan, record, wait, {"method": "move_to", "pose": pose})
+
+    def rpc_upload(self, req) -> dict:
+        """Append a chunk of samples to an upload (a new one without ``upload``): see
+        :mod:`arrowd.uploads`; ``run {upload: TOKEN}`` runs it."""
+        from arrowd import trajfile
+        from arrowd.uploads import UploadError
+
+        token = req.str("upload", None)
+        try:
+            cols = trajfile.params_to_columns(req.raw("samples"), first=self.uploads.count(token))
+            token, n = self.uploads.append(token, cols)
+        except trajfile.TrajectoryFileError as exc:
+            raise InvalidParams(str(exc), "samples") from exc
+        except UploadError as exc:
+            raise InvalidParams(str(exc), "upload") from exc
+        return {"upload": token, "samples": n}
 
     def rpc_run(self, req) -> dict:
         from arrowd import trajfile
-        from arrowd.planner import approach_duration, prepare_moves, prepare_samples
+        from arrowd.planner import approach_duration, moves_plan, samples_plan
+        from arrowd.uploads import UploadError
 
-        has_s, has_m = req.has("samples"), req.has("moves")
-        if has_s == has_m:
-            raise InvalidParams("give exactly one of 'samples' and 'moves'", "samples")
+        has_s, has_m, has_u = req.has("samples"), req.has("moves"), req.has("upload")
+        if has_s + has_m + has_u != 1:
+            raise InvalidParams("give exactly one of 'samples', 'moves' and 'upload'", "samples")
         record = req.str("record", None)
         approach = req.bool("approach", False)
         wait = req.bool("wait", False)
+        if not has_u:                    # an upload's size was bounded as it came
+            self._check_size(req, "moves" if has_m else "samples")
         self._check_can_move()
         start = self._current_pose()
         try:
             if has_m:
                 moves = trajfile.params_to_moves(req.raw("moves"))
                 trajfile.check_reachable(moves, self.model)   # names the move, not a grid sample
-                traj = prepare_moves(self.model, start, moves.to_moves(), self.dt)
+                plan = moves_plan(start, moves.to_moves(), self.dt)
             else:
-                samples = trajfile.params_to_samples(req.raw("samples"))
+                if has_u:
+                    try:
+                        cols = self.uploads.take(req.str("upload"))
+                    except UploadError as exc:
+                        raise InvalidParams(str(exc), "upload") from exc
+                    self._check_size_of({"t": [float(cols["t"][0]), float(cols["t"][-1])]}, "upload")
+                    samples = trajfile.columns_to_samples(cols, "upload")
+                else:
+                    samples = trajfile.params_to_samples(req.raw("samples"))
                 trajfile.check_reachable(samples, self.model)  # names the given sample
                 T = approach_duration(self.model, start, samples.X[0]) if approach else None
-                traj = prepare_samples(self.model, samples, self.dt, start if approach else None, T)
+                plan = samples_plan(samples, self.dt, start if approach else None, T)
         except TrajectoryError as exc:
             # index/limit of the given sample or move, so that arrowctl can name the file's line
             data = {k: getattr(exc, k) for k in ("index", "limit") if getattr(exc, k, None) is not None}
             raise TrajectoryRefused(str(exc), data=data or None) from exc
-        return self._submit_trajectory(traj, record, wait, {"method": "run"})
+        return self._submit_plan(plan, record, wait, {"method": "run"})
+
+    def _check_size(self, req, name: str) -> None:
+        """Refuse (-32602 naming ``name``) a ``run`` whose given samples or planned duration exceed
+        ``safety.max_samples`` / ``max_trajectory_s``, before anything is built from it."""
+        self._check_size_of(req.raw(name), name)
+
+    def _check_size_of(self, raw, name: str) -> None:
+        from arrowd.planner import size_refusal
+
+        why = None
+        try:
+            if name in ("samples", "upload") and isinstance(raw, dict) and isinstance(raw.get("t"), list):
+                t = raw["t"]
+                why = size_refusal(self.cfg.safety, samples=len(t))
+                if why is None and len(t) >= 2 and all(isinstance(v, (int, float)) for v in (t[0], t[-1])):
+                    why = size_refusal(self.cfg.safety, duration_s=float(t[-1]) - float(t[0]))
+            elif name == "moves" and isinstance(raw, list):
+                why = size_refusal(self.cfg.safety, samples=len(raw), what="moves")
+                if why is None:
+                    total = sum(float(m.get("duration", 0.0))
+                                + float(0.25 if m.get("rest") is None else m["rest"])
+                                for m in raw if isinstance(m, dict))
+                    why = size_refusal(self.cfg.safety, duration_s=total)
+        except (TypeError, ValueError):
+            return                       # malformed: the full check names what is wrong
+        if why is not None:
+            raise InvalidParams(f"parameter {name!r}: {why}", name)
 
     def rpc_reset(self, req) -> dict:
         if self._process is None or not self._process.is_alive():

@@ -108,8 +108,45 @@ Trajectory = Samples | Moves
 
 
 # ------------------------------------------------------------------ loading
-def load_trajectory(path: str | Path, model: Any = None) -> Samples | Moves:
-    """Read a ``.csv`` (samples) or ``.yaml``/``.yml`` (moves) file.
+#: a trajectory file larger than this is refused before it is read (config: trajectory.max_file_mb)
+MAX_FILE_BYTES = 256 * 2 ** 20
+
+
+def read_bounded(path: Path, max_bytes: int = MAX_FILE_BYTES) -> str:
+    """The text of ``path``, read in chunks and never more than ``max_bytes`` (a regular file's size
+    is checked first; a device or pipe such as ``/dev/zero`` is cut off at the limit).
+
+    :raises TrajectoryFileError: unreadable, larger than the limit, or not UTF-8 text."""
+    limit_mb = f"{max_bytes / 2 ** 20:.4g} MiB"
+    try:
+        with open(path, "rb") as f:
+            import os
+            import stat
+
+            st = os.fstat(f.fileno())
+            if stat.S_ISREG(st.st_mode) and st.st_size > max_bytes:
+                raise TrajectoryFileError(f"{path}: {st.st_size / 2 ** 20:.4g} MiB is larger than the "
+                                          f"limit for a trajectory file, {limit_mb}")
+            chunks, total = [], 0
+            while True:
+                chunk = f.read(min(1 << 20, max_bytes + 1 - total))
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                total += len(chunk)
+                if total > max_bytes:
+                    raise TrajectoryFileError(f"{path}: more than {limit_mb} (the limit for a trajectory "
+                                              f"file): not read further")
+    except OSError as exc:
+        raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
+
+
+def load_trajectory(path: str | Path, model: Any = None, *, max_bytes: int = MAX_FILE_BYTES) -> Samples | Moves:
+    """Read a ``.csv`` (samples) or ``.yaml``/``.yml`` (moves) file of at most ``max_bytes``.
 
     :param model: when given, every sample (or move target) is checked with
         ``model.first_violation`` and an unreachable one is refused naming its line.
@@ -120,12 +157,7 @@ def load_trajectory(path: str | Path, model: Any = None) -> Samples | Moves:
     if suffix not in (".csv", ".yaml", ".yml"):
         raise TrajectoryFileError(f"{path}: unknown trajectory file type {suffix or '(none)'!r} "
                                   f"(expected .csv samples or .yaml moves)")
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
-    except UnicodeDecodeError as exc:
-        raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
+    text = read_bounded(path, max_bytes)
     if suffix == ".csv":
         traj: Samples | Moves = parse_csv(text, str(path))
     else:
@@ -360,6 +392,13 @@ def params_to_samples(params: Any, source: str = "samples") -> Samples:
     :raises TrajectoryFileError: a missing, unknown or non-numeric column, lengths that differ,
         times not increasing, NaN (the message names the column and the sample index).
     """
+    return columns_to_samples(params_to_columns(params, source), source)
+
+
+def params_to_columns(params: Any, source: str = "samples", first: int = 0) -> dict[str, np.ndarray]:
+    """The checked columns of a ``samples`` object (or one chunk of it: ``first`` is the index of
+    its sample 0, for messages): every column a list of numbers of one length, the pose columns
+    present, velocities and accelerations all or nothing."""
     if not isinstance(params, dict):
         raise TrajectoryFileError(f"{source}: expected an object of columns, got {type(params).__name__}")
     for key in params:
@@ -375,20 +414,35 @@ def params_to_samples(params: Any, source: str = "samples") -> Samples:
             raise TrajectoryFileError(f"{source}.{key}: expected a list of numbers")
         for i, v in enumerate(values):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise TrajectoryFileError(f"{source}.{key}[{i}]: not a number: {v!r}", index=i)
+                raise TrajectoryFileError(f"{source}.{key}[{first + i}]: not a number: {v!r}", index=first + i)
         if n is None:
             n = len(values)
         elif len(values) != n:
             raise TrajectoryFileError(f"{source}.{key}: {len(values)} values, but t has {n}")
-        cols[key] = np.array(values, dtype=float)
+        try:
+            cols[key] = np.array(values, dtype=float)
+        except OverflowError:
+            raise TrajectoryFileError(f"{source}.{key}: a number too large for a float") from None
     for group in (VELOCITY_COLUMNS, ACCELERATION_COLUMNS):
         present = [c for c in group if c in cols]
         if present and len(present) != 4:
             raise TrajectoryFileError(f"{source}: {','.join(group)} go together")
+    return cols
+
+
+def columns_to_samples(cols: dict[str, np.ndarray], source: str = "samples") -> Samples:
+    """:class:`Samples` from checked columns (:func:`params_to_columns`), derivatives filled."""
     X = np.stack([cols[c] for c in POSE_COLUMNS], axis=1)
     Xdot = np.stack([cols[c] for c in VELOCITY_COLUMNS], axis=1) if "vx" in cols else None
     Xddot = np.stack([cols[c] for c in ACCELERATION_COLUMNS], axis=1) if "ax" in cols else None
     return make_samples(cols["t"], X, Xdot, Xddot, source=source)
+
+
+def chunk_params(params: dict, samples_per_chunk: int) -> list[dict]:
+    """A ``samples`` object cut into objects of at most ``samples_per_chunk`` samples each (the
+    ``upload`` method takes a long trajectory that would not fit in one request line)."""
+    n = len(params["t"])
+    return [{k: v[a:a + samples_per_chunk] for k, v in params.items()} for a in range(0, n, samples_per_chunk)]
 
 
 def moves_to_params(traj: Moves) -> list[dict]:

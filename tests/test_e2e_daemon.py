@@ -216,7 +216,8 @@ def test_status_before_homing(daemon):
     lines = p.stdout.splitlines()
     assert lines[0] == "state       disabled (not homed)"
     assert "controller  extended_l1" in lines
-    assert "pose        x +0.0000 m  y +0.0000 m  z -0.3000 m  theta +0.000 deg" in lines
+    assert "pose        x +0.0000 m  y +0.0000 m  z -0.3000 m  theta +0.000 deg  (desired)" in lines
+    assert not any(ln.startswith("measured") for ln in lines)    # not homed: no measured pose
     assert "fault       none" in lines
     assert any(ln.startswith("cycle       5000.0 Hz, ") for ln in lines)
     assert any(ln.startswith("compute_us  p50 ") for ln in lines)
@@ -227,7 +228,7 @@ def test_status_before_homing(daemon):
     for st in (st1, st2):
         assert st["state"] == "disabled" and st["homed"] is False
         assert st["controller"] == "extended_l1"
-        assert st["pose"] == pytest.approx(X0, abs=1e-12)
+        assert st["pose"] == pytest.approx(X0, abs=1e-12) and st["pose_measured"] is None
         assert st["fault"] is None and st["progress"] is None
         assert st["recording"] is False
         cyc = st["cycle"]
@@ -457,6 +458,15 @@ def test_move_and_move_to(homed):
     st = assert_serving(homed, "ready")
     assert np.max(np.abs(np.subtract(st["pose"][:3], target[:3]))) < 2e-4
     assert abs(st["pose"][3] - target[3]) < math.radians(0.02)
+    # the measured pose: forward kinematics of the measured joints, beside the desired one
+    from arrowd.model import load_model
+
+    q_fk = load_model(SIM).inverse_kinematics(np.array(st["pose_measured"]))
+    np.testing.assert_allclose(q_fk, st["q"], atol=1e-6)   # FK of q (redundant: least squares)
+    assert np.max(np.abs(np.subtract(st["pose_measured"][:3], target[:3]))) < 1e-4
+    p = ctl(homed, "status")
+    assert any(ln.startswith("measured    x +0.02") and ln.endswith("(from the joints)")
+               for ln in p.stdout.splitlines()), p.stdout
     # --json: the accepted result and the final status
     p, out = ctl_json(homed, "move", 0, 0, -0.3, 0, "--duration", 0.3)
     assert p.returncode == 0, p.stderr
@@ -488,6 +498,34 @@ def test_move_refusals(homed):
     p, out = ctl_json(homed, "move", 0.1, 0, -0.3, 0, "--duration", 0.01)
     assert p.returncode == 1 and out["error"]["code"] == -32002
     assert "joint speed" in p.stderr or "joint acceleration" in p.stderr
+    assert assert_serving(homed, "ready")["pose"] == pytest.approx(X0, abs=2e-5)
+
+
+def test_motion_faster_than_the_cycle_or_too_long_is_refused(homed):
+    """The limits hold for the reference as the cycle samples it: 1.5 mm in 0.1 ms is one step of
+    7.5 m/s (it used to pass every check and hit the drives at 600 N for 159 cycles); sizes have
+    bounds checked before anything is planned."""
+    go_home_pose(homed)
+    err = rpc_error(homed, "move_to", {"pose": [0.0015, 0.0, -0.3, 0.0], "duration": 1e-4})
+    assert err.code == -32002, err.message
+    assert "joint speed" in err.message and "as the cycle samples it at 5000 Hz" in err.message
+    # samples that jump: 2 mm between two samples 0.2 ms apart, given with zero derivatives (so
+    # every grid point is at rest)
+    jump = {"t": [0.0, 0.0002, 0.0004], "x": [0.0, 0.002, 0.002], "y": [0.0] * 3, "z": [-0.3] * 3,
+            "theta": [0.0] * 3, **{c: [0.0] * 3 for c in ("vx", "vy", "vz", "vtheta",
+                                                            "ax", "ay", "az", "atheta")}}
+    err = rpc_error(homed, "run", {"samples": jump})
+    assert err.code == -32002 and "as the cycle samples it" in err.message, err.message
+    err = rpc_error(homed, "move_to", {"pose": [0.01, 0.0, -0.3, 0.0], "duration": 1e5})
+    assert err.code == -32602 and err.data == {"param": "duration"}, err.message
+    assert "safety.max_trajectory_s = 3600 s" in err.message
+    # two samples 4000 s apart: refused before anything is interpolated
+    long = {"t": [0.0, 4000.0], "x": [0.0, 0.001], "y": [0.0] * 2, "z": [-0.3] * 2, "theta": [0.0] * 2}
+    err = rpc_error(homed, "run", {"samples": long})
+    assert err.code == -32602 and err.data == {"param": "samples"}, err.message
+    assert "would last 4000 s, above safety.max_trajectory_s = 3600 s" in err.message
+    err = rpc_error(homed, "run", {"moves": [{"to": X0, "duration": 1800.0}, {"to": X0, "duration": 1800.0}]})
+    assert err.code == -32602 and err.data == {"param": "moves"}, err.message
     assert assert_serving(homed, "ready")["pose"] == pytest.approx(X0, abs=2e-5)
 
 
@@ -604,6 +642,34 @@ def test_run_csv_with_approach_recorded_and_reported(homed, tmp_path):
     go_home_pose(homed)
 
 
+def test_run_long_csv_sent_in_pieces(homed, tmp_path):
+    """A sample file longer than one request may carry goes up in chunks (``upload``) and runs as
+    one trajectory: the recording's desired pose is the file's path through every chunk."""
+    from arrowd.cli import UPLOAD_CHUNK_SAMPLES
+
+    go_home_pose(homed)
+    n = 2 * UPLOAD_CHUNK_SAMPLES + 500
+    t = np.linspace(0.0, 0.8, n)
+    s = 0.5 - 0.5 * np.cos(np.pi * t / 0.8)                  # at rest at both ends
+    lines = ["t,x,y,z,theta"] + [f"{ti:.9f},{0.015 * si:.9f},{0.004 * si:.9f},-0.30,0.0" for ti, si in zip(t, s)]
+    f = write(tmp_path / "long.csv", "\n".join(lines) + "\n")
+    out_npz = tmp_path / "long.npz"
+    p, out = ctl_json(homed, "run", f, "--record", out_npz)
+    assert p.returncode == 0, p.stderr
+    assert out["status"]["state"] == "ready"
+    run = _check_recording(out_npz, out["result"]["samples"], "extended_l1")
+    assert out["result"]["samples"] == int(round(0.8 / DT)) + 1
+    assert run["xd"][-1] == pytest.approx([0.015, 0.004, -0.30, 0.0], abs=1e-9)
+    k = int(round(0.4 / DT))                                  # mid-path, in the second chunk
+    assert run["xd"][k][0] == pytest.approx(0.015 * 0.5, abs=1e-6)
+    # an unknown or used token is refused naming the parameter
+    with Client(homed.socket, timeout=30) as c:
+        with pytest.raises(RpcError) as exc:
+            c.call("run", {"upload": "0123456789abcdef"})
+        assert exc.value.code == -32602 and "no open upload" in exc.value.message
+    go_home_pose(homed)
+
+
 SHORT_YAML = """# two short moves from X0 and back (theta in degrees)
 moves:
   - {to: [0.02, 0.0, -0.30, 3], duration: 0.25}
@@ -646,6 +712,32 @@ def test_run_yaml_recorded_npz_with_l1_and_estimates(homed, tmp_path):
         assert status(homed)["controller"] == name
     est = rpc(homed, "get_estimates")
     assert len(est["Theta_hat"]) == 4 and all(math.isfinite(v) for v in est["Theta_hat"])
+
+
+def test_friction_controller_through_arrowctl(homed, tmp_path):
+    """extended_l1_friction as a user selects it: arrowctl controller, a recorded run, its six
+    estimates in SI from get_estimates, the telemetry and arrowctl report."""
+    go_home_pose(homed)
+    p = ctl(homed, "controller", "extended_l1_friction")
+    assert p.returncode == 0 and p.stdout.strip() == "controller: extended_l1_friction", p.stderr
+    assert status(homed)["controller"] == "extended_l1_friction"
+    f = write(tmp_path / "short.yaml", SHORT_YAML)
+    out = tmp_path / "runs" / "friction.npz"
+    p, res = ctl_json(homed, "run", f, "--record", out)
+    assert p.returncode == 0, p.stderr
+    run = _check_recording(out, res["result"]["samples"], "extended_l1_friction")
+    est = rpc(homed, "get_estimates")
+    assert est["Theta_names"] == ["m_as", "m_ap", "m_p", "I_p", "viscous_n_s_per_m", "coulomb_n"]
+    assert len(est["Theta_hat"]) == 6 and all(0.0 <= v for v in est["Theta_hat"])
+    assert est["Theta_hat"][4] > 0.0 and est["Theta_hat"][5] > 0.0       # the friction adapted
+    assert run["est"][-1] == pytest.approx(est["Theta_hat"], rel=0.05)    # telemetry: the same, in SI
+    p = ctl(homed, "report", out)
+    assert p.returncode == 0 and "controller extended_l1_friction" in p.stdout
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("estimates"))
+    assert " N s/m" in line and "coulomb" in line and "m_p" in line
+    p = ctl(homed, "estimates")
+    assert p.returncode == 0 and "viscous_n_s_per_m" in p.stdout, p.stderr
+    assert ctl(homed, "controller", "extended_l1").returncode == 0
 
 
 def test_record_start_stop_mat(homed, tmp_path):

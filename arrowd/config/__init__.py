@@ -18,6 +18,7 @@ from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_s
 from arrowd.config.plant import parse_plant
 from arrowd.config.reader import Section, load_yaml, parse_yaml
 from arrowd.config.robot import RobotConfig, parse_robot
+from arrowd.config.trajectory import parse_trajectory
 from arrowd.errors import ConfigError
 
 #: section name -> (parser, required)
@@ -29,12 +30,13 @@ SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
     "homing": (parse_homing, False),
     "daemon": (parse_daemon, False),
     "plant": (parse_plant, False),
+    "trajectory": (parse_trajectory, False),   # preparation in blocks (arrowd.config.trajectory)
     "buses": (parse_buses, False),      # CAN buses (arrowd.config.bus); absent: no CANopen path
     "drives": (parse_drives, False),    # CiA 402 drives on those buses
 }
 
 #: optional sections that take their defaults when absent
-DEFAULTED = {"loop", "safety", "homing", "daemon", "plant"}
+DEFAULTED = {"loop", "safety", "homing", "daemon", "plant", "trajectory"}
 
 
 @dataclass(frozen=True)
@@ -65,8 +67,24 @@ def _build(root: Section) -> Config:
     for key in root.keys():
         if key not in SECTIONS:
             raise root.error(key, f"unknown section (expected one of {', '.join(SECTIONS)})")
+    _check_block_length(root, parsed)
+    from arrowd.config.checks import check_across_sections
+
+    parsed["control"] = check_across_sections(root, parsed)
     return Config(source=root.source, robot=parsed["robot"], control=parsed["control"],
                   sections=parsed)
+
+
+def _check_block_length(root: Section, parsed: dict) -> None:
+    """A trajectory block must hold the path of the longest controlled stop (the cycle stops on the
+    blocks it has when the next one is late): at the fastest joint speed v the stop lasts
+    T = 1.875 v / stop_decel and covers T / 2 of the path's time (``arrowd.loop.reference``)."""
+    tc, sc = parsed["trajectory"], parsed["safety"]
+    path_s = 0.5 * max(1.875 * sc.max_joint_speed_m_s / sc.stop_decel_m_s2, 0.02)
+    if tc.block_s < path_s:
+        sec = root.section("trajectory", None)
+        raise sec.error("block_s", f"{tc.block_s:g} s is shorter than the path of the longest controlled "
+                                   f"stop, {path_s:.3g} s (safety.max_joint_speed_m_s / stop_decel_m_s2)")
 
 
 def load_config(path: str | Path) -> Config:

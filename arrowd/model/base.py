@@ -2,7 +2,7 @@
 
 A layout implements the kinematics (``inverse_kinematics``, ``inverse_jacobian``,
 ``inverse_jacobian_dot``, ``jacobians``); this base class builds on them the forward and inverse
-dynamics of the paper (eqs. 4-5, with the correction of GEOMETRY.md), the regressor (eq. 19), the
+dynamics of the paper (eqs. 4-5, with the correction of docs/GEOMETRY.md), the regressor (eq. 19), the
 projector (eq. 23), forward kinematics by Gauss-Newton and the workspace checks.
 
 Array conventions: a pose ``X`` is (x, y, z, theta) in m and rad.  Most methods accept a batch, i.e.
@@ -18,12 +18,26 @@ import numpy as np
 from arrowd.errors import KinematicsError, WorkspaceError
 
 THETA_NAMES = ("m_as", "m_ap", "m_p", "I_p")
+#: the friction parameters that ``friction_regressor``'s columns multiply: N s/m and N
+FRICTION_NAMES = ("viscous_n_s_per_m", "coulomb_n")
+
+
+def friction_columns(qdot: np.ndarray, smoothing_m_s: float, out: np.ndarray | None = None) -> np.ndarray:
+    """(..., n, 2): per joint (qdot_i, tanh(qdot_i / smoothing_m_s)): one viscous coefficient and
+    one Coulomb force shared by the rails, F_i = b qdot_i + F_c tanh(qdot_i / v_s).  ``out``: a
+    preallocated (n, 2) array for one sample (the controller's step)."""
+    qdot = np.asarray(qdot, dtype=float)
+    if out is None:
+        out = np.empty(qdot.shape + (2,))
+    out[..., 0] = qdot
+    np.tanh(qdot / smoothing_m_s, out=out[..., 1])
+    return out
 
 
 class RobotModel(ABC):
     """Kinematics and rigid-body dynamics of a redundantly actuated platform.
 
-    Subclasses set ``n_joints``, ``gravity``, ``joint_mass_masks`` (S and P of GEOMETRY.md: which
+    Subclasses set ``n_joints``, ``gravity``, ``joint_mass_masks`` (S and P of docs/GEOMETRY.md: which
     joint carries which mass parameter), ``theta_true`` and the workspace attributes.
     """
 
@@ -123,8 +137,12 @@ class RobotModel(ABC):
                + np.einsum("...ij,...j->...i", self.inverse_jacobian_dot(X, Xdot), Xdot))
         JmT_pinv = self._jmt_pinv(Jm)                                     # (..., n, 4)
         R = np.einsum("...ik,...jk->...ij", JmT_pinv, Jm)                 # (J_m^T)^+ J_m^T
+        return self._regressor_columns(JmT_pinv, R, qdd, Xddot)
+
+    def _regressor_columns(self, JmT_pinv, R, qdd, Xddot) -> np.ndarray:
+        """The columns of eq. 19 from (J_m^T)^+, R and the joint acceleration."""
         S, P = self.joint_mass_masks
-        out = np.empty(X.shape[:-1] + (self.n_joints, 4))
+        out = np.empty(Xddot.shape[:-1] + (self.n_joints, 4))
         out[..., 0] = np.einsum("...ij,...j->...i", R, S * qdd)
         out[..., 1] = np.einsum("...ij,...j->...i", R, P * qdd)
         a = Xddot.copy()
@@ -132,6 +150,32 @@ class RobotModel(ABC):
         out[..., 2] = np.einsum("...ij,...j->...i", JmT_pinv[..., :3], a[..., :3])
         out[..., 3] = JmT_pinv[..., 3] * Xddot[..., 3:4]
         return out
+
+    def trajectory_terms(self, X, Xdot, Xddot) -> tuple[np.ndarray, ...]:
+        """(q, qdot, qddot, J_m, Y, R, Y_g, Y_a) of a desired motion (N, 4), each kinematic term
+        evaluated once: q = IK(X), qdot = J_m Xdot, qddot = J_m Xddot + Jdot_m Xdot, Y (eq. 19), R
+        (eq. 23), Y_g = Y(X, 0, 0), Y_a = Y(X, 0, Xdot) - Y_g (see
+        :class:`arrowd.trajectory.JointTrajectory`); the same numbers as the separate methods."""
+        q = self.inverse_kinematics(X)
+        Jm = self.inverse_jacobian(X)
+        Jd = self.inverse_jacobian_dot(X, Xdot)
+        qdot = np.einsum("kij,kj->ki", Jm, Xdot)
+        qddot = np.einsum("kij,kj->ki", Jm, Xddot) + np.einsum("kij,kj->ki", Jd, Xdot)
+        JmT_pinv = self._jmt_pinv(Jm)
+        R = np.einsum("...ik,...jk->...ij", JmT_pinv, Jm)
+        qdd = np.einsum("...ij,...j->...i", Jm, Xddot) + np.einsum("...ij,...j->...i", Jd, Xdot)
+        Y = self._regressor_columns(JmT_pinv, R, qdd, Xddot)
+        zero = np.zeros_like(X)
+        Yg = self._regressor_columns(JmT_pinv, R, np.zeros_like(q), zero)
+        Ya = self._regressor_columns(JmT_pinv, R, np.einsum("...ij,...j->...i", Jm, Xdot) + 0.0, Xdot) - Yg
+        return q, qdot, qddot, Jm, Y, R, Yg, Ya
+
+    def friction_regressor(self, X, Xdot, smoothing_m_s: float) -> np.ndarray:
+        """Y_f (..., n, 2), the friction columns beside eq. 19's regressor: Y_f (b, F_c) is the
+        force of viscous (b, N s/m) and smoothed Coulomb (F_c, N) friction on every joint at the
+        joint velocity J_m Xdot (:func:`friction_columns`).  A layout whose joints feel friction
+        otherwise overrides this."""
+        return friction_columns(self.joint_velocity(X, Xdot), smoothing_m_s)
 
     @staticmethod
     def _jmt_pinv(Jm: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Rail-and-arm layout (ARROW): carriages on rails parallel to x, fixed-length arms to the platform.
 
 Chain i: carriage at A_i = (q_i, y_i, z_i), platform point B_i = p + Rz(theta) b_i, constraint
-|B_i - A_i| = L_i, so q_i = B_ix - s_i sqrt(L_i^2 - (B_iy - y_i)^2 - (B_iz - z_i)^2) (GEOMETRY.md).
+|B_i - A_i| = L_i, so q_i = B_ix - s_i sqrt(L_i^2 - (B_iy - y_i)^2 - (B_iz - z_i)^2) (docs/GEOMETRY.md).
 Differentiating gives J_q qdot = J_x Xdot (eq. 3) with J_q = diag(d_x) and
 J_x rows [d_x, d_y, d_z, d . (dRz/dtheta b_i)], d = B_i - A_i.
 """
@@ -129,6 +129,30 @@ class RailArmsModel(RobotModel):
         wd[..., 3] = (np.einsum("...k,...k->...", dd, drb)
                       + np.einsum("...k,...k->...", d, ddrb) * thd[..., 0])
         return wd / dx - w * (dd[..., 0, None] / dx ** 2)
+
+    def compiled_trajectory_terms(self, X, Xdot, Xddot, *, check_condition: bool = True):
+        """:meth:`trajectory_terms` by the compiled kernel (:mod:`arrowd.model.kernels`), with the
+        first sample that breaks a workspace limit (or -1): ``(first, terms)``, the terms of a bad
+        sample left undefined; ``check_condition`` False skips cond(J_m) (poses checked before)."""
+        from arrowd.model.kernels import rail_arms_terms
+
+        X = np.ascontiguousarray(X, dtype=float)
+        Xdot = np.ascontiguousarray(Xdot, dtype=float)
+        Xddot = np.ascontiguousarray(Xddot, dtype=float)
+        N, n = X.shape[0], self.n_joints
+        q, qdot, qddot = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
+        Jm, Y, Yg, Ya = (np.empty((N, n, 4)) for _ in range(4))
+        R = np.empty((N, n, n))
+        bad = np.empty(N, dtype=np.uint8)
+        S, P = self.joint_mass_masks
+        lo, hi = self.rail_travel
+        first = rail_arms_terms(X, Xdot, Xddot, self.rail_y, self.rail_z, self.attach, self.length,
+                                self.branch, np.ascontiguousarray(S), np.ascontiguousarray(P),
+                                float(self.gravity), self.box_low, self.box_high,
+                                float(self.max_condition) if check_condition else 0.0,
+                                float(lo), float(hi), self.neighbour_pairs, float(self.min_gap),
+                                q, qdot, qddot, Jm, Y, R, Yg, Ya, bad)
+        return int(first), (q, qdot, qddot, Jm, Y, R, Yg, Ya)
 
     # ------------------------------------------------------------ workspace
     def pose_violations(self, X):

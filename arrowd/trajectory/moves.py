@@ -1,4 +1,4 @@
-"""Cartesian point-to-point moves with a quintic time law, and PAPER.md's reference trajectory."""
+"""Cartesian point-to-point moves with a quintic time law, and docs/PAPER.md's reference trajectory."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arrowd.errors import TrajectoryError
 from arrowd.trajectory.joint import JointTrajectory, joint_trajectory
 
 
@@ -39,40 +38,11 @@ def cartesian_moves(start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
     ``rest_after_s``, or by ``rest_between_s`` (``rest_after_s`` for the last move).  Segment boundaries
     need not fall on the grid: each sample is evaluated exactly from the time law.
     """
-    X0 = np.asarray(start_pose, dtype=float)
-    if X0.shape != (4,):
-        raise TrajectoryError(f"start pose must have 4 components, got shape {X0.shape}")
-    segs = []                      # (t_start, duration, from, to)
-    tcur = rest_before_s
-    cur = X0
-    for i, mv in enumerate(moves):
-        target = np.asarray(mv.target, dtype=float)
-        if target.shape != (4,):
-            raise TrajectoryError(f"move {i + 1}: target must have 4 components, got {target.shape}")
-        if not mv.duration_s > 0:
-            raise TrajectoryError(f"move {i + 1}: duration must be above 0 s, got {mv.duration_s}")
-        segs.append((tcur, mv.duration_s, cur, target))
-        rest = mv.rest_after_s
-        if rest is None:
-            rest = rest_after_s if i == len(moves) - 1 else rest_between_s
-        tcur += mv.duration_s + rest
-        cur = target
-    total = tcur if moves else rest_before_s
-    n = int(round(total / dt)) + 1
-    t = dt * np.arange(n)
-    X = np.tile(X0, (n, 1))
-    Xd = np.zeros((n, 4))
-    Xdd = np.zeros((n, 4))
-    for (ts, T, a, b) in segs:
-        tau = (t - ts) / T
-        s, ds, dds = quintic(tau)
-        after = t >= ts
-        delta = b - a
-        X[after] = a + s[after, None] * delta
-        inside = after & (tau <= 1.0)
-        Xd[inside] = (ds[inside, None] / T) * delta
-        Xdd[inside] = (dds[inside, None] / T ** 2) * delta
-    return t, X, Xd, Xdd
+    from arrowd.trajectory.plan import MovesPlan
+
+    plan = MovesPlan(start_pose, moves, dt, rest_before_s=rest_before_s, rest_between_s=rest_between_s,
+                     rest_after_s=rest_after_s)
+    return plan.cartesian(0, plan.n_samples)
 
 
 def plan_moves(model, start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
@@ -87,7 +57,7 @@ def plan_moves(model, start_pose, moves, dt: float, *, rest_before_s: float = 0.
     return joint_trajectory(model, t, X, Xd, Xdd, dt, check=check)
 
 
-#: PAPER.md's reference moves: (x, y, z) m, theta deg, duration s
+#: docs/PAPER.md's reference moves: (x, y, z) m, theta deg, duration s
 REFERENCE_MOVES = (
     ((0.20, 0.00, -0.30), 0.0, 0.6),
     ((0.20, 0.06, -0.25), 0.0, 0.5),
@@ -102,7 +72,7 @@ REFERENCE_MOVES = (
 
 
 def reference_trajectory(n_moves: int | None = None) -> tuple[np.ndarray, list[Move], dict]:
-    """PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of plan_moves).
+    """docs/PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of plan_moves).
 
     0.5 s of rest at X0, 0.25 s after each move but the last, 1.0 s after it: 9.6 s, rotations from
     4.85 s.  ``n_moves`` keeps only the first moves (shorter runs for tests).

@@ -1,0 +1,429 @@
+"""Trajectories in blocks: plans evaluated by range, the ring of blocks between supervisor and cycle,
+the start check and the ahead-check (arrowd.trajectory.plan, arrowd.loop.transfer, arrowd.streaming),
+and the cycle following a streamed trajectory on the soft plant."""
+
+import threading
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from arrowd.config import load_config
+from arrowd.errors import TrajectoryError
+from arrowd.homing import CoordinatedHoming
+from arrowd.loop.reference import Advance, Reference
+from arrowd.loop.transfer import ReferenceUnderrun, RingTrajectory, TrajectoryRing
+from arrowd.model import load_model
+from arrowd.planner import check_limits, moves_plan, samples_plan
+from arrowd.streaming import TrajectoryStreamer
+from arrowd.trajectory import Move, reference_trajectory
+from arrowd.trajectory.plan import MovesPlan, block_ranges, joint_block, n_blocks
+from arrowd import trajfile
+
+from conftest import ROOT
+
+DT = 2e-4
+NAMES = [f.name for f in fields(__import__("arrowd.trajectory", fromlist=["JointTrajectory"]).JointTrajectory)][1:]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = load_config(ROOT / "config" / "sim.yaml")
+    return cfg, load_model(cfg)
+
+
+def reference_plan():
+    X0, moves, rests = reference_trajectory()
+    return MovesPlan(X0, moves, DT, **rests)
+
+
+def test_blocks_of_a_plan_are_the_whole_trajectory_exactly(setup):
+    cfg, model = setup
+    samples = trajfile.load_trajectory(ROOT / "examples" / "short.csv")
+    start = np.asarray(samples.X[0]) + np.array([0.01, 0.0, 0.0, 0.0])
+    for plan in (reference_plan(), samples_plan(samples, DT, start, 0.3)):
+        whole = joint_block(model, plan, 0, plan.n_samples)
+        B = 1777                                  # blocks that end anywhere, not on a move boundary
+        seen = 0
+        for b, k0, k1 in block_ranges(plan.n_samples, B):
+            blk = joint_block(model, plan, k0, k1)
+            assert k0 == b * B and len(blk) == k1 - k0
+            for name in NAMES:
+                np.testing.assert_array_equal(getattr(blk, name), getattr(whole, name)[k0:k1], err_msg=name)
+            seen = k1
+        assert seen == plan.n_samples
+        assert b + 1 == n_blocks(plan.n_samples, B)
+        np.testing.assert_array_equal(plan.final_pose, whole.X[-1])
+
+
+def test_a_refusal_in_a_block_names_the_sample_of_the_whole_trajectory(setup):
+    cfg, model = setup
+    X0 = np.array(model.home_pose)
+    plan = MovesPlan(X0, [Move((0.0, 0.0, -0.30, 0.0), 0.5), Move((0.0, 0.0, -0.45, 0.0), 0.5)], DT,
+                     rest_before_s=0.0, rest_between_s=0.0, rest_after_s=0.0)
+    with pytest.raises(TrajectoryError) as whole:
+        joint_block(model, plan, 0, plan.n_samples)
+    k_bad = int(str(whole.value).split()[1])
+    assert k_bad > 2500                            # in the second move
+    with pytest.raises(TrajectoryError) as part:
+        joint_block(model, plan, 2000, plan.n_samples)
+    assert str(part.value) == str(whole.value)
+
+
+def fill(ring, model, plan, blocks):
+    for b in blocks:
+        _, k0, k1 = list(block_ranges(plan.n_samples, ring.B))[b]
+        ring.put(b, joint_block(model, plan, k0, k1))
+
+
+def test_ring_hands_every_sample_over_and_refuses_a_missing_block(setup):
+    cfg, model = setup
+    plan = MovesPlan(model.home_pose, [Move((0.05, 0.01, -0.29, 0.05), 0.3)], DT,
+                     rest_before_s=0.0, rest_after_s=0.0)
+    whole = joint_block(model, plan, 0, plan.n_samples)
+    ring = TrajectoryRing.create(plan.n_samples, 6, DT, plan.final_pose, 400, 3)
+    try:
+        cyc = RingTrajectory.attach(ring.descriptor())
+        assert len(cyc) == plan.n_samples and ring.S == 3
+        nb = n_blocks(plan.n_samples, 400)
+        fill(ring, model, plan, [0, 1])
+        assert not ring.free(3)                   # slot of block 0, which the cycle has not left
+        blk, j, late = cyc.locate(0)
+        assert not late and j == 0
+        np.testing.assert_array_equal(blk.q[j], whole.q[0])
+        with pytest.raises(ReferenceUnderrun):
+            cyc.locate(2 * 400)                   # block 2 not written
+        fill(ring, model, plan, [2])
+        for k in range(0, plan.n_samples):
+            b = min(k // 400, nb - 1)
+            if b >= 3 and not ring.ready(b):
+                assert ring.free(b)               # the cycle left block b - 3
+                fill(ring, model, plan, [b])
+            blk, j, late = cyc.locate(k)
+            assert not late or b + 1 < nb
+            for name in ("q", "qdot", "Y", "R", "X", "Ya"):
+                np.testing.assert_array_equal(getattr(blk, name)[j], getattr(whole, name)[k])
+            cyc.check(k)
+            if k + 1 < plan.n_samples and j + 1 <= 400:
+                np.testing.assert_array_equal(blk.q[j + 1], whole.q[k + 1])   # the neighbour too
+        np.testing.assert_array_equal(cyc.final_pose, whole.X[-1])
+        cyc.close()
+    finally:
+        ring.close()
+
+
+def test_entering_a_block_whose_successor_is_missing_is_late(setup):
+    cfg, model = setup
+    plan = MovesPlan(model.home_pose, [Move((0.05, 0.0, -0.30, 0.0), 0.3)], DT, rest_before_s=0.0,
+                     rest_after_s=0.0)
+    ring = TrajectoryRing.create(plan.n_samples, 6, DT, plan.final_pose, 300, 3)
+    try:
+        cyc = RingTrajectory.attach(ring.descriptor())
+        fill(ring, model, plan, [0, 1])
+        assert cyc.locate(299)[2] is False        # block 0; block 1 is there
+        blk, j, late = cyc.locate(300)            # enters block 1, block 2 missing
+        assert late and j == 0
+        assert cyc.available_end(300) == 601      # the stop's horizon: the end of block 1
+        cyc.close()
+    finally:
+        ring.close()
+
+
+def limits(model, cfg):
+    return lambda blk, k0, before, after: check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0,
+                                                       hold_before=before, hold_after=after)
+
+
+class SteppedClock:
+    """A clock that advances ``per_call`` s each time it is read."""
+
+    def __init__(self, per_call: float):
+        self.t = 0.0
+        self.per_call = per_call
+
+    def __call__(self) -> float:
+        self.t += self.per_call
+        return self.t
+
+
+def long_plan(model, seconds: float):
+    X0 = np.array(model.home_pose)
+    moves = [Move((0.1 * (-1) ** i, 0.02, -0.30, 0.0), 1.0) for i in range(int(seconds / 1.25))]
+    return moves_plan(X0, moves, DT)
+
+
+def test_start_check_goes_ahead_only_when_a_slower_check_still_gains(setup):
+    cfg, model = setup
+    plan = long_plan(model, 40.0)
+    # each block (1000 samples = 0.2 s of motion) checked in 0.01 s of this clock: 20 x real time
+    fast = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=4,
+                              start_budget_s=0.05, ahead_margin=4.0, clock=SteppedClock(0.005))
+    slow = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=4,
+                              start_budget_s=0.05, ahead_margin=4.0, clock=SteppedClock(0.2))
+    try:
+        r = fast.prepare()
+        assert r.ahead and r.checked < plan.n_samples and fast.next_ring_block == 4
+        assert r.rate_x_real_time > 4.0
+        r = slow.prepare()                      # 2 x real time: a 4 x slower check would fall behind
+        assert not r.ahead and r.checked == plan.n_samples
+        assert slow.checked_blocks == n_blocks(plan.n_samples, 1000) and slow.next_ring_block == 4
+    finally:
+        fast.close()
+        slow.close()
+
+
+def test_a_refusal_found_ahead_never_reaches_the_ring(setup):
+    cfg, model = setup
+    X0 = np.array(model.home_pose)
+    moves = [Move((0.1 * (-1) ** i, 0.0, -0.30, 0.0), 1.0) for i in range(8)]
+    moves.append(Move((0.3, 0.0, -0.30, 0.0), 0.05))        # far too fast: speed and force limits
+    plan = moves_plan(X0, moves, DT)
+    st = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=3,
+                            start_budget_s=0.01, ahead_margin=1.0, clock=SteppedClock(0.001))
+    try:
+        r = st.prepare()
+        assert r.ahead
+        refused = []
+        stop = threading.Event()
+        st.run(stop, refused.append, poll_s=0.001)            # the cycle never moves: ring stays full
+        assert len(refused) == 1 and "above the limit" in str(refused[0])
+        k_bad = int(str(refused[0]).split()[1])
+        b_bad = k_bad // 1000
+        assert st.checked_blocks == b_bad
+        assert all(int(t) < b_bad for t in st.ring.tags)
+    finally:
+        st.close()
+
+
+def test_the_whole_check_refuses_before_anything_moves(setup):
+    cfg, model = setup
+    X0 = np.array(model.home_pose)
+    plan = moves_plan(X0, [Move((0.1, 0.0, -0.30, 0.0), 1.0), Move((0.3, 0.0, -0.30, 0.0), 0.05)], DT)
+    st = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=4,
+                            start_budget_s=10.0, ahead_margin=4.0)
+    try:
+        with pytest.raises(TrajectoryError, match="above the limit"):
+            st.prepare()
+    finally:
+        st.close()
+
+
+def reference_of(cfg, model):
+    homing = CoordinatedHoming(cfg.homing, cfg.robot.home_switch_m, DT)
+    return Reference(model, homing, DT, cfg.safety.stop_decel_m_s2)
+
+
+def test_reference_follows_a_ring_as_the_whole_trajectory_and_stops_on_a_late_block(setup):
+    cfg, model = setup
+    plan = MovesPlan(model.home_pose, [Move((0.08, 0.02, -0.28, 0.05), 0.6)], DT, rest_before_s=0.0,
+                     rest_after_s=0.0)
+    whole = joint_block(model, plan, 0, plan.n_samples)
+    ring = TrajectoryRing.create(plan.n_samples, 6, DT, plan.final_pose, 500, 3)
+    try:
+        tr = RingTrajectory.attach(ring.descriptor())
+        fill(ring, model, plan, [0, 1, 2])
+        a, b = reference_of(cfg, model), reference_of(cfg, model)
+        a.start_trajectory(whole)
+        b.start_trajectory(tr)
+        q0, sw = np.zeros(6), np.zeros(6, dtype=bool)
+        for k in range(1300):
+            assert a.advance(q0, sw) is Advance.NOTHING
+            what = b.advance(q0, sw)
+            if what is Advance.REFERENCE_LATE:
+                break
+            for name in ("q_d", "qdot_d", "qddot_d", "Y_d", "R", "X_d"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{name} at {k}")
+        # blocks 0..2 hold samples 0..1500; entering block 2 at sample 1000 needs block 3: late
+        assert what is Advance.REFERENCE_LATE and b.k == 1001
+        b.stop()                                       # the controlled stop on what the ring has
+        v0 = np.max(np.abs(b.qdot_d))
+        for _ in range(20000):
+            if b.advance(q0, sw) is Advance.TRAJECTORY_DONE:
+                break
+            assert b.k <= 1501
+        else:
+            raise AssertionError("the stop did not end")
+        assert v0 > 0.05 and b.mode == "hold" and np.all(b.qdot_d == 0.0)
+        b.traj = None
+        tr.close()
+    finally:
+        ring.close()
+
+
+# ------------------------------------------------------------------ the cycle on the soft plant
+def test_cycle_follows_a_streamed_trajectory_as_the_whole_one_and_stops_on_an_underrun():
+    """The same moves, prepared whole and streamed through a 3-slot ring of 0.05 s blocks (the
+    producer stepped between cycles), give the same commanded forces cycle for cycle; a producer
+    that stops makes the cycle fault reference_underrun and stop along the path, at rest after."""
+    from cyclehelp import assert_no_further_motion, enable_and_hold, plant_cycle, run_until
+
+
+    runs = {}
+    for mode in ("whole", "streamed", "starved"):
+        cyc, plant, hw = plant_cycle(seed=3)
+        enable_and_hold(cyc, plant)
+        cfg, model = cyc.cfg, cyc.model
+        target = [0.04, 0.01, -0.29, 0.03]
+        plan = moves_plan(cyc.pose.copy(), [Move(tuple(target), 0.4)], cyc.dt)
+        forces = []
+        if mode == "whole":
+            cyc.submit("run", trajectory=joint_block(model, plan, 0, plan.n_samples))
+            step_producer = lambda: None  # noqa: E731
+        else:
+            st = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=250, slots=3,
+                                    start_budget_s=0.0, ahead_margin=1.0)
+            st.prepare()
+            tr = RingTrajectory.attach(st.ring.descriptor())
+            cyc.submit("run", trajectory=tr)
+            stop_after = 5 if mode == "starved" else 10 ** 9
+            step_producer = lambda: st.next_ring_block < stop_after and st.step()  # noqa: E731
+        for _ in range(plan.n_samples + 400):
+            cyc.step()
+            forces.append(cyc.force.copy())
+            if cyc.cycles % 5 == 0:
+                step_producer()
+            if cyc.state in ("ready", "fault") and cyc.reference.mode == "hold":
+                break
+        runs[mode] = (np.array(forces), cyc.state, cyc.fault)
+        if mode == "starved":
+            assert cyc.state == "fault" and cyc.fault.kind == "reference_underrun", cyc.fault
+            assert cyc.fault.values["block"] == 5
+            assert_no_further_motion(cyc, plant)
+        else:
+            assert cyc.state == "ready", cyc.fault
+        if mode != "whole":
+            cyc.reference.traj = None
+            tr.close()
+            st.close()
+    whole, streamed = runs["whole"][0], runs["streamed"][0]
+    assert whole.shape == streamed.shape
+    np.testing.assert_array_equal(whole, streamed)
+    starved = runs["starved"][0]
+    k_fault = 4 * 250             # entering block 4 with block 5 missing
+    np.testing.assert_array_equal(starved[:k_fault], whole[:k_fault])
+
+
+def test_a_block_shorter_than_the_longest_stop_is_refused_at_load():
+    from cyclehelp import sim_config
+
+    from arrowd.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"trajectory\.block_s: 0\.2 s is shorter than .* 0\.469 s"):
+        sim_config("trajectory:\n  block_s: 0.2")
+    cfg = sim_config("trajectory:\n  block_s: 0.5")
+    assert cfg.trajectory.block_samples(cfg.loop.period_s) == 2500
+
+
+def test_trajectory_files_are_read_within_a_size_limit(tmp_path):
+    import os
+
+    zero = tmp_path / "zero.csv"
+    os.symlink("/dev/zero", zero)
+    with pytest.raises(trajfile.TrajectoryFileError, match=r"zero\.csv: more than 1 MiB .* not read further"):
+        trajfile.load_trajectory(zero, max_bytes=2 ** 20)
+    big = tmp_path / "big.csv"
+    with open(big, "wb") as f:
+        f.truncate(3 * 2 ** 30)                        # 3 GiB, sparse: refused by its size, unread
+    with pytest.raises(trajfile.TrajectoryFileError, match=r"big\.csv: 3072 MiB is larger than the limit .* 256 MiB"):
+        trajfile.load_trajectory(big)
+    small = tmp_path / "ok.csv"
+    small.write_text("t,x,y,z,theta\n0,0,0,-0.3,0\n0.5,0.01,0,-0.3,0\n")
+    assert len(trajfile.load_trajectory(small, max_bytes=small.stat().st_size)) == 2
+    with pytest.raises(trajfile.TrajectoryFileError, match="larger than the limit"):
+        trajfile.load_trajectory(small, max_bytes=small.stat().st_size - 1)
+
+
+def test_compiled_trajectory_terms_equal_the_numpy_reference(setup):
+    cfg, model = setup
+    plan = reference_plan()
+    t, X, Xd, Xdd = plan.cartesian(0, plan.n_samples)
+    first, compiled = model.compiled_trajectory_terms(X, Xd, Xdd)
+    assert first == -1
+    for name, a, b in zip("q qdot qddot Jm Y R Yg Ya".split(), compiled, model.trajectory_terms(X, Xd, Xdd)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.max(np.abs(b)), err_msg=name)
+    # every workspace limit flags the same first sample with the same sentence, and q on a grid
+    # of poses across and beyond the box agrees where the pose is reachable
+    rng = np.random.default_rng(5)
+    lo, hi = model.box_low, model.box_high
+    Xs = rng.uniform(lo - 0.3 * (hi - lo), hi + 0.3 * (hi - lo), size=(4000, 4))
+    zeros = np.zeros_like(Xs)
+    for k in range(0, 4000, 97):
+        one = Xs[k:k + 1]
+        first, _ = model.compiled_trajectory_terms(one, zeros[:1], zeros[:1])
+        assert (first == 0) == (model.first_violation(one) is not None), one
+    good = np.tile(model.home_pose, (3, 1)) + np.array([[0, 0, 0, 0], [0.05, 0.01, 0.02, 0.1], [0.0, 0.0, 0.0, 0.0]])
+    good[2] = [0.5, 0, -0.3, 0]                                 # outside the box in x
+    for compiled_flag in (False, True):
+        with pytest.raises(TrajectoryError) as exc:
+            from arrowd.trajectory import joint_trajectory
+
+            joint_trajectory(model, np.arange(3) * DT, good, np.zeros((3, 4)), np.zeros((3, 4)), DT,
+                             first_sample=40, compiled=compiled_flag)
+        assert str(exc.value).startswith("sample 42 (t = 0.0004 s) breaks the box.x limit: pose x = 0.5 m")
+
+
+def test_uploads_join_checked_chunks_within_their_bounds():
+    from arrowd.uploads import UploadError, Uploads
+
+    clock = SteppedClock(0.0)
+    up = Uploads(max_samples=25, max_open=2, idle_s=10.0, clock=clock)
+    params = {"t": [0.01 * k for k in range(20)], "x": [0.0] * 20, "y": [0.0] * 20, "z": [-0.3] * 20,
+              "theta": [0.0] * 20}
+    chunks = trajfile.chunk_params(params, 8)
+    assert [len(c["t"]) for c in chunks] == [8, 8, 4]
+    token = None
+    for c in chunks:
+        token, n = up.append(token, trajfile.params_to_columns(c))
+    assert n == 20 and up.count(token) == 20
+    cols = up.take(token)
+    np.testing.assert_array_equal(cols["t"], params["t"])
+    samples = trajfile.columns_to_samples(cols)
+    assert len(samples) == 20 and samples.Xdot.shape == (20, 4)
+    with pytest.raises(UploadError, match="no open upload"):
+        up.take(token)                                          # used
+    a, _ = up.append(None, trajfile.params_to_columns(chunks[0]))
+    with pytest.raises(UploadError, match="columns"):
+        up.append(a, trajfile.params_to_columns(dict(chunks[1], vx=[0.0] * 8, vy=[0.0] * 8, vz=[0.0] * 8,
+                                                                 vtheta=[0.0] * 8)))
+    up.append(None, trajfile.params_to_columns(chunks[0]))
+    with pytest.raises(UploadError, match="2 uploads are open"):
+        up.append(None, trajfile.params_to_columns(chunks[0]))
+    assert up.append(a, trajfile.params_to_columns(chunks[1]))[1] == 16
+    assert up.append(a, trajfile.params_to_columns(chunks[2]))[1] == 20
+    with pytest.raises(UploadError, match="more than 25 samples"):
+        up.append(a, trajfile.params_to_columns(chunks[1]))    # 28: refused, and the upload dropped
+    with pytest.raises(UploadError, match="no open upload"):
+        up.take(a)
+    b, _ = up.append(None, trajfile.params_to_columns(chunks[0]))
+    clock.t += 11.0                                             # idle: dropped
+    with pytest.raises(UploadError, match="no open upload"):
+        up.take(b)
+    with pytest.raises(trajfile.TrajectoryFileError, match=r"samples.x\[13\]: not a number"):
+        trajfile.params_to_columns(dict(chunks[1], x=[0.0] * 5 + ["a"] + [0.0] * 2), first=8)
+
+
+def test_the_sampled_reference_check_is_the_same_compiled(setup):
+    from arrowd.planner import sampled_reference
+
+    cfg, model = setup
+    plan = reference_plan()
+    blk = joint_block(model, plan, 20000, 26000)
+    for before, after in ((True, True), (False, False), (False, True)):
+        a = sampled_reference(model, blk, before, after)
+        b = sampled_reference(model, blk, before, after, compiled=True)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        np.testing.assert_allclose(b[2], a[2], rtol=0, atol=1e-12 * np.max(np.abs(a[2])))
+
+
+def test_the_condition_by_jacobi_rotations_is_numpy_s():
+    from arrowd.model.kernels import symmetric_eigenvalue_range
+
+    rng = np.random.default_rng(2)
+    W = np.empty((4, 4))
+    for _ in range(200):
+        J = rng.normal(size=(6, 4)) * rng.uniform(0.01, 10.0, size=4)
+        A = J.T @ J
+        lo, hi = symmetric_eigenvalue_range(A, W)
+        ev = np.linalg.eigvalsh(A)
+        assert lo == pytest.approx(ev[0], rel=1e-10) and hi == pytest.approx(ev[-1], rel=1e-12)
