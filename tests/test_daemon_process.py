@@ -49,9 +49,13 @@ def wait_for(pred, timeout=60.0, what=""):
 def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
     sock = tmp_path / "d.sock"
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    # the log to a file: a pipe nobody reads fills (64 kB: the config at start, the drives'
+    # configuration logged twice) and the daemon blocks on its next log line
+    log = open(tmp_path / "arrowd.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(ROOT / "config" / "sim.yaml"),
-                             "--socket", str(sock)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                             "--socket", str(sock)], stdout=subprocess.DEVNULL, stderr=log,
                             env=env, cwd=str(tmp_path))
+    log.close()
     try:
         wait_for(sock.exists, what="the socket")
         c = Client(str(sock))
