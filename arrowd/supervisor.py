@@ -53,7 +53,12 @@ def config_in_use(path: str | Path) -> tuple[str, str]:
             inc = None
         if not isinstance(inc, str):
             break
-        p = p.parent / inc
+        from arrowd.shipped import resolve           # as arrowd.config.reader finds an include
+
+        found = resolve(inc, p)
+        if found is None:
+            break
+        p = found
     text = "".join(t if t.endswith("\n") else t + "\n" for t in parts)
     return text, hashlib.sha256(text.encode()).hexdigest()
 
