@@ -1,0 +1,177 @@
+"""The vcan tier: tests over SocketCAN for real (marker ``vcan``).
+
+Where they run, decided once per session (:func:`vcanhelp.mode`):
+
+- **native**: this kernel has SocketCAN and the suite may create vcan interfaces (root, or inside the
+  guest): the tests run here;
+- **guest**: otherwise, when QEMU, a Debian kernel and busybox-static are installed
+  (``tools/vcan_guest.py``): the first vcan test boots one guest for the whole tier, which runs
+  the same tests natively, and each test here reports its guest's outcome (a failure carries the
+  guest's report);
+- **skip**: neither; every vcan test skips, saying why.
+
+``ARROW_VCAN=native|guest|skip`` forces a mode.  The terminal summary gives the count of vcan tests
+passed and the guest's times.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import vcanhelp  # noqa: E402
+
+_RESULTS_ENV = "ARROW_VCAN_RESULTS"
+_TIER: dict = {}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "vcan: runs over SocketCAN (vcan), natively or in the Linux guest")
+
+
+def _is_vcan(item) -> bool:
+    return item.get_closest_marker("vcan") is not None
+
+
+class GuestItem(pytest.Item):
+    """A vcan test whose body ran in the guest: reports the guest's outcome."""
+
+    def __init__(self, *, original, **kw):
+        super().__init__(**kw)
+        self._location = original.location
+        self.own_markers = list(original.own_markers)
+        self.keywords.update(original.keywords)
+        self.fspath_str = str(original.path)
+
+    def runtest(self):
+        tier = _guest_tier(self.session)
+        if tier.get("error"):
+            raise GuestError(tier["error"])
+        res = tier["results"].get(self.nodeid)
+        if res is None:
+            raise GuestError(f"the guest reported nothing for {self.nodeid} (guest exit code "
+                             f"{tier['exit_code']}); its output:\n{tier['tail']}")
+        if res["outcome"] == "skipped":
+            pytest.skip(f"in the guest: {res['longrepr']}")
+        if res["outcome"] != "passed":
+            raise GuestError(f"failed in the guest ({res['when']}):\n{res['longrepr']}")
+
+    def repr_failure(self, excinfo):
+        if isinstance(excinfo.value, GuestError):
+            return str(excinfo.value)
+        return super().repr_failure(excinfo)
+
+    def reportinfo(self):
+        return self._location
+
+
+class GuestError(Exception):
+    pass
+
+
+def pytest_collection_modifyitems(session, config, items):
+    vcan_items = [it for it in items if _is_vcan(it)]
+    if not vcan_items:
+        return
+    m, reason = vcanhelp.mode()
+    _TIER.update(mode=m, reason=reason, nodeids=[it.nodeid for it in vcan_items])
+    if m == "skip":
+        mark = pytest.mark.skip(reason=f"vcan tier: {reason}")
+        for it in vcan_items:
+            it.add_marker(mark)
+    elif m == "guest":
+        for k, it in enumerate(items):
+            if _is_vcan(it):
+                items[k] = GuestItem.from_parent(it.parent, name=it.name, original=it)
+
+
+def _guest_tier(session) -> dict:
+    """Boot the guest once and run every selected vcan test there."""
+    if "results" in _TIER or "error" in _TIER:
+        return _TIER
+    import tempfile
+
+    sys.path.insert(0, str(vcanhelp.ROOT / "tools"))
+    import vcan_guest
+
+    results = Path(tempfile.mkdtemp(prefix="arrow-vcan-"))
+    t0 = time.monotonic()
+    try:
+        env = vcanhelp.precompile_for_guest(results / "numba")
+    except Exception as exc:  # noqa: BLE001 - reported by every vcan test
+        _TIER["error"] = f"compiling the numba kernels for the guest failed: {exc}"
+        return _TIER
+    _TIER["precompile_s"] = time.monotonic() - t0
+    log = results / "results.jsonl"
+    env[_RESULTS_ENV] = str(log)
+    env["ARROW_VCAN"] = "native"
+    cmd = (f"{vcanhelp.shell_quote(sys.executable)} -m pytest -q -p no:cacheprovider -o addopts= "
+           + " ".join(vcanhelp.shell_quote(n) for n in _TIER["nodeids"])
+           + f" > {vcanhelp.shell_quote(str(results / 'pytest.out'))} 2>&1")
+    run = vcan_guest.run(cmd, results, cwd=str(vcanhelp.ROOT), env=env,
+                         timeout_s=vcanhelp.GUEST_TIMEOUT_S)
+    out = (results / "pytest.out").read_text(errors="replace") if (results / "pytest.out").exists() else ""
+    res: dict = {}
+    if log.exists():
+        for line in log.read_text().splitlines():
+            r = json.loads(line)
+            prev = res.get(r["nodeid"])
+            # the worst phase wins (a teardown error after a pass is a failure)
+            if prev is None or prev["outcome"] == "passed" or r["outcome"] == "failed":
+                if prev is None or r["outcome"] != "passed":
+                    res[r["nodeid"]] = r
+    _TIER.update(results=res, exit_code=run.exit_code, wall_s=run.wall_s, booted_s=run.booted_s,
+                 ran_s=run.ran_s, tail=(out or run.console)[-4000:], dir=str(results))
+    return _TIER
+
+
+# ---------------------------------------------------------------------- in the guest (or native)
+def pytest_runtest_logreport(report):
+    path = os.environ.get(_RESULTS_ENV)
+    if not path:
+        return
+    if report.when != "call" and report.outcome == "passed":
+        return
+    longrepr = ""
+    if report.outcome == "skipped" and isinstance(report.longrepr, tuple):
+        longrepr = report.longrepr[2]
+    elif report.longrepr is not None:
+        longrepr = str(report.longrepr)
+    with open(path, "a") as f:
+        f.write(json.dumps({"nodeid": report.nodeid, "when": report.when, "outcome": report.outcome,
+                            "longrepr": longrepr, "duration": report.duration}) + "\n")
+
+
+def pytest_terminal_summary(terminalreporter):
+    if not _TIER:
+        return
+    tr = terminalreporter
+    ids = set(_TIER["nodeids"])
+    counts: dict = {}
+    for outcome in ("passed", "failed", "skipped", "error"):
+        counts[outcome] = sum(1 for r in tr.stats.get(outcome, []) if getattr(r, "nodeid", None) in ids
+                              and getattr(r, "when", "call") in ("call", "setup"))
+    line = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
+    m = _TIER["mode"]
+    if m == "guest" and "wall_s" in _TIER:
+        boot = _TIER.get("booted_s")
+        ran = _TIER.get("ran_s")
+        line += (f" in the Linux guest: {_TIER['wall_s']:.1f} s of wall time (boot "
+                 f"{boot if boot is not None else '?'} s, tests {f'{ran:.1f}' if ran else '?'} s; numba "
+                 f"kernels compiled for it beforehand in {_TIER.get('precompile_s', 0):.1f} s)")
+    elif m == "guest":
+        line += " (the guest was not booted)"
+    elif m == "native":
+        line += " natively (this kernel's SocketCAN)"
+    else:
+        line += f" ({_TIER['reason']})"
+    tr.write_sep("-", "vcan tier")
+    tr.write_line(f"vcan tier: {line}")

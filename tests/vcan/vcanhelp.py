@@ -1,0 +1,183 @@
+"""Helpers of the vcan tier: where it runs, vcan interfaces, the plant as a process.
+
+Every wait here waits for a state with a generous upper bound (the guest runs Python about ten
+times slower than this machine, with both cores busy); nothing passes or fails on a wall-clock margin.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shlex
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+#: the whole tier in the guest (boot, imports, every test): an upper bound, never a margin
+GUEST_TIMEOUT_S = 900.0
+#: one process's start-up in the guest (imports of numpy, scipy, canopen, numba's cache)
+START_S = 180.0
+#: environment of the processes a test starts
+ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(
+    [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+
+shell_quote = shlex.quote
+
+
+def socketcan_problem() -> str | None:
+    """Why this kernel cannot open a raw CAN socket, or None."""
+    af_can = getattr(socket, "AF_CAN", None)
+    if af_can is None:
+        return "this Python has no AF_CAN"
+    try:
+        socket.socket(af_can, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError as exc:
+        if exc.errno in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            return "this kernel has no SocketCAN (AF_CAN not supported)"
+        return f"cannot open a CAN socket: {exc}"
+    return None
+
+
+def may_create_interfaces() -> str | None:
+    """Why the suite may not create vcan interfaces here, or None."""
+    if not shutil.which("ip"):
+        return "no ip command (iproute2)"
+    name = f"avprobe{os.getpid() % 10000}"
+    r = subprocess.run(["ip", "link", "add", "dev", name, "type", "vcan"], capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"cannot create a vcan interface: {r.stderr.strip()}"
+    subprocess.run(["ip", "link", "delete", name], capture_output=True)
+    return None
+
+
+def mode() -> tuple[str, str]:
+    """(native | guest | skip, why)."""
+    forced = os.environ.get("ARROW_VCAN", "")
+    if forced == "skip":
+        return "skip", "ARROW_VCAN=skip"
+    native = socketcan_problem() or may_create_interfaces()
+    if native is None and forced != "guest":
+        return "native", "this kernel has SocketCAN and vcan"
+    if forced == "native":
+        return "skip", f"ARROW_VCAN=native but {native}"
+    sys.path.insert(0, str(ROOT / "tools"))
+    import vcan_guest
+
+    guest = vcan_guest.problem()
+    if guest is None:
+        return "guest", f"{native}: in the Linux guest"
+    return "skip", f"{native}; {guest}"
+
+
+def precompile_for_guest(cache_dir: Path) -> dict:
+    """Compile every numba kernel for a generic x86-64 CPU into ``cache_dir`` here, so the guest
+    (whose emulated CPU LLVM names differently, which would make numba compile all again at a
+    tenth of the speed) loads them; returns the environment the guest's processes need."""
+    env = {"NUMBA_CACHE_DIR": str(cache_dir), "NUMBA_CPU_NAME": "generic"}
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    r = subprocess.run([sys.executable, str(ROOT / "tests" / "vcan" / "warm.py")], cwd=ROOT,
+                       env=dict(ENV, **env), capture_output=True, text=True, timeout=600)
+    if r.returncode != 0:
+        raise RuntimeError(r.stderr[-2000:])
+    return env
+
+
+def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    r = subprocess.run(["ip", *args], capture_output=True, text=True)
+    if check and r.returncode != 0:
+        raise RuntimeError(f"ip {' '.join(args)}: {r.stderr.strip()}")
+    return r
+
+
+def link(name: str) -> dict | None:
+    """``ip -details -json link show NAME`` as a dict, or None when there is no such interface."""
+    r = ip("-details", "-json", "link", "show", name, check=False)
+    if r.returncode != 0:
+        return None
+    return json.loads(r.stdout)[0]
+
+
+@contextmanager
+def vcan_interface(name: str, mtu: int = 16):
+    """A vcan interface ``name`` with ``mtu`` (16 classic, 72 CAN FD), up; created if missing
+    (and then deleted), its MTU restored if it existed."""
+    existed = link(name) is not None
+    old_mtu = link(name)["mtu"] if existed else None
+    if not existed:
+        ip("link", "add", "dev", name, "type", "vcan")
+    ip("link", "set", name, "down")
+    ip("link", "set", name, "mtu", str(mtu))
+    ip("link", "set", name, "up")
+    try:
+        yield name
+    finally:
+        if existed:
+            ip("link", "set", name, "up", check=False)
+            ip("link", "set", name, "mtu", str(old_mtu), check=False)
+        else:
+            ip("link", "delete", name, check=False)
+
+
+class Proc:
+    """A child process whose stderr is collected by a thread (so it never blocks on a full pipe)."""
+
+    def __init__(self, argv: list[str], **kw):
+        import threading
+
+        self.argv = argv
+        self.p = subprocess.Popen(argv, cwd=ROOT, env=kw.pop("env", ENV), stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True, **kw)
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self):
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, text: str, timeout_s: float = START_S) -> str:
+        """The first output line containing ``text``; raises with the output so far if the process
+        ends or ``timeout_s`` passes first."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for ln in list(self.lines):
+                if text in ln:
+                    return ln
+            if self.p.poll() is not None:
+                self._t.join(5)
+                for ln in self.lines:
+                    if text in ln:
+                        return ln
+                raise AssertionError(f"{self.argv[:4]} exited ({self.p.returncode}) before {text!r}:\n"
+                                     + self.output())
+            time.sleep(0.05)
+        raise AssertionError(f"no {text!r} from {self.argv[:4]} within {timeout_s:.0f} s:\n" + self.output())
+
+    def output(self) -> str:
+        return "\n".join(self.lines[-80:])
+
+    def stop(self, timeout_s: float = 60.0) -> int:
+        if self.p.poll() is None:
+            self.p.terminate()
+            try:
+                self.p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(10)
+        self._t.join(5)
+        return self.p.returncode
+
+
+def arrow_sim(config: str | Path, channel: str, *extra: str) -> Proc:
+    """``arrow-sim --config CONFIG --interface socketcan --channel CHANNEL --lockstep``, up (its
+    drives listening) when this returns."""
+    p = Proc([sys.executable, "-m", "sim_plant.cli", "--config", str(config), "--interface", "socketcan",
+              "--channel", channel, "--lockstep", *extra])
+    p.wait_for("drives on socketcan")
+    return p

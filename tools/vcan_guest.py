@@ -1,0 +1,267 @@
+"""A Linux guest with SocketCAN for machines whose kernel has none (/work/shared/design facts in
+README, "SocketCAN in a Linux guest").
+
+The guest needs no disk image: Debian's kernel (``linux-image-amd64``) boots under QEMU
+(``qemu-system-x86``, software emulation: ``-accel tcg -cpu max``) with an initramfs built here, at
+run time, from ``busybox-static`` and the kernel's own modules (virtio, 9p, overlay).  The init
+mounts this machine's ``/`` read-only over 9p under an overlay whose upper layer is a tmpfs and
+switches into it, so the guest has this machine's Python, venv and checkout as they are and writes
+nothing back; a second, writable 9p share (the results directory) carries files out.  There the
+run script loads ``vcan`` and ``can_raw``, brings ``vcan0`` up, runs the command as root in the
+current directory and powers off; QEMU then exits.
+
+Use::
+
+    python tools/vcan_guest.py [--results DIR] [--timeout S] -- COMMAND [ARG...]
+
+prints the command's output (the guest's console) and exits with its exit code.  The tests' vcan
+tier (``tests/vcan/``) boots it once for the whole tier.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+#: modules the initramfs loads, in dependency order (``kernel/`` relative paths without ``.ko``)
+INITRAMFS_MODULES = (
+    "drivers/virtio/virtio_ring", "drivers/virtio/virtio", "drivers/virtio/virtio_pci_legacy_dev",
+    "drivers/virtio/virtio_pci_modern_dev", "drivers/virtio/virtio_pci", "fs/netfs/netfs",
+    "fs/fscache/fscache", "net/9p/9pnet", "net/9p/9pnet_virtio", "fs/9p/9p", "fs/overlayfs/overlay",
+)
+QEMU = "qemu-system-x86_64"
+BUSYBOX = "/bin/busybox"
+#: what apt-get installs for the guest (.ci/run)
+DEBIAN_PACKAGES = ("qemu-system-x86", "linux-image-amd64", "busybox-static", "can-utils")
+#: environment passed on into the guest (the rest is the run script's own)
+PASS_ENV = ("PYTHONPATH", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT",
+            "ARROW_VCAN_RESULTS", "PYTEST_ADDOPTS", "TERM")
+
+INIT = r"""#!/bin/busybox sh
+/bin/busybox mkdir -p /bin /sbin /proc /sys /dev /lower /upper /newroot
+/bin/busybox --install -s /bin
+mount -t proc proc /proc
+mount -t sysfs sys /sys
+mount -t devtmpfs dev /dev
+for m in $(cat /modules.list); do insmod "/modules/$m.ko" || echo "vcan-guest: insmod $m failed"; done
+mount -t 9p -o trans=virtio,version=9p2000.L,ro,msize=262144,cache=loose host /lower || exec sh
+mount -t tmpfs -o size=75% upper /upper
+mkdir -p /upper/up /upper/work
+mount -t overlay overlay -o lowerdir=/lower,upperdir=/upper/up,workdir=/upper/work /newroot || exec sh
+mkdir -p "/newroot$RESULTS" /newroot/arrow-vcan
+mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144 results "/newroot$RESULTS" || exec sh
+cp /run.sh /newroot/arrow-vcan/run.sh
+mount --move /proc /newroot/proc
+mount --move /sys /newroot/sys
+mount --move /dev /newroot/dev
+exec switch_root /newroot /bin/sh /arrow-vcan/run.sh
+"""
+
+RUN = r"""set +e
+mount -t tmpfs tmpfs /run
+mkdir -p /dev/shm /dev/pts
+mount -t tmpfs tmpfs /dev/shm
+mount -t devpts devpts /dev/pts
+cut -d' ' -f1 /proc/uptime > "$RESULTS/booted_s"
+ip link set lo up
+modprobe vcan && modprobe can_raw
+ip link add dev vcan0 type vcan && ip link set vcan0 mtu 16 && ip link set vcan0 up
+export HOME=/root PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
+export OPENBLAS_CORETYPE=Haswell ARROW_VCAN_GUEST=1
+{env}
+cd {cwd}
+echo "vcan-guest: up after $(cat "$RESULTS/booted_s") s: $(uname -r), $(nproc) CPUs"
+{command}
+echo $? > "$RESULTS/exit_code"
+cut -d' ' -f1 /proc/uptime > "$RESULTS/ended_s"
+sync
+echo o > /proc/sysrq-trigger
+sleep 30
+"""
+
+
+def kernel_version() -> str | None:
+    """The newest installed kernel under /boot whose modules include SocketCAN and vcan."""
+    found = []
+    for path in glob.glob("/boot/vmlinuz-*"):
+        ver = path[len("/boot/vmlinuz-"):]
+        mods = Path("/lib/modules") / ver / "kernel"
+        if (mods / "net/can/can-raw.ko").exists() and (mods / "drivers/net/can/vcan.ko").exists():
+            found.append(ver)
+    if not found:
+        return None
+    return max(found, key=lambda v: [int(x) if x.isdigit() else 0 for x in re.split(r"[.-]", v)])
+
+
+def problem() -> str | None:
+    """Why the guest cannot boot here (which package is missing), or None when it can."""
+    missing = []
+    if not shutil.which(QEMU):
+        missing.append("qemu-system-x86")
+    if kernel_version() is None:
+        missing.append("linux-image-amd64 (a /boot/vmlinuz-* with can-raw.ko and vcan.ko)")
+    if not os.path.exists(BUSYBOX) or "static" not in _file_kind(BUSYBOX):
+        missing.append("busybox-static")
+    if missing:
+        return ("no Linux guest for SocketCAN: missing " + ", ".join(missing)
+                + " (as root: apt-get install -y " + " ".join(DEBIAN_PACKAGES) + ")")
+    ver = kernel_version()
+    for m in INITRAMFS_MODULES:
+        if not (Path("/lib/modules") / ver / "kernel" / f"{m}.ko").exists():
+            return f"kernel {ver} lacks the module {m}.ko the guest's initramfs needs"
+    return None
+
+
+def _file_kind(path: str) -> str:
+    """'static' for a statically linked ELF (no PT_INTERP program header), else 'dynamic'."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+    except OSError:
+        return ""
+    return "dynamic" if b"/lib64/ld-linux" in head or b"/lib/ld-linux" in head else "static"
+
+
+def build_initramfs(workdir: Path, run_script: str, results: Path) -> Path:
+    """A newc cpio archive (uncompressed) with busybox, the modules and the two scripts."""
+    ver = kernel_version()
+    root = workdir / "initramfs"
+    (root / "bin").mkdir(parents=True, exist_ok=True)
+    (root / "modules").mkdir(exist_ok=True)
+    shutil.copy2(BUSYBOX, root / "bin" / "busybox")
+    names = []
+    for m in INITRAMFS_MODULES:
+        name = Path(m).name
+        shutil.copy2(Path("/lib/modules") / ver / "kernel" / f"{m}.ko", root / "modules" / f"{name}.ko")
+        names.append(name)
+    (root / "modules.list").write_text("\n".join(names) + "\n")
+    init = INIT.replace("$RESULTS", str(results))
+    (root / "init").write_text(init)
+    (root / "init").chmod(0o755)
+    (root / "run.sh").write_text(run_script)
+    out = workdir / "initramfs.cpio"
+    files = sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+    with open(out, "wb") as f:
+        subprocess.run([BUSYBOX, "cpio", "-o", "-H", "newc"], input="\n".join(files).encode(), cwd=root,
+                       stdout=f, stderr=subprocess.DEVNULL, check=True)
+    return out
+
+
+@dataclass
+class GuestRun:
+    exit_code: int | None   #: the command's exit code (None: it never finished)
+    console: str            #: everything the guest printed
+    wall_s: float           #: from starting QEMU to its exit
+    booted_s: float | None  #: guest uptime when the run script began (its boot)
+    ran_s: float | None     #: guest uptime from then to the command's end
+
+
+def run(command: str, results: Path, *, cwd: str | None = None, timeout_s: float = 900.0,
+        memory_mb: int = 4096, cpus: int | None = None, env: dict | None = None,
+        console_to=None) -> GuestRun:
+    """Boot the guest, run ``command`` (a shell command line) there as root in ``cwd`` with
+    ``vcan0`` up, power off.  ``results`` (created) is shared writable at the same path.
+
+    :raises RuntimeError: the guest cannot boot here (:func:`problem`).
+    """
+    why = problem()
+    if why:
+        raise RuntimeError(why)
+    results = Path(results).absolute()
+    results.mkdir(parents=True, exist_ok=True)
+    for name in ("booted_s", "ended_s", "exit_code"):
+        (results / name).unlink(missing_ok=True)
+    env = dict((k, os.environ[k]) for k in PASS_ENV if k in os.environ) | dict(env or {})
+    exports = "\n".join(f"export {k}={shlex.quote(v)}" for k, v in env.items())
+    script = RUN.format(env=exports, cwd=shlex.quote(cwd or os.getcwd()), command=command).replace(
+        "$RESULTS", shlex.quote(str(results)))
+    ver = kernel_version()
+    cpus = cpus or min(os.cpu_count() or 1, 4)
+    with tempfile.TemporaryDirectory(prefix="vcan-guest-") as tmp:
+        initrd = build_initramfs(Path(tmp), script, results)
+        argv = [QEMU, "-accel", "tcg,thread=multi", "-cpu", "max", "-smp", str(cpus), "-m", str(memory_mb),
+                "-nographic", "-no-reboot", "-nic", "none",
+                "-kernel", f"/boot/vmlinuz-{ver}", "-initrd", str(initrd),
+                "-append", "console=ttyS0 quiet loglevel=3 panic=-1",
+                "-virtfs", "local,path=/,mount_tag=host,security_model=none,readonly=on,multidevs=remap",
+                "-virtfs", f"local,path={results},mount_tag=results,security_model=none,multidevs=remap"]
+        t0 = time.monotonic()
+        out = []
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        try:
+            deadline = t0 + timeout_s
+            import selectors
+
+            sel = selectors.DefaultSelector()
+            sel.register(proc.stdout, selectors.EVENT_READ)
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    proc.kill()
+                    out.append(f"\nvcan-guest: killed after {timeout_s:.0f} s\n")
+                    break
+                if not sel.select(min(left, 1.0)):
+                    if proc.poll() is not None:
+                        break
+                    continue
+                chunk = os.read(proc.stdout.fileno(), 65536)
+                if not chunk:
+                    break
+                text = chunk.decode(errors="replace")
+                out.append(text)
+                if console_to is not None:
+                    console_to.write(text)
+                    console_to.flush()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+        wall = time.monotonic() - t0
+
+    def number(name):
+        try:
+            return float((results / name).read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            return None
+
+    code = number("exit_code")
+    booted, ended = number("booted_s"), number("ended_s")
+    return GuestRun(None if code is None else int(code), "".join(out), wall, booted,
+                    None if booted is None or ended is None else ended - booted)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="vcan_guest", description=__doc__.split("\n\n")[0])
+    p.add_argument("--results", default=None, help="writable directory shared with the guest "
+                   "(default: a temporary one)")
+    p.add_argument("--timeout", type=float, default=900.0, metavar="S")
+    p.add_argument("--memory-mb", type=int, default=4096)
+    p.add_argument("command", nargs=argparse.REMAINDER)
+    args = p.parse_args(argv)
+    cmd = args.command[1:] if args.command[:1] == ["--"] else args.command
+    if not cmd:
+        p.error("give a command after --")
+    why = problem()
+    if why:
+        print(f"vcan_guest: {why}", file=sys.stderr)
+        return 2
+    results = Path(args.results) if args.results else Path(tempfile.mkdtemp(prefix="vcan-results-"))
+    r = run(shlex.join(cmd), results, timeout_s=args.timeout, memory_mb=args.memory_mb,
+            console_to=sys.stdout)
+    print(f"vcan_guest: exit code {r.exit_code}, wall {r.wall_s:.1f} s, boot {r.booted_s} s, "
+          f"command {r.ran_s} s; results in {results}", file=sys.stderr)
+    return 1 if r.exit_code is None else r.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
