@@ -18,7 +18,17 @@ same thread, at the far end of the bus: in lockstep the cycle lets it handle its
 before it reads the feedback, so every frame still crosses the bus and the run is deterministic.
 A configured ``virtual`` bus becomes the two ends of a :func:`drivers.pairbus.bus_pair` (SocketCAN
 frames on an AF_UNIX socket pair: the master's raw, batched path, as on a cell); a ``udp_can`` bus
-is opened by each side.
+is opened by each side, and so is a ``socketcan`` bus (vcan).
+
+Bus faults: a bus that fails while the cycle runs (a socket error, e.g. the link set down) and an
+error frame of severity ``fault`` (bus-off, error passive, a controller problem:
+:mod:`drivers.canerror`) become a ``bus_error`` event naming the bus; warnings (error counters past
+the warning level, protocol errors) are logged.  A bus that fails stops being written to until a
+send succeeds again, so the cycle goes on (and latches the fault) instead of raising.
+
+Lockstep across processes (``loop.pacing: lockstep`` with the plant in its own process): the
+master's heartbeat producer and consumer count plant time, SYNCs sent times the period, so that
+every supervision timeout is a number of cycles however slow the machine.
 """
 
 from __future__ import annotations
@@ -31,6 +41,7 @@ import numpy as np
 
 from arrowd.errors import ConfigError
 from arrowd.hardware import DriveRequest, Feedback, Hardware, HardwareEvent
+from drivers.errors import BusError
 from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, State, decode_statusword,
                             transition)
 
@@ -76,7 +87,7 @@ SW_ENABLED_MASK, SW_ENABLED = 0x6F, 0x27
 SW_FAULT_MASK, SW_FAULT = 0x4F, 0x08
 
 #: bus interfaces the in-process soft plant can share with the master
-IN_PROCESS_INTERFACES = ("virtual", "udp_can")
+IN_PROCESS_INTERFACES = ("virtual", "udp_can", "socketcan")
 
 #: drivers' event kinds -> arrowd fault kinds (None: not a fault)
 EVENT_FAULTS = {"heartbeat_lost": "heartbeat_lost", "emcy": "emcy", "boot_up": "drive_fault",
@@ -98,6 +109,7 @@ class CanopenHardware(Hardware):
         self._sws: list[int] = []            #: the statuswords of the last read (a list: compared whole)
         self._cw_request = self._cw_sws = None  # what the controlwords were last computed from
         self._events: deque = deque()
+        self._failed_bus: str | None = None  #: the bus whose failure was reported (until a write works)
         self._closed = False
 
     @classmethod
@@ -137,6 +149,11 @@ class CanopenHardware(Hardware):
                 for bus in mbuses.values():
                     bus.shutdown()
                 raise
+        elif cfg.loop.pacing == "lockstep":      # the plant is another process: plant time
+            holder: list = []
+            period = 1.0 / net.cycle_rate_hz
+            master = Master(net, clock=lambda: holder[0].codec.cycles * period)
+            holder.append(master)
         else:
             master = Master(net)
         return cls(master, plant)
@@ -155,7 +172,12 @@ class CanopenHardware(Hardware):
     def read(self, timeout_s: float) -> Feedback:
         """The TPDOs answering the SYNC sent at the end of the last cycle (normally in already;
         waiting at most ``timeout_s`` for the rest)."""
-        raw = self.master.collect_feedback(time.monotonic() + timeout_s)
+        try:
+            raw = self.master.collect_feedback(time.monotonic() + timeout_s)
+        except BusError as exc:
+            self._bus_failed(exc)
+            raw = self.master.feedback
+            raw.fresh[:] = False
         fb = self.feedback
         np.copyto(fb.fresh, raw.fresh)
         sws = raw.statusword.tolist()
@@ -188,8 +210,21 @@ class CanopenHardware(Hardware):
                 self.request = DriveRequest.DISABLED
             self._cw_request, self._cw_sws = req, self._sws
         cw = self._controlword
-        self.master.send_commands(cw, force_n)
-        self.master.send_sync()
+        try:
+            self.master.send_commands(cw, force_n)
+            self.master.send_sync()
+        except BusError as exc:
+            self._bus_failed(exc)
+            return
+        self._failed_bus = None
+
+    def _bus_failed(self, exc: BusError) -> None:
+        """A bus error while cycling: one ``bus_error`` event per failure (not one per cycle)."""
+        if self._failed_bus == exc.bus:
+            return
+        self._failed_bus = exc.bus
+        log.error("%s", exc)
+        self._events.append(HardwareEvent("bus_error", None, str(exc), {"bus": exc.bus}))
 
     def drive_state(self, i: int) -> str:
         sw = int(self.master.feedback.statusword[i])
@@ -197,6 +232,11 @@ class CanopenHardware(Hardware):
 
     def poll_events(self) -> HardwareEvent | None:
         if not self._events:
+            for bev in self.master.poll_bus_events():
+                if bev.severity == "fault":
+                    self._events.append(HardwareEvent("bus_error", None, bev.message, {"bus": bev.bus}))
+                else:
+                    log.warning("%s", bev.message)
             for ev in self.master.poll_events():
                 kind = EVENT_FAULTS.get(ev.kind, "drive_fault")
                 if kind is None:

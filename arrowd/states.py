@@ -83,6 +83,7 @@ class FaultKind(StrEnum):
     HEARTBEAT_LOST = "heartbeat_lost"
     EMCY = "emcy"
     DRIVE_FAULT = "drive_fault"
+    BUS_ERROR = "bus_error"
     CYCLE_EXCEPTION = "cycle_exception"
     CYCLE_PROCESS_DIED = "cycle_process_died"
     ESTOP = "estop"
@@ -106,6 +107,7 @@ _REACTIONS = {
     FaultKind.HEARTBEAT_LOST: _QS,
     FaultKind.EMCY: _QS,
     FaultKind.DRIVE_FAULT: _QS,
+    FaultKind.BUS_ERROR: _QS,             # bus-off, error passive, link down: the frames cannot be trusted
     FaultKind.CYCLE_EXCEPTION: _QS,
     FaultKind.CYCLE_PROCESS_DIED: _QS,
     FaultKind.ESTOP: _QS,

@@ -30,8 +30,6 @@ from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter
 
 log = logging.getLogger("arrowd")
 
-REPLY_TIMEOUT_S = 5.0
-STARTUP_TIMEOUT_S = 60.0
 SHUTDOWN_TIMEOUT_S = 30.0
 TELEMETRY_EVERY = 50          #: publish every 50th telemetry row (100 Hz at 5 kHz) to subscribers
 
@@ -139,7 +137,8 @@ class Supervisor:
                                           InheritedFd(self.lock.fd)))
         self._process.start()
         child.close()
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        start_s = self.cfg.loop.start_timeout_s          # loop.start_timeout_s: a slow machine needs more
+        deadline = time.monotonic() + start_s
         while time.monotonic() < deadline:
             if parent.poll(0.1):
                 msg = parent.recv()
@@ -156,10 +155,11 @@ class Supervisor:
             elif not self._process.is_alive():
                 raise RuntimeError(f"the cycle process exited during start-up (code {self._process.exitcode})")
         else:
-            raise RuntimeError("the cycle process did not start in time")
+            raise RuntimeError(f"the cycle process did not start within {start_s:g} s "
+                               "(loop.start_timeout_s)")
         self._reader_thread = threading.Thread(target=self._reader, name="arrowd-pipe", daemon=True)
         self._reader_thread.start()
-        self._wait_state(lambda s: s not in (S.INIT, S.CONFIGURED), 10.0)
+        self._wait_state(lambda s: s not in (S.INIT, S.CONFIGURED), start_s)
 
     def stop(self) -> None:
         """Controlled stop of motion, drives disabled, cycle process joined, socket removed."""
@@ -398,9 +398,11 @@ class Supervisor:
                                      "message": message})
             self._on_event("state", {"state": str(S.FAULT), "previous": self.state})
 
-    def _request(self, method: str, params: dict | None = None, timeout: float = REPLY_TIMEOUT_S):
+    def _request(self, method: str, params: dict | None = None, timeout: float | None = None):
         if self._process is None or not self._process.is_alive():
             raise FaultActive("the cycle process is not running (see the fault); reset restarts it")
+        if timeout is None:
+            timeout = self.cfg.loop.reply_timeout_s
         rid = next(self._ids)
         slot = [threading.Event(), None]
         self._waiting[rid] = slot

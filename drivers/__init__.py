@@ -22,11 +22,11 @@ from drivers.busload import bus_load, load_table, max_feasible_rate_hz, network_
 from drivers.cia402 import State, decode_statusword, transition
 from drivers.errors import (BusError, BusUnavailableError, CanopenError, ConfigurationMismatchError,
                             DriveError, DriveFaultError, DriveTimeoutError, SdoAbortError)
-from drivers.master import DriveEvent, Feedback, Master
+from drivers.master import BusEvent, DriveEvent, Feedback, Master
 from drivers.settings import BusSettings, DriveSettings, NetworkSettings, PdoSettings
 
 __all__ = [
-    "Master", "Feedback", "DriveEvent", "State", "decode_statusword", "transition",
+    "Master", "Feedback", "DriveEvent", "BusEvent", "State", "decode_statusword", "transition",
     "BusSettings", "DriveSettings", "NetworkSettings", "PdoSettings",
     "bus_load", "network_load", "load_table", "max_feasible_rate_hz",
     "CanopenError", "BusError", "BusUnavailableError", "DriveError", "DriveTimeoutError",

@@ -374,8 +374,10 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
                     elif entry == LUT_OTHER:
                         others[nother] = k
                         nother += 1
-                elif cid & 0x20000000:
+                elif cid & 0x20000000:          # an error frame: counted, decoded in Python
                     st[ST_ERROR] += 1
+                    others[nother] = k
+                    nother += 1
             if nother > 0:
                 st[ST_NOTHER] = nother
                 return OTHERS
@@ -420,8 +422,10 @@ def drain_frames(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque
                     elif entry == LUT_OTHER:
                         others[nother] = k
                         nother += 1
-                elif cid & 0x20000000:
+                elif cid & 0x20000000:          # an error frame: counted, decoded in Python
                     st[ST_ERROR] += 1
+                    others[nother] = k
+                    nother += 1
             if nother > 0:
                 st[ST_NOTHER] = nother
                 return OTHERS

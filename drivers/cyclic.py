@@ -28,7 +28,9 @@ Both paths give the same feedback and counters frame by frame (tests/test_batchi
 
 Either way a frame reaches the codec as ``(can_id, buffer, offset, length)``; ``can_id`` carries the
 SocketCAN flags, so an extended, remote or error frame never matches an 11-bit COB-ID of the tables
-and is never decoded as a TPDO (error frames are counted in :attr:`CyclicCodec.error_frames`).
+and is never decoded as a TPDO.  Error frames (CAN_ERR_FLAG; on SocketCAN enabled with
+CAN_RAW_ERR_FILTER, :data:`drivers.canerror.ERROR_MASK`) are counted in
+:attr:`CyclicCodec.error_frames` and go to ``on_frame`` as :data:`K_BUS_ERROR` with the bus's index.
 """
 
 from __future__ import annotations
@@ -44,14 +46,15 @@ import numpy as np
 
 from drivers.bus import CanPort
 from drivers.busload import fd_length
-from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CAN_RAW_FILTER, CANFD_BRS, CANFD_FDF,
-                              CANFD_MTU, DATA_OFFSET, FD_HEADER, HEADER, SOL_CAN_RAW, can_id_of,
-                              exact_filters, filter_bytes, recv_datagram)
+from drivers.canerror import ERROR_MASK
+from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CAN_RAW_ERR_FILTER, CAN_RAW_FILTER, CANFD_BRS,
+                              CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER, HEADER, SOL_CAN_RAW,
+                              can_id_of, exact_filters, filter_bytes, recv_datagram)
 from drivers.errors import BusError
 from drivers.settings import PDO_OBJECTS, DriveSettings
 
-# frame kinds
-K_TPDO, K_HEARTBEAT, K_EMCY, K_SDO = 0, 1, 2, 3
+# frame kinds (K_BUS_ERROR: a SocketCAN error frame; its "drive" argument is the bus index)
+K_TPDO, K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR = 0, 1, 2, 3, 4
 _DONTWAIT = socket.MSG_DONTWAIT
 
 
@@ -137,6 +140,10 @@ class RawFramePort:
             return cls(port.name, tx, rx, bus.set_can_filter_bytes)
         if type(bus).__name__ == "SocketcanBus" and isinstance(getattr(bus, "socket", None), socket.socket):
             sock = bus.socket
+            try:                # every error class but lost arbitration (drivers.canerror)
+                sock.setsockopt(SOL_CAN_RAW, CAN_RAW_ERR_FILTER, struct.pack("=I", ERROR_MASK))
+            except OSError as exc:
+                raise BusError(port.name, f"cannot enable error frames: {exc.strerror or exc}") from exc
             return cls(port.name, sock, sock,
                        lambda data: sock.setsockopt(SOL_CAN_RAW, CAN_RAW_FILTER, data))
         return None
@@ -238,8 +245,9 @@ def frame_port(port: CanPort, raw: bool = True) -> RawFramePort | PythonCanFrame
 class _Lane:
     """One bus as the codec uses it."""
 
-    def __init__(self, port, fd: bool):
+    def __init__(self, port, fd: bool, index: int):
         self.port = port
+        self.index = index
         self.fd = fd
         self.handlers: dict[int, tuple[int, int]] = {}     # can_id -> (kind, drive index)
         self.tpdos: dict[int, tuple] = {}                  # can_id -> (drive, Struct, targets, feedback, slot)
@@ -275,7 +283,7 @@ class CyclicCodec:
         self.n = n = len(drives)
         self.on_frame = on_frame
         self.feedback = fb = Feedback(n)
-        self.lanes = [_Lane(p, fd) for p, fd in zip(ports, fds)]
+        self.lanes = [_Lane(p, fd, k) for k, (p, fd) in enumerate(zip(ports, fds))]
         # stale, bad, error frames first, then the batched path's call results (drivers.batchio)
         self._st = np.zeros(8, dtype=np.int64)
         self._counts = np.zeros((2, n), dtype=np.int64)     # position, velocity counts
@@ -423,13 +431,19 @@ class CyclicCodec:
         if entry is None:
             if cid & CAN_ERR_FLAG:
                 self._st[2] += 1
+                self.on_frame(K_BUS_ERROR, lane.index, cid, bytes(buf[off:off + length]), time.time())
             return
         kind, i = entry
         self.on_frame(kind, i, cid, bytes(buf[off:off + length]), time.time())
 
     def _batched_other(self, b: int, cid: int, data: bytes) -> None:
-        """A frame the batched path hands over (heartbeat, EMCY, SDO reply) of its bus ``b``."""
-        kind, i = self.lanes[self._batch_lanes[b]].handlers[cid]
+        """A frame the batched path hands over (heartbeat, EMCY, SDO reply, error frame) of its
+        bus ``b``."""
+        k = self._batch_lanes[b]
+        if cid & CAN_ERR_FLAG:                 # counted in the kernel
+            self.on_frame(K_BUS_ERROR, k, cid, data, time.time())
+            return
+        kind, i = self.lanes[k].handlers[cid]
         self.on_frame(kind, i, cid, data, time.time())
 
     def handle(self, k: int, frame) -> None:
@@ -566,4 +580,4 @@ def _offsets(objects: Sequence[int]) -> list[tuple[int, int]]:
 
 
 __all__ = ["CyclicCodec", "Feedback", "CopyableMessage", "RawFramePort", "PythonCanFramePort",
-           "frame_port", "K_TPDO", "K_HEARTBEAT", "K_EMCY", "K_SDO"]
+           "frame_port", "K_TPDO", "K_HEARTBEAT", "K_EMCY", "K_SDO", "K_BUS_ERROR"]

@@ -53,6 +53,16 @@ class DriveEvent:
     data: bytes = b""    #: EMCY manufacturer bytes / heartbeat state
 
 
+@dataclass
+class BusEvent:
+    """What a bus's controller reported in an error frame (:mod:`drivers.canerror`)."""
+
+    severity: str        #: fault | warning
+    bus: str             #: the bus's name
+    message: str         #: names the bus, its channel and the error in words
+    error: object = None  #: the :class:`drivers.canerror.BusErrorFrame`
+
+
 class DriveEvents:
     """Heartbeat consumer and producer timing, EMCY and NMT state of ``drives``.
 

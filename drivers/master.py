@@ -48,12 +48,13 @@ from drivers.cia402 import State, decode_statusword
 from drivers.configuration import (MODE_CST, MODE_HOMING, NMT_PRE_OPERATIONAL,  # noqa: F401 (re-exported)
                                    NMT_RESET_COMMUNICATION, NMT_RESET_NODE, NMT_START, NMT_STOP,
                                    Configurator)
-from drivers.cyclic import (K_EMCY, K_HEARTBEAT, CopyableMessage, CyclicCodec, Feedback,  # noqa: F401
-                            frame_port)
+from drivers.canerror import decode_error_frame
+from drivers.cyclic import (K_BUS_ERROR, K_EMCY, K_HEARTBEAT, CopyableMessage, CyclicCodec,  # noqa: F401
+                            Feedback, frame_port)
 from drivers.errors import DriveFaultError
 from drivers.faultinfo import FaultInquiries
-from drivers.events import (EMCY_MEANINGS, ERROR_REGISTER_BITS, NMT_STATES, DriveEvent,  # noqa: F401
-                            DriveEvents, emcy_meaning)
+from drivers.events import (EMCY_MEANINGS, ERROR_REGISTER_BITS, NMT_STATES, BusEvent,  # noqa: F401
+                            DriveEvent, DriveEvents, emcy_meaning)
 from drivers.sdo import PumpedSdoClient, SdoAccess
 from drivers.settings import DriveSettings, NetworkSettings
 from drivers.statewalk import StateWalker
@@ -92,6 +93,11 @@ class Master:
         self.pump = pump
         self.clock = clock or time.monotonic
         self.period_s = 1.0 / net.cycle_rate_hz
+        for name, value in (("SDO_TIMEOUT_S", net.sdo_timeout_s), ("BOOT_TIMEOUT_S", net.boot_timeout_s),
+                            ("STATE_TIMEOUT_S", net.state_timeout_s)):
+            if value is not None:              # else the class default
+                setattr(self, name, value)
+        self._bus_events: list[BusEvent] = []
         buses = buses or {}
         record = record or {}
         self._ports: list[CanPort] = []
@@ -153,6 +159,12 @@ class Master:
             self.events.on_heartbeat(i, data)
         elif kind == K_EMCY:
             self.events.on_emcy(i, data)
+        elif kind == K_BUS_ERROR:             # i: the bus's index
+            err = decode_error_frame(can_id, data)
+            if err.severity != "ignore":
+                name = self._ports[i].name
+                self._bus_events.append(BusEvent(
+                    err.severity, name, f"bus {name!r} ({self._ports[i].settings.channel}): {err.what}", err))
         else:
             self.sdo[i].client.on_response(can_id, data, timestamp)
 
@@ -221,6 +233,14 @@ class Master:
         (:mod:`drivers.faultinfo`); :meth:`poll_events` returns the ``drive_fault`` event with
         both once they are in.  Call it when the drive's statusword turns to FAULT."""
         self.fault_inquiries.start(i)
+
+    def poll_bus_events(self) -> Sequence[BusEvent]:
+        """The error frames' :class:`BusEvent` since the last call (bus-off, error passive, ...;
+        an empty tuple in the common case)."""
+        if not self._bus_events:
+            return ()
+        events, self._bus_events = self._bus_events, []
+        return events
 
     def states(self) -> list[State]:
         return [decode_statusword(int(s)) for s in self.feedback.statusword]

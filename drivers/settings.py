@@ -167,6 +167,11 @@ class NetworkSettings:
     load_warning: float = 0.8               #: warn above this bus load (fraction)
     eds: str | None = None                  #: the drives' EDS (None: drivers.master.DEFAULT_EDS, the simulated drive's)
     extra: dict = field(default_factory=dict)
+    #: start-up timeouts in wall seconds, per SDO reply, for every boot-up, to reach a CiA 402 state
+    #: (None: drivers.master.Master's defaults, 0.3, 2 and 1 s); a slow machine needs more
+    sdo_timeout_s: float | None = None
+    boot_timeout_s: float | None = None
+    state_timeout_s: float | None = None
 
     def __post_init__(self) -> None:
         names = [b.name for b in self.buses]

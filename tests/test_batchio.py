@@ -27,7 +27,7 @@ import pytest
 from nshelp import run_in_namespace
 from drivers import batchio as bio
 from drivers import canframe as cf
-from drivers.cyclic import K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec, RawFramePort
+from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec, RawFramePort
 from drivers.errors import BusError
 from drivers.settings import DriveSettings, PdoSettings
 
@@ -204,7 +204,7 @@ def test_batched_codec_gives_the_per_frame_codec_frame_by_frame():
             assert batched.sent(0) == per_frame.sent(0) and batched.sent(1) == per_frame.sent(1), f"cycle {k}"
         s = state(batched)
         assert s["stale"] > 0 and s["bad"] > 0 and s["error"] > 0
-        assert {e[0] for e in s["events"]} == {K_HEARTBEAT, K_EMCY, K_SDO}
+        assert {e[0] for e in s["events"]} == {K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR}
         assert 0 < sum(s["fresh"])
     finally:
         batched.close()
@@ -255,7 +255,10 @@ def test_flagged_frames_with_a_tpdos_low_bits_are_never_decoded():
         peer.send(frame(0x181 | cf.CAN_EFF_FLAG | (1 << 20), bogus[:8]))
         fb = c.collect(time.monotonic())
         assert not fb.fresh.any() and fb.statusword[0] == 0 and c._pos_counts[0] == 0
-        assert c.error_frames == 2 and c.bad_frames == 0 and rig.events == []
+        assert c.error_frames == 2 and c.bad_frames == 0
+        # the two error frames go on to the master as its bus's error frames, never as a TPDO
+        assert [e[:3] for e in rig.events] == [(K_BUS_ERROR, 0, 0x181 | cf.CAN_ERR_FLAG),
+                                               (K_BUS_ERROR, 0, 0x181 | cf.CAN_ERR_FLAG | cf.CAN_EFF_FLAG)]
     finally:
         rig.close()
 

@@ -8,6 +8,9 @@ drivers' own settings (:mod:`drivers.settings`). :func:`network_settings` joins 
       master_node_id: 127          # the master's heartbeat is 0x700 + this
       master_heartbeat_ms: 20
       load_warning: 0.8            # --check warns above this load
+      sdo_timeout_ms: 300          # start-up, wall clock: per SDO reply, for every boot-up, to
+      boot_timeout_ms: 2000        #   reach a CiA 402 state (a slow machine or a long bus needs more)
+      state_timeout_ms: 1000
       channels:
         - {name: arrow0, interface: virtual, channel: arrow0, bitrate: 1000000, fd: false,
            data_bitrate: 5000000, record: null}        # record: a .blf/.asc/.log bus recording
@@ -55,6 +58,9 @@ class BusesConfig:
     master_node_id: int
     master_heartbeat_ms: int
     load_warning: float
+    sdo_timeout_s: float = 0.3
+    boot_timeout_s: float = 2.0
+    state_timeout_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,9 @@ def parse_buses(sec: Section) -> BusesConfig:
         master_node_id=sec.int("master_node_id", 127, minval=1, maxval=127),
         master_heartbeat_ms=sec.int("master_heartbeat_ms", 20, minval=1, maxval=65535),
         load_warning=sec.float("load_warning", 0.8, above=0.0, maxval=1.0),
+        sdo_timeout_s=sec.float("sdo_timeout_ms", 300.0, above=0.0) * 1e-3,
+        boot_timeout_s=sec.float("boot_timeout_ms", 2000.0, above=0.0) * 1e-3,
+        state_timeout_s=sec.float("state_timeout_ms", 1000.0, above=0.0) * 1e-3,
     )
     sec.check_unused()
     return cfg
@@ -257,7 +266,9 @@ def network_settings(cfg: Any) -> NetworkSettings:
         return NetworkSettings(buses=buses.buses, drives=drives.drives, cycle_rate_hz=rate,
                                master_node_id=buses.master_node_id,
                                master_heartbeat_ms=buses.master_heartbeat_ms,
-                               load_warning=buses.load_warning, eds=drives.eds)
+                               load_warning=buses.load_warning, eds=drives.eds,
+                               sdo_timeout_s=buses.sdo_timeout_s, boot_timeout_s=buses.boot_timeout_s,
+                               state_timeout_s=buses.state_timeout_s)
     except ValueError as exc:
         raise ConfigError(f"{cfg.source}: {exc}") from None
 

@@ -23,10 +23,24 @@ class LoopConfig:
     command_every: int           #: cycles between polls of the command pipe
     feedback_timeout_s: float    #: how long a cycle waits for TPDOs not in yet (the SYNC went out a period ago)
     numba_cache_dir: str | None = None  #: where numba keeps compiled kernels; None: beside the sources
+    #: lockstep with the plant in its own process: the cycle waits for the plant's TPDOs, this long
+    #: at most (an upper bound for a stuck plant, never a deadline a slow machine can miss)
+    lockstep_timeout_s: float = 10.0
+    start_timeout_s: float = 60.0       #: the cycle process's start-up (imports, kernels, drives' boot)
+    reply_timeout_s: float = 5.0        #: the cycle's answer to a request from the supervisor
 
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def feedback_wait_s(self) -> float:
+        """How long a cycle waits for TPDOs not in yet: ``feedback_timeout_us`` against the clock,
+        ``lockstep_timeout_ms`` in lockstep with the plant in another process (in lockstep the
+        answer to the SYNC is what the cycle waits for, however long it takes)."""
+        if self.pacing == "lockstep" and self.soft_plant == "none":
+            return self.lockstep_timeout_s
+        return self.feedback_timeout_s
 
 
 @dataclass(frozen=True)
@@ -85,6 +99,9 @@ def parse_loop(sec: Section) -> LoopConfig:
         command_every=sec.int("command_every", 5, minval=1),
         feedback_timeout_s=sec.float("feedback_timeout_us", 50.0, above=0.0) * 1e-6,
         numba_cache_dir=sec.str("numba_cache_dir", None),
+        lockstep_timeout_s=sec.float("lockstep_timeout_ms", 10000.0, above=0.0) * 1e-3,
+        start_timeout_s=sec.float("start_timeout_s", 60.0, above=0.0),
+        reply_timeout_s=sec.float("reply_timeout_s", 5.0, above=0.0),
     )
     # the supervisor hears of a request, and sees the status, only this often: a command must
     # reach the cycle within 50 ms (estop, stop), the status within 100 ms

@@ -146,7 +146,7 @@ class Cycle:
             self.force.fill(0.0)
             for _ in range(3):
                 hw.begin_cycle()
-                hw.read(self.cfg.loop.feedback_timeout_s)
+                hw.read(self.cfg.loop.feedback_wait_s)
                 hw.write(self.force)
         except Exception:  # noqa: BLE001 - closing must go on
             log.exception("while disabling the drives at shutdown")
@@ -189,7 +189,7 @@ class Cycle:
     def _read_inputs(self, overran: bool):
         hw = self.hw
         hw.begin_cycle()
-        fb = self.fb = hw.read(self.cfg.loop.feedback_timeout_s)
+        fb = self.fb = hw.read(self.cfg.loop.feedback_wait_s)
         self.cycles += 1
         if overran:
             self.overruns += 1
