@@ -19,6 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+HERE_CONFIG = Path(__file__).resolve().parent
 #: the whole tier in the guest (boot, imports, every test): an upper bound, never a margin
 GUEST_TIMEOUT_S = 900.0
 #: one process's start-up in the guest (imports of numpy, scipy, canopen, numba's cache)

@@ -1,0 +1,132 @@
+"""arrowd and arrow-sim as two lockstep processes on vcan0 (``config/vcan.yaml`` as
+``tests/vcan/cell.yaml`` shortens its homing), over SocketCAN, with candump recording the bus: homing,
+a short trajectory recorded by the daemon, an error frame that becomes a ``bus_error`` fault; then
+candump's log read back with python-can's LogReader, frame for frame equal to arrow-sim's own
+recording of the bus.
+
+One cell for the module (starting it costs about a minute in the guest); the tests run in file
+order, each on the state the last one left."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from vcanhelp import HERE_CONFIG, START_S, Proc, arrow_sim, vcan_interface
+
+pytestmark = pytest.mark.vcan
+
+CONFIG = HERE_CONFIG / "cell.yaml"
+#: upper bounds for a motion (the guest runs a few dozen lockstep cycles a second)
+MOTION_S = 600.0
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cell")
+    sock = tmp / "arrowd.sock"
+    with vcan_interface("vcan0", 16):
+        dump = subprocess.Popen(["candump", "-l", "-D", "vcan0,0:0,#1FFFFFFF"], cwd=tmp,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        sim = daemon = None
+        try:
+            sim = arrow_sim(CONFIG, "vcan0", "--log", str(tmp / "arrow-sim.log"))
+            daemon = Proc([sys.executable, "-m", "arrowd.daemon", "--config", str(CONFIG),
+                           "--socket", str(sock)])
+            daemon.wait_for("serving on", START_S * 2)
+            from arrowd.server.client import Client
+
+            client = Client(str(sock), timeout=MOTION_S)
+            yield {"client": client, "tmp": tmp, "sim": sim, "daemon": daemon, "dump": dump}
+            client.close()
+        finally:
+            if daemon is not None:
+                daemon.stop(120)
+            if sim is not None:
+                sim.stop(60)
+            dump.send_signal(signal.SIGINT)
+            dump.wait(30)
+
+
+def wait_state(client, pred, timeout_s: float = MOTION_S) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = client.call("status")
+        if pred(st) or time.monotonic() > deadline:
+            return st
+        time.sleep(0.2)
+
+
+def test_cell_comes_up_disabled_with_the_cycle_on_the_raw_socketcan_path(cell):
+    st = wait_state(cell["client"], lambda s: s["state"] != "configured")
+    assert st["state"] == "disabled" and st["fault"] is None
+    assert st["cycle"]["pacing"] == "lockstep"
+    assert "drives on socketcan:vcan0, lockstep" in cell["sim"].output()
+
+
+def test_homing_over_vcan0(cell):
+    c = cell["client"]
+    c.call("home")
+    st = wait_state(c, lambda s: s["state"] != "homing")
+    assert st["state"] == "ready" and st["homed"], st["fault"]
+    np.testing.assert_allclose(st["pose"], [0.0, 0.0, -0.30, 0.0], atol=5e-5)
+    assert st["cycle"]["missed_feedback"] == 0
+
+
+def test_short_trajectory_recorded(cell):
+    c = cell["client"]
+    out = cell["tmp"] / "move.npz"
+    c.call("move_to", {"pose": [0.004, 0.002, -0.298, 0.01], "duration": 0.1, "record": str(out)})
+    st = wait_state(c, lambda s: s["state"] != "running")
+    assert st["state"] == "ready", st["fault"]
+    np.testing.assert_allclose(st["pose"], [0.004, 0.002, -0.298, 0.01], atol=5e-5)
+    rec = wait_state(c, lambda s: s["last_record"] is not None, 120)["last_record"]
+    from arrowd.telemetry import load_run
+
+    run = load_run(rec["path"])
+    rows = len(run["t"])
+    assert rec["rows"] == rows and rec["dropped_rows"] == 0
+    assert rows > 500                                           # 0.1 s of moving at 5 kHz, then its rest
+    assert np.all(np.diff(run["cycle"]) == 1)                   # every cycle, in order
+    err = np.max(np.abs(run["qd"] - run["q"]))
+    assert err < 5e-4, err                                      # tracked over the bus (0.28 mm in process)
+
+
+def test_an_error_frame_on_vcan0_is_a_bus_error_fault_naming_the_bus(cell):
+    c = cell["client"]
+    # bus-off (class 0x040) with the identifier of drive 1's EMCY (0x081 = 0x040 | 0x001 | 0x080)
+    r = subprocess.run(["cansend", "vcan0", "200000C1#0000000000000000"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    st = wait_state(c, lambda s: s["state"] == "fault")
+    f = st["fault"]
+    assert f["kind"] == "bus_error" and f["drive"] is None, f
+    assert f["message"].startswith("bus 'arrow0' (vcan0): ") and "bus-off" in f["message"]
+    c.call("reset")
+    st = wait_state(c, lambda s: s["state"] == "disabled")
+    assert st["state"] == "disabled" and st["fault"] is None
+
+
+def test_candump_log_equals_arrow_sims_recording_frame_for_frame(cell):
+    import can
+
+    cell["daemon"].stop(120)                   # the bus is quiet once the daemon is gone (lockstep)
+    assert cell["daemon"].p.returncode == 0, cell["daemon"].output()
+    assert cell["sim"].stop(60) == 0, cell["sim"].output()
+    cell["dump"].send_signal(signal.SIGINT)
+    cell["dump"].wait(30)
+    logs = sorted(cell["tmp"].glob("candump-*.log"))
+    assert len(logs) == 1, logs
+
+    def frames(path):
+        with can.LogReader(str(path)) as reader:
+            return [(m.arbitration_id, m.is_extended_id, m.is_error_frame, m.is_remote_frame, m.is_fd,
+                     bytes(m.data)) for m in reader]
+
+    dumped, recorded = frames(logs[0]), frames(cell["tmp"] / "arrow-sim.log")
+    assert len(dumped) > 10000                              # boot, SDO, every cycle of the runs
+    assert dumped == recorded
