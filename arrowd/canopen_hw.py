@@ -110,6 +110,7 @@ class CanopenHardware(Hardware):
         self._cw_request = self._cw_sws = None  # what the controlwords were last computed from
         self._events: deque = deque()
         self._failed_bus: str | None = None  #: the bus whose failure was reported (until a write works)
+        self._plant_failed = False
         self._closed = False
 
     @classmethod
@@ -165,9 +166,15 @@ class CanopenHardware(Hardware):
         self.master.send_sync()          # the first cycle reads the answer to this SYNC
 
     def begin_cycle(self) -> None:
-        """In lockstep the plant in this thread answers the SYNC of the last :meth:`write` now."""
+        """In lockstep the plant in this thread answers the SYNC of the last :meth:`write` now
+        (a plant whose bus failed answers nothing: the cycle sees the feedback missing)."""
         if self.plant is not None:
-            self.plant.process_pending()
+            try:
+                self.plant.process_pending()
+            except OSError as exc:
+                if not self._plant_failed:
+                    log.error("the in-process soft plant's bus failed: %s", exc)
+                self._plant_failed = True
 
     def read(self, timeout_s: float) -> Feedback:
         """The TPDOs answering the SYNC sent at the end of the last cycle (normally in already;

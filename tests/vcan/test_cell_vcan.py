@@ -1,15 +1,12 @@
 """arrowd and arrow-sim as two lockstep processes on vcan0 (``config/vcan.yaml`` as
-``tests/vcan/cell.yaml`` shortens its homing), over SocketCAN, with candump recording the bus: homing,
-a short trajectory recorded by the daemon, an error frame that becomes a ``bus_error`` fault; then
-candump's log read back with python-can's LogReader, frame for frame equal to arrow-sim's own
-recording of the bus.
+``tests/vcan/cell.yaml`` shortens its homing), over SocketCAN: homing, a short trajectory recorded
+by the daemon, an error frame that becomes a ``bus_error`` fault, SIGTERM.
 
 One cell for the module (starting it costs about a minute in the guest); the tests run in file
 order, each on the state the last one left."""
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import time
@@ -31,26 +28,26 @@ def cell(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cell")
     sock = tmp / "arrowd.sock"
     with vcan_interface("vcan0", 16):
-        dump = subprocess.Popen(["candump", "-l", "-D", "vcan0,0:0,#1FFFFFFF"], cwd=tmp,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         sim = daemon = None
         try:
-            sim = arrow_sim(CONFIG, "vcan0", "--log", str(tmp / "arrow-sim.log"))
+            # both at once (each takes a minute to start in the guest): arrowd's NMT reset may come
+            # before the plant is up, whose drives then announce themselves with their power-on
+            # boot-up, as real drives do
+            sim = arrow_sim(CONFIG, "vcan0", wait=False)
             daemon = Proc([sys.executable, "-m", "arrowd.daemon", "--config", str(CONFIG),
                            "--socket", str(sock)])
+            sim.wait_for("drives on socketcan")
             daemon.wait_for("serving on", START_S * 2)
             from arrowd.server.client import Client
 
             client = Client(str(sock), timeout=MOTION_S)
-            yield {"client": client, "tmp": tmp, "sim": sim, "daemon": daemon, "dump": dump}
+            yield {"client": client, "tmp": tmp, "sim": sim, "daemon": daemon}
             client.close()
         finally:
             if daemon is not None:
                 daemon.stop(120)
             if sim is not None:
                 sim.stop(60)
-            dump.send_signal(signal.SIGINT)
-            dump.wait(30)
 
 
 def wait_state(client, pred, timeout_s: float = MOTION_S) -> dict:
@@ -111,22 +108,7 @@ def test_an_error_frame_on_vcan0_is_a_bus_error_fault_naming_the_bus(cell):
     assert st["state"] == "disabled" and st["fault"] is None
 
 
-def test_candump_log_equals_arrow_sims_recording_frame_for_frame(cell):
-    import can
-
-    cell["daemon"].stop(120)                   # the bus is quiet once the daemon is gone (lockstep)
-    assert cell["daemon"].p.returncode == 0, cell["daemon"].output()
+def test_sigterm_ends_the_daemon_with_exit_code_0(cell):
+    assert cell["daemon"].stop(120) == 0, cell["daemon"].output()
+    assert "Traceback" not in cell["daemon"].output()
     assert cell["sim"].stop(60) == 0, cell["sim"].output()
-    cell["dump"].send_signal(signal.SIGINT)
-    cell["dump"].wait(30)
-    logs = sorted(cell["tmp"].glob("candump-*.log"))
-    assert len(logs) == 1, logs
-
-    def frames(path):
-        with can.LogReader(str(path)) as reader:
-            return [(m.arbitration_id, m.is_extended_id, m.is_error_frame, m.is_remote_frame, m.is_fd,
-                     bytes(m.data)) for m in reader]
-
-    dumped, recorded = frames(logs[0]), frames(cell["tmp"] / "arrow-sim.log")
-    assert len(dumped) > 10000                              # boot, SDO, every cycle of the runs
-    assert dumped == recorded

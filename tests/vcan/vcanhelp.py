@@ -132,7 +132,7 @@ class Proc:
         import threading
 
         self.argv = argv
-        self.p = subprocess.Popen(argv, cwd=ROOT, env=kw.pop("env", ENV), stdout=subprocess.PIPE,
+        self.p = subprocess.Popen(argv, cwd=kw.pop("cwd", ROOT), env=kw.pop("env", ENV), stdout=subprocess.PIPE,
                                   stderr=subprocess.STDOUT, text=True, **kw)
         self.lines: list[str] = []
         self._t = threading.Thread(target=self._read, daemon=True)
@@ -175,10 +175,11 @@ class Proc:
         return self.p.returncode
 
 
-def arrow_sim(config: str | Path, channel: str, *extra: str) -> Proc:
+def arrow_sim(config: str | Path, channel: str, *extra: str, wait: bool = True) -> Proc:
     """``arrow-sim --config CONFIG --interface socketcan --channel CHANNEL --lockstep``, up (its
-    drives listening) when this returns."""
+    drives listening) when this returns (``wait``)."""
     p = Proc([sys.executable, "-m", "sim_plant.cli", "--config", str(config), "--interface", "socketcan",
               "--channel", channel, "--lockstep", *extra])
-    p.wait_for("drives on socketcan")
+    if wait:
+        p.wait_for("drives on socketcan")
     return p
