@@ -57,3 +57,87 @@ def test_daemon_notifies_ready_watchdog_and_stopping(tmp_path):
             proc.kill()
         rx.close()
     assert any(g.startswith("STATUS=") for g in got)
+
+
+# ---------------------------------------------------------------------- the cell's units
+UNITS = ("arrowd.service", "arrowd-vcan.service", "arrow-sim.service", "arrow-can@.service")
+
+
+def read_unit(name):
+    cp = configparser.ConfigParser(strict=False, interpolation=None)
+    cp.optionxform = str
+    text = (ROOT / "systemd" / name).read_text()
+    # systemd allows a key more than once (lists): join them as configparser cannot
+    joined: dict = {}
+    section = None
+    for line in text.splitlines():
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        if s.startswith("["):
+            section = s[1:-1]
+            joined.setdefault(section, {})
+            continue
+        k, v = s.split("=", 1)
+        joined[section][k] = (joined[section].get(k, "") + " " + v).strip()
+    return joined
+
+
+def test_every_unit_passes_systemd_analyze_verify(tmp_path):
+    import shutil
+
+    import pytest
+
+    if not shutil.which("systemd-analyze"):
+        pytest.skip("systemd-analyze is not installed")
+    bindir = os.path.dirname(sys.executable)        # the venv's arrowd and arrow-sim stand in for /opt's
+    for name in ("arrowd", "arrow-sim"):
+        assert os.access(os.path.join(bindir, name), os.X_OK), f"{name} not installed in {bindir}"
+    for name in UNITS:
+        text = (ROOT / "systemd" / name).read_text().replace("/opt/arrowd/.venv/bin/", bindir + "/")
+        (tmp_path / name).write_text(text)
+    dropins = tmp_path / "arrowd.service.d"
+    shutil.copytree(ROOT / "systemd" / "arrowd.service.d", dropins)
+    paths = [str(tmp_path / n) for n in UNITS if "@" not in n] + [str(tmp_path / "arrow-can@can0.service")]
+    (tmp_path / "arrow-can@can0.service").symlink_to(tmp_path / "arrow-can@.service")
+    r = subprocess.run(["systemd-analyze", "verify", "--man=no", *paths], capture_output=True, text=True,
+                       cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr
+    # warnings (an unknown key is ignored, not refused) count too
+    assert "Unknown" not in r.stderr and "ignoring" not in r.stderr, r.stderr
+
+
+def test_the_vcan_cell_orders_the_daemon_after_its_interface_and_plant():
+    sim, daemon = read_unit("arrow-sim.service"), read_unit("arrowd-vcan.service")
+    dev = "sys-subsystem-net-devices-vcan0.device"
+    assert dev in sim["Unit"]["BindsTo"].split() and dev in sim["Unit"]["After"].split()
+    assert set(daemon["Unit"]["BindsTo"].split()) == {dev, "arrow-sim.service"}
+    assert set(daemon["Unit"]["After"].split()) == {dev, "arrow-sim.service"}
+    assert "--lockstep" in sim["Service"]["ExecStart"] and "vcan.yaml" in sim["Service"]["ExecStart"]
+    assert daemon["Service"]["Type"] == "notify" and "vcan.yaml" in daemon["Service"]["ExecStart"]
+    netdev, network = read_unit("80-vcan0.netdev"), read_unit("80-vcan0.network")
+    assert netdev["NetDev"] == {"Name": "vcan0", "Kind": "vcan"}
+    assert network["Match"]["Name"] == "vcan0" and network["Link"]["RequiredForOnline"] == "no"
+    # the channel the cell's configuration names is that interface
+    from arrowd.config import load_config
+
+    cfg = load_config(ROOT / "config" / "vcan.yaml")
+    assert [(b.interface, b.channel) for b in cfg.buses.buses] == [("socketcan", "vcan0")]
+    assert cfg.loop.pacing == "lockstep" and cfg.loop.soft_plant == "none"
+
+
+def test_a_real_cells_interfaces_come_up_with_their_bit_rates_before_the_daemon():
+    can = read_unit("arrow-can@.service")
+    assert can["Unit"]["BindsTo"] == "sys-subsystem-net-devices-%i.device"
+    assert can["Unit"]["After"] == "sys-subsystem-net-devices-%i.device"
+    assert can["Service"]["Type"] == "oneshot" and can["Service"]["RemainAfterExit"] == "yes"
+    start = can["Service"]["ExecStart"]
+    assert "type can bitrate ${BITRATE} dbitrate ${DBITRATE} fd ${FD}" in start
+    env = dict(kv.split("=") for kv in can["Service"]["Environment"].split())
+    from arrowd.config import load_config
+
+    buses = load_config(ROOT / "config" / "cell-6bus-fd.yaml").buses.buses
+    assert {(b.bitrate, b.data_bitrate, b.fd) for b in buses} == {(int(env["BITRATE"]), int(env["DBITRATE"]), True)}
+    dropin = read_unit("arrowd.service.d/cell-6bus-fd.conf")["Unit"]
+    wanted = {f"arrow-can@{b.channel}.service" for b in buses}
+    assert set(dropin["BindsTo"].split()) == wanted and set(dropin["After"].split()) == wanted
