@@ -49,12 +49,13 @@ class BusSettings:
     fd: bool = False                #: PDOs as CAN FD frames with bit-rate switch
     data_bitrate: int = 5_000_000   #: CAN FD data-phase bit rate, bit/s
     record: str | None = None       #: a bus recording (.blf, .asc or .log by suffix), or None
+    virtual_link: bool = False      #: the channel is a vcan (found by ``arrowd --check``): no wire
 
     @property
     def has_wire(self) -> bool:
-        """False for the interfaces with no wire and no bit-rate limit: python-can's ``virtual``
-        and ``udp_can`` (frames as datagrams on loopback)."""
-        return self.interface not in WIRELESS_INTERFACES
+        """False for the interfaces with no wire and no bit-rate limit: python-can's ``virtual``,
+        ``udp_can`` (frames as datagrams on loopback) and a socketcan ``vcan``."""
+        return self.interface not in WIRELESS_INTERFACES and not self.virtual_link
 
 
 @dataclass(frozen=True)

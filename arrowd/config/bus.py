@@ -276,11 +276,35 @@ def network_settings(cfg: Any) -> NetworkSettings:
 def bus_load_report(cfg: Any) -> tuple[str, int]:
     """The bus-load table of ``arrowd --check`` and its exit status: 1 when a bus with a wire is
     over 100 % (worst-case stuffing) at ``loop.rate_hz``, naming the highest rate that fits."""
+    from dataclasses import replace
+
     from drivers.busload import load_table, max_feasible_rate_hz, network_load
+    from drivers.linkinfo import compare, read_link
 
     if cfg.buses is None and cfg.drives is None:
         return "bus load: no CAN buses configured (no buses/drives sections)", 0
     net = network_settings(cfg)
+    # SocketCAN buses: the bit rates the links really have where they have them (a vcan has none)
+    link_lines, planned = [], []
+    for b in net.buses:
+        if b.interface == "socketcan":
+            link = read_link(b.channel)
+            if isinstance(link, str):
+                link_lines.append(f"warning: bus {b.name!r}: cannot read the link: {link}; planned with "
+                                  "the configured bit rates")
+            else:
+                link_lines += [f"warning: {w}" for w in compare(b, link)]
+                if link.bitrate is not None:
+                    b = replace(b, bitrate=link.bitrate, data_bitrate=link.data_bitrate or b.data_bitrate)
+                    link_lines.append(f"bus {b.name!r}: planned with the link's {b.bitrate} bit/s"
+                                      + (f" / {b.data_bitrate} bit/s" if b.fd else ""))
+                else:
+                    b = replace(b, virtual_link=link.kind == "vcan")
+                    link_lines.append(f"bus {b.name!r}: {link.name} is a {link.kind} link without bit "
+                                      "timing" + (" (no wire: its load is shown, never refused)"
+                                                  if b.virtual_link else "; planned with the configured bit rates"))
+        planned.append(b)
+    net = replace(net, buses=tuple(planned))
     loads = network_load(net)
     lines = [f"bus load at {net.cycle_rate_hz:g} Hz (SYNC + RPDOs + TPDOs per cycle, heartbeats; "
              "frame lengths of Linux can/length.h, without and with worst-case bit stuffing):",
@@ -297,4 +321,4 @@ def bus_load_report(cfg: Any) -> tuple[str, int]:
         if b.limited and not b.over and b.load_worst > net.load_warning:
             lines.append(f"warning: bus {b.bus.name!r} at {100 * b.load_worst:.0f} % (worst case), above "
                          f"buses.load_warning {100 * net.load_warning:.0f} %")
-    return "\n".join(lines), rc
+    return "\n".join(lines + link_lines), rc

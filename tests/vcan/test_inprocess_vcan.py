@@ -240,3 +240,20 @@ def test_a_link_set_down_under_the_running_cycle_is_a_bus_error_fault():
         assert f.message.startswith("bus 'arrow0': ") and "Network is down" in f.message
         assert hw.request.value == "quick_stop"
         cyc.shutdown()
+
+
+def test_check_reads_the_vcan_link():
+    from arrowd.config import load_config
+    from arrowd.config.bus import bus_load_report
+
+    with vcan_interface("vcan0", 16):
+        text, rc = bus_load_report(load_config(ROOT / "config" / "vcan.yaml"))
+        assert rc == 0, text                         # a vcan has no wire: shown, never refused
+        assert "bus 'arrow0': vcan0 is a vcan link without bit timing (no wire" in text
+        fd = load_config(ROOT / "config" / "sim-rt.yaml")   # FD framing, here on vcan0 with MTU 16
+        from dataclasses import replace
+
+        fd = replace(fd, buses=replace(fd.buses, buses=tuple(replace(b, interface="socketcan", channel="vcan0")
+                                                             for b in fd.buses.buses)))
+        text, _ = bus_load_report(fd)
+        assert "warning: bus 'arrow0' (vcan0): configured for CAN FD, but the link is not in FD mode (MTU 16)" in text
