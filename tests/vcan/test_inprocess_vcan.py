@@ -253,7 +253,8 @@ def test_check_reads_the_vcan_link():
         fd = load_config(ROOT / "config" / "sim-rt.yaml")   # FD framing, here on vcan0 with MTU 16
         from dataclasses import replace
 
-        fd = replace(fd, buses=replace(fd.buses, buses=tuple(replace(b, interface="socketcan", channel="vcan0")
-                                                             for b in fd.buses.buses)))
+        buses = replace(fd.buses, buses=tuple(replace(b, interface="socketcan", channel="vcan0")
+                                              for b in fd.buses.buses))
+        fd = replace(fd, sections=dict(fd.sections, buses=buses))
         text, _ = bus_load_report(fd)
         assert "warning: bus 'arrow0' (vcan0): configured for CAN FD, but the link is not in FD mode (MTU 16)" in text
