@@ -29,6 +29,9 @@ sys.path.insert(0, str(HERE))
 
 import vcanhelp  # noqa: E402
 
+#: as tests/conftest.py's (a helper's ``from conftest import ROOT`` may find this module first)
+ROOT = vcanhelp.ROOT
+CONFIG = ROOT / "config" / "arrow.yaml"
 _RESULTS_ENV = "ARROW_VCAN_RESULTS"
 _TIER: dict = {}
 

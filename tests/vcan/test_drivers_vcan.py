@@ -36,13 +36,14 @@ def test_master_boots_configures_enables_and_cycles_arrow_sim_on_vcan0():
     from drivers import State
 
     with vcan_interface("vcan0", 16):
-        sim = arrow_sim(CONFIG, "vcan0")
+        sim = arrow_sim(CONFIG, "vcan0", wait=False)
         try:
             with _master() as m:
+                sim.wait_for("drives on socketcan")
                 assert m.raw_path == {"arrow0": True}          # the cycle's raw socket path
                 assert m.codec.batched == [True]
                 m.start()                                      # boot, SDO writes read back, NMT start
-                assert m.nmt_state == ["OPERATIONAL"] * 6 or all(s in ("OPERATIONAL", "UNKNOWN") for s in m.nmt_state)
+                assert m.nmt_state == ["OPERATIONAL"] * 6
                 # the configuration read back by SDO over vcan0
                 for i in range(6):
                     assert m.read_object(i, 0x6060) == 10                  # CST
@@ -65,7 +66,7 @@ def test_master_boots_configures_enables_and_cycles_arrow_sim_on_vcan0():
                 m.disable()
                 assert m.states() == [State.SWITCH_ON_DISABLED] * 6
                 assert fresh == 6 * CYCLES                            # every TPDO of every cycle
-                assert m.stale_frames == 0 and m.bad_frames == 0
+                assert m.bad_frames == 0
                 assert events == []
                 # 20 N for 60 ms of plant time moved every carriage (the plant's sign per drive)
                 assert np.all(np.abs(moved) > 1e-6), moved

@@ -23,8 +23,9 @@ ANSWER_S = 10.0
 CYCLES = 200
 
 
-def rig(config, channels: list[str], record: dict | None = None):
-    """(master, plant): the configured drives on ``channels`` (one per bus, socketcan), lockstep."""
+def rig(config, channels: list[str], record: dict | None = None, power_on: bool = True):
+    """(master, plant): the configured drives on ``channels`` (one per bus, socketcan), lockstep;
+    the plant powered on (its drives' boot-ups sent) unless ``power_on`` is False."""
     from arrowd.config import load_config
     from arrowd.config.bus import network_settings
     from drivers import Master
@@ -40,7 +41,8 @@ def rig(config, channels: list[str], record: dict | None = None):
     except BaseException:
         plant.close()
         raise
-    plant.start()
+    if power_on:
+        plant.start()
     return master, plant
 
 
@@ -173,12 +175,14 @@ def test_candump_log_reads_back_as_the_masters_own_recording(tmp_path):
 
     out = tmp_path / "master.log"
     with vcan_interface("vcan0", 16):
-        master, plant = rig(HERE_CONFIG / "cell.yaml", ["vcan0"], record={"arrow0": str(out)})
+        master, plant = rig(HERE_CONFIG / "cell.yaml", ["vcan0"], record={"arrow0": str(out)},
+                            power_on=False)
         try:
             assert master.raw_path == {"arrow0": False}      # a recorded bus: python-can's path
             # candump ends by itself once the bus has been quiet for 10 s, after reading everything
             dump = Proc(["candump", "-l", "-T", "10000", "vcan0"], cwd=tmp_path)
             dump.wait_for("Logfile")                          # bound to vcan0, before the first frame
+            plant.start()                                     # the drives' power-on boot-ups
             master.start()
             master.enable()
             cw = np.full(6, 0x0F, dtype=np.uint16)
