@@ -6,15 +6,13 @@ same vcan:
 
 - ``raw``: ``sock.send`` of a preallocated ``struct can_frame`` + ``recv_into`` on the other
   socket (the path of :class:`drivers.cyclic.RawFramePort`, frame by frame);
-- ``python-can``: ``Bus.send(Message)`` + ``Bus.recv(0.01)`` on two ``socketcan`` buses;
-- ``cycle``: one cycle's frames on the master's batched path (:class:`drivers.cyclic.CyclicCodec`
-  on a ``socketcan`` bus: SYNC + 6 RPDOs in two calls, 6 TPDOs a peer socket queued, collected).
+- ``python-can``: ``Bus.send(Message)`` + ``Bus.recv(0.01)`` on two ``socketcan`` buses.
 
 Needs SocketCAN and a vcan (``--channel``, default vcan0, up); where this kernel has none, run it
 in the Linux guest: ``python tools/vcan_guest.py -- python bench/socketcan_frame_cost.py``.  Prints
 medians and p99 in us and the ratio python-can / raw; a benchmark, never fails on a time.
 
-    bench/socketcan_frame_cost.py [--channel vcan0] [--frames N] [--cycles N] [--json FILE]
+    bench/socketcan_frame_cost.py [--channel vcan0] [--frames N] [--json FILE]
 """
 
 from __future__ import annotations
@@ -87,64 +85,20 @@ def python_can_frames(channel: str, n: int) -> dict:
     return stats(ns)
 
 
-def cycle_frames(channel: str, cycles: int) -> dict:
-    """The master's side of one cycle on the batched raw path (peer's sends not timed)."""
-    from drivers.bus import CanPort
-    from drivers.cyclic import CyclicCodec, frame_port
-    from drivers.settings import BusSettings, DriveSettings, PdoSettings
-
-    drives = tuple(DriveSettings(name=f"q{i + 1}", node_id=i + 1, bus="b",
-                                 tpdos=(PdoSettings(1, (0x6041, 0x6064)),)) for i in range(6))
-    port = CanPort(BusSettings(name="b", interface="socketcan", channel=channel))
-    peer = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-    peer.bind((channel,))
-    peer.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", 0x7FF, 0x7FF))  # nothing
-    tpdos = [struct.pack("=IB3x8s", 0x181 + i, 6, struct.pack("<Hi", 0x0237, 1000 * i) + b"\0\0")
-             for i in range(6)]
-    codec = CyclicCodec(drives, [frame_port(port)], [0] * 6, [False], lambda *a: None)
-    assert codec.batched == [True]
-    cw, force = np.full(6, 0x0F, dtype=np.uint16), np.zeros(6)
-    ns = []
-    clock = time.perf_counter_ns
-    try:
-        for k in range(cycles + 100):
-            codec.send_sync()
-            for f in tpdos:
-                peer.send(f)
-            t0 = clock()
-            codec.send_commands(cw, force)
-            fb = codec.collect(time.monotonic() + 1.0)
-            codec.send_sync()
-            t1 = clock()
-            assert fb.fresh.all()
-            codec.drain()
-            if k >= 100:
-                ns.append(t1 - t0)
-    finally:
-        port.close()
-        peer.close()
-    return stats(ns)
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--channel", default="vcan0")
     p.add_argument("--frames", type=int, default=5000)
-    p.add_argument("--cycles", type=int, default=2000)
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args()
     out = {"channel": args.channel, "kernel": os.uname().release,
            "raw": raw_frames(args.channel, args.frames),
-           "python_can": python_can_frames(args.channel, args.frames),
-           "cycle_batched": cycle_frames(args.channel, args.cycles)}
+           "python_can": python_can_frames(args.channel, args.frames)}
     out["ratio_python_can_over_raw_p50"] = out["python_can"]["p50_us"] / out["raw"]["p50_us"]
     print(f"one frame on {args.channel} (kernel {out['kernel']}), send + receive, us:")
     for name in ("raw", "python_can"):
         s = out[name]
         print(f"  {name:<11} p50 {s['p50_us']:8.1f}  p99 {s['p99_us']:8.1f}  max {s['max_us']:9.1f}  ({s['n']} frames)")
-    s = out["cycle_batched"]
-    print(f"one cycle's frames, batched raw path (SYNC + 6 RPDOs out, 6 TPDOs in): p50 {s['p50_us']:.1f} "
-          f"p99 {s['p99_us']:.1f} us ({s['n']} cycles)")
     print(f"python-can / raw socket, per frame (p50): {out['ratio_python_can_over_raw_p50']:.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
