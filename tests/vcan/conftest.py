@@ -128,9 +128,8 @@ def _guest_tier(session) -> dict:
             r = json.loads(line)
             prev = res.get(r["nodeid"])
             # the worst phase wins (a teardown error after a pass is a failure)
-            if prev is None or prev["outcome"] == "passed" or r["outcome"] == "failed":
-                if prev is None or r["outcome"] != "passed":
-                    res[r["nodeid"]] = r
+            if prev is None or (prev["outcome"] == "passed" and r["outcome"] != "passed"):
+                res[r["nodeid"]] = r
     _TIER.update(results=res, exit_code=run.exit_code, wall_s=run.wall_s, booted_s=run.booted_s,
                  ran_s=run.ran_s, tail=(out or run.console)[-4000:], dir=str(results))
     return _TIER
@@ -140,8 +139,6 @@ def _guest_tier(session) -> dict:
 def pytest_runtest_logreport(report):
     path = os.environ.get(_RESULTS_ENV)
     if not path:
-        return
-    if report.when != "call" and report.outcome == "passed":
         return
     longrepr = ""
     if report.outcome == "skipped" and isinstance(report.longrepr, tuple):
