@@ -1,5 +1,5 @@
-"""A Linux guest with SocketCAN for machines whose kernel has none (/work/shared/design facts in
-README, "SocketCAN in a Linux guest").
+"""A Linux guest with SocketCAN for machines whose kernel has none (README, "SocketCAN in the suite:
+the vcan tier").
 
 The guest needs no disk image: Debian's kernel (``linux-image-amd64``) boots under QEMU
 (``qemu-system-x86``, software emulation: ``-accel tcg -cpu max``) with an initramfs built here, at
