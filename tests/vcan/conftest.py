@@ -52,7 +52,6 @@ class GuestItem(pytest.Item):
         self._location = original.location
         self.own_markers = list(original.own_markers)
         self.keywords.update(original.keywords)
-        self.fspath_str = str(original.path)
 
     def runtest(self):
         tier = _guest_tier(self.session)
@@ -106,13 +105,7 @@ def _guest_tier(session) -> dict:
     import vcan_guest
 
     results = Path(tempfile.mkdtemp(prefix="arrow-vcan-"))
-    t0 = time.monotonic()
-    try:
-        env = vcanhelp.precompile_for_guest(results / "numba")
-    except Exception as exc:  # noqa: BLE001 - reported by every vcan test
-        _TIER["error"] = f"compiling the numba kernels for the guest failed: {exc}"
-        return _TIER
-    _TIER["precompile_s"] = time.monotonic() - t0
+    env = vcanhelp.precompile_for_guest(results / "numba", results / "kernels-ready")
     log = results / "results.jsonl"
     env[_RESULTS_ENV] = str(log)
     env["ARROW_VCAN"] = "native"
@@ -121,6 +114,8 @@ def _guest_tier(session) -> dict:
            + f" > {vcanhelp.shell_quote(str(results / 'pytest.out'))} 2>&1")
     run = vcan_guest.run(cmd, results, cwd=str(vcanhelp.ROOT), env=env,
                          timeout_s=vcanhelp.GUEST_TIMEOUT_S)
+    ready = results / "kernels-ready"
+    _TIER["kernels"] = ready.read_text() if ready.exists() else "never finished"
     out = (results / "pytest.out").read_text(errors="replace") if (results / "pytest.out").exists() else ""
     res: dict = {}
     if log.exists():
@@ -136,6 +131,17 @@ def _guest_tier(session) -> dict:
 
 
 # ---------------------------------------------------------------------- in the guest (or native)
+_KERNELS: list = []
+
+
+def pytest_runtest_setup(item):
+    """In the guest, the first vcan test waits for the kernels the host compiles meanwhile."""
+    if _is_vcan(item) and not _KERNELS:
+        _KERNELS.append(vcanhelp.wait_for_kernels())
+    if _KERNELS and _KERNELS[0]:
+        pytest.fail(f"the numba kernels for the guest: {_KERNELS[0]}")
+
+
 def pytest_runtest_logreport(report):
     path = os.environ.get(_RESULTS_ENV)
     if not path:
@@ -165,8 +171,8 @@ def pytest_terminal_summary(terminalreporter):
         boot = _TIER.get("booted_s")
         ran = _TIER.get("ran_s")
         line += (f" in the Linux guest: {_TIER['wall_s']:.1f} s of wall time (boot "
-                 f"{boot if boot is not None else '?'} s, tests {f'{ran:.1f}' if ran else '?'} s; numba "
-                 f"kernels compiled for it beforehand in {_TIER.get('precompile_s', 0):.1f} s)")
+                 f"{boot if boot is not None else '?'} s, tests {f'{ran:.1f}' if ran else '?'} s; the numba "
+                 f"kernels compiled for it here meanwhile: {_TIER.get('kernels')})")
     elif m == "guest":
         line += " (the guest was not booted)"
     elif m == "native":

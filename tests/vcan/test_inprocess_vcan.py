@@ -65,9 +65,12 @@ def test_can_fd_on_six_vcans_with_mtu_72_in_the_6bus_framing():
     from drivers import State
     from drivers.canframe import CANFD_BRS, CANFD_MTU, FD_HEADER
 
+    from contextlib import ExitStack
+
     channels = [f"vcanfd{k}" for k in range(6)]
-    with vcan_interface(channels[0], 72), vcan_interface(channels[1], 72), vcan_interface(channels[2], 72), \
-            vcan_interface(channels[3], 72), vcan_interface(channels[4], 72), vcan_interface(channels[5], 72):
+    with ExitStack() as links:
+        for ch in channels:
+            links.enter_context(vcan_interface(ch, 72))
         sniff = raw_socket(channels[2], fd=True)           # bus3: drive q3 (node 3)
         sniff.settimeout(0.0)
         master, plant = rig(ROOT / "config" / "cell-6bus-fd.yaml", channels)

@@ -76,17 +76,45 @@ def mode() -> tuple[str, str]:
     return "skip", f"{native}; {guest}"
 
 
-def precompile_for_guest(cache_dir: Path) -> dict:
+def precompile_for_guest(cache_dir: Path, ready: Path) -> dict:
     """Compile every numba kernel for a generic x86-64 CPU into ``cache_dir`` here, so the guest
     (whose emulated CPU LLVM names differently, which would make numba compile all again at a
-    tenth of the speed) loads them; returns the environment the guest's processes need."""
-    env = {"NUMBA_CACHE_DIR": str(cache_dir), "NUMBA_CPU_NAME": "generic"}
+    tenth of the speed) loads them; returns at once with the environment the guest's processes
+    need.  The compilation runs while the guest boots: ``ready`` appears when it is done (``ok``,
+    or why it failed), and the guest's first vcan test waits for it (:func:`wait_for_kernels`)."""
+    import threading
+
+    env = {"NUMBA_CACHE_DIR": str(cache_dir), "NUMBA_CPU_NAME": "generic", READY_ENV: str(ready)}
     cache_dir.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run([sys.executable, str(ROOT / "tests" / "vcan" / "warm.py")], cwd=ROOT,
-                       env=dict(ENV, **env), capture_output=True, text=True, timeout=600)
-    if r.returncode != 0:
-        raise RuntimeError(r.stderr[-2000:])
+    ready.unlink(missing_ok=True)
+    p = subprocess.Popen([sys.executable, str(ROOT / "tests" / "vcan" / "warm.py")], cwd=ROOT,
+                         env=dict(ENV, **env), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def finish():
+        err = p.stderr.read()
+        code = p.wait()
+        ready.write_text("ok" if code == 0 else f"failed (exit code {code}): {err[-2000:]}")
+
+    threading.Thread(target=finish, daemon=True).start()
     return env
+
+
+#: the file that says the kernels are compiled (set for the guest's processes)
+READY_ENV = "ARROW_VCAN_KERNELS_READY"
+
+
+def wait_for_kernels(timeout_s: float = 600.0) -> str | None:
+    """In the guest: wait until the host has compiled the kernels; None, or why that failed."""
+    path = os.environ.get(READY_ENV)
+    if not path:
+        return None
+    deadline = time.monotonic() + timeout_s
+    while not os.path.exists(path):
+        if time.monotonic() > deadline:
+            return f"the kernels were not compiled within {timeout_s:.0f} s"
+        time.sleep(0.2)
+    text = Path(path).read_text()
+    return None if text == "ok" else text
 
 
 def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
