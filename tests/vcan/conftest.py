@@ -93,6 +93,31 @@ def pytest_collection_modifyitems(session, config, items):
         for k, it in enumerate(items):
             if _is_vcan(it):
                 items[k] = GuestItem.from_parent(it.parent, name=it.name, original=it)
+    else:                       # native: the two-process cell's tests last, its start first
+        cell = [it for it in items if "vcan_cell" in getattr(it, "fixturenames", ())]
+        if cell:
+            _TIER["cell"] = True
+            items[:] = [it for it in items if it not in cell] + cell
+
+
+@pytest.fixture(scope="session")
+def vcan_cell(tmp_path_factory):
+    """arrowd and arrow-sim on vcan0 (:class:`vcanhelp.Cell`), started at the tier's first test."""
+    cell = _CELL[0] if _CELL else vcanhelp.Cell(tmp_path_factory.mktemp("cell"))
+    _CELL[:] = [cell]
+    yield cell
+    cell.stop()
+
+
+_CELL: list = []
+
+
+@pytest.fixture(autouse=True)
+def _start_the_cell_early(request, tmp_path_factory):
+    """The cell's processes start with the tier's first vcan test (they take minutes in the guest)."""
+    if _TIER.get("cell") and not _CELL and request.node.get_closest_marker("vcan"):
+        _CELL.append(vcanhelp.Cell(tmp_path_factory.mktemp("cell")))
+    yield
 
 
 def _guest_tier(session) -> dict:

@@ -2,8 +2,9 @@
 ``tests/vcan/cell.yaml`` shortens its homing), over SocketCAN: homing, a short trajectory recorded
 by the daemon, an error frame that becomes a ``bus_error`` fault, SIGTERM.
 
-One cell for the module (starting it costs about a minute in the guest); the tests run in file
-order, each on the state the last one left."""
+One cell for the module, started by the tier before its other tests (each process takes a minute or
+more to start in the guest); these tests run last, in file order, each on the state the last one
+left."""
 
 from __future__ import annotations
 
@@ -14,40 +15,18 @@ import time
 import numpy as np
 import pytest
 
-from vcanhelp import HERE_CONFIG, START_S, Proc, arrow_sim, vcan_interface
 
 pytestmark = pytest.mark.vcan
 
-CONFIG = HERE_CONFIG / "cell.yaml"
 #: upper bounds for a motion (the guest runs a few dozen lockstep cycles a second)
 MOTION_S = 600.0
 
 
 @pytest.fixture(scope="module")
-def cell(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("cell")
-    sock = tmp / "arrowd.sock"
-    with vcan_interface("vcan0", 16):
-        sim = daemon = None
-        try:
-            # both at once (each takes a minute to start in the guest): arrowd's NMT reset may come
-            # before the plant is up, whose drives then announce themselves with their power-on
-            # boot-up, as real drives do
-            sim = arrow_sim(CONFIG, "vcan0", wait=False)
-            daemon = Proc([sys.executable, "-m", "arrowd.daemon", "--config", str(CONFIG),
-                           "--socket", str(sock)])
-            sim.wait_for("drives on socketcan")
-            daemon.wait_for("serving on", START_S * 2)
-            from arrowd.server.client import Client
-
-            client = Client(str(sock), timeout=MOTION_S)
-            yield {"client": client, "tmp": tmp, "sim": sim, "daemon": daemon}
-            client.close()
-        finally:
-            if daemon is not None:
-                daemon.stop(120)
-            if sim is not None:
-                sim.stop(60)
+def cell(vcan_cell):
+    """The cell the tier started first (``vcan_cell`` in tests/vcan/conftest.py), up."""
+    client = vcan_cell.wait_up()
+    return {"client": client, "tmp": vcan_cell.tmp, "sim": vcan_cell.sim, "daemon": vcan_cell.daemon}
 
 
 def wait_state(client, pred, timeout_s: float = MOTION_S) -> dict:

@@ -1,4 +1,5 @@
-"""The CANopen master (drivers/) against arrow-sim as two processes on vcan0, over SocketCAN."""
+"""The CANopen master (drivers/) against arrow-sim as two processes on a vcan (vcan2: vcan0 carries
+the two-process cell, tests/vcan/test_cell_vcan.py, meanwhile), over SocketCAN."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ CYCLES = 300
 ANSWER_S = 10.0
 
 
-def _master(config=CONFIG, channel="vcan0", **net_changes):
+def _master(config=CONFIG, channel="vcan2", **net_changes):
     from arrowd.config import load_config
     from arrowd.config.bus import network_settings
     from drivers import Master
@@ -32,11 +33,11 @@ def _master(config=CONFIG, channel="vcan0", **net_changes):
     return m
 
 
-def test_master_boots_configures_enables_and_cycles_arrow_sim_on_vcan0():
+def test_master_boots_configures_enables_and_cycles_arrow_sim_on_a_vcan():
     from drivers import State
 
-    with vcan_interface("vcan0", 16):
-        sim = arrow_sim(CONFIG, "vcan0", wait=False)
+    with vcan_interface("vcan2", 16):
+        sim = arrow_sim(CONFIG, "vcan2", wait=False)
         try:
             with _master() as m:
                 sim.wait_for("drives on socketcan")
@@ -44,7 +45,7 @@ def test_master_boots_configures_enables_and_cycles_arrow_sim_on_vcan0():
                 assert m.codec.batched == [True]
                 m.start()                                      # boot, SDO writes read back, NMT start
                 assert m.nmt_state == ["OPERATIONAL"] * 6
-                # the configuration read back by SDO over vcan0
+                # the configuration read back by SDO over the vcan
                 for i in range(6):
                     assert m.read_object(i, 0x6060) == 10                  # CST
                     assert m.read_object(i, 0x1006) == 200                 # SYNC period, us

@@ -1,5 +1,5 @@
 """The master and the soft plant in this process, each on its own SocketCAN sockets of a vcan (every
-frame crosses the kernel): CAN FD on vcans with MTU 72 (``config/cell-6bus-fd.yaml``'s framing),
+frame crosses the kernel; vcan3, as vcan0 carries the two-process cell meanwhile): CAN FD on vcans with MTU 72 (``config/cell-6bus-fd.yaml``'s framing),
 kernel filters, error frames, candump against the master's own recording, a link set down under a
 running cycle."""
 
@@ -113,9 +113,9 @@ def test_can_fd_on_six_vcans_with_mtu_72_in_the_6bus_framing():
 def test_kernel_filters_keep_other_cob_ids_extended_and_remote_frames_from_the_cycle():
     from drivers.canframe import CAN_EFF_FLAG, CAN_FRAME, CAN_RTR_FLAG
 
-    with vcan_interface("vcan0", 16):
-        other = raw_socket("vcan0")
-        master, plant = rig(HERE_CONFIG / "cell.yaml", ["vcan0"])
+    with vcan_interface("vcan3", 16):
+        other = raw_socket("vcan3")
+        master, plant = rig(HERE_CONFIG / "cell.yaml", ["vcan3"])
         try:
             master.start()
             master.enable()
@@ -149,9 +149,9 @@ def test_error_frames_reach_the_master_as_its_buss_events():
     from drivers.canerror import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_WARNING, CAN_ERR_LOSTARB
     from drivers.canframe import CAN_ERR_FLAG, CAN_FRAME
 
-    with vcan_interface("vcan0", 16):
-        other = raw_socket("vcan0")
-        master, plant = rig(HERE_CONFIG / "cell.yaml", ["vcan0"])
+    with vcan_interface("vcan3", 16):
+        other = raw_socket("vcan3")
+        master, plant = rig(HERE_CONFIG / "cell.yaml", ["vcan3"])
         try:
             master.start()
             other.send(CAN_FRAME.pack(CAN_ERR_FLAG | CAN_ERR_LOSTARB, 8, bytes(8)))    # filtered out
@@ -165,8 +165,8 @@ def test_error_frames_reach_the_master_as_its_buss_events():
             plant.close()
             other.close()
     assert [(e.severity, e.bus, e.message) for e in events] == [
-        ("warning", "arrow0", "bus 'arrow0' (vcan0): receive error warning"),
-        ("fault", "arrow0", "bus 'arrow0' (vcan0): bus-off")]
+        ("warning", "arrow0", "bus 'arrow0' (vcan3): receive error warning"),
+        ("fault", "arrow0", "bus 'arrow0' (vcan3): bus-off")]
     assert [e.kind for e in drive_events] == []                # not an EMCY of a drive
     assert master.codec.error_frames == 2                      # lost arbitration never came
 
@@ -177,14 +177,14 @@ def test_candump_log_reads_back_as_the_masters_own_recording(tmp_path):
     from vcanhelp import Proc
 
     out = tmp_path / "master.log"
-    with vcan_interface("vcan0", 16):
-        master, plant = rig(HERE_CONFIG / "cell.yaml", ["vcan0"], record={"arrow0": str(out)},
+    with vcan_interface("vcan3", 16):
+        master, plant = rig(HERE_CONFIG / "cell.yaml", ["vcan3"], record={"arrow0": str(out)},
                             power_on=False)
         try:
             assert master.raw_path == {"arrow0": False}      # a recorded bus: python-can's path
             # candump ends by itself once the bus has been quiet for 10 s, after reading everything
-            dump = Proc(["candump", "-l", "-T", "10000", "vcan0"], cwd=tmp_path)
-            dump.wait_for("Logfile")                          # bound to vcan0, before the first frame
+            dump = Proc(["candump", "-l", "-T", "10000", "vcan3"], cwd=tmp_path)
+            dump.wait_for("Logfile")                          # bound to vcan3, before the first frame
             plant.start()                                     # the drives' power-on boot-ups
             master.start()
             master.enable()
@@ -250,18 +250,20 @@ def test_a_link_set_down_under_the_running_cycle_is_a_bus_error_fault():
 
 
 def test_check_reads_the_vcan_link():
+    from dataclasses import replace
+
     from arrowd.config import load_config
     from arrowd.config.bus import bus_load_report
 
-    with vcan_interface("vcan0", 16):
-        text, rc = bus_load_report(load_config(ROOT / "config" / "vcan.yaml"))
-        assert rc == 0, text                         # a vcan has no wire: shown, never refused
-        assert "bus 'arrow0': vcan0 is a vcan link without bit timing (no wire" in text
-        fd = load_config(ROOT / "config" / "sim-rt.yaml")   # FD framing, here on vcan0 with MTU 16
-        from dataclasses import replace
+    def on_vcan3(cfg):
+        buses = replace(cfg.buses, buses=tuple(replace(b, interface="socketcan", channel="vcan3")
+                                               for b in cfg.buses.buses))
+        return replace(cfg, sections=dict(cfg.sections, buses=buses))
 
-        buses = replace(fd.buses, buses=tuple(replace(b, interface="socketcan", channel="vcan0")
-                                              for b in fd.buses.buses))
-        fd = replace(fd, sections=dict(fd.sections, buses=buses))
-        text, _ = bus_load_report(fd)
-        assert "warning: bus 'arrow0' (vcan0): configured for CAN FD, but the link is not in FD mode (MTU 16)" in text
+    with vcan_interface("vcan3", 16):
+        text, rc = bus_load_report(on_vcan3(load_config(ROOT / "config" / "vcan.yaml")))
+        assert rc == 0, text                         # a vcan has no wire: shown, never refused
+        assert "bus 'arrow0': vcan3 is a vcan link without bit timing (no wire" in text
+        # FD framing (sim-rt.yaml's) on a vcan with MTU 16
+        text, _ = bus_load_report(on_vcan3(load_config(ROOT / "config" / "sim-rt.yaml")))
+        assert "warning: bus 'arrow0' (vcan3): configured for CAN FD, but the link is not in FD mode (MTU 16)" in text

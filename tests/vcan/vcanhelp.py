@@ -211,3 +211,46 @@ def arrow_sim(config: str | Path, channel: str, *extra: str, wait: bool = True) 
     if wait:
         p.wait_for("drives on socketcan")
     return p
+
+
+class Cell:
+    """arrowd and arrow-sim as two lockstep processes on vcan0 (``tests/vcan/cell.yaml``), started
+    together without waiting (:meth:`wait_up` waits): the vcan tier starts it before its other
+    tests, which run on other interfaces meanwhile, since each process takes a minute or more to
+    start in the guest."""
+
+    CONFIG = HERE_CONFIG / "cell.yaml"
+    CHANNEL = "vcan0"
+
+    def __init__(self, tmp: Path):
+        from contextlib import ExitStack
+
+        self.tmp = tmp
+        self.sock = tmp / "arrowd.sock"
+        self._stack = ExitStack()
+        self._stack.enter_context(vcan_interface(self.CHANNEL, 16))
+        # both at once: arrowd's NMT reset may come before the plant is up, whose drives then
+        # announce themselves with their power-on boot-up, as real drives do
+        self.sim = arrow_sim(self.CONFIG, self.CHANNEL, wait=False)
+        self.daemon = Proc([sys.executable, "-m", "arrowd.daemon", "--config", str(self.CONFIG),
+                            "--socket", str(self.sock)])
+        self.client = None
+
+    def wait_up(self, timeout_s: float = 2 * START_S):
+        """The client of the daemon, once the plant is up and the daemon serves."""
+        if self.client is None:
+            self.sim.wait_for("drives on socketcan", timeout_s)
+            self.daemon.wait_for("serving on", timeout_s)
+            from arrowd.server.client import Client
+
+            self.client = Client(str(self.sock), timeout=600.0)
+        return self.client
+
+    def stop(self) -> None:
+        try:
+            if self.client is not None:
+                self.client.close()
+            self.daemon.stop(120)
+            self.sim.stop(60)
+        finally:
+            self._stack.close()
