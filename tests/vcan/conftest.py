@@ -103,13 +103,19 @@ def pytest_collection_modifyitems(session, config, items):
 @pytest.fixture(scope="session")
 def vcan_cell(tmp_path_factory):
     """arrowd and arrow-sim on vcan0 (:class:`vcanhelp.Cell`), started at the tier's first test."""
-    cell = _CELL[0] if _CELL else vcanhelp.Cell(tmp_path_factory.mktemp("cell"))
-    _CELL[:] = [cell]
-    yield cell
-    cell.stop()
+    if not _CELL:
+        _CELL.append(vcanhelp.Cell(tmp_path_factory.mktemp("cell")))
+    yield _CELL[0]
+    _CELL[0].stop()
 
 
 _CELL: list = []
+
+
+def pytest_sessionfinish(session):
+    """A cell started early whose tests never ran (an earlier failure with -x) is stopped too."""
+    while _CELL:
+        _CELL.pop().stop()
 
 
 @pytest.fixture(autouse=True)

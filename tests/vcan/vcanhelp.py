@@ -235,6 +235,7 @@ class Cell:
         self.daemon = Proc([sys.executable, "-m", "arrowd.daemon", "--config", str(self.CONFIG),
                             "--socket", str(self.sock)])
         self.client = None
+        self._stopped = False
 
     def wait_up(self, timeout_s: float = 2 * START_S):
         """The client of the daemon, once the plant is up and the daemon serves."""
@@ -247,6 +248,10 @@ class Cell:
         return self.client
 
     def stop(self) -> None:
+        """Both processes ended (SIGTERM), the interface gone; safe to call twice."""
+        if self._stopped:
+            return
+        self._stopped = True
         try:
             if self.client is not None:
                 self.client.close()
