@@ -9,11 +9,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from vcanhelp import ROOT, arrow_sim, vcan_interface
+from vcanhelp import HERE_CONFIG, arrow_sim, vcan_interface
 
 pytestmark = pytest.mark.vcan
 
-CONFIG = ROOT / "config" / "vcan.yaml"
+#: config/vcan.yaml with start-up timeouts wide enough for the guest (the cell starts meanwhile)
+CONFIG = HERE_CONFIG / "cell.yaml"
 #: lockstep cycles with the drives enabled (the guest runs some 30 of them a second)
 CYCLES = 300
 #: upper bound for one SYNC's answer (the plant is another process of a slow machine)
