@@ -8,6 +8,9 @@ drivers' own settings (:mod:`drivers.settings`). :func:`network_settings` joins 
       master_node_id: 127          # the master's heartbeat is 0x700 + this
       master_heartbeat_ms: 20
       load_warning: 0.8            # --check warns above this load
+      sdo_timeout_ms: 300          # start-up, wall clock: per SDO reply, for every boot-up, to
+      boot_timeout_ms: 2000        #   reach a CiA 402 state (a slow machine or a long bus needs more)
+      state_timeout_ms: 1000
       channels:
         - {name: arrow0, interface: virtual, channel: arrow0, bitrate: 1000000, fd: false,
            data_bitrate: 5000000, record: null}        # record: a .blf/.asc/.log bus recording
@@ -55,6 +58,9 @@ class BusesConfig:
     master_node_id: int
     master_heartbeat_ms: int
     load_warning: float
+    sdo_timeout_s: float = 0.3
+    boot_timeout_s: float = 2.0
+    state_timeout_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,9 @@ def parse_buses(sec: Section) -> BusesConfig:
         master_node_id=sec.int("master_node_id", 127, minval=1, maxval=127),
         master_heartbeat_ms=sec.int("master_heartbeat_ms", 20, minval=1, maxval=65535),
         load_warning=sec.float("load_warning", 0.8, above=0.0, maxval=1.0),
+        sdo_timeout_s=sec.float("sdo_timeout_ms", 300.0, above=0.0) * 1e-3,
+        boot_timeout_s=sec.float("boot_timeout_ms", 2000.0, above=0.0) * 1e-3,
+        state_timeout_s=sec.float("state_timeout_ms", 1000.0, above=0.0) * 1e-3,
     )
     sec.check_unused()
     return cfg
@@ -257,7 +266,9 @@ def network_settings(cfg: Any) -> NetworkSettings:
         return NetworkSettings(buses=buses.buses, drives=drives.drives, cycle_rate_hz=rate,
                                master_node_id=buses.master_node_id,
                                master_heartbeat_ms=buses.master_heartbeat_ms,
-                               load_warning=buses.load_warning, eds=drives.eds)
+                               load_warning=buses.load_warning, eds=drives.eds,
+                               sdo_timeout_s=buses.sdo_timeout_s, boot_timeout_s=buses.boot_timeout_s,
+                               state_timeout_s=buses.state_timeout_s)
     except ValueError as exc:
         raise ConfigError(f"{cfg.source}: {exc}") from None
 
@@ -265,11 +276,35 @@ def network_settings(cfg: Any) -> NetworkSettings:
 def bus_load_report(cfg: Any) -> tuple[str, int]:
     """The bus-load table of ``arrowd --check`` and its exit status: 1 when a bus with a wire is
     over 100 % (worst-case stuffing) at ``loop.rate_hz``, naming the highest rate that fits."""
+    from dataclasses import replace
+
     from drivers.busload import load_table, max_feasible_rate_hz, network_load
+    from drivers.linkinfo import compare, read_link
 
     if cfg.buses is None and cfg.drives is None:
         return "bus load: no CAN buses configured (no buses/drives sections)", 0
     net = network_settings(cfg)
+    # SocketCAN buses: the bit rates the links really have where they have them (a vcan has none)
+    link_lines, planned = [], []
+    for b in net.buses:
+        if b.interface == "socketcan":
+            link = read_link(b.channel)
+            if isinstance(link, str):
+                link_lines.append(f"warning: bus {b.name!r}: cannot read the link: {link}; planned with "
+                                  "the configured bit rates")
+            else:
+                link_lines += [f"warning: {w}" for w in compare(b, link)]
+                if link.bitrate is not None:
+                    b = replace(b, bitrate=link.bitrate, data_bitrate=link.data_bitrate or b.data_bitrate)
+                    link_lines.append(f"bus {b.name!r}: planned with the link's {b.bitrate} bit/s"
+                                      + (f" / {b.data_bitrate} bit/s" if b.fd else ""))
+                else:
+                    b = replace(b, virtual_link=link.kind == "vcan")
+                    link_lines.append(f"bus {b.name!r}: {link.name} is a {link.kind} link without bit "
+                                      "timing" + (" (no wire: its load is shown, never refused)"
+                                                  if b.virtual_link else "; planned with the configured bit rates"))
+        planned.append(b)
+    net = replace(net, buses=tuple(planned))
     loads = network_load(net)
     lines = [f"bus load at {net.cycle_rate_hz:g} Hz (SYNC + RPDOs + TPDOs per cycle, heartbeats; "
              "frame lengths of Linux can/length.h, without and with worst-case bit stuffing):",
@@ -286,4 +321,4 @@ def bus_load_report(cfg: Any) -> tuple[str, int]:
         if b.limited and not b.over and b.load_worst > net.load_warning:
             lines.append(f"warning: bus {b.bus.name!r} at {100 * b.load_worst:.0f} % (worst case), above "
                          f"buses.load_warning {100 * net.load_warning:.0f} %")
-    return "\n".join(lines), rc
+    return "\n".join(lines + link_lines), rc
