@@ -196,8 +196,14 @@ def test_two_hundred_clients_connecting_at_once_are_all_served(sock_path, robot)
     assert refused == []
 
 
-def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, robot):
+def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, robot, monkeypatch):
     import resource
+
+    from arrowd.server import core
+
+    # the overflow lane's idle connections stay open until every connection is in (a loaded
+    # machine takes seconds to connect a thousand: closed after 2 s, they let later ones in)
+    monkeypatch.setattr(core, "OVERFLOW_IDLE_S", 3600.0)
 
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft != resource.RLIM_INFINITY and soft < 2200:
@@ -219,6 +225,7 @@ def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, r
                 refused += 1
             assert refused == 1000 - limit - 16
             # the idle connections past the limit are closed; a new one may then send its estop
+            monkeypatch.setattr(core, "OVERFLOW_IDLE_S", 0.2)
             wait_for(lambda: srv._overflow == 0, "the idle overflow connections closed")
             with Client(sock_path) as c:
                 assert c.call("estop") == {"state": "estop"}
