@@ -8,6 +8,7 @@ left."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -56,14 +57,15 @@ def test_homing_over_vcan0(cell):
 
 def test_short_trajectory_recorded(cell):
     c = cell["client"]
-    out = cell["tmp"] / "move.npz"
-    c.call("move_to", {"pose": [0.004, 0.002, -0.298, 0.01], "duration": 0.1, "record": str(out)})
+    # a recording goes under the daemon's runs_dir (the cell's directory/runs): a bare name
+    c.call("move_to", {"pose": [0.004, 0.002, -0.298, 0.01], "duration": 0.1, "record": "move.npz"})
     st = wait_state(c, lambda s: s["state"] != "running")
     assert st["state"] == "ready", st["fault"]
     np.testing.assert_allclose(st["pose"], [0.004, 0.002, -0.298, 0.01], atol=5e-5)
     rec = wait_state(c, lambda s: s["last_record"] is not None, 120)["last_record"]
     from arrowd.telemetry import load_run
 
+    assert os.path.realpath(rec["path"]) == os.path.realpath(cell["tmp"] / "runs" / "move.npz")
     run = load_run(rec["path"])
     rows = len(run["t"])
     assert rec["rows"] == rows and rec["dropped_rows"] == 0

@@ -232,8 +232,9 @@ class Cell:
         # both at once: arrowd's NMT reset may come before the plant is up, whose drives then
         # announce themselves with their power-on boot-up, as real drives do
         self.sim = arrow_sim(self.CONFIG, self.CHANNEL, wait=False)
+        # in the cell's directory: its runs_dir (``runs``) is there, where the recordings go
         self.daemon = Proc([sys.executable, "-m", "arrowd.daemon", "--config", str(self.CONFIG),
-                            "--socket", str(self.sock)])
+                            "--socket", str(self.sock)], cwd=tmp)
         self.client = None
         self._stopped = False
 
