@@ -10,17 +10,17 @@ from __future__ import annotations
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
 
 from arrowd.server import Client, RpcError
 from conftest import ROOT
+import waiting
+from waiting import children
 
 WAIT_S = 120.0
 ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
@@ -35,14 +35,8 @@ DISABLING = re.compile(r"disabling the drives at cycle (\d+): state (\w+), refer
                        r"max joint speed ([0-9.]+) m/s")
 
 
-def wait_for(pred, what: str, timeout: float = WAIT_S):
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
+def wait_for(pred, what, timeout=WAIT_S):
+    return waiting.wait_for(pred, what, timeout, 0.05)
 
 
 def gone(pid: int) -> bool:
@@ -53,14 +47,6 @@ def gone(pid: int) -> bool:
         return True
 
 
-def children(pid: int) -> list[int]:
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
 
 
 def cycle_pid(pid: int) -> int:

@@ -12,16 +12,9 @@ import pytest
 
 from arrowd.server import Client, RpcError
 from conftest import ROOT
+from waiting import children
 
 
-def children(pid: int) -> list[int]:
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
 
 
 def cycle_pid(pid: int) -> int:

@@ -21,13 +21,13 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 
 import pytest
 
 from arrowd.server import Client
 from conftest import ROOT
+import waiting
 
 WAIT_S = 120.0
 LINE_LIMIT = 65536
@@ -203,13 +203,7 @@ def daemon(tmp_path):
 
 
 def wait_for(pred, what, timeout=WAIT_S):
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
+    return waiting.wait_for(pred, what, timeout, 0.05)
 
 
 def test_ten_thousand_bad_messages_while_trajectories_run(daemon):

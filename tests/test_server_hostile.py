@@ -12,7 +12,6 @@ import sys
 import tempfile
 import textwrap
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +19,7 @@ import pytest
 from arrowd.server import (FORBIDDEN, INVALID_REQUEST, OVERLOADED, PARSE_ERROR, Client, RpcError,
                            Server)
 from conftest import ROOT
+import waiting
 
 WAIT_S = 60.0          # upper bound of every wait below (never a figure the test asserts)
 
@@ -32,14 +32,8 @@ def sock_path(tmp_path):
     return path
 
 
-def wait_for(pred, what: str, timeout: float = WAIT_S):
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
+def wait_for(pred, what, timeout=WAIT_S):
+    return waiting.wait_for(pred, what, timeout, 0.02)
 
 
 def connect(path) -> socket.socket:
