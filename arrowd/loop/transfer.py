@@ -27,6 +27,7 @@ import numpy as np
 
 from arrowd.errors import ArrowdError
 from arrowd.trajectory import JointTrajectory
+from arrowd.trajectory.plan import n_blocks
 
 _ARRAYS = ("t", "X", "Xdot", "Xddot", "q", "qdot", "qddot", "Y", "R", "Jm", "Yg", "Ya")
 _H_N, _H_B, _H_S, _H_CURRENT, _H_TAGS = 0, 1, 2, 3, 4
@@ -61,6 +62,7 @@ class _Ring:
     def __init__(self, shm: shared_memory.SharedMemory, N: int, n: int, B: int, S: int, dt: float):
         self.shm = shm
         self.N, self.n, self.B, self.S, self.dt = N, n, B, S, dt
+        self.n_blocks = n_blocks(N, B)     #: fixed: looked up in every cycle's locate
         self.header = np.ndarray((_H_TAGS + S,), dtype=np.int64, buffer=shm.buf)
         self.tags = self.header[_H_TAGS:]
         off = self.header.nbytes
@@ -83,10 +85,6 @@ class _Ring:
         k0 = b * self.B
         return k0, min(k0 + self.B + 1, self.N)
 
-    @property
-    def n_blocks(self) -> int:
-        return max(1, -(-(self.N - 1) // self.B))
-
     def ready(self, b: int) -> bool:
         """Does block b's slot hold block b (written completely)?"""
         return int(self.tags[b % self.S]) == b
@@ -102,8 +100,7 @@ class TrajectoryRing(_Ring):
         if slots < 2:
             raise ValueError(f"a trajectory ring needs at least 2 slots, got {slots}")
         B = int(block_samples)
-        S = int(min(slots, max(1, -(-(n_samples - 1) // B))))
-        S = max(S, 1)
+        S = min(int(slots), n_blocks(n_samples, B))     # no more slots than blocks
         shm = shared_memory.SharedMemory(create=True, size=ring_bytes(n_joints, B, S))
         ring = cls(shm, int(n_samples), int(n_joints), B, S, float(dt))
         ring.header[:] = -1
