@@ -169,3 +169,12 @@ def recv_datagram(sock: socket.socket, buf, timeout: float | None) -> int | None
         return sock.recv_into(buf, len(buf), socket.MSG_DONTWAIT)
     except BlockingIOError:
         return None
+
+
+def receive_frame(sock: socket.socket, buf, timeout: float | None, where: str) -> int | None:
+    """:func:`recv_datagram` for a python-can bus: a failing socket is a ``can.CanOperationError``
+    naming the bus (``where``)."""
+    try:
+        return recv_datagram(sock, buf, timeout)
+    except (OSError, ValueError) as exc:
+        raise can.CanOperationError(f"{where}: receive failed: {exc}") from exc

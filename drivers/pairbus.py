@@ -21,7 +21,7 @@ import can
 from can import BusABC, CanProtocol
 
 from drivers.canframe import (CANFD_MTU, filter_pairs, pack_message, parse_filter_bytes, passes,
-                              recv_datagram, unpack_message)
+                              receive_frame, unpack_message)
 
 #: socket buffer of each end, bytes (a lockstep cycle queues a few dozen frames at most)
 BUFFER_BYTES = 1 << 20
@@ -54,10 +54,7 @@ class PairBus(BusABC):
     def _recv_internal(self, timeout: float | None):
         buf = self._rx_buf
         while True:
-            try:
-                n = recv_datagram(self.socket, buf, timeout)
-            except (OSError, ValueError) as exc:
-                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+            n = receive_frame(self.socket, buf, timeout, self.channel_info)
             if n is None:
                 return None, True
             msg = unpack_message(buf, n, channel=self.channel)

@@ -53,7 +53,7 @@ import can
 from can import BusABC, CanProtocol
 
 from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CANFD_MTU, filter_pairs,
-                              pack_message, parse_filter_bytes, recv_datagram, unpack_message)
+                              pack_message, parse_filter_bytes, receive_frame, unpack_message)
 
 SO_ATTACH_FILTER = 26         #: linux/asm-generic/socket.h
 UDP_HEADER = 8                #: a UDP socket's filter sees the UDP header, then the payload
@@ -246,10 +246,7 @@ class UdpCanBus(BusABC):
     # ------------------------------------------------------------------ python-can API
     def _recv_internal(self, timeout: float | None):
         buf = self._rx_buf
-        try:
-            n = recv_datagram(self.socket, buf, timeout)
-        except (OSError, ValueError) as exc:
-            raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+        n = receive_frame(self.socket, buf, timeout, self.channel_info)
         if n is None:
             return None, True
         return unpack_message(buf, n, time.time(), self.channel), True
