@@ -231,6 +231,8 @@ def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, r
         finally:
             for s in socks:
                 s.close()
+        # the server sees the thousand closes in its own time (seconds on a loaded machine)
+        wait_for(lambda: len(srv._conns) < limit and srv._overflow == 0, "the closed connections gone")
         with Client(sock_path) as c:                  # room again: served normally
             assert c.call("work", who="late")["who"] == "late"
 
