@@ -218,8 +218,7 @@ class CanopenHardware(Hardware):
             self._cw_request, self._cw_sws = req, self._sws
         cw = self._controlword
         try:
-            self.master.send_commands(cw, force_n)
-            self.master.send_sync()
+            self.master.end_cycle(cw, force_n)       # RPDOs, then the SYNC they apply at
         except BusError as exc:
             self._bus_failed(exc)
             return

@@ -71,8 +71,12 @@ class SafetyMonitor:
         return np.zeros(self.n, dtype=np.int64) if self.compiled else [0] * self.n
 
     def reset(self) -> None:
-        self.sat_cycles = self._counters()
-        self.missing_cycles = self._counters()
+        if self.compiled:               # in place: the steady path holds their addresses
+            self.sat_cycles.fill(0)
+            self.missing_cycles.fill(0)
+        else:
+            self.sat_cycles = self._counters()
+            self.missing_cycles = self._counters()
         self._overrun_ring = [False] * len(self._overrun_ring)
         self._overrun_sum = 0
 
@@ -151,6 +155,13 @@ class SafetyMonitor:
         lo, hi, base, per_speed, limit = self._limits
         code, i = k.safety_check(q, q_d, qdot_d, force, saturated, bool(motion), bool(self.check_limits),
                                  lo, hi, base, per_speed, limit, self.sat_cycles)
+        return self.describe(code, i, q, q_d, qdot_d, force)
+
+    def describe(self, code: int, i: int, q, q_d, qdot_d, force) -> Fault | None:
+        """The fault of ``kernels.safety_check``'s (code, index) (the cycle's steady path gets them
+        from its own kernel); None for ``OK``."""
+        k = self._kern
+        lo, hi, base, per_speed, limit = self._limits
         if code == k.OK:
             return None
         if code == k.NON_FINITE:

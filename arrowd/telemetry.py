@@ -176,7 +176,6 @@ class TelemetryRing:
         self.seq = np.ndarray((self.capacity,), dtype=np.uint64, buffer=shm.buf, offset=HEADER_BYTES)
         self.data = np.ndarray((self.capacity, self.width), dtype=np.float64, buffer=shm.buf,
                                offset=HEADER_BYTES + 8 * self.capacity)
-        self._w = int(self._hdr[0])
         self._r = int(self._hdr[1])
         self.lost = 0
         #: preallocated slot views for the producer (no allocation per row)
@@ -228,17 +227,17 @@ class TelemetryRing:
     def slot(self) -> np.ndarray:
         """The row to fill for the next commit (a preallocated view; fill it by slices).  Marks
         the slot as being written until :meth:`commit`."""
-        w = self._w
+        w = int(self._hdr[0])
         k = w % self.capacity
         self.seq[k] = 2 * w + 1
         return self._slots[k]
 
     def commit(self) -> None:
-        """Publish the row filled through :meth:`slot`."""
-        w = self._w
+        """Publish the row filled through :meth:`slot`.  The count of rows written is the
+        header's word 0 alone (the cycle's steady path writes rows from compiled code too)."""
+        w = int(self._hdr[0])
         self.seq[w % self.capacity] = 2 * w + 2
-        self._w = w + 1
-        self._hdr[0] = self._w
+        self._hdr[0] = w + 1
 
     def write(self, row: np.ndarray) -> None:
         """Copy a whole row in and publish it."""

@@ -12,10 +12,12 @@ Two passes over the same scenario (same seed, same cycles):
 1. **timed**: every stage of each cycle is timed with ``time.perf_counter`` by thin wrappers on the
    live objects (about 0.2 us per wrapper): plant dynamics (``RobotPlant.step``), sim drives (the
    rest of ``SimPlant.process_pending``: frame dispatch, 402 logic, TPDO packing), master
-   (``send_sync``, ``collect_feedback``, ``send_commands``, ``poll_events``), controller
-   (``step`` of the active controller and the velocity estimator), safety (``SafetyMonitor``), status
-   and telemetry (``Publisher.publish``), and the rest of ``Cycle.step`` (bookkeeping: reference,
-   state machine, controlwords).  Medians and means per cycle, in us.  Replies and events are
+   (``send_sync``, ``collect_feedback``, ``send_commands``, ``poll_events``, ``end_cycle``),
+   controller (``step`` of the active controller and the velocity estimator; in a steady cycle the
+   steady path's compiled call, ``arrowd.loop.steady``, which also does the reference, the safety
+   checks and q), safety (``SafetyMonitor``), status and telemetry (``Publisher.publish``, the
+   steady path's ``publish``), and the rest of ``Cycle.step`` (bookkeeping: reference, state
+   machine, controlwords).  Medians and means per cycle, in us.  Replies and events are
    drained every ``loop.command_every`` cycles, outside the timing, as the cycle process does.
 2. **cProfile**: the same run under cProfile, the top functions by own time (cProfile's own
    overhead inflates small functions: read it for the ranking, pass 1 for the figures).
@@ -154,8 +156,11 @@ def timed_pass(args) -> dict:
     T = Timers(est)
     T.wrap(plant.dynamics, "step", "dyn")
     T.wrap(plant, "process_pending", "pending")
-    for name in ("send_sync", "collect_feedback", "send_commands", "poll_events"):
+    for name in ("send_sync", "collect_feedback", "send_commands", "poll_events", "end_cycle"):
         T.wrap(hw.master, name, "master")
+    if cyc.steady is not None:           # a steady cycle's q, velocity, reference, control and safety
+        T.wrap(cyc.steady, "control", "controller")
+        T.wrap(cyc.steady, "publish", "publish")
     for c in list(cyc.controllers.values()) + [cyc.homing_controller]:
         T.wrap(c, "step", "controller")
     T.wrap(cyc.velocity, "update", "controller")

@@ -147,6 +147,10 @@ def _ptr(typingctx, address):
     return nt.voidptr(nt.intp), codegen
 
 
+#: ``_ptr`` for other packages' kernels that map preallocated arrays by address (arrowd.loop.steady)
+address_pointer = _ptr
+
+
 c_send = nt.ExternalFunction("send", nt.intp(nt.intc, nt.voidptr, nt.uintp, nt.intc))
 c_sendmmsg = nt.ExternalFunction("sendmmsg", nt.intc(nt.intc, nt.voidptr, nt.uintc, nt.intc))
 c_recvmmsg = nt.ExternalFunction("recvmmsg", nt.intc(nt.intc, nt.voidptr, nt.uintc, nt.intc,
@@ -556,6 +560,30 @@ def drain_kernel(ctx, resume):
         _u32(ctx, A_INPUTS, N))
 
 
+#: end_cycle_kernel's failures: which of its three steps failed (st: errno, bus)
+FAILED_COMMANDS, FAILED_DRAIN, FAILED_SYNC = -1, -2, -3
+
+
+@_jit
+def end_cycle_kernel(ctx, controlword, force, resume):
+    """The end of a cycle in one call: :func:`commands_kernel` (the RPDOs), :func:`drain_kernel`
+    (every frame still queued, TPDOs stale) and :func:`sync_kernel` (the SYNC), in that order.
+    DONE; OTHERS (frames for Python: call again with ``resume``, which goes on with the drain,
+    then the SYNC); INTERRUPTED (call again with ``resume``); FAILED_COMMANDS, FAILED_DRAIN or
+    FAILED_SYNC (st: errno, bus)."""
+    if not resume:
+        if commands_kernel(ctx, controlword, force):
+            return FAILED_COMMANDS
+    r = drain_kernel(ctx, resume)
+    if r == FAILED:
+        return FAILED_DRAIN
+    if r != DONE:
+        return r
+    if sync_kernel(ctx):
+        return FAILED_SYNC
+    return DONE
+
+
 _CTX = nt.Array(nt.int64, 1, "C", readonly=True)
 _IN_U16 = nt.Array(nt.uint16, 1, "A", readonly=True)
 _IN_F64 = nt.Array(nt.float64, 1, "A", readonly=True)
@@ -565,6 +593,7 @@ SIGNATURES = {
     commands_kernel: (_CTX, _IN_U16, _IN_F64),
     collect_kernel: (_CTX, nt.int64, nt.float64, nt.boolean, nt.boolean),
     drain_kernel: (_CTX, nt.boolean),
+    end_cycle_kernel: (_CTX, _IN_U16, _IN_F64, nt.boolean),
 }
 _warm = False
 
@@ -590,7 +619,8 @@ def warm_up() -> float:
                          last_cw=np.zeros(1, np.int64), torque=np.zeros(1, np.int64),
                          st=np.zeros(ST_SIZE, np.int64), on_other=lambda *a: None, warm=False)
     for call in (dummy.send_sync, lambda: dummy.send_commands(np.zeros(1, np.uint16), np.zeros(1)),
-                 lambda: dummy.collect(0.0, 1, True), dummy.drain):
+                 lambda: dummy.collect(0.0, 1, True), dummy.drain,
+                 lambda: dummy.end_cycle(np.zeros(1, np.uint16), np.zeros(1))):
         try:
             call()
         except BusError:
@@ -647,6 +677,7 @@ class BatchedLanes:
             warm_up()
         self._sync_k, self._commands_k = sync_kernel, commands_kernel
         self._collect_k, self._drain_k = collect_kernel, drain_kernel
+        self._end_cycle_k = end_cycle_kernel
         self.names = list(names)
         self.L = L = len(names)
         self._tx, self._rx = list(tx), list(rx)
@@ -766,8 +797,7 @@ class BatchedLanes:
         if self._sync_k(self.ctx):
             raise self._fail("send 0x080 (SYNC)")
 
-    def send_commands(self, controlword, force_n) -> None:
-        """:raises BusError: a bus refused an RPDO (naming the bus, the COB-ID and the errno)."""
+    def _commands_args(self, controlword, force_n):
         cw = controlword
         if type(cw) is not np.ndarray or cw.dtype != np.uint16 or cw.ndim != 1:
             cw = self._cw_in
@@ -776,13 +806,42 @@ class BatchedLanes:
         if type(f) is not np.ndarray or f.dtype != np.float64 or f.ndim != 1:
             f = self._force_in
             f[:] = force_n
+        return cw, f
+
+    def _commands_failed(self) -> BusError:
+        at = int(self.rtab[int(self.st[ST_INDEX]), R_DATA]) - DATA_OFFSET
+        cid = int.from_bytes(self.tx_frames[at:at + 4].tobytes(), "little")
+        return self._fail(f"sendmmsg of the RPDOs from 0x{cid:03X}")
+
+    def send_commands(self, controlword, force_n) -> None:
+        """:raises BusError: a bus refused an RPDO (naming the bus, the COB-ID and the errno)."""
+        cw, f = self._commands_args(controlword, force_n)
         fds = self._tx_fds
         for lane, sock in enumerate(self._tx):
             fds[lane] = sock.fileno()
         if self._commands_k(self.ctx, cw, f):
-            at = int(self.rtab[int(self.st[ST_INDEX]), R_DATA]) - DATA_OFFSET
-            cid = int.from_bytes(self.tx_frames[at:at + 4].tobytes(), "little")
-            raise self._fail(f"sendmmsg of the RPDOs from 0x{cid:03X}")
+            raise self._commands_failed()
+
+    def end_cycle(self, controlword, force_n) -> None:
+        """:meth:`send_commands`, :meth:`drain` and :meth:`send_sync` in one compiled call (the
+        frames for Python handed over between).
+
+        :raises BusError: as those three (the first that failed)."""
+        cw, f = self._commands_args(controlword, force_n)
+        for fds, socks in ((self._tx_fds, self._tx), (self._rx_fds, self._rx)):
+            for lane, sock in enumerate(socks):
+                fds[lane] = sock.fileno()
+        r = self._end_cycle_k(self.ctx, cw, f, False)
+        while r != DONE:
+            if r == OTHERS:
+                self._hand_over()
+            elif r == FAILED_COMMANDS:
+                raise self._commands_failed()
+            elif r == FAILED_DRAIN:
+                raise self._fail("receive (recvmmsg)")
+            elif r == FAILED_SYNC:
+                raise self._fail("send 0x080 (SYNC)")
+            r = self._end_cycle_k(self.ctx, cw, f, True)
 
     def collect(self, deadline_s: float, cycle: int, finish: bool) -> None:
         """Read until every TPDO due is in or ``deadline_s``; the feedback finished if ``finish``.

@@ -526,6 +526,17 @@ class CyclicCodec:
                 st.pack_into(buf, off, t[i])
             send(frame)
 
+    def end_cycle(self, controlword: np.ndarray, force_n: np.ndarray) -> None:
+        """:meth:`send_commands`, :meth:`drain` and :meth:`send_sync`: one compiled call when every
+        bus is on the batched raw path."""
+        if self._all_batched and not self._rpdo:
+            self._batch.end_cycle(controlword, force_n)
+            self.cycles += 1
+            return
+        self.send_commands(controlword, force_n)
+        self.drain()
+        self.send_sync()
+
     def collect(self, deadline_s: float) -> Feedback:
         """Read the buses until every TPDO due on this SYNC is in or ``deadline_s``
         (``time.monotonic()`` seconds) passes; :attr:`feedback`, updated in place."""

@@ -206,6 +206,21 @@ class Master:
         clipped to 0x6072 and packed as i16. The drives apply them at the next SYNC."""
         self.codec.send_commands(controlword, force_n)
 
+    def end_cycle(self, controlword: np.ndarray, force_n: np.ndarray) -> None:
+        """:meth:`send_commands` then :meth:`send_sync`: the end of a cycle (the frames queued
+        between handled as there).  When the master's heartbeat is not due, one compiled call on
+        the batched raw path (``drivers.batchio.end_cycle_kernel``).
+
+        :raises BusError: a bus refused a frame.
+        """
+        if self.events.heartbeat_due(self.clock()):
+            self.codec.send_commands(controlword, force_n)
+            self.codec.send_heartbeat()
+            self.codec.drain()
+            self.codec.send_sync()
+            return
+        self.codec.end_cycle(controlword, force_n)
+
     def collect_feedback(self, deadline_s: float) -> Feedback:
         """Read the buses until every TPDO due on this SYNC is in (not only the position TPDO: a
         digital-input TPDO left queued would reach the cycle one SYNC late) or ``deadline_s``

@@ -211,6 +211,43 @@ def test_batched_codec_gives_the_per_frame_codec_frame_by_frame():
         per_frame.close()
 
 
+def test_end_cycle_is_the_commands_the_drain_and_the_sync_in_one_call():
+    """The cycle's end as one compiled call (``end_cycle``) against its three calls, on random
+    cycles whose queue holds late TPDOs, heartbeats, EMCYs and error frames at the end (the drain
+    hands them over between): same bytes out in the same order, same feedback, counters, events."""
+    rng_frames, rng_force = random.Random(11), np.random.default_rng(5)
+    one, three = Rig(batched=True), Rig(batched=True)
+    try:
+        for k in range(300):
+            before, late = cycle_frames(rng_frames)
+            _, noise = frame_pool(rng_frames)
+            late += rng_frames.sample(noise, rng_frames.randrange(0, 6))
+            cw = rng_force.integers(0, 1 << 16, 4).astype(np.uint16)
+            force = rng_force.normal(0.0, 400.0, 4)
+            for rig in (one, three):
+                for bus, f in before:
+                    rig.peers[bus].send(f)
+                rig.codec.collect(time.monotonic())
+                for bus, f in late:
+                    rig.peers[bus].send(f)
+                if rig is one:
+                    rig.codec.end_cycle(cw, force)
+                else:
+                    rig.codec.send_commands(cw, force)
+                    rig.codec.drain()
+                    rig.codec.send_sync()
+            assert state(one) == state(three), f"cycle {k}"
+            assert one.sent(0) == three.sent(0) and one.sent(1) == three.sent(1), f"cycle {k}"
+        s = state(one)
+        assert s["stale"] > 0 and {e[0] for e in s["events"]} == {K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR}
+        one.socks[1].close()
+        with pytest.raises(BusError, match=r"bus 'b1': sendmmsg of the RPDOs from 0x203 failed: \[Errno 9\]"):
+            one.codec.end_cycle(np.zeros(4, np.uint16), np.zeros(4))
+    finally:
+        one.close()
+        three.close()
+
+
 def test_rpdo_bytes_are_the_per_frame_packers():
     """Random forces incl. NaN, +-Inf and saturation, every mapping order, classic and FD rows."""
     batched, per_frame = Rig(batched=True), Rig(batched=False)

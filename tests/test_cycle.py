@@ -221,14 +221,9 @@ def test_drive_fault_in_statusword():
 def test_nan_in_the_cycle():
     def cause(cyc, plant, hw):
         # positions cross the bus as integer counts, so a NaN can only arise inside the cycle:
-        # a numerical failure of the velocity estimate on axis 6
-        orig = cyc.velocity.update
-
-        def broken(q, periods=1):
-            v = orig(q, periods)
-            v[5] = np.nan
-            return v
-        cyc.velocity.update = broken
+        # a numerical failure of the velocity estimate's state on axis 6 (the steady path's
+        # kernel and the phases read the same state)
+        cyc.velocity.v[5] = np.nan
     cyc, plant, hw, n = fault_scenario(cause)
     assert cyc.fault.kind == "non_finite" and n <= 2
     assert np.all(np.isfinite(cyc.force))
@@ -284,13 +279,18 @@ def test_controller_switch_refused_while_running():
     assert not reply(cyc, rid)[1] and cyc.controller_name == "l1"
 
 
-def test_an_exception_in_the_cycle_is_a_fault_with_quick_stop():
+@pytest.mark.parametrize("where", ["phases", "steady"])
+def test_an_exception_in_the_cycle_is_a_fault_with_quick_stop(where):
     cyc, plant, hw = plant_cycle()
     enable_and_hold(cyc, plant)
 
     def broken(*a, **k):
         raise ZeroDivisionError("controller blew up")
-    cyc.controllers[cyc.controller_name].step = broken
+    if where == "phases":
+        cyc.steady = None
+        cyc.controllers[cyc.controller_name].step = broken
+    else:
+        cyc.steady.control = broken
     cyc.step()
     assert cyc.state == "fault" and cyc.fault.kind == "cycle_exception"
     assert "ZeroDivisionError: controller blew up" in cyc.fault.message

@@ -88,7 +88,7 @@ def test_ring_never_returns_a_row_being_written_or_overwritten():
         rows, first, lost = ring.read()
         assert (first, lost, rows[:, 0].tolist()) == (0, 0, [0.0, 1.0, 2.0])   # row 3 not taken
         slot[1:] = 3.0
-        ring._w = 3
+        ring._hdr[0] = 3                       # (the producer's count, as before the test touched it)
         ring.commit()                          # now complete: taken on the next read, whole
         rows, first, lost = ring.read()
         assert (first, lost, rows.tolist()) == (3, 0, [[3.0, 3.0, 3.0]])

@@ -36,10 +36,13 @@ from arrowd.loop.reference import Advance, Reference
 from arrowd.loop.requests import RequestHandlers
 from arrowd.loop.transfer import ReferenceUnderrun
 from arrowd.loop.shared import StatusBlock
+from arrowd.loop.steady import D_LOAD, TORN, SteadyPath
 from arrowd.safety import Fault, SafetyMonitor
 from arrowd.states import LATCHED, DaemonState as S, FaultKind, FaultReaction, ReferenceMode
 
 log = logging.getLogger(__name__)
+
+K_OK = 0        #: arrowd.control.kernels.OK (the kernels module imports numba: not imported here)
 
 #: the phases of :meth:`Cycle.step`, in order (``Cycle.phase_ns`` holds their boundaries)
 PHASES = ("read_inputs", "check_faults", "request", "reference", "control", "write_outputs", "publish")
@@ -104,6 +107,9 @@ class Cycle:
         self._shut_down = False
         #: perf_counter_ns at the start of each phase of the last step, and at its end
         self.phase_ns = [0] * (len(PHASES) + 1)
+        self._event = None              #: a drive event polled by a cycle found not steady
+        #: the steady path (``arrowd.loop.steady``) when the math is compiled; None: phases only
+        self.steady = SteadyPath(self) if cc.compiled else None
         #: plan the move to X0 that ends homing inside the cycle (in-process use); the cycle
         #: process sets False and the supervisor plans it
         self.plan_home_move_in_cycle = True
@@ -157,10 +163,17 @@ class Cycle:
     def step(self, latency_s: float = 0.0, overran: int = 0) -> None:
         """One cycle.  ``overran``: the deadlines the last cycle ran past (the pacer skipped them),
         so this cycle starts ``1 + overran`` periods after the last: the reference and the
-        velocity estimate follow the clock, not the count of cycles."""
+        velocity estimate follow the clock, not the count of cycles.
+
+        A steady cycle (``arrowd.loop.steady``) runs the phases from the joint state to the checked
+        command in one compiled call, with the same numbers; its ``check_faults``, ``request`` and
+        ``reference`` phases are then the checks that it is steady, and ``control`` is that call."""
         ns = self.phase_ns
         ns[0] = perf_counter_ns()
-        fb = self._read_inputs(overran)
+        fb = self._read_feedback(overran)
+        if self.steady is not None and not overran and fb.all_fresh and self._steady_step(fb, latency_s):
+            return
+        self._joint_state(fb, overran)
         ns[1] = perf_counter_ns()
         fault = self._check_faults(fb, overran)
         if fault is not None:
@@ -185,14 +198,70 @@ class Cycle:
         self.publisher.publish(self, latency_s, (ns[6] - ns[0]) * 1e-9)
         ns[7] = perf_counter_ns()
 
+    def _steady_step(self, fb, latency_s: float) -> bool:
+        """The rest of a steady cycle (see :meth:`step`); False, having changed nothing, when this
+        cycle is not steady."""
+        if (not fb.all_enabled or self.requests or self._enable_deadline or self.state is S.INIT
+                or self.hw.request is not DriveRequest.ENABLED):
+            return False
+        steady = self.steady
+        ref = self.reference
+        if not steady.sample(ref):
+            return False
+        ev = self.hw.poll_events()
+        if ev is not None:
+            self._event = ev                 # the phases report it
+            return False
+        ns = self.phase_ns
+        ns[1] = perf_counter_ns()
+        self.safety.count_overrun(False)
+        ns[2] = ns[3] = ns[4] = perf_counter_ns()
+        try:
+            ctx = steady.context(self.controller_name)
+            code, i = steady.control(self, ctx)
+            self.out = self.controller.out
+            steady.cycles += 1
+            fault = None
+            if code == TORN:                 # as Reference._load's check: the sample is not valid
+                k = ref.k
+                exc = ReferenceUnderrun(k, min(k // ref.traj.B, ref.traj.n_blocks - 1))
+                self.enter_fault(self.fault_of(FaultKind.REFERENCE_UNDERRUN, str(exc), None,
+                                               {"sample": exc.sample, "block": exc.block}))
+                fault = self._control(fb)
+            else:
+                if steady.dyn[D_LOAD]:
+                    ref.k += 1
+                if code != K_OK:
+                    fault = self.safety.describe(code, i, self.q, ref.q_d, ref.qdot_d, self.force)
+        except Exception as exc:  # noqa: BLE001 - as in the phases: a fault with its cause
+            log.exception("exception in the cycle")
+            fault = self.fault_of(FaultKind.CYCLE_EXCEPTION, f"{type(exc).__name__}: {exc}")
+            ctx = None
+        if fault is not None:
+            self.enter_fault(fault)
+        ns[5] = perf_counter_ns()
+        self._write_outputs()
+        ns[6] = perf_counter_ns()
+        if ctx is None:
+            self.publisher.publish(self, latency_s, (ns[6] - ns[0]) * 1e-9)
+        else:
+            steady.publish(ctx, self.cycles, (ns[6] - ns[0]) * 1e-9, latency_s)
+            self.publisher.publish_header(self)
+        ns[7] = perf_counter_ns()
+        return True
+
     # ------------------------------------------------------------------ phases
-    def _read_inputs(self, overran: bool):
+    def _read_feedback(self, overran: int):
         hw = self.hw
         hw.begin_cycle()
         fb = self.fb = hw.read(self.cfg.loop.feedback_wait_s)
         self.cycles += 1
         if overran:
             self.overruns += 1
+        return fb
+
+    def _joint_state(self, fb, overran: int) -> None:
+        """q (raw + homing offsets; a missing TPDO bridged) and the velocity estimate."""
         periods = 1 + overran
         if fb.all_fresh:
             np.add(fb.position_m, self.offsets, out=self.q)
@@ -208,14 +277,15 @@ class Cycle:
             np.add(fb.position_m, self.offsets, out=self.q)
             np.copyto(self.q, bridged, where=stale)
         np.copyto(self.qdot, self.velocity.update(self.q, periods))
-        return fb
 
     def _check_faults(self, fb, overran: bool) -> Fault | None:
         if self.state == S.INIT:
             return None
         fault = self.safety.count_feedback(fb.fresh)
         if fault is None:
-            ev = self.hw.poll_events()
+            ev, self._event = self._event, None
+            if ev is None:
+                ev = self.hw.poll_events()
             if ev is not None:
                 fault = Fault(ev.kind, ev.message, ev.drive, ev.values)
         over = self.safety.count_overrun(overran)
@@ -403,12 +473,16 @@ class Cycle:
         ref = self.reference
         controlled = fault.reaction is FaultReaction.CONTROLLED_STOP
         if controlled and self.hw.request is DriveRequest.ENABLED and ref.active:
-            if ref.mode is ReferenceMode.TRAJECTORY:
-                ref.stop()
-            elif ref.mode is ReferenceMode.HOMING:
-                ref.hold_joints()
-            # hold and stopping go on as they are
-        else:
+            try:
+                if ref.mode is ReferenceMode.TRAJECTORY:
+                    ref.stop()
+                elif ref.mode is ReferenceMode.HOMING:
+                    ref.hold_joints()
+                # hold and stopping go on as they are
+            except ReferenceUnderrun as exc:  # the path to stop along is gone: the drives stop
+                log.error("no path for the controlled stop (%s): quick stop", exc)
+                controlled = False
+        if not (controlled and self.hw.request is DriveRequest.ENABLED and ref.active):
             self.hw.quick_stop()
             ref.clear()
         self.set_state(S.FAULT)

@@ -45,8 +45,13 @@ class Publisher:
         if self.telemetry is not None:
             self._row(cyc, self.telemetry.slot(), compute_s, latency_s)
             self.telemetry.commit()
+        self.publish_header(cyc)
+
+    def publish_header(self, cyc) -> None:
+        """The status header, every ``status_every`` cycles and in any cycle with an event."""
         if cyc.cycles % self.status_every and not cyc.events:
             return
+        st = self.status
         ref = cyc.reference
         v = st.views
         st.begin()

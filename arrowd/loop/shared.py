@@ -30,6 +30,7 @@ for _name, _len in _FIELDS:
     _o += _len
 HEADER = 64
 assert _o <= HEADER
+_TIMING_COUNT = LAYOUT["timing_count"][0]
 
 
 class StatusBlock:
@@ -54,7 +55,6 @@ class StatusBlock:
         self.compute_us = buf[HEADER:HEADER + ring]
         self.latency_us = buf[HEADER + ring:]
         self.views = {k: self.header[o:o + n] for k, (o, n) in LAYOUT.items()}
-        self._k = 0
 
     @property
     def name(self) -> str | None:
@@ -68,11 +68,14 @@ class StatusBlock:
         self.header[0] += 1.0
 
     def record_timing(self, compute_s: float, latency_s: float) -> None:
-        i = self._k % self.ring
+        """One cycle's timing into the rings; the count of samples is the header's
+        ``timing_count`` (the steady path's kernel writes the same, ``arrowd.loop.steady``)."""
+        h = self.header
+        k = int(h[_TIMING_COUNT])
+        i = k % self.ring
         self.compute_us[i] = compute_s * 1e6
         self.latency_us[i] = latency_s * 1e6
-        self._k += 1
-        self.header[LAYOUT["timing_count"][0]] = self._k
+        h[_TIMING_COUNT] = k + 1
 
     # ---------------------------------------------------------------- reader (the supervisor)
     def snapshot(self) -> dict:

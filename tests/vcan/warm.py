@@ -12,8 +12,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from arrowd.config import load_config  # noqa: E402
 from arrowd.control.jit import warm_up  # noqa: E402
 from drivers.batchio import warm_up as warm_up_raw_path  # noqa: E402
+from arrowd.loop.steady import warm_up as warm_up_steady  # noqa: E402
 from sim_plant.plant import plant_from_config  # noqa: E402
 
 warm_up()
 warm_up_raw_path()
+warm_up_steady()
 plant_from_config(load_config(ROOT / "config" / "arrow.yaml"), lockstep=True).close()

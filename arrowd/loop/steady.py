@@ -1,0 +1,413 @@
+"""The steady cycle in two compiled calls: what most cycles of a running robot do, without the
+Python between the phases.
+
+A cycle is *steady* when nothing but the numbers changes: the drives are enabled and asked to be,
+every TPDO came in time, the last cycle did not overrun, no request and no drive event is waiting,
+and the reference holds a pose or follows a trajectory inside the block it is already in.  Then
+:meth:`Cycle.step <arrowd.loop.cycle.Cycle.step>` runs, after the hardware's read:
+
+- :func:`steady_control`: joint positions (raw + homing offsets), the velocity estimate, the
+  feedback counters, the trajectory's sample copied into the reference buffers (its ring slot's tag
+  checked before and after the copy, as ``RingTrajectory.locate`` and ``check`` do), the
+  controller (PD or L1 / extended L1 / with friction: the same kernels as
+  ``arrowd.control.kernels``) and the safety checks on its command;
+- the hardware's write, as in any cycle;
+- :func:`steady_publish`: the timing rings of the status block and the telemetry row.
+
+Every other cycle (a state change, a request, a fault, a new block, homing, the controlled stop)
+takes the phases of ``Cycle.step`` one by one, and the two give the same numbers: the kernels are
+the same, compiled without fast-math (``tests/test_steady.py`` holds a run both ways bit for bit).
+
+The kernels take one int64 *context* of array addresses and sizes (:class:`SteadyContext`, built
+once per controller from the arrays the objects own, which are never reallocated), a float64
+array of parameters and a small int64 array the cycle sets each cycle (the row, the block): a
+numba call costs about 40 ns per argument, so three arguments instead of sixty.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from arrowd.control import kernels as K
+from arrowd.loop.shared import LAYOUT
+from arrowd.states import ReferenceMode
+from drivers.batchio import address_pointer as _ptr
+
+_HOLD, _TRAJECTORY = ReferenceMode.HOLD, ReferenceMode.TRAJECTORY
+
+_jit = numba.njit(cache=True)
+
+# ---------------------------------------------------------------------- layouts
+# context (int64): sizes first, then addresses
+(C_N, C_KIND, C_USE_R, C_M, C_RING, C_FB_LIMIT, C_SAT_LIMIT, C_TEL, C_TEL_CAP, C_TEL_WIDTH,
+ C_STATUS_RING, C_TIMING_COUNT,
+ A_POS, A_FRESH, A_OFFSETS, A_Q, A_QDOT, A_VQPREV, A_VV, A_VIST, A_MISSING,
+ A_QD, A_QDOTD, A_QDDOTD, A_YD, A_R, A_XD,
+ A_PAR, A_IPAR, A_GP, A_IST, A_FST, A_RING_K, A_RING_V, A_EST, A_RHAT, A_FILT, A_THETA, A_TPAR,
+ A_OUT, A_SAT, A_G, A_SATC, A_FORCE,
+ A_TEL_HDR, A_TEL_SEQ, A_TEL_DATA, A_STATUS_HDR, A_COMPUTE_US, A_LATENCY_US,
+ G_T, G_Q, G_QD, G_F, G_FB, G_AD, G_FF, G_XD, G_THETA_HAT, G_SIGMA_HAT, G_EST, G_EST_LEN,
+ G_COMPUTE, G_LATENCY, G_CYCLE, N_CTX) = range(66)
+KIND_PD, KIND_L1 = 0, 1
+
+# parameters (float64)
+F_INV_DT, F_ALPHA, F_KP, F_KD, F_R_GAIN, F_UNIT, F_LIM, F_LOW, F_HIGH, F_BASE, F_PER_SPEED, F_DT, N_FPAR = range(13)
+
+# per cycle (int64), set by the cycle: load a sample (else hold), its row, its block (-1: a whole
+# trajectory, no tags), the ring's tags and slot, the cycle count, then per array of the sample
+# (q, qdot, qddot, Y, R, X) its address and three strides in bytes (any layout)
+D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_ARRAYS = range(8)
+N_DYN = D_ARRAYS + 6 * 4
+# per cycle (float64): the timing of the cycle (for steady_publish)
+T_COMPUTE_US, T_LATENCY_US, N_TIMING = range(3)
+
+#: steady_control's code besides arrowd.control.kernels' safety codes (OK, NON_FINITE, ...)
+TORN = -1            #: the slot was rewritten while the sample was copied (a reference underrun)
+
+
+@_jit
+def _f1(a, n):
+    return numba.carray(_ptr(a), (n,), np.float64)
+
+
+@_jit
+def _f2(a, n, m):
+    return numba.carray(_ptr(a), (n, m), np.float64)
+
+
+@_jit
+def _i1(a, n):
+    return numba.carray(_ptr(a), (n,), np.int64)
+
+
+@_jit
+def _b1(a, n):
+    return numba.carray(_ptr(a), (n,), np.bool_)
+
+
+@_jit
+def _u1(a, n):
+    return numba.carray(_ptr(a), (n,), np.uint64)
+
+
+@_jit
+def _at(dyn, a, j, i, c):
+    """Element [j, i, c] of the sample's array ``a`` (0 q ... 5 X) through its strides."""
+    d = D_ARRAYS + 4 * a
+    return numba.carray(_ptr(dyn[d] + j * dyn[d + 1] + i * dyn[d + 2] + c * dyn[d + 3]), (1,), np.float64)[0]
+
+
+@_jit
+def steady_control(ctx, fpar, dyn):
+    """One steady cycle from the feedback to the checked command: (code, 0-based drive).
+
+    ``Cycle._read_inputs`` (q, qdot), ``SafetyMonitor.count_feedback``, ``Reference._load``,
+    the controller's ``step`` and ``SafetyMonitor.check`` in that order, on the objects' arrays.
+    The cycle checked the sample's slot before (``RingTrajectory.locate``); the tag is checked
+    again after the copy.  Codes: :data:`TORN` (q, qdot and the sample loaded, no command), else
+    the safety check's code (``kernels.OK`` ...)."""
+    n = ctx[C_N]
+    load = dyn[D_LOAD] != 0
+    block = dyn[D_BLOCK]
+    pos = _f1(ctx[A_POS], n)
+    off = _f1(ctx[A_OFFSETS], n)
+    q = _f1(ctx[A_Q], n)
+    qdot = _f1(ctx[A_QDOT], n)
+    for i in range(n):
+        q[i] = pos[i] + off[i]
+    v = _f1(ctx[A_VV], n)
+    K.velocity_update(q, _f1(ctx[A_VQPREV], n), v, _i1(ctx[A_VIST], 1), fpar[F_INV_DT], fpar[F_ALPHA])
+    for i in range(n):
+        qdot[i] = v[i]
+    K.count_feedback(_b1(ctx[A_FRESH], n), _i1(ctx[A_MISSING], n), ctx[C_FB_LIMIT])
+    q_d = _f1(ctx[A_QD], n)
+    qdot_d = _f1(ctx[A_QDOTD], n)
+    Y_d = _f2(ctx[A_YD], n, 4)
+    R = _f2(ctx[A_R], n, n)
+    if load:
+        qddot_d = _f1(ctx[A_QDDOTD], n)
+        X_d = _f1(ctx[A_XD], 4)
+        j = dyn[D_ROW]
+        for i in range(n):
+            q_d[i] = _at(dyn, 0, j, i, 0)
+            qdot_d[i] = _at(dyn, 1, j, i, 0)
+            qddot_d[i] = _at(dyn, 2, j, i, 0)
+            for c in range(4):
+                Y_d[i, c] = _at(dyn, 3, j, i, c)
+            for c in range(n):
+                R[i, c] = _at(dyn, 4, j, i, c)
+        for c in range(4):
+            X_d[c] = _at(dyn, 5, j, c, 0)
+        if block >= 0 and _i1(dyn[D_TAGS], dyn[D_SLOT] + 1)[dyn[D_SLOT]] != block:
+            return TORN, -1
+    out = _f2(ctx[A_OUT], 5, n)
+    sat = _b1(ctx[A_SAT], n)
+    g = _f1(ctx[A_G], n)
+    use_r = ctx[C_USE_R] != 0
+    if ctx[C_KIND] == KIND_PD:
+        K.pd_step(q, qdot, q_d, qdot_d, R, use_r, fpar[F_KP], fpar[F_KD], fpar[F_R_GAIN], fpar[F_UNIT],
+                  fpar[F_LIM], out, sat, g)
+    else:
+        m = ctx[C_M]
+        cap = ctx[C_RING]
+        K.l1_step(q, qdot, q_d, qdot_d, Y_d, R, use_r, _f1(ctx[A_PAR], K.N_L1_PAR), _i1(ctx[A_IPAR], 4),
+                  _f1(ctx[A_GP], n), _i1(ctx[A_IST], 4), _f1(ctx[A_FST], 1), _i1(ctx[A_RING_K], cap),
+                  _f1(ctx[A_RING_V], cap), _f2(ctx[A_EST], 2, n), _f1(ctx[A_RHAT], n),
+                  _f2(ctx[A_FILT], 3, n), _f1(ctx[A_THETA], m), _f2(ctx[A_TPAR], 5, m), out, sat, g)
+    force = _f1(ctx[A_FORCE], n)
+    for i in range(n):
+        force[i] = out[0, i]
+    return K.safety_check(q, q_d, qdot_d, force, sat, True, dyn[D_CHECK_LIMITS] != 0, fpar[F_LOW],
+                          fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED], ctx[C_SAT_LIMIT],
+                          _i1(ctx[A_SATC], n))
+
+
+@_jit
+def _put(row, at, src, n):
+    for i in range(n):
+        row[at + i] = src[i]
+
+
+@_jit
+def steady_publish(ctx, fpar, dyn, timing):
+    """``Publisher.publish`` without the status header: the timing rings (``StatusBlock.
+    record_timing``) and, with a telemetry ring, the cycle's row written and committed
+    (``TelemetryRing.slot``/``commit``, ``Publisher._row``)."""
+    n = ctx[C_N]
+    ring = ctx[C_STATUS_RING]
+    hdr = _f1(ctx[A_STATUS_HDR], ctx[C_TIMING_COUNT] + 1)
+    k = np.int64(hdr[ctx[C_TIMING_COUNT]])
+    i = k % ring
+    _f1(ctx[A_COMPUTE_US], ring)[i] = timing[T_COMPUTE_US]
+    _f1(ctx[A_LATENCY_US], ring)[i] = timing[T_LATENCY_US]
+    hdr[ctx[C_TIMING_COUNT]] = k + 1
+    if ctx[C_TEL] == 0:
+        return
+    cap = ctx[C_TEL_CAP]
+    width = ctx[C_TEL_WIDTH]
+    th = _u1(ctx[A_TEL_HDR], 8)
+    seq = _u1(ctx[A_TEL_SEQ], cap)
+    w = th[0]
+    s = w % np.uint64(cap)
+    seq[s] = np.uint64(2) * w + np.uint64(1)
+    row = _f1(ctx[A_TEL_DATA] + np.int64(s) * width * 8, width)
+    cycles = dyn[D_CYCLES]
+    row[ctx[G_T]] = cycles * fpar[F_DT]
+    _put(row, ctx[G_Q], _f1(ctx[A_Q], n), n)
+    _put(row, ctx[G_QD], _f1(ctx[A_QD], n), n)
+    _put(row, ctx[G_F], _f1(ctx[A_FORCE], n), n)
+    out = _f2(ctx[A_OUT], 5, n)
+    _put(row, ctx[G_FB], out[1], n)
+    _put(row, ctx[G_AD], out[2], n)
+    _put(row, ctx[G_FF], out[3], n)
+    _put(row, ctx[G_XD], _f1(ctx[A_XD], 4), 4)
+    th_at, sg_at, est_at, est_len = ctx[G_THETA_HAT], ctx[G_SIGMA_HAT], ctx[G_EST], ctx[G_EST_LEN]
+    if ctx[C_KIND] == KIND_PD:
+        for i in range(n):
+            row[th_at + i] = 0.0
+            row[sg_at + i] = 0.0
+    else:
+        est = _f2(ctx[A_EST], 2, n)
+        _put(row, th_at, est[0], n)
+        _put(row, sg_at, est[1], n)
+    m = ctx[C_M]
+    theta = _f1(ctx[A_THETA], max(m, 1))
+    for j in range(est_len):
+        row[est_at + j] = theta[j] * fpar[F_UNIT] if j < m else 0.0
+    row[ctx[G_COMPUTE]] = timing[T_COMPUTE_US]
+    row[ctx[G_LATENCY]] = timing[T_LATENCY_US]
+    row[ctx[G_CYCLE]] = cycles
+    seq[s] = np.uint64(2) * w + np.uint64(2)
+    th[0] = w + np.uint64(1)
+
+
+_I1 = numba.types.Array(numba.types.int64, 1, "C")
+_F1 = numba.types.Array(numba.types.float64, 1, "C")
+SIGNATURES = {steady_control: (_I1, _F1, _I1), steady_publish: (_I1, _F1, _I1, _F1)}
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) both kernels for their one signature (not run: they need
+    a context; :class:`SteadyPath` runs them on live arrays only)."""
+    for kernel, sig in SIGNATURES.items():
+        if not kernel.signatures:
+            kernel.compile(sig)
+            kernel.disable_compile()
+
+
+# ---------------------------------------------------------------------- the cycle's side
+def _addr(a: np.ndarray) -> int:
+    if not a.flags.c_contiguous:
+        raise ValueError("the steady path needs C-contiguous arrays")
+    return a.ctypes.data
+
+
+class SteadyContext:
+    """The context of one controller: every array's address, with the arrays held (so the
+    addresses stay valid).  Built from the cycle's objects, which never reallocate them."""
+
+    def __init__(self, cyc, controller):
+        n = cyc.n
+        ctx = np.zeros(N_CTX, dtype=np.int64)
+        fpar = np.zeros(N_FPAR)
+        keep = []
+
+        def put(slot: int, a: np.ndarray) -> None:
+            keep.append(a)
+            ctx[slot] = _addr(a)
+
+        fb, ref, vel, saf = cyc.hw.feedback, cyc.reference, cyc.velocity, cyc.safety
+        ctx[C_N] = n
+        ctx[C_FB_LIMIT] = cyc.cfg.safety.feedback_missing_cycles
+        lo, hi, base, per_speed, sat_limit = saf._limits
+        ctx[C_SAT_LIMIT] = sat_limit
+        fpar[F_LOW], fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED] = lo, hi, base, per_speed
+        fpar[F_INV_DT], fpar[F_ALPHA], fpar[F_DT] = vel._inv_dt, vel.alpha, cyc.dt
+        for slot, a in ((A_POS, fb.position_m), (A_FRESH, fb.fresh), (A_OFFSETS, cyc.offsets), (A_Q, cyc.q),
+                        (A_QDOT, cyc.qdot), (A_VQPREV, vel._q_prev), (A_VV, vel.v), (A_VIST, vel._ist),
+                        (A_MISSING, saf.missing_cycles), (A_QD, ref.q_d), (A_QDOTD, ref.qdot_d),
+                        (A_QDDOTD, ref.qddot_d), (A_YD, ref.Y_d), (A_R, ref.R), (A_XD, ref.X_d),
+                        (A_SATC, saf.sat_cycles), (A_FORCE, cyc.force), (A_OUT, controller.out.buf),
+                        (A_SAT, controller.out.saturated), (A_G, controller._gamma)):
+            put(slot, a)
+        c = controller
+        ctx[C_USE_R] = int(c.projection)
+        fpar[F_UNIT], fpar[F_LIM] = c.unit_n, c.force_limit_n
+        if hasattr(c, "_par"):                  # L1 and the extended controllers
+            ctx[C_KIND] = KIND_L1
+            ctx[C_RING] = c._ring_k.size
+            ctx[C_M] = c._theta_arg.size
+            for slot, a in ((A_PAR, c._par), (A_IPAR, c._ipar), (A_GP, c._gp), (A_IST, c._ist),
+                            (A_FST, c._fst), (A_RING_K, c._ring_k), (A_RING_V, c._ring_v), (A_EST, c._est),
+                            (A_RHAT, c.r_hat), (A_FILT, c.c_filter.state), (A_THETA, c._theta_arg),
+                            (A_TPAR, c._tpar)):
+                put(slot, a)
+            if not hasattr(c, "Theta_hat_u"):   # plain L1: no Theta_hat in its estimates
+                ctx[C_M] = 0
+        else:
+            ctx[C_KIND] = KIND_PD
+            fpar[F_KP], fpar[F_KD], fpar[F_R_GAIN] = c.kp, c.kd, c._r_gain
+            put(A_THETA, np.zeros(1))
+        st = cyc.publisher.status
+        ctx[C_STATUS_RING] = st.ring
+        ctx[C_TIMING_COUNT] = LAYOUT["timing_count"][0]
+        put(A_STATUS_HDR, st.header)
+        put(A_COMPUTE_US, st.compute_us)
+        put(A_LATENCY_US, st.latency_us)
+        tel = cyc.publisher.telemetry
+        if tel is not None:
+            ctx[C_TEL], ctx[C_TEL_CAP], ctx[C_TEL_WIDTH] = 1, tel.capacity, tel.width
+            put(A_TEL_HDR, tel._hdr)
+            put(A_TEL_SEQ, tel.seq)
+            put(A_TEL_DATA, tel.data)
+            groups = cyc.publisher.layout.groups
+            for slot, g in ((G_T, "t"), (G_Q, "q"), (G_QD, "qd"), (G_F, "f"), (G_FB, "fb"), (G_AD, "ad"),
+                            (G_FF, "ff"), (G_XD, "xd"), (G_THETA_HAT, "theta_hat"),
+                            (G_SIGMA_HAT, "sigma_hat"), (G_EST, "est"), (G_COMPUTE, "compute_us"),
+                            (G_LATENCY, "latency_us"), (G_CYCLE, "cycle")):
+                ctx[slot] = groups[g].start
+            ctx[G_EST_LEN] = groups["est"].stop - groups["est"].start
+            if ctx[C_M] > ctx[G_EST_LEN]:
+                raise ValueError("the telemetry row has fewer estimate columns than the controller")
+        self.ctx, self.fpar, self._keep = ctx, fpar, keep
+
+    def stale(self) -> list[int]:
+        """Context slots whose array is no longer at its address (a test's check: none ever is)."""
+        return [i for i, a in enumerate(self._keep) if a.ctypes.data not in self.ctx.tolist()]
+
+
+class SteadyPath:
+    """The cycle's steady path (see the module's text): :meth:`control` and :meth:`publish`.
+
+    ``Cycle.steady`` holds one when the cycle's math is compiled (``control.compiled``); None runs
+    every cycle through the phases.
+    """
+
+    def __init__(self, cyc):
+        from arrowd.control import jit
+
+        jit.warm_up()
+        warm_up()
+        self.cyc = cyc
+        self._contexts: dict[str, SteadyContext] = {}
+        self.dyn = np.zeros(N_DYN, dtype=np.int64)
+        self.timing = np.zeros(N_TIMING)
+        self._traj = None               # the trajectory whose rows the dyn addresses point into
+        self._block = -2
+        self._rows: list = []           # per slot: (addresses of q, qdot, qddot, Y, R, X, row strides)
+        self.cycles = 0                 #: cycles that took the steady path
+
+    def context(self, name: str) -> SteadyContext:
+        c = self._contexts.get(name)
+        if c is None:
+            c = self._contexts[name] = SteadyContext(self.cyc, self.cyc.controllers[name])
+        return c
+
+    # ------------------------------------------------------------------ the reference's part
+    def _trajectory_rows(self, traj) -> bool:
+        """Per slot (one for a whole trajectory) the address and strides of each of its arrays;
+        False when one is not float64 (that trajectory takes the phases)."""
+        views = traj._views if traj.streamed else [traj]
+        rows = []
+        for v in views:
+            arrays = (v.q, v.qdot, v.qddot, v.Y, v.R, v.X)
+            if not all(a.dtype == np.float64 for a in arrays):
+                return False
+            rows.append([x for a in arrays for x in (a.ctypes.data, *a.strides, 0, 0)[:4]])
+        self._rows = rows
+        self._traj = traj
+        self._block = -2
+        return True
+
+    def sample(self, ref) -> bool:
+        """Set the dyn entries for this cycle's reference: a trajectory's next sample inside the
+        block the cycle is in, or a hold; False when the phases must run it."""
+        mode = ref.mode
+        dyn = self.dyn
+        if mode is _HOLD:
+            dyn[D_LOAD] = 0
+            return True
+        if mode is not _TRAJECTORY or ref._fresh:
+            return False
+        traj = ref.traj
+        k = ref.k
+        if traj is not self._traj and not self._trajectory_rows(traj):
+            return False
+        if traj.streamed:
+            if k >= traj.N:
+                return False
+            b = k // traj.B
+            slot = b % traj.S
+            if b != traj._block or b >= traj.n_blocks or traj.tags[slot] != b:
+                return False        # a new block (locate reports lateness) or a missing one
+            if b != self._block:
+                dyn[D_ARRAYS:] = self._rows[slot]
+                dyn[D_BLOCK], dyn[D_SLOT] = b, slot
+                dyn[D_TAGS] = traj.tags.ctypes.data
+                self._block = b
+            dyn[D_ROW] = k - b * traj.B
+        else:
+            if k >= len(traj):
+                return False
+            if self._block != -1:
+                dyn[D_ARRAYS:] = self._rows[0]
+                dyn[D_BLOCK] = -1
+                self._block = -1
+            dyn[D_ROW] = k
+        dyn[D_LOAD] = 1
+        return True
+
+    # ------------------------------------------------------------------ the cycle's part
+    def control(self, cyc, ctx: SteadyContext) -> tuple[int, int]:
+        """:func:`steady_control` on this cycle (after :meth:`sample`): (code, 0-based drive)."""
+        dyn = self.dyn
+        dyn[D_CHECK_LIMITS] = cyc.safety.check_limits
+        return steady_control(ctx.ctx, ctx.fpar, dyn)
+
+    def publish(self, ctx: SteadyContext, cycles: int, compute_s: float, latency_s: float) -> None:
+        t = self.timing
+        t[T_COMPUTE_US] = compute_s * 1e6
+        t[T_LATENCY_US] = latency_s * 1e6
+        self.dyn[D_CYCLES] = cycles
+        steady_publish(ctx.ctx, ctx.fpar, self.dyn, t)

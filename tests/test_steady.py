@@ -1,0 +1,176 @@
+"""The cycle's steady path (arrowd.loop.steady): the same numbers as the phases, bit for bit.
+
+Each run is the daemon's cycle on the soft plant over CAN (lockstep), once with the steady path
+(the default when the math is compiled) and once with ``Cycle.steady = None`` (every cycle through
+the phases), from the same seed: every cycle's q and force, every telemetry row (but its timing
+columns) and the status timing count must be equal, and the steady run must have taken the
+steady path for nearly every cycle of the motion.
+"""
+
+import numpy as np
+import pytest
+
+from arrowd.canopen_hw import CanopenHardware
+from arrowd.loop.cycle import Cycle
+from arrowd.loop.transfer import RingTrajectory
+from arrowd.model import load_model
+from arrowd.planner import check_limits, moves_plan
+from arrowd.streaming import TrajectoryStreamer
+from arrowd.telemetry import TelemetryLayout, TelemetryRing
+from arrowd.trajectory import Move
+from arrowd.trajectory.plan import joint_block
+
+from cyclehelp import OPEN, enable_and_hold, sim_config
+
+TARGET = (0.04, 0.01, -0.29, 0.03)
+LAYOUT = TelemetryLayout(6)
+#: telemetry columns that are the cycle's timing (differ between any two runs)
+TIMING = [LAYOUT.column("compute_us"), LAYOUT.column("latency_us")]
+
+
+def _cycle(extra: str, steady: bool, rings: list):
+    cfg = sim_config(extra)
+    model = load_model(cfg)
+    hw = CanopenHardware.from_config(cfg, model, seed=3)
+    ring = TelemetryRing.create(LAYOUT, capacity=1 << 16)
+    rings.append(ring)
+    cyc = Cycle(cfg, model, hw, telemetry=ring)
+    if not steady:
+        cyc.steady = None
+    OPEN.append(cyc)
+    cyc.open()
+    for _ in range(10000):
+        cyc.step()
+        if cyc.state == "disabled":
+            break
+    return cyc, hw.plant.dynamics
+
+
+def _limits(cyc):
+    cfg = cyc.cfg
+    return lambda blk, k0, before, after: check_limits(cyc.model, blk, cfg.safety, cfg.control.force_limit_n,
+                                                       k0, hold_before=before, hold_after=after)
+
+
+def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None = None):
+    """(q and force per cycle, telemetry rows, the cycle, steady cycles of the run, cycles of the
+    run, motion cycles)."""
+    rings: list = []
+    cyc, plant = _cycle(extra, steady, rings)
+    try:
+        enable_and_hold(cyc, plant)
+        plan = moves_plan(cyc.pose.copy(), [Move(TARGET, 0.3), Move(tuple(cyc.pose), 0.3)], cyc.dt)
+        st = tr = None
+        if streamed:
+            st = TrajectoryStreamer(cyc.model, plan, _limits(cyc), block_samples=250, slots=3,
+                                    start_budget_s=0.0, ahead_margin=1.0)
+            st.prepare()
+            tr = RingTrajectory.attach(st.ring.descriptor())
+            cyc.submit("run", trajectory=tr)
+        else:
+            cyc.submit("run", trajectory=joint_block(cyc.model, plan, 0, plan.n_samples))
+        rows, moving = [], 0
+        before = cyc.steady.cycles if cyc.steady else 0
+        total = plan.n_samples + 600
+        for k in range(total):
+            if jam is not None and k == jam[0]:
+                cyc.hw.plant.jam(jam[1], jam[2])
+            cyc.step()
+            rows.append(np.r_[cyc.q, cyc.force])
+            moving += cyc.reference.moving
+            if st is not None and cyc.cycles % 5 == 0:
+                st.step()
+        tel, first, lost = rings[0].read()
+        assert lost == 0
+        if tr is not None:
+            cyc.reference.traj = None
+            tr.close()
+            st.close()
+        return (np.array(rows), np.delete(tel, TIMING, axis=1), cyc,
+                cyc.steady.cycles - before if cyc.steady else 0, total, moving)
+    finally:
+        for r in rings:
+            r.close()
+
+
+@pytest.mark.parametrize("controller", ["pd", "l1", "extended_l1", "extended_l1_friction"])
+def test_the_steady_path_gives_the_numbers_of_the_phases(controller):
+    extra = f"control:\n  controller: {controller}\n"
+    fast_rows, fast_tel, fast, steady_cycles, total, moving = _run(extra, True)
+    slow_rows, slow_tel, slow, none, _, _ = _run(extra, False)
+    assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
+    assert none == 0 and moving > 2500
+    assert steady_cycles >= total - 5         # all but where a motion starts or ends
+    assert np.ptp(fast_rows[:, :6], axis=0).max() > 0.02       # it moved
+    np.testing.assert_array_equal(fast_rows, slow_rows)
+    assert fast_tel.shape == slow_tel.shape and fast_tel.shape[0] > 3000
+    np.testing.assert_array_equal(fast_tel, slow_tel)
+    tc = fast.status.views["timing_count"]
+    assert tc[0] == slow.status.views["timing_count"][0] == fast.cycles
+    for a, b in zip(fast.controller.estimates().values(), slow.controller.estimates().values()):
+        np.testing.assert_array_equal(a, b)
+    assert fast.steady.context(controller).stale() == []
+
+
+def test_a_streamed_trajectory_takes_the_steady_path_with_the_same_numbers():
+    fast_rows, fast_tel, fast, steady_cycles, total, moving = _run("", True, streamed=True)
+    slow_rows, slow_tel, _, _, _, _ = _run("", False, streamed=True)
+    assert fast.state == "ready", fast.fault
+    np.testing.assert_array_equal(fast_rows, slow_rows)
+    np.testing.assert_array_equal(fast_tel, slow_tel)
+    blocks = -(-moving // 250)
+    assert steady_cycles >= total - 5 - blocks          # and where a block begins
+
+
+def test_a_fault_found_on_the_steady_path_is_the_phases_fault():
+    """A carriage jammed mid-move: the following error, at the same cycle, with the same words."""
+    fast = _run("", True, jam=(800, 2, 900.0))[2]
+    slow = _run("", False, jam=(800, 2, 900.0))[2]
+    assert fast.fault is not None and fast.fault.kind == "following_error"
+    assert fast.fault.as_dict() == slow.fault.as_dict()
+    assert fast.events and [e for e in fast.events if e.topic == "fault"][0].payload == \
+        [e for e in slow.events if e.topic == "fault"][0].payload
+
+
+def test_a_sample_torn_while_copied_is_a_reference_underrun():
+    """The ring slot rewritten between the cycle's check and its copy: the steady kernel finds the
+    tag changed after the copy, the cycle faults reference_underrun naming the sample."""
+    rings: list = []
+    cyc, plant = _cycle("", True, rings)
+    try:
+        enable_and_hold(cyc, plant)
+        plan = moves_plan(cyc.pose.copy(), [Move(TARGET, 0.3)], cyc.dt)
+        st = TrajectoryStreamer(cyc.model, plan, _limits(cyc), block_samples=250, slots=3,
+                                start_budget_s=0.0, ahead_margin=1.0)
+        st.prepare()
+        tr = RingTrajectory.attach(st.ring.descriptor())
+        cyc.submit("run", trajectory=tr)
+        for _ in range(100):
+            cyc.step()
+        assert cyc.state == "running" and cyc.steady.cycles > 90
+        sample = cyc.steady.sample
+        torn = {}
+
+        def sample_then_rewrite(ref):
+            ok = sample(ref)
+            if ok and ref.mode == "trajectory":
+                torn.update(k=ref.k, tag=int(tr.tags[0]))
+                st.ring.tags[0] = -1           # the producer takes the slot after the check
+            return ok
+        cyc.steady.sample = sample_then_rewrite
+        cyc.step()
+        assert cyc.state == "fault" and cyc.fault.kind == "reference_underrun", cyc.fault
+        assert cyc.fault.values == {"sample": torn["k"], "block": 0}
+        # the path to stop along is gone with the slot: the drives' quick stop, no reference
+        assert cyc.hw.request == "quick_stop" and cyc.reference.mode == "none"
+        for _ in range(20):
+            cyc.step()
+            assert not cyc.force.any()
+        cyc.steady.sample = sample
+        st.ring.tags[0] = torn["tag"]
+        cyc.reference.traj = None
+        tr.close()
+        st.close()
+    finally:
+        for r in rings:
+            r.close()
