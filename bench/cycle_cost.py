@@ -13,6 +13,12 @@ path) inside a private network namespace this script makes for itself.  The plan
 while the cycle sleeps, so the step is the cycle's own work (a TPDO not in yet is waited for in
 ``read_inputs``, at most ``loop.feedback_timeout_us``; such cycles are counted).
 
+In a steady cycle (``arrowd.loop.steady``: nearly every cycle of the trajectory) ``check_faults``
+is the check that the cycle is steady (with the drives' events polled), ``request`` and
+``reference`` are empty, ``control`` is the compiled call from the joint state to the checked command
+(q and the velocity estimate included, which ``read_inputs`` does in the other cycles), and
+``publish`` the compiled timing and telemetry row with the status header when due.
+
 ``--plant inline``: lockstep, the plant in the same thread (``config/sim.yaml``'s arrangement); its
 work (it answers the SYNC inside ``read_inputs``) is timed apart and taken out.  The plant's Python
 then shares the caches with the cycle, so the figures are higher than a cell's.

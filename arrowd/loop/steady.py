@@ -257,7 +257,7 @@ class SteadyContext:
             keep.append(a)
             ctx[slot] = _addr(a)
 
-        fb, ref, vel, saf = cyc.hw.feedback, cyc.reference, cyc.velocity, cyc.safety
+        fb, ref, vel, saf = cyc.fb, cyc.reference, cyc.velocity, cyc.safety   # fb: overwritten in place
         ctx[C_N] = n
         ctx[C_FB_LIMIT] = cyc.cfg.safety.feedback_missing_cycles
         lo, hi, base, per_speed, sat_limit = saf._limits
