@@ -348,7 +348,7 @@ def test_kernels_allocate_nothing(cfg, model):
 
 def test_configure_cache_before_import_and_no_numba_at_import(tmp_path):
     code = ("import sys\n"
-            "import arrowd.control, arrowd.safety\n"
+            "import arrowd.control, arrowd.safety, arrowd.loop.cycle, arrowd.loop.process\n"
             "assert 'numba' not in sys.modules\n"
             f"arrowd.control.configure_cache({str(tmp_path / 'nb')!r})\n"
             "from arrowd.control import kernels\n"

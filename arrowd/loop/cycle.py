@@ -36,13 +36,14 @@ from arrowd.loop.reference import Advance, Reference
 from arrowd.loop.requests import RequestHandlers
 from arrowd.loop.transfer import ReferenceUnderrun
 from arrowd.loop.shared import StatusBlock
-from arrowd.loop.steady import D_LOAD, TORN, SteadyPath
 from arrowd.safety import Fault, SafetyMonitor
 from arrowd.states import LATCHED, DaemonState as S, FaultKind, FaultReaction, ReferenceMode
 
 log = logging.getLogger(__name__)
 
-K_OK = 0        #: arrowd.control.kernels.OK (the kernels module imports numba: not imported here)
+#: arrowd.control.kernels.OK: the kernels (and the steady path) import numba, so this module imports
+#: them only when a Cycle is built (a numba cache directory is configured before, arrowd.control.jit)
+K_OK = 0
 
 #: the phases of :meth:`Cycle.step`, in order (``Cycle.phase_ns`` holds their boundaries)
 PHASES = ("read_inputs", "check_faults", "request", "reference", "control", "write_outputs", "publish")
@@ -109,7 +110,11 @@ class Cycle:
         self.phase_ns = [0] * (len(PHASES) + 1)
         self._event = None              #: a drive event polled by a cycle found not steady
         #: the steady path (``arrowd.loop.steady``) when the math is compiled; None: phases only
-        self.steady = SteadyPath(self) if cc.compiled else None
+        self.steady = None
+        if cc.compiled:
+            from arrowd.loop.steady import SteadyPath
+
+            self.steady = SteadyPath(self)
         #: plan the move to X0 that ends homing inside the cycle (in-process use); the cycle
         #: process sets False and the supervisor plans it
         self.plan_home_move_in_cycle = True
@@ -222,14 +227,14 @@ class Cycle:
             self.out = self.controller.out
             steady.cycles += 1
             fault = None
-            if code == TORN:                 # as Reference._load's check: the sample is not valid
+            if code == steady.TORN:          # as Reference._load's check: the sample is not valid
                 k = ref.k
                 exc = ReferenceUnderrun(k, min(k // ref.traj.B, ref.traj.n_blocks - 1))
                 self.enter_fault(self.fault_of(FaultKind.REFERENCE_UNDERRUN, str(exc), None,
                                                {"sample": exc.sample, "block": exc.block}))
                 fault = self._control(fb)
             else:
-                if steady.dyn[D_LOAD]:
+                if steady.loads_sample:
                     ref.k += 1
                 if code != K_OK:
                     fault = self.safety.describe(code, i, self.q, ref.q_d, ref.qdot_d, self.force)

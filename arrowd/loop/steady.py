@@ -338,6 +338,13 @@ class SteadyPath:
         self._rows: list = []           # per slot: (addresses of q, qdot, qddot, Y, R, X, row strides)
         self.cycles = 0                 #: cycles that took the steady path
 
+    TORN = TORN
+
+    @property
+    def loads_sample(self) -> bool:
+        """This cycle's :meth:`sample` loads a trajectory's sample (False: a hold)."""
+        return bool(self.dyn[D_LOAD])
+
     def context(self, name: str) -> SteadyContext:
         c = self._contexts.get(name)
         if c is None:
