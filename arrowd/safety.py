@@ -3,8 +3,21 @@
 ``SafetyMonitor.check`` runs once per cycle on preallocated buffers and returns ``None`` or a
 :class:`Fault`.  Each kind's reaction (``arrowd.states.FaultKind.reaction``) is chosen by the cycle:
 a limit broken by the motion (following error, joint limit, saturation, overruns) leaves the drives
-able to decelerate the robot; NaN, a drive fault, an EMCY, a lost heartbeat or missing feedback
-does not.
+able to decelerate the robot; NaN, a drive fault, an EMCY, a lost heartbeat, missing feedback or an
+encoder the other joints contradict does not.
+
+**Encoder consistency.**  Six joints for four degrees of freedom: every pose change moves the joints
+along the range of J_m, and the orthogonal projector onto it is eq. 23's R = (J_m^T)^+ J_m^T (the
+trajectory's sample carries it).  The joint error e = q - q_d of a robot that lags its reference is
+a pose error, e ~ J_m dX, so (I - R) e ~ 0 (second order: about 2 um at 2.7 mm of lag); a reading
+that is wrong by b on drive j puts b (I - R) e_j there.  The normalized residual of drive i,
+|((I - R) e)_i| / sqrt((I - R)_ii), is largest at j (Cauchy-Schwarz) and equal to |b| sqrt((I -
+R)_jj); over ``safety.encoder_residual_m`` the encoder is inconsistent.  ARROW's drives 1 and 3 (and
+4 and 5) have collinear columns of I - R: a bias on one is a bias on the other plus a pose change,
+so the residual alone cannot tell them apart.  The drive named is the one whose reading, corrected
+by the bias that explains the residual (b_i = ((I - R) e)_i / (I - R)_ii), leaves the smallest joint
+error ||e - b_i e_i||: the hypothesis under which the robot is where it was commanded, which holds
+while the fault is young (detected within a few cycles, before the controller has acted on it).
 """
 
 from __future__ import annotations
@@ -17,6 +30,8 @@ import numpy as np
 from arrowd.config.daemon import SafetyConfig
 from arrowd.states import FaultKind, FaultReaction
 
+#: a joint with (I - R)_ii at or below this has no redundancy (R = I while homing): not checked
+MIN_REDUNDANCY = 1e-9
 
 
 @dataclass
@@ -59,7 +74,9 @@ class SafetyMonitor:
             jit.warm_up()
             self._kern = kernels
             self._limits = (float(joint_low_m), float(joint_high_m), float(cfg.following_error_m),
-                            float(cfg.following_error_per_speed_s), self.sat_limit_cycles)
+                            float(cfg.following_error_per_speed_s), self.sat_limit_cycles,
+                            float(cfg.encoder_residual_m))
+            self._no_R = np.eye(n)
         self.sat_cycles = self._counters()      #: cycles in a row each drive has been saturated
         self.missing_cycles = self._counters()  #: cycles in a row without each drive's TPDO
         self._overrun_ring = [False] * cfg.overrun_window_cycles
@@ -114,11 +131,13 @@ class SafetyMonitor:
         return None
 
     def check(self, q: np.ndarray, q_d: np.ndarray, qdot_d: np.ndarray, force: np.ndarray,
-              saturated: np.ndarray, motion: bool) -> Fault | None:
-        """Joint limits, following error (window grows with desired speed), sustained saturation
-        and NaN/Inf.  ``motion`` is False while the drives are not enabled (no following error)."""
+              saturated: np.ndarray, motion: bool, R: np.ndarray | None = None) -> Fault | None:
+        """NaN/Inf, joint limits, encoder consistency (``R``: the reference's projector of eq. 23;
+        once homed; module docstring), following error (window grows with desired speed) and
+        sustained saturation, in that order.  ``motion`` is False while the drives are not enabled
+        (no following error, no consistency: q_d is q)."""
         if self.compiled:
-            return self._check_compiled(q, q_d, qdot_d, force, saturated, motion)
+            return self._check_compiled(q, q_d, qdot_d, force, saturated, motion, R)
         qs, qds, fs = q.tolist(), q_d.tolist(), force.tolist()
         isfinite = math.isfinite
         for i in range(self.n):
@@ -134,6 +153,10 @@ class SafetyMonitor:
             for i in range(self.n):
                 sat[i] = 0
             return None
+        if R is not None and self.check_limits:
+            i = self._inconsistent_encoder(q, q_d, R)
+            if i >= 0:
+                return self._encoder_inconsistent(i, q, q_d, R)
         base = self.cfg.following_error_m
         per_speed = self.cfg.following_error_per_speed_s
         worst, worst_i = 0.0, -1
@@ -150,24 +173,48 @@ class SafetyMonitor:
                 return self._saturation(i, fs[i], sat[i])
         return None
 
-    def _check_compiled(self, q, q_d, qdot_d, force, saturated, motion) -> Fault | None:
-        k = self._kern
-        lo, hi, base, per_speed, limit = self._limits
-        code, i = k.safety_check(q, q_d, qdot_d, force, saturated, bool(motion), bool(self.check_limits),
-                                 lo, hi, base, per_speed, limit, self.sat_cycles)
-        return self.describe(code, i, q, q_d, qdot_d, force)
+    def _inconsistent_encoder(self, q, q_d, R) -> int:
+        """The 0-based drive whose reading the others contradict (module docstring), else -1."""
+        z, b, e = self._residuals(q, q_d, R)
+        if not float(np.max(z)) > self.cfg.encoder_residual_m:
+            return -1
+        cost = np.where(z > 0.0, b * b - 2.0 * e * b, np.inf)    # ||e - b_i e_i||^2 - ||e||^2
+        return int(np.argmin(cost))
 
-    def describe(self, code: int, i: int, q, q_d, qdot_d, force) -> Fault | None:
-        """The fault of ``kernels.safety_check``'s (code, index) (the cycle's steady path gets them
-        from its own kernel); None for ``OK``."""
+    @staticmethod
+    def _residuals(q, q_d, R):
+        """(normalized residual z, bias b explaining it, e) per drive; 0 where no redundancy."""
+        e = q - q_d
+        rho = e - R @ e
+        s = 1.0 - np.diagonal(R)
+        ok = s > MIN_REDUNDANCY
+        s = np.where(ok, s, 1.0)
+        z = np.where(ok, np.abs(rho) / np.sqrt(s), 0.0)
+        b = np.where(ok, rho / s, 0.0)
+        return z, b, e
+
+    def _check_compiled(self, q, q_d, qdot_d, force, saturated, motion, R) -> Fault | None:
         k = self._kern
-        lo, hi, base, per_speed, limit = self._limits
+        lo, hi, base, per_speed, limit, resid = self._limits
+        consistency = R is not None and self.check_limits
+        code, i = k.safety_check(q, q_d, qdot_d, force, saturated, bool(motion), bool(self.check_limits),
+                                 lo, hi, base, per_speed, limit, self.sat_cycles,
+                                 R if consistency else self._no_R, consistency, resid)
+        return self.describe(code, i, q, q_d, qdot_d, force, R)
+
+    def describe(self, code: int, i: int, q, q_d, qdot_d, force, R=None) -> Fault | None:
+        """The fault of ``kernels.safety_check``'s (code, index) (the cycle's steady path gets them
+        from its own kernel); None for ``OK``.  ``R``: the projector the check used."""
+        k = self._kern
+        lo, hi, base, per_speed, limit, resid = self._limits
         if code == k.OK:
             return None
         if code == k.NON_FINITE:
             return self._non_finite(q.tolist(), q_d.tolist(), force.tolist())
         if code == k.JOINT_LIMIT:
             return self._joint_limit(i, float(q[i]))
+        if code == k.ENCODER_INCONSISTENT:
+            return self._encoder_inconsistent(i, q, q_d, R)
         qd, qi = float(q_d[i]), float(q[i])
         if code == k.FOLLOWING_ERROR:     # the kernel's excess, recomputed with the same operations
             worst = abs(qd - qi) - (base + per_speed * abs(float(qdot_d[i])))
@@ -183,6 +230,14 @@ class SafetyMonitor:
     def _joint_limit(self, i: int, q_m: float) -> Fault:
         return Fault("joint_limit", f"drive {i + 1}: position {q_m:.6f} m outside the soft "
                      f"limits [{self.low}, {self.high}] m", i + 1, {"q_m": q_m})
+
+    def _encoder_inconsistent(self, i: int, q, q_d, R) -> Fault:
+        z, b, _ = self._residuals(q, q_d, R)
+        zi, bi, w = float(z[i]), float(b[i]), self.cfg.encoder_residual_m
+        return Fault("encoder_inconsistent", f"drive {i + 1}: position {float(q[i]):.6f} m is not "
+                     f"consistent with the other drives' (redundancy residual {zi * 1e3:.3f} mm exceeds "
+                     f"the window {w * 1e3:.3f} mm; the reading is off by about {bi * 1e3:.3f} mm)",
+                     i + 1, {"residual_m": zi, "window_m": w, "encoder_error_m": bi})
 
     @staticmethod
     def _following_error(i: int, q_d: float, q: float, worst: float) -> Fault:

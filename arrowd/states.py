@@ -73,6 +73,7 @@ class FaultKind(StrEnum):
 
     JOINT_LIMIT = "joint_limit"
     FOLLOWING_ERROR = "following_error"
+    ENCODER_INCONSISTENT = "encoder_inconsistent"   #: a joint reading no pose explains (arrowd.safety)
     FORCE_SATURATION = "force_saturation"
     NON_FINITE = "non_finite"
     OVERRUNS = "overruns"
@@ -97,6 +98,7 @@ _CS, _QS = FaultReaction.CONTROLLED_STOP, FaultReaction.QUICK_STOP
 _REACTIONS = {
     FaultKind.JOINT_LIMIT: _CS,
     FaultKind.FOLLOWING_ERROR: _CS,
+    FaultKind.ENCODER_INCONSISTENT: _QS,  # a controlled stop would steer on the bad reading (README)
     FaultKind.FORCE_SATURATION: _CS,
     FaultKind.NON_FINITE: _QS,            # the measurement or the controller is broken
     FaultKind.OVERRUNS: _CS,

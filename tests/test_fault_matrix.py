@@ -129,21 +129,20 @@ CASES = {
     "bus_off": ({}, "feedback_missing", 1, "quick_stop", None),
     "blocked": ({}, "following_error", 3, "controlled_stop", 500),
     "payload": ({"kg": 60.0}, "force_saturation", 6, "controlled_stop", 2500),
-    "encoder_jump": ({"metres": 0.005}, "following_error", 3, "controlled_stop", 2),
-    "position_freeze": ({}, "following_error", 3, "controlled_stop", 500),
-}
-
-#: kinds whose reaction the daemon gets wrong today (the tests say what is expected; README)
-KNOWN_BAD = {
-    "position_freeze": "the frozen drive's own window grows with its reference speed, so another "
-                       "drive's following error names the wrong drive, and the controlled stop on "
-                       "the frozen encoder moves the robot by millimetres",
+    "encoder_jump": ({"metres": 0.005}, "encoder_inconsistent", 3, "quick_stop", 2),
+    "position_freeze": ({}, "encoder_inconsistent", 3, "quick_stop", None),   # from the speed: computed
 }
 
 
-def _detection_bound(rig, kind: str, bound):
+def _detection_bound(rig, kind: str, bound, at_fault):
     if bound is not None:
         return bound
+    if kind == "position_freeze":
+        # the frozen reading falls behind by |qdot_d| dt a cycle; the normalized residual sees
+        # sqrt((I - R)_jj) of it (arrowd.safety) and fires past safety.encoder_residual_m
+        v, R = at_fault
+        rate = math.sqrt(1.0 - R[2, 2]) * abs(v[2]) * rig.dt
+        return int(math.ceil(rig.cfg.safety.encoder_residual_m / rate)) + 1
     if kind == "heartbeat_stop":                 # the master's timeout plus one heartbeat period
         from arrowd.config.bus import network_settings
 
@@ -165,22 +164,24 @@ def _reaction_bound(rig, kind: str, reaction: str) -> int:
     return 2 if reaction == "quick_stop" else 0
 
 
-@pytest.mark.parametrize("kind", [pytest.param(k, marks=pytest.mark.xfail(reason=KNOWN_BAD[k], strict=True))
-                                  if k in KNOWN_BAD else k for k in CASES])
+@pytest.mark.parametrize("kind", list(CASES))
 def test_fault_during_the_reference_trajectory(kind, rig, tmp_path):
     extra, fault_kind, drive, reaction, bound = CASES[kind]
     cyc, plant = rig.cyc, rig.plant
     _start_run(rig, tmp_path)
     rig.sim.add_fault(kind, drive=0 if kind == "payload" else 3, **extra)
+    at_fault = (cyc.reference.qdot_d.copy(), cyc.reference.R.copy())   # the last sample before it
     k0 = cyc.cycles
     n_detect = n_react = None
     q_at = v_at = None
     ref_q = []
     Q = []
+    X = []
     n_still = None
     for k in range(WATCH):
         rig.step()
         Q.append(plant.q.copy())
+        X.append(plant.X.copy())
         if n_detect is not None and n_react is not None and len(Q) - n_detect > STILL_WINDOW \
                 and k % 250 == 0 and np.max(np.abs(np.array(Q[-STILL_WINDOW:]) - Q[-1])) < STILL_M:
             n_still = cyc.cycles - k0 - n_detect
@@ -201,7 +202,7 @@ def test_fault_during_the_reference_trajectory(kind, rig, tmp_path):
     print(f"\n{kind}: fault {f.kind} drive {f.drive} after {n_detect} cycles, reaction {reaction} "
           f"{n_react} cycles later, at rest {n_still} cycles after the fault; speed at the fault {v_at:.3f} m/s")
     assert (f.kind, f.drive) == (fault_kind, drive), f
-    assert n_detect <= _detection_bound(rig, kind, bound)
+    assert n_detect <= _detection_bound(rig, kind, bound, at_fault)
     assert n_react is not None and n_react <= _reaction_bound(rig, kind, reaction)
 
     # no motion beyond the stopping distance, then at rest
@@ -218,6 +219,13 @@ def test_fault_during_the_reference_trajectory(kind, rig, tmp_path):
     print(f"  travel after the fault {np.round(travel * 1e3, 3).tolist()} mm, "
           f"stopping distance {np.round(limit * 1e3, 3).tolist()} mm")
     assert np.all(travel <= limit), (travel, limit)
+    # the platform: how far its reference point goes after the fault, and its rotation
+    X = np.array(X)
+    moved = float(np.max(np.linalg.norm(X[i0:, :3] - X[i0, :3], axis=1)))
+    turned = float(np.max(np.abs(X[i0:, 3] - X[i0, 3])))
+    print(f"  platform after the fault: {moved * 1e3:.3f} mm, {math.degrees(turned):.4f} deg")
+    if reaction == "quick_stop":            # on the brakes: no farther than a carriage's stop
+        assert moved <= limit[0]
     assert n_still is not None, f"still moving {WATCH} cycles after the fault"
 
     # the recording on disk ends at the fault's row; the flight recorder has the second before it

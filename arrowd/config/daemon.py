@@ -57,6 +57,9 @@ class SafetyConfig:
     start_tolerance_m: float             #: a trajectory's first sample must be this close to the pose
     max_trajectory_s: float = 3600.0     #: longest trajectory (prepared in blocks: memory does not grow)
     max_samples: int = 1_000_000         #: most samples a `run` or an `upload` may give (~104 B each)
+    #: a joint reading the others contradict by more than this (the normalized redundancy residual
+    #: of arrowd.safety) is an inconsistent encoder
+    encoder_residual_m: float = 5e-5
 
 
 @dataclass(frozen=True)
@@ -129,6 +132,7 @@ def parse_safety(sec: Section) -> SafetyConfig:
         start_tolerance_m=sec.float("start_tolerance_m", 0.001, above=0.0),
         max_trajectory_s=sec.float("max_trajectory_s", 3600.0, above=0.0, maxval=7 * 86400.0),
         max_samples=sec.int("max_samples", 1_000_000, minval=2, maxval=10_000_000),
+        encoder_residual_m=sec.float("encoder_residual_m", 5e-5, above=0.0),
     )
     sec.check_unused()
     return cfg

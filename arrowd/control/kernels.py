@@ -37,7 +37,9 @@ RT_CURRENT, RT_RUNNING_MAX, RT_WINDOW = 0, 1, 2
 RT_MODES = {"current": RT_CURRENT, "running_max": RT_RUNNING_MAX, "window": RT_WINDOW}
 
 #: SafetyMonitor.check codes
-OK, NON_FINITE, JOINT_LIMIT, FOLLOWING_ERROR, FORCE_SATURATION = 0, 1, 2, 3, 4
+OK, NON_FINITE, JOINT_LIMIT, FOLLOWING_ERROR, FORCE_SATURATION, ENCODER_INCONSISTENT = 0, 1, 2, 3, 4, 5
+#: arrowd.safety.MIN_REDUNDANCY
+_MIN_REDUNDANCY = 1e-9
 
 _jit = numba.njit(cache=True)
 
@@ -249,9 +251,47 @@ def velocity_update(q, q_prev, v, ist, inv_dt, alpha):
 
 
 @_jit
+def inconsistent_encoder(q, q_d, R, window):
+    """SafetyMonitor._inconsistent_encoder: the drive whose reading the others contradict (the
+    largest normalized residual of (I - R)(q - q_d) over ``window``, named by the smallest
+    ||e - b_i e_i||), else -1."""
+    n = q.shape[0]
+    zmax = 0.0
+    for i in range(n):
+        s = 1.0 - R[i, i]
+        if s > _MIN_REDUNDANCY:
+            rho = q[i] - q_d[i]
+            for j in range(n):
+                rho -= R[i, j] * (q[j] - q_d[j])
+            z = abs(rho) / math.sqrt(s)
+            if z > zmax:
+                zmax = z
+    if not zmax > window:
+        return -1
+    best = math.inf
+    best_i = -1
+    for i in range(n):
+        s = 1.0 - R[i, i]
+        if s > _MIN_REDUNDANCY:
+            e = q[i] - q_d[i]
+            rho = e
+            for j in range(n):
+                rho -= R[i, j] * (q[j] - q_d[j])
+            if rho == 0.0:
+                continue
+            b = rho / s
+            cost = b * b - 2.0 * e * b
+            if cost < best:
+                best = cost
+                best_i = i
+    return best_i
+
+
+@_jit
 def safety_check(q, q_d, qdot_d, force, saturated, motion, check_limits, low, high, base, per_speed,
-                 sat_limit, sat_cycles):
-    """SafetyMonitor.check's tests in its order: (code, 0-based index), (OK, -1) when none fails."""
+                 sat_limit, sat_cycles, R, consistency, residual_window):
+    """SafetyMonitor.check's tests in its order: (code, 0-based index), (OK, -1) when none fails;
+    ``consistency``: the encoder-consistency test with R."""
     n = q.shape[0]
     for i in range(n):
         if not (math.isfinite(q[i]) and math.isfinite(force[i]) and math.isfinite(q_d[i])):
@@ -264,6 +304,10 @@ def safety_check(q, q_d, qdot_d, force, saturated, motion, check_limits, low, hi
         for i in range(n):
             sat_cycles[i] = 0
         return OK, -1
+    if consistency:
+        i = inconsistent_encoder(q, q_d, R, residual_window)
+        if i >= 0:
+            return ENCODER_INCONSISTENT, i
     worst = 0.0
     worst_i = -1
     for i in range(n):
@@ -308,7 +352,7 @@ SIGNATURES = {
     l1_step: (_IN1, _IN1, _IN1, _IN1, _IN2, _IN2, _B, _IN1, _WI, _IN1, _WI, _W1, _WI, _W1,
               _W2, _W1, _W2, _W1, _IN2, _W2, _WB, _W1),
     velocity_update: (_IN1, _W1, _W1, _WI, _F, _F),
-    safety_check: (_IN1, _IN1, _IN1, _IN1, _INB, _B, _B, _F, _F, _F, _F, _I, _WI),
+    safety_check: (_IN1, _IN1, _IN1, _IN1, _INB, _B, _B, _F, _F, _F, _F, _I, _WI, _IN2, _B, _F),
     count_feedback: (_INB, _WI, _I),
 }
 
@@ -337,6 +381,6 @@ def warm_up(n: int = 6, m: int = 4) -> float:
                 np.zeros((2, n)), z.copy(), np.zeros((3, n)), np.zeros(m_), tpar, out, sat,
                 z.copy())
     velocity_update(z, z.copy(), z.copy(), zi, 1.0, 1.0)
-    safety_check(z, z, z, z, sat, True, True, -1.0, 1.0, 1.0, 1.0, 1, np.zeros(n, dtype=np.int64))
+    safety_check(z, z, z, z, sat, True, True, -1.0, 1.0, 1.0, 1.0, 1, np.zeros(n, dtype=np.int64), R, True, 1.0)
     count_feedback(sat, np.zeros(n, dtype=np.int64), 3)
     return time.perf_counter() - t0

@@ -232,7 +232,7 @@ class Cycle:
                 if steady.dyn[D_LOAD]:
                     ref.k += 1
                 if code != K_OK:
-                    fault = self.safety.describe(code, i, self.q, ref.q_d, ref.qdot_d, self.force)
+                    fault = self.safety.describe(code, i, self.q, ref.q_d, ref.qdot_d, self.force, ref.R)
         except Exception as exc:  # noqa: BLE001 - as in the phases: a fault with its cause
             log.exception("exception in the cycle")
             fault = self.fault_of(FaultKind.CYCLE_EXCEPTION, f"{type(exc).__name__}: {exc}")
@@ -357,7 +357,7 @@ class Cycle:
             out = ctrl.step(self.q, self.qdot, ref.q_d, ref.qdot_d, ref.qddot_d, ref.Y_d, ref.R)
             np.copyto(self.force, out.force_n)
             self.out = out
-            return self.safety.check(self.q, ref.q_d, ref.qdot_d, self.force, out.saturated, True)
+            return self.safety.check(self.q, ref.q_d, ref.qdot_d, self.force, out.saturated, True, ref.R)
         self.force.fill(0.0)
         self.out = None
         return self.safety.check(self.q, self.q, self._zero, self.force, self._no_saturation, False)

@@ -52,7 +52,8 @@ _jit = numba.njit(cache=True)
 KIND_PD, KIND_L1 = 0, 1
 
 # parameters (float64)
-F_INV_DT, F_ALPHA, F_KP, F_KD, F_R_GAIN, F_UNIT, F_LIM, F_LOW, F_HIGH, F_BASE, F_PER_SPEED, F_DT, N_FPAR = range(13)
+(F_INV_DT, F_ALPHA, F_KP, F_KD, F_R_GAIN, F_UNIT, F_LIM, F_LOW, F_HIGH, F_BASE, F_PER_SPEED, F_DT, F_RESIDUAL,
+ N_FPAR) = range(14)
 
 # per cycle (int64), set by the cycle: load a sample (else hold), its row, its block (-1: a whole
 # trajectory, no tags), the ring's tags and slot, the cycle count, then per array of the sample
@@ -158,9 +159,10 @@ def steady_control(ctx, fpar, dyn):
     force = _f1(ctx[A_FORCE], n)
     for i in range(n):
         force[i] = out[0, i]
-    return K.safety_check(q, q_d, qdot_d, force, sat, True, dyn[D_CHECK_LIMITS] != 0, fpar[F_LOW],
+    homed = dyn[D_CHECK_LIMITS] != 0           # limits and encoder consistency (R: a hold's or the sample's)
+    return K.safety_check(q, q_d, qdot_d, force, sat, True, homed, fpar[F_LOW],
                           fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED], ctx[C_SAT_LIMIT],
-                          _i1(ctx[A_SATC], n))
+                          _i1(ctx[A_SATC], n), R, homed, fpar[F_RESIDUAL])
 
 
 @_jit
@@ -260,9 +262,10 @@ class SteadyContext:
         fb, ref, vel, saf = cyc.fb, cyc.reference, cyc.velocity, cyc.safety   # fb: overwritten in place
         ctx[C_N] = n
         ctx[C_FB_LIMIT] = cyc.cfg.safety.feedback_missing_cycles
-        lo, hi, base, per_speed, sat_limit = saf._limits
+        lo, hi, base, per_speed, sat_limit, residual = saf._limits
         ctx[C_SAT_LIMIT] = sat_limit
         fpar[F_LOW], fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED] = lo, hi, base, per_speed
+        fpar[F_RESIDUAL] = residual
         fpar[F_INV_DT], fpar[F_ALPHA], fpar[F_DT] = vel._inv_dt, vel.alpha, cyc.dt
         for slot, a in ((A_POS, fb.position_m), (A_FRESH, fb.fresh), (A_OFFSETS, cyc.offsets), (A_Q, cyc.q),
                         (A_QDOT, cyc.qdot), (A_VQPREV, vel._q_prev), (A_VV, vel.v), (A_VIST, vel._ist),
