@@ -90,13 +90,15 @@ def test_no_adaptation_while_saturated_or_frozen(ccfg, name, compiled):
 @pytest.mark.parametrize("name", EXTENDED)
 def test_a_following_error_during_the_reference_run_freezes_the_bounded_estimates(name):
     """The runaway of issue 11: a following-error fault during the reference trajectory (carriage
-    3's encoder slips 4 mm), then the controlled stop and the hold, the forces saturated; the
+    3 jams: ``blocked``; a slipped encoder, as issue 11 found it, is an inconsistent encoder now
+    and quick-stops), then the controlled stop and the hold, the forces saturated; the
     platform mass estimate used to climb without end (13.8 kg to 1.3e5 kg).  Now the estimates stay
     in their intervals at every cycle, do not move from the fault on, and ``reset`` zeroes them."""
     from cyclehelp import enable_and_hold, plant_cycle, reply, run_until
     from arrowd.trajectory import plan_moves, reference_trajectory
 
-    cyc, plant, hw = plant_cycle(f"control:\n  controller: {name}\n")
+    cyc, plant, hw = plant_cycle(f"control:\n  controller: {name}\n"
+                                 "safety:\n  saturation_time_s: 0.5\n")   # the jam: a following error first
     enable_and_hold(cyc, plant)
     ctrl = cyc.controller
     assert ctrl.name == name
@@ -117,8 +119,8 @@ def test_a_following_error_during_the_reference_run_freezes_the_bounded_estimate
         cyc.step()
         in_bounds()
     assert cyc.state == "running"
-    plant.encoder_offsets_m[2] += 0.004
-    run_until(cyc, lambda c: c.state == "fault", 100)
+    hw.plant.add_fault("blocked", drive=3)
+    run_until(cyc, lambda c: c.state == "fault", 1000)
     assert cyc.fault.kind == "following_error" and cyc.reference.mode == "stopping"
     at_fault = in_bounds().copy()
     saturated = 0

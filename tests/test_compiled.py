@@ -233,7 +233,7 @@ def _same(results):
     return ref
 
 
-def test_safety_faults_compiled_equal_numpy():
+def test_safety_faults_compiled_equal_numpy(model):
     q = np.array([-0.77, 0.77, -0.5, -0.5, -0.77, 0.77])
     nosat, z = np.zeros(6, dtype=bool), np.zeros(6)
     mons = _monitors()
@@ -275,7 +275,42 @@ def test_safety_faults_compiled_equal_numpy():
     np.testing.assert_array_equal(mons[1].sat_cycles, mons[0].sat_cycles)
     assert check(q, q, z, z, sat, False) is None     # drives off: counters cleared
     assert list(mons[1].sat_cycles) == mons[0].sat_cycles == [0] * 6
-    assert kinds == {"non_finite", "joint_limit", "following_error", "force_saturation"}
+    for m in mons:
+        m.check_limits = True
+    R = model.projector(np.array([0.05, 0.02, -0.30, 0.1]))
+    bad = qd.copy()
+    bad[4] += 1e-4                                   # 0.1 mm that no pose explains
+    fault = check(bad, qd, z, z, nosat, True, R)
+    assert fault.drive == 5 and "0.050 mm" in fault.message
+    kinds.add(fault.kind)
+    assert kinds == {"non_finite", "joint_limit", "following_error", "force_saturation", "encoder_inconsistent"}
+
+
+def test_encoder_consistency_compiled_equals_numpy(model):
+    """The residual test on poses of the reference trajectory, each reading of a random pose error
+    (up to 20 um and 1e-4 rad, the tracking of the reference run) and one drive's bias (up to 0.2
+    mm; none in a fifth of the cases): the two paths give the same fault, drive and description."""
+    from arrowd.trajectory import plan_moves, reference_trajectory
+
+    start, moves, rests = reference_trajectory(4)
+    tr = plan_moves(model, start, moves, DT, **rests)
+    mons = _monitors(following_error_m=0.05)
+    rng = np.random.default_rng(11)
+    named = right = 0
+    for k in rng.integers(0, len(tr), 400):
+        dX = np.concatenate([rng.uniform(-2e-5, 2e-5, 3), rng.uniform(-1e-4, 1e-4, 1)])
+        q = model.inverse_kinematics(tr.X[k] + dX)
+        j = int(rng.integers(0, 6))
+        if rng.random() > 0.2:
+            q[j] += rng.uniform(-2e-4, 2e-4)
+        f = _same([m.check(q, tr.q[k], tr.qdot[k], np.zeros(6), np.zeros(6, dtype=bool), True, tr.R[k])
+                   for m in mons])
+        if f is not None:
+            assert f.kind == "encoder_inconsistent"
+            named += 1
+            right += f.drive == j + 1
+    print(f"\n{named} of 400 fired, {right} naming the biased drive")
+    assert named > 100 and right == named, (named, right)
 
 
 def test_feedback_count_compiled_equals_numpy():
@@ -328,7 +363,7 @@ def test_kernels_allocate_nothing(cfg, model):
     fresh = np.ones(6, dtype=bool)
     calls = [(c.step, (np.full(6, 1e-5), z, z, z, z, Y, R), c._kernel) for c in ctrls]
     calls += [(vel.update, (z,), kernels.velocity_update),
-              (mon.check, (z, z, z, z, np.zeros(6, dtype=bool), True), kernels.safety_check),
+              (mon.check, (z, z, z, z, np.zeros(6, dtype=bool), True, R), kernels.safety_check),
               (mon.count_feedback, (fresh,), kernels.count_feedback),
               (allocating, (z,), allocating)]
     allocating(z)

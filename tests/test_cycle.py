@@ -154,12 +154,28 @@ def fault_scenario(cause, extra="", cycles=3000, moving=False):
     return cyc, plant, hw, n
 
 
-def test_following_error_from_a_slipped_encoder_at_rest_holds_in_control():
+def test_a_slipped_encoder_at_rest_is_inconsistent_and_quick_stops():
+    """Carriage 3's encoder slips by 4 mm: no pose of the robot explains the six readings (the
+    redundancy residual, arrowd.safety), so the drive is named and the robot stops on its brakes
+    instead of being steered by the bad reading."""
     def cause(cyc, plant, hw):
         plant.encoder_offsets_m[2] += 0.004    # carriage 3's encoder slips by 4 mm
     cyc, plant, hw, n = fault_scenario(cause)
-    assert cyc.fault.kind == "following_error" and cyc.fault.drive == 3
+    assert cyc.fault.kind == "encoder_inconsistent" and cyc.fault.drive == 3
     assert n <= 2
+    assert cyc.fault.values["encoder_error_m"] == pytest.approx(0.004, abs=2e-6)
+    assert cyc.drive_request == "quick_stop"
+    q = plant.q.copy()
+    for _ in range(1000):
+        cyc.step()
+    assert np.max(np.abs(plant.q - q)) < 1e-4   # it was at rest: the brakes hold it there
+
+
+def test_following_error_at_rest_holds_in_control():
+    def cause(cyc, plant, hw):
+        plant.add_payload(30.0)                   # a heavy part put on the resting platform
+    cyc, plant, hw, n = fault_scenario(cause, "safety:\n  following_error_m: 0.0001\n")
+    assert cyc.fault.kind == "following_error"
     assert cyc.drive_request == "enabled"       # controlled: the drives hold the robot
     assert "window" in cyc.fault.message
 

@@ -76,3 +76,119 @@ def test_missing_feedback_in_a_row_and_overruns_in_a_window(monitor):
     s.reset()
     assert s.count_overrun(True) is None and s.count_overrun(True) is None
     assert s.count_overrun(True).kind == "overruns"
+
+
+# ------------------------------------------------------------------ encoder consistency
+@pytest.fixture(scope="module")
+def tracked():
+    """The reference trajectory (config/arrow.yaml) tracked by extended L1 on the plant, as
+    bench/paper_table.py runs it: (config, trajectory, measured q, commanded force, saturation)."""
+    from arrowd.config import load_config
+    from arrowd.control import VelocityEstimator, make_controller
+    from arrowd.model import load_model
+    from arrowd.trajectory import plan_moves, reference_trajectory
+    from sim_plant.dynamics import RobotPlant
+
+    from conftest import CONFIG
+
+    cfg = load_config(CONFIG)
+    model = load_model(cfg)
+    dt = cfg.loop.period_s
+    start, moves, rests = reference_trajectory()
+    tr = plan_moves(model, start, moves, dt, **rests)
+    plant = RobotPlant(model, cfg.plant, dt, X0=tr.X[0])
+    ctrl = make_controller("extended_l1", cfg.control, dt, N)
+    vel = VelocityEstimator(dt, N, cfg.control.velocity_cutoff_hz)
+    offsets = plant.encoder_offsets_m              # what homing finds
+    q0 = plant.measured_positions() - offsets
+    ctrl.reset(q0)
+    vel.reset(q0)
+    Qm, F, SAT = np.empty((len(tr), N)), np.empty((len(tr), N)), np.empty((len(tr), N), dtype=bool)
+    pending = np.zeros(N)
+    for k in range(len(tr)):
+        Qm[k] = qm = plant.measured_positions() - offsets
+        out = ctrl.step(qm, vel.update(qm), tr.q[k], tr.qdot[k], tr.qddot[k], tr.Y[k], tr.R[k])
+        plant.step(pending)                        # one cycle of transport delay (CONVENTIONS)
+        pending[:] = out.force_n
+        F[k], SAT[k] = out.force_n, out.saturated
+    return cfg, tr, Qm, F, SAT
+
+
+def _arrow_monitor(cfg, compiled):
+    lo, hi = cfg.robot.rail_travel_m
+    return SafetyMonitor(cfg.safety, N, cfg.loop.period_s, lo, hi, compiled=compiled)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_the_reference_trajectory_tracked_by_extended_l1_never_fires(tracked, compiled):
+    """48 001 cycles, every check on: no fault.  The largest normalized residual is about 0.1 um
+    (the encoder's resolution), 500 times below the window."""
+    cfg, tr, Qm, F, SAT = tracked
+    s = _arrow_monitor(cfg, compiled)
+    worst = 0.0
+    for k in range(len(tr)):
+        assert s.check(Qm[k], tr.q[k], tr.qdot[k], F[k], SAT[k], True, tr.R[k]) is None, k
+        if k % 50 == 0:
+            worst = max(worst, float(np.max(SafetyMonitor._residuals(Qm[k], tr.q[k], tr.R[k])[0])))
+    print(f"\nlargest normalized residual on the reference run: {worst * 1e6:.3f} um "
+          f"(window {cfg.safety.encoder_residual_m * 1e6:.0f} um)")
+    assert 0.0 < worst < cfg.safety.encoder_residual_m / 100
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+@pytest.mark.parametrize("drive", range(1, N + 1))
+def test_a_frozen_encoder_on_the_reference_trajectory_is_named(tracked, compiled, drive):
+    """Drive ``drive``'s reading frozen at its fastest sample and where it passes 0.1 m/s: the
+    fault names it (drives 1 and 3, 4 and 5 look alike to the residual alone) within
+    window / (sqrt((I - R)_jj) |qdot_d| dt) + 1 cycles, with the reading's error measured."""
+    cfg, tr, Qm, F, SAT = tracked
+    j = drive - 1
+    v = np.abs(tr.qdot[:, j])
+    for kf in (int(np.argmax(v)), int(np.argmax(v > 0.1))):
+        s = _arrow_monitor(cfg, compiled)
+        S_jj = 1.0 - tr.R[kf][j, j]
+        bound = int(np.ceil(cfg.safety.encoder_residual_m / (np.sqrt(S_jj) * v[kf] * cfg.loop.period_s))) + 1
+        for n in range(1, bound + 1):
+            k = kf + n
+            q = Qm[k].copy()
+            q[j] = Qm[kf, j]
+            f = s.check(q, tr.q[k], tr.qdot[k], F[k], SAT[k], True, tr.R[k])
+            if f is not None:
+                break
+        assert f is not None, f"drive {drive} frozen at sample {kf} ({v[kf]:.3f} m/s): no fault in {bound} cycles"
+        assert (f.kind, f.drive) == ("encoder_inconsistent", drive), f
+        assert f.reaction.value == "quick_stop"
+        true_error = Qm[kf, j] - Qm[k, j]
+        assert f.values["encoder_error_m"] == pytest.approx(true_error, abs=2e-6)
+        assert f.values["residual_m"] > cfg.safety.encoder_residual_m
+
+
+def test_a_pose_error_is_a_following_error_not_an_inconsistent_encoder(monitor, model):
+    """The robot 3 mm off its held pose (in x, then in z): every reading is consistent with that
+    pose, so the residual stays second order (under 5 um) and the following error (window 1 mm
+    here) is named."""
+    s = monitor(encoder_residual_m=5e-5, following_error_m=0.001)
+    X = np.array([0.05, 0.02, -0.30, 0.1])
+    q_d, R = model.inverse_kinematics(X), model.projector(X)
+    for axis in (0, 2):
+        dX = np.zeros(4)
+        dX[axis] = 0.003
+        q = model.inverse_kinematics(X + dX)
+        assert np.max(SafetyMonitor._residuals(q, q_d, R)[0]) < 5e-6
+        f = s.check(q, q_d, np.zeros(N), np.zeros(N), NOSAT, True, R)
+        assert f.kind == "following_error", f
+
+
+def test_no_consistency_check_before_homing_nor_with_R_the_identity(monitor, model):
+    """Unhomed readings are raw (offsets unknown: no pose explains them) and homing's reference
+    has R = I (no redundancy to use): neither is checked."""
+    s = monitor(encoder_residual_m=5e-5)
+    X = np.array([0.05, 0.02, -0.30, 0.1])
+    q_d, R = model.inverse_kinematics(X), model.projector(X)
+    q = q_d.copy()
+    q[2] += 0.001                                  # 1 mm that no pose explains
+    assert s.check(q, q_d, np.zeros(N), np.zeros(N), NOSAT, True, R).kind == "encoder_inconsistent"
+    assert s.check(q, q_d, np.zeros(N), np.zeros(N), NOSAT, True, np.eye(N)) is None
+    assert s.check(q, q_d, np.zeros(N), np.zeros(N), NOSAT, True) is None
+    s.check_limits = False
+    assert s.check(q, q_d, np.zeros(N), np.zeros(N), NOSAT, True, R) is None

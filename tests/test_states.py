@@ -22,7 +22,8 @@ def test_states_compare_equal_to_their_names_and_serialise_as_strings():
     ("following_error", FaultReaction.CONTROLLED_STOP), ("joint_limit", FaultReaction.CONTROLLED_STOP),
     ("overruns", FaultReaction.CONTROLLED_STOP), ("non_finite", FaultReaction.QUICK_STOP),
     ("feedback_missing", FaultReaction.QUICK_STOP), ("emcy", FaultReaction.QUICK_STOP),
-    ("heartbeat_lost", FaultReaction.QUICK_STOP), ("cycle_process_died", FaultReaction.QUICK_STOP)])
+    ("heartbeat_lost", FaultReaction.QUICK_STOP), ("cycle_process_died", FaultReaction.QUICK_STOP),
+    ("encoder_inconsistent", FaultReaction.QUICK_STOP)])
 def test_each_fault_kind_has_its_reaction(kind, reaction):
     assert FaultKind(kind).reaction is reaction
 
