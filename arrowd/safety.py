@@ -82,7 +82,7 @@ class SafetyMonitor:
         self._overrun_ring = [False] * cfg.overrun_window_cycles
         self._overrun_sum = 0
         self._k = 0
-        self.check_limits = True        #: joint limits only mean something once homed
+        self.check_limits = True        #: joint limits and encoder consistency only mean something once homed
 
     def _counters(self):
         return np.zeros(self.n, dtype=np.int64) if self.compiled else [0] * self.n
