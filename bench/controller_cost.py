@@ -94,7 +94,7 @@ def measure(rec: dict, cfg, model, compiled: bool) -> dict:
     timings["velocity update"] = _time(calls, load, lambda: vel.update(b["q"]))
     mon = SafetyMonitor(cfg.safety, n, DT, lo, hi, compiled=compiled)
     timings["safety check"] = _time(calls, load, lambda: mon.check(b["q"], b["q_d"], b["qdot_d"], b["force"],
-                                                                   b["saturated"], True))
+                                                                   b["saturated"], True, b["R"]))
     timings["count_feedback"] = _time(calls, load, lambda: mon.count_feedback(fresh))
     ctrl = make_controller("extended_l1", cfg.control, DT, n, compiled=compiled)
     ctrl.reset(rec["q"][0])
@@ -104,7 +104,7 @@ def measure(rec: dict, cfg, model, compiled: bool) -> dict:
         v = vel.update(b["q"])
         out = ctrl.step(b["q"], v, b["q_d"], b["qdot_d"], b["qddot_d"], b["Y"], b["R"])
         mon.count_feedback(fresh)
-        return mon.check(b["q"], b["q_d"], b["qdot_d"], out.force_n, out.saturated, True)
+        return mon.check(b["q"], b["q_d"], b["qdot_d"], out.force_n, out.saturated, True, b["R"])
 
     timings["cycle math"] = _time(calls, load, cycle)
     return timings
