@@ -52,7 +52,8 @@ def _limits(cyc):
                                                        k0, hold_before=before, hold_after=after)
 
 
-def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None = None):
+def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None = None,
+         freeze: tuple | None = None):
     """(q and force per cycle, telemetry rows, the cycle, steady cycles of the run, cycles of the
     run, motion cycles)."""
     rings: list = []
@@ -75,6 +76,8 @@ def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None 
         for k in range(total):
             if jam is not None and k == jam[0]:
                 cyc.hw.plant.jam(jam[1], jam[2])
+            if freeze is not None and k == freeze[0]:        # (cycle, drive): its encoder freezes
+                cyc.hw.plant.add_fault("position_freeze", drive=freeze[1])
             cyc.step()
             rows.append(np.r_[cyc.q, cyc.force])
             moving += cyc.reference.moving
@@ -129,6 +132,17 @@ def test_a_fault_found_on_the_steady_path_is_the_phases_fault():
     assert fast.fault is not None and fast.fault.kind == "following_error"
     assert fast.fault.as_dict() == slow.fault.as_dict()
     assert fast.events and [e for e in fast.events if e.topic == "fault"][0].payload == \
+        [e for e in slow.events if e.topic == "fault"][0].payload
+
+
+def test_an_inconsistent_encoder_found_on_the_steady_path_is_the_phases_fault():
+    """Drive 3's encoder frozen mid-move: encoder_inconsistent naming drive 3 (the steady kernel's
+    consistency check on the sample's R), at the same cycle, with the same words and values."""
+    fast = _run("", True, freeze=(800, 3))[2]
+    slow = _run("", False, freeze=(800, 3))[2]
+    assert fast.fault is not None and (fast.fault.kind, fast.fault.drive) == ("encoder_inconsistent", 3)
+    assert fast.fault.as_dict() == slow.fault.as_dict()
+    assert [e for e in fast.events if e.topic == "fault"][0].payload == \
         [e for e in slow.events if e.topic == "fault"][0].payload
 
 
