@@ -556,6 +556,19 @@ class RobotPlant:
         m = self.measured_positions()
         return m.tolist(), self.home_switches().tolist(), bool(np.isfinite(m).all())
 
+    def sample_arrays(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """:meth:`sample` as arrays (float, bool; the compiled path's own, overwritten by the next
+        call), for the compiled drive bank."""
+        if self.compiled and self.cfg.encoder_noise_counts <= 0.0:
+            ok = self._measure()
+            sw = self.__dict__.get("_switch_buf")
+            if sw is None:
+                sw = self._switch_buf = np.zeros(self.n, dtype=bool)
+            np.greater(self.q, self.home_switch_m, out=sw)
+            return self._meas, sw, ok
+        m = self.measured_positions()
+        return m, self.home_switches(), bool(np.isfinite(m).all())
+
     def home_switches(self) -> np.ndarray:
         """bool (n,): True where carriage i's true q is above its home switch position."""
         return self.q > self.home_switch_m

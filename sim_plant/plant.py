@@ -43,6 +43,7 @@ from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
+from sim_plant.drivebank import BankDrive, DriveBank
 from sim_plant.drives import SimDrive
 from sim_plant.dynamics import PlantDiverged, diverged
 from sim_plant.faults import FaultInjector, make_fault
@@ -58,10 +59,13 @@ class SimPlant:
     :param buses: already-open python-can buses by bus name (in-process tests); the rest are opened.
     :param lockstep: step once per SYNC (True) or on the wall clock (False).
     :param record: a bus recording path per bus name (python-can's loggers, by suffix).
+    :param compiled: the drives' per-SYNC work in the compiled drive bank
+        (:mod:`sim_plant.drivebank`; False: :class:`SimDrive`, the reference), compiled here.
     """
 
     def __init__(self, dynamics: Any, net: NetworkSettings, *, buses: dict[str, can.BusABC] | None = None,
-                 lockstep: bool = True, eds: str | None = None, record: dict[str, str] | None = None):
+                 lockstep: bool = True, eds: str | None = None, record: dict[str, str] | None = None,
+                 compiled: bool = False):
         self.dynamics = dynamics
         self.net = net
         self.lockstep = lockstep
@@ -89,9 +93,21 @@ class SimPlant:
         #: per port, COB-ID -> (kind, drive): 1 SDO request, 2 master heartbeat, 3 RPDO
         self._tables: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
         self._fixed: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
+        #: the compiled drive bank (None: every drive is a SimDrive)
+        self.bank: DriveBank | None = None
+        if compiled:
+            ports_of: list[list[int]] = [[] for _ in self.ports]
+            for j, d in enumerate(net.drives):
+                ports_of[index[d.bus]].append(j)
+            self.bank = DriveBank(self.n, ports_of)
         for d in net.drives:
             k = index[d.bus]
-            drive = SimDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd)
+            if self.bank is None:
+                drive = SimDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd)
+            else:
+                drive = BankDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd,
+                                  bank=self.bank, index=len(self.drives))
+                self.bank.attach(drive)
             drive.on_pdo_change = lambda k=k: self._route_rpdos(k)
             self.drives.append(drive)
             self._port_drives[k].append(drive)
@@ -235,8 +251,9 @@ class SimPlant:
         if cid == 0x080:
             if not self.lockstep and k == 0:
                 self._advance(now)
-            for d in self._port_drives[k]:
-                d.latch()
+            if self.bank is None:               # the bank latches in _on_sync
+                for d in self._port_drives[k]:
+                    d.latch()
             self._on_sync(k, now)
             return
         if cid == 0x000:
@@ -262,6 +279,19 @@ class SimPlant:
             self.faults.apply_due(self.syncs)
             self._next_fault = self.faults.next_sync
         dyn = self.dynamics
+        bank = self.bank
+        if bank is not None:
+            if bank.can_sync(k):
+                measured, switches, ok = bank.sample(dyn)
+                if not ok:
+                    raise diverged(dyn)
+                bank.sync(k, dyn.dt, measured, switches, self._batches[k], self.ports[k].send)
+                if k == 0:
+                    self.syncs += 1
+                    self._steps_due += 1
+                return
+            for d in self._port_drives[k]:          # a drive the kernel does not do: SimDrive's
+                d.latch()
         sample = getattr(dyn, "sample", None)
         if sample is not None:
             measured, switches, ok = sample()
@@ -279,9 +309,12 @@ class SimPlant:
 
     def _step(self, n: int = 1) -> None:
         """n plant steps with the drives' present forces and brakes."""
-        drives = self.drives
-        self._force[:] = [d.force_n for d in drives]
-        self._brakes[:] = [d.braked for d in drives]
+        if self.bank is not None:
+            self.bank.forces(self._force, self._brakes)
+        else:
+            drives = self.drives
+            self._force[:] = [d.force_n for d in drives]
+            self._brakes[:] = [d.braked for d in drives]
         if self._any_jam:
             self._brakes |= self._jammed
         step = self.dynamics.step
@@ -459,12 +492,15 @@ class _RawBatch:
         """:raises BusError: the socket refused a frame (naming the bus and the errno)."""
         count, self.count = self.count, 0
         if self._send_all(self._sock.fileno(), self._hdr_address, 0, count, self._st) < 0:
-            import os
+            self.failed(count, int(self._st[ST_ERRNO_INDEX]))
 
-            from drivers.errors import BusError
+    def failed(self, count: int, e: int) -> None:
+        """:raises BusError: the sendmmsg of ``count`` frames failed with errno ``e``."""
+        import os
 
-            e = int(self._st[ST_ERRNO_INDEX])
-            raise BusError(self.name, f"sendmmsg of {count} frames failed: [Errno {e}] {os.strerror(e)}")
+        from drivers.errors import BusError
+
+        raise BusError(self.name, f"sendmmsg of {count} frames failed: [Errno {e}] {os.strerror(e)}")
 
 
 def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | None = None,
@@ -475,7 +511,8 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
     ``buses``/``drives`` sections, ``loop.rate_hz`` and the ``plant`` section for the dynamics.
 
     ``channels``/``interface`` override the configured buses' (one channel per bus, in order);
-    ``record`` records the first bus; ``compiled`` steps the dynamics with the numba kernels.
+    ``record`` records the first bus; ``compiled`` steps the dynamics with the numba kernels and
+    the drives with the compiled drive bank (:mod:`sim_plant.drivebank`).
     """
     from dataclasses import replace
 
@@ -495,4 +532,4 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
     model = model_from_robot_config(cfg.robot)
     dyn = RobotPlant(model, cfg.plant, dt=1.0 / net.cycle_rate_hz, seed=seed, compiled=compiled)
     rec = {net.buses[0].name: record} if record else None
-    return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses)
+    return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses, compiled=compiled)

@@ -1,0 +1,299 @@
+"""Compiled (numba) SYNC of a bank of simulated CiA 402 drives (:mod:`sim_plant.drivebank`).
+
+The same steps, in the same order and with the same integer and float arithmetic, as
+``SimDrive.latch`` + ``SimDrive.on_sync`` (``_apply_controlword``, ``_monitor``, ``_fault``,
+``_emcy``) of :mod:`sim_plant.drives`, which stays the tested reference: RPDO decode (controlword,
+target torque), the 402 state machine, homing on the current position, the software position limit,
+following error and over-current monitors, position quantisation to counts, and the TPDOs
+(statusword + position, digital inputs) and EMCYs packed as SocketCAN frames into the rows of the
+plant's raw batch (``sim_plant.plant._RawBatch``) or of the bank's own buffer.
+
+Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arrays):
+
+- ``ist`` int64 (n, N_INT): the columns ``C_*`` below (state code ``S_*``, mode, controlword, ...,
+  the RPDO's layout and the pending/latched RPDO lengths, -1: none);
+- ``fst`` float64 (n, N_FLOAT): ``F_SAT`` seconds at saturation, ``F_CPM`` counts per metre times
+  the direction, ``F_RATED`` rated force in N;
+- ``par`` int64 (n, N_PAR): the parameters read on every SYNC (0x605A, 0x607D:1/2, 0x6065,
+  0x6098, 0x607C);
+- ``rx`` uint8 (n, 128): the pending RPDO's data (0..63) and the latched one's (64..127);
+- ``tpdo`` int64 (n, 4, T_COLS): per TPDO its kind (``T_SW_POS``, ``T_INPUTS``, 0 none), transmission
+  type, COB-ID, data length, CAN FD flags and whether it is CAN FD.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from drivers.batchio import send_all
+
+# state codes (ist[:, C_STATE])
+S_NRTSO, S_SOD, S_RTSO, S_SO, S_OE, S_QS, S_FRA, S_FAULT = range(8)
+#: statusword per state code (sim_plant.drives._SW)
+SW_BY_CODE = np.array([0x00, 0x40, 0x31, 0x33, 0x37, 0x17, 0x1F, 0x08], dtype=np.int64)
+
+(C_STATE, C_MODE, C_CW, C_TT, C_APPLIED, C_RAW, C_PREV, C_VEL, C_SHIFT, C_HOMED, C_HOMING, C_HOLD,
+ C_ERRC, C_ERRR, C_INPUTS, C_SYNC, C_NMT, C_SWDEAD, C_MAXP, C_DIR, C_NODE, C_RSIZE, C_RCW, C_RTT,
+ C_PLEN, C_LLEN) = range(26)
+N_INT = 26
+F_SAT, F_CPM, F_RATED = range(3)
+N_FLOAT = 3
+P_QSO, P_LIM_LO, P_LIM_HI, P_FOLLOW, P_METHOD, P_HOME_OFFSET = range(6)
+N_PAR = 6
+T_KIND, T_EVERY, T_COB, T_LEN, T_FLAGS, T_FD = range(6)
+T_COLS = 6
+T_NONE, T_SW_POS, T_INPUTS = 0, 1, 2
+MAX_TPDO = 4
+RX_LATCHED = 64
+
+NMT_OPERATIONAL = 0x05
+OVERCURRENT_TIME_S = 0.5
+EMCY_OVER_CURRENT, EMCY_FOLLOWING_ERROR, EMCY_POSITION_LIMIT = 0x2310, 0x8611, 0x8612
+ER_GENERIC, ER_CURRENT, ER_PROFILE = 0x01, 0x02, 0x20
+
+CAN_MTU, CANFD_MTU, DATA_OFFSET = 16, 72, 8
+
+_jit = numba.njit(cache=True)
+
+
+@_jit
+def _row(rows, iov, cnt, fd, hdr_address, st):
+    """The next free row (flushing the batch first when it is full, as ``_RawBatch.add`` does):
+    (row index, count), or (-1, -1) when the flush failed (st: errno, index)."""
+    c = cnt[0]
+    if c == rows.shape[0]:
+        if fd < 0:
+            return -1, -1
+        cnt[0] = 0
+        cnt[1] = c
+        if send_all(fd, hdr_address, 0, c, st) < 0:
+            return -1, -1
+        c = 0
+    cnt[0] = c + 1
+    return c, c
+
+
+@_jit
+def _header(r, cid, n, flags, is_fd, iov, k):
+    r[0] = cid & 0xFF
+    r[1] = (cid >> 8) & 0xFF
+    r[2] = (cid >> 16) & 0xFF
+    r[3] = (cid >> 24) & 0xFF
+    r[4] = n
+    r[5] = flags if is_fd else 0
+    r[6] = 0
+    r[7] = 0
+    if is_fd:
+        iov[k] = CANFD_MTU
+    else:
+        for b in range(DATA_OFFSET + n, CAN_MTU):
+            r[b] = 0
+        iov[k] = CAN_MTU
+
+
+@_jit
+def _emcy(ist, i, code, rows, iov, cnt, fd, hdr_address, st):
+    """``SimDrive._emcy``: 0x080 + node, <HB5x> code, error register (0 with code 0)."""
+    k, _ = _row(rows, iov, cnt, fd, hdr_address, st)
+    if k < 0:
+        return False
+    r = rows[k]
+    _header(r, 0x080 + ist[i, C_NODE], 8, 0, False, iov, k)
+    er = ist[i, C_ERRR] if code else 0
+    r[8] = code & 0xFF
+    r[9] = (code >> 8) & 0xFF
+    r[10] = er & 0xFF
+    for b in range(11, 16):
+        r[b] = 0
+    return True
+
+
+@_jit
+def _fault(ist, i, code, register, rows, iov, cnt, fd, hdr_address, st):
+    """``SimDrive._fault`` (with its EMCY)."""
+    s = ist[i, C_STATE]
+    if s == S_FAULT or s == S_FRA:
+        return True
+    ist[i, C_STATE] = S_FRA
+    ist[i, C_APPLIED] = 0
+    ist[i, C_ERRC] = code
+    ist[i, C_ERRR] |= register | ER_GENERIC
+    return _emcy(ist, i, code, rows, iov, cnt, fd, hdr_address, st)
+
+
+@_jit
+def _controlword(ist, fst, par, i, cw, rows, iov, cnt, fd, hdr_address, st):
+    """``SimDrive._apply_controlword``."""
+    old = ist[i, C_CW]
+    edge_reset = (cw & 0x80) != 0 and (old & 0x80) == 0
+    edge_homing = (cw & 0x10) != 0 and (old & 0x10) == 0
+    ist[i, C_CW] = cw
+    s = ist[i, C_STATE]
+    if s == S_FAULT:
+        if edge_reset:
+            ist[i, C_STATE] = S_SOD
+            ist[i, C_ERRC] = 0
+            ist[i, C_ERRR] = 0
+            fst[i, F_SAT] = 0.0
+            return _emcy(ist, i, 0, rows, iov, cnt, fd, hdr_address, st)
+        return True
+    if s == S_FRA or s == S_NRTSO:
+        return True
+    qso = par[i, P_QSO]
+    if cw & 0x02 == 0:
+        ist[i, C_STATE] = S_SOD
+    elif cw & 0x06 == 0x02:
+        if s == S_OE:
+            ist[i, C_STATE] = S_QS if qso != 0 else S_SOD
+        elif s == S_RTSO or s == S_SO:
+            ist[i, C_STATE] = S_SOD
+    elif cw & 0x87 == 0x06:
+        if s == S_SOD or s == S_SO or s == S_OE:
+            ist[i, C_STATE] = S_RTSO
+    elif cw & 0x8F == 0x07:
+        if s == S_RTSO or s == S_OE:
+            ist[i, C_STATE] = S_SO
+    elif cw & 0x8F == 0x0F:
+        if s == S_RTSO:
+            ist[i, C_STATE] = S_SO
+        elif s == S_SO:
+            ist[i, C_STATE] = S_OE
+            ist[i, C_HOLD] = ist[i, C_RAW] + ist[i, C_SHIFT]
+        elif s == S_QS and 5 <= qso <= 8:
+            ist[i, C_STATE] = S_OE
+    if ist[i, C_STATE] == S_OE and ist[i, C_MODE] == 6 and edge_homing:
+        method = par[i, P_METHOD]
+        if method == 35 or method == 37:
+            ist[i, C_SHIFT] = par[i, P_HOME_OFFSET] - ist[i, C_RAW]
+            ist[i, C_HOLD] = ist[i, C_RAW] + ist[i, C_SHIFT]
+            ist[i, C_HOMED] = 1
+            ist[i, C_HOMING] = 1
+        else:
+            ist[i, C_HOMING] = -1
+    return True
+
+
+@_jit
+def _put(r, at, v, nbytes):
+    for b in range(nbytes):
+        r[at + b] = (v >> (8 * b)) & 0xFF
+
+
+@_jit
+def sync_drives(drives, ist, fst, par, rx, tpdo, dt, measured, switches, rows, iov, cnt, fd,
+                hdr_address, st):
+    """SYNC on one bus: latch, apply and answer for each of ``drives`` (global indices, in the
+    bus's order).  Frames go into ``rows`` from row ``cnt[0]`` on (``iov[k]``: the row's length),
+    flushed with ``sendmmsg`` on ``fd`` when full (``fd`` < 0: the rows never fill).
+    0, or -1 when a flush failed (st: errno, first frame not sent)."""
+    for m in range(drives.shape[0]):
+        i = drives[m]
+        # SimDrive.latch
+        if ist[i, C_PLEN] >= 0:
+            n = ist[i, C_PLEN]
+            for b in range(n):
+                rx[i, RX_LATCHED + b] = rx[i, b]
+            ist[i, C_LLEN] = n
+            ist[i, C_PLEN] = -1
+        if ist[i, C_NMT] != NMT_OPERATIONAL:
+            continue
+        # the latched RPDO
+        if ist[i, C_LLEN] >= 0:
+            if ist[i, C_LLEN] >= ist[i, C_RSIZE]:
+                o = ist[i, C_RCW]
+                if o >= 0:
+                    cw = np.int64(rx[i, RX_LATCHED + o]) | (np.int64(rx[i, RX_LATCHED + o + 1]) << 8)
+                    if not _controlword(ist, fst, par, i, cw, rows, iov, cnt, fd, hdr_address, st):
+                        return -1
+                o = ist[i, C_RTT]
+                if o >= 0:
+                    v = np.int64(rx[i, RX_LATCHED + o]) | (np.int64(rx[i, RX_LATCHED + o + 1]) << 8)
+                    ist[i, C_TT] = v - 65536 if v >= 32768 else v
+            ist[i, C_LLEN] = -1
+        s = ist[i, C_STATE]
+        if s == S_FRA:
+            s = S_FAULT
+            ist[i, C_STATE] = s
+        elif s == S_QS and (par[i, P_QSO] == 1 or par[i, P_QSO] == 2):
+            s = S_SOD
+            ist[i, C_STATE] = s
+        shift = ist[i, C_SHIFT]
+        prev = ist[i, C_RAW] + shift
+        ist[i, C_PREV] = prev
+        raw = np.int64(np.rint(measured[i] * fst[i, F_CPM]))
+        ist[i, C_RAW] = raw
+        pos = raw + shift
+        ist[i, C_VEL] = np.int64(np.rint((pos - prev) / dt)) if dt > 0 else 0
+        ist[i, C_INPUTS] = 0x4 if switches[i] and not ist[i, C_SWDEAD] else 0
+        if s != S_FAULT:
+            # SimDrive._monitor
+            if s == S_OE:
+                p = ist[i, C_RAW] + ist[i, C_SHIFT]
+                limited = False
+                if ist[i, C_HOMED]:
+                    lo, hi = par[i, P_LIM_LO], par[i, P_LIM_HI]
+                    if lo < hi and not lo <= p <= hi:
+                        if not _fault(ist, i, EMCY_POSITION_LIMIT, ER_PROFILE, rows, iov, cnt, fd,
+                                      hdr_address, st):
+                            return -1
+                        limited = True
+                if not limited and ist[i, C_MODE] == 6 and abs(p - ist[i, C_HOLD]) > par[i, P_FOLLOW]:
+                    if not _fault(ist, i, EMCY_FOLLOWING_ERROR, ER_PROFILE, rows, iov, cnt, fd,
+                                  hdr_address, st):
+                        return -1
+            s = ist[i, C_STATE]
+        if s == S_OE and ist[i, C_MODE] == 10:
+            target = ist[i, C_TT]
+            mx = ist[i, C_MAXP]
+            tq = mx if target > mx else (-mx if target < -mx else target)
+            fst[i, F_SAT] = fst[i, F_SAT] + dt if (target if target >= 0 else -target) >= mx else 0.0
+            if fst[i, F_SAT] > OVERCURRENT_TIME_S:
+                if not _fault(ist, i, EMCY_OVER_CURRENT, ER_CURRENT, rows, iov, cnt, fd, hdr_address, st):
+                    return -1
+                tq = 0
+            ist[i, C_APPLIED] = tq if ist[i, C_STATE] == S_OE else 0
+        else:
+            ist[i, C_APPLIED] = 0
+            fst[i, F_SAT] = 0.0
+        count = ist[i, C_SYNC] + 1
+        ist[i, C_SYNC] = count
+        for j in range(tpdo.shape[1]):
+            kind = tpdo[i, j, T_KIND]
+            if kind == T_NONE:
+                continue
+            every = tpdo[i, j, T_EVERY]
+            if every != 1 and count % every:
+                continue
+            k, _ = _row(rows, iov, cnt, fd, hdr_address, st)
+            if k < 0:
+                return -1
+            r = rows[k]
+            n = tpdo[i, j, T_LEN]
+            is_fd = tpdo[i, j, T_FD] != 0
+            _header(r, tpdo[i, j, T_COB], n, tpdo[i, j, T_FLAGS], is_fd, iov, k)
+            if kind == T_SW_POS:
+                s = ist[i, C_STATE]
+                sw = SW_BY_CODE[s] | 0x0200
+                if ist[i, C_MODE] == 6 and s == S_OE:
+                    if ist[i, C_HOMING] == 1:
+                        sw |= 0x1400
+                    elif ist[i, C_HOMING] == -1:
+                        sw |= 0x2000
+                _put(r, DATA_OFFSET, sw, 2)
+                _put(r, DATA_OFFSET + 2, ist[i, C_RAW] + ist[i, C_SHIFT], 4)
+                used = 6
+            else:
+                _put(r, DATA_OFFSET, ist[i, C_INPUTS], 4)
+                used = 4
+            for b in range(DATA_OFFSET + used, DATA_OFFSET + n):
+                r[b] = 0
+    return 0
+
+
+@_jit
+def forces(ist, fst, direction, force, brakes):
+    """``SimDrive.force_n`` and ``SimDrive.braked`` of every drive into ``force``/``brakes``."""
+    for i in range(ist.shape[0]):
+        force[i] = ist[i, C_APPLIED] * fst[i, F_RATED] * 1e-3 * direction[i]
+        brakes[i] = not (ist[i, C_STATE] == S_OE and ist[i, C_MODE] == 10)
