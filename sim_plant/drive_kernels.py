@@ -48,7 +48,6 @@ MAX_TPDO = 4
 RX_LATCHED = 64
 
 NMT_OPERATIONAL = 0x05
-OVERCURRENT_TIME_S = 0.5
 EMCY_OVER_CURRENT, EMCY_FOLLOWING_ERROR, EMCY_POSITION_LIMIT = 0x2310, 0x8611, 0x8612
 ER_GENERIC, ER_CURRENT, ER_PROFILE = 0x01, 0x02, 0x20
 
@@ -181,10 +180,10 @@ def _put(r, at, v, nbytes):
 
 
 @_jit
-def sync_drives(drives, ist, fst, par, rx, tpdo, dt, measured, switches, rows, iov, cnt, fd,
-                hdr_address, st):
+def sync_drives(drives, ist, fst, par, rx, tpdo, dt, overcurrent_s, measured, switches, rows, iov,
+                cnt, fd, hdr_address, st):
     """SYNC on one bus: latch, apply and answer for each of ``drives`` (global indices, in the
-    bus's order).  Frames go into ``rows`` from row ``cnt[0]`` on (``iov[k]``: the row's length),
+    bus's order); ``overcurrent_s``: ``SimDrive.OVERCURRENT_TIME_S``.  Frames go into ``rows`` from row ``cnt[0]`` on (``iov[k]``: the row's length),
     flushed with ``sendmmsg`` on ``fd`` when full (``fd`` < 0: the rows never fill).
     0, or -1 when a flush failed (st: errno, first frame not sent)."""
     for m in range(drives.shape[0]):
@@ -248,7 +247,7 @@ def sync_drives(drives, ist, fst, par, rx, tpdo, dt, measured, switches, rows, i
             mx = ist[i, C_MAXP]
             tq = mx if target > mx else (-mx if target < -mx else target)
             fst[i, F_SAT] = fst[i, F_SAT] + dt if (target if target >= 0 else -target) >= mx else 0.0
-            if fst[i, F_SAT] > OVERCURRENT_TIME_S:
+            if fst[i, F_SAT] > overcurrent_s:
                 if not _fault(ist, i, EMCY_OVER_CURRENT, ER_CURRENT, rows, iov, cnt, fd, hdr_address, st):
                     return -1
                 tq = 0

@@ -159,8 +159,15 @@ class BankDrive(SimDrive):
 
     def in_bank(self) -> bool:
         """True when the kernel can do this drive's SYNC."""
-        return (self._bank_rx and self._bank_tx and not self._faulty
-                and self.__dict__.get("_send_fn") is self._bank_sender and self._i not in self._bank.unreadable)
+        d = self.__dict__
+        return (self._bank_rx and self._bank_tx and d.get("_send_fn") is self._bank_sender
+                and not (d.get("_frozen_counts") is not None or d.get("_drop_count", 0) > 0
+                         or d.get("_drop_rate", 0.0) > 0.0)
+                and self._i not in self._bank.unreadable)
+
+    def clear_faults(self) -> None:
+        super().clear_faults()
+        self._bank.check(self)
 
     # ---------------------------------------------------------------- PDO layouts into the bank
     def _reset_application(self) -> None:
@@ -229,6 +236,7 @@ class BankDrive(SimDrive):
         super().on_sync(now, dt, float(measured_m), bool(home_switch))
         if not self._latched:
             self._ist[K.C_LLEN] = -1
+        self._bank.check(self)             # a tpdo_drop count may have run out
 
 
 class DriveBank:
@@ -261,6 +269,9 @@ class DriveBank:
         self._st = np.zeros(batchio.ST_SIZE, dtype=np.int64)
         self._meas = np.zeros(n)
         self._switches = np.zeros(n, dtype=bool)
+        #: SYNCs of a bus answered by the kernel / by SimDrive.on_sync (a drive it does not do)
+        self.compiled_syncs = 0
+        self.python_syncs = 0
         warm_up()
 
     def attach(self, drive: BankDrive) -> None:
@@ -319,7 +330,7 @@ class DriveBank:
         if batch is not None:
             cnt[0] = batch.count
             r = K.sync_drives(self._port_drives[k], self.ist, self.fst, self.par, self.rx, self.tpdo,
-                              dt, measured, switches, batch.rows, batch._iov_len, cnt,
+                              dt, BankDrive.OVERCURRENT_TIME_S, measured, switches, batch.rows, batch._iov_len, cnt,
                               batch._sock.fileno(), batch._hdr_address, st)
             batch.count = int(cnt[0])
             if r < 0:
@@ -327,7 +338,7 @@ class DriveBank:
             return
         cnt[0] = 0
         K.sync_drives(self._port_drives[k], self.ist, self.fst, self.par, self.rx, self.tpdo, dt,
-                      measured, switches, self._rows, self._iov, cnt, -1, 0, st)
+                      BankDrive.OVERCURRENT_TIME_S, measured, switches, self._rows, self._iov, cnt, -1, 0, st)
         rows = self._rows
         for j in range(int(cnt[0])):
             r = rows[j]
@@ -355,7 +366,7 @@ def warm_up() -> None:
     iov = np.zeros(4, dtype=batchio.IOVEC)["iov_len"]
     K.sync_drives(np.zeros(0, dtype=np.int64), ist, fst, np.zeros((1, K.N_PAR), dtype=np.int64),
                   np.zeros((1, 2 * K.RX_LATCHED), dtype=np.uint8),
-                  np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64), 2e-4, np.zeros(1),
+                  np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64), 2e-4, 0.5, np.zeros(1),
                   np.zeros(1, dtype=bool), rows, iov, np.zeros(2, dtype=np.int64), -1, 0,
                   np.zeros(batchio.ST_SIZE, dtype=np.int64))
     K.forces(ist, fst, np.ones(1), np.zeros(1), np.zeros(1, dtype=bool))

@@ -286,10 +286,12 @@ class SimPlant:
                 if not ok:
                     raise diverged(dyn)
                 bank.sync(k, dyn.dt, measured, switches, self._batches[k], self.ports[k].send)
+                bank.compiled_syncs += 1
                 if k == 0:
                     self.syncs += 1
                     self._steps_due += 1
                 return
+            bank.python_syncs += 1
             for d in self._port_drives[k]:          # a drive the kernel does not do: SimDrive's
                 d.latch()
         sample = getattr(dyn, "sample", None)
@@ -506,13 +508,14 @@ class _RawBatch:
 def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | None = None,
                       interface: str | None = None, seed: int | None = None,
                       record: str | None = None, buses: dict[str, can.BusABC] | None = None,
-                      compiled: bool = True) -> SimPlant:
+                      compiled: bool = True, compiled_drives: bool | None = None) -> SimPlant:
     """A :class:`SimPlant` for an arrowd configuration (``arrowd.config.load_config``): the
     ``buses``/``drives`` sections, ``loop.rate_hz`` and the ``plant`` section for the dynamics.
 
     ``channels``/``interface`` override the configured buses' (one channel per bus, in order);
     ``record`` records the first bus; ``compiled`` steps the dynamics with the numba kernels and
-    the drives with the compiled drive bank (:mod:`sim_plant.drivebank`).
+    the drives with the compiled drive bank (:mod:`sim_plant.drivebank`); ``compiled_drives``
+    chooses the drives alone (None: as ``compiled``).
     """
     from dataclasses import replace
 
@@ -532,4 +535,5 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
     model = model_from_robot_config(cfg.robot)
     dyn = RobotPlant(model, cfg.plant, dt=1.0 / net.cycle_rate_hz, seed=seed, compiled=compiled)
     rec = {net.buses[0].name: record} if record else None
-    return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses, compiled=compiled)
+    return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses,
+                    compiled=compiled if compiled_drives is None else compiled_drives)

@@ -1,0 +1,253 @@
+"""The compiled drive bank (sim_plant.drivebank) against SimDrive, its reference: one closed-loop
+lockstep run of the daemon's cycle on the in-process soft plant, done both ways, gives the same
+frames byte for byte and the same q and force in every cycle, through homing, the reference
+trajectory, disable and enable, an emergency stop (quick stop), a drive fault and its reset, and
+TPDOs dropped (the SYNCs the bank hands to SimDrive)."""
+
+import functools
+
+import numpy as np
+import pytest
+
+import sim_plant.plant as simplant
+from arrowd.canopen_hw import CanopenHardware
+from arrowd.loop.cycle import Cycle
+from arrowd.model import load_model
+from arrowd.trajectory import plan_moves, reference_trajectory
+from cyclehelp import OPEN, run_until, sim_config
+from drivers.cia402 import State
+
+PLANT_FROM_CONFIG = simplant.plant_from_config
+
+#: drive 3's statusword and position by SDO at the end (the object dictionary's live values)
+SDO_DRIVE = 2
+
+
+def _scenario(monkeypatch, compiled: bool) -> dict:
+    monkeypatch.setattr(simplant, "plant_from_config",
+                        functools.partial(PLANT_FROM_CONFIG, compiled_drives=compiled))
+    cfg = sim_config()
+    model = load_model(cfg)
+    hw = CanopenHardware.from_config(cfg, model, seed=7)
+    plant = hw.plant
+    assert (plant.bank is not None) is compiled
+    frames: list[bytes] = []          # every frame the plant sent, in order, as the socket got it
+    cycle_frames: list[int] = []      # frames sent so far, at the end of each cycle
+    for batch in plant._batches:
+        assert batch is not None       # the lockstep pair: the raw path
+        flush = batch.flush
+
+        def recording_flush(batch=batch, flush=flush):
+            lengths = batch._iov_len
+            for k in range(batch.count):
+                frames.append(batch.rows[k, :int(lengths[k])].tobytes())
+            flush()
+        batch.flush = recording_flush
+    cyc = Cycle(cfg, model, hw)
+    OPEN.append(cyc)
+    cyc.open()
+    q_rows, force_rows, true_q = [], [], []
+    step = cyc.step
+
+    def stepped():
+        step()
+        q_rows.append(cyc.q.copy())
+        force_rows.append(cyc.force.copy())
+        true_q.append(plant.dynamics.q.copy())
+        cycle_frames.append(len(frames))
+        cyc.replies.clear()
+        cyc.events.clear()
+    cyc.step = stepped
+
+    def until(pred, n):
+        run_until(cyc, pred, n)
+        assert pred(cyc), (cyc.state, cyc.fault)
+
+    until(lambda c: c.state == "disabled", 10)
+    cyc.submit("home")                                              # homing (mode 6, method 37)
+    until(lambda c: c.state == "ready" and c.homed, 200000)
+    X0, moves, rests = reference_trajectory()
+    cyc.submit("run", trajectory=plan_moves(model, cyc.pose.copy(), moves, cyc.dt, **rests))
+    for _ in range(4000):                                           # CST under extended L1
+        cyc.step()
+    assert cyc.state == "running"
+    plant.add_fault("tpdo_drop", drive=5, count=2)                  # two SYNCs through SimDrive
+    for _ in range(20):
+        cyc.step()
+    cyc.submit("stop")
+    until(lambda c: c.state == "ready", 20000)
+    cyc.submit("disable")
+    until(lambda c: c.state == "disabled", 2000)
+    cyc.submit("enable")
+    until(lambda c: c.state == "ready", 2000)
+    cyc.submit("estop")                                             # quick stop to every drive
+    for _ in range(200):
+        cyc.step()
+    states_after_estop = [d.state for d in plant.drives]
+    cyc.submit("reset")
+    until(lambda c: c.state == "disabled", 2000)
+    cyc.submit("enable")
+    until(lambda c: c.state == "ready", 2000)
+    plant.add_fault("emcy", drive=4, code=0x5000)                   # a drive fault (FAULT, EMCY)
+    until(lambda c: c.state == "fault", 2000)
+    for _ in range(200):
+        cyc.step()
+    cyc.submit("reset")                                             # 0x80 edge: fault reset
+    until(lambda c: c.state == "disabled", 2000)
+    cyc.submit("enable")
+    until(lambda c: c.state == "ready", 2000)
+    for _ in range(500):
+        cyc.step()
+    sdo = (hw.master.read_object(SDO_DRIVE, 0x6041), hw.master.read_object(SDO_DRIVE, 0x6064))
+    d = plant.drives[SDO_DRIVE]
+    live = (d.statusword, d.position_counts)
+    out = {"frames": frames, "cycle_frames": cycle_frames, "q": np.array(q_rows),
+           "force": np.array(force_rows), "true_q": np.array(true_q), "sdo": sdo, "live": live,
+           "states_after_estop": states_after_estop,
+           "drives": [(dr.state, dr.controlword, dr.error_code, dr.error_register, dr.homed,
+                       dr.position_counts, dr._velocity, dr._sync_count, dr.force_n, dr.braked)
+                      for dr in plant.drives],
+           "bank": None if plant.bank is None else (plant.bank.compiled_syncs, plant.bank.python_syncs)}
+    cyc.shutdown()
+    OPEN.remove(cyc)
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs():
+    mp = pytest.MonkeyPatch()
+    try:
+        out = {mode: _scenario(mp, mode) for mode in (False, True)}
+    finally:
+        mp.undo()
+    return out
+
+
+def test_the_bank_sends_the_frames_of_simdrive_byte_for_byte(runs):
+    ref, bank = runs[False], runs[True]
+    assert len(ref["frames"]) > 300000
+    assert ref["cycle_frames"] == bank["cycle_frames"]
+    first = next((k for k, (a, b) in enumerate(zip(ref["frames"], bank["frames"])) if a != b), None)
+    assert first is None, (f"frame {first} differs: reference {ref['frames'][first].hex()}, "
+                           f"bank {bank['frames'][first].hex()}")
+    assert ref["frames"] == bank["frames"]
+
+
+def test_the_bank_gives_the_same_q_and_force_in_every_cycle(runs):
+    ref, bank = runs[False], runs[True]
+    assert ref["q"].shape[0] > 20000
+    assert np.ptp(ref["true_q"], axis=0).max() > 0.05                 # the robot moved
+    assert np.array_equal(ref["q"], bank["q"])
+    assert np.array_equal(ref["force"], bank["force"])
+    assert np.array_equal(ref["true_q"], bank["true_q"])
+    assert ref["drives"] == bank["drives"]
+    assert ref["states_after_estop"] == bank["states_after_estop"]
+    assert all(s is State.QUICK_STOP_ACTIVE for s in ref["states_after_estop"])
+
+
+def test_the_bank_did_the_syncs_and_handed_the_dropped_ones_to_simdrive(runs):
+    done, handed = runs[True]["bank"]
+    assert done > 20000
+    assert handed == 2                              # the two SYNCs of tpdo_drop
+    assert runs[False]["bank"] is None
+
+
+def test_an_sdo_read_gives_the_live_statusword_and_position(runs):
+    for mode in (False, True):
+        sdo, live = runs[mode]["sdo"], runs[mode]["live"]
+        assert sdo == live
+        assert sdo[0] & 0x6F == 0x27                # OPERATION ENABLED
+    assert runs[False]["sdo"] == runs[True]["sdo"]
+
+
+# ---------------------------------------------------------------------- frame by frame, python-can
+def _p402_frames(monkeypatch, compiled: bool):
+    """The master's state walks and cyclic frames against the drives on a python-can ``virtual``
+    bus (the bank's python-can path), with every 402 path the cycle above does not take: homing
+    in mode 6 (method 37), the software position limit, a following error in mode 6, over-current,
+    quick stop options 2 and 0 (to SWITCH ON DISABLED), a parameter written by SDO, TPDOs dropped at a
+    rate and a frozen encoder."""
+    from sim_plant.drives import SimDrive
+    from test_can_support import Rig
+
+    monkeypatch.setattr(SimDrive, "OVERCURRENT_TIME_S", 0.01)
+    rig = Rig(start=False, compiled=compiled)
+    m, plant, dyn = rig.master, rig.plant, rig.dyn
+    frames, q = [], []
+    n = m.n
+    cw = np.full(n, 0x0F, dtype=np.uint16)
+
+    def spy():
+        for f in rig.frames():
+            frames.append((f.arbitration_id, bytes(f.data), f.is_fd))
+
+    def cycles(k, force=None):
+        for _ in range(k):
+            rig.cycle(cw, force)
+            q.append(dyn.q.copy())
+        spy()
+
+    try:
+        m.start()
+        m.enable()
+        cycles(50)
+        cycles(80, force=np.full(n, 700.0))                    # saturated 16 ms: over-current
+        spy()
+        m.enable()                                              # fault reset, enable again
+        cycles(20)
+        m.home_on_current_position(dyn.q.tolist())              # mode 6, method 37, back to mode 10
+        cycles(20)
+        for i in range(n):                                      # limits 2 mm around where it is
+            counts = int(round(dyn.measured_positions()[i] * 1e7))
+            m.write_object(i, 0x607D, 1, counts - 20000)
+            m.write_object(i, 0x607D, 2, counts + 20000)
+        cycles(300, force=np.linspace(-60.0, 60.0, n))          # the outer drives leave their window
+        for i in range(n):
+            m.write_object(i, 0x607D, 1, -13500000)
+            m.write_object(i, 0x607D, 2, 13500000)
+        m.enable()
+        cycles(10)
+        m.write_object(2, 0x6060, 0, 6)                         # drive 3 to homing mode, held
+        m.write_object(2, 0x6065, 0, 1000)
+        cycles(10)
+        plant.add_fault("encoder_jump", drive=3, metres=0.001)  # 10000 counts: following error
+        cycles(10)
+        m.write_object(2, 0x6060, 0, 10)
+        m.write_object(1, 0x605A, 0, 2)                         # drive 2: quick stop, then SOD
+        m.write_object(3, 0x605A, 0, 0)                         # drive 4: straight to SOD
+        m.enable()
+        cycles(10)
+        cw[:] = 0x02                                            # quick stop to all
+        cycles(10)
+        cw[:] = 0x0F
+        m.enable()
+        plant.add_fault("tpdo_drop", drive=5, rate=0.3)
+        plant.add_fault("position_freeze", drive=6)
+        cycles(100, force=np.full(n, 5.0))
+        plant.clear_faults()
+        cycles(50, force=np.full(n, -5.0))
+        m.disable()
+        cycles(10)
+        spy()
+        bank = None if plant.bank is None else (plant.bank.compiled_syncs, plant.bank.python_syncs)
+        drives = [(d.state, d.error_code, d.error_register, d.homed, d.position_counts, d.mode)
+                  for d in plant.drives]
+    finally:
+        rig.close()
+    return frames, np.array(q), bank, drives
+
+
+def test_the_bank_on_a_python_can_bus_sends_the_frames_of_simdrive(monkeypatch):
+    ref_frames, ref_q, none, ref_drives = _p402_frames(monkeypatch, False)
+    frames, q, (done, handed), drives = _p402_frames(monkeypatch, True)
+    assert none is None and done > 300 and handed >= 100
+    emcy = sorted({(cid, data[:2]) for cid, data, _ in ref_frames if 0x81 <= cid <= 0x86})
+    codes = {int.from_bytes(c, "little") for _, c in emcy}
+    assert {0x2310, 0x8612, 0x8611, 0x0000} <= codes, [hex(c) for c in codes]
+    assert any(cid == 0x183 and int.from_bytes(d[:2], "little") & 0x1400 == 0x1400
+               for cid, d, _ in ref_frames)                     # homing attained seen in a TPDO
+    first = next((k for k, (a, b) in enumerate(zip(ref_frames, frames)) if a != b), None)
+    assert first is None, (first, ref_frames[first], frames[first])
+    assert len(frames) == len(ref_frames) > 5000
+    assert np.array_equal(q, ref_q)
+    assert drives == ref_drives
