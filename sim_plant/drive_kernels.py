@@ -26,7 +26,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from drivers.batchio import send_all
+from drivers.batchio import EAGAIN as EAGAIN_
+from drivers.batchio import EINTR as EINTR_
+from drivers.batchio import MSG_DONTWAIT, _ptr, c_recvmmsg, get_errno, send_all
 
 # state codes (ist[:, C_STATE])
 S_NRTSO, S_SOD, S_RTSO, S_SO, S_OE, S_QS, S_FRA, S_FAULT = range(8)
@@ -54,6 +56,15 @@ ER_GENERIC, ER_CURRENT, ER_PROFILE = 0x01, 0x02, 0x20
 CAN_MTU, CANFD_MTU, DATA_OFFSET = 16, 72, 8
 
 _jit = numba.njit(cache=True)
+
+
+@_jit
+def batchio_recvmmsg(fd, hdr_address, n):
+    """``recvmmsg`` of at most ``n`` frames, MSG_DONTWAIT: the count, or -errno."""
+    r = c_recvmmsg(fd, _ptr(hdr_address), n, MSG_DONTWAIT, _ptr(0))
+    if r < 0:
+        return -np.int64(get_errno())
+    return np.int64(r)
 
 
 @_jit
@@ -296,3 +307,50 @@ def forces(ist, fst, direction, force, brakes):
     for i in range(ist.shape[0]):
         force[i] = ist[i, C_APPLIED] * fst[i, F_RATED] * 1e-3 * direction[i]
         brakes[i] = not (ist[i, C_STATE] == S_OE and ist[i, C_MODE] == 10)
+
+
+# ---------------------------------------------------------------------- receiving a raw bus
+DRAIN_DONE, DRAIN_OTHER, DRAIN_INTERRUPTED, DRAIN_FAILED = 0, 1, 2, -1
+#: ``drain_rpdos`` state: next row, rows received, frames handled (added up), errno, row for Python
+R_POS, R_COUNT, R_HANDLED, R_ERRNO, R_ROW = range(5)
+MSG_LEN_WORD, MMSGHDR_WORDS = 14, 16
+
+
+@_jit
+def drain_rpdos(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx):
+    """Read bus ``fd`` until nothing waits (``recvmmsg``, MSG_DONTWAIT, into ``rows``): each RPDO
+    of a drive the bank does (``lut[can_id]`` >= 0) is stored as its pending RPDO, as
+    ``BankDrive.on_rpdo`` does; at any other frame (``all_other``: every frame) DRAIN_OTHER with
+    state[R_ROW] the row for Python, then call again.  DRAIN_DONE when the socket is empty,
+    DRAIN_INTERRUPTED (a signal: call again), DRAIN_FAILED (state[R_ERRNO])."""
+    n_rows = rows.shape[0]
+    while True:
+        if state[R_POS] >= state[R_COUNT]:
+            state[R_POS] = 0
+            state[R_COUNT] = 0
+            r = batchio_recvmmsg(fd, hdr_address, n_rows)
+            if r < 0:
+                e = -r
+                if e == EAGAIN_:
+                    return DRAIN_DONE
+                if e == EINTR_:
+                    return DRAIN_INTERRUPTED
+                state[R_ERRNO] = e
+                return DRAIN_FAILED
+            state[R_COUNT] = r
+        k = state[R_POS]
+        state[R_POS] = k + 1
+        row = rows[k]
+        cid = (np.int64(row[0]) | (np.int64(row[1]) << 8) | (np.int64(row[2]) << 16)
+               | (np.int64(row[3]) << 24))
+        length = np.int64(row[4]) if np.int64(hdr32[k * MMSGHDR_WORDS + MSG_LEN_WORD]) >= CAN_MTU else 0
+        i = lut[cid] if (cid < 0x800 and not all_other) else -1
+        if i < 0:
+            state[R_ROW] = k
+            return DRAIN_OTHER
+        state[R_HANDLED] += 1
+        if ist[i, C_NMT] == NMT_OPERATIONAL:
+            n = min(length, CANFD_MTU - DATA_OFFSET)
+            for b in range(n):
+                rx[i, b] = row[DATA_OFFSET + b]
+            ist[i, C_PLEN] = n

@@ -197,6 +197,7 @@ class BankDrive(SimDrive):
                 at += struct.calcsize("<" + f)
             ist[K.C_RSIZE] = size
             self._rpdo_cob = cob
+        self._bank.routes_changed = True
         tp = self._bank.tpdo[self._i]
         tp[:] = 0
         self._bank_tx = len(self._tpdo) <= K.MAX_TPDO
@@ -272,6 +273,8 @@ class DriveBank:
         #: SYNCs of a bus answered by the kernel / by SimDrive.on_sync (a drive it does not do)
         self.compiled_syncs = 0
         self.python_syncs = 0
+        #: a drive's RPDO layout or a bus's COB-ID table changed: the receivers' tables are rebuilt
+        self.routes_changed = True
         warm_up()
 
     def attach(self, drive: BankDrive) -> None:
@@ -352,7 +355,75 @@ class DriveBank:
         K.forces(self.ist, self.fst, self.direction, force, brakes)
 
 
+class RawReceiver:
+    """The receive side of one raw bus for the bank: ``recvmmsg`` into preallocated rows, the
+    RPDOs of the bank's drives stored by :func:`sim_plant.drive_kernels.drain_rpdos`, every other
+    frame handed back one at a time (in the order received)."""
+
+    ROWS = 64
+
+    def __init__(self, name: str, sock):
+        self.name = name
+        self._fd = sock.fileno()
+        R = self.ROWS
+        self.rows = np.zeros((R, K.CANFD_MTU), dtype=np.uint8)
+        self._iov = np.zeros(R, dtype=batchio.IOVEC)
+        self._iov["iov_base"] = self.rows.ctypes.data + np.arange(R, dtype=np.uint64) * K.CANFD_MTU
+        self._iov["iov_len"] = K.CANFD_MTU
+        self._hdr = np.zeros(R, dtype=batchio.MMSGHDR)
+        self._hdr["msg_iov"] = self._iov.ctypes.data + np.arange(R, dtype=np.uint64) * 16
+        self._hdr["msg_iovlen"] = 1
+        self._hdr32 = self._hdr.view(np.uint32)
+        self._address = self._hdr.ctypes.data
+        self.state = np.zeros(5, dtype=np.int64)
+        #: can_id -> drive whose pending RPDO the frame is (-1: Python's)
+        self.lut = np.full(0x800, -1, dtype=np.int64)
+
+    def route(self, table: dict, drives: list) -> None:
+        """The lookup table from a port's COB-ID table (``SimPlant._tables[k]``)."""
+        self.lut[:] = -1
+        for cob, (kind, d) in table.items():
+            if (kind == 3 and isinstance(d, BankDrive) and d._bank_rx and cob == d._rpdo_cob
+                    and 0 <= cob < 0x800):
+                self.lut[cob] = d._i
+
+    def drain(self, bank: "DriveBank", all_other: bool) -> int:
+        """One :func:`drain_rpdos` call: DRAIN_DONE or DRAIN_OTHER (:meth:`other` is the frame).
+
+        :raises BusError: the socket failed."""
+        while True:
+            r = K.drain_rpdos(self._fd, self._hdr32, self._address, self.rows, self.state, self.lut,
+                              all_other, bank.ist, bank.rx)
+            if r == K.DRAIN_INTERRUPTED:
+                continue
+            if r == K.DRAIN_FAILED:
+                import os
+
+                e = int(self.state[K.R_ERRNO])
+                raise BusError(self.name, f"receive failed: [Errno {e}] {os.strerror(e)}")
+            return r
+
+    def handled(self) -> int:
+        """Frames stored by the kernel since the last call."""
+        n = int(self.state[K.R_HANDLED])
+        self.state[K.R_HANDLED] = 0
+        return n
+
+    def other(self) -> tuple[int, bytes]:
+        """The frame of the last DRAIN_OTHER as ``(can_id, data)`` (as ``SimPlant._drain`` reads it)."""
+        k = int(self.state[K.R_ROW])
+        row = self.rows[k]
+        cid = int(row[0]) | int(row[1]) << 8 | int(row[2]) << 16 | int(row[3]) << 24
+        n = int(row[4]) if self._hdr32[k * K.MMSGHDR_WORDS + K.MSG_LEN_WORD] >= K.CAN_MTU else 0
+        return cid, row[K.DATA_OFFSET:K.DATA_OFFSET + n].tobytes()
+
+
 _warm = False
+
+
+class _WarmBank:
+    ist = np.zeros((1, K.N_INT), dtype=np.int64)
+    rx = np.zeros((1, 2 * K.RX_LATCHED), dtype=np.uint8)
 
 
 def warm_up() -> None:
@@ -370,4 +441,14 @@ def warm_up() -> None:
                   np.zeros(1, dtype=bool), rows, iov, np.zeros(2, dtype=np.int64), -1, 0,
                   np.zeros(batchio.ST_SIZE, dtype=np.int64))
     K.forces(ist, fst, np.ones(1), np.zeros(1), np.zeros(1, dtype=bool))
+    import socket
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        rcv = RawReceiver("warm-up", a)
+        b.send(bytes(K.CAN_MTU))
+        while rcv.drain(_WarmBank, False) == K.DRAIN_OTHER:
+            pass
+    finally:
+        a.close()
+        b.close()
     _warm = True

@@ -43,7 +43,8 @@ from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
-from sim_plant.drivebank import BankDrive, DriveBank
+from sim_plant.drive_kernels import DRAIN_OTHER
+from sim_plant.drivebank import BankDrive, DriveBank, RawReceiver
 from sim_plant.drives import SimDrive
 from sim_plant.dynamics import PlantDiverged, diverged
 from sim_plant.faults import FaultInjector, make_fault
@@ -113,6 +114,10 @@ class SimPlant:
             self._port_drives[k].append(drive)
             self._port_index[k].append(len(self.drives) - 1)
             self._fixed[k][0x600 + d.node_id] = (1, drive)
+        #: per raw port, the bank's receive side (None: frames read one by one)
+        self._receivers: list[RawReceiver | None] = [
+            None if self.bank is None or r is None else RawReceiver(p.name, r.rx_socket)
+            for r, p in zip(self._raw, self.ports)]
         for k in range(len(self.ports)):
             self._fixed[k][0x700 + net.master_node_id] = (2, None)
             self._route_rpdos(k)
@@ -169,6 +174,8 @@ class SimPlant:
             for cob in d.rpdo_cobs():
                 table.setdefault(cob, (3, d))
         self._tables[k] = table
+        if self.bank is not None:
+            self.bank.routes_changed = True
 
     # ------------------------------------------------------------------ clock
     @property
@@ -336,6 +343,22 @@ class SimPlant:
         react = self._react
         for k in range(len(self.ports)):
             raw = self._raw[k]
+            rcv = self._receivers[k] if self._receivers else None
+            if rcv is not None:                  # the bank's: recvmmsg, RPDOs stored in the kernel
+                bank = self.bank
+                while True:
+                    if bank.routes_changed:
+                        bank.routes_changed = False
+                        for j, r in enumerate(self._receivers):
+                            if r is not None:
+                                r.route(self._tables[j], self._port_drives[j])
+                    more = rcv.drain(bank, self._bus_off[k])
+                    self.frames += rcv.handled()
+                    if more != DRAIN_OTHER:
+                        break
+                    cid, data = rcv.other()
+                    react(k, cid, data, now)
+                continue
             if raw is not None:                  # the raw socket read directly (the lockstep pair)
                 recv_into, buf = raw._recv_into, raw.rx_buf
                 while True:
