@@ -12,8 +12,10 @@
    (the lockstep plant cost), the dynamics inside it, the SYNC's drive work (``SimPlant._on_sync``:
    sample, six ``SimDrive.on_sync``, the TPDOs sent) and the rest (frame reception and dispatch);
    then the six drives' ``on_sync`` alone with a no-op send (the drive logic without the bus).
+   The drives are the compiled drive bank (``sim_plant.drivebank``; its kernel alone, into the
+   bank's own rows, is the "no bus" figure) unless ``--python-drives`` (``SimDrive``).
 
-    bench/plant_cost.py [--cycles N] [--config FILE] [--python-dynamics] [--json FILE]
+    bench/plant_cost.py [--cycles N] [--config FILE] [--python-dynamics] [--python-drives] [--json FILE]
 
 A benchmark: prints median and p99 in us, never fails on a time.
 """
@@ -68,7 +70,7 @@ def dynamics_step(cfg, model, n: int, mode: str) -> dict:
     return {"step": stats(ts), "sample": stats(tm)}
 
 
-def lockstep_plant(cfg, model, cycles: int, compiled: bool) -> dict:
+def lockstep_plant(cfg, model, cycles: int, compiled: bool, compiled_drives: bool = True) -> dict:
     import logging
 
     from arrowd.canopen_hw import _lockstep_buses
@@ -81,7 +83,8 @@ def lockstep_plant(cfg, model, cycles: int, compiled: bool) -> dict:
     net = network_settings(cfg)
     mbuses, pbuses = _lockstep_buses(net)
     try:
-        plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled=compiled)
+        plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled=compiled,
+                                  compiled_drives=compiled_drives)
     except TypeError:                       # a tree before the compiled kernels
         plant = plant_from_config(cfg, lockstep=True, buses=pbuses)
     master = Master(net, buses=mbuses, pump=plant.process_pending, clock=lambda: plant.t)
@@ -128,14 +131,26 @@ def lockstep_plant(cfg, model, cycles: int, compiled: bool) -> dict:
         states = master.states()
         if any(s is not State.OPERATION_ENABLED for s in states):
             raise SystemExit(f"drives not enabled: {states}")
-        # the six drives' SYNC logic alone: on_sync with a no-op send (no bus)
+        # the six drives' SYNC logic alone: on_sync with a no-op send (no bus); with the bank its
+        # kernel into the bank's own rows (frames packed, none sent)
         sends = [d._send for d in plant.drives]
         measured = dyn.measured_positions().tolist()
         no_bus = []
+        bank = getattr(plant, "bank", None)
+        if bank is not None:
+            from sim_plant import drive_kernels as K
+            m_arr, sw = np.asarray(measured), np.zeros(n, dtype=bool)
+            idx = np.arange(n, dtype=np.int64)
+            for _ in range(cycles):
+                t0 = perf()
+                bank._cnt[0] = 0
+                K.sync_drives(idx, bank.ist, bank.fst, bank.par, bank.rx, bank.tpdo, dyn.dt, 0.5, m_arr,
+                              sw, bank._rows, bank._iov, bank._cnt, -1, 0, bank._st)
+                no_bus.append(perf() - t0)
         try:
             for d in plant.drives:
                 d._send = lambda msg: None
-            for _ in range(cycles):
+            for _ in range(cycles if bank is None else 0):
                 t0 = perf()
                 for i, d in enumerate(plant.drives):
                     d.on_sync(plant.t, dyn.dt, measured[i], False)
@@ -151,6 +166,7 @@ def lockstep_plant(cfg, model, cycles: int, compiled: bool) -> dict:
     out["drives_per_cycle"] = stats(np.asarray(rows["total"]) - np.asarray(rows["dynamics"]))
     out["max_q_error_m"] = float(np.max(np.abs(dyn.q - q0)))
     out["compiled"] = bool(getattr(dyn, "compiled", False))
+    out["compiled_drives"] = bank is not None
     return out
 
 
@@ -160,6 +176,8 @@ def main(argv=None) -> int:
     p.add_argument("--cycles", type=int, default=5000)
     p.add_argument("--python-dynamics", action="store_true",
                    help="the lockstep part with the Python dynamics (default: compiled)")
+    p.add_argument("--python-drives", action="store_true",
+                   help="the lockstep part with SimDrive, not the compiled drive bank")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
 
@@ -185,14 +203,19 @@ def main(argv=None) -> int:
         print(f"{'  SYNC sample (encoders, switches), ' + mode:<44}"
               f"{r['sample']['median_us']:>9.2f}{r['sample']['p99_us']:>9.2f}")
     compiled = not args.python_dynamics
-    r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, compiled)
-    print(f"lockstep plant per cycle ({'compiled' if r['compiled'] else 'Python'} dynamics), "
+    try:
+        r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, compiled, not args.python_drives)
+    except TypeError:                       # a tree before the compiled drive bank
+        r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, compiled)
+    drives = "compiled drive bank" if r.get("compiled_drives") else "SimDrive"
+    print(f"lockstep plant per cycle ({'compiled' if r['compiled'] else 'Python'} dynamics, {drives}), "
           f"{args.cycles} cycles enabled and held:")
     for k, label in (("total", "process_pending (lockstep plant cost)"), ("dynamics", "  dynamics step"),
                      ("drives_per_cycle", "  drives (all but the dynamics)"),
-                     ("sync_drives", "    SYNC: sample + 6 on_sync + TPDOs"),
+                     ("sync_drives", "    SYNC: sample + 6 drives + TPDOs"),
                      ("dispatch", "    frame reception and dispatch"),
-                     ("six_on_sync_no_bus", "six SimDrive.on_sync, no bus (no-op send)")):
+                     ("six_on_sync_no_bus", "six drives' SYNC, no bus (" + ("kernel" if r.get("compiled_drives")
+                                                                         else "no-op send") + ")")):
         print(f"{label:<44}{r[k]['median_us']:>9.2f}{r[k]['p99_us']:>9.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

@@ -25,7 +25,7 @@ import can
 import numpy as np
 
 from drivers import batchio
-from drivers.canframe import CANFD_BRS, CANFD_FDF
+from drivers.canframe import CANFD_BRS, CANFD_FDF, HEADER
 from drivers.cia402 import State
 from drivers.errors import BusError
 from sim_plant import drive_kernels as K
@@ -376,6 +376,7 @@ class RawReceiver:
         self._hdr32 = self._hdr.view(np.uint32)
         self._address = self._hdr.ctypes.data
         self.state = np.zeros(5, dtype=np.int64)
+        self._mv = memoryview(self.rows.reshape(-1))
         #: can_id -> drive whose pending RPDO the frame is (-1: Python's)
         self.lut = np.full(0x800, -1, dtype=np.int64)
 
@@ -405,17 +406,20 @@ class RawReceiver:
 
     def handled(self) -> int:
         """Frames stored by the kernel since the last call."""
-        n = int(self.state[K.R_HANDLED])
-        self.state[K.R_HANDLED] = 0
+        st = self.state
+        n = st.item(K.R_HANDLED)
+        if n:
+            st[K.R_HANDLED] = 0
         return n
 
     def other(self) -> tuple[int, bytes]:
         """The frame of the last DRAIN_OTHER as ``(can_id, data)`` (as ``SimPlant._drain`` reads it)."""
-        k = int(self.state[K.R_ROW])
-        row = self.rows[k]
-        cid = int(row[0]) | int(row[1]) << 8 | int(row[2]) << 16 | int(row[3]) << 24
-        n = int(row[4]) if self._hdr32[k * K.MMSGHDR_WORDS + K.MSG_LEN_WORD] >= K.CAN_MTU else 0
-        return cid, row[K.DATA_OFFSET:K.DATA_OFFSET + n].tobytes()
+        k = self.state.item(K.R_ROW)
+        at = k * K.CANFD_MTU
+        cid, n = HEADER.unpack_from(self._mv, at)
+        if self._hdr32.item(k * K.MMSGHDR_WORDS + K.MSG_LEN_WORD) < K.CAN_MTU:
+            n = 0
+        return cid, bytes(self._mv[at + K.DATA_OFFSET:at + K.DATA_OFFSET + n])
 
 
 _warm = False
