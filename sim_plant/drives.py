@@ -15,6 +15,10 @@ then 0x6007: none, fault, disable voltage or quick stop).  Injected faults (``si
 :meth:`SimDrive.inject_emcy`, ``heartbeat_silent``, :meth:`SimDrive.drop_tpdos`,
 :meth:`SimDrive.freeze_position`, :meth:`SimDrive.jump_position`, ``sdo_silent``, :meth:`SimDrive.mute`
 (its bus off), ``switch_dead``; :meth:`SimDrive.clear_faults` undoes them.
+
+This class is the tested reference of the compiled drive bank (:mod:`sim_plant.drivebank`), which
+does the per-SYNC work of every drive in one numba call per bus on the state of
+:class:`sim_plant.drivebank.BankDrive` (this class, its cyclic attributes in the bank's arrays).
 """
 
 from __future__ import annotations
