@@ -22,6 +22,12 @@ with a raw socket (``udp_can``, SocketCAN) both use the socket directly with Soc
 layout (``drivers.cyclic.RawFramePort``), as the master's cycle does; other buses go through
 python-can.
 
+``compiled=True`` (what :func:`plant_from_config` builds by default) makes the drives
+:class:`sim_plant.drivebank.BankDrive` and answers each SYNC of a bus with one call of the compiled
+drive bank (:mod:`sim_plant.drivebank`); on a raw bus :meth:`SimPlant._drain` then reads with one
+``recvmmsg`` kernel that stores the bank's RPDOs and hands every other frame to ``_react``.
+``compiled=False`` keeps :class:`SimDrive`, the reference.
+
 The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_positions()`` and
 ``home_switches()`` (:class:`sim_plant.dynamics.RobotPlant`; its ``sample()`` is used when present).
 """
