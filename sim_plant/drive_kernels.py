@@ -17,8 +17,9 @@ Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arra
 - ``par`` int64 (n, N_PAR): the parameters read on every SYNC (0x605A, 0x607D:1/2, 0x6065,
   0x6098, 0x607C);
 - ``rx`` uint8 (n, 128): the pending RPDO's data (0..63) and the latched one's (64..127);
-- ``tpdo`` int64 (n, 4, T_COLS): per TPDO its kind (``T_SW_POS``, ``T_INPUTS``, 0 none), transmission
-  type, COB-ID, data length, CAN FD flags and whether it is CAN FD.
+- ``tpdo`` int64 (n, 4, T_COLS): per TPDO whether it is used, transmission type, COB-ID, data
+  length, CAN FD flags, whether it is CAN FD, the number of objects and per object its code
+  (``O_*``), byte offset and size.
 """
 
 from __future__ import annotations
@@ -43,9 +44,17 @@ F_SAT, F_CPM, F_RATED = range(3)
 N_FLOAT = 3
 P_QSO, P_LIM_LO, P_LIM_HI, P_FOLLOW, P_METHOD, P_HOME_OFFSET = range(6)
 N_PAR = 6
-T_KIND, T_EVERY, T_COB, T_LEN, T_FLAGS, T_FD = range(6)
-T_COLS = 6
-T_NONE, T_SW_POS, T_INPUTS = 0, 1, 2
+T_USED, T_EVERY, T_COB, T_LEN, T_FLAGS, T_FD, T_NOBJ, T_OBJ = range(8)
+#: objects of one TPDO at most (each: code, byte offset, size in bytes)
+MAX_OBJ = 8
+T_COLS = T_OBJ + 3 * MAX_OBJ
+#: TPDO object codes (SimDrive._live): statusword, position, velocity, torque actual, digital
+#: inputs, mode display, error register, error code, controlword
+(O_STATUSWORD, O_POSITION, O_VELOCITY, O_TORQUE, O_INPUTS, O_MODE, O_ERROR_REGISTER, O_ERROR_CODE,
+ O_CONTROLWORD) = range(1, 10)
+TPDO_OBJECT = {0x6041: O_STATUSWORD, 0x6064: O_POSITION, 0x606C: O_VELOCITY, 0x6077: O_TORQUE,
+               0x60FD: O_INPUTS, 0x6061: O_MODE, 0x1001: O_ERROR_REGISTER, 0x603F: O_ERROR_CODE,
+               0x6040: O_CONTROLWORD}
 MAX_TPDO = 4
 RX_LATCHED = 64
 
@@ -269,8 +278,7 @@ def sync_drives(drives, ist, fst, par, rx, tpdo, dt, overcurrent_s, measured, sw
         count = ist[i, C_SYNC] + 1
         ist[i, C_SYNC] = count
         for j in range(tpdo.shape[1]):
-            kind = tpdo[i, j, T_KIND]
-            if kind == T_NONE:
+            if tpdo[i, j, T_USED] == 0:
                 continue
             every = tpdo[i, j, T_EVERY]
             if every != 1 and count % every:
@@ -282,20 +290,36 @@ def sync_drives(drives, ist, fst, par, rx, tpdo, dt, overcurrent_s, measured, sw
             n = tpdo[i, j, T_LEN]
             is_fd = tpdo[i, j, T_FD] != 0
             _header(r, tpdo[i, j, T_COB], n, tpdo[i, j, T_FLAGS], is_fd, iov, k)
-            if kind == T_SW_POS:
-                s = ist[i, C_STATE]
-                sw = SW_BY_CODE[s] | 0x0200
-                if ist[i, C_MODE] == 6 and s == S_OE:
-                    if ist[i, C_HOMING] == 1:
-                        sw |= 0x1400
-                    elif ist[i, C_HOMING] == -1:
-                        sw |= 0x2000
-                _put(r, DATA_OFFSET, sw, 2)
-                _put(r, DATA_OFFSET + 2, ist[i, C_RAW] + ist[i, C_SHIFT], 4)
-                used = 6
-            else:
-                _put(r, DATA_OFFSET, ist[i, C_INPUTS], 4)
-                used = 4
+            used = 0
+            for o in range(tpdo[i, j, T_NOBJ]):
+                code = tpdo[i, j, T_OBJ + 3 * o]
+                size = tpdo[i, j, T_OBJ + 3 * o + 2]
+                if code == O_STATUSWORD:
+                    s = ist[i, C_STATE]
+                    v = SW_BY_CODE[s] | 0x0200
+                    if ist[i, C_MODE] == 6 and s == S_OE:
+                        if ist[i, C_HOMING] == 1:
+                            v |= 0x1400
+                        elif ist[i, C_HOMING] == -1:
+                            v |= 0x2000
+                elif code == O_POSITION:
+                    v = ist[i, C_RAW] + ist[i, C_SHIFT]
+                elif code == O_VELOCITY:
+                    v = ist[i, C_VEL]
+                elif code == O_TORQUE:
+                    v = ist[i, C_APPLIED]
+                elif code == O_INPUTS:
+                    v = ist[i, C_INPUTS]
+                elif code == O_MODE:
+                    v = ist[i, C_MODE]
+                elif code == O_ERROR_REGISTER:
+                    v = ist[i, C_ERRR]
+                elif code == O_ERROR_CODE:
+                    v = ist[i, C_ERRC]
+                else:
+                    v = ist[i, C_CW]
+                _put(r, DATA_OFFSET + tpdo[i, j, T_OBJ + 3 * o + 1], v, size)
+                used += size
             for b in range(DATA_OFFSET + used, DATA_OFFSET + n):
                 r[b] = 0
     return 0

@@ -11,8 +11,8 @@ force and brake of every drive for the dynamics step.
 arrays (descriptors), so everything else of the drive stays the Python of ``SimDrive``: SDO (its
 reads of 0x6041, 0x6064, ... see the arrays), NMT, heartbeat, EMCY injection, the faults of
 ``sim_plant.faults``.  A drive the kernel does not model at the moment (``tpdo_drop`` or
-``position_freeze`` active, muted, its ``send`` replaced, more than one RPDO, a TPDO mapping other
-than statusword + position or digital inputs, a parameter it cannot read) makes its bus's SYNC run
+``position_freeze`` active, muted, its ``send`` replaced, more than one RPDO, a TPDO object other
+than those of ``SimDrive._live``, a parameter it cannot read) makes its bus's SYNC run
 ``SimDrive.on_sync`` for each drive instead, on the same arrays: the frames and the state are the
 same either way (tests/test_drive_bank.py holds the two to identical frames).
 """
@@ -29,7 +29,7 @@ from drivers.canframe import CANFD_BRS, CANFD_FDF, HEADER
 from drivers.cia402 import State
 from drivers.errors import BusError
 from sim_plant import drive_kernels as K
-from sim_plant.drives import _INPUTS, _SW_POS, NMT_OPERATIONAL, SimDrive
+from sim_plant.drives import NMT_OPERATIONAL, SimDrive
 
 _STATES = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON,
            State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE,
@@ -201,13 +201,20 @@ class BankDrive(SimDrive):
         tp = self._bank.tpdo[self._i]
         tp[:] = 0
         self._bank_tx = len(self._tpdo) <= K.MAX_TPDO
-        for j, (every, _pack, buf, objs, msg) in enumerate(self._tpdo[:K.MAX_TPDO]):
-            kind = K.T_SW_POS if objs == _SW_POS else (K.T_INPUTS if objs == _INPUTS else 0)
-            if not kind:
-                self._bank_tx = False
-            tp[j] = (kind, every, msg.arbitration_id, len(buf),
-                     (CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0)) if msg.is_fd else 0,
-                     1 if msg.is_fd else 0)
+        for j, (every, pack_into, buf, objs, msg) in enumerate(self._tpdo[:K.MAX_TPDO]):
+            fmt = pack_into.__self__.format.lstrip("<")
+            codes = [K.TPDO_OBJECT.get(index, 0) for index in objs]
+            if len(objs) > K.MAX_OBJ or len(fmt) != len(objs) or not all(codes):
+                self._bank_tx = False          # SimDrive packs it (or fails as it always did)
+                continue
+            tp[j, :K.T_OBJ] = (1, every, msg.arbitration_id, len(buf),
+                               (CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0)) if msg.is_fd else 0,
+                               1 if msg.is_fd else 0, len(objs))
+            at = 0
+            for o, (code, f) in enumerate(zip(codes, fmt)):
+                size = struct.calcsize("<" + f)
+                tp[j, K.T_OBJ + 3 * o:K.T_OBJ + 3 * o + 3] = (code, at, size)
+                at += size
         self._bank.check(self)
 
     # ---------------------------------------------------------------- RPDOs in the bank's rows

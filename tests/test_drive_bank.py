@@ -5,6 +5,7 @@ trajectory, disable and enable, an emergency stop (quick stop), a drive fault an
 TPDOs dropped (the SYNCs the bank hands to SimDrive)."""
 
 import functools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from arrowd.loop.cycle import Cycle
 from arrowd.model import load_model
 from arrowd.trajectory import plan_moves, reference_trajectory
 from cyclehelp import OPEN, run_until, sim_config
+from drivers import PdoSettings
 from drivers.cia402 import State
 
 PLANT_FROM_CONFIG = simplant.plant_from_config
@@ -161,17 +163,32 @@ def test_an_sdo_read_gives_the_live_statusword_and_position(runs):
 
 
 # ---------------------------------------------------------------------- frame by frame, python-can
-def _p402_frames(monkeypatch, compiled: bool):
+#: TPDO mappings of the frame-by-frame runs: the project's, the real-time cell's one CAN FD frame
+#: per drive (config/sim-rt.yaml), and the torque actual value in a third TPDO every third SYNC
+#: (not the velocity: a homing's jump of 0x6064 overflows SimDrive's own INTEGER32 0x606C)
+MAPPINGS = {
+    "project": (False, None),
+    "one_fd_frame": (True, (PdoSettings(1, (0x6041, 0x6064, 0x60FD)),)),
+    "torque_every_3": (False, (PdoSettings(1, (0x6041, 0x6064)), PdoSettings(2, (0x60FD,)),
+                               PdoSettings(3, (0x6077,), every=3))),
+}
+
+
+def _p402_frames(monkeypatch, compiled: bool, mapping: str):
     """The master's state walks and cyclic frames against the drives on a python-can ``virtual``
     bus (the bank's python-can path), with every 402 path the cycle above does not take: homing
     in mode 6 (method 37), the software position limit, a following error in mode 6, over-current,
     quick stop options 2 and 0 (to SWITCH ON DISABLED), a parameter written by SDO, TPDOs dropped at a
     rate and a frozen encoder."""
     from sim_plant.drives import SimDrive
-    from test_can_support import Rig
+    from test_can_support import Rig, network
 
     monkeypatch.setattr(SimDrive, "OVERCURRENT_TIME_S", 0.01)
-    rig = Rig(start=False, compiled=compiled)
+    fd, tpdos = MAPPINGS[mapping]
+    net = network(tpdos=tpdos)
+    if fd:
+        net = replace(net, buses=tuple(replace(b, fd=True) for b in net.buses))
+    rig = Rig(net=net, start=False, compiled=compiled)
     m, plant, dyn = rig.master, rig.plant, rig.dyn
     frames, q = [], []
     n = m.n
@@ -237,10 +254,12 @@ def _p402_frames(monkeypatch, compiled: bool):
     return frames, np.array(q), bank, drives
 
 
-def test_the_bank_on_a_python_can_bus_sends_the_frames_of_simdrive(monkeypatch):
-    ref_frames, ref_q, none, ref_drives = _p402_frames(monkeypatch, False)
-    frames, q, (done, handed), drives = _p402_frames(monkeypatch, True)
+@pytest.mark.parametrize("mapping", list(MAPPINGS))
+def test_the_bank_on_a_python_can_bus_sends_the_frames_of_simdrive(monkeypatch, mapping):
+    ref_frames, ref_q, none, ref_drives = _p402_frames(monkeypatch, False, mapping)
+    frames, q, (done, handed), drives = _p402_frames(monkeypatch, True, mapping)
     assert none is None and done > 300 and handed >= 100
+    assert any(fd for _, _, fd in ref_frames) is MAPPINGS[mapping][0]
     emcy = sorted({(cid, data[:2]) for cid, data, _ in ref_frames if 0x81 <= cid <= 0x86})
     codes = {int.from_bytes(c, "little") for _, c in emcy}
     assert {0x2310, 0x8612, 0x8611, 0x0000} <= codes, [hex(c) for c in codes]
