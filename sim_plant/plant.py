@@ -22,6 +22,12 @@ with a raw socket (``udp_can``, SocketCAN) both use the socket directly with Soc
 layout (``drivers.cyclic.RawFramePort``), as the master's cycle does; other buses go through
 python-can.
 
+``compiled=True`` (what :func:`plant_from_config` builds by default) makes the drives
+:class:`sim_plant.drivebank.BankDrive` and answers each SYNC of a bus with one call of the compiled
+drive bank (:mod:`sim_plant.drivebank`); on a raw bus :meth:`SimPlant._drain` then reads with one
+``recvmmsg`` kernel that stores the bank's RPDOs and hands every other frame to ``_react``.
+``compiled=False`` keeps :class:`SimDrive`, the reference.
+
 The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_positions()`` and
 ``home_switches()`` (:class:`sim_plant.dynamics.RobotPlant`; its ``sample()`` is used when present).
 """
@@ -43,6 +49,8 @@ from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
+from sim_plant.drive_kernels import DRAIN_OTHER
+from sim_plant.drivebank import BankDrive, DriveBank, RawReceiver
 from sim_plant.drives import SimDrive
 from sim_plant.dynamics import PlantDiverged, diverged
 from sim_plant.faults import FaultInjector, make_fault
@@ -58,10 +66,13 @@ class SimPlant:
     :param buses: already-open python-can buses by bus name (in-process tests); the rest are opened.
     :param lockstep: step once per SYNC (True) or on the wall clock (False).
     :param record: a bus recording path per bus name (python-can's loggers, by suffix).
+    :param compiled: the drives' per-SYNC work in the compiled drive bank
+        (:mod:`sim_plant.drivebank`; False: :class:`SimDrive`, the reference), compiled here.
     """
 
     def __init__(self, dynamics: Any, net: NetworkSettings, *, buses: dict[str, can.BusABC] | None = None,
-                 lockstep: bool = True, eds: str | None = None, record: dict[str, str] | None = None):
+                 lockstep: bool = True, eds: str | None = None, record: dict[str, str] | None = None,
+                 compiled: bool = False):
         self.dynamics = dynamics
         self.net = net
         self.lockstep = lockstep
@@ -89,14 +100,30 @@ class SimPlant:
         #: per port, COB-ID -> (kind, drive): 1 SDO request, 2 master heartbeat, 3 RPDO
         self._tables: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
         self._fixed: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
+        #: the compiled drive bank (None: every drive is a SimDrive)
+        self.bank: DriveBank | None = None
+        if compiled:
+            ports_of: list[list[int]] = [[] for _ in self.ports]
+            for j, d in enumerate(net.drives):
+                ports_of[index[d.bus]].append(j)
+            self.bank = DriveBank(self.n, ports_of)
         for d in net.drives:
             k = index[d.bus]
-            drive = SimDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd)
+            if self.bank is None:
+                drive = SimDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd)
+            else:
+                drive = BankDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd,
+                                  bank=self.bank, index=len(self.drives))
+                self.bank.attach(drive)
             drive.on_pdo_change = lambda k=k: self._route_rpdos(k)
             self.drives.append(drive)
             self._port_drives[k].append(drive)
             self._port_index[k].append(len(self.drives) - 1)
             self._fixed[k][0x600 + d.node_id] = (1, drive)
+        #: per raw port, the bank's receive side (None: frames read one by one)
+        self._receivers: list[RawReceiver | None] = [
+            None if self.bank is None or r is None else RawReceiver(p.name, r.rx_socket)
+            for r, p in zip(self._raw, self.ports)]
         for k in range(len(self.ports)):
             self._fixed[k][0x700 + net.master_node_id] = (2, None)
             self._route_rpdos(k)
@@ -153,6 +180,8 @@ class SimPlant:
             for cob in d.rpdo_cobs():
                 table.setdefault(cob, (3, d))
         self._tables[k] = table
+        if self.bank is not None:
+            self.bank.routes_changed = True
 
     # ------------------------------------------------------------------ clock
     @property
@@ -235,8 +264,9 @@ class SimPlant:
         if cid == 0x080:
             if not self.lockstep and k == 0:
                 self._advance(now)
-            for d in self._port_drives[k]:
-                d.latch()
+            if self.bank is None:               # the bank latches in _on_sync
+                for d in self._port_drives[k]:
+                    d.latch()
             self._on_sync(k, now)
             return
         if cid == 0x000:
@@ -262,6 +292,21 @@ class SimPlant:
             self.faults.apply_due(self.syncs)
             self._next_fault = self.faults.next_sync
         dyn = self.dynamics
+        bank = self.bank
+        if bank is not None:
+            if bank.can_sync(k):
+                measured, switches, ok = bank.sample(dyn)
+                if not ok:
+                    raise diverged(dyn)
+                bank.sync(k, dyn.dt, measured, switches, self._batches[k], self.ports[k].send)
+                bank.compiled_syncs += 1
+                if k == 0:
+                    self.syncs += 1
+                    self._steps_due += 1
+                return
+            bank.python_syncs += 1
+            for d in self._port_drives[k]:          # a drive the kernel does not do: SimDrive's
+                d.latch()
         sample = getattr(dyn, "sample", None)
         if sample is not None:
             measured, switches, ok = sample()
@@ -279,9 +324,12 @@ class SimPlant:
 
     def _step(self, n: int = 1) -> None:
         """n plant steps with the drives' present forces and brakes."""
-        drives = self.drives
-        self._force[:] = [d.force_n for d in drives]
-        self._brakes[:] = [d.braked for d in drives]
+        if self.bank is not None:
+            self.bank.forces(self._force, self._brakes)
+        else:
+            drives = self.drives
+            self._force[:] = [d.force_n for d in drives]
+            self._brakes[:] = [d.braked for d in drives]
         if self._any_jam:
             self._brakes |= self._jammed
         step = self.dynamics.step
@@ -301,6 +349,22 @@ class SimPlant:
         react = self._react
         for k in range(len(self.ports)):
             raw = self._raw[k]
+            rcv = self._receivers[k] if self._receivers else None
+            if rcv is not None:                  # the bank's: recvmmsg, RPDOs stored in the kernel
+                bank = self.bank
+                while True:
+                    if bank.routes_changed:
+                        bank.routes_changed = False
+                        for j, r in enumerate(self._receivers):
+                            if r is not None:
+                                r.route(self._tables[j], self._port_drives[j])
+                    more = rcv.drain(bank, self._bus_off[k])
+                    self.frames += rcv.handled()
+                    if more != DRAIN_OTHER:
+                        break
+                    cid, data = rcv.other()
+                    react(k, cid, data, now)
+                continue
             if raw is not None:                  # the raw socket read directly (the lockstep pair)
                 recv_into, buf = raw._recv_into, raw.rx_buf
                 while True:
@@ -459,23 +523,28 @@ class _RawBatch:
         """:raises BusError: the socket refused a frame (naming the bus and the errno)."""
         count, self.count = self.count, 0
         if self._send_all(self._sock.fileno(), self._hdr_address, 0, count, self._st) < 0:
-            import os
+            self.failed(count, int(self._st[ST_ERRNO_INDEX]))
 
-            from drivers.errors import BusError
+    def failed(self, count: int, e: int) -> None:
+        """:raises BusError: the sendmmsg of ``count`` frames failed with errno ``e``."""
+        import os
 
-            e = int(self._st[ST_ERRNO_INDEX])
-            raise BusError(self.name, f"sendmmsg of {count} frames failed: [Errno {e}] {os.strerror(e)}")
+        from drivers.errors import BusError
+
+        raise BusError(self.name, f"sendmmsg of {count} frames failed: [Errno {e}] {os.strerror(e)}")
 
 
 def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | None = None,
                       interface: str | None = None, seed: int | None = None,
                       record: str | None = None, buses: dict[str, can.BusABC] | None = None,
-                      compiled: bool = True) -> SimPlant:
+                      compiled: bool = True, compiled_drives: bool | None = None) -> SimPlant:
     """A :class:`SimPlant` for an arrowd configuration (``arrowd.config.load_config``): the
     ``buses``/``drives`` sections, ``loop.rate_hz`` and the ``plant`` section for the dynamics.
 
     ``channels``/``interface`` override the configured buses' (one channel per bus, in order);
-    ``record`` records the first bus; ``compiled`` steps the dynamics with the numba kernels.
+    ``record`` records the first bus; ``compiled`` steps the dynamics with the numba kernels and
+    the drives with the compiled drive bank (:mod:`sim_plant.drivebank`); ``compiled_drives``
+    chooses the drives alone (None: as ``compiled``).
     """
     from dataclasses import replace
 
@@ -495,4 +564,5 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
     model = model_from_robot_config(cfg.robot)
     dyn = RobotPlant(model, cfg.plant, dt=1.0 / net.cycle_rate_hz, seed=seed, compiled=compiled)
     rec = {net.buses[0].name: record} if record else None
-    return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses)
+    return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses,
+                    compiled=compiled if compiled_drives is None else compiled_drives)
