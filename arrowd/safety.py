@@ -79,6 +79,8 @@ class SafetyMonitor:
             self._no_R = np.eye(n)
         self.sat_cycles = self._counters()      #: cycles in a row each drive has been saturated
         self.missing_cycles = self._counters()  #: cycles in a row without each drive's TPDO
+        #: cycles in a row with a redundancy residual over the window (one counter)
+        self.residual_cycles = np.zeros(1, dtype=np.int64)
         self._overrun_ring = [False] * cfg.overrun_window_cycles
         self._overrun_sum = 0
         self._k = 0
@@ -88,6 +90,7 @@ class SafetyMonitor:
         return np.zeros(self.n, dtype=np.int64) if self.compiled else [0] * self.n
 
     def reset(self) -> None:
+        self.residual_cycles.fill(0)
         if self.compiled:               # in place: the steady path holds their addresses
             self.sat_cycles.fill(0)
             self.missing_cycles.fill(0)
@@ -149,18 +152,28 @@ class SafetyMonitor:
                 if not lo <= qs[i] <= hi:
                     return self._joint_limit(i, qs[i])
         sat = self.sat_cycles
+        rc = self.residual_cycles
         if not motion:
             for i in range(self.n):
                 sat[i] = 0
+            rc[0] = 0
             return None
+        suspect = False             # a reading no pose explains: no following error on it
         if R is not None and self.check_limits:
             i = self._inconsistent_encoder(q, q_d, R)
-            if i >= 0:
-                return self._encoder_inconsistent(i, q, q_d, R)
+            if i < 0:
+                rc[0] = 0
+            else:
+                rc[0] += 1
+                if rc[0] >= self.cfg.encoder_residual_cycles:
+                    return self._encoder_inconsistent(i, q, q_d, R)
+                suspect = True
+        else:
+            rc[0] = 0
         base = self.cfg.following_error_m
         per_speed = self.cfg.following_error_per_speed_s
         worst, worst_i = 0.0, -1
-        for i, v in enumerate(qdot_d.tolist()):
+        for i, v in enumerate([] if suspect else qdot_d.tolist()):
             excess = abs(qds[i] - qs[i]) - (base + per_speed * abs(v))
             if excess > worst:
                 worst, worst_i = excess, i
@@ -199,7 +212,8 @@ class SafetyMonitor:
         consistency = R is not None and self.check_limits
         code, i = k.safety_check(q, q_d, qdot_d, force, saturated, bool(motion), bool(self.check_limits),
                                  lo, hi, base, per_speed, limit, self.sat_cycles,
-                                 R if consistency else self._no_R, consistency, resid)
+                                 R if consistency else self._no_R, consistency, resid,
+                                 self.residual_cycles, self.cfg.encoder_residual_cycles)
         return self.describe(code, i, q, q_d, qdot_d, force, R)
 
     def describe(self, code: int, i: int, q, q_d, qdot_d, force, R=None) -> Fault | None:

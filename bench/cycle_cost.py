@@ -159,21 +159,22 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
         if not cyc.fb.all_fresh:
             waited[0] += 1
 
-    for _ in range(5):
-        step()
-    cyc.submit("home")
-    k = 0
-    while not (cyc.state == "ready" and cyc.homed):
-        step()
-        k += 1
-        if k > 400000:
-            raise SystemExit(f"homing did not finish: state {cyc.state}")
     traj = reference
     n_phase = len(PHASES)
     rows = np.zeros((min_cycles + len(traj) + 10, n_phase + 1))
-    waited[0] = 0
-    overruns0 = cyc.overruns
+    overruns0 = 0
     try:
+        for _ in range(5):
+            step()
+        cyc.submit("home")
+        k = 0
+        while not (cyc.state == "ready" and cyc.homed):
+            step()
+            k += 1
+            if k > 400000:
+                raise Faulted(f"homing did not finish: state {cyc.state}")
+        waited[0] = 0
+        overruns0 = cyc.overruns
         while done[0] < min_cycles:
             cyc.submit("run", trajectory=traj)
             step()

@@ -280,6 +280,10 @@ def test_safety_faults_compiled_equal_numpy(model):
     R = model.projector(np.array([0.05, 0.02, -0.30, 0.1]))
     bad = qd.copy()
     bad[4] += 1e-4                                   # 0.1 mm that no pose explains
+    for _ in range(2):                               # (a fault once it lasts 3 cycles)
+        assert check(bad, qd, z, z, nosat, True, R) is None
+    np.testing.assert_array_equal(mons[1].residual_cycles, mons[0].residual_cycles)
+    assert int(mons[0].residual_cycles[0]) == 2
     fault = check(bad, qd, z, z, nosat, True, R)
     assert fault.drive == 5 and "0.050 mm" in fault.message
     kinds.add(fault.kind)
@@ -294,7 +298,7 @@ def test_encoder_consistency_compiled_equals_numpy(model):
 
     start, moves, rests = reference_trajectory(4)
     tr = plan_moves(model, start, moves, DT, **rests)
-    mons = _monitors(following_error_m=0.05)
+    mons = _monitors(following_error_m=0.05, encoder_residual_cycles=1)      # each case on its own
     rng = np.random.default_rng(11)
     named = right = 0
     for k in rng.integers(0, len(tr), 400):

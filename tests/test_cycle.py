@@ -162,7 +162,7 @@ def test_a_slipped_encoder_at_rest_is_inconsistent_and_quick_stops():
         plant.encoder_offsets_m[2] += 0.004    # carriage 3's encoder slips by 4 mm
     cyc, plant, hw, n = fault_scenario(cause)
     assert cyc.fault.kind == "encoder_inconsistent" and cyc.fault.drive == 3
-    assert n <= 2
+    assert n <= 1 + cyc.cfg.safety.encoder_residual_cycles     # (it must last that many cycles)
     assert cyc.fault.values["encoder_error_m"] == pytest.approx(0.004, abs=2e-6)
     assert cyc.drive_request == "quick_stop"
     q = plant.q.copy()

@@ -129,7 +129,7 @@ CASES = {
     "bus_off": ({}, "feedback_missing", 1, "quick_stop", None),
     "blocked": ({}, "following_error", 3, "controlled_stop", 500),
     "payload": ({"kg": 60.0}, "force_saturation", 6, "controlled_stop", 2500),
-    "encoder_jump": ({"metres": 0.005}, "encoder_inconsistent", 3, "quick_stop", 2),
+    "encoder_jump": ({"metres": 0.005}, "encoder_inconsistent", 3, "quick_stop", None),   # + the cycles it must last
     "position_freeze": ({}, "encoder_inconsistent", 3, "quick_stop", None),   # from the speed: computed
 }
 
@@ -137,12 +137,15 @@ CASES = {
 def _detection_bound(rig, kind: str, bound, at_fault):
     if bound is not None:
         return bound
+    lasting = rig.cfg.safety.encoder_residual_cycles - 1     # over the window this many more cycles
+    if kind == "encoder_jump":
+        return 2 + lasting
     if kind == "position_freeze":
         # the frozen reading falls behind by |qdot_d| dt a cycle; the normalized residual sees
         # sqrt((I - R)_jj) of it (arrowd.safety) and fires past safety.encoder_residual_m
         v, R = at_fault
         rate = math.sqrt(1.0 - R[2, 2]) * abs(v[2]) * rig.dt
-        return int(math.ceil(rig.cfg.safety.encoder_residual_m / rate)) + 1
+        return int(math.ceil(rig.cfg.safety.encoder_residual_m / rate)) + 1 + lasting
     if kind == "heartbeat_stop":                 # the master's timeout plus one heartbeat period
         from arrowd.config.bus import network_settings
 

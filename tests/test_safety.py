@@ -140,14 +140,16 @@ def test_the_reference_trajectory_tracked_by_extended_l1_never_fires(tracked, co
 def test_a_frozen_encoder_on_the_reference_trajectory_is_named(tracked, compiled, drive):
     """Drive ``drive``'s reading frozen at its fastest sample and where it passes 0.1 m/s: the
     fault names it (drives 1 and 3, 4 and 5 look alike to the residual alone) within
-    window / (sqrt((I - R)_jj) |qdot_d| dt) + 1 cycles, with the reading's error measured."""
+    window / (sqrt((I - R)_jj) |qdot_d| dt) + 1 cycles, and the ``encoder_residual_cycles`` - 1
+    cycles it must stay over the window, with the reading's error measured."""
     cfg, tr, Qm, F, SAT = tracked
     j = drive - 1
     v = np.abs(tr.qdot[:, j])
     for kf in (int(np.argmax(v)), int(np.argmax(v > 0.1))):
         s = _arrow_monitor(cfg, compiled)
         S_jj = 1.0 - tr.R[kf][j, j]
-        bound = int(np.ceil(cfg.safety.encoder_residual_m / (np.sqrt(S_jj) * v[kf] * cfg.loop.period_s))) + 1
+        bound = (int(np.ceil(cfg.safety.encoder_residual_m / (np.sqrt(S_jj) * v[kf] * cfg.loop.period_s)))
+                 + cfg.safety.encoder_residual_cycles)
         for n in range(1, bound + 1):
             k = kf + n
             q = Qm[k].copy()
@@ -161,6 +163,32 @@ def test_a_frozen_encoder_on_the_reference_trajectory_is_named(tracked, compiled
         true_error = Qm[kf, j] - Qm[k, j]
         assert f.values["encoder_error_m"] == pytest.approx(true_error, abs=2e-6)
         assert f.values["residual_m"] > cfg.safety.encoder_residual_m
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_a_reading_one_period_late_is_no_fault_a_reading_that_stays_wrong_is(tracked, compiled):
+    """A TPDO that answered the previous SYNC taken as this one's (the real-time cell, a plant
+    late by a period: a PDO carries no SYNC counter) is over the window for that cycle only, and
+    no fault; ``encoder_residual_cycles`` cycles in a row over it are one, naming the drive."""
+    cfg, tr, Qm, F, SAT = tracked
+    j = 0
+    v = np.abs(tr.qdot[:, j])
+    kf = int(np.argmax(v))
+    s = _arrow_monitor(cfg, compiled)
+    late = [Qm[k].copy() for k in range(kf - 5, kf + 6)]
+    late[5][j] = Qm[kf - 1, j]                     # this cycle reads the last cycle's position
+    z = SafetyMonitor._residuals(late[5], tr.q[kf], tr.R[kf])[0]
+    assert z.max() > cfg.safety.encoder_residual_m   # over the window, that one cycle
+    for n, k in enumerate(range(kf - 5, kf + 6)):
+        assert s.check(late[n], tr.q[k], tr.qdot[k], F[k], SAT[k], True, tr.R[k]) is None, k
+    s = _arrow_monitor(cfg, compiled)
+    faults = []
+    for n, k in enumerate(range(kf, kf + 5)):
+        q = Qm[k].copy()
+        q[j] = Qm[k - 1, j] if n < 3 else Qm[k, j]    # three cycles in a row a period late
+        faults.append(s.check(q, tr.q[k], tr.qdot[k], F[k], SAT[k], True, tr.R[k]))
+    assert faults[:2] == [None, None] and faults[2] is not None
+    assert (faults[2].kind, faults[2].drive) == ("encoder_inconsistent", j + 1)
 
 
 def test_a_pose_error_is_a_following_error_not_an_inconsistent_encoder(monitor, model):
@@ -181,8 +209,8 @@ def test_a_pose_error_is_a_following_error_not_an_inconsistent_encoder(monitor, 
 
 def test_no_consistency_check_before_homing_nor_with_R_the_identity(monitor, model):
     """Unhomed readings are raw (offsets unknown: no pose explains them) and homing's reference
-    has R = I (no redundancy to use): neither is checked."""
-    s = monitor(encoder_residual_m=5e-5)
+    has R = I (no redundancy to use): neither is checked (one cycle over the window a fault here)."""
+    s = monitor(encoder_residual_m=5e-5, encoder_residual_cycles=1)
     X = np.array([0.05, 0.02, -0.30, 0.1])
     q_d, R = model.inverse_kinematics(X), model.projector(X)
     q = q_d.copy()

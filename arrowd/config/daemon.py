@@ -60,6 +60,10 @@ class SafetyConfig:
     #: a joint reading the others contradict by more than this (the normalized redundancy residual
     #: of arrowd.safety) is an inconsistent encoder
     encoder_residual_m: float = 5e-5
+    #: ... for this many cycles in a row: a frozen or slipped encoder stays inconsistent, a single
+    #: TPDO that answered the SYNC before (late by a period: CANopen PDOs carry no SYNC counter
+    #: here) does not
+    encoder_residual_cycles: int = 3
 
 
 @dataclass(frozen=True)
@@ -133,6 +137,7 @@ def parse_safety(sec: Section) -> SafetyConfig:
         max_trajectory_s=sec.float("max_trajectory_s", 3600.0, above=0.0, maxval=7 * 86400.0),
         max_samples=sec.int("max_samples", 1_000_000, minval=2, maxval=10_000_000),
         encoder_residual_m=sec.float("encoder_residual_m", 5e-5, above=0.0),
+        encoder_residual_cycles=sec.int("encoder_residual_cycles", 3, minval=1),
     )
     sec.check_unused()
     return cfg

@@ -289,9 +289,11 @@ def inconsistent_encoder(q, q_d, R, window):
 
 @_jit
 def safety_check(q, q_d, qdot_d, force, saturated, motion, check_limits, low, high, base, per_speed,
-                 sat_limit, sat_cycles, R, consistency, residual_window):
+                 sat_limit, sat_cycles, R, consistency, residual_window, residual_cycles, residual_limit):
     """SafetyMonitor.check's tests in its order: (code, 0-based index), (OK, -1) when none fails;
-    ``consistency``: the encoder-consistency test with R."""
+    ``consistency``: the encoder-consistency test with R, a fault once over the window
+    ``residual_limit`` cycles in a row (``residual_cycles[0]`` counts them); in the cycles before,
+    the reading is suspect and no following error is taken from it."""
     n = q.shape[0]
     for i in range(n):
         if not (math.isfinite(q[i]) and math.isfinite(force[i]) and math.isfinite(q_d[i])):
@@ -303,18 +305,28 @@ def safety_check(q, q_d, qdot_d, force, saturated, motion, check_limits, low, hi
     if not motion:
         for i in range(n):
             sat_cycles[i] = 0
+        residual_cycles[0] = 0
         return OK, -1
+    suspect = False                           # a reading no pose explains: no following error on it
     if consistency:
         i = inconsistent_encoder(q, q_d, R, residual_window)
-        if i >= 0:
-            return ENCODER_INCONSISTENT, i
+        if i < 0:
+            residual_cycles[0] = 0
+        else:
+            residual_cycles[0] += 1
+            if residual_cycles[0] >= residual_limit:
+                return ENCODER_INCONSISTENT, i
+            suspect = True
+    else:
+        residual_cycles[0] = 0
     worst = 0.0
     worst_i = -1
-    for i in range(n):
-        excess = abs(q_d[i] - q[i]) - (base + per_speed * abs(qdot_d[i]))
-        if excess > worst:
-            worst = excess
-            worst_i = i
+    if not suspect:
+        for i in range(n):
+            excess = abs(q_d[i] - q[i]) - (base + per_speed * abs(qdot_d[i]))
+            if excess > worst:
+                worst = excess
+                worst_i = i
     if worst_i >= 0:
         return FOLLOWING_ERROR, worst_i
     for i in range(n):
@@ -352,7 +364,7 @@ SIGNATURES = {
     l1_step: (_IN1, _IN1, _IN1, _IN1, _IN2, _IN2, _B, _IN1, _WI, _IN1, _WI, _W1, _WI, _W1,
               _W2, _W1, _W2, _W1, _IN2, _W2, _WB, _W1),
     velocity_update: (_IN1, _W1, _W1, _WI, _F, _F),
-    safety_check: (_IN1, _IN1, _IN1, _IN1, _INB, _B, _B, _F, _F, _F, _F, _I, _WI, _IN2, _B, _F),
+    safety_check: (_IN1, _IN1, _IN1, _IN1, _INB, _B, _B, _F, _F, _F, _F, _I, _WI, _IN2, _B, _F, _WI, _I),
     count_feedback: (_INB, _WI, _I),
 }
 
@@ -381,6 +393,7 @@ def warm_up(n: int = 6, m: int = 4) -> float:
                 np.zeros((2, n)), z.copy(), np.zeros((3, n)), np.zeros(m_), tpar, out, sat,
                 z.copy())
     velocity_update(z, z.copy(), z.copy(), zi, 1.0, 1.0)
-    safety_check(z, z, z, z, sat, True, True, -1.0, 1.0, 1.0, 1.0, 1, np.zeros(n, dtype=np.int64), R, True, 1.0)
+    safety_check(z, z, z, z, sat, True, True, -1.0, 1.0, 1.0, 1.0, 1, np.zeros(n, dtype=np.int64), R, True, 1.0,
+                 np.zeros(1, dtype=np.int64), 1)
     count_feedback(sat, np.zeros(n, dtype=np.int64), 3)
     return time.perf_counter() - t0

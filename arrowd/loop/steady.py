@@ -41,14 +41,14 @@ _jit = numba.njit(cache=True)
 # ---------------------------------------------------------------------- layouts
 # context (int64): sizes first, then addresses
 (C_N, C_KIND, C_USE_R, C_M, C_RING, C_FB_LIMIT, C_SAT_LIMIT, C_TEL, C_TEL_CAP, C_TEL_WIDTH,
- C_STATUS_RING, C_TIMING_COUNT,
+ C_STATUS_RING, C_TIMING_COUNT, C_RES_LIMIT,
  A_POS, A_FRESH, A_OFFSETS, A_Q, A_QDOT, A_VQPREV, A_VV, A_VIST, A_MISSING,
  A_QD, A_QDOTD, A_QDDOTD, A_YD, A_R, A_XD,
  A_PAR, A_IPAR, A_GP, A_IST, A_FST, A_RING_K, A_RING_V, A_EST, A_RHAT, A_FILT, A_THETA, A_TPAR,
- A_OUT, A_SAT, A_G, A_SATC, A_FORCE,
+ A_OUT, A_SAT, A_G, A_SATC, A_RESC, A_FORCE,
  A_TEL_HDR, A_TEL_SEQ, A_TEL_DATA, A_STATUS_HDR, A_COMPUTE_US, A_LATENCY_US,
  G_T, G_Q, G_QD, G_F, G_FB, G_AD, G_FF, G_XD, G_THETA_HAT, G_SIGMA_HAT, G_EST, G_EST_LEN,
- G_COMPUTE, G_LATENCY, G_CYCLE, N_CTX) = range(66)
+ G_COMPUTE, G_LATENCY, G_CYCLE, N_CTX) = range(68)
 KIND_PD, KIND_L1 = 0, 1
 
 # parameters (float64)
@@ -162,7 +162,8 @@ def steady_control(ctx, fpar, dyn):
     homed = dyn[D_CHECK_LIMITS] != 0           # limits and encoder consistency (R: a hold's or the sample's)
     return K.safety_check(q, q_d, qdot_d, force, sat, True, homed, fpar[F_LOW],
                           fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED], ctx[C_SAT_LIMIT],
-                          _i1(ctx[A_SATC], n), R, homed, fpar[F_RESIDUAL])
+                          _i1(ctx[A_SATC], n), R, homed, fpar[F_RESIDUAL], _i1(ctx[A_RESC], 1),
+                          ctx[C_RES_LIMIT])
 
 
 @_jit
@@ -266,12 +267,14 @@ class SteadyContext:
         ctx[C_SAT_LIMIT] = sat_limit
         fpar[F_LOW], fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED] = lo, hi, base, per_speed
         fpar[F_RESIDUAL] = residual
+        ctx[C_RES_LIMIT] = cyc.cfg.safety.encoder_residual_cycles
         fpar[F_INV_DT], fpar[F_ALPHA], fpar[F_DT] = vel._inv_dt, vel.alpha, cyc.dt
         for slot, a in ((A_POS, fb.position_m), (A_FRESH, fb.fresh), (A_OFFSETS, cyc.offsets), (A_Q, cyc.q),
                         (A_QDOT, cyc.qdot), (A_VQPREV, vel._q_prev), (A_VV, vel.v), (A_VIST, vel._ist),
                         (A_MISSING, saf.missing_cycles), (A_QD, ref.q_d), (A_QDOTD, ref.qdot_d),
                         (A_QDDOTD, ref.qddot_d), (A_YD, ref.Y_d), (A_R, ref.R), (A_XD, ref.X_d),
-                        (A_SATC, saf.sat_cycles), (A_FORCE, cyc.force), (A_OUT, controller.out.buf),
+                        (A_SATC, saf.sat_cycles), (A_RESC, saf.residual_cycles), (A_FORCE, cyc.force),
+                        (A_OUT, controller.out.buf),
                         (A_SAT, controller.out.saturated), (A_G, controller._gamma)):
             put(slot, a)
         c = controller
