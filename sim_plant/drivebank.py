@@ -398,7 +398,8 @@ class RawReceiver:
     def drain(self, bank: "DriveBank", all_other: bool) -> int:
         """One :func:`drain_rpdos` call: DRAIN_DONE or DRAIN_OTHER (:meth:`other` is the frame).
 
-        :raises BusError: the socket failed."""
+        :raises OSError: the socket failed (as ``recv_into`` raises it on the frame-by-frame path:
+            the daemon's cycle takes it as the in-process plant's bus failing)."""
         while True:
             r = K.drain_rpdos(self._fd, self._hdr32, self._address, self.rows, self.state, self.lut,
                               all_other, bank.ist, bank.rx)
@@ -408,7 +409,7 @@ class RawReceiver:
                 import os
 
                 e = int(self.state[K.R_ERRNO])
-                raise BusError(self.name, f"receive failed: [Errno {e}] {os.strerror(e)}")
+                raise OSError(e, os.strerror(e))
             return r
 
     def handled(self) -> int:
