@@ -91,14 +91,20 @@ class CoordinatedHoming:
         self.v = v_new
 
     def _toward(self, target: float, v_max: float) -> bool:
-        """Trapezoidal approach of s to target; True once there at rest."""
+        """Trapezoidal approach of s to target; True once there at rest.
+
+        The sampled braking curve can end in a cycle of three steps around the target (|s - target|
+        of a dt^2 / 2 to a dt^2, |v| about a dt); it stops on the target once within a dt^2 of it
+        below 1.5 a dt (a step of at most 40 nm at a = 1 m/s^2, dt = 200 us).  A window of a dt^2 / 2
+        below a dt missed that cycle by rounding: homing crept on for some 60000 cycles."""
         rem = target - self.s
         if abs(rem) < 1e-9 and abs(self.v) < 1e-9:
             self.v = self.a = 0.0
             return True
-        v_cmd = math.copysign(min(v_max, math.sqrt(2.0 * self.cfg.accel_m_s2 * abs(rem))), rem)
+        a, dt = self.cfg.accel_m_s2, self.dt
+        v_cmd = math.copysign(min(v_max, math.sqrt(2.0 * a * abs(rem))), rem)
         self._ramp(v_cmd)
-        if abs(target - self.s) < 0.5 * self.cfg.accel_m_s2 * self.dt ** 2 + 1e-12 and abs(self.v) <= self.cfg.accel_m_s2 * self.dt:
+        if abs(target - self.s) <= a * dt ** 2 and abs(self.v) <= 1.5 * a * dt:
             self.s, self.v, self.a = target, 0.0, 0.0
             return True
         return False
