@@ -1,5 +1,7 @@
 """Compile (into NUMBA_CACHE_DIR) every numba kernel the vcan tier's processes use: the controllers,
-the batched raw CAN path and the plant's step.  Run by vcanhelp.precompile_for_guest."""
+the batched raw CAN path, the plant's step and its raw socket's sendmmsg, the daemon's trajectory
+kernel (a kernel left out is compiled in the guest, at a tenth of the speed, by the first process
+that needs it).  Run by vcanhelp.precompile_for_guest."""
 
 import os
 import sys
@@ -9,11 +11,20 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
+
 from arrowd.config import load_config  # noqa: E402
 from arrowd.control.jit import warm_up  # noqa: E402
-from drivers.batchio import warm_up as warm_up_raw_path  # noqa: E402
+from arrowd.model import load_model  # noqa: E402
+from arrowd.streaming import warm_up as warm_up_trajectories  # noqa: E402
+from drivers import batchio  # noqa: E402
 from sim_plant.plant import plant_from_config  # noqa: E402
 
+cfg = load_config(ROOT / "config" / "arrow.yaml")
 warm_up()
-warm_up_raw_path()
-plant_from_config(load_config(ROOT / "config" / "arrow.yaml"), lockstep=True).close()
+batchio.warm_up()
+plant_from_config(cfg, lockstep=True).close()
+# the plant's raw socket (sim_plant.plant._RawBatch.flush) calls sendmmsg from Python with its
+# header's address as an int: a signature of its own (nothing sent for 0 frames)
+batchio.send_all(-1, 0, 0, 0, np.zeros(batchio.ST_SIZE, dtype=np.int64))
+warm_up_trajectories(load_model(cfg))
