@@ -6,7 +6,11 @@ The guest needs no disk image: Debian's kernel (``linux-image-amd64``) boots und
 run time, from ``busybox-static`` and the kernel's own modules (virtio, 9p, overlay).  The init
 mounts this machine's ``/`` read-only over 9p under an overlay whose upper layer is a tmpfs and
 switches into it, so the guest has this machine's Python, venv and checkout as they are and writes
-nothing back; a second, writable 9p share (the results directory) carries files out.  There the
+nothing back; a second, writable 9p share (the results directory) carries files out.  Files read
+over 9p cost a round trip through the emulated machine per lookup (a process importing numpy,
+scipy and numba spends most of its start there), so the files a caller names (``preload``: e.g.
+:func:`python_files`, what a Python program imports) also travel in the initramfs, as a layer of the
+overlay above 9p: the same paths, read from memory, anything not named still from 9p.  There the
 run script loads ``vcan`` and ``can_raw``, brings ``vcan0`` up, runs the command as root in the
 current directory and powers off; QEMU then exits.
 
@@ -56,15 +60,15 @@ mount -t devtmpfs dev /dev
 for m in $(cat /modules.list); do insmod "/modules/$m.ko" || echo "vcan-guest: insmod $m failed"; done
 mount -t 9p -o trans=virtio,version=9p2000.L,ro,msize=262144,cache=loose host /lower || exec sh
 mount -t tmpfs -o size=75% upper /upper
-mkdir -p /upper/up /upper/work
-mount -t overlay overlay -o lowerdir=/lower,upperdir=/upper/up,workdir=/upper/work /newroot || exec sh
+mkdir -p /upper/up /upper/work /preload
+mount -t overlay overlay -o lowerdir=/preload:/lower,upperdir=/upper/up,workdir=/upper/work /newroot || exec sh
 mkdir -p "/newroot$RESULTS" /newroot/arrow-vcan
 mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144 results "/newroot$RESULTS" || exec sh
 cp /run.sh /newroot/arrow-vcan/run.sh
 mount --move /proc /newroot/proc
 mount --move /sys /newroot/sys
 mount --move /dev /newroot/dev
-exec switch_root /newroot /bin/sh /arrow-vcan/run.sh
+exec chroot /newroot /bin/sh /arrow-vcan/run.sh
 """
 
 RUN = r"""set +e
@@ -132,8 +136,92 @@ def _file_kind(path: str) -> str:
     return "dynamic" if b"/lib64/ld-linux" in head or b"/lib/ld-linux" in head else "static"
 
 
-def build_initramfs(workdir: Path, run_script: str, results: Path) -> Path:
-    """A newc cpio archive (uncompressed) with busybox, the modules and the two scripts."""
+#: what :func:`python_files` runs: the modules imported with an audit hook that notes every file
+#: opened, then the files mapped (the interpreter, shared libraries, extension modules)
+_LIST_FILES = r"""
+import json, sys
+opened = set()
+sys.addaudithook(lambda event, args: opened.add(args[0]) if event == "open" and isinstance(args[0], str) else None)
+import importlib
+for name in sys.argv[3:]:
+    importlib.import_module(name)
+exec(sys.argv[2])
+with open("/proc/self/maps") as maps:
+    mapped = {line.split(None, 5)[5].strip() for line in maps if len(line.split(None, 5)) == 6}
+with open(sys.argv[1], "w") as out:
+    json.dump(sorted(p for p in opened | mapped if p.startswith("/")), out)
+"""
+
+
+def python_files(python: str, modules: list[str], *, then: str = "", env: dict | None = None,
+                 exclude: tuple[str, ...] = ()) -> list[str]:
+    """The files ``python`` reads to import ``modules`` and run the code ``then`` (sources,
+    bytecode, extension modules, data, the interpreter and its shared libraries), for :func:`run`'s
+    ``preload``; none under ``exclude``.
+
+    :raises RuntimeError: the imports failed (with their error output).
+    """
+    with tempfile.NamedTemporaryFile("r", suffix=".json") as out:
+        r = subprocess.run([python, "-c", _LIST_FILES, out.name, then, *modules], capture_output=True, text=True,
+                           env=env)
+        if r.returncode != 0:
+            raise RuntimeError(f"listing the files of {modules}: {r.stderr.strip()[-2000:]}")
+        import json
+
+        paths = json.load(out)
+    keep = set()
+    exclude = tuple(os.path.realpath(e) for e in exclude) + ("/proc", "/sys", "/dev", out.name)
+    for path in paths:
+        # canonical: a directory in the preload layer must never hide a symbolic link of 9p's
+        path = os.path.realpath(path)
+        if any(path == e or path.startswith(e.rstrip("/") + "/") for e in exclude):
+            continue
+        if os.path.isfile(path):
+            keep.add(path)
+    return sorted(keep)
+
+
+def _cpio_entry(f, name: str, st: os.stat_result, data: bytes = b"") -> None:
+    """One newc header and name, then ``data`` (each padded to 4 bytes; one link each, so the
+    inode numbers do not matter)."""
+    fields = (0, st.st_mode, 0, 0, 1, int(st.st_mtime), len(data), 0, 0, 0, 0, len(name) + 1, 0)
+    head = b"070701" + b"".join(b"%08X" % v for v in fields) + name.encode() + b"\0"
+    f.write(head + b"\0" * (-len(head) % 4))
+    f.write(data + b"\0" * (-len(data) % 4))
+
+
+def write_preload(f, paths: list[str], root: str = "preload") -> int:
+    """Append to ``f`` a newc archive with each of ``paths`` (regular files, canonical paths) under
+    ``root``/, their directories first; bytes of file data written."""
+    import stat
+
+    dirs: set[str] = set()
+    total = 0
+    _cpio_entry(f, root, os.stat("/"))
+    for path in sorted(set(paths)):
+        try:
+            st = os.stat(path)
+            if not stat.S_ISREG(st.st_mode):
+                continue
+            with open(path, "rb") as src:
+                data = src.read()
+        except OSError:
+            continue
+        parts = Path(path).parts[1:]
+        for k in range(1, len(parts)):
+            d = "/" + "/".join(parts[:k])
+            if d not in dirs:
+                dirs.add(d)
+                _cpio_entry(f, root + d, os.stat(d))
+        _cpio_entry(f, root + path, st, data)
+        total += len(data)
+    _cpio_entry(f, "TRAILER!!!", os.stat_result((0,) * 10))
+    return total
+
+
+def build_initramfs(workdir: Path, run_script: str, results: Path, preload: list[str] = ()) -> Path:
+    """A newc cpio archive (uncompressed) with busybox, the modules and the two scripts, followed by
+    one with the ``preload`` files under /preload (the kernel unpacks both)."""
     ver = kernel_version()
     root = workdir / "initramfs"
     (root / "bin").mkdir(parents=True, exist_ok=True)
@@ -154,6 +242,10 @@ def build_initramfs(workdir: Path, run_script: str, results: Path) -> Path:
     with open(out, "wb") as f:
         subprocess.run([BUSYBOX, "cpio", "-o", "-H", "newc"], input="\n".join(files).encode(), cwd=root,
                        stdout=f, stderr=subprocess.DEVNULL, check=True)
+        if preload:
+            f.seek(0, os.SEEK_END)
+            f.write(b"\0" * (-f.tell() % 4))
+            write_preload(f, list(preload))
     return out
 
 
@@ -168,9 +260,12 @@ class GuestRun:
 
 def run(command: str, results: Path, *, cwd: str | None = None, timeout_s: float = 900.0,
         memory_mb: int = 4096, cpus: int | None = None, env: dict | None = None,
-        console_to=None) -> GuestRun:
+        console_to=None, preload: list[str] = (), cancel=None) -> GuestRun:
     """Boot the guest, run ``command`` (a shell command line) there as root in ``cwd`` with
     ``vcan0`` up, power off.  ``results`` (created) is shared writable at the same path.
+    ``preload``: files the guest reads from memory instead of 9p (:func:`python_files`); they must
+    not change meanwhile (the guest would see them as they were).  ``cancel`` (a
+    ``threading.Event``): once set, QEMU is killed and the run ends as unfinished.
 
     :raises RuntimeError: the guest cannot boot here (:func:`problem`).
     """
@@ -188,7 +283,7 @@ def run(command: str, results: Path, *, cwd: str | None = None, timeout_s: float
     ver = kernel_version()
     cpus = cpus or min(os.cpu_count() or 1, 4)
     with tempfile.TemporaryDirectory(prefix="vcan-guest-") as tmp:
-        initrd = build_initramfs(Path(tmp), script, results)
+        initrd = build_initramfs(Path(tmp), script, results, preload)
         argv = [QEMU, "-accel", "tcg,thread=multi", "-cpu", "max", "-smp", str(cpus), "-m", str(memory_mb),
                 "-nographic", "-no-reboot", "-nic", "none",
                 "-kernel", f"/boot/vmlinuz-{ver}", "-initrd", str(initrd),
@@ -209,6 +304,10 @@ def run(command: str, results: Path, *, cwd: str | None = None, timeout_s: float
                 if left <= 0:
                     proc.kill()
                     out.append(f"\nvcan-guest: killed after {timeout_s:.0f} s\n")
+                    break
+                if cancel is not None and cancel.is_set():
+                    proc.kill()
+                    out.append(f"\nvcan-guest: cancelled after {time.monotonic() - t0:.0f} s\n")
                     break
                 if not sel.select(min(left, 1.0)):
                     if proc.poll() is not None:

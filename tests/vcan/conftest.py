@@ -5,9 +5,10 @@ Where they run, decided once per session (:func:`vcanhelp.mode`):
 - **native**: this kernel has SocketCAN and the suite may create vcan interfaces (root, or inside the
   guest): the tests run here;
 - **guest**: otherwise, when QEMU, a Debian kernel and busybox-static are installed
-  (``tools/vcan_guest.py``): the first vcan test boots one guest for the whole tier, which runs
-  the same tests natively, and each test here reports its guest's outcome (a failure carries the
-  guest's report);
+  (``tools/vcan_guest.py``): one guest for the whole tier boots as soon as the session's tests are
+  collected and runs the selected vcan tests natively while the other tests run here (a thread
+  waits for it); each vcan test here, run last, waits for the guest and reports its outcome (a
+  failure carries the guest's report);
 - **skip**: neither; every vcan test skips, saying why.
 
 ``ARROW_VCAN=native|guest|skip`` forces a mode.  The terminal summary gives the count of vcan tests
@@ -19,7 +20,7 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
+import threading
 from pathlib import Path
 
 import pytest
@@ -54,7 +55,7 @@ class GuestItem(pytest.Item):
         self.keywords.update(original.keywords)
 
     def runtest(self):
-        tier = _guest_tier(self.session)
+        tier = _guest_tier()
         if tier.get("error"):
             raise GuestError(tier["error"])
         res = tier["results"].get(self.nodeid)
@@ -93,6 +94,9 @@ def pytest_collection_modifyitems(session, config, items):
         for k, it in enumerate(items):
             if _is_vcan(it):
                 items[k] = GuestItem.from_parent(it.parent, name=it.name, original=it)
+        # last, so that the other tests run while the guest boots and runs these
+        items[:] = [it for it in items if not isinstance(it, GuestItem)] + [
+            it for it in items if isinstance(it, GuestItem)]
     else:                       # native: the two-process cell's tests last, its start first
         cell = [it for it in items if "vcan_cell" in getattr(it, "fixturenames", ())]
         if cell:
@@ -113,9 +117,14 @@ _CELL: list = []
 
 
 def pytest_sessionfinish(session):
-    """A cell started early whose tests never ran (an earlier failure with -x) is stopped too."""
+    """A cell started early whose tests never ran (an earlier failure with -x) is stopped too, and
+    so is a guest whose tests will not be reported (QEMU killed)."""
     while _CELL:
         _CELL.pop().stop()
+    t = _TIER.get("thread")
+    if t is not None and t.is_alive():
+        _TIER["cancel"].set()
+        t.join(60)
 
 
 @pytest.fixture(autouse=True)
@@ -126,10 +135,44 @@ def _start_the_cell_early(request, tmp_path_factory):
     yield
 
 
-def _guest_tier(session) -> dict:
-    """Boot the guest once and run every selected vcan test there."""
-    if "results" in _TIER or "error" in _TIER:
+def pytest_collection_finish(session):
+    """In guest mode the guest starts now, in a thread, with the vcan tests left after selection
+    (``-k``, ``-m``, deselection); not for ``--collect-only``."""
+    if _TIER.get("mode") != "guest" or session.config.option.collectonly:
+        return
+    ids = [it.nodeid for it in session.items if isinstance(it, GuestItem)]
+    if not ids:
+        return
+    _TIER["nodeids"] = ids
+    _TIER["cancel"] = threading.Event()
+    _TIER["thread"] = threading.Thread(target=_run_guest_tier, name="vcan-guest", daemon=True)
+    _TIER["thread"].start()
+
+
+def _guest_tier() -> dict:
+    """The guest's outcome, once its thread (started after collection) has ended; bounded by the
+    guest's own timeout (it kills QEMU) and a margin for building its initramfs."""
+    t = _TIER.get("thread")
+    if t is None:
+        _TIER.setdefault("error", "the guest was never started")
         return _TIER
+    t.join(vcanhelp.GUEST_TIMEOUT_S + 300.0)
+    if t.is_alive():
+        _TIER.setdefault("error", f"the guest's thread did not end within {vcanhelp.GUEST_TIMEOUT_S + 300:.0f} s")
+    return _TIER
+
+
+def _run_guest_tier() -> None:
+    try:
+        _boot_and_run_the_guest()
+    except BaseException as exc:  # noqa: BLE001 - reported by every vcan test
+        import traceback
+
+        _TIER["error"] = f"the guest tier failed: {exc!r}\n{traceback.format_exc()[-3000:]}"
+
+
+def _boot_and_run_the_guest() -> None:
+    """Boot the guest once and run every selected vcan test there."""
     import tempfile
 
     sys.path.insert(0, str(vcanhelp.ROOT / "tools"))
@@ -143,8 +186,8 @@ def _guest_tier(session) -> dict:
     cmd = (f"{vcanhelp.shell_quote(sys.executable)} -m pytest -q -p no:cacheprovider -o addopts= "
            + " ".join(vcanhelp.shell_quote(n) for n in _TIER["nodeids"])
            + f" > {vcanhelp.shell_quote(str(results / 'pytest.out'))} 2>&1")
-    run = vcan_guest.run(cmd, results, cwd=str(vcanhelp.ROOT), env=env,
-                         timeout_s=vcanhelp.GUEST_TIMEOUT_S)
+    run = vcan_guest.run(cmd, results, cwd=str(vcanhelp.ROOT), env=env, timeout_s=vcanhelp.GUEST_TIMEOUT_S,
+                         preload=vcanhelp.guest_preload(), cancel=_TIER["cancel"])
     ready = results / "kernels-ready"
     _TIER["kernels"] = ready.read_text() if ready.exists() else "never finished"
     out = (results / "pytest.out").read_text(errors="replace") if (results / "pytest.out").exists() else ""
@@ -158,7 +201,6 @@ def _guest_tier(session) -> dict:
                 res[r["nodeid"]] = r
     _TIER.update(results=res, exit_code=run.exit_code, wall_s=run.wall_s, booted_s=run.booted_s,
                  ran_s=run.ran_s, tail=(out or run.console)[-4000:], dir=str(results))
-    return _TIER
 
 
 # ---------------------------------------------------------------------- in the guest (or native)

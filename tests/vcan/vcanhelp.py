@@ -99,6 +99,30 @@ def precompile_for_guest(cache_dir: Path, ready: Path) -> dict:
     return env
 
 
+#: what the tier's processes import in the guest (pytest and the tests, arrow-sim, arrowd and its
+#: cycle process): their files are preloaded into it (:func:`guest_preload`)
+GUEST_IMPORTS = ("pytest", "numpy", "scipy.interpolate", "numba", "yaml", "can", "can.interfaces.socketcan",
+                 "can.interfaces.virtual", "canopen", "cmath", "arrowd.daemon", "arrowd.supervisor",
+                 "arrowd.loop.process", "arrowd.control.kernels", "arrowd.model.kernels", "arrowd.streaming",
+                 "arrowd.trajectory.plan", "arrowd.config.checks", "arrowd.server.client", "arrowd.telemetry",
+                 "sim_plant.cli", "sim_plant.plant", "sim_plant.kernels", "drivers.batchio")
+#: numba's code generation for the CPU, which loading a cached kernel sets up
+_NUMBA_TARGET = ("from numba.core.registry import cpu_target; cpu_target.target_context.refresh(); "
+                 "cpu_target.typing_context.refresh()")
+
+
+def guest_preload() -> list[str]:
+    """The files the guest's processes import, read once here (``vcan_guest.run``'s ``preload``):
+    everything but this checkout's own packages, whose sources numba's cache knows by their
+    mtime to the nanosecond (the initramfs keeps whole seconds: numba would compile again)."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import vcan_guest
+
+    return vcan_guest.python_files(sys.executable, list(GUEST_IMPORTS), then=_NUMBA_TARGET, env=ENV,
+                                   exclude=tuple(str(ROOT / d) for d in ("arrowd", "drivers", "sim_plant",
+                                                                          "tests", "tools", "config", "bench")))
+
+
 #: the file that says the kernels are compiled (set for the guest's processes)
 READY_ENV = "ARROW_VCAN_KERNELS_READY"
 
