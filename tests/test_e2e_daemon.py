@@ -531,8 +531,9 @@ def test_motion_faster_than_the_cycle_or_too_long_is_refused(homed):
 
 def test_state_violations_while_running_and_stop(homed):
     go_home_pose(homed)
-    # a slow move (4 s simulated) so that every check below happens while it runs; stop ends it
-    p = ctl(homed, "move", 0.1, 0, -0.3, 0, "--duration", 4, "--no-wait")
+    # a slow move (40 s simulated: the lockstep daemon runs at several times real time, and the
+    # checks below take a dozen arrowctl calls) so that every check happens while it runs; stop ends it
+    p = ctl(homed, "move", 0.1, 0, -0.3, 0, "--duration", 40, "--no-wait")
     assert p.returncode == 0 and p.stdout.strip() == "move: accepted"
     assert status(homed)["state"] == "running"        # the contract: running once accepted
     err = rpc_error(homed, "set_controller", {"name": "l1"})
@@ -943,10 +944,15 @@ def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
     out = tmp_path / "estop.csv"
     sub = Client(homed.socket, timeout=10)
     sub.call("subscribe", {"topics": ["fault"]})
-    p = ctl(homed, "run", EXAMPLES / "reference.yaml", "--record", out, "--no-wait")
+    # 20 s at rest at X0 before a move: the emergency stop below comes while the robot rests
+    # however fast the lockstep daemon runs (homing again afterwards then starts where it ended)
+    resting = tmp_path / "resting.yaml"
+    resting.write_text("moves:\n  - {to: [0.00, 0.00, -0.30, 0], duration: 0.25, rest: 20.0}\n"
+                       "  - {to: [0.10, 0.00, -0.30, 0], duration: 1.0}\n")
+    p = ctl(homed, "run", resting, "--record", out, "--no-wait")
     assert p.returncode == 0 and p.stdout.splitlines()[-1] == "run: accepted", p.stdout
     assert f"run: recording to the daemon's {homed.runs / 'arrowctl'}/estop-" in p.stdout
-    # let it record a little (still in the file's first 0.5 s at rest), then emergency stop
+    # let it record a little (still at rest), then emergency stop
     deadline = time.monotonic() + 60
     while ((status(homed).get("progress") or {}).get("done") or 0) < 1000:
         assert time.monotonic() < deadline, status(homed)
@@ -977,7 +983,7 @@ def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
     assert not out.exists()
     run = load_run(rec["path"])
     n = len(run["t"])
-    assert n == rec["rows"] and 1000 <= n < 48001
+    assert n == rec["rows"] and 1000 <= n < 20.25 / 2e-4
     assert np.all(np.diff(run["cycle"]) == 1)
     assert run.meta["fault"]["kind"] == "estop" and run.meta["dropped_rows"] == 0
 
