@@ -5,14 +5,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from arrowd.server import Client, RpcError
 from conftest import ROOT
-from waiting import children
+from waiting import children, wait_for
 
 
 
@@ -28,16 +27,6 @@ def cycle_pid(pid: int) -> int:
     raise AssertionError("no cycle process found")
 
 
-def wait_for(pred, timeout=60.0, what=""):
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.1)
-
-
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc")
 def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
     sock = tmp_path / "d.sock"
@@ -50,12 +39,12 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
                             env=env, cwd=str(tmp_path))
     log.close()
     try:
-        wait_for(sock.exists, what="the socket")
+        wait_for(sock.exists, "the socket", 60.0)
         c = Client(str(sock))
-        wait_for(lambda: c.call("status")["state"] == "disabled", what="disabled")
+        wait_for(lambda: c.call("status")["state"] == "disabled", "disabled", 60.0)
         first = cycle_pid(proc.pid)
         os.kill(first, signal.SIGKILL)
-        st = wait_for(lambda: (s := c.call("status"))["state"] == "fault" and s, what="the fault")
+        st = wait_for(lambda: (s := c.call("status"))["state"] == "fault" and s, "the fault", 60.0)
         assert st["fault"]["kind"] == "cycle_process_died"
         assert "exited" in st["fault"]["message"]
         with pytest.raises(RpcError) as err:                 # no motion without a cycle
@@ -63,7 +52,7 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
         assert err.value.code == -32001
         r = c.call("reset", timeout=120)   # restarts the cycle process: seconds on a loaded machine
         assert r.get("restarted") is True
-        st = wait_for(lambda: (s := c.call("status"))["state"] == "disabled" and s, what="disabled again")
+        st = wait_for(lambda: (s := c.call("status"))["state"] == "disabled" and s, "disabled again", 60.0)
         assert st["fault"] is None
         assert cycle_pid(proc.pid) != first
         c.close()
