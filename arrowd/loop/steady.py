@@ -257,7 +257,7 @@ class SteadyContext:
         keep = []
 
         def put(slot: int, a: np.ndarray) -> None:
-            keep.append(a)
+            keep.append((slot, a))
             ctx[slot] = _addr(a)
 
         fb, ref, vel, saf = cyc.fb, cyc.reference, cyc.velocity, cyc.safety   # fb: overwritten in place
@@ -320,7 +320,7 @@ class SteadyContext:
 
     def stale(self) -> list[int]:
         """Context slots whose array is no longer at its address (a test's check: none ever is)."""
-        return [i for i, a in enumerate(self._keep) if a.ctypes.data not in self.ctx.tolist()]
+        return [slot for slot, a in self._keep if a.ctypes.data != int(self.ctx[slot])]
 
 
 class SteadyPath:
