@@ -134,11 +134,20 @@ class SafetyMonitor:
         return None
 
     def check(self, q: np.ndarray, q_d: np.ndarray, qdot_d: np.ndarray, force: np.ndarray,
-              saturated: np.ndarray, motion: bool, R: np.ndarray | None = None) -> Fault | None:
+              saturated: np.ndarray, motion: bool, R: np.ndarray | None = None,
+              bridged: bool = False) -> Fault | None:
         """NaN/Inf, joint limits, encoder consistency (``R``: the reference's projector of eq. 23;
         once homed; module docstring), following error (window grows with desired speed) and
         sustained saturation, in that order.  ``motion`` is False while the drives are not enabled
-        (no following error, no consistency: q_d is q)."""
+        (no following error, no consistency: q_d is q).  ``bridged``: a drive's q is the cycle's
+        extrapolation of a TPDO that did not come, not a reading: no consistency test this cycle,
+        its count of cycles in a row held (an extrapolation's second-order error is no encoder's)."""
+        if bridged and R is not None and self.check_limits:
+            held = int(self.residual_cycles[0])
+            fault = self.check(q, q_d, qdot_d, force, saturated, motion, None)
+            if motion:
+                self.residual_cycles[0] = held
+            return fault
         if self.compiled:
             return self._check_compiled(q, q_d, qdot_d, force, saturated, motion, R)
         qs, qds, fs = q.tolist(), q_d.tolist(), force.tolist()

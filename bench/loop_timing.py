@@ -55,13 +55,19 @@ def _pct(a: np.ndarray, p999: bool = False) -> dict:
 
 
 # ---------------------------------------------------------------------------- the floor
-def floor_main(config: str, seconds: float, out: str) -> None:
-    """The empty loop: the daemon's pacer and real-time settings, nothing else (a child process)."""
+def floor_main(config: str, seconds: float, out: str, where: str = "cycle") -> None:
+    """The empty loop: the daemon's pacer and real-time settings, nothing else (a child process).
+    ``where``: ``cycle`` (the cycle's CPU and priority) or ``plant`` (arrow-sim's: the same loop
+    on the plant's CPU, which shows the stalls the plant suffers there)."""
     from arrowd.config import load_config
     from arrowd.loop.pacing import apply_realtime_settings, freeze_gc, make_pacer
 
-    lc = load_config(config).loop
-    apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory, lc.idle_latency_us)
+    cfg = load_config(config)
+    lc = cfg.loop
+    if where == "plant":
+        apply_realtime_settings(cfg.plant.realtime_priority, list(cfg.plant.realtime_cpus), False)
+    else:
+        apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory, lc.idle_latency_us)
     pacer = make_pacer("realtime", lc.period_s, lc.spin_s)
     n = int(seconds * lc.rate_hz)
     lat = np.zeros(n)
@@ -77,13 +83,24 @@ def floor_main(config: str, seconds: float, out: str) -> None:
 
 
 def run_floor(config: Path, seconds: float) -> dict:
+    """The floor on the cycle's CPU and, at the same time, on the plant's: ``{cycles, overruns,
+    latency_us, stalls_over_2ms, plant_cpu: {...}}`` (a wake-up more than 2 ms late: ten cycles)."""
     with tempfile.TemporaryDirectory() as d:
-        out = Path(d) / "floor.npz"
-        subprocess.run([sys.executable, str(Path(__file__).resolve()), "--floor-child", str(config),
-                        str(seconds), str(out)], check=True)
-        z = np.load(out)
-        return {"cycles": int(z["latency_s"].size), "overruns": int(z["overran"].sum()),
-                "latency_us": _pct(z["latency_s"] * 1e6, p999=True)}
+        children = {}
+        for where in ("cycle", "plant"):
+            out = Path(d) / f"floor-{where}.npz"
+            children[where] = (out, subprocess.Popen([sys.executable, str(Path(__file__).resolve()),
+                                                      "--floor-child", str(config), str(seconds), str(out),
+                                                      where]))
+        res = {}
+        for where, (out, child) in children.items():
+            if child.wait() != 0:
+                raise SystemExit(f"the {where} floor failed")
+            z = np.load(out)
+            lat = z["latency_s"]
+            res[where] = {"cycles": int(lat.size), "overruns": int(z["overran"].sum()),
+                          "latency_us": _pct(lat * 1e6, p999=True), "stalls_over_2ms": int((lat > 2e-3).sum())}
+        return dict(res["cycle"], plant_cpu=res["plant"])
 
 
 # ---------------------------------------------------------------------------- the cell
@@ -139,7 +156,7 @@ def _wait_done(client, busy: str, timeout: float) -> dict:
         time.sleep(0.05)
 
 
-def run_cell(config: Path, seconds: float, workdir: Path) -> dict:
+def run_cell(config: Path, seconds: float, workdir: Path, timeline: str | None = None) -> dict:
     from arrowd import trajfile
     from arrowd.config import load_config
     from arrowd.metrics import rms_j
@@ -162,6 +179,11 @@ def run_cell(config: Path, seconds: float, workdir: Path) -> dict:
                                "--socket", str(sock)], stdout=daemon_log, stderr=subprocess.STDOUT,
                               env=env, cwd=str(workdir))
     result: dict = {}
+    sniffer = None
+    if timeline:                       # a passive listener on the bus (bench/bus_timeline.py)
+        sniffer = subprocess.Popen([sys.executable, str(ROOT / "bench" / "bus_timeline.py"), "--record",
+                                    load_config(config).buses.buses[0].channel, str(seconds + 30),
+                                    timeline], env=env)
     try:
         deadline = time.monotonic() + 120
         while not sock.exists():
@@ -186,7 +208,7 @@ def run_cell(config: Path, seconds: float, workdir: Path) -> dict:
             st = {"state": "fault", "fault": str(exc)}
         params = trajfile.to_run_params(trajfile.load_trajectory(str(ROOT / "examples" / "reference.yaml")))
         while st["state"] == "ready" and time.monotonic() - t_start < seconds:
-            rec = workdir / f"run{len(runs)}.npz"
+            rec = workdir / "runs" / f"run{len(runs)}.npz"   # the daemon records under its runs_dir only
             client.call("run", dict(params, record=str(rec)))
             st = _wait_done(client, "running", 60)
             runs.append(rec)                # a faulted run still leaves its recording
@@ -220,14 +242,18 @@ def run_cell(config: Path, seconds: float, workdir: Path) -> dict:
                 p.wait(60)
             except subprocess.TimeoutExpired:
                 p.kill()
+        if sniffer is not None:
+            sniffer.send_signal(signal.SIGINT)
+            sniffer.wait(60)
         sim_log.close()
         daemon_log.close()
     share = None
     for line in (workdir / "arrow-sim.log").read_text().splitlines():
-        if "cpu share" in line:
+        # arrow-sim --cpu-report: "arrow-sim: CPU 17.6 % of one core over ..."
+        if line.startswith("arrow-sim: CPU ") and "% of one core" in line:
             try:
-                share = float(line.rsplit("cpu share", 1)[1].split()[0].strip(":= %"))
-            except (ValueError, IndexError):
+                share = float(line.split("CPU ", 1)[1].split("%", 1)[0]) / 100.0
+            except ValueError:
                 pass
     result["sim_cpu_share"] = share
     return result
@@ -281,8 +307,10 @@ def lockstep_rms(config: Path) -> float:
 # ---------------------------------------------------------------------------- main
 def print_result(res: dict) -> None:
     f, c = res["floor"], res["cell"]
-    print(f"floor (empty loop, same pacer, {f['cycles']} cycles): overruns {f['overruns']} "
-          f"({100 * f['overruns'] / max(f['cycles'], 1):.3f} %), latency us {f['latency_us']}")
+    for name, fl in (("cycle's CPU", f), ("plant's CPU", f["plant_cpu"])):
+        print(f"floor on the {name} (empty loop, same pacer, {fl['cycles']} cycles): overruns {fl['overruns']} "
+              f"({100 * fl['overruns'] / max(fl['cycles'], 1):.3f} %), wake-ups over 2 ms late "
+              f"{fl['stalls_over_2ms']}, latency us {fl['latency_us']}")
     print(f"cell ({c['wall_s']:.0f} s, {c['runs']} reference runs, {c['telemetry_notifications']} telemetry "
           f"notifications, {c['status_polls']} status polls): state {c['state']}, fault {c['fault']}")
     print(f"  cycles {c['cycles']}, overruns {c['overruns']} ({100 * c['overruns'] / max(c['cycles'], 1):.3f} %), "
@@ -297,7 +325,7 @@ def print_result(res: dict) -> None:
 
 def main(argv=None) -> int:
     if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--floor-child":
-        floor_main(sys.argv[2], float(sys.argv[3]), sys.argv[4])
+        floor_main(sys.argv[2], float(sys.argv[3]), sys.argv[4], sys.argv[5] if len(sys.argv) > 5 else "cycle")
         return 0
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--config", default=str(CONFIG))
@@ -305,6 +333,10 @@ def main(argv=None) -> int:
     p.add_argument("--floor-seconds", type=float, default=20.0)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--keep", metavar="DIR", help="keep the logs and recordings in DIR")
+    p.add_argument("--timeline", metavar="FILE",
+                   help="record every frame of the cell's bus with its arrival time (bench/bus_timeline.py)")
+    p.add_argument("--feedback-missing-cycles", type=int, metavar="N",
+                   help="override safety.feedback_missing_cycles for the cell (printed with the result)")
     p.add_argument("--inside-namespace", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if not args.inside_namespace:
@@ -317,13 +349,22 @@ def main(argv=None) -> int:
                *(argv if argv is not None else sys.argv[1:]), "--inside-namespace"]
         return subprocess.call(netns.command(cmd))
     config = Path(args.config).resolve()
-    res = {"floor": run_floor(config, args.floor_seconds)}
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="loop-timing-"))
     work.mkdir(parents=True, exist_ok=True)
-    res["cell"] = run_cell(config, args.seconds, work)
+    if args.feedback_missing_cycles is not None:
+        override = work / "cell.yaml"
+        override.write_text(f"include: {config}\nsafety:\n  feedback_missing_cycles: {args.feedback_missing_cycles}\n")
+        config = override
+    res = {"floor": run_floor(config, args.floor_seconds)}
+    res["cell"] = run_cell(config, args.seconds, work, args.timeline)
     res["rms_j_lockstep_mm"] = lockstep_rms(config)
     print_result(res)
-    flat = dict(res["cell"], floor=res["floor"], rms_j_lockstep_mm=res["rms_j_lockstep_mm"])
+    from arrowd.config import load_config
+
+    res["feedback_missing_cycles"] = load_config(config).safety.feedback_missing_cycles
+    print(f"  safety.feedback_missing_cycles {res['feedback_missing_cycles']}")
+    flat = dict(res["cell"], floor=res["floor"], rms_j_lockstep_mm=res["rms_j_lockstep_mm"],
+                feedback_missing_cycles=res["feedback_missing_cycles"])
     if args.json:
         Path(args.json).write_text(json.dumps(flat, indent=2))
     return 0

@@ -16,7 +16,10 @@ every frame to its drives and steps the dynamics:
 
 :meth:`SimPlant.run_forever` is the stand-alone process (``arrow-sim``): its only wait is one
 blocking receive on the first bus, with a timeout up to the drives' next timer, so the process
-sleeps between frames.  Frame I/O goes through two methods: :meth:`SimPlant._receive` (one frame
+sleeps between frames.  In real time on a raw bus with the drive bank (``arrow-sim --realtime`` on
+``udp_can`` or SocketCAN) it waits until the first bus is readable and then takes everything queued
+in one pass, so a master's RPDOs and SYNC cost one wake-up (frame by frame: ~50 us from SYNC to the
+last TPDO, 35 % of a core; in one pass ~40 us and 24 %, measured in the real-time cell).  Frame I/O goes through two methods: :meth:`SimPlant._receive` (one frame
 as ``(can_id, data)``, or None) and :meth:`SimPlant._sender` (what a drive calls to send).  On a bus
 with a raw socket (``udp_can``, SocketCAN) both use the socket directly with SocketCAN's frame
 layout (``drivers.cyclic.RawFramePort``), as the master's cycle does; other buses go through
@@ -425,6 +428,8 @@ class SimPlant:
         timer is due. Returns when ``stop`` is set or after ``duration_s``."""
         if not self._started:
             self.start()
+        if not self.lockstep and self._receivers and self._receivers[0] is not None:
+            return self._run_realtime_batched(stop, duration_s)
         mono = time.monotonic
         end = math.inf if duration_s is None else mono() + duration_s
         stopped = stop.is_set if stop is not None else (lambda: False)
@@ -457,6 +462,41 @@ class SimPlant:
             for k in others:
                 while (f := receive(k, 0.0)) is not None:
                     frame(k, f[0], f[1], now)
+            if self._steps_due:
+                self._step(self._steps_due)
+                self._steps_due = 0
+
+    def _run_realtime_batched(self, stop: threading.Event | None, duration_s: float | None) -> None:
+        """:meth:`run_forever` in real time on raw buses with the drive bank: wait until the first
+        bus is readable, then take everything queued on every bus in one pass (:meth:`_drain`: one
+        ``recvmmsg`` per bus, the RPDOs stored by the bank's kernel, the SYNC answered at once, all
+        TPDOs in one ``sendmmsg``), then integrate.  The master sends its RPDOs and the SYNC
+        together, so one wake-up answers a cycle (frame by frame in Python it took ~50 us)."""
+        import select
+
+        mono = time.monotonic
+        end = math.inf if duration_s is None else mono() + duration_s
+        stopped = stop.is_set if stop is not None else (lambda: False)
+        fd = self._raw[0].rx_socket.fileno()
+        wait_readable = select.select
+        readable = [fd]
+        none: list = []
+        self._deadline = 0.0
+        while True:
+            wall = mono()
+            if wall >= end or stopped():
+                return
+            now = self.t
+            if now - self.dynamics.t > self.CATCH_UP_S:
+                self._advance(now)            # no SYNC for a while: the robot moves on regardless
+            if now >= self._deadline:
+                self._advance(now)
+                self._tick(now)
+                self._deadline = self._next_deadline(now)
+            wait = min(self._deadline - now, self.CATCH_UP_S, end - wall)
+            if not wait_readable(readable, none, none, max(wait, 0.0))[0]:
+                continue
+            self._drain(self.t)
             if self._steps_due:
                 self._step(self._steps_due)
                 self._steps_due = 0

@@ -115,3 +115,42 @@ def test_run_forever_wakes_for_timers_on_a_silent_bus_and_advances_the_plant():
             b.shutdown()
         plant.close()
     assert np.isfinite(dyn.q).all()
+
+
+def test_the_batched_real_time_loop_latches_a_burst_of_rpdos_at_its_sync_and_answers_it():
+    """On a raw bus with the compiled drive bank, ``run_forever`` in real time waits until the bus
+    is readable and takes everything queued in one pass (``SimPlant._run_realtime_batched``): the
+    RPDOs a master sends just before its SYNC are latched at that SYNC, each drive's TPDO answers
+    it, and the bank's kernel did the SYNC (not the per-drive Python path)."""
+    from drivers.pairbus import bus_pair
+
+    net = network(n=2)
+    master, plant_end = bus_pair("rt-batched", fd=False)
+    dyn = Carriages(2)
+    plant = SimPlant(dyn, net, lockstep=False, buses={"can0": plant_end}, compiled=True)
+    assert plant._receivers[0] is not None           # the raw receive side of the bank
+    one_by_one = []
+    plant._receive = lambda *a: one_by_one.append(a)  # the frame-by-frame reader is never used
+    stop = threading.Event()
+    th = threading.Thread(target=plant.run_forever, args=(stop,), daemon=True)
+    try:
+        th.start()
+        boot = _recv_until(master, lambda m: m.arbitration_id == 0x702)
+        assert {m.arbitration_id for m in boot} >= {0x701, 0x702}
+        master.send(can.Message(arbitration_id=0x000, data=b"\x01\x00", is_extended_id=False))
+        for nid in (1, 2):                               # controlword "shutdown", torque 0; then SYNC
+            master.send(can.Message(arbitration_id=0x200 + nid, data=struct.pack("<Hh", 0x06, 0),
+                                    is_extended_id=False))
+        master.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        got = []
+        while not {0x181, 0x182} <= {m.arbitration_id for m in got}:
+            got += _recv_until(master, lambda m: m.arbitration_id in (0x181, 0x182))
+        assert plant.syncs == 1 and plant.bank.compiled_syncs == 1
+        assert [d.controlword for d in plant.drives] == [0x06, 0x06]
+        assert one_by_one == []
+    finally:
+        stop.set()
+        th.join(5.0)
+        plant.close()
+        master.shutdown()
+    assert not th.is_alive()

@@ -191,6 +191,30 @@ def test_a_reading_one_period_late_is_no_fault_a_reading_that_stays_wrong_is(tra
     assert (faults[2].kind, faults[2].drive) == ("encoder_inconsistent", j + 1)
 
 
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_bridged_readings_are_not_tested_for_consistency_and_hold_the_count(tracked, compiled):
+    """A cycle whose q bridges a missing TPDO (``bridged=True``) is no reading: a bridged drive
+    0.4 mm off (an extrapolation over a long gap) is neither a fault nor counted, and the count
+    the fresh cycles around it built is held, not cleared: over, bridged, over, over is the fault
+    at the third reading over the window (``encoder_residual_cycles`` 3)."""
+    cfg, tr, Qm, F, SAT = tracked
+    j = 1
+    kf = int(np.argmax(np.abs(tr.qdot[:, j])))
+    s = _arrow_monitor(cfg, compiled)
+    for n, k in enumerate(range(kf, kf + 20)):
+        q = Qm[k].copy()
+        q[j] -= 4e-4
+        assert s.check(q, tr.q[k], tr.qdot[k], F[k], SAT[k], True, tr.R[k], True) is None, n
+    assert int(s.residual_cycles[0]) == 0
+    faults = []
+    for n, k in enumerate(range(kf, kf + 4)):
+        q = Qm[k].copy()
+        q[j] -= 4e-4
+        faults.append(s.check(q, tr.q[k], tr.qdot[k], F[k], SAT[k], True, tr.R[k], n == 1))
+    assert faults[:3] == [None, None, None] and faults[3] is not None
+    assert (faults[3].kind, faults[3].drive) == ("encoder_inconsistent", j + 1)
+
+
 def test_a_pose_error_is_a_following_error_not_an_inconsistent_encoder(monitor, model):
     """The robot 3 mm off its held pose (in x, then in z): every reading is consistent with that
     pose, so the residual stays second order (under 5 um) and the following error (window 1 mm

@@ -362,7 +362,8 @@ class Cycle:
             out = ctrl.step(self.q, self.qdot, ref.q_d, ref.qdot_d, ref.qddot_d, ref.Y_d, ref.R)
             np.copyto(self.force, out.force_n)
             self.out = out
-            return self.safety.check(self.q, ref.q_d, ref.qdot_d, self.force, out.saturated, True, ref.R)
+            return self.safety.check(self.q, ref.q_d, ref.qdot_d, self.force, out.saturated, True, ref.R,
+                                     not fb.all_fresh)
         self.force.fill(0.0)
         self.out = None
         return self.safety.check(self.q, self.q, self._zero, self.force, self._no_saturation, False)
