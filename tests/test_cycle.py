@@ -344,27 +344,56 @@ def test_velocity_estimate_divides_by_the_time_that_passed():
         np.testing.assert_allclose(v, 0.05 * np.arange(6), rtol=1e-12)
 
 
-def test_a_missing_tpdo_is_bridged_by_the_velocity_not_read_as_a_stop():
-    """In motion, a drive whose TPDO does not come keeps moving in the cycle's eyes (last position
-    plus velocity times the period) instead of standing still for a cycle and then jumping."""
+def test_a_missing_tpdo_is_bridged_along_the_reference_not_read_as_a_stop():
+    """In motion, a drive whose TPDO does not come keeps moving in the cycle's eyes (its last
+    position moved along the reference: q + dt qdot_d + dt^2/2 qddot_d, the tracking error held)
+    instead of standing still for a cycle and then jumping; when it is back the velocity estimate
+    goes on without a step."""
     cyc, plant, hw = plant_cycle()
     enable_and_hold(cyc, plant)
     run_move(cyc, to=(0.3, 0.0, -0.30, 0.0), T=0.8)
     for _ in range(int(0.4 / cyc.dt)):          # mid-move, at speed
         cyc.step()
     q, qdot = cyc.q.copy(), cyc.qdot.copy()
+    v_d, a_d = cyc.reference.qdot_d.copy(), cyc.reference.qddot_d.copy()
     assert abs(qdot[2]) > 0.2
     drive = hw.plant.drives[2]
     sent = drive._send
     drive._send = lambda msg: None if (msg.arbitration_id & 0x780) == 0x180 else sent(msg)   # TPDO lost
     cyc.step()
     drive._send = sent
-    assert not cyc.fb.fresh[2] and cyc.missed_feedback >= 1
-    assert cyc.q[2] == pytest.approx(q[2] + qdot[2] * cyc.dt, abs=1e-12)
-    assert cyc.qdot[2] == pytest.approx(qdot[2], rel=1e-9)
+    assert not cyc.fb.fresh[2] and cyc.missed_feedback >= 1 and cyc.bridging
+    dt = cyc.dt
+    assert cyc.q[2] == pytest.approx(q[2] + dt * (v_d[2] + 0.5 * dt * a_d[2]), abs=1e-12)
+    assert cyc.qdot[2] == pytest.approx(qdot[2], rel=0.01)
     cyc.step()
-    assert cyc.fb.fresh[2], cyc.fb.fresh
-    assert abs(cyc.qdot[2] - qdot[2]) < 0.05 * abs(qdot[2]), (cyc.qdot[2], qdot[2])
+    assert cyc.fb.fresh[2] and not cyc.bridging, cyc.fb.fresh
+    assert abs(cyc.qdot[2] - qdot[2]) < 0.01 * abs(qdot[2]), (cyc.qdot[2], qdot[2])
+
+
+def test_a_6_ms_feedback_gap_mid_move_is_bridged_within_5_um_and_ends_without_a_velocity_step():
+    """Every drive's TPDOs lost for 32 cycles (6.4 ms; ``safety.feedback_missing_cycles`` raised
+    to let it last) at speed, the reference trajectory's curvature meanwhile: the bridged q stays
+    within 5 um of where the robot is, and the velocity estimate after the gap within 5 mm/s of the
+    reference's (extrapolating the velocity estimate: 77 um and 0.28 m/s, measured)."""
+    cyc, plant, hw = plant_cycle("safety:\n  feedback_missing_cycles: 100\n")
+    enable_and_hold(cyc, plant)
+    run_move(cyc, to=(0.3, 0.0, -0.30, 0.0), T=0.8)
+    for _ in range(int(0.3 / cyc.dt)):
+        cyc.step()
+    sim = hw.plant
+    for i in range(1, 7):
+        sim.add_fault("tpdo_drop", drive=i, count=32)
+    off_q, off_v = 0.0, 0.0
+    for k in range(32 + 200):
+        true_q = plant.measured_positions() + cyc.offsets     # what this cycle's TPDOs report
+        cyc.step()
+        off_q = max(off_q, float(np.max(np.abs(cyc.q - true_q))))
+        if k >= 32:
+            off_v = max(off_v, float(np.max(np.abs(cyc.qdot - cyc.reference.qdot_d))))
+    assert cyc.state == "running" and cyc.missed_feedback >= 6 * 32
+    assert off_q < 5e-6, off_q
+    assert off_v < 5e-3, off_v
 
 
 def test_homing_again_from_ready_does_not_slam_the_drives():

@@ -102,6 +102,12 @@ class VelocityEstimator:
         if self.compiled:
             self._ist[0] = 1
 
+    def reenter(self, q: np.ndarray, which: np.ndarray, periods: int = 1) -> None:
+        """The joints ``which`` (a bool mask) come back at ``q`` after a gap in their readings:
+        their last sample is moved so that the next :meth:`update` (same ``q``, ``periods``) keeps
+        their velocity instead of differentiating the jump."""
+        np.copyto(self._q_prev, q - self.v * (self.dt * periods), where=which)
+
     def update(self, q: np.ndarray, periods: int = 1) -> np.ndarray:
         if self.compiled:
             self._kernel(q, self._q_prev, self.v, self._ist,

@@ -97,6 +97,9 @@ class Cycle:
         self.qdot = np.zeros(n)
         self._stale = np.zeros(n, dtype=bool)       # the bridging of a missing TPDO, preallocated
         self._bridged = np.zeros(n)
+        self._was_bridged = np.zeros(n, dtype=bool)  # drives whose q the last cycle bridged
+        self._back = np.zeros(n, dtype=bool)
+        self.bridging = False                        #: the last cycle bridged a drive's q
         self.pose = np.array(model.home_pose, dtype=float)
         self.fb = None                  #: this cycle's feedback (the hardware's preallocated object)
         self.out = None                 #: this cycle's ControlOutput, None while not controlling
@@ -176,7 +179,8 @@ class Cycle:
         ns = self.phase_ns
         ns[0] = perf_counter_ns()
         fb = self._read_feedback(overran)
-        if self.steady is not None and not overran and fb.all_fresh and self._steady_step(fb, latency_s):
+        if (self.steady is not None and not overran and fb.all_fresh and not self.bridging
+                and self._steady_step(fb, latency_s)):
             return
         self._joint_state(fb, overran)
         ns[1] = perf_counter_ns()
@@ -268,20 +272,40 @@ class Cycle:
     def _joint_state(self, fb, overran: int) -> None:
         """q (raw + homing offsets; a missing TPDO bridged) and the velocity estimate."""
         periods = 1 + overran
-        if fb.all_fresh:
+        if fb.all_fresh and not self.bridging:
             np.add(fb.position_m, self.offsets, out=self.q)
         else:
-            # a drive's TPDO did not come: its position is the last one, not a measurement of now;
-            # bridge it by the velocity estimate (a stale value would read as a stop, then a jump:
-            # a force spike of Kd times the speed), counted, and N in a row is a fault
-            stale, bridged = self._stale, self._bridged
-            np.logical_not(fb.fresh, out=stale)
-            self.missed_feedback += int(np.count_nonzero(stale))
-            np.multiply(self.qdot, self.dt * periods, out=bridged)
-            bridged += self.q
-            np.add(fb.position_m, self.offsets, out=self.q)
-            np.copyto(self.q, bridged, where=stale)
+            self._bridge(fb, periods)
         np.copyto(self.qdot, self.velocity.update(self.q, periods))
+
+    def _bridge(self, fb, periods: int) -> None:
+        """q when a drive's TPDO did not come (its position is the last one, not a measurement of
+        now; a stale value would read as a stop, then a jump) or comes back after that.
+
+        The bridged q moves along the reference: q + h qdot_d + h^2/2 qddot_d over the h that
+        passed, the tracking error held.  Extrapolating the velocity estimate instead closes the
+        loop on a straight line: the controller pushes against the phantom error that grows as the
+        reference curves away from it (measured in the real-time cell: a 6 ms gap, the force
+        saturated, 5 mm of following error), and a velocity spiked by the jump at a gap's end
+        carries on through the next gap.  A drive whose TPDO is back re-enters the velocity
+        estimate at its measured position without a step (the jump is the bridge's error, not a
+        motion).  Missing TPDOs are counted; N in a row are a fault (``safety``)."""
+        stale, bridged, ref = self._stale, self._bridged, self.reference
+        np.logical_not(fb.fresh, out=stale)
+        self.missed_feedback += int(np.count_nonzero(stale))
+        h = self.dt * periods
+        np.multiply(ref.qddot_d, 0.5 * h, out=bridged)
+        bridged += ref.qdot_d
+        bridged *= h
+        bridged += self.q
+        np.add(fb.position_m, self.offsets, out=self.q)
+        np.copyto(self.q, bridged, where=stale)
+        back = self._back
+        np.logical_and(self._was_bridged, fb.fresh, out=back)
+        if back.any():
+            self.velocity.reenter(self.q, back, periods)
+        np.copyto(self._was_bridged, stale)
+        self.bridging = bool(stale.any())
 
     def _check_faults(self, fb, overran: bool) -> Fault | None:
         if self.state == S.INIT:
