@@ -5,6 +5,8 @@ on ``config/sim-rt.yaml`` (the ``udp_can`` transport, 5 kHz, real-time pacing):
 
 1. **floor**: the empty loop with the daemon's own pacer (``arrowd.loop.pacing.RealTimePacer``) and
    the same real-time settings (CPU, SCHED_FIFO priority, mlockall, GC frozen), ``--floor-seconds``;
+   at the same time the same loop on the plant's CPU with the plant's priority (``plant_cpu``):
+   wake-ups more than 2 ms late there are ten SYNCs the plant cannot answer;
 2. **cell**: ``arrow-sim --realtime`` and ``arrowd`` started as a cell PC would, a client
    subscribed to telemetry and another polling ``status`` at 50 Hz; homing, then the reference
    trajectory (``examples/reference.yaml``) run again and again, each run recorded, for
@@ -15,8 +17,10 @@ on ``config/sim-rt.yaml`` (the ``udp_can`` transport, 5 kHz, real-time pacing):
 Printed and (``--json FILE``) written: ``rate_hz, cycles, overruns, missed_feedback, fault,
 compute_us {p50, p99, max}, latency_us {p50, p99, p999, max}, rms_j_mm`` (first run),
 ``rms_j_mm_runs``, ``rms_j_lockstep_mm``, ``floor {cycles, overruns, latency_us {...}}``,
-``sim_cpu_share`` (arrow-sim's CPU time over wall time).  Timing percentiles cover every recorded
-cycle of every run; counters cover the whole cell.
+``sim_cpu_share`` (arrow-sim's CPU time over wall time), ``feedback_missing_cycles`` (the cell's;
+``--feedback-missing-cycles N`` overrides it).  Timing percentiles cover every recorded cycle of
+every run; counters cover the whole cell.  ``--timeline FILE`` records every frame of the bus with
+its arrival time meanwhile (``bench/bus_timeline.py``, a passive listener; ``--analyse FILE``).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/loop_timing.py [--seconds 60] [--json FILE]
 """
