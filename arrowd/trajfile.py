@@ -58,7 +58,8 @@ class Samples:
     """A sampled trajectory: ``t`` (N,) s and ``X``, ``Xdot``, ``Xddot`` (N, 4) in SI.
 
     ``given`` says which derivatives came from the source (``"X"``, ``"Xdot"``, ``"Xddot"``);
-    ``lines[k]`` is the file line of sample k (None for samples from JSON).
+    ``lines[k]`` is the file line of sample k (a sequence of ints, an ``array('l')`` from a file;
+    None for samples from JSON).
     """
 
     t: np.ndarray
@@ -67,7 +68,7 @@ class Samples:
     Xddot: np.ndarray
     given: tuple[str, ...] = ("X",)
     source: str = "<samples>"
-    lines: list | None = None
+    lines: Any = None
 
     kind = "samples"
 
@@ -157,58 +158,138 @@ def load_trajectory(path: str | Path, model: Any = None, *, max_bytes: int = MAX
     if suffix not in (".csv", ".yaml", ".yml"):
         raise TrajectoryFileError(f"{path}: unknown trajectory file type {suffix or '(none)'!r} "
                                   f"(expected .csv samples or .yaml moves)")
-    text = read_bounded(path, max_bytes)
     if suffix == ".csv":
-        traj: Samples | Moves = parse_csv(text, str(path))
+        traj: Samples | Moves = read_csv(path, max_bytes)
     else:
-        traj = parse_moves_yaml(text, str(path))
+        traj = parse_moves_yaml(read_bounded(path, max_bytes), str(path))
     if model is not None:
         check_reachable(traj, model)
     return traj
 
 
 def parse_csv(text: str, source: str = "<csv>") -> Samples:
-    header: list[str] | None = None
-    header_line = 0
-    rows: list[list[float]] = []
-    lines: list[int] = []
+    """Samples from the text of a CSV file (see the module); :func:`read_csv` streams a file."""
+    reader = _CsvReader(source)
     for lineno, raw in enumerate(text.splitlines(), start=1):
+        reader.add(lineno, raw)
+    return reader.samples()
+
+
+def read_csv(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> Samples:
+    """Samples from a CSV file read as a stream: 1 MiB at a time, each line parsed as it comes and
+    every 4096 samples packed into a float array, so the memory is the samples' arrays (13 floats
+    of 8 bytes a sample at most) plus one chunk, not the text and a Python float per number (a
+    50 Hz file of 600 s: 4.4 MB, parsed whole it raised the resident memory by 75 MB).  The limit
+    as :func:`read_bounded`'s: a regular file's size first, any other cut off at ``max_bytes``.
+
+    :raises TrajectoryFileError: unreadable, over the limit, not UTF-8 text, or a bad line (named)."""
+    import os
+    import stat
+
+    limit_mb = f"{max_bytes / 2 ** 20:.4g} MiB"
+    reader = _CsvReader(str(path))
+    lineno = 0
+    try:
+        with open(path, "rb") as f:
+            st = os.fstat(f.fileno())
+            if stat.S_ISREG(st.st_mode) and st.st_size > max_bytes:
+                raise TrajectoryFileError(f"{path}: {st.st_size / 2 ** 20:.4g} MiB is larger than the "
+                                          f"limit for a trajectory file, {limit_mb}")
+            total, tail = 0, b""
+            while True:
+                chunk = f.read(min(1 << 20, max_bytes + 1 - total))
+                total += len(chunk)
+                if total > max_bytes:
+                    raise TrajectoryFileError(f"{path}: more than {limit_mb} (the limit for a trajectory "
+                                              f"file): not read further")
+                if not chunk:
+                    break
+                data = tail + chunk
+                end = data.rfind(b"\n") + 1
+                tail = data[end:]
+                try:
+                    text = data[:end].decode("utf-8")
+                except UnicodeDecodeError as exc:
+                    raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
+                for raw in text.splitlines():
+                    lineno += 1
+                    reader.add(lineno, raw)
+            if tail:
+                try:
+                    reader.add(lineno + 1, tail.decode("utf-8"))
+                except UnicodeDecodeError as exc:
+                    raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
+    except OSError as exc:
+        raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
+    return reader.samples()
+
+
+class _CsvReader:
+    """One CSV file's samples, a line at a time (:meth:`add`), packed into float arrays every
+    :attr:`BLOCK` samples; :meth:`samples` checks and returns them."""
+
+    BLOCK = 4096
+
+    def __init__(self, source: str):
+        from array import array
+
+        self.source = source
+        self.header: list[str] | None = None
+        self.header_line = 0
+        self.rows: list[list[float]] = []          # the block being read
+        self.blocks: list[np.ndarray] = []
+        self.lines = array("l")                    # the file line of each sample
+        self.n = 0
+
+    def add(self, lineno: int, raw: str) -> None:
         line = raw.strip()
         if not line or line.startswith("#"):
-            continue
+            return
+        source = self.source
         cells = [c.strip() for c in line.split(",")]
+        header = self.header
         if header is None:
-            header, header_line = _check_header(cells, source, lineno), lineno
-            continue
+            self.header, self.header_line = _check_header(cells, source, lineno), lineno
+            return
         if len(cells) != len(header):
             raise TrajectoryFileError(f"{source}:{lineno}: expected {len(header)} columns "
-                                      f"({','.join(header)}), got {len(cells)}",
-                                      index=len(rows), line=lineno)
+                                      f"({','.join(header)}), got {len(cells)}", index=self.n, line=lineno)
         values = []
         for name, cell in zip(header, cells):
             try:
                 v = float(cell)
             except ValueError:
                 raise TrajectoryFileError(f"{source}:{lineno}: column {name}: not a number: {cell!r}",
-                                          index=len(rows), line=lineno) from None
+                                          index=self.n, line=lineno) from None
             if not math.isfinite(v):
                 raise TrajectoryFileError(f"{source}:{lineno}: column {name}: {cell} is not a finite "
-                                          f"number", index=len(rows), line=lineno)
+                                          f"number", index=self.n, line=lineno)
             values.append(v)
-        rows.append(values)
-        lines.append(lineno)
-    if header is None:
-        raise TrajectoryFileError(f"{source}: empty file (expected a header t,x,y,z,theta and samples)")
-    if len(rows) < 2:
-        raise TrajectoryFileError(f"{source}:{header_line}: at least 2 samples are needed, got {len(rows)}",
-                                  line=header_line)
-    data = np.array(rows)
-    col = {name: data[:, i] for i, name in enumerate(header)}
-    t = col["t"]
-    X = np.stack([col[c] for c in POSE_COLUMNS], axis=1)
-    Xdot = np.stack([col[c] for c in VELOCITY_COLUMNS], axis=1) if "vx" in col else None
-    Xddot = np.stack([col[c] for c in ACCELERATION_COLUMNS], axis=1) if "ax" in col else None
-    return make_samples(t, X, Xdot, Xddot, source=source, lines=lines)
+        self.rows.append(values)
+        self.lines.append(lineno)
+        self.n += 1
+        if len(self.rows) == self.BLOCK:
+            self.blocks.append(np.array(self.rows))
+            self.rows = []
+
+    def samples(self) -> Samples:
+        source, header = self.source, self.header
+        if header is None:
+            raise TrajectoryFileError(f"{source}: empty file (expected a header t,x,y,z,theta and samples)")
+        if self.n < 2:
+            raise TrajectoryFileError(f"{source}:{self.header_line}: at least 2 samples are needed, got "
+                                      f"{self.n}", line=self.header_line)
+        if self.rows:
+            self.blocks.append(np.array(self.rows))
+            self.rows = []
+        data = self.blocks[0] if len(self.blocks) == 1 else np.concatenate(self.blocks)
+        self.blocks = []
+        col = {name: data[:, i] for i, name in enumerate(header)}
+        t = np.ascontiguousarray(col["t"])
+        X = np.stack([col[c] for c in POSE_COLUMNS], axis=1)
+        Xdot = np.stack([col[c] for c in VELOCITY_COLUMNS], axis=1) if "vx" in col else None
+        Xddot = np.stack([col[c] for c in ACCELERATION_COLUMNS], axis=1) if "ax" in col else None
+        return make_samples(t, X, Xdot, Xddot, source=source, lines=self.lines)
 
 
 def _check_header(cells: list[str], source: str, lineno: int) -> list[str]:
@@ -338,16 +419,25 @@ def _line_in(message: str, source: str) -> int | None:
 
 
 # ------------------------------------------------------------------ checks
+#: samples checked by one call of the model in :func:`check_reachable`
+CHECK_BLOCK = 4096
+
+
 def check_reachable(traj: Samples | Moves, model: Any) -> None:
-    """Refuse the first sample (or move target) ``model.first_violation`` rejects, naming its line."""
+    """Refuse the first sample (or move target) ``model.first_violation`` rejects, naming its line;
+    4096 samples at a time (the model's check of a whole file at once peaked at 1.4 kB a sample)."""
     if isinstance(traj, Samples):
-        Xs, what = traj.X, "sample"
+        Xs = traj.X
     else:
-        Xs, what = traj.targets(), "move"
-    bad = model.first_violation(Xs)
-    if bad is None:
+        Xs = traj.targets()
+    for k0 in range(0, len(Xs), CHECK_BLOCK):
+        bad = model.first_violation(Xs[k0:k0 + CHECK_BLOCK])
+        if bad is not None:
+            break
+    else:
         return
     k, limit, message = bad
+    k += k0
     ln = traj.line_of(k)
     where = f"{traj.source}:{ln}" if ln else traj.source
     if isinstance(traj, Samples):
@@ -494,7 +584,7 @@ def to_run_params(traj: Samples | Moves) -> dict:
     return {"moves": moves_to_params(traj)}
 
 
-__all__ = ["Samples", "Moves", "TrajectoryFileError", "load_trajectory", "parse_csv",
+__all__ = ["Samples", "Moves", "TrajectoryFileError", "load_trajectory", "parse_csv", "read_csv",
            "parse_moves_yaml", "make_samples", "spline_derivatives", "check_reachable", "locate",
            "samples_to_params", "params_to_samples", "moves_to_params", "params_to_moves",
            "to_run_params"]

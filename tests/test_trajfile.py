@@ -37,7 +37,7 @@ t,x,y,z,theta
 def test_csv_read_with_lines_and_spline_derivatives_at_rest(tmp_path, model):
     traj = load_trajectory(_write(tmp_path, "a.csv", GOOD_CSV), model)
     assert traj.kind == "samples" and len(traj) == 3
-    assert traj.lines == [3, 5, 6]
+    assert list(traj.lines) == [3, 5, 6]
     np.testing.assert_array_equal(traj.t, [0.0, 0.5, 1.0])
     np.testing.assert_array_equal(traj.X[2], [0.10, 0.01, -0.28, 0.1])
     np.testing.assert_allclose(traj.Xdot[[0, -1]], 0.0, atol=1e-12)    # at rest at both ends
@@ -215,3 +215,30 @@ def test_moves_params_round_trip_and_refusals(tmp_path):
         params_to_moves([{"to": [0, 0, -0.3, 0], "duration": 1}, {"to": [0, 0, 0], "duration": 1}])
     with pytest.raises(TrajectoryFileError, match=r"moves\[0\].duration: must be a number above 0"):
         params_to_moves([{"to": [0, 0, -0.3, 0], "duration": -1}])
+
+
+def test_a_long_csv_is_read_in_blocks_and_its_unreachable_sample_named_past_the_first_block(tmp_path, model):
+    """10 000 samples (more than two of the reader's and the check's blocks of 4096), comments
+    between them: every sample's value and file line kept, and an unreachable sample at index
+    9000 refused naming that index and its line (the block offsets added)."""
+    from arrowd import trajfile
+
+    n = 10_000
+    t = np.arange(n) * 0.01
+    x = 0.05 * np.sin(t)
+    lines = ["t,x,y,z,theta"]
+    for k in range(n):
+        if k % 3000 == 0:
+            lines.append(f"# block {k}")
+        z = -0.45 if k == 9000 else -0.30
+        lines.append(f"{t[k]:.6f},{x[k]:.9f},0,{z},0")
+    path = _write(tmp_path, "long.csv", "\n".join(lines) + "\n")
+    traj = load_trajectory(path)
+    assert len(traj) == n and n > 2 * trajfile._CsvReader.BLOCK and n > 2 * trajfile.CHECK_BLOCK
+    np.testing.assert_allclose(traj.X[:, 0], np.round(x, 9), rtol=0, atol=1e-12)
+    expected = [k + 2 + k // 3000 + 1 for k in range(n)]     # header on line 1, a comment every 3000
+    assert list(traj.lines) == expected
+    with pytest.raises(TrajectoryFileError) as ei:
+        load_trajectory(path, model)
+    assert (ei.value.index, ei.value.line) == (9000, expected[9000])
+    assert str(ei.value).startswith(f"{path}:{expected[9000]}: sample 9000 (t = 90 s)")
