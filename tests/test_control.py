@@ -67,6 +67,22 @@ def test_c_of_z_matches_c_of_s_step_response():
     assert 1e-6 < np.max(np.abs(yt - signal.step(([w * w], [1, 2 * z * w, w * w]), T=DT * np.arange(n))[1])) < 1e-3
 
 
+@pytest.mark.parametrize("f_hz, zeta, dt", [(50.0, 0.707, 2e-4), (300.0, 1.0, 2e-4), (5.0, 0.5, 1e-3),
+                                            (1000.0, 0.3, 2e-4), (2000.0, 2.0, 2e-4)])
+def test_zoh_coefficients_are_scipy_cont2discrete(f_hz, zeta, dt):
+    """The ZOH C(z) computed with scipy.linalg.expm (the cycle process does not import
+    scipy.signal) equals scipy.signal.cont2discrete's to 1e-12, over a range of bandwidths,
+    damping (under, critically and over damped) and periods."""
+    w = 2.0 * math.pi * f_hz
+    b, a = lowpass2_coefficients(w, zeta, dt, "zoh")
+    bd, ad, _ = signal.cont2discrete(([w * w], [1.0, 2.0 * zeta * w, w * w]), dt, method="zoh")
+    bd, ad = np.ravel(bd), np.asarray(ad, dtype=float)
+    ref_b = np.zeros(3)
+    ref_b[3 - bd.size:] = bd
+    np.testing.assert_allclose(b, ref_b / ad[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a, ad / ad[0], rtol=0, atol=1e-12)
+
+
 def test_predictor_discretisation_matches_the_continuous_solution(ccfg):
     ctrl = L1Controller(ccfg, DT)
     a = ctrl.a_m - ctrl.k

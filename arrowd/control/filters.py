@@ -12,7 +12,29 @@ def lowpass2_coefficients(omega_n: float, zeta: float, dt: float, method: str = 
 
     ``zoh``: exact discretisation for inputs held over the step (the step response equals C(s)'s at
     every sample; b[0] = 0, one sample of delay).  ``tustin``: bilinear, without prewarping.
+
+    ``zoh`` is what ``scipy.signal.cont2discrete`` computes (the exponential of the augmented
+    state-space matrix), done here with ``scipy.linalg.expm`` on the controllable canonical form:
+    importing ``scipy.signal`` (with the interpolate, optimize and special packages it pulls in) put
+    about 48 MB into the cycle process for this one call.  ``tests/test_control.py`` holds both to
+    1e-12.
     """
+    if method == "zoh":
+        from scipy.linalg import expm
+
+        w2 = omega_n ** 2
+        M = np.zeros((3, 3))
+        M[0, 1] = 1.0
+        M[1, 0], M[1, 1] = -w2, -2.0 * zeta * omega_n
+        M[1, 2] = 1.0                               # B = (0, 1)
+        E = expm(M * dt)
+        Phi, Gamma = E[:2, :2], E[:2, 2]
+        C = np.array([w2, 0.0])
+        # C (zI - Phi)^-1 Gamma = C adj(zI - Phi) Gamma / det(zI - Phi), for a 2 x 2 Phi
+        adj0 = np.array([[-Phi[1, 1], Phi[0, 1]], [Phi[1, 0], -Phi[0, 0]]])
+        b = np.array([0.0, C @ Gamma, C @ adj0 @ Gamma])
+        a = np.array([1.0, -(Phi[0, 0] + Phi[1, 1]), Phi[0, 0] * Phi[1, 1] - Phi[0, 1] * Phi[1, 0]])
+        return b, a
     from scipy.signal import cont2discrete
 
     num = [omega_n ** 2]
