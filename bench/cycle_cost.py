@@ -19,6 +19,12 @@ is the check that the cycle is steady (with the drives' events polled), ``reques
 (q and the velocity estimate included, which ``read_inputs`` does in the other cycles), and
 ``publish`` the compiled timing and telemetry row with the status header when due.
 
+The cell runs with ``safety.overrun_limit`` and ``feedback_missing_cycles`` out of the way (the
+cycle's cost is measured, not the VM's stalls); a fault that still comes (a following error after a
+long plant stall) is reset, the robot enabled again and moved back to X0 (homed again only if it
+is not homed), unmeasured, up to ``--max-faults`` times, so the figures cover ``--cycles`` cycles
+of trajectory; the faults are listed.
+
 ``--plant inline``: lockstep, the plant in the same thread (``config/sim.yaml``'s arrangement); its
 work (it answers the SYNC inside ``read_inputs``) is timed apart and taken out.  The plant's Python
 then shares the caches with the cycle, so the figures are higher than a cell's.
@@ -70,7 +76,7 @@ def _config(plant: str, interface: str) -> str:
     return f.name
 
 
-def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
+def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20) -> dict:
     import logging
 
     from arrowd.canopen_hw import CanopenHardware
@@ -163,9 +169,7 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
     n_phase = len(PHASES)
     rows = np.zeros((min_cycles + len(traj) + 10, n_phase + 1))
     overruns0 = 0
-    try:
-        for _ in range(5):
-            step()
+    def home() -> None:
         cyc.submit("home")
         k = 0
         while not (cyc.state == "ready" and cyc.homed):
@@ -173,23 +177,87 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
             k += 1
             if k > 400000:
                 raise Faulted(f"homing did not finish: state {cyc.state}")
+
+    def steps_until(pred, n: int, what: str) -> None:
+        for _ in range(n):
+            step()
+            if pred():
+                return
+        raise Faulted(f"{what}: still {cyc.state} after {n} cycles")
+
+    def recover() -> None:
+        """After a fault (a plant stall on this VM ends a run now and then): reset, let the robot
+        come to rest, enable (still homed: the offsets stand), move back to X0 (planned in a thread
+        of normal priority, as the supervisor plans) and go on; none of these cycles is measured."""
+        cyc.submit("reset")
+        for _ in range(5000):
+            try:
+                step()
+            except Faulted:
+                pass
+            if cyc.state == "disabled":
+                break
+        else:
+            raise Faulted(f"no reset: state {cyc.state}")
+        for _ in range(2500):            # 0.5 s for the robot to come to rest on its brakes
+            step()
+        if not cyc.homed:
+            home()
+            return
+        cyc.submit("enable")
+        steps_until(lambda: cyc.state == "ready", 20000, "enable")
+        back: list = []
+
+        def plan_back(pose):
+            from arrowd.planner import plan_move_to
+
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setaffinity(0, {0})
+            back.append(plan_move_to(model, pose, model.home_pose, 2.0, cyc.dt))
+
+        threading.Thread(target=plan_back, args=(cyc.pose.copy(),), daemon=True).start()
+        steps_until(lambda: bool(back), 100000, "planning the move back to X0")
+        cyc.submit("run", trajectory=back.pop())
+        step()
+        steps_until(lambda: cyc.state != "running", 100000, "the move back to X0")
+        if cyc.state != "ready":
+            raise Faulted(f"the move back to X0 ended in state {cyc.state}")
+
+    faults: list[str] = []
+    try:
+        for _ in range(5):
+            step()
+        home()
         waited[0] = 0
         overruns0 = cyc.overruns
         while done[0] < min_cycles:
-            cyc.submit("run", trajectory=traj)
-            step()
-            while cyc.state == "running":
-                plant_ns[0] = 0
+            try:
+                cyc.submit("run", trajectory=traj)
                 step()
-                ns = cyc.phase_ns
-                r = rows[done[0]]
-                for i in range(n_phase):
-                    r[i] = ns[i + 1] - ns[i]
-                r[0] -= plant_ns[0]
-                r[n_phase] = ns[n_phase] - ns[0] - plant_ns[0]
-                done[0] += 1
-            for _ in range(10):          # the trajectory ends at X0: settle, then run it again
-                step()
+                while cyc.state == "running":
+                    plant_ns[0] = 0
+                    step()
+                    ns = cyc.phase_ns
+                    r = rows[done[0]]
+                    for i in range(n_phase):
+                        r[i] = ns[i + 1] - ns[i]
+                    r[0] -= plant_ns[0]
+                    r[n_phase] = ns[n_phase] - ns[0] - plant_ns[0]
+                    done[0] += 1
+                    if done[0] == len(rows):
+                        break
+                for _ in range(10):          # the trajectory ends at X0: settle, then run it again
+                    step()
+            except Faulted as exc:
+                faults.append(str(exc))
+                while True:
+                    if len(faults) >= max_faults:
+                        raise
+                    try:
+                        recover()
+                        break
+                    except Faulted as again:
+                        faults.append(str(again))
     except Faulted as exc:
         fault = str(exc)
     finally:
@@ -212,7 +280,8 @@ def measure(config: str, min_cycles: int, plant_mode: str) -> dict:
                        "max": float(a.max())}
     return {"parts": {k: v for k, v in stats.items() if k != "total"}, "total": stats["total"],
             "cycles": done, "warm_up_s": warm, "late_feedback_cycles": waited[0],
-            "overruns": cyc.overruns - overruns0, "plant": plant_mode, "fault": fault}
+            "overruns": cyc.overruns - overruns0, "plant": plant_mode, "fault": fault,
+            "faults_recovered": faults[:len(faults) - (1 if fault else 0)]}
 
 
 def _warm_up() -> float:
@@ -226,6 +295,8 @@ def main(argv=None) -> int:
     p.add_argument("--plant", default="process", choices=("process", "inline"))
     p.add_argument("--interface", default="udp_can", choices=("virtual", "udp_can"))
     p.add_argument("--cycles", type=int, default=100000)
+    p.add_argument("--max-faults", type=int, default=20,
+                   help="faults recovered from (reset, back to X0) before the measurement ends")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--inside-namespace", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -242,7 +313,7 @@ def main(argv=None) -> int:
         return subprocess.call(netns.command(cmd))
     config = _config(args.plant, args.interface)
     try:
-        res = measure(config, args.cycles, args.plant)
+        res = measure(config, args.cycles, args.plant, args.max_faults)
     finally:
         if Path(config).parent != ROOT / "config":      # a temporary file of _config
             os.unlink(config)
@@ -255,6 +326,8 @@ def main(argv=None) -> int:
     for name, s in list(res["parts"].items()) + [("total", res["total"])]:
         print(f"  {name:16s} {s['p50']:8.2f} {s['p99']:8.2f} {s['max']:9.1f}")
     print(f"  cycles with a TPDO not in at the start: {res['late_feedback_cycles']}; overruns {res['overruns']}")
+    for f in res["faults_recovered"]:
+        print(f"  recovered (reset, back to X0; not measured): {f}")
     if res["fault"]:
         print(f"  the run ended early: {res['fault']}")
     if args.json:
