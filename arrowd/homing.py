@@ -3,13 +3,24 @@
 All carriages translate together along +x (a pure x translation of the platform moves every
 carriage by the same amount s), so the reference is q_d = q_start + s, one scalar motion:
 
-1. ``clear``: if a home switch is already on, move -x until all are off, then one backoff further;
-2. ``search``: +x at the search speed until every switch has risen once (or ``max_travel_m``);
+1. ``clear``: if a home switch is already on, move -x (at the approach speed) until all are off,
+   then one backoff further;
+2. ``search``: +x until every switch has risen once: at the approach speed until the first rises,
+   then at the search speed;
 3. ``backoff``: back to ``backoff_m`` before the first rising edge;
 4. ``latch``: +x at the latch speed; at each axis's rising edge the offset is captured as
    switch position - mean of the raw positions of the two samples around the edge
    (error at most latch speed * dt / 2);
 5. ``settle``: decelerate to rest; then ``done``.
+
+Travel limits: with ``range_m`` (the config's default, 1 m: more than ARROW's workspace is long in
+x, so homing works from any start) the first edge of a phase must come within ``range_m`` of the
+start and every other switch within ``max_travel_m`` of that first edge (a rigid robot's switches
+change within a few mm of each other); without it (None) every switch within ``max_travel_m`` of the
+start, the sequence for a robot known to stand near its switches.  The approach speed (default 50
+mm/s, None: the search speed) is what makes the range usable within ``timeout_s``: 1 m at the search
+speed of 5 mm/s would take 200 s.  The edges of a fast search are coarse; the offsets come from the
+latch pass only.
 
 Pure: no I/O, no clock; ``step`` is called once per cycle with the raw positions and the switches.
 """
@@ -53,6 +64,7 @@ class CoordinatedHoming:
         self._prev_q = np.zeros(self.n)
         self._t = 0.0
         self._target_s = 0.0
+        self._first_s: float | None = None     #: s at the clear phase's first falling switch
 
     @property
     def done(self) -> bool:
@@ -75,6 +87,7 @@ class CoordinatedHoming:
         self._edge_s[:] = np.nan
         self._prev_sw[:] = switches
         self._prev_q[:] = q_raw
+        self._first_s = None
         self.phase = P.CLEAR if switches.any() else P.SEARCH
         self._update_reference()
 
@@ -124,13 +137,25 @@ class CoordinatedHoming:
                               f"axes without a latched switch: {missing}", missing[0] if missing else None)
         rising = switches & ~self._prev_sw
         ph = self.phase
+        ranged = cfg.range_m is not None
+        approach = cfg.search_speed_m_s if cfg.approach_speed_m_s is None else cfg.approach_speed_m_s
         if ph == P.CLEAR:
             if switches.any():
-                self._ramp(-cfg.search_speed_m_s)
-                if -self.s > cfg.max_travel_m:
+                if ranged and self._first_s is None and (self._prev_sw & ~switches).any():
+                    self._first_s = self.s          # the first switch fell: the others follow soon
+                self._ramp(-approach)
+                if not ranged:
+                    over = -self.s > cfg.max_travel_m
+                    what = f"{cfg.max_travel_m * 1e3:.1f} mm of travel in -x"
+                elif self._first_s is None:
+                    over = -self.s > cfg.range_m
+                    what = f"{cfg.range_m * 1e3:.1f} mm of travel in -x (homing.range_m)"
+                else:
+                    over = self._first_s - self.s > cfg.max_travel_m
+                    what = f"{cfg.max_travel_m * 1e3:.1f} mm of travel in -x past the first switch that fell"
+                if over:
                     i = int(np.argmax(switches))
-                    raise HomingError(f"axis {i + 1}: home switch still on after {cfg.max_travel_m * 1e3:.1f}"
-                                      f" mm of travel in -x", i + 1)
+                    raise HomingError(f"axis {i + 1}: home switch still on after {what}", i + 1)
             else:
                 self._target_s = self.s - cfg.backoff_m
                 self.phase = P.CLEAR_BACKOFF
@@ -138,18 +163,29 @@ class CoordinatedHoming:
             if self._toward(self._target_s, cfg.search_speed_m_s):
                 self.phase = P.SEARCH
         elif ph == P.SEARCH:
-            new = rising & ~np.isfinite(self._edge_s)
+            found = np.isfinite(self._edge_s)
+            new = rising & ~found
             self._edge_s[new] = self.s
-            if np.isfinite(self._edge_s).all():
+            found |= new
+            if found.all():
                 self._target_s = float(np.min(self._edge_s)) - cfg.backoff_m
                 self.phase = P.BACKOFF
             else:
-                self._ramp(cfg.search_speed_m_s)
-                if self.s > cfg.max_travel_m:
-                    missing = [i + 1 for i in range(self.n) if not np.isfinite(self._edge_s[i])]
-                    raise HomingError(f"axis {missing[0]}: no home switch found within "
-                                      f"{cfg.max_travel_m * 1e3:.1f} mm of travel (axes without a "
-                                      f"switch: {missing})", missing[0])
+                first = found.any()
+                self._ramp(cfg.search_speed_m_s if first else approach)
+                if not ranged:
+                    over = self.s > cfg.max_travel_m
+                    what = f"{cfg.max_travel_m * 1e3:.1f} mm of travel"
+                elif not first:
+                    over = self.s > cfg.range_m
+                    what = f"{cfg.range_m * 1e3:.1f} mm of travel (homing.range_m)"
+                else:
+                    over = self.s - float(np.min(self._edge_s[found])) > cfg.max_travel_m
+                    what = f"{cfg.max_travel_m * 1e3:.1f} mm of travel past the first switch"
+                if over:
+                    missing = [i + 1 for i in range(self.n) if not found[i]]
+                    raise HomingError(f"axis {missing[0]}: no home switch found within {what} (axes "
+                                      f"without a switch: {missing})", missing[0])
         elif ph == P.BACKOFF:
             if self._toward(self._target_s, cfg.search_speed_m_s) and not switches.any():
                 self.phase = P.LATCH

@@ -12,17 +12,23 @@ from arrowd.states import HomingPhase as P
 
 DT = 2e-4
 SWITCH_M = np.array([-0.77200, 0.78230, -0.49239, -0.49199, -0.77210, 0.78218])   # config/arrow.yaml
-#: config/arrow.yaml's homing (the defaults) and tests/vcan/cell.yaml's fast one
+#: config/arrow.yaml's speeds with every switch within max_travel_m of the start (no approach speed, no
+#: range), tests/vcan/cell.yaml's fast one
 DEFAULT = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=0.03,
                        timeout_s=60.0, accel_m_s2=0.05, home_move_s=1.0)
 FAST = HomingConfig(search_speed_m_s=0.03, latch_speed_m_s=0.02, backoff_m=0.0004, max_travel_m=0.03,
                     timeout_s=60.0, accel_m_s2=1.0, home_move_s=0.04)
+#: DEFAULT with the config's approach speed and range (the daemon's homing from any start)
+RANGED = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=0.03,
+                      timeout_s=60.0, accel_m_s2=0.05, home_move_s=1.0, approach_speed_m_s=0.05, range_m=1.0)
 
 
 def approach_bound(distance_m: float, v0: float, cfg: HomingConfig, v_max: float) -> int:
-    """Cycles a trapezoidal approach needs at most: stop from v0, accelerate, cruise, brake; plus 20."""
+    """Cycles a trapezoidal approach needs at most: stop from v0 (the way back over its braking
+    distance included: the clear phase ends at the approach speed), accelerate, cruise, brake; plus 20."""
     a = cfg.accel_m_s2
-    return int((abs(v0) / a + 2.0 * v_max / a + abs(distance_m) / v_max) / DT) + 20
+    overshoot = v0 * v0 / (2.0 * a)
+    return int((abs(v0) / a + 2.0 * v_max / a + (abs(distance_m) + overshoot) / v_max) / DT) + 20
 
 
 def run_homing(cfg: HomingConfig, start_m: np.ndarray):
@@ -43,7 +49,7 @@ def run_homing(cfg: HomingConfig, start_m: np.ndarray):
     raise AssertionError(f"homing not done after {cfg.timeout_s} s: phase {h.phase}")
 
 
-@pytest.mark.parametrize("cfg", [DEFAULT, FAST], ids=["default", "fast"])
+@pytest.mark.parametrize("cfg", [DEFAULT, FAST, RANGED], ids=["default", "fast", "ranged"])
 def test_every_approach_stops_on_its_target_within_a_trapezoids_time(cfg):
     """From 25 starts below and above the switches: BACKOFF and CLEAR_BACKOFF end at rest on their
     target in the time of one trapezoidal motion (the sampled braking curve used to end in a
