@@ -12,15 +12,15 @@ from arrowd.states import HomingPhase as P
 
 DT = 2e-4
 SWITCH_M = np.array([-0.77200, 0.78230, -0.49239, -0.49199, -0.77210, 0.78218])   # config/arrow.yaml
-#: the earlier defaults (every switch within max_travel_m of the start: no approach speed, no range;
-#: accel 0.05 m/s^2), tests/vcan/cell.yaml's fast one
+#: the earlier defaults (every switch within max_travel_m of the start: no approach speed, no range),
+#: tests/vcan/cell.yaml's fast one
 DEFAULT = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=0.03,
                        timeout_s=60.0, accel_m_s2=0.05, home_move_s=1.0)
 FAST = HomingConfig(search_speed_m_s=0.03, latch_speed_m_s=0.02, backoff_m=0.0004, max_travel_m=0.03,
                     timeout_s=60.0, accel_m_s2=1.0, home_move_s=0.04)
 #: the config's defaults (arrowd.config.daemon.parse_homing): the daemon's homing from any start
 RANGED = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=0.03,
-                      timeout_s=60.0, accel_m_s2=0.5, home_move_s=1.0, approach_speed_m_s=0.05, range_m=1.0)
+                      timeout_s=60.0, accel_m_s2=0.05, home_move_s=1.0, approach_speed_m_s=0.05, range_m=1.0)
 
 
 def approach_bound(distance_m: float, v0: float, cfg: HomingConfig, v_max: float) -> int:
