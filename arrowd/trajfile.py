@@ -111,37 +111,47 @@ Trajectory = Samples | Moves
 # ------------------------------------------------------------------ loading
 #: a trajectory file larger than this is refused before it is read (config: trajectory.max_file_mb)
 MAX_FILE_BYTES = 256 * 2 ** 20
+#: a CSV line longer than this is refused (a file without line ends is not gathered up to the limit)
+MAX_LINE_BYTES = 2 ** 20
 
 
-def read_bounded(path: Path, max_bytes: int = MAX_FILE_BYTES) -> str:
-    """The text of ``path``, read in chunks and never more than ``max_bytes`` (a regular file's size
-    is checked first; a device or pipe such as ``/dev/zero`` is cut off at the limit).
+def _chunks(path: str | Path, max_bytes: int):
+    """The bytes of ``path`` in chunks of at most 1 MiB, never more than ``max_bytes`` in all (a
+    regular file's size is checked first; a device or pipe such as ``/dev/zero`` is cut off at the
+    limit).
 
-    :raises TrajectoryFileError: unreadable, larger than the limit, or not UTF-8 text."""
+    :raises TrajectoryFileError: unreadable or larger than the limit."""
+    import os
+    import stat
+
     limit_mb = f"{max_bytes / 2 ** 20:.4g} MiB"
     try:
         with open(path, "rb") as f:
-            import os
-            import stat
-
             st = os.fstat(f.fileno())
             if stat.S_ISREG(st.st_mode) and st.st_size > max_bytes:
                 raise TrajectoryFileError(f"{path}: {st.st_size / 2 ** 20:.4g} MiB is larger than the "
                                           f"limit for a trajectory file, {limit_mb}")
-            chunks, total = [], 0
+            total = 0
             while True:
                 chunk = f.read(min(1 << 20, max_bytes + 1 - total))
                 if not chunk:
-                    break
-                chunks.append(chunk)
+                    return
                 total += len(chunk)
                 if total > max_bytes:
                     raise TrajectoryFileError(f"{path}: more than {limit_mb} (the limit for a trajectory "
                                               f"file): not read further")
+                yield chunk
     except OSError as exc:
         raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
+
+
+def read_bounded(path: Path, max_bytes: int = MAX_FILE_BYTES) -> str:
+    """The text of ``path``, read in chunks and never more than ``max_bytes`` (:func:`_chunks`).
+
+    :raises TrajectoryFileError: unreadable, larger than the limit, or not UTF-8 text."""
+    data = b"".join(_chunks(path, max_bytes))
     try:
-        return b"".join(chunks).decode("utf-8")
+        return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
 
@@ -183,44 +193,27 @@ def read_csv(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> Samples:
     as :func:`read_bounded`'s: a regular file's size first, any other cut off at ``max_bytes``.
 
     :raises TrajectoryFileError: unreadable, over the limit, not UTF-8 text, or a bad line (named)."""
-    import os
-    import stat
-
-    limit_mb = f"{max_bytes / 2 ** 20:.4g} MiB"
     reader = _CsvReader(str(path))
-    lineno = 0
-    try:
-        with open(path, "rb") as f:
-            st = os.fstat(f.fileno())
-            if stat.S_ISREG(st.st_mode) and st.st_size > max_bytes:
-                raise TrajectoryFileError(f"{path}: {st.st_size / 2 ** 20:.4g} MiB is larger than the "
-                                          f"limit for a trajectory file, {limit_mb}")
-            total, tail = 0, b""
-            while True:
-                chunk = f.read(min(1 << 20, max_bytes + 1 - total))
-                total += len(chunk)
-                if total > max_bytes:
-                    raise TrajectoryFileError(f"{path}: more than {limit_mb} (the limit for a trajectory "
-                                              f"file): not read further")
-                if not chunk:
-                    break
-                data = tail + chunk
-                end = data.rfind(b"\n") + 1
-                tail = data[end:]
-                try:
-                    text = data[:end].decode("utf-8")
-                except UnicodeDecodeError as exc:
-                    raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
-                for raw in text.splitlines():
-                    lineno += 1
-                    reader.add(lineno, raw)
-            if tail:
-                try:
-                    reader.add(lineno + 1, tail.decode("utf-8"))
-                except UnicodeDecodeError as exc:
-                    raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
-    except OSError as exc:
-        raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
+    lineno, tail = 0, b""
+    for chunk in _chunks(path, max_bytes):
+        data = tail + chunk
+        end = data.rfind(b"\n") + 1
+        tail = data[end:]
+        if len(tail) > MAX_LINE_BYTES:               # /dev/zero: refused here, not copied on and on
+            raise TrajectoryFileError(f"{path}:{lineno + 1}: a line longer than {MAX_LINE_BYTES >> 20} MiB: "
+                                      f"not a CSV file of samples", line=lineno + 1)
+        try:
+            text = data[:end].decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
+        for raw in text.splitlines():
+            lineno += 1
+            reader.add(lineno, raw)
+    if tail:
+        try:
+            reader.add(lineno + 1, tail.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
     return reader.samples()
 
 

@@ -422,6 +422,20 @@ class SimPlant:
         t = min((d.next_deadline() for d in self.drives), default=math.inf)
         return t if t > now else now
 
+    def _keep_time(self) -> float:
+        """The stand-alone loop's clock work before it waits: plant time now; in real time the
+        dynamics caught up when no SYNC came for ``CATCH_UP_S``; the drives' timers ticked when due."""
+        now = self.t
+        realtime = not self.lockstep
+        if realtime and now - self.dynamics.t > self.CATCH_UP_S:
+            self._advance(now)                # no SYNC for a while: the robot moves on regardless
+        if now >= self._deadline:
+            if realtime:
+                self._advance(now)
+            self._tick(now)
+            self._deadline = self._next_deadline(now)
+        return now
+
     def run_forever(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
         """The stand-alone plant: block on the first bus until a frame or the drives' next timer,
         handle it (and what waits on the other buses), step in lockstep, tick the drives when a
@@ -441,14 +455,7 @@ class SimPlant:
             wall = mono()
             if wall >= end or stopped():
                 return
-            now = self.t
-            if not lockstep and now - self.dynamics.t > self.CATCH_UP_S:
-                self._advance(now)            # no SYNC for a while: the robot moves on regardless
-            if now >= self._deadline:
-                if not lockstep:
-                    self._advance(now)
-                self._tick(now)
-                self._deadline = self._next_deadline(now)
+            now = self._keep_time()
             # lockstep: plant time stands still between SYNCs, so only the stop poll bounds the wait;
             # real time: the dynamics never lag the clock by more than CATCH_UP_S (a first SYNC after
             # a quiet bus would otherwise wait for a long catch-up before its TPDOs)
@@ -486,13 +493,7 @@ class SimPlant:
             wall = mono()
             if wall >= end or stopped():
                 return
-            now = self.t
-            if now - self.dynamics.t > self.CATCH_UP_S:
-                self._advance(now)            # no SYNC for a while: the robot moves on regardless
-            if now >= self._deadline:
-                self._advance(now)
-                self._tick(now)
-                self._deadline = self._next_deadline(now)
+            now = self._keep_time()
             wait = min(self._deadline - now, self.CATCH_UP_S, end - wall)
             if not wait_readable(readable, none, none, max(wait, 0.0))[0]:
                 continue

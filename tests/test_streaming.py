@@ -321,6 +321,9 @@ def test_trajectory_files_are_read_within_a_size_limit(tmp_path):
     os.symlink("/dev/zero", zero)
     with pytest.raises(trajfile.TrajectoryFileError, match=r"zero\.csv: more than 1 MiB .* not read further"):
         trajfile.load_trajectory(zero, max_bytes=2 ** 20)
+    # with the default limit /dev/zero is one line without an end: refused past 1 MiB of it
+    with pytest.raises(trajfile.TrajectoryFileError, match=r"zero\.csv:1: a line longer than 1 MiB"):
+        trajfile.load_trajectory(zero)
     big = tmp_path / "big.csv"
     with open(big, "wb") as f:
         f.truncate(3 * 2 ** 30)                        # 3 GiB, sparse: refused by its size, unread
