@@ -65,6 +65,9 @@ class CoordinatedHoming:
         self._t = 0.0
         self._target_s = 0.0
         self._first_s: float | None = None     #: s at the clear phase's first falling switch
+        self._rest_t0: float | None = None     #: when ABORT's reference came to rest
+        self._window_t0 = 0.0
+        self._window_q = np.zeros(self.n)
 
     @property
     def done(self) -> bool:
@@ -92,9 +95,11 @@ class CoordinatedHoming:
         self._update_reference()
 
     def abort(self) -> None:
-        """Decelerate to rest and stop (``stop`` during homing)."""
+        """Decelerate to rest and stop (``stop`` during homing): ``aborted`` once the carriages are
+        at rest too (:meth:`_carriages_at_rest`)."""
         if self.phase not in (P.DONE, P.IDLE):
             self.phase = P.ABORT
+            self._rest_t0 = None
 
     def _ramp(self, v_target: float) -> None:
         dv = self.cfg.accel_m_s2 * self.dt
@@ -121,6 +126,28 @@ class CoordinatedHoming:
             self.s, self.v, self.a = target, 0.0, 0.0
             return True
         return False
+
+    #: a stop during homing is over when the carriages, not only the reference, are at rest: each
+    #: moved less than REST_M within REST_WINDOW_S (0.2 mm/s), or MAX_REST_WAIT_S after the reference
+    #: stopped (the drives are disabled then, the brakes hold what is left)
+    REST_M = 2e-6
+    REST_WINDOW_S = 0.01
+    MAX_REST_WAIT_S = 1.0
+
+    def _carriages_at_rest(self, q_raw: np.ndarray) -> bool:
+        """Called each cycle of ABORT once its reference is at rest; True when the carriages are."""
+        if self._rest_t0 is None:
+            self._rest_t0 = self._t
+            self._window_t0 = self._t
+            self._window_q[:] = q_raw
+            return False
+        if self._t - self._rest_t0 >= self.MAX_REST_WAIT_S:
+            return True
+        if float(np.max(np.abs(q_raw - self._window_q))) > self.REST_M:
+            self._window_t0 = self._t
+            self._window_q[:] = q_raw
+            return False
+        return self._t - self._window_t0 >= self.REST_WINDOW_S
 
     def _update_reference(self) -> None:
         np.add(self.q_start, self.s, out=self.q_d)
@@ -207,7 +234,10 @@ class CoordinatedHoming:
             self._ramp(0.0)
             if self.v == 0.0:
                 self.a = 0.0
-                self.phase = P.DONE if self.phase == P.SETTLE else P.ABORTED
+                if self.phase == P.SETTLE:
+                    self.phase = P.DONE
+                elif self._carriages_at_rest(q_raw):
+                    self.phase = P.ABORTED
         self._prev_sw[:] = switches
         self._prev_q[:] = q_raw
         self._update_reference()

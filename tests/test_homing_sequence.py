@@ -20,7 +20,7 @@ FAST = HomingConfig(search_speed_m_s=0.03, latch_speed_m_s=0.02, backoff_m=0.000
                     timeout_s=60.0, accel_m_s2=1.0, home_move_s=0.04)
 #: the config's defaults (arrowd.config.daemon.parse_homing): the daemon's homing from any start
 RANGED = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=0.03,
-                      timeout_s=60.0, accel_m_s2=0.05, home_move_s=1.0, approach_speed_m_s=0.05, range_m=1.0)
+                      timeout_s=60.0, accel_m_s2=0.5, home_move_s=1.0, approach_speed_m_s=0.05, range_m=1.0)
 
 
 def approach_bound(distance_m: float, v0: float, cfg: HomingConfig, v_max: float) -> int:
@@ -78,3 +78,33 @@ def test_the_config_defaults_are_the_ranged_sequence():
     from arrowd.config.reader import Section
 
     assert parse_homing(Section({}, "homing", "<test>")) == RANGED
+
+
+def test_a_stop_during_homing_ends_when_the_carriages_are_at_rest_not_only_the_reference():
+    """Carriages lagging the reference (a first-order lag of 20 ms, a sluggish joint PD): a stop at
+    the approach speed ends (``aborted``: the drives are disabled then) only once they have moved
+    less than REST_M within REST_WINDOW_S; the reference alone was at rest some 50 ms earlier, the
+    carriages then still moving at about 2 mm/s."""
+    h = CoordinatedHoming(RANGED, SWITCH_M, DT)
+    q = SWITCH_M - 0.2                                      # far below: the approach speed
+    h.start(q, q > SWITCH_M)
+    tau = 0.02
+    for _ in range(int(1.5 / DT)):                          # at the approach speed by now
+        h.step(q, q > SWITCH_M)
+        q = q + (h.q_d - q) * DT / tau
+    assert h.v == pytest.approx(RANGED.approach_speed_m_s)
+    h.abort()
+    ref_rest_at = None
+    prev = q.copy()
+    for k in range(int(2.0 / DT)):
+        h.step(q, q > SWITCH_M)
+        prev, q = q, q + (h.q_d - q) * DT / tau
+        if ref_rest_at is None and h.v == 0.0:
+            ref_rest_at = k
+            speed_then = float(np.max(np.abs(q - prev))) / DT
+        if h.phase is P.ABORTED:
+            break
+    assert h.phase is P.ABORTED
+    assert speed_then > 1e-3                                 # moving when the reference stopped
+    assert float(np.max(np.abs(q - prev))) / DT < 2e-4       # at rest when the stop ended
+    assert (k - ref_rest_at) * DT >= h.REST_WINDOW_S

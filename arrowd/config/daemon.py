@@ -155,7 +155,7 @@ def parse_homing(sec: Section) -> HomingConfig:
         backoff_m=sec.float("backoff_m", 0.0004, above=0.0),
         max_travel_m=sec.float("max_travel_m", 0.03, above=0.0),
         timeout_s=sec.float("timeout_s", 60.0, above=0.0),
-        accel_m_s2=sec.float("accel_m_s2", 0.05, above=0.0),
+        accel_m_s2=sec.float("accel_m_s2", 0.5, above=0.0),
         home_move_s=sec.float("home_move_s", 1.0, above=0.0),
         approach_speed_m_s=sec.float("approach_speed_m_s", 0.05, above=0.0),
         range_m=sec.float("range_m", 1.0, above=0.0),
