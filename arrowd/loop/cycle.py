@@ -283,7 +283,7 @@ class Cycle:
         now; a stale value would read as a stop, then a jump) or comes back after that.
 
         The bridged q moves along the reference: q + h qdot_d + h^2/2 qddot_d over the h that
-        passed, the tracking error held.  Extrapolating the velocity estimate instead closes the
+        passed, the tracking error held (without a reference, drives off: the last q).  Extrapolating the velocity estimate instead closes the
         loop on a straight line: the controller pushes against the phantom error that grows as the
         reference curves away from it (measured in the real-time cell: a 6 ms gap, the force
         saturated, 5 mm of following error), and a velocity spiked by the jump at a gap's end
@@ -294,10 +294,13 @@ class Cycle:
         np.logical_not(fb.fresh, out=stale)
         self.missed_feedback += int(np.count_nonzero(stale))
         h = self.dt * periods
-        np.multiply(ref.qddot_d, 0.5 * h, out=bridged)
-        bridged += ref.qdot_d
-        bridged *= h
-        bridged += self.q
+        if ref.active:
+            np.multiply(ref.qddot_d, 0.5 * h, out=bridged)
+            bridged += ref.qdot_d
+            bridged *= h
+            bridged += self.q
+        else:                                    # no reference to follow (its arrays are stale): hold
+            np.copyto(bridged, self.q)
         np.add(fb.position_m, self.offsets, out=self.q)
         np.copyto(self.q, bridged, where=stale)
         back = self._back
