@@ -439,30 +439,37 @@ class SimPlant:
     def run_forever(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
         """The stand-alone plant: block on the first bus until a frame or the drives' next timer,
         handle it (and what waits on the other buses), step in lockstep, tick the drives when a
-        timer is due. Returns when ``stop`` is set or after ``duration_s``."""
+        timer is due (:meth:`_frame_pass`; in real time on raw buses with the drive bank,
+        :meth:`_batched_pass`). Returns when ``stop`` is set or after ``duration_s``."""
         if not self._started:
             self.start()
-        if not self.lockstep and self._receivers and self._receivers[0] is not None:
-            return self._run_realtime_batched(stop, duration_s)
+        handle = (self._batched_pass() if not self.lockstep and self._receivers and self._receivers[0] is not None
+                  else self._frame_pass())
         mono = time.monotonic
         end = math.inf if duration_s is None else mono() + duration_s
         stopped = stop.is_set if stop is not None else (lambda: False)
-        lockstep = self.lockstep
-        frame, receive = self._frame, self._receive
-        others = range(1, len(self.ports))
         self._deadline = 0.0
         while True:
             wall = mono()
             if wall >= end or stopped():
                 return
-            now = self._keep_time()
+            handle(self._keep_time(), end - wall)
+
+    def _frame_pass(self):
+        """One wait of :meth:`run_forever`, frame by frame: a blocking receive on the first bus,
+        the frame handled (and what waits on the other buses), the steps due integrated."""
+        lockstep = self.lockstep
+        frame, receive = self._frame, self._receive
+        others = range(1, len(self.ports))
+
+        def handle(now: float, left: float) -> None:
             # lockstep: plant time stands still between SYNCs, so only the stop poll bounds the wait;
             # real time: the dynamics never lag the clock by more than CATCH_UP_S (a first SYNC after
             # a quiet bus would otherwise wait for a long catch-up before its TPDOs)
             wait = self.STOP_POLL_S if lockstep else min(self._deadline - now, self.CATCH_UP_S)
-            f = receive(0, min(wait, end - wall))
+            f = receive(0, min(wait, left))
             if f is None:
-                continue
+                return
             now = self.t
             frame(0, f[0], f[1], now)
             # the next frame of the first bus is the next blocking receive (no empty poll per frame)
@@ -473,34 +480,30 @@ class SimPlant:
                 self._step(self._steps_due)
                 self._steps_due = 0
 
-    def _run_realtime_batched(self, stop: threading.Event | None, duration_s: float | None) -> None:
-        """:meth:`run_forever` in real time on raw buses with the drive bank: wait until the first
-        bus is readable, then take everything queued on every bus in one pass (:meth:`_drain`: one
+        return handle
+
+    def _batched_pass(self):
+        """One wait of :meth:`run_forever` in real time on raw buses with the drive bank: until the
+        first bus is readable, then everything queued on every bus in one pass (:meth:`_drain`: one
         ``recvmmsg`` per bus, the RPDOs stored by the bank's kernel, the SYNC answered at once, all
-        TPDOs in one ``sendmmsg``), then integrate.  The master sends its RPDOs and the SYNC
+        TPDOs in one ``sendmmsg``), then the steps due.  The master sends its RPDOs and the SYNC
         together, so one wake-up answers a cycle (frame by frame in Python it took ~50 us)."""
         import select
 
-        mono = time.monotonic
-        end = math.inf if duration_s is None else mono() + duration_s
-        stopped = stop.is_set if stop is not None else (lambda: False)
-        fd = self._raw[0].rx_socket.fileno()
         wait_readable = select.select
-        readable = [fd]
+        readable = [self._raw[0].rx_socket.fileno()]
         none: list = []
-        self._deadline = 0.0
-        while True:
-            wall = mono()
-            if wall >= end or stopped():
-                return
-            now = self._keep_time()
-            wait = min(self._deadline - now, self.CATCH_UP_S, end - wall)
+
+        def handle(now: float, left: float) -> None:
+            wait = min(self._deadline - now, self.CATCH_UP_S, left)
             if not wait_readable(readable, none, none, max(wait, 0.0))[0]:
-                continue
+                return
             self._drain(self.t)
             if self._steps_due:
                 self._step(self._steps_due)
                 self._steps_due = 0
+
+        return handle
 
     def close(self) -> None:
         """Close the buses (and recordings); safe to call twice."""

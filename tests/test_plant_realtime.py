@@ -119,7 +119,7 @@ def test_run_forever_wakes_for_timers_on_a_silent_bus_and_advances_the_plant():
 
 def test_the_batched_real_time_loop_latches_a_burst_of_rpdos_at_its_sync_and_answers_it():
     """On a raw bus with the compiled drive bank, ``run_forever`` in real time waits until the bus
-    is readable and takes everything queued in one pass (``SimPlant._run_realtime_batched``): the
+    is readable and takes everything queued in one pass (``SimPlant._batched_pass``): the
     RPDOs a master sends just before its SYNC are latched at that SYNC, each drive's TPDO answers
     it, and the bank's kernel did the SYNC (not the per-drive Python path)."""
     from drivers.pairbus import bus_pair
