@@ -142,14 +142,8 @@ class SafetyMonitor:
         (no following error, no consistency: q_d is q).  ``bridged``: a drive's q is the cycle's
         extrapolation of a TPDO that did not come, not a reading: no consistency test this cycle,
         its count of cycles in a row held (an extrapolation's second-order error is no encoder's)."""
-        if bridged and R is not None and self.check_limits:
-            held = int(self.residual_cycles[0])
-            fault = self.check(q, q_d, qdot_d, force, saturated, motion, None)
-            if motion:
-                self.residual_cycles[0] = held
-            return fault
         if self.compiled:
-            return self._check_compiled(q, q_d, qdot_d, force, saturated, motion, R)
+            return self._check_compiled(q, q_d, qdot_d, force, saturated, motion, R, bridged)
         qs, qds, fs = q.tolist(), q_d.tolist(), force.tolist()
         isfinite = math.isfinite
         for i in range(self.n):
@@ -168,7 +162,9 @@ class SafetyMonitor:
             rc[0] = 0
             return None
         suspect = False             # a reading no pose explains: no following error on it
-        if R is not None and self.check_limits:
+        if bridged:
+            pass                    # no reading to test: the count stands
+        elif R is not None and self.check_limits:
             i = self._inconsistent_encoder(q, q_d, R)
             if i < 0:
                 rc[0] = 0
@@ -215,14 +211,17 @@ class SafetyMonitor:
         b = np.where(ok, rho / s, 0.0)
         return z, b, e
 
-    def _check_compiled(self, q, q_d, qdot_d, force, saturated, motion, R) -> Fault | None:
+    def _check_compiled(self, q, q_d, qdot_d, force, saturated, motion, R, bridged=False) -> Fault | None:
         k = self._kern
         lo, hi, base, per_speed, limit, resid = self._limits
-        consistency = R is not None and self.check_limits
+        consistency = R is not None and self.check_limits and not bridged
+        held = int(self.residual_cycles[0])
         code, i = k.safety_check(q, q_d, qdot_d, force, saturated, bool(motion), bool(self.check_limits),
                                  lo, hi, base, per_speed, limit, self.sat_cycles,
                                  R if consistency else self._no_R, consistency, resid,
                                  self.residual_cycles, self.cfg.encoder_residual_cycles)
+        if bridged and motion:       # the kernel clears the count without the test: it stands
+            self.residual_cycles[0] = held
         return self.describe(code, i, q, q_d, qdot_d, force, R)
 
     def describe(self, code: int, i: int, q, q_d, qdot_d, force, R=None) -> Fault | None:
