@@ -13,14 +13,12 @@ carriage by the same amount s), so the reference is q_d = q_start + s, one scala
    (error at most latch speed * dt / 2);
 5. ``settle``: decelerate to rest; then ``done``.
 
-Travel limits: with ``range_m`` (the config's default, 1 m: more than ARROW's workspace is long in
-x, so homing works from any start) the first edge of a phase must come within ``range_m`` of the
-start and every other switch within ``max_travel_m`` of that first edge (a rigid robot's switches
-change within a few mm of each other); without it (None) every switch within ``max_travel_m`` of the
-start, the sequence for a robot known to stand near its switches.  The approach speed (default 50
-mm/s, None: the search speed) is what makes the range usable within ``timeout_s``: 1 m at the search
-speed of 5 mm/s would take 200 s.  The edges of a fast search are coarse; the offsets come from the
-latch pass only.
+Travel limits: the first switch edge of the clear and of the search must come within ``range_m``
+of the start (1 m: more than ARROW's workspace is long in x, so homing works from any start) and
+every other switch within ``max_travel_m`` of that first edge (a rigid robot's switches change within
+a few mm of each other).  The approach speed (50 mm/s) is what makes the range usable within
+``timeout_s``: 1 m at the search speed of 5 mm/s would take 200 s.  The edges of a fast search are
+coarse; the offsets come from the latch pass only.
 
 Pure: no I/O, no clock; ``step`` is called once per cycle with the raw positions and the switches.
 """
@@ -149,6 +147,16 @@ class CoordinatedHoming:
             return False
         return self._t - self._window_t0 >= self.REST_WINDOW_S
 
+    def _over_travel(self, from_start: float, from_first_edge: float | None) -> str:
+        """The limit the clear or the search has travelled past, as words for its error ("" when
+        none): ``range_m`` until the phase's first switch edge, ``max_travel_m`` after it."""
+        cfg = self.cfg
+        if from_first_edge is None:
+            return (f"{cfg.range_m * 1e3:.1f} mm of travel (homing.range_m)"
+                    if from_start > cfg.range_m else "")
+        return (f"{cfg.max_travel_m * 1e3:.1f} mm of travel past the first switch's edge"
+                if from_first_edge > cfg.max_travel_m else "")
+
     def _update_reference(self) -> None:
         np.add(self.q_start, self.s, out=self.q_d)
         self.qdot_d.fill(self.v)
@@ -164,25 +172,15 @@ class CoordinatedHoming:
                               f"axes without a latched switch: {missing}", missing[0] if missing else None)
         rising = switches & ~self._prev_sw
         ph = self.phase
-        ranged = cfg.range_m is not None
-        approach = cfg.search_speed_m_s if cfg.approach_speed_m_s is None else cfg.approach_speed_m_s
         if ph == P.CLEAR:
             if switches.any():
-                if ranged and self._first_s is None and (self._prev_sw & ~switches).any():
+                if self._first_s is None and (self._prev_sw & ~switches).any():
                     self._first_s = self.s          # the first switch fell: the others follow soon
-                self._ramp(-approach)
-                if not ranged:
-                    over = -self.s > cfg.max_travel_m
-                    what = f"{cfg.max_travel_m * 1e3:.1f} mm of travel in -x"
-                elif self._first_s is None:
-                    over = -self.s > cfg.range_m
-                    what = f"{cfg.range_m * 1e3:.1f} mm of travel in -x (homing.range_m)"
-                else:
-                    over = self._first_s - self.s > cfg.max_travel_m
-                    what = f"{cfg.max_travel_m * 1e3:.1f} mm of travel in -x past the first switch that fell"
-                if over:
+                self._ramp(-cfg.approach_speed_m_s)
+                what = self._over_travel(-self.s, None if self._first_s is None else self._first_s - self.s)
+                if what:
                     i = int(np.argmax(switches))
-                    raise HomingError(f"axis {i + 1}: home switch still on after {what}", i + 1)
+                    raise HomingError(f"axis {i + 1}: home switch still on after {what} in -x", i + 1)
             else:
                 self._target_s = self.s - cfg.backoff_m
                 self.phase = P.CLEAR_BACKOFF
@@ -199,17 +197,9 @@ class CoordinatedHoming:
                 self.phase = P.BACKOFF
             else:
                 first = found.any()
-                self._ramp(cfg.search_speed_m_s if first else approach)
-                if not ranged:
-                    over = self.s > cfg.max_travel_m
-                    what = f"{cfg.max_travel_m * 1e3:.1f} mm of travel"
-                elif not first:
-                    over = self.s > cfg.range_m
-                    what = f"{cfg.range_m * 1e3:.1f} mm of travel (homing.range_m)"
-                else:
-                    over = self.s - float(np.min(self._edge_s[found])) > cfg.max_travel_m
-                    what = f"{cfg.max_travel_m * 1e3:.1f} mm of travel past the first switch"
-                if over:
+                self._ramp(cfg.search_speed_m_s if first else cfg.approach_speed_m_s)
+                what = self._over_travel(self.s, self.s - float(np.min(self._edge_s[found])) if first else None)
+                if what:
                     missing = [i + 1 for i in range(self.n) if not found[i]]
                     raise HomingError(f"axis {missing[0]}: no home switch found within {what} (axes "
                                       f"without a switch: {missing})", missing[0])

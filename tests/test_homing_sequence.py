@@ -12,8 +12,8 @@ from arrowd.states import HomingPhase as P
 
 DT = 2e-4
 SWITCH_M = np.array([-0.77200, 0.78230, -0.49239, -0.49199, -0.77210, 0.78218])   # config/arrow.yaml
-#: the earlier defaults (every switch within max_travel_m of the start: no approach speed, no range),
-#: tests/vcan/cell.yaml's fast one
+#: the config's speeds with the earlier, gentler acceleration (0.05 m/s^2), tests/vcan/cell.yaml's
+#: fast one; both with the approach speed and range of the dataclass's defaults
 DEFAULT = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=0.03,
                        timeout_s=60.0, accel_m_s2=0.05, home_move_s=1.0)
 FAST = HomingConfig(search_speed_m_s=0.03, latch_speed_m_s=0.02, backoff_m=0.0004, max_travel_m=0.03,

@@ -75,11 +75,11 @@ class HomingConfig:
     timeout_s: float
     accel_m_s2: float
     home_move_s: float                   #: duration of the planned move to X0 after homing
-    #: speed of the clear phase and of the search until the first switch rises (None: search speed)
-    approach_speed_m_s: float | None = None
-    #: longest travel to the first switch edge, from any start (None: ``max_travel_m`` from the start,
-    #: for every switch); with it, ``max_travel_m`` is the window after the first edge for the others
-    range_m: float | None = None
+    #: speed of the clear phase and of the search until the first switch rises (at least the search speed)
+    approach_speed_m_s: float = 0.05
+    #: longest travel to the first switch edge, from any start; ``max_travel_m`` is the window after
+    #: that first edge within which every other switch must change
+    range_m: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -157,8 +157,8 @@ def parse_homing(sec: Section) -> HomingConfig:
         timeout_s=sec.float("timeout_s", 60.0, above=0.0),
         accel_m_s2=sec.float("accel_m_s2", 0.5, above=0.0),
         home_move_s=sec.float("home_move_s", 1.0, above=0.0),
-        approach_speed_m_s=sec.float("approach_speed_m_s", 0.05, above=0.0),
-        range_m=sec.float("range_m", 1.0, above=0.0),
+        approach_speed_m_s=sec.float("approach_speed_m_s", HomingConfig.approach_speed_m_s, above=0.0),
+        range_m=sec.float("range_m", HomingConfig.range_m, above=0.0),
     )
     if cfg.latch_speed_m_s > cfg.search_speed_m_s:
         raise sec.error("latch_speed_m_s", f"must not exceed search_speed_m_s ({cfg.search_speed_m_s})")
