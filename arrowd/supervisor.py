@@ -143,10 +143,8 @@ class Supervisor:
         self.notifier.ready(f"state {self.state}")
 
     def _warm_up_preparation(self) -> None:
-        """The trajectory kernel compiled (or loaded from the cache) and the interpolation imported
-        before the first run request (either took about a second in the first request)."""
-        import scipy.interpolate  # noqa: F401 - the sampled trajectories' splines
-
+        """The trajectory kernel compiled (or loaded from the cache) before the first run request
+        (it took about a second in the first request)."""
         from arrowd.control.jit import configure_cache
         from arrowd.streaming import warm_up
 

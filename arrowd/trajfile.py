@@ -5,8 +5,9 @@ are skipped.  Columns ``t,x,y,z,theta`` (s, m, m, m, rad) are required, in any o
 columns ``vx,vy,vz,vtheta`` (m/s, rad/s) and then the acceleration columns ``ax,ay,az,atheta``
 (m/s^2, rad/s^2) are optional, each set all or nothing (accelerations need velocities).
 
-Missing derivatives come from a quintic interpolating B-spline through the samples
-(``scipy.interpolate.make_interp_spline(k=5)``) with zero velocity and zero acceleration at both ends:
+Missing derivatives come from the quintic interpolating spline through the samples (the one
+``scipy.interpolate.make_interp_spline(k=5)`` gives; :mod:`arrowd.trajectory.splines` solves for its
+knot derivatives) with zero velocity and zero acceleration at both ends:
 a run starts and ends at rest (the daemon holds the pose before and after), the quintic is C4 so the
 acceleration that feeds the adaptive feedforward is smooth and its jerk continuous, where a cubic
 spline's acceleration is piecewise linear with a kink at every sample.  With velocities but no
@@ -355,9 +356,9 @@ def make_samples(t, X, Xdot=None, Xddot=None, *, source: str = "<samples>",
         if Xddot is not None:
             given.append("Xddot")
         else:
-            from scipy.interpolate import CubicHermiteSpline
+            from arrowd.trajectory.splines import cubic_hermite
 
-            Xddot = CubicHermiteSpline(t, X, Xdot, axis=0).derivative(2)(t)
+            Xddot = cubic_hermite(t, X, Xdot)(t, 2)
     else:
         Xdot, Xddot = spline_derivatives(t, X)
     return Samples(t, X, Xdot, Xddot, tuple(given), source, lines)
@@ -365,12 +366,9 @@ def make_samples(t, X, Xdot=None, Xddot=None, *, source: str = "<samples>",
 
 def spline_derivatives(t: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(Xdot, Xddot) at the samples from a quintic interpolating spline at rest at both ends."""
-    from scipy.interpolate import make_interp_spline
+    from arrowd.trajectory.splines import quintic_spline_derivatives
 
-    zero = np.zeros(X.shape[1])
-    ends = [(1, zero), (2, zero)]
-    spl = make_interp_spline(t, X, k=5, bc_type=(ends, ends), axis=0)
-    return spl.derivative(1)(t), spl.derivative(2)(t)
+    return quintic_spline_derivatives(t, X)
 
 
 def parse_moves_yaml(text: str, source: str = "<yaml>") -> Moves:

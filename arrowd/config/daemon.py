@@ -18,7 +18,7 @@ class LoopConfig:
     lock_memory: bool            #: mlockall
     idle_latency_us: int | None  #: /dev/cpu_dma_latency request while the cycle runs; None: leave alone
     soft_plant: str              #: "in_process": the simulated robot runs inside the cycle process
-    telemetry_rows: int          #: ring buffer rows (cycles) between the cycle and the writer
+    telemetry_rows: int          #: ring rows (cycles) between the cycle and the writer (16384: 3.3 s at 5 kHz, drained every 10 ms)
     status_every: int            #: cycles between updates of the shared status block
     command_every: int           #: cycles between polls of the command pipe
     feedback_timeout_s: float    #: how long a cycle waits for TPDOs not in yet (the SYNC went out a period ago)
@@ -107,7 +107,7 @@ def parse_loop(sec: Section) -> LoopConfig:
         lock_memory=sec.bool("lock_memory", True),
         idle_latency_us=sec.int("idle_latency_us", None, minval=0),
         soft_plant=sec.str("soft_plant", "none", choices=("none", "in_process")),
-        telemetry_rows=sec.int("telemetry_rows", 1 << 16, minval=1024, maxval=1 << 24),
+        telemetry_rows=sec.int("telemetry_rows", 1 << 14, minval=1024, maxval=1 << 24),
         status_every=sec.int("status_every", 25, minval=1),
         command_every=sec.int("command_every", 5, minval=1),
         feedback_timeout_s=sec.float("feedback_timeout_us", 50.0, above=0.0) * 1e-6,

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from arrowd.errors import TrajectoryError
+from arrowd.trajectory.splines import cubic_hermite, quintic_hermite
 
 
 class CartesianPlan:
@@ -101,11 +102,11 @@ class MovesPlan(CartesianPlan):
 class SamplesPlan(CartesianPlan):
     """Samples given at times ``t`` resampled onto the grid ``t[0] + k dt``, per pose component: a
     quintic Hermite with X, Xdot and Xddot (exact for quintic moves), a cubic Hermite with X and
-    Xdot, a not-a-knot cubic spline with X only; derivatives from the interpolant."""
+    Xdot (both :mod:`arrowd.trajectory.splines`), scipy's not-a-knot cubic spline with X only (a
+    library call's case: trajectory files and the daemon's samples always bring Xdot and Xddot);
+    derivatives from the interpolant."""
 
     def __init__(self, t, X, Xdot=None, Xddot=None, dt: float = 2e-4):
-        from scipy.interpolate import CubicHermiteSpline, CubicSpline
-
         t = np.asarray(t, dtype=float)
         X = np.asarray(X, dtype=float)
         if t.ndim != 1 or t.shape[0] < 2:
@@ -132,8 +133,10 @@ class SamplesPlan(CartesianPlan):
         if Xddot is not None:
             f = quintic_hermite(t, X, Xdot, Xddot)
         elif Xdot is not None:
-            f = CubicHermiteSpline(t, X, Xdot, axis=0)
+            f = cubic_hermite(t, X, Xdot)
         else:
+            from scipy.interpolate import CubicSpline
+
             f = CubicSpline(t, X, axis=0)
         # the derivatives are evaluated from f's own coefficients (``nu``): derivative objects
         # would keep 1.5 times f's coefficients again (a quintic: 5 + 4 per 6), for a 1 kHz file
@@ -145,25 +148,6 @@ class SamplesPlan(CartesianPlan):
         tg = self.t0 + self.dt * np.arange(k0, k1)
         f = self._f
         return tg, f(tg), f(tg, 1), f(tg, 2)
-
-
-def quintic_hermite(t, y, yd, ydd):
-    """The piecewise quintic through values, first and second derivatives at the knots ``t``
-    (scipy's ``BPoly.from_derivatives`` with orders 0-2 at both ends of every interval, its
-    Bernstein coefficients written directly: one vectorised step instead of a loop per interval).
-    ``y``, ``yd``, ``ydd``: (N, ...) arrays; the polynomial is vector valued over the trailing axes."""
-    from scipy.interpolate import BPoly
-
-    h = np.diff(t).reshape((-1,) + (1,) * (np.ndim(y) - 1))
-    y0, y1 = y[:-1], y[1:]
-    c = np.empty((6,) + y0.shape)
-    c[0] = y0
-    c[1] = y0 + h * yd[:-1] / 5.0
-    c[2] = y0 + 2.0 * h * yd[:-1] / 5.0 + h * h * ydd[:-1] / 20.0
-    c[3] = y1 - 2.0 * h * yd[1:] / 5.0 + h * h * ydd[1:] / 20.0
-    c[4] = y1 - h * yd[1:] / 5.0
-    c[5] = y1
-    return BPoly(c, t)
 
 
 class ConcatPlan(CartesianPlan):
