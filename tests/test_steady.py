@@ -188,3 +188,70 @@ def test_a_sample_torn_while_copied_is_a_reference_underrun():
     finally:
         for r in rings:
             r.close()
+
+
+def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 60000):
+    """Homing from power-up: (q and force per cycle, telemetry rows, the cycle, steady cycles).
+    An adaptive controller's Theta_hat is set to a known value first (the rows show it)."""
+    rings: list = []
+    cyc, plant = _cycle(extra, steady, rings)
+    try:
+        theta = getattr(cyc.controller, "Theta_hat_u", None)
+        if theta is not None:
+            theta[:] = np.arange(1.0, theta.size + 1) * 1e-3       # in place: the kernels hold it
+        cyc.submit("home")
+        rows = []
+        for k in range(limit):
+            if k == stop_at:
+                cyc.submit("stop")
+            cyc.step()
+            rows.append(np.r_[cyc.q, cyc.force])
+            if k > 10 and cyc.state in ("ready", "fault", "disabled"):
+                break
+        tel, first, lost = rings[0].read()
+        assert lost == 0
+        return (np.array(rows), np.delete(tel, TIMING, axis=1), cyc,
+                cyc.steady.cycles if cyc.steady else 0)
+    finally:
+        for r in rings:
+            r.close()
+
+
+@pytest.mark.parametrize("controller", ["pd", "extended_l1"])
+def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller):
+    """Every homing cycle but the few where a phase changes state (the homing's own end, the move to
+    X0's start) is steady; q, forces, telemetry (the configured controller's estimates shown in
+    the rows while the homing controller commands) and the offsets are the phases' bit for bit."""
+    extra = f"control:\n  controller: {controller}\n"
+    fast_rows, fast_tel, fast, steady_cycles = _home(extra, True)
+    slow_rows, slow_tel, slow, none = _home(extra, False)
+    assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
+    assert fast.homed and none == 0
+    n = len(fast_rows)
+    assert n > 15000
+    assert steady_cycles >= n - 60, (steady_cycles, n)
+    np.testing.assert_array_equal(fast_rows, slow_rows)
+    np.testing.assert_array_equal(fast_tel, slow_tel)
+    np.testing.assert_array_equal(fast.offsets, slow.offsets)
+    est = LAYOUT.groups["est"]
+    if controller == "extended_l1":            # the rows show the configured controller's Theta_hat
+        m = fast.controller.Theta_hat_u.size
+        np.testing.assert_allclose(fast_tel[100, est][:m], np.arange(1.0, m + 1) * 1e-3 * fast.controller.unit_n)
+    assert fast.steady.homing_context(controller).stale() == []
+
+
+def test_a_failing_homing_and_a_stop_during_homing_on_the_steady_path_are_the_phases():
+    """A switch out of reach: homing_failed naming axis 4 at the same cycle; a stop mid-search:
+    the homing decelerates, waits for the carriages at rest, the drives go off, at the same cycle."""
+    fail = "homing:\n  max_travel_m: 0.012\nplant:\n  faults:\n    - {at: 0, drive: 4, kind: home_switch_dead}\n"
+    fast_rows, _, fast, _ = _home(fail, True)
+    slow_rows, _, slow, _ = _home(fail, False)
+    assert fast.fault is not None and (fast.fault.kind, fast.fault.drive) == ("homing_failed", 4)
+    assert fast.fault.as_dict() == slow.fault.as_dict()
+    np.testing.assert_array_equal(fast_rows, slow_rows)
+    fast_rows, fast_tel, fast, steady_cycles = _home("", True, stop_at=3000)
+    slow_rows, slow_tel, slow, _ = _home("", False, stop_at=3000)
+    assert fast.state == slow.state == "disabled" and not fast.homed
+    assert steady_cycles > 2500
+    np.testing.assert_array_equal(fast_rows, slow_rows)
+    np.testing.assert_array_equal(fast_tel, slow_tel)

@@ -112,6 +112,9 @@ class Cycle:
         #: perf_counter_ns at the start of each phase of the last step, and at its end
         self.phase_ns = [0] * (len(PHASES) + 1)
         self._event = None              #: a drive event polled by a cycle found not steady
+        #: homing's step taken by a cycle found not steady by it (it ended or failed): (mode before,
+        #: Advance or None, exception or None) for the phases' reference phase
+        self._advanced = None
         #: the steady path (``arrowd.loop.steady``) when the math is compiled; None: phases only
         self.steady = None
         if cc.compiled:
@@ -194,6 +197,8 @@ class Cycle:
         try:
             if fault is None:
                 self._advance_reference(fb, 1 + overran)
+            else:
+                self._advanced = None            # a fault's cycle: the phases do not advance either
             ns[4] = perf_counter_ns()
             fault = self._control(fb)
         except Exception as exc:  # noqa: BLE001 - any error in a cycle is a fault with its cause
@@ -221,14 +226,25 @@ class Cycle:
         if ev is not None:
             self._event = ev                 # the phases report it
             return False
+        homing = ref.mode is ReferenceMode.HOMING
+        if homing:                           # its step, here: the phases go on if it ended or failed
+            outcome = self._step_reference(fb, 1)
+            if outcome[1] is not Advance.NOTHING:
+                self._advanced = outcome
+                return False
         ns = self.phase_ns
         ns[1] = perf_counter_ns()
         self.safety.count_overrun(False)
         ns[2] = ns[3] = ns[4] = perf_counter_ns()
         try:
-            ctx = steady.context(self.controller_name)
-            code, i = steady.control(self, ctx)
-            self.out = self.controller.out
+            if homing:
+                ctx = steady.homing_context(self.controller_name)
+                code, i = steady.control(self, ctx)
+                self.out = self.homing_controller.out
+            else:
+                ctx = steady.context(self.controller_name)
+                code, i = steady.control(self, ctx)
+                self.out = self.controller.out
             steady.cycles += 1
             fault = None
             if code == steady.TORN:          # as Reference._load's check: the sample is not valid
@@ -353,18 +369,28 @@ class Cycle:
             self._on_enabled()
         return None
 
-    def _advance_reference(self, fb, periods: int) -> None:
+    def _step_reference(self, fb, periods: int) -> tuple:
+        """The reference's advance: (mode before, :class:`Advance` or None, its exception or None)."""
         ref = self.reference
         was = ref.mode
         try:
-            what = ref.advance(fb.position_m, fb.home_switch, periods)
-        except HomingError as exc:
+            return was, ref.advance(fb.position_m, fb.home_switch, periods), None
+        except Exception as exc:  # noqa: BLE001 - judged by _advance_reference, as if raised there
+            return was, None, exc
+
+    def _advance_reference(self, fb, periods: int) -> None:
+        ref = self.reference
+        outcome, self._advanced = self._advanced, None     # taken already by the steady path
+        was, what, exc = outcome if outcome is not None else self._step_reference(fb, periods)
+        if isinstance(exc, HomingError):
             self.enter_fault(self.fault_of(FaultKind.HOMING_FAILED, str(exc), exc.drive))
             return
-        except ReferenceUnderrun as exc:
+        if isinstance(exc, ReferenceUnderrun):
             self.enter_fault(self.fault_of(FaultKind.REFERENCE_UNDERRUN, str(exc), None,
                                            {"sample": exc.sample, "block": exc.block}))
             return
+        if exc is not None:
+            raise exc                        # the cycle's exception fault (step)
         if what is Advance.REFERENCE_LATE:
             b = (ref.k - 1) // ref.traj.B + 1
             self.enter_fault(self.fault_of(FaultKind.REFERENCE_UNDERRUN, f"trajectory block {b} (from "

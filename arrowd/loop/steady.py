@@ -3,7 +3,9 @@ Python between the phases.
 
 A cycle is *steady* when nothing but the numbers changes: the drives are enabled and asked to be,
 every TPDO came in time, the last cycle did not overrun, no request and no drive event is waiting,
-and the reference holds a pose or follows a trajectory inside the block it is already in.  Then
+and the reference holds a pose, follows a trajectory inside the block it is already in, or homes
+(the homing's step, in Python, ran first and did not end or fail: the homing controller's
+context, the configured controller's estimates in the telemetry row).  Then
 :meth:`Cycle.step <arrowd.loop.cycle.Cycle.step>` runs, after the hardware's read:
 
 - :func:`steady_control`: joint positions (raw + homing offsets), the velocity estimate, the
@@ -34,7 +36,7 @@ from arrowd.loop.shared import LAYOUT
 from arrowd.states import ReferenceMode
 from drivers.batchio import address_pointer as _ptr
 
-_HOLD, _TRAJECTORY = ReferenceMode.HOLD, ReferenceMode.TRAJECTORY
+_HOLD, _TRAJECTORY, _HOMING = ReferenceMode.HOLD, ReferenceMode.TRAJECTORY, ReferenceMode.HOMING
 
 _jit = numba.njit(cache=True)
 
@@ -48,7 +50,7 @@ _jit = numba.njit(cache=True)
  A_OUT, A_SAT, A_G, A_SATC, A_RESC, A_FORCE,
  A_TEL_HDR, A_TEL_SEQ, A_TEL_DATA, A_STATUS_HDR, A_COMPUTE_US, A_LATENCY_US,
  G_T, G_Q, G_QD, G_F, G_FB, G_AD, G_FF, G_XD, G_THETA_HAT, G_SIGMA_HAT, G_EST, G_EST_LEN,
- G_COMPUTE, G_LATENCY, G_CYCLE, N_CTX) = range(68)
+ G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, N_CTX) = range(69)
 KIND_PD, KIND_L1 = 0, 1
 
 # parameters (float64)
@@ -206,7 +208,7 @@ def steady_publish(ctx, fpar, dyn, timing):
     _put(row, ctx[G_FF], out[3], n)
     _put(row, ctx[G_XD], _f1(ctx[A_XD], 4), 4)
     th_at, sg_at, est_at, est_len = ctx[G_THETA_HAT], ctx[G_SIGMA_HAT], ctx[G_EST], ctx[G_EST_LEN]
-    if ctx[C_KIND] == KIND_PD:
+    if ctx[C_EST_KIND] == KIND_PD:
         for i in range(n):
             row[th_at + i] = 0.0
             row[sg_at + i] = 0.0
@@ -248,9 +250,13 @@ def _addr(a: np.ndarray) -> int:
 
 class SteadyContext:
     """The context of one controller: every array's address, with the arrays held (so the
-    addresses stay valid).  Built from the cycle's objects, which never reallocate them."""
+    addresses stay valid).  Built from the cycle's objects, which never reallocate them.
 
-    def __init__(self, cyc, controller):
+    ``estimates``: the controller whose estimates the telemetry row shows, when not ``controller``
+    itself (homing: the PD homing controller commands, the configured controller's estimates are
+    shown, as ``Publisher._row`` does); only a PD controller's context may show another's."""
+
+    def __init__(self, cyc, controller, estimates=None):
         n = cyc.n
         ctx = np.zeros(N_CTX, dtype=np.int64)
         fpar = np.zeros(N_FPAR)
@@ -278,22 +284,31 @@ class SteadyContext:
                         (A_SAT, controller.out.saturated), (A_G, controller._gamma)):
             put(slot, a)
         c = controller
+        e = c if estimates is None else estimates
+        if e is not c and hasattr(c, "_par"):
+            raise ValueError("only a PD controller's context shows another controller's estimates")
+        if e.unit_n != c.unit_n:
+            raise ValueError(f"the estimates' unit {e.unit_n} N differs from the controller's {c.unit_n} N")
         ctx[C_USE_R] = int(c.projection)
         fpar[F_UNIT], fpar[F_LIM] = c.unit_n, c.force_limit_n
         if hasattr(c, "_par"):                  # L1 and the extended controllers
             ctx[C_KIND] = KIND_L1
             ctx[C_RING] = c._ring_k.size
-            ctx[C_M] = c._theta_arg.size
             for slot, a in ((A_PAR, c._par), (A_IPAR, c._ipar), (A_GP, c._gp), (A_IST, c._ist),
-                            (A_FST, c._fst), (A_RING_K, c._ring_k), (A_RING_V, c._ring_v), (A_EST, c._est),
-                            (A_RHAT, c.r_hat), (A_FILT, c.c_filter.state), (A_THETA, c._theta_arg),
-                            (A_TPAR, c._tpar)):
+                            (A_FST, c._fst), (A_RING_K, c._ring_k), (A_RING_V, c._ring_v),
+                            (A_RHAT, c.r_hat), (A_FILT, c.c_filter.state), (A_TPAR, c._tpar)):
                 put(slot, a)
-            if not hasattr(c, "Theta_hat_u"):   # plain L1: no Theta_hat in its estimates
-                ctx[C_M] = 0
         else:
             ctx[C_KIND] = KIND_PD
             fpar[F_KP], fpar[F_KD], fpar[F_R_GAIN] = c.kp, c.kd, c._r_gain
+        # the estimates (A_EST, A_THETA: the L1 step's own state when e is c)
+        if hasattr(e, "_par"):
+            ctx[C_EST_KIND] = KIND_L1
+            ctx[C_M] = e._theta_arg.size if hasattr(e, "Theta_hat_u") else 0   # plain L1: no Theta_hat
+            put(A_EST, e._est)
+            put(A_THETA, e._theta_arg)
+        else:
+            ctx[C_EST_KIND] = KIND_PD
             put(A_THETA, np.zeros(1))
         st = cyc.publisher.status
         ctx[C_STATUS_RING] = st.ring
@@ -357,6 +372,15 @@ class SteadyPath:
             c = self._contexts[name] = SteadyContext(self.cyc, self.cyc.controllers[name])
         return c
 
+    def homing_context(self, name: str) -> SteadyContext:
+        """The homing controller's context, the estimates of controller ``name`` in the rows."""
+        key = "homing/" + name
+        c = self._contexts.get(key)
+        if c is None:
+            cyc = self.cyc
+            c = self._contexts[key] = SteadyContext(cyc, cyc.homing_controller, cyc.controllers[name])
+        return c
+
     # ------------------------------------------------------------------ the reference's part
     def _trajectory_rows(self, traj) -> bool:
         """Per slot (one for a whole trajectory) the address and strides of each of its arrays;
@@ -375,10 +399,11 @@ class SteadyPath:
 
     def sample(self, ref) -> bool:
         """Set the dyn entries for this cycle's reference: a trajectory's next sample inside the
-        block the cycle is in, or a hold; False when the phases must run it."""
+        block the cycle is in, or the reference's own buffers (a hold; homing, which the cycle
+        advances itself before the control); False when the phases must run it."""
         mode = ref.mode
         dyn = self.dyn
-        if mode is _HOLD:
+        if mode is _HOLD or mode is _HOMING:
             dyn[D_LOAD] = 0
             return True
         if mode is not _TRAJECTORY or ref._fresh:
