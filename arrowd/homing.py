@@ -66,6 +66,17 @@ class CoordinatedHoming:
         self._rest_t0: float | None = None     #: when ABORT's reference came to rest
         self._window_t0 = 0.0
         self._window_q = np.zeros(self.n)
+        # per cycle the switches are compared as bytes; numpy runs only on an edge
+        self._prev_bytes = bytes(self.n)
+        self._none_on = bytes(self.n)
+        self._n_found = 0                      #: axes whose switch rose in the search
+        self._min_edge = self._max_edge = math.nan
+        self._n_latched = 0                    #: axes whose offset the latch pass captured
+
+    def write_into(self, q_d: np.ndarray, qdot_d: np.ndarray, qddot_d: np.ndarray) -> None:
+        """Keep the reference (q_d, qdot_d, qddot_d) in these arrays (a reference's own buffers,
+        so no copy per cycle) instead of its own."""
+        self.q_d, self.qdot_d, self.qddot_d = q_d, qdot_d, qddot_d
 
     @property
     def done(self) -> bool:
@@ -86,9 +97,13 @@ class CoordinatedHoming:
         self._t = 0.0
         self.offsets_m[:] = np.nan
         self._edge_s[:] = np.nan
+        switches = np.asarray(switches, dtype=bool)
         self._prev_sw[:] = switches
+        self._prev_bytes = self._prev_sw.tobytes()
         self._prev_q[:] = q_raw
         self._first_s = None
+        self._n_found = self._n_latched = 0
+        self._min_edge = self._max_edge = math.nan
         self.phase = P.CLEAR if switches.any() else P.SEARCH
         self._update_reference()
 
@@ -163,18 +178,24 @@ class CoordinatedHoming:
         self.qddot_d.fill(self.a)
 
     def step(self, q_raw: np.ndarray, switches: np.ndarray) -> None:
-        """Advance one cycle.  Raises HomingError (naming the axis) on failure."""
+        """Advance one cycle.  Raises HomingError (naming the axis) on failure.
+
+        Between switch edges (nearly every cycle) this is scalar work: the switches are compared
+        with the last cycle's as bytes, the edges found and latched are counted."""
         cfg = self.cfg
         self._t += self.dt
         if self._t > cfg.timeout_s and self.phase not in (P.DONE, P.ABORT):
             missing = [i + 1 for i in range(self.n) if not np.isfinite(self.offsets_m[i])]
             raise HomingError(f"homing timed out after {cfg.timeout_s:.1f} s in phase {self.phase}; "
                               f"axes without a latched switch: {missing}", missing[0] if missing else None)
-        rising = switches & ~self._prev_sw
+        switches = np.asarray(switches, dtype=bool)
+        now = switches.tobytes()
+        changed = now != self._prev_bytes
+        any_on = now != self._none_on
         ph = self.phase
         if ph == P.CLEAR:
-            if switches.any():
-                if self._first_s is None and (self._prev_sw & ~switches).any():
+            if any_on:
+                if self._first_s is None and changed and (self._prev_sw & ~switches).any():
                     self._first_s = self.s          # the first switch fell: the others follow soon
                 self._ramp(-cfg.approach_speed_m_s)
                 what = self._over_travel(-self.s, None if self._first_s is None else self._first_s - self.s)
@@ -188,35 +209,40 @@ class CoordinatedHoming:
             if self._toward(self._target_s, cfg.search_speed_m_s):
                 self.phase = P.SEARCH
         elif ph == P.SEARCH:
-            found = np.isfinite(self._edge_s)
-            new = rising & ~found
-            self._edge_s[new] = self.s
-            found |= new
-            if found.all():
-                self._target_s = float(np.min(self._edge_s)) - cfg.backoff_m
+            if changed:
+                new = switches & ~self._prev_sw & ~np.isfinite(self._edge_s)
+                if new.any():
+                    self._edge_s[new] = self.s
+                    found = np.isfinite(self._edge_s)
+                    self._n_found = int(np.count_nonzero(found))
+                    self._min_edge = float(np.min(self._edge_s[found]))
+                    self._max_edge = float(np.max(self._edge_s[found]))
+            if self._n_found == self.n:
+                self._target_s = self._min_edge - cfg.backoff_m
                 self.phase = P.BACKOFF
             else:
-                first = found.any()
+                first = self._n_found > 0
                 self._ramp(cfg.search_speed_m_s if first else cfg.approach_speed_m_s)
-                what = self._over_travel(self.s, self.s - float(np.min(self._edge_s[found])) if first else None)
+                what = self._over_travel(self.s, self.s - self._min_edge if first else None)
                 if what:
-                    missing = [i + 1 for i in range(self.n) if not found[i]]
+                    missing = [i + 1 for i in range(self.n) if not np.isfinite(self._edge_s[i])]
                     raise HomingError(f"axis {missing[0]}: no home switch found within {what} (axes "
                                       f"without a switch: {missing})", missing[0])
         elif ph == P.BACKOFF:
-            if self._toward(self._target_s, cfg.search_speed_m_s) and not switches.any():
+            if self._toward(self._target_s, cfg.search_speed_m_s) and not any_on:
                 self.phase = P.LATCH
         elif ph == P.LATCH:
-            new = rising & ~np.isfinite(self.offsets_m)
-            if new.any():
-                mid = 0.5 * (q_raw + self._prev_q)
-                self.offsets_m[new] = self.switch_m[new] - mid[new]
-            if np.isfinite(self.offsets_m).all():
+            if changed:
+                new = switches & ~self._prev_sw & ~np.isfinite(self.offsets_m)
+                if new.any():
+                    mid = 0.5 * (q_raw + self._prev_q)
+                    self.offsets_m[new] = self.switch_m[new] - mid[new]
+                    self._n_latched = int(np.count_nonzero(np.isfinite(self.offsets_m)))
+            if self._n_latched == self.n:
                 self.phase = P.SETTLE
             else:
                 self._ramp(cfg.latch_speed_m_s)
-                limit = float(np.max(self._edge_s)) + 2.0 * cfg.backoff_m + 0.001
-                if self.s > limit:
+                if self.s > self._max_edge + 2.0 * cfg.backoff_m + 0.001:
                     missing = [i + 1 for i in range(self.n) if not np.isfinite(self.offsets_m[i])]
                     raise HomingError(f"axis {missing[0]}: home switch did not rise again during the "
                                       f"slow latch pass (axes: {missing})", missing[0])
@@ -228,6 +254,8 @@ class CoordinatedHoming:
                     self.phase = P.DONE
                 elif self._carriages_at_rest(q_raw):
                     self.phase = P.ABORTED
-        self._prev_sw[:] = switches
+        if changed:
+            self._prev_sw[:] = switches
+            self._prev_bytes = now
         self._prev_q[:] = q_raw
         self._update_reference()

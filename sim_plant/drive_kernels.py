@@ -345,13 +345,18 @@ def drain_rpdos(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx):
     """Read bus ``fd`` until nothing waits (``recvmmsg``, MSG_DONTWAIT, into ``rows``): each RPDO
     of a drive the bank does (``lut[can_id]`` >= 0) is stored as its pending RPDO, as
     ``BankDrive.on_rpdo`` does; at any other frame (``all_other``: every frame) DRAIN_OTHER with
-    state[R_ROW] the row for Python, then call again.  DRAIN_DONE when the socket is empty,
-    DRAIN_INTERRUPTED (a signal: call again), DRAIN_FAILED (state[R_ERRNO])."""
+    state[R_ROW] the row for Python, then call again.  DRAIN_DONE when the socket is empty: a
+    recvmmsg that filled fewer rows than it had found it empty (no second call to hear EAGAIN; a
+    frame that comes after is the next drain's), DRAIN_INTERRUPTED (a signal: call again),
+    DRAIN_FAILED (state[R_ERRNO])."""
     n_rows = rows.shape[0]
     while True:
         if state[R_POS] >= state[R_COUNT]:
+            short = 0 < state[R_COUNT] < n_rows
             state[R_POS] = 0
             state[R_COUNT] = 0
+            if short:
+                return DRAIN_DONE
             r = batchio_recvmmsg(fd, hdr_address, n_rows)
             if r < 0:
                 e = -r

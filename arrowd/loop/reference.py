@@ -57,6 +57,7 @@ class Reference:
         self._fresh = False            #: sample 0 loaded outside this cycle's advance
         self._stop_T = self._stop_t = self._stop_s = 0.0
         self._zero4 = np.zeros(4)
+        homing.write_into(self.q_d, self.qdot_d, self.qddot_d)     # homing's reference: these buffers
 
     @property
     def active(self) -> bool:
@@ -102,10 +103,7 @@ class Reference:
         self._fresh = not in_advance
 
     def start_homing(self, q_raw: np.ndarray, switches: np.ndarray) -> None:
-        self.homing.start(q_raw, switches)
-        self.q_d[:] = self.homing.q_d
-        self.qdot_d.fill(0.0)
-        self.qddot_d.fill(0.0)
+        self.homing.start(q_raw, switches)            # q_d = q_start, at rest (into these buffers)
         self.Y_d.fill(0.0)
         self.R[:] = np.eye(self.q_d.size)
         self.mode = ReferenceMode.HOMING
@@ -155,10 +153,7 @@ class Reference:
                 return Advance.TRAJECTORY_DONE
         elif mode is ReferenceMode.HOMING:
             h = self.homing
-            h.step(q_raw, switches)
-            self.q_d[:] = h.q_d
-            self.qdot_d[:] = h.qdot_d
-            self.qddot_d[:] = h.qddot_d
+            h.step(q_raw, switches)                   # q_d, qdot_d, qddot_d written in place
             if h.phase is HomingPhase.DONE:
                 return Advance.HOMING_DONE
             if h.phase is HomingPhase.ABORTED:
