@@ -131,9 +131,10 @@ class Supervisor:
             self._warm_up_preparation()
         self.status_block = StatusBlock()
         self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
+        # the writer's thread starts once the cycle process exists (it may be forked: no thread yet)
         self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows,
                                       flight_rows=int(round(self.cfg.daemon.flight_recorder_s / self.dt)),
-                                      flight_dir=self.runs_dir / "flight").start_thread()
+                                      flight_dir=self.runs_dir / "flight")
         self._start_cycle()
         self.server = server
         self._register()
@@ -154,19 +155,47 @@ class Supervisor:
             pass
         log.info("trajectory kernel ready in %.2f s", warm_up(self.model))
 
+    def cycle_start_method(self) -> str:
+        """How the cycle process starts: ``fork`` when this process has no other thread yet (the
+        daemon's start) and the cycle will not lock its memory, else ``spawn`` (a restart after
+        ``reset``, a supervisor inside a test's process, ``loop.lock_memory``).
+
+        Forked, the cycle shares the supervisor's pages of numba, LLVM, numpy and scipy (measured:
+        both processes 329 -> 274 MB PSS); mlockall would copy every inherited writable page (the
+        kernel breaks copy-on-write to lock them), so a locking cycle is spawned."""
+        if (threading.active_count() == 1 and not self.cfg.loop.lock_memory
+                and "fork" in mp.get_all_start_methods()):
+            return "fork"
+        return "spawn"
+
     def _start_cycle(self) -> None:
+        import gc
+
         from arrowd.loop.process import cycle_main
 
-        ctx = mp.get_context("spawn")
+        method = self.cycle_start_method()
+        ctx = mp.get_context(method)
         parent, child = ctx.Pipe()
         self._conn = parent
         self._exit_info = None
-        self._process = ctx.Process(target=cycle_main, name="arrowd-cycle",
-                                    args=(self.config_path, self.status_block.name, self.ring.name,
-                                          child, logging.getLogger().level or logging.INFO,
-                                          InheritedFd(self.lock.fd)))
+        if method == "fork":
+            # what exists now is shared with the child; frozen, no collection touches (copies) it
+            gc.collect()
+            gc.freeze()
+            lock_fd: object = self.lock.fd           # the same open file, inherited
+        else:
+            lock_fd = InheritedFd(self.lock.fd)
+        args = (self.config_path, self.status_block.name, self.ring.name, child,
+                logging.getLogger().level or logging.INFO, lock_fd)
+        if method == "fork":              # the child holds a copy of our end too: closed first
+            self._process = ctx.Process(target=_forked_cycle_main, name="arrowd-cycle", args=(parent, *args))
+        else:
+            self._process = ctx.Process(target=cycle_main, name="arrowd-cycle", args=args)
         self._process.start()
         child.close()
+        log.info("cycle process %d started (%s)", self._process.pid, method)
+        if self.writer is not None and not self.writer.started:
+            self.writer.start_thread()
         start_s = self.cfg.loop.start_timeout_s          # loop.start_timeout_s: a slow machine needs more
         deadline = time.monotonic() + start_s
         while time.monotonic() < deadline:
@@ -794,3 +823,12 @@ class Supervisor:
         if result.error:
             raise Failed(f"recording {result.path}: {result.error}", data=self.last_record)
         return self.last_record
+
+
+def _forked_cycle_main(supervisor_end, *args) -> None:
+    """The cycle process when forked: the supervisor's end of the pipe is closed here (else the
+    cycle would never read the end of the pipe when the supervisor dies), then ``cycle_main``."""
+    from arrowd.loop.process import cycle_main
+
+    supervisor_end.close()
+    cycle_main(*args)

@@ -567,6 +567,10 @@ class TelemetryWriter:
         self._thread: threading.Thread | None = None
 
     # ---------------------------------------------------------------- thread
+    @property
+    def started(self) -> bool:
+        return self._thread is not None
+
     def start_thread(self) -> "TelemetryWriter":
         self._thread = threading.Thread(target=self._run, name="arrowd-telemetry", daemon=True)
         self._thread.start()

@@ -20,7 +20,7 @@ import pytest
 from arrowd.server import Client, RpcError
 from conftest import ROOT
 import waiting
-from waiting import children
+from waiting import cycle_pid
 
 WAIT_S = 120.0
 ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
@@ -49,15 +49,6 @@ def gone(pid: int) -> bool:
 
 
 
-def cycle_pid(pid: int) -> int:
-    for c in children(pid):
-        try:
-            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes() and b"resource_tracker" not in \
-                    Path(f"/proc/{c}/cmdline").read_bytes():
-                return c
-        except OSError:
-            continue
-    raise AssertionError("no cycle process found")
 
 
 class Daemon:

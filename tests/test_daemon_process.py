@@ -2,6 +2,7 @@
 starts a new one."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -11,20 +12,11 @@ import pytest
 
 from arrowd.server import Client, RpcError
 from conftest import ROOT
-from waiting import children, wait_for
+from waiting import cycle_pid, wait_for
 
 
 
 
-def cycle_pid(pid: int) -> int:
-    for c in children(pid):
-        try:
-            cmd = Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ")
-        except OSError:
-            continue
-        if b"spawn_main" in cmd:
-            return c
-    raise AssertionError("no cycle process found")
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc")
@@ -55,9 +47,39 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
         st = wait_for(lambda: (s := c.call("status"))["state"] == "disabled" and s, "disabled again", 60.0)
         assert st["fault"] is None
         assert cycle_pid(proc.pid) != first
+        # forked at the start (no thread yet: it shares the supervisor's pages), spawned again by
+        # the reset (the supervisor's threads run by then); named arrowd-cycle both times
+        started = re.findall(r"cycle process (\d+) started \((\w+)\)", (tmp_path / "arrowd.log").read_text())
+        assert started == [(str(first), "fork"), (str(cycle_pid(proc.pid)), "spawn")]
         c.close()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_the_cycle_is_forked_only_from_a_lone_thread_that_will_not_lock_its_memory(tmp_path):
+    """fork shares the supervisor's pages; with another thread running (a lock it holds would stay
+    held in the child) or with loop.lock_memory (mlockall copies every inherited page) it is spawn."""
+    import threading
+
+    from arrowd.supervisor import Supervisor
+
+    def method(extra: str) -> str:
+        cfg = tmp_path / "c.yaml"
+        cfg.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\n{extra}")
+        return Supervisor(str(cfg), str(tmp_path / "s.sock")).cycle_start_method()
+
+    others = [t for t in threading.enumerate() if t is not threading.main_thread()]
+    if not others:
+        assert method("") == "fork"
+    assert method("loop:\n  lock_memory: true\n") == "spawn"
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        assert method("") == "spawn"
+    finally:
+        stop.set()
+        t.join()

@@ -27,3 +27,14 @@ def children(pid: int) -> list[int]:
         except OSError:
             pass
     return out
+
+
+def cycle_pid(pid: int) -> int:
+    """The pid of daemon ``pid``'s cycle process (named ``arrowd-cycle``, forked or spawned)."""
+    for c in children(pid):
+        try:
+            if Path(f"/proc/{c}/comm").read_text().strip() == "arrowd-cycle":
+                return c
+        except OSError:
+            continue
+    raise AssertionError("no cycle process found")

@@ -23,9 +23,11 @@ def configure_cache(path: str | None) -> None:
     """
     if path is None:
         return
-    if _KERNELS in sys.modules:
-        raise RuntimeError("configure_cache must be called before arrowd.control.kernels is imported")
     path = os.path.abspath(os.fspath(path))
+    if _KERNELS in sys.modules:
+        if os.environ.get("NUMBA_CACHE_DIR") == path:
+            return                # set up so already (a cycle process forked from the supervisor)
+        raise RuntimeError("configure_cache must be called before arrowd.control.kernels is imported")
     os.makedirs(path, exist_ok=True)
     os.environ["NUMBA_CACHE_DIR"] = path
     config = sys.modules.get("numba.core.config")

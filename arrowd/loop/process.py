@@ -34,6 +34,21 @@ def _at_rest(cycle) -> bool:
     return cycle.reference.mode in (ReferenceMode.HOLD, ReferenceMode.NONE) and cycle.state not in BUSY
 
 
+#: the cycle process's name (``/proc/PID/comm``, what ps and top show), however it was started
+PROCESS_NAME = "arrowd-cycle"
+
+
+def _name_process(name: str) -> None:
+    """prctl(PR_SET_NAME): this process's name as ps, top and /proc/PID/comm show it (a forked
+    cycle would otherwise look like its supervisor)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(15, name.encode()[:15], 0, 0, 0)
+    except (OSError, AttributeError):
+        pass                      # not Linux: the name is cosmetic
+
+
 def build_hardware(cfg, model):
     """The Hardware the configuration names: CANopen drives, with the soft plant in this process
     when ``loop.soft_plant: in_process``."""
@@ -71,6 +86,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
     poll and treated the same way: controlled stop, drives disabled, exit; no orphan cycles on.
     A stop that takes longer than STOP_LIMIT_S of cycles quick-stops the drives."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    _name_process(PROCESS_NAME)
     from arrowd.logsetup import configure_logging
 
     configure_logging(log_level, "arrowd[cycle]")
