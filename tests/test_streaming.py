@@ -430,3 +430,33 @@ def test_the_condition_by_jacobi_rotations_is_numpy_s():
         lo, hi = symmetric_eigenvalue_range(A, W)
         ev = np.linalg.eigvalsh(A)
         assert lo == pytest.approx(ev[0], rel=1e-10) and hi == pytest.approx(ev[-1], rel=1e-12)
+
+
+def test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit(setup):
+    """The kernel skips the Jacobi rotations where trace(A) trace(A^-1) (a bound of cond^2) is within
+    the limit; with the limit set at the median condition of poses spread over the box, about half
+    are refused, some within 1 % of the limit, each exactly as numpy's cond(J_m) decides."""
+    import copy
+
+    cfg, model = setup
+    rng = np.random.default_rng(11)
+    lo, hi = model.box_low, model.box_high
+    X = rng.uniform(lo, hi, size=(3000, 4))
+    zeros = np.zeros((1, 4))
+    reachable = [x for x in X if model.first_violation(x[None]) is None]
+    assert len(reachable) > 1000
+    Xr = np.array(reachable)
+    first, terms = model.compiled_trajectory_terms(Xr, np.zeros_like(Xr), np.zeros_like(Xr))
+    cond = np.linalg.cond(terms[3])
+    m = copy.copy(model)
+    m.max_condition = float(np.median(cond))
+    near = np.abs(cond / m.max_condition - 1.0) < 0.01
+    assert near.sum() > 20
+    refused = 0
+    for x, c in zip(Xr, cond):
+        f, _ = m.compiled_trajectory_terms(x[None], zeros, zeros)
+        numpy_says = m.first_violation(x[None])
+        assert (f == 0) == (numpy_says is not None), (x, c, m.max_condition)
+        assert (f == 0) == (c > m.max_condition)
+        refused += f == 0
+    assert 0.3 < refused / len(Xr) < 0.7

@@ -143,23 +143,42 @@ def rail_arms_terms(X, Xd, Xdd, rail_y, rail_z, attach, length, branch, S, P, g,
                 for i in range(n):
                     acc += Jm[k, i, a] * Jm[k, i, b]
                 JtJ[a, b] = acc
-        if max_cond > 0.0:          # (0: the caller checked the workspace already)
-            lo_ev, hi_ev = symmetric_eigenvalue_range(JtJ, work)
-            if not (lo_ev > 0.0 and math.sqrt(hi_ev / lo_ev) <= max_cond):
-                bad[k] = 1
-        if bad[k]:
-            if first < 0:
-                first = k
-            continue
+        positive = True
         for a in range(4):
             for b in range(a + 1):
                 acc = JtJ[a, b]
                 for m in range(b):
                     acc -= L[a, m] * L[b, m]
                 if a == b:
+                    if not acc > 0.0:
+                        positive = False
                     L[a, a] = math.sqrt(acc)
                 else:
                     L[a, b] = acc / L[b, b]
+        if max_cond > 0.0:          # (0: the caller checked the workspace already)
+            # cond^2 = l_max / l_min <= trace(A) trace(A^-1), A = J_m^T J_m, trace(A^-1) the squared
+            # Frobenius norm of L^-1: within the limit by this bound (nearly every pose), the
+            # Jacobi rotations are not needed; near it they decide, as they did for every pose
+            within = False
+            if positive:
+                trace = JtJ[0, 0] + JtJ[1, 1] + JtJ[2, 2] + JtJ[3, 3]
+                inv_trace = 0.0
+                for j in range(4):
+                    for i in range(j, 4):
+                        acc = 1.0 if i == j else 0.0
+                        for m in range(j, i):
+                            acc -= L[i, m] * work[m, j]
+                        work[i, j] = acc / L[i, i]
+                        inv_trace += work[i, j] * work[i, j]
+                within = trace * inv_trace <= max_cond * max_cond
+            if not within:
+                lo_ev, hi_ev = symmetric_eigenvalue_range(JtJ, work)
+                if not (lo_ev > 0.0 and math.sqrt(hi_ev / lo_ev) <= max_cond):
+                    bad[k] = 1
+        if bad[k]:
+            if first < 0:
+                first = k
+            continue
         # (J_m^T)^+ = J_m (J_m^T J_m)^-1: row i solves (J_m^T J_m) z = J_m[i]
         for i in range(n):
             for a in range(4):

@@ -82,13 +82,29 @@ class MovesPlan(CartesianPlan):
         X = np.tile(self.start, (n, 1))
         Xd = np.zeros((n, 4))
         Xdd = np.zeros((n, 4))
-        for ts, T, a, b in self.segments:
+        segs = self.segments
+        first = 0
+        if n:
+            # the moves over before the range (one after the other in time, so a prefix): only
+            # the last of them matters, the range starts at its end (a + 1.0 delta, as below);
+            # found by bisection, not by a pass over every move of the trajectory per block
+            t0 = t[0]
+            lo, hi = 0, len(segs)
+            while lo < hi:
+                mid = (lo + hi) // 2
+                ts, T = segs[mid][0], segs[mid][1]
+                if (t0 - ts) / T > 1.0:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            first = lo
+            if first:
+                a, b = segs[first - 1][2], segs[first - 1][3]
+                X[:] = a + (b - a)
+        for ts, T, a, b in segs[first:]:
             if n and ts > t[-1]:
                 break                   # this move and the rest start after the range
             tau = (t - ts) / T
-            if n and tau[0] > 1.0:       # over before the range: at its end (a + 1.0 delta, as below)
-                X[:] = a + (b - a)
-                continue
             s, ds, dds = quintic(tau)
             after = t >= ts
             delta = b - a
