@@ -82,7 +82,8 @@ def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True, ho
     Xdot[both] = (X[j + 1] - X[j - 1]) / (2.0 * dt)
     Xddot[both] = (X[j + 1] - 2.0 * X[j] + X[j - 1]) / (dt * dt)
     if compiled and hasattr(model, "compiled_trajectory_terms"):
-        first, terms = model.compiled_trajectory_terms(traj.X, Xdot, Xddot, check_condition=False)
+        first, terms = model.compiled_trajectory_terms(traj.X, Xdot, Xddot, check_condition=False,
+                                                       regressor_only=True)
         if first < 0:                   # (the poses passed the workspace check already)
             return speed, accel, terms[4]
     return speed, accel, model.regressor(traj.X, Xdot, Xddot)

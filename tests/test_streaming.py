@@ -342,6 +342,10 @@ def test_compiled_trajectory_terms_equal_the_numpy_reference(setup):
     t, X, Xd, Xdd = plan.cartesian(0, plan.n_samples)
     first, compiled = model.compiled_trajectory_terms(X, Xd, Xdd)
     assert first == -1
+    # the regressor alone (the other terms in scratch rows of stride 0): the same Y, bit for bit
+    first_y, only = model.compiled_trajectory_terms(X, Xd, Xdd, regressor_only=True)
+    assert first_y == -1 and only[3].strides[0] == 0
+    np.testing.assert_array_equal(only[4], compiled[4])
     for name, a, b in zip("q qdot qddot Jm Y R Yg Ya".split(), compiled, model.trajectory_terms(X, Xd, Xdd)):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.max(np.abs(b)), err_msg=name)
     # every workspace limit flags the same first sample with the same sentence, and q on a grid

@@ -130,19 +130,34 @@ class RailArmsModel(RobotModel):
                       + np.einsum("...k,...k->...", d, ddrb) * thd[..., 0])
         return wd / dx - w * (dd[..., 0, None] / dx ** 2)
 
-    def compiled_trajectory_terms(self, X, Xdot, Xddot, *, check_condition: bool = True):
+    def compiled_trajectory_terms(self, X, Xdot, Xddot, *, check_condition: bool = True,
+                                  regressor_only: bool = False):
         """:meth:`trajectory_terms` by the compiled kernel (:mod:`arrowd.model.kernels`), with the
         first sample that breaks a workspace limit (or -1): ``(first, terms)``, the terms of a bad
-        sample left undefined; ``check_condition`` False skips cond(J_m) (poses checked before)."""
+        sample left undefined; ``check_condition`` False skips cond(J_m) (poses checked before).
+
+        ``regressor_only``: only Y is kept (``terms[4]``; the others are one row of scratch each,
+        which the kernel sees as N rows of stride 0: it reads a sample's terms within that sample
+        only), so a check that needs the regressor at other derivatives (``planner.
+        sampled_reference``) does not allocate and write the other 80 % of the terms."""
         from arrowd.model.kernels import rail_arms_terms
 
         X = np.ascontiguousarray(X, dtype=float)
         Xdot = np.ascontiguousarray(Xdot, dtype=float)
         Xddot = np.ascontiguousarray(Xddot, dtype=float)
         N, n = X.shape[0], self.n_joints
-        q, qdot, qddot = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
-        Jm, Y, Yg, Ya = (np.empty((N, n, 4)) for _ in range(4))
-        R = np.empty((N, n, n))
+        if regressor_only:
+            def out(*shape):
+                row = np.empty((1,) + shape)
+                return np.lib.stride_tricks.as_strided(row, (N,) + shape, (0,) + row.strides[1:],
+                                                       writeable=True)
+        else:
+            def out(*shape):
+                return np.empty((N,) + shape)
+        q, qdot, qddot = out(n), out(n), out(n)
+        Jm, Yg, Ya = out(n, 4), out(n, 4), out(n, 4)
+        Y = np.empty((N, n, 4))
+        R = out(n, n)
         bad = np.empty(N, dtype=np.uint8)
         S, P = self.joint_mass_masks
         lo, hi = self.rail_travel
