@@ -190,6 +190,12 @@ def test_a_sample_torn_while_copied_is_a_reference_underrun():
             r.close()
 
 
+#: a quicker homing than the shipped one (search 20 mm/s instead of 5, latch 2 mm/s instead of 0.4, a
+#: shorter move to X0):
+#: every phase still runs, in some 6600 cycles instead of 23000
+QUICK_HOMING = "homing:\n  search_speed_m_s: 0.02\n  latch_speed_m_s: 0.002\n  home_move_s: 0.3\n"
+
+
 def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 60000):
     """Homing from power-up: (q and force per cycle, telemetry rows, the cycle, steady cycles).
     An adaptive controller's Theta_hat is set to a known value first (the rows show it)."""
@@ -222,13 +228,13 @@ def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller)
     """Every homing cycle but the few where a phase changes state (the homing's own end, the move to
     X0's start) is steady; q, forces, telemetry (the configured controller's estimates shown in
     the rows while the homing controller commands) and the offsets are the phases' bit for bit."""
-    extra = f"control:\n  controller: {controller}\n"
+    extra = f"control:\n  controller: {controller}\n{QUICK_HOMING}"
     fast_rows, fast_tel, fast, steady_cycles = _home(extra, True)
     slow_rows, slow_tel, slow, none = _home(extra, False)
     assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
     assert fast.homed and none == 0
     n = len(fast_rows)
-    assert n > 15000
+    assert n > 5000
     assert steady_cycles >= n - 60, (steady_cycles, n)
     np.testing.assert_array_equal(fast_rows, slow_rows)
     np.testing.assert_array_equal(fast_tel, slow_tel)
@@ -243,14 +249,14 @@ def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller)
 def test_a_failing_homing_and_a_stop_during_homing_on_the_steady_path_are_the_phases():
     """A switch out of reach: homing_failed naming axis 4 at the same cycle; a stop mid-search:
     the homing decelerates, waits for the carriages at rest, the drives go off, at the same cycle."""
-    fail = "homing:\n  max_travel_m: 0.012\nplant:\n  faults:\n    - {at: 0, drive: 4, kind: home_switch_dead}\n"
+    fail = QUICK_HOMING + "  max_travel_m: 0.012\nplant:\n  faults:\n    - {at: 0, drive: 4, kind: home_switch_dead}\n"
     fast_rows, _, fast, _ = _home(fail, True)
     slow_rows, _, slow, _ = _home(fail, False)
     assert fast.fault is not None and (fast.fault.kind, fast.fault.drive) == ("homing_failed", 4)
     assert fast.fault.as_dict() == slow.fault.as_dict()
     np.testing.assert_array_equal(fast_rows, slow_rows)
-    fast_rows, fast_tel, fast, steady_cycles = _home("", True, stop_at=3000)
-    slow_rows, slow_tel, slow, _ = _home("", False, stop_at=3000)
+    fast_rows, fast_tel, fast, steady_cycles = _home(QUICK_HOMING, True, stop_at=3000)
+    slow_rows, slow_tel, slow, _ = _home(QUICK_HOMING, False, stop_at=3000)
     assert fast.state == slow.state == "disabled" and not fast.homed
     assert steady_cycles > 2500
     np.testing.assert_array_equal(fast_rows, slow_rows)
