@@ -23,12 +23,14 @@ PLANT_FROM_CONFIG = simplant.plant_from_config
 
 #: drive 3's statusword and position by SDO at the end (the object dictionary's live values)
 SDO_DRIVE = 2
+#: a quicker homing than the shipped one (every phase of it, in some 6600 cycles instead of 23000)
+QUICK_HOMING = "homing:\n  search_speed_m_s: 0.02\n  latch_speed_m_s: 0.002\n  home_move_s: 0.3\n"
 
 
 def _scenario(monkeypatch, compiled: bool) -> dict:
     monkeypatch.setattr(simplant, "plant_from_config",
                         functools.partial(PLANT_FROM_CONFIG, compiled_drives=compiled))
-    cfg = sim_config()
+    cfg = sim_config(QUICK_HOMING)
     model = load_model(cfg)
     hw = CanopenHardware.from_config(cfg, model, seed=7)
     plant = hw.plant
@@ -127,7 +129,7 @@ def runs():
 
 def test_the_bank_sends_the_frames_of_simdrive_byte_for_byte(runs):
     ref, bank = runs[False], runs[True]
-    assert len(ref["frames"]) > 300000
+    assert len(ref["frames"]) > 150000
     assert ref["cycle_frames"] == bank["cycle_frames"]
     first = next((k for k, (a, b) in enumerate(zip(ref["frames"], bank["frames"])) if a != b), None)
     assert first is None, (f"frame {first} differs: reference {ref['frames'][first].hex()}, "
@@ -137,7 +139,7 @@ def test_the_bank_sends_the_frames_of_simdrive_byte_for_byte(runs):
 
 def test_the_bank_gives_the_same_q_and_force_in_every_cycle(runs):
     ref, bank = runs[False], runs[True]
-    assert ref["q"].shape[0] > 20000
+    assert ref["q"].shape[0] > 12000
     assert np.ptp(ref["true_q"], axis=0).max() > 0.05                 # the robot moved
     assert np.array_equal(ref["q"], bank["q"])
     assert np.array_equal(ref["force"], bank["force"])
@@ -149,7 +151,7 @@ def test_the_bank_gives_the_same_q_and_force_in_every_cycle(runs):
 
 def test_the_bank_did_the_syncs_and_handed_the_dropped_ones_to_simdrive(runs):
     done, handed = runs[True]["bank"]
-    assert done > 20000
+    assert done > 12000
     assert handed == 2                              # the two SYNCs of tpdo_drop
     assert runs[False]["bank"] is None
 
