@@ -161,7 +161,7 @@ class Supervisor:
         ``reset``, a supervisor inside a test's process, ``loop.lock_memory``).
 
         Forked, the cycle shares the supervisor's pages of numba, LLVM, numpy and scipy (measured:
-        both processes 329 -> 274 MB PSS); mlockall would copy every inherited writable page (the
+        both processes 329 -> 272 MB PSS); mlockall would copy every inherited writable page (the
         kernel breaks copy-on-write to lock them), so a locking cycle is spawned."""
         if (threading.active_count() == 1 and not self.cfg.loop.lock_memory
                 and "fork" in mp.get_all_start_methods()):
@@ -178,19 +178,17 @@ class Supervisor:
         parent, child = ctx.Pipe()
         self._conn = parent
         self._exit_info = None
+        common = (self.config_path, self.status_block.name, self.ring.name, child,
+                  logging.getLogger().level or logging.INFO)
         if method == "fork":
             # what exists now is shared with the child; frozen, no collection touches (copies) it
             gc.collect()
             gc.freeze()
-            lock_fd: object = self.lock.fd           # the same open file, inherited
+            # the lock: the same open file, inherited; our end of the pipe: closed in the child
+            target, args = _forked_cycle_main, (parent, *common, self.lock.fd)
         else:
-            lock_fd = InheritedFd(self.lock.fd)
-        args = (self.config_path, self.status_block.name, self.ring.name, child,
-                logging.getLogger().level or logging.INFO, lock_fd)
-        if method == "fork":              # the child holds a copy of our end too: closed first
-            self._process = ctx.Process(target=_forked_cycle_main, name="arrowd-cycle", args=(parent, *args))
-        else:
-            self._process = ctx.Process(target=cycle_main, name="arrowd-cycle", args=args)
+            target, args = cycle_main, (*common, InheritedFd(self.lock.fd))
+        self._process = ctx.Process(target=target, name="arrowd-cycle", args=args)
         self._process.start()
         child.close()
         log.info("cycle process %d started (%s)", self._process.pid, method)
