@@ -58,7 +58,6 @@ class CoordinatedHoming:
         self.qddot_d = np.zeros(self.n)
         self.offsets_m = np.full(self.n, np.nan)
         self._edge_s = np.full(self.n, np.nan)
-        self._prev_sw = np.zeros(self.n, dtype=bool)
         self._prev_q = np.zeros(self.n)
         self._t = 0.0
         self._target_s = 0.0
@@ -66,7 +65,7 @@ class CoordinatedHoming:
         self._rest_t0: float | None = None     #: when ABORT's reference came to rest
         self._window_t0 = 0.0
         self._window_q = np.zeros(self.n)
-        # per cycle the switches are compared as bytes; numpy runs only on an edge
+        # the last cycle's switches as bytes (compared per cycle; an array again only on an edge)
         self._prev_bytes = bytes(self.n)
         self._none_on = bytes(self.n)
         self._n_found = 0                      #: axes whose switch rose in the search
@@ -98,8 +97,7 @@ class CoordinatedHoming:
         self.offsets_m[:] = np.nan
         self._edge_s[:] = np.nan
         switches = np.asarray(switches, dtype=bool)
-        self._prev_sw[:] = switches
-        self._prev_bytes = self._prev_sw.tobytes()
+        self._prev_bytes = switches.tobytes()
         self._prev_q[:] = q_raw
         self._first_s = None
         self._n_found = self._n_latched = 0
@@ -192,10 +190,11 @@ class CoordinatedHoming:
         now = switches.tobytes()
         changed = now != self._prev_bytes
         any_on = now != self._none_on
+        prev = np.frombuffer(self._prev_bytes, dtype=bool) if changed else None
         ph = self.phase
         if ph == P.CLEAR:
             if any_on:
-                if self._first_s is None and changed and (self._prev_sw & ~switches).any():
+                if self._first_s is None and changed and (prev & ~switches).any():
                     self._first_s = self.s          # the first switch fell: the others follow soon
                 self._ramp(-cfg.approach_speed_m_s)
                 what = self._over_travel(-self.s, None if self._first_s is None else self._first_s - self.s)
@@ -210,7 +209,7 @@ class CoordinatedHoming:
                 self.phase = P.SEARCH
         elif ph == P.SEARCH:
             if changed:
-                new = switches & ~self._prev_sw & ~np.isfinite(self._edge_s)
+                new = switches & ~prev & ~np.isfinite(self._edge_s)
                 if new.any():
                     self._edge_s[new] = self.s
                     found = np.isfinite(self._edge_s)
@@ -233,7 +232,7 @@ class CoordinatedHoming:
                 self.phase = P.LATCH
         elif ph == P.LATCH:
             if changed:
-                new = switches & ~self._prev_sw & ~np.isfinite(self.offsets_m)
+                new = switches & ~prev & ~np.isfinite(self.offsets_m)
                 if new.any():
                     mid = 0.5 * (q_raw + self._prev_q)
                     self.offsets_m[new] = self.switch_m[new] - mid[new]
@@ -254,8 +253,6 @@ class CoordinatedHoming:
                     self.phase = P.DONE
                 elif self._carriages_at_rest(q_raw):
                     self.phase = P.ABORTED
-        if changed:
-            self._prev_sw[:] = switches
-            self._prev_bytes = now
+        self._prev_bytes = now
         self._prev_q[:] = q_raw
         self._update_reference()
