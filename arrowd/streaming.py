@@ -85,20 +85,27 @@ class TrajectoryStreamer:
         self.error: TrajectoryError | None = None
         self.done = threading.Event()
 
-    def _block(self, b: int):
-        """Block b, prepared and checked.  After block 0 the block is prepared from one sample
-        earlier, so the check of the reference as the cycle samples it (differences with both
-        neighbours) covers the sample the block shares with its predecessor; that extra row is not
-        part of the block."""
+    def _block(self, b: int, slot: dict | None = None):
+        """Block b, prepared and checked; ``slot``: in place, in a ring slot's arrays
+        (:meth:`TrajectoryRing.begin`: its row 1 is the block's first sample).  After block 0 the
+        block is prepared from one sample earlier (the slot's lead row), so the check of the
+        reference as the cycle samples it (differences with both neighbours) covers the sample the
+        block shares with its predecessor; that extra row is not part of the block."""
         _, k0, k1 = self.blocks[b]
         last = k1 >= self.plan.n_samples
         if b == 0:
-            blk = joint_block(self.model, self.plan, k0, k1, compiled=self.compiled)
+            out = None if slot is None else {name: a[1:] for name, a in slot.items()}
+            blk = joint_block(self.model, self.plan, k0, k1, compiled=self.compiled, out=out)
             self.check(blk, k0, True, last)
             return blk
-        ext = joint_block(self.model, self.plan, k0 - 1, k1, compiled=self.compiled)
+        ext = joint_block(self.model, self.plan, k0 - 1, k1, compiled=self.compiled, out=slot)
         self.check(ext, k0 - 1, False, last)
         return ext.rows(1, len(ext))
+
+    def _ring_block(self, b: int) -> None:
+        """Block b prepared in its ring slot and checked, then handed to the cycle."""
+        self._block(b, self.ring.begin(b))
+        self.ring.publish(b)
 
     def prepare(self) -> StartReport:
         """Check before the start (see the module), fill the ring's first slots.
@@ -108,11 +115,12 @@ class TrajectoryStreamer:
         nb, S = len(self.blocks), self.ring.S
         while self.checked_blocks < nb:
             b = self.checked_blocks
-            blk = self._block(b)
-            self.checked_blocks = b + 1
             if b < S:
-                self.ring.put(b, blk)
+                self._ring_block(b)
                 self.next_ring_block = b + 1
+            else:
+                self._block(b)
+            self.checked_blocks = b + 1
             if self.checked_blocks >= S and self.clock() - t0 >= self.start_budget_s:
                 break
         elapsed = max(self.clock() - t0, 1e-9)
@@ -142,7 +150,7 @@ class TrajectoryStreamer:
         nb = len(self.blocks)
         b = self.next_ring_block
         if b < nb and self.ring.free(b):
-            self.ring.put(b, self._block(b))
+            self._ring_block(b)
             self.next_ring_block = b + 1
             self.checked_blocks = max(self.checked_blocks, b + 1)
             return True

@@ -255,7 +255,7 @@ def test_cycle_follows_a_streamed_trajectory_as_the_whole_one_and_stops_on_an_un
     """The same moves, prepared whole and streamed through a 3-slot ring of 0.05 s blocks (the
     producer stepped between cycles), give the same commanded forces cycle for cycle; a producer
     that stops makes the cycle fault reference_underrun and stop along the path, at rest after."""
-    from cyclehelp import assert_no_further_motion, enable_and_hold, plant_cycle, run_until
+    from cyclehelp import assert_no_further_motion, enable_and_hold, plant_cycle
 
 
     runs = {}
@@ -464,3 +464,43 @@ def test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit(setu
         assert (f == 0) == (c > m.max_condition)
         refused += f == 0
     assert 0.3 < refused / len(Xr) < 0.7
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_blocks_prepared_in_their_ring_slots_are_the_whole_trajectory_exactly(setup, compiled):
+    """The streamer prepares each ring block in place (the slot's arrays, a lead row before it for
+    the check): what the cycle reads from every slot is the whole trajectory's sample, bit for bit,
+    in all twelve arrays; the lead row holds the sample before the block."""
+    cfg, model = setup
+    plan = reference_plan()
+    whole = joint_block(model, plan, 0, 9000, compiled=compiled)
+    n = 9000
+
+    class Head:                                   # the reference plan's first n samples
+        dt = plan.dt
+        n_samples = n
+        final_pose = whole.X[-1]
+
+        def cartesian(self, k0, k1):
+            return plan.cartesian(k0, k1)
+
+    st = TrajectoryStreamer(model, Head(), lambda blk, k0, before, after: None, block_samples=2000,
+                            slots=3, start_budget_s=float("inf"), compiled=compiled)
+    try:
+        st.prepare()
+        ring = st.ring
+        assert [ring.ready(b) for b in range(3)] == [True, True, True]
+        for b in range(3):
+            k0, k1 = ring.block_range(b)
+            for name in NAMES:
+                np.testing.assert_array_equal(ring.slots[b][name][:k1 - k0], getattr(whole, name)[k0:k1],
+                                              err_msg=f"block {b} {name}")
+                if b > 0:
+                    np.testing.assert_array_equal(ring._full[b][name][0], getattr(whole, name)[k0 - 1])
+        ring.header[3] = 1                        # the cycle in block 1: block 3 may take slot 0
+        assert st.step() is True and ring.ready(3) and not ring.ready(0)
+        k0, k1 = ring.block_range(3)
+        for name in NAMES:
+            np.testing.assert_array_equal(ring.slots[0][name][:k1 - k0], getattr(whole, name)[k0:k1])
+    finally:
+        st.close()

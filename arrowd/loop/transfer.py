@@ -7,8 +7,11 @@ memory is ``S`` blocks whatever the trajectory's length, and nothing heavy runs 
 
 Layout of the block: a header of int64 (``N``, ``B``, ``S``, the cycle's current block, then one tag
 per slot: the block it holds, -1 while empty or being written), the final pose (4 float64), then per
-slot the arrays of :class:`arrowd.trajectory.JointTrajectory` with ``B + 1`` rows (a block shares its
-last sample with the next one, so a sample and its successor are always in one slot).
+slot the arrays of :class:`arrowd.trajectory.JointTrajectory` with ``B + 2`` rows: the block's
+``B + 1`` samples (a block shares its last sample with the next one, so a sample and its successor
+are always in one slot) after a lead row, the sample before the block, which the producer computes
+to check the block's first sample against its predecessor (:meth:`TrajectoryRing.begin`: the block
+is prepared in place, never copied).
 
 Protocol: the producer writes a slot only when the cycle's current block is past the block the slot
 held (``block - S < current``); it clears the tag, writes the arrays, then sets the tag.  The cycle
@@ -53,7 +56,7 @@ def _row_size(n: int) -> int:
 
 def ring_bytes(n_joints: int, block_samples: int, slots: int) -> int:
     """Size of the shared block of a ring."""
-    return 8 * (_H_TAGS + slots + 4 + slots * (block_samples + 1) * _row_size(n_joints))
+    return 8 * (_H_TAGS + slots + 4 + slots * (block_samples + 2) * _row_size(n_joints))
 
 
 class _Ring:
@@ -69,14 +72,16 @@ class _Ring:
         self.final_X = np.ndarray((4,), dtype=np.float64, buffer=shm.buf, offset=off)
         off += 32
         shapes = _row_shapes(n)
-        self.slots: list[dict] = []
+        self._full: list[dict] = []        #: per slot, its arrays with the lead row
+        self.slots: list[dict] = []        #: per slot, its block's rows
         for _ in range(S):
-            arrays = {}
+            full = {}
             for name in _ARRAYS:
-                shape = (B + 1,) + shapes[name]
-                arrays[name] = np.ndarray(shape, dtype=np.float64, buffer=shm.buf, offset=off)
+                shape = (B + 2,) + shapes[name]
+                full[name] = np.ndarray(shape, dtype=np.float64, buffer=shm.buf, offset=off)
                 off += 8 * int(np.prod(shape))
-            self.slots.append(arrays)
+            self._full.append(full)
+            self.slots.append({name: a[1:] for name, a in full.items()})
 
     def descriptor(self) -> dict:
         return {"shm": self.shm.name, "N": self.N, "n": self.n, "B": self.B, "S": self.S, "dt": self.dt}
@@ -118,19 +123,30 @@ class TrajectoryRing(_Ring):
         """May block b be written now: the block its slot held is behind the cycle."""
         return b - self.S < self.current_block
 
+    def begin(self, b: int) -> dict:
+        """Block b's slot to be written in place (its tag cleared: the cycle takes nothing from it
+        until :meth:`publish`): the arrays with the lead row, row 1 is sample ``b B``.  Only a
+        :meth:`free` slot."""
+        slot = b % self.S
+        self.tags[slot] = -1
+        return self._full[slot]
+
+    def publish(self, b: int) -> None:
+        """Block b is written completely (and checked): the cycle may take it."""
+        self.tags[b % self.S] = b
+
     def put(self, b: int, block: JointTrajectory) -> None:
+        """Block b copied in from ``block`` (its ``B + 1`` samples, or fewer at the end)."""
         k0, k1 = self.block_range(b)
         if len(block) != k1 - k0:
             raise ValueError(f"block {b} must have {k1 - k0} samples, got {len(block)}")
-        slot = b % self.S
-        self.tags[slot] = -1
-        arrays = self.slots[slot]
+        full = self.begin(b)
         for name in _ARRAYS:
-            arrays[name][:k1 - k0] = getattr(block, name)
-        self.tags[slot] = b
+            full[name][1:1 + k1 - k0] = getattr(block, name)
+        self.publish(b)
 
     def close(self, unlink: bool = True) -> None:
-        for name in ("header", "tags", "final_X", "slots"):
+        for name in ("header", "tags", "final_X", "slots", "_full"):
             self.__dict__.pop(name, None)
         self.shm.close()
         if unlink:
@@ -192,6 +208,6 @@ class RingTrajectory(_Ring):
 
     def close(self) -> None:
         self._views = []
-        for name in ("header", "tags", "final_X", "slots"):
+        for name in ("header", "tags", "final_X", "slots", "_full"):
             self.__dict__.pop(name, None)
         self.shm.close()

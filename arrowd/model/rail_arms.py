@@ -15,6 +15,10 @@ from arrowd.errors import KinematicsError
 from arrowd.model.base import RobotModel
 
 
+#: the per-sample terms in the order of ``trajectory_terms`` (and JointTrajectory's names)
+_TERM_NAMES = ("q", "qdot", "qddot", "Jm", "Y", "R", "Yg", "Ya")
+
+
 class RailArmsModel(RobotModel):
     def __init__(self, cfg: RobotConfig):
         self.config = cfg
@@ -131,7 +135,7 @@ class RailArmsModel(RobotModel):
         return wd / dx - w * (dd[..., 0, None] / dx ** 2)
 
     def compiled_trajectory_terms(self, X, Xdot, Xddot, *, check_condition: bool = True,
-                                  regressor_only: bool = False):
+                                  regressor_only: bool = False, out: dict | None = None):
         """:meth:`trajectory_terms` by the compiled kernel (:mod:`arrowd.model.kernels`), with the
         first sample that breaks a workspace limit (or -1): ``(first, terms)``, the terms of a bad
         sample left undefined; ``check_condition`` False skips cond(J_m) (poses checked before).
@@ -139,25 +143,29 @@ class RailArmsModel(RobotModel):
         ``regressor_only``: only Y is kept (``terms[4]``; the others are one row of scratch each,
         which the kernel sees as N rows of stride 0: it reads a sample's terms within that sample
         only), so a check that needs the regressor at other derivatives (``planner.
-        sampled_reference``) does not allocate and write the other 80 % of the terms."""
+        sampled_reference``) does not allocate and write the other 80 % of the terms.  ``out``:
+        arrays (at least N rows, C-contiguous) to write the terms into, by the names of
+        :class:`arrowd.trajectory.JointTrajectory` (a ring slot: the block prepared in place)."""
         from arrowd.model.kernels import rail_arms_terms
 
         X = np.ascontiguousarray(X, dtype=float)
         Xdot = np.ascontiguousarray(Xdot, dtype=float)
         Xddot = np.ascontiguousarray(Xddot, dtype=float)
         N, n = X.shape[0], self.n_joints
-        if regressor_only:
-            def out(*shape):
-                row = np.empty((1,) + shape)
-                return np.lib.stride_tricks.as_strided(row, (N,) + shape, (0,) + row.strides[1:],
-                                                       writeable=True)
+        if out is not None:
+            q, qdot, qddot, Jm, Y, R, Yg, Ya = (out[name][:N] for name in _TERM_NAMES)
         else:
-            def out(*shape):
-                return np.empty((N,) + shape)
-        q, qdot, qddot = out(n), out(n), out(n)
-        Jm, Yg, Ya = out(n, 4), out(n, 4), out(n, 4)
-        Y = np.empty((N, n, 4))
-        R = out(n, n)
+            if regressor_only:
+                def scratch(*shape):
+                    row = np.empty((1,) + shape)
+                    return np.lib.stride_tricks.as_strided(row, (N,) + shape, (0,) + row.strides[1:],
+                                                           writeable=True)
+            else:
+                def scratch(*shape):
+                    return np.empty((N,) + shape)
+            q, qdot, qddot = scratch(n), scratch(n), scratch(n)
+            Jm, Yg, Ya, R = scratch(n, 4), scratch(n, 4), scratch(n, 4), scratch(n, n)
+            Y = np.empty((N, n, 4))
         bad = np.empty(N, dtype=np.uint8)
         S, P = self.joint_mass_masks
         lo, hi = self.rail_travel

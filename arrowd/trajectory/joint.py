@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -83,8 +83,13 @@ class JointTrajectory:
         return self.q[k], self.qdot[k], self.qddot[k], self.Y[k], self.R[k]
 
 
+#: the arrays of a JointTrajectory, in order
+_NAMES = tuple(f.name for f in fields(JointTrajectory))[1:]
+
+
 def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
-                     check: bool = True, first_sample: int = 0, compiled: bool = False) -> JointTrajectory:
+                     check: bool = True, first_sample: int = 0, compiled: bool = False,
+                     out: dict | None = None) -> JointTrajectory:
     """Joint-space trajectory from Cartesian samples already on the controller grid.
 
     :param t: (N,) sample times, spaced by ``dt`` (inferred from t when not given)
@@ -93,6 +98,8 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
     :param first_sample: the index of row 0 in the whole trajectory (a block of it), for messages
     :param compiled: the model's compiled kernel where it has one (``compiled_trajectory_terms``;
         the numpy path is the reference and gives the same terms to 1e-12)
+    :param out: arrays of at least N rows, by the trajectory's array names, that hold the result
+        (a ring slot: the kernel writes into them; the numpy path's terms are copied in)
     :raises TrajectoryError: a sample is outside the workspace, unreachable or near a singularity
         (the message names the sample index and time)
     """
@@ -111,7 +118,7 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
         dt = float(t[1] - t[0]) if N > 1 else 0.0
     terms = None
     if compiled and hasattr(model, "compiled_trajectory_terms"):
-        first, terms = model.compiled_trajectory_terms(X, Xdot, Xddot)
+        first, terms = model.compiled_trajectory_terms(X, Xdot, Xddot, out=out)
         if first >= 0:
             terms = None            # refused below, or (unchecked) the numpy path says why
             violations = model.pose_violations(X[first]) if check else None
@@ -132,6 +139,14 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
             raise TrajectoryError(f"trajectory cannot be converted to joint space: {exc}") from exc
     q, qdot, qddot, Jm, Y, R, Yg, Ya = terms
     arrays = [t, X, Xdot, Xddot, q, qdot, qddot, Y, R, Jm, Yg, Ya]
+    if out is not None:
+        views = []
+        for name, a in zip(_NAMES, arrays):
+            v = out[name][:N]
+            if v.ctypes.data != a.ctypes.data:      # (the kernel wrote the terms in place)
+                v[...] = a
+            views.append(v.view())
+        arrays = views
     for a in arrays:
         a.flags.writeable = False
     return JointTrajectory(float(dt), *arrays)

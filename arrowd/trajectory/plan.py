@@ -204,14 +204,16 @@ class ConcatPlan(CartesianPlan):
         return tuple(np.concatenate(c) for c in zip(*pieces))
 
 
-def joint_block(model, plan: CartesianPlan, k0: int, k1: int, *, check: bool = True, compiled: bool = False):
+def joint_block(model, plan: CartesianPlan, k0: int, k1: int, *, check: bool = True, compiled: bool = False,
+                out: dict | None = None):
     """Samples ``k0 .. k1 - 1`` of ``plan`` as a :class:`JointTrajectory` (IK, Jacobians, Y_d, R:
-    :func:`arrowd.trajectory.joint_trajectory`, ``compiled``: by the model's kernel); refusals name
-    the sample by its index in the plan."""
+    :func:`arrowd.trajectory.joint_trajectory`, ``compiled``: by the model's kernel; ``out``: into
+    these arrays, a ring slot's); refusals name the sample by its index in the plan."""
     from arrowd.trajectory.joint import joint_trajectory
 
     t, X, Xd, Xdd = plan.cartesian(k0, k1)
-    return joint_trajectory(model, t, X, Xd, Xdd, plan.dt, check=check, first_sample=k0, compiled=compiled)
+    return joint_trajectory(model, t, X, Xd, Xdd, plan.dt, check=check, first_sample=k0, compiled=compiled,
+                            out=out)
 
 
 def block_ranges(n_samples: int, block_samples: int):
