@@ -71,9 +71,12 @@ def test_a_refusal_in_a_block_names_the_sample_of_the_whole_trajectory(setup):
 
 
 def fill(ring, model, plan, blocks):
+    """Blocks written as the streamer writes them: in place in the slot (row 1 on), then published."""
     for b in blocks:
         _, k0, k1 = list(block_ranges(plan.n_samples, ring.B))[b]
-        ring.put(b, joint_block(model, plan, k0, k1))
+        slot = ring.begin(b)
+        joint_block(model, plan, k0, k1, out={name: a[1:] for name, a in slot.items()})
+        ring.publish(b)
 
 
 def test_ring_hands_every_sample_over_and_refuses_a_missing_block(setup):

@@ -97,7 +97,7 @@ class _Ring:
 
 class TrajectoryRing(_Ring):
     """Producer side (the supervisor): create, :meth:`free` tells whether block b's slot may be
-    written, :meth:`put` writes it."""
+    written, :meth:`begin` gives it to write in place, :meth:`publish` hands it to the cycle."""
 
     @classmethod
     def create(cls, n_samples: int, n_joints: int, dt: float, final_pose, block_samples: int,
@@ -134,16 +134,6 @@ class TrajectoryRing(_Ring):
     def publish(self, b: int) -> None:
         """Block b is written completely (and checked): the cycle may take it."""
         self.tags[b % self.S] = b
-
-    def put(self, b: int, block: JointTrajectory) -> None:
-        """Block b copied in from ``block`` (its ``B + 1`` samples, or fewer at the end)."""
-        k0, k1 = self.block_range(b)
-        if len(block) != k1 - k0:
-            raise ValueError(f"block {b} must have {k1 - k0} samples, got {len(block)}")
-        full = self.begin(b)
-        for name in _ARRAYS:
-            full[name][1:1 + k1 - k0] = getattr(block, name)
-        self.publish(b)
 
     def close(self, unlink: bool = True) -> None:
         for name in ("header", "tags", "final_X", "slots", "_full"):
