@@ -53,5 +53,5 @@ def configure_logging(level: int, tag: str = "arrowd", stream=None) -> logging.H
         formatter = logging.Formatter(f"%(asctime)s {tag} %(levelname)s %(name)s: %(message)s")
     handler = logging.StreamHandler(stream)
     handler.setFormatter(formatter)
-    logging.basicConfig(level=level, handlers=[handler], force=True)   # force: a forked child's own
+    logging.basicConfig(level=level, handlers=[handler])
     return handler

@@ -824,9 +824,14 @@ class Supervisor:
 
 
 def _forked_cycle_main(supervisor_end, *args) -> None:
-    """The cycle process when forked: the supervisor's end of the pipe is closed here (else the
-    cycle would never read the end of the pipe when the supervisor dies), then ``cycle_main``."""
+    """The cycle process when forked: what it inherited of the supervisor's and is not its own goes
+    first (the supervisor's end of the pipe, else the cycle would never read the pipe's end when
+    the supervisor dies; the root logger's handlers, so that ``cycle_main`` installs its own, tagged
+    ``arrowd[cycle]``), then ``cycle_main``."""
     from arrowd.loop.process import cycle_main
 
     supervisor_end.close()
+    root = logging.getLogger()
+    for handler in root.handlers[:]:
+        root.removeHandler(handler)
     cycle_main(*args)
