@@ -49,8 +49,13 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
         assert cycle_pid(proc.pid) != first
         # forked at the start (no thread yet: it shares the supervisor's pages), spawned again by
         # the reset (the supervisor's threads run by then); named arrowd-cycle both times
-        started = re.findall(r"cycle process (\d+) started \((\w+)\)", (tmp_path / "arrowd.log").read_text())
+        text = (tmp_path / "arrowd.log").read_text()
+        started = re.findall(r"cycle process (\d+) started \((\w+)\)", text)
         assert started == [(str(first), "fork"), (str(cycle_pid(proc.pid)), "spawn")]
+        # the forked cycle logs as itself (its own handler, not the supervisor's inherited one)
+        forked_part = text.split("started (fork)", 1)[1].split("started (spawn)", 1)[0]
+        assert re.search(r" arrowd\[cycle\] INFO arrowd\.cycle: ", forked_part), forked_part[-2000:]
+        assert not re.search(r" arrowd (DEBUG|INFO|WARNING|ERROR) arrowd\.cycle: ", text)
         c.close()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0
@@ -61,25 +66,23 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
 
 def test_the_cycle_is_forked_only_from_a_lone_thread_that_will_not_lock_its_memory(tmp_path):
     """fork shares the supervisor's pages; with another thread running (a lock it holds would stay
-    held in the child) or with loop.lock_memory (mlockall copies every inherited page) it is spawn."""
-    import threading
+    held in the child) or with loop.lock_memory (mlockall copies every inherited page) it is spawn.
+    Each case in a fresh interpreter: the test process's own threads do not decide it."""
+    cfg = tmp_path / "c.yaml"
+    code = ("import sys, threading\n"
+            "from arrowd.supervisor import Supervisor\n"
+            "if sys.argv[2] == 'thread':\n"
+            "    threading.Thread(target=threading.Event().wait, daemon=True).start()\n"
+            "print(Supervisor(sys.argv[1], sys.argv[3]).cycle_start_method())\n")
 
-    from arrowd.supervisor import Supervisor
-
-    def method(extra: str) -> str:
-        cfg = tmp_path / "c.yaml"
+    def method(extra: str, thread: bool = False) -> str:
         cfg.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\n{extra}")
-        return Supervisor(str(cfg), str(tmp_path / "s.sock")).cycle_start_method()
+        r = subprocess.run([sys.executable, "-c", code, str(cfg), "thread" if thread else "-",
+                            str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=300,
+                           env=dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1"))
+        assert r.returncode == 0, r.stderr
+        return r.stdout.strip()
 
-    others = [t for t in threading.enumerate() if t is not threading.main_thread()]
-    if not others:
-        assert method("") == "fork"
+    assert method("") == "fork"
+    assert method("", thread=True) == "spawn"
     assert method("loop:\n  lock_memory: true\n") == "spawn"
-    stop = threading.Event()
-    t = threading.Thread(target=stop.wait)
-    t.start()
-    try:
-        assert method("") == "spawn"
-    finally:
-        stop.set()
-        t.join()
