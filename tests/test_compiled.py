@@ -402,11 +402,16 @@ def test_configure_cache_before_import_and_no_numba_at_import(tmp_path):
     assert any(n.startswith("kernels.count_feedback") and n.endswith(".nbi") for n in cached), cached
 
 
-def test_configure_cache_after_the_kernels_is_refused():
+def test_configure_cache_after_the_kernels_is_refused(monkeypatch):
     assert "arrowd.control.kernels" in sys.modules
     with pytest.raises(RuntimeError, match="before arrowd.control.kernels"):
         configure_cache("/tmp/never")
     configure_cache(None)                   # keeps the default: allowed at any time
+    # the directory it is set to already (a cycle process forked from its supervisor): a no-op
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "/tmp/arrowd-nb")
+    configure_cache("/tmp/arrowd-nb/")
+    with pytest.raises(RuntimeError, match="before arrowd.control.kernels"):
+        configure_cache("/tmp/arrowd-nb-other")
 
 
 def test_config_key_compiled(config_path):
