@@ -30,9 +30,9 @@ import numpy as np
 
 from arrowd.errors import ArrowdError
 from arrowd.trajectory import JointTrajectory
+from arrowd.trajectory.joint import ARRAY_NAMES
 from arrowd.trajectory.plan import n_blocks
 
-_ARRAYS = ("t", "X", "Xdot", "Xddot", "q", "qdot", "qddot", "Y", "R", "Jm", "Yg", "Ya")
 _H_N, _H_B, _H_S, _H_CURRENT, _H_TAGS = 0, 1, 2, 3, 4
 
 
@@ -76,7 +76,7 @@ class _Ring:
         self.slots: list[dict] = []        #: per slot, its block's rows
         for _ in range(S):
             full = {}
-            for name in _ARRAYS:
+            for name in ARRAY_NAMES:
                 shape = (B + 2,) + shapes[name]
                 full[name] = np.ndarray(shape, dtype=np.float64, buffer=shm.buf, offset=off)
                 off += 8 * int(np.prod(shape))
@@ -158,7 +158,7 @@ class RingTrajectory(_Ring):
     def attach(cls, desc: dict) -> "RingTrajectory":
         shm = shared_memory.SharedMemory(name=desc["shm"])
         ring = cls(shm, desc["N"], desc["n"], desc["B"], desc["S"], desc["dt"])
-        ring._views = [JointTrajectory(ring.dt, *(slot[name] for name in _ARRAYS)) for slot in ring.slots]
+        ring._views = [JointTrajectory(ring.dt, *(slot[name] for name in ARRAY_NAMES)) for slot in ring.slots]
         ring._block = -1
         return ring
 

@@ -83,8 +83,8 @@ class JointTrajectory:
         return self.q[k], self.qdot[k], self.qddot[k], self.Y[k], self.R[k]
 
 
-#: the arrays of a JointTrajectory, in order
-_NAMES = tuple(f.name for f in fields(JointTrajectory))[1:]
+#: the arrays of a JointTrajectory, in its fields' order (a ring slot holds the same)
+ARRAY_NAMES = tuple(f.name for f in fields(JointTrajectory))[1:]
 
 
 def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
@@ -141,7 +141,7 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
     arrays = [t, X, Xdot, Xddot, q, qdot, qddot, Y, R, Jm, Yg, Ya]
     if out is not None:
         views = []
-        for name, a in zip(_NAMES, arrays):
+        for name, a in zip(ARRAY_NAMES, arrays):
             v = out[name][:N]
             if v.ctypes.data != a.ctypes.data:      # (the kernel wrote the terms in place)
                 v[...] = a
