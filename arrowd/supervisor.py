@@ -157,14 +157,14 @@ class Supervisor:
 
     def cycle_start_method(self) -> str:
         """How the cycle process starts: ``fork`` when this process has no other thread yet (the
-        daemon's start) and the cycle will not lock its memory, else ``spawn`` (a restart after
-        ``reset``, a supervisor inside a test's process, ``loop.lock_memory``).
+        daemon's start), else ``spawn`` (a restart after ``reset``, a supervisor inside a test's
+        process).
 
         Forked, the cycle shares the supervisor's pages of numba, LLVM, numpy and scipy (measured:
-        both processes 329 -> 272 MB PSS); mlockall would copy every inherited writable page (the
-        kernel breaks copy-on-write to lock them), so a locking cycle is spawned."""
-        if (threading.active_count() == 1 and not self.cfg.loop.lock_memory
-                and "fork" in mp.get_all_start_methods()):
+        both processes 329 -> 272 MB PSS).  ``loop.lock_memory`` keeps them shared: the cycle locks
+        its pages as it touches them (``arrowd.loop.pacing.lock_all_memory``), so copy-on-write
+        copies only the pages it writes, as without the lock."""
+        if threading.active_count() == 1 and "fork" in mp.get_all_start_methods():
             return "fork"
         return "spawn"
 

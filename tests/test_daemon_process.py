@@ -64,10 +64,11 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
             proc.kill()
 
 
-def test_the_cycle_is_forked_only_from_a_lone_thread_that_will_not_lock_its_memory(tmp_path):
+def test_the_cycle_is_forked_only_from_a_lone_thread(tmp_path):
     """fork shares the supervisor's pages; with another thread running (a lock it holds would stay
-    held in the child) or with loop.lock_memory (mlockall copies every inherited page) it is spawn.
-    Each case in a fresh interpreter: the test process's own threads do not decide it."""
+    held in the child) it is spawn.  loop.lock_memory does not change it: the cycle locks pages as
+    it touches them (test_memory_is_locked_as_it_is_touched), which keeps them shared.  Each case
+    in a fresh interpreter: the test process's own threads do not decide it."""
     cfg = tmp_path / "c.yaml"
     code = ("import sys, threading\n"
             "from arrowd.supervisor import Supervisor\n"
@@ -85,4 +86,43 @@ def test_the_cycle_is_forked_only_from_a_lone_thread_that_will_not_lock_its_memo
 
     assert method("") == "fork"
     assert method("", thread=True) == "spawn"
-    assert method("loop:\n  lock_memory: true\n") == "spawn"
+    assert method("loop:\n  lock_memory: true\n") == "fork"
+    assert method("loop:\n  lock_memory: true\n", thread=True) == "spawn"
+
+
+LOCKED_ON_FAULT = """
+import ctypes, ctypes.util, mmap, sys
+from arrowd.loop.pacing import lock_all_memory
+
+def locked_kb():                               # resident and locked (VmLck counts whole mappings)
+    for line in open("/proc/self/smaps_rollup"):
+        if line.startswith("Locked:"):
+            return int(line.split()[1])
+
+libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+err = lock_all_memory(libc)
+if err:
+    print("skip", err)
+    sys.exit(0)
+before = locked_kb()
+m = mmap.mmap(-1, 64 << 20)                   # mapped, not touched
+mapped = locked_kb()
+for at in range(0, 16 << 20, mmap.PAGESIZE):  # a quarter touched
+    m[at] = 1
+print(before, mapped, locked_kb())
+"""
+
+
+def test_memory_is_locked_as_it_is_touched():
+    """lock_all_memory locks a page when it is first touched: a 64 MB mapping adds nothing locked
+    until a quarter of it is written, then that quarter (the plain MCL_FUTURE would lock all 64 MB
+    at the mmap: the whole of LLVM's library, a whole trajectory ring at its attach)."""
+    r = subprocess.run([sys.executable, "-c", LOCKED_ON_FAULT], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr
+    if r.stdout.startswith("skip"):
+        pytest.skip(f"mlockall not permitted here (errno {r.stdout.split()[1]})")
+    before, mapped, touched = map(int, r.stdout.split())
+    assert before > 0
+    assert mapped - before < 1024, (before, mapped)
+    assert 16 * 1024 <= touched - before < 20 * 1024, (before, touched)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno
 import gc
 import logging
 import os
@@ -19,6 +20,7 @@ log = logging.getLogger(__name__)
 
 MCL_CURRENT = 1
 MCL_FUTURE = 2
+MCL_ONFAULT = 4         #: Linux 4.4: lock each page when it is first touched, not all at once
 
 
 class LockstepPacer:
@@ -108,6 +110,26 @@ def make_pacer(kind: str, period_s: float, spin_s: float = 80e-6):
 _IDLE_LATENCY_FD: list[int] = []
 
 
+def lock_all_memory(libc) -> int:
+    """mlockall of every page this process has touched and will touch, each locked when first
+    touched (MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT); 0, or the errno.  A kernel older than 4.4
+    (EINVAL) gets MCL_CURRENT | MCL_FUTURE.
+
+    Locked on fault, a page once used is never paged out again, as with the plain flags; what
+    differs is what is never used: the plain flags make every mapped page resident at once (all of
+    LLVM's 179 MB library that numba maps, a whole trajectory ring at its attach, 3.8 ms in the
+    cycle's thread for 26 MB) and break copy-on-write on every page a forked process shares with
+    its parent.  The cycle touches what its cycles need while it warms up, before the robot is
+    enabled; a page touched for the first time later (the next block of a trajectory ring) costs
+    a minor fault, under a microsecond here."""
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
+        return 0
+    err = ctypes.get_errno()
+    if err != errno.EINVAL:
+        return err
+    return 0 if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0 else ctypes.get_errno()
+
+
 def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_memory: bool,
                             idle_latency_us: int | None = None) -> list[str]:
     """SCHED_FIFO, CPU affinity, mlockall and (``idle_latency_us``) the deepest idle state the
@@ -132,8 +154,8 @@ def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_m
     if lock_memory:
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
-                err = ctypes.get_errno()
+            err = lock_all_memory(libc)
+            if err:
                 warnings.append(f"mlockall failed: {os.strerror(err)}; page faults may stall the cycle")
         except OSError as exc:
             warnings.append(f"mlockall unavailable: {exc}")
