@@ -157,14 +157,17 @@ class Supervisor:
 
     def cycle_start_method(self) -> str:
         """How the cycle process starts: ``fork`` when this process has no other thread yet (the
-        daemon's start), else ``spawn`` (a restart after ``reset``, a supervisor inside a test's
-        process).
+        daemon's start) and the cycle will not lock its memory, else ``spawn`` (a restart after
+        ``reset``, a supervisor inside a test's process, ``loop.lock_memory``).
 
         Forked, the cycle shares the supervisor's pages of numba, LLVM, numpy and scipy (measured:
-        both processes 329 -> 272 MB PSS).  ``loop.lock_memory`` keeps them shared: the cycle locks
-        its pages as it touches them (``arrowd.loop.pacing.lock_all_memory``), so copy-on-write
-        copies only the pages it writes, as without the lock."""
-        if threading.active_count() == 1 and "fork" in mp.get_all_start_methods():
+        both processes 329 -> 272 MB PSS).  A locking cycle is spawned: it locks each page as it
+        first touches it (``arrowd.loop.pacing.lock_all_memory``), and forked, every page it writes
+        there (Python writes a reference count on each object it touches) would be copied in its
+        first cycles: in the real-time cell that start overran 55 % of its first 650-1150 cycles,
+        twice, where the spawned cycle's overran 8-26 % in the same hour."""
+        if (threading.active_count() == 1 and not self.cfg.loop.lock_memory
+                and "fork" in mp.get_all_start_methods()):
             return "fork"
         return "spawn"
 

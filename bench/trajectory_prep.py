@@ -21,11 +21,13 @@ resident memory is then the case's own), with the daemon's own code (``config/si
   the peak resident memory of the supervisor and the cycle process (``VmHWM``) after a few seconds
   of the motion, as ``daemon_peak_mb`` (sum of both; the libraries both map, numpy, scipy, numba and
   LLVM, count twice there), and ``daemon_pss_mb``: their proportional set size at that moment
-  (shared pages counted once); ``--lock-memory``: the cycle locks its memory (``loop.lock_memory``,
-  as on a cell), and ``cycle_locked_mb`` is what it holds resident and locked (``Locked`` of its
-  smaps_rollup; ``VmLck`` counts whole locked mappings, touched or not).
+  (shared pages counted once);
+- with ``--lock-memory``: a daemon whose cycle locks its memory (``loop.lock_memory``, a cell's
+  setting; the cycle paced by the clock), idle 3 s after the drives are up: ``daemon_pss_mb``,
+  ``cycle_rss_mb`` and ``cycle_locked_mb``, what the cycle holds resident and locked (``Locked`` of
+  its smaps_rollup; ``VmLck`` counts whole locked mappings, touched or not).
 
-    bench/trajectory_prep.py [--durations 2 60 600] [--daemon [--lock-memory]] [--json FILE]
+    bench/trajectory_prep.py [--durations 2 60 600] [--daemon] [--lock-memory] [--json FILE]
 
 A benchmark: prints figures, never fails on a time.
 """
@@ -157,9 +159,57 @@ def _vm(pid: int, key: str, where: str = "status") -> float:
     return 0.0
 
 
-def daemon_cases(paths: dict, motion_s: float = 3.0, lock_memory: bool = False) -> dict:
-    """Each moves file through a real daemon (see the module); one daemon, homed once.
-    ``lock_memory``: the cycle process locks its memory (``loop.lock_memory``, as on a cell)."""
+def _daemon_memory(pid: int) -> dict:
+    """Both processes' memory now: VmHWM of each, PSS of both, the cycle's resident and locked."""
+    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    mb = {"supervisor": _vm(pid, "VmHWM")}
+    pss = _vm(pid, "Pss", "smaps_rollup")
+    out = {}
+    for k in kids:           # the cycle process, not multiprocessing's tracker
+        if b"resource_tracker" not in Path(f"/proc/{k}/cmdline").read_bytes():
+            mb["cycle"] = _vm(int(k), "VmHWM")
+            pss += _vm(int(k), "Pss", "smaps_rollup")
+            out["cycle_rss_mb"] = round(_vm(int(k), "VmRSS"), 1)
+            out["cycle_locked_mb"] = round(_vm(int(k), "Locked", "smaps_rollup"), 1)
+    out.update(daemon_peak_mb=round(sum(mb.values()), 1), daemon_pss_mb=round(pss, 1),
+               processes_mb={k: round(v, 1) for k, v in mb.items()})
+    return out
+
+
+def locked_daemon_memory() -> dict:
+    """A daemon whose cycle locks its memory (``loop.lock_memory``, a cell's setting; mlockall is a
+    real-time setting, so the cycle is paced by the clock, the soft plant in its process): its
+    memory 3 s after the drives are up (state ``disabled``)."""
+    from arrowd.server.client import Client
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sock = str(Path(tmp) / "arrowd.sock")
+        config = Path(tmp) / "locked.yaml"
+        config.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\nloop:\n  pacing: realtime\n"
+                          "  lock_memory: true\nsafety:\n  overrun_limit: 1000000\n"
+                          "  feedback_missing_cycles: 1000000\n")
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+        log = open(Path(tmp) / "arrowd.log", "wb")
+        proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(config),
+                                 "--socket", sock], cwd=tmp, env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 300
+            while not os.path.exists(sock):
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise SystemExit(f"arrowd did not start: {(Path(tmp) / 'arrowd.log').read_text()[-2000:]}")
+                time.sleep(0.2)
+            with Client(sock, timeout=600) as c:
+                while c.call("status")["state"] != "disabled":
+                    time.sleep(0.2)
+                time.sleep(3.0)
+                return _daemon_memory(proc.pid)
+        finally:
+            proc.send_signal(15)
+            proc.wait(120)
+
+
+def daemon_cases(paths: dict, motion_s: float = 3.0) -> dict:
+    """Each moves file through a real daemon (see the module); one daemon, homed once."""
     from arrowd import trajfile
     from arrowd.server.client import Client
 
@@ -168,16 +218,7 @@ def daemon_cases(paths: dict, motion_s: float = 3.0, lock_memory: bool = False) 
         sock = str(Path(tmp) / "arrowd.sock")
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
         log = open(Path(tmp) / "arrowd.log", "wb")
-        config = ROOT / "config" / "sim.yaml"
-        if lock_memory:
-            config = Path(tmp) / "locked.yaml"
-            # mlockall is a real-time setting: the cycle paced by the clock, the soft plant in its
-            # process (overruns and the tracking they cost are not what this measures)
-            config.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\nloop:\n  pacing: realtime\n"
-                              "  lock_memory: true\nsafety:\n  overrun_limit: 1000000\n"
-                              "  feedback_missing_cycles: 1000000\n  following_error_m: 0.05\n"
-                              "drives:\n  defaults:\n    following_error_window_m: 0.05\n")
-        proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(config),
+        proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(ROOT / "config" / "sim.yaml"),
                                  "--socket", sock], cwd=tmp, env=env, stdout=log, stderr=subprocess.STDOUT)
         try:
             deadline = time.monotonic() + 300
@@ -207,23 +248,12 @@ def daemon_cases(paths: dict, motion_s: float = 3.0, lock_memory: bool = False) 
                     t_end = time.monotonic() + motion_s
                     while time.monotonic() < t_end:
                         time.sleep(0.2)
-                    kids = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
-                    mb = {"supervisor": _vm(proc.pid, "VmHWM")}
-                    pss = _vm(proc.pid, "Pss", "smaps_rollup")
-                    locked = 0.0
-                    for k in kids:           # the cycle process, not multiprocessing's tracker
-                        if b"resource_tracker" not in Path(f"/proc/{k}/cmdline").read_bytes():
-                            mb["cycle"] = _vm(int(k), "VmHWM")
-                            pss += _vm(int(k), "Pss", "smaps_rollup")
-                            locked = _vm(int(k), "Locked", "smaps_rollup")
+                    memory = _daemon_memory(proc.pid)
                     c.call("stop")
                     while c.call("status")["state"] not in ("ready", "fault"):
                         time.sleep(0.1)
                     out[name] = {"start_s": round(start_s, 3), "upload_s": round(upload_s, 3),
-                                 "prepare": reply.get("prepare"),
-                                 "daemon_peak_mb": round(sum(mb.values()), 1), "daemon_pss_mb": round(pss, 1),
-                                 "cycle_locked_mb": round(locked, 1),
-                                 "processes_mb": {k: round(v, 1) for k, v in mb.items()}}
+                                 "prepare": reply.get("prepare"), **memory}
         finally:
             proc.send_signal(15)
             proc.wait(120)
@@ -236,7 +266,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--daemon", action="store_true", help="also the moves through a real daemon")
     ap.add_argument("--lock-memory", action="store_true",
-                    help="the daemon's cycle locks its memory (loop.lock_memory, as on a cell)")
+                    help="also a daemon whose cycle locks its memory (loop.lock_memory, a cell's setting), idle")
     ap.add_argument("--case", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.case:
@@ -254,7 +284,8 @@ def main(argv=None) -> int:
                 res["file_mb"] = round(path.stat().st_size / 2 ** 20, 2)
                 cases[f"{kind}_{d:g}s"] = res
                 moves[f"{kind}_{d:g}s"] = path
-        daemon = daemon_cases(moves, lock_memory=args.lock_memory) if args.daemon else {}
+        daemon = daemon_cases(moves) if args.daemon else {}
+        locked = locked_daemon_memory() if args.lock_memory else None
     print("trajectory preparation (config/sim.yaml, 5 kHz; each case in a fresh process)")
     print(f"{'case':16s} {'samples':>9s} {'prepare_s':>9s} {'x RT':>6s} {'start_s':>8s} {'ahead':>6s} "
           f"{'peak_mb':>8s} {'file_mb':>8s}")
@@ -262,15 +293,20 @@ def main(argv=None) -> int:
         print(f"{name:16s} {r['samples']:9d} {r['prepare_s']:9.3f} {r['x_real_time']:6.1f} {r['start_s']:8.3f} "
               f"{str(r['checked_ahead']):>6s} {r['peak_mb']:8.1f} {r['file_mb']:8.2f}")
     if daemon:
-        print(f"through arrowd (config/sim.yaml{', loop.lock_memory' if args.lock_memory else ''}, homed; "
-              "start_s: run request to reply, memory: VmHWM after 3 s of motion, supervisor + cycle process)")
+        print("through arrowd (config/sim.yaml, homed; start_s: run request to reply, memory: VmHWM after "
+              "3 s of motion, supervisor + cycle process)")
         for name, r in daemon.items():
             p = r["prepare"] or {}
             print(f"{name:16s} start_s {r['start_s']:.3f} (upload {r['upload_s']:.3f})  checked ahead "
                   f"{p.get('checked_ahead')}  "
                   f"daemon_peak_mb {r['daemon_peak_mb']:.1f} {r['processes_mb']}, "
-                  f"PSS of both now {r['daemon_pss_mb']:.1f}, cycle locked {r['cycle_locked_mb']:.1f}")
+                  f"PSS of both now {r['daemon_pss_mb']:.1f}")
             cases[name]["daemon"] = r
+    if locked:
+        print(f"arrowd with loop.lock_memory (the cycle paced by the clock), 3 s after the drives are up: PSS "
+              f"of both {locked['daemon_pss_mb']:.1f} MB, cycle resident {locked.get('cycle_rss_mb')} MB, "
+              f"of which locked {locked.get('cycle_locked_mb')} MB")
+        cases["lock_memory_idle"] = locked
     if args.json:
         Path(args.json).write_text(json.dumps(cases, indent=2))
     return 0

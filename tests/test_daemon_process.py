@@ -64,11 +64,11 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
             proc.kill()
 
 
-def test_the_cycle_is_forked_only_from_a_lone_thread(tmp_path):
+def test_the_cycle_is_forked_only_from_a_lone_thread_that_will_not_lock_its_memory(tmp_path):
     """fork shares the supervisor's pages; with another thread running (a lock it holds would stay
-    held in the child) it is spawn.  loop.lock_memory does not change it: the cycle locks pages as
-    it touches them (test_memory_is_locked_as_it_is_touched), which keeps them shared.  Each case
-    in a fresh interpreter: the test process's own threads do not decide it."""
+    held in the child) or with loop.lock_memory (every page the cycle writes in its first cycles
+    would be copied then) it is spawn.  Each case in a fresh interpreter: the test process's own
+    threads do not decide it."""
     cfg = tmp_path / "c.yaml"
     code = ("import sys, threading\n"
             "from arrowd.supervisor import Supervisor\n"
@@ -86,8 +86,7 @@ def test_the_cycle_is_forked_only_from_a_lone_thread(tmp_path):
 
     assert method("") == "fork"
     assert method("", thread=True) == "spawn"
-    assert method("loop:\n  lock_memory: true\n") == "fork"
-    assert method("loop:\n  lock_memory: true\n", thread=True) == "spawn"
+    assert method("loop:\n  lock_memory: true\n") == "spawn"
 
 
 LOCKED_ON_FAULT = """
