@@ -121,13 +121,18 @@ class SafetyMonitor:
         return Fault("feedback_missing", f"drive {i + 1}: no feedback (TPDO) for "
                      f"{cycles} cycles in a row", i + 1, {"cycles": cycles})
 
-    def count_overrun(self, overran: bool) -> Fault | None:
+    def count_overrun(self, overran: int, motion: bool = True) -> Fault | None:
+        """Count this cycle's overrun (``overran``: the deadlines it ran past) in the window of
+        ``overrun_window_cycles``; the ``overruns`` fault when the window holds ``overrun_limit``
+        and ``motion`` (the drives are asked to be enabled).  With the drives disabled nothing
+        moves, so an overrun then is counted, not a fault (a stall of the host while the cell
+        idles would latch one for nothing); it still counts once they are enabled."""
         ring = self._overrun_ring
         i = self._k % len(ring)
         self._overrun_sum += int(overran) - int(ring[i])
         ring[i] = overran
         self._k += 1
-        if self._overrun_sum >= self.cfg.overrun_limit:
+        if motion and self._overrun_sum >= self.cfg.overrun_limit:
             return Fault("overruns", f"{self._overrun_sum} cycle overruns within the last "
                          f"{len(ring)} cycles (limit {self.cfg.overrun_limit})",
                          None, {"overruns": self._overrun_sum})

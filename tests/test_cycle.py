@@ -255,6 +255,23 @@ def test_too_many_overruns():
     assert cyc.state == "fault" and cyc.fault.kind == "overruns"
 
 
+def test_overruns_with_the_drives_disabled_are_counted_not_a_fault_until_they_are_enabled():
+    """Nothing moves while the drives are disabled: a window full of overruns there latches no
+    fault (a stall of the host at a cell's start did), but it is still the window once they are
+    asked to be enabled (the first such cycle faults), and status counts every overrun."""
+    cyc, plant, hw = plant_cycle("safety:\n  overrun_limit: 20\n  overrun_window_cycles: 100\n")
+    assume_homed(cyc, plant)
+    for k in range(30):
+        cyc.step(overran=3)
+    assert cyc.state == "disabled" and cyc.fault is None and cyc.overruns == 30
+    cyc.submit("enable")
+    cyc.step()                                    # the request taken: the drives asked to enable
+    assert cyc.fault is None
+    cyc.step()
+    assert cyc.state == "fault" and cyc.fault.kind == "overruns"
+    assert "90 cycle overruns within the last 100 cycles" in cyc.fault.message
+
+
 def test_fault_latches_until_reset_then_disabled():
     def cause(cyc, plant, hw):
         plant.encoder_offsets_m[2] += 0.004

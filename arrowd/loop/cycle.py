@@ -336,7 +336,7 @@ class Cycle:
                 ev = self.hw.poll_events()
             if ev is not None:
                 fault = Fault(ev.kind, ev.message, ev.drive, ev.values)
-        over = self.safety.count_overrun(overran)
+        over = self.safety.count_overrun(overran, self.hw.request is DriveRequest.ENABLED)
         if fault is None:
             fault = over
         if self.state == S.CONFIGURED and fb.all_fresh:
