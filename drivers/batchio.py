@@ -19,7 +19,14 @@ external symbols, so the compiled code is cacheable; errno from ``__errno_locati
   never matches), ``ppoll`` on the socket for the time left until every TPDO due on this SYNC is
   in or the deadline passes; then the feedback in SI units.  Frames that are not TPDOs (heartbeat,
   EMCY, SDO reply) are returned as row indices: Python hands them to ``on_frame`` and calls again;
-- :func:`drain_kernel`: everything queued, TPDOs decoded as stale.
+- :func:`drain_kernel`: everything queued, TPDOs decoded as stale;
+- :func:`end_cycle_kernel`: the cycle's end.  The receiving sockets have SO_TIMESTAMPNS on, so
+  every frame carries the kernel's receive time (one ``struct timespec`` in each row's control
+  buffer): per bus one ``sendmmsg`` of its RPDOs and then its SYNC, its SYNC time noted just
+  before, and nothing drained; the next :func:`collect_kernel` decodes a TPDO received before its
+  bus's SYNC time as stale, as the drain would have (same feedback and counters, the frames left
+  for Python handed over bus by bus: tests/test_batchio.py).  One system call per bus instead of
+  three (RPDOs, drain, SYNC), which is what a socket without timestamps still takes.
 
 Reading at most ``max(pending, missing)`` frames per ``recvmmsg`` in :func:`collect_kernel` makes
 the batched path consume exactly the frames the per-frame path would: a frame clears at most one
@@ -90,7 +97,10 @@ MMSGHDR_WORDS = 64 // 4
 
 MSG_DONTWAIT = 0x40
 POLLIN = 0x001
-CLOCK_MONOTONIC = 1
+CLOCK_REALTIME, CLOCK_MONOTONIC = 0, 1
+SOL_SOCKET, SO_TIMESTAMPNS = 1, 35          #: SCM_TIMESTAMPNS is SO_TIMESTAMPNS (asm-generic/socket.h)
+CONTROLLEN = 32                             #: CMSG_SPACE(sizeof(struct timespec)): one timestamp
+MSG_CONTROLLEN_WORD = 40 // 4               #: msg_controllen (size_t) as a uint32 index in an mmsghdr
 EAGAIN, EINTR = _errno.EAGAIN, _errno.EINTR
 
 #: frames read by one recvmmsg at most (rows of the receive buffer)
@@ -173,6 +183,33 @@ def monotonic(scratch):
     """CLOCK_MONOTONIC in seconds (time.monotonic's clock); scratch[0:2] is the timespec."""
     c_clock_gettime(CLOCK_MONOTONIC, _ptr(scratch.ctypes.data))
     return scratch[0] + scratch[1] * 1e-9
+
+
+@_jit
+def realtime_ns(scratch):
+    """CLOCK_REALTIME in ns, the clock of the kernel's receive timestamps (SO_TIMESTAMPNS)."""
+    c_clock_gettime(CLOCK_REALTIME, _ptr(scratch.ctypes.data))
+    return scratch[0] * 1000000000 + scratch[1]
+
+
+@_jit
+def reset_control(hdr, n):
+    """Room for one timestamp in the control buffer of receive rows 0..n-1 (recvmmsg writes
+    back the length it used)."""
+    for k in range(n):
+        hdr[k * MMSGHDR_WORDS + MSG_CONTROLLEN_WORD] = CONTROLLEN
+        hdr[k * MMSGHDR_WORDS + MSG_CONTROLLEN_WORD + 1] = 0
+
+
+@_jit
+def received_ns(hdr, ctl, k):
+    """The kernel's receive time of row ``k`` in ns (SCM_TIMESTAMPNS), or -1 when it has none."""
+    if hdr[k * MMSGHDR_WORDS + MSG_CONTROLLEN_WORD] < CONTROLLEN:
+        return np.int64(-1)
+    c = ctl[k]
+    if c[0] < CONTROLLEN or c[1] != (SOL_SOCKET | (SO_TIMESTAMPNS << 32)):
+        return np.int64(-1)
+    return c[2] * 1000000000 + c[3]
 
 
 @_jit
@@ -266,12 +303,14 @@ def frame_fields(rx, hdr, k):
 
 
 @_jit
-def sync_frames(fds, sync_frame, fresh, lane_state, lane_init, st):
-    """SYNC on every bus; fresh cleared, pending/missing armed.  0, or -1 (st: errno, bus)."""
+def sync_frames(fds, sync_frame, fresh, lane_state, lane_init, sync_ns, scratch, st):
+    """SYNC on every bus; fresh cleared, pending/missing armed, each bus's SYNC time noted
+    (``sync_ns``: frames the kernel received before it are stale).  0, or -1 (st: errno, bus)."""
     fresh[:] = False
     for lane in range(fds.shape[0]):
         lane_state[lane, 0] = lane_init[lane, 0]
         lane_state[lane, 1] = lane_init[lane, 1]
+        sync_ns[lane] = realtime_ns(scratch)
         while True:
             r = c_send(fds[lane], _ptr(sync_frame.ctypes.data), CAN_MTU, MSG_DONTWAIT)
             if r >= 0:
@@ -285,10 +324,8 @@ def sync_frames(fds, sync_frame, fresh, lane_state, lane_init, st):
 
 
 @_jit
-def commands_frames(fds, hdr, lane_first, frames, rtab, controlword, force, ppn, maxp,
-                    last_cw, torque, st):
-    """RPDOs of every drive packed and sent, one sendmmsg per bus.  0, or -1 (st: errno, bus,
-    first frame not sent)."""
+def pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque):
+    """Force -> per mille (clipped, rint) and controlword into every RPDO row."""
     for i in range(ppn.shape[0]):
         torque[i] = np.int64(torque_permille(force[i], ppn[i], maxp[i]))
         last_cw[i] = controlword[i]
@@ -298,11 +335,39 @@ def commands_frames(fds, hdr, lane_first, frames, rtab, controlword, force, ppn,
         for j in range(rtab[r, R_NOBJ]):
             v = last_cw[i] if rtab[r, R_OBJ + 2 * j] == 0 else torque[i]
             put16(frames, at + rtab[r, R_OBJ + 2 * j + 1], v)
+
+
+@_jit
+def commands_frames(fds, hdr, lane_first, lane_rpdos, frames, rtab, controlword, force, ppn, maxp,
+                    last_cw, torque, st):
+    """RPDOs of every drive packed and sent, one sendmmsg per bus.  0, or -1 (st: errno, bus,
+    first row not sent)."""
+    pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque)
     address = hdr.ctypes.data
     for lane in range(fds.shape[0]):
-        first = lane_first[lane]
-        count = lane_first[lane + 1] - first
-        if count > 0 and send_all(fds[lane], address, first, count, st) < 0:
+        count = lane_rpdos[lane]
+        if count > 0 and send_all(fds[lane], address, lane_first[lane], count, st) < 0:
+            st[ST_LANE] = lane
+            return -1
+    return 0
+
+
+@_jit
+def commands_sync_frames(fds, hdr, lane_first, lane_rpdos, frames, rtab, controlword, force, ppn,
+                         maxp, last_cw, torque, fresh, lane_state, lane_init, sync_ns, scratch, st):
+    """The end of a cycle with receive timestamps: the RPDOs packed, the SYNC armed (as
+    :func:`sync_frames`), then per bus one sendmmsg of its RPDOs and its SYNC, the bus's SYNC time
+    noted just before.  Nothing is drained: a TPDO the kernel received before its bus's SYNC time
+    is stale when the next :func:`collect_frames` reads it.  0, or -1 (st: errno, bus, first row
+    not sent: the bus's SYNC row is ``lane_first + lane_rpdos``)."""
+    pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque)
+    fresh[:] = False
+    address = hdr.ctypes.data
+    for lane in range(fds.shape[0]):
+        lane_state[lane, 0] = lane_init[lane, 0]
+        lane_state[lane, 1] = lane_init[lane, 1]
+        sync_ns[lane] = realtime_ns(scratch)
+        if send_all(fds[lane], address, lane_first[lane], lane_rpdos[lane] + 1, st) < 0:
             st[ST_LANE] = lane
             return -1
     return 0
@@ -323,8 +388,13 @@ def finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity,
 @_jit
 def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, st, others,
                    statusword, counts, torque, inputs, fresh, scratch, finish, m_per_count,
-                   position_m, velocity_m_s, has_velocity, home_switch, has_inputs, missed):
+                   position_m, velocity_m_s, has_velocity, home_switch, has_inputs, missed,
+                   stamped, ctl, sync_ns):
     """Read the buses from bus st[ST_LANE] on until every TPDO due is in or ``deadline``.
+
+    ``stamped``: the rows carry the kernel's receive time (``ctl``), and a TPDO received before
+    its bus's last SYNC (``sync_ns``) is stale, decoded and counted as :func:`drain_frames` does
+    (the cycle's end drains nothing then: :func:`commands_sync_frames`).
 
     DONE (st[ST_LANE] = number of buses; the feedback finished when ``finish``), OTHERS
     (st[ST_NOTHER] rows in ``others`` of bus st[ST_LANE] for Python: call again), INTERRUPTED
@@ -336,8 +406,10 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
         st[ST_LANE] = lane
         fd = fds[lane]
         while lane_state[lane, 0] > 0 or lane_state[lane, 1] > 0:
-            want = max(lane_state[lane, 0], lane_state[lane, 1])
-            r = c_recvmmsg(fd, _ptr(address), min(want, rows), MSG_DONTWAIT, _ptr(0))
+            want = min(max(lane_state[lane, 0], lane_state[lane, 1]), rows)
+            if stamped:
+                reset_control(hdr, want)
+            r = c_recvmmsg(fd, _ptr(address), want, MSG_DONTWAIT, _ptr(0))
             if r < 0:
                 e = get_errno()
                 if e == EINTR:
@@ -367,6 +439,12 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
                                       inputs):
                             st[ST_BAD] += 1
                             continue
+                        if stamped:
+                            t = received_ns(hdr, ctl, k)
+                            if 0 <= t < sync_ns[lane]:      # an answer to an earlier SYNC
+                                if etab[entry, E_FEEDBACK]:
+                                    st[ST_STALE] += 1
+                                continue
                         slot = etab[entry, E_SLOT]
                         if slot >= 0 and seen[slot] != cycle:
                             seen[slot] = cycle
@@ -441,12 +519,12 @@ def drain_frames(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque
 
 # ---- the entry points: one context array (sizes, then the addresses of every array) instead of
 # some 25 array arguments, since numba's dispatcher takes about 50 ns to check each one.
-C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS = range(8)
+C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS, C_STAMPED, C_TX_BYTES = range(10)
 (A_TX_FDS, A_RX_FDS, A_SYNC, A_FRESH, A_LANE_STATE, A_LANE_INIT, A_ST, A_TX_HDR, A_LANE_FIRST,
  A_TX_FRAMES, A_RTAB, A_PPN, A_MAXP, A_LAST_CW, A_TORQUE, A_RX_HDR, A_RX, A_LUT, A_ETAB, A_SEEN,
  A_OTHERS, A_STATUSWORD, A_COUNTS, A_TORQUE_FB, A_INPUTS, A_SCRATCH, A_M_PER_COUNT, A_POSITION_M,
- A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED) = range(8, 8 + 31)
-C_SIZE = 8 + 31
+ A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_LANE_RPDOS, A_RX_CTL, A_SYNC_NS) = range(10, 10 + 34)
+C_SIZE = 10 + 34
 #: the context's arrays: (slot, attribute of BatchedLanes, dtype, C-contiguous shape check)
 CONTEXT_ARRAYS = {
     A_TX_FDS: ("_tx_fds", np.int64), A_RX_FDS: ("_rx_fds", np.int64), A_SYNC: ("sync_frame", np.uint8),
@@ -461,7 +539,8 @@ CONTEXT_ARRAYS = {
     A_INPUTS: ("digital_inputs", np.uint32), A_SCRATCH: ("scratch", np.int64),
     A_M_PER_COUNT: ("m_per_count", np.float64), A_POSITION_M: ("position_m", np.float64),
     A_VELOCITY_M_S: ("velocity_m_s", np.float64), A_HOME_SWITCH: ("home_switch", np.bool_),
-    A_MISSED: ("missed", np.int64),
+    A_MISSED: ("missed", np.int64), A_LANE_RPDOS: ("lane_rpdos", np.int64), A_RX_CTL: ("rx_ctl", np.int64),
+    A_SYNC_NS: ("sync_ns", np.int64),
 }
 
 
@@ -511,18 +590,32 @@ def sync_kernel(ctx):
     L = ctx[C_L]
     return sync_frames(_i64(ctx, A_TX_FDS, L), _u8(ctx, A_SYNC, CAN_MTU), _bool(ctx, A_FRESH, ctx[C_N]),
                        _i64x2(ctx, A_LANE_STATE, L, 2), _i64x2(ctx, A_LANE_INIT, L, 2),
-                       _i64(ctx, A_ST, ST_SIZE))
+                       _i64(ctx, A_SYNC_NS, L), _i64(ctx, A_SCRATCH, 4), _i64(ctx, A_ST, ST_SIZE))
 
 
 @_jit
 def commands_kernel(ctx, controlword, force):
     """:func:`commands_frames` on the context's arrays."""
     L, R, N = ctx[C_L], ctx[C_R], ctx[C_N]
-    return commands_frames(_i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, max(R, 1) * MMSGHDR_WORDS),
-                           _i64(ctx, A_LANE_FIRST, L + 1), _u8(ctx, A_TX_FRAMES, max(R, 1) * CANFD_MTU),
+    return commands_frames(_i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, (R + L) * MMSGHDR_WORDS),
+                           _i64(ctx, A_LANE_FIRST, L + 1), _i64(ctx, A_LANE_RPDOS, L),
+                           _u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]),
                            _i64x2(ctx, A_RTAB, R, R_COLS), controlword, force, _f64(ctx, A_PPN, N),
                            _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N), _i64(ctx, A_TORQUE, N),
                            _i64(ctx, A_ST, ST_SIZE))
+
+
+@_jit
+def commands_sync_kernel(ctx, controlword, force):
+    """:func:`commands_sync_frames` on the context's arrays."""
+    L, R, N = ctx[C_L], ctx[C_R], ctx[C_N]
+    return commands_sync_frames(
+        _i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, (R + L) * MMSGHDR_WORDS), _i64(ctx, A_LANE_FIRST, L + 1),
+        _i64(ctx, A_LANE_RPDOS, L), _u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]), _i64x2(ctx, A_RTAB, R, R_COLS),
+        controlword, force, _f64(ctx, A_PPN, N), _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N),
+        _i64(ctx, A_TORQUE, N), _bool(ctx, A_FRESH, N), _i64x2(ctx, A_LANE_STATE, L, 2),
+        _i64x2(ctx, A_LANE_INIT, L, 2), _i64(ctx, A_SYNC_NS, L), _i64(ctx, A_SCRATCH, 4),
+        _i64(ctx, A_ST, ST_SIZE))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -541,7 +634,8 @@ def collect_kernel(ctx, cycle, deadline, finish, resume):
         _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N), _u32(ctx, A_INPUTS, N),
         _bool(ctx, A_FRESH, N), _i64(ctx, A_SCRATCH, 4), finish, _f64(ctx, A_M_PER_COUNT, N),
         _f64(ctx, A_POSITION_M, N), _f64(ctx, A_VELOCITY_M_S, N), ctx[C_HAS_VELOCITY] != 0,
-        _bool(ctx, A_HOME_SWITCH, N), ctx[C_HAS_INPUTS] != 0, _i64(ctx, A_MISSED, N))
+        _bool(ctx, A_HOME_SWITCH, N), ctx[C_HAS_INPUTS] != 0, _i64(ctx, A_MISSED, N),
+        ctx[C_STAMPED] != 0, _i64x2(ctx, A_RX_CTL, K, CONTROLLEN // 8), _i64(ctx, A_SYNC_NS, L))
 
 
 @_jit
@@ -566,11 +660,21 @@ FAILED_COMMANDS, FAILED_DRAIN, FAILED_SYNC = -1, -2, -3
 
 @_jit
 def end_cycle_kernel(ctx, controlword, force, resume):
-    """The end of a cycle in one call: :func:`commands_kernel` (the RPDOs), :func:`drain_kernel`
-    (every frame still queued, TPDOs stale) and :func:`sync_kernel` (the SYNC), in that order.
+    """The end of a cycle in one call.  With receive timestamps (``C_STAMPED``):
+    :func:`commands_sync_frames`, one sendmmsg per bus of its RPDOs and its SYNC, nothing drained
+    (DONE, FAILED_COMMANDS or FAILED_SYNC: st[ST_INDEX] is the first row not sent, a bus's SYNC
+    row after its RPDOs).  Without: :func:`commands_kernel` (the RPDOs), :func:`drain_kernel`
+    (every frame still queued, TPDOs stale) and :func:`sync_kernel` (the SYNC), in that order:
     DONE; OTHERS (frames for Python: call again with ``resume``, which goes on with the drain,
     then the SYNC); INTERRUPTED (call again with ``resume``); FAILED_COMMANDS, FAILED_DRAIN or
     FAILED_SYNC (st: errno, bus)."""
+    if ctx[C_STAMPED] != 0:
+        if commands_sync_kernel(ctx, controlword, force) == 0:
+            return DONE
+        st = _i64(ctx, A_ST, ST_SIZE)
+        lane = st[ST_LANE]
+        sync_row = _i64(ctx, A_LANE_FIRST, ctx[C_L] + 1)[lane] + _i64(ctx, A_LANE_RPDOS, ctx[C_L])[lane]
+        return FAILED_SYNC if st[ST_INDEX] == sync_row else FAILED_COMMANDS
     if not resume:
         if commands_kernel(ctx, controlword, force):
             return FAILED_COMMANDS
@@ -649,6 +753,18 @@ class _DummyFeedback:
 # ---------------------------------------------------------------------- the buses
 
 
+def _timestamps_on(sock) -> bool:
+    """Ask the kernel to stamp every frame ``sock`` receives (SO_TIMESTAMPNS); False when it
+    cannot (the cycle's end then drains before its SYNC)."""
+    if not hasattr(sock, "setsockopt"):
+        return False
+    try:
+        sock.setsockopt(SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        return sock.getsockopt(SOL_SOCKET, SO_TIMESTAMPNS) == 1
+    except OSError:
+        return False
+
+
 class BatchedLanes:
     """The raw buses of a codec, with their preallocated buffers and tables.
 
@@ -660,6 +776,8 @@ class BatchedLanes:
     :param others: per bus the COB-IDs that go to ``on_other(bus, can_id, data)`` (heartbeat,
         EMCY, SDO reply).
     :param lane_init: per bus (TPDOs on every SYNC, TPDOs mapping 0x6064).
+    :param stamped: receive timestamps where the sockets give them (False: the cycle's end
+        drains before its SYNC, as on a socket without them).
     :param feedback: the codec's :class:`drivers.cyclic.Feedback`; ``counts``: (2, n) int64,
         position and velocity counts; ``st``: the status array (codec counters first).
     """
@@ -669,7 +787,7 @@ class BatchedLanes:
                  m_per_count: np.ndarray, permille_per_n: np.ndarray, max_permille: np.ndarray,
                  last_cw: np.ndarray, torque: np.ndarray, st: np.ndarray,
                  on_other: Callable[[int, int, bytes], None], has_velocity: bool = False,
-                 has_inputs: bool = False, warm: bool = True):
+                 has_inputs: bool = False, warm: bool = True, stamped: bool = True):
         problem = layout_supported()
         if problem:
             raise RuntimeError(f"the batched raw path cannot run here: {problem}")
@@ -689,30 +807,44 @@ class BatchedLanes:
         FD_HEADER.pack_into(self.sync_frame, 0, 0x080, 0, 0)
         self.lane_init = np.array(lane_init, dtype=np.int64).reshape(L, 2)
         self.lane_state = np.zeros((L, 2), dtype=np.int64)
-        # ---- RPDOs: one contiguous buffer, per bus a run of 16- or 72-byte rows
+        # ---- RPDOs and SYNC: one contiguous buffer, per bus a run of 16- or 72-byte RPDO rows
+        # and then its 16-byte SYNC row (sent with them when the cycle ends: end_cycle_kernel)
         rpdos = sorted(rpdos, key=lambda r: r[0])
         R = len(rpdos)
         self.lane_first = np.zeros(L + 1, dtype=np.int64)
-        sizes = [CANFD_MTU if fds[r[0]] else CAN_MTU for r in rpdos]
-        self.tx_frames = np.zeros(max(sum(sizes), 1), dtype=np.uint8)
+        self.lane_rpdos = np.zeros(L, dtype=np.int64)
+        rows: list[tuple[int, int, int, tuple | None]] = []      # (lane, cob_id, size, rpdo)
+        for lane in range(L):
+            self.lane_first[lane] = len(rows)
+            mine = [r for r in rpdos if r[0] == lane]
+            self.lane_rpdos[lane] = len(mine)
+            rows += [(lane, r[1], CANFD_MTU if fds[lane] else CAN_MTU, r) for r in mine]
+            rows.append((lane, 0x080, CAN_MTU, None))
+        self.lane_first[L] = len(rows)
+        self.tx_frames = np.zeros(sum(r[2] for r in rows), dtype=np.uint8)
         self.rtab = np.zeros((R, R_COLS), dtype=np.int64)
-        self.tx_hdr = np.zeros(max(R, 1), dtype=MMSGHDR)
-        self.tx_iov = np.zeros(max(R, 1), dtype=IOVEC)
+        self.tx_hdr = np.zeros(len(rows), dtype=MMSGHDR)
+        self.tx_iov = np.zeros(len(rows), dtype=IOVEC)
         base = self.tx_frames.ctypes.data
-        at = 0
-        for j, (lane, cob_id, drive, size, objects) in enumerate(rpdos):
-            fd = fds[lane]
-            FD_HEADER.pack_into(self.tx_frames, at, cob_id, size, CANFD_FDF | CANFD_BRS if fd else 0)
-            self.rtab[j, R_DRIVE], self.rtab[j, R_DATA], self.rtab[j, R_NOBJ] = drive, at + DATA_OFFSET, len(objects)
-            for q, (obj, off) in enumerate(objects):
-                self.rtab[j, R_OBJ + 2 * q] = RPDO_KIND[obj]
-                self.rtab[j, R_OBJ + 2 * q + 1] = off
-            self.tx_iov[j] = (base + at, sizes[j])
-            self.lane_first[lane + 1:] += 1
-            at += sizes[j]
+        at = j = 0
+        for row, (lane, cob_id, mtu, rpdo) in enumerate(rows):
+            if rpdo is None:
+                FD_HEADER.pack_into(self.tx_frames, at, 0x080, 0, 0)
+            else:
+                _, _, drive, size, objects = rpdo
+                FD_HEADER.pack_into(self.tx_frames, at, cob_id, size, CANFD_FDF | CANFD_BRS if fds[lane] else 0)
+                self.rtab[j, R_DRIVE], self.rtab[j, R_DATA], self.rtab[j, R_NOBJ] = (
+                    drive, at + DATA_OFFSET, len(objects))
+                for q, (obj, off) in enumerate(objects):
+                    self.rtab[j, R_OBJ + 2 * q] = RPDO_KIND[obj]
+                    self.rtab[j, R_OBJ + 2 * q + 1] = off
+                j += 1
+            self.tx_iov[row] = (base + at, mtu)
+            at += mtu
         self.tx_hdr["msg_iov"] = self.tx_iov.ctypes.data + np.arange(len(self.tx_iov), dtype=np.uint64) * 16
         self.tx_hdr["msg_iovlen"] = 1
         self.tx_hdr32 = self.tx_hdr.view(np.uint32)
+        self.sync_ns = np.zeros(L, dtype=np.int64)
         # ---- TPDOs: (K, 72) receive rows, lookup tables, entries
         K = RX_ROWS
         self.rx = np.zeros((K, CANFD_MTU), dtype=np.uint8)
@@ -722,7 +854,13 @@ class BatchedLanes:
         self.rx_hdr = np.zeros(K, dtype=MMSGHDR)
         self.rx_hdr["msg_iov"] = self.rx_iov.ctypes.data + np.arange(K, dtype=np.uint64) * 16
         self.rx_hdr["msg_iovlen"] = 1
+        self.rx_ctl = np.zeros((K, CONTROLLEN // 8), dtype=np.int64)
+        self.rx_hdr["msg_control"] = self.rx_ctl.ctypes.data + np.arange(K, dtype=np.uint64) * CONTROLLEN
+        self.rx_hdr["msg_controllen"] = CONTROLLEN
         self.rx_hdr32 = self.rx_hdr.view(np.uint32)
+        #: the kernel stamps every frame it receives on these sockets (SO_TIMESTAMPNS), so the cycle's
+        #: end sends RPDOs and SYNC in one sendmmsg and drains nothing (end_cycle_kernel)
+        self.stamped = stamped and all(_timestamps_on(sock) for sock in self._rx)
         self.lut = np.full((L, 0x800), LUT_NONE, dtype=np.int64)
         for lane, ids in enumerate(others):
             for cid in ids:
@@ -756,6 +894,7 @@ class BatchedLanes:
         self.ctx = ctx = np.zeros(C_SIZE, dtype=np.int64)
         ctx[C_N], ctx[C_L], ctx[C_R], ctx[C_E], ctx[C_S], ctx[C_K] = n, L, R, len(tpdos), len(self.seen), K
         ctx[C_HAS_VELOCITY], ctx[C_HAS_INPUTS] = self.has_velocity, self.has_inputs
+        ctx[C_STAMPED], ctx[C_TX_BYTES] = self.stamped, len(self.tx_frames)
         self._keep = []                      # every array the context points into, kept alive here
         for slot, (name, dtype) in CONTEXT_ARRAYS.items():
             a = getattr(self, name)
@@ -763,7 +902,7 @@ class BatchedLanes:
                 raise TypeError(f"{name}: a C-contiguous {np.dtype(dtype)} array is needed")
             self._keep.append(a)
             ctx[slot] = a.ctypes.data
-        assert self.counts.shape == (2, n) and self.rtab.shape == (R, R_COLS)
+        assert self.counts.shape == (2, n) and self.rtab.shape == (R, R_COLS) and len(self.tx_hdr) == R + L
 
     # ------------------------------------------------------------------ helpers
     def _fail(self, what: str) -> BusError:
@@ -809,7 +948,7 @@ class BatchedLanes:
         return cw, f
 
     def _commands_failed(self) -> BusError:
-        at = int(self.rtab[int(self.st[ST_INDEX]), R_DATA]) - DATA_OFFSET
+        at = int(self.tx_iov["iov_base"][int(self.st[ST_INDEX])]) - self.tx_frames.ctypes.data
         cid = int.from_bytes(self.tx_frames[at:at + 4].tobytes(), "little")
         return self._fail(f"sendmmsg of the RPDOs from 0x{cid:03X}")
 

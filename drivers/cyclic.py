@@ -22,8 +22,12 @@ On a raw port the cycle itself (``send_sync``, ``send_commands``, ``collect``, `
 batched, compiled path of :mod:`drivers.batchio` (default :attr:`CyclicCodec.BATCHED`; per codec
 ``batched=``): the RPDOs of a bus packed by a numba kernel into one buffer and sent with one
 ``sendmmsg``, its TPDOs read with ``recvmmsg`` and decoded by one kernel through a ``can_id`` table,
-the syscalls made from inside the kernels.  The port's per-frame ``send``/``recv`` stay for what is
-not the cycle (heartbeat, SDO waits through :meth:`CyclicCodec.recv`/:meth:`CyclicCodec.handle`).
+the syscalls made from inside the kernels.  There the kernel stamps every frame it receives
+(SO_TIMESTAMPNS), so the cycle's end (:meth:`CyclicCodec.end_cycle`) is one ``sendmmsg`` per bus of
+its RPDOs and its SYNC, with nothing drained before the SYNC: a TPDO received before its bus's SYNC
+was sent is stale when the next ``collect`` reads it, as the drain would have counted it
+(``receive_timestamps=False``, or a socket that gives none: RPDOs, drain, SYNC, three calls).  The
+port's per-frame ``send``/``recv`` stay for what is not the cycle (heartbeat, SDO waits through :meth:`CyclicCodec.recv`/:meth:`CyclicCodec.handle`).
 Both paths give the same feedback and counters frame by frame (tests/test_batchio.py).
 
 Either way a frame reaches the codec as ``(can_id, buffer, offset, length)``; ``can_id`` carries the
@@ -272,13 +276,16 @@ class CyclicCodec:
     cycle.  Both paths give the same feedback and counters, frame by frame.
 
     :param master_node_id: the master's heartbeat frame is 0x700 + this, data 0x05 (operational).
+    :param receive_timestamps: the batched path's cycle end in one sendmmsg per bus, stale TPDOs
+        told by their receive time (module docstring); False: drained before the SYNC.
     """
 
     BATCHED = True      #: default of ``batched``: raw buses take the batched path
 
     def __init__(self, drives: Sequence[DriveSettings], ports: Sequence, drive_port: Sequence[int],
                  fds: Sequence[bool], on_frame: Callable[[int, int, int, bytes, float], None],
-                 master_node_id: int = 127, *, batched: bool | None = None):
+                 master_node_id: int = 127, *, batched: bool | None = None,
+                 receive_timestamps: bool = True):
         self.drives = tuple(drives)
         self.n = n = len(drives)
         self.on_frame = on_frame
@@ -364,7 +371,7 @@ class CyclicCodec:
                 permille_per_n=self._permille_per_n, max_permille=self._max_permille,
                 last_cw=self.last_cw, torque=self._torque, st=self._st,
                 on_other=self._batched_other, has_velocity=self._has_velocity,
-                has_inputs=self._has_inputs)
+                has_inputs=self._has_inputs, stamped=receive_timestamps)
         self._all_batched = self._batch is not None and not self._frame_lanes
         self.cycles = 0
 
@@ -527,8 +534,11 @@ class CyclicCodec:
             send(frame)
 
     def end_cycle(self, controlword: np.ndarray, force_n: np.ndarray) -> None:
-        """:meth:`send_commands`, :meth:`drain` and :meth:`send_sync`: one compiled call when every
-        bus is on the batched raw path."""
+        """The RPDOs, then the SYNC they apply at.  When every bus is on the batched raw path, one
+        compiled call: with receive timestamps one sendmmsg per bus and nothing drained (the next
+        :meth:`collect` handles what is queued, stale TPDOs by their receive time), else the
+        RPDOs, the drain and the SYNC.  Otherwise :meth:`send_commands`, :meth:`drain` and
+        :meth:`send_sync`."""
         if self._all_batched and not self._rpdo:
             self._batch.end_cycle(controlword, force_n)
             self.cycles += 1

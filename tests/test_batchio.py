@@ -87,14 +87,14 @@ def unix_pair():
 class Rig:
     """One codec on socket pairs, one per bus; ``peers[k]`` is the drives' end of bus ``k``."""
 
-    def __init__(self, drives=DRIVES, fds=(False, True), batched=True):
+    def __init__(self, drives=DRIVES, fds=(False, True), batched=True, receive_timestamps=True):
         self.buses = sorted({d.bus for d in drives})
         self.socks, self.peers = zip(*(unix_pair() for _ in self.buses))
         ports = [RawFramePort(name, s, s, lambda data: None) for name, s in zip(self.buses, self.socks)]
         self.events: list[tuple] = []
         self.codec = CyclicCodec(drives, ports, [self.buses.index(d.bus) for d in drives], list(fds)[:len(ports)],
                                  lambda kind, i, cid, data, ts: self.events.append((kind, i, cid, bytes(data))),
-                                 batched=batched)
+                                 batched=batched, receive_timestamps=receive_timestamps)
         assert self.codec.batched == [batched] * len(ports)
 
     def sent(self, k: int) -> list[bytes]:
@@ -211,12 +211,22 @@ def test_batched_codec_gives_the_per_frame_codec_frame_by_frame():
         per_frame.close()
 
 
-def test_end_cycle_is_the_commands_the_drain_and_the_sync_in_one_call():
-    """The cycle's end as one compiled call (``end_cycle``) against its three calls, on random
-    cycles whose queue holds late TPDOs, heartbeats, EMCYs and error frames at the end (the drain
-    hands them over between): same bytes out in the same order, same feedback, counters, events."""
+def per_bus(st: dict) -> dict:
+    """``state`` with its events in order per bus (a drive's bus, a bus error's own): the frames
+    left queued at a cycle's end are handled by the next collect bus by bus, not all before it."""
+    out = dict(st)
+    events: dict = {}
+    for e in st["events"]:
+        bus = e[1] if e[0] == K_BUS_ERROR else DRIVES_BUS[DRIVES[e[1]].bus]
+        events.setdefault(bus, []).append(e)
+    out["events"] = events
+    return out
+
+
+def _end_cycle_against_three_calls(stamped: bool) -> None:
     rng_frames, rng_force = random.Random(11), np.random.default_rng(5)
-    one, three = Rig(batched=True), Rig(batched=True)
+    one, three = Rig(batched=True, receive_timestamps=stamped), Rig(batched=True)
+    assert one.codec._batch.stamped is stamped
     try:
         for k in range(300):
             before, late = cycle_frames(rng_frames)
@@ -228,6 +238,8 @@ def test_end_cycle_is_the_commands_the_drain_and_the_sync_in_one_call():
                 for bus, f in before:
                     rig.peers[bus].send(f)
                 rig.codec.collect(time.monotonic())
+            assert per_bus(state(one)) == per_bus(state(three)), f"cycle {k}"
+            for rig in (one, three):
                 for bus, f in late:
                     rig.peers[bus].send(f)
                 if rig is one:
@@ -236,7 +248,8 @@ def test_end_cycle_is_the_commands_the_drain_and_the_sync_in_one_call():
                     rig.codec.send_commands(cw, force)
                     rig.codec.drain()
                     rig.codec.send_sync()
-            assert state(one) == state(three), f"cycle {k}"
+            if not stamped:
+                assert state(one) == state(three), f"cycle {k}"
             assert one.sent(0) == three.sent(0) and one.sent(1) == three.sent(1), f"cycle {k}"
         s = state(one)
         assert s["stale"] > 0 and {e[0] for e in s["events"]} == {K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR}
@@ -246,6 +259,43 @@ def test_end_cycle_is_the_commands_the_drain_and_the_sync_in_one_call():
     finally:
         one.close()
         three.close()
+
+
+def test_end_cycle_sends_rpdos_and_sync_at_once_and_the_next_collect_tells_stale_tpdos_by_time():
+    """With receive timestamps the cycle's end (``end_cycle``) is one sendmmsg per bus, its RPDOs
+    and then its SYNC, and drains nothing: what is queued by then (late TPDOs, heartbeats, EMCYs,
+    SDO replies, error frames) is the next collect's, a TPDO the kernel received before its bus's
+    SYNC stale.  Against the three calls (RPDOs, drain, SYNC) on random cycles: the same bytes out
+    in the same order, and after each collect the same feedback, counters and events (fails when
+    a late TPDO is taken as fresh)."""
+    _end_cycle_against_three_calls(stamped=True)
+
+
+def test_end_cycle_without_timestamps_is_the_commands_the_drain_and_the_sync_in_one_call():
+    """Without receive timestamps, one compiled call of the three (the frames for Python handed
+    over between): the same bytes, feedback, counters and events as the three, after every cycle."""
+    _end_cycle_against_three_calls(stamped=False)
+
+
+def test_a_tpdo_received_before_the_sync_is_stale_with_no_drain():
+    """The kernel's receive time decides: a TPDO queued before end_cycle's SYNC is stale at the
+    next collect (counted, never fresh), the same TPDO sent after it is fresh."""
+    rig = Rig(batched=True)
+    try:
+        d = DRIVES[0]
+        tpdo = frame(d.tpdo_cob_id(1), struct.pack("<Hi", 0x0237, 1234))
+        rig.codec.end_cycle(np.zeros(4, np.uint16), np.zeros(4))
+        rig.peers[0].send(tpdo)                             # late: before the next SYNC
+        rig.codec.end_cycle(np.zeros(4, np.uint16), np.zeros(4))
+        rig.codec.collect(time.monotonic())
+        assert not rig.codec.feedback.fresh[0] and rig.codec.stale_frames == 1
+        rig.codec.end_cycle(np.zeros(4, np.uint16), np.zeros(4))
+        rig.peers[0].send(tpdo)                             # the answer to this SYNC
+        rig.codec.collect(time.monotonic())
+        assert rig.codec.feedback.fresh[0] and rig.codec.stale_frames == 1
+        assert rig.codec.feedback.position_m[0] == pytest.approx(1234 / d.counts_per_m)
+    finally:
+        rig.close()
 
 
 def test_rpdo_bytes_are_the_per_frame_packers():
