@@ -122,17 +122,18 @@ class SafetyMonitor:
                      f"{cycles} cycles in a row", i + 1, {"cycles": cycles})
 
     def count_overrun(self, overran: int, motion: bool = True) -> Fault | None:
-        """Count this cycle's overrun (``overran``: the deadlines it ran past) in the window of
-        ``overrun_window_cycles``; the ``overruns`` fault when the window holds ``overrun_limit``
-        and ``motion`` (the drives are asked to be enabled).  With the drives disabled nothing
-        moves, so an overrun then is counted, not a fault (a stall of the host while the cell
-        idles would latch one for nothing); it still counts once they are enabled."""
+        """The ``overruns`` fault when the last ``overrun_window_cycles`` cycles ran past
+        ``overrun_limit`` deadlines in all, counting the cycles with ``motion`` (the drives asked
+        to be enabled) only.  With the drives disabled nothing moves: an overrun then is neither
+        a fault nor held against the next enable (the cycle's caller still counts it for
+        ``status``; a stall of the host while the cell idled latched a fault for nothing)."""
         ring = self._overrun_ring
         i = self._k % len(ring)
-        self._overrun_sum += int(overran) - int(ring[i])
-        ring[i] = overran
+        counted = int(overran) if motion else 0
+        self._overrun_sum += counted - int(ring[i])
+        ring[i] = counted
         self._k += 1
-        if motion and self._overrun_sum >= self.cfg.overrun_limit:
+        if self._overrun_sum >= self.cfg.overrun_limit:
             return Fault("overruns", f"{self._overrun_sum} cycle overruns within the last "
                          f"{len(ring)} cycles (limit {self.cfg.overrun_limit})",
                          None, {"overruns": self._overrun_sum})

@@ -213,7 +213,10 @@ def run_cell(config: Path, seconds: float, workdir: Path, timeline: str | None =
         params = trajfile.to_run_params(trajfile.load_trajectory(str(ROOT / "examples" / "reference.yaml")))
         while st["state"] == "ready" and time.monotonic() - t_start < seconds:
             rec = workdir / "runs" / f"run{len(runs)}.npz"   # the daemon records under its runs_dir only
-            client.call("run", dict(params, record=str(rec)))
+            try:
+                client.call("run", dict(params, record=str(rec)))
+            except RpcError:              # a fault latched since the last status: reported below
+                break
             st = _wait_done(client, "running", 60)
             runs.append(rec)                # a faulted run still leaves its recording
         for th in (listener, poller):

@@ -255,21 +255,23 @@ def test_too_many_overruns():
     assert cyc.state == "fault" and cyc.fault.kind == "overruns"
 
 
-def test_overruns_with_the_drives_disabled_are_counted_not_a_fault_until_they_are_enabled():
-    """Nothing moves while the drives are disabled: a window full of overruns there latches no
-    fault (a stall of the host at a cell's start did), but it is still the window once they are
-    asked to be enabled (the first such cycle faults), and status counts every overrun."""
+def test_overruns_with_the_drives_disabled_are_counted_but_neither_a_fault_nor_held_against_motion():
+    """Nothing moves while the drives are disabled: overruns there latch no fault (a stall of the
+    host at a cell's start did) and do not fill the window the enabled drives are judged by;
+    status counts every one."""
     cyc, plant, hw = plant_cycle("safety:\n  overrun_limit: 20\n  overrun_window_cycles: 100\n")
     assume_homed(cyc, plant)
     for k in range(30):
         cyc.step(overran=3)
     assert cyc.state == "disabled" and cyc.fault is None and cyc.overruns == 30
     cyc.submit("enable")
-    cyc.step()                                    # the request taken: the drives asked to enable
-    assert cyc.fault is None
-    cyc.step()
+    run_until(cyc, lambda c: c.state == "ready", 200)
+    for k in range(6):
+        cyc.step(overran=3)
+    assert cyc.state == "ready" and cyc.overruns == 36
+    cyc.step(overran=3)
     assert cyc.state == "fault" and cyc.fault.kind == "overruns"
-    assert "90 cycle overruns within the last 100 cycles" in cyc.fault.message
+    assert "21 cycle overruns within the last 100 cycles" in cyc.fault.message
 
 
 def test_fault_latches_until_reset_then_disabled():

@@ -76,9 +76,10 @@ def test_missing_feedback_in_a_row_and_overruns_in_a_window(monitor):
     s.reset()
     assert s.count_overrun(True) is None and s.count_overrun(True) is None
     assert s.count_overrun(True).kind == "overruns"
-    s.reset()                                         # the drives disabled: counted, no fault
+    s.reset()                                         # the drives disabled: not held against motion
     assert all(s.count_overrun(2, motion=False) is None for _ in range(5))
-    assert s.count_overrun(0).message.startswith("10 cycle overruns")
+    assert s.count_overrun(2) is None
+    assert s.count_overrun(1).message.startswith("3 cycle overruns")
 
 
 # ------------------------------------------------------------------ encoder consistency
