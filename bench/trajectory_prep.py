@@ -35,6 +35,7 @@ A benchmark: prints figures, never fails on a time.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -176,87 +177,78 @@ def _daemon_memory(pid: int) -> dict:
     return out
 
 
+@contextlib.contextmanager
+def _daemon(config: Path, tmp: str):
+    """``arrowd --config config`` in ``tmp``, up with its drives disabled: (process, client)."""
+    from arrowd.server.client import Client
+
+    sock = str(Path(tmp) / "arrowd.sock")
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    log = open(Path(tmp) / "arrowd.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(config), "--socket", sock],
+                            cwd=tmp, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 300
+        while not os.path.exists(sock):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise SystemExit(f"arrowd did not start: {(Path(tmp) / 'arrowd.log').read_text()[-2000:]}")
+            time.sleep(0.2)
+        with Client(sock, timeout=600) as c:
+            while c.call("status")["state"] != "disabled":
+                time.sleep(0.2)
+            yield proc, c
+    finally:
+        proc.send_signal(15)
+        proc.wait(120)
+        log.close()
+
+
 def locked_daemon_memory() -> dict:
     """A daemon whose cycle locks its memory (``loop.lock_memory``, a cell's setting; mlockall is a
     real-time setting, so the cycle is paced by the clock, the soft plant in its process): its
     memory 3 s after the drives are up (state ``disabled``)."""
-    from arrowd.server.client import Client
-
     with tempfile.TemporaryDirectory() as tmp:
-        sock = str(Path(tmp) / "arrowd.sock")
         config = Path(tmp) / "locked.yaml"
         config.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\nloop:\n  pacing: realtime\n"
                           "  lock_memory: true\nsafety:\n  overrun_limit: 1000000\n"
                           "  feedback_missing_cycles: 1000000\n")
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-        log = open(Path(tmp) / "arrowd.log", "wb")
-        proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(config),
-                                 "--socket", sock], cwd=tmp, env=env, stdout=log, stderr=subprocess.STDOUT)
-        try:
-            deadline = time.monotonic() + 300
-            while not os.path.exists(sock):
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise SystemExit(f"arrowd did not start: {(Path(tmp) / 'arrowd.log').read_text()[-2000:]}")
-                time.sleep(0.2)
-            with Client(sock, timeout=600) as c:
-                while c.call("status")["state"] != "disabled":
-                    time.sleep(0.2)
-                time.sleep(3.0)
-                return _daemon_memory(proc.pid)
-        finally:
-            proc.send_signal(15)
-            proc.wait(120)
+        with _daemon(config, tmp) as (proc, _):
+            time.sleep(3.0)
+            return _daemon_memory(proc.pid)
 
 
 def daemon_cases(paths: dict, motion_s: float = 3.0) -> dict:
     """Each moves file through a real daemon (see the module); one daemon, homed once."""
     from arrowd import trajfile
-    from arrowd.server.client import Client
 
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        sock = str(Path(tmp) / "arrowd.sock")
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-        log = open(Path(tmp) / "arrowd.log", "wb")
-        proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(ROOT / "config" / "sim.yaml"),
-                                 "--socket", sock], cwd=tmp, env=env, stdout=log, stderr=subprocess.STDOUT)
-        try:
-            deadline = time.monotonic() + 300
-            while not os.path.exists(sock):
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise SystemExit(f"arrowd did not start: {(Path(tmp) / 'arrowd.log').read_text()[-2000:]}")
-                time.sleep(0.2)
-            with Client(sock, timeout=600) as c:
-                while c.call("status")["state"] != "disabled":
-                    time.sleep(0.2)
-                c.call("home", {"wait": True})
-                for name, path in paths.items():
-                    params = trajfile.to_run_params(trajfile.load_trajectory(path))
-                    t0 = time.perf_counter()
-                    if "samples" in params:                  # as arrowctl sends a long file
-                        from arrowd.cli import UPLOAD_CHUNK_SAMPLES
+        with _daemon(ROOT / "config" / "sim.yaml", tmp) as (proc, c):
+            c.call("home", {"wait": True})
+            for name, path in paths.items():
+                params = trajfile.to_run_params(trajfile.load_trajectory(path))
+                t0 = time.perf_counter()
+                if "samples" in params:                  # as arrowctl sends a long file
+                    from arrowd.cli import UPLOAD_CHUNK_SAMPLES
 
-                        token = None
-                        for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
-                            token = c.call("upload", {"samples": chunk} if token is None
-                                           else {"upload": token, "samples": chunk})["upload"]
-                        params.update(upload=token, approach=True)
-                    upload_s = time.perf_counter() - t0
-                    t0 = time.perf_counter()
-                    reply = c.call("run", params)
-                    start_s = time.perf_counter() - t0
-                    t_end = time.monotonic() + motion_s
-                    while time.monotonic() < t_end:
-                        time.sleep(0.2)
-                    memory = _daemon_memory(proc.pid)
-                    c.call("stop")
-                    while c.call("status")["state"] not in ("ready", "fault"):
-                        time.sleep(0.1)
-                    out[name] = {"start_s": round(start_s, 3), "upload_s": round(upload_s, 3),
-                                 "prepare": reply.get("prepare"), **memory}
-        finally:
-            proc.send_signal(15)
-            proc.wait(120)
+                    token = None
+                    for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+                        token = c.call("upload", {"samples": chunk} if token is None
+                                       else {"upload": token, "samples": chunk})["upload"]
+                    params.update(upload=token, approach=True)
+                upload_s = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                reply = c.call("run", params)
+                start_s = time.perf_counter() - t0
+                t_end = time.monotonic() + motion_s
+                while time.monotonic() < t_end:
+                    time.sleep(0.2)
+                memory = _daemon_memory(proc.pid)
+                c.call("stop")
+                while c.call("status")["state"] not in ("ready", "fault"):
+                    time.sleep(0.1)
+                out[name] = {"start_s": round(start_s, 3), "upload_s": round(upload_s, 3),
+                             "prepare": reply.get("prepare"), **memory}
     return out
 
 

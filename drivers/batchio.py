@@ -303,14 +303,21 @@ def frame_fields(rx, hdr, k):
 
 
 @_jit
+def arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch):
+    """Bus ``lane``'s SYNC about to go: its pending/missing TPDO counts armed, its SYNC time noted
+    (``sync_ns``: a frame the kernel received before it is stale); the first bus clears ``fresh``."""
+    if lane == 0:
+        fresh[:] = False
+    lane_state[lane, 0] = lane_init[lane, 0]
+    lane_state[lane, 1] = lane_init[lane, 1]
+    sync_ns[lane] = realtime_ns(scratch)
+
+
+@_jit
 def sync_frames(fds, sync_frame, fresh, lane_state, lane_init, sync_ns, scratch, st):
-    """SYNC on every bus; fresh cleared, pending/missing armed, each bus's SYNC time noted
-    (``sync_ns``: frames the kernel received before it are stale).  0, or -1 (st: errno, bus)."""
-    fresh[:] = False
+    """SYNC on every bus (:func:`arm_sync` first).  0, or -1 (st: errno, bus)."""
     for lane in range(fds.shape[0]):
-        lane_state[lane, 0] = lane_init[lane, 0]
-        lane_state[lane, 1] = lane_init[lane, 1]
-        sync_ns[lane] = realtime_ns(scratch)
+        arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch)
         while True:
             r = c_send(fds[lane], _ptr(sync_frame.ctypes.data), CAN_MTU, MSG_DONTWAIT)
             if r >= 0:
@@ -355,18 +362,15 @@ def commands_frames(fds, hdr, lane_first, lane_rpdos, frames, rtab, controlword,
 @_jit
 def commands_sync_frames(fds, hdr, lane_first, lane_rpdos, frames, rtab, controlword, force, ppn,
                          maxp, last_cw, torque, fresh, lane_state, lane_init, sync_ns, scratch, st):
-    """The end of a cycle with receive timestamps: the RPDOs packed, the SYNC armed (as
-    :func:`sync_frames`), then per bus one sendmmsg of its RPDOs and its SYNC, the bus's SYNC time
-    noted just before.  Nothing is drained: a TPDO the kernel received before its bus's SYNC time
-    is stale when the next :func:`collect_frames` reads it.  0, or -1 (st: errno, bus, first row
+    """The end of a cycle with receive timestamps: the RPDOs packed, then per bus
+    :func:`arm_sync` and one sendmmsg of its RPDOs and its SYNC.  Nothing is drained: a TPDO the
+    kernel received before its bus's SYNC time is stale when the next :func:`collect_frames`
+    reads it.  0, or -1 (st: errno, bus, first row
     not sent: the bus's SYNC row is ``lane_first + lane_rpdos``)."""
     pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque)
-    fresh[:] = False
     address = hdr.ctypes.data
     for lane in range(fds.shape[0]):
-        lane_state[lane, 0] = lane_init[lane, 0]
-        lane_state[lane, 1] = lane_init[lane, 1]
-        sync_ns[lane] = realtime_ns(scratch)
+        arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch)
         if send_all(fds[lane], address, lane_first[lane], lane_rpdos[lane] + 1, st) < 0:
             st[ST_LANE] = lane
             return -1
