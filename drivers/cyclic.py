@@ -26,8 +26,9 @@ the syscalls made from inside the kernels.  There the kernel stamps every frame 
 (SO_TIMESTAMPNS), so the cycle's end (:meth:`CyclicCodec.end_cycle`) is one ``sendmmsg`` per bus of
 its RPDOs and its SYNC, with nothing drained before the SYNC: a TPDO received before its bus's SYNC
 was sent is stale when the next ``collect`` reads it, as the drain would have counted it
-(``receive_timestamps=False``, or a socket that gives none: RPDOs, drain, SYNC, three calls).  The
-port's per-frame ``send``/``recv`` stay for what is not the cycle (heartbeat, SDO waits through :meth:`CyclicCodec.recv`/:meth:`CyclicCodec.handle`).
+(``receive_timestamps=False``, or a socket that gives none: RPDOs, drain, SYNC, three calls).
+The port's per-frame ``send``/``recv`` stay for what is not the cycle (heartbeat, SDO waits
+through :meth:`CyclicCodec.recv`/:meth:`CyclicCodec.handle`).
 Both paths give the same feedback and counters frame by frame (tests/test_batchio.py).
 
 Either way a frame reaches the codec as ``(can_id, buffer, offset, length)``; ``can_id`` carries the
