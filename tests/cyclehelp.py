@@ -23,6 +23,10 @@ def sim_config(extra: str = "", base: str = "sim.yaml"):
     return load_config(f.name)
 
 
+#: a homing three to four times quicker than the defaults (search 20 mm/s, latch 2 mm/s, the move to
+#: X0 in 0.3 s): the same sequence in fewer cycles, for tests about homing's logic rather than its speeds
+QUICK_HOMING = "homing:\n  search_speed_m_s: 0.02\n  latch_speed_m_s: 0.002\n  home_move_s: 0.3\n"
+
 def plant_cycle(extra: str = "", seed: int = 7):
     """(cycle, plant dynamics, hardware): the cycle over CAN, opened, drives configured, disabled."""
     cfg = sim_config(extra)

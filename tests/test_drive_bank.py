@@ -15,7 +15,7 @@ from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
 from arrowd.model import load_model
 from arrowd.trajectory import plan_moves, reference_trajectory
-from cyclehelp import OPEN, run_until, sim_config
+from cyclehelp import OPEN, QUICK_HOMING, run_until, sim_config
 from drivers import PdoSettings
 from drivers.cia402 import State
 
@@ -24,7 +24,6 @@ PLANT_FROM_CONFIG = simplant.plant_from_config
 #: drive 3's statusword and position by SDO at the end (the object dictionary's live values)
 SDO_DRIVE = 2
 #: a quicker homing than the shipped one (every phase of it, in some 6600 cycles instead of 23000)
-QUICK_HOMING = "homing:\n  search_speed_m_s: 0.02\n  latch_speed_m_s: 0.002\n  home_move_s: 0.3\n"
 
 
 def _scenario(monkeypatch, compiled: bool) -> dict:

@@ -1,12 +1,14 @@
 """Homing from any start, over CAN on the simulated drives (lockstep): every home switch on at
 power-up, some on and some off, 0.3 m from the switches either way (beyond ``homing.max_travel_m``:
 the clear and the search approach at ``approach_speed_m_s`` within ``range_m``), and a switch that
-never comes (a fault naming its axis)."""
+never comes (a fault naming its axis).  The starts home at the default speeds (the offsets must come
+out within one count: the latch pass at 0.4 mm/s moves 0.08 um a cycle); the dead switch, a
+question of the sequence's logic, on the quicker homing (``cyclehelp.QUICK_HOMING``)."""
 
 import numpy as np
 import pytest
 
-from cyclehelp import plant_cycle, run_until
+from cyclehelp import QUICK_HOMING, plant_cycle, run_until
 
 #: cycles for a whole homing sequence (the sequence's own timeout is 60 s = 300000 cycles)
 HOMING_CYCLES = 150000
@@ -36,7 +38,7 @@ def test_homing_from_a_start_with_switches_on_ends_at_x0_with_the_true_offsets(p
 
 def test_a_home_switch_that_never_comes_is_a_homing_fault_naming_its_axis():
     # drive 4's switch is dead from power-on; the others are found
-    cyc, plant, hw = plant_cycle("plant:\n  faults:\n    - {at: 0, drive: 4, kind: home_switch_dead}\n")
+    cyc, plant, hw = plant_cycle(QUICK_HOMING + "plant:\n  faults:\n    - {at: 0, drive: 4, kind: home_switch_dead}\n")
     q0 = plant.q.copy()
     cyc.submit("home")
     run_until(cyc, lambda c: c.state in ("ready", "fault"), HOMING_CYCLES)

@@ -20,7 +20,7 @@ from arrowd.telemetry import TelemetryLayout, TelemetryRing
 from arrowd.trajectory import Move
 from arrowd.trajectory.plan import joint_block
 
-from cyclehelp import OPEN, enable_and_hold, sim_config
+from cyclehelp import OPEN, QUICK_HOMING, enable_and_hold, sim_config
 
 TARGET = (0.04, 0.01, -0.29, 0.03)
 LAYOUT = TelemetryLayout(6)
@@ -193,7 +193,6 @@ def test_a_sample_torn_while_copied_is_a_reference_underrun():
 #: a quicker homing than the shipped one (search 20 mm/s instead of 5, latch 2 mm/s instead of 0.4, a
 #: shorter move to X0):
 #: every phase still runs, in some 6600 cycles instead of 23000
-QUICK_HOMING = "homing:\n  search_speed_m_s: 0.02\n  latch_speed_m_s: 0.002\n  home_move_s: 0.3\n"
 
 
 def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 60000):
