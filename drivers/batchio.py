@@ -314,19 +314,15 @@ def arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch):
 
 
 @_jit
-def sync_frames(fds, sync_frame, fresh, lane_state, lane_init, sync_ns, scratch, st):
-    """SYNC on every bus (:func:`arm_sync` first).  0, or -1 (st: errno, bus)."""
+def sync_frames(fds, hdr, lane_first, fresh, lane_state, lane_init, sync_ns, scratch, st):
+    """SYNC on every bus (:func:`arm_sync` first): the bus's SYNC row, the last of its rows.
+    0, or -1 (st: errno, bus)."""
+    address = hdr.ctypes.data
     for lane in range(fds.shape[0]):
         arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch)
-        while True:
-            r = c_send(fds[lane], _ptr(sync_frame.ctypes.data), CAN_MTU, MSG_DONTWAIT)
-            if r >= 0:
-                break
-            e = get_errno()
-            if e != EINTR:
-                st[ST_ERRNO] = e
-                st[ST_LANE] = lane
-                return -1
+        if send_all(fds[lane], address, lane_first[lane + 1] - 1, 1, st) < 0:
+            st[ST_LANE] = lane
+            return -1
     return 0
 
 
@@ -345,14 +341,14 @@ def pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque):
 
 
 @_jit
-def commands_frames(fds, hdr, lane_first, lane_rpdos, frames, rtab, controlword, force, ppn, maxp,
+def commands_frames(fds, hdr, lane_first, frames, rtab, controlword, force, ppn, maxp,
                     last_cw, torque, st):
-    """RPDOs of every drive packed and sent, one sendmmsg per bus.  0, or -1 (st: errno, bus,
-    first row not sent)."""
+    """RPDOs of every drive packed and sent, one sendmmsg per bus (its rows but the last, its
+    SYNC).  0, or -1 (st: errno, bus, first row not sent)."""
     pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque)
     address = hdr.ctypes.data
     for lane in range(fds.shape[0]):
-        count = lane_rpdos[lane]
+        count = lane_first[lane + 1] - 1 - lane_first[lane]
         if count > 0 and send_all(fds[lane], address, lane_first[lane], count, st) < 0:
             st[ST_LANE] = lane
             return -1
@@ -360,18 +356,18 @@ def commands_frames(fds, hdr, lane_first, lane_rpdos, frames, rtab, controlword,
 
 
 @_jit
-def commands_sync_frames(fds, hdr, lane_first, lane_rpdos, frames, rtab, controlword, force, ppn,
+def commands_sync_frames(fds, hdr, lane_first, frames, rtab, controlword, force, ppn,
                          maxp, last_cw, torque, fresh, lane_state, lane_init, sync_ns, scratch, st):
     """The end of a cycle with receive timestamps: the RPDOs packed, then per bus
     :func:`arm_sync` and one sendmmsg of its RPDOs and its SYNC.  Nothing is drained: a TPDO the
     kernel received before its bus's SYNC time is stale when the next :func:`collect_frames`
-    reads it.  0, or -1 (st: errno, bus, first row
-    not sent: the bus's SYNC row is ``lane_first + lane_rpdos``)."""
+    reads it.  0, or -1 (st: errno, bus, first row not sent: the bus's SYNC row is its last,
+    ``lane_first[bus + 1] - 1``)."""
     pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque)
     address = hdr.ctypes.data
     for lane in range(fds.shape[0]):
         arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch)
-        if send_all(fds[lane], address, lane_first[lane], lane_rpdos[lane] + 1, st) < 0:
+        if send_all(fds[lane], address, lane_first[lane], lane_first[lane + 1] - lane_first[lane], st) < 0:
             st[ST_LANE] = lane
             return -1
     return 0
@@ -524,14 +520,14 @@ def drain_frames(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque
 # ---- the entry points: one context array (sizes, then the addresses of every array) instead of
 # some 25 array arguments, since numba's dispatcher takes about 50 ns to check each one.
 C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS, C_STAMPED, C_TX_BYTES = range(10)
-(A_TX_FDS, A_RX_FDS, A_SYNC, A_FRESH, A_LANE_STATE, A_LANE_INIT, A_ST, A_TX_HDR, A_LANE_FIRST,
+(A_TX_FDS, A_RX_FDS, A_FRESH, A_LANE_STATE, A_LANE_INIT, A_ST, A_TX_HDR, A_LANE_FIRST,
  A_TX_FRAMES, A_RTAB, A_PPN, A_MAXP, A_LAST_CW, A_TORQUE, A_RX_HDR, A_RX, A_LUT, A_ETAB, A_SEEN,
  A_OTHERS, A_STATUSWORD, A_COUNTS, A_TORQUE_FB, A_INPUTS, A_SCRATCH, A_M_PER_COUNT, A_POSITION_M,
- A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_LANE_RPDOS, A_RX_CTL, A_SYNC_NS) = range(10, 10 + 34)
-C_SIZE = 10 + 34
+ A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_RX_CTL, A_SYNC_NS) = range(10, 10 + 32)
+C_SIZE = 10 + 32
 #: the context's arrays: (slot, attribute of BatchedLanes, dtype, C-contiguous shape check)
 CONTEXT_ARRAYS = {
-    A_TX_FDS: ("_tx_fds", np.int64), A_RX_FDS: ("_rx_fds", np.int64), A_SYNC: ("sync_frame", np.uint8),
+    A_TX_FDS: ("_tx_fds", np.int64), A_RX_FDS: ("_rx_fds", np.int64),
     A_FRESH: ("fresh", np.bool_), A_LANE_STATE: ("lane_state", np.int64),
     A_LANE_INIT: ("lane_init", np.int64), A_ST: ("st", np.int64), A_TX_HDR: ("tx_hdr32", np.uint32),
     A_LANE_FIRST: ("lane_first", np.int64), A_TX_FRAMES: ("tx_frames", np.uint8),
@@ -543,7 +539,7 @@ CONTEXT_ARRAYS = {
     A_INPUTS: ("digital_inputs", np.uint32), A_SCRATCH: ("scratch", np.int64),
     A_M_PER_COUNT: ("m_per_count", np.float64), A_POSITION_M: ("position_m", np.float64),
     A_VELOCITY_M_S: ("velocity_m_s", np.float64), A_HOME_SWITCH: ("home_switch", np.bool_),
-    A_MISSED: ("missed", np.int64), A_LANE_RPDOS: ("lane_rpdos", np.int64), A_RX_CTL: ("rx_ctl", np.int64),
+    A_MISSED: ("missed", np.int64), A_RX_CTL: ("rx_ctl", np.int64),
     A_SYNC_NS: ("sync_ns", np.int64),
 }
 
@@ -592,7 +588,8 @@ def _i16(ctx, a, n):
 def sync_kernel(ctx):
     """:func:`sync_frames` on the context's arrays."""
     L = ctx[C_L]
-    return sync_frames(_i64(ctx, A_TX_FDS, L), _u8(ctx, A_SYNC, CAN_MTU), _bool(ctx, A_FRESH, ctx[C_N]),
+    return sync_frames(_i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, (ctx[C_R] + L) * MMSGHDR_WORDS),
+                       _i64(ctx, A_LANE_FIRST, L + 1), _bool(ctx, A_FRESH, ctx[C_N]),
                        _i64x2(ctx, A_LANE_STATE, L, 2), _i64x2(ctx, A_LANE_INIT, L, 2),
                        _i64(ctx, A_SYNC_NS, L), _i64(ctx, A_SCRATCH, 4), _i64(ctx, A_ST, ST_SIZE))
 
@@ -602,8 +599,7 @@ def commands_kernel(ctx, controlword, force):
     """:func:`commands_frames` on the context's arrays."""
     L, R, N = ctx[C_L], ctx[C_R], ctx[C_N]
     return commands_frames(_i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, (R + L) * MMSGHDR_WORDS),
-                           _i64(ctx, A_LANE_FIRST, L + 1), _i64(ctx, A_LANE_RPDOS, L),
-                           _u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]),
+                           _i64(ctx, A_LANE_FIRST, L + 1), _u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]),
                            _i64x2(ctx, A_RTAB, R, R_COLS), controlword, force, _f64(ctx, A_PPN, N),
                            _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N), _i64(ctx, A_TORQUE, N),
                            _i64(ctx, A_ST, ST_SIZE))
@@ -615,7 +611,7 @@ def commands_sync_kernel(ctx, controlword, force):
     L, R, N = ctx[C_L], ctx[C_R], ctx[C_N]
     return commands_sync_frames(
         _i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, (R + L) * MMSGHDR_WORDS), _i64(ctx, A_LANE_FIRST, L + 1),
-        _i64(ctx, A_LANE_RPDOS, L), _u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]), _i64x2(ctx, A_RTAB, R, R_COLS),
+        _u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]), _i64x2(ctx, A_RTAB, R, R_COLS),
         controlword, force, _f64(ctx, A_PPN, N), _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N),
         _i64(ctx, A_TORQUE, N), _bool(ctx, A_FRESH, N), _i64x2(ctx, A_LANE_STATE, L, 2),
         _i64x2(ctx, A_LANE_INIT, L, 2), _i64(ctx, A_SYNC_NS, L), _i64(ctx, A_SCRATCH, 4),
@@ -677,7 +673,7 @@ def end_cycle_kernel(ctx, controlword, force, resume):
             return DONE
         st = _i64(ctx, A_ST, ST_SIZE)
         lane = st[ST_LANE]
-        sync_row = _i64(ctx, A_LANE_FIRST, ctx[C_L] + 1)[lane] + _i64(ctx, A_LANE_RPDOS, ctx[C_L])[lane]
+        sync_row = _i64(ctx, A_LANE_FIRST, ctx[C_L] + 1)[lane + 1] - 1
         return FAILED_SYNC if st[ST_INDEX] == sync_row else FAILED_COMMANDS
     if not resume:
         if commands_kernel(ctx, controlword, force):
@@ -725,10 +721,17 @@ def warm_up() -> float:
                          lane_init=[(1, 1)], feedback=_DummyFeedback(1), counts=np.zeros((2, 1), np.int64),
                          m_per_count=np.ones(1), permille_per_n=np.ones(1), max_permille=np.ones(1),
                          last_cw=np.zeros(1, np.int64), torque=np.zeros(1, np.int64),
-                         st=np.zeros(ST_SIZE, np.int64), on_other=lambda *a: None, warm=False)
+                         st=np.zeros(ST_SIZE, np.int64), on_other=lambda *a: None, warm=False,
+                         stamped=False)
+
+    def stamped_end_cycle():                     # the timestamped branch of both kernels too
+        dummy.ctx[C_STAMPED] = 1
+        dummy.collect(0.0, 1, True)
+        dummy.end_cycle(np.zeros(1, np.uint16), np.zeros(1))
+
     for call in (dummy.send_sync, lambda: dummy.send_commands(np.zeros(1, np.uint16), np.zeros(1)),
                  lambda: dummy.collect(0.0, 1, True), dummy.drain,
-                 lambda: dummy.end_cycle(np.zeros(1, np.uint16), np.zeros(1))):
+                 lambda: dummy.end_cycle(np.zeros(1, np.uint16), np.zeros(1)), stamped_end_cycle):
         try:
             call()
         except BusError:
@@ -760,8 +763,6 @@ class _DummyFeedback:
 def _timestamps_on(sock) -> bool:
     """Ask the kernel to stamp every frame ``sock`` receives (SO_TIMESTAMPNS); False when it
     cannot (the cycle's end then drains before its SYNC)."""
-    if not hasattr(sock, "setsockopt"):
-        return False
     try:
         sock.setsockopt(SOL_SOCKET, SO_TIMESTAMPNS, 1)
         return sock.getsockopt(SOL_SOCKET, SO_TIMESTAMPNS) == 1
@@ -807,22 +808,17 @@ class BatchedLanes:
         self._rx_fds = np.full(L, -1, dtype=np.int64)
         self.on_other = on_other
         # ---- SYNC
-        self.sync_frame = np.zeros(CAN_MTU, dtype=np.uint8)
-        FD_HEADER.pack_into(self.sync_frame, 0, 0x080, 0, 0)
         self.lane_init = np.array(lane_init, dtype=np.int64).reshape(L, 2)
         self.lane_state = np.zeros((L, 2), dtype=np.int64)
         # ---- RPDOs and SYNC: one contiguous buffer, per bus a run of 16- or 72-byte RPDO rows
         # and then its 16-byte SYNC row (sent with them when the cycle ends: end_cycle_kernel)
         rpdos = sorted(rpdos, key=lambda r: r[0])
         R = len(rpdos)
-        self.lane_first = np.zeros(L + 1, dtype=np.int64)
-        self.lane_rpdos = np.zeros(L, dtype=np.int64)
+        self.lane_first = np.zeros(L + 1, dtype=np.int64)        #: a bus's first row (its SYNC: the next bus's - 1)
         rows: list[tuple[int, int, int, tuple | None]] = []      # (lane, cob_id, size, rpdo)
         for lane in range(L):
             self.lane_first[lane] = len(rows)
-            mine = [r for r in rpdos if r[0] == lane]
-            self.lane_rpdos[lane] = len(mine)
-            rows += [(lane, r[1], CANFD_MTU if fds[lane] else CAN_MTU, r) for r in mine]
+            rows += [(lane, r[1], CANFD_MTU if fds[lane] else CAN_MTU, r) for r in rpdos if r[0] == lane]
             rows.append((lane, 0x080, CAN_MTU, None))
         self.lane_first[L] = len(rows)
         self.tx_frames = np.zeros(sum(r[2] for r in rows), dtype=np.uint8)
@@ -833,7 +829,7 @@ class BatchedLanes:
         at = j = 0
         for row, (lane, cob_id, mtu, rpdo) in enumerate(rows):
             if rpdo is None:
-                FD_HEADER.pack_into(self.tx_frames, at, 0x080, 0, 0)
+                FD_HEADER.pack_into(self.tx_frames, at, cob_id, 0, 0)
             else:
                 _, _, drive, size, objects = rpdo
                 FD_HEADER.pack_into(self.tx_frames, at, cob_id, size, CANFD_FDF | CANFD_BRS if fds[lane] else 0)
