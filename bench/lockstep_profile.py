@@ -7,8 +7,11 @@ bus becomes, ``arrowd.canopen_hw.CanopenHardware``),
 homes, then runs the first seconds of docs/PAPER.md's reference trajectory
 (``arrowd.trajectory.reference_trajectory``) under extended L1.
 
-Two passes over the same scenario (same seed, same cycles):
+Three passes over the same scenario (same seed, same cycles), with the collector frozen and off
+as in the daemon's cycle process (``arrowd.loop.pacing.freeze_gc``):
 
+0. **plain**: the cycles alone, nothing wrapped: simulated seconds per wall second (the headline)
+   and the run's fingerprint.
 1. **timed**: every stage of each cycle is timed with ``time.perf_counter`` by thin wrappers on the
    live objects (about 0.2 us per wrapper): plant dynamics (``RobotPlant.step``), sim drives (the
    rest of ``SimPlant.process_pending``: frame dispatch, 402 logic, TPDO packing), master
@@ -22,9 +25,9 @@ Two passes over the same scenario (same seed, same cycles):
 2. **cProfile**: the same run under cProfile, the top functions by own time (cProfile's own
    overhead inflates small functions: read it for the ranking, pass 1 for the figures).
 
-Also prints simulated seconds per wall second (pass 1, cycles only, homing included) and a
-fingerprint of the run (sha256 of every cycle's measured q and commanded force): a change that
-only makes the run faster leaves it unchanged.
+Simulated seconds per wall second count the cycles only, homing included (pass 1's, slowed by its
+wrappers, is printed too); the fingerprint (sha256 of every cycle's measured q and commanded force,
+passes 0 and 1 each) is unchanged by a change that only makes the run faster.
 
     bench/lockstep_profile.py [--config FILE] [--traj-s S] [--telemetry|--no-telemetry]
                               [--no-cprofile] [--top N] [--json FILE]
@@ -149,6 +152,32 @@ class Timers:
         self.k = k + 1
 
 
+def plain_pass(args) -> dict:
+    cfg, model, cyc, ring = build(args.config, args.telemetry)
+    perf = time.perf_counter
+    wall = [0.0]
+    rows: list[bytes] = []
+
+    def step():
+        t0 = perf()
+        cyc.step()
+        wall[0] += perf() - t0
+        rows.append(cyc.q.tobytes() + cyc.force.tobytes())
+        drain(cyc)
+
+    try:
+        n_home, n_traj = scenario(cyc, model, args.traj_s, step)
+    finally:
+        cyc.shutdown()
+        if ring is not None:
+            ring.close()
+    digest = hashlib.sha256()
+    for r in rows:
+        digest.update(r)
+    return {"cycles": n_home + n_traj, "wall_s": wall[0],
+            "sim_s_per_wall_s": (n_home + n_traj) * cyc.dt / wall[0], "fingerprint": digest.hexdigest()[:16]}
+
+
 def timed_pass(args) -> dict:
     cfg, model, cyc, ring = build(args.config, args.telemetry)
     hw, plant = cyc.hw, cyc.hw.plant
@@ -241,12 +270,19 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
 
+    from arrowd.loop.pacing import freeze_gc
+
+    freeze_gc()                          # as the cycle process: no collection inside the cycles
     res = {"config": args.config, "traj_s": args.traj_s, "telemetry": args.telemetry}
+    res["plain"] = pl = plain_pass(args)
+    res["sim_s_per_wall_s"] = pl["sim_s_per_wall_s"]
     res["timed"] = t = timed_pass(args)
     print(f"lockstep over CAN, in process: {t['cycles']} cycles ({t['homing_cycles']} homing, "
-          f"{t['trajectory_cycles']} reference trajectory), {t['wall_s']:.2f} s wall, "
-          f"{t['sim_s_per_wall_s']:.3f} simulated s per wall s; run fingerprint {t['fingerprint']} "
-          f"(q and force of every cycle)")
+          f"{t['trajectory_cycles']} reference trajectory), {pl['wall_s']:.2f} s wall, "
+          f"{pl['sim_s_per_wall_s']:.3f} simulated s per wall s (timed pass: "
+          f"{t['sim_s_per_wall_s']:.3f}); run fingerprint {pl['fingerprint']} (q and force of every cycle)")
+    if t["fingerprint"] != pl["fingerprint"]:
+        print(f"the timed pass's fingerprint differs: {t['fingerprint']} (the run is not deterministic)")
     print(f"{'stage (us per cycle)':<22}{'median all':>12}{'mean all':>10}{'median traj':>13}{'mean traj':>11}")
     for s in STAGES + ("total",):
         a, b = t["all"][s], t["trajectory"][s]

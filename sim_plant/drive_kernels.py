@@ -29,7 +29,8 @@ import numpy as np
 
 from drivers.batchio import EAGAIN as EAGAIN_
 from drivers.batchio import EINTR as EINTR_
-from drivers.batchio import MSG_DONTWAIT, _ptr, c_recvmmsg, get_errno, send_all
+from drivers.batchio import MSG_DONTWAIT, ST_SIZE, _ptr, c_recvmmsg, get_errno, send_all
+from sim_plant.kernels import measure
 
 # state codes (ist[:, C_STATE])
 S_NRTSO, S_SOD, S_RTSO, S_SO, S_OE, S_QS, S_FRA, S_FAULT = range(8)
@@ -335,9 +336,17 @@ def forces(ist, fst, direction, force, brakes):
 
 # ---------------------------------------------------------------------- receiving a raw bus
 DRAIN_DONE, DRAIN_OTHER, DRAIN_INTERRUPTED, DRAIN_FAILED = 0, 1, 2, -1
-#: ``drain_rpdos`` state: next row, rows received, frames handled (added up), errno, row for Python
-R_POS, R_COUNT, R_HANDLED, R_ERRNO, R_ROW = range(5)
+#: :func:`drain_port`'s own outcomes: the SYNC's sample is not finite (the dynamics diverged), a
+#: flush of its TPDOs failed (the batch's st: errno; cnt[1]: the frames it tried)
+DRAIN_DIVERGED, DRAIN_SEND_FAILED = -2, -3
+#: (internal) a SYNC for :func:`drain_port` to answer
+_DRAIN_SYNC = 3
+#: ``drain_rpdos`` state: next row, rows received, frames handled (added up), errno, row for
+#: Python; :func:`drain_port`'s SYNCs answered (added up) and how many more it may answer
+R_POS, R_COUNT, R_HANDLED, R_ERRNO, R_ROW, R_SYNCS, R_BUDGET = range(7)
+R_SIZE = 7
 MSG_LEN_WORD, MMSGHDR_WORDS = 14, 16
+SYNC_COB_ID = 0x080
 
 
 @_jit
@@ -349,6 +358,13 @@ def drain_rpdos(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx):
     recvmmsg that filled fewer rows than it had found it empty (no second call to hear EAGAIN; a
     frame that comes after is the next drain's), DRAIN_INTERRUPTED (a signal: call again),
     DRAIN_FAILED (state[R_ERRNO])."""
+    return _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, False)
+
+
+@numba.njit(cache=True, inline="always")
+def _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, syncs):
+    """:func:`drain_rpdos`; with ``syncs`` a SYNC (while state[R_BUDGET] > 0) is counted handled
+    and returned as _DRAIN_SYNC instead of DRAIN_OTHER."""
     n_rows = rows.shape[0]
     while True:
         if state[R_POS] >= state[R_COUNT]:
@@ -375,6 +391,9 @@ def drain_rpdos(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx):
         length = np.int64(row[4]) if np.int64(hdr32[k * MMSGHDR_WORDS + MSG_LEN_WORD]) >= CAN_MTU else 0
         i = lut[cid] if (cid < 0x800 and not all_other) else -1
         if i < 0:
+            if syncs and cid == SYNC_COB_ID and not all_other and state[R_BUDGET] > 0:
+                state[R_HANDLED] += 1
+                return _DRAIN_SYNC
             state[R_ROW] = k
             return DRAIN_OTHER
         state[R_HANDLED] += 1
@@ -383,3 +402,55 @@ def drain_rpdos(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx):
             for b in range(n):
                 rx[i, b] = row[DATA_OFFSET + b]
             ist[i, C_PLEN] = n
+
+
+# ---------------------------------------------------------------------- a lockstep port in one call
+#: :func:`drain_port`'s context (int64; :class:`sim_plant.drivebank.RawReceiver`): addresses, then sizes
+(X_RX_FD, X_RX_HDR, X_RX_ROWS, X_STATE, X_LUT, X_IST, X_FST, X_PAR, X_RX, X_TPDO, X_DRIVES,
+ X_TX_FD, X_TX_HDR, X_TX_ROWS, X_TX_IOV, X_CNT, X_ST, X_Q, X_S, X_P, X_MEAS, X_HOME, X_SWITCH,
+ X_R, X_NB, X_ND, X_NJ, X_NS, X_NP, X_TXR) = range(30)
+X_SIZE = 30
+
+
+@_jit
+def drain_port(ctx, all_other, syncs, dt, overcurrent_s):
+    """:func:`drain_rpdos` on one port that also answers its SYNCs (``syncs``; at most
+    state[R_BUDGET] of them, each counted in state[R_SYNCS]) as ``SimPlant._on_sync`` does with
+    the bank: the dynamics' encoder reading (:func:`sim_plant.kernels.measure`) and home switches
+    sampled, then :func:`sync_drives` for the port's drives, TPDOs into the port's batch rows
+    (``cnt[0]`` rows queued).  Returns as :func:`drain_rpdos`, or DRAIN_DIVERGED (a reading not
+    finite, nothing answered) or DRAIN_SEND_FAILED (a full batch's flush failed)."""
+    R, NB, ND, NJ = ctx[X_R], ctx[X_NB], ctx[X_ND], ctx[X_NJ]
+    hdr32 = numba.carray(_ptr(ctx[X_RX_HDR]), (R * MMSGHDR_WORDS,), np.uint32)
+    rows = numba.carray(_ptr(ctx[X_RX_ROWS]), (R, CANFD_MTU), np.uint8)
+    state = numba.carray(_ptr(ctx[X_STATE]), (R_SIZE,), np.int64)
+    lut = numba.carray(_ptr(ctx[X_LUT]), (0x800,), np.int64)
+    ist = numba.carray(_ptr(ctx[X_IST]), (NB, N_INT), np.int64)
+    rx = numba.carray(_ptr(ctx[X_RX]), (NB, 2 * RX_LATCHED), np.uint8)
+    while True:
+        r = _drain_rows(ctx[X_RX_FD], hdr32, ctx[X_RX_HDR], rows, state, lut, all_other, ist, rx, syncs)
+        if r != _DRAIN_SYNC:
+            return r
+        q = numba.carray(_ptr(ctx[X_Q]), (NJ,), np.float64)
+        S = numba.carray(_ptr(ctx[X_S]), (ctx[X_NS],), np.float64)
+        P = numba.carray(_ptr(ctx[X_P]), (ctx[X_NP],), np.float64)
+        if not measure(q, S, P, NJ):
+            return DRAIN_DIVERGED
+        home = numba.carray(_ptr(ctx[X_HOME]), (NJ,), np.float64)
+        switches = numba.carray(_ptr(ctx[X_SWITCH]), (NJ,), np.bool_)
+        for j in range(NJ):
+            switches[j] = q[j] > home[j]
+        TXR = ctx[X_TXR]
+        iov = numba.carray(_ptr(ctx[X_TX_IOV]), (TXR, 2), np.uint64)
+        if sync_drives(numba.carray(_ptr(ctx[X_DRIVES]), (ND,), np.int64), ist,
+                       numba.carray(_ptr(ctx[X_FST]), (NB, N_FLOAT), np.float64),
+                       numba.carray(_ptr(ctx[X_PAR]), (NB, N_PAR), np.int64), rx,
+                       numba.carray(_ptr(ctx[X_TPDO]), (NB, MAX_TPDO, T_COLS), np.int64),
+                       dt, overcurrent_s, numba.carray(_ptr(ctx[X_MEAS]), (NJ,), np.float64), switches,
+                       numba.carray(_ptr(ctx[X_TX_ROWS]), (TXR, CANFD_MTU), np.uint8), iov[:, 1],
+                       numba.carray(_ptr(ctx[X_CNT]), (2,), np.int64), ctx[X_TX_FD], ctx[X_TX_HDR],
+                       numba.carray(_ptr(ctx[X_ST]), (ST_SIZE,), np.int64)) < 0:
+            return DRAIN_SEND_FAILED
+        state[R_SYNCS] += 1
+        state[R_BUDGET] -= 1
+

@@ -382,10 +382,12 @@ class RawReceiver:
         self._hdr["msg_iovlen"] = 1
         self._hdr32 = self._hdr.view(np.uint32)
         self._address = self._hdr.ctypes.data
-        self.state = np.zeros(5, dtype=np.int64)
+        self.state = np.zeros(K.R_SIZE, dtype=np.int64)
         self._mv = memoryview(self.rows.reshape(-1))
         #: can_id -> drive whose pending RPDO the frame is (-1: Python's)
         self.lut = np.full(0x800, -1, dtype=np.int64)
+        #: drain_syncing's context (attach_sync; None: the SYNCs are Python's)
+        self._sync = None
 
     def route(self, table: dict, drives: list) -> None:
         """The lookup table from a port's COB-ID table (``SimPlant._tables[k]``)."""
@@ -412,6 +414,74 @@ class RawReceiver:
                 raise OSError(e, os.strerror(e))
             return r
 
+    def attach_sync(self, bank: "DriveBank", port_drives: np.ndarray, batch, dyn) -> None:
+        """Let :meth:`drain_syncing` answer this port's SYNCs in the kernel
+        (:func:`sim_plant.drive_kernels.drain_port`): the bank's arrays, the port's drives (global
+        indices), its raw batch (``sim_plant.plant._RawBatch``: rows, iovecs, socket) and the
+        compiled dynamics' state, encoder reading and home switches (``RobotPlant``), by address."""
+        ctx = np.zeros(K.X_SIZE, dtype=np.int64)
+        switches = np.zeros(dyn.n, dtype=bool)
+        cnt = np.zeros(2, dtype=np.int64)
+        drives = np.ascontiguousarray(port_drives, dtype=np.int64)
+        arrays = {K.X_RX_HDR: self._hdr, K.X_RX_ROWS: self.rows, K.X_STATE: self.state, K.X_LUT: self.lut,
+                  K.X_IST: bank.ist, K.X_FST: bank.fst, K.X_PAR: bank.par, K.X_RX: bank.rx,
+                  K.X_TPDO: bank.tpdo, K.X_DRIVES: drives, K.X_TX_HDR: batch._hdr,
+                  K.X_TX_ROWS: batch.rows, K.X_TX_IOV: batch._iov, K.X_CNT: cnt, K.X_ST: batch._st,
+                  K.X_Q: dyn.q, K.X_S: dyn._S, K.X_P: dyn._P, K.X_MEAS: dyn._meas,
+                  K.X_HOME: dyn.home_switch_m, K.X_SWITCH: switches}
+        for slot, a in arrays.items():
+            if not a.flags.c_contiguous:
+                raise ValueError(f"{self.name}: the SYNC kernel's array {slot} is not contiguous")
+            ctx[slot] = a.ctypes.data
+        ctx[K.X_RX_FD], ctx[K.X_TX_FD] = self._fd, batch._sock.fileno()
+        ctx[K.X_R], ctx[K.X_NB], ctx[K.X_ND], ctx[K.X_NJ] = self.ROWS, bank.ist.shape[0], drives.size, dyn.n
+        ctx[K.X_NS], ctx[K.X_NP], ctx[K.X_TXR] = dyn._S.size, dyn._P.size, batch.rows.shape[0]
+        self._sync = (ctx, arrays, cnt, batch, dyn, dyn.home_switch_m)
+
+    def sync_ready(self) -> bool:
+        """True when :meth:`attach_sync`'s arrays are still the dynamics' (a rebound
+        ``home_switch_m`` or a sample the kernel does not take detaches it)."""
+        sync = self._sync
+        if sync is None:
+            return False
+        dyn = sync[4]
+        if dyn.home_switch_m is not sync[5] or not dyn.compiled_sample_ready():
+            return False
+        return True
+
+    def drain_syncing(self, bank: "DriveBank", all_other: bool, syncs: bool, budget: int) -> int:
+        """:meth:`drain` that answers up to ``budget`` SYNCs in the kernel when ``syncs``
+        (:func:`sim_plant.drive_kernels.drain_port`; :meth:`synced` counts them).  DRAIN_DIVERGED:
+        the dynamics' reading is not finite.
+
+        :raises OSError: the socket failed.
+        :raises BusError: a flush of the TPDOs failed (as the batch's own flush raises it)."""
+        ctx, _, cnt, batch, dyn, _ = self._sync
+        st = self.state
+        st[K.R_BUDGET] = budget
+        cnt[0] = batch.count
+        while True:
+            r = K.drain_port(ctx, all_other, syncs, dyn.dt, BankDrive.OVERCURRENT_TIME_S)
+            if r == K.DRAIN_INTERRUPTED:
+                continue
+            batch.count = int(cnt[0])
+            if r == K.DRAIN_FAILED:
+                import os
+
+                e = int(st[K.R_ERRNO])
+                raise OSError(e, os.strerror(e))
+            if r == K.DRAIN_SEND_FAILED:
+                batch.failed(int(cnt[1]), int(batch._st[batchio.ST_ERRNO]))
+            return r
+
+    def synced(self) -> int:
+        """SYNCs answered by the kernel since the last call."""
+        st = self.state
+        n = st.item(K.R_SYNCS)
+        if n:
+            st[K.R_SYNCS] = 0
+        return n
+
     def handled(self) -> int:
         """Frames stored by the kernel since the last call."""
         st = self.state
@@ -431,6 +501,19 @@ class RawReceiver:
 
 
 _warm = False
+
+
+class _WarmBatch:
+    """The raw batch :func:`warm_up`'s receiver answers a SYNC into (``sim_plant.plant._RawBatch``'s
+    fields; nothing is queued for no drive)."""
+
+    def __init__(self, sock):
+        self._sock = sock
+        self.rows = np.zeros((4, K.CANFD_MTU), dtype=np.uint8)
+        self._iov = np.zeros(4, dtype=batchio.IOVEC)
+        self._hdr = np.zeros(4, dtype=batchio.MMSGHDR)
+        self._st = np.zeros(batchio.ST_SIZE, dtype=np.int64)
+        self.count = 0
 
 
 class _WarmBank:
@@ -460,6 +543,22 @@ def warm_up() -> None:
         b.send(bytes(K.CAN_MTU))
         while rcv.drain(_WarmBank, False) == K.DRAIN_OTHER:
             pass
+        # drain_port: a SYNC answered in the kernel, for no drive, on a one-joint dynamics' arrays
+        from types import SimpleNamespace
+
+        from sim_plant import kernels
+
+        lay = kernels.layout(1)
+        S, P = np.zeros(lay["S"]["S_size"].stop), np.zeros(lay["P"]["P_size"].stop)
+        dyn = SimpleNamespace(n=1, dt=2e-4, q=S[lay["S"]["q"]], _S=S, _P=P, _meas=S[lay["S"]["meas"]],
+                              home_switch_m=np.zeros(1))
+        bank = SimpleNamespace(ist=ist, fst=fst, par=np.zeros((1, K.N_PAR), dtype=np.int64),
+                               rx=_WarmBank.rx, tpdo=np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64))
+        rcv.attach_sync(bank, np.zeros(0, dtype=np.int64), _WarmBatch(b), dyn)
+        b.send(K.SYNC_COB_ID.to_bytes(4, "little") + bytes(K.CAN_MTU - 4))
+        rcv.drain_syncing(bank, False, True, 1)
+        if rcv.synced() != 1:
+            raise RuntimeError("drive bank warm-up: the SYNC was not answered in the kernel")
     finally:
         a.close()
         b.close()

@@ -548,6 +548,20 @@ class RobotPlant:
             self.encoder_offsets_m = self._P_offsets
         return self._kernels.measure(q, self._S, self._P, self.n)
 
+    def compiled_sample_ready(self) -> bool:
+        """True when a SYNC's sample may be taken from the compiled state by a kernel
+        (``sim_plant.drive_kernels.drain_port``: ``q``, ``_S``, ``_P``, ``_meas``,
+        ``home_switch_m``), as :meth:`sample_arrays` would take it; attributes rebound from
+        outside are copied back first, as :meth:`_measure` does."""
+        if not self.compiled or self.cfg.encoder_noise_counts > 0.0:
+            return False
+        if self.q is not self._views[3]:
+            self._sync_views()
+        if self.encoder_offsets_m is not self._P_offsets:
+            self._P_offsets[:] = self.encoder_offsets_m
+            self.encoder_offsets_m = self._P_offsets
+        return True
+
     def sample(self) -> tuple[list[float], list[bool], bool]:
         """What a SYNC samples: (encoder readings, home switches, all readings finite), as lists."""
         if self.compiled and self.cfg.encoder_noise_counts <= 0.0:

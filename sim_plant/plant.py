@@ -52,7 +52,7 @@ from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
-from sim_plant.drive_kernels import DRAIN_OTHER
+from sim_plant.drive_kernels import DRAIN_DIVERGED, DRAIN_OTHER
 from sim_plant.drivebank import BankDrive, DriveBank, RawReceiver
 from sim_plant.drives import SimDrive
 from sim_plant.dynamics import PlantDiverged, diverged
@@ -61,6 +61,8 @@ from sim_plant.faults import FaultInjector, make_fault
 __all__ = ["PlantDiverged", "SimPlant", "plant_from_config"]
 
 _DONTWAIT = socket.MSG_DONTWAIT
+#: SYNCs a port's receiving kernel may answer when no injected fault is due
+_MAX_BUDGET = 1 << 62
 
 
 class SimPlant:
@@ -130,12 +132,22 @@ class SimPlant:
         for k in range(len(self.ports)):
             self._fixed[k][0x700 + net.master_node_id] = (2, None)
             self._route_rpdos(k)
+        #: per port, whether its SYNCs are answered inside the receiving kernel (lockstep, the
+        #: bank's receiver, compiled dynamics: RawReceiver.attach_sync)
+        self._sync_in_kernel = [False] * len(self.ports)
+        if lockstep and getattr(dynamics, "compiled", False) and hasattr(dynamics, "compiled_sample_ready"):
+            for k, rcv in enumerate(self._receivers):
+                if rcv is not None and self._batches[k] is not None:
+                    rcv.attach_sync(self.bank, self.bank._port_drives[k], self._batches[k], dynamics)
+                    self._sync_in_kernel[k] = True
         self._force = np.zeros(self.n)
         self._brakes = np.ones(self.n, dtype=bool)
         self._steps_due = 0
         self._t0 = time.monotonic()
         self._deadline = 0.0
         self.syncs = 0
+        #: SYNCs answered inside a port's receiving kernel (of ``syncs`` and the other ports')
+        self.syncs_in_kernel = 0
         self.frames = 0
         self._started = False
         self._bus_off = [False] * len(self.ports)
@@ -355,13 +367,31 @@ class SimPlant:
             rcv = self._receivers[k] if self._receivers else None
             if rcv is not None:                  # the bank's: recvmmsg, RPDOs stored in the kernel
                 bank = self.bank
+                in_kernel = self._sync_in_kernel[k]
                 while True:
                     if bank.routes_changed:
                         bank.routes_changed = False
                         for j, r in enumerate(self._receivers):
                             if r is not None:
                                 r.route(self._tables[j], self._port_drives[j])
-                    more = rcv.drain(bank, self._bus_off[k])
+                    if in_kernel:                # and the SYNCs _on_sync would answer with the bank
+                        off = self._bus_off[k]
+                        syncs = not off and bank.can_sync(k) and rcv.sync_ready()
+                        budget = (min(self._next_fault - self.syncs, _MAX_BUDGET) if k == 0
+                                  else _MAX_BUDGET)
+                        more = rcv.drain_syncing(bank, off, syncs, int(budget))
+                        n = rcv.synced()
+                        if n:
+                            bank.compiled_syncs += n
+                            self.syncs_in_kernel += n
+                            if k == 0:
+                                self.syncs += n
+                                self._steps_due += n
+                        if more == DRAIN_DIVERGED:
+                            self.frames += rcv.handled()
+                            raise diverged(self.dynamics)
+                    else:
+                        more = rcv.drain(bank, self._bus_off[k])
                     self.frames += rcv.handled()
                     if more != DRAIN_OTHER:
                         break

@@ -2,7 +2,9 @@
 lockstep run of the daemon's cycle on the in-process soft plant, done both ways, gives the same
 frames byte for byte and the same q and force in every cycle, through homing, the reference
 trajectory, disable and enable, an emergency stop (quick stop), a drive fault and its reset, and
-TPDOs dropped (the SYNCs the bank hands to SimDrive)."""
+TPDOs dropped (the SYNCs the bank hands to SimDrive).  The bank's run is done twice: its SYNCs
+answered inside the receiving kernel (``drive_kernels.drain_port``, the lockstep default) and
+handed to Python (``SimPlant._on_sync``)."""
 
 import functools
 from dataclasses import replace
@@ -26,7 +28,7 @@ SDO_DRIVE = 2
 #: a quicker homing than the shipped one (every phase of it, in some 6600 cycles instead of 23000)
 
 
-def _scenario(monkeypatch, compiled: bool) -> dict:
+def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict:
     monkeypatch.setattr(simplant, "plant_from_config",
                         functools.partial(PLANT_FROM_CONFIG, compiled_drives=compiled))
     cfg = sim_config(QUICK_HOMING)
@@ -34,6 +36,9 @@ def _scenario(monkeypatch, compiled: bool) -> dict:
     hw = CanopenHardware.from_config(cfg, model, seed=7)
     plant = hw.plant
     assert (plant.bank is not None) is compiled
+    assert plant._sync_in_kernel == [compiled]
+    if not syncs_in_kernel:
+        plant._sync_in_kernel = [False]
     frames: list[bytes] = []          # every frame the plant sent, in order, as the socket got it
     cycle_frames: list[int] = []      # frames sent so far, at the end of each cycle
     for batch in plant._batches:
@@ -110,7 +115,8 @@ def _scenario(monkeypatch, compiled: bool) -> dict:
            "drives": [(dr.state, dr.controlword, dr.error_code, dr.error_register, dr.homed,
                        dr.position_counts, dr._velocity, dr._sync_count, dr.force_n, dr.braked)
                       for dr in plant.drives],
-           "bank": None if plant.bank is None else (plant.bank.compiled_syncs, plant.bank.python_syncs)}
+           "bank": None if plant.bank is None else (plant.bank.compiled_syncs, plant.bank.python_syncs),
+           "syncs_in_kernel": plant.syncs_in_kernel, "syncs": plant.syncs}
     cyc.shutdown()
     OPEN.remove(cyc)
     return out
@@ -121,6 +127,7 @@ def runs():
     mp = pytest.MonkeyPatch()
     try:
         out = {mode: _scenario(mp, mode) for mode in (False, True)}
+        out["python_syncs"] = _scenario(mp, True, syncs_in_kernel=False)
     finally:
         mp.undo()
     return out
@@ -134,6 +141,19 @@ def test_the_bank_sends_the_frames_of_simdrive_byte_for_byte(runs):
     assert first is None, (f"frame {first} differs: reference {ref['frames'][first].hex()}, "
                            f"bank {bank['frames'][first].hex()}")
     assert ref["frames"] == bank["frames"]
+
+
+def test_the_syncs_answered_in_the_receiving_kernel_are_those_of_python(runs):
+    kernel, python = runs[True], runs["python_syncs"]
+    assert kernel["syncs_in_kernel"] > 12000
+    assert kernel["syncs_in_kernel"] >= kernel["syncs"] - 10     # all but the injected faults' own
+    assert python["syncs_in_kernel"] == 0
+    assert kernel["cycle_frames"] == python["cycle_frames"]
+    assert kernel["frames"] == python["frames"]
+    for key in ("q", "force", "true_q"):
+        assert np.array_equal(kernel[key], python[key]), key
+    assert kernel["drives"] == python["drives"]
+    assert kernel["bank"] == python["bank"]
 
 
 def test_the_bank_gives_the_same_q_and_force_in_every_cycle(runs):

@@ -150,3 +150,31 @@ def test_a_diverged_plant_is_a_clear_error_not_a_nan_frame():
             sim._on_sync(0, 0.0)
     finally:
         sim.close()
+
+
+def test_a_sync_answered_in_the_receiving_kernel_of_a_diverged_plant_is_a_clear_error():
+    """The lockstep pair's SYNC, answered in ``drive_kernels.drain_port``: the same error, and no
+    TPDO carries the non-finite reading."""
+    from arrowd.canopen_hw import CanopenHardware
+    from arrowd.model import load_model
+    from cyclehelp import sim_config
+    from sim_plant.plant import PlantDiverged
+
+    cfg = sim_config()
+    hw = CanopenHardware.from_config(cfg, load_model(cfg))
+    try:
+        sim = hw.plant
+        assert sim._sync_in_kernel == [True]
+        hw.open()
+        sim.process_pending()                        # the first SYNC: answered in the kernel
+        assert sim.syncs_in_kernel == 1 and sim.syncs == 1
+        sent = sim._batches[0].count
+        hw.read(0.0)
+        sim.dynamics.q[0] = float("nan")
+        hw.write(np.zeros(sim.n))                    # RPDOs and the next SYNC
+        with pytest.raises(PlantDiverged, match="diverged"):
+            sim.process_pending()
+        assert sim.syncs_in_kernel == 1 and sim.syncs == 1
+        assert sim._batches[0].count == sent == 0    # nothing queued for the diverged SYNC
+    finally:
+        hw.close()
