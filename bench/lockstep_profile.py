@@ -13,7 +13,8 @@ as in the daemon's cycle process (``arrowd.loop.pacing.freeze_gc``):
 0. **plain**: the cycles alone, nothing wrapped: simulated seconds per wall second (the headline)
    and the run's fingerprint.
 1. **timed**: every stage of each cycle is timed with ``time.perf_counter`` by thin wrappers on the
-   live objects (about 0.2 us per wrapper): plant dynamics (``RobotPlant.step``), sim drives (the
+   live objects (about 0.2 us per wrapper): plant dynamics (``SimPlant._step``: the
+   drives' forces and ``RobotPlant.step``, one compiled call with the drive bank), sim drives (the
    rest of ``SimPlant.process_pending``: frame dispatch, 402 logic, TPDO packing), master
    (``send_sync``, ``collect_feedback``, ``send_commands``, ``poll_events``, ``end_cycle``),
    controller (``step`` of the active controller and the velocity estimator; in a steady cycle the
@@ -183,7 +184,7 @@ def timed_pass(args) -> dict:
     hw, plant = cyc.hw, cyc.hw.plant
     est = int((args.traj_s + 30.0) / cyc.dt)
     T = Timers(est)
-    T.wrap(plant.dynamics, "step", "dyn")
+    T.wrap(plant, "_step", "dyn")
     T.wrap(plant, "process_pending", "pending")
     for name in ("send_sync", "collect_feedback", "send_commands", "poll_events", "end_cycle"):
         T.wrap(hw.master, name, "master")

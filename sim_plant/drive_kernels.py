@@ -31,6 +31,7 @@ from drivers.batchio import EAGAIN as EAGAIN_
 from drivers.batchio import EINTR as EINTR_
 from drivers.batchio import MSG_DONTWAIT, ST_SIZE, _ptr, c_recvmmsg, get_errno, send_all
 from sim_plant.kernels import measure
+from sim_plant.kernels import step as plant_step
 
 # state codes (ist[:, C_STATE])
 S_NRTSO, S_SOD, S_RTSO, S_SO, S_OE, S_QS, S_FRA, S_FAULT = range(8)
@@ -454,3 +455,32 @@ def drain_port(ctx, all_other, syncs, dt, overcurrent_s):
         state[R_SYNCS] += 1
         state[R_BUDGET] -= 1
 
+
+
+#: :func:`forces_step`'s context (int64; ``SimPlant._step``): addresses, then sizes
+(Y_IST, Y_FST, Y_DIRECTION, Y_FORCE, Y_BRAKES, Y_JAMMED, Y_S, Y_P, Y_NB, Y_NJ, Y_NS, Y_NP) = range(12)
+Y_SIZE = 12
+
+
+@_jit
+def forces_step(ctx, any_jam, steps):
+    """``SimPlant._step`` with the bank and compiled dynamics: every drive's force and brake
+    (:func:`forces`; a jammed carriage braked too), then ``steps`` plant steps
+    (:func:`sim_plant.kernels.step`).  Returns ``steps``, or minus the steps done when the last of
+    them diverged (the rest not done)."""
+    NB, NJ = ctx[Y_NB], ctx[Y_NJ]
+    force = numba.carray(_ptr(ctx[Y_FORCE]), (NJ,), np.float64)
+    brakes = numba.carray(_ptr(ctx[Y_BRAKES]), (NJ,), np.bool_)
+    forces(numba.carray(_ptr(ctx[Y_IST]), (NB, N_INT), np.int64),
+           numba.carray(_ptr(ctx[Y_FST]), (NB, N_FLOAT), np.float64),
+           numba.carray(_ptr(ctx[Y_DIRECTION]), (NB,), np.float64), force, brakes)
+    if any_jam:
+        jammed = numba.carray(_ptr(ctx[Y_JAMMED]), (NJ,), np.bool_)
+        for i in range(NJ):
+            brakes[i] = brakes[i] or jammed[i]
+    S = numba.carray(_ptr(ctx[Y_S]), (ctx[Y_NS],), np.float64)
+    P = numba.carray(_ptr(ctx[Y_P]), (ctx[Y_NP],), np.float64)
+    for k in range(steps):
+        if not plant_step(S, P, force, brakes, NJ):
+            return -(k + 1)
+    return steps

@@ -27,7 +27,6 @@ import numpy as np
 from drivers import batchio
 from drivers.canframe import CANFD_BRS, CANFD_FDF, HEADER
 from drivers.cia402 import State
-from drivers.errors import BusError
 from sim_plant import drive_kernels as K
 from sim_plant.drives import NMT_OPERATIONAL, SimDrive
 
@@ -500,6 +499,22 @@ class RawReceiver:
         return cid, bytes(self._mv[at + K.DATA_OFFSET:at + K.DATA_OFFSET + n])
 
 
+def step_context(bank: DriveBank, force: np.ndarray, brakes: np.ndarray, jammed: np.ndarray, dyn) -> np.ndarray:
+    """:func:`sim_plant.drive_kernels.forces_step`'s context: the bank's arrays, the plant's force,
+    brake and jam arrays and the compiled dynamics' state (``RobotPlant._S``, ``_P``), by address.
+    The arrays must outlive it (the plant's and the dynamics' own)."""
+    ctx = np.zeros(K.Y_SIZE, dtype=np.int64)
+    arrays = {K.Y_IST: bank.ist, K.Y_FST: bank.fst, K.Y_DIRECTION: bank.direction, K.Y_FORCE: force,
+              K.Y_BRAKES: brakes, K.Y_JAMMED: jammed, K.Y_S: dyn._S, K.Y_P: dyn._P}
+    dtypes = {K.Y_FORCE: np.float64, K.Y_BRAKES: np.bool_, K.Y_JAMMED: np.bool_}
+    for slot, a in arrays.items():
+        if not a.flags.c_contiguous or a.dtype != dtypes.get(slot, a.dtype):
+            raise ValueError(f"the step kernel's array {slot} is not contiguous or not {dtypes[slot]}")
+        ctx[slot] = a.ctypes.data
+    ctx[K.Y_NB], ctx[K.Y_NJ], ctx[K.Y_NS], ctx[K.Y_NP] = bank.ist.shape[0], dyn.n, dyn._S.size, dyn._P.size
+    return ctx
+
+
 _warm = False
 
 
@@ -559,6 +574,9 @@ def warm_up() -> None:
         rcv.drain_syncing(bank, False, True, 1)
         if rcv.synced() != 1:
             raise RuntimeError("drive bank warm-up: the SYNC was not answered in the kernel")
+        bank.direction = np.ones(1)
+        ctx = step_context(bank, np.zeros(1), np.ones(1, dtype=bool), np.zeros(1, dtype=bool), dyn)
+        K.forces_step(ctx, True, 0)              # compiled; no step of the dummy state
     finally:
         a.close()
         b.close()

@@ -469,6 +469,24 @@ class RobotPlant:
         self.t += self.dt
         self._update_joint_state()
 
+    def compiled_step_ready(self) -> bool:
+        """True when a kernel may step the compiled state (``_S``, ``_P``) as :meth:`step` would
+        (``sim_plant.drive_kernels.forces_step``, then :meth:`advanced`); attributes rebound from
+        outside are copied back first.  False while a configured payload is still to come
+        (:meth:`step` adds it)."""
+        if not self.compiled or self._payload_pending:
+            return False
+        if self.X is not self._views[0] or self.q is not self._views[3] or self.Xdot is not self._views[1] \
+                or self.qdot is not self._views[4] or self.force_act_n is not self._views[2]:
+            self._sync_views()
+        return True
+
+    def advanced(self, steps: int) -> None:
+        """Plant time after ``steps`` steps a kernel did on the compiled state (as :meth:`step`
+        adds it, one period at a time)."""
+        for _ in range(steps):
+            self.t += self.dt
+
     def _step_compiled(self, force_n, brakes) -> None:
         if self.X is not self._views[0] or self.q is not self._views[3] or self.Xdot is not self._views[1] \
                 or self.qdot is not self._views[4] or self.force_act_n is not self._views[2]:

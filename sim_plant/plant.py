@@ -52,8 +52,8 @@ from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
-from sim_plant.drive_kernels import DRAIN_DIVERGED, DRAIN_OTHER
-from sim_plant.drivebank import BankDrive, DriveBank, RawReceiver
+from sim_plant.drive_kernels import DRAIN_DIVERGED, DRAIN_OTHER, forces_step
+from sim_plant.drivebank import BankDrive, DriveBank, RawReceiver, step_context
 from sim_plant.drives import SimDrive
 from sim_plant.dynamics import PlantDiverged, diverged
 from sim_plant.faults import FaultInjector, make_fault
@@ -153,6 +153,10 @@ class SimPlant:
         self._bus_off = [False] * len(self.ports)
         self._jammed = np.zeros(self.n, dtype=bool)
         self._any_jam = False
+        #: the bank's forces and the compiled dynamics' steps in one kernel call (_step)
+        self._step_ctx = None
+        if self.bank is not None and getattr(dynamics, "compiled", False) and hasattr(dynamics, "compiled_step_ready"):
+            self._step_ctx = step_context(self.bank, self._force, self._brakes, self._jammed, dynamics)
         cfg = getattr(dynamics, "cfg", None)
         self.faults = FaultInjector(self, getattr(cfg, "faults", ()))
         self._next_fault = self.faults.next_sync
@@ -339,6 +343,13 @@ class SimPlant:
 
     def _step(self, n: int = 1) -> None:
         """n plant steps with the drives' present forces and brakes."""
+        ctx = self._step_ctx
+        if ctx is not None and self.dynamics.compiled_step_ready():     # one kernel call
+            done = forces_step(ctx, self._any_jam, n)
+            self.dynamics.advanced(abs(done))
+            if done < 0:
+                raise diverged(self.dynamics)
+            return
         if self.bank is not None:
             self.bank.forces(self._force, self._brakes)
         else:

@@ -178,3 +178,45 @@ def test_a_sync_answered_in_the_receiving_kernel_of_a_diverged_plant_is_a_clear_
         assert sim._batches[0].count == sent == 0    # nothing queued for the diverged SYNC
     finally:
         hw.close()
+
+
+def test_the_step_kernel_moves_the_plant_as_the_python_step_does():
+    """``SimPlant._step`` in one kernel call (``drive_kernels.forces_step``) against the drives'
+    forces and ``RobotPlant.step`` called from Python: the same state bit for bit, over single and
+    multiple steps, a jammed carriage, the brakes of a disabled drive and a payload picked up."""
+    from arrowd.config import load_config
+    from conftest import CONFIG
+    from sim_plant import drive_kernels as K
+    from sim_plant.plant import plant_from_config
+
+    cfg = load_config(CONFIG)
+    plants = [plant_from_config(cfg, lockstep=True) for _ in range(2)]
+    try:
+        kernel, python = plants
+        assert kernel._step_ctx is not None
+        python._step_ctx = None
+        for sim in plants:
+            ist = sim.bank.ist
+            ist[:, K.C_STATE], ist[:, K.C_MODE] = K.S_OE, 10       # enabled, cyclic torque
+            ist[:, K.C_APPLIED] = [120, -80, 40, 0, -150, 90]    # per mille of the rated force
+            ist[3, K.C_STATE] = K.S_SOD                          # drive 4 disabled: braked
+        moved = []
+        for k, n in enumerate((1, 1, 3, 1, 2, 1, 1)):
+            if k == 2:
+                for sim in plants:
+                    sim.jam(1, 400.0)
+            if k == 4:
+                for sim in plants:
+                    sim.dynamics.add_payload(5.0)
+            for sim in plants:
+                sim._step(n)
+            a, b = (sim.dynamics for sim in plants)
+            assert a.t == b.t
+            assert np.array_equal(a._S, b._S, equal_nan=True), f"step {k}"
+            assert np.array_equal(kernel._brakes, python._brakes)
+            moved.append(a.q.copy())
+        assert np.abs(moved[-1] - moved[0]).max() > 1e-7           # the forces moved the robot
+        assert kernel._brakes[1] and kernel._brakes[3] and not kernel._brakes[0]
+    finally:
+        for sim in plants:
+            sim.close()
