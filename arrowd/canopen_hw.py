@@ -48,7 +48,7 @@ from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, Sta
 log = logging.getLogger(__name__)
 
 
-def _lockstep_buses(net) -> tuple[dict, dict]:
+def _pair_buses(net) -> tuple[dict, dict]:
     """(master's, plant's) bus per bus name: the two ends of a :func:`drivers.pairbus.bus_pair`
     (SocketCAN frames on an AF_UNIX socket pair: the master's raw, batched path and the plant's)."""
     from drivers.pairbus import bus_pair
@@ -134,9 +134,11 @@ class CanopenHardware(Hardware):
                                       f"{b.interface!r}")
             lockstep = cfg.loop.pacing == "lockstep"
             virtual = all(b.interface == "virtual" for b in net.buses)
-            # on virtual buses the lockstep pair takes frames straight from the queues; on udp_can
-            # each side opens its own sockets (the raw path, as across processes)
-            mbuses, pbuses = _lockstep_buses(net) if lockstep and virtual else ({}, {})
+            # virtual buses become the in-process pair (the raw, batched path on both ends; in real
+            # time too: python-can's virtual bus copies every message, and its cycle with the plant
+            # overran every period, 440-820 us); on udp_can each side opens its own sockets (the raw
+            # path, as across processes)
+            mbuses, pbuses = _pair_buses(net) if virtual else ({}, {})
             try:
                 plant = plant_from_config(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
             except BaseException:

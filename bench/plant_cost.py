@@ -73,7 +73,7 @@ def dynamics_step(cfg, model, n: int, mode: str) -> dict:
 def lockstep_plant(cfg, model, cycles: int, compiled: bool, compiled_drives: bool = True) -> dict:
     import logging
 
-    from arrowd.canopen_hw import _lockstep_buses
+    from arrowd.canopen_hw import _pair_buses
     from arrowd.config.bus import network_settings
     from drivers.cia402 import State
     from drivers.master import Master
@@ -81,7 +81,7 @@ def lockstep_plant(cfg, model, cycles: int, compiled: bool, compiled_drives: boo
 
     logging.getLogger("canopen").setLevel(logging.WARNING)
     net = network_settings(cfg)
-    mbuses, pbuses = _lockstep_buses(net)
+    mbuses, pbuses = _pair_buses(net)
     try:
         plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled=compiled,
                                   compiled_drives=compiled_drives)

@@ -23,9 +23,10 @@ resident memory is then the case's own), with the daemon's own code (``config/si
   LLVM, count twice there), and ``daemon_pss_mb``: their proportional set size at that moment
   (shared pages counted once);
 - with ``--lock-memory``: a daemon whose cycle locks its memory (``loop.lock_memory``, a cell's
-  setting; the cycle paced by the clock), idle 3 s after the drives are up: ``daemon_pss_mb``,
-  ``cycle_rss_mb`` and ``cycle_locked_mb``, what the cycle holds resident and locked (``Locked`` of
-  its smaps_rollup; ``VmLck`` counts whole locked mappings, touched or not).
+  setting; the cycle paced by the clock), idle 3 s after the drives are up, then homed and running
+  each file as ``--daemon`` does: ``daemon_pss_mb``, ``cycle_rss_mb`` and ``cycle_locked_mb``, what
+  the cycle holds resident and locked (``Locked`` of its smaps_rollup; ``VmLck`` counts whole locked
+  mappings, touched or not), and the state the run was in when measured.
 
     bench/trajectory_prep.py [--durations 2 60 600] [--daemon] [--lock-memory] [--json FILE]
 
@@ -165,11 +166,12 @@ def _daemon_memory(pid: int) -> dict:
     kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
     mb = {"supervisor": _vm(pid, "VmHWM")}
     pss = _vm(pid, "Pss", "smaps_rollup")
-    out = {}
+    out = {"supervisor_pss_mb": round(pss, 1)}
     for k in kids:           # the cycle process, not multiprocessing's tracker
         if b"resource_tracker" not in Path(f"/proc/{k}/cmdline").read_bytes():
             mb["cycle"] = _vm(int(k), "VmHWM")
-            pss += _vm(int(k), "Pss", "smaps_rollup")
+            out["cycle_pss_mb"] = round(_vm(int(k), "Pss", "smaps_rollup"), 1)
+            pss += out["cycle_pss_mb"]
             out["cycle_rss_mb"] = round(_vm(int(k), "VmRSS"), 1)
             out["cycle_locked_mb"] = round(_vm(int(k), "Locked", "smaps_rollup"), 1)
     out.update(daemon_peak_mb=round(sum(mb.values()), 1), daemon_pss_mb=round(pss, 1),
@@ -203,52 +205,65 @@ def _daemon(config: Path, tmp: str):
         log.close()
 
 
-def locked_daemon_memory() -> dict:
+def locked_daemon_memory(paths: dict) -> dict:
     """A daemon whose cycle locks its memory (``loop.lock_memory``, a cell's setting; mlockall is a
-    real-time setting, so the cycle is paced by the clock, the soft plant in its process): its
-    memory 3 s after the drives are up (state ``disabled``)."""
+    real-time setting, so the cycle is paced by the clock, the soft plant in its process; the
+    overrun and feedback faults off, windows of 20 mm following error and 5 mm redundancy
+    residual: this cycle with its
+    plant overruns every period and tracks loosely, and what is measured is memory): its memory
+    3 s after the drives are up (state ``disabled``, as ``idle``), then each file of ``paths`` run
+    as :func:`daemon_cases` runs them (``moving``: the memory after 3 s of each motion)."""
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "locked.yaml"
         config.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\nloop:\n  pacing: realtime\n"
                           "  lock_memory: true\nsafety:\n  overrun_limit: 1000000\n"
-                          "  feedback_missing_cycles: 1000000\n")
-        with _daemon(config, tmp) as (proc, _):
+                          "  feedback_missing_cycles: 1000000\n  following_error_m: 0.02\n"
+                          "  encoder_residual_m: 0.005\n")
+        with _daemon(config, tmp) as (proc, c):
             time.sleep(3.0)
-            return _daemon_memory(proc.pid)
+            return {"idle": _daemon_memory(proc.pid), "moving": _run_cases(proc, c, paths)}
 
 
-def daemon_cases(paths: dict, motion_s: float = 3.0) -> dict:
+def daemon_cases(paths: dict) -> dict:
     """Each moves file through a real daemon (see the module); one daemon, homed once."""
+    with tempfile.TemporaryDirectory() as tmp:
+        with _daemon(ROOT / "config" / "sim.yaml", tmp) as (proc, c):
+            return _run_cases(proc, c, paths)
+
+
+def _run_cases(proc, c, paths: dict, motion_s: float = 3.0) -> dict:
+    """Home, then each file of ``paths`` run for ``motion_s`` and stopped: start, upload and the
+    memory during the motion, per file."""
     from arrowd import trajfile
 
     out = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        with _daemon(ROOT / "config" / "sim.yaml", tmp) as (proc, c):
-            c.call("home", {"wait": True})
-            for name, path in paths.items():
-                params = trajfile.to_run_params(trajfile.load_trajectory(path))
-                t0 = time.perf_counter()
-                if "samples" in params:                  # as arrowctl sends a long file
-                    from arrowd.cli import UPLOAD_CHUNK_SAMPLES
+    c.call("home", {"wait": True})
+    for name, path in paths.items():
+        params = trajfile.to_run_params(trajfile.load_trajectory(path))
+        t0 = time.perf_counter()
+        if "samples" in params:                  # as arrowctl sends a long file
+            from arrowd.cli import UPLOAD_CHUNK_SAMPLES
 
-                    token = None
-                    for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
-                        token = c.call("upload", {"samples": chunk} if token is None
-                                       else {"upload": token, "samples": chunk})["upload"]
-                    params.update(upload=token, approach=True)
-                upload_s = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                reply = c.call("run", params)
-                start_s = time.perf_counter() - t0
-                t_end = time.monotonic() + motion_s
-                while time.monotonic() < t_end:
-                    time.sleep(0.2)
-                memory = _daemon_memory(proc.pid)
-                c.call("stop")
-                while c.call("status")["state"] not in ("ready", "fault"):
-                    time.sleep(0.1)
-                out[name] = {"start_s": round(start_s, 3), "upload_s": round(upload_s, 3),
-                             "prepare": reply.get("prepare"), **memory}
+            token = None
+            for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+                token = c.call("upload", {"samples": chunk} if token is None
+                               else {"upload": token, "samples": chunk})["upload"]
+            params.update(upload=token, approach=True)
+        upload_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        reply = c.call("run", params)
+        start_s = time.perf_counter() - t0
+        t_end = time.monotonic() + motion_s
+        while time.monotonic() < t_end:
+            time.sleep(0.2)
+        memory = _daemon_memory(proc.pid)
+        st = c.call("status")
+        memory.update(state=st["state"], fault=(st.get("fault") or {}).get("kind"))
+        c.call("stop")
+        while c.call("status")["state"] not in ("ready", "fault"):
+            time.sleep(0.1)
+        out[name] = {"start_s": round(start_s, 3), "upload_s": round(upload_s, 3),
+                     "prepare": reply.get("prepare"), **memory}
     return out
 
 
@@ -277,7 +292,7 @@ def main(argv=None) -> int:
                 cases[f"{kind}_{d:g}s"] = res
                 moves[f"{kind}_{d:g}s"] = path
         daemon = daemon_cases(moves) if args.daemon else {}
-        locked = locked_daemon_memory() if args.lock_memory else None
+        locked = locked_daemon_memory(moves) if args.lock_memory else None
     print("trajectory preparation (config/sim.yaml, 5 kHz; each case in a fresh process)")
     print(f"{'case':16s} {'samples':>9s} {'prepare_s':>9s} {'x RT':>6s} {'start_s':>8s} {'ahead':>6s} "
           f"{'peak_mb':>8s} {'file_mb':>8s}")
@@ -295,10 +310,15 @@ def main(argv=None) -> int:
                   f"PSS of both now {r['daemon_pss_mb']:.1f}")
             cases[name]["daemon"] = r
     if locked:
+        idle = locked["idle"]
         print(f"arrowd with loop.lock_memory (the cycle paced by the clock), 3 s after the drives are up: PSS "
-              f"of both {locked['daemon_pss_mb']:.1f} MB, cycle resident {locked.get('cycle_rss_mb')} MB, "
-              f"of which locked {locked.get('cycle_locked_mb')} MB")
-        cases["lock_memory_idle"] = locked
+              f"of both {idle['daemon_pss_mb']:.1f} MB, cycle resident {idle.get('cycle_rss_mb')} MB, "
+              f"of which locked {idle.get('cycle_locked_mb')} MB; after 3 s of each motion:")
+        for name, r in locked["moving"].items():
+            print(f"{name:16s} start_s {r['start_s']:.3f}  PSS of both {r['daemon_pss_mb']:.1f} MB, cycle "
+                  f"resident {r.get('cycle_rss_mb')} MB, of which locked {r.get('cycle_locked_mb')} MB "
+                  f"(state {r['state']}{', fault ' + r['fault'] if r['fault'] else ''})")
+        cases["lock_memory"] = locked
     if args.json:
         Path(args.json).write_text(json.dumps(cases, indent=2))
     return 0

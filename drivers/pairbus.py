@@ -4,10 +4,10 @@
 by itself), one datagram per frame in SocketCAN's own layout (``struct can_frame`` 16 bytes,
 ``struct canfd_frame`` 72 bytes, :mod:`drivers.canframe`), so the cycle's raw, batched path
 (:mod:`drivers.cyclic`, :mod:`drivers.batchio`) and the soft plant's use the socket directly, as on
-a SocketCAN or ``udp_can`` socket.  It is what the in-process lockstep soft plant runs on: no
-network stack and no softirq between the two ends (an AF_UNIX datagram is in the peer's queue when
-``send`` returns), so a lockstep run is deterministic and cheaper per frame than python-can's
-``virtual`` bus.  Two ends only: a third listener (a spy) needs a ``virtual`` or ``udp_can`` bus.
+a SocketCAN or ``udp_can`` socket.  It is what the in-process soft plant runs on (lockstep and
+real time): no network stack and no softirq between the two ends (an AF_UNIX datagram is in the
+peer's queue when ``send`` returns), so a lockstep run is deterministic and cheaper per frame than
+python-can's ``virtual`` bus.  Two ends only: a third listener (a spy) needs a ``virtual`` or ``udp_can`` bus.
 
 Filters: ``can_filters`` and :meth:`PairBus.set_can_filter_bytes` are applied in user space (the
 codec's tables drop frames of other COB-IDs anyway); there is no kernel filter on this socket.

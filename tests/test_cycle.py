@@ -428,3 +428,32 @@ def test_homing_again_from_ready_does_not_slam_the_drives():
         peak = max(peak, float(np.max(np.abs(cyc.force))))
     assert cyc.state == "homing" and cyc.fault is None
     assert peak < 200.0, peak                            # holding the robot: ~100 N, not 600 N
+
+
+def test_an_in_process_plant_paced_by_the_clock_is_on_the_pair_bus_and_answers_every_sync():
+    """``loop.pacing: realtime`` with the soft plant in process on ``virtual`` buses: both ends on
+    the in-process pair (python-can's ``virtual`` copies every message: that cycle overran every
+    period), the plant stepping on the wall clock, and each SYNC's TPDOs in at the next read."""
+    import time
+
+    from arrowd.canopen_hw import CanopenHardware
+    from arrowd.model import load_model
+    from cyclehelp import sim_config
+    from drivers.pairbus import PairBus
+
+    cfg = sim_config("loop: {pacing: realtime}\n")
+    hw = CanopenHardware.from_config(cfg, load_model(cfg))
+    try:
+        assert not hw.plant.lockstep
+        assert all(isinstance(p.bus, PairBus) for p in hw.master._ports + hw.plant.ports)
+        hw.open()
+        fresh = []
+        for _ in range(50):
+            time.sleep(0.0002)
+            hw.begin_cycle()
+            fresh.append(hw.read(0.01).all_fresh)
+            hw.write(np.zeros(hw.n))
+        assert all(fresh[2:]), fresh
+        assert hw.plant.syncs >= 50 and hw.plant.dynamics.t > 0.0
+    finally:
+        hw.close()
