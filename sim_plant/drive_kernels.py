@@ -456,7 +456,6 @@ def drain_port(ctx, all_other, syncs, dt, overcurrent_s):
         state[R_BUDGET] -= 1
 
 
-
 #: :func:`forces_step`'s context (int64; ``SimPlant._step``): addresses, then sizes
 (Y_IST, Y_FST, Y_DIRECTION, Y_FORCE, Y_BRAKES, Y_JAMMED, Y_S, Y_P, Y_NB, Y_NJ, Y_NS, Y_NP) = range(12)
 Y_SIZE = 12

@@ -441,12 +441,7 @@ class RawReceiver:
         """True when :meth:`attach_sync`'s arrays are still the dynamics' (a rebound
         ``home_switch_m`` or a sample the kernel does not take detaches it)."""
         sync = self._sync
-        if sync is None:
-            return False
-        dyn = sync[4]
-        if dyn.home_switch_m is not sync[5] or not dyn.compiled_sample_ready():
-            return False
-        return True
+        return sync is not None and sync[4].home_switch_m is sync[5] and sync[4].compiled_sample_ready()
 
     def drain_syncing(self, bank: "DriveBank", all_other: bool, syncs: bool, budget: int) -> int:
         """:meth:`drain` that answers up to ``budget`` SYNCs in the kernel when ``syncs``
@@ -508,8 +503,10 @@ def step_context(bank: DriveBank, force: np.ndarray, brakes: np.ndarray, jammed:
               K.Y_BRAKES: brakes, K.Y_JAMMED: jammed, K.Y_S: dyn._S, K.Y_P: dyn._P}
     dtypes = {K.Y_FORCE: np.float64, K.Y_BRAKES: np.bool_, K.Y_JAMMED: np.bool_}
     for slot, a in arrays.items():
-        if not a.flags.c_contiguous or a.dtype != dtypes.get(slot, a.dtype):
-            raise ValueError(f"the step kernel's array {slot} is not contiguous or not {dtypes[slot]}")
+        want = dtypes.get(slot, a.dtype)
+        if not a.flags.c_contiguous or a.dtype != want:
+            raise ValueError(f"the step kernel's array {slot} is {a.dtype} (contiguous: "
+                             f"{a.flags.c_contiguous}); it needs a contiguous {np.dtype(want)}")
         ctx[slot] = a.ctypes.data
     ctx[K.Y_NB], ctx[K.Y_NJ], ctx[K.Y_NS], ctx[K.Y_NP] = bank.ist.shape[0], dyn.n, dyn._S.size, dyn._P.size
     return ctx

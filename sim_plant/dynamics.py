@@ -476,10 +476,14 @@ class RobotPlant:
         (:meth:`step` adds it)."""
         if not self.compiled or self._payload_pending:
             return False
+        self._state_in_views()
+        return True
+
+    def _state_in_views(self) -> None:
+        """The compiled state is the views' (attributes rebound from outside copied back)."""
         if self.X is not self._views[0] or self.q is not self._views[3] or self.Xdot is not self._views[1] \
                 or self.qdot is not self._views[4] or self.force_act_n is not self._views[2]:
             self._sync_views()
-        return True
 
     def advanced(self, steps: int) -> None:
         """Plant time after ``steps`` steps a kernel did on the compiled state (as :meth:`step`
@@ -488,9 +492,7 @@ class RobotPlant:
             self.t += self.dt
 
     def _step_compiled(self, force_n, brakes) -> None:
-        if self.X is not self._views[0] or self.q is not self._views[3] or self.Xdot is not self._views[1] \
-                or self.qdot is not self._views[4] or self.force_act_n is not self._views[2]:
-            self._sync_views()
+        self._state_in_views()
         if type(force_n) is not np.ndarray or force_n.dtype != np.float64 or force_n.ndim != 1:
             force_n = np.ascontiguousarray(force_n, dtype=float)
         if brakes is None:
@@ -557,14 +559,17 @@ class RobotPlant:
 
     def _measure(self) -> bool:
         """Compiled encoder reading (no noise) into ``_meas``; True when finite."""
-        q = self.q
-        if q is not self._views[3]:
+        self._sample_inputs_current()
+        return self._kernels.measure(self.q, self._S, self._P, self.n)
+
+    def _sample_inputs_current(self) -> None:
+        """What the compiled encoder reading reads is current: a rebound ``q`` copied back into the
+        state, rebound ``encoder_offsets_m`` into the parameters."""
+        if self.q is not self._views[3]:
             self._sync_views()
-            q = self.q
         if self.encoder_offsets_m is not self._P_offsets:
             self._P_offsets[:] = self.encoder_offsets_m
             self.encoder_offsets_m = self._P_offsets
-        return self._kernels.measure(q, self._S, self._P, self.n)
 
     def compiled_sample_ready(self) -> bool:
         """True when a SYNC's sample may be taken from the compiled state by a kernel
@@ -573,11 +578,7 @@ class RobotPlant:
         outside are copied back first, as :meth:`_measure` does."""
         if not self.compiled or self.cfg.encoder_noise_counts > 0.0:
             return False
-        if self.q is not self._views[3]:
-            self._sync_views()
-        if self.encoder_offsets_m is not self._P_offsets:
-            self._P_offsets[:] = self.encoder_offsets_m
-            self.encoder_offsets_m = self._P_offsets
+        self._sample_inputs_current()
         return True
 
     def sample(self) -> tuple[list[float], list[bool], bool]:
