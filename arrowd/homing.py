@@ -33,6 +33,11 @@ from arrowd.config.daemon import HomingConfig
 from arrowd.states import HomingPhase as P
 
 
+#: the phases step() compares each cycle, as module globals: on CPython 3.11 an Enum member's
+#: lookup on its class costs about 135 ns, a global's 15
+(_CLEAR, _CLEAR_BACKOFF, _SEARCH, _BACKOFF, _LATCH, _SETTLE, _DONE, _ABORT) = (
+    P.CLEAR, P.CLEAR_BACKOFF, P.SEARCH, P.BACKOFF, P.LATCH, P.SETTLE, P.DONE, P.ABORT)
+
 #: progress (0..1) of the phases without a measure of their own
 _PROGRESS = {P.IDLE: 0.0, P.CLEAR: 0.03, P.CLEAR_BACKOFF: 0.07, P.BACKOFF: 0.5, P.SETTLE: 0.95,
              P.DONE: 1.0, P.ABORT: 1.0, P.ABORTED: 1.0}
@@ -182,7 +187,7 @@ class CoordinatedHoming:
         with the last cycle's as bytes, the edges found and latched are counted."""
         cfg = self.cfg
         self._t += self.dt
-        if self._t > cfg.timeout_s and self.phase not in (P.DONE, P.ABORT):
+        if self._t > cfg.timeout_s and self.phase not in (_DONE, _ABORT):
             missing = [i + 1 for i in range(self.n) if not np.isfinite(self.offsets_m[i])]
             raise HomingError(f"homing timed out after {cfg.timeout_s:.1f} s in phase {self.phase}; "
                               f"axes without a latched switch: {missing}", missing[0] if missing else None)
@@ -192,7 +197,7 @@ class CoordinatedHoming:
         any_on = now != self._none_on
         prev = np.frombuffer(self._prev_bytes, dtype=bool) if changed else None
         ph = self.phase
-        if ph == P.CLEAR:
+        if ph is _CLEAR:
             if any_on:
                 if self._first_s is None and changed and (prev & ~switches).any():
                     self._first_s = self.s          # the first switch fell: the others follow soon
@@ -203,11 +208,11 @@ class CoordinatedHoming:
                     raise HomingError(f"axis {i + 1}: home switch still on after {what} in -x", i + 1)
             else:
                 self._target_s = self.s - cfg.backoff_m
-                self.phase = P.CLEAR_BACKOFF
-        elif ph == P.CLEAR_BACKOFF:
+                self.phase = _CLEAR_BACKOFF
+        elif ph is _CLEAR_BACKOFF:
             if self._toward(self._target_s, cfg.search_speed_m_s):
-                self.phase = P.SEARCH
-        elif ph == P.SEARCH:
+                self.phase = _SEARCH
+        elif ph is _SEARCH:
             if changed:
                 new = switches & ~prev & ~np.isfinite(self._edge_s)
                 if new.any():
@@ -218,7 +223,7 @@ class CoordinatedHoming:
                     self._max_edge = float(np.max(self._edge_s[found]))
             if self._n_found == self.n:
                 self._target_s = self._min_edge - cfg.backoff_m
-                self.phase = P.BACKOFF
+                self.phase = _BACKOFF
             else:
                 first = self._n_found > 0
                 self._ramp(cfg.search_speed_m_s if first else cfg.approach_speed_m_s)
@@ -227,10 +232,10 @@ class CoordinatedHoming:
                     missing = [i + 1 for i in range(self.n) if not np.isfinite(self._edge_s[i])]
                     raise HomingError(f"axis {missing[0]}: no home switch found within {what} (axes "
                                       f"without a switch: {missing})", missing[0])
-        elif ph == P.BACKOFF:
+        elif ph is _BACKOFF:
             if self._toward(self._target_s, cfg.search_speed_m_s) and not any_on:
-                self.phase = P.LATCH
-        elif ph == P.LATCH:
+                self.phase = _LATCH
+        elif ph is _LATCH:
             if changed:
                 new = switches & ~prev & ~np.isfinite(self.offsets_m)
                 if new.any():
@@ -238,19 +243,19 @@ class CoordinatedHoming:
                     self.offsets_m[new] = self.switch_m[new] - mid[new]
                     self._n_latched = int(np.count_nonzero(np.isfinite(self.offsets_m)))
             if self._n_latched == self.n:
-                self.phase = P.SETTLE
+                self.phase = _SETTLE
             else:
                 self._ramp(cfg.latch_speed_m_s)
                 if self.s > self._max_edge + 2.0 * cfg.backoff_m + 0.001:
                     missing = [i + 1 for i in range(self.n) if not np.isfinite(self.offsets_m[i])]
                     raise HomingError(f"axis {missing[0]}: home switch did not rise again during the "
                                       f"slow latch pass (axes: {missing})", missing[0])
-        if self.phase in (P.SETTLE, P.ABORT):
+        if self.phase in (_SETTLE, _ABORT):
             self._ramp(0.0)
             if self.v == 0.0:
                 self.a = 0.0
-                if self.phase == P.SETTLE:
-                    self.phase = P.DONE
+                if self.phase == _SETTLE:
+                    self.phase = _DONE
                 elif self._carriages_at_rest(q_raw):
                     self.phase = P.ABORTED
         self._prev_bytes = now

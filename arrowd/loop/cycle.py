@@ -51,6 +51,10 @@ PHASES = ("read_inputs", "check_faults", "request", "reference", "control", "wri
 #: cycles the drives get to reach OPERATION ENABLED, at least (else one second's worth)
 ENABLE_MIN_CYCLES = 10
 
+#: what a steady cycle compares, as module globals (an Enum member's lookup on its class costs about
+#: 135 ns on CPython 3.11, a global's 15)
+_INIT, _ENABLED, _HOMING, _NOTHING = S.INIT, DriveRequest.ENABLED, ReferenceMode.HOMING, Advance.NOTHING
+
 
 class Cycle:
     """One robot's cycle: states, safety, homing, reference and controller.
@@ -215,8 +219,8 @@ class Cycle:
     def _steady_step(self, fb, latency_s: float) -> bool:
         """The rest of a steady cycle (see :meth:`step`); False, having changed nothing, when this
         cycle is not steady."""
-        if (not fb.all_enabled or self.requests or self._enable_deadline or self.state is S.INIT
-                or self.hw.request is not DriveRequest.ENABLED):
+        if (not fb.all_enabled or self.requests or self._enable_deadline or self.state is _INIT
+                or self.hw.request is not _ENABLED):
             return False
         steady = self.steady
         ref = self.reference
@@ -226,10 +230,10 @@ class Cycle:
         if ev is not None:
             self._event = ev                 # the phases report it
             return False
-        homing = ref.mode is ReferenceMode.HOMING
+        homing = ref.mode is _HOMING
         if homing:                           # its step, here: the phases go on if it ended or failed
             outcome = self._step_reference(fb, 1)
-            if outcome[1] is not Advance.NOTHING:
+            if outcome[1] is not _NOTHING:
                 self._advanced = outcome
                 return False
         ns = self.phase_ns
@@ -426,7 +430,7 @@ class Cycle:
         here unnoticed: the control phase's safety check latches ``non_finite`` (quick stop, so
         zero force), and the codec sends NaN as zero."""
         f = self.force
-        if self.hw.request is not DriveRequest.ENABLED:
+        if self.hw.request is not _ENABLED:
             f.fill(0.0)
         self.hw.write(f)
 

@@ -29,6 +29,13 @@ class Advance(Enum):
     REFERENCE_LATE = 4      #: a streamed trajectory's next block was not ready (the sample was loaded)
 
 
+#: what :meth:`Reference.advance` compares each cycle, as module globals (an Enum member's lookup
+#: on its class costs about 135 ns on CPython 3.11, a global's 15)
+_TRAJECTORY, _STOPPING, _HOMING = ReferenceMode.TRAJECTORY, ReferenceMode.STOPPING, ReferenceMode.HOMING
+_PHASE_DONE, _PHASE_ABORTED = HomingPhase.DONE, HomingPhase.ABORTED
+_NOTHING = Advance.NOTHING
+
+
 class Reference:
     """Reference buffers of one robot, overwritten in place every cycle.
 
@@ -136,7 +143,7 @@ class Reference:
 
         :raises arrowd.homing.HomingError: homing failed."""
         mode = self.mode
-        if mode is ReferenceMode.TRAJECTORY:
+        if mode is _TRAJECTORY:
             if self._fresh:
                 self._fresh = False
             else:
@@ -147,19 +154,19 @@ class Reference:
                 else:
                     self.hold(np.array(self.traj.final_pose))
                     return Advance.TRAJECTORY_DONE
-        elif mode is ReferenceMode.STOPPING:
+        elif mode is _STOPPING:
             if self._stop_sample(periods):
                 self.hold(self.X_d.copy())
                 return Advance.TRAJECTORY_DONE
-        elif mode is ReferenceMode.HOMING:
+        elif mode is _HOMING:
             h = self.homing
             h.step(q_raw, switches)                   # q_d, qdot_d, qddot_d written in place
-            if h.phase is HomingPhase.DONE:
+            if h.phase is _PHASE_DONE:
                 return Advance.HOMING_DONE
-            if h.phase is HomingPhase.ABORTED:
+            if h.phase is _PHASE_ABORTED:
                 self.clear()
                 return Advance.HOMING_ABORTED
-        return Advance.NOTHING
+        return _NOTHING
 
     # ------------------------------------------------------------------ samples
     def _load(self, k: int) -> bool:
