@@ -153,37 +153,47 @@ class Timers:
         self.k = k + 1
 
 
-def plain_pass(args) -> dict:
+def run_scenario(args, make_step):
+    """A fresh cycle through :func:`scenario`, each cycle run by ``make_step(cyc)``'s function, then
+    closed: (cycle, homing cycles, trajectory cycles)."""
     cfg, model, cyc, ring = build(args.config, args.telemetry)
-    perf = time.perf_counter
-    wall = [0.0]
-    rows: list[bytes] = []
-
-    def step():
-        t0 = perf()
-        cyc.step()
-        wall[0] += perf() - t0
-        rows.append(cyc.q.tobytes() + cyc.force.tobytes())
-        drain(cyc)
-
     try:
-        n_home, n_traj = scenario(cyc, model, args.traj_s, step)
+        n_home, n_traj = scenario(cyc, model, args.traj_s, make_step(cyc))
     finally:
         cyc.shutdown()
         if ring is not None:
             ring.close()
-    digest = hashlib.sha256()
-    for r in rows:
-        digest.update(r)
+    return cyc, n_home, n_traj
+
+
+def timed_step(cyc, wall: list, digest, close_cycle=None):
+    """One cycle, its wall time added to ``wall[0]`` (and given to ``close_cycle``), its q and
+    force into the run's fingerprint, then the cycle process's drain, both outside the time."""
+    perf = time.perf_counter
+
+    def step():
+        t0 = perf()
+        cyc.step()
+        dt = perf() - t0
+        wall[0] += dt
+        if close_cycle is not None:
+            close_cycle(dt)
+        digest.update(cyc.q.tobytes())
+        digest.update(cyc.force.tobytes())
+        drain(cyc)
+    return step
+
+
+def plain_pass(args) -> dict:
+    wall, digest = [0.0], hashlib.sha256()
+    cyc, n_home, n_traj = run_scenario(args, lambda cyc: timed_step(cyc, wall, digest))
     return {"cycles": n_home + n_traj, "wall_s": wall[0],
             "sim_s_per_wall_s": (n_home + n_traj) * cyc.dt / wall[0], "fingerprint": digest.hexdigest()[:16]}
 
 
-def timed_pass(args) -> dict:
-    cfg, model, cyc, ring = build(args.config, args.telemetry)
+def _wrap_stages(cyc, T) -> None:
+    """``T``'s timers on the live objects of ``cyc`` (see the module)."""
     hw, plant = cyc.hw, cyc.hw.plant
-    est = int((args.traj_s + 30.0) / cyc.dt)
-    T = Timers(est)
     T.wrap(plant, "_step", "dyn")
     T.wrap(plant, "process_pending", "pending")
     for name in ("send_sync", "collect_feedback", "send_commands", "poll_events", "end_cycle"):
@@ -198,26 +208,20 @@ def timed_pass(args) -> dict:
         T.wrap(cyc.safety, name, "safety")
     T.wrap(cyc.publisher, "publish", "publish")
     # send_sync runs inside hw.begin_cycle before process_pending; the master timer covers it only
-    perf = time.perf_counter
-    wall = [0.0]
-    digest = hashlib.sha256()
 
-    def step():
-        t0 = perf()
-        cyc.step()
-        dt = perf() - t0
-        wall[0] += dt
-        T.close_cycle(dt)
-        digest.update(cyc.q.tobytes())
-        digest.update(cyc.force.tobytes())
-        drain(cyc)
 
-    try:
-        n_home, n_traj = scenario(cyc, model, args.traj_s, step)
-    finally:
-        cyc.shutdown()
-        if ring is not None:
-            ring.close()
+def timed_pass(args) -> dict:
+    wall, digest = [0.0], hashlib.sha256()
+    timers: list = []
+
+    def make_step(cyc):
+        T = Timers(int((args.traj_s + 30.0) / cyc.dt))
+        timers.append(T)
+        _wrap_stages(cyc, T)
+        return timed_step(cyc, wall, digest, T.close_cycle)
+
+    cyc, n_home, n_traj = run_scenario(args, make_step)
+    T = timers[0]
     k = T.k
     out = {"cycles": n_home + n_traj, "homing_cycles": n_home, "trajectory_cycles": n_traj,
            "wall_s": wall[0], "sim_s_per_wall_s": (n_home + n_traj) * cyc.dt / wall[0]}
@@ -233,21 +237,17 @@ def timed_pass(args) -> dict:
 
 
 def cprofile_pass(args) -> dict:
-    cfg, model, cyc, ring = build(args.config, args.telemetry)
     prof = cProfile.Profile()
 
-    def step():
-        prof.enable()
-        cyc.step()
-        prof.disable()
-        drain(cyc)
+    def make_step(cyc):
+        def step():
+            prof.enable()
+            cyc.step()
+            prof.disable()
+            drain(cyc)
+        return step
 
-    try:
-        n_home, n_traj = scenario(cyc, model, args.traj_s, step)
-    finally:
-        cyc.shutdown()
-        if ring is not None:
-            ring.close()
+    cyc, n_home, n_traj = run_scenario(args, make_step)
     n = n_home + n_traj
     st = pstats.Stats(prof)
     rows = []

@@ -407,11 +407,15 @@ class RawReceiver:
             if r == K.DRAIN_INTERRUPTED:
                 continue
             if r == K.DRAIN_FAILED:
-                import os
-
-                e = int(self.state[K.R_ERRNO])
-                raise OSError(e, os.strerror(e))
+                raise self._socket_error()
             return r
+
+    def _socket_error(self) -> OSError:
+        """The error of the last DRAIN_FAILED (its errno)."""
+        import os
+
+        e = int(self.state[K.R_ERRNO])
+        return OSError(e, os.strerror(e))
 
     def attach_sync(self, bank: "DriveBank", port_drives: np.ndarray, batch, dyn) -> None:
         """Let :meth:`drain_syncing` answer this port's SYNCs in the kernel
@@ -460,28 +464,25 @@ class RawReceiver:
                 continue
             batch.count = int(cnt[0])
             if r == K.DRAIN_FAILED:
-                import os
-
-                e = int(st[K.R_ERRNO])
-                raise OSError(e, os.strerror(e))
+                raise self._socket_error()
             if r == K.DRAIN_SEND_FAILED:
                 batch.failed(int(cnt[1]), int(batch._st[batchio.ST_ERRNO]))
             return r
 
     def synced(self) -> int:
         """SYNCs answered by the kernel since the last call."""
-        st = self.state
-        n = st.item(K.R_SYNCS)
-        if n:
-            st[K.R_SYNCS] = 0
-        return n
+        return self._take(K.R_SYNCS)
 
     def handled(self) -> int:
         """Frames stored by the kernel since the last call."""
+        return self._take(K.R_HANDLED)
+
+    def _take(self, slot: int) -> int:
+        """A counter of the kernel's state, reset."""
         st = self.state
-        n = st.item(K.R_HANDLED)
+        n = st.item(slot)
         if n:
-            st[K.R_HANDLED] = 0
+            st[slot] = 0
         return n
 
     def other(self) -> tuple[int, bytes]:
