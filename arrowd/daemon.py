@@ -79,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         return check(args.config)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from arrowd.heap import give_freed_memory_back
+
+    give_freed_memory_back()              # before any thread: see arrowd.heap
     from arrowd.logsetup import configure_logging
 
     configure_logging(getattr(logging, args.log_level))

@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 from arrowd.errors import TrajectoryError
-from arrowd.loop.transfer import TrajectoryRing
+from arrowd.loop.transfer import TrajectoryRing, block_arrays
 from arrowd.trajectory.plan import CartesianPlan, block_ranges, joint_block
 
 log = logging.getLogger(__name__)
@@ -84,17 +84,24 @@ class TrajectoryStreamer:
         self.report: StartReport | None = None
         self.error: TrajectoryError | None = None
         self.done = threading.Event()
+        self._scratch: dict | None = None     #: the arrays of the blocks checked outside the ring
 
     def _block(self, b: int, slot: dict | None = None):
         """Block b, prepared and checked; ``slot``: in place, in a ring slot's arrays
         (:meth:`TrajectoryRing.begin`: its row 1 is the block's first sample).  After block 0 the
         block is prepared from one sample earlier (the slot's lead row), so the check of the
         reference as the cycle samples it (differences with both neighbours) covers the sample the
-        block shares with its predecessor; that extra row is not part of the block."""
+        block shares with its predecessor; that extra row is not part of the block.  Without
+        ``slot``: in one scratch slot reused block after block (a long run's ahead-check allocates
+        no block's terms)."""
         _, k0, k1 = self.blocks[b]
+        if slot is None:
+            if self._scratch is None:
+                self._scratch = block_arrays(self.model.n_joints, self.B)
+            slot = self._scratch
         last = k1 >= self.plan.n_samples
         if b == 0:
-            out = None if slot is None else {name: a[1:] for name, a in slot.items()}
+            out = {name: a[1:] for name, a in slot.items()}
             blk = joint_block(self.model, self.plan, k0, k1, compiled=self.compiled, out=out)
             self.check(blk, k0, True, last)
             return blk

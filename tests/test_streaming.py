@@ -315,6 +315,10 @@ def test_a_block_shorter_than_the_longest_stop_is_refused_at_load():
         sim_config("trajectory:\n  block_s: 0.2")
     cfg = sim_config("trajectory:\n  block_s: 0.5")
     assert cfg.trajectory.block_samples(cfg.loop.period_s) == 2500
+    # without block_s: the longest stop's path rounded up to 0.1 s (0.469 -> 0.5; 3 m/s: 0.703 -> 0.8)
+    assert sim_config("").trajectory.block_s == 0.5
+    assert sim_config("safety:\n  max_joint_speed_m_s: 3.0").trajectory.block_s == 0.8
+    assert sim_config("safety:\n  max_joint_speed_m_s: 3.2\n  stop_decel_m_s2: 7.5").trajectory.block_s == 0.4
 
 
 def test_trajectory_files_are_read_within_a_size_limit(tmp_path):
@@ -505,5 +509,43 @@ def test_blocks_prepared_in_their_ring_slots_are_the_whole_trajectory_exactly(se
         k0, k1 = ring.block_range(3)
         for name in NAMES:
             np.testing.assert_array_equal(ring.slots[0][name][:k1 - k0], getattr(whole, name)[k0:k1])
+    finally:
+        st.close()
+
+
+def test_blocks_checked_outside_the_ring_are_prepared_in_one_scratch_slot(setup):
+    """The ahead-check prepares every block it does not hand to the cycle in one private slot,
+    written in place block after block (no block's terms allocated per block): the check sees each
+    block's terms of the whole trajectory bit for bit, with its lead row, in those same arrays."""
+    cfg, model = setup
+    plan = reference_plan()
+    n, B = 9000, 2000
+    whole = joint_block(model, plan, 0, n, compiled=True)
+
+    class Head:
+        dt = plan.dt
+        n_samples = n
+        final_pose = whole.X[-1]
+
+        def cartesian(self, k0, k1):
+            return plan.cartesian(k0, k1)
+
+    seen = []
+
+    def check(blk, k0, before, after):
+        seen.append((k0, {name: getattr(blk, name).copy() for name in NAMES}, blk.Y))
+
+    st = TrajectoryStreamer(model, Head(), check, block_samples=B, slots=3, start_budget_s=float("inf"),
+                            compiled=True)
+    try:
+        st.prepare()
+        assert st.checked_blocks == 5 and [k0 for k0, _, _ in seen] == [0, B - 1, 2 * B - 1, 3 * B - 1, 4 * B - 1]
+        for k0, values, Y in seen:
+            k1 = min(k0 + B + 2, n) if k0 else B + 1
+            for name in NAMES:
+                np.testing.assert_array_equal(values[name], getattr(whole, name)[k0:k1], err_msg=f"{k0} {name}")
+        scratch = st._scratch["Y"]
+        assert [np.shares_memory(Y, scratch) for _, _, Y in seen] == [False, False, False, True, True]
+        assert seen[3][2].ctypes.data == seen[4][2].ctypes.data == scratch.ctypes.data
     finally:
         st.close()

@@ -8,6 +8,8 @@ section by adding it to ``SECTIONS``.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -67,7 +69,7 @@ def _build(root: Section) -> Config:
     for key in root.keys():
         if key not in SECTIONS:
             raise root.error(key, f"unknown section (expected one of {', '.join(SECTIONS)})")
-    _check_block_length(root, parsed)
+    _resolve_block_length(root, parsed)
     from arrowd.config.checks import check_across_sections
 
     parsed["control"] = check_across_sections(root, parsed)
@@ -75,13 +77,17 @@ def _build(root: Section) -> Config:
                   sections=parsed)
 
 
-def _check_block_length(root: Section, parsed: dict) -> None:
+def _resolve_block_length(root: Section, parsed: dict) -> None:
     """A trajectory block must hold the path of the longest controlled stop (the cycle stops on the
     blocks it has when the next one is late): at the fastest joint speed v the stop lasts
-    T = 1.875 v / stop_decel and covers T / 2 of the path's time (``arrowd.loop.reference``)."""
+    T = 1.875 v / stop_decel and covers T / 2 of the path's time (``arrowd.loop.reference``).
+    Without ``trajectory.block_s`` the block is that path rounded up to 0.1 s (0.5 s with the
+    default limits: the ring's memory is its slots times the block); a given one shorter is refused."""
     tc, sc = parsed["trajectory"], parsed["safety"]
     path_s = 0.5 * max(1.875 * sc.max_joint_speed_m_s / sc.stop_decel_m_s2, 0.02)
-    if tc.block_s < path_s:
+    if tc.block_s is None:
+        parsed["trajectory"] = dataclasses.replace(tc, block_s=math.ceil(round(path_s * 10.0, 9)) / 10.0)
+    elif tc.block_s < path_s:
         sec = root.section("trajectory", None)
         raise sec.error("block_s", f"{tc.block_s:g} s is shorter than the path of the longest controlled "
                                    f"stop, {path_s:.3g} s (safety.max_joint_speed_m_s / stop_decel_m_s2)")

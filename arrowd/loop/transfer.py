@@ -54,6 +54,14 @@ def _row_size(n: int) -> int:
     return sum(int(np.prod(s)) for s in _row_shapes(n).values())
 
 
+def block_arrays(n_joints: int, block_samples: int) -> dict:
+    """One slot's arrays (a block with its lead row, ``B + 2`` rows) in private memory: the
+    preparation's scratch for the blocks it checks without handing them to the cycle, written in
+    place block after block (no allocation of a block's terms per block)."""
+    shapes = _row_shapes(n_joints)
+    return {name: np.empty((block_samples + 2,) + shapes[name]) for name in ARRAY_NAMES}
+
+
 def ring_bytes(n_joints: int, block_samples: int, slots: int) -> int:
     """Size of the shared block of a ring."""
     return 8 * (_H_TAGS + slots + 4 + slots * (block_samples + 2) * _row_size(n_joints))
