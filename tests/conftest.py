@@ -21,26 +21,6 @@ def model():
     return load_model(CONFIG)
 
 
-INSTALLED_DEMO = "tests/test_install.py::test_installed_arrowd_checks_a_printed_config_and_runs_the_demo"
-
-
-def pytest_collection_finish(session):
-    """The installed wheel's pipeline (tests/installhelp.py) starts now, beside the other tests,
-    when its test is selected (not for ``--collect-only``)."""
-    if session.config.option.collectonly:
-        return
-    if any(it.nodeid.startswith(INSTALLED_DEMO) for it in session.items):
-        import installhelp
-
-        installhelp.start()
-
-
-def pytest_sessionfinish(session):
-    installhelp = __import__("sys").modules.get("installhelp")
-    if installhelp is not None:
-        installhelp.close()
-
-
 @pytest.fixture(autouse=True)
 def _close_cycles():
     """Shut down every cycle a test opened with cyclehelp.plant_cycle (buses, plant)."""

@@ -9,25 +9,31 @@ python-can, canopen, PyYAML) come from this test's own environment through one `
 nothing is downloaded and no 300 MB of wheels are copied (``--system-site-packages`` would not do:
 the base interpreter has no python-can or canopen).  A ``.pth`` line only appends that directory:
 its own ``.pth`` files (the editable install of the tree) are not run, and the test checks that
-arrowd, drivers and sim_plant are imported from the fresh venv.  All of it runs in the background
-from the end of collection on (``installhelp``: the demo compiles every kernel for the install's
-paths, most of this module's minute); the tests here assert on its steps.
+arrowd, drivers and sim_plant are imported from the fresh venv.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import re
+import shutil
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import pytest
 
 from arrowd import shipped
 
-import installhelp
 from conftest import ROOT
+
+SHORT_MOVES = """moves:
+  - {to: [0.03, 0.01, -0.29, 4], duration: 0.25}
+  - {to: [0.00, 0.00, -0.30, 0], duration: 0.25, rest: 0.1}
+"""
+
 
 # ------------------------------------------------------------------ shipped files in the tree
 def test_shipped_files_are_the_repositorys_config_and_examples():
@@ -91,17 +97,65 @@ def test_print_config_lists_and_refuses_unknown_names(tmp_path):
 
 
 # ------------------------------------------------------------------ the wheel, outside the tree
-# built, installed and its demo run in the background from the end of collection on (installhelp)
+def _dependency_dirs() -> list[str]:
+    dirs = []
+    for mod in ("numpy", "scipy", "numba", "llvmlite", "yaml", "can", "canopen", "msgpack", "matplotlib"):
+        try:
+            m = importlib.import_module(mod)
+        except ImportError:
+            continue
+        d = str(Path(m.__file__).resolve().parents[1])
+        if d not in dirs:
+            dirs.append(d)
+    return dirs
+
+
+def _fresh_copy(dest: Path) -> Path:
+    """The repository's files as a fresh clone has them (tracked and new ones, links kept as links),
+    so the wheel is built from nothing but them (no build/ left over in the tree)."""
+    names = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split("\n")
+    for name in filter(None, names):
+        src, dst = ROOT / name, dest / name
+        if not (src.is_symlink() or src.is_file()):
+            continue                                   # deleted in the work tree
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_symlink():
+            os.symlink(os.readlink(src), dst)
+        else:
+            shutil.copy2(src, dst)
+    return dest
+
+
 @pytest.fixture(scope="module")
-def installed():
+def installed(tmp_path_factory):
     """(venv python, venv bin, work directory outside the tree) with the wheel of this tree installed."""
-    return installhelp.start().installed()
+    base = tmp_path_factory.mktemp("install")
+    wheels = base / "wheels"
+    src = _fresh_copy(base / "src")
+    p = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(src)],
+                       capture_output=True, text=True, timeout=600, env=_env())
+    assert p.returncode == 0, p.stdout + p.stderr
+    (wheel,) = wheels.glob("arrowd-*.whl")
+    venv = base / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120, env=_env())
+    py = venv / "bin" / "python"
+    p = subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-deps",
+                        "--no-index", str(wheel)], capture_output=True, text=True, timeout=600, env=_env())
+    assert p.returncode == 0, p.stdout + p.stderr
+    purelib = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                             capture_output=True, text=True, check=True, env=_env()).stdout.strip()
+    assert purelib != sysconfig.get_paths()["purelib"]
+    Path(purelib, "arrowd-test-dependencies.pth").write_text("\n".join(_dependency_dirs()) + "\n")
+    work = base / "cell"
+    work.mkdir()
+    return py, venv / "bin", work
 
 
-def _ok(name: str) -> subprocess.CompletedProcess:
-    p = installhelp.start().step(name)
-    assert p.returncode == 0, f"{name}: exit {p.returncode}\n{p.stdout}\n{p.stderr}"
-    return p
+def _env():
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "JOURNAL_STREAM")}
+    env.update(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return env
 
 
 def test_the_wheel_carries_the_shipped_files_and_imports_from_the_venv(installed):
@@ -110,7 +164,7 @@ def test_the_wheel_carries_the_shipped_files_and_imports_from_the_venv(installed
                         "from drivers.master import DEFAULT_EDS; "
                         "print(arrowd.__file__, drivers.__file__, sim_plant.__file__, DEFAULT_EDS); "
                         "print(' '.join(s.names('config'))); print(' '.join(s.names('examples')))"],
-                       capture_output=True, text=True, cwd=work, env=installhelp.env(), timeout=120)
+                       capture_output=True, text=True, cwd=work, env=_env(), timeout=120)
     assert p.returncode == 0, p.stderr
     paths, configs, examples = p.stdout.splitlines()
     venv = str(py.parent.parent)
@@ -121,17 +175,29 @@ def test_the_wheel_carries_the_shipped_files_and_imports_from_the_venv(installed
 
 def test_installed_arrowd_checks_a_printed_config_and_runs_the_demo_outside_the_tree(installed):
     py, bin_, work = installed
+    env = _env()
     # the README's steps: a cell's configuration from the shipped one, then --check
-    _ok("print-config")
-    p = _ok("check")
+    p = subprocess.run([str(bin_ / "arrowd"), "--print-config", "arrow.yaml"], capture_output=True,
+                       text=True, cwd=work, env=env, timeout=120)
+    assert p.returncode == 0
+    (work / "arrow.yaml").write_text(p.stdout)
+    p = subprocess.run([str(bin_ / "arrowd"), "--config", "arrow.yaml", "--check"], capture_output=True,
+                       text=True, cwd=work, env=env, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
     assert "arrow.yaml: configuration valid" in p.stdout and "arrow0" in p.stdout
-    assert _ok("version").stdout.startswith("arrowd ")
+    p = subprocess.run([str(py), "-m", "arrowd", "--version"], capture_output=True, text=True, cwd=work,
+                       env=env, timeout=120)
+    assert p.returncode == 0 and p.stdout.startswith("arrowd ")
     # the demo from the wheel: its own daemon on the shipped sim.yaml, a short file of moves
-    p = _ok("demo")
+    (work / "moves.yaml").write_text(SHORT_MOVES)
+    p = subprocess.run([str(py), "-m", "arrowd.demo", "--out", "out", "--moves", "moves.yaml"],
+                       capture_output=True, text=True, cwd=work, env=env, timeout=900)
+    assert p.returncode == 0, p.stdout + p.stderr
     assert re.search(r"config \S+/site-packages/arrowd/shipped/config/sim\.yaml", p.stdout), p.stdout
     assert re.search(r"homing\s+ready at x \+0\.0000 y \+0\.0000 z -0\.3000 m", p.stdout)
     assert re.search(r"RMS_J \(26\) mm\s+\d\.\d{4}\s+\d\.\d{4}", p.stdout)
     assert (work / "out" / "l1.npz").is_file() and (work / "out" / "extended_l1.npz").is_file()
     # arrowctl report outside the tree: the run's config (in the venv) gives the robot
-    p = _ok("report")
-    assert "RMS_J (26)" in p.stdout, p.stdout + p.stderr
+    p = subprocess.run([str(bin_ / "arrowctl"), "report", "out/l1.npz"], capture_output=True, text=True,
+                       cwd=work, env=env, timeout=300)
+    assert p.returncode == 0 and "RMS_J (26)" in p.stdout, p.stdout + p.stderr
