@@ -115,3 +115,20 @@ def test_the_supervisors_preparation_does_not_import_scipy_interpolate():
     root = Path(__file__).resolve().parents[1]
     r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("make", ["quintic", "cubic"])
+def test_pieces_made_per_evaluation_are_the_whole_coefficients_bit_for_bit(make):
+    """A Hermite keeps its knots and makes the coefficients of the pieces an evaluation needs:
+    every value, derivative and block of it equals the polynomial on all its coefficients bit for
+    bit, inside, on the knots and beyond both ends."""
+    t, y, yd, ydd = _data(300, seed=6)
+    f = quintic_hermite(t, y, yd, ydd) if make == "quintic" else cubic_hermite(t, y, yd)
+    whole = PiecewisePolynomial(f.c, t)
+    assert f.c.shape == (6 if make == "quintic" else 4, 299, 4)
+    x = np.concatenate([np.linspace(t[0] - 0.01, t[-1] + 0.01, 4001), t])
+    for nu in range(4):
+        np.testing.assert_array_equal(f(x, nu), whole(x, nu))
+        for a, b in ((0, 1), (10, 400), (3999, 4001), (4001, 4301)):       # blocks, one piece to many
+            np.testing.assert_array_equal(f(x[a:b], nu), whole(x[a:b], nu))
+    assert f(np.zeros(0)).shape == (0, 4)

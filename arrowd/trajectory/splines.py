@@ -40,53 +40,105 @@ class PiecewisePolynomial:
         x = np.asarray(x, dtype=float)
         flat = x.ravel()
         i = np.clip(np.searchsorted(self.x, flat, side="right") - 1, 0, self.c.shape[1] - 1)
-        s = (flat - self.x[i]).reshape((-1,) + (1,) * (self.c.ndim - 2))
-        k = self.order
-        out = np.zeros((flat.shape[0],) + self.c.shape[2:])
-        for j in range(k, nu - 1, -1):             # Horner on the nu-th derivative's coefficients
-            f = 1.0
-            for p in range(j - nu + 1, j + 1):
-                f *= p
-            out *= s
-            out += f * self.c[j, i]
-        return out.reshape(x.shape + self.c.shape[2:])
+        return _horner(self.c, i, flat - self.x[i], nu).reshape(x.shape + self.c.shape[2:])
+
+
+def _horner(c: np.ndarray, i: np.ndarray, s: np.ndarray, nu: int) -> np.ndarray:
+    """The ``nu``-th derivative of pieces ``c[:, i]`` at offsets ``s`` from their knots."""
+    s = s.reshape((-1,) + (1,) * (c.ndim - 2))
+    k = c.shape[0] - 1
+    out = np.zeros((s.shape[0],) + c.shape[2:])
+    for j in range(k, nu - 1, -1):             # Horner on the nu-th derivative's coefficients
+        f = 1.0
+        for p in range(j - nu + 1, j + 1):
+            f *= p
+        out *= s
+        out += f * c[j, i]
+    return out
+
+
+class HermitePieces:
+    """A piecewise Hermite polynomial kept as its knot data, its coefficients made for the pieces an
+    evaluation needs (the values are those of :class:`PiecewisePolynomial` on all coefficients, bit
+    for bit: each piece's coefficients are the same arithmetic on its two knots).  A trajectory
+    evaluated block by block then holds its samples and no coefficients: a quintic's are 6 values
+    per piece and component where its knots hold 3.
+
+    :param coefficients: ``coefficients(lo, hi)``: the (k + 1, hi - lo, ...) coefficients of pieces
+        ``lo .. hi - 1``
+    """
+
+    def __init__(self, x: np.ndarray, coefficients):
+        self.x = x
+        self._coefficients = coefficients
+
+    @property
+    def c(self) -> np.ndarray:
+        """All the coefficients (made on each access)."""
+        return self._coefficients(0, self.x.shape[0] - 1)
+
+    def __call__(self, x: np.ndarray, nu: int = 0) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        flat = x.ravel()
+        i = np.clip(np.searchsorted(self.x, flat, side="right") - 1, 0, self.x.shape[0] - 2)
+        if flat.shape[0] == 0:
+            c = self._coefficients(0, 1)
+            return np.zeros(x.shape + c.shape[2:])
+        lo, hi = int(i.min()), int(i.max()) + 1
+        c = self._coefficients(lo, hi)
+        return _horner(c, i - lo, flat - self.x[i], nu).reshape(x.shape + c.shape[2:])
 
 
 def _steps(t: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.diff(t).reshape((-1,) + (1,) * (np.ndim(y) - 1))
 
 
-def quintic_hermite(t, y, yd, ydd) -> PiecewisePolynomial:
+def quintic_hermite(t, y, yd, ydd) -> HermitePieces:
     """The piecewise quintic through values ``y``, first ``yd`` and second derivatives ``ydd`` at
     the knots ``t`` ((N, ...) arrays): on each interval of length h, with D = y1 - y0,
     c3 = (20 D - (12 yd0 + 8 yd1) h - (3 ydd0 - ydd1) h^2) / 2h^3, and likewise c4, c5."""
     t, y, yd, ydd = (np.asarray(a, dtype=float) for a in (t, y, yd, ydd))
-    h = _steps(t, y)
-    d = y[1:] - y[:-1]
-    m0, m1, a0, a1 = yd[:-1], yd[1:], ydd[:-1], ydd[1:]
-    h2 = h * h
-    c = np.empty((6,) + d.shape)
-    c[0] = y[:-1]
-    c[1] = m0
-    c[2] = 0.5 * a0
-    c[3] = (20.0 * d - (12.0 * m0 + 8.0 * m1) * h - (3.0 * a0 - a1) * h2) / (2.0 * h2 * h)
-    c[4] = (-30.0 * d + (16.0 * m0 + 14.0 * m1) * h + (3.0 * a0 - 2.0 * a1) * h2) / (2.0 * h2 * h2)
-    c[5] = (12.0 * d - 6.0 * (m0 + m1) * h - (a0 - a1) * h2) / (2.0 * h2 * h2 * h)
-    return PiecewisePolynomial(c, t)
+    _check_knots(t, y)
+
+    def coefficients(lo: int, hi: int) -> np.ndarray:
+        h = _steps(t[lo:hi + 1], y)
+        d = y[lo + 1:hi + 1] - y[lo:hi]
+        m0, m1, a0, a1 = yd[lo:hi], yd[lo + 1:hi + 1], ydd[lo:hi], ydd[lo + 1:hi + 1]
+        h2 = h * h
+        c = np.empty((6,) + d.shape)
+        c[0] = y[lo:hi]
+        c[1] = m0
+        c[2] = 0.5 * a0
+        c[3] = (20.0 * d - (12.0 * m0 + 8.0 * m1) * h - (3.0 * a0 - a1) * h2) / (2.0 * h2 * h)
+        c[4] = (-30.0 * d + (16.0 * m0 + 14.0 * m1) * h + (3.0 * a0 - 2.0 * a1) * h2) / (2.0 * h2 * h2)
+        c[5] = (12.0 * d - 6.0 * (m0 + m1) * h - (a0 - a1) * h2) / (2.0 * h2 * h2 * h)
+        return c
+
+    return HermitePieces(t, coefficients)
 
 
-def cubic_hermite(t, y, yd) -> PiecewisePolynomial:
+def cubic_hermite(t, y, yd) -> HermitePieces:
     """The piecewise cubic through values ``y`` and first derivatives ``yd`` at the knots ``t``."""
     t, y, yd = (np.asarray(a, dtype=float) for a in (t, y, yd))
-    h = _steps(t, y)
-    slope = (y[1:] - y[:-1]) / h
-    m0, m1 = yd[:-1], yd[1:]
-    c = np.empty((4,) + slope.shape)
-    c[0] = y[:-1]
-    c[1] = m0
-    c[2] = (3.0 * slope - 2.0 * m0 - m1) / h
-    c[3] = (m0 + m1 - 2.0 * slope) / (h * h)
-    return PiecewisePolynomial(c, t)
+    _check_knots(t, y)
+
+    def coefficients(lo: int, hi: int) -> np.ndarray:
+        h = _steps(t[lo:hi + 1], y)
+        slope = (y[lo + 1:hi + 1] - y[lo:hi]) / h
+        m0, m1 = yd[lo:hi], yd[lo + 1:hi + 1]
+        c = np.empty((4,) + slope.shape)
+        c[0] = y[lo:hi]
+        c[1] = m0
+        c[2] = (3.0 * slope - 2.0 * m0 - m1) / h
+        c[3] = (m0 + m1 - 2.0 * slope) / (h * h)
+        return c
+
+    return HermitePieces(t, coefficients)
+
+
+def _check_knots(t: np.ndarray, y: np.ndarray) -> None:
+    if t.ndim != 1 or t.shape[0] < 2 or y.shape[0] != t.shape[0]:
+        raise ValueError(f"{y.shape[0]} values for {t.shape[0]} knots (at least 2, one per knot)")
 
 
 def quintic_spline_derivatives(t, y) -> tuple[np.ndarray, np.ndarray]:
