@@ -12,7 +12,8 @@ from arrowd.config import load_config
 from arrowd.errors import TrajectoryError
 from arrowd.homing import CoordinatedHoming
 from arrowd.loop.reference import Advance, Reference
-from arrowd.loop.transfer import ReferenceUnderrun, RingTrajectory, TrajectoryRing
+from arrowd.loop.transfer import (PRIVATE_NAMES, RING_NAMES, ReferenceUnderrun, RingTrajectory,
+                                  TrajectoryRing)
 from arrowd.model import load_model
 from arrowd.planner import check_limits, moves_plan, samples_plan
 from arrowd.streaming import TrajectoryStreamer
@@ -477,7 +478,9 @@ def test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit(setu
 def test_blocks_prepared_in_their_ring_slots_are_the_whole_trajectory_exactly(setup, compiled):
     """The streamer prepares each ring block in place (the slot's arrays, a lead row before it for
     the check): what the cycle reads from every slot is the whole trajectory's sample, bit for bit,
-    in all twelve arrays; the lead row holds the sample before the block."""
+    in the eight arrays the ring holds; the lead row holds the sample before the block; the four
+    the cycle never reads (t, Xdot, Xddot, Jm) are the block's in the producer's own rows, NaN
+    without memory in the cycle's views."""
     cfg, model = setup
     plan = reference_plan()
     whole = joint_block(model, plan, 0, 9000, compiled=compiled)
@@ -499,7 +502,7 @@ def test_blocks_prepared_in_their_ring_slots_are_the_whole_trajectory_exactly(se
         assert [ring.ready(b) for b in range(3)] == [True, True, True]
         for b in range(3):
             k0, k1 = ring.block_range(b)
-            for name in NAMES:
+            for name in RING_NAMES:
                 np.testing.assert_array_equal(ring.slots[b][name][:k1 - k0], getattr(whole, name)[k0:k1],
                                               err_msg=f"block {b} {name}")
                 if b > 0:
@@ -507,8 +510,22 @@ def test_blocks_prepared_in_their_ring_slots_are_the_whole_trajectory_exactly(se
         ring.header[3] = 1                        # the cycle in block 1: block 3 may take slot 0
         assert st.step() is True and ring.ready(3) and not ring.ready(0)
         k0, k1 = ring.block_range(3)
-        for name in NAMES:
+        for name in RING_NAMES:
             np.testing.assert_array_equal(ring.slots[0][name][:k1 - k0], getattr(whole, name)[k0:k1])
+        for name in PRIVATE_NAMES:                # the last block written, lead row included
+            np.testing.assert_array_equal(ring._private[name][:k1 - k0 + 1], getattr(whole, name)[k0 - 1:k1])
+        assert sorted(RING_NAMES + PRIVATE_NAMES) == sorted(NAMES) and "t" in PRIVATE_NAMES
+        cycle = RingTrajectory.attach(ring.descriptor())
+        try:
+            for b in range(3):
+                view = cycle._views[b]
+                for name in PRIVATE_NAMES:
+                    a = getattr(view, name)
+                    assert a.shape[0] == ring.B + 1 and np.all(np.isnan(a)) and a.strides[0] == 0
+                for name in RING_NAMES:
+                    np.testing.assert_array_equal(getattr(view, name), ring.slots[b][name])
+        finally:
+            cycle.close()
     finally:
         st.close()
 

@@ -7,7 +7,9 @@ memory is ``S`` blocks whatever the trajectory's length, and nothing heavy runs 
 
 Layout of the block: a header of int64 (``N``, ``B``, ``S``, the cycle's current block, then one tag
 per slot: the block it holds, -1 while empty or being written), the final pose (4 float64), then per
-slot the arrays of :class:`arrowd.trajectory.JointTrajectory` with ``B + 2`` rows: the block's
+slot the arrays of :class:`arrowd.trajectory.JointTrajectory` the cycle reads (``RING_NAMES``: not
+``t``, ``Xdot``, ``Xddot`` or ``Jm``, which the producer writes into one private set of rows for the
+block's check, and the cycle's views hold as NaN without memory) with ``B + 2`` rows: the block's
 ``B + 1`` samples (a block shares its last sample with the next one, so a sample and its successor
 are always in one slot) after a lead row, the sample before the block, which the producer computes
 to check the block's first sample against its predecessor (:meth:`TrajectoryRing.begin`: the block
@@ -50,8 +52,15 @@ def _row_shapes(n: int) -> dict:
             "Y": (n, 4), "R": (n, n), "Jm": (n, 4), "Yg": (n, 4), "Ya": (n, 4)}
 
 
+#: the arrays of a sample the cycle reads (the reference, its controlled stop, the steady path)
+RING_NAMES = ("X", "q", "qdot", "qddot", "Y", "R", "Yg", "Ya")
+#: those only the producer's check reads: kept outside the ring
+PRIVATE_NAMES = tuple(name for name in ARRAY_NAMES if name not in RING_NAMES)
+
+
 def _row_size(n: int) -> int:
-    return sum(int(np.prod(s)) for s in _row_shapes(n).values())
+    shapes = _row_shapes(n)
+    return sum(int(np.prod(shapes[name])) for name in RING_NAMES)
 
 
 def block_arrays(n_joints: int, block_samples: int) -> dict:
@@ -84,7 +93,7 @@ class _Ring:
         self.slots: list[dict] = []        #: per slot, its block's rows
         for _ in range(S):
             full = {}
-            for name in ARRAY_NAMES:
+            for name in RING_NAMES:
                 shape = (B + 2,) + shapes[name]
                 full[name] = np.ndarray(shape, dtype=np.float64, buffer=shm.buf, offset=off)
                 off += 8 * int(np.prod(shape))
@@ -106,6 +115,11 @@ class _Ring:
 class TrajectoryRing(_Ring):
     """Producer side (the supervisor): create, :meth:`free` tells whether block b's slot may be
     written, :meth:`begin` gives it to write in place, :meth:`publish` hands it to the cycle."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        #: the arrays of ``PRIVATE_NAMES`` with the lead row: the block being written's, for its check
+        self._private = {name: a for name, a in block_arrays(self.n, self.B).items() if name in PRIVATE_NAMES}
 
     @classmethod
     def create(cls, n_samples: int, n_joints: int, dt: float, final_pose, block_samples: int,
@@ -133,18 +147,19 @@ class TrajectoryRing(_Ring):
 
     def begin(self, b: int) -> dict:
         """Block b's slot to be written in place (its tag cleared: the cycle takes nothing from it
-        until :meth:`publish`): the arrays with the lead row, row 1 is sample ``b B``.  Only a
+        until :meth:`publish`): every array of a block with the lead row, row 1 is sample ``b B``
+        (``PRIVATE_NAMES`` in the producer's own rows, valid until the next :meth:`begin`).  Only a
         :meth:`free` slot."""
         slot = b % self.S
         self.tags[slot] = -1
-        return self._full[slot]
+        return {**self._full[slot], **self._private}
 
     def publish(self, b: int) -> None:
         """Block b is written completely (and checked): the cycle may take it."""
         self.tags[b % self.S] = b
 
     def close(self, unlink: bool = True) -> None:
-        for name in ("header", "tags", "final_X", "slots", "_full"):
+        for name in ("header", "tags", "final_X", "slots", "_full", "_private"):
             self.__dict__.pop(name, None)
         self.shm.close()
         if unlink:
@@ -166,7 +181,10 @@ class RingTrajectory(_Ring):
     def attach(cls, desc: dict) -> "RingTrajectory":
         shm = shared_memory.SharedMemory(name=desc["shm"])
         ring = cls(shm, desc["N"], desc["n"], desc["B"], desc["S"], desc["dt"])
-        ring._views = [JointTrajectory(ring.dt, *(slot[name] for name in ARRAY_NAMES)) for slot in ring.slots]
+        shapes = _row_shapes(ring.n)
+        unread = {name: np.broadcast_to(np.nan, (ring.B + 1,) + shapes[name]) for name in PRIVATE_NAMES}
+        ring._views = [JointTrajectory(ring.dt, *(slot.get(name, unread.get(name)) for name in ARRAY_NAMES))
+                       for slot in ring.slots]
         ring._block = -1
         return ring
 
