@@ -1,5 +1,5 @@
 """Closed loop over CAN: extended L1 through the CiA 402 driver against the simulated drives and the
-plant, in lockstep on a virtual bus, against the same run without CAN (bench/paper_table.py's loop)."""
+plant, in lockstep on the in-process pair bus, against the same run without CAN (bench/paper_table.py's loop)."""
 
 import sys
 import time
@@ -35,9 +35,16 @@ def test_extended_l1_over_can_matches_the_run_without_can():
     ref = paper_table.simulate("extended_l1", cfg.control, cfg.plant, model, traj)
     rms_plain = rms_j(traj.q, ref["Q"])
 
-    # over CAN: the driver's cyclic path, the simulated drives and the plant in one thread
-    sim = plant_from_config(cfg, lockstep=True)
-    master = Master(network_settings(cfg), pump=sim.process_pending, clock=lambda: sim.t)
+    # over CAN: the driver's cyclic path, the simulated drives and the plant in one thread, on the
+    # in-process soft plant's bus (the two ends of an AF_UNIX pair carrying SocketCAN's frames:
+    # the master's raw, batched path, as the daemon's cycle with its in-process plant has it)
+    from drivers.pairbus import bus_pair
+
+    net = network_settings(cfg)
+    ends = {b.name: bus_pair(b.channel, fd=True) for b in net.buses if net.drives_on(b.name)}
+    sim = plant_from_config(cfg, lockstep=True, buses={name: e[1] for name, e in ends.items()})
+    master = Master(net, buses={name: e[0] for name, e in ends.items()}, pump=sim.process_pending,
+                    clock=lambda: sim.t)
     plant = sim.dynamics
     try:
         sim.start()
