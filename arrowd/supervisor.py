@@ -755,6 +755,7 @@ class Supervisor:
                         raise InvalidParams(str(exc), "upload") from exc
                     self._check_size_of({"t": [float(cols["t"][0]), float(cols["t"][-1])]}, "upload")
                     samples = trajfile.columns_to_samples(cols, "upload")
+                    del cols                   # (copied into the samples: not kept through the start)
                 else:
                     samples = trajfile.params_to_samples(req.raw("samples"))
                 trajfile.check_reachable(samples, self.model)  # names the given sample
