@@ -63,12 +63,13 @@ def _row_size(n: int) -> int:
     return sum(int(np.prod(shapes[name])) for name in RING_NAMES)
 
 
-def block_arrays(n_joints: int, block_samples: int) -> dict:
-    """One slot's arrays (a block with its lead row, ``B + 2`` rows) in private memory: the
+def block_arrays(n_joints: int, block_samples: int, names: tuple = ARRAY_NAMES) -> dict:
+    """A block's arrays ``names`` with its lead row (``B + 2`` rows) in private memory: the
     preparation's scratch for the blocks it checks without handing them to the cycle, written in
-    place block after block (no allocation of a block's terms per block)."""
+    place block after block (no allocation of a block's terms per block), and the producer's rows
+    of the arrays the ring does not hold."""
     shapes = _row_shapes(n_joints)
-    return {name: np.empty((block_samples + 2,) + shapes[name]) for name in ARRAY_NAMES}
+    return {name: np.empty((block_samples + 2,) + shapes[name]) for name in names}
 
 
 def ring_bytes(n_joints: int, block_samples: int, slots: int) -> int:
@@ -119,7 +120,7 @@ class TrajectoryRing(_Ring):
     def __init__(self, *args):
         super().__init__(*args)
         #: the arrays of ``PRIVATE_NAMES`` with the lead row: the block being written's, for its check
-        self._private = {name: a for name, a in block_arrays(self.n, self.B).items() if name in PRIVATE_NAMES}
+        self._private = block_arrays(self.n, self.B, PRIVATE_NAMES)
 
     @classmethod
     def create(cls, n_samples: int, n_joints: int, dt: float, final_pose, block_samples: int,
