@@ -25,7 +25,6 @@ PLANT_FROM_CONFIG = simplant.plant_from_config
 
 #: drive 3's statusword and position by SDO at the end (the object dictionary's live values)
 SDO_DRIVE = 2
-#: a quicker homing than the shipped one (every phase of it, in some 6600 cycles instead of 23000)
 
 
 def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict:
