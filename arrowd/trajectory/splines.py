@@ -8,6 +8,10 @@ it pulls in) added some 40 MB to the supervisor, more than the whole trajectory 
 
 - :func:`quintic_hermite`: values, first and second derivatives at every knot;
 - :func:`cubic_hermite`: values and first derivatives;
+
+both a :class:`HermitePieces`, which keeps the knots and makes the coefficients of the pieces each
+evaluation needs; :class:`PiecewisePolynomial` is the same evaluation on all coefficients at once
+(``HermitePieces.c``), the form the tests hold it to bit for bit;
 - :func:`quintic_spline_derivatives`: the first and second derivatives at the knots of the C4
   quintic spline through values alone, at rest at both ends (a banded solve, scipy.linalg's).
 """
