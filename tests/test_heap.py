@@ -2,6 +2,7 @@
 and then allocates and frees block-sized ones keeps them resident with glibc's defaults, and not
 with the fixed threshold and single arena."""
 
+import platform
 import subprocess
 import sys
 
@@ -35,7 +36,7 @@ def _retained_mb(mode: str) -> float:
     return float(p.stdout)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt and its thresholds")
 def test_blocks_freed_after_a_large_array_go_back_with_the_fixed_threshold():
     assert _retained_mb("defaults") > 8.0          # 14-16 MB of the 16 MB last freed kept (this host)
     assert _retained_mb("fixed") < 2.0

@@ -8,12 +8,12 @@ it pulls in) added some 40 MB to the supervisor, more than the whole trajectory 
 
 - :func:`quintic_hermite`: values, first and second derivatives at every knot;
 - :func:`cubic_hermite`: values and first derivatives;
-
-both a :class:`HermitePieces`, which keeps the knots and makes the coefficients of the pieces each
-evaluation needs; :class:`PiecewisePolynomial` is the same evaluation on all coefficients at once
-(``HermitePieces.c``), the form the tests hold it to bit for bit;
 - :func:`quintic_spline_derivatives`: the first and second derivatives at the knots of the C4
   quintic spline through values alone, at rest at both ends (a banded solve, scipy.linalg's).
+
+Both Hermites are a :class:`HermitePieces`, which keeps the knots and makes the coefficients of the
+pieces each evaluation needs; :class:`PiecewisePolynomial` is the same evaluation on all
+coefficients at once (``HermitePieces.c``), the form the tests hold it to bit for bit.
 """
 
 from __future__ import annotations
@@ -43,8 +43,13 @@ class PiecewisePolynomial:
         """The ``nu``-th derivative at ``x`` (any shape): shape ``x.shape + c.shape[2:]``."""
         x = np.asarray(x, dtype=float)
         flat = x.ravel()
-        i = np.clip(np.searchsorted(self.x, flat, side="right") - 1, 0, self.c.shape[1] - 1)
+        i = _piece_of(self.x, flat)
         return _horner(self.c, i, flat - self.x[i], nu).reshape(x.shape + self.c.shape[2:])
+
+
+def _piece_of(knots: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The piece each of ``x`` falls in (the end pieces extend beyond the knots)."""
+    return np.clip(np.searchsorted(knots, x, side="right") - 1, 0, knots.shape[0] - 2)
 
 
 def _horner(c: np.ndarray, i: np.ndarray, s: np.ndarray, nu: int) -> np.ndarray:
@@ -84,7 +89,7 @@ class HermitePieces:
     def __call__(self, x: np.ndarray, nu: int = 0) -> np.ndarray:
         x = np.asarray(x, dtype=float)
         flat = x.ravel()
-        i = np.clip(np.searchsorted(self.x, flat, side="right") - 1, 0, self.x.shape[0] - 2)
+        i = _piece_of(self.x, flat)
         if flat.shape[0] == 0:
             c = self._coefficients(0, 1)
             return np.zeros(x.shape + c.shape[2:])
