@@ -139,6 +139,13 @@ class SafetyMonitor:
                          None, {"overruns": self._overrun_sum})
         return None
 
+    def overrun_limit_reached(self, overran: int, motion: bool = True) -> bool:
+        """Whether :meth:`count_overrun` with these arguments would return the ``overruns`` fault
+        (nothing is counted)."""
+        ring = self._overrun_ring
+        counted = int(overran) if motion else 0
+        return self._overrun_sum + counted - int(ring[self._k % len(ring)]) >= self.cfg.overrun_limit
+
     def check(self, q: np.ndarray, q_d: np.ndarray, qdot_d: np.ndarray, force: np.ndarray,
               saturated: np.ndarray, motion: bool, R: np.ndarray | None = None,
               bridged: bool = False) -> Fault | None:

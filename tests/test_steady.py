@@ -53,9 +53,9 @@ def _limits(cyc):
 
 
 def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None = None,
-         freeze: tuple | None = None):
+         freeze: tuple | None = None, overruns: dict | None = None):
     """(q and force per cycle, telemetry rows, the cycle, steady cycles of the run, cycles of the
-    run, motion cycles)."""
+    run, motion cycles).  ``overruns``: {cycle of the run: deadlines the cycle before it ran past}."""
     rings: list = []
     cyc, plant = _cycle(extra, steady, rings)
     try:
@@ -78,7 +78,7 @@ def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None 
                 cyc.hw.plant.jam(jam[1], jam[2])
             if freeze is not None and k == freeze[0]:        # (cycle, drive): its encoder freezes
                 cyc.hw.plant.add_fault("position_freeze", drive=freeze[1])
-            cyc.step()
+            cyc.step(0.0, overruns.get(k, 0) if overruns else 0)
             rows.append(np.r_[cyc.q, cyc.force])
             moving += cyc.reference.moving
             if st is not None and cyc.cycles % 5 == 0:
@@ -125,6 +125,42 @@ def test_a_streamed_trajectory_takes_the_steady_path_with_the_same_numbers():
     assert steady_cycles >= total - 5 - blocks          # and where a block begins
 
 
+#: overruns during the run (cycle -> deadlines passed): single and double ones mid-move, one on the
+#: last samples of the first move, one where a streamed block of 250 samples is crossed
+OVERRUNS = {400: 1, 401: 1, 700: 2, 1240: 1, 1499: 3, 1745: 1, 2200: 2}
+
+
+@pytest.mark.parametrize("streamed", [False, True])
+def test_a_cycle_after_an_overrun_takes_the_steady_path_with_the_numbers_of_the_phases(streamed):
+    """The reference skips the samples whose time passed and the velocity estimate divides by the
+    periods that passed, on the steady path as in the phases: the same q, forces and rows."""
+    extra = "safety:\n  overrun_limit: 100\n"
+    fast_rows, fast_tel, fast, steady_cycles, total, moving = _run(extra, True, streamed=streamed,
+                                                                   overruns=OVERRUNS)
+    slow_rows, slow_tel, slow, _, _, _ = _run(extra, False, streamed=streamed, overruns=OVERRUNS)
+    assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
+    assert fast.overruns == slow.overruns == len(OVERRUNS)
+    np.testing.assert_array_equal(fast_rows, slow_rows)
+    np.testing.assert_array_equal(fast_tel, slow_tel)
+    moving_on_time = _run(extra, True, streamed=streamed)[5]
+    assert moving == moving_on_time - sum(OVERRUNS.values())   # the samples whose time passed: skipped
+    blocks = -(-moving // 250) if streamed else 0
+    # steady but where a motion starts or ends, a block begins, or an overrun crosses into a block
+    assert steady_cycles >= total - 5 - 2 * blocks, (steady_cycles, total)
+
+
+def test_the_overrun_that_is_the_fault_is_found_as_in_the_phases():
+    """``overrun_limit`` overruns within the window: the ``overruns`` fault at the same cycle."""
+    extra = "safety:\n  overrun_limit: 3\n"
+    many = {300: 1, 310: 1, 320: 1, 330: 1}
+    fast = _run(extra, True, overruns=many)
+    slow = _run(extra, False, overruns=many)
+    assert fast[2].fault is not None and fast[2].fault.kind == "overruns"
+    assert fast[2].fault.as_dict() == slow[2].fault.as_dict()
+    np.testing.assert_array_equal(fast[0], slow[0])
+    np.testing.assert_array_equal(fast[1], slow[1])
+
+
 def test_a_fault_found_on_the_steady_path_is_the_phases_fault():
     """A carriage jammed mid-move: the following error, at the same cycle, with the same words."""
     fast = _run("", True, jam=(800, 2, 900.0))[2]
@@ -165,8 +201,8 @@ def test_a_sample_torn_while_copied_is_a_reference_underrun():
         sample = cyc.steady.sample
         torn = {}
 
-        def sample_then_rewrite(ref):
-            ok = sample(ref)
+        def sample_then_rewrite(ref, periods=1):
+            ok = sample(ref, periods)
             if ok and ref.mode == "trajectory":
                 torn.update(k=ref.k, tag=int(tr.tags[0]))
                 st.ring.tags[0] = -1           # the producer takes the slot after the check
@@ -195,9 +231,11 @@ def test_a_sample_torn_while_copied_is_a_reference_underrun():
 #: every phase still runs, in some 6600 cycles instead of 23000
 
 
-def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 60000):
+def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 60000,
+          overruns: dict | None = None):
     """Homing from power-up: (q and force per cycle, telemetry rows, the cycle, steady cycles).
-    An adaptive controller's Theta_hat is set to a known value first (the rows show it)."""
+    An adaptive controller's Theta_hat is set to a known value first (the rows show it).
+    ``overruns``: {cycle: deadlines the cycle before it ran past}."""
     rings: list = []
     cyc, plant = _cycle(extra, steady, rings)
     try:
@@ -209,7 +247,7 @@ def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 
         for k in range(limit):
             if k == stop_at:
                 cyc.submit("stop")
-            cyc.step()
+            cyc.step(0.0, overruns.get(k, 0) if overruns else 0)
             rows.append(np.r_[cyc.q, cyc.force])
             if k > 10 and cyc.state in ("ready", "fault", "disabled"):
                 break
@@ -225,11 +263,14 @@ def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 
 @pytest.mark.parametrize("controller", ["pd", "extended_l1"])
 def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller):
     """Every homing cycle but the few where a phase changes state (the homing's own end, the move to
-    X0's start) is steady; q, forces, telemetry (the configured controller's estimates shown in
-    the rows while the homing controller commands) and the offsets are the phases' bit for bit."""
+    X0's start) is steady, the cycles after an overrun too; q, forces, telemetry (the configured
+    controller's estimates shown in the rows while the homing controller commands) and the offsets
+    are the phases' bit for bit."""
     extra = f"control:\n  controller: {controller}\n{QUICK_HOMING}"
-    fast_rows, fast_tel, fast, steady_cycles = _home(extra, True)
-    slow_rows, slow_tel, slow, none = _home(extra, False)
+    overruns = {k: 1 + k % 3 for k in range(500, 5000, 450)}
+    fast_rows, fast_tel, fast, steady_cycles = _home(extra, True, overruns=overruns)
+    slow_rows, slow_tel, slow, none = _home(extra, False, overruns=overruns)
+    assert fast.overruns == slow.overruns == len(overruns)
     assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
     assert fast.homed and none == 0
     n = len(fast_rows)

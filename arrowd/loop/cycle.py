@@ -186,8 +186,8 @@ class Cycle:
         ns = self.phase_ns
         ns[0] = perf_counter_ns()
         fb = self._read_feedback(overran)
-        if (self.steady is not None and not overran and fb.all_fresh and not self.bridging
-                and self._steady_step(fb, latency_s)):
+        if (self.steady is not None and fb.all_fresh and not self.bridging
+                and self._steady_step(fb, latency_s, overran)):
             return
         self._joint_state(fb, overran)
         ns[1] = perf_counter_ns()
@@ -216,15 +216,20 @@ class Cycle:
         self.publisher.publish(self, latency_s, (ns[6] - ns[0]) * 1e-9)
         ns[7] = perf_counter_ns()
 
-    def _steady_step(self, fb, latency_s: float) -> bool:
+    def _steady_step(self, fb, latency_s: float, overran: int) -> bool:
         """The rest of a steady cycle (see :meth:`step`); False, having changed nothing, when this
-        cycle is not steady."""
+        cycle is not steady.  A cycle after an overrun is steady too (the reference and the
+        velocity estimate ``1 + overran`` periods on, as in the phases) unless its overrun is the
+        ``overruns`` fault: a late cycle must not be a slow one."""
         if (not fb.all_enabled or self.requests or self._enable_deadline or self.state is _INIT
                 or self.hw.request is not _ENABLED):
             return False
+        if overran and self.safety.overrun_limit_reached(overran):
+            return False
         steady = self.steady
         ref = self.reference
-        if not steady.sample(ref):
+        periods = 1 + overran
+        if not steady.sample(ref, periods):
             return False
         ev = self.hw.poll_events()
         if ev is not None:
@@ -232,13 +237,13 @@ class Cycle:
             return False
         homing = ref.mode is _HOMING
         if homing:                           # its step, here: the phases go on if it ended or failed
-            outcome = self._step_reference(fb, 1)
+            outcome = self._step_reference(fb, periods)
             if outcome[1] is not _NOTHING:
                 self._advanced = outcome
                 return False
         ns = self.phase_ns
         ns[1] = perf_counter_ns()
-        self.safety.count_overrun(False)
+        self.safety.count_overrun(overran)
         ns[2] = ns[3] = ns[4] = perf_counter_ns()
         try:
             if homing:
@@ -259,7 +264,7 @@ class Cycle:
                 fault = self._control(fb)
             else:
                 if steady.loads_sample:
-                    ref.k += 1
+                    ref.k += periods
                 if code != K_OK:
                     fault = self.safety.describe(code, i, self.q, ref.q_d, ref.qdot_d, self.force, ref.R)
         except Exception as exc:  # noqa: BLE001 - as in the phases: a fault with its cause

@@ -58,9 +58,10 @@ KIND_PD, KIND_L1 = 0, 1
  N_FPAR) = range(14)
 
 # per cycle (int64), set by the cycle: load a sample (else hold), its row, its block (-1: a whole
-# trajectory, no tags), the ring's tags and slot, the cycle count, then per array of the sample
-# (q, qdot, qddot, Y, R, X) its address and three strides in bytes (any layout)
-D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_ARRAYS = range(8)
+# trajectory, no tags), the ring's tags and slot, the cycle count, the periods since the last cycle
+# (more than one after an overrun), then per array of the sample (q, qdot, qddot, Y, R, X) its
+# address and three strides in bytes (any layout)
+D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_PERIODS, D_ARRAYS = range(9)
 N_DYN = D_ARRAYS + 6 * 4
 # per cycle (float64): the timing of the cycle (for steady_publish)
 T_COMPUTE_US, T_LATENCY_US, N_TIMING = range(3)
@@ -120,7 +121,11 @@ def steady_control(ctx, fpar, dyn):
     for i in range(n):
         q[i] = pos[i] + off[i]
     v = _f1(ctx[A_VV], n)
-    K.velocity_update(q, _f1(ctx[A_VQPREV], n), v, _i1(ctx[A_VIST], 1), fpar[F_INV_DT], fpar[F_ALPHA])
+    inv_dt = fpar[F_INV_DT]
+    periods = dyn[D_PERIODS]
+    if periods != 1:                           # as VelocityEstimator.update(q, periods)
+        inv_dt = inv_dt / periods
+    K.velocity_update(q, _f1(ctx[A_VQPREV], n), v, _i1(ctx[A_VIST], 1), inv_dt, fpar[F_ALPHA])
     for i in range(n):
         qdot[i] = v[i]
     K.count_feedback(_b1(ctx[A_FRESH], n), _i1(ctx[A_MISSING], n), ctx[C_FB_LIMIT])
@@ -397,19 +402,22 @@ class SteadyPath:
         self._block = -2
         return True
 
-    def sample(self, ref) -> bool:
-        """Set the dyn entries for this cycle's reference: a trajectory's next sample inside the
-        block the cycle is in, or the reference's own buffers (a hold; homing, which the cycle
-        advances itself before the control); False when the phases must run it."""
+    def sample(self, ref, periods: int = 1) -> bool:
+        """Set the dyn entries for this cycle's reference, ``periods`` periods after the last
+        cycle: a trajectory's sample of now (``Reference.advance``: the samples whose time passed
+        during an overrun are skipped) inside the block the cycle is in, or the reference's own
+        buffers (a hold; homing, which the cycle advances itself before the control); False when
+        the phases must run it."""
         mode = ref.mode
         dyn = self.dyn
+        dyn[D_PERIODS] = periods
         if mode is _HOLD or mode is _HOMING:
             dyn[D_LOAD] = 0
             return True
         if mode is not _TRAJECTORY or ref._fresh:
             return False
         traj = ref.traj
-        k = ref.k
+        k = ref.k + periods - 1
         if traj is not self._traj and not self._trajectory_rows(traj):
             return False
         if traj.streamed:
