@@ -4,7 +4,10 @@
 This script runs the daemon's cycle (the same ``Cycle`` over ``CanopenHardware`` and the real codec)
 through homing and then the reference trajectory (``arrowd.trajectory.reference_trajectory``, 9.6 s)
 back to back until at least ``--cycles`` cycles of trajectory have run, and reports p50 / p99 / max
-in us of every phase and of the whole step.
+in us of every phase and of the whole step; then, per cycle, the frames (``read_inputs`` +
+``write_outputs``: the system calls and the codec) against the rest of the cycle, and the whole
+step of the steady cycles apart from the others (a cycle after an overrun or with a TPDO bridged
+runs the phases one by one).
 
 ``--plant process`` (default): as on a cell.  The soft plant is ``arrow-sim --realtime`` in its own
 process on CPU 0, the cycle runs at 5 kHz on the real-time pacer pinned to CPU 1 (SCHED_FIFO 80,
@@ -167,7 +170,7 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
 
     traj = reference
     n_phase = len(PHASES)
-    rows = np.zeros((min_cycles + len(traj) + 10, n_phase + 1))
+    rows = np.zeros((min_cycles + len(traj) + 10, n_phase + 2))   # phases, total, steady (0/1)
     overruns0 = 0
     def home() -> None:
         cyc.submit("home")
@@ -236,6 +239,7 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
                 step()
                 while cyc.state == "running":
                     plant_ns[0] = 0
+                    steady0 = cyc.steady.cycles if cyc.steady is not None else 0
                     step()
                     ns = cyc.phase_ns
                     r = rows[done[0]]
@@ -243,6 +247,7 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
                         r[i] = ns[i + 1] - ns[i]
                     r[0] -= plant_ns[0]
                     r[n_phase] = ns[n_phase] - ns[0] - plant_ns[0]
+                    r[n_phase + 1] = cyc.steady is not None and cyc.steady.cycles != steady0
                     done[0] += 1
                     if done[0] == len(rows):
                         break
@@ -272,13 +277,22 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
     done = done[0]
     if done == 0:
         raise SystemExit(fault or "nothing measured")
-    rows = rows[:done] * 1e-3
-    stats = {}
-    for i, name in enumerate(PHASES + ("total",)):
-        a = rows[:, i]
-        stats[name] = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                       "max": float(a.max())}
-    return {"parts": {k: v for k, v in stats.items() if k != "total"}, "total": stats["total"],
+    steady = rows[:done, n_phase + 1] != 0
+    rows = rows[:done, :n_phase + 1] * 1e-3
+
+    def pct(a) -> dict:
+        if a.size == 0:
+            return {"p50": None, "p99": None, "max": None}
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+    stats = {name: pct(rows[:, i]) for i, name in enumerate(PHASES + ("total",))}
+    # the frames (read_inputs: receive + decode; write_outputs: pack + send) against the rest of
+    # the cycle, per cycle; and the total of the steady cycles alone, and of the others
+    frames = rows[:, PHASES.index("read_inputs")] + rows[:, PHASES.index("write_outputs")]
+    split = {"frames": pct(frames), "rest": pct(rows[:, n_phase] - frames),
+             "steady_total": pct(rows[steady, n_phase]), "other_total": pct(rows[~steady, n_phase]),
+             "steady_share": float(steady.mean())}
+    return {"parts": {k: v for k, v in stats.items() if k != "total"}, "total": stats["total"], "split": split,
             "cycles": done, "warm_up_s": warm, "late_feedback_cycles": waited[0],
             "overruns": cyc.overruns - overruns0, "plant": plant_mode, "fault": fault,
             "faults_recovered": faults[:len(faults) - (1 if fault else 0)]}
@@ -325,6 +339,12 @@ def main(argv=None) -> int:
     print(f"  {'phase':16s} {'p50':>8s} {'p99':>8s} {'max':>9s}")
     for name, s in list(res["parts"].items()) + [("total", res["total"])]:
         print(f"  {name:16s} {s['p50']:8.2f} {s['p99']:8.2f} {s['max']:9.1f}")
+    sp = res["split"]
+    print(f"  per cycle: frames (read + write) and the rest; steady cycles ({100 * sp['steady_share']:.2f} %) and the others:")
+    for name in ("frames", "rest", "steady_total", "other_total"):
+        s = sp[name]
+        if s["p50"] is not None:
+            print(f"  {name:16s} {s['p50']:8.2f} {s['p99']:8.2f} {s['max']:9.1f}")
     print(f"  cycles with a TPDO not in at the start: {res['late_feedback_cycles']}; overruns {res['overruns']}")
     for f in res["faults_recovered"]:
         print(f"  recovered (reset, back to X0; not measured): {f}")
