@@ -116,6 +116,13 @@ class SafetyMonitor:
                 return self._missing(i, m[i])
         return None
 
+    def feedback_limit_reached(self, fresh: np.ndarray) -> bool:
+        """Whether :meth:`count_feedback` of ``fresh`` would return the ``feedback_missing``
+        fault (nothing is counted)."""
+        m = self.missing_cycles
+        last = self.cfg.feedback_missing_cycles - 1
+        return any(not ok and m[i] >= last for i, ok in enumerate(fresh.tolist()))
+
     @staticmethod
     def _missing(i: int, cycles: int) -> Fault:
         return Fault("feedback_missing", f"drive {i + 1}: no feedback (TPDO) for "

@@ -53,9 +53,10 @@ def _limits(cyc):
 
 
 def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None = None,
-         freeze: tuple | None = None, overruns: dict | None = None):
+         freeze: tuple | None = None, overruns: dict | None = None, faults: dict | None = None):
     """(q and force per cycle, telemetry rows, the cycle, steady cycles of the run, cycles of the
-    run, motion cycles).  ``overruns``: {cycle of the run: deadlines the cycle before it ran past}."""
+    run, motion cycles).  ``overruns``: {cycle of the run: deadlines the cycle before it ran past};
+    ``faults``: {cycle of the run: the plant fault's keywords}."""
     rings: list = []
     cyc, plant = _cycle(extra, steady, rings)
     try:
@@ -78,6 +79,8 @@ def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None 
                 cyc.hw.plant.jam(jam[1], jam[2])
             if freeze is not None and k == freeze[0]:        # (cycle, drive): its encoder freezes
                 cyc.hw.plant.add_fault("position_freeze", drive=freeze[1])
+            if faults and k in faults:
+                cyc.hw.plant.add_fault(**faults[k])
             cyc.step(0.0, overruns.get(k, 0) if overruns else 0)
             rows.append(np.r_[cyc.q, cyc.force])
             moving += cyc.reference.moving
@@ -161,6 +164,45 @@ def test_the_overrun_that_is_the_fault_is_found_as_in_the_phases():
     np.testing.assert_array_equal(fast[1], slow[1])
 
 
+#: TPDOs that do not come during the run (cycle -> plant fault): one drive for one SYNC, for three,
+#: two drives at once, one where a block of 250 samples is crossed, and drive 5 from cycle 1600 on
+#: with probability 0.05 per SYNC
+DROPS = {300: dict(kind="tpdo_drop", drive=2, count=1), 600: dict(kind="tpdo_drop", drive=4, count=3),
+         900: dict(kind="tpdo_drop", drive=1, count=2), 901: dict(kind="tpdo_drop", drive=6, count=2),
+         1248: dict(kind="tpdo_drop", drive=3, count=4),
+         1600: dict(kind="tpdo_drop", drive=5, rate=0.05)}
+
+
+@pytest.mark.parametrize("streamed", [False, True])
+def test_a_cycle_with_a_tpdo_missing_takes_the_steady_path_with_the_numbers_of_the_phases(streamed):
+    """q bridged along the reference while a TPDO is missing, the drive back in the velocity
+    estimate without a step, the missed feedback counted, the consistency test skipped and its
+    count held, on the steady path as in the phases (overruns among them): the same numbers."""
+    overruns = {601: 1, 1249: 2, 2000: 1}
+    fast_rows, fast_tel, fast, steady_cycles, total, moving = _run("", True, streamed=streamed,
+                                                                   faults=DROPS, overruns=overruns)
+    slow_rows, slow_tel, slow, _, _, _ = _run("", False, streamed=streamed, faults=DROPS,
+                                              overruns=overruns)
+    assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
+    assert fast.missed_feedback == slow.missed_feedback > 1 + 3 + 2 + 2 + 4 + 20
+    np.testing.assert_array_equal(fast_rows, slow_rows)
+    np.testing.assert_array_equal(fast_tel, slow_tel)
+    np.testing.assert_array_equal(fast.safety.residual_cycles, slow.safety.residual_cycles)
+    blocks = -(-moving // 250) if streamed else 0
+    assert steady_cycles >= total - 5 - 2 * blocks, (steady_cycles, total)
+
+
+def test_the_tpdo_missing_that_is_the_fault_is_found_as_in_the_phases():
+    """``feedback_missing_cycles`` SYNCs in a row unanswered: the fault at the same cycle."""
+    drops = {500: dict(kind="tpdo_drop", drive=4, count=5)}
+    fast = _run("", True, faults=drops)
+    slow = _run("", False, faults=drops)
+    assert fast[2].fault is not None and fast[2].fault.kind == "feedback_missing"
+    assert fast[2].fault.as_dict() == slow[2].fault.as_dict()
+    np.testing.assert_array_equal(fast[0], slow[0])
+    np.testing.assert_array_equal(fast[1], slow[1])
+
+
 def test_a_fault_found_on_the_steady_path_is_the_phases_fault():
     """A carriage jammed mid-move: the following error, at the same cycle, with the same words."""
     fast = _run("", True, jam=(800, 2, 900.0))[2]
@@ -180,6 +222,20 @@ def test_an_inconsistent_encoder_found_on_the_steady_path_is_the_phases_fault():
     assert fast.fault.as_dict() == slow.fault.as_dict()
     assert [e for e in fast.events if e.topic == "fault"][0].payload == \
         [e for e in slow.events if e.topic == "fault"][0].payload
+
+
+def test_a_bridged_cycle_holds_the_count_of_inconsistent_readings_as_the_phases_do():
+    """Drive 3's encoder frozen, 40 inconsistent readings in a row the fault, and drive 1's TPDO
+    missing every 7th cycle meanwhile: the bridged cycles make no consistency test and hold the
+    count, so the fault comes at the same cycle with the same words."""
+    extra = "safety:\n  encoder_residual_cycles: 40\n"
+    drops = {k: dict(kind="tpdo_drop", drive=1, count=1) for k in range(805, 1000, 7)}
+    fast = _run(extra, True, freeze=(800, 3), faults=drops)
+    slow = _run(extra, False, freeze=(800, 3), faults=drops)
+    assert fast[2].fault is not None and (fast[2].fault.kind, fast[2].fault.drive) == ("encoder_inconsistent", 3)
+    assert fast[2].fault.as_dict() == slow[2].fault.as_dict()
+    assert fast[2].missed_feedback == slow[2].missed_feedback >= 5
+    np.testing.assert_array_equal(fast[0], slow[0])
 
 
 def test_a_sample_torn_while_copied_is_a_reference_underrun():
@@ -232,10 +288,11 @@ def test_a_sample_torn_while_copied_is_a_reference_underrun():
 
 
 def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 60000,
-          overruns: dict | None = None):
+          overruns: dict | None = None, faults: dict | None = None):
     """Homing from power-up: (q and force per cycle, telemetry rows, the cycle, steady cycles).
     An adaptive controller's Theta_hat is set to a known value first (the rows show it).
-    ``overruns``: {cycle: deadlines the cycle before it ran past}."""
+    ``overruns``: {cycle: deadlines the cycle before it ran past}; ``faults``: {cycle: the plant
+    fault's keywords}."""
     rings: list = []
     cyc, plant = _cycle(extra, steady, rings)
     try:
@@ -247,6 +304,8 @@ def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 
         for k in range(limit):
             if k == stop_at:
                 cyc.submit("stop")
+            if faults and k in faults:
+                cyc.hw.plant.add_fault(**faults[k])
             cyc.step(0.0, overruns.get(k, 0) if overruns else 0)
             rows.append(np.r_[cyc.q, cyc.force])
             if k > 10 and cyc.state in ("ready", "fault", "disabled"):
@@ -268,8 +327,10 @@ def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller)
     are the phases' bit for bit."""
     extra = f"control:\n  controller: {controller}\n{QUICK_HOMING}"
     overruns = {k: 1 + k % 3 for k in range(500, 5000, 450)}
-    fast_rows, fast_tel, fast, steady_cycles = _home(extra, True, overruns=overruns)
-    slow_rows, slow_tel, slow, none = _home(extra, False, overruns=overruns)
+    drops = {k: dict(kind="tpdo_drop", drive=1 + k % 6, count=2) for k in range(700, 5000, 900)}
+    fast_rows, fast_tel, fast, steady_cycles = _home(extra, True, overruns=overruns, faults=drops)
+    slow_rows, slow_tel, slow, none = _home(extra, False, overruns=overruns, faults=drops)
+    assert fast.missed_feedback == slow.missed_feedback == 2 * len(drops)
     assert fast.overruns == slow.overruns == len(overruns)
     assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
     assert fast.homed and none == 0

@@ -186,8 +186,7 @@ class Cycle:
         ns = self.phase_ns
         ns[0] = perf_counter_ns()
         fb = self._read_feedback(overran)
-        if (self.steady is not None and fb.all_fresh and not self.bridging
-                and self._steady_step(fb, latency_s, overran)):
+        if self.steady is not None and self._steady_step(fb, latency_s, overran):
             return
         self._joint_state(fb, overran)
         ns[1] = perf_counter_ns()
@@ -220,22 +219,33 @@ class Cycle:
         """The rest of a steady cycle (see :meth:`step`); False, having changed nothing, when this
         cycle is not steady.  A cycle after an overrun is steady too (the reference and the
         velocity estimate ``1 + overran`` periods on, as in the phases) unless its overrun is the
-        ``overruns`` fault: a late cycle must not be a slow one."""
+        ``overruns`` fault, and so is a cycle with a TPDO missing or back (q bridged along the
+        reference as :meth:`_bridge` does) unless the missing one is the ``feedback_missing``
+        fault, or it homes (whose step moves the reference before the bridge could follow it):
+        a late cycle must not be a slow one."""
         if (not fb.all_enabled or self.requests or self._enable_deadline or self.state is _INIT
                 or self.hw.request is not _ENABLED):
             return False
         if overran and self.safety.overrun_limit_reached(overran):
+            return False
+        fresh = fb.all_fresh
+        bridge = not fresh or self.bridging
+        if not fresh and self.safety.feedback_limit_reached(fb.fresh):
             return False
         steady = self.steady
         ref = self.reference
         periods = 1 + overran
         if not steady.sample(ref, periods):
             return False
+        homing = ref.mode is _HOMING
+        if bridge:
+            if homing:
+                return False
+            steady.bridge()
         ev = self.hw.poll_events()
         if ev is not None:
             self._event = ev                 # the phases report it
             return False
-        homing = ref.mode is _HOMING
         if homing:                           # its step, here: the phases go on if it ended or failed
             outcome = self._step_reference(fb, periods)
             if outcome[1] is not _NOTHING:
@@ -255,6 +265,10 @@ class Cycle:
                 code, i = steady.control(self, ctx)
                 self.out = self.controller.out
             steady.cycles += 1
+            if bridge:
+                missed = self.n - int(np.count_nonzero(fb.fresh))
+                self.missed_feedback += missed
+                self.bridging = missed > 0
             fault = None
             if code == steady.TORN:          # as Reference._load's check: the sample is not valid
                 k = ref.k

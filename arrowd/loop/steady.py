@@ -50,7 +50,7 @@ _jit = numba.njit(cache=True)
  A_OUT, A_SAT, A_G, A_SATC, A_RESC, A_FORCE,
  A_TEL_HDR, A_TEL_SEQ, A_TEL_DATA, A_STATUS_HDR, A_COMPUTE_US, A_LATENCY_US,
  G_T, G_Q, G_QD, G_F, G_FB, G_AD, G_FF, G_XD, G_THETA_HAT, G_SIGMA_HAT, G_EST, G_EST_LEN,
- G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, N_CTX) = range(69)
+ G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, A_WAS_BRIDGED, N_CTX) = range(70)
 KIND_PD, KIND_L1 = 0, 1
 
 # parameters (float64)
@@ -59,9 +59,10 @@ KIND_PD, KIND_L1 = 0, 1
 
 # per cycle (int64), set by the cycle: load a sample (else hold), its row, its block (-1: a whole
 # trajectory, no tags), the ring's tags and slot, the cycle count, the periods since the last cycle
-# (more than one after an overrun), then per array of the sample (q, qdot, qddot, Y, R, X) its
+# (more than one after an overrun), whether q is bridged (a TPDO missing now or in the last cycle:
+# Cycle._bridge), then per array of the sample (q, qdot, qddot, Y, R, X) its
 # address and three strides in bytes (any layout)
-D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_PERIODS, D_ARRAYS = range(9)
+D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_PERIODS, D_BRIDGE, D_ARRAYS = range(10)
 N_DYN = D_ARRAYS + 6 * 4
 # per cycle (float64): the timing of the cycle (for steady_publish)
 T_COMPUTE_US, T_LATENCY_US, N_TIMING = range(3)
@@ -118,19 +119,37 @@ def steady_control(ctx, fpar, dyn):
     off = _f1(ctx[A_OFFSETS], n)
     q = _f1(ctx[A_Q], n)
     qdot = _f1(ctx[A_QDOT], n)
-    for i in range(n):
-        q[i] = pos[i] + off[i]
     v = _f1(ctx[A_VV], n)
-    inv_dt = fpar[F_INV_DT]
-    periods = dyn[D_PERIODS]
-    if periods != 1:                           # as VelocityEstimator.update(q, periods)
-        inv_dt = inv_dt / periods
-    K.velocity_update(q, _f1(ctx[A_VQPREV], n), v, _i1(ctx[A_VIST], 1), inv_dt, fpar[F_ALPHA])
-    for i in range(n):
-        qdot[i] = v[i]
-    K.count_feedback(_b1(ctx[A_FRESH], n), _i1(ctx[A_MISSING], n), ctx[C_FB_LIMIT])
+    q_prev = _f1(ctx[A_VQPREV], n)
+    fresh = _b1(ctx[A_FRESH], n)
     q_d = _f1(ctx[A_QD], n)
     qdot_d = _f1(ctx[A_QDOTD], n)
+    periods = dyn[D_PERIODS]
+    bridge = dyn[D_BRIDGE] != 0
+    if bridge:                                 # Cycle._bridge, along the last cycle's reference
+        qddot_d = _f1(ctx[A_QDDOTD], n)
+        was = _b1(ctx[A_WAS_BRIDGED], n)
+        h = fpar[F_DT] * periods
+        h2 = 0.5 * h
+        hp = fpar[F_DT] * periods
+        for i in range(n):
+            if fresh[i]:
+                q[i] = pos[i] + off[i]
+                if was[i]:                     # VelocityEstimator.reenter: back without a step
+                    q_prev[i] = q[i] - v[i] * hp
+            else:
+                q[i] = (qddot_d[i] * h2 + qdot_d[i]) * h + q[i]
+            was[i] = not fresh[i]
+    else:
+        for i in range(n):
+            q[i] = pos[i] + off[i]
+    inv_dt = fpar[F_INV_DT]
+    if periods != 1:                           # as VelocityEstimator.update(q, periods)
+        inv_dt = inv_dt / periods
+    K.velocity_update(q, q_prev, v, _i1(ctx[A_VIST], 1), inv_dt, fpar[F_ALPHA])
+    for i in range(n):
+        qdot[i] = v[i]
+    K.count_feedback(fresh, _i1(ctx[A_MISSING], n), ctx[C_FB_LIMIT])   # the cycle checked: no fault
     Y_d = _f2(ctx[A_YD], n, 4)
     R = _f2(ctx[A_R], n, n)
     if load:
@@ -167,10 +186,18 @@ def steady_control(ctx, fpar, dyn):
     for i in range(n):
         force[i] = out[0, i]
     homed = dyn[D_CHECK_LIMITS] != 0           # limits and encoder consistency (R: a hold's or the sample's)
-    return K.safety_check(q, q_d, qdot_d, force, sat, True, homed, fpar[F_LOW],
-                          fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED], ctx[C_SAT_LIMIT],
-                          _i1(ctx[A_SATC], n), R, homed, fpar[F_RESIDUAL], _i1(ctx[A_RESC], 1),
-                          ctx[C_RES_LIMIT])
+    bridged = False                            # a q extrapolated now: no consistency test, its count held
+    for i in range(n):
+        bridged |= not fresh[i]
+    resc = _i1(ctx[A_RESC], 1)
+    held = resc[0]
+    code, i = K.safety_check(q, q_d, qdot_d, force, sat, True, homed, fpar[F_LOW],
+                             fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED], ctx[C_SAT_LIMIT],
+                             _i1(ctx[A_SATC], n), R, homed and not bridged, fpar[F_RESIDUAL], resc,
+                             ctx[C_RES_LIMIT])
+    if bridged:
+        resc[0] = held
+    return code, i
 
 
 @_jit
@@ -285,6 +312,7 @@ class SteadyContext:
                         (A_MISSING, saf.missing_cycles), (A_QD, ref.q_d), (A_QDOTD, ref.qdot_d),
                         (A_QDDOTD, ref.qddot_d), (A_YD, ref.Y_d), (A_R, ref.R), (A_XD, ref.X_d),
                         (A_SATC, saf.sat_cycles), (A_RESC, saf.residual_cycles), (A_FORCE, cyc.force),
+                        (A_WAS_BRIDGED, cyc._was_bridged),
                         (A_OUT, controller.out.buf),
                         (A_SAT, controller.out.saturated), (A_G, controller._gamma)):
             put(slot, a)
@@ -411,6 +439,7 @@ class SteadyPath:
         mode = ref.mode
         dyn = self.dyn
         dyn[D_PERIODS] = periods
+        dyn[D_BRIDGE] = 0
         if mode is _HOLD or mode is _HOMING:
             dyn[D_LOAD] = 0
             return True
@@ -443,6 +472,10 @@ class SteadyPath:
             dyn[D_ROW] = k
         dyn[D_LOAD] = 1
         return True
+
+    def bridge(self) -> None:
+        """This cycle's q is bridged (after :meth:`sample`: a TPDO is missing or came back)."""
+        self.dyn[D_BRIDGE] = 1
 
     # ------------------------------------------------------------------ the cycle's part
     def control(self, cyc, ctx: SteadyContext) -> tuple[int, int]:
