@@ -22,8 +22,9 @@ is the check that the cycle is steady (with the drives' events polled), ``reques
 (q and the velocity estimate included, which ``read_inputs`` does in the other cycles), and
 ``publish`` the compiled timing and telemetry row with the status header when due.
 
-The cell runs with ``safety.overrun_limit`` and ``feedback_missing_cycles`` out of the way (the
-cycle's cost is measured, not the VM's stalls); a fault that still comes (a following error after a
+The cell runs with ``safety.overrun_limit`` out of the way and ``feedback_missing_cycles`` at 0.5 s
+(the cycle's cost is measured, not the VM's stalls, which reach 100 ms; a drive silent for longer,
+e.g. one that left NMT operational, is a fault, not cycles of bridged feedback measured); a fault that still comes (a following error after a
 long plant stall) is reset, the robot enabled again and moved back to X0 (homed again only if it
 is not homed), unmeasured, up to ``--max-faults`` times, so the figures cover ``--cycles`` cycles
 of trajectory; the faults are listed.
@@ -64,7 +65,7 @@ def _config(plant: str, interface: str) -> str:
     """The configuration of the run (a temporary file next to the shipped ones)."""
     if plant == "process":
         text = (f"include: {ROOT / 'config' / 'sim-rt.yaml'}\n"
-                "safety:\n  overrun_limit: 1000000\n  feedback_missing_cycles: 1000000\n")
+                "safety:\n  overrun_limit: 1000000\n  feedback_missing_cycles: 2500\n")
     elif interface == "virtual":
         return str(ROOT / "config" / "sim.yaml")
     else:
