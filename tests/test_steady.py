@@ -2,8 +2,8 @@
 
 Each run is the daemon's cycle on the soft plant over CAN (lockstep), once with the steady path
 (the default when the math is compiled) and once with ``Cycle.steady = None`` (every cycle through
-the phases), from the same seed: every cycle's q and force, every telemetry row (but its timing
-columns) and the status timing count must be equal, and the steady run must have taken the
+the phases), from the same seed: every cycle's q, force and status header, every telemetry row
+(but its timing columns) and the status timing count must be equal, and the steady run must have taken the
 steady path for nearly every cycle of the motion.
 """
 
@@ -52,6 +52,14 @@ def _limits(cyc):
                                                        k0, hold_before=before, hold_after=after)
 
 
+def _take_events(cyc, events: list) -> None:
+    """The cycle's events taken after each step, as the cycle process takes them (so the steady
+    cycles without one write the status header themselves); kept in ``events``."""
+    if cyc.events:
+        events.extend(cyc.events)
+        cyc.events.clear()
+
+
 def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None = None,
          freeze: tuple | None = None, overruns: dict | None = None, faults: dict | None = None):
     """(q and force per cycle, telemetry rows, the cycle, steady cycles of the run, cycles of the
@@ -71,7 +79,7 @@ def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None 
             cyc.submit("run", trajectory=tr)
         else:
             cyc.submit("run", trajectory=joint_block(cyc.model, plan, 0, plan.n_samples))
-        rows, moving = [], 0
+        rows, moving, events = [], 0, []
         before = cyc.steady.cycles if cyc.steady else 0
         total = plan.n_samples + 600
         for k in range(total):
@@ -82,10 +90,12 @@ def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None 
             if faults and k in faults:
                 cyc.hw.plant.add_fault(**faults[k])
             cyc.step(0.0, overruns.get(k, 0) if overruns else 0)
-            rows.append(np.r_[cyc.q, cyc.force])
+            rows.append(np.r_[cyc.q, cyc.force, cyc.status.header])   # the status header too
+            _take_events(cyc, events)
             moving += cyc.reference.moving
             if st is not None and cyc.cycles % 5 == 0:
                 st.step()
+        cyc.events.extend(events)             # all of the run's, for the tests that read them
         tel, first, lost = rings[0].read()
         assert lost == 0
         if tr is not None:
@@ -300,16 +310,18 @@ def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 
         if theta is not None:
             theta[:] = np.arange(1.0, theta.size + 1) * 1e-3       # in place: the kernels hold it
         cyc.submit("home")
-        rows = []
+        rows, events = [], []
         for k in range(limit):
             if k == stop_at:
                 cyc.submit("stop")
             if faults and k in faults:
                 cyc.hw.plant.add_fault(**faults[k])
             cyc.step(0.0, overruns.get(k, 0) if overruns else 0)
-            rows.append(np.r_[cyc.q, cyc.force])
+            rows.append(np.r_[cyc.q, cyc.force, cyc.status.header])   # the status header too
+            _take_events(cyc, events)
             if k > 10 and cyc.state in ("ready", "fault", "disabled"):
                 break
+        cyc.events.extend(events)             # all of the run's, for the tests that read them
         tel, first, lost = rings[0].read()
         assert lost == 0
         return (np.array(rows), np.delete(tel, TIMING, axis=1), cyc,

@@ -293,8 +293,9 @@ class Cycle:
         if ctx is None:
             self.publisher.publish(self, latency_s, (ns[6] - ns[0]) * 1e-9)
         else:
-            steady.publish(ctx, self.cycles, (ns[6] - ns[0]) * 1e-9, latency_s)
-            self.publisher.publish_header(self)
+            steady.publish(self, ctx, (ns[6] - ns[0]) * 1e-9, latency_s)
+            if self.events:                  # the header now, as in the phases (else it came with it)
+                self.publisher.publish_header(self)
         ns[7] = perf_counter_ns()
         return True
 

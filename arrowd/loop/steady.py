@@ -14,7 +14,8 @@ context, the configured controller's estimates in the telemetry row).  Then
   controller (PD or L1 / extended L1 / with friction: the same kernels as
   ``arrowd.control.kernels``) and the safety checks on its command;
 - the hardware's write, as in any cycle;
-- :func:`steady_publish`: the timing rings of the status block and the telemetry row.
+- :func:`steady_publish`: the timing rings of the status block, the telemetry row and, every
+  ``status_every`` cycles, the status header.
 
 Every other cycle (a state change, a request, a fault, a new block, homing, the controlled stop)
 takes the phases of ``Cycle.step`` one by one, and the two give the same numbers: the kernels are
@@ -32,11 +33,13 @@ import numba
 import numpy as np
 
 from arrowd.control import kernels as K
-from arrowd.loop.shared import LAYOUT
+from arrowd.loop.shared import HEADER, LAYOUT
 from arrowd.states import ReferenceMode
 from drivers.batchio import address_pointer as _ptr
 
 _HOLD, _TRAJECTORY, _HOMING = ReferenceMode.HOLD, ReferenceMode.TRAJECTORY, ReferenceMode.HOMING
+#: the modes whose status shows the reference's pose (Publisher.publish_header), else the cycle's
+_POSE_IS_REFERENCE = (ReferenceMode.TRAJECTORY, ReferenceMode.STOPPING, ReferenceMode.HOLD)
 
 _jit = numba.njit(cache=True)
 
@@ -50,7 +53,7 @@ _jit = numba.njit(cache=True)
  A_OUT, A_SAT, A_G, A_SATC, A_RESC, A_FORCE,
  A_TEL_HDR, A_TEL_SEQ, A_TEL_DATA, A_STATUS_HDR, A_COMPUTE_US, A_LATENCY_US,
  G_T, G_Q, G_QD, G_F, G_FB, G_AD, G_FF, G_XD, G_THETA_HAT, G_SIGMA_HAT, G_EST, G_EST_LEN,
- G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, A_WAS_BRIDGED, N_CTX) = range(70)
+ G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, A_WAS_BRIDGED, A_POSE, N_CTX) = range(71)
 KIND_PD, KIND_L1 = 0, 1
 
 # parameters (float64)
@@ -62,10 +65,24 @@ KIND_PD, KIND_L1 = 0, 1
 # (more than one after an overrun), whether q is bridged (a TPDO missing now or in the last cycle:
 # Cycle._bridge), then per array of the sample (q, qdot, qddot, Y, R, X) its
 # address and three strides in bytes (any layout)
-D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_PERIODS, D_BRIDGE, D_ARRAYS = range(10)
+# then, for steady_publish, whether the status header is due and what of it the cycle's Python
+# holds (the state's and the controller's index, homed, the counters, the pose's source: the
+# reference's X_d or the cycle's pose, whether a progress is shown)
+(D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_PERIODS, D_BRIDGE,
+ D_HEADER, D_STATE, D_HOMED, D_CONTROLLER, D_OVERRUNS, D_MISSED, D_POSE_XD, D_PROGRESS,
+ D_ARRAYS) = range(18)
 N_DYN = D_ARRAYS + 6 * 4
-# per cycle (float64): the timing of the cycle (for steady_publish)
-T_COMPUTE_US, T_LATENCY_US, N_TIMING = range(3)
+# per cycle (float64): the timing of the cycle (for steady_publish), the progress shown
+T_COMPUTE_US, T_LATENCY_US, T_PROGRESS_DONE, T_PROGRESS_TOTAL, N_TIMING = range(5)
+
+# the status header's fields (arrowd.loop.shared.LAYOUT: offsets into the header)
+(H_SEQ, H_STATE, H_HOMED, H_CONTROLLER, H_POSE, H_Q, H_FORCE, H_CYCLES, H_OVERRUNS, H_MISSED, H_RATE,
+ H_T, H_DONE, H_TOTAL, H_THETA, H_SIGMA, H_THETA_U, H_HEARTBEAT, H_OFFSETS) = (
+    LAYOUT[k][0] for k in ("seq", "state", "homed", "controller", "pose", "q", "force", "cycles",
+                           "overruns", "missed_feedback", "rate_hz", "t_s", "progress_done",
+                           "progress_total", "theta_hat", "sigma_hat", "Theta_hat", "heartbeat",
+                           "offsets"))
+H_THETA_LEN = LAYOUT["Theta_hat"][1]
 
 #: steady_control's code besides arrowd.control.kernels' safety codes (OK, NON_FINITE, ...)
 TORN = -1            #: the slot was rewritten while the sample was copied (a reference underrun)
@@ -208,10 +225,9 @@ def _put(row, at, src, n):
 
 @_jit
 def steady_publish(ctx, fpar, dyn, timing):
-    """``Publisher.publish`` without the status header: the timing rings (``StatusBlock.
-    record_timing``) and, with a telemetry ring, the cycle's row written and committed
-    (``TelemetryRing.slot``/``commit``, ``Publisher._row``)."""
-    n = ctx[C_N]
+    """``Publisher.publish``: the timing rings (``StatusBlock.record_timing``), with a telemetry
+    ring the cycle's row, and the status header when ``dyn[D_HEADER]`` (every ``status_every``
+    cycles; a cycle with an event has Python write it, after this call)."""
     ring = ctx[C_STATUS_RING]
     hdr = _f1(ctx[A_STATUS_HDR], ctx[C_TIMING_COUNT] + 1)
     k = np.int64(hdr[ctx[C_TIMING_COUNT]])
@@ -219,8 +235,17 @@ def steady_publish(ctx, fpar, dyn, timing):
     _f1(ctx[A_COMPUTE_US], ring)[i] = timing[T_COMPUTE_US]
     _f1(ctx[A_LATENCY_US], ring)[i] = timing[T_LATENCY_US]
     hdr[ctx[C_TIMING_COUNT]] = k + 1
-    if ctx[C_TEL] == 0:
-        return
+    if ctx[C_TEL] != 0:
+        _row(ctx, fpar, dyn, timing)
+    if dyn[D_HEADER]:
+        _header(ctx, fpar, dyn, timing, _f1(ctx[A_STATUS_HDR], HEADER))
+
+
+@_jit
+def _row(ctx, fpar, dyn, timing):
+    """The cycle's telemetry row, written and committed (``TelemetryRing.slot``/``commit``,
+    ``Publisher._row``)."""
+    n = ctx[C_N]
     cap = ctx[C_TEL_CAP]
     width = ctx[C_TEL_WIDTH]
     th = _u1(ctx[A_TEL_HDR], 8)
@@ -257,6 +282,43 @@ def steady_publish(ctx, fpar, dyn, timing):
     row[ctx[G_CYCLE]] = cycles
     seq[s] = np.uint64(2) * w + np.uint64(2)
     th[0] = w + np.uint64(1)
+
+
+@_jit
+def _header(ctx, fpar, dyn, timing, hdr):
+    """``Publisher.publish_header``'s writes, under the status block's sequence lock."""
+    n = ctx[C_N]
+    hdr[H_SEQ] += 1.0
+    hdr[H_STATE] = dyn[D_STATE]
+    hdr[H_HOMED] = dyn[D_HOMED]
+    hdr[H_CONTROLLER] = dyn[D_CONTROLLER]
+    _put(hdr, H_POSE, _f1(ctx[A_XD] if dyn[D_POSE_XD] else ctx[A_POSE], 4), 4)
+    _put(hdr, H_Q, _f1(ctx[A_Q], n), n)
+    _put(hdr, H_FORCE, _f1(ctx[A_FORCE], n), n)
+    cycles = dyn[D_CYCLES]
+    hdr[H_CYCLES] = cycles
+    hdr[H_OVERRUNS] = dyn[D_OVERRUNS]
+    hdr[H_MISSED] = dyn[D_MISSED]
+    hdr[H_RATE] = 1.0 / fpar[F_DT]
+    hdr[H_T] = cycles * fpar[F_DT]
+    if dyn[D_PROGRESS]:
+        hdr[H_DONE] = timing[T_PROGRESS_DONE]
+        hdr[H_TOTAL] = timing[T_PROGRESS_TOTAL]
+    hdr[H_HEARTBEAT] = cycles
+    _put(hdr, H_OFFSETS, _f1(ctx[A_OFFSETS], n), n)
+    if ctx[C_EST_KIND] == KIND_PD:
+        for i in range(n):
+            hdr[H_THETA + i] = 0.0
+            hdr[H_SIGMA + i] = 0.0
+    else:
+        est = _f2(ctx[A_EST], 2, n)
+        _put(hdr, H_THETA, est[0], n)
+        _put(hdr, H_SIGMA, est[1], n)
+    m = ctx[C_M]
+    theta = _f1(ctx[A_THETA], max(m, 1))
+    for j in range(H_THETA_LEN):
+        hdr[H_THETA_U + j] = theta[j] * fpar[F_UNIT] if j < m else 0.0
+    hdr[H_SEQ] += 1.0
 
 
 _I1 = numba.types.Array(numba.types.int64, 1, "C")
@@ -312,7 +374,7 @@ class SteadyContext:
                         (A_MISSING, saf.missing_cycles), (A_QD, ref.q_d), (A_QDOTD, ref.qdot_d),
                         (A_QDDOTD, ref.qddot_d), (A_YD, ref.Y_d), (A_R, ref.R), (A_XD, ref.X_d),
                         (A_SATC, saf.sat_cycles), (A_RESC, saf.residual_cycles), (A_FORCE, cyc.force),
-                        (A_WAS_BRIDGED, cyc._was_bridged),
+                        (A_WAS_BRIDGED, cyc._was_bridged), (A_POSE, cyc.pose),
                         (A_OUT, controller.out.buf),
                         (A_SAT, controller.out.saturated), (A_G, controller._gamma)):
             put(slot, a)
@@ -484,9 +546,29 @@ class SteadyPath:
         dyn[D_CHECK_LIMITS] = cyc.safety.check_limits
         return steady_control(ctx.ctx, ctx.fpar, dyn)
 
-    def publish(self, ctx: SteadyContext, cycles: int, compute_s: float, latency_s: float) -> None:
-        t = self.timing
+    def publish(self, cyc, ctx: SteadyContext, compute_s: float, latency_s: float) -> None:
+        """:func:`steady_publish` on this cycle, the status header with it when due and no event
+        waits (a cycle with an event has ``Publisher.publish_header`` write it after this)."""
+        t, dyn = self.timing, self.dyn
         t[T_COMPUTE_US] = compute_s * 1e6
         t[T_LATENCY_US] = latency_s * 1e6
-        self.dyn[D_CYCLES] = cycles
-        steady_publish(ctx.ctx, ctx.fpar, self.dyn, t)
+        cycles = dyn[D_CYCLES] = cyc.cycles
+        pub = cyc.publisher
+        due = not cycles % pub.status_every and not cyc.events
+        dyn[D_HEADER] = due
+        if due:                          # Publisher.publish_header's values the kernel cannot read
+            ref = cyc.reference
+            mode = ref.mode
+            dyn[D_STATE] = pub._state_index[cyc.state]
+            dyn[D_HOMED] = cyc.homed
+            dyn[D_CONTROLLER] = pub._controller_index[cyc.controller_name]
+            dyn[D_OVERRUNS], dyn[D_MISSED] = cyc.overruns, cyc.missed_feedback
+            dyn[D_POSE_XD] = mode in _POSE_IS_REFERENCE
+            dyn[D_PROGRESS] = 1
+            if ref.moving:
+                t[T_PROGRESS_DONE], t[T_PROGRESS_TOTAL] = ref.k, ref.total
+            elif mode is _HOMING:
+                t[T_PROGRESS_DONE], t[T_PROGRESS_TOTAL] = ref.homing.progress * 100, 100
+            else:
+                dyn[D_PROGRESS] = 0
+        steady_publish(ctx.ctx, ctx.fpar, dyn, t)
