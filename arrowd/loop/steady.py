@@ -2,13 +2,15 @@
 Python between the phases.
 
 A cycle is *steady* when nothing but the numbers changes: the drives are enabled and asked to be,
-every TPDO came in time, the last cycle did not overrun, no request and no drive event is waiting,
-and the reference holds a pose, follows a trajectory inside the block it is already in, or homes
-(the homing's step, in Python, ran first and did not end or fail: the homing controller's
-context, the configured controller's estimates in the telemetry row).  Then
+no request and no drive event is waiting, and the reference holds a pose, follows a trajectory
+inside the block it is already in, or homes (the homing's step, in Python, ran first and did not end
+or fail: the homing controller's context, the configured controller's estimates in the telemetry
+row).  A cycle after an overrun (``D_PERIODS``) and one with a TPDO missing or back (``D_BRIDGE``:
+q bridged as ``Cycle._bridge`` does) are steady too, unless that overrun or missing TPDO is the
+fault or the robot homes (``Cycle._steady_step``).  Then
 :meth:`Cycle.step <arrowd.loop.cycle.Cycle.step>` runs, after the hardware's read:
 
-- :func:`steady_control`: joint positions (raw + homing offsets), the velocity estimate, the
+- :func:`steady_control`: joint positions (raw + homing offsets, or bridged), the velocity estimate, the
   feedback counters, the trajectory's sample copied into the reference buffers (its ring slot's tag
   checked before and after the copy, as ``RingTrajectory.locate`` and ``check`` do), the
   controller (PD or L1 / extended L1 / with friction: the same kernels as
