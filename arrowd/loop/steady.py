@@ -19,7 +19,8 @@ fault or the robot homes (``Cycle._steady_step``).  Then
 - :func:`steady_publish`: the timing rings of the status block, the telemetry row and, every
   ``status_every`` cycles, the status header.
 
-Every other cycle (a state change, a request, a fault, a new block, homing, the controlled stop)
+Every other cycle (a state change, a request, a fault, a new block, the homing's end, the
+controlled stop)
 takes the phases of ``Cycle.step`` one by one, and the two give the same numbers: the kernels are
 the same, compiled without fast-math (``tests/test_steady.py`` holds a run both ways bit for bit).
 
@@ -65,11 +66,10 @@ KIND_PD, KIND_L1 = 0, 1
 # per cycle (int64), set by the cycle: load a sample (else hold), its row, its block (-1: a whole
 # trajectory, no tags), the ring's tags and slot, the cycle count, the periods since the last cycle
 # (more than one after an overrun), whether q is bridged (a TPDO missing now or in the last cycle:
-# Cycle._bridge), then per array of the sample (q, qdot, qddot, Y, R, X) its
-# address and three strides in bytes (any layout)
-# then, for steady_publish, whether the status header is due and what of it the cycle's Python
-# holds (the state's and the controller's index, homed, the counters, the pose's source: the
-# reference's X_d or the cycle's pose, whether a progress is shown)
+# Cycle._bridge); for steady_publish whether the status header is due and what of it the cycle's
+# Python holds (the state's and the controller's index, homed, the counters, the pose's source:
+# the reference's X_d or the cycle's pose, whether a progress is shown); last, per array of the
+# sample (q, qdot, qddot, Y, R, X) its address and three strides in bytes (any layout)
 (D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_PERIODS, D_BRIDGE,
  D_HEADER, D_STATE, D_HOMED, D_CONTROLLER, D_OVERRUNS, D_MISSED, D_POSE_XD, D_PROGRESS,
  D_ARRAYS) = range(18)
@@ -126,7 +126,8 @@ def _at(dyn, a, j, i, c):
 def steady_control(ctx, fpar, dyn):
     """One steady cycle from the feedback to the checked command: (code, 0-based drive).
 
-    ``Cycle._read_inputs`` (q, qdot), ``SafetyMonitor.count_feedback``, ``Reference._load``,
+    ``Cycle._joint_state`` (q, bridged with ``dyn[D_BRIDGE]`` as ``Cycle._bridge`` does, and
+    qdot over ``dyn[D_PERIODS]``), ``SafetyMonitor.count_feedback``, ``Reference._load``,
     the controller's ``step`` and ``SafetyMonitor.check`` in that order, on the objects' arrays.
     The cycle checked the sample's slot before (``RingTrajectory.locate``); the tag is checked
     again after the copy.  Codes: :data:`TORN` (q, qdot and the sample loaded, no command), else
@@ -150,12 +151,11 @@ def steady_control(ctx, fpar, dyn):
         was = _b1(ctx[A_WAS_BRIDGED], n)
         h = fpar[F_DT] * periods
         h2 = 0.5 * h
-        hp = fpar[F_DT] * periods
         for i in range(n):
             if fresh[i]:
                 q[i] = pos[i] + off[i]
                 if was[i]:                     # VelocityEstimator.reenter: back without a step
-                    q_prev[i] = q[i] - v[i] * hp
+                    q_prev[i] = q[i] - v[i] * h
             else:
                 q[i] = (qddot_d[i] * h2 + qdot_d[i]) * h + q[i]
             was[i] = not fresh[i]
