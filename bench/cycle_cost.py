@@ -6,8 +6,9 @@ through homing and then the reference trajectory (``arrowd.trajectory.reference_
 back to back until at least ``--cycles`` cycles of trajectory have run, and reports p50 / p99 / max
 in us of every phase and of the whole step; then, per cycle, the frames (``read_inputs`` +
 ``write_outputs``: the system calls and the codec) against the rest of the cycle, and the whole
-step of the steady cycles apart from the others (a cycle after an overrun or with a TPDO bridged
-runs the phases one by one).
+step of the steady cycles apart from the others (a cycle that takes the phases one by one: a state
+change, a request, a fault, the homing's end); and the whole step of the first homing's cycles, the
+steady ones apart from the others (the 60 s cell of ``bench/loop_timing.py`` is in homing first).
 
 ``--plant process`` (default): as on a cell.  The soft plant is ``arrow-sim --realtime`` in its own
 process on CPU 0, the cycle runs at 5 kHz on the real-time pacer pinned to CPU 1 (SCHED_FIFO 80,
@@ -172,14 +173,36 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
     traj = reference
     n_phase = len(PHASES)
     rows = np.zeros((min_cycles + len(traj) + 10, n_phase + 2))   # phases, total, steady (0/1)
+    homing_rows = np.zeros((400000, 2))          # the first homing's cycles: total, steady (0/1)
+    homing_done = [0]
+    homing_overruns = 0
     overruns0 = 0
-    def home() -> None:
+
+    def timed_step(row) -> None:
+        """One cycle, its phases' times (the plant's work taken out) in ``row``."""
+        plant_ns[0] = 0
+        steady0 = cyc.steady.cycles if cyc.steady is not None else 0
+        step()
+        ns = cyc.phase_ns
+        for i in range(n_phase):
+            row[i] = ns[i + 1] - ns[i]
+        row[0] -= plant_ns[0]
+        row[n_phase] = ns[n_phase] - ns[0] - plant_ns[0]
+        row[n_phase + 1] = cyc.steady is not None and cyc.steady.cycles != steady0
+
+    def home(timed: bool = False) -> None:
         cyc.submit("home")
         k = 0
+        row = np.zeros(n_phase + 2)
         while not (cyc.state == "ready" and cyc.homed):
-            step()
+            if timed:
+                timed_step(row)
+                homing_rows[k] = row[n_phase:]
+                homing_done[0] = k + 1
+            else:
+                step()
             k += 1
-            if k > 400000:
+            if k >= len(homing_rows):
                 raise Faulted(f"homing did not finish: state {cyc.state}")
 
     def steps_until(pred, n: int, what: str) -> None:
@@ -231,7 +254,9 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
     try:
         for _ in range(5):
             step()
-        home()
+        overruns_h = cyc.overruns
+        home(timed=True)
+        homing_overruns = cyc.overruns - overruns_h
         waited[0] = 0
         overruns0 = cyc.overruns
         while done[0] < min_cycles:
@@ -239,16 +264,7 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
                 cyc.submit("run", trajectory=traj)
                 step()
                 while cyc.state == "running":
-                    plant_ns[0] = 0
-                    steady0 = cyc.steady.cycles if cyc.steady is not None else 0
-                    step()
-                    ns = cyc.phase_ns
-                    r = rows[done[0]]
-                    for i in range(n_phase):
-                        r[i] = ns[i + 1] - ns[i]
-                    r[0] -= plant_ns[0]
-                    r[n_phase] = ns[n_phase] - ns[0] - plant_ns[0]
-                    r[n_phase + 1] = cyc.steady is not None and cyc.steady.cycles != steady0
+                    timed_step(rows[done[0]])
                     done[0] += 1
                     if done[0] == len(rows):
                         break
@@ -276,6 +292,7 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
             sim.terminate()
             sim.wait(30)
     done = done[0]
+    hrows = homing_rows[:homing_done[0]]
     if done == 0:
         raise SystemExit(fault or "nothing measured")
     steady = rows[:done, n_phase + 1] != 0
@@ -292,7 +309,11 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
     frames = rows[:, PHASES.index("read_inputs")] + rows[:, PHASES.index("write_outputs")]
     split = {"frames": pct(frames), "rest": pct(rows[:, n_phase] - frames),
              "steady_total": pct(rows[steady, n_phase]), "other_total": pct(rows[~steady, n_phase]),
-             "steady_share": float(steady.mean())}
+             "steady_share": float(steady.mean()),
+             "homing_total": pct(hrows[:, 0] * 1e-3), "homing_steady_total": pct(hrows[hrows[:, 1] != 0, 0] * 1e-3),
+             "homing_other_total": pct(hrows[hrows[:, 1] == 0, 0] * 1e-3),
+             "homing_steady_share": float((hrows[:, 1] != 0).mean()) if len(hrows) else None,
+             "homing_cycles": int(len(hrows)), "homing_overruns": int(homing_overruns)}
     return {"parts": {k: v for k, v in stats.items() if k != "total"}, "total": stats["total"], "split": split,
             "cycles": done, "warm_up_s": warm, "late_feedback_cycles": waited[0],
             "overruns": cyc.overruns - overruns0, "plant": plant_mode, "fault": fault,
@@ -347,6 +368,13 @@ def main(argv=None) -> int:
         if s["p50"] is not None:
             print(f"  {name:16s} {s['p50']:8.2f} {s['p99']:8.2f} {s['max']:9.1f}")
     print(f"  cycles with a TPDO not in at the start: {res['late_feedback_cycles']}; overruns {res['overruns']}")
+    if sp["homing_cycles"]:
+        print(f"  the first homing, {sp['homing_cycles']} cycles, {sp['homing_overruns']} overruns; "
+              f"steady cycles {100 * sp['homing_steady_share']:.2f} %:")
+        for name in ("homing_total", "homing_steady_total", "homing_other_total"):
+            s = sp[name]
+            if s["p50"] is not None:
+                print(f"  {name:20s} {s['p50']:8.2f} {s['p99']:8.2f} {s['max']:9.1f}")
     for f in res["faults_recovered"]:
         print(f"  recovered (reset, back to X0; not measured): {f}")
     if res["fault"]:
