@@ -298,11 +298,11 @@ def test_a_sample_torn_while_copied_is_a_reference_underrun():
 
 
 def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 60000,
-          overruns: dict | None = None, faults: dict | None = None):
+          overruns: dict | None = None, faults: dict | None = None, modes: list | None = None):
     """Homing from power-up: (q and force per cycle, telemetry rows, the cycle, steady cycles).
     An adaptive controller's Theta_hat is set to a known value first (the rows show it).
     ``overruns``: {cycle: deadlines the cycle before it ran past}; ``faults``: {cycle: the plant
-    fault's keywords}."""
+    fault's keywords}; ``modes``: filled with each cycle's (reference mode, all TPDOs in)."""
     rings: list = []
     cyc, plant = _cycle(extra, steady, rings)
     try:
@@ -319,6 +319,8 @@ def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 
             cyc.step(0.0, overruns.get(k, 0) if overruns else 0)
             rows.append(np.r_[cyc.q, cyc.force, cyc.status.header])   # the status header too
             _take_events(cyc, events)
+            if modes is not None:
+                modes.append((cyc.reference.mode, bool(cyc.fb.all_fresh)))
             if k > 10 and cyc.state in ("ready", "fault", "disabled"):
                 break
         cyc.events.extend(events)             # all of the run's, for the tests that read them
@@ -334,7 +336,8 @@ def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 
 @pytest.mark.parametrize("controller", ["pd", "extended_l1"])
 def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller):
     """Every homing cycle but the few where a phase changes state (the homing's own end, the move to
-    X0's start) is steady, the cycles after an overrun too; q, forces, telemetry (the configured
+    X0's start) is steady, the cycles after an overrun and with a TPDO missing or back too (q
+    bridged along last cycle's reference, copied before homing's step); q, forces, telemetry (the configured
     controller's estimates shown in the rows while the homing controller commands) and the offsets
     are the phases' bit for bit."""
     extra = f"control:\n  controller: {controller}\n{QUICK_HOMING}"
@@ -348,7 +351,7 @@ def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller)
     assert fast.homed and none == 0
     n = len(fast_rows)
     assert n > 5000
-    assert steady_cycles >= n - 60, (steady_cycles, n)
+    assert n - steady_cycles < 3 * len(drops), (steady_cycles, n)   # each drop: 2 missing, 1 back
     np.testing.assert_array_equal(fast_rows, slow_rows)
     np.testing.assert_array_equal(fast_tel, slow_tel)
     np.testing.assert_array_equal(fast.offsets, slow.offsets)
@@ -357,6 +360,29 @@ def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller)
         m = fast.controller.Theta_hat_u.size
         np.testing.assert_allclose(fast_tel[100, est][:m], np.arange(1.0, m + 1) * 1e-3 * fast.controller.unit_n)
     assert fast.steady.homing_context(controller).stale() == []
+
+
+def test_homing_ending_in_a_cycle_with_a_tpdo_missing_is_the_phases():
+    """The cycle where homing ends with a TPDO missing (the steady path took homing's step, then
+    hands the cycle to the phases) and the one after: q bridged along the homing's reference of
+    the cycle before, as the phases bridge it, bit for bit."""
+    from arrowd.states import ReferenceMode
+
+    modes: list = []
+    _home(QUICK_HOMING, True, modes=modes)
+    homing = ReferenceMode.HOMING
+    end = next(k for k in range(1, len(modes)) if modes[k - 1][0] is homing and modes[k][0] is not homing)
+    for k in (end - 1, end):
+        faults = {k: dict(kind="tpdo_drop", drive=2, count=2)}
+        modes = []
+        fast_rows, fast_tel, fast, _ = _home(QUICK_HOMING, True, faults=faults, modes=modes)
+        slow_rows, slow_tel, slow, _ = _home(QUICK_HOMING, False, faults=faults)
+        assert modes[end - 1][0] is homing and modes[end][0] is not homing
+        assert not modes[end][1]                 # the cycle where homing ends has a TPDO missing
+        assert fast.missed_feedback == slow.missed_feedback == 2
+        assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
+        np.testing.assert_array_equal(fast_rows, slow_rows)
+        np.testing.assert_array_equal(fast_tel, slow_tel)
 
 
 def test_a_failing_homing_and_a_stop_during_homing_on_the_steady_path_are_the_phases():

@@ -221,8 +221,8 @@ class Cycle:
         velocity estimate ``1 + overran`` periods on, as in the phases) unless its overrun is the
         ``overruns`` fault, and so is a cycle with a TPDO missing or back (q bridged along the
         reference as :meth:`_bridge` does) unless the missing one is the ``feedback_missing``
-        fault, or it homes (whose step moves the reference before the bridge could follow it):
-        a late cycle must not be a slow one."""
+        fault (in homing the bridge follows last cycle's reference, copied before homing's step
+        moves it): a late cycle must not be a slow one."""
         if (not fb.all_enabled or self.requests or self._enable_deadline or self.state is _INIT
                 or self.hw.request is not _ENABLED):
             return False
@@ -239,9 +239,7 @@ class Cycle:
             return False
         homing = ref.mode is _HOMING
         if bridge:
-            if homing:
-                return False
-            steady.bridge()
+            steady.bridge(ref)
         ev = self.hw.poll_events()
         if ev is not None:
             self._event = ev                 # the phases report it
@@ -334,9 +332,14 @@ class Cycle:
         np.logical_not(fb.fresh, out=stale)
         self.missed_feedback += int(np.count_nonzero(stale))
         h = self.dt * periods
-        if ref.active:
-            np.multiply(ref.qddot_d, 0.5 * h, out=bridged)
-            bridged += ref.qdot_d
+        qdot_d, qddot_d, active = ref.qdot_d, ref.qddot_d, ref.active
+        adv = self._advanced
+        if adv is not None and adv[0] is _HOMING:      # the steady path took homing's step already:
+            qdot_d, qddot_d = self.steady.homing_bridge  # last cycle's reference, copied before it
+            active = True
+        if active:
+            np.multiply(qddot_d, 0.5 * h, out=bridged)
+            bridged += qdot_d
             bridged *= h
             bridged += self.q
         else:                                    # no reference to follow (its arrays are stale): hold

@@ -56,7 +56,8 @@ _jit = numba.njit(cache=True)
  A_OUT, A_SAT, A_G, A_SATC, A_RESC, A_FORCE,
  A_TEL_HDR, A_TEL_SEQ, A_TEL_DATA, A_STATUS_HDR, A_COMPUTE_US, A_LATENCY_US,
  G_T, G_Q, G_QD, G_F, G_FB, G_AD, G_FF, G_XD, G_THETA_HAT, G_SIGMA_HAT, G_EST, G_EST_LEN,
- G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, A_WAS_BRIDGED, A_POSE, N_CTX) = range(71)
+ G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, A_WAS_BRIDGED, A_POSE, A_BRIDGE_QDOTD, A_BRIDGE_QDDOTD,
+ N_CTX) = range(73)
 KIND_PD, KIND_L1 = 0, 1
 
 # parameters (float64)
@@ -147,7 +148,8 @@ def steady_control(ctx, fpar, dyn):
     periods = dyn[D_PERIODS]
     bridge = dyn[D_BRIDGE] != 0
     if bridge:                                 # Cycle._bridge, along the last cycle's reference
-        qddot_d = _f1(ctx[A_QDDOTD], n)
+        b_qdot = _f1(ctx[A_BRIDGE_QDOTD], n)
+        b_qddot = _f1(ctx[A_BRIDGE_QDDOTD], n)
         was = _b1(ctx[A_WAS_BRIDGED], n)
         h = fpar[F_DT] * periods
         h2 = 0.5 * h
@@ -157,7 +159,7 @@ def steady_control(ctx, fpar, dyn):
                 if was[i]:                     # VelocityEstimator.reenter: back without a step
                     q_prev[i] = q[i] - v[i] * h
             else:
-                q[i] = (qddot_d[i] * h2 + qdot_d[i]) * h + q[i]
+                q[i] = (b_qddot[i] * h2 + b_qdot[i]) * h + q[i]
             was[i] = not fresh[i]
     else:
         for i in range(n):
@@ -350,9 +352,12 @@ class SteadyContext:
 
     ``estimates``: the controller whose estimates the telemetry row shows, when not ``controller``
     itself (homing: the PD homing controller commands, the configured controller's estimates are
-    shown, as ``Publisher._row`` does); only a PD controller's context may show another's."""
+    shown, as ``Publisher._row`` does); only a PD controller's context may show another's.
+    ``bridge_along``: the (qdot_d, qddot_d) a bridged q follows, when not the reference's own
+    arrays (homing: its step moves them before the control, so the cycle copies last cycle's
+    there first, :meth:`SteadyPath.bridge`)."""
 
-    def __init__(self, cyc, controller, estimates=None):
+    def __init__(self, cyc, controller, estimates=None, bridge_along=None):
         n = cyc.n
         ctx = np.zeros(N_CTX, dtype=np.int64)
         fpar = np.zeros(N_FPAR)
@@ -377,6 +382,8 @@ class SteadyContext:
                         (A_QDDOTD, ref.qddot_d), (A_YD, ref.Y_d), (A_R, ref.R), (A_XD, ref.X_d),
                         (A_SATC, saf.sat_cycles), (A_RESC, saf.residual_cycles), (A_FORCE, cyc.force),
                         (A_WAS_BRIDGED, cyc._was_bridged), (A_POSE, cyc.pose),
+                        (A_BRIDGE_QDOTD, ref.qdot_d if bridge_along is None else bridge_along[0]),
+                        (A_BRIDGE_QDDOTD, ref.qddot_d if bridge_along is None else bridge_along[1]),
                         (A_OUT, controller.out.buf),
                         (A_SAT, controller.out.saturated), (A_G, controller._gamma)):
             put(slot, a)
@@ -455,6 +462,8 @@ class SteadyPath:
         self._block = -2
         self._rows: list = []           # per slot: (addresses of q, qdot, qddot, Y, R, X, row strides)
         self.cycles = 0                 #: cycles that took the steady path
+        #: last cycle's qdot_d and qddot_d, which a bridged q follows in homing (its step runs first)
+        self._homing_bridge = np.zeros((2, cyc.n))
 
     TORN = TORN
 
@@ -475,7 +484,8 @@ class SteadyPath:
         c = self._contexts.get(key)
         if c is None:
             cyc = self.cyc
-            c = self._contexts[key] = SteadyContext(cyc, cyc.homing_controller, cyc.controllers[name])
+            c = self._contexts[key] = SteadyContext(cyc, cyc.homing_controller, cyc.controllers[name],
+                                                    bridge_along=tuple(self._homing_bridge))
         return c
 
     # ------------------------------------------------------------------ the reference's part
@@ -537,9 +547,20 @@ class SteadyPath:
         dyn[D_LOAD] = 1
         return True
 
-    def bridge(self) -> None:
-        """This cycle's q is bridged (after :meth:`sample`: a TPDO is missing or came back)."""
+    @property
+    def homing_bridge(self) -> tuple[np.ndarray, np.ndarray]:
+        """The (qdot_d, qddot_d) :meth:`bridge` copied in homing (``Cycle._bridge`` follows them
+        when this path took homing's step and then handed the cycle to the phases)."""
+        return self._homing_bridge[0], self._homing_bridge[1]
+
+    def bridge(self, ref) -> None:
+        """This cycle's q is bridged (after :meth:`sample`: a TPDO is missing or came back),
+        along ``ref``'s qdot_d and qddot_d as they are now, before homing's step moves them."""
         self.dyn[D_BRIDGE] = 1
+        if ref.mode is _HOMING:
+            hb = self._homing_bridge
+            np.copyto(hb[0], ref.qdot_d)
+            np.copyto(hb[1], ref.qddot_d)
 
     # ------------------------------------------------------------------ the cycle's part
     def control(self, cyc, ctx: SteadyContext) -> tuple[int, int]:
