@@ -252,8 +252,8 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
 
     faults: list[str] = []
     try:
-        for _ in range(5):
-            step()
+        # the drives configured and every TPDO in once (a home request before that is refused)
+        steps_until(lambda: cyc.state == "disabled", 25000, "the drives' start")
         overruns_h = cyc.overruns
         home(timed=True)
         homing_overruns = cyc.overruns - overruns_h
