@@ -8,8 +8,9 @@ counted, not made up).  Measured over the
 ``--seconds`` window after bring-up: the plant's user + system CPU time over wall time.
 
 - ``--mode netns`` (default): ``arrow-sim --realtime --cpu-report`` as its own process, on
-  python-can's ``udp_multicast``, both inside a private network namespace (``sim_plant.netns``;
-  multicast never leaves it); the plant's CPU is read from ``/proc/<pid>/stat``.
+  ``udp_can`` (SocketCAN's frames as loopback multicast, the real-time cell's transport), both
+  inside a private network namespace (``sim_plant.netns``; multicast never leaves it); the plant's
+  CPU is read from ``/proc/<pid>/stat``.
 - ``--mode thread``: ``SimPlant.run_forever`` in a thread of this process on python-can
   ``virtual`` buses (``--bus lockstep``: the in-process pair of ``drivers.pairbus``); its CPU is
   read from ``/proc/self/task/<tid>/stat`` (the GIL is shared with the master thread).
@@ -38,7 +39,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-GROUP = "239.74.163.2"
+CHANNEL = "realtime-cpu"        #: the udp_can channel both ends open (a name: udp_can picks its group)
 TICK = os.sysconf("SC_CLK_TCK")
 
 
@@ -105,13 +106,13 @@ def inside_netns(args) -> dict:
     from arrowd.config import load_config
     from arrowd.config.bus import network_settings
 
-    cmd = [sys.executable, "-m", "sim_plant.cli", "--config", args.config, "--interface", "udp_multicast",
-           "--channel", GROUP, "--realtime", "--cpu-report"]
+    cmd = [sys.executable, "-m", "sim_plant.cli", "--config", args.config, "--interface", "udp_can",
+           "--channel", CHANNEL, "--realtime", "--cpu-report"]
     sim = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         banner = sim.stderr.readline().strip()
         net = network_settings(load_config(args.config))
-        net = replace(net, buses=tuple(replace(b, interface="udp_multicast", channel=GROUP) for b in net.buses))
+        net = replace(net, buses=tuple(replace(b, interface="udp_can", channel=CHANNEL) for b in net.buses))
         out = run_master(net, args.seconds, f"/proc/{sim.pid}/stat")
         out["banner"] = banner
     finally:
