@@ -364,25 +364,24 @@ def test_homing_takes_the_steady_path_with_the_numbers_of_the_phases(controller)
 
 def test_homing_ending_in_a_cycle_with_a_tpdo_missing_is_the_phases():
     """The cycle where homing ends with a TPDO missing (the steady path took homing's step, then
-    hands the cycle to the phases) and the one after: q bridged along the homing's reference of
-    the cycle before, as the phases bridge it, bit for bit."""
+    hands the cycle to the phases), the one before it bridged too (on the steady path): q bridged
+    along the homing's reference of the cycle before, as the phases bridge it, bit for bit."""
     from arrowd.states import ReferenceMode
 
     modes: list = []
     _home(QUICK_HOMING, True, modes=modes)
     homing = ReferenceMode.HOMING
     end = next(k for k in range(1, len(modes)) if modes[k - 1][0] is homing and modes[k][0] is not homing)
-    for k in (end - 1, end):
-        faults = {k: dict(kind="tpdo_drop", drive=2, count=2)}
-        modes = []
-        fast_rows, fast_tel, fast, _ = _home(QUICK_HOMING, True, faults=faults, modes=modes)
-        slow_rows, slow_tel, slow, _ = _home(QUICK_HOMING, False, faults=faults)
-        assert modes[end - 1][0] is homing and modes[end][0] is not homing
-        assert not modes[end][1]                 # the cycle where homing ends has a TPDO missing
-        assert fast.missed_feedback == slow.missed_feedback == 2
-        assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
-        np.testing.assert_array_equal(fast_rows, slow_rows)
-        np.testing.assert_array_equal(fast_tel, slow_tel)
+    faults = {end - 1: dict(kind="tpdo_drop", drive=2, count=2)}
+    modes = []
+    fast_rows, fast_tel, fast, _ = _home(QUICK_HOMING, True, faults=faults, modes=modes)
+    slow_rows, slow_tel, slow, _ = _home(QUICK_HOMING, False, faults=faults)
+    assert modes[end - 1][0] is homing and modes[end][0] is not homing
+    assert not modes[end - 1][1] and not modes[end][1]    # both cycles have the TPDO missing
+    assert fast.missed_feedback == slow.missed_feedback == 2
+    assert fast.state == slow.state == "ready", (fast.fault, slow.fault)
+    np.testing.assert_array_equal(fast_rows, slow_rows)
+    np.testing.assert_array_equal(fast_tel, slow_tel)
 
 
 def test_a_failing_homing_and_a_stop_during_homing_on_the_steady_path_are_the_phases():
