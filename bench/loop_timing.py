@@ -14,8 +14,9 @@ on ``config/sim-rt.yaml`` (the ``udp_can`` transport, 5 kHz, real-time pacing):
 3. **lockstep**: the same robot, homing and first run in lockstep in one process, for the RMS_J
    the real-time run is compared with.
 
-Printed and (``--json FILE``) written: ``rate_hz, cycles, overruns, missed_feedback, fault,
-compute_us {p50, p99, max}, latency_us {p50, p99, p999, max}, rms_j_mm`` (first run),
+Printed and (``--json FILE``) written: ``rate_hz, cycles, overruns, missed_feedback, fault``,
+``fault_in`` (the state the daemon faulted in), ``compute_us {p50, p99, max}, latency_us {p50,
+p99, p999, max}, rms_j_mm`` (first run),
 ``rms_j_mm_runs``, ``rms_j_lockstep_mm``, ``floor {cycles, overruns, latency_us {...}}``,
 ``sim_cpu_share`` (arrow-sim's CPU time over wall time), ``feedback_missing_cycles`` (the cell's;
 ``--feedback-missing-cycles N`` overrides it).  Timing percentiles cover every recorded cycle of
@@ -109,7 +110,8 @@ def run_floor(config: Path, seconds: float) -> dict:
 
 # ---------------------------------------------------------------------------- the cell
 class Listener(threading.Thread):
-    """A client subscribed to telemetry (every notification read and counted)."""
+    """A client subscribed to telemetry (every notification read and counted); it notes the state
+    the daemon was in when it faulted (``fault_in``: homing, running, ...)."""
 
     def __init__(self, sock: str):
         super().__init__(daemon=True)
@@ -118,15 +120,22 @@ class Listener(threading.Thread):
         self.client = Client(sock)
         self.client.call("subscribe", {"topics": ["telemetry", "state", "fault"]})
         self.count = 0
+        self.fault_in: str | None = None
         self.stop = threading.Event()
 
     def run(self) -> None:
         while not self.stop.is_set():
             try:
-                if self.client.next_notification(timeout=0.5) is not None:
-                    self.count += 1
+                note = self.client.next_notification(timeout=0.5)
             except Exception:  # noqa: BLE001 - the daemon went away at the end
                 return
+            if note is None:
+                continue
+            self.count += 1
+            topic, params = note
+            if (topic == "state" and isinstance(params, dict) and params.get("state") == "fault"
+                    and self.fault_in is None):
+                self.fault_in = params.get("previous")
 
 
 class Poller(threading.Thread):
@@ -234,6 +243,7 @@ def run_cell(config: Path, seconds: float, workdir: Path, timeline: str | None =
         cyc = final["cycle"]
         result = {"rate_hz": cyc["rate_hz"], "cycles": cyc["cycles"], "overruns": cyc["overruns"],
                   "missed_feedback": cyc["missed_feedback"], "fault": final["fault"],
+                  "fault_in": listener.fault_in,
                   "state": final["state"], "runs": len(runs),
                   "compute_us": _pct(np.concatenate(compute)) if compute else {},
                   "latency_us": _pct(np.concatenate(latency), p999=True) if latency else {},
@@ -319,7 +329,8 @@ def print_result(res: dict) -> None:
               f"({100 * fl['overruns'] / max(fl['cycles'], 1):.3f} %), wake-ups over 2 ms late "
               f"{fl['stalls_over_2ms']}, latency us {fl['latency_us']}")
     print(f"cell ({c['wall_s']:.0f} s, {c['runs']} reference runs, {c['telemetry_notifications']} telemetry "
-          f"notifications, {c['status_polls']} status polls): state {c['state']}, fault {c['fault']}")
+          f"notifications, {c['status_polls']} status polls): state {c['state']}, fault {c['fault']}"
+          + (f" (in state {c['fault_in']})" if c.get("fault_in") else ""))
     print(f"  cycles {c['cycles']}, overruns {c['overruns']} ({100 * c['overruns'] / max(c['cycles'], 1):.3f} %), "
           f"missed feedback {c['missed_feedback']} ({100 * c['missed_feedback'] / max(6 * c['cycles'], 1):.3f} % "
           f"of TPDOs)")
