@@ -6,8 +6,9 @@ no request and no drive event is waiting, and the reference holds a pose, follow
 inside the block it is already in, or homes (the homing's step, in Python, ran first and did not end
 or fail: the homing controller's context, the configured controller's estimates in the telemetry
 row).  A cycle after an overrun (``D_PERIODS``) and one with a TPDO missing or back (``D_BRIDGE``:
-q bridged as ``Cycle._bridge`` does) are steady too, unless that overrun or missing TPDO is the
-fault or the robot homes (``Cycle._steady_step``).  Then
+q bridged as ``Cycle._bridge`` does; in homing along last cycle's reference, copied before
+homing's step moves it) are steady too, unless that overrun or missing TPDO is the fault
+(``Cycle._steady_step``).  Then
 :meth:`Cycle.step <arrowd.loop.cycle.Cycle.step>` runs, after the hardware's read:
 
 - :func:`steady_control`: joint positions (raw + homing offsets, or bridged), the velocity estimate, the
