@@ -247,6 +247,26 @@ def steady_publish(ctx, fpar, dyn, timing):
 
 
 @_jit
+def _estimates(ctx, fpar, buf, th_at, sg_at, est_at, est_len):
+    """The controller's ``estimates_into(theta_hat, sigma_hat, Theta_hat)`` into ``buf`` at these
+    offsets (a telemetry row or the status header): zeros for a PD, Theta_hat in newtons, padded
+    with zeros to ``est_len``."""
+    n = ctx[C_N]
+    if ctx[C_EST_KIND] == KIND_PD:
+        for i in range(n):
+            buf[th_at + i] = 0.0
+            buf[sg_at + i] = 0.0
+    else:
+        est = _f2(ctx[A_EST], 2, n)
+        _put(buf, th_at, est[0], n)
+        _put(buf, sg_at, est[1], n)
+    m = ctx[C_M]
+    theta = _f1(ctx[A_THETA], max(m, 1))
+    for j in range(est_len):
+        buf[est_at + j] = theta[j] * fpar[F_UNIT] if j < m else 0.0
+
+
+@_jit
 def _row(ctx, fpar, dyn, timing):
     """The cycle's telemetry row, written and committed (``TelemetryRing.slot``/``commit``,
     ``Publisher._row``)."""
@@ -269,19 +289,7 @@ def _row(ctx, fpar, dyn, timing):
     _put(row, ctx[G_AD], out[2], n)
     _put(row, ctx[G_FF], out[3], n)
     _put(row, ctx[G_XD], _f1(ctx[A_XD], 4), 4)
-    th_at, sg_at, est_at, est_len = ctx[G_THETA_HAT], ctx[G_SIGMA_HAT], ctx[G_EST], ctx[G_EST_LEN]
-    if ctx[C_EST_KIND] == KIND_PD:
-        for i in range(n):
-            row[th_at + i] = 0.0
-            row[sg_at + i] = 0.0
-    else:
-        est = _f2(ctx[A_EST], 2, n)
-        _put(row, th_at, est[0], n)
-        _put(row, sg_at, est[1], n)
-    m = ctx[C_M]
-    theta = _f1(ctx[A_THETA], max(m, 1))
-    for j in range(est_len):
-        row[est_at + j] = theta[j] * fpar[F_UNIT] if j < m else 0.0
+    _estimates(ctx, fpar, row, ctx[G_THETA_HAT], ctx[G_SIGMA_HAT], ctx[G_EST], ctx[G_EST_LEN])
     row[ctx[G_COMPUTE]] = timing[T_COMPUTE_US]
     row[ctx[G_LATENCY]] = timing[T_LATENCY_US]
     row[ctx[G_CYCLE]] = cycles
@@ -311,18 +319,7 @@ def _header(ctx, fpar, dyn, timing, hdr):
         hdr[H_TOTAL] = timing[T_PROGRESS_TOTAL]
     hdr[H_HEARTBEAT] = cycles
     _put(hdr, H_OFFSETS, _f1(ctx[A_OFFSETS], n), n)
-    if ctx[C_EST_KIND] == KIND_PD:
-        for i in range(n):
-            hdr[H_THETA + i] = 0.0
-            hdr[H_SIGMA + i] = 0.0
-    else:
-        est = _f2(ctx[A_EST], 2, n)
-        _put(hdr, H_THETA, est[0], n)
-        _put(hdr, H_SIGMA, est[1], n)
-    m = ctx[C_M]
-    theta = _f1(ctx[A_THETA], max(m, 1))
-    for j in range(H_THETA_LEN):
-        hdr[H_THETA_U + j] = theta[j] * fpar[F_UNIT] if j < m else 0.0
+    _estimates(ctx, fpar, hdr, H_THETA, H_SIGMA, H_THETA_U, H_THETA_LEN)
     hdr[H_SEQ] += 1.0
 
 
