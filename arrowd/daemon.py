@@ -120,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         log.error("start-up failed: %s", exc)
         sup.stop()
         return 1
+    if sup.cfg.loop.pacing == "realtime":  # the supervisor's threads leave the cycle's CPUs to it
+        from arrowd.loop.pacing import keep_off_cpus
+
+        keep_off_cpus(list(sup.cfg.loop.cpus))
     try:
         sup.serve_forever()
     finally:

@@ -125,3 +125,47 @@ def test_memory_is_locked_as_it_is_touched():
     assert before > 0
     assert mapped - before < 1024, (before, mapped)
     assert 16 * 1024 <= touched - before < 20 * 1024, (before, touched)
+
+
+def _allowed(path: str) -> set[int]:
+    """The CPUs in a ``/proc/.../status``'s ``Cpus_allowed_list`` ("0,2-5")."""
+    for line in Path(path).read_text().splitlines():
+        if line.startswith("Cpus_allowed_list:"):
+            cpus: set[int] = set()
+            for part in line.split(":", 1)[1].strip().split(","):
+                lo, _, hi = part.partition("-")
+                cpus.update(range(int(lo), int(hi or lo) + 1))
+            return cpus
+    raise AssertionError(f"no Cpus_allowed_list in {path}")
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists() or not {0, 1} <= os.sched_getaffinity(0),
+                    reason="needs /proc and CPUs 0 and 1")
+def test_a_real_time_daemon_keeps_its_supervisor_off_the_cycles_cpus(tmp_path):
+    """``loop.cpus: [1]`` in real time: the cycle process on CPU 1, every thread of the
+    supervisor (the server's, the telemetry writer's, the main one) on the others, so its Python
+    never runs on the cycle's CPU while the cycle sleeps."""
+    cfg = tmp_path / "rt.yaml"
+    cfg.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\nloop:\n  pacing: realtime\n  cpus: [1]\n")
+    sock = tmp_path / "d.sock"
+    log = open(tmp_path / "arrowd.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(cfg), "--socket", str(sock)],
+                            stdout=subprocess.DEVNULL, stderr=log, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
+                            cwd=str(tmp_path))
+    log.close()
+    try:
+        wait_for(sock.exists, "the socket", 60.0)
+        c = Client(str(sock))
+        wait_for(lambda: c.call("status")["state"] == "disabled", "disabled", 60.0)
+        others = os.sched_getaffinity(0) - {1}
+        tasks = list(Path(f"/proc/{proc.pid}/task").iterdir())
+        assert len(tasks) >= 3                  # the main thread, the server's, the writer's at least
+        for t in tasks:
+            assert _allowed(str(t / "status")) == others, t.name
+        assert _allowed(f"/proc/{cycle_pid(proc.pid)}/status") == {1}
+        c.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -172,6 +172,36 @@ def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_m
     return warnings
 
 
+def keep_off_cpus(cpus: list[int] | None) -> list[str]:
+    """Every thread of this process moved off ``cpus`` (the cycle process's ``loop.cpus``), onto
+    the other CPUs it may use; threads it starts later inherit that.  The supervisor's Python,
+    scheduled on the cycle's CPU while the cycle sleeps, leaves the cycle its caches cold and is
+    preempted at every wake-up.  Nothing when ``cpus`` is empty or leaves no other CPU; a warning
+    (returned and logged) for a thread that may not be moved.  Linux (``/proc/self/task``)."""
+    if not cpus:
+        return []
+    allowed = os.sched_getaffinity(0)
+    others = allowed - set(cpus)
+    if not others or others == allowed:
+        return []
+    warnings: list[str] = []
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError as exc:
+        tids = []
+        warnings.append(f"cannot list this process's threads to keep them off CPUs {cpus}: {exc}")
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, others)
+        except ProcessLookupError:       # the thread ended meanwhile
+            pass
+        except OSError as exc:
+            warnings.append(f"cannot keep thread {tid} off CPUs {cpus}: {exc}")
+    for w in warnings:
+        log.warning(w)
+    return warnings
+
+
 def freeze_gc() -> None:
     """Move every object allocated so far out of the collector's reach and stop automatic GC,
     so no collection pause lands in the cycle."""
