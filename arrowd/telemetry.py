@@ -434,6 +434,44 @@ def open_new(path: str | Path, binary: bool = True):
     return os.fdopen(fd, "wb" if binary else "w")
 
 
+class _SmallWrites:
+    """A binary file whose ``write`` issues at most ``chunk`` bytes per system call (the rest of
+    the file's methods its own).  numpy writes an array into a ``.npz`` in 16 MB pieces and
+    savemat in one: one such ``write`` copies into the page cache for milliseconds, and on a kernel
+    without full preemption (``PREEMPT_NONE``, this VM's) a real-time thread woken on that CPU
+    meanwhile waits until the call returns."""
+
+    def __init__(self, fh, chunk: int = 256 * 1024):
+        self._fh = fh
+        self._chunk = chunk
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        for a in range(0, len(view), self._chunk):
+            self._fh.write(view[a:a + self._chunk])
+        return len(view)
+
+    def __getattr__(self, name):
+        return getattr(self._fh, name)
+
+
+def _remove_gradually(path: Path, step: int = 1 << 20) -> None:
+    """Unlink ``path`` after shortening it ``step`` bytes per system call: freeing a file's tens
+    of MB in one ``unlink`` holds the CPU as a long ``write`` does (:class:`_SmallWrites`)."""
+    try:
+        fd = os.open(path, os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        return
+    try:
+        size = os.fstat(fd).st_size
+        while size > step:
+            size -= step
+            os.ftruncate(fd, size)
+    finally:
+        os.close(fd)
+    path.unlink(missing_ok=True)
+
+
 def _write_run_file(path: Path, data: np.ndarray, layout: TelemetryLayout, md: dict) -> None:
     """``data`` (N, width; an array or a memory map) into the new file ``path`` by its extension."""
     ext = path.suffix.lower()
@@ -446,7 +484,7 @@ def _write_run_file(path: Path, data: np.ndarray, layout: TelemetryLayout, md: d
                 np.savetxt(fh, np.asarray(data[a:a + 4096]), fmt="%.17g", delimiter=",")
     elif ext == ".npz":
         with open_new(path) as fh:
-            np.savez(fh, data=data, columns=np.array(layout.columns),
+            np.savez(_SmallWrites(fh), data=data, columns=np.array(layout.columns),
                      meta_json=np.array(json.dumps(md, default=_jsonable)))
     else:
         from scipy.io import savemat
@@ -457,7 +495,7 @@ def _write_run_file(path: Path, data: np.ndarray, layout: TelemetryLayout, md: d
             if g not in mat:
                 mat[g] = mat["data"][:, s]
         with open_new(path) as fh:
-            savemat(fh, mat, do_compression=False, oned_as="column")
+            savemat(_SmallWrites(fh), mat, do_compression=False, oned_as="column")
 
 
 def _check_ext(path: Path) -> str:
@@ -732,7 +770,7 @@ class TelemetryWriter:
             _write_run_file(tmp, data, self.layout, _meta(self.layout, rows, meta))
             del data
             _publish(tmp, path, overwrite=False)
-            rec["spool"].unlink(missing_ok=True)
+            _remove_gradually(rec["spool"])
         except OSError as exc:
             error = f"cannot write {path}: {exc.strerror or exc}" + (f" (after: {error})" if error else "")
             log.error("recording %s: %s; its rows stay in %s", path, error, rec["spool"])

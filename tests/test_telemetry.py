@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import io
 import multiprocessing as mp
+import os
 
 import numpy as np
 import pytest
 
+from arrowd import telemetry
 from arrowd.telemetry import (DEFAULT_LAYOUT, TelemetryLayout, TelemetryRing, TelemetryWriter,
                               load_run, save_run)
 
@@ -388,3 +391,65 @@ def test_keep_from_after_idle_rows_were_spooled_keeps_every_row_from_there(tmp_p
         w.keep_from(110)
         res = w.stop()
         np.testing.assert_array_equal(load_run(tmp_path / "inside.csv")["cycle"], np.arange(110, 130))
+
+
+class _CountingFile(io.FileIO):
+    """A real file that notes the size of every ``write`` system call made on it."""
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.sizes: list[int] = []
+
+    def write(self, b) -> int:
+        self.sizes.append(len(memoryview(b).cast("B")))
+        return super().write(b)
+
+
+@pytest.mark.parametrize("ext", [".npz", ".mat"])
+def test_a_run_file_is_written_in_small_system_calls(tmp_path, ext, monkeypatch):
+    """numpy writes an array into a .npz in 16 MB pieces and savemat in one: a run file goes out
+    in writes of at most 256 kB (each one short enough for a real-time thread on that CPU to run
+    soon after), and reads back bit for bit."""
+    from arrowd.telemetry import _SmallWrites, _write_run_file
+
+    L = DEFAULT_LAYOUT
+    data = np.random.default_rng(2).normal(size=(5000, L.width))      # 2.5 MB
+    path = tmp_path / f"big{ext}"
+    fh = _CountingFile(path, "w")
+    monkeypatch.setattr(telemetry, "open_new", lambda p, binary=True: fh)
+    _write_run_file(path, data, L, {"rows": data.shape[0], "format": "arrowd-run"})
+    monkeypatch.undo()
+    assert sum(fh.sizes) >= data.nbytes and max(fh.sizes) <= 256 * 1024
+    np.testing.assert_array_equal(load_run(path).data, data)
+    plain = _CountingFile(tmp_path / "plain.bin", "w")       # without it: one piece of 2.5 MB
+    _SmallWrites(plain, chunk=1 << 30).write(data.tobytes())
+    assert plain.sizes == [data.nbytes]
+    plain.close()
+
+
+def test_a_recordings_spool_is_removed_a_megabyte_at_a_time(tmp_path, monkeypatch):
+    """The recording's spool (tens of MB in a long run) is shortened 1 MB per call before it is
+    unlinked once the run file is written; a spool already gone is nothing to remove."""
+    from arrowd.telemetry import _remove_gradually
+
+    L = DEFAULT_LAYOUT
+    sizes = []
+    real = os.ftruncate
+    with TelemetryRing.create(L, capacity=1024) as ring:
+        w = TelemetryWriter(ring, L)
+        w.start(tmp_path / "r.npz")
+        spool = tmp_path / ".r.npz.rows"
+        row = np.zeros(L.width)
+        for k in range(7000):                  # 3.3 MB of rows
+            row[L["cycle"]] = k
+            ring.write(row)
+            if k % 500 == 499:
+                w.drain()
+        monkeypatch.setattr(os, "ftruncate", lambda fd, n: (sizes.append(n), real(fd, n))[1])
+        res = w.stop()
+        monkeypatch.undo()
+    n = 7000 * L.width * 8
+    assert (res.rows, res.error) == (7000, None) and not spool.exists()
+    assert sizes == [n - k * (1 << 20) for k in range(1, n // (1 << 20) + 1) if n - k * (1 << 20) > 0]
+    np.testing.assert_array_equal(load_run(tmp_path / "r.npz")["cycle"], np.arange(7000))
+    _remove_gradually(spool)                   # gone already: no error
