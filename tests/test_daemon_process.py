@@ -19,21 +19,36 @@ from waiting import cycle_pid, wait_for
 
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc")
-def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
+def _start_daemon(config: Path, tmp_path: Path):
+    """(the daemon's process, a client) once it is ``disabled``; its log in ``arrowd.log``."""
     sock = tmp_path / "d.sock"
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     # the log to a file: a pipe nobody reads fills (64 kB: the config at start, the drives'
     # configuration logged twice) and the daemon blocks on its next log line
     log = open(tmp_path / "arrowd.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(ROOT / "config" / "sim.yaml"),
-                             "--socket", str(sock)], stdout=subprocess.DEVNULL, stderr=log,
-                            env=env, cwd=str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(config), "--socket", str(sock)],
+                            stdout=subprocess.DEVNULL, stderr=log, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
+                            cwd=str(tmp_path))
     log.close()
     try:
         wait_for(sock.exists, "the socket", 60.0)
         c = Client(str(sock))
         wait_for(lambda: c.call("status")["state"] == "disabled", "disabled", 60.0)
+    except BaseException:
+        proc.kill()
+        raise
+    return proc, c
+
+
+def _stop_daemon(proc, c) -> None:
+    c.close()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 0
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc")
+def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
+    proc, c = _start_daemon(ROOT / "config" / "sim.yaml", tmp_path)
+    try:
         first = cycle_pid(proc.pid)
         os.kill(first, signal.SIGKILL)
         st = wait_for(lambda: (s := c.call("status"))["state"] == "fault" and s, "the fault", 60.0)
@@ -56,9 +71,7 @@ def test_a_dead_cycle_process_is_a_fault_and_reset_restarts_it(tmp_path):
         forked_part = text.split("started (fork)", 1)[1].split("started (spawn)", 1)[0]
         assert re.search(r" arrowd\[cycle\] INFO arrowd\.cycle: ", forked_part), forked_part[-2000:]
         assert not re.search(r" arrowd (DEBUG|INFO|WARNING|ERROR) arrowd\.cycle: ", text)
-        c.close()
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(60) == 0
+        _stop_daemon(proc, c)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -147,25 +160,15 @@ def test_a_real_time_daemon_keeps_its_supervisor_off_the_cycles_cpus(tmp_path):
     never runs on the cycle's CPU while the cycle sleeps."""
     cfg = tmp_path / "rt.yaml"
     cfg.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\nloop:\n  pacing: realtime\n  cpus: [1]\n")
-    sock = tmp_path / "d.sock"
-    log = open(tmp_path / "arrowd.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(cfg), "--socket", str(sock)],
-                            stdout=subprocess.DEVNULL, stderr=log, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
-                            cwd=str(tmp_path))
-    log.close()
+    proc, c = _start_daemon(cfg, tmp_path)
     try:
-        wait_for(sock.exists, "the socket", 60.0)
-        c = Client(str(sock))
-        wait_for(lambda: c.call("status")["state"] == "disabled", "disabled", 60.0)
         others = os.sched_getaffinity(0) - {1}
         tasks = list(Path(f"/proc/{proc.pid}/task").iterdir())
         assert len(tasks) >= 3                  # the main thread, the server's, the writer's at least
         for t in tasks:
             assert _allowed(str(t / "status")) == others, t.name
         assert _allowed(f"/proc/{cycle_pid(proc.pid)}/status") == {1}
-        c.close()
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(60) == 0
+        _stop_daemon(proc, c)
     finally:
         if proc.poll() is None:
             proc.kill()
