@@ -120,8 +120,8 @@ class SafetyMonitor:
         """Whether :meth:`count_feedback` of ``fresh`` would return the ``feedback_missing``
         fault (nothing is counted)."""
         m = self.missing_cycles
-        last = self.cfg.feedback_missing_cycles - 1
-        return any(not ok and m[i] >= last for i, ok in enumerate(fresh.tolist()))
+        limit = self.cfg.feedback_missing_cycles
+        return any(not ok and m[i] + 1 >= limit for i, ok in enumerate(fresh.tolist()))
 
     @staticmethod
     def _missing(i: int, cycles: int) -> Fault:
@@ -137,7 +137,7 @@ class SafetyMonitor:
         ring = self._overrun_ring
         i = self._k % len(ring)
         counted = int(overran) if motion else 0
-        self._overrun_sum += counted - int(ring[i])
+        self._overrun_sum = self._overrun_sum_with(counted)
         ring[i] = counted
         self._k += 1
         if self._overrun_sum >= self.cfg.overrun_limit:
@@ -149,9 +149,12 @@ class SafetyMonitor:
     def overrun_limit_reached(self, overran: int, motion: bool = True) -> bool:
         """Whether :meth:`count_overrun` with these arguments would return the ``overruns`` fault
         (nothing is counted)."""
+        return self._overrun_sum_with(int(overran) if motion else 0) >= self.cfg.overrun_limit
+
+    def _overrun_sum_with(self, counted: int) -> int:
+        """The window's overruns once this cycle's ``counted`` replaces the oldest cycle's."""
         ring = self._overrun_ring
-        counted = int(overran) if motion else 0
-        return self._overrun_sum + counted - int(ring[self._k % len(ring)]) >= self.cfg.overrun_limit
+        return self._overrun_sum + counted - int(ring[self._k % len(ring)])
 
     def check(self, q: np.ndarray, q_d: np.ndarray, qdot_d: np.ndarray, force: np.ndarray,
               saturated: np.ndarray, motion: bool, R: np.ndarray | None = None,
