@@ -14,6 +14,18 @@ from arrowd.telemetry import TelemetryLayout
 
 _ROW_GROUPS = ("t", "q", "qd", "f", "fb", "ad", "ff", "xd", "theta_hat", "sigma_hat", "est",
                "compute_us", "latency_us", "cycle")
+#: the reference modes whose status shows the reference's pose X_d (else the cycle's pose)
+POSE_IS_REFERENCE = (ReferenceMode.TRAJECTORY, ReferenceMode.STOPPING, ReferenceMode.HOLD)
+
+
+def header_progress(ref) -> tuple[float, float] | None:
+    """The status header's (progress_done, progress_total) for reference ``ref``: samples of a
+    trajectory or its stop, percent of homing; None shows none (the fields keep their values)."""
+    if ref.moving:
+        return ref.k, ref.total
+    if ref.mode is ReferenceMode.HOMING:
+        return ref.homing.progress * 100, 100
+    return None
 
 
 class Publisher:
@@ -58,8 +70,7 @@ class Publisher:
         v["state"][0] = self._state_index[cyc.state]
         v["homed"][0] = cyc.homed
         v["controller"][0] = self._controller_index[cyc.controller_name]
-        v["pose"][:] = ref.X_d if ref.mode in (ReferenceMode.TRAJECTORY, ReferenceMode.STOPPING,
-                                               ReferenceMode.HOLD) else cyc.pose
+        v["pose"][:] = ref.X_d if ref.mode in POSE_IS_REFERENCE else cyc.pose
         v["q"][:] = cyc.q
         v["force"][:] = cyc.force
         v["cycles"][0] = cyc.cycles
@@ -67,12 +78,9 @@ class Publisher:
         v["missed_feedback"][0] = cyc.missed_feedback
         v["rate_hz"][0] = 1.0 / self.dt
         v["t_s"][0] = cyc.cycles * self.dt
-        if ref.moving:
-            v["progress_done"][0] = ref.k
-            v["progress_total"][0] = ref.total
-        elif ref.mode is ReferenceMode.HOMING:
-            v["progress_done"][0] = ref.homing.progress * 100
-            v["progress_total"][0] = 100
+        progress = header_progress(ref)
+        if progress is not None:
+            v["progress_done"][0], v["progress_total"][0] = progress
         v["heartbeat"][0] = cyc.cycles
         v["offsets"][:] = cyc.offsets
         cyc.controller.estimates_into(v["theta_hat"], v["sigma_hat"], v["Theta_hat"])

@@ -38,12 +38,11 @@ import numpy as np
 
 from arrowd.control import kernels as K
 from arrowd.loop.shared import HEADER, LAYOUT
+from arrowd.loop.publish import POSE_IS_REFERENCE, header_progress
 from arrowd.states import ReferenceMode
 from drivers.batchio import address_pointer as _ptr
 
 _HOLD, _TRAJECTORY, _HOMING = ReferenceMode.HOLD, ReferenceMode.TRAJECTORY, ReferenceMode.HOMING
-#: the modes whose status shows the reference's pose (Publisher.publish_header), else the cycle's
-_POSE_IS_REFERENCE = (ReferenceMode.TRAJECTORY, ReferenceMode.STOPPING, ReferenceMode.HOLD)
 
 _jit = numba.njit(cache=True)
 
@@ -584,12 +583,9 @@ class SteadyPath:
             dyn[D_HOMED] = cyc.homed
             dyn[D_CONTROLLER] = pub._controller_index[cyc.controller_name]
             dyn[D_OVERRUNS], dyn[D_MISSED] = cyc.overruns, cyc.missed_feedback
-            dyn[D_POSE_XD] = mode in _POSE_IS_REFERENCE
-            dyn[D_PROGRESS] = 1
-            if ref.moving:
-                t[T_PROGRESS_DONE], t[T_PROGRESS_TOTAL] = ref.k, ref.total
-            elif mode is _HOMING:
-                t[T_PROGRESS_DONE], t[T_PROGRESS_TOTAL] = ref.homing.progress * 100, 100
-            else:
-                dyn[D_PROGRESS] = 0
+            dyn[D_POSE_XD] = mode in POSE_IS_REFERENCE
+            progress = header_progress(ref)
+            dyn[D_PROGRESS] = progress is not None
+            if progress is not None:
+                t[T_PROGRESS_DONE], t[T_PROGRESS_TOTAL] = progress
         steady_publish(ctx.ctx, ctx.fpar, dyn, t)
