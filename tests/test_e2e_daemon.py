@@ -929,8 +929,11 @@ def test_watch(homed):
     assert len(rows) == 2 and all(r["state"] == "ready" for r in rows)
     assert rows[1]["cycle"]["cycles"] > rows[0]["cycle"]["cycles"]
     # without --count it runs until interrupted; Ctrl-C ends it with 0
+    # (SIGINT at its default in the child: a suite started in the background by a shell without
+    # job control inherits it ignored, and Python then installs no handler for it)
     w = subprocess.Popen(ARROWCTL + ["--socket", homed.socket, "watch", "--interval", "0.05"],
-                         cwd=homed.dir, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         cwd=homed.dir, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     first = w.stdout.readline()
     assert " ready pose " in first
     w.send_signal(signal.SIGINT)
