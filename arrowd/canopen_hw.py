@@ -16,9 +16,9 @@ period from measurement to force).  The cycle never waits for the bus's round tr
 With ``loop.soft_plant: in_process`` the simulated robot (``sim_plant.plant.SimPlant``) runs in the
 same thread, at the far end of the bus: in lockstep the cycle lets it handle its pending frames
 before it reads the feedback, so every frame still crosses the bus and the run is deterministic.
-A configured ``virtual`` bus becomes the two ends of a :func:`drivers.pairbus.bus_pair` (SocketCAN
-frames on an AF_UNIX socket pair: the master's raw, batched path, as on a cell); a ``udp_can`` bus
-is opened by each side, and so is a ``socketcan`` bus (vcan).
+A configured ``virtual`` bus becomes the two ends of a :func:`drivers.pairbus.memory_bus_pair`
+(SocketCAN frames copied between two rings in memory, no system call: the master's raw, batched
+path, as on a cell); a ``udp_can`` bus is opened by each side, and so is a ``socketcan`` bus (vcan).
 
 Bus faults: a bus that fails while the cycle runs (a socket error, e.g. the link set down) and an
 error frame of severity ``fault`` (bus-off, error passive, a controller problem:
@@ -49,15 +49,17 @@ log = logging.getLogger(__name__)
 
 
 def _pair_buses(net) -> tuple[dict, dict]:
-    """(master's, plant's) bus per bus name: the two ends of a :func:`drivers.pairbus.bus_pair`
-    (SocketCAN frames on an AF_UNIX socket pair: the master's raw, batched path and the plant's)."""
-    from drivers.pairbus import bus_pair
+    """(master's, plant's) bus per bus name: the two ends of a
+    :func:`drivers.pairbus.memory_bus_pair` (SocketCAN frames in memory, for the one thread that
+    runs the cycle and the plant: the master's raw, batched path and the plant's)."""
+    from drivers.pairbus import memory_bus_pair
 
     master, plant = {}, {}
     for b in net.buses:
         if net.drives_on(b.name):
-            master[b.name], plant[b.name] = bus_pair(b.channel, fd=True)
+            master[b.name], plant[b.name] = memory_bus_pair(b.channel, fd=True)
     return master, plant
+
 
 def _controlword_table(target: State | None) -> tuple[int, ...]:
     """Controlword toward ``target`` for every value of statusword & 0x7F (``target`` None: the
@@ -169,11 +171,12 @@ class CanopenHardware(Hardware):
 
     def begin_cycle(self) -> None:
         """In lockstep the plant in this thread answers the SYNC of the last :meth:`write` now
-        (a plant whose bus failed answers nothing: the cycle sees the feedback missing)."""
+        (a plant whose bus failed, a receive or a send of its answers, answers nothing: the cycle
+        sees the feedback missing)."""
         if self.plant is not None:
             try:
                 self.plant.process_pending()
-            except OSError as exc:
+            except (OSError, BusError) as exc:
                 if not self._plant_failed:
                     log.error("the in-process soft plant's bus failed: %s", exc)
                 self._plant_failed = True

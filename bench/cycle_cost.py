@@ -31,7 +31,9 @@ is not homed), unmeasured, up to ``--max-faults`` times, so the figures cover ``
 of trajectory; the faults are listed.
 
 ``--plant inline``: lockstep, the plant in the same thread (``config/sim.yaml``'s arrangement); its
-work (it answers the SYNC inside ``read_inputs``) is timed apart and taken out.  The plant's Python
+work (it answers the SYNC inside ``read_inputs``) is timed apart and taken out.  Its frames travel
+on the in-process memory bus (``drivers.memorybus``: copied, no system call), so its frames are not
+a cell's.  The plant's Python
 then shares the caches with the cycle, so the figures are higher than a cell's.
 ``--interface virtual`` (inline only) uses python-can's virtual bus (the codec's python-can path).
 

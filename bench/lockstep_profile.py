@@ -2,8 +2,8 @@
 """Where the time of one in-process lockstep CAN cycle goes.
 
 Builds the daemon's cycle as the tests and ``make demo`` do (``config/sim.yaml``: lockstep pacing,
-the soft plant in process on the lockstep pair of ``drivers.pairbus`` that a configured ``virtual``
-bus becomes, ``arrowd.canopen_hw.CanopenHardware``),
+the soft plant in process on the memory bus of ``drivers.pairbus.memory_bus_pair`` that a
+configured ``virtual`` bus becomes, ``arrowd.canopen_hw.CanopenHardware``),
 homes, then runs the first seconds of docs/PAPER.md's reference trajectory
 (``arrowd.trajectory.reference_trajectory``) under extended L1.
 

@@ -50,7 +50,6 @@ same structs, :class:`Mmsghdr`, in the tests)::
 from __future__ import annotations
 
 import ctypes
-import errno as _errno
 import os
 import sys
 import time
@@ -59,11 +58,13 @@ from typing import Callable, Sequence
 import numba
 import numpy as np
 from numba import types as nt
-from numba.core import cgutils
-from numba.extending import intrinsic
 
 from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER
 from drivers.errors import BusError
+from drivers.memorybus import MEMORY_TAG, ring_recvmmsg, ring_sendmmsg, ring_waiting
+from drivers.syscalls import (EAGAIN, EINTR, MSG_DONTWAIT, POLLIN, _ptr, address_pointer,  # noqa: F401
+                              c_ppoll, c_recvmmsg, c_sendmmsg, get_errno, monotonic, realtime_ns,
+                              sleep_s)
 
 # ---------------------------------------------------------------------- layouts
 
@@ -95,13 +96,9 @@ MMSGHDR = np.dtype({"names": ["msg_name", "msg_namelen", "msg_iov", "msg_iovlen"
 MSG_LEN_WORD = 56 // 4            #: msg_len as a uint32 index within one mmsghdr
 MMSGHDR_WORDS = 64 // 4
 
-MSG_DONTWAIT = 0x40
-POLLIN = 0x001
-CLOCK_REALTIME, CLOCK_MONOTONIC = 0, 1
 SOL_SOCKET, SO_TIMESTAMPNS = 1, 35          #: SCM_TIMESTAMPNS is SO_TIMESTAMPNS (asm-generic/socket.h)
 CONTROLLEN = 32                             #: CMSG_SPACE(sizeof(struct timespec)): one timestamp
 MSG_CONTROLLEN_WORD = 40 // 4               #: msg_controllen (size_t) as a uint32 index in an mmsghdr
-EAGAIN, EINTR = _errno.EAGAIN, _errno.EINTR
 
 #: frames read by one recvmmsg at most (rows of the receive buffer)
 RX_ROWS = 64
@@ -149,47 +146,31 @@ def layout_supported() -> str | None:
 # only when a bus has a raw port, so the virtual path never imports numba.
 
 
-@intrinsic
-def _ptr(typingctx, address):
-    """An integer address as ``void *``."""
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], cgutils.voidptr_t)
-    return nt.voidptr(nt.intp), codegen
-
-
-#: ``_ptr`` for other packages' kernels that map preallocated arrays by address (arrowd.loop.steady)
-address_pointer = _ptr
-
-
-c_send = nt.ExternalFunction("send", nt.intp(nt.intc, nt.voidptr, nt.uintp, nt.intc))
-c_sendmmsg = nt.ExternalFunction("sendmmsg", nt.intc(nt.intc, nt.voidptr, nt.uintc, nt.intc))
-c_recvmmsg = nt.ExternalFunction("recvmmsg", nt.intc(nt.intc, nt.voidptr, nt.uintc, nt.intc,
-                                                     nt.voidptr))
-c_ppoll = nt.ExternalFunction("ppoll", nt.intc(nt.voidptr, nt.uintp, nt.voidptr, nt.voidptr))
-c_clock_gettime = nt.ExternalFunction("clock_gettime", nt.intc(nt.intc, nt.voidptr))
-c_errno_location = nt.ExternalFunction("__errno_location", nt.voidptr())
-
-
 _jit = numba.njit(cache=True)
 
 
 @_jit
-def get_errno():
-    return numba.carray(c_errno_location(), (1,), np.int32)[0]
+def sendmmsg_fd(fd, hdr_address, n):
+    """``sendmmsg`` (MSG_DONTWAIT) of ``n`` mmsghdrs on ``fd``, a socket or a memory bus's end
+    (:mod:`drivers.memorybus`): the number sent, or -errno."""
+    if fd >= MEMORY_TAG:
+        return np.int64(ring_sendmmsg(fd, hdr_address, n))
+    r = c_sendmmsg(fd, _ptr(hdr_address), n, MSG_DONTWAIT)
+    if r < 0:
+        return -np.int64(get_errno())
+    return np.int64(r)
 
 
 @_jit
-def monotonic(scratch):
-    """CLOCK_MONOTONIC in seconds (time.monotonic's clock); scratch[0:2] is the timespec."""
-    c_clock_gettime(CLOCK_MONOTONIC, _ptr(scratch.ctypes.data))
-    return scratch[0] + scratch[1] * 1e-9
-
-
-@_jit
-def realtime_ns(scratch):
-    """CLOCK_REALTIME in ns, the clock of the kernel's receive timestamps (SO_TIMESTAMPNS)."""
-    c_clock_gettime(CLOCK_REALTIME, _ptr(scratch.ctypes.data))
-    return scratch[0] * 1000000000 + scratch[1]
+def recvmmsg_fd(fd, hdr_address, n):
+    """``recvmmsg`` (MSG_DONTWAIT) of at most ``n`` frames on ``fd``, a socket or a memory bus's
+    end: the number received, or -errno."""
+    if fd >= MEMORY_TAG:
+        return np.int64(ring_recvmmsg(fd, hdr_address, n))
+    r = c_recvmmsg(fd, _ptr(hdr_address), n, MSG_DONTWAIT, _ptr(0))
+    if r < 0:
+        return -np.int64(get_errno())
+    return np.int64(r)
 
 
 @_jit
@@ -214,7 +195,15 @@ def received_ns(hdr, ctl, k):
 
 @_jit
 def wait_readable(fd, seconds, scratch):
-    """ppoll ``fd`` for POLLIN at most ``seconds``: 1 readable, 0 timed out, -errno."""
+    """ppoll ``fd`` for POLLIN at most ``seconds``: 1 readable, 0 timed out, -errno.  A memory
+    bus's end is readable when a frame waits; else nothing can come in this thread, so the wait
+    is slept out (:mod:`drivers.memorybus`)."""
+    if fd >= MEMORY_TAG:
+        r = ring_waiting(fd)
+        if r != 0:
+            return 1 if r > 0 else np.int64(r)
+        w = sleep_s(seconds, scratch)
+        return 0 if w == 0 else np.int64(w)
     sec = np.int64(seconds)
     scratch[0] = sec
     scratch[1] = np.int64((seconds - sec) * 1e9)
@@ -249,9 +238,9 @@ def send_all(fd, hdr_address, first, count, st):
     st[ST_INDEX] (the first frame not sent)."""
     sent = 0
     while sent < count:
-        r = c_sendmmsg(fd, _ptr(hdr_address + (first + sent) * 64), count - sent, MSG_DONTWAIT)
+        r = sendmmsg_fd(fd, hdr_address + (first + sent) * 64, count - sent)
         if r < 0:
-            e = get_errno()
+            e = -r
             if e == EINTR:
                 continue
             st[ST_ERRNO] = e
@@ -409,9 +398,9 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
             want = min(max(lane_state[lane, 0], lane_state[lane, 1]), rows)
             if stamped:
                 reset_control(hdr, want)
-            r = c_recvmmsg(fd, _ptr(address), want, MSG_DONTWAIT, _ptr(0))
+            r = recvmmsg_fd(fd, address, want)
             if r < 0:
-                e = get_errno()
+                e = -r
                 if e == EINTR:
                     return INTERRUPTED
                 if e != EAGAIN:
@@ -480,9 +469,9 @@ def drain_frames(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque
     for lane in range(st[ST_LANE], fds.shape[0]):
         st[ST_LANE] = lane
         while True:
-            r = c_recvmmsg(fds[lane], _ptr(address), rows, MSG_DONTWAIT, _ptr(0))
+            r = recvmmsg_fd(fds[lane], address, rows)
             if r < 0:
-                e = get_errno()
+                e = -r
                 if e == EAGAIN:
                     break
                 if e == EINTR:
@@ -1016,5 +1005,5 @@ class BatchedLanes:
         return int(self.st[ST_HANDLED])
 
 
-__all__ = ["BatchedLanes", "warm_up", "layout_supported", "Iovec", "Msghdr", "Mmsghdr", "IOVEC",
+__all__ = ["BatchedLanes", "warm_up", "layout_supported", "address_pointer", "sendmmsg_fd", "recvmmsg_fd", "Iovec", "Msghdr", "Mmsghdr", "IOVEC",
            "MMSGHDR", "RX_ROWS"]

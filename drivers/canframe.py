@@ -163,7 +163,10 @@ def recv_datagram(sock: socket.socket, buf, timeout: float | None) -> int | None
     except BlockingIOError:
         if timeout is not None and timeout <= 0.0:
             return None
-    if not select.select((sock,), (), (), timeout)[0]:
+    if not isinstance(sock, socket.socket):          # a memory bus's end (drivers.memorybus)
+        if not sock.wait_readable(timeout):
+            return None
+    elif not select.select((sock,), (), (), timeout)[0]:
         return None
     try:
         return sock.recv_into(buf, len(buf), socket.MSG_DONTWAIT)

@@ -1,16 +1,20 @@
-"""A point-to-point CAN bus inside one process: the two ends of an AF_UNIX datagram socket pair.
+"""A point-to-point CAN bus inside one process: two python-can buses, a frame sent on one received
+by the other (never by itself), in SocketCAN's own layout (``struct can_frame`` 16 bytes,
+``struct canfd_frame`` 72 bytes, :mod:`drivers.canframe`), so that the cycle's raw, batched path
+(:mod:`drivers.cyclic`, :mod:`drivers.batchio`) and the soft plant's use the ends directly, as on
+a SocketCAN or ``udp_can`` socket.  Two ends only: a third listener (a spy) needs a ``virtual``
+or ``udp_can`` bus.
 
-:func:`bus_pair` returns two python-can buses; a frame sent on one is received by the other (never
-by itself), one datagram per frame in SocketCAN's own layout (``struct can_frame`` 16 bytes,
-``struct canfd_frame`` 72 bytes, :mod:`drivers.canframe`), so the cycle's raw, batched path
-(:mod:`drivers.cyclic`, :mod:`drivers.batchio`) and the soft plant's use the socket directly, as on
-a SocketCAN or ``udp_can`` socket.  It is what the in-process soft plant runs on (lockstep and
-real time): no network stack and no softirq between the two ends (an AF_UNIX datagram is in the
-peer's queue when ``send`` returns), so a lockstep run is deterministic and cheaper per frame than
-python-can's ``virtual`` bus.  Two ends only: a third listener (a spy) needs a ``virtual`` or ``udp_can`` bus.
+- :func:`memory_bus_pair`: the ends of :func:`drivers.memorybus.memory_end_pair`, frames copied
+  between two rings in memory, for one thread (the in-process soft plant answering in the cycle's
+  thread: what it runs on, lockstep and real time).  No system call per frame: the 19 frames of a
+  lockstep cycle cost about 50 us less than on the socket pair.
+- :func:`bus_pair`: the two ends of an AF_UNIX datagram socket pair, one datagram per frame, for
+  two threads (an AF_UNIX datagram is in the peer's queue when ``send`` returns: no network stack
+  and no softirq between the ends, so a lockstep run on it is deterministic too).
 
 Filters: ``can_filters`` and :meth:`PairBus.set_can_filter_bytes` are applied in user space (the
-codec's tables drop frames of other COB-IDs anyway); there is no kernel filter on this socket.
+codec's tables drop frames of other COB-IDs anyway); there is no kernel filter on either.
 """
 
 from __future__ import annotations
@@ -28,9 +32,10 @@ BUFFER_BYTES = 1 << 20
 
 
 class PairBus(BusABC):
-    """One end of a :func:`bus_pair`.  ``fd``: send and receive CAN FD frames."""
+    """One end of a :func:`bus_pair` or a :func:`memory_bus_pair`.  ``sock``: a socket or a
+    :class:`drivers.memorybus.MemoryEnd`; ``fd``: send and receive CAN FD frames."""
 
-    def __init__(self, sock: socket.socket, channel: str = "pair", fd: bool = True, **kwargs):
+    def __init__(self, sock, channel: str = "pair", fd: bool = True, **kwargs):
         self.socket = sock
         self.fd = fd
         self.channel = channel
@@ -73,6 +78,11 @@ class PairBus(BusABC):
             raise can.CanOperationError(f"{self.channel_info}: send failed: {exc}") from exc
 
     def fileno(self) -> int:
+        """The socket's descriptor (what ``select`` takes).
+
+        :raises NotImplementedError: a memory end has none (one thread: nothing to wait for)."""
+        if not isinstance(self.socket, socket.socket):
+            raise NotImplementedError(f"{self.channel_info}: a memory bus has no descriptor to wait on")
         return self.socket.fileno()
 
     def shutdown(self) -> None:
@@ -86,4 +96,12 @@ def bus_pair(channel: str = "pair", fd: bool = True) -> tuple[PairBus, PairBus]:
     for s in (a, b):
         s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, BUFFER_BYTES)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, BUFFER_BYTES)
+    return PairBus(a, channel, fd), PairBus(b, channel, fd)
+
+
+def memory_bus_pair(channel: str = "pair", fd: bool = True) -> tuple[PairBus, PairBus]:
+    """Two connected ends in memory, for one thread (:mod:`drivers.memorybus`)."""
+    from drivers.memorybus import memory_end_pair
+
+    a, b = memory_end_pair(f"memory bus {channel!r}")
     return PairBus(a, channel, fd), PairBus(b, channel, fd)

@@ -29,7 +29,7 @@ import numpy as np
 
 from drivers.batchio import EAGAIN as EAGAIN_
 from drivers.batchio import EINTR as EINTR_
-from drivers.batchio import MSG_DONTWAIT, ST_SIZE, _ptr, c_recvmmsg, get_errno, send_all
+from drivers.batchio import ST_SIZE, _ptr, recvmmsg_fd, send_all
 from sim_plant.kernels import measure
 from sim_plant.kernels import step as plant_step
 
@@ -67,15 +67,6 @@ ER_GENERIC, ER_CURRENT, ER_PROFILE = 0x01, 0x02, 0x20
 CAN_MTU, CANFD_MTU, DATA_OFFSET = 16, 72, 8
 
 _jit = numba.njit(cache=True)
-
-
-@_jit
-def batchio_recvmmsg(fd, hdr_address, n):
-    """``recvmmsg`` of at most ``n`` frames, MSG_DONTWAIT: the count, or -errno."""
-    r = c_recvmmsg(fd, _ptr(hdr_address), n, MSG_DONTWAIT, _ptr(0))
-    if r < 0:
-        return -np.int64(get_errno())
-    return np.int64(r)
 
 
 @_jit
@@ -374,7 +365,7 @@ def _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, sy
             state[R_COUNT] = 0
             if short:
                 return DRAIN_DONE
-            r = batchio_recvmmsg(fd, hdr_address, n_rows)
+            r = recvmmsg_fd(fd, hdr_address, n_rows)
             if r < 0:
                 e = -r
                 if e == EAGAIN_:

@@ -51,6 +51,7 @@ from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFS
 from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
+from drivers.memorybus import MemoryEnd
 from drivers.settings import NetworkSettings
 from sim_plant.drive_kernels import DRAIN_DIVERGED, DRAIN_OTHER, forces_step
 from sim_plant.drivebank import BankDrive, DriveBank, RawReceiver, step_context
@@ -481,7 +482,14 @@ class SimPlant:
         """The stand-alone plant: block on the first bus until a frame or the drives' next timer,
         handle it (and what waits on the other buses), step in lockstep, tick the drives when a
         timer is due (:meth:`_frame_pass`; in real time on raw buses with the drive bank,
-        :meth:`_batched_pass`). Returns when ``stop`` is set or after ``duration_s``."""
+        :meth:`_batched_pass`). Returns when ``stop`` is set or after ``duration_s``.
+
+        :raises ValueError: a bus is in memory (:mod:`drivers.memorybus`: for one thread, where
+            the plant is stepped by :meth:`process_pending`; nothing could wake this loop)."""
+        for p in self.ports:
+            if isinstance(getattr(p.bus, "socket", None), MemoryEnd):
+                raise ValueError(f"bus {p.name!r} is in memory, for one thread: its plant runs by "
+                                 "process_pending in the master's thread, not in a loop of its own")
         if not self._started:
             self.start()
         handle = (self._batched_pass() if not self.lockstep and self._receivers and self._receivers[0] is not None

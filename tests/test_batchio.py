@@ -84,12 +84,20 @@ def unix_pair():
     return a, b
 
 
-class Rig:
-    """One codec on socket pairs, one per bus; ``peers[k]`` is the drives' end of bus ``k``."""
+def memory_pair():
+    from drivers.memorybus import memory_end_pair
+    return memory_end_pair("test")
 
-    def __init__(self, drives=DRIVES, fds=(False, True), batched=True, receive_timestamps=True):
+
+class Rig:
+    """One codec on socket pairs (``memory``: on the rings of drivers.memorybus), one per bus;
+    ``peers[k]`` is the drives' end of bus ``k``."""
+
+    def __init__(self, drives=DRIVES, fds=(False, True), batched=True, receive_timestamps=True,
+                 memory=False):
         self.buses = sorted({d.bus for d in drives})
-        self.socks, self.peers = zip(*(unix_pair() for _ in self.buses))
+        self.memory = memory
+        self.socks, self.peers = zip(*((memory_pair() if memory else unix_pair()) for _ in self.buses))
         ports = [RawFramePort(name, s, s, lambda data: None) for name, s in zip(self.buses, self.socks)]
         self.events: list[tuple] = []
         self.codec = CyclicCodec(drives, ports, [self.buses.index(d.bus) for d in drives], list(fds)[:len(ports)],
@@ -99,11 +107,16 @@ class Rig:
 
     def sent(self, k: int) -> list[bytes]:
         out = []
+        buf = bytearray(200)
         while True:
             try:
-                out.append(self.peers[k].recv(200, socket.MSG_DONTWAIT))
+                n = self.peers[k].recv_into(buf, 200, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 return out
+            out.append(bytes(buf[:n]))
+
+    def send(self, k: int, datagram: bytes) -> None:
+        self.peers[k].send(datagram)
 
     def close(self):
         for s in self.socks + self.peers:
@@ -275,6 +288,43 @@ def test_end_cycle_without_timestamps_is_the_commands_the_drain_and_the_sync_in_
     """Without receive timestamps, one compiled call of the three (the frames for Python handed
     over between): the same bytes, feedback, counters and events as the three, after every cycle."""
     _end_cycle_against_three_calls(stamped=False)
+
+
+def test_the_batched_codec_on_memory_rings_is_the_codec_on_a_socket_pair():
+    """The in-process bus (drivers.memorybus) under the batched codec: random cycles as above
+    (TPDOs missing, late, duplicated, noise), collect then end_cycle with receive timestamps and
+    the three calls without: after every collect the same feedback, counters and events as on
+    AF_UNIX socket pairs, the same bytes out (fails when a ring's stamp or order differs)."""
+    rng_frames, rng_force = random.Random(13), np.random.default_rng(8)
+    pairs = [(Rig(batched=True, memory=True, receive_timestamps=stamped), Rig(batched=True, receive_timestamps=stamped))
+             for stamped in (True, False)]
+    assert [r.codec._batch.stamped for pair in pairs for r in pair] == [True, True, False, False]
+    try:
+        for k in range(300):
+            before, late = cycle_frames(rng_frames)
+            _, noise = frame_pool(rng_frames)
+            late += rng_frames.sample(noise, rng_frames.randrange(0, 6))
+            # CAN frames only: a ring refuses a shorter datagram, as a CAN socket does
+            before, late = ([(b, f) for b, f in fs if len(f) in (cf.CAN_MTU, cf.CANFD_MTU)] for fs in (before, late))
+            cw = rng_force.integers(0, 1 << 16, 4).astype(np.uint16)
+            force = rng_force.normal(0.0, 400.0, 4)
+            for mem, sock in pairs:
+                for rig in (mem, sock):
+                    for bus, f in before:
+                        rig.send(bus, f)
+                    rig.codec.collect(time.monotonic())
+                    for bus, f in late:
+                        rig.send(bus, f)
+                    rig.codec.end_cycle(cw, force)
+                assert state(mem) == state(sock), f"cycle {k}"
+                assert mem.sent(0) == sock.sent(0) and mem.sent(1) == sock.sent(1), f"cycle {k}"
+        for mem, _ in pairs:
+            s = state(mem)
+            assert s["stale"] > 0 and {e[0] for e in s["events"]} == {K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR}
+    finally:
+        for pair in pairs:
+            for rig in pair:
+                rig.close()
 
 
 def test_a_tpdo_received_before_the_sync_is_stale_with_no_drain():

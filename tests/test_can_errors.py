@@ -107,9 +107,7 @@ def test_an_extended_frame_with_a_tpdos_low_bits_never_reaches_the_cycle():
 def test_a_bus_whose_socket_fails_while_cycling_is_a_bus_error_fault():
     cyc, plant, hw = plant_cycle()
     enable_and_hold(cyc, plant)
-    import socket
-
-    hw.master._ports[0].bus.socket.shutdown(socket.SHUT_WR)   # every send fails from now on (EPIPE)
+    hw.master._ports[0].bus.socket.close()   # the master's end of the in-process bus: every call fails (EBADF)
     run_until(cyc, lambda c: c.state == "fault", 20)
     f = cyc.fault
     assert f.kind == "bus_error" and f.values == {"bus": "arrow0"}
