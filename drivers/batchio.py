@@ -28,6 +28,11 @@ external symbols, so the compiled code is cacheable; errno from ``__errno_locati
   for Python handed over bus by bus: tests/test_batchio.py).  One system call per bus instead of
   three (RPDOs, drain, SYNC), which is what a socket without timestamps still takes.
 
+Every system call on a bus goes through :func:`sendmmsg_fd`, :func:`recvmmsg_fd` and
+:func:`wait_readable`, which also take the end of an in-process memory bus (its ``fileno()`` a
+handle above any descriptor, :mod:`drivers.memorybus`) and call its rings instead, with the same
+arrays and answers; the libc declarations are :mod:`drivers.syscalls`'.
+
 Reading at most ``max(pending, missing)`` frames per ``recvmmsg`` in :func:`collect_kernel` makes
 the batched path consume exactly the frames the per-frame path would: a frame clears at most one
 pending and one missing TPDO, so the per-frame loop reads at least that many more before it stops.
@@ -62,9 +67,9 @@ from numba import types as nt
 from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER
 from drivers.errors import BusError
 from drivers.memorybus import MEMORY_TAG, ring_recvmmsg, ring_sendmmsg, ring_waiting
-from drivers.syscalls import (EAGAIN, EINTR, MSG_DONTWAIT, POLLIN, _ptr, address_pointer,  # noqa: F401
-                              c_ppoll, c_recvmmsg, c_sendmmsg, get_errno, monotonic, realtime_ns,
-                              sleep_s)
+from drivers.syscalls import (CONTROLLEN, EAGAIN, EINTR, MSG_DONTWAIT, POLLIN, SO_TIMESTAMPNS,  # noqa: F401
+                              SOL_SOCKET, _ptr, address_pointer, c_ppoll, c_recvmmsg, c_sendmmsg,
+                              get_errno, monotonic, realtime_ns, sleep_s)
 
 # ---------------------------------------------------------------------- layouts
 
@@ -96,8 +101,6 @@ MMSGHDR = np.dtype({"names": ["msg_name", "msg_namelen", "msg_iov", "msg_iovlen"
 MSG_LEN_WORD = 56 // 4            #: msg_len as a uint32 index within one mmsghdr
 MMSGHDR_WORDS = 64 // 4
 
-SOL_SOCKET, SO_TIMESTAMPNS = 1, 35          #: SCM_TIMESTAMPNS is SO_TIMESTAMPNS (asm-generic/socket.h)
-CONTROLLEN = 32                             #: CMSG_SPACE(sizeof(struct timespec)): one timestamp
 MSG_CONTROLLEN_WORD = 40 // 4               #: msg_controllen (size_t) as a uint32 index in an mmsghdr
 
 #: frames read by one recvmmsg at most (rows of the receive buffer)

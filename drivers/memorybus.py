@@ -41,20 +41,14 @@ import numba
 import numpy as np
 
 from drivers.canframe import CAN_MTU, CANFD_MTU
-from drivers.syscalls import (EAGAIN, EBADF, ECONNREFUSED, EINVAL, MSG_CTRUNC, MSG_TRUNC, _ptr,
-                              realtime_ns)
+from drivers.syscalls import (CMSG_HEADER, CONTROLLEN, EAGAIN, EBADF, ECONNREFUSED, EINVAL, MSG_CTRUNC,
+                              MSG_TRUNC, SO_TIMESTAMPNS, SOL_SOCKET, _ptr, realtime_ns)
 
 #: an end's handle (``fileno()``) is this bit or'ed with its array's address
 MEMORY_TAG = 1 << 62
 #: frames a ring holds (a lockstep cycle queues a few dozen at most; AF_UNIX's 1 MB buffer held
 #: about as many)
 RING_FRAMES = 1024
-SOL_SOCKET, SO_TIMESTAMPNS = 1, 35
-#: CMSG_SPACE(sizeof(struct timespec)): one timestamp's control message
-CONTROLLEN = 32
-
-#: sizeof(struct cmsghdr)
-CMSG_HEADER = 16
 
 # a ring (int64): read and write counts, capacity, addresses of its frames/sizes/stamps, whether
 # its reader wants timestamps, whether its reader is closed; scratch: a timespec for the clock,

@@ -24,6 +24,9 @@ POLLIN = 0x001
 CLOCK_REALTIME, CLOCK_MONOTONIC = 0, 1
 EAGAIN, EINTR, EBADF, EINVAL, ECONNREFUSED = (_errno.EAGAIN, _errno.EINTR, _errno.EBADF,
                                               _errno.EINVAL, _errno.ECONNREFUSED)
+SOL_SOCKET, SO_TIMESTAMPNS = 1, 35          #: SCM_TIMESTAMPNS is SO_TIMESTAMPNS (asm-generic/socket.h)
+CMSG_HEADER = 16                            #: sizeof(struct cmsghdr)
+CONTROLLEN = 32                             #: CMSG_SPACE(sizeof(struct timespec)): one timestamp
 
 
 @intrinsic
