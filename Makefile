@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: test demo venv bench clean
+.PHONY: test demo venv bench clean clean-kernels
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -30,3 +30,8 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+
+# numba's compiled kernels beside the sources (README: a kernel keeps a callee of another module as
+# it was compiled, so remove them after editing a kernel module by hand)
+clean-kernels:
+	find arrowd drivers sim_plant -path '*/__pycache__/*' \( -name '*.nbi' -o -name '*.nbc' \) -delete

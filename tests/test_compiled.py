@@ -12,6 +12,7 @@ import pytest
 
 from arrowd.config import config_from_text, load_config
 from arrowd.config.daemon import SafetyConfig
+from arrowd.control.jit import cache_dir_for
 from arrowd.control import (L1Controller, VelocityEstimator, configure_cache, kernels, make_controller,
                             projected_euler_step, smooth_projection, warm_up)
 from arrowd.errors import ConfigError
@@ -398,8 +399,39 @@ def test_configure_cache_before_import_and_no_numba_at_import(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "-1"
-    cached = [p.name for p in (tmp_path / "nb").rglob("*") if p.is_file()]
-    assert any(n.startswith("kernels.count_feedback") and n.endswith(".nbi") for n in cached), cached
+    cached = [p for p in (tmp_path / "nb").rglob("*") if p.is_file()]
+    assert any(p.name.startswith("kernels.count_feedback") and p.name.endswith(".nbi") for p in cached), cached
+    # under this version's own directory
+    assert all(str(p).startswith(cache_dir_for(tmp_path / "nb") + os.sep) for p in cached), cached
+
+
+def test_a_configured_cache_holds_one_version_of_the_sources(tmp_path):
+    """numba knows a kernel by its own file only (a kernel keeps a callee of another module as it
+    was compiled), so the configured directory is per version of every source: a change in one
+    file is another directory, and configure_cache removes other versions' directories (nothing
+    else)."""
+    import shutil as sh
+
+    from arrowd.control.jit import PACKAGES, kernel_fingerprint
+    for pkg in PACKAGES:
+        sh.copytree(ROOT / pkg, tmp_path / "src" / pkg, ignore=sh.ignore_patterns("__pycache__"))
+    before = kernel_fingerprint(tmp_path / "src")
+    assert before == kernel_fingerprint(ROOT) and len(before) == 16
+    callee = tmp_path / "src" / "drivers" / "memorybus.py"
+    callee.write_text(callee.read_text() + "\n# a change in a callee's module only\n")
+    assert kernel_fingerprint(tmp_path / "src") != before
+    base = tmp_path / "nb"
+    (base / "kernels-0123456789abcdef").mkdir(parents=True)        # an older version's
+    (base / "notes.txt").write_text("kept")
+    code = ("import sys, arrowd.control\n"
+            f"arrowd.control.configure_cache({str(base)!r})\n"
+            "import os; print(os.environ['NUMBA_CACHE_DIR'])\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("NUMBA_CACHE_DIR", None)
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == cache_dir_for(base) == str(base / f"kernels-{before}")
+    assert sorted(p.name for p in base.iterdir()) == sorted([f"kernels-{before}", "notes.txt"])
 
 
 def test_configure_cache_after_the_kernels_is_refused(monkeypatch):
@@ -408,7 +440,7 @@ def test_configure_cache_after_the_kernels_is_refused(monkeypatch):
         configure_cache("/tmp/never")
     configure_cache(None)                   # keeps the default: allowed at any time
     # the directory it is set to already (a cycle process forked from its supervisor): a no-op
-    monkeypatch.setenv("NUMBA_CACHE_DIR", "/tmp/arrowd-nb")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", cache_dir_for("/tmp/arrowd-nb"))
     configure_cache("/tmp/arrowd-nb/")
     with pytest.raises(RuntimeError, match="before arrowd.control.kernels"):
         configure_cache("/tmp/arrowd-nb-other")
