@@ -74,6 +74,22 @@ def _end(handle):
 
 
 @_jit
+def _slots(q):
+    """A ring's frames (cap, 72), datagram sizes and send stamps."""
+    cap = q[Q_CAP]
+    return (numba.carray(_ptr(q[Q_FRAMES]), (cap, CANFD_MTU), np.uint8),
+            numba.carray(_ptr(q[Q_SIZES]), (cap,), np.int64),
+            numba.carray(_ptr(q[Q_STAMPS]), (cap,), np.int64))
+
+
+@_jit
+def _headers(hdr_address, n):
+    """``n`` struct mmsghdr at ``hdr_address`` as 64-bit and 32-bit words."""
+    return (numba.carray(_ptr(hdr_address), (n * 8,), np.uint64),
+            numba.carray(_ptr(hdr_address), (n * 16,), np.uint32))
+
+
+@_jit
 def ring_sendmmsg(handle, hdr_address, n):
     """``sendmmsg`` of ``n`` mmsghdrs at ``hdr_address`` to the peer's ring: the number queued, or
     -errno when the first is refused (module docstring)."""
@@ -84,11 +100,8 @@ def ring_sendmmsg(handle, hdr_address, n):
     if q[Q_CLOSED]:
         return -ECONNREFUSED
     cap = q[Q_CAP]
-    frames = numba.carray(_ptr(q[Q_FRAMES]), (cap, CANFD_MTU), np.uint8)
-    sizes = numba.carray(_ptr(q[Q_SIZES]), (cap,), np.int64)
-    stamps = numba.carray(_ptr(q[Q_STAMPS]), (cap,), np.int64)
-    hdr = numba.carray(_ptr(hdr_address), (n * 8,), np.uint64)
-    hdr32 = numba.carray(_ptr(hdr_address), (n * 16,), np.uint32)
+    frames, sizes, stamps = _slots(q)
+    hdr, hdr32 = _headers(hdr_address, n)
     stamp = np.int64(0)
     if q[Q_STAMPED]:
         stamp = realtime_ns(q[Q_CLOCK:])
@@ -130,11 +143,8 @@ def ring_recvmmsg(handle, hdr_address, n):
     if waiting <= 0:
         return -EAGAIN
     cap = q[Q_CAP]
-    frames = numba.carray(_ptr(q[Q_FRAMES]), (cap, CANFD_MTU), np.uint8)
-    sizes = numba.carray(_ptr(q[Q_SIZES]), (cap,), np.int64)
-    stamps = numba.carray(_ptr(q[Q_STAMPS]), (cap,), np.int64)
-    hdr = numba.carray(_ptr(hdr_address), (n * 8,), np.uint64)
-    hdr32 = numba.carray(_ptr(hdr_address), (n * 16,), np.uint32)
+    frames, sizes, stamps = _slots(q)
+    hdr, hdr32 = _headers(hdr_address, n)
     m = min(n, waiting)
     cmsg = q[Q_CMSG:Q_CMSG + 2]                    # struct cmsghdr, then the timespec: one scratch
     cmsg[1] = SOL_SOCKET | (SO_TIMESTAMPNS << 32)
