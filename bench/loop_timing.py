@@ -71,6 +71,9 @@ def floor_main(config: str, seconds: float, out: str, where: str = "cycle") -> N
     lc = cfg.loop
     if where == "plant":
         apply_realtime_settings(cfg.plant.realtime_priority, list(cfg.plant.realtime_cpus), False)
+        if cfg.plant.realtime_idle_poll:            # as arrow-sim does (plant.realtime.idle_poll)
+            from arrowd.loop.pacing import start_idle_pollers
+            start_idle_pollers(list(cfg.plant.realtime_cpus))     # killed when this child exits
     else:
         apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory, lc.idle_latency_us)
     pacer = make_pacer("realtime", lc.period_s, lc.spin_s)

@@ -26,6 +26,8 @@ safety:
 
 plant:
   realtime: {cpus: [0], priority: 70}   # arrow-sim --realtime: where and how it runs
+  # idle_poll: true keeps CPU 0 from halting while the plant waits (a SCHED_IDLE spinner; README,
+  # "Where the floor's late wake-ups come from": 2 of 4 60 s runs without a fault, 0 of 6 without it)
 
 buses:
   channels:                     # one bus, no wire: FD framing so each drive's feedback is one frame

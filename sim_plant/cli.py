@@ -71,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ArrowdError, CanopenError) as exc:
         print(f"arrow-sim: {exc}", file=sys.stderr)
         return 1
+    pollers: list = []
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -82,6 +83,12 @@ def main(argv: list[str] | None = None) -> int:
 
         for w in apply_realtime_settings(cfg.plant.realtime_priority, list(cfg.plant.realtime_cpus), False):
             print(f"arrow-sim: {w}", file=sys.stderr)
+        if cfg.plant.realtime_idle_poll:         # its CPUs never halt (plant.realtime.idle_poll)
+            from arrowd.loop.pacing import start_idle_pollers
+
+            pollers, problems = start_idle_pollers(list(cfg.plant.realtime_cpus))
+            for w in problems:
+                print(f"arrow-sim: {w}", file=sys.stderr)
         # everything allocated so far (modules, the object dictionaries, numba) out of the
         # collector's reach: a collection then walks only what the loop allocates (short-lived
         # frames), not the whole heap (measured: SYNCs answered 9 ms late at a full collection)
@@ -104,6 +111,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.cpu_report:
             print(cpu_report(t0, wall0, plant), file=sys.stderr, flush=True)
         plant.close()
+        if pollers:
+            from arrowd.loop.pacing import stop_idle_pollers
+
+            stop_idle_pollers(pollers)
     return 0
 
 

@@ -163,12 +163,61 @@ def test_a_real_time_daemon_keeps_its_supervisor_off_the_cycles_cpus(tmp_path):
     proc, c = _start_daemon(cfg, tmp_path)
     try:
         others = os.sched_getaffinity(0) - {1}
-        tasks = list(Path(f"/proc/{proc.pid}/task").iterdir())
-        assert len(tasks) >= 3                  # the main thread, the server's, the writer's at least
-        for t in tasks:
-            assert _allowed(str(t / "status")) == others, t.name
+
+        def pinned():                           # the socket is up before the threads are moved
+            tasks = list(Path(f"/proc/{proc.pid}/task").iterdir())
+            return len(tasks) >= 3 and all(_allowed(str(t / "status")) == others for t in tasks)
+
+        # the main thread, the server's, the writer's at least, all off CPU 1
+        wait_for(pinned, "every supervisor thread off CPU 1", 60)
         assert _allowed(f"/proc/{cycle_pid(proc.pid)}/status") == {1}
         _stop_daemon(proc, c)
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_an_idle_poller_spins_at_idle_priority_on_its_cpu_and_dies_with_its_parent():
+    """plant.realtime.idle_poll: one process per CPU, pinned, SCHED_IDLE (it only takes time no
+    one else wants), spinning; killed with the process that started it (PR_SET_PDEATHSIG)."""
+    from arrowd.loop.pacing import start_idle_pollers, stop_idle_pollers
+
+    procs, warnings = start_idle_pollers([0])
+    try:
+        assert warnings == [] and len(procs) == 1
+        pid = procs[0].pid
+        wait_for(lambda: os.sched_getscheduler(pid) == os.SCHED_IDLE, "the poller at SCHED_IDLE", 60)
+        assert os.sched_getaffinity(pid) == {0}
+        wait_for(lambda: _cpu_ticks(pid) > 0, "the poller spinning", 60)
+    finally:
+        stop_idle_pollers(procs)
+    assert procs[0].poll() is not None
+    # started by a process that then dies: gone with it
+    code = ("import sys, time\n"
+            "from arrowd.loop.pacing import start_idle_pollers\n"
+            "procs, _ = start_idle_pollers([0])\n"
+            "print(procs[0].pid, flush=True)\n"
+            "time.sleep(0.5)\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    assert out.returncode == 0, out.stderr
+    orphan = int(out.stdout.split()[0])
+    try:
+        wait_for(lambda: not _alive(orphan), "the orphaned poller to die", 60)
+    finally:                                          # never leave a spinner behind a failure
+        if _alive(orphan):
+            os.kill(orphan, signal.SIGKILL)
+
+
+def _cpu_ticks(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])          # utime + stime
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

@@ -134,6 +134,13 @@ def test_plant_section_parses_and_rejects_typos(config_path):
         config_from_text(base + "\nplant:\n  viscous_friction: {n_s_per_mm: 3}\n", src)
     with pytest.raises(ConfigError, match="offsets_m"):
         config_from_text(base + "\nplant:\n  encoder: {offsets_m: [1, 2]}\n", src)
+    rt = config_from_text(base + "\nplant:\n  realtime: {cpus: [0], priority: 70, idle_poll: true}\n", src)
+    assert (rt.plant.realtime_cpus, rt.plant.realtime_priority, rt.plant.realtime_idle_poll) == ((0,), 70, True)
+    assert config_from_text(base + "\nplant:\n  realtime: {cpus: [0]}\n", src).plant.realtime_idle_poll is False
+    with pytest.raises(ConfigError, match=r"plant.realtime.idle_poll: needs the CPUs to poll"):
+        config_from_text(base + "\nplant:\n  realtime: {idle_poll: true}\n", src)
+    with pytest.raises(ConfigError, match=r"plant.realtime.idle_poll"):
+        config_from_text(base + "\nplant:\n  realtime: {cpus: [0], idle_poll: 3}\n", src)
 
 
 def test_a_diverged_plant_is_a_clear_error_not_a_nan_frame():

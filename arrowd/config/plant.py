@@ -55,6 +55,9 @@ class PlantConfig:
     # arrow-sim --realtime: its CPU affinity (empty: leave alone) and SCHED_FIFO priority (0: leave alone)
     realtime_cpus: tuple[int, ...] = ()
     realtime_priority: int = 0
+    #: keep those CPUs from halting while idle: a SCHED_IDLE process spinning on each
+    #: (``arrowd.loop.pacing.start_idle_pollers``; a virtual machine's halted vCPU wakes late)
+    realtime_idle_poll: bool = False
     #: faults injected by the soft plant (``sim_plant.faults``), in the order of their time
     faults: tuple["PlantFault", ...] = ()
 
@@ -193,6 +196,9 @@ def parse_plant(sec: Section) -> PlantConfig:
         raise s.error("cpus", f"expected a list of CPU numbers, got {cpus!r}")
     kw["realtime_cpus"] = tuple(cpus)
     kw["realtime_priority"] = s.int("priority", d.realtime_priority, minval=0, maxval=99)
+    kw["realtime_idle_poll"] = s.bool("idle_poll", d.realtime_idle_poll)
+    if kw["realtime_idle_poll"] and not kw["realtime_cpus"]:
+        raise s.error("idle_poll", "needs the CPUs to poll: give plant.realtime.cpus")
     s.check_unused()
     faults = [parse_fault(f) for f in sec.sections("faults", [])]
     kw["faults"] = tuple(sorted(faults, key=lambda f: f.at_s))

@@ -138,7 +138,9 @@ def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_m
 
     ``idle_latency_us`` is a PM QoS request on ``/dev/cpu_dma_latency``, held for the life of the
     process (cyclictest does the same): 0 keeps idle CPUs polling instead of halting, which on a
-    virtual machine saves the exit from a halted vCPU at every wake-up of the cycle."""
+    virtual machine saves the exit from a halted vCPU at every wake-up of the cycle.  Only a
+    cpuidle driver honours it: where the kernel has none (``current_driver`` "none", as on this
+    VM) it changes nothing, which the warnings say (:func:`start_idle_pollers` polls instead)."""
     warnings: list[str] = []
     if cpus:
         try:
@@ -167,6 +169,9 @@ def apply_realtime_settings(priority: int | None, cpus: list[int] | None, lock_m
         except OSError as exc:
             warnings.append(f"cannot hold the CPUs' idle latency at {idle_latency_us} us "
                             f"(/dev/cpu_dma_latency: {exc.strerror or exc})")
+        if cpuidle_driver() == "none":
+            warnings.append(f"the idle latency of {idle_latency_us} us changes nothing here: the kernel "
+                            "has no cpuidle driver, so idle CPUs halt whatever is asked")
     for w in warnings:
         log.warning(w)
     return warnings
@@ -200,6 +205,62 @@ def keep_off_cpus(cpus: list[int] | None) -> list[str]:
     for w in warnings:
         log.warning(w)
     return warnings
+
+
+def cpuidle_driver() -> str | None:
+    """The kernel's cpuidle driver ("none": idle CPUs halt, no PM QoS request changes that), or
+    None when sysfs does not say."""
+    try:
+        with open("/sys/devices/system/cpu/cpuidle/current_driver") as f:
+            return f.read().strip()
+    except OSError:
+        return None
+
+
+#: what an idle poller runs: pinned to its CPU at SCHED_IDLE, killed with its parent, a spin
+_IDLE_POLLER = """
+import ctypes, os, signal, sys
+cpu, parent = int(sys.argv[1]), int(sys.argv[2])
+ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))     # PR_SET_PDEATHSIG
+if os.getppid() != parent:
+    sys.exit(0)
+os.sched_setaffinity(0, {cpu})
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+while True:
+    pass
+"""
+
+
+def start_idle_pollers(cpus: list[int]) -> tuple[list, list[str]]:
+    """Keep ``cpus`` from ever going idle: one process per CPU, pinned there at SCHED_IDLE (it runs
+    only when nothing else would), spinning until it is stopped or this process dies.
+
+    Why: a virtual machine's halted vCPU waits for the host to run it again, and this VM's host
+    takes hundreds of microseconds and now and then milliseconds for that (README, "Where the
+    floor's late wake-ups come from"); a spinning vCPU takes its interrupt at once, and the
+    real-time task that it wakes preempts the spinner.  What idle=poll does on a kernel that
+    offers it; the kernel here has no cpuidle driver that a PM QoS request could keep polling.
+    Returns (the processes: ``stop_idle_pollers`` ends them, warnings)."""
+    import subprocess
+    import sys
+
+    procs, warnings = [], []
+    for cpu in cpus:
+        try:
+            procs.append(subprocess.Popen([sys.executable, "-I", "-S", "-c", _IDLE_POLLER, str(cpu),
+                                           str(os.getpid())], stdin=subprocess.DEVNULL))
+        except OSError as exc:
+            warnings.append(f"cannot start the idle poller of CPU {cpu}: {exc}")
+    for w in warnings:
+        log.warning(w)
+    return procs, warnings
+
+
+def stop_idle_pollers(procs: list) -> None:
+    for p in procs:
+        p.kill()
+    for p in procs:
+        p.wait()
 
 
 def freeze_gc() -> None:
