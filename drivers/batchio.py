@@ -67,9 +67,9 @@ from numba import types as nt
 from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER
 from drivers.errors import BusError
 from drivers.memorybus import MEMORY_TAG, ring_recvmmsg, ring_sendmmsg, ring_waiting
-from drivers.syscalls import (CONTROLLEN, EAGAIN, EINTR, MSG_DONTWAIT, POLLIN, SO_TIMESTAMPNS,  # noqa: F401
-                              SOL_SOCKET, _ptr, address_pointer, c_ppoll, c_recvmmsg, c_sendmmsg,
-                              get_errno, monotonic, realtime_ns, sleep_s)
+from drivers.syscalls import (CONTROLLEN, EAGAIN, EINTR, MSG_DONTWAIT, POLLIN, SO_TIMESTAMPNS,
+                              SOL_SOCKET, _ptr, c_ppoll, c_recvmmsg, c_sendmmsg, get_errno, monotonic,
+                              realtime_ns, sleep_s)
 
 # ---------------------------------------------------------------------- layouts
 
@@ -1008,5 +1008,5 @@ class BatchedLanes:
         return int(self.st[ST_HANDLED])
 
 
-__all__ = ["BatchedLanes", "warm_up", "layout_supported", "address_pointer", "sendmmsg_fd", "recvmmsg_fd", "Iovec", "Msghdr", "Mmsghdr", "IOVEC",
+__all__ = ["BatchedLanes", "warm_up", "layout_supported", "sendmmsg_fd", "recvmmsg_fd", "Iovec", "Msghdr", "Mmsghdr", "IOVEC",
            "MMSGHDR", "RX_ROWS"]

@@ -27,9 +27,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from drivers.batchio import EAGAIN as EAGAIN_
-from drivers.batchio import EINTR as EINTR_
-from drivers.batchio import ST_SIZE, _ptr, recvmmsg_fd, send_all
+from drivers.batchio import ST_SIZE, recvmmsg_fd, send_all
+from drivers.syscalls import EAGAIN as EAGAIN_
+from drivers.syscalls import EINTR as EINTR_
+from drivers.syscalls import _ptr
 from sim_plant.kernels import measure
 from sim_plant.kernels import step as plant_step
 

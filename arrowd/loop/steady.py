@@ -40,7 +40,7 @@ from arrowd.control import kernels as K
 from arrowd.loop.shared import HEADER, LAYOUT
 from arrowd.loop.publish import POSE_IS_REFERENCE, header_progress
 from arrowd.states import ReferenceMode
-from drivers.batchio import address_pointer as _ptr
+from drivers.syscalls import address_pointer as _ptr
 
 _HOLD, _TRAJECTORY, _HOMING = ReferenceMode.HOLD, ReferenceMode.TRAJECTORY, ReferenceMode.HOMING
 
