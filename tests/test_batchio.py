@@ -115,9 +115,6 @@ class Rig:
                 return out
             out.append(bytes(buf[:n]))
 
-    def send(self, k: int, datagram: bytes) -> None:
-        self.peers[k].send(datagram)
-
     def close(self):
         for s in self.socks + self.peers:
             s.close()
@@ -311,10 +308,10 @@ def test_the_batched_codec_on_memory_rings_is_the_codec_on_a_socket_pair():
             for mem, sock in pairs:
                 for rig in (mem, sock):
                     for bus, f in before:
-                        rig.send(bus, f)
+                        rig.peers[bus].send(f)
                     rig.codec.collect(time.monotonic())
                     for bus, f in late:
-                        rig.send(bus, f)
+                        rig.peers[bus].send(f)
                     rig.codec.end_cycle(cw, force)
                 assert state(mem) == state(sock), f"cycle {k}"
                 assert mem.sent(0) == sock.sent(0) and mem.sent(1) == sock.sent(1), f"cycle {k}"

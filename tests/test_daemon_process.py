@@ -188,7 +188,8 @@ def test_an_idle_poller_spins_at_idle_priority_on_its_cpu_and_dies_with_its_pare
         pid = procs[0].pid
         wait_for(lambda: os.sched_getscheduler(pid) == os.SCHED_IDLE, "the poller at SCHED_IDLE", 60)
         assert os.sched_getaffinity(pid) == {0}
-        wait_for(lambda: _cpu_ticks(pid) > 0, "the poller spinning", 60)
+        started = _cpu_ticks(pid)            # its start-up's; spinning, it adds more
+        wait_for(lambda: _cpu_ticks(pid) > started + 1, "the poller spinning", 60)
     finally:
         stop_idle_pollers(procs)
     assert procs[0].poll() is not None

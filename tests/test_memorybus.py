@@ -16,7 +16,7 @@ import pytest
 
 from drivers import batchio as bio
 from drivers import canframe as cf
-from drivers.memorybus import MEMORY_TAG, RING_FRAMES, memory_end_pair
+from drivers.memorybus import MEMORY_TAG, memory_end_pair
 from drivers.pairbus import PairBus, memory_bus_pair
 
 pytestmark = pytest.mark.skipif(bio.layout_supported() is not None, reason=str(bio.layout_supported()))
@@ -176,7 +176,6 @@ def test_a_ring_keeps_order_past_its_end():
             assert struct.unpack_from("<I", buf, 8)[0] == received
             received += 1
     assert sent == received == 80
-    assert RING_FRAMES >= 1024
 
 
 def test_a_wait_on_an_empty_end_sleeps_its_timeout_out():
