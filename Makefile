@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: test demo venv bench clean clean-kernels
+.PHONY: test demo venv bench clean clean-kernels docs
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m arrowd.demo
+
+# the generated pages of docs/ (the configuration reference, from the parsers)
+docs: $(STAMP)
+	$(PY) tools/config_reference.py
 
 bench: $(STAMP)
 	$(PY) bench/paper_table.py
