@@ -19,7 +19,7 @@ def _generator():
 
 def test_the_configuration_reference_is_generated_from_the_parsers():
     text, _ = _generator().generate()
-    page = (ROOT / "docs" / "configuration.md").read_text()
+    page = (ROOT / "docs/configuration.md").read_text()
     assert page == text, "docs/configuration.md differs from what the parsers give: run `make docs`"
 
 

@@ -38,7 +38,7 @@ from arrowd.config import load_config  # noqa: E402
 from arrowd.config import reader  # noqa: E402
 from arrowd.errors import ConfigError  # noqa: E402
 
-PAGE = ROOT / "docs" / "configuration.md"
+PAGE = ROOT / "docs/configuration.md"
 
 #: the files loaded, in this order (sections appear in the order their first key is read)
 SHIPPED = ("config/arrow.yaml", "config/sim.yaml", "config/sim-rt.yaml", "config/vcan.yaml",

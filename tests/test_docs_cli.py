@@ -1,0 +1,93 @@
+"""Captured command output in docs/ and the README is the real output: each block marked
+``<!-- output of: COMMAND -->`` is compared with what COMMAND prints now, and every ``$ arrowctl``
+line of a console block is a command arrowctl accepts."""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT
+
+BIN = Path(sys.executable).parent
+DOCS = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]
+MARKED = re.compile(r"<!-- output of: (.+?) -->\n```console\n\$ (.+?)\n(.*?)```", re.S)
+CONSOLE = re.compile(r"```console\n(.*?)```", re.S)
+
+
+def marked_blocks() -> list[tuple[str, str, str]]:
+    return [(f"{p.name}: {m.group(1)}", m.group(1), m.group(3))
+            for p in DOCS for m in MARKED.finditer(p.read_text())]
+
+
+def run(command: str) -> str:
+    argv = shlex.split(command)
+    env = dict(os.environ, COLUMNS="100", NO_COLOR="1")
+    env.pop("ARROWD_SOCKET", None)
+    r = subprocess.run([str(BIN / argv[0])] + argv[1:], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=120)
+    out = (r.stdout + r.stderr).rstrip("\n")
+    return out + (f"\n[exit {r.returncode}]" if r.returncode else "") + "\n"
+
+
+def test_the_docs_carry_the_help_of_every_command():
+    commands = {c for _, c, _ in marked_blocks()}
+    assert {"arrowctl --help", "arrowd --help"} <= commands
+
+
+@pytest.mark.parametrize("where,command,captured", marked_blocks(), ids=[b[0] for b in marked_blocks()])
+def test_captured_output_is_the_real_output(where, command, captured):
+    assert run(command) == captured, f"{where}: the captured output is stale; paste the real one"
+
+
+def test_every_arrowctl_line_in_the_docs_is_a_valid_command():
+    from arrowd.cli import build_parser
+
+    parser = build_parser()
+    bad = []
+    for p in DOCS:
+        for block in CONSOLE.findall(p.read_text()):
+            for line in block.splitlines():
+                if not line.startswith("$ arrowctl "):
+                    continue
+                argv = shlex.split(line[2:].split("  #")[0])[1:]
+                if "mpc" in argv or "--help" in argv:    # the documented usage error, the help
+                    continue
+                try:
+                    parser.parse_args(argv)
+                except SystemExit:
+                    bad.append(f"{p.name}: {line}")
+    assert not bad, "\n".join(bad)
+
+
+def test_captured_status_lines_are_lines_arrowctl_prints():
+    from arrowd.cli import format_status
+
+    status = {"state": "ready", "homed": True, "controller": "l1", "pose": [0, 0, -0.3, 0],
+              "pose_measured": [0, 0, -0.3, 0], "fault": {"kind": "emcy", "drive": 3, "message": "m"},
+              "progress": {"done": 1, "total": 2},
+              "cycle": {"rate_hz": 5000.0, "cycles": 1, "overruns": 0, "missed_feedback": 0,
+                        "compute_us": {"p50": 1, "p99": 2, "max": 3}, "latency_us": {"p50": 1, "p99": 2, "max": 3}}}
+    labels = {line[:12] for line in format_status(status).splitlines()}
+    shape = {line[:12]: re.sub(r"[-+]?\d+(\.\d+)?", "N", line) for line in format_status(status).splitlines()}
+    wrong = []
+    for p in DOCS:
+        for block in CONSOLE.findall(p.read_text()):
+            lines = block.splitlines()
+            for i, line in enumerate(lines):
+                if line.strip() != "$ arrowctl status":
+                    continue
+                for out in lines[i + 1:]:
+                    if out.startswith(("$", "arrowctl:", "[exit")):
+                        break
+                    ok = out[:12] in labels and (out[:12] not in ("pose        ", "measured    ")
+                                                 or re.sub(r"[-+]?\d+(\.\d+)?", "N", out) == shape[out[:12]])
+                    if not ok:
+                        wrong.append(f"{p.name}: {out}")
+    assert not wrong, "status lines arrowctl no longer prints so:\n" + "\n".join(wrong)
