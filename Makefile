@@ -35,7 +35,7 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) build *.egg-info
 
-# numba's compiled kernels beside the sources (README: a kernel keeps a callee of another module as
+# numba's compiled kernels beside the sources (docs/daemon.md, "Pacing": a kernel keeps a callee of another module as
 # it was compiled, so remove them after editing a kernel module by hand)
 clean-kernels:
 	find arrowd drivers sim_plant -path '*/__pycache__/*' \( -name '*.nbi' -o -name '*.nbc' \) -delete

@@ -56,15 +56,15 @@ control:
     q: 1.0                            # Q = q * I6; P solves A_m^T P + P A_m = -Q
     filter_omega_n: 12.0              # C(s) = w^2 / (s^2 + 2 zeta w s + w^2) = 144/(s^2 + 16.8 s + 144)
     filter_zeta: 0.7
-    rt_norm: current                  # current | running_max | window (see README)
+    rt_norm: current                  # current | running_max | window (docs/controllers.md)
     rt_window_s: 0.05                 # used by rt_norm: window
     projection_epsilon: 0.1           # smooth projection's boundary layer (not in the paper)
     filter_method: zoh                # C(s) discretisation: zoh (exact for held inputs) | tustin
   extended_l1:
-    xi: [60.0, 100.0, 25.0, 60.0]     # tuned on the plant (README); Table 2 prints diag(1, 1, 1, 0.005)
+    xi: [60.0, 100.0, 25.0, 60.0]     # tuned on the plant (docs/controllers.md); Table 2 prints diag(1, 1, 1, 0.005)
   extended_l1_friction:               # beyond the paper: eq. 19's regressor + viscous and Coulomb columns
     xi: [50.0, 100.0, 25.0, 60.0, 3000.0, 100.0]  # m_as, m_ap, m_p, I_p, viscous, Coulomb (output units;
-                                                  # from bench/tune_xi.py, README)
+                                                  # from bench/tune_xi.py, docs/controllers.md)
     smoothing_m_s: 1.0e-3             # the Coulomb column is tanh(qdot_d / smoothing_m_s)
   estimate_bounds:                    # Theta_hat of both extended controllers, kept inside by projection
     mass_factor: 3.0                  # masses and inertia in [0, 3 x the model's value]
@@ -86,7 +86,7 @@ plant:                                # the software plant (sim_plant.dynamics);
   brake: {force_n: 300.0, stiffness_n_per_m: 1.0e6, damping_n_s_per_m: 5.0e3}
   payload: {mass_kg: 0.0, at_s: 0.0}  # platform mass step (0: none)
 
-buses:                                # CAN buses of the CANopen path (drivers/, README "CANopen")
+buses:                                # CAN buses of the CANopen path (drivers/, docs/CANOPEN.md)
   master_node_id: 127                 # the master's heartbeat: 0x77F, watched by every drive (0x1016)
   master_heartbeat_ms: 20
   load_warning: 0.8                   # arrowd --check warns above 80 % (refuses above 100 %)
@@ -96,7 +96,7 @@ buses:                                # CAN buses of the CANopen path (drivers/,
 drives:                               # six CiA 402 linear-motor drives (config/arrow-drive.eds)
   eds: arrow-drive.eds                # next to this file, else the shipped one; a real drive's EDS replaces it
   # a real cell also names, per axis or in defaults, identity: {vendor_id, product_code, revision}
-  # (checked against 0x1018) and dcf: FILE (vendor parameters), README "Commissioning real drives"
+  # (checked against 0x1018) and dcf: FILE (vendor parameters), docs/real-cell.md
   defaults:
     counts_per_m: 1.0e7               # encoder: 0.1 um per count (plant.encoder.resolution_m)
     rated_force_n: 200.0              # 0x6076 (mN); 0x6071 target force is per mille of it

@@ -1,5 +1,5 @@
 # A real cell: six drives on six CAN FD buses (SocketCAN can0..can5, 1/5 Mbit/s), one drive per bus.
-# Fits 5 kHz; two drives per bus would not (README, CANopen: bus budget).
+# Fits 5 kHz; two drives per bus would not (docs/CANOPEN.md, "Bus budget").
 # Same robot as arrow.yaml. `arrowd --config config/cell-6bus-fd.yaml --check` prints the bus budget.
 # Units: SI everywhere (m, rad unless a key says _deg, s, N, kg).  Pose X = (x, y, z, theta).
 # Replace the robot section with the real cell's numbers; no code changes are needed.
@@ -58,12 +58,12 @@ control:
     q: 1.0                            # Q = q * I6; P solves A_m^T P + P A_m = -Q
     filter_omega_n: 12.0              # C(s) = w^2 / (s^2 + 2 zeta w s + w^2) = 144/(s^2 + 16.8 s + 144)
     filter_zeta: 0.7
-    rt_norm: current                  # current | running_max | window (see README)
+    rt_norm: current                  # current | running_max | window (docs/controllers.md)
     rt_window_s: 0.05                 # used by rt_norm: window
     projection_epsilon: 0.1           # smooth projection's boundary layer (not in the paper)
     filter_method: zoh                # C(s) discretisation: zoh (exact for held inputs) | tustin
   extended_l1:
-    xi: [60.0, 100.0, 25.0, 60.0]     # tuned on the plant (README); Table 2 prints diag(1, 1, 1, 0.005)
+    xi: [60.0, 100.0, 25.0, 60.0]     # tuned on the plant (docs/controllers.md); Table 2 prints diag(1, 1, 1, 0.005)
 
 plant:                                # the software plant (sim_plant.dynamics); every key optional
   # defaults: docs/PAPER.md "What the software plant must add"; each effect can be switched off

@@ -4,7 +4,7 @@
 #   arrowd    --config config/sim-rt.yaml                (the cycle process: CPU 1, SCHED_FIFO 80)
 # The bus is udp_can: SocketCAN's own frames as UDP multicast on loopback, so the cycle's raw-socket
 # path costs what it would on vcan.  Multicast must stay on this machine: run both inside one private
-# network namespace (README, "The real-time soft-plant cell").
+# network namespace (docs/performance.md, "The real-time soft-plant cell").
 include: arrow.yaml
 
 loop:
@@ -20,14 +20,14 @@ loop:
                                 # by the velocity estimate (counted as missed), not waited for
 
 safety:
-  # on this VM the receiving side gets nothing for about 1 ms every 50 ms (README, Performance): five cycles
+  # on this VM the receiving side gets nothing for about 1 ms every 50 ms (docs/performance.md): five cycles
   # of bridged feedback are not yet a lost drive; ten are
   feedback_missing_cycles: 10
 
 plant:
   realtime: {cpus: [0], priority: 70}   # arrow-sim --realtime: where and how it runs
-  # idle_poll: true keeps CPU 0 from halting while the plant waits (a SCHED_IDLE spinner; README,
-  # "Where the floor's late wake-ups come from": 2 of 4 60 s runs without a fault, 0 of 6 without it)
+  # idle_poll: true keeps CPU 0 from halting while the plant waits (a SCHED_IDLE spinner; docs/performance.md,
+  # bench/results/2026-12-22-loop_timing.json: 2 of 4 60 s runs without a fault, 0 of 6 without it)
 
 buses:
   channels:                     # one bus, no wire: FD framing so each drive's feedback is one frame

@@ -3,7 +3,7 @@
 #   arrow-sim --config config/vcan.yaml --lockstep
 #   arrowd    --config config/vcan.yaml
 # vcan0 must exist and be up (systemd/80-vcan0.netdev, or `ip link add dev vcan0 type vcan &&
-# ip link set vcan0 up`; README, "The two-process cell on vcan").
+# ip link set vcan0 up`; docs/install.md, "The two-process cell on vcan").
 include: arrow.yaml
 
 loop:

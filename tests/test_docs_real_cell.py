@@ -68,6 +68,7 @@ def test_the_example_as_shipped_passes_check(tmp_path):
     assert "configuration valid" in r.stdout and "socketcan:can5" in r.stdout
 
 
+@pytest.mark.e2e
 def test_the_page_walked_on_the_soft_plant(tmp_path):
     cfg = on_the_soft_plant(tmp_path)
     r = arrowd("--config", str(cfg), "--check", cwd=tmp_path)

@@ -825,7 +825,7 @@ def test_run_rpc_samples_and_moves(homed):
              1, "outside the workspace"),
             ({"moves": [{"to": X0, "duration": -0.3}]}, 0, "duration"),
             ({"moves": [{"to": X0, "duration": 0.3, "speed": 2}]}, 0, "speed"),
-            # wrong shapes of the trajectory itself are trajectory refusals too (README: -32002)
+            # wrong shapes of the trajectory itself are trajectory refusals too (docs/json-rpc.md: -32002)
             ({"samples": "abc"}, None, "expected an object"),
             ({"samples": {"t": [0.0, 0.1], "x": [0.0, 0.0], "y": [0.0, 0.0], "z": [-0.3, -0.3]}},
              None, "missing column 'theta'"),

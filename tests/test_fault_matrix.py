@@ -2,11 +2,11 @@
 reference trajectory, over CAN in lockstep (the daemon's Cycle, the driver, six simulated drives).
 
 For each: the daemon's fault (kind and drive), its reaction (quick stop: every drive braked; a
-controlled stop: the reference decelerating along its path) within the cycles the README's matrix
+controlled stop: the reference decelerating along its path) within the cycles docs/faults.md's matrix
 gives, no motion afterwards beyond the stopping distance, the recording on disk (the daemon's
 ``TelemetryWriter`` on the cycle's telemetry ring, as the supervisor runs it) ending at the fault's
 row, the flight recorder's file, and ``reset`` bringing the daemon back to ``ready``.  Each test
-prints its measured figures (``pytest -s``); the README's matrix carries them.
+prints its measured figures (``pytest -s``); docs/faults.md's matrix carries them.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The shipped files and an installed wheel working outside the repository.
 
-The install test follows the README's "Installing" section: build the wheel (``pip wheel``) from a
+The install test follows docs/install.md: build the wheel (``pip wheel``) from a
 copy of the repository's files as a fresh clone has them, install
 it into a fresh virtual environment, write a cell's configuration with ``arrowd --print-config``,
 ``arrowd --check`` it and run the demo, all in a directory outside the tree.  The fresh venv gets
@@ -176,7 +176,7 @@ def test_the_wheel_carries_the_shipped_files_and_imports_from_the_venv(installed
 def test_installed_arrowd_checks_a_printed_config_and_runs_the_demo_outside_the_tree(installed):
     py, bin_, work = installed
     env = _env()
-    # the README's steps: a cell's configuration from the shipped one, then --check
+    # docs/install.md's steps: a cell's configuration from the shipped one, then --check
     p = subprocess.run([str(bin_ / "arrowd"), "--print-config", "arrow.yaml"], capture_output=True,
                        text=True, cwd=work, env=env, timeout=120)
     assert p.returncode == 0
