@@ -308,14 +308,35 @@ def collect() -> tuple[dict[str, Key], list[str]]:
                 warnings.append(f"{name}: {exc}")
         base = ROOT / "config" / "sim.yaml"
         with tempfile.TemporaryDirectory() as tmp:
-            for n, probe in enumerate(PROBES):
+            texts = [f"include: {base}\n{probe}\n" for probe in PROBES] + _derived_probes(Path(tmp))
+            for n, text in enumerate(texts):
+                probe = text.splitlines()[-1]
                 path = Path(tmp) / f"probe{n}.yaml"
-                path.write_text(f"include: {base}\n{probe}\n")
+                path.write_text(text)
                 try:
                     load_config(path)
                 except ConfigError as exc:
                     warnings.append(f"probe {probe!r}: {exc}")
     return rec.keys, warnings
+
+
+def _derived_probes(tmp: Path) -> list[str]:
+    """Probes made from the example cell: each axis given every key of ``drives.defaults`` (an axis
+    takes any of them), so that the per-axis keys are on the page too."""
+    import yaml
+
+    example = ROOT / "examples" / "real-cell.yaml"
+    try:
+        data = yaml.safe_load(example.read_text())
+        defaults = data["drives"].pop("defaults")
+        data["drives"]["axes"] = [{**defaults, **axis} for axis in data["drives"]["axes"]]
+        data["drives"]["eds"] = str(ROOT / "config" / "arrow-drive.eds")
+        for axis in data["drives"]["axes"]:
+            if "dcf" in axis:
+                axis["dcf"] = str(example.parent / axis["dcf"])
+    except (OSError, KeyError, TypeError, AttributeError, yaml.YAMLError):
+        return []
+    return [yaml.safe_dump(data, sort_keys=False) + "# every drives.defaults key on each axis\n"]
 
 
 def _type_text(k: Key) -> str:
@@ -348,7 +369,9 @@ def _allowed_text(k: Key) -> str:
 
 def _default_of(k: Key, doc: FieldDoc | None) -> str:
     if k.guarded and not k.defaults:
-        return f"optional ({doc.default})" if doc is not None and doc.default else "optional"
+        if doc is not None and doc.default and doc.default not in ("[]", "none"):
+            return f"optional ({doc.default})"
+        return "optional"
     if k.kind in ("section", "sections"):
         return "required" if k.defaults == ["required"] else "optional"
     if len(k.defaults) > 3:
