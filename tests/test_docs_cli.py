@@ -4,6 +4,7 @@ line of a console block is a command arrowctl accepts."""
 
 from __future__ import annotations
 
+import importlib
 import os
 import re
 import shlex
@@ -36,6 +37,18 @@ def run(command: str) -> str:
     return out + (f"\n[exit {r.returncode}]" if r.returncode else "") + "\n"
 
 
+def cli(name: str):
+    """arrowctl's ``name`` (build_parser, format_status) wherever the client keeps it."""
+    for module in ("arrowd.cli", "arrowd.cli.parser", "arrowd.cli.output"):
+        try:
+            found = getattr(importlib.import_module(module), name, None)
+        except ImportError:
+            continue
+        if found is not None:
+            return found
+    raise AssertionError(f"arrowctl has no {name}")
+
+
 def test_the_docs_carry_the_help_of_every_command():
     commands = {c for _, c, _ in marked_blocks()}
     assert {"arrowctl --help", "arrowd --help"} <= commands
@@ -47,9 +60,7 @@ def test_captured_output_is_the_real_output(where, command, captured):
 
 
 def test_every_arrowctl_line_in_the_docs_is_a_valid_command():
-    from arrowd.cli import build_parser
-
-    parser = build_parser()
+    parser = cli("build_parser")()
     bad = []
     for p in DOCS:
         for block in CONSOLE.findall(p.read_text()):
@@ -67,8 +78,7 @@ def test_every_arrowctl_line_in_the_docs_is_a_valid_command():
 
 
 def test_captured_status_lines_are_lines_arrowctl_prints():
-    from arrowd.cli import format_status
-
+    format_status = cli("format_status")
     status = {"state": "ready", "homed": True, "controller": "l1", "pose": [0, 0, -0.3, 0],
               "pose_measured": [0, 0, -0.3, 0], "fault": {"kind": "emcy", "drive": 3, "message": "m"},
               "progress": {"done": 1, "total": 2},

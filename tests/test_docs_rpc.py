@@ -4,6 +4,7 @@ error code and every notification topic, and nothing else."""
 from __future__ import annotations
 
 import ast
+import enum
 import re
 
 from conftest import ROOT
@@ -68,7 +69,9 @@ def test_every_registered_method_is_documented_with_its_parameters():
 def test_every_error_code_is_documented():
     from arrowd.server import errors
 
-    codes = {v for k, v in vars(errors).items() if k.isupper() and isinstance(v, int) and -32768 <= v <= -32000}
+    values = list(vars(errors).values())
+    values += [m for v in values if isinstance(v, type) and issubclass(v, enum.IntEnum) for m in v]
+    codes = {int(v) for v in values if isinstance(v, int) and not isinstance(v, bool) and -32768 <= v <= -32000}
     assert len(codes) >= 12
     table = set(int(c) for c in re.findall(r"^\| (-32\d{3}) \|", page_sections()["Errors"], flags=re.M))
     assert table == codes, f"undocumented: {sorted(codes - table)}; not codes: {sorted(table - codes)}"
