@@ -101,3 +101,28 @@ def test_captured_status_lines_are_lines_arrowctl_prints():
                     if not ok:
                         wrong.append(f"{p.name}: {out}")
     assert not wrong, "status lines arrowctl no longer prints so:\n" + "\n".join(wrong)
+
+
+def test_the_demos_table_in_the_readme_is_the_table_the_demo_prints():
+    """The README's captured end of ``make demo``: its table, rebuilt by the demo's own ``table``
+    from the figures it shows, is the same text (layout, columns, the improvements)."""
+    from arrowd.demo import table
+
+    text = (ROOT / "README.md").read_text()
+    block = next(b for b in CONSOLE.findall(text) if "Tracking on the reference trajectory" in b)
+    lines = block.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("Tracking on")) + 1
+    shown = lines[start:start + 5]
+    keys = {"RMS_J": "rms_j_mm", "RMS_T": "rms_t_mm", "RMS_R": "rms_r_deg"}
+    results = {name: {"rms": {}} for name in ("l1", "extended_l1", "extended_l1_friction")}
+    for line in shown[2:]:
+        cells = line.split()
+        values = [float(c) for c in cells if re.fullmatch(r"[-+]?\d+(\.\d+)?(e[-+]\d+)?", c)]
+        key = keys[cells[0]]
+        results["l1"]["rms"][key], results["extended_l1"]["rms"][key] = values[0], values[1]
+        results["extended_l1_friction"]["rms"][key] = values[3]
+    rebuilt, pct = table(results), re.compile(r"(-?\d+\.\d) %")
+    # the improvements come from the unrounded figures: equal to a rounding of the ones shown
+    assert pct.sub("N %", "\n".join(shown)) == pct.sub("N %", rebuilt)
+    for a, b in zip(pct.findall("\n".join(shown)), pct.findall(rebuilt)):
+        assert abs(float(a) - float(b)) < 0.5, (a, b)
