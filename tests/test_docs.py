@@ -63,6 +63,21 @@ def test_the_design_documents_are_in_docs():
     assert {"ARCHITECTURE.md", "CANOPEN.md", "GEOMETRY.md", "PAPER.md", "CONVENTIONS.md"} <= names
 
 
+#: one page per task a user has (the README's table of contents points at each)
+USER_PAGES = ("install.md", "real-cell.md", "trajectories.md", "json-rpc.md", "configuration.md",
+              "daemon.md", "faults.md", "controllers.md", "testing.md", "performance.md")
+
+
+def test_the_readme_is_a_front_page_with_every_page_in_its_contents():
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250
+    assert "make demo" in readme and "make test" in readme
+    pages = sorted(p.name for p in (ROOT / "docs").glob("*.md"))
+    assert set(USER_PAGES) <= set(pages)
+    missing = [p for p in pages if f"](docs/{p})" not in readme]
+    assert not missing, f"pages the README's contents do not list: {missing}"
+
+
 def test_the_checker_sees_a_dangling_reference(tmp_path):
     f = tmp_path / "x.py"
     f.write_text('"""See STYLE.md and docs/PAPER.md; https://example.org/a.md is a URL."""\n')
