@@ -8,9 +8,9 @@ loaded: the key path, its type, its default, its bounds or choices. A key's desc
 ``#:`` comment of the dataclass field its value is stored in (the field named on the source line of
 the getter's call, else a field of the key's own name); its unit comes from the key's suffix.
 
-Nothing here lists keys by hand: a key added, removed or moved to another parser (another module,
-``sim_plant`` included) changes the page the next time it is generated. A probe that no longer
-loads is reported on stderr and skipped.
+No key is listed here by hand (the probes only reach branches): a key added, removed or moved to
+another parser (another module, ``sim_plant`` included) changes the page the next time it is
+generated. A probe that no longer loads is reported on stderr and skipped.
 
     python tools/config_reference.py            # rewrite docs/configuration.md
     python tools/config_reference.py --check    # exit 1 if the page is not what it would generate

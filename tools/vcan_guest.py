@@ -1,5 +1,5 @@
-"""A Linux guest with SocketCAN for machines whose kernel has none (README, "SocketCAN in the suite:
-the vcan tier").
+"""A Linux guest with SocketCAN for machines whose kernel has none (docs/testing.md, "The vcan
+tier").
 
 The guest needs no disk image: Debian's kernel (``linux-image-amd64``) boots under QEMU
 (``qemu-system-x86``, software emulation: ``-accel tcg -cpu max``) with an initramfs built here, at
