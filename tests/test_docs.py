@@ -82,3 +82,17 @@ def test_the_checker_sees_a_dangling_reference(tmp_path):
     f = tmp_path / "x.py"
     f.write_text('"""See STYLE.md and docs/PAPER.md; https://example.org/a.md is a URL."""\n')
     assert doc_references(f) == [(1, "STYLE.md"), (1, "docs/PAPER.md")]
+
+
+def test_past_figures_are_dated_json_of_benchmarks_that_exist():
+    import json
+
+    results = sorted((ROOT / "bench" / "results").glob("*.json"))
+    assert results
+    for f in results:
+        data = json.loads(f.read_text())
+        assert f.name.startswith(data["date"] + "-"), f.name
+        assert (ROOT / data["bench"].split()[0]).is_file(), data["bench"]
+    page = (ROOT / "docs" / "performance.md").read_text()
+    scripts = set(re.findall(r"`(bench/\w+\.py)", page))
+    assert scripts and all((ROOT / s).is_file() for s in scripts), scripts
