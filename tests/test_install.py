@@ -170,7 +170,7 @@ def test_the_wheel_carries_the_shipped_files_and_imports_from_the_venv(installed
     venv = str(py.parent.parent)
     assert all(x.startswith(venv) for x in paths.split()), paths       # not the tree, not its editable install
     assert configs.split() == shipped.names("config")
-    assert examples.split() == ["reference.yaml", "short.csv"]
+    assert examples.split() == shipped.names("examples")          # the real cell's parameters too
 
 
 def test_installed_arrowd_checks_a_printed_config_and_runs_the_demo_outside_the_tree(installed):
