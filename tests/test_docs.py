@@ -3,6 +3,7 @@ and nothing points at design notes outside it."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 from pathlib import Path
@@ -85,8 +86,6 @@ def test_the_checker_sees_a_dangling_reference(tmp_path):
 
 
 def test_past_figures_are_dated_json_of_benchmarks_that_exist():
-    import json
-
     results = sorted((ROOT / "bench" / "results").glob("*.json"))
     assert results
     for f in results:

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from arrowd.demo import table
+
 from conftest import ROOT
 
 BIN = Path(sys.executable).parent
@@ -106,8 +108,6 @@ def test_captured_status_lines_are_lines_arrowctl_prints():
 def test_the_demos_table_in_the_readme_is_the_table_the_demo_prints():
     """The README's captured end of ``make demo``: its table, rebuilt by the demo's own ``table``
     from the figures it shows, is the same text (layout, columns, the improvements)."""
-    from arrowd.demo import table
-
     text = (ROOT / "README.md").read_text()
     block = next(b for b in CONSOLE.findall(text) if "Tracking on the reference trajectory" in b)
     lines = block.splitlines()

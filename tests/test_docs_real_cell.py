@@ -17,6 +17,7 @@ import pytest
 import yaml
 
 from arrowd.server import Client, RpcError
+
 from conftest import ROOT
 from waiting import wait_for
 

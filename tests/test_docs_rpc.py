@@ -7,6 +7,8 @@ import ast
 import enum
 import re
 
+from arrowd.server import DEFAULT_TOPICS, errors
+
 from conftest import ROOT
 
 PAGE = ROOT / "docs/json-rpc.md"
@@ -67,8 +69,6 @@ def test_every_registered_method_is_documented_with_its_parameters():
 
 
 def test_every_error_code_is_documented():
-    from arrowd.server import errors
-
     values = list(vars(errors).values())
     values += [m for v in values if isinstance(v, type) and issubclass(v, enum.IntEnum) for m in v]
     codes = {int(v) for v in values if isinstance(v, int) and not isinstance(v, bool) and -32768 <= v <= -32000}
@@ -78,8 +78,6 @@ def test_every_error_code_is_documented():
 
 
 def test_every_notification_topic_is_documented():
-    from arrowd.server import DEFAULT_TOPICS
-
     assert set(entries(page_sections()["Notifications"])) == set(DEFAULT_TOPICS)
 
 

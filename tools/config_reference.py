@@ -28,16 +28,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import yaml
+
+from arrowd.config import load_config, reader
+from arrowd.errors import ConfigError
+
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-import numpy as np  # noqa: E402
-
-from arrowd.config import load_config  # noqa: E402
-from arrowd.config import reader  # noqa: E402
-from arrowd.errors import ConfigError  # noqa: E402
-
 PAGE = ROOT / "docs/configuration.md"
 
 #: the files loaded, in this order (sections appear in the order their first key is read)
@@ -323,8 +320,6 @@ def collect() -> tuple[dict[str, Key], list[str]]:
 def _derived_probes(tmp: Path) -> list[str]:
     """Probes made from the example cell: each axis given every key of ``drives.defaults`` (an axis
     takes any of them), so that the per-axis keys are on the page too."""
-    import yaml
-
     example = ROOT / "examples" / "real-cell.yaml"
     try:
         data = yaml.safe_load(example.read_text())
