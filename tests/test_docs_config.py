@@ -6,10 +6,13 @@ from __future__ import annotations
 import importlib.util
 import sys
 
+import pytest
+
 from conftest import ROOT
 
 
-def _generator():
+@pytest.fixture(scope="module")
+def gen():
     spec = importlib.util.spec_from_file_location("config_reference", ROOT / "tools" / "config_reference.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules.setdefault("config_reference", mod)
@@ -17,15 +20,18 @@ def _generator():
     return mod
 
 
-def test_the_configuration_reference_is_generated_from_the_parsers():
-    text, _ = _generator().generate()
+@pytest.fixture(scope="module")
+def keys(gen):
+    """What the parsers read of the shipped files, the example and the probes (once per module)."""
+    return gen.collect()[0]
+
+
+def test_the_configuration_reference_is_generated_from_the_parsers(gen, keys):
     page = (ROOT / "docs/configuration.md").read_text()
-    assert page == text, "docs/configuration.md differs from what the parsers give: run `make docs`"
+    assert page == gen.render(keys), "docs/configuration.md differs from what the parsers give: run `make docs`"
 
 
-def test_the_recorder_sees_keys_with_their_defaults_bounds_and_descriptions(tmp_path):
-    gen = _generator()
-    keys, _ = gen.collect()
+def test_the_recorder_sees_keys_with_their_defaults_bounds_and_descriptions(gen, keys):
     rate = keys["loop.rate_hz"]
     assert rate.kind == "float" and rate.defaults == ["5000"] and rate.bounds == {"minval": 100.0,
                                                                                   "maxval": 20000.0}
@@ -39,11 +45,9 @@ def test_the_recorder_sees_keys_with_their_defaults_bounds_and_descriptions(tmp_
     assert gen._unit("feedback_timeout_us") == "µs" and gen._unit("n_s_per_m") == "N s/m"
 
 
-def test_a_key_no_parser_reads_is_not_on_the_page():
+def test_a_key_no_parser_reads_is_not_on_the_page(gen, keys):
     """The page holds what the parsers read, and nothing kept by hand: a key gone from the
     recording (a parser that stops reading it) is gone from the page."""
-    gen = _generator()
-    keys, _ = gen.collect()
     assert "homing.range_m" in keys
     text = gen.render({k: v for k, v in keys.items() if k != "homing.range_m"})
     assert "`range_m`" not in text and "`backoff_m`" in text
