@@ -117,14 +117,14 @@ def test_deeply_nested_json_is_a_parse_error_and_the_server_serves_on(sock_path,
 def test_an_unexpected_error_while_reading_one_client_closes_only_that_client(sock_path, robot,
                                                                                monkeypatch, caplog):
     with serve(sock_path, robot) as srv:
-        real = srv._dispatch_line
+        real = srv.rpc._dispatch_line
 
         def broken(conn, line):
             if b"poison" in line:
                 raise MemoryError("the fake allocation failure")    # not an Exception the checks foresee
             return real(conn, line)
 
-        monkeypatch.setattr(srv, "_dispatch_line", broken)
+        monkeypatch.setattr(srv.rpc, "_dispatch_line", broken)
         with connect(sock_path) as s:
             s.sendall(b'{"jsonrpc":"2.0","id":1,"method":"poison"}\n')
             reply = read_line(s)
@@ -134,7 +134,7 @@ def test_an_unexpected_error_while_reading_one_client_closes_only_that_client(so
         def boom(conn):
             raise OSError(5, "the fake I/O error")
 
-        monkeypatch.setattr(srv, "_read", boom)
+        monkeypatch.setattr(srv.transport, "_read", boom)
         with connect(sock_path) as s:
             s.sendall(b'{"jsonrpc":"2.0","id":1,"method":"status"}\n')
             try:
@@ -193,11 +193,11 @@ def test_two_hundred_clients_connecting_at_once_are_all_served(sock_path, robot)
 def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, robot, monkeypatch):
     import resource
 
-    from arrowd.server import core
+    from arrowd.server import transport
 
     # the overflow lane's idle connections stay open until every connection is in (a loaded
     # machine takes seconds to connect a thousand: closed after 2 s, they let later ones in)
-    monkeypatch.setattr(core, "OVERFLOW_IDLE_S", 3600.0)
+    monkeypatch.setattr(transport, "OVERFLOW_IDLE_S", 3600.0)
 
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft != resource.RLIM_INFINITY and soft < 2200:
@@ -208,7 +208,7 @@ def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, r
     with serve(sock_path, robot, max_clients=limit) as srv:
         socks = [connect(sock_path) for _ in range(1000)]
         try:
-            wait_for(lambda: len(srv._conns) + srv.counters["refused_clients"] >= 1000
+            wait_for(lambda: len(srv.transport._conns) + srv.counters["refused_clients"] >= 1000
                      or srv.counters["refused_clients"] >= 1000 - limit - 16, "every connection taken")
             refused = 0
             for s in socks[limit + 16:]:
@@ -219,8 +219,8 @@ def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, r
                 refused += 1
             assert refused == 1000 - limit - 16
             # the idle connections past the limit are closed; a new one may then send its estop
-            monkeypatch.setattr(core, "OVERFLOW_IDLE_S", 0.2)
-            wait_for(lambda: srv._overflow == 0, "the idle overflow connections closed")
+            monkeypatch.setattr(transport, "OVERFLOW_IDLE_S", 0.2)
+            wait_for(lambda: srv.transport._overflow == 0, "the idle overflow connections closed")
             with Client(sock_path) as c:
                 assert c.call("estop") == {"state": "estop"}
             with Client(sock_path) as c:
@@ -232,7 +232,7 @@ def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, r
             for s in socks:
                 s.close()
         # the server sees the thousand closes in its own time (seconds on a loaded machine)
-        wait_for(lambda: len(srv._conns) < limit and srv._overflow == 0, "the closed connections gone")
+        wait_for(lambda: len(srv.transport._conns) < limit and srv.transport._overflow == 0, "the closed connections gone")
         with Client(sock_path) as c:                  # room again: served normally
             assert c.call("work", who="late")["who"] == "late"
 

@@ -4,18 +4,21 @@ Standard library only (no numpy), so that ``arrowctl`` imports it fast.
 """
 
 from arrowd.server.client import Client, Unreachable
-from arrowd.server.core import DEFAULT_SOCKET, DEFAULT_TOPICS, STREAM_TOPICS, Server, encode
+from arrowd.server.core import Server
 from arrowd.server.errors import (CODE_NAMES, FAILED, FAULT_ACTIVE, FORBIDDEN, INTERNAL_ERROR, INVALID_PARAMS,
                                   INVALID_REQUEST, METHOD_NOT_FOUND, OVERLOADED, PARSE_ERROR, STATE_REFUSED,
-                                  TRAJECTORY_REFUSED, UNAVAILABLE, Failed, FaultActive,
+                                  TRAJECTORY_REFUSED, UNAVAILABLE, ErrorCode, Failed, FaultActive,
                                   InvalidParams, InvalidRequest, MethodNotFound, RpcError,
                                   StateRefused, TrajectoryRefused, error_from_exception)
+from arrowd.server.jsonrpc import encode
+from arrowd.server.notifications import DEFAULT_TOPICS, STREAM_TOPICS
 from arrowd.server.request import Request
+from arrowd.server.transport import DEFAULT_SOCKET
 
 __all__ = [
     "Server", "Client", "Unreachable", "Request", "encode", "DEFAULT_SOCKET", "DEFAULT_TOPICS",
     "STREAM_TOPICS", "RpcError", "InvalidParams", "InvalidRequest", "MethodNotFound", "StateRefused",
-    "FaultActive", "TrajectoryRefused", "Failed", "error_from_exception", "CODE_NAMES",
+    "FaultActive", "TrajectoryRefused", "Failed", "error_from_exception", "ErrorCode", "CODE_NAMES",
     "PARSE_ERROR", "INVALID_REQUEST", "METHOD_NOT_FOUND", "INVALID_PARAMS", "INTERNAL_ERROR",
     "STATE_REFUSED", "FAULT_ACTIVE", "TRAJECTORY_REFUSED", "FAILED", "UNAVAILABLE", "OVERLOADED",
     "FORBIDDEN",

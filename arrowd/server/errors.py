@@ -1,6 +1,7 @@
 """JSON-RPC error codes of the arrowd command socket and the exception that carries them.
 
-Standard codes (JSON-RPC 2.0) and arrowd's application codes (-32000 and below)::
+Standard codes (JSON-RPC 2.0) and arrowd's application codes (-32000 and below), the members of
+:class:`ErrorCode` (also importable by name, ``errors.FORBIDDEN``)::
 
     -32700 PARSE_ERROR          the line is not valid JSON
     -32600 INVALID_REQUEST      valid JSON but not a request object (or a batch, which is refused)
@@ -22,23 +23,43 @@ own errors (``StateRefused`` -> -32000, ``SafetyFault`` -> -32001, ``TrajectoryE
 
 from __future__ import annotations
 
+from enum import IntEnum
 from typing import Any
 
 from arrowd.errors import KinematicsError, SafetyFault, StateRefused, TrajectoryError
 
-PARSE_ERROR = -32700
-INVALID_REQUEST = -32600
-METHOD_NOT_FOUND = -32601
-INVALID_PARAMS = -32602
-INTERNAL_ERROR = -32603
 
-STATE_REFUSED = -32000
-FAULT_ACTIVE = -32001
-TRAJECTORY_REFUSED = -32002
-FAILED = -32003
-UNAVAILABLE = -32004
-OVERLOADED = -32005
-FORBIDDEN = -32006
+class ErrorCode(IntEnum):
+    """Every code an error reply carries; an ``int`` on the wire (``json`` writes a member as its
+    number) and equal to it (``ErrorCode.FORBIDDEN == -32006``)."""
+
+    PARSE_ERROR = -32700
+    INVALID_REQUEST = -32600
+    METHOD_NOT_FOUND = -32601
+    INVALID_PARAMS = -32602
+    INTERNAL_ERROR = -32603
+
+    STATE_REFUSED = -32000
+    FAULT_ACTIVE = -32001
+    TRAJECTORY_REFUSED = -32002
+    FAILED = -32003
+    UNAVAILABLE = -32004
+    OVERLOADED = -32005
+    FORBIDDEN = -32006
+
+
+PARSE_ERROR = ErrorCode.PARSE_ERROR
+INVALID_REQUEST = ErrorCode.INVALID_REQUEST
+METHOD_NOT_FOUND = ErrorCode.METHOD_NOT_FOUND
+INVALID_PARAMS = ErrorCode.INVALID_PARAMS
+INTERNAL_ERROR = ErrorCode.INTERNAL_ERROR
+STATE_REFUSED = ErrorCode.STATE_REFUSED
+FAULT_ACTIVE = ErrorCode.FAULT_ACTIVE
+TRAJECTORY_REFUSED = ErrorCode.TRAJECTORY_REFUSED
+FAILED = ErrorCode.FAILED
+UNAVAILABLE = ErrorCode.UNAVAILABLE
+OVERLOADED = ErrorCode.OVERLOADED
+FORBIDDEN = ErrorCode.FORBIDDEN
 
 #: code -> short name, for logs and the CLI
 CODE_NAMES = {
