@@ -183,13 +183,12 @@ def write_plots(out: Path, results: dict) -> list[Path]:
         return []
     import numpy as np
 
-    from arrowd.cli import _plots
+    from arrowd.cli.report import plot_run
     from arrowd.metrics import cartesian_errors
 
     written: list[Path] = []
     for name, r in results.items():
-        written += [Path(p) for p in _plots(str(out / "plots" / name), r["run"], r["model"],
-                                            cartesian_errors, np)]
+        written += [Path(p) for p in plot_run(str(out / "plots" / name), r["run"], r["model"])]
     # both controllers on one figure: the joint error norm and the Cartesian position error norm
     fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     for name, label in RUNS:

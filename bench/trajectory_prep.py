@@ -242,7 +242,7 @@ def _run_cases(proc, c, paths: dict, motion_s: float = 3.0) -> dict:
         params = trajfile.to_run_params(trajfile.load_trajectory(path))
         t0 = time.perf_counter()
         if "samples" in params:                  # as arrowctl sends a long file
-            from arrowd.cli import UPLOAD_CHUNK_SAMPLES
+            from arrowd.cli.run import UPLOAD_CHUNK_SAMPLES
 
             token = None
             for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):

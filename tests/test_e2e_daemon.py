@@ -646,7 +646,7 @@ def test_run_csv_with_approach_recorded_and_reported(homed, tmp_path):
 def test_run_long_csv_sent_in_pieces(homed, tmp_path):
     """A sample file longer than one request may carry goes up in chunks (``upload``) and runs as
     one trajectory: the recording's desired pose is the file's path through every chunk."""
-    from arrowd.cli import UPLOAD_CHUNK_SAMPLES
+    from arrowd.cli.run import UPLOAD_CHUNK_SAMPLES
 
     go_home_pose(homed)
     n = 2 * UPLOAD_CHUNK_SAMPLES + 500

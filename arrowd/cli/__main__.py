@@ -1,0 +1,7 @@
+"""``python -m arrowd.cli``: arrowctl."""
+
+import sys
+
+from arrowd.cli import main
+
+sys.exit(main())
