@@ -226,6 +226,38 @@ def test_application_errors_carry_code_sentence_and_data(server, sock_path):
         assert ei.value.data == {"index": 12, "limit": "box.z"}
 
 
+def test_error_codes_are_one_enum_written_as_json_numbers(server, sock_path):
+    from arrowd.server import CODE_NAMES, ErrorCode
+
+    assert ({c.name: int(c) for c in ErrorCode}
+            == {"PARSE_ERROR": -32700, "INVALID_REQUEST": -32600, "METHOD_NOT_FOUND": -32601,
+                "INVALID_PARAMS": -32602, "INTERNAL_ERROR": -32603, "STATE_REFUSED": -32000,
+                "FAULT_ACTIVE": -32001, "TRAJECTORY_REFUSED": -32002, "FAILED": -32003,
+                "UNAVAILABLE": -32004, "OVERLOADED": -32005, "FORBIDDEN": -32006})
+    assert set(CODE_NAMES) == set(ErrorCode) and STATE_REFUSED is ErrorCode.STATE_REFUSED
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5.0)
+        s.connect(str(sock_path))
+        s.sendall(b'{"jsonrpc": "2.0", "id": 1, "method": "move_to", "params": {"pose": [0, 0, 0, 0]}}\n')
+        buf = b""
+        while b"\n" not in buf:
+            buf += s.recv(65536)
+    assert buf == b'{"jsonrpc":"2.0","id":1,"error":{"code":-32000,"message":"not homed"}}\n'
+
+
+def test_the_topics_come_from_one_list(sock_path):
+    from arrowd.server import DEFAULT_TOPICS, STREAM_TOPICS
+
+    assert STREAM_TOPICS <= set(DEFAULT_TOPICS)
+    with Server(sock_path) as srv, Client(sock_path) as c:
+        assert c.call("server_info")["topics"] == list(DEFAULT_TOPICS) == list(srv.topics)
+        assert c.call("subscribe", topics=list(DEFAULT_TOPICS))["topics"] == sorted(DEFAULT_TOPICS)
+    with Server(sock_path, topics=("state",)), Client(sock_path) as c:
+        with pytest.raises(RpcError) as ei:
+            c.call("subscribe", topics=["fault"])
+        assert ei.value.code == INVALID_PARAMS and "expected some of state)" in ei.value.message
+
+
 def test_unexpected_exception_is_internal_error_logged_and_server_serves(server, sock_path, caplog):
     with Client(sock_path) as c:
         with caplog.at_level("ERROR", logger="arrowd.server"):

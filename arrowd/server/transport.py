@@ -13,10 +13,8 @@ dropped; past ``max_clients`` connections a new one may send a single ``status``
 ``estop`` and is refused anything else with -32005 (so an operator's estop gets through a flood
 of connections); running out of file descriptors in ``accept`` is survived (a reserve descriptor
 lets the server refuse the waiting client politely instead of spinning).  Replies are never
-dropped: a client that does not read them is disconnected instead.
-
-Access (``arrowd.server.access``): the socket file is created with its mode and group
-(``arrowd.server.socketfile``); each peer's credentials (SO_PEERCRED) are read when it connects.
+dropped: a client that does not read them is disconnected instead.  Each peer's credentials
+(SO_PEERCRED, ``arrowd.server.access``) are read when it connects.
 """
 
 from __future__ import annotations
