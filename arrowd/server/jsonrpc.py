@@ -184,7 +184,7 @@ class Dispatcher:
             self._reply_error(conn, None, ErrorCode.INTERNAL_ERROR,
                               f"the request could not be handled: {type(exc).__name__}")
 
-    def _refuse(self, conn, rid: Any, code: ErrorCode, message: str) -> None:
+    def _bad_request(self, conn, rid: Any, code: ErrorCode, message: str) -> None:
         self.counters["bad_requests"] += 1
         self._reply_error(conn, rid, code, message)
 
@@ -192,41 +192,42 @@ class Dispatcher:
         try:
             msg = json.loads(line, parse_int=_parse_int)
         except RecursionError:
-            self._refuse(conn, None, ErrorCode.PARSE_ERROR, "JSON nested too deeply")
+            self._bad_request(conn, None, ErrorCode.PARSE_ERROR, "JSON nested too deeply")
             return
         except (ValueError, UnicodeDecodeError) as exc:
-            self._refuse(conn, None, ErrorCode.PARSE_ERROR, f"not valid JSON: {exc}"[:300])
+            self._bad_request(conn, None, ErrorCode.PARSE_ERROR, f"not valid JSON: {exc}"[:300])
             return
         if isinstance(msg, list):
-            self._refuse(conn, None, ErrorCode.INVALID_REQUEST,
-                         "batches are not supported; send one request object per line")
+            self._bad_request(conn, None, ErrorCode.INVALID_REQUEST,
+                              "batches are not supported; send one request object per line")
             return
         if not isinstance(msg, dict):
-            self._refuse(conn, None, ErrorCode.INVALID_REQUEST, "a request must be a JSON object")
+            self._bad_request(conn, None, ErrorCode.INVALID_REQUEST,
+                              "a request must be a JSON object")
             return
         rid = msg.get("id")
         has_id = "id" in msg
         if has_id and not (rid is None or isinstance(rid, str)
                            or (isinstance(rid, (int, float)) and not isinstance(rid, bool))):
-            self._refuse(conn, None, ErrorCode.INVALID_REQUEST,
-                         "'id' must be a string, a number or null")
+            self._bad_request(conn, None, ErrorCode.INVALID_REQUEST,
+                              "'id' must be a string, a number or null")
             return
         if msg.get("jsonrpc") != "2.0":
-            self._refuse(conn, rid, ErrorCode.INVALID_REQUEST, "'jsonrpc' must be \"2.0\"")
+            self._bad_request(conn, rid, ErrorCode.INVALID_REQUEST, "'jsonrpc' must be \"2.0\"")
             return
         method = msg.get("method")
         if not isinstance(method, str):
-            self._refuse(conn, rid, ErrorCode.INVALID_REQUEST, "'method' must be a string")
+            self._bad_request(conn, rid, ErrorCode.INVALID_REQUEST, "'method' must be a string")
             return
         extra = set(msg) - {"jsonrpc", "method", "params", "id"}
         if extra:
-            self._refuse(conn, rid, ErrorCode.INVALID_REQUEST,
-                         f"unknown member {sorted(extra)[0][:60]!r} in the request")
+            self._bad_request(conn, rid, ErrorCode.INVALID_REQUEST,
+                              f"unknown member {sorted(extra)[0][:60]!r} in the request")
             return
         params = msg.get("params", {})
         if not isinstance(params, dict):
-            self._refuse(conn, rid, ErrorCode.INVALID_PARAMS,
-                         "'params' must be an object of named parameters")
+            self._bad_request(conn, rid, ErrorCode.INVALID_PARAMS,
+                              "'params' must be an object of named parameters")
             return
         ep = self._endpoints.get(method)
         if ep is None:

@@ -56,8 +56,8 @@ class Notifier:
     def __init__(self, topics: Iterable[str], wake: Callable[[], None]):
         self.topics = tuple(topics)
         self._wake = wake
-        self._members: dict[int, Any] = {}                 # id -> connection with topics
-        self._subscribers: tuple[Any, ...] = ()            # replaced, never mutated (read lock-free)
+        self._members: dict[int, Any] = {}         # id -> connection with topics
+        self._subscribers: tuple[Any, ...] = ()    # replaced, never mutated (read lock-free)
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------ fan-out

@@ -54,7 +54,8 @@ def check_path(path: Path) -> None:
             probe.close()
 
 
-def bind(path: Path, mode: int, group: int | None, backlog: int) -> tuple[socket.socket, tuple[int, int]]:
+def bind(path: Path, mode: int, group: int | None,
+         backlog: int) -> tuple[socket.socket, tuple[int, int]]:
     """A non-blocking listening socket at ``path`` with ``mode`` and ``group`` (None: the
     process's), and the file's (device, inode) for :func:`unlink_own`."""
     check_path(path)

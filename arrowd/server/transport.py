@@ -1,4 +1,4 @@
-"""The command socket's transport: the listening socket, admission, and the I/O thread's select loop.
+"""The command socket's transport: the listening socket, admission, the I/O thread's select loop.
 
 One I/O thread (``selectors``) accepts connections, reads request lines and hands each to
 ``on_line`` (the JSON-RPC dispatcher), and writes the replies and notifications queued on each
@@ -114,7 +114,8 @@ class Transport:
         if self._thread is not None:
             raise RuntimeError("server already started")
         self._check_fd_limit()
-        self._listener, self._inode = socketfile.bind(self.path, self.mode, self.group, self.backlog)
+        self._listener, self._inode = socketfile.bind(self.path, self.mode, self.group,
+                                                      self.backlog)
         self._sel = selectors.DefaultSelector()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
