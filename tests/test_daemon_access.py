@@ -130,7 +130,7 @@ def test_a_supervisor_whose_command_socket_thread_ended_stops_and_exits_1(tmp_pa
     sup = Supervisor(str(write_config(tmp_path, "runs_dir: runs\n")), str(tmp_path / "s.sock"))
     sup.status_block = StatusBlock(local=True, ring=16)
     sup.server = Server(tmp_path / "s.sock").start()
-    sup.server.transport._stopping.set()                   # the I/O thread ends (as if it had died)
+    sup.server.transport._stopping.set()         # the I/O thread ends (as if it had died)
     sup.server.transport.wake()
     sup.server.transport._thread.join(10)
     assert not sup.server.running
