@@ -3,8 +3,9 @@
 :class:`Server` puts three parts together, each in its own module:
 
 - the transport (``arrowd.server.transport``): the socket file with its permissions
-  (``socketfile``), accept and admission, the descriptor limit, the I/O thread's select loop and
-  the connections (``connection``): what a hostile or broken client may cost;
+  (``socketfile``), accept, the client limit and the descriptors (``admission``), the I/O
+  thread's select loop and the connections (``connection``): what a hostile or broken client
+  may cost;
 - JSON-RPC (``arrowd.server.jsonrpc``): a request line parsed and checked, the methods and
   their handler pools, replies and error codes (``errors``, ``request``);
 - notifications (``arrowd.server.notifications``): ``subscribe``/``unsubscribe`` and the
@@ -50,7 +51,7 @@ class Server:
     :param group: the socket file's group id (None: the process's).
     :param readonly_gid: peers in this group may call only ``readonly=True`` methods.
     :param max_line_bytes: longest request line; a longer one gets -32600 and is skipped.
-    :param max_clients: connections served; past it see ``arrowd.server.transport``.
+    :param max_clients: connections served; past it see ``arrowd.server.admission``.
     :param max_pending: per connection, requests unanswered plus replies unsent before the
         connection is no longer read.
     :param write_timeout_s: unsent replies that make no progress this long drop the client.

@@ -1,6 +1,7 @@
-"""The command socket's transport: the listening socket, admission, the I/O thread's select loop.
+"""The command socket's transport: the I/O thread's select loop and the connections it serves.
 
-One I/O thread (``selectors``) accepts connections, reads request lines and hands each to
+One I/O thread (``selectors``) takes new connections in (``arrowd.server.admission``: the
+listening socket, the client limit, the descriptors), reads request lines and hands each to
 ``on_line`` (the JSON-RPC dispatcher), and writes the replies and notifications queued on each
 :class:`~arrowd.server.connection.Connection`; other threads wake it through a pipe.
 
@@ -9,23 +10,17 @@ closes that connection (logged) and the I/O thread goes on; a line longer than
 ``max_line_bytes`` (default 1 MiB) gets a -32600 reply and is skipped up to its newline; a
 connection with ``max_pending`` requests unanswered or replies unsent is not read until the
 client catches up, and one whose unsent replies make no progress for ``write_timeout_s`` is
-dropped; past ``max_clients`` connections a new one may send a single ``status``, ``stop`` or
-``estop`` and is refused anything else with -32005 (so an operator's estop gets through a flood
-of connections); running out of file descriptors in ``accept`` is survived (a reserve descriptor
-lets the server refuse the waiting client politely instead of spinning).  Replies are never
-dropped: a client that does not read them is disconnected instead.  Each peer's credentials
-(SO_PEERCRED, ``arrowd.server.access``) are read when it connects.
+dropped; a connection in an overflow slot (past ``max_clients``) that sends nothing for
+``OVERFLOW_IDLE_S`` is closed.  Replies are never dropped: a client that does not read them is
+disconnected instead.
 """
 
 from __future__ import annotations
 
 import collections
-import errno
 import logging
 import os
-import resource
 import selectors
-import socket
 import threading
 import time
 import traceback
@@ -33,7 +28,8 @@ from pathlib import Path
 from typing import Callable
 
 from arrowd.server import socketfile
-from arrowd.server.access import AccessPolicy, group_name, peer_of
+from arrowd.server.access import AccessPolicy, group_name
+from arrowd.server.admission import Admission
 from arrowd.server.connection import Connection
 from arrowd.server.errors import ErrorCode
 from arrowd.server.jsonrpc import error_reply
@@ -47,14 +43,11 @@ MAX_CLIENTS = 256                   #: daemon.max_clients
 MAX_PENDING = 64                    #: per connection: requests unanswered plus replies unsent
 WRITE_TIMEOUT_S = 10.0              #: unsent replies without progress this long: the client is dropped
 BACKLOG = 256                       #: listen backlog: 200 clients connecting at once all get in
-OVERFLOW_SLOTS = 16                 #: connections past max_clients that may still send one status/estop
 OVERFLOW_LINE_BYTES = 64 * 1024
 OVERFLOW_IDLE_S = 2.0               #: an overflow connection that sends nothing is closed after this
 NOTIFY_QUEUE = 512                  #: notifications kept per client before the oldest are dropped
 SEND_CHUNK = 256 * 1024
 RECV_CHUNK = 65536
-FD_ERRORS = (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM)
-LISTEN_PAUSE_S = 0.1
 
 
 class Transport:
@@ -85,19 +78,15 @@ class Transport:
         self.mode = mode
         self.group = group
         self.max_line_bytes = max_line_bytes
-        self.max_clients = max_clients
         self.max_pending = max_pending
         self.write_timeout_s = write_timeout_s
         self.backlog = max(backlog, 16)
-        self.notify_queue = notify_queue
         self._conns: dict[int, Connection] = {}
         self._overflow = 0
-        self._next_id = 1
+        self._admission = Admission(max_clients=max_clients, notify_queue=notify_queue,
+                                    access=access, counters=counters, occupancy=self._occupancy,
+                                    add=self._add, warn=self._warn)
         self._sel: selectors.BaseSelector | None = None
-        self._listener: socket.socket | None = None
-        self._listening = False
-        self._listen_resume = 0.0
-        self._reserve_fd = -1
         self._wake_r = self._wake_w = -1
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -113,17 +102,13 @@ class Transport:
         """Bind the socket and start the I/O thread."""
         if self._thread is not None:
             raise RuntimeError("server already started")
-        self._check_fd_limit()
-        self._listener, self._inode = socketfile.bind(self.path, self.mode, self.group,
-                                                      self.backlog)
+        self._inode = self._admission.open(self.path, self.mode, self.group, self.backlog)
         self._sel = selectors.DefaultSelector()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
-        self._reserve_fd = os.open(os.devnull, os.O_RDONLY | os.O_CLOEXEC)
         self._sel.register(self._wake_r, selectors.EVENT_READ, None)
-        self._sel.register(self._listener, selectors.EVENT_READ, "listen")
-        self._listening = True
+        self._admission.listen(self._sel)
         self._thread = threading.Thread(target=self._run, name="arrowd-server", daemon=True)
         self._thread.start()
         log.info("command socket listening on %s (mode %04o, group %s%s)", self.path, self.mode,
@@ -160,21 +145,6 @@ class Transport:
     def connections(self) -> list[Connection]:
         return list(self._conns.values())
 
-    def _check_fd_limit(self) -> None:
-        """Room for max_clients descriptors: raise the soft RLIMIT_NOFILE if it is lower."""
-        need = self.max_clients + OVERFLOW_SLOTS + 64
-        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-        if soft != resource.RLIM_INFINITY and soft < need:
-            new = need if hard == resource.RLIM_INFINITY else min(need, hard)
-            try:
-                resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
-            except (ValueError, OSError):
-                new = soft
-            if new < need:
-                log.warning("the descriptor limit (%d) is below what %d clients need (%d): "
-                            "accept may run out of descriptors (it is survived)", new,
-                            self.max_clients, need)
-
     # ------------------------------------------------------------ I/O thread
     def wake(self) -> None:
         """Wake the I/O thread (from any thread): something was queued to send."""
@@ -210,16 +180,7 @@ class Transport:
         finally:
             for conn in list(self._conns.values()):
                 self._close(conn)
-            if self._listening:
-                try:
-                    sel.unregister(self._listener)
-                except (KeyError, ValueError):
-                    pass
-            if self._listener is not None:
-                self._listener.close()
-            if self._reserve_fd >= 0:
-                os.close(self._reserve_fd)
-                self._reserve_fd = -1
+            self._admission.close()
             sel.close()
 
     def _round(self, sel: selectors.BaseSelector) -> None:
@@ -232,7 +193,7 @@ class Transport:
                 except OSError:   # drained (EAGAIN), or closed by stop()
                     pass
             elif key.data == "listen":
-                self._accept()
+                self._admission.accept()
             else:
                 conn = key.data
                 try:
@@ -255,9 +216,7 @@ class Transport:
                     self._update_interest(conn)
             except Exception as exc:   # noqa: BLE001
                 self._drop(conn, exc)
-        if not self._listening and now >= self._listen_resume and self._listener is not None:
-            sel.register(self._listener, selectors.EVENT_READ, "listen")
-            self._listening = True
+        self._admission.resume(now)
 
     def _drop(self, conn: Connection, exc: BaseException) -> None:
         self.counters["client_errors"] += 1
@@ -265,98 +224,16 @@ class Transport:
                   type(exc).__name__, exc, "".join(traceback.format_exception(exc)))
         self._close(conn)
 
-    # ------------------------------------------------------------ admission
-    def _accept(self) -> None:
-        assert self._listener is not None and self._sel is not None
-        while True:
-            try:
-                sock, _ = self._listener.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:
-                if exc.errno in FD_ERRORS:
-                    self._out_of_descriptors(exc)
-                elif exc.errno in (errno.ECONNABORTED, errno.EPROTO, errno.EPERM):
-                    continue       # the client gave up before we took it
-                else:
-                    self.counters["accept_errors"] += 1
-                    self._warn("accept_errors", "command socket: accept failed: %s", exc)
-                    self._pause_listener()
-                return
-            try:
-                self._admit(sock)
-            except Exception:
-                sock.close()
-                raise
-
-    def _admit(self, sock: socket.socket) -> None:
-        sock.setblocking(False)
-        overflow = len(self._conns) - self._overflow >= self.max_clients
-        if overflow and self._overflow >= OVERFLOW_SLOTS:
-            self.counters["refused_clients"] += 1
-            self._warn("refused_clients", "command socket: %d clients connected (the limit); "
-                       "refusing new ones", len(self._conns))
-            self._refuse(sock, f"too many clients: {len(self._conns)} connected, the limit is "
-                               f"{self.max_clients} (daemon.max_clients); try again later")
-            return
-        peer = peer_of(sock)
-        conn = Connection(sock, self._next_id, self.notify_queue, peer=peer,
-                          read_only=self.access.read_only(peer), overflow=overflow)
-        self._next_id += 1
-        if overflow:
-            self._overflow += 1
-            self.counters["overflow_clients"] += 1
-        self._conns[conn.id] = conn
-        self._sel.register(sock, selectors.EVENT_READ, conn)
-        log.debug("client %d connected (%s%s%s)", conn.id, peer, ", read-only" if conn.read_only else "",
-                  ", over the limit" if overflow else "")
-
-    @staticmethod
-    def _refuse(sock: socket.socket, message: str) -> None:
-        """Tell a client we cannot take why, without waiting for it, and close."""
-        try:
-            sock.setblocking(False)
-            sock.send(error_reply(None, ErrorCode.OVERLOADED, message))
-        except OSError:
-            pass
-        finally:
-            sock.close()
-
-    def _out_of_descriptors(self, exc: OSError) -> None:
-        """EMFILE and friends: free the reserve descriptor, take the waiting client, refuse it
-        politely and close it, take the reserve back.  Without a reserve, stop listening briefly
-        (the listener stays readable: select would spin)."""
-        self.counters["accept_errors"] += 1
-        self._warn("accept_errors", "command socket: accept failed: %s", exc)
-        if self._reserve_fd >= 0:
-            os.close(self._reserve_fd)
-            self._reserve_fd = -1
-            try:
-                sock, _ = self._listener.accept()
-            except OSError:
-                sock = None
-            if sock is not None:
-                self._refuse(sock, f"the daemon is out of file descriptors ({exc.strerror}); "
-                                   f"try again later")
-            try:
-                self._reserve_fd = os.open(os.devnull, os.O_RDONLY | os.O_CLOEXEC)
-            except OSError:
-                pass
-        if self._reserve_fd < 0:
-            self._pause_listener()
-
-    def _pause_listener(self) -> None:
-        if self._listening and self._sel is not None:
-            self._sel.unregister(self._listener)
-            self._listening = False
-        self._listen_resume = time.monotonic() + LISTEN_PAUSE_S
-        if self._reserve_fd < 0:
-            try:
-                self._reserve_fd = os.open(os.devnull, os.O_RDONLY | os.O_CLOEXEC)
-            except OSError:
-                pass
-
     # ------------------------------------------------------------ connections
+    def _occupancy(self) -> tuple[int, int]:
+        return len(self._conns), self._overflow
+
+    def _add(self, conn: Connection) -> None:
+        if conn.overflow:
+            self._overflow += 1
+        self._conns[conn.id] = conn
+        self._sel.register(conn.sock, selectors.EVENT_READ, conn)
+
     def _check_timeouts(self, conn: Connection, now: float) -> None:
         if conn.stuck_since is not None and now - conn.stuck_since > self.write_timeout_s:
             self.counters["slow_readers_dropped"] += 1
