@@ -301,7 +301,7 @@ UPLOAD_CHUNK_SAMPLES = 1000
 
 
 def cmd_run(client, args) -> int:
-    from arrowd import trajfile
+    from arrowd.trajectory import files, parse
 
     model = None
     if args.config:
@@ -313,14 +313,14 @@ def cmd_run(client, args) -> int:
         except ArrowdError as exc:
             raise CommandFailed(str(exc)) from None
     try:
-        traj = trajfile.load_trajectory(args.file, model)
-    except trajfile.TrajectoryFileError as exc:
+        traj = files.load_trajectory(args.file, model)
+    except parse.TrajectoryFileError as exc:
         raise CommandFailed(str(exc)) from None
-    params = trajfile.to_run_params(traj)
+    params = parse.to_run_params(traj)
     if "samples" in params and len(params["samples"]["t"]) > UPLOAD_CHUNK_SAMPLES:
         # longer than one request line may be: sent in pieces, then run by its token
         token = None
-        for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+        for chunk in parse.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
             token = _call(client, "upload", {"samples": chunk} if token is None
                           else {"upload": token, "samples": chunk})["upload"]
         params["upload"] = token
@@ -335,7 +335,7 @@ def cmd_run(client, args) -> int:
         result = _call(client, "run", params, timeout=args.timeout + 2 * _duration_s(traj))
     except CommandFailed as exc:
         data = (exc.error or {}).get("data") or {}
-        where = trajfile.locate(traj, data.get("index")) if isinstance(data, dict) else None
+        where = parse.locate(traj, data.get("index")) if isinstance(data, dict) else None
         if where:
             raise CommandFailed(f"{exc} ({where})", exc.error) from None
         raise

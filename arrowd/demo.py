@@ -231,10 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.monotonic()
     out = Path(args.out).absolute()
     out.mkdir(parents=True, exist_ok=True)
-    from arrowd import trajfile
+    from arrowd.trajectory import files, parse
 
-    traj = trajfile.load_trajectory(args.moves)
-    params = trajfile.to_run_params(traj)
+    traj = files.load_trajectory(args.moves)
+    params = parse.to_run_params(traj)
     sockdir = tempfile.mkdtemp(prefix="arrowd-demo-")
     socket_path = os.path.join(sockdir, "arrowd.sock")
     what = ("the reference trajectory" if Path(args.moves).resolve() == REFERENCE.resolve()

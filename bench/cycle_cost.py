@@ -146,7 +146,7 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
     def plan_home_move(payload):
         """In a thread of normal priority on the other CPU (a SCHED_FIFO thread beside the cycle's
         would starve it), as the supervisor's process does it."""
-        from arrowd.planner import plan_move_to
+        from arrowd.trajectory.plan import plan_move_to
 
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.sched_setaffinity(0, {0})
@@ -238,7 +238,7 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
         back: list = []
 
         def plan_back(pose):
-            from arrowd.planner import plan_move_to
+            from arrowd.trajectory.plan import plan_move_to
 
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
             os.sched_setaffinity(0, {0})

@@ -173,7 +173,7 @@ def _wait_done(client, busy: str, timeout: float) -> dict:
 
 
 def run_cell(config: Path, seconds: float, workdir: Path, timeline: str | None = None) -> dict:
-    from arrowd import trajfile
+    from arrowd.trajectory import files, parse
     from arrowd.config import load_config
     from arrowd.metrics import rms_j
     from arrowd.server import Client
@@ -222,7 +222,7 @@ def run_cell(config: Path, seconds: float, workdir: Path, timeline: str | None =
             st = _wait_done(client, "homing", cfg.homing.timeout_s + 60)
         except RpcError as exc:            # a fault before homing could start: reported below
             st = {"state": "fault", "fault": str(exc)}
-        params = trajfile.to_run_params(trajfile.load_trajectory(str(ROOT / "examples" / "reference.yaml")))
+        params = parse.to_run_params(files.load_trajectory(str(ROOT / "examples" / "reference.yaml")))
         while st["state"] == "ready" and time.monotonic() - t_start < seconds:
             rec = workdir / "runs" / f"run{len(runs)}.npz"   # the daemon records under its runs_dir only
             try:
@@ -282,13 +282,13 @@ def run_cell(config: Path, seconds: float, workdir: Path, timeline: str | None =
 # ---------------------------------------------------------------------------- lockstep reference
 def lockstep_rms(config: Path) -> float:
     """RMS_J (mm) of the first reference run after homing, in lockstep in one process."""
-    from arrowd import trajfile
+    from arrowd.trajectory import files
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_config
     from arrowd.loop.cycle import Cycle
     from arrowd.metrics import rms_j
     from arrowd.model import load_model
-    from arrowd.planner import prepare_moves
+    from arrowd.trajectory.plan import prepare_moves
 
     text = (f"include: {config}\nloop:\n  pacing: lockstep\n  soft_plant: in_process\n  priority: 0\n"
             "  lock_memory: false\n  cpus: []\nbuses:\n  channels:\n    - {name: arrow0, interface: virtual, "
@@ -310,7 +310,7 @@ def lockstep_rms(config: Path) -> float:
             cyc.step()
             if cyc.state == "fault":
                 raise SystemExit(f"lockstep homing failed: {cyc.fault.message}")
-        moves = trajfile.load_trajectory(str(ROOT / "examples" / "reference.yaml"))
+        moves = files.load_trajectory(str(ROOT / "examples" / "reference.yaml"))
         traj = prepare_moves(model, cyc.pose.copy(), moves.to_moves(), cyc.dt)
         cyc.submit("run", trajectory=traj)
         cyc.step()

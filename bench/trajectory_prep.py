@@ -70,7 +70,7 @@ def write_case(kind: str, duration_s: float, directory: Path) -> Path:
 
     from arrowd.config import load_config
     from arrowd.model import load_model
-    from arrowd.planner import moves_plan
+    from arrowd.trajectory.plan import moves_plan
     from arrowd.trajectory import Move
 
     targets = _moves(duration_s)
@@ -98,11 +98,12 @@ def run_case(path: str) -> dict:
     """One case in this process (see the module)."""
     import numpy as np
 
-    from arrowd import trajfile
+    from arrowd.trajectory import files
     from arrowd.config import load_config
     from arrowd.model import load_model
-    from arrowd.planner import check_limits, moves_plan, samples_plan
-    from arrowd.streaming import TrajectoryStreamer
+    from arrowd.trajectory.check import check_limits
+    from arrowd.trajectory.plan import moves_plan, samples_plan
+    from arrowd.trajectory.stream import TrajectoryStreamer
 
     cfg = load_config(ROOT / "config" / "sim.yaml")
     model = load_model(cfg)
@@ -112,24 +113,23 @@ def run_case(path: str) -> dict:
 
     def check(blk, k0, before, after):
         check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0, hold_before=before,
-                     hold_after=after, compiled=cfg.control.compiled)
+                     hold_after=after)
 
     def streamer(plan, budget):
         return TrajectoryStreamer(model, plan, check, block_samples=tc.block_samples(dt), slots=tc.slots,
-                                  start_budget_s=budget, ahead_margin=tc.ahead_margin,
-                                  compiled=cfg.control.compiled)
+                                  start_budget_s=budget, ahead_margin=tc.ahead_margin)
 
     def plan_of(traj):
         if traj.kind == "moves":
             return moves_plan(X0, traj.to_moves(), dt)
         return samples_plan(traj, dt, X0, 1.0)
 
-    from arrowd.streaming import warm_up
+    from arrowd.trajectory.stream import warm_up
 
     warm_up(model)                                   # as the supervisor does before it serves
-    plan_of(trajfile.load_trajectory(path))          # imports and first calls out of the figures
+    plan_of(files.load_trajectory(path))          # imports and first calls out of the figures
     t0 = time.perf_counter()
-    traj = trajfile.load_trajectory(path, model)
+    traj = files.load_trajectory(path, model)
     plan = plan_of(traj)
     st = streamer(plan, tc.start_budget_s)
     report = st.prepare()
@@ -234,18 +234,18 @@ def daemon_cases(paths: dict) -> dict:
 def _run_cases(proc, c, paths: dict, motion_s: float = 3.0) -> dict:
     """Home, then each file of ``paths`` run for ``motion_s`` and stopped: start, upload and the
     memory during the motion, per file."""
-    from arrowd import trajfile
+    from arrowd.trajectory import files, parse
 
     out = {}
     c.call("home", {"wait": True})
     for name, path in paths.items():
-        params = trajfile.to_run_params(trajfile.load_trajectory(path))
+        params = parse.to_run_params(files.load_trajectory(path))
         t0 = time.perf_counter()
         if "samples" in params:                  # as arrowctl sends a long file
             from arrowd.cli import UPLOAD_CHUNK_SAMPLES
 
             token = None
-            for chunk in trajfile.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+            for chunk in parse.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
                 token = c.call("upload", {"samples": chunk} if token is None
                                else {"upload": token, "samples": chunk})["upload"]
             params.update(upload=token, approach=True)

@@ -5,7 +5,8 @@ import pytest
 
 from arrowd.config import load_config
 from arrowd.errors import TrajectoryError
-from arrowd.planner import approach_duration, check_limits, plan_move_to, prepare_samples
+from arrowd.trajectory.check import check_limits
+from arrowd.trajectory.plan import approach_duration, plan_move_to, prepare_samples
 from conftest import CONFIG
 
 
@@ -45,7 +46,7 @@ def test_force_limit_uses_the_inverse_dynamics(model, cfg):
 
 
 def test_approach_prepends_a_move_to_the_first_sample(model):
-    from arrowd.trajfile import make_samples
+    from arrowd.trajectory.parse import make_samples
 
     t = np.linspace(0, 1, 11)
     X = np.tile([0.1, 0.0, -0.30, 0.0], (11, 1))
@@ -61,7 +62,7 @@ def test_approach_prepends_a_move_to_the_first_sample(model):
 
 
 def test_sampled_reference_equals_the_derivatives_of_a_smooth_move(model):
-    from arrowd.planner import sampled_reference
+    from arrowd.trajectory.check import sampled_reference
 
     tr = plan_move_to(model, model.home_pose, [0.1, 0.02, -0.28, 0.1], 0.5, 2e-4)
     v, a, Y = sampled_reference(model, tr)
@@ -108,7 +109,7 @@ def test_the_sampled_force_is_checked_too(model, cfg):
 
 
 def test_sizes_are_bounded_before_planning(cfg):
-    from arrowd.planner import size_refusal
+    from arrowd.trajectory.check import size_refusal
 
     assert size_refusal(cfg.safety, duration_s=9.6, samples=1000) is None
     assert size_refusal(cfg.safety, duration_s=3600.0) is None

@@ -12,13 +12,13 @@ import pytest
 
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
-from arrowd.loop.transfer import RingTrajectory
 from arrowd.model import load_model
-from arrowd.planner import check_limits, moves_plan
-from arrowd.streaming import TrajectoryStreamer
 from arrowd.telemetry import TelemetryLayout, TelemetryRing
 from arrowd.trajectory import Move
-from arrowd.trajectory.plan import joint_block
+from arrowd.trajectory.check import check_limits
+from arrowd.trajectory.plan import joint_block, moves_plan
+from arrowd.trajectory.ring import RingTrajectory
+from arrowd.trajectory.stream import TrajectoryStreamer
 
 from cyclehelp import OPEN, QUICK_HOMING, enable_and_hold, sim_config
 

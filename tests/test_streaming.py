@@ -1,5 +1,5 @@
 """Trajectories in blocks: plans evaluated by range, the ring of blocks between supervisor and cycle,
-the start check and the ahead-check (arrowd.trajectory.plan, arrowd.loop.transfer, arrowd.streaming),
+the start check and the ahead-check (arrowd.trajectory.plan, .ring, .stream),
 and the cycle following a streamed trajectory on the soft plant."""
 
 import threading
@@ -12,19 +12,31 @@ from arrowd.config import load_config
 from arrowd.errors import TrajectoryError
 from arrowd.homing import CoordinatedHoming
 from arrowd.loop.reference import Advance, Reference
-from arrowd.loop.transfer import (PRIVATE_NAMES, RING_NAMES, ReferenceUnderrun, RingTrajectory,
-                                  TrajectoryRing)
 from arrowd.model import load_model
-from arrowd.planner import check_limits, moves_plan, samples_plan
-from arrowd.streaming import TrajectoryStreamer
-from arrowd.trajectory import Move, reference_trajectory
-from arrowd.trajectory.plan import MovesPlan, block_ranges, joint_block, n_blocks
-from arrowd import trajfile
+from arrowd.trajectory import Move, files, parse, reference_trajectory
+from arrowd.trajectory.check import check_limits
+from arrowd.trajectory.plan import MovesPlan, block_ranges, joint_block, moves_plan, n_blocks, samples_plan
+from arrowd.trajectory.ring import (PRIVATE_NAMES, RING_NAMES, ReferenceUnderrun, RingTrajectory,
+                                    TrajectoryRing)
+from arrowd.trajectory.stream import TrajectoryStreamer
 
 from conftest import ROOT
 
 DT = 2e-4
 NAMES = [f.name for f in fields(__import__("arrowd.trajectory", fromlist=["JointTrajectory"]).JointTrajectory)][1:]
+
+
+class WithoutKernel:
+    """The model as a layout without a compiled kernel sees it: every attribute but
+    ``compiled_trajectory_terms``, so the preparation takes the batched numpy terms."""
+
+    def __init__(self, model):
+        self._model = model
+
+    def __getattr__(self, name):
+        if name == "compiled_trajectory_terms":
+            raise AttributeError(name)
+        return getattr(self._model, name)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +52,7 @@ def reference_plan():
 
 def test_blocks_of_a_plan_are_the_whole_trajectory_exactly(setup):
     cfg, model = setup
-    samples = trajfile.load_trajectory(ROOT / "examples" / "short.csv")
+    samples = files.load_trajectory(ROOT / "examples" / "short.csv")
     start = np.asarray(samples.X[0]) + np.array([0.01, 0.0, 0.0, 0.0])
     for plan in (reference_plan(), samples_plan(samples, DT, start, 0.3)):
         whole = joint_block(model, plan, 0, plan.n_samples)
@@ -327,21 +339,21 @@ def test_trajectory_files_are_read_within_a_size_limit(tmp_path):
 
     zero = tmp_path / "zero.csv"
     os.symlink("/dev/zero", zero)
-    with pytest.raises(trajfile.TrajectoryFileError, match=r"zero\.csv: more than 1 MiB .* not read further"):
-        trajfile.load_trajectory(zero, max_bytes=2 ** 20)
+    with pytest.raises(parse.TrajectoryFileError, match=r"zero\.csv: more than 1 MiB .* not read further"):
+        files.load_trajectory(zero, max_bytes=2 ** 20)
     # with the default limit /dev/zero is one line without an end: refused past 1 MiB of it
-    with pytest.raises(trajfile.TrajectoryFileError, match=r"zero\.csv:1: a line longer than 1 MiB"):
-        trajfile.load_trajectory(zero)
+    with pytest.raises(parse.TrajectoryFileError, match=r"zero\.csv:1: a line longer than 1 MiB"):
+        files.load_trajectory(zero)
     big = tmp_path / "big.csv"
     with open(big, "wb") as f:
         f.truncate(3 * 2 ** 30)                        # 3 GiB, sparse: refused by its size, unread
-    with pytest.raises(trajfile.TrajectoryFileError, match=r"big\.csv: 3072 MiB is larger than the limit .* 256 MiB"):
-        trajfile.load_trajectory(big)
+    with pytest.raises(parse.TrajectoryFileError, match=r"big\.csv: 3072 MiB is larger than the limit .* 256 MiB"):
+        files.load_trajectory(big)
     small = tmp_path / "ok.csv"
     small.write_text("t,x,y,z,theta\n0,0,0,-0.3,0\n0.5,0.01,0,-0.3,0\n")
-    assert len(trajfile.load_trajectory(small, max_bytes=small.stat().st_size)) == 2
-    with pytest.raises(trajfile.TrajectoryFileError, match="larger than the limit"):
-        trajfile.load_trajectory(small, max_bytes=small.stat().st_size - 1)
+    assert len(files.load_trajectory(small, max_bytes=small.stat().st_size)) == 2
+    with pytest.raises(parse.TrajectoryFileError, match="larger than the limit"):
+        files.load_trajectory(small, max_bytes=small.stat().st_size - 1)
 
 
 def test_compiled_trajectory_terms_equal_the_numpy_reference(setup):
@@ -368,64 +380,64 @@ def test_compiled_trajectory_terms_equal_the_numpy_reference(setup):
         assert (first == 0) == (model.first_violation(one) is not None), one
     good = np.tile(model.home_pose, (3, 1)) + np.array([[0, 0, 0, 0], [0.05, 0.01, 0.02, 0.1], [0.0, 0.0, 0.0, 0.0]])
     good[2] = [0.5, 0, -0.3, 0]                                 # outside the box in x
-    for compiled_flag in (False, True):
+    for layout in (WithoutKernel(model), model):
         with pytest.raises(TrajectoryError) as exc:
             from arrowd.trajectory import joint_trajectory
 
-            joint_trajectory(model, np.arange(3) * DT, good, np.zeros((3, 4)), np.zeros((3, 4)), DT,
-                             first_sample=40, compiled=compiled_flag)
+            joint_trajectory(layout, np.arange(3) * DT, good, np.zeros((3, 4)), np.zeros((3, 4)), DT,
+                             first_sample=40)
         assert str(exc.value).startswith("sample 42 (t = 0.0004 s) breaks the box.x limit: pose x = 0.5 m")
 
 
 def test_uploads_join_checked_chunks_within_their_bounds():
-    from arrowd.uploads import UploadError, Uploads
+    from arrowd.trajectory.uploads import UploadError, Uploads
 
     clock = SteppedClock(0.0)
     up = Uploads(max_samples=25, max_open=2, idle_s=10.0, clock=clock)
     params = {"t": [0.01 * k for k in range(20)], "x": [0.0] * 20, "y": [0.0] * 20, "z": [-0.3] * 20,
               "theta": [0.0] * 20}
-    chunks = trajfile.chunk_params(params, 8)
+    chunks = parse.chunk_params(params, 8)
     assert [len(c["t"]) for c in chunks] == [8, 8, 4]
     token = None
     for c in chunks:
-        token, n = up.append(token, trajfile.params_to_columns(c))
+        token, n = up.append(token, parse.params_to_columns(c))
     assert n == 20 and up.count(token) == 20
     cols = up.take(token)
     np.testing.assert_array_equal(cols["t"], params["t"])
-    samples = trajfile.columns_to_samples(cols)
+    samples = parse.columns_to_samples(cols)
     assert len(samples) == 20 and samples.Xdot.shape == (20, 4)
     with pytest.raises(UploadError, match="no open upload"):
         up.take(token)                                          # used
-    a, _ = up.append(None, trajfile.params_to_columns(chunks[0]))
+    a, _ = up.append(None, parse.params_to_columns(chunks[0]))
     with pytest.raises(UploadError, match="columns"):
-        up.append(a, trajfile.params_to_columns(dict(chunks[1], vx=[0.0] * 8, vy=[0.0] * 8, vz=[0.0] * 8,
+        up.append(a, parse.params_to_columns(dict(chunks[1], vx=[0.0] * 8, vy=[0.0] * 8, vz=[0.0] * 8,
                                                                  vtheta=[0.0] * 8)))
-    up.append(None, trajfile.params_to_columns(chunks[0]))
+    up.append(None, parse.params_to_columns(chunks[0]))
     with pytest.raises(UploadError, match="2 uploads are open"):
-        up.append(None, trajfile.params_to_columns(chunks[0]))
-    assert up.append(a, trajfile.params_to_columns(chunks[1]))[1] == 16
-    assert up.append(a, trajfile.params_to_columns(chunks[2]))[1] == 20
+        up.append(None, parse.params_to_columns(chunks[0]))
+    assert up.append(a, parse.params_to_columns(chunks[1]))[1] == 16
+    assert up.append(a, parse.params_to_columns(chunks[2]))[1] == 20
     with pytest.raises(UploadError, match="more than 25 samples"):
-        up.append(a, trajfile.params_to_columns(chunks[1]))    # 28: refused, and the upload dropped
+        up.append(a, parse.params_to_columns(chunks[1]))    # 28: refused, and the upload dropped
     with pytest.raises(UploadError, match="no open upload"):
         up.take(a)
-    b, _ = up.append(None, trajfile.params_to_columns(chunks[0]))
+    b, _ = up.append(None, parse.params_to_columns(chunks[0]))
     clock.t += 11.0                                             # idle: dropped
     with pytest.raises(UploadError, match="no open upload"):
         up.take(b)
-    with pytest.raises(trajfile.TrajectoryFileError, match=r"samples.x\[13\]: not a number"):
-        trajfile.params_to_columns(dict(chunks[1], x=[0.0] * 5 + ["a"] + [0.0] * 2), first=8)
+    with pytest.raises(parse.TrajectoryFileError, match=r"samples.x\[13\]: not a number"):
+        parse.params_to_columns(dict(chunks[1], x=[0.0] * 5 + ["a"] + [0.0] * 2), first=8)
 
 
 def test_the_sampled_reference_check_is_the_same_compiled(setup):
-    from arrowd.planner import sampled_reference
+    from arrowd.trajectory.check import sampled_reference
 
     cfg, model = setup
     plan = reference_plan()
     blk = joint_block(model, plan, 20000, 26000)
     for before, after in ((True, True), (False, False), (False, True)):
-        a = sampled_reference(model, blk, before, after)
-        b = sampled_reference(model, blk, before, after, compiled=True)
+        a = sampled_reference(WithoutKernel(model), blk, before, after)
+        b = sampled_reference(model, blk, before, after)
         np.testing.assert_array_equal(a[0], b[0])
         np.testing.assert_array_equal(a[1], b[1])
         np.testing.assert_allclose(b[2], a[2], rtol=0, atol=1e-12 * np.max(np.abs(a[2])))
@@ -474,16 +486,17 @@ def test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit(setu
     assert 0.3 < refused / len(Xr) < 0.7
 
 
-@pytest.mark.parametrize("compiled", [False, True])
-def test_blocks_prepared_in_their_ring_slots_are_the_whole_trajectory_exactly(setup, compiled):
+@pytest.mark.parametrize("kernel", [False, True])
+def test_blocks_prepared_in_their_ring_slots_are_the_whole_trajectory_exactly(setup, kernel):
     """The streamer prepares each ring block in place (the slot's arrays, a lead row before it for
     the check): what the cycle reads from every slot is the whole trajectory's sample, bit for bit,
     in the eight arrays the ring holds; the lead row holds the sample before the block; the four
     the cycle never reads (t, Xdot, Xddot, Jm) are the block's in the producer's own rows, NaN
     without memory in the cycle's views."""
     cfg, model = setup
+    model = model if kernel else WithoutKernel(model)
     plan = reference_plan()
-    whole = joint_block(model, plan, 0, 9000, compiled=compiled)
+    whole = joint_block(model, plan, 0, 9000)
     n = 9000
 
     class Head:                                   # the reference plan's first n samples
@@ -495,7 +508,7 @@ def test_blocks_prepared_in_their_ring_slots_are_the_whole_trajectory_exactly(se
             return plan.cartesian(k0, k1)
 
     st = TrajectoryStreamer(model, Head(), lambda blk, k0, before, after: None, block_samples=2000,
-                            slots=3, start_budget_s=float("inf"), compiled=compiled)
+                            slots=3, start_budget_s=float("inf"))
     try:
         st.prepare()
         ring = st.ring
@@ -537,7 +550,7 @@ def test_blocks_checked_outside_the_ring_are_prepared_in_one_scratch_slot(setup)
     cfg, model = setup
     plan = reference_plan()
     n, B = 9000, 2000
-    whole = joint_block(model, plan, 0, n, compiled=True)
+    whole = joint_block(model, plan, 0, n)
 
     class Head:
         dt = plan.dt
@@ -552,8 +565,7 @@ def test_blocks_checked_outside_the_ring_are_prepared_in_one_scratch_slot(setup)
     def check(blk, k0, before, after):
         seen.append((k0, {name: getattr(blk, name).copy() for name in NAMES}, blk.Y))
 
-    st = TrajectoryStreamer(model, Head(), check, block_samples=B, slots=3, start_budget_s=float("inf"),
-                            compiled=True)
+    st = TrajectoryStreamer(model, Head(), check, block_samples=B, slots=3, start_budget_s=float("inf"))
     try:
         st.prepare()
         assert st.checked_blocks == 5 and [k0 for k0, _, _ in seen] == [0, B - 1, 2 * B - 1, 3 * B - 1, 4 * B - 1]

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from arrowd.model import load_model
-from arrowd.trajfile import (TrajectoryFileError, load_trajectory, locate, moves_to_params,
-                             params_to_moves, params_to_samples, samples_to_params, to_run_params)
+from arrowd.trajectory.files import load_trajectory
+from arrowd.trajectory.parse import (TrajectoryFileError, locate, moves_to_params, params_to_moves,
+                                     params_to_samples, samples_to_params, to_run_params)
 
 CONFIG = "config/arrow.yaml"
 
@@ -221,7 +222,7 @@ def test_a_long_csv_is_read_in_blocks_and_its_unreachable_sample_named_past_the_
     """10 000 samples (more than two of the reader's and the check's blocks of 4096), comments
     between them: every sample's value and file line kept, and an unreachable sample at index
     9000 refused naming that index and its line (the block offsets added)."""
-    from arrowd import trajfile
+    from arrowd.trajectory import check, files
 
     n = 10_000
     t = np.arange(n) * 0.01
@@ -234,7 +235,7 @@ def test_a_long_csv_is_read_in_blocks_and_its_unreachable_sample_named_past_the_
         lines.append(f"{t[k]:.6f},{x[k]:.9f},0,{z},0")
     path = _write(tmp_path, "long.csv", "\n".join(lines) + "\n")
     traj = load_trajectory(path)
-    assert len(traj) == n and n > 2 * trajfile._CsvReader.BLOCK and n > 2 * trajfile.CHECK_BLOCK
+    assert len(traj) == n and n > 2 * files._CsvReader.BLOCK and n > 2 * check.CHECK_BLOCK
     np.testing.assert_allclose(traj.X[:, 0], np.round(x, 9), rtol=0, atol=1e-12)
     expected = [k + 2 + k // 3000 + 1 for k in range(n)]     # header on line 1, a comment every 3000
     assert list(traj.lines) == expected

@@ -34,10 +34,10 @@ from arrowd.loop.messages import Event, Request
 from arrowd.loop.publish import Publisher
 from arrowd.loop.reference import Advance, Reference
 from arrowd.loop.requests import RequestHandlers
-from arrowd.loop.transfer import ReferenceUnderrun
 from arrowd.loop.shared import StatusBlock
 from arrowd.safety import Fault, SafetyMonitor
 from arrowd.states import LATCHED, DaemonState as S, FaultKind, FaultReaction, ReferenceMode
+from arrowd.trajectory.ring import ReferenceUnderrun
 
 log = logging.getLogger(__name__)
 
@@ -520,7 +520,7 @@ class Cycle:
             self.emit("home_move", {"pose": X.tolist(), "duration_s": self.cfg.homing.home_move_s})
             return
         try:
-            from arrowd.planner import plan_move_to
+            from arrowd.trajectory.plan import plan_move_to
 
             move = plan_move_to(self.model, X, self.model.home_pose, self.cfg.homing.home_move_s, self.dt)
         except (TrajectoryError, KinematicsError) as exc:

@@ -103,7 +103,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         from arrowd.loop.messages import Exit, Reply, Request, Shutdown, Up
         from arrowd.loop.pacing import apply_realtime_settings, freeze_gc, make_pacer
         from arrowd.loop.shared import StatusBlock
-        from arrowd.loop.transfer import RingTrajectory
+        from arrowd.trajectory.ring import RingTrajectory
         from arrowd.model import load_model
         from arrowd.telemetry import TelemetryRing
 

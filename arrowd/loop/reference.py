@@ -171,7 +171,7 @@ class Reference:
     # ------------------------------------------------------------------ samples
     def _load(self, k: int) -> bool:
         """Sample k into the buffers; True when it came late (see :meth:`RingTrajectory.locate`).
-        :raises arrowd.loop.transfer.ReferenceUnderrun: sample k is not in the ring."""
+        :raises arrowd.trajectory.ring.ReferenceUnderrun: sample k is not in the ring."""
         blk, j, late = self.traj.locate(k)
         self.q_d[:] = blk.q[j]
         self.qdot_d[:] = blk.qdot[j]

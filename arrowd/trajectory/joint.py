@@ -53,8 +53,6 @@ class JointTrajectory:
 
     def rows(self, a: int, b: int) -> "JointTrajectory":
         """Samples ``a .. b - 1`` (views)."""
-        from dataclasses import fields
-
         return JointTrajectory(self.dt, *(getattr(self, f.name)[a:b] for f in fields(self)[1:]))
 
     @property
@@ -88,16 +86,19 @@ ARRAY_NAMES = tuple(f.name for f in fields(JointTrajectory))[1:]
 
 
 def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
-                     check: bool = True, first_sample: int = 0, compiled: bool = False,
+                     check: bool = True, first_sample: int = 0,
                      out: dict | None = None) -> JointTrajectory:
     """Joint-space trajectory from Cartesian samples already on the controller grid.
+
+    The terms come from the model's compiled kernel where it has one
+    (``compiled_trajectory_terms``); a layout without a kernel, and the rare sample the kernel
+    flags on a limit's very edge that the per-pose check passes, take the model's batched numpy
+    ``trajectory_terms`` (the same terms to 1e-12).
 
     :param t: (N,) sample times, spaced by ``dt`` (inferred from t when not given)
     :param X, Xdot, Xddot: (N, 4) desired pose, velocity, acceleration
     :param check: refuse the whole trajectory when a sample breaks a workspace limit
     :param first_sample: the index of row 0 in the whole trajectory (a block of it), for messages
-    :param compiled: the model's compiled kernel where it has one (``compiled_trajectory_terms``;
-        the numpy path is the reference and gives the same terms to 1e-12)
     :param out: arrays of at least N rows, by the trajectory's array names, that hold the result
         (a ring slot: the kernel writes into them; the numpy path's terms are copied in)
     :raises TrajectoryError: a sample is outside the workspace, unreachable or near a singularity
@@ -117,7 +118,7 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
     if dt is None:
         dt = float(t[1] - t[0]) if N > 1 else 0.0
     terms = None
-    if compiled and hasattr(model, "compiled_trajectory_terms"):
+    if hasattr(model, "compiled_trajectory_terms"):
         first, terms = model.compiled_trajectory_terms(X, Xdot, Xddot, out=out)
         if first >= 0:
             terms = None            # refused below, or (unchecked) the numpy path says why
@@ -150,21 +151,3 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
     for a in arrays:
         a.flags.writeable = False
     return JointTrajectory(float(dt), *arrays)
-
-
-def from_samples(model, t, X, Xdot=None, Xddot=None, dt: float = 2e-4, *,
-                 check: bool = True) -> JointTrajectory:
-    """Resample a Cartesian trajectory given at times ``t`` onto the controller grid and convert it.
-
-    Interpolation, per pose component: with X, Xdot and Xddot a quintic Hermite per interval (exact
-    for quintic moves, the knots reproduced exactly); with X and Xdot a cubic Hermite; with X only a
-    cubic spline (not-a-knot).  Derivatives come from the interpolant, so they are consistent with X.
-    The grid is t[0] + k dt for k = 0 .. floor((t[-1] - t[0]) / dt).
-
-    :raises TrajectoryError: times not strictly increasing, shapes wrong, or a sample refused by
-        :func:`joint_trajectory`
-    """
-    from arrowd.trajectory.plan import SamplesPlan, joint_block
-
-    plan = SamplesPlan(t, X, Xdot, Xddot, dt)
-    return joint_block(model, plan, 0, plan.n_samples, check=check)

@@ -1,12 +1,11 @@
-"""Cartesian point-to-point moves with a quintic time law, and docs/PAPER.md's reference trajectory."""
+"""Cartesian point-to-point moves: the :class:`Move`, the quintic time law, and docs/PAPER.md's
+reference trajectory (the moves only: :mod:`arrowd.trajectory.plan` samples them)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-
-from arrowd.trajectory.joint import JointTrajectory, joint_trajectory
 
 
 @dataclass(frozen=True)
@@ -28,33 +27,6 @@ def quintic(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ds = 30.0 * t2 * (1.0 - tau) ** 2
     dds = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau)
     return s, ds, dds
-
-
-def cartesian_moves(start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
-                    rest_between_s: float = 0.25, rest_after_s: float = 1.0):
-    """(t, X, Xdot, Xddot) sampled at ``dt`` for a sequence of moves.
-
-    The motion starts with ``rest_before_s`` at ``start_pose``; each move is followed by its own
-    ``rest_after_s``, or by ``rest_between_s`` (``rest_after_s`` for the last move).  Segment boundaries
-    need not fall on the grid: each sample is evaluated exactly from the time law.
-    """
-    from arrowd.trajectory.plan import MovesPlan
-
-    plan = MovesPlan(start_pose, moves, dt, rest_before_s=rest_before_s, rest_between_s=rest_between_s,
-                     rest_after_s=rest_after_s)
-    return plan.cartesian(0, plan.n_samples)
-
-
-def plan_moves(model, start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
-               rest_between_s: float = 0.25, rest_after_s: float = 1.0,
-               check: bool = True) -> JointTrajectory:
-    """Plan point-to-point moves (see :func:`cartesian_moves`) and convert them to joint space.
-
-    :raises TrajectoryError: a sample breaks a workspace limit (names the sample)
-    """
-    t, X, Xd, Xdd = cartesian_moves(start_pose, moves, dt, rest_before_s=rest_before_s,
-                                    rest_between_s=rest_between_s, rest_after_s=rest_after_s)
-    return joint_trajectory(model, t, X, Xd, Xdd, dt, check=check)
 
 
 #: docs/PAPER.md's reference moves: (x, y, z) m, theta deg, duration s

@@ -9,6 +9,11 @@ time only), so a trajectory prepared in blocks is the trajectory prepared whole.
 - :class:`MovesPlan`: quintic point-to-point moves with rests (:func:`cartesian_moves`);
 - :class:`SamplesPlan`: a sampled path resampled on the controller grid (:func:`from_samples`);
 - :class:`ConcatPlan`: plans one after the other (a planned approach, then a sampled path).
+
+The plans of the daemon's requests (:func:`move_to_plan`, :func:`moves_plan`, :func:`samples_plan`:
+the rests the daemon adds) are here too, and the same plans prepared whole (:func:`plan_moves`,
+:func:`plan_move_to`, :func:`prepare_moves`, :func:`prepare_samples`) for the tests, the benches and
+the cycle's own hold.
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ from __future__ import annotations
 import numpy as np
 
 from arrowd.errors import TrajectoryError
+from arrowd.trajectory.joint import JointTrajectory, joint_trajectory
+from arrowd.trajectory.moves import Move, quintic
 from arrowd.trajectory.splines import cubic_hermite, quintic_hermite
 
 
@@ -74,8 +81,6 @@ class MovesPlan(CartesianPlan):
         self.n_samples = int(round(total / dt)) + 1
 
     def cartesian(self, k0: int, k1: int):
-        from arrowd.trajectory.moves import quintic
-
         k0, k1 = self._range(k0, k1)
         n = k1 - k0
         t = self.dt * np.arange(k0, k1)
@@ -151,7 +156,7 @@ class SamplesPlan(CartesianPlan):
         elif Xdot is not None:
             f = cubic_hermite(t, X, Xdot)
         else:
-            from scipy.interpolate import CubicSpline
+            from scipy.interpolate import CubicSpline   # heavy (some 40 MB): this case only
 
             f = CubicSpline(t, X, axis=0)
         # the derivatives are evaluated from f's own coefficients (``nu``): derivative objects
@@ -204,16 +209,13 @@ class ConcatPlan(CartesianPlan):
         return tuple(np.concatenate(c) for c in zip(*pieces))
 
 
-def joint_block(model, plan: CartesianPlan, k0: int, k1: int, *, check: bool = True, compiled: bool = False,
-                out: dict | None = None):
+def joint_block(model, plan: CartesianPlan, k0: int, k1: int, *, check: bool = True,
+                out: dict | None = None) -> JointTrajectory:
     """Samples ``k0 .. k1 - 1`` of ``plan`` as a :class:`JointTrajectory` (IK, Jacobians, Y_d, R:
-    :func:`arrowd.trajectory.joint_trajectory`, ``compiled``: by the model's kernel; ``out``: into
-    these arrays, a ring slot's); refusals name the sample by its index in the plan."""
-    from arrowd.trajectory.joint import joint_trajectory
-
+    :func:`arrowd.trajectory.joint_trajectory`; ``out``: into these arrays, a ring slot's);
+    refusals name the sample by its index in the plan."""
     t, X, Xd, Xdd = plan.cartesian(k0, k1)
-    return joint_trajectory(model, t, X, Xd, Xdd, plan.dt, check=check, first_sample=k0, compiled=compiled,
-                            out=out)
+    return joint_trajectory(model, t, X, Xd, Xdd, plan.dt, check=check, first_sample=k0, out=out)
 
 
 def block_ranges(n_samples: int, block_samples: int):
@@ -234,3 +236,93 @@ def block_ranges(n_samples: int, block_samples: int):
 
 def n_blocks(n_samples: int, block_samples: int) -> int:
     return max(1, -(-(n_samples - 1) // int(block_samples)))
+
+
+def cartesian_moves(start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
+                    rest_between_s: float = 0.25, rest_after_s: float = 1.0):
+    """(t, X, Xdot, Xddot) sampled at ``dt`` for a sequence of moves.
+
+    The motion starts with ``rest_before_s`` at ``start_pose``; each move is followed by its own
+    ``rest_after_s``, or by ``rest_between_s`` (``rest_after_s`` for the last move).  Segment boundaries
+    need not fall on the grid: each sample is evaluated exactly from the time law.
+    """
+    plan = MovesPlan(start_pose, moves, dt, rest_before_s=rest_before_s, rest_between_s=rest_between_s,
+                     rest_after_s=rest_after_s)
+    return plan.cartesian(0, plan.n_samples)
+
+
+def plan_moves(model, start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
+               rest_between_s: float = 0.25, rest_after_s: float = 1.0,
+               check: bool = True) -> JointTrajectory:
+    """Plan point-to-point moves (see :func:`cartesian_moves`) and convert them to joint space.
+
+    :raises TrajectoryError: a sample breaks a workspace limit (names the sample)
+    """
+    t, X, Xd, Xdd = cartesian_moves(start_pose, moves, dt, rest_before_s=rest_before_s,
+                                    rest_between_s=rest_between_s, rest_after_s=rest_after_s)
+    return joint_trajectory(model, t, X, Xd, Xdd, dt, check=check)
+
+
+def from_samples(model, t, X, Xdot=None, Xddot=None, dt: float = 2e-4, *,
+                 check: bool = True) -> JointTrajectory:
+    """Resample a Cartesian trajectory given at times ``t`` onto the controller grid and convert it.
+
+    Interpolation, per pose component: with X, Xdot and Xddot a quintic Hermite per interval (exact
+    for quintic moves, the knots reproduced exactly); with X and Xdot a cubic Hermite; with X only a
+    cubic spline (not-a-knot).  Derivatives come from the interpolant, so they are consistent with X.
+    The grid is t[0] + k dt for k = 0 .. floor((t[-1] - t[0]) / dt).
+
+    :raises TrajectoryError: times not strictly increasing, shapes wrong, or a sample refused by
+        :func:`joint_trajectory`
+    """
+    plan = SamplesPlan(t, X, Xdot, Xddot, dt)
+    return joint_block(model, plan, 0, plan.n_samples, check=check)
+
+
+# ------------------------------------------------------------------ the daemon's plans
+def move_to_plan(start, target, duration: float, dt: float):
+    """The plan of one move from ``start`` to ``target`` (no rest before, 20 ms after)."""
+    return MovesPlan(np.asarray(start, dtype=float), [Move(tuple(map(float, target)), duration)], dt,
+                     rest_before_s=0.0, rest_after_s=0.02)
+
+
+def plan_move_to(model, start, target, duration: float, dt: float) -> JointTrajectory:
+    """:func:`move_to_plan` prepared whole."""
+    plan = move_to_plan(start, target, duration, dt)
+    return joint_block(model, plan, 0, plan.n_samples)
+
+
+def moves_plan(start, moves: list, dt: float):
+    """The plan of ``moves`` from ``start``: no rest before, 0.25 s between, 0.05 s after."""
+    return MovesPlan(np.asarray(start, dtype=float), moves, dt, rest_before_s=0.0, rest_between_s=0.25,
+                     rest_after_s=0.05)
+
+
+def samples_plan(samples, dt: float, start=None, approach_s: float | None = None):
+    """A sampled trajectory on the controller grid; with ``start`` and ``approach_s`` a planned move
+    from ``start`` to the first sample comes first (its last sample, the first sample, left out)."""
+    main = SamplesPlan(samples.t, samples.X, samples.Xdot, samples.Xddot, dt)
+    if start is None or approach_s is None:
+        return main
+    approach = MovesPlan(np.asarray(start, dtype=float), [Move(tuple(map(float, samples.X[0])), approach_s)],
+                         dt, rest_before_s=0.0, rest_between_s=0.0, rest_after_s=0.0)
+    return ConcatPlan([approach, main], drop_last=[True, False])
+
+
+def prepare_moves(model, start, moves: list, dt: float) -> JointTrajectory:
+    """Moves (targets in SI, rest in s) from ``start``, prepared whole (:func:`moves_plan`)."""
+    plan = moves_plan(start, moves, dt)
+    return joint_block(model, plan, 0, plan.n_samples)
+
+
+def prepare_samples(model, samples, dt: float, start=None, approach_s: float | None = None) -> JointTrajectory:
+    """A sampled trajectory prepared whole (:func:`samples_plan`)."""
+    plan = samples_plan(samples, dt, start, approach_s)
+    return joint_block(model, plan, 0, plan.n_samples)
+
+
+def approach_duration(model, start, target, speed_m_s: float = 0.1, minimum_s: float = 0.5) -> float:
+    """A gentle duration for a planned approach: the largest joint travel covered at an average
+    ``speed_m_s`` (the quintic's peak is 1.875 times its average), at least ``minimum_s``."""
+    dq = np.abs(model.inverse_kinematics(np.asarray(target)) - model.inverse_kinematics(np.asarray(start)))
+    return float(max(minimum_s, dq.max() / speed_m_s))

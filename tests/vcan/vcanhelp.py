@@ -103,7 +103,7 @@ def precompile_for_guest(cache_dir: Path, ready: Path) -> dict:
 #: cycle process): their files are preloaded into it (:func:`guest_preload`)
 GUEST_IMPORTS = ("pytest", "numpy", "scipy.interpolate", "numba", "yaml", "can", "can.interfaces.socketcan",
                  "can.interfaces.virtual", "canopen", "cmath", "arrowd.daemon", "arrowd.supervisor",
-                 "arrowd.loop.process", "arrowd.control.kernels", "arrowd.model.kernels", "arrowd.streaming",
+                 "arrowd.loop.process", "arrowd.control.kernels", "arrowd.model.kernels", "arrowd.trajectory.stream",
                  "arrowd.trajectory.plan", "arrowd.config.checks", "arrowd.server.client", "arrowd.telemetry",
                  "sim_plant.cli", "sim_plant.plant", "sim_plant.kernels", "drivers.batchio")
 #: numba's code generation for the CPU, which loading a cached kernel sets up

@@ -3,7 +3,7 @@
 A run is a :class:`arrowd.trajectory.plan.CartesianPlan` (small whatever its length).  The
 :class:`TrajectoryStreamer` prepares it in blocks (:func:`arrowd.trajectory.plan.joint_block`: IK,
 Jacobians, Y_d, R, the workspace limits) and checks each with the run's limit check; the blocks the
-cycle will follow go into an :class:`arrowd.loop.transfer.TrajectoryRing`, the others are dropped
+cycle will follow go into an :class:`arrowd.trajectory.ring.TrajectoryRing`, the others are dropped
 once checked, so memory is a few blocks for any length.
 
 **Start** (:meth:`TrajectoryStreamer.prepare`): blocks are checked from sample 0 until the whole
@@ -33,8 +33,8 @@ from typing import Callable
 import numpy as np
 
 from arrowd.errors import TrajectoryError
-from arrowd.loop.transfer import TrajectoryRing, block_arrays
 from arrowd.trajectory.plan import CartesianPlan, block_ranges, joint_block
+from arrowd.trajectory.ring import TrajectoryRing, block_arrays
 
 log = logging.getLogger(__name__)
 
@@ -59,22 +59,19 @@ class TrajectoryStreamer:
     """Prepare ``plan`` for the cycle in blocks.
 
     :param check: ``check(block, first_sample, hold_before, hold_after)``: the run's limit check of
-        one block (:func:`arrowd.planner.check_limits` bound to the model and config); raises
+        one block (:func:`arrowd.trajectory.check.check_limits` bound to the model and config); raises
         :class:`TrajectoryError`
     :param block_samples, slots: the ring's shape (:class:`arrowd.config.trajectory.TrajectoryConfig`)
-    :param compiled: the per-sample terms by the model's compiled kernel (see :func:`warm_up`)
     """
 
     def __init__(self, model, plan: CartesianPlan, check: Callable, *, block_samples: int, slots: int,
-                 start_budget_s: float = 0.5, ahead_margin: float = 4.0, compiled: bool = False,
-                 clock=time.monotonic):
+                 start_budget_s: float = 0.5, ahead_margin: float = 4.0, clock=time.monotonic):
         self.model = model
         self.plan = plan
         self.check = check
         self.B = int(block_samples)
         self.start_budget_s = start_budget_s
         self.ahead_margin = ahead_margin
-        self.compiled = compiled
         self.clock = clock
         self.blocks = list(block_ranges(plan.n_samples, self.B))
         self.ring = TrajectoryRing.create(plan.n_samples, model.n_joints, plan.dt, plan.final_pose,
@@ -102,10 +99,10 @@ class TrajectoryStreamer:
         last = k1 >= self.plan.n_samples
         if b == 0:
             out = {name: a[1:] for name, a in slot.items()}
-            blk = joint_block(self.model, self.plan, k0, k1, compiled=self.compiled, out=out)
+            blk = joint_block(self.model, self.plan, k0, k1, out=out)
             self.check(blk, k0, True, last)
             return blk
-        ext = joint_block(self.model, self.plan, k0 - 1, k1, compiled=self.compiled, out=slot)
+        ext = joint_block(self.model, self.plan, k0 - 1, k1, out=slot)
         self.check(ext, k0 - 1, False, last)
         return ext.rows(1, len(ext))
 
@@ -193,7 +190,7 @@ def warm_up(model) -> float:
     """Compile (or load from numba's cache) the model's trajectory kernel and run it once, so that
     no run request waits for a compilation; seconds taken (0 for a model without one).  Both of
     its signatures: poses being planned (writable) and a planned trajectory's read-only poses with
-    only the regressor kept (``arrowd.planner.check_limits``: the other terms in scratch rows of
+    only the regressor kept (``arrowd.trajectory.check.check_limits``: the other terms in scratch rows of
     stride 0), each a compilation of its own."""
     if not hasattr(model, "compiled_trajectory_terms"):
         return 0.0

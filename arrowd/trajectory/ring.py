@@ -4,6 +4,8 @@ The supervisor prepares a trajectory in blocks of ``B`` samples (IK, Jacobians, 
 part, :func:`arrowd.trajectory.plan.joint_block`) and writes each into a slot of a ring of ``S``
 slots; the cycle maps the ring once and reads sample k from the slot of block ``k // B``, so the
 memory is ``S`` blocks whatever the trajectory's length, and nothing heavy runs in the cycle.
+Both sides are here (:class:`TrajectoryRing` the producer's, :class:`RingTrajectory` the cycle's):
+the layout is the trajectory's, the cycle only reads it.
 
 Layout of the block: a header of int64 (``N``, ``B``, ``S``, the cycle's current block, then one tag
 per slot: the block it holds, -1 while empty or being written), the final pose (4 float64), then per
@@ -31,8 +33,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from arrowd.errors import ArrowdError
-from arrowd.trajectory import JointTrajectory
-from arrowd.trajectory.joint import ARRAY_NAMES
+from arrowd.trajectory.joint import ARRAY_NAMES, JointTrajectory
 from arrowd.trajectory.plan import n_blocks
 
 _H_N, _H_B, _H_S, _H_CURRENT, _H_TAGS = 0, 1, 2, 3, 4

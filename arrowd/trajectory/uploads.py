@@ -2,7 +2,7 @@
 
 ``upload {samples: CHUNK}`` opens an upload and answers its token; ``upload {upload: TOKEN,
 samples: CHUNK}`` appends to it; ``run {upload: TOKEN, ...}`` takes it whole (and closes it).  Each
-chunk is checked when it arrives (``arrowd.trajfile.params_to_columns``), the whole when it runs.
+chunk is checked when it arrives (``arrowd.trajectory.parse.params_to_columns``), the whole when it runs.
 Bounded: at most ``max_samples`` per upload, ``max_open`` uploads at once, and an upload not
 touched for ``idle_s`` is dropped.
 """

@@ -1,17 +1,22 @@
-"""Trajectory preparation in the supervisor: plan, precompute, check every sample before anything
-moves (workspace, condition, carriage gap, rail travel, joint speed and acceleration, force)."""
+"""The checks of a trajectory before anything moves: the given samples or move targets reachable
+(:func:`check_reachable`, naming the sample or move as given), its size (:func:`size_refusal`),
+and every planned sample within the joint speed, acceleration and force limits
+(:func:`check_limits`; the workspace limits are checked as each block is prepared,
+:func:`arrowd.trajectory.joint_trajectory`)."""
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
 from arrowd.errors import TrajectoryError
-from arrowd.trajectory import JointTrajectory, Move
-from arrowd.trajectory.plan import joint_block
+from arrowd.trajectory.joint import JointTrajectory
+from arrowd.trajectory.parse import Moves, Samples, TrajectoryFileError
 
 
 def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float, first_sample: int = 0, *,
-                 hold_before: bool = True, hold_after: bool = True, compiled: bool = False) -> None:
+                 hold_before: bool = True, hold_after: bool = True) -> None:
     """Raise TrajectoryError naming the first sample that exceeds a joint speed, acceleration or
     force limit (the force by the model's inverse dynamics with its configured masses).
 
@@ -21,10 +26,9 @@ def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
     samples that jump, have smooth (even zero) derivatives at the grid points but a sampled
     reference that steps; the second set sees the step whatever the stated duration.
 
-    A block of a longer trajectory (:mod:`arrowd.streaming`): ``first_sample`` is the index of its
+    A block of a longer trajectory (:mod:`arrowd.trajectory.stream`): ``first_sample`` is the index of its
     row 0 in the whole, ``hold_before``/``hold_after`` False where the trajectory goes on before
     or after it (the rows without both neighbours are then left to the neighbouring block).
-    ``compiled``: the sampled reference's regressor by the model's kernel (as the block's terms).
     """
     force = np.abs(np.einsum("kij,j->ki", traj.Y, model.theta_true))
     checks = [
@@ -34,7 +38,7 @@ def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
     ]
     for what, values, limit, unit in checks:
         _refuse_first_over(traj, what, values, limit, unit, "", first_sample)
-    v, a, Y = sampled_reference(model, traj, hold_before, hold_after, compiled)
+    v, a, Y = sampled_reference(model, traj, hold_before, hold_after)
     rate = f" in the reference as the cycle samples it at {1.0 / traj.dt:.0f} Hz"
     end_hint = " (the reference holds the last sample at rest: end the trajectory at rest)" if hold_after else ""
     start_hint = " (the reference starts from rest at the first sample: start it at rest)" if hold_before else ""
@@ -47,8 +51,8 @@ def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
         _refuse_first_over(traj, what, values, limit, unit, rate, first_sample, start_hint, end_hint)
 
 
-def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True, hold_after: bool = True,
-                      compiled: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True,
+                      hold_after: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """What the cycle commands, differentiated at its own rate: (joint speed (N, n), joint
     acceleration (N, n), regressor (N, n, 4)) of the sample sequence q[0], q[0], q[1], ..., q[N-1],
     q[N-1] (the hold before the first sample and after the last; without ``hold_before`` or
@@ -60,7 +64,7 @@ def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True, ho
     without the neighbours it needs gets 0 speed and acceleration and the trajectory's own
     derivatives in the regressor (checked by the first set).  For a motion that is smooth at the
     cycle rate these equal the analytic derivatives to O(dt^2); a step of the reference shows as
-    what it is.
+    what it is.  The regressor is the model's kernel's where it has one (as the block's terms).
     """
     dt = traj.dt
     q, X = traj.q, traj.X
@@ -81,7 +85,7 @@ def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True, ho
     Xddot = np.array(traj.Xddot)
     Xdot[both] = (X[j + 1] - X[j - 1]) / (2.0 * dt)
     Xddot[both] = (X[j + 1] - 2.0 * X[j] + X[j - 1]) / (dt * dt)
-    if compiled and hasattr(model, "compiled_trajectory_terms"):
+    if hasattr(model, "compiled_trajectory_terms"):
         first, terms = model.compiled_trajectory_terms(traj.X, Xdot, Xddot, check_condition=False,
                                                        regressor_only=True)
         if first < 0:                   # (the poses passed the workspace check already)
@@ -111,55 +115,29 @@ def size_refusal(safety_cfg, *, duration_s: float | None = None, samples: int | 
     return None
 
 
-def move_to_plan(start, target, duration: float, dt: float):
-    """The plan of one move from ``start`` to ``target`` (no rest before, 20 ms after)."""
-    from arrowd.trajectory.plan import MovesPlan
-
-    return MovesPlan(np.asarray(start, dtype=float), [Move(tuple(map(float, target)), duration)], dt,
-                     rest_before_s=0.0, rest_after_s=0.02)
+#: samples checked by one call of the model in :func:`check_reachable`
+CHECK_BLOCK = 4096
 
 
-def plan_move_to(model, start, target, duration: float, dt: float) -> JointTrajectory:
-    """:func:`move_to_plan` prepared whole."""
-    plan = move_to_plan(start, target, duration, dt)
-    return joint_block(model, plan, 0, plan.n_samples)
-
-
-def moves_plan(start, moves: list, dt: float):
-    """The plan of ``moves`` from ``start``: no rest before, 0.25 s between, 0.05 s after."""
-    from arrowd.trajectory.plan import MovesPlan
-
-    return MovesPlan(np.asarray(start, dtype=float), moves, dt, rest_before_s=0.0, rest_between_s=0.25,
-                     rest_after_s=0.05)
-
-
-def samples_plan(samples, dt: float, start=None, approach_s: float | None = None):
-    """A sampled trajectory on the controller grid; with ``start`` and ``approach_s`` a planned move
-    from ``start`` to the first sample comes first (its last sample, the first sample, left out)."""
-    from arrowd.trajectory.plan import ConcatPlan, MovesPlan, SamplesPlan
-
-    main = SamplesPlan(samples.t, samples.X, samples.Xdot, samples.Xddot, dt)
-    if start is None or approach_s is None:
-        return main
-    approach = MovesPlan(np.asarray(start, dtype=float), [Move(tuple(map(float, samples.X[0])), approach_s)],
-                         dt, rest_before_s=0.0, rest_between_s=0.0, rest_after_s=0.0)
-    return ConcatPlan([approach, main], drop_last=[True, False])
-
-
-def prepare_moves(model, start, moves: list, dt: float) -> JointTrajectory:
-    """Moves (targets in SI, rest in s) from ``start``, prepared whole (:func:`moves_plan`)."""
-    plan = moves_plan(start, moves, dt)
-    return joint_block(model, plan, 0, plan.n_samples)
-
-
-def prepare_samples(model, samples, dt: float, start=None, approach_s: float | None = None) -> JointTrajectory:
-    """A sampled trajectory prepared whole (:func:`samples_plan`)."""
-    plan = samples_plan(samples, dt, start, approach_s)
-    return joint_block(model, plan, 0, plan.n_samples)
-
-
-def approach_duration(model, start, target, speed_m_s: float = 0.1, minimum_s: float = 0.5) -> float:
-    """A gentle duration for a planned approach: the largest joint travel covered at an average
-    ``speed_m_s`` (the quintic's peak is 1.875 times its average), at least ``minimum_s``."""
-    dq = np.abs(model.inverse_kinematics(np.asarray(target)) - model.inverse_kinematics(np.asarray(start)))
-    return float(max(minimum_s, dq.max() / speed_m_s))
+def check_reachable(traj: Samples | Moves, model: Any) -> None:
+    """Refuse the first sample (or move target) ``model.first_violation`` rejects, naming its line;
+    4096 samples at a time (the model's check of a whole file at once peaked at 1.4 kB a sample)."""
+    if isinstance(traj, Samples):
+        Xs = traj.X
+    else:
+        Xs = traj.targets()
+    for k0 in range(0, len(Xs), CHECK_BLOCK):
+        bad = model.first_violation(Xs[k0:k0 + CHECK_BLOCK])
+        if bad is not None:
+            break
+    else:
+        return
+    k, limit, message = bad
+    k += k0
+    ln = traj.line_of(k)
+    where = f"{traj.source}:{ln}" if ln else traj.source
+    if isinstance(traj, Samples):
+        label = f"sample {k} (t = {traj.t[k]:.6g} s)"
+    else:
+        label = f"move {k + 1} (target)"
+    raise TrajectoryFileError(f"{where}: {label}: {message}", index=k, line=ln, limit=limit)
