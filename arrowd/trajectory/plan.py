@@ -309,6 +309,16 @@ def samples_plan(samples, dt: float, start=None, approach_s: float | None = None
     return ConcatPlan([approach, main], drop_last=[True, False])
 
 
+def run_plan(model, given, start, dt: float, *, approach: bool = False):
+    """The plan of a ``run`` request's parsed trajectory (:mod:`arrowd.trajectory.parse`) from the
+    pose ``start``: its moves (:func:`moves_plan`), or its samples (:func:`samples_plan`), with
+    ``approach`` a planned move to the first sample before them (:func:`approach_duration`)."""
+    if given.kind == "moves":
+        return moves_plan(start, given.to_moves(), dt)
+    T = approach_duration(model, start, given.X[0]) if approach else None
+    return samples_plan(given, dt, start if approach else None, T)
+
+
 def prepare_moves(model, start, moves: list, dt: float) -> JointTrajectory:
     """Moves (targets in SI, rest in s) from ``start``, prepared whole (:func:`moves_plan`)."""
     plan = moves_plan(start, moves, dt)

@@ -1,0 +1,264 @@
+"""The cycle process's lifecycle: start (forked or spawned, up within ``loop.start_timeout_s``),
+the controlled stop, the restart after a ``reset``, and the pipe (messages to the cycle, the
+reader of its replies and events, the requests waiting for their reply).
+
+The cycle process (``arrowd.loop.process``) owns the buses and runs nothing else; the supervisor
+talks to it through the status block, the telemetry ring and this pipe.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import multiprocessing as mp
+import os
+import threading
+import time
+
+from arrowd.control.jit import configure_cache
+from arrowd.loop.messages import Event, Exit, Reply, ReplyCode, Request, Shutdown, Up
+from arrowd.loop.process import cycle_main
+from arrowd.loop.shared import StatusBlock
+from arrowd.server import Failed, FaultActive, StateRefused, TrajectoryRefused
+from arrowd.server.lock import InheritedFd
+from arrowd.states import LATCHED, DaemonState as S
+from arrowd.telemetry import TelemetryRing, TelemetryWriter
+from arrowd.trajectory.stream import warm_up
+
+log = logging.getLogger("arrowd")
+
+SHUTDOWN_TIMEOUT_S = 30.0
+
+
+class CycleLifecycle:
+    """The supervisor's side of the cycle process (a part of :class:`arrowd.supervisor.Supervisor`:
+    events go to :meth:`_on_event`, the server's methods are registered by :meth:`_register`)."""
+
+    def start(self) -> None:
+        log.info("config %s, sha256 %s:\n%s", self.config_path, self.config_sha256, self.config_text)
+        # one daemon per cell, decided before anything else exists: a second daemon stops here
+        # (CellLocked), before its cycle process could configure (NMT-reset) any drive
+        self.lock.acquire()
+        log.info("holding %s", self.lock.path)
+        server = self._make_server()      # the socket's path and settings, checked before the bus
+        self._warm_up_preparation()
+        self.status_block = StatusBlock()
+        self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
+        # the writer's thread starts once the cycle process exists (it may be forked: no thread yet)
+        self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows,
+                                      flight_rows=int(round(self.cfg.daemon.flight_recorder_s / self.dt)),
+                                      flight_dir=self.runs_dir / "flight")
+        self._start_cycle()
+        self.server = server
+        self._register()
+        self.server.start()
+        threading.Thread(target=self._progress_loop, name="arrowd-progress", daemon=True).start()
+        log.info("serving on %s", self.socket_path)
+        self.notifier.ready(f"state {self.state}")
+
+    def _warm_up_preparation(self) -> None:
+        """The model's trajectory kernel compiled (or loaded from the cache) before the first run
+        request, which would otherwise wait for it."""
+        try:
+            configure_cache(self.cfg.loop.numba_cache_dir)
+        except RuntimeError:            # numba already set up in this process (tests)
+            pass
+        log.info("trajectory kernel ready in %.2f s", warm_up(self.model))
+
+    def cycle_start_method(self) -> str:
+        """How the cycle process starts: ``fork`` when this process has no other thread yet (the
+        daemon's start) and the cycle will not lock its memory, else ``spawn`` (a restart after
+        ``reset``, a supervisor inside a test's process, ``loop.lock_memory``).
+
+        Forked, the cycle shares the supervisor's pages of numba, LLVM, numpy and scipy.  A
+        locking cycle is spawned: it locks each page as it first touches it
+        (``arrowd.loop.pacing.lock_all_memory``), and forked, every page it writes there (Python
+        writes a reference count on each object it touches) would be copied, and locked, in its
+        first cycles, which then overrun."""
+        if (threading.active_count() == 1 and not self.cfg.loop.lock_memory
+                and "fork" in mp.get_all_start_methods()):
+            return "fork"
+        return "spawn"
+
+    def _start_cycle(self) -> None:
+        method = self.cycle_start_method()
+        ctx = mp.get_context(method)
+        parent, child = ctx.Pipe()
+        self._conn = parent
+        self._exit_info = None
+        common = (self.config_path, self.status_block.name, self.ring.name, child,
+                  logging.getLogger().level or logging.INFO)
+        if method == "fork":
+            # what exists now is shared with the child; frozen, no collection touches (copies) it
+            gc.collect()
+            gc.freeze()
+            # the lock: the same open file, inherited; our end of the pipe: closed in the child
+            target, args = _forked_cycle_main, (parent, *common, self.lock.fd)
+        else:
+            target, args = cycle_main, (*common, InheritedFd(self.lock.fd))
+        self._process = ctx.Process(target=target, name="arrowd-cycle", args=args)
+        self._process.start()
+        child.close()
+        log.info("cycle process %d started (%s)", self._process.pid, method)
+        if self.writer is not None and not self.writer.started:
+            self.writer.start_thread()
+        start_s = self.cfg.loop.start_timeout_s          # loop.start_timeout_s: a slow machine needs more
+        deadline = time.monotonic() + start_s
+        while time.monotonic() < deadline:
+            if parent.poll(0.1):
+                msg = parent.recv()
+                if isinstance(msg, Up):
+                    for w in msg.info.get("warnings", []):
+                        log.warning("cycle: %s", w)
+                    self.lock.note(os.getpid(), msg.info.get("pid", self._process.pid))
+                    break
+                if isinstance(msg, Exit):
+                    tb = msg.info.get("traceback")
+                    raise RuntimeError(f"the cycle process failed to start: {msg.info.get('error')}"
+                                       + (f"\n{tb}" if tb else ""))
+                self._handle_message(msg)
+            elif not self._process.is_alive():
+                raise RuntimeError(f"the cycle process exited during start-up (code {self._process.exitcode})")
+        else:
+            raise RuntimeError(f"the cycle process did not start within {start_s:g} s "
+                               "(loop.start_timeout_s)")
+        self._reader_thread = threading.Thread(target=self._reader, name="arrowd-pipe", daemon=True)
+        self._reader_thread.start()
+        self._wait_state(lambda s: s not in (S.INIT, S.CONFIGURED), start_s)
+
+    def stop(self) -> None:
+        """Controlled stop of motion, drives disabled, cycle process joined, socket removed."""
+        if self._stopping.is_set():
+            # a second caller (main's finally after the SIGTERM thread began) waits for the first:
+            # returning at once let the process exit before the drives were disabled and the
+            # socket and shared memory were removed
+            self._stopped.wait(SHUTDOWN_TIMEOUT_S + 15)
+            return
+        self._stopping.set()
+        self.notifier.stopping()
+        log.info("stopping: ending motion and disabling the drives")
+        try:
+            if self._process is not None and self._process.is_alive():
+                self._send(Shutdown())
+                self._process.join(SHUTDOWN_TIMEOUT_S)
+                if self._process.is_alive():
+                    log.error("the cycle process did not stop in %.0f s; terminating it", SHUTDOWN_TIMEOUT_S)
+                    self._process.terminate()
+                    self._process.join(5)
+            # the cycle's last events (trajectory_done: a recording to write) are handled by the
+            # pipe reader; it ends at the exit message or EOF.  Without this join the process
+            # could exit while the reader was still writing the run file (it never appeared).
+            if self._reader_thread is not None:
+                self._reader_thread.join(SHUTDOWN_TIMEOUT_S)
+        finally:
+            try:
+                if self.server is not None:
+                    self.server.stop()
+                if self.writer is not None:
+                    if self.writer.recording:
+                        self.writer.stop()
+                    self.writer.close()
+                    self.ring.close()
+                    self.status_block.close(unlink=True)
+            finally:
+                # last: the cell is free only once the cycle process is gone (it shares the lock)
+                if self._process is None or not self._process.is_alive():
+                    self.lock.release()
+                self._stopped.set()
+
+    def serve_forever(self) -> None:
+        """Block until stop() is called (by a signal handler) or the cycle process dies."""
+        interval = self.notifier.watchdog_interval_s or 1.0
+        last_beat = -1.0
+        while not self._stopping.wait(min(interval, 0.5)):
+            if self.server is not None and not self.server.running:
+                # never expected (every client error is contained), but a deaf daemon must not
+                # go on: no estop could reach it and the watchdog would stay happy
+                log.critical("the command socket's thread ended (%r): stopping the robot and exiting",
+                             self.server.exception)
+                self.exit_code = 1
+                return
+            beat = self.status_block.views["heartbeat"][0]
+            if beat != last_beat:
+                self.notifier.watchdog()
+                last_beat = beat
+            if self._process is not None and not self._process.is_alive() and not self._stopping.is_set():
+                self._cycle_died()
+
+    # ------------------------------------------------------------------ pipe
+    def _send(self, msg) -> None:
+        with self._lock:
+            self._conn.send(msg)
+
+    def _reader(self) -> None:
+        conn = self._conn
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                break
+            try:
+                self._handle_message(msg)
+            except Exception:  # noqa: BLE001 - keep reading
+                log.exception("handling %r", type(msg).__name__)
+            if isinstance(msg, Exit):
+                break
+
+    def _handle_message(self, msg) -> None:
+        if isinstance(msg, Reply):
+            slot = self._waiting.get(msg.id)
+            if slot is not None:
+                slot[1] = (msg.ok, msg.result)
+                slot[0].set()
+        elif isinstance(msg, Event):
+            self._on_event(msg.topic, msg.payload)
+        elif isinstance(msg, Exit):
+            self._exit_info = msg.info
+            if "error" in msg.info:
+                log.error("cycle process failed: %s\n%s", msg.info["error"], msg.info.get("traceback", ""))
+
+    def _request(self, method: str, params: dict | None = None, timeout: float | None = None):
+        if self._process is None or not self._process.is_alive():
+            raise FaultActive("the cycle process is not running (see the fault); reset restarts it")
+        if timeout is None:
+            timeout = self.cfg.loop.reply_timeout_s
+        rid = next(self._ids)
+        slot = [threading.Event(), None]
+        self._waiting[rid] = slot
+        try:
+            self._send(Request(rid, method, params or {}))
+            if not slot[0].wait(timeout):
+                raise Failed(f"the cycle did not answer {method!r} within {timeout:.0f} s")
+        finally:
+            self._waiting.pop(rid, None)
+        ok, result = slot[1]
+        if ok:
+            return result
+        code = result.get("code")
+        if code == ReplyCode.TRAJECTORY:
+            raise TrajectoryRefused(result["message"], data=result.get("data"))
+        if self.state in LATCHED and code == ReplyCode.REFUSED:
+            raise FaultActive(result["message"])
+        raise StateRefused(result["message"])
+
+    def _wait_state(self, pred, timeout: float) -> S:
+        deadline = time.monotonic() + timeout
+        with self._state_cv:
+            while not pred(self.state):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._state_cv.wait(left)
+            return self.state
+
+
+def _forked_cycle_main(supervisor_end, *args) -> None:
+    """The cycle process when forked: what it inherited of the supervisor's and is not its own goes
+    first (the supervisor's end of the pipe, else the cycle would never read the pipe's end when
+    the supervisor dies; the root logger's handlers, so that ``cycle_main`` installs its own, tagged
+    ``arrowd[cycle]``), then ``cycle_main``."""
+    supervisor_end.close()
+    root = logging.getLogger()
+    for handler in root.handlers[:]:
+        root.removeHandler(handler)
+    cycle_main(*args)
