@@ -155,7 +155,12 @@ class RobotModel(ABC):
         """(q, qdot, qddot, J_m, Y, R, Y_g, Y_a) of a desired motion (N, 4), each kinematic term
         evaluated once: q = IK(X), qdot = J_m Xdot, qddot = J_m Xddot + Jdot_m Xdot, Y (eq. 19), R
         (eq. 23), Y_g = Y(X, 0, 0), Y_a = Y(X, 0, Xdot) - Y_g (see
-        :class:`arrowd.trajectory.JointTrajectory`); the same numbers as the separate methods."""
+        :class:`arrowd.trajectory.JointTrajectory`); the same numbers as the separate methods.
+
+        Any layout's terms from its kinematics; a layout with a compiled kernel
+        (``compiled_trajectory_terms``, the rail-and-arm one) is prepared by that, and this is
+        then taken only for a sample the kernel flags on a limit's very edge that the per-pose
+        check passes (and is the reference the kernel is tested against)."""
         q = self.inverse_kinematics(X)
         Jm = self.inverse_jacobian(X)
         Jd = self.inverse_jacobian_dot(X, Xdot)

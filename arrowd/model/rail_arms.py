@@ -142,10 +142,12 @@ class RailArmsModel(RobotModel):
 
         ``regressor_only``: only Y is kept (``terms[4]``; the others are one row of scratch each,
         which the kernel sees as N rows of stride 0: it reads a sample's terms within that sample
-        only), so a check that needs the regressor at other derivatives (``planner.
-        sampled_reference``) does not allocate and write the other 80 % of the terms.  ``out``:
-        arrays (at least N rows, C-contiguous) to write the terms into, by the names of
-        :class:`arrowd.trajectory.JointTrajectory` (a ring slot: the block prepared in place)."""
+        only), so a check that needs the regressor at other derivatives
+        (``arrowd.trajectory.check.sampled_reference``) does not allocate and write the other 80 %
+        of the terms.  ``out``: arrays (at least N rows, C-contiguous) to write the terms into, by
+        the names of :class:`arrowd.trajectory.JointTrajectory` (a ring slot: the block prepared in
+        place).  The trajectory's preparation uses this wherever the model has it
+        (:func:`arrowd.trajectory.joint_trajectory`)."""
         from arrowd.model.kernels import rail_arms_terms
 
         X = np.ascontiguousarray(X, dtype=float)
