@@ -116,3 +116,29 @@ def test_sizes_are_bounded_before_planning(cfg):
     assert "above safety.max_trajectory_s = 3600 s" in size_refusal(cfg.safety, duration_s=3600.5)
     assert "above safety.max_trajectory_s" in size_refusal(cfg.safety, duration_s=float("nan"))
     assert size_refusal(cfg.safety, samples=1000001) == "1000001 samples, above safety.max_samples = 1000000"
+
+
+def test_a_run_s_plan_is_its_moves_or_its_samples_with_the_approach_asked_for(model):
+    """``run_plan``, the plan step of a run request: moves from the held pose with the daemon's
+    rests; samples as given, or after a planned approach (then their first sample follows it)."""
+    from arrowd.trajectory.parse import make_samples, params_to_moves
+    from arrowd.trajectory.plan import moves_plan, run_plan, samples_plan
+
+    start = np.asarray(model.home_pose, dtype=float)
+    moves = params_to_moves([{"to": [0.1, 0.0, -0.30, 0.0], "duration": 0.5},
+                             {"to": [0.0, 0.0, -0.30, 0.0], "duration": 0.5, "rest": 0.1}])
+    got, want = run_plan(model, moves, start, 2e-4), moves_plan(start, moves.to_moves(), 2e-4)
+    assert got.n_samples == want.n_samples == int(round((0.5 + 0.25 + 0.5 + 0.1) / 2e-4)) + 1
+    for a, b in zip(got.cartesian(0, got.n_samples), want.cartesian(0, want.n_samples)):
+        np.testing.assert_array_equal(a, b)
+    t = np.linspace(0, 1, 11)
+    X = np.tile([0.1, 0.0, -0.30, 0.0], (11, 1))
+    s = make_samples(t, X)
+    plain = run_plan(model, s, start, 2e-4)
+    assert plain.n_samples == samples_plan(s, 2e-4).n_samples == 5001
+    np.testing.assert_array_equal(plain.cartesian(0, 1)[1][0], X[0])
+    ahead = run_plan(model, s, start, 2e-4, approach=True)
+    n_app = int(round(approach_duration(model, start, X[0]) / 2e-4))
+    assert ahead.n_samples == n_app + 5001
+    np.testing.assert_array_equal(ahead.cartesian(0, 1)[1][0], start)
+    np.testing.assert_allclose(ahead.cartesian(n_app, n_app + 1)[1][0], X[0], atol=1e-12)
