@@ -28,7 +28,8 @@ def test_every_topic_emitted_or_notified_is_an_event_topic():
 
 
 def test_every_reply_code_of_the_cycle_is_a_reply_code():
-    found = [m.groups() for p in (ROOT / "arrowd" / "loop").rglob("*.py") for m in CODE.finditer(p.read_text())]
+    found = [m.groups() for p in (ROOT / "arrowd" / "loop").rglob("*.py")
+             for m in CODE.finditer(p.read_text())]
     codes = {text if text else ReplyCode[member].value for text, member in found}
     assert codes and codes <= set(ReplyCode), codes - set(ReplyCode)
 

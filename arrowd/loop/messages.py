@@ -23,7 +23,7 @@ class EventTopic(StrEnum):
     HOMED = "homed"                      #: cycle -> supervisor: the homing's offsets found
     HOME_MOVE = "home_move"              #: cycle -> supervisor: plan the move to the home pose
     TRAJECTORY_DONE = "trajectory_done"  #: cycle -> supervisor: a trajectory ended (or stopped)
-    PROGRESS = "progress"                #: supervisor -> clients: homing and run progress, their end
+    PROGRESS = "progress"                #: supervisor -> clients: homing's and a run's progress
     TELEMETRY = "telemetry"              #: supervisor -> clients: decimated telemetry rows
 
 
@@ -52,7 +52,7 @@ class Reply:
 
 @dataclass
 class Event:
-    topic: EventTopic                    #: the cycle's topics (STATE, FAULT, HOMED, HOME_MOVE, TRAJECTORY_DONE)
+    topic: EventTopic                    #: one of the cycle's (STATE .. TRAJECTORY_DONE above)
     payload: dict
 
 

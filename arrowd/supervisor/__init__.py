@@ -45,7 +45,8 @@ class Supervisor(CycleLifecycle, EventSwitch, RequestHandlers, Runs):
         self.model = load_model(self.cfg)
         self.dt = self.cfg.loop.period_s
         self.socket_path = socket_path or self.cfg.daemon.socket
-        self.runs_dir = Path(self.cfg.daemon.runs_dir).absolute()   # record paths are reported absolute
+        #: where recordings go (record paths are reported absolute)
+        self.runs_dir = Path(self.cfg.daemon.runs_dir).absolute()
         self.layout = TelemetryLayout(self.model.n_joints)
         self.notifier = Notifier()
         self._ids = itertools.count(1)
@@ -55,7 +56,8 @@ class Supervisor(CycleLifecycle, EventSwitch, RequestHandlers, Runs):
         self.state = S.INIT
         self.fault: dict | None = None
         self.last_record: dict | None = None
-        self.last_flight_record: str | None = None     #: the flight recorder's file of the last fault
+        #: the flight recorder's file of the last fault
+        self.last_flight_record: str | None = None
         self._run_record: dict | None = None
         self._fk_cache: tuple | None = None           #: (q, pose) of the last measured pose
         self._process: mp.Process | None = None

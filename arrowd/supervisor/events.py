@@ -37,7 +37,8 @@ class EventSwitch:
                 self.fault = None
         elif topic == T.FAULT:
             self.fault = {k: payload.get(k) for k in ("kind", "drive", "message")}
-            log.error("FAULT %s (drive %s): %s", payload.get("kind"), payload.get("drive"), payload.get("message"))
+            log.error("FAULT %s (drive %s): %s", payload.get("kind"), payload.get("drive"),
+                      payload.get("message"))
             result, flight = self.writer.on_fault(self.fault, payload.get("row_index"))
             if result is not None:
                 self.last_record = result.to_json()
@@ -64,9 +65,11 @@ class EventSwitch:
                 self.server.notify(T.PROGRESS, {"homed": True, **payload})
 
     def _home_move(self, payload: dict) -> None:
-        """The last step of homing: the planned move from where the switches left the robot to X0."""
+        """The last step of homing: the planned move from where the switches left the robot to
+        X0."""
         try:
-            plan = move_to_plan(payload["pose"], self.model.home_pose, payload["duration_s"], self.dt)
+            plan = move_to_plan(payload["pose"], self.model.home_pose, payload["duration_s"],
+                                self.dt)
             self._start_stream(plan, {"state": S.HOMING})
         except Exception as exc:  # noqa: BLE001 - homing must not hang silently
             if self.state != S.HOMING:
@@ -95,7 +98,8 @@ class EventSwitch:
         """The cycle process is gone: the fault it would have reported, and the fault state."""
         info = self._exit_info or {}
         message = info.get("error") or f"the cycle process exited (code {self._process.exitcode})"
-        if self.state != S.FAULT or not self.fault or self.fault.get("kind") != FaultKind.CYCLE_PROCESS_DIED:
+        died = FaultKind.CYCLE_PROCESS_DIED
+        if self.state != S.FAULT or not self.fault or self.fault.get("kind") != died:
             self._on_event(T.FAULT, {"kind": str(FaultKind.CYCLE_PROCESS_DIED), "drive": None,
                                      "message": message})
             self._on_event(T.STATE, {"state": str(S.FAULT), "previous": self.state})
@@ -108,7 +112,8 @@ class EventSwitch:
         start = (-first) % TELEMETRY_EVERY
         for row in rows[start::TELEMETRY_EVERY]:
             self.server.notify(T.TELEMETRY, {"t": float(row[L["t"]][0]), "q": row[L["q"]].tolist(),
-                                             "qd": row[L["qd"]].tolist(), "f": row[L["f"]].tolist()})
+                                             "qd": row[L["qd"]].tolist(),
+                                             "f": row[L["f"]].tolist()})
 
     def _progress_loop(self) -> None:
         while not self._stopping.wait(0.2):

@@ -37,15 +37,18 @@ class RequestHandlers:
         s.register("enable", lambda req: self._request("enable"), params=(), audit=True)
         s.register("disable", lambda req: self._request("disable"), params=(), audit=True)
         s.register("home", self.rpc_home, params=("wait",), audit=True)
-        s.register("move_to", self.rpc_move_to, params=("pose", "duration", "wait", "record"), audit=True)
-        s.register("upload", self.rpc_upload, params=("samples", "upload"), audit=True)
-        s.register("run", self.rpc_run, params=("samples", "moves", "upload", "record", "approach", "wait"),
+        s.register("move_to", self.rpc_move_to, params=("pose", "duration", "wait", "record"),
                    audit=True)
+        s.register("upload", self.rpc_upload, params=("samples", "upload"), audit=True)
+        s.register("run", self.rpc_run,
+                   params=("samples", "moves", "upload", "record", "approach", "wait"), audit=True)
         s.register("stop", lambda req: self._request("stop"), params=(), priority=True, audit=True)
-        s.register("estop", lambda req: self._request("estop"), params=(), priority=True, audit=True)
+        s.register("estop", lambda req: self._request("estop"), params=(), priority=True,
+                   audit=True)
         s.register("reset", self.rpc_reset, params=(), audit=True)
         s.register("set_controller", self.rpc_set_controller, params=("name",), audit=True)
-        s.register("get_estimates", lambda req: self._request("estimates"), params=(), readonly=True)
+        s.register("get_estimates", lambda req: self._request("estimates"), params=(),
+                   readonly=True)
         s.register("record", self.rpc_record, params=("action", "path"), audit=True)
 
     def rpc_status(self, req) -> dict:
@@ -69,7 +72,8 @@ class RequestHandlers:
             "last_record": self.last_record,
             "last_flight_record": self.last_flight_record,
             "cycle": {"rate_hz": snap["rate_hz"], "cycles": int(snap["cycles"]),
-                      "overruns": int(snap["overruns"]), "missed_feedback": int(snap["missed_feedback"]),
+                      "overruns": int(snap["overruns"]),
+                      "missed_feedback": int(snap["missed_feedback"]),
                       "compute_us": snap["compute_us"], "latency_us": snap["latency_us"],
                       "pacing": self.cfg.loop.pacing},
             "telemetry_dropped_rows": int(self.ring.lost) if hasattr(self.ring, "lost") else 0,
@@ -105,8 +109,7 @@ class RequestHandlers:
 
     def rpc_home(self, req) -> dict:
         wait = req.bool("wait", False)
-        if self.state in LATCHED:
-            raise FaultActive(f"a fault is latched ({(self.fault or {}).get('message', self.state)}): reset first")
+        self._refuse_latched()
         result = self._request("home")
         self._wait_state(lambda st: st == S.HOMING, 2.0)
         if wait:
@@ -116,10 +119,14 @@ class RequestHandlers:
     def _current_pose(self) -> np.ndarray:
         return np.array(self.status_block.snapshot()["pose"])
 
+    def _refuse_latched(self) -> None:
+        if self.state in LATCHED:
+            why = (self.fault or {}).get("message", self.state)
+            raise FaultActive(f"a fault is latched ({why}): reset first")
+
     def _check_can_move(self) -> None:
         """The cycle's own rule (``arrowd.states.motion_refusal``), checked before any planning."""
-        if self.state in LATCHED:
-            raise FaultActive(f"a fault is latched ({(self.fault or {}).get('message', self.state)}): reset first")
+        self._refuse_latched()
         why = motion_refusal(self.state, bool(self.status_block.snapshot()["homed"]))
         if why is not None:
             raise StateRefused(why)
@@ -172,11 +179,12 @@ class RequestHandlers:
         start = self._current_pose()
         try:
             given = self._parse_run(req, has_m, has_u)
-            check_reachable(given, self.model)     # names the given sample or move, not a grid sample
+            check_reachable(given, self.model)     # names the given sample or move, not the plan's
             plan = run_plan(self.model, given, start, self.dt, approach=approach)
         except TrajectoryError as exc:
             # index/limit of the given sample or move, so that arrowctl can name the file's line
-            data = {k: getattr(exc, k) for k in ("index", "limit") if getattr(exc, k, None) is not None}
+            data = {k: getattr(exc, k) for k in ("index", "limit")
+                    if getattr(exc, k, None) is not None}
             raise TrajectoryRefused(str(exc), data=data or None) from exc
         streamer = self._check_plan(plan)
         return self._stream_run(streamer, record, wait, {"method": "run"})
@@ -203,10 +211,12 @@ class RequestHandlers:
     def _check_size_of(self, raw, name: str) -> None:
         why = None
         try:
-            if name in ("samples", "upload") and isinstance(raw, dict) and isinstance(raw.get("t"), list):
+            sampled = name in ("samples", "upload")
+            if sampled and isinstance(raw, dict) and isinstance(raw.get("t"), list):
                 t = raw["t"]
                 why = size_refusal(self.cfg.safety, samples=len(t))
-                if why is None and len(t) >= 2 and all(isinstance(v, (int, float)) for v in (t[0], t[-1])):
+                ends = (t[0], t[-1]) if len(t) >= 2 else ()
+                if why is None and ends and all(isinstance(v, (int, float)) for v in ends):
                     why = size_refusal(self.cfg.safety, duration_s=float(t[-1]) - float(t[0]))
             elif name == "moves" and isinstance(raw, list):
                 why = size_refusal(self.cfg.safety, samples=len(raw), what="moves")
@@ -240,8 +250,9 @@ class RequestHandlers:
             path = self._record_path(req.str("path"), "path")
             if self.writer.recording:
                 raise StateRefused("already recording")
-            self._start_recording(path, {"method": "record", "config": self.config_path,
-                                         "config_sha256": self.config_sha256, "dt": self.dt}, "path")
+            meta = {"method": "record", "config": self.config_path,
+                    "config_sha256": self.config_sha256, "dt": self.dt}
+            self._start_recording(path, meta, "path")
             return {"recording": True, "path": str(path)}
         req.str("path", None)
         if not self.writer.recording:

@@ -35,7 +35,8 @@ class CycleLifecycle:
     events go to :meth:`_on_event`, the server's methods are registered by :meth:`_register`)."""
 
     def start(self) -> None:
-        log.info("config %s, sha256 %s:\n%s", self.config_path, self.config_sha256, self.config_text)
+        log.info("config %s, sha256 %s:\n%s", self.config_path, self.config_sha256,
+                 self.config_text)
         # one daemon per cell, decided before anything else exists: a second daemon stops here
         # (CellLocked), before its cycle process could configure (NMT-reset) any drive
         self.lock.acquire()
@@ -45,9 +46,9 @@ class CycleLifecycle:
         self.status_block = StatusBlock()
         self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
         # the writer's thread starts once the cycle process exists (it may be forked: no thread yet)
+        flight_rows = int(round(self.cfg.daemon.flight_recorder_s / self.dt))
         self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows,
-                                      flight_rows=int(round(self.cfg.daemon.flight_recorder_s / self.dt)),
-                                      flight_dir=self.runs_dir / "flight")
+                                      flight_rows=flight_rows, flight_dir=self.runs_dir / "flight")
         self._start_cycle()
         self.server = server
         self._register()
@@ -102,7 +103,7 @@ class CycleLifecycle:
         log.info("cycle process %d started (%s)", self._process.pid, method)
         if self.writer is not None and not self.writer.started:
             self.writer.start_thread()
-        start_s = self.cfg.loop.start_timeout_s          # loop.start_timeout_s: a slow machine needs more
+        start_s = self.cfg.loop.start_timeout_s          # a slow machine needs more
         deadline = time.monotonic() + start_s
         while time.monotonic() < deadline:
             if parent.poll(0.1):
@@ -118,7 +119,8 @@ class CycleLifecycle:
                                        + (f"\n{tb}" if tb else ""))
                 self._handle_message(msg)
             elif not self._process.is_alive():
-                raise RuntimeError(f"the cycle process exited during start-up (code {self._process.exitcode})")
+                raise RuntimeError("the cycle process exited during start-up "
+                                   f"(code {self._process.exitcode})")
         else:
             raise RuntimeError(f"the cycle process did not start within {start_s:g} s "
                                "(loop.start_timeout_s)")
@@ -142,7 +144,8 @@ class CycleLifecycle:
                 self._send(Shutdown())
                 self._process.join(SHUTDOWN_TIMEOUT_S)
                 if self._process.is_alive():
-                    log.error("the cycle process did not stop in %.0f s; terminating it", SHUTDOWN_TIMEOUT_S)
+                    log.error("the cycle process did not stop in %.0f s; terminating it",
+                              SHUTDOWN_TIMEOUT_S)
                     self._process.terminate()
                     self._process.join(5)
             # the cycle's last events (trajectory_done: a recording to write) are handled by the
@@ -174,15 +177,16 @@ class CycleLifecycle:
             if self.server is not None and not self.server.running:
                 # never expected (every client error is contained), but a deaf daemon must not
                 # go on: no estop could reach it and the watchdog would stay happy
-                log.critical("the command socket's thread ended (%r): stopping the robot and exiting",
-                             self.server.exception)
+                log.critical("the command socket's thread ended (%r): stopping the robot and "
+                             "exiting", self.server.exception)
                 self.exit_code = 1
                 return
             beat = self.status_block.views["heartbeat"][0]
             if beat != last_beat:
                 self.notifier.watchdog()
                 last_beat = beat
-            if self._process is not None and not self._process.is_alive() and not self._stopping.is_set():
+            gone = self._process is not None and not self._process.is_alive()
+            if gone and not self._stopping.is_set():
                 self._cycle_died()
 
     # ------------------------------------------------------------------ pipe
@@ -215,7 +219,8 @@ class CycleLifecycle:
         elif isinstance(msg, Exit):
             self._exit_info = msg.info
             if "error" in msg.info:
-                log.error("cycle process failed: %s\n%s", msg.info["error"], msg.info.get("traceback", ""))
+                log.error("cycle process failed: %s\n%s", msg.info["error"],
+                          msg.info.get("traceback", ""))
 
     def _request(self, method: str, params: dict | None = None, timeout: float | None = None):
         if self._process is None or not self._process.is_alive():

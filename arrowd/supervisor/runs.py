@@ -59,8 +59,8 @@ class Runs:
 
     # ------------------------------------------------------------------ a run: check, then stream
     def _check_block(self, block, first_sample: int, hold_before: bool, hold_after: bool) -> None:
-        check_limits(self.model, block, self.cfg.safety, self.cfg.control.force_limit_n, first_sample,
-                     hold_before=hold_before, hold_after=hold_after)
+        check_limits(self.model, block, self.cfg.safety, self.cfg.control.force_limit_n,
+                     first_sample, hold_before=hold_before, hold_after=hold_after)
 
     def _checked_stream(self, plan) -> TrajectoryStreamer:
         """A streamer for ``plan`` with its start check done (:mod:`arrowd.trajectory.stream`).
@@ -68,7 +68,8 @@ class Runs:
         tc = self.cfg.trajectory
         streamer = TrajectoryStreamer(self.model, plan, self._check_block,
                                       block_samples=tc.block_samples(self.dt), slots=tc.slots,
-                                      start_budget_s=tc.start_budget_s, ahead_margin=tc.ahead_margin)
+                                      start_budget_s=tc.start_budget_s,
+                                      ahead_margin=tc.ahead_margin)
         try:
             streamer.prepare()
         except BaseException:
@@ -83,21 +84,22 @@ class Runs:
         except TrajectoryError as exc:
             raise TrajectoryRefused(str(exc)) from exc
 
-    def _stream_run(self, streamer: TrajectoryStreamer, record: str | None, wait: bool, meta: dict) -> dict:
+    def _stream_run(self, streamer: TrajectoryStreamer, record: str | None, wait: bool,
+                    meta: dict) -> dict:
         """Start the checked run (its recording first, when asked for); with ``wait``, the status
         once it ended."""
         rec_path = None
         try:
             rec_path = self._record_path(record, "record") if record else None
             if rec_path is not None:
-                # armed before the cycle starts the trajectory, trimmed to its first row below: started
-                # after the reply, the writer had already drained (and lost) the first rows
+                # armed before the cycle starts the trajectory, trimmed to its first row below:
+                # started after the reply, the writer had already drained (and lost) the first rows
                 if self.writer.recording:
                     self.last_record = self.writer.stop().to_json()
+                controller = self.status_block.snapshot()["controller_name"]
                 self._start_recording(rec_path, dict(meta, config=self.config_path,
                                                      config_sha256=self.config_sha256, dt=self.dt,
-                                                     controller=self.status_block.snapshot()["controller_name"]),
-                                      "record")
+                                                     controller=controller), "record")
                 self._run_record = {"path": str(rec_path)}
         except BaseException:
             streamer.close()                   # a refused record path leaves no shared block
@@ -137,7 +139,7 @@ class Runs:
             streamer.close()
             raise
         try:
-            ring.shm.unlink()               # the cycle has it mapped: the name is not needed any more
+            ring.shm.unlink()               # the cycle has it mapped: the name is needed no more
         except FileNotFoundError:
             pass
 
@@ -169,13 +171,16 @@ class Runs:
     def _record_path(self, path: str, param: str) -> Path:
         """Where a recording asked for as ``path`` goes: a new file under ``daemon.runs_dir``
         (relative paths are taken from there).  Refused with -32602 naming ``param``: another
-        extension, a ``..``, a path or a symlink leading out of runs_dir, an existing file.  Nothing
-        is created for a refused path; missing directories under runs_dir are made for a good one."""
+        extension, a ``..``, a path or a symlink leading out of runs_dir, an existing file.
+        Nothing is created for a refused path; missing directories under runs_dir are made for a
+        good one."""
         p = Path(path)
         if p.suffix.lower() not in RECORD_SUFFIXES:
-            raise InvalidParams(f"parameter {param!r}: {path!r} must end in .csv, .npz or .mat", param)
+            raise InvalidParams(f"parameter {param!r}: {path!r} must end in .csv, .npz or .mat",
+                                param)
         if ".." in p.parts:
-            raise InvalidParams(f"parameter {param!r}: {path!r}: '..' is not allowed in a record path", param)
+            raise InvalidParams(f"parameter {param!r}: {path!r}: '..' is not allowed in a record "
+                                "path", param)
         root = self.runs_dir.resolve()
         full = p if p.is_absolute() else self.runs_dir / p
         try:
@@ -193,8 +198,8 @@ class Runs:
             raise InvalidParams(f"parameter {param!r}: {path!r} leads out of the daemon's runs "
                                 f"directory {root} (a symlink)", param)
         if os.path.lexists(target):
-            raise InvalidParams(f"parameter {param!r}: {target} exists (a recording never replaces a file)",
-                                param)
+            raise InvalidParams(f"parameter {param!r}: {target} exists (a recording never "
+                                "replaces a file)", param)
         return target
 
     def _start_recording(self, target: Path, meta: dict, param: str) -> None:
@@ -202,7 +207,8 @@ class Runs:
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
             if not target.parent.resolve().is_relative_to(self.runs_dir.resolve()):
-                raise InvalidParams(f"parameter {param!r}: {target} leads out of the runs directory", param)
+                raise InvalidParams(f"parameter {param!r}: {target} leads out of the runs "
+                                    "directory", param)
             self.writer.start(target, meta)
         except FileExistsError as exc:
             raise InvalidParams(f"parameter {param!r}: {exc}", param) from None
