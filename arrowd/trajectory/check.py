@@ -121,7 +121,8 @@ CHECK_BLOCK = 4096
 
 def check_reachable(traj: Samples | Moves, model: Any) -> None:
     """Refuse the first sample (or move target) ``model.first_violation`` rejects, naming its line;
-    4096 samples at a time (the model's check of a whole file at once peaked at 1.4 kB a sample)."""
+    :data:`CHECK_BLOCK` samples at a time (the model's check of a whole file at once holds some
+    kilobytes of temporaries per sample)."""
     if isinstance(traj, Samples):
         Xs = traj.X
     else:

@@ -107,9 +107,9 @@ def parse_csv(text: str, source: str = "<csv>") -> Samples:
 def read_csv(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> Samples:
     """Samples from a CSV file read as a stream: 1 MiB at a time, each line parsed as it comes and
     every 4096 samples packed into a float array, so the memory is the samples' arrays (13 floats
-    of 8 bytes a sample at most) plus one chunk, not the text and a Python float per number (a
-    50 Hz file of 600 s: 4.4 MB, parsed whole it raised the resident memory by 75 MB).  The limit
-    as :func:`read_bounded`'s: a regular file's size first, any other cut off at ``max_bytes``.
+    of 8 bytes a sample at most) plus one chunk, not the text and a Python float per number (some
+    twenty times the arrays).  The limit as :func:`read_bounded`'s: a regular file's size first,
+    any other cut off at ``max_bytes``.
 
     :raises TrajectoryFileError: unreadable, over the limit, not UTF-8 text, or a bad line (named)."""
     reader = _CsvReader(str(path))

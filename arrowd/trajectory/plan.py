@@ -156,12 +156,12 @@ class SamplesPlan(CartesianPlan):
         elif Xdot is not None:
             f = cubic_hermite(t, X, Xdot)
         else:
-            from scipy.interpolate import CubicSpline   # heavy (some 40 MB): this case only
+            from scipy.interpolate import CubicSpline   # heavy (splines' docstring): this case only
 
             f = CubicSpline(t, X, axis=0)
         # the derivatives are evaluated from f's own coefficients (``nu``): derivative objects
-        # would keep 1.5 times f's coefficients again (a quintic: 5 + 4 per 6), for a 1 kHz file
-        # of 10 minutes some 170 MB; the values agree to a few 1e-16, the evaluation costs ~35 % more
+        # would keep 1.5 times f's coefficients again (a quintic: 5 + 4 per 6) for as long as the
+        # plan lives; the values agree to a few 1e-16, the evaluation costs a little more
         self._f = f
 
     def cartesian(self, k0: int, k1: int):

@@ -4,7 +4,7 @@ A sampled trajectory is resampled onto the controller grid through one of these 
 pieces, evaluated by Horner's rule on the interval each time falls in).  They stand in for scipy's
 ``BPoly.from_derivatives``, ``CubicHermiteSpline`` and ``make_interp_spline(k=5)``, which give the
 same polynomials: importing ``scipy.interpolate`` (with the optimize, special and sparse packages
-it pulls in) added some 40 MB to the supervisor, more than the whole trajectory it prepares.
+it pulls in) costs the supervisor more memory than the whole trajectory it prepares.
 
 - :func:`quintic_hermite`: values, first and second derivatives at every knot;
 - :func:`cubic_hermite`: values and first derivatives;
