@@ -1,13 +1,14 @@
 """Desired motions, from a request to the cycle: Cartesian point-to-point moves and sampled
 trajectories, in joint space.
 
-A :class:`JointTrajectory` holds, per controller sample k (time ``t[k] = t0 + k dt``), the desired pose
-and its derivatives, the joint motion obtained from them by IK and the Jacobians (never by numerical
-differentiation), and the terms that depend only on the desired motion, computed once and vectorised:
-``Y`` (regressor, eq. 19), ``R`` (projector, eq. 23) and ``Jm`` (inverse Jacobian).
+A :class:`JointTrajectory` holds, per controller sample k (time ``t[k] = t0 + k dt``), the desired
+pose and its derivatives, the joint motion obtained from them by IK and the Jacobians (never by
+numerical differentiation), and the terms that depend only on the desired motion, computed once and
+vectorised: ``Y`` (regressor, eq. 19), ``R`` (projector, eq. 23) and ``Jm`` (inverse Jacobian).
 
-Build one with :func:`plan_moves` (quintic point-to-point moves with rests; :func:`reference_trajectory`
-gives docs/PAPER.md's reference run) or :func:`from_samples` (arrays t, X and optionally Xdot, Xddot).
+Build one with :func:`plan_moves` (quintic point-to-point moves with rests;
+:func:`reference_trajectory` gives docs/PAPER.md's reference run) or :func:`from_samples` (arrays t,
+X and optionally Xdot, Xddot).
 
 The daemon takes a ``run`` request through one module per step:
 

@@ -15,20 +15,21 @@ from arrowd.trajectory.joint import JointTrajectory
 from arrowd.trajectory.parse import Moves, Samples, TrajectoryFileError
 
 
-def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float, first_sample: int = 0, *,
-                 hold_before: bool = True, hold_after: bool = True) -> None:
+def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
+                 first_sample: int = 0, *, hold_before: bool = True,
+                 hold_after: bool = True) -> None:
     """Raise TrajectoryError naming the first sample that exceeds a joint speed, acceleration or
     force limit (the force by the model's inverse dynamics with its configured masses).
 
     Two sets of values are checked against each limit: the trajectory's own derivatives, and those
-    of the reference **as the cycle commands it** (:func:`sampled_reference`): one sample per period,
-    held at rest before the first sample and after the last.  A motion shorter than a period, or
-    samples that jump, have smooth (even zero) derivatives at the grid points but a sampled
-    reference that steps; the second set sees the step whatever the stated duration.
+    of the reference **as the cycle commands it** (:func:`sampled_reference`): one sample per
+    period, held at rest before the first sample and after the last.  A motion shorter than a
+    period, or samples that jump, have smooth (even zero) derivatives at the grid points but a
+    sampled reference that steps; the second set sees the step whatever the stated duration.
 
-    A block of a longer trajectory (:mod:`arrowd.trajectory.stream`): ``first_sample`` is the index of its
-    row 0 in the whole, ``hold_before``/``hold_after`` False where the trajectory goes on before
-    or after it (the rows without both neighbours are then left to the neighbouring block).
+    A block of a longer trajectory (:mod:`arrowd.trajectory.stream`): ``first_sample`` is the index
+    of its row 0 in the whole, ``hold_before``/``hold_after`` False where the trajectory goes on
+    before or after it (the rows without both neighbours are then left to the neighbouring block).
     """
     force = np.abs(np.einsum("kij,j->ki", traj.Y, model.theta_true))
     checks = [
@@ -40,15 +41,18 @@ def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
         _refuse_first_over(traj, what, values, limit, unit, "", first_sample)
     v, a, Y = sampled_reference(model, traj, hold_before, hold_after)
     rate = f" in the reference as the cycle samples it at {1.0 / traj.dt:.0f} Hz"
-    end_hint = " (the reference holds the last sample at rest: end the trajectory at rest)" if hold_after else ""
-    start_hint = " (the reference starts from rest at the first sample: start it at rest)" if hold_before else ""
+    end_hint = (" (the reference holds the last sample at rest: end the trajectory at rest)"
+                if hold_after else "")
+    start_hint = (" (the reference starts from rest at the first sample: start it at rest)"
+                  if hold_before else "")
     sampled = [
         ("joint speed", np.abs(v), safety_cfg.max_joint_speed_m_s, "m/s"),
         ("joint acceleration", np.abs(a), safety_cfg.max_joint_accel_m_s2, "m/s^2"),
         ("force", np.abs(np.einsum("kij,j->ki", Y, model.theta_true)), force_limit_n, "N"),
     ]
     for what, values, limit, unit in sampled:
-        _refuse_first_over(traj, what, values, limit, unit, rate, first_sample, start_hint, end_hint)
+        _refuse_first_over(traj, what, values, limit, unit, rate, first_sample, start_hint,
+                           end_hint)
 
 
 def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True,
@@ -93,14 +97,16 @@ def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True,
     return speed, accel, model.regressor(traj.X, Xdot, Xddot)
 
 
-def _refuse_first_over(traj, what, values, limit, unit, how, first_sample=0, start_hint="", end_hint=""):
+def _refuse_first_over(traj, what, values, limit, unit, how, first_sample=0, start_hint="",
+                       end_hint=""):
     over = values > limit
     if not over.any():
         return
     k, i = np.unravel_index(int(np.argmax(over)), over.shape)
     hint = end_hint if k == len(traj) - 1 else start_hint if k == 0 else ""
-    raise TrajectoryError(f"sample {k + first_sample} (t = {traj.t[k]:.4f} s): {what} of joint {i + 1}{how} is "
-                          f"{values[k, i]:.4g} {unit}, above the limit {limit:.4g} {unit}{hint}")
+    raise TrajectoryError(f"sample {k + first_sample} (t = {traj.t[k]:.4f} s): {what} of joint "
+                          f"{i + 1}{how} is {values[k, i]:.4g} {unit}, above the limit "
+                          f"{limit:.4g} {unit}{hint}")
 
 
 def size_refusal(safety_cfg, *, duration_s: float | None = None, samples: int | None = None,

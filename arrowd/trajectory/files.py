@@ -1,10 +1,11 @@
-"""Trajectory files: CSV samples or YAML moves, read for arrowctl (to send) and the daemon (to check).
+"""Trajectory files: CSV samples or YAML moves, read for arrowctl (to send) and the daemon (to
+check).
 
-**CSV** (``.csv``): a header line then one sample per line; blank lines and lines starting with ``#``
-are skipped.  Columns ``t,x,y,z,theta`` (s, m, m, m, rad) are required, in any order; the velocity
-columns ``vx,vy,vz,vtheta`` (m/s, rad/s) and then the acceleration columns ``ax,ay,az,atheta``
-(m/s^2, rad/s^2) are optional, each set all or nothing (accelerations need velocities).  Missing
-derivatives are filled as :func:`arrowd.trajectory.parse.make_samples` says.
+**CSV** (``.csv``): a header line then one sample per line; blank lines and lines starting with
+``#`` are skipped.  Columns ``t,x,y,z,theta`` (s, m, m, m, rad) are required, in any order; the
+velocity columns ``vx,vy,vz,vtheta`` (m/s, rad/s) and then the acceleration columns
+``ax,ay,az,atheta`` (m/s^2, rad/s^2) are optional, each set all or nothing (accelerations need
+velocities).  Missing derivatives are filled as :func:`arrowd.trajectory.parse.make_samples` says.
 
 **YAML** (``.yaml``/``.yml``): ``moves:`` (or a bare top-level list), each
 ``{to: [x, y, z, theta_deg], duration: s, rest: s}`` (``rest`` optional: the planner's default).
@@ -28,8 +29,9 @@ import numpy as np
 from arrowd.config.reader import Section, load_yaml_data
 from arrowd.errors import ConfigError
 from arrowd.trajectory.check import check_reachable
-from arrowd.trajectory.parse import (ACCELERATION_COLUMNS, ALL_COLUMNS, POSE_COLUMNS, VELOCITY_COLUMNS,
-                                     Moves, Samples, TrajectoryFileError, make_samples)
+from arrowd.trajectory.parse import (ACCELERATION_COLUMNS, ALL_COLUMNS, POSE_COLUMNS,
+                                     VELOCITY_COLUMNS, Moves, Samples, TrajectoryFileError,
+                                     make_samples)
 
 #: a trajectory file larger than this is refused before it is read (config: trajectory.max_file_mb)
 MAX_FILE_BYTES = 256 * 2 ** 20
@@ -48,8 +50,8 @@ def _chunks(path: str | Path, max_bytes: int):
         with open(path, "rb") as f:
             st = os.fstat(f.fileno())
             if stat.S_ISREG(st.st_mode) and st.st_size > max_bytes:
-                raise TrajectoryFileError(f"{path}: {st.st_size / 2 ** 20:.4g} MiB is larger than the "
-                                          f"limit for a trajectory file, {limit_mb}")
+                raise TrajectoryFileError(f"{path}: {st.st_size / 2 ** 20:.4g} MiB is larger than "
+                                          f"the limit for a trajectory file, {limit_mb}")
             total = 0
             while True:
                 chunk = f.read(min(1 << 20, max_bytes + 1 - total))
@@ -57,8 +59,8 @@ def _chunks(path: str | Path, max_bytes: int):
                     return
                 total += len(chunk)
                 if total > max_bytes:
-                    raise TrajectoryFileError(f"{path}: more than {limit_mb} (the limit for a trajectory "
-                                              f"file): not read further")
+                    raise TrajectoryFileError(f"{path}: more than {limit_mb} (the limit for a "
+                                              f"trajectory file): not read further")
                 yield chunk
     except OSError as exc:
         raise TrajectoryFileError(f"{path}: cannot read trajectory file: {exc.strerror}") from exc
@@ -75,7 +77,8 @@ def read_bounded(path: Path, max_bytes: int = MAX_FILE_BYTES) -> str:
         raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
 
 
-def load_trajectory(path: str | Path, model: Any = None, *, max_bytes: int = MAX_FILE_BYTES) -> Samples | Moves:
+def load_trajectory(path: str | Path, model: Any = None, *,
+                    max_bytes: int = MAX_FILE_BYTES) -> Samples | Moves:
     """Read a ``.csv`` (samples) or ``.yaml``/``.yml`` (moves) file of at most ``max_bytes``.
 
     :param model: when given, every sample (or move target) is checked with
@@ -111,7 +114,8 @@ def read_csv(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> Samples:
     twenty times the arrays).  The limit as :func:`read_bounded`'s: a regular file's size first,
     any other cut off at ``max_bytes``.
 
-    :raises TrajectoryFileError: unreadable, over the limit, not UTF-8 text, or a bad line (named)."""
+    :raises TrajectoryFileError: unreadable, over the limit, not UTF-8 text, or a bad line
+        (named)."""
     reader = _CsvReader(str(path))
     lineno, tail = 0, b""
     for chunk in _chunks(path, max_bytes):
@@ -119,8 +123,9 @@ def read_csv(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> Samples:
         end = data.rfind(b"\n") + 1
         tail = data[end:]
         if len(tail) > MAX_LINE_BYTES:               # /dev/zero: refused here, not copied on and on
-            raise TrajectoryFileError(f"{path}:{lineno + 1}: a line longer than {MAX_LINE_BYTES >> 20} MiB: "
-                                      f"not a CSV file of samples", line=lineno + 1)
+            raise TrajectoryFileError(f"{path}:{lineno + 1}: a line longer than "
+                                      f"{MAX_LINE_BYTES >> 20} MiB: not a CSV file of samples",
+                                      line=lineno + 1)
         try:
             text = data[:end].decode("utf-8")
         except UnicodeDecodeError as exc:
@@ -163,17 +168,18 @@ class _CsvReader:
             return
         if len(cells) != len(header):
             raise TrajectoryFileError(f"{source}:{lineno}: expected {len(header)} columns "
-                                      f"({','.join(header)}), got {len(cells)}", index=self.n, line=lineno)
+                                      f"({','.join(header)}), got {len(cells)}", index=self.n,
+                                      line=lineno)
         values = []
         for name, cell in zip(header, cells):
             try:
                 v = float(cell)
             except ValueError:
-                raise TrajectoryFileError(f"{source}:{lineno}: column {name}: not a number: {cell!r}",
-                                          index=self.n, line=lineno) from None
+                raise TrajectoryFileError(f"{source}:{lineno}: column {name}: not a number: "
+                                          f"{cell!r}", index=self.n, line=lineno) from None
             if not math.isfinite(v):
-                raise TrajectoryFileError(f"{source}:{lineno}: column {name}: {cell} is not a finite "
-                                          f"number", index=self.n, line=lineno)
+                raise TrajectoryFileError(f"{source}:{lineno}: column {name}: {cell} is not a "
+                                          f"finite number", index=self.n, line=lineno)
             values.append(v)
         self.rows.append(values)
         self.lines.append(lineno)
@@ -185,10 +191,11 @@ class _CsvReader:
     def samples(self) -> Samples:
         source, header = self.source, self.header
         if header is None:
-            raise TrajectoryFileError(f"{source}: empty file (expected a header t,x,y,z,theta and samples)")
+            raise TrajectoryFileError(f"{source}: empty file (expected a header t,x,y,z,theta and "
+                                      f"samples)")
         if self.n < 2:
-            raise TrajectoryFileError(f"{source}:{self.header_line}: at least 2 samples are needed, got "
-                                      f"{self.n}", line=self.header_line)
+            raise TrajectoryFileError(f"{source}:{self.header_line}: at least 2 samples are "
+                                      f"needed, got {self.n}", line=self.header_line)
         if self.rows:
             self.blocks.append(np.array(self.rows))
             self.rows = []
@@ -212,11 +219,13 @@ def _check_header(cells: list[str], source: str, lineno: int) -> list[str]:
                 hint = " (the first line must be the header t,x,y,z,theta)"
             except ValueError:
                 hint = ""
-            raise TrajectoryFileError(f"{where}: bad header: unknown column {name!r}{hint}; expected "
-                                      f"t,x,y,z,theta[,vx,vy,vz,vtheta[,ax,ay,az,atheta]]", line=lineno)
+            raise TrajectoryFileError(f"{where}: bad header: unknown column {name!r}{hint}; "
+                                      f"expected t,x,y,z,theta[,vx,vy,vz,vtheta[,ax,ay,az,atheta]]",
+                                      line=lineno)
     dup = [n for n in names if names.count(n) > 1]
     if dup:
-        raise TrajectoryFileError(f"{where}: bad header: column {dup[0]!r} appears twice", line=lineno)
+        raise TrajectoryFileError(f"{where}: bad header: column {dup[0]!r} appears twice",
+                                  line=lineno)
     missing = [c for c in ("t",) + POSE_COLUMNS if c not in names]
     if missing:
         raise TrajectoryFileError(f"{where}: bad header: missing column {missing[0]!r} "

@@ -15,8 +15,10 @@ class JointTrajectory:
 
     Arrays (N = ``len(traj)`` samples, sample k at time ``t[k]``):
 
-    - ``t`` (N,) s; ``X``, ``Xdot``, ``Xddot`` (N, 4): desired pose (x, y, z, theta) and derivatives;
-    - ``q``, ``qdot``, ``qddot`` (N, n): q = IK(X), qdot = J_m Xdot, qddot = J_m Xddot + Jdot_m Xdot;
+    - ``t`` (N,) s; ``X``, ``Xdot``, ``Xddot`` (N, 4): desired pose (x, y, z, theta) and
+      derivatives;
+    - ``q``, ``qdot``, ``qddot`` (N, n): q = IK(X), qdot = J_m Xdot,
+      qddot = J_m Xddot + Jdot_m Xdot;
     - ``Y`` (N, n, 4): regressor Y(q_d, qdot_d, qddot_d) of eq. 19 (extended L1's feedforward);
     - ``R`` (N, n, n): projector (J_m^T)^+ J_m^T of eq. 23 at the desired pose;
     - ``Jm`` (N, n, 4): inverse Jacobian at the desired pose;
@@ -114,7 +116,8 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
             raise TrajectoryError(f"{name} must have shape ({N}, 4), got {a.shape}")
         if not np.all(np.isfinite(a)):
             k = int(np.argmax(~np.all(np.isfinite(a), axis=1)))
-            raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s): {name} is not finite")
+            raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s): {name} is not "
+                                  f"finite")
     if dt is None:
         dt = float(t[1] - t[0]) if N > 1 else 0.0
     terms = None
@@ -125,15 +128,15 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
             violations = model.pose_violations(X[first]) if check else None
             if violations:          # (none: a sample on a limit's edge, the numpy check decides)
                 limit, message = violations[0]
-                raise TrajectoryError(f"sample {first + first_sample} (t = {t[first]:.6g} s) breaks the "
-                                      f"{limit} limit: {message}")
+                raise TrajectoryError(f"sample {first + first_sample} (t = {t[first]:.6g} s) "
+                                      f"breaks the {limit} limit: {message}")
     if terms is None:
         if check and hasattr(model, "first_violation"):
             bad = model.first_violation(X)
             if bad is not None:
                 k, limit, message = bad
-                raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s) breaks the {limit} "
-                                      f"limit: {message}")
+                raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s) breaks the "
+                                      f"{limit} limit: {message}")
         try:
             terms = model.trajectory_terms(X, Xdot, Xddot)
         except KinematicsError as exc:

@@ -10,8 +10,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Move:
-    """A straight move of the pose to ``target`` (x, y, z m, theta rad) in ``duration_s``, then a rest
-    of ``rest_after_s`` (None: the planner's default)."""
+    """A straight move of the pose to ``target`` (x, y, z m, theta rad) in ``duration_s``, then a
+    rest of ``rest_after_s`` (None: the planner's default)."""
 
     target: tuple[float, float, float, float]
     duration_s: float
@@ -44,7 +44,8 @@ REFERENCE_MOVES = (
 
 
 def reference_trajectory(n_moves: int | None = None) -> tuple[np.ndarray, list[Move], dict]:
-    """docs/PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of plan_moves).
+    """docs/PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of
+    plan_moves).
 
     0.5 s of rest at X0, 0.25 s after each move but the last, 1.0 s after it: 9.6 s, rotations from
     4.85 s.  ``n_moves`` keeps only the first moves (shorter runs for tests).

@@ -11,9 +11,10 @@ spline's acceleration is piecewise linear with a kink at every sample.  With vel
 accelerations, the accelerations are the second derivative of the cubic Hermite interpolant of
 (X, Xdot) (consistent with both).
 
-The JSON shape of the ``run`` method is made by :func:`samples_to_params` / :func:`moves_to_params`
-and read back (and checked again) by :func:`params_to_samples` / :func:`params_to_moves`; an upload's
-chunks by :func:`params_to_columns`, joined by :func:`columns_to_samples`.
+The JSON shape of the ``run`` method is made by :func:`samples_to_params` /
+:func:`moves_to_params` and read back (and checked again) by :func:`params_to_samples` /
+:func:`params_to_moves`; an upload's chunks by :func:`params_to_columns`, joined by
+:func:`columns_to_samples`.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ MOVE_KEYS = ("to", "duration", "rest")
 
 
 class TrajectoryFileError(TrajectoryError):
-    """A refused trajectory; ``index`` (sample or move, 0-based), ``line`` and ``limit`` when known."""
+    """A refused trajectory; ``index`` (sample or move, 0-based), ``line`` and ``limit`` when
+    known."""
 
     def __init__(self, message: str, *, index: int | None = None, line: int | None = None,
                  limit: str | None = None):
@@ -129,8 +131,9 @@ def make_samples(t, X, Xdot=None, Xddot=None, *, source: str = "<samples>",
     steps = np.diff(t)
     if not np.all(steps > 0):
         k = int(np.argmax(~(steps > 0))) + 1
-        raise TrajectoryFileError(f"{where(k)}: time must increase strictly: t = {t[k]:.9g} s after "
-                                  f"{t[k - 1]:.9g} s", index=k, line=lines[k] if lines else None)
+        raise TrajectoryFileError(f"{where(k)}: time must increase strictly: t = {t[k]:.9g} s "
+                                  f"after {t[k - 1]:.9g} s", index=k,
+                                  line=lines[k] if lines else None)
     if Xddot is not None and Xdot is None:
         raise TrajectoryFileError(f"{source}: accelerations need velocities")
     if Xdot is not None:
@@ -187,12 +190,14 @@ def params_to_samples(params: Any, source: str = "samples") -> Samples:
     return columns_to_samples(params_to_columns(params, source), source)
 
 
-def params_to_columns(params: Any, source: str = "samples", first: int = 0) -> dict[str, np.ndarray]:
+def params_to_columns(params: Any, source: str = "samples",
+                      first: int = 0) -> dict[str, np.ndarray]:
     """The checked columns of a ``samples`` object (or one chunk of it: ``first`` is the index of
     its sample 0, for messages): every column a list of numbers of one length, the pose columns
     present, velocities and accelerations all or nothing."""
     if not isinstance(params, dict):
-        raise TrajectoryFileError(f"{source}: expected an object of columns, got {type(params).__name__}")
+        raise TrajectoryFileError(f"{source}: expected an object of columns, got "
+                                  f"{type(params).__name__}")
     for key in params:
         if key not in ALL_COLUMNS:
             raise TrajectoryFileError(f"{source}: unknown column {key!r}")
@@ -206,7 +211,8 @@ def params_to_columns(params: Any, source: str = "samples", first: int = 0) -> d
             raise TrajectoryFileError(f"{source}.{key}: expected a list of numbers")
         for i, v in enumerate(values):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise TrajectoryFileError(f"{source}.{key}[{first + i}]: not a number: {v!r}", index=first + i)
+                raise TrajectoryFileError(f"{source}.{key}[{first + i}]: not a number: {v!r}",
+                                          index=first + i)
         if n is None:
             n = len(values)
         elif len(values) != n:
@@ -234,7 +240,8 @@ def chunk_params(params: dict, samples_per_chunk: int) -> list[dict]:
     """A ``samples`` object cut into objects of at most ``samples_per_chunk`` samples each (the
     ``upload`` method takes a long trajectory that would not fit in one request line)."""
     n = len(params["t"])
-    return [{k: v[a:a + samples_per_chunk] for k, v in params.items()} for a in range(0, n, samples_per_chunk)]
+    return [{k: v[a:a + samples_per_chunk] for k, v in params.items()}
+            for a in range(0, n, samples_per_chunk)]
 
 
 def moves_to_params(traj: Moves) -> list[dict]:
@@ -249,27 +256,28 @@ def params_to_moves(params: Any, source: str = "moves") -> Moves:
     for i, m in enumerate(params):
         where = f"{source}[{i}]"
         if not isinstance(m, dict):
-            raise TrajectoryFileError(f"{where}: expected an object {{to, duration, rest}}", index=i)
+            raise TrajectoryFileError(f"{where}: expected an object {{to, duration, rest}}",
+                                      index=i)
         for key in m:
             if key not in MOVE_KEYS:
-                raise TrajectoryFileError(f"{where}: unknown key {key!r} (expected to, duration, rest)",
-                                          index=i)
+                raise TrajectoryFileError(f"{where}: unknown key {key!r} (expected to, duration, "
+                                          f"rest)", index=i)
         for key in ("to", "duration"):
             if key not in m:
                 raise TrajectoryFileError(f"{where}: missing key {key!r}", index=i)
         to = m["to"]
         if (not isinstance(to, list) or len(to) != 4
                 or not all(_finite_number(v) for v in to)):
-            raise TrajectoryFileError(f"{where}.to: expected 4 finite numbers [x, y, z, theta_rad], "
-                                      f"got {to!r}", index=i)
+            raise TrajectoryFileError(f"{where}.to: expected 4 finite numbers "
+                                      f"[x, y, z, theta_rad], got {to!r}", index=i)
         if not _finite_number(m["duration"]) or not m["duration"] > 0:
-            raise TrajectoryFileError(f"{where}.duration: must be a number above 0, got {m['duration']!r}",
-                                      index=i)
+            raise TrajectoryFileError(f"{where}.duration: must be a number above 0, got "
+                                      f"{m['duration']!r}", index=i)
         move = {"to": [float(v) for v in to], "duration": float(m["duration"])}
         if m.get("rest") is not None:
             if not _finite_number(m["rest"]) or m["rest"] < 0:
-                raise TrajectoryFileError(f"{where}.rest: must be a number at least 0, got {m['rest']!r}",
-                                          index=i)
+                raise TrajectoryFileError(f"{where}.rest: must be a number at least 0, got "
+                                          f"{m['rest']!r}", index=i)
             move["rest"] = float(m["rest"])
         moves.append(move)
     return Moves(moves, source)
@@ -286,6 +294,7 @@ def to_run_params(traj: Samples | Moves) -> dict:
     return {"moves": moves_to_params(traj)}
 
 
-__all__ = ["Samples", "Moves", "TrajectoryFileError", "make_samples", "spline_derivatives", "locate",
-           "samples_to_params", "params_to_samples", "params_to_columns", "columns_to_samples",
-           "chunk_params", "moves_to_params", "params_to_moves", "to_run_params"]
+__all__ = ["Samples", "Moves", "TrajectoryFileError", "make_samples", "spline_derivatives",
+           "locate", "samples_to_params", "params_to_samples", "params_to_columns",
+           "columns_to_samples", "chunk_params", "moves_to_params", "params_to_moves",
+           "to_run_params"]

@@ -67,9 +67,11 @@ class MovesPlan(CartesianPlan):
         for i, mv in enumerate(moves):
             target = np.asarray(mv.target, dtype=float)
             if target.shape != (4,):
-                raise TrajectoryError(f"move {i + 1}: target must have 4 components, got {target.shape}")
+                raise TrajectoryError(f"move {i + 1}: target must have 4 components, got "
+                                      f"{target.shape}")
             if not mv.duration_s > 0:
-                raise TrajectoryError(f"move {i + 1}: duration must be above 0 s, got {mv.duration_s}")
+                raise TrajectoryError(f"move {i + 1}: duration must be above 0 s, got "
+                                      f"{mv.duration_s}")
             segs.append((tcur, mv.duration_s, cur, target))
             rest = mv.rest_after_s
             if rest is None:
@@ -137,7 +139,8 @@ class SamplesPlan(CartesianPlan):
         steps = np.diff(t)
         if not np.all(steps > 0):
             k = int(np.argmax(~(steps > 0))) + 1
-            raise TrajectoryError(f"sample {k}: times must increase strictly (t = {t[k - 1]:.6g}, {t[k]:.6g} s)")
+            raise TrajectoryError(f"sample {k}: times must increase strictly (t = {t[k - 1]:.6g}, "
+                                  f"{t[k]:.6g} s)")
         if Xdot is not None:
             Xdot = np.asarray(Xdot, dtype=float)
             if Xdot.shape != X.shape:
@@ -173,7 +176,8 @@ class SamplesPlan(CartesianPlan):
 
 class ConcatPlan(CartesianPlan):
     """``parts`` one after the other on one grid: part i's sample 0 follows part i-1's last sample
-    by ``dt``; ``drop_last[i]``: part i's last sample is left out (it equals the next part's first)."""
+    by ``dt``; ``drop_last[i]``: part i's last sample is left out (it equals the next part's
+    first)."""
 
     def __init__(self, parts: list, drop_last: list[bool] | None = None):
         if not parts:
@@ -243,11 +247,11 @@ def cartesian_moves(start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
     """(t, X, Xdot, Xddot) sampled at ``dt`` for a sequence of moves.
 
     The motion starts with ``rest_before_s`` at ``start_pose``; each move is followed by its own
-    ``rest_after_s``, or by ``rest_between_s`` (``rest_after_s`` for the last move).  Segment boundaries
-    need not fall on the grid: each sample is evaluated exactly from the time law.
+    ``rest_after_s``, or by ``rest_between_s`` (``rest_after_s`` for the last move).  Segment
+    boundaries need not fall on the grid: each sample is evaluated exactly from the time law.
     """
-    plan = MovesPlan(start_pose, moves, dt, rest_before_s=rest_before_s, rest_between_s=rest_between_s,
-                     rest_after_s=rest_after_s)
+    plan = MovesPlan(start_pose, moves, dt, rest_before_s=rest_before_s,
+                     rest_between_s=rest_between_s, rest_after_s=rest_after_s)
     return plan.cartesian(0, plan.n_samples)
 
 
@@ -269,8 +273,8 @@ def from_samples(model, t, X, Xdot=None, Xddot=None, dt: float = 2e-4, *,
 
     Interpolation, per pose component: with X, Xdot and Xddot a quintic Hermite per interval (exact
     for quintic moves, the knots reproduced exactly); with X and Xdot a cubic Hermite; with X only a
-    cubic spline (not-a-knot).  Derivatives come from the interpolant, so they are consistent with X.
-    The grid is t[0] + k dt for k = 0 .. floor((t[-1] - t[0]) / dt).
+    cubic spline (not-a-knot).  Derivatives come from the interpolant, so they are consistent with
+    X.  The grid is t[0] + k dt for k = 0 .. floor((t[-1] - t[0]) / dt).
 
     :raises TrajectoryError: times not strictly increasing, shapes wrong, or a sample refused by
         :func:`joint_trajectory`
@@ -282,8 +286,8 @@ def from_samples(model, t, X, Xdot=None, Xddot=None, dt: float = 2e-4, *,
 # ------------------------------------------------------------------ the daemon's plans
 def move_to_plan(start, target, duration: float, dt: float):
     """The plan of one move from ``start`` to ``target`` (no rest before, 20 ms after)."""
-    return MovesPlan(np.asarray(start, dtype=float), [Move(tuple(map(float, target)), duration)], dt,
-                     rest_before_s=0.0, rest_after_s=0.02)
+    return MovesPlan(np.asarray(start, dtype=float), [Move(tuple(map(float, target)), duration)],
+                     dt, rest_before_s=0.0, rest_after_s=0.02)
 
 
 def plan_move_to(model, start, target, duration: float, dt: float) -> JointTrajectory:
@@ -294,8 +298,8 @@ def plan_move_to(model, start, target, duration: float, dt: float) -> JointTraje
 
 def moves_plan(start, moves: list, dt: float):
     """The plan of ``moves`` from ``start``: no rest before, 0.25 s between, 0.05 s after."""
-    return MovesPlan(np.asarray(start, dtype=float), moves, dt, rest_before_s=0.0, rest_between_s=0.25,
-                     rest_after_s=0.05)
+    return MovesPlan(np.asarray(start, dtype=float), moves, dt, rest_before_s=0.0,
+                     rest_between_s=0.25, rest_after_s=0.05)
 
 
 def samples_plan(samples, dt: float, start=None, approach_s: float | None = None):
@@ -304,8 +308,9 @@ def samples_plan(samples, dt: float, start=None, approach_s: float | None = None
     main = SamplesPlan(samples.t, samples.X, samples.Xdot, samples.Xddot, dt)
     if start is None or approach_s is None:
         return main
-    approach = MovesPlan(np.asarray(start, dtype=float), [Move(tuple(map(float, samples.X[0])), approach_s)],
-                         dt, rest_before_s=0.0, rest_between_s=0.0, rest_after_s=0.0)
+    first = Move(tuple(map(float, samples.X[0])), approach_s)
+    approach = MovesPlan(np.asarray(start, dtype=float), [first], dt, rest_before_s=0.0,
+                         rest_between_s=0.0, rest_after_s=0.0)
     return ConcatPlan([approach, main], drop_last=[True, False])
 
 
@@ -325,14 +330,17 @@ def prepare_moves(model, start, moves: list, dt: float) -> JointTrajectory:
     return joint_block(model, plan, 0, plan.n_samples)
 
 
-def prepare_samples(model, samples, dt: float, start=None, approach_s: float | None = None) -> JointTrajectory:
+def prepare_samples(model, samples, dt: float, start=None,
+                    approach_s: float | None = None) -> JointTrajectory:
     """A sampled trajectory prepared whole (:func:`samples_plan`)."""
     plan = samples_plan(samples, dt, start, approach_s)
     return joint_block(model, plan, 0, plan.n_samples)
 
 
-def approach_duration(model, start, target, speed_m_s: float = 0.1, minimum_s: float = 0.5) -> float:
+def approach_duration(model, start, target, speed_m_s: float = 0.1,
+                      minimum_s: float = 0.5) -> float:
     """A gentle duration for a planned approach: the largest joint travel covered at an average
     ``speed_m_s`` (the quintic's peak is 1.875 times its average), at least ``minimum_s``."""
-    dq = np.abs(model.inverse_kinematics(np.asarray(target)) - model.inverse_kinematics(np.asarray(start)))
+    dq = np.abs(model.inverse_kinematics(np.asarray(target))
+                - model.inverse_kinematics(np.asarray(start)))
     return float(max(minimum_s, dq.max() / speed_m_s))

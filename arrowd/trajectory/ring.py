@@ -1,9 +1,9 @@
 """The trajectory's way from the supervisor to the cycle process: a ring of blocks in shared memory.
 
-The supervisor prepares a trajectory in blocks of ``B`` samples (IK, Jacobians, Y_d, R: the expensive
-part, :func:`arrowd.trajectory.plan.joint_block`) and writes each into a slot of a ring of ``S``
-slots; the cycle maps the ring once and reads sample k from the slot of block ``k // B``, so the
-memory is ``S`` blocks whatever the trajectory's length, and nothing heavy runs in the cycle.
+The supervisor prepares a trajectory in blocks of ``B`` samples (IK, Jacobians, Y_d, R: the
+expensive part, :func:`arrowd.trajectory.plan.joint_block`) and writes each into a slot of a ring of
+``S`` slots; the cycle maps the ring once and reads sample k from the slot of block ``k // B``, so
+the memory is ``S`` blocks whatever the trajectory's length, and nothing heavy runs in the cycle.
 Both sides are here (:class:`TrajectoryRing` the producer's, :class:`RingTrajectory` the cycle's):
 the layout is the trajectory's, the cycle only reads it.
 
@@ -40,10 +40,12 @@ _H_N, _H_B, _H_S, _H_CURRENT, _H_TAGS = 0, 1, 2, 3, 4
 
 
 class ReferenceUnderrun(ArrowdError):
-    """The block holding a sample the cycle needs is not in the ring (the preparation fell behind)."""
+    """The block holding a sample the cycle needs is not in the ring (the preparation fell
+    behind)."""
 
     def __init__(self, sample: int, block: int):
-        super().__init__(f"trajectory block {block} (from sample {sample}) was not prepared in time")
+        super().__init__(f"trajectory block {block} (from sample {sample}) was not prepared in "
+                         f"time")
         self.sample = sample
         self.block = block
 
@@ -103,7 +105,8 @@ class _Ring:
             self.slots.append({name: a[1:] for name, a in full.items()})
 
     def descriptor(self) -> dict:
-        return {"shm": self.shm.name, "N": self.N, "n": self.n, "B": self.B, "S": self.S, "dt": self.dt}
+        return {"shm": self.shm.name, "N": self.N, "n": self.n, "B": self.B, "S": self.S,
+                "dt": self.dt}
 
     def block_range(self, b: int) -> tuple[int, int]:
         k0 = b * self.B
@@ -120,7 +123,8 @@ class TrajectoryRing(_Ring):
 
     def __init__(self, *args):
         super().__init__(*args)
-        #: the arrays of ``PRIVATE_NAMES`` with the lead row: the block being written's, for its check
+        #: the arrays of ``PRIVATE_NAMES`` with the lead row: the block being written's, for its
+        #: check
         self._private = block_arrays(self.n, self.B, PRIVATE_NAMES)
 
     @classmethod
@@ -184,8 +188,10 @@ class RingTrajectory(_Ring):
         shm = shared_memory.SharedMemory(name=desc["shm"])
         ring = cls(shm, desc["N"], desc["n"], desc["B"], desc["S"], desc["dt"])
         shapes = _row_shapes(ring.n)
-        unread = {name: np.broadcast_to(np.nan, (ring.B + 1,) + shapes[name]) for name in PRIVATE_NAMES}
-        ring._views = [JointTrajectory(ring.dt, *(slot.get(name, unread.get(name)) for name in ARRAY_NAMES))
+        unread = {name: np.broadcast_to(np.nan, (ring.B + 1,) + shapes[name])
+                  for name in PRIVATE_NAMES}
+        ring._views = [JointTrajectory(ring.dt, *(slot.get(name, unread.get(name))
+                                                  for name in ARRAY_NAMES))
                        for slot in ring.slots]
         ring._block = -1
         return ring

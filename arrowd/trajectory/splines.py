@@ -119,7 +119,8 @@ def quintic_hermite(t, y, yd, ydd) -> HermitePieces:
         c[1] = m0
         c[2] = 0.5 * a0
         c[3] = (20.0 * d - (12.0 * m0 + 8.0 * m1) * h - (3.0 * a0 - a1) * h2) / (2.0 * h2 * h)
-        c[4] = (-30.0 * d + (16.0 * m0 + 14.0 * m1) * h + (3.0 * a0 - 2.0 * a1) * h2) / (2.0 * h2 * h2)
+        c[4] = ((-30.0 * d + (16.0 * m0 + 14.0 * m1) * h + (3.0 * a0 - 2.0 * a1) * h2)
+                / (2.0 * h2 * h2))
         c[5] = (12.0 * d - 6.0 * (m0 + m1) * h - (a0 - a1) * h2) / (2.0 * h2 * h2 * h)
         return c
 
@@ -174,7 +175,8 @@ def quintic_spline_derivatives(t, y) -> tuple[np.ndarray, np.ndarray]:
     ab[3, [0, 1, 2 * n - 2, 2 * n - 1]] = 1.0
     hl, hr = h[:-1], h[1:]                      # the intervals left and right of knots 1 .. n - 2
     col = 2 * np.arange(1, n - 1)               # m_i's column, also the 3rd derivative's row
-    # (row offset: 0 the 3rd derivative, 1 the 4th; column offset from m_i: -2 m_{i-1} .. +3 a_{i+1})
+    # (row offset: 0 the 3rd derivative, 1 the 4th; column offset from m_i:
+    # -2 m_{i-1} .. +3 a_{i+1})
     terms = {
         (0, -2): -24 / hl ** 2, (0, -1): -3 / hl, (0, 0): 36 / hr ** 2 - 36 / hl ** 2,
         (0, 1): 9 / hl + 9 / hr, (0, 2): 24 / hr ** 2, (0, 3): -3 / hr,
@@ -190,5 +192,5 @@ def quintic_spline_derivatives(t, y) -> tuple[np.ndarray, np.ndarray]:
     b[col] = (60 * d[1:] / hr[:, None] ** 3 - 60 * d[:-1] / hl[:, None] ** 3) * h0 ** 3
     b[col + 1] = (-360 * d[:-1] / hl[:, None] ** 4 - 360 * d[1:] / hr[:, None] ** 4) * h0 ** 4
     x = solve_banded((3, 3), ab, b).reshape((2 * n,) + tail)
-    x[[0, 1, -2, -1]] = 0.0                  # the ends' rows: exactly at rest (not rounding after pivots)
+    x[[0, 1, -2, -1]] = 0.0                  # the ends' rows: exactly at rest (no pivots' rounding)
     return x[0::2] / h0, x[1::2] / (h0 * h0)

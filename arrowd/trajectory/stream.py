@@ -1,4 +1,5 @@
-"""Streamed trajectory preparation (supervisor side): check every sample, keep only a ring of blocks.
+"""Streamed trajectory preparation (supervisor side): check every sample, keep only a ring of
+blocks.
 
 A run is a :class:`arrowd.trajectory.plan.CartesianPlan` (small whatever its length).  The
 :class:`TrajectoryStreamer` prepares it in blocks (:func:`arrowd.trajectory.plan.joint_block`: IK,
@@ -58,14 +59,16 @@ class StartReport:
 class TrajectoryStreamer:
     """Prepare ``plan`` for the cycle in blocks.
 
-    :param check: ``check(block, first_sample, hold_before, hold_after)``: the run's limit check of
-        one block (:func:`arrowd.trajectory.check.check_limits` bound to the model and config); raises
-        :class:`TrajectoryError`
-    :param block_samples, slots: the ring's shape (:class:`arrowd.config.trajectory.TrajectoryConfig`)
+    :param check: ``check(block, first_sample, hold_before, hold_after)``: the run's limit check
+        of one block (:func:`arrowd.trajectory.check.check_limits` bound to the model and config);
+        raises :class:`TrajectoryError`
+    :param block_samples, slots: the ring's shape
+        (:class:`arrowd.config.trajectory.TrajectoryConfig`)
     """
 
-    def __init__(self, model, plan: CartesianPlan, check: Callable, *, block_samples: int, slots: int,
-                 start_budget_s: float = 0.5, ahead_margin: float = 4.0, clock=time.monotonic):
+    def __init__(self, model, plan: CartesianPlan, check: Callable, *, block_samples: int,
+                 slots: int, start_budget_s: float = 0.5, ahead_margin: float = 4.0,
+                 clock=time.monotonic):
         self.model = model
         self.plan = plan
         self.check = check
@@ -190,8 +193,8 @@ def warm_up(model) -> float:
     """Compile (or load from numba's cache) the model's trajectory kernel and run it once, so that
     no run request waits for a compilation; seconds taken (0 for a model without one).  Both of
     its signatures: poses being planned (writable) and a planned trajectory's read-only poses with
-    only the regressor kept (``arrowd.trajectory.check.check_limits``: the other terms in scratch rows of
-    stride 0), each a compilation of its own."""
+    only the regressor kept (``arrowd.trajectory.check.check_limits``: the other terms in scratch
+    rows of stride 0), each a compilation of its own."""
     if not hasattr(model, "compiled_trajectory_terms"):
         return 0.0
     t0 = time.perf_counter()

@@ -1,10 +1,11 @@
 """Samples uploaded in pieces: a sampled trajectory longer than one request line.
 
-``upload {samples: CHUNK}`` opens an upload and answers its token; ``upload {upload: TOKEN,
-samples: CHUNK}`` appends to it; ``run {upload: TOKEN, ...}`` takes it whole (and closes it).  Each
-chunk is checked when it arrives (``arrowd.trajectory.parse.params_to_columns``), the whole when it runs.
-Bounded: at most ``max_samples`` per upload, ``max_open`` uploads at once, and an upload not
-touched for ``idle_s`` is dropped.
+``upload {samples: CHUNK}`` opens an upload and answers its token;
+``upload {upload: TOKEN, samples: CHUNK}`` appends to it; ``run {upload: TOKEN, ...}`` takes it
+whole (and closes it).  Each chunk is checked when it arrives
+(``arrowd.trajectory.parse.params_to_columns``), the whole when it runs.  Bounded: at most
+``max_samples`` per upload, ``max_open`` uploads at once, and an upload not touched for ``idle_s``
+is dropped.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ class UploadError(ValueError):
 
 
 class Uploads:
-    def __init__(self, max_samples: int, max_open: int = 4, idle_s: float = 120.0, clock=time.monotonic):
+    def __init__(self, max_samples: int, max_open: int = 4, idle_s: float = 120.0,
+                 clock=time.monotonic):
         self.max_samples = int(max_samples)
         self.max_open = int(max_open)
         self.idle_s = float(idle_s)
@@ -44,16 +46,20 @@ class Uploads:
                     raise UploadError(f"{self.max_open} uploads are open already (each is dropped "
                                       f"{self.idle_s:g} s after its last chunk)")
                 token = secrets.token_hex(8)
-                self._open[token] = {"chunks": [], "n": 0, "columns": sorted(cols), "touched": self.clock()}
+                self._open[token] = {"chunks": [], "n": 0, "columns": sorted(cols),
+                                     "touched": self.clock()}
             up = self._open.get(token)
             if up is None:
-                raise UploadError(f"no open upload {token!r} (unknown, used, or idle for {self.idle_s:g} s)")
+                raise UploadError(f"no open upload {token!r} (unknown, used, or idle for "
+                                  f"{self.idle_s:g} s)")
             if sorted(cols) != up["columns"]:
-                raise UploadError(f"upload {token}: this chunk has columns {','.join(sorted(cols))}, the "
-                                  f"first had {','.join(up['columns'])}")
+                raise UploadError(f"upload {token}: this chunk has columns "
+                                  f"{','.join(sorted(cols))}, the first had "
+                                  f"{','.join(up['columns'])}")
             if up["n"] + n_new > self.max_samples:
                 del self._open[token]
-                raise UploadError(f"upload {token}: more than {self.max_samples} samples (the limit): dropped")
+                raise UploadError(f"upload {token}: more than {self.max_samples} samples (the "
+                                  f"limit): dropped")
             up["chunks"].append(cols)
             up["n"] += n_new
             up["touched"] = self.clock()
@@ -71,5 +77,6 @@ class Uploads:
             self._expire()
             up = self._open.pop(token, None)
         if up is None:
-            raise UploadError(f"no open upload {token!r} (unknown, used, or idle for {self.idle_s:g} s)")
+            raise UploadError(f"no open upload {token!r} (unknown, used, or idle for "
+                              f"{self.idle_s:g} s)")
         return {k: np.concatenate([c[k] for c in up["chunks"]]) for k in up["columns"]}
