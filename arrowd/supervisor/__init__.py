@@ -38,6 +38,9 @@ log = logging.getLogger("arrowd")
 
 
 class Supervisor(CycleLifecycle, EventSwitch, RequestHandlers, Runs):
+    """The supervising process's state, shared by its parts: :meth:`start`, :meth:`serve_forever`
+    and :meth:`stop` are the daemon's (``arrowd.daemon``)."""
+
     def __init__(self, config_path: str, socket_path: str | None = None):
         self.config_path = str(config_path)
         self.cfg = load_config(config_path)

@@ -165,8 +165,9 @@ class RequestHandlers:
         return {"upload": token, "samples": n}
 
     def rpc_run(self, req) -> dict:
-        """A trajectory run: parse (the samples, moves or upload given), plan (from the pose the
-        robot holds), check (the start check of the stream), stream."""
+        """A trajectory run: parse (the samples, moves or upload given; each sample or move target
+        reachable, named as given), plan (from the pose the robot holds), check (the stream's
+        start check of the planned samples), stream."""
         has_s, has_m, has_u = req.has("samples"), req.has("moves"), req.has("upload")
         if has_s + has_m + has_u != 1:
             raise InvalidParams("give exactly one of 'samples', 'moves' and 'upload'", "samples")
