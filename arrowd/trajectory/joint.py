@@ -15,8 +15,10 @@ class JointTrajectory:
 
     Arrays (N = ``len(traj)`` samples, sample k at time ``t[k]``):
 
-    - ``t`` (N,) s; ``X``, ``Xdot``, ``Xddot`` (N, 4): desired pose (x, y, z, theta) and derivatives;
-    - ``q``, ``qdot``, ``qddot`` (N, n): q = IK(X), qdot = J_m Xdot, qddot = J_m Xddot + Jdot_m Xdot;
+    - ``t`` (N,) s; ``X``, ``Xdot``, ``Xddot`` (N, 4): desired pose (x, y, z, theta) and
+      derivatives;
+    - ``q``, ``qdot``, ``qddot`` (N, n): q = IK(X), qdot = J_m Xdot,
+      qddot = J_m Xddot + Jdot_m Xdot;
     - ``Y`` (N, n, 4): regressor Y(q_d, qdot_d, qddot_d) of eq. 19 (extended L1's feedforward);
     - ``R`` (N, n, n): projector (J_m^T)^+ J_m^T of eq. 23 at the desired pose;
     - ``Jm`` (N, n, 4): inverse Jacobian at the desired pose;
@@ -53,8 +55,6 @@ class JointTrajectory:
 
     def rows(self, a: int, b: int) -> "JointTrajectory":
         """Samples ``a .. b - 1`` (views)."""
-        from dataclasses import fields
-
         return JointTrajectory(self.dt, *(getattr(self, f.name)[a:b] for f in fields(self)[1:]))
 
     @property
@@ -88,16 +88,19 @@ ARRAY_NAMES = tuple(f.name for f in fields(JointTrajectory))[1:]
 
 
 def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
-                     check: bool = True, first_sample: int = 0, compiled: bool = False,
+                     check: bool = True, first_sample: int = 0,
                      out: dict | None = None) -> JointTrajectory:
     """Joint-space trajectory from Cartesian samples already on the controller grid.
+
+    The terms come from the model's compiled kernel where it has one
+    (``compiled_trajectory_terms``); a layout without a kernel, and the rare sample the kernel
+    flags on a limit's very edge that the per-pose check passes, take the model's batched numpy
+    ``trajectory_terms`` (the same terms to 1e-12).
 
     :param t: (N,) sample times, spaced by ``dt`` (inferred from t when not given)
     :param X, Xdot, Xddot: (N, 4) desired pose, velocity, acceleration
     :param check: refuse the whole trajectory when a sample breaks a workspace limit
     :param first_sample: the index of row 0 in the whole trajectory (a block of it), for messages
-    :param compiled: the model's compiled kernel where it has one (``compiled_trajectory_terms``;
-        the numpy path is the reference and gives the same terms to 1e-12)
     :param out: arrays of at least N rows, by the trajectory's array names, that hold the result
         (a ring slot: the kernel writes into them; the numpy path's terms are copied in)
     :raises TrajectoryError: a sample is outside the workspace, unreachable or near a singularity
@@ -113,26 +116,27 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
             raise TrajectoryError(f"{name} must have shape ({N}, 4), got {a.shape}")
         if not np.all(np.isfinite(a)):
             k = int(np.argmax(~np.all(np.isfinite(a), axis=1)))
-            raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s): {name} is not finite")
+            raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s): {name} is not "
+                                  f"finite")
     if dt is None:
         dt = float(t[1] - t[0]) if N > 1 else 0.0
     terms = None
-    if compiled and hasattr(model, "compiled_trajectory_terms"):
+    if hasattr(model, "compiled_trajectory_terms"):
         first, terms = model.compiled_trajectory_terms(X, Xdot, Xddot, out=out)
         if first >= 0:
             terms = None            # refused below, or (unchecked) the numpy path says why
             violations = model.pose_violations(X[first]) if check else None
             if violations:          # (none: a sample on a limit's edge, the numpy check decides)
                 limit, message = violations[0]
-                raise TrajectoryError(f"sample {first + first_sample} (t = {t[first]:.6g} s) breaks the "
-                                      f"{limit} limit: {message}")
+                raise TrajectoryError(f"sample {first + first_sample} (t = {t[first]:.6g} s) "
+                                      f"breaks the {limit} limit: {message}")
     if terms is None:
         if check and hasattr(model, "first_violation"):
             bad = model.first_violation(X)
             if bad is not None:
                 k, limit, message = bad
-                raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s) breaks the {limit} "
-                                      f"limit: {message}")
+                raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s) breaks the "
+                                      f"{limit} limit: {message}")
         try:
             terms = model.trajectory_terms(X, Xdot, Xddot)
         except KinematicsError as exc:
@@ -150,21 +154,3 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
     for a in arrays:
         a.flags.writeable = False
     return JointTrajectory(float(dt), *arrays)
-
-
-def from_samples(model, t, X, Xdot=None, Xddot=None, dt: float = 2e-4, *,
-                 check: bool = True) -> JointTrajectory:
-    """Resample a Cartesian trajectory given at times ``t`` onto the controller grid and convert it.
-
-    Interpolation, per pose component: with X, Xdot and Xddot a quintic Hermite per interval (exact
-    for quintic moves, the knots reproduced exactly); with X and Xdot a cubic Hermite; with X only a
-    cubic spline (not-a-knot).  Derivatives come from the interpolant, so they are consistent with X.
-    The grid is t[0] + k dt for k = 0 .. floor((t[-1] - t[0]) / dt).
-
-    :raises TrajectoryError: times not strictly increasing, shapes wrong, or a sample refused by
-        :func:`joint_trajectory`
-    """
-    from arrowd.trajectory.plan import SamplesPlan, joint_block
-
-    plan = SamplesPlan(t, X, Xdot, Xddot, dt)
-    return joint_block(model, plan, 0, plan.n_samples, check=check)

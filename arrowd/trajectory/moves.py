@@ -1,4 +1,5 @@
-"""Cartesian point-to-point moves with a quintic time law, and docs/PAPER.md's reference trajectory."""
+"""Cartesian point-to-point moves: the :class:`Move`, the quintic time law, and docs/PAPER.md's
+reference trajectory (the moves only: :mod:`arrowd.trajectory.plan` samples them)."""
 
 from __future__ import annotations
 
@@ -6,13 +7,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arrowd.trajectory.joint import JointTrajectory, joint_trajectory
-
 
 @dataclass(frozen=True)
 class Move:
-    """A straight move of the pose to ``target`` (x, y, z m, theta rad) in ``duration_s``, then a rest
-    of ``rest_after_s`` (None: the planner's default)."""
+    """A straight move of the pose to ``target`` (x, y, z m, theta rad) in ``duration_s``, then a
+    rest of ``rest_after_s`` (None: the planner's default)."""
 
     target: tuple[float, float, float, float]
     duration_s: float
@@ -30,33 +29,6 @@ def quintic(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return s, ds, dds
 
 
-def cartesian_moves(start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
-                    rest_between_s: float = 0.25, rest_after_s: float = 1.0):
-    """(t, X, Xdot, Xddot) sampled at ``dt`` for a sequence of moves.
-
-    The motion starts with ``rest_before_s`` at ``start_pose``; each move is followed by its own
-    ``rest_after_s``, or by ``rest_between_s`` (``rest_after_s`` for the last move).  Segment boundaries
-    need not fall on the grid: each sample is evaluated exactly from the time law.
-    """
-    from arrowd.trajectory.plan import MovesPlan
-
-    plan = MovesPlan(start_pose, moves, dt, rest_before_s=rest_before_s, rest_between_s=rest_between_s,
-                     rest_after_s=rest_after_s)
-    return plan.cartesian(0, plan.n_samples)
-
-
-def plan_moves(model, start_pose, moves, dt: float, *, rest_before_s: float = 0.5,
-               rest_between_s: float = 0.25, rest_after_s: float = 1.0,
-               check: bool = True) -> JointTrajectory:
-    """Plan point-to-point moves (see :func:`cartesian_moves`) and convert them to joint space.
-
-    :raises TrajectoryError: a sample breaks a workspace limit (names the sample)
-    """
-    t, X, Xd, Xdd = cartesian_moves(start_pose, moves, dt, rest_before_s=rest_before_s,
-                                    rest_between_s=rest_between_s, rest_after_s=rest_after_s)
-    return joint_trajectory(model, t, X, Xd, Xdd, dt, check=check)
-
-
 #: docs/PAPER.md's reference moves: (x, y, z) m, theta deg, duration s
 REFERENCE_MOVES = (
     ((0.20, 0.00, -0.30), 0.0, 0.6),
@@ -72,7 +44,8 @@ REFERENCE_MOVES = (
 
 
 def reference_trajectory(n_moves: int | None = None) -> tuple[np.ndarray, list[Move], dict]:
-    """docs/PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of plan_moves).
+    """docs/PAPER.md's reference run: (start pose X0, moves, rests as keyword arguments of
+    plan_moves).
 
     0.5 s of rest at X0, 0.25 s after each move but the last, 1.0 s after it: 9.6 s, rotations from
     4.85 s.  ``n_moves`` keeps only the first moves (shorter runs for tests).
