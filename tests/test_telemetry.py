@@ -9,7 +9,7 @@ import os
 import numpy as np
 import pytest
 
-from arrowd import telemetry
+from arrowd.telemetry import formats
 from arrowd.telemetry import (DEFAULT_LAYOUT, TelemetryLayout, TelemetryRing, TelemetryWriter,
                               load_run, save_run)
 
@@ -65,6 +65,36 @@ def test_ring_slot_fill_by_slices_then_commit():
         rows, first, lost = ring.read()
         assert rows.shape == (1, 62) and rows[0, 0] == 0.5 and rows[0, 61] == 7
         np.testing.assert_array_equal(rows[0, 1:7], np.arange(6))
+
+
+def test_ring_lends_its_shared_arrays_to_a_producer_that_keeps_its_protocol():
+    """kernel_arrays() are the ring's own views of the shared block (a kernel writing through them
+    writes the ring), and a row written by the documented protocol is read back; one whose second
+    sequence mark is missing is left for the next read."""
+    with TelemetryRing.create(3, capacity=4) as ring:
+        hdr, seq, data = ring.kernel_arrays()
+        assert hdr.shape == (8,) and hdr.dtype == np.uint64 and seq.shape == (4,)
+        assert seq.dtype == np.uint64 and data.shape == (4, 3) and data.dtype == np.float64
+
+        def produce(value, complete=True):
+            w = int(hdr[0])
+            k = w % seq.shape[0]
+            seq[k] = 2 * w + 1
+            data[k] = value
+            if complete:
+                seq[k] = 2 * w + 2
+            hdr[0] = w + 1
+
+        for i in range(6):                           # wraps: the first two rows are overwritten
+            produce(float(i))
+        rows, first, lost = ring.read()
+        assert (first, lost) == (2, 2) and ring.write_count == 6
+        np.testing.assert_array_equal(rows[:, 0], [2.0, 3.0, 4.0, 5.0])
+        produce(6.0, complete=False)
+        rows, first, _ = ring.read()
+        assert rows.shape == (0, 3) and ring.read_count == 6
+        ring.write(_row(7.0))                        # the ring's own producer sees the same counts
+        assert ring.write_count == 8
 
 
 def test_ring_overrun_drops_oldest_and_counts_them():
@@ -410,13 +440,13 @@ def test_a_run_file_is_written_in_small_system_calls(tmp_path, ext, monkeypatch)
     """numpy writes an array into a .npz in 16 MB pieces and savemat in one: a run file goes out
     in writes of at most 256 kB (each one short enough for a real-time thread on that CPU to run
     soon after), and reads back bit for bit."""
-    from arrowd.telemetry import _SmallWrites, _write_run_file
+    from arrowd.telemetry.formats import _SmallWrites, _write_run_file
 
     L = DEFAULT_LAYOUT
     data = np.random.default_rng(2).normal(size=(5000, L.width))      # 2.5 MB
     path = tmp_path / f"big{ext}"
     fh = _CountingFile(path, "w")
-    monkeypatch.setattr(telemetry, "open_new", lambda p, binary=True: fh)
+    monkeypatch.setattr(formats, "open_new", lambda p, binary=True: fh)
     _write_run_file(path, data, L, {"rows": data.shape[0], "format": "arrowd-run"})
     monkeypatch.undo()
     assert sum(fh.sizes) >= data.nbytes and max(fh.sizes) <= 256 * 1024
@@ -430,7 +460,7 @@ def test_a_run_file_is_written_in_small_system_calls(tmp_path, ext, monkeypatch)
 def test_a_recordings_spool_is_removed_a_megabyte_at_a_time(tmp_path, monkeypatch):
     """The recording's spool (tens of MB in a long run) is shortened 1 MB per call before it is
     unlinked once the run file is written; a spool already gone is nothing to remove."""
-    from arrowd.telemetry import _remove_gradually
+    from arrowd.telemetry.writer import _remove_gradually
 
     L = DEFAULT_LAYOUT
     sizes = []
