@@ -174,7 +174,7 @@ class PyCtypesBatch:
     def __init__(self, codec: CyclicCodec):
         import ctypes
 
-        from drivers import batchio as bio
+        from drivers.batchio import kernels as bio
         self.codec, self.b = codec, codec._batch
         libc = ctypes.CDLL(None, use_errno=True)
         self._sendmmsg = libc.sendmmsg

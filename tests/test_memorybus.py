@@ -16,6 +16,7 @@ import pytest
 
 from drivers import batchio as bio
 from drivers import canframe as cf
+from drivers import syscalls as sc
 from drivers.memorybus import MEMORY_TAG, memory_end_pair
 from drivers.pairbus import PairBus, memory_bus_pair
 
@@ -26,7 +27,7 @@ class Headers:
     """``n`` mmsghdrs, each with ``iovs`` iovecs of the given lengths over one 72-byte row and a
     control buffer of ``controllen`` bytes (0: none)."""
 
-    def __init__(self, n: int, iov_lens=(cf.CANFD_MTU,), controllen: int = bio.CONTROLLEN):
+    def __init__(self, n: int, iov_lens=(cf.CANFD_MTU,), controllen: int = sc.CONTROLLEN):
         self.rows = np.zeros((n, cf.CANFD_MTU), dtype=np.uint8)
         self.iov = np.zeros((n, len(iov_lens)), dtype=bio.IOVEC)
         self.ctl = np.zeros((n, 8), dtype=np.int64)
@@ -100,8 +101,8 @@ def test_frames_come_out_of_the_rings_as_out_of_an_af_unix_socket_pair(iov_lens,
     results = []
     for tx, rx in both_pairs():
         if stamped:
-            rx.setsockopt(bio.SOL_SOCKET, bio.SO_TIMESTAMPNS, 1)
-        assert rx.getsockopt(bio.SOL_SOCKET, bio.SO_TIMESTAMPNS) == int(stamped)
+            rx.setsockopt(sc.SOL_SOCKET, sc.SO_TIMESTAMPNS, 1)
+        assert rx.getsockopt(sc.SOL_SOCKET, sc.SO_TIMESTAMPNS) == int(stamped)
         out = Headers(len(datagrams), (8, 64), 0)
         load(out, datagrams)
         before = time.time_ns()
@@ -116,7 +117,7 @@ def test_frames_come_out_of_the_rings_as_out_of_an_af_unix_socket_pair(iov_lens,
                 break
             assert r > 0
             got += h.outcome(r)
-            if stamped and controllen >= bio.CONTROLLEN:
+            if stamped and controllen >= sc.CONTROLLEN:
                 stamps += h.stamps_ns(r)
         after = time.time_ns()
         assert len(got) == len(datagrams)
@@ -125,8 +126,8 @@ def test_frames_come_out_of_the_rings_as_out_of_an_af_unix_socket_pair(iov_lens,
         for s in (tx, rx):
             s.close()
     assert results[0] == results[1]
-    if stamped and controllen >= bio.CONTROLLEN:
-        assert results[1][0][4] == (bio.CONTROLLEN, bio.SOL_SOCKET | bio.SO_TIMESTAMPNS << 32)
+    if stamped and controllen >= sc.CONTROLLEN:
+        assert results[1][0][4] == (sc.CONTROLLEN, sc.SOL_SOCKET | sc.SO_TIMESTAMPNS << 32)
 
 
 def test_the_batched_kernels_know_a_memory_handle_from_a_descriptor():

@@ -1,0 +1,556 @@
+"""The batched raw path's numba kernels: one cohesive kernel set (the system calls on a bus, the
+PDO codec, the cycle's entry points on a context array), kept in one module over 500 lines
+because numba caches module-level functions by their source file and every entry point inlines
+the helpers above it.
+
+Module level (numba caches module-level functions only).  Every entry point takes one context
+array (:data:`drivers.batchio.abi.CONTEXT_ARRAYS`: sizes, then the addresses of every array)
+instead of some 25 array arguments, since numba's dispatcher checks each argument on every call.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import types as nt
+
+from drivers.batchio.abi import (A_COUNTS, A_ETAB, A_FRESH, A_HOME_SWITCH, A_INPUTS, A_LANE_FIRST,
+                                 A_LANE_INIT, A_LANE_STATE, A_LAST_CW, A_LUT, A_M_PER_COUNT,
+                                 A_MAXP, A_MISSED, A_OTHERS, A_POSITION_M, A_PPN, A_RTAB, A_RX,
+                                 A_RX_CTL, A_RX_FDS, A_RX_HDR, A_SCRATCH, A_SEEN, A_ST,
+                                 A_STATUSWORD, A_SYNC_NS, A_TORQUE, A_TORQUE_FB, A_TX_FDS,
+                                 A_TX_FRAMES, A_TX_HDR, A_VELOCITY_M_S, C_E, C_HAS_INPUTS,
+                                 C_HAS_VELOCITY, C_K, C_L, C_N, C_R, C_S, C_STAMPED, C_TX_BYTES,
+                                 DONE, E_COLS, E_DRIVE, E_FEEDBACK, E_NOBJ, E_OBJ, E_SIZE, E_SLOT,
+                                 FAILED, FAILED_COMMANDS, FAILED_DRAIN, FAILED_SYNC, INTERRUPTED,
+                                 LUT_OTHER, MMSGHDR_WORDS, MSG_CONTROLLEN_WORD, MSG_LEN_WORD,
+                                 O_INPUTS, O_POSITION, O_STATUSWORD, O_TORQUE, OTHERS, R_COLS,
+                                 R_DATA, R_DRIVE, R_NOBJ, R_OBJ, ST_BAD, ST_ERRNO, ST_ERROR,
+                                 ST_HANDLED, ST_INDEX, ST_LANE, ST_NOTHER, ST_SIZE, ST_STALE)
+from drivers.canframe import CAN_MTU, CANFD_MTU, DATA_OFFSET
+from drivers.memorybus import MEMORY_TAG, ring_recvmmsg, ring_sendmmsg, ring_waiting
+from drivers.syscalls import (CONTROLLEN, EAGAIN, EINTR, MSG_DONTWAIT, POLLIN, SO_TIMESTAMPNS,
+                              SOL_SOCKET, _ptr, c_ppoll, c_recvmmsg, c_sendmmsg, get_errno,
+                              monotonic, realtime_ns, sleep_s)
+
+_jit = numba.njit(cache=True)
+
+
+@_jit
+def sendmmsg_fd(fd, hdr_address, n):
+    """``sendmmsg`` (MSG_DONTWAIT) of ``n`` mmsghdrs on ``fd``, a socket or a memory bus's end
+    (:mod:`drivers.memorybus`): the number sent, or -errno."""
+    if fd >= MEMORY_TAG:
+        return np.int64(ring_sendmmsg(fd, hdr_address, n))
+    r = c_sendmmsg(fd, _ptr(hdr_address), n, MSG_DONTWAIT)
+    if r < 0:
+        return -np.int64(get_errno())
+    return np.int64(r)
+
+
+@_jit
+def recvmmsg_fd(fd, hdr_address, n):
+    """``recvmmsg`` (MSG_DONTWAIT) of at most ``n`` frames on ``fd``, a socket or a memory bus's
+    end: the number received, or -errno."""
+    if fd >= MEMORY_TAG:
+        return np.int64(ring_recvmmsg(fd, hdr_address, n))
+    r = c_recvmmsg(fd, _ptr(hdr_address), n, MSG_DONTWAIT, _ptr(0))
+    if r < 0:
+        return -np.int64(get_errno())
+    return np.int64(r)
+
+
+@_jit
+def reset_control(hdr, n):
+    """Room for one timestamp in the control buffer of receive rows 0..n-1 (recvmmsg writes
+    back the length it used)."""
+    for k in range(n):
+        hdr[k * MMSGHDR_WORDS + MSG_CONTROLLEN_WORD] = CONTROLLEN
+        hdr[k * MMSGHDR_WORDS + MSG_CONTROLLEN_WORD + 1] = 0
+
+
+@_jit
+def received_ns(hdr, ctl, k):
+    """The kernel's receive time of row ``k`` in ns (SCM_TIMESTAMPNS), or -1 when it has none."""
+    if hdr[k * MMSGHDR_WORDS + MSG_CONTROLLEN_WORD] < CONTROLLEN:
+        return np.int64(-1)
+    c = ctl[k]
+    if c[0] < CONTROLLEN or c[1] != (SOL_SOCKET | (SO_TIMESTAMPNS << 32)):
+        return np.int64(-1)
+    return c[2] * 1000000000 + c[3]
+
+
+@_jit
+def wait_readable(fd, seconds, scratch):
+    """ppoll ``fd`` for POLLIN at most ``seconds``: 1 readable, 0 timed out, -errno.  A memory
+    bus's end is readable when a frame waits; else nothing can come in this thread, so the wait
+    is slept out (:mod:`drivers.memorybus`)."""
+    if fd >= MEMORY_TAG:
+        r = ring_waiting(fd)
+        if r != 0:
+            return 1 if r > 0 else np.int64(r)
+        w = sleep_s(seconds, scratch)
+        return 0 if w == 0 else np.int64(w)
+    sec = np.int64(seconds)
+    scratch[0] = sec
+    scratch[1] = np.int64((seconds - sec) * 1e9)
+    scratch[2] = (fd & 0xFFFFFFFF) | (POLLIN << 32)        # struct pollfd, little-endian
+    r = c_ppoll(_ptr(scratch.ctypes.data + 16), 1, _ptr(scratch.ctypes.data), _ptr(0))
+    if r < 0:
+        return -get_errno()
+    return 1 if r > 0 else 0
+
+
+@_jit
+def torque_permille(force, ppn, maxp):
+    t = force * ppn
+    if t != t:                              # NaN -> 0; +-Inf are clipped below
+        t = 0.0
+    if t < -maxp:
+        t = -maxp
+    if t > maxp:
+        t = maxp
+    return np.rint(t)
+
+
+@_jit
+def put16(buf, at, v):
+    buf[at] = v & 0xFF
+    buf[at + 1] = (v >> 8) & 0xFF
+
+
+@_jit
+def send_all(fd, hdr_address, first, count, st):
+    """sendmmsg of ``count`` mmsghdrs from index ``first``: 0, or -1 with st[ST_ERRNO] and
+    st[ST_INDEX] (the first frame not sent)."""
+    sent = 0
+    while sent < count:
+        r = sendmmsg_fd(fd, hdr_address + (first + sent) * 64, count - sent)
+        if r < 0:
+            e = -r
+            if e == EINTR:
+                continue
+            st[ST_ERRNO] = e
+            st[ST_INDEX] = first + sent
+            return -1
+        sent += r
+    return 0
+
+
+@_jit
+def decode(row, length, entry, etab, statusword, counts, torque, inputs):
+    """Decode one TPDO of ``length`` data bytes into the targets; False when it is too short."""
+    if length < etab[entry, E_SIZE]:
+        return False
+    i = etab[entry, E_DRIVE]
+    for j in range(etab[entry, E_NOBJ]):
+        kind = etab[entry, E_OBJ + 2 * j]
+        at = DATA_OFFSET + etab[entry, E_OBJ + 2 * j + 1]
+        if kind == O_STATUSWORD:
+            statusword[i] = np.uint16(np.int64(row[at]) | (np.int64(row[at + 1]) << 8))
+        elif kind == O_TORQUE:
+            v = np.int64(row[at]) | (np.int64(row[at + 1]) << 8)
+            torque[i] = np.int16(v - 65536 if v >= 32768 else v)
+        else:
+            v = (np.int64(row[at]) | (np.int64(row[at + 1]) << 8) | (np.int64(row[at + 2]) << 16)
+                 | (np.int64(row[at + 3]) << 24))
+            if kind == O_INPUTS:
+                inputs[i] = np.uint32(v)
+            else:
+                if v >= 2147483648:
+                    v -= 4294967296
+                counts[kind - O_POSITION, i] = v
+    return True
+
+
+@_jit
+def frame_fields(rx, hdr, k):
+    """(can_id, data length) of received row ``k`` (the length clipped to what arrived)."""
+    n = np.int64(hdr[k * MMSGHDR_WORDS + MSG_LEN_WORD])
+    row = rx[k]
+    cid = (np.int64(row[0]) | (np.int64(row[1]) << 8) | (np.int64(row[2]) << 16)
+           | (np.int64(row[3]) << 24))
+    length = np.int64(row[4])
+    if n < CAN_MTU:                         # never from the kernel: a short datagram carries nothing
+        length = 0
+    elif length > n - DATA_OFFSET:
+        length = n - DATA_OFFSET
+    return cid, length
+
+
+@_jit
+def arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch):
+    """Bus ``lane``'s SYNC about to go: its pending/missing TPDO counts armed, its SYNC time noted
+    (``sync_ns``: a frame the kernel received before it is stale); the first bus clears ``fresh``."""
+    if lane == 0:
+        fresh[:] = False
+    lane_state[lane, 0] = lane_init[lane, 0]
+    lane_state[lane, 1] = lane_init[lane, 1]
+    sync_ns[lane] = realtime_ns(scratch)
+
+
+@_jit
+def sync_frames(fds, hdr, lane_first, fresh, lane_state, lane_init, sync_ns, scratch, st):
+    """SYNC on every bus (:func:`arm_sync` first): the bus's SYNC row, the last of its rows.
+    0, or -1 (st: errno, bus)."""
+    address = hdr.ctypes.data
+    for lane in range(fds.shape[0]):
+        arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch)
+        if send_all(fds[lane], address, lane_first[lane + 1] - 1, 1, st) < 0:
+            st[ST_LANE] = lane
+            return -1
+    return 0
+
+
+@_jit
+def pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque):
+    """Force -> per mille (clipped, rint) and controlword into every RPDO row."""
+    for i in range(ppn.shape[0]):
+        torque[i] = np.int64(torque_permille(force[i], ppn[i], maxp[i]))
+        last_cw[i] = controlword[i]
+    for r in range(rtab.shape[0]):
+        i = rtab[r, R_DRIVE]
+        at = rtab[r, R_DATA]
+        for j in range(rtab[r, R_NOBJ]):
+            v = last_cw[i] if rtab[r, R_OBJ + 2 * j] == 0 else torque[i]
+            put16(frames, at + rtab[r, R_OBJ + 2 * j + 1], v)
+
+
+@_jit
+def commands_frames(fds, hdr, lane_first, frames, rtab, controlword, force, ppn, maxp,
+                    last_cw, torque, st):
+    """RPDOs of every drive packed and sent, one sendmmsg per bus (its rows but the last, its
+    SYNC).  0, or -1 (st: errno, bus, first row not sent)."""
+    pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque)
+    address = hdr.ctypes.data
+    for lane in range(fds.shape[0]):
+        count = lane_first[lane + 1] - 1 - lane_first[lane]
+        if count > 0 and send_all(fds[lane], address, lane_first[lane], count, st) < 0:
+            st[ST_LANE] = lane
+            return -1
+    return 0
+
+
+@_jit
+def commands_sync_frames(fds, hdr, lane_first, frames, rtab, controlword, force, ppn,
+                         maxp, last_cw, torque, fresh, lane_state, lane_init, sync_ns, scratch, st):
+    """The end of a cycle with receive timestamps: the RPDOs packed, then per bus
+    :func:`arm_sync` and one sendmmsg of its RPDOs and its SYNC.  Nothing is drained: a TPDO the
+    kernel received before its bus's SYNC time is stale when the next :func:`collect_frames`
+    reads it.  0, or -1 (st: errno, bus, first row not sent: the bus's SYNC row is its last,
+    ``lane_first[bus + 1] - 1``)."""
+    pack_commands(frames, rtab, controlword, force, ppn, maxp, last_cw, torque)
+    address = hdr.ctypes.data
+    for lane in range(fds.shape[0]):
+        arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch)
+        if send_all(fds[lane], address, lane_first[lane], lane_first[lane + 1] - lane_first[lane], st) < 0:
+            st[ST_LANE] = lane
+            return -1
+    return 0
+
+
+@_jit
+def finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity, inputs,
+                    home_switch, has_inputs, fresh, missed):
+    for i in range(m_per_count.shape[0]):
+        position_m[i] = counts[0, i] * m_per_count[i]
+        if has_velocity:
+            velocity_m_s[i] = counts[1, i] * m_per_count[i]
+        if has_inputs:
+            home_switch[i] = (inputs[i] & np.uint32(4)) != 0
+        missed[i] = 0 if fresh[i] else missed[i] + 1
+
+
+@_jit
+def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, st, others,
+                   statusword, counts, torque, inputs, fresh, scratch, finish, m_per_count,
+                   position_m, velocity_m_s, has_velocity, home_switch, has_inputs, missed,
+                   stamped, ctl, sync_ns):
+    """Read the buses from bus st[ST_LANE] on until every TPDO due is in or ``deadline``.
+
+    ``stamped``: the rows carry the kernel's receive time (``ctl``), and a TPDO received before
+    its bus's last SYNC (``sync_ns``) is stale, decoded and counted as :func:`drain_frames` does
+    (the cycle's end drains nothing then: :func:`commands_sync_frames`).
+
+    DONE (st[ST_LANE] = number of buses; the feedback finished when ``finish``), OTHERS
+    (st[ST_NOTHER] rows in ``others`` of bus st[ST_LANE] for Python: call again), INTERRUPTED
+    (a signal: call again) or FAILED (st[ST_ERRNO], bus st[ST_LANE]).
+    """
+    address = hdr.ctypes.data
+    rows = rx.shape[0]
+    for lane in range(st[ST_LANE], fds.shape[0]):
+        st[ST_LANE] = lane
+        fd = fds[lane]
+        while lane_state[lane, 0] > 0 or lane_state[lane, 1] > 0:
+            want = min(max(lane_state[lane, 0], lane_state[lane, 1]), rows)
+            if stamped:
+                reset_control(hdr, want)
+            r = recvmmsg_fd(fd, address, want)
+            if r < 0:
+                e = -r
+                if e == EINTR:
+                    return INTERRUPTED
+                if e != EAGAIN:
+                    st[ST_ERRNO] = e
+                    return FAILED
+                remaining = deadline - monotonic(scratch)
+                if remaining <= 0.0:
+                    break
+                w = wait_readable(fd, remaining, scratch)
+                if w == 0:
+                    break
+                if w == -EINTR:
+                    return INTERRUPTED
+                if w < 0:
+                    st[ST_ERRNO] = -w
+                    return FAILED
+                continue
+            nother = 0
+            for k in range(r):
+                cid, length = frame_fields(rx, hdr, k)
+                if cid < 0x800:
+                    entry = lut[lane, cid]
+                    if entry >= 0:
+                        if not decode(rx[k], length, entry, etab, statusword, counts, torque,
+                                      inputs):
+                            st[ST_BAD] += 1
+                            continue
+                        if stamped:
+                            t = received_ns(hdr, ctl, k)
+                            if 0 <= t < sync_ns[lane]:      # an answer to an earlier SYNC
+                                if etab[entry, E_FEEDBACK]:
+                                    st[ST_STALE] += 1
+                                continue
+                        slot = etab[entry, E_SLOT]
+                        if slot >= 0 and seen[slot] != cycle:
+                            seen[slot] = cycle
+                            lane_state[lane, 0] -= 1
+                        i = etab[entry, E_DRIVE]
+                        if etab[entry, E_FEEDBACK] and not fresh[i]:
+                            fresh[i] = True
+                            lane_state[lane, 1] -= 1
+                    elif entry == LUT_OTHER:
+                        others[nother] = k
+                        nother += 1
+                elif cid & 0x20000000:          # an error frame: counted, decoded in Python
+                    st[ST_ERROR] += 1
+                    others[nother] = k
+                    nother += 1
+            if nother > 0:
+                st[ST_NOTHER] = nother
+                return OTHERS
+    st[ST_LANE] = fds.shape[0]
+    if finish:
+        finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity, inputs,
+                        home_switch, has_inputs, fresh, missed)
+    return DONE
+
+
+@_jit
+def drain_frames(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque, inputs):
+    """Everything queued on the buses from bus st[ST_LANE] on, TPDOs decoded as stale;
+    st[ST_HANDLED] counts the frames read.  DONE, OTHERS, INTERRUPTED or FAILED as
+    :func:`collect_frames`."""
+    address = hdr.ctypes.data
+    rows = rx.shape[0]
+    for lane in range(st[ST_LANE], fds.shape[0]):
+        st[ST_LANE] = lane
+        while True:
+            r = recvmmsg_fd(fds[lane], address, rows)
+            if r < 0:
+                e = -r
+                if e == EAGAIN:
+                    break
+                if e == EINTR:
+                    return INTERRUPTED
+                st[ST_ERRNO] = e
+                return FAILED
+            st[ST_HANDLED] += r
+            nother = 0
+            for k in range(r):
+                cid, length = frame_fields(rx, hdr, k)
+                if cid < 0x800:
+                    entry = lut[lane, cid]
+                    if entry >= 0:
+                        if not decode(rx[k], length, entry, etab, statusword, counts, torque,
+                                      inputs):
+                            st[ST_BAD] += 1
+                        elif etab[entry, E_FEEDBACK]:
+                            st[ST_STALE] += 1
+                    elif entry == LUT_OTHER:
+                        others[nother] = k
+                        nother += 1
+                elif cid & 0x20000000:          # an error frame: counted, decoded in Python
+                    st[ST_ERROR] += 1
+                    others[nother] = k
+                    nother += 1
+            if nother > 0:
+                st[ST_NOTHER] = nother
+                return OTHERS
+            if r < rows:
+                break
+    st[ST_LANE] = fds.shape[0]
+    return DONE
+
+
+
+@_jit
+def _i64(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.int64)
+
+
+@_jit
+def _i64x2(ctx, a, n, m):
+    return numba.carray(_ptr(ctx[a]), (n, m), np.int64)
+
+
+@_jit
+def _f64(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.float64)
+
+
+@_jit
+def _bool(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.bool_)
+
+
+@_jit
+def _u8(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.uint8)
+
+
+@_jit
+def _u16(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.uint16)
+
+
+@_jit
+def _u32(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.uint32)
+
+
+@_jit
+def _i16(ctx, a, n):
+    return numba.carray(_ptr(ctx[a]), (n,), np.int16)
+
+
+@_jit
+def sync_kernel(ctx):
+    """:func:`sync_frames` on the context's arrays."""
+    L = ctx[C_L]
+    return sync_frames(_i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, (ctx[C_R] + L) * MMSGHDR_WORDS),
+                       _i64(ctx, A_LANE_FIRST, L + 1), _bool(ctx, A_FRESH, ctx[C_N]),
+                       _i64x2(ctx, A_LANE_STATE, L, 2), _i64x2(ctx, A_LANE_INIT, L, 2),
+                       _i64(ctx, A_SYNC_NS, L), _i64(ctx, A_SCRATCH, 4), _i64(ctx, A_ST, ST_SIZE))
+
+
+@_jit
+def commands_kernel(ctx, controlword, force):
+    """:func:`commands_frames` on the context's arrays."""
+    L, R, N = ctx[C_L], ctx[C_R], ctx[C_N]
+    return commands_frames(_i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, (R + L) * MMSGHDR_WORDS),
+                           _i64(ctx, A_LANE_FIRST, L + 1), _u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]),
+                           _i64x2(ctx, A_RTAB, R, R_COLS), controlword, force, _f64(ctx, A_PPN, N),
+                           _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N), _i64(ctx, A_TORQUE, N),
+                           _i64(ctx, A_ST, ST_SIZE))
+
+
+@_jit
+def commands_sync_kernel(ctx, controlword, force):
+    """:func:`commands_sync_frames` on the context's arrays."""
+    L, R, N = ctx[C_L], ctx[C_R], ctx[C_N]
+    return commands_sync_frames(
+        _i64(ctx, A_TX_FDS, L), _u32(ctx, A_TX_HDR, (R + L) * MMSGHDR_WORDS), _i64(ctx, A_LANE_FIRST, L + 1),
+        _u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]), _i64x2(ctx, A_RTAB, R, R_COLS),
+        controlword, force, _f64(ctx, A_PPN, N), _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N),
+        _i64(ctx, A_TORQUE, N), _bool(ctx, A_FRESH, N), _i64x2(ctx, A_LANE_STATE, L, 2),
+        _i64x2(ctx, A_LANE_INIT, L, 2), _i64(ctx, A_SYNC_NS, L), _i64(ctx, A_SCRATCH, 4),
+        _i64(ctx, A_ST, ST_SIZE))
+
+
+@numba.njit(cache=True, nogil=True)
+def collect_kernel(ctx, cycle, deadline, finish, resume):
+    """:func:`collect_frames` on the context's arrays, from the first bus unless ``resume``.
+    Without the GIL: it may wait in ppoll, where other threads must run (as in ``select``)."""
+    L, N, K, E = ctx[C_L], ctx[C_N], ctx[C_K], ctx[C_E]
+    st = _i64(ctx, A_ST, ST_SIZE)
+    if not resume:
+        st[ST_LANE] = 0
+    return collect_frames(
+        _i64(ctx, A_RX_FDS, L), _u32(ctx, A_RX_HDR, K * MMSGHDR_WORDS),
+        numba.carray(_ptr(ctx[A_RX]), (K, CANFD_MTU), np.uint8), _i64x2(ctx, A_LUT, L, 0x800),
+        _i64x2(ctx, A_ETAB, E, E_COLS), _i64(ctx, A_SEEN, ctx[C_S]), _i64x2(ctx, A_LANE_STATE, L, 2),
+        cycle, deadline, _i64(ctx, A_ST, ST_SIZE), _i64(ctx, A_OTHERS, K), _u16(ctx, A_STATUSWORD, N),
+        _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N), _u32(ctx, A_INPUTS, N),
+        _bool(ctx, A_FRESH, N), _i64(ctx, A_SCRATCH, 4), finish, _f64(ctx, A_M_PER_COUNT, N),
+        _f64(ctx, A_POSITION_M, N), _f64(ctx, A_VELOCITY_M_S, N), ctx[C_HAS_VELOCITY] != 0,
+        _bool(ctx, A_HOME_SWITCH, N), ctx[C_HAS_INPUTS] != 0, _i64(ctx, A_MISSED, N),
+        ctx[C_STAMPED] != 0, _i64x2(ctx, A_RX_CTL, K, CONTROLLEN // 8), _i64(ctx, A_SYNC_NS, L))
+
+
+@_jit
+def drain_kernel(ctx, resume):
+    """:func:`drain_frames` on the context's arrays, from the first bus unless ``resume``."""
+    L, N, K, E = ctx[C_L], ctx[C_N], ctx[C_K], ctx[C_E]
+    st = _i64(ctx, A_ST, ST_SIZE)
+    if not resume:
+        st[ST_LANE] = 0
+        st[ST_HANDLED] = 0
+    return drain_frames(
+        _i64(ctx, A_RX_FDS, L), _u32(ctx, A_RX_HDR, K * MMSGHDR_WORDS),
+        numba.carray(_ptr(ctx[A_RX]), (K, CANFD_MTU), np.uint8), _i64x2(ctx, A_LUT, L, 0x800),
+        _i64x2(ctx, A_ETAB, E, E_COLS), _i64(ctx, A_ST, ST_SIZE), _i64(ctx, A_OTHERS, K),
+        _u16(ctx, A_STATUSWORD, N), _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N),
+        _u32(ctx, A_INPUTS, N))
+
+
+
+@_jit
+def end_cycle_kernel(ctx, controlword, force, resume):
+    """The end of a cycle in one call.  With receive timestamps (``C_STAMPED``):
+    :func:`commands_sync_frames`, one sendmmsg per bus of its RPDOs and its SYNC, nothing drained
+    (DONE, FAILED_COMMANDS or FAILED_SYNC: st[ST_INDEX] is the first row not sent, a bus's SYNC
+    row after its RPDOs).  Without: :func:`commands_kernel` (the RPDOs), :func:`drain_kernel`
+    (every frame still queued, TPDOs stale) and :func:`sync_kernel` (the SYNC), in that order:
+    DONE; OTHERS (frames for Python: call again with ``resume``, which goes on with the drain,
+    then the SYNC); INTERRUPTED (call again with ``resume``); FAILED_COMMANDS, FAILED_DRAIN or
+    FAILED_SYNC (st: errno, bus)."""
+    if ctx[C_STAMPED] != 0:
+        if commands_sync_kernel(ctx, controlword, force) == 0:
+            return DONE
+        st = _i64(ctx, A_ST, ST_SIZE)
+        lane = st[ST_LANE]
+        sync_row = _i64(ctx, A_LANE_FIRST, ctx[C_L] + 1)[lane + 1] - 1
+        return FAILED_SYNC if st[ST_INDEX] == sync_row else FAILED_COMMANDS
+    if not resume:
+        if commands_kernel(ctx, controlword, force):
+            return FAILED_COMMANDS
+    r = drain_kernel(ctx, resume)
+    if r == FAILED:
+        return FAILED_DRAIN
+    if r != DONE:
+        return r
+    if sync_kernel(ctx):
+        return FAILED_SYNC
+    return DONE
+
+
+_CTX = nt.Array(nt.int64, 1, "C", readonly=True)
+_IN_U16 = nt.Array(nt.uint16, 1, "A", readonly=True)
+_IN_F64 = nt.Array(nt.float64, 1, "A", readonly=True)
+#: the one signature each entry point is compiled for (warm_up)
+SIGNATURES = {
+    sync_kernel: (_CTX,),
+    commands_kernel: (_CTX, _IN_U16, _IN_F64),
+    collect_kernel: (_CTX, nt.int64, nt.float64, nt.boolean, nt.boolean),
+    drain_kernel: (_CTX, nt.boolean),
+    end_cycle_kernel: (_CTX, _IN_U16, _IN_F64, nt.boolean),
+}
+
+
+__all__ = ["sendmmsg_fd", "recvmmsg_fd", "reset_control", "received_ns", "wait_readable",
+           "torque_permille", "put16", "send_all", "decode", "frame_fields", "arm_sync",
+           "sync_frames", "pack_commands", "commands_frames", "commands_sync_frames",
+           "finish_feedback", "collect_frames", "drain_frames", "sync_kernel", "commands_kernel",
+           "commands_sync_kernel", "collect_kernel", "drain_kernel", "end_cycle_kernel",
+           "SIGNATURES"]
