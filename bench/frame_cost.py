@@ -3,7 +3,7 @@
 
 Per frame (one process, sender and receiver; each iteration timed alone):
 
-- ``udp_can raw``: :class:`drivers.cyclic.RawFramePort` ``send`` (``sock.send`` of a preallocated
+- ``udp_can raw``: :class:`drivers.frameports.RawFramePort` ``send`` (``sock.send`` of a preallocated
   ``struct can_frame``) + ``recv`` (``sock.recv_into``) on two ``udp_can`` buses: the cycle's path;
 - ``udp_can python-can``: ``UdpCanBus.send(Message)`` + ``recv()``;
 - ``udp_multicast``: python-can's own multicast interface (msgpack), ``send`` + ``recv``;
@@ -48,7 +48,8 @@ import can  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drivers.bus import CanPort  # noqa: E402
-from drivers.cyclic import CopyableMessage, CyclicCodec, PythonCanFramePort, RawFramePort  # noqa: E402
+from drivers.cyclic import CyclicCodec  # noqa: E402
+from drivers.frameports import CopyableMessage, PythonCanFramePort, RawFramePort  # noqa: E402
 from drivers.settings import BusSettings, DriveSettings, PdoSettings  # noqa: E402
 from drivers.udpcan import UdpCanBus  # noqa: E402
 from sim_plant import netns  # noqa: E402

@@ -5,7 +5,7 @@ Per frame, each iteration timed alone, sender and receiver in this process on tw
 same vcan:
 
 - ``raw``: ``sock.send`` of a preallocated ``struct can_frame`` + ``recv_into`` on the other
-  socket (the path of :class:`drivers.cyclic.RawFramePort`, frame by frame);
+  socket (the path of :class:`drivers.frameports.RawFramePort`, frame by frame);
 - ``python-can``: ``Bus.send(Message)`` + ``Bus.recv(0.01)`` on two ``socketcan`` buses;
 - with ``--transports``, the same raw path on the other buses the daemon runs on, measured in the
   same run: ``udp_can`` (SocketCAN's frames as UDP multicast on loopback: needs 224.0.0.0/4 routed

@@ -14,11 +14,11 @@ In the cycle (non-blocking, no SDO, no thread): :meth:`send_sync`, :meth:`send_c
 The cyclic path per bus: when python-can's bus has a raw socket (``socketcan``: its ``socket``;
 ``udp_can``: :meth:`drivers.udpcan.UdpCanBus.raw_frame_sockets`) and the bus is not recorded, the
 codec sends and receives SocketCAN structs on that socket with kernel filters set to the COB-IDs
-of this master's drives (:class:`drivers.cyclic.RawFramePort`), batched: every RPDO of a bus in
+of this master's drives (:class:`drivers.frameports.RawFramePort`), batched: every RPDO of a bus in
 one ``sendmmsg``, every queued frame in one ``recvmmsg``, packed and decoded by the numba kernels
 of :mod:`drivers.batchio`; otherwise (``virtual``, recorded
 buses, other interfaces) it goes through python-can ``send``/``recv``
-(:class:`drivers.cyclic.PythonCanFramePort`).  Everything else (NMT, SDO requests, recording) is
+(:class:`drivers.frameports.PythonCanFramePort`).  Everything else (NMT, SDO requests, recording) is
 python-can on the same bus object.  Why not canopen's PDO classes: canopen delivers PDOs through
 callbacks in python-can's Notifier thread (a thread hand-off per frame, about 30 us here) and
 encodes variable by variable; canopen serves the object dictionaries from the EDS, the SDO client
@@ -49,8 +49,8 @@ from drivers.configuration import (MODE_CST, MODE_HOMING, NMT_PRE_OPERATIONAL,  
                                    NMT_RESET_COMMUNICATION, NMT_RESET_NODE, NMT_START, NMT_STOP,
                                    Configurator)
 from drivers.canerror import decode_error_frame
-from drivers.cyclic import (K_BUS_ERROR, K_EMCY, K_HEARTBEAT, CopyableMessage, CyclicCodec,  # noqa: F401
-                            Feedback, frame_port)
+from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, CyclicCodec, Feedback  # noqa: F401
+from drivers.frameports import CopyableMessage, frame_port  # noqa: F401
 from drivers.errors import DriveFaultError
 from drivers.faultinfo import FaultInquiries
 from drivers.events import (EMCY_MEANINGS, ERROR_REGISTER_BITS, NMT_STATES, BusEvent,  # noqa: F401

@@ -22,7 +22,7 @@ in one pass, so a master's RPDOs and SYNC cost one wake-up (frame by frame: ~50 
 last TPDO, 35 % of a core; in one pass ~40 us and 24 %, measured in the real-time cell).  Frame I/O goes through two methods: :meth:`SimPlant._receive` (one frame
 as ``(can_id, data)``, or None) and :meth:`SimPlant._sender` (what a drive calls to send).  On a bus
 with a raw socket (``udp_can``, SocketCAN) both use the socket directly with SocketCAN's frame
-layout (``drivers.cyclic.RawFramePort``), as the master's cycle does; other buses go through
+layout (``drivers.frameports.RawFramePort``), as the master's cycle does; other buses go through
 python-can.
 
 ``compiled=True`` (what :func:`plant_from_config` builds by default) makes the drives
@@ -49,7 +49,7 @@ import numpy as np
 from drivers.bus import CanPort
 from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER, HEADER
 from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
-from drivers.cyclic import RawFramePort
+from drivers.frameports import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.memorybus import MemoryEnd
 from drivers.settings import NetworkSettings

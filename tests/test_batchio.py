@@ -27,7 +27,8 @@ import pytest
 from nshelp import run_in_namespace
 from drivers import batchio as bio
 from drivers import canframe as cf
-from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec, RawFramePort
+from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec
+from drivers.frameports import RawFramePort
 from drivers.errors import BusError
 from drivers.settings import DriveSettings, PdoSettings
 
@@ -388,7 +389,7 @@ def test_flagged_frames_with_a_tpdos_low_bits_are_never_decoded():
             peer.send(frame(0x181 | flag, bogus[:8]))
         peer.send(frame(0x181 | cf.CAN_EFF_FLAG | (1 << 20), bogus[:8]))
         fb = c.collect(time.monotonic())
-        assert not fb.fresh.any() and fb.statusword[0] == 0 and c._pos_counts[0] == 0
+        assert not fb.fresh.any() and fb.statusword[0] == 0 and c._counts[0, 0] == 0
         assert c.error_frames == 2 and c.bad_frames == 0
         # the two error frames go on to the master as its bus's error frames, never as a TPDO
         assert [e[:3] for e in rig.events] == [(K_BUS_ERROR, 0, 0x181 | cf.CAN_ERR_FLAG),
@@ -433,7 +434,7 @@ def test_stale_tpdos_are_counted_and_never_fresh():
         rig.peers[1].send(frame(0x183, struct.pack("<Hi", 0x237, -7), fd=True))
         assert c.drain() == 3
         assert c.stale_frames == 2 and not c.feedback.fresh.any()
-        assert c._pos_counts.tolist()[:3] == [1000, 0, -7]       # decoded, as the per-frame path does
+        assert c._counts[0].tolist()[:3] == [1000, 0, -7]       # decoded, as the per-frame path does
         c.send_sync()
         assert not c.feedback.fresh.any()
     finally:
@@ -495,7 +496,7 @@ def test_a_bus_without_a_raw_socket_stays_frame_by_frame():
     import can
 
     from drivers.bus import CanPort
-    from drivers.cyclic import PythonCanFramePort
+    from drivers.frameports import PythonCanFramePort
     from drivers.settings import BusSettings
     drives = tuple(replace(d, bus="b0") for d in DRIVES[:2]) + tuple(replace(d, bus="v") for d in DRIVES[2:])
     runs = []

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from drivers import canframe as cf
-from drivers.cyclic import PythonCanFramePort, RawFramePort
+from drivers.frameports import PythonCanFramePort, RawFramePort
 from drivers.master import Master
 from sim_plant.plant import SimPlant
 from test_can_support import Carriages, network

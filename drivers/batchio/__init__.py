@@ -2,7 +2,7 @@
 ``recvmmsg`` per read of its TPDOs, and numba kernels that pack and decode every frame.
 
 :class:`BatchedLanes` serves the buses of a :class:`drivers.cyclic.CyclicCodec` that have a raw
-socket (:class:`drivers.cyclic.RawFramePort`: python-can's ``socketcan``, ``udp_can``).  Each
+socket (:class:`drivers.frameports.RawFramePort`: python-can's ``socketcan``, ``udp_can``).  Each
 cycle operation is one compiled call for all those buses, and that call makes the system calls
 itself (libc's ``send``, ``sendmmsg``, ``recvmmsg``, ``ppoll``, ``clock_gettime`` declared as
 external symbols, so the compiled code is cacheable; errno from ``__errno_location``):

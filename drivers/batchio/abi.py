@@ -73,6 +73,9 @@ R_COLS = R_OBJ + 2 * 2
 RPDO_KIND = {0x6040: 0, 0x6071: 1}
 # lookup table values besides an entry index
 LUT_NONE, LUT_OTHER = -1, -2
+# what became of one frame (drivers.batchio.kernels.take_frame): a TPDO taken, a frame for
+# Python (heartbeat, EMCY, SDO reply, error frame), nobody's
+F_TAKEN, F_HAND_OVER, F_IGNORED = 0, 1, 2
 
 
 def layout_supported() -> str | None:
@@ -97,9 +100,10 @@ C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS, C_STAMPED, C_TX_BYTE
 (A_TX_FDS, A_RX_FDS, A_FRESH, A_LANE_STATE, A_LANE_INIT, A_ST, A_TX_HDR, A_LANE_FIRST,
  A_TX_FRAMES, A_RTAB, A_PPN, A_MAXP, A_LAST_CW, A_TORQUE, A_RX_HDR, A_RX, A_LUT, A_ETAB, A_SEEN,
  A_OTHERS, A_STATUSWORD, A_COUNTS, A_TORQUE_FB, A_INPUTS, A_SCRATCH, A_M_PER_COUNT, A_POSITION_M,
- A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_RX_CTL, A_SYNC_NS) = range(10, 10 + 32)
-C_SIZE = 10 + 32
-#: the context's arrays: (slot, attribute of BatchedLanes, dtype, C-contiguous shape check)
+ A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_RX_CTL, A_SYNC_NS, A_FRAME) = range(10, 10 + 33)
+C_SIZE = 10 + 33
+#: the context's arrays: (slot, attribute of the lanes (drivers.batchio.lanes), dtype); a context of
+#: buses that go frame by frame (FrameLanes) has no sockets, and its socket slots stay 0
 CONTEXT_ARRAYS = {
     A_TX_FDS: ("_tx_fds", np.int64), A_RX_FDS: ("_rx_fds", np.int64),
     A_FRESH: ("fresh", np.bool_), A_LANE_STATE: ("lane_state", np.int64),
@@ -114,23 +118,27 @@ CONTEXT_ARRAYS = {
     A_M_PER_COUNT: ("m_per_count", np.float64), A_POSITION_M: ("position_m", np.float64),
     A_VELOCITY_M_S: ("velocity_m_s", np.float64), A_HOME_SWITCH: ("home_switch", np.bool_),
     A_MISSED: ("missed", np.int64), A_RX_CTL: ("rx_ctl", np.int64),
-    A_SYNC_NS: ("sync_ns", np.int64),
+    A_SYNC_NS: ("sync_ns", np.int64), A_FRAME: ("frame_row", np.uint8),
 }
+#: slots of a context only the batched path reads (the sockets' descriptors, headers and buffers)
+SOCKET_SLOTS = (A_TX_FDS, A_RX_FDS, A_TX_HDR, A_LANE_FIRST, A_RX_HDR, A_RX, A_OTHERS, A_SCRATCH,
+                A_RX_CTL, A_SYNC_NS)
 #: end_cycle_kernel's failures: which of its three steps failed (st: errno, bus)
 FAILED_COMMANDS, FAILED_DRAIN, FAILED_SYNC = -1, -2, -3
 
 
-__all__ = ["A_COUNTS", "A_ETAB", "A_FRESH", "A_HOME_SWITCH", "A_INPUTS", "A_LANE_FIRST",
-           "A_LANE_INIT", "A_LANE_STATE", "A_LAST_CW", "A_LUT", "A_MAXP", "A_MISSED",
-           "A_M_PER_COUNT", "A_OTHERS", "A_POSITION_M", "A_PPN", "A_RTAB", "A_RX", "A_RX_CTL",
-           "A_RX_FDS", "A_RX_HDR", "A_SCRATCH", "A_SEEN", "A_ST", "A_STATUSWORD", "A_SYNC_NS",
-           "A_TORQUE", "A_TORQUE_FB", "A_TX_FDS", "A_TX_FRAMES", "A_TX_HDR", "A_VELOCITY_M_S",
-           "CONTEXT_ARRAYS", "C_E", "C_HAS_INPUTS", "C_HAS_VELOCITY", "C_K", "C_L", "C_N", "C_R",
-           "C_S", "C_SIZE", "C_STAMPED", "C_TX_BYTES", "DONE", "E_COLS", "E_DRIVE", "E_FEEDBACK",
-           "E_NOBJ", "E_OBJ", "E_SIZE", "E_SLOT", "FAILED", "FAILED_COMMANDS", "FAILED_DRAIN",
-           "FAILED_SYNC", "INTERRUPTED", "IOVEC", "Iovec", "LUT_NONE", "LUT_OTHER", "MMSGHDR",
+__all__ = ["A_COUNTS", "A_ETAB", "A_FRAME", "A_FRESH", "A_HOME_SWITCH", "A_INPUTS",
+           "A_LANE_FIRST", "A_LANE_INIT", "A_LANE_STATE", "A_LAST_CW", "A_LUT", "A_MAXP",
+           "A_MISSED", "A_M_PER_COUNT", "A_OTHERS", "A_POSITION_M", "A_PPN", "A_RTAB", "A_RX",
+           "A_RX_CTL", "A_RX_FDS", "A_RX_HDR", "A_SCRATCH", "A_SEEN", "A_ST", "A_STATUSWORD",
+           "A_SYNC_NS", "A_TORQUE", "A_TORQUE_FB", "A_TX_FDS", "A_TX_FRAMES", "A_TX_HDR",
+           "A_VELOCITY_M_S", "CONTEXT_ARRAYS", "C_E", "C_HAS_INPUTS", "C_HAS_VELOCITY", "C_K",
+           "C_L", "C_N", "C_R", "C_S", "C_SIZE", "C_STAMPED", "C_TX_BYTES", "DONE", "E_COLS",
+           "E_DRIVE", "E_FEEDBACK", "E_NOBJ", "E_OBJ", "E_SIZE", "E_SLOT", "FAILED",
+           "FAILED_COMMANDS", "FAILED_DRAIN", "FAILED_SYNC", "F_HAND_OVER", "F_IGNORED",
+           "F_TAKEN", "INTERRUPTED", "IOVEC", "Iovec", "LUT_NONE", "LUT_OTHER", "MMSGHDR",
            "MMSGHDR_WORDS", "MSG_CONTROLLEN_WORD", "MSG_LEN_WORD", "Mmsghdr", "Msghdr", "OTHERS",
            "O_INPUTS", "O_POSITION", "O_STATUSWORD", "O_TORQUE", "O_VELOCITY", "RPDO_KIND",
-           "RX_ROWS", "R_COLS", "R_DATA", "R_DRIVE", "R_NOBJ", "R_OBJ", "ST_BAD", "ST_ERRNO",
-           "ST_ERROR", "ST_HANDLED", "ST_INDEX", "ST_LANE", "ST_NOTHER", "ST_SIZE", "ST_STALE",
-           "TPDO_KIND", "layout_supported"]
+           "RX_ROWS", "R_COLS", "R_DATA", "R_DRIVE", "R_NOBJ", "R_OBJ", "SOCKET_SLOTS", "ST_BAD",
+           "ST_ERRNO", "ST_ERROR", "ST_HANDLED", "ST_INDEX", "ST_LANE", "ST_NOTHER", "ST_SIZE",
+           "ST_STALE", "TPDO_KIND", "layout_supported"]

@@ -14,7 +14,7 @@ import numba
 import numpy as np
 from numba import types as nt
 
-from drivers.batchio.abi import (A_COUNTS, A_ETAB, A_FRESH, A_HOME_SWITCH, A_INPUTS, A_LANE_FIRST,
+from drivers.batchio.abi import (A_COUNTS, A_FRAME, F_HAND_OVER, F_IGNORED, F_TAKEN, A_ETAB, A_FRESH, A_HOME_SWITCH, A_INPUTS, A_LANE_FIRST,
                                  A_LANE_INIT, A_LANE_STATE, A_LAST_CW, A_LUT, A_M_PER_COUNT,
                                  A_MAXP, A_MISSED, A_OTHERS, A_POSITION_M, A_PPN, A_RTAB, A_RX,
                                  A_RX_CTL, A_RX_FDS, A_RX_HDR, A_SCRATCH, A_SEEN, A_ST,
@@ -179,13 +179,65 @@ def frame_fields(rx, hdr, k):
 
 
 @_jit
+def take_tpdo(row, length, entry, stale, lane, cycle, etab, seen, lane_state, fresh, st,
+              statusword, counts, torque, inputs):
+    """TPDO ``entry`` of bus ``lane`` (``row``: a SocketCAN row, ``length`` data bytes): decoded
+    into the targets, then counted: too short is bad (nothing decoded); ``stale`` (an answer to an
+    earlier SYNC) counts a stale feedback TPDO; else it clears its every-SYNC slot once per
+    ``cycle`` (the bus's pending count) and its drive's feedback once (``fresh``, the bus's missing
+    count)."""
+    if not decode(row, length, entry, etab, statusword, counts, torque, inputs):
+        st[ST_BAD] += 1
+        return
+    if stale:
+        if etab[entry, E_FEEDBACK]:
+            st[ST_STALE] += 1
+        return
+    slot = etab[entry, E_SLOT]
+    if slot >= 0 and seen[slot] != cycle:
+        seen[slot] = cycle
+        lane_state[lane, 0] -= 1
+    i = etab[entry, E_DRIVE]
+    if etab[entry, E_FEEDBACK] and not fresh[i]:
+        fresh[i] = True
+        lane_state[lane, 1] -= 1
+
+
+@_jit
+def take_frame(row, cid, length, stale, lane, cycle, lut, etab, seen, lane_state, fresh, st,
+               statusword, counts, torque, inputs):
+    """One frame ``cid`` (SocketCAN flags included) of bus ``lane``: a TPDO of the table is taken
+    (:func:`take_tpdo`) and F_TAKEN; a frame for Python (heartbeat, EMCY, SDO reply; an error frame,
+    counted) F_HAND_OVER; anything else F_IGNORED.  The table is indexed by a ``can_id`` without
+    flags only, so an extended, remote or error frame never matches a TPDO."""
+    if cid < 0x800:
+        entry = lut[lane, cid]
+        if entry >= 0:
+            take_tpdo(row, length, entry, stale, lane, cycle, etab, seen, lane_state, fresh, st,
+                      statusword, counts, torque, inputs)
+            return F_TAKEN
+        if entry == LUT_OTHER:
+            return F_HAND_OVER
+    elif cid & 0x20000000:          # an error frame: counted, decoded in Python
+        st[ST_ERROR] += 1
+        return F_HAND_OVER
+    return F_IGNORED
+
+
+@_jit
+def arm_lane(lane, lane_state, lane_init):
+    """Bus ``lane``'s TPDO counts for a SYNC: (due on every SYNC, mapping 0x6064) still to come."""
+    lane_state[lane, 0] = lane_init[lane, 0]
+    lane_state[lane, 1] = lane_init[lane, 1]
+
+
+@_jit
 def arm_sync(lane, fresh, lane_state, lane_init, sync_ns, scratch):
     """Bus ``lane``'s SYNC about to go: its pending/missing TPDO counts armed, its SYNC time noted
     (``sync_ns``: a frame the kernel received before it is stale); the first bus clears ``fresh``."""
     if lane == 0:
         fresh[:] = False
-    lane_state[lane, 0] = lane_init[lane, 0]
-    lane_state[lane, 1] = lane_init[lane, 1]
+    arm_lane(lane, lane_state, lane_init)
     sync_ns[lane] = realtime_ns(scratch)
 
 
@@ -308,32 +360,12 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
             nother = 0
             for k in range(r):
                 cid, length = frame_fields(rx, hdr, k)
-                if cid < 0x800:
-                    entry = lut[lane, cid]
-                    if entry >= 0:
-                        if not decode(rx[k], length, entry, etab, statusword, counts, torque,
-                                      inputs):
-                            st[ST_BAD] += 1
-                            continue
-                        if stamped:
-                            t = received_ns(hdr, ctl, k)
-                            if 0 <= t < sync_ns[lane]:      # an answer to an earlier SYNC
-                                if etab[entry, E_FEEDBACK]:
-                                    st[ST_STALE] += 1
-                                continue
-                        slot = etab[entry, E_SLOT]
-                        if slot >= 0 and seen[slot] != cycle:
-                            seen[slot] = cycle
-                            lane_state[lane, 0] -= 1
-                        i = etab[entry, E_DRIVE]
-                        if etab[entry, E_FEEDBACK] and not fresh[i]:
-                            fresh[i] = True
-                            lane_state[lane, 1] -= 1
-                    elif entry == LUT_OTHER:
-                        others[nother] = k
-                        nother += 1
-                elif cid & 0x20000000:          # an error frame: counted, decoded in Python
-                    st[ST_ERROR] += 1
+                stale = False
+                if stamped:                     # an answer to an earlier SYNC
+                    t = received_ns(hdr, ctl, k)
+                    stale = 0 <= t < sync_ns[lane]
+                if take_frame(rx[k], cid, length, stale, lane, cycle, lut, etab, seen, lane_state,
+                              fresh, st, statusword, counts, torque, inputs) == F_HAND_OVER:
                     others[nother] = k
                     nother += 1
             if nother > 0:
@@ -347,7 +379,8 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
 
 
 @_jit
-def drain_frames(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque, inputs):
+def drain_frames(fds, hdr, rx, lut, etab, seen, lane_state, fresh, st, others, statusword,
+                 counts, torque, inputs):
     """Everything queued on the buses from bus st[ST_LANE] on, TPDOs decoded as stale;
     st[ST_HANDLED] counts the frames read.  DONE, OTHERS, INTERRUPTED or FAILED as
     :func:`collect_frames`."""
@@ -369,19 +402,8 @@ def drain_frames(fds, hdr, rx, lut, etab, st, others, statusword, counts, torque
             nother = 0
             for k in range(r):
                 cid, length = frame_fields(rx, hdr, k)
-                if cid < 0x800:
-                    entry = lut[lane, cid]
-                    if entry >= 0:
-                        if not decode(rx[k], length, entry, etab, statusword, counts, torque,
-                                      inputs):
-                            st[ST_BAD] += 1
-                        elif etab[entry, E_FEEDBACK]:
-                            st[ST_STALE] += 1
-                    elif entry == LUT_OTHER:
-                        others[nother] = k
-                        nother += 1
-                elif cid & 0x20000000:          # an error frame: counted, decoded in Python
-                    st[ST_ERROR] += 1
+                if take_frame(rx[k], cid, length, True, lane, -1, lut, etab, seen, lane_state,
+                              fresh, st, statusword, counts, torque, inputs) == F_HAND_OVER:
                     others[nother] = k
                     nother += 1
             if nother > 0:
@@ -499,7 +521,8 @@ def drain_kernel(ctx, resume):
     return drain_frames(
         _i64(ctx, A_RX_FDS, L), _u32(ctx, A_RX_HDR, K * MMSGHDR_WORDS),
         numba.carray(_ptr(ctx[A_RX]), (K, CANFD_MTU), np.uint8), _i64x2(ctx, A_LUT, L, 0x800),
-        _i64x2(ctx, A_ETAB, E, E_COLS), _i64(ctx, A_ST, ST_SIZE), _i64(ctx, A_OTHERS, K),
+        _i64x2(ctx, A_ETAB, E, E_COLS), _i64(ctx, A_SEEN, ctx[C_S]), _i64x2(ctx, A_LANE_STATE, L, 2),
+        _bool(ctx, A_FRESH, N), _i64(ctx, A_ST, ST_SIZE), _i64(ctx, A_OTHERS, K),
         _u16(ctx, A_STATUSWORD, N), _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N),
         _u32(ctx, A_INPUTS, N))
 
@@ -535,6 +558,54 @@ def end_cycle_kernel(ctx, controlword, force, resume):
     return DONE
 
 
+# ---- the frame path's entry points: the buses that go frame by frame (python-can ports, or raw
+# ports with the batched path off) keep the same tables in a context of their own, without
+# sockets (drivers.batchio.lanes.FrameLanes); the transport stays in Python, and every rule (decode,
+# counters, force to per mille, the RPDO bytes, the feedback in SI units) is one of the kernels
+# above.
+@_jit
+def frame_kernel(ctx, lane, cid, length, stale, cycle):
+    """:func:`take_frame` of the frame in the context's frame row (its data at DATA_OFFSET) on bus
+    ``lane`` of the context: F_TAKEN, F_HAND_OVER or F_IGNORED."""
+    L, N = ctx[C_L], ctx[C_N]
+    return take_frame(_u8(ctx, A_FRAME, CANFD_MTU), cid, length, stale, lane, cycle,
+                      _i64x2(ctx, A_LUT, L, 0x800), _i64x2(ctx, A_ETAB, ctx[C_E], E_COLS),
+                      _i64(ctx, A_SEEN, ctx[C_S]), _i64x2(ctx, A_LANE_STATE, L, 2),
+                      _bool(ctx, A_FRESH, N), _i64(ctx, A_ST, ST_SIZE), _u16(ctx, A_STATUSWORD, N),
+                      _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N), _u32(ctx, A_INPUTS, N))
+
+
+@_jit
+def arm_kernel(ctx, clear_fresh):
+    """Every bus of the context armed for a SYNC (:func:`arm_lane`); ``fresh`` cleared if asked."""
+    L = ctx[C_L]
+    if clear_fresh:
+        _bool(ctx, A_FRESH, ctx[C_N])[:] = False
+    lane_state, lane_init = _i64x2(ctx, A_LANE_STATE, L, 2), _i64x2(ctx, A_LANE_INIT, L, 2)
+    for lane in range(L):
+        arm_lane(lane, lane_state, lane_init)
+
+
+@_jit
+def pack_kernel(ctx, controlword, force):
+    """:func:`pack_commands` into the context's RPDO rows (nothing sent)."""
+    R, N = ctx[C_R], ctx[C_N]
+    pack_commands(_u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]), _i64x2(ctx, A_RTAB, R, R_COLS), controlword,
+                  force, _f64(ctx, A_PPN, N), _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N),
+                  _i64(ctx, A_TORQUE, N))
+
+
+@_jit
+def finish_kernel(ctx):
+    """:func:`finish_feedback` on the context's arrays: positions and velocities in SI units, the
+    home switch, ``missed``."""
+    N = ctx[C_N]
+    finish_feedback(_i64x2(ctx, A_COUNTS, 2, N), _f64(ctx, A_M_PER_COUNT, N),
+                    _f64(ctx, A_POSITION_M, N), _f64(ctx, A_VELOCITY_M_S, N),
+                    ctx[C_HAS_VELOCITY] != 0, _u32(ctx, A_INPUTS, N), _bool(ctx, A_HOME_SWITCH, N),
+                    ctx[C_HAS_INPUTS] != 0, _bool(ctx, A_FRESH, N), _i64(ctx, A_MISSED, N))
+
+
 _CTX = nt.Array(nt.int64, 1, "C", readonly=True)
 _IN_U16 = nt.Array(nt.uint16, 1, "A", readonly=True)
 _IN_F64 = nt.Array(nt.float64, 1, "A", readonly=True)
@@ -546,11 +617,21 @@ SIGNATURES = {
     drain_kernel: (_CTX, nt.boolean),
     end_cycle_kernel: (_CTX, _IN_U16, _IN_F64, nt.boolean),
 }
+#: the frame path's entry points and their signatures (also the batched buses' frames handled
+#: outside the cycle, CyclicCodec.handle)
+FRAME_SIGNATURES = {
+    frame_kernel: (_CTX, nt.int64, nt.int64, nt.int64, nt.boolean, nt.int64),
+    arm_kernel: (_CTX, nt.boolean),
+    pack_kernel: (_CTX, _IN_U16, _IN_F64),
+    finish_kernel: (_CTX,),
+}
+SIGNATURES.update(FRAME_SIGNATURES)
 
 
 __all__ = ["sendmmsg_fd", "recvmmsg_fd", "reset_control", "received_ns", "wait_readable",
-           "torque_permille", "put16", "send_all", "decode", "frame_fields", "arm_sync",
-           "sync_frames", "pack_commands", "commands_frames", "commands_sync_frames",
-           "finish_feedback", "collect_frames", "drain_frames", "sync_kernel", "commands_kernel",
-           "commands_sync_kernel", "collect_kernel", "drain_kernel", "end_cycle_kernel",
-           "SIGNATURES"]
+           "torque_permille", "put16", "send_all", "decode", "frame_fields", "take_tpdo",
+           "take_frame", "arm_lane", "arm_sync", "sync_frames", "pack_commands",
+           "commands_frames", "commands_sync_frames", "finish_feedback", "collect_frames",
+           "drain_frames", "sync_kernel", "commands_kernel", "commands_sync_kernel",
+           "collect_kernel", "drain_kernel", "end_cycle_kernel", "frame_kernel", "arm_kernel",
+           "pack_kernel", "finish_kernel", "SIGNATURES", "FRAME_SIGNATURES"]
