@@ -5,8 +5,9 @@ host namespace (nothing leaves the process; a datagram is queued at the peer whe
 returns, so a cycle's frames are all there before ``collect`` and no test waits on the clock).  The
 same frames go to a batched and a per-frame codec; every array of their feedback, every counter and
 every frame handed to ``on_frame`` must agree after every cycle, and the bytes they send must be
-identical.  Over udp_can in a private network namespace against the simulated drives:
-tests/test_batchio_ns.py (run by the last test here).
+identical; and both are held to the plain reference of tests/oracles/drivers_cyclic.py.  Over
+udp_can in a private network namespace against the simulated drives: tests/test_batchio_ns.py (run
+by the last test here).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 import pytest
 
 from nshelp import run_in_namespace
+from oracles.drivers_cyclic import ReferenceCodec, datagram_fields
 from drivers import batchio as bio
 from drivers import canframe as cf
 from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec
@@ -220,6 +222,62 @@ def test_batched_codec_gives_the_per_frame_codec_frame_by_frame():
     finally:
         batched.close()
         per_frame.close()
+
+
+def reference_state(ref: ReferenceCodec) -> dict:
+    """``state`` of the reference codec (tests/oracles/drivers_cyclic.py)."""
+    return {"statusword": ref.statusword.tolist(), "position_m": ref.position_m.tolist(),
+            "velocity_m_s": [repr(v) for v in ref.velocity_m_s], "torque": ref.torque_permille.tolist(),
+            "inputs": ref.digital_inputs.tolist(), "home": ref.home_switch.tolist(),
+            "fresh": ref.fresh.tolist(), "missed": ref.missed.tolist(), "stale": ref.stale,
+            "bad": ref.bad, "error": ref.error, "cycles": ref.cycles, "last_cw": ref.last_cw.tolist(),
+            "torque_cmd": ref.torque.tolist(), "events": list(ref.events)}
+
+
+def rpdo_data(datagrams: list[bytes], cob_ids) -> dict:
+    """The data of the RPDOs among datagrams sent on one bus, by COB-ID."""
+    return {cid: data for cid, data in map(datagram_fields, datagrams) if cid in cob_ids}
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_both_paths_are_the_reference_decode_frame_by_frame(batched):
+    """The random cycles of the test above through the codec (frame by frame, or batched) and
+    through the plain reference of tests/oracles/drivers_cyclic.py (struct, numpy): the same
+    feedback, counters, events and RPDO bytes after every cycle."""
+    rng_frames, rng_force = random.Random(17), np.random.default_rng(13)
+    rig = Rig(batched=batched)
+    ref = ReferenceCodec(DRIVES, [DRIVES_BUS[d.bus] for d in DRIVES], FD)
+    cob_ids = {cid for cid, *_ in ref.rpdos}
+    try:
+        specials = [np.nan, np.inf, -np.inf, 1e9, -1e9, 0.5, -0.5, 1.5, 2.5, -2.5, 0.0, -0.0]
+        for k in range(300):
+            before, late = cycle_frames(rng_frames)
+            cw = rng_force.integers(0, 1 << 16, 4).astype(np.uint16)
+            force = rng_force.normal(0.0, 400.0, 4)
+            special = rng_force.random(4) < 0.3
+            force[special] = rng_force.choice(specials, int(special.sum()))
+            rig.codec.drain()
+            rig.codec.send_sync()
+            ref.drain()
+            ref.sync()
+            for bus, f in before:
+                rig.peers[bus].send(f)
+                ref.queues[bus].append(f)
+            rig.codec.send_commands(cw, force)
+            expected = ref.commands(cw, force)
+            rig.codec.collect(time.monotonic())            # everything is queued already
+            ref.collect()
+            for bus, f in late:
+                rig.peers[bus].send(f)
+                ref.queues[bus].append(f)
+            assert state(rig) == reference_state(ref), f"cycle {k}"
+            sent = {**rpdo_data(rig.sent(0), cob_ids), **rpdo_data(rig.sent(1), cob_ids)}
+            assert sent == expected, f"cycle {k}"
+        s = reference_state(ref)
+        assert s["stale"] > 0 and s["bad"] > 0 and s["error"] > 0 and 0 < sum(s["fresh"])
+        assert {e[0] for e in s["events"]} == {K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR}
+    finally:
+        rig.close()
 
 
 def per_bus(st: dict) -> dict:
