@@ -46,8 +46,6 @@ from drivers.settings import PDO_OBJECTS, DriveSettings
 
 # frame kinds (K_BUS_ERROR: a SocketCAN error frame; its "drive" argument is the bus index)
 K_TPDO, K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR = 0, 1, 2, 3, 4
-#: drivers.batchio.F_HAND_OVER: a frame the kernels leave for Python
-_HAND_OVER = 1
 
 
 class Feedback:
@@ -100,8 +98,8 @@ class CyclicCodec:
     """SYNC, RPDOs and TPDOs of ``drives`` on ``ports`` (one per bus, ``drive_port[i]`` is drive
     i's); frames of other kinds go to ``on_frame(kind, drive, can_id, data, timestamp)``.
 
-    The buses with a raw port (:class:`drivers.frameports.RawFramePort`) take the batched, compiled path of
-    :mod:`drivers.batchio` (one ``sendmmsg`` for their RPDOs, ``recvmmsg`` and one compiled decode
+    The buses with a raw port (:class:`drivers.frameports.RawFramePort`) take the batched,
+    compiled path of :mod:`drivers.batchio` (one ``sendmmsg`` for their RPDOs, ``recvmmsg`` and one compiled decode
     for their TPDOs) unless ``batched`` is False (default :attr:`BATCHED`); the others (python-can
     ports) go frame by frame through the same kernels.  The kernels are compiled (or loaded from
     numba's cache) and run once here, in the constructor (:func:`drivers.batchio.warm_up`), never
@@ -122,12 +120,13 @@ class CyclicCodec:
         # cache directory first (arrowd.control.configure_cache)
         from drivers.batchio import F_HAND_OVER, BatchedLanes, FrameLanes, layout_supported
 
-        assert F_HAND_OVER == _HAND_OVER
+        self._hand_over_code = F_HAND_OVER      # take()'s answer for a frame Python handles
         self.drives = tuple(drives)
         self.n = n = len(drives)
         self.on_frame = on_frame
         self.feedback = fb = Feedback(n)
-        self.lanes = [_Lane(p, fd, k) for k, (p, fd) in enumerate(zip(ports, fds))]
+        self.lanes = [_Lane(p, fd, k)
+                      for k, (p, fd) in enumerate(zip(ports, fds, strict=False))]
         # stale, bad, error frames first, then the batched path's call results (drivers.batchio)
         self._st = np.zeros(8, dtype=np.int64)
         self._counts = np.zeros((2, n), dtype=np.int64)     # position, velocity counts
@@ -146,7 +145,7 @@ class CyclicCodec:
             group = batch if batched and isinstance(lane.port, RawFramePort) else frames
             lane.at = len(group.lanes)
             group.lanes.append(lane)
-        self._rpdo: list[tuple] = []        # the frame path's RPDOs: (send, frame, buffer, offset, size)
+        self._rpdo: list[tuple] = []        # the frame path's RPDOs: send, frame, buffer, offset, size
         for i, d in enumerate(drives):
             lane = self.lanes[drive_port[i]]
             group = batch if lane in batch.lanes else frames
@@ -186,12 +185,14 @@ class CyclicCodec:
             self._batch = BatchedLanes(
                 [ln.port.name for ln in batch.lanes], [ln.port.tx_socket for ln in batch.lanes],
                 [ln.port.rx_socket for ln in batch.lanes], [ln.fd for ln in batch.lanes],
-                **batch.tables(), **arrays, on_other=self._batched_other, stamped=receive_timestamps)
+                **batch.tables(), **arrays, on_other=self._batched_other,
+                stamped=receive_timestamps)
         if frames.lanes:
             self._frames = FrameLanes([ln.port.name for ln in frames.lanes],
                                       [ln.fd for ln in frames.lanes], **frames.tables(), **arrays)
             #: per frame-path RPDO, where the kernel packed its data
-            self._rpdo = [(*r, at) for r, at in zip(self._rpdo, self._frames.rpdo_data, strict=True)]
+            self._rpdo = [(*r, at)
+                          for r, at in zip(self._rpdo, self._frames.rpdo_data, strict=True)]
             self._tx_data = memoryview(self._frames.tx_frames)
         for group, tables in ((batch, self._batch), (frames, self._frames)):
             for ln in group.lanes:
@@ -243,7 +244,8 @@ class CyclicCodec:
     def _take(self, lane: _Lane, frame, stale: bool) -> None:
         """One frame received by Python: through the kernels; a frame for Python to ``on_frame``."""
         cid, buf, off, length = frame
-        if lane.tables.take(lane.at, cid, buf, off, length, stale, self.cycles) == _HAND_OVER:
+        taken = lane.tables.take(lane.at, cid, buf, off, length, stale, self.cycles)
+        if taken == self._hand_over_code:
             self._hand_over(lane.index, cid, bytes(buf[off:off + length]))
 
     def _hand_over(self, k: int, cid: int, data: bytes) -> None:
@@ -265,7 +267,7 @@ class CyclicCodec:
         self._take(self.lanes[k], frame, True)
 
     def recv(self, k: int, timeout: float):
-        """The next frame of bus ``k`` (see :meth:`drivers.frameports.RawFramePort.recv`), or None."""
+        """The next frame of bus ``k`` (:meth:`drivers.frameports.RawFramePort.recv`), or None."""
         return self.lanes[k].port.recv(timeout)
 
     def drain(self) -> int:
@@ -336,6 +338,7 @@ class CyclicCodec:
         if frames is None:
             return fb
         monotonic, take, due, cycle = time.monotonic, frames.take, frames.due, self.cycles
+        hand_over = self._hand_over_code
         for lane in self._frame_lanes:
             recv, j = lane.port.recv, lane.at
             while due(j):
@@ -344,7 +347,7 @@ class CyclicCodec:
                 if frame is None:
                     break
                 cid, buf, off, length = frame
-                if take(j, cid, buf, off, length, False, cycle) == _HAND_OVER:
+                if take(j, cid, buf, off, length, False, cycle) == hand_over:
                     self._hand_over(lane.index, cid, bytes(buf[off:off + length]))
         frames.finish()
         return fb

@@ -1,6 +1,7 @@
 """The flight recorder: the last seconds of telemetry rows, always kept, so that a fault is written
-with what led to it even when nothing was recording (:class:`arrowd.telemetry.writer.TelemetryWriter`
-feeds it every drained block and writes it out on a fault)."""
+with what led to it even when nothing was recording (the writer thread,
+:class:`arrowd.telemetry.writer.TelemetryWriter`, feeds it every drained block and writes it out on
+a fault)."""
 
 from __future__ import annotations
 

@@ -39,7 +39,8 @@ class RecordResult:
 
 def _remove_gradually(path: Path, step: int = 1 << 20) -> None:
     """Unlink ``path`` after shortening it ``step`` bytes per system call: freeing a file's tens
-    of MB in one ``unlink`` holds the CPU as a long ``write`` does (:class:`arrowd.telemetry.formats._SmallWrites`)."""
+    of MB in one ``unlink`` holds the CPU as a long ``write`` does
+    (:class:`arrowd.telemetry.formats._SmallWrites`)."""
     try:
         fd = os.open(path, os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:

@@ -41,9 +41,15 @@ Everything is allocated once, in :class:`BatchedLanes`; :func:`warm_up` compiles
 numba's cache) each kernel for its one signature and runs it once, and is called when a
 :class:`BatchedLanes` is built (so when the codec is), never in a cycle.
 
+The buses a codec drives frame by frame (python-can ports) keep the same tables in a context of
+their own (:class:`FrameLanes`): the port moves the frames and the same kernels decode, count, pack
+and finish the feedback (:func:`frame_kernel`, :func:`arm_kernel`, :func:`pack_kernel`,
+:func:`finish_kernel`), so that both paths share one implementation of each rule.
+
 The package: :mod:`drivers.batchio.abi` (the C structs and the layout of the kernels' arrays),
 :mod:`drivers.batchio.kernels` (the numba kernels) and :mod:`drivers.batchio.lanes`
-(:class:`BatchedLanes`, :func:`warm_up`); their public names are importable from here.
+(:class:`BatchedLanes`, :class:`FrameLanes`, :func:`warm_up`); their public names are importable
+from here.
 """
 
 from drivers.batchio import abi, kernels, lanes

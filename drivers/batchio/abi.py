@@ -1,6 +1,7 @@
-"""The batched raw path's ABI: the C structs ``sendmmsg``/``recvmmsg`` take, as ctypes structures and
-as numpy dtypes the kernels fill, and the layout of the arrays that :class:`drivers.batchio.lanes.BatchedLanes`
-lends to the kernels (the status array, the PDO tables, the context of addresses).
+"""The batched raw path's ABI: the C structs ``sendmmsg``/``recvmmsg`` take, as ctypes structures
+and as numpy dtypes the kernels fill, and the layout of the arrays that the lanes
+(:mod:`drivers.batchio.lanes`) lend to the kernels (the status array, the PDO tables, the context
+of addresses).
 
 Layouts (Linux, LP64: x86_64 and arm64; :data:`MMSGHDR` is checked against ctypes' layout of the
 same structs, :class:`Mmsghdr`, in the tests)::

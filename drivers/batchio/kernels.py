@@ -1,11 +1,12 @@
-"""The batched raw path's numba kernels: one cohesive kernel set (the system calls on a bus, the
-PDO codec, the cycle's entry points on a context array), kept in one module over 500 lines
-because numba caches module-level functions by their source file and every entry point inlines
-the helpers above it.
+"""The cyclic codec's numba kernels: one cohesive kernel set, over 500 lines as one module: the
+system calls on a bus (a socket or a memory bus's end), the PDO codec (decode, counters, force to
+per mille, RPDO bytes, the feedback in SI units) and the entry points that run them on a context
+array, for the batched path and the frame path alike.
 
-Module level (numba caches module-level functions only).  Every entry point takes one context
-array (:data:`drivers.batchio.abi.CONTEXT_ARRAYS`: sizes, then the addresses of every array)
-instead of some 25 array arguments, since numba's dispatcher checks each argument on every call.
+Module level (numba caches module-level functions only, by their source file).  Every entry
+point takes one context array (:data:`drivers.batchio.abi.CONTEXT_ARRAYS`: sizes, then the
+addresses of every array) instead of some 25 array arguments, since numba's dispatcher checks
+each argument on every call.
 """
 
 from __future__ import annotations
@@ -14,19 +15,20 @@ import numba
 import numpy as np
 from numba import types as nt
 
-from drivers.batchio.abi import (A_COUNTS, A_FRAME, F_HAND_OVER, F_IGNORED, F_TAKEN, A_ETAB, A_FRESH, A_HOME_SWITCH, A_INPUTS, A_LANE_FIRST,
-                                 A_LANE_INIT, A_LANE_STATE, A_LAST_CW, A_LUT, A_M_PER_COUNT,
-                                 A_MAXP, A_MISSED, A_OTHERS, A_POSITION_M, A_PPN, A_RTAB, A_RX,
-                                 A_RX_CTL, A_RX_FDS, A_RX_HDR, A_SCRATCH, A_SEEN, A_ST,
+from drivers.batchio.abi import (A_COUNTS, A_ETAB, A_FRAME, A_FRESH, A_HOME_SWITCH, A_INPUTS,
+                                 A_LANE_FIRST, A_LANE_INIT, A_LANE_STATE, A_LAST_CW, A_LUT, A_MAXP,
+                                 A_MISSED, A_M_PER_COUNT, A_OTHERS, A_POSITION_M, A_PPN, A_RTAB,
+                                 A_RX, A_RX_CTL, A_RX_FDS, A_RX_HDR, A_SCRATCH, A_SEEN, A_ST,
                                  A_STATUSWORD, A_SYNC_NS, A_TORQUE, A_TORQUE_FB, A_TX_FDS,
                                  A_TX_FRAMES, A_TX_HDR, A_VELOCITY_M_S, C_E, C_HAS_INPUTS,
                                  C_HAS_VELOCITY, C_K, C_L, C_N, C_R, C_S, C_STAMPED, C_TX_BYTES,
                                  DONE, E_COLS, E_DRIVE, E_FEEDBACK, E_NOBJ, E_OBJ, E_SIZE, E_SLOT,
-                                 FAILED, FAILED_COMMANDS, FAILED_DRAIN, FAILED_SYNC, INTERRUPTED,
-                                 LUT_OTHER, MMSGHDR_WORDS, MSG_CONTROLLEN_WORD, MSG_LEN_WORD,
-                                 O_INPUTS, O_POSITION, O_STATUSWORD, O_TORQUE, OTHERS, R_COLS,
-                                 R_DATA, R_DRIVE, R_NOBJ, R_OBJ, ST_BAD, ST_ERRNO, ST_ERROR,
-                                 ST_HANDLED, ST_INDEX, ST_LANE, ST_NOTHER, ST_SIZE, ST_STALE)
+                                 FAILED, FAILED_COMMANDS, FAILED_DRAIN, FAILED_SYNC, F_HAND_OVER,
+                                 F_IGNORED, F_TAKEN, INTERRUPTED, LUT_OTHER, MMSGHDR_WORDS,
+                                 MSG_CONTROLLEN_WORD, MSG_LEN_WORD, OTHERS, O_INPUTS, O_POSITION,
+                                 O_STATUSWORD, O_TORQUE, R_COLS, R_DATA, R_DRIVE, R_NOBJ, R_OBJ,
+                                 ST_BAD, ST_ERRNO, ST_ERROR, ST_HANDLED, ST_INDEX, ST_LANE,
+                                 ST_NOTHER, ST_SIZE, ST_STALE)
 from drivers.canframe import CAN_MTU, CANFD_MTU, DATA_OFFSET
 from drivers.memorybus import MEMORY_TAG, ring_recvmmsg, ring_sendmmsg, ring_waiting
 from drivers.syscalls import (CONTROLLEN, EAGAIN, EINTR, MSG_DONTWAIT, POLLIN, SO_TIMESTAMPNS,
@@ -572,7 +574,8 @@ def frame_kernel(ctx, lane, cid, length, stale, cycle):
                       _i64x2(ctx, A_LUT, L, 0x800), _i64x2(ctx, A_ETAB, ctx[C_E], E_COLS),
                       _i64(ctx, A_SEEN, ctx[C_S]), _i64x2(ctx, A_LANE_STATE, L, 2),
                       _bool(ctx, A_FRESH, N), _i64(ctx, A_ST, ST_SIZE), _u16(ctx, A_STATUSWORD, N),
-                      _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N), _u32(ctx, A_INPUTS, N))
+                      _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N),
+                      _u32(ctx, A_INPUTS, N))
 
 
 @_jit
@@ -590,8 +593,8 @@ def arm_kernel(ctx, clear_fresh):
 def pack_kernel(ctx, controlword, force):
     """:func:`pack_commands` into the context's RPDO rows (nothing sent)."""
     R, N = ctx[C_R], ctx[C_N]
-    pack_commands(_u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]), _i64x2(ctx, A_RTAB, R, R_COLS), controlword,
-                  force, _f64(ctx, A_PPN, N), _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N),
+    pack_commands(_u8(ctx, A_TX_FRAMES, ctx[C_TX_BYTES]), _i64x2(ctx, A_RTAB, R, R_COLS),
+                  controlword, force, _f64(ctx, A_PPN, N), _f64(ctx, A_MAXP, N), _i64(ctx, A_LAST_CW, N),
                   _i64(ctx, A_TORQUE, N))
 
 

@@ -160,7 +160,7 @@ class LaneTables:
         order = sorted(range(len(rpdos)), key=lambda j: rpdos[j][0])
         R = len(rpdos)
         self.lane_first = np.zeros(L + 1, dtype=np.int64)        #: a bus's first row (its SYNC: the next bus's - 1)
-        rows: list[tuple[int, int, int, int]] = []               # (lane, cob_id, mtu, rpdo index or -1)
+        rows: list[tuple[int, int, int, int]] = []               # (lane, cob_id, mtu, RPDO or -1)
         for lane in range(L):
             self.lane_first[lane] = len(rows)
             rows += [(lane, rpdos[j][1], CANFD_MTU if fds[lane] else CAN_MTU, j) for j in order

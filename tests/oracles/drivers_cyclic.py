@@ -48,11 +48,13 @@ def torque_permille(force_n, permille_per_n: np.ndarray, max_permille: np.ndarra
 class ReferenceCodec:
     """The drives' PDOs on ``n_buses`` buses (``drive_bus[i]``: drive i's), frame by frame."""
 
-    def __init__(self, drives: Sequence[DriveSettings], drive_bus: Sequence[int], fds: Sequence[bool]):
+    def __init__(self, drives: Sequence[DriveSettings], drive_bus: Sequence[int],
+                 fds: Sequence[bool]):
         n = len(drives)
         self.n = n
         self.queues = [deque() for _ in fds]
-        self.tpdos: list[dict] = [{} for _ in fds]       # can_id -> (drive, Struct, objects, feedback, every)
+        #: per bus, can_id -> (drive, Struct, objects, feedback, every SYNC)
+        self.tpdos: list[dict] = [{} for _ in fds]
         self.handlers: list[dict] = [{} for _ in fds]    # can_id -> (kind, drive)
         self.rpdos: list[tuple] = []                     # (can_id, drive, Struct, objects, size)
         self.every_sync = [0] * len(fds)
