@@ -165,9 +165,9 @@ def test_master_raw_path_over_udp_can_against_the_simulated_drives(channel, monk
     m = Master(net, pump=plant.process_pending, clock=lambda: dyn.t)
     intruder = UdpCanBus(channel=channel)
     seen: list[int] = []
-    import drivers.cyclic as cyclic
+    import drivers.frameports as frameports
 
-    receive = cyclic.recv_datagram
+    receive = frameports.recv_datagram
 
     def spy(sock, buf, timeout):
         k = receive(sock, buf, timeout)
@@ -180,7 +180,7 @@ def test_master_raw_path_over_udp_can_against_the_simulated_drives(channel, monk
         plant.start()
         m.start()
         m.enable()
-        monkeypatch.setattr(cyclic, "recv_datagram", spy)
+        monkeypatch.setattr(frameports, "recv_datagram", spy)
         cw = np.full(6, 0x0F, dtype=np.uint16)
         bogus = [msg(0x181, b"\x00\x00\x99\x99\x99\x00", is_extended_id=True),
                  msg(0x181, data=None, is_remote_frame=True), msg(0x183, b"\x00" * 6), msg(0x7E5, b"\x05"),
