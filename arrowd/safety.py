@@ -24,61 +24,76 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from arrowd.config.daemon import SafetyConfig
+from arrowd.control.codes import (ENCODER_INCONSISTENT, FOLLOWING_ERROR, JOINT_LIMIT, MIN_REDUNDANCY,
+                                  NON_FINITE, OK)
 from arrowd.states import FaultKind, FaultReaction
 
-#: a joint with (I - R)_ii at or below this has no redundancy (R = I while homing): not checked
-MIN_REDUNDANCY = 1e-9
+__all__ = ["Fault", "SafetyArrays", "SafetyMonitor", "MIN_REDUNDANCY"]
 
 
 @dataclass
 class Fault:
-    kind: str                             #: a FaultKind value
+    kind: FaultKind                       #: a str (a drive event's kind) is taken as its FaultKind
     message: str
     drive: int | None = None              #: 1-based drive number, None when not one drive's
     values: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        self.kind = FaultKind(self.kind)
+
     @property
     def reaction(self) -> FaultReaction:
-        return FaultKind(self.kind).reaction
+        return self.kind.reaction
 
     def as_dict(self) -> dict:
-        return {"kind": self.kind, "drive": self.drive, "message": self.message, "values": self.values}
+        return {"kind": str(self.kind), "drive": self.drive, "message": self.message, "values": self.values}
+
+
+class SafetyArrays(NamedTuple):
+    """What :class:`SafetyMonitor` lends the kernels: its limits and its counters (int64 arrays,
+    changed in place only)."""
+
+    low: float                       #: joint limits, m
+    high: float
+    following_error_m: float         #: the following error's window at rest...
+    following_error_per_speed_s: float   #: ...and its growth with the desired speed
+    sat_limit_cycles: int            #: cycles in a row of saturation that are a fault
+    encoder_residual_m: float        #: the encoder-consistency window
+    encoder_residual_cycles: int     #: cycles in a row over it that are a fault
+    feedback_missing_cycles: int     #: cycles in a row without a TPDO that are a fault
+    sat_cycles: np.ndarray
+    missing_cycles: np.ndarray
+    residual_cycles: np.ndarray
 
 
 class SafetyMonitor:
     """Per-cycle limits on feedback and commands.
 
-    Six values per check: the common path works on Python floats (``tolist()`` once per array is
-    cheaper than a dozen numpy calls on 6-vectors); numpy appears only where a fault is described.
-    ``compiled`` runs ``check`` and ``count_feedback`` as numba kernels (kernels.safety_check,
-    kernels.count_feedback) that return a code and a drive; the fault is described here as without.
-    The counters are then int64 arrays instead of lists.
+    ``check`` and ``count_feedback`` are numba kernels (``kernels.safety_check``,
+    ``kernels.count_feedback``) that return a code and a drive, and that the cycle's steady path
+    calls too (:meth:`kernel_arrays` lends the limits and counters); the fault is described here,
+    in Python, once a kernel found one (:meth:`describe`).
     """
 
-    def __init__(self, cfg: SafetyConfig, n: int, dt: float, joint_low_m: float, joint_high_m: float,
-                 compiled: bool = True):
+    def __init__(self, cfg: SafetyConfig, n: int, dt: float, joint_low_m: float, joint_high_m: float):
+        from arrowd.control import jit, kernels  # numba: its cache directory is configured first (jit)
+
         self.cfg = cfg
         self.n = n
         self.dt = dt
         self.low = joint_low_m
         self.high = joint_high_m
         self.sat_limit_cycles = max(1, int(round(cfg.saturation_time_s / dt)))
-        self.compiled = bool(compiled)
-        if self.compiled:
-            from arrowd.control import jit, kernels
-
-            jit.warm_up()
-            self._kern = kernels
-            self._limits = (float(joint_low_m), float(joint_high_m), float(cfg.following_error_m),
-                            float(cfg.following_error_per_speed_s), self.sat_limit_cycles,
-                            float(cfg.encoder_residual_m))
-            self._no_R = np.eye(n)
-        self.sat_cycles = self._counters()      #: cycles in a row each drive has been saturated
-        self.missing_cycles = self._counters()  #: cycles in a row without each drive's TPDO
+        jit.warm_up()
+        self._kern = kernels
+        self._no_R = np.eye(n)
+        self.sat_cycles = np.zeros(n, dtype=np.int64)      #: cycles in a row each drive has been saturated
+        self.missing_cycles = np.zeros(n, dtype=np.int64)  #: cycles in a row without each drive's TPDO
         #: cycles in a row with a redundancy residual over the window (one counter)
         self.residual_cycles = np.zeros(1, dtype=np.int64)
         self._overrun_ring = [False] * cfg.overrun_window_cycles
@@ -86,35 +101,27 @@ class SafetyMonitor:
         self._k = 0
         self.check_limits = True        #: joint limits and encoder consistency only mean something once homed
 
-    def _counters(self):
-        return np.zeros(self.n, dtype=np.int64) if self.compiled else [0] * self.n
+    def kernel_arrays(self) -> SafetyArrays:
+        """The limits and counters this monitor lends the kernels (the cycle's steady path)."""
+        c = self.cfg
+        return SafetyArrays(float(self.low), float(self.high), float(c.following_error_m),
+                            float(c.following_error_per_speed_s), self.sat_limit_cycles,
+                            float(c.encoder_residual_m), int(c.encoder_residual_cycles),
+                            int(c.feedback_missing_cycles), self.sat_cycles, self.missing_cycles,
+                            self.residual_cycles)
 
     def reset(self) -> None:
-        self.residual_cycles.fill(0)
-        if self.compiled:               # in place: the steady path holds their addresses
-            self.sat_cycles.fill(0)
-            self.missing_cycles.fill(0)
-        else:
-            self.sat_cycles = self._counters()
-            self.missing_cycles = self._counters()
+        self.residual_cycles.fill(0)    # in place: the steady path holds their addresses
+        self.sat_cycles.fill(0)
+        self.missing_cycles.fill(0)
         self._overrun_ring = [False] * len(self._overrun_ring)
         self._overrun_sum = 0
 
     def count_feedback(self, fresh: np.ndarray) -> Fault | None:
         """Count cycles without a TPDO per drive; N in a row is a fault."""
         m = self.missing_cycles
-        limit = self.cfg.feedback_missing_cycles
-        if self.compiled:
-            i = self._kern.count_feedback(fresh, m, limit)
-            return None if i < 0 else self._missing(i, int(m[i]))
-        for i, ok in enumerate(fresh.tolist()):
-            if ok:
-                m[i] = 0
-                continue
-            m[i] += 1
-            if m[i] >= limit:
-                return self._missing(i, m[i])
-        return None
+        i = self._kern.count_feedback(fresh, m, self.cfg.feedback_missing_cycles)
+        return None if i < 0 else self._missing(i, int(m[i]))
 
     def feedback_limit_reached(self, fresh: np.ndarray) -> bool:
         """Whether :meth:`count_feedback` of ``fresh`` would return the ``feedback_missing``
@@ -125,7 +132,7 @@ class SafetyMonitor:
 
     @staticmethod
     def _missing(i: int, cycles: int) -> Fault:
-        return Fault("feedback_missing", f"drive {i + 1}: no feedback (TPDO) for "
+        return Fault(FaultKind.FEEDBACK_MISSING, f"drive {i + 1}: no feedback (TPDO) for "
                      f"{cycles} cycles in a row", i + 1, {"cycles": cycles})
 
     def count_overrun(self, overran: int, motion: bool = True) -> Fault | None:
@@ -141,7 +148,7 @@ class SafetyMonitor:
         ring[i] = counted
         self._k += 1
         if self._overrun_sum >= self.cfg.overrun_limit:
-            return Fault("overruns", f"{self._overrun_sum} cycle overruns within the last "
+            return Fault(FaultKind.OVERRUNS, f"{self._overrun_sum} cycle overruns within the last "
                          f"{len(ring)} cycles (limit {self.cfg.overrun_limit})",
                          None, {"overruns": self._overrun_sum})
         return None
@@ -164,67 +171,20 @@ class SafetyMonitor:
         sustained saturation, in that order.  ``motion`` is False while the drives are not enabled
         (no following error, no consistency: q_d is q).  ``bridged``: a drive's q is the cycle's
         extrapolation of a TPDO that did not come, not a reading: no consistency test this cycle,
-        its count of cycles in a row held (an extrapolation's second-order error is no encoder's)."""
-        if self.compiled:
-            return self._check_compiled(q, q_d, qdot_d, force, saturated, motion, R, bridged)
-        qs, qds, fs = q.tolist(), q_d.tolist(), force.tolist()
-        isfinite = math.isfinite
-        for i in range(self.n):
-            if not (isfinite(qs[i]) and isfinite(fs[i]) and isfinite(qds[i])):
-                return self._non_finite(qs, qds, fs)
-        if self.check_limits:
-            lo, hi = self.low, self.high
-            for i in range(self.n):
-                if not lo <= qs[i] <= hi:
-                    return self._joint_limit(i, qs[i])
-        sat = self.sat_cycles
-        rc = self.residual_cycles
-        if not motion:
-            for i in range(self.n):
-                sat[i] = 0
-            rc[0] = 0
-            return None
-        suspect = False             # a reading no pose explains: no following error on it
-        if bridged:
-            pass                    # no reading to test: the count stands
-        elif R is not None and self.check_limits:
-            i = self._inconsistent_encoder(q, q_d, R)
-            if i < 0:
-                rc[0] = 0
-            else:
-                rc[0] += 1
-                if rc[0] >= self.cfg.encoder_residual_cycles:
-                    return self._encoder_inconsistent(i, q, q_d, R)
-                suspect = True
-        else:
-            rc[0] = 0
-        base = self.cfg.following_error_m
-        per_speed = self.cfg.following_error_per_speed_s
-        worst, worst_i = 0.0, -1
-        for i, v in enumerate([] if suspect else qdot_d.tolist()):
-            excess = abs(qds[i] - qs[i]) - (base + per_speed * abs(v))
-            if excess > worst:
-                worst, worst_i = excess, i
-        if worst_i >= 0:
-            return self._following_error(worst_i, qds[worst_i], qs[worst_i], worst)
-        limit = self.sat_limit_cycles
-        for i, on in enumerate(saturated.tolist()):
-            sat[i] = sat[i] + 1 if on else 0
-            if sat[i] >= limit:
-                return self._saturation(i, fs[i], sat[i])
-        return None
-
-    def _inconsistent_encoder(self, q, q_d, R) -> int:
-        """The 0-based drive whose reading the others contradict (module docstring), else -1."""
-        z, b, e = self._residuals(q, q_d, R)
-        if not float(np.max(z)) > self.cfg.encoder_residual_m:
-            return -1
-        cost = np.where(z > 0.0, b * b - 2.0 * e * b, np.inf)    # ||e - b_i e_i||^2 - ||e||^2
-        return int(np.argmin(cost))
+        its count of cycles in a row held (``kernels.safety_check``)."""
+        c = self.cfg
+        consistency = R is not None and self.check_limits
+        code, i = self._kern.safety_check(
+            q, q_d, qdot_d, force, saturated, bool(motion), bool(self.check_limits), self.low, self.high,
+            c.following_error_m, c.following_error_per_speed_s, self.sat_limit_cycles, self.sat_cycles,
+            R if consistency else self._no_R, consistency, bool(bridged), c.encoder_residual_m,
+            self.residual_cycles, c.encoder_residual_cycles)
+        return None if code == OK else self.describe(code, i, q, q_d, qdot_d, force, R)
 
     @staticmethod
     def _residuals(q, q_d, R):
-        """(normalized residual z, bias b explaining it, e) per drive; 0 where no redundancy."""
+        """(normalized residual z, bias b explaining it, e) per drive; 0 where no redundancy (the
+        fault's description: the kernel found it)."""
         e = q - q_d
         rho = e - R @ e
         s = 1.0 - np.diagonal(R)
@@ -234,35 +194,21 @@ class SafetyMonitor:
         b = np.where(ok, rho / s, 0.0)
         return z, b, e
 
-    def _check_compiled(self, q, q_d, qdot_d, force, saturated, motion, R, bridged=False) -> Fault | None:
-        k = self._kern
-        lo, hi, base, per_speed, limit, resid = self._limits
-        consistency = R is not None and self.check_limits and not bridged
-        held = int(self.residual_cycles[0])
-        code, i = k.safety_check(q, q_d, qdot_d, force, saturated, bool(motion), bool(self.check_limits),
-                                 lo, hi, base, per_speed, limit, self.sat_cycles,
-                                 R if consistency else self._no_R, consistency, resid,
-                                 self.residual_cycles, self.cfg.encoder_residual_cycles)
-        if bridged and motion:       # the kernel clears the count without the test: it stands
-            self.residual_cycles[0] = held
-        return self.describe(code, i, q, q_d, qdot_d, force, R)
-
     def describe(self, code: int, i: int, q, q_d, qdot_d, force, R=None) -> Fault | None:
-        """The fault of ``kernels.safety_check``'s (code, index) (the cycle's steady path gets them
-        from its own kernel); None for ``OK``.  ``R``: the projector the check used."""
-        k = self._kern
-        lo, hi, base, per_speed, limit, resid = self._limits
-        if code == k.OK:
+        """The fault of ``kernels.safety_check``'s (code, 0-based index); None for ``OK``.
+        ``R``: the projector the check used."""
+        if code == OK:
             return None
-        if code == k.NON_FINITE:
+        if code == NON_FINITE:
             return self._non_finite(q.tolist(), q_d.tolist(), force.tolist())
-        if code == k.JOINT_LIMIT:
+        if code == JOINT_LIMIT:
             return self._joint_limit(i, float(q[i]))
-        if code == k.ENCODER_INCONSISTENT:
+        if code == ENCODER_INCONSISTENT:
             return self._encoder_inconsistent(i, q, q_d, R)
         qd, qi = float(q_d[i]), float(q[i])
-        if code == k.FOLLOWING_ERROR:     # the kernel's excess, recomputed with the same operations
-            worst = abs(qd - qi) - (base + per_speed * abs(float(qdot_d[i])))
+        if code == FOLLOWING_ERROR:       # the kernel's excess, recomputed with the same operations
+            c = self.cfg
+            worst = abs(qd - qi) - (c.following_error_m + c.following_error_per_speed_s * abs(float(qdot_d[i])))
             return self._following_error(i, qd, qi, worst)
         return self._saturation(i, float(force[i]), int(self.sat_cycles[i]))
 
@@ -270,16 +216,16 @@ class SafetyMonitor:
     def _non_finite(self, qs: list, qds: list, fs: list) -> Fault:
         isfinite = math.isfinite
         bad = [j + 1 for j in range(self.n) if not (isfinite(qs[j]) and isfinite(fs[j]) and isfinite(qds[j]))]
-        return Fault("non_finite", f"NaN or Inf in the cycle at drive(s) {bad}", bad[0], {"q": qs, "force": fs})
+        return Fault(FaultKind.NON_FINITE, f"NaN or Inf in the cycle at drive(s) {bad}", bad[0], {"q": qs, "force": fs})
 
     def _joint_limit(self, i: int, q_m: float) -> Fault:
-        return Fault("joint_limit", f"drive {i + 1}: position {q_m:.6f} m outside the soft "
+        return Fault(FaultKind.JOINT_LIMIT, f"drive {i + 1}: position {q_m:.6f} m outside the soft "
                      f"limits [{self.low}, {self.high}] m", i + 1, {"q_m": q_m})
 
     def _encoder_inconsistent(self, i: int, q, q_d, R) -> Fault:
         z, b, _ = self._residuals(q, q_d, R)
         zi, bi, w = float(z[i]), float(b[i]), self.cfg.encoder_residual_m
-        return Fault("encoder_inconsistent", f"drive {i + 1}: position {float(q[i]):.6f} m is not "
+        return Fault(FaultKind.ENCODER_INCONSISTENT, f"drive {i + 1}: position {float(q[i]):.6f} m is not "
                      f"consistent with the other drives' (redundancy residual {zi * 1e3:.3f} mm exceeds "
                      f"the window {w * 1e3:.3f} mm; the reading is off by about {bi * 1e3:.3f} mm)",
                      i + 1, {"residual_m": zi, "window_m": w, "encoder_error_m": bi})
@@ -288,11 +234,11 @@ class SafetyMonitor:
     def _following_error(i: int, q_d: float, q: float, worst: float) -> Fault:
         err = abs(q_d - q)
         win = err - worst
-        return Fault("following_error", f"drive {i + 1}: following error "
+        return Fault(FaultKind.FOLLOWING_ERROR, f"drive {i + 1}: following error "
                      f"{err * 1e3:.3f} mm exceeds the window {win * 1e3:.3f} mm",
                      i + 1, {"error_m": err, "window_m": win})
 
     def _saturation(self, i: int, force_n: float, cycles: int) -> Fault:
-        return Fault("force_saturation", f"drive {i + 1}: force saturated at {force_n:.1f} N "
+        return Fault(FaultKind.FORCE_SATURATION, f"drive {i + 1}: force saturated at {force_n:.1f} N "
                      f"for {cycles * self.dt * 1e3:.1f} ms (limit "
                      f"{self.cfg.saturation_time_s * 1e3:.1f} ms)", i + 1, {"force_n": force_n})

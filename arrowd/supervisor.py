@@ -127,8 +127,7 @@ class Supervisor:
         self.lock.acquire()
         log.info("holding %s", self.lock.path)
         server = self._make_server()      # the socket's path and settings, checked before the bus
-        if self.cfg.control.compiled:
-            self._warm_up_preparation()
+        self._warm_up_preparation()
         self.status_block = StatusBlock()
         self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
         # the writer's thread starts once the cycle process exists (it may be forked: no thread yet)
@@ -373,7 +372,7 @@ class Supervisor:
         from arrowd.planner import check_limits
 
         check_limits(self.model, block, self.cfg.safety, self.cfg.control.force_limit_n, first_sample,
-                     hold_before=hold_before, hold_after=hold_after, compiled=self.cfg.control.compiled)
+                     hold_before=hold_before, hold_after=hold_after, compiled=True)
 
     def _prepare_stream(self, plan):
         """A streamer for ``plan`` with its start check done (:mod:`arrowd.streaming`).
@@ -384,7 +383,7 @@ class Supervisor:
         streamer = TrajectoryStreamer(self.model, plan, self._check_block,
                                       block_samples=tc.block_samples(self.dt), slots=tc.slots,
                                       start_budget_s=tc.start_budget_s, ahead_margin=tc.ahead_margin,
-                                      compiled=self.cfg.control.compiled)
+                                      compiled=True)
         try:
             streamer.prepare()
         except BaseException:

@@ -215,6 +215,11 @@ class TelemetryRing:
     def name(self) -> str:
         return self._shm.name
 
+    def producer_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(header words, per-row sequence words, rows): the arrays the cycle's compiled row
+        writer (``arrowd.loop.steady``) writes as :meth:`slot` and :meth:`commit` do."""
+        return self._hdr, self.seq, self.data
+
     @property
     def write_count(self) -> int:
         return int(self._hdr[0])

@@ -112,12 +112,12 @@ def run_case(path: str) -> dict:
 
     def check(blk, k0, before, after):
         check_limits(model, blk, cfg.safety, cfg.control.force_limit_n, k0, hold_before=before,
-                     hold_after=after, compiled=cfg.control.compiled)
+                     hold_after=after, compiled=True)
 
     def streamer(plan, budget):
         return TrajectoryStreamer(model, plan, check, block_samples=tc.block_samples(dt), slots=tc.slots,
                                   start_budget_s=budget, ahead_margin=tc.ahead_margin,
-                                  compiled=cfg.control.compiled)
+                                  compiled=True)
 
     def plan_of(traj):
         if traj.kind == "moves":

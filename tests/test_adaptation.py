@@ -1,6 +1,7 @@
 """Bounded, frozen and reset adaptation of the extended controllers (Theta_hat): each estimate stays
 in its configured interval, does not move while a drive saturates or the daemon is in a fault,
-and ``reset`` starts it again; numpy and compiled alike, and in the cycle on the soft plant."""
+and ``reset`` starts it again; the kernels and their numpy oracles alike, and in the cycle on the
+soft plant."""
 
 import numpy as np
 import pytest
@@ -8,9 +9,12 @@ import pytest
 from arrowd.config import load_config
 from arrowd.control import make_controller
 from conftest import CONFIG
+from oracles.controllers import make_oracle
 
 DT = 2e-4
 EXTENDED = ("extended_l1", "extended_l1_friction")
+#: the controllers' kernels and their numpy oracles
+MAKERS = {"kernel": make_controller, "oracle": make_oracle}
 
 
 @pytest.fixture(scope="module")
@@ -31,15 +35,15 @@ def test_the_intervals_come_from_the_model_and_the_config(ccfg, model):
     np.testing.assert_allclose(_bounds_si(c)[1], 3.0 * model.theta_true)
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+@pytest.mark.parametrize("impl", MAKERS)
 @pytest.mark.parametrize("name", EXTENDED)
-def test_estimates_driven_outward_stop_at_their_bounds(ccfg, name, compiled):
+def test_estimates_driven_outward_stop_at_their_bounds(ccfg, name, impl):
     """A constant error that keeps pushing every estimate up (r < 0, positive regressor columns):
     they rise to their upper bounds and stay there; pushed down, they stop at 0 (a force limit out
     of the way: saturation would freeze them first)."""
     from dataclasses import replace
 
-    c = make_controller(name, replace(ccfg, force_limit_n=1e7), DT, compiled=compiled)
+    c = MAKERS[impl](name, replace(ccfg, force_limit_n=1e7), DT)
     c.reset(np.zeros(6))
     Y = np.full((6, 4), 40.0)
     qdot_d = np.full(6, 0.05)                        # positive friction columns too
@@ -61,10 +65,10 @@ def test_estimates_driven_outward_stop_at_their_bounds(ccfg, name, compiled):
             assert np.all(est >= low) and np.all(est <= high)
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+@pytest.mark.parametrize("impl", MAKERS)
 @pytest.mark.parametrize("name", EXTENDED)
-def test_no_adaptation_while_saturated_or_frozen(ccfg, name, compiled):
-    c = make_controller(name, ccfg, DT, compiled=compiled)
+def test_no_adaptation_while_saturated_or_frozen(ccfg, name, impl):
+    c = MAKERS[impl](name, ccfg, DT)
     c.reset(np.zeros(6))
     Y = np.full((6, 4), 1.0)
     qdot_d = np.full(6, 0.01)
@@ -139,8 +143,8 @@ def test_a_following_error_during_the_reference_run_freezes_the_bounded_estimate
     assert not ctrl.frozen
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_the_friction_feedforward_is_the_models_friction_regressor(ccfg, model, compiled):
+@pytest.mark.parametrize("impl", MAKERS)
+def test_the_friction_feedforward_is_the_models_friction_regressor(ccfg, model, impl):
     """extended_l1_friction's feedforward is [Y_d | Y_f] Theta_hat with Y_f the model's friction
     columns at the desired motion (RobotModel.friction_regressor)."""
     from arrowd.trajectory import Move, plan_moves
@@ -150,7 +154,7 @@ def test_the_friction_feedforward_is_the_models_friction_regressor(ccfg, model, 
     Yf = model.friction_regressor(tr.X, tr.Xdot, ccfg.friction.smoothing_m_s)
     np.testing.assert_allclose(Yf[..., 0], tr.qdot, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(Yf[..., 1], np.tanh(tr.qdot / 1e-3), rtol=1e-12, atol=1e-15)
-    c = make_controller("extended_l1_friction", ccfg, DT, compiled=compiled)
+    c = MAKERS[impl]("extended_l1_friction", ccfg, DT)
     c.reset(tr.q[0])
     theta_si = np.array([10.0, 11.0, 14.0, 0.2, 20.0, 5.0])
     c.Theta_hat_u[:] = theta_si / c.unit_n

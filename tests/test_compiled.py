@@ -1,5 +1,5 @@
-"""The numba kernels against the numpy reference: closed loops on the software plant, each kernel on
-its own, safety faults, allocation, warm-up and the cache directory."""
+"""The numba kernels against the numpy oracles (tests/oracles): closed loops on the software plant,
+each kernel on its own, safety faults, allocation, warm-up and the cache directory."""
 
 import math
 import os
@@ -13,12 +13,16 @@ import pytest
 from arrowd.config import config_from_text, load_config
 from arrowd.config.daemon import SafetyConfig
 from arrowd.control.jit import cache_dir_for
-from arrowd.control import (L1Controller, VelocityEstimator, configure_cache, kernels, make_controller,
-                            projected_euler_step, smooth_projection, warm_up)
+from arrowd.control import L1Controller, VelocityEstimator, configure_cache, kernels, make_controller, warm_up
 from arrowd.errors import ConfigError
 from arrowd.safety import SafetyMonitor
 from arrowd.trajectory import plan_moves, reference_trajectory
 from conftest import ROOT
+from oracles import controllers as oracle
+from oracles.filters import VelocityOracle
+from oracles.joint import joint_state as joint_state_oracle
+from oracles.projection import projected_euler_step, smooth_projection
+from oracles.safety import SafetyOracle
 from sim_plant.dynamics import RobotPlant
 
 DT = 2e-4
@@ -44,10 +48,14 @@ def traj(model):
     return plan_moves(model, start, moves, DT, rest_before_s=0.05, rest_after_s=0.0).head(CYCLES)
 
 
-def _stack(model, cfg, ccfg, traj, name, compiled):
+def _stack(model, cfg, ccfg, traj, name, kernels_or_oracle):
     plant = RobotPlant(model, cfg.plant, DT, seed=1, X0=traj.X[0])
-    ctrl = make_controller(name, ccfg, DT, compiled=compiled)
-    vel = VelocityEstimator(DT, 6, ccfg.velocity_cutoff_hz, compiled=compiled)
+    if kernels_or_oracle == "oracle":
+        ctrl = oracle.make_oracle(name, ccfg, DT)
+        vel = VelocityOracle(DT, 6, ccfg.velocity_cutoff_hz)
+    else:
+        ctrl = make_controller(name, ccfg, DT)
+        vel = VelocityEstimator(DT, 6, ccfg.velocity_cutoff_hz)
     q0 = plant.measured_positions() - plant.encoder_offsets_m
     ctrl.reset(q0)
     vel.reset(q0)
@@ -59,16 +67,16 @@ L1_MODES = {"l1": "current", "l1_running_max": "running_max", "l1_window": "wind
 
 @pytest.mark.parametrize("case", ["pd", "l1", "l1_running_max", "l1_window", "extended_l1",
                                   "extended_l1_friction"])
-def test_closed_loop_compiled_equals_numpy(model, cfg, traj, case):
-    """Two loops side by side, each a plant, velocity estimator and controller (numpy | numba):
+def test_closed_loop_kernels_equal_the_oracles(model, cfg, traj, case):
+    """Two loops side by side, each a plant, velocity estimator and controller (oracle | kernel):
     forces, their parts, r, saturation, r_hat and every estimate agree to 1e-12 at every cycle."""
     name = "l1" if case in L1_MODES else case
     ccfg = cfg.control
     if case in L1_MODES:
         ccfg = replace(ccfg, l1=replace(ccfg.l1, rt_norm=L1_MODES[case], rt_window_s=0.01))
-    ref = _stack(model, cfg, ccfg, traj, name, False)
-    fast = _stack(model, cfg, ccfg, traj, name, True)
-    assert not ref[1].compiled and fast[1].compiled and fast[2].compiled
+    ref = _stack(model, cfg, ccfg, traj, name, "oracle")
+    fast = _stack(model, cfg, ccfg, traj, name, "kernels")
+    assert isinstance(ref[1], oracle.ORACLES[name]) and not isinstance(fast[1], oracle.ORACLES[name])
     pending = {id(ref): np.zeros(6), id(fast): np.zeros(6)}
     est = {id(s): (np.zeros(6), np.zeros(6), np.zeros(6)) for s in (ref, fast)}
     outs = {}
@@ -131,8 +139,8 @@ def test_window_norm_ring_equals_the_deque(cfg):
     vals[200] = np.nan
     for window_s in (DT, 3 * DT, 0.01):
         ccfg = replace(cfg.control, l1=replace(cfg.control.l1, rt_norm="window", rt_window_s=window_s))
-        ref = L1Controller(ccfg, DT, compiled=False)
-        fast = L1Controller(ccfg, DT, compiled=True)
+        ref = oracle.L1Controller(ccfg, DT)
+        fast = L1Controller(ccfg, DT)
         ref.reset(np.zeros(6))
         fast.reset(np.zeros(6))
         got, want = [], []
@@ -146,12 +154,12 @@ def test_window_norm_ring_equals_the_deque(cfg):
         assert len(set(want)) > 10
 
 
-def test_l1_rt_norm_modes_through_the_compiled_step(cfg):
-    """The L1 step with each rt_norm mode and a sequence of |r| values: same estimates as numpy."""
+def test_l1_rt_norm_modes_through_the_kernel_step(cfg):
+    """The L1 step with each rt_norm mode and a sequence of |r| values: the oracle's estimates."""
     rng = np.random.default_rng(1)
     for mode in ("current", "running_max", "window"):
         ccfg = replace(cfg.control, l1=replace(cfg.control.l1, rt_norm=mode, rt_window_s=4 * DT))
-        ref, fast = (L1Controller(ccfg, DT, compiled=c) for c in (False, True))
+        ref, fast = oracle.L1Controller(ccfg, DT), L1Controller(ccfg, DT)
         for c in (ref, fast):
             c.reset(np.zeros(6))
         z = np.zeros(6)
@@ -167,7 +175,7 @@ def test_l1_rt_norm_modes_through_the_compiled_step(cfg):
 @pytest.mark.parametrize("projection", [True, False])
 def test_saturation_flags_and_projection(cfg, model, name, projection):
     ccfg = replace(cfg.control, projection=projection)
-    ref, fast = (make_controller(name, ccfg, DT, compiled=c) for c in (False, True))
+    ref, fast = oracle.make_oracle(name, ccfg, DT), make_controller(name, ccfg, DT)
     R = model.projector(model.home_pose)
     Y = np.arange(24.0).reshape(6, 4) / 10
     rng = np.random.default_rng(2)
@@ -187,9 +195,9 @@ def test_saturation_flags_and_projection(cfg, model, name, projection):
     assert seen.sum() >= 3
 
 
-def test_non_finite_input_propagates_as_in_numpy(cfg):
+def test_non_finite_input_propagates_as_in_the_oracle(cfg):
     for name in ("pd", "extended_l1", "extended_l1_friction"):
-        ref, fast = (make_controller(name, cfg.control, DT, compiled=c) for c in (False, True))
+        ref, fast = oracle.make_oracle(name, cfg.control, DT), make_controller(name, cfg.control, DT)
         z = np.zeros(6)
         q = np.full(6, 1e-5)
         q[2] = np.nan
@@ -203,7 +211,7 @@ def test_non_finite_input_propagates_as_in_numpy(cfg):
 def test_velocity_estimator_kernel(cfg):
     rng = np.random.default_rng(3)
     for cutoff in (1000.0, None):
-        ref, fast = (VelocityEstimator(DT, 6, cutoff, compiled=c) for c in (False, True))
+        ref, fast = VelocityOracle(DT, 6, cutoff), VelocityEstimator(DT, 6, cutoff)
         for k in range(3000):
             if k == 1500:
                 q0, v0 = rng.normal(size=6), rng.normal(size=6)
@@ -216,6 +224,41 @@ def test_velocity_estimator_kernel(cfg):
         assert np.any(fast.v != 0)
 
 
+@pytest.mark.parametrize("active", [True, False])
+def test_joint_state_kernel_equals_the_oracle(active):
+    """q from the feedback, drives missing now and then (bridged along a reference, or held
+    without one), back into the velocity estimate without a step, overruns between: the kernel's
+    q, qdot and bridged drives are the oracle's bit for bit."""
+    rng = np.random.default_rng(9)
+    off = rng.normal(size=6) * 1e-3
+    fast, ref = VelocityEstimator(DT, 6, 1000.0), VelocityOracle(DT, 6, 1000.0)
+    q = {id(fast): np.zeros(6), id(ref): np.zeros(6)}
+    qdot = np.zeros(6)
+    was = {id(fast): np.zeros(6, dtype=bool), id(ref): np.zeros(6, dtype=bool)}
+    bridging = False
+    bridged = back = 0
+    va = fast.kernel_arrays()
+    for k in range(2000):
+        t = k * DT
+        pos = np.round(0.1 * np.sin(t * np.arange(1, 7)) / 1e-7) * 1e-7
+        fresh = rng.random(6) > (0.1 if 200 < k < 1800 else 0.0)
+        v_d, a_d = 0.1 * np.cos(t * np.arange(1, 7)), rng.normal(size=6)
+        periods = 1 + int(k % 97 == 0)
+        bridge = not fresh.all() or bridging
+        prev = was[id(ref)].copy()
+        kernels.joint_state(pos, off, fresh, bridge, active, DT, periods, q[id(fast)], qdot, was[id(fast)],
+                            v_d, a_d, va.q_prev, va.v, va.ist, va.inv_dt, va.alpha)
+        v = joint_state_oracle(pos, off, fresh, bridge, active, DT, periods, q[id(ref)], was[id(ref)],
+                               v_d, a_d, ref)
+        np.testing.assert_array_equal(q[id(fast)], q[id(ref)])
+        np.testing.assert_array_equal(qdot, v)
+        np.testing.assert_array_equal(was[id(fast)], was[id(ref)])
+        bridged += int((~fresh).sum())
+        back += int((prev & fresh).sum())
+        bridging = not fresh.all()
+    assert bridged > 100 and back > 50 and np.any(qdot != 0)
+
+
 # ---------------------------------------------------------------------- safety
 def _monitors(**kw):
     base = dict(following_error_m=0.002, following_error_per_speed_s=0.005, saturation_time_s=0.001,
@@ -223,7 +266,7 @@ def _monitors(**kw):
                 max_joint_speed_m_s=2.0, max_joint_accel_m_s2=40.0, stop_decel_m_s2=4.0,
                 start_tolerance_m=0.001)
     base.update(kw)
-    return [SafetyMonitor(SafetyConfig(**base), 6, 2e-4, -1.35, 1.35, compiled=c) for c in (False, True)]
+    return [cls(SafetyConfig(**base), 6, 2e-4, -1.35, 1.35) for cls in (SafetyOracle, SafetyMonitor)]
 
 
 def _same(results):
@@ -234,7 +277,7 @@ def _same(results):
     return ref
 
 
-def test_safety_faults_compiled_equal_numpy(model):
+def test_safety_faults_of_the_kernel_equal_the_oracles(model):
     q = np.array([-0.77, 0.77, -0.5, -0.5, -0.77, 0.77])
     nosat, z = np.zeros(6, dtype=bool), np.zeros(6)
     mons = _monitors()
@@ -275,7 +318,7 @@ def test_safety_faults_compiled_equal_numpy(model):
     kinds.add(fault.kind)
     np.testing.assert_array_equal(mons[1].sat_cycles, mons[0].sat_cycles)
     assert check(q, q, z, z, sat, False) is None     # drives off: counters cleared
-    assert list(mons[1].sat_cycles) == mons[0].sat_cycles == [0] * 6
+    assert list(mons[1].sat_cycles) == list(mons[0].sat_cycles) == [0] * 6
     for m in mons:
         m.check_limits = True
     R = model.projector(np.array([0.05, 0.02, -0.30, 0.1]))
@@ -291,7 +334,7 @@ def test_safety_faults_compiled_equal_numpy(model):
     assert kinds == {"non_finite", "joint_limit", "following_error", "force_saturation", "encoder_inconsistent"}
 
 
-def test_encoder_consistency_compiled_equals_numpy(model):
+def test_encoder_consistency_of_the_kernel_equals_the_oracle(model):
     """The residual test on poses of the reference trajectory, each reading of a random pose error
     (up to 20 um and 1e-4 rad, the tracking of the reference run) and one drive's bias (up to 0.2
     mm; none in a fifth of the cases): the two paths give the same fault, drive and description."""
@@ -318,7 +361,7 @@ def test_encoder_consistency_compiled_equals_numpy(model):
     assert named > 100 and right == named, (named, right)
 
 
-def test_feedback_count_compiled_equals_numpy():
+def test_feedback_count_of_the_kernel_equals_the_oracle():
     mons = _monitors()
     rng = np.random.default_rng(6)
     faults = 0
@@ -338,7 +381,7 @@ def test_feedback_count_compiled_equals_numpy():
 # ---------------------------------------------------------------------- warm-up, allocation, cache
 def test_warm_up_leaves_one_specialisation_per_kernel():
     assert warm_up() >= 0.0
-    vel = VelocityEstimator(DT, 6, 1000.0, compiled=True)
+    vel = VelocityEstimator(DT, 6, 1000.0)
     ro = np.zeros(6)
     ro.flags.writeable = False
     for q in (np.zeros(6), ro, np.zeros(12)[::2]):     # writable, read-only, strided
@@ -361,9 +404,8 @@ def test_kernels_allocate_nothing(cfg, model):
 
     z = np.zeros(6)
     Y, R = np.ones((6, 4)), model.projector(model.home_pose)
-    ctrls = [make_controller(n, cfg.control, DT, compiled=True)
-             for n in ("pd", "l1", "extended_l1", "extended_l1_friction")]
-    vel = VelocityEstimator(DT, 6, 1000.0, compiled=True)
+    ctrls = [make_controller(n, cfg.control, DT) for n in ("pd", "l1", "extended_l1", "extended_l1_friction")]
+    vel = VelocityEstimator(DT, 6, 1000.0)
     mon = _monitors()[1]
     fresh = np.ones(6, dtype=bool)
     calls = [(c.step, (np.full(6, 1e-5), z, z, z, z, Y, R), c._kernel) for c in ctrls]
@@ -446,14 +488,12 @@ def test_configure_cache_after_the_kernels_is_refused(monkeypatch):
         configure_cache("/tmp/arrowd-nb-other")
 
 
-def test_config_key_compiled(config_path):
+def test_the_config_key_compiled_is_gone(config_path):
+    """The kernels are the one implementation: ``control.compiled`` is no key any more (a config
+    that sets it is refused, naming it)."""
     text = config_path.read_text()
     src = str(ROOT / "config" / "cell.yaml")
-    assert load_config(config_path).control.compiled is True           # the default
-    cfg = config_from_text(text.replace("  projection: true", "  projection: true\n  compiled: false"), src)
-    assert cfg.control.compiled is False
-    assert make_controller("l1", cfg.control, DT).compiled is False
-    assert make_controller("l1", cfg.control, DT, compiled=True).compiled is True
-    bad = text.replace("  projection: true", "  projection: true\n  compiled: yes please")
-    with pytest.raises(ConfigError, match=r"cell.yaml:\d+: control.compiled: expected true or false"):
+    assert not hasattr(load_config(config_path).control, "compiled")
+    bad = text.replace("  projection: true", "  projection: true\n  compiled: false")
+    with pytest.raises(ConfigError, match=r"cell.yaml:\d+: .*control.compiled"):
         config_from_text(bad, src)

@@ -8,9 +8,11 @@ from scipy import signal
 from scipy.integrate import solve_ivp
 
 from arrowd.config import load_config
-from arrowd.control import (CONTROLLERS, Biquad, ExtendedL1Controller, L1Controller, VelocityEstimator,
-                            lowpass2_coefficients, make_controller, projected_euler_step,
-                            smooth_projection)
+from arrowd.control import (CONTROLLERS, ExtendedL1Controller, L1Controller, VelocityEstimator,
+                            lowpass2_coefficients, make_controller)
+from oracles import controllers as oracle
+from oracles.filters import BiquadOracle as Biquad
+from oracles.projection import projected_euler_step, smooth_projection
 
 DT = 2e-4
 
@@ -133,7 +135,7 @@ def test_rt_norm_modes(ccfg):
     vals = [0.1, 0.5, 0.2, 0.05, 0.05, 0.05]
     got = {}
     for mode in ("current", "running_max", "window"):
-        c = L1Controller(replace(ccfg, l1=replace(ccfg.l1, rt_norm=mode, rt_window_s=2 * DT)), DT)
+        c = oracle.L1Controller(replace(ccfg, l1=replace(ccfg.l1, rt_norm=mode, rt_window_s=2 * DT)), DT)
         c.reset(np.zeros(6))
         seq = []
         for k, v in enumerate(vals):
@@ -157,13 +159,17 @@ def test_velocity_estimator_converges_on_a_quantised_ramp():
     assert est.alpha == pytest.approx(1 - math.exp(-2 * math.pi * 1000 * DT))
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_make_controller_table_and_output_parts(ccfg, compiled):
+#: the controllers' kernels and their numpy oracles, for the tests that hold both to the same facts
+MAKERS = {"kernel": make_controller, "oracle": oracle.make_oracle}
+
+
+@pytest.mark.parametrize("impl", MAKERS)
+def test_make_controller_table_and_output_parts(ccfg, impl):
     assert set(CONTROLLERS) == {"pd", "l1", "extended_l1", "extended_l1_friction"}
     with pytest.raises(ValueError, match="unknown controller"):
         make_controller("pid", ccfg, DT)
-    c = make_controller("extended_l1", ccfg, DT, compiled=compiled)
-    assert isinstance(c, ExtendedL1Controller) and c.compiled is compiled
+    c = MAKERS[impl]("extended_l1", ccfg, DT)
+    assert isinstance(c, ExtendedL1Controller if impl == "kernel" else oracle.ExtendedL1Controller)
     c.reset(np.zeros(6))
     q = np.full(6, -1e-5)
     Y = np.arange(24.0).reshape(6, 4) / 10
@@ -187,9 +193,9 @@ def test_make_controller_table_and_output_parts(ccfg, compiled):
     assert np.all(est >= 0.0) and np.all(est < 1e-12)
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model, compiled):
-    c = make_controller("pd", ccfg, DT, compiled=compiled)
+@pytest.mark.parametrize("impl", MAKERS)
+def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model, impl):
+    c = MAKERS[impl]("pd", ccfg, DT)
     X = model.home_pose
     R = model.projector(X)
     e = np.array([1e-4, -2e-4, 0.0, 3e-4, 0.0, 1e-4])
@@ -202,8 +208,8 @@ def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model, co
     assert big.saturated.any()
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_estimates_into_matches_estimates(compiled):
+@pytest.mark.parametrize("impl", MAKERS)
+def test_estimates_into_matches_estimates(impl):
     from arrowd.config import load_config
     from arrowd.control import make_controller
     from conftest import CONFIG
@@ -211,7 +217,7 @@ def test_estimates_into_matches_estimates(compiled):
     cfg = load_config(CONFIG)
     rng = np.random.default_rng(4)
     for name in ("pd", "l1", "extended_l1"):
-        c = make_controller(name, cfg.control, 2e-4, 6, compiled=compiled)
+        c = MAKERS[impl](name, cfg.control, 2e-4, 6)
         q = rng.normal(size=6) * 1e-3
         c.reset(q)
         Y = rng.normal(size=(6, 4))

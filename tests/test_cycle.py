@@ -354,9 +354,9 @@ def test_after_an_overrun_the_reference_follows_the_clock():
 
 def test_velocity_estimate_divides_by_the_time_that_passed():
     from arrowd.control.filters import VelocityEstimator
+    from oracles.filters import VelocityOracle
 
-    for compiled in (False, True):
-        a = VelocityEstimator(2e-4, 6, None, compiled=compiled)
+    for a in (VelocityOracle(2e-4, 6, None), VelocityEstimator(2e-4, 6, None)):
         q = np.zeros(6)
         a.update(q)
         v = a.update(q + 0.3e-4 * np.arange(6), periods=3)      # 3 periods of 0.05 m/s per joint index

@@ -1,28 +1,33 @@
-"""SafetyMonitor on its own: each limit at its boundary, with the numpy and the compiled checks."""
+"""SafetyMonitor on its own: each limit at its boundary, the kernel's checks and their numpy oracle's."""
 
 import numpy as np
 import pytest
 
 from arrowd.config.daemon import SafetyConfig
 from arrowd.safety import SafetyMonitor
+from oracles.safety import SafetyOracle
 
 N = 6
 Q = np.array([-0.77, 0.77, -0.5, -0.5, -0.77, 0.77])
 NOSAT = np.zeros(N, dtype=bool)
 
 
-@pytest.fixture(params=[False, True], ids=["numpy", "compiled"])
+#: the kernel's checks and the numpy oracle's
+IMPLS = {"oracle": SafetyOracle, "kernel": SafetyMonitor}
+
+
+@pytest.fixture(params=list(IMPLS))
 def monitor(request):
     return lambda **kw: make_monitor(request.param, **kw)
 
 
-def make_monitor(compiled, **kw):
+def make_monitor(impl, **kw):
     base = dict(following_error_m=0.002, following_error_per_speed_s=0.005, saturation_time_s=0.001,
                 feedback_missing_cycles=3, overrun_limit=3, overrun_window_cycles=10,
                 max_joint_speed_m_s=2.0, max_joint_accel_m_s2=40.0, stop_decel_m_s2=4.0,
                 start_tolerance_m=0.001)
     base.update(kw)
-    return SafetyMonitor(SafetyConfig(**base), N, 2e-4, -1.35, 1.35, compiled=compiled)
+    return IMPLS[impl](SafetyConfig(**base), N, 2e-4, -1.35, 1.35)
 
 
 def test_following_error_window_grows_with_speed(monitor):
@@ -118,17 +123,17 @@ def tracked():
     return cfg, tr, Qm, F, SAT
 
 
-def _arrow_monitor(cfg, compiled):
+def _arrow_monitor(cfg, impl):
     lo, hi = cfg.robot.rail_travel_m
-    return SafetyMonitor(cfg.safety, N, cfg.loop.period_s, lo, hi, compiled=compiled)
+    return IMPLS[impl](cfg.safety, N, cfg.loop.period_s, lo, hi)
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_the_reference_trajectory_tracked_by_extended_l1_never_fires(tracked, compiled):
+@pytest.mark.parametrize("impl", IMPLS)
+def test_the_reference_trajectory_tracked_by_extended_l1_never_fires(tracked, impl):
     """48 001 cycles, every check on: no fault.  The largest normalized residual is about 0.1 um
     (the encoder's resolution), 500 times below the window."""
     cfg, tr, Qm, F, SAT = tracked
-    s = _arrow_monitor(cfg, compiled)
+    s = _arrow_monitor(cfg, impl)
     worst = 0.0
     for k in range(len(tr)):
         assert s.check(Qm[k], tr.q[k], tr.qdot[k], F[k], SAT[k], True, tr.R[k]) is None, k
@@ -139,9 +144,9 @@ def test_the_reference_trajectory_tracked_by_extended_l1_never_fires(tracked, co
     assert 0.0 < worst < cfg.safety.encoder_residual_m / 100
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("drive", range(1, N + 1))
-def test_a_frozen_encoder_on_the_reference_trajectory_is_named(tracked, compiled, drive):
+def test_a_frozen_encoder_on_the_reference_trajectory_is_named(tracked, impl, drive):
     """Drive ``drive``'s reading frozen at its fastest sample and where it passes 0.1 m/s: the
     fault names it (drives 1 and 3, 4 and 5 look alike to the residual alone) within
     window / (sqrt((I - R)_jj) |qdot_d| dt) + 1 cycles, and the ``encoder_residual_cycles`` - 1
@@ -150,7 +155,7 @@ def test_a_frozen_encoder_on_the_reference_trajectory_is_named(tracked, compiled
     j = drive - 1
     v = np.abs(tr.qdot[:, j])
     for kf in (int(np.argmax(v)), int(np.argmax(v > 0.1))):
-        s = _arrow_monitor(cfg, compiled)
+        s = _arrow_monitor(cfg, impl)
         S_jj = 1.0 - tr.R[kf][j, j]
         bound = (int(np.ceil(cfg.safety.encoder_residual_m / (np.sqrt(S_jj) * v[kf] * cfg.loop.period_s)))
                  + cfg.safety.encoder_residual_cycles)
@@ -169,8 +174,8 @@ def test_a_frozen_encoder_on_the_reference_trajectory_is_named(tracked, compiled
         assert f.values["residual_m"] > cfg.safety.encoder_residual_m
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_a_reading_one_period_late_is_no_fault_a_reading_that_stays_wrong_is(tracked, compiled):
+@pytest.mark.parametrize("impl", IMPLS)
+def test_a_reading_one_period_late_is_no_fault_a_reading_that_stays_wrong_is(tracked, impl):
     """A TPDO that answered the previous SYNC taken as this one's (the real-time cell, a plant
     late by a period: a PDO carries no SYNC counter) is over the window for that cycle only, and
     no fault; ``encoder_residual_cycles`` cycles in a row over it are one, naming the drive."""
@@ -178,14 +183,14 @@ def test_a_reading_one_period_late_is_no_fault_a_reading_that_stays_wrong_is(tra
     j = 0
     v = np.abs(tr.qdot[:, j])
     kf = int(np.argmax(v))
-    s = _arrow_monitor(cfg, compiled)
+    s = _arrow_monitor(cfg, impl)
     late = [Qm[k].copy() for k in range(kf - 5, kf + 6)]
     late[5][j] = Qm[kf - 1, j]                     # this cycle reads the last cycle's position
     z = SafetyMonitor._residuals(late[5], tr.q[kf], tr.R[kf])[0]
     assert z.max() > cfg.safety.encoder_residual_m   # over the window, that one cycle
     for n, k in enumerate(range(kf - 5, kf + 6)):
         assert s.check(late[n], tr.q[k], tr.qdot[k], F[k], SAT[k], True, tr.R[k]) is None, k
-    s = _arrow_monitor(cfg, compiled)
+    s = _arrow_monitor(cfg, impl)
     faults = []
     for n, k in enumerate(range(kf, kf + 5)):
         q = Qm[k].copy()
@@ -195,8 +200,8 @@ def test_a_reading_one_period_late_is_no_fault_a_reading_that_stays_wrong_is(tra
     assert (faults[2].kind, faults[2].drive) == ("encoder_inconsistent", j + 1)
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_bridged_readings_are_not_tested_for_consistency_and_hold_the_count(tracked, compiled):
+@pytest.mark.parametrize("impl", IMPLS)
+def test_bridged_readings_are_not_tested_for_consistency_and_hold_the_count(tracked, impl):
     """A cycle whose q bridges a missing TPDO (``bridged=True``) is no reading: a bridged drive
     0.4 mm off (an extrapolation over a long gap) is neither a fault nor counted, and the count
     the fresh cycles around it built is held, not cleared: over, bridged, over, over is the fault
@@ -204,7 +209,7 @@ def test_bridged_readings_are_not_tested_for_consistency_and_hold_the_count(trac
     cfg, tr, Qm, F, SAT = tracked
     j = 1
     kf = int(np.argmax(np.abs(tr.qdot[:, j])))
-    s = _arrow_monitor(cfg, compiled)
+    s = _arrow_monitor(cfg, impl)
     for n, k in enumerate(range(kf, kf + 20)):
         q = Qm[k].copy()
         q[j] -= 4e-4

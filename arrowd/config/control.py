@@ -64,7 +64,6 @@ class ControlConfig:
     l1: L1Gains
     xi: np.ndarray              #: (4,) Xi of eq. 22, in output units
     velocity_cutoff_hz: float | None = 1000.0   #: VelocityEstimator low-pass; None: raw difference
-    compiled: bool = True       #: the cycle's math as numba kernels (False: the numpy reference)
     bounds: EstimateBounds = EstimateBounds(3.0, 100.0, 25.0)
     friction: FrictionGains | None = None
     #: (4,) the model's Theta = (m_as, m_ap, m_p, I_p), kg and kg m^2: set by ``load_config`` from
@@ -123,7 +122,6 @@ def parse_control(sec: Section) -> ControlConfig:
         projection=sec.bool("projection", True),
         pd=pd_gains, l1=l1, xi=xi,
         velocity_cutoff_hz=sec.float("velocity_cutoff_hz", 1000.0, above=0.0),
-        compiled=sec.bool("compiled", True),
         bounds=bounds, friction=friction,
     )
     sec.check_unused()

@@ -11,18 +11,18 @@ Use from the cycle::
     out = ctrl.step(q, qdot, q_d, qdot_d, qddot_d, Y_d, R)   # SI in, N out; out reused next step
     send(out.force_n)
 
-Each class takes ``compiled`` (controllers: default ``cfg.control.compiled``; VelocityEstimator:
-True): the step runs as a numba kernel (kernels.py) or as the numpy reference.  Importing this
-package imports no numba; call :func:`configure_cache` first, then :func:`warm_up` at start-up.
+Each step is a numba kernel (kernels.py), the one implementation (``tests/oracles`` holds the numpy
+reference the tests hold it to).  Importing this package imports no numba; call
+:func:`configure_cache` first, then :func:`warm_up` at start-up (constructing a controller or a
+velocity estimator warms up too).
 """
 
-from arrowd.control.controllers import (CONTROLLERS, ControlOutput, ExtendedL1Controller,
+from arrowd.control.controllers import (CONTROLLERS, ControllerArrays, ControlOutput, ExtendedL1Controller,
                                         ExtendedL1FrictionController, L1Controller, PDController,
                                         make_controller)
-from arrowd.control.filters import Biquad, VelocityEstimator, lowpass2_coefficients
+from arrowd.control.filters import Biquad, VelocityArrays, VelocityEstimator, lowpass2_coefficients
 from arrowd.control.jit import configure_cache, warm_up
-from arrowd.control.projection import projected_euler_step, smooth_projection
 
 __all__ = ["CONTROLLERS", "make_controller", "PDController", "L1Controller", "ExtendedL1Controller",
-           "ExtendedL1FrictionController", "ControlOutput", "VelocityEstimator", "Biquad", "lowpass2_coefficients",
-           "smooth_projection", "projected_euler_step", "configure_cache", "warm_up"]
+           "ExtendedL1FrictionController", "ControlOutput", "ControllerArrays", "VelocityEstimator",
+           "VelocityArrays", "Biquad", "lowpass2_coefficients", "configure_cache", "warm_up"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -49,12 +50,9 @@ def lowpass2_coefficients(omega_n: float, zeta: float, dt: float, method: str = 
 
 
 class Biquad:
-    """A second-order section per axis in float64, transposed direct form II.
-
-    ``step(x)`` filters one sample of the (n,) input and returns the (n,) output (a view of an internal
-    buffer, valid until the next step).  ``state`` (3, n) holds z1, z2 and y as rows (the compiled L1
-    step advances it in place).
-    """
+    """The coefficients and state of a second-order section per axis in float64, transposed
+    direct form II: ``state`` (3, n) holds z1, z2 and y as rows, which the L1 step's kernel
+    advances in place (``kernels.l1_step``)."""
 
     def __init__(self, b, a, n: int):
         self.b0, self.b1, self.b2 = (float(v) for v in b)
@@ -71,13 +69,16 @@ class Biquad:
         self.z1[:] = self.b1 * x - self.a1 * y + self.z2
         self.y[:] = y
 
-    def step(self, x: np.ndarray) -> np.ndarray:
-        y = self.y
-        np.multiply(x, self.b0, out=y)
-        y += self.z1
-        self.z1[:] = self.b1 * x - self.a1 * y + self.z2
-        self.z2[:] = self.b2 * x - self.a2 * y
-        return y
+
+class VelocityArrays(NamedTuple):
+    """What :class:`VelocityEstimator` lends the kernels: its state (the last sample, the estimate,
+    started) and its parameters (1 / dt, the low-pass factor)."""
+
+    q_prev: np.ndarray
+    v: np.ndarray
+    ist: np.ndarray
+    inv_dt: float
+    alpha: float
 
 
 class VelocityEstimator:
@@ -90,13 +91,15 @@ class VelocityEstimator:
     count per period, 0.5 mm/s at 0.1 um and 5 kHz) by the factor the tracking needs.
     ``cutoff_hz = None`` (or inf) gives the raw difference.
 
-    ``update(q, periods)`` returns an (n,) array owned by the estimator (valid until the next
-    update); ``periods`` > 1 when the last sample is that many periods old (the cycle overran and
-    the pacer skipped deadlines), so the difference is divided by the time that really passed.
-    ``compiled`` runs ``update`` as a numba kernel (kernels.velocity_update) on the same state.
+    ``update(q, periods)`` (the kernel ``kernels.velocity_update``) returns an (n,) array owned by
+    the estimator (valid until the next update); ``periods`` > 1 when the last sample is that many
+    periods old (the cycle overran and the pacer skipped deadlines), so the difference is divided
+    by the time that really passed.
     """
 
-    def __init__(self, dt: float, n: int = 6, cutoff_hz: float | None = 1000.0, compiled: bool = True):
+    def __init__(self, dt: float, n: int = 6, cutoff_hz: float | None = 1000.0):
+        from arrowd.control import jit, kernels  # numba: its cache directory is configured first (jit)
+
         self.dt = float(dt)
         self.n = n
         self.cutoff_hz = cutoff_hz
@@ -105,44 +108,22 @@ class VelocityEstimator:
         else:
             self.alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * self.dt)
         self._q_prev = np.zeros(n)
-        self._raw = np.zeros(n)
         self.v = np.zeros(n)
-        self._started = False
-        self.compiled = bool(compiled)
-        if self.compiled:
-            from arrowd.control import jit, kernels
-
-            jit.warm_up()
-            self._kernel = kernels.velocity_update
-            self._inv_dt = 1.0 / self.dt
-            self._ist = np.zeros(1, dtype=np.int64)      # started
+        jit.warm_up()
+        self._kernel = kernels.velocity_update
+        self._inv_dt = 1.0 / self.dt
+        self._ist = np.zeros(1, dtype=np.int64)      # started
 
     def reset(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
         self._q_prev[:] = q
         self.v[:] = 0.0 if qdot is None else qdot
-        self._started = True
-        if self.compiled:
-            self._ist[0] = 1
-
-    def reenter(self, q: np.ndarray, which: np.ndarray, periods: int = 1) -> None:
-        """The joints ``which`` (a bool mask) come back at ``q`` after a gap in their readings:
-        their last sample is moved so that the next :meth:`update` (same ``q``, ``periods``) keeps
-        their velocity instead of differentiating the jump."""
-        np.copyto(self._q_prev, q - self.v * (self.dt * periods), where=which)
+        self._ist[0] = 1
 
     def update(self, q: np.ndarray, periods: int = 1) -> np.ndarray:
-        if self.compiled:
-            self._kernel(q, self._q_prev, self.v, self._ist,
-                         self._inv_dt if periods == 1 else self._inv_dt / periods, self.alpha)
-            return self.v
-        if not self._started:
-            self.reset(q)
-            return self.v
-        raw = self._raw
-        np.subtract(q, self._q_prev, out=raw)
-        raw *= 1.0 / (self.dt * periods)
-        self._q_prev[:] = q
-        raw -= self.v
-        raw *= self.alpha
-        self.v += raw
+        self._kernel(q, self._q_prev, self.v, self._ist,
+                     self._inv_dt if periods == 1 else self._inv_dt / periods, self.alpha)
         return self.v
+
+    def kernel_arrays(self) -> VelocityArrays:
+        """The state and parameters this estimator lends the kernels (the cycle's joint state)."""
+        return VelocityArrays(self._q_prev, self.v, self._ist, self._inv_dt, self.alpha)

@@ -1,15 +1,19 @@
-"""Compiled (numba) kernels of the cycle's math: the same float64 arithmetic, in the same order, as
-the numpy classes (controllers.py, filters.py, projection.py, arrowd/safety.py), which stay the
-tested reference.  Only the matrix products (R g, Y_d Theta_hat, r Y_d) are plain loops here where
-numpy calls BLAS, so results agree to rounding (about 1e-14 relative over a closed loop), not bitwise.
+"""Compiled (numba) kernels of the cycle's math: the one implementation of the controllers' steps
+(PD, L1, extended L1 with or without friction columns), the velocity estimate, the joint state
+(q from the feedback, a missing TPDO bridged) and the safety checks.  The objects that own their
+state (controllers.py, filters.py, arrowd/safety.py) call them, and so does the cycle's steady path
+(arrowd/loop/steady.py); ``tests/oracles`` holds the same equations in numpy, which the tests hold
+the kernels to (1e-12: the matrix products R g, Y_d Theta_hat, r Y_d are plain loops here where
+numpy calls BLAS, so results agree to rounding, not bitwise).
 
 Every kernel works on arrays it is given (the objects' state, preallocated outputs and scratch) and
 creates none.  Importing this module imports numba but compiles nothing: a kernel is compiled (or
 loaded from numba's cache) at its first call; :func:`warm_up` does that for all of them.  The cache
 lives in ``__pycache__`` beside this file unless ``arrowd.control.jit.configure_cache`` set
-``NUMBA_CACHE_DIR`` before this module was first imported.
+``NUMBA_CACHE_DIR`` before this module was first imported.  Constants shared with Python live in
+:mod:`arrowd.control.codes`.
 
-Layouts (the objects build them, see ``L1Controller._init_compiled``):
+Layouts (the objects build them, see ``L1Controller.__init__``):
 
 - ``out`` (5, n): rows force_n, feedback_n, adaptive_n, feedforward_n, r (ControlOutput's views);
 - L1 ``par`` float64: lam, a_m, k, eps, theta_b, sigma_b, pred_a, pred_b, b0, b1, b2, a1, a2, dt,
@@ -33,22 +37,23 @@ import numba
 import numpy as np
 from numba import types as nt
 
-RT_CURRENT, RT_RUNNING_MAX, RT_WINDOW = 0, 1, 2
-RT_MODES = {"current": RT_CURRENT, "running_max": RT_RUNNING_MAX, "window": RT_WINDOW}
+from arrowd.control.codes import (ENCODER_INCONSISTENT, FF_FRICTION, FF_NONE, FF_PAPER,
+                                  FOLLOWING_ERROR, FORCE_SATURATION, JOINT_LIMIT, MIN_REDUNDANCY,
+                                  N_L1_PAR, NON_FINITE, OK, PAR_A1, PAR_A2, PAR_AM, PAR_B0, PAR_B1,
+                                  PAR_B2, PAR_DT, PAR_EPS, PAR_K, PAR_LAM, PAR_LIM, PAR_PRED_A,
+                                  PAR_PRED_B, PAR_SIGMA_B, PAR_SMOOTHING, PAR_THETA_B, PAR_UNIT,
+                                  RT_CURRENT, RT_MODES, RT_RUNNING_MAX, RT_WINDOW)
 
-#: SafetyMonitor.check codes
-OK, NON_FINITE, JOINT_LIMIT, FOLLOWING_ERROR, FORCE_SATURATION, ENCODER_INCONSISTENT = 0, 1, 2, 3, 4, 5
-#: arrowd.safety.MIN_REDUNDANCY
-_MIN_REDUNDANCY = 1e-9
+__all__ = ["OK", "NON_FINITE", "JOINT_LIMIT", "FOLLOWING_ERROR", "FORCE_SATURATION",
+           "ENCODER_INCONSISTENT", "RT_CURRENT", "RT_RUNNING_MAX", "RT_WINDOW", "RT_MODES",
+           "FF_NONE", "FF_PAPER", "FF_FRICTION", "N_L1_PAR", "SIGNATURES", "warm_up"]
 
 _jit = numba.njit(cache=True)
 
-#: l1_step's feedforward modes (ipar[2])
-FF_NONE, FF_PAPER, FF_FRICTION = 0, 1, 2
-
-# L1 parameter indices
-_LAM, _AM, _K, _EPS, _TB, _SB, _PA, _PB, _B0, _B1, _B2, _A1, _A2, _DT, _UNIT, _LIM, _VS = range(17)
-N_L1_PAR = 17
+# the L1 parameters' indices (arrowd.control.codes)
+(_LAM, _AM, _K, _EPS, _TB, _SB, _PA, _PB, _B0, _B1, _B2, _A1, _A2, _DT, _UNIT, _LIM, _VS) = (
+    PAR_LAM, PAR_AM, PAR_K, PAR_EPS, PAR_THETA_B, PAR_SIGMA_B, PAR_PRED_A, PAR_PRED_B, PAR_B0, PAR_B1,
+    PAR_B2, PAR_A1, PAR_A2, PAR_DT, PAR_UNIT, PAR_LIM, PAR_SMOOTHING)
 
 
 @_jit
@@ -251,6 +256,43 @@ def velocity_update(q, q_prev, v, ist, inv_dt, alpha):
 
 
 @_jit
+def joint_state(pos, offsets, fresh, bridge, active, dt, periods, q, qdot, was_bridged,
+                along_qdot, along_qddot, q_prev, v, vist, inv_dt, alpha):
+    """The cycle's joint state, ``periods`` periods after the last cycle: q = raw position +
+    homing offsets, then the velocity estimate (:func:`velocity_update` over the time that
+    passed) into qdot.
+
+    ``bridge`` (a TPDO is missing now or was in the last cycle): a drive whose TPDO did not come
+    (``fresh`` False) keeps its last q moved along the reference, q + h qdot_d + h^2/2 qddot_d
+    over the h = dt periods that passed (``along_qdot``, ``along_qddot``; the tracking error
+    held), or held where it is without a reference (not ``active``); a drive whose TPDO is back
+    after a bridged cycle (``was_bridged``) re-enters the velocity estimate at its measured q
+    without a step (its last sample moved back along its velocity: the jump is the bridge's
+    error, not a motion).  ``was_bridged`` becomes this cycle's missing drives.  (q_prev, v,
+    vist): the velocity estimator's state, ``inv_dt`` and ``alpha`` its 1 / dt and low-pass."""
+    n = q.shape[0]
+    if bridge:
+        h = dt * periods
+        h2 = 0.5 * h
+        for i in range(n):
+            if fresh[i]:
+                q[i] = pos[i] + offsets[i]
+                if was_bridged[i]:
+                    q_prev[i] = q[i] - v[i] * h
+            elif active:
+                q[i] = (along_qddot[i] * h2 + along_qdot[i]) * h + q[i]
+            was_bridged[i] = not fresh[i]
+    else:
+        for i in range(n):
+            q[i] = pos[i] + offsets[i]
+    if periods != 1:
+        inv_dt = inv_dt / periods
+    velocity_update(q, q_prev, v, vist, inv_dt, alpha)
+    for i in range(n):
+        qdot[i] = v[i]
+
+
+@_jit
 def inconsistent_encoder(q, q_d, R, window):
     """SafetyMonitor._inconsistent_encoder: the drive whose reading the others contradict (the
     largest normalized residual of (I - R)(q - q_d) over ``window``, named by the smallest
@@ -259,7 +301,7 @@ def inconsistent_encoder(q, q_d, R, window):
     zmax = 0.0
     for i in range(n):
         s = 1.0 - R[i, i]
-        if s > _MIN_REDUNDANCY:
+        if s > MIN_REDUNDANCY:
             rho = q[i] - q_d[i]
             for j in range(n):
                 rho -= R[i, j] * (q[j] - q_d[j])
@@ -272,7 +314,7 @@ def inconsistent_encoder(q, q_d, R, window):
     best_i = -1
     for i in range(n):
         s = 1.0 - R[i, i]
-        if s > _MIN_REDUNDANCY:
+        if s > MIN_REDUNDANCY:
             e = q[i] - q_d[i]
             rho = e
             for j in range(n):
@@ -289,11 +331,15 @@ def inconsistent_encoder(q, q_d, R, window):
 
 @_jit
 def safety_check(q, q_d, qdot_d, force, saturated, motion, check_limits, low, high, base, per_speed,
-                 sat_limit, sat_cycles, R, consistency, residual_window, residual_cycles, residual_limit):
-    """SafetyMonitor.check's tests in its order: (code, 0-based index), (OK, -1) when none fails;
-    ``consistency``: the encoder-consistency test with R, a fault once over the window
-    ``residual_limit`` cycles in a row (``residual_cycles[0]`` counts them); in the cycles before,
-    the reading is suspect and no following error is taken from it."""
+                 sat_limit, sat_cycles, R, consistency, bridged, residual_window, residual_cycles,
+                 residual_limit):
+    """SafetyMonitor.check's tests in its order: (code, 0-based index), (OK, -1) when none fails.
+
+    ``consistency``: the encoder-consistency test with R (a fault once over the window
+    ``residual_limit`` cycles in a row, ``residual_cycles[0]`` counting them; in the cycles
+    before, the reading is suspect and no following error is taken from it).  ``bridged``: q is
+    the cycle's extrapolation of a TPDO that did not come, no reading: no consistency test, and
+    the count of cycles in a row is held (an extrapolation's error is no encoder's)."""
     n = q.shape[0]
     for i in range(n):
         if not (math.isfinite(q[i]) and math.isfinite(force[i]) and math.isfinite(q_d[i])):
@@ -308,7 +354,9 @@ def safety_check(q, q_d, qdot_d, force, saturated, motion, check_limits, low, hi
         residual_cycles[0] = 0
         return OK, -1
     suspect = False                           # a reading no pose explains: no following error on it
-    if consistency:
+    if bridged:
+        pass                                  # no reading to test: the count stands
+    elif consistency:
         i = inconsistent_encoder(q, q_d, R, residual_window)
         if i < 0:
             residual_cycles[0] = 0
@@ -364,7 +412,9 @@ SIGNATURES = {
     l1_step: (_IN1, _IN1, _IN1, _IN1, _IN2, _IN2, _B, _IN1, _WI, _IN1, _WI, _W1, _WI, _W1,
               _W2, _W1, _W2, _W1, _IN2, _W2, _WB, _W1),
     velocity_update: (_IN1, _W1, _W1, _WI, _F, _F),
-    safety_check: (_IN1, _IN1, _IN1, _IN1, _INB, _B, _B, _F, _F, _F, _F, _I, _WI, _IN2, _B, _F, _WI, _I),
+    joint_state: (_IN1, _IN1, _INB, _B, _B, _F, _I, _W1, _W1, _WB, _IN1, _IN1, _W1, _W1, _WI, _F, _F),
+    safety_check: (_IN1, _IN1, _IN1, _IN1, _INB, _B, _B, _F, _F, _F, _F, _I, _WI, _IN2, _B, _B, _F, _WI,
+                   _I),
     count_feedback: (_INB, _WI, _I),
 }
 
@@ -393,7 +443,9 @@ def warm_up(n: int = 6, m: int = 4) -> float:
                 np.zeros((2, n)), z.copy(), np.zeros((3, n)), np.zeros(m_), tpar, out, sat,
                 z.copy())
     velocity_update(z, z.copy(), z.copy(), zi, 1.0, 1.0)
-    safety_check(z, z, z, z, sat, True, True, -1.0, 1.0, 1.0, 1.0, 1, np.zeros(n, dtype=np.int64), R, True, 1.0,
-                 np.zeros(1, dtype=np.int64), 1)
+    joint_state(z, z, sat, True, True, 1.0, 2, z.copy(), z.copy(), sat.copy(), z, z, z.copy(), z.copy(),
+                zi.copy(), 1.0, 1.0)
+    safety_check(z, z, z, z, sat, True, True, -1.0, 1.0, 1.0, 1.0, 1, np.zeros(n, dtype=np.int64), R, True,
+                 False, 1.0, np.zeros(1, dtype=np.int64), 1)
     count_feedback(sat, np.zeros(n, dtype=np.int64), 3)
     return time.perf_counter() - t0

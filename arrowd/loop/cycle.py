@@ -25,8 +25,8 @@ from time import perf_counter_ns
 
 import numpy as np
 
-from arrowd.control import CONTROLLERS, make_controller
-from arrowd.control.filters import VelocityEstimator
+from arrowd.control import CONTROLLERS, VelocityEstimator, make_controller
+from arrowd.control.codes import OK
 from arrowd.errors import KinematicsError, TrajectoryError
 from arrowd.hardware import DriveRequest, Hardware
 from arrowd.homing import CoordinatedHoming, HomingError
@@ -41,18 +41,14 @@ from arrowd.states import LATCHED, DaemonState as S, FaultKind, FaultReaction, R
 
 log = logging.getLogger(__name__)
 
-#: arrowd.control.kernels.OK: the kernels (and the steady path) import numba, so this module imports
-#: them only when a Cycle is built (a numba cache directory is configured before, arrowd.control.jit)
-K_OK = 0
-
 #: the phases of :meth:`Cycle.step`, in order (``Cycle.phase_ns`` holds their boundaries)
 PHASES = ("read_inputs", "check_faults", "request", "reference", "control", "write_outputs", "publish")
 
 #: cycles the drives get to reach OPERATION ENABLED, at least (else one second's worth)
 ENABLE_MIN_CYCLES = 10
 
-#: what a steady cycle compares, as module globals (an Enum member's lookup on its class costs about
-#: 135 ns on CPython 3.11, a global's 15)
+#: what a steady cycle compares, as module globals (a global's lookup is cheaper than a member's on
+#: its class)
 _INIT, _ENABLED, _HOMING, _NOTHING = S.INIT, DriveRequest.ENABLED, ReferenceMode.HOMING, Advance.NOTHING
 
 
@@ -78,9 +74,9 @@ class Cycle:
         self.controllers = {name: make_controller(name, cc, dt, n) for name in CONTROLLERS}
         self.homing_controller = make_controller("pd", cc, dt, n)
         self.controller_name = cc.controller
-        self.velocity = VelocityEstimator(dt, n, cc.velocity_cutoff_hz, compiled=cc.compiled)
+        self.velocity = VelocityEstimator(dt, n, cc.velocity_cutoff_hz)
         lo, hi = config.robot.rail_travel_m
-        self.safety = SafetyMonitor(config.safety, n, dt, lo, hi, compiled=cc.compiled)
+        self.safety = SafetyMonitor(config.safety, n, dt, lo, hi)
         homing = CoordinatedHoming(config.homing, config.robot.home_switch_m, dt)
         self.reference = Reference(model, homing, dt, config.safety.stop_decel_m_s2)
         self.handlers = RequestHandlers(self)
@@ -99,10 +95,8 @@ class Cycle:
         self._no_saturation = np.zeros(n, dtype=bool)
         self.q = np.zeros(n)
         self.qdot = np.zeros(n)
-        self._stale = np.zeros(n, dtype=bool)       # the bridging of a missing TPDO, preallocated
-        self._bridged = np.zeros(n)
-        self._was_bridged = np.zeros(n, dtype=bool)  # drives whose q the last cycle bridged
-        self._back = np.zeros(n, dtype=bool)
+        #: the drives whose q the last cycle bridged (``kernels.joint_state`` updates it in place)
+        self.was_bridged = np.zeros(n, dtype=bool)
         self.bridging = False                        #: the last cycle bridged a drive's q
         self.pose = np.array(model.home_pose, dtype=float)
         self.fb = None                  #: this cycle's feedback (the hardware's preallocated object)
@@ -119,12 +113,14 @@ class Cycle:
         #: homing's step taken by a cycle found not steady by it (it ended or failed): (mode before,
         #: Advance or None, exception or None) for the phases' reference phase
         self._advanced = None
-        #: the steady path (``arrowd.loop.steady``) when the math is compiled; None: phases only
-        self.steady = None
-        if cc.compiled:
-            from arrowd.loop.steady import SteadyPath
+        from arrowd.control import kernels  # numba: imported once its cache is configured (jit)
+        from arrowd.loop.steady import SteadyPath
 
-            self.steady = SteadyPath(self)
+        self._joint_state_kernel = kernels.joint_state
+        self._velocity_arrays = self.velocity.kernel_arrays()
+        #: the steady path (``arrowd.loop.steady``); a test sets None to run every cycle through
+        #: the phases (the same kernels, called one by one)
+        self.steady = SteadyPath(self)
         #: plan the move to X0 that ends homing inside the cycle (in-process use); the cycle
         #: process sets False and the supervisor plans it
         self.plan_home_move_in_cycle = True
@@ -220,7 +216,7 @@ class Cycle:
         cycle is not steady.  A cycle after an overrun is steady too (the reference and the
         velocity estimate ``1 + overran`` periods on, as in the phases) unless its overrun is the
         ``overruns`` fault, and so is a cycle with a TPDO missing or back (q bridged along the
-        reference as :meth:`_bridge` does) unless the missing one is the ``feedback_missing``
+        reference as :meth:`_joint_state` does) unless the missing one is the ``feedback_missing``
         fault (in homing the bridge follows last cycle's reference, copied before homing's step
         moves it): a late cycle must not be a slow one."""
         if (not fb.all_enabled or self.requests or self._enable_deadline or self.state is _INIT
@@ -277,7 +273,7 @@ class Cycle:
             else:
                 if steady.loads_sample:
                     ref.k += periods
-                if code != K_OK:
+                if code != OK:
                     fault = self.safety.describe(code, i, self.q, ref.q_d, ref.qdot_d, self.force, ref.R)
         except Exception as exc:  # noqa: BLE001 - as in the phases: a fault with its cause
             log.exception("exception in the cycle")
@@ -308,50 +304,33 @@ class Cycle:
         return fb
 
     def _joint_state(self, fb, overran: int) -> None:
-        """q (raw + homing offsets; a missing TPDO bridged) and the velocity estimate."""
+        """q (raw + homing offsets; a missing TPDO bridged) and the velocity estimate: the kernel
+        ``kernels.joint_state``, as on the steady path.
+
+        A drive whose TPDO did not come (its position is the last one, not a measurement of now; a
+        stale value would read as a stop, then a jump) keeps its q moved along the reference, the
+        tracking error held (without a reference, drives off: the last q).  Extrapolating the
+        velocity estimate instead would close the loop on a straight line: the controller would
+        push against the phantom error that grows as the reference curves away from it, and a
+        velocity spiked by the jump at a gap's end would carry on through the next gap.  A drive
+        whose TPDO is back re-enters the velocity estimate at its measured position without a
+        step.  Missing TPDOs are counted; N in a row are a fault (``safety``)."""
         periods = 1 + overran
-        if fb.all_fresh and not self.bridging:
-            np.add(fb.position_m, self.offsets, out=self.q)
-        else:
-            self._bridge(fb, periods)
-        np.copyto(self.qdot, self.velocity.update(self.q, periods))
-
-    def _bridge(self, fb, periods: int) -> None:
-        """q when a drive's TPDO did not come (its position is the last one, not a measurement of
-        now; a stale value would read as a stop, then a jump) or comes back after that.
-
-        The bridged q moves along the reference: q + h qdot_d + h^2/2 qddot_d over the h that
-        passed, the tracking error held (without a reference, drives off: the last q).  Extrapolating the velocity estimate instead closes the
-        loop on a straight line: the controller pushes against the phantom error that grows as the
-        reference curves away from it (measured in the real-time cell: a 6 ms gap, the force
-        saturated, 5 mm of following error), and a velocity spiked by the jump at a gap's end
-        carries on through the next gap.  A drive whose TPDO is back re-enters the velocity
-        estimate at its measured position without a step (the jump is the bridge's error, not a
-        motion).  Missing TPDOs are counted; N in a row are a fault (``safety``)."""
-        stale, bridged, ref = self._stale, self._bridged, self.reference
-        np.logical_not(fb.fresh, out=stale)
-        self.missed_feedback += int(np.count_nonzero(stale))
-        h = self.dt * periods
+        bridge = not fb.all_fresh or self.bridging
+        ref = self.reference
         qdot_d, qddot_d, active = ref.qdot_d, ref.qddot_d, ref.active
         adv = self._advanced
-        if adv is not None and adv[0] is _HOMING:      # the steady path took homing's step already:
-            qdot_d, qddot_d = self.steady.homing_bridge  # last cycle's reference, copied before it
+        if bridge and adv is not None and adv[0] is _HOMING:   # the steady path took homing's step
+            qdot_d, qddot_d = self.steady.homing_bridge  # already: last cycle's reference, copied before
             active = True
-        if active:
-            np.multiply(qddot_d, 0.5 * h, out=bridged)
-            bridged += qdot_d
-            bridged *= h
-            bridged += self.q
-        else:                                    # no reference to follow (its arrays are stale): hold
-            np.copyto(bridged, self.q)
-        np.add(fb.position_m, self.offsets, out=self.q)
-        np.copyto(self.q, bridged, where=stale)
-        back = self._back
-        np.logical_and(self._was_bridged, fb.fresh, out=back)
-        if back.any():
-            self.velocity.reenter(self.q, back, periods)
-        np.copyto(self._was_bridged, stale)
-        self.bridging = bool(stale.any())
+        va = self._velocity_arrays
+        self._joint_state_kernel(fb.position_m, self.offsets, fb.fresh, bridge, active, self.dt, periods,
+                                 self.q, self.qdot, self.was_bridged, qdot_d, qddot_d, va.q_prev, va.v,
+                                 va.ist, va.inv_dt, va.alpha)
+        if bridge:
+            missed = self.n - int(np.count_nonzero(fb.fresh))
+            self.missed_feedback += missed
+            self.bridging = missed > 0
 
     def _check_faults(self, fb, overran: bool) -> Fault | None:
         if self.state == S.INIT:
@@ -546,7 +525,7 @@ class Cycle:
 
     @staticmethod
     def fault_of(kind: FaultKind, message: str, drive: int | None = None, values: dict | None = None) -> Fault:
-        return Fault(str(kind), message, drive, values or {})
+        return Fault(kind, message, drive, values or {})
 
     def enter_fault(self, fault: Fault) -> None:
         """Latch ``fault`` and react: a controlled stop where the drives still work (decelerate a

@@ -60,14 +60,10 @@ def build_hardware(cfg, model):
 def _compile(cfg) -> float:
     """Compile (or load from numba's cache) every kernel the cycle and an in-process plant use,
     before the drives are brought up: nothing compiles inside a cycle.  Returns the seconds taken."""
-    from arrowd.control.jit import configure_cache
+    from arrowd.control.jit import configure_cache, warm_up
 
     configure_cache(cfg.loop.numba_cache_dir)
-    seconds = 0.0
-    if cfg.control.compiled:
-        from arrowd.control.jit import warm_up
-
-        seconds += warm_up()
+    seconds = warm_up()
     log.info("numba kernels ready in %.2f s", seconds)
     return seconds
 

@@ -44,8 +44,9 @@ class Publisher:
         self.status_every = status_every
         self.dt = dt
         self._slices = tuple(self.layout.groups[g] for g in _ROW_GROUPS)
-        self._state_index = {s: STATES.index(s) for s in STATES}
-        self._controller_index = {c: CONTROLLER_NAMES.index(c) for c in CONTROLLER_NAMES}
+        #: the status header's number of a state and of a controller
+        self.state_index = {s: STATES.index(s) for s in STATES}
+        self.controller_index = {c: CONTROLLER_NAMES.index(c) for c in CONTROLLER_NAMES}
 
     def row_index(self, cycles: int) -> int:
         """Index in the telemetry ring of this cycle's row (written at the end of the cycle)."""
@@ -67,9 +68,9 @@ class Publisher:
         ref = cyc.reference
         v = st.views
         st.begin()
-        v["state"][0] = self._state_index[cyc.state]
+        v["state"][0] = self.state_index[cyc.state]
         v["homed"][0] = cyc.homed
-        v["controller"][0] = self._controller_index[cyc.controller_name]
+        v["controller"][0] = self.controller_index[cyc.controller_name]
         v["pose"][:] = ref.X_d if ref.mode in POSE_IS_REFERENCE else cyc.pose
         v["q"][:] = cyc.q
         v["force"][:] = cyc.force

@@ -29,8 +29,8 @@ class Advance(Enum):
     REFERENCE_LATE = 4      #: a streamed trajectory's next block was not ready (the sample was loaded)
 
 
-#: what :meth:`Reference.advance` compares each cycle, as module globals (an Enum member's lookup
-#: on its class costs about 135 ns on CPython 3.11, a global's 15)
+#: what :meth:`Reference.advance` compares each cycle, as module globals (a global's lookup is
+#: cheaper than a member's on its class)
 _TRAJECTORY, _STOPPING, _HOMING = ReferenceMode.TRAJECTORY, ReferenceMode.STOPPING, ReferenceMode.HOMING
 _PHASE_DONE, _PHASE_ABORTED = HomingPhase.DONE, HomingPhase.ABORTED
 _NOTHING = Advance.NOTHING
@@ -61,7 +61,7 @@ class Reference:
         self.traj = None
         self.k = 0                     #: next sample of ``traj``
         self.total = 0                 #: samples of the running trajectory (progress)
-        self._fresh = False            #: sample 0 loaded outside this cycle's advance
+        self.preloaded = False          #: sample 0 loaded outside this cycle's advance (it keeps it)
         self._stop_T = self._stop_t = self._stop_s = 0.0
         self._zero4 = np.zeros(4)
         homing.write_into(self.q_d, self.qdot_d, self.qddot_d)     # homing's reference: these buffers
@@ -107,7 +107,7 @@ class Reference:
         self.total = len(traj)
         self.mode = ReferenceMode.TRAJECTORY
         self._load(0)
-        self._fresh = not in_advance
+        self.preloaded = not in_advance
 
     def start_homing(self, q_raw: np.ndarray, switches: np.ndarray) -> None:
         self.homing.start(q_raw, switches)            # q_d = q_start, at rest (into these buffers)
@@ -144,8 +144,8 @@ class Reference:
         :raises arrowd.homing.HomingError: homing failed."""
         mode = self.mode
         if mode is _TRAJECTORY:
-            if self._fresh:
-                self._fresh = False
+            if self.preloaded:
+                self.preloaded = False
             else:
                 k = self.k + periods - 1
                 if k < len(self.traj):

@@ -6,7 +6,7 @@ no request and no drive event is waiting, and the reference holds a pose, follow
 inside the block it is already in, or homes (the homing's step, in Python, ran first and did not end
 or fail: the homing controller's context, the configured controller's estimates in the telemetry
 row).  A cycle after an overrun (``D_PERIODS``) and one with a TPDO missing or back (``D_BRIDGE``:
-q bridged as ``Cycle._bridge`` does; in homing along last cycle's reference, copied before
+q bridged by ``kernels.joint_state`` as in the phases; in homing along last cycle's reference, copied before
 homing's step moves it) are steady too, unless that overrun or missing TPDO is the fault
 (``Cycle._steady_step``).  Then
 :meth:`Cycle.step <arrowd.loop.cycle.Cycle.step>` runs, after the hardware's read:
@@ -37,6 +37,7 @@ import numba
 import numpy as np
 
 from arrowd.control import kernels as K
+from arrowd.control.codes import KIND_L1, KIND_PD
 from arrowd.loop.shared import HEADER, LAYOUT
 from arrowd.loop.publish import POSE_IS_REFERENCE, header_progress
 from arrowd.states import ReferenceMode
@@ -58,7 +59,6 @@ _jit = numba.njit(cache=True)
  G_T, G_Q, G_QD, G_F, G_FB, G_AD, G_FF, G_XD, G_THETA_HAT, G_SIGMA_HAT, G_EST, G_EST_LEN,
  G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, A_WAS_BRIDGED, A_POSE, A_BRIDGE_QDOTD, A_BRIDGE_QDDOTD,
  N_CTX) = range(73)
-KIND_PD, KIND_L1 = 0, 1
 
 # parameters (float64)
 (F_INV_DT, F_ALPHA, F_KP, F_KD, F_R_GAIN, F_UNIT, F_LIM, F_LOW, F_HIGH, F_BASE, F_PER_SPEED, F_DT, F_RESIDUAL,
@@ -67,7 +67,7 @@ KIND_PD, KIND_L1 = 0, 1
 # per cycle (int64), set by the cycle: load a sample (else hold), its row, its block (-1: a whole
 # trajectory, no tags), the ring's tags and slot, the cycle count, the periods since the last cycle
 # (more than one after an overrun), whether q is bridged (a TPDO missing now or in the last cycle:
-# Cycle._bridge); for steady_publish whether the status header is due and what of it the cycle's
+# Cycle._joint_state); for steady_publish whether the status header is due and what of it the cycle's
 # Python holds (the state's and the controller's index, homed, the counters, the pose's source:
 # the reference's X_d or the cycle's pose, whether a progress is shown); last, per array of the
 # sample (q, qdot, qddot, Y, R, X) its address and three strides in bytes (any layout)
@@ -127,9 +127,11 @@ def _at(dyn, a, j, i, c):
 def steady_control(ctx, fpar, dyn):
     """One steady cycle from the feedback to the checked command: (code, 0-based drive).
 
-    ``Cycle._joint_state`` (q, bridged with ``dyn[D_BRIDGE]`` as ``Cycle._bridge`` does, and
-    qdot over ``dyn[D_PERIODS]``), ``SafetyMonitor.count_feedback``, ``Reference._load``,
-    the controller's ``step`` and ``SafetyMonitor.check`` in that order, on the objects' arrays.
+    The kernels of ``Cycle._joint_state`` (``kernels.joint_state``: q, bridged with
+    ``dyn[D_BRIDGE]``, and qdot over ``dyn[D_PERIODS]``), ``SafetyMonitor.count_feedback``, the
+    sample load of ``Reference._load``, the controller's ``step`` (``kernels.pd_step`` or
+    ``l1_step``) and ``SafetyMonitor.check`` (``kernels.safety_check``) in that order, on the
+    objects' arrays.
     The cycle checked the sample's slot before (``RingTrajectory.locate``); the tag is checked
     again after the copy.  Codes: :data:`TORN` (q, qdot and the sample loaded, no command), else
     the safety check's code (``kernels.OK`` ...)."""
@@ -146,30 +148,10 @@ def steady_control(ctx, fpar, dyn):
     q_d = _f1(ctx[A_QD], n)
     qdot_d = _f1(ctx[A_QDOTD], n)
     periods = dyn[D_PERIODS]
-    bridge = dyn[D_BRIDGE] != 0
-    if bridge:                                 # Cycle._bridge, along the last cycle's reference
-        b_qdot = _f1(ctx[A_BRIDGE_QDOTD], n)
-        b_qddot = _f1(ctx[A_BRIDGE_QDDOTD], n)
-        was = _b1(ctx[A_WAS_BRIDGED], n)
-        h = fpar[F_DT] * periods
-        h2 = 0.5 * h
-        for i in range(n):
-            if fresh[i]:
-                q[i] = pos[i] + off[i]
-                if was[i]:                     # VelocityEstimator.reenter: back without a step
-                    q_prev[i] = q[i] - v[i] * h
-            else:
-                q[i] = (b_qddot[i] * h2 + b_qdot[i]) * h + q[i]
-            was[i] = not fresh[i]
-    else:
-        for i in range(n):
-            q[i] = pos[i] + off[i]
-    inv_dt = fpar[F_INV_DT]
-    if periods != 1:                           # as VelocityEstimator.update(q, periods)
-        inv_dt = inv_dt / periods
-    K.velocity_update(q, q_prev, v, _i1(ctx[A_VIST], 1), inv_dt, fpar[F_ALPHA])
-    for i in range(n):
-        qdot[i] = v[i]
+    bridge = dyn[D_BRIDGE] != 0                # along the last cycle's reference (homing: copied)
+    K.joint_state(pos, off, fresh, bridge, True, fpar[F_DT], periods, q, qdot, _b1(ctx[A_WAS_BRIDGED], n),
+                  _f1(ctx[A_BRIDGE_QDOTD], n), _f1(ctx[A_BRIDGE_QDDOTD], n), q_prev, v,
+                  _i1(ctx[A_VIST], 1), fpar[F_INV_DT], fpar[F_ALPHA])
     K.count_feedback(fresh, _i1(ctx[A_MISSING], n), ctx[C_FB_LIMIT])   # the cycle checked: no fault
     Y_d = _f2(ctx[A_YD], n, 4)
     R = _f2(ctx[A_R], n, n)
@@ -210,15 +192,9 @@ def steady_control(ctx, fpar, dyn):
     bridged = False                            # a q extrapolated now: no consistency test, its count held
     for i in range(n):
         bridged |= not fresh[i]
-    resc = _i1(ctx[A_RESC], 1)
-    held = resc[0]
-    code, i = K.safety_check(q, q_d, qdot_d, force, sat, True, homed, fpar[F_LOW],
-                             fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED], ctx[C_SAT_LIMIT],
-                             _i1(ctx[A_SATC], n), R, homed and not bridged, fpar[F_RESIDUAL], resc,
-                             ctx[C_RES_LIMIT])
-    if bridged:
-        resc[0] = held
-    return code, i
+    return K.safety_check(q, q_d, qdot_d, force, sat, True, homed, fpar[F_LOW], fpar[F_HIGH],
+                          fpar[F_BASE], fpar[F_PER_SPEED], ctx[C_SAT_LIMIT], _i1(ctx[A_SATC], n), R,
+                          homed, bridged, fpar[F_RESIDUAL], _i1(ctx[A_RESC], 1), ctx[C_RES_LIMIT])
 
 
 @_jit
@@ -364,66 +340,66 @@ class SteadyContext:
             keep.append((slot, a))
             ctx[slot] = _addr(a)
 
-        fb, ref, vel, saf = cyc.fb, cyc.reference, cyc.velocity, cyc.safety   # fb: overwritten in place
+        fb, ref = cyc.fb, cyc.reference          # fb: the hardware's, overwritten in place
+        vel, saf = cyc.velocity.kernel_arrays(), cyc.safety.kernel_arrays()
         ctx[C_N] = n
-        ctx[C_FB_LIMIT] = cyc.cfg.safety.feedback_missing_cycles
-        lo, hi, base, per_speed, sat_limit, residual = saf._limits
-        ctx[C_SAT_LIMIT] = sat_limit
-        fpar[F_LOW], fpar[F_HIGH], fpar[F_BASE], fpar[F_PER_SPEED] = lo, hi, base, per_speed
-        fpar[F_RESIDUAL] = residual
-        ctx[C_RES_LIMIT] = cyc.cfg.safety.encoder_residual_cycles
-        fpar[F_INV_DT], fpar[F_ALPHA], fpar[F_DT] = vel._inv_dt, vel.alpha, cyc.dt
+        ctx[C_FB_LIMIT] = saf.feedback_missing_cycles
+        ctx[C_SAT_LIMIT] = saf.sat_limit_cycles
+        fpar[F_LOW], fpar[F_HIGH] = saf.low, saf.high
+        fpar[F_BASE], fpar[F_PER_SPEED] = saf.following_error_m, saf.following_error_per_speed_s
+        fpar[F_RESIDUAL] = saf.encoder_residual_m
+        ctx[C_RES_LIMIT] = saf.encoder_residual_cycles
+        fpar[F_INV_DT], fpar[F_ALPHA], fpar[F_DT] = vel.inv_dt, vel.alpha, cyc.dt
+        c = controller.kernel_arrays()
+        e = c if estimates is None else estimates.kernel_arrays()
         for slot, a in ((A_POS, fb.position_m), (A_FRESH, fb.fresh), (A_OFFSETS, cyc.offsets), (A_Q, cyc.q),
-                        (A_QDOT, cyc.qdot), (A_VQPREV, vel._q_prev), (A_VV, vel.v), (A_VIST, vel._ist),
+                        (A_QDOT, cyc.qdot), (A_VQPREV, vel.q_prev), (A_VV, vel.v), (A_VIST, vel.ist),
                         (A_MISSING, saf.missing_cycles), (A_QD, ref.q_d), (A_QDOTD, ref.qdot_d),
                         (A_QDDOTD, ref.qddot_d), (A_YD, ref.Y_d), (A_R, ref.R), (A_XD, ref.X_d),
                         (A_SATC, saf.sat_cycles), (A_RESC, saf.residual_cycles), (A_FORCE, cyc.force),
-                        (A_WAS_BRIDGED, cyc._was_bridged), (A_POSE, cyc.pose),
+                        (A_WAS_BRIDGED, cyc.was_bridged), (A_POSE, cyc.pose),
                         (A_BRIDGE_QDOTD, ref.qdot_d if bridge_along is None else bridge_along[0]),
                         (A_BRIDGE_QDDOTD, ref.qddot_d if bridge_along is None else bridge_along[1]),
-                        (A_OUT, controller.out.buf),
-                        (A_SAT, controller.out.saturated), (A_G, controller._gamma)):
+                        (A_OUT, c.out), (A_SAT, c.saturated), (A_G, c.scratch)):
             put(slot, a)
-        c = controller
-        e = c if estimates is None else estimates
-        if e is not c and hasattr(c, "_par"):
+        if estimates is not None and c.kind != KIND_PD:
             raise ValueError("only a PD controller's context shows another controller's estimates")
         if e.unit_n != c.unit_n:
             raise ValueError(f"the estimates' unit {e.unit_n} N differs from the controller's {c.unit_n} N")
         ctx[C_USE_R] = int(c.projection)
         fpar[F_UNIT], fpar[F_LIM] = c.unit_n, c.force_limit_n
-        if hasattr(c, "_par"):                  # L1 and the extended controllers
-            ctx[C_KIND] = KIND_L1
-            ctx[C_RING] = c._ring_k.size
-            for slot, a in ((A_PAR, c._par), (A_IPAR, c._ipar), (A_GP, c._gp), (A_IST, c._ist),
-                            (A_FST, c._fst), (A_RING_K, c._ring_k), (A_RING_V, c._ring_v),
-                            (A_RHAT, c.r_hat), (A_FILT, c.c_filter.state), (A_TPAR, c._tpar)):
+        ctx[C_KIND] = c.kind
+        if c.kind == KIND_L1:                   # L1 and the extended controllers
+            ctx[C_RING] = c.ring_k.size
+            for slot, a in ((A_PAR, c.par), (A_IPAR, c.ipar), (A_GP, c.gp), (A_IST, c.ist),
+                            (A_FST, c.fst), (A_RING_K, c.ring_k), (A_RING_V, c.ring_v),
+                            (A_RHAT, c.r_hat), (A_FILT, c.filt), (A_TPAR, c.tpar)):
                 put(slot, a)
         else:
-            ctx[C_KIND] = KIND_PD
-            fpar[F_KP], fpar[F_KD], fpar[F_R_GAIN] = c.kp, c.kd, c._r_gain
+            fpar[F_KP], fpar[F_KD], fpar[F_R_GAIN] = c.pd_gains
         # the estimates (A_EST, A_THETA: the L1 step's own state when e is c)
-        if hasattr(e, "_par"):
-            ctx[C_EST_KIND] = KIND_L1
-            ctx[C_M] = e._theta_arg.size if hasattr(e, "Theta_hat_u") else 0   # plain L1: no Theta_hat
-            put(A_EST, e._est)
-            put(A_THETA, e._theta_arg)
+        ctx[C_EST_KIND] = e.kind
+        if e.kind == KIND_L1:
+            ctx[C_M] = e.n_theta                # plain L1: no Theta_hat
+            put(A_EST, e.est)
+            put(A_THETA, e.theta)
         else:
-            ctx[C_EST_KIND] = KIND_PD
             put(A_THETA, np.zeros(1))
-        st = cyc.publisher.status
+        pub = cyc.publisher
+        st = pub.status
         ctx[C_STATUS_RING] = st.ring
         ctx[C_TIMING_COUNT] = LAYOUT["timing_count"][0]
         put(A_STATUS_HDR, st.header)
         put(A_COMPUTE_US, st.compute_us)
         put(A_LATENCY_US, st.latency_us)
-        tel = cyc.publisher.telemetry
+        tel = pub.telemetry
         if tel is not None:
+            hdr, seq, data = tel.producer_arrays()
             ctx[C_TEL], ctx[C_TEL_CAP], ctx[C_TEL_WIDTH] = 1, tel.capacity, tel.width
-            put(A_TEL_HDR, tel._hdr)
-            put(A_TEL_SEQ, tel.seq)
-            put(A_TEL_DATA, tel.data)
-            groups = cyc.publisher.layout.groups
+            put(A_TEL_HDR, hdr)
+            put(A_TEL_SEQ, seq)
+            put(A_TEL_DATA, data)
+            groups = pub.layout.groups
             for slot, g in ((G_T, "t"), (G_Q, "q"), (G_QD, "qd"), (G_F, "f"), (G_FB, "fb"), (G_AD, "ad"),
                             (G_FF, "ff"), (G_XD, "xd"), (G_THETA_HAT, "theta_hat"),
                             (G_SIGMA_HAT, "sigma_hat"), (G_EST, "est"), (G_COMPUTE, "compute_us"),
@@ -442,8 +418,7 @@ class SteadyContext:
 class SteadyPath:
     """The cycle's steady path (see the module's text): :meth:`control` and :meth:`publish`.
 
-    ``Cycle.steady`` holds one when the cycle's math is compiled (``control.compiled``); None runs
-    every cycle through the phases.
+    ``Cycle.steady`` holds one; a test sets it None to run every cycle through the phases.
     """
 
     def __init__(self, cyc):
@@ -514,7 +489,7 @@ class SteadyPath:
         if mode is _HOLD or mode is _HOMING:
             dyn[D_LOAD] = 0
             return True
-        if mode is not _TRAJECTORY or ref._fresh:
+        if mode is not _TRAJECTORY or ref.preloaded:
             return False
         traj = ref.traj
         k = ref.k + periods - 1
@@ -546,7 +521,7 @@ class SteadyPath:
 
     @property
     def homing_bridge(self) -> tuple[np.ndarray, np.ndarray]:
-        """The (qdot_d, qddot_d) :meth:`bridge` copied in homing (``Cycle._bridge`` follows them
+        """The (qdot_d, qddot_d) :meth:`bridge` copied in homing (``Cycle._joint_state`` follows them
         when this path took homing's step and then handed the cycle to the phases)."""
         return self._homing_bridge[0], self._homing_bridge[1]
 
@@ -579,9 +554,9 @@ class SteadyPath:
         if due:                          # Publisher.publish_header's values the kernel cannot read
             ref = cyc.reference
             mode = ref.mode
-            dyn[D_STATE] = pub._state_index[cyc.state]
+            dyn[D_STATE] = pub.state_index[cyc.state]
             dyn[D_HOMED] = cyc.homed
-            dyn[D_CONTROLLER] = pub._controller_index[cyc.controller_name]
+            dyn[D_CONTROLLER] = pub.controller_index[cyc.controller_name]
             dyn[D_OVERRUNS], dyn[D_MISSED] = cyc.overruns, cyc.missed_feedback
             dyn[D_POSE_XD] = mode in POSE_IS_REFERENCE
             progress = header_progress(ref)

@@ -1,4 +1,5 @@
-"""The smooth projection operator of L1 adaptive control (Hovakimyan and Cao), per component.
+"""Oracle: the smooth projection operator of L1 adaptive control (Hovakimyan and Cao), per
+component, in numpy (the kernels' ``smooth_projection`` and ``projected_euler`` are held to it).
 
 For an estimate component x with bound b (the paper bounds the infinity norm, so each component has
 its own convex set |x| <= b) the convex function is
