@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Cost per call of the cycle's math, numpy reference against the numba kernels.
+"""Cost per call of the cycle's math, the numpy oracles (tests/oracles) against the numba kernels.
 
 A closed loop of extended L1 on the software plant (config/arrow.yaml, docs/PAPER.md's reference
 trajectory) records each cycle's inputs; every target then replays them, one timed call per cycle
@@ -29,12 +29,16 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))       # the numpy oracles, the tests' reference
 
 from arrowd.config import load_config  # noqa: E402
 from arrowd.control import VelocityEstimator, make_controller, warm_up  # noqa: E402
 from arrowd.model import load_model  # noqa: E402
 from arrowd.safety import SafetyMonitor  # noqa: E402
 from arrowd.trajectory import plan_moves, reference_trajectory  # noqa: E402
+from oracles.controllers import make_oracle  # noqa: E402
+from oracles.filters import VelocityOracle  # noqa: E402
+from oracles.safety import SafetyOracle  # noqa: E402
 from sim_plant.dynamics import RobotPlant  # noqa: E402
 
 DT = 1.0 / 5000.0
@@ -47,8 +51,8 @@ def record(cfg, model, calls: int) -> dict:
     n = model.n_joints
     calls = min(calls, len(traj))
     plant = RobotPlant(model, cfg.plant, DT, X0=traj.X[0])
-    ctrl = make_controller("extended_l1", cfg.control, DT, n, compiled=True)
-    vel = VelocityEstimator(DT, n, cfg.control.velocity_cutoff_hz, compiled=True)
+    ctrl = make_controller("extended_l1", cfg.control, DT, n)
+    vel = VelocityEstimator(DT, n, cfg.control.velocity_cutoff_hz)
     off = plant.encoder_offsets_m
     q0 = plant.measured_positions() - off
     ctrl.reset(q0)
@@ -84,19 +88,22 @@ def measure(rec: dict, cfg, model, compiled: bool) -> dict:
 
     b = buf
     timings = {}
+    make = make_controller if compiled else make_oracle
+    Velocity = VelocityEstimator if compiled else VelocityOracle
+    Monitor = SafetyMonitor if compiled else SafetyOracle
     for name in ("pd", "l1", "extended_l1"):
-        ctrl = make_controller(name, cfg.control, DT, n, compiled=compiled)
+        ctrl = make(name, cfg.control, DT, n)
         ctrl.reset(rec["q"][0])
         timings[name] = _time(calls, load, lambda: ctrl.step(b["q"], b["qdot"], b["q_d"], b["qdot_d"],
                                                              b["qddot_d"], b["Y"], b["R"]))
-    vel = VelocityEstimator(DT, n, cfg.control.velocity_cutoff_hz, compiled=compiled)
+    vel = Velocity(DT, n, cfg.control.velocity_cutoff_hz)
     vel.reset(rec["q"][0])
     timings["velocity update"] = _time(calls, load, lambda: vel.update(b["q"]))
-    mon = SafetyMonitor(cfg.safety, n, DT, lo, hi, compiled=compiled)
+    mon = Monitor(cfg.safety, n, DT, lo, hi)
     timings["safety check"] = _time(calls, load, lambda: mon.check(b["q"], b["q_d"], b["qdot_d"], b["force"],
                                                                    b["saturated"], True, b["R"]))
     timings["count_feedback"] = _time(calls, load, lambda: mon.count_feedback(fresh))
-    ctrl = make_controller("extended_l1", cfg.control, DT, n, compiled=compiled)
+    ctrl = make("extended_l1", cfg.control, DT, n)
     ctrl.reset(rec["q"][0])
     vel.reset(rec["q"][0])
 

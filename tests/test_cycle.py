@@ -322,7 +322,7 @@ def test_an_exception_in_the_cycle_is_a_fault_with_quick_stop(where):
     def broken(*a, **k):
         raise ZeroDivisionError("controller blew up")
     if where == "phases":
-        cyc.steady = None
+        cyc.take_steady_path = False
         cyc.controllers[cyc.controller_name].step = broken
     else:
         cyc.steady.control = broken

@@ -1,8 +1,9 @@
 """The cycle's steady path (arrowd.loop.steady): the same numbers as the phases, bit for bit.
 
 Each run is the daemon's cycle on the soft plant over CAN (lockstep), once with the steady path
-(the default when the math is compiled) and once with ``Cycle.steady = None`` (every cycle through
-the phases), from the same seed: every cycle's q, force and status header, every telemetry row
+(the default) and once with ``Cycle.take_steady_path = False`` (every cycle through the phases,
+which call the same kernels one by one, with the events, requests and state changes between them),
+from the same seed: every cycle's q, force and status header, every telemetry row
 (but its timing columns) and the status timing count must be equal, and the steady run must have taken the
 steady path for nearly every cycle of the motion.
 """
@@ -12,6 +13,7 @@ import pytest
 
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
+from arrowd.loop.shared import LAYOUT as LAYOUT_HEADER
 from arrowd.loop.transfer import RingTrajectory
 from arrowd.model import load_model
 from arrowd.planner import check_limits, moves_plan
@@ -20,7 +22,7 @@ from arrowd.telemetry import TelemetryLayout, TelemetryRing
 from arrowd.trajectory import Move
 from arrowd.trajectory.plan import joint_block
 
-from cyclehelp import OPEN, QUICK_HOMING, enable_and_hold, sim_config
+from cyclehelp import OPEN, QUICK_HOMING, assume_homed, enable_and_hold, sim_config
 
 TARGET = (0.04, 0.01, -0.29, 0.03)
 LAYOUT = TelemetryLayout(6)
@@ -36,7 +38,7 @@ def _cycle(extra: str, steady: bool, rings: list):
     rings.append(ring)
     cyc = Cycle(cfg, model, hw, telemetry=ring)
     if not steady:
-        cyc.steady = None
+        cyc.take_steady_path = False
     OPEN.append(cyc)
     cyc.open()
     for _ in range(10000):
@@ -80,7 +82,7 @@ def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None 
         else:
             cyc.submit("run", trajectory=joint_block(cyc.model, plan, 0, plan.n_samples))
         rows, moving, events = [], 0, []
-        before = cyc.steady.cycles if cyc.steady else 0
+        before = cyc.steady.cycles
         total = plan.n_samples + 600
         for k in range(total):
             if jam is not None and k == jam[0]:
@@ -103,7 +105,7 @@ def _run(extra: str, steady: bool, *, streamed: bool = False, jam: tuple | None 
             tr.close()
             st.close()
         return (np.array(rows), np.delete(tel, TIMING, axis=1), cyc,
-                cyc.steady.cycles - before if cyc.steady else 0, total, moving)
+                cyc.steady.cycles - before, total, moving)
     finally:
         for r in rings:
             r.close()
@@ -327,7 +329,7 @@ def _home(extra: str, steady: bool, *, stop_at: int | None = None, limit: int = 
         tel, first, lost = rings[0].read()
         assert lost == 0
         return (np.array(rows), np.delete(tel, TIMING, axis=1), cyc,
-                cyc.steady.cycles if cyc.steady else 0)
+                cyc.steady.cycles)
     finally:
         for r in rings:
             r.close()
@@ -399,3 +401,54 @@ def test_a_failing_homing_and_a_stop_during_homing_on_the_steady_path_are_the_ph
     assert steady_cycles > 2500
     np.testing.assert_array_equal(fast_rows, slow_rows)
     np.testing.assert_array_equal(fast_tel, slow_tel)
+
+
+@pytest.mark.parametrize("steady", [True, False], ids=["steady", "phases"])
+@pytest.mark.parametrize("controller", ["pd", "extended_l1"])
+def test_the_row_and_header_kernels_write_the_numpy_oracles_row_and_header(controller, steady):
+    """Enable, hold, a move there and back: after every cycle the telemetry row the kernel wrote
+    is the oracle's (tests/oracles/publish.py) bit for bit but its timing, and the status header
+    is the oracle's where it was due (every ``status_every`` cycles, and in a cycle with an event)
+    and else untouched but its timing count."""
+    from oracles import publish as oracle
+
+    rings: list = []
+    cyc, plant = _cycle(f"control:\n  controller: {controller}\n", steady, rings)
+    try:
+        tel = rings[0]
+        timing = [LAYOUT.column("compute_us"), LAYOUT.column("latency_us")]
+        tc = LAYOUT_HEADER["timing_count"][0]
+
+        def step_and_compare():
+            before = cyc.status.header.copy()
+            cyc.events.clear()                  # taken between cycles, as the cycle process does
+            cyc.step()
+            got = tel.data[(tel.write_count - 1) % tel.capacity].copy()
+            got[timing] = np.nan
+            np.testing.assert_array_equal(got, oracle.row(cyc))
+            h = cyc.status.header
+            if not cyc.cycles % cyc.publisher.status_every or cyc.events:
+                np.testing.assert_array_equal(h, oracle.header(cyc, before))
+                return 1
+            expected = before.copy()
+            expected[tc] += 1
+            np.testing.assert_array_equal(h, expected)
+            return 0
+
+        headers = 0
+        assume_homed(cyc, plant)
+        cyc.submit("enable")
+        for _ in range(300):
+            headers += step_and_compare()
+        assert cyc.state == "ready"
+        plan = moves_plan(cyc.pose.copy(), [Move(TARGET, 0.2), Move(tuple(cyc.pose), 0.2)], cyc.dt)
+        cyc.submit("run", trajectory=joint_block(cyc.model, plan, 0, plan.n_samples))
+        for _ in range(plan.n_samples + 100):
+            headers += step_and_compare()
+        assert cyc.state == "ready" and headers > 40
+        assert (cyc.steady.cycles > plan.n_samples - 10) is steady
+        if controller == "extended_l1":
+            assert np.any(cyc.controller.Theta_hat_u != 0)      # the row shows moving estimates
+    finally:
+        for r in rings:
+            r.close()

@@ -118,9 +118,12 @@ class Cycle:
 
         self._joint_state_kernel = kernels.joint_state
         self._velocity_arrays = self.velocity.kernel_arrays()
-        #: the steady path (``arrowd.loop.steady``); a test sets None to run every cycle through
-        #: the phases (the same kernels, called one by one)
+        #: the steady path (``arrowd.loop.steady``): its kernels, and its contexts for the phases'
+        #: publish
         self.steady = SteadyPath(self)
+        #: take the steady path where a cycle is steady; False (a test's) runs every cycle through
+        #: the phases, which call the same kernels one by one
+        self.take_steady_path = True
         #: plan the move to X0 that ends homing inside the cycle (in-process use); the cycle
         #: process sets False and the supervisor plans it
         self.plan_home_move_in_cycle = True
@@ -182,7 +185,7 @@ class Cycle:
         ns = self.phase_ns
         ns[0] = perf_counter_ns()
         fb = self._read_feedback(overran)
-        if self.steady is not None and self._steady_step(fb, latency_s, overran):
+        if self.take_steady_path and self._steady_step(fb, latency_s, overran):
             return
         self._joint_state(fb, overran)
         ns[1] = perf_counter_ns()
@@ -288,8 +291,6 @@ class Cycle:
             self.publisher.publish(self, latency_s, (ns[6] - ns[0]) * 1e-9)
         else:
             steady.publish(self, ctx, (ns[6] - ns[0]) * 1e-9, latency_s)
-            if self.events:                  # the header now, as in the phases (else it came with it)
-                self.publisher.publish_header(self)
         ns[7] = perf_counter_ns()
         return True
 

@@ -12,8 +12,6 @@ from arrowd.loop.shared import CONTROLLER_NAMES, STATES, StatusBlock
 from arrowd.states import ReferenceMode
 from arrowd.telemetry import TelemetryLayout
 
-_ROW_GROUPS = ("t", "q", "qd", "f", "fb", "ad", "ff", "xd", "theta_hat", "sigma_hat", "est",
-               "compute_us", "latency_us", "cycle")
 #: the reference modes whose status shows the reference's pose X_d (else the cycle's pose)
 POSE_IS_REFERENCE = (ReferenceMode.TRAJECTORY, ReferenceMode.STOPPING, ReferenceMode.HOLD)
 
@@ -43,7 +41,6 @@ class Publisher:
         self.layout = TelemetryLayout(n)
         self.status_every = status_every
         self.dt = dt
-        self._slices = tuple(self.layout.groups[g] for g in _ROW_GROUPS)
         #: the status header's number of a state and of a controller
         self.state_index = {s: STATES.index(s) for s in STATES}
         self.controller_index = {c: CONTROLLER_NAMES.index(c) for c in CONTROLLER_NAMES}
@@ -53,58 +50,14 @@ class Publisher:
         return self.telemetry.write_count if self.telemetry is not None else cycles - 1
 
     def publish(self, cyc, latency_s: float, compute_s: float) -> None:
-        st = self.status
-        st.record_timing(compute_s, latency_s)
-        if self.telemetry is not None:
-            self._row(cyc, self.telemetry.slot(), compute_s, latency_s)
-            self.telemetry.commit()
-        self.publish_header(cyc)
-
-    def publish_header(self, cyc) -> None:
-        """The status header, every ``status_every`` cycles and in any cycle with an event."""
-        if cyc.cycles % self.status_every and not cyc.events:
-            return
-        st = self.status
-        ref = cyc.reference
-        v = st.views
-        st.begin()
-        v["state"][0] = self.state_index[cyc.state]
-        v["homed"][0] = cyc.homed
-        v["controller"][0] = self.controller_index[cyc.controller_name]
-        v["pose"][:] = ref.X_d if ref.mode in POSE_IS_REFERENCE else cyc.pose
-        v["q"][:] = cyc.q
-        v["force"][:] = cyc.force
-        v["cycles"][0] = cyc.cycles
-        v["overruns"][0] = cyc.overruns
-        v["missed_feedback"][0] = cyc.missed_feedback
-        v["rate_hz"][0] = 1.0 / self.dt
-        v["t_s"][0] = cyc.cycles * self.dt
-        progress = header_progress(ref)
-        if progress is not None:
-            v["progress_done"][0], v["progress_total"][0] = progress
-        v["heartbeat"][0] = cyc.cycles
-        v["offsets"][:] = cyc.offsets
-        cyc.controller.estimates_into(v["theta_hat"], v["sigma_hat"], v["Theta_hat"])
-        st.end()
-
-    def _row(self, cyc, r, compute_s: float, latency_s: float) -> None:
-        t, q, qd, f, fb, ad, ff, xd, th, sh, est, cu, lu, cy = self._slices
-        ref = cyc.reference
-        r[t] = cyc.cycles * self.dt
-        r[q] = cyc.q
-        r[qd] = ref.q_d
-        r[f] = cyc.force
+        """The cycle's timing, its telemetry row and, when due, the status header: the kernel of
+        the steady path (``arrowd.loop.steady.steady_publish``) on the context of the controller
+        that commanded (the homing controller's while homing; the configured controller's
+        estimates are shown either way)."""
+        steady = cyc.steady
         out = cyc.out
-        if out is not None:
-            r[fb] = out.feedback_n
-            r[ad] = out.adaptive_n
-            r[ff] = out.feedforward_n
+        if out is not None and out is cyc.homing_controller.out:
+            ctx = steady.homing_context(cyc.controller_name)
         else:
-            r[fb] = 0.0
-            r[ad] = 0.0
-            r[ff] = 0.0
-        r[xd] = ref.X_d
-        cyc.controller.estimates_into(r[th], r[sh], r[est])
-        r[cu] = compute_s * 1e6
-        r[lu] = latency_s * 1e6
-        r[cy] = cyc.cycles
+            ctx = steady.context(cyc.controller_name)
+        steady.publish(cyc, ctx, compute_s, latency_s, out is not None)

@@ -30,7 +30,6 @@ for _name, _len in _FIELDS:
     _o += _len
 HEADER = 64
 assert _o <= HEADER
-_TIMING_COUNT = LAYOUT["timing_count"][0]
 
 
 class StatusBlock:
@@ -61,21 +60,9 @@ class StatusBlock:
         return self._shm.name if self._shm is not None else None
 
     # ---------------------------------------------------------------- writer (the cycle)
-    def begin(self) -> None:
-        self.header[0] += 1.0
-
-    def end(self) -> None:
-        self.header[0] += 1.0
-
-    def record_timing(self, compute_s: float, latency_s: float) -> None:
-        """One cycle's timing into the rings; the count of samples is the header's
-        ``timing_count`` (the steady path's kernel writes the same, ``arrowd.loop.steady``)."""
-        h = self.header
-        k = int(h[_TIMING_COUNT])
-        i = k % self.ring
-        self.compute_us[i] = compute_s * 1e6
-        self.latency_us[i] = latency_s * 1e6
-        h[_TIMING_COUNT] = k + 1
+    # the cycle's kernel (``arrowd.loop.steady.steady_publish``) writes the header under the
+    # sequence lock (word 0: odd while writing) and the timing rings, the count of their samples
+    # in the header's ``timing_count``
 
     # ---------------------------------------------------------------- reader (the supervisor)
     def snapshot(self) -> dict:

@@ -69,11 +69,12 @@ _jit = numba.njit(cache=True)
 # (more than one after an overrun), whether q is bridged (a TPDO missing now or in the last cycle:
 # Cycle._joint_state); for steady_publish whether the status header is due and what of it the cycle's
 # Python holds (the state's and the controller's index, homed, the counters, the pose's source:
-# the reference's X_d or the cycle's pose, whether a progress is shown); last, per array of the
-# sample (q, qdot, qddot, Y, R, X) its address and three strides in bytes (any layout)
+# the reference's X_d or the cycle's pose, whether a progress is shown) and whether the cycle
+# controlled (its command's parts in the row, else zeros); last, per array of the sample (q, qdot,
+# qddot, Y, R, X) its address and three strides in bytes (any layout)
 (D_LOAD, D_ROW, D_BLOCK, D_TAGS, D_SLOT, D_CHECK_LIMITS, D_CYCLES, D_PERIODS, D_BRIDGE,
- D_HEADER, D_STATE, D_HOMED, D_CONTROLLER, D_OVERRUNS, D_MISSED, D_POSE_XD, D_PROGRESS,
- D_ARRAYS) = range(18)
+ D_HEADER, D_STATE, D_HOMED, D_CONTROLLER, D_OVERRUNS, D_MISSED, D_POSE_XD, D_PROGRESS, D_OUT,
+ D_ARRAYS) = range(19)
 N_DYN = D_ARRAYS + 6 * 4
 # per cycle (float64): the timing of the cycle (for steady_publish), the progress shown
 T_COMPUTE_US, T_LATENCY_US, T_PROGRESS_DONE, T_PROGRESS_TOTAL, N_TIMING = range(5)
@@ -205,9 +206,9 @@ def _put(row, at, src, n):
 
 @_jit
 def steady_publish(ctx, fpar, dyn, timing):
-    """``Publisher.publish``: the timing rings (``StatusBlock.record_timing``), with a telemetry
-    ring the cycle's row, and the status header when ``dyn[D_HEADER]`` (every ``status_every``
-    cycles; a cycle with an event has Python write it, after this call)."""
+    """The cycle's last phase (``Publisher.publish``, every cycle): the timing rings (as
+    ``StatusBlock``'s rings), with a telemetry ring the cycle's row, and the status header
+    when ``dyn[D_HEADER]`` (every ``status_every`` cycles and in any cycle with an event)."""
     ring = ctx[C_STATUS_RING]
     hdr = _f1(ctx[A_STATUS_HDR], ctx[C_TIMING_COUNT] + 1)
     k = np.int64(hdr[ctx[C_TIMING_COUNT]])
@@ -243,8 +244,8 @@ def _estimates(ctx, fpar, buf, th_at, sg_at, est_at, est_len):
 
 @_jit
 def _row(ctx, fpar, dyn, timing):
-    """The cycle's telemetry row, written and committed (``TelemetryRing.slot``/``commit``,
-    ``Publisher._row``)."""
+    """The cycle's telemetry row, written and committed as ``TelemetryRing.slot`` and ``commit``
+    do: time, q, q_d, force, the command's parts, X_d, the estimates, timing, cycle."""
     n = ctx[C_N]
     cap = ctx[C_TEL_CAP]
     width = ctx[C_TEL_WIDTH]
@@ -259,10 +260,15 @@ def _row(ctx, fpar, dyn, timing):
     _put(row, ctx[G_Q], _f1(ctx[A_Q], n), n)
     _put(row, ctx[G_QD], _f1(ctx[A_QD], n), n)
     _put(row, ctx[G_F], _f1(ctx[A_FORCE], n), n)
-    out = _f2(ctx[A_OUT], 5, n)
-    _put(row, ctx[G_FB], out[1], n)
-    _put(row, ctx[G_AD], out[2], n)
-    _put(row, ctx[G_FF], out[3], n)
+    if dyn[D_OUT]:                             # the command's parts, else zeros (no control)
+        out = _f2(ctx[A_OUT], 5, n)
+        _put(row, ctx[G_FB], out[1], n)
+        _put(row, ctx[G_AD], out[2], n)
+        _put(row, ctx[G_FF], out[3], n)
+    else:
+        for at in (ctx[G_FB], ctx[G_AD], ctx[G_FF]):
+            for i in range(n):
+                row[at + i] = 0.0
     _put(row, ctx[G_XD], _f1(ctx[A_XD], 4), 4)
     _estimates(ctx, fpar, row, ctx[G_THETA_HAT], ctx[G_SIGMA_HAT], ctx[G_EST], ctx[G_EST_LEN])
     row[ctx[G_COMPUTE]] = timing[T_COMPUTE_US]
@@ -274,7 +280,7 @@ def _row(ctx, fpar, dyn, timing):
 
 @_jit
 def _header(ctx, fpar, dyn, timing, hdr):
-    """``Publisher.publish_header``'s writes, under the status block's sequence lock."""
+    """The status header (``arrowd.loop.shared.LAYOUT``), under the status block's sequence lock."""
     n = ctx[C_N]
     hdr[H_SEQ] += 1.0
     hdr[H_STATE] = dyn[D_STATE]
@@ -541,17 +547,20 @@ class SteadyPath:
         dyn[D_CHECK_LIMITS] = cyc.safety.check_limits
         return steady_control(ctx.ctx, ctx.fpar, dyn)
 
-    def publish(self, cyc, ctx: SteadyContext, compute_s: float, latency_s: float) -> None:
-        """:func:`steady_publish` on this cycle, the status header with it when due and no event
-        waits (a cycle with an event has ``Publisher.publish_header`` write it after this)."""
+    def publish(self, cyc, ctx: SteadyContext, compute_s: float, latency_s: float,
+                controlled: bool = True) -> None:
+        """:func:`steady_publish` on this cycle (the phases' publish too): the timing, the row
+        (``controlled`` False: the command's parts zero) and the status header when due (every
+        ``status_every`` cycles and in any cycle with an event)."""
         t, dyn = self.timing, self.dyn
         t[T_COMPUTE_US] = compute_s * 1e6
         t[T_LATENCY_US] = latency_s * 1e6
         cycles = dyn[D_CYCLES] = cyc.cycles
+        dyn[D_OUT] = controlled
         pub = cyc.publisher
-        due = not cycles % pub.status_every and not cyc.events
+        due = not cycles % pub.status_every or bool(cyc.events)
         dyn[D_HEADER] = due
-        if due:                          # Publisher.publish_header's values the kernel cannot read
+        if due:                          # the header's values the kernel cannot read
             ref = cyc.reference
             mode = ref.mode
             dyn[D_STATE] = pub.state_index[cyc.state]
