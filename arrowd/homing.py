@@ -33,8 +33,8 @@ from arrowd.config.daemon import HomingConfig
 from arrowd.states import HomingPhase as P
 
 
-#: the phases step() compares each cycle, as module globals: on CPython 3.11 an Enum member's
-#: lookup on its class costs about 135 ns, a global's 15
+#: the phases step() compares each cycle, as module globals (a global's lookup is cheaper than a
+#: member's on its class)
 (_CLEAR, _CLEAR_BACKOFF, _SEARCH, _BACKOFF, _LATCH, _SETTLE, _DONE, _ABORT) = (
     P.CLEAR, P.CLEAR_BACKOFF, P.SEARCH, P.BACKOFF, P.LATCH, P.SETTLE, P.DONE, P.ABORT)
 

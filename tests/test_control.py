@@ -211,7 +211,6 @@ def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model, im
 @pytest.mark.parametrize("impl", MAKERS)
 def test_estimates_into_matches_estimates(impl):
     from arrowd.config import load_config
-    from arrowd.control import make_controller
     from conftest import CONFIG
 
     cfg = load_config(CONFIG)

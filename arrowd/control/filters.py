@@ -15,9 +15,9 @@ def lowpass2_coefficients(omega_n: float, zeta: float, dt: float, method: str = 
     every sample; b[0] = 0, one sample of delay).  ``tustin``: bilinear, without prewarping.
 
     ``zoh`` is what ``scipy.signal.cont2discrete`` computes (the exponential of the augmented
-    state-space matrix), done here with ``scipy.linalg.expm`` on the controllable canonical form:
-    importing ``scipy.signal`` (with the interpolate, optimize and special packages it pulls in) put
-    about 48 MB into the cycle process for this one call.  ``tests/test_control.py`` holds both to
+    state-space matrix), done here with ``scipy.linalg.expm`` on the controllable canonical form,
+    so that the cycle process does not import ``scipy.signal`` (and the interpolate, optimize and
+    special packages it pulls in) for this one call.  ``tests/test_control.py`` holds both to
     1e-12.
     """
     if method == "zoh":

@@ -3,8 +3,8 @@
 By default numba caches a ``cache=True`` kernel in ``__pycache__`` beside its source, which a
 read-only install cannot write.  :func:`configure_cache` must run before
 ``arrowd.control.kernels`` is first imported (a kernel's cache location is fixed when its module
-is imported); importing ``arrowd.control`` does not import the kernels, constructing an object with
-``compiled=True`` or calling :func:`warm_up` does.
+is imported); importing ``arrowd.control`` does not import the kernels, constructing a controller,
+a velocity estimator or a safety monitor, or calling :func:`warm_up` does.
 
 numba knows a cached kernel by the content of its own source file only, and a kernel that calls
 one of another module (the codec's kernels call :mod:`drivers.memorybus`'s, the steady path the

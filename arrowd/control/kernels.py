@@ -97,7 +97,12 @@ def pd_step(q, qdot, q_d, qdot_d, R, use_R, kp, kd, r_gain, unit, lim, out, sat,
 
 @_jit
 def smooth_projection(x, y, bound, eps):
-    """Proj(x, y) of one component (projection.smooth_projection)."""
+    """Proj(x, y) of one component: the smooth projection of L1 adaptive control (Hovakimyan and
+    Cao) with the convex function f(x) = ((eps + 1) x^2 - b^2) / (eps b^2), 0 at |x| = b /
+    sqrt(1 + eps) and 1 at |x| = b: y (1 - f) where f > 0 and y points outward (x y > 0), else y,
+    so the outward part of an update fades to zero at the bound (each Euler step is then clipped
+    to [-b, b]).  eps sets the boundary layer's width: 0.1 lets an estimate move freely up to
+    95.3 % of its bound."""
     b2 = bound * bound
     f = ((eps + 1.0) * x * x - b2) / (eps * b2)
     if f > 0.0 and x * y > 0.0:

@@ -64,6 +64,13 @@ class Reference:
         self.preloaded = False          #: sample 0 loaded outside this cycle's advance (it keeps it)
         self._stop_T = self._stop_t = self._stop_s = 0.0
         self._zero4 = np.zeros(4)
+        from arrowd.loop import cycle_kernels  # numba: its cache directory is configured first (jit)
+
+        cycle_kernels.warm_up()
+        self._load_sample = cycle_kernels.load_sample
+        self._sample_source = cycle_kernels.sample_source
+        self._src = np.zeros(24, dtype=np.int64)   # the sample's block: addresses and strides
+        self._src_of = None                         # that block (held: its addresses stay valid)
         homing.write_into(self.q_d, self.qdot_d, self.qddot_d)     # homing's reference: these buffers
 
     @property
@@ -80,6 +87,7 @@ class Reference:
         """No reference (the drives are off or quick-stopping)."""
         self.mode = ReferenceMode.NONE
         self.traj = None
+        self._src_of = None
 
     def hold(self, X: np.ndarray) -> None:
         """Hold pose ``X`` at rest (the model runs once here)."""
@@ -90,6 +98,7 @@ class Reference:
         self.Y_d[:] = self.model.regressor(X, self._zero4, self._zero4)
         self.R[:] = self.model.projector(X)
         self.traj = None
+        self._src_of = None
         self.mode = ReferenceMode.HOLD
 
     def hold_joints(self) -> None:
@@ -170,15 +179,17 @@ class Reference:
 
     # ------------------------------------------------------------------ samples
     def _load(self, k: int) -> bool:
-        """Sample k into the buffers; True when it came late (see :meth:`RingTrajectory.locate`).
+        """Sample k into the buffers (the kernel ``cycle_kernels.load_sample``, as on the steady
+        path); True when it came late (see :meth:`RingTrajectory.locate`).
         :raises arrowd.loop.transfer.ReferenceUnderrun: sample k is not in the ring."""
         blk, j, late = self.traj.locate(k)
-        self.q_d[:] = blk.q[j]
-        self.qdot_d[:] = blk.qdot[j]
-        self.qddot_d[:] = blk.qddot[j]
-        self.Y_d[:] = blk.Y[j]
-        self.R[:] = blk.R[j]
-        self.X_d[:] = blk.X[j]
+        if blk is not self._src_of:
+            src = self._sample_source(blk)
+            if src is None:
+                raise TypeError("a trajectory's arrays must be float64")
+            self._src[:] = src
+            self._src_of = blk
+        self._load_sample(self._src, 0, j, self.q_d, self.qdot_d, self.qddot_d, self.Y_d, self.R, self.X_d)
         self.traj.check(k)
         self.k = k + 1
         return late
