@@ -263,9 +263,7 @@ class Cycle:
                 self.out = self.controller.out
             steady.cycles += 1
             if bridge:
-                missed = self.n - int(np.count_nonzero(fb.fresh))
-                self.missed_feedback += missed
-                self.bridging = missed > 0
+                self._count_missing(fb)
             fault = None
             if code == steady.TORN:          # as Reference._load's check: the sample is not valid
                 k = ref.k
@@ -329,9 +327,14 @@ class Cycle:
                                  self.q, self.qdot, self.was_bridged, qdot_d, qddot_d, va.q_prev, va.v,
                                  va.ist, va.inv_dt, va.alpha)
         if bridge:
-            missed = self.n - int(np.count_nonzero(fb.fresh))
-            self.missed_feedback += missed
-            self.bridging = missed > 0
+            self._count_missing(fb)
+
+    def _count_missing(self, fb) -> None:
+        """After a bridged joint state: the TPDOs missing this cycle counted, and whether the next
+        cycle bridges (a drive whose TPDO is back re-enters the velocity estimate then)."""
+        missed = self.n - int(np.count_nonzero(fb.fresh))
+        self.missed_feedback += missed
+        self.bridging = missed > 0
 
     def _check_faults(self, fb, overran: bool) -> Fault | None:
         if self.state == S.INIT:

@@ -176,6 +176,7 @@ class SteadyPath:
         self._contexts: dict[str, SteadyContext] = {}
         self.dyn = np.zeros(N_DYN, dtype=np.int64)
         self.timing = np.zeros(N_TIMING)
+        self._controlled = None         # dyn[D_OUT] as last written
         self._traj = None               # the trajectory whose rows the dyn addresses point into
         self._block = -2
         self._rows: list = []           # per slot: (addresses of q, qdot, qddot, Y, R, X, row strides)
@@ -296,7 +297,8 @@ class SteadyPath:
         t[T_COMPUTE_US] = compute_s * 1e6
         t[T_LATENCY_US] = latency_s * 1e6
         cycles = dyn[D_CYCLES] = cyc.cycles
-        dyn[D_OUT] = controlled
+        if controlled is not self._controlled:       # written when it changes only
+            dyn[D_OUT] = self._controlled = controlled
         pub = cyc.publisher
         due = not cycles % pub.status_every or bool(cyc.events)
         dyn[D_HEADER] = due
