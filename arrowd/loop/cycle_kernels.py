@@ -302,7 +302,10 @@ SIGNATURES = {steady_control: (_I1, _F1, _I1), steady_publish: (_I1, _F1, _I1, _
 
 def warm_up() -> None:
     """Compile (or load from the cache) the kernels the cycle calls for their one signature (not
-    run: they need a context or a sample; the cycle runs them on live arrays only)."""
+    run: they need a context or a sample; the cycle runs them on live arrays only).
+    ``arrowd.control.kernels``' own warm-up first: compiling these compiles their callees too,
+    which must have their one signature, and no other, before."""
+    K.warm_up()
     for kernel, sig in SIGNATURES.items():
         if not kernel.signatures:
             kernel.compile(sig)
