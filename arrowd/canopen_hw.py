@@ -13,10 +13,11 @@ apply those commands at that SYNC, latch their feedback and answer while the cyc
 next cycle's :meth:`~CanopenHardware.read` finds the TPDOs already in (docs/CONVENTIONS.md: still one
 period from measurement to force).  The cycle never waits for the bus's round trip.
 
-With ``loop.soft_plant: in_process`` the simulated robot (``sim_plant.plant.SimPlant``) runs in the
-same thread, at the far end of the bus: in lockstep the cycle lets it handle its pending frames
-before it reads the feedback, so every frame still crosses the bus and the run is deterministic.
-A configured ``virtual`` bus becomes the two ends of a :func:`drivers.pairbus.memory_bus_pair`
+With ``loop.soft_plant: in_process`` the simulated robot runs in the same thread, at the far end
+of the bus (built by the package registered for that soft plant, :mod:`arrowd.plugins`: the
+daemon never imports ``sim_plant``; the cycle requests the plant adds, ``inject``, exist only with
+it): in lockstep the cycle lets it handle its pending frames before it reads the feedback, so
+every frame still crosses the bus and the run is deterministic.  A configured ``virtual`` bus becomes the two ends of a :func:`drivers.pairbus.memory_bus_pair`
 (SocketCAN frames copied between two rings in memory, no system call: the master's raw, batched
 path, as on a cell); a ``udp_can`` bus is opened by each side, and so is a ``socketcan`` bus (vcan).
 
@@ -41,6 +42,7 @@ import numpy as np
 
 from arrowd.errors import ConfigError
 from arrowd.hardware import DriveRequest, Feedback, Hardware, HardwareEvent
+from arrowd.plugins import soft_plant_builder
 from drivers.errors import BusError
 from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, State, decode_statusword,
                             transition)
@@ -97,9 +99,10 @@ EVENT_FAULTS = {"heartbeat_lost": "heartbeat_lost", "emcy": "emcy", "boot_up": "
 
 
 class CanopenHardware(Hardware):
-    def __init__(self, master, plant=None):
+    def __init__(self, master, plant=None, requests: dict | None = None):
         self.master = master
         self.plant = plant
+        self._requests = dict(requests or {})   #: the soft plant's cycle requests (its test hooks)
         self.n = n = master.n
         self.request = DriveRequest.DISABLED
         self.feedback = fb = Feedback(n)
@@ -125,13 +128,12 @@ class CanopenHardware(Hardware):
         if cfg.sections.get("drives") is None:
             raise ConfigError(f"{cfg.source}: the daemon needs the buses and drives sections")
         net = network_settings(cfg)
-        plant = None
-        if cfg.loop.soft_plant == "in_process":
-            from sim_plant.plant import plant_from_config
-
+        plant, requests = None, {}
+        if cfg.loop.soft_plant != "none":
+            build = soft_plant_builder(cfg)
             for b in net.buses:
                 if b.interface not in IN_PROCESS_INTERFACES:
-                    raise ConfigError(f"{cfg.source}: loop.soft_plant: in_process needs "
+                    raise ConfigError(f"{cfg.source}: loop.soft_plant: {cfg.loop.soft_plant} needs "
                                       f"{' or '.join(IN_PROCESS_INTERFACES)} buses; bus {b.name!r} is "
                                       f"{b.interface!r}")
             lockstep = cfg.loop.pacing == "lockstep"
@@ -142,7 +144,7 @@ class CanopenHardware(Hardware):
             # path, as across processes)
             mbuses, pbuses = _pair_buses(net) if virtual else ({}, {})
             try:
-                plant = plant_from_config(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
+                plant, requests = build(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
             except BaseException:
                 for bus in list(mbuses.values()) + list(pbuses.values()):
                     bus.shutdown()
@@ -161,7 +163,7 @@ class CanopenHardware(Hardware):
             holder.append(master)
         else:
             master = Master(net)
-        return cls(master, plant)
+        return cls(master, plant, requests)
 
     def open(self) -> None:
         if self.plant is not None:
@@ -259,11 +261,9 @@ class CanopenHardware(Hardware):
                 self._events.append(HardwareEvent(kind, ev.drive + 1, ev.message, values))
         return self._events.popleft() if self._events else None
 
-    def inject(self, **kw):
-        """Soft-plant test hooks (``arrowd.loop.cycle`` request ``inject``)."""
-        if self.plant is None:
-            raise ValueError("inject works on the soft plant only")
-        return self.plant.inject(**kw) if hasattr(self.plant, "inject") else None
+    def extra_requests(self) -> dict:
+        """The soft plant's cycle requests (``inject``); none on real drives."""
+        return self._requests
 
     def close(self) -> None:
         if self._closed:

@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         sup.stop()
         return 1
     if sup.cfg.loop.pacing == "realtime":  # the supervisor's threads leave the cycle's CPUs to it
-        from arrowd.loop.pacing import keep_off_cpus
+        from arrowd.realtime import keep_off_cpus
 
         keep_off_cpus(list(sup.cfg.loop.cpus))
     try:

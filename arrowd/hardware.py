@@ -109,6 +109,11 @@ class Hardware(ABC):
     def status(self) -> dict:
         return {}
 
+    def extra_requests(self) -> dict:
+        """Cycle requests this hardware adds to the cycle's table, method -> handler (a soft
+        plant's test hooks); real drives add none."""
+        return {}
+
     def close(self) -> None:
         """Stop talking to the drives; safe to call twice."""
 

@@ -162,7 +162,7 @@ class Supervisor:
 
         Forked, the cycle shares the supervisor's pages of numba, LLVM, numpy and scipy (measured:
         both processes 329 -> 272 MB PSS).  A locking cycle is spawned: it locks each page as it
-        first touches it (``arrowd.loop.pacing.lock_all_memory``), and forked, every page it writes
+        first touches it (``arrowd.realtime.lock_all_memory``), and forked, every page it writes
         there (Python writes a reference count on each object it touches) would be copied in its
         first cycles: in the real-time cell that start overran 55 % of its first 650-1150 cycles,
         twice, where the spawned cycle's overran 8-26 % in the same hour."""

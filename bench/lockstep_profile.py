@@ -8,7 +8,7 @@ homes, then runs the first seconds of docs/PAPER.md's reference trajectory
 (``arrowd.trajectory.reference_trajectory``) under extended L1.
 
 Three passes over the same scenario (same seed, same cycles), with the collector frozen and off
-as in the daemon's cycle process (``arrowd.loop.pacing.freeze_gc``):
+as in the daemon's cycle process (``arrowd.realtime.freeze_gc``):
 
 0. **plain**: the cycles alone, nothing wrapped: simulated seconds per wall second (the headline)
    and the run's fingerprint.
@@ -271,7 +271,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
 
-    from arrowd.loop.pacing import freeze_gc
+    from arrowd.realtime import freeze_gc
 
     freeze_gc()                          # as the cycle process: no collection inside the cycles
     res = {"config": args.config, "traj_s": args.traj_s, "telemetry": args.telemetry}

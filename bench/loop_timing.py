@@ -65,14 +65,15 @@ def floor_main(config: str, seconds: float, out: str, where: str = "cycle") -> N
     ``where``: ``cycle`` (the cycle's CPU and priority) or ``plant`` (arrow-sim's: the same loop
     on the plant's CPU, which shows the stalls the plant suffers there)."""
     from arrowd.config import load_config
-    from arrowd.loop.pacing import apply_realtime_settings, freeze_gc, make_pacer
+    from arrowd.loop.pacing import make_pacer
+    from arrowd.realtime import apply_realtime_settings, freeze_gc
 
     cfg = load_config(config)
     lc = cfg.loop
     if where == "plant":
         apply_realtime_settings(cfg.plant.realtime_priority, list(cfg.plant.realtime_cpus), False)
         if cfg.plant.realtime_idle_poll:            # as arrow-sim does (plant.realtime.idle_poll)
-            from arrowd.loop.pacing import start_idle_pollers
+            from arrowd.realtime import start_idle_pollers
             start_idle_pollers(list(cfg.plant.realtime_cpus))     # killed when this child exits
     else:
         apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory, lc.idle_latency_us)

@@ -79,12 +79,12 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.lockstep:
         # plant.realtime: its CPU and SCHED_FIFO priority (a warning, not a failure, where not allowed)
-        from arrowd.loop.pacing import apply_realtime_settings
+        from arrowd.realtime import apply_realtime_settings
 
         for w in apply_realtime_settings(cfg.plant.realtime_priority, list(cfg.plant.realtime_cpus), False):
             print(f"arrow-sim: {w}", file=sys.stderr)
         if cfg.plant.realtime_idle_poll:         # its CPUs never halt (plant.realtime.idle_poll)
-            from arrowd.loop.pacing import start_idle_pollers
+            from arrowd.realtime import start_idle_pollers
 
             pollers, problems = start_idle_pollers(list(cfg.plant.realtime_cpus))
             for w in problems:
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             print(cpu_report(t0, wall0, plant), file=sys.stderr, flush=True)
         plant.close()
         if pollers:
-            from arrowd.loop.pacing import stop_idle_pollers
+            from arrowd.realtime import stop_idle_pollers
 
             stop_idle_pollers(pollers)
     return 0

@@ -8,7 +8,7 @@ plant step).  The joint force acting on carriage i during a step is
 where F(t) is the current loop's output: a first-order lag (time constant tau) behind the command,
 quantised to the drive unit (rated force / 1000) and held over the step.  With the command u held,
 F(t0 + s) = u + (F(t0) - u) exp(-s / tau) is evaluated exactly at each RK4 stage time, so the lag
-costs no accuracy.  Every effect has a switch in :class:`arrowd.config.plant.PlantConfig`.
+costs no accuracy.  Every effect has a switch in :class:`sim_plant.config.PlantConfig`.
 
 The platform's true masses are the robot model's ``theta_true`` (docs/GEOMETRY.md) plus any payload
 (added to m_p, a point mass at the reference point).  For the rail-and-arm layout the kinematics are
@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-from arrowd.config.plant import PlantConfig
+from sim_plant.config import PlantConfig
 
 
 class PlantDiverged(RuntimeError):

@@ -1,8 +1,8 @@
 """Faults injected by the soft plant: ``plant.faults`` in the configuration, or
 :meth:`sim_plant.plant.SimPlant.add_fault` from a test.
 
-A fault is ``{at: SECONDS, drive: 1..6, kind: NAME, ...}`` (:class:`arrowd.config.plant.PlantFault`,
-validated by :func:`arrowd.config.plant.parse_fault`); ``at`` is plant time from the first SYNC (the
+A fault is ``{at: SECONDS, drive: 1..6, kind: NAME, ...}`` (:class:`sim_plant.config.PlantFault`,
+validated by :func:`sim_plant.config.parse_fault`); ``at`` is plant time from the first SYNC (the
 SYNC count divided by the rate, so the daemon's cycle count divided by its rate), ``at: 0`` holds
 from power-on.  :class:`FaultInjector` applies each one at its SYNC, before the drives answer it:
 
@@ -30,7 +30,7 @@ from __future__ import annotations
 import random
 from typing import TYPE_CHECKING
 
-from arrowd.config.plant import FAULT_KINDS, PlantFault, parse_fault
+from sim_plant.config import FAULT_KINDS, PlantFault, parse_fault
 from arrowd.config.reader import Section
 
 if TYPE_CHECKING:

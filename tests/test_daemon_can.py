@@ -111,6 +111,37 @@ def test_emcy_from_a_drive_is_a_fault_naming_drive_and_code(monkeypatch):
         cyc.shutdown()
 
 
+def test_inject_is_the_soft_plants_request_and_injects_a_fault_at_the_next_sync():
+    cyc, hw, plant = enabled_can_cycle()
+    try:
+        rid = cyc.submit("inject", kind="emcy", drive=3, code=0x4310)
+        run_until(cyc, lambda c: c.state == "fault", 200)
+        assert reply(cyc, rid) == (rid, True, {"kind": "emcy", "drive": 3})
+        assert cyc.fault.kind == "emcy" and cyc.fault.drive == 3, cyc.fault
+        events = [e.payload for e in cyc.events if e.topic == "fault"]
+        assert events[0]["values"]["code"] == "0x4310"
+        bad = cyc.submit("inject", kind="melt", drive=1)
+        cyc.step()
+        _, ok, err = reply(cyc, bad)
+        assert not ok and err["code"] == "refused" and "plant.faults" not in err["message"] \
+            and "kind" in err["message"], err
+    finally:
+        cyc.shutdown()
+
+
+def test_real_drives_have_no_inject_request():
+    """Without a soft plant the hardware adds no request: ``inject`` is an unknown method."""
+    from types import SimpleNamespace
+
+    from arrowd.canopen_hw import CanopenHardware
+    from arrowd.loop.requests import RequestHandlers
+
+    hw = CanopenHardware(SimpleNamespace(n=6, feedback=SimpleNamespace(position_m=None, home_switch=None)))
+    assert hw.extra_requests() == {}
+    handlers = RequestHandlers(SimpleNamespace(hw=hw))
+    assert "inject" not in handlers.table and "enable" in handlers.table
+
+
 def _bus_log(log_path):
     """(last RPDO1 controlword per node, positions per node from TPDO1 while the node was still
     commanded enabled) from a candump log."""

@@ -104,7 +104,7 @@ def test_the_cycle_is_forked_only_from_a_lone_thread_that_will_not_lock_its_memo
 
 LOCKED_ON_FAULT = """
 import ctypes, ctypes.util, mmap, sys
-from arrowd.loop.pacing import lock_all_memory
+from arrowd.realtime import lock_all_memory
 
 def locked_kb():                               # resident and locked (VmLck counts whole mappings)
     for line in open("/proc/self/smaps_rollup"):
@@ -180,7 +180,7 @@ def test_a_real_time_daemon_keeps_its_supervisor_off_the_cycles_cpus(tmp_path):
 def test_an_idle_poller_spins_at_idle_priority_on_its_cpu_and_dies_with_its_parent():
     """plant.realtime.idle_poll: one process per CPU, pinned, SCHED_IDLE (it only takes time no
     one else wants), spinning; killed with the process that started it (PR_SET_PDEATHSIG)."""
-    from arrowd.loop.pacing import start_idle_pollers, stop_idle_pollers
+    from arrowd.realtime import start_idle_pollers, stop_idle_pollers
 
     procs, warnings = start_idle_pollers([0])
     try:
@@ -195,7 +195,7 @@ def test_an_idle_poller_spins_at_idle_priority_on_its_cpu_and_dies_with_its_pare
     assert procs[0].poll() is not None
     # started by a process that then dies: gone with it
     code = ("import sys, time\n"
-            "from arrowd.loop.pacing import start_idle_pollers\n"
+            "from arrowd.realtime import start_idle_pollers\n"
             "procs, _ = start_idle_pollers([0])\n"
             "print(procs[0].pid, flush=True)\n"
             "time.sleep(0.5)\n")

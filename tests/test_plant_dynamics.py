@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from arrowd.config import config_from_text, load_config
-from arrowd.config.plant import PlantConfig
+from sim_plant.config import PlantConfig
 from arrowd.errors import ConfigError
 from arrowd.metrics import rms_j
 from arrowd.trajectory import plan_moves, reference_trajectory

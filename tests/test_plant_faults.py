@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from arrowd.config.plant import PlantFault
+from sim_plant.config import PlantFault
 from arrowd.errors import ConfigError
 from cyclehelp import sim_config
 

@@ -3,7 +3,10 @@
 ``load_config(path)`` reads every section the file has; a wrong type, a missing or unknown key, an
 array of the wrong shape or a value out of range raises :class:`arrowd.errors.ConfigError` naming the
 file, the line, the key path and what was expected.  Each section has its own parser module; add a
-section by adding it to ``SECTIONS``.
+section by adding it to ``SECTIONS``.  A section that another package owns (``plant``: the soft
+plant's, parsed by ``sim_plant.config``) is parsed by the parser that package registers
+(:mod:`arrowd.plugins`, entry point group ``arrowd.config_section``); with no such package
+installed it stays the raw :class:`Section`, unchecked.
 """
 
 from __future__ import annotations
@@ -17,11 +20,19 @@ from typing import Any, Callable
 from arrowd.config.bus import parse_buses, parse_drives
 from arrowd.config.control import ControlConfig, parse_control
 from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_safety
-from arrowd.config.plant import parse_plant
 from arrowd.config.reader import Section, load_yaml, parse_yaml
 from arrowd.config.robot import RobotConfig, parse_robot
 from arrowd.config.trajectory import parse_trajectory
 from arrowd.errors import ConfigError
+from arrowd.plugins import config_section_parser
+
+def _provided(name: str) -> Callable[[Section], Any]:
+    """The parser of section ``name`` that an installed package provides (none: the raw section)."""
+    def parse(sec: Section) -> Any:
+        parser = config_section_parser(name)
+        return sec if parser is None else parser(sec)
+    return parse
+
 
 #: section name -> (parser, required)
 SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
@@ -31,7 +42,7 @@ SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
     "safety": (parse_safety, False),
     "homing": (parse_homing, False),
     "daemon": (parse_daemon, False),
-    "plant": (parse_plant, False),
+    "plant": (_provided("plant"), False),   # the soft plant's (sim_plant.config)
     "trajectory": (parse_trajectory, False),   # preparation in blocks (arrowd.config.trajectory)
     "buses": (parse_buses, False),      # CAN buses (arrowd.config.bus); absent: no CANopen path
     "drives": (parse_drives, False),    # CiA 402 drives on those buses

@@ -15,7 +15,7 @@ class LoopConfig:
     spin_s: float                #: spin this long before each deadline (real time)
     priority: int                #: SCHED_FIFO priority, 0 = leave the policy alone
     cpus: tuple[int, ...]        #: CPU affinity of the cycle process; empty = leave alone
-    lock_memory: bool            #: mlockall, each page locked when first touched (pacing.lock_all_memory)
+    lock_memory: bool            #: mlockall, each page locked when first touched (arrowd.realtime.lock_all_memory)
     idle_latency_us: int | None  #: /dev/cpu_dma_latency request while the cycle runs; None: leave alone
     soft_plant: str              #: "in_process": the simulated robot runs inside the cycle process
     telemetry_rows: int          #: ring rows (cycles) between the cycle and the writer (16384: 3.3 s at 5 kHz, drained every 10 ms)

@@ -28,8 +28,9 @@ class RequestHandlers:
             "enable": self.enable, "disable": self.disable, "home": self.home, "run": self.run,
             "stop": self.stop, "abort_homing": self.abort_homing, "estop": self.estop,
             "reset": self.reset, "set_controller": self.set_controller,
-            "estimates": self.estimates, "inject": self.inject, "refuse_run": self.refuse_run,
+            "estimates": self.estimates, "refuse_run": self.refuse_run,
         }
+        self.table.update(cycle.hw.extra_requests())     # the soft plant's inject: only with it
 
     def take_one(self) -> None:
         c = self.cycle
@@ -165,10 +166,3 @@ class RequestHandlers:
 
     def estimates(self):
         return {k: np.asarray(v).tolist() for k, v in self.cycle.controller.estimates().items()}
-
-    def inject(self, **kw):
-        """Test hook for the soft plant (refused on real hardware)."""
-        hw = self.cycle.hw
-        if not hasattr(hw, "inject"):
-            raise StateRefused("inject works on the soft plant only")
-        return hw.inject(**kw)

@@ -1,5 +1,9 @@
 """The optional ``plant`` section: the software plant's unmodelled effects (docs/PAPER.md, "What the
-software plant must add").
+software plant must add") and the faults it injects.
+
+The section is the soft plant's, so it is parsed here: ``arrowd.config.load_config`` calls
+:func:`parse_plant` through the entry point this package registers (``arrowd.config_section``:
+``plant``, :mod:`arrowd.plugins`), so its errors name file, line and key path as every section's do.
 
 Every effect has an ``enabled`` switch; the defaults are docs/PAPER.md's table.  ``PlantConfig()`` without
 arguments is the default plant (used when the section is absent).  Units in the key names.
@@ -56,7 +60,7 @@ class PlantConfig:
     realtime_cpus: tuple[int, ...] = ()
     realtime_priority: int = 0
     #: keep those CPUs from halting while idle: a SCHED_IDLE process spinning on each
-    #: (``arrowd.loop.pacing.start_idle_pollers``; a virtual machine's halted vCPU wakes late)
+    #: (``arrowd.realtime.start_idle_pollers``; a virtual machine's halted vCPU wakes late)
     realtime_idle_poll: bool = False
     #: faults injected by the soft plant (``sim_plant.faults``), in the order of their time
     faults: tuple["PlantFault", ...] = ()
