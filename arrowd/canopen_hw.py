@@ -40,12 +40,15 @@ from collections import deque
 
 import numpy as np
 
+from arrowd.config.bus import network_settings
 from arrowd.errors import ConfigError
 from arrowd.hardware import DriveRequest, Feedback, Hardware, HardwareEvent
 from arrowd.plugins import soft_plant_builder
-from drivers.errors import BusError
 from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, State, decode_statusword,
                             transition)
+from drivers.errors import BusError
+from drivers.master import Master
+from drivers.pairbus import memory_bus_pair
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +57,6 @@ def _pair_buses(net) -> tuple[dict, dict]:
     """(master's, plant's) bus per bus name: the two ends of a
     :func:`drivers.pairbus.memory_bus_pair` (SocketCAN frames in memory, for the one thread that
     runs the cycle and the plant: the master's raw, batched path and the plant's)."""
-    from drivers.pairbus import memory_bus_pair
-
     master, plant = {}, {}
     for b in net.buses:
         if net.drives_on(b.name):
@@ -122,9 +123,6 @@ class CanopenHardware(Hardware):
     def from_config(cls, cfg, model=None, *, seed: int | None = None) -> "CanopenHardware":
         """The drives of ``cfg``; with ``loop.soft_plant: in_process`` the soft plant too
         (``seed`` overrides ``plant.seed``)."""
-        from arrowd.config.bus import network_settings
-        from drivers.master import Master
-
         if cfg.sections.get("drives") is None:
             raise ConfigError(f"{cfg.source}: the daemon needs the buses and drives sections")
         net = network_settings(cfg)

@@ -306,7 +306,7 @@ def cmd_run(client, args) -> int:
     model = None
     if args.config:
         from arrowd.errors import ArrowdError
-        from arrowd.model import load_model
+        from arrowd.config import load_model
 
         try:
             model = load_model(args.config)
@@ -428,7 +428,7 @@ def cmd_report(args) -> int:
 
     from arrowd.errors import ArrowdError
     from arrowd.metrics import cartesian_errors, tracking_rms_paper_units
-    from arrowd.model import load_model
+    from arrowd.config import load_model
     from arrowd.telemetry import load_run
 
     try:

@@ -34,11 +34,14 @@ def check(config_path: str) -> int:
     from arrowd.config import load_config
     from arrowd.errors import ArrowdError
     from arrowd.model import model_from_robot_config
+    from arrowd.plugins import soft_plant_builder
     from arrowd.report import model_summary
 
     try:
         cfg = load_config(config_path)
         model = model_from_robot_config(cfg.robot)
+        if cfg.loop.soft_plant != "none":   # a configured soft plant some installed package provides
+            soft_plant_builder(cfg)
     except ArrowdError as exc:
         print(f"arrowd: {exc}", file=sys.stderr)
         return 1

@@ -148,7 +148,7 @@ def hold_cycles(client, seconds: float, bar: Progress) -> None:
 def evaluate(path: Path):
     """(run, model, rms) as ``arrowctl report`` computes them."""
     from arrowd.metrics import tracking_rms_paper_units
-    from arrowd.model import load_model
+    from arrowd.config import load_model
     from arrowd.telemetry import load_run
 
     run = load_run(path)

@@ -63,8 +63,7 @@ def config_in_use(path: str | Path) -> tuple[str, str]:
 
 class Supervisor:
     def __init__(self, config_path: str, socket_path: str | None = None):
-        from arrowd.config import load_config
-        from arrowd.model import load_model
+        from arrowd.config import load_config, load_model
         from arrowd.sdnotify import Notifier
 
         self.config_path = str(config_path)

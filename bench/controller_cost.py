@@ -30,9 +30,8 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from arrowd.config import load_config  # noqa: E402
+from arrowd.config import load_config, load_model  # noqa: E402
 from arrowd.control import VelocityEstimator, make_controller, warm_up  # noqa: E402
-from arrowd.model import load_model  # noqa: E402
 from arrowd.safety import SafetyMonitor  # noqa: E402
 from arrowd.trajectory import plan_moves, reference_trajectory  # noqa: E402
 from sim_plant.dynamics import RobotPlant  # noqa: E402

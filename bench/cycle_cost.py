@@ -87,11 +87,10 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
     import logging
 
     from arrowd.canopen_hw import CanopenHardware
-    from arrowd.config import load_config
+    from arrowd.config import load_config, load_model
     from arrowd.loop.cycle import PHASES, Cycle
     from arrowd.loop.pacing import make_pacer
     from arrowd.realtime import apply_realtime_settings, freeze_gc
-    from arrowd.model import load_model
     from arrowd.telemetry import TelemetryLayout, TelemetryRing
     from arrowd.trajectory import plan_moves, reference_trajectory
 

@@ -63,9 +63,8 @@ def build(config: str, telemetry: bool):
     import logging
 
     from arrowd.canopen_hw import CanopenHardware
-    from arrowd.config import load_config
+    from arrowd.config import load_config, load_model
     from arrowd.loop.cycle import Cycle
-    from arrowd.model import load_model
     from arrowd.telemetry import TelemetryLayout, TelemetryRing
 
     logging.getLogger("arrowd").setLevel(logging.WARNING)

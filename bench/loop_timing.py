@@ -285,10 +285,9 @@ def lockstep_rms(config: Path) -> float:
     """RMS_J (mm) of the first reference run after homing, in lockstep in one process."""
     from arrowd import trajfile
     from arrowd.canopen_hw import CanopenHardware
-    from arrowd.config import load_config
+    from arrowd.config import load_config, load_model
     from arrowd.loop.cycle import Cycle
     from arrowd.metrics import rms_j
-    from arrowd.model import load_model
     from arrowd.planner import prepare_moves
 
     text = (f"include: {config}\nloop:\n  pacing: lockstep\n  soft_plant: in_process\n  priority: 0\n"

@@ -36,10 +36,10 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from arrowd.config import load_config  # noqa: E402
+from arrowd.config import load_config, load_model  # noqa: E402
 from arrowd.control import VelocityEstimator, make_controller  # noqa: E402
 from arrowd.metrics import improvement_pct, tracking_rms_paper_units  # noqa: E402
-from arrowd.model import FRICTION_NAMES, THETA_NAMES, load_model  # noqa: E402
+from arrowd.model import FRICTION_NAMES, THETA_NAMES  # noqa: E402
 from arrowd.trajectory import plan_moves, reference_trajectory  # noqa: E402
 from sim_plant.dynamics import RobotPlant  # noqa: E402
 

@@ -181,8 +181,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
 
-    from arrowd.config import load_config
-    from arrowd.model import load_model
+    from arrowd.config import load_config, load_model
     cfg = load_config(args.config)
     model = load_model(cfg)
     t0 = time.perf_counter()

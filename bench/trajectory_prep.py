@@ -68,8 +68,7 @@ def _moves(duration_s: float):
 def write_case(kind: str, duration_s: float, directory: Path) -> Path:
     import numpy as np
 
-    from arrowd.config import load_config
-    from arrowd.model import load_model
+    from arrowd.config import load_config, load_model
     from arrowd.planner import moves_plan
     from arrowd.trajectory import Move
 
@@ -99,8 +98,7 @@ def run_case(path: str) -> dict:
     import numpy as np
 
     from arrowd import trajfile
-    from arrowd.config import load_config
-    from arrowd.model import load_model
+    from arrowd.config import load_config, load_model
     from arrowd.planner import check_limits, moves_plan, samples_plan
     from arrowd.streaming import TrajectoryStreamer
 

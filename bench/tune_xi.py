@@ -34,9 +34,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import paper_table  # noqa: E402
-from arrowd.config import load_config  # noqa: E402
+from arrowd.config import load_config, load_model  # noqa: E402
 from arrowd.metrics import tracking_rms_paper_units  # noqa: E402
-from arrowd.model import FRICTION_NAMES, THETA_NAMES, load_model  # noqa: E402
+from arrowd.model import FRICTION_NAMES, THETA_NAMES  # noqa: E402
 from arrowd.trajectory import plan_moves, reference_trajectory  # noqa: E402
 
 GAINS = ("m_as", "m_ap", "m_p", "I_p", "viscous", "coulomb")

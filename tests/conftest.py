@@ -16,7 +16,7 @@ def config_path() -> Path:
 
 @pytest.fixture(scope="session")
 def model():
-    from arrowd.model import load_model
+    from arrowd.config import load_model
 
     return load_model(CONFIG)
 

@@ -7,7 +7,7 @@ import numpy as np
 
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
-from arrowd.model import load_model
+from arrowd.config import load_model
 
 from conftest import ROOT
 

@@ -18,7 +18,7 @@ def test_extended_l1_over_can_matches_the_run_without_can():
     from arrowd.config.bus import network_settings
     from arrowd.control import VelocityEstimator, make_controller
     from arrowd.metrics import rms_j
-    from arrowd.model import load_model
+    from arrowd.config import load_model
     from arrowd.trajectory import plan_moves, reference_trajectory
     from cyclehelp import sim_config
     from drivers.master import Master

@@ -326,7 +326,7 @@ def test_status_imports_no_numpy(daemon):
 
 def _recorded_run(tmp_path, ext=".npz", friction=False):
     """A fake recording: the robot lags a quintic move by a known joint error."""
-    from arrowd.model import load_model
+    from arrowd.config import load_model
 
     model = load_model(ROOT / "config/arrow.yaml")
     L = DEFAULT_LAYOUT

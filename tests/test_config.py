@@ -119,6 +119,36 @@ def test_check_command_validates(config_path, tmp_path):
     assert main(["--config", str(bad), "--check"]) == 1
 
 
+def test_check_validates_the_soft_plants_section_with_file_line_and_key(tmp_path, capsys):
+    """The plant section is the soft plant's (sim_plant.config, through its entry point): --check
+    still refuses a wrong value or an unknown key in it, naming the file, the line and the key."""
+    from arrowd.daemon import main
+
+    f = tmp_path / "sim.yaml"
+    f.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\nplant:\n  encoder:\n    resoluton_m: 1.0e-7\n")
+    assert main(["--config", str(f), "--check"]) == 1
+    assert f"{f}:4: plant.encoder.resoluton_m: unknown key" in capsys.readouterr().err
+    f.write_text(f"include: {ROOT / 'config' / 'sim.yaml'}\nplant:\n  substeps: 0\n")
+    assert main(["--config", str(f), "--check"]) == 1
+    assert f"{f}:3: plant.substeps:" in capsys.readouterr().err
+
+
+def test_without_a_soft_plant_provider_the_plant_section_stays_raw_and_in_process_is_refused(
+        monkeypatch, tmp_path, capsys):
+    from arrowd import plugins
+    from arrowd.config.reader import Section
+    from arrowd.daemon import main
+
+    monkeypatch.setattr(plugins, "_entry_points", lambda group: {})    # no sim_plant installed
+    cfg = load_config(ROOT / "config" / "sim.yaml")
+    assert isinstance(cfg.plant, Section) and cfg.loop.soft_plant == "in_process"
+    with pytest.raises(ConfigError, match="loop.soft_plant: in_process: no installed package"):
+        plugins.soft_plant_builder(cfg)
+    assert main(["--config", str(ROOT / "config" / "sim.yaml"), "--check"]) == 1
+    assert "loop.soft_plant: in_process: no installed package provides" in capsys.readouterr().err
+    assert main(["--config", str(ROOT / "config" / "arrow.yaml"), "--check"]) == 0   # real drives
+
+
 # ------------------------------------------------------------------ gaps that used to load silently
 @pytest.mark.parametrize("mode, words", [
     ("'0777'", "never be world-writable"), ("'0662'", "never be world-writable"),

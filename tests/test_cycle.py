@@ -437,7 +437,7 @@ def test_an_in_process_plant_paced_by_the_clock_is_on_the_pair_bus_and_answers_e
     import time
 
     from arrowd.canopen_hw import CanopenHardware
-    from arrowd.model import load_model
+    from arrowd.config import load_model
     from cyclehelp import sim_config
     from drivers.pairbus import PairBus
 

@@ -15,7 +15,7 @@ import pytest
 import sim_plant.plant as simplant
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
-from arrowd.model import load_model
+from arrowd.config import load_model
 from arrowd.trajectory import plan_moves, reference_trajectory
 from cyclehelp import OPEN, QUICK_HOMING, run_until, sim_config
 from drivers import PdoSettings

@@ -424,7 +424,7 @@ def test_home_with_subscription(daemon):
     assert st["homed"] is True and st["fault"] is None
     assert st["pose"] == pytest.approx(X0, abs=2e-5)
     # homing ends at X0 with the controller holding it: joint positions of the model at X0
-    from arrowd.model import load_model
+    from arrowd.config import load_model
 
     q0 = load_model(ROOT / "config" / "arrow.yaml").inverse_kinematics(np.array(X0))
     assert np.max(np.abs(np.array(st["q"]) - q0)) < 1e-4
@@ -459,7 +459,7 @@ def test_move_and_move_to(homed):
     assert np.max(np.abs(np.subtract(st["pose"][:3], target[:3]))) < 2e-4
     assert abs(st["pose"][3] - target[3]) < math.radians(0.02)
     # the measured pose: forward kinematics of the measured joints, beside the desired one
-    from arrowd.model import load_model
+    from arrowd.config import load_model
 
     q_fk = load_model(SIM).inverse_kinematics(np.array(st["pose_measured"]))
     np.testing.assert_allclose(q_fk, st["q"], atol=1e-6)   # FK of q (redundant: least squares)
@@ -619,7 +619,7 @@ def test_run_csv_with_approach_recorded_and_reported(homed, tmp_path):
 
     # report: the same numbers as arrowd.metrics on the file
     from arrowd.metrics import tracking_rms_paper_units
-    from arrowd.model import load_model
+    from arrowd.config import load_model
 
     expect = tracking_rms_paper_units(load_model(SIM), run["xd"], run["qd"], run["q"])
     p, rep = ctl_json(homed, "report", out_csv)

@@ -56,7 +56,7 @@ def test_demo_runs_both_controllers_and_stops_the_daemon(demo):
 
 def test_demo_table_is_arrowd_metrics_of_the_recorded_runs(demo):
     from arrowd.metrics import improvement_pct, tracking_rms_paper_units
-    from arrowd.model import load_model
+    from arrowd.config import load_model
     from arrowd.telemetry import load_run
 
     p, out = demo

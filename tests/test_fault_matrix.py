@@ -18,7 +18,7 @@ import pytest
 
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
-from arrowd.model import load_model
+from arrowd.config import load_model
 from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter, load_run
 from arrowd.trajectory import plan_moves, reference_trajectory
 

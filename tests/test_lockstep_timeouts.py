@@ -44,7 +44,7 @@ def test_bad_timeouts_are_refused_naming_the_key():
 
 def test_lockstep_across_processes_counts_plant_time_for_the_heartbeats():
     from arrowd.canopen_hw import CanopenHardware
-    from arrowd.model import load_model
+    from arrowd.config import load_model
 
     cfg = sim_config("loop: {soft_plant: none}\n")          # the plant would be arrow-sim
     hw = CanopenHardware.from_config(cfg, load_model(cfg))

@@ -174,8 +174,7 @@ def test_near_singularity_is_reported(model):
 def test_carriages_too_close_are_reported(config_path):
     """Inside the box the closest neighbours are 0.2565 m apart (docs/GEOMETRY.md: about 0.256), so a
     cell with a 0.26 m minimum gap must refuse that pose and name the two carriages."""
-    from arrowd.config import config_from_text
-    from arrowd.model import load_model
+    from arrowd.config import config_from_text, load_model
 
     text = config_path.read_text().replace("carriage_min_gap_m: 0.20", "carriage_min_gap_m: 0.26")
     tight = load_model(config_from_text(text, str(config_path.parent / "tight.yaml")))

@@ -100,7 +100,7 @@ def _can_hold_run(fast_bus: bool, cycles: int = 400):
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config.bus import network_settings
     from arrowd.loop.cycle import Cycle
-    from arrowd.model import load_model
+    from arrowd.config import load_model
     from drivers.master import Master
     from sim_plant.plant import plant_from_config
 

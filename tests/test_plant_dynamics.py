@@ -163,7 +163,7 @@ def test_a_sync_answered_in_the_receiving_kernel_of_a_diverged_plant_is_a_clear_
     """The lockstep pair's SYNC, answered in ``drive_kernels.drain_port``: the same error, and no
     TPDO carries the non-finite reading."""
     from arrowd.canopen_hw import CanopenHardware
-    from arrowd.model import load_model
+    from arrowd.config import load_model
     from cyclehelp import sim_config
     from sim_plant.plant import PlantDiverged
 

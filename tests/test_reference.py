@@ -3,10 +3,9 @@
 import numpy as np
 import pytest
 
-from arrowd.config import load_config
+from arrowd.config import load_config, load_model
 from arrowd.homing import CoordinatedHoming
 from arrowd.loop.reference import Advance, Reference
-from arrowd.model import load_model
 from arrowd.trajectory import Move, plan_moves
 
 from conftest import ROOT

@@ -87,9 +87,8 @@ def test_missing_feedback_in_a_row_and_overruns_in_a_window(monitor):
 def tracked():
     """The reference trajectory (config/arrow.yaml) tracked by extended L1 on the plant, as
     bench/paper_table.py runs it: (config, trajectory, measured q, commanded force, saturation)."""
-    from arrowd.config import load_config
+    from arrowd.config import load_config, load_model
     from arrowd.control import VelocityEstimator, make_controller
-    from arrowd.model import load_model
     from arrowd.trajectory import plan_moves, reference_trajectory
     from sim_plant.dynamics import RobotPlant
 

@@ -98,7 +98,7 @@ def test_the_supervisors_preparation_does_not_import_scipy_interpolate():
     code = (
         "import sys, numpy as np\n"
         "from arrowd.config import load_config\n"
-        "from arrowd.model import load_model\n"
+        "from arrowd.config import load_model\n"
         "from arrowd.trajectory.plan import SamplesPlan, joint_block\n"
         "from arrowd import trajfile\n"
         "model = load_model(load_config('config/sim.yaml'))\n"

@@ -13,7 +13,7 @@ import pytest
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
 from arrowd.loop.transfer import RingTrajectory
-from arrowd.model import load_model
+from arrowd.config import load_model
 from arrowd.planner import check_limits, moves_plan
 from arrowd.streaming import TrajectoryStreamer
 from arrowd.telemetry import TelemetryLayout, TelemetryRing

@@ -14,7 +14,7 @@ from arrowd.homing import CoordinatedHoming
 from arrowd.loop.reference import Advance, Reference
 from arrowd.loop.transfer import (PRIVATE_NAMES, RING_NAMES, ReferenceUnderrun, RingTrajectory,
                                   TrajectoryRing)
-from arrowd.model import load_model
+from arrowd.config import load_model
 from arrowd.planner import check_limits, moves_plan, samples_plan
 from arrowd.streaming import TrajectoryStreamer
 from arrowd.trajectory import Move, reference_trajectory

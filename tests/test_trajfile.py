@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from arrowd.model import load_model
+from arrowd.config import load_model
 from arrowd.trajfile import (TrajectoryFileError, load_trajectory, locate, moves_to_params,
                              params_to_moves, params_to_samples, samples_to_params, to_run_params)
 

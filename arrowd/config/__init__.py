@@ -18,12 +18,14 @@ from pathlib import Path
 from typing import Any, Callable
 
 from arrowd.config.bus import parse_buses, parse_drives
+from arrowd.config.checks import check_across_sections
 from arrowd.config.control import ControlConfig, parse_control
 from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_safety
 from arrowd.config.reader import Section, load_yaml, parse_yaml
 from arrowd.config.robot import RobotConfig, parse_robot
 from arrowd.config.trajectory import parse_trajectory
 from arrowd.errors import ConfigError
+from arrowd.model import RobotModel, model_from_robot_config
 from arrowd.plugins import config_section_parser
 
 def _provided(name: str) -> Callable[[Section], Any]:
@@ -81,8 +83,6 @@ def _build(root: Section) -> Config:
         if key not in SECTIONS:
             raise root.error(key, f"unknown section (expected one of {', '.join(SECTIONS)})")
     _resolve_block_length(root, parsed)
-    from arrowd.config.checks import check_across_sections
-
     parsed["control"] = check_across_sections(root, parsed)
     return Config(source=root.source, robot=parsed["robot"], control=parsed["control"],
                   sections=parsed)
@@ -114,4 +114,16 @@ def config_from_text(text: str, source: str = "<string>") -> Config:
     return _build(parse_yaml(text, source))
 
 
-__all__ = ["Config", "ConfigError", "load_config", "config_from_text", "Section"]
+def load_model(source) -> RobotModel:
+    """The robot model of a configuration file's path, a :class:`Config` or a
+    :class:`~arrowd.config.robot.RobotConfig` (:func:`arrowd.model.model_from_robot_config`)."""
+    if isinstance(source, (str, Path)):
+        source = load_config(source)
+    if isinstance(source, Config):
+        source = source.robot
+    if not isinstance(source, RobotConfig):
+        raise TypeError(f"load_model takes a path, a Config or a RobotConfig, got {type(source).__name__}")
+    return model_from_robot_config(source)
+
+
+__all__ = ["Config", "ConfigError", "load_config", "config_from_text", "load_model", "Section"]

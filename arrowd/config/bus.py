@@ -26,13 +26,15 @@ drivers' own settings (:mod:`drivers.settings`). :func:`network_settings` joins 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from arrowd import shipped
 from arrowd.config.reader import Section
 from arrowd.errors import ConfigError
+from drivers.busload import load_table, max_feasible_rate_hz, network_load
+from drivers.linkinfo import compare, read_link
 from drivers.settings import (ABORT_CONNECTION, IDENTITY_OBJECTS, PDO_OBJECTS, BusSettings, DriveSettings,
                               NetworkSettings, PdoSettings)
 
@@ -230,7 +232,7 @@ def parse_drives(sec: Section) -> DrivesConfig:
 def _check_parameter_files(drives: list[DriveSettings], wheres: list[str | None], eds: str) -> None:
     """Read each drive's vendor parameter file against the EDS now, so that a typo stops
     ``--check`` and start-up with its file and line (the drive itself judges the values)."""
-    from drivers.commissioning import parameters_od
+    from drivers.commissioning import parameters_od     # canopen: heavy, only for a parameter file
 
     for d, where in zip(drives, wheres):
         if d.dcf is None:
@@ -276,11 +278,6 @@ def network_settings(cfg: Any) -> NetworkSettings:
 def bus_load_report(cfg: Any) -> tuple[str, int]:
     """The bus-load table of ``arrowd --check`` and its exit status: 1 when a bus with a wire is
     over 100 % (worst-case stuffing) at ``loop.rate_hz``, naming the highest rate that fits."""
-    from dataclasses import replace
-
-    from drivers.busload import load_table, max_feasible_rate_hz, network_load
-    from drivers.linkinfo import compare, read_link
-
     if cfg.buses is None and cfg.drives is None:
         return "bus load: no CAN buses configured (no buses/drives sections)", 0
     net = network_settings(cfg)

@@ -9,7 +9,8 @@ from dataclasses import replace
 import numpy as np
 
 from arrowd.config.reader import Section
-from arrowd.errors import ConfigError
+from arrowd.errors import ConfigError, KinematicsError
+from arrowd.model import model_from_robot_config
 
 
 def check_across_sections(root: Section, parsed: dict):
@@ -21,9 +22,6 @@ def check_across_sections(root: Section, parsed: dict):
     - every drive's ``max_force_n`` (0x6072) is at least ``control.force_limit_n``: else the drive
       clips the command below the limit the controller saturates at (and reports as saturation).
     """
-    from arrowd.errors import KinematicsError
-    from arrowd.model import model_from_robot_config
-
     robot = root.section("robot")
     try:
         model = model_from_robot_config(parsed["robot"])

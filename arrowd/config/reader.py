@@ -7,6 +7,7 @@ refused by :meth:`Section.check_unused` (a typo such as ``kd_gian`` stops start-
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
 from pathlib import Path
@@ -16,6 +17,7 @@ import numpy as np
 import yaml
 
 from arrowd.errors import ConfigError
+from arrowd.shipped import resolve
 
 _REQUIRED = object()
 
@@ -93,8 +95,6 @@ def load_yaml(path: str | Path, _depth: int = 0) -> "Section":
             raise ConfigError(f"{path}:{line}: include: expected a file name, got {_fmt(inc)}")
         if _depth > 4:
             raise ConfigError(f"{path}:{line}: include: nested too deeply")
-        from arrowd.shipped import resolve
-
         found = resolve(inc, path)
         if found is None:
             raise ConfigError(f"{path}:{line}: include: no such file {inc!r} (neither next to this file "
@@ -211,8 +211,6 @@ class Section:
             self._used.add(key)
             return self._data[key]
         if default is _REQUIRED:
-            import difflib
-
             unused = [str(k) for k in self._data if k not in self._used]
             near = [k for k in unused if k.startswith(key) or key.startswith(k)] or \
                 difflib.get_close_matches(key, unused, n=1, cutoff=0.6)

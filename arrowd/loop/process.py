@@ -97,14 +97,13 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("requested", True))
     cycle = None
     try:
-        from arrowd.config import load_config
+        from arrowd.config import load_config, load_model
         from arrowd.hardware import DriveRequest
         from arrowd.loop.cycle import Cycle
         from arrowd.loop.messages import Exit, Reply, Request, Shutdown, Up
         from arrowd.loop.pacing import make_pacer
         from arrowd.loop.shared import StatusBlock
         from arrowd.loop.transfer import RingTrajectory
-        from arrowd.model import load_model
         from arrowd.realtime import apply_realtime_settings, freeze_gc
         from arrowd.telemetry import TelemetryRing
 

@@ -8,11 +8,15 @@ J_x rows [d_x, d_y, d_z, d . (dRz/dtheta b_i)], d = B_i - A_i.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from arrowd.config.robot import RobotConfig
 from arrowd.errors import KinematicsError
 from arrowd.model.base import RobotModel
+
+if TYPE_CHECKING:       # the type only: arrowd.config builds models (its checks), never the reverse
+    from arrowd.config.robot import RobotConfig
 
 
 #: the per-sample terms in the order of ``trajectory_terms`` (and JointTrajectory's names)

@@ -223,7 +223,7 @@ def test_a_link_set_down_under_the_running_cycle_is_a_bus_error_fault():
 
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.loop.cycle import Cycle
-    from arrowd.model import load_model
+    from arrowd.config import load_model
 
     with vcan_interface("vcan1", 16):
         cfg = sim_config("loop: {soft_plant: in_process}\n", base="../tests/vcan/cell-vcan1.yaml")
