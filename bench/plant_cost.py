@@ -2,7 +2,7 @@
 """What the soft plant costs per cycle: one dynamics step, one SYNC's drive work, the lockstep plant.
 
 1. **dynamics step**: ``RobotPlant.step`` with every effect of ``config/sim.yaml``'s plant section on,
-   numpy reference, fused Python stages and the numba kernels (``compiled=True``), under a joint PD
+   the numba kernels (the numpy reference is ``tests/oracles/plant_dynamics.py``), under a joint PD
    hold plus a sine force (the robot moves but stays in its workspace); plus the SYNC sample
    (``RobotPlant.sample``: encoder reading and home switches).
 2. **lockstep plant** (``sim_plant.plant.SimPlant`` and ``drivers.master.Master`` on
@@ -15,7 +15,7 @@
    The drives are the compiled drive bank (``sim_plant.drivebank``; its kernel alone, into the
    bank's own rows, is the "no bus" figure) unless ``--python-drives`` (``SimDrive``).
 
-    bench/plant_cost.py [--cycles N] [--config FILE] [--python-dynamics] [--python-drives] [--json FILE]
+    bench/plant_cost.py [--cycles N] [--config FILE] [--python-drives] [--json FILE]
 
 A benchmark: prints median and p99 in us, never fails on a time.
 """
@@ -42,17 +42,10 @@ def stats(ts) -> dict:
     return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": int(a.size)}
 
 
-def dynamics_step(cfg, model, n: int, mode: str) -> dict:
+def dynamics_step(cfg, model, n: int) -> dict:
     from sim_plant.dynamics import RobotPlant
 
-    try:
-        p = RobotPlant(model, cfg.plant, 1.0 / cfg.loop.rate_hz, seed=3, compiled=mode == "compiled")
-    except TypeError:                       # a tree before the compiled kernels
-        if mode == "compiled":
-            return {}
-        p = RobotPlant(model, cfg.plant, 1.0 / cfg.loop.rate_hz, seed=3)
-    if mode == "numpy":
-        p._fused = False
+    p = RobotPlant(model, cfg.plant, 1.0 / cfg.loop.rate_hz, seed=3)
     q0 = p.q.copy()
     push = np.array([40.0, -30.0, 60.0, 55.0, 35.0, -45.0])
     brakes = np.zeros(model.n_joints, dtype=bool)
@@ -70,7 +63,7 @@ def dynamics_step(cfg, model, n: int, mode: str) -> dict:
     return {"step": stats(ts), "sample": stats(tm)}
 
 
-def lockstep_plant(cfg, model, cycles: int, compiled: bool, compiled_drives: bool = True) -> dict:
+def lockstep_plant(cfg, model, cycles: int, compiled_drives: bool = True) -> dict:
     import logging
 
     from arrowd.canopen_hw import _pair_buses
@@ -83,8 +76,7 @@ def lockstep_plant(cfg, model, cycles: int, compiled: bool, compiled_drives: boo
     net = network_settings(cfg)
     mbuses, pbuses = _pair_buses(net)
     try:
-        plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled=compiled,
-                                  compiled_drives=compiled_drives)
+        plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled_drives=compiled_drives)
     except TypeError:                       # a tree before the compiled kernels
         plant = plant_from_config(cfg, lockstep=True, buses=pbuses)
     master = Master(net, buses=mbuses, pump=plant.process_pending, clock=lambda: plant.t)
@@ -165,7 +157,6 @@ def lockstep_plant(cfg, model, cycles: int, compiled: bool, compiled_drives: boo
     out["six_on_sync_no_bus"] = stats(no_bus)
     out["drives_per_cycle"] = stats(np.asarray(rows["total"]) - np.asarray(rows["dynamics"]))
     out["max_q_error_m"] = float(np.max(np.abs(dyn.q - q0)))
-    out["compiled"] = bool(getattr(dyn, "compiled", False))
     out["compiled_drives"] = bank is not None
     return out
 
@@ -174,8 +165,6 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(ROOT / "config" / "sim.yaml"))
     p.add_argument("--cycles", type=int, default=5000)
-    p.add_argument("--python-dynamics", action="store_true",
-                   help="the lockstep part with the Python dynamics (default: compiled)")
     p.add_argument("--python-drives", action="store_true",
                    help="the lockstep part with SimDrive, not the compiled drive bank")
     p.add_argument("--json", metavar="FILE")
@@ -194,20 +183,14 @@ def main(argv=None) -> int:
     print(f"warm_up (numba kernels compiled or loaded from cache): {res['warm_up_s']:.2f} s")
     print(f"{'(us)':<44}{'median':>9}{'p99':>9}")
     res["dynamics"] = {}
-    for mode, n in (("numpy", min(args.cycles, 1000)), ("fused", args.cycles), ("compiled", args.cycles)):
-        r = res["dynamics"][mode] = dynamics_step(cfg, model, n, mode)
-        if not r:
-            continue
+    for mode, n in (("compiled", args.cycles),):
+        r = res["dynamics"][mode] = dynamics_step(cfg, model, n)
         print(f"{'dynamics step, ' + mode:<44}{r['step']['median_us']:>9.2f}{r['step']['p99_us']:>9.2f}")
         print(f"{'  SYNC sample (encoders, switches), ' + mode:<44}"
               f"{r['sample']['median_us']:>9.2f}{r['sample']['p99_us']:>9.2f}")
-    compiled = not args.python_dynamics
-    try:
-        r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, compiled, not args.python_drives)
-    except TypeError:                       # a tree before the compiled drive bank
-        r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, compiled)
+    r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, not args.python_drives)
     drives = "compiled drive bank" if r.get("compiled_drives") else "SimDrive"
-    print(f"lockstep plant per cycle ({'compiled' if r['compiled'] else 'Python'} dynamics, {drives}), "
+    print(f"lockstep plant per cycle (compiled dynamics, {drives}), "
           f"{args.cycles} cycles enabled and held:")
     for k, label in (("total", "process_pending (lockstep plant cost)"), ("dynamics", "  dynamics step"),
                      ("drives_per_cycle", "  drives (all but the dynamics)"),

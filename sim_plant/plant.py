@@ -136,7 +136,7 @@ class SimPlant:
         #: per port, whether its SYNCs are answered inside the receiving kernel (lockstep, the
         #: bank's receiver, compiled dynamics: RawReceiver.attach_sync)
         self._sync_in_kernel = [False] * len(self.ports)
-        if lockstep and getattr(dynamics, "compiled", False) and hasattr(dynamics, "compiled_sample_ready"):
+        if lockstep and hasattr(dynamics, "compiled_sample_ready"):
             for k, rcv in enumerate(self._receivers):
                 if rcv is not None and self._batches[k] is not None:
                     rcv.attach_sync(self.bank, self.bank._port_drives[k], self._batches[k], dynamics)
@@ -156,7 +156,7 @@ class SimPlant:
         self._any_jam = False
         #: the bank's forces and the compiled dynamics' steps in one kernel call (_step)
         self._step_ctx = None
-        if self.bank is not None and getattr(dynamics, "compiled", False) and hasattr(dynamics, "compiled_step_ready"):
+        if self.bank is not None and hasattr(dynamics, "compiled_step_ready"):
             self._step_ctx = step_context(self.bank, self._force, self._brakes, self._jammed, dynamics)
         cfg = getattr(dynamics, "cfg", None)
         self.faults = FaultInjector(self, getattr(cfg, "faults", ()))
@@ -630,14 +630,13 @@ class _RawBatch:
 def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | None = None,
                       interface: str | None = None, seed: int | None = None,
                       record: str | None = None, buses: dict[str, can.BusABC] | None = None,
-                      compiled: bool = True, compiled_drives: bool | None = None) -> SimPlant:
+                      compiled_drives: bool = True) -> SimPlant:
     """A :class:`SimPlant` for an arrowd configuration (``arrowd.config.load_config``): the
     ``buses``/``drives`` sections, ``loop.rate_hz`` and the ``plant`` section for the dynamics.
 
     ``channels``/``interface`` override the configured buses' (one channel per bus, in order);
-    ``record`` records the first bus; ``compiled`` steps the dynamics with the numba kernels and
-    the drives with the compiled drive bank (:mod:`sim_plant.drivebank`); ``compiled_drives``
-    chooses the drives alone (None: as ``compiled``).
+    ``record`` records the first bus; ``compiled_drives`` makes the drives the compiled drive bank
+    (:mod:`sim_plant.drivebank`; False: :class:`SimDrive`).
     """
     from dataclasses import replace
 
@@ -655,7 +654,7 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
             new.append(replace(b, channel=ch, interface=interface or b.interface))
         net = replace(net, buses=tuple(new))
     model = model_from_robot_config(cfg.robot)
-    dyn = RobotPlant(model, cfg.plant, dt=1.0 / net.cycle_rate_hz, seed=seed, compiled=compiled)
+    dyn = RobotPlant(model, cfg.plant, dt=1.0 / net.cycle_rate_hz, seed=seed)
     rec = {net.buses[0].name: record} if record else None
     return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses,
-                    compiled=compiled if compiled_drives is None else compiled_drives)
+                    compiled=compiled_drives)

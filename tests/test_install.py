@@ -163,10 +163,15 @@ def test_the_wheel_carries_the_shipped_files_and_imports_from_the_venv(installed
     p = subprocess.run([str(py), "-c", "import arrowd, drivers, sim_plant, arrowd.shipped as s; "
                         "from drivers.master import DEFAULT_EDS; "
                         "print(arrowd.__file__, drivers.__file__, sim_plant.__file__, DEFAULT_EDS); "
-                        "print(' '.join(s.names('config'))); print(' '.join(s.names('examples')))"],
+                        "print(' '.join(s.names('config'))); print(' '.join(s.names('examples'))); "
+                        "from arrowd.plugins import CONFIG_SECTION, SOFT_PLANT, provider; "
+                        "print(provider(SOFT_PLANT, 'in_process').__module__, "
+                        "provider(CONFIG_SECTION, 'plant').__module__)"],
                        capture_output=True, text=True, cwd=work, env=_env(), timeout=120)
     assert p.returncode == 0, p.stderr
-    paths, configs, examples = p.stdout.splitlines()
+    paths, configs, examples, plug_ins = p.stdout.splitlines()
+    # the daemon finds the soft plant and its section's parser through the wheel's entry points
+    assert plug_ins == "sim_plant.factory sim_plant.config"
     venv = str(py.parent.parent)
     assert all(x.startswith(venv) for x in paths.split()), paths       # not the tree, not its editable install
     assert configs.split() == shipped.names("config")

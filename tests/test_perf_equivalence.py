@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 from arrowd.config import load_config
+from oracles.plant_dynamics import PlantDynamicsOracle
 from sim_plant.dynamics import RobotPlant
 
 DT = 2e-4
 
 
 def _run(model, plant_cfg, fused: bool, n: int = 1500):
-    p = RobotPlant(model, plant_cfg, DT, seed=3)
-    p._fused = fused
+    p = PlantDynamicsOracle(model, plant_cfg, DT, seed=3, fused=fused)
     force = np.array([40.0, -30.0, 60.0, 55.0, 35.0, -45.0])
     rows = []
     for k in range(n):
@@ -40,7 +40,7 @@ def test_fused_rk4_stages_equal_the_numpy_stages(model, config_path):
 
 
 def test_fused_stage_equals_accel(model):
-    p = RobotPlant(model, None, DT)
+    p = PlantDynamicsOracle(model, None, DT)
     p._braked[:] = [True, False, True, False, False, True]
     p._brake_pos[:] = np.where(p._braked, p.q + 1e-4, np.nan)
     rng = np.random.default_rng(1)
@@ -139,9 +139,8 @@ def test_lockstep_bus_gives_the_same_run_as_python_can_virtual_buses():
 def _closed_run(model, plant_cfg, compiled: bool, n: int = 4000, fused: bool = True):
     """A closed loop on the plant (joint PD on the encoder plus a push), every brake engaging and
     releasing; every step's q, qdot, X, Xdot, actual force, command and encoder reading."""
-    p = RobotPlant(model, plant_cfg, DT, seed=3, compiled=compiled)
-    if not fused:
-        p._fused = False
+    p = RobotPlant(model, plant_cfg, DT, seed=3) if compiled else \
+        PlantDynamicsOracle(model, plant_cfg, DT, seed=3, fused=fused)
     q0 = p.measured_positions()
     prev = q0.copy()
     push = np.array([40.0, -30.0, 60.0, 55.0, 35.0, -45.0])
@@ -173,7 +172,7 @@ def test_compiled_kernels_equal_the_python_stages(model, config_path):
              replace(cfg, encoder_noise_counts=0.7))
     for pc in cases:
         (ref, pr), (fast, pf) = _closed_run(model, pc, False), _closed_run(model, pc, True)
-        assert pf.compiled and not pr.compiled
+        assert type(pf) is RobotPlant and type(pr) is PlantDynamicsOracle
         assert np.ptp(ref[:, :6], axis=0).max() > 1e-3                  # it moved
         assert np.max(np.abs(ref[:, 6:12])) > 1e-3
         _assert_close(ref, fast)
@@ -194,7 +193,7 @@ def test_compiled_plant_never_compiles_inside_a_step(model):
     """The kernels are compiled at construction; lists, int arrays and None brakes reuse them."""
     from sim_plant import kernels
 
-    p = RobotPlant(model, None, DT, compiled=True)
+    p = RobotPlant(model, None, DT)
     sigs = {k: len(getattr(kernels, k).signatures) for k in ("step", "joint_state", "measure")}
     assert all(v >= 1 for v in sigs.values())
     p.step([1, 2, 3, 4, 5, 6])
@@ -208,7 +207,7 @@ def test_compiled_plant_never_compiles_inside_a_step(model):
 def test_compiled_plant_takes_rebound_state_and_offsets(model):
     """An attribute rebound from outside (a teleported robot, new offsets) is used by the next step
     as the Python path uses it."""
-    ps = [RobotPlant(model, None, DT, compiled=c) for c in (False, True)]
+    ps = [PlantDynamicsOracle(model, None, DT), RobotPlant(model, None, DT)]
     X = model.home_pose + np.array([0.05, 0.01, -0.02, 0.1])
     for p in ps:
         p.X = X.copy()
@@ -225,7 +224,7 @@ def test_compiled_plant_takes_rebound_state_and_offsets(model):
 def test_compiled_plant_raises_plant_diverged_on_a_non_finite_state(model):
     from sim_plant.plant import PlantDiverged
 
-    p = RobotPlant(model, None, DT, compiled=True)
+    p = RobotPlant(model, None, DT)
     p.step(np.zeros(6))
     p.q[2] = np.nan
     assert p.sample()[2] is False and np.isnan(p.measured_positions()[2])

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from arrowd.config import config_from_text, load_config
-from sim_plant.config import PlantConfig
 from arrowd.errors import ConfigError
 from arrowd.metrics import rms_j
 from arrowd.trajectory import plan_moves, reference_trajectory
+from oracles.plant_dynamics import PlantDynamicsOracle
+from sim_plant.config import PlantConfig
 from sim_plant.dynamics import RobotPlant
 
 DT = 2e-4
@@ -24,7 +25,8 @@ def cfg(config_path):
 
 
 def test_lean_dynamics_match_the_model(model):
-    p = RobotPlant(model, RIGID, DT)
+    """The numpy stages the kernels are held to (tests/oracles) are the model's forward dynamics."""
+    p = PlantDynamicsOracle(model, RIGID, DT)
     rng = np.random.default_rng(0)
     for _ in range(20):
         X = model.home_pose + rng.uniform([-0.3, -0.07, -0.08, -0.3], [0.3, 0.07, 0.08, 0.3])
