@@ -6,7 +6,7 @@ The same steps, in the same order and with the same integer and float arithmetic
 target torque), the 402 state machine, homing on the current position, the software position limit,
 following error and over-current monitors, position quantisation to counts, and the TPDOs
 (statusword + position, digital inputs) and EMCYs packed as SocketCAN frames into the rows of the
-plant's raw batch (``sim_plant.plant._RawBatch``) or of the bank's own buffer.
+plant's raw batch (``sim_plant.rawbatch.RawBatch``) or of the bank's own buffer.
 
 Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arrays):
 
@@ -72,7 +72,7 @@ _jit = numba.njit(cache=True)
 
 @_jit
 def _row(rows, iov, cnt, fd, hdr_address, st):
-    """The next free row (flushing the batch first when it is full, as ``_RawBatch.add`` does):
+    """The next free row (flushing the batch first when it is full, as ``RawBatch.add`` does):
     (row index, count), or (-1, -1) when the flush failed (st: errno, index)."""
     c = cnt[0]
     if c == rows.shape[0]:

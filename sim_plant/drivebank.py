@@ -3,7 +3,7 @@
 :class:`DriveBank` holds the cyclic state of all the plant's drives in preallocated arrays (layout:
 :mod:`sim_plant.drive_kernels`) and answers a SYNC with :func:`sim_plant.drive_kernels.sync_drives`:
 latch, RPDO decode, CiA 402 state machine, monitors, position in counts, TPDOs (and the EMCYs of
-what happened) packed straight into the plant's raw batch rows (``sim_plant.plant._RawBatch``) or,
+what happened) packed straight into the plant's raw batch rows (``sim_plant.rawbatch.RawBatch``) or,
 on a python-can bus, into the bank's rows and sent as messages.  :meth:`DriveBank.forces` gives the
 force and brake of every drive for the dynamics step.
 
@@ -333,7 +333,7 @@ class DriveBank:
         return self._meas, self._switches, ok
 
     def sync(self, k: int, dt: float, measured, switches, batch, send) -> None:
-        """The SYNC of bus ``k``: frames into ``batch`` (a raw bus's ``_RawBatch``) or, with
+        """The SYNC of bus ``k``: frames into ``batch`` (a raw bus's ``RawBatch``) or, with
         ``batch`` None, sent one by one with ``send`` (python-can)."""
         cnt, st = self._cnt, self._st
         if batch is not None:
@@ -420,7 +420,7 @@ class RawReceiver:
     def attach_sync(self, bank: "DriveBank", port_drives: np.ndarray, batch, dyn) -> None:
         """Let :meth:`drain_syncing` answer this port's SYNCs in the kernel
         (:func:`sim_plant.drive_kernels.drain_port`): the bank's arrays, the port's drives (global
-        indices), its raw batch (``sim_plant.plant._RawBatch``: rows, iovecs, socket) and the
+        indices), its raw batch (``sim_plant.rawbatch.RawBatch``: rows, iovecs, socket) and the
         compiled dynamics' state, encoder reading and home switches (``RobotPlant``), by address."""
         ctx = np.zeros(K.X_SIZE, dtype=np.int64)
         switches = np.zeros(dyn.n, dtype=bool)
@@ -517,7 +517,7 @@ _warm = False
 
 
 class _WarmBatch:
-    """The raw batch :func:`warm_up`'s receiver answers a SYNC into (``sim_plant.plant._RawBatch``'s
+    """The raw batch :func:`warm_up`'s receiver answers a SYNC into (``sim_plant.rawbatch.RawBatch``'s
     fields; nothing is queued for no drive)."""
 
     def __init__(self, sock):

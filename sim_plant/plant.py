@@ -14,16 +14,12 @@ every frame to its drives and steps the dynamics:
   of the wall clock; with no SYNC at all the drives' timers (heartbeats) still wake the plant and
   advance it.
 
-:meth:`SimPlant.run_forever` is the stand-alone process (``arrow-sim``): its only wait is one
-blocking receive on the first bus, with a timeout up to the drives' next timer, so the process
-sleeps between frames.  In real time on a raw bus with the drive bank (``arrow-sim --realtime`` on
-``udp_can`` or SocketCAN) it waits until the first bus is readable and then takes everything queued
-in one pass, so a master's RPDOs and SYNC cost one wake-up (frame by frame: ~50 us from SYNC to the
-last TPDO, 35 % of a core; in one pass ~40 us and 24 %, measured in the real-time cell).  Frame I/O goes through two methods: :meth:`SimPlant._receive` (one frame
-as ``(can_id, data)``, or None) and :meth:`SimPlant._sender` (what a drive calls to send).  On a bus
-with a raw socket (``udp_can``, SocketCAN) both use the socket directly with SocketCAN's frame
-layout (``drivers.cyclic.RawFramePort``), as the master's cycle does; other buses go through
-python-can.
+:meth:`SimPlant.run_forever` is the stand-alone process (``arrow-sim``, :mod:`sim_plant.standalone`).
+Frame I/O goes through two methods: :meth:`SimPlant._receive` (one frame as ``(can_id, data)``, or
+None) and :meth:`SimPlant._sender` (what a drive calls to send).  On a bus with a raw socket
+(``udp_can``, SocketCAN) both use the socket directly with SocketCAN's frame layout
+(``drivers.cyclic.RawFramePort``; sends queued in a :class:`sim_plant.rawbatch.RawBatch`), as the
+master's cycle does; other buses go through python-can.
 
 ``compiled=True`` (what :func:`plant_from_config` builds by default) makes the drives
 :class:`sim_plant.drivebank.BankDrive` and answers each SYNC of a bus with one call of the compiled
@@ -37,9 +33,7 @@ The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_p
 
 from __future__ import annotations
 
-import math
 import socket
-import threading
 import time
 from typing import Any
 
@@ -47,17 +41,17 @@ import can
 import numpy as np
 
 from drivers.bus import CanPort
-from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER, HEADER
-from drivers.batchio import ST_ERRNO as ST_ERRNO_INDEX
+from drivers.canframe import CAN_MTU, CANFD_MTU, DATA_OFFSET, HEADER
 from drivers.cyclic import RawFramePort
 from drivers.master import DEFAULT_EDS
-from drivers.memorybus import MemoryEnd
 from drivers.settings import NetworkSettings
 from sim_plant.drive_kernels import DRAIN_DIVERGED, DRAIN_OTHER, forces_step
 from sim_plant.drivebank import BankDrive, DriveBank, RawReceiver, step_context
 from sim_plant.drives import SimDrive
-from sim_plant.dynamics import PlantDiverged, diverged
+from sim_plant.dynamics import PlantDiverged, diverged  # noqa: F401  (PlantDiverged: re-exported)
 from sim_plant.faults import FaultInjector, make_fault
+from sim_plant.rawbatch import RawBatch
+from sim_plant.standalone import StandaloneLoop
 
 __all__ = ["PlantDiverged", "SimPlant", "plant_from_config"]
 
@@ -66,7 +60,7 @@ _DONTWAIT = socket.MSG_DONTWAIT
 _MAX_BUDGET = 1 << 62
 
 
-class SimPlant:
+class SimPlant(StandaloneLoop):
     """The drives of ``net`` on their buses, stepping ``dynamics``.
 
     :param buses: already-open python-can buses by bus name (in-process tests); the rest are opened.
@@ -96,7 +90,7 @@ class SimPlant:
             raise
         #: per port, its raw socket (None: python-can) and the frames queued on it
         self._raw: list[RawFramePort | None] = [RawFramePort.of(p) for p in self.ports]
-        self._batches = [None if r is None else _RawBatch(p) for r, p in zip(self._raw, self.ports)]
+        self._batches = [None if r is None else RawBatch(p) for r, p in zip(self._raw, self.ports)]
         self._any_raw = any(b is not None for b in self._batches)
         index = {p.name: k for k, p in enumerate(self.ports)}
         eds = eds or net.eds or DEFAULT_EDS
@@ -180,7 +174,7 @@ class SimPlant:
     def _sender(self, k: int):
         """What the drives of port k call to send a frame (a ``can.Message``, serialised before the
         call returns: TPDO frames are packed in place).  On a raw socket the frame is packed into
-        the port's :class:`_RawBatch` and goes out with the others of the same frame handling, in
+        the port's :class:`~sim_plant.rawbatch.RawBatch` and goes out with the others of the same frame handling, in
         one ``sendmmsg`` (:meth:`_flush`): the six TPDOs of a SYNC cost one system call."""
         if self._raw[k] is None:
             return self.ports[k].send
@@ -454,106 +448,6 @@ class SimPlant:
 
     poll = process_pending
 
-    #: longest single wait of :meth:`run_forever`, s (how soon it sees ``stop``)
-    STOP_POLL_S = 0.05
-    #: real time: the longest the dynamics may lag the wall clock between SYNCs, s
-    CATCH_UP_S = 0.002
-
-    def _next_deadline(self, now: float) -> float:
-        """Plant time of the drives' next timer (heartbeat due, master heartbeat timeout)."""
-        t = min((d.next_deadline() for d in self.drives), default=math.inf)
-        return t if t > now else now
-
-    def _keep_time(self) -> float:
-        """The stand-alone loop's clock work before it waits: plant time now; in real time the
-        dynamics caught up when no SYNC came for ``CATCH_UP_S``; the drives' timers ticked when due."""
-        now = self.t
-        realtime = not self.lockstep
-        if realtime and now - self.dynamics.t > self.CATCH_UP_S:
-            self._advance(now)                # no SYNC for a while: the robot moves on regardless
-        if now >= self._deadline:
-            if realtime:
-                self._advance(now)
-            self._tick(now)
-            self._deadline = self._next_deadline(now)
-        return now
-
-    def run_forever(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
-        """The stand-alone plant: block on the first bus until a frame or the drives' next timer,
-        handle it (and what waits on the other buses), step in lockstep, tick the drives when a
-        timer is due (:meth:`_frame_pass`; in real time on raw buses with the drive bank,
-        :meth:`_batched_pass`). Returns when ``stop`` is set or after ``duration_s``.
-
-        :raises ValueError: a bus is in memory (:mod:`drivers.memorybus`: for one thread, where
-            the plant is stepped by :meth:`process_pending`; nothing could wake this loop)."""
-        for p in self.ports:
-            if isinstance(getattr(p.bus, "socket", None), MemoryEnd):
-                raise ValueError(f"bus {p.name!r} is in memory, for one thread: its plant runs by "
-                                 "process_pending in the master's thread, not in a loop of its own")
-        if not self._started:
-            self.start()
-        handle = (self._batched_pass() if not self.lockstep and self._receivers and self._receivers[0] is not None
-                  else self._frame_pass())
-        mono = time.monotonic
-        end = math.inf if duration_s is None else mono() + duration_s
-        stopped = stop.is_set if stop is not None else (lambda: False)
-        self._deadline = 0.0
-        while True:
-            wall = mono()
-            if wall >= end or stopped():
-                return
-            handle(self._keep_time(), end - wall)
-
-    def _frame_pass(self):
-        """One wait of :meth:`run_forever`, frame by frame: a blocking receive on the first bus,
-        the frame handled (and what waits on the other buses), the steps due integrated."""
-        lockstep = self.lockstep
-        frame, receive = self._frame, self._receive
-        others = range(1, len(self.ports))
-
-        def handle(now: float, left: float) -> None:
-            # lockstep: plant time stands still between SYNCs, so only the stop poll bounds the wait;
-            # real time: the dynamics never lag the clock by more than CATCH_UP_S (a first SYNC after
-            # a quiet bus would otherwise wait for a long catch-up before its TPDOs)
-            wait = self.STOP_POLL_S if lockstep else min(self._deadline - now, self.CATCH_UP_S)
-            f = receive(0, min(wait, left))
-            if f is None:
-                return
-            now = self.t
-            frame(0, f[0], f[1], now)
-            # the next frame of the first bus is the next blocking receive (no empty poll per frame)
-            for k in others:
-                while (f := receive(k, 0.0)) is not None:
-                    frame(k, f[0], f[1], now)
-            if self._steps_due:
-                self._step(self._steps_due)
-                self._steps_due = 0
-
-        return handle
-
-    def _batched_pass(self):
-        """One wait of :meth:`run_forever` in real time on raw buses with the drive bank: until the
-        first bus is readable, then everything queued on every bus in one pass (:meth:`_drain`: one
-        ``recvmmsg`` per bus, the RPDOs stored by the bank's kernel, the SYNC answered at once, all
-        TPDOs in one ``sendmmsg``), then the steps due.  The master sends its RPDOs and the SYNC
-        together, so one wake-up answers a cycle (frame by frame in Python it took ~50 us)."""
-        import select
-
-        wait_readable = select.select
-        readable = [self._raw[0].rx_socket.fileno()]
-        none: list = []
-
-        def handle(now: float, left: float) -> None:
-            wait = min(self._deadline - now, self.CATCH_UP_S, left)
-            if not wait_readable(readable, none, none, max(wait, 0.0))[0]:
-                return
-            self._drain(self.t)
-            if self._steps_due:
-                self._step(self._steps_due)
-                self._steps_due = 0
-
-        return handle
-
     def close(self) -> None:
         """Close the buses (and recordings); safe to call twice."""
         if self._closed:
@@ -567,64 +461,6 @@ class SimPlant:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class _RawBatch:
-    """Frames queued for one raw socket, sent with one ``sendmmsg`` (``drivers.batchio``'s)."""
-
-    ROWS = 64
-
-    def __init__(self, port: CanPort):
-        from drivers import batchio
-
-        batchio.warm_up()
-        self.name = port.name
-        self._sock = port.bus.raw_frame_sockets()[0] if hasattr(port.bus, "raw_frame_sockets") else port.bus.socket
-        self._send_all = batchio.send_all
-        self.rows = np.zeros((self.ROWS, CANFD_MTU), dtype=np.uint8)
-        self._iov = np.zeros(self.ROWS, dtype=batchio.IOVEC)
-        self._iov["iov_base"] = self.rows.ctypes.data + np.arange(self.ROWS, dtype=np.uint64) * CANFD_MTU
-        self._hdr = np.zeros(self.ROWS, dtype=batchio.MMSGHDR)
-        self._hdr["msg_iov"] = self._iov.ctypes.data + np.arange(self.ROWS, dtype=np.uint64) * 16
-        self._hdr["msg_iovlen"] = 1
-        self._hdr_address = self._hdr.ctypes.data
-        self._iov_len = self._iov["iov_len"]
-        self._st = np.zeros(batchio.ST_SIZE, dtype=np.int64)
-        self._buf = memoryview(self.rows.reshape(-1))
-        self.count = 0
-
-    def add(self, msg: can.Message) -> None:
-        """Queue ``msg`` (serialised now: the caller may pack its frame again at once)."""
-        if self.count == self.ROWS:
-            self.flush()
-        k = self.count
-        at = k * CANFD_MTU
-        data = msg.data
-        n = len(data)
-        buf = self._buf
-        if msg.is_fd:
-            FD_HEADER.pack_into(buf, at, msg.arbitration_id, n, CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0))
-            self._iov_len[k] = CANFD_MTU
-        else:
-            FD_HEADER.pack_into(buf, at, msg.arbitration_id, n, 0)
-            buf[at + DATA_OFFSET + n:at + CAN_MTU] = bytes(8 - n)
-            self._iov_len[k] = CAN_MTU
-        buf[at + DATA_OFFSET:at + DATA_OFFSET + n] = data
-        self.count = k + 1
-
-    def flush(self) -> None:
-        """:raises BusError: the socket refused a frame (naming the bus and the errno)."""
-        count, self.count = self.count, 0
-        if self._send_all(self._sock.fileno(), self._hdr_address, 0, count, self._st) < 0:
-            self.failed(count, int(self._st[ST_ERRNO_INDEX]))
-
-    def failed(self, count: int, e: int) -> None:
-        """:raises BusError: the sendmmsg of ``count`` frames failed with errno ``e``."""
-        import os
-
-        from drivers.errors import BusError
-
-        raise BusError(self.name, f"sendmmsg of {count} frames failed: [Errno {e}] {os.strerror(e)}")
 
 
 def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | None = None,

@@ -12,6 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import sim_plant.factory as factory
 import sim_plant.plant as simplant
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
@@ -28,7 +29,7 @@ SDO_DRIVE = 2
 
 
 def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict:
-    monkeypatch.setattr(simplant, "plant_from_config",
+    monkeypatch.setattr(factory, "plant_from_config",        # what the soft plant's factory builds
                         functools.partial(PLANT_FROM_CONFIG, compiled_drives=compiled))
     cfg = sim_config(QUICK_HOMING)
     model = load_model(cfg)

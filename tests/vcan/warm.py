@@ -25,7 +25,7 @@ warm_up()
 batchio.warm_up()
 warm_up_steady()
 plant_from_config(cfg, lockstep=True).close()          # the compiled drive bank's kernels too
-# the plant's raw socket (sim_plant.plant._RawBatch.flush) calls sendmmsg from Python with its
+# the plant's raw socket (sim_plant.rawbatch.RawBatch.flush) calls sendmmsg from Python with its
 # header's address as an int: a signature of its own (nothing sent for 0 frames)
 batchio.send_all(-1, 0, 0, 0, np.zeros(batchio.ST_SIZE, dtype=np.int64))
 warm_up_trajectories(load_model(cfg))
