@@ -13,10 +13,11 @@ apply those commands at that SYNC, latch their feedback and answer while the cyc
 next cycle's :meth:`~CanopenHardware.read` finds the TPDOs already in (docs/CONVENTIONS.md: still one
 period from measurement to force).  The cycle never waits for the bus's round trip.
 
-With ``loop.soft_plant: in_process`` the simulated robot (``sim_plant.plant.SimPlant``) runs in the
-same thread, at the far end of the bus: in lockstep the cycle lets it handle its pending frames
-before it reads the feedback, so every frame still crosses the bus and the run is deterministic.
-A configured ``virtual`` bus becomes the two ends of a :func:`drivers.pairbus.memory_bus_pair`
+With ``loop.soft_plant: in_process`` the simulated robot runs in the same thread, at the far end
+of the bus (built by the package registered for that soft plant, :mod:`arrowd.plugins`: the
+daemon never imports ``sim_plant``; the cycle requests the plant adds, ``inject``, exist only with
+it): in lockstep the cycle lets it handle its pending frames before it reads the feedback, so
+every frame still crosses the bus and the run is deterministic.  A configured ``virtual`` bus becomes the two ends of a :func:`drivers.pairbus.memory_bus_pair`
 (SocketCAN frames copied between two rings in memory, no system call: the master's raw, batched
 path, as on a cell); a ``udp_can`` bus is opened by each side, and so is a ``socketcan`` bus (vcan).
 
@@ -39,11 +40,15 @@ from collections import deque
 
 import numpy as np
 
+from arrowd.config.bus import network_settings
 from arrowd.errors import ConfigError
 from arrowd.hardware import DriveRequest, Feedback, Hardware, HardwareEvent
-from drivers.errors import BusError
+from arrowd.plugins import soft_plant_builder
 from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, State, decode_statusword,
                             transition)
+from drivers.errors import BusError
+from drivers.master import Master
+from drivers.pairbus import memory_bus_pair
 
 log = logging.getLogger(__name__)
 
@@ -52,8 +57,6 @@ def _pair_buses(net) -> tuple[dict, dict]:
     """(master's, plant's) bus per bus name: the two ends of a
     :func:`drivers.pairbus.memory_bus_pair` (SocketCAN frames in memory, for the one thread that
     runs the cycle and the plant: the master's raw, batched path and the plant's)."""
-    from drivers.pairbus import memory_bus_pair
-
     master, plant = {}, {}
     for b in net.buses:
         if net.drives_on(b.name):
@@ -97,9 +100,10 @@ EVENT_FAULTS = {"heartbeat_lost": "heartbeat_lost", "emcy": "emcy", "boot_up": "
 
 
 class CanopenHardware(Hardware):
-    def __init__(self, master, plant=None):
+    def __init__(self, master, plant=None, requests: dict | None = None):
         self.master = master
         self.plant = plant
+        self._requests = dict(requests or {})   #: the soft plant's cycle requests (its test hooks)
         self.n = n = master.n
         self.request = DriveRequest.DISABLED
         self.feedback = fb = Feedback(n)
@@ -119,19 +123,15 @@ class CanopenHardware(Hardware):
     def from_config(cls, cfg, model=None, *, seed: int | None = None) -> "CanopenHardware":
         """The drives of ``cfg``; with ``loop.soft_plant: in_process`` the soft plant too
         (``seed`` overrides ``plant.seed``)."""
-        from arrowd.config.bus import network_settings
-        from drivers.master import Master
-
         if cfg.sections.get("drives") is None:
             raise ConfigError(f"{cfg.source}: the daemon needs the buses and drives sections")
         net = network_settings(cfg)
-        plant = None
-        if cfg.loop.soft_plant == "in_process":
-            from sim_plant.plant import plant_from_config
-
+        plant, requests = None, {}
+        if cfg.loop.soft_plant != "none":
+            build = soft_plant_builder(cfg)
             for b in net.buses:
                 if b.interface not in IN_PROCESS_INTERFACES:
-                    raise ConfigError(f"{cfg.source}: loop.soft_plant: in_process needs "
+                    raise ConfigError(f"{cfg.source}: loop.soft_plant: {cfg.loop.soft_plant} needs "
                                       f"{' or '.join(IN_PROCESS_INTERFACES)} buses; bus {b.name!r} is "
                                       f"{b.interface!r}")
             lockstep = cfg.loop.pacing == "lockstep"
@@ -142,7 +142,7 @@ class CanopenHardware(Hardware):
             # path, as across processes)
             mbuses, pbuses = _pair_buses(net) if virtual else ({}, {})
             try:
-                plant = plant_from_config(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
+                plant, requests = build(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
             except BaseException:
                 for bus in list(mbuses.values()) + list(pbuses.values()):
                     bus.shutdown()
@@ -161,7 +161,7 @@ class CanopenHardware(Hardware):
             holder.append(master)
         else:
             master = Master(net)
-        return cls(master, plant)
+        return cls(master, plant, requests)
 
     def open(self) -> None:
         if self.plant is not None:
@@ -259,11 +259,9 @@ class CanopenHardware(Hardware):
                 self._events.append(HardwareEvent(kind, ev.drive + 1, ev.message, values))
         return self._events.popleft() if self._events else None
 
-    def inject(self, **kw):
-        """Soft-plant test hooks (``arrowd.loop.cycle`` request ``inject``)."""
-        if self.plant is None:
-            raise ValueError("inject works on the soft plant only")
-        return self.plant.inject(**kw) if hasattr(self.plant, "inject") else None
+    def extra_requests(self) -> dict:
+        """The soft plant's cycle requests (``inject``); none on real drives."""
+        return self._requests
 
     def close(self) -> None:
         if self._closed:

@@ -31,9 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))       # the numpy oracles, the tests' reference
 
-from arrowd.config import load_config  # noqa: E402
+from arrowd.config import load_config, load_model  # noqa: E402
 from arrowd.control import VelocityEstimator, make_controller, warm_up  # noqa: E402
-from arrowd.model import load_model  # noqa: E402
 from arrowd.safety import SafetyMonitor  # noqa: E402
 from arrowd.trajectory import plan_moves, reference_trajectory  # noqa: E402
 from oracles.controllers import make_oracle  # noqa: E402

@@ -14,7 +14,7 @@ import pytest
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
 from arrowd.loop.shared import LAYOUT as LAYOUT_HEADER
-from arrowd.model import load_model
+from arrowd.config import load_model
 from arrowd.telemetry import TelemetryLayout, TelemetryRing
 from arrowd.trajectory import Move
 from arrowd.trajectory.check import check_limits

@@ -12,7 +12,7 @@ from arrowd.config import load_config
 from arrowd.errors import TrajectoryError
 from arrowd.homing import CoordinatedHoming
 from arrowd.loop.reference import Advance, Reference
-from arrowd.model import load_model
+from arrowd.config import load_model
 from arrowd.trajectory import Move, files, parse, reference_trajectory
 from arrowd.trajectory.check import check_limits
 from arrowd.trajectory.plan import MovesPlan, block_ranges, joint_block, moves_plan, n_blocks, samples_plan

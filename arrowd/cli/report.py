@@ -11,9 +11,10 @@ import numpy as np
 
 from arrowd.cli.calls import CommandFailed
 from arrowd.cli.output import EXIT_OK, print_json
+from arrowd.config import load_model
 from arrowd.errors import ArrowdError
 from arrowd.metrics import cartesian_errors, tracking_rms_paper_units
-from arrowd.model import FRICTION_NAMES, THETA_NAMES, load_model
+from arrowd.model import FRICTION_NAMES, THETA_NAMES
 from arrowd.shipped import path as shipped_path
 from arrowd.telemetry import load_run
 

@@ -19,9 +19,8 @@ import multiprocessing as mp
 import threading
 from pathlib import Path
 
-from arrowd.config import load_config
+from arrowd.config import load_config, load_model
 from arrowd.errors import ConfigError
-from arrowd.model import load_model
 from arrowd.sdnotify import Notifier
 from arrowd.server import Server
 from arrowd.server.access import group_id

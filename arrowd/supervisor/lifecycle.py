@@ -73,7 +73,7 @@ class CycleLifecycle:
 
         Forked, the cycle shares the supervisor's pages of numba, LLVM, numpy and scipy.  A
         locking cycle is spawned: it locks each page as it first touches it
-        (``arrowd.loop.pacing.lock_all_memory``), and forked, every page it writes there (Python
+        (``arrowd.realtime.lock_all_memory``), and forked, every page it writes there (Python
         writes a reference count on each object it touches) would be copied, and locked, in its
         first cycles, which then overrun."""
         if (threading.active_count() == 1 and not self.cfg.loop.lock_memory

@@ -13,10 +13,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from arrowd.config import load_config  # noqa: E402
+from arrowd.config import load_config, load_model  # noqa: E402
 from arrowd.control.jit import warm_up  # noqa: E402
 from arrowd.loop.steady import warm_up as warm_up_steady  # noqa: E402
-from arrowd.model import load_model  # noqa: E402
+from arrowd.config import load_model  # noqa: E402
 from arrowd.trajectory.stream import warm_up as warm_up_trajectories  # noqa: E402
 from drivers import batchio  # noqa: E402
 from sim_plant.plant import plant_from_config  # noqa: E402
@@ -26,7 +26,7 @@ warm_up()
 batchio.warm_up()
 warm_up_steady()
 plant_from_config(cfg, lockstep=True).close()          # the compiled drive bank's kernels too
-# the plant's raw socket (sim_plant.plant._RawBatch.flush) calls sendmmsg from Python with its
+# the plant's raw socket (sim_plant.rawbatch.RawBatch.flush) calls sendmmsg from Python with its
 # header's address as an int: a signature of its own (nothing sent for 0 frames)
 batchio.send_all(-1, 0, 0, 0, np.zeros(batchio.ST_SIZE, dtype=np.int64))
 warm_up_trajectories(load_model(cfg))
