@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 
-.PHONY: test demo venv bench clean clean-kernels
+.PHONY: test test-fast lint demo venv bench clean clean-kernels
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -19,8 +19,20 @@ $(STAMP): $(PY) pyproject.toml
 
 venv: $(STAMP)
 
-test: $(STAMP)
+# The whole suite, what CI runs (.ci/run): the linters first, then every tier.
+test: lint
 	$(PY) -m pytest -q
+
+# The edit loop: the unit tier, without the daemon runs, the network namespaces, SocketCAN and the
+# long ones (the markers in pyproject.toml).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not e2e and not netns and not vcan and not slow"
+
+# ruff (pyflakes, bugbear, import order) and import-linter (the layering's contracts), both
+# configured in pyproject.toml; no cache, so that a module that became a package is seen as one.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check --no-cache .
+	$(VENV)/bin/lint-imports --no-cache
 
 demo: $(STAMP)
 	$(PY) -m arrowd.demo
