@@ -87,8 +87,9 @@ def measure(rec: dict, cfg, model, compiled: bool) -> dict:
     for name in ("pd", "l1", "extended_l1"):
         ctrl = make_controller(name, cfg.control, DT, n, compiled=compiled)
         ctrl.reset(rec["q"][0])
-        timings[name] = _time(calls, load, lambda: ctrl.step(b["q"], b["qdot"], b["q_d"], b["qdot_d"],
-                                                             b["qddot_d"], b["Y"], b["R"]))
+        timings[name] = _time(calls, load, lambda ctrl=ctrl: ctrl.step(b["q"], b["qdot"], b["q_d"],
+                                                                       b["qdot_d"], b["qddot_d"],
+                                                                       b["Y"], b["R"]))
     vel = VelocityEstimator(DT, n, cfg.control.velocity_cutoff_hz, compiled=compiled)
     vel.reset(rec["q"][0])
     timings["velocity update"] = _time(calls, load, lambda: vel.update(b["q"]))

@@ -311,7 +311,7 @@ def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
         force = np.linspace(-20.0, 20.0, 6)
         done = 0
         while done < cycles + block:
-            for label, (codec, ops, peer, b, tpdos, samples) in variants.items():
+            for codec, ops, peer, b, tpdos, samples in variants.values():
                 drain, sync, commands, collect = codec.drain, codec.send_sync, ops["send_commands"], ops["collect"]
                 send, recv = peer.send, b.raw_frame_sockets()[1]
                 for _ in range(block):
@@ -346,7 +346,7 @@ def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
         alt = ops["send_commands"].__self__
         floor = {"sendmmsg of the 6 RPDOs": [], "recvmmsg of 6 queued TPDOs": []}
         rx_peer = b.raw_frame_sockets()[1]
-        for k in range(cycles // 2):
+        for _ in range(cycles // 2):
             t0 = pc()
             alt._sendmmsg(alt.tx_fd, alt.tx_addr, alt.n_rpdo, 0x40)
             t1 = pc()
@@ -363,7 +363,7 @@ def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
                 pass
             floor["sendmmsg of the 6 RPDOs"].append(t1 - t0)
             floor["recvmmsg of 6 queued TPDOs"].append(t3 - t2)
-        for label, (codec, ops, peer, b, tpdos, samples) in variants.items():
+        for label, (codec, _ops, _peer, _b, _tpdos, samples) in variants.items():
             assert codec.stale_frames == codec.bad_frames == 0
             for name, ns in samples.items():
                 if label.endswith("ctypes)") and name in ("drain", "send_sync"):

@@ -251,7 +251,7 @@ def cprofile_pass(args) -> dict:
     n = n_home + n_traj
     st = pstats.Stats(prof)
     rows = []
-    for (fname, line, func), (cc, nc, tt, ct, _) in st.stats.items():  # type: ignore[attr-defined]
+    for (fname, line, func), (_cc, nc, tt, ct, _) in st.stats.items():  # type: ignore[attr-defined]
         rows.append({"function": f"{Path(fname).name}:{line}({func})" if line else func,
                      "calls_per_cycle": nc / n, "own_us_per_cycle": tt / n * 1e6,
                      "cum_us_per_cycle": ct / n * 1e6})

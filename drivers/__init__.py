@@ -20,8 +20,16 @@ It never imports arrowd.
 
 from drivers.busload import bus_load, load_table, max_feasible_rate_hz, network_load
 from drivers.cia402 import State, decode_statusword, transition
-from drivers.errors import (BusError, BusUnavailableError, CanopenError, ConfigurationMismatchError,
-                            DriveError, DriveFaultError, DriveTimeoutError, SdoAbortError)
+from drivers.errors import (
+    BusError,
+    BusUnavailableError,
+    CanopenError,
+    ConfigurationMismatchError,
+    DriveError,
+    DriveFaultError,
+    DriveTimeoutError,
+    SdoAbortError,
+)
 from drivers.master import BusEvent, DriveEvent, Feedback, Master
 from drivers.settings import BusSettings, DriveSettings, NetworkSettings, PdoSettings
 

@@ -22,11 +22,15 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 import canopen
-from canopen.objectdictionary import ODArray, ODRecord, ODVariable, ObjectDictionary
-from canopen.objectdictionary import datatypes
+from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVariable, datatypes
 from canopen.sdo.base import SdoBase
 
-from drivers.errors import CommissioningError, ConfigurationMismatchError, DriveTimeoutError, SdoAbortError
+from drivers.errors import (
+    CommissioningError,
+    ConfigurationMismatchError,
+    DriveTimeoutError,
+    SdoAbortError,
+)
 from drivers.sdo import SdoAccess, od_variable
 from drivers.settings import IDENTITY_OBJECTS, DriveSettings
 

@@ -18,8 +18,13 @@ from typing import Protocol, Sequence
 
 from canopen.objectdictionary import ObjectDictionary
 
-from drivers.commissioning import (apply_parameters, check_cst_supported, check_identity, parameters_od,
-                                   write_verified)
+from drivers.commissioning import (
+    apply_parameters,
+    check_cst_supported,
+    check_identity,
+    parameters_od,
+    write_verified,
+)
 from drivers.errors import DriveError, DriveTimeoutError
 from drivers.events import DriveEvents
 from drivers.sdo import SdoAccess
@@ -139,7 +144,7 @@ class Configurator:
         """
         sdo = self.sdo[i]
         own = self.configuration(i)
-        for index, sub, value, what in own:
+        for index, sub, value, _what in own:
             write_verified(sdo, index, sub, value)
         d = self.drives[i]
         if d.dcf is not None:

@@ -43,18 +43,39 @@ import canopen
 import numpy as np
 
 from drivers.bus import CanPort
-from drivers.commissioning import dump_drive
-from drivers.cia402 import State, decode_statusword
-from drivers.configuration import (MODE_CST, MODE_HOMING, NMT_PRE_OPERATIONAL,  # noqa: F401 (re-exported)
-                                   NMT_RESET_COMMUNICATION, NMT_RESET_NODE, NMT_START, NMT_STOP,
-                                   Configurator)
 from drivers.canerror import decode_error_frame
-from drivers.cyclic import (K_BUS_ERROR, K_EMCY, K_HEARTBEAT, CopyableMessage, CyclicCodec,  # noqa: F401
-                            Feedback, frame_port)
+from drivers.cia402 import State, decode_statusword
+from drivers.commissioning import dump_drive
+from drivers.configuration import (  # noqa: F401 (re-exported)
+    MODE_CST,
+    MODE_HOMING,
+    NMT_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
+    NMT_START,
+    NMT_STOP,
+    Configurator,
+)
+from drivers.cyclic import (  # noqa: F401
+    K_BUS_ERROR,
+    K_EMCY,
+    K_HEARTBEAT,
+    CopyableMessage,
+    CyclicCodec,
+    Feedback,
+    frame_port,
+)
 from drivers.errors import DriveFaultError
+from drivers.events import (  # noqa: F401
+    EMCY_MEANINGS,
+    ERROR_REGISTER_BITS,
+    NMT_STATES,
+    BusEvent,
+    DriveEvent,
+    DriveEvents,
+    emcy_meaning,
+)
 from drivers.faultinfo import FaultInquiries
-from drivers.events import (EMCY_MEANINGS, ERROR_REGISTER_BITS, NMT_STATES, BusEvent,  # noqa: F401
-                            DriveEvent, DriveEvents, emcy_meaning)
 from drivers.sdo import PumpedSdoClient, SdoAccess
 from drivers.settings import DriveSettings, NetworkSettings
 from drivers.statewalk import StateWalker

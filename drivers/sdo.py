@@ -14,7 +14,7 @@ import time
 from typing import Callable
 
 import can
-from canopen.objectdictionary import ODVariable, ObjectDictionary
+from canopen.objectdictionary import ObjectDictionary, ODVariable
 from canopen.sdo.client import SdoClient
 from canopen.sdo.constants import RESPONSE_ABORTED
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError

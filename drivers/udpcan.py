@@ -52,8 +52,16 @@ from typing import Any
 import can
 from can import BusABC, CanProtocol
 
-from drivers.canframe import (CAN_ERR_FLAG, CAN_MTU, CANFD_MTU, filter_pairs,
-                              pack_message, parse_filter_bytes, receive_frame, unpack_message)
+from drivers.canframe import (
+    CAN_ERR_FLAG,
+    CAN_MTU,
+    CANFD_MTU,
+    filter_pairs,
+    pack_message,
+    parse_filter_bytes,
+    receive_frame,
+    unpack_message,
+)
 
 SO_ATTACH_FILTER = 26         #: linux/asm-generic/socket.h
 UDP_HEADER = 8                #: a UDP socket's filter sees the UDP header, then the payload
