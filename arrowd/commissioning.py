@@ -16,6 +16,10 @@ import sys
 from pathlib import Path
 
 from arrowd import shipped
+from arrowd.canopen_hw import CanopenHardware
+from arrowd.config import load_config
+from arrowd.errors import ArrowdError
+from drivers.errors import CanopenError
 
 log = logging.getLogger("arrowd.commissioning")
 
@@ -41,9 +45,6 @@ def dump_drives(config_path: str, out_dir: str | Path) -> list[tuple[Path, int, 
 
     :raises ArrowdError: a bad configuration; :raises CanopenError: a bus or a drive failed.
     """
-    from arrowd.canopen_hw import CanopenHardware
-    from arrowd.config import load_config
-
     cfg = load_config(config_path)
     logging.getLogger("canopen").setLevel(logging.WARNING)
     hw = CanopenHardware.from_config(cfg)
@@ -65,9 +66,6 @@ def dump_drives(config_path: str, out_dir: str | Path) -> list[tuple[Path, int, 
 
 
 def dump_drives_main(config_path: str, out_dir: str) -> int:
-    from arrowd.errors import ArrowdError
-    from drivers.errors import CanopenError
-
     try:
         dumped = dump_drives(config_path, out_dir)
     except (ArrowdError, CanopenError) as exc:

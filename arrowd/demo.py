@@ -24,7 +24,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from arrowd import shipped
+import numpy as np
+
+from arrowd import shipped, trajfile
+from arrowd.cli import _plots
+from arrowd.metrics import cartesian_errors, improvement_pct, tracking_rms_paper_units
+from arrowd.model import load_model
+from arrowd.server.client import Client, Unreachable
+from arrowd.telemetry import load_run
 
 #: the shipped soft-plant configuration and reference trajectory (in the tree: config/, examples/)
 CONFIG = shipped.path("sim.yaml")
@@ -84,8 +91,6 @@ def start_daemon(config: Path, socket_path: str, out: Path) -> subprocess.Popen:
 
 
 def wait_serving(proc: subprocess.Popen, socket_path: str, out: Path):
-    from arrowd.server.client import Client, Unreachable
-
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -147,10 +152,6 @@ def hold_cycles(client, seconds: float, bar: Progress) -> None:
 # ------------------------------------------------------------------ the runs
 def evaluate(path: Path):
     """(run, model, rms) as ``arrowctl report`` computes them."""
-    from arrowd.metrics import tracking_rms_paper_units
-    from arrowd.model import load_model
-    from arrowd.telemetry import load_run
-
     run = load_run(path)
     model = load_model(run.meta.get("config") or CONFIG)
     return run, model, tracking_rms_paper_units(model, run["xd"], run["qd"], run["q"])
@@ -159,8 +160,6 @@ def evaluate(path: Path):
 def table(results: dict) -> str:
     """RMS figures of L1, extended L1 (the paper's) and extended L1 with friction, each extended
     controller's improvement over L1."""
-    from arrowd.metrics import improvement_pct
-
     l1 = results["l1"]["rms"]
     ext, fri = results["extended_l1"]["rms"], results["extended_l1_friction"]["rms"]
     rows = [("RMS_J (26)", "rms_j_mm", "mm", "{:.4f}"), ("RMS_T (27)", "rms_t_mm", "mm", "{:.4f}"),
@@ -175,17 +174,12 @@ def table(results: dict) -> str:
 
 
 def write_plots(out: Path, results: dict) -> list[Path]:
-    try:
+    try:                        # matplotlib is optional (the plot extra): no plots without it
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
         return []
-    import numpy as np
-
-    from arrowd.cli import _plots
-    from arrowd.metrics import cartesian_errors
-
     written: list[Path] = []
     for name, r in results.items():
         written += [Path(p) for p in _plots(str(out / "plots" / name), r["run"], r["model"],
@@ -231,8 +225,6 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.monotonic()
     out = Path(args.out).absolute()
     out.mkdir(parents=True, exist_ok=True)
-    from arrowd import trajfile
-
     traj = trajfile.load_trajectory(args.moves)
     params = trajfile.to_run_params(traj)
     sockdir = tempfile.mkdtemp(prefix="arrowd-demo-")

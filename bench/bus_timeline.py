@@ -17,6 +17,8 @@ bus's group is routed to lo (a private network namespace), as every ``udp_can`` 
 from __future__ import annotations
 
 import argparse
+import json
+import signal
 import socket
 import struct
 import sys
@@ -51,8 +53,6 @@ def record(channel: str, seconds: float, out: str) -> int:
     sender = np.zeros(n_max, dtype=np.uint16)
     end = time.monotonic() + seconds
     stop = []
-    import signal
-
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(1))
     n = 0
@@ -131,8 +131,6 @@ def main(argv=None) -> int:
         channel, seconds, out = args.record
         print(f"bus_timeline: {record(channel, float(seconds), out)} frames", file=sys.stderr)
     if args.analyse:
-        import json
-
         print(json.dumps(analyse(args.analyse, args.rate_hz, args.late_us), indent=1))
     return 0
 

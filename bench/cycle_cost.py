@@ -43,7 +43,9 @@ then shares the caches with the cycle, so the figures are higher than a cell's.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -84,8 +86,6 @@ def _config(plant: str, interface: str) -> str:
 
 
 def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20) -> dict:
-    import logging
-
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_config
     from arrowd.loop.cycle import PHASES, Cycle
@@ -285,8 +285,6 @@ def measure(config: str, min_cycles: int, plant_mode: str, max_faults: int = 20)
     except Faulted as exc:
         fault = str(exc)
     finally:
-        import gc
-
         gc.enable()
         cyc.shutdown()
         ring.close()

@@ -34,8 +34,11 @@ medians and p99 in us, never fails on a time.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
+import select
+import struct
 import sys
 import time
 from pathlib import Path
@@ -45,6 +48,7 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import can  # noqa: E402
+import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drivers.bus import CanPort  # noqa: E402
@@ -116,8 +120,6 @@ def _drives(n_tpdo: int) -> tuple[DriveSettings, ...]:
 
 
 def per_cycle(cycles: int) -> dict:
-    import struct
-
     out = {}
     pc = time.perf_counter_ns
     for n_tpdo in (1, 2):
@@ -172,8 +174,6 @@ class PyCtypesBatch:
     the alternative measured against :mod:`drivers.batchio`'s syscalls-in-the-kernel."""
 
     def __init__(self, codec: CyclicCodec):
-        import ctypes
-
         from drivers import batchio as bio
         self.codec, self.b = codec, codec._batch
         libc = ctypes.CDLL(None, use_errno=True)
@@ -201,7 +201,6 @@ class PyCtypesBatch:
             sent += r
 
     def collect(self, deadline_s):
-        import select
         b = self.b
         ls = b.lane_state
         while ls[0, 0] > 0 or ls[0, 1] > 0:
@@ -226,7 +225,6 @@ def _py_kernels(bio):
     global _PY_KERNELS
     if _PY_KERNELS is not None:
         return _PY_KERNELS
-    import numba
 
     @numba.njit(cache=True)
     def pack(ctx, controlword, force):
@@ -284,8 +282,6 @@ def _py_kernels(bio):
 def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
     """One cycle's calls on a raw udp_can bus: per frame vs batched (syscalls in numba) vs batched
     (syscalls through ctypes from Python), interleaved in blocks of ``block`` cycles."""
-    import struct
-
     drives = _drives(1)
     pc = time.perf_counter_ns
     variants = {}

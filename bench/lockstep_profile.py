@@ -42,6 +42,7 @@ import argparse
 import cProfile
 import hashlib
 import json
+import logging
 import os
 import pstats
 import sys
@@ -60,8 +61,6 @@ STAGES = ("plant_dynamics", "sim_drives", "master", "controller", "safety", "sta
 
 
 def build(config: str, telemetry: bool):
-    import logging
-
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_config
     from arrowd.loop.cycle import Cycle

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import os
 import sys
 import time
@@ -215,8 +216,6 @@ def main(argv=None) -> int:
     ]
     t0 = time.perf_counter()
     if args.jobs > 1:
-        import multiprocessing as mp
-
         with mp.get_context("fork").Pool(args.jobs) as pool:
             res = dict(pool.map(_job, specs, chunksize=1))
     else:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -71,8 +72,6 @@ def dynamics_step(cfg, model, n: int, mode: str) -> dict:
 
 
 def lockstep_plant(cfg, model, cycles: int, compiled: bool, compiled_drives: bool = True) -> dict:
-    import logging
-
     from arrowd.canopen_hw import _pair_buses
     from arrowd.config.bus import network_settings
     from drivers.cia402 import State

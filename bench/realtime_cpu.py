@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -35,6 +36,9 @@ from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import can  # noqa: E402
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -52,8 +56,6 @@ def cpu_s(stat_path: str) -> float:
 
 def run_master(net, seconds: float, plant_stat: str, buses=None) -> dict:
     """Bring up, enable, then ``seconds`` of 5 kHz cycles; the plant's CPU over that window."""
-    import numpy as np
-
     from drivers.master import Master
 
     master = Master(net, buses=buses, clock=time.monotonic)
@@ -128,8 +130,6 @@ def inside_netns(args) -> dict:
 
 
 def in_thread(args) -> dict:
-    import can
-
     from arrowd.config import load_config
     from arrowd.config.bus import network_settings
     from sim_plant.plant import plant_from_config
@@ -179,8 +179,6 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    import logging
-
     logging.getLogger("canopen").setLevel(logging.WARNING)
     if args.mode == "netns" and not args.inside:
         from sim_plant import netns

@@ -43,6 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import can  # noqa: E402
 import numpy as np  # noqa: E402
 
 
@@ -110,8 +111,6 @@ def raw_frames(channel: str, n: int, transport: str = "vcan", burst: int = 1) ->
 
 
 def python_can_frames(channel: str, n: int) -> dict:
-    import can
-
     tx = can.Bus(interface="socketcan", channel=channel)
     rx = can.Bus(interface="socketcan", channel=channel)
     msg = can.Message(arbitration_id=0x181, data=bytes(6), is_extended_id=False)

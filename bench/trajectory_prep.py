@@ -48,14 +48,14 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
 def _moves(duration_s: float):
     """Point-to-point moves across the workspace (1.0 s each, 0.25 s rests), at least ``duration_s``."""
-    import numpy as np
-
     rng = np.random.default_rng(1)
     out, t = [], 0.0
     while t < duration_s - 0.25:
@@ -66,8 +66,6 @@ def _moves(duration_s: float):
 
 
 def write_case(kind: str, duration_s: float, directory: Path) -> Path:
-    import numpy as np
-
     from arrowd.config import load_config
     from arrowd.model import load_model
     from arrowd.planner import moves_plan
@@ -96,8 +94,6 @@ def write_case(kind: str, duration_s: float, directory: Path) -> Path:
 
 def run_case(path: str) -> dict:
     """One case in this process (see the module)."""
-    import numpy as np
-
     from arrowd import trajfile
     from arrowd.config import load_config
     from arrowd.model import load_model

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
+import multiprocessing as mp
 import os
 import sys
 import time
@@ -83,8 +84,6 @@ def main(argv=None) -> int:
           f"of the reference trajectory, {args.jobs} worker(s)", flush=True)
     t0 = time.perf_counter()
     if args.jobs > 1 and len(grid) > 1:
-        import multiprocessing as mp
-
         with mp.get_context("fork").Pool(args.jobs) as pool:
             rows = pool.map(_run, grid, chunksize=1)
     else:

@@ -26,10 +26,13 @@ from __future__ import annotations
 
 import argparse
 import glob
+import json
 import os
 import re
+import selectors
 import shlex
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
@@ -166,8 +169,6 @@ def python_files(python: str, modules: list[str], *, then: str = "", env: dict |
                            env=env)
         if r.returncode != 0:
             raise RuntimeError(f"listing the files of {modules}: {r.stderr.strip()[-2000:]}")
-        import json
-
         paths = json.load(out)
     keep = set()
     exclude = tuple(os.path.realpath(e) for e in exclude) + ("/proc", "/sys", "/dev", out.name)
@@ -193,8 +194,6 @@ def _cpio_entry(f, name: str, st: os.stat_result, data: bytes = b"") -> None:
 def write_preload(f, paths: list[str], root: str = "preload") -> int:
     """Append to ``f`` a newc archive with each of ``paths`` (regular files, canonical paths) under
     ``root``/, their directories first; bytes of file data written."""
-    import stat
-
     dirs: set[str] = set()
     total = 0
     _cpio_entry(f, root, os.stat("/"))
@@ -295,8 +294,6 @@ def run(command: str, results: Path, *, cwd: str | None = None, timeout_s: float
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:
             deadline = t0 + timeout_s
-            import selectors
-
             sel = selectors.DefaultSelector()
             sel.register(proc.stdout, selectors.EVENT_READ)
             while True:
