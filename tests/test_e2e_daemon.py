@@ -1,11 +1,15 @@
 """End to end: a real ``arrowd`` on config/sim.yaml, ``arrowctl`` and the test as separate processes.
 
-One daemon for the whole module (homing costs about 20 s of wall time here), started in a private
-directory (its ``runs_dir`` ``runs`` resolves there) with ``--socket`` in that directory, homed once
-by ``test_home_with_subscription`` and reused; the teardown sends SIGTERM and asserts exit code 0
-and a log without tracebacks.  The tests run in file order: first what needs an unhomed daemon,
-then motion, then estop at the end.  Moves are 0.2-0.4 s (the lockstep CAN cycle runs at about
-3.5 wall seconds per simulated second on this machine); timeouts are generous and never asserted.
+The daemons run in private directories (their ``runs_dir`` ``runs`` resolves there) with
+``--socket`` there.  A daemon is shared by the tests as long as it can serve them, since starting
+and homing one is the slow part: each test asks for the state it needs (``daemon``: any running
+daemon; ``unhomed``: one never homed; ``homed``: one homed, ready, at X0, the default controller,
+not recording) and the fixture brings the shared daemon there, or starts a new one where that
+cannot be done (homing cannot be undone; a test may end its daemon).  So every test passes alone
+and in any order, and in file order one daemon serves them all: first what needs it unhomed, then
+``test_home_with_subscription`` homes it, then motion, then estop and SIGTERM at the end.  Each
+daemon, when retired, must exit 0 on SIGTERM with a log without tracebacks.  Moves are 0.2-0.4 s;
+timeouts are generous and never asserted.
 """
 
 from __future__ import annotations
@@ -24,8 +28,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from arrowd.cli import UPLOAD_CHUNK_SAMPLES
+from arrowd.metrics import tracking_rms_paper_units
+from arrowd.model import load_model
 from arrowd.server.client import Client
 from arrowd.server.errors import RpcError
+from arrowd.telemetry import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -35,6 +43,7 @@ X0 = [0.0, 0.0, -0.30, 0.0]
 DT = 2e-4
 START_TIMEOUT_S = 120.0
 MOTION_TIMEOUT_S = 180.0
+DEFAULT_CONTROLLER = "extended_l1"        # control.controller of config/arrow.yaml (sim.yaml's base)
 
 ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 ENV.pop("ARROWD_SOCKET", None)
@@ -88,25 +97,74 @@ class Daemon:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait(10)
-            raise AssertionError(f"arrowd did not exit within 60 s of SIGTERM:\n{self.log()[-3000:]}")
+            raise AssertionError(
+                f"arrowd did not exit within 60 s of SIGTERM:\n{self.log()[-3000:]}") from None
         finally:
             self._log.close()
 
+    def retire(self) -> None:
+        """SIGTERM (unless a test ended it already), then what a clean exit leaves."""
+        rc = self.terminate()
+        log = self.log()
+        assert rc == 0, f"arrowd ({self.dir}) exited with {rc} after SIGTERM:\n{log[-3000:]}"
+        assert "arrowd: stopped" in log.splitlines()[-1], log[-2000:]
+        assert "Traceback" not in log, log
+        assert "leaked shared_memory" not in log, log[-2000:]     # status block and ring unlinked
+        assert not os.path.exists(self.socket), f"the socket {self.socket} was not removed at exit"
+
+
+class Daemons:
+    """The module's shared daemon: the one running, replaced by a new one when asked to."""
+
+    def __init__(self, tmp_path_factory):
+        self._tmp = tmp_path_factory
+        self.current: Daemon | None = None
+
+    def running(self) -> Daemon:
+        if self.current is not None and self.current.proc.poll() is not None:
+            self.retire()                                   # a test ended it (SIGTERM)
+        if self.current is None:
+            d = Daemon(self._tmp.mktemp("e2e"))
+            self.current = d                                # retired at the end even if it fails
+            d.wait_serving()
+        return self.current
+
+    def fresh(self) -> Daemon:
+        if self.current is not None:
+            self.retire()
+        return self.running()
+
+    def retire(self) -> None:
+        d, self.current = self.current, None
+        if d is not None:
+            d.retire()
+
 
 @pytest.fixture(scope="module")
-def daemon(tmp_path_factory):
-    d = Daemon(tmp_path_factory.mktemp("e2e"))
+def daemons(tmp_path_factory):
+    pool = Daemons(tmp_path_factory)
     try:
-        d.wait_serving()
-        yield d
+        yield pool
     finally:
-        rc = d.terminate()
-    log = d.log()
-    assert rc == 0, f"arrowd exited with {rc} after SIGTERM:\n{log[-3000:]}"
-    assert "arrowd: stopped" in log.splitlines()[-1], log[-2000:]
-    assert "Traceback" not in log, log
-    assert "leaked shared_memory" not in log, log[-2000:]     # status block and ring unlinked
-    assert not os.path.exists(d.socket), "the socket was not removed at exit"
+        pool.retire()
+
+
+@pytest.fixture
+def daemon(daemons) -> Daemon:
+    """A running daemon, in whatever state the tests before left it."""
+    return daemons.running()
+
+
+@pytest.fixture
+def unhomed(daemons) -> Daemon:
+    """A daemon never homed, disabled (a new one once the shared one was homed)."""
+    d = daemons.running()
+    st = status(d)
+    if st["homed"] or st["state"] != "disabled":
+        d = daemons.fresh()
+        st = status(d)
+    assert st["state"] == "disabled" and not st["homed"], st
+    return d
 
 
 def ctl(d: Daemon, *args: str, timeout: float = MOTION_TIMEOUT_S, socket_path: str | None = None):
@@ -162,16 +220,26 @@ def go_home_pose(d: Daemon) -> None:
 
 @pytest.fixture
 def homed(daemon):
-    """The daemon homed and ready (homing happens once, in test_home_with_subscription)."""
-    st = status(daemon)
+    """The daemon homed, ready and at rest at X0, with the default controller and no recording
+    open (in file order it was homed by test_home_with_subscription and all this holds already)."""
+    st = wait_state(daemon, lambda s: s not in ("homing", "running"))
+    if st["state"] in ("fault", "estop"):
+        p = ctl(daemon, "reset")
+        assert p.returncode == 0, p.stderr
+        st = wait_state(daemon, lambda s: s == "disabled", 30)
     if not st["homed"]:
         p = ctl(daemon, "home")
         assert p.returncode == 0, p.stderr
-    st = wait_state(daemon, lambda s: s not in ("homing", "running"))
+        st = wait_state(daemon, lambda s: s not in ("homing", "running"))
     if st["state"] == "disabled":
         assert ctl(daemon, "enable").returncode == 0
         st = wait_state(daemon, lambda s: s == "ready", 30)
     assert st["state"] == "ready" and st["homed"], st
+    if st["recording"]:
+        assert ctl(daemon, "record", "stop").returncode == 0
+    if st["controller"] != DEFAULT_CONTROLLER:
+        assert ctl(daemon, "controller", DEFAULT_CONTROLLER).returncode == 0
+    go_home_pose(daemon)
     return daemon
 
 
@@ -210,8 +278,8 @@ def test_usage_errors_exit_2(tmp_path, args):
 
 
 # ------------------------------------------------------------------ before homing
-def test_status_before_homing(daemon):
-    p = ctl(daemon, "status")
+def test_status_before_homing(unhomed):
+    p = ctl(unhomed, "status")
     assert p.returncode == 0, p.stderr
     lines = p.stdout.splitlines()
     assert lines[0] == "state       disabled (not homed)"
@@ -222,8 +290,8 @@ def test_status_before_homing(daemon):
     assert any(ln.startswith("cycle       5000.0 Hz, ") for ln in lines)
     assert any(ln.startswith("compute_us  p50 ") for ln in lines)
 
-    p1, st1 = ctl_json(daemon, "status")
-    p2, st2 = ctl_json(daemon, "status")
+    p1, st1 = ctl_json(unhomed, "status")
+    p2, st2 = ctl_json(unhomed, "status")
     assert p1.returncode == p2.returncode == 0
     for st in (st1, st2):
         assert st["state"] == "disabled" and st["homed"] is False
@@ -251,25 +319,25 @@ def test_server_info(daemon):
     assert len(info["clients"]) >= 1
 
 
-def test_motion_refused_before_homing(daemon):
-    p = ctl(daemon, "move", 0.05, 0, -0.3, 0, "--duration", 0.3)
+def test_motion_refused_before_homing(unhomed):
+    p = ctl(unhomed, "move", 0.05, 0, -0.3, 0, "--duration", 0.3)
     assert p.returncode == 1 and "arrowctl: move: not homed" in p.stderr
-    p, out = ctl_json(daemon, "move", 0.05, 0, -0.3, 0)
+    p, out = ctl_json(unhomed, "move", 0.05, 0, -0.3, 0)
     assert p.returncode == 1 and out["error"]["code"] == -32000 and out["error"]["message"] == "not homed"
-    p = ctl(daemon, "run", EXAMPLES / "short.csv")
+    p = ctl(unhomed, "run", EXAMPLES / "short.csv")
     assert p.returncode == 1 and "arrowctl: run: not homed" in p.stderr
-    p = ctl(daemon, "run", EXAMPLES / "reference.yaml", "--record", "never.csv")
+    p = ctl(unhomed, "run", EXAMPLES / "reference.yaml", "--record", "never.csv")
     assert p.returncode == 1 and "not homed" in p.stderr
-    p = ctl(daemon, "enable")
+    p = ctl(unhomed, "enable")
     assert p.returncode == 1 and "not homed" in p.stderr
     for method, params in (("move_to", {"pose": X0, "duration": 0.3}),
                            ("run", {"moves": [{"to": X0, "duration": 0.3}]})):
-        err = rpc_error(daemon, method, params)
+        err = rpc_error(unhomed, method, params)
         assert (err.code, err.message) == (-32000, "not homed")
-    p = ctl(daemon, "record", "stop")
+    p = ctl(unhomed, "record", "stop")
     assert p.returncode == 1 and "not recording" in p.stderr
-    assert not (daemon.dir / "never.csv").exists()
-    assert_serving(daemon, "disabled")
+    assert not (unhomed.dir / "never.csv").exists()
+    assert_serving(unhomed, "disabled")
 
 
 def _raw_exchange(c: Client, line: bytes) -> dict:
@@ -326,8 +394,8 @@ PARAM_CASES = [
 ]
 
 
-def test_protocol_errors_leave_the_daemon_serving(daemon):
-    with Client(daemon.socket, timeout=10) as c:
+def test_protocol_errors_leave_the_daemon_serving(unhomed):
+    with Client(unhomed.socket, timeout=10) as c:
         for line, code, rid, _ in PROTOCOL_CASES:
             msg = _raw_exchange(c, line)
             assert msg.get("jsonrpc") == "2.0" and "result" not in msg, (line, msg)
@@ -348,7 +416,7 @@ def test_protocol_errors_leave_the_daemon_serving(daemon):
                 assert ei.value.data == {"param": param}, (method, params, ei.value.data)
         assert c.call("status")["state"] == "disabled"
     # and new connections too; nothing was recorded or moved
-    st = assert_serving(daemon, "disabled")
+    st = assert_serving(unhomed, "disabled")
     assert st["recording"] is False and st["pose"] == pytest.approx(X0, abs=1e-12)
 
 
@@ -360,11 +428,11 @@ def test_json_errors_through_arrowctl(daemon):
 
 
 # ------------------------------------------------------------------ homing
-def test_home_with_subscription(daemon):
+def test_home_with_subscription(unhomed):
     notes: list = []
     seen_states: list = []
     stop = threading.Event()
-    sub = Client(daemon.socket, timeout=10)
+    sub = Client(unhomed.socket, timeout=10)
     result = sub.call("subscribe", {"topics": ["state", "progress", "telemetry"], "decimation": 5})
     assert sorted(result["topics"]) == ["progress", "state", "telemetry"] and result["decimation"] == 5
 
@@ -377,20 +445,20 @@ def test_home_with_subscription(daemon):
     reader = threading.Thread(target=drain, daemon=True)
     reader.start()
     try:
-        home = subprocess.Popen(ARROWCTL + ["--socket", daemon.socket, "home"], cwd=daemon.dir,
+        home = subprocess.Popen(ARROWCTL + ["--socket", unhomed.socket, "home"], cwd=unhomed.dir,
                                 env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         # while homing: other clients are answered, motion and controller changes are refused
-        st = wait_state(daemon, lambda s: s != "disabled", 60)
+        st = wait_state(unhomed, lambda s: s != "disabled", 60)
         seen_states.append(st["state"])
         assert st["state"] == "homing", st
-        refusals = {m: rpc_error(daemon, m, p) for m, p in
+        refusals = {m: rpc_error(unhomed, m, p) for m, p in
                     (("home", {}), ("move_to", {"pose": X0}), ("set_controller", {"name": "pd"}),
                      ("enable", {}), ("disable", {}), ("run", {"moves": [{"to": X0, "duration": 0.3}]}))}
         for m, err in refusals.items():
             assert err.code == -32000, (m, err.code, err.message)
         assert "homing" in refusals["home"].message
         assert "homing" in refusals["set_controller"].message
-        assert status(daemon)["state"] == "homing"
+        assert status(unhomed)["state"] == "homing"
         out, err = home.communicate(timeout=MOTION_TIMEOUT_S)
         assert home.returncode == 0, err
         assert out.strip() == "home: done (ready)"
@@ -420,12 +488,10 @@ def test_home_with_subscription(daemon):
     assert r["topics"] == [] and isinstance(r["dropped"], int)
     sub.close()
 
-    st = assert_serving(daemon, "ready")
+    st = assert_serving(unhomed, "ready")
     assert st["homed"] is True and st["fault"] is None
     assert st["pose"] == pytest.approx(X0, abs=2e-5)
     # homing ends at X0 with the controller holding it: joint positions of the model at X0
-    from arrowd.model import load_model
-
     q0 = load_model(ROOT / "config" / "arrow.yaml").inverse_kinematics(np.array(X0))
     assert np.max(np.abs(np.array(st["q"]) - q0)) < 1e-4
 
@@ -459,8 +525,6 @@ def test_move_and_move_to(homed):
     assert np.max(np.abs(np.subtract(st["pose"][:3], target[:3]))) < 2e-4
     assert abs(st["pose"][3] - target[3]) < math.radians(0.02)
     # the measured pose: forward kinematics of the measured joints, beside the desired one
-    from arrowd.model import load_model
-
     q_fk = load_model(SIM).inverse_kinematics(np.array(st["pose_measured"]))
     np.testing.assert_allclose(q_fk, st["q"], atol=1e-6)   # FK of q (redundant: least squares)
     assert np.max(np.abs(np.subtract(st["pose_measured"][:3], target[:3]))) < 1e-4
@@ -479,8 +543,6 @@ def test_move_and_move_to(homed):
     assert st["state"] == "ready" and abs(st["pose"][1] + 0.01) < 2e-4
     rec = st["record"]
     assert rec["path"] == str(homed.runs / "moves" / "m1.csv") and rec["dropped_rows"] == 0
-    from arrowd.telemetry import load_run
-
     run = load_run(rec["path"])
     # plan_move_to: 0.2 s quintic then 0.02 s at rest, one row per cycle
     assert len(run["t"]) == rec["rows"] == round(0.22 / DT) + 1
@@ -577,8 +639,6 @@ t,x,y,z,theta
 
 
 def _check_recording(path: Path, samples: int, controller: str) -> "object":
-    from arrowd.telemetry import load_run
-
     run = load_run(path)
     n = len(run["t"])
     assert n == samples, (n, samples)
@@ -618,9 +678,6 @@ def test_run_csv_with_approach_recorded_and_reported(homed, tmp_path):
     assert st["pose"] == pytest.approx([0.01, 0.0, -0.3, 0.0], abs=2e-4)
 
     # report: the same numbers as arrowd.metrics on the file
-    from arrowd.metrics import tracking_rms_paper_units
-    from arrowd.model import load_model
-
     expect = tracking_rms_paper_units(load_model(SIM), run["xd"], run["qd"], run["q"])
     p, rep = ctl_json(homed, "report", out_csv)
     assert p.returncode == 0, p.stderr
@@ -646,8 +703,6 @@ def test_run_csv_with_approach_recorded_and_reported(homed, tmp_path):
 def test_run_long_csv_sent_in_pieces(homed, tmp_path):
     """A sample file longer than one request may carry goes up in chunks (``upload``) and runs as
     one trajectory: the recording's desired pose is the file's path through every chunk."""
-    from arrowd.cli import UPLOAD_CHUNK_SAMPLES
-
     go_home_pose(homed)
     n = 2 * UPLOAD_CHUNK_SAMPLES + 500
     t = np.linspace(0.0, 0.8, n)
@@ -753,8 +808,6 @@ def test_record_start_stop_mat(homed, tmp_path):
     p, rec = ctl_json(homed, "record", "stop")
     assert p.returncode == 0, p.stderr
     assert rec["path"] == str(out) and rec["dropped_rows"] == 0 and rec["rows"] > 0.2 / DT
-    from arrowd.telemetry import load_run
-
     run = load_run(out)
     assert len(run["t"]) == rec["rows"]
     assert np.all(np.diff(run["cycle"]) == 1) and run.meta["dropped_rows"] == 0
@@ -772,6 +825,7 @@ def test_record_paths_stay_under_runs_dir(homed, tmp_path):
     symlink out of it or an existing file is refused with -32602 naming the parameter, and a
     refused request creates nothing (no directory, no file, no shared memory)."""
     runs = homed.runs
+    runs.mkdir(exist_ok=True)          # the daemon makes it at its first recording: maybe none yet
     outside = tmp_path / "outside"
     outside.mkdir()
     (runs / "out-link").symlink_to(outside)                    # a directory link leading out
@@ -790,7 +844,7 @@ def test_record_paths_stay_under_runs_dir(homed, tmp_path):
     assert list(outside.iterdir()) == [] and not (tmp_path / "newdir").exists()
     assert not (tmp_path / "x.csv").exists() and not os.path.exists("/etc/arrowd-x.csv")
     assert (runs / "exists.csv").read_text() == "keep" and not (runs / "sub").exists()
-    assert _shm_blocks() <= before                              # no shared block left behind
+    assert _shm_blocks() <= before, _shm_blocks() - before      # no shared block left behind
     # inside runs_dir, absolute or relative, new directories made: accepted
     p = ctl(homed, "record", "start", str(runs / "deep" / "a.csv"))
     assert p.returncode == 0, p.stderr
@@ -979,8 +1033,6 @@ def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
     p = ctl(homed, "status")
     assert "fault       estop: emergency stop requested" in p.stdout
     # the recording was flushed at the fault: contiguous, the fault in its metadata
-    from arrowd.telemetry import load_run
-
     rec = st["last_record"]                          # --no-wait: the daemon's file, under runs_dir
     assert Path(rec["path"]).parent == homed.runs / "arrowctl" and rec["dropped_rows"] == 0
     assert not out.exists()
@@ -1020,7 +1072,8 @@ def test_estop_flushes_the_recording_then_reset(homed, tmp_path):
 
 
 def test_sigterm_while_running_stops_and_writes_the_recording(homed, tmp_path):
-    """The last test: SIGTERM during a recorded run ends the motion, writes the file, exits 0."""
+    """SIGTERM during a recorded run ends the motion, writes the file, exits 0 (last in file
+    order: it ends the shared daemon, and a test after it gets a new one)."""
     out = tmp_path / "sigterm.csv"
     p, res = ctl_json(homed, "run", EXAMPLES / "reference.yaml", "--record", out, "--no-wait")
     assert p.returncode == 0, p.stderr
@@ -1033,8 +1086,6 @@ def test_sigterm_while_running_stops_and_writes_the_recording(homed, tmp_path):
     log = homed.log()
     tail = log[log.index("SIGTERM received"):]
     assert "running -> ready" in tail and "arrowd: stopped" in tail
-    from arrowd.telemetry import load_run
-
     assert not out.exists()                      # --no-wait: the file stays in the daemon's runs_dir
     run = load_run(res["record"])
     n = len(run["t"])
