@@ -10,8 +10,9 @@ import sys
 
 import pytest
 
-from conftest import ROOT
 from sim_plant import netns
+
+from conftest import ROOT
 
 ENV_FLAG = "ARROW_UDPCAN_NS"
 #: generous upper bound for a frame that is sent (both cores may be busy)

@@ -10,10 +10,11 @@ import struct
 import can
 import pytest
 
-from cyclehelp import enable_and_hold, plant_cycle, run_until
 from drivers import canerror as ce
 from drivers import canframe as cf
 from drivers.canerror import decode_error_frame
+
+from cyclehelp import enable_and_hold, plant_cycle, run_until
 
 
 def data(**bytes_at) -> bytes:

@@ -62,10 +62,11 @@ def test_read_link_says_why_it_cannot():
 
 
 def test_check_plans_with_the_links_bit_rates(monkeypatch):
-    from arrowd.config import load_config
     from arrowd.config import bus as busconf
-    from conftest import ROOT
+    from arrowd.config import load_config
     from drivers import linkinfo
+
+    from conftest import ROOT
 
     links = {f"can{k}": parse_link(json.dumps([dict(CAN0[0], ifname=f"can{k}")])) for k in range(6)}
     monkeypatch.setattr(linkinfo, "read_link", lambda name: links[name])

@@ -2,14 +2,13 @@
 SYNC producer and PDO classes), with the plant running in real time in a thread."""
 
 import threading
-import time
 
 import canopen
 import pytest
+from test_can_support import Carriages, network
 
 from drivers.master import DEFAULT_EDS
 from sim_plant.plant import SimPlant
-from test_can_support import Carriages, network
 
 
 def test_base_node_402_reaches_operation_enabled():

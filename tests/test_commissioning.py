@@ -13,11 +13,11 @@ from dataclasses import replace
 
 import canopen
 import pytest
+from test_can_support import Rig, network
 
 from drivers import SdoAbortError
 from drivers.errors import CommissioningError
 from drivers.master import DEFAULT_EDS
-from test_can_support import Rig, network
 
 from conftest import ROOT
 

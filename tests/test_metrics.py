@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from arrowd.metrics import cartesian_errors, improvement_pct, rms_j, tracking_rms, tracking_rms_paper_units
+from arrowd.metrics import (
+    cartesian_errors,
+    improvement_pct,
+    rms_j,
+    tracking_rms,
+    tracking_rms_paper_units,
+)
 
 
 def test_rms_j_is_root_of_summed_mean_squares():

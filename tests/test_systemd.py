@@ -28,8 +28,8 @@ def test_unit_file_runs_the_daemon_in_the_foreground_with_notify():
     assert float(svc["WatchdogSec"].rstrip("s")) > 0
     assert svc["RuntimeDirectory"] == "arrowd"          # /run/arrowd for the default socket
     assert "CAP_SYS_NICE" in svc["AmbientCapabilities"] and svc["LimitMEMLOCK"] == "infinity"
-    from arrowd.config.daemon import DaemonConfig  # noqa: F401  (the default socket lives there)
     from arrowd.config import load_config
+    from arrowd.config.daemon import DaemonConfig  # noqa: F401  (the default socket lives there)
     assert load_config(ROOT / "config" / "arrow.yaml").daemon.socket == "/run/arrowd/arrowd.sock"
 
 

@@ -4,14 +4,19 @@ a private network namespace this test creates (multicast never in the host names
 
 from __future__ import annotations
 
-
 import pytest
+
+from drivers import canframe as cf
+from drivers.udpcan import (
+    UDP_HEADER,
+    UdpCanBus,
+    compile_filter,
+    loopback_route_problem,
+    resolve_channel,
+)
 
 from conftest import ROOT
 from nshelp import run_in_namespace
-from drivers import canframe as cf
-from drivers.udpcan import (UDP_HEADER, UdpCanBus, compile_filter, loopback_route_problem,
-                            resolve_channel)
 
 
 def test_channels_resolve_to_groups_on_this_host():

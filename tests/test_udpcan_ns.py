@@ -20,8 +20,9 @@ import can
 import numpy as np
 import pytest
 
-from conftest import ROOT
 from drivers import canframe as cf
+
+from conftest import ROOT
 from nshelp import WAIT_S, only_in_namespace
 
 pytestmark = only_in_namespace("tests/test_udpcan.py::test_udp_can_in_a_private_network_namespace")
@@ -154,9 +155,10 @@ def test_master_raw_path_over_udp_can_against_the_simulated_drives(channel, monk
     from drivers.cyclic import CyclicCodec
     from drivers.master import Master
     monkeypatch.setattr(CyclicCodec, "BATCHED", False)
+    from test_can_support import Carriages, network
+
     from drivers.udpcan import UdpCanBus
     from sim_plant.plant import SimPlant
-    from test_can_support import Carriages, network
 
     net = network(6)
     net = replace(net, buses=(replace(net.buses[0], interface="udp_can", channel=channel),))

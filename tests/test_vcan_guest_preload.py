@@ -23,10 +23,9 @@ def test_python_files_lists_what_an_import_reads_canonical_and_without_the_exclu
     assert all(os.path.isfile(f) and os.path.realpath(f) == f for f in files)
     assert os.path.realpath(sys.executable) in files                   # the interpreter itself
     import fractions
+    from importlib.util import cache_from_source
 
     import yaml
-
-    from importlib.util import cache_from_source
 
     # an import reads the module's bytecode (the source only for its mtime and size)
     assert os.path.realpath(cache_from_source(yaml.__file__)) in files

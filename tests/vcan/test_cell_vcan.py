@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
-
 
 pytestmark = pytest.mark.vcan
 

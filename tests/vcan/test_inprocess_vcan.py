@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import socket
 import struct
-import subprocess
 import time
 from dataclasses import replace
 
@@ -62,10 +61,10 @@ def raw_socket(channel: str, fd: bool = False) -> socket.socket:
 
 
 def test_can_fd_on_six_vcans_with_mtu_72_in_the_6bus_framing():
+    from contextlib import ExitStack
+
     from drivers import State
     from drivers.canframe import CANFD_BRS, CANFD_MTU, FD_HEADER
-
-    from contextlib import ExitStack
 
     channels = [f"vcanfd{k}" for k in range(6)]
     with ExitStack() as links:
@@ -146,7 +145,12 @@ def test_kernel_filters_keep_other_cob_ids_extended_and_remote_frames_from_the_c
 
 
 def test_error_frames_reach_the_master_as_its_buss_events():
-    from drivers.canerror import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_WARNING, CAN_ERR_LOSTARB
+    from drivers.canerror import (
+        CAN_ERR_BUSOFF,
+        CAN_ERR_CRTL,
+        CAN_ERR_CRTL_RX_WARNING,
+        CAN_ERR_LOSTARB,
+    )
     from drivers.canframe import CAN_ERR_FLAG, CAN_FRAME
 
     with vcan_interface("vcan3", 16):
@@ -219,11 +223,11 @@ def test_a_link_set_down_under_the_running_cycle_is_a_bus_error_fault():
     import sys
 
     sys.path.insert(0, str(ROOT / "tests"))
-    from cyclehelp import OPEN, assume_homed, run_until, sim_config
-
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.loop.cycle import Cycle
     from arrowd.model import load_model
+
+    from cyclehelp import OPEN, assume_homed, run_until, sim_config
 
     with vcan_interface("vcan1", 16):
         cfg = sim_config("loop: {soft_plant: in_process}\n", base="../tests/vcan/cell-vcan1.yaml")
