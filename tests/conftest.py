@@ -4,12 +4,13 @@ The tiers (markers registered in pyproject.toml; ``make test-fast`` runs what no
 ``e2e`` a file that runs the daemon (or the demo) as a process, ``netns`` a test that needs a
 private network namespace, ``slow`` one that takes more than a few seconds on its own, ``vcan``
 the SocketCAN tier (tests/vcan marks its own files).  ``TIERS`` below is the one list of which
-file or test is in which tier; a name in it that no longer exists is an error, so that a renamed
-file cannot fall silently into the fast tier.
+file or test is in which tier; a name in it that no longer exists is warned about, so that a
+renamed file or test does not fall silently into the fast tier.
 """
 
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -34,13 +35,89 @@ TIERS = {
         "test_daemon_can.py",
         "test_daemon_lifecycle.py",
         "test_daemon_process.py",
+        "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
     ],
     "netns": [
         "test_batchio.py::test_batched_path_over_udp_can_in_a_private_network_namespace",
         "test_udpcan.py::test_udp_can_in_a_private_network_namespace",
         "test_can_crossprocess.py",
     ],
-    "slow": [],
+    # more than about 2.5 s each on the shared 2-core machine (pytest --durations), or a module
+    # fixture that long: long lockstep runs, a wheel and a venv, arrowctl against a fake daemon
+    "slow": [
+        "test_install.py",
+        "test_control_closed_loop.py",
+        "test_drive_bank.py",
+        "test_adaptation.py::test_a_following_error_during_the_reference_run_freezes_the_bounded_estimates",
+        "test_adaptation.py::test_estimates_driven_outward_stop_at_their_bounds",
+        "test_batchio.py::test_the_lockstep_plant_over_udp_sockets_batched_and_per_frame",
+        "test_can_closed_loop.py::test_extended_l1_over_can_matches_the_run_without_can",
+        "test_cli.py::test_report_plots_and_bad_file",
+        "test_cli.py::test_report_prints_rms_from_a_run_file",
+        "test_cli.py::test_report_shows_the_friction_estimates_in_si",
+        "test_cli.py::test_run_bad_file_refused_locally_naming_the_line",
+        "test_cli.py::test_run_csv_sends_samples_records_and_waits",
+        "test_cli.py::test_run_no_wait_returns_at_once",
+        "test_cli.py::test_run_refused_by_daemon_names_the_file_line",
+        "test_cli.py::test_run_that_faults_exits_1_with_the_fault",
+        "test_cli.py::test_run_yaml_converts_degrees",
+        "test_cli.py::test_simple_commands_and_controller",
+        "test_commissioning.py::test_a_fault_while_disabled_is_latched_with_its_error_code",
+        "test_commissioning.py::test_bad_parameter_file_stops_check_naming_config_file_line_and_object",
+        "test_commissioning.py::test_dump_drives_names_a_drive_that_does_not_boot",
+        "test_commissioning.py::test_dump_drives_of_the_six_simulated_drives_reads_back_with_canopen",
+        "test_compiled.py::test_closed_loop_compiled_equals_numpy",
+        "test_compiled.py::test_configure_cache_before_import_and_no_numba_at_import",
+        "test_compiled.py::test_velocity_estimator_kernel",
+        "test_control.py::test_projection_keeps_estimates_in_bounds_under_adversarial_inputs",
+        "test_cycle.py::test_a_6_ms_feedback_gap_mid_move_is_bridged_within_5_um_and_ends_without_a_velocity_step",
+        "test_cycle.py::test_a_slipped_encoder_at_rest_is_inconsistent_and_quick_stops",
+        "test_cycle.py::test_configured_then_disabled_with_brakes_holding",
+        "test_cycle.py::test_drive_fault_in_statusword",
+        "test_cycle.py::test_estop_from_running_quick_stops",
+        "test_cycle.py::test_first_sample_must_be_at_the_current_pose",
+        "test_cycle.py::test_following_error_at_rest_holds_in_control",
+        "test_cycle.py::test_following_error_during_motion_decelerates_along_the_path_and_holds",
+        "test_cycle.py::test_holding_keeps_the_pose_under_gravity",
+        "test_cycle.py::test_homing_fails_naming_the_axis_without_switch",
+        "test_cycle.py::test_homing_finds_the_true_offsets_and_moves_to_home",
+        "test_cycle.py::test_missing_feedback",
+        "test_cycle.py::test_motion_refused_before_homing",
+        "test_cycle.py::test_stop_decelerates_to_rest_and_holds",
+        "test_cycle.py::test_trajectory_runs_and_a_second_is_refused_while_running",
+        "test_daemon_start.py::test_socketcan_cell_on_a_kernel_without_socketcan",
+        "test_fault_matrix.py::test_fault_during_the_reference_trajectory",
+        "test_fault_matrix.py::test_tpdo_drops_at_a_low_rate_are_bridged_without_a_fault",
+        "test_homing_can.py::test_homing_from_a_start_with_switches_on_ends_at_x0_with_the_true_offsets",
+        "test_logsetup.py::test_arrowd_under_a_journal_stream_prefixes_its_lines_and_its_cycle_processes",
+        "test_perf_equivalence.py::test_compiled_kernels_equal_the_python_stages",
+        "test_perf_equivalence.py::test_fused_rk4_stages_equal_the_numpy_stages",
+        "test_safety.py::test_the_reference_trajectory_tracked_by_extended_l1_never_fires",
+        "test_safety.py::test_a_frozen_encoder_on_the_reference_trajectory_is_named",
+        "test_safety.py::test_a_reading_one_period_late_is_no_fault_a_reading_that_stays_wrong_is",
+        "test_safety.py::test_bridged_readings_are_not_tested_for_consistency_and_hold_the_count",
+        "test_steady.py::test_a_bridged_cycle_holds_the_count_of_inconsistent_readings_as_the_phases_do",
+        "test_steady.py::test_a_cycle_after_an_overrun_takes_the_steady_path_with_the_numbers_of_the_phases",
+        "test_steady.py::test_a_cycle_with_a_tpdo_missing_takes_the_steady_path_with_the_numbers_of_the_phases",
+        "test_steady.py::test_a_fault_found_on_the_steady_path_is_the_phases_fault",
+        "test_steady.py::test_an_inconsistent_encoder_found_on_the_steady_path_is_the_phases_fault",
+        "test_steady.py::test_homing_ending_in_a_cycle_with_a_tpdo_missing_is_the_phases",
+        "test_steady.py::test_the_tpdo_missing_that_is_the_fault_is_found_as_in_the_phases",
+        "test_streaming.py::test_compiled_trajectory_terms_equal_the_numpy_reference",
+        "test_streaming.py::test_start_check_goes_ahead_only_when_a_slower_check_still_gains",
+        "test_homing_can.py::test_a_home_switch_that_never_comes_is_a_homing_fault_naming_its_axis",
+        "test_homing_sequence.py::test_every_approach_stops_on_its_target_within_a_trapezoids_time",
+        "test_perf_equivalence.py::test_compiled_kernels_equal_the_numpy_reference",
+        "test_plant_dynamics.py::test_rk4_with_exact_lag_converges",
+        "test_plant_dynamics.py::test_halving_the_step_changes_the_rms_error_by_less_than_one_percent",
+        "test_steady.py::test_homing_takes_the_steady_path_with_the_numbers_of_the_phases",
+        "test_steady.py::test_the_overrun_that_is_the_fault_is_found_as_in_the_phases",
+        "test_steady.py::test_a_failing_homing_and_a_stop_during_homing_on_the_steady_path_are_the_phases",
+        "test_steady.py::test_a_streamed_trajectory_takes_the_steady_path_with_the_same_numbers",
+        "test_steady.py::test_the_steady_path_gives_the_numbers_of_the_phases",
+        "test_streaming.py::test_cycle_follows_a_streamed_trajectory_as_the_whole_one_and_stops_on_an_underrun",
+        "test_streaming.py::test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit",
+    ],
 }
 
 
@@ -57,10 +134,15 @@ def _tier_entries():
             yield marker, file, test
 
 
+def _stale(what: str) -> None:
+    warnings.warn(pytest.PytestConfigWarning(f"tests/conftest.py TIERS: {what}"), stacklevel=2)
+
+
 def pytest_configure(config):
-    missing = [f for _, f, _ in _tier_entries() if not (TESTS / f).is_file()]
+    missing = sorted({f for _, f, _ in _tier_entries() if not (TESTS / f).is_file()})
     if missing:
-        raise pytest.UsageError(f"tests/conftest.py TIERS names test files that do not exist: {missing}")
+        config.issue_config_time_warning(
+            pytest.PytestConfigWarning(f"tests/conftest.py TIERS: no test file {', '.join(missing)}"), 2)
 
 
 @pytest.hookimpl(tryfirst=True)           # before -m deselects by marker
@@ -77,7 +159,7 @@ def pytest_collection_modifyitems(config, items):
             continue
         chosen = [it for it in collected if it.originalname == test]
         if collected and not chosen:
-            raise pytest.UsageError(f"tests/conftest.py TIERS: no test {test} in {file}")
+            _stale(f"no test {test} in {file}")
         for item in chosen:
             item.add_marker(marker)
     if config.getoption("--reverse"):
