@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from arrowd.config import load_config
+from arrowd.config.bus import network_settings
 from drivers import BusSettings, DriveSettings, NetworkSettings, PdoSettings, network_load
 from drivers.busload import classic_frame_bits
 
@@ -58,11 +60,7 @@ def test_check_shipped_configs(name, rc):
 
 def test_udp_can_has_no_wire_and_is_never_refused():
     """udp_can carries frames as datagrams on loopback: its load is shown, not enforced."""
-    from arrowd.config import load_config
-    from arrowd.config.bus import network_settings
-    from drivers.busload import network_load
 
-    from conftest import ROOT
 
     loads = network_load(network_settings(load_config(ROOT / "config" / "sim-rt.yaml")))
     (b,) = loads

@@ -6,8 +6,13 @@ import json
 import subprocess
 from dataclasses import replace
 
+from arrowd.config import bus as busconf
+from arrowd.config import load_config
+from drivers import linkinfo
 from drivers.linkinfo import compare, parse_link, read_link
 from drivers.settings import BusSettings
+
+from conftest import ROOT
 
 CAN0 = [{"ifindex": 3, "ifname": "can0", "flags": ["NOARP", "UP", "LOWER_UP", "ECHO"], "mtu": 72,
          "link_type": "can", "linkinfo": {"info_kind": "can", "info_data": {
@@ -62,11 +67,7 @@ def test_read_link_says_why_it_cannot():
 
 
 def test_check_plans_with_the_links_bit_rates(monkeypatch):
-    from arrowd.config import bus as busconf
-    from arrowd.config import load_config
-    from drivers import linkinfo
 
-    from conftest import ROOT
 
     links = {f"can{k}": parse_link(json.dumps([dict(CAN0[0], ifname=f"can{k}")])) for k in range(6)}
     monkeypatch.setattr(linkinfo, "read_link", lambda name: links[name])

@@ -15,11 +15,16 @@ import canopen
 import pytest
 from test_can_support import Rig, network
 
+from arrowd.config import load_config
+from arrowd.config.bus import network_settings
+from arrowd.errors import ConfigError
 from drivers import SdoAbortError
+from drivers.commissioning import variables
 from drivers.errors import CommissioningError
 from drivers.master import DEFAULT_EDS
 
 from conftest import ROOT
+from cyclehelp import enable_and_hold, plant_cycle, run_until
 
 
 def with_drive_at(net, i, **kw):
@@ -187,15 +192,11 @@ def test_dump_of_a_drive_reads_back_with_canopen_and_applies_as_its_dcf(tmp_path
 
 
 def _variables(od):
-    from drivers.commissioning import variables
     return list(variables(od))
 
 
 # ------------------------------------------------------------------ configuration
 def test_configuration_reads_identity_and_parameter_files(tmp_path):
-    from arrowd.config import load_config
-    from arrowd.config.bus import network_settings
-
     (tmp_path / "q2.txt").write_text("0x2001 = 1500\n")
     cfg = tmp_path / "cell.yaml"
     cfg.write_text(f"include: {ROOT / 'config' / 'arrow.yaml'}\n"
@@ -217,9 +218,6 @@ def test_configuration_reads_identity_and_parameter_files(tmp_path):
     ("0x6041 = 6", r"q2.txt:2: 0x6041:00 \(Statusword\) is not writable \(ro\)"),
 ])
 def test_bad_parameter_file_stops_check_naming_config_file_line_and_object(tmp_path, line, message):
-    from arrowd.config import load_config
-    from arrowd.errors import ConfigError
-
     (tmp_path / "q2.txt").write_text(f"# header\n{line}\n")
     cfg = tmp_path / "cell.yaml"
     cfg.write_text(f"include: {ROOT / 'config' / 'arrow.yaml'}\ndrives:\n  defaults:\n    dcf: q2.txt\n")
@@ -231,9 +229,6 @@ def test_bad_parameter_file_stops_check_naming_config_file_line_and_object(tmp_p
 
 
 def test_missing_parameter_file_and_bad_identity_key_are_config_errors(tmp_path):
-    from arrowd.config import load_config
-    from arrowd.errors import ConfigError
-
     cfg = tmp_path / "cell.yaml"
     cfg.write_text(f"include: {ROOT / 'config' / 'arrow.yaml'}\ndrives:\n  defaults:\n    dcf: nope.dcf\n")
     with pytest.raises(ConfigError, match=r"cell.yaml:4: drives.defaults.dcf: no such parameter file: .*nope.dcf"):
@@ -274,8 +269,6 @@ def test_dump_drives_names_a_drive_that_does_not_boot(tmp_path):
 
 # ------------------------------------------------------------------ a fault's 0x603F and 0x1001
 def test_a_drive_fault_reads_and_reports_error_code_and_register(caplog):
-    from cyclehelp import enable_and_hold, plant_cycle, run_until
-
     caplog.set_level(logging.INFO)
     cyc, plant, hw = plant_cycle()
     enable_and_hold(cyc, plant)
@@ -289,8 +282,6 @@ def test_a_drive_fault_reads_and_reports_error_code_and_register(caplog):
 
 
 def test_a_fault_while_disabled_is_latched_with_its_error_code():
-    from cyclehelp import plant_cycle, run_until
-
     cyc, plant, hw = plant_cycle()
     hw.plant.drives[4]._fault(0x8612, 0x21, emcy=False)     # drive 5, drives off: no statusword check
     run_until(cyc, lambda c: c.state == "fault", 20)

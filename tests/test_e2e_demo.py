@@ -16,6 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from arrowd.metrics import improvement_pct, tracking_rms_paper_units
+from arrowd.model import load_model
+from arrowd.telemetry import load_run
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 
@@ -55,10 +59,6 @@ def test_demo_runs_both_controllers_and_stops_the_daemon(demo):
 
 
 def test_demo_table_is_arrowd_metrics_of_the_recorded_runs(demo):
-    from arrowd.metrics import improvement_pct, tracking_rms_paper_units
-    from arrowd.model import load_model
-    from arrowd.telemetry import load_run
-
     p, out = demo
     rms = {}
     for name in ("extended_l1", "extended_l1_friction", "l1"):

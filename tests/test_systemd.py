@@ -2,11 +2,16 @@
 
 import configparser
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
+
+import pytest
+
+from arrowd.config import load_config
 
 from conftest import ROOT
 
@@ -28,8 +33,6 @@ def test_unit_file_runs_the_daemon_in_the_foreground_with_notify():
     assert float(svc["WatchdogSec"].rstrip("s")) > 0
     assert svc["RuntimeDirectory"] == "arrowd"          # /run/arrowd for the default socket
     assert "CAP_SYS_NICE" in svc["AmbientCapabilities"] and svc["LimitMEMLOCK"] == "infinity"
-    from arrowd.config import load_config
-    from arrowd.config.daemon import DaemonConfig  # noqa: F401  (the default socket lives there)
     assert load_config(ROOT / "config" / "arrow.yaml").daemon.socket == "/run/arrowd/arrowd.sock"
 
 
@@ -84,9 +87,7 @@ def read_unit(name):
 
 
 def test_every_unit_passes_systemd_analyze_verify(tmp_path):
-    import shutil
 
-    import pytest
 
     if not shutil.which("systemd-analyze"):
         pytest.skip("systemd-analyze is not installed")
@@ -119,7 +120,6 @@ def test_the_vcan_cell_orders_the_daemon_after_its_interface_and_plant():
     assert netdev["NetDev"] == {"Name": "vcan0", "Kind": "vcan"}
     assert network["Match"]["Name"] == "vcan0" and network["Link"]["RequiredForOnline"] == "no"
     # the channel the cell's configuration names is that interface
-    from arrowd.config import load_config
 
     cfg = load_config(ROOT / "config" / "vcan.yaml")
     assert [(b.interface, b.channel) for b in cfg.buses.buses] == [("socketcan", "vcan0")]
@@ -134,7 +134,6 @@ def test_a_real_cells_interfaces_come_up_with_their_bit_rates_before_the_daemon(
     start = can["Service"]["ExecStart"]
     assert "type can bitrate ${BITRATE} dbitrate ${DBITRATE} fd ${FD}" in start
     env = dict(kv.split("=") for kv in can["Service"]["Environment"].split())
-    from arrowd.config import load_config
 
     buses = load_config(ROOT / "config" / "cell-6bus-fd.yaml").buses.buses
     assert {(b.bitrate, b.data_bitrate, b.fd) for b in buses} == {(int(env["BITRATE"]), int(env["DBITRATE"]), True)}
