@@ -93,8 +93,9 @@ def measure(rec: dict, cfg, model, compiled: bool) -> dict:
     for name in ("pd", "l1", "extended_l1"):
         ctrl = make(name, cfg.control, DT, n)
         ctrl.reset(rec["q"][0])
-        timings[name] = _time(calls, load, lambda: ctrl.step(b["q"], b["qdot"], b["q_d"], b["qdot_d"],
-                                                             b["qddot_d"], b["Y"], b["R"]))
+        timings[name] = _time(calls, load, lambda ctrl=ctrl: ctrl.step(b["q"], b["qdot"], b["q_d"],
+                                                                       b["qdot_d"], b["qddot_d"],
+                                                                       b["Y"], b["R"]))
     vel = Velocity(DT, n, cfg.control.velocity_cutoff_hz)
     vel.reset(rec["q"][0])
     timings["velocity update"] = _time(calls, load, lambda: vel.update(b["q"]))

@@ -34,8 +34,11 @@ medians and p99 in us, never fails on a time.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
+import select
+import struct
 import sys
 import time
 from pathlib import Path
@@ -45,6 +48,7 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import can  # noqa: E402
+import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drivers.bus import CanPort  # noqa: E402
@@ -117,8 +121,6 @@ def _drives(n_tpdo: int) -> tuple[DriveSettings, ...]:
 
 
 def per_cycle(cycles: int) -> dict:
-    import struct
-
     out = {}
     pc = time.perf_counter_ns
     for n_tpdo in (1, 2):
@@ -173,8 +175,6 @@ class PyCtypesBatch:
     the alternative measured against :mod:`drivers.batchio`'s syscalls-in-the-kernel."""
 
     def __init__(self, codec: CyclicCodec):
-        import ctypes
-
         from drivers.batchio import kernels as bio
         self.codec, self.b = codec, codec._batch
         libc = ctypes.CDLL(None, use_errno=True)
@@ -202,7 +202,6 @@ class PyCtypesBatch:
             sent += r
 
     def collect(self, deadline_s):
-        import select
         b = self.b
         ls = b.lane_state
         while ls[0, 0] > 0 or ls[0, 1] > 0:
@@ -227,7 +226,6 @@ def _py_kernels(bio):
     global _PY_KERNELS
     if _PY_KERNELS is not None:
         return _PY_KERNELS
-    import numba
 
     @numba.njit(cache=True)
     def pack(ctx, controlword, force):
@@ -285,8 +283,6 @@ def _py_kernels(bio):
 def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
     """One cycle's calls on a raw udp_can bus: per frame vs batched (syscalls in numba) vs batched
     (syscalls through ctypes from Python), interleaved in blocks of ``block`` cycles."""
-    import struct
-
     drives = _drives(1)
     pc = time.perf_counter_ns
     variants = {}
@@ -312,7 +308,7 @@ def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
         force = np.linspace(-20.0, 20.0, 6)
         done = 0
         while done < cycles + block:
-            for label, (codec, ops, peer, b, tpdos, samples) in variants.items():
+            for codec, ops, peer, b, tpdos, samples in variants.values():
                 drain, sync, commands, collect = codec.drain, codec.send_sync, ops["send_commands"], ops["collect"]
                 send, recv = peer.send, b.raw_frame_sockets()[1]
                 for _ in range(block):
@@ -347,7 +343,7 @@ def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
         alt = ops["send_commands"].__self__
         floor = {"sendmmsg of the 6 RPDOs": [], "recvmmsg of 6 queued TPDOs": []}
         rx_peer = b.raw_frame_sockets()[1]
-        for k in range(cycles // 2):
+        for _ in range(cycles // 2):
             t0 = pc()
             alt._sendmmsg(alt.tx_fd, alt.tx_addr, alt.n_rpdo, 0x40)
             t1 = pc()
@@ -364,7 +360,7 @@ def batched_vs_per_frame(cycles: int, block: int = 500) -> dict:
                 pass
             floor["sendmmsg of the 6 RPDOs"].append(t1 - t0)
             floor["recvmmsg of 6 queued TPDOs"].append(t3 - t2)
-        for label, (codec, ops, peer, b, tpdos, samples) in variants.items():
+        for label, (codec, _ops, _peer, _b, _tpdos, samples) in variants.items():
             assert codec.stale_frames == codec.bad_frames == 0
             for name, ns in samples.items():
                 if label.endswith("ctypes)") and name in ("drain", "send_sync"):

@@ -42,6 +42,7 @@ import argparse
 import cProfile
 import hashlib
 import json
+import logging
 import os
 import pstats
 import sys
@@ -60,8 +61,6 @@ STAGES = ("plant_dynamics", "sim_drives", "master", "controller", "safety", "sta
 
 
 def build(config: str, telemetry: bool):
-    import logging
-
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_config, load_model
     from arrowd.loop.cycle import Cycle
@@ -250,7 +249,7 @@ def cprofile_pass(args) -> dict:
     n = n_home + n_traj
     st = pstats.Stats(prof)
     rows = []
-    for (fname, line, func), (cc, nc, tt, ct, _) in st.stats.items():  # type: ignore[attr-defined]
+    for (fname, line, func), (_cc, nc, tt, ct, _) in st.stats.items():  # type: ignore[attr-defined]
         rows.append({"function": f"{Path(fname).name}:{line}({func})" if line else func,
                      "calls_per_cycle": nc / n, "own_us_per_cycle": tt / n * 1e6,
                      "cum_us_per_cycle": ct / n * 1e6})
