@@ -174,11 +174,11 @@ def _wait_done(client, busy: str, timeout: float) -> dict:
 
 
 def run_cell(config: Path, seconds: float, workdir: Path, timeline: str | None = None) -> dict:
-    from arrowd.trajectory import files, parse
     from arrowd.config import load_config
     from arrowd.metrics import rms_j
     from arrowd.server import Client
     from arrowd.telemetry import load_run
+    from arrowd.trajectory import files, parse
 
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     sock = workdir / "arrowd.sock"
@@ -283,12 +283,11 @@ def run_cell(config: Path, seconds: float, workdir: Path, timeline: str | None =
 # ---------------------------------------------------------------------------- lockstep reference
 def lockstep_rms(config: Path) -> float:
     """RMS_J (mm) of the first reference run after homing, in lockstep in one process."""
-    from arrowd.trajectory import files
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_config, load_model
     from arrowd.loop.cycle import Cycle
     from arrowd.metrics import rms_j
-    from arrowd.config import load_model
+    from arrowd.trajectory import files
     from arrowd.trajectory.plan import prepare_moves
 
     text = (f"include: {config}\nloop:\n  pacing: lockstep\n  soft_plant: in_process\n  priority: 0\n"

@@ -24,15 +24,16 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
-from nshelp import run_in_namespace
 from oracles.drivers_cyclic import ReferenceCodec, datagram_fields
+
 from drivers import batchio as bio
 from drivers import canframe as cf
 from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec
-from drivers.frameports import RawFramePort
 from drivers.errors import BusError
+from drivers.frameports import RawFramePort
 from drivers.settings import DriveSettings, PdoSettings
+
+from nshelp import run_in_namespace
 
 pytestmark = pytest.mark.skipif(bio.layout_supported() is not None, reason=str(bio.layout_supported()))
 
@@ -409,7 +410,7 @@ def test_rpdo_bytes_are_the_per_frame_packers():
     batched, per_frame = Rig(batched=True), Rig(batched=False)
     rng = np.random.default_rng(11)
     try:
-        for k in range(300):
+        for _ in range(300):
             force = rng.normal(0.0, 300.0, 4) * rng.choice([0.01, 1.0, 10.0])
             force[rng.random(4) < 0.2] = np.nan
             force[rng.random(4) < 0.1] = np.inf
@@ -565,7 +566,8 @@ def test_a_bus_without_a_raw_socket_stays_frame_by_frame():
         vpeer = can.Bus(interface="virtual", channel=ch)
         ports = [RawFramePort("b0", a, a, lambda d: None), PythonCanFramePort(CanPort(BusSettings("v"), vbus))]
         events = []
-        c = CyclicCodec(drives, ports, [0, 0, 1, 1], [False, False], lambda *e: events.append(e[:4]), batched=batched)
+        c = CyclicCodec(drives, ports, [0, 0, 1, 1], [False, False], lambda *e, events=events: events.append(e[:4]),
+                        batched=batched)
         assert c.batched == [batched, False]
         rows = []
         for k in range(20):

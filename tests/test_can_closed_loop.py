@@ -5,7 +5,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 
 from conftest import ROOT
 
@@ -15,14 +14,15 @@ sys.path.insert(0, str(ROOT / "bench"))
 def test_extended_l1_over_can_matches_the_run_without_can():
     import paper_table
 
+    from arrowd.config import load_model
     from arrowd.config.bus import network_settings
     from arrowd.control import VelocityEstimator, make_controller
     from arrowd.metrics import rms_j
-    from arrowd.config import load_model
     from arrowd.trajectory import plan_moves, reference_trajectory
-    from cyclehelp import sim_config
     from drivers.master import Master
     from sim_plant.plant import plant_from_config
+
+    from cyclehelp import sim_config
 
     cfg = sim_config()
     model = load_model(cfg)
@@ -55,7 +55,6 @@ def test_extended_l1_over_can_matches_the_run_without_can():
         vel = VelocityEstimator(dt, 6, cfg.control.velocity_cutoff_hz)
         Q = np.empty((N, 6))
         cw = np.full(6, 0x000F, dtype=np.uint16)
-        frames_in = frames_out = 0
         t0 = time.perf_counter()
         for k in range(N):
             Q[k] = plant.q                 # the true state the SYNC below samples (t_k)

@@ -8,7 +8,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 
 from conftest import ROOT
 from cyclehelp import assert_no_further_motion, assume_homed, plant_cycle, reply, run_until

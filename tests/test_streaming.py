@@ -8,16 +8,27 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from arrowd.config import load_config
+from arrowd.config import load_config, load_model
 from arrowd.errors import TrajectoryError
 from arrowd.homing import CoordinatedHoming
 from arrowd.loop.reference import Advance, Reference
-from arrowd.config import load_model
 from arrowd.trajectory import Move, files, parse, reference_trajectory
 from arrowd.trajectory.check import check_limits
-from arrowd.trajectory.plan import MovesPlan, block_ranges, joint_block, moves_plan, n_blocks, samples_plan
-from arrowd.trajectory.ring import (PRIVATE_NAMES, RING_NAMES, ReferenceUnderrun, RingTrajectory,
-                                    TrajectoryRing)
+from arrowd.trajectory.plan import (
+    MovesPlan,
+    block_ranges,
+    joint_block,
+    moves_plan,
+    n_blocks,
+    samples_plan,
+)
+from arrowd.trajectory.ring import (
+    PRIVATE_NAMES,
+    RING_NAMES,
+    ReferenceUnderrun,
+    RingTrajectory,
+    TrajectoryRing,
+)
 from arrowd.trajectory.stream import TrajectoryStreamer
 
 from conftest import ROOT
@@ -292,7 +303,8 @@ def test_cycle_follows_a_streamed_trajectory_as_the_whole_one_and_stops_on_an_un
             tr = RingTrajectory.attach(st.ring.descriptor())
             cyc.submit("run", trajectory=tr)
             stop_after = 5 if mode == "starved" else 10 ** 9
-            step_producer = lambda: st.next_ring_block < stop_after and st.step()  # noqa: E731
+            step_producer = lambda st=st, stop_after=stop_after: (  # noqa: E731
+                st.next_ring_block < stop_after and st.step())
         for _ in range(plan.n_samples + 400):
             cyc.step()
             forces.append(cyc.force.copy())
@@ -320,9 +332,9 @@ def test_cycle_follows_a_streamed_trajectory_as_the_whole_one_and_stops_on_an_un
 
 
 def test_a_block_shorter_than_the_longest_stop_is_refused_at_load():
-    from cyclehelp import sim_config
-
     from arrowd.errors import ConfigError
+
+    from cyclehelp import sim_config
 
     with pytest.raises(ConfigError, match=r"trajectory\.block_s: 0\.2 s is shorter than .* 0\.469 s"):
         sim_config("trajectory:\n  block_s: 0.2")
@@ -569,7 +581,7 @@ def test_blocks_checked_outside_the_ring_are_prepared_in_one_scratch_slot(setup)
     try:
         st.prepare()
         assert st.checked_blocks == 5 and [k0 for k0, _, _ in seen] == [0, B - 1, 2 * B - 1, 3 * B - 1, 4 * B - 1]
-        for k0, values, Y in seen:
+        for k0, values, _Y in seen:
             k1 = min(k0 + B + 2, n) if k0 else B + 1
             for name in NAMES:
                 np.testing.assert_array_equal(values[name], getattr(whole, name)[k0:k1], err_msg=f"{k0} {name}")

@@ -9,9 +9,15 @@ import os
 import numpy as np
 import pytest
 
-from arrowd.telemetry import formats
-from arrowd.telemetry import (DEFAULT_LAYOUT, TelemetryLayout, TelemetryRing, TelemetryWriter,
-                              load_run, save_run)
+from arrowd.telemetry import (
+    DEFAULT_LAYOUT,
+    TelemetryLayout,
+    TelemetryRing,
+    TelemetryWriter,
+    formats,
+    load_run,
+    save_run,
+)
 
 
 def test_layout_slices_and_header():
@@ -211,7 +217,7 @@ def test_writer_records_every_row_and_reports_drops(tmp_path):
     L = DEFAULT_LAYOUT
     with TelemetryRing.create(L, capacity=64) as ring:
         w = TelemetryWriter(ring, L)
-        for i in range(10):            # before the recording: not kept
+        for _ in range(10):            # before the recording: not kept
             ring.write(np.full(L.width, -1.0))
         w.start(tmp_path / "a.npz", {"controller": "pd"})
         row = np.zeros(L.width)

@@ -278,7 +278,8 @@ class Section:
         try:
             arr = np.array(value, dtype=float)
         except (TypeError, ValueError):
-            raise self.error(key, f"expected numbers of shape {_shape_text(shape)}, got {_fmt(value)}")
+            raise self.error(key, f"expected numbers of shape {_shape_text(shape)}, "
+                                  f"got {_fmt(value)}") from None
         if arr.ndim != len(shape) or any(s != -1 and s != a for s, a in zip(shape, arr.shape)):
             raise self.error(key, f"expected shape {_shape_text(shape)}, got shape "
                                   f"{_shape_text(arr.shape)}: {_fmt(value)}")

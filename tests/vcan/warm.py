@@ -16,7 +16,6 @@ import numpy as np  # noqa: E402
 from arrowd.config import load_config, load_model  # noqa: E402
 from arrowd.control.jit import warm_up  # noqa: E402
 from arrowd.loop.steady import warm_up as warm_up_steady  # noqa: E402
-from arrowd.config import load_model  # noqa: E402
 from arrowd.trajectory.stream import warm_up as warm_up_trajectories  # noqa: E402
 from drivers import batchio  # noqa: E402
 from sim_plant.plant import plant_from_config  # noqa: E402
