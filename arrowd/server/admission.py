@@ -21,11 +21,11 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from arrowd.server import socketfile
 from arrowd.server.access import AccessPolicy, peer_of
 from arrowd.server.connection import Connection
 from arrowd.server.errors import ErrorCode
 from arrowd.server.jsonrpc import error_reply
+from arrowd.server.socketfile import bind as bind_socket
 
 log = logging.getLogger("arrowd.server")
 
@@ -62,7 +62,7 @@ class Admission:
     def open(self, path: Path, mode: int, group: int | None, backlog: int) -> tuple[int, int]:
         """Make room for the descriptors and bind the socket; its file's (device, inode)."""
         self._check_fd_limit()
-        self._listener, inode = socketfile.bind(path, mode, group, backlog)
+        self._listener, inode = bind_socket(path, mode, group, backlog)
         return inode
 
     def listen(self, sel: selectors.BaseSelector) -> None:

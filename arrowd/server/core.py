@@ -25,12 +25,12 @@ import threading
 from pathlib import Path
 from typing import Any, Iterable
 
-from arrowd.server import socketfile
 from arrowd.server.access import AccessPolicy
 from arrowd.server.connection import Connection
 from arrowd.server.jsonrpc import Dispatcher, Handler
 from arrowd.server.notifications import DEFAULT_TOPICS, Notifier
 from arrowd.server.request import Request
+from arrowd.server.socketfile import check_path
 from arrowd.server.transport import (BACKLOG, DEFAULT_SOCKET, MAX_CLIENTS, MAX_LINE_BYTES,
                                      MAX_PENDING, NOTIFY_QUEUE, SOCKET_MODE, WRITE_TIMEOUT_S,
                                      Transport)
@@ -162,7 +162,7 @@ class Server:
         """Make way for the socket: create its directory, remove a stale socket of ours; refuse
         (OSError) a live one, a regular file, a symlink or another user's socket.  The daemon
         calls it before it touches any bus; :meth:`start` calls it again."""
-        socketfile.check_path(self.path)
+        check_path(self.path)
 
     # ------------------------------------------------------------ notifications
     def notify(self, topic: str, params: Any) -> int:

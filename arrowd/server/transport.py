@@ -27,12 +27,12 @@ import traceback
 from pathlib import Path
 from typing import Callable
 
-from arrowd.server import socketfile
 from arrowd.server.access import AccessPolicy, group_name
 from arrowd.server.admission import Admission
 from arrowd.server.connection import Connection
 from arrowd.server.errors import ErrorCode
 from arrowd.server.jsonrpc import error_reply
+from arrowd.server.socketfile import check_mode, unlink_own
 
 log = logging.getLogger("arrowd.server")
 
@@ -65,7 +65,7 @@ class Transport:
                  max_line_bytes: int = MAX_LINE_BYTES, max_clients: int = MAX_CLIENTS,
                  max_pending: int = MAX_PENDING, write_timeout_s: float = WRITE_TIMEOUT_S,
                  backlog: int = BACKLOG, notify_queue: int = NOTIFY_QUEUE):
-        socketfile.check_mode(mode)
+        check_mode(mode)
         for name, value in (("max_line_bytes", max_line_bytes), ("max_clients", max_clients),
                             ("max_pending", max_pending)):
             if value < 1:
@@ -130,7 +130,7 @@ class Transport:
                 os.close(fd)
             except OSError:
                 pass
-        socketfile.unlink_own(self.path, self._inode)
+        unlink_own(self.path, self._inode)
         log.info("command socket closed")
         return True
 
