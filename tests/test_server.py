@@ -13,9 +13,11 @@ import time
 import pytest
 
 from arrowd.errors import SafetyFault, TrajectoryError
-from arrowd.server import (FAULT_ACTIVE, INTERNAL_ERROR, INVALID_PARAMS, INVALID_REQUEST,
-                           METHOD_NOT_FOUND, PARSE_ERROR, STATE_REFUSED, TRAJECTORY_REFUSED,
-                           Client, RpcError, Server, StateRefused)
+from arrowd.loop.messages import EventTopic
+from arrowd.server import (CODE_NAMES, DEFAULT_TOPICS, FAULT_ACTIVE, INTERNAL_ERROR, INVALID_PARAMS,
+                           INVALID_REQUEST, METHOD_NOT_FOUND, PARSE_ERROR, STATE_REFUSED,
+                           STREAM_TOPICS, TRAJECTORY_REFUSED, Client, ErrorCode, RpcError, Server,
+                           StateRefused, Unreachable)
 
 
 @pytest.fixture
@@ -227,8 +229,6 @@ def test_application_errors_carry_code_sentence_and_data(server, sock_path):
 
 
 def test_error_codes_are_one_enum_written_as_json_numbers(server, sock_path):
-    from arrowd.server import CODE_NAMES, ErrorCode
-
     assert ({c.name: int(c) for c in ErrorCode}
             == {"PARSE_ERROR": -32700, "INVALID_REQUEST": -32600, "METHOD_NOT_FOUND": -32601,
                 "INVALID_PARAMS": -32602, "INTERNAL_ERROR": -32603, "STATE_REFUSED": -32000,
@@ -246,8 +246,7 @@ def test_error_codes_are_one_enum_written_as_json_numbers(server, sock_path):
 
 
 def test_the_topics_come_from_one_list(sock_path):
-    from arrowd.server import DEFAULT_TOPICS, STREAM_TOPICS
-
+    assert all(type(t) is EventTopic for t in (*DEFAULT_TOPICS, *STREAM_TOPICS))
     assert STREAM_TOPICS <= set(DEFAULT_TOPICS)
     with Server(sock_path) as srv, Client(sock_path) as c:
         assert c.call("server_info")["topics"] == list(DEFAULT_TOPICS) == list(srv.topics)
@@ -358,7 +357,6 @@ def test_stale_socket_removed_live_socket_refused(sock_path):
 
 
 def test_stop_is_idempotent_and_client_sees_unreachable(sock_path):
-    from arrowd.server import Unreachable
     srv = Server(sock_path).start()
     c = Client(sock_path)
     srv.stop()

@@ -9,8 +9,9 @@ ends that.  ``decimation`` N keeps one in N of a stream topic (``telemetry``); e
 queued on each subscriber's bounded notification queue (the transport's; when a client does not
 read, the oldest are dropped and counted) and the I/O thread is woken to send it.
 
-The topic names live here and nowhere else in the server: :data:`DEFAULT_TOPICS` (what a client
-may subscribe to unless the server is built with others) and :data:`STREAM_TOPICS`.
+The topics are :class:`arrowd.loop.messages.EventTopic` members (a member compares equal to its
+string); this module says which of them a client may subscribe to unless the server is built with
+others (:data:`DEFAULT_TOPICS`) and which are streams (:data:`STREAM_TOPICS`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import logging
 import threading
 from typing import Any, Callable, Iterable
 
+from arrowd.loop.messages import EventTopic
 from arrowd.server.errors import InvalidParams
 from arrowd.server.jsonrpc import encode
 from arrowd.server.request import Request
@@ -26,9 +28,9 @@ from arrowd.server.request import Request
 log = logging.getLogger("arrowd.server")
 
 #: topics a client may subscribe to unless the server is built with others
-DEFAULT_TOPICS = ("state", "fault", "progress", "telemetry")
+DEFAULT_TOPICS = (EventTopic.STATE, EventTopic.FAULT, EventTopic.PROGRESS, EventTopic.TELEMETRY)
 #: topics that are streams: ``decimation`` applies to them; the others are events, always delivered
-STREAM_TOPICS = frozenset({"telemetry"})
+STREAM_TOPICS = frozenset({EventTopic.TELEMETRY})
 
 
 class Subscription:
