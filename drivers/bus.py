@@ -17,6 +17,7 @@ import can
 
 from drivers.errors import BusError, BusUnavailableError
 from drivers.settings import BusSettings
+from drivers.udpcan import UdpCanBus
 
 #: IPv4 group for udp_multicast (a private network namespace routes 224.0.0.0/4 to lo)
 UDP_MULTICAST_GROUP = "239.74.163.2"
@@ -72,8 +73,6 @@ def open_bus(settings: BusSettings, *, receive_own_messages: bool = False) -> ca
             kwargs.update(fd=True, data_bitrate=settings.data_bitrate)
     try:
         if settings.interface == "udp_can":      # no need for the entry point to be installed
-            from drivers.udpcan import UdpCanBus
-
             return UdpCanBus(**{k: v for k, v in kwargs.items() if k != "interface"},
                              receive_own_messages=receive_own_messages)
         return can.Bus(**kwargs)

@@ -101,6 +101,8 @@ def bus_pair(channel: str = "pair", fd: bool = True) -> tuple[PairBus, PairBus]:
 
 def memory_bus_pair(channel: str = "pair", fd: bool = True) -> tuple[PairBus, PairBus]:
     """Two connected ends in memory, for one thread (:mod:`drivers.memorybus`)."""
+    # memorybus imports numba: imported only when a memory bus is made, once the cycle process has
+    # set numba's cache directory (arrowd.control.configure_cache), never at import
     from drivers.memorybus import memory_end_pair
 
     a, b = memory_end_pair(f"memory bus {channel!r}")

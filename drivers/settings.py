@@ -6,6 +6,7 @@ units (counts, per mille of rated force, mN) appear only inside the drivers.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 
 #: objects the cyclic codec knows: index -> (struct code, name)
@@ -32,7 +33,6 @@ CAN_FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 
 def object_size(index: int) -> int:
-    import struct
     return struct.calcsize("<" + PDO_OBJECTS[index][0])
 
 

@@ -12,8 +12,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from drivers import cia402
-from drivers.cia402 import State, decode_statusword, transition
+from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET,
+                            CW_HOMING_START, SW_HOMING_ATTAINED, SW_HOMING_ERROR, TARGETS, State,
+                            decode_statusword, transition)
 from drivers.configuration import MODE_CST, MODE_HOMING
 from drivers.errors import DriveError, DriveTimeoutError
 from drivers.settings import DriveSettings
@@ -58,10 +59,10 @@ class StateWalker:
                                         f"{target} after {timeout_s:g} s{why}", state=states[i])
             for i in range(self.n):
                 s = states[i]
-                aim = target if i in chosen else (s if s in cia402.TARGETS else State.SWITCH_ON_DISABLED)
+                aim = target if i in chosen else (s if s in TARGETS else State.SWITCH_ON_DISABLED)
                 c = transition(s, aim)
-                if c & cia402.CW_FAULT_RESET and self.last_cw[i] & cia402.CW_FAULT_RESET:
-                    c = cia402.CW_DISABLE_VOLTAGE       # bit 7 low once: the reset acts on the edge
+                if c & CW_FAULT_RESET and self.last_cw[i] & CW_FAULT_RESET:
+                    c = CW_DISABLE_VOLTAGE       # bit 7 low once: the reset acts on the edge
                 cw[i] = c
             fb = self.mini_cycle(cw)
 
@@ -81,23 +82,23 @@ class StateWalker:
             self.write_object(i, 0x607C, 0, self.drives[i].counts(positions_m[i]))
             self.write_object(i, 0x6098, 0, method)
             self.write_object(i, 0x6060, 0, MODE_HOMING)
-        hold = np.full(self.n, cia402.CW_ENABLE_OPERATION, dtype=np.uint16)
+        hold = np.full(self.n, CW_ENABLE_OPERATION, dtype=np.uint16)
         self.mini_cycle(hold)                    # bit 4 low first: homing starts on its rising edge
         start = hold.copy()
-        start[chosen] |= cia402.CW_HOMING_START
+        start[chosen] |= CW_HOMING_START
         deadline = time.monotonic() + timeout_s
         try:
             while True:
                 fb = self.mini_cycle(start)
                 sw = fb.statusword
                 for i in chosen:
-                    if fb.fresh[i] and sw[i] & cia402.SW_HOMING_ERROR:
+                    if fb.fresh[i] and sw[i] & SW_HOMING_ERROR:
                         raise DriveError(self.drives[i].node_id, f"homing method {method} failed "
                                          f"(statusword 0x{int(sw[i]):04X})")
-                if all(fb.fresh[i] and sw[i] & cia402.SW_HOMING_ATTAINED for i in chosen):
+                if all(fb.fresh[i] and sw[i] & SW_HOMING_ATTAINED for i in chosen):
                     break
                 if time.monotonic() > deadline:
-                    i = next(i for i in chosen if not sw[i] & cia402.SW_HOMING_ATTAINED)
+                    i = next(i for i in chosen if not sw[i] & SW_HOMING_ATTAINED)
                     st = decode_statusword(int(sw[i]))
                     raise DriveTimeoutError(self.drives[i].node_id, f"homing not attained in "
                                             f"{timeout_s:g} s (state {st}, statusword "
