@@ -65,10 +65,9 @@ def test_check_plans_with_the_links_bit_rates(monkeypatch):
     from arrowd.config import load_config
     from arrowd.config import bus as busconf
     from conftest import ROOT
-    from drivers import linkinfo
 
     links = {f"can{k}": parse_link(json.dumps([dict(CAN0[0], ifname=f"can{k}")])) for k in range(6)}
-    monkeypatch.setattr(linkinfo, "read_link", lambda name: links[name])
+    monkeypatch.setattr(busconf, "read_link", lambda name: links[name])   # bus.py's name for it
     text, rc = busconf.bus_load_report(load_config(ROOT / "config" / "cell-6bus-fd.yaml"))
     # at 500 kbit/s / 2 Mbit/s one drive per bus no longer fits 5 kHz: refused, with the warnings
     assert rc == 1
