@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import pty
 import subprocess
 import sys
 import tempfile
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from arrowd.config import load_model
 from arrowd.server import Server, StateRefused, TrajectoryRefused
 from arrowd.telemetry import DEFAULT_LAYOUT, save_run
 
@@ -326,8 +328,6 @@ def test_status_imports_no_numpy(daemon):
 
 def _recorded_run(tmp_path, ext=".npz", friction=False):
     """A fake recording: the robot lags a quintic move by a known joint error."""
-    from arrowd.config import load_model
-
     model = load_model(ROOT / "config/arrow.yaml")
     L = DEFAULT_LAYOUT
     t = np.arange(0, 1.0, 2e-3)
@@ -392,8 +392,6 @@ def test_report_plots_and_bad_file(tmp_path):
 
 
 def test_progress_bar_only_on_a_terminal(daemon, tmp_path):
-    import pty
-
     daemon.homed, daemon.state = True, "ready"
     master, slave = pty.openpty()
     cmd = [sys.executable, "-m", "arrowd.cli", "--socket", str(daemon.path), "run",

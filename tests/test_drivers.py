@@ -1,5 +1,7 @@
 """drivers/: the pure parts (402 transitions, statusword decoding, errors, settings)."""
 
+import socket
+
 import pytest
 
 from drivers import DriveSettings, PdoSettings, SdoAbortError, State, decode_statusword, transition
@@ -74,7 +76,6 @@ def test_unit_conversions():
 
 
 def test_socketcan_without_kernel_support_is_a_clear_error():
-    import socket
     try:
         socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
         pytest.skip("this kernel has SocketCAN")

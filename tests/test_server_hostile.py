@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import resource
 import socket
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from arrowd.server import (FORBIDDEN, INVALID_REQUEST, OVERLOADED, PARSE_ERROR, Client, RpcError,
-                           Server)
+                           Server, transport)
 from conftest import ROOT
 import waiting
 
@@ -191,10 +192,6 @@ def test_two_hundred_clients_connecting_at_once_are_all_served(sock_path, robot)
 
 
 def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, robot, monkeypatch):
-    import resource
-
-    from arrowd.server import transport
-
     # the overflow lane's idle connections stay open until every connection is in (a loaded
     # machine takes seconds to connect a thousand: closed after 2 s, they let later ones in)
     monkeypatch.setattr(transport, "OVERFLOW_IDLE_S", 3600.0)
