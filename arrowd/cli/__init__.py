@@ -27,7 +27,7 @@ from arrowd.server.client import Unreachable
 
 
 def _cmd_run(client, args) -> int:
-    from arrowd.cli.run import cmd_run   # numpy: imported only when a run is sent
+    from arrowd.cli.run import cmd_run   # arrowctl starts without numpy: run.py only for a run
 
     return cmd_run(client, args)
 
@@ -45,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "report":
-            from arrowd.cli.report import cmd_report   # numpy and the model: only for a report
+            # arrowctl starts without numpy: report.py (numpy, the model) only for a report
+            from arrowd.cli.report import cmd_report
 
             return cmd_report(args)
         try:

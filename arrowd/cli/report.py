@@ -90,7 +90,7 @@ def _estimate_names(run) -> tuple[str, ...]:
 def plot_run(directory: str, run, model) -> list[str]:
     """PNG figures of a run in ``directory`` (joint and Cartesian errors, forces, estimates);
     their paths."""
-    try:   # optional: the [plot] extra
+    try:   # matplotlib is optional (the [plot] extra): imported only for --plot
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
