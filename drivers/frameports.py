@@ -40,8 +40,8 @@ class CopyableMessage(can.Message):
     """A ``can.Message`` whose deep copy is cheap.
 
     python-can's ``virtual`` bus deep-copies every frame it delivers; ``Message.__deepcopy__`` runs
-    the full constructor and deep-copies the data through ``copy``'s reduce protocol (about 5 us
-    per frame here, 19 frames per cycle).  This one copies the slots directly: the same frame, with
+    the full constructor and deep-copies the data through ``copy``'s reduce protocol (for each
+    of the 19 frames of a cycle).  This one copies the slots directly: the same frame, with
     its own data buffer, so a sender that packs its preallocated frames in place never changes a
     frame already sent.  Used for the frames of the python-can path (SYNC, RPDOs, heartbeat; the
     simulated drives' TPDOs).

@@ -20,7 +20,7 @@ of :mod:`drivers.batchio`; otherwise (``virtual``, recorded
 buses, other interfaces) it goes through python-can ``send``/``recv``
 (:class:`drivers.frameports.PythonCanFramePort`).  Everything else (NMT, SDO requests, recording) is
 python-can on the same bus object.  Why not canopen's PDO classes: canopen delivers PDOs through
-callbacks in python-can's Notifier thread (a thread hand-off per frame, about 30 us here) and
+callbacks in python-can's Notifier thread (a thread hand-off per frame) and
 encodes variable by variable; canopen serves the object dictionaries from the EDS, the SDO client
 protocol (:mod:`drivers.sdo`), its abort-code and EMCY tables.
 

@@ -5,8 +5,8 @@ handle its frames before it reads the feedback: ``arrowd.canopen_hw``), so the f
 need no kernel: :func:`memory_end_pair` gives two :class:`MemoryEnd` objects that look, to the raw
 path, like the two ends of an AF_UNIX datagram socket pair (``send``, ``recv_into``, ``fileno``,
 ``setsockopt``/``getsockopt`` of SO_TIMESTAMPNS, ``close``), and :class:`drivers.pairbus.PairBus`
-wraps either.  A lockstep cycle exchanges 19 frames with the plant; through the socket pair the
-master's and the plant's shares of the cycle were 31 and 33 us, through the rings 10-11 each.
+wraps either.  A lockstep cycle exchanges 19 frames with the plant: through the rings none of them
+costs a system call (``bench/lockstep_profile.py`` prints the master's and the plant's shares).
 
 The compiled raw path (:mod:`drivers.batchio`, the plant's drive kernels) calls
 :func:`ring_sendmmsg`, :func:`ring_recvmmsg` and :func:`ring_waiting` where it would call

@@ -7,8 +7,8 @@ or ``udp_can`` bus.
 
 - :func:`memory_bus_pair`: the ends of :func:`drivers.memorybus.memory_end_pair`, frames copied
   between two rings in memory, for one thread (the in-process soft plant answering in the cycle's
-  thread: what it runs on, lockstep and real time).  No system call per frame: the master's and the
-  plant's shares of a lockstep cycle fell from 31 and 33 us to 10-11 each (``bench/lockstep_profile.py``).
+  thread: what it runs on, lockstep and real time).  No system call per frame
+  (``bench/lockstep_profile.py`` prints the master's and the plant's shares of a lockstep cycle).
 - :func:`bus_pair`: the two ends of an AF_UNIX datagram socket pair, one datagram per frame, for
   two threads (an AF_UNIX datagram is in the peer's queue when ``send`` returns: no network stack
   and no softirq between the ends, so a lockstep run on it is deterministic too).

@@ -27,7 +27,7 @@ Channel: ``"239.x.y.z"`` or ``"239.x.y.z:port"``, or a name (``"arrow0"``) that 
 same channel joins the same bus.
 
 What was checked before writing this (PyPI and python-can's plugin list, 2025): python-can's own
-``udp_multicast`` packs each frame with msgpack (about 17 us a frame here, a different layout, no
+``udp_multicast`` packs each frame with msgpack (a cost per frame, a different layout, no
 kernel filtering); ``can-cannelloni`` speaks the cannelloni protocol (point to point, big-endian
 header, a receive thread and queue); ``python-can-hub`` needs the can-hub daemon (unix/tcp/quic);
 ``python-can-remote`` is a websocket bridge; ``python-can-coe`` is CAN over Ethernet for TA
