@@ -8,7 +8,6 @@ from dataclasses import replace
 
 from arrowd.config import bus as busconf
 from arrowd.config import load_config
-from drivers import linkinfo
 from drivers.linkinfo import compare, parse_link, read_link
 from drivers.settings import BusSettings
 
@@ -68,9 +67,8 @@ def test_read_link_says_why_it_cannot():
 
 def test_check_plans_with_the_links_bit_rates(monkeypatch):
 
-
     links = {f"can{k}": parse_link(json.dumps([dict(CAN0[0], ifname=f"can{k}")])) for k in range(6)}
-    monkeypatch.setattr(linkinfo, "read_link", lambda name: links[name])
+    monkeypatch.setattr(busconf, "read_link", lambda name: links[name])   # bus.py's name for it
     text, rc = busconf.bus_load_report(load_config(ROOT / "config" / "cell-6bus-fd.yaml"))
     # at 500 kbit/s / 2 Mbit/s one drive per bus no longer fits 5 kHz: refused, with the warnings
     assert rc == 1
