@@ -1,10 +1,11 @@
 """Simulated CiA 402 linear-motor drives built from ``config/arrow-drive.eds``.
 
-Each :class:`SimDrive` is a CANopen slave: canopen's ``LocalNode`` holds the object dictionary and
-answers SDO requests; NMT (boot-up, start/stop/pre-operational/reset), the heartbeat producer and the
-consumer of the master's heartbeat (0x1016, reaction 0x6007), EMCY, the CiA 402 state machine,
-cyclic synchronous torque (mode 10), homing on the current position (mode 6, methods 35/37) and the
-PDOs are written here, driven by frames handed in by :class:`sim_plant.plant.SimPlant` (no threads).
+Each :class:`SimDrive` is a CANopen slave: its object dictionary, SDO server and PDO mapping are
+:class:`sim_plant.drive_objects.DriveObjects` (canopen's ``LocalNode``); NMT (boot-up,
+start/stop/pre-operational/reset), the heartbeat producer and the consumer of the master's
+heartbeat (0x1016, reaction 0x6007), EMCY, the CiA 402 state machine, cyclic synchronous torque
+(mode 10), homing on the current position (mode 6, methods 35/37) and the PDOs' per-SYNC work are
+written here, driven by frames handed in by :class:`sim_plant.plant.SimPlant` (no threads).
 
 Timing: an RPDO received between two SYNCs is latched at the next SYNC and applied then; TPDOs sample
 the state at the SYNC. A drive that is not in OPERATION ENABLED in mode 10 holds its carriage with
@@ -28,15 +29,10 @@ import struct
 from typing import Callable
 
 import can
-import canopen
-from canopen.objectdictionary import ODVariable
-from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.cia402 import State
-from drivers.master import CopyableMessage
 from drivers.settings import DriveSettings
-
-_FMT = {0x1: "?", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
+from sim_plant.drive_objects import DriveObjects
 
 _SW = {
     State.NOT_READY_TO_SWITCH_ON: 0x00, State.SWITCH_ON_DISABLED: 0x40,
@@ -52,8 +48,6 @@ _NRTSO, _SOD, _RTSO, _SO = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABL
 _OE, _QS, _FRA, _FAULT = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE,
                           State.FAULT)
 
-#: RPDO objects the drive acts on: 1 controlword, 2 target torque (anything else: 0, ignored)
-_RPDO_KIND = {0x6040: 1, 0x6071: 2}
 #: TPDO mappings packed without the generic readers
 _SW_POS, _INPUTS = (0x6041, 0x6064), (0x60FD,)
 
@@ -69,18 +63,7 @@ def _drop(msg) -> None:
     """What a muted drive sends with."""
 
 
-class _Net:
-    def __init__(self, send: Callable[[can.Message], None]):
-        self._send = send
-
-    def send_message(self, can_id: int, data, remote: bool = False) -> None:
-        self._send(can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False))
-
-    def check(self) -> None:
-        pass
-
-
-class SimDrive:
+class SimDrive(DriveObjects):
     """One simulated drive. ``settings`` gives its node-ID and physics (encoder resolution, sign).
 
     ``send`` must copy or serialise a frame before it returns, as every python-can bus does: the
@@ -89,33 +72,9 @@ class SimDrive:
 
     OVERCURRENT_TIME_S = 0.5      # seconds of saturation at 0x6072 before an over-current fault
 
-    #: called (no arguments) whenever the RPDO COB-IDs change (NMT start, reset): the plant's routing
-    on_pdo_change: Callable[[], None] | None = None
-
     def __init__(self, settings: DriveSettings, eds: str, send: Callable[[can.Message], None],
                  fd: bool = False):
-        self.settings = settings
-        self.node_id = nid = settings.node_id
-        self._send = send
-        self.fd = fd
-        self.node = canopen.LocalNode(nid, canopen.import_od(eds, nid))
-        # canopen's NmtSlave would start a python-can periodic thread for 0x1017: NMT is ours
-        self.node._write_callbacks.remove(self.node.nmt.on_write)
-        self.node.sdo.network = _Net(send)  # type: ignore[assignment]
-        self.node.add_write_callback(self._on_write)
-        self.node.add_read_callback(self._on_read)
-        self.od = self.node.object_dictionary
-        #: decoded parameter values by (index, sub), read on every SYNC (0x607D, 0x6065, 0x605A):
-        #: emptied whenever the data store changes (SDO download, NMT reset)
-        self._param_cache: dict[tuple[int, int], object] = {}
-        set_data = self.node.set_data
-
-        def set_data_and_forget(*args, **kwargs):
-            try:
-                set_data(*args, **kwargs)
-            finally:
-                self._param_cache.clear()
-        self.node.set_data = set_data_and_forget  # type: ignore[method-assign]
+        super().__init__(settings, eds, send, fd=fd)
         self.nmt_state = NMT_BOOT
         # injected faults (sim_plant.faults): they survive an NMT reset, as a broken part would
         self.heartbeat_silent = False
@@ -129,70 +88,6 @@ class SimDrive:
         self._shift_at_freeze = 0
         self._jumped = 0               # counts added by encoder jumps
         self._reset_application()
-
-    # ------------------------------------------------------------------ object dictionary
-    def _var(self, index: int, sub: int) -> ODVariable:
-        obj = self.od[index]
-        return obj if isinstance(obj, ODVariable) else obj[sub]
-
-    def get(self, index: int, sub: int = 0):
-        """A parameter's current value (written by SDO or the EDS default)."""
-        key = (index, sub)
-        try:
-            return self._param_cache[key]
-        except KeyError:
-            pass
-        var = self._var(index, sub)
-        raw = self.node.data_store.get(index, {}).get(sub)
-        if raw is None:
-            value = var.default if var.default is not None else 0
-        else:
-            value = var.decode_raw(raw)
-        self._param_cache[key] = value
-        return value
-
-    def _on_read(self, index: int, subindex: int, od: ODVariable, **_: object):
-        live = self._live.get(index)
-        return live() if live is not None else None
-
-    def _on_write(self, index: int, subindex: int, od: ODVariable, data: bytes, **_: object) -> None:
-        if od.data_type in _FMT and len(data) == struct.calcsize("<" + _FMT[od.data_type]):
-            value = od.decode_raw(data)
-            if od.max is not None and value > od.max:
-                raise SdoAbortedError(0x06090031)
-            if od.min is not None and value < od.min:
-                raise SdoAbortedError(0x06090032)
-        else:
-            return
-        if 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
-            if subindex == 0:
-                bits = sum(self.get(index, k) & 0xFF for k in range(1, value + 1))
-                if bits > (512 if self.fd else 64):
-                    raise SdoAbortedError(0x06040042)
-            elif value:
-                obj_index, obj_sub = value >> 16, value >> 8 & 0xFF
-                try:
-                    var = self._var(obj_index, obj_sub)
-                except KeyError:
-                    raise SdoAbortedError(0x06020000) from None
-                if not var.pdo_mappable or len(var) != value & 0xFF:
-                    raise SdoAbortedError(0x06040041)
-        elif index == 0x6040:
-            self.controlword_sdo = value
-            self._apply_controlword(value)
-        elif index == 0x6071:
-            self.target_torque = value
-        elif index == 0x6060:
-            if value not in (6, 10):
-                raise SdoAbortedError(0x06090030)
-            if value != self.mode:
-                self.mode = value
-                self._homing = 0
-                self._hold_counts = self.position_counts
-        elif index == 0x1016 and subindex == 1:
-            self._master_id, self._master_timeout_s = value >> 16 & 0x7F, (value & 0xFFFF) * 1e-3
-        elif index == 0x1017:
-            self._hb_period_s = value * 1e-3
 
     # ------------------------------------------------------------------ live values
     @property
@@ -292,41 +187,6 @@ class SimDrive:
             self._master_id, self._master_timeout_s = 0, 0.0
             self._hb_period_s = int(self.get(0x1017)) * 1e-3
             self.boot(now)
-
-    def _compile_pdos(self) -> None:
-        self._rpdo, self._tpdo = {}, []
-        self._rated_n = float(self.get(0x6076)) * 1e-3
-        self._max_permille = int(self.get(0x6072))
-        for n in range(4):
-            if 0x1400 + n in self.od:
-                cob = int(self.get(0x1400 + n, 1))
-                if not cob & 0x80000000:
-                    objs = self._mapping(0x1600 + n)
-                    st = struct.Struct("<" + "".join(f for _, f in objs))
-                    self._rpdo[cob & 0x7FF] = (st, st.size, tuple(_RPDO_KIND.get(i, 0) for i, _ in objs))
-            if 0x1800 + n in self.od:
-                cob = int(self.get(0x1800 + n, 1))
-                if not cob & 0x80000000:
-                    objs = self._mapping(0x1A00 + n)
-                    st = struct.Struct("<" + "".join(f for _, f in objs))
-                    size = st.size
-                    if self.fd:
-                        from drivers.busload import fd_length
-                        size = fd_length(size)
-                    msg = CopyableMessage(arbitration_id=cob & 0x7FF, data=bytearray(size),
-                                          is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
-                    self._tpdo.append((int(self.get(0x1800 + n, 2)), st.pack_into, msg.data,
-                                       tuple(i for i, _ in objs), msg))
-        if self.on_pdo_change is not None:
-            self.on_pdo_change()
-
-    def _mapping(self, index: int) -> list[tuple[int, str]]:
-        out = []
-        for k in range(1, int(self.get(index, 0)) + 1):
-            entry = int(self.get(index, k))
-            var = self._var(entry >> 16, entry >> 8 & 0xFF)
-            out.append((entry >> 16, _FMT[var.data_type]))
-        return out
 
     # ------------------------------------------------------------------ frames
     def on_sdo(self, data: bytes) -> None:

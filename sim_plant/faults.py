@@ -28,13 +28,9 @@ connection option (0x6007) decide what the carriages do.
 from __future__ import annotations
 
 import random
-from typing import TYPE_CHECKING
 
-from sim_plant.config import FAULT_KINDS, PlantFault, parse_fault
 from arrowd.config.reader import Section
-
-if TYPE_CHECKING:
-    from sim_plant.plant import SimPlant
+from sim_plant.config import FAULT_KINDS, PlantFault, parse_fault
 
 __all__ = ["FAULT_KINDS", "FaultInjector", "PlantFault", "make_fault"]
 
@@ -48,9 +44,13 @@ def make_fault(kind: str, drive: int = 0, at: float = 0.0, **extra) -> PlantFaul
 
 
 class FaultInjector:
-    """The faults of one :class:`SimPlant`, applied in time order at their SYNC."""
+    """The faults of one :class:`sim_plant.plant.SimPlant`, applied in time order at their SYNC.
 
-    def __init__(self, plant: "SimPlant", faults=()):
+    ``plant`` is the plant that owns this injector (its drives, dynamics, ``bus_off``, ``jam``);
+    it is not imported here, so that the plant can import this module.
+    """
+
+    def __init__(self, plant, faults=()):
         self.plant = plant
         self.dt = plant.dynamics.dt
         self._pending: list[tuple[int, PlantFault]] = []

@@ -35,22 +35,26 @@ from __future__ import annotations
 
 import socket
 import time
+from dataclasses import replace
 from typing import Any
 
 import can
 import numpy as np
 
+from arrowd.config.bus import network_settings
+from arrowd.model import model_from_robot_config
 from drivers.bus import CanPort
 from drivers.canframe import CAN_MTU, CANFD_MTU, DATA_OFFSET, HEADER
 from drivers.frameports import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
 from sim_plant.drive_kernels import DRAIN_DIVERGED, DRAIN_OTHER, forces_step
-from sim_plant.drivebank import BankDrive, DriveBank, RawReceiver, step_context
+from sim_plant.drivebank import BankDrive, DriveBank, step_context
 from sim_plant.drives import SimDrive
-from sim_plant.dynamics import PlantDiverged, diverged  # noqa: F401  (PlantDiverged: re-exported)
+from sim_plant.dynamics import PlantDiverged, RobotPlant, diverged  # noqa: F401  (PlantDiverged: re-exported)
 from sim_plant.faults import FaultInjector, make_fault
 from sim_plant.rawbatch import RawBatch
+from sim_plant.rawreceiver import RawReceiver
 from sim_plant.standalone import StandaloneLoop
 
 __all__ = ["PlantDiverged", "SimPlant", "plant_from_config"]
@@ -474,12 +478,6 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
     ``record`` records the first bus; ``compiled_drives`` makes the drives the compiled drive bank
     (:mod:`sim_plant.drivebank`; False: :class:`SimDrive`).
     """
-    from dataclasses import replace
-
-    from arrowd.config.bus import network_settings
-    from arrowd.model import model_from_robot_config
-    from sim_plant.dynamics import RobotPlant
-
     net = network_settings(cfg)
     # buses[].record is the master's (the daemon's) recording; the plant records only with ``record``
     net = replace(net, buses=tuple(replace(b, record=None) for b in net.buses))
