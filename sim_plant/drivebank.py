@@ -10,11 +10,31 @@ force and brake of every drive for the dynamics step.
 :class:`BankDrive` is :class:`sim_plant.drives.SimDrive` with those attributes stored in the bank's
 arrays (descriptors), so everything else of the drive stays the Python of ``SimDrive``: SDO (its
 reads of 0x6041, 0x6064, ... see the arrays), NMT, heartbeat, EMCY injection, the faults of
-``sim_plant.faults``.  A drive the kernel does not model at the moment (``tpdo_drop`` or
-``position_freeze`` active, muted, its ``send`` replaced, more than one RPDO, a TPDO object other
-than those of ``SimDrive._live``, a parameter it cannot read) makes its bus's SYNC run
-``SimDrive.on_sync`` for each drive instead, on the same arrays: the frames and the state are the
-same either way (tests/test_drive_bank.py holds the two to identical frames).
+``sim_plant.faults``.
+
+The Python path.  A bus's SYNC runs ``SimDrive.on_sync`` for each of its drives (on the same
+arrays; ``DriveBank.python_syncs`` counts them) whenever one of its drives is, at that SYNC, in a
+state the kernel does not model (:meth:`BankDrive.in_bank` false, :meth:`DriveBank.can_sync`):
+
+- ``tpdo_drop`` active (a count of SYNCs left, or a rate): the kernel has no drop counter, and
+  a rate draws from the drive's Python ``random.Random``, whose sequence it cannot reproduce;
+- ``position_freeze`` active: the kernel has no column for the held reading;
+- muted (``SimDrive.mute``) or its ``send`` replaced otherwise: the kernel writes the frames into
+  the bus's batch, which a muted drive's frames must not reach;
+- an RPDO layout the kernel does not decode: more than one RPDO, or the controlword mapped other
+  than once as UNSIGNED16 or the target torque other than once as INTEGER16 (the kernel keeps one
+  RPDO per drive with one offset for each);
+- a TPDO layout the kernel does not pack: more than ``MAX_TPDO`` TPDOs, more than ``MAX_OBJ``
+  objects in one, or an object other than those of ``drive_kernels.TPDO_OBJECT``
+  (``SimDrive._live``);
+- a parameter of the kernel's parameter row (0x605A, 0x607D:01/02, 0x6065, 0x6098, 0x607C) it
+  cannot read (missing from the EDS): ``SimDrive.on_sync`` raises, or not, as it always did.
+
+The whole bus goes to Python, not the one drive: the kernel answers a bus's SYNC in one call,
+and the frames keep the drives' order.  The frames and the state are the same either way
+(tests/test_drive_bank.py holds the two to identical frames).  The ``bus_off`` fault mutes its
+bus's drives, but a port that is off answers no SYNC at all (the plant drops its frames before
+any drive sees them).
 
 The receive side of a raw bus (``recvmmsg``, RPDOs stored and SYNCs answered in the kernel) is
 :class:`sim_plant.rawreceiver.RawReceiver`; :func:`step_context` is the context of the kernel that
