@@ -13,9 +13,9 @@
    sample, six ``SimDrive.on_sync``, the TPDOs sent) and the rest (frame reception and dispatch);
    then the six drives' ``on_sync`` alone with a no-op send (the drive logic without the bus).
    The drives are the compiled drive bank (``sim_plant.drivebank``; its kernel alone, into the
-   bank's own rows, is the "no bus" figure) unless ``--python-drives`` (``SimDrive``).
+   bank's own rows, is the "no bus" figure).
 
-    bench/plant_cost.py [--cycles N] [--config FILE] [--python-drives] [--json FILE]
+    bench/plant_cost.py [--cycles N] [--config FILE] [--json FILE]
 
 A benchmark: prints median and p99 in us, never fails on a time.
 """
@@ -63,7 +63,7 @@ def dynamics_step(cfg, model, n: int) -> dict:
     return {"step": stats(ts), "sample": stats(tm)}
 
 
-def lockstep_plant(cfg, model, cycles: int, compiled_drives: bool = True) -> dict:
+def lockstep_plant(cfg, model, cycles: int) -> dict:
     import logging
 
     from arrowd.canopen_hw import _pair_buses
@@ -75,10 +75,7 @@ def lockstep_plant(cfg, model, cycles: int, compiled_drives: bool = True) -> dic
     logging.getLogger("canopen").setLevel(logging.WARNING)
     net = network_settings(cfg)
     mbuses, pbuses = _pair_buses(net)
-    try:
-        plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled_drives=compiled_drives)
-    except TypeError:                       # a tree before the compiled kernels
-        plant = plant_from_config(cfg, lockstep=True, buses=pbuses)
+    plant = plant_from_config(cfg, lockstep=True, buses=pbuses)
     master = Master(net, buses=mbuses, pump=plant.process_pending, clock=lambda: plant.t)
     dyn = plant.dynamics
     perf = time.perf_counter
@@ -165,8 +162,6 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(ROOT / "config" / "sim.yaml"))
     p.add_argument("--cycles", type=int, default=5000)
-    p.add_argument("--python-drives", action="store_true",
-                   help="the lockstep part with SimDrive, not the compiled drive bank")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
 
@@ -188,7 +183,7 @@ def main(argv=None) -> int:
         print(f"{'dynamics step, ' + mode:<44}{r['step']['median_us']:>9.2f}{r['step']['p99_us']:>9.2f}")
         print(f"{'  SYNC sample (encoders, switches), ' + mode:<44}"
               f"{r['sample']['median_us']:>9.2f}{r['sample']['p99_us']:>9.2f}")
-    r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, not args.python_drives)
+    r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles)
     drives = "compiled drive bank" if r.get("compiled_drives") else "SimDrive"
     print(f"lockstep plant per cycle (compiled dynamics, {drives}), "
           f"{args.cycles} cycles enabled and held:")

@@ -1,7 +1,7 @@
 """``arrow-sim``: the soft plant (robot dynamics + six simulated CiA 402 drives) as its own process.
 
 ``arrow-sim --config FILE --channel NAME --interface NAME [--lockstep|--realtime] [--log FILE]
-[--python-drives] [--cpu-report]``
+[--cpu-report]``
 
 ``--cpu-report`` prints, at exit, the process's CPU time (user + system) over the wall time of the
 run: its share of one core.
@@ -33,8 +33,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="FILE", help="record the first bus (.blf, .asc or .log)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S wall seconds")
-    p.add_argument("--python-drives", dest="compiled_drives", action="store_false", default=True,
-                   help="the drives as SimDrive (the reference) instead of the compiled drive bank")
     p.add_argument("--cpu-report", action="store_true",
                    help="at exit, print the CPU share of one core used while running (user+system / wall)")
     return p
@@ -64,8 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config)
         plant = plant_from_config(cfg, lockstep=args.lockstep,
                                   channels=args.channel.split(",") if args.channel else None,
-                                  interface=args.interface, seed=args.seed, record=args.log,
-                                  compiled_drives=args.compiled_drives)
+                                  interface=args.interface, seed=args.seed, record=args.log)
     except (ArrowdError, CanopenError) as exc:
         print(f"arrow-sim: {exc}", file=sys.stderr)
         return 1

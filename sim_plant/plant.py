@@ -21,11 +21,12 @@ None) and :meth:`SimPlant._sender` (what a drive calls to send).  On a bus with 
 (``drivers.frameports.RawFramePort``; sends queued in a :class:`sim_plant.rawbatch.RawBatch`), as the
 master's cycle does; other buses go through python-can.
 
-``compiled=True`` (what :func:`plant_from_config` builds by default) makes the drives
-:class:`sim_plant.drivebank.BankDrive` and answers each SYNC of a bus with one call of the compiled
-drive bank (:mod:`sim_plant.drivebank`); on a raw bus :meth:`SimPlant._drain` then reads with one
-``recvmmsg`` kernel that stores the bank's RPDOs and hands every other frame to ``_react``.
-``compiled=False`` keeps :class:`SimDrive`, the reference.
+The drives are :class:`sim_plant.drivebank.BankDrive`: each SYNC of a bus is answered with one
+call of the compiled drive bank (:mod:`sim_plant.drivebank`), or, while one of its drives is in a
+state the kernel does not model (listed there), by ``SimDrive.on_sync`` of each of its drives on
+the bank's arrays.  On a raw bus :meth:`SimPlant._drain` reads with one ``recvmmsg`` kernel
+(:class:`sim_plant.rawreceiver.RawReceiver`) that stores the bank's RPDOs and hands every other
+frame to ``_react``.
 
 The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_positions()`` and
 ``home_switches()`` (:class:`sim_plant.dynamics.RobotPlant`; its ``sample()`` is used when present).
@@ -33,7 +34,6 @@ The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_p
 
 from __future__ import annotations
 
-import socket
 import time
 from dataclasses import replace
 from typing import Any
@@ -44,7 +44,6 @@ import numpy as np
 from arrowd.config.bus import network_settings
 from arrowd.model import model_from_robot_config
 from drivers.bus import CanPort
-from drivers.canframe import CAN_MTU, CANFD_MTU, DATA_OFFSET, HEADER
 from drivers.frameports import RawFramePort
 from drivers.master import DEFAULT_EDS
 from drivers.settings import NetworkSettings
@@ -59,7 +58,6 @@ from sim_plant.standalone import StandaloneLoop
 
 __all__ = ["PlantDiverged", "SimPlant", "plant_from_config"]
 
-_DONTWAIT = socket.MSG_DONTWAIT
 #: SYNCs a port's receiving kernel may answer when no injected fault is due
 _MAX_BUDGET = 1 << 62
 
@@ -70,13 +68,10 @@ class SimPlant(StandaloneLoop):
     :param buses: already-open python-can buses by bus name (in-process tests); the rest are opened.
     :param lockstep: step once per SYNC (True) or on the wall clock (False).
     :param record: a bus recording path per bus name (python-can's loggers, by suffix).
-    :param compiled: the drives' per-SYNC work in the compiled drive bank
-        (:mod:`sim_plant.drivebank`; False: :class:`SimDrive`, the reference), compiled here.
     """
 
     def __init__(self, dynamics: Any, net: NetworkSettings, *, buses: dict[str, can.BusABC] | None = None,
-                 lockstep: bool = True, eds: str | None = None, record: dict[str, str] | None = None,
-                 compiled: bool = False):
+                 lockstep: bool = True, eds: str | None = None, record: dict[str, str] | None = None):
         self.dynamics = dynamics
         self.net = net
         self.lockstep = lockstep
@@ -104,21 +99,16 @@ class SimPlant(StandaloneLoop):
         #: per port, COB-ID -> (kind, drive): 1 SDO request, 2 master heartbeat, 3 RPDO
         self._tables: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
         self._fixed: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
-        #: the compiled drive bank (None: every drive is a SimDrive)
-        self.bank: DriveBank | None = None
-        if compiled:
-            ports_of: list[list[int]] = [[] for _ in self.ports]
-            for j, d in enumerate(net.drives):
-                ports_of[index[d.bus]].append(j)
-            self.bank = DriveBank(self.n, ports_of)
+        #: the compiled drive bank (compiled here)
+        ports_of: list[list[int]] = [[] for _ in self.ports]
+        for j, d in enumerate(net.drives):
+            ports_of[index[d.bus]].append(j)
+        self.bank = DriveBank(self.n, ports_of)
         for d in net.drives:
             k = index[d.bus]
-            if self.bank is None:
-                drive = SimDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd)
-            else:
-                drive = BankDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd,
-                                  bank=self.bank, index=len(self.drives))
-                self.bank.attach(drive)
+            drive = BankDrive(d, eds, self._sender(k), fd=self.ports[k].settings.fd,
+                              bank=self.bank, index=len(self.drives))
+            self.bank.attach(drive)
             drive.on_pdo_change = lambda k=k: self._route_rpdos(k)
             self.drives.append(drive)
             self._port_drives[k].append(drive)
@@ -126,7 +116,7 @@ class SimPlant(StandaloneLoop):
             self._fixed[k][0x600 + d.node_id] = (1, drive)
         #: per raw port, the bank's receive side (None: frames read one by one)
         self._receivers: list[RawReceiver | None] = [
-            None if self.bank is None or r is None else RawReceiver(p.name, r.rx_socket)
+            None if r is None else RawReceiver(p.name, r.rx_socket)
             for r, p in zip(self._raw, self.ports)]
         for k in range(len(self.ports)):
             self._fixed[k][0x700 + net.master_node_id] = (2, None)
@@ -154,7 +144,7 @@ class SimPlant(StandaloneLoop):
         self._any_jam = False
         #: the bank's forces and the compiled dynamics' steps in one kernel call (_step)
         self._step_ctx = None
-        if self.bank is not None and hasattr(dynamics, "compiled_step_ready"):
+        if hasattr(dynamics, "compiled_step_ready"):
             self._step_ctx = step_context(self.bank, self._force, self._brakes, self._jammed, dynamics)
         cfg = getattr(dynamics, "cfg", None)
         self.faults = FaultInjector(self, getattr(cfg, "faults", ()))
@@ -198,8 +188,7 @@ class SimPlant(StandaloneLoop):
             for cob in d.rpdo_cobs():
                 table.setdefault(cob, (3, d))
         self._tables[k] = table
-        if self.bank is not None:
-            self.bank.routes_changed = True
+        self.bank.routes_changed = True
 
     # ------------------------------------------------------------------ clock
     @property
@@ -282,9 +271,6 @@ class SimPlant(StandaloneLoop):
         if cid == 0x080:
             if not self.lockstep and k == 0:
                 self._advance(now)
-            if self.bank is None:               # the bank latches in _on_sync
-                for d in self._port_drives[k]:
-                    d.latch()
             self._on_sync(k, now)
             return
         if cid == 0x000:
@@ -311,20 +297,19 @@ class SimPlant(StandaloneLoop):
             self._next_fault = self.faults.next_sync
         dyn = self.dynamics
         bank = self.bank
-        if bank is not None:
-            if bank.can_sync(k):
-                measured, switches, ok = bank.sample(dyn)
-                if not ok:
-                    raise diverged(dyn)
-                bank.sync(k, dyn.dt, measured, switches, self._batches[k], self.ports[k].send)
-                bank.compiled_syncs += 1
-                if k == 0:
-                    self.syncs += 1
-                    self._steps_due += 1
-                return
-            bank.python_syncs += 1
-            for d in self._port_drives[k]:          # a drive the kernel does not do: SimDrive's
-                d.latch()
+        if bank.can_sync(k):
+            measured, switches, ok = bank.sample(dyn)
+            if not ok:
+                raise diverged(dyn)
+            bank.sync(k, dyn.dt, measured, switches, self._batches[k], self.ports[k].send)
+            bank.compiled_syncs += 1
+            if k == 0:
+                self.syncs += 1
+                self._steps_due += 1
+            return
+        bank.python_syncs += 1
+        for d in self._port_drives[k]:          # a drive the kernel does not do: SimDrive's
+            d.latch()
         sample = getattr(dyn, "sample", None)
         if sample is not None:
             measured, switches, ok = sample()
@@ -349,12 +334,7 @@ class SimPlant(StandaloneLoop):
             if done < 0:
                 raise diverged(self.dynamics)
             return
-        if self.bank is not None:
-            self.bank.forces(self._force, self._brakes)
-        else:
-            drives = self.drives
-            self._force[:] = [d.force_n for d in drives]
-            self._brakes[:] = [d.braked for d in drives]
+        self.bank.forces(self._force, self._brakes)
         if self._any_jam:
             self._brakes |= self._jammed
         step = self.dynamics.step
@@ -373,7 +353,6 @@ class SimPlant(StandaloneLoop):
         """Handle every frame waiting on every port; the answers go out together at the end."""
         react = self._react
         for k in range(len(self.ports)):
-            raw = self._raw[k]
             rcv = self._receivers[k] if self._receivers else None
             if rcv is not None:                  # the bank's: recvmmsg, RPDOs stored in the kernel
                 bank = self.bank
@@ -407,16 +386,6 @@ class SimPlant(StandaloneLoop):
                         break
                     cid, data = rcv.other()
                     react(k, cid, data, now)
-                continue
-            if raw is not None:                  # the raw socket read directly (the lockstep pair)
-                recv_into, buf = raw._recv_into, raw.rx_buf
-                while True:
-                    try:
-                        n = recv_into(buf, CANFD_MTU, _DONTWAIT)
-                    except BlockingIOError:
-                        break
-                    cid, length = HEADER.unpack_from(buf)
-                    react(k, cid, bytes(buf[DATA_OFFSET:DATA_OFFSET + (length if n >= CAN_MTU else 0)]), now)
                 continue
             while True:
                 f = self._receive(k, 0.0)
@@ -469,14 +438,12 @@ class SimPlant(StandaloneLoop):
 
 def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | None = None,
                       interface: str | None = None, seed: int | None = None,
-                      record: str | None = None, buses: dict[str, can.BusABC] | None = None,
-                      compiled_drives: bool = True) -> SimPlant:
+                      record: str | None = None, buses: dict[str, can.BusABC] | None = None) -> SimPlant:
     """A :class:`SimPlant` for an arrowd configuration (``arrowd.config.load_config``): the
     ``buses``/``drives`` sections, ``loop.rate_hz`` and the ``plant`` section for the dynamics.
 
     ``channels``/``interface`` override the configured buses' (one channel per bus, in order);
-    ``record`` records the first bus; ``compiled_drives`` makes the drives the compiled drive bank
-    (:mod:`sim_plant.drivebank`; False: :class:`SimDrive`).
+    ``record`` records the first bus.
     """
     net = network_settings(cfg)
     # buses[].record is the master's (the daemon's) recording; the plant records only with ``record``
@@ -490,5 +457,4 @@ def plant_from_config(cfg: Any, *, lockstep: bool = True, channels: list[str] | 
     model = model_from_robot_config(cfg.robot)
     dyn = RobotPlant(model, cfg.plant, dt=1.0 / net.cycle_rate_hz, seed=seed)
     rec = {net.buses[0].name: record} if record else None
-    return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses,
-                    compiled=compiled_drives)
+    return SimPlant(dyn, net, lockstep=lockstep, record=rec, buses=buses)

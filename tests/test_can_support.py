@@ -54,18 +54,17 @@ def network(n: int = 6, channel: str | None = None, tpdos=None, **drive_kw) -> N
 
 
 class Rig:
-    """Master and plant on one virtual channel, lockstep in one thread (the master pumps the plant);
-    ``compiled``: the plant's compiled drive bank (sim_plant.drivebank)."""
+    """Master and plant on one virtual channel, lockstep in one thread (the master pumps the plant)."""
 
     def __init__(self, net: NetworkSettings | None = None, dynamics=None, start: bool = True,
-                 compiled: bool = False, **kw):
+                 **kw):
         self.net = net or network(**kw)
         self.dyn = dynamics or Carriages(len(self.net.drives), dt=1.0 / self.net.cycle_rate_hz)
         ch = self.net.buses[0].channel
         self.plant_bus = can.Bus(interface="virtual", channel=ch)
         self.master_bus = can.Bus(interface="virtual", channel=ch)
         self.spy = can.Bus(interface="virtual", channel=ch)     # sees every frame of both ends
-        self.plant = SimPlant(self.dyn, self.net, buses={"can0": self.plant_bus}, compiled=compiled)
+        self.plant = SimPlant(self.dyn, self.net, buses={"can0": self.plant_bus})
         self.master = Master(self.net, buses={"can0": self.master_bus}, pump=self.plant.process_pending,
                              clock=lambda: self.dyn.t)
         self.master.SDO_TIMEOUT_S = 0.2

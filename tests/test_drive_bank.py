@@ -1,4 +1,5 @@
-"""The compiled drive bank (sim_plant.drivebank) against SimDrive, its reference: one closed-loop
+"""The compiled drive bank (sim_plant.drivebank) against SimDrive, its reference (every drive held in
+the bank's Python path, ``SimDrive.on_sync`` at every SYNC): one closed-loop
 lockstep run of the daemon's cycle on the in-process soft plant, done both ways, gives the same
 frames byte for byte and the same q and force in every cycle, through homing, the reference
 trajectory, disable and enable, an emergency stop (quick stop), a drive fault and its reset, and
@@ -6,14 +7,11 @@ TPDOs dropped (the SYNCs the bank hands to SimDrive).  The bank's run is done tw
 answered inside the receiving kernel (``drive_kernels.drain_port``, the lockstep default) and
 handed to Python (``SimPlant._on_sync``)."""
 
-import functools
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-import sim_plant.factory as factory
-import sim_plant.plant as simplant
 from arrowd.canopen_hw import CanopenHardware
 from arrowd.loop.cycle import Cycle
 from arrowd.config import load_model
@@ -21,22 +19,33 @@ from arrowd.trajectory import plan_moves, reference_trajectory
 from cyclehelp import OPEN, QUICK_HOMING, run_until, sim_config
 from drivers import PdoSettings
 from drivers.cia402 import State
+from sim_plant.drivebank import BankDrive
 
-PLANT_FROM_CONFIG = simplant.plant_from_config
+IN_BANK = BankDrive.in_bank
+
+
+def _python_path(self) -> bool:
+    """``BankDrive.in_bank`` of the reference: no drive is the kernel's, every SYNC is SimDrive's."""
+    return False
+
+
+def _drives(monkeypatch, compiled: bool) -> None:
+    """The plants built from now on: the drive bank's kernel (``compiled``) or the reference."""
+    monkeypatch.setattr(BankDrive, "in_bank", IN_BANK if compiled else _python_path)
+
 
 #: drive 3's statusword and position by SDO at the end (the object dictionary's live values)
 SDO_DRIVE = 2
 
 
 def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict:
-    monkeypatch.setattr(factory, "plant_from_config",        # what the soft plant's factory builds
-                        functools.partial(PLANT_FROM_CONFIG, compiled_drives=compiled))
+    _drives(monkeypatch, compiled)
     cfg = sim_config(QUICK_HOMING)
     model = load_model(cfg)
     hw = CanopenHardware.from_config(cfg, model, seed=7)
     plant = hw.plant
-    assert (plant.bank is not None) is compiled
-    assert plant._sync_in_kernel == [compiled]
+    assert plant.bank is not None
+    assert plant._sync_in_kernel == [True]
     if not syncs_in_kernel:
         plant._sync_in_kernel = [False]
     frames: list[bytes] = []          # every frame the plant sent, in order, as the socket got it
@@ -115,7 +124,7 @@ def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict
            "drives": [(dr.state, dr.controlword, dr.error_code, dr.error_register, dr.homed,
                        dr.position_counts, dr._velocity, dr._sync_count, dr.force_n, dr.braked)
                       for dr in plant.drives],
-           "bank": None if plant.bank is None else (plant.bank.compiled_syncs, plant.bank.python_syncs),
+           "bank": (plant.bank.compiled_syncs, plant.bank.python_syncs),
            "syncs_in_kernel": plant.syncs_in_kernel, "syncs": plant.syncs}
     cyc.shutdown()
     OPEN.remove(cyc)
@@ -172,7 +181,9 @@ def test_the_bank_did_the_syncs_and_handed_the_dropped_ones_to_simdrive(runs):
     done, handed = runs[True]["bank"]
     assert done > 12000
     assert handed == 2                              # the two SYNCs of tpdo_drop
-    assert runs[False]["bank"] is None
+    ref_done, ref_handed = runs[False]["bank"]
+    assert ref_done == 0 and ref_handed > 12000     # the reference: every SYNC SimDrive's
+    assert runs[False]["syncs_in_kernel"] == 0
 
 
 def test_an_sdo_read_gives_the_live_statusword_and_position(runs):
@@ -209,7 +220,8 @@ def _p402_frames(monkeypatch, compiled: bool, mapping: str):
     net = network(tpdos=tpdos)
     if fd:
         net = replace(net, buses=tuple(replace(b, fd=True) for b in net.buses))
-    rig = Rig(net=net, start=False, compiled=compiled)
+    _drives(monkeypatch, compiled)
+    rig = Rig(net=net, start=False)
     m, plant, dyn = rig.master, rig.plant, rig.dyn
     frames, q = [], []
     n = m.n
@@ -267,7 +279,7 @@ def _p402_frames(monkeypatch, compiled: bool, mapping: str):
         m.disable()
         cycles(10)
         spy()
-        bank = None if plant.bank is None else (plant.bank.compiled_syncs, plant.bank.python_syncs)
+        bank = (plant.bank.compiled_syncs, plant.bank.python_syncs)
         drives = [(d.state, d.error_code, d.error_register, d.homed, d.position_counts, d.mode)
                   for d in plant.drives]
     finally:
@@ -277,9 +289,9 @@ def _p402_frames(monkeypatch, compiled: bool, mapping: str):
 
 @pytest.mark.parametrize("mapping", list(MAPPINGS))
 def test_the_bank_on_a_python_can_bus_sends_the_frames_of_simdrive(monkeypatch, mapping):
-    ref_frames, ref_q, none, ref_drives = _p402_frames(monkeypatch, False, mapping)
+    ref_frames, ref_q, (ref_done, ref_handed), ref_drives = _p402_frames(monkeypatch, False, mapping)
     frames, q, (done, handed), drives = _p402_frames(monkeypatch, True, mapping)
-    assert none is None and done > 300 and handed >= 100
+    assert ref_done == 0 and ref_handed > 300 and done > 300 and handed >= 100
     assert any(fd for _, _, fd in ref_frames) is MAPPINGS[mapping][0]
     emcy = sorted({(cid, data[:2]) for cid, data, _ in ref_frames if 0x81 <= cid <= 0x86})
     codes = {int.from_bytes(c, "little") for _, c in emcy}

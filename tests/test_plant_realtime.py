@@ -127,7 +127,7 @@ def test_the_batched_real_time_loop_latches_a_burst_of_rpdos_at_its_sync_and_ans
     net = network(n=2)
     master, plant_end = bus_pair("rt-batched", fd=False)
     dyn = Carriages(2)
-    plant = SimPlant(dyn, net, lockstep=False, buses={"can0": plant_end}, compiled=True)
+    plant = SimPlant(dyn, net, lockstep=False, buses={"can0": plant_end})
     assert plant._receivers[0] is not None           # the raw receive side of the bank
     one_by_one = []
     plant._receive = lambda *a: one_by_one.append(a)  # the frame-by-frame reader is never used
