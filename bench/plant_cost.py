@@ -13,9 +13,9 @@
    sample, six ``SimDrive.on_sync``, the TPDOs sent) and the rest (frame reception and dispatch);
    then the six drives' ``on_sync`` alone with a no-op send (the drive logic without the bus).
    The drives are the compiled drive bank (``sim_plant.drivebank``; its kernel alone, into the
-   bank's own rows, is the "no bus" figure) unless ``--python-drives`` (``SimDrive``).
+   bank's own rows, is the "no bus" figure).
 
-    bench/plant_cost.py [--cycles N] [--config FILE] [--python-drives] [--json FILE]
+    bench/plant_cost.py [--cycles N] [--config FILE] [--json FILE]
 
 A benchmark: prints median and p99 in us, never fails on a time.
 """
@@ -64,7 +64,7 @@ def dynamics_step(cfg, model, n: int) -> dict:
     return {"step": stats(ts), "sample": stats(tm)}
 
 
-def lockstep_plant(cfg, model, cycles: int, compiled_drives: bool = True) -> dict:
+def lockstep_plant(cfg, model, cycles: int) -> dict:
     from arrowd.canopen_hw import _pair_buses
     from arrowd.config.bus import network_settings
     from drivers.cia402 import State
@@ -74,10 +74,7 @@ def lockstep_plant(cfg, model, cycles: int, compiled_drives: bool = True) -> dic
     logging.getLogger("canopen").setLevel(logging.WARNING)
     net = network_settings(cfg)
     mbuses, pbuses = _pair_buses(net)
-    try:
-        plant = plant_from_config(cfg, lockstep=True, buses=pbuses, compiled_drives=compiled_drives)
-    except TypeError:                       # a tree before the compiled kernels
-        plant = plant_from_config(cfg, lockstep=True, buses=pbuses)
+    plant = plant_from_config(cfg, lockstep=True, buses=pbuses)
     master = Master(net, buses=mbuses, pump=plant.process_pending, clock=lambda: plant.t)
     dyn = plant.dynamics
     perf = time.perf_counter
@@ -156,7 +153,6 @@ def lockstep_plant(cfg, model, cycles: int, compiled_drives: bool = True) -> dic
     out["six_on_sync_no_bus"] = stats(no_bus)
     out["drives_per_cycle"] = stats(np.asarray(rows["total"]) - np.asarray(rows["dynamics"]))
     out["max_q_error_m"] = float(np.max(np.abs(dyn.q - q0)))
-    out["compiled_drives"] = bank is not None
     return out
 
 
@@ -164,8 +160,6 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(ROOT / "config" / "sim.yaml"))
     p.add_argument("--cycles", type=int, default=5000)
-    p.add_argument("--python-drives", action="store_true",
-                   help="the lockstep part with SimDrive, not the compiled drive bank")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
 
@@ -173,11 +167,8 @@ def main(argv=None) -> int:
     cfg = load_config(args.config)
     model = load_model(cfg)
     t0 = time.perf_counter()
-    try:
-        from sim_plant.dynamics import warm_up
-        warm_up()
-    except ImportError:                     # a tree before the compiled kernels
-        pass
+    from sim_plant.dynamics import warm_up
+    warm_up()
     res: dict = {"config": args.config, "cycles": args.cycles, "warm_up_s": time.perf_counter() - t0}
     print(f"warm_up (numba kernels compiled or loaded from cache): {res['warm_up_s']:.2f} s")
     print(f"{'(us)':<44}{'median':>9}{'p99':>9}")
@@ -187,16 +178,14 @@ def main(argv=None) -> int:
         print(f"{'dynamics step, ' + mode:<44}{r['step']['median_us']:>9.2f}{r['step']['p99_us']:>9.2f}")
         print(f"{'  SYNC sample (encoders, switches), ' + mode:<44}"
               f"{r['sample']['median_us']:>9.2f}{r['sample']['p99_us']:>9.2f}")
-    r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles, not args.python_drives)
-    drives = "compiled drive bank" if r.get("compiled_drives") else "SimDrive"
-    print(f"lockstep plant per cycle (compiled dynamics, {drives}), "
+    r = res["lockstep"] = lockstep_plant(cfg, model, args.cycles)
+    print("lockstep plant per cycle (compiled dynamics, compiled drive bank), "
           f"{args.cycles} cycles enabled and held:")
     for k, label in (("total", "process_pending (lockstep plant cost)"), ("dynamics", "  dynamics step"),
                      ("drives_per_cycle", "  drives (all but the dynamics)"),
                      ("sync_drives", "    SYNC: sample + 6 drives + TPDOs"),
                      ("dispatch", "    frame reception and dispatch"),
-                     ("six_on_sync_no_bus", "six drives' SYNC, no bus (" + ("kernel" if r.get("compiled_drives")
-                                                                         else "no-op send") + ")")):
+                     ("six_on_sync_no_bus", "six drives' SYNC, no bus (kernel)")):
         print(f"{label:<44}{r[k]['median_us']:>9.2f}{r[k]['p99_us']:>9.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
