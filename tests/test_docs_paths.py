@@ -1,8 +1,8 @@
-"""The docs name only what exists: every module path (``arrowd.x.y``, ``drivers.x``, ``sim_plant.x``,
-``oracles.x``) and every repository path (``bench/x.py``, ``tests/test_*.py``, ``config/x.yaml``)
-that ``README.md`` or a page of ``docs/`` names in backticks (inline or in a fenced block) is a
-module, a name defined in one, or a file of the repository, so a page cannot keep naming a module
-that was moved or removed.
+"""The docs name only what exists: every module path (``arrowd.x.y``, ``drivers.x``,
+``sim_plant.x``, ``oracles.x``) and every repository path (``bench/x.py``, ``tests/test_*.py``,
+``config/x.yaml``) that ``README.md`` or a page of ``docs/`` names in backticks (inline or in a
+fenced block) is a module, a name defined in one, or a file of the repository, so a page cannot
+keep naming a module that was moved or removed.
 
 A dotted name resolves when its longest prefix that is a module (a ``.py`` file or a package) is
 followed by nothing, by a submodule, or by a name that module defines or imports at its top level
