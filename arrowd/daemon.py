@@ -47,7 +47,7 @@ def check(config_path: str) -> int:
         return 1
     print(f"{config_path}: configuration valid")
     print(model_summary(model))
-    from arrowd.config.bus import bus_load_report   # CANopen bus budget (issue 4)
+    from arrowd.config.bus import bus_load_report  # CANopen bus budget (issue 4)
     try:
         text, rc = bus_load_report(cfg)
     except ArrowdError as exc:

@@ -32,7 +32,6 @@ import numpy as np
 from arrowd.config.daemon import HomingConfig
 from arrowd.states import HomingPhase as P
 
-
 #: the phases step() compares each cycle, as module globals (a global's lookup is cheaper than a
 #: member's on its class)
 (_CLEAR, _CLEAR_BACKOFF, _SEARCH, _BACKOFF, _LATCH, _SETTLE, _DONE, _ABORT) = (

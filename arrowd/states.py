@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from enum import Enum, StrEnum
 
-
 #: the controllers by name, in the order the status block numbers them; the registry
 #: (``arrowd.control.CONTROLLERS``) holds one class per name.  Here, without numpy, for arrowctl.
 CONTROLLER_NAMES = ("pd", "l1", "extended_l1", "extended_l1_friction")

@@ -67,8 +67,8 @@ def _moves(duration_s: float):
 
 def write_case(kind: str, duration_s: float, directory: Path) -> Path:
     from arrowd.config import load_config, load_model
-    from arrowd.trajectory.plan import moves_plan
     from arrowd.trajectory import Move
+    from arrowd.trajectory.plan import moves_plan
 
     targets = _moves(duration_s)
     if kind == "moves":

@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import paper_table  # noqa: E402
+
 from arrowd.config import load_config, load_model  # noqa: E402
 from arrowd.metrics import tracking_rms_paper_units  # noqa: E402
 from arrowd.model import FRICTION_NAMES, THETA_NAMES  # noqa: E402

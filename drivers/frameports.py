@@ -28,9 +28,22 @@ import can
 
 from drivers.bus import CanPort
 from drivers.canerror import ERROR_MASK
-from drivers.canframe import (CAN_MTU, CAN_RAW_ERR_FILTER, CAN_RAW_FILTER, CANFD_BRS, CANFD_FDF,
-                              CANFD_MTU, DATA_OFFSET, FD_HEADER, HEADER, SOL_CAN_RAW, can_id_of,
-                              exact_filters, filter_bytes, recv_datagram)
+from drivers.canframe import (
+    CAN_MTU,
+    CAN_RAW_ERR_FILTER,
+    CAN_RAW_FILTER,
+    CANFD_BRS,
+    CANFD_FDF,
+    CANFD_MTU,
+    DATA_OFFSET,
+    FD_HEADER,
+    HEADER,
+    SOL_CAN_RAW,
+    can_id_of,
+    exact_filters,
+    filter_bytes,
+    recv_datagram,
+)
 from drivers.errors import BusError
 
 _DONTWAIT = socket.MSG_DONTWAIT

@@ -67,8 +67,8 @@ from drivers.events import (  # noqa: F401
     DriveEvents,
     emcy_meaning,
 )
-from drivers.frameports import CopyableMessage, frame_port  # noqa: F401
 from drivers.faultinfo import FaultInquiries
+from drivers.frameports import CopyableMessage, frame_port  # noqa: F401
 from drivers.sdo import PumpedSdoClient, SdoAccess
 from drivers.settings import DriveSettings, NetworkSettings
 from drivers.statewalk import StateWalker

@@ -41,8 +41,20 @@ import numba
 import numpy as np
 
 from drivers.canframe import CAN_MTU, CANFD_MTU
-from drivers.syscalls import (CMSG_HEADER, CONTROLLEN, EAGAIN, EBADF, ECONNREFUSED, EINVAL, MSG_CTRUNC,
-                              MSG_TRUNC, SO_TIMESTAMPNS, SOL_SOCKET, _ptr, realtime_ns)
+from drivers.syscalls import (
+    CMSG_HEADER,
+    CONTROLLEN,
+    EAGAIN,
+    EBADF,
+    ECONNREFUSED,
+    EINVAL,
+    MSG_CTRUNC,
+    MSG_TRUNC,
+    SO_TIMESTAMPNS,
+    SOL_SOCKET,
+    _ptr,
+    realtime_ns,
+)
 
 #: an end's handle (``fileno()``) is this bit or'ed with its array's address
 MEMORY_TAG = 1 << 62

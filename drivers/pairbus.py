@@ -24,8 +24,15 @@ import socket
 import can
 from can import BusABC, CanProtocol
 
-from drivers.canframe import (CANFD_MTU, filter_pairs, pack_message, parse_filter_bytes, passes,
-                              receive_frame, unpack_message)
+from drivers.canframe import (
+    CANFD_MTU,
+    filter_pairs,
+    pack_message,
+    parse_filter_bytes,
+    passes,
+    receive_frame,
+    unpack_message,
+)
 
 #: socket buffer of each end, bytes (a lockstep cycle queues a few dozen frames at most)
 BUFFER_BYTES = 1 << 20

@@ -12,9 +12,18 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET,
-                            CW_HOMING_START, SW_HOMING_ATTAINED, SW_HOMING_ERROR, TARGETS, State,
-                            decode_statusword, transition)
+from drivers.cia402 import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_HOMING_START,
+    SW_HOMING_ATTAINED,
+    SW_HOMING_ERROR,
+    TARGETS,
+    State,
+    decode_statusword,
+    transition,
+)
 from drivers.configuration import MODE_CST, MODE_HOMING
 from drivers.errors import DriveError, DriveTimeoutError
 from drivers.settings import DriveSettings

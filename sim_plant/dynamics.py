@@ -35,6 +35,7 @@ import numpy as np
 from sim_plant import kernels
 from sim_plant.config import PlantConfig
 
+
 class PlantDiverged(RuntimeError):
     """The plant's state is no longer finite (a robot that ran away under its commands)."""
 

@@ -18,6 +18,7 @@ from drivers.canframe import HEADER
 from sim_plant import drive_kernels as K
 from sim_plant.drives import SimDrive
 
+
 class RawReceiver:
     """The receive side of one raw bus for the bank: ``recvmmsg`` into preallocated rows, the
     RPDOs of the bank's drives stored by :func:`sim_plant.drive_kernels.drain_rpdos`, every other

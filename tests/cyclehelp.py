@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from arrowd.canopen_hw import CanopenHardware
-from arrowd.loop.cycle import Cycle
 from arrowd.config import load_model
+from arrowd.loop.cycle import Cycle
 
 from conftest import ROOT
 

@@ -5,11 +5,12 @@ soft plant."""
 
 import numpy as np
 import pytest
+from oracles.controllers import make_oracle
 
 from arrowd.config import load_config
 from arrowd.control import make_controller
+
 from conftest import CONFIG
-from oracles.controllers import make_oracle
 
 DT = 2e-4
 EXTENDED = ("extended_l1", "extended_l1_friction")
@@ -98,8 +99,9 @@ def test_a_following_error_during_the_reference_run_freezes_the_bounded_estimate
     and quick-stops), then the controlled stop and the hold, the forces saturated; the
     platform mass estimate used to climb without end (13.8 kg to 1.3e5 kg).  Now the estimates stay
     in their intervals at every cycle, do not move from the fault on, and ``reset`` zeroes them."""
-    from cyclehelp import enable_and_hold, plant_cycle, reply, run_until
     from arrowd.trajectory import plan_moves, reference_trajectory
+
+    from cyclehelp import enable_and_hold, plant_cycle, reply, run_until
 
     cyc, plant, hw = plant_cycle(f"control:\n  controller: {name}\n"
                                  "safety:\n  saturation_time_s: 0.5\n")   # the jam: a following error first

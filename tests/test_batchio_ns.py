@@ -22,11 +22,12 @@ _names = itertools.count()
 def _run(batched: bool, cycles: int = 300):
     """Master and SimPlant on one udp_can bus in one process (lockstep), an intruder sending
     extended, remote, foreign, heartbeat-like and error frames; every cycle's feedback."""
+    from test_can_support import Carriages, network
+
     from drivers.cyclic import CyclicCodec
     from drivers.master import Master
     from drivers.udpcan import UdpCanBus
     from sim_plant.plant import SimPlant
-    from test_can_support import Carriages, network
 
     channel = f"batchio-test-{os.getpid()}-{next(_names)}"
     net = network(6)

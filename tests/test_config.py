@@ -7,6 +7,7 @@ import pytest
 
 from arrowd.config import config_from_text, load_config
 from arrowd.errors import ConfigError
+
 from conftest import ROOT
 
 

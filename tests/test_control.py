@@ -4,15 +4,21 @@ import math
 
 import numpy as np
 import pytest
+from oracles import controllers as oracle
+from oracles.filters import BiquadOracle as Biquad
+from oracles.projection import projected_euler_step, smooth_projection
 from scipy import signal
 from scipy.integrate import solve_ivp
 
 from arrowd.config import load_config
-from arrowd.control import (CONTROLLERS, ExtendedL1Controller, L1Controller, VelocityEstimator,
-                            lowpass2_coefficients, make_controller)
-from oracles import controllers as oracle
-from oracles.filters import BiquadOracle as Biquad
-from oracles.projection import projected_euler_step, smooth_projection
+from arrowd.control import (
+    CONTROLLERS,
+    ExtendedL1Controller,
+    L1Controller,
+    VelocityEstimator,
+    lowpass2_coefficients,
+    make_controller,
+)
 
 DT = 2e-4
 
@@ -211,6 +217,7 @@ def test_projection_removes_internal_forces_and_saturation_clips(ccfg, model, im
 @pytest.mark.parametrize("impl", MAKERS)
 def test_estimates_into_matches_estimates(impl):
     from arrowd.config import load_config
+
     from conftest import CONFIG
 
     cfg = load_config(CONFIG)

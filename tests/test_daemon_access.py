@@ -18,8 +18,9 @@ import pytest
 from arrowd.config import load_config
 from arrowd.errors import ConfigError
 from arrowd.server import Client, RpcError
-from arrowd.server.request import Request
 from arrowd.server.errors import InvalidParams
+from arrowd.server.request import Request
+
 from conftest import ROOT
 
 WAIT_S = 120.0

@@ -18,8 +18,9 @@ from pathlib import Path
 import pytest
 
 from arrowd.server import Client, RpcError
-from conftest import ROOT
+
 import waiting
+from conftest import ROOT
 from waiting import cycle_pid
 
 WAIT_S = 120.0

@@ -11,12 +11,9 @@ from pathlib import Path
 import pytest
 
 from arrowd.server import Client, RpcError
+
 from conftest import ROOT
 from waiting import cycle_pid, wait_for
-
-
-
-
 
 
 def _start_daemon(config: Path, tmp_path: Path):

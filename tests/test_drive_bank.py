@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 
 from arrowd.canopen_hw import CanopenHardware
-from arrowd.loop.cycle import Cycle
 from arrowd.config import load_model
+from arrowd.loop.cycle import Cycle
 from arrowd.trajectory import plan_moves, reference_trajectory
-from cyclehelp import OPEN, QUICK_HOMING, run_until, sim_config
 from drivers import PdoSettings
 from drivers.cia402 import State
 from sim_plant.drivebank import BankDrive
+
+from cyclehelp import OPEN, QUICK_HOMING, run_until, sim_config
 
 IN_BANK = BankDrive.in_bank
 
@@ -212,8 +213,9 @@ def _p402_frames(monkeypatch, compiled: bool, mapping: str):
     in mode 6 (method 37), the software position limit, a following error in mode 6, over-current,
     quick stop options 2 and 0 (to SWITCH ON DISABLED), a parameter written by SDO, TPDOs dropped at a
     rate and a frozen encoder."""
-    from sim_plant.drives import SimDrive
     from test_can_support import Rig, network
+
+    from sim_plant.drives import SimDrive
 
     monkeypatch.setattr(SimDrive, "OVERCURRENT_TIME_S", 0.01)
     fd, tpdos = MAPPINGS[mapping]

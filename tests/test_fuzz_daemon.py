@@ -26,8 +26,9 @@ from pathlib import Path
 import pytest
 
 from arrowd.server import Client
-from conftest import ROOT
+
 import waiting
+from conftest import ROOT
 
 WAIT_S = 120.0
 LINE_LIMIT = 65536

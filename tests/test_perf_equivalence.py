@@ -4,9 +4,9 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from oracles.plant_dynamics import PlantDynamicsOracle
 
 from arrowd.config import load_config
-from oracles.plant_dynamics import PlantDynamicsOracle
 from sim_plant.dynamics import RobotPlant
 
 DT = 2e-4
@@ -95,14 +95,14 @@ def test_a_pair_bus_carries_socketcan_frames_to_the_other_end_only():
 
 def _can_hold_run(fast_bus: bool, cycles: int = 400):
     """Enable and hold on the soft plant over CAN in lockstep; q and force of every cycle."""
-    from cyclehelp import sim_config
-
     from arrowd.canopen_hw import CanopenHardware
+    from arrowd.config import load_model
     from arrowd.config.bus import network_settings
     from arrowd.loop.cycle import Cycle
-    from arrowd.config import load_model
     from drivers.master import Master
     from sim_plant.plant import plant_from_config
+
+    from cyclehelp import sim_config
 
     cfg = sim_config()
     model = load_model(cfg)

@@ -7,6 +7,7 @@ from arrowd.config import load_config
 from arrowd.errors import TrajectoryError
 from arrowd.trajectory.check import check_limits
 from arrowd.trajectory.plan import approach_duration, plan_move_to, prepare_samples
+
 from conftest import CONFIG
 
 

@@ -4,12 +4,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from oracles.plant_dynamics import PlantDynamicsOracle
 
 from arrowd.config import config_from_text, load_config
 from arrowd.errors import ConfigError
 from arrowd.metrics import rms_j
 from arrowd.trajectory import plan_moves, reference_trajectory
-from oracles.plant_dynamics import PlantDynamicsOracle
 from sim_plant.config import PlantConfig
 from sim_plant.dynamics import RobotPlant
 
@@ -147,8 +147,9 @@ def test_plant_section_parses_and_rejects_typos(config_path):
 
 def test_a_diverged_plant_is_a_clear_error_not_a_nan_frame():
     from arrowd.config import load_config
-    from conftest import CONFIG
     from sim_plant.plant import PlantDiverged, plant_from_config
+
+    from conftest import CONFIG
 
     cfg = load_config(CONFIG)
     sim = plant_from_config(cfg, lockstep=True)
@@ -166,8 +167,9 @@ def test_a_sync_answered_in_the_receiving_kernel_of_a_diverged_plant_is_a_clear_
     TPDO carries the non-finite reading."""
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_model
-    from cyclehelp import sim_config
     from sim_plant.plant import PlantDiverged
+
+    from cyclehelp import sim_config
 
     cfg = sim_config()
     hw = CanopenHardware.from_config(cfg, load_model(cfg))
@@ -194,9 +196,10 @@ def test_the_step_kernel_moves_the_plant_as_the_python_step_does():
     forces and ``RobotPlant.step`` called from Python: the same state bit for bit, over single and
     multiple steps, a jammed carriage, the brakes of a disabled drive and a payload picked up."""
     from arrowd.config import load_config
-    from conftest import CONFIG
     from sim_plant import drive_kernels as K
     from sim_plant.plant import plant_from_config
+
+    from conftest import CONFIG
 
     cfg = load_config(CONFIG)
     plants = [plant_from_config(cfg, lockstep=True) for _ in range(2)]

@@ -6,8 +6,9 @@ import sys
 
 import pytest
 
-from sim_plant.config import PlantFault
 from arrowd.errors import ConfigError
+from sim_plant.config import PlantFault
+
 from cyclehelp import sim_config
 
 

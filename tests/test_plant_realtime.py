@@ -6,9 +6,9 @@ import threading
 
 import can
 import numpy as np
+from test_can_support import Carriages, network
 
 from sim_plant.plant import SimPlant
-from test_can_support import Carriages, network
 
 
 def _operational(plant):
@@ -53,7 +53,7 @@ def test_lockstep_sync_steps_exactly_one_period():
     dyn = Carriages(1)
     with SimPlant(dyn, net, lockstep=True) as plant:
         _operational(plant)
-        for k in range(3):
+        for _ in range(3):
             plant._frame(0, 0x080, b"", 5.0)             # lockstep ignores the wall clock
             plant._step()
         assert round(dyn.t / dyn.dt) == 3

@@ -15,12 +15,12 @@ import time
 import can
 import numpy as np
 import pytest
+from test_can_support import Carriages, network
 
 from drivers import canframe as cf
 from drivers.frameports import PythonCanFramePort, RawFramePort
 from drivers.master import Master
 from sim_plant.plant import SimPlant
-from test_can_support import Carriages, network
 
 
 class PairBus(can.BusABC):

@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_can_support import network
 
 from drivers.cia402 import State
-from drivers.configuration import MODE_CST, NMT_PRE_OPERATIONAL, NMT_RESET_NODE, Configurator, configuration
+from drivers.configuration import (
+    MODE_CST,
+    NMT_PRE_OPERATIONAL,
+    NMT_RESET_NODE,
+    Configurator,
+    configuration,
+)
 from drivers.errors import DriveError, DriveTimeoutError
 from drivers.events import DriveEvents
 from drivers.statewalk import StateWalker
-from test_can_support import network
 
 
 class Clock:

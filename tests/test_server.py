@@ -14,10 +14,25 @@ import pytest
 
 from arrowd.errors import SafetyFault, TrajectoryError
 from arrowd.loop.messages import EventTopic
-from arrowd.server import (CODE_NAMES, DEFAULT_TOPICS, FAULT_ACTIVE, INTERNAL_ERROR, INVALID_PARAMS,
-                           INVALID_REQUEST, METHOD_NOT_FOUND, PARSE_ERROR, STATE_REFUSED,
-                           STREAM_TOPICS, TRAJECTORY_REFUSED, Client, ErrorCode, RpcError, Server,
-                           StateRefused, Unreachable)
+from arrowd.server import (
+    CODE_NAMES,
+    DEFAULT_TOPICS,
+    FAULT_ACTIVE,
+    INTERNAL_ERROR,
+    INVALID_PARAMS,
+    INVALID_REQUEST,
+    METHOD_NOT_FOUND,
+    PARSE_ERROR,
+    STATE_REFUSED,
+    STREAM_TOPICS,
+    TRAJECTORY_REFUSED,
+    Client,
+    ErrorCode,
+    RpcError,
+    Server,
+    StateRefused,
+    Unreachable,
+)
 
 
 @pytest.fixture

@@ -17,10 +17,19 @@ from pathlib import Path
 
 import pytest
 
-from arrowd.server import (FORBIDDEN, INVALID_REQUEST, OVERLOADED, PARSE_ERROR, Client, RpcError,
-                           Server, transport)
-from conftest import ROOT
+from arrowd.server import (
+    FORBIDDEN,
+    INVALID_REQUEST,
+    OVERLOADED,
+    PARSE_ERROR,
+    Client,
+    RpcError,
+    Server,
+    transport,
+)
+
 import waiting
+from conftest import ROOT
 
 WAIT_S = 60.0          # upper bound of every wait below (never a figure the test asserts)
 

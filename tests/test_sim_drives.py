@@ -4,10 +4,10 @@ import struct
 
 import numpy as np
 import pytest
+from test_can_support import Rig, network
 
 from drivers import DriveTimeoutError, SdoAbortError, State
 from sim_plant.drives import SimDrive
-from test_can_support import Rig, network
 
 OE, QS, SOD, FAULT = State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED, State.FAULT
 

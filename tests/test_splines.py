@@ -7,8 +7,12 @@ import numpy as np
 import pytest
 from scipy.interpolate import BPoly, CubicHermiteSpline, make_interp_spline
 
-from arrowd.trajectory.splines import (PiecewisePolynomial, cubic_hermite, quintic_hermite,
-                                       quintic_spline_derivatives)
+from arrowd.trajectory.splines import (
+    PiecewisePolynomial,
+    cubic_hermite,
+    quintic_hermite,
+    quintic_spline_derivatives,
+)
 
 
 def _data(n, seed=0):

@@ -7,8 +7,14 @@ import pytest
 
 from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.pacing import LockstepPacer, RealTimePacer
-from arrowd.states import (CONTROLLER_NAMES, DaemonState, FaultKind, FaultReaction, LATCHED,
-                           motion_refusal)
+from arrowd.states import (
+    CONTROLLER_NAMES,
+    LATCHED,
+    DaemonState,
+    FaultKind,
+    FaultReaction,
+    motion_refusal,
+)
 
 
 def test_states_compare_equal_to_their_names_and_serialise_as_strings():

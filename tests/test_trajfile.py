@@ -9,8 +9,15 @@ import pytest
 
 from arrowd.config import load_model
 from arrowd.trajectory.files import load_trajectory
-from arrowd.trajectory.parse import (TrajectoryFileError, locate, moves_to_params, params_to_moves,
-                                     params_to_samples, samples_to_params, to_run_params)
+from arrowd.trajectory.parse import (
+    TrajectoryFileError,
+    locate,
+    moves_to_params,
+    params_to_moves,
+    params_to_samples,
+    samples_to_params,
+    to_run_params,
+)
 
 CONFIG = "config/arrow.yaml"
 

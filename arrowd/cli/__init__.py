@@ -19,15 +19,22 @@ from __future__ import annotations
 import sys
 
 from arrowd.cli.calls import CommandFailed, UsageError, connect
-from arrowd.cli.commands import (cmd_controller, cmd_home, cmd_move, cmd_record, cmd_simple,
-                                 cmd_status, cmd_watch)
+from arrowd.cli.commands import (
+    cmd_controller,
+    cmd_home,
+    cmd_move,
+    cmd_record,
+    cmd_simple,
+    cmd_status,
+    cmd_watch,
+)
 from arrowd.cli.output import EXIT_FAILED, EXIT_UNREACHABLE, EXIT_USAGE, print_json
 from arrowd.cli.parser import build_parser
 from arrowd.server.client import Unreachable
 
 
 def _cmd_run(client, args) -> int:
-    from arrowd.cli.run import cmd_run   # arrowctl starts without numpy: run.py only for a run
+    from arrowd.cli.run import cmd_run  # arrowctl starts without numpy: run.py only for a run
 
     return cmd_run(client, args)
 

@@ -8,10 +8,10 @@ import shutil
 import time
 from pathlib import Path
 
-from arrowd.trajectory import files, parse
-from arrowd.config import load_model
 from arrowd.cli.calls import CommandFailed, call, finish_motion
+from arrowd.config import load_model
 from arrowd.errors import ArrowdError
+from arrowd.trajectory import files, parse
 
 #: samples per ``upload`` request: about 0.3 MB of JSON, well inside the daemon's line limit
 UPLOAD_CHUNK_SAMPLES = 1000

@@ -28,6 +28,7 @@ from arrowd.errors import ConfigError
 from arrowd.model import RobotModel, model_from_robot_config
 from arrowd.plugins import config_section_parser
 
+
 def _provided(name: str) -> Callable[[Section], Any]:
     """The parser of section ``name`` that an installed package provides (none: the raw section)."""
     def parse(sec: Section) -> Any:

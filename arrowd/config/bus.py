@@ -35,9 +35,15 @@ from arrowd.config.reader import Section
 from arrowd.errors import ConfigError
 from drivers.busload import load_table, max_feasible_rate_hz, network_load
 from drivers.linkinfo import compare, read_link
-from drivers.settings import (ABORT_CONNECTION, IDENTITY_OBJECTS, PDO_OBJECTS, BusSettings, DriveSettings,
-                              NetworkSettings, PdoSettings)
-
+from drivers.settings import (
+    ABORT_CONNECTION,
+    IDENTITY_OBJECTS,
+    PDO_OBJECTS,
+    BusSettings,
+    DriveSettings,
+    NetworkSettings,
+    PdoSettings,
+)
 
 #: the simulated drive's EDS, shipped with arrowd (``drives.eds`` when the file names none)
 DEFAULT_EDS_NAME = "arrow-drive.eds"
@@ -232,7 +238,7 @@ def parse_drives(sec: Section) -> DrivesConfig:
 def _check_parameter_files(drives: list[DriveSettings], wheres: list[str | None], eds: str) -> None:
     """Read each drive's vendor parameter file against the EDS now, so that a typo stops
     ``--check`` and start-up with its file and line (the drive itself judges the values)."""
-    from drivers.commissioning import parameters_od     # canopen: heavy, only for a parameter file
+    from drivers.commissioning import parameters_od  # canopen: heavy, only for a parameter file
 
     for d, where in zip(drives, wheres):
         if d.dcf is None:

@@ -152,7 +152,7 @@ class RailArmsModel(RobotModel):
         the names of :class:`arrowd.trajectory.JointTrajectory` (a ring slot: the block prepared in
         place).  The trajectory's preparation uses this wherever the model has it
         (:func:`arrowd.trajectory.joint_trajectory`)."""
-        from arrowd.model.kernels import rail_arms_terms   # numba (heavy): only when used
+        from arrowd.model.kernels import rail_arms_terms  # numba (heavy): only when used
 
         X = np.ascontiguousarray(X, dtype=float)
         Xdot = np.ascontiguousarray(Xdot, dtype=float)

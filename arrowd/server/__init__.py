@@ -5,11 +5,31 @@ Standard library only (no numpy), so that ``arrowctl`` imports it fast.
 
 from arrowd.server.client import Client, Unreachable
 from arrowd.server.core import Server
-from arrowd.server.errors import (CODE_NAMES, FAILED, FAULT_ACTIVE, FORBIDDEN, INTERNAL_ERROR, INVALID_PARAMS,
-                                  INVALID_REQUEST, METHOD_NOT_FOUND, OVERLOADED, PARSE_ERROR, STATE_REFUSED,
-                                  TRAJECTORY_REFUSED, UNAVAILABLE, ErrorCode, Failed, FaultActive,
-                                  InvalidParams, InvalidRequest, MethodNotFound, RpcError,
-                                  StateRefused, TrajectoryRefused, error_from_exception)
+from arrowd.server.errors import (
+    CODE_NAMES,
+    FAILED,
+    FAULT_ACTIVE,
+    FORBIDDEN,
+    INTERNAL_ERROR,
+    INVALID_PARAMS,
+    INVALID_REQUEST,
+    METHOD_NOT_FOUND,
+    OVERLOADED,
+    PARSE_ERROR,
+    STATE_REFUSED,
+    TRAJECTORY_REFUSED,
+    UNAVAILABLE,
+    ErrorCode,
+    Failed,
+    FaultActive,
+    InvalidParams,
+    InvalidRequest,
+    MethodNotFound,
+    RpcError,
+    StateRefused,
+    TrajectoryRefused,
+    error_from_exception,
+)
 from arrowd.server.jsonrpc import encode
 from arrowd.server.notifications import DEFAULT_TOPICS, STREAM_TOPICS
 from arrowd.server.request import Request

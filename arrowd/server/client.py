@@ -87,7 +87,8 @@ class Client:
             except socket.timeout:
                 if deadline is not None:
                     return None
-                raise Unreachable(f"arrowd at {self.path} did not answer within {self.timeout} s")
+                raise Unreachable(f"arrowd at {self.path} did not answer within "
+                                  f"{self.timeout} s") from None
             except OSError as exc:
                 raise Unreachable(f"connection to arrowd at {self.path} lost: {exc}") from exc
             if not data:

@@ -31,9 +31,17 @@ from arrowd.server.jsonrpc import Dispatcher, Handler
 from arrowd.server.notifications import DEFAULT_TOPICS, Notifier
 from arrowd.server.request import Request
 from arrowd.server.socketfile import check_path
-from arrowd.server.transport import (BACKLOG, DEFAULT_SOCKET, MAX_CLIENTS, MAX_LINE_BYTES,
-                                     MAX_PENDING, NOTIFY_QUEUE, SOCKET_MODE, WRITE_TIMEOUT_S,
-                                     Transport)
+from arrowd.server.transport import (
+    BACKLOG,
+    DEFAULT_SOCKET,
+    MAX_CLIENTS,
+    MAX_LINE_BYTES,
+    MAX_PENDING,
+    NOTIFY_QUEUE,
+    SOCKET_MODE,
+    WRITE_TIMEOUT_S,
+    Transport,
+)
 
 #: the server's own methods (callable past max_clients, never named as what may be called there)
 BUILTIN_METHODS = ("subscribe", "unsubscribe", "server_info")

@@ -17,9 +17,8 @@ import errno
 import fcntl
 import os
 import stat
-from pathlib import Path
-
 from multiprocessing import reduction
+from pathlib import Path
 
 from arrowd.errors import ArrowdError
 

@@ -21,7 +21,8 @@ from arrowd.loop.process import cycle_main
 from arrowd.loop.shared import StatusBlock
 from arrowd.server import Failed, FaultActive, StateRefused, TrajectoryRefused
 from arrowd.server.lock import InheritedFd
-from arrowd.states import LATCHED, DaemonState as S
+from arrowd.states import LATCHED
+from arrowd.states import DaemonState as S
 from arrowd.telemetry import TelemetryRing, TelemetryWriter
 from arrowd.trajectory.stream import warm_up
 

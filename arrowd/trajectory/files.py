@@ -29,9 +29,16 @@ import numpy as np
 from arrowd.config.reader import Section, load_yaml_data
 from arrowd.errors import ConfigError
 from arrowd.trajectory.check import check_reachable
-from arrowd.trajectory.parse import (ACCELERATION_COLUMNS, ALL_COLUMNS, POSE_COLUMNS,
-                                     VELOCITY_COLUMNS, Moves, Samples, TrajectoryFileError,
-                                     make_samples)
+from arrowd.trajectory.parse import (
+    ACCELERATION_COLUMNS,
+    ALL_COLUMNS,
+    POSE_COLUMNS,
+    VELOCITY_COLUMNS,
+    Moves,
+    Samples,
+    TrajectoryFileError,
+    make_samples,
+)
 
 #: a trajectory file larger than this is refused before it is read (config: trajectory.max_file_mb)
 MAX_FILE_BYTES = 256 * 2 ** 20

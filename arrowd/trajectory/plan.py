@@ -159,7 +159,7 @@ class SamplesPlan(CartesianPlan):
         elif Xdot is not None:
             f = cubic_hermite(t, X, Xdot)
         else:
-            from scipy.interpolate import CubicSpline   # heavy (splines' docstring): this case only
+            from scipy.interpolate import CubicSpline  # heavy (splines' docstring): this case only
 
             f = CubicSpline(t, X, axis=0)
         # the derivatives are evaluated from f's own coefficients (``nu``): derivative objects

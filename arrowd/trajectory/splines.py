@@ -159,7 +159,7 @@ def quintic_spline_derivatives(t, y) -> tuple[np.ndarray, np.ndarray]:
     Unknowns (m_i, a_i) = (y'(t_i), y''(t_i)) of the quintic Hermite pieces; at every inner knot
     the third and fourth derivatives of the two pieces meet: a banded system (3 sub- and
     super-diagonals), solved by scipy.linalg's ``solve_banded``."""
-    from scipy.linalg import solve_banded     # heavy: only samples without derivatives need it
+    from scipy.linalg import solve_banded  # heavy: only samples without derivatives need it
 
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)

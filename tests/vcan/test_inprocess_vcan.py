@@ -224,8 +224,8 @@ def test_a_link_set_down_under_the_running_cycle_is_a_bus_error_fault():
 
     sys.path.insert(0, str(ROOT / "tests"))
     from arrowd.canopen_hw import CanopenHardware
-    from arrowd.loop.cycle import Cycle
     from arrowd.config import load_model
+    from arrowd.loop.cycle import Cycle
 
     from cyclehelp import OPEN, assume_homed, run_until, sim_config
 
