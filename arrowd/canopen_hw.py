@@ -44,6 +44,7 @@ from arrowd.config.bus import network_settings
 from arrowd.errors import ConfigError
 from arrowd.hardware import DriveRequest, Feedback, Hardware, HardwareEvent
 from arrowd.plugins import soft_plant_builder
+from arrowd.states import FaultKind
 from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, State, decode_statusword,
                             transition)
 from drivers.errors import BusError
@@ -95,8 +96,8 @@ SW_FAULT_MASK, SW_FAULT = 0x4F, 0x08
 IN_PROCESS_INTERFACES = ("virtual", "udp_can", "socketcan")
 
 #: drivers' event kinds -> arrowd fault kinds (None: not a fault)
-EVENT_FAULTS = {"heartbeat_lost": "heartbeat_lost", "emcy": "emcy", "boot_up": "drive_fault",
-                "nmt_state": "drive_fault", "emcy_reset": None}
+EVENT_FAULTS = {"heartbeat_lost": FaultKind.HEARTBEAT_LOST, "emcy": FaultKind.EMCY,
+                "boot_up": FaultKind.DRIVE_FAULT, "nmt_state": FaultKind.DRIVE_FAULT, "emcy_reset": None}
 
 
 class CanopenHardware(Hardware):
@@ -236,7 +237,7 @@ class CanopenHardware(Hardware):
             return
         self._failed_bus = exc.bus
         log.error("%s", exc)
-        self._events.append(HardwareEvent("bus_error", None, str(exc), {"bus": exc.bus}))
+        self._events.append(HardwareEvent(FaultKind.BUS_ERROR, None, str(exc), {"bus": exc.bus}))
 
     def drive_state(self, i: int) -> str:
         sw = int(self.master.feedback.statusword[i])
@@ -246,11 +247,11 @@ class CanopenHardware(Hardware):
         if not self._events:
             for bev in self.master.poll_bus_events():
                 if bev.severity == "fault":
-                    self._events.append(HardwareEvent("bus_error", None, bev.message, {"bus": bev.bus}))
+                    self._events.append(HardwareEvent(FaultKind.BUS_ERROR, None, bev.message, {"bus": bev.bus}))
                 else:
                     log.warning("%s", bev.message)
             for ev in self.master.poll_events():
-                kind = EVENT_FAULTS.get(ev.kind, "drive_fault")
+                kind = EVENT_FAULTS.get(ev.kind, FaultKind.DRIVE_FAULT)
                 if kind is None:
                     continue
                 values = {"node_id": ev.node_id}

@@ -14,6 +14,8 @@ from enum import StrEnum
 
 import numpy as np
 
+from arrowd.states import FaultKind
+
 
 class DriveRequest(StrEnum):
     """The power state the cycle asks of every drive."""
@@ -49,8 +51,8 @@ class HardwareEvent:
 
     __slots__ = ("kind", "drive", "message", "values")
 
-    def __init__(self, kind: str, drive: int | None, message: str, values: dict | None = None):
-        self.kind = kind          #: an arrowd.states.FaultKind value
+    def __init__(self, kind: FaultKind, drive: int | None, message: str, values: dict | None = None):
+        self.kind = kind          #: the fault it is (the drivers' event kinds map to these)
         self.drive = drive        #: 1-based
         self.message = message
         self.values = values or {}

@@ -29,6 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from arrowd.config.daemon import SafetyConfig
+from arrowd.control.jit import warmed_kernels
 from arrowd.control.codes import (ENCODER_INCONSISTENT, FOLLOWING_ERROR, JOINT_LIMIT, MIN_REDUNDANCY,
                                   NON_FINITE, OK)
 from arrowd.states import FaultKind, FaultReaction
@@ -81,19 +82,17 @@ class SafetyMonitor:
     """
 
     def __init__(self, cfg: SafetyConfig, n: int, dt: float, joint_low_m: float, joint_high_m: float):
-        from arrowd.control import jit, kernels  # numba: its cache directory is configured first (jit)
-
         self.cfg = cfg
         self.n = n
         self.dt = dt
         self.low = joint_low_m
         self.high = joint_high_m
         self.sat_limit_cycles = max(1, int(round(cfg.saturation_time_s / dt)))
-        jit.warm_up()
-        self._kern = kernels
+        self._kern = warmed_kernels()
         self._no_R = np.eye(n)
         self.sat_cycles = np.zeros(n, dtype=np.int64)      #: cycles in a row each drive has been saturated
         self.missing_cycles = np.zeros(n, dtype=np.int64)  #: cycles in a row without each drive's TPDO
+        self._missing_forecast = np.zeros(n, dtype=np.int64)   # feedback_limit_reached's copy
         #: cycles in a row with a redundancy residual over the window (one counter)
         self.residual_cycles = np.zeros(1, dtype=np.int64)
         self._overrun_ring = [False] * cfg.overrun_window_cycles
@@ -125,10 +124,10 @@ class SafetyMonitor:
 
     def feedback_limit_reached(self, fresh: np.ndarray) -> bool:
         """Whether :meth:`count_feedback` of ``fresh`` would return the ``feedback_missing``
-        fault (nothing is counted)."""
-        m = self.missing_cycles
-        limit = self.cfg.feedback_missing_cycles
-        return any(not ok and m[i] + 1 >= limit for i, ok in enumerate(fresh.tolist()))
+        fault: the same kernel on a copy of the counters (nothing is counted)."""
+        m = self._missing_forecast
+        np.copyto(m, self.missing_cycles)
+        return self._kern.count_feedback(fresh, m, self.cfg.feedback_missing_cycles) >= 0
 
     @staticmethod
     def _missing(i: int, cycles: int) -> Fault:
@@ -141,27 +140,30 @@ class SafetyMonitor:
         to be enabled) only.  With the drives disabled nothing moves: an overrun then is neither
         a fault nor held against the next enable (the cycle's caller still counts it for
         ``status``; a stall of the host while the cell idled latched a fault for nothing)."""
-        ring = self._overrun_ring
-        i = self._k % len(ring)
-        counted = int(overran) if motion else 0
-        self._overrun_sum = self._overrun_sum_with(counted)
-        ring[i] = counted
+        i, counted, total, reached = self._overrun_window(overran, motion)
+        self._overrun_sum = total
+        self._overrun_ring[i] = counted
         self._k += 1
-        if self._overrun_sum >= self.cfg.overrun_limit:
-            return Fault(FaultKind.OVERRUNS, f"{self._overrun_sum} cycle overruns within the last "
-                         f"{len(ring)} cycles (limit {self.cfg.overrun_limit})",
-                         None, {"overruns": self._overrun_sum})
+        if reached:
+            return Fault(FaultKind.OVERRUNS, f"{total} cycle overruns within the last "
+                         f"{len(self._overrun_ring)} cycles (limit {self.cfg.overrun_limit})",
+                         None, {"overruns": total})
         return None
 
     def overrun_limit_reached(self, overran: int, motion: bool = True) -> bool:
         """Whether :meth:`count_overrun` with these arguments would return the ``overruns`` fault
         (nothing is counted)."""
-        return self._overrun_sum_with(int(overran) if motion else 0) >= self.cfg.overrun_limit
+        return self._overrun_window(overran, motion)[3]
 
-    def _overrun_sum_with(self, counted: int) -> int:
-        """The window's overruns once this cycle's ``counted`` replaces the oldest cycle's."""
+    def _overrun_window(self, overran: int, motion: bool) -> tuple[int, int, int, bool]:
+        """The overruns rule, for :meth:`count_overrun` and its forecast: (this cycle's slot in
+        the window, its count, the window's overruns once it replaces the oldest cycle's, whether
+        that is the limit)."""
         ring = self._overrun_ring
-        return self._overrun_sum + counted - int(ring[self._k % len(ring)])
+        i = self._k % len(ring)
+        counted = int(overran) if motion else 0
+        total = self._overrun_sum + counted - int(ring[i])
+        return i, counted, total, total >= self.cfg.overrun_limit
 
     def check(self, q: np.ndarray, q_d: np.ndarray, qdot_d: np.ndarray, force: np.ndarray,
               saturated: np.ndarray, motion: bool, R: np.ndarray | None = None,

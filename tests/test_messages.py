@@ -39,3 +39,13 @@ def test_a_topic_is_its_string_across_the_pipe():
     assert ev.topic is EventTopic.HOME_MOVE and ev.topic == "home_move"
     assert EventTopic("trajectory_done") is EventTopic.TRAJECTORY_DONE
     assert {EventTopic.TELEMETRY: 1}["telemetry"] == 1          # the server's topics are strings
+
+
+def test_the_drives_events_map_to_fault_kinds():
+    """The drivers' event kinds (strings: drivers/ imports no arrowd) become FaultKind members at
+    the arrowd side, so a hardware event's kind is a fault kind."""
+    from arrowd.canopen_hw import EVENT_FAULTS
+    from arrowd.states import FaultKind
+
+    assert EVENT_FAULTS and all(v is None or isinstance(v, FaultKind) for v in EVENT_FAULTS.values())
+    assert {FaultKind.HEARTBEAT_LOST, FaultKind.EMCY, FaultKind.DRIVE_FAULT} <= set(EVENT_FAULTS.values())

@@ -252,3 +252,20 @@ def test_no_consistency_check_before_homing_nor_with_R_the_identity(monitor, mod
     assert s.check(q, q_d, np.zeros(N), np.zeros(N), NOSAT, True) is None
     s.check_limits = False
     assert s.check(q, q_d, np.zeros(N), np.zeros(N), NOSAT, True, R) is None
+
+
+def test_the_forecasts_are_the_counters_rules_and_count_nothing():
+    """feedback_limit_reached and overrun_limit_reached say what count_feedback and count_overrun
+    would return, without counting."""
+    s = make_monitor("kernel")
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        fresh = rng.random(N) < 0.4
+        overran = int(rng.integers(0, 2))
+        before = s.missing_cycles.copy()
+        forecast = (s.feedback_limit_reached(fresh), s.overrun_limit_reached(overran))
+        assert np.array_equal(s.missing_cycles, before)
+        got = (s.count_feedback(fresh) is not None, s.count_overrun(overran) is not None)
+        assert forecast == got
+        if any(got):
+            s.reset()

@@ -34,6 +34,7 @@ import numpy as np
 from arrowd.control.codes import (FF_FRICTION, FF_NONE, FF_PAPER, KIND_L1, KIND_PD, N_L1_PAR,
                                   PAR_SMOOTHING, RT_MODES)
 from arrowd.control.filters import Biquad, lowpass2_coefficients
+from arrowd.control.jit import warmed_kernels
 from arrowd.model.base import FRICTION_NAMES, THETA_NAMES
 from arrowd.states import CONTROLLER_NAMES
 
@@ -89,16 +90,6 @@ class ControllerArrays(NamedTuple):
     n_theta: int = 0
 
 
-def _kernels():
-    """The kernels module, compiled or loaded from the cache now rather than in a cycle (imported
-    here, not at the top: numba's cache directory is configured before its first import,
-    ``arrowd.control.jit``)."""
-    from arrowd.control import jit, kernels
-
-    jit.warm_up()
-    return kernels
-
-
 class _Base:
     name = "base"
 
@@ -146,7 +137,7 @@ class PDController(_Base):
         self.kp = float(cfg.pd.kp)
         self.kd = float(cfg.pd.kd)
         self._r_gain = self.kp / max(self.kd, 1e-300)
-        self._kernel = _kernels().pd_step
+        self._kernel = warmed_kernels().pd_step
 
     def step(self, q, qdot, q_d, qdot_d, qddot_d=None, Y_d=None, R=None) -> ControlOutput:
         out = self.out
@@ -202,7 +193,7 @@ class L1Controller(_Base):
         self._window = max(1, int(round(g.rt_window_s / self.dt)))
         self._est = np.zeros((2, n))                             # rows: theta_hat, sigma_hat
         self.r_hat = np.zeros(n)
-        self._kernel = _kernels().l1_step
+        self._kernel = warmed_kernels().l1_step
         f = self.c_filter
         self._par = np.array([self.lam, self.a_m, self.k, self.eps, self.theta_b, self.sigma_b,
                               self._pred_a, self._pred_b, f.b0, f.b1, f.b2, f.a1, f.a2, self.dt,

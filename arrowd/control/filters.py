@@ -7,6 +7,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from arrowd.control.jit import warmed_kernels
+
 
 def lowpass2_coefficients(omega_n: float, zeta: float, dt: float, method: str = "zoh"):
     """(b, a) of the discrete C(z) for C(s) = w^2 / (s^2 + 2 zeta w s + w^2), each (3,), a[0] = 1.
@@ -98,8 +100,6 @@ class VelocityEstimator:
     """
 
     def __init__(self, dt: float, n: int = 6, cutoff_hz: float | None = 1000.0):
-        from arrowd.control import jit, kernels  # numba: its cache directory is configured first (jit)
-
         self.dt = float(dt)
         self.n = n
         self.cutoff_hz = cutoff_hz
@@ -109,8 +109,7 @@ class VelocityEstimator:
             self.alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * self.dt)
         self._q_prev = np.zeros(n)
         self.v = np.zeros(n)
-        jit.warm_up()
-        self._kernel = kernels.velocity_update
+        self._kernel = warmed_kernels().velocity_update
         self._inv_dt = 1.0 / self.dt
         self._ist = np.zeros(1, dtype=np.int64)      # started
 

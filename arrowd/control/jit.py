@@ -76,8 +76,23 @@ def configure_cache(path: str | None) -> None:
         config.CACHE_DIR = path
 
 
+def _kernels_module():
+    # imported here, not at the top: the kernels' cache directory is fixed when numba first
+    # imports them, so configure_cache must be able to run before (the module's text)
+    import arrowd.control.kernels as kernels
+
+    return kernels
+
+
 def warm_up() -> float:
     """Compile or load every kernel and run each once, so that no cycle compiles; seconds taken."""
-    from arrowd.control import kernels
+    return _kernels_module().warm_up()
 
-    return kernels.warm_up()
+
+def warmed_kernels():
+    """The kernels module (``arrowd.control.kernels``), every kernel compiled or loaded from the
+    cache now (:func:`warm_up`) rather than in a cycle: where the objects that call a kernel take
+    it from when they are constructed."""
+    kernels = _kernels_module()
+    kernels.warm_up()
+    return kernels

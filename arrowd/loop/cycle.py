@@ -27,16 +27,18 @@ import numpy as np
 
 from arrowd.control import CONTROLLERS, VelocityEstimator, make_controller
 from arrowd.control.codes import OK
-from arrowd.errors import KinematicsError, TrajectoryError
+from arrowd.control.jit import warmed_kernels
 from arrowd.hardware import DriveRequest, Hardware
 from arrowd.homing import CoordinatedHoming, HomingError
-from arrowd.loop.messages import Event, Request
+from arrowd.loop.messages import EventTopic, Request
+from arrowd.loop.motions import DriveMotions
 from arrowd.loop.publish import Publisher
 from arrowd.loop.reference import Advance, Reference
 from arrowd.loop.requests import RequestHandlers
 from arrowd.loop.shared import StatusBlock
 from arrowd.safety import Fault, SafetyMonitor
-from arrowd.states import LATCHED, DaemonState as S, FaultKind, FaultReaction, ReferenceMode
+from arrowd.loop.transitions import Transitions
+from arrowd.states import DaemonState as S, FaultKind, ReferenceMode
 from arrowd.trajectory.ring import ReferenceUnderrun
 
 log = logging.getLogger(__name__)
@@ -44,16 +46,15 @@ log = logging.getLogger(__name__)
 #: the phases of :meth:`Cycle.step`, in order (``Cycle.phase_ns`` holds their boundaries)
 PHASES = ("read_inputs", "check_faults", "request", "reference", "control", "write_outputs", "publish")
 
-#: cycles the drives get to reach OPERATION ENABLED, at least (else one second's worth)
-ENABLE_MIN_CYCLES = 10
-
 #: what a steady cycle compares, as module globals (a global's lookup is cheaper than a member's on
 #: its class)
 _INIT, _ENABLED, _HOMING, _NOTHING = S.INIT, DriveRequest.ENABLED, ReferenceMode.HOMING, Advance.NOTHING
 
 
-class Cycle:
-    """One robot's cycle: states, safety, homing, reference and controller.
+class Cycle(DriveMotions, Transitions):
+    """One robot's cycle: states, safety, homing, reference and controller.  The phases are
+    here; the drives' enable and the motions are :class:`arrowd.loop.motions.DriveMotions`', the
+    states, events and faults :class:`arrowd.loop.transitions.Transitions`'.
 
     :param config: :class:`arrowd.config.Config`
     :param model: the robot model
@@ -113,10 +114,11 @@ class Cycle:
         #: homing's step taken by a cycle found not steady by it (it ended or failed): (mode before,
         #: Advance or None, exception or None) for the phases' reference phase
         self._advanced = None
-        from arrowd.control import kernels  # numba: imported once its cache is configured (jit)
+        # imported here, not at the top: it imports the kernels (numba), whose cache directory is
+        # configured before their first import (arrowd.control.jit)
         from arrowd.loop.steady import SteadyPath
 
-        self._joint_state_kernel = kernels.joint_state
+        self._joint_state_kernel = warmed_kernels().joint_state
         self._velocity_arrays = self.velocity.kernel_arrays()
         #: the steady path (``arrowd.loop.steady``): its kernels, and its contexts for the phases'
         #: publish
@@ -355,30 +357,6 @@ class Cycle:
             fault = self._check_drives(fb)
         return fault
 
-    def _check_drives(self, fb) -> Fault | None:
-        """Drive states while the drives are asked to be enabled: faulted, dropped out, too slow."""
-        if fb.all_enabled and not self._enable_deadline:
-            return None                # every drive applies its force: nothing to do
-        hw = self.hw
-        if fb.any_faulted and self.state not in LATCHED:
-            i = int(np.argmax(fb.faulted))
-            return self.fault_of(FaultKind.DRIVE_FAULT, f"drive {i + 1} reports a fault: {hw.drive_state(i)}",
-                                 i + 1, {"state": hw.drive_state(i)})
-        if not fb.all_enabled:
-            i = int(np.argmin(fb.enabled))
-            if self._enable_deadline == 0 and self.reference.active:
-                return self.fault_of(FaultKind.DRIVE_FAULT, f"drive {i + 1} left OPERATION ENABLED "
-                                     f"(now {hw.drive_state(i)})", i + 1, {"state": hw.drive_state(i)})
-            if self._enable_deadline and self.cycles > self._enable_deadline:
-                return self.fault_of(FaultKind.DRIVE_FAULT, f"drive {i + 1} did not reach OPERATION "
-                                     f"ENABLED: stuck in {hw.drive_state(i)}", i + 1,
-                                     {"state": hw.drive_state(i)})
-            return None
-        if self._enable_deadline:
-            self._enable_deadline = 0
-            self._on_enabled()
-        return None
-
     def _step_reference(self, fb, periods: int) -> tuple:
         """The reference's advance: (mode before, :class:`Advance` or None, its exception or None)."""
         ref = self.reference
@@ -408,7 +386,7 @@ class Cycle:
                                            None, {"sample": b * ref.traj.B, "block": b}))
         elif what is Advance.TRAJECTORY_DONE:
             self.pose[:] = ref.X_d
-            self.emit("trajectory_done", {"stopped": was is ReferenceMode.STOPPING,
+            self.emit(EventTopic.TRAJECTORY_DONE, {"stopped": was is ReferenceMode.STOPPING,
                                           "row_index": self.publisher.row_index(self.cycles)})
             if self.state in (S.RUNNING, S.HOMING):
                 self.set_state(S.READY)
@@ -439,119 +417,3 @@ class Cycle:
         if self.hw.request is not _ENABLED:
             f.fill(0.0)
         self.hw.write(f)
-
-    # ------------------------------------------------------------------ drives and motions
-    def enable_drives(self, then: ReferenceMode) -> None:
-        """Ask the drives for operation enabled; ``then`` (hold | homing) once they are."""
-        self.hw.activate()
-        self._then = then
-        self._enable_deadline = self.cycles + max(ENABLE_MIN_CYCLES, int(1.0 / self.dt))
-        self.reference.clear()
-
-    def _on_enabled(self) -> None:
-        then, self._then = self._then, None
-        self.velocity.reset(self.q)
-        if then is ReferenceMode.HOMING:
-            self.start_homing()
-        else:
-            self._hold_here()
-            self.set_state(S.READY)
-
-    def start_homing(self) -> None:
-        fb = self.fb
-        self.reference.start_homing(fb.position_m, fb.home_switch)
-        self.homing_controller.reset(self.q, self.qdot)
-
-    def unhome(self) -> None:
-        """Forget the homing offsets (a new homing begins).  This cycle's q was built with them:
-        it becomes the raw position now, so the homing controller never sees the offset as an
-        error (the velocity is unchanged: the offset was constant)."""
-        self.homed = False
-        self.offsets[:] = 0.0
-        self.safety.check_limits = False
-        if self.fb is not None:
-            np.copyto(self.q, self.fb.position_m)
-            self.velocity.reset(self.q, self.qdot)
-
-    def _hold_here(self) -> None:
-        X = self.model.forward_kinematics(self.q, guess=self.pose)
-        self.pose[:] = X
-        self.controller.reset(self.q, self.qdot)
-        self.reference.hold(X)
-
-    def start_trajectory(self, traj, state: S = S.RUNNING, *, in_advance: bool = False) -> None:
-        self.reference.start_trajectory(traj, in_advance=in_advance)
-        if state != self.state:
-            self.set_state(state)
-
-    def _homing_finished(self) -> None:
-        """Offsets captured: positions are absolute now.  Hold where the robot is, then move to X0:
-        planned here when ``plan_home_move_in_cycle`` (in-process, lockstep: a one-off ~60 ms of
-        planning), else requested from the supervisor by the ``home_move`` event, which answers
-        with ``run(..., state="homing")`` so nothing is planned inside a real-time cycle."""
-        self.offsets[:] = self.reference.homing.offsets_m
-        self.homed = True
-        self.safety.check_limits = True
-        np.add(self.fb.position_m, self.offsets, out=self.q)
-        self.velocity.reset(self.q)
-        X = self.model.forward_kinematics(self.q, guess=self.model.home_pose)
-        self.pose[:] = X
-        self.controller.reset(self.q, self.qdot)
-        self.reference.hold(X)
-        self.emit("homed", {"offsets_m": self.offsets.tolist(), "pose": X.tolist()})
-        if not self.plan_home_move_in_cycle:
-            self.emit("home_move", {"pose": X.tolist(), "duration_s": self.cfg.homing.home_move_s})
-            return
-        try:
-            from arrowd.trajectory.plan import plan_move_to
-
-            move = plan_move_to(self.model, X, self.model.home_pose, self.cfg.homing.home_move_s, self.dt)
-        except (TrajectoryError, KinematicsError) as exc:
-            self.enter_fault(self.fault_of(FaultKind.HOMING_FAILED, f"cannot move to the home pose: {exc}"))
-            return
-        self.start_trajectory(move, S.HOMING, in_advance=True)
-
-    # ------------------------------------------------------------------ states, events and faults
-    def emit(self, topic: str, payload: dict) -> None:
-        self.events.append(Event(topic, payload))
-
-    def set_state(self, state: S) -> None:
-        if state != self.state:
-            old = self.state
-            self.state = state
-            if (state in LATCHED) != (old in LATCHED):
-                # no adaptation in a fault (the controlled stop, the hold after it): what the
-                # robot does then is no information about its masses
-                for ctrl in self.controllers.values():
-                    ctrl.freeze(state in LATCHED)
-            self.emit("state", {"state": str(state), "previous": str(old)})
-            log.info("state %s -> %s", old, state)
-
-    @staticmethod
-    def fault_of(kind: FaultKind, message: str, drive: int | None = None, values: dict | None = None) -> Fault:
-        return Fault(kind, message, drive, values or {})
-
-    def enter_fault(self, fault: Fault) -> None:
-        """Latch ``fault`` and react: a controlled stop where the drives still work (decelerate a
-        trajectory along its path, hold a homing where it is), else the drives' quick stop."""
-        if self.state in LATCHED:
-            return
-        self.fault = fault
-        log.error("fault %s: %s", fault.kind, fault.message)
-        self.emit("fault", dict(fault.as_dict(), row_index=self.publisher.row_index(self.cycles)))
-        ref = self.reference
-        controlled = fault.reaction is FaultReaction.CONTROLLED_STOP
-        if controlled and self.hw.request is DriveRequest.ENABLED and ref.active:
-            try:
-                if ref.mode is ReferenceMode.TRAJECTORY:
-                    ref.stop()
-                elif ref.mode is ReferenceMode.HOMING:
-                    ref.hold_joints()
-                # hold and stopping go on as they are
-            except ReferenceUnderrun as exc:  # the path to stop along is gone: the drives stop
-                log.error("no path for the controlled stop (%s): quick stop", exc)
-                controlled = False
-        if not (controlled and self.hw.request is DriveRequest.ENABLED and ref.active):
-            self.hw.quick_stop()
-            ref.clear()
-        self.set_state(S.FAULT)

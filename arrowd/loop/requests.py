@@ -13,7 +13,7 @@ import logging
 import numpy as np
 
 from arrowd.errors import KinematicsError, StateRefused, TrajectoryError
-from arrowd.loop.messages import Reply
+from arrowd.loop.messages import EventTopic, Reply, ReplyCode
 from arrowd.states import BUSY, LATCHED, DaemonState as S, FaultKind, ReferenceMode, motion_refusal
 
 log = logging.getLogger(__name__)
@@ -37,15 +37,15 @@ class RequestHandlers:
         req = c.requests.popleft()
         handler = self.table.get(req.method)
         if handler is None:
-            c.replies.append(Reply(req.id, False, {"code": "unknown",
+            c.replies.append(Reply(req.id, False, {"code": ReplyCode.UNKNOWN,
                                                    "message": f"unknown request {req.method!r}"}))
             return
         try:
             result = handler(**req.params)
         except StateRefused as exc:
-            c.replies.append(Reply(req.id, False, {"code": "refused", "message": str(exc)}))
+            c.replies.append(Reply(req.id, False, {"code": ReplyCode.REFUSED, "message": str(exc)}))
         except (TrajectoryError, KinematicsError) as exc:
-            c.replies.append(Reply(req.id, False, {"code": "trajectory", "message": str(exc),
+            c.replies.append(Reply(req.id, False, {"code": ReplyCode.TRAJECTORY, "message": str(exc),
                                                    "data": getattr(exc, "data", None)}))
         else:
             c.replies.append(Reply(req.id, True, result))
@@ -136,7 +136,7 @@ class RequestHandlers:
         c.hw.quick_stop()
         c.reference.clear()
         if c.state != S.ESTOP:
-            c.emit("fault", {"kind": FaultKind.ESTOP, "drive": None,
+            c.emit(EventTopic.FAULT, {"kind": FaultKind.ESTOP, "drive": None,
                              "message": "emergency stop requested", "values": {}})
         c.set_state(S.ESTOP)
         return {"state": c.state}

@@ -168,10 +168,7 @@ class SteadyPath:
     """
 
     def __init__(self, cyc):
-        from arrowd.control import jit
-
-        jit.warm_up()
-        warm_up()
+        warm_up()               # the steady kernels (and the controllers' they call) compiled now
         self.cyc = cyc
         self._contexts: dict[str, SteadyContext] = {}
         self.dyn = np.zeros(N_DYN, dtype=np.int64)
@@ -179,6 +176,7 @@ class SteadyPath:
         self._controlled = None         # dyn[D_OUT] as last written
         self._traj = None               # the trajectory whose rows the dyn addresses point into
         self._block = -2
+        self._tags = self._located = None   # a ring's (RingTrajectory.kernel_arrays)
         self._rows: list = []           # per slot: (addresses of q, qdot, qddot, Y, R, X, row strides)
         self.cycles = 0                 #: cycles that took the steady path
         #: last cycle's qdot_d and qddot_d, which a bridged q follows in homing (its step runs first)
@@ -211,7 +209,10 @@ class SteadyPath:
     def _trajectory_rows(self, traj) -> bool:
         """Per slot (one for a whole trajectory) the address and strides of each of its arrays;
         False when one is not float64 (that trajectory takes the phases)."""
-        views = traj._views if traj.streamed else [traj]
+        if traj.streamed:
+            views, self._tags, self._located = traj.kernel_arrays()
+        else:
+            views, self._tags, self._located = [traj], None, None
         rows = []
         for v in views:
             src = sample_source(v)
@@ -247,12 +248,12 @@ class SteadyPath:
                 return False
             b = k // traj.B
             slot = b % traj.S
-            if b != traj._block or b >= traj.n_blocks or traj.tags[slot] != b:
+            if b != self._located[0] or b >= traj.n_blocks or self._tags[slot] != b:
                 return False        # a new block (locate reports lateness) or a missing one
             if b != self._block:
                 dyn[D_ARRAYS:] = self._rows[slot]
                 dyn[D_BLOCK], dyn[D_SLOT] = b, slot
-                dyn[D_TAGS] = traj.tags.ctypes.data
+                dyn[D_TAGS] = self._tags.ctypes.data
                 self._block = b
             dyn[D_ROW] = k - b * traj.B
         else:

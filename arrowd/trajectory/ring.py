@@ -29,6 +29,7 @@ are the fault ``reference_underrun``.
 from __future__ import annotations
 
 from multiprocessing import shared_memory
+from typing import NamedTuple
 
 import numpy as np
 
@@ -175,6 +176,15 @@ class TrajectoryRing(_Ring):
                 pass
 
 
+class RingArrays(NamedTuple):
+    """What :class:`RingTrajectory` lends the cycle's kernels (``arrowd.loop.steady``): arrays
+    that live as long as the ring and are changed in place only."""
+
+    views: list                  #: per slot, its block as a :class:`JointTrajectory` (rows 0..B)
+    tags: np.ndarray             #: per slot, the block it holds (-1: none, or being written)
+    located: np.ndarray          #: (1,) int64: the block :meth:`RingTrajectory.locate` last entered
+
+
 class RingTrajectory(_Ring):
     """Cycle side: a trajectory read from the ring, for :class:`arrowd.loop.reference.Reference`.
 
@@ -193,8 +203,13 @@ class RingTrajectory(_Ring):
         ring._views = [JointTrajectory(ring.dt, *(slot.get(name, unread.get(name))
                                                   for name in ARRAY_NAMES))
                        for slot in ring.slots]
-        ring._block = -1
+        ring._located = np.full(1, -1, dtype=np.int64)
         return ring
+
+    def kernel_arrays(self) -> RingArrays:
+        """The views, tags and located block this ring lends the kernels (the cycle's steady path
+        takes a sample itself only inside the block :meth:`locate` entered last)."""
+        return RingArrays(self._views, self.tags, self._located)
 
     def __len__(self) -> int:
         return self.N
@@ -211,8 +226,9 @@ class RingTrajectory(_Ring):
         if not self.ready(b):
             raise ReferenceUnderrun(k, b)
         late = False
-        if b != self._block:
-            self._block = b
+        located = self._located
+        if b != located[0]:
+            located[0] = b
             self.header[_H_CURRENT] = b
             late = b + 1 < self.n_blocks and not self.ready(b + 1)
         return self._views[b % self.S], k - b * self.B, late
