@@ -247,7 +247,8 @@ class CanopenHardware(Hardware):
         if not self._events:
             for bev in self.master.poll_bus_events():
                 if bev.severity == "fault":
-                    self._events.append(HardwareEvent(FaultKind.BUS_ERROR, None, bev.message, {"bus": bev.bus}))
+                    self._events.append(HardwareEvent(FaultKind.BUS_ERROR, None, bev.message,
+                                                      {"bus": bev.bus}))
                 else:
                     log.warning("%s", bev.message)
             for ev in self.master.poll_events():

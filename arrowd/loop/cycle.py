@@ -36,8 +36,8 @@ from arrowd.loop.publish import Publisher
 from arrowd.loop.reference import Advance, Reference
 from arrowd.loop.requests import RequestHandlers
 from arrowd.loop.shared import StatusBlock
-from arrowd.safety import Fault, SafetyMonitor
 from arrowd.loop.transitions import Transitions
+from arrowd.safety import Fault, SafetyMonitor
 from arrowd.states import DaemonState as S, FaultKind, ReferenceMode
 from arrowd.trajectory.ring import ReferenceUnderrun
 
@@ -53,8 +53,8 @@ _INIT, _ENABLED, _HOMING, _NOTHING = S.INIT, DriveRequest.ENABLED, ReferenceMode
 
 class Cycle(DriveMotions, Transitions):
     """One robot's cycle: states, safety, homing, reference and controller.  The phases are
-    here; the drives' enable and the motions are :class:`arrowd.loop.motions.DriveMotions`', the
-    states, events and faults :class:`arrowd.loop.transitions.Transitions`'.
+    here; the drives' enable and the motions are in :mod:`arrowd.loop.motions`, the states, events
+    and faults in :mod:`arrowd.loop.transitions` (mixins of this one object).
 
     :param config: :class:`arrowd.config.Config`
     :param model: the robot model
@@ -387,7 +387,7 @@ class Cycle(DriveMotions, Transitions):
         elif what is Advance.TRAJECTORY_DONE:
             self.pose[:] = ref.X_d
             self.emit(EventTopic.TRAJECTORY_DONE, {"stopped": was is ReferenceMode.STOPPING,
-                                          "row_index": self.publisher.row_index(self.cycles)})
+                                                   "row_index": self.publisher.row_index(self.cycles)})
             if self.state in (S.RUNNING, S.HOMING):
                 self.set_state(S.READY)
         elif what is Advance.HOMING_DONE:

@@ -97,9 +97,9 @@ class DriveMotions:
 
     def _homing_finished(self) -> None:
         """Offsets captured: positions are absolute now.  Hold where the robot is, then move to X0:
-        planned here when ``plan_home_move_in_cycle`` (in-process, lockstep: a one-off ~60 ms of
-        planning), else requested from the supervisor by the ``home_move`` event, which answers
-        with ``run(..., state="homing")`` so nothing is planned inside a real-time cycle."""
+        planned here when ``plan_home_move_in_cycle`` (in-process, lockstep: a one-off planning),
+        else requested from the supervisor by the ``home_move`` event, which answers with
+        ``run(..., state="homing")`` so nothing is planned inside a real-time cycle."""
         self.offsets[:] = self.reference.homing.offsets_m
         self.homed = True
         self.safety.check_limits = True
@@ -111,7 +111,8 @@ class DriveMotions:
         self.reference.hold(X)
         self.emit(EventTopic.HOMED, {"offsets_m": self.offsets.tolist(), "pose": X.tolist()})
         if not self.plan_home_move_in_cycle:
-            self.emit(EventTopic.HOME_MOVE, {"pose": X.tolist(), "duration_s": self.cfg.homing.home_move_s})
+            self.emit(EventTopic.HOME_MOVE, {"pose": X.tolist(),
+                                             "duration_s": self.cfg.homing.home_move_s})
             return
         try:
             move = plan_move_to(self.model, X, self.model.home_pose, self.cfg.homing.home_move_s, self.dt)
