@@ -177,12 +177,14 @@ class TrajectoryRing(_Ring):
 
 
 class RingArrays(NamedTuple):
-    """What :class:`RingTrajectory` lends the cycle's kernels (``arrowd.loop.steady``): arrays
-    that live as long as the ring and are changed in place only."""
+    """What :class:`RingTrajectory` lends the cycle's steady path (``arrowd.loop.steady``) and its
+    kernels: objects that live as long as the ring and are changed in place only."""
 
     views: list                  #: per slot, its block as a :class:`JointTrajectory` (rows 0..B)
     tags: np.ndarray             #: per slot, the block it holds (-1: none, or being written)
-    located: np.ndarray          #: (1,) int64: the block :meth:`RingTrajectory.locate` last entered
+    #: the block :meth:`RingTrajectory.locate` last entered (-1: none), in a one-element list
+    #: the ring updates in place (read by Python each steady cycle: a list's item is the cheapest)
+    located: list
 
 
 class RingTrajectory(_Ring):
@@ -203,7 +205,7 @@ class RingTrajectory(_Ring):
         ring._views = [JointTrajectory(ring.dt, *(slot.get(name, unread.get(name))
                                                   for name in ARRAY_NAMES))
                        for slot in ring.slots]
-        ring._located = np.full(1, -1, dtype=np.int64)
+        ring._located = [-1]
         return ring
 
     def kernel_arrays(self) -> RingArrays:
