@@ -45,8 +45,14 @@ from arrowd.errors import ConfigError
 from arrowd.hardware import DriveRequest, Feedback, Hardware, HardwareEvent
 from arrowd.plugins import soft_plant_builder
 from arrowd.states import FaultKind
-from drivers.cia402 import (CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_SHUTDOWN, State, decode_statusword,
-                            transition)
+from drivers.cia402 import (
+    CW_DISABLE_VOLTAGE,
+    CW_FAULT_RESET,
+    CW_SHUTDOWN,
+    State,
+    decode_statusword,
+    transition,
+)
 from drivers.errors import BusError
 from drivers.master import Master
 from drivers.pairbus import memory_bus_pair

@@ -116,7 +116,7 @@ class Hardware(ABC):
         plant's test hooks); real drives add none."""
         return {}
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - a default: hardware with nothing to close
         """Stop talking to the drives; safe to call twice."""
 
     def __enter__(self):

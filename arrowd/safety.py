@@ -29,9 +29,15 @@ from typing import NamedTuple
 import numpy as np
 
 from arrowd.config.daemon import SafetyConfig
+from arrowd.control.codes import (
+    ENCODER_INCONSISTENT,
+    FOLLOWING_ERROR,
+    JOINT_LIMIT,
+    MIN_REDUNDANCY,
+    NON_FINITE,
+    OK,
+)
 from arrowd.control.jit import warmed_kernels
-from arrowd.control.codes import (ENCODER_INCONSISTENT, FOLLOWING_ERROR, JOINT_LIMIT, MIN_REDUNDANCY,
-                                  NON_FINITE, OK)
 from arrowd.states import FaultKind, FaultReaction
 
 __all__ = ["Fault", "SafetyArrays", "SafetyMonitor", "MIN_REDUNDANCY"]

@@ -1,5 +1,7 @@
-"""The daemon's vocabulary: its states, the reference modes of the cycle, the homing phases and the
-fault kinds with their reactions, and the one rule that says whether a motion may start now.
+"""The daemon's vocabulary: its states, the reference modes of the cycle, the homing phases, the
+fault kinds with their reactions, the event topics and the cycle's refusal codes, and the one rule
+that says whether a motion may start now.  Standard library only: the socket server and arrowctl
+use it too.
 
 Every name is a :class:`enum.StrEnum`: it compares equal to its string (``DaemonState.READY ==
 "ready"``), so JSON, logs, the status block and the pipe between the two processes carry plain
@@ -131,3 +133,25 @@ def motion_refusal(state: str, homed: bool) -> str | None:
     if state != DaemonState.READY:
         return f"refused in state {state} (needs ready)"
     return None
+
+
+class EventTopic(StrEnum):
+    """The topic of an event: what the cycle emits to the supervisor (:class:`Event`) and what the
+    supervisor notifies its clients of (``arrowd.server``'s topics).  A member compares equal to
+    its string, so a topic sent or received as a string is the same topic."""
+
+    STATE = "state"                      #: cycle -> supervisor -> clients: ``{state, previous}``
+    FAULT = "fault"                      #: cycle -> supervisor -> clients: the latched fault
+    HOMED = "homed"                      #: cycle -> supervisor: the homing's offsets found
+    HOME_MOVE = "home_move"              #: cycle -> supervisor: plan the move to the home pose
+    TRAJECTORY_DONE = "trajectory_done"  #: cycle -> supervisor: a trajectory ended (or stopped)
+    PROGRESS = "progress"                #: supervisor -> clients: homing's and a run's progress
+    TELEMETRY = "telemetry"              #: supervisor -> clients: decimated telemetry rows
+
+
+class ReplyCode(StrEnum):
+    """Why the cycle refused a request (``Reply.result["code"]``)."""
+
+    REFUSED = "refused"                  #: not in this state
+    TRAJECTORY = "trajectory"            #: the trajectory is refused (``data`` names the sample)
+    UNKNOWN = "unknown"                  #: no such request

@@ -28,11 +28,8 @@ import numba
 import numpy as np
 
 from drivers.batchio import ST_SIZE, recvmmsg_fd, send_all
-from drivers.syscalls import EAGAIN as EAGAIN_
-from drivers.syscalls import EINTR as EINTR_
-from drivers.syscalls import _ptr
-from sim_plant.kernels import measure
-from sim_plant.kernels import step as plant_step
+from drivers.syscalls import EAGAIN as EAGAIN_, EINTR as EINTR_, _ptr
+from sim_plant.kernels import measure, step as plant_step
 
 # state codes (ist[:, C_STATE])
 S_NRTSO, S_SOD, S_RTSO, S_SO, S_OE, S_QS, S_FRA, S_FAULT = range(8)

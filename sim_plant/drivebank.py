@@ -53,8 +53,7 @@ import numpy as np
 from drivers import batchio
 from drivers.canframe import CANFD_BRS, CANFD_FDF
 from drivers.cia402 import State
-from sim_plant import drive_kernels as K
-from sim_plant import kernels
+from sim_plant import drive_kernels as K, kernels
 from sim_plant.drives import NMT_OPERATIONAL, SimDrive
 from sim_plant.rawreceiver import RawReceiver
 

@@ -26,8 +26,7 @@ import numpy as np
 import pytest
 from oracles.drivers_cyclic import ReferenceCodec, datagram_fields
 
-from drivers import batchio as bio
-from drivers import canframe as cf
+from drivers import batchio as bio, canframe as cf
 from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec
 from drivers.errors import BusError
 from drivers.frameports import RawFramePort

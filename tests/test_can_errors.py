@@ -10,8 +10,7 @@ import struct
 import can
 import pytest
 
-from drivers import canerror as ce
-from drivers import canframe as cf
+from drivers import canerror as ce, canframe as cf
 from drivers.canerror import decode_error_frame
 
 from cyclehelp import enable_and_hold, plant_cycle, run_until

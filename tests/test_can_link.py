@@ -6,8 +6,7 @@ import json
 import subprocess
 from dataclasses import replace
 
-from arrowd.config import bus as busconf
-from arrowd.config import load_config
+from arrowd.config import bus as busconf, load_config
 from drivers.linkinfo import compare, parse_link, read_link
 from drivers.settings import BusSettings
 

@@ -9,21 +9,29 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
-from arrowd.config import config_from_text, load_config
-from arrowd.config.daemon import SafetyConfig
-from arrowd.control.jit import cache_dir_for
-from arrowd.control import L1Controller, VelocityEstimator, configure_cache, kernels, make_controller, warm_up
-from arrowd.errors import ConfigError
-from arrowd.safety import SafetyMonitor
-from arrowd.trajectory import plan_moves, reference_trajectory
-from conftest import ROOT
 from oracles import controllers as oracle
 from oracles.filters import VelocityOracle
 from oracles.joint import joint_state as joint_state_oracle
 from oracles.projection import projected_euler_step, smooth_projection
 from oracles.safety import SafetyOracle
+
+from arrowd.config import config_from_text, load_config
+from arrowd.config.daemon import SafetyConfig
+from arrowd.control import (
+    L1Controller,
+    VelocityEstimator,
+    configure_cache,
+    kernels,
+    make_controller,
+    warm_up,
+)
+from arrowd.control.jit import cache_dir_for
+from arrowd.errors import ConfigError
+from arrowd.safety import SafetyMonitor
+from arrowd.trajectory import plan_moves, reference_trajectory
 from sim_plant.dynamics import RobotPlant
+
+from conftest import ROOT
 
 DT = 2e-4
 CYCLES = 3000              # 0.6 s: rest, then the first move at up to 0.6 m/s

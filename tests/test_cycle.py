@@ -4,8 +4,14 @@ homing, holding, trajectories, and each safety fault, from a plant-side cause, w
 import numpy as np
 import pytest
 
-from cyclehelp import (assert_no_further_motion, assume_homed, enable_and_hold, plant_cycle,
-                       reply, run_until)
+from cyclehelp import (
+    assert_no_further_motion,
+    assume_homed,
+    enable_and_hold,
+    plant_cycle,
+    reply,
+    run_until,
+)
 
 
 def test_configured_then_disabled_with_brakes_holding():
@@ -29,7 +35,7 @@ def test_motion_refused_before_homing():
     cyc.step()
     ok, result = reply(cyc, rid)[1:]
     assert not ok and "not homed" in result["message"]
-    from arrowd.trajectory import plan_moves, Move
+    from arrowd.trajectory import Move, plan_moves
     tr = plan_moves(cyc.model, cyc.model.home_pose, [Move((0.01, 0, -0.3, 0), 0.2)], cyc.dt)
     rid = cyc.submit("run", trajectory=tr)
     cyc.step()
@@ -122,7 +128,7 @@ def test_stop_decelerates_to_rest_and_holds():
     cyc, plant, hw = plant_cycle()
     enable_and_hold(cyc, plant)
     start = cyc.pose.copy()
-    tr = run_move(cyc, to=(0.3, 0.0, -0.30, 0.0), T=0.8)
+    run_move(cyc, to=(0.3, 0.0, -0.30, 0.0), T=0.8)
     for _ in range(int(0.4 / cyc.dt)):         # mid-move, at speed
         cyc.step()
     speed = np.max(np.abs(plant.qdot))
@@ -248,7 +254,7 @@ def test_nan_in_the_cycle():
 def test_too_many_overruns():
     cyc, plant, hw = plant_cycle("safety:\n  overrun_limit: 20\n  overrun_window_cycles: 100\n")
     enable_and_hold(cyc, plant)
-    for k in range(19):
+    for _ in range(19):
         cyc.step(overran=True)
     assert cyc.state == "ready"
     cyc.step(overran=True)
@@ -261,12 +267,12 @@ def test_overruns_with_the_drives_disabled_are_counted_but_neither_a_fault_nor_h
     status counts every one."""
     cyc, plant, hw = plant_cycle("safety:\n  overrun_limit: 20\n  overrun_window_cycles: 100\n")
     assume_homed(cyc, plant)
-    for k in range(30):
+    for _ in range(30):
         cyc.step(overran=3)
     assert cyc.state == "disabled" and cyc.fault is None and cyc.overruns == 30
     cyc.submit("enable")
     run_until(cyc, lambda c: c.state == "ready", 200)
-    for k in range(6):
+    for _ in range(6):
         cyc.step(overran=3)
     assert cyc.state == "ready" and cyc.overruns == 36
     cyc.step(overran=3)
@@ -353,8 +359,9 @@ def test_after_an_overrun_the_reference_follows_the_clock():
 
 
 def test_velocity_estimate_divides_by_the_time_that_passed():
-    from arrowd.control.filters import VelocityEstimator
     from oracles.filters import VelocityOracle
+
+    from arrowd.control.filters import VelocityEstimator
 
     for a in (VelocityOracle(2e-4, 6, None), VelocityEstimator(2e-4, 6, None)):
         q = np.zeros(6)
@@ -438,8 +445,9 @@ def test_an_in_process_plant_paced_by_the_clock_is_on_the_pair_bus_and_answers_e
 
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_model
-    from cyclehelp import sim_config
     from drivers.pairbus import PairBus
+
+    from cyclehelp import sim_config
 
     cfg = sim_config("loop: {pacing: realtime}\n")
     hw = CanopenHardware.from_config(cfg, load_model(cfg))

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from arrowd.canopen_hw import CanopenHardware
-from arrowd.loop.cycle import Cycle
 from arrowd.config import load_model
+from arrowd.loop.cycle import Cycle
 from arrowd.telemetry import TelemetryLayout, TelemetryRing, TelemetryWriter, load_run
 from arrowd.trajectory import plan_moves, reference_trajectory
 

@@ -14,9 +14,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers import batchio as bio
-from drivers import canframe as cf
-from drivers import syscalls as sc
+from drivers import batchio as bio, canframe as cf, syscalls as sc
 from drivers.memorybus import MEMORY_TAG, memory_end_pair
 from drivers.pairbus import PairBus, memory_bus_pair
 

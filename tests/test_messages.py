@@ -4,8 +4,9 @@ code in use is a member of its enum (arrowd.loop.messages)."""
 import pickle
 import re
 
-from arrowd.loop.messages import Event, EventTopic, ReplyCode
+from arrowd.loop.messages import Event
 from arrowd.server import DEFAULT_TOPICS
+from arrowd.states import EventTopic, ReplyCode
 
 from conftest import ROOT
 

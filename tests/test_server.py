@@ -13,7 +13,6 @@ import time
 import pytest
 
 from arrowd.errors import SafetyFault, TrajectoryError
-from arrowd.loop.messages import EventTopic
 from arrowd.server import (
     CODE_NAMES,
     DEFAULT_TOPICS,
@@ -33,6 +32,7 @@ from arrowd.server import (
     StateRefused,
     Unreachable,
 )
+from arrowd.states import EventTopic
 
 
 @pytest.fixture

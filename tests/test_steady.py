@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from arrowd.canopen_hw import CanopenHardware
+from arrowd.config import load_model
 from arrowd.loop.cycle import Cycle
 from arrowd.loop.shared import LAYOUT as LAYOUT_HEADER
-from arrowd.config import load_model
 from arrowd.telemetry import TelemetryLayout, TelemetryRing
 from arrowd.trajectory import Move
 from arrowd.trajectory.check import check_limits

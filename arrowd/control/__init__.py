@@ -17,9 +17,16 @@ reference the tests hold it to).  Importing this package imports no numba; call
 velocity estimator warms up too).
 """
 
-from arrowd.control.controllers import (CONTROLLERS, ControllerArrays, ControlOutput, ExtendedL1Controller,
-                                        ExtendedL1FrictionController, L1Controller, PDController,
-                                        make_controller)
+from arrowd.control.controllers import (
+    CONTROLLERS,
+    ControllerArrays,
+    ControlOutput,
+    ExtendedL1Controller,
+    ExtendedL1FrictionController,
+    L1Controller,
+    PDController,
+    make_controller,
+)
 from arrowd.control.filters import Biquad, VelocityArrays, VelocityEstimator, lowpass2_coefficients
 from arrowd.control.jit import configure_cache, warm_up
 

@@ -31,8 +31,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-from arrowd.control.codes import (FF_FRICTION, FF_NONE, FF_PAPER, KIND_L1, KIND_PD, N_L1_PAR,
-                                  PAR_SMOOTHING, RT_MODES)
+from arrowd.control.codes import (
+    FF_FRICTION,
+    FF_NONE,
+    FF_PAPER,
+    KIND_L1,
+    KIND_PD,
+    N_L1_PAR,
+    PAR_SMOOTHING,
+    RT_MODES,
+)
 from arrowd.control.filters import Biquad, lowpass2_coefficients
 from arrowd.control.jit import warmed_kernels
 from arrowd.model.base import FRICTION_NAMES, THETA_NAMES
@@ -167,7 +175,9 @@ class L1Controller(_Base):
 
     def __init__(self, cfg, dt: float, n_joints: int = 6):
         super().__init__(cfg, dt, n_joints)
-        from scipy.linalg import solve_continuous_lyapunov  # scipy: heavy, needed at construction only
+        from scipy.linalg import (
+            solve_continuous_lyapunov,  # scipy: heavy, needed at construction only
+        )
 
         g = cfg.l1
         n = n_joints

@@ -30,7 +30,7 @@ from arrowd.control.codes import OK
 from arrowd.control.jit import warmed_kernels
 from arrowd.hardware import DriveRequest, Hardware
 from arrowd.homing import CoordinatedHoming, HomingError
-from arrowd.loop.messages import EventTopic, Request
+from arrowd.loop.messages import Event, Request
 from arrowd.loop.motions import DriveMotions
 from arrowd.loop.publish import Publisher
 from arrowd.loop.reference import Advance, Reference
@@ -38,7 +38,7 @@ from arrowd.loop.requests import RequestHandlers
 from arrowd.loop.shared import StatusBlock
 from arrowd.loop.transitions import Transitions
 from arrowd.safety import Fault, SafetyMonitor
-from arrowd.states import DaemonState as S, FaultKind, ReferenceMode
+from arrowd.states import DaemonState as S, EventTopic, FaultKind, ReferenceMode
 from arrowd.trajectory.ring import ReferenceUnderrun
 
 log = logging.getLogger(__name__)

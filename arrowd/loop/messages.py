@@ -9,30 +9,9 @@ objects queue in ``Cycle.requests``, ``.replies`` and ``.events``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import Any
 
-
-class EventTopic(StrEnum):
-    """The topic of an event: what the cycle emits to the supervisor (:class:`Event`) and what the
-    supervisor notifies its clients of (``arrowd.server``'s topics).  A member compares equal to
-    its string, so a topic sent or received as a string is the same topic."""
-
-    STATE = "state"                      #: cycle -> supervisor -> clients: ``{state, previous}``
-    FAULT = "fault"                      #: cycle -> supervisor -> clients: the latched fault
-    HOMED = "homed"                      #: cycle -> supervisor: the homing's offsets found
-    HOME_MOVE = "home_move"              #: cycle -> supervisor: plan the move to the home pose
-    TRAJECTORY_DONE = "trajectory_done"  #: cycle -> supervisor: a trajectory ended (or stopped)
-    PROGRESS = "progress"                #: supervisor -> clients: homing's and a run's progress
-    TELEMETRY = "telemetry"              #: supervisor -> clients: decimated telemetry rows
-
-
-class ReplyCode(StrEnum):
-    """Why the cycle refused a request (``Reply.result["code"]``)."""
-
-    REFUSED = "refused"                  #: not in this state
-    TRAJECTORY = "trajectory"            #: the trajectory is refused (``data`` names the sample)
-    UNKNOWN = "unknown"                  #: no such request
+from arrowd.states import EventTopic
 
 
 @dataclass

@@ -13,9 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from arrowd.errors import KinematicsError, TrajectoryError
-from arrowd.loop.messages import EventTopic
 from arrowd.safety import Fault
-from arrowd.states import LATCHED, DaemonState as S, FaultKind, ReferenceMode
+from arrowd.states import LATCHED, DaemonState as S, EventTopic, FaultKind, ReferenceMode
 from arrowd.trajectory.plan import plan_move_to
 
 #: cycles the drives get to reach OPERATION ENABLED, at least (else one second's worth)

@@ -99,9 +99,9 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         from arrowd.loop.messages import Exit, Reply, Request, Shutdown, Up
         from arrowd.loop.pacing import make_pacer
         from arrowd.loop.shared import StatusBlock
-        from arrowd.trajectory.ring import RingTrajectory
         from arrowd.realtime import apply_realtime_settings, freeze_gc
         from arrowd.telemetry import TelemetryRing
+        from arrowd.trajectory.ring import RingTrajectory
 
         cfg = load_config(config_path)
         warm_s = _compile(cfg)

@@ -13,8 +13,17 @@ import logging
 import numpy as np
 
 from arrowd.errors import KinematicsError, StateRefused, TrajectoryError
-from arrowd.loop.messages import EventTopic, Reply, ReplyCode
-from arrowd.states import BUSY, LATCHED, DaemonState as S, FaultKind, ReferenceMode, motion_refusal
+from arrowd.loop.messages import Reply
+from arrowd.states import (
+    BUSY,
+    LATCHED,
+    DaemonState as S,
+    EventTopic,
+    FaultKind,
+    ReferenceMode,
+    ReplyCode,
+    motion_refusal,
+)
 
 log = logging.getLogger(__name__)
 

@@ -12,9 +12,16 @@ from __future__ import annotations
 import logging
 
 from arrowd.hardware import DriveRequest
-from arrowd.loop.messages import Event, EventTopic
+from arrowd.loop.messages import Event
 from arrowd.safety import Fault
-from arrowd.states import LATCHED, DaemonState as S, FaultKind, FaultReaction, ReferenceMode
+from arrowd.states import (
+    LATCHED,
+    DaemonState as S,
+    EventTopic,
+    FaultKind,
+    FaultReaction,
+    ReferenceMode,
+)
 from arrowd.trajectory.ring import ReferenceUnderrun
 
 log = logging.getLogger("arrowd.loop.cycle")     # the cycle's log: one logger for its parts

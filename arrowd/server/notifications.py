@@ -9,7 +9,7 @@ ends that.  ``decimation`` N keeps one in N of a stream topic (``telemetry``); e
 queued on each subscriber's bounded notification queue (the transport's; when a client does not
 read, the oldest are dropped and counted) and the I/O thread is woken to send it.
 
-The topics are :class:`arrowd.loop.messages.EventTopic` members (a member compares equal to its
+The topics are :class:`arrowd.states.EventTopic` members (a member compares equal to its
 string); this module says which of them a client may subscribe to unless the server is built with
 others (:data:`DEFAULT_TOPICS`) and which are streams (:data:`STREAM_TOPICS`).
 """
@@ -20,10 +20,10 @@ import logging
 import threading
 from typing import Any, Callable, Iterable
 
-from arrowd.loop.messages import EventTopic
 from arrowd.server.errors import InvalidParams
 from arrowd.server.jsonrpc import encode
 from arrowd.server.request import Request
+from arrowd.states import EventTopic
 
 log = logging.getLogger("arrowd.server")
 

@@ -9,9 +9,7 @@ import threading
 
 import numpy as np
 
-from arrowd.loop.messages import EventTopic as T
-from arrowd.states import BUSY, LATCHED, FaultKind, FaultReaction
-from arrowd.states import DaemonState as S
+from arrowd.states import BUSY, LATCHED, DaemonState as S, EventTopic as T, FaultKind, FaultReaction
 from arrowd.trajectory.plan import move_to_plan
 
 log = logging.getLogger("arrowd")

@@ -15,8 +15,7 @@ import numpy as np
 
 from arrowd.errors import KinematicsError, TrajectoryError
 from arrowd.server import Failed, FaultActive, InvalidParams, StateRefused, TrajectoryRefused
-from arrowd.states import BUSY, CONTROLLER_NAMES, LATCHED, motion_refusal
-from arrowd.states import DaemonState as S
+from arrowd.states import BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, motion_refusal
 from arrowd.trajectory import parse
 from arrowd.trajectory.check import check_reachable, size_refusal
 from arrowd.trajectory.plan import move_to_plan, run_plan

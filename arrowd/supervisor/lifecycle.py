@@ -16,13 +16,12 @@ import threading
 import time
 
 from arrowd.control.jit import configure_cache
-from arrowd.loop.messages import Event, Exit, Reply, ReplyCode, Request, Shutdown, Up
+from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.process import cycle_main
 from arrowd.loop.shared import StatusBlock
 from arrowd.server import Failed, FaultActive, StateRefused, TrajectoryRefused
 from arrowd.server.lock import InheritedFd
-from arrowd.states import LATCHED
-from arrowd.states import DaemonState as S
+from arrowd.states import LATCHED, DaemonState as S, ReplyCode
 from arrowd.telemetry import TelemetryRing, TelemetryWriter
 from arrowd.trajectory.stream import warm_up
 
