@@ -1,4 +1,11 @@
-"""``arrowd``: the controller daemon's entry point (foreground, logs to stderr, systemd style)."""
+"""``arrowd``: the controller daemon's entry point (foreground, logs to stderr, systemd style).
+
+This module imports only the standard library and arrowd's light modules at its top: numpy,
+numba and the rest (the configuration, the supervisor, commissioning with ``canopen``) are
+imported by the command that needs them, after ``OPENBLAS_NUM_THREADS`` is set (a BLAS worker
+thread costs the cycle latency) and after :func:`arrowd.heap.give_freed_memory_back` (before any
+thread), and so that ``--version`` and ``--print-config`` answer at once.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +14,15 @@ import logging
 import os
 import signal
 import sys
+import threading
+from multiprocessing import resource_tracker
 
 from arrowd import __version__
+from arrowd.errors import ArrowdError
+from arrowd.heap import give_freed_memory_back
+from arrowd.logsetup import configure_logging
+from arrowd.plugins import soft_plant_builder
+from arrowd.realtime import keep_off_cpus
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,10 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check(config_path: str) -> int:
+    # numpy, the model and the bus budget: heavy (see the module's text)
     from arrowd.config import load_config
-    from arrowd.errors import ArrowdError
+    from arrowd.config.bus import bus_load_report
     from arrowd.model import model_from_robot_config
-    from arrowd.plugins import soft_plant_builder
     from arrowd.report import model_summary
 
     try:
@@ -47,7 +61,6 @@ def check(config_path: str) -> int:
         return 1
     print(f"{config_path}: configuration valid")
     print(model_summary(model))
-    from arrowd.config.bus import bus_load_report  # CANopen bus budget (issue 4)
     try:
         text, rc = bus_load_report(cfg)
     except ArrowdError as exc:
@@ -61,8 +74,6 @@ def _start_resource_tracker_ignoring_sighup() -> None:
     """multiprocessing's resource tracker (it unlinks the shared memory of a process that dies)
     ignores SIGINT and SIGTERM but not SIGHUP: sent to the process group, SIGHUP killed it and
     the shared memory's clean-up failed.  Started here with SIGHUP ignored, which it inherits."""
-    from multiprocessing import resource_tracker
-
     old = signal.signal(signal.SIGHUP, signal.SIG_IGN)
     try:
         resource_tracker.ensure_running()
@@ -74,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.print_config is not None:
-        from arrowd.commissioning import print_config
+        from arrowd.commissioning import print_config  # canopen: heavy
 
         return print_config(args.print_config)
     if args.config is None:
@@ -82,19 +93,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         return check(args.config)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from arrowd.heap import give_freed_memory_back
-
     give_freed_memory_back()              # before any thread: see arrowd.heap
-    from arrowd.logsetup import configure_logging
-
     configure_logging(getattr(logging, args.log_level))
     if args.dump_drives is not None:
-        from arrowd.commissioning import dump_drives_main
+        from arrowd.commissioning import dump_drives_main  # canopen: heavy
 
         return dump_drives_main(args.config, args.dump_drives)
     log = logging.getLogger("arrowd")
-    from arrowd.errors import ArrowdError
-    from arrowd.supervisor import Supervisor
+    from arrowd.supervisor import Supervisor  # numpy, numba: after the environment (module text)
 
     try:
         sup = Supervisor(args.config, args.socket)
@@ -107,8 +113,6 @@ def main(argv: list[str] | None = None) -> int:
         threading_stop()
 
     def threading_stop():
-        import threading
-
         threading.Thread(target=sup.stop, name="arrowd-stop", daemon=True).start()
 
     # SIGHUP (the terminal or the session going away, or sent to the whole process group) is a
@@ -124,8 +128,6 @@ def main(argv: list[str] | None = None) -> int:
         sup.stop()
         return 1
     if sup.cfg.loop.pacing == "realtime":  # the supervisor's threads leave the cycle's CPUs to it
-        from arrowd.realtime import keep_off_cpus
-
         keep_off_cpus(list(sup.cfg.loop.cpus))
     try:
         sup.serve_forever()

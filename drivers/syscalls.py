@@ -83,3 +83,13 @@ def sleep_s(seconds, scratch):
     if c_nanosleep(_ptr(scratch.ctypes.data), _ptr(0)) < 0:
         return -get_errno()
     return 0
+
+
+def timestamps_on(sock) -> bool:
+    """Ask the kernel to stamp every frame ``sock`` receives (SO_TIMESTAMPNS); False when it
+    cannot (the cycle's end then drains before its SYNC)."""
+    try:
+        sock.setsockopt(SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        return sock.getsockopt(SOL_SOCKET, SO_TIMESTAMPNS) == 1
+    except OSError:
+        return False

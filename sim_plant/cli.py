@@ -4,18 +4,27 @@
 [--cpu-report]``
 
 ``--cpu-report`` prints, at exit, the process's CPU time (user + system) over the wall time of the
-run: its share of one core.
+run: its share of one core.  numpy, numba and the plant are imported by :func:`main` after
+``OPENBLAS_NUM_THREADS`` is set (a BLAS worker thread costs the plant its answer's latency).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import signal
 import sys
 import threading
+import time
 
 from arrowd import __version__
+from arrowd.errors import ArrowdError
+from arrowd.realtime import (
+    apply_realtime_settings,
+    start_idle_pollers,
+    stop_idle_pollers,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,8 +49,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cpu_report(t0: os.times_result, wall0: float, plant) -> str:
     """The CPU share since ``t0``/``wall0`` (``os.times()``, ``time.monotonic()``), as a line."""
-    import time
-
     t1, wall = os.times(), time.monotonic() - wall0
     user, system = t1.user - t0.user, t1.system - t0.system
     share = (user + system) / wall if wall > 0 else 0.0
@@ -53,10 +60,10 @@ def cpu_report(t0: os.times_result, wall0: float, plant) -> str:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     args = build_parser().parse_args(argv)
+    # numpy, numba, canopen and the plant: after the environment above (the module's text)
     from arrowd.config import load_config
-    from arrowd.errors import ArrowdError
     from drivers.errors import CanopenError
-    from sim_plant.plant import plant_from_config
+    from sim_plant.plant import PlantDiverged, plant_from_config
 
     try:
         cfg = load_config(args.config)
@@ -70,32 +77,23 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    from sim_plant.plant import PlantDiverged
-
     if not args.lockstep:
         # plant.realtime: its CPU and SCHED_FIFO priority (a warning, not a failure, where not allowed)
-        from arrowd.realtime import apply_realtime_settings
-
         for w in apply_realtime_settings(cfg.plant.realtime_priority, list(cfg.plant.realtime_cpus), False):
             print(f"arrow-sim: {w}", file=sys.stderr)
         if cfg.plant.realtime_idle_poll:         # its CPUs never halt (plant.realtime.idle_poll)
-            from arrowd.realtime import start_idle_pollers
-
             pollers, problems = start_idle_pollers(list(cfg.plant.realtime_cpus))
             for w in problems:
                 print(f"arrow-sim: {w}", file=sys.stderr)
         # everything allocated so far (modules, the object dictionaries, numba) out of the
         # collector's reach: a collection then walks only what the loop allocates (short-lived
-        # frames), not the whole heap (measured: SYNCs answered 9 ms late at a full collection)
-        import gc
-
+        # frames), not the whole heap, which would hold a SYNC's answer for milliseconds (the
+        # collector stays on in the plant)
         gc.collect()
         gc.freeze()
     mode = "lockstep" if args.lockstep else "real time"
     buses = ", ".join(f"{p.settings.interface}:{p.settings.channel}" for p in plant.ports)
     print(f"arrow-sim: {len(plant.drives)} drives on {buses}, {mode}", file=sys.stderr, flush=True)
-    import time
-
     t0, wall0 = os.times(), time.monotonic()
     try:
         plant.run_forever(stop, args.duration)
@@ -107,8 +105,6 @@ def main(argv: list[str] | None = None) -> int:
             print(cpu_report(t0, wall0, plant), file=sys.stderr, flush=True)
         plant.close()
         if pollers:
-            from arrowd.realtime import stop_idle_pollers
-
             stop_idle_pollers(pollers)
     return 0
 

@@ -175,9 +175,8 @@ class L1Controller(_Base):
 
     def __init__(self, cfg, dt: float, n_joints: int = 6):
         super().__init__(cfg, dt, n_joints)
-        from scipy.linalg import (
-            solve_continuous_lyapunov,  # scipy: heavy, needed at construction only
-        )
+        # scipy: heavy, needed at construction only
+        from scipy.linalg import solve_continuous_lyapunov
 
         g = cfg.l1
         n = n_joints

@@ -23,7 +23,7 @@ def lowpass2_coefficients(omega_n: float, zeta: float, dt: float, method: str = 
     1e-12.
     """
     if method == "zoh":
-        from scipy.linalg import expm
+        from scipy.linalg import expm  # scipy: heavy, at construction only
 
         w2 = omega_n ** 2
         M = np.zeros((3, 3))
@@ -38,7 +38,7 @@ def lowpass2_coefficients(omega_n: float, zeta: float, dt: float, method: str = 
         b = np.array([0.0, C @ Gamma, C @ adj0 @ Gamma])
         a = np.array([1.0, -(Phi[0, 0] + Phi[1, 1]), Phi[0, 0] * Phi[1, 1] - Phi[0, 1] * Phi[1, 0]])
         return b, a
-    from scipy.signal import cont2discrete
+    from scipy.signal import cont2discrete  # heavy (above): only for the tustin method
 
     num = [omega_n ** 2]
     den = [1.0, 2.0 * zeta * omega_n, omega_n ** 2]

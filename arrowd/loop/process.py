@@ -2,16 +2,26 @@
 cycle under its pacer.  It talks to the supervisor only through shared memory (status block,
 telemetry ring, trajectories) and one pipe of small messages, polled every ``command_every`` cycles.
 
-The messages are the dataclasses of ``arrowd.loop.messages``.
+The messages are the dataclasses of ``arrowd.loop.messages``.  At its top this module imports the
+standard library and light modules only: a spawned cycle process starts here, and numpy and the
+cycle are imported by :func:`cycle_main` once ``OPENBLAS_NUM_THREADS`` is set (a BLAS worker thread
+costs the cycle latency) and numba's cache directory is configured (``arrowd.control.jit``: before
+any kernel module is imported).
 """
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import logging
 import os
 import signal
 import traceback
+
+from arrowd.errors import ArrowdError
+from arrowd.logsetup import configure_logging
+from arrowd.loop.messages import Exit, Reply, Request, Shutdown, Up
+from arrowd.states import BUSY, ReferenceMode
 
 log = logging.getLogger("arrowd.cycle")
 
@@ -29,8 +39,6 @@ class SupervisorGone(Exception):
 
 def _at_rest(cycle) -> bool:
     """Nothing moves the reference: holding, or no reference at all; and no homing or run."""
-    from arrowd.states import BUSY, ReferenceMode
-
     return cycle.reference.mode in (ReferenceMode.HOLD, ReferenceMode.NONE) and cycle.state not in BUSY
 
 
@@ -41,8 +49,6 @@ PROCESS_NAME = "arrowd-cycle"
 def _name_process(name: str) -> None:
     """prctl(PR_SET_NAME): this process's name as ps, top and /proc/PID/comm show it (a forked
     cycle would otherwise look like its supervisor)."""
-    import ctypes
-
     try:
         ctypes.CDLL(None, use_errno=True).prctl(15, name.encode()[:15], 0, 0, 0)
     except (OSError, AttributeError):
@@ -52,7 +58,7 @@ def _name_process(name: str) -> None:
 def build_hardware(cfg, model):
     """The Hardware the configuration names: CANopen drives, with the soft plant in this process
     when ``loop.soft_plant: in_process``."""
-    from arrowd.canopen_hw import CanopenHardware
+    from arrowd.canopen_hw import CanopenHardware  # numpy, canopen: heavy (the module's text)
 
     return CanopenHardware.from_config(cfg, model)
 
@@ -60,7 +66,10 @@ def build_hardware(cfg, model):
 def _compile(cfg) -> float:
     """Compile (or load from numba's cache) every kernel the cycle and an in-process plant use,
     before the drives are brought up: nothing compiles inside a cycle.  Returns the seconds taken."""
-    from arrowd.control.jit import configure_cache, warm_up
+    from arrowd.control.jit import (  # numpy (the package): the module's text
+        configure_cache,
+        warm_up,
+    )
 
     configure_cache(cfg.loop.numba_cache_dir)
     seconds = warm_up()
@@ -83,8 +92,6 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
     A stop that takes longer than STOP_LIMIT_S of cycles quick-stops the drives."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     _name_process(PROCESS_NAME)
-    from arrowd.logsetup import configure_logging
-
     configure_logging(log_level, "arrowd[cycle]")
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the supervisor decides how to stop
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
@@ -93,10 +100,10 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("requested", True))
     cycle = None
     try:
+        # numpy and the cycle, after the environment above (the module's text)
         from arrowd.config import load_config, load_model
         from arrowd.hardware import DriveRequest
         from arrowd.loop.cycle import Cycle
-        from arrowd.loop.messages import Exit, Reply, Request, Shutdown, Up
         from arrowd.loop.pacing import make_pacer
         from arrowd.loop.shared import StatusBlock
         from arrowd.realtime import apply_realtime_settings, freeze_gc
@@ -181,8 +188,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
             except OSError:
                 pass
     except Exception as exc:  # noqa: BLE001 - reported to the supervisor, then the drives go off
-        from arrowd.errors import ArrowdError
-        from drivers.errors import CanopenError
+        from drivers.errors import CanopenError  # canopen: heavy (the module's text)
 
         expected = isinstance(exc, (ArrowdError, CanopenError))
         if expected:            # a bus that cannot open, a drive that does not boot: one clear line
@@ -190,8 +196,6 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         else:
             log.exception("cycle process failed")
         try:
-            from arrowd.loop.messages import Exit
-
             conn.send(Exit({"error": str(exc) if expected else f"{type(exc).__name__}: {exc}",
                             "traceback": "" if expected else traceback.format_exc()}))
         except Exception:  # noqa: BLE001

@@ -64,9 +64,8 @@ class Reference:
         self.preloaded = False          #: sample 0 loaded outside this cycle's advance (it keeps it)
         self._stop_T = self._stop_t = self._stop_s = 0.0
         self._zero4 = np.zeros(4)
-        from arrowd.loop import (
-            cycle_kernels,  # numba: its cache directory is configured first (jit)
-        )
+        # numba: its cache directory is configured first (arrowd.control.jit)
+        from arrowd.loop import cycle_kernels
 
         cycle_kernels.warm_up()
         self._load_sample = cycle_kernels.load_sample

@@ -128,7 +128,37 @@ SOCKET_SLOTS = (A_TX_FDS, A_RX_FDS, A_TX_HDR, A_LANE_FIRST, A_RX_HDR, A_RX, A_OT
 FAILED_COMMANDS, FAILED_DRAIN, FAILED_SYNC = -1, -2, -3
 
 
-__all__ = ["A_COUNTS", "A_ETAB", "A_FRAME", "A_FRESH", "A_HOME_SWITCH", "A_INPUTS",
+def warm_up_tables() -> dict:
+    """The tables of one drive on one bus, for running each kernel once on dummy buses (the
+    lanes' warm-up)."""
+    return dict(n=1, tpdos=[(0, 0x181, 0, 6, [(0x6041, 0), (0x6064, 2)], True, 0)],
+                rpdos=[(0, 0x201, 0, 4, [(0x6040, 0), (0x6071, 2)])], others=[[0x701]],
+                lane_init=[(1, 1)], feedback=_DummyFeedback(1), counts=np.zeros((2, 1), np.int64),
+                m_per_count=np.ones(1), permille_per_n=np.ones(1), max_permille=np.ones(1),
+                last_cw=np.zeros(1, np.int64), torque=np.zeros(1, np.int64),
+                st=np.zeros(ST_SIZE, np.int64))
+
+
+class NoSocket:
+    """A socket whose every system call fails with EBADF (the warm-up's dummy buses)."""
+
+    def fileno(self) -> int:
+        return -1
+
+
+class _DummyFeedback:
+    def __init__(self, n: int):
+        self.statusword = np.zeros(n, dtype=np.uint16)
+        self.position_m = np.zeros(n)
+        self.velocity_m_s = np.zeros(n)
+        self.torque_permille = np.zeros(n, dtype=np.int16)
+        self.digital_inputs = np.zeros(n, dtype=np.uint32)
+        self.home_switch = np.zeros(n, dtype=bool)
+        self.fresh = np.zeros(n, dtype=bool)
+        self.missed = np.zeros(n, dtype=np.int64)
+
+
+__all__ = ["NoSocket", "warm_up_tables", "A_COUNTS", "A_ETAB", "A_FRAME", "A_FRESH", "A_HOME_SWITCH", "A_INPUTS",
            "A_LANE_FIRST", "A_LANE_INIT", "A_LANE_STATE", "A_LAST_CW", "A_LUT", "A_MAXP",
            "A_MISSED", "A_M_PER_COUNT", "A_OTHERS", "A_POSITION_M", "A_PPN", "A_RTAB", "A_RX",
            "A_RX_CTL", "A_RX_FDS", "A_RX_HDR", "A_SCRATCH", "A_SEEN", "A_ST", "A_STATUSWORD",

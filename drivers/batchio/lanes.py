@@ -62,9 +62,10 @@ from drivers.batchio.abi import (
     ST_INDEX,
     ST_LANE,
     ST_NOTHER,
-    ST_SIZE,
     TPDO_KIND,
+    NoSocket,
     layout_supported,
+    warm_up_tables,
 )
 from drivers.batchio.kernels import (
     FRAME_SIGNATURES,
@@ -81,7 +82,7 @@ from drivers.batchio.kernels import (
 )
 from drivers.canframe import CAN_MTU, CANFD_BRS, CANFD_FDF, CANFD_MTU, DATA_OFFSET, FD_HEADER
 from drivers.errors import BusError
-from drivers.syscalls import CONTROLLEN, SO_TIMESTAMPNS, SOL_SOCKET
+from drivers.syscalls import CONTROLLEN, timestamps_on
 
 _warm = {"all": False, "frames": False}
 
@@ -103,7 +104,7 @@ def warm_up() -> float:
     if _warm["all"]:
         return 0.0
     _compile(SIGNATURES)
-    dummy = BatchedLanes(["warm-up"], [_NoSocket()], [_NoSocket()], [False], **_dummy_args(),
+    dummy = BatchedLanes(["warm-up"], [NoSocket()], [NoSocket()], [False], **warm_up_tables(),
                          on_other=lambda *a: None, warm=False, stamped=False)
 
     def stamped_end_cycle():                     # the timestamped branch of both kernels too
@@ -136,48 +137,12 @@ def warm_up_frames() -> float:
 
 
 def _warm_frames() -> None:
-    dummy = FrameLanes(["warm-up"], [False], **_dummy_args(), warm=False)
+    dummy = FrameLanes(["warm-up"], [False], **warm_up_tables(), warm=False)
     dummy.arm(True)
     dummy.pack(np.zeros(1, np.uint16), np.zeros(1))
     dummy.take(0, 0x181, bytes(6), 0, 6, False, 1)
     dummy.finish()
     _warm["frames"] = True
-
-
-def _dummy_args() -> dict:
-    return dict(n=1, tpdos=[(0, 0x181, 0, 6, [(0x6041, 0), (0x6064, 2)], True, 0)],
-                rpdos=[(0, 0x201, 0, 4, [(0x6040, 0), (0x6071, 2)])], others=[[0x701]],
-                lane_init=[(1, 1)], feedback=_DummyFeedback(1), counts=np.zeros((2, 1), np.int64),
-                m_per_count=np.ones(1), permille_per_n=np.ones(1), max_permille=np.ones(1),
-                last_cw=np.zeros(1, np.int64), torque=np.zeros(1, np.int64),
-                st=np.zeros(ST_SIZE, np.int64))
-
-
-class _NoSocket:
-    def fileno(self) -> int:
-        return -1
-
-
-class _DummyFeedback:
-    def __init__(self, n: int):
-        self.statusword = np.zeros(n, dtype=np.uint16)
-        self.position_m = np.zeros(n)
-        self.velocity_m_s = np.zeros(n)
-        self.torque_permille = np.zeros(n, dtype=np.int16)
-        self.digital_inputs = np.zeros(n, dtype=np.uint32)
-        self.home_switch = np.zeros(n, dtype=bool)
-        self.fresh = np.zeros(n, dtype=bool)
-        self.missed = np.zeros(n, dtype=np.int64)
-
-
-def _timestamps_on(sock) -> bool:
-    """Ask the kernel to stamp every frame ``sock`` receives (SO_TIMESTAMPNS); False when it
-    cannot (the cycle's end then drains before its SYNC)."""
-    try:
-        sock.setsockopt(SOL_SOCKET, SO_TIMESTAMPNS, 1)
-        return sock.getsockopt(SOL_SOCKET, SO_TIMESTAMPNS) == 1
-    except OSError:
-        return False
 
 
 class LaneTables:
@@ -405,7 +370,7 @@ class BatchedLanes(LaneTables):
         self.rx_hdr32 = self.rx_hdr.view(np.uint32)
         #: the kernel stamps every frame it receives on these sockets (SO_TIMESTAMPNS), so the cycle's
         #: end sends RPDOs and SYNC in one sendmmsg and drains nothing (end_cycle_kernel)
-        self.stamped = stamped and all(_timestamps_on(sock) for sock in self._rx)
+        self.stamped = stamped and all(timestamps_on(sock) for sock in self._rx)
         self.others = np.zeros(K, dtype=np.int64)
         self.scratch = np.zeros(4, dtype=np.int64)
         self._context(K, self.stamped)
