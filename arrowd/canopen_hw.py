@@ -144,9 +144,8 @@ class CanopenHardware(Hardware):
             lockstep = cfg.loop.pacing == "lockstep"
             virtual = all(b.interface == "virtual" for b in net.buses)
             # virtual buses become the in-process pair (the raw, batched path on both ends; in real
-            # time too: python-can's virtual bus copies every message, and its cycle with the plant
-            # overran every period, 440-820 us); on udp_can each side opens its own sockets (the raw
-            # path, as across processes)
+            # time too: python-can's virtual bus copies every message, too slow for the period); on
+            # udp_can each side opens its own sockets (the raw path, as across processes)
             mbuses, pbuses = _pair_buses(net) if virtual else ({}, {})
             try:
                 plant, requests = build(cfg, lockstep=lockstep, buses=pbuses, seed=seed)

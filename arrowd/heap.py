@@ -4,9 +4,9 @@ A run's preparation allocates and frees block-sized arrays (hundreds of kB to MB
 chunks many small objects.  glibc's defaults keep much of it: its mmap threshold rises to the size
 of the largest mmapped chunk freed (up to 32 MB), after which such arrays come from the heap and a
 heap with one live chunk at its top is not trimmed; and each thread that allocates gets an arena of
-its own.  Measured on the soft plant's locked daemon (``bench/trajectory_prep.py --lock-memory``):
-the supervisor grew 12-20 MB over six runs with the defaults and stayed flat with a fixed threshold
-of 128 kB and one arena.  The supervisor allocates nothing in a cycle, so the cost (an mmap and its
+its own, so the supervisor's memory grows run after run with the defaults and stays flat with a
+fixed threshold of 128 kB and one arena (``bench/trajectory_prep.py --lock-memory`` shows it).
+The supervisor allocates nothing in a cycle, so the cost (an mmap and its
 page faults per large array, threads sharing one arena's lock) is off the real-time path; the cycle
 process is left with the defaults (it allocates nothing once warm).
 """

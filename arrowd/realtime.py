@@ -154,9 +154,8 @@ def start_idle_pollers(cpus: list[int]) -> tuple[list, list[str]]:
     """Keep ``cpus`` from ever going idle: one process per CPU, pinned there at SCHED_IDLE (it runs
     only when nothing else would), spinning until it is stopped or this process dies.
 
-    Why: a virtual machine's halted vCPU waits for the host to run it again, and this VM's host
-    takes hundreds of microseconds and now and then milliseconds for that (README, "Where the
-    floor's late wake-ups come from"); a spinning vCPU takes its interrupt at once, and the
+    Why: a virtual machine's halted vCPU waits for the host to run it again, which can take
+    hundreds of microseconds and now and then milliseconds (docs/performance.md); a spinning vCPU takes its interrupt at once, and the
     real-time task that it wakes preempts the spinner.  What idle=poll does on a kernel that
     offers it; the kernel here has no cpuidle driver that a PM QoS request could keep polling.
     Returns (the processes: ``stop_idle_pollers`` ends them, warnings)."""

@@ -99,7 +99,7 @@ _CS, _QS = FaultReaction.CONTROLLED_STOP, FaultReaction.QUICK_STOP
 _REACTIONS = {
     FaultKind.JOINT_LIMIT: _CS,
     FaultKind.FOLLOWING_ERROR: _CS,
-    FaultKind.ENCODER_INCONSISTENT: _QS,  # a controlled stop would steer on the bad reading (README)
+    FaultKind.ENCODER_INCONSISTENT: _QS,  # a controlled stop would steer on the bad reading (docs/faults.md)
     FaultKind.FORCE_SATURATION: _CS,
     FaultKind.NON_FINITE: _QS,            # the measurement or the controller is broken
     FaultKind.OVERRUNS: _CS,

@@ -70,7 +70,7 @@ class PlantConfig:
         return self.rated_force_n / 1000.0
 
 
-#: the fault kinds of ``plant.faults`` and the extra keys each takes (README, "Fault injection")
+#: the fault kinds of ``plant.faults`` and the extra keys each takes (docs/CANOPEN.md, "Fault injection")
 FAULT_KINDS: dict[str, tuple[str, ...]] = {
     "emcy": ("code",),                 # the drive faults and sends its EMCY (code default 0x1000)
     "heartbeat_stop": (),              # the drive's heartbeat stops (its PDOs go on)

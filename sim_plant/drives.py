@@ -42,7 +42,7 @@ _SW = {
 
 NMT_BOOT, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
 
-# the states as module constants: an Enum class attribute costs about 150 ns per lookup on 3.11
+# the states as module constants: an Enum class attribute's lookup is several times a global's
 _NRTSO, _SOD, _RTSO, _SO = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED,
                             State.READY_TO_SWITCH_ON, State.SWITCHED_ON)
 _OE, _QS, _FRA, _FAULT = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE,

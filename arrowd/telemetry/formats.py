@@ -116,7 +116,7 @@ class _SmallWrites:
     """A binary file whose ``write`` issues at most ``chunk`` bytes per system call (the rest of
     the file's methods its own).  numpy writes an array into a ``.npz`` in 16 MB pieces and
     savemat in one: one such ``write`` copies into the page cache for milliseconds, and on a kernel
-    without full preemption (``PREEMPT_NONE``, this VM's) a real-time thread woken on that CPU
+    without full preemption (``PREEMPT_NONE``) a real-time thread woken on that CPU
     meanwhile waits until the call returns."""
 
     def __init__(self, fh, chunk: int = 256 * 1024):

@@ -96,7 +96,7 @@ def layout_supported() -> str | None:
 
 
 # ---- the entry points: one context array (sizes, then the addresses of every array) instead of
-# some 25 array arguments, since numba's dispatcher takes about 50 ns to check each one.
+# some 25 array arguments, since numba's dispatcher checks each argument on every call.
 C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS, C_STAMPED, C_TX_BYTES = range(10)
 (A_TX_FDS, A_RX_FDS, A_FRESH, A_LANE_STATE, A_LANE_INIT, A_ST, A_TX_HDR, A_LANE_FIRST,
  A_TX_FRAMES, A_RTAB, A_PPN, A_MAXP, A_LAST_CW, A_TORQUE, A_RX_HDR, A_RX, A_LUT, A_ETAB, A_SEEN,
