@@ -31,15 +31,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))       # the numpy oracles, the tests' reference
 
-from oracles.controllers import make_oracle  # noqa: E402
-from oracles.filters import VelocityOracle  # noqa: E402
-from oracles.safety import SafetyOracle  # noqa: E402
-
 from arrowd.config import load_config, load_model  # noqa: E402
 from arrowd.control import VelocityEstimator, make_controller, warm_up  # noqa: E402
 from arrowd.safety import SafetyMonitor  # noqa: E402
 from arrowd.trajectory import plan_moves, reference_trajectory  # noqa: E402
 from sim_plant.dynamics import RobotPlant  # noqa: E402
+
+from oracles.controllers import make_oracle  # noqa: E402
+from oracles.filters import VelocityOracle  # noqa: E402
+from oracles.safety import SafetyOracle  # noqa: E402
 
 DT = 1.0 / 5000.0
 

@@ -5,12 +5,12 @@ soft plant."""
 
 import numpy as np
 import pytest
-from oracles.controllers import make_oracle
 
 from arrowd.config import load_config
 from arrowd.control import make_controller
 
 from conftest import CONFIG
+from oracles.controllers import make_oracle
 
 DT = 2e-4
 EXTENDED = ("extended_l1", "extended_l1_friction")

@@ -24,7 +24,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from oracles.drivers_cyclic import ReferenceCodec, datagram_fields
 
 from drivers import batchio as bio, canframe as cf
 from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, K_SDO, CyclicCodec
@@ -33,6 +32,7 @@ from drivers.frameports import RawFramePort
 from drivers.settings import DriveSettings, PdoSettings
 
 from nshelp import run_in_namespace
+from oracles.drivers_cyclic import ReferenceCodec, datagram_fields
 
 pytestmark = pytest.mark.skipif(bio.layout_supported() is not None, reason=str(bio.layout_supported()))
 

@@ -9,11 +9,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from oracles import controllers as oracle
-from oracles.filters import VelocityOracle
-from oracles.joint import joint_state as joint_state_oracle
-from oracles.projection import projected_euler_step, smooth_projection
-from oracles.safety import SafetyOracle
 
 from arrowd.config import config_from_text, load_config
 from arrowd.config.daemon import SafetyConfig
@@ -32,6 +27,11 @@ from arrowd.trajectory import plan_moves, reference_trajectory
 from sim_plant.dynamics import RobotPlant
 
 from conftest import ROOT
+from oracles import controllers as oracle
+from oracles.filters import VelocityOracle
+from oracles.joint import joint_state as joint_state_oracle
+from oracles.projection import projected_euler_step, smooth_projection
+from oracles.safety import SafetyOracle
 
 DT = 2e-4
 CYCLES = 3000              # 0.6 s: rest, then the first move at up to 0.6 m/s
@@ -505,3 +505,22 @@ def test_the_config_key_compiled_is_gone(config_path):
     bad = text.replace("  projection: true", "  projection: true\n  compiled: false")
     with pytest.raises(ConfigError, match=r"cell.yaml:\d+: .*control.compiled"):
         config_from_text(bad, src)
+
+
+def test_the_cycle_kernels_warm_up_compiles_each_for_its_own_signature(tmp_path):
+    """In a process with an empty cache, ``cycle_kernels.warm_up`` leaves every kernel of its
+    table compiled for the table's signature, compile disabled: a kernel compiled first as another's
+    callee (load_sample inside steady_control, with that caller's argument types) gets its own
+    signature too, so that a process that loads the callers from the cache (the vcan guest, a
+    cell's second start) finds it there instead of compiling it at its first sample."""
+    code = ("from arrowd.loop import cycle_kernels as CK\n"
+            "CK.warm_up()\n"
+            "for k, sig in CK.SIGNATURES.items():\n"
+            "    sigs = [tuple(s) for s in k.signatures]\n"
+            "    assert tuple(sig) in sigs, (k.__name__, sigs)\n"
+            "    assert not k._can_compile, k.__name__\n"
+            "print('ok')\n")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"), OPENBLAS_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT,
+                       timeout=900)
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stdout + p.stderr

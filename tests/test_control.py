@@ -4,9 +4,6 @@ import math
 
 import numpy as np
 import pytest
-from oracles import controllers as oracle
-from oracles.filters import BiquadOracle as Biquad
-from oracles.projection import projected_euler_step, smooth_projection
 from scipy import signal
 from scipy.integrate import solve_ivp
 
@@ -19,6 +16,10 @@ from arrowd.control import (
     lowpass2_coefficients,
     make_controller,
 )
+
+from oracles import controllers as oracle
+from oracles.filters import BiquadOracle as Biquad
+from oracles.projection import projected_euler_step, smooth_projection
 
 DT = 2e-4
 

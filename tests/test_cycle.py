@@ -359,9 +359,9 @@ def test_after_an_overrun_the_reference_follows_the_clock():
 
 
 def test_velocity_estimate_divides_by_the_time_that_passed():
-    from oracles.filters import VelocityOracle
-
     from arrowd.control.filters import VelocityEstimator
+
+    from oracles.filters import VelocityOracle
 
     for a in (VelocityOracle(2e-4, 6, None), VelocityEstimator(2e-4, 6, None)):
         q = np.zeros(6)

@@ -4,10 +4,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from oracles.plant_dynamics import PlantDynamicsOracle
 
 from arrowd.config import load_config
 from sim_plant.dynamics import RobotPlant
+
+from oracles.plant_dynamics import PlantDynamicsOracle
 
 DT = 2e-4
 

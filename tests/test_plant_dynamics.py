@@ -4,7 +4,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from oracles.plant_dynamics import PlantDynamicsOracle
 
 from arrowd.config import config_from_text, load_config
 from arrowd.errors import ConfigError
@@ -12,6 +11,8 @@ from arrowd.metrics import rms_j
 from arrowd.trajectory import plan_moves, reference_trajectory
 from sim_plant.config import PlantConfig
 from sim_plant.dynamics import RobotPlant
+
+from oracles.plant_dynamics import PlantDynamicsOracle
 
 DT = 2e-4
 RIGID = PlantConfig(viscous_enabled=False, coulomb_enabled=False, ripple_enabled=False,

@@ -2,10 +2,11 @@
 
 import numpy as np
 import pytest
-from oracles.safety import SafetyOracle
 
 from arrowd.config.daemon import SafetyConfig
 from arrowd.safety import SafetyMonitor
+
+from oracles.safety import SafetyOracle
 
 N = 6
 Q = np.array([-0.77, 0.77, -0.5, -0.5, -0.77, 0.77])

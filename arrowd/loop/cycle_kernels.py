@@ -307,9 +307,11 @@ def warm_up() -> None:
     which must have their one signature, and no other, before."""
     K.warm_up()
     for kernel, sig in SIGNATURES.items():
-        if not kernel.signatures:
-            kernel.compile(sig)
-            kernel.disable_compile()
+        # compiled for this signature even where a caller compiled the kernel as its callee
+        # already (steady_control compiles load_sample with its own argument types): the cycle's
+        # Python calls take this one, and nothing compiles after this
+        kernel.compile(sig)
+        kernel.disable_compile()
 
 
 

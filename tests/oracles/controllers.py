@@ -15,6 +15,7 @@ import numpy as np
 from arrowd.control.controllers import ControlOutput
 from arrowd.control.filters import lowpass2_coefficients
 from arrowd.model.base import FRICTION_NAMES, THETA_NAMES, friction_columns
+
 from oracles.filters import BiquadOracle as Biquad
 from oracles.projection import smooth_projection
 
