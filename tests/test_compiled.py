@@ -515,6 +515,7 @@ def test_the_cycle_kernels_warm_up_compiles_each_for_its_own_signature(tmp_path)
     cell's second start) finds it there instead of compiling it at its first sample."""
     code = ("from arrowd.loop import cycle_kernels as CK\n"
             "CK.warm_up()\n"
+            "CK.warm_up()\n"
             "for k, sig in CK.SIGNATURES.items():\n"
             "    sigs = [tuple(s) for s in k.signatures]\n"
             "    assert tuple(sig) in sigs, (k.__name__, sigs)\n"

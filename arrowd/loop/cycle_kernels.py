@@ -309,8 +309,10 @@ def warm_up() -> None:
     for kernel, sig in SIGNATURES.items():
         # compiled for this signature even where a caller compiled the kernel as its callee
         # already (steady_control compiles load_sample with its own argument types): the cycle's
-        # Python calls take this one, and nothing compiles after this
-        kernel.compile(sig)
+        # Python calls take this one, and nothing compiles after this (a second warm-up finds
+        # every signature there)
+        if tuple(sig) not in [tuple(s) for s in kernel.signatures]:
+            kernel.compile(sig)
         kernel.disable_compile()
 
 
