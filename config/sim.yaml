@@ -9,7 +9,7 @@ loop:
   priority: 0
   lock_memory: false
   # a first start compiles the soft plant's kernels too (a minute and more on a small machine,
-  # before the cycle process reports up); later starts load them from numba's cache
+  # before the cycle process reports up); later starts load them from the kernel cache
   start_timeout_s: 300
 
 daemon:
