@@ -51,6 +51,7 @@ import can  # noqa: E402
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
+from drivers.batchio import entry as ctx_views  # noqa: E402
 from drivers.bus import CanPort  # noqa: E402
 from drivers.cyclic import CyclicCodec  # noqa: E402
 from drivers.frameports import CopyableMessage, PythonCanFramePort, RawFramePort  # noqa: E402
@@ -230,9 +231,9 @@ def _py_kernels(bio):
     @numba.njit(cache=True)
     def pack(ctx, controlword, force):
         n, r = ctx[bio.C_N], ctx[bio.C_R]
-        frames, rtab = bio._u8(ctx, bio.A_TX_FRAMES, r * 72), bio._i64x2(ctx, bio.A_RTAB, r, bio.R_COLS)
-        ppn, maxp = bio._f64(ctx, bio.A_PPN, n), bio._f64(ctx, bio.A_MAXP, n)
-        last_cw, torque = bio._i64(ctx, bio.A_LAST_CW, n), bio._i64(ctx, bio.A_TORQUE, n)
+        frames, rtab = ctx_views._u8(ctx, bio.A_TX_FRAMES, r * 72), ctx_views._i64x2(ctx, bio.A_RTAB, r, bio.R_COLS)
+        ppn, maxp = ctx_views._f64(ctx, bio.A_PPN, n), ctx_views._f64(ctx, bio.A_MAXP, n)
+        last_cw, torque = ctx_views._i64(ctx, bio.A_LAST_CW, n), ctx_views._i64(ctx, bio.A_TORQUE, n)
         for i in range(n):
             torque[i] = np.int64(bio.torque_permille(force[i], ppn[i], maxp[i]))
             last_cw[i] = controlword[i]
@@ -246,12 +247,12 @@ def _py_kernels(bio):
     def decode(ctx, r, cycle):
         n, K, E = ctx[bio.C_N], ctx[bio.C_K], ctx[bio.C_E]
         rx = numba.carray(bio._ptr(ctx[bio.A_RX]), (K, 72), np.uint8)
-        hdr = bio._u32(ctx, bio.A_RX_HDR, K * 16)
-        lut, etab = bio._i64x2(ctx, bio.A_LUT, 1, 0x800), bio._i64x2(ctx, bio.A_ETAB, E, bio.E_COLS)
-        seen, ls = bio._i64(ctx, bio.A_SEEN, ctx[bio.C_S]), bio._i64x2(ctx, bio.A_LANE_STATE, 1, 2)
-        st, statusword = bio._i64(ctx, bio.A_ST, bio.ST_SIZE), bio._u16(ctx, bio.A_STATUSWORD, n)
-        counts, torque = bio._i64x2(ctx, bio.A_COUNTS, 2, n), bio._i16(ctx, bio.A_TORQUE_FB, n)
-        inputs, fresh = bio._u32(ctx, bio.A_INPUTS, n), bio._bool(ctx, bio.A_FRESH, n)
+        hdr = ctx_views._u32(ctx, bio.A_RX_HDR, K * 16)
+        lut, etab = ctx_views._i64x2(ctx, bio.A_LUT, 1, 0x800), ctx_views._i64x2(ctx, bio.A_ETAB, E, bio.E_COLS)
+        seen, ls = ctx_views._i64(ctx, bio.A_SEEN, ctx[bio.C_S]), ctx_views._i64x2(ctx, bio.A_LANE_STATE, 1, 2)
+        st, statusword = ctx_views._i64(ctx, bio.A_ST, bio.ST_SIZE), ctx_views._u16(ctx, bio.A_STATUSWORD, n)
+        counts, torque = ctx_views._i64x2(ctx, bio.A_COUNTS, 2, n), ctx_views._i16(ctx, bio.A_TORQUE_FB, n)
+        inputs, fresh = ctx_views._u32(ctx, bio.A_INPUTS, n), ctx_views._bool(ctx, bio.A_FRESH, n)
         for k in range(r):
             cid, length = bio.frame_fields(rx, hdr, k)
             if cid < 0x800:
@@ -271,10 +272,10 @@ def _py_kernels(bio):
             elif cid & 0x20000000:
                 st[2] += 1
         if ls[0, 0] <= 0 and ls[0, 1] <= 0:
-            bio.finish_feedback(counts, bio._f64(ctx, bio.A_M_PER_COUNT, n), bio._f64(ctx, bio.A_POSITION_M, n),
-                                bio._f64(ctx, bio.A_VELOCITY_M_S, n), ctx[bio.C_HAS_VELOCITY] != 0, inputs,
-                                bio._bool(ctx, bio.A_HOME_SWITCH, n), ctx[bio.C_HAS_INPUTS] != 0, fresh,
-                                bio._i64(ctx, bio.A_MISSED, n))
+            bio.finish_feedback(counts, ctx_views._f64(ctx, bio.A_M_PER_COUNT, n), ctx_views._f64(ctx, bio.A_POSITION_M, n),
+                                ctx_views._f64(ctx, bio.A_VELOCITY_M_S, n), ctx[bio.C_HAS_VELOCITY] != 0, inputs,
+                                ctx_views._bool(ctx, bio.A_HOME_SWITCH, n), ctx[bio.C_HAS_INPUTS] != 0, fresh,
+                                ctx_views._i64(ctx, bio.A_MISSED, n))
 
     _PY_KERNELS = pack, decode
     return _PY_KERNELS

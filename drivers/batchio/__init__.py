@@ -47,14 +47,15 @@ and finish the feedback (:func:`frame_kernel`, :func:`arm_kernel`, :func:`pack_k
 :func:`finish_kernel`), so that both paths share one implementation of each rule.
 
 The package: :mod:`drivers.batchio.abi` (the C structs and the layout of the kernels' arrays),
-:mod:`drivers.batchio.kernels` (the numba kernels) and :mod:`drivers.batchio.lanes`
+:mod:`drivers.batchio.kernels` (the numba kernels), :mod:`drivers.batchio.entry` (their entry points on a context) and :mod:`drivers.batchio.lanes`
 (:class:`BatchedLanes`, :class:`FrameLanes`, :func:`warm_up`); their public names are importable
 from here.
 """
 
-from drivers.batchio import abi, kernels, lanes
+from drivers.batchio import abi, entry, kernels, lanes
 from drivers.batchio.abi import *  # noqa: F403  (each module's __all__, re-exported)
+from drivers.batchio.entry import *  # noqa: F403
 from drivers.batchio.kernels import *  # noqa: F403
 from drivers.batchio.lanes import *  # noqa: F403
 
-__all__ = abi.__all__ + kernels.__all__ + lanes.__all__
+__all__ = abi.__all__ + kernels.__all__ + entry.__all__ + lanes.__all__

@@ -67,7 +67,7 @@ from drivers.batchio.abi import (
     layout_supported,
     warm_up_tables,
 )
-from drivers.batchio.kernels import (
+from drivers.batchio.entry import (
     FRAME_SIGNATURES,
     SIGNATURES,
     arm_kernel,
