@@ -16,15 +16,7 @@ from arrowd.errors import SafetyFault, TrajectoryError
 from arrowd.server import (
     CODE_NAMES,
     DEFAULT_TOPICS,
-    FAULT_ACTIVE,
-    INTERNAL_ERROR,
-    INVALID_PARAMS,
-    INVALID_REQUEST,
-    METHOD_NOT_FOUND,
-    PARSE_ERROR,
-    STATE_REFUSED,
     STREAM_TOPICS,
-    TRAJECTORY_REFUSED,
     Client,
     ErrorCode,
     RpcError,
@@ -150,25 +142,25 @@ def test_status_round_trip_and_numpy_like_results(server, sock_path):
 
 
 @pytest.mark.parametrize("line, code", [
-    (b"{not json\n", PARSE_ERROR),
-    (b"\xff\xfe\n", PARSE_ERROR),
-    (b"[1, 2]\n", INVALID_REQUEST),
-    (b"[]\n", INVALID_REQUEST),
-    (b"42\n", INVALID_REQUEST),
-    (b'{"jsonrpc": "1.0", "id": 1, "method": "status"}\n', INVALID_REQUEST),
-    (b'{"id": 1, "method": "status"}\n', INVALID_REQUEST),
-    (b'{"jsonrpc": "2.0", "id": 1, "method": 7}\n', INVALID_REQUEST),
-    (b'{"jsonrpc": "2.0", "id": {"a": 1}, "method": "status"}\n', INVALID_REQUEST),
-    (b'{"jsonrpc": "2.0", "id": 1, "method": "status", "extra": 1}\n', INVALID_REQUEST),
-    (b'{"jsonrpc": "2.0", "id": 1, "method": "no_such"}\n', METHOD_NOT_FOUND),
-    (b'{"jsonrpc": "2.0", "id": 1, "method": "move_to", "params": [1, 2]}\n', INVALID_PARAMS),
+    (b"{not json\n", ErrorCode.PARSE_ERROR),
+    (b"\xff\xfe\n", ErrorCode.PARSE_ERROR),
+    (b"[1, 2]\n", ErrorCode.INVALID_REQUEST),
+    (b"[]\n", ErrorCode.INVALID_REQUEST),
+    (b"42\n", ErrorCode.INVALID_REQUEST),
+    (b'{"jsonrpc": "1.0", "id": 1, "method": "status"}\n', ErrorCode.INVALID_REQUEST),
+    (b'{"id": 1, "method": "status"}\n', ErrorCode.INVALID_REQUEST),
+    (b'{"jsonrpc": "2.0", "id": 1, "method": 7}\n', ErrorCode.INVALID_REQUEST),
+    (b'{"jsonrpc": "2.0", "id": {"a": 1}, "method": "status"}\n', ErrorCode.INVALID_REQUEST),
+    (b'{"jsonrpc": "2.0", "id": 1, "method": "status", "extra": 1}\n', ErrorCode.INVALID_REQUEST),
+    (b'{"jsonrpc": "2.0", "id": 1, "method": "no_such"}\n', ErrorCode.METHOD_NOT_FOUND),
+    (b'{"jsonrpc": "2.0", "id": 1, "method": "move_to", "params": [1, 2]}\n', ErrorCode.INVALID_PARAMS),
 ])
 def test_malformed_requests_get_standard_errors_and_server_keeps_serving(server, sock_path, line, code):
     reply = _raw(sock_path, line)
     assert reply["jsonrpc"] == "2.0"
     assert reply["error"]["code"] == code
     assert isinstance(reply["error"]["message"], str) and len(reply["error"]["message"]) > 5
-    if code in (PARSE_ERROR,) or line.startswith((b"[", b"42")):
+    if code in (ErrorCode.PARSE_ERROR,) or line.startswith((b"[", b"42")):
         assert reply["id"] is None
     _still_serving(sock_path)
 
@@ -181,7 +173,7 @@ def test_reply_keeps_string_id(server, sock_path):
 def test_unknown_method_message_names_it(server, sock_path):
     with Client(sock_path) as c, pytest.raises(RpcError) as ei:
         c.call("fly")
-    assert ei.value.code == METHOD_NOT_FOUND and "'fly'" in ei.value.message
+    assert ei.value.code == ErrorCode.METHOD_NOT_FOUND and "'fly'" in ei.value.message
 
 
 @pytest.mark.parametrize("params, param, fragment", [
@@ -198,7 +190,7 @@ def test_bad_params_name_the_parameter(server, sock_path, params, param, fragmen
     with Client(sock_path) as c:
         with pytest.raises(RpcError) as ei:
             c.call("move_to", params)
-        assert ei.value.code == INVALID_PARAMS
+        assert ei.value.code == ErrorCode.INVALID_PARAMS
         assert fragment in ei.value.message
         assert ei.value.data == {"param": param}
         assert c.call("status")["state"] == "disabled"   # same connection still served
@@ -213,7 +205,7 @@ def test_choices_and_check_unused(server, sock_path):
         assert c.call("checked", n=3.0) == {"n": 3, "flag": False, "opts": None}
         with pytest.raises(RpcError) as ei:
             c.call("checked", n=3, bogus=1)
-        assert ei.value.code == INVALID_PARAMS and "'bogus'" in ei.value.message
+        assert ei.value.code == ErrorCode.INVALID_PARAMS and "'bogus'" in ei.value.message
         with pytest.raises(RpcError) as ei:
             c.call("checked", n=-1)
         assert "must be at least 0, got -1" in ei.value.message
@@ -226,20 +218,20 @@ def test_application_errors_carry_code_sentence_and_data(server, sock_path):
     with Client(sock_path) as c:
         with pytest.raises(RpcError) as ei:
             c.call("move_to", pose=[0, 0, -0.3, 0])
-        assert (ei.value.code, ei.value.message) == (STATE_REFUSED, "not homed")
+        assert (ei.value.code, ei.value.message) == (ErrorCode.STATE_REFUSED, "not homed")
         c.call("home")
         assert c.call("move_to", pose=[0, 0, -0.3, 0], duration=2) == {"pose": [0, 0, -0.3, 0],
                                                                        "duration": 2.0}
         with pytest.raises(RpcError) as ei:
             c.call("refuse", kind="state")
-        assert (ei.value.code, ei.value.message) == (STATE_REFUSED, "a trajectory is running")
+        assert (ei.value.code, ei.value.message) == (ErrorCode.STATE_REFUSED, "a trajectory is running")
         with pytest.raises(RpcError) as ei:
             c.call("refuse", kind="fault")
-        assert ei.value.code == FAULT_ACTIVE
+        assert ei.value.code == ErrorCode.FAULT_ACTIVE
         assert ei.value.data == {"kind": "following_error", "drive": 3}
         with pytest.raises(RpcError) as ei:
             c.call("refuse", kind="trajectory")
-        assert ei.value.code == TRAJECTORY_REFUSED
+        assert ei.value.code == ErrorCode.TRAJECTORY_REFUSED
         assert ei.value.data == {"index": 12, "limit": "box.z"}
 
 
@@ -249,7 +241,7 @@ def test_error_codes_are_one_enum_written_as_json_numbers(server, sock_path):
                 "INVALID_PARAMS": -32602, "INTERNAL_ERROR": -32603, "STATE_REFUSED": -32000,
                 "FAULT_ACTIVE": -32001, "TRAJECTORY_REFUSED": -32002, "FAILED": -32003,
                 "UNAVAILABLE": -32004, "OVERLOADED": -32005, "FORBIDDEN": -32006})
-    assert set(CODE_NAMES) == set(ErrorCode) and STATE_REFUSED is ErrorCode.STATE_REFUSED
+    assert set(CODE_NAMES) == set(ErrorCode) and ErrorCode.STATE_REFUSED is ErrorCode.STATE_REFUSED
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(5.0)
         s.connect(str(sock_path))
@@ -269,7 +261,7 @@ def test_the_topics_come_from_one_list(sock_path):
     with Server(sock_path, topics=("state",)), Client(sock_path) as c:
         with pytest.raises(RpcError) as ei:
             c.call("subscribe", topics=["fault"])
-        assert ei.value.code == INVALID_PARAMS and "expected some of state)" in ei.value.message
+        assert ei.value.code == ErrorCode.INVALID_PARAMS and "expected some of state)" in ei.value.message
 
 
 def test_unexpected_exception_is_internal_error_logged_and_server_serves(server, sock_path, caplog):
@@ -277,7 +269,7 @@ def test_unexpected_exception_is_internal_error_logged_and_server_serves(server,
         with caplog.at_level("ERROR", logger="arrowd.server"):
             with pytest.raises(RpcError) as ei:
                 c.call("boom")
-        assert ei.value.code == INTERNAL_ERROR
+        assert ei.value.code == ErrorCode.INTERNAL_ERROR
         assert "boom failed unexpectedly: ZeroDivisionError" in ei.value.message
         assert any("Traceback" in r.getMessage() for r in caplog.records)
         assert c.call("status")["homed"] is False
@@ -346,7 +338,7 @@ def test_pipelined_requests_on_one_connection(server, sock_path):
             buf += s.recv(65536)
     replies = [json.loads(x) for x in buf.splitlines()]
     assert sorted(r["id"] for r in replies if r["id"] is not None) == list(range(50))
-    assert [r["error"]["code"] for r in replies if "error" in r] == [PARSE_ERROR]
+    assert [r["error"]["code"] for r in replies if "error" in r] == [ErrorCode.PARSE_ERROR]
 
 
 def test_register_refuses_duplicates(server):
@@ -387,7 +379,7 @@ def test_subscribe_validation(server, sock_path):
     with Client(sock_path) as c:
         with pytest.raises(RpcError) as ei:
             c.call("subscribe", topics=["state", "weather"])
-        assert ei.value.code == INVALID_PARAMS and "unknown topic 'weather'" in ei.value.message
+        assert ei.value.code == ErrorCode.INVALID_PARAMS and "unknown topic 'weather'" in ei.value.message
         with pytest.raises(RpcError) as ei:
             c.call("subscribe", topics=["state"], decimation=0)
         assert "must be at least 1" in ei.value.message
@@ -458,7 +450,7 @@ def test_unserialisable_result_is_internal_error(sock_path):
         with Client(sock_path) as c:
             with pytest.raises(RpcError) as ei:
                 c.call("obj")
-            assert ei.value.code == INTERNAL_ERROR and "could not be encoded as JSON" in ei.value.message
+            assert ei.value.code == ErrorCode.INTERNAL_ERROR and "could not be encoded as JSON" in ei.value.message
             assert c.call("server_info")["methods"] == ["obj", "server_info", "subscribe", "unsubscribe"]
 
 
@@ -466,7 +458,7 @@ def test_overlong_line_refused_and_connection_closed(sock_path):
     with Server(sock_path, max_line_bytes=1000) as srv:
         srv.register("ping", lambda req: "pong")
         reply = _raw(sock_path, b"x" * 5000)
-        assert reply["error"]["code"] == INVALID_REQUEST and "longer than 1000 bytes" in reply["error"]["message"]
+        assert reply["error"]["code"] == ErrorCode.INVALID_REQUEST and "longer than 1000 bytes" in reply["error"]["message"]
         with Client(sock_path) as c:
             assert c.call("ping") == "pong"
 

@@ -18,11 +18,8 @@ from pathlib import Path
 import pytest
 
 from arrowd.server import (
-    FORBIDDEN,
-    INVALID_REQUEST,
-    OVERLOADED,
-    PARSE_ERROR,
     Client,
+    ErrorCode,
     RpcError,
     Server,
     transport,
@@ -118,7 +115,7 @@ def test_deeply_nested_json_is_a_parse_error_and_the_server_serves_on(sock_path,
         with connect(sock_path) as s:
             s.sendall(line + b"\n")
             reply = read_line(s)
-        assert reply["error"]["code"] in (PARSE_ERROR, INVALID_REQUEST)
+        assert reply["error"]["code"] in (ErrorCode.PARSE_ERROR, ErrorCode.INVALID_REQUEST)
         assert srv.running and srv.exception is None
         with Client(sock_path) as c:
             assert c.call("status")["state"] == "running"
@@ -164,7 +161,7 @@ def test_line_limit_default_one_mib_error_reply_and_the_connection_goes_on(sock_
         with connect(sock_path) as s:
             s.sendall(b'{"jsonrpc":"2.0","id":1,"method":"status","params":{"x":"' + b"y" * (2 << 20))
             reply = read_line(s)                          # answered before the line even ends
-            assert reply["error"]["code"] == INVALID_REQUEST
+            assert reply["error"]["code"] == ErrorCode.INVALID_REQUEST
             assert "longer than 1048576 bytes" in reply["error"]["message"]
             assert "max_line_bytes" in reply["error"]["message"]
             s.sendall(b'"}}\n{"jsonrpc":"2.0","id":2,"method":"status"}\n')
@@ -172,7 +169,7 @@ def test_line_limit_default_one_mib_error_reply_and_the_connection_goes_on(sock_
         with connect(sock_path) as s:                      # over the limit with its newline in one piece
             s.sendall(b'{"jsonrpc":"2.0","id":3,"method":"status","pad":"' + b"z" * (1 << 20) + b'"}\n'
                       + b'{"jsonrpc":"2.0","id":4,"method":"status"}\n')
-            assert read_line(s)["error"]["code"] == INVALID_REQUEST
+            assert read_line(s)["error"]["code"] == ErrorCode.INVALID_REQUEST
         assert srv.counters["overlong_lines"] == 2
 
 
@@ -220,7 +217,7 @@ def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, r
             for s in socks[limit + 16:]:
                 s.settimeout(WAIT_S)
                 reply = read_line(s)
-                assert reply["error"]["code"] == OVERLOADED and "daemon.max_clients" in reply["error"]["message"]
+                assert reply["error"]["code"] == ErrorCode.OVERLOADED and "daemon.max_clients" in reply["error"]["message"]
                 assert s.recv(100) == b""
                 refused += 1
             assert refused == 1000 - limit - 16
@@ -232,7 +229,7 @@ def test_a_thousand_connections_past_the_limit_are_refused_politely(sock_path, r
             with Client(sock_path) as c:
                 with pytest.raises(RpcError) as err:
                     c.call("move_to", pose=[0, 0, -0.3, 0])
-                assert err.value.code == OVERLOADED and "estop" in err.value.message
+                assert err.value.code == ErrorCode.OVERLOADED and "estop" in err.value.message
             assert srv.running and srv.exception is None
         finally:
             for s in socks:
@@ -268,7 +265,7 @@ def test_out_of_file_descriptors_in_accept_is_survived(sock_path):
         for s in socks[-20:]:
             reply = read_line(s)
             if reply is not None:
-                assert reply["error"]["code"] == OVERLOADED
+                assert reply["error"]["code"] == ErrorCode.OVERLOADED
                 assert "out of file descriptors" in reply["error"]["message"]
                 refusals += 1
         assert refusals == 20
@@ -280,7 +277,7 @@ def test_out_of_file_descriptors_in_accept_is_survived(sock_path):
                 with Client(sock_path) as c:
                     return c.call("counters")
             except RpcError as exc:                 # still out of descriptors: refused politely
-                assert exc.code == OVERLOADED
+                assert exc.code == ErrorCode.OVERLOADED
                 return None
 
         st = wait_for(counters, "the server to have descriptors again")
@@ -446,7 +443,7 @@ def test_the_read_only_group_may_only_look(sock_path, robot, how):
         assert out["status"] == out["get_estimates"] == out["subscribe"] == "ok"
         for method in ("move_to", "estop"):
             code, message = out[method]
-            assert code == FORBIDDEN
+            assert code == ErrorCode.FORBIDDEN
             assert "read-only group" in message and "daemon.readonly_group" in message
         assert robot.estops == 0
         with Client(sock_path) as c:               # this process (gid 0) is not read-only

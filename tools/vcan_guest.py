@@ -257,14 +257,64 @@ class GuestRun:
     ran_s: float | None     #: guest uptime from then to the command's end
 
 
+def _one_boot(argv: list[str], booted: Path, out: list[str], console_to, cancel, *, deadline: float,
+              boot_deadline: float | None) -> str:
+    """Run QEMU once, its console appended to ``out``: "ended" (QEMU exited), "killed" (past
+    ``deadline``), "cancelled", or "no boot" (no ``booted`` file by ``boot_deadline``)."""
+    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    t0 = time.monotonic()
+    try:
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                out.append(f"\nvcan-guest: killed after {now - t0:.0f} s\n")
+                return "killed"
+            if cancel is not None and cancel.is_set():
+                out.append(f"\nvcan-guest: cancelled after {now - t0:.0f} s\n")
+                return "cancelled"
+            if boot_deadline is not None and now >= boot_deadline:
+                if not booted.exists():
+                    return "no boot"
+                boot_deadline = None
+            if not sel.select(min(deadline - now, 1.0)):
+                if proc.poll() is not None:
+                    return "ended"
+                continue
+            chunk = os.read(proc.stdout.fileno(), 65536)
+            if not chunk:
+                return "ended"
+            text = chunk.decode(errors="replace")
+            out.append(text)
+            if console_to is not None:
+                console_to.write(text)
+                console_to.flush()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+
+
+#: kernel command line: the serial console, quiet, power off when init ends; no crypto self-tests
+#: at boot (nothing in the guest uses the kernel's crypto, and under emulation a self-test's
+#: thread can hang the boot with a soft lockup)
+KERNEL_ARGS = "console=ttyS0 quiet loglevel=3 panic=-1 cryptomgr.notests"
+
+
 def run(command: str, results: Path, *, cwd: str | None = None, timeout_s: float = 900.0,
         memory_mb: int = 4096, cpus: int | None = None, env: dict | None = None,
-        console_to=None, preload: list[str] = (), cancel=None) -> GuestRun:
+        console_to=None, preload: list[str] = (), cancel=None, boot_timeout_s: float = 180.0,
+        boot_attempts: int = 2) -> GuestRun:
     """Boot the guest, run ``command`` (a shell command line) there as root in ``cwd`` with
     ``vcan0`` up, power off.  ``results`` (created) is shared writable at the same path.
     ``preload``: files the guest reads from memory instead of 9p (:func:`python_files`); they must
     not change meanwhile (the guest would see them as they were).  ``cancel`` (a
     ``threading.Event``): once set, QEMU is killed and the run ends as unfinished.
+
+    A guest whose run script has not begun ``boot_timeout_s`` after QEMU started (an emulated boot
+    that hung) is killed and booted again, up to ``boot_attempts`` boots in all; ``timeout_s``
+    bounds the whole run, every boot included.
 
     :raises RuntimeError: the guest cannot boot here (:func:`problem`).
     """
@@ -285,43 +335,23 @@ def run(command: str, results: Path, *, cwd: str | None = None, timeout_s: float
         initrd = build_initramfs(Path(tmp), script, results, preload)
         argv = [QEMU, "-accel", "tcg,thread=multi", "-cpu", "max", "-smp", str(cpus), "-m", str(memory_mb),
                 "-nographic", "-no-reboot", "-nic", "none",
-                "-kernel", f"/boot/vmlinuz-{ver}", "-initrd", str(initrd),
-                "-append", "console=ttyS0 quiet loglevel=3 panic=-1",
+                "-kernel", f"/boot/vmlinuz-{ver}", "-initrd", str(initrd), "-append", KERNEL_ARGS,
                 "-virtfs", "local,path=/,mount_tag=host,security_model=none,readonly=on,multidevs=remap",
                 "-virtfs", f"local,path={results},mount_tag=results,security_model=none,multidevs=remap"]
         t0 = time.monotonic()
-        out = []
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-        try:
-            deadline = t0 + timeout_s
-            sel = selectors.DefaultSelector()
-            sel.register(proc.stdout, selectors.EVENT_READ)
-            while True:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    proc.kill()
-                    out.append(f"\nvcan-guest: killed after {timeout_s:.0f} s\n")
-                    break
-                if cancel is not None and cancel.is_set():
-                    proc.kill()
-                    out.append(f"\nvcan-guest: cancelled after {time.monotonic() - t0:.0f} s\n")
-                    break
-                if not sel.select(min(left, 1.0)):
-                    if proc.poll() is not None:
-                        break
-                    continue
-                chunk = os.read(proc.stdout.fileno(), 65536)
-                if not chunk:
-                    break
-                text = chunk.decode(errors="replace")
-                out.append(text)
-                if console_to is not None:
-                    console_to.write(text)
-                    console_to.flush()
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait()
+        out: list[str] = []
+        for attempt in range(1, boot_attempts + 1):
+            ended = _one_boot(argv, results / "booted_s", out, console_to, cancel, deadline=t0 + timeout_s,
+                              boot_deadline=(time.monotonic() + boot_timeout_s if attempt < boot_attempts
+                                             else None))
+            if ended != "no boot":
+                break
+            note = (f"\nvcan-guest: the guest did not boot within {boot_timeout_s:.0f} s (boot {attempt} of "
+                    f"{boot_attempts}): killed, booting again\n")
+            out.append(note)
+            if console_to is not None:
+                console_to.write(note)
+                console_to.flush()
         wall = time.monotonic() - t0
 
     def number(name):

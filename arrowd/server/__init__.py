@@ -7,18 +7,6 @@ from arrowd.server.client import Client, Unreachable
 from arrowd.server.core import Server
 from arrowd.server.errors import (
     CODE_NAMES,
-    FAILED,
-    FAULT_ACTIVE,
-    FORBIDDEN,
-    INTERNAL_ERROR,
-    INVALID_PARAMS,
-    INVALID_REQUEST,
-    METHOD_NOT_FOUND,
-    OVERLOADED,
-    PARSE_ERROR,
-    STATE_REFUSED,
-    TRAJECTORY_REFUSED,
-    UNAVAILABLE,
     ErrorCode,
     Failed,
     FaultActive,
@@ -39,7 +27,4 @@ __all__ = [
     "Server", "Client", "Unreachable", "Request", "encode", "DEFAULT_SOCKET", "DEFAULT_TOPICS",
     "STREAM_TOPICS", "RpcError", "InvalidParams", "InvalidRequest", "MethodNotFound", "StateRefused",
     "FaultActive", "TrajectoryRefused", "Failed", "error_from_exception", "ErrorCode", "CODE_NAMES",
-    "PARSE_ERROR", "INVALID_REQUEST", "METHOD_NOT_FOUND", "INVALID_PARAMS", "INTERNAL_ERROR",
-    "STATE_REFUSED", "FAULT_ACTIVE", "TRAJECTORY_REFUSED", "FAILED", "UNAVAILABLE", "OVERLOADED",
-    "FORBIDDEN",
 ]

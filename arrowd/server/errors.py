@@ -1,7 +1,7 @@
 """JSON-RPC error codes of the arrowd command socket and the exception that carries them.
 
 Standard codes (JSON-RPC 2.0) and arrowd's application codes (-32000 and below), the members of
-:class:`ErrorCode` (also importable by name, ``errors.FORBIDDEN``)::
+:class:`ErrorCode`::
 
     -32700 PARSE_ERROR          the line is not valid JSON
     -32600 INVALID_REQUEST      valid JSON but not a request object (or a batch, which is refused)
@@ -48,40 +48,27 @@ class ErrorCode(IntEnum):
     FORBIDDEN = -32006
 
 
-PARSE_ERROR = ErrorCode.PARSE_ERROR
-INVALID_REQUEST = ErrorCode.INVALID_REQUEST
-METHOD_NOT_FOUND = ErrorCode.METHOD_NOT_FOUND
-INVALID_PARAMS = ErrorCode.INVALID_PARAMS
-INTERNAL_ERROR = ErrorCode.INTERNAL_ERROR
-STATE_REFUSED = ErrorCode.STATE_REFUSED
-FAULT_ACTIVE = ErrorCode.FAULT_ACTIVE
-TRAJECTORY_REFUSED = ErrorCode.TRAJECTORY_REFUSED
-FAILED = ErrorCode.FAILED
-UNAVAILABLE = ErrorCode.UNAVAILABLE
-OVERLOADED = ErrorCode.OVERLOADED
-FORBIDDEN = ErrorCode.FORBIDDEN
-
 #: code -> short name, for logs and the CLI
 CODE_NAMES = {
-    PARSE_ERROR: "parse error",
-    INVALID_REQUEST: "invalid request",
-    METHOD_NOT_FOUND: "method not found",
-    INVALID_PARAMS: "invalid params",
-    INTERNAL_ERROR: "internal error",
-    STATE_REFUSED: "refused in this state",
-    FAULT_ACTIVE: "fault active",
-    TRAJECTORY_REFUSED: "trajectory refused",
-    FAILED: "failed",
-    UNAVAILABLE: "unavailable",
-    OVERLOADED: "overloaded",
-    FORBIDDEN: "forbidden",
+    ErrorCode.PARSE_ERROR: "parse error",
+    ErrorCode.INVALID_REQUEST: "invalid request",
+    ErrorCode.METHOD_NOT_FOUND: "method not found",
+    ErrorCode.INVALID_PARAMS: "invalid params",
+    ErrorCode.INTERNAL_ERROR: "internal error",
+    ErrorCode.STATE_REFUSED: "refused in this state",
+    ErrorCode.FAULT_ACTIVE: "fault active",
+    ErrorCode.TRAJECTORY_REFUSED: "trajectory refused",
+    ErrorCode.FAILED: "failed",
+    ErrorCode.UNAVAILABLE: "unavailable",
+    ErrorCode.OVERLOADED: "overloaded",
+    ErrorCode.FORBIDDEN: "forbidden",
 }
 
 
 class RpcError(Exception):
     """An error returned to the client: ``code``, a one-sentence ``message`` and optional ``data``."""
 
-    code: int = INTERNAL_ERROR
+    code: int = ErrorCode.INTERNAL_ERROR
 
     def __init__(self, message: str, code: int | None = None, data: Any = None):
         super().__init__(message)
@@ -98,17 +85,17 @@ class RpcError(Exception):
 
 
 class InvalidRequest(RpcError):
-    code = INVALID_REQUEST
+    code = ErrorCode.INVALID_REQUEST
 
 
 class MethodNotFound(RpcError):
-    code = METHOD_NOT_FOUND
+    code = ErrorCode.METHOD_NOT_FOUND
 
 
 class InvalidParams(RpcError):
     """A bad parameter; ``data`` is ``{"param": name}``."""
 
-    code = INVALID_PARAMS
+    code = ErrorCode.INVALID_PARAMS
 
     def __init__(self, message: str, param: str | None = None):
         super().__init__(message, data={"param": param} if param is not None else None)
@@ -116,15 +103,15 @@ class InvalidParams(RpcError):
 
 
 class FaultActive(RpcError):
-    code = FAULT_ACTIVE
+    code = ErrorCode.FAULT_ACTIVE
 
 
 class TrajectoryRefused(RpcError):
-    code = TRAJECTORY_REFUSED
+    code = ErrorCode.TRAJECTORY_REFUSED
 
 
 class Failed(RpcError):
-    code = FAILED
+    code = ErrorCode.FAILED
 
 
 def error_from_exception(exc: BaseException) -> RpcError | None:
@@ -135,7 +122,7 @@ def error_from_exception(exc: BaseException) -> RpcError | None:
         data = {"kind": exc.kind, "drive": exc.drive}
         return FaultActive(str(exc), data=data)
     if isinstance(exc, StateRefused):
-        return RpcError(str(exc), STATE_REFUSED)
+        return RpcError(str(exc), ErrorCode.STATE_REFUSED)
     if isinstance(exc, (TrajectoryError, KinematicsError)):
         data = {k: getattr(exc, k) for k in ("index", "limit", "line") if getattr(exc, k, None) is not None}
         return TrajectoryRefused(str(exc), data=data or None)
