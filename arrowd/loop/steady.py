@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 
 from arrowd.control.codes import KIND_L1, KIND_PD
-from arrowd.loop.cycle_kernels import (  # noqa: F401  # the layouts of the context and the per-cycle arrays
+from arrowd.loop.cycle_kernels import (  # the layouts of the context and the per-cycle arrays
     A_BRIDGE_QDDOTD,
     A_BRIDGE_QDOTD,
     A_COMPUTE_US,
