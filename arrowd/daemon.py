@@ -23,6 +23,7 @@ from arrowd.heap import give_freed_memory_back
 from arrowd.logsetup import configure_logging
 from arrowd.plugins import soft_plant_builder
 from arrowd.realtime import keep_off_cpus
+from arrowd.rtcheck.report import warn_unready
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,6 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", action="store_true",
                    help="validate the configuration, print the model at the home pose and each "
                         "bus's load, and exit (non-zero when a bus cannot carry the cycle)")
+    p.add_argument("--rt-check", action="store_true",
+                   help="report whether this machine is ready for the configuration's real-time cycle "
+                        "(kernel, CPUs, idle states, limits, CAN interfaces, service) and exit "
+                        "(non-zero when a check fails; docs/cell-pc.md)")
     p.add_argument("--socket", metavar="PATH", help="command socket path (overrides the config)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--print-config", nargs="?", const="", metavar="NAME",
@@ -41,7 +46,54 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dump-drives", metavar="DIR",
                    help="boot the drives of --config, read every readable object of each and write one "
                         "DCF per drive into DIR, then exit")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", title="commands (without one: run the daemon)")
+    lt = sub.add_parser("latency-test", help="the cycle's pacer and settings with an empty cycle: "
+                        "wake-up latency, overruns and the margin left (docs/cell-pc.md)",
+                        description="Run the daemon's pacer at the configuration's rate with an "
+                        "empty cycle, under the cycle process's settings, beside a reference thread "
+                        "without them; print the wake-up latency and the margin left in the cycle's "
+                        "budget (the period minus the cycle's measured work).")
+    lt.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
+                    help="configuration whose loop section to test (default: the shipped arrow.yaml)")
+    lt.add_argument("--seconds", type=float, default=20.0, help="how long (default 20)")
+    lt.add_argument("--json", metavar="FILE", help="write the figures to FILE")
+    lt.add_argument("--cycle-cost", metavar="FILE",
+                    help="the cycle's work from this bench/cycle_cost.py --json file")
+    lt.add_argument("--work-us", type=float, metavar="US", help="the cycle's work (p99, us) as given")
     return p
+
+
+def _config_or_shipped(path: str | None):
+    """The configuration at ``path``, or the shipped arrow.yaml (``--rt-check``, ``latency-test``)."""
+    from arrowd import shipped
+    from arrowd.config import load_config  # numpy: heavy (see the module's text)
+
+    return load_config(path if path is not None else shipped.path("arrow.yaml"))
+
+
+def rt_check(config_path: str | None) -> int:
+    from arrowd.rtcheck.report import rt_check_main
+
+    try:
+        cfg = _config_or_shipped(config_path)
+    except ArrowdError as exc:
+        print(f"arrowd: {exc}", file=sys.stderr)
+        return 1
+    return rt_check_main(cfg)
+
+
+def latency_test(args) -> int:
+    from arrowd.rtcheck.latency import latency_test_main
+
+    if args.seconds <= 0:
+        print("arrowd: latency-test: --seconds must be above 0", file=sys.stderr)
+        return 2
+    try:
+        cfg = _config_or_shipped(args.config)
+        return latency_test_main(cfg, args.seconds, args.json, args.cycle_cost, args.work_us)
+    except (ArrowdError, ValueError) as exc:
+        print(f"arrowd: {exc}", file=sys.stderr)
+        return 1
 
 
 def check(config_path: str) -> int:
@@ -88,6 +140,11 @@ def main(argv: list[str] | None = None) -> int:
         from arrowd.commissioning import print_config  # canopen: heavy
 
         return print_config(args.print_config)
+    if args.command == "latency-test":
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        return latency_test(args)
+    if args.rt_check:
+        return rt_check(args.config)
     if args.config is None:
         parser.error("the following arguments are required: --config")
     if args.check:
@@ -118,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     # SIGHUP (the terminal or the session going away, or sent to the whole process group) is a
     # controlled stop like SIGTERM: there is no configuration reload, and a cell expects the robot
     # stopped and the drives disabled rather than a daemon killed mid-motion
+    if sup.cfg.loop.pacing == "realtime":  # one WARNING per problem of this machine (docs/cell-pc.md)
+        warn_unready(sup.cfg)
     _start_resource_tracker_ignoring_sighup()
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, on_signal)
