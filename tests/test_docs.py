@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 import subprocess
+import tomllib
 from pathlib import Path
 
 from conftest import ROOT
@@ -85,13 +86,18 @@ def test_the_checker_sees_a_dangling_reference(tmp_path):
     assert doc_references(f) == [(1, "STYLE.md"), (1, "docs/PAPER.md")]
 
 
+#: the commands the package installs (pyproject.toml's [project.scripts])
+SCRIPTS = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"])
+
+
 def test_past_figures_are_dated_json_of_benchmarks_that_exist():
     results = sorted((ROOT / "bench" / "results").glob("*.json"))
     assert results
     for f in results:
         data = json.loads(f.read_text())
         assert f.name.startswith(data["date"] + "-"), f.name
-        assert (ROOT / data["bench"].split()[0]).is_file(), data["bench"]
+        command = data["bench"].split()[0]       # a script of bench/, or a command arrowd installs
+        assert (ROOT / command).is_file() or command in SCRIPTS, data["bench"]
     page = (ROOT / "docs" / "performance.md").read_text()
     scripts = set(re.findall(r"`(bench/\w+\.py)", page))
     assert scripts and all((ROOT / s).is_file() for s in scripts), scripts

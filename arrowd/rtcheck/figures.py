@@ -92,7 +92,7 @@ def cycle_work(cycle_cost: str | None = None, work_us: float | None = None) -> t
         found = _work_in(path)
         if found is not None:
             return found, str(Path(path).relative_to(RESULTS_DIR.parents[1]))
-    return DEFAULT_WORK_US, "the reference cell's p99 (docs/performance.md)"
+    return DEFAULT_WORK_US, "the reference cell's p99, docs/performance.md"
 
 
 def verdict(latency_us: dict, overruns: int, period_us: float, work_us: float) -> dict:

@@ -144,8 +144,8 @@ def figures_text(res: dict) -> str:
               f"  cycles {res['samples']} of {res['expected_cycles']}; overruns {res['overruns']} "
               f"({res['skipped_deadlines']} deadlines skipped); longest stall "
               f"{res['longest_stall']['us']:.1f} us at {res['longest_stall']['at_s']:.3f} s",
-              f"  budget: period {res['period_us']:g} us - the cycle's work {res['work_us']:g} us "
-              f"({res['work_from']}) = {res['budget_us']:g} us",
+              f"  budget: period {res['period_us']:g} us - the cycle's work {res['work_us']:g} us = "
+              f"{res['budget_us']:g} us (the work: {res['work_from']})",
               f"  {res['verdict_text']}"]
     return "\n".join(lines)
 
