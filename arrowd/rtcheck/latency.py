@@ -91,7 +91,7 @@ def run(cfg, seconds: float, work: tuple[float, str], out=sys.stdout) -> dict:
     rx, tx = ctx.Pipe(duplex=False)
     keep_off_cpus(list(lc.cpus))             # as the daemon's supervisor: the cycle's CPUs left to it
     settings = (lc.priority, tuple(lc.cpus), lc.lock_memory, lc.idle_latency_us)
-    child = ctx.Process(target=pace, name="arrowd-latency",
+    child = ctx.Process(target=pace, name="arrowd-latency", daemon=True,
                         args=(lc.period_s, lc.spin_s, seconds, head, hist, settings, tx))
     child.start()
     tx.close()
