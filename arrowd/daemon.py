@@ -172,11 +172,11 @@ def main(argv: list[str] | None = None) -> int:
     def threading_stop():
         threading.Thread(target=sup.stop, name="arrowd-stop", daemon=True).start()
 
+    if sup.cfg.loop.pacing == "realtime":  # one WARNING per problem of this machine (docs/cell-pc.md)
+        warn_unready(sup.cfg)
     # SIGHUP (the terminal or the session going away, or sent to the whole process group) is a
     # controlled stop like SIGTERM: there is no configuration reload, and a cell expects the robot
     # stopped and the drives disabled rather than a daemon killed mid-motion
-    if sup.cfg.loop.pacing == "realtime":  # one WARNING per problem of this machine (docs/cell-pc.md)
-        warn_unready(sup.cfg)
     _start_resource_tracker_ignoring_sighup()
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, on_signal)
