@@ -187,3 +187,20 @@ def test_the_start_up_warnings_are_one_line_per_failed_check(caplog):
     lines = [r.getMessage() for r in caplog.records if r.name == "arrowd.rtcheck"]
     assert lines == [f"not ready for real time: {p.line()[5:]}" for p in problems]
     assert all(r.levelname == "WARNING" for r in caplog.records if r.name == "arrowd.rtcheck")
+
+
+def test_the_service_is_judged_by_its_installed_unit_whether_systemd_started_it_or_not(tmp_path):
+    import shutil
+
+    tree = tmp_path / "pc"
+    shutil.copytree(FIXTURES / "pc", tree)
+    (tree / "proc/self/environ").write_text("INVOCATION_ID=0123456789abcdef\0HOME=/\0")
+    f = by_check(findings(CELL, str(tree)))["service"]
+    assert f.ok is False and "lacks LimitMEMLOCK=infinity" in f.found       # started, without the rights
+    (tree / "etc/systemd/system/arrowd.service.d").mkdir()
+    (tree / "etc/systemd/system/arrowd.service.d/rt.conf").write_text(
+        "[Service]\nLimitMEMLOCK=infinity\nAmbientCapabilities=CAP_IPC_LOCK\n")
+    f = by_check(findings(CELL, str(tree)))["service"]                       # a drop-in completes it
+    assert f.ok and f.found.endswith("started by systemd (invocation 01234567)")
+    shutil.rmtree(tree / "etc")
+    assert by_check(findings(CELL, str(tree)))["service"].found == "started by systemd (invocation 01234567)"

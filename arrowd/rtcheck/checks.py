@@ -290,21 +290,22 @@ def _unit_values(text: str) -> dict[str, str]:
 
 
 def service(v: SystemView, n: Needs) -> list[Finding]:
-    if v.environ.get("INVOCATION_ID"):
-        return [Finding("service", True, f"started by systemd (invocation {v.environ['INVOCATION_ID'][:8]})")]
-    if v.unit_path is None:
-        return [Finding("service", False, "not started by systemd and no arrowd.service installed",
-                        "started by hand, the daemon has the limits of the shell that started it",
-                        "install systemd/arrowd.service (docs/install.md, \"Running as a service\")")]
-    values = _unit_values(v.unit_text)
-    lacking = [f"{k}={' '.join(words)}" for k, words in UNIT_SETTINGS.items()
-               if not all(w in values.get(k, "").split() for w in words)]
-    if lacking:
-        return [Finding("service", False, f"{v.unit_path} lacks {', '.join(lacking)}",
-                        "the service starts without the rights the cycle's real-time settings need",
-                        f"add {' '.join(lacking)} to its [Service] section (as systemd/arrowd.service)")]
-    return [Finding("service", True, f"{v.unit_path} carries the real-time settings (not started by "
-                                     "systemd now)")]
+    started = v.environ.get("INVOCATION_ID")
+    if v.unit_path is not None:
+        values = _unit_values(v.unit_text)
+        lacking = [f"{k}={' '.join(words)}" for k, words in UNIT_SETTINGS.items()
+                   if not all(w in values.get(k, "").split() for w in words)]
+        if lacking:
+            return [Finding("service", False, f"{v.unit_path} lacks {', '.join(lacking)}",
+                            "the service starts without the rights the cycle's real-time settings need",
+                            f"add {' '.join(lacking)} to its [Service] section (as systemd/arrowd.service)")]
+        now = f"started by systemd (invocation {started[:8]})" if started else "not started by systemd now"
+        return [Finding("service", True, f"{v.unit_path} carries the real-time settings; {now}")]
+    if started:
+        return [Finding("service", True, f"started by systemd (invocation {started[:8]})")]
+    return [Finding("service", False, "not started by systemd and no arrowd.service installed",
+                    "started by hand, the daemon has the limits of the shell that started it",
+                    "install systemd/arrowd.service (docs/install.md, \"Running as a service\")")]
 
 
 #: every check, in the report's order
