@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import configparser
 import os
+import shutil
 import subprocess
 import sys
 
@@ -190,8 +191,6 @@ def test_the_start_up_warnings_are_one_line_per_failed_check(caplog):
 
 
 def test_the_service_is_judged_by_its_installed_unit_whether_systemd_started_it_or_not(tmp_path):
-    import shutil
-
     tree = tmp_path / "pc"
     shutil.copytree(FIXTURES / "pc", tree)
     (tree / "proc/self/environ").write_text("INVOCATION_ID=0123456789abcdef\0HOME=/\0")
