@@ -12,6 +12,7 @@ from arrowd.config import load_config, load_model
 from arrowd.errors import TrajectoryError
 from arrowd.homing import CoordinatedHoming
 from arrowd.loop.reference import Advance, Reference
+from arrowd.model import RobotModel
 from arrowd.trajectory import Move, files, parse, reference_trajectory
 from arrowd.trajectory.check import check_limits
 from arrowd.trajectory.plan import (
@@ -32,22 +33,27 @@ from arrowd.trajectory.ring import (
 from arrowd.trajectory.stream import TrajectoryStreamer
 
 from conftest import ROOT
+from oracles import rail_arms as oracle
 
 DT = 2e-4
 NAMES = [f.name for f in fields(__import__("arrowd.trajectory", fromlist=["JointTrajectory"]).JointTrajectory)][1:]
 
 
 class WithoutKernel:
-    """The model as a layout without a compiled kernel sees it: every attribute but
-    ``compiled_trajectory_terms``, so the preparation takes the batched numpy terms."""
+    """The model as a layout defined by its kinematics alone sees it: ``RobotModel``'s default
+    ``trajectory_terms`` (numpy, from the kinematics) and ``first_violation`` (pose by pose)."""
 
     def __init__(self, model):
         self._model = model
 
     def __getattr__(self, name):
-        if name == "compiled_trajectory_terms":
-            raise AttributeError(name)
         return getattr(self._model, name)
+
+    def trajectory_terms(self, *args, **kwargs):
+        return RobotModel.trajectory_terms(self, *args, **kwargs)
+
+    def first_violation(self, Xs):
+        return RobotModel.first_violation(self, Xs)
 
 
 @pytest.fixture(scope="module")
@@ -372,14 +378,19 @@ def test_compiled_trajectory_terms_equal_the_numpy_reference(setup):
     cfg, model = setup
     plan = reference_plan()
     t, X, Xd, Xdd = plan.cartesian(0, plan.n_samples)
-    first, compiled = model.compiled_trajectory_terms(X, Xd, Xdd)
-    assert first == -1
+    first, limit, compiled = model.trajectory_terms(X, Xd, Xdd)
+    assert first == -1 and limit is None
     # the regressor alone (the other terms in scratch rows of stride 0): the same Y, bit for bit
-    first_y, only = model.compiled_trajectory_terms(X, Xd, Xdd, regressor_only=True)
+    first_y, _, only = model.trajectory_terms(X, Xd, Xdd, regressor_only=True)
     assert first_y == -1 and only[3].strides[0] == 0
     np.testing.assert_array_equal(only[4], compiled[4])
-    for name, a, b in zip("q qdot qddot Jm Y R Yg Ya".split(), compiled, model.trajectory_terms(X, Xd, Xdd)):
+    # the oracle's terms, each by its own definition, and the default of a layout defined by its
+    # kinematics alone (RobotModel's, numpy)
+    _, _, generic = WithoutKernel(model).trajectory_terms(X, Xd, Xdd)
+    for name, a, b, c in zip("q qdot qddot Jm Y R Yg Ya".split(), compiled,
+                             oracle.trajectory_terms(model, X, Xd, Xdd), generic):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.max(np.abs(b)), err_msg=name)
+        np.testing.assert_allclose(c, b, rtol=0, atol=1e-12 * np.max(np.abs(b)), err_msg=name)
     # every workspace limit flags the same first sample with the same sentence, and q on a grid
     # of poses across and beyond the box agrees where the pose is reachable
     rng = np.random.default_rng(5)
@@ -388,8 +399,17 @@ def test_compiled_trajectory_terms_equal_the_numpy_reference(setup):
     zeros = np.zeros_like(Xs)
     for k in range(0, 4000, 97):
         one = Xs[k:k + 1]
-        first, _ = model.compiled_trajectory_terms(one, zeros[:1], zeros[:1])
-        assert (first == 0) == (model.first_violation(one) is not None), one
+        first, limit, _ = model.trajectory_terms(one, zeros[:1], zeros[:1])
+        expected = oracle.first_violation(model, one)
+        assert (first == 0) == (expected is not None), one
+        assert model.first_violation(one) == expected
+        assert limit == (expected[1] if expected else None)
+    assert model.first_violation(Xs) == oracle.first_violation(model, Xs)
+    first, _, terms = model.trajectory_terms(Xs, zeros, zeros)
+    reachable = np.isfinite(terms[0]).all(axis=1)
+    assert reachable.sum() > 100
+    np.testing.assert_allclose(terms[0][reachable], model.inverse_kinematics(Xs[reachable]), rtol=0,
+                               atol=1e-12)
     good = np.tile(model.home_pose, (3, 1)) + np.array([[0, 0, 0, 0], [0.05, 0.01, 0.02, 0.1], [0.0, 0.0, 0.0, 0.0]])
     good[2] = [0.5, 0, -0.3, 0]                                 # outside the box in x
     for layout in (WithoutKernel(model), model):
@@ -479,10 +499,10 @@ def test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit(setu
     lo, hi = model.box_low, model.box_high
     X = rng.uniform(lo, hi, size=(3000, 4))
     zeros = np.zeros((1, 4))
-    reachable = [x for x in X if model.first_violation(x[None]) is None]
+    reachable = [x for x in X if oracle.first_violation(model, x[None]) is None]
     assert len(reachable) > 1000
     Xr = np.array(reachable)
-    first, terms = model.compiled_trajectory_terms(Xr, np.zeros_like(Xr), np.zeros_like(Xr))
+    first, _, terms = model.trajectory_terms(Xr, np.zeros_like(Xr), np.zeros_like(Xr))
     cond = np.linalg.cond(terms[3])
     m = copy.copy(model)
     m.max_condition = float(np.median(cond))
@@ -490,8 +510,8 @@ def test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit(setu
     assert near.sum() > 20
     refused = 0
     for x, c in zip(Xr, cond):
-        f, _ = m.compiled_trajectory_terms(x[None], zeros, zeros)
-        numpy_says = m.first_violation(x[None])
+        f, _, _ = m.trajectory_terms(x[None], zeros, zeros)
+        numpy_says = oracle.first_violation(m, x[None])
         assert (f == 0) == (numpy_says is not None), (x, c, m.max_condition)
         assert (f == 0) == (c > m.max_condition)
         refused += f == 0

@@ -3,7 +3,10 @@
 A layout implements the kinematics (``inverse_kinematics``, ``inverse_jacobian``,
 ``inverse_jacobian_dot``, ``jacobians``); this base class builds on them the forward and inverse
 dynamics of the paper (eqs. 4-5, with the correction of docs/GEOMETRY.md), the regressor (eq. 19), the
-projector (eq. 23), forward kinematics by Gauss-Newton and the workspace checks.
+projector (eq. 23), forward kinematics by Gauss-Newton, and the defaults of a layout defined by
+its kinematics and ``pose_violations`` alone: the terms of a desired motion (``trajectory_terms``,
+numpy) and the check of many poses (``first_violation``).  The rail-and-arm layout overrides both
+with its compiled kernel (:mod:`arrowd.model.kernels`).
 
 Array conventions: a pose ``X`` is (x, y, z, theta) in m and rad.  Most methods accept a batch, i.e.
 arrays of shape ``(..., 4)``, and return ``(..., 6)``, ``(..., 6, 4)`` and so on.
@@ -18,6 +21,8 @@ import numpy as np
 from arrowd.errors import KinematicsError, WorkspaceError
 
 THETA_NAMES = ("m_as", "m_ap", "m_p", "I_p")
+#: the per-sample terms in the order of ``trajectory_terms`` (by JointTrajectory's names)
+TERM_NAMES = ("q", "qdot", "qddot", "Jm", "Y", "R", "Yg", "Ya")
 #: the friction parameters that ``friction_regressor``'s columns multiply: N s/m and N
 FRICTION_NAMES = ("viscous_n_s_per_m", "coulomb_n")
 
@@ -151,16 +156,52 @@ class RobotModel(ABC):
         out[..., 3] = JmT_pinv[..., 3] * Xddot[..., 3:4]
         return out
 
-    def trajectory_terms(self, X, Xdot, Xddot) -> tuple[np.ndarray, ...]:
-        """(q, qdot, qddot, J_m, Y, R, Y_g, Y_a) of a desired motion (N, 4), each kinematic term
-        evaluated once: q = IK(X), qdot = J_m Xdot, qddot = J_m Xddot + Jdot_m Xdot, Y (eq. 19), R
-        (eq. 23), Y_g = Y(X, 0, 0), Y_a = Y(X, 0, Xdot) - Y_g (see
-        :class:`arrowd.trajectory.JointTrajectory`); the same numbers as the separate methods.
+    def trajectory_terms(self, X, Xdot, Xddot, *, out: dict | None = None,
+                         check_condition: bool = True, regressor_only: bool = False):
+        """The terms of a desired motion (N, 4) and its workspace check: ``(first, limit, terms)``.
 
-        Any layout's terms from its kinematics; a layout with a compiled kernel
-        (``compiled_trajectory_terms``, the rail-and-arm one) is prepared by that, and this is
-        then taken only for a sample the kernel flags on a limit's very edge that the per-pose
-        check passes (and is the reference the kernel is tested against)."""
+        ``terms`` = (q, qdot, qddot, J_m, Y, R, Y_g, Y_a), each (N, ...): q = IK(X),
+        qdot = J_m Xdot, qddot = J_m Xddot + Jdot_m Xdot, Y (eq. 19), R (eq. 23),
+        Y_g = Y(X, 0, 0), Y_a = Y(X, 0, Xdot) - Y_g (see :class:`arrowd.trajectory.JointTrajectory`);
+        ``first``: the first sample that breaks a workspace limit, or -1, and ``limit`` the name of
+        the first limit it breaks (the first of :meth:`pose_violations`), or None.  A sample whose
+        terms are not defined (unreachable) has NaN terms.  ``out``: arrays of at least N rows by
+        the trajectory's names to hold the terms; ``check_condition`` False: a layout may skip the
+        condition of J_m (poses checked before); ``regressor_only``: only Y is needed (a layout may
+        leave the other terms undefined).
+
+        This default is a layout defined by its kinematics alone: the terms in numpy from
+        :meth:`inverse_kinematics`, :meth:`inverse_jacobian` and :meth:`inverse_jacobian_dot` (each
+        evaluated once), the check by :meth:`first_violation`, every limit checked.  A layout with
+        its own kernel (the rail-and-arm one) overrides it with the same signature and return."""
+        X = np.asarray(X, dtype=float)
+        Xdot = np.asarray(Xdot, dtype=float)
+        Xddot = np.asarray(Xddot, dtype=float)
+        bad = self.first_violation(X)
+        first, limit = (-1, None) if bad is None else (bad[0], bad[1])
+        try:
+            terms = self._terms_from_kinematics(X, Xdot, Xddot)
+        except KinematicsError:             # a sample unreachable: its terms NaN, the others' own
+            N, n = X.shape[0], self.n_joints
+            terms = tuple(np.full((N,) + shape, np.nan)
+                          for shape in ((n,), (n,), (n,), (n, 4), (n, 4), (n, n), (n, 4), (n, 4)))
+            for k in range(X.shape[0]):
+                try:
+                    row = self._terms_from_kinematics(X[k:k + 1], Xdot[k:k + 1], Xddot[k:k + 1])
+                except KinematicsError:
+                    continue
+                for a, r in zip(terms, row):
+                    a[k] = r[0]
+        if out is not None:
+            views = tuple(out[name][:X.shape[0]] for name in TERM_NAMES)
+            for v, a in zip(views, terms):
+                v[...] = a
+            terms = views
+        return first, limit, terms
+
+    def _terms_from_kinematics(self, X, Xdot, Xddot) -> tuple[np.ndarray, ...]:
+        """:meth:`trajectory_terms`' terms in numpy, batched; raises KinematicsError where a pose
+        is unreachable."""
         q = self.inverse_kinematics(X)
         Jm = self.inverse_jacobian(X)
         Jd = self.inverse_jacobian_dot(X, Xdot)
@@ -168,11 +209,9 @@ class RobotModel(ABC):
         qddot = np.einsum("kij,kj->ki", Jm, Xddot) + np.einsum("kij,kj->ki", Jd, Xdot)
         JmT_pinv = self._jmt_pinv(Jm)
         R = np.einsum("...ik,...jk->...ij", JmT_pinv, Jm)
-        qdd = np.einsum("...ij,...j->...i", Jm, Xddot) + np.einsum("...ij,...j->...i", Jd, Xdot)
-        Y = self._regressor_columns(JmT_pinv, R, qdd, Xddot)
-        zero = np.zeros_like(X)
-        Yg = self._regressor_columns(JmT_pinv, R, np.zeros_like(q), zero)
-        Ya = self._regressor_columns(JmT_pinv, R, np.einsum("...ij,...j->...i", Jm, Xdot) + 0.0, Xdot) - Yg
+        Y = self._regressor_columns(JmT_pinv, R, qddot, Xddot)
+        Yg = self._regressor_columns(JmT_pinv, R, np.zeros_like(q), np.zeros_like(X))
+        Ya = self._regressor_columns(JmT_pinv, R, qdot, Xdot) - Yg
         return q, qdot, qddot, Jm, Y, R, Yg, Ya
 
     def friction_regressor(self, X, Xdot, smoothing_m_s: float) -> np.ndarray:
@@ -203,6 +242,15 @@ class RobotModel(ABC):
     @abstractmethod
     def pose_violations(self, X: np.ndarray) -> list[tuple[str, str]]:
         """Every limit the pose breaks, as (limit name, sentence); empty when the pose is fine."""
+
+    def first_violation(self, Xs: np.ndarray) -> tuple[int, str, str] | None:
+        """(sample index, limit, sentence) of the first pose of Xs (N, 4) that breaks a limit, or
+        None: :meth:`pose_violations` pose by pose (a layout checks them at once where it can)."""
+        for k, X in enumerate(np.asarray(Xs, dtype=float)):
+            v = self.pose_violations(X)
+            if v:
+                return k, v[0][0], v[0][1]
+        return None
 
     def check_pose(self, X: np.ndarray) -> None:
         """Raise WorkspaceError naming the first limit the pose breaks."""

@@ -13,14 +13,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from arrowd.errors import KinematicsError
-from arrowd.model.base import RobotModel
+from arrowd.model.base import TERM_NAMES, RobotModel
+from arrowd.model.limits import CARRIAGE_GAP, CARRIAGE_ORDER, LIMIT_NAMES, first_code, slot_count
 
 if TYPE_CHECKING:       # the type only: arrowd.config builds models (its checks), never the reverse
     from arrowd.config.robot import RobotConfig
-
-
-#: the per-sample terms in the order of ``trajectory_terms`` (and JointTrajectory's names)
-_TERM_NAMES = ("q", "qdot", "qddot", "Jm", "Y", "R", "Yg", "Ya")
 
 
 class RailArmsModel(RobotModel):
@@ -94,13 +91,17 @@ class RailArmsModel(RobotModel):
         rad = self.length ** 2 - dy ** 2 - dz ** 2
         if np.any(rad <= 0.0):
             bad = np.argwhere(rad <= 0.0)[0]
-            raise KinematicsError(f"arm {bad[-1] + 1} cannot reach pose {np.asarray(X)[tuple(bad[:-1])]}"
-                                  f" (it is {np.sqrt(dy ** 2 + dz ** 2)[tuple(bad)]:.4f} m from its rail,"
-                                  f" longer than L = {self.length[bad[-1]]} m)")
+            raise KinematicsError(self._unreachable(bad[-1], np.asarray(X)[tuple(bad[:-1])],
+                                                    np.sqrt(dy ** 2 + dz ** 2)[tuple(bad)]))
         dx = self.branch * np.sqrt(rad)
         q = B[..., 0] - dx
         d = np.stack([dx, dy, dz], axis=-1)
         return q, d, drb, ddrb
+
+    def _unreachable(self, i, X, distance) -> str:
+        """The sentence of arm i that cannot reach pose X, ``distance`` from its rail."""
+        return (f"arm {i + 1} cannot reach pose {X} (it is {distance:.4f} m from its rail, longer "
+                f"than L = {self.length[i]} m)")
 
     # ------------------------------------------------------------ kinematics
     def inverse_kinematics(self, X):
@@ -138,11 +139,12 @@ class RailArmsModel(RobotModel):
                       + np.einsum("...k,...k->...", d, ddrb) * thd[..., 0])
         return wd / dx - w * (dd[..., 0, None] / dx ** 2)
 
-    def compiled_trajectory_terms(self, X, Xdot, Xddot, *, check_condition: bool = True,
-                                  regressor_only: bool = False, out: dict | None = None):
-        """:meth:`trajectory_terms` by the compiled kernel (:mod:`arrowd.model.kernels`), with the
-        first sample that breaks a workspace limit (or -1): ``(first, terms)``, the terms of a bad
-        sample left undefined; ``check_condition`` False skips cond(J_m) (poses checked before).
+    def trajectory_terms(self, X, Xdot, Xddot, *, out: dict | None = None,
+                         check_condition: bool = True, regressor_only: bool = False):
+        """The terms of a desired motion and its workspace check in one pass of the compiled kernel
+        (:func:`arrowd.model.kernels.rail_arms_terms`): see :meth:`RobotModel.trajectory_terms`
+        for what is returned.  The terms of a sample that breaks a limit are its own where they are
+        defined (NaN where it is unreachable or singular).
 
         ``regressor_only``: only Y is kept (``terms[4]``; the others are one row of scratch each,
         which the kernel sees as N rows of stride 0: it reads a sample's terms within that sample
@@ -150,16 +152,23 @@ class RailArmsModel(RobotModel):
         (``arrowd.trajectory.check.sampled_reference``) does not allocate and write the other 80 %
         of the terms.  ``out``: arrays (at least N rows, C-contiguous) to write the terms into, by
         the names of :class:`arrowd.trajectory.JointTrajectory` (a ring slot: the block prepared in
-        place).  The trajectory's preparation uses this wherever the model has it
-        (:func:`arrowd.trajectory.joint_trajectory`)."""
-        from arrowd.model.kernels import rail_arms_terms  # numba (heavy): only when used
+        place).  The kernel has two signatures, all terms (``out`` or new arrays) and the regressor
+        only, whatever the caller's arrays (read-only poses are copied)."""
+        first, limits, terms = self._evaluate(X, Xdot, Xddot, out=out, check_condition=check_condition,
+                                              regressor_only=regressor_only)
+        limit = LIMIT_NAMES[first_code(limits[first])] if first >= 0 else None
+        return first, limit, terms
 
-        X = np.ascontiguousarray(X, dtype=float)
-        Xdot = np.ascontiguousarray(Xdot, dtype=float)
-        Xddot = np.ascontiguousarray(Xddot, dtype=float)
+    def _evaluate(self, X, Xdot, Xddot, *, out=None, check_condition=True, regressor_only=False):
+        """(first bad sample or -1, the rows of codes (N, slots), the terms) by the kernel."""
+        from arrowd.model.kernels import terms_kernel  # numba (heavy): only when used
+
+        X, Xdot, Xddot = (_kernel_input(a) for a in (X, Xdot, Xddot))
+        if X.ndim != 2 or X.shape[1] != 4:
+            raise ValueError(f"a pose has 4 components (x, y, z, theta), got shape {X.shape}")
         N, n = X.shape[0], self.n_joints
         if out is not None:
-            q, qdot, qddot, Jm, Y, R, Yg, Ya = (out[name][:N] for name in _TERM_NAMES)
+            q, qdot, qddot, Jm, Y, R, Yg, Ya = (out[name][:N] for name in TERM_NAMES)
         else:
             if regressor_only:
                 def scratch(*shape):
@@ -172,74 +181,79 @@ class RailArmsModel(RobotModel):
             q, qdot, qddot = scratch(n), scratch(n), scratch(n)
             Jm, Yg, Ya, R = scratch(n, 4), scratch(n, 4), scratch(n, 4), scratch(n, n)
             Y = np.empty((N, n, 4))
-        bad = np.empty(N, dtype=np.uint8)
+        limits = np.empty((N, slot_count(n, len(self.neighbour_pairs))), dtype=np.uint8)
         S, P = self.joint_mass_masks
         lo, hi = self.rail_travel
-        first = rail_arms_terms(X, Xdot, Xddot, self.rail_y, self.rail_z, self.attach, self.length,
-                                self.branch, np.ascontiguousarray(S), np.ascontiguousarray(P),
-                                float(self.gravity), self.box_low, self.box_high,
-                                float(self.max_condition) if check_condition else 0.0,
-                                float(lo), float(hi), self.neighbour_pairs, float(self.min_gap),
-                                q, qdot, qddot, Jm, Y, R, Yg, Ya, bad)
-        return int(first), (q, qdot, qddot, Jm, Y, R, Yg, Ya)
+        first = terms_kernel()(X, Xdot, Xddot, self.rail_y, self.rail_z, self.attach, self.length,
+                               self.branch, np.ascontiguousarray(S), np.ascontiguousarray(P),
+                               float(self.gravity), self.box_low, self.box_high,
+                               float(self.max_condition) if check_condition else 0.0,
+                               float(lo), float(hi), self.neighbour_pairs, float(self.min_gap),
+                               q, qdot, qddot, Jm, Y, R, Yg, Ya, limits)
+        return int(first), limits, (q, qdot, qddot, Jm, Y, R, Yg, Ya)
 
     # ------------------------------------------------------------ workspace
     def pose_violations(self, X):
+        """Every limit the pose breaks, as the kernel decides them (one sample), each with its
+        sentence built from the pose's values: the box's axes, the first arm that cannot reach
+        (then nothing else: the rest needs q), the condition of J_m, each carriage outside its
+        travel, each pair of neighbours swapped or too close."""
         X = np.asarray(X, dtype=float)
+        if X.shape != (4,):
+            raise ValueError(f"a pose has 4 components (x, y, z, theta), got shape {X.shape}")
+        zero = np.zeros((1, 4))
+        _, limits, terms = self._evaluate(X[None], zero, zero)
+        codes, q, Jm = limits[0], terms[0][0], terms[3][0]
+        n = self.n_joints
         out: list[tuple[str, str]] = []
         names = ("x", "y", "z", "theta")
         for k in range(4):
-            lo, hi = self.box_low[k], self.box_high[k]
-            if not lo <= X[k] <= hi:
+            if codes[k]:
+                lo, hi = self.box_low[k], self.box_high[k]
                 unit = "rad" if k == 3 else "m"
                 out.append((f"box.{names[k]}", f"pose {names[k]} = {X[k]:.6g} {unit} is outside the "
                                                f"workspace [{lo:.6g}, {hi:.6g}] {unit}"))
-        try:
-            q, d, drb, _ = self._arms(X)
-        except KinematicsError as exc:
-            out.append(("reach", str(exc)))
-            return out
-        Jm = self._jx_rows(d, drb) / d[..., 0, None]
-        cond = np.linalg.cond(Jm)
-        if not cond <= self.max_condition:
+        for i in range(n):
+            if codes[4 + i]:
+                rb = self._rotated(X[..., 3])[0]
+                dy = X[1] + rb[i, 1] - self.rail_y[i]
+                dz = X[2] + rb[i, 2] - self.rail_z[i]
+                out.append(("reach", self._unreachable(i, X, np.sqrt(dy ** 2 + dz ** 2))))
+                return out
+        if codes[4 + n]:
+            cond = np.linalg.cond(Jm)
             out.append(("condition", f"cond(J_m) = {cond:.4g} exceeds {self.max_condition:.4g}: "
                                      f"too close to a singularity"))
         lo, hi = self.rail_travel
-        for i in range(self.n_joints):
-            if not lo <= q[i] <= hi:
+        for i in range(n):
+            if codes[5 + n + i]:
                 out.append(("rail_travel", f"carriage {i + 1} at q = {q[i]:.6g} m is outside its rail "
                                            f"travel [{lo:.6g}, {hi:.6g}] m"))
-        for a, b in self.neighbour_pairs:
-            gap = q[b] - q[a]
-            if gap <= 0:
+        for p, (a, b) in enumerate(self.neighbour_pairs):
+            code = codes[5 + 2 * n + p]
+            if code == CARRIAGE_ORDER:
                 out.append(("carriage_order", f"carriages {a + 1} and {b + 1} would swap their order "
                                               f"on the rail (q{a + 1} = {q[a]:.6g}, q{b + 1} = {q[b]:.6g} m)"))
-            elif gap < self.min_gap:
-                out.append(("carriage_gap", f"carriages {a + 1} and {b + 1} are {gap:.4f} m apart, "
+            elif code == CARRIAGE_GAP:
+                out.append(("carriage_gap", f"carriages {a + 1} and {b + 1} are {q[b] - q[a]:.4f} m apart, "
                                             f"less than the minimum {self.min_gap:.4f} m"))
         return out
 
     def first_violation(self, Xs: np.ndarray) -> tuple[int, str, str] | None:
-        """Check a whole trajectory (N, 4) at once; (sample index, limit, sentence) of the first bad
-        sample, or None."""
+        """Check poses (N, 4) at once by the kernel; (sample index, limit, sentence) of the first
+        bad one, or None."""
         Xs = np.asarray(Xs, dtype=float)
-        bad = np.any((Xs < self.box_low) | (Xs > self.box_high), axis=1)
-        B_yz = Xs[:, None, 1:3] + self._rotated(Xs[:, 3])[0][..., 1:3]
-        rad = self.length ** 2 - (B_yz[..., 0] - self.rail_y) ** 2 - (B_yz[..., 1] - self.rail_z) ** 2
-        bad |= np.any(rad <= 0, axis=1)
-        ok = ~bad
-        if np.any(ok):
-            q, d, drb, _ = self._arms(Xs[ok])
-            Jm = self._jx_rows(d, drb) / d[..., 0, None]
-            sv = np.linalg.svd(Jm, compute_uv=False)
-            sub = sv[:, 0] / sv[:, -1] > self.max_condition
-            lo, hi = self.rail_travel
-            sub |= np.any((q < lo) | (q > hi), axis=1)
-            gaps = q[:, self.neighbour_pairs[:, 1]] - q[:, self.neighbour_pairs[:, 0]]
-            sub |= np.any(gaps < self.min_gap, axis=1)
-            bad[np.flatnonzero(ok)[sub]] = True
-        if not np.any(bad):
+        if Xs.shape[0] == 0:
             return None
-        i = int(np.argmax(bad))
-        limit, message = self.pose_violations(Xs[i])[0]
-        return i, limit, message
+        zeros = np.zeros_like(Xs)
+        first, _, _ = self._evaluate(Xs, zeros, zeros, regressor_only=True)
+        if first < 0:
+            return None
+        limit, message = self.pose_violations(Xs[first])[0]
+        return first, limit, message
+
+
+def _kernel_input(a) -> np.ndarray:
+    """A C-contiguous, writable float array of ``a`` (the kernel's one type for its inputs)."""
+    a = np.ascontiguousarray(a, dtype=float)
+    return a if a.flags.writeable else a.copy()

@@ -68,7 +68,7 @@ def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True,
     without the neighbours it needs gets 0 speed and acceleration and the trajectory's own
     derivatives in the regressor (checked by the first set).  For a motion that is smooth at the
     cycle rate these equal the analytic derivatives to O(dt^2); a step of the reference shows as
-    what it is.  The regressor is the model's kernel's where it has one (as the block's terms).
+    what it is.  The regressor is the model's ``trajectory_terms``' (as the block's terms).
     """
     dt = traj.dt
     q, X = traj.q, traj.X
@@ -89,12 +89,10 @@ def sampled_reference(model, traj: JointTrajectory, hold_before: bool = True,
     Xddot = np.array(traj.Xddot)
     Xdot[both] = (X[j + 1] - X[j - 1]) / (2.0 * dt)
     Xddot[both] = (X[j + 1] - 2.0 * X[j] + X[j - 1]) / (dt * dt)
-    if hasattr(model, "compiled_trajectory_terms"):
-        first, terms = model.compiled_trajectory_terms(traj.X, Xdot, Xddot, check_condition=False,
-                                                       regressor_only=True)
-        if first < 0:                   # (the poses passed the workspace check already)
-            return speed, accel, terms[4]
-    return speed, accel, model.regressor(traj.X, Xdot, Xddot)
+    # the poses passed the workspace check as the block was prepared: only the regressor is used
+    _, _, terms = model.trajectory_terms(traj.X, Xdot, Xddot, check_condition=False,
+                                         regressor_only=True)
+    return speed, accel, terms[4]
 
 
 def _refuse_first_over(traj, what, values, limit, unit, how, first_sample=0, start_hint="",
@@ -127,8 +125,7 @@ CHECK_BLOCK = 4096
 
 def check_reachable(traj: Samples | Moves, model: Any) -> None:
     """Refuse the first sample (or move target) ``model.first_violation`` rejects, naming its line;
-    :data:`CHECK_BLOCK` samples at a time (the model's check of a whole file at once holds some
-    kilobytes of temporaries per sample)."""
+    :data:`CHECK_BLOCK` samples at a time (the model's check holds each sample's regressor)."""
     if isinstance(traj, Samples):
         Xs = traj.X
     else:

@@ -6,7 +6,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from arrowd.errors import KinematicsError, TrajectoryError
+from arrowd.errors import TrajectoryError
 
 
 @dataclass(frozen=True)
@@ -92,17 +92,15 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
                      out: dict | None = None) -> JointTrajectory:
     """Joint-space trajectory from Cartesian samples already on the controller grid.
 
-    The terms come from the model's compiled kernel where it has one
-    (``compiled_trajectory_terms``); a layout without a kernel, and the rare sample the kernel
-    flags on a limit's very edge that the per-pose check passes, take the model's batched numpy
-    ``trajectory_terms`` (the same terms to 1e-12).
+    The terms and the workspace check are the model's, in one pass
+    (:meth:`arrowd.model.RobotModel.trajectory_terms`: the rail-and-arm layout's compiled kernel).
 
     :param t: (N,) sample times, spaced by ``dt`` (inferred from t when not given)
     :param X, Xdot, Xddot: (N, 4) desired pose, velocity, acceleration
     :param check: refuse the whole trajectory when a sample breaks a workspace limit
     :param first_sample: the index of row 0 in the whole trajectory (a block of it), for messages
     :param out: arrays of at least N rows, by the trajectory's array names, that hold the result
-        (a ring slot: the kernel writes into them; the numpy path's terms are copied in)
+        (a ring slot: the model writes the terms into them)
     :raises TrajectoryError: a sample is outside the workspace, unreachable or near a singularity
         (the message names the sample index and time)
     """
@@ -120,34 +118,24 @@ def joint_trajectory(model, t, X, Xdot, Xddot, dt: float | None = None, *,
                                   f"finite")
     if dt is None:
         dt = float(t[1] - t[0]) if N > 1 else 0.0
-    terms = None
-    if hasattr(model, "compiled_trajectory_terms"):
-        first, terms = model.compiled_trajectory_terms(X, Xdot, Xddot, out=out)
-        if first >= 0:
-            terms = None            # refused below, or (unchecked) the numpy path says why
-            violations = model.pose_violations(X[first]) if check else None
-            if violations:          # (none: a sample on a limit's edge, the numpy check decides)
-                limit, message = violations[0]
-                raise TrajectoryError(f"sample {first + first_sample} (t = {t[first]:.6g} s) "
-                                      f"breaks the {limit} limit: {message}")
-    if terms is None:
-        if check and hasattr(model, "first_violation"):
-            bad = model.first_violation(X)
-            if bad is not None:
-                k, limit, message = bad
-                raise TrajectoryError(f"sample {k + first_sample} (t = {t[k]:.6g} s) breaks the "
-                                      f"{limit} limit: {message}")
-        try:
-            terms = model.trajectory_terms(X, Xdot, Xddot)
-        except KinematicsError as exc:
-            raise TrajectoryError(f"trajectory cannot be converted to joint space: {exc}") from exc
+    first, _, terms = model.trajectory_terms(X, Xdot, Xddot, out=out)
+    if first >= 0 and check:
+        limit, message = model.pose_violations(X[first])[0]
+        raise TrajectoryError(f"sample {first + first_sample} (t = {t[first]:.6g} s) breaks the "
+                              f"{limit} limit: {message}")
+    if first >= 0:                      # unchecked: only a sample without terms is refused
+        defined = np.isfinite(terms[4]).all(axis=(1, 2))
+        if not defined.all():
+            k = int(np.argmin(defined))
+            why = next(m for limit, m in model.pose_violations(X[k]) if limit in ("reach", "condition"))
+            raise TrajectoryError(f"trajectory cannot be converted to joint space: {why}")
     q, qdot, qddot, Jm, Y, R, Yg, Ya = terms
     arrays = [t, X, Xdot, Xddot, q, qdot, qddot, Y, R, Jm, Yg, Ya]
     if out is not None:
         views = []
         for name, a in zip(ARRAY_NAMES, arrays):
             v = out[name][:N]
-            if v.ctypes.data != a.ctypes.data:      # (the kernel wrote the terms in place)
+            if v.ctypes.data != a.ctypes.data:      # (the model wrote the terms in place)
                 v[...] = a
             views.append(v.view())
         arrays = views

@@ -191,16 +191,13 @@ class TrajectoryStreamer:
 
 def warm_up(model) -> float:
     """Compile (or load from numba's cache) the model's trajectory kernel and run it once, so that
-    no run request waits for a compilation; seconds taken (0 for a model without one).  Both of
-    its signatures: poses being planned (writable) and a planned trajectory's read-only poses with
-    only the regressor kept (``arrowd.trajectory.check.check_limits``: the other terms in scratch
-    rows of stride 0), each a compilation of its own."""
-    if not hasattr(model, "compiled_trajectory_terms"):
-        return 0.0
+    no run request waits for a compilation; seconds taken.  Both of its signatures: all the terms
+    (a block being prepared; one pose checked) and only the regressor kept
+    (``arrowd.trajectory.check.check_limits``, a batch of poses checked: the other terms in
+    scratch rows of stride 0).  A layout without a kernel just runs its numpy terms."""
     t0 = time.perf_counter()
     X = np.tile(np.asarray(model.home_pose, dtype=float), (2, 1))
-    model.compiled_trajectory_terms(X, np.zeros_like(X), np.zeros_like(X))
-    X.flags.writeable = False
-    model.compiled_trajectory_terms(X, np.zeros_like(X), np.zeros_like(X), check_condition=False,
-                                    regressor_only=True)
+    model.trajectory_terms(X, np.zeros_like(X), np.zeros_like(X))
+    model.trajectory_terms(X, np.zeros_like(X), np.zeros_like(X), check_condition=False,
+                           regressor_only=True)
     return time.perf_counter() - t0
