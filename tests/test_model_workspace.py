@@ -198,3 +198,37 @@ def test_the_kernel_keeps_its_two_signatures_whatever_the_callers_arrays(model):
     model.trajectory_terms(ro, np.zeros((5, 4)), np.zeros((5, 4)), regressor_only=True)
     model.trajectory_terms(ro[:1], ro[:1], ro[:1], check_condition=False, regressor_only=True)
     assert list(rail_arms_terms.signatures) == signatures
+
+
+@pytest.mark.slow
+def test_the_kernel_caches_where_the_daemon_configures_it_after_a_config_check(tmp_path):
+    """A configuration's check runs the kernel (its home pose) before the daemon configures numba's
+    cache (``loop.numba_cache_dir``, arrowd.control.jit): what the kernel compiles after that
+    (the warm-up's second signature) is kept in the configured directory."""
+    import os
+    import subprocess
+    import sys
+
+    from arrowd.control.jit import cache_dir_for
+
+    from conftest import CONFIG, ROOT
+
+    base = tmp_path / "nb"
+    code = ("import sys\n"
+            "from arrowd.config import load_model\n"
+            f"model = load_model({str(CONFIG)!r})\n"
+            "assert 'arrowd.model.kernels' in sys.modules\n"
+            "import arrowd.control\n"
+            f"arrowd.control.configure_cache({str(base)!r})\n"
+            "from arrowd.trajectory.stream import warm_up\n"
+            "warm_up(model)\n"
+            "print(model.pose_violations(model.home_pose))\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("NUMBA_CACHE_DIR", None)
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"
+    cached = [p.name for p in base.rglob("*") if p.is_file()]
+    assert any(name.startswith("kernels.rail_arms_terms") and name.endswith(".nbi") for name in cached)
+    assert all(str(p).startswith(cache_dir_for(base) + os.sep) for p in base.rglob("*") if p.is_file())
