@@ -9,6 +9,7 @@ as the independent reference the kernels (the one implementation) are tested aga
 - :mod:`oracles.joint`: the joint state with a missing TPDO bridged;
 - :mod:`oracles.publish`: the telemetry row and the status header;
 - :mod:`oracles.drivers_cyclic`: the cyclic codec (PDO decode, counters, SI feedback).
+- :mod:`oracles.rail_arms`: the rail-and-arm workspace check and a desired motion's terms.
 
 Tests import them as ``oracles.*`` (``tests/`` is on the path, as for ``cyclehelp``).
 """
