@@ -1,23 +1,32 @@
-"""Compiled (numba) SYNC of a bank of simulated CiA 402 drives (:mod:`sim_plant.drivebank`).
+"""Compiled (numba) SYNC of a bank of simulated CiA 402 drives (:mod:`sim_plant.drivebank`): the
+one implementation of what a simulated drive does at a SYNC (``tests/oracles/sim_drive.py`` is its
+Python reference, held to it frame by frame by tests/test_drive_bank.py).  One cohesive kernel set
+(the SYNC, its frames, and the raw bus's receive side that answers SYNCs in the same call).
 
-The same steps, in the same order and with the same integer and float arithmetic, as
-``SimDrive.latch`` + ``SimDrive.on_sync`` (``_apply_controlword``, ``_monitor``, ``_fault``,
-``_emcy``) of :mod:`sim_plant.drives`, which stays the tested reference: RPDO decode (controlword,
-target torque), the 402 state machine, homing on the current position, the software position limit,
-following error and over-current monitors, position quantisation to counts, and the TPDOs
-(statusword + position, digital inputs) and EMCYs packed as SocketCAN frames into the rows of the
-plant's raw batch (``sim_plant.rawbatch.RawBatch``) or of the bank's own buffer.
+At each SYNC, per drive: the RPDOs received since the last SYNC latched and decoded (each RPDO's
+objects by a table of byte offset, size, sign and target column; the controlword through the 402
+state machine), the 402 state machine, homing on the current position, the software position
+limit, following error and over-current monitors, the position in counts (or the held reading of a
+frozen encoder), and the TPDOs (any of the live objects ``TPDO_OBJECT``, up to ``MAX_OBJ`` per PDO)
+and EMCYs packed as SocketCAN frames into the rows of the plant's raw batch
+(``sim_plant.rawbatch.RawBatch``) or of the bank's own buffer.  Injected faults are columns too: a
+muted drive's frames are not written; a drop counter, or a drop rate drawn from the drive's
+splitmix64 generator (:func:`draw`, seeded by the fault), leaves a SYNC's TPDOs unsent.
 
 Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arrays):
 
 - ``ist`` int64 (n, N_INT): the columns ``C_*`` below (state code ``S_*``, mode, controlword, ...,
-  the RPDO's layout and the pending/latched RPDO lengths, -1: none);
+  the injected faults' mute flag, drop count, generator state (uint64 bits), frozen flag and held
+  reading, the RPDOs' reception counter and how many were latched);
 - ``fst`` float64 (n, N_FLOAT): ``F_SAT`` seconds at saturation, ``F_CPM`` counts per metre times
-  the direction, ``F_RATED`` rated force in N;
+  the direction, ``F_RATED`` rated force in N, ``F_DROP_RATE`` the probability of a dropped SYNC;
 - ``par`` int64 (n, N_PAR): the parameters read on every SYNC (0x605A, 0x607D:1/2, 0x6065,
   0x6098, 0x607C);
-- ``rx`` uint8 (n, 128): the pending RPDO's data (0..63) and the latched one's (64..127);
-- ``tpdo`` int64 (n, 4, T_COLS): per TPDO whether it is used, transmission type, COB-ID, data
+- ``rx`` uint8 (n, MAX_RPDO, 128): per RPDO the pending data (0..63) and the latched one's (64..127);
+- ``rpdo`` int64 (n, MAX_RPDO, RP_COLS): per RPDO its COB-ID (-1: unused), length, number of
+  decoded objects, pending and latched lengths (-1: none) and their order of reception, and per
+  object its byte offset, size, whether it is signed and its target column (``RPDO_TARGET``);
+- ``tpdo`` int64 (n, MAX_TPDO, T_COLS): per TPDO whether it is used, transmission type, COB-ID, data
   length, CAN FD flags, whether it is CAN FD, the number of objects and per object its code
   (``O_*``), byte offset and size.
 """
@@ -37,25 +46,32 @@ S_NRTSO, S_SOD, S_RTSO, S_SO, S_OE, S_QS, S_FRA, S_FAULT = range(8)
 SW_BY_CODE = np.array([0x00, 0x40, 0x31, 0x33, 0x37, 0x17, 0x1F, 0x08], dtype=np.int64)
 
 (C_STATE, C_MODE, C_CW, C_TT, C_APPLIED, C_RAW, C_PREV, C_VEL, C_SHIFT, C_HOMED, C_HOMING, C_HOLD,
- C_ERRC, C_ERRR, C_INPUTS, C_SYNC, C_NMT, C_SWDEAD, C_MAXP, C_DIR, C_NODE, C_RSIZE, C_RCW, C_RTT,
- C_PLEN, C_LLEN) = range(26)
-N_INT = 26
-F_SAT, F_CPM, F_RATED = range(3)
-N_FLOAT = 3
+ C_ERRC, C_ERRR, C_INPUTS, C_SYNC, C_NMT, C_SWDEAD, C_MAXP, C_NODE, C_MUTE, C_DROP, C_RNG,
+ C_FROZEN, C_FROZEN_COUNTS, C_RSEQ, C_NLATCHED, C_NRPDO) = range(28)
+N_INT = 28
+F_SAT, F_CPM, F_RATED, F_DROP_RATE = range(4)
+N_FLOAT = 4
 P_QSO, P_LIM_LO, P_LIM_HI, P_FOLLOW, P_METHOD, P_HOME_OFFSET = range(6)
 N_PAR = 6
-T_USED, T_EVERY, T_COB, T_LEN, T_FLAGS, T_FD, T_NOBJ, T_OBJ = range(8)
-#: objects of one TPDO at most (each: code, byte offset, size in bytes)
+#: objects of one PDO at most (CiA 301: 0x1600/0x1A00 sub-index 0 up to 8)
 MAX_OBJ = 8
+T_USED, T_EVERY, T_COB, T_LEN, T_FLAGS, T_FD, T_NOBJ, T_OBJ = range(8)
 T_COLS = T_OBJ + 3 * MAX_OBJ
-#: TPDO object codes (SimDrive._live): statusword, position, velocity, torque actual, digital
-#: inputs, mode display, error register, error code, controlword
+#: TPDO object codes: statusword, position, velocity, torque actual, digital inputs, mode display,
+#: error register, error code, controlword (the objects a drive serves live, SimDrive._live)
 (O_STATUSWORD, O_POSITION, O_VELOCITY, O_TORQUE, O_INPUTS, O_MODE, O_ERROR_REGISTER, O_ERROR_CODE,
  O_CONTROLWORD) = range(1, 10)
 TPDO_OBJECT = {0x6041: O_STATUSWORD, 0x6064: O_POSITION, 0x606C: O_VELOCITY, 0x6077: O_TORQUE,
                0x60FD: O_INPUTS, 0x6061: O_MODE, 0x1001: O_ERROR_REGISTER, 0x603F: O_ERROR_CODE,
                0x6040: O_CONTROLWORD}
 MAX_TPDO = 4
+#: RPDOs of one drive at most (0x1400..0x1403); a receiver's lookup value is drive << RPDO_SHIFT | RPDO
+MAX_RPDO, RPDO_SHIFT = 4, 2
+(RP_COB, RP_SIZE, RP_NOBJ, RP_PLEN, RP_LLEN, RP_PSEQ, RP_LSEQ, RP_OBJ) = range(8)
+RP_COLS = RP_OBJ + 4 * MAX_OBJ
+#: the column an RPDO's object is decoded into (the controlword's: through the 402 state machine);
+#: the drive ignores the other objects an RPDO maps
+RPDO_TARGET = {0x6040: C_CW, 0x6071: C_TT}
 RX_LATCHED = 64
 
 NMT_OPERATIONAL = 0x05
@@ -65,6 +81,17 @@ ER_GENERIC, ER_CURRENT, ER_PROFILE = 0x01, 0x02, 0x20
 CAN_MTU, CANFD_MTU, DATA_OFFSET = 16, 72, 8
 
 _jit = numba.njit(cache=True)
+
+
+@_jit
+def draw(ist, i):
+    """The next number in [0, 1) of drive ``i``'s splitmix64 generator (state: ist[i, C_RNG])."""
+    s = np.uint64(ist[i, C_RNG]) + np.uint64(0x9E3779B97F4A7C15)
+    ist[i, C_RNG] = np.int64(s)
+    z = (s ^ (s >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return np.float64(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
 @_jit
@@ -104,7 +131,9 @@ def _header(r, cid, n, flags, is_fd, iov, k):
 
 @_jit
 def _emcy(ist, i, code, rows, iov, cnt, fd, hdr_address, st):
-    """``SimDrive._emcy``: 0x080 + node, <HB5x> code, error register (0 with code 0)."""
+    """An EMCY: 0x080 + node, <HB5x> code, error register (0 with code 0); none from a muted drive."""
+    if ist[i, C_MUTE]:
+        return True
     k, _ = _row(rows, iov, cnt, fd, hdr_address, st)
     if k < 0:
         return False
@@ -121,7 +150,7 @@ def _emcy(ist, i, code, rows, iov, cnt, fd, hdr_address, st):
 
 @_jit
 def _fault(ist, i, code, register, rows, iov, cnt, fd, hdr_address, st):
-    """``SimDrive._fault`` (with its EMCY)."""
+    """A drive fault: FAULT REACTION ACTIVE, torque off, error code and register, its EMCY."""
     s = ist[i, C_STATE]
     if s == S_FAULT or s == S_FRA:
         return True
@@ -134,7 +163,8 @@ def _fault(ist, i, code, register, rows, iov, cnt, fd, hdr_address, st):
 
 @_jit
 def _controlword(ist, fst, par, i, cw, rows, iov, cnt, fd, hdr_address, st):
-    """``SimDrive._apply_controlword``."""
+    """A controlword: the 402 state machine's transitions, fault reset, homing on the current
+    position (mode 6, methods 35/37)."""
     old = ist[i, C_CW]
     edge_reset = (cw & 0x80) != 0 and (old & 0x80) == 0
     edge_homing = (cw & 0x10) != 0 and (old & 0x10) == 0
@@ -191,36 +221,70 @@ def _put(r, at, v, nbytes):
 
 
 @_jit
-def sync_drives(drives, ist, fst, par, rx, tpdo, dt, overcurrent_s, measured, switches, rows, iov,
-                cnt, fd, hdr_address, st):
+def _latch(ist, rx, rpdo, i):
+    """The RPDOs received since the last SYNC become the ones to apply (those latched before and not
+    applied, while the drive was not operational, are dropped)."""
+    if ist[i, C_RSEQ] == 0:
+        return
+    for j in range(ist[i, C_NRPDO]):
+        n = rpdo[i, j, RP_PLEN]
+        if n >= 0:
+            for b in range(n):
+                rx[i, j, RX_LATCHED + b] = rx[i, j, b]
+            rpdo[i, j, RP_LSEQ] = rpdo[i, j, RP_PSEQ]
+        rpdo[i, j, RP_LLEN] = n
+        rpdo[i, j, RP_PLEN] = -1
+    ist[i, C_NLATCHED] = ist[i, C_RSEQ]
+    ist[i, C_RSEQ] = 0
+
+
+@_jit
+def _apply_rpdo(ist, fst, par, rx, rpdo, i, j, rows, iov, cnt, fd, hdr_address, st):
+    """The latched RPDO ``j`` decoded into its objects' target columns (one shorter than the
+    mapping is ignored)."""
+    if rpdo[i, j, RP_LLEN] < rpdo[i, j, RP_SIZE]:
+        return True
+    for o in range(rpdo[i, j, RP_NOBJ]):
+        at = RP_OBJ + 4 * o
+        off, size, signed, target = rpdo[i, j, at], rpdo[i, j, at + 1], rpdo[i, j, at + 2], rpdo[i, j, at + 3]
+        v = np.int64(0)
+        for b in range(size):
+            v |= np.int64(rx[i, j, RX_LATCHED + off + b]) << (8 * b)
+        if signed and v >= np.int64(1) << (8 * size - 1):
+            v -= np.int64(1) << (8 * size)
+        if target == C_CW:
+            if not _controlword(ist, fst, par, i, v, rows, iov, cnt, fd, hdr_address, st):
+                return False
+        else:
+            ist[i, target] = v
+    return True
+
+
+@_jit
+def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, dt, overcurrent_s, measured, switches, rows,
+                iov, cnt, fd, hdr_address, st):
     """SYNC on one bus: latch, apply and answer for each of ``drives`` (global indices, in the
-    bus's order); ``overcurrent_s``: ``SimDrive.OVERCURRENT_TIME_S``.  Frames go into ``rows`` from row ``cnt[0]`` on (``iov[k]``: the row's length),
-    flushed with ``sendmmsg`` on ``fd`` when full (``fd`` < 0: the rows never fill).
-    0, or -1 when a flush failed (st: errno, first frame not sent)."""
+    bus's order); ``overcurrent_s``: ``SimDrive.OVERCURRENT_TIME_S``.  Frames go into ``rows``
+    from row ``cnt[0]`` on (``iov[k]``: the row's length), flushed with ``sendmmsg`` on ``fd`` when
+    full (``fd`` < 0: the rows never fill).  0, or -1 when a flush failed (st: errno, first frame
+    not sent)."""
     for m in range(drives.shape[0]):
         i = drives[m]
-        # SimDrive.latch
-        if ist[i, C_PLEN] >= 0:
-            n = ist[i, C_PLEN]
-            for b in range(n):
-                rx[i, RX_LATCHED + b] = rx[i, b]
-            ist[i, C_LLEN] = n
-            ist[i, C_PLEN] = -1
+        _latch(ist, rx, rpdo, i)
         if ist[i, C_NMT] != NMT_OPERATIONAL:
             continue
-        # the latched RPDO
-        if ist[i, C_LLEN] >= 0:
-            if ist[i, C_LLEN] >= ist[i, C_RSIZE]:
-                o = ist[i, C_RCW]
-                if o >= 0:
-                    cw = np.int64(rx[i, RX_LATCHED + o]) | (np.int64(rx[i, RX_LATCHED + o + 1]) << 8)
-                    if not _controlword(ist, fst, par, i, cw, rows, iov, cnt, fd, hdr_address, st):
-                        return -1
-                o = ist[i, C_RTT]
-                if o >= 0:
-                    v = np.int64(rx[i, RX_LATCHED + o]) | (np.int64(rx[i, RX_LATCHED + o + 1]) << 8)
-                    ist[i, C_TT] = v - 65536 if v >= 32768 else v
-            ist[i, C_LLEN] = -1
+        nl = ist[i, C_NLATCHED]
+        if nl:                                  # in the order they were received
+            nr = ist[i, C_NRPDO]
+            for q in range(nl):
+                for j in range(nr):
+                    if rpdo[i, j, RP_LLEN] >= 0 and rpdo[i, j, RP_LSEQ] == q:
+                        if not _apply_rpdo(ist, fst, par, rx, rpdo, i, j, rows, iov, cnt, fd,
+                                           hdr_address, st):
+                            return -1
+            for j in range(nr):
+                rpdo[i, j, RP_LLEN] = -1
+            ist[i, C_NLATCHED] = 0
         s = ist[i, C_STATE]
         if s == S_FRA:
             s = S_FAULT
@@ -233,11 +297,14 @@ def sync_drives(drives, ist, fst, par, rx, tpdo, dt, overcurrent_s, measured, sw
         ist[i, C_PREV] = prev
         raw = np.int64(np.rint(measured[i] * fst[i, F_CPM]))
         ist[i, C_RAW] = raw
+        if ist[i, C_FROZEN]:                    # the encoder reads what it read
+            shift = ist[i, C_FROZEN_COUNTS] - raw
+            ist[i, C_SHIFT] = shift
         pos = raw + shift
         ist[i, C_VEL] = np.int64(np.rint((pos - prev) / dt)) if dt > 0 else 0
         ist[i, C_INPUTS] = 0x4 if switches[i] and not ist[i, C_SWDEAD] else 0
         if s != S_FAULT:
-            # SimDrive._monitor
+            # the monitors: software position limit (once homed), following error (mode 6)
             if s == S_OE:
                 p = ist[i, C_RAW] + ist[i, C_SHIFT]
                 limited = False
@@ -268,6 +335,14 @@ def sync_drives(drives, ist, fst, par, rx, tpdo, dt, overcurrent_s, measured, sw
             fst[i, F_SAT] = 0.0
         count = ist[i, C_SYNC] + 1
         ist[i, C_SYNC] = count
+        if ist[i, C_DROP] > 0:                  # this SYNC's TPDOs dropped
+            ist[i, C_DROP] -= 1
+            continue
+        rate = fst[i, F_DROP_RATE]
+        if rate > 0.0 and draw(ist, i) < rate:
+            continue
+        if ist[i, C_MUTE]:
+            continue
         for j in range(tpdo.shape[1]):
             if tpdo[i, j, T_USED] == 0:
                 continue
@@ -318,7 +393,8 @@ def sync_drives(drives, ist, fst, par, rx, tpdo, dt, overcurrent_s, measured, sw
 
 @_jit
 def forces(ist, fst, direction, force, brakes):
-    """``SimDrive.force_n`` and ``SimDrive.braked`` of every drive into ``force``/``brakes``."""
+    """Every drive's force along its joint axis (N) and whether its brake holds (not OPERATION
+    ENABLED in mode 10) into ``force``/``brakes``."""
     for i in range(ist.shape[0]):
         force[i] = ist[i, C_APPLIED] * fst[i, F_RATED] * 1e-3 * direction[i]
         brakes[i] = not (ist[i, C_STATE] == S_OE and ist[i, C_MODE] == 10)
@@ -340,19 +416,19 @@ SYNC_COB_ID = 0x080
 
 
 @_jit
-def drain_rpdos(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx):
+def drain_rpdos(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, rpdo):
     """Read bus ``fd`` until nothing waits (``recvmmsg``, MSG_DONTWAIT, into ``rows``): each RPDO
-    of a drive the bank does (``lut[can_id]`` >= 0) is stored as its pending RPDO, as
-    ``BankDrive.on_rpdo`` does; at any other frame (``all_other``: every frame) DRAIN_OTHER with
+    of a drive (``lut[can_id]`` >= 0: drive << RPDO_SHIFT | its RPDO) is stored as that RPDO's
+    pending data, as ``BankDrive.on_rpdo`` stores one handed to Python; at any other frame (``all_other``: every frame) DRAIN_OTHER with
     state[R_ROW] the row for Python, then call again.  DRAIN_DONE when the socket is empty: a
     recvmmsg that filled fewer rows than it had found it empty (no second call to hear EAGAIN; a
     frame that comes after is the next drain's), DRAIN_INTERRUPTED (a signal: call again),
     DRAIN_FAILED (state[R_ERRNO])."""
-    return _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, False)
+    return _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, rpdo, False)
 
 
 @numba.njit(cache=True, inline="always")
-def _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, syncs):
+def _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, rpdo, syncs):
     """:func:`drain_rpdos`; with ``syncs`` a SYNC (while state[R_BUDGET] > 0) is counted handled
     and returned as _DRAIN_SYNC instead of DRAIN_OTHER."""
     n_rows = rows.shape[0]
@@ -379,34 +455,37 @@ def _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, sy
         cid = (np.int64(row[0]) | (np.int64(row[1]) << 8) | (np.int64(row[2]) << 16)
                | (np.int64(row[3]) << 24))
         length = np.int64(row[4]) if np.int64(hdr32[k * MMSGHDR_WORDS + MSG_LEN_WORD]) >= CAN_MTU else 0
-        i = lut[cid] if (cid < 0x800 and not all_other) else -1
-        if i < 0:
+        code = lut[cid] if (cid < 0x800 and not all_other) else -1
+        if code < 0:
             if syncs and cid == SYNC_COB_ID and not all_other and state[R_BUDGET] > 0:
                 state[R_HANDLED] += 1
                 return _DRAIN_SYNC
             state[R_ROW] = k
             return DRAIN_OTHER
         state[R_HANDLED] += 1
+        i, j = code >> RPDO_SHIFT, code & (MAX_RPDO - 1)
         if ist[i, C_NMT] == NMT_OPERATIONAL:
             n = min(length, CANFD_MTU - DATA_OFFSET)
             for b in range(n):
-                rx[i, b] = row[DATA_OFFSET + b]
-            ist[i, C_PLEN] = n
+                rx[i, j, b] = row[DATA_OFFSET + b]
+            if rpdo[i, j, RP_PLEN] < 0:              # its place in the order of reception
+                rpdo[i, j, RP_PSEQ] = ist[i, C_RSEQ]
+                ist[i, C_RSEQ] += 1
+            rpdo[i, j, RP_PLEN] = n
 
 
 # ---------------------------------------------------------------------- a lockstep port in one call
-#: :func:`drain_port`'s context (int64; :class:`sim_plant.drivebank.RawReceiver`): addresses, then sizes
-(X_RX_FD, X_RX_HDR, X_RX_ROWS, X_STATE, X_LUT, X_IST, X_FST, X_PAR, X_RX, X_TPDO, X_DRIVES,
- X_TX_FD, X_TX_HDR, X_TX_ROWS, X_TX_IOV, X_CNT, X_ST, X_Q, X_S, X_P, X_MEAS, X_HOME, X_SWITCH,
- X_R, X_NB, X_ND, X_NJ, X_NS, X_NP, X_TXR) = range(30)
-X_SIZE = 30
+#: :func:`drain_port`'s context (int64; :class:`sim_plant.rawreceiver.RawReceiver`): addresses, then sizes
+(X_RX_FD, X_RX_HDR, X_RX_ROWS, X_STATE, X_LUT, X_IST, X_FST, X_PAR, X_RX, X_RPDO, X_TPDO,
+ X_DRIVES, X_TX_FD, X_TX_HDR, X_TX_ROWS, X_TX_IOV, X_CNT, X_ST, X_Q, X_S, X_P, X_MEAS, X_HOME,
+ X_SWITCH, X_R, X_NB, X_ND, X_NJ, X_NS, X_NP, X_TXR) = range(31)
+X_SIZE = 31
 
 
 @_jit
 def drain_port(ctx, all_other, syncs, dt, overcurrent_s):
     """:func:`drain_rpdos` on one port that also answers its SYNCs (``syncs``; at most
-    state[R_BUDGET] of them, each counted in state[R_SYNCS]) as ``SimPlant._on_sync`` does with
-    the bank: the dynamics' encoder reading (:func:`sim_plant.kernels.measure`) and home switches
+    state[R_BUDGET] of them, each counted in state[R_SYNCS]) as ``SimPlant._on_sync`` does: the dynamics' encoder reading (:func:`sim_plant.kernels.measure`) and home switches
     sampled, then :func:`sync_drives` for the port's drives, TPDOs into the port's batch rows
     (``cnt[0]`` rows queued).  Returns as :func:`drain_rpdos`, or DRAIN_DIVERGED (a reading not
     finite, nothing answered) or DRAIN_SEND_FAILED (a full batch's flush failed)."""
@@ -416,9 +495,11 @@ def drain_port(ctx, all_other, syncs, dt, overcurrent_s):
     state = numba.carray(_ptr(ctx[X_STATE]), (R_SIZE,), np.int64)
     lut = numba.carray(_ptr(ctx[X_LUT]), (0x800,), np.int64)
     ist = numba.carray(_ptr(ctx[X_IST]), (NB, N_INT), np.int64)
-    rx = numba.carray(_ptr(ctx[X_RX]), (NB, 2 * RX_LATCHED), np.uint8)
+    rx = numba.carray(_ptr(ctx[X_RX]), (NB, MAX_RPDO, 2 * RX_LATCHED), np.uint8)
+    rpdo = numba.carray(_ptr(ctx[X_RPDO]), (NB, MAX_RPDO, RP_COLS), np.int64)
     while True:
-        r = _drain_rows(ctx[X_RX_FD], hdr32, ctx[X_RX_HDR], rows, state, lut, all_other, ist, rx, syncs)
+        r = _drain_rows(ctx[X_RX_FD], hdr32, ctx[X_RX_HDR], rows, state, lut, all_other, ist, rx,
+                        rpdo, syncs)
         if r != _DRAIN_SYNC:
             return r
         q = numba.carray(_ptr(ctx[X_Q]), (NJ,), np.float64)
@@ -434,7 +515,7 @@ def drain_port(ctx, all_other, syncs, dt, overcurrent_s):
         iov = numba.carray(_ptr(ctx[X_TX_IOV]), (TXR, 2), np.uint64)
         if sync_drives(numba.carray(_ptr(ctx[X_DRIVES]), (ND,), np.int64), ist,
                        numba.carray(_ptr(ctx[X_FST]), (NB, N_FLOAT), np.float64),
-                       numba.carray(_ptr(ctx[X_PAR]), (NB, N_PAR), np.int64), rx,
+                       numba.carray(_ptr(ctx[X_PAR]), (NB, N_PAR), np.int64), rx, rpdo,
                        numba.carray(_ptr(ctx[X_TPDO]), (NB, MAX_TPDO, T_COLS), np.int64),
                        dt, overcurrent_s, numba.carray(_ptr(ctx[X_MEAS]), (NJ,), np.float64), switches,
                        numba.carray(_ptr(ctx[X_TX_ROWS]), (TXR, CANFD_MTU), np.uint8), iov[:, 1],

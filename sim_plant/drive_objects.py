@@ -4,8 +4,11 @@
 canopen's ``LocalNode`` holds the dictionary built from the EDS and answers SDO requests;
 :class:`DriveObjects` checks each download (range, mappable objects, the PDO's length), keeps the
 decoded parameters the per-SYNC work reads, serves the live objects (0x6041, 0x6064, ...) from the
-drive's state and compiles the PDO mappings at NMT start into packers and preallocated frames.
-The state those callbacks act on (controlword, mode, ...) is the CiA 402 side, :class:`SimDrive`.
+drive's state and reads the PDO mappings at NMT start (COB-ID, transmission type, the objects and
+their formats; the drive bank compiles them into its tables, :mod:`sim_plant.drivebank`).  A TPDO
+may map only an object the drive holds live (``_live``): any other is refused at the mapping's
+download with the abort a real drive gives (0x06040041, not mappable).  The state those callbacks
+act on (controlword, mode, ...) is the CiA 402 side, :class:`SimDrive`.
 """
 
 from __future__ import annotations
@@ -19,13 +22,10 @@ from canopen.objectdictionary import ODVariable
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.busload import fd_length
-from drivers.master import CopyableMessage
 from drivers.settings import DriveSettings
 
+#: struct format of each data type a PDO may map
 _FMT = {0x1: "?", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
-
-#: RPDO objects the drive acts on: 1 controlword, 2 target torque (anything else: 0, ignored)
-_RPDO_KIND = {0x6040: 1, 0x6071: 2}
 
 
 class _Net:
@@ -116,7 +116,8 @@ class DriveObjects:
                     var = self._var(obj_index, obj_sub)
                 except KeyError:
                     raise SdoAbortedError(0x06020000) from None
-                if not var.pdo_mappable or len(var) != value & 0xFF:
+                if (not var.pdo_mappable or len(var) != value & 0xFF
+                        or (index >= 0x1A00 and obj_index not in self._live)):
                     raise SdoAbortedError(0x06040041)
         elif index == 0x6040:
             self.controlword_sdo = value
@@ -137,7 +138,8 @@ class DriveObjects:
 
     # ------------------------------------------------------------------ PDO mapping
     def _compile_pdos(self) -> None:
-        """At NMT start: the RPDO unpackers by COB-ID and the TPDO packers with their frames."""
+        """At NMT start: the RPDOs by COB-ID (``{cob: ((index, format), ...)}``) and the TPDOs
+        (``[(cob, transmission type, ((index, format), ...), data length)]``), as mapped now."""
         self._rpdo, self._tpdo = {}, []
         self._rated_n = float(self.get(0x6076)) * 1e-3
         self._max_permille = int(self.get(0x6072))
@@ -145,28 +147,22 @@ class DriveObjects:
             if 0x1400 + n in self.od:
                 cob = int(self.get(0x1400 + n, 1))
                 if not cob & 0x80000000:
-                    objs = self._mapping(0x1600 + n)
-                    st = struct.Struct("<" + "".join(f for _, f in objs))
-                    self._rpdo[cob & 0x7FF] = (st, st.size, tuple(_RPDO_KIND.get(i, 0) for i, _ in objs))
+                    self._rpdo[cob & 0x7FF] = self._mapping(0x1600 + n)
             if 0x1800 + n in self.od:
                 cob = int(self.get(0x1800 + n, 1))
                 if not cob & 0x80000000:
                     objs = self._mapping(0x1A00 + n)
-                    st = struct.Struct("<" + "".join(f for _, f in objs))
-                    size = st.size
+                    size = struct.calcsize("<" + "".join(f for _, f in objs))
                     if self.fd:
                         size = fd_length(size)
-                    msg = CopyableMessage(arbitration_id=cob & 0x7FF, data=bytearray(size),
-                                          is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
-                    self._tpdo.append((int(self.get(0x1800 + n, 2)), st.pack_into, msg.data,
-                                       tuple(i for i, _ in objs), msg))
+                    self._tpdo.append((cob & 0x7FF, int(self.get(0x1800 + n, 2)), objs, size))
         if self.on_pdo_change is not None:
             self.on_pdo_change()
 
-    def _mapping(self, index: int) -> list[tuple[int, str]]:
+    def _mapping(self, index: int) -> tuple[tuple[int, str], ...]:
         out = []
         for k in range(1, int(self.get(index, 0)) + 1):
             entry = int(self.get(index, k))
             var = self._var(entry >> 16, entry >> 8 & 0xFF)
             out.append((entry >> 16, _FMT[var.data_type]))
-        return out
+        return tuple(out)

@@ -1,40 +1,24 @@
-"""The compiled drive bank: the per-SYNC work of every simulated drive in one numba call per bus.
+"""The drive bank: the per-SYNC work of every simulated drive, one numba call per bus.
 
 :class:`DriveBank` holds the cyclic state of all the plant's drives in preallocated arrays (layout:
-:mod:`sim_plant.drive_kernels`) and answers a SYNC with :func:`sim_plant.drive_kernels.sync_drives`:
-latch, RPDO decode, CiA 402 state machine, monitors, position in counts, TPDOs (and the EMCYs of
-what happened) packed straight into the plant's raw batch rows (``sim_plant.rawbatch.RawBatch``) or,
-on a python-can bus, into the bank's rows and sent as messages.  :meth:`DriveBank.forces` gives the
-force and brake of every drive for the dynamics step.
+:mod:`sim_plant.drive_kernels`) and answers every SYNC with
+:func:`sim_plant.drive_kernels.sync_drives`: the RPDOs latched and decoded, the CiA 402 state
+machine, the monitors, the position in counts, the TPDOs (and the EMCYs of what happened) packed
+straight into the plant's raw batch rows (``sim_plant.rawbatch.RawBatch``) or, on a python-can
+bus, into the bank's rows and sent as messages by each drive's ``_send``.  The injected faults
+that act at a SYNC are columns of the arrays: a drop counter or rate (drawn from the drive's
+seeded generator), the held reading of a frozen encoder, the mute flag.  :meth:`DriveBank.forces`
+gives the force and brake of every drive for the dynamics step.
 
 :class:`BankDrive` is :class:`sim_plant.drives.SimDrive` with those attributes stored in the bank's
 arrays (descriptors), so everything else of the drive stays the Python of ``SimDrive``: SDO (its
 reads of 0x6041, 0x6064, ... see the arrays), NMT, heartbeat, EMCY injection, the faults of
-``sim_plant.faults``.
-
-The Python path.  A bus's SYNC runs ``SimDrive.on_sync`` for each of its drives (on the same
-arrays; ``DriveBank.python_syncs`` counts them) whenever one of its drives is, at that SYNC, in a
-state the kernel does not model (:meth:`BankDrive.in_bank` false, :meth:`DriveBank.can_sync`):
-
-- ``tpdo_drop`` active (a count of SYNCs left, or a rate): the kernel has no drop counter, and
-  a rate draws from the drive's Python ``random.Random``, whose sequence it cannot reproduce;
-- ``position_freeze`` active: the kernel has no column for the held reading;
-- muted (``SimDrive.mute``) or its ``send`` replaced otherwise: the kernel writes the frames into
-  the bus's batch, which a muted drive's frames must not reach;
-- an RPDO layout the kernel does not decode: more than one RPDO, or the controlword mapped other
-  than once as UNSIGNED16 or the target torque other than once as INTEGER16 (the kernel keeps one
-  RPDO per drive with one offset for each);
-- a TPDO layout the kernel does not pack: more than ``MAX_TPDO`` TPDOs, more than ``MAX_OBJ``
-  objects in one, or an object other than those of ``drive_kernels.TPDO_OBJECT``
-  (``SimDrive._live``);
-- a parameter of the kernel's parameter row (0x605A, 0x607D:01/02, 0x6065, 0x6098, 0x607C) it
-  cannot read (missing from the EDS): ``SimDrive.on_sync`` raises, or not, as it always did.
-
-The whole bus goes to Python, not the one drive: the kernel answers a bus's SYNC in one call,
-and the frames keep the drives' order.  The frames and the state are the same either way
-(tests/test_drive_bank.py holds the two to identical frames).  The ``bus_off`` fault mutes its
-bus's drives, but a port that is off answers no SYNC at all (the plant drops its frames before
-any drive sees them).
+``sim_plant.faults``.  At NMT start a drive's PDO mappings become the bank's tables: per RPDO the
+byte offset, size, sign and target column of each object it maps (``drive_kernels.RPDO_TARGET``;
+the drive ignores the others), per TPDO the live object of each entry (``drive_kernels.TPDO_OBJECT``).
+The parameter row the kernel reads at every SYNC (0x605A, 0x607D:01/02, 0x6065, 0x6098, 0x607C) is
+read again whenever the drive's parameters change (SDO download, NMT reset); an EDS without one of
+them is refused when the drive is built, naming the drive and the object.
 
 The receive side of a raw bus (``recvmmsg``, RPDOs stored and SYNCs answered in the kernel) is
 :class:`sim_plant.rawreceiver.RawReceiver`; :func:`step_context` is the context of the kernel that
@@ -95,6 +79,19 @@ class _Float(_Int):
         obj._fst[self.col] = value
 
 
+class _Held:
+    """The frozen encoder's held reading: None, or the counts in C_FROZEN_COUNTS."""
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        return int(obj._ist[K.C_FROZEN_COUNTS]) if obj._ist[K.C_FROZEN] else None
+
+    def __set__(self, obj, value) -> None:
+        obj._ist[K.C_FROZEN] = value is not None
+        obj._ist[K.C_FROZEN_COUNTS] = 0 if value is None else value
+
+
 class _StateField:
     def __get__(self, obj, owner=None):
         return self if obj is None else _STATES[obj._ist[K.C_STATE]]
@@ -104,15 +101,16 @@ class _StateField:
 
 
 class _ParamCache(dict):
-    """``SimDrive._param_cache`` that tells the bank its parameter row is stale when cleared."""
+    """``SimDrive._param_cache`` that has the bank read the drive's parameter row again when
+    cleared (the drive's parameters changed)."""
 
-    def __init__(self, bank: "DriveBank", i: int):
+    def __init__(self, drive: "BankDrive"):
         super().__init__()
-        self._bank, self._i = bank, i
+        self._drive = drive
 
     def clear(self) -> None:
         super().clear()
-        self._bank.stale.add(self._i)
+        self._drive._bank.read_params(self._drive)
 
 
 class BankDrive(SimDrive):
@@ -137,40 +135,26 @@ class BankDrive(SimDrive):
     nmt_state = _Int(K.C_NMT)
     switch_dead = _Bool(K.C_SWDEAD)
     _max_permille = _Int(K.C_MAXP)
+    muted = _Bool(K.C_MUTE)
+    _drop_count = _Int(K.C_DROP)
+    _drop_state = _Int(K.C_RNG)
+    _frozen_counts = _Held()
     _sat_s = _Float(K.F_SAT)
     _counts_per_m = _Float(K.F_CPM)
     _rated_n = _Float(K.F_RATED)
+    _drop_rate = _Float(K.F_DROP_RATE)
 
     def __init__(self, settings, eds, send, fd: bool = False, *, bank: "DriveBank", index: int):
         self._bank, self._i = bank, index
         self._ist, self._fst = bank.ist[index], bank.fst[index]
-        self._rxview = memoryview(bank.rx[index])
-        self._bank_sender = send
-        self._bank_rx = False
-        self._bank_tx = False
-        self._rpdo_cob = -1
+        self._rx, self._rp = bank.rx[index], bank.rpdo[index]
+        self._rx_view = [memoryview(r) for r in self._rx]
+        #: COB-ID -> the bank's RPDO (slot) it is stored in
+        self._rpdo_slot: dict[int, int] = {}
         self._ist[K.C_NODE] = settings.node_id
         bank.direction[index] = settings.direction
         super().__init__(settings, eds, send, fd=fd)
-
-    # ---------------------------------------------------------------- what makes it a Python drive
-    @property
-    def _send(self):
-        return self.__dict__["_send_fn"]
-
-    @_send.setter
-    def _send(self, fn) -> None:
-        self.__dict__["_send_fn"] = fn
-        self._bank.check(self)
-
-    @property
-    def _faulty(self) -> bool:
-        return self.__dict__.get("_faulty_flag", False)
-
-    @_faulty.setter
-    def _faulty(self, value: bool) -> None:
-        self.__dict__["_faulty_flag"] = value
-        self._bank.check(self)
+        bank.read_params(self)
 
     @property
     def _param_cache(self):
@@ -178,27 +162,16 @@ class BankDrive(SimDrive):
 
     @_param_cache.setter
     def _param_cache(self, value) -> None:
-        cache = _ParamCache(self._bank, self._i)
-        cache.update(value)
+        cache = _ParamCache(self)
+        dict.update(cache, value)
         self.__dict__["_param_cache_dict"] = cache
-        self._bank.stale.add(self._i)
-
-    def in_bank(self) -> bool:
-        """True when the kernel can do this drive's SYNC."""
-        d = self.__dict__
-        return (self._bank_rx and self._bank_tx and d.get("_send_fn") is self._bank_sender
-                and not (d.get("_frozen_counts") is not None or d.get("_drop_count", 0) > 0
-                         or d.get("_drop_rate", 0.0) > 0.0)
-                and self._i not in self._bank.unreadable)
-
-    def clear_faults(self) -> None:
-        super().clear_faults()
-        self._bank.check(self)
 
     # ---------------------------------------------------------------- PDO layouts into the bank
     def _reset_application(self) -> None:
         super()._reset_application()
-        self._ist[K.C_PLEN] = self._ist[K.C_LLEN] = -1
+        rp = self._rp
+        rp[:, K.RP_PLEN] = rp[:, K.RP_LLEN] = -1
+        self._ist[K.C_RSEQ] = self._ist[K.C_NLATCHED] = 0
         self._bank_pdos()
 
     def _compile_pdos(self) -> None:
@@ -206,75 +179,61 @@ class BankDrive(SimDrive):
         self._bank_pdos()
 
     def _bank_pdos(self) -> None:
-        ist = self._ist
-        ist[K.C_RSIZE], ist[K.C_RCW], ist[K.C_RTT] = 0, -1, -1
-        self._rpdo_cob = -1
-        self._bank_rx = len(self._rpdo) <= 1
-        for cob, (st, size, kinds) in self._rpdo.items():
-            fmt = st.format.lstrip("<")
-            at = 0
-            for kind, f in zip(kinds, fmt):
-                if kind == 1 and ist[K.C_RCW] < 0 and f == "H":
-                    ist[K.C_RCW] = at
-                elif kind == 2 and ist[K.C_RTT] < 0 and f == "h":
-                    ist[K.C_RTT] = at
-                elif kind:                                    # twice, or another type: Python
-                    self._bank_rx = False
-                at += struct.calcsize("<" + f)
-            ist[K.C_RSIZE] = size
-            self._rpdo_cob = cob
+        """The bank's RPDO and TPDO tables from the mappings (``DriveObjects._compile_pdos``); an
+        RPDO mapped before and now keeps what it received (its COB-ID's data)."""
+        rp, rx = self._rp, self._rx
+        old = {cob: (rp[j].copy(), rx[j].copy()) for cob, j in self._rpdo_slot.items()}
+        rp[:] = 0
+        rp[:, K.RP_COB] = rp[:, K.RP_PLEN] = rp[:, K.RP_LLEN] = -1
+        self._rpdo_slot = {}
+        for j, (cob, objs) in enumerate(self._rpdo.items()):
+            if cob in old:
+                rp[j], rx[j] = old[cob]
+            rp[j, K.RP_COB] = cob
+            at, n = 0, 0
+            for index, f in objs:
+                size = struct.calcsize("<" + f)
+                target = K.RPDO_TARGET.get(index, -1)
+                if target >= 0:
+                    rp[j, K.RP_OBJ + 4 * n:K.RP_OBJ + 4 * n + 4] = (at, size, f.islower(), target)
+                    n += 1
+                at += size
+            rp[j, K.RP_SIZE], rp[j, K.RP_NOBJ] = at, n
+            self._rpdo_slot[cob] = j
+        self._ist[K.C_NRPDO] = len(self._rpdo)
         self._bank.routes_changed = True
         tp = self._bank.tpdo[self._i]
         tp[:] = 0
-        self._bank_tx = len(self._tpdo) <= K.MAX_TPDO
-        for j, (every, pack_into, buf, objs, msg) in enumerate(self._tpdo[:K.MAX_TPDO]):
-            fmt = pack_into.__self__.format.lstrip("<")
-            codes = [K.TPDO_OBJECT.get(index, 0) for index in objs]
-            if len(objs) > K.MAX_OBJ or len(fmt) != len(objs) or not all(codes):
-                self._bank_tx = False          # SimDrive packs it (or fails as it always did)
-                continue
-            tp[j, :K.T_OBJ] = (1, every, msg.arbitration_id, len(buf),
-                               (CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0)) if msg.is_fd else 0,
-                               1 if msg.is_fd else 0, len(objs))
+        for j, (cob, every, objs, length) in enumerate(self._tpdo):
+            for index, _ in objs:
+                if index not in K.TPDO_OBJECT:          # an EDS default (downloads are refused)
+                    raise ValueError(f"drive {self.node_id}: TPDO {j + 1} maps 0x{index:04X}, which "
+                                     "the simulated drive does not hold live (not mappable)")
+            fd = self.fd
+            tp[j, :K.T_OBJ] = (1, every, cob, length, (CANFD_FDF | CANFD_BRS) if fd else 0,
+                               1 if fd else 0, len(objs))
             at = 0
-            for o, (code, f) in enumerate(zip(codes, fmt)):
+            for o, (index, f) in enumerate(objs):
                 size = struct.calcsize("<" + f)
-                tp[j, K.T_OBJ + 3 * o:K.T_OBJ + 3 * o + 3] = (code, at, size)
+                tp[j, K.T_OBJ + 3 * o:K.T_OBJ + 3 * o + 3] = (K.TPDO_OBJECT[index], at, size)
                 at += size
-        self._bank.check(self)
 
     # ---------------------------------------------------------------- RPDOs in the bank's rows
     def on_rpdo(self, cob: int, data: bytes) -> None:
-        if not self._bank_rx:
-            return super().on_rpdo(cob, data)
-        if self.nmt_state == NMT_OPERATIONAL and cob == self._rpdo_cob:
-            n = len(data)
-            self._rxview[:n] = data
-            self._ist[K.C_PLEN] = n
-
-    def latch(self) -> None:
-        if not self._bank_rx:
-            return super().latch()
-        ist = self._ist
-        n = ist[K.C_PLEN]
-        if n >= 0:
-            self._rxview[K.RX_LATCHED:K.RX_LATCHED + n] = self._rxview[:n]
-            ist[K.C_LLEN], ist[K.C_PLEN] = n, -1
-
-    def on_sync(self, now: float, dt: float, measured_m: float, home_switch: bool) -> None:
-        if not self._bank_rx:
-            return super().on_sync(now, dt, measured_m, home_switch)
-        n = int(self._ist[K.C_LLEN])
-        if n >= 0:
-            self._latched = {self._rpdo_cob: bytes(self._rxview[K.RX_LATCHED:K.RX_LATCHED + n])}
-        super().on_sync(now, dt, float(measured_m), bool(home_switch))
-        if not self._latched:
-            self._ist[K.C_LLEN] = -1
-        self._bank.check(self)             # a tpdo_drop count may have run out
+        """An RPDO handed to Python (a python-can bus): stored as the kernel's receiver stores it."""
+        j = self._rpdo_slot.get(cob)
+        if self.nmt_state == NMT_OPERATIONAL and j is not None:
+            n = min(len(data), K.RX_LATCHED)
+            self._rx_view[j][:n] = data[:n]
+            rp = self._rp[j]
+            if rp[K.RP_PLEN] < 0:
+                rp[K.RP_PSEQ] = self._ist[K.C_RSEQ]
+                self._ist[K.C_RSEQ] += 1
+            rp[K.RP_PLEN] = n
 
 
 class DriveBank:
-    """The arrays of ``n`` drives and the compiled SYNC of each bus's drives.
+    """The arrays of ``n`` drives and the SYNC of each bus's drives.
 
     :param ports: per bus, the global indices of its drives in the bus's order.
     """
@@ -283,66 +242,42 @@ class DriveBank:
         self.ist = np.zeros((n, K.N_INT), dtype=np.int64)
         self.fst = np.zeros((n, K.N_FLOAT))
         self.par = np.zeros((n, K.N_PAR), dtype=np.int64)
-        self.rx = np.zeros((n, 2 * K.RX_LATCHED), dtype=np.uint8)
+        self.rx = np.zeros((n, K.MAX_RPDO, 2 * K.RX_LATCHED), dtype=np.uint8)
+        self.rpdo = np.zeros((n, K.MAX_RPDO, K.RP_COLS), dtype=np.int64)
+        self.rpdo[:, :, K.RP_COB] = self.rpdo[:, :, K.RP_PLEN] = self.rpdo[:, :, K.RP_LLEN] = -1
         self.tpdo = np.zeros((n, K.MAX_TPDO, K.T_COLS), dtype=np.int64)
         self.direction = np.ones(n)
-        self.ist[:, K.C_PLEN] = self.ist[:, K.C_LLEN] = -1
         self.drives: list[BankDrive | None] = [None] * n
         self._port_drives = [np.asarray(p, dtype=np.int64) for p in ports]
-        self._port_sets = [frozenset(p) for p in ports]
-        #: drives the kernel does not do now / whose parameter row must be read again / that
-        #: could not be read (a parameter missing from the EDS)
-        self.python: set[int] = set(range(n))
-        self.stale: set[int] = set(range(n))
-        self.unreadable: set[int] = set()
-        # frames of a python-can bus: the bank's own rows (every drive's TPDOs and EMCYs fit)
-        rows = max(8, n * (K.MAX_TPDO + 3))
+        #: each drive alone (a python-can bus's SYNC: each drive's frames sent by its ``_send``)
+        self._one = [np.array([i], dtype=np.int64) for i in range(n)]
+        # frames of a python-can bus: the bank's own rows (one drive's TPDOs and EMCYs fit)
+        rows = 64
         self._rows = np.zeros((rows, K.CANFD_MTU), dtype=np.uint8)
         self._iov = np.zeros(rows, dtype=batchio.IOVEC)["iov_len"]
         self._cnt = np.zeros(2, dtype=np.int64)
         self._st = np.zeros(batchio.ST_SIZE, dtype=np.int64)
         self._meas = np.zeros(n)
         self._switches = np.zeros(n, dtype=bool)
-        #: SYNCs of a bus answered by the kernel / by SimDrive.on_sync (a drive it does not do)
-        self.compiled_syncs = 0
-        self.python_syncs = 0
         #: a drive's RPDO layout or a bus's COB-ID table changed: the receivers' tables are rebuilt
         self.routes_changed = True
         warm_up()
 
     def attach(self, drive: BankDrive) -> None:
         self.drives[drive._i] = drive
-        self.check(drive)
 
-    def check(self, drive: BankDrive) -> None:
-        """Whether ``drive`` is done by the kernel, after something it depends on changed."""
-        if self.drives[drive._i] is not drive:
-            return
-        if drive.in_bank():
-            self.python.discard(drive._i)
-        else:
-            self.python.add(drive._i)
+    def read_params(self, drive: BankDrive) -> None:
+        """``drive``'s parameter row (after its parameters changed: SDO download, NMT reset).
 
-    def _refresh(self) -> None:
-        """Read the parameter rows whose drive's parameters changed (SDO download, NMT reset)."""
-        stale, self.stale = self.stale, set()
-        for i in stale:
-            d = self.drives[i]
-            if d is None:
-                continue
+        :raises ValueError: its EDS has no such object (naming the drive and the object)."""
+        row = []
+        for index, sub in _PARAMS:
             try:
-                self.par[i] = [int(d.get(index, sub)) for index, sub in _PARAMS]
-            except (KeyError, TypeError, ValueError):
-                self.unreadable.add(i)       # SimDrive.on_sync raises (or not) as it always did
-            else:
-                self.unreadable.discard(i)
-            self.check(d)
-
-    def can_sync(self, k: int) -> bool:
-        """True when the kernel can answer this SYNC for every drive of bus ``k``."""
-        if self.stale:
-            self._refresh()
-        return not self.python or self.python.isdisjoint(self._port_sets[k])
+                row.append(int(drive.get(index, sub)))
+            except KeyError:
+                raise ValueError(f"drive {drive.node_id}: its EDS has no object 0x{index:04X}:{sub:02X}, "
+                                 "which the simulated drive reads at every SYNC") from None
+        self.par[drive._i] = row
 
     def sample(self, dyn):
         """(measured positions, home switches, all finite) of ``dyn`` as float and bool arrays."""
@@ -359,29 +294,33 @@ class DriveBank:
         self._switches[:] = sw
         return self._meas, self._switches, ok
 
-    def sync(self, k: int, dt: float, measured, switches, batch, send) -> None:
+    def sync(self, k: int, dt: float, measured, switches, batch) -> None:
         """The SYNC of bus ``k``: frames into ``batch`` (a raw bus's ``RawBatch``) or, with
-        ``batch`` None, sent one by one with ``send`` (python-can)."""
+        ``batch`` None (python-can), each drive's sent by its ``_send``."""
         cnt, st = self._cnt, self._st
         if batch is not None:
             cnt[0] = batch.count
-            r = K.sync_drives(self._port_drives[k], self.ist, self.fst, self.par, self.rx, self.tpdo,
-                              dt, BankDrive.OVERCURRENT_TIME_S, measured, switches, batch.rows, batch._iov_len, cnt,
-                              batch._sock.fileno(), batch._hdr_address, st)
+            r = K.sync_drives(self._port_drives[k], self.ist, self.fst, self.par, self.rx, self.rpdo,
+                              self.tpdo, dt, BankDrive.OVERCURRENT_TIME_S, measured, switches,
+                              batch.rows, batch._iov_len, cnt, batch._sock.fileno(), batch._hdr_address, st)
             batch.count = int(cnt[0])
             if r < 0:
                 batch.failed(int(cnt[1]), int(st[batchio.ST_ERRNO]))
             return
-        cnt[0] = 0
-        K.sync_drives(self._port_drives[k], self.ist, self.fst, self.par, self.rx, self.tpdo, dt,
-                      BankDrive.OVERCURRENT_TIME_S, measured, switches, self._rows, self._iov, cnt, -1, 0, st)
-        rows = self._rows
-        for j in range(int(cnt[0])):
-            r = rows[j]
-            cid, n, flags = int(r[0]) | int(r[1]) << 8 | int(r[2]) << 16 | int(r[3]) << 24, int(r[4]), int(r[5])
-            fd = self._iov[j] == K.CANFD_MTU
-            send(can.Message(arbitration_id=cid, data=bytes(r[8:8 + n]), is_extended_id=False,
-                             is_fd=bool(fd), bitrate_switch=bool(fd and flags & CANFD_BRS)))
+        rows, iov = self._rows, self._iov
+        for i in self._port_drives[k]:
+            cnt[0] = 0
+            K.sync_drives(self._one[i], self.ist, self.fst, self.par, self.rx, self.rpdo, self.tpdo, dt,
+                          BankDrive.OVERCURRENT_TIME_S, measured, switches, rows, iov, cnt, -1, 0, st)
+            if not cnt[0]:
+                continue
+            send = self.drives[i]._send
+            for j in range(int(cnt[0])):
+                r = rows[j]
+                cid, n, flags = int(r[0]) | int(r[1]) << 8 | int(r[2]) << 16 | int(r[3]) << 24, int(r[4]), int(r[5])
+                fd = iov[j] == K.CANFD_MTU
+                send(can.Message(arbitration_id=cid, data=bytes(r[8:8 + n]), is_extended_id=False,
+                                 is_fd=bool(fd), bitrate_switch=bool(fd and flags & CANFD_BRS)))
 
     def forces(self, force: np.ndarray, brakes: np.ndarray) -> None:
         """Every drive's ``force_n`` and ``braked`` into ``force`` and ``brakes``."""
@@ -424,7 +363,8 @@ class _WarmBatch:
 
 class _WarmBank:
     ist = np.zeros((1, K.N_INT), dtype=np.int64)
-    rx = np.zeros((1, 2 * K.RX_LATCHED), dtype=np.uint8)
+    rx = np.zeros((1, K.MAX_RPDO, 2 * K.RX_LATCHED), dtype=np.uint8)
+    rpdo = np.zeros((1, K.MAX_RPDO, K.RP_COLS), dtype=np.int64)
 
 
 def warm_up() -> None:
@@ -437,8 +377,7 @@ def warm_up() -> None:
     rows = np.zeros((4, K.CANFD_MTU), dtype=np.uint8)
     iov = np.zeros(4, dtype=batchio.IOVEC)["iov_len"]
     K.sync_drives(np.zeros(0, dtype=np.int64), ist, fst, np.zeros((1, K.N_PAR), dtype=np.int64),
-                  np.zeros((1, 2 * K.RX_LATCHED), dtype=np.uint8),
-                  np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64), 2e-4, 0.5, np.zeros(1),
+                  _WarmBank.rx, _WarmBank.rpdo, np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64), 2e-4, 0.5, np.zeros(1),
                   np.zeros(1, dtype=bool), rows, iov, np.zeros(2, dtype=np.int64), -1, 0,
                   np.zeros(batchio.ST_SIZE, dtype=np.int64))
     K.forces(ist, fst, np.ones(1), np.zeros(1), np.zeros(1, dtype=bool))
@@ -454,7 +393,7 @@ def warm_up() -> None:
         dyn = SimpleNamespace(n=1, dt=2e-4, q=S[lay["S"]["q"]], _S=S, _P=P, _meas=S[lay["S"]["meas"]],
                               home_switch_m=np.zeros(1))
         bank = SimpleNamespace(ist=ist, fst=fst, par=np.zeros((1, K.N_PAR), dtype=np.int64),
-                               rx=_WarmBank.rx, tpdo=np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64))
+                               rx=_WarmBank.rx, rpdo=_WarmBank.rpdo, tpdo=np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64))
         rcv.attach_sync(bank, np.zeros(0, dtype=np.int64), _WarmBatch(b), dyn)
         b.send(K.SYNC_COB_ID.to_bytes(4, "little") + bytes(K.CAN_MTU - 4))
         rcv.drain_syncing(bank, False, True, 1)

@@ -1,11 +1,14 @@
-"""Simulated CiA 402 linear-motor drives built from ``config/arrow-drive.eds``.
+"""Simulated CiA 402 linear-motor drives built from ``config/arrow-drive.eds``: all but the SYNC.
 
 Each :class:`SimDrive` is a CANopen slave: its object dictionary, SDO server and PDO mapping are
 :class:`sim_plant.drive_objects.DriveObjects` (canopen's ``LocalNode``); NMT (boot-up,
 start/stop/pre-operational/reset), the heartbeat producer and the consumer of the master's
-heartbeat (0x1016, reaction 0x6007), EMCY, the CiA 402 state machine, cyclic synchronous torque
-(mode 10), homing on the current position (mode 6, methods 35/37) and the PDOs' per-SYNC work are
-written here, driven by frames handed in by :class:`sim_plant.plant.SimPlant` (no threads).
+heartbeat (0x1016, reaction 0x6007), EMCY, the CiA 402 state machine of a controlword written by
+SDO, cyclic synchronous torque (mode 10) and homing on the current position (mode 6, methods
+35/37) are written here, driven by frames handed in by :class:`sim_plant.plant.SimPlant` (no
+threads).  What a drive does at a SYNC (the RPDOs latched and applied, the monitors, the position,
+the TPDOs) is the compiled drive bank's (:mod:`sim_plant.drive_kernels`, on the state of
+:class:`sim_plant.drivebank.BankDrive`: this class with its cyclic attributes in the bank's arrays).
 
 Timing: an RPDO received between two SYNCs is latched at the next SYNC and applied then; TPDOs sample
 the state at the SYNC. A drive that is not in OPERATION ENABLED in mode 10 holds its carriage with
@@ -16,10 +19,6 @@ then 0x6007: none, fault, disable voltage or quick stop).  Injected faults (``si
 :meth:`SimDrive.inject_emcy`, ``heartbeat_silent``, :meth:`SimDrive.drop_tpdos`,
 :meth:`SimDrive.freeze_position`, :meth:`SimDrive.jump_position`, ``sdo_silent``, :meth:`SimDrive.mute`
 (its bus off), ``switch_dead``; :meth:`SimDrive.clear_faults` undoes them.
-
-This class is the tested reference of the compiled drive bank (:mod:`sim_plant.drivebank`), which
-does the per-SYNC work of every drive in one numba call per bus on the state of
-:class:`sim_plant.drivebank.BankDrive` (this class, its cyclic attributes in the bank's arrays).
 """
 
 from __future__ import annotations
@@ -48,9 +47,6 @@ _NRTSO, _SOD, _RTSO, _SO = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABL
 _OE, _QS, _FRA, _FAULT = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE,
                           State.FAULT)
 
-#: TPDO mappings packed without the generic readers
-_SW_POS, _INPUTS = (0x6041, 0x6064), (0x60FD,)
-
 EMCY_OVER_CURRENT = 0x2310
 EMCY_HEARTBEAT = 0x8130
 EMCY_FOLLOWING_ERROR = 0x8611
@@ -66,8 +62,8 @@ def _drop(msg) -> None:
 class SimDrive(DriveObjects):
     """One simulated drive. ``settings`` gives its node-ID and physics (encoder resolution, sign).
 
-    ``send`` must copy or serialise a frame before it returns, as every python-can bus does: the
-    TPDO frames are preallocated and packed in place on every SYNC (as the master's RPDOs are).
+    ``send`` is where its frames go (a python-can bus's ``send``, a raw bus's batch): boot-up,
+    heartbeat, SDO responses, EMCYs, and on a python-can bus the bank's TPDOs.
     """
 
     OVERCURRENT_TIME_S = 0.5      # seconds of saturation at 0x6072 before an over-current fault
@@ -80,10 +76,10 @@ class SimDrive(DriveObjects):
         self.heartbeat_silent = False
         self.sdo_silent = False
         self.switch_dead = False
-        self._faulty = False           # a TPDO fault below is active (one check per SYNC otherwise)
-        self._drop_count = 0
-        self._drop_rate = 0.0
-        self._drop_rng = None
+        self.muted = False
+        self._drop_count = 0           # SYNCs whose TPDOs are dropped, from the next one on
+        self._drop_rate = 0.0          # or the probability of each SYNC's, drawn from:
+        self._drop_state = 0           # the state of the drive's generator (drive_kernels.draw)
         self._frozen_counts: int | None = None
         self._shift_at_freeze = 0
         self._jumped = 0               # counts added by encoder jumps
@@ -135,9 +131,6 @@ class SimDrive(DriveObjects):
         self.error_register = 0
         self.inputs = 0
         self._sw_state, self._sw_base = None, 0
-        # RPDO data by COB-ID: received since the last SYNC / latched at it (two dicts, swapped)
-        self._pending: dict[int, bytes] = {}
-        self._latched: dict[int, bytes] = {}
         self._sync_count = 0
         self._rpdo: dict[int, tuple] = {}
         self._tpdo: list[tuple] = []
@@ -193,10 +186,6 @@ class SimDrive(DriveObjects):
         if self.nmt_state in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL) and not self.sdo_silent:
             self.node.sdo.on_request(0x600 + self.node_id, data, 0.0)
 
-    def on_rpdo(self, cob: int, data: bytes) -> None:
-        if self.nmt_state == NMT_OPERATIONAL and cob in self._rpdo:
-            self._pending[cob] = bytes(data)
-
     def handles_rpdo(self, cob: int) -> bool:
         return cob in self._rpdo
 
@@ -216,90 +205,22 @@ class SimDrive(DriveObjects):
     def on_master_heartbeat(self, now: float) -> None:
         self._master_seen = now
 
-    def latch(self) -> None:
-        """At SYNC: the RPDOs received since the last SYNC become the ones to apply."""
-        if self._pending:
-            self._latched.clear()
-            self._latched, self._pending = self._pending, self._latched
-
-    def on_sync(self, now: float, dt: float, measured_m: float, home_switch: bool) -> None:
-        """Apply the latched RPDOs, run the state machine and monitoring, send the TPDOs."""
-        if self.nmt_state != NMT_OPERATIONAL:
-            return
-        latched = self._latched
-        if latched:
-            rpdo = self._rpdo
-            for cob, data in latched.items():
-                st, size, kinds = rpdo[cob]
-                if len(data) < size:
-                    continue
-                for kind, value in zip(kinds, st.unpack_from(data)):
-                    if kind == 1:
-                        self._apply_controlword(value)
-                    elif kind == 2:
-                        self.target_torque = value
-            latched.clear()
-        state = self.state
-        if state is _FRA:
-            self.state = state = _FAULT
-        elif state is _QS and self.get(0x605A) in (1, 2):
-            self.state = state = _SOD
-        shift = self._shift
-        prev = self._raw_counts + shift
-        self._prev_counts = prev
-        raw = self._raw_counts = int(round(measured_m * self._counts_per_m))
-        if self._faulty and self._frozen_counts is not None:
-            self._shift = shift = self._frozen_counts - raw     # the encoder reads what it read
-        pos = raw + shift
-        self._velocity = int(round((pos - prev) / dt)) if dt > 0 else 0
-        self.inputs = 0x4 if home_switch and not self.switch_dead else 0
-        if state is not _FAULT:
-            self._monitor(dt)
-            state = self.state
-        if state is _OE and self.mode == 10:
-            target = int(self.target_torque)
-            mx = self._max_permille
-            tq = mx if target > mx else (-mx if target < -mx else target)
-            self._sat_s = self._sat_s + dt if (target if target >= 0 else -target) >= mx else 0.0
-            if self._sat_s > self.OVERCURRENT_TIME_S:
-                self._fault(EMCY_OVER_CURRENT, ER_CURRENT)
-                tq = 0
-            self._applied_permille = tq if self.state is _OE else 0
-        else:
-            self._applied_permille = 0
-            self._sat_s = 0.0
-        self._sync_count = count = self._sync_count + 1
-        if self._faulty and self._drop_this_sync():
-            return
-        # one preallocated frame per TPDO, packed in place: every bus copies or serialises a
-        # frame when it is sent (python-can's virtual bus deep-copies it)
-        for every, pack_into, buf, objs, msg in self._tpdo:
-            if every != 1 and count % every:
-                continue
-            if objs == _SW_POS:
-                pack_into(buf, 0, self.statusword, self._raw_counts + self._shift)
-            elif objs == _INPUTS:
-                pack_into(buf, 0, self.inputs)
-            else:
-                pack_into(buf, 0, *[self._live[i]() for i in objs])
-            self._send(msg)
-
     # ------------------------------------------------------------------ injected faults
     def inject_emcy(self, code: int) -> None:
         """A drive fault: FAULT, with its EMCY (the error register from the code's class)."""
         register = {0x2: ER_CURRENT, 0x3: 0x04, 0x4: 0x08, 0x8: ER_COMMUNICATION}.get(code >> 12, 0)
         self._fault(code, register)
 
-    def drop_tpdos(self, count: int = 0, rate: float = 0.0, rng=None) -> None:
-        """Leave the next ``count`` SYNCs unanswered, or each SYNC with probability ``rate``."""
-        self._drop_count, self._drop_rate, self._drop_rng = int(count), float(rate), rng
-        self._faulty = True
+    def drop_tpdos(self, count: int = 0, rate: float = 0.0, seed: int = 0) -> None:
+        """Leave the next ``count`` SYNCs unanswered, or each SYNC with probability ``rate`` (drawn
+        from a generator seeded with ``seed``: a run is reproducible from it)."""
+        self._drop_count, self._drop_rate = int(count), float(rate)
+        self._drop_state = int(seed) & 0x7FFFFFFFFFFFFFFF
 
     def freeze_position(self) -> None:
         """The encoder reads its present value from now on."""
         self._frozen_counts = self._raw_counts + self._shift
         self._shift_at_freeze = self._shift
-        self._faulty = True
 
     def jump_position(self, metres: float) -> None:
         """The encoder reading jumps by ``metres`` (in the drive's direction of the joint axis)."""
@@ -311,6 +232,7 @@ class SimDrive(DriveObjects):
 
     def mute(self, muted: bool = True) -> None:
         """Nothing this drive sends reaches the bus (its bus is off), or again from now on."""
+        self.muted = muted
         if muted:
             if not hasattr(self, "_unmuted"):
                 self._unmuted = self._send
@@ -326,30 +248,8 @@ class SimDrive(DriveObjects):
             self._shift = self._shift_at_freeze + self._jumped
         self._shift -= self._jumped
         self._jumped = 0
-        self._faulty = False
-        self._drop_count, self._drop_rate, self._drop_rng = 0, 0.0, None
+        self._drop_count, self._drop_rate, self._drop_state = 0, 0.0, 0
         self._frozen_counts = None
-
-    def _drop_this_sync(self) -> bool:
-        if self._drop_count > 0:
-            self._drop_count -= 1
-            return True
-        if self._drop_rate > 0.0:
-            return self._drop_rng.random() < self._drop_rate
-        return False
-
-    def _monitor(self, dt: float) -> None:
-        state = self.state
-        if state is _FAULT or state is _FRA or state is not _OE:
-            return
-        pos = self._raw_counts + self._shift
-        if self.homed:
-            lo, hi = int(self.get(0x607D, 1)), int(self.get(0x607D, 2))
-            if lo < hi and not lo <= pos <= hi:
-                self._fault(EMCY_POSITION_LIMIT, ER_PROFILE)
-                return
-        if self.mode == 6 and abs(pos - self._hold_counts) > int(self.get(0x6065)):
-            self._fault(EMCY_FOLLOWING_ERROR, ER_PROFILE)
 
     def tick(self, now: float) -> None:
         """Heartbeat producer and the watch on the master's heartbeat."""

@@ -22,11 +22,9 @@ None) and :meth:`SimPlant._sender` (what a drive calls to send).  On a bus with 
 master's cycle does; other buses go through python-can.
 
 The drives are :class:`sim_plant.drivebank.BankDrive`: each SYNC of a bus is answered with one
-call of the compiled drive bank (:mod:`sim_plant.drivebank`), or, while one of its drives is in a
-state the kernel does not model (listed there), by ``SimDrive.on_sync`` of each of its drives on
-the bank's arrays.  On a raw bus :meth:`SimPlant._drain` reads with one ``recvmmsg`` kernel
-(:class:`sim_plant.rawreceiver.RawReceiver`) that stores the bank's RPDOs and hands every other
-frame to ``_react``.
+call of the drive bank's kernel (:mod:`sim_plant.drivebank`).  On a raw bus :meth:`SimPlant._drain`
+reads with one ``recvmmsg`` kernel (:class:`sim_plant.rawreceiver.RawReceiver`) that stores the
+drives' RPDOs, answers the SYNCs in lockstep, and hands every other frame to ``_react``.
 
 The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_positions()`` and
 ``home_switches()`` (:class:`sim_plant.dynamics.RobotPlant`; its ``sample()`` is used when present).
@@ -95,11 +93,10 @@ class SimPlant(StandaloneLoop):
         eds = eds or net.eds or DEFAULT_EDS
         self.drives: list[SimDrive] = []
         self._port_drives: list[list[SimDrive]] = [[] for _ in self.ports]
-        self._port_index: list[list[int]] = [[] for _ in self.ports]
         #: per port, COB-ID -> (kind, drive): 1 SDO request, 2 master heartbeat, 3 RPDO
         self._tables: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
         self._fixed: list[dict[int, tuple[int, SimDrive | None]]] = [{} for _ in self.ports]
-        #: the compiled drive bank (compiled here)
+        #: the drive bank (its kernels compiled here)
         ports_of: list[list[int]] = [[] for _ in self.ports]
         for j, d in enumerate(net.drives):
             ports_of[index[d.bus]].append(j)
@@ -112,7 +109,6 @@ class SimPlant(StandaloneLoop):
             drive.on_pdo_change = lambda k=k: self._route_rpdos(k)
             self.drives.append(drive)
             self._port_drives[k].append(drive)
-            self._port_index[k].append(len(self.drives) - 1)
             self._fixed[k][0x600 + d.node_id] = (1, drive)
         #: per raw port, the bank's receive side (None: frames read one by one)
         self._receivers: list[RawReceiver | None] = [
@@ -296,31 +292,10 @@ class SimPlant(StandaloneLoop):
             self.faults.apply_due(self.syncs)
             self._next_fault = self.faults.next_sync
         dyn = self.dynamics
-        bank = self.bank
-        if bank.can_sync(k):
-            measured, switches, ok = bank.sample(dyn)
-            if not ok:
-                raise diverged(dyn)
-            bank.sync(k, dyn.dt, measured, switches, self._batches[k], self.ports[k].send)
-            bank.compiled_syncs += 1
-            if k == 0:
-                self.syncs += 1
-                self._steps_due += 1
-            return
-        bank.python_syncs += 1
-        for d in self._port_drives[k]:          # a drive the kernel does not do: SimDrive's
-            d.latch()
-        sample = getattr(dyn, "sample", None)
-        if sample is not None:
-            measured, switches, ok = sample()
-        else:
-            m = dyn.measured_positions()
-            measured, switches, ok = m.tolist(), dyn.home_switches().tolist(), bool(np.isfinite(m).all())
+        measured, switches, ok = self.bank.sample(dyn)
         if not ok:
             raise diverged(dyn)
-        dt = dyn.dt
-        for d, i in zip(self._port_drives[k], self._port_index[k]):
-            d.on_sync(now, dt, measured[i], switches[i])
+        self.bank.sync(k, dyn.dt, measured, switches, self._batches[k])
         if k == 0:
             self.syncs += 1
             self._steps_due += 1           # the period after this SYNC, with the forces just latched
@@ -365,13 +340,12 @@ class SimPlant(StandaloneLoop):
                                 r.route(self._tables[j], self._port_drives[j])
                     if in_kernel:                # and the SYNCs _on_sync would answer with the bank
                         off = self._bus_off[k]
-                        syncs = not off and bank.can_sync(k) and rcv.sync_ready()
+                        syncs = not off and rcv.sync_ready()
                         budget = (min(self._next_fault - self.syncs, _MAX_BUDGET) if k == 0
                                   else _MAX_BUDGET)
                         more = rcv.drain_syncing(bank, off, syncs, int(budget))
                         n = rcv.synced()
                         if n:
-                            bank.compiled_syncs += n
                             self.syncs_in_kernel += n
                             if k == 0:
                                 self.syncs += n

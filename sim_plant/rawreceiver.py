@@ -42,19 +42,18 @@ class RawReceiver:
         self._address = self._hdr.ctypes.data
         self.state = np.zeros(K.R_SIZE, dtype=np.int64)
         self._mv = memoryview(self.rows.reshape(-1))
-        #: can_id -> drive whose pending RPDO the frame is (-1: Python's)
+        #: can_id -> drive << RPDO_SHIFT | RPDO whose pending data the frame is (-1: Python's)
         self.lut = np.full(0x800, -1, dtype=np.int64)
-        #: drain_syncing's context (attach_sync; None: the SYNCs are Python's)
+        #: drain_syncing's context (attach_sync; None: the SYNCs are answered by SimPlant._on_sync)
         self._sync = None
 
     def route(self, table: dict, drives: list) -> None:
-        """The lookup table from a port's COB-ID table (``SimPlant._tables[k]``): the RPDO of each
-        drive whose RPDOs the bank stores (a ``BankDrive`` with ``_bank_rx``)."""
+        """The lookup table from a port's COB-ID table (``SimPlant._tables[k]``): each RPDO to the
+        bank's row of its drive (a ``BankDrive``) and the drive's RPDO it is stored in."""
         self.lut[:] = -1
         for cob, (kind, d) in table.items():
-            if (kind == 3 and getattr(d, "_bank_rx", False) and cob == d._rpdo_cob
-                    and 0 <= cob < 0x800):
-                self.lut[cob] = d._i
+            if kind == 3 and 0 <= cob < 0x800:
+                self.lut[cob] = d._i << K.RPDO_SHIFT | d._rpdo_slot[cob]
 
     def drain(self, bank, all_other: bool) -> int:
         """One :func:`drain_rpdos` call: DRAIN_DONE or DRAIN_OTHER (:meth:`other` is the frame).
@@ -63,7 +62,7 @@ class RawReceiver:
             the daemon's cycle takes it as the in-process plant's bus failing)."""
         while True:
             r = K.drain_rpdos(self._fd, self._hdr32, self._address, self.rows, self.state, self.lut,
-                              all_other, bank.ist, bank.rx)
+                              all_other, bank.ist, bank.rx, bank.rpdo)
             if r == K.DRAIN_INTERRUPTED:
                 continue
             if r == K.DRAIN_FAILED:
@@ -86,7 +85,7 @@ class RawReceiver:
         drives = np.ascontiguousarray(port_drives, dtype=np.int64)
         arrays = {K.X_RX_HDR: self._hdr, K.X_RX_ROWS: self.rows, K.X_STATE: self.state, K.X_LUT: self.lut,
                   K.X_IST: bank.ist, K.X_FST: bank.fst, K.X_PAR: bank.par, K.X_RX: bank.rx,
-                  K.X_TPDO: bank.tpdo, K.X_DRIVES: drives, K.X_TX_HDR: batch._hdr,
+                  K.X_RPDO: bank.rpdo, K.X_TPDO: bank.tpdo, K.X_DRIVES: drives, K.X_TX_HDR: batch._hdr,
                   K.X_TX_ROWS: batch.rows, K.X_TX_IOV: batch._iov, K.X_CNT: cnt, K.X_ST: batch._st,
                   K.X_Q: dyn.q, K.X_S: dyn._S, K.X_P: dyn._P, K.X_MEAS: dyn._meas,
                   K.X_HOME: dyn.home_switch_m, K.X_SWITCH: switches}

@@ -383,11 +383,8 @@ def test_a_missing_tpdo_is_bridged_along_the_reference_not_read_as_a_stop():
     q, qdot = cyc.q.copy(), cyc.qdot.copy()
     v_d, a_d = cyc.reference.qdot_d.copy(), cyc.reference.qddot_d.copy()
     assert abs(qdot[2]) > 0.2
-    drive = hw.plant.drives[2]
-    sent = drive._send
-    drive._send = lambda msg: None if (msg.arbitration_id & 0x780) == 0x180 else sent(msg)   # TPDO lost
+    hw.plant.drives[2].drop_tpdos(count=1)                                  # its TPDOs lost
     cyc.step()
-    drive._send = sent
     assert not cyc.fb.fresh[2] and cyc.missed_feedback >= 1 and cyc.bridging
     dt = cyc.dt
     assert cyc.q[2] == pytest.approx(q[2] + dt * (v_d[2] + 0.5 * dt * a_d[2]), abs=1e-12)

@@ -1,11 +1,15 @@
-"""The compiled drive bank (sim_plant.drivebank) against SimDrive, its reference (every drive held in
-the bank's Python path, ``SimDrive.on_sync`` at every SYNC): one closed-loop
-lockstep run of the daemon's cycle on the in-process soft plant, done both ways, gives the same
-frames byte for byte and the same q and force in every cycle, through homing, the reference
-trajectory, disable and enable, an emergency stop (quick stop), a drive fault and its reset, and
-TPDOs dropped (the SYNCs the bank hands to SimDrive).  The bank's run is done twice: its SYNCs
-answered inside the receiving kernel (``drive_kernels.drain_port``, the lockstep default) and
-handed to Python (``SimPlant._on_sync``)."""
+"""The drive bank's kernel (sim_plant.drive_kernels.sync_drives, the one implementation of a
+simulated drive's SYNC) against its Python oracle (tests/oracles/sim_drive.py), frame by frame.
+
+One closed-loop lockstep run of the daemon's cycle on the in-process soft plant, done both ways,
+gives the same frames byte for byte and the same q and force in every cycle, through homing, the
+reference trajectory, disable and enable, an emergency stop (quick stop), a drive fault and its
+reset, TPDOs dropped by count and at a rate, and a drive muted.  The kernel's run is done twice:
+its SYNCs answered inside the receiving kernel (``drive_kernels.drain_port``, the lockstep
+default) and by ``SimPlant._on_sync``.  On a python-can bus the same against the oracle for every
+402 path, PDO layouts (several RPDOs in any order of reception, eight objects in one TPDO), a
+frozen encoder and the injected faults' columns; and the drops and the freeze held to their
+definitions directly."""
 
 from dataclasses import replace
 
@@ -18,34 +22,28 @@ from arrowd.loop.cycle import Cycle
 from arrowd.trajectory import plan_moves, reference_trajectory
 from drivers import PdoSettings
 from drivers.cia402 import State
-from sim_plant.drivebank import BankDrive
 
 from cyclehelp import OPEN, QUICK_HOMING, run_until, sim_config
-
-IN_BANK = BankDrive.in_bank
-
-
-def _python_path(self) -> bool:
-    """``BankDrive.in_bank`` of the reference: no drive is the kernel's, every SYNC is SimDrive's."""
-    return False
+from oracles import sim_drive as oracle
 
 
-def _drives(monkeypatch, compiled: bool) -> None:
-    """The plants built from now on: the drive bank's kernel (``compiled``) or the reference."""
-    monkeypatch.setattr(BankDrive, "in_bank", IN_BANK if compiled else _python_path)
+def _drives(monkeypatch, kernel: bool) -> None:
+    """The plants built from now on: the drive bank's kernel (``kernel``) or the oracle."""
+    if not kernel:
+        oracle.install(monkeypatch)
 
 
 #: drive 3's statusword and position by SDO at the end (the object dictionary's live values)
 SDO_DRIVE = 2
 
 
-def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict:
-    _drives(monkeypatch, compiled)
+def _scenario(monkeypatch, kernel: bool, syncs_in_kernel: bool = True) -> dict:
+    _drives(monkeypatch, kernel)
     cfg = sim_config(QUICK_HOMING)
     model = load_model(cfg)
     hw = CanopenHardware.from_config(cfg, model, seed=7)
     plant = hw.plant
-    assert plant.bank is not None
+    assert all(isinstance(d, oracle.OracleDrive) is not kernel for d in plant.drives)
     assert plant._sync_in_kernel == [True]
     if not syncs_in_kernel:
         plant._sync_in_kernel = [False]
@@ -89,9 +87,19 @@ def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict
     for _ in range(4000):                                           # CST under extended L1
         cyc.step()
     assert cyc.state == "running"
-    plant.add_fault("tpdo_drop", drive=5, count=2)                  # two SYNCs through SimDrive
+    plant.add_fault("tpdo_drop", drive=5, count=2)                  # two SYNCs unanswered
     for _ in range(20):
         cyc.step()
+    plant.add_fault("tpdo_drop", drive=2, rate=0.2)                 # bridged, no fault
+    for _ in range(60):
+        cyc.step()
+    plant.clear_faults()
+    plant.drives[3].mute()                                          # one SYNC's TPDOs lost
+    cyc.step()
+    plant.drives[3].mute(False)
+    for _ in range(5):
+        cyc.step()
+    assert cyc.state == "running", cyc.fault
     cyc.submit("stop")
     until(lambda c: c.state == "ready", 20000)
     cyc.submit("disable")
@@ -125,7 +133,6 @@ def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict
            "drives": [(dr.state, dr.controlword, dr.error_code, dr.error_register, dr.homed,
                        dr.position_counts, dr._velocity, dr._sync_count, dr.force_n, dr.braked)
                       for dr in plant.drives],
-           "bank": (plant.bank.compiled_syncs, plant.bank.python_syncs),
            "syncs_in_kernel": plant.syncs_in_kernel, "syncs": plant.syncs}
     cyc.shutdown()
     OPEN.remove(cyc)
@@ -136,14 +143,16 @@ def _scenario(monkeypatch, compiled: bool, syncs_in_kernel: bool = True) -> dict
 def runs():
     mp = pytest.MonkeyPatch()
     try:
-        out = {mode: _scenario(mp, mode) for mode in (False, True)}
-        out["python_syncs"] = _scenario(mp, True, syncs_in_kernel=False)
+        out = {False: _scenario(mp, False)}
+        mp.undo()                                          # the oracle's patches off
+        out[True] = _scenario(mp, True)
+        out["on_sync"] = _scenario(mp, True, syncs_in_kernel=False)
     finally:
         mp.undo()
     return out
 
 
-def test_the_bank_sends_the_frames_of_simdrive_byte_for_byte(runs):
+def test_the_bank_sends_the_frames_of_the_oracle_byte_for_byte(runs):
     ref, bank = runs[False], runs[True]
     assert len(ref["frames"]) > 150000
     assert ref["cycle_frames"] == bank["cycle_frames"]
@@ -153,8 +162,8 @@ def test_the_bank_sends_the_frames_of_simdrive_byte_for_byte(runs):
     assert ref["frames"] == bank["frames"]
 
 
-def test_the_syncs_answered_in_the_receiving_kernel_are_those_of_python(runs):
-    kernel, python = runs[True], runs["python_syncs"]
+def test_the_syncs_answered_in_the_receiving_kernel_are_those_of_on_sync(runs):
+    kernel, python = runs[True], runs["on_sync"]
     assert kernel["syncs_in_kernel"] > 12000
     assert kernel["syncs_in_kernel"] >= kernel["syncs"] - 10     # all but the injected faults' own
     assert python["syncs_in_kernel"] == 0
@@ -163,7 +172,6 @@ def test_the_syncs_answered_in_the_receiving_kernel_are_those_of_python(runs):
     for key in ("q", "force", "true_q"):
         assert np.array_equal(kernel[key], python[key]), key
     assert kernel["drives"] == python["drives"]
-    assert kernel["bank"] == python["bank"]
 
 
 def test_the_bank_gives_the_same_q_and_force_in_every_cycle(runs):
@@ -178,13 +186,9 @@ def test_the_bank_gives_the_same_q_and_force_in_every_cycle(runs):
     assert all(s is State.QUICK_STOP_ACTIVE for s in ref["states_after_estop"])
 
 
-def test_the_bank_did_the_syncs_and_handed_the_dropped_ones_to_simdrive(runs):
-    done, handed = runs[True]["bank"]
-    assert done > 12000
-    assert handed == 2                              # the two SYNCs of tpdo_drop
-    ref_done, ref_handed = runs[False]["bank"]
-    assert ref_done == 0 and ref_handed > 12000     # the reference: every SYNC SimDrive's
+def test_the_oracle_answered_every_sync_in_python(runs):
     assert runs[False]["syncs_in_kernel"] == 0
+    assert runs[False]["syncs"] == runs[True]["syncs"] > 12000
 
 
 def test_an_sdo_read_gives_the_live_statusword_and_position(runs):
@@ -196,35 +200,38 @@ def test_an_sdo_read_gives_the_live_statusword_and_position(runs):
 
 
 # ---------------------------------------------------------------------- frame by frame, python-can
-#: TPDO mappings of the frame-by-frame runs: the project's, the real-time cell's one CAN FD frame
-#: per drive (config/sim-rt.yaml), and the torque actual value in a third TPDO every third SYNC
-#: (not the velocity: a homing's jump of 0x6064 overflows SimDrive's own INTEGER32 0x606C)
+#: PDO mappings of the frame-by-frame runs (CAN FD, TPDOs, RPDOs): the project's, the real-time
+#: cell's one CAN FD frame per drive (config/sim-rt.yaml), the torque actual value in a third TPDO
+#: every third SYNC (not the velocity: a homing's jump of 0x6064 overflows the oracle's INTEGER32
+#: 0x606C), and the target torque and the controlword in two RPDOs (the target torque's first)
 MAPPINGS = {
-    "project": (False, None),
-    "one_fd_frame": (True, (PdoSettings(1, (0x6041, 0x6064, 0x60FD)),)),
+    "project": (False, None, None),
+    "one_fd_frame": (True, (PdoSettings(1, (0x6041, 0x6064, 0x60FD)),), None),
     "torque_every_3": (False, (PdoSettings(1, (0x6041, 0x6064)), PdoSettings(2, (0x60FD,)),
-                               PdoSettings(3, (0x6077,), every=3))),
+                               PdoSettings(3, (0x6077,), every=3)), None),
+    "two_rpdos": (False, None, (PdoSettings(1, (0x6071,)), PdoSettings(2, (0x6040,)))),
 }
 
 
-def _p402_frames(monkeypatch, compiled: bool, mapping: str):
+def _p402_frames(monkeypatch, kernel: bool, mapping: str):
     """The master's state walks and cyclic frames against the drives on a python-can ``virtual``
     bus (the bank's python-can path), with every 402 path the cycle above does not take: homing
     in mode 6 (method 37), the software position limit, a following error in mode 6, over-current,
     quick stop options 2 and 0 (to SWITCH ON DISABLED), a parameter written by SDO, TPDOs dropped at a
-    rate and a frozen encoder."""
+    rate, a frozen encoder and a muted drive."""
     from test_can_support import Rig, network
 
     from sim_plant.drives import SimDrive
 
     monkeypatch.setattr(SimDrive, "OVERCURRENT_TIME_S", 0.01)
-    fd, tpdos = MAPPINGS[mapping]
-    net = network(tpdos=tpdos)
+    fd, tpdos, rpdos = MAPPINGS[mapping]
+    net = network(tpdos=tpdos, **({"rpdos": rpdos} if rpdos else {}))
     if fd:
         net = replace(net, buses=tuple(replace(b, fd=True) for b in net.buses))
-    _drives(monkeypatch, compiled)
+    _drives(monkeypatch, kernel)
     rig = Rig(net=net, start=False)
     m, plant, dyn = rig.master, rig.plant, rig.dyn
+    assert all(isinstance(d, oracle.OracleDrive) is not kernel for d in plant.drives)
     frames, q = [], []
     n = m.n
     cw = np.full(n, 0x0F, dtype=np.uint16)
@@ -275,25 +282,26 @@ def _p402_frames(monkeypatch, compiled: bool, mapping: str):
         m.enable()
         plant.add_fault("tpdo_drop", drive=5, rate=0.3)
         plant.add_fault("position_freeze", drive=6)
+        plant.drives[0].mute()                                  # its over-current EMCY lost too
         cycles(100, force=np.full(n, 5.0))
         plant.clear_faults()
         cycles(50, force=np.full(n, -5.0))
         m.disable()
         cycles(10)
         spy()
-        bank = (plant.bank.compiled_syncs, plant.bank.python_syncs)
         drives = [(d.state, d.error_code, d.error_register, d.homed, d.position_counts, d.mode)
                   for d in plant.drives]
     finally:
         rig.close()
-    return frames, np.array(q), bank, drives
+    return frames, np.array(q), plant.syncs, drives
 
 
 @pytest.mark.parametrize("mapping", list(MAPPINGS))
-def test_the_bank_on_a_python_can_bus_sends_the_frames_of_simdrive(monkeypatch, mapping):
-    ref_frames, ref_q, (ref_done, ref_handed), ref_drives = _p402_frames(monkeypatch, False, mapping)
-    frames, q, (done, handed), drives = _p402_frames(monkeypatch, True, mapping)
-    assert ref_done == 0 and ref_handed > 300 and done > 300 and handed >= 100
+def test_the_bank_on_a_python_can_bus_sends_the_frames_of_the_oracle(monkeypatch, mapping):
+    ref_frames, ref_q, ref_syncs, ref_drives = _p402_frames(monkeypatch, False, mapping)
+    monkeypatch.undo()
+    frames, q, syncs, drives = _p402_frames(monkeypatch, True, mapping)
+    assert ref_syncs == syncs > 600
     assert any(fd for _, _, fd in ref_frames) is MAPPINGS[mapping][0]
     emcy = sorted({(cid, data[:2]) for cid, data, _ in ref_frames if 0x81 <= cid <= 0x86})
     codes = {int.from_bytes(c, "little") for _, c in emcy}

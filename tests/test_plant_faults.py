@@ -64,21 +64,29 @@ def test_add_fault_checks_as_the_config_does():
 
 
 def _drive():
-    """One simulated drive, operational and enabled in mode 10, sending into a list."""
+    """One simulated drive of a one-drive bank, operational and enabled in mode 10, sending into a
+    list; and its SYNC (the bank's kernel) at a measured position."""
+    import numpy as np
+
     from arrowd.config.bus import network_settings
     from drivers.master import DEFAULT_EDS
-    from sim_plant.drives import SimDrive
+    from sim_plant.drivebank import BankDrive, DriveBank
 
     net = network_settings(sim_config())
     sent = []
-    d = SimDrive(net.drives[0], DEFAULT_EDS, sent.append)
+    bank = DriveBank(1, [[0]])
+    d = BankDrive(net.drives[0], DEFAULT_EDS, sent.append, bank=bank, index=0)
+    bank.attach(d)
     d.boot(0.0)
     d.on_nmt(bytes([0x01, 0]), 0.0)
     d.mode = 10
     for cw in (0x06, 0x07, 0x0F):
         d._apply_controlword(cw)
     sent.clear()
-    return d, sent
+
+    def sync(q, switch=False):
+        bank.sync(0, 2e-4, np.array([q]), np.array([switch]), None)
+    return d, sent, sync
 
 
 def _tpdos(sent):
@@ -86,30 +94,64 @@ def _tpdos(sent):
 
 
 def test_tpdo_drop_count_leaves_exactly_that_many_syncs_unanswered():
-    d, sent = _drive()
+    d, sent, sync = _drive()
     d.drop_tpdos(count=3)
     answered = []
     for k in range(6):
         sent.clear()
-        d.on_sync(k * 2e-4, 2e-4, 0.001 * k, False)
+        sync(0.001 * k)
         answered.append(len(_tpdos(sent)) > 0)
     assert answered == [False, False, False, True, True, True]
+
+
+def test_tpdo_drop_rate_drops_the_syncs_its_seeded_generator_draws_below_the_rate():
+    from oracles.sim_drive import splitmix64
+
+    d, sent, sync = _drive()
+    d.drop_tpdos(rate=0.3, seed=1003)
+    answered, expected, state = [], [], 1003
+    for _ in range(400):
+        sent.clear()
+        sync(0.001)
+        answered.append(len(_tpdos(sent)) > 0)
+        state, u = splitmix64(state)
+        expected.append(u >= 0.3)
+    assert answered == expected
+    assert 0.2 < answered.count(False) / len(answered) < 0.4
+    d.clear_faults()
+    sent.clear()
+    sync(0.001)
+    assert _tpdos(sent)
+
+
+def test_a_muted_drive_sends_nothing_and_again_once_unmuted():
+    d, sent, sync = _drive()
+    d.mute()
+    sync(0.001)
+    d.inject_emcy(0x5000)
+    sync(0.001)
+    assert sent == [] and d.state.name == "FAULT"
+    d.mute(False)
+    sync(0.001)
+    assert _tpdos(sent)
 
 
 def test_position_freeze_and_encoder_jump_change_what_the_tpdo_says():
     import struct
 
-    d, sent = _drive()
+    d, sent, sync = _drive()
 
     def position(q):
         sent.clear()
-        d.on_sync(0.0, 2e-4, q, False)
+        sync(q)
         tp1 = next(m for m in _tpdos(sent) if m.arbitration_id == 0x181)
         return struct.unpack_from("<Hi", tp1.data)[1]
 
     assert position(0.0010) == 10000
     d.freeze_position()
     assert position(0.0020) == 10000 and position(0.0030) == 10000
+    d.jump_position(0.001)
+    assert position(0.0040) == 20000                        # a jump moves the held reading
     d.clear_faults()
     assert position(0.0030) == 30000
     d.jump_position(0.005)
@@ -121,17 +163,17 @@ def test_position_freeze_and_encoder_jump_change_what_the_tpdo_says():
 def test_heartbeat_stop_silences_only_the_heartbeat_and_emcy_faults_the_drive():
     from drivers.cia402 import State
 
-    d, sent = _drive()
+    d, sent, sync = _drive()
     d.heartbeat_silent = True
     d.tick(10.0)
     assert not [m for m in sent if m.arbitration_id == 0x701]
-    d.on_sync(0.0, 2e-4, 0.0, False)
+    sync(0.0)
     assert _tpdos(sent)
     sent.clear()
     d.inject_emcy(0x4310)
     emcy = [m for m in sent if m.arbitration_id == 0x081]
     assert len(emcy) == 1 and emcy[0].data[:3] == bytes([0x10, 0x43, 0x09])   # code, register temp|generic
-    d.on_sync(0.0, 2e-4, 0.0, False)
+    sync(0.0)
     assert d.state is State.FAULT and d.braked
 
 

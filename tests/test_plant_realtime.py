@@ -145,7 +145,7 @@ def test_the_batched_real_time_loop_latches_a_burst_of_rpdos_at_its_sync_and_ans
         got = []
         while not {0x181, 0x182} <= {m.arbitration_id for m in got}:
             got += _recv_until(master, lambda m: m.arbitration_id in (0x181, 0x182))
-        assert plant.syncs == 1 and plant.bank.compiled_syncs == 1
+        assert plant.syncs == 1
         assert [d.controlword for d in plant.drives] == [0x06, 0x06]
         assert one_by_one == []
     finally:
