@@ -10,10 +10,9 @@
    enabled in cyclic synchronous torque, and held by a PD on the true joint positions; per cycle the
    master sends SYNC + 6 RPDOs (untimed) and ``SimPlant.process_pending`` is timed: total
    (the lockstep plant cost), the dynamics inside it, the SYNC's drive work (``SimPlant._on_sync``:
-   sample, six ``SimDrive.on_sync``, the TPDOs sent) and the rest (frame reception and dispatch);
-   then the six drives' ``on_sync`` alone with a no-op send (the drive logic without the bus).
-   The drives are the compiled drive bank (``sim_plant.drivebank``; its kernel alone, into the
-   bank's own rows, is the "no bus" figure).
+   sample, the drive bank's SYNC, the TPDOs sent) and the rest (frame reception and dispatch);
+   then the drive bank's kernel alone (``sim_plant.drivebank``), into the bank's own rows: the
+   "no bus" figure (the drive logic without the bus).
 
     bench/plant_cost.py [--cycles N] [--config FILE] [--json FILE]
 
@@ -119,33 +118,19 @@ def lockstep_plant(cfg, model, cycles: int) -> dict:
         states = master.states()
         if any(s is not State.OPERATION_ENABLED for s in states):
             raise SystemExit(f"drives not enabled: {states}")
-        # the six drives' SYNC logic alone: on_sync with a no-op send (no bus); with the bank its
-        # kernel into the bank's own rows (frames packed, none sent)
-        sends = [d._send for d in plant.drives]
-        measured = dyn.measured_positions().tolist()
+        # the six drives' SYNC logic alone: the bank's kernel into its own rows (frames packed,
+        # none sent)
+        from sim_plant import drive_kernels as K
+        bank = plant.bank
         no_bus = []
-        bank = getattr(plant, "bank", None)
-        if bank is not None:
-            from sim_plant import drive_kernels as K
-            m_arr, sw = np.asarray(measured), np.zeros(n, dtype=bool)
-            idx = np.arange(n, dtype=np.int64)
-            for _ in range(cycles):
-                t0 = perf()
-                bank._cnt[0] = 0
-                K.sync_drives(idx, bank.ist, bank.fst, bank.par, bank.rx, bank.tpdo, dyn.dt, 0.5, m_arr,
-                              sw, bank._rows, bank._iov, bank._cnt, -1, 0, bank._st)
-                no_bus.append(perf() - t0)
-        try:
-            for d in plant.drives:
-                d._send = lambda msg: None
-            for _ in range(cycles if bank is None else 0):
-                t0 = perf()
-                for i, d in enumerate(plant.drives):
-                    d.on_sync(plant.t, dyn.dt, measured[i], False)
-                no_bus.append(perf() - t0)
-        finally:
-            for d, s in zip(plant.drives, sends):
-                d._send = s
+        m_arr, sw = dyn.measured_positions().copy(), np.zeros(n, dtype=bool)
+        idx = np.arange(n, dtype=np.int64)
+        for _ in range(cycles):
+            t0 = perf()
+            bank._cnt[0] = 0
+            K.sync_drives(idx, bank.ist, bank.fst, bank.par, bank.rx, bank.rpdo, bank.tpdo, bank.mt, dyn.dt, 0.5,
+                          m_arr, sw, bank._rows, bank._iov, bank._cnt, -1, 0, bank._st)
+            no_bus.append(perf() - t0)
     finally:
         master.close()
         plant.close()

@@ -11,13 +11,14 @@ frozen encoder), and the TPDOs (any of the live objects ``TPDO_OBJECT``, up to `
 and EMCYs packed as SocketCAN frames into the rows of the plant's raw batch
 (``sim_plant.rawbatch.RawBatch``) or of the bank's own buffer.  Injected faults are columns too: a
 muted drive's frames are not written; a drop counter, or a drop rate drawn from the drive's
-splitmix64 generator (:func:`draw`, seeded by the fault), leaves a SYNC's TPDOs unsent.
+Mersenne Twister (:func:`draw`: Python's ``random.Random``, from the state the fault's generator
+had), leaves a SYNC's TPDOs unsent.
 
 Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arrays):
 
 - ``ist`` int64 (n, N_INT): the columns ``C_*`` below (state code ``S_*``, mode, controlword, ...,
-  the injected faults' mute flag, drop count, generator state (uint64 bits), frozen flag and held
-  reading, the RPDOs' reception counter and how many were latched);
+  the injected faults' mute flag, drop count, frozen flag and held reading, the RPDOs' reception
+  counter and how many were latched);
 - ``fst`` float64 (n, N_FLOAT): ``F_SAT`` seconds at saturation, ``F_CPM`` counts per metre times
   the direction, ``F_RATED`` rated force in N, ``F_DROP_RATE`` the probability of a dropped SYNC;
 - ``par`` int64 (n, N_PAR): the parameters read on every SYNC (0x605A, 0x607D:1/2, 0x6065,
@@ -26,6 +27,7 @@ Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arra
 - ``rpdo`` int64 (n, MAX_RPDO, RP_COLS): per RPDO its COB-ID (-1: unused), length, number of
   decoded objects, pending and latched lengths (-1: none) and their order of reception, and per
   object its byte offset, size, whether it is signed and its target column (``RPDO_TARGET``);
+- ``mt`` int64 (n, MT_WORDS): the drop rate's generator, MT19937's 624 words and its position;
 - ``tpdo`` int64 (n, MAX_TPDO, T_COLS): per TPDO whether it is used, transmission type, COB-ID, data
   length, CAN FD flags, whether it is CAN FD, the number of objects and per object its code
   (``O_*``), byte offset and size.
@@ -46,9 +48,9 @@ S_NRTSO, S_SOD, S_RTSO, S_SO, S_OE, S_QS, S_FRA, S_FAULT = range(8)
 SW_BY_CODE = np.array([0x00, 0x40, 0x31, 0x33, 0x37, 0x17, 0x1F, 0x08], dtype=np.int64)
 
 (C_STATE, C_MODE, C_CW, C_TT, C_APPLIED, C_RAW, C_PREV, C_VEL, C_SHIFT, C_HOMED, C_HOMING, C_HOLD,
- C_ERRC, C_ERRR, C_INPUTS, C_SYNC, C_NMT, C_SWDEAD, C_MAXP, C_NODE, C_MUTE, C_DROP, C_RNG,
- C_FROZEN, C_FROZEN_COUNTS, C_RSEQ, C_NLATCHED, C_NRPDO) = range(28)
-N_INT = 28
+ C_ERRC, C_ERRR, C_INPUTS, C_SYNC, C_NMT, C_SWDEAD, C_MAXP, C_NODE, C_MUTE, C_DROP, C_FROZEN,
+ C_FROZEN_COUNTS, C_RSEQ, C_NLATCHED, C_NRPDO) = range(27)
+N_INT = 27
 F_SAT, F_CPM, F_RATED, F_DROP_RATE = range(4)
 N_FLOAT = 4
 P_QSO, P_LIM_LO, P_LIM_HI, P_FOLLOW, P_METHOD, P_HOME_OFFSET = range(6)
@@ -73,6 +75,9 @@ RP_COLS = RP_OBJ + 4 * MAX_OBJ
 #: the drive ignores the other objects an RPDO maps
 RPDO_TARGET = {0x6040: C_CW, 0x6071: C_TT}
 RX_LATCHED = 64
+#: MT19937: state words, then the position of the next (``random.Random.getstate()[1]``)
+MT_N, MT_M = 624, 397
+MT_WORDS = MT_N + 1
 
 NMT_OPERATIONAL = 0x05
 EMCY_OVER_CURRENT, EMCY_FOLLOWING_ERROR, EMCY_POSITION_LIMIT = 0x2310, 0x8611, 0x8612
@@ -84,14 +89,32 @@ _jit = numba.njit(cache=True)
 
 
 @_jit
-def draw(ist, i):
-    """The next number in [0, 1) of drive ``i``'s splitmix64 generator (state: ist[i, C_RNG])."""
-    s = np.uint64(ist[i, C_RNG]) + np.uint64(0x9E3779B97F4A7C15)
-    ist[i, C_RNG] = np.int64(s)
-    z = (s ^ (s >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    z = z ^ (z >> np.uint64(31))
-    return np.float64(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+def _mt_word(mt, i):
+    """The next 32-bit output of drive ``i``'s MT19937 (the twist of all 624 words when used up)."""
+    k = mt[i, MT_N]
+    if k >= MT_N:
+        for j in range(MT_N):
+            y = (mt[i, j] & 0x80000000) | (mt[i, (j + 1) % MT_N] & 0x7FFFFFFF)
+            v = mt[i, (j + MT_M) % MT_N] ^ (y >> 1)
+            if y & 1:
+                v ^= 0x9908B0DF
+            mt[i, j] = v
+        k = 0
+    mt[i, MT_N] = k + 1
+    y = mt[i, k]
+    y ^= y >> 11
+    y ^= (y << 7) & 0x9D2C5680
+    y ^= (y << 15) & 0xEFC60000
+    y ^= y >> 18
+    return y & 0xFFFFFFFF
+
+
+@_jit
+def draw(mt, i):
+    """The next number in [0, 1) of drive ``i``'s generator, as ``random.Random.random``."""
+    a = _mt_word(mt, i) >> 5
+    b = _mt_word(mt, i) >> 6
+    return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
 
 
 @_jit
@@ -261,8 +284,8 @@ def _apply_rpdo(ist, fst, par, rx, rpdo, i, j, rows, iov, cnt, fd, hdr_address, 
 
 
 @_jit
-def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, dt, overcurrent_s, measured, switches, rows,
-                iov, cnt, fd, hdr_address, st):
+def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, measured, switches,
+                rows, iov, cnt, fd, hdr_address, st):
     """SYNC on one bus: latch, apply and answer for each of ``drives`` (global indices, in the
     bus's order); ``overcurrent_s``: ``SimDrive.OVERCURRENT_TIME_S``.  Frames go into ``rows``
     from row ``cnt[0]`` on (``iov[k]``: the row's length), flushed with ``sendmmsg`` on ``fd`` when
@@ -339,7 +362,7 @@ def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, dt, overcurrent_s, measur
             ist[i, C_DROP] -= 1
             continue
         rate = fst[i, F_DROP_RATE]
-        if rate > 0.0 and draw(ist, i) < rate:
+        if rate > 0.0 and draw(mt, i) < rate:
             continue
         if ist[i, C_MUTE]:
             continue
@@ -476,10 +499,10 @@ def _drain_rows(fd, hdr32, hdr_address, rows, state, lut, all_other, ist, rx, rp
 
 # ---------------------------------------------------------------------- a lockstep port in one call
 #: :func:`drain_port`'s context (int64; :class:`sim_plant.rawreceiver.RawReceiver`): addresses, then sizes
-(X_RX_FD, X_RX_HDR, X_RX_ROWS, X_STATE, X_LUT, X_IST, X_FST, X_PAR, X_RX, X_RPDO, X_TPDO,
+(X_RX_FD, X_RX_HDR, X_RX_ROWS, X_STATE, X_LUT, X_IST, X_FST, X_PAR, X_RX, X_RPDO, X_TPDO, X_MT,
  X_DRIVES, X_TX_FD, X_TX_HDR, X_TX_ROWS, X_TX_IOV, X_CNT, X_ST, X_Q, X_S, X_P, X_MEAS, X_HOME,
- X_SWITCH, X_R, X_NB, X_ND, X_NJ, X_NS, X_NP, X_TXR) = range(31)
-X_SIZE = 31
+ X_SWITCH, X_R, X_NB, X_ND, X_NJ, X_NS, X_NP, X_TXR) = range(32)
+X_SIZE = 32
 
 
 @_jit
@@ -517,6 +540,7 @@ def drain_port(ctx, all_other, syncs, dt, overcurrent_s):
                        numba.carray(_ptr(ctx[X_FST]), (NB, N_FLOAT), np.float64),
                        numba.carray(_ptr(ctx[X_PAR]), (NB, N_PAR), np.int64), rx, rpdo,
                        numba.carray(_ptr(ctx[X_TPDO]), (NB, MAX_TPDO, T_COLS), np.int64),
+                       numba.carray(_ptr(ctx[X_MT]), (NB, MT_WORDS), np.int64),
                        dt, overcurrent_s, numba.carray(_ptr(ctx[X_MEAS]), (NJ,), np.float64), switches,
                        numba.carray(_ptr(ctx[X_TX_ROWS]), (TXR, CANFD_MTU), np.uint8), iov[:, 1],
                        numba.carray(_ptr(ctx[X_CNT]), (2,), np.int64), ctx[X_TX_FD], ctx[X_TX_HDR],

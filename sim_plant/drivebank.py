@@ -6,8 +6,9 @@
 machine, the monitors, the position in counts, the TPDOs (and the EMCYs of what happened) packed
 straight into the plant's raw batch rows (``sim_plant.rawbatch.RawBatch``) or, on a python-can
 bus, into the bank's rows and sent as messages by each drive's ``_send``.  The injected faults
-that act at a SYNC are columns of the arrays: a drop counter or rate (drawn from the drive's
-seeded generator), the held reading of a frozen encoder, the mute flag.  :meth:`DriveBank.forces`
+that act at a SYNC are columns of the arrays: a drop counter or rate (drawn in the kernel from the
+fault's generator, a ``random.Random`` whose state is copied into the bank), the held reading of a
+frozen encoder, the mute flag.  :meth:`DriveBank.forces`
 gives the force and brake of every drive for the dynamics step.
 
 :class:`BankDrive` is :class:`sim_plant.drives.SimDrive` with those attributes stored in the bank's
@@ -137,7 +138,6 @@ class BankDrive(SimDrive):
     _max_permille = _Int(K.C_MAXP)
     muted = _Bool(K.C_MUTE)
     _drop_count = _Int(K.C_DROP)
-    _drop_state = _Int(K.C_RNG)
     _frozen_counts = _Held()
     _sat_s = _Float(K.F_SAT)
     _counts_per_m = _Float(K.F_CPM)
@@ -165,6 +165,11 @@ class BankDrive(SimDrive):
         cache = _ParamCache(self)
         dict.update(cache, value)
         self.__dict__["_param_cache_dict"] = cache
+
+    def drop_tpdos(self, count: int = 0, rate: float = 0.0, rng=None) -> None:
+        super().drop_tpdos(count, rate, rng)
+        if rng is not None:                     # the kernel draws from a copy of its state
+            self._bank.mt[self._i] = rng.getstate()[1]
 
     # ---------------------------------------------------------------- PDO layouts into the bank
     def _reset_application(self) -> None:
@@ -246,6 +251,7 @@ class DriveBank:
         self.rpdo = np.zeros((n, K.MAX_RPDO, K.RP_COLS), dtype=np.int64)
         self.rpdo[:, :, K.RP_COB] = self.rpdo[:, :, K.RP_PLEN] = self.rpdo[:, :, K.RP_LLEN] = -1
         self.tpdo = np.zeros((n, K.MAX_TPDO, K.T_COLS), dtype=np.int64)
+        self.mt = np.zeros((n, K.MT_WORDS), dtype=np.int64)
         self.direction = np.ones(n)
         self.drives: list[BankDrive | None] = [None] * n
         self._port_drives = [np.asarray(p, dtype=np.int64) for p in ports]
@@ -301,7 +307,7 @@ class DriveBank:
         if batch is not None:
             cnt[0] = batch.count
             r = K.sync_drives(self._port_drives[k], self.ist, self.fst, self.par, self.rx, self.rpdo,
-                              self.tpdo, dt, BankDrive.OVERCURRENT_TIME_S, measured, switches,
+                              self.tpdo, self.mt, dt, BankDrive.OVERCURRENT_TIME_S, measured, switches,
                               batch.rows, batch._iov_len, cnt, batch._sock.fileno(), batch._hdr_address, st)
             batch.count = int(cnt[0])
             if r < 0:
@@ -310,7 +316,7 @@ class DriveBank:
         rows, iov = self._rows, self._iov
         for i in self._port_drives[k]:
             cnt[0] = 0
-            K.sync_drives(self._one[i], self.ist, self.fst, self.par, self.rx, self.rpdo, self.tpdo, dt,
+            K.sync_drives(self._one[i], self.ist, self.fst, self.par, self.rx, self.rpdo, self.tpdo, self.mt, dt,
                           BankDrive.OVERCURRENT_TIME_S, measured, switches, rows, iov, cnt, -1, 0, st)
             if not cnt[0]:
                 continue
@@ -377,7 +383,8 @@ def warm_up() -> None:
     rows = np.zeros((4, K.CANFD_MTU), dtype=np.uint8)
     iov = np.zeros(4, dtype=batchio.IOVEC)["iov_len"]
     K.sync_drives(np.zeros(0, dtype=np.int64), ist, fst, np.zeros((1, K.N_PAR), dtype=np.int64),
-                  _WarmBank.rx, _WarmBank.rpdo, np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64), 2e-4, 0.5, np.zeros(1),
+                  _WarmBank.rx, _WarmBank.rpdo, np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64),
+                  np.zeros((1, K.MT_WORDS), dtype=np.int64), 2e-4, 0.5, np.zeros(1),
                   np.zeros(1, dtype=bool), rows, iov, np.zeros(2, dtype=np.int64), -1, 0,
                   np.zeros(batchio.ST_SIZE, dtype=np.int64))
     K.forces(ist, fst, np.ones(1), np.zeros(1), np.zeros(1, dtype=bool))
@@ -393,7 +400,7 @@ def warm_up() -> None:
         dyn = SimpleNamespace(n=1, dt=2e-4, q=S[lay["S"]["q"]], _S=S, _P=P, _meas=S[lay["S"]["meas"]],
                               home_switch_m=np.zeros(1))
         bank = SimpleNamespace(ist=ist, fst=fst, par=np.zeros((1, K.N_PAR), dtype=np.int64),
-                               rx=_WarmBank.rx, rpdo=_WarmBank.rpdo, tpdo=np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64))
+                               rx=_WarmBank.rx, rpdo=_WarmBank.rpdo, mt=np.zeros((1, K.MT_WORDS), dtype=np.int64), tpdo=np.zeros((1, K.MAX_TPDO, K.T_COLS), dtype=np.int64))
         rcv.attach_sync(bank, np.zeros(0, dtype=np.int64), _WarmBatch(b), dyn)
         b.send(K.SYNC_COB_ID.to_bytes(4, "little") + bytes(K.CAN_MTU - 4))
         rcv.drain_syncing(bank, False, True, 1)

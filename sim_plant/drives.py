@@ -78,8 +78,8 @@ class SimDrive(DriveObjects):
         self.switch_dead = False
         self.muted = False
         self._drop_count = 0           # SYNCs whose TPDOs are dropped, from the next one on
-        self._drop_rate = 0.0          # or the probability of each SYNC's, drawn from:
-        self._drop_state = 0           # the state of the drive's generator (drive_kernels.draw)
+        self._drop_rate = 0.0          # or the probability of each SYNC's, drawn from
+        self._drop_rng = None          # this generator (a random.Random)
         self._frozen_counts: int | None = None
         self._shift_at_freeze = 0
         self._jumped = 0               # counts added by encoder jumps
@@ -211,11 +211,10 @@ class SimDrive(DriveObjects):
         register = {0x2: ER_CURRENT, 0x3: 0x04, 0x4: 0x08, 0x8: ER_COMMUNICATION}.get(code >> 12, 0)
         self._fault(code, register)
 
-    def drop_tpdos(self, count: int = 0, rate: float = 0.0, seed: int = 0) -> None:
-        """Leave the next ``count`` SYNCs unanswered, or each SYNC with probability ``rate`` (drawn
-        from a generator seeded with ``seed``: a run is reproducible from it)."""
-        self._drop_count, self._drop_rate = int(count), float(rate)
-        self._drop_state = int(seed) & 0x7FFFFFFFFFFFFFFF
+    def drop_tpdos(self, count: int = 0, rate: float = 0.0, rng=None) -> None:
+        """Leave the next ``count`` SYNCs unanswered, or each SYNC with probability ``rate`` drawn
+        from ``rng`` (a ``random.Random``: a run is reproducible from its seed)."""
+        self._drop_count, self._drop_rate, self._drop_rng = int(count), float(rate), rng
 
     def freeze_position(self) -> None:
         """The encoder reads its present value from now on."""
@@ -248,7 +247,7 @@ class SimDrive(DriveObjects):
             self._shift = self._shift_at_freeze + self._jumped
         self._shift -= self._jumped
         self._jumped = 0
-        self._drop_count, self._drop_rate, self._drop_state = 0, 0.0, 0
+        self._drop_count, self._drop_rate, self._drop_rng = 0, 0.0, None
         self._frozen_counts = None
 
     def tick(self, now: float) -> None:

@@ -10,7 +10,7 @@ from power-on.  :class:`FaultInjector` applies each one at its SYNC, before the 
 ``emcy``            the drive goes to FAULT and sends its EMCY (``code``, default 0x1000)
 ``heartbeat_stop``  the drive's heartbeat producer stops (its PDOs go on)
 ``tpdo_drop``       the drive's TPDOs of the next ``count`` SYNCs are not sent, or each SYNC's with
-                    probability ``rate`` (drawn from a generator seeded by the drive's number)
+                    probability ``rate`` (seeded by the drive's number)
 ``position_freeze`` the drive's encoder reads the value it had at ``at`` from then on
 ``encoder_jump``    the drive's encoder reading jumps by ``metres`` (a miscount)
 ``sdo_silent``      SDO requests to the drive go unanswered
@@ -26,6 +26,8 @@ connection option (0x6007) decide what the carriages do.
 """
 
 from __future__ import annotations
+
+import random
 
 from arrowd.config.reader import Section
 from sim_plant.config import FAULT_KINDS, PlantFault, parse_fault
@@ -99,7 +101,7 @@ class FaultInjector:
             if f.count:
                 d.drop_tpdos(count=f.count)
             else:
-                d.drop_tpdos(rate=f.rate, seed=1000 + f.drive)
+                d.drop_tpdos(rate=f.rate, rng=random.Random(1000 + f.drive))
         elif kind == "position_freeze":
             d.freeze_position()
         elif kind == "encoder_jump":

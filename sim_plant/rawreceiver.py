@@ -85,7 +85,7 @@ class RawReceiver:
         drives = np.ascontiguousarray(port_drives, dtype=np.int64)
         arrays = {K.X_RX_HDR: self._hdr, K.X_RX_ROWS: self.rows, K.X_STATE: self.state, K.X_LUT: self.lut,
                   K.X_IST: bank.ist, K.X_FST: bank.fst, K.X_PAR: bank.par, K.X_RX: bank.rx,
-                  K.X_RPDO: bank.rpdo, K.X_TPDO: bank.tpdo, K.X_DRIVES: drives, K.X_TX_HDR: batch._hdr,
+                  K.X_RPDO: bank.rpdo, K.X_MT: bank.mt, K.X_TPDO: bank.tpdo, K.X_DRIVES: drives, K.X_TX_HDR: batch._hdr,
                   K.X_TX_ROWS: batch.rows, K.X_TX_IOV: batch._iov, K.X_CNT: cnt, K.X_ST: batch._st,
                   K.X_Q: dyn.q, K.X_S: dyn._S, K.X_P: dyn._P, K.X_MEAS: dyn._meas,
                   K.X_HOME: dyn.home_switch_m, K.X_SWITCH: switches}

@@ -13,6 +13,7 @@ definitions directly."""
 
 from dataclasses import replace
 
+import can
 import numpy as np
 import pytest
 
@@ -313,3 +314,172 @@ def test_the_bank_on_a_python_can_bus_sends_the_frames_of_the_oracle(monkeypatch
     assert len(frames) == len(ref_frames) > 5000
     assert np.array_equal(q, ref_q)
     assert drives == ref_drives
+
+
+# ---------------------------------------------------------------------- PDO layouts, python-can
+#: the eight objects of the layout run's TPDO 3 (one CAN FD frame, 18 bytes)
+EIGHT = (0x6041, 0x6064, 0x6077, 0x60FD, 0x6061, 0x1001, 0x603F, 0x6040)
+
+
+def _layout_frames(monkeypatch, kernel: bool):
+    """Drives on a CAN FD python-can bus with the target torque and the controlword in two RPDOs
+    (0x200 + n, 0x300 + n), a third RPDO of the mode (ignored) and the target torque
+    (0x400 + n), and TPDO 3 of eight objects (0x380 + n); RPDOs sent in every order, twice in a
+    SYNC, shorter than their mapping, through enable, saturation and over-current, a fault reset,
+    a quick stop, with a muted drive, drops by rate and by count and a frozen encoder."""
+    from test_can_support import Rig, network
+
+    from sim_plant.drives import SimDrive
+
+    monkeypatch.setattr(SimDrive, "OVERCURRENT_TIME_S", 0.004)
+    net = network(rpdos=(PdoSettings(1, (0x6071,)), PdoSettings(2, (0x6040,))))
+    net = replace(net, buses=tuple(replace(b, fd=True) for b in net.buses))
+    _drives(monkeypatch, kernel)
+    rig = Rig(net=net, start=False)
+    m, plant, dyn, spy = rig.master, rig.plant, rig.dyn, rig.spy
+    assert all(isinstance(d, oracle.OracleDrive) is not kernel for d in plant.drives)
+    n = m.n
+    frames, q = [], []
+
+    def send(cid, data):
+        spy.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+
+    def sync(rpdos=()):
+        for cid, data in rpdos:
+            send(cid, data)
+        send(0x080, b"")
+        plant.process_pending()
+        q.append(dyn.q.copy())
+        frames.extend((f.arbitration_id, bytes(f.data), f.is_fd) for f in rig.frames())
+
+    try:
+        m.start()
+        m.nmt(0x80)                                         # pre-operational: map the PDOs
+        plant.process_pending()
+        for i in range(n):
+            nid = i + 1
+            m.write_object(i, 0x1402, 1, 0x400 + nid)
+            m.write_object(i, 0x1602, 0, 0)
+            m.write_object(i, 0x1602, 1, 0x60600008)
+            m.write_object(i, 0x1602, 2, 0x60710010)
+            m.write_object(i, 0x1602, 0, 2)
+            m.write_object(i, 0x1802, 1, 0x80000000 | (0x380 + nid))
+            m.write_object(i, 0x1A02, 0, 0)
+            for k, index in enumerate(EIGHT):
+                m.write_object(i, 0x1A02, k + 1, index << 16 | (8 if index in (0x6061, 0x1001) else
+                                                                 32 if index in (0x6064, 0x60FD) else 16))
+            m.write_object(i, 0x1A02, 0, len(EIGHT))
+            m.write_object(i, 0x1802, 2, 1)
+            m.write_object(i, 0x1802, 1, 0x380 + nid)
+        m.nmt(0x01)
+        plant.process_pending()
+        frames.extend((f.arbitration_id, bytes(f.data), f.is_fd) for f in rig.frames())
+
+        def cw(nid, word):
+            return 0x300 + nid, word.to_bytes(2, "little")
+
+        def tq(nid, permille):
+            return 0x200 + nid, permille.to_bytes(2, "little", signed=True)
+
+        def mode_tq(nid, permille, length=3):
+            return 0x400 + nid, (bytes([6]) + permille.to_bytes(2, "little", signed=True))[:length]
+
+        ids = range(1, n + 1)
+        for word in (0x06, 0x07, 0x0F):
+            sync([cw(nid, word) for nid in ids])
+        for k in range(200):
+            if k == 40:
+                plant.drives[1].mute()                      # drive 2: nothing reaches the bus
+                plant.add_fault("tpdo_drop", drive=3, rate=0.4)
+                plant.add_fault("position_freeze", drive=4)
+                plant.add_fault("tpdo_drop", drive=5, count=7)
+            if k == 80:
+                plant.clear_faults()
+            frames_k = []
+            for nid in ids:
+                pattern = (k + nid) % 5
+                if 100 <= k < 130:                          # saturated: over-current (EMCY)
+                    frames_k += [tq(nid, 3300 if nid % 2 else -3300)]
+                elif pattern == 0:
+                    frames_k += [tq(nid, 40 * nid), cw(nid, 0x0F)]
+                elif pattern == 1:
+                    frames_k += [cw(nid, 0x0F), tq(nid, -30 * nid)]
+                elif pattern == 2:                          # the later RPDO's torque applies
+                    frames_k += [mode_tq(nid, -50), tq(nid, 25)]
+                elif pattern == 3:                          # twice: the second, in the first's place
+                    frames_k += [tq(nid, 700), mode_tq(nid, 10, length=2), tq(nid, 650)]
+                else:
+                    frames_k += [tq(nid, 15), mode_tq(nid, 700)]
+            if k in (60, 135):                              # fault reset (0x80 edge), then enable
+                frames_k += [cw(nid, 0x80) for nid in ids]
+            if k in (61, 136):
+                frames_k += [cw(nid, 0x06) for nid in ids]
+            if k in (62, 137):
+                frames_k += [cw(nid, 0x07) for nid in ids]
+            if k in (20, 150):
+                frames_k += [cw(1, 0x02)]                   # drive 1: quick stop
+            sync(frames_k)
+        drives = [(d.state, d.error_code, d.error_register, d.position_counts, d.target_torque,
+                   d.controlword) for d in plant.drives]
+    finally:
+        rig.close()
+    return frames, np.array(q), drives
+
+
+def test_pdo_layouts_and_faults_on_a_python_can_bus_give_the_frames_of_the_oracle(monkeypatch):
+    ref_frames, ref_q, ref_drives = _layout_frames(monkeypatch, False)
+    monkeypatch.undo()
+    frames, q, drives = _layout_frames(monkeypatch, True)
+    eight = [d for cid, d, fd in ref_frames if 0x381 <= cid <= 0x386 and fd]
+    assert len(eight) > 300 and {len(d) for d in eight} == {20}
+    codes = {int.from_bytes(d[:2], "little") for cid, d, _ in ref_frames if 0x81 <= cid <= 0x86}
+    assert {0x2310, 0x0000} <= codes, [hex(c) for c in codes]
+    first = next((k for k, (a, b) in enumerate(zip(ref_frames, frames)) if a != b), None)
+    assert first is None, (first, ref_frames[first], frames[first])
+    assert len(frames) == len(ref_frames)
+    assert np.array_equal(q, ref_q)
+    assert np.ptp(ref_q, axis=0).max() > 1e-4                     # the carriages moved
+    assert drives == ref_drives
+
+
+def _one_drive(eds=None):
+    """A drive of a one-drive bank in PRE-OPERATIONAL, its frames into a list."""
+    from arrowd.config.bus import network_settings
+    from drivers.master import DEFAULT_EDS
+    from sim_plant.drivebank import BankDrive, DriveBank
+
+    net = network_settings(sim_config())
+    sent = []
+    bank = DriveBank(1, [[0]])
+    d = BankDrive(net.drives[0], eds or DEFAULT_EDS, sent.append, bank=bank, index=0)
+    bank.attach(d)
+    d.boot(0.0)
+    sent.clear()
+    return d, sent
+
+
+def _download(d, sent, index, sub, value, size=4):
+    """An expedited SDO download of ``size`` bytes: the server's reply (abort code, or 0)."""
+    sent.clear()
+    cs = 0x23 | (4 - size) << 2
+    d.on_sdo(bytes([cs, index & 0xFF, index >> 8, sub]) + value.to_bytes(size, "little") + bytes(4 - size))
+    reply = sent[-1].data
+    return int.from_bytes(reply[4:8], "little") if reply[0] == 0x80 else 0
+
+
+def test_a_tpdo_mapping_of_an_object_the_drive_does_not_hold_live_is_refused_as_a_drive_does():
+    d, sent = _one_drive()
+    assert _download(d, sent, 0x1A00, 0, 0, size=1) == 0
+    for entry in (0x60600008, 0x60710010, 0x60720010):      # mode, target torque, max torque
+        assert _download(d, sent, 0x1A00, 1, entry) == 0x06040041
+    assert _download(d, sent, 0x1A00, 1, 0x60770010) == 0       # torque actual: live
+    assert _download(d, sent, 0x1600, 1, 0x60600008) == 0       # an RPDO may map it (ignored)
+
+
+def test_an_eds_without_a_parameter_of_the_sync_is_refused_naming_drive_and_object(tmp_path):
+    from drivers.master import DEFAULT_EDS
+
+    eds = tmp_path / "no-6098.eds"
+    eds.write_text(open(DEFAULT_EDS).read().replace("[6098]", "[X6098]"))
+    with pytest.raises(ValueError, match=r"drive 1: its EDS has no object 0x6098:00"):
+        _one_drive(str(eds))

@@ -104,18 +104,17 @@ def test_tpdo_drop_count_leaves_exactly_that_many_syncs_unanswered():
     assert answered == [False, False, False, True, True, True]
 
 
-def test_tpdo_drop_rate_drops_the_syncs_its_seeded_generator_draws_below_the_rate():
-    from oracles.sim_drive import splitmix64
+def test_tpdo_drop_rate_drops_the_syncs_its_generator_draws_below_the_rate():
+    import random
 
     d, sent, sync = _drive()
-    d.drop_tpdos(rate=0.3, seed=1003)
-    answered, expected, state = [], [], 1003
-    for _ in range(400):
+    d.drop_tpdos(rate=0.3, rng=random.Random(1003))
+    answered, expected, rng = [], [], random.Random(1003)
+    for _ in range(1500):                       # past the generator's 624 words: a twist
         sent.clear()
         sync(0.001)
         answered.append(len(_tpdos(sent)) > 0)
-        state, u = splitmix64(state)
-        expected.append(u >= 0.3)
+        expected.append(rng.random() >= 0.3)
     assert answered == expected
     assert 0.2 < answered.count(False) / len(answered) < 0.4
     d.clear_faults()

@@ -5,8 +5,8 @@
 latched by swapping them), its own PDO codecs (``struct`` from the mappings that
 ``DriveObjects._compile_pdos`` reads) and the per-SYNC rule written out in Python: the latched
 RPDOs applied, the 402 state machine's SYNC steps, the monitors, the position (a frozen encoder's
-held reading), the TPDOs (dropped by count or by rate from the same splitmix64 generator, seeded by
-the fault), each frame sent with the drive's ``_send`` (a muted drive's is a no-op).  It shares
+held reading), the TPDOs (dropped by count, or by rate drawn from the fault's own ``random.Random``,
+which the kernel's MT19937 copies), each frame sent with the drive's ``_send`` (a muted drive's is a no-op).  It shares
 the drive's state (the bank's arrays, through ``BankDrive``'s attributes) and its non-SYNC Python
 (SDO, NMT, EMCY, ``_apply_controlword``, ``_fault``), not the kernel.
 
@@ -25,16 +25,6 @@ from sim_plant.rawreceiver import RawReceiver
 
 #: RPDO objects the drive acts on: 1 controlword, 2 target torque (anything else: 0, ignored)
 RPDO_KIND = {0x6040: 1, 0x6071: 2}
-_MASK = (1 << 64) - 1
-
-
-def splitmix64(state: int) -> tuple[int, float]:
-    """(next state, a number in [0, 1)): the drop rate's generator."""
-    s = (state + 0x9E3779B97F4A7C15) & _MASK
-    z = ((s ^ (s >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
-    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK
-    z ^= z >> 31
-    return s, (z >> 11) * (1.0 / 9007199254740992.0)
 
 
 class OracleDrive(BankDrive):
@@ -136,9 +126,7 @@ class OracleDrive(BankDrive):
             self._drop_count -= 1
             return True
         if self._drop_rate > 0.0:
-            state, u = splitmix64(self._drop_state & _MASK)
-            self._drop_state = state - (1 << 64) if state >= 1 << 63 else state
-            return u < self._drop_rate
+            return self._drop_rng.random() < self._drop_rate
         return False
 
     def _monitor(self) -> None:
