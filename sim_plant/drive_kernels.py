@@ -550,6 +550,27 @@ def drain_port(ctx, all_other, syncs, dt, overcurrent_s):
         state[R_BUDGET] -= 1
 
 
+@_jit
+def sync_port(ctx, measured, switches, dt, overcurrent_s):
+    """:func:`sync_drives` on the arrays of ``ctx`` (:func:`drain_port`'s layout: the bank's, the
+    drives, the rows, iovecs, count and send state), by address, with the SYNC's sample
+    (``measured``, ``switches``): a call that hands three arrays instead of seventeen."""
+    NB, TXR = ctx[X_NB], ctx[X_TXR]
+    iov = numba.carray(_ptr(ctx[X_TX_IOV]), (TXR, 2), np.uint64)
+    return sync_drives(numba.carray(_ptr(ctx[X_DRIVES]), (ctx[X_ND],), np.int64),
+                       numba.carray(_ptr(ctx[X_IST]), (NB, N_INT), np.int64),
+                       numba.carray(_ptr(ctx[X_FST]), (NB, N_FLOAT), np.float64),
+                       numba.carray(_ptr(ctx[X_PAR]), (NB, N_PAR), np.int64),
+                       numba.carray(_ptr(ctx[X_RX]), (NB, MAX_RPDO, 2 * RX_LATCHED), np.uint8),
+                       numba.carray(_ptr(ctx[X_RPDO]), (NB, MAX_RPDO, RP_COLS), np.int64),
+                       numba.carray(_ptr(ctx[X_TPDO]), (NB, MAX_TPDO, T_COLS), np.int64),
+                       numba.carray(_ptr(ctx[X_MT]), (NB, MT_WORDS), np.int64),
+                       dt, overcurrent_s, measured, switches,
+                       numba.carray(_ptr(ctx[X_TX_ROWS]), (TXR, CANFD_MTU), np.uint8), iov[:, 1],
+                       numba.carray(_ptr(ctx[X_CNT]), (2,), np.int64), ctx[X_TX_FD], ctx[X_TX_HDR],
+                       numba.carray(_ptr(ctx[X_ST]), (ST_SIZE,), np.int64))
+
+
 #: :func:`forces_step`'s context (int64; ``SimPlant._step``): addresses, then sizes
 (Y_IST, Y_FST, Y_DIRECTION, Y_FORCE, Y_BRAKES, Y_JAMMED, Y_S, Y_P, Y_NB, Y_NJ, Y_NS, Y_NP) = range(12)
 Y_SIZE = 12

@@ -260,14 +260,36 @@ class DriveBank:
         # frames of a python-can bus: the bank's own rows (one drive's TPDOs and EMCYs fit)
         rows = 64
         self._rows = np.zeros((rows, K.CANFD_MTU), dtype=np.uint8)
-        self._iov = np.zeros(rows, dtype=batchio.IOVEC)["iov_len"]
+        self._iovecs = np.zeros(rows, dtype=batchio.IOVEC)
+        self._iov = self._iovecs["iov_len"]
         self._cnt = np.zeros(2, dtype=np.int64)
         self._st = np.zeros(batchio.ST_SIZE, dtype=np.int64)
+        #: sync_port's contexts: per bus (its batch's rows; rebuilt for another batch), per drive
+        #: alone (the bank's rows, a python-can bus), and the arrays they address
+        self._port_ctx: dict[int, tuple[object, np.ndarray]] = {}
+        self._drive_ctx = [self._context(d, self._rows, self._iovecs, -1, 0) for d in self._one]
         self._meas = np.zeros(n)
         self._switches = np.zeros(n, dtype=bool)
         #: a drive's RPDO layout or a bus's COB-ID table changed: the receivers' tables are rebuilt
         self.routes_changed = True
         warm_up()
+
+    def _context(self, drives: np.ndarray, rows: np.ndarray, iovecs: np.ndarray, fd: int,
+                 hdr_address: int) -> np.ndarray:
+        """:func:`sim_plant.drive_kernels.sync_port`'s context: the bank's arrays, ``drives``, the
+        frames' rows and iovecs (flushed with ``sendmmsg`` on ``fd`` when full, ``fd`` < 0: never).
+        The arrays must outlive it (the bank's, a batch's)."""
+        ctx = np.zeros(K.X_SIZE, dtype=np.int64)
+        arrays = {K.X_IST: self.ist, K.X_FST: self.fst, K.X_PAR: self.par, K.X_RX: self.rx,
+                  K.X_RPDO: self.rpdo, K.X_TPDO: self.tpdo, K.X_MT: self.mt, K.X_DRIVES: drives,
+                  K.X_TX_ROWS: rows, K.X_TX_IOV: iovecs, K.X_CNT: self._cnt, K.X_ST: self._st}
+        for slot, a in arrays.items():
+            if not a.flags.c_contiguous:
+                raise ValueError(f"the SYNC kernel's array {slot} is not contiguous")
+            ctx[slot] = a.ctypes.data
+        ctx[K.X_TX_FD], ctx[K.X_TX_HDR] = fd, hdr_address
+        ctx[K.X_NB], ctx[K.X_ND], ctx[K.X_TXR] = self.ist.shape[0], drives.size, rows.shape[0]
+        return ctx
 
     def attach(self, drive: BankDrive) -> None:
         self.drives[drive._i] = drive
@@ -305,10 +327,13 @@ class DriveBank:
         ``batch`` None (python-can), each drive's sent by its ``_send``."""
         cnt, st = self._cnt, self._st
         if batch is not None:
+            held = self._port_ctx.get(k)
+            if held is None or held[0] is not batch:
+                held = self._port_ctx[k] = (batch, self._context(
+                    self._port_drives[k], batch.rows, batch._iov, batch._sock.fileno(),
+                    batch._hdr_address))
             cnt[0] = batch.count
-            r = K.sync_drives(self._port_drives[k], self.ist, self.fst, self.par, self.rx, self.rpdo,
-                              self.tpdo, self.mt, dt, BankDrive.OVERCURRENT_TIME_S, measured, switches,
-                              batch.rows, batch._iov_len, cnt, batch._sock.fileno(), batch._hdr_address, st)
+            r = K.sync_port(held[1], measured, switches, dt, BankDrive.OVERCURRENT_TIME_S)
             batch.count = int(cnt[0])
             if r < 0:
                 batch.failed(int(cnt[1]), int(st[batchio.ST_ERRNO]))
@@ -316,8 +341,7 @@ class DriveBank:
         rows, iov = self._rows, self._iov
         for i in self._port_drives[k]:
             cnt[0] = 0
-            K.sync_drives(self._one[i], self.ist, self.fst, self.par, self.rx, self.rpdo, self.tpdo, self.mt, dt,
-                          BankDrive.OVERCURRENT_TIME_S, measured, switches, rows, iov, cnt, -1, 0, st)
+            K.sync_port(self._drive_ctx[i], measured, switches, dt, BankDrive.OVERCURRENT_TIME_S)
             if not cnt[0]:
                 continue
             send = self.drives[i]._send
@@ -388,6 +412,7 @@ def warm_up() -> None:
                   np.zeros(1, dtype=bool), rows, iov, np.zeros(2, dtype=np.int64), -1, 0,
                   np.zeros(batchio.ST_SIZE, dtype=np.int64))
     K.forces(ist, fst, np.ones(1), np.zeros(1), np.zeros(1, dtype=bool))
+    K.sync_port(np.zeros(K.X_SIZE, dtype=np.int64), np.zeros(1), np.zeros(1, dtype=bool), 2e-4, 0.5)
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
     try:
         rcv = RawReceiver("warm-up", a)
