@@ -148,7 +148,10 @@ class BankDrive(SimDrive):
         self._bank, self._i = bank, index
         self._ist, self._fst = bank.ist[index], bank.fst[index]
         self._rx, self._rp = bank.rx[index], bank.rpdo[index]
+        # memoryviews: on_rpdo's reads and writes of single values without numpy scalars
         self._rx_view = [memoryview(r) for r in self._rx]
+        self._rp_view = [memoryview(r) for r in self._rp]
+        self._ist_view = memoryview(self._ist)
         #: COB-ID -> the bank's RPDO (slot) it is stored in
         self._rpdo_slot: dict[int, int] = {}
         self._ist[K.C_NODE] = settings.node_id
@@ -227,13 +230,15 @@ class BankDrive(SimDrive):
     def on_rpdo(self, cob: int, data: bytes) -> None:
         """An RPDO handed to Python (a python-can bus): stored as the kernel's receiver stores it."""
         j = self._rpdo_slot.get(cob)
-        if self.nmt_state == NMT_OPERATIONAL and j is not None:
+        ist = self._ist_view
+        if j is not None and ist[K.C_NMT] == NMT_OPERATIONAL:
             n = min(len(data), K.RX_LATCHED)
             self._rx_view[j][:n] = data[:n]
-            rp = self._rp[j]
+            rp = self._rp_view[j]
             if rp[K.RP_PLEN] < 0:
-                rp[K.RP_PSEQ] = self._ist[K.C_RSEQ]
-                self._ist[K.C_RSEQ] += 1
+                seq = ist[K.C_RSEQ]
+                rp[K.RP_PSEQ] = seq
+                ist[K.C_RSEQ] = seq + 1
             rp[K.RP_PLEN] = n
 
 

@@ -7,7 +7,7 @@ heartbeat (0x1016, reaction 0x6007), EMCY, the CiA 402 state machine of a contro
 SDO, cyclic synchronous torque (mode 10) and homing on the current position (mode 6, methods
 35/37) are written here, driven by frames handed in by :class:`sim_plant.plant.SimPlant` (no
 threads).  What a drive does at a SYNC (the RPDOs latched and applied, the monitors, the position,
-the TPDOs) is the compiled drive bank's (:mod:`sim_plant.drive_kernels`, on the state of
+the TPDOs) is the drive bank's kernel (:mod:`sim_plant.drive_kernels`, on the state of
 :class:`sim_plant.drivebank.BankDrive`: this class with its cyclic attributes in the bank's arrays).
 
 Timing: an RPDO received between two SYNCs is latched at the next SYNC and applied then; TPDOs sample

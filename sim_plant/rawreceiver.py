@@ -1,4 +1,4 @@
-"""The receive side of one raw bus for the compiled drive bank (:mod:`sim_plant.drivebank`).
+"""The receive side of one raw bus for the drive bank (:mod:`sim_plant.drivebank`).
 
 :class:`RawReceiver` reads a raw CAN socket with ``recvmmsg`` into preallocated rows and stores the
 RPDOs of the bank's drives in the bank's arrays in one kernel call
