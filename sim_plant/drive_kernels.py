@@ -262,28 +262,6 @@ def _latch(ist, rx, rpdo, i):
 
 
 @_jit
-def _apply_rpdo(ist, fst, par, rx, rpdo, i, j, rows, iov, cnt, fd, hdr_address, st):
-    """The latched RPDO ``j`` decoded into its objects' target columns (one shorter than the
-    mapping is ignored)."""
-    if rpdo[i, j, RP_LLEN] < rpdo[i, j, RP_SIZE]:
-        return True
-    for o in range(rpdo[i, j, RP_NOBJ]):
-        at = RP_OBJ + 4 * o
-        off, size, signed, target = rpdo[i, j, at], rpdo[i, j, at + 1], rpdo[i, j, at + 2], rpdo[i, j, at + 3]
-        v = np.int64(0)
-        for b in range(size):
-            v |= np.int64(rx[i, j, RX_LATCHED + off + b]) << (8 * b)
-        if signed and v >= np.int64(1) << (8 * size - 1):
-            v -= np.int64(1) << (8 * size)
-        if target == C_CW:
-            if not _controlword(ist, fst, par, i, v, rows, iov, cnt, fd, hdr_address, st):
-                return False
-        else:
-            ist[i, target] = v
-    return True
-
-
-@_jit
 def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, measured, switches,
                 rows, iov, cnt, fd, hdr_address, st):
     """SYNC on one bus: latch, apply and answer for each of ``drives`` (global indices, in the
@@ -301,10 +279,28 @@ def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, me
             nr = ist[i, C_NRPDO]
             for q in range(nl):
                 for j in range(nr):
-                    if rpdo[i, j, RP_LLEN] >= 0 and rpdo[i, j, RP_LSEQ] == q:
-                        if not _apply_rpdo(ist, fst, par, rx, rpdo, i, j, rows, iov, cnt, fd,
-                                           hdr_address, st):
-                            return -1
+                    if rpdo[i, j, RP_LLEN] < 0 or rpdo[i, j, RP_LSEQ] != q:
+                        continue
+                    if rpdo[i, j, RP_LLEN] < rpdo[i, j, RP_SIZE]:
+                        continue                # shorter than its mapping: ignored
+                    for o in range(rpdo[i, j, RP_NOBJ]):
+                        at = RP_OBJ + 4 * o
+                        base, size = RX_LATCHED + rpdo[i, j, at], rpdo[i, j, at + 1]
+                        v = np.int64(rx[i, j, base])
+                        if size > 1:
+                            v |= np.int64(rx[i, j, base + 1]) << 8
+                            if size > 2:
+                                v |= (np.int64(rx[i, j, base + 2]) << 16) | (np.int64(rx[i, j, base + 3]) << 24)
+                        if rpdo[i, j, at + 2]:
+                            top = np.int64(1) << (8 * size - 1)
+                            if v >= top:
+                                v -= top << 1
+                        target = rpdo[i, j, at + 3]
+                        if target == C_CW:
+                            if not _controlword(ist, fst, par, i, v, rows, iov, cnt, fd, hdr_address, st):
+                                return -1
+                        else:
+                            ist[i, target] = v
             for j in range(nr):
                 rpdo[i, j, RP_LLEN] = -1
             ist[i, C_NLATCHED] = 0
