@@ -244,24 +244,6 @@ def _put(r, at, v, nbytes):
 
 
 @_jit
-def _latch(ist, rx, rpdo, i):
-    """The RPDOs received since the last SYNC become the ones to apply (those latched before and not
-    applied, while the drive was not operational, are dropped)."""
-    if ist[i, C_RSEQ] == 0:
-        return
-    for j in range(ist[i, C_NRPDO]):
-        n = rpdo[i, j, RP_PLEN]
-        if n >= 0:
-            for b in range(n):
-                rx[i, j, RX_LATCHED + b] = rx[i, j, b]
-            rpdo[i, j, RP_LSEQ] = rpdo[i, j, RP_PSEQ]
-        rpdo[i, j, RP_LLEN] = n
-        rpdo[i, j, RP_PLEN] = -1
-    ist[i, C_NLATCHED] = ist[i, C_RSEQ]
-    ist[i, C_RSEQ] = 0
-
-
-@_jit
 def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, measured, switches,
                 rows, iov, cnt, fd, hdr_address, st):
     """SYNC on one bus: latch, apply and answer for each of ``drives`` (global indices, in the
@@ -271,7 +253,19 @@ def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, me
     not sent)."""
     for m in range(drives.shape[0]):
         i = drives[m]
-        _latch(ist, rx, rpdo, i)
+        if ist[i, C_RSEQ]:
+            # the RPDOs received since the last SYNC become the ones to apply (those latched before
+            # and not applied, while the drive was not operational, are dropped)
+            for j in range(ist[i, C_NRPDO]):
+                n = rpdo[i, j, RP_PLEN]
+                if n >= 0:
+                    for b in range(n):
+                        rx[i, j, RX_LATCHED + b] = rx[i, j, b]
+                    rpdo[i, j, RP_LSEQ] = rpdo[i, j, RP_PSEQ]
+                rpdo[i, j, RP_LLEN] = n
+                rpdo[i, j, RP_PLEN] = -1
+            ist[i, C_NLATCHED] = ist[i, C_RSEQ]
+            ist[i, C_RSEQ] = 0
         if ist[i, C_NMT] != NMT_OPERATIONAL:
             continue
         nl = ist[i, C_NLATCHED]
