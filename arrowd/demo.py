@@ -28,7 +28,7 @@ import numpy as np
 
 from arrowd import shipped
 from arrowd.cli.report import plot_run
-from arrowd.config import load_model
+from arrowd.config import load_config, load_model
 from arrowd.metrics import cartesian_errors, improvement_pct, tracking_rms_paper_units
 from arrowd.server.client import Client, Unreachable
 from arrowd.telemetry import load_run
@@ -37,7 +37,10 @@ from arrowd.trajectory import files, parse
 #: the shipped soft-plant configuration and reference trajectory (in the tree: config/, examples/)
 CONFIG = shipped.path("sim.yaml")
 REFERENCE = shipped.path("reference.yaml", "examples")
-START_TIMEOUT_S = 120.0
+#: how much longer than the config's loop.start_timeout_s (the cycle process's start, the
+#: kernels' compilation on a first start included) the demo waits for the socket: the supervisor's
+#: own start around it (the trajectory kernel, the socket)
+START_MARGIN_S = 120.0
 MOTION_TIMEOUT_S = 600.0
 RUNS = (("extended_l1", "extended L1"), ("extended_l1_friction", "extended L1 + friction"), ("l1", "L1"))
 SETTLE_S = 2.0          #: simulated seconds a controller holds X0 before its run
@@ -91,8 +94,10 @@ def start_daemon(config: Path, socket_path: str, out: Path) -> subprocess.Popen:
     return proc
 
 
-def wait_serving(proc: subprocess.Popen, socket_path: str, out: Path):
-    deadline = time.monotonic() + START_TIMEOUT_S
+def wait_serving(proc: subprocess.Popen, socket_path: str, out: Path, timeout_s: float):
+    """The daemon's client once it answers ``status``; the daemon exiting first, or ``timeout_s``
+    passing, is a DemoError naming its log."""
+    deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise DemoError(f"arrowd exited with code {proc.returncode}; see {out / 'arrowd.log'}")
@@ -104,7 +109,7 @@ def wait_serving(proc: subprocess.Popen, socket_path: str, out: Path):
             except (Unreachable, OSError):
                 pass
         time.sleep(0.2)
-    raise DemoError(f"arrowd did not answer within {START_TIMEOUT_S:.0f} s; see {out / 'arrowd.log'}")
+    raise DemoError(f"arrowd did not answer within {timeout_s:.0f} s; see {out / 'arrowd.log'}")
 
 
 def stop_daemon(proc: subprocess.Popen) -> int:
@@ -233,13 +238,14 @@ def main(argv: list[str] | None = None) -> int:
             else Path(args.moves).name)
     print(f"arrowd demo: {what} ({args.moves}) with extended L1, extended L1 + friction and L1")
     print(f"  config {args.config}, socket {socket_path}, output {out}")
+    start_timeout_s = load_config(args.config).loop.start_timeout_s + START_MARGIN_S
     proc = start_daemon(Path(args.config).absolute(), socket_path, out)
     client = None
     rc = 1
     results: dict = {}
     try:
         bar = Progress("starting arrowd")
-        client = wait_serving(proc, socket_path, out)
+        client = wait_serving(proc, socket_path, out, start_timeout_s)
         st = client.call("status")
         bar.done(f"{st['state']}, pid {proc.pid}, {st['cycle']['pacing']} at "
                  f"{st['cycle']['rate_hz']:.0f} Hz")

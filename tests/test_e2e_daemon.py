@@ -41,7 +41,7 @@ EXAMPLES = ROOT / "examples"
 BIN = Path(sys.executable).parent
 X0 = [0.0, 0.0, -0.30, 0.0]
 DT = 2e-4
-START_TIMEOUT_S = 120.0
+START_TIMEOUT_S = 420.0      # sim.yaml's loop.start_timeout_s (a first start compiles) and the supervisor's own start
 MOTION_TIMEOUT_S = 180.0
 DEFAULT_CONTROLLER = "extended_l1"        # control.controller of config/arrow.yaml (sim.yaml's base)
 
