@@ -20,8 +20,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 HERE_CONFIG = Path(__file__).resolve().parent
-#: the whole tier in the guest (boot, imports, every test): an upper bound, never a margin
-GUEST_TIMEOUT_S = 900.0
+#: the whole tier in the guest (boot, a second boot if the first hangs, imports, every test): an
+#: upper bound, never a margin (the tier takes 5-15 minutes beside the host's tests on 2 cores)
+GUEST_TIMEOUT_S = 1500.0
 #: one process's start-up in the guest (imports of numpy, scipy, canopen, numba's cache)
 START_S = 180.0
 #: environment of the processes a test starts
