@@ -1,7 +1,9 @@
 """Compiled (numba) SYNC of a bank of simulated CiA 402 drives (:mod:`sim_plant.drivebank`): the
 one implementation of what a simulated drive does at a SYNC (``tests/oracles/sim_drive.py`` is its
 Python reference, held to it frame by frame by tests/test_drive_bank.py).  One cohesive kernel set
-(the SYNC, its frames, and the raw bus's receive side that answers SYNCs in the same call).
+(the SYNC, its frames, and the raw bus's receive side that answers SYNCs in the same call), kept in
+one module over the 500 lines of docs/CONVENTIONS.md: the kernels share one array layout and call
+each other inline, and numba's cache knows a callee in another module as it was first compiled.
 
 At each SYNC, per drive: the RPDOs received since the last SYNC latched and decoded (each RPDO's
 objects by a table of byte offset, size, sign and target column; the controlword through the 402

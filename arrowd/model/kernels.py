@@ -77,6 +77,15 @@ def symmetric_eigenvalue_range(A, W):
     return lo, hi
 
 
+@njit(nogil=True)          # (compiled into its caller)
+def _undefined_dynamic_terms(k, Y, R, Yg, Ya):
+    """NaN for sample k's terms that need (J_m^T J_m)^-1: an unreachable or singular pose."""
+    Y[k, :, :] = math.nan
+    R[k, :, :] = math.nan
+    Yg[k, :, :] = math.nan
+    Ya[k, :, :] = math.nan
+
+
 @njit(nogil=True)        # cached where numba's cache directory is when first called: terms_kernel()
 def rail_arms_terms(X, Xd, Xdd, rail_y, rail_z, attach, length, branch, S, P, g,
                     box_low, box_high, max_cond, rail_lo, rail_hi, pairs, min_gap,
@@ -156,10 +165,7 @@ def rail_arms_terms(X, Xd, Xdd, rail_y, rail_z, attach, length, branch, S, P, g,
             qdot[k, :] = math.nan
             qddot[k, :] = math.nan
             Jm[k, :, :] = math.nan
-            Y[k, :, :] = math.nan
-            R[k, :, :] = math.nan
-            Yg[k, :, :] = math.nan
-            Ya[k, :, :] = math.nan
+            _undefined_dynamic_terms(k, Y, R, Yg, Ya)
             if first < 0:
                 first = k
             continue
@@ -199,10 +205,7 @@ def rail_arms_terms(X, Xd, Xdd, rail_y, rail_z, attach, length, branch, S, P, g,
                 break
         if not positive:
             limits[k, cond_slot] = CONDITION
-            Y[k, :, :] = math.nan
-            R[k, :, :] = math.nan
-            Yg[k, :, :] = math.nan
-            Ya[k, :, :] = math.nan
+            _undefined_dynamic_terms(k, Y, R, Yg, Ya)
             if first < 0:
                 first = k
             continue
