@@ -19,14 +19,17 @@ $(STAMP): $(PY) pyproject.toml
 
 venv: $(STAMP)
 
+# pytest-xdist: a worker per core, a test file's tests on one worker (tests/conftest.py)
+WORKERS := -n auto --dist loadfile
+
 # The whole suite, what CI runs (.ci/run): the linters first, then every tier.
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(WORKERS)
 
 # The edit loop: the unit tier, without the daemon runs, the network namespaces, SocketCAN and the
 # long ones (the markers in pyproject.toml).
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not e2e and not netns and not vcan and not slow"
+	$(PY) -m pytest -q $(WORKERS) -m "not e2e and not netns and not vcan and not slow"
 
 # ruff (pyflakes, bugbear, import order) and import-linter (the layering's contracts), both
 # configured in pyproject.toml; no cache, so that a module that became a package is seen as one.

@@ -6,13 +6,21 @@ private network namespace, ``slow`` one that takes more than a few seconds on it
 the SocketCAN tier (tests/vcan marks its own files).  ``TIERS`` below is the one list of which
 file or test is in which tier; a name in it that no longer exists is warned about, so that a
 renamed file or test does not fall silently into the fast tier.
+
+On several workers (``make test``: pytest-xdist, ``-n``), the controller compiles every numba
+kernel once before the workers' first tests (:mod:`kernelwarm`), and the tests of one file run on
+one worker (``--dist loadfile``: a file's module fixtures, such as one daemon for the file, stay
+one).
 """
 
 import os
+import shutil
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
+import kernelwarm
 import pytest
 
 from arrowd.config import load_model
@@ -129,6 +137,11 @@ def pytest_addoption(parser):
                           "depend on the tests before them)")
 
 
+def pytest_unconfigure(config):
+    if is_xdist_controller(config) and shared_dir() is not None:
+        shutil.rmtree(shared_dir(), ignore_errors=True)
+
+
 def _tier_entries():
     for marker, names in TIERS.items():
         for name in names:
@@ -140,7 +153,30 @@ def _stale(what: str) -> None:
     warnings.warn(pytest.PytestConfigWarning(f"tests/conftest.py TIERS: {what}"), stacklevel=2)
 
 
+#: the directory the workers of one run share (set by the controller before they start)
+SHARED_ENV = "ARROW_TEST_SHARED"
+#: the file that says the kernels are compiled (in that directory)
+KERNELS_READY = "kernels-ready"
+#: upper bound for the one compilation of every kernel (a cold cache on a loaded machine)
+KERNELS_S = 900.0
+
+
+def is_xdist_controller(config) -> bool:
+    return (not hasattr(config, "workerinput") and config.pluginmanager.hasplugin("xdist")
+            and bool(config.getoption("numprocesses", None)) and config.getoption("dist", "no") != "no")
+
+
+def shared_dir() -> Path | None:
+    """The directory of this run's workers, None when the tests run in one process."""
+    path = os.environ.get(SHARED_ENV)
+    return Path(path) if path else None
+
+
 def pytest_configure(config):
+    if is_xdist_controller(config) and SHARED_ENV not in os.environ:
+        shared = Path(tempfile.mkdtemp(prefix="arrow-suite-"))
+        os.environ[SHARED_ENV] = str(shared)            # the workers inherit it
+        kernelwarm.start(shared / KERNELS_READY)
     missing = sorted({f for _, f, _ in _tier_entries() if not (TESTS / f).is_file()})
     if missing:
         config.issue_config_time_warning(
@@ -166,6 +202,26 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(marker)
     if config.getoption("--reverse"):
         items.reverse()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _kernels_compiled():
+    """On a worker, the first test waits for the controller's compilation of the kernels."""
+    shared = shared_dir()
+    if shared is not None:
+        why = kernelwarm.wait(shared / KERNELS_READY, KERNELS_S)
+        if why:
+            warnings.warn(pytest.PytestWarning(f"tests/conftest.py: {why}; each test compiles what it "
+                                               f"needs"), stacklevel=1)
+    yield
+
+
+@pytest.fixture
+def short_tmp():
+    """A directory with a short path, removed after the test: an AF_UNIX socket's path holds at
+    most 107 bytes, and pytest's ``tmp_path`` can be longer."""
+    with tempfile.TemporaryDirectory(prefix="arrow-t", dir="/tmp") as d:
+        yield Path(d)
 
 
 @pytest.fixture(scope="session")

@@ -6,6 +6,7 @@ import json
 import math
 import os
 import pty
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -146,9 +147,8 @@ class FakeDaemon:
 
 
 @pytest.fixture
-def daemon():
-    d = Path(tempfile.mkdtemp(prefix="arc", dir="/tmp"))
-    path = d / "arrowd.sock"
+def daemon(short_tmp):
+    path = short_tmp / "arrowd.sock"
     fake = FakeDaemon()
     srv = Server(path, workers=2)
     fake.register(srv)
@@ -156,9 +156,10 @@ def daemon():
     fake.path = path
     yield fake
     srv.stop()
+    shutil.rmtree(fake.runs_dir, ignore_errors=True)
 
 
-def arrowctl(*args, sock=None, env=None, timeout=30):
+def arrowctl(*args, sock=None, env=None, timeout=120):
     cmd = [sys.executable, "-m", "arrowd.cli"]
     if sock is not None:
         cmd += ["--socket", str(sock)]

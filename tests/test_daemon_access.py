@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -54,8 +53,8 @@ def test_numbers_too_large_for_a_float_are_invalid_params():
         Request("m", {"x": [0.0, 10 ** 400]}).floats("x")
 
 
-def test_an_unknown_group_is_a_one_line_start_up_error_before_any_bus(tmp_path):
-    d = Path(tempfile.mkdtemp(prefix="ara", dir="/tmp"))
+def test_an_unknown_group_is_a_one_line_start_up_error_before_any_bus(short_tmp):
+    d = short_tmp
     cfg = write_config(d, "socket_group: no-such-group-here\n")
     r = subprocess.run([sys.executable, "-m", "arrowd.daemon", "--config", str(cfg), "--socket",
                         str(d / "a.sock")], capture_output=True, text=True, timeout=WAIT_S, env=ENV)
@@ -82,8 +81,8 @@ READONLY_CLIENT = textwrap.dedent("""
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to give the socket to a group and to run a "
                                                "client in another group")
-def test_socket_group_and_read_only_group_of_a_daemon(tmp_path):
-    d = Path(tempfile.mkdtemp(prefix="ara", dir="/tmp"))
+def test_socket_group_and_read_only_group_of_a_daemon(short_tmp):
+    d = short_tmp
     cfg = write_config(d, "socket_group: dialout\nreadonly_group: audio\n")
     sock = d / "a.sock"
     log_path = d / "arrowd.log"

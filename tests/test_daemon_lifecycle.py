@@ -12,7 +12,6 @@ import re
 import signal
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import pytest
@@ -108,10 +107,8 @@ class Daemon:
 
 
 @pytest.fixture
-def place(tmp_path):
-    d = tmp_path
-    if len(str(d)) > 80:
-        d = Path(tempfile.mkdtemp(prefix="arl", dir="/tmp"))
+def place(tmp_path, short_tmp):
+    d = tmp_path if len(str(tmp_path)) <= 80 else short_tmp
     daemons: list[Daemon] = []
 
     def start(name="a", quick=True) -> Daemon:

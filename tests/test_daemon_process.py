@@ -134,7 +134,8 @@ def test_memory_is_locked_as_it_is_touched():
     before, mapped, touched = map(int, r.stdout.split())
     assert before > 0
     assert mapped - before < 1024, (before, mapped)
-    assert 16 * 1024 <= touched - before < 20 * 1024, (before, touched)
+    # the quarter, give or take the few pages the interpreter itself frees or touches meanwhile
+    assert 16 * 1024 - 64 <= touched - before < 20 * 1024, (before, touched)
 
 
 def _allowed(path: str) -> set[int]:

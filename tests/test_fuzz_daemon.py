@@ -19,7 +19,6 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 from pathlib import Path
 
@@ -182,8 +181,8 @@ def never_reader(path: str, stop: threading.Event, line: bytes) -> None:
 
 
 @pytest.fixture
-def daemon(tmp_path):
-    d = tmp_path if len(str(tmp_path)) < 80 else Path(tempfile.mkdtemp(prefix="arf", dir="/tmp"))
+def daemon(tmp_path, short_tmp):
+    d = tmp_path if len(str(tmp_path)) < 80 else short_tmp
     (d / "fuzz.yaml").write_text(CONFIG)
     sock = d / "arrowd.sock"
     log = open(d / "arrowd.log", "wb")

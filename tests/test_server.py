@@ -6,7 +6,6 @@ import json
 import os
 import socket
 import stat
-import tempfile
 import threading
 import time
 
@@ -28,10 +27,10 @@ from arrowd.states import EventTopic
 
 
 @pytest.fixture
-def sock_path(tmp_path):
+def sock_path(tmp_path, short_tmp):
     path = tmp_path / "run" / "arrowd.sock"
     if len(str(path)) > 100:   # AF_UNIX paths are limited to 107 bytes
-        path = type(tmp_path)(tempfile.mkdtemp(prefix="ars", dir="/tmp")) / "run" / "arrowd.sock"
+        path = short_tmp / "run" / "arrowd.sock"
     return path
 
 

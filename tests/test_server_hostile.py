@@ -10,10 +10,8 @@ import resource
 import socket
 import subprocess
 import sys
-import tempfile
 import textwrap
 import threading
-from pathlib import Path
 
 import pytest
 
@@ -32,10 +30,10 @@ WAIT_S = 60.0          # upper bound of every wait below (never a figure the tes
 
 
 @pytest.fixture
-def sock_path(tmp_path):
+def sock_path(tmp_path, short_tmp):
     path = tmp_path / "run" / "arrowd.sock"
     if len(str(path)) > 100:
-        path = Path(tempfile.mkdtemp(prefix="ars", dir="/tmp")) / "run" / "arrowd.sock"
+        path = short_tmp / "run" / "arrowd.sock"
     return path
 
 

@@ -110,7 +110,6 @@ def test_over_current_fault_emcy_and_reset(rig, monkeypatch):
     assert emcy[0].register == 0x03
     assert "over-current" in emcy[0].message and "current" in emcy[0].message
     with pytest.raises(DriveTimeoutError, match="stuck in FAULT"):
-        rig.master.STATE_TIMEOUT_S = 0.05
         rig.master.run_to(OE, drives=[3], timeout_s=0.0)
     rig.master.enable()                      # fault reset (rising edge of bit 7), then up
     assert rig.master.states() == [OE] * 6

@@ -87,6 +87,10 @@ class RealTimePacer:
     def now_s(self) -> float:
         return (time.monotonic_ns() - self._t0_ns) * 1e-9
 
+    def deadlines_until(self, t_ns: int) -> int:
+        """How many deadlines fall between :meth:`start` and the monotonic time ``t_ns``."""
+        return max(0, (t_ns - self._t0_ns) // self._period_ns)
+
 
 def make_pacer(kind: str, period_s: float, spin_s: float = 80e-6):
     if kind == "lockstep":

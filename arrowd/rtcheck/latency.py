@@ -66,6 +66,8 @@ def pace(period_s: float, spin_s: float, seconds: float, head, hist, realtime: t
             head[SKIPPED] += missed
         if time.monotonic_ns() >= end_ns:
             break
+    # a stall at the end skips deadlines past the test's span: they are not the test's
+    head[SKIPPED] = min(head[SKIPPED], max(0, pacer.deadlines_until(end_ns) - head[CYCLES]))
     head[DONE] = 1.0
 
 

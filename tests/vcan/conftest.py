@@ -13,6 +13,10 @@ Where they run, decided once per session (:func:`vcanhelp.mode`):
 
 ``ARROW_VCAN=native|guest|skip`` forces a mode.  The terminal summary gives the count of vcan tests
 passed and the guest's times.
+
+On several pytest workers (pytest-xdist) the first worker (``gw0``) boots the guest and writes its
+outcome to ``tier.json`` in the run's shared directory (``tests/conftest.py``); a vcan test on
+another worker waits for that file, and the controller's summary reads it.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import json
 import os
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -35,6 +40,26 @@ ROOT = vcanhelp.ROOT
 CONFIG = ROOT / "config" / "arrow.yaml"
 _RESULTS_ENV = "ARROW_VCAN_RESULTS"
 _TIER: dict = {}
+
+
+def _runs_the_guest() -> bool:
+    """This process boots the guest: the only one, or the first of several workers."""
+    return os.environ.get("PYTEST_XDIST_WORKER", "gw0") == "gw0"
+
+
+def _tier_file() -> Path | None:
+    shared = os.environ.get("ARROW_TEST_SHARED")
+    return Path(shared) / "tier.json" if shared else None
+
+
+def _write_tier() -> None:
+    """The tier's outcome for the other workers and the controller (under xdist)."""
+    path = _tier_file()
+    if path is not None and _runs_the_guest():
+        keep = {k: v for k, v in _TIER.items() if k not in ("thread", "cancel")}
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(keep))
+        tmp.replace(path)
 
 
 def pytest_configure(config):
@@ -97,53 +122,49 @@ def pytest_collection_modifyitems(session, config, items):
         # last, so that the other tests run while the guest boots and runs these
         items[:] = [it for it in items if not isinstance(it, GuestItem)] + [
             it for it in items if isinstance(it, GuestItem)]
-    else:                       # native: the two-process cell's tests last, its start first
+    else:
+        # native: the two-process cell's tests first; its fixture stops it after them, so that its
+        # two lockstep processes do not spin (a core of the guest) through the tier's other tests
         cell = [it for it in items if "vcan_cell" in getattr(it, "fixturenames", ())]
-        if cell:
-            _TIER["cell"] = True
-            items[:] = [it for it in items if it not in cell] + cell
+        items[:] = cell + [it for it in items if it not in cell]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def vcan_cell(tmp_path_factory):
-    """arrowd and arrow-sim on vcan0 (:class:`vcanhelp.Cell`), started at the tier's first test."""
-    if not _CELL:
-        _CELL.append(vcanhelp.Cell(tmp_path_factory.mktemp("cell")))
-    yield _CELL[0]
-    _CELL[0].stop()
+    """arrowd and arrow-sim on vcan0 (:class:`vcanhelp.Cell`), stopped after the module's tests."""
+    cell = vcanhelp.Cell(tmp_path_factory.mktemp("cell"))
+    try:
+        yield cell
+    finally:
+        cell.stop()
 
 
-_CELL: list = []
-
-
-def pytest_sessionfinish(session):
-    """A cell started early whose tests never ran (an earlier failure with -x) is stopped too, and
-    so is a guest whose tests will not be reported (QEMU killed)."""
-    while _CELL:
-        _CELL.pop().stop()
+def pytest_sessionfinish(session, exitstatus):
+    """A guest whose tests will not be reported is stopped (QEMU killed).  Under xdist another
+    worker may still wait for the guest: then it runs to its end unless the run was stopped."""
     t = _TIER.get("thread")
     if t is not None and t.is_alive():
+        stopped = session.shouldstop or session.shouldfail or exitstatus == pytest.ExitCode.INTERRUPTED
+        if _tier_file() is not None and not stopped:
+            t.join(vcanhelp.GUEST_TIMEOUT_S + 300.0)
         _TIER["cancel"].set()
         t.join(60)
-
-
-@pytest.fixture(autouse=True)
-def _start_the_cell_early(request, tmp_path_factory):
-    """The cell's processes start with the tier's first vcan test (they take minutes in the guest)."""
-    if _TIER.get("cell") and not _CELL and request.node.get_closest_marker("vcan"):
-        _CELL.append(vcanhelp.Cell(tmp_path_factory.mktemp("cell")))
-    yield
 
 
 def pytest_collection_finish(session):
     """In guest mode the guest starts now, in a thread, with the vcan tests left after selection
     (``-k``, ``-m``, deselection); not for ``--collect-only``."""
-    if _TIER.get("mode") != "guest" or session.config.option.collectonly:
+    if not _TIER or session.config.option.collectonly or not _runs_the_guest():
+        return
+    if _TIER["mode"] != "guest":
+        _write_tier()
         return
     ids = [it.nodeid for it in session.items if isinstance(it, GuestItem)]
     if not ids:
         return
     _TIER["nodeids"] = ids
+    _TIER["started"] = True
+    _write_tier()
     _TIER["cancel"] = threading.Event()
     _TIER["thread"] = threading.Thread(target=_run_guest_tier, name="vcan-guest", daemon=True)
     _TIER["thread"].start()
@@ -151,14 +172,28 @@ def pytest_collection_finish(session):
 
 def _guest_tier() -> dict:
     """The guest's outcome, once its thread (started after collection) has ended; bounded by the
-    guest's own timeout (it kills QEMU) and a margin for building its initramfs."""
+    guest's own timeout (it kills QEMU) and a margin for building its initramfs.  On a worker that
+    does not boot the guest, read from the first worker's ``tier.json``."""
+    bound = vcanhelp.GUEST_TIMEOUT_S + 300.0
+    if not _runs_the_guest() and "results" not in _TIER and "error" not in _TIER:
+        path = _tier_file()
+        deadline = time.monotonic() + bound
+        while True:
+            tier = json.loads(path.read_text()) if path is not None and path.exists() else {}
+            if "results" in tier or "error" in tier or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        if "results" not in tier and "error" not in tier:
+            tier["error"] = f"the first worker reported no guest tier within {bound:.0f} s"
+        _TIER.update(tier)
+        return _TIER
     t = _TIER.get("thread")
     if t is None:
         _TIER.setdefault("error", "the guest was never started")
         return _TIER
-    t.join(vcanhelp.GUEST_TIMEOUT_S + 300.0)
+    t.join(bound)
     if t.is_alive():
-        _TIER.setdefault("error", f"the guest's thread did not end within {vcanhelp.GUEST_TIMEOUT_S + 300:.0f} s")
+        _TIER.setdefault("error", f"the guest's thread did not end within {bound:.0f} s")
     return _TIER
 
 
@@ -169,6 +204,8 @@ def _run_guest_tier() -> None:
         import traceback
 
         _TIER["error"] = f"the guest tier failed: {exc!r}\n{traceback.format_exc()[-3000:]}"
+    finally:
+        _write_tier()
 
 
 def _boot_and_run_the_guest() -> None:
@@ -230,6 +267,9 @@ def pytest_runtest_logreport(report):
 
 
 def pytest_terminal_summary(terminalreporter):
+    path = _tier_file()
+    if not _TIER and path is not None and path.exists():        # the controller of xdist workers
+        _TIER.update(json.loads(path.read_text()))
     if not _TIER:
         return
     tr = terminalreporter

@@ -2,9 +2,9 @@
 ``tests/vcan/cell.yaml`` shortens its homing), over SocketCAN: homing, a short trajectory recorded
 by the daemon, an error frame that becomes a ``bus_error`` fault, SIGTERM.
 
-One cell for the module, started by the tier before its other tests (each process takes a minute or
-more to start in the guest); these tests run last, in file order, each on the state the last one
-left."""
+One cell for the module (each process takes a minute or more to start in the guest); the tier runs
+these tests first, in file order, each on the state the last one left, and stops the cell after
+them."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ MOTION_S = 600.0
 
 @pytest.fixture(scope="module")
 def cell(vcan_cell):
-    """The cell the tier started first (``vcan_cell`` in tests/vcan/conftest.py), up."""
+    """The cell (``vcan_cell`` in tests/vcan/conftest.py), up."""
     client = vcan_cell.wait_up()
     return {"client": client, "tmp": vcan_cell.tmp, "sim": vcan_cell.sim, "daemon": vcan_cell.daemon}
 

@@ -1,5 +1,5 @@
-"""The CANopen master (drivers/) against arrow-sim as two processes on a vcan (vcan2: vcan0 carries
-the two-process cell, tests/vcan/test_cell_vcan.py, meanwhile), over SocketCAN."""
+"""The CANopen master (drivers/) against arrow-sim as two processes on a vcan (vcan2: vcan0 is the
+two-process cell's, tests/vcan/test_cell_vcan.py), over SocketCAN."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from vcanhelp import HERE_CONFIG, arrow_sim, vcan_interface
 
 pytestmark = pytest.mark.vcan
 
-#: config/vcan.yaml with start-up timeouts wide enough for the guest (the cell starts meanwhile)
+#: config/vcan.yaml with start-up timeouts wide enough for the guest
 CONFIG = HERE_CONFIG / "cell.yaml"
 #: lockstep cycles with the drives enabled (the guest runs some 30 of them a second)
 CYCLES = 300

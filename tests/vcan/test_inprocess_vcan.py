@@ -1,5 +1,5 @@
 """The master and the soft plant in this process, each on its own SocketCAN sockets of a vcan (every
-frame crosses the kernel; vcan3, as vcan0 carries the two-process cell meanwhile): CAN FD on vcans with MTU 72 (``config/cell-6bus-fd.yaml``'s framing),
+frame crosses the kernel; vcan3, as vcan0 is the two-process cell's): CAN FD on vcans with MTU 72 (``config/cell-6bus-fd.yaml``'s framing),
 kernel filters, error frames, candump against the master's own recording, a link set down under a
 running cycle."""
 

@@ -83,20 +83,11 @@ def precompile_for_guest(cache_dir: Path, ready: Path) -> dict:
     tenth of the speed) loads them; returns at once with the environment the guest's processes
     need.  The compilation runs while the guest boots: ``ready`` appears when it is done (``ok``,
     or why it failed), and the guest's first vcan test waits for it (:func:`wait_for_kernels`)."""
-    import threading
+    import kernelwarm
 
     env = {"NUMBA_CACHE_DIR": str(cache_dir), "NUMBA_CPU_NAME": "generic", READY_ENV: str(ready)}
     cache_dir.mkdir(parents=True, exist_ok=True)
-    ready.unlink(missing_ok=True)
-    p = subprocess.Popen([sys.executable, str(ROOT / "tests" / "vcan" / "warm.py")], cwd=ROOT,
-                         env=dict(ENV, **env), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-
-    def finish():
-        err = p.stderr.read()
-        code = p.wait()
-        ready.write_text("ok" if code == 0 else f"failed (exit code {code}): {err[-2000:]}")
-
-    threading.Thread(target=finish, daemon=True).start()
+    kernelwarm.start(ready, dict(ENV, **env))
     return env
 
 
@@ -130,16 +121,10 @@ READY_ENV = "ARROW_VCAN_KERNELS_READY"
 
 def wait_for_kernels(timeout_s: float = 600.0) -> str | None:
     """In the guest: wait until the host has compiled the kernels; None, or why that failed."""
+    import kernelwarm
+
     path = os.environ.get(READY_ENV)
-    if not path:
-        return None
-    deadline = time.monotonic() + timeout_s
-    while not os.path.exists(path):
-        if time.monotonic() > deadline:
-            return f"the kernels were not compiled within {timeout_s:.0f} s"
-        time.sleep(0.2)
-    text = Path(path).read_text()
-    return None if text == "ok" else text
+    return None if not path else kernelwarm.wait(Path(path), timeout_s)
 
 
 def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:

@@ -1,13 +1,15 @@
-"""Compile (into NUMBA_CACHE_DIR) every numba kernel the vcan tier's processes use: the controllers,
-the cycle's steady path, the batched raw CAN path, the plant's step and drive bank and its raw socket's sendmmsg, the daemon's trajectory
-kernel (a kernel left out is compiled in the guest, at a tenth of the speed, by the first process
-that needs it).  Run by vcanhelp.precompile_for_guest."""
+"""Compile (into numba's cache: ``NUMBA_CACHE_DIR``, or beside the sources) every numba kernel
+the suite's processes use: the controllers, the cycle's steady path, the batched raw CAN path, the
+plant's step and drive bank and its raw socket's sendmmsg, the daemon's trajectory kernel.  Run
+once per ``make test`` before the workers' tests, and for the vcan tier's guest
+(:mod:`kernelwarm`); a kernel left out is compiled by the first process that needs it (in the
+guest at a tenth of the speed)."""
 
 import os
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
