@@ -18,9 +18,10 @@ DEFAULT = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m
                        timeout_s=60.0, accel_m_s2=0.05, home_move_s=1.0)
 FAST = HomingConfig(search_speed_m_s=0.03, latch_speed_m_s=0.02, backoff_m=0.0004, max_travel_m=0.03,
                     timeout_s=60.0, accel_m_s2=1.0, home_move_s=0.04)
-#: the config's defaults (arrowd.config.daemon.parse_homing): the daemon's homing from any start
-RANGED = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=0.03,
-                      timeout_s=60.0, accel_m_s2=0.5, home_move_s=1.0, approach_speed_m_s=0.05, range_m=1.0)
+#: the config's defaults (arrowd.config.daemon.parse_homing): the daemon's homing from any start,
+#: without the caps (the robot's geometry bounds the search)
+RANGED = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=None,
+                      timeout_s=60.0, accel_m_s2=0.5, home_move_s=1.0, approach_speed_m_s=0.05, range_m=None)
 
 
 def approach_bound(distance_m: float, v0: float, cfg: HomingConfig, v_max: float) -> int:
@@ -62,7 +63,9 @@ def test_every_approach_stops_on_its_target_within_a_trapezoids_time(cfg):
         for k, (phase, cycles, s0, v0, _) in enumerate(phases[:-1]):
             if phase in (P.BACKOFF, P.CLEAR_BACKOFF):
                 target = phases[k][4]
-                v_max = cfg.search_speed_m_s
+                # the clear's backoff at the search speed, the backoff before the latch pass at the
+                # approach speed (it may be a long way back when the edges lie far apart)
+                v_max = cfg.search_speed_m_s if phase is P.CLEAR_BACKOFF else cfg.approach_speed_m_s
                 bound = approach_bound(target - s0, v0, cfg, v_max)
                 assert cycles <= bound, (start, phase, cycles, bound)
                 assert phases[k + 1][2] == target and phases[k + 1][3] == 0.0     # at rest, on it

@@ -71,15 +71,18 @@ class HomingConfig:
     search_speed_m_s: float
     latch_speed_m_s: float
     backoff_m: float
-    max_travel_m: float
+    #: a cap on the search's travel past the first switch edge, within which every other switch must
+    #: change; None: none (the robot's geometry bounds it, arrowd.homing)
+    max_travel_m: float | None
     timeout_s: float
     accel_m_s2: float
     home_move_s: float                   #: duration of the planned move to X0 after homing
-    #: speed of the clear phase and of the search until the first switch rises (at least the search speed)
+    #: speed of the clear phase, the search and the moves between the latch pass's edges (at least
+    #: the search speed)
     approach_speed_m_s: float = 0.05
-    #: longest travel to the first switch edge, from any start; ``max_travel_m`` is the window after
-    #: that first edge within which every other switch must change
-    range_m: float = 1.0
+    #: a cap on the travel to a phase's first switch edge; None: none (the robot's geometry and rail
+    #: travel bound it, arrowd.homing)
+    range_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -153,18 +156,18 @@ def parse_homing(sec: Section) -> HomingConfig:
         search_speed_m_s=sec.float("search_speed_m_s", 0.005, above=0.0),
         latch_speed_m_s=sec.float("latch_speed_m_s", 0.0004, above=0.0),
         backoff_m=sec.float("backoff_m", 0.0004, above=0.0),
-        max_travel_m=sec.float("max_travel_m", 0.03, above=0.0),
+        max_travel_m=sec.float("max_travel_m", None, above=0.0),
         timeout_s=sec.float("timeout_s", 60.0, above=0.0),
         accel_m_s2=sec.float("accel_m_s2", 0.5, above=0.0),
         home_move_s=sec.float("home_move_s", 1.0, above=0.0),
         approach_speed_m_s=sec.float("approach_speed_m_s", HomingConfig.approach_speed_m_s, above=0.0),
-        range_m=sec.float("range_m", HomingConfig.range_m, above=0.0),
+        range_m=sec.float("range_m", None, above=0.0),
     )
     if cfg.latch_speed_m_s > cfg.search_speed_m_s:
         raise sec.error("latch_speed_m_s", f"must not exceed search_speed_m_s ({cfg.search_speed_m_s})")
     if cfg.approach_speed_m_s < cfg.search_speed_m_s:
         raise sec.error("approach_speed_m_s", f"must not be below search_speed_m_s ({cfg.search_speed_m_s})")
-    if cfg.range_m < cfg.max_travel_m:
+    if cfg.range_m is not None and cfg.max_travel_m is not None and cfg.range_m < cfg.max_travel_m:
         raise sec.error("range_m", f"must not be below max_travel_m ({cfg.max_travel_m})")
     sec.check_unused()
     return cfg

@@ -30,6 +30,7 @@ from arrowd.control.codes import OK
 from arrowd.control.jit import warmed_kernels
 from arrowd.hardware import DriveRequest, Hardware
 from arrowd.homing import CoordinatedHoming, HomingError
+from arrowd.homing_geometry import search_geometry
 from arrowd.loop.messages import Event, Request
 from arrowd.loop.motions import DriveMotions
 from arrowd.loop.publish import Publisher
@@ -78,13 +79,16 @@ class Cycle(DriveMotions, Transitions):
         self.velocity = VelocityEstimator(dt, n, cc.velocity_cutoff_hz)
         lo, hi = config.robot.rail_travel_m
         self.safety = SafetyMonitor(config.safety, n, dt, lo, hi)
-        homing = CoordinatedHoming(config.homing, config.robot.home_switch_m, dt)
+        homing = CoordinatedHoming(config.homing, config.robot.home_switch_m, dt,
+                                   search_geometry(model, config.robot))
         self.reference = Reference(model, homing, dt, config.safety.stop_decel_m_s2)
         self.handlers = RequestHandlers(self)
         self.publisher = Publisher(status or StatusBlock(local=True, ring=1024), telemetry, n,
                                    config.loop.status_every, dt)
         self.offsets = np.zeros(n)
         self.homed = False
+        #: homing a homed robot: the move to X0 runs first, then the switch search (motions)
+        self.search_after_move = False
         self.state = S.INIT
         self.fault: Fault | None = None
         self.requests: deque[Request] = deque()
@@ -388,6 +392,8 @@ class Cycle(DriveMotions, Transitions):
             self.pose[:] = ref.X_d
             self.emit(EventTopic.TRAJECTORY_DONE, {"stopped": was is ReferenceMode.STOPPING,
                                                    "row_index": self.publisher.row_index(self.cycles)})
+            if self.state is S.HOMING and self.home_move_done(was is ReferenceMode.STOPPING):
+                return                           # at X0: the switch search has begun
             if self.state in (S.RUNNING, S.HOMING):
                 self.set_state(S.READY)
         elif what is Advance.HOMING_DONE:

@@ -4,6 +4,10 @@ once they are (hold, homing), forgetting and capturing the homing's offsets, and
 trajectory.  Called from the cycle's phases and requests (``arrowd.loop.requests``), never from a
 steady cycle.
 
+Homing (``home``) from any pose: a homed robot first moves to X0 on the offsets it has (a planned
+move, as the one that ends homing), so that the switch search starts next to the switches; an
+unhomed one searches from where it is (:mod:`arrowd.homing` keeps that search in the workspace).
+
 :class:`DriveMotions` is a mixin: ``Cycle`` is the one object the rest of the code uses, and the
 attributes these methods read (``hw``, ``reference``, ``controllers``, ``q``, ...) are its own.
 """
@@ -15,7 +19,7 @@ import numpy as np
 from arrowd.errors import KinematicsError, TrajectoryError
 from arrowd.safety import Fault
 from arrowd.states import LATCHED, DaemonState as S, EventTopic, FaultKind, ReferenceMode
-from arrowd.trajectory.plan import plan_move_to
+from arrowd.trajectory.plan import approach_duration, plan_move_to
 
 #: cycles the drives get to reach OPERATION ENABLED, at least (else one second's worth)
 ENABLE_MIN_CYCLES = 10
@@ -61,11 +65,47 @@ class DriveMotions:
     def _on_enabled(self) -> None:
         then, self._then = self._then, None
         self.velocity.reset(self.q)
-        if then is ReferenceMode.HOMING:
+        if then is ReferenceMode.HOMING and not self.search_after_move:
             self.start_homing()
         else:
             self._hold_here()
-            self.set_state(S.READY)
+            if then is ReferenceMode.HOMING:
+                self._move_home(self.pose.copy(), self._home_first_s(self.pose), in_advance=False)
+            else:
+                self.set_state(S.READY)
+
+    def begin_homing(self) -> None:
+        """``home`` (state homing already): homed, to X0 on the known offsets first and then the
+        switch search (:meth:`home_move_done`); unhomed, the search from here.  The drives are
+        enabled first when they are not."""
+        self.search_after_move = self.homed
+        if not self.homed:
+            self.unhome()
+        if not (self.fb.all_enabled and self.hw.request == "enabled"):
+            self.enable_drives(then=ReferenceMode.HOMING)
+        elif self.homed:
+            X = self.reference.X_d.copy() if self.reference.mode is ReferenceMode.HOLD else self.pose.copy()
+            self._move_home(X, self._home_first_s(X), in_advance=False)
+        else:
+            self.start_homing()
+
+    def home_move_done(self, stopped: bool) -> bool:
+        """A trajectory ended in state homing: True when it was the move to X0 before the search,
+        and the search has begun (the offsets forgotten); False leaves the cycle to its usual end
+        of a move (``ready``).  A stop during that move ends homing there, homed as before."""
+        if not self.search_after_move:
+            return False
+        self.search_after_move = False
+        if stopped:
+            return False
+        self.unhome()
+        self.start_homing()
+        return True
+
+    def _home_first_s(self, X: np.ndarray) -> float:
+        """The duration of the move to X0 before the search: the planned approach's gentle one
+        (``arrowd.trajectory.plan.approach_duration``), at least ``homing.home_move_s``."""
+        return max(self.cfg.homing.home_move_s, approach_duration(self.model, X, self.model.home_pose))
 
     def start_homing(self) -> None:
         fb = self.fb
@@ -95,10 +135,9 @@ class DriveMotions:
             self.set_state(state)
 
     def _homing_finished(self) -> None:
-        """Offsets captured: positions are absolute now.  Hold where the robot is, then move to X0:
-        planned here when ``plan_home_move_in_cycle`` (in-process, lockstep: a one-off planning),
-        else requested from the supervisor by the ``home_move`` event, which answers with
-        ``run(..., state="homing")`` so nothing is planned inside a real-time cycle."""
+        """Offsets captured: positions are absolute now.  Hold where the robot is, then move to X0
+        (:meth:`_move_home`: planned here in-process, in lockstep, a one-off planning; else by the
+        supervisor, so nothing is planned inside a real-time cycle)."""
         self.offsets[:] = self.reference.homing.offsets_m
         self.homed = True
         self.safety.check_limits = True
@@ -109,13 +148,18 @@ class DriveMotions:
         self.controller.reset(self.q, self.qdot)
         self.reference.hold(X)
         self.emit(EventTopic.HOMED, {"offsets_m": self.offsets.tolist(), "pose": X.tolist()})
+        self._move_home(X, self.cfg.homing.home_move_s, in_advance=True)
+
+    def _move_home(self, X: np.ndarray, duration_s: float, *, in_advance: bool) -> None:
+        """The planned move from X (held) to X0 in state homing: planned here when
+        ``plan_home_move_in_cycle``, else requested from the supervisor by the ``home_move`` event
+        (answered with ``run(..., state="homing")``)."""
         if not self.plan_home_move_in_cycle:
-            self.emit(EventTopic.HOME_MOVE, {"pose": X.tolist(),
-                                             "duration_s": self.cfg.homing.home_move_s})
+            self.emit(EventTopic.HOME_MOVE, {"pose": X.tolist(), "duration_s": duration_s})
             return
         try:
-            move = plan_move_to(self.model, X, self.model.home_pose, self.cfg.homing.home_move_s, self.dt)
+            move = plan_move_to(self.model, X, self.model.home_pose, duration_s, self.dt)
         except (TrajectoryError, KinematicsError) as exc:
             self.enter_fault(self.fault_of(FaultKind.HOMING_FAILED, f"cannot move to the home pose: {exc}"))
             return
-        self.start_trajectory(move, S.HOMING, in_advance=True)
+        self.start_trajectory(move, S.HOMING, in_advance=in_advance)

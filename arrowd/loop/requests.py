@@ -86,12 +86,8 @@ class RequestHandlers:
         c = self.cycle
         if c.state not in (S.DISABLED, S.READY):
             raise StateRefused(f"cannot home in state {c.state}")
-        c.unhome()
         c.set_state(S.HOMING)
-        if c.fb.all_enabled and c.hw.request == "enabled":
-            c.start_homing()
-        else:
-            c.enable_drives(then=ReferenceMode.HOMING)
+        c.begin_homing()
         return {"state": c.state}
 
     def run(self, trajectory, state: str = S.RUNNING):
