@@ -56,9 +56,9 @@ class HomingError(Exception):
 
 
 class CoordinatedHoming:
-    """The sequence of the module's text.  ``geometry`` (:func:`arrowd.homing_geometry.search_geometry`) bounds the clear
-    and the search; without it only ``homing.range_m``, ``homing.max_travel_m`` (when set) and
-    ``homing.timeout_s`` do."""
+    """The sequence of the module's text.  ``geometry``
+    (:func:`arrowd.homing_geometry.search_geometry`) bounds the clear and the search; without it
+    only ``homing.range_m``, ``homing.max_travel_m`` (when set) and ``homing.timeout_s`` do."""
 
     def __init__(self, cfg: HomingConfig, switch_positions_m: np.ndarray, dt: float,
                  geometry: SearchGeometry | None = None):

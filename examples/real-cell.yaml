@@ -88,12 +88,12 @@ safety:
 
 # ---------------------------------------------------------------- homing (all six together)
 homing:
-  approach_speed_m_s: 0.05            # until the first switch rises
-  search_speed_m_s: 0.005             # then until every switch has risen
+  approach_speed_m_s: 0.05            # the clear, the search, and between the latch pass's edges
+  search_speed_m_s: 0.005             # the backoff after the clear
   latch_speed_m_s: 0.0004             # the crossing that latches the offsets
   backoff_m: 0.0004
-  max_travel_m: 0.03                  # every switch must change within this after the first edge
-  range_m: 1.0                        # longest travel to the first edge, from any start
+  # max_travel_m and range_m: unset, the search is bounded by where robot: puts the switch edges
+  # over the workspace (docs/real-cell.md "First homing"); set them only as tighter caps
   accel_m_s2: 0.5
   timeout_s: 60.0
   home_move_s: 1.0                    # the planned move to X0 once homed

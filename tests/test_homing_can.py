@@ -1,9 +1,10 @@
 """Homing from any start, over CAN on the simulated drives (lockstep): every home switch on at
-power-up, some on and some off, 0.3 m from the switches either way (beyond ``homing.max_travel_m``:
-the clear and the search approach at ``approach_speed_m_s`` within ``range_m``), and a switch that
-never comes (a fault naming its axis).  The starts home at the default speeds (the offsets must come
-out within one count: the latch pass at 0.4 mm/s moves 0.08 um a cycle); the dead switch, a
-question of the sequence's logic, on the quicker homing (``cyclehelp.QUICK_HOMING``)."""
+power-up, some on and some off, 0.3 m from the switches either way (the clear and the search at
+``approach_speed_m_s``), corners of the workspace at theta +-20 deg, a homed robot from the issue's
+pose and from rest after an e-stop mid-trajectory (to X0 on its offsets first), and a switch that
+never comes (a fault naming its axis).  The starts near X0 home at the default speeds (the offsets
+must come out within one count: the latch pass at 0.4 mm/s moves 0.08 um a cycle); the rest, a
+question of the sequence's logic, on quicker homings (``cyclehelp.QUICK_HOMING``)."""
 
 import numpy as np
 import pytest
@@ -46,16 +47,100 @@ def test_a_home_switch_that_never_comes_is_a_homing_fault_naming_its_axis():
     assert cyc.fault.kind == "homing_failed" and cyc.fault.drive == 4, cyc.fault
     assert "axis 4" in cyc.fault.message and "no home switch" in cyc.fault.message
     assert not cyc.homed
-    # the search went homing.max_travel_m past the first switch that rose (the approach, fast until
-    # then, slowed to the search speed there), no further than its stop
+    # the search went past where drive 4's switch is (it is dead), and no further than the window
+    # the other five edges leave it for any pose of the workspace (arrowd.homing_geometry), with
+    # the platform inside the workspace
     switch = np.asarray(cyc.cfg.robot.home_switch_m)
     assert not np.any(q0 > switch)                   # a start below every switch: no clear phase
     first = float(np.min(np.delete(switch - q0, 3)))
     travel = float(np.max(plant.q - q0)) - first
-    assert cyc.cfg.homing.max_travel_m <= travel <= cyc.cfg.homing.max_travel_m + 0.002, travel
+    g = cyc.reference.homing.geometry
+    assert switch[3] - q0[3] - first < travel < g.edge_hi[3] - g.edge_lo[3], travel
+    assert plant.X[0] <= cyc.cfg.robot.workspace.x_m[1]
     q = plant.q.copy()
     for _ in range(3000):
         cyc.step()
     assert np.max(np.abs(plant.q - q)) < 1e-3        # stopped: only the deceleration after the fault
     cyc.submit("reset")
     run_until(cyc, lambda c: c.state == "disabled", 2000)
+
+
+#: QUICK_HOMING with a quicker approach (0.2 m/s, 2 m/s^2): the clear and the search over the
+#: workspace in fewer cycles; the latch pass (2 mm/s) moves 0.4 um a cycle
+QUICK_FAR = QUICK_HOMING + "  approach_speed_m_s: 0.2\n  accel_m_s2: 2.0\n"
+
+
+#: the moves of these tests without the planner's rests before and after
+RESTS = {"rest_before_s": 0.0, "rest_after_s": 0.05}
+
+
+def _home_and_check(cyc, plant, max_cycles=200000):
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.state == "homing", 5)
+    run_until(cyc, lambda c: c.state in ("ready", "fault"), max_cycles)
+    assert cyc.state == "ready" and cyc.homed, cyc.fault
+    np.testing.assert_allclose(cyc.offsets, -plant.encoder_offsets_m, atol=4 * cyc.cfg.plant.encoder_resolution_m)
+    np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=2e-5)
+
+
+def test_homed_from_the_issues_pose_and_after_an_estop_mid_trajectory_homing_again_ends_at_x0():
+    """The issue's reproduction: homed, moved to (0.35, 0.05, -0.25 m, 12 deg), homed again (it
+    failed: axis 1's switch still on 30 mm past the first edge).  A homed robot moves to X0 on its
+    offsets first, then searches there.  And from rest after an e-stop mid-trajectory: reset, home."""
+    from arrowd.trajectory import Move, plan_moves
+
+    cyc, plant, hw = plant_cycle(QUICK_HOMING)
+    _home_and_check(cyc, plant)                          # the first homing, from X0
+    X = (0.35, 0.05, -0.25, np.radians(12.0))
+    cyc.submit("run", trajectory=plan_moves(cyc.model, cyc.pose.copy(), [Move(X, 1.5)], cyc.dt, **RESTS))
+    run_until(cyc, lambda c: c.state == "running", 5)
+    run_until(cyc, lambda c: c.state == "ready", 9000)
+    np.testing.assert_allclose(plant.X, X, atol=1e-4)
+    assert np.all(plant.q > plant.home_switch_m)          # every switch on, as in the issue
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.reference.mode == "homing", 40000)     # at X0: the search begins
+    np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=1e-4)
+    assert not cyc.homed and not np.any(plant.q > plant.home_switch_m)
+    run_until(cyc, lambda c: c.state in ("ready", "fault"), 40000)
+    assert cyc.state == "ready", cyc.fault
+    np.testing.assert_allclose(cyc.offsets, -plant.encoder_offsets_m, atol=4 * cyc.cfg.plant.encoder_resolution_m)
+    np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=2e-5)
+    # an e-stop mid-way to a corner (theta -18 deg), the reset, and homing from where it stopped
+    corner = (-0.35, -0.06, -0.38, np.radians(-18.0))
+    cyc.submit("run", trajectory=plan_moves(cyc.model, cyc.pose.copy(), [Move(corner, 1.5)], cyc.dt, **RESTS))
+    run_until(cyc, lambda c: c.state == "running", 5)
+    for _ in range(4000):                                 # 0.8 s of 1.5 s: mid-way
+        cyc.step()
+    cyc.submit("estop")
+    run_until(cyc, lambda c: c.state == "estop", 5)
+    for _ in range(2000):
+        cyc.step()
+    stopped = plant.X.copy()
+    assert np.max(np.abs(stopped - cyc.model.home_pose)) > 0.1
+    cyc.submit("reset")
+    run_until(cyc, lambda c: c.state == "disabled", 2000)
+    _home_and_check(cyc, plant)
+
+
+@pytest.mark.parametrize("pose", [
+    [0.40, 0.08, -0.22, 0.349066],                        # a corner, theta +20 deg: every switch on
+    [-0.40, -0.08, -0.40, -0.349066],                     # the opposite corner: every switch off
+], ids=["corner_plus_20_deg", "corner_minus_20_deg"])
+def test_unhomed_from_corners_of_the_workspace_homing_ends_at_x0_with_the_true_offsets(pose):
+    """Power-up with the platform at a corner (theta at +-20 deg): the switch edges lie up to 0.22 m
+    apart in x; the search finds them with the platform inside the workspace."""
+    cyc, plant, hw = plant_cycle(QUICK_FAR + f"plant:\n  initial_pose: {pose}\n")
+    x_seen = [float(plant.X[0])]
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.state == "homing", 5)
+
+    def done(c):
+        x_seen.append(float(plant.X[0]))
+        return c.state in ("ready", "fault")
+
+    run_until(cyc, done, 200000)
+    assert cyc.state == "ready", cyc.fault
+    np.testing.assert_allclose(cyc.offsets, -plant.encoder_offsets_m, atol=4 * cyc.cfg.plant.encoder_resolution_m)
+    np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=2e-5)
+    lo, hi = cyc.cfg.robot.workspace.x_m
+    assert lo - 1e-4 <= min(x_seen) and max(x_seen) <= hi + 1e-4, (min(x_seen), max(x_seen))

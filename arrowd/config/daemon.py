@@ -71,17 +71,19 @@ class HomingConfig:
     search_speed_m_s: float
     latch_speed_m_s: float
     backoff_m: float
-    #: a cap on the search's travel past the first switch edge, within which every other switch must
-    #: change; None: none (the robot's geometry bounds it, arrowd.homing)
+    #: a cap on the search's travel past its first switch edge, within which every other switch
+    #: must change; unset: none (where the robot's geometry puts the edges bounds it, docs/real-cell.md)
     max_travel_m: float | None
     timeout_s: float
     accel_m_s2: float
-    home_move_s: float                   #: duration of the planned move to X0 after homing
+    #: duration of the planned move to X0 after homing, and the shortest one of a homed robot's move
+    #: to X0 before its search
+    home_move_s: float
     #: speed of the clear phase, the search and the moves between the latch pass's edges (at least
     #: the search speed)
     approach_speed_m_s: float = 0.05
-    #: a cap on the travel to a phase's first switch edge; None: none (the robot's geometry and rail
-    #: travel bound it, arrowd.homing)
+    #: a cap on the clear's or the search's travel to its first switch edge; unset: none (the
+    #: workspace, the rail travel and the robot's geometry bound it, docs/real-cell.md)
     range_m: float | None = None
 
 

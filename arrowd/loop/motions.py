@@ -102,6 +102,22 @@ class DriveMotions:
         self.start_homing()
         return True
 
+    def _into_workspace(self, X: np.ndarray) -> np.ndarray:
+        """X, or the nearest pose of the workspace box when X is just outside it (a search begun at
+        the box's edge, a sag under gravity with the drives off) and that pose is within
+        ``safety.start_tolerance_m`` of X in joint space: the move to X0 starts inside the box, as
+        the trajectory checks require, with at most the tolerance a ``run``'s first sample has."""
+        ws = self.cfg.robot.workspace
+        inside = np.clip(X, (ws.x_m[0], ws.y_m[0], ws.z_m[0], ws.theta_rad[0]),
+                         (ws.x_m[1], ws.y_m[1], ws.z_m[1], ws.theta_rad[1]))
+        if np.array_equal(inside, X):
+            return X
+        try:
+            step = np.max(np.abs(self.model.inverse_kinematics(inside) - self.model.inverse_kinematics(X)))
+        except KinematicsError:
+            return X
+        return inside if step <= self.cfg.safety.start_tolerance_m else X
+
     def _home_first_s(self, X: np.ndarray) -> float:
         """The duration of the move to X0 before the search: the planned approach's gentle one
         (``arrowd.trajectory.plan.approach_duration``), at least ``homing.home_move_s``."""
@@ -154,6 +170,7 @@ class DriveMotions:
         """The planned move from X (held) to X0 in state homing: planned here when
         ``plan_home_move_in_cycle``, else requested from the supervisor by the ``home_move`` event
         (answered with ``run(..., state="homing")``)."""
+        X = self._into_workspace(X)
         if not self.plan_home_move_in_cycle:
             self.emit(EventTopic.HOME_MOVE, {"pose": X.tolist(), "duration_s": duration_s})
             return
