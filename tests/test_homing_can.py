@@ -144,3 +144,23 @@ def test_unhomed_from_corners_of_the_workspace_homing_ends_at_x0_with_the_true_o
     np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=2e-5)
     lo, hi = cyc.cfg.robot.workspace.x_m
     assert lo - 1e-4 <= min(x_seen) and max(x_seen) <= hi + 1e-4, (min(x_seen), max(x_seen))
+
+
+def test_a_stop_during_the_move_to_x0_before_the_search_ends_homing_there_still_homed():
+    from cyclehelp import enable_and_hold
+
+    cyc, plant, hw = plant_cycle()
+    enable_and_hold(cyc, plant)                          # homed on the plant's true offsets
+    offsets = cyc.offsets.copy()
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.state == "homing", 5)
+    assert cyc.homed and cyc.reference.mode == "trajectory"     # the move to X0 first, homed
+    for _ in range(200):
+        cyc.step()
+    cyc.submit("stop")
+    run_until(cyc, lambda c: c.state == "ready", 2000)
+    assert cyc.homed and cyc.reference.mode == "hold" and cyc.fault is None
+    np.testing.assert_array_equal(cyc.offsets, offsets)         # no search began
+    for _ in range(500):
+        cyc.step()
+    assert cyc.state == "ready" and not cyc.search_after_move

@@ -1,14 +1,20 @@
 """The homing sequence on its own (arrowd.homing): no bus, no plant; carriages that follow the
-reference one cycle late (the loop's transport delay), home switches at their true positions."""
+reference one cycle late (the loop's transport delay), home switches at their true positions; from
+poses over the whole workspace, the carriages where the reference robot's kinematics put them."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from arrowd.config import load_config, load_model
 from arrowd.config.daemon import HomingConfig
-from arrowd.homing import CoordinatedHoming
+from arrowd.homing import CoordinatedHoming, HomingError
+from arrowd.homing_geometry import search_geometry
 from arrowd.states import HomingPhase as P
+
+from conftest import ROOT
 
 DT = 2e-4
 SWITCH_M = np.array([-0.77200, 0.78230, -0.49239, -0.49199, -0.77210, 0.78218])   # config/arrow.yaml
@@ -114,12 +120,6 @@ def test_a_stop_during_homing_ends_when_the_carriages_are_at_rest_not_only_the_r
 
 
 # ---------------------------------------------------------------------- from any pose of the workspace
-from arrowd.config import load_config, load_model  # noqa: E402
-from arrowd.homing import HomingError  # noqa: E402
-from arrowd.homing_geometry import search_geometry  # noqa: E402
-
-from conftest import ROOT  # noqa: E402
-
 CFG = load_config(ROOT / "config" / "sim.yaml")
 MODEL = load_model(CFG)
 GEOMETRY = search_geometry(MODEL, CFG.robot)
@@ -243,8 +243,6 @@ def test_where_no_safe_search_exists_homing_refuses_naming_the_axis_and_why():
     step, before any motion; a search that could only go on past x = 0.40 m stops short of it."""
     switch_m = np.array(CFG.robot.home_switch_m, dtype=float)
     switch_m[3] += 0.35
-    from dataclasses import replace
-
     g = search_geometry(MODEL, replace(CFG.robot, home_switch_m=switch_m))
     # axis 4 on (platform x above 0.19 m for any pose) and axis 1 off (below 0.09 m): no such pose
     h = CoordinatedHoming(QUICK, switch_m, DT, g)

@@ -118,6 +118,7 @@ class RequestHandlers:
                                                                          ReferenceMode.HOMING)):
             ref.stop()
         elif c.state == S.HOMING and ref.mode is ReferenceMode.HOLD and c.homed:
+            c.search_after_move = False
             c.set_state(S.READY)          # homed, waiting for the move to X0: stay here
         return {"state": c.state}
 
