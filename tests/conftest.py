@@ -110,7 +110,7 @@ TIERS = {
         "test_homing_sequence.py::test_every_approach_stops_on_its_target_within_a_trapezoids_time",
         "test_homing_sequence.py::test_homing_from_every_corner_of_the_workspace_at_theta_20_deg",
         "test_homing_can.py::test_homed_from_the_issues_pose_and_after_an_estop_mid_trajectory_homing_again_ends_at_x0",
-        "test_homing_can.py::test_unhomed_from_corners_of_the_workspace_homing_ends_at_x0_with_the_true_offsets",
+        "test_homing_can.py::test_unhomed_from_a_corner_of_the_workspace_homing_ends_at_x0_with_the_true_offsets",
         "test_homing_can.py::test_a_stop_during_the_move_to_x0_before_the_search_ends_homing_there_still_homed",
         "test_perf_equivalence.py::test_compiled_kernels_equal_the_numpy_reference",
         "test_plant_dynamics.py::test_rk4_with_exact_lag_converges",

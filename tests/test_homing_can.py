@@ -89,31 +89,38 @@ def test_homed_from_the_issues_pose_and_after_an_estop_mid_trajectory_homing_aga
     offsets first, then searches there.  And from rest after an e-stop mid-trajectory: reset, home."""
     from arrowd.trajectory import Move, plan_moves
 
-    cyc, plant, hw = plant_cycle(QUICK_HOMING)
-    _home_and_check(cyc, plant)                          # the first homing, from X0
+    from cyclehelp import enable_and_hold
+
+    cyc, plant, hw = plant_cycle(QUICK_HOMING + "  pre_search_speed_m_s: 0.3\n")
+    enable_and_hold(cyc, plant)                          # homed (on the plant's true offsets), at X0
     X = (0.35, 0.05, -0.25, np.radians(12.0))
-    cyc.submit("run", trajectory=plan_moves(cyc.model, cyc.pose.copy(), [Move(X, 1.5)], cyc.dt, **RESTS))
+    cyc.submit("run", trajectory=plan_moves(cyc.model, cyc.pose.copy(), [Move(X, 1.0)], cyc.dt, **RESTS))
     run_until(cyc, lambda c: c.state == "running", 5)
     run_until(cyc, lambda c: c.state == "ready", 9000)
     np.testing.assert_allclose(plant.X, X, atol=1e-4)
     assert np.all(plant.q > plant.home_switch_m)          # every switch on, as in the issue
     cyc.submit("home")
-    run_until(cyc, lambda c: c.reference.mode == "homing", 40000)     # at X0: the search begins
+    run_until(cyc, lambda c: c.reference.mode == "homing", 20000)     # at X0: the search begins
     np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=1e-4)
     assert not cyc.homed and not np.any(plant.q > plant.home_switch_m)
+    peak = 0.0                      # the offsets forgotten there reach no controller as an error
+    for _ in range(200):
+        cyc.step()
+        peak = max(peak, float(np.max(np.abs(cyc.force))))
+    assert peak < 200.0, peak       # holding the robot: ~100 N, not 600 N
     run_until(cyc, lambda c: c.state in ("ready", "fault"), 40000)
     assert cyc.state == "ready", cyc.fault
     np.testing.assert_allclose(cyc.offsets, -plant.encoder_offsets_m, atol=4 * cyc.cfg.plant.encoder_resolution_m)
     np.testing.assert_allclose(plant.X, cyc.model.home_pose, atol=2e-5)
     # an e-stop mid-way to a corner (theta -18 deg), the reset, and homing from where it stopped
     corner = (-0.35, -0.06, -0.38, np.radians(-18.0))
-    cyc.submit("run", trajectory=plan_moves(cyc.model, cyc.pose.copy(), [Move(corner, 1.5)], cyc.dt, **RESTS))
+    cyc.submit("run", trajectory=plan_moves(cyc.model, cyc.pose.copy(), [Move(corner, 1.0)], cyc.dt, **RESTS))
     run_until(cyc, lambda c: c.state == "running", 5)
-    for _ in range(4000):                                 # 0.8 s of 1.5 s: mid-way
+    for _ in range(2500):                                 # 0.5 s of 1 s: mid-way
         cyc.step()
     cyc.submit("estop")
     run_until(cyc, lambda c: c.state == "estop", 5)
-    for _ in range(2000):
+    for _ in range(1000):                                 # 0.2 s: the quick stop's ramp and after
         cyc.step()
     stopped = plant.X.copy()
     assert np.max(np.abs(stopped - cyc.model.home_pose)) > 0.1
@@ -122,13 +129,11 @@ def test_homed_from_the_issues_pose_and_after_an_estop_mid_trajectory_homing_aga
     _home_and_check(cyc, plant)
 
 
-@pytest.mark.parametrize("pose", [
-    [0.40, 0.08, -0.22, 0.349066],                        # a corner, theta +20 deg: every switch on
-    [-0.40, -0.08, -0.40, -0.349066],                     # the opposite corner: every switch off
-], ids=["corner_plus_20_deg", "corner_minus_20_deg"])
-def test_unhomed_from_corners_of_the_workspace_homing_ends_at_x0_with_the_true_offsets(pose):
-    """Power-up with the platform at a corner (theta at +-20 deg): the switch edges lie up to 0.22 m
-    apart in x; the search finds them with the platform inside the workspace."""
+def test_unhomed_from_a_corner_of_the_workspace_homing_ends_at_x0_with_the_true_offsets():
+    """Power-up with the platform at a corner (theta at +20 deg, every switch on: the clear's longest
+    way, then the search): the switch edges lie up to 0.22 m apart in x; the search finds them with
+    the platform inside the workspace.  The other corners: tests/test_homing_sequence.py."""
+    pose = [0.40, 0.08, -0.22, 0.349066]
     cyc, plant, hw = plant_cycle(QUICK_FAR + f"plant:\n  initial_pose: {pose}\n")
     x_seen = [float(plant.X[0])]
     cyc.submit("home")

@@ -27,7 +27,8 @@ FAST = HomingConfig(search_speed_m_s=0.03, latch_speed_m_s=0.02, backoff_m=0.000
 #: the config's defaults (arrowd.config.daemon.parse_homing): the daemon's homing from any start,
 #: without the caps (the robot's geometry bounds the search)
 RANGED = HomingConfig(search_speed_m_s=0.005, latch_speed_m_s=0.0004, backoff_m=0.0004, max_travel_m=None,
-                      timeout_s=60.0, accel_m_s2=0.5, home_move_s=1.0, approach_speed_m_s=0.05, range_m=None)
+                      timeout_s=60.0, accel_m_s2=0.5, home_move_s=1.0, approach_speed_m_s=0.05, range_m=None,
+                      pre_search_speed_m_s=0.1)
 
 
 def approach_bound(distance_m: float, v0: float, cfg: HomingConfig, v_max: float) -> int:

@@ -85,6 +85,9 @@ class HomingConfig:
     #: a cap on the clear's or the search's travel to its first switch edge; unset: none (the
     #: workspace, the rail travel and the robot's geometry bound it, docs/real-cell.md)
     range_m: float | None = None
+    #: average joint speed of a homed robot's planned move to X0 before its search (the largest
+    #: carriage travel over it gives the move's duration, at least ``home_move_s``)
+    pre_search_speed_m_s: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -164,6 +167,7 @@ def parse_homing(sec: Section) -> HomingConfig:
         home_move_s=sec.float("home_move_s", 1.0, above=0.0),
         approach_speed_m_s=sec.float("approach_speed_m_s", HomingConfig.approach_speed_m_s, above=0.0),
         range_m=sec.float("range_m", None, above=0.0),
+        pre_search_speed_m_s=sec.float("pre_search_speed_m_s", HomingConfig.pre_search_speed_m_s, above=0.0),
     )
     if cfg.latch_speed_m_s > cfg.search_speed_m_s:
         raise sec.error("latch_speed_m_s", f"must not exceed search_speed_m_s ({cfg.search_speed_m_s})")

@@ -119,9 +119,11 @@ class DriveMotions:
         return inside if step <= self.cfg.safety.start_tolerance_m else X
 
     def _home_first_s(self, X: np.ndarray) -> float:
-        """The duration of the move to X0 before the search: the planned approach's gentle one
-        (``arrowd.trajectory.plan.approach_duration``), at least ``homing.home_move_s``."""
-        return max(self.cfg.homing.home_move_s, approach_duration(self.model, X, self.model.home_pose))
+        """The duration of the move to X0 before the search: the largest carriage travel at an
+        average ``homing.pre_search_speed_m_s`` (``arrowd.trajectory.plan.approach_duration``), at
+        least ``homing.home_move_s``."""
+        h = self.cfg.homing
+        return approach_duration(self.model, X, self.model.home_pose, h.pre_search_speed_m_s, h.home_move_s)
 
     def start_homing(self) -> None:
         fb = self.fb
