@@ -195,11 +195,11 @@ def test_homing_from_poses_of_the_workspace_finds_every_offset_and_stays_inside(
 
 def test_homing_from_every_corner_of_the_workspace_at_theta_20_deg():
     """The wider grid: the 16 corners of the workspace box (theta at +-20 deg) and the box's
-    middle with every switch on, at the config's own speeds for three of them."""
+    middle; and the corner with the longest sequence at the config's own speeds (some 32 s of the
+    60 s homing.timeout_s)."""
     for X in corners((-20.0, 20.0)) + [(0.0, 0.0, -0.31, 0.0)]:
         assert_homed_inside(X)
-    for X in [(0.4, -0.08, -0.4, math.radians(-20)), (-0.4, 0.08, -0.22, math.radians(20))]:
-        assert_homed_inside(X, CFG.homing)
+    assert_homed_inside((0.4, 0.08, -0.4, math.radians(20)), CFG.homing)
 
 
 def test_the_search_geometry_holds_the_edges_of_any_pose_of_the_workspace():
@@ -217,6 +217,12 @@ def test_the_search_geometry_holds_the_edges_of_any_pose_of_the_workspace():
     assert np.all(gap >= g.gap_lo) and np.all(gap <= g.gap_hi)
     assert (g.x_lo, g.x_hi) == tuple(WS.x_m) and "workspace" in g.x_hi_why
     assert 0.15 < float(np.max(np.max(edge, axis=1) - np.min(edge, axis=1))) < 0.25   # the spread
+    # shorter rails (+-1.2 m): carriage 2 (and 6), 0.864 m ahead of the platform at most, would pass
+    # the rail's end with the platform beyond x = 0.336 m; the search keeps below that
+    short = search_geometry(MODEL, replace(CFG.robot, rail_travel_m=(-1.2, 1.2)))
+    q = MODEL.inverse_kinematics(X) - X[:, :1]
+    assert 0.33 < short.x_hi <= 1.2 - float(np.max(q[:, 1])) < 0.35      # none of the poses passes
+    assert short.x_hi_why.startswith("axis 2's rail travel") and short.x_lo == -short.x_hi
 
 
 def test_a_dead_switch_far_from_home_is_named_within_its_window_and_inside_the_workspace():
