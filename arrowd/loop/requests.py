@@ -86,12 +86,8 @@ class RequestHandlers:
         c = self.cycle
         if c.state not in (S.DISABLED, S.READY):
             raise StateRefused(f"cannot home in state {c.state}")
-        c.unhome()
         c.set_state(S.HOMING)
-        if c.fb.all_enabled and c.hw.request == "enabled":
-            c.start_homing()
-        else:
-            c.enable_drives(then=ReferenceMode.HOMING)
+        c.begin_homing()
         return {"state": c.state}
 
     def run(self, trajectory, state: str = S.RUNNING):
@@ -122,6 +118,7 @@ class RequestHandlers:
                                                                          ReferenceMode.HOMING)):
             ref.stop()
         elif c.state == S.HOMING and ref.mode is ReferenceMode.HOLD and c.homed:
+            c.search_after_move = False
             c.set_state(S.READY)          # homed, waiting for the move to X0: stay here
         return {"state": c.state}
 
