@@ -21,6 +21,7 @@ from arrowd.config.bus import parse_buses, parse_drives
 from arrowd.config.checks import check_across_sections
 from arrowd.config.control import ControlConfig, parse_control
 from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_safety
+from arrowd.config.live import parse_live
 from arrowd.config.reader import Section, load_yaml, parse_yaml
 from arrowd.config.robot import RobotConfig, parse_robot
 from arrowd.config.trajectory import parse_trajectory
@@ -49,10 +50,11 @@ SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
     "trajectory": (parse_trajectory, False),   # preparation in blocks (arrowd.config.trajectory)
     "buses": (parse_buses, False),      # CAN buses (arrowd.config.bus); absent: no CANopen path
     "drives": (parse_drives, False),    # CiA 402 drives on those buses
+    "live": (parse_live, False),        # the Foxglove live view (arrowd.config.live, arrowd.live)
 }
 
 #: optional sections that take their defaults when absent
-DEFAULTED = {"loop", "safety", "homing", "daemon", "plant", "trajectory"}
+DEFAULTED = {"loop", "safety", "homing", "daemon", "plant", "trajectory", "live"}
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from arrowd.telemetry import mcap
 from arrowd.telemetry.ring import DEFAULT_LAYOUT, TelemetryLayout
 
+#: run file formats another module writes and reads (its ``write_rows`` and ``read_rows``)
+ELSEWHERE = {".mcap": mcap}
 RUN_FORMAT = "arrowd-run"
 RUN_FORMAT_VERSION = 1
 
@@ -84,6 +87,8 @@ def load_run(path: str | Path) -> RunData:
         data = np.asarray(m["data"], dtype=float)
         columns = tuple(str(np.atleast_1d(m["columns"])[0]).split(","))
         meta = json.loads(str(np.atleast_1d(m["meta_json"])[0]))
+    elif ext in ELSEWHERE:
+        data, columns, meta = ELSEWHERE[ext].read_rows(path)
     else:
         raise ValueError(f"{path}: unknown run file type {ext or '(none)'!r} (expected .csv, .npz or .mat)")
     data = np.asarray(data, dtype=float)
@@ -147,6 +152,8 @@ def _write_run_file(path: Path, data: np.ndarray, layout: TelemetryLayout, md: d
         with open_new(path) as fh:
             np.savez(_SmallWrites(fh), data=data, columns=np.array(layout.columns),
                      meta_json=np.array(json.dumps(md, default=_jsonable)))
+    elif ext in ELSEWHERE:
+        ELSEWHERE[ext].write_rows(path, data, layout, md)
     else:
         from scipy.io import savemat  # heavy to import; only a .mat file needs it
 
@@ -165,7 +172,7 @@ def check_extension(path: Path) -> str:
     :raises ValueError: not one of ``.csv``, ``.npz``, ``.mat``.
     """
     ext = path.suffix.lower()
-    if ext not in (".csv", ".npz", ".mat"):
+    if ext not in (".csv", ".npz", ".mat", *ELSEWHERE):
         raise ValueError(f"{path}: unknown run file type {ext or '(none)'!r} (expected .csv, .npz or .mat)")
     return ext
 

@@ -14,6 +14,7 @@ from typing import Any, Callable
 import numpy as np
 
 from arrowd.telemetry.formats import check_extension, open_new, save_run, write_new_run
+from arrowd.telemetry.mcap import McapRun
 from arrowd.telemetry.recorder import FlightRecorder
 from arrowd.telemetry.ring import DEFAULT_LAYOUT, TelemetryLayout, TelemetryRing
 
@@ -157,6 +158,13 @@ class TelemetryWriter:
         return self._rec is not None
 
     @property
+    def stream(self):
+        """The open recording's :class:`~arrowd.telemetry.mcap.McapRun` (None: none, or another
+        format): the live channels log into its context."""
+        rec = self._rec
+        return rec["fh"] if rec is not None and isinstance(rec["fh"], McapRun) else None
+
+    @property
     def error(self) -> str | None:
         """Why the open recording stopped keeping rows (None: it keeps them)."""
         rec = self._rec
@@ -177,8 +185,9 @@ class TelemetryWriter:
                 raise ValueError(f"already recording to {self._rec['path']}")
             if os.path.lexists(path):
                 raise FileExistsError(f"{path} exists (a recording never replaces a file)")
-            spool = path.with_name(f".{path.name}.rows")
-            fh = open_new(spool)
+            streamed = path.suffix.lower() == ".mcap"     # written as drained (telemetry.mcap)
+            spool = path if streamed else path.with_name(f".{path.name}.rows")
+            fh = McapRun(path, self.layout, meta) if streamed else open_new(spool)
             if from_index is None:
                 self.ring.skip()
             self._rec = {"path": path, "spool": spool, "fh": fh, "meta": dict(meta or {}), "rows": 0,
@@ -210,6 +219,8 @@ class TelemetryWriter:
                 rec["skip"], rec["kept"] = index - first, index
             else:                                      # after it: the file starts with the next rows
                 rec["skip"], rec["kept"] = n, None
+            if isinstance(rec["fh"], McapRun):         # written as drained: told what to leave out
+                rec["fh"].skip = rec["skip"]
 
     def cancel(self) -> None:
         """Drop the open recording without writing a file (a run the cycle refused)."""
@@ -232,8 +243,10 @@ class TelemetryWriter:
         if rec is None:
             raise ValueError("not recording")
         error = rec["error"]
+        streamed = isinstance(rec["fh"], McapRun)
         try:
-            rec["fh"].close()
+            if not streamed:
+                rec["fh"].close()
         except OSError as exc:
             error = error or f"cannot write {rec['spool']}: {exc.strerror or exc}"
         n, skip, kept = rec["rows"], rec["skip"], rec["kept"]
@@ -247,13 +260,16 @@ class TelemetryWriter:
         path = rec["path"]
         try:
             width = self.layout.width
-            if rows:
+            if streamed:
+                rec["fh"].finish(skip, end, dict(meta, rows=int(rows)))
+            elif rows:
                 data = np.memmap(rec["spool"], dtype=np.float64, mode="r", shape=(n, width))[skip:end]
             else:
                 data = np.empty((0, width))
-            write_new_run(path, data, self.layout, meta, overwrite=False)
-            del data
-            _remove_gradually(rec["spool"])
+            if not streamed:
+                write_new_run(path, data, self.layout, meta, overwrite=False)
+                del data
+                _remove_gradually(rec["spool"])
         except OSError as exc:
             error = f"cannot write {path}: {exc.strerror or exc}" + (f" (after: {error})" if error else "")
             log.error("recording %s: %s; its rows stay in %s", path, error, rec["spool"])
