@@ -56,6 +56,10 @@ def main(argv: list[str] | None = None) -> int:
             from arrowd.cli.report import cmd_report
 
             return cmd_report(args)
+        if args.command == "export":
+            from arrowd.cli.export import cmd_export  # numpy, the model, rosbags: only for export
+
+            return cmd_export(args)
         try:
             client = connect(args)
         except Unreachable as exc:

@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("file", metavar="FILE")
     r.add_argument("--approach", action="store_true",
                    help="prepend a planned move from the current pose to the first sample")
-    r.add_argument("--record", metavar="OUT", help="record the run to OUT (.csv, .npz or .mat)")
+    r.add_argument("--record", metavar="OUT", help="record the run to OUT (.csv, .npz, .mat or .mcap)")
     r.add_argument("--config", metavar="FILE", default=os.environ.get("ARROWD_CONFIG"),
                    help="check every sample against this robot before sending "
                         "(default: $ARROWD_CONFIG; the daemon checks again anyway)")
@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec = sub.add_parser("record", help="start or stop recording telemetry")
     rec.add_argument("action", choices=("start", "stop"))
     rec.add_argument("path", nargs="?", metavar="OUT",
-                     help="file for start (.csv, .npz or .mat), under the daemon's runs_dir")
+                     help="file for start (.csv, .npz, .mat or .mcap), under the daemon's runs_dir")
     w = sub.add_parser("watch", help="a live view of the status")
     w.add_argument("--interval", type=float, default=0.5, metavar="S")
     w.add_argument("--count", type=int, default=0, metavar="N", help="stop after N refreshes")
@@ -59,6 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--config", metavar="FILE",
                     help="robot configuration (default: the one the run names, else the shipped arrow.yaml)")
     rp.add_argument("--plot", metavar="DIR", help="write PNG plots here (needs matplotlib)")
+    ex = sub.add_parser("export", help="a recorded run as a ROS 2 bag (rosbag2, MCAP storage)")
+    ex.add_argument("run_file", metavar="RUN_FILE", help="a run file (.npz, .csv, .mat, .mcap)")
+    ex.add_argument("--ros2", metavar="DIR", required=True,
+                    help="write the bag here (a new directory): /joint_states and /tf")
+    ex.add_argument("--rate", type=float, default=100.0, metavar="HZ",
+                    help="messages per second on each topic (default 100)")
+    ex.add_argument("--config", metavar="FILE",
+                    help="robot configuration (default: the one the run names, else the shipped arrow.yaml)")
     return p
 
 

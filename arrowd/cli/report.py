@@ -17,6 +17,7 @@ from arrowd.metrics import cartesian_errors, tracking_rms_paper_units
 from arrowd.model import FRICTION_NAMES, THETA_NAMES
 from arrowd.shipped import path as shipped_path
 from arrowd.telemetry import load_run
+from arrowd.telemetry.mcap import summarize as mcap_summary
 
 DEFAULT_CONFIG = "arrow.yaml"        #: the shipped robot (config/arrow.yaml in the repository)
 
@@ -51,6 +52,8 @@ def cmd_report(args) -> int:
         names = _estimate_names(run)
         out["estimates_final"] = dict(zip(names, run["est"][-1, :len(names)].tolist()))
         out["estimates_model"] = dict(zip(names, model.theta_true.tolist()))
+    if args.run_file.lower().endswith(".mcap"):        # its summary, rebuilt when cut short
+        out["mcap"] = mcap_summary(args.run_file)
     if args.plot:
         out["plots"] = plot_run(args.plot, run, model)
     if args.json:
@@ -60,6 +63,10 @@ def cmd_report(args) -> int:
           f"controller {out['controller'] or '?'}, dropped rows {out['dropped_rows']}")
     if out["fault"]:
         print(f"fault       {out['fault']}")
+    if "mcap" in out:
+        m = out["mcap"]
+        print(f"mcap        {'complete' if m['complete'] else 'cut short: read up to its last whole chunk'}, "
+              f"{m['chunks']} chunks, " + ", ".join(f"{k} {v}" for k, v in sorted(m["messages"].items())))
     print(f"RMS_J (26)  {rms['rms_j_mm']:.4f} mm")
     print(f"RMS_T (27)  {rms['rms_t_mm']:.4f} mm")
     print(f"RMS_R (28)  {rms['rms_r_deg']:.4g} deg")

@@ -40,8 +40,8 @@ def cmd_run(client, args) -> int:
     out = None
     if args.record:
         out = Path(args.record).absolute()
-        if out.suffix.lower() not in (".csv", ".npz", ".mat"):
-            raise CommandFailed(f"--record {args.record}: must end in .csv, .npz or .mat")
+        if out.suffix.lower() not in (".csv", ".npz", ".mat", ".mcap"):
+            raise CommandFailed(f"--record {args.record}: must end in .csv, .npz, .mat or .mcap")
         params["record"] = daemon_record_name(out)
     try:
         result = call(client, "run", params, timeout=args.timeout + 2 * _duration_s(traj))

@@ -74,6 +74,8 @@ class Supervisor(CycleLifecycle, EventSwitch, RequestHandlers, Runs):
         self.server: Server | None = None
         self.lock = CellLock(self.socket_path)
         self.writer = None
+        self.live = None             #: the live channels' publisher (arrowd.live), when installed
+        self.live_server = None      #: the Foxglove WebSocket server, with ``live.enabled``
         #: the exit code main returns: 1 when the command socket's thread died (a deaf daemon
         #: must not go on moving a robot nobody can stop)
         self.exit_code = 0

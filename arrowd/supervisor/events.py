@@ -105,6 +105,9 @@ class EventSwitch:
 
     # ------------------------------------------------------------------ the supervisor's own
     def _on_rows(self, rows: np.ndarray, first: int) -> None:
+        if self.live is not None:                  # the live channels (arrowd.live)
+            self.live.follow_recording(self.writer.stream)
+            self.live.on_rows(rows, first)
         if self.server is None:
             return
         L = self.layout

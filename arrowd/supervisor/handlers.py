@@ -77,6 +77,7 @@ class RequestHandlers:
                       "compute_us": snap["compute_us"], "latency_us": snap["latency_us"],
                       "pacing": self.cfg.loop.pacing},
             "telemetry_dropped_rows": int(self.ring.lost) if hasattr(self.ring, "lost") else 0,
+            "live": self.live_server.address if self.live_server is not None else None,
         }
 
     def _measured_pose(self, snap: dict) -> list | None:

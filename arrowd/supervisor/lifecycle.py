@@ -16,12 +16,13 @@ import threading
 import time
 
 from arrowd.control.jit import configure_cache
+from arrowd.errors import ConfigError
 from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.process import cycle_main
 from arrowd.loop.shared import StatusBlock
 from arrowd.server import Failed, FaultActive, StateRefused, TrajectoryRefused
 from arrowd.server.lock import InheritedFd
-from arrowd.states import LATCHED, DaemonState as S, ReplyCode
+from arrowd.states import CONTROLLER_NAMES, LATCHED, DaemonState as S, ReplyCode
 from arrowd.telemetry import TelemetryRing, TelemetryWriter
 from arrowd.trajectory.stream import warm_up
 
@@ -50,12 +51,48 @@ class CycleLifecycle:
         self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows,
                                       flight_rows=flight_rows, flight_dir=self.runs_dir / "flight")
         self._start_cycle()
+        self._start_live()               # after the fork: the SDK's threads stay out of the cycle
         self.server = server
         self._register()
         self.server.start()
         threading.Thread(target=self._progress_loop, name="arrowd-progress", daemon=True).start()
         log.info("serving on %s", self.socket_path)
         self.notifier.ready(f"state {self.state}")
+
+    def _start_live(self) -> None:
+        """The live channels' publisher when the SDK is installed (an MCAP recording logs them
+        too), and the live server with ``live.enabled`` (docs/live.md)."""
+        try:
+            from arrowd.live.publisher import LiveLogHandler, LivePublisher  # the optional SDK
+            from arrowd.live.server import LiveServer
+        except ImportError:
+            if self.cfg.live.enabled:
+                raise ConfigError(f"{self.config_path}: live.enabled: the live view needs the "
+                                  "foxglove-sdk package: pip install 'arrowd[live]'") from None
+            return
+        self.live = LivePublisher(self.model, self.cfg.robot, self.layout, self.dt,
+                                  self.cfg.live.rate_hz, self._live_state)
+        if self.cfg.live.enabled:
+            self.live_server = LiveServer(self.cfg.live, self.config_path)
+            self.live.attach(self.live_server.start())
+            log.info("live view on %s (Foxglove or Lichtblick: open a connection to it)",
+                     self.live_server.address)
+        self._live_log = LiveLogHandler(self.live)
+        logging.getLogger("arrowd").addHandler(self._live_log)
+
+    def _live_state(self) -> dict:
+        """The payload of ``/arrow/state``: read from the status block's words, never the
+        snapshot (its percentiles are a status request's work, not every live period's)."""
+        views = self.status_block.views
+        return {"state": self.state, "controller": CONTROLLER_NAMES[int(views["controller"][0])],
+                "homed": bool(views["homed"][0]), "fault": self.fault}
+
+    def _stop_live(self) -> None:
+        handler = getattr(self, "_live_log", None)
+        if handler is not None:
+            logging.getLogger("arrowd").removeHandler(handler)
+        if self.live_server is not None:
+            self.live_server.stop()
 
     def _warm_up_preparation(self) -> None:
         """The model's trajectory kernel compiled (or loaded from the cache) before the first run
@@ -157,6 +194,7 @@ class CycleLifecycle:
             try:
                 if self.server is not None:
                     self.server.stop()
+                self._stop_live()
                 if self.writer is not None:
                     if self.writer.recording:
                         self.writer.stop()

@@ -28,7 +28,7 @@ from arrowd.trajectory.stream import TrajectoryStreamer
 log = logging.getLogger("arrowd")
 
 #: what a recording's path may end in (the telemetry writer's formats)
-RECORD_SUFFIXES = (".csv", ".npz", ".mat")
+RECORD_SUFFIXES = (".csv", ".npz", ".mat", ".mcap")
 
 
 def config_in_use(path: str | Path) -> tuple[str, str]:
@@ -176,8 +176,11 @@ class Runs:
         good one."""
         p = Path(path)
         if p.suffix.lower() not in RECORD_SUFFIXES:
-            raise InvalidParams(f"parameter {param!r}: {path!r} must end in .csv, .npz or .mat",
-                                param)
+            raise InvalidParams(f"parameter {param!r}: {path!r} must end in .csv, .npz, .mat or "
+                                ".mcap", param)
+        if p.suffix.lower() == ".mcap" and self.live is None:
+            raise InvalidParams(f"parameter {param!r}: an MCAP recording needs the foxglove-sdk "
+                                "package: pip install 'arrowd[live]'", param)
         if ".." in p.parts:
             raise InvalidParams(f"parameter {param!r}: {path!r}: '..' is not allowed in a record "
                                 "path", param)

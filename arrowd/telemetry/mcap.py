@@ -166,23 +166,27 @@ def write_rows(path: str | Path, data: np.ndarray, layout: TelemetryLayout, meta
 
 
 # ------------------------------------------------------------------ reading
+def _cut_errors() -> tuple[type[Exception], ...]:
+    """What the ``mcap`` reader raises where a file ends early: the end inside a record, or the
+    chunk being written when the writer died (its length still the writer's placeholder)."""
+    try:   # the `mcap` reader is the live extra: without it, no MCAP file is read
+        from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+    except ImportError:
+        return ()
+    return EndOfFile, RecordLengthLimitExceeded
+
+
 def _records(path: Path):
     """(record, complete?) pairs of the file's records in order, the last with ``complete``
     False when the file ends inside a record (a writer killed before the end)."""
-    # the `mcap` reader (the live extra), imported where MCAP files are read
-    from mcap.exceptions import EndOfFile, McapError
     from mcap.stream_reader import StreamReader
 
     with open(path, "rb") as fh:
         reader = StreamReader(fh, skip_magic=False)
         try:
-            for record in reader.records:
-                yield record
-        except (EndOfFile, McapError) as exc:
-            if isinstance(exc, EndOfFile) or "end of" in str(exc).lower():
-                yield None                  # truncated: what came before is whole
-                return
-            raise
+            yield from reader.records
+        except _cut_errors():
+            yield None                      # cut short: what came before is whole
 
 
 def summarize(path: str | Path) -> dict:
@@ -218,14 +222,13 @@ def summarize(path: str | Path) -> dict:
 
 def _chunked_records(path: Path):
     """As :func:`_records`, chunks as whole records (to count them)."""
-    from mcap.exceptions import EndOfFile
     from mcap.stream_reader import StreamReader
 
     with open(path, "rb") as fh:
         reader = StreamReader(fh, skip_magic=False, emit_chunks=True)
         try:
             yield from reader.records
-        except EndOfFile:
+        except _cut_errors():
             yield None
 
 
