@@ -15,6 +15,7 @@ It runs from an installed wheel in any directory.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import os
 import signal
@@ -92,6 +93,16 @@ def start_daemon(config: Path, socket_path: str, out: Path) -> subprocess.Popen:
                             stderr=subprocess.STDOUT)
     log.close()
     return proc
+
+
+def live_config(config: Path, out: Path) -> Path:
+    """``config`` with the live view on a free port (``live``: docs/live.md) when the SDK is
+    installed (the ``live`` extra), else ``config`` itself."""
+    if importlib.util.find_spec("foxglove") is None:
+        return config
+    path = out / "demo-live.yaml"
+    path.write_text(f"include: {config}\nlive:\n  enabled: true\n  port: 0\n")
+    return path
 
 
 def wait_serving(proc: subprocess.Popen, socket_path: str, out: Path, timeout_s: float):
@@ -239,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"arrowd demo: {what} ({args.moves}) with extended L1, extended L1 + friction and L1")
     print(f"  config {args.config}, socket {socket_path}, output {out}")
     start_timeout_s = load_config(args.config).loop.start_timeout_s + START_MARGIN_S
-    proc = start_daemon(Path(args.config).absolute(), socket_path, out)
+    proc = start_daemon(live_config(Path(args.config).absolute(), out), socket_path, out)
     client = None
     rc = 1
     results: dict = {}
@@ -249,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
         st = client.call("status")
         bar.done(f"{st['state']}, pid {proc.pid}, {st['cycle']['pacing']} at "
                  f"{st['cycle']['rate_hz']:.0f} Hz")
+        if st.get("live"):
+            print(f"  live view {st['live']}: open it in Foxglove or Lichtblick (docs/live.md; "
+                  "layout docs/arrowd-layout.json)", flush=True)
 
         bar = Progress("homing")
         client.call("home")

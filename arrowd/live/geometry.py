@@ -22,7 +22,7 @@ from arrowd.config.robot import RobotConfig
 from arrowd.metrics import cartesian_errors
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RobotDrawing:
     """The fixed parts of the robot, from its configuration."""
 
@@ -57,21 +57,23 @@ def robot_drawing(robot: RobotConfig) -> RobotDrawing:
 
 
 def carriages(drawing: RobotDrawing, q: np.ndarray) -> np.ndarray:
-    """A_i (n, 3) for the carriage positions ``q`` (n,)."""
-    out = np.empty((drawing.n_joints, 3))
-    out[:, 0] = q
-    out[:, 1:] = drawing.chain_rail_yz
+    """A_i (..., n, 3) for the carriage positions ``q`` (..., n)."""
+    q = np.asarray(q, dtype=float)
+    out = np.empty(q.shape + (3,))
+    out[..., 0] = q
+    out[..., 1:] = drawing.chain_rail_yz
     return out
 
 
 def attachments(drawing: RobotDrawing, pose: np.ndarray) -> np.ndarray:
-    """B_i = p + Rz(theta) b_i (n, 3) at ``pose`` (x, y, z, theta)."""
-    c, s = math.cos(pose[3]), math.sin(pose[3])
+    """B_i = p + Rz(theta) b_i (..., n, 3) at ``pose`` (..., 4): x, y, z, theta."""
+    pose = np.asarray(pose, dtype=float)
+    c, s = np.cos(pose[..., 3:4]), np.sin(pose[..., 3:4])
     b = drawing.attach
-    out = np.empty_like(b)
-    out[:, 0] = pose[0] + c * b[:, 0] - s * b[:, 1]
-    out[:, 1] = pose[1] + s * b[:, 0] + c * b[:, 1]
-    out[:, 2] = pose[2] + b[:, 2]
+    out = np.empty(pose.shape[:-1] + b.shape)
+    out[..., 0] = pose[..., 0:1] + c * b[:, 0] - s * b[:, 1]
+    out[..., 1] = pose[..., 1:2] + s * b[:, 0] + c * b[:, 1]
+    out[..., 2] = pose[..., 2:3] + b[:, 2]
     return out
 
 

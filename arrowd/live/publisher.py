@@ -9,6 +9,7 @@ client cannot take: nothing here waits for a client.  The cycle's process is nev
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 from typing import Callable
@@ -21,11 +22,14 @@ from arrowd.live.channels import (
     frame_transforms,
     joint_states,
     log_message,
+    scene_fixed,
     scene_update,
 )
-from arrowd.live.geometry import RunningRms, measured_poses, robot_drawing
+from arrowd.live.geometry import RunningRms, attachments, carriages, measured_poses, robot_drawing
 from arrowd.telemetry.ring import ESTIMATE_NAMES
 
+#: instants published together (40 ms at 250 Hz): what a viewer waits at most for the newest
+BATCH = 10
 #: states whose start begins a new running RMS_J
 MOTION_STATES = ("running", "homing")
 
@@ -50,8 +54,13 @@ class LivePublisher:
         self._recording: tuple[object, LiveChannels] | None = None
         self._lock = threading.Lock()
         self._last_state: str | None = None
-        self._prev: np.ndarray | None = None     #: the last row of the previous block
+        self._prev: np.ndarray | None = None     #: the last instant published
+        self._pending: list[np.ndarray] = []     #: the rows kept, not published yet
+        self._pending_rows = 0
         self._theta_names = ESTIMATE_NAMES       #: the telemetry's est columns
+        self._model_json = json.dumps(dict(zip(ESTIMATE_NAMES, model.theta_true.tolist())))
+        #: the scene's fixed parts once a second (:func:`arrowd.live.channels.scene_fixed`)
+        self._fixed_every = max(1, int(round(rate_hz)))
 
     # ------------------------------------------------------------------ channel sets
     def attach(self, channels: LiveChannels) -> None:
@@ -83,10 +92,9 @@ class LivePublisher:
     # ------------------------------------------------------------------ rows
     def on_rows(self, rows: np.ndarray, first: int) -> None:
         """A drained block of rows (ring indices ``first``...): the running RMS_J over every row
-        of a motion, the live messages of every ``every``-th."""
-        sets = self._sets
-        if not sets or not rows.shape[0]:
-            self._prev = rows[-1].copy() if rows.shape[0] else self._prev
+        of a motion; every ``every``-th row kept, and the kept rows' live messages published once
+        :data:`BATCH` of them are in (the numpy work is paid per batch, not per block)."""
+        if not rows.shape[0]:
             return
         L = self.layout
         st = self.state()
@@ -96,51 +104,60 @@ class LivePublisher:
         if st["state"] in MOTION_STATES:
             self.rms.add(rows[:, L["qd"]], rows[:, L["q"]])
         self.last_t = float(rows[-1, L["t"]][0])
-        start = (-first) % self.every
-        picked = np.arange(start, rows.shape[0], self.every)
-        if picked.size:
-            self._publish(rows, picked, st, sets)
-        self._prev = rows[-1].copy()
+        kept = rows[(-first) % self.every::self.every]
+        if kept.shape[0]:
+            self._pending.append(kept)
+            self._pending_rows += kept.shape[0]
+        if self._pending_rows < BATCH:
+            return
+        block = np.concatenate(self._pending) if len(self._pending) > 1 else self._pending[0]
+        self._pending, self._pending_rows = [], 0
+        # only the sets something listens to: a server without clients costs nothing
+        sets = [c for c in self._sets if c.subscribed()]
+        if sets:
+            self._publish(block, st, sets)
+        self._prev = block[-1].copy()
 
-    def _publish(self, rows: np.ndarray, picked: np.ndarray, st: dict, sets) -> None:
+    def _publish(self, sel: np.ndarray, st: dict, sets) -> None:
         L = self.layout
-        sel = rows[picked]
+        if not np.isfinite(sel).all():      # JSON has no NaN: a value not finite is shown as 0
+            sel = np.where(np.isfinite(sel), sel, 0.0)
         t = sel[:, L["t"]][:, 0]
         q, qd, xd, f = sel[:, L["q"]], sel[:, L["qd"]], sel[:, L["xd"]], sel[:, L["f"]]
         poses, ec = measured_poses(self.model, xd, qd, q)
-        qd_pose = xd
-        # velocity: the change over the last live period (or what the rows give of it)
-        back = np.maximum(picked - self.every, 0)
-        q0, t0 = rows[back][:, L["q"]], rows[back][:, L["t"]][:, 0]
-        if self._prev is not None:
-            at_start = picked - self.every < 0
-            q0[at_start] = self._prev[L["q"]]
-            t0[at_start] = self._prev[L["t"]][0]
-        span = t - t0
-        qdot = np.where(span[:, None] > 0, (q - q0) / np.where(span > 0, span, 1.0)[:, None], 0.0)
-        est, th, sg = sel[:, L["est"]], sel[:, L["theta_hat"]], sel[:, L["sigma_hat"]]
-        model_values = dict(zip(self._theta_names, self.model.theta_true.tolist()))
-        state = {"state": str(st["state"]), "controller": st.get("controller"),
-                 "homed": bool(st.get("homed")), "fault": st.get("fault")}
-        rms, rms_rows = self.rms.rms_j_m, self.rms.rows
+        # velocity: the change over the last live period (the instant before it)
+        before = np.vstack([sel[:1] if self._prev is None else self._prev[None, :], sel[:-1]])
+        span = t - before[:, L["t"]][:, 0]
+        qdot = np.where(span[:, None] > 0, (q - before[:, L["q"]]) / np.where(span > 0, span, 1.0)[:, None], 0.0)
+        est, th, sg = sel[:, L["est"]].tolist(), sel[:, L["theta_hat"]].tolist(), sel[:, L["sigma_hat"]].tolist()
+        state = json.dumps({"state": str(st["state"]), "controller": st.get("controller"),
+                            "homed": bool(st.get("homed")), "fault": st.get("fault")})[1:]
+        rms = f'"rms_j_m": {self.rms.rms_j_m!r}, "rms_rows": {self.rms.rows}}}'
+        names = self._theta_names
+        ql, fl, qdotl, ecl = q.tolist(), f.tolist(), qdot.tolist(), ec.tolist()
+        posel, eql, xdl = poses.tolist(), (qd - q).tolist(), xd.tolist()
+        d = self.drawing
+        a, b = carriages(d, q).tolist(), attachments(d, poses).tolist()
         for k in range(sel.shape[0]):
             tk = float(t[k])
-            e = qd[k] - q[k]
-            payloads = {
-                "/arrow/tracking": {"t": tk, "e_q_m": e.tolist(), "e_x_m": float(ec[k, 0]),
-                                    "e_y_m": float(ec[k, 1]), "e_z_m": float(ec[k, 2]),
-                                    "e_theta_rad": float(ec[k, 3]), "rms_j_m": rms,
-                                    "rms_rows": rms_rows},
-                "/arrow/estimates": {"t": tk,
-                                     "theta_hat": dict(zip(self._theta_names, est[k].tolist())),
-                                     "model": model_values, "l1_theta_hat": th[k].tolist(),
-                                     "l1_sigma_hat": sg[k].tolist()},
-                "/arrow/state": dict(state, t=tk),
+            e = ecl[k]
+            # the JSON channels' texts (arrowd.live.channels.JSON_SCHEMAS), written directly: a
+            # float's repr is its JSON
+            texts = {
+                "/arrow/tracking": f'{{"t": {tk!r}, "e_q_m": {eql[k]!r}, "e_x_m": {e[0]!r}, '
+                                   f'"e_y_m": {e[1]!r}, "e_z_m": {e[2]!r}, "e_theta_rad": {e[3]!r}, '
+                                   + rms,
+                "/arrow/estimates": f'{{"t": {tk!r}, "theta_hat": {{'
+                                    + ", ".join(f'"{n}": {v!r}' for n, v in zip(names, est[k]))
+                                    + f'}}, "model": {self._model_json}, "l1_theta_hat": {th[k]!r}, '
+                                    f'"l1_sigma_hat": {sg[k]!r}}}',
+                "/arrow/state": f'{{"t": {tk!r}, ' + state,
             }
-            msgs = RowMessages(tk, joint_states(tk, q[k], qdot[k], f[k]),
-                               frame_transforms(tk, self.drawing, q[k], poses[k]),
-                               scene_update(tk, self.drawing, q[k], poses[k], qd[k], qd_pose[k]),
-                               payloads)
+            scenes = [scene_update(tk, d, a[k], b[k], xdl[k])]
+            if self.published % self._fixed_every == 0:
+                scenes.append(scene_fixed(tk, d))
+            msgs = RowMessages(tk, joint_states(tk, ql[k], qdotl[k], fl[k]),
+                               frame_transforms(tk, d, ql[k], posel[k]), scenes, texts)
             for channels in sets:
                 msgs.log_to(channels)
             self.published += 1
