@@ -178,7 +178,8 @@ def main(argv=None) -> int:
 
     keys = ("supervisor_cpu_pct", "supervisor_cpu_pct_of_wall", "cycle_cpu_pct", "compute_us_p50", "compute_us_p99",
             "latency_us_p50", "latency_us_p99", "overruns", "live_messages_per_s")
-    result = {"rate_hz": args.rate_hz, "phase_s": args.phase_s, "rounds": args.rounds,
+    result = {"bench": " ".join(["bench/live_cost.py", *(sys.argv[1:] if argv is None else argv)]),
+              "rate_hz": args.rate_hz, "phase_s": args.phase_s, "rounds": args.rounds,
               "without_client": {k: med(False, k) for k in keys},
               "with_client": {k: med(True, k) for k in keys}, "phases": phases,
               "date": time.strftime("%Y-%m-%d", time.gmtime())}

@@ -36,6 +36,7 @@ TIERS = {
         "test_daemon_lifecycle.py",
         "test_daemon_process.py",
         "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
+        "test_live.py",
     ],
     "netns": [
         "test_batchio.py::test_batched_path_over_udp_can_in_a_private_network_namespace",
@@ -119,6 +120,9 @@ TIERS = {
         "test_streaming.py::test_cycle_follows_a_streamed_trajectory_as_the_whole_one_and_stops_on_an_underrun",
         "test_streaming.py::test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit",
         "test_rtcheck_latency.py::test_the_latency_test_writes_every_figure_consistently",
+        "test_mcap.py::test_the_live_channels_go_into_a_recording_s_context",
+        "test_mcap.py::test_a_recording_as_mcap_equals_the_npz_of_the_same_rows",
+        "test_ros2_export.py::test_export_writes_a_bag_rosbags_and_mcap_ros2_read_back",
     ],
 }
 

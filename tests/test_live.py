@@ -94,7 +94,7 @@ class FoxgloveClient:
 
     def __init__(self, address: str, max_queue: int | None = 4096):
         self.ws = connect(address, subprotocols=[SUBPROTOCOL], max_queue=max_queue,
-                          open_timeout=30).__enter__()
+                          open_timeout=30, close_timeout=1).__enter__()
         self.channels: dict[str, dict] = {}
         self.subscriptions: dict[int, str] = {}
 

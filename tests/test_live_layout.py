@@ -19,5 +19,5 @@ def test_the_layout_names_only_live_channels_and_has_the_panels():
     assert {"3D", "Plot", "RawMessages", "Log"} <= kinds
     named = set(re.findall(r'"(/[a-z_/]+)', LAYOUT.read_text()))
     assert named and {t.split(".")[0] for t in named} <= set(TOPICS)
-    page = (ROOT / "docs" / "live.md").read_text()
+    page = (ROOT / "docs/live.md").read_text()
     assert all(f"`{t}`" in page for t in TOPICS) and "docs/arrowd-layout.json" in page

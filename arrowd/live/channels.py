@@ -25,19 +25,19 @@ _NUM = {"type": "number"}
 _NUMS = {"type": "array", "items": _NUM}
 JSON_SCHEMAS = {
     "/arrow/tracking": {
-        "title": "arrowd.Tracking", "type": "object",
+        "title": "arrow.Tracking", "type": "object",
         "description": "joint errors e_q = q_d - q (m), the Cartesian error at the desired pose "
                        "(eq. 25: m, rad) and RMS_J (eq. 26) of the run so far (m)",
         "properties": {"t": _NUM, "e_q_m": _NUMS, "e_x_m": _NUM, "e_y_m": _NUM, "e_z_m": _NUM,
                        "e_theta_rad": _NUM, "rms_j_m": _NUM, "rms_rows": {"type": "integer"}}},
     "/arrow/estimates": {
-        "title": "arrowd.Estimates", "type": "object",
+        "title": "arrow.Estimates", "type": "object",
         "description": "Theta_hat of the extended controllers beside the model's values (kg, "
                        "kg m^2, N s/m, N), and L1's estimates (output units)",
         "properties": {"t": _NUM, "theta_hat": {"type": "object"}, "model": {"type": "object"},
                        "l1_theta_hat": _NUMS, "l1_sigma_hat": _NUMS}},
     "/arrow/state": {
-        "title": "arrowd.State", "type": "object",
+        "title": "arrow.State", "type": "object",
         "description": "the daemon's state, controller, homed, and the latched fault",
         "properties": {"t": _NUM, "state": {"type": "string"}, "controller": {"type": "string"},
                        "homed": {"type": "boolean"},
