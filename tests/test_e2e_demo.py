@@ -47,6 +47,7 @@ def test_demo_runs_both_controllers_and_stops_the_daemon(demo):
     assert "starting arrowd" in text and "homing" in text
     assert re.search(r"homing\s+ready at x \+0\.0000 y \+0\.0000 z -0\.3000 m, theta \+0\.000 deg", text)
     assert re.search(r"stopping arrowd\s+exit code 0", text)
+    assert re.search(r"live view ws://127\.0\.0\.1:\d+: open it in Foxglove", text)   # docs/live.md
     # 0.25 s move, 0.25 s rest, 0.25 s move, 0.1 s rest at 5 kHz: every cycle recorded, none dropped
     samples = round(0.85 / 2e-4) + 1
     for label in ("extended L1", "extended L1 \\+ friction", "L1"):

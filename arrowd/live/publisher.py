@@ -94,7 +94,7 @@ class LivePublisher:
         """A drained block of rows (ring indices ``first``...): the running RMS_J over every row
         of a motion; every ``every``-th row kept, and the kept rows' live messages published once
         :data:`BATCH` of them are in (the numpy work is paid per batch, not per block)."""
-        if not rows.shape[0]:
+        if not rows.shape[0] or not self._sets:       # no server, no recording: nothing to do
             return
         L = self.layout
         st = self.state()
