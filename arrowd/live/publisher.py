@@ -79,15 +79,12 @@ class LivePublisher:
             return
         if self._recording is not None:
             self.detach(self._recording[1])
+            self._recording[1].close()
             self._recording = None
         if stream is not None:
             channels = LiveChannels(stream.context)
             self._recording = (stream, channels)
             self.attach(channels)
-
-    @property
-    def active(self) -> bool:
-        return bool(self._sets)
 
     # ------------------------------------------------------------------ rows
     def on_rows(self, rows: np.ndarray, first: int) -> None:

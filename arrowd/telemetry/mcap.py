@@ -100,7 +100,12 @@ class McapRun:
         self._held_rows += rows.shape[0]
         self.rows_in += rows.shape[0]
         if self._held_rows > self.holdback:
-            self._emit_held(self._held_rows - self.holdback, self.rows_in, self.skip)
+            try:
+                self._emit_held(self._held_rows - self.holdback, self.rows_in, self.skip)
+            except OSError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - the SDK's error: the writer reports OSError
+                raise OSError(f"MCAP writer: {exc}") from exc
         return len(data)
 
     def close(self) -> None:
@@ -113,15 +118,24 @@ class McapRun:
 
     def finish(self, skip: int, end: int, meta: dict) -> None:
         """Write the held rows of spool offsets ``[skip, end)``, the final metadata and the
-        summary, and close the file."""
-        self._emit_held(self._held_rows, end, skip)
-        self._writer.write_metadata(END_METADATA, _json_strings(meta))
-        self._channel.close()
-        self._writer.close()
-        self._writer = None
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self._fh.close()
+        summary, and close the file.
+
+        :raises OSError: the file could not be written (the SDK's errors too).
+        """
+        try:
+            self._emit_held(self._held_rows, end, skip)
+            self._writer.write_metadata(END_METADATA, _json_strings(meta))
+            self._channel.close()
+            self._writer.close()
+            self._writer = None
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        except OSError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the SDK's error, reported as the writer's
+            raise OSError(f"MCAP writer: {exc}") from exc
+        finally:
+            self._fh.close()
 
     # -----------------------------------------------------------------------------------------
     def _emit_held(self, count: int, end: int, skip: int) -> None:
