@@ -9,7 +9,9 @@ report`` does) side by side with the improvements over L1, writes PNG plots when
 It runs from an installed wheel in any directory.
 
 ``python -m arrowd.demo [--out DIR] [--config FILE] [--moves N]``; everything goes to DIR (default
-``runs/demo``): the three runs (``.npz``), ``plots/``, ``arrowd.log``.  Exit code 0 when all went well.
+``runs/demo``): the three runs (``.npz``), ``plots/``, ``arrowd.log``, and with the ``live`` extra
+``demo-live.yaml`` (the config with the live view on a free port: the demo prints its address to
+open in Foxglove or Lichtblick, docs/live.md).  Exit code 0 when all went well.
 """
 
 from __future__ import annotations
