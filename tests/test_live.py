@@ -256,6 +256,9 @@ def test_joint_states_and_state_match_the_telemetry_of_the_same_instant(daemon):
             assert position == run["q"][k, i] and effort == run["f"][k, i]
     # 0.3 s at 250 Hz: about 75 instants of the run, each exactly a row of its recording
     assert matched >= 50, matched
+    # the daemon's log lines: the move's audit line at INFO (foxglove.Log: level 2, message 3)
+    logs = [protobuf_fields(p) for topic, _, p in got if topic == "/arrow/log"]
+    assert any(f.get(2) == [2] and b"calls move_to" in f[3][0] for f in logs), logs
     states = [json.loads(p) for topic, _, p in got if topic == "/arrow/state"]
     t_run = (run["t"][0], run["t"][-1])
     running = [s for s in states if t_run[0] <= s["t"] <= t_run[1] and s["state"] == "running"]

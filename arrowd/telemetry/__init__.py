@@ -3,6 +3,7 @@ files and the flight recorder.
 
 - :mod:`arrowd.telemetry.ring`: the lock-free ring in shared memory and its rows' column layout;
 - :mod:`arrowd.telemetry.formats`: run files (CSV, NPZ, MATLAB ``.mat``) written and read;
+- :mod:`arrowd.telemetry.mcap`: MCAP run files, written as the rows are drained (docs/live.md);
 - :mod:`arrowd.telemetry.recorder`: the flight recorder, the last rows always kept;
 - :mod:`arrowd.telemetry.writer`: the supervisor's consumer thread, recordings and fault files.
 """
