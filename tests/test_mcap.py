@@ -103,9 +103,18 @@ def test_the_live_channels_go_into_a_recording_s_context(rows, tmp_path):
         reader = make_reader(fh)
         summary = reader.get_summary()
         counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
-        states = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/arrow/state"])]
+        texts = {topic: [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[topic])]
+                 for topic in ("/arrow/state", "/arrow/tracking", "/arrow/estimates")}
+    states = texts["/arrow/state"]
     # 2000 rows at 5 kHz, one live instant every 20 rows; the scene's fixed parts once a second
     assert counts["/joint_states"] == counts["/tf"] == counts["/arrow/tracking"] == 100
     assert counts["/arrow/scene"] == 100 + 1
     assert counts[TELEMETRY_TOPIC] == 2000
     assert states[0]["state"] == "running" and states[0]["t"] == 0.0
+    # the JSON channels' texts are JSON, with the rows' values
+    L = DEFAULT_LAYOUT
+    tracking, estimates = texts["/arrow/tracking"][3], texts["/arrow/estimates"][3]
+    assert tracking["t"] == block[60, L.column("t")] and tracking["e_q_m"] == [0.0] * 6
+    assert estimates["theta_hat"]["m_p"] == block[60, L.column("est_m_p")]
+    assert estimates["l1_sigma_hat"] == block[60, L["sigma_hat"]].tolist()
+    assert estimates["model"]["m_as"] == pytest.approx(10.4)
