@@ -90,7 +90,8 @@ class LiveChannels:
 
 
 class RowMessages:
-    """The live messages of one instant, built once and logged to every channel set."""
+    """The live messages of one instant, built once and logged to every channel set (None, or
+    no scene: not built, nothing listens to that channel)."""
 
     def __init__(self, t: float, joints, tf, scenes: list, json_texts: dict):
         self.t = t
@@ -99,8 +100,10 @@ class RowMessages:
         self.json = {topic: text.encode() for topic, text in json_texts.items()}
 
     def log_to(self, ch: LiveChannels) -> None:
-        ch.joint_states.log(self.joints, log_time=self.log_time)
-        ch.tf.log(self.tf, log_time=self.log_time)
+        if self.joints is not None:
+            ch.joint_states.log(self.joints, log_time=self.log_time)
+        if self.tf is not None:
+            ch.tf.log(self.tf, log_time=self.log_time)
         for scene in self.scenes:
             ch.scene.log(scene, log_time=self.log_time)
         for topic, data in self.json.items():

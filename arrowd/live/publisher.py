@@ -28,8 +28,8 @@ from arrowd.live.channels import (
 from arrowd.live.geometry import RunningRms, attachments, carriages, measured_poses, robot_drawing
 from arrowd.telemetry.ring import ESTIMATE_NAMES
 
-#: instants published together (40 ms at 250 Hz): what a viewer waits at most for the newest
-BATCH = 10
+#: instants published together (80 ms at 250 Hz): what a viewer waits at most for the newest
+BATCH = 20
 #: states whose start begins a new running RMS_J
 MOTION_STATES = ("running", "homing")
 
@@ -135,6 +135,9 @@ class LivePublisher:
         posel, eql, xdl = poses.tolist(), (qd - q).tolist(), xd.tolist()
         d = self.drawing
         a, b = carriages(d, q).tolist(), attachments(d, poses).tolist()
+        # only the messages some sink listens to are built (a client's panels subscribe)
+        need = {name: any(getattr(c, name).has_sinks() for c in sets)
+                for name in ("joint_states", "tf", "scene")}
         for k in range(sel.shape[0]):
             tk = float(t[k])
             e = ecl[k]
@@ -150,11 +153,14 @@ class LivePublisher:
                                     f'"l1_sigma_hat": {sg[k]!r}}}',
                 "/arrow/state": f'{{"t": {tk!r}, ' + state,
             }
-            scenes = [scene_update(tk, d, a[k], b[k], xdl[k])]
-            if self.published % self._fixed_every == 0:
-                scenes.append(scene_fixed(tk, d))
-            msgs = RowMessages(tk, joint_states(tk, ql[k], qdotl[k], fl[k]),
-                               frame_transforms(tk, d, ql[k], posel[k]), scenes, texts)
+            scenes = []
+            if need["scene"]:
+                scenes.append(scene_update(tk, d, a[k], b[k], xdl[k]))
+                if self.published % self._fixed_every == 0:
+                    scenes.append(scene_fixed(tk, d))
+            msgs = RowMessages(tk, joint_states(tk, ql[k], qdotl[k], fl[k]) if need["joint_states"] else None,
+                               frame_transforms(tk, d, ql[k], posel[k]) if need["tf"] else None,
+                               scenes, texts)
             for channels in sets:
                 msgs.log_to(channels)
             self.published += 1
