@@ -99,7 +99,7 @@ def latency_test(args) -> int:
 def check(config_path: str) -> int:
     # numpy, the model and the bus budget: heavy (see the module's text)
     from arrowd.config import load_config
-    from arrowd.config.bus import bus_load_report
+    from arrowd.config.bus import bus_load_report, network_settings
     from arrowd.model import model_from_robot_config
     from arrowd.report import model_summary
 
@@ -108,6 +108,8 @@ def check(config_path: str) -> int:
         model = model_from_robot_config(cfg.robot)
         if cfg.loop.soft_plant != "none":   # a configured soft plant some installed package provides
             soft_plant_builder(cfg)
+        if cfg.buses is not None or cfg.drives is not None:   # the daemon's own validation of its drives
+            network_settings(cfg)
     except ArrowdError as exc:
         print(f"arrowd: {exc}", file=sys.stderr)
         return 1

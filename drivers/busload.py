@@ -17,7 +17,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from drivers.settings import CAN_FD_LENGTHS, BusSettings, DriveSettings, NetworkSettings
+from drivers.settings import (
+    CAN_FD_LENGTHS,
+    MEMORY_INTERFACES,
+    NETWORK_INTERFACES,
+    BusSettings,
+    DriveSettings,
+    NetworkSettings,
+)
 
 
 def fd_length(n: int) -> int:
@@ -66,8 +73,8 @@ class BusLoad:
 
     @property
     def limited(self) -> bool:
-        """False for a bus with no wire (``virtual``, ``udp_can``): the numbers are what a real
-        bus would carry."""
+        """False for a bus with no wire (``virtual``, the network transports, a vcan): the numbers
+        are what a real bus would carry."""
         return self.bus.has_wire
 
     @property
@@ -125,12 +132,16 @@ def load_table(loads: list[BusLoad]) -> str:
         rate = (f"{b.bus.bitrate / 1e6:g}/{b.bus.data_bitrate / 1e6:g} Mbit/s FD" if b.bus.fd
                 else f"{b.bus.bitrate / 1e6:g} Mbit/s")
         load = f"{100 * b.load:.0f}-{100 * b.load_worst:.0f} % @ {b.rate_hz:g} Hz"
-        if not b.limited:
+        max_rate = f"{b.max_rate_hz:.0f}-{b.max_rate_best_hz:.0f} Hz"
+        if b.bus.interface in MEMORY_INTERFACES + NETWORK_INTERFACES:
+            transport = "in memory" if b.bus.interface in MEMORY_INTERFACES else "a network transport"
+            load, max_rate = f"not applicable ({b.bus.interface}: {transport}, no wire)", "-"
+        elif not b.limited:
             load += f" ({b.bus.interface}: no wire)"
         rows.append((b.bus.name, f"{b.bus.interface}:{b.bus.channel}", rate, str(len(b.drives)),
                      f"{b.frames_per_cycle:g}",
                      f"{1e6 * b.cycle_time_s:.0f}-{1e6 * b.cycle_time_worst_s:.0f}",
-                     load, f"{b.max_rate_hz:.0f}-{b.max_rate_best_hz:.0f} Hz"))
+                     load, max_rate))
     widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [head] + rows]
     lines.insert(1, "  ".join("-" * w for w in widths))

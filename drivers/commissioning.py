@@ -4,6 +4,9 @@
   subset), :func:`check_cst_supported`: 0x6502 must announce cyclic synchronous torque (bit 9).
 - :func:`write_verified`: one SDO write, read back, logged at INFO as
   ``node 3: 0x6072:00 (Max torque) = 3250``; every start-up write goes through it.
+- :func:`compare_read_only`: a read-only object the master would write, read and compared with the
+  configuration instead; :func:`check_position_factor`: ``counts_per_m`` against the drive's
+  position factor objects (0x608F, 0x6091, 0x6092, 0x60A8) where its EDS has them.
 - :func:`parameters_od` reads a vendor's parameters, a DCF (canopen's :func:`import_od`:
   ``ParameterValue`` entries) or a concise list of ``0xIIII[:SS] = value`` lines, into an
   :class:`~canopen.objectdictionary.ObjectDictionary`; :func:`apply_parameters` writes them with
@@ -108,6 +111,66 @@ def check_cst_supported(sdo: SdoAccess, d: DriveSettings) -> int:
                                             f"announce cyclic synchronous torque (bit 9, 0x{CST_SUPPORTED_BIT:08X}), "
                                             "the mode arrowd drives in (0x6060 = 10)")
     return modes
+
+
+# ------------------------------------------------------------------ read-only objects
+def compare_read_only(sdo: SdoAccess, d: DriveSettings, index: int, subindex: int, value: int,
+                      key: str | None) -> None:
+    """A read-only (or constant) object the master would otherwise write: read it and compare it
+    with the configuration's value; a match is logged at INFO.
+
+    :raises CommissioningError: ``node 21: 0x6076:00 (Motor rated torque) is read-only and holds
+        150000; rated_force_n of q1 = 200.0 gives 200000``.
+    """
+    var = od_variable(sdo.od, sdo.node_id, index, subindex)
+    actual = sdo.read(index, subindex)
+    if actual != value:
+        given = f"{key} of {d.name} = {getattr(d, key)!r}" if key and hasattr(d, key) else "arrowd's configuration"
+        raise CommissioningError(d.node_id, f"0x{index:04X}:{subindex:02X} ({var.name}) is {var.access_type} and "
+                                            f"holds {format_value(actual, index)}; {given} gives "
+                                            f"{format_value(value, index)}")
+    log.info("node %d: 0x%04X:%02X (%s) = %s (%s, as configured)", sdo.node_id, index, subindex, var.name,
+             format_value(value, index), var.access_type)
+
+
+#: CiA 402 0x60A8 (SI unit position): byte 2 is the unit, 0x01 the metre; byte 3 the prefix (10^n)
+SI_METRE = 0x01
+
+
+def drive_counts_per_m(od: ObjectDictionary, read) -> float | None:
+    """The drive's own encoder counts per metre from its position factor objects, where its EDS has
+    them: 0x608F position encoder resolution (increments per motor revolution), 0x6091 gear ratio
+    (motor per shaft revolutions, 1:1 without it), 0x6092 feed constant (feed per shaft
+    revolution) and 0x60A8 the position unit (a metre with a prefix).  None when the EDS lacks
+    0x608F, 0x6092 or 0x60A8 (the feed's unit is then unknown).  ``read(index, subindex)``."""
+    if not all(i in od for i in (0x608F, 0x6092, 0x60A8)):
+        return None
+    unit = int(read(0x60A8, 0))
+    if unit >> 16 & 0xFF != SI_METRE:
+        return None
+    prefix = (unit >> 24 & 0xFF) - (256 if unit >> 31 else 0)
+    increments, motor_revs = int(read(0x608F, 1)), int(read(0x608F, 2))
+    gear = int(read(0x6091, 1)) / int(read(0x6091, 2)) if 0x6091 in od else 1.0
+    feed, shaft_revs = int(read(0x6092, 1)), int(read(0x6092, 2))
+    if not (motor_revs and feed and shaft_revs):
+        return None
+    return increments / motor_revs * gear / (feed / shaft_revs) / 10.0 ** prefix
+
+
+def check_position_factor(sdo: SdoAccess, d: DriveSettings) -> None:
+    """``counts_per_m`` against the drive's position factor objects (:func:`drive_counts_per_m`),
+    where the EDS has them.
+
+    :raises CommissioningError: naming node, objects, the drive's counts per metre and the config's.
+    """
+    drive = drive_counts_per_m(sdo.od, sdo.read)
+    if drive is None:
+        return
+    if abs(drive - d.counts_per_m) > 1e-9 * d.counts_per_m:
+        raise CommissioningError(d.node_id, f"0x608F/0x6091/0x6092/0x60A8 (position factor) give {drive:g} "
+                                            f"counts per metre; counts_per_m of {d.name} = {d.counts_per_m:g}")
+    log.info("node %d: position factor (0x608F/0x6091/0x6092/0x60A8) = %g counts per metre, as configured",
+             d.node_id, drive)
 
 
 # ------------------------------------------------------------------ vendor parameters

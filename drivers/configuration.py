@@ -13,19 +13,22 @@ from __future__ import annotations
 import logging
 import struct
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, Sequence
 
-from canopen.objectdictionary import ObjectDictionary
+from canopen.objectdictionary import ObjectDictionary, ODVariable
 
 from drivers.commissioning import (
     apply_parameters,
     check_cst_supported,
     check_identity,
+    check_position_factor,
+    compare_read_only,
     parameters_od,
     write_verified,
 )
-from drivers.errors import DriveError, DriveTimeoutError
+from drivers.errors import CommissioningError, DriveError, DriveTimeoutError
 from drivers.events import DriveEvents
 from drivers.sdo import SdoAccess
 from drivers.settings import ABORT_CONNECTION, PDO_OBJECTS, DriveSettings, NetworkSettings
@@ -42,10 +45,29 @@ class Link(Protocol):
     def _wait_drive(self, i: int, timeout: float) -> None: ...
 
 
-def configuration(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary) -> list[tuple[int, int, int, str]]:
-    """(index, subindex, value, what) of every object written to drive ``d``, in order (PDOs
-    absent from the EDS are skipped)."""
-    cfg: list[tuple[int, int, int, str]] = [(0x6060, 0, MODE_CST, "modes of operation: CST")]
+@dataclass(frozen=True)
+class Entry:
+    """One object the master configures on a drive."""
+
+    index: int
+    subindex: int
+    value: int
+    what: str
+    key: str | None = None          #: the drive's configuration key the value comes from
+    optional: bool = False          #: skipped when the drive's EDS lacks the object
+
+
+#: the homing objects: written only with a ``homing_method`` (arrowd's coordinated homing never
+#: runs the drive's own homing mode; ``homing_method: null`` leaves them out)
+HOMING_OBJECTS = (0x6098, 0x6099, 0x609A, 0x607C)
+#: 0x607E polarity: bit 7 position, bit 6 velocity (the force follows the velocity's sign)
+POLARITY_VALUES = {"normal": 0x00, "inverted": 0xC0}
+
+
+def entries(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary) -> list[Entry]:
+    """Every object the master configures on drive ``d``, in order (the PDOs' communication
+    objects absent from the EDS are skipped)."""
+    cfg = [Entry(0x6060, 0, MODE_CST, "modes of operation: CST")]
     for base_comm, base_map, pdos, cob in ((0x1400, 0x1600, d.rpdos, d.rpdo_cob_id),
                                            (0x1800, 0x1A00, d.tpdos, d.tpdo_cob_id)):
         by_number = {p.number: p for p in pdos}
@@ -53,38 +75,106 @@ def configuration(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary) 
             comm = base_comm + number - 1
             if comm not in od:
                 continue
-            cfg.append((comm, 1, cob(number) | 0x80000000, f"PDO {number} off while mapping"))
+            key = "rpdos" if base_comm == 0x1400 else "tpdos"
+            cfg.append(Entry(comm, 1, cob(number) | 0x80000000, f"PDO {number} off while mapping", key))
             p = by_number.get(number)
             if p is None:
                 continue
-            cfg.append((comm, 2, p.every, "transmission type (synchronous)"))
-            cfg.append((base_map + number - 1, 0, 0, "mapping: clear"))
+            cfg.append(Entry(comm, 2, p.every, "transmission type (synchronous)", key))
+            cfg.append(Entry(base_map + number - 1, 0, 0, "mapping: clear", key))
             for k, obj in enumerate(p.objects, start=1):
                 bits = 8 * struct.calcsize("<" + PDO_OBJECTS[obj][0])
-                cfg.append((base_map + number - 1, k, obj << 16 | bits, f"mapping: {PDO_OBJECTS[obj][1]}"))
-            cfg.append((base_map + number - 1, 0, len(p.objects), "mapping: count"))
-            cfg.append((comm, 1, cob(number), "PDO on"))
+                cfg.append(Entry(base_map + number - 1, k, obj << 16 | bits, f"mapping: {PDO_OBJECTS[obj][1]}",
+                                 key))
+            cfg.append(Entry(base_map + number - 1, 0, len(p.objects), "mapping: count", key))
+            cfg.append(Entry(comm, 1, cob(number), "PDO on", key))
     lo, hi = sorted((d.counts(d.position_limits_m[0]), d.counts(d.position_limits_m[1])))
     cfg += [
-        (0x1005, 0, 0x80, "SYNC COB-ID"),
-        (0x1006, 0, net.period_us, "communication cycle period (us)"),
-        (0x1017, 0, d.heartbeat_ms, "producer heartbeat (ms)"),
-        (0x1016, 1, net.master_node_id << 16 | d.master_timeout_ms, "consumer heartbeat of the master"),
-        (0x6007, 0, ABORT_CONNECTION[d.abort_connection], "abort connection option"),
-        (0x607D, 1, lo, "software position limit min (counts)"),
-        (0x607D, 2, hi, "software position limit max (counts)"),
-        (0x6076, 0, int(round(d.rated_force_n * 1000)), "rated force (mN)"),
-        (0x6072, 0, d.max_torque_permille, "max force (per mille of rated)"),
-        (0x6085, 0, abs(d.counts(d.quick_stop_decel_m_s2)), "quick stop deceleration (counts/s^2)"),
-        (0x605A, 0, d.quick_stop_option, "quick stop option"),
-        (0x6065, 0, abs(d.counts(d.following_error_window_m)), "following error window (counts)"),
-        (0x6098, 0, d.homing_method, "homing method"),
-        (0x6099, 1, abs(d.counts(d.homing_speeds_m_s[0])), "homing speed, switch (counts/s)"),
-        (0x6099, 2, abs(d.counts(d.homing_speeds_m_s[1])), "homing speed, zero (counts/s)"),
-        (0x609A, 0, abs(d.counts(d.homing_accel_m_s2)), "homing acceleration (counts/s^2)"),
-        (0x607C, 0, d.counts(d.home_offset_m), "home offset (counts)"),
+        Entry(0x1005, 0, 0x80, "SYNC COB-ID", optional=True),
+        Entry(0x1006, 0, net.period_us, "communication cycle period (us)", optional=True),
+        Entry(0x1017, 0, d.heartbeat_ms, "producer heartbeat (ms)", "heartbeat_ms"),
+        Entry(0x1016, 1, net.master_node_id << 16 | d.master_timeout_ms, "consumer heartbeat of the master",
+              "master_timeout_ms"),
+        Entry(0x6007, 0, ABORT_CONNECTION[d.abort_connection], "abort connection option", "abort_connection"),
+        Entry(0x607D, 1, lo, "software position limit min (counts)", "position_limits_m"),
+        Entry(0x607D, 2, hi, "software position limit max (counts)", "position_limits_m"),
+        Entry(0x6076, 0, int(round(d.rated_force_n * 1000)), "rated force (mN)", "rated_force_n"),
+        Entry(0x6072, 0, d.max_torque_permille, "max force (per mille of rated)", "max_force_n"),
+        Entry(0x6085, 0, abs(d.counts(d.quick_stop_decel_m_s2)), "quick stop deceleration (counts/s^2)",
+              "quick_stop_decel_m_s2"),
+        Entry(0x605A, 0, d.quick_stop_option, "quick stop option", "quick_stop_option"),
+        Entry(0x6065, 0, abs(d.counts(d.following_error_window_m)), "following error window (counts)",
+              "following_error_window_m"),
     ]
+    if d.homing_method is not None:
+        cfg += [
+            Entry(0x6098, 0, d.homing_method, "homing method", "homing_method"),
+            Entry(0x6099, 1, abs(d.counts(d.homing_speeds_m_s[0])), "homing speed, switch (counts/s)",
+                  "homing_speeds_m_s"),
+            Entry(0x6099, 2, abs(d.counts(d.homing_speeds_m_s[1])), "homing speed, zero (counts/s)",
+                  "homing_speeds_m_s"),
+            Entry(0x609A, 0, abs(d.counts(d.homing_accel_m_s2)), "homing acceleration (counts/s^2)",
+                  "homing_accel_m_s2"),
+            Entry(0x607C, 0, d.counts(d.home_offset_m), "home offset (counts)", "home_offset_m"),
+        ]
+    if d.polarity is not None:            # a drive without 0x607E: the conversion's sign instead
+        cfg.append(Entry(0x607E, 0, POLARITY_VALUES[d.polarity], f"polarity: {d.polarity}", "polarity",
+                         optional=True))
     return cfg
+
+
+def od_entry(od: ObjectDictionary, index: int, subindex: int) -> ODVariable | None:
+    """The EDS's variable ``index:subindex``, or None when the drive lacks it."""
+    if index not in od:
+        return None
+    obj = od[index]
+    if isinstance(obj, ODVariable):
+        return obj if subindex == 0 else None
+    try:
+        return obj[subindex]
+    except KeyError:
+        return None
+
+
+@dataclass
+class Plan:
+    """What the master does with each of a drive's objects: its EDS's access type decides."""
+
+    write: list[Entry] = field(default_factory=list)     #: writable: written and read back
+    compare: list[Entry] = field(default_factory=list)   #: read-only or constant: read and compared
+    problems: list[str] = field(default_factory=list)    #: one line each (no node prefix)
+
+
+def plan(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary, eds_name: str = "") -> Plan:
+    """Sort drive ``d``'s :func:`entries` by the EDS ``od``: writable objects are written, read-only
+    (or constant) ones compared with the configuration, an object the drive lacks skipped when
+    optional, else a problem naming the key that needs it (pure: no I/O)."""
+    out = Plan()
+    eds = f" ({eds_name})" if eds_name else ""
+    for e in entries(d, net, od):
+        var = od_entry(od, e.index, e.subindex)
+        if var is None:
+            if not e.optional:
+                needs = f"; {e.key} of {d.name} needs it" if e.key else ", arrowd needs it"
+                if e.key in ("homing_method", "homing_speeds_m_s", "homing_accel_m_s2", "home_offset_m"):
+                    needs += " (homing_method: null leaves out " + ", ".join(
+                        f"0x{i:04X}" for i in HOMING_OBJECTS) + ")"
+                out.problems.append(f"0x{e.index:04X}:{e.subindex:02X} ({e.what}) is not in the drive's "
+                                    f"EDS{eds}{needs}")
+        elif var.writable:
+            out.write.append(e)
+        elif var.readable:
+            out.compare.append(e)
+        else:
+            out.problems.append(f"0x{e.index:04X}:{e.subindex:02X} ({var.name}) is neither readable nor "
+                                f"writable in the drive's EDS{eds}")
+    return out
+
+
+def configuration(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary) -> list[tuple[int, int, int, str]]:
+    """(index, subindex, value, what) of every object written to drive ``d``, in order (PDOs
+    absent from the EDS, optional objects it lacks and its read-only objects are not written)."""
+    return [(e.index, e.subindex, e.value, e.what) for e in plan(d, net, od).write]
 
 
 class Configurator:
@@ -102,6 +192,9 @@ class Configurator:
 
     def configuration(self, i: int) -> list[tuple[int, int, int, str]]:
         return configuration(self.drives[i], self.net, self.od[i])
+
+    def plan(self, i: int) -> Plan:
+        return plan(self.drives[i], self.net, self.od[i], Path(self.eds).name if self.eds else "")
 
     def boot(self, reset: bool, timeout_s: float) -> None:
         """NMT reset node and wait ``timeout_s`` for every boot-up (``reset=False``: NMT
@@ -135,19 +228,36 @@ class Configurator:
             ev.nmt_state[i] = "PRE-OPERATIONAL"
 
     def configure(self, i: int) -> None:
-        """Write drive ``i``'s configuration by SDO and read every value back, then its vendor
-        parameters (``drives.*.dcf``, :func:`drivers.commissioning.apply_parameters`); each write
-        is logged at INFO.
+        """Configure drive ``i`` by its EDS (:func:`plan`): first every read-only object read and
+        compared with the configuration (and the position factor, when the EDS has it), so that a
+        mismatch stops before anything is written; then each writable object written by SDO and
+        read back, then the vendor parameters (``drives.*.dcf``,
+        :func:`drivers.commissioning.apply_parameters`); each write is logged at INFO.
 
-        :raises SdoAbortError: naming the drive, the object and the abort code's meaning.
+        :raises CommissioningError: an object the configuration needs that the drive lacks, or a
+            read-only object (or the position factor) that differs from the configuration.
+        :raises SdoAbortError: naming the drive, the object, the value and the abort code's meaning.
         :raises ConfigurationMismatchError: when a value read back differs.
         """
         sdo = self.sdo[i]
-        own = self.configuration(i)
-        for index, sub, value, _what in own:
-            write_verified(sdo, index, sub, value)
         d = self.drives[i]
+        p = self.plan(i)
+        if p.problems:
+            raise CommissioningError(d.node_id, p.problems[0])
+        for e in p.compare:
+            compare_read_only(sdo, d, e.index, e.subindex, e.value, e.key)
+        check_position_factor(sdo, d)
+        for e in p.write:
+            write_verified(sdo, e.index, e.subindex, e.value)
         if d.dcf is not None:
             params = parameters_od(d.dcf, self.eds, d.node_id)
-            written = apply_parameters(sdo, params, Path(d.dcf).name, [(i_, s_, v) for i_, s_, v, _ in own])
+            own = [(e.index, e.subindex, e.value) for e in p.write + p.compare]
+            written = apply_parameters(sdo, params, Path(d.dcf).name, own)
             log.info("node %d: %d vendor parameters from %s applied", d.node_id, len(written), d.dcf)
+
+    def restore(self) -> None:
+        """NMT reset node to every drive, not waiting for the boot-ups: after a start-up that
+        stopped half-way, each drive returns to what it holds after its own boot (arrowd never
+        stores a configuration, 0x1010), the bus as the daemon found it."""
+        self.events.stop()
+        self.link.nmt(NMT_RESET_NODE)

@@ -303,10 +303,18 @@ class Master:
         self.configurator.configure(i)
 
     def start(self, reset: bool = True) -> None:
-        """Boot, configure every drive in PRE-OPERATIONAL, NMT start, arm the heartbeat watch."""
+        """Boot, configure every drive in PRE-OPERATIONAL, NMT start, arm the heartbeat watch.  A
+        configuration that stops half-way (an SDO abort, a mismatch) resets the drives
+        (:meth:`Configurator.restore`) before the error goes on: the bus as the master found it."""
         self.boot(reset)
-        for i in range(self.n):
-            self.configure(i)
+        try:
+            for i in range(self.n):
+                self.configure(i)
+        except BaseException:
+            self.configurator.restore()
+            if self.pump is not None:
+                self.pump()
+            raise
         self.nmt(NMT_START)
         if self.pump is not None:
             self.pump()

@@ -36,8 +36,11 @@ def object_size(index: int) -> int:
     return struct.calcsize("<" + PDO_OBJECTS[index][0])
 
 
-#: interfaces with no wire (no bit-rate limit; the bus load is what a real bus would carry)
-WIRELESS_INTERFACES = ("virtual", "udp_can")
+#: python-can interfaces with no wire: in memory, and transports over a network (frames as
+#: datagrams or TCP); no bit-rate limit, so a bus load is not applicable to them
+MEMORY_INTERFACES = ("virtual",)
+NETWORK_INTERFACES = ("udp_can", "udp_multicast", "socketcand", "remote")
+WIRELESS_INTERFACES = MEMORY_INTERFACES + NETWORK_INTERFACES
 
 
 @dataclass(frozen=True)
@@ -53,8 +56,9 @@ class BusSettings:
 
     @property
     def has_wire(self) -> bool:
-        """False for the interfaces with no wire and no bit-rate limit: python-can's ``virtual``,
-        ``udp_can`` (frames as datagrams on loopback) and a socketcan ``vcan``."""
+        """False for the interfaces with no wire and no bit-rate limit: python-can's ``virtual``
+        (in memory), the network transports (``udp_can``, ``udp_multicast``, ...) and a socketcan
+        ``vcan``."""
         return self.interface not in WIRELESS_INTERFACES and not self.virtual_link
 
 
@@ -92,7 +96,9 @@ class DriveSettings:
     quick_stop_decel_m_s2: float = 20.0     #: 0x6085 (counts/s^2)
     quick_stop_option: int = 6              #: 0x605A (6: quick-stop ramp, stay in QUICK STOP)
     following_error_window_m: float = 0.005  #: 0x6065 (counts)
-    homing_method: int = 37                 #: 0x6098 (35/37: home on the current position)
+    #: 0x6098 (35/37: home on the current position); None: the homing objects (0x6098, 0x6099,
+    #: 0x609A, 0x607C) are not written (arrowd's coordinated homing never uses the drive's own)
+    homing_method: int | None = 37
     homing_speeds_m_s: tuple[float, float] = (0.02, 0.005)   #: 0x6099:01/02 (counts/s)
     homing_accel_m_s2: float = 0.5          #: 0x609A (counts/s^2)
     home_offset_m: float = 0.0              #: 0x607C (counts)
@@ -106,6 +112,9 @@ class DriveSettings:
     #: 1 vendor-ID, 2 product code, 3 revision number (any subset; empty: not checked)
     identity: tuple[tuple[int, int], ...] = ()
     dcf: str | None = None                  #: vendor parameters (a DCF, or lines "0xIIII[:SS] = value")
+    #: the drive's own polarity, 0x607E (normal | inverted); None: not written.  A drive without
+    #: 0x607E gets it in the conversion's sign instead (arrowd.config.bus folds it into direction)
+    polarity: str | None = None
 
     def __post_init__(self) -> None:
         for sub, value in self.identity:
@@ -118,6 +127,8 @@ class DriveSettings:
         if self.abort_connection not in ABORT_CONNECTION:
             raise ValueError(f"drive {self.name}: abort_connection must be one of "
                              f"{', '.join(ABORT_CONNECTION)}, got {self.abort_connection!r}")
+        if self.polarity not in (None, "normal", "inverted"):
+            raise ValueError(f"drive {self.name}: polarity must be normal or inverted, got {self.polarity!r}")
         if not 0 < self.max_force_n / self.rated_force_n * 1000 <= 32767:
             raise ValueError(f"drive {self.name}: max_force_n / rated_force_n out of range")
         mapped_r = [i for p in self.rpdos for i in p.objects]

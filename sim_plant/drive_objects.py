@@ -77,13 +77,18 @@ class DriveObjects:
         return obj if isinstance(obj, ODVariable) else obj[sub]
 
     def get(self, index: int, sub: int = 0):
-        """A parameter's current value (written by SDO or the EDS default)."""
+        """A parameter's current value (written by SDO or the EDS default; 0 for an object this
+        drive's EDS lacks, e.g. the homing objects of a drive without homing)."""
         key = (index, sub)
         try:
             return self._param_cache[key]
         except KeyError:
             pass
-        var = self._var(index, sub)
+        try:
+            var = self._var(index, sub)
+        except KeyError:
+            self._param_cache[key] = 0
+            return 0
         raw = self.node.data_store.get(index, {}).get(sub)
         if raw is None:
             value = var.default if var.default is not None else 0
@@ -125,8 +130,8 @@ class DriveObjects:
         elif index == 0x6071:
             self.target_torque = value
         elif index == 0x6060:
-            if value not in (6, 10):
-                raise SdoAbortedError(0x06090030)
+            if value not in (6, 10) or not int(self.get(0x6502)) >> (5 if value == 6 else 9) & 1:
+                raise SdoAbortedError(0x06090030)      # a mode the drive does not announce (0x6502)
             if value != self.mode:
                 self.mode = value
                 self._homing = 0

@@ -80,6 +80,7 @@ class DrivesConfig:
     #: itself when the drivers' default applies), for the checks against control.force_limit_n
     force_where: tuple[str, ...] = ()
     axes_where: str = ""             #: "file:line: drives.axes"
+    where: tuple[str, ...] = ()      #: "file:line: drives.axes[i]" per drive, for the EDS's problems
 
 
 def parse_buses(sec: Section) -> BusesConfig:
@@ -163,8 +164,11 @@ def _drive_fields(sec: Section, base: dict[str, Any]) -> dict[str, Any]:
         f["quick_stop_option"] = sec.int("quick_stop_option", minval=0, maxval=8)
     if sec.has("following_error_window_m"):
         f["following_error_window_m"] = sec.float("following_error_window_m", above=0.0)
-    if sec.has("homing_method"):
-        f["homing_method"] = sec.int("homing_method", minval=-128, maxval=127)
+    if sec.has("homing_method"):       # null: the homing objects are not written
+        f["homing_method"] = (None if sec.raw("homing_method") is None
+                              else sec.int("homing_method", minval=-128, maxval=127))
+    if sec.has("polarity"):
+        f["polarity"] = sec.str("polarity", choices=("normal", "inverted"))
     if sec.has("homing_speeds_m_s"):
         v = sec.vector("homing_speeds_m_s", 2, above=0.0)
         f["homing_speeds_m_s"] = (float(v[0]), float(v[1]))
@@ -203,7 +207,7 @@ def parse_drives(sec: Section) -> DrivesConfig:
         d = sec.section("defaults")
         defaults = _drive_fields(d, {})
         d.check_unused()
-    drives, wheres, dcf_wheres, force_wheres = [], [], [], []
+    drives, wheres, dcf_wheres, force_wheres, axis_wheres = [], [], [], [], []
     names: dict[str, int] = {}
     for k, axis in enumerate(sec.sections("axes", min_len=1)):
         fields = _drive_fields(axis, defaults)
@@ -228,11 +232,13 @@ def parse_drives(sec: Section) -> DrivesConfig:
         except ValueError as exc:
             raise axis.error(None, str(exc)) from None
         wheres.append(f"{axis.where('bus')}: {axis.key_path('bus')}")
+        axis_wheres.append(f"{axis.where()}: drives.axes[{k}] ({fields['name']})")
     eds = shipped_or_local(sec, "eds", "EDS") if sec.has("eds") else str(shipped.path(DEFAULT_EDS_NAME))
     sec.check_unused()
     _check_parameter_files(drives, dcf_wheres, eds)
     return DrivesConfig(drives=tuple(drives), eds=eds, bus_where=tuple(wheres),
-                        force_where=tuple(force_wheres), axes_where=f"{sec.where('axes')}: {sec.key_path('axes')}")
+                        force_where=tuple(force_wheres), axes_where=f"{sec.where('axes')}: {sec.key_path('axes')}",
+                        where=tuple(axis_wheres))
 
 
 def _check_parameter_files(drives: list[DriveSettings], wheres: list[str | None], eds: str) -> None:
@@ -271,14 +277,43 @@ def network_settings(cfg: Any) -> NetworkSettings:
             raise ConfigError(f"{where}: node_id {d.node_id} of {d.name} is the master's (buses.master_node_id)")
         seen[(d.bus, d.node_id)] = d.name
     try:
-        return NetworkSettings(buses=buses.buses, drives=drives.drives, cycle_rate_hz=rate,
-                               master_node_id=buses.master_node_id,
-                               master_heartbeat_ms=buses.master_heartbeat_ms,
-                               load_warning=buses.load_warning, eds=drives.eds,
-                               sdo_timeout_s=buses.sdo_timeout_s, boot_timeout_s=buses.boot_timeout_s,
-                               state_timeout_s=buses.state_timeout_s)
+        net = NetworkSettings(buses=buses.buses, drives=drives.drives, cycle_rate_hz=rate,
+                              master_node_id=buses.master_node_id,
+                              master_heartbeat_ms=buses.master_heartbeat_ms,
+                              load_warning=buses.load_warning, eds=drives.eds,
+                              sdo_timeout_s=buses.sdo_timeout_s, boot_timeout_s=buses.boot_timeout_s,
+                              state_timeout_s=buses.state_timeout_s)
     except ValueError as exc:
         raise ConfigError(f"{cfg.source}: {exc}") from None
+    return _against_eds(net, drives)
+
+
+def _against_eds(net: NetworkSettings, drives: DrivesConfig) -> NetworkSettings:
+    """The drives' settings checked against their EDS and buses (:mod:`drivers.netcheck`: one line
+    per problem, all of them in one ConfigError), with ``polarity`` folded into ``direction`` for
+    a drive whose EDS has no 0x607E (the conversion's sign)."""
+    import canopen  # heavy, and only the CANopen path needs it
+
+    from drivers.master import DEFAULT_EDS
+    from drivers.netcheck import network_problems
+
+    eds = net.eds or DEFAULT_EDS
+    od = canopen.import_od(eds)
+    out = []
+    for d in net.drives:
+        if d.polarity == "inverted" and 0x607E not in od:
+            d = replace(d, direction=-d.direction, polarity=None)
+        elif d.polarity is not None and 0x607E not in od:
+            d = replace(d, polarity=None)
+        out.append(d)
+    net = replace(net, drives=tuple(out))
+    wheres = drives.where or tuple(f"drives.axes[{k}] ({d.name})" for k, d in enumerate(net.drives))
+    lines = [f"{where}: node {d.node_id}: {line}"
+             for d, where, problems in zip(net.drives, wheres, network_problems(net, [od] * len(net.drives), eds))
+             for line in problems]
+    if lines:
+        raise ConfigError("\n".join(lines))
+    return net
 
 
 def bus_load_report(cfg: Any) -> tuple[str, int]:

@@ -1,0 +1,63 @@
+"""What a network's settings ask of its drives' EDS and of its buses, one line per problem (pure:
+settings and object dictionaries in, lines out).
+
+The daemon's start-up and ``arrowd --check`` both call :func:`network_problems` (through
+``arrowd.config.bus.network_settings``), so what ``--check`` passes the daemon accepts:
+
+- every object the master configures that the drive lacks and the configuration needs
+  (:func:`drivers.configuration.plan`, e.g. 0x6098 with a ``homing_method``);
+- every PDO's mapping: each object in the EDS, PDO-mappable there, readable for a TPDO and
+  writable for an RPDO, and the PDO within one frame of its bus (8 bytes classic, 64 CAN FD).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from canopen.objectdictionary import ObjectDictionary
+
+from drivers.configuration import od_entry, plan
+from drivers.settings import DriveSettings, NetworkSettings, PdoSettings
+
+#: data bytes of one frame: classic CAN, CAN FD
+CLASSIC_BYTES, FD_BYTES = 8, 64
+
+
+def pdo_problems(d: DriveSettings, p: PdoSettings, kind: str, od: ObjectDictionary, fd: bool,
+                 bus: str) -> list[str]:
+    """The problems of one PDO (``kind``: ``TPDO`` or ``RPDO``) of drive ``d`` on bus ``bus``."""
+    out = []
+    for index in p.objects:
+        var = od_entry(od, index, 0)
+        if var is None:
+            out.append(f"{kind} {p.number} maps 0x{index:04X}, which is not in the drive's EDS")
+        elif not var.pdo_mappable:
+            out.append(f"{kind} {p.number} maps 0x{index:04X} ({var.name}), which the EDS does not mark "
+                       "PDO-mappable")
+        elif kind == "TPDO" and not var.readable or kind == "RPDO" and not var.writable:
+            out.append(f"{kind} {p.number} maps 0x{index:04X} ({var.name}), which is {var.access_type} "
+                       f"(a{'' if kind == 'TPDO' else 'n'} {kind} needs it "
+                       f"{'readable' if kind == 'TPDO' else 'writable'})")
+    limit = FD_BYTES if fd else CLASSIC_BYTES
+    if p.size > limit:
+        frame = "a CAN FD frame" if fd else "a classic CAN frame"
+        out.append(f"{kind} {p.number} maps {p.size} bytes "
+                   f"({', '.join(f'0x{i:04X}' for i in p.objects)}); {frame} on bus {bus!r} carries at "
+                   f"most {limit}" + ("" if fd else " (fd: true on the bus carries 64)"))
+    return out
+
+
+def drive_problems(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary, eds_name: str = "") -> list[str]:
+    """Every problem of drive ``d`` against its EDS ``od`` and its bus, one line each (no prefix)."""
+    fd = net.bus(d.bus).fd
+    out = list(plan(d, net, od, eds_name).problems)
+    for kind, pdos in (("RPDO", d.rpdos), ("TPDO", d.tpdos)):
+        for p in pdos:
+            out += pdo_problems(d, p, kind, od, fd, d.bus)
+    return out
+
+
+def network_problems(net: NetworkSettings, od: list[ObjectDictionary], eds: str | None = None) -> list[list[str]]:
+    """:func:`drive_problems` of every drive of ``net`` (``od[i]`` drive i's dictionary)."""
+    name = Path(eds).name if eds else ""
+    return [drive_problems(d, net, od[i], name) for i, d in enumerate(net.drives)]
