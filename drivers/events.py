@@ -21,7 +21,7 @@ NMT_STATES = {0x00: "BOOT-UP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-
 #: CiA 402 / CiA 301 EMCY codes with a meaning of their own (the rest: canopen's class table)
 EMCY_MEANINGS = {
     0x0000: "error reset / no error",
-    0x2310: "continuous over-current (sustained force saturation)",
+    0x2310: "continuous over-current",
     0x8110: "CAN overrun",
     0x8120: "CAN in error passive",
     0x8130: "life guard or heartbeat error (lost the master's heartbeat)",

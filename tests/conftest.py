@@ -46,6 +46,8 @@ TIERS = {
     # fixture that long: long lockstep runs, a wheel and a venv, arrowctl against a fake daemon
     "slow": [
         "test_install.py",
+        "test_drive_variants.py::test_a_cst_only_drive_with_homing_method_null_starts_and_homes",
+        "test_drive_variants.py::test_another_vendors_drive_starts_and_homes_through_the_cycle",
         "test_control_closed_loop.py",
         "test_drive_bank.py",
         "test_adaptation.py::test_a_following_error_during_the_reference_run_freezes_the_bounded_estimates",
