@@ -53,7 +53,7 @@ from drivers.cia402 import (
     decode_statusword,
     transition,
 )
-from drivers.errors import BusError
+from drivers.errors import BusError, CanopenError
 from drivers.master import Master
 from drivers.pairbus import memory_bus_pair
 
@@ -103,7 +103,7 @@ IN_PROCESS_INTERFACES = ("virtual", "udp_can", "socketcan")
 
 #: drivers' event kinds -> arrowd fault kinds (None: not a fault)
 EVENT_FAULTS = {"heartbeat_lost": FaultKind.HEARTBEAT_LOST, "emcy": FaultKind.EMCY,
-                "boot_up": FaultKind.DRIVE_FAULT, "nmt_state": FaultKind.DRIVE_FAULT, "emcy_reset": None}
+                "boot_up": FaultKind.DRIVE_REBOOTED, "nmt_state": FaultKind.DRIVE_FAULT, "emcy_reset": None}
 
 
 class CanopenHardware(Hardware):
@@ -243,6 +243,21 @@ class CanopenHardware(Hardware):
         self._failed_bus = exc.bus
         log.error("%s", exc)
         self._events.append(HardwareEvent(FaultKind.BUS_ERROR, None, str(exc), {"bus": exc.bus}))
+
+    def reset_faults(self) -> None:
+        """The fault-reset edge to the faulted drives; first a drive that rebooted while running
+        is re-commissioned (:meth:`drivers.master.Master.recommission`): until that succeeds it
+        cannot be enabled (a failure is a ``drive_rebooted`` event again, naming why)."""
+        for i in self.master.rebooted():
+            d = self.master.drives[i]
+            try:
+                self.master.recommission(i)
+                log.info("drive %s (node %d) re-commissioned after its reboot", d.name, d.node_id)
+            except (CanopenError, OSError) as exc:
+                self._events.append(HardwareEvent(
+                    FaultKind.DRIVE_REBOOTED, i + 1, f"drive {d.name} (node {d.node_id}) rebooted and "
+                    f"could not be re-commissioned: {exc}", {"node_id": d.node_id}))
+        super().reset_faults()
 
     def drive_state(self, i: int) -> str:
         sw = int(self.master.feedback.statusword[i])

@@ -85,6 +85,7 @@ class FaultKind(StrEnum):
     HEARTBEAT_LOST = "heartbeat_lost"
     EMCY = "emcy"
     DRIVE_FAULT = "drive_fault"
+    DRIVE_REBOOTED = "drive_rebooted"   #: a configured drive's boot-up while running (reset re-commissions it)
     BUS_ERROR = "bus_error"
     CYCLE_EXCEPTION = "cycle_exception"
     CYCLE_PROCESS_DIED = "cycle_process_died"
@@ -110,6 +111,7 @@ _REACTIONS = {
     FaultKind.HEARTBEAT_LOST: _QS,
     FaultKind.EMCY: _QS,
     FaultKind.DRIVE_FAULT: _QS,
+    FaultKind.DRIVE_REBOOTED: _QS,        # the others stop; the rebooted one ignores its RPDOs
     FaultKind.BUS_ERROR: _QS,             # bus-off, error passive, link down: the frames cannot be trusted
     FaultKind.CYCLE_EXCEPTION: _QS,
     FaultKind.CYCLE_PROCESS_DIED: _QS,

@@ -219,13 +219,22 @@ class Configurator:
                     raise DriveTimeoutError(None, f"no boot-up within {timeout_s:g} s after "
                                             f"NMT reset node from {', '.join(silent)}", state="BOOT-UP")
                 self.link._wait_drive(ev.booted.index(False), remaining)
-        for i, d in enumerate(self.drives):
-            device_type = int(self.sdo[i].read(0x1000))
-            if device_type & 0xFFFF != 402:
-                raise DriveError(d.node_id, f"device type 0x{device_type:08X} is not a CiA 402 drive")
-            check_identity(self.sdo[i], d)
-            check_cst_supported(self.sdo[i], d)
+        for i in range(len(self.drives)):
+            self.check_drive(i)
             ev.nmt_state[i] = "PRE-OPERATIONAL"
+
+    def check_drive(self, i: int) -> None:
+        """Drive ``i``'s device type (0x1000), identity (0x1018) and supported modes (0x6502).
+
+        :raises DriveError: a drive that is not a CiA 402 device; CommissioningError: another
+            identity, or no cyclic synchronous torque.
+        """
+        d = self.drives[i]
+        device_type = int(self.sdo[i].read(0x1000))
+        if device_type & 0xFFFF != 402:
+            raise DriveError(d.node_id, f"device type 0x{device_type:08X} is not a CiA 402 drive")
+        check_identity(self.sdo[i], d)
+        check_cst_supported(self.sdo[i], d)
 
     def configure(self, i: int) -> None:
         """Configure drive ``i`` by its EDS (:func:`plan`): first every read-only object read and

@@ -86,6 +86,8 @@ class DriveEvents:
         self._watch_until = float("inf")
         self.nmt_state = ["UNKNOWN"] * n
         self.booted = [False] * n
+        #: a drive whose boot-up came while the master ran (reset: re-commissioned before enabling)
+        self.rebooted = [False] * n
         self.started = False
         self._events: list[DriveEvent] = []
 
@@ -116,6 +118,14 @@ class DriveEvents:
         self._hb_next = now
         self.started = True
 
+    def rearm(self, i: int) -> None:
+        """Drive ``i`` re-commissioned and OPERATIONAL again: its heartbeat watched from now."""
+        self._hb_deadline[i] = self.clock() + self._hb_timeout[i]
+        self._hb_lost[i] = False
+        self.rebooted[i] = False
+        self.nmt_state[i] = "OPERATIONAL"
+        self._rewatch()
+
     # ------------------------------------------------------------------ consumer
     def on_heartbeat(self, i: int, data) -> None:
         state = data[0] & 0x7F if data else 0
@@ -125,9 +135,12 @@ class DriveEvents:
         d = self.drives[i]
         if state == 0:
             self.booted[i] = True
-            if self.started:
+            if self.started and not self.rebooted[i]:
+                self.rebooted[i] = True
                 self._events.append(DriveEvent("boot_up", i, d.node_id,
-                                               f"drive {d.name} (node {d.node_id}) rebooted (boot-up)"))
+                                               f"drive {d.name} (node {d.node_id}) rebooted (boot-up message): "
+                                               "back in PRE-OPERATIONAL with its own defaults; reset "
+                                               "re-commissions it"))
         elif self.started and state != 0x05 and self.nmt_state[i] == "OPERATIONAL":
             self._events.append(DriveEvent("nmt_state", i, d.node_id,
                                            f"drive {d.name} (node {d.node_id}) left OPERATIONAL: {name}",

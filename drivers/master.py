@@ -192,6 +192,8 @@ class Master:
         drive ``i``'s bus)."""
         if self.pump is not None:
             self.pump()
+        if self.events.started and self.events.heartbeat_due(self.clock()):
+            self.codec.send_heartbeat()        # an SDO while running (re-commissioning) keeps it
         if not self.codec.drain():
             k = self._drive_port[i]
             frame = self.codec.recv(k, min(timeout, self.WAIT_SLICE_S))
@@ -319,6 +321,24 @@ class Master:
         if self.pump is not None:
             self.pump()
         self.events.arm()
+
+    def rebooted(self) -> list[int]:
+        """The drives whose boot-up came while running (:attr:`DriveEvents.rebooted`)."""
+        return [i for i, r in enumerate(self.events.rebooted) if r]
+
+    def recommission(self, i: int) -> None:
+        """Drive ``i`` rebooted while running: the checks of a start (device type, identity,
+        modes), its configuration (:meth:`configure`), NMT start, its heartbeat watched again.
+        Blocking (SDO); the master's heartbeat goes on while it waits.
+
+        :raises DriveError: as :meth:`start` (the drive stays marked rebooted).
+        """
+        self.configurator.check_drive(i)
+        self.configure(i)
+        self.nmt(NMT_START, i)
+        if self.pump is not None:
+            self.pump()
+        self.events.rearm(i)
 
     # ------------------------------------------------------------------ SDO outside the cycle
     def dump_drive(self, i: int, path) -> tuple[int, list[str]]:

@@ -82,6 +82,7 @@ FAULT_KINDS: dict[str, tuple[str, ...]] = {
     "blocked": ("force_n",),           # the carriage jams where it is (a stop up to force_n, default 1e5 N)
     "payload": ("kg",),                # a mass added to the platform (no drive)
     "home_switch_dead": (),            # the drive's home switch never rises
+    "reboot": (),                      # the drive resets itself (a power glitch): boot-up, PRE-OPERATIONAL, defaults
 }
 
 

@@ -18,6 +18,8 @@ from power-on.  :class:`FaultInjector` applies each one at its SYNC, before the 
 ``blocked``         the carriage jams where it is (a stop holding up to ``force_n``, default 1e5 N)
 ``payload``         ``kg`` added to the platform
 ``home_switch_dead`` the drive's home switch never rises
+``reboot``          the drive resets itself, as after a power glitch: its boot-up message, back in
+                    PRE-OPERATIONAL with the values of its own boot (its PDOs unconfigured)
 ==================  ================================================================================
 
 The daemon's own death is not a fault of the plant: :meth:`SimPlant.run_alone` advances a lockstep
@@ -114,5 +116,7 @@ class FaultInjector:
             p.jam(i, f.force_n)
         elif kind == "home_switch_dead":
             d.switch_dead = True
+        elif kind == "reboot":                           # what an NMT reset node does, unasked
+            d.on_nmt(bytes([0x81, d.node_id]), p.dynamics.t)
         else:                                            # FAULT_KINDS and this table differ
             raise AssertionError(f"fault kind {kind!r} has no injection")

@@ -46,6 +46,7 @@ TIERS = {
     # fixture that long: long lockstep runs, a wheel and a venv, arrowctl against a fake daemon
     "slow": [
         "test_install.py",
+        "test_drive_reboot.py",
         "test_drive_variants.py::test_a_cst_only_drive_with_homing_method_null_starts_and_homes",
         "test_drive_variants.py::test_another_vendors_drive_starts_and_homes_through_the_cycle",
         "test_control_closed_loop.py",
