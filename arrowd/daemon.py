@@ -60,6 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--cycle-cost", metavar="FILE",
                     help="the cycle's work from this bench/cycle_cost.py --json file")
     lt.add_argument("--work-us", type=float, metavar="US", help="the cycle's work (p99, us) as given")
+    sc = sub.add_parser("scan", help="list every node that answers on a bus (NMT state, device type, "
+                        "identity, name, modes), matched against the configured drives (docs/real-cell.md)",
+                        description="Scan a bus with canopen's scanner and SDO (nothing is written to "
+                        "any node); with --config, match each node against the configured drives.")
+    sc.add_argument("--bus", metavar="NAME", help="a SocketCAN interface (can0), or with --config the "
+                    "configured bus of that name (default: every configured bus)")
+    sc.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
+                    help="the configuration whose buses to scan (its soft plant answers when configured)")
+    sc.add_argument("--write-config", metavar="FILE",
+                    help="write a drives: section for the CiA 402 nodes found (identity filled in) to FILE")
     return p
 
 
@@ -145,6 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "latency-test":
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         return latency_test(args)
+    if args.command == "scan":
+        from arrowd.scan import scan_main  # canopen: heavy
+
+        return scan_main(args.bus, getattr(args, "config", None), args.write_config)
     if args.rt_check:
         return rt_check(args.config)
     if args.config is None:

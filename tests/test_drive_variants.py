@@ -184,8 +184,9 @@ def test_udp_multicast_has_no_wire_and_its_load_is_not_applicable(tmp_path, caps
 
 
 def test_pdo_objects_are_checked_against_the_eds(eds_dir):
-    from drivers.netcheck import drive_problems
     import canopen
+
+    from drivers.netcheck import drive_problems
 
     net = network(1, tpdos=(PdoSettings(1, (0x6041, 0x6064)), PdoSettings(2, (0x60FD, 0x6077))))
     od = canopen.import_od(eds_dir["cst"])
