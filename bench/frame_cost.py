@@ -275,7 +275,7 @@ def _py_kernels(bio):
             bio.finish_feedback(counts, ctx_views._f64(ctx, bio.A_M_PER_COUNT, n), ctx_views._f64(ctx, bio.A_POSITION_M, n),
                                 ctx_views._f64(ctx, bio.A_VELOCITY_M_S, n), ctx[bio.C_HAS_VELOCITY] != 0, inputs,
                                 ctx_views._bool(ctx, bio.A_HOME_SWITCH, n), ctx[bio.C_HAS_INPUTS] != 0, fresh,
-                                ctx_views._i64(ctx, bio.A_MISSED, n))
+                                ctx_views._i64(ctx, bio.A_MISSED, n), ctx_views._u32(ctx, bio.A_HOME_BITS, 2 * n))
 
     _PY_KERNELS = pack, decode
     return _PY_KERNELS

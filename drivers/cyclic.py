@@ -57,7 +57,7 @@ class Feedback:
         self.velocity_m_s = np.full(n, np.nan)             #: 0x606C, m/s (NaN unless mapped)
         self.torque_permille = np.zeros(n, dtype=np.int16)  #: 0x6077 (0 unless mapped)
         self.digital_inputs = np.zeros(n, dtype=np.uint32)  #: 0x60FD (0 unless mapped)
-        self.home_switch = np.zeros(n, dtype=bool)         #: 0x60FD bit 2
+        self.home_switch = np.zeros(n, dtype=bool)         #: 0x60FD's home switch bit (drives.*.home_switch)
         self.fresh = np.zeros(n, dtype=bool)               #: the TPDO with 0x6064 arrived this cycle
         self.missed = np.zeros(n, dtype=np.int64)          #: cycles in a row without it
 
@@ -137,6 +137,9 @@ class CyclicCodec:
         self.last_cw = np.zeros(n, dtype=np.int64)
         self._has_velocity = any(0x606C in p.objects for d in drives for p in d.tpdos)
         self._has_inputs = any(0x60FD in p.objects for d in drives for p in d.tpdos)
+        #: the home switch in 0x60FD: per drive its bit's mask, then the bits active low
+        self._home_bits = np.array([d.home_switch_mask for d in drives] + [d.home_switch_invert for d in drives],
+                                   dtype=np.uint32)
         if batched is None:
             batched = self.BATCHED
         batch, frames = _Group(), _Group()
@@ -179,7 +182,8 @@ class CyclicCodec:
         arrays = dict(n=n, feedback=fb, counts=self._counts, m_per_count=self._m_per_count,
                       permille_per_n=self._permille_per_n, max_permille=self._max_permille,
                       last_cw=self.last_cw, torque=self._torque, st=self._st,
-                      has_velocity=self._has_velocity, has_inputs=self._has_inputs)
+                      has_velocity=self._has_velocity, has_inputs=self._has_inputs,
+                      home_bits=self._home_bits)
         self._batch = self._frames = None
         if batch.lanes:
             self._batch = BatchedLanes(

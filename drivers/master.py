@@ -357,8 +357,10 @@ class Master:
         return int(self.sdo[i].read(0x60FD))
 
     def read_home_switch(self, i: int) -> bool:
-        """0x60FD bit 2 by SDO; in the cycle map 0x60FD into a TPDO and use ``feedback.home_switch``."""
-        return bool(self.read_digital_inputs(i) & 0x4)
+        """The home switch (``drives.*.home_switch``: 0x60FD bit 2, active high, unless configured) by
+        SDO; in the cycle map 0x60FD into a TPDO and use ``feedback.home_switch``."""
+        d = self.drives[i]
+        return bool((self.read_digital_inputs(i) ^ d.home_switch_invert) & d.home_switch_mask)
 
     def set_home_offset(self, i: int, offset_m: float) -> None:
         """0x607C by SDO (the offset a homing method 35/37 applies)."""

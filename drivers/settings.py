@@ -96,7 +96,7 @@ class DriveSettings:
     quick_stop_decel_m_s2: float = 20.0     #: 0x6085 (counts/s^2)
     quick_stop_option: int = 6              #: 0x605A (6: quick-stop ramp, stay in QUICK STOP)
     following_error_window_m: float = 0.005  #: 0x6065 (counts)
-    #: 0x6098 (35/37: home on the current position); None: the homing objects (0x6098, 0x6099,
+    #: 0x6098 (35/37: home on the current position); null: the homing objects (0x6098, 0x6099,
     #: 0x609A, 0x607C) are not written (arrowd's coordinated homing never uses the drive's own)
     homing_method: int | None = 37
     homing_speeds_m_s: tuple[float, float] = (0.02, 0.005)   #: 0x6099:01/02 (counts/s)
@@ -112,9 +112,11 @@ class DriveSettings:
     #: 1 vendor-ID, 2 product code, 3 revision number (any subset; empty: not checked)
     identity: tuple[tuple[int, int], ...] = ()
     dcf: str | None = None                  #: vendor parameters (a DCF, or lines "0xIIII[:SS] = value")
-    #: the drive's own polarity, 0x607E (normal | inverted); None: not written.  A drive without
+    #: the drive's own polarity, 0x607E (normal | inverted); unset: not written.  A drive without
     #: 0x607E gets it in the conversion's sign instead (arrowd.config.bus folds it into direction)
     polarity: str | None = None
+    #: the home switch: (object, bit, active), a bit of 0x60FD (digital inputs) active ``high`` or ``low``
+    home_switch: tuple[int, int, str] = (0x60FD, 2, "high")
 
     def __post_init__(self) -> None:
         for sub, value in self.identity:
@@ -129,6 +131,10 @@ class DriveSettings:
                              f"{', '.join(ABORT_CONNECTION)}, got {self.abort_connection!r}")
         if self.polarity not in (None, "normal", "inverted"):
             raise ValueError(f"drive {self.name}: polarity must be normal or inverted, got {self.polarity!r}")
+        obj, bit, active = self.home_switch
+        if obj != 0x60FD or not 0 <= bit <= 31 or active not in ("high", "low"):
+            raise ValueError(f"drive {self.name}: home_switch must be a bit 0..31 of 0x60FD (digital inputs), "
+                             f"active high or low, got object 0x{obj:04X}, bit {bit}, active {active!r}")
         if not 0 < self.max_force_n / self.rated_force_n * 1000 <= 32767:
             raise ValueError(f"drive {self.name}: max_force_n / rated_force_n out of range")
         mapped_r = [i for p in self.rpdos for i in p.objects]
@@ -158,6 +164,15 @@ class DriveSettings:
     @property
     def max_torque_permille(self) -> int:
         return int(round(self.max_force_n * self.permille_per_n))
+
+    @property
+    def home_switch_mask(self) -> int:
+        return 1 << self.home_switch[1]
+
+    @property
+    def home_switch_invert(self) -> int:
+        """The home switch's bit when it is active low (0 when high)."""
+        return self.home_switch_mask if self.home_switch[2] == "low" else 0
 
     def counts(self, metres: float) -> int:
         return int(round(metres * self.counts_per_m * self.direction))

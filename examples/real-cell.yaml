@@ -130,6 +130,7 @@ drives:
     # units: position m = direction x counts / counts_per_m; force N = per mille x rated_force_n / 1000
     counts_per_m: 1.0e7               # encoder: 0.1 um per count
     direction: 1                      # +1 or -1: the drive's positive direction along the rail's +x
+    polarity: normal                  # 0x607E where the drive has it (normal | inverted), else the conversion's sign
     rated_force_n: 200.0              # 0x6076; the target force 0x6071 is per mille of it
     max_force_n: 650.0                # 0x6072: the drive's own clip, above control.force_limit_n
     # identity checked against 0x1018 at boot (any subset): a wrong drive on a node stops the start
@@ -140,7 +141,7 @@ drives:
     quick_stop_decel_m_s2: 20.0       # 0x6085
     quick_stop_option: 6              # 0x605A: quick-stop ramp, stay in QUICK STOP ACTIVE
     # the drives' own homing objects (arrowd homes the six together itself; method 37 keeps them
-    # on the current position)
+    # on the current position; homing_method: null leaves all four out, for a drive without them)
     homing_method: 37                 # 0x6098
     homing_speeds_m_s: [0.02, 0.005]  # 0x6099:01/02
     homing_accel_m_s2: 0.5            # 0x609A
@@ -150,8 +151,10 @@ drives:
     heartbeat_timeout_ms: 150         # the master declares a drive lost after this
     master_timeout_ms: 100            # 0x1016:01: the drive declares the master lost after this ...
     abort_connection: quick_stop      # ... and then does this (0x6007)
+    # the home switch: its bit of 0x60FD (digital inputs, mapped into a TPDO) and its active level
+    home_switch: {object: 0x60FD, bit: 2, active: high}
     # the cyclic frames: controlword + target force in; statusword + position + digital inputs
-    # (the home switch, 0x60FD bit 2) out, one 12-byte FD frame
+    # (the home switch) out, one 12-byte FD frame
     rpdos: [{number: 1, objects: [0x6040, 0x6071]}]
     tpdos: [{number: 1, objects: [0x6041, 0x6064, 0x60FD], every: 1}]
   axes:                               # one per chain, in the order of robot.chains

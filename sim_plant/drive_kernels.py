@@ -51,8 +51,8 @@ SW_BY_CODE = np.array([0x00, 0x40, 0x31, 0x33, 0x37, 0x17, 0x1F, 0x08], dtype=np
 
 (C_STATE, C_MODE, C_CW, C_TT, C_APPLIED, C_RAW, C_PREV, C_VEL, C_SHIFT, C_HOMED, C_HOMING, C_HOLD,
  C_ERRC, C_ERRR, C_INPUTS, C_SYNC, C_NMT, C_SWDEAD, C_MAXP, C_NODE, C_MUTE, C_DROP, C_FROZEN,
- C_FROZEN_COUNTS, C_RSEQ, C_NLATCHED, C_NRPDO) = range(27)
-N_INT = 27
+ C_FROZEN_COUNTS, C_RSEQ, C_NLATCHED, C_NRPDO, C_SWMASK, C_SWINV) = range(29)
+N_INT = 29
 F_SAT, F_CPM, F_RATED, F_DROP_RATE = range(4)
 N_FLOAT = 4
 P_QSO, P_LIM_LO, P_LIM_HI, P_FOLLOW, P_METHOD, P_HOME_OFFSET = range(6)
@@ -317,7 +317,8 @@ def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, me
             ist[i, C_SHIFT] = shift
         pos = raw + shift
         ist[i, C_VEL] = np.int64(np.rint((pos - prev) / dt)) if dt > 0 else 0
-        ist[i, C_INPUTS] = 0x4 if switches[i] and not ist[i, C_SWDEAD] else 0
+        # the home switch on its bit of 0x60FD (drives.*.home_switch), inverted when active low
+        ist[i, C_INPUTS] = (ist[i, C_SWMASK] if switches[i] and not ist[i, C_SWDEAD] else 0) ^ ist[i, C_SWINV]
         if s != S_FAULT:
             # the monitors: software position limit (once homed), following error (mode 6)
             if s == S_OE:

@@ -155,6 +155,7 @@ class BankDrive(SimDrive):
         #: COB-ID -> the bank's RPDO (slot) it is stored in
         self._rpdo_slot: dict[int, int] = {}
         self._ist[K.C_NODE] = settings.node_id
+        self._ist[K.C_SWMASK], self._ist[K.C_SWINV] = settings.home_switch_mask, settings.home_switch_invert
         bank.direction[index] = settings.direction
         super().__init__(settings, eds, send, fd=fd)
         bank.read_params(self)

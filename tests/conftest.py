@@ -49,6 +49,7 @@ TIERS = {
         "test_drive_reboot.py",
         "test_drive_variants.py::test_a_cst_only_drive_with_homing_method_null_starts_and_homes",
         "test_drive_variants.py::test_another_vendors_drive_starts_and_homes_through_the_cycle",
+        "test_drive_variants.py::test_a_home_switch_on_another_bit_active_low_homes",
         "test_control_closed_loop.py",
         "test_drive_bank.py",
         "test_adaptation.py::test_a_following_error_during_the_reference_run_freezes_the_bounded_estimates",

@@ -1,6 +1,6 @@
 """docs/real-cell.md walked on the software plant: examples/real-cell.yaml passes ``arrowd --check``
 as shipped and with the soft plant in place of the drives (the page's three changes), and then the
-page's steps work: ``--dump-drives``, a start that ends ``disabled``, enable refused before homing,
+page's steps work: ``arrowd scan`` (every drive matched), ``--dump-drives``, a start that ends ``disabled``, enable refused before homing,
 the first homing, a move, disable and enable."""
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ def arrowd(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedP
 
 def test_the_page_names_the_example_and_its_steps():
     text = PAGE.read_text()
-    for step in ("examples/real-cell.yaml", "--check", "--dump-drives", "arrowctl home", "enable",
+    for step in ("examples/real-cell.yaml", "arrowd scan --bus can0", "--write-config", "--check",
+                 "--dump-drives", "arrowctl home", "enable", "homing_method: null",
                  "loop.soft_plant: in_process", "interface: virtual", "loop.pacing: lockstep"):
         assert step in text, step
     data = yaml.safe_load(EXAMPLE.read_text())
@@ -75,6 +76,11 @@ def test_the_page_walked_on_the_soft_plant(tmp_path):
     r = arrowd("--config", str(cfg), "--check", cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "configuration valid" in r.stdout
+
+    r = arrowd("scan", "--config", str(cfg), cwd=tmp_path)             # every drive answers, matched
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert [ln.split()[-2:] for ln in r.stdout.splitlines() if ln[:1].isdigit()] == \
+        [[f"q{i}:", "matches"] for i in range(1, 7)]
 
     r = arrowd("--config", str(cfg), "--dump-drives", str(tmp_path / "drives"), cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -203,3 +203,25 @@ def test_pdo_objects_are_checked_against_the_eds(eds_dir):
         "(homing_method: null leaves out 0x6098, 0x6099, 0x609A, 0x607C)",
     ]
     assert drive_problems(replace(net.drives[0], homing_method=None), net, od) == []
+
+
+# ------------------------------------------------------------------ home switch and polarity
+def test_a_home_switch_on_another_bit_active_low_homes(eds_dir):
+    cyc, plant, hw = plant_cycle("drives:\n  defaults:\n    home_switch: {object: 0x60FD, bit: 5, active: low}\n"
+                                 + QUICK_HOMING)
+    run_until(cyc, lambda c: c.hw.master.feedback.digital_inputs.any(), 10)
+    inputs = hw.master.feedback.digital_inputs
+    switch = hw.master.feedback.home_switch
+    assert all((int(v) & 0x20 == 0) == bool(on) for v, on in zip(inputs, switch))   # low: on
+    assert not any(int(v) & 0x04 for v in inputs)
+    cyc.submit("home")
+    run_until(cyc, lambda c: c.state in ("ready", "fault"), 60000)
+    assert cyc.state == "ready", cyc.fault
+
+
+def test_polarity_without_0x607e_is_the_conversions_sign_and_a_bad_home_switch_is_refused():
+    cfg = sim_config("drives:\n  defaults:\n    polarity: inverted\n")
+    net = network_settings(cfg)                      # arrow-drive.eds has no 0x607E
+    assert [d.direction for d in net.drives] == [-1] * 6 and {d.polarity for d in net.drives} == {None}
+    with pytest.raises(ConfigError, match=r"drives\.defaults\.home_switch\.bit: .*31"):
+        sim_config("drives:\n  defaults:\n    home_switch: {object: 0x60FD, bit: 40, active: low}\n")

@@ -167,6 +167,11 @@ def _drive_fields(sec: Section, base: dict[str, Any]) -> dict[str, Any]:
     if sec.has("homing_method"):       # null: the homing objects are not written
         f["homing_method"] = (None if sec.raw("homing_method") is None
                               else sec.int("homing_method", minval=-128, maxval=127))
+    if sec.has("home_switch"):         # which input carries the home switch, and its level
+        hs = sec.section("home_switch")
+        obj = hs.int("object", 0x60FD, minval=0x60FD, maxval=0x60FD)
+        f["home_switch"] = (obj, hs.int("bit", 2, minval=0, maxval=31), hs.str("active", "high", choices=("high", "low")))
+        hs.check_unused()
     if sec.has("polarity"):
         f["polarity"] = sec.str("polarity", choices=("normal", "inverted"))
     if sec.has("homing_speeds_m_s"):

@@ -113,8 +113,8 @@ def parse_robot(sec: Section) -> RobotConfig:
         max_condition=w.float("max_condition", above=1.0),
     )
     w.check_unused()
-    home_switch = sec.vector("home_switch_m", len(chains), minval=travel[0], maxval=travel[1])
+    home_switch_m = sec.vector("home_switch_m", len(chains), minval=travel[0], maxval=travel[1])
     sec.check_unused()
-    return RobotConfig(home_switch_m=home_switch, kinematics=kinematics, gravity_m_s2=gravity, home_pose=home,
+    return RobotConfig(home_switch_m=home_switch_m, kinematics=kinematics, gravity_m_s2=gravity, home_pose=home,
                        chains=tuple(chains), rail_travel_m=travel, carriage_length_m=carriage_len,
                        carriage_min_gap_m=gap, masses=masses, workspace=workspace)

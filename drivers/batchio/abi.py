@@ -101,8 +101,8 @@ C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS, C_STAMPED, C_TX_BYTE
 (A_TX_FDS, A_RX_FDS, A_FRESH, A_LANE_STATE, A_LANE_INIT, A_ST, A_TX_HDR, A_LANE_FIRST,
  A_TX_FRAMES, A_RTAB, A_PPN, A_MAXP, A_LAST_CW, A_TORQUE, A_RX_HDR, A_RX, A_LUT, A_ETAB, A_SEEN,
  A_OTHERS, A_STATUSWORD, A_COUNTS, A_TORQUE_FB, A_INPUTS, A_SCRATCH, A_M_PER_COUNT, A_POSITION_M,
- A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_RX_CTL, A_SYNC_NS, A_FRAME) = range(10, 10 + 33)
-C_SIZE = 10 + 33
+ A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_RX_CTL, A_SYNC_NS, A_FRAME, A_HOME_BITS) = range(10, 10 + 34)
+C_SIZE = 10 + 34
 #: the context's arrays: (slot, attribute of the lanes (drivers.batchio.lanes), dtype); a context of
 #: buses that go frame by frame (FrameLanes) has no sockets, and its socket slots stay 0
 CONTEXT_ARRAYS = {
@@ -120,6 +120,7 @@ CONTEXT_ARRAYS = {
     A_VELOCITY_M_S: ("velocity_m_s", np.float64), A_HOME_SWITCH: ("home_switch", np.bool_),
     A_MISSED: ("missed", np.int64), A_RX_CTL: ("rx_ctl", np.int64),
     A_SYNC_NS: ("sync_ns", np.int64), A_FRAME: ("frame_row", np.uint8),
+    A_HOME_BITS: ("home_bits", np.uint32),
 }
 #: slots of a context only the batched path reads (the sockets' descriptors, headers and buffers)
 SOCKET_SLOTS = (A_TX_FDS, A_RX_FDS, A_TX_HDR, A_LANE_FIRST, A_RX_HDR, A_RX, A_OTHERS, A_SCRATCH,
@@ -136,7 +137,7 @@ def warm_up_tables() -> dict:
                 lane_init=[(1, 1)], feedback=_DummyFeedback(1), counts=np.zeros((2, 1), np.int64),
                 m_per_count=np.ones(1), permille_per_n=np.ones(1), max_permille=np.ones(1),
                 last_cw=np.zeros(1, np.int64), torque=np.zeros(1, np.int64),
-                st=np.zeros(ST_SIZE, np.int64))
+                st=np.zeros(ST_SIZE, np.int64), home_bits=np.array([4, 0], np.uint32))
 
 
 class NoSocket:
@@ -158,7 +159,7 @@ class _DummyFeedback:
         self.missed = np.zeros(n, dtype=np.int64)
 
 
-__all__ = ["NoSocket", "warm_up_tables", "A_COUNTS", "A_ETAB", "A_FRAME", "A_FRESH", "A_HOME_SWITCH", "A_INPUTS",
+__all__ = ["NoSocket", "warm_up_tables", "A_COUNTS", "A_ETAB", "A_FRAME", "A_FRESH", "A_HOME_BITS", "A_HOME_SWITCH", "A_INPUTS",
            "A_LANE_FIRST", "A_LANE_INIT", "A_LANE_STATE", "A_LAST_CW", "A_LUT", "A_MAXP",
            "A_MISSED", "A_M_PER_COUNT", "A_OTHERS", "A_POSITION_M", "A_PPN", "A_RTAB", "A_RX",
            "A_RX_CTL", "A_RX_FDS", "A_RX_HDR", "A_SCRATCH", "A_SEEN", "A_ST", "A_STATUSWORD",

@@ -15,6 +15,7 @@ from drivers.batchio.abi import (
     A_ETAB,
     A_FRAME,
     A_FRESH,
+    A_HOME_BITS,
     A_HOME_SWITCH,
     A_INPUTS,
     A_LANE_FIRST,
@@ -178,7 +179,8 @@ def collect_kernel(ctx, cycle, deadline, finish, resume):
         _bool(ctx, A_FRESH, N), _i64(ctx, A_SCRATCH, 4), finish, _f64(ctx, A_M_PER_COUNT, N),
         _f64(ctx, A_POSITION_M, N), _f64(ctx, A_VELOCITY_M_S, N), ctx[C_HAS_VELOCITY] != 0,
         _bool(ctx, A_HOME_SWITCH, N), ctx[C_HAS_INPUTS] != 0, _i64(ctx, A_MISSED, N),
-        ctx[C_STAMPED] != 0, _i64x2(ctx, A_RX_CTL, K, CONTROLLEN // 8), _i64(ctx, A_SYNC_NS, L))
+        ctx[C_STAMPED] != 0, _i64x2(ctx, A_RX_CTL, K, CONTROLLEN // 8), _i64(ctx, A_SYNC_NS, L),
+        _u32(ctx, A_HOME_BITS, 2 * N))
 
 
 @_jit
@@ -275,7 +277,8 @@ def finish_kernel(ctx):
     finish_feedback(_i64x2(ctx, A_COUNTS, 2, N), _f64(ctx, A_M_PER_COUNT, N),
                     _f64(ctx, A_POSITION_M, N), _f64(ctx, A_VELOCITY_M_S, N),
                     ctx[C_HAS_VELOCITY] != 0, _u32(ctx, A_INPUTS, N), _bool(ctx, A_HOME_SWITCH, N),
-                    ctx[C_HAS_INPUTS] != 0, _bool(ctx, A_FRESH, N), _i64(ctx, A_MISSED, N))
+                    ctx[C_HAS_INPUTS] != 0, _bool(ctx, A_FRESH, N), _i64(ctx, A_MISSED, N),
+                    _u32(ctx, A_HOME_BITS, 2 * N))
 
 
 _CTX = nt.Array(nt.int64, 1, "C", readonly=True)

@@ -334,13 +334,16 @@ def commands_sync_frames(fds, hdr, lane_first, frames, rtab, controlword, force,
 
 @_jit
 def finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity, inputs,
-                    home_switch, has_inputs, fresh, missed):
-    for i in range(m_per_count.shape[0]):
+                    home_switch, has_inputs, fresh, missed, home_bits):
+    """Positions and velocities in SI units, the home switch (``home_bits``: per drive the mask of
+    its bit of 0x60FD, then per drive the bits that are active low), ``missed``."""
+    n = m_per_count.shape[0]
+    for i in range(n):
         position_m[i] = counts[0, i] * m_per_count[i]
         if has_velocity:
             velocity_m_s[i] = counts[1, i] * m_per_count[i]
         if has_inputs:
-            home_switch[i] = (inputs[i] & np.uint32(4)) != 0
+            home_switch[i] = ((inputs[i] ^ home_bits[n + i]) & home_bits[i]) != 0
         missed[i] = 0 if fresh[i] else missed[i] + 1
 
 
@@ -348,7 +351,7 @@ def finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity,
 def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, st, others,
                    statusword, counts, torque, inputs, fresh, scratch, finish, m_per_count,
                    position_m, velocity_m_s, has_velocity, home_switch, has_inputs, missed,
-                   stamped, ctl, sync_ns):
+                   stamped, ctl, sync_ns, home_bits):
     """Read the buses from bus st[ST_LANE] on until every TPDO due is in or ``deadline``.
 
     ``stamped``: the rows carry the kernel's receive time (``ctl``), and a TPDO received before
@@ -405,7 +408,7 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
     st[ST_LANE] = fds.shape[0]
     if finish:
         finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity, inputs,
-                        home_switch, has_inputs, fresh, missed)
+                        home_switch, has_inputs, fresh, missed, home_bits)
     return DONE
 
 

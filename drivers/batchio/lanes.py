@@ -165,7 +165,7 @@ class LaneTables:
                  lane_init, feedback, counts: np.ndarray, m_per_count: np.ndarray,
                  permille_per_n: np.ndarray, max_permille: np.ndarray, last_cw: np.ndarray,
                  torque: np.ndarray, st: np.ndarray, has_velocity: bool = False,
-                 has_inputs: bool = False):
+                 has_inputs: bool = False, home_bits: np.ndarray | None = None):
         self.names = list(names)
         self.L = L = len(names)
         # ---- SYNC
@@ -232,6 +232,9 @@ class LaneTables:
         self.last_cw, self.torque = last_cw, torque
         self.st = st
         self.has_velocity, self.has_inputs = bool(has_velocity), bool(has_inputs)
+        #: per drive the mask of its home switch's bit of 0x60FD, then the active-low bits
+        self.home_bits = (np.ascontiguousarray(home_bits, dtype=np.uint32) if home_bits is not None
+                          else np.array([4] * n + [0] * n, dtype=np.uint32))
         self._cw_in = np.zeros(n, dtype=np.uint16)
         self._force_in = np.zeros(n)
         for name in ("statusword", "torque_permille", "digital_inputs", "position_m", "velocity_m_s",
