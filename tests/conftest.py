@@ -30,6 +30,7 @@ TIERS = {
         "test_e2e_daemon.py",
         "test_e2e_demo.py",
         "test_e2e_faults.py",
+        "test_e2e_reboot.py",
         "test_fuzz_daemon.py",
         "test_daemon_access.py",
         "test_daemon_can.py",
