@@ -163,8 +163,9 @@ def plan(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary, eds_name:
                                     f"EDS{eds}{needs}")
         elif var.writable:
             out.write.append(e)
-        elif var.readable:
-            out.compare.append(e)
+        elif var.readable:                 # compared once, with the value it must end at (a fixed
+            out.compare = [c for c in out.compare if (c.index, c.subindex) != (e.index, e.subindex)]
+            out.compare.append(e)          # PDO mapping is never cleared and re-counted on the way)
         else:
             out.problems.append(f"0x{e.index:04X}:{e.subindex:02X} ({var.name}) is neither readable nor "
                                 f"writable in the drive's EDS{eds}")

@@ -225,3 +225,20 @@ def test_polarity_without_0x607e_is_the_conversions_sign_and_a_bad_home_switch_i
     assert [d.direction for d in net.drives] == [-1] * 6 and {d.polarity for d in net.drives} == {None}
     with pytest.raises(ConfigError, match=r"drives\.defaults\.home_switch\.bit: .*31"):
         sim_config("drives:\n  defaults:\n    home_switch: {object: 0x60FD, bit: 40, active: low}\n")
+
+
+def test_a_fixed_read_only_mapping_is_compared_once_with_its_final_value(tmp_path):
+    import canopen
+    from edsvariants import with_objects
+
+    from drivers.configuration import plan
+
+    def fixed(od):
+        for sub in range(0, 9):
+            od[0x1A00][sub].access_type = "ro"
+    od = canopen.import_od(with_objects(tmp_path / "fixed.eds", fixed))
+    net = network(1)
+    p = plan(net.drives[0], net, od)
+    compared = [(e.index, e.subindex, e.value) for e in p.compare]
+    assert compared == [(0x1A00, 1, 0x60410010), (0x1A00, 2, 0x60640020), (0x1A00, 0, 2)]
+    assert p.problems == [] and all(e.index != 0x1A00 for e in p.write)
