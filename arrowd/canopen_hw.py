@@ -60,7 +60,7 @@ from drivers.pairbus import memory_bus_pair
 log = logging.getLogger(__name__)
 
 
-def _pair_buses(net) -> tuple[dict, dict]:
+def pair_buses(net) -> tuple[dict, dict]:
     """(master's, plant's) bus per bus name: the two ends of a
     :func:`drivers.pairbus.memory_bus_pair` (SocketCAN frames in memory, for the one thread that
     runs the cycle and the plant: the master's raw, batched path and the plant's)."""
@@ -146,7 +146,7 @@ class CanopenHardware(Hardware):
             # virtual buses become the in-process pair (the raw, batched path on both ends; in real
             # time too: python-can's virtual bus copies every message, too slow for the period); on
             # udp_can each side opens its own sockets (the raw path, as across processes)
-            mbuses, pbuses = _pair_buses(net) if virtual else ({}, {})
+            mbuses, pbuses = pair_buses(net) if virtual else ({}, {})
             try:
                 plant, requests = build(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
             except BaseException:

@@ -19,7 +19,7 @@ import logging
 import sys
 from pathlib import Path
 
-from arrowd.canopen_hw import _pair_buses
+from arrowd.canopen_hw import pair_buses
 from arrowd.config import load_config
 from arrowd.config.bus import DEFAULT_EDS_NAME, network_settings
 from arrowd.errors import ArrowdError
@@ -86,7 +86,7 @@ def _scan_config(config_path: str, bus_name: str | None) -> tuple[dict, dict, st
     found: dict[str, list[FoundNode]] = {}
     if cfg.loop.soft_plant != "none":            # the soft plant's drives answer, in this thread
         virtual = all(b.interface == "virtual" for b in net.buses)
-        mbuses, pbuses = _pair_buses(net) if virtual else ({}, {})
+        mbuses, pbuses = pair_buses(net) if virtual else ({}, {})
         plant, _ = soft_plant_builder(cfg)(cfg, lockstep=True, buses=pbuses)
         try:
             plant.start()

@@ -64,7 +64,7 @@ def dynamics_step(cfg, model, n: int) -> dict:
 
 
 def lockstep_plant(cfg, model, cycles: int) -> dict:
-    from arrowd.canopen_hw import _pair_buses
+    from arrowd.canopen_hw import pair_buses
     from arrowd.config.bus import network_settings
     from drivers.cia402 import State
     from drivers.master import Master
@@ -72,7 +72,7 @@ def lockstep_plant(cfg, model, cycles: int) -> dict:
 
     logging.getLogger("canopen").setLevel(logging.WARNING)
     net = network_settings(cfg)
-    mbuses, pbuses = _pair_buses(net)
+    mbuses, pbuses = pair_buses(net)
     plant = plant_from_config(cfg, lockstep=True, buses=pbuses)
     master = Master(net, buses=mbuses, pump=plant.process_pending, clock=lambda: plant.t)
     dyn = plant.dynamics

@@ -229,10 +229,10 @@ def test_a_plant_on_a_memory_bus_refuses_a_loop_of_its_own():
     from sim_plant.plant import plant_from_config
 
     cfg = load_config("config/sim.yaml")
-    from arrowd.canopen_hw import _pair_buses
+    from arrowd.canopen_hw import pair_buses
     from arrowd.config.bus import network_settings
 
-    master, plant_buses = _pair_buses(network_settings(cfg))
+    master, plant_buses = pair_buses(network_settings(cfg))
     plant = plant_from_config(cfg, buses=plant_buses)
     try:
         with pytest.raises(ValueError, match=r"bus '\w+' is in memory, for one thread"):
