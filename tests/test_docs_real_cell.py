@@ -1,6 +1,7 @@
 """docs/real-cell.md walked on the software plant: examples/real-cell.yaml passes ``arrowd --check``
 as shipped and with the soft plant in place of the drives (the page's three changes), and then the
-page's steps work: ``arrowd scan`` (every drive matched), ``--dump-drives``, a start that ends ``disabled``, enable refused before homing,
+page's steps work: ``arrowd scan`` (every drive matched; the drives section it writes, with the
+other sections, is the cell the rest runs), ``--dump-drives``, a start that ends ``disabled``, enable refused before homing,
 the first homing, a move, disable and enable."""
 
 from __future__ import annotations
@@ -77,10 +78,17 @@ def test_the_page_walked_on_the_soft_plant(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert "configuration valid" in r.stdout
 
-    r = arrowd("scan", "--config", str(cfg), cwd=tmp_path)             # every drive answers, matched
-    assert r.returncode == 0, r.stdout + r.stderr
+    r = arrowd("scan", "--config", str(cfg), "--write-config", str(tmp_path / "drives.yaml"), cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr                      # every drive answers, matched
     assert [ln.split()[-2:] for ln in r.stdout.splitlines() if ln[:1].isdigit()] == \
         [[f"q{i}:", "matches"] for i in range(1, 7)]
+    # the drives section it wrote, beside the other sections: the cell the rest of the page runs
+    written = (tmp_path / "drives.yaml").read_text()
+    assert written.count("identity: {vendor_id: 0x00000A77, product_code: 0x00415257") == 6
+    cfg = tmp_path / "cell-scanned.yaml"
+    cfg.write_text(f"include: {tmp_path / 'cell-sim.yaml'}\n{written}")
+    r = arrowd("--config", str(cfg), "--check", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
 
     r = arrowd("--config", str(cfg), "--dump-drives", str(tmp_path / "drives"), cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
