@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the configuration whose buses to scan (its soft plant answers when configured)")
     sc.add_argument("--write-config", metavar="FILE",
                     help="write a drives: section for the CiA 402 nodes found (identity filled in) to FILE")
+    sc.add_argument("--wait", type=float, default=0.3, metavar="S",
+                    help="seconds to gather answers (windows of it, until one brings no new node) and "
+                         "per SDO reply (default 0.3)")
     return p
 
 
@@ -158,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "scan":
         from arrowd.scan import scan_main  # canopen: heavy
 
-        return scan_main(args.bus, getattr(args, "config", None), args.write_config)
+        return scan_main(args.bus, getattr(args, "config", None), args.write_config, args.wait)
     if args.rt_check:
         return rt_check(args.config)
     if args.config is None:

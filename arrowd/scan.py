@@ -75,7 +75,7 @@ def drives_section(found: dict[str, list[FoundNode]], eds: str | None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _scan_config(config_path: str, bus_name: str | None) -> tuple[dict, dict, str | None]:
+def _scan_config(config_path: str, bus_name: str | None, wait_s: float) -> tuple[dict, dict, str | None]:
     """(bus name -> nodes found, bus name -> {node-ID: drive}, the EDS) of a configuration."""
     cfg = load_config(config_path)
     net = network_settings(cfg)
@@ -93,7 +93,8 @@ def _scan_config(config_path: str, bus_name: str | None) -> tuple[dict, dict, st
             for b in buses:
                 bus = mbuses[b.name] if b.name in mbuses else open_bus(b)
                 try:
-                    found[b.name] = scan_bus(bus, pump=plant.process_pending, master_node_id=net.master_node_id)
+                    found[b.name] = scan_bus(bus, pump=plant.process_pending, master_node_id=net.master_node_id,
+                                             **_timing(wait_s, net.sdo_timeout_s))
                 finally:
                     bus.shutdown()
         finally:
@@ -102,21 +103,29 @@ def _scan_config(config_path: str, bus_name: str | None) -> tuple[dict, dict, st
         for b in buses:
             bus = open_bus(b)
             try:
-                found[b.name] = scan_bus(bus, master_node_id=net.master_node_id)
+                found[b.name] = scan_bus(bus, master_node_id=net.master_node_id,
+                                         **_timing(wait_s, net.sdo_timeout_s))
             finally:
                 bus.shutdown()
     return found, configured, net.eds
 
 
-def scan_main(bus_name: str | None, config_path: str | None, write_config: str | None) -> int:
+def _timing(wait_s: float, sdo_timeout_s: float | None) -> dict:
+    """scan_bus's listening window and SDO timeout: ``--wait``, and the configuration's
+    ``buses.sdo_timeout_ms`` when longer."""
+    return {"listen_s": wait_s, "sdo_timeout_s": max(wait_s, sdo_timeout_s or 0.0)}
+
+
+def scan_main(bus_name: str | None, config_path: str | None, write_config: str | None,
+              wait_s: float = 0.3) -> int:
     logging.getLogger("canopen").setLevel(logging.WARNING)
     try:
         if config_path is not None:
-            found, configured, eds = _scan_config(config_path, bus_name)
+            found, configured, eds = _scan_config(config_path, bus_name, wait_s)
         elif bus_name is not None:
             bus = open_bus(BusSettings(name=bus_name, interface="socketcan", channel=bus_name))
             try:
-                found, configured, eds = {bus_name: scan_bus(bus)}, {bus_name: {}}, None
+                found, configured, eds = {bus_name: scan_bus(bus, **_timing(wait_s, None))}, {bus_name: {}}, None
             finally:
                 bus.shutdown()
         else:

@@ -81,7 +81,9 @@ def scan_bus(bus: can.BusABC, *, pump: Callable[[], object] | None = None, liste
     """Every node that answers on ``bus``, in node-ID order.
 
     :param pump: called whenever the scan waits (an in-process soft plant's ``process_pending``).
-    :param listen_s: how long to gather answers to the search (and heartbeats) before reading.
+    :param listen_s: how long to gather answers to the search (and heartbeats) before reading:
+        windows of it, until one brings no new node.
+    :param sdo_timeout_s: per SDO reply.
     :param master_node_id: a node-ID to leave out (this master's own, whose heartbeat may be heard).
     """
     network = canopen.Network()
@@ -104,7 +106,10 @@ def scan_bus(bus: can.BusABC, *, pump: Callable[[], object] | None = None, liste
             wait(end - time.monotonic())
 
     network.scanner.search(limit)
-    listen(listen_s)
+    heard = -1
+    while len(network.scanner.nodes) != heard:      # until a whole window brings no new node
+        heard = len(network.scanner.nodes)
+        listen(listen_s)
     found = sorted(n for n in network.scanner.nodes if n != master_node_id)
     for n in [n for n in found if n not in listener.states]:     # node guarding where no heartbeat
         bus.send(can.Message(arbitration_id=0x700 + n, is_remote_frame=True, is_extended_id=False, dlc=1))

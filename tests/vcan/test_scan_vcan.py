@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from vcanhelp import HERE_CONFIG, arrow_sim, vcan_interface
+from vcanhelp import HERE_CONFIG, START_S, arrow_sim, vcan_interface
 
 pytestmark = pytest.mark.vcan
 
@@ -14,9 +14,11 @@ def test_scan_lists_arrow_sims_six_drives_on_a_vcan(capsys, tmp_path):
     from arrowd import daemon
 
     with vcan_interface("vcan4", 16):
-        sim = arrow_sim(HERE_CONFIG / "cell.yaml", "vcan4")
+        sim = arrow_sim(HERE_CONFIG / "cell.yaml", "vcan4", wait=False)
         try:
-            rc = daemon.main(["scan", "--bus", "vcan4", "--write-config", str(tmp_path / "drives.yaml")])
+            sim.wait_for("drives on socketcan", 3 * START_S)     # the guest runs the cell meanwhile
+            rc = daemon.main(["scan", "--bus", "vcan4", "--wait", "3", "--write-config",
+                              str(tmp_path / "drives.yaml")])
         finally:
             sim.stop()
     out = capsys.readouterr().out
