@@ -53,14 +53,14 @@ from drivers.cia402 import (
     decode_statusword,
     transition,
 )
-from drivers.errors import BusError
+from drivers.errors import BusError, CanopenError
 from drivers.master import Master
 from drivers.pairbus import memory_bus_pair
 
 log = logging.getLogger(__name__)
 
 
-def _pair_buses(net) -> tuple[dict, dict]:
+def pair_buses(net) -> tuple[dict, dict]:
     """(master's, plant's) bus per bus name: the two ends of a
     :func:`drivers.pairbus.memory_bus_pair` (SocketCAN frames in memory, for the one thread that
     runs the cycle and the plant: the master's raw, batched path and the plant's)."""
@@ -103,7 +103,7 @@ IN_PROCESS_INTERFACES = ("virtual", "udp_can", "socketcan")
 
 #: drivers' event kinds -> arrowd fault kinds (None: not a fault)
 EVENT_FAULTS = {"heartbeat_lost": FaultKind.HEARTBEAT_LOST, "emcy": FaultKind.EMCY,
-                "boot_up": FaultKind.DRIVE_FAULT, "nmt_state": FaultKind.DRIVE_FAULT, "emcy_reset": None}
+                "boot_up": FaultKind.DRIVE_REBOOTED, "nmt_state": FaultKind.DRIVE_FAULT, "emcy_reset": None}
 
 
 class CanopenHardware(Hardware):
@@ -146,7 +146,7 @@ class CanopenHardware(Hardware):
             # virtual buses become the in-process pair (the raw, batched path on both ends; in real
             # time too: python-can's virtual bus copies every message, too slow for the period); on
             # udp_can each side opens its own sockets (the raw path, as across processes)
-            mbuses, pbuses = _pair_buses(net) if virtual else ({}, {})
+            mbuses, pbuses = pair_buses(net) if virtual else ({}, {})
             try:
                 plant, requests = build(cfg, lockstep=lockstep, buses=pbuses, seed=seed)
             except BaseException:
@@ -243,6 +243,21 @@ class CanopenHardware(Hardware):
         self._failed_bus = exc.bus
         log.error("%s", exc)
         self._events.append(HardwareEvent(FaultKind.BUS_ERROR, None, str(exc), {"bus": exc.bus}))
+
+    def reset_faults(self) -> None:
+        """The fault-reset edge to the faulted drives; first a drive that rebooted while running
+        is re-commissioned (:meth:`drivers.master.Master.recommission`): until that succeeds it
+        cannot be enabled (a failure is a ``drive_rebooted`` event again, naming why)."""
+        for i in self.master.rebooted():
+            d = self.master.drives[i]
+            try:
+                self.master.recommission(i)
+                log.info("drive %s (node %d) re-commissioned after its reboot", d.name, d.node_id)
+            except (CanopenError, OSError) as exc:
+                self._events.append(HardwareEvent(
+                    FaultKind.DRIVE_REBOOTED, i + 1, f"drive {d.name} (node {d.node_id}) rebooted and "
+                    f"could not be re-commissioned: {exc}", {"node_id": d.node_id}))
+        super().reset_faults()
 
     def drive_state(self, i: int) -> str:
         sw = int(self.master.feedback.statusword[i])

@@ -60,6 +60,19 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--cycle-cost", metavar="FILE",
                     help="the cycle's work from this bench/cycle_cost.py --json file")
     lt.add_argument("--work-us", type=float, metavar="US", help="the cycle's work (p99, us) as given")
+    sc = sub.add_parser("scan", help="list every node that answers on a bus (NMT state, device type, "
+                        "identity, name, modes), matched against the configured drives (docs/real-cell.md)",
+                        description="Scan a bus with canopen's scanner and SDO (nothing is written to "
+                        "any node); with --config, match each node against the configured drives.")
+    sc.add_argument("--bus", metavar="NAME", help="a SocketCAN interface (can0), or with --config the "
+                    "configured bus of that name (default: every configured bus)")
+    sc.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
+                    help="the configuration whose buses to scan (its soft plant answers when configured)")
+    sc.add_argument("--write-config", metavar="FILE",
+                    help="write a drives: section for the CiA 402 nodes found (identity filled in) to FILE")
+    sc.add_argument("--wait", type=float, default=0.3, metavar="S",
+                    help="seconds to gather answers (windows of it, until one brings no new node) and "
+                         "per SDO reply (default 0.3)")
     return p
 
 
@@ -99,7 +112,7 @@ def latency_test(args) -> int:
 def check(config_path: str) -> int:
     # numpy, the model and the bus budget: heavy (see the module's text)
     from arrowd.config import load_config
-    from arrowd.config.bus import bus_load_report
+    from arrowd.config.bus import bus_load_report, network_settings
     from arrowd.model import model_from_robot_config
     from arrowd.report import model_summary
 
@@ -108,6 +121,8 @@ def check(config_path: str) -> int:
         model = model_from_robot_config(cfg.robot)
         if cfg.loop.soft_plant != "none":   # a configured soft plant some installed package provides
             soft_plant_builder(cfg)
+        if cfg.buses is not None or cfg.drives is not None:   # the daemon's own validation of its drives
+            network_settings(cfg)
     except ArrowdError as exc:
         print(f"arrowd: {exc}", file=sys.stderr)
         return 1
@@ -143,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "latency-test":
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         return latency_test(args)
+    if args.command == "scan":
+        from arrowd.scan import scan_main  # canopen: heavy
+
+        return scan_main(args.bus, getattr(args, "config", None), args.write_config, args.wait)
     if args.rt_check:
         return rt_check(args.config)
     if args.config is None:

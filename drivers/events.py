@@ -21,7 +21,7 @@ NMT_STATES = {0x00: "BOOT-UP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-
 #: CiA 402 / CiA 301 EMCY codes with a meaning of their own (the rest: canopen's class table)
 EMCY_MEANINGS = {
     0x0000: "error reset / no error",
-    0x2310: "continuous over-current (sustained force saturation)",
+    0x2310: "continuous over-current",
     0x8110: "CAN overrun",
     0x8120: "CAN in error passive",
     0x8130: "life guard or heartbeat error (lost the master's heartbeat)",
@@ -86,6 +86,8 @@ class DriveEvents:
         self._watch_until = float("inf")
         self.nmt_state = ["UNKNOWN"] * n
         self.booted = [False] * n
+        #: a drive whose boot-up came while the master ran (reset: re-commissioned before enabling)
+        self.rebooted = [False] * n
         self.started = False
         self._events: list[DriveEvent] = []
 
@@ -116,6 +118,14 @@ class DriveEvents:
         self._hb_next = now
         self.started = True
 
+    def rearm(self, i: int) -> None:
+        """Drive ``i`` re-commissioned and OPERATIONAL again: its heartbeat watched from now."""
+        self._hb_deadline[i] = self.clock() + self._hb_timeout[i]
+        self._hb_lost[i] = False
+        self.rebooted[i] = False
+        self.nmt_state[i] = "OPERATIONAL"
+        self._rewatch()
+
     # ------------------------------------------------------------------ consumer
     def on_heartbeat(self, i: int, data) -> None:
         state = data[0] & 0x7F if data else 0
@@ -125,9 +135,12 @@ class DriveEvents:
         d = self.drives[i]
         if state == 0:
             self.booted[i] = True
-            if self.started:
+            if self.started and not self.rebooted[i]:
+                self.rebooted[i] = True
                 self._events.append(DriveEvent("boot_up", i, d.node_id,
-                                               f"drive {d.name} (node {d.node_id}) rebooted (boot-up)"))
+                                               f"drive {d.name} (node {d.node_id}) rebooted (boot-up message): "
+                                               "back in PRE-OPERATIONAL with its own defaults; reset "
+                                               "re-commissions it"))
         elif self.started and state != 0x05 and self.nmt_state[i] == "OPERATIONAL":
             self._events.append(DriveEvent("nmt_state", i, d.node_id,
                                            f"drive {d.name} (node {d.node_id}) left OPERATIONAL: {name}",

@@ -192,6 +192,8 @@ class Master:
         drive ``i``'s bus)."""
         if self.pump is not None:
             self.pump()
+        if self.events.started and self.events.heartbeat_due(self.clock()):
+            self.codec.send_heartbeat()        # an SDO while running (re-commissioning) keeps it
         if not self.codec.drain():
             k = self._drive_port[i]
             frame = self.codec.recv(k, min(timeout, self.WAIT_SLICE_S))
@@ -303,14 +305,40 @@ class Master:
         self.configurator.configure(i)
 
     def start(self, reset: bool = True) -> None:
-        """Boot, configure every drive in PRE-OPERATIONAL, NMT start, arm the heartbeat watch."""
+        """Boot, configure every drive in PRE-OPERATIONAL, NMT start, arm the heartbeat watch.  A
+        configuration that stops half-way (an SDO abort, a mismatch) resets the drives
+        (:meth:`Configurator.restore`) before the error goes on: the bus as the master found it."""
         self.boot(reset)
-        for i in range(self.n):
-            self.configure(i)
+        try:
+            for i in range(self.n):
+                self.configure(i)
+        except BaseException:
+            self.configurator.restore()
+            if self.pump is not None:
+                self.pump()
+            raise
         self.nmt(NMT_START)
         if self.pump is not None:
             self.pump()
         self.events.arm()
+
+    def rebooted(self) -> list[int]:
+        """The drives whose boot-up came while running (:attr:`DriveEvents.rebooted`)."""
+        return [i for i, r in enumerate(self.events.rebooted) if r]
+
+    def recommission(self, i: int) -> None:
+        """Drive ``i`` rebooted while running: the checks of a start (device type, identity,
+        modes), its configuration (:meth:`configure`), NMT start, its heartbeat watched again.
+        Blocking (SDO); the master's heartbeat goes on while it waits.
+
+        :raises DriveError: as :meth:`start` (the drive stays marked rebooted).
+        """
+        self.configurator.check_drive(i)
+        self.configure(i)
+        self.nmt(NMT_START, i)
+        if self.pump is not None:
+            self.pump()
+        self.events.rearm(i)
 
     # ------------------------------------------------------------------ SDO outside the cycle
     def dump_drive(self, i: int, path) -> tuple[int, list[str]]:
@@ -329,8 +357,10 @@ class Master:
         return int(self.sdo[i].read(0x60FD))
 
     def read_home_switch(self, i: int) -> bool:
-        """0x60FD bit 2 by SDO; in the cycle map 0x60FD into a TPDO and use ``feedback.home_switch``."""
-        return bool(self.read_digital_inputs(i) & 0x4)
+        """The home switch (``drives.*.home_switch``: 0x60FD bit 2, active high, unless configured) by
+        SDO; in the cycle map 0x60FD into a TPDO and use ``feedback.home_switch``."""
+        d = self.drives[i]
+        return bool((self.read_digital_inputs(i) ^ d.home_switch_invert) & d.home_switch_mask)
 
     def set_home_offset(self, i: int, offset_m: float) -> None:
         """0x607C by SDO (the offset a homing method 35/37 applies)."""
