@@ -26,9 +26,16 @@ resident memory is then the case's own), with the daemon's own code (``config/si
   setting; the cycle paced by the clock), idle 3 s after the drives are up, then homed and running
   each file as ``--daemon`` does: ``daemon_pss_mb``, ``cycle_rss_mb`` and ``cycle_locked_mb``, what
   the cycle holds resident and locked (``Locked`` of its smaps_rollup; ``VmLck`` counts whole locked
-  mappings, touched or not), and the state the run was in when measured.
+  mappings, touched or not), and the state the run was in when measured;
+- with ``--command`` (or ``--only-command``, without the cases above): what a user waits for,
+  ``arrowctl run FILE --approach --no-wait`` as a process against a daemon on the soft plant
+  (``config/sim.yaml``, homed once), ``--repeat`` times per file (each run stopped, the next one
+  approaching from there): ``moving_s`` from the command's start to the daemon's state
+  ``running`` (polled every 5 ms on a connection of its own), ``reply_s`` to arrowctl's exit; the
+  median of each, and every figure.
 
-    bench/trajectory_prep.py [--durations 2 60 600] [--daemon] [--lock-memory] [--json FILE]
+    bench/trajectory_prep.py [--durations 2 60 600] [--daemon] [--lock-memory] [--command]
+                             [--only-command] [--repeat 5] [--json FILE]
 
 A benchmark: prints figures, never fails on a time.
 """
@@ -261,6 +268,53 @@ def _run_cases(proc, c, paths: dict, motion_s: float = 3.0) -> dict:
     return out
 
 
+def _arrowctl() -> list[str]:
+    """The ``arrowctl`` command of this interpreter (its console script, else ``-m arrowd.cli``)."""
+    script = Path(sys.executable).with_name("arrowctl")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "arrowd.cli"]
+
+
+def command_cases(paths: dict, repeat: int = 5, poll_s: float = 0.005) -> dict:
+    """``arrowctl run FILE --approach --no-wait`` against a daemon on the soft plant
+    (``config/sim.yaml``, homed once), ``repeat`` times per file: ``moving_s`` from the command's
+    start (the process spawned) to the daemon's state ``running`` (polled every ``poll_s`` on a
+    connection of its own), ``reply_s`` to arrowctl's exit (the ``run`` reply printed); each run
+    is then stopped and the next one approaches from where it stopped.  The median of each."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        with _daemon(ROOT / "config" / "sim.yaml", tmp) as (proc, c):
+            c.call("home", {"wait": True})
+            for name, path in paths.items():
+                moving, reply = [], []
+                for _ in range(repeat):
+                    t0 = time.perf_counter()
+                    cmd = subprocess.Popen(_arrowctl() + ["--socket", c.path, "--timeout", "60", "run",
+                                                          str(path), "--approach", "--no-wait"],
+                                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                    t_moving = None
+                    while t_moving is None:
+                        if c.call("status")["state"] == "running":
+                            t_moving = time.perf_counter() - t0
+                        elif cmd.poll() is not None and cmd.returncode != 0:
+                            raise SystemExit(f"arrowctl run {path}: {cmd.stderr.read().decode()}")
+                        else:
+                            time.sleep(poll_s)
+                    cmd.communicate(timeout=120)
+                    reply.append(time.perf_counter() - t0)
+                    moving.append(t_moving)
+                    if cmd.returncode != 0:
+                        raise SystemExit(f"arrowctl run {path}: exit {cmd.returncode}")
+                    c.call("stop")
+                    while c.call("status")["state"] not in ("ready", "fault"):
+                        time.sleep(0.05)
+                out[name] = {"moving_s": round(float(np.median(moving)), 3),
+                             "reply_s": round(float(np.median(reply)), 3),
+                             "moving_s_all": [round(v, 3) for v in moving],
+                             "reply_s_all": [round(v, 3) for v in reply], "repeat": repeat}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--durations", type=float, nargs="+", default=[2.0, 60.0, 600.0])
@@ -268,6 +322,11 @@ def main(argv=None) -> int:
     ap.add_argument("--daemon", action="store_true", help="also the moves through a real daemon")
     ap.add_argument("--lock-memory", action="store_true",
                     help="also a daemon whose cycle locks its memory (loop.lock_memory, a cell's setting), idle")
+    ap.add_argument("--command", action="store_true",
+                    help="also `arrowctl run` of each sample file through a real daemon, from the command's start")
+    ap.add_argument("--repeat", type=int, default=5, help="runs per file with --command (the median is printed)")
+    ap.add_argument("--only-command", action="store_true",
+                    help="only --command, on the sample files (no in-process cases)")
     ap.add_argument("--case", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.case:
@@ -278,15 +337,31 @@ def main(argv=None) -> int:
         for kind in ("moves", "samples"):
             for d in args.durations:
                 path = write_case(kind, d, Path(tmp))
+                moves[f"{kind}_{d:g}s"] = path
+                if args.only_command:
+                    cases[f"{kind}_{d:g}s"] = {"file_mb": round(path.stat().st_size / 2 ** 20, 2)}
+                    continue
                 env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
                 out = subprocess.run([sys.executable, __file__, "--case", str(path)], env=env,
                                      capture_output=True, text=True, check=True).stdout
                 res = json.loads(out.strip().splitlines()[-1])
                 res["file_mb"] = round(path.stat().st_size / 2 ** 20, 2)
                 cases[f"{kind}_{d:g}s"] = res
-                moves[f"{kind}_{d:g}s"] = path
-        daemon = daemon_cases(moves) if args.daemon else {}
-        locked = locked_daemon_memory(moves) if args.lock_memory else None
+        command = (command_cases(moves, args.repeat) if args.command or args.only_command else {})
+        daemon = daemon_cases(moves) if args.daemon and not args.only_command else {}
+        locked = locked_daemon_memory(moves) if args.lock_memory and not args.only_command else None
+    if command:
+        print(f"arrowctl run FILE --approach --no-wait against arrowd (config/sim.yaml, homed), the median "
+              f"of {args.repeat}: moving_s from the command's start to the state running, reply_s to "
+              f"arrowctl's exit")
+        for name, r in command.items():
+            print(f"{name:16s} moving_s {r['moving_s']:.3f}  reply_s {r['reply_s']:.3f}  "
+                  f"(all {r['moving_s_all']}; file {cases[name]['file_mb']:.2f} MB)")
+            cases[name]["command"] = r
+    if args.only_command:
+        if args.json:
+            Path(args.json).write_text(json.dumps(cases, indent=2))
+        return 0
     print("trajectory preparation (config/sim.yaml, 5 kHz; each case in a fresh process)")
     print(f"{'case':16s} {'samples':>9s} {'prepare_s':>9s} {'x RT':>6s} {'start_s':>8s} {'ahead':>6s} "
           f"{'peak_mb':>8s} {'file_mb':>8s}")

@@ -242,7 +242,7 @@ def test_a_long_csv_is_read_in_blocks_and_its_unreachable_sample_named_past_the_
         lines.append(f"{t[k]:.6f},{x[k]:.9f},0,{z},0")
     path = _write(tmp_path, "long.csv", "\n".join(lines) + "\n")
     traj = load_trajectory(path)
-    assert len(traj) == n and n > 2 * files._CsvReader.BLOCK and n > 2 * check.CHECK_BLOCK
+    assert len(traj) == n and n > 2 * files.CsvStream(str(path)).block_samples and n > 2 * check.CHECK_BLOCK
     np.testing.assert_allclose(traj.X[:, 0], np.round(x, 9), rtol=0, atol=1e-12)
     expected = [k + 2 + k // 3000 + 1 for k in range(n)]     # header on line 1, a comment every 3000
     assert list(traj.lines) == expected

@@ -1,5 +1,12 @@
 """``arrowctl run FILE``: a trajectory file checked, sent (in pieces when it is long), run, and its
-recording copied back.  Imported only for ``run``: the trajectory files need numpy."""
+recording copied back.  Imported only for ``run``: the trajectory files need numpy.
+
+A CSV file is uploaded while it is read (:func:`send_csv`): each block of
+:data:`UPLOAD_CHUNK_SAMPLES` samples goes out as soon as the next one is read, so the daemon checks
+the first chunks while the rest is parsed.  The whole file is checked before ``run`` is sent; a
+file refused past its first chunk leaves that upload to the daemon's idle timeout
+(:mod:`arrowd.trajectory.uploads`).  With ``--config`` the file is read and checked against the
+robot whole first, then sent."""
 
 from __future__ import annotations
 
@@ -9,7 +16,6 @@ import time
 from pathlib import Path
 
 from arrowd.cli.calls import CommandFailed, call, finish_motion
-from arrowd.config import load_model
 from arrowd.errors import ArrowdError
 from arrowd.trajectory import files, parse
 
@@ -20,22 +26,20 @@ UPLOAD_CHUNK_SAMPLES = 1000
 def cmd_run(client, args) -> int:
     model = None
     if args.config:
+        from arrowd.config import load_model   # the configuration package imports the CAN drivers
+
         try:
             model = load_model(args.config)
         except ArrowdError as exc:
             raise CommandFailed(str(exc)) from None
     try:
-        traj = files.load_trajectory(args.file, model)
+        if model is None and Path(args.file).suffix.lower() == ".csv":
+            traj, params = send_csv(client, args.file)
+        else:
+            traj = files.load_trajectory(args.file, model)
+            params = send_trajectory(client, traj)
     except parse.TrajectoryFileError as exc:
         raise CommandFailed(str(exc)) from None
-    params = parse.to_run_params(traj)
-    if "samples" in params and len(params["samples"]["t"]) > UPLOAD_CHUNK_SAMPLES:
-        # longer than one request line may be: sent in pieces, then run by its token
-        token = None
-        for chunk in parse.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
-            token = call(client, "upload", {"samples": chunk} if token is None
-                         else {"upload": token, "samples": chunk})["upload"]
-        params["upload"] = token
     params["approach"] = bool(args.approach)
     out = None
     if args.record:
@@ -55,6 +59,44 @@ def cmd_run(client, args) -> int:
         print(f"run: recording to the daemon's {result.get('record')} (with --no-wait it stays there)")
     after = None if out is None else (lambda st: fetch_record(result, st, out))
     return finish_motion(client, args, "run", result, after=after)
+
+
+def send_trajectory(client, traj) -> dict:
+    """The trajectory part of ``run``'s parameters for a file read whole: its samples or moves, or
+    the token of the upload its samples went to in chunks (when longer than one chunk)."""
+    params = parse.to_run_params(traj)
+    if "samples" in params and len(params["samples"]["t"]) > UPLOAD_CHUNK_SAMPLES:
+        # longer than one request line may be: sent in pieces, then run by its token
+        token = None
+        for chunk in parse.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+            token = _upload(client, token, chunk)
+        params["upload"] = token
+    return params
+
+
+def send_csv(client, path) -> tuple[parse.Samples, dict]:
+    """A CSV file read block by block, each block uploaded once the next one is read (a file of
+    one block goes in the ``run`` request itself); the whole checked at the end.  The samples
+    (derivatives as given: the daemon fills the rest) and the trajectory part of ``run``'s
+    parameters.
+
+    :raises TrajectoryFileError: the file is refused (file, line and column named)."""
+    stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES)
+    token, held = None, None
+    for block in files.iter_csv(path, stream):
+        if held is not None:
+            token = _upload(client, token, parse.columns_to_params(held))
+        held = block
+    traj = stream.samples(fill=False)
+    if token is None:
+        return traj, parse.to_run_params(traj)
+    return traj, {"upload": _upload(client, token, parse.columns_to_params(held))}
+
+
+def _upload(client, token: str | None, chunk: dict) -> str:
+    """One ``upload`` request (a new upload when ``token`` is None); its token."""
+    return call(client, "upload", {"samples": chunk} if token is None
+                else {"upload": token, "samples": chunk})["upload"]
 
 
 def daemon_record_name(out: Path) -> str:

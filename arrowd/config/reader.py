@@ -73,6 +73,13 @@ _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _constru
 _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_SEQUENCE_TAG, _construct_sequence)
 
 
+class _CLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
+    """:class:`_Loader`'s resolvers and constructors on libyaml's parser (PyYAML's compiled one)."""
+
+    yaml_implicit_resolvers = _Loader.yaml_implicit_resolvers
+    yaml_constructors = _Loader.yaml_constructors
+
+
 def load_yaml(path: str | Path, _depth: int = 0) -> "Section":
     """Read a YAML file into a root :class:`Section`; syntax errors name file and line.
 
@@ -121,14 +128,18 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
-def load_yaml_data(text: str, source: str = "<string>"):
+def load_yaml_data(text: str, source: str = "<string>", *, compiled: bool = False):
     """Parse YAML text into plain data whose mappings and lists remember their lines (the
-    ``Section`` getters read them); syntax errors and duplicate keys are ConfigErrors naming the line."""
-    loader = _Loader(text)
+    ``Section`` getters read them); syntax errors and duplicate keys are ConfigErrors naming the line.
+    ``compiled``: parsed by libyaml (a long trajectory file), a syntax error then found again by
+    the Python parser, so that its message is the same either way."""
+    loader = (_CLoader if compiled else _Loader)(text)
     loader.name = source
     try:
         return loader.get_single_data()
     except yaml.YAMLError as exc:
+        if compiled:
+            return load_yaml_data(text, source)
         mark = getattr(exc, "problem_mark", None)
         where = f"{source}:{mark.line + 1}" if mark is not None else source
         raise ConfigError(f"{where}: not valid YAML: {getattr(exc, 'problem', exc)}") from exc

@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from arrowd.config.reader import Section, load_yaml_data
 from arrowd.errors import ConfigError
 from arrowd.trajectory.check import check_reachable
 from arrowd.trajectory.parse import (
@@ -61,7 +60,7 @@ def _chunks(path: str | Path, max_bytes: int):
                                           f"the limit for a trajectory file, {limit_mb}")
             total = 0
             while True:
-                chunk = f.read(min(1 << 20, max_bytes + 1 - total))
+                chunk = f.read1(min(1 << 20, max_bytes + 1 - total))    # a pipe: what is there
                 if not chunk:
                     return
                 total += len(chunk)
@@ -108,94 +107,145 @@ def load_trajectory(path: str | Path, model: Any = None, *,
 
 def parse_csv(text: str, source: str = "<csv>") -> Samples:
     """Samples from the text of a CSV file (see the module); :func:`read_csv` streams a file."""
-    reader = _CsvReader(source)
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        reader.add(lineno, raw)
-    return reader.samples()
+    stream = CsvStream(source)
+    for _ in stream.feed(text.splitlines()):
+        pass
+    for _ in stream.finish():
+        pass
+    return stream.samples()
 
 
 def read_csv(path: str | Path, max_bytes: int = MAX_FILE_BYTES) -> Samples:
-    """Samples from a CSV file read as a stream: 1 MiB at a time, each line parsed as it comes and
-    every 4096 samples packed into a float array, so the memory is the samples' arrays (13 floats
-    of 8 bytes a sample at most) plus one chunk, not the text and a Python float per number (some
-    twenty times the arrays).  The limit as :func:`read_bounded`'s: a regular file's size first,
+    """Samples from a CSV file read as a stream (:func:`iter_csv`), so the memory is the samples'
+    arrays (13 floats of 8 bytes a sample at most) plus one chunk of the file, not its text and a
+    Python float per number.  The limit as :func:`read_bounded`'s: a regular file's size first,
     any other cut off at ``max_bytes``.
 
     :raises TrajectoryFileError: unreadable, over the limit, not UTF-8 text, or a bad line
         (named)."""
-    reader = _CsvReader(str(path))
-    lineno, tail = 0, b""
+    stream = CsvStream(str(path))
+    for _ in iter_csv(path, stream, max_bytes):
+        pass
+    return stream.samples()
+
+
+def iter_csv(path: str | Path, stream: CsvStream, max_bytes: int = MAX_FILE_BYTES):
+    """The column blocks of a CSV file as it is read (:meth:`CsvStream.feed`): the file 1 MiB at
+    a time (a pipe as its writer writes), so that the first block is out before the rest is
+    read; :meth:`CsvStream.samples` then checks the whole.
+
+    :raises TrajectoryFileError: unreadable, over the limit, not UTF-8 text, or a bad line
+        (named)."""
+    tail = b""
     for chunk in _chunks(path, max_bytes):
         data = tail + chunk
         end = data.rfind(b"\n") + 1
         tail = data[end:]
         if len(tail) > MAX_LINE_BYTES:               # /dev/zero: refused here, not copied on and on
-            raise TrajectoryFileError(f"{path}:{lineno + 1}: a line longer than "
+            line = stream.lineno + 1
+            raise TrajectoryFileError(f"{path}:{line}: a line longer than "
                                       f"{MAX_LINE_BYTES >> 20} MiB: not a CSV file of samples",
-                                      line=lineno + 1)
-        try:
-            text = data[:end].decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
-        for raw in text.splitlines():
-            lineno += 1
-            reader.add(lineno, raw)
+                                      line=line)
+        yield from stream.feed(_decode(data[:end], path).splitlines())
     if tail:
-        try:
-            reader.add(lineno + 1, tail.decode("utf-8"))
-        except UnicodeDecodeError as exc:
-            raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
-    return reader.samples()
+        yield from stream.feed([_decode(tail, path)])
+    yield from stream.finish()
 
 
-class _CsvReader:
-    """One CSV file's samples, a line at a time (:meth:`add`), packed into float arrays every
-    :attr:`BLOCK` samples; :meth:`samples` checks and returns them."""
+def _decode(data: bytes, path) -> str:
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TrajectoryFileError(f"{path}: not a text file: {exc}") from exc
 
-    BLOCK = 4096
 
-    def __init__(self, source: str):
+class CsvStream:
+    """One CSV file's samples, read a piece at a time: :meth:`feed` takes the file's next lines and
+    yields a block of columns (``{name: (n,) array}``, the file's own columns) for every
+    ``block_samples`` samples, :meth:`finish` the last one, :meth:`samples` checks and returns the
+    whole.  A block's cells are parsed by numpy's compiled reader (``numpy.loadtxt``); a block it
+    refuses, or one with a number that is not finite, is read again a cell at a time
+    (:meth:`_parse_rows`), which names the first bad line and column as the whole file's reader
+    always has."""
+
+    def __init__(self, source: str, block_samples: int = 4096):
         self.source = source
+        self.block_samples = int(block_samples)
         self.header: list[str] | None = None
         self.header_line = 0
-        self.rows: list[list[float]] = []          # the block being read
+        self.lineno = 0                            # lines fed so far
+        self.rows: list[str] = []                  # the block being gathered, and its lines
+        self.row_lines: list[int] = []
         self.blocks: list[np.ndarray] = []
         self.lines = array("l")                    # the file line of each sample
-        self.n = 0
+        self.n = 0                                 # samples in the blocks
 
-    def add(self, lineno: int, raw: str) -> None:
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            return
-        source = self.source
-        cells = [c.strip() for c in line.split(",")]
-        header = self.header
-        if header is None:
-            self.header, self.header_line = _check_header(cells, source, lineno), lineno
-            return
-        if len(cells) != len(header):
-            raise TrajectoryFileError(f"{source}:{lineno}: expected {len(header)} columns "
-                                      f"({','.join(header)}), got {len(cells)}", index=self.n,
-                                      line=lineno)
-        values = []
-        for name, cell in zip(header, cells):
-            try:
-                v = float(cell)
-            except ValueError:
-                raise TrajectoryFileError(f"{source}:{lineno}: column {name}: not a number: "
-                                          f"{cell!r}", index=self.n, line=lineno) from None
-            if not math.isfinite(v):
-                raise TrajectoryFileError(f"{source}:{lineno}: column {name}: {cell} is not a "
-                                          f"finite number", index=self.n, line=lineno)
-            values.append(v)
-        self.rows.append(values)
-        self.lines.append(lineno)
-        self.n += 1
-        if len(self.rows) == self.BLOCK:
-            self.blocks.append(np.array(self.rows))
-            self.rows = []
+    def feed(self, lines: list[str]):
+        """Take the file's next lines (without their ends); yield each block completed."""
+        rows, row_lines, lineno = self.rows, self.row_lines, self.lineno
+        for raw in lines:
+            lineno += 1
+            line = raw.strip()
+            if not line or line[0] == "#":
+                continue
+            if self.header is None:
+                cells = [c.strip() for c in line.split(",")]
+                self.header, self.header_line = _check_header(cells, self.source, lineno), lineno
+                continue
+            rows.append(line)
+            row_lines.append(lineno)
+            if len(rows) == self.block_samples:
+                self.lineno = lineno
+                yield self._block()
+                rows, row_lines = self.rows, self.row_lines
+        self.lineno = lineno
 
-    def samples(self) -> Samples:
+    def finish(self):
+        """Yield the last block (if any samples are left)."""
+        if self.rows:
+            yield self._block()
+
+    def _block(self) -> dict[str, np.ndarray]:
+        rows, row_lines = self.rows, self.row_lines
+        self.rows, self.row_lines = [], []
+        width = len(self.header)
+        try:
+            data = np.loadtxt(rows, delimiter=",", comments=None, dtype=float, ndmin=2)
+            good = data.shape == (len(rows), width) and bool(np.isfinite(data).all())
+        except ValueError:
+            good = False
+        if not good:
+            data = self._parse_rows(rows, row_lines)
+        self.blocks.append(data)
+        self.lines.extend(row_lines)
+        self.n += len(rows)
+        return {name: data[:, i] for i, name in enumerate(self.header)}
+
+    def _parse_rows(self, rows: list[str], row_lines: list[int]) -> np.ndarray:
+        """The rows a cell at a time: the first bad one refused, naming its line and column."""
+        source, header = self.source, self.header
+        values = np.empty((len(rows), len(header)))
+        for k, (line, lineno) in enumerate(zip(rows, row_lines)):
+            cells = [c.strip() for c in line.split(",")]
+            index = self.n + k
+            if len(cells) != len(header):
+                raise TrajectoryFileError(f"{source}:{lineno}: expected {len(header)} columns "
+                                          f"({','.join(header)}), got {len(cells)}", index=index,
+                                          line=lineno)
+            for i, (name, cell) in enumerate(zip(header, cells)):
+                try:
+                    v = float(cell)
+                except ValueError:
+                    raise TrajectoryFileError(f"{source}:{lineno}: column {name}: not a number: "
+                                              f"{cell!r}", index=index, line=lineno) from None
+                if not math.isfinite(v):
+                    raise TrajectoryFileError(f"{source}:{lineno}: column {name}: {cell} is not "
+                                              f"a finite number", index=index, line=lineno)
+                values[k, i] = v
+        return values
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The whole file's columns (after the last block), its size checked."""
         source, header = self.source, self.header
         if header is None:
             raise TrajectoryFileError(f"{source}: empty file (expected a header t,x,y,z,theta and "
@@ -203,17 +253,21 @@ class _CsvReader:
         if self.n < 2:
             raise TrajectoryFileError(f"{source}:{self.header_line}: at least 2 samples are "
                                       f"needed, got {self.n}", line=self.header_line)
-        if self.rows:
-            self.blocks.append(np.array(self.rows))
-            self.rows = []
-        data = self.blocks[0] if len(self.blocks) == 1 else np.concatenate(self.blocks)
-        self.blocks = []
-        col = {name: data[:, i] for i, name in enumerate(header)}
+        if len(self.blocks) > 1:
+            self.blocks = [np.concatenate(self.blocks)]
+        data = self.blocks[0]
+        return {name: data[:, i] for i, name in enumerate(header)}
+
+    def samples(self, fill: bool = True) -> Samples:
+        """The whole file's samples, checked (:func:`arrowd.trajectory.parse.make_samples`; with
+        ``fill`` False the derivatives the file does not give stay None: arrowctl sends the given
+        columns only, and the daemon fills the rest)."""
+        col = self.columns()
         t = np.ascontiguousarray(col["t"])
         X = np.stack([col[c] for c in POSE_COLUMNS], axis=1)
         Xdot = np.stack([col[c] for c in VELOCITY_COLUMNS], axis=1) if "vx" in col else None
         Xddot = np.stack([col[c] for c in ACCELERATION_COLUMNS], axis=1) if "ax" in col else None
-        return make_samples(t, X, Xdot, Xddot, source=source, lines=self.lines)
+        return make_samples(t, X, Xdot, Xddot, source=self.source, lines=self.lines, fill=fill)
 
 
 def _check_header(cells: list[str], source: str, lineno: int) -> list[str]:
@@ -250,8 +304,14 @@ def _check_header(cells: list[str], source: str, lineno: int) -> list[str]:
 
 
 def parse_moves_yaml(text: str, source: str = "<yaml>") -> Moves:
+    """Moves from the text of a YAML file (see the module), read by libyaml (PyYAML's compiled
+    parser) when it is installed."""
+    # the configuration package imports the CAN drivers (a third of arrowctl's start): a CSV file
+    # never needs its reader
+    from arrowd.config.reader import Section, load_yaml_data
+
     try:
-        data = load_yaml_data(text, source)
+        data = load_yaml_data(text, source, compiled=True)
     except ConfigError as exc:
         raise TrajectoryFileError(str(exc)) from exc
     if isinstance(data, list):
@@ -285,5 +345,5 @@ def _line_in(message: str, source: str) -> int | None:
     return int(head) if head.isdigit() else None
 
 
-__all__ = ["load_trajectory", "parse_csv", "read_csv", "parse_moves_yaml", "read_bounded",
-           "MAX_FILE_BYTES", "MAX_LINE_BYTES"]
+__all__ = ["load_trajectory", "parse_csv", "read_csv", "iter_csv", "CsvStream", "parse_moves_yaml",
+           "read_bounded", "MAX_FILE_BYTES", "MAX_LINE_BYTES"]

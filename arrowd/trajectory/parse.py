@@ -11,10 +11,10 @@ spline's acceleration is piecewise linear with a kink at every sample.  With vel
 accelerations, the accelerations are the second derivative of the cubic Hermite interpolant of
 (X, Xdot) (consistent with both).
 
-The JSON shape of the ``run`` method is made by :func:`samples_to_params` /
-:func:`moves_to_params` and read back (and checked again) by :func:`params_to_samples` /
-:func:`params_to_moves`; an upload's chunks by :func:`params_to_columns`, joined by
-:func:`columns_to_samples`.
+The JSON shape of the ``run`` method is made by :func:`samples_to_params` (a block of a file's
+columns by :func:`columns_to_params`) / :func:`moves_to_params` and read back (and checked again)
+by :func:`params_to_samples` / :func:`params_to_moves`; an upload's chunks by
+:func:`params_to_columns`, joined by :func:`columns_to_samples`.
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ class TrajectoryFileError(TrajectoryError):
 class Samples:
     """A sampled trajectory: ``t`` (N,) s and ``X``, ``Xdot``, ``Xddot`` (N, 4) in SI.
 
-    ``given`` says which derivatives came from the source (``"X"``, ``"Xdot"``, ``"Xddot"``);
+    ``given`` says which derivatives came from the source (``"X"``, ``"Xdot"``, ``"Xddot"``; the
+    others are None in samples read only to be sent on, ``make_samples(fill=False)``);
     ``lines[k]`` is the file line of sample k (a sequence of ints, an ``array('l')`` from a file;
     None for samples from JSON).
     """
@@ -102,8 +103,10 @@ Trajectory = Samples | Moves
 
 
 def make_samples(t, X, Xdot=None, Xddot=None, *, source: str = "<samples>",
-                 lines: list | None = None) -> Samples:
-    """Check samples (times strictly increasing, shapes, finite) and fill missing derivatives."""
+                 lines: list | None = None, fill: bool = True) -> Samples:
+    """Check samples (times strictly increasing, shapes, finite) and fill missing derivatives
+    (with ``fill`` False those not given stay None: the samples are only sent on, and their
+    receiver fills them)."""
     t = np.asarray(t, dtype=float)
     X = np.asarray(X, dtype=float)
 
@@ -140,9 +143,9 @@ def make_samples(t, X, Xdot=None, Xddot=None, *, source: str = "<samples>",
         given.append("Xdot")
         if Xddot is not None:
             given.append("Xddot")
-        else:
+        elif fill:
             Xddot = cubic_hermite(t, X, Xdot)(t, 2)
-    else:
+    elif fill:
         Xdot, Xddot = spline_derivatives(t, X)
     return Samples(t, X, Xdot, Xddot, tuple(given), source, lines)
 
@@ -167,18 +170,21 @@ def samples_to_params(traj: Samples, *, derivatives: bool | None = None) -> dict
     :param derivatives: send the derivatives too; by default only those the source gave (the
         daemon fills the others with the same spline, so both sides see the same trajectory).
     """
-    out: dict[str, list] = {"t": traj.t.tolist()}
-    for j, c in enumerate(POSE_COLUMNS):
-        out[c] = traj.X[:, j].tolist()
+    cols = {"t": traj.t}
+    cols.update((c, traj.X[:, j]) for j, c in enumerate(POSE_COLUMNS))
     send_v = derivatives if derivatives is not None else "Xdot" in traj.given
     send_a = derivatives if derivatives is not None else "Xddot" in traj.given
     if send_v:
-        for j, c in enumerate(VELOCITY_COLUMNS):
-            out[c] = traj.Xdot[:, j].tolist()
+        cols.update((c, traj.Xdot[:, j]) for j, c in enumerate(VELOCITY_COLUMNS))
     if send_a:
-        for j, c in enumerate(ACCELERATION_COLUMNS):
-            out[c] = traj.Xddot[:, j].tolist()
-    return out
+        cols.update((c, traj.Xddot[:, j]) for j, c in enumerate(ACCELERATION_COLUMNS))
+    return columns_to_params(cols)
+
+
+def columns_to_params(cols: dict[str, np.ndarray]) -> dict[str, list]:
+    """Columns (``{name: (n,) array}``) as the ``samples`` object of ``run`` or ``upload``: lists
+    of floats in the order t, x..theta, vx..vtheta, ax..atheta (the columns given only)."""
+    return {c: cols[c].tolist() for c in ALL_COLUMNS if c in cols}
 
 
 def params_to_samples(params: Any, source: str = "samples") -> Samples:
@@ -295,6 +301,6 @@ def to_run_params(traj: Samples | Moves) -> dict:
 
 
 __all__ = ["Samples", "Moves", "TrajectoryFileError", "make_samples", "spline_derivatives",
-           "locate", "samples_to_params", "params_to_samples", "params_to_columns",
+           "locate", "samples_to_params", "columns_to_params", "params_to_samples", "params_to_columns",
            "columns_to_samples", "chunk_params", "moves_to_params", "params_to_moves",
            "to_run_params"]
