@@ -26,7 +26,7 @@ UPLOAD_CHUNK_SAMPLES = 1000
 def cmd_run(client, args) -> int:
     model = None
     if args.config:
-        from arrowd.config import load_model   # the configuration package imports the CAN drivers
+        from arrowd.config import load_model  # the configuration package imports the CAN drivers
 
         try:
             model = load_model(args.config)
