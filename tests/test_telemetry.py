@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import multiprocessing as mp
 import os
 
@@ -197,13 +198,16 @@ def test_extra_groups_survive_a_file(tmp_path):
     np.testing.assert_array_equal(run["r"], data[:, L["r"]])
 
 
-def test_csv_run_file_starts_with_metadata_then_header(tmp_path):
+def test_csv_run_file_starts_with_its_header_and_keeps_its_metadata_beside_it(tmp_path):
+    """The header row is line 1 (no comment lines: docs/trajectories.md, tests/test_run_files.py
+    reads it with numpy and pandas); the metadata is the JSON of FILE.csv.json."""
     path = save_run(tmp_path / "r.csv", np.zeros((2, DEFAULT_LAYOUT.width)), meta={"fault": {"kind": "x"}})
     lines = path.read_text().splitlines()
-    assert lines[0] == '# format: "arrowd-run"'
-    header = [ln for ln in lines if not ln.startswith("#")][0]
-    assert header.startswith("t,q1,q2,q3,q4,q5,q6,qd1,") and header == DEFAULT_LAYOUT.header
-    assert load_run(path).meta["fault"] == {"kind": "x"}
+    assert lines[0].startswith("t,q1,q2,q3,q4,q5,q6,qd1,") and lines[0] == DEFAULT_LAYOUT.header
+    assert len(lines) == 3 and not any(ln.startswith("#") for ln in lines)
+    side = json.loads((tmp_path / "r.csv.json").read_text())
+    assert side["format"] == "arrowd-run" and side["rows"] == 2 and side["fault"] == {"kind": "x"}
+    assert load_run(path).meta == side
 
 
 def test_unknown_extension_refused(tmp_path):

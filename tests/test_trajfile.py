@@ -250,3 +250,28 @@ def test_a_long_csv_is_read_in_blocks_and_its_unreachable_sample_named_past_the_
         load_trajectory(path, model)
     assert (ei.value.index, ei.value.line) == (9000, expected[9000])
     assert str(ei.value).startswith(f"{path}:{expected[9000]}: sample 9000 (t = 90 s)")
+
+
+def test_cells_numpy_refuses_but_python_reads_are_read_as_before(tmp_path):
+    """A block numpy's reader refuses is read a cell at a time, as the whole file always was:
+    spaces around a cell, a digit separator (float("1_0") is 10), CRLF line ends."""
+    text = "t,x,y,z,theta\r\n0, 0 ,0,-0.3,0\r\n1,1_0e-3,0,-0.3,0\r\n# end\r\n"
+    traj = load_trajectory(_write(tmp_path, "odd.csv", text))
+    np.testing.assert_array_equal(traj.X[:, 0], [0.0, 0.01])
+    assert list(traj.lines) == [2, 3]
+
+
+def test_yaml_by_libyaml_names_a_syntax_error_as_the_python_parser_does():
+    from arrowd.config.reader import load_yaml_data
+    from arrowd.errors import ConfigError
+
+    text = "moves:\n  - {to: [0.1, 0, -0.3, 0], duration: 1\n"
+    messages = []
+    for compiled in (False, True):
+        with pytest.raises(ConfigError) as ei:
+            load_yaml_data(text, "m.yaml", compiled=compiled)
+        messages.append(str(ei.value))
+    assert messages[0] == messages[1] and messages[0].startswith("m.yaml:3: not valid YAML")
+    good = load_yaml_data(GOOD_YAML, "m.yaml", compiled=True)
+    assert good == load_yaml_data(GOOD_YAML, "m.yaml")
+    assert good["moves"].item_lines == [3, 4] and good["moves"][1].key_lines["rest"] == 6

@@ -2,8 +2,8 @@
 recording copied back.  Imported only for ``run``: the trajectory files need numpy.
 
 A CSV file is uploaded while it is read (:func:`send_csv`): each block of
-:data:`UPLOAD_CHUNK_SAMPLES` samples goes out as soon as the next one is read, so the daemon checks
-the first chunks while the rest is parsed.  The whole file is checked before ``run`` is sent; a
+:data:`UPLOAD_CHUNK_SAMPLES` samples goes out as soon as the sample after it is read, so the
+daemon checks the first chunks while the rest is read and parsed.  The whole file is checked before ``run`` is sent; a
 file refused past its first chunk leaves that upload to the daemon's idle timeout
 (:mod:`arrowd.trajectory.uploads`).  With ``--config`` the file is read and checked against the
 robot whole first, then sent."""
@@ -75,22 +75,23 @@ def send_trajectory(client, traj) -> dict:
 
 
 def send_csv(client, path) -> tuple[parse.Samples, dict]:
-    """A CSV file read block by block, each block uploaded once the next one is read (a file of
-    one block goes in the ``run`` request itself); the whole checked at the end.  The samples
-    (derivatives as given: the daemon fills the rest) and the trajectory part of ``run``'s
-    parameters.
+    """A CSV file read block by block, each block uploaded as soon as the sample after it is read
+    (a file of one block goes in the ``run`` request itself); the whole checked before its last
+    block goes out.  The samples (derivatives as given: the daemon fills the rest) and the
+    trajectory part of ``run``'s parameters.
 
     :raises TrajectoryFileError: the file is refused (file, line and column named)."""
     stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES)
-    token, held = None, None
+    token, last = None, None
     for block in files.iter_csv(path, stream):
-        if held is not None:
-            token = _upload(client, token, parse.columns_to_params(held))
-        held = block
+        if stream.finished:
+            last = block
+        else:
+            token = _upload(client, token, parse.columns_to_params(block))
     traj = stream.samples(fill=False)
     if token is None:
         return traj, parse.to_run_params(traj)
-    return traj, {"upload": _upload(client, token, parse.columns_to_params(held))}
+    return traj, {"upload": _upload(client, token, parse.columns_to_params(last))}
 
 
 def _upload(client, token: str | None, chunk: dict) -> str:
@@ -108,25 +109,30 @@ def daemon_record_name(out: Path) -> str:
 
 def fetch_record(result: dict, st: dict, out: Path) -> None:
     """Copy the daemon's recording of this run to ``out`` (through ``OUT.part``: an existing OUT
-    is replaced whole or not at all); ``result`` then names OUT, and the daemon's file."""
+    is replaced whole or not at all), a CSV's sidecar ``.json`` first (:mod:`arrowd.telemetry.formats`);
+    ``result`` then names OUT, and the daemon's file."""
     theirs = result.get("record") if isinstance(result, dict) else None
     last = st.get("last_record") or {}
     if not theirs or last.get("path") != theirs:
         raise CommandFailed(f"the run was not recorded (last recording: {last.get('path')})")
     if last.get("error"):
         raise CommandFailed(f"recording {theirs}: {last['error']}")
-    tmp = out.with_name(out.name + ".part")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(theirs, tmp)
-        os.replace(tmp, out)
-    except OSError as exc:
+    copies = [(Path(theirs), out)]
+    if out.suffix.lower() == ".csv" and os.path.exists(theirs + ".json"):
+        copies.insert(0, (Path(theirs + ".json"), out.with_name(out.name + ".json")))
+    for src, dst in copies:
+        tmp = dst.with_name(dst.name + ".part")
         try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise CommandFailed(f"cannot copy the recording {theirs} to {out}: {exc.strerror or exc} "
-                            f"(the daemon's copy stays)") from None
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dst)
+        except OSError as exc:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+            raise CommandFailed(f"cannot copy the recording {src} to {dst}: "
+                                f"{exc.strerror or exc} (the daemon's copy stays)") from None
     result["record"] = str(out)
     result["daemon_record"] = theirs
 

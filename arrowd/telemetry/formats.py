@@ -1,6 +1,12 @@
 """Run files: a recorded run's rows and metadata as CSV, NPZ or MATLAB ``.mat``, by the file's
 extension (:func:`save_run`, :func:`load_run`).
 
+A CSV run file is what a spreadsheet, ``pandas.read_csv`` or ``numpy.genfromtxt(names=True)``
+reads as written: its first line is the header row, then one row per cycle; its metadata is the
+JSON object in the sidecar ``FILE.csv.json`` (:func:`sidecar_path`).  NPZ and MAT keep theirs
+inside.  :func:`load_run` also reads the CSV layout before the sidecar (``# key: json`` lines
+above the header).
+
 A run file is created new (``O_EXCL``, never through a symlink) under a temporary name and then
 renamed or linked into place, so a reader never sees half a file and a recording never replaces
 one.  Large arrays go out in writes of bounded size (:class:`_SmallWrites`), so that the writer
@@ -54,24 +60,7 @@ def load_run(path: str | Path) -> RunData:
     ext = path.suffix.lower()
     meta: dict = {}
     if ext == ".csv":
-        lines = path.read_text().splitlines()
-        i = 0
-        while i < len(lines) and (lines[i].startswith("#") or not lines[i].strip()):
-            if lines[i].startswith("# ") and ": " in lines[i]:
-                k, v = lines[i][2:].split(": ", 1)
-                try:
-                    meta[k] = json.loads(v)
-                except ValueError:
-                    meta[k] = v
-            i += 1
-        if i >= len(lines):
-            raise ValueError(f"{path}: no header line")
-        columns = tuple(c.strip() for c in lines[i].split(","))
-        body = [ln for ln in lines[i + 1:] if ln.strip()]
-        try:
-            data = np.loadtxt(body, delimiter=",", ndmin=2) if body else np.empty((0, len(columns)))
-        except ValueError as exc:
-            raise ValueError(f"{path}: not a run file: {exc}") from exc
+        columns, data, meta = _load_csv(path)
     elif ext == ".npz":
         with np.load(path, allow_pickle=False) as z:
             data = z["data"]
@@ -101,6 +90,65 @@ def load_run(path: str | Path) -> RunData:
     run.columns = columns
     run.data = data
     return run
+
+
+def sidecar_path(path: str | Path) -> Path:
+    """The metadata file of the CSV run file ``path``: ``FILE.csv.json``."""
+    path = Path(path)
+    return path.with_name(path.name + ".json")
+
+
+def _load_csv(path: Path) -> tuple[tuple, np.ndarray, dict]:
+    """(columns, rows, metadata) of a CSV run file: the header on its first line and the metadata
+    in its sidecar (none without one), or the layout before the sidecar, ``# key: json`` lines
+    above the header."""
+    with open(path) as fh:
+        first = fh.readline()
+        if first.startswith("#") or not first.strip():
+            return _load_csv_with_comments(path, [first.rstrip("\n")] + fh.read().splitlines())
+        columns = tuple(c.strip() for c in first.split(","))
+        body = fh.tell()
+        if not fh.read(1):                                 # the header alone: no rows
+            data = np.empty((0, len(columns)))
+        else:
+            fh.seek(body)
+            try:
+                data = np.loadtxt(fh, delimiter=",", ndmin=2)
+            except ValueError as exc:
+                raise ValueError(f"{path}: not a run file: {exc}") from exc
+    meta: dict = {}
+    sidecar = sidecar_path(path)
+    if sidecar.exists():
+        try:
+            meta = json.loads(sidecar.read_text())
+        except ValueError as exc:
+            raise ValueError(f"{sidecar}: not the metadata of a run file: {exc}") from exc
+        if not isinstance(meta, dict):
+            raise ValueError(f"{sidecar}: not the metadata of a run file (not a JSON object)")
+    return columns, data, meta
+
+
+def _load_csv_with_comments(path: Path, lines: list[str]) -> tuple[tuple, np.ndarray, dict]:
+    """A CSV run file as written before the sidecar: ``# key: json`` lines, then the header."""
+    meta: dict = {}
+    i = 0
+    while i < len(lines) and (lines[i].startswith("#") or not lines[i].strip()):
+        if lines[i].startswith("# ") and ": " in lines[i]:
+            k, v = lines[i][2:].split(": ", 1)
+            try:
+                meta[k] = json.loads(v)
+            except ValueError:
+                meta[k] = v
+        i += 1
+    if i >= len(lines):
+        raise ValueError(f"{path}: no header line")
+    columns = tuple(c.strip() for c in lines[i].split(","))
+    body = [ln for ln in lines[i + 1:] if ln.strip()]
+    try:
+        data = np.loadtxt(body, delimiter=",", ndmin=2) if body else np.empty((0, len(columns)))
+    except ValueError as exc:
+        raise ValueError(f"{path}: not a run file: {exc}") from exc
+    return columns, data, meta
 
 
 _EXCL = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
@@ -138,8 +186,6 @@ def _write_run_file(path: Path, data: np.ndarray, layout: TelemetryLayout, md: d
     ext = path.suffix.lower()
     if ext == ".csv":
         with open_new(path, binary=False) as fh:
-            for k, v in md.items():
-                fh.write(f"# {k}: {json.dumps(v, default=_jsonable)}\n")
             fh.write(layout.header + "\n")
             for a in range(0, data.shape[0], 4096):          # bounded memory for a long run
                 np.savetxt(fh, np.asarray(data[a:a + 4096]), fmt="%.17g", delimiter=",")
@@ -174,10 +220,11 @@ def save_run(path: str | Path, data: np.ndarray, layout: TelemetryLayout = DEFAU
              meta: dict | None = None, *, overwrite: bool = True) -> Path:
     """Write rows (N, width) to ``.csv``, ``.npz`` or ``.mat`` by the extension.
 
-    CSV: ``# key: json`` metadata lines, then the header line, then rows (``%.17g``, exact).
+    CSV: the header line, then rows (``%.17g``, exact); the metadata in ``FILE.csv.json``.
     NPZ: ``data``, ``columns``, ``meta_json``.  MAT: the same plus one variable per group (``q`` N x 6).
     The file is written as ``NAME.part.EXT`` (created new, never through a symlink) and then renamed
-    (``overwrite``) or linked (never replacing an existing file: FileExistsError).
+    (``overwrite``) or linked (never replacing an existing file: FileExistsError); a CSV's sidecar
+    likewise, before the CSV.
     :raises ValueError: an unknown extension or a width that does not match the layout.
     """
     path = Path(path)
@@ -193,10 +240,32 @@ def write_new_run(path: Path, data: np.ndarray, layout: TelemetryLayout, meta: d
     """Rows ``data`` (N, width; an array or a memory map) as the run file ``path``, whose
     extension is checked and whose directory exists: written as ``NAME.part.EXT`` (created new,
     never through a symlink), then renamed (``overwrite``) or linked (never replacing an existing
-    file: FileExistsError).  :func:`save_run` and a recording's end both write through here."""
+    file: FileExistsError).  :func:`save_run` and a recording's end both write through here.
+
+    A CSV's metadata goes to its sidecar (:func:`sidecar_path`), written and published the same
+    way just before the CSV, so that whoever finds the CSV finds its metadata; a CSV that cannot be
+    published takes the sidecar it just published with it."""
     tmp = path.with_name(path.name + ".part" + path.suffix.lower())
-    _write_run_file(tmp, data, layout, _meta(layout, data.shape[0], meta))
-    _publish(tmp, path, overwrite)
+    md = _meta(layout, data.shape[0], meta)
+    _write_run_file(tmp, data, layout, md)
+    if path.suffix.lower() != ".csv":
+        _publish(tmp, path, overwrite)
+        return
+    side = sidecar_path(path)
+    side_tmp = side.with_name(side.name + ".part.json")
+    try:
+        with open_new(side_tmp, binary=False) as fh:
+            fh.write(json.dumps(md, default=_jsonable, indent=2) + "\n")
+        _publish(side_tmp, side, overwrite)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    try:
+        _publish(tmp, path, overwrite)
+    except BaseException:
+        if not overwrite:
+            side.unlink(missing_ok=True)       # linked just now: a link never replaces a file
+        raise
 
 
 def _publish(tmp: Path, path: Path, overwrite: bool) -> None:
@@ -212,4 +281,5 @@ def _publish(tmp: Path, path: Path, overwrite: bool) -> None:
 
 
 __all__ = ["RunData", "save_run", "load_run", "open_new", "write_new_run", "check_extension",
+           "sidecar_path",
            "RUN_FORMAT", "RUN_FORMAT_VERSION"]

@@ -13,7 +13,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from arrowd.telemetry.formats import check_extension, open_new, save_run, write_new_run
+from arrowd.telemetry.formats import (
+    check_extension,
+    open_new,
+    save_run,
+    sidecar_path,
+    write_new_run,
+)
 from arrowd.telemetry.recorder import FlightRecorder
 from arrowd.telemetry.ring import DEFAULT_LAYOUT, TelemetryLayout, TelemetryRing
 
@@ -163,7 +169,8 @@ class TelemetryWriter:
         return None if rec is None else rec["error"]
 
     def start(self, path: str | Path, meta: dict | None = None, *, from_index: int | None = None) -> None:
-        """Begin recording to ``path`` (``.csv``, ``.npz`` or ``.mat``), which must not exist.
+        """Begin recording to ``path`` (``.csv``, ``.npz`` or ``.mat``), which must not exist (nor
+        a CSV's sidecar, ``FILE.csv.json``).
 
         :param from_index: keep rows from this ring index on (default: rows published from now).
         :raises ValueError: an unknown extension, or a recording already open.
@@ -175,8 +182,9 @@ class TelemetryWriter:
         with self._lock:
             if self._rec is not None:
                 raise ValueError(f"already recording to {self._rec['path']}")
-            if os.path.lexists(path):
-                raise FileExistsError(f"{path} exists (a recording never replaces a file)")
+            for taken in (path, sidecar_path(path)) if path.suffix.lower() == ".csv" else (path,):
+                if os.path.lexists(taken):
+                    raise FileExistsError(f"{taken} exists (a recording never replaces a file)")
             spool = path.with_name(f".{path.name}.rows")
             fh = open_new(spool)
             if from_index is None:

@@ -161,9 +161,9 @@ def _decode(data: bytes, path) -> str:
 
 class CsvStream:
     """One CSV file's samples, read a piece at a time: :meth:`feed` takes the file's next lines and
-    yields a block of columns (``{name: (n,) array}``, the file's own columns) for every
-    ``block_samples`` samples, :meth:`finish` the last one, :meth:`samples` checks and returns the
-    whole.  A block's cells are parsed by numpy's compiled reader (``numpy.loadtxt``); a block it
+    yields a block of columns (``{name: (n,) array}``, the file's own columns) of ``block_samples``
+    samples once the sample after them is read (a block from :meth:`feed` is never the last),
+    :meth:`finish` the last one, :meth:`samples` checks and returns the whole.  A block's cells are parsed by numpy's compiled reader (``numpy.loadtxt``); a block it
     refuses, or one with a number that is not finite, is read again a cell at a time
     (:meth:`_parse_rows`), which names the first bad line and column as the whole file's reader
     always has."""
@@ -179,6 +179,7 @@ class CsvStream:
         self.blocks: list[np.ndarray] = []
         self.lines = array("l")                    # the file line of each sample
         self.n = 0                                 # samples in the blocks
+        self.finished = False                      # the whole file fed (:meth:`finish`)
 
     def feed(self, lines: list[str]):
         """Take the file's next lines (without their ends); yield each block completed."""
@@ -194,20 +195,22 @@ class CsvStream:
                 continue
             rows.append(line)
             row_lines.append(lineno)
-            if len(rows) == self.block_samples:
+            if len(rows) > self.block_samples:       # a block, and the sample after it is read
                 self.lineno = lineno
                 yield self._block()
                 rows, row_lines = self.rows, self.row_lines
         self.lineno = lineno
 
     def finish(self):
-        """Yield the last block (if any samples are left)."""
+        """Yield the last block (if any samples are left): the file is read (:attr:`finished`)."""
+        self.finished = True
         if self.rows:
             yield self._block()
 
     def _block(self) -> dict[str, np.ndarray]:
-        rows, row_lines = self.rows, self.row_lines
-        self.rows, self.row_lines = [], []
+        n = min(len(self.rows), self.block_samples)
+        rows, row_lines = self.rows[:n], self.row_lines[:n]
+        del self.rows[:n], self.row_lines[:n]
         width = len(self.header)
         try:
             data = np.loadtxt(rows, delimiter=",", comments=None, dtype=float, ndmin=2)

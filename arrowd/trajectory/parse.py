@@ -196,6 +196,9 @@ def params_to_samples(params: Any, source: str = "samples") -> Samples:
     return columns_to_samples(params_to_columns(params, source), source)
 
 
+_NUMBER_TYPES = {int, float}
+
+
 def params_to_columns(params: Any, source: str = "samples",
                       first: int = 0) -> dict[str, np.ndarray]:
     """The checked columns of a ``samples`` object (or one chunk of it: ``first`` is the index of
@@ -215,10 +218,11 @@ def params_to_columns(params: Any, source: str = "samples",
     for key, values in params.items():
         if not isinstance(values, list):
             raise TrajectoryFileError(f"{source}.{key}: expected a list of numbers")
-        for i, v in enumerate(values):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise TrajectoryFileError(f"{source}.{key}[{first + i}]: not a number: {v!r}",
-                                          index=first + i)
+        if not set(map(type, values)) <= _NUMBER_TYPES:      # JSON's numbers: int and float only
+            for i, v in enumerate(values):
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise TrajectoryFileError(f"{source}.{key}[{first + i}]: not a number: "
+                                              f"{v!r}", index=first + i)
         if n is None:
             n = len(values)
         elif len(values) != n:

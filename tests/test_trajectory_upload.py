@@ -1,0 +1,159 @@
+"""``arrowctl run`` of a CSV file uploads it while it reads it (arrowd.cli.run.send_csv): the
+chunks are those of the whole file read first, the first one leaves before the file is read to
+its end, and a refusal still names the file's line and column."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from arrowd.cli import run
+from arrowd.cli.calls import CommandFailed
+from arrowd.trajectory import files, parse
+
+CHUNK = run.UPLOAD_CHUNK_SAMPLES
+
+
+class FakeDaemon:
+    """A client whose ``upload`` answers as the daemon does (the calls kept in order)."""
+
+    def __init__(self, on_upload=None):
+        self.calls: list[tuple[str, dict]] = []
+        self.on_upload = on_upload
+
+    def call(self, method, params, timeout=None):
+        self.calls.append((method, params))
+        if self.on_upload is not None:
+            self.on_upload(len(self.calls))
+        n = sum(len(p["samples"]["t"]) for m, p in self.calls if m == "upload")
+        return {"upload": "0123456789abcdef", "samples": n}
+
+    def uploads(self) -> list[dict]:
+        return [p["samples"] for m, p in self.calls if m == "upload"]
+
+
+def _rows(n: int, start: int = 0, velocities: bool = False) -> list[str]:
+    out = []
+    for k in range(start, start + n):
+        t = 0.02 * k
+        row = f"{t:.9g},{0.05 * np.sin(t):.9g},0.001,-0.3,{0.01 * np.cos(t):.9g}"
+        out.append(row + (f",{0.05 * np.cos(t):.9g},0,0,0" if velocities else ""))
+    return out
+
+
+def _write(tmp_path, lines: list[str], name="long.csv"):
+    p = tmp_path / name
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_the_chunks_are_those_of_the_whole_file_read_first(tmp_path):
+    """2500 samples with velocities, comments and blank lines between the blocks: the same chunks
+    (JSON values equal), the same lines and the same refusal index -> line as the file read whole
+    and sent as before."""
+    lines = ["# a long file", "t,x,y,z,theta,vx,vy,vz,vtheta"]
+    for a in range(0, 2500, 700):
+        lines += ["", f"# from sample {a}"] + _rows(min(700, 2500 - a), a, velocities=True)
+    path = _write(tmp_path, lines)
+    streamed, whole = FakeDaemon(), FakeDaemon()
+    traj, params = run.send_csv(streamed, path)
+    assert params == {"upload": "0123456789abcdef"}
+    expected = files.load_trajectory(path)
+    assert run.send_trajectory(whole, expected) == {"upload": "0123456789abcdef"}
+    assert streamed.calls == whole.calls
+    assert [len(c["t"]) for c in streamed.uploads()] == [1000, 1000, 500]
+    assert list(streamed.uploads()[0]) == ["t", "x", "y", "z", "theta", "vx", "vy", "vz", "vtheta"]
+    assert list(traj.lines) == list(expected.lines) and len(traj) == 2500
+    np.testing.assert_array_equal(traj.Xdot, expected.Xdot)
+    assert traj.given == ("X", "Xdot") and traj.Xddot is None     # the daemon fills it
+    assert parse.locate(traj, 1234) == parse.locate(expected, 1234)
+
+
+@pytest.mark.parametrize("n, uploads", [(2, []), (CHUNK, []), (CHUNK + 1, [CHUNK, 1])])
+def test_a_file_of_one_chunk_goes_in_the_run_request(tmp_path, n, uploads):
+    path = _write(tmp_path, ["t,x,y,z,theta"] + _rows(n))
+    client = FakeDaemon()
+    traj, params = run.send_csv(client, path)
+    assert [len(c["t"]) for c in client.uploads()] == uploads
+    if uploads:
+        assert params == {"upload": "0123456789abcdef"}
+        assert client.calls[1][1]["upload"] == "0123456789abcdef"     # appended to the first
+    else:
+        assert params == parse.to_run_params(files.load_trajectory(path)) and not client.calls
+
+
+def test_the_first_upload_leaves_before_the_file_is_read_to_its_end(tmp_path):
+    """Through a pipe: the writer writes the header and one chunk and a sample more, then waits
+    until the first upload has left (a state, bounded only to fail rather than hang), then writes
+    the rest.  A reader that read the whole file first would upload only after that bound."""
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    first_upload = threading.Event()
+    order: list[str] = []
+
+    def write():
+        with open(fifo, "w") as f:
+            f.write("\n".join(["t,x,y,z,theta"] + _rows(CHUNK + 1)) + "\n")
+            f.flush()
+            if not first_upload.wait(120):
+                order.append("no upload before the rest")
+            f.write("\n".join(_rows(1500, CHUNK + 1)) + "\n")
+            order.append("rest written")
+
+    def on_upload(k):
+        if k == 1:
+            order.append("first upload")
+            first_upload.set()
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    client = FakeDaemon(on_upload)
+    traj, params = run.send_csv(client, fifo)
+    writer.join()
+    assert order == ["first upload", "rest written"]
+    assert len(traj) == CHUNK + 1 + 1500 and params == {"upload": "0123456789abcdef"}
+    assert [len(c["t"]) for c in client.uploads()] == [1000, 1000, 501]
+
+
+def test_refusals_name_the_line_wherever_they_are(tmp_path):
+    rows = _rows(3000)
+    # a bad cell in the first chunk: refused before anything is sent
+    bad = rows[:500] + ["10.0,0.01,zero,-0.3,0"] + rows[501:]
+    path = _write(tmp_path, ["t,x,y,z,theta"] + bad, "cell.csv")
+    client = FakeDaemon()
+    with pytest.raises(parse.TrajectoryFileError) as ei:
+        run.send_csv(client, path)
+    assert str(ei.value) == f"{path}:502: column y: not a number: 'zero'" and not client.calls
+    assert (ei.value.index, ei.value.line) == (500, 502)
+    # a bad column count in the third chunk: named after the first two chunks went out
+    bad = rows[:2100] + ["42.0,0.01,0,-0.3"] + rows[2101:]
+    path = _write(tmp_path, ["t,x,y,z,theta"] + bad, "count.csv")
+    client = FakeDaemon()
+    with pytest.raises(parse.TrajectoryFileError) as ei:
+        run.send_csv(client, path)
+    assert str(ei.value) == f"{path}:2102: expected 5 columns (t,x,y,z,theta), got 4"
+    assert [len(c["t"]) for c in client.uploads()] == [1000, 1000]
+    # time going back in the second chunk: the whole is checked before its last chunk leaves
+    bad = rows[:1500] + ["1.0,0.01,0,-0.3,0"] + rows[1501:]
+    path = _write(tmp_path, ["t,x,y,z,theta", "# comment"] + bad, "time.csv")
+    client = FakeDaemon()
+    with pytest.raises(parse.TrajectoryFileError) as ei:
+        run.send_csv(client, path)
+    assert str(ei.value) == f"{path}:1503: time must increase strictly: t = 1 s after 29.98 s"
+    assert len(client.uploads()) == 2 and not any(m == "run" for m, _ in client.calls)
+
+
+def test_arrowctl_run_reports_a_refusal_with_its_line(tmp_path):
+    """cmd_run turns the refusal into arrowctl's message (exit 1): file, line and column."""
+    path = _write(tmp_path, ["t,x,y,z,theta"] + _rows(1200)[:1100] + ["22,0,0,nan,0"], "nan.csv")
+
+    class Args:
+        config, file, approach, record, timeout, no_wait, json = None, str(path), False, None, 10, True, False
+
+    client = FakeDaemon()
+    with pytest.raises(CommandFailed, match=rf"^{path}:1102: column z: nan is not a finite number$"):
+        run.cmd_run(client, Args)
+    assert len(client.uploads()) == 1 and not any(m == "run" for m, _ in client.calls)
