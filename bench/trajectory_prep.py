@@ -31,8 +31,9 @@ resident memory is then the case's own), with the daemon's own code (``config/si
   ``arrowctl run FILE --approach --no-wait`` as a process against a daemon on the soft plant
   (``config/sim.yaml``, homed once), ``--repeat`` times per file (each run stopped, the next one
   approaching from there): ``moving_s`` from the command's start to the daemon's state
-  ``running`` (polled every 5 ms on a connection of its own), ``reply_s`` to arrowctl's exit; the
-  median of each, and every figure.
+  ``running`` (polled every 5 ms on a connection of its own), ``reply_s`` to arrowctl's exit,
+  ``arrowctl_cpu_s`` the CPU time arrowctl used (what a loaded machine does not inflate); the
+  median of each, every figure, and the load average at the end.
 
     bench/trajectory_prep.py [--durations 2 60 600] [--daemon] [--lock-memory] [--command]
                              [--only-command] [--repeat 5] [--json FILE]
@@ -278,16 +279,20 @@ def command_cases(paths: dict, repeat: int = 5, poll_s: float = 0.005) -> dict:
     """``arrowctl run FILE --approach --no-wait`` against a daemon on the soft plant
     (``config/sim.yaml``, homed once), ``repeat`` times per file: ``moving_s`` from the command's
     start (the process spawned) to the daemon's state ``running`` (polled every ``poll_s`` on a
-    connection of its own), ``reply_s`` to arrowctl's exit (the ``run`` reply printed); each run
-    is then stopped and the next one approaches from where it stopped.  The median of each."""
+    connection of its own), ``reply_s`` to arrowctl's exit (the ``run`` reply printed),
+    ``arrowctl_cpu_s`` its CPU time; each run is then stopped and the next one approaches from
+    where it stopped.  The median of each; a first run before them writes arrowctl's bytecode
+    cache (an installed package has it) and is not counted."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    env.pop("PYTHONDONTWRITEBYTECODE", None)      # an installed arrowctl has its bytecode cached
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         with _daemon(ROOT / "config" / "sim.yaml", tmp) as (proc, c):
             c.call("home", {"wait": True})
             for name, path in paths.items():
-                moving, reply = [], []
-                for _ in range(repeat):
+                moving, reply, cpu = [], [], []
+                for k in range(repeat + 1):           # the first run caches bytecode: not counted
+                    before = resource.getrusage(resource.RUSAGE_CHILDREN)
                     t0 = time.perf_counter()
                     cmd = subprocess.Popen(_arrowctl() + ["--socket", c.path, "--timeout", "60", "run",
                                                           str(path), "--approach", "--no-wait"],
@@ -301,8 +306,11 @@ def command_cases(paths: dict, repeat: int = 5, poll_s: float = 0.005) -> dict:
                         else:
                             time.sleep(poll_s)
                     cmd.communicate(timeout=120)
-                    reply.append(time.perf_counter() - t0)
-                    moving.append(t_moving)
+                    after = resource.getrusage(resource.RUSAGE_CHILDREN)    # arrowctl's, waited for
+                    if k:
+                        reply.append(time.perf_counter() - t0)
+                        moving.append(t_moving)
+                        cpu.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
                     if cmd.returncode != 0:
                         raise SystemExit(f"arrowctl run {path}: exit {cmd.returncode}")
                     c.call("stop")
@@ -310,8 +318,11 @@ def command_cases(paths: dict, repeat: int = 5, poll_s: float = 0.005) -> dict:
                         time.sleep(0.05)
                 out[name] = {"moving_s": round(float(np.median(moving)), 3),
                              "reply_s": round(float(np.median(reply)), 3),
+                             "arrowctl_cpu_s": round(float(np.median(cpu)), 3),
                              "moving_s_all": [round(v, 3) for v in moving],
-                             "reply_s_all": [round(v, 3) for v in reply], "repeat": repeat}
+                             "reply_s_all": [round(v, 3) for v in reply],
+                             "arrowctl_cpu_s_all": [round(v, 3) for v in cpu], "repeat": repeat,
+                             "load_average": [round(v, 2) for v in os.getloadavg()]}
     return out
 
 
@@ -355,8 +366,9 @@ def main(argv=None) -> int:
               f"of {args.repeat}: moving_s from the command's start to the state running, reply_s to "
               f"arrowctl's exit")
         for name, r in command.items():
-            print(f"{name:16s} moving_s {r['moving_s']:.3f}  reply_s {r['reply_s']:.3f}  "
-                  f"(all {r['moving_s_all']}; file {cases[name]['file_mb']:.2f} MB)")
+            print(f"{name:16s} moving_s {r['moving_s']:.3f}  reply_s {r['reply_s']:.3f}  arrowctl CPU "
+                  f"{r['arrowctl_cpu_s']:.3f} s (all {r['moving_s_all']}; file {cases[name]['file_mb']:.2f} MB; "
+                  f"load average {r['load_average']})")
             cases[name]["command"] = r
     if args.only_command:
         if args.json:

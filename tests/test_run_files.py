@@ -106,9 +106,8 @@ def test_report_reads_both_layouts(tmp_path, capsys, model, layout):
     path = OLD_LAYOUT
     if layout == "sidecar":
         old = load_run(OLD_LAYOUT)
-        path = save_run(tmp_path / "run.csv", old.data, L, {k: v for k, v in old.meta.items()
-                                                             if k not in ("format", "version", "rows",
-                                                                          "groups")})
+        kept = {k: v for k, v in old.meta.items() if k not in ("format", "version", "rows", "groups")}
+        path = save_run(tmp_path / "run.csv", old.data, L, kept)
         assert path.read_text().startswith("t,q1,")
     assert arrowctl_main(["--json", "report", str(path)]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -151,9 +151,11 @@ def test_arrowctl_run_reports_a_refusal_with_its_line(tmp_path):
     path = _write(tmp_path, ["t,x,y,z,theta"] + _rows(1200)[:1100] + ["22,0,0,nan,0"], "nan.csv")
 
     class Args:
-        config, file, approach, record, timeout, no_wait, json = None, str(path), False, None, 10, True, False
+        config, file, approach, record = None, str(path), False, None
+        timeout, no_wait, json = 10, True, False
 
     client = FakeDaemon()
-    with pytest.raises(CommandFailed, match=rf"^{path}:1102: column z: nan is not a finite number$"):
+    with pytest.raises(CommandFailed) as ei:
         run.cmd_run(client, Args)
+    assert str(ei.value) == f"{path}:1102: column z: nan is not a finite number"
     assert len(client.uploads()) == 1 and not any(m == "run" for m, _ in client.calls)

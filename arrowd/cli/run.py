@@ -3,10 +3,10 @@ recording copied back.  Imported only for ``run``: the trajectory files need num
 
 A CSV file is uploaded while it is read (:func:`send_csv`): each block of
 :data:`UPLOAD_CHUNK_SAMPLES` samples goes out as soon as the sample after it is read, so the
-daemon checks the first chunks while the rest is read and parsed.  The whole file is checked before ``run`` is sent; a
-file refused past its first chunk leaves that upload to the daemon's idle timeout
-(:mod:`arrowd.trajectory.uploads`).  With ``--config`` the file is read and checked against the
-robot whole first, then sent."""
+daemon checks the first chunks while the rest is read and parsed.  The whole file is checked
+before ``run`` is sent; a file refused past its first chunk leaves that upload to the daemon's
+idle timeout (:mod:`arrowd.trajectory.uploads`).  With ``--config`` the file is read and checked
+against the robot whole first, then sent."""
 
 from __future__ import annotations
 
@@ -109,8 +109,8 @@ def daemon_record_name(out: Path) -> str:
 
 def fetch_record(result: dict, st: dict, out: Path) -> None:
     """Copy the daemon's recording of this run to ``out`` (through ``OUT.part``: an existing OUT
-    is replaced whole or not at all), a CSV's sidecar ``.json`` first (:mod:`arrowd.telemetry.formats`);
-    ``result`` then names OUT, and the daemon's file."""
+    is replaced whole or not at all), a CSV's sidecar ``.json`` first
+    (:mod:`arrowd.telemetry.formats`); ``result`` then names OUT, and the daemon's file."""
     theirs = result.get("record") if isinstance(result, dict) else None
     last = st.get("last_record") or {}
     if not theirs or last.get("path") != theirs:

@@ -130,8 +130,8 @@ def _merge(base: dict, over: dict) -> dict:
 
 def load_yaml_data(text: str, source: str = "<string>", *, compiled: bool = False):
     """Parse YAML text into plain data whose mappings and lists remember their lines (the
-    ``Section`` getters read them); syntax errors and duplicate keys are ConfigErrors naming the line.
-    ``compiled``: parsed by libyaml (a long trajectory file), a syntax error then found again by
+    ``Section`` getters read them); syntax errors and duplicate keys are ConfigErrors naming the
+    line.  ``compiled``: parsed by libyaml (a long trajectory file), a syntax error then found again by
     the Python parser, so that its message is the same either way."""
     loader = (_CLoader if compiled else _Loader)(text)
     loader.name = source

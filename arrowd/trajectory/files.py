@@ -6,6 +6,8 @@ check).
 velocity columns ``vx,vy,vz,vtheta`` (m/s, rad/s) and then the acceleration columns
 ``ax,ay,az,atheta`` (m/s^2, rad/s^2) are optional, each set all or nothing (accelerations need
 velocities).  Missing derivatives are filled as :func:`arrowd.trajectory.parse.make_samples` says.
+Read in blocks (:class:`CsvStream`, numpy's compiled reader), so that arrowctl uploads a long
+file while it reads it (:func:`arrowd.cli.run.send_csv`).
 
 **YAML** (``.yaml``/``.yml``): ``moves:`` (or a bare top-level list), each
 ``{to: [x, y, z, theta_deg], duration: s, rest: s}`` (``rest`` optional: the planner's default).
@@ -163,10 +165,13 @@ class CsvStream:
     """One CSV file's samples, read a piece at a time: :meth:`feed` takes the file's next lines and
     yields a block of columns (``{name: (n,) array}``, the file's own columns) of ``block_samples``
     samples once the sample after them is read (a block from :meth:`feed` is never the last),
-    :meth:`finish` the last one, :meth:`samples` checks and returns the whole.  A block's cells are parsed by numpy's compiled reader (``numpy.loadtxt``); a block it
-    refuses, or one with a number that is not finite, is read again a cell at a time
-    (:meth:`_parse_rows`), which names the first bad line and column as the whole file's reader
-    always has."""
+    :meth:`finish` the last one, :meth:`samples` checks and returns the whole.
+
+    A block's cells are parsed by numpy's compiled reader (``numpy.loadtxt``, with no comment
+    character: the lines given it are the samples' own); a block it refuses, or one with a number
+    that is not finite, is read again a cell at a time (:meth:`_parse_rows`, Python's ``float``),
+    which names the first bad line and column, so a refusal is the same whichever reader found
+    it, and a cell numpy refuses but ``float`` reads (``1_0``) is read as it always was."""
 
     def __init__(self, source: str, block_samples: int = 4096):
         self.source = source

@@ -305,6 +305,6 @@ def to_run_params(traj: Samples | Moves) -> dict:
 
 
 __all__ = ["Samples", "Moves", "TrajectoryFileError", "make_samples", "spline_derivatives",
-           "locate", "samples_to_params", "columns_to_params", "params_to_samples", "params_to_columns",
-           "columns_to_samples", "chunk_params", "moves_to_params", "params_to_moves",
-           "to_run_params"]
+           "locate", "samples_to_params", "columns_to_params", "params_to_samples",
+           "params_to_columns", "columns_to_samples", "chunk_params", "moves_to_params",
+           "params_to_moves", "to_run_params"]
