@@ -33,10 +33,12 @@ resident memory is then the case's own), with the daemon's own code (``config/si
   approaching from there): ``moving_s`` from the command's start to the daemon's state
   ``running`` (polled every 5 ms on a connection of its own), ``reply_s`` to arrowctl's exit,
   ``arrowctl_cpu_s`` the CPU time arrowctl used (what a loaded machine does not inflate); the
-  median of each, every figure, and the load average at the end.
+  median of each, every figure, and the load average at the end; ``--compare-tree DIR``: the
+  arrowctl of another checkout too, alternated run by run (a before and after in one sitting).
 
     bench/trajectory_prep.py [--durations 2 60 600] [--daemon] [--lock-memory] [--command]
-                             [--only-command] [--repeat 5] [--json FILE]
+                             [--only-command] [--repeat 5] [--compare-tree DIR]
+                             [--kinds moves samples] [--json FILE]
 
 A benchmark: prints figures, never fails on a time.
 """
@@ -275,60 +277,78 @@ def _arrowctl() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "arrowd.cli"]
 
 
-def command_cases(paths: dict, repeat: int = 5, poll_s: float = 0.005) -> dict:
+def _timed_run(c, path: Path, env: dict, poll_s: float) -> tuple[float, float, float]:
+    """One ``arrowctl run PATH --approach --no-wait`` (see :func:`command_cases`), then stopped:
+    (moving_s, reply_s, arrowctl's CPU s)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    cmd = subprocess.Popen(_arrowctl() + ["--socket", c.path, "--timeout", "60", "run", str(path),
+                                          "--approach", "--no-wait"],
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t_moving = None
+    while t_moving is None:
+        if c.call("status")["state"] == "running":
+            t_moving = time.perf_counter() - t0
+        elif cmd.poll() is not None and cmd.returncode != 0:
+            raise SystemExit(f"arrowctl run {path}: {cmd.stderr.read().decode()}")
+        else:
+            time.sleep(poll_s)
+    cmd.communicate(timeout=120)
+    t_reply = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)         # arrowctl's: it was waited for
+    if cmd.returncode != 0:
+        raise SystemExit(f"arrowctl run {path}: exit {cmd.returncode}")
+    c.call("stop")
+    while c.call("status")["state"] not in ("ready", "fault"):
+        time.sleep(0.05)
+    return t_moving, t_reply, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+
+
+def command_cases(paths: dict, repeat: int = 5, poll_s: float = 0.005,
+                  compare_tree: Path | None = None) -> dict:
     """``arrowctl run FILE --approach --no-wait`` against a daemon on the soft plant
     (``config/sim.yaml``, homed once), ``repeat`` times per file: ``moving_s`` from the command's
     start (the process spawned) to the daemon's state ``running`` (polled every ``poll_s`` on a
     connection of its own), ``reply_s`` to arrowctl's exit (the ``run`` reply printed),
     ``arrowctl_cpu_s`` its CPU time; each run is then stopped and the next one approaches from
     where it stopped.  The median of each; a first run before them writes arrowctl's bytecode
-    cache (an installed package has it) and is not counted."""
+    cache (an installed package has it) and is not counted.  ``compare_tree``: the arrowctl of
+    that checkout too (its ``arrowd`` first on the path), alternated run by run with this one's
+    against the same daemon, as ``NAME (COMPARE_TREE)``."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     env.pop("PYTHONDONTWRITEBYTECODE", None)      # an installed arrowctl has its bytecode cached
+    trees = {"": env}
+    if compare_tree is not None:
+        trees[f" ({compare_tree})"] = dict(env, PYTHONPATH=str(Path(compare_tree).resolve()))
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         with _daemon(ROOT / "config" / "sim.yaml", tmp) as (proc, c):
             c.call("home", {"wait": True})
             for name, path in paths.items():
-                moving, reply, cpu = [], [], []
+                runs: dict[str, list] = {tag: [] for tag in trees}
                 for k in range(repeat + 1):           # the first run caches bytecode: not counted
-                    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-                    t0 = time.perf_counter()
-                    cmd = subprocess.Popen(_arrowctl() + ["--socket", c.path, "--timeout", "60", "run",
-                                                          str(path), "--approach", "--no-wait"],
-                                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-                    t_moving = None
-                    while t_moving is None:
-                        if c.call("status")["state"] == "running":
-                            t_moving = time.perf_counter() - t0
-                        elif cmd.poll() is not None and cmd.returncode != 0:
-                            raise SystemExit(f"arrowctl run {path}: {cmd.stderr.read().decode()}")
-                        else:
-                            time.sleep(poll_s)
-                    cmd.communicate(timeout=120)
-                    after = resource.getrusage(resource.RUSAGE_CHILDREN)    # arrowctl's, waited for
-                    if k:
-                        reply.append(time.perf_counter() - t0)
-                        moving.append(t_moving)
-                        cpu.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
-                    if cmd.returncode != 0:
-                        raise SystemExit(f"arrowctl run {path}: exit {cmd.returncode}")
-                    c.call("stop")
-                    while c.call("status")["state"] not in ("ready", "fault"):
-                        time.sleep(0.05)
-                out[name] = {"moving_s": round(float(np.median(moving)), 3),
-                             "reply_s": round(float(np.median(reply)), 3),
-                             "arrowctl_cpu_s": round(float(np.median(cpu)), 3),
-                             "moving_s_all": [round(v, 3) for v in moving],
-                             "reply_s_all": [round(v, 3) for v in reply],
-                             "arrowctl_cpu_s_all": [round(v, 3) for v in cpu], "repeat": repeat,
-                             "load_average": [round(v, 2) for v in os.getloadavg()]}
+                    for tag, tree_env in trees.items():
+                        figures = _timed_run(c, path, tree_env, poll_s)
+                        if k:
+                            runs[tag].append(figures)
+                for tag, figures in runs.items():
+                    moving, reply, cpu = (list(col) for col in zip(*figures))
+                    out[name + tag] = {"moving_s": round(float(np.median(moving)), 3),
+                                       "reply_s": round(float(np.median(reply)), 3),
+                                       "arrowctl_cpu_s": round(float(np.median(cpu)), 3),
+                                       "moving_s_all": [round(v, 3) for v in moving],
+                                       "reply_s_all": [round(v, 3) for v in reply],
+                                       "arrowctl_cpu_s_all": [round(v, 3) for v in cpu],
+                                       "repeat": repeat,
+                                       "load_average": [round(v, 2) for v in os.getloadavg()]}
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--durations", type=float, nargs="+", default=[2.0, 60.0, 600.0])
+    ap.add_argument("--kinds", nargs="+", choices=("moves", "samples"), default=["moves", "samples"],
+                    help="the files: YAML moves, CSV samples (default both)")
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--daemon", action="store_true", help="also the moves through a real daemon")
     ap.add_argument("--lock-memory", action="store_true",
@@ -338,6 +358,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=5, help="runs per file with --command (the median is printed)")
     ap.add_argument("--only-command", action="store_true",
                     help="only --command, on the sample files (no in-process cases)")
+    ap.add_argument("--compare-tree", metavar="DIR", type=Path,
+                    help="with --command: also the arrowctl of that checkout, alternated with this one's")
     ap.add_argument("--case", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.case:
@@ -345,7 +367,7 @@ def main(argv=None) -> int:
         return 0
     cases, moves = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
-        for kind in ("moves", "samples"):
+        for kind in args.kinds:
             for d in args.durations:
                 path = write_case(kind, d, Path(tmp))
                 moves[f"{kind}_{d:g}s"] = path
@@ -358,7 +380,8 @@ def main(argv=None) -> int:
                 res = json.loads(out.strip().splitlines()[-1])
                 res["file_mb"] = round(path.stat().st_size / 2 ** 20, 2)
                 cases[f"{kind}_{d:g}s"] = res
-        command = (command_cases(moves, args.repeat) if args.command or args.only_command else {})
+        command = (command_cases(moves, args.repeat, compare_tree=args.compare_tree)
+                   if args.command or args.only_command else {})
         daemon = daemon_cases(moves) if args.daemon and not args.only_command else {}
         locked = locked_daemon_memory(moves) if args.lock_memory and not args.only_command else None
     if command:
@@ -367,9 +390,9 @@ def main(argv=None) -> int:
               f"arrowctl's exit")
         for name, r in command.items():
             print(f"{name:16s} moving_s {r['moving_s']:.3f}  reply_s {r['reply_s']:.3f}  arrowctl CPU "
-                  f"{r['arrowctl_cpu_s']:.3f} s (all {r['moving_s_all']}; file {cases[name]['file_mb']:.2f} MB; "
+                  f"{r['arrowctl_cpu_s']:.3f} s (all {r['moving_s_all']}; "
                   f"load average {r['load_average']})")
-            cases[name]["command"] = r
+            cases.setdefault(name, {})["command"] = r
     if args.only_command:
         if args.json:
             Path(args.json).write_text(json.dumps(cases, indent=2))
