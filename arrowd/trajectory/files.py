@@ -187,9 +187,22 @@ class CsvStream:
         self.finished = False                      # the whole file fed (:meth:`finish`)
 
     def feed(self, lines: list[str]):
-        """Take the file's next lines (without their ends); yield each block completed."""
+        """Take the file's next lines (without their ends); yield each block completed.
+
+        Lines after the header with no comment and no blank line among them (a file's usual
+        chunk) are taken whole, without looking at each; a line's spaces are then left to the
+        reader (numpy's and Python's both skip them around a number)."""
+        if self.header is not None and lines and "" not in lines and \
+                not any(map(str.isspace, lines)) and "#" not in "".join(lines):
+            first = self.lineno + 1
+            self.rows.extend(lines)
+            self.row_lines.extend(range(first, first + len(lines)))
+            self.lineno += len(lines)
+            while len(self.rows) > self.block_samples:
+                yield self._block()
+            return
         rows, row_lines, lineno = self.rows, self.row_lines, self.lineno
-        for raw in lines:
+        for k, raw in enumerate(lines):
             lineno += 1
             line = raw.strip()
             if not line or line[0] == "#":
@@ -197,7 +210,9 @@ class CsvStream:
             if self.header is None:
                 cells = [c.strip() for c in line.split(",")]
                 self.header, self.header_line = _check_header(cells, self.source, lineno), lineno
-                continue
+                self.lineno = lineno
+                yield from self.feed(lines[k + 1:])      # the lines after it: whole if plain
+                return
             rows.append(line)
             row_lines.append(lineno)
             if len(rows) > self.block_samples:       # a block, and the sample after it is read
