@@ -1,5 +1,12 @@
 """``arrowctl run FILE``: a trajectory file checked, sent (in pieces when it is long), run, and its
-recording copied back.  Imported only for ``run``: the trajectory files need numpy."""
+recording copied back.  Imported only for ``run``: the trajectory files need numpy.
+
+A CSV file is uploaded while it is read (:func:`send_csv`): each block of
+:data:`UPLOAD_CHUNK_SAMPLES` samples goes out as soon as the sample after it is read, so the
+daemon checks the first chunks while the rest is read and parsed.  The whole file is checked
+before ``run`` is sent; a file refused past its first chunk leaves that upload to the daemon's
+idle timeout (:mod:`arrowd.trajectory.uploads`).  With ``--config`` the file is read and checked
+against the robot whole first, then sent."""
 
 from __future__ import annotations
 
@@ -9,7 +16,6 @@ import time
 from pathlib import Path
 
 from arrowd.cli.calls import CommandFailed, call, finish_motion
-from arrowd.config import load_model
 from arrowd.errors import ArrowdError
 from arrowd.trajectory import files, parse
 
@@ -20,22 +26,20 @@ UPLOAD_CHUNK_SAMPLES = 1000
 def cmd_run(client, args) -> int:
     model = None
     if args.config:
+        from arrowd.config import load_model  # the configuration package imports the CAN drivers
+
         try:
             model = load_model(args.config)
         except ArrowdError as exc:
             raise CommandFailed(str(exc)) from None
     try:
-        traj = files.load_trajectory(args.file, model)
+        if model is None and Path(args.file).suffix.lower() == ".csv":
+            traj, params = send_csv(client, args.file)
+        else:
+            traj = files.load_trajectory(args.file, model)
+            params = send_trajectory(client, traj)
     except parse.TrajectoryFileError as exc:
         raise CommandFailed(str(exc)) from None
-    params = parse.to_run_params(traj)
-    if "samples" in params and len(params["samples"]["t"]) > UPLOAD_CHUNK_SAMPLES:
-        # longer than one request line may be: sent in pieces, then run by its token
-        token = None
-        for chunk in parse.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
-            token = call(client, "upload", {"samples": chunk} if token is None
-                         else {"upload": token, "samples": chunk})["upload"]
-        params["upload"] = token
     params["approach"] = bool(args.approach)
     out = None
     if args.record:
@@ -57,6 +61,45 @@ def cmd_run(client, args) -> int:
     return finish_motion(client, args, "run", result, after=after)
 
 
+def send_trajectory(client, traj) -> dict:
+    """The trajectory part of ``run``'s parameters for a file read whole: its samples or moves, or
+    the token of the upload its samples went to in chunks (when longer than one chunk)."""
+    params = parse.to_run_params(traj)
+    if "samples" in params and len(params["samples"]["t"]) > UPLOAD_CHUNK_SAMPLES:
+        # longer than one request line may be: sent in pieces, then run by its token
+        token = None
+        for chunk in parse.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
+            token = _upload(client, token, chunk)
+        params["upload"] = token
+    return params
+
+
+def send_csv(client, path) -> tuple[parse.Samples, dict]:
+    """A CSV file read block by block, each block uploaded as soon as the sample after it is read
+    (a file of one block goes in the ``run`` request itself); the whole checked before its last
+    block goes out.  The samples (derivatives as given: the daemon fills the rest) and the
+    trajectory part of ``run``'s parameters.
+
+    :raises TrajectoryFileError: the file is refused (file, line and column named)."""
+    stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES)
+    token, last = None, None
+    for block in files.iter_csv(path, stream):
+        if stream.finished:
+            last = block
+        else:
+            token = _upload(client, token, parse.columns_to_params(block))
+    traj = stream.samples(fill=False)
+    if token is None:
+        return traj, parse.to_run_params(traj)
+    return traj, {"upload": _upload(client, token, parse.columns_to_params(last))}
+
+
+def _upload(client, token: str | None, chunk: dict) -> str:
+    """One ``upload`` request (a new upload when ``token`` is None); its token."""
+    return call(client, "upload", {"samples": chunk} if token is None
+                else {"upload": token, "samples": chunk})["upload"]
+
+
 def daemon_record_name(out: Path) -> str:
     """The name ``run --record OUT`` asks the daemon to record to: a new file under its runs_dir
     (the daemon writes nowhere else), copied to OUT afterwards with this user's permissions."""
@@ -66,25 +109,30 @@ def daemon_record_name(out: Path) -> str:
 
 def fetch_record(result: dict, st: dict, out: Path) -> None:
     """Copy the daemon's recording of this run to ``out`` (through ``OUT.part``: an existing OUT
-    is replaced whole or not at all); ``result`` then names OUT, and the daemon's file."""
+    is replaced whole or not at all), a CSV's sidecar ``.json`` first
+    (:mod:`arrowd.telemetry.formats`); ``result`` then names OUT, and the daemon's file."""
     theirs = result.get("record") if isinstance(result, dict) else None
     last = st.get("last_record") or {}
     if not theirs or last.get("path") != theirs:
         raise CommandFailed(f"the run was not recorded (last recording: {last.get('path')})")
     if last.get("error"):
         raise CommandFailed(f"recording {theirs}: {last['error']}")
-    tmp = out.with_name(out.name + ".part")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(theirs, tmp)
-        os.replace(tmp, out)
-    except OSError as exc:
+    copies = [(Path(theirs), out)]
+    if out.suffix.lower() == ".csv" and os.path.exists(theirs + ".json"):
+        copies.insert(0, (Path(theirs + ".json"), out.with_name(out.name + ".json")))
+    for src, dst in copies:
+        tmp = dst.with_name(dst.name + ".part")
         try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise CommandFailed(f"cannot copy the recording {theirs} to {out}: {exc.strerror or exc} "
-                            f"(the daemon's copy stays)") from None
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dst)
+        except OSError as exc:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+            raise CommandFailed(f"cannot copy the recording {src} to {dst}: "
+                                f"{exc.strerror or exc} (the daemon's copy stays)") from None
     result["record"] = str(out)
     result["daemon_record"] = theirs
 
