@@ -14,7 +14,6 @@ import logging
 import os
 import signal
 import sys
-import threading
 from multiprocessing import resource_tracker
 
 from arrowd import __version__
@@ -122,6 +121,27 @@ def check(config_path: str) -> int:
     return rc
 
 
+class StoppedEarly(Exception):
+    """A stop signal while the configuration was read: nothing to undo yet."""
+
+
+class StopSignals:
+    """The handler of SIGTERM, SIGINT and SIGHUP: before the supervisor exists (reading the
+    configuration, importing numpy and numba) :class:`StoppedEarly`; then the supervisor's
+    ``request_stop`` (a start abandoned, the controlled stop, or, the second time, the quick stop).
+    Handlers run in the main thread, between two of its Python steps."""
+
+    def __init__(self, log: logging.Logger):
+        self.log = log
+        self.supervisor = None
+
+    def __call__(self, signum, _frame) -> None:
+        self.log.info("%s received", signal.Signals(signum).name)
+        if self.supervisor is None:
+            raise StoppedEarly("stopped while reading the configuration")
+        self.supervisor.request_stop()
+
+
 def _start_resource_tracker_ignoring_sighup() -> None:
     """multiprocessing's resource tracker (it unlinks the shared memory of a process that dies)
     ignores SIGINT and SIGTERM but not SIGHUP: sent to the process group, SIGHUP killed it and
@@ -157,31 +177,37 @@ def main(argv: list[str] | None = None) -> int:
 
         return dump_drives_main(args.config, args.dump_drives)
     log = logging.getLogger("arrowd")
-    from arrowd.supervisor import Supervisor  # numpy, numba: after the environment (module text)
-
+    # SIGHUP (the terminal or the session going away, or sent to the whole process group) is a
+    # controlled stop like SIGTERM: there is no configuration reload, and a cell expects the robot
+    # stopped and the drives disabled rather than a daemon killed mid-motion.  The handlers are in
+    # place before the configuration is read: a stop at any stage of the start ends the daemon
+    # (StopSignals), exit 0.
+    signals = StopSignals(log)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, signals)
     try:
+        # numpy, numba: after the environment (the module's text)
+        from arrowd.supervisor import Supervisor
+        from arrowd.supervisor.lifecycle import StartStopped
+
         sup = Supervisor(args.config, args.socket)
+        signals.supervisor = sup
+    except StoppedEarly:
+        log.info("stopped")
+        return 0
     except ArrowdError as exc:
         print(f"arrowd: {exc}", file=sys.stderr)
         return 1
-
-    def on_signal(signum, _frame):
-        log.info("%s received", signal.Signals(signum).name)
-        threading_stop()
-
-    def threading_stop():
-        threading.Thread(target=sup.stop, name="arrowd-stop", daemon=True).start()
-
     if sup.cfg.loop.pacing == "realtime":  # one WARNING per problem of this machine (docs/cell-pc.md)
         warn_unready(sup.cfg)
-    # SIGHUP (the terminal or the session going away, or sent to the whole process group) is a
-    # controlled stop like SIGTERM: there is no configuration reload, and a cell expects the robot
-    # stopped and the drives disabled rather than a daemon killed mid-motion
     _start_resource_tracker_ignoring_sighup()
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, on_signal)
     try:
         sup.start()
+    except StartStopped as exc:
+        log.info("%s: the start-up ends here", exc)
+        sup.stop()
+        log.info("stopped")
+        return 0
     except (ArrowdError, RuntimeError, OSError) as exc:
         log.error("start-up failed: %s", exc)
         sup.stop()

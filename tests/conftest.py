@@ -35,6 +35,7 @@ TIERS = {
         "test_daemon_can.py",
         "test_daemon_lifecycle.py",
         "test_daemon_process.py",
+        "test_daemon_signals.py",
         "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
     ],
     "netns": [

@@ -37,6 +37,35 @@ class SupervisorGone(Exception):
     """The pipe to the supervisor closed, or this process was re-parented: nobody supervises it."""
 
 
+class StartAbandoned(Exception):
+    """SIGTERM before the cycle runs (compiling, building the hardware, commissioning the
+    drives): the start-up is given up where it is, the hardware closed, the drives disabled."""
+
+
+class StopSignals:
+    """What SIGTERM asks of the cycle process, by when it comes.
+
+    Before the cycle runs (``starting``) the first SIGTERM abandons the start-up at once
+    (:class:`StartAbandoned`, raised in the main thread where the handler runs: a compile or a
+    drive's configuration does not go on to its end).  Once it runs, the first SIGTERM (or the
+    supervisor's ``Shutdown``) is the controlled stop, and a second shortens it to the quick stop.
+    """
+
+    def __init__(self) -> None:
+        self.starting = True
+        self.requested = False
+        self.quick = False
+
+    def __call__(self, signum=None, frame=None) -> None:
+        if self.starting:
+            self.starting = False          # a second SIGTERM during the clean-up does not raise
+            self.requested = True
+            raise StartAbandoned("SIGTERM during start-up")
+        if self.requested:
+            self.quick = True
+        self.requested = True
+
+
 def _at_rest(cycle) -> bool:
     """Nothing moves the reference: holding, or no reference at all; and no homing or run."""
     return cycle.reference.mode in (ReferenceMode.HOLD, ReferenceMode.NONE) and cycle.state not in BUSY
@@ -89,16 +118,18 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
     are ignored (the supervisor decides: it gets them too when they go to the process group).  A
     supervisor that dies (the pipe closes, or this process is re-parented) is noticed at the next
     poll and treated the same way: controlled stop, drives disabled, exit; no orphan cycles on.
-    A stop that takes longer than STOP_LIMIT_S of cycles quick-stops the drives."""
+    A stop that takes longer than STOP_LIMIT_S of cycles quick-stops the drives, and so does a
+    second SIGTERM during the stop.  SIGTERM before the cycle runs abandons the start-up
+    (:class:`StopSignals`): the compile left unfinished, the hardware closed, exit."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     _name_process(PROCESS_NAME)
     configure_logging(log_level, "arrowd[cycle]")
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the supervisor decides how to stop
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
     parent = os.getppid()
-    stop = {"requested": False}
-    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("requested", True))
-    cycle = None
+    stop = StopSignals()
+    signal.signal(signal.SIGTERM, stop)
+    cycle = hw = None
     try:
         # numpy and the cycle, after the environment above (the module's text)
         from arrowd.config import load_config, load_model
@@ -126,6 +157,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         pacer = make_pacer(lc.pacing, lc.period_s, lc.spin_s)
         freeze_gc()
         cycle.open()
+        stop.starting = False            # from here SIGTERM is the controlled stop
         conn.send(Up({"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing,
                       "warm_up_s": warm_s}))
         gc_every = int(10.0 * lc.rate_hz)       # at most one collection per 10 s of cycles
@@ -154,7 +186,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                     _exchange(conn, cycle, stop, shms, shm_of_request, refused, pending_ids,
                               RingTrajectory, Request, Reply, Shutdown)
                 except SupervisorGone as exc:
-                    orphan = stop["requested"] = True
+                    orphan = stop.requested = True
                     log.error("the supervisor is gone (%s): stopping the robot (state %s, "
                               "reference %s, max joint speed %.4f m/s), then disabling the drives",
                               exc, cycle.state, cycle.reference.mode, float(abs(cycle.qdot).max()))
@@ -165,7 +197,7 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                 # so reclaim reference cycles here (never while the drives carry the robot)
                 gc.collect()
                 next_gc = cycle.cycles + gc_every
-            if stop["requested"] and not shutting_down:
+            if stop.requested and not shutting_down:
                 shutting_down = True
                 stop_by = cycle.cycles + int(STOP_LIMIT_S * lc.rate_hz)
                 cycle.submit("stop")
@@ -175,6 +207,10 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                         settle_by = cycle.cycles + int(SETTLE_LIMIT_S * lc.rate_hz)
                     if float(abs(cycle.qdot).max()) < SETTLE_SPEED_M_S or cycle.cycles >= settle_by:
                         break
+                if stop.quick:
+                    log.warning("a second SIGTERM while stopping: quick stop")
+                    cycle.hw.quick_stop()
+                    break
                 if cycle.cycles >= stop_by:
                     log.error("the stop did not come to rest within %.0f s: quick stop", STOP_LIMIT_S)
                     cycle.hw.quick_stop()
@@ -187,6 +223,12 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
                 conn.send(Exit({"cycles": cycle.cycles, "state": str(cycle.state)}))
             except OSError:
                 pass
+    except StartAbandoned as exc:
+        log.info("start-up abandoned (%s): closing the hardware", exc)
+        try:
+            conn.send(Exit({"abandoned": str(exc)}))
+        except OSError:
+            pass
     except Exception as exc:  # noqa: BLE001 - reported to the supervisor, then the drives go off
         from drivers.errors import CanopenError  # canopen: heavy (the module's text)
 
@@ -201,8 +243,11 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         except Exception:  # noqa: BLE001
             pass
     finally:
+        stop.starting = False
         if cycle is not None:
-            cycle.shutdown()
+            cycle.shutdown()              # the drives disabled, the hardware closed
+        elif hw is not None:
+            hw.close()                    # built, no cycle yet: no drive was enabled
 
 
 def _exchange(conn, cycle, stop, shms, shm_of_request, refused, pending_ids, RingTrajectory,
@@ -213,7 +258,7 @@ def _exchange(conn, cycle, stop, shms, shm_of_request, refused, pending_ids, Rin
         while conn.poll():
             msg = conn.recv()
             if isinstance(msg, Shutdown):
-                stop["requested"] = True
+                stop.requested = True
             elif isinstance(msg, Request):
                 rid, method, params = msg.id, msg.method, msg.params
                 if method == "run" and "ring" in params:

@@ -36,18 +36,23 @@ class StatusBlock:
     """Writer (cycle) and reader (supervisor) of the shared status.
 
     :param name: attach to an existing block; None creates one (its ``name`` is passed on)
+    :param create_as: the name of the block to create (the daemon's: ``arrowd.server.lock.shm_name``);
+        None with ``name`` None: a name of multiprocessing's choosing
     """
 
-    def __init__(self, name: str | None = None, ring: int = 8192, *, local: bool = False):
+    def __init__(self, name: str | None = None, ring: int = 8192, *, local: bool = False,
+                 create_as: str | None = None):
         self.ring = ring
         size = (HEADER + 2 * ring) * 8
         self._shm = None
         if local:
             buf = np.zeros(HEADER + 2 * ring)
         else:
-            self._shm = shared_memory.SharedMemory(name=name, create=name is None, size=size)
+            create = name is None
+            self._shm = shared_memory.SharedMemory(name=create_as if create else name,
+                                                   create=create, size=size)
             buf = np.ndarray((HEADER + 2 * ring,), dtype=np.float64, buffer=self._shm.buf)
-            if name is None:
+            if create:
                 buf[:] = 0.0
         self._buf = buf
         self.header = buf[:HEADER]

@@ -9,18 +9,31 @@ The kernel releases the lock when the last holder exits, however it exits.  A cl
 the file while still holding the lock; a taker checks, once it holds the lock, that the path still
 names the file it locked (else it locked a removed file and tries again), so removing it never
 lets two daemons in.  The file's content, the holders' pids, is only informative.
+
+The daemon's shared-memory blocks are named after the lock too (:func:`shm_name`: the socket
+path's hash, the supervisor's pid, the block's role), so that a daemon killed whole (SIGKILL to
+its process group: nobody unlinks anything) leaves blocks the next daemon on the same socket can
+tell as its predecessor's: holding the lock, it knows no other daemon of that socket lives, and
+:func:`sweep_stale_blocks` removes them before it creates its own.
 """
 
 from __future__ import annotations
 
 import errno
 import fcntl
+import hashlib
+import logging
 import os
 import stat
 from multiprocessing import reduction
 from pathlib import Path
 
 from arrowd.errors import ArrowdError
+
+log = logging.getLogger("arrowd")
+
+#: where POSIX shared memory lives (``multiprocessing.shared_memory``'s blocks are files here)
+SHM_DIR = Path("/dev/shm")
 
 
 class CellLocked(ArrowdError):
@@ -30,6 +43,52 @@ class CellLocked(ArrowdError):
 def lock_path_for(socket_path: str | os.PathLike) -> Path:
     p = Path(socket_path)
     return p.with_name(p.name + ".lock")
+
+
+def shm_prefix(socket_path: str | os.PathLike) -> str:
+    """``arrowd-<12 hex digits>``: the start of every shared-memory block name of the daemons on
+    this socket (the digits: sha256 of its absolute path, short enough for any path)."""
+    digest = hashlib.sha256(os.path.abspath(os.fspath(socket_path)).encode()).hexdigest()[:12]
+    return f"arrowd-{digest}"
+
+
+def shm_name(socket_path: str | os.PathLike, role: str, pid: int | None = None) -> str:
+    """The name of the block ``role`` (``status``, ``telemetry``) of the daemon whose supervisor
+    is ``pid`` (default: this process) on ``socket_path``."""
+    return f"{shm_prefix(socket_path)}-{os.getpid() if pid is None else pid}-{role}"
+
+
+def blocks_of(socket_path: str | os.PathLike, shm_dir: Path = SHM_DIR) -> list[str]:
+    """The names of the shared-memory blocks of daemons on ``socket_path`` that exist now."""
+    prefix = shm_prefix(socket_path) + "-"
+    try:
+        return sorted(e.name for e in os.scandir(shm_dir) if e.name.startswith(prefix))
+    except FileNotFoundError:
+        return []
+
+
+def sweep_stale_blocks(socket_path: str | os.PathLike, shm_dir: Path = SHM_DIR) -> list[str]:
+    """Remove the blocks of earlier daemons on ``socket_path`` (every block of its prefix but this
+    process's own); returns their names.  Call it holding the cell's lock: then no other daemon of
+    this socket is alive (a killed supervisor's orphaned cycle process holds the lock too), so
+    every such block is a dead daemon's, whatever its pid now names."""
+    mine = shm_name(socket_path, "")
+    removed = []
+    for name in blocks_of(socket_path, shm_dir):
+        if name.startswith(mine):
+            continue
+        try:
+            os.unlink(shm_dir / name)
+        except FileNotFoundError:
+            continue
+        except OSError as exc:
+            log.warning("cannot remove the stale shared memory %s: %s", shm_dir / name, exc.strerror)
+            continue
+        removed.append(name)
+    if removed:
+        log.warning("removed the shared memory a dead daemon on %s left: %s", socket_path,
+                    ", ".join(removed))
+    return removed
 
 
 def _alive(pid: int) -> bool:

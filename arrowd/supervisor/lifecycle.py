@@ -4,6 +4,12 @@ reader of its replies and events, the requests waiting for their reply).
 
 The cycle process (``arrowd.loop.process``) owns the buses and runs nothing else; the supervisor
 talks to it through the status block, the telemetry ring and this pipe.
+
+A stop may come at any stage of the start (:meth:`CycleLifecycle.request_stop`, from the
+daemon's signal handler): a compile in this process is abandoned where it is, any other stage
+ends at its next step, and :meth:`CycleLifecycle.stop` then terminates a cycle process that has
+not reported up yet (it abandons its own compile or commissioning and closes the hardware).  A
+second stop request while stopping shortens the cycle's controlled stop to its quick stop.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ import gc
 import logging
 import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 
@@ -20,7 +27,7 @@ from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
 from arrowd.loop.process import cycle_main
 from arrowd.loop.shared import StatusBlock
 from arrowd.server import Failed, FaultActive, StateRefused, TrajectoryRefused
-from arrowd.server.lock import InheritedFd
+from arrowd.server.lock import InheritedFd, shm_name, sweep_stale_blocks
 from arrowd.states import LATCHED, DaemonState as S, ReplyCode
 from arrowd.telemetry import TelemetryRing, TelemetryWriter
 from arrowd.trajectory.stream import warm_up
@@ -28,28 +35,94 @@ from arrowd.trajectory.stream import warm_up
 log = logging.getLogger("arrowd")
 
 SHUTDOWN_TIMEOUT_S = 30.0
+#: how long a cycle process still starting has, once terminated, to close its hardware and exit
+#: before it is killed (it abandons a compile at its next Python step)
+ABANDON_TIMEOUT_S = 10.0
+#: how far each EXTEND_TIMEOUT_USEC moves systemd's start timeout while start-up compiles
+EXTEND_S = 30.0
+
+
+class StartStopped(Exception):
+    """A stop was requested (a signal) during the start: the start ends where it is."""
 
 
 class CycleLifecycle:
     """The supervisor's side of the cycle process (a part of :class:`arrowd.supervisor.Supervisor`:
     events go to :meth:`_on_event`, the server's methods are registered by :meth:`_register`)."""
 
+    status_block: StatusBlock | None = None
+    ring: TelemetryRing | None = None
+    #: start() is under way; a compile in this process may be abandoned (a signal raises there)
+    _starting = False
+    _abandonable = False
+    _stop_requested = False
+    #: the cycle process reported Up (else a stop terminates it)
+    _cycle_up = False
+    #: a second stop request: the cycle's quick stop, once its controlled stop was asked for
+    _quick = False
+    _shutdown_sent = False
+
+    def request_stop(self) -> None:
+        """A stop signal (called in the main thread, by the daemon's handler).  During the start:
+        noted, and raised as :class:`StartStopped` where the start may be abandoned at once (a
+        compile here); serving: the controlled stop, in a thread; while stopping already: the
+        cycle's quick stop (its second SIGTERM)."""
+        if self._stop_requested or self._stopping.is_set():
+            log.warning("stop requested again while stopping: quick stop")
+            self._quick = True
+            if self._shutdown_sent:
+                self._quicken()
+            return
+        self._stop_requested = True
+        if self._starting:
+            if self._abandonable:
+                raise StartStopped("stopped while compiling")
+            return
+        threading.Thread(target=self.stop, name="arrowd-stop", daemon=True).start()
+
+    def _quicken(self) -> None:
+        """The cycle's second SIGTERM (its first stop request was the Shutdown message)."""
+        proc = self._process
+        if proc is not None and proc.is_alive():
+            os.kill(proc.pid, signal.SIGTERM)
+
+    def _go_on(self, stage: str) -> None:
+        """Between two stages of the start: :class:`StartStopped` when a stop was requested."""
+        if self._stop_requested:
+            raise StartStopped(f"stopped {stage}")
+
     def start(self) -> None:
+        """Lock, socket checked, trajectory kernel, shared memory, the cycle process up, serving;
+        :class:`StartStopped` when a stop was requested meanwhile (``stop()`` then cleans up)."""
+        self._starting = True
+        try:
+            self._start_stages()
+        finally:
+            self._starting = False
+
+    def _start_stages(self) -> None:
         log.info("config %s, sha256 %s:\n%s", self.config_path, self.config_sha256,
                  self.config_text)
         # one daemon per cell, decided before anything else exists: a second daemon stops here
         # (CellLocked), before its cycle process could configure (NMT-reset) any drive
         self.lock.acquire()
         log.info("holding %s", self.lock.path)
+        # holding the lock, no other daemon of this socket lives: what such a daemon left in
+        # shared memory (killed whole, nobody unlinked it) goes before ours exists
+        sweep_stale_blocks(self.socket_path)
         server = self._make_server()      # the socket's path and settings, checked before the bus
+        self._go_on("before compiling")
         self._warm_up_preparation()
-        self.status_block = StatusBlock()
-        self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows)
+        self._go_on("after compiling")
+        self.status_block = StatusBlock(create_as=shm_name(self.socket_path, "status"))
+        self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows,
+                                         name=shm_name(self.socket_path, "telemetry"))
         # the writer's thread starts once the cycle process exists (it may be forked: no thread yet)
         flight_rows = int(round(self.cfg.daemon.flight_recorder_s / self.dt))
         self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows,
                                       flight_rows=flight_rows, flight_dir=self.runs_dir / "flight")
         self._start_cycle()
+        self._go_on("after the cycle's start")
         self.server = server
         self._register()
         self.server.start()
@@ -64,7 +137,15 @@ class CycleLifecycle:
             configure_cache(self.cfg.loop.numba_cache_dir)
         except RuntimeError:            # numba already set up in this process (tests)
             pass
-        log.info("trajectory kernel ready in %.2f s", warm_up(self.model))
+        log.info("compiling the trajectory kernel (or loading it from numba's cache)")
+        self.notifier.status("compiling the trajectory kernel")
+        self._abandonable = True
+        try:
+            with self.notifier.extending(EXTEND_S):
+                seconds = warm_up(self.model)
+        finally:
+            self._abandonable = False
+        log.info("trajectory kernel ready in %.2f s", seconds)
 
     def cycle_start_method(self) -> str:
         """How the cycle process starts: ``fork`` when this process has no other thread yet (the
@@ -97,6 +178,7 @@ class CycleLifecycle:
             target, args = _forked_cycle_main, (parent, *common, self.lock.fd)
         else:
             target, args = cycle_main, (*common, InheritedFd(self.lock.fd))
+        self._cycle_up = False
         self._process = ctx.Process(target=target, name="arrowd-cycle", args=args)
         self._process.start()
         child.close()
@@ -105,10 +187,18 @@ class CycleLifecycle:
             self.writer.start_thread()
         start_s = self.cfg.loop.start_timeout_s          # a slow machine needs more
         deadline = time.monotonic() + start_s
+        self.notifier.status("starting the cycle process (compiling or loading its kernels)")
+        extend_at = 0.0
         while time.monotonic() < deadline:
+            if self._starting:
+                self._go_on("while the cycle process started")
+            if time.monotonic() >= extend_at:      # it may be compiling: systemd is told to wait
+                self.notifier.extend_timeout(EXTEND_S)
+                extend_at = time.monotonic() + EXTEND_S / 3
             if parent.poll(0.1):
                 msg = parent.recv()
                 if isinstance(msg, Up):
+                    self._cycle_up = True
                     for w in msg.info.get("warnings", []):
                         log.warning("cycle: %s", w)
                     self.lock.note(os.getpid(), msg.info.get("pid", self._process.pid))
@@ -126,7 +216,7 @@ class CycleLifecycle:
                                "(loop.start_timeout_s)")
         self._reader_thread = threading.Thread(target=self._reader, name="arrowd-pipe", daemon=True)
         self._reader_thread.start()
-        self._wait_state(lambda s: s not in (S.INIT, S.CONFIGURED), start_s)
+        self._wait_state(lambda s: s not in (S.INIT, S.CONFIGURED) or self._stop_requested, start_s)
 
     def stop(self) -> None:
         """Controlled stop of motion, drives disabled, cycle process joined, socket removed."""
@@ -137,17 +227,32 @@ class CycleLifecycle:
             self._stopped.wait(SHUTDOWN_TIMEOUT_S + 15)
             return
         self._stopping.set()
+        self._stop_requested = True
         self.notifier.stopping()
         log.info("stopping: ending motion and disabling the drives")
         try:
-            if self._process is not None and self._process.is_alive():
+            proc = self._process
+            if proc is not None and proc.is_alive() and not self._cycle_up:
+                # still starting (compiling, commissioning): SIGTERM abandons that start
+                log.info("the cycle process %d is still starting: ending its start", proc.pid)
+                proc.terminate()
+                proc.join(ABANDON_TIMEOUT_S)
+                if proc.is_alive():
+                    log.error("the cycle process did not end its start in %.0f s; killing it",
+                              ABANDON_TIMEOUT_S)
+                    proc.kill()
+                    proc.join(5)
+            elif proc is not None and proc.is_alive():
                 self._send(Shutdown())
-                self._process.join(SHUTDOWN_TIMEOUT_S)
-                if self._process.is_alive():
+                self._shutdown_sent = True
+                if self._quick:                 # asked for while this thread began the stop
+                    self._quicken()
+                proc.join(SHUTDOWN_TIMEOUT_S)
+                if proc.is_alive():
                     log.error("the cycle process did not stop in %.0f s; terminating it",
                               SHUTDOWN_TIMEOUT_S)
-                    self._process.terminate()
-                    self._process.join(5)
+                    proc.terminate()
+                    proc.join(5)
             # the cycle's last events (trajectory_done: a recording to write) are handled by the
             # pipe reader; it ends at the exit message or EOF.  Without this join the process
             # could exit while the reader was still writing the run file (it never appeared).
@@ -161,7 +266,9 @@ class CycleLifecycle:
                     if self.writer.recording:
                         self.writer.stop()
                     self.writer.close()
+                if self.ring is not None:
                     self.ring.close()
+                if self.status_block is not None:
                     self.status_block.close(unlink=True)
             finally:
                 # last: the cell is free only once the cycle process is gone (it shares the lock)
@@ -247,13 +354,15 @@ class CycleLifecycle:
         raise StateRefused(result["message"])
 
     def _wait_state(self, pred, timeout: float) -> S:
+        """Until ``pred(state)`` or ``timeout``; in slices, so that a predicate on something other
+        than the state (a stop requested by a signal, whose handler notifies nobody) is seen."""
         deadline = time.monotonic() + timeout
         with self._state_cv:
             while not pred(self.state):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break
-                self._state_cv.wait(left)
+                self._state_cv.wait(min(left, 0.2))
             return self.state
 
 
