@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="report whether this machine is ready for the configuration's real-time cycle "
                         "(kernel, CPUs, idle states, limits, CAN interfaces, service) and exit "
                         "(non-zero when a check fails; docs/cell-pc.md)")
+    p.add_argument("--precompile", action="store_true",
+                   help="compile every kernel the configuration needs into numba's cache "
+                        "(loop.numba_cache_dir) and exit, so that a start loads them (non-zero "
+                        "naming the kernel that fails; default config: the shipped arrow.yaml)")
     p.add_argument("--socket", metavar="PATH", help="command socket path (overrides the config)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--print-config", nargs="?", const="", metavar="NAME",
@@ -165,6 +169,12 @@ def main(argv: list[str] | None = None) -> int:
         return latency_test(args)
     if args.rt_check:
         return rt_check(args.config)
+    if args.precompile:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        from arrowd import shipped
+        from arrowd.precompile import precompile_main  # numpy, numba: after the environment
+
+        return precompile_main(args.config or str(shipped.path("arrow.yaml")))
     if args.config is None:
         parser.error("the following arguments are required: --config")
     if args.check:

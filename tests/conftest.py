@@ -36,6 +36,7 @@ TIERS = {
         "test_daemon_lifecycle.py",
         "test_daemon_process.py",
         "test_daemon_signals.py",
+        "test_shm.py::test_killed_daemons_leave_shm_as_it_was_after_the_next_start",
         "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
     ],
     "netns": [

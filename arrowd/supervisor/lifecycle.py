@@ -99,6 +99,8 @@ class CycleLifecycle:
             self._start_stages()
         finally:
             self._starting = False
+        # a request noted after the last stage's check (serving already): nobody else acts on it
+        self._go_on("as the start ended")
 
     def _start_stages(self) -> None:
         log.info("config %s, sha256 %s:\n%s", self.config_path, self.config_sha256,
