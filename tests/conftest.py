@@ -121,6 +121,8 @@ TIERS = {
         "test_streaming.py::test_cycle_follows_a_streamed_trajectory_as_the_whole_one_and_stops_on_an_underrun",
         "test_streaming.py::test_the_compiled_condition_check_is_numpy_s_on_both_sides_of_the_limit",
         "test_rtcheck_latency.py::test_the_latency_test_writes_every_figure_consistently",
+        "test_systemd.py::test_precompile_compiles_every_kernel_the_configuration_needs",
+        "test_systemd.py::test_precompile_names_the_kernel_that_fails",
     ],
 }
 

@@ -28,7 +28,13 @@ def test_unit_file_runs_the_daemon_in_the_foreground_with_notify():
     svc = u["Service"]
     assert svc["Type"] == "notify"
     assert svc["ExecStart"].split()[0].endswith("/bin/arrowd")
-    assert "--config" in svc["ExecStart"] and "--check" in svc["ExecStartPre"]
+    assert "--config" in svc["ExecStart"]
+    # both steps before the start: the configuration checked, then every kernel compiled into
+    # the cache (a first start would otherwise compile for a minute or more before READY=1)
+    pre = read_unit("arrowd.service")["Service"]["ExecStartPre"]
+    assert "--check" in pre and "--precompile" in pre
+    assert svc["CacheDirectory"] == "arrowd"
+    assert svc["TimeoutStartSec"] == "15min"
     assert svc["KillSignal"] == "SIGTERM"
     assert float(svc["WatchdogSec"].rstrip("s")) > 0
     assert svc["RuntimeDirectory"] == "arrowd"          # /run/arrowd for the default socket
@@ -60,6 +66,37 @@ def test_daemon_notifies_ready_watchdog_and_stopping(tmp_path):
             proc.kill()
         rx.close()
     assert any(g.startswith("STATUS=") for g in got)
+    # while the cycle process started (compiling or loading its kernels) systemd was told to wait
+    assert any(g.startswith("EXTEND_TIMEOUT_USEC=") and int(g.split("=")[1]) >= 10_000_000
+               for g in got), got
+
+
+# ---------------------------------------------------------------------- arrowd --precompile
+def test_precompile_compiles_every_kernel_the_configuration_needs():
+    r = subprocess.run([sys.executable, "-m", "arrowd.daemon", "--precompile", "--config",
+                        str(ROOT / "config" / "sim.yaml")], capture_output=True, text=True,
+                       timeout=900, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr
+    for name in ("arrowd.trajectory.stream", "arrowd.control.kernels", "arrowd.loop.cycle_kernels",
+                 "drivers.batchio", "drivers.memorybus", "loop.soft_plant: in_process"):
+        assert name in r.stdout, r.stdout
+    assert "every kernel ready in" in r.stdout
+
+
+def test_precompile_names_the_kernel_that_fails(monkeypatch, capsys):
+    from arrowd import precompile
+    from arrowd.config import load_config, load_model
+    from arrowd.loop import cycle_kernels
+
+    def broken():
+        raise TypeError("No matching definition for argument type(s) float64")
+    monkeypatch.setattr(cycle_kernels, "warm_up", broken)
+    cfg = load_config(ROOT / "config" / "arrow.yaml")
+    assert precompile.precompile(cfg, load_model(cfg)) == 1
+    out, err = capsys.readouterr()
+    assert err.strip() == ("arrowd: precompile: the cycle's kernels (arrowd.loop.cycle_kernels) "
+                           "failed: TypeError: No matching definition for argument type(s) float64")
+    assert "arrowd.control.kernels" in out and "every kernel ready" not in out
 
 
 # ---------------------------------------------------------------------- the cell's units
