@@ -221,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ArrowdError, RuntimeError, OSError) as exc:
         log.error("start-up failed: %s", exc)
         sup.stop()
+        log.info("stopped: the start-up cannot go on")
         return 1
     if sup.cfg.loop.pacing == "realtime":  # the supervisor's threads leave the cycle's CPUs to it
         keep_off_cpus(list(sup.cfg.loop.cpus))

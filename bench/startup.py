@@ -56,8 +56,8 @@ def start_once(config: Path, place: Path) -> dict:
     try:
         while ready_s is None:
             if proc.poll() is not None:
-                raise RuntimeError(f"arrowd exited ({proc.returncode}) before READY=1; see "
-                                   f"{place / 'arrowd.log'}")
+                tail = (place / "arrowd.log").read_text(errors="replace")[-2000:]
+                raise RuntimeError(f"arrowd exited ({proc.returncode}) before READY=1:\n{tail}")
             if time.monotonic() - t0 > START_LIMIT_S:
                 raise RuntimeError(f"no READY=1 within {START_LIMIT_S:.0f} s")
             try:
@@ -83,7 +83,9 @@ def start_once(config: Path, place: Path) -> dict:
 
 def cached_config(base: Path, config: Path, cache: Path, name: str) -> Path:
     path = base / name
-    path.write_text(f"include: {config.resolve()}\nloop:\n  numba_cache_dir: {cache}\n")
+    # the start's own bound as long as this script's: a cold start on a loaded machine is slow
+    path.write_text(f"include: {config.resolve()}\nloop:\n  numba_cache_dir: {cache}\n"
+                    f"  start_timeout_s: {START_LIMIT_S:.0f}\n")
     return path
 
 

@@ -36,6 +36,7 @@ TIERS = {
         "test_daemon_lifecycle.py",
         "test_daemon_process.py",
         "test_daemon_signals.py",
+        "test_boot_wait.py",
         "test_shm.py::test_killed_daemons_leave_shm_as_it_was_after_the_next_start",
         "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
     ],
@@ -43,6 +44,7 @@ TIERS = {
         "test_batchio.py::test_batched_path_over_udp_can_in_a_private_network_namespace",
         "test_udpcan.py::test_udp_can_in_a_private_network_namespace",
         "test_can_crossprocess.py",
+        "test_chaos.py",
     ],
     # more than about 2.5 s each on the shared 2-core machine (pytest --durations), or a module
     # fixture that long: long lockstep runs, a wheel and a venv, arrowctl against a fake daemon
