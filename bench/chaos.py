@@ -28,7 +28,7 @@ The bound each kill is held to: the master heartbeat timeout (0x1016) plus the q
 orphaned cycle's controlled stop and settle (``arrowd.loop.process.SETTLE_LIMIT_S``) plus the
 stop's deceleration, for a killed supervisor.
 
-    bench/chaos.py --kills N [--seed S] [--json FILE]
+    bench/chaos.py --kills N [--seed S] [--json FILE] [--max-wall-s S]
 
 Prints one line per event and the summary; exits 1 when a kill broke a target (a benchmark of
 behaviour, not of speed: the times are plant time, the same on any machine).
@@ -212,7 +212,8 @@ def bounds(cfg) -> dict:
             "supervisor": round(v / cfg.safety.stop_decel_m_s2 + SETTLE_LIMIT_S + 0.2, 4)}
 
 
-def run(kills: int, seed: int, directory: Path) -> dict:
+def run(kills: int, seed: int, directory: Path, max_wall_s: float | None = None,
+        json_path: str | None = None) -> dict:
     from arrowd.config import load_config
     from arrowd.server.lock import blocks_of, shm_name
     from arrowd.telemetry import TelemetryLayout
@@ -234,6 +235,10 @@ def run(kills: int, seed: int, directory: Path) -> dict:
     try:
         daemon.wait_state("disabled")
         while len(out["kills"]) < kills:
+            if max_wall_s is not None and time.monotonic() - started > max_wall_s:
+                out["stopped_early"] = f"--max-wall-s {max_wall_s:g} reached"
+                print(f"chaos: {out['stopped_early']} after {len(out['kills'])} kills", flush=True)
+                break
             homing = rnd.random() < 0.4
             victim = rnd.choice(["supervisor", "cycle"])
             pauses = rnd.randint(0, 1)
@@ -320,6 +325,8 @@ def run(kills: int, seed: int, directory: Path) -> dict:
                     "stale_blocks_swept": "removed the shared memory a dead daemon" in log}
             kill["within_bound"] = kill["stop_s"] is not None and kill["stop_s"] <= bound[victim]
             out["kills"].append(kill)
+            if json_path:                # what is done so far, should the run be cut short
+                write_json(json_path, out)
             print(f"kill {len(out['kills']):3d} {victim:10s} {kill['phase']:6s} ({phase_state}): "
                   f"rest after {kill['stop_s']} s, travel {1e3 * travel:.2f} mm, recording lag "
                   f"{lag} s, restart clean {clean}", flush=True)
@@ -329,6 +336,10 @@ def run(kills: int, seed: int, directory: Path) -> dict:
         plant.close()
     out["wall_s"] = round(time.monotonic() - started, 1)
     return out
+
+
+def write_json(path: str, out: dict) -> None:
+    Path(path).write_text(json.dumps(dict(out, summary=summary(out)), indent=1) + "\n")
 
 
 def summary(out: dict) -> dict:
@@ -357,7 +368,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--kills", type=int, default=10)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--json", metavar="FILE", help="the figures, written after every kill")
+    p.add_argument("--max-wall-s", type=float, default=None, metavar="S",
+                   help="stop after the kill that ends past S wall seconds (a slow machine)")
     p.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     from sim_plant import netns
@@ -368,14 +381,15 @@ def main(argv=None) -> int:
             print(f"chaos: {reason}", file=sys.stderr)
             return 2
         cmd = [sys.executable, str(Path(__file__).resolve()), "--inside", "--kills", str(args.kills),
-               "--seed", str(args.seed)] + (["--json", str(Path(args.json).resolve())] if args.json else [])
+               "--seed", str(args.seed)] + (["--json", str(Path(args.json).resolve())] if args.json else []) \
+            + (["--max-wall-s", str(args.max_wall_s)] if args.max_wall_s is not None else [])
         return subprocess.call(netns.command(cmd))
     with tempfile.TemporaryDirectory(prefix="arrowd-chaos-", dir="/tmp") as tmp:
-        out = run(args.kills, args.seed, Path(tmp))
+        out = run(args.kills, args.seed, Path(tmp), args.max_wall_s, args.json)
     out["summary"] = summary(out)
     print(json.dumps(out["summary"], indent=1))
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+        write_json(args.json, out)
     return 0 if out["summary"]["all_targets_met"] else 1
 
 
