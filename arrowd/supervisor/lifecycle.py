@@ -194,9 +194,9 @@ class CycleLifecycle:
         while time.monotonic() < deadline:
             if self._starting:
                 self._go_on("while the cycle process started")
-            if time.monotonic() >= extend_at:      # it may be compiling: systemd is told to wait
-                self.notifier.extend_timeout(EXTEND_S)
-                extend_at = time.monotonic() + EXTEND_S / 3
+                if time.monotonic() >= extend_at:  # it may be compiling: systemd is told to wait
+                    self.notifier.extend_timeout(EXTEND_S)
+                    extend_at = time.monotonic() + EXTEND_S / 3
             if parent.poll(0.1):
                 msg = parent.recv()
                 if isinstance(msg, Up):
