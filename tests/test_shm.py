@@ -86,3 +86,17 @@ def test_killed_daemons_leave_shm_as_it_was_after_the_next_start(place):
     assert d.wait_exit() == 0, d.log()[-3000:]
     d.assert_nothing_left()
     assert blocks_of(sock) == before
+
+
+def test_the_sweep_removes_every_block_of_its_socket_and_no_other(tmp_path):
+    """A dead daemon's blocks, this pid's too (a PID namespace gives each start the same pid);
+    another socket's left alone."""
+    from arrowd.server.lock import sweep_stale_blocks
+
+    mine, other = "/run/arrowd/arrowd.sock", "/run/other/arrowd.sock"
+    names = [shm_name(mine, "status", 4242), shm_name(mine, "telemetry"), shm_name(other, "status", 4242)]
+    for n in names:
+        (tmp_path / n).write_bytes(b"\0")
+    assert sweep_stale_blocks(mine, tmp_path) == sorted(names[:2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == [names[2]]
+    assert blocks_of(mine, tmp_path) == [] and blocks_of(other, tmp_path) == [names[2]]

@@ -68,15 +68,13 @@ def blocks_of(socket_path: str | os.PathLike, shm_dir: Path = SHM_DIR) -> list[s
 
 
 def sweep_stale_blocks(socket_path: str | os.PathLike, shm_dir: Path = SHM_DIR) -> list[str]:
-    """Remove the blocks of earlier daemons on ``socket_path`` (every block of its prefix but this
-    process's own); returns their names.  Call it holding the cell's lock: then no other daemon of
-    this socket is alive (a killed supervisor's orphaned cycle process holds the lock too), so
-    every such block is a dead daemon's, whatever its pid now names."""
-    mine = shm_name(socket_path, "")
+    """Remove the blocks of earlier daemons on ``socket_path`` (every block of its prefix); returns
+    their names.  Call it holding the cell's lock and before creating this daemon's own: then no
+    other daemon of this socket is alive (a killed supervisor's orphaned cycle process holds the
+    lock too), so every such block is a dead daemon's, whatever its pid now names (this one's
+    too, in a PID namespace where each start gets the same pid)."""
     removed = []
     for name in blocks_of(socket_path, shm_dir):
-        if name.startswith(mine):
-            continue
         try:
             os.unlink(shm_dir / name)
         except FileNotFoundError:
