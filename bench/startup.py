@@ -15,7 +15,11 @@ plant) with ``loop.numba_cache_dir`` set to a directory of this script's:
 After each start the daemon is sent SIGTERM once ``disabled``: the stop's figure is the wall time
 from the signal to its exit (code 0).
 
-    bench/startup.py [--config FILE] [--starts N] [--skip-cold] [--json FILE]
+    bench/startup.py [--config FILE] [--starts N] [--phases cold,precompile,warm] [--json FILE]
+
+``--phases precompile,warm`` leaves the cold start out (the warm starts then run on the cache the
+precompile filled: a check that it holds every kernel a start needs).  The sources must not change
+during a run: a cache directory holds the kernels of one version of them (``arrowd.control.jit``).
 
 A benchmark: prints the figures (s), never fails on a time.
 """
@@ -93,40 +97,50 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", type=Path, default=ROOT / "config" / "sim.yaml")
     p.add_argument("--starts", type=int, default=3, help="warm starts (default 3)")
-    p.add_argument("--skip-cold", action="store_true", help="only the warm starts")
+    p.add_argument("--phases", default="cold,precompile,warm",
+                   help="which of cold, precompile, warm (default all three, in that order)")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
+    phases = set(args.phases.split(","))
     out: dict = {"config": str(args.config), "cpus": os.cpu_count(),
                  "date": time.strftime("%Y-%m-%d"), "load_1min_at_start": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory(prefix="arrowd-startup-", dir="/tmp") as tmp:
         base = Path(tmp)
-        cold_cache, pre_cache = base / "cold-cache", base / "pre-cache"
-        cold = cached_config(base, args.config, cold_cache, "cold.yaml")
-        if not args.skip_cold:
+        cold = cached_config(base, args.config, base / "cold-cache", "cold.yaml")
+        pre = cached_config(base, args.config, base / "pre-cache", "pre.yaml")
+        warm_config = cold
+        if "cold" in phases:
             out["cold"] = start_once(cold, base)
             print(f"cold start: READY=1 after {out['cold']['ready_s']:.1f} s "
                   f"({out['cold']['extend_timeout_datagrams']} EXTEND_TIMEOUT_USEC), "
                   f"stop {out['cold']['stop_s']:.2f} s", flush=True)
-            pre = cached_config(base, args.config, pre_cache, "pre.yaml")
+        if "precompile" in phases:
             t0 = time.monotonic()
             r = subprocess.run([sys.executable, "-m", "arrowd.daemon", "--precompile", "--config",
                                 str(pre)], env=ENV, capture_output=True, text=True)
             out["precompile"] = {"seconds": round(time.monotonic() - t0, 2), "exit_code": r.returncode,
                                  "output": r.stdout.strip().splitlines()}
+            cached = set((base / "pre-cache").rglob("*.nb*"))
             out["after_precompile"] = start_once(pre, base)
+            # what the start compiled that the precompile had not: none, when it holds every kernel
+            out["after_precompile"]["cache_files_the_start_added"] = sorted(
+                str(f.relative_to(base)) for f in set((base / "pre-cache").rglob("*.nb*")) - cached)
             print(f"arrowd --precompile: {out['precompile']['seconds']:.1f} s (exit "
                   f"{r.returncode}); then READY=1 after {out['after_precompile']['ready_s']:.1f} s",
                   flush=True)
-        else:
-            start_once(cold, base)                       # fills the cache, not counted
-        warm = [start_once(cold, base) for _ in range(args.starts)]
-        out["warm"] = warm
-        ready = sorted(w["ready_s"] for w in warm)
-        stop = sorted(w["stop_s"] for w in warm)
-        out["warm_ready_median_s"] = ready[len(ready) // 2]
-        out["warm_stop_median_s"] = stop[len(stop) // 2]
-        print(f"warm start: READY=1 after {out['warm_ready_median_s']:.1f} s (median of "
-              f"{len(warm)}: {ready}); stop {out['warm_stop_median_s']:.2f} s", flush=True)
+            if "cold" not in phases:
+                warm_config = pre
+        if "warm" in phases:
+            if "cold" not in phases and "precompile" not in phases:
+                start_once(cold, base)                   # fills the cache, not counted
+            warm = [start_once(warm_config, base) for _ in range(args.starts)]
+            out["warm"] = warm
+            ready = sorted(w["ready_s"] for w in warm)
+            stop = sorted(w["stop_s"] for w in warm)
+            out["warm_ready_median_s"] = ready[len(ready) // 2]
+            out["warm_stop_median_s"] = stop[len(stop) // 2]
+            print(f"warm start: READY=1 after {out['warm_ready_median_s']:.1f} s (median of "
+                  f"{len(warm)}: {ready}); stop {out['warm_stop_median_s']:.2f} s", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
     return 0
