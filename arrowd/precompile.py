@@ -46,10 +46,17 @@ def stages(cfg, model) -> list[tuple[str, Callable[[], object]]]:
 
 def _build_soft_plant(cfg, model) -> None:
     """The cycle process's hardware with its soft plant, built (which compiles the plant's
-    kernels) and closed, never opened."""
+    kernels) and closed, the master never started.  On in-memory buses the plant is powered on
+    too (its drives' boot-ups into the memory rings, nothing on any wire): the first frames it
+    sends compile the call it makes from Python (``send_all``), which building does not."""
     from arrowd.loop.process import build_hardware
 
-    build_hardware(cfg, model).close()
+    hw = build_hardware(cfg, model)
+    try:
+        if hw.plant is not None and all(b.interface == "virtual" for b in cfg.buses.buses):
+            hw.plant.start()
+    finally:
+        hw.close()
 
 
 def precompile(cfg, model, out=sys.stdout, err=sys.stderr) -> int:

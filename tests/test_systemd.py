@@ -34,7 +34,7 @@ def test_unit_file_runs_the_daemon_in_the_foreground_with_notify():
     pre = read_unit("arrowd.service")["Service"]["ExecStartPre"]
     assert "--check" in pre and "--precompile" in pre
     assert svc["CacheDirectory"] == "arrowd"
-    assert svc["TimeoutStartSec"] == "15min"
+    assert svc["TimeoutStartSec"] == "30min"
     assert svc["KillSignal"] == "SIGTERM"
     assert float(svc["WatchdogSec"].rstrip("s")) > 0
     assert svc["RuntimeDirectory"] == "arrowd"          # /run/arrowd for the default socket
