@@ -14,7 +14,6 @@ import logging
 import os
 import signal
 import sys
-import threading
 from multiprocessing import resource_tracker
 
 from arrowd import __version__
@@ -38,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="report whether this machine is ready for the configuration's real-time cycle "
                         "(kernel, CPUs, idle states, limits, CAN interfaces, service) and exit "
                         "(non-zero when a check fails; docs/cell-pc.md)")
+    p.add_argument("--precompile", action="store_true",
+                   help="compile every kernel the configuration needs into numba's cache "
+                        "(loop.numba_cache_dir) and exit, so that a start loads them (non-zero "
+                        "naming the kernel that fails; default config: the shipped arrow.yaml)")
     p.add_argument("--socket", metavar="PATH", help="command socket path (overrides the config)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--print-config", nargs="?", const="", metavar="NAME",
@@ -137,6 +140,27 @@ def check(config_path: str) -> int:
     return rc
 
 
+class StoppedEarly(Exception):
+    """A stop signal while the configuration was read: nothing to undo yet."""
+
+
+class StopSignals:
+    """The handler of SIGTERM, SIGINT and SIGHUP: before the supervisor exists (reading the
+    configuration, importing numpy and numba) :class:`StoppedEarly`; then the supervisor's
+    ``request_stop`` (a start abandoned, the controlled stop, or, the second time, the quick stop).
+    Handlers run in the main thread, between two of its Python steps."""
+
+    def __init__(self, log: logging.Logger):
+        self.log = log
+        self.supervisor = None
+
+    def __call__(self, signum, _frame) -> None:
+        self.log.info("%s received", signal.Signals(signum).name)
+        if self.supervisor is None:
+            raise StoppedEarly("stopped while reading the configuration")
+        self.supervisor.request_stop()
+
+
 def _start_resource_tracker_ignoring_sighup() -> None:
     """multiprocessing's resource tracker (it unlinks the shared memory of a process that dies)
     ignores SIGINT and SIGTERM but not SIGHUP: sent to the process group, SIGHUP killed it and
@@ -164,6 +188,12 @@ def main(argv: list[str] | None = None) -> int:
         return scan_main(args.bus, getattr(args, "config", None), args.write_config, args.wait)
     if args.rt_check:
         return rt_check(args.config)
+    if args.precompile:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        from arrowd import shipped
+        from arrowd.precompile import precompile_main  # numpy, numba: after the environment
+
+        return precompile_main(args.config or str(shipped.path("arrow.yaml")))
     if args.config is None:
         parser.error("the following arguments are required: --config")
     if args.check:
@@ -176,34 +206,41 @@ def main(argv: list[str] | None = None) -> int:
 
         return dump_drives_main(args.config, args.dump_drives)
     log = logging.getLogger("arrowd")
-    from arrowd.supervisor import Supervisor  # numpy, numba: after the environment (module text)
-
+    # SIGHUP (the terminal or the session going away, or sent to the whole process group) is a
+    # controlled stop like SIGTERM: there is no configuration reload, and a cell expects the robot
+    # stopped and the drives disabled rather than a daemon killed mid-motion.  The handlers are in
+    # place before the configuration is read: a stop at any stage of the start ends the daemon
+    # (StopSignals), exit 0.
+    signals = StopSignals(log)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, signals)
     try:
+        # numpy, numba: after the environment (the module's text)
+        from arrowd.supervisor import Supervisor
+        from arrowd.supervisor.lifecycle import StartStopped
+
         sup = Supervisor(args.config, args.socket)
+        signals.supervisor = sup
+    except StoppedEarly:
+        log.info("stopped")
+        return 0
     except ArrowdError as exc:
         print(f"arrowd: {exc}", file=sys.stderr)
         return 1
-
-    def on_signal(signum, _frame):
-        log.info("%s received", signal.Signals(signum).name)
-        threading_stop()
-
-    def threading_stop():
-        threading.Thread(target=sup.stop, name="arrowd-stop", daemon=True).start()
-
     if sup.cfg.loop.pacing == "realtime":  # one WARNING per problem of this machine (docs/cell-pc.md)
         warn_unready(sup.cfg)
-    # SIGHUP (the terminal or the session going away, or sent to the whole process group) is a
-    # controlled stop like SIGTERM: there is no configuration reload, and a cell expects the robot
-    # stopped and the drives disabled rather than a daemon killed mid-motion
     _start_resource_tracker_ignoring_sighup()
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, on_signal)
     try:
         sup.start()
+    except StartStopped as exc:
+        log.info("%s: the start-up ends here", exc)
+        sup.stop()
+        log.info("stopped")
+        return 0
     except (ArrowdError, RuntimeError, OSError) as exc:
         log.error("start-up failed: %s", exc)
         sup.stop()
+        log.info("stopped: the start-up cannot go on")
         return 1
     if sup.cfg.loop.pacing == "realtime":  # the supervisor's threads leave the cycle's CPUs to it
         keep_off_cpus(list(sup.cfg.loop.cpus))

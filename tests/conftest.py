@@ -44,6 +44,9 @@ TIERS = {
         "test_daemon_can.py",
         "test_daemon_lifecycle.py",
         "test_daemon_process.py",
+        "test_daemon_signals.py",
+        "test_boot_wait.py",
+        "test_shm.py::test_killed_daemons_leave_shm_as_it_was_after_the_next_start",
         "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
         "test_live.py",
     ],
@@ -51,6 +54,7 @@ TIERS = {
         "test_batchio.py::test_batched_path_over_udp_can_in_a_private_network_namespace",
         "test_udpcan.py::test_udp_can_in_a_private_network_namespace",
         "test_can_crossprocess.py",
+        "test_chaos.py",
     ],
     # more than about 2.5 s each on the shared 2-core machine (pytest --durations), or a module
     # fixture that long: long lockstep runs, a wheel and a venv, arrowctl against a fake daemon
@@ -140,6 +144,8 @@ TIERS = {
         "test_mcap.py::test_the_live_channels_go_into_a_recording_s_context",
         "test_mcap.py::test_a_recording_as_mcap_equals_the_npz_of_the_same_rows",
         "test_ros2_export.py::test_export_writes_a_bag_rosbags_and_mcap_ros2_read_back",
+        "test_systemd.py::test_precompile_compiles_every_kernel_the_configuration_needs",
+        "test_systemd.py::test_precompile_names_the_kernel_that_fails",
     ],
 }
 
