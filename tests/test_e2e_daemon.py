@@ -33,6 +33,7 @@ from arrowd.config import load_model
 from arrowd.metrics import tracking_rms_paper_units
 from arrowd.server.client import Client
 from arrowd.server.errors import RpcError
+from arrowd.server.lock import blocks_of
 from arrowd.telemetry import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -816,8 +817,10 @@ def test_record_start_stop_mat(homed, tmp_path):
     go_home_pose(homed)
 
 
-def _shm_blocks() -> set:
-    return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+def _shm_blocks(d: Daemon) -> set:
+    """The shared-memory blocks of daemons on ``d``'s socket (named after it: other tests' daemons
+    may run beside this one)."""
+    return set(blocks_of(d.socket))
 
 
 def test_record_paths_stay_under_runs_dir(homed, tmp_path):
@@ -834,7 +837,7 @@ def test_record_paths_stay_under_runs_dir(homed, tmp_path):
     cases = [str(tmp_path / "x.csv"), "/etc/arrowd-x.csv", "../x.csv", "sub/../../x.csv",
              "out-link/x.csv", "file-link.csv", "exists.csv", str(runs / ".." / "y.csv"),
              str(tmp_path / "newdir" / "sub" / "x.csv")]
-    before = _shm_blocks()
+    before = _shm_blocks(homed)
     for path in cases:
         err = rpc_error(homed, "record", {"action": "start", "path": path})
         assert (err.code, (err.data or {}).get("param")) == (-32602, "path"), (path, err)
@@ -844,7 +847,7 @@ def test_record_paths_stay_under_runs_dir(homed, tmp_path):
     assert list(outside.iterdir()) == [] and not (tmp_path / "newdir").exists()
     assert not (tmp_path / "x.csv").exists() and not os.path.exists("/etc/arrowd-x.csv")
     assert (runs / "exists.csv").read_text() == "keep" and not (runs / "sub").exists()
-    assert _shm_blocks() <= before, _shm_blocks() - before      # no shared block left behind
+    assert _shm_blocks(homed) <= before, _shm_blocks(homed) - before      # no shared block left
     # inside runs_dir, absolute or relative, new directories made: accepted
     p = ctl(homed, "record", "start", str(runs / "deep" / "a.csv"))
     assert p.returncode == 0, p.stderr

@@ -52,6 +52,8 @@ class Supervisor(CycleLifecycle, EventSwitch, RequestHandlers, Runs):
         self.layout = TelemetryLayout(self.model.n_joints)
         self.notifier = Notifier()
         self._ids = itertools.count(1)
+        #: numbers the trajectory rings' shared-memory blocks (named after the lock, as the others)
+        self._ring_serials = itertools.count(1)
         self._waiting: dict[int, list] = {}
         self._lock = threading.Lock()
         self._state_cv = threading.Condition()

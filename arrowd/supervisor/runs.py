@@ -20,6 +20,7 @@ import yaml
 
 from arrowd.errors import TrajectoryError
 from arrowd.server import Failed, InvalidParams, TrajectoryRefused
+from arrowd.server.lock import shm_name
 from arrowd.shipped import resolve
 from arrowd.states import DaemonState as S
 from arrowd.trajectory.check import check_limits
@@ -69,7 +70,9 @@ class Runs:
         streamer = TrajectoryStreamer(self.model, plan, self._check_block,
                                       block_samples=tc.block_samples(self.dt), slots=tc.slots,
                                       start_budget_s=tc.start_budget_s,
-                                      ahead_margin=tc.ahead_margin)
+                                      ahead_margin=tc.ahead_margin,
+                                      shm_name=shm_name(self.socket_path,
+                                                        f"trajectory-{next(self._ring_serials)}"))
         try:
             streamer.prepare()
         except BaseException:

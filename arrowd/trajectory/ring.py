@@ -130,12 +130,13 @@ class TrajectoryRing(_Ring):
 
     @classmethod
     def create(cls, n_samples: int, n_joints: int, dt: float, final_pose, block_samples: int,
-               slots: int) -> "TrajectoryRing":
+               slots: int, name: str | None = None) -> "TrajectoryRing":
+        """A new ring in a new shared-memory block ``name`` (None: a random one)."""
         if slots < 2:
             raise ValueError(f"a trajectory ring needs at least 2 slots, got {slots}")
         B = int(block_samples)
         S = min(int(slots), n_blocks(n_samples, B))     # no more slots than blocks
-        shm = shared_memory.SharedMemory(create=True, size=ring_bytes(n_joints, B, S))
+        shm = shared_memory.SharedMemory(name=name, create=True, size=ring_bytes(n_joints, B, S))
         ring = cls(shm, int(n_samples), int(n_joints), B, S, float(dt))
         ring.header[:] = -1
         ring.header[_H_N], ring.header[_H_B], ring.header[_H_S] = ring.N, B, S

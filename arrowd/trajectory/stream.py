@@ -64,11 +64,12 @@ class TrajectoryStreamer:
         raises :class:`TrajectoryError`
     :param block_samples, slots: the ring's shape
         (:class:`arrowd.config.trajectory.TrajectoryConfig`)
+    :param shm_name: the ring's shared-memory block (None: a random name)
     """
 
     def __init__(self, model, plan: CartesianPlan, check: Callable, *, block_samples: int,
                  slots: int, start_budget_s: float = 0.5, ahead_margin: float = 4.0,
-                 clock=time.monotonic):
+                 clock=time.monotonic, shm_name: str | None = None):
         self.model = model
         self.plan = plan
         self.check = check
@@ -78,7 +79,7 @@ class TrajectoryStreamer:
         self.clock = clock
         self.blocks = list(block_ranges(plan.n_samples, self.B))
         self.ring = TrajectoryRing.create(plan.n_samples, model.n_joints, plan.dt, plan.final_pose,
-                                          self.B, slots)
+                                          self.B, slots, name=shm_name)
         self.next_ring_block = 0         #: the next block to write into the ring
         self.checked_blocks = 0          #: blocks [0, checked_blocks) checked
         self.report: StartReport | None = None
