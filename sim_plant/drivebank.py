@@ -303,15 +303,9 @@ class DriveBank:
     def read_params(self, drive: BankDrive) -> None:
         """``drive``'s parameter row (after its parameters changed: SDO download, NMT reset).
 
-        :raises ValueError: its EDS has no such object (naming the drive and the object)."""
-        row = []
-        for index, sub in _PARAMS:
-            try:
-                row.append(int(drive.get(index, sub)))
-            except KeyError:
-                raise ValueError(f"drive {drive.node_id}: its EDS has no object 0x{index:04X}:{sub:02X}, "
-                                 "which the simulated drive reads at every SYNC") from None
-        self.par[drive._i] = row
+        An object the drive's EDS lacks reads 0 (:meth:`DriveObjects.get`: a drive without homing
+        has no homing objects)."""
+        self.par[drive._i] = [int(drive.get(index, sub)) for index, sub in _PARAMS]
 
     def sample(self, dyn):
         """(measured positions, home switches, all finite) of ``dyn`` as float and bool arrays."""

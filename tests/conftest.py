@@ -13,6 +13,7 @@ one worker (``--dist loadfile``: a file's module fixtures, such as one daemon fo
 one).
 """
 
+import json
 import os
 import shutil
 import sys
@@ -154,6 +155,16 @@ def pytest_addoption(parser):
     parser.addoption("--reverse", action="store_true",
                      help="run the collected tests in reverse order (a check that they do not "
                           "depend on the tests before them)")
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    """Under xdist the vcan tier's line (tests/vcan/conftest.py is not loaded in the controller)."""
+    tier = shared_dir() / "tier.json" if is_xdist_controller(config) and shared_dir() else None
+    if tier is not None and tier.exists():
+        sys.path.insert(0, str(TESTS / "vcan"))
+        import vcanhelp
+
+        vcanhelp.write_summary(terminalreporter, json.loads(tier.read_text()))
 
 
 def pytest_unconfigure(config):

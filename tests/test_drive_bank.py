@@ -476,10 +476,16 @@ def test_a_tpdo_mapping_of_an_object_the_drive_does_not_hold_live_is_refused_as_
     assert _download(d, sent, 0x1600, 1, 0x60600008) == 0       # an RPDO may map it (ignored)
 
 
-def test_an_eds_without_a_parameter_of_the_sync_is_refused_naming_drive_and_object(tmp_path):
+def test_an_eds_without_the_homing_objects_gives_a_drive_whose_sync_reads_them_as_0(tmp_path):
+    """A drive without homing (a CST-only drive's EDS): the parameters its SYNC reads that the EDS
+    lacks are 0 in the bank's row, as the object dictionary answers them."""
     from drivers.master import DEFAULT_EDS
+    from sim_plant.drivebank import _PARAMS
 
-    eds = tmp_path / "no-6098.eds"
-    eds.write_text(open(DEFAULT_EDS).read().replace("[6098]", "[X6098]"))
-    with pytest.raises(ValueError, match=r"drive 1: its EDS has no object 0x6098:00"):
-        _one_drive(str(eds))
+    eds = tmp_path / "no-homing.eds"
+    eds.write_text(open(DEFAULT_EDS).read().replace("[6098]", "[X6098]").replace("[607C]", "[X607C]"))
+    d, _ = _one_drive(str(eds))
+    row = dict(zip(_PARAMS, d._bank.par[0].tolist()))
+    assert row[(0x6098, 0)] == 0 and row[(0x607C, 0)] == 0
+    full, _ = _one_drive()
+    assert full._bank.par[0].tolist()[:4] == d._bank.par[0].tolist()[:4]     # the others as the EDS has them

@@ -175,17 +175,9 @@ def _guest_tier() -> dict:
     guest's own timeout (it kills QEMU) and a margin for building its initramfs.  On a worker that
     does not boot the guest, read from the first worker's ``tier.json``."""
     bound = vcanhelp.GUEST_TIMEOUT_S + 300.0
-    if not _runs_the_guest() and "results" not in _TIER and "error" not in _TIER:
-        path = _tier_file()
-        deadline = time.monotonic() + bound
-        while True:
-            tier = json.loads(path.read_text()) if path is not None and path.exists() else {}
-            if "results" in tier or "error" in tier or time.monotonic() > deadline:
-                break
-            time.sleep(0.5)
-        if "results" not in tier and "error" not in tier:
-            tier["error"] = f"the first worker reported no guest tier within {bound:.0f} s"
-        _TIER.update(tier)
+    if not _runs_the_guest():
+        if "results" not in _TIER and "error" not in _TIER:
+            _TIER.update(_read_tier(bound))
         return _TIER
     t = _TIER.get("thread")
     if t is None:
@@ -195,6 +187,19 @@ def _guest_tier() -> dict:
     if t.is_alive():
         _TIER.setdefault("error", f"the guest's thread did not end within {bound:.0f} s")
     return _TIER
+
+
+def _read_tier(bound: float) -> dict:
+    """The first worker's ``tier.json`` once it holds the guest's outcome (under xdist)."""
+    path = _tier_file()
+    deadline = time.monotonic() + bound
+    while True:
+        tier = json.loads(path.read_text()) if path is not None and path.exists() else {}
+        if "results" in tier or "error" in tier:
+            return tier
+        if time.monotonic() > deadline:
+            return dict(tier, error=f"the first worker reported no guest tier within {bound:.0f} s")
+        time.sleep(0.5)
 
 
 def _run_guest_tier() -> None:
@@ -267,30 +272,6 @@ def pytest_runtest_logreport(report):
 
 
 def pytest_terminal_summary(terminalreporter):
-    path = _tier_file()
-    if not _TIER and path is not None and path.exists():        # the controller of xdist workers
-        _TIER.update(json.loads(path.read_text()))
     if not _TIER:
         return
-    tr = terminalreporter
-    ids = set(_TIER["nodeids"])
-    counts: dict = {}
-    for outcome in ("passed", "failed", "skipped", "error"):
-        counts[outcome] = sum(1 for r in tr.stats.get(outcome, []) if getattr(r, "nodeid", None) in ids
-                              and getattr(r, "when", "call") in ("call", "setup"))
-    line = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
-    m = _TIER["mode"]
-    if m == "guest" and "wall_s" in _TIER:
-        boot = _TIER.get("booted_s")
-        ran = _TIER.get("ran_s")
-        line += (f" in the Linux guest: {_TIER['wall_s']:.1f} s of wall time (boot "
-                 f"{boot if boot is not None else '?'} s, tests {f'{ran:.1f}' if ran else '?'} s; the numba "
-                 f"kernels compiled for it here meanwhile: {_TIER.get('kernels')})")
-    elif m == "guest":
-        line += " (the guest was not booted)"
-    elif m == "native":
-        line += " natively (this kernel's SocketCAN)"
-    else:
-        line += f" ({_TIER['reason']})"
-    tr.write_sep("-", "vcan tier")
-    tr.write_line(f"vcan tier: {line}")
+    vcanhelp.write_summary(terminalreporter, _TIER)

@@ -270,3 +270,30 @@ class Cell:
             self.sim.stop(60)
         finally:
             self._stack.close()
+
+
+def write_summary(tr, tier: dict) -> None:
+    """The vcan tier's line in pytest's summary: its counts and where it ran (the guest's times);
+    ``tier`` as tests/vcan/conftest.py keeps it (under xdist, the first worker's ``tier.json``, which
+    the controller reads in tests/conftest.py)."""
+    ids = set(tier["nodeids"])
+    counts: dict = {}
+    for outcome in ("passed", "failed", "skipped", "error"):
+        counts[outcome] = sum(1 for r in tr.stats.get(outcome, []) if getattr(r, "nodeid", None) in ids
+                              and getattr(r, "when", "call") in ("call", "setup"))
+    line = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
+    m = tier["mode"]
+    if m == "guest" and "wall_s" in tier:
+        boot = tier.get("booted_s")
+        ran = tier.get("ran_s")
+        line += (f" in the Linux guest: {tier['wall_s']:.1f} s of wall time (boot "
+                 f"{boot if boot is not None else '?'} s, tests {f'{ran:.1f}' if ran else '?'} s; the numba "
+                 f"kernels compiled for it here meanwhile: {tier.get('kernels')})")
+    elif m == "guest":
+        line += " (the guest was not booted)"
+    elif m == "native":
+        line += " natively (this kernel's SocketCAN)"
+    else:
+        line += f" ({tier['reason']})"
+    tr.write_sep("-", "vcan tier")
+    tr.write_line(f"vcan tier: {line}")
