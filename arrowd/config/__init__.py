@@ -24,6 +24,7 @@ from arrowd.config.daemon import parse_daemon, parse_homing, parse_loop, parse_s
 from arrowd.config.reader import Section, load_yaml, parse_yaml
 from arrowd.config.robot import RobotConfig, parse_robot
 from arrowd.config.trajectory import parse_trajectory
+from arrowd.config.tune import apply_overrides, check_paths as check_tune_paths, parse_tune
 from arrowd.errors import ConfigError
 from arrowd.model import RobotModel, model_from_robot_config
 from arrowd.plugins import config_section_parser
@@ -49,6 +50,7 @@ SECTIONS: dict[str, tuple[Callable[[Section], Any], bool]] = {
     "trajectory": (parse_trajectory, False),   # preparation in blocks (arrowd.config.trajectory)
     "buses": (parse_buses, False),      # CAN buses (arrowd.config.bus); absent: no CANopen path
     "drives": (parse_drives, False),    # CiA 402 drives on those buses
+    "tune": (parse_tune, False),        # what arrow-tune searches (arrowd.config.tune)
 }
 
 #: optional sections that take their defaults when absent
@@ -85,6 +87,8 @@ def _build(root: Section) -> Config:
             raise root.error(key, f"unknown section (expected one of {', '.join(SECTIONS)})")
     _resolve_block_length(root, parsed)
     parsed["control"] = check_across_sections(root, parsed)
+    if parsed["tune"] is not None:
+        check_tune_paths(root, parsed["tune"], _build)
     return Config(source=root.source, robot=parsed["robot"], control=parsed["control"],
                   sections=parsed)
 
@@ -110,6 +114,14 @@ def load_config(path: str | Path) -> Config:
     return _build(load_yaml(path))
 
 
+def load_config_with(path: str | Path, overrides: dict) -> Config:
+    """:func:`load_config` with each ``key path -> value`` of ``overrides`` set over the file's
+    values (``arrow-tune``'s trials and plant variations, :func:`arrowd.config.tune.apply_overrides`;
+    the ``tune`` section left out), checked as the file's own values are."""
+    root = load_yaml(path)
+    return _build(Section(apply_overrides(root._data, overrides), "", root.source))
+
+
 def config_from_text(text: str, source: str = "<string>") -> Config:
     """Load and validate configuration text (tests, tools)."""
     return _build(parse_yaml(text, source))
@@ -127,4 +139,4 @@ def load_model(source) -> RobotModel:
     return model_from_robot_config(source)
 
 
-__all__ = ["Config", "ConfigError", "load_config", "config_from_text", "load_model", "Section"]
+__all__ = ["Config", "ConfigError", "load_config", "load_config_with", "config_from_text", "load_model", "Section"]

@@ -1,0 +1,89 @@
+"""Where a study's runs execute: a local process pool, or a Dask cluster (local or remote).
+
+A task is one plant of one trial (:func:`run_task`: the cell's files, the trial's values and the
+plant variation's, the controller; every trajectory run in turn after one homing), so a trial's
+plants run side by side.  Both executors answer :meth:`submit` with a future whose ``result()``
+is the task's list of run figures, and take the same tasks, so a study gives the same trials and
+scores on either.  Dask is optional (the ``tune`` extra) and imported only when asked for.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import multiprocessing as mp
+import os
+from dataclasses import asdict
+
+from arrowd.config import load_config_with
+from arrowd.tune.cellfiles import Bundle, materialize
+from arrowd.tune.lockstep import run_variation
+
+
+def run_task(bundle: Bundle, overrides: dict, controller: str) -> list[dict]:
+    """One plant of one trial, in a worker: its runs' figures (:class:`RunResult` as dicts)."""
+    logging.getLogger("arrowd").setLevel(logging.WARNING)
+    logging.getLogger("canopen").setLevel(logging.WARNING)
+    where = materialize(bundle)
+    cfg = load_config_with(where / bundle.config, overrides)
+    results = run_variation(cfg, controller, [str(where / t) for t in bundle.trajectories])
+    return [asdict(r) for r in results]
+
+
+class PoolExecutor:
+    """``workers`` local processes (started fresh, not forked from this one)."""
+
+    kind = "pool"
+
+    def __init__(self, workers: int):
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        self.workers = workers
+        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+
+    def share(self, bundle: Bundle):
+        return bundle
+
+    def submit(self, fn, *args):
+        return self._pool.submit(fn, *args)
+
+    def close(self, cancel: bool = False) -> None:
+        self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
+
+
+class DaskExecutor:
+    """A Dask cluster: ``local`` a ``LocalCluster`` of ``workers`` processes of one thread each,
+    or the address of a running cluster's scheduler (``tcp://HOST:PORT``)."""
+
+    kind = "dask"
+
+    def __init__(self, address: str, workers: int):
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        # distributed is optional (the tune extra) and slow to import: only a Dask study needs it
+        from distributed import Client, LocalCluster
+
+        self._cluster = None
+        if address == "local":
+            self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                         dashboard_address=None, silence_logs=logging.WARNING)
+            self._client = Client(self._cluster)
+        else:
+            self._client = Client(address)
+        self.workers = len(self._client.scheduler_info().get("workers", {})) or workers
+
+    def share(self, bundle: Bundle):
+        """The bundle sent once to every worker (tasks then name it)."""
+        return self._client.scatter(bundle, broadcast=True, hash=False)
+
+    def submit(self, fn, *args):
+        return self._client.submit(fn, *args, pure=False)
+
+    def close(self, cancel: bool = False) -> None:
+        self._client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+def make_executor(workers: int | None, dask: str | None):
+    """The executor the command line asks for (``workers`` None: every core)."""
+    k = workers or os.cpu_count() or 1
+    return DaskExecutor(dask, k) if dask else PoolExecutor(k)
