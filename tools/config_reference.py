@@ -39,7 +39,7 @@ PAGE = ROOT / "docs/configuration.md"
 
 #: the files loaded, in this order (sections appear in the order their first key is read)
 SHIPPED = ("config/arrow.yaml", "config/sim.yaml", "config/sim-rt.yaml", "config/vcan.yaml",
-           "config/cell-6bus-fd.yaml", "examples/real-cell.yaml")
+           "config/cell-6bus-fd.yaml", "config/tune.yaml", "examples/real-cell.yaml")
 
 #: fragments over config/sim.yaml that reach branches no shipped file takes (each loaded alone)
 PROBES = (

@@ -25,17 +25,19 @@ _PATH = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)+(\[[0-9]+
 class Parameter:
     """One searched value: ``path`` in [``low``, ``high``], on a log scale when ``log``."""
 
-    path: str
-    low: float
-    high: float
-    log: bool = False
+    path: str                      #: the dotted key path searched
+    low: float                     #: the smallest value a trial takes
+    high: float                    #: the largest value a trial takes
+    log: bool = False              #: sample on a log scale (low above 0)
     step: float | None = None      #: a grid step (not with log)
 
 
 @dataclass(frozen=True)
 class TuneConfig:
+    #: key path -> its range: what a trial sets (any numeric key of this configuration)
     parameters: tuple[Parameter, ...]
-    #: each a mapping path -> value; the nominal plant is always run too
+    #: plants every trial must survive besides the nominal one: each a mapping key path -> value
+    #: (any key of this configuration)
     variations: tuple[dict, ...] = ()
 
 
@@ -49,12 +51,13 @@ def _check_path(sec: Section, key: str) -> str:
 
 
 def parse_tune(sec: Section) -> TuneConfig:
-    ps = sec.section("parameters")
+    ps = sec.section("parameters")  # parameters
     params = []
     for key in ps.keys():
         path = _check_path(ps, key)
         p = ps.section(key)
-        low, high = p.float("low"), p.float("high")
+        low = p.float("low")
+        high = p.float("high")
         log = p.bool("log", False)
         step = p.float("step", None, above=0.0)
         p.check_unused()
@@ -68,7 +71,7 @@ def parse_tune(sec: Section) -> TuneConfig:
     if not params:
         raise ps.error(None, "expected at least one parameter")
     variations = []
-    for v in sec.sections("variations", None):
+    for v in sec.sections("variations", None):  # variations
         values = {}
         for key in v.keys():
             path = _check_path(v, key)
@@ -138,16 +141,31 @@ def value_at(data: dict, path: str) -> Any:
 
 def check_paths(root: Section, tune: TuneConfig, build: Callable[[Section], Any]) -> None:
     """Every parameter (at its low and high values) and every variation builds a valid
-    configuration; a ConfigError naming the tune key otherwise."""
+    configuration; a ConfigError naming the tune key otherwise.  The parameters are tried all at
+    once at each end (one key at a time only to name the one refused)."""
     sec = root.section("tune")
-    trials = [(sec.section("parameters"), p.path, {p.path: v}) for p in tune.parameters
-              for v in (p.low, p.high)]
+    psec = sec.section("parameters")
     vsecs = sec.sections("variations", None)
-    trials += [(vs, next(iter(v)), v) for vs, v in zip(vsecs, tune.variations)]
-    for where, key, overrides in trials:
+
+    def refusal(overrides: dict) -> str | None:
         try:
             build(Section(apply_overrides(root._data, overrides), "", root.source))
         except KeyError as exc:
-            raise where.error(key, str(exc.args[0])) from None
+            return str(exc.args[0])
         except ConfigError as exc:
-            raise where.error(key, f"not valid in the configuration: {exc}") from None
+            return f"not valid in the configuration: {exc}"
+        return None
+
+    for end in ("low", "high"):
+        together = refusal({p.path: getattr(p, end) for p in tune.parameters})
+        if together is None:
+            continue
+        for p in tune.parameters:
+            why = refusal({p.path: getattr(p, end)})
+            if why is not None:
+                raise psec.error(p.path, why)
+        raise psec.error(None, f"every parameter at its {end} value: {together}")
+    for vs, v in zip(vsecs, tune.variations):
+        why = refusal(v)
+        if why is not None:
+            raise vs.error(next(iter(v)), why)
