@@ -36,6 +36,7 @@ TIERS = {
         "test_daemon_lifecycle.py",
         "test_daemon_process.py",
         "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
+        "test_tune_study.py",
     ],
     "netns": [
         "test_batchio.py::test_batched_path_over_udp_can_in_a_private_network_namespace",

@@ -20,6 +20,10 @@ from arrowd.errors import ArrowdError
 from arrowd.states import CONTROLLER_NAMES
 
 
+def _count(n: int, one: str, many: str | None = None) -> str:
+    return f"{n} {one if n == 1 else (many or one + 's')}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="arrow-tune", description=__doc__.split("\n")[0])
     p.add_argument("--config", required=True, metavar="CELL.yaml",
@@ -84,8 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     done = len(st.finished(study))
     executor = make_executor(args.workers, args.dask)
     print(f"arrow-tune: study {spec.study_name!r} in {out}: {done} of {spec.trials} trials done; "
-          f"{len(tune.parameters)} parameters, {len(spec.trajectories)} trajectories x "
-          f"{len(spec.variations)} plants, {executor.kind} of {executor.workers} workers",
+          f"{_count(len(tune.parameters), 'parameter')}, "
+          f"{_count(len(spec.trajectories), 'trajectory', 'trajectories')} x "
+          f"{_count(len(spec.variations), 'plant')}, {executor.kind} of "
+          f"{_count(executor.workers, 'worker')}",
           flush=True)
     cancel = False
     try:

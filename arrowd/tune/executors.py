@@ -64,11 +64,13 @@ class DaskExecutor:
         self._cluster = None
         if address == "local":
             self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                         dashboard_address=None, silence_logs=logging.WARNING)
+                                         dashboard_address=None, silence_logs=logging.ERROR)
             self._client = Client(self._cluster)
+            self.workers = workers
         else:
             self._client = Client(address)
-        self.workers = len(self._client.scheduler_info().get("workers", {})) or workers
+            self._client.wait_for_workers(1)
+            self.workers = len(self._client.scheduler_info().get("workers", {}))
 
     def share(self, bundle: Bundle):
         """The bundle sent once to every worker (tasks then name it)."""

@@ -95,7 +95,7 @@ def write_best_yaml(spec: StudySpec, trial, path: Path) -> None:
     head = (f"# arrow-tune: trial {trial.number} of study {spec.study_name!r}, controller "
             f"{spec.controller}, mean RMS_J "
             f"{trial.values[list(spec.objectives).index('rms_j')]:.5f} mm over "
-            f"{len(spec.trajectories)} trajectories x {len(spec.variations)} plants\n")
+            f"every trajectory and plant\n")
     path.write_text(head + yaml.safe_dump({"include": include}, sort_keys=False)
                     + yaml.safe_dump(tree, sort_keys=False, default_flow_style=None))
 
@@ -105,32 +105,32 @@ def report(spec: StudySpec, study: optuna.Study, base: list[list[dict]]) -> str:
     trial = best_trial(spec, study)
     told = finished(study)
     failed = [t for t in told if t.state != optuna.trial.TrialState.COMPLETE]
-    lines = [f"study {spec.study_name!r}: {len(told)} trials, {len(failed)} failed; controller "
-             f"{spec.controller}"]
+    lines = [f"study {spec.study_name!r}: {len(told)} trials told, {len(failed)} failed; "
+             f"controller {spec.controller}"]
     if trial is None:
         lines.append("no trial survived every plant")
         return "\n".join(lines)
     data = load_yaml(spec.config_path)._data
     lines.append(f"best: trial {trial.number}")
     for p in spec.tune.parameters:
-        lines.append(f"  {p.path:44s} {value_at(data, p.path)!s:>12} -> {trial.params[p.path]:.6g}")
-    lines.append(f"  {'run (trajectory, plant)':34s} {'RMS_J mm':>22s} {'RMS_T mm':>22s} "
-                 f"{'peak N':>14s}")
+        lines.append(f"  {p.path:40s} {value_at(data, p.path)!s:>10} -> {trial.params[p.path]:.6g}")
+    lines.append(f"  {'run (trajectory, plant)':30s} {'RMS_J mm (config -> best)':>28s} "
+                 f"{'RMS_T mm':>19s} {'peak force N':>15s}")
     runs = trial.user_attrs["runs"]
     mean = [0.0, 0.0]
     labels = _run_labels(spec)
     for _, text, vi, ti in labels:
         b, r = base[vi][ti], runs[vi][ti]
         if b["status"] != "ok":
-            lines.append(f"  {text:34s} the config's own values: {b['status']}: {b['reason']}")
+            lines.append(f"  {text:30s} the config's own values: {b['status']}: {b['reason']}")
             continue
         mean[0] += b["rms_j_mm"] / len(labels)
         mean[1] += r["rms_j_mm"] / len(labels)
         imp = 100.0 * (b["rms_j_mm"] - r["rms_j_mm"]) / b["rms_j_mm"]
-        lines.append(f"  {text:34s} {b['rms_j_mm']:.5f} -> {r['rms_j_mm']:.5f} "
-                     f"({imp:+5.1f} %) {b['rms_t_mm']:.5f} -> {r['rms_t_mm']:.5f}  "
-                     f"{b['peak_force_n']:5.1f} -> {r['peak_force_n']:5.1f}")
-    lines.append(f"  {'mean RMS_J':34s} {mean[0]:.5f} -> {mean[1]:.5f} "
+        lines.append(f"  {text:30s} {b['rms_j_mm']:8.5f} -> {r['rms_j_mm']:8.5f} ({imp:+5.1f} %) "
+                     f"{b['rms_t_mm']:8.5f} -> {r['rms_t_mm']:8.5f} "
+                     f"{b['peak_force_n']:6.1f} -> {r['peak_force_n']:6.1f}")
+    lines.append(f"  {'mean RMS_J':30s} {mean[0]:8.5f} -> {mean[1]:8.5f} "
                  f"({100.0 * (mean[0] - mean[1]) / mean[0]:+5.1f} %)")
     for label, var in spec.variations[1:]:
         lines.append(f"  plant {label}: " + ", ".join(f"{k} = {v}" for k, v in var.items()))
