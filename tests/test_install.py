@@ -39,7 +39,8 @@ SHORT_MOVES = """moves:
 def test_shipped_files_are_the_repositorys_config_and_examples():
     assert shipped.names("config") == sorted(p.name for p in (ROOT / "config").iterdir()
                                              if p.suffix in (".yaml", ".eds"))
-    assert shipped.configs() == ["arrow.yaml", "cell-6bus-fd.yaml", "sim-rt.yaml", "sim.yaml", "vcan.yaml"]
+    assert shipped.configs() == ["arrow.yaml", "cell-6bus-fd.yaml", "sim-rt.yaml", "sim.yaml", "tune.yaml",
+                                 "vcan.yaml"]
     assert shipped.path("sim.yaml").read_text() == (ROOT / "config" / "sim.yaml").read_text()
     assert shipped.path("reference.yaml", "examples").samefile(ROOT / "examples" / "reference.yaml")
     with pytest.raises(FileNotFoundError, match=r"no shipped config file 'nope.yaml' \(shipped: arrow-drive.eds, arrow.yaml"):

@@ -16,17 +16,23 @@ import os
 from dataclasses import asdict
 
 from arrowd.config import load_config_with
+from arrowd.errors import ArrowdError
 from arrowd.tune.cellfiles import Bundle, materialize
-from arrowd.tune.lockstep import run_variation
+from arrowd.tune.lockstep import RunResult, run_variation
 
 
 def run_task(bundle: Bundle, overrides: dict, controller: str) -> list[dict]:
-    """One plant of one trial, in a worker: its runs' figures (:class:`RunResult` as dicts)."""
+    """One plant of one trial, in a worker: its runs' figures (:class:`RunResult` as dicts).  A
+    configuration the values make invalid, or a run that cannot end, fails each run with the
+    reason (status ``error``) rather than the study."""
     logging.getLogger("arrowd").setLevel(logging.WARNING)
     logging.getLogger("canopen").setLevel(logging.WARNING)
     where = materialize(bundle)
-    cfg = load_config_with(where / bundle.config, overrides)
-    results = run_variation(cfg, controller, [str(where / t) for t in bundle.trajectories])
+    try:
+        cfg = load_config_with(where / bundle.config, overrides)
+        results = run_variation(cfg, controller, [str(where / t) for t in bundle.trajectories])
+    except (ArrowdError, RuntimeError) as exc:
+        results = [RunResult("error", f"{type(exc).__name__}: {exc}")] * len(bundle.trajectories)
     return [asdict(r) for r in results]
 
 
