@@ -109,7 +109,7 @@ def dask(tmp_path_factory):
 
 def doc_block(title: str) -> str:
     """The console or YAML block after the line ``<!-- tests/test_tune_study.py: TITLE -->``."""
-    text = (ROOT / "docs" / "tuning.md").read_text()
+    text = (ROOT / "docs/tuning.md").read_text()
     m = re.search(rf"<!-- tests/test_tune_study.py: {re.escape(title)} -->\n```\w+\n(.*?)```", text, re.S)
     assert m, f"docs/tuning.md has no block {title!r}"
     return m.group(1)
