@@ -25,10 +25,12 @@ def _count(n: int, one: str, many: str | None = None) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="arrow-tune", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="arrow-tune", description="Tune a cell's controller on its "
+                                "own soft plant: an Optuna study (docs/tuning.md).")
     p.add_argument("--config", required=True, metavar="CELL.yaml",
                    help="the cell's configuration, with a tune: section")
-    p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES)
+    p.add_argument("--controller", required=True, choices=CONTROLLER_NAMES,
+                   help="the controller whose gains the study tunes")
     p.add_argument("--trajectory", required=True, nargs="+", metavar="FILE",
                    help="trajectory files (as arrowctl run takes them), run in this order")
     p.add_argument("--trials", required=True, type=int, metavar="N",
