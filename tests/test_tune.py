@@ -3,6 +3,7 @@ set into a config, the files shipped to a worker, a trial's score, best.yaml."""
 
 from __future__ import annotations
 
+import io
 import textwrap
 from pathlib import Path
 
@@ -142,3 +143,55 @@ def test_best_yaml_sets_whole_vectors_over_the_config_it_includes(tmp_path):
     best = load_config(spec.out / "best.yaml")
     assert best.control.l1.filter_omega_n == 20.0 and best.control.l1.lam == 900.0
     np.testing.assert_array_equal(best.control.friction.xi, [50, 100, 25, 60, 1234.5, 55])
+
+
+class FakePlants:
+    """An executor whose plants answer at once with figures made from the trial's values (the
+    study's loop, its sampler and its outputs without a run)."""
+
+    kind, workers = "fake", 2
+
+    def share(self, bundle):
+        return bundle
+
+    def submit(self, fn, bundle, overrides, controller):
+        x = overrides.get("control.l1.lambda", 725.0)
+        w = overrides.get("control.l1.filter_omega_n", 12.0)
+        run = {"status": "ok", "reason": "", "rms_j_mm": 0.01 * (1000.0 / x) + 1e-4 * w,
+               "rms_t_mm": 0.005, "rms_r_deg": 1e-4, "peak_force_n": 0.1 * x + w,
+               "samples": 10, "estimates": {"m_p": 14.0}}
+        return type("Done", (), {"result": lambda self: [run]})()
+
+
+def _fake_study(tmp_path, name, objectives):
+    from arrowd.tune import study as st
+
+    cfg = load_config(TUNE_YAML)
+    out = tmp_path / name
+    out.mkdir()
+    spec = st.StudySpec(str(TUNE_YAML), cfg.tune, "extended_l1_friction", ("x.yaml",), 6, out,
+                        objectives, seed=11, storage=f"journal:{out / 'journal.log'}")
+    study = st.open_study(spec)
+    st.optimize(spec, FakePlants(), None, study, st.Progress(6, 0, io.StringIO()))
+    return spec, study
+
+
+def test_two_objectives_give_a_pareto_front_and_the_same_seed_the_same_trials(tmp_path):
+    """NSGA-II on Optuna's journal file: the front is not dominated, a seed repeats its trials."""
+    pytest.importorskip("matplotlib")
+    from arrowd.tune import outputs
+
+    spec, study = _fake_study(tmp_path, "a", ("rms_j", "peak_force"))
+    _, again = _fake_study(tmp_path, "b", ("rms_j", "peak_force"))
+    assert [t.params for t in study.trials] == [t.params for t in again.trials]
+    assert len(study.trials) == 6 and all(len(t.values) == 2 for t in study.trials)
+    front = study.best_trials
+    assert front and all(not (o.values[0] <= f.values[0] and o.values[1] < f.values[1])
+                         for f in front for o in study.trials)
+    base = [FakePlants().submit(None, None, {}, "").result() for _ in spec.variations]
+    text = outputs.write_all(spec, study, base)
+    assert (spec.out / "pareto.png").stat().st_size > 0 and (spec.out / "best.yaml").is_file()
+    assert "6 trials told, 0 failed" in text
+    table = (spec.out / "trials.csv").read_text().splitlines()
+    assert table[0].startswith("trial,status,reason,control.extended_l1_friction.xi[4]")
+    assert "objective_peak_force" in table[0] and len(table) == 7

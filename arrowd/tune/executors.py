@@ -13,6 +13,7 @@ import concurrent.futures as cf
 import logging
 import multiprocessing as mp
 import os
+import warnings
 from dataclasses import asdict
 
 from arrowd.config import load_config_with
@@ -69,8 +70,12 @@ class DaskExecutor:
 
         self._cluster = None
         if address == "local":
+            # on loopback, no dashboard; the scheduler's HTTP routes take a free port when
+            # another cluster holds distributed's default one (and say so: a warning not needed)
+            warnings.filterwarnings("ignore", message="Port .* is already in use")
             self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                         dashboard_address=None, silence_logs=logging.ERROR)
+                                         host="127.0.0.1", dashboard_address=None,
+                                         silence_logs=logging.ERROR)
             self._client = Client(self._cluster)
             self.workers = workers
         else:
