@@ -12,8 +12,9 @@ overhead: scheduling, the task's arguments and results through the scheduler).
     bench/tune_scaling.py [--config FILE] [--trajectory FILE] [--controller NAME] [--trials N]
                           [--workers 1 2] [--json FILE]
 
-The default cell is ``config/tune.yaml`` with a quicker homing and the short example trajectory:
-a trial of a few simulated seconds, so the figures show the executors rather than one long run.
+The default cell is ``config/tune.yaml`` (its parameters and extended L1's first gain, merged; no
+variation) with a quicker homing, and the short example trajectory: a trial of a few simulated
+seconds, so the figures show the executors rather than one long run.
 A benchmark: prints figures, never fails on a time.
 """
 
@@ -108,7 +109,9 @@ def main(argv=None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({"settings": results, "speedup": speedup,
                                                "dask_overhead_pct": overhead,
-                                               "cores": os.cpu_count()}, indent=2) + "\n")
+                                               "cores": os.cpu_count(),
+                                               "load_average_end": os.getloadavg()[0]},
+                                              indent=2) + "\n")
     return 0
 
 
