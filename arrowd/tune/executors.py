@@ -54,6 +54,12 @@ class PoolExecutor:
         return self._pool.submit(fn, *args)
 
     def close(self, cancel: bool = False) -> None:
+        """Wait for the workers to finish; with ``cancel`` (Ctrl-C) end them, their runs lost (the
+        study runs those trials again when resumed).  Python 3.11's pool has no public way to end
+        its workers: its process table is read for their pids."""
+        if cancel:
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                proc.terminate()
         self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
 
 
