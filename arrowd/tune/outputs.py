@@ -171,7 +171,7 @@ def write_plot(spec: StudySpec, study: optuna.Study, out: Path) -> Path | None:
         path = out / "pareto.png"
     ax.grid(True, alpha=0.3)
     ax.legend()
-    ax.set_title(f"arrow-tune {spec.study_name}: {spec.controller}")
+    ax.set_title(f"study {spec.study_name!r}: {spec.controller}")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
