@@ -73,8 +73,9 @@ def told_and_running(out: Path) -> bool:
     except Exception:  # noqa: BLE001 - the study is being created
         return False
     states = [t.state for t in trials]
-    return (states.count(optuna.trial.TrialState.COMPLETE) == 2
-            and states.count(optuna.trial.TrialState.RUNNING) == 2)
+    running = [t for t in trials if t.state == optuna.trial.TrialState.RUNNING]
+    return (states.count(optuna.trial.TrialState.COMPLETE) == 2 and len(running) == 2
+            and all("pid" in t.user_attrs for t in running))
 
 
 @pytest.fixture(scope="module")
