@@ -47,6 +47,7 @@ TIERS = {
     # fixture that long: long lockstep runs, a wheel and a venv, arrowctl against a fake daemon
     "slow": [
         "test_install.py",
+        "test_tune.py::test_two_objectives_give_a_pareto_front_and_the_same_seed_the_same_trials",
         "test_control_closed_loop.py",
         "test_drive_bank.py",
         "test_adaptation.py::test_a_following_error_during_the_reference_run_freezes_the_bounded_estimates",
