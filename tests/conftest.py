@@ -49,6 +49,7 @@ TIERS = {
         "test_shm.py::test_killed_daemons_leave_shm_as_it_was_after_the_next_start",
         "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
         "test_live.py",
+        "test_tune_study.py",
     ],
     "netns": [
         "test_batchio.py::test_batched_path_over_udp_can_in_a_private_network_namespace",
@@ -64,6 +65,7 @@ TIERS = {
         "test_drive_variants.py::test_a_cst_only_drive_with_homing_method_null_starts_and_homes",
         "test_drive_variants.py::test_another_vendors_drive_starts_and_homes_through_the_cycle",
         "test_drive_variants.py::test_a_home_switch_on_another_bit_active_low_homes",
+        "test_tune.py::test_two_objectives_give_a_pareto_front_and_the_same_seed_the_same_trials",
         "test_control_closed_loop.py",
         "test_drive_bank.py",
         "test_adaptation.py::test_a_following_error_during_the_reference_run_freezes_the_bounded_estimates",
