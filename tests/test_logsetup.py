@@ -17,6 +17,9 @@ def _log_through(stream, monkeypatch, journal: str | None):
         monkeypatch.setenv("JOURNAL_STREAM", journal)
     root = logging.getLogger()
     saved = root.handlers[:], root.level
+    arrowd_logger = logging.getLogger("arrowd")
+    arrowd_level = arrowd_logger.level     # another test in this process may have set it (arrow-tune's
+    arrowd_logger.setLevel(logging.NOTSET)  # task run inline quiets it): the test sets what it logs
     root.handlers[:] = []
     try:
         handler = configure_logging(logging.DEBUG, "arrowd", stream)
@@ -33,6 +36,7 @@ def _log_through(stream, monkeypatch, journal: str | None):
     finally:
         root.handlers[:] = saved[0]
         root.setLevel(saved[1])
+        arrowd_logger.setLevel(arrowd_level)
 
 
 def test_journal_stream_lines_carry_priorities_and_no_timestamp(tmp_path, monkeypatch):
