@@ -21,12 +21,17 @@ import tempfile
 import warnings
 from pathlib import Path
 
-import kernelwarm
-import pytest
-
-from arrowd.config import load_model
-
+# Every process of the suite compiles numba's kernels for a generic x86-64 CPU (set before numba is
+# first imported, below): the vcan tier's guest, whose emulated CPU LLVM names differently, then
+# loads the same compiled kernels from the checkout's cache instead of compiling its own
+# (tests/vcan/vcanhelp.kernels_for_guest).
+os.environ.setdefault("NUMBA_CPU_NAME", "generic")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import kernelwarm  # noqa: E402
+import pytest  # noqa: E402
+
+from arrowd.config import load_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "arrow.yaml"
@@ -185,10 +190,8 @@ def _stale(what: str) -> None:
     warnings.warn(pytest.PytestConfigWarning(f"tests/conftest.py TIERS: {what}"), stacklevel=2)
 
 
-#: the directory the workers of one run share (set by the controller before they start)
-SHARED_ENV = "ARROW_TEST_SHARED"
-#: the file that says the kernels are compiled (in that directory)
-KERNELS_READY = "kernels-ready"
+SHARED_ENV = kernelwarm.SHARED_ENV
+KERNELS_READY = kernelwarm.KERNELS_READY
 #: upper bound for the one compilation of every kernel (a cold cache on a loaded machine)
 KERNELS_S = 900.0
 

@@ -3,8 +3,8 @@
 ``make test`` runs the suite on several pytest workers (pytest-xdist): each would otherwise compile
 the same kernels at its first test, at the same time, and so would the daemons they start.  The
 controller starts :data:`SCRIPT` once (:func:`start`); every worker's first test waits for the file
-it writes (:func:`wait`).  The vcan tier starts it a second time for the guest's generic CPU into a
-cache of its own (``tests/vcan/vcanhelp.precompile_for_guest``)."""
+it writes (:func:`wait`).  The vcan tier's guest loads the same kernels (the suite compiles them
+for a generic CPU: ``tests/conftest.py``, ``tests/vcan/vcanhelp.kernels_for_guest``)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 #: compiles (or loads) the kernels of the daemon, its cycle, the CAN path and the soft plant
 SCRIPT = ROOT / "tests" / "warm_kernels.py"
+#: the directory the workers of one run share (set by the controller before they start)
+SHARED_ENV = "ARROW_TEST_SHARED"
+#: the file there that says the kernels are compiled
+KERNELS_READY = "kernels-ready"
 
 
 def start(ready: Path, env: dict | None = None) -> None:

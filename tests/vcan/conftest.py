@@ -221,7 +221,7 @@ def _boot_and_run_the_guest() -> None:
     import vcan_guest
 
     results = Path(tempfile.mkdtemp(prefix="arrow-vcan-"))
-    env = vcanhelp.precompile_for_guest(results / "numba", results / "kernels-ready")
+    env = vcanhelp.kernels_for_guest(results / "kernels-ready")
     log = results / "results.jsonl"
     env[_RESULTS_ENV] = str(log)
     env["ARROW_VCAN"] = "native"

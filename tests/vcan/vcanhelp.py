@@ -77,18 +77,32 @@ def mode() -> tuple[str, str]:
     return "skip", f"{native}; {guest}"
 
 
-def precompile_for_guest(cache_dir: Path, ready: Path) -> dict:
-    """Compile every numba kernel for a generic x86-64 CPU into ``cache_dir`` here, so the guest
-    (whose emulated CPU LLVM names differently, which would make numba compile all again at a
-    tenth of the speed) loads them; returns at once with the environment the guest's processes
-    need.  The compilation runs while the guest boots: ``ready`` appears when it is done (``ok``,
-    or why it failed), and the guest's first vcan test waits for it (:func:`wait_for_kernels`)."""
+def kernels_for_guest(ready: Path) -> dict:
+    """The guest loads the numba kernels from this checkout's own cache (beside the sources, seen
+    through 9p with their mtimes): the suite compiles them for a generic x86-64 CPU
+    (``NUMBA_CPU_NAME``, tests/conftest.py), since LLVM names the emulated CPU differently and
+    numba would compile all again there at a tenth of the speed.  Returns at once with the
+    environment the guest's processes need; ``ready`` appears when the kernels are compiled (the
+    run's one compilation under xdist, else one started here, while the guest boots), and the
+    guest's first vcan test waits for it (:func:`wait_for_kernels`)."""
+    import threading
+
     import kernelwarm
 
-    env = {"NUMBA_CACHE_DIR": str(cache_dir), "NUMBA_CPU_NAME": "generic", READY_ENV: str(ready)}
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    kernelwarm.start(ready, dict(ENV, **env))
-    return env
+    shared = os.environ.get(kernelwarm.SHARED_ENV)
+    compiled = Path(shared) / kernelwarm.KERNELS_READY if shared else ready.with_name("kernels-compiled")
+    if not shared:
+        kernelwarm.start(compiled, ENV)
+
+    def relay():
+        why = kernelwarm.wait(compiled, 900.0)
+        tmp = ready.with_suffix(".tmp")
+        tmp.write_text("ok" if why is None else why)
+        tmp.replace(ready)
+
+    ready.unlink(missing_ok=True)
+    threading.Thread(target=relay, name="vcan-kernels", daemon=True).start()
+    return {"NUMBA_CPU_NAME": os.environ.get("NUMBA_CPU_NAME", "generic"), READY_ENV: str(ready)}
 
 
 #: what the tier's processes import in the guest (pytest and the tests, arrow-sim, arrowd and its
@@ -288,7 +302,7 @@ def write_summary(tr, tier: dict) -> None:
         ran = tier.get("ran_s")
         line += (f" in the Linux guest: {tier['wall_s']:.1f} s of wall time (boot "
                  f"{boot if boot is not None else '?'} s, tests {f'{ran:.1f}' if ran else '?'} s; the numba "
-                 f"kernels compiled for it here meanwhile: {tier.get('kernels')})")
+                 f"kernels it loads, compiled here: {tier.get('kernels')})")
     elif m == "guest":
         line += " (the guest was not booted)"
     elif m == "native":
