@@ -11,19 +11,17 @@ row, so that a replay (``ros2 bag play --clock``) gives ROS 2 tools the instants
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from arrowd.cli.calls import CommandFailed
 from arrowd.cli.output import EXIT_OK, print_json
+from arrowd.cli.report import run_and_config
 from arrowd.config import load_config
 from arrowd.errors import ArrowdError
 from arrowd.live.geometry import carriages, measured_poses, robot_drawing, yaw_quaternion
 from arrowd.model import model_from_robot_config
-from arrowd.shipped import path as shipped_path
-from arrowd.telemetry import load_run
 
 DEFAULT_CONFIG = "arrow.yaml"
 
@@ -47,18 +45,7 @@ def cmd_export(args) -> int:
         raise CommandFailed("export --ros2 needs rosbags: pip install 'arrowd[ros2]'") from None
     if args.rate <= 0:
         raise CommandFailed(f"--rate {args.rate:g}: must be above 0")
-    try:
-        run = load_run(args.run_file)
-    except (OSError, ValueError) as exc:
-        raise CommandFailed(f"{args.run_file}: cannot read the run: {exc}") from None
-    for group in ("t", "q", "qd", "xd", "f"):
-        if group not in run:
-            raise CommandFailed(f"{args.run_file}: the run has no {group} columns")
-    config = args.config or run.meta.get("config")
-    if not config or not os.path.exists(config):
-        if args.config:
-            raise CommandFailed(f"{args.config}: no such configuration file")
-        config = str(shipped_path(DEFAULT_CONFIG))
+    run, config = run_and_config(args.run_file, args.config, ("t", "q", "qd", "xd", "f"))
     try:
         robot = load_config(config).robot
     except (ArrowdError, OSError) as exc:

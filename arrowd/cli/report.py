@@ -22,20 +22,30 @@ from arrowd.telemetry.mcap import summarize as mcap_summary
 DEFAULT_CONFIG = "arrow.yaml"        #: the shipped robot (config/arrow.yaml in the repository)
 
 
+def run_and_config(run_file: str, config_arg: str | None, groups) -> tuple:
+    """A run file and the configuration that describes its robot: ``--config``, else the one the
+    run names, else the shipped robot.
+
+    :raises CommandFailed: the run cannot be read or lacks a column group; ``--config`` is missing.
+    """
+    try:
+        run = load_run(run_file)
+    except (OSError, ValueError) as exc:
+        raise CommandFailed(f"{run_file}: cannot read the run: {exc}") from None
+    for group in groups:
+        if group not in run:
+            raise CommandFailed(f"{run_file}: the run has no {group} columns")
+    config = config_arg or run.meta.get("config")
+    if not config or not os.path.exists(config):
+        if config_arg:
+            raise CommandFailed(f"{config_arg}: no such configuration file")
+        config = str(shipped_path(DEFAULT_CONFIG))
+    return run, config
+
+
 def cmd_report(args) -> int:
     """RMS_J, RMS_T, RMS_R of a run file (no daemon needed)."""
-    try:
-        run = load_run(args.run_file)
-    except (OSError, ValueError) as exc:
-        raise CommandFailed(f"{args.run_file}: cannot read the run: {exc}") from None
-    for group in ("q", "qd", "xd"):
-        if group not in run:
-            raise CommandFailed(f"{args.run_file}: the run has no {group} columns")
-    config = args.config or run.meta.get("config")
-    if not config or not os.path.exists(config):
-        if args.config:
-            raise CommandFailed(f"{args.config}: no such configuration file")
-        config = str(shipped_path(DEFAULT_CONFIG))
+    run, config = run_and_config(args.run_file, args.config, ("q", "qd", "xd"))
     try:
         model = load_model(config)
     except (ArrowdError, OSError) as exc:

@@ -89,7 +89,8 @@ def sweep_stale_blocks(socket_path: str | os.PathLike, shm_dir: Path = SHM_DIR) 
     return removed
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (one of another user's counts)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -107,7 +108,7 @@ def describe_holders(text: str) -> str:
     names = ("supervisor", "cycle process")
     parts = []
     for i, pid in enumerate(pids[:2]):
-        state = "" if _alive(pid) else ", no longer running"
+        state = "" if process_alive(pid) else ", no longer running"
         parts.append(f"pid {pid} ({names[i]}{state})")
     return ", ".join(parts)
 

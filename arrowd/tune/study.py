@@ -28,6 +28,7 @@ from pathlib import Path
 # optuna is optional (the tune extra): arrow-tune alone imports this module
 import optuna
 
+from arrowd.server.lock import process_alive
 from arrowd.tune.executors import run_task
 
 OBJECTIVES = ("rms_j", "peak_force")
@@ -85,15 +86,6 @@ def open_study(spec: StudySpec) -> optuna.Study:
                              sampler=_sampler(spec, done))
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
 
 def requeue_interrupted(study: optuna.Study) -> list[int]:
     """This host's running trials whose process is gone: marked interrupted, their values asked
@@ -102,7 +94,7 @@ def requeue_interrupted(study: optuna.Study) -> list[int]:
     requeued = []
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         a = t.user_attrs
-        if a.get("host") != host or _alive(int(a.get("pid", -1))):
+        if a.get("host") != host or process_alive(int(a.get("pid", -1))):
             continue
         study._storage.set_trial_user_attr(t._trial_id, "status", INTERRUPTED)
         study.tell(t.number, state=optuna.trial.TrialState.FAIL)
