@@ -78,7 +78,7 @@ class Daemon:
         with self.client() as c:
             return c.call("status")
 
-    def wait_state(self, state: str) -> dict:
+    def wait_state(self, state: str, timeout: float = WAIT_S) -> dict:
         def ok():
             assert self.proc.poll() is None, f"arrowd exited ({self.proc.returncode}):\n{self.log()[-3000:]}"
             try:
@@ -86,7 +86,14 @@ class Daemon:
             except (OSError, RpcError):
                 return None
             return st if st["state"] == state else None
-        return waiting.wait_for(ok, f"state {state}", WAIT_S)
+        return waiting.wait_for(ok, f"state {state}", timeout, 0.05)
+
+    def home(self) -> None:
+        """Homed from DISABLED: ``home``, then READY."""
+        self.wait_state("disabled")
+        with self.client() as c:
+            c.call("home")
+        self.wait_state("ready")
 
     def term(self, sig: int = signal.SIGTERM) -> None:
         os.kill(self.proc.pid, sig)
@@ -122,3 +129,24 @@ class Daemon:
         if self.proc.poll() is None:
             self.proc.wait(30)
         self._log.close()
+
+
+class Daemons:
+    """The daemons one test starts in one directory (``start(config, name)``), each SIGKILLed
+    with its group at the test's end: a test's ``place`` fixture yields one."""
+
+    def __init__(self, directory: Path):
+        self.dir = directory
+        self._started: list[Daemon] = []
+
+    def __call__(self, config: Path, name: str = "a", env: dict | None = None) -> Daemon:
+        d = Daemon(self.dir, config, name, env)
+        self._started.append(d)
+        return d
+
+    def __enter__(self) -> "Daemons":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for d in self._started:
+            d.kill()

@@ -10,33 +10,22 @@ from __future__ import annotations
 import os
 import re
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from arrowd.server import Client, RpcError
-
 import waiting
 from conftest import ROOT
+from daemonhelp import WAIT_S, Daemon, Daemons, write_config
 from waiting import cycle_pid
 
-WAIT_S = 120.0
-ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
-#: quick homing: 20 mm/s search, 2 mm/s latch, a 0.3 s move to X0
-QUICK = """include: {root}/config/sim.yaml
-homing:
-  search_speed_m_s: 0.02
-  latch_speed_m_s: 0.002
-  home_move_s: 0.3
-"""
 DISABLING = re.compile(r"disabling the drives at cycle (\d+): state (\w+), reference (\w+), "
                        r"max joint speed ([0-9.]+) m/s")
+SIM = ROOT / "config" / "sim.yaml"
 
 
-def wait_for(pred, what, timeout=WAIT_S):
-    return waiting.wait_for(pred, what, timeout, 0.05)
+def wait_for(pred, what):
+    return waiting.wait_for(pred, what, WAIT_S, 0.05)
 
 
 def gone(pid: int) -> bool:
@@ -47,79 +36,13 @@ def gone(pid: int) -> bool:
         return True
 
 
-
-
-
-
-class Daemon:
-    def __init__(self, directory: Path, sock: Path, name: str = "a", quick: bool = True):
-        self.dir = directory
-        self.socket = sock
-        self.log_path = directory / f"arrowd-{name}.log"
-        cfg = directory / "quick.yaml"
-        cfg.write_text(QUICK.format(root=ROOT))
-        config = cfg if quick else ROOT / "config" / "sim.yaml"
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "arrowd.daemon", "--config", str(config),
-                                      "--socket", str(sock)], cwd=directory, env=ENV,
-                                     stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def client(self) -> Client:
-        return Client(str(self.socket), timeout=30)
-
-    def status(self) -> dict:
-        with self.client() as c:
-            return c.call("status")
-
-    def wait_state(self, state: str) -> dict:
-        def ok():
-            assert self.proc.poll() is None, f"arrowd exited ({self.proc.returncode}):\n{self.log()[-3000:]}"
-            try:
-                st = self.status()
-            except (OSError, RpcError):
-                return None
-            return st if st["state"] == state else None
-        return wait_for(ok, f"state {state}")
-
-    def home(self) -> None:
-        self.wait_state("disabled")
-        with self.client() as c:
-            c.call("home")
-        self.wait_state("ready")
-
-    def wait_exit(self) -> int:
-        try:
-            return self.proc.wait(WAIT_S)
-        finally:
-            self._log.close()
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            self.proc.wait(30)
-        self._log.close()
-
-
 @pytest.fixture
-def place(tmp_path, short_tmp):
-    d = tmp_path if len(str(tmp_path)) <= 80 else short_tmp
-    daemons: list[Daemon] = []
-
-    def start(name="a", quick=True) -> Daemon:
-        dm = Daemon(d, d / "arrowd.sock", name, quick)
-        daemons.append(dm)
-        return dm
-
-    start.dir = d
-    yield start
-    for dm in daemons:
-        dm.kill()
+def place(short_tmp):
+    """``place(name)`` starts a daemon on config/sim.yaml with quick homing (``quick_homing=False``:
+    as shipped) in this test's directory."""
+    quick = write_config(short_tmp)
+    with Daemons(short_tmp) as start:
+        yield lambda name="a", quick_homing=True: start(quick if quick_homing else SIM, name)
 
 
 def disabling(log: str) -> tuple[int, str, str, float]:
@@ -222,7 +145,7 @@ def test_a_killed_supervisor_makes_the_cycle_stop_the_robot_then_disable_and_exi
 
 
 def test_an_orphaned_idle_cycle_process_exits(place):
-    d = place("a", quick=False)
+    d = place("a", quick_homing=False)
     d.wait_state("disabled")
     cyc = cycle_pid(d.proc.pid)
     os.kill(d.proc.pid, signal.SIGKILL)

@@ -16,7 +16,7 @@ import signal
 
 import pytest
 
-from daemonhelp import Daemon, short_dir, write_config
+from daemonhelp import Daemon, Daemons, write_config
 from waiting import wait_for
 
 #: the stated bound (docs/daemon.md, "Stopping"): a signal at any stage of the start ends the
@@ -28,19 +28,9 @@ STARTED = re.compile(r"cycle process \d+ started")
 
 
 @pytest.fixture
-def place(tmp_path):
-    directory = short_dir(tmp_path)
-    daemons: list[Daemon] = []
-
-    def start(config, name="a") -> Daemon:
-        d = Daemon(directory, config, name)
-        daemons.append(d)
-        return d
-
-    start.dir = directory
-    yield start
-    for d in daemons:
-        d.kill()
+def place(short_tmp):
+    with Daemons(short_tmp) as start:
+        yield start
 
 
 def stopped_cleanly(d: Daemon, signame: str = "SIGTERM") -> str:

@@ -10,14 +10,14 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from arrowd.server.client import Client
-from arrowd.server.errors import RpcError
 from arrowd.telemetry import load_run
+
+from waiting import wait_status
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -28,19 +28,7 @@ RATE_HZ = 5000.0
 
 
 def _wait(sock: str, pred, proc, log: Path, what: str) -> dict:
-    deadline = time.monotonic() + TIMEOUT_S
-    while True:
-        assert proc.poll() is None, f"arrowd exited with {proc.returncode}:\n{log.read_text()[-3000:]}"
-        if os.path.exists(sock):
-            try:
-                with Client(sock, timeout=10) as c:
-                    st = c.call("status")
-                if pred(st):
-                    return st
-            except (OSError, RpcError):
-                pass
-        assert time.monotonic() < deadline, f"{what}: not within {TIMEOUT_S} s"
-        time.sleep(0.1)
+    return wait_status(sock, pred, proc, log, what, TIMEOUT_S)
 
 
 def test_a_configured_plant_fault_is_latched_recorded_and_reset(tmp_path):

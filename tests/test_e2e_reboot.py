@@ -8,11 +8,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from arrowd.server.client import Client
-from arrowd.server.errors import RpcError
+
+from waiting import wait_status
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -21,19 +21,7 @@ TIMEOUT_S = 180.0
 
 
 def _wait(sock: str, pred, proc, log: Path, what: str) -> dict:
-    deadline = time.monotonic() + TIMEOUT_S
-    while True:
-        assert proc.poll() is None, f"arrowd exited with {proc.returncode}:\n{log.read_text()[-3000:]}"
-        if os.path.exists(sock):
-            try:
-                with Client(sock, timeout=10) as c:
-                    st = c.call("status")
-                if pred(st):
-                    return st
-            except (OSError, RpcError):
-                pass
-        assert time.monotonic() < deadline, f"no {what} within {TIMEOUT_S} s:\n{log.read_text()[-3000:]}"
-        time.sleep(0.05)
+    return wait_status(sock, pred, proc, log, what, TIMEOUT_S)
 
 
 def test_a_drive_that_reboots_is_named_and_reset_re_commissions_it(tmp_path):

@@ -14,7 +14,7 @@ import pytest
 from arrowd.server.lock import blocks_of, shm_name, shm_prefix
 
 from conftest import ROOT
-from daemonhelp import Daemon, short_dir
+from daemonhelp import Daemon, Daemons
 from waiting import cycle_pid, wait_for
 
 SIM = ROOT / "config" / "sim.yaml"
@@ -29,19 +29,9 @@ def test_block_names_carry_the_socket_and_the_supervisor():
 
 
 @pytest.fixture
-def place(tmp_path):
-    directory = short_dir(tmp_path)
-    daemons: list[Daemon] = []
-
-    def start(name) -> Daemon:
-        d = Daemon(directory, SIM, name)
-        daemons.append(d)
-        return d
-
-    start.dir = directory
-    yield start
-    for d in daemons:
-        d.kill()
+def place(short_tmp):
+    with Daemons(short_tmp) as start:
+        yield start
 
 
 def own_blocks(d: Daemon) -> list[str]:
@@ -56,7 +46,7 @@ def test_killed_daemons_leave_shm_as_it_was_after_the_next_start(place):
     before = blocks_of(sock)
 
     def started(name) -> Daemon:
-        d = place(name)
+        d = place(SIM, name)
         d.wait_state("disabled")
         assert blocks_of(sock) == sorted(before + own_blocks(d))
         return d

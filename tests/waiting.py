@@ -3,8 +3,11 @@ generous upper bound; and the processes a daemon started."""
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
+
+from arrowd.server import Client, RpcError
 
 
 def wait_for(pred, what: str, timeout: float, poll_s: float = 0.05):
@@ -16,6 +19,27 @@ def wait_for(pred, what: str, timeout: float, poll_s: float = 0.05):
             return v
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
         time.sleep(poll_s)
+
+
+def wait_status(sock: str, pred, proc, log: Path, what: str, timeout: float) -> dict:
+    """The daemon's first ``status`` for which ``pred`` holds; fails at once if the daemon
+    ``proc`` exits, and after ``timeout`` s naming ``what``, either with its ``log``'s tail."""
+    def seen():
+        assert proc.poll() is None, f"arrowd exited with {proc.returncode}:\n{log.read_text()[-3000:]}"
+        if not os.path.exists(sock):
+            return None
+        try:
+            with Client(sock, timeout=10) as c:
+                st = c.call("status")
+        except (OSError, RpcError):
+            return None
+        return st if pred(st) else None
+    try:
+        return wait_for(seen, what, timeout)
+    except AssertionError as exc:
+        if "timed out" in str(exc):
+            raise AssertionError(f"no {what} within {timeout} s:\n{log.read_text()[-3000:]}") from None
+        raise
 
 
 def children(pid: int) -> list[int]:

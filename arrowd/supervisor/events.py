@@ -64,8 +64,9 @@ class EventSwitch:
                 self.server.notify(T.PROGRESS, {"homed": True, **payload})
 
     def _home_move(self, payload: dict) -> None:
-        """The last step of homing: the planned move from where the switches left the robot to
-        X0."""
+        """A homing move to X0, planned here for the cycle (its ``home_move`` event): the first step
+        for a robot already homed (from its known offsets), the last after a switch search (from
+        where the switches left the robot)."""
         try:
             plan = move_to_plan(payload["pose"], self.model.home_pose, payload["duration_s"],
                                 self.dt)
