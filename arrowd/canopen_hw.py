@@ -115,7 +115,7 @@ class CanopenHardware(Hardware):
         self.request = DriveRequest.DISABLED
         self.feedback = fb = Feedback(n)
         raw = master.feedback                # overwritten in place by the master: shared, not copied
-        fb.position_m, fb.home_switch = raw.position_m, raw.home_switch
+        fb.position_m, fb.home_switch, fb.extras = raw.position_m, raw.home_switch, raw.extras
         # fresh is copied: the SYNC at the end of the cycle clears the master's flags, and this
         # cycle's stay valid until the next read
         self._controlword = np.zeros(n, dtype=np.uint16)

@@ -44,6 +44,9 @@ class Feedback:
         self.all_fresh = False
         self.all_enabled = False
         self.any_faulted = False
+        #: the drives' extra TPDO objects' latest values (drivers.settings.extra_columns), shared
+        #: with the CANopen codec's feedback (one NaN element where no drive maps one)
+        self.extras = np.full(1, np.nan)
 
 
 class HardwareEvent:

@@ -31,7 +31,7 @@ from drivers.commissioning import (
 from drivers.errors import CommissioningError, DriveError, DriveTimeoutError
 from drivers.events import DriveEvents
 from drivers.sdo import SdoAccess
-from drivers.settings import ABORT_CONNECTION, PDO_OBJECTS, DriveSettings, NetworkSettings
+from drivers.settings import ABORT_CONNECTION, DriveSettings, NetworkSettings
 
 NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL, NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x01, 0x02, 0x80, 0x81, 0x82
 MODE_HOMING, MODE_CST = 6, 10
@@ -83,8 +83,8 @@ def entries(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary) -> lis
             cfg.append(Entry(comm, 2, p.every, "transmission type (synchronous)", key))
             cfg.append(Entry(base_map + number - 1, 0, 0, "mapping: clear", key))
             for k, obj in enumerate(p.objects, start=1):
-                bits = 8 * struct.calcsize("<" + PDO_OBJECTS[obj][0])
-                cfg.append(Entry(base_map + number - 1, k, obj << 16 | bits, f"mapping: {PDO_OBJECTS[obj][1]}",
+                bits = 8 * struct.calcsize("<" + p.code(obj))
+                cfg.append(Entry(base_map + number - 1, k, obj << 16 | bits, f"mapping: {p.object_name(obj)}",
                                  key))
             cfg.append(Entry(base_map + number - 1, 0, len(p.objects), "mapping: count", key))
             cfg.append(Entry(comm, 1, cob(number), "PDO on", key))

@@ -42,7 +42,7 @@ import numpy as np
 from drivers.busload import fd_length
 from drivers.canframe import CAN_ERR_FLAG
 from drivers.frameports import RawFramePort
-from drivers.settings import PDO_OBJECTS, DriveSettings
+from drivers.settings import PDO_OBJECTS, DriveSettings, extra_columns
 
 # frame kinds (K_BUS_ERROR: a SocketCAN error frame; its "drive" argument is the bus index)
 K_TPDO, K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR = 0, 1, 2, 3, 4
@@ -51,7 +51,7 @@ K_TPDO, K_HEARTBEAT, K_EMCY, K_SDO, K_BUS_ERROR = 0, 1, 2, 3, 4
 class Feedback:
     """Preallocated feedback, overwritten in place by every :meth:`CyclicCodec.collect`."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, n_extras: int = 0):
         self.statusword = np.zeros(n, dtype=np.uint16)     #: 0x6041
         self.position_m = np.zeros(n)                      #: 0x6064, m
         self.velocity_m_s = np.full(n, np.nan)             #: 0x606C, m/s (NaN unless mapped)
@@ -60,6 +60,11 @@ class Feedback:
         self.home_switch = np.zeros(n, dtype=bool)         #: 0x60FD's home switch bit (drives.*.home_switch)
         self.fresh = np.zeros(n, dtype=bool)               #: the TPDO with 0x6064 arrived this cycle
         self.missed = np.zeros(n, dtype=np.int64)          #: cycles in a row without it
+        #: the extra TPDO objects' latest values (drivers.settings.extra_columns: which, in order),
+        #: float64: integer types exactly, REAL32 widened; NaN until the first TPDO with it.  One
+        #: element at least (the kernels' array); :attr:`n_extras` of them are objects
+        self.extras = np.full(max(n_extras, 1), np.nan)
+        self.n_extras = n_extras
 
 
 class _Lane:
@@ -124,7 +129,10 @@ class CyclicCodec:
         self.drives = tuple(drives)
         self.n = n = len(drives)
         self.on_frame = on_frame
-        self.feedback = fb = Feedback(n)
+        #: the extra TPDO objects (drivers.settings.extra_columns), their values in feedback.extras
+        self.extra_columns = extra_columns(self.drives)
+        self.feedback = fb = Feedback(n, len(self.extra_columns))
+        xslot = 0
         self.lanes = [_Lane(p, fd, k)
                       for k, (p, fd) in enumerate(zip(ports, fds, strict=False))]
         # stale, bad, error frames first, then the batched path's call results (drivers.batchio)
@@ -157,21 +165,26 @@ class CyclicCodec:
             lane.handlers[0x080 + nid] = (K_EMCY, i)
             lane.handlers[0x580 + nid] = (K_SDO, i)
             for t in d.tpdos:
-                size = struct.calcsize("<" + "".join(PDO_OBJECTS[o][0] for o in t.objects))
+                size = t.size
                 feedback = 0x6064 in t.objects
                 slot = -1
                 if t.every == 1:             # due on every SYNC: the cycle waits for it too
                     slot = group.slots
                     group.slots += 1
                     lane.n_every_sync += 1
-                group.tpdos.append((lane.at, d.tpdo_cob_id(t.number), i, size, _offsets(t.objects),
-                                    feedback, slot))
+                objects = []
+                for obj, off in _offsets(t, t.objects):
+                    if obj in PDO_OBJECTS:
+                        objects.append((obj, off))
+                    else:                    # an extra: decoded into feedback.extras
+                        objects.append((obj, off, t.code(obj), xslot))
+                        xslot += 1
+                group.tpdos.append((lane.at, d.tpdo_cob_id(t.number), i, size, objects, feedback, slot))
                 lane.handlers[d.tpdo_cob_id(t.number)] = (K_TPDO, i)
                 lane.n_feedback += feedback
             for r in d.rpdos:
-                size = struct.calcsize("<" + "".join(PDO_OBJECTS[o][0] for o in r.objects))
-                size = fd_length(size) if lane.fd else size
-                group.rpdos.append((lane.at, d.rpdo_cob_id(r.number), i, size, _offsets(r.objects)))
+                size = fd_length(r.size) if lane.fd else r.size
+                group.rpdos.append((lane.at, d.rpdo_cob_id(r.number), i, size, _offsets(r, r.objects)))
                 if group is frames:
                     frame, buf, off = lane.port.frame(d.rpdo_cob_id(r.number), size, lane.fd)
                     self._rpdo.append((lane.port.send, frame, buf, off, size))
@@ -183,7 +196,7 @@ class CyclicCodec:
                       permille_per_n=self._permille_per_n, max_permille=self._max_permille,
                       last_cw=self.last_cw, torque=self._torque, st=self._st,
                       has_velocity=self._has_velocity, has_inputs=self._has_inputs,
-                      home_bits=self._home_bits)
+                      home_bits=self._home_bits, extras=fb.extras)
         self._batch = self._frames = None
         if batch.lanes:
             self._batch = BatchedLanes(
@@ -357,12 +370,12 @@ class CyclicCodec:
         return fb
 
 
-def _offsets(objects: Sequence[int]) -> list[tuple[int, int]]:
-    """(object, offset in the PDO's data) of each mapped object, little-endian, packed."""
+def _offsets(pdo, objects: Sequence[int]) -> list[tuple[int, int]]:
+    """(object, offset in the PDO's data) of each mapped object of ``pdo``, little-endian, packed."""
     out, at = [], 0
     for o in objects:
         out.append((o, at))
-        at += struct.calcsize("<" + PDO_OBJECTS[o][0])
+        at += struct.calcsize("<" + pdo.code(o))
     return out
 
 

@@ -7,7 +7,8 @@ The daemon's start-up and ``arrowd --check`` both call :func:`network_problems` 
 - every object the master configures that the drive lacks and the configuration needs
   (:func:`drivers.configuration.plan`, e.g. 0x6098 with a ``homing_method``);
 - every PDO's mapping: each object in the EDS, PDO-mappable there, readable for a TPDO and
-  writable for an RPDO, and the PDO within one frame of its bus (8 bytes classic, 64 CAN FD).
+  writable for an RPDO, an extra TPDO object (one the cycle does not consume) of a type the codec
+  decodes, and the PDO within one frame of its bus (8 bytes classic, 64 CAN FD).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 from canopen.objectdictionary import ObjectDictionary
 
 from drivers.configuration import od_entry, plan
-from drivers.settings import DriveSettings, NetworkSettings, PdoSettings
+from drivers.settings import EXTRA_TYPES, PDO_OBJECTS, DriveSettings, NetworkSettings, PdoSettings
 
 #: data bytes of one frame: classic CAN, CAN FD
 CLASSIC_BYTES, FD_BYTES = 8, 64
@@ -38,8 +39,11 @@ def pdo_problems(d: DriveSettings, p: PdoSettings, kind: str, od: ObjectDictiona
             out.append(f"{kind} {p.number} maps 0x{index:04X} ({var.name}), which is {var.access_type} "
                        f"(a{'' if kind == 'TPDO' else 'n'} {kind} needs it "
                        f"{'readable' if kind == 'TPDO' else 'writable'})")
+        elif index not in PDO_OBJECTS and var.data_type not in EXTRA_TYPES:
+            out.append(f"{kind} {p.number} maps 0x{index:04X} ({var.name}), whose data type 0x{var.data_type:04X} "
+                       "arrowd does not decode (BOOLEAN, INTEGER8/16/32, UNSIGNED8/16/32, REAL32)")
     limit = FD_BYTES if fd else CLASSIC_BYTES
-    if p.size > limit:
+    if p.typed and p.size > limit:
         frame = "a CAN FD frame" if fd else "a classic CAN frame"
         out.append(f"{kind} {p.number} maps {p.size} bytes "
                    f"({', '.join(f'0x{i:04X}' for i in p.objects)}); {frame} on bus {bus!r} carries at "

@@ -6,6 +6,7 @@ units (counts, per mille of rated force, mN) appear only inside the drivers.
 
 from __future__ import annotations
 
+import re
 import struct
 from dataclasses import dataclass, field
 
@@ -21,6 +22,10 @@ PDO_OBJECTS: dict[int, tuple[str, str]] = {
 }
 RPDO_OBJECTS = (0x6040, 0x6071)
 TPDO_OBJECTS = (0x6041, 0x6064, 0x606C, 0x6077, 0x60FD)
+#: the struct code of each CiA 301 data type an extra TPDO object may have (an object the cycle
+#: does not consume, carried into telemetry and status): BOOLEAN, INTEGER8/16/32,
+#: UNSIGNED8/16/32, REAL32
+EXTRA_TYPES: dict[int, str] = {0x1: "B", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I", 0x8: "f"}
 
 #: 0x1018 sub-index -> (configuration key, CiA 301 name) of the identity entries arrowd checks
 IDENTITY_OBJECTS: dict[int, tuple[str, str]] = {1: ("vendor_id", "Vendor-ID"), 2: ("product_code", "Product code"),
@@ -34,6 +39,13 @@ CAN_FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 def object_size(index: int) -> int:
     return struct.calcsize("<" + PDO_OBJECTS[index][0])
+
+
+def column_name(parameter_name: str) -> str:
+    """An EDS ParameterName as a telemetry column's second part: lower case, every run of other
+    characters than letters and digits one ``_`` ("Modes of operation display" ->
+    ``modes_of_operation_display``)."""
+    return "_".join(re.findall(r"[a-z0-9]+", parameter_name.lower())) or "object"
 
 
 #: python-can interfaces with no wire: in memory, and transports over a network (frames as
@@ -67,20 +79,52 @@ class PdoSettings:
     number: int                     #: 1..4 (RPDOn / TPDOn)
     objects: tuple[int, ...]        #: mapped object indexes (sub-index 0, full length)
     every: int = 1                  #: transmission type 1..240: every n-th SYNC (TPDO); RPDO: 1
+    #: the objects outside :data:`PDO_OBJECTS` (extras, TPDOs only): (index, struct code, EDS
+    #: ParameterName), from the drive's EDS (arrowd.config.bus); code and name empty for one the
+    #: EDS cannot type (``--check`` names why: not in the EDS, not mappable, a type a PDO cannot carry)
+    extras: tuple[tuple[int, str, str], ...] = ()
 
     def __post_init__(self) -> None:
         if not 1 <= self.number <= 4:
             raise ValueError(f"PDO number must be 1..4, got {self.number}")
         if not 1 <= self.every <= 240:
             raise ValueError(f"PDO transmission type must be 1..240, got {self.every}")
-        unknown = [i for i in self.objects if i not in PDO_OBJECTS]
+        bad = [i for i in self.objects if not 0x1000 <= i <= 0xFFFF]
+        if bad:
+            raise ValueError(f"objects {', '.join(f'0x{i:X}' for i in bad)} are no object indexes "
+                             "(0x1000..0xFFFF)")
+        for index, code, _ in self.extras:
+            if index in PDO_OBJECTS or index not in self.objects or code not in ("", *EXTRA_TYPES.values()):
+                raise ValueError(f"PDO {self.number}: extra object 0x{index:04X} ({code!r}) is not one of its "
+                                 "mapped objects outside arrowd's own with a PDO type")
+        known = {e[0] for e in self.extras}
+        unknown = [i for i in self.objects if i not in PDO_OBJECTS and i not in known]
         if unknown:
-            raise ValueError(f"objects {', '.join(f'0x{i:04X}' for i in unknown)} are not mappable "
-                             f"(known: {', '.join(f'0x{i:04X}' for i in PDO_OBJECTS)})")
+            raise ValueError(f"objects {', '.join(f'0x{i:04X}' for i in unknown)} are not mappable without "
+                             f"their type from the EDS (extras; arrowd's own: "
+                             f"{', '.join(f'0x{i:04X}' for i in PDO_OBJECTS)})")
+
+    @property
+    def typed(self) -> bool:
+        """Every mapped object has a known type (arrowd's own, or an extra typed from the EDS)."""
+        return all(code for _, code, _ in self.extras)
+
+    def code(self, index: int) -> str:
+        """The struct code of mapped object ``index``."""
+        if index in PDO_OBJECTS:
+            return PDO_OBJECTS[index][0]
+        return next(c for i, c, _ in self.extras if i == index)
+
+    def object_name(self, index: int) -> str:
+        """Mapped object ``index``'s name (arrowd's, or the EDS ParameterName of an extra)."""
+        if index in PDO_OBJECTS:
+            return PDO_OBJECTS[index][1]
+        return next(n for i, _, n in self.extras if i == index)
 
     @property
     def size(self) -> int:
-        return sum(object_size(i) for i in self.objects)
+        """Data bytes of the PDO (every object typed: :attr:`typed`)."""
+        return sum(struct.calcsize("<" + self.code(i)) for i in self.objects)
 
 
 @dataclass(frozen=True)
@@ -141,20 +185,30 @@ class DriveSettings:
         if sorted(mapped_r) != sorted(RPDO_OBJECTS):
             raise ValueError(f"drive {self.name}: the RPDOs must map 0x6040 and 0x6071 once each, "
                              f"got {', '.join(f'0x{i:04X}' for i in mapped_r)}")
+        for p in self.rpdos:
+            if p.extras or any(i not in PDO_OBJECTS for i in p.objects):
+                raise ValueError(f"drive {self.name}: RPDO {p.number} maps an object arrowd does not send")
         mapped_t = [i for p in self.tpdos for i in p.objects]
         for i in mapped_t:
-            if i not in TPDO_OBJECTS:
+            if i in PDO_OBJECTS and i not in TPDO_OBJECTS:
                 raise ValueError(f"drive {self.name}: 0x{i:04X} cannot be mapped into a TPDO")
         if len(set(mapped_t)) != len(mapped_t):
             raise ValueError(f"drive {self.name}: an object is mapped into two TPDOs")
         if 0x6041 not in mapped_t or 0x6064 not in mapped_t:
             raise ValueError(f"drive {self.name}: the TPDOs must map 0x6041 and 0x6064")
         for p in self.rpdos + self.tpdos:
-            if p.size > 64:
+            if p.typed and p.size > 64:
                 raise ValueError(f"drive {self.name}: PDO {p.number} has {p.size} bytes (max 64)")
         feedback = [p for p in self.tpdos if 0x6064 in p.objects][0]
         if feedback.every != 1:
             raise ValueError(f"drive {self.name}: the TPDO with 0x6064 must go on every SYNC")
+
+    @property
+    def extra_objects(self) -> tuple[tuple[int, str, str], ...]:
+        """The extra TPDO objects (index, struct code, EDS ParameterName), in mapping order: what
+        the codec decodes into its extras and the cycle carries into telemetry and status (the
+        typed ones: an untyped one never passes the EDS check)."""
+        return tuple(e for p in self.tpdos for i in p.objects for e in p.extras if e[0] == i and e[1])
 
     # unit conversions, once, here
     @property
@@ -224,3 +278,10 @@ class NetworkSettings:
 
     def drives_on(self, name: str) -> tuple[DriveSettings, ...]:
         return tuple(d for d in self.drives if d.bus == name)
+
+
+def extra_columns(drives) -> list[tuple[int, int, str, str, str]]:
+    """Every drive's extra TPDO objects in order, as the codec's extras array holds them: (drive
+    index, object index, struct code, EDS ParameterName, telemetry column ``<drive>.<name>``)."""
+    return [(k, index, code, name, f"{d.name}.{column_name(name)}")
+            for k, d in enumerate(drives) for index, code, name in d.extra_objects]

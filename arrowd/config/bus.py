@@ -37,6 +37,7 @@ from drivers.busload import load_table, max_feasible_rate_hz, network_load
 from drivers.linkinfo import compare, read_link
 from drivers.settings import (
     ABORT_CONNECTION,
+    EXTRA_TYPES,
     IDENTITY_OBJECTS,
     PDO_OBJECTS,
     BusSettings,
@@ -122,23 +123,32 @@ def parse_buses(sec: Section) -> BusesConfig:
     return cfg
 
 
-def _objects(sec: Section, key: str, allowed: tuple[int, ...]) -> tuple[int, ...]:
+def _objects(sec: Section, key: str, allowed: tuple[int, ...] | None) -> tuple[int, ...]:
+    """The object indexes of a PDO; ``allowed`` None: any index (a TPDO: objects outside arrowd's
+    own are extras, checked against the EDS by :mod:`drivers.netcheck`)."""
     value = sec.raw(key)
     if not isinstance(value, list) or not value or not all(isinstance(v, int) and not isinstance(v, bool)
                                                            for v in value):
         raise sec.error(key, f"expected a list of object indexes such as [0x6041, 0x6064], got {value!r}")
     for v in value:
-        if v not in allowed:
+        if allowed is None:
+            if not 0x1000 <= v <= 0xFFFF:
+                raise sec.error(key, f"0x{v:X} is no object index (0x1000..0xFFFF)")
+        elif v not in allowed:
             raise sec.error(key, f"0x{v:04X} cannot be mapped here (allowed: "
                                  f"{', '.join(f'0x{a:04X} {PDO_OBJECTS[a][1]}' for a in allowed)})")
     return tuple(value)
 
 
-def _pdos(sec: Section, key: str, allowed: tuple[int, ...]) -> tuple[PdoSettings, ...]:
+def _pdos(sec: Section, key: str, allowed: tuple[int, ...] | None) -> tuple[PdoSettings, ...]:
+    """The PDOs under ``key``; an object outside arrowd's own an untyped extra until the EDS is
+    read (:func:`_typed_extras`)."""
     out = []
     for p in sec.sections(key, min_len=1):
-        pdo = PdoSettings(number=p.int("number", minval=1, maxval=4), objects=_objects(p, "objects", allowed),
-                          every=p.int("every", 1, minval=1, maxval=240))
+        objects = _objects(p, "objects", allowed)
+        pdo = PdoSettings(number=p.int("number", minval=1, maxval=4), objects=objects,
+                          every=p.int("every", 1, minval=1, maxval=240),
+                          extras=tuple((i, "", "") for i in objects if i not in PDO_OBJECTS))
         p.check_unused()
         out.append(pdo)
     return tuple(out)
@@ -189,7 +199,7 @@ def _drive_fields(sec: Section, base: dict[str, Any]) -> dict[str, Any]:
     if sec.has("rpdos"):
         f["rpdos"] = _pdos(sec, "rpdos", (0x6040, 0x6071))
     if sec.has("tpdos"):
-        f["tpdos"] = _pdos(sec, "tpdos", (0x6041, 0x6064, 0x606C, 0x6077, 0x60FD))
+        f["tpdos"] = _pdos(sec, "tpdos", None)
     if sec.has("identity"):
         ident = sec.section("identity")
         f["identity"] = tuple((sub, ident.int(key, minval=0, maxval=0xFFFFFFFF))
@@ -214,7 +224,8 @@ def parse_drives(sec: Section) -> DrivesConfig:
         d.check_unused()
     drives, wheres, dcf_wheres, force_wheres, axis_wheres = [], [], [], [], []
     names: dict[str, int] = {}
-    for k, axis in enumerate(sec.sections("axes", min_len=1)):
+    axes = sec.sections("axes", min_len=1)
+    for k, axis in enumerate(axes):
         fields = _drive_fields(axis, defaults)
         fields.update(name=axis.str("name", f"q{k + 1}"),
                       node_id=axis.int("node_id", k + 1, minval=1, maxval=127),
@@ -232,18 +243,53 @@ def parse_drives(sec: Section) -> DrivesConfig:
         else:
             force_wheres.append(f"{axis.where()}: {axis.key_path('max_force_n')} (default "
                                 f"{DriveSettings.max_force_n} N)")
-        try:
-            drives.append(DriveSettings(**fields))
-        except ValueError as exc:
-            raise axis.error(None, str(exc)) from None
+        drives.append(fields)
         wheres.append(f"{axis.where('bus')}: {axis.key_path('bus')}")
         axis_wheres.append(f"{axis.where()}: drives.axes[{k}] ({fields['name']})")
     eds = shipped_or_local(sec, "eds", "EDS") if sec.has("eds") else str(shipped.path(DEFAULT_EDS_NAME))
     sec.check_unused()
+    typed = iter(_typed_extras([f["tpdos"] for f in drives if "tpdos" in f], eds))
+    for k, (fields, axis) in enumerate(zip(drives, axes, strict=True)):
+        if "tpdos" in fields:
+            fields["tpdos"] = next(typed)
+        try:
+            drives[k] = DriveSettings(**fields)
+        except ValueError as exc:
+            raise axis.error(None, str(exc)) from None
     _check_parameter_files(drives, dcf_wheres, eds)
     return DrivesConfig(drives=tuple(drives), eds=eds, bus_where=tuple(wheres),
                         force_where=tuple(force_wheres), axes_where=f"{sec.where('axes')}: {sec.key_path('axes')}",
                         where=tuple(axis_wheres))
+
+
+def _typed_extras(tpdos: list[tuple[PdoSettings, ...]], eds: str) -> list[tuple[PdoSettings, ...]]:
+    """Each TPDO's extra objects (outside :data:`drivers.settings.PDO_OBJECTS`) typed from the EDS:
+    struct code and ParameterName of each that the EDS holds, PDO-mappable, of a type a PDO can
+    carry (:data:`drivers.settings.EXTRA_TYPES`); the others stay untyped for
+    :mod:`drivers.netcheck`'s lines.  The EDS is read only when a TPDO maps an extra."""
+    if not any(i not in PDO_OBJECTS for pdos in tpdos for p in pdos for i in p.objects):
+        return tpdos
+    import canopen  # heavy: only a mapping with extras needs the EDS here
+
+    from drivers.configuration import od_entry
+
+    od = canopen.import_od(eds)
+    out = []
+    for pdos in tpdos:
+        typed = []
+        for p in pdos:
+            extras = []
+            for i in p.objects:
+                if i in PDO_OBJECTS:
+                    continue
+                var = od_entry(od, i, 0)
+                if var is not None and var.pdo_mappable and var.readable and var.data_type in EXTRA_TYPES:
+                    extras.append((i, EXTRA_TYPES[var.data_type], var.name))
+                else:
+                    extras.append((i, "", ""))
+            typed.append(replace(p, extras=tuple(extras)))
+        out.append(tuple(typed))
+    return out
 
 
 def _check_parameter_files(drives: list[DriveSettings], wheres: list[str | None], eds: str) -> None:

@@ -40,6 +40,7 @@ from arrowd.loop.shared import StatusBlock
 from arrowd.loop.transitions import Transitions
 from arrowd.safety import Fault, SafetyMonitor
 from arrowd.states import DaemonState as S, EventTopic, FaultKind, ReferenceMode
+from arrowd.telemetry.ring import drive_object_groups
 from arrowd.trajectory.ring import ReferenceUnderrun
 
 log = logging.getLogger(__name__)
@@ -83,8 +84,10 @@ class Cycle(DriveMotions, Transitions):
                                    search_geometry(model, config.robot))
         self.reference = Reference(model, homing, dt, config.safety.stop_decel_m_s2)
         self.handlers = RequestHandlers(self)
-        self.publisher = Publisher(status or StatusBlock(local=True, ring=1024), telemetry, n,
-                                   config.loop.status_every, dt)
+        extra = drive_object_groups(config)          # the drives' extra TPDO objects, if any
+        self.publisher = Publisher(status or StatusBlock(local=True, ring=1024,
+                                                         extras=sum(len(c) for _, c in extra)),
+                                   telemetry, n, config.loop.status_every, dt, extra)
         self.offsets = np.zeros(n)
         self.homed = False
         #: homing a homed robot: the move to X0 runs first, then the switch search (motions)

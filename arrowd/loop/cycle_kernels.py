@@ -40,7 +40,10 @@ _jit = numba.njit(cache=True)
  A_TEL_HDR, A_TEL_SEQ, A_TEL_DATA, A_STATUS_HDR, A_COMPUTE_US, A_LATENCY_US,
  G_T, G_Q, G_QD, G_F, G_FB, G_AD, G_FF, G_XD, G_THETA_HAT, G_SIGMA_HAT, G_EST, G_EST_LEN,
  G_COMPUTE, G_LATENCY, G_CYCLE, C_EST_KIND, A_WAS_BRIDGED, A_POSE, A_BRIDGE_QDOTD, A_BRIDGE_QDDOTD,
- N_CTX) = range(73)
+ C_EXTRAS, A_EXTRAS, A_STATUS_EXTRAS, G_EXTRAS,
+ N_CTX) = range(77)
+# C_EXTRAS: the count of the drives' extra TPDO objects (A_EXTRAS: their values, the codec's
+# feedback.extras), copied into the telemetry row at G_EXTRAS and into the status block's extras
 
 # parameters (float64)
 (F_INV_DT, F_ALPHA, F_KP, F_KD, F_R_GAIN, F_UNIT, F_LIM, F_LOW, F_HIGH, F_BASE, F_PER_SPEED, F_DT, F_RESIDUAL,
@@ -234,7 +237,8 @@ def _estimates(ctx, fpar, buf, th_at, sg_at, est_at, est_len):
 @_jit
 def _row(ctx, fpar, dyn, timing):
     """The cycle's telemetry row, written and committed as ``TelemetryRing.slot`` and ``commit``
-    do: time, q, q_d, force, the command's parts, X_d, the estimates, timing, cycle."""
+    do: time, q, q_d, force, the command's parts, X_d, the estimates, the extra TPDO objects,
+    timing, cycle."""
     n = ctx[C_N]
     cap = ctx[C_TEL_CAP]
     width = ctx[C_TEL_WIDTH]
@@ -260,6 +264,9 @@ def _row(ctx, fpar, dyn, timing):
                 row[at + i] = 0.0
     _put(row, ctx[G_XD], _f1(ctx[A_XD], 4), 4)
     _estimates(ctx, fpar, row, ctx[G_THETA_HAT], ctx[G_SIGMA_HAT], ctx[G_EST], ctx[G_EST_LEN])
+    nx = ctx[C_EXTRAS]
+    if nx > 0:
+        _put(row, ctx[G_EXTRAS], _f1(ctx[A_EXTRAS], nx), nx)
     row[ctx[G_COMPUTE]] = timing[T_COMPUTE_US]
     row[ctx[G_LATENCY]] = timing[T_LATENCY_US]
     row[ctx[G_CYCLE]] = cycles
@@ -269,7 +276,8 @@ def _row(ctx, fpar, dyn, timing):
 
 @_jit
 def _header(ctx, fpar, dyn, timing, hdr):
-    """The status header (``arrowd.loop.shared.LAYOUT``), under the status block's sequence lock."""
+    """The status header (``arrowd.loop.shared.LAYOUT``) and the extra TPDO objects' values, under
+    the status block's sequence lock."""
     n = ctx[C_N]
     hdr[H_SEQ] += 1.0
     hdr[H_STATE] = dyn[D_STATE]
@@ -290,6 +298,9 @@ def _header(ctx, fpar, dyn, timing, hdr):
     hdr[H_HEARTBEAT] = cycles
     _put(hdr, H_OFFSETS, _f1(ctx[A_OFFSETS], n), n)
     _estimates(ctx, fpar, hdr, H_THETA, H_SIGMA, H_THETA_U, H_THETA_LEN)
+    nx = ctx[C_EXTRAS]
+    if nx > 0:
+        _put(_f1(ctx[A_STATUS_EXTRAS], nx), 0, _f1(ctx[A_EXTRAS], nx), nx)
     hdr[H_SEQ] += 1.0
 
 

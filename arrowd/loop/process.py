@@ -140,12 +140,13 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         from arrowd.realtime import apply_realtime_settings, freeze_gc
         from arrowd.telemetry import TelemetryRing
         from arrowd.trajectory.ring import RingTrajectory
+        from drivers.settings import extra_columns
 
         cfg = load_config(config_path)
         warm_s = _compile(cfg)
         model = load_model(cfg)
         logging.getLogger("canopen").setLevel(logging.WARNING)
-        status = StatusBlock(name=status_name)
+        status = StatusBlock(name=status_name, extras=len(extra_columns(cfg.drives.drives)) if cfg.drives else 0)
         ring = TelemetryRing.attach(ring_name, producer=True)
         hw = build_hardware(cfg, model)
         cycle = Cycle(cfg, model, hw, status=status, telemetry=ring)

@@ -33,12 +33,17 @@ class Publisher:
     :param telemetry: a :class:`arrowd.telemetry.TelemetryRing` (producer side) or None
     :param n: number of joints
     :param status_every: cycles between rewrites of the status header
+    :param extra: the row's extra groups (``arrowd.telemetry.drive_object_groups``: the drives'
+        extra TPDO objects, also kept in the status block)
     """
 
-    def __init__(self, status: StatusBlock, telemetry, n: int, status_every: int, dt: float):
+    def __init__(self, status: StatusBlock, telemetry, n: int, status_every: int, dt: float,
+                 extra: list[tuple[str, list[str]]] | None = None):
         self.status = status
         self.telemetry = telemetry
-        self.layout = TelemetryLayout(n)
+        self.layout = TelemetryLayout(n, extra or ())
+        #: the drives' extra TPDO objects the cycle carries into the row and the status block
+        self.n_extras = sum(len(cols) for _, cols in extra or ())
         self.status_every = status_every
         self.dt = dt
         #: the status header's number of a state and of a controller

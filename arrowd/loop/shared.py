@@ -1,8 +1,10 @@
 """The status block the cycle publishes for the supervisor, in shared memory.
 
 One float64 array: a header of named scalars and vectors written under a sequence lock (odd while
-writing), and two rings of per-cycle timing (compute and wake-up latency, in us) written every cycle
-without a lock (percentiles tolerate a torn sample).  No allocation on the writer side.
+writing), two rings of per-cycle timing (compute and wake-up latency, in us) written every cycle
+without a lock (percentiles tolerate a torn sample), then the latest value of each extra TPDO
+object (``extras`` of them: :func:`drivers.settings.extra_columns`), written with the header under
+its lock.  No allocation on the writer side.
 """
 
 from __future__ import annotations
@@ -38,26 +40,34 @@ class StatusBlock:
     :param name: attach to an existing block; None creates one (its ``name`` is passed on)
     :param create_as: the name of the block to create (the daemon's: ``arrowd.server.lock.shm_name``);
         None with ``name`` None: a name of multiprocessing's choosing
+    :param extras: values of the drives' extra TPDO objects the block holds (creator and attacher
+        alike, from the same configuration)
     """
 
     def __init__(self, name: str | None = None, ring: int = 8192, *, local: bool = False,
-                 create_as: str | None = None):
+                 create_as: str | None = None, extras: int = 0):
         self.ring = ring
-        size = (HEADER + 2 * ring) * 8
+        self.n_extras = extras
+        total = HEADER + 2 * ring + max(extras, 1)
+        size = total * 8
         self._shm = None
         if local:
-            buf = np.zeros(HEADER + 2 * ring)
+            buf = np.zeros(total)
         else:
             create = name is None
             self._shm = shared_memory.SharedMemory(name=create_as if create else name,
                                                    create=create, size=size)
-            buf = np.ndarray((HEADER + 2 * ring,), dtype=np.float64, buffer=self._shm.buf)
+            buf = np.ndarray((total,), dtype=np.float64, buffer=self._shm.buf)
             if create:
                 buf[:] = 0.0
         self._buf = buf
         self.header = buf[:HEADER]
         self.compute_us = buf[HEADER:HEADER + ring]
-        self.latency_us = buf[HEADER + ring:]
+        self.latency_us = buf[HEADER + ring:HEADER + 2 * ring]
+        #: the extra TPDO objects' values (at least one element: the kernel's array; NaN: none yet)
+        self.extras = buf[HEADER + 2 * ring:]
+        if local or name is None:           # created here (an attacher keeps what is there)
+            self.extras[:] = np.nan
         self.views = {k: self.header[o:o + n] for k, (o, n) in LAYOUT.items()}
 
     @property
@@ -74,6 +84,7 @@ class StatusBlock:
         for _ in range(1000):
             s1 = self.header[0]
             copy = self.header.copy()
+            extras = self.extras[:self.n_extras].tolist()
             if s1 == self.header[0] and int(s1) % 2 == 0:
                 break
         out = {}
@@ -83,13 +94,14 @@ class StatusBlock:
         m = min(count, self.ring)
         out["compute_us"] = _percentiles(self.compute_us[:m] if count <= self.ring else self.compute_us)
         out["latency_us"] = _percentiles(self.latency_us[:m] if count <= self.ring else self.latency_us)
+        out["extras"] = extras
         out["state_name"] = STATES[int(out["state"])]
         out["controller_name"] = CONTROLLER_NAMES[int(out["controller"])]
         return out
 
     def close(self, unlink: bool = False) -> None:
         if self._shm is not None:
-            self.header = self.compute_us = self.latency_us = self._buf = None
+            self.header = self.compute_us = self.latency_us = self.extras = self._buf = None
             self.views = {}
             self._shm.close()
             if unlink:

@@ -41,6 +41,7 @@ from arrowd.loop.cycle_kernels import (  # the layouts of the context and the pe
     A_BRIDGE_QDOTD,
     A_COMPUTE_US,
     A_EST,
+    A_EXTRAS,
     A_FILT,
     A_FORCE,
     A_FRESH,
@@ -68,6 +69,7 @@ from arrowd.loop.cycle_kernels import (  # the layouts of the context and the pe
     A_RING_V,
     A_SAT,
     A_SATC,
+    A_STATUS_EXTRAS,
     A_STATUS_HDR,
     A_TEL_DATA,
     A_TEL_HDR,
@@ -81,6 +83,7 @@ from arrowd.loop.cycle_kernels import (  # the layouts of the context and the pe
     A_XD,
     A_YD,
     C_EST_KIND,
+    C_EXTRAS,
     C_FB_LIMIT,
     C_KIND,
     C_M,
@@ -131,6 +134,7 @@ from arrowd.loop.cycle_kernels import (  # the layouts of the context and the pe
     G_CYCLE,
     G_EST,
     G_EST_LEN,
+    G_EXTRAS,
     G_F,
     G_FB,
     G_FF,
@@ -158,6 +162,7 @@ from arrowd.loop.cycle_kernels import (  # the layouts of the context and the pe
 from arrowd.loop.publish import POSE_IS_REFERENCE, header_progress
 from arrowd.loop.shared import LAYOUT
 from arrowd.states import ReferenceMode
+from arrowd.telemetry.ring import DRIVE_OBJECTS
 
 _HOLD, _TRAJECTORY, _HOMING = ReferenceMode.HOLD, ReferenceMode.TRAJECTORY, ReferenceMode.HOMING
 
@@ -242,6 +247,16 @@ class SteadyContext:
         put(A_STATUS_HDR, st.header)
         put(A_COMPUTE_US, st.compute_us)
         put(A_LATENCY_US, st.latency_us)
+        # the drives' extra TPDO objects (the codec's array), into the row and the status block
+        extras = getattr(fb, "extras", None)
+        nx = pub.n_extras
+        if nx:
+            if extras is None or extras.size < nx or st.extras.size < nx:
+                raise ValueError(f"{nx} extra TPDO objects configured, but the feedback or the status "
+                                 "block holds fewer")
+            ctx[C_EXTRAS] = nx
+            put(A_EXTRAS, extras)
+            put(A_STATUS_EXTRAS, st.extras)
         tel = pub.telemetry
         if tel is not None:
             hdr, seq, data = tel.kernel_arrays()
@@ -256,6 +271,8 @@ class SteadyContext:
                             (G_LATENCY, "latency_us"), (G_CYCLE, "cycle")):
                 ctx[slot] = groups[g].start
             ctx[G_EST_LEN] = groups["est"].stop - groups["est"].start
+            if nx:
+                ctx[G_EXTRAS] = groups[DRIVE_OBJECTS].start
             if ctx[C_M] > ctx[G_EST_LEN]:
                 raise ValueError("the telemetry row has fewer estimate columns than the controller")
         self.ctx, self.fpar, self._keep = ctx, fpar, keep

@@ -30,8 +30,9 @@ from arrowd.supervisor.events import TELEMETRY_EVERY, EventSwitch
 from arrowd.supervisor.handlers import RequestHandlers
 from arrowd.supervisor.lifecycle import SHUTDOWN_TIMEOUT_S, CycleLifecycle
 from arrowd.supervisor.runs import Runs, config_in_use
-from arrowd.telemetry import TelemetryLayout
+from arrowd.telemetry import TelemetryLayout, drive_object_groups
 from arrowd.trajectory.uploads import Uploads
+from drivers.settings import extra_columns
 
 log = logging.getLogger("arrowd")
 
@@ -49,7 +50,10 @@ class Supervisor(CycleLifecycle, EventSwitch, RequestHandlers, Runs):
         self.socket_path = socket_path or self.cfg.daemon.socket
         #: where recordings go (record paths are reported absolute)
         self.runs_dir = Path(self.cfg.daemon.runs_dir).absolute()
-        self.layout = TelemetryLayout(self.model.n_joints)
+        #: the drives' extra TPDO objects (drivers.settings.extra_columns): their row columns
+        #: and their values in status
+        self.drive_objects = extra_columns(self.cfg.drives.drives) if self.cfg.drives else []
+        self.layout = TelemetryLayout(self.model.n_joints, drive_object_groups(self.cfg))
         self.notifier = Notifier()
         self._ids = itertools.count(1)
         #: numbers the trajectory rings' shared-memory blocks (named after the lock, as the others)

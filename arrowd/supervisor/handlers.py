@@ -57,7 +57,7 @@ class RequestHandlers:
         progress = None
         if state in BUSY and snap["progress_total"]:
             progress = {"done": int(snap["progress_done"]), "total": int(snap["progress_total"])}
-        return {
+        out = {
             "state": state,
             "homed": bool(snap["homed"]),
             "controller": snap["controller_name"],
@@ -79,6 +79,10 @@ class RequestHandlers:
             "telemetry_dropped_rows": int(self.ring.lost) if hasattr(self.ring, "lost") else 0,
             "live": self.live_server.address if self.live_server is not None else None,
         }
+        columns = getattr(self, "drive_objects", None)       # absent on a bare test supervisor
+        if columns:
+            out["drive_objects"] = drive_object_values(columns, snap["extras"])
+        return out
 
     def _measured_pose(self, snap: dict) -> list | None:
         """Forward kinematics of the measured joints (the status block's q), from the desired pose
@@ -264,3 +268,15 @@ class RequestHandlers:
         if result.error:
             raise Failed(f"recording {result.path}: {result.error}", data=self.last_record)
         return self.last_record
+
+
+def drive_object_values(columns, values) -> dict:
+    """``status``'s ``drive_objects``: per drive, each extra TPDO object's latest value under its
+    EDS ParameterName (``columns``: :func:`drivers.settings.extra_columns`; ``values``: the status
+    block's, in that order): an integer for the integer types, a float for REAL32, None before
+    the first TPDO that carries it."""
+    out: dict[str, dict] = {}
+    for (_, _, code, name, column), v in zip(columns, values, strict=False):
+        drive = column.rsplit(".", 1)[0]
+        out.setdefault(drive, {})[name] = None if v != v else (float(v) if code == "f" else int(v))
+    return out

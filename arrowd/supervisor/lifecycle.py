@@ -117,7 +117,8 @@ class CycleLifecycle:
         self._go_on("before compiling")
         self._warm_up_preparation()
         self._go_on("after compiling")
-        self.status_block = StatusBlock(create_as=shm_name(self.socket_path, "status"))
+        self.status_block = StatusBlock(create_as=shm_name(self.socket_path, "status"),
+                                        extras=len(self.drive_objects))
         self.ring = TelemetryRing.create(self.layout, capacity=self.cfg.loop.telemetry_rows,
                                          name=shm_name(self.socket_path, "telemetry"))
         # the writer's thread starts once the cycle process exists (it may be forked: no thread yet)

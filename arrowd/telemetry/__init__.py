@@ -10,8 +10,16 @@ files and the flight recorder.
 
 from arrowd.telemetry.formats import RunData, load_run, save_run
 from arrowd.telemetry.recorder import FlightRecorder
-from arrowd.telemetry.ring import DEFAULT_LAYOUT, ESTIMATE_NAMES, TelemetryLayout, TelemetryRing
+from arrowd.telemetry.ring import (
+    DEFAULT_LAYOUT,
+    DRIVE_OBJECTS,
+    ESTIMATE_NAMES,
+    TelemetryLayout,
+    TelemetryRing,
+    drive_object_groups,
+)
 from arrowd.telemetry.writer import RecordResult, TelemetryWriter
 
 __all__ = ["TelemetryLayout", "DEFAULT_LAYOUT", "TelemetryRing", "TelemetryWriter", "RecordResult",
-           "FlightRecorder", "RunData", "save_run", "load_run", "ESTIMATE_NAMES"]
+           "FlightRecorder", "RunData", "save_run", "load_run", "ESTIMATE_NAMES", "DRIVE_OBJECTS",
+           "drive_object_groups"]

@@ -34,7 +34,13 @@ Column layout (:class:`TelemetryLayout`), defined here once; the cycle fills row
       | est_m_as, est_m_ap, est_m_p, est_I_p, est_viscous, est_coulomb (the extended controllers'
         Theta_hat: kg, kg m^2, N s/m, N; the friction pair is 0 for extended_l1)
       | theta_hat1..6, sigma_hat1..6 (L1 estimates, output units)
+      | [drive_objects: <drive>.<object> per extra TPDO object, only when a drive maps one]
       | compute_us, latency_us (cycle timing) | cycle (cycle counter)
+
+The ``drive_objects`` group (:func:`drive_object_groups`) holds the latest value of each object
+a drive's TPDO maps that the cycle does not consume (0x6061, 0x603F, a vendor's temperature),
+named after the drive and the object's EDS ParameterName (``q1.modes_of_operation_display``);
+without such objects the row is exactly the columns above without it.
 """
 
 from __future__ import annotations
@@ -44,6 +50,8 @@ from multiprocessing import shared_memory
 from typing import Sequence
 
 import numpy as np
+
+from drivers.settings import extra_columns
 
 log = logging.getLogger("arrowd.telemetry")
 
@@ -146,6 +154,16 @@ class TelemetryLayout:
 
 
 DEFAULT_LAYOUT = TelemetryLayout()
+#: the group of the extra TPDO objects' columns
+DRIVE_OBJECTS = "drive_objects"
+
+
+def drive_object_groups(cfg) -> list[tuple[str, list[str]]]:
+    """The extra groups of a configuration's rows: ``drive_objects`` with one column per extra
+    TPDO object of its drives (:func:`drivers.settings.extra_columns`), or none."""
+    drives = getattr(cfg, "drives", None)
+    cols = [c[4] for c in extra_columns(drives.drives)] if drives is not None else []
+    return [(DRIVE_OBJECTS, cols)] if cols else []
 
 
 # ------------------------------------------------------------------ ring buffer
@@ -327,5 +345,5 @@ class TelemetryRing:
         self.close()
 
 
-__all__ = ["TelemetryLayout", "DEFAULT_LAYOUT", "TelemetryRing", "ESTIMATE_NAMES", "RING_MAGIC",
+__all__ = ["TelemetryLayout", "DEFAULT_LAYOUT", "DRIVE_OBJECTS", "drive_object_groups", "TelemetryRing", "ESTIMATE_NAMES", "RING_MAGIC",
            "HEADER_BYTES"]

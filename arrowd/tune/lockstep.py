@@ -21,7 +21,7 @@ from arrowd.canopen_hw import CanopenHardware
 from arrowd.config import load_model
 from arrowd.loop.cycle import Cycle
 from arrowd.metrics import tracking_rms_paper_units
-from arrowd.telemetry import TelemetryLayout, TelemetryRing
+from arrowd.telemetry import TelemetryLayout, TelemetryRing, drive_object_groups
 from arrowd.trajectory import files
 from arrowd.trajectory.plan import joint_block, run_plan
 
@@ -97,7 +97,7 @@ def run_variation(cfg, controller: str, trajectory_paths) -> list[RunResult]:
     with the same reason."""
     model = load_model(cfg)
     given = [files.load_trajectory(p, model) for p in trajectory_paths]
-    layout = TelemetryLayout(model.n_joints)
+    layout = TelemetryLayout(model.n_joints, drive_object_groups(cfg))
     ring = TelemetryRing.create(layout, capacity=RING_ROWS)
     rows = _Rows(ring)
     hw = CanopenHardware.from_config(cfg, model)

@@ -60,13 +60,19 @@ DONE, OTHERS, INTERRUPTED, FAILED = 0, 1, 2, -1
 ST_STALE, ST_BAD, ST_ERROR, ST_ERRNO, ST_LANE, ST_NOTHER, ST_HANDLED, ST_INDEX = range(8)
 ST_SIZE = 8
 # TPDO entry table columns: drive, feedback (maps 0x6064), slot (every-SYNC slot or -1), size in
-# bytes, number of objects, then per object (kind, data offset)
+# bytes, number of objects, then per object (kind, data offset, extras slot or 0)
 E_DRIVE, E_FEEDBACK, E_SLOT, E_SIZE, E_NOBJ, E_OBJ = range(6)
-E_COLS = E_OBJ + 2 * 5
-# object kinds of a TPDO entry
+E_PER_OBJ = 3
+MAX_TPDO_OBJECTS = 64            #: objects of one TPDO at most (64 one-byte objects in a CAN FD frame)
+E_COLS = E_OBJ + E_PER_OBJ * MAX_TPDO_OBJECTS
+# object kinds of a TPDO entry: the cycle's own, then the extras' types (an object the cycle does not
+# consume, decoded into the extras array as float64: integers exactly, REAL32 widened)
 O_STATUSWORD, O_POSITION, O_VELOCITY, O_TORQUE, O_INPUTS = range(5)
+O_I8, O_U8, O_I16, O_U16, O_I32, O_U32, O_F32 = range(5, 12)
 TPDO_KIND = {0x6041: O_STATUSWORD, 0x6064: O_POSITION, 0x606C: O_VELOCITY, 0x6077: O_TORQUE,
              0x60FD: O_INPUTS}
+#: an extra object's kind by its struct code (drivers.settings.EXTRA_TYPES)
+EXTRA_KIND = {"b": O_I8, "B": O_U8, "h": O_I16, "H": O_U16, "i": O_I32, "I": O_U32, "f": O_F32}
 # RPDO table columns: drive, byte offset of the frame's data in the frame buffer, number of
 # objects, then per object (kind, offset): kind 0 controlword (u16), 1 target torque (i16)
 R_DRIVE, R_DATA, R_NOBJ, R_OBJ = range(4)
@@ -97,12 +103,13 @@ def layout_supported() -> str | None:
 
 # ---- the entry points: one context array (sizes, then the addresses of every array) instead of
 # some 25 array arguments, since numba's dispatcher checks each argument on every call.
-C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS, C_STAMPED, C_TX_BYTES = range(10)
+C_N, C_L, C_R, C_E, C_S, C_K, C_HAS_VELOCITY, C_HAS_INPUTS, C_STAMPED, C_TX_BYTES, C_X = range(11)
 (A_TX_FDS, A_RX_FDS, A_FRESH, A_LANE_STATE, A_LANE_INIT, A_ST, A_TX_HDR, A_LANE_FIRST,
  A_TX_FRAMES, A_RTAB, A_PPN, A_MAXP, A_LAST_CW, A_TORQUE, A_RX_HDR, A_RX, A_LUT, A_ETAB, A_SEEN,
  A_OTHERS, A_STATUSWORD, A_COUNTS, A_TORQUE_FB, A_INPUTS, A_SCRATCH, A_M_PER_COUNT, A_POSITION_M,
- A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_RX_CTL, A_SYNC_NS, A_FRAME, A_HOME_BITS) = range(10, 10 + 34)
-C_SIZE = 10 + 34
+ A_VELOCITY_M_S, A_HOME_SWITCH, A_MISSED, A_RX_CTL, A_SYNC_NS, A_FRAME, A_HOME_BITS,
+ A_EXTRAS) = range(11, 11 + 35)
+C_SIZE = 11 + 35
 #: the context's arrays: (slot, attribute of the lanes (drivers.batchio.lanes), dtype); a context of
 #: buses that go frame by frame (FrameLanes) has no sockets, and its socket slots stay 0
 CONTEXT_ARRAYS = {
@@ -120,7 +127,7 @@ CONTEXT_ARRAYS = {
     A_VELOCITY_M_S: ("velocity_m_s", np.float64), A_HOME_SWITCH: ("home_switch", np.bool_),
     A_MISSED: ("missed", np.int64), A_RX_CTL: ("rx_ctl", np.int64),
     A_SYNC_NS: ("sync_ns", np.int64), A_FRAME: ("frame_row", np.uint8),
-    A_HOME_BITS: ("home_bits", np.uint32),
+    A_HOME_BITS: ("home_bits", np.uint32), A_EXTRAS: ("extras", np.float64),
 }
 #: slots of a context only the batched path reads (the sockets' descriptors, headers and buffers)
 SOCKET_SLOTS = (A_TX_FDS, A_RX_FDS, A_TX_HDR, A_LANE_FIRST, A_RX_HDR, A_RX, A_OTHERS, A_SCRATCH,
@@ -137,7 +144,8 @@ def warm_up_tables() -> dict:
                 lane_init=[(1, 1)], feedback=_DummyFeedback(1), counts=np.zeros((2, 1), np.int64),
                 m_per_count=np.ones(1), permille_per_n=np.ones(1), max_permille=np.ones(1),
                 last_cw=np.zeros(1, np.int64), torque=np.zeros(1, np.int64),
-                st=np.zeros(ST_SIZE, np.int64), home_bits=np.array([4, 0], np.uint32))
+                st=np.zeros(ST_SIZE, np.int64), home_bits=np.array([4, 0], np.uint32),
+                extras=np.zeros(1))
 
 
 class NoSocket:
@@ -159,7 +167,8 @@ class _DummyFeedback:
         self.missed = np.zeros(n, dtype=np.int64)
 
 
-__all__ = ["NoSocket", "warm_up_tables", "A_COUNTS", "A_ETAB", "A_FRAME", "A_FRESH", "A_HOME_BITS", "A_HOME_SWITCH", "A_INPUTS",
+__all__ = ["NoSocket", "warm_up_tables", "A_EXTRAS", "C_X", "E_PER_OBJ", "EXTRA_KIND", "MAX_TPDO_OBJECTS",
+           "O_I8", "O_U8", "O_I16", "O_U16", "O_I32", "O_U32", "O_F32", "A_COUNTS", "A_ETAB", "A_FRAME", "A_FRESH", "A_HOME_BITS", "A_HOME_SWITCH", "A_INPUTS",
            "A_LANE_FIRST", "A_LANE_INIT", "A_LANE_STATE", "A_LAST_CW", "A_LUT", "A_MAXP",
            "A_MISSED", "A_M_PER_COUNT", "A_OTHERS", "A_POSITION_M", "A_PPN", "A_RTAB", "A_RX",
            "A_RX_CTL", "A_RX_FDS", "A_RX_HDR", "A_SCRATCH", "A_SEEN", "A_ST", "A_STATUSWORD",

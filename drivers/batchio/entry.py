@@ -13,6 +13,7 @@ from numba import types as nt
 from drivers.batchio.abi import (
     A_COUNTS,
     A_ETAB,
+    A_EXTRAS,
     A_FRAME,
     A_FRESH,
     A_HOME_BITS,
@@ -55,6 +56,7 @@ from drivers.batchio.abi import (
     C_S,
     C_STAMPED,
     C_TX_BYTES,
+    C_X,
     DONE,
     E_COLS,
     FAILED,
@@ -180,7 +182,7 @@ def collect_kernel(ctx, cycle, deadline, finish, resume):
         _f64(ctx, A_POSITION_M, N), _f64(ctx, A_VELOCITY_M_S, N), ctx[C_HAS_VELOCITY] != 0,
         _bool(ctx, A_HOME_SWITCH, N), ctx[C_HAS_INPUTS] != 0, _i64(ctx, A_MISSED, N),
         ctx[C_STAMPED] != 0, _i64x2(ctx, A_RX_CTL, K, CONTROLLEN // 8), _i64(ctx, A_SYNC_NS, L),
-        _u32(ctx, A_HOME_BITS, 2 * N))
+        _u32(ctx, A_HOME_BITS, 2 * N), _f64(ctx, A_EXTRAS, ctx[C_X]))
 
 
 @_jit
@@ -197,7 +199,7 @@ def drain_kernel(ctx, resume):
         _i64x2(ctx, A_ETAB, E, E_COLS), _i64(ctx, A_SEEN, ctx[C_S]), _i64x2(ctx, A_LANE_STATE, L, 2),
         _bool(ctx, A_FRESH, N), _i64(ctx, A_ST, ST_SIZE), _i64(ctx, A_OTHERS, K),
         _u16(ctx, A_STATUSWORD, N), _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N),
-        _u32(ctx, A_INPUTS, N))
+        _u32(ctx, A_INPUTS, N), _f64(ctx, A_EXTRAS, ctx[C_X]))
 
 
 
@@ -246,7 +248,7 @@ def frame_kernel(ctx, lane, cid, length, stale, cycle):
                       _i64(ctx, A_SEEN, ctx[C_S]), _i64x2(ctx, A_LANE_STATE, L, 2),
                       _bool(ctx, A_FRESH, N), _i64(ctx, A_ST, ST_SIZE), _u16(ctx, A_STATUSWORD, N),
                       _i64x2(ctx, A_COUNTS, 2, N), _i16(ctx, A_TORQUE_FB, N),
-                      _u32(ctx, A_INPUTS, N))
+                      _u32(ctx, A_INPUTS, N), _f64(ctx, A_EXTRAS, ctx[C_X]))
 
 
 @_jit

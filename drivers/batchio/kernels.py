@@ -6,6 +6,8 @@ context array.  Module level (numba caches module-level functions only, by their
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -15,6 +17,7 @@ from drivers.batchio.abi import (
     E_FEEDBACK,
     E_NOBJ,
     E_OBJ,
+    E_PER_OBJ,
     E_SIZE,
     E_SLOT,
     F_HAND_OVER,
@@ -26,10 +29,16 @@ from drivers.batchio.abi import (
     MMSGHDR_WORDS,
     MSG_CONTROLLEN_WORD,
     MSG_LEN_WORD,
+    O_F32,
+    O_I8,
+    O_I16,
+    O_I32,
     O_INPUTS,
     O_POSITION,
     O_STATUSWORD,
     O_TORQUE,
+    O_U8,
+    O_U16,
     OTHERS,
     R_DATA,
     R_DRIVE,
@@ -169,19 +178,57 @@ def send_all(fd, hdr_address, first, count, st):
 
 
 @_jit
-def decode(row, length, entry, etab, statusword, counts, torque, inputs):
-    """Decode one TPDO of ``length`` data bytes into the targets; False when it is too short."""
+def real32(bits):
+    """The IEEE 754 single whose bits are ``bits`` (0..2^32-1), as a float64 (exact; a NaN's
+    payload is not kept): the bytes of a REAL32 object without a reinterpreting copy."""
+    sign = -1.0 if bits >> 31 else 1.0
+    e = (bits >> 23) & 0xFF
+    m = bits & 0x7FFFFF
+    if e == 255:
+        return sign * np.inf if m == 0 else np.nan
+    if e == 0:
+        return sign * math.ldexp(float(m), -149)
+    return sign * math.ldexp(float(m | 0x800000), e - 150)
+
+
+@_jit
+def extra_value(row, at, kind):
+    """The extra object of ``kind`` (O_I8 ... O_F32) at ``row[at:]``, little-endian, as float64."""
+    v = np.int64(row[at])
+    if kind == O_I8:
+        return float(v - 256 if v >= 128 else v)
+    if kind == O_U8:
+        return float(v)
+    v |= np.int64(row[at + 1]) << 8
+    if kind == O_I16:
+        return float(v - 65536 if v >= 32768 else v)
+    if kind == O_U16:
+        return float(v)
+    v |= (np.int64(row[at + 2]) << 16) | (np.int64(row[at + 3]) << 24)
+    if kind == O_I32:
+        return float(v - 4294967296 if v >= 2147483648 else v)
+    if kind == O_F32:
+        return real32(v)
+    return float(v)
+
+
+@_jit
+def decode(row, length, entry, etab, statusword, counts, torque, inputs, extras):
+    """Decode one TPDO of ``length`` data bytes into the targets (an extra object into its slot
+    of ``extras``); False when it is too short."""
     if length < etab[entry, E_SIZE]:
         return False
     i = etab[entry, E_DRIVE]
     for j in range(etab[entry, E_NOBJ]):
-        kind = etab[entry, E_OBJ + 2 * j]
-        at = DATA_OFFSET + etab[entry, E_OBJ + 2 * j + 1]
+        kind = etab[entry, E_OBJ + E_PER_OBJ * j]
+        at = DATA_OFFSET + etab[entry, E_OBJ + E_PER_OBJ * j + 1]
         if kind == O_STATUSWORD:
             statusword[i] = np.uint16(np.int64(row[at]) | (np.int64(row[at + 1]) << 8))
         elif kind == O_TORQUE:
             v = np.int64(row[at]) | (np.int64(row[at + 1]) << 8)
             torque[i] = np.int16(v - 65536 if v >= 32768 else v)
+        elif kind > O_INPUTS:
+            extras[etab[entry, E_OBJ + E_PER_OBJ * j + 2]] = extra_value(row, at, kind)
         else:
             v = (np.int64(row[at]) | (np.int64(row[at + 1]) << 8) | (np.int64(row[at + 2]) << 16)
                  | (np.int64(row[at + 3]) << 24))
@@ -211,13 +258,13 @@ def frame_fields(rx, hdr, k):
 
 @_jit
 def take_tpdo(row, length, entry, stale, lane, cycle, etab, seen, lane_state, fresh, st,
-              statusword, counts, torque, inputs):
+              statusword, counts, torque, inputs, extras):
     """TPDO ``entry`` of bus ``lane`` (``row``: a SocketCAN row, ``length`` data bytes): decoded
     into the targets, then counted: too short is bad (nothing decoded); ``stale`` (an answer to an
     earlier SYNC) counts a stale feedback TPDO; else it clears its every-SYNC slot once per
     ``cycle`` (the bus's pending count) and its drive's feedback once (``fresh``, the bus's missing
     count)."""
-    if not decode(row, length, entry, etab, statusword, counts, torque, inputs):
+    if not decode(row, length, entry, etab, statusword, counts, torque, inputs, extras):
         st[ST_BAD] += 1
         return
     if stale:
@@ -236,7 +283,7 @@ def take_tpdo(row, length, entry, stale, lane, cycle, etab, seen, lane_state, fr
 
 @_jit
 def take_frame(row, cid, length, stale, lane, cycle, lut, etab, seen, lane_state, fresh, st,
-               statusword, counts, torque, inputs):
+               statusword, counts, torque, inputs, extras):
     """One frame ``cid`` (SocketCAN flags included) of bus ``lane``: a TPDO of the table is taken
     (:func:`take_tpdo`) and F_TAKEN; a frame for Python (heartbeat, EMCY, SDO reply; an error frame,
     counted) F_HAND_OVER; anything else F_IGNORED.  The table is indexed by a ``can_id`` without
@@ -245,7 +292,7 @@ def take_frame(row, cid, length, stale, lane, cycle, lut, etab, seen, lane_state
         entry = lut[lane, cid]
         if entry >= 0:
             take_tpdo(row, length, entry, stale, lane, cycle, etab, seen, lane_state, fresh, st,
-                      statusword, counts, torque, inputs)
+                      statusword, counts, torque, inputs, extras)
             return F_TAKEN
         if entry == LUT_OTHER:
             return F_HAND_OVER
@@ -351,7 +398,7 @@ def finish_feedback(counts, m_per_count, position_m, velocity_m_s, has_velocity,
 def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, st, others,
                    statusword, counts, torque, inputs, fresh, scratch, finish, m_per_count,
                    position_m, velocity_m_s, has_velocity, home_switch, has_inputs, missed,
-                   stamped, ctl, sync_ns, home_bits):
+                   stamped, ctl, sync_ns, home_bits, extras):
     """Read the buses from bus st[ST_LANE] on until every TPDO due is in or ``deadline``.
 
     ``stamped``: the rows carry the kernel's receive time (``ctl``), and a TPDO received before
@@ -399,7 +446,7 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
                     t = received_ns(hdr, ctl, k)
                     stale = 0 <= t < sync_ns[lane]
                 if take_frame(rx[k], cid, length, stale, lane, cycle, lut, etab, seen, lane_state,
-                              fresh, st, statusword, counts, torque, inputs) == F_HAND_OVER:
+                              fresh, st, statusword, counts, torque, inputs, extras) == F_HAND_OVER:
                     others[nother] = k
                     nother += 1
             if nother > 0:
@@ -414,7 +461,7 @@ def collect_frames(fds, hdr, rx, lut, etab, seen, lane_state, cycle, deadline, s
 
 @_jit
 def drain_frames(fds, hdr, rx, lut, etab, seen, lane_state, fresh, st, others, statusword,
-                 counts, torque, inputs):
+                 counts, torque, inputs, extras):
     """Everything queued on the buses from bus st[ST_LANE] on, TPDOs decoded as stale;
     st[ST_HANDLED] counts the frames read.  DONE, OTHERS, INTERRUPTED or FAILED as
     :func:`collect_frames`."""
@@ -437,7 +484,7 @@ def drain_frames(fds, hdr, rx, lut, etab, seen, lane_state, fresh, st, others, s
             for k in range(r):
                 cid, length = frame_fields(rx, hdr, k)
                 if take_frame(rx[k], cid, length, True, lane, -1, lut, etab, seen, lane_state,
-                              fresh, st, statusword, counts, torque, inputs) == F_HAND_OVER:
+                              fresh, st, statusword, counts, torque, inputs, extras) == F_HAND_OVER:
                     others[nother] = k
                     nother += 1
             if nother > 0:
@@ -449,4 +496,4 @@ def drain_frames(fds, hdr, rx, lut, etab, seen, lane_state, fresh, st, others, s
     return DONE
 
 
-__all__ = ["sendmmsg_fd", "recvmmsg_fd", "reset_control", "received_ns", "wait_readable", "torque_permille", "put16", "send_all", "decode", "frame_fields", "take_tpdo", "take_frame", "arm_lane", "arm_sync", "sync_frames", "pack_commands", "commands_frames", "commands_sync_frames", "finish_feedback", "collect_frames", "drain_frames"]
+__all__ = ["sendmmsg_fd", "recvmmsg_fd", "reset_control", "received_ns", "wait_readable", "torque_permille", "put16", "send_all", "real32", "extra_value", "decode", "frame_fields", "take_tpdo", "take_frame", "arm_lane", "arm_sync", "sync_frames", "pack_commands", "commands_frames", "commands_sync_frames", "finish_feedback", "collect_frames", "drain_frames"]

@@ -29,6 +29,7 @@ from drivers.batchio.abi import (
     C_SIZE,
     C_STAMPED,
     C_TX_BYTES,
+    C_X,
     CONTEXT_ARRAYS,
     DONE,
     E_COLS,
@@ -36,15 +37,18 @@ from drivers.batchio.abi import (
     E_FEEDBACK,
     E_NOBJ,
     E_OBJ,
+    E_PER_OBJ,
     E_SIZE,
     E_SLOT,
     FAILED,
     FAILED_COMMANDS,
     FAILED_DRAIN,
     FAILED_SYNC,
+    EXTRA_KIND,
     IOVEC,
     LUT_NONE,
     LUT_OTHER,
+    MAX_TPDO_OBJECTS,
     MMSGHDR,
     MMSGHDR_WORDS,
     MSG_LEN_WORD,
@@ -150,13 +154,16 @@ class LaneTables:
     context (:data:`drivers.batchio.abi.CONTEXT_ARRAYS`).
 
     :param names: bus names (for :class:`BusError`); ``fds``: per bus, CAN FD frames.
-    :param tpdos: ``(bus, cob_id, drive, size, [(object, offset)], feedback, slot)`` per TPDO.
+    :param tpdos: ``(bus, cob_id, drive, size, [(object, offset)], feedback, slot)`` per TPDO; an
+        extra object (one the cycle does not consume) as ``(object, offset, struct code, slot in
+        extras)``.
     :param rpdos: ``(bus, cob_id, drive, size, [(object, offset)])`` per RPDO; their data in
         :attr:`tx_frames` from :attr:`rpdo_data` (in the order given).
     :param others: per bus the COB-IDs that go to Python (heartbeat, EMCY, SDO reply).
     :param lane_init: per bus (TPDOs on every SYNC, TPDOs mapping 0x6064).
     :param feedback: the codec's :class:`drivers.cyclic.Feedback`; ``counts``: (2, n) int64,
-        position and velocity counts; ``st``: the status array (codec counters first).
+        position and velocity counts; ``st``: the status array (codec counters first);
+        ``extras``: float64, the extra objects' latest values (at least one element).
     """
 
     sockets = False      #: the context's socket slots (SOCKET_SLOTS) are filled
@@ -165,7 +172,8 @@ class LaneTables:
                  lane_init, feedback, counts: np.ndarray, m_per_count: np.ndarray,
                  permille_per_n: np.ndarray, max_permille: np.ndarray, last_cw: np.ndarray,
                  torque: np.ndarray, st: np.ndarray, has_velocity: bool = False,
-                 has_inputs: bool = False, home_bits: np.ndarray | None = None):
+                 has_inputs: bool = False, home_bits: np.ndarray | None = None,
+                 extras: np.ndarray | None = None):
         self.names = list(names)
         self.L = L = len(names)
         # ---- SYNC
@@ -217,8 +225,14 @@ class LaneTables:
             row = self.etab[e]
             row[E_DRIVE], row[E_FEEDBACK], row[E_SLOT], row[E_SIZE], row[E_NOBJ] = (
                 drive, int(fb_entry), slot, size, len(objects))
-            for k, (obj, off) in enumerate(objects):
-                row[E_OBJ + 2 * k], row[E_OBJ + 2 * k + 1] = TPDO_KIND[obj], off
+            if len(objects) > MAX_TPDO_OBJECTS:
+                raise ValueError(f"TPDO 0x{cob_id:03X} maps {len(objects)} objects (at most {MAX_TPDO_OBJECTS})")
+            for k, obj in enumerate(objects):
+                at = E_OBJ + E_PER_OBJ * k
+                if len(obj) == 2:
+                    row[at], row[at + 1] = TPDO_KIND[obj[0]], obj[1]
+                else:                          # an extra: (object, offset, struct code, slot)
+                    row[at], row[at + 1], row[at + 2] = EXTRA_KIND[obj[2]], obj[1], obj[3]
             slots = max(slots, slot + 1)
         self.n_tpdos = len(tpdos)
         self.seen = np.full(max(slots, 1), -1, dtype=np.int64)
@@ -235,6 +249,7 @@ class LaneTables:
         #: per drive the mask of its home switch's bit of 0x60FD, then the active-low bits
         self.home_bits = (np.ascontiguousarray(home_bits, dtype=np.uint32) if home_bits is not None
                           else np.array([4] * n + [0] * n, dtype=np.uint32))
+        self.extras = extras if extras is not None else np.zeros(1)
         self._cw_in = np.zeros(n, dtype=np.uint16)
         self._force_in = np.zeros(n)
         for name in ("statusword", "torque_permille", "digital_inputs", "position_m", "velocity_m_s",
@@ -251,7 +266,7 @@ class LaneTables:
         ctx[C_N], ctx[C_L], ctx[C_R], ctx[C_E], ctx[C_S], ctx[C_K] = (n, self.L, R, self.n_tpdos,
                                                                       len(self.seen), rows)
         ctx[C_HAS_VELOCITY], ctx[C_HAS_INPUTS] = self.has_velocity, self.has_inputs
-        ctx[C_STAMPED], ctx[C_TX_BYTES] = stamped, len(self.tx_frames)
+        ctx[C_STAMPED], ctx[C_TX_BYTES], ctx[C_X] = stamped, len(self.tx_frames), len(self.extras)
         self._keep = []                      # every array the context points into, kept alive here
         for slot, (name, dtype) in CONTEXT_ARRAYS.items():
             if slot in SOCKET_SLOTS and not self.sockets:

@@ -65,7 +65,7 @@ class ReferenceCodec:
             self.handlers[k].update({0x700 + nid: (K_HEARTBEAT, i), 0x080 + nid: (K_EMCY, i),
                                      0x580 + nid: (K_SDO, i)})
             for t in d.tpdos:
-                st = struct.Struct("<" + "".join(PDO_OBJECTS[o][0] for o in t.objects))
+                st = struct.Struct("<" + "".join(t.code(o) for o in t.objects))
                 cid = d.tpdo_cob_id(t.number)
                 self.tpdos[k][cid] = (i, st, t.objects, 0x6064 in t.objects, t.every == 1)
                 self.handlers[k][cid] = (K_TPDO, i)
@@ -90,6 +90,8 @@ class ReferenceCodec:
         self.missed = np.zeros(n, dtype=np.int64)
         self.has_velocity = any(0x606C in t.objects for d in drives for t in d.tpdos)
         self.has_inputs = any(0x60FD in t.objects for d in drives for t in d.tpdos)
+        #: the extra objects' values by (drive, object), as struct unpacks them (ints, REAL32 widened)
+        self.extras: dict[tuple[int, int], float] = {}
         self.stale = self.bad = self.error = 0
         self.cycles = 0
         self.last_cw = np.zeros(n, dtype=np.int64)
@@ -116,7 +118,10 @@ class ReferenceCodec:
             self.bad += 1
             return
         for obj, value in zip(objects, st.unpack_from(data), strict=True):
-            getattr(self, TARGETS[obj])[i] = value
+            if obj in TARGETS:
+                getattr(self, TARGETS[obj])[i] = value
+            else:
+                self.extras[i, obj] = float(value)
         if stale:
             self.stale += feedback
             return
