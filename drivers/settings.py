@@ -280,8 +280,10 @@ class NetworkSettings:
         return tuple(d for d in self.drives if d.bus == name)
 
 
-def extra_columns(drives) -> list[tuple[int, int, str, str, str]]:
+def extra_columns(drives) -> list[tuple[str, int, str, str, str]]:
     """Every drive's extra TPDO objects in order, as the codec's extras array holds them: (drive
-    index, object index, struct code, EDS ParameterName, telemetry column ``<drive>.<name>``)."""
-    return [(k, index, code, name, f"{d.name}.{column_name(name)}")
-            for k, d in enumerate(drives) for index, code, name in d.extra_objects]
+    name, object index, struct code, EDS ParameterName, telemetry column ``<drive>_<name>``, e.g.
+    ``q1_modes_of_operation_display``: lower case, digits and single underscores, a valid field
+    name of the MCAP recording's ros2msg schema too)."""
+    return [(d.name, index, code, name, f"{column_name(d.name)}_{column_name(name)}")
+            for d in drives for index, code, name in d.extra_objects]

@@ -52,6 +52,7 @@ TIERS = {
         "test_daemon_process.py",
         "test_daemon_signals.py",
         "test_boot_wait.py",
+        "test_pdo_extras_daemon.py",
         "test_shm.py::test_killed_daemons_leave_shm_as_it_was_after_the_next_start",
         "test_systemd.py::test_daemon_notifies_ready_watchdog_and_stopping",
         "test_live.py",
@@ -67,6 +68,7 @@ TIERS = {
     # fixture that long: long lockstep runs, a wheel and a venv, arrowctl against a fake daemon
     "slow": [
         "test_install.py",
+        "test_pdo_extras.py::test_the_row_and_the_status_block_carry_the_extras_every_cycle",
         "test_drive_reboot.py",
         "test_drive_variants.py::test_a_cst_only_drive_with_homing_method_null_starts_and_homes",
         "test_drive_variants.py::test_another_vendors_drive_starts_and_homes_through_the_cycle",

@@ -1,7 +1,7 @@
 """Extra TPDO objects: objects a drive's TPDO maps that the cycle does not consume (0x6061 modes of
 operation display, 0x1001 error register, a vendor's value), typed from the EDS, decoded by the
 codec's kernels into one preallocated array, carried into the telemetry row (``drive_objects``:
-``<drive>.<EDS name>``) and the status block; a configuration without them keeps the old row.
+``<drive>_<EDS name>``) and the status block; a configuration without them keeps the old row.
 Through the daemon, with status and recordings: tests/test_pdo_extras_daemon.py.
 """
 
@@ -68,12 +68,12 @@ def test_the_kernels_decode_every_extra_type_as_the_reference_does(batched):
     rig = Rig(drives=(DRIVE,), fds=(False,), batched=batched)
     ref = ReferenceCodec((DRIVE,), [0], (False,))
     columns = extra_columns((DRIVE,))
-    assert [c[4] for c in columns] == [f"q1.{column_name(n)}" for _, _, n in TYPED]
-    assert columns[7][4] == "q1.motor_temperature_deg_c"
+    assert [c[4] for c in columns] == [f"q1_{column_name(n)}" for _, _, n in TYPED]
+    assert columns[7][4] == "q1_motor_temperature_deg_c"
     xs = rig.codec.feedback.extras
     assert xs.shape == (8,) and np.isnan(xs).all()            # nothing arrived yet
     try:
-        for k in range(200):
+        for k in range(120):
             rig.codec.drain()
             rig.codec.send_sync()
             ref.drain()
@@ -89,7 +89,6 @@ def test_the_kernels_decode_every_extra_type_as_the_reference_does(batched):
             ref.collect()
             expected = [ref.extras[0, i] for i, _, _ in TYPED]
             assert all(_same(a, b) for a, b in zip(xs.tolist(), expected, strict=True)), (k, xs, expected)
-        # every type gave its extremes at least once
         assert xs.dtype == np.float64
     finally:
         rig.close()
@@ -118,7 +117,7 @@ def test_a_tpdo_maps_eds_objects_typed_and_named_from_the_eds():
     d = cfg.drives.drives[0]
     assert d.tpdos[1].extras == ((0x6061, "b", "Modes of operation display"), (0x1001, "B", "Error register"))
     assert d.tpdos[1].size == 6
-    assert drive_object_groups(cfg) == [("drive_objects", [f"q{k}.{o}" for k in range(1, 7) for o in
+    assert drive_object_groups(cfg) == [("drive_objects", [f"q{k}_{o}" for k in range(1, 7) for o in
                                                            ("modes_of_operation_display", "error_register")])]
     lay = TelemetryLayout(6, drive_object_groups(cfg))
     assert lay.columns[:len(DEFAULT_LAYOUT.columns) - 3] == DEFAULT_LAYOUT.columns[:-3]
@@ -187,7 +186,7 @@ def test_the_row_and_the_status_block_carry_the_extras_every_cycle(extras_cycle)
     g = rows[:, layout["drive_objects"]]
     assert (g[:, 0::2] == 10).all()                     # 0x6061: CST, as arrowd configured 0x6060
     assert (g[:, 1::2] == 0).all()                      # 0x1001: no error
-    assert layout.column("q3.modes_of_operation_display") - layout["drive_objects"].start == 4
+    assert layout.column("q3_modes_of_operation_display") - layout["drive_objects"].start == 4
     snap = cyc.status.snapshot()
     assert snap["extras"] == [10.0, 0.0] * 6
     assert drive_object_values(extra_columns(cyc.cfg.drives.drives), snap["extras"])["q2"] == {

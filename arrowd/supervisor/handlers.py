@@ -276,7 +276,6 @@ def drive_object_values(columns, values) -> dict:
     block's, in that order): an integer for the integer types, a float for REAL32, None before
     the first TPDO that carries it."""
     out: dict[str, dict] = {}
-    for (_, _, code, name, column), v in zip(columns, values, strict=False):
-        drive = column.rsplit(".", 1)[0]
+    for (drive, _, code, name, _), v in zip(columns, values, strict=False):
         out.setdefault(drive, {})[name] = None if v != v else (float(v) if code == "f" else int(v))
     return out

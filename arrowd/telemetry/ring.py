@@ -34,12 +34,12 @@ Column layout (:class:`TelemetryLayout`), defined here once; the cycle fills row
       | est_m_as, est_m_ap, est_m_p, est_I_p, est_viscous, est_coulomb (the extended controllers'
         Theta_hat: kg, kg m^2, N s/m, N; the friction pair is 0 for extended_l1)
       | theta_hat1..6, sigma_hat1..6 (L1 estimates, output units)
-      | [drive_objects: <drive>.<object> per extra TPDO object, only when a drive maps one]
+      | [drive_objects: <drive>_<object> per extra TPDO object, only when a drive maps one]
       | compute_us, latency_us (cycle timing) | cycle (cycle counter)
 
 The ``drive_objects`` group (:func:`drive_object_groups`) holds the latest value of each object
 a drive's TPDO maps that the cycle does not consume (0x6061, 0x603F, a vendor's temperature),
-named after the drive and the object's EDS ParameterName (``q1.modes_of_operation_display``);
+named after the drive and the object's EDS ParameterName (``q1_modes_of_operation_display``);
 without such objects the row is exactly the columns above without it.
 """
 
