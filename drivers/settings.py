@@ -77,7 +77,7 @@ class BusSettings:
 @dataclass(frozen=True)
 class PdoSettings:
     number: int                     #: 1..4 (RPDOn / TPDOn)
-    objects: tuple[int, ...]        #: mapped object indexes (sub-index 0, full length)
+    objects: tuple[int, ...]        #: mapped object indexes (sub-index 0, full length); a TPDO maps any PDO-mappable EDS object (extras: docs/CANOPEN.md)
     every: int = 1                  #: transmission type 1..240: every n-th SYNC (TPDO); RPDO: 1
     #: the objects outside :data:`PDO_OBJECTS` (extras, TPDOs only): (index, struct code, EDS
     #: ParameterName), from the drive's EDS (arrowd.config.bus); code and name empty for one the

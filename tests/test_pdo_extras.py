@@ -191,5 +191,9 @@ def test_the_row_and_the_status_block_carry_the_extras_every_cycle(extras_cycle)
     assert snap["extras"] == [10.0, 0.0] * 6
     assert drive_object_values(extra_columns(cyc.cfg.drives.drives), snap["extras"])["q2"] == {
         "Modes of operation display": 10, "Error register": 0}
-    # the rest of the row is the cycle's as without extras: the columns before and after
-    assert rows[-1, layout.column("cycle")] == cyc.cycles
+    # the whole row is the numpy oracle's (tests/oracles/publish.py) but its timing
+    from oracles import publish as oracle
+
+    got = rows[-1].copy()
+    got[[layout.column("compute_us"), layout.column("latency_us")]] = np.nan
+    np.testing.assert_array_equal(got, oracle.row(cyc))

@@ -145,9 +145,9 @@ def _pdos(sec: Section, key: str, allowed: tuple[int, ...] | None) -> tuple[PdoS
     read (:func:`_typed_extras`)."""
     out = []
     for p in sec.sections(key, min_len=1):
+        number = p.int("number", minval=1, maxval=4)
         objects = _objects(p, "objects", allowed)
-        pdo = PdoSettings(number=p.int("number", minval=1, maxval=4), objects=objects,
-                          every=p.int("every", 1, minval=1, maxval=240),
+        pdo = PdoSettings(number=number, objects=objects, every=p.int("every", 1, minval=1, maxval=240),
                           extras=tuple((i, "", "") for i in objects if i not in PDO_OBJECTS))
         p.check_unused()
         out.append(pdo)

@@ -7,6 +7,7 @@ import numpy as np
 
 from arrowd.loop.publish import POSE_IS_REFERENCE, header_progress
 from arrowd.loop.shared import LAYOUT
+from arrowd.telemetry import DRIVE_OBJECTS
 
 _ROW_GROUPS = ("t", "q", "qd", "f", "fb", "ad", "ff", "xd", "theta_hat", "sigma_hat", "est", "cycle")
 
@@ -26,6 +27,9 @@ def row(cyc) -> np.ndarray:
         r[sl] = 0.0 if out is None else getattr(out, part)
     r[xd] = ref.X_d
     cyc.controller.estimates_into(r[th], r[sh], r[est])
+    if DRIVE_OBJECTS in layout.groups:          # the drives' extra TPDO objects, as decoded
+        g = layout.groups[DRIVE_OBJECTS]
+        r[g] = cyc.fb.extras[:g.stop - g.start]
     r[cy] = cyc.cycles
     return r
 
