@@ -197,3 +197,25 @@ def test_the_row_and_the_status_block_carry_the_extras_every_cycle(extras_cycle)
     got = rows[-1].copy()
     got[[layout.column("compute_us"), layout.column("latency_us")]] = np.nan
     np.testing.assert_array_equal(got, oracle.row(cyc))
+
+
+def test_an_extra_of_a_type_no_pdo_decodes_and_a_frame_too_long_are_lines_of_the_check():
+    import canopen
+
+    from drivers.master import DEFAULT_EDS
+    from drivers.netcheck import drive_problems
+    from drivers.settings import BusSettings, NetworkSettings
+
+    od = canopen.import_od(DEFAULT_EDS)
+    od[0x1008].pdo_mappable = True                     # VISIBLE_STRING, mappable here
+    tpdo = PdoSettings(1, (0x6041, 0x6064, 0x6061, 0x1001, 0x603F),
+                       extras=((0x6061, "b", "Modes of operation display"), (0x1001, "B", "Error register"),
+                               (0x603F, "H", "Error code")))
+    d = DriveSettings("q1", 1, "b0", tpdos=(tpdo, PdoSettings(2, (0x1008,), extras=((0x1008, "", ""),))))
+    net = NetworkSettings(buses=(BusSettings("b0"),), drives=(d,))
+    assert [p for p in drive_problems(d, net, od) if "TPDO" in p] == [
+        "TPDO 1 maps 10 bytes (0x6041, 0x6064, 0x6061, 0x1001, 0x603F); a classic CAN frame on bus 'b0' "
+        "carries at most 8 (fd: true on the bus carries 64)",
+        "TPDO 2 maps 0x1008 (Manufacturer device name), whose data type 0x0009 arrowd does not decode "
+        "(BOOLEAN, INTEGER8/16/32, UNSIGNED8/16/32, REAL32)"]
+    assert d.extra_objects == tpdo.extras                # the untyped one is never carried
