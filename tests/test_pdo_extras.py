@@ -109,20 +109,21 @@ def test_a_short_tpdo_leaves_the_extras_as_they_were():
 
 # ------------------------------------------------------------------ configuration
 EXTRAS_YAML = ("drives:\n  defaults:\n    tpdos: [{number: 1, objects: [0x6041, 0x6064]}, "
-               "{number: 2, objects: [0x60FD, 0x6061, 0x1001]}]\n")
+               "{number: 2, objects: [0x60FD, 0x6061, 0x1001, 0x603F]}]\n")
 
 
 def test_a_tpdo_maps_eds_objects_typed_and_named_from_the_eds():
     cfg = sim_config(EXTRAS_YAML)
     d = cfg.drives.drives[0]
-    assert d.tpdos[1].extras == ((0x6061, "b", "Modes of operation display"), (0x1001, "B", "Error register"))
-    assert d.tpdos[1].size == 6
+    assert d.tpdos[1].extras == ((0x6061, "b", "Modes of operation display"), (0x1001, "B", "Error register"),
+                                 (0x603F, "H", "Error code"))
+    assert d.tpdos[1].size == 8
     assert drive_object_groups(cfg) == [("drive_objects", [f"q{k}_{o}" for k in range(1, 7) for o in
-                                                           ("modes_of_operation_display", "error_register")])]
+                                                           ("modes_of_operation_display", "error_register", "error_code")])]
     lay = TelemetryLayout(6, drive_object_groups(cfg))
     assert lay.columns[:len(DEFAULT_LAYOUT.columns) - 3] == DEFAULT_LAYOUT.columns[:-3]
     assert lay.columns[-3:] == DEFAULT_LAYOUT.columns[-3:]
-    assert lay.width == DEFAULT_LAYOUT.width + 12
+    assert lay.width == DEFAULT_LAYOUT.width + 18
 
 
 def test_a_configuration_without_extras_keeps_the_old_columns():
@@ -157,7 +158,7 @@ def test_status_values_are_integers_or_floats_under_the_eds_names():
 # ------------------------------------------------------------------ through the cycle
 @pytest.fixture(scope="module")
 def extras_cycle():
-    """The cycle over CAN on the soft plant with 0x6061 and 0x1001 mapped, writing telemetry."""
+    """The cycle over CAN on the soft plant with 0x6061, 0x1001 and 0x603F mapped, writing telemetry."""
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.config import load_model
     from arrowd.loop.cycle import Cycle
@@ -184,19 +185,31 @@ def test_the_row_and_the_status_block_carry_the_extras_every_cycle(extras_cycle)
     rows, _, lost = ring.read()
     assert lost == 0 and rows.shape == (50, layout.width)
     g = rows[:, layout["drive_objects"]]
-    assert (g[:, 0::2] == 10).all()                     # 0x6061: CST, as arrowd configured 0x6060
-    assert (g[:, 1::2] == 0).all()                      # 0x1001: no error
-    assert layout.column("q3_modes_of_operation_display") - layout["drive_objects"].start == 4
+    assert (g[:, 0::3] == 10).all()                     # 0x6061: CST, as arrowd configured 0x6060
+    assert (g[:, 1::3] == 0).all() and (g[:, 2::3] == 0).all()   # 0x1001, 0x603F: no error
+    assert layout.column("q3_modes_of_operation_display") - layout["drive_objects"].start == 6
     snap = cyc.status.snapshot()
-    assert snap["extras"] == [10.0, 0.0] * 6
+    assert snap["extras"] == [10.0, 0.0, 0.0] * 6
     assert drive_object_values(extra_columns(cyc.cfg.drives.drives), snap["extras"])["q2"] == {
-        "Modes of operation display": 10, "Error register": 0}
+        "Modes of operation display": 10, "Error register": 0, "Error code": 0}
     # the whole row is the numpy oracle's (tests/oracles/publish.py) but its timing
     from oracles import publish as oracle
 
     got = rows[-1].copy()
     got[[layout.column("compute_us"), layout.column("latency_us")]] = np.nan
     np.testing.assert_array_equal(got, oracle.row(cyc))
+    # a drive fault on q3: its error code and register arrive with the next TPDOs
+    cyc.hw.plant.drives[2].inject_emcy(0x4310)
+    run_until(cyc, lambda c: c.state == "fault", 200)
+    ring.skip()
+    for _ in range(3):
+        cyc.step()
+    last = ring.read()[0][-1]
+    assert last[layout.column("q3_error_code")] == 0x4310
+    assert last[layout.column("q3_error_register")] == 0x09          # temperature | generic
+    assert last[layout.column("q1_error_code")] == 0 and last[layout.column("q1_error_register")] == 0
+    snap = cyc.status.snapshot()
+    assert drive_object_values(extra_columns(cyc.cfg.drives.drives), snap["extras"])["q3"]["Error code"] == 0x4310
 
 
 def test_an_extra_of_a_type_no_pdo_decodes_and_a_frame_too_long_are_lines_of_the_check():
