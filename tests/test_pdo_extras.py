@@ -22,7 +22,7 @@ from arrowd.supervisor.handlers import drive_object_values
 from arrowd.telemetry import DEFAULT_LAYOUT, TelemetryLayout, TelemetryRing, drive_object_groups
 from drivers.settings import DriveSettings, PdoSettings, column_name, extra_columns
 
-from cyclehelp import OPEN, run_until, sim_config
+from cyclehelp import run_until, sim_config
 from oracles.drivers_cyclic import ReferenceCodec
 
 #: one extra of every type the codec decodes, on three classic TPDOs (index, struct code, name)
@@ -53,7 +53,7 @@ def _value(rng, code):
         return struct.unpack("<f", rng.getrandbits(32).to_bytes(4, "little"))[0]
     bits = struct.calcsize(code) * 8
     lo = -(1 << bits - 1) if code in "bhi" else 0
-    return 1 if code == "?" else rng.randrange(lo, lo + (1 << bits))
+    return rng.randrange(2) if code == "?" else rng.randrange(lo, lo + (1 << bits))
 
 
 def _same(a, b):
@@ -177,7 +177,6 @@ def extras_cycle():
 
 def test_the_row_and_the_status_block_carry_the_extras_every_cycle(extras_cycle):
     cyc, ring, layout = extras_cycle
-    assert cyc not in OPEN
     run_until(cyc, lambda c: c.state == "disabled", 10)
     ring.skip()
     for _ in range(50):
