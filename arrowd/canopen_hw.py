@@ -172,6 +172,7 @@ class CanopenHardware(Hardware):
     def open(self) -> None:
         if self.plant is not None:
             self.plant.start()
+        self.master.on_awaiting = self.on_awaiting_drives
         self.master.start()
         self.master.send_sync()          # the first cycle reads the answer to this SYNC
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from enum import StrEnum
+from typing import Callable
 
 import numpy as np
 
@@ -64,6 +65,9 @@ class Hardware(ABC):
     n: int
     #: the power state asked of the drives; :meth:`write` works toward it
     request: DriveRequest = DriveRequest.DISABLED
+    #: called by :meth:`open` with the drives it still awaits (``[{"name", "node", "bus"}]``,
+    #: drives powered on late: ``buses.boot_wait_s``), and with ``[]`` once every one is up
+    on_awaiting_drives: Callable[[list[dict]], None] | None = None
 
     @abstractmethod
     def open(self) -> None:

@@ -35,8 +35,8 @@ class Notifier:
     def notify(self, *fields: str) -> None:
         if self._sock is None:
             return
-        try:
-            self._sock.sendto("\n".join(fields).encode(), self._addr)
+        try:                      # never blocking: a listener that does not read must not stall us
+            self._sock.sendto("\n".join(fields).encode(), socket.MSG_DONTWAIT, self._addr)
         except OSError:
             pass
 

@@ -29,6 +29,9 @@ class DaemonState(StrEnum):
     RUNNING = "running"
     FAULT = "fault"
     ESTOP = "estop"
+    #: the start-up waits for drives that have not booted (``buses.boot_wait_s``), serving the
+    #: socket; then ``init`` again and on as above (last: the status block numbers the states)
+    AWAITING_DRIVES = "awaiting_drives"
 
 
 #: states in which a fault is latched (reset first)
@@ -149,6 +152,8 @@ class EventTopic(StrEnum):
     TRAJECTORY_DONE = "trajectory_done"  #: cycle -> supervisor: a trajectory ended (or stopped)
     PROGRESS = "progress"                #: supervisor -> clients: homing's and a run's progress
     TELEMETRY = "telemetry"              #: supervisor -> clients: decimated telemetry rows
+    #: cycle -> supervisor, during the start: ``{drives: [{name, node, bus}]}`` still awaited
+    AWAITING_DRIVES = "awaiting_drives"
 
 
 class ReplyCode(StrEnum):

@@ -1,9 +1,10 @@
 """Boot and SDO configuration of the drives, outside the cycle (blocking).
 
 :func:`configuration` lists every object written to a drive (pure: settings in, objects out);
-:class:`Configurator` boots the drives (NMT reset node, wait for every boot-up, check the device
-type, the identity 0x1018 and the supported modes 0x6502) and writes each configuration, reading
-every value back and logging it, then the drive's vendor parameters (:mod:`drivers.commissioning`).
+:class:`Configurator` boots the drives (NMT reset node, wait for every boot-up, awaiting drives
+powered on late as long as the settings say; check the device type, the identity 0x1018 and the
+supported modes 0x6502) and writes each configuration, reading every value back and logging it,
+then the drive's vendor parameters (:mod:`drivers.commissioning`).
 It talks to the bus through a :class:`Link` (the master): NMT commands, draining and waiting for
 frames.
 """
@@ -11,11 +12,12 @@ frames.
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 from canopen.objectdictionary import ObjectDictionary, ODVariable
 
@@ -40,9 +42,11 @@ log = logging.getLogger(__name__)
 
 
 class Link(Protocol):
+    AWAIT_SLICE_S: float            #: longest single wait on the bus while drives are awaited
+
     def nmt(self, command: int, drive: int | None = None) -> None: ...
     def _drain(self) -> int: ...
-    def _wait_drive(self, i: int, timeout: float) -> None: ...
+    def _wait_drive(self, i: int, timeout: float, slice_s: float | None = None) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -197,9 +201,16 @@ class Configurator:
     def plan(self, i: int) -> Plan:
         return plan(self.drives[i], self.net, self.od[i], Path(self.eds).name if self.eds else "")
 
-    def boot(self, reset: bool, timeout_s: float) -> None:
+    def boot(self, reset: bool, timeout_s: float, wait_s: float | None = 0.0,
+             on_awaiting: Callable[[list[dict]], None] | None = None) -> None:
         """NMT reset node and wait ``timeout_s`` for every boot-up (``reset=False``: NMT
         pre-operational), then check every drive's device type (0x1000) by SDO.
+
+        Drives still silent after ``timeout_s`` are awaited (a cabinet powered after the PC) until
+        ``wait_s`` from the reset (None: indefinitely; 0 or less than ``timeout_s``: no longer):
+        logged once and reported to ``on_awaiting`` as ``[{"name", "node", "bus"}, ...]``, again
+        at each boot-up, ``[]`` once every drive has booted.  The wait blocks on the bus in slices
+        of ``Link.AWAIT_SLICE_S`` (a powered-on drive's boot-up wakes it).
 
         :raises DriveTimeoutError: naming the drives that did not boot.
         :raises DriveError: a drive that is not a CiA 402 device.
@@ -212,17 +223,43 @@ class Configurator:
             self.link._drain()                  # boot-ups from before the reset do not count
             ev.expect_boot()
             self.link.nmt(NMT_RESET_NODE)
-            deadline = time.monotonic() + timeout_s
+            start = time.monotonic()
+            booted_by = start + timeout_s       # the powered drives' boot-ups are in by then
+            total_s = math.inf if wait_s is None else max(timeout_s, wait_s)
+            awaited: list[int] | None = None
             while not all(ev.booted):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    silent = [f"{d.name} (node {d.node_id})" for d, b in zip(self.drives, ev.booted) if not b]
-                    raise DriveTimeoutError(None, f"no boot-up within {timeout_s:g} s after "
-                                            f"NMT reset node from {', '.join(silent)}", state="BOOT-UP")
-                self.link._wait_drive(ev.booted.index(False), remaining)
+                now = time.monotonic()
+                silent = [i for i, b in enumerate(ev.booted) if not b]
+                if now >= start + total_s:
+                    names = ", ".join(f"{self.drives[i].name} (node {self.drives[i].node_id})" for i in silent)
+                    why = " (buses.boot_wait_s)" if total_s > timeout_s else ""
+                    raise DriveTimeoutError(None, f"no boot-up within {total_s:g} s after NMT reset node "
+                                            f"from {names}{why}", state="BOOT-UP")
+                if now < booted_by:
+                    self.link._wait_drive(silent[0], booted_by - now)
+                    continue
+                if silent != awaited:
+                    awaited = silent
+                    self._report_awaiting(silent, wait_s, on_awaiting)
+                self.link._wait_drive(silent[0], min(start + total_s - now, self.link.AWAIT_SLICE_S),
+                                      self.link.AWAIT_SLICE_S)
+            if awaited:
+                log.info("every drive has booted")
+                if on_awaiting is not None:
+                    on_awaiting([])
         for i in range(len(self.drives)):
             self.check_drive(i)
             ev.nmt_state[i] = "PRE-OPERATIONAL"
+
+    def _report_awaiting(self, silent: list[int], wait_s: float | None,
+                         on_awaiting: Callable[[list[dict]], None] | None) -> None:
+        drives = [{"name": self.drives[i].name, "node": self.drives[i].node_id, "bus": self.drives[i].bus}
+                  for i in silent]
+        how = "indefinitely" if wait_s is None else f"for {wait_s:g} s from the reset"
+        log.warning("awaiting the boot-up of %s (buses.boot_wait_s: %s)",
+                    ", ".join(f"{d['name']} (node {d['node']} on bus {d['bus']})" for d in drives), how)
+        if on_awaiting is not None:
+            on_awaiting(drives)
 
     def check_drive(self, i: int) -> None:
         """Drive ``i``'s device type (0x1000), identity (0x1018) and supported modes (0x6502).

@@ -5,8 +5,9 @@
 - :mod:`drivers.configuration`: boot and the SDO configuration (:func:`configuration`);
 - :mod:`drivers.statewalk`: the CiA 402 state walks and homing on the current position.
 
-Outside the cycle (blocking, SDO): :meth:`Master.start` boots (NMT reset node, wait for the boot-up),
-configures every drive in PRE-OPERATIONAL (each object written and read back) and starts it.
+Outside the cycle (blocking, SDO): :meth:`Master.start` boots (NMT reset node, wait for the boot-up;
+drives powered on late are awaited as ``NetworkSettings.boot_wait_s`` says, reported to
+:attr:`Master.on_awaiting`), configures every drive in PRE-OPERATIONAL (each object written and read back) and starts it.
 
 In the cycle (non-blocking, no SDO, no thread): :meth:`send_sync`, :meth:`send_commands`,
 :meth:`collect_feedback`, :meth:`poll_events`.
@@ -96,6 +97,8 @@ class Master:
     STATE_TIMEOUT_S = 1.0         # seconds, to reach a 402 state or finish homing
     FEEDBACK_WAIT_S = 0.01        # seconds, per mini cycle outside the daemon's cycle
     WAIT_SLICE_S = 0.005          # seconds, longest single wait for a frame outside the cycle
+    AWAIT_SLICE_S = 0.1           # seconds, the same while drives that have not booted are awaited
+    BOOT_WAIT_S: float | None = 0.0   # seconds from the reset for those (None: indefinitely)
     RAW_SOCKETS = True            # the raw-socket cyclic path where a bus has one
 
     def __init__(self, net: NetworkSettings, *, buses: dict[str, can.BusABC] | None = None,
@@ -111,6 +114,9 @@ class Master:
                             ("STATE_TIMEOUT_S", net.state_timeout_s)):
             if value is not None:              # else the class default
                 setattr(self, name, value)
+        self.BOOT_WAIT_S = net.boot_wait_s
+        #: called with the drives awaited at start-up (``Configurator.boot``), [] once all booted
+        self.on_awaiting: Callable[[list[dict]], None] | None = None
         self._bus_events: list[BusEvent] = []
         buses = buses or {}
         record = record or {}
@@ -187,16 +193,16 @@ class Master:
             self._wait_drive(i, timeout)
         return wait
 
-    def _wait_drive(self, i: int, timeout: float) -> None:
-        """Let a lockstep plant run, then handle what arrived (blocking at most ``timeout`` on
-        drive ``i``'s bus)."""
+    def _wait_drive(self, i: int, timeout: float, slice_s: float | None = None) -> None:
+        """Let a lockstep plant run, then handle what arrived (blocking at most ``timeout``, and
+        at most ``slice_s`` (default :attr:`WAIT_SLICE_S`), on drive ``i``'s bus)."""
         if self.pump is not None:
             self.pump()
         if self.events.started and self.events.heartbeat_due(self.clock()):
             self.codec.send_heartbeat()        # an SDO while running (re-commissioning) keeps it
         if not self.codec.drain():
             k = self._drive_port[i]
-            frame = self.codec.recv(k, min(timeout, self.WAIT_SLICE_S))
+            frame = self.codec.recv(k, min(timeout, self.WAIT_SLICE_S if slice_s is None else slice_s))
             if frame is not None:
                 self.codec.handle(k, frame)
 
@@ -286,11 +292,13 @@ class Master:
 
     def boot(self, reset: bool = True) -> None:
         """NMT reset node and wait for every boot-up (``reset=False``: NMT pre-operational and
-        check that every drive answers an SDO read of 0x1000).
+        check that every drive answers an SDO read of 0x1000); drives silent after
+        :attr:`BOOT_TIMEOUT_S` are awaited for :attr:`BOOT_WAIT_S` from the reset and reported
+        to :attr:`on_awaiting` (:meth:`Configurator.boot`).
 
         :raises DriveTimeoutError: naming the drives that did not boot.
         """
-        self.configurator.boot(reset, self.BOOT_TIMEOUT_S)
+        self.configurator.boot(reset, self.BOOT_TIMEOUT_S, self.BOOT_WAIT_S, self.on_awaiting)
 
     def configuration(self, i: int) -> list[tuple[int, int, int, str]]:
         """(index, subindex, value, what) of every object written to drive ``i``, in order."""

@@ -199,6 +199,9 @@ class NetworkSettings:
     sdo_timeout_s: float | None = None
     boot_timeout_s: float | None = None
     state_timeout_s: float | None = None
+    #: how long, from the NMT reset node, a start-up waits for drives that have not booted once
+    #: ``boot_timeout_s`` is over (None: indefinitely; 0: no longer than ``boot_timeout_s``)
+    boot_wait_s: float | None = 0.0
 
     def __post_init__(self) -> None:
         names = [b.name for b in self.buses]

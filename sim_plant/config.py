@@ -83,6 +83,7 @@ FAULT_KINDS: dict[str, tuple[str, ...]] = {
     "payload": ("kg",),                # a mass added to the platform (no drive)
     "home_switch_dead": (),            # the drive's home switch never rises
     "reboot": (),                      # the drive resets itself (a power glitch): boot-up, PRE-OPERATIONAL, defaults
+    "powered_off": ("until_file",),    # the drive is off (silent) until the file exists, then boots
 }
 
 
@@ -100,6 +101,7 @@ class PlantFault:
     metres: float = 0.0
     force_n: float = 1.0e5
     kg: float = 0.0
+    until_file: str | None = None     #: powered_off: the drive powers on once this file exists
 
 
 def parse_fault(sec: Section, n_drives: int = 6) -> PlantFault:
@@ -133,6 +135,8 @@ def parse_fault(sec: Section, n_drives: int = 6) -> PlantFault:
         kw["force_n"] = sec.float("force_n", 1.0e5, above=0.0)
     elif kind == "payload":
         kw["kg"] = sec.float("kg", above=0.0)
+    elif kind == "powered_off":
+        kw["until_file"] = sec.str("until_file", None)
     sec.check_unused()
     return PlantFault(at_s=at, drive=drive, kind=kind, **kw)
 

@@ -20,6 +20,10 @@ from power-on.  :class:`FaultInjector` applies each one at its SYNC, before the 
 ``home_switch_dead`` the drive's home switch never rises
 ``reboot``          the drive resets itself, as after a power glitch: its boot-up message, back in
                     PRE-OPERATIONAL with the values of its own boot (its PDOs unconfigured)
+``powered_off``     the drive is off: it sends and answers nothing (no boot-up, no SDO, no
+                    heartbeat) until the file ``until_file`` exists (never without one), then it
+                    powers on (its boot-up message); ``at: 0``: a drive powered on late, which a
+                    test powers on by creating the file (a state, not a time)
 ==================  ================================================================================
 
 The daemon's own death is not a fault of the plant: :meth:`SimPlant.run_alone` advances a lockstep
@@ -118,5 +122,7 @@ class FaultInjector:
             d.switch_dead = True
         elif kind == "reboot":                           # what an NMT reset node does, unasked
             d.on_nmt(bytes([0x81, d.node_id]), p.dynamics.t)
+        elif kind == "powered_off":
+            p.power_off(i, f.until_file)
         else:                                            # FAULT_KINDS and this table differ
             raise AssertionError(f"fault kind {kind!r} has no injection")

@@ -32,6 +32,7 @@ The dynamics object needs ``dt``, ``t``, ``step(force_n, brakes)``, ``measured_p
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import replace
 from typing import Any
@@ -138,6 +139,8 @@ class SimPlant(StandaloneLoop):
         self._bus_off = [False] * len(self.ports)
         self._jammed = np.zeros(self.n, dtype=bool)
         self._any_jam = False
+        #: (drive index, file) of the drives powered off until the file exists (power_off)
+        self._power_on_files: list[tuple[int, str]] = []
         #: the bank's forces and the compiled dynamics' steps in one kernel call (_step)
         self._step_ctx = None
         if hasattr(dynamics, "compiled_step_ready"):
@@ -221,6 +224,7 @@ class SimPlant(StandaloneLoop):
         self._bus_off = [False] * len(self.ports)
         self._jammed[:] = False
         self._any_jam = False
+        self._power_on_files.clear()
 
     def port_of(self, drive_index: int) -> int:
         """The port (bus) index of drive ``drive_index`` (0-based)."""
@@ -232,6 +236,23 @@ class SimPlant(StandaloneLoop):
         self._bus_off[k] = True
         for d in self._port_drives[k]:
             d.mute()
+
+    def power_off(self, i: int, until_file: str | None = None) -> None:
+        """Drive i is off (muted: it sends and answers nothing) until ``until_file`` exists
+        (checked at each :meth:`process_pending` and each pass of the stand-alone loop; never
+        without a file), then it powers on: its boot-up message, as after a power-on."""
+        self.drives[i].mute()
+        if until_file is not None:
+            self._power_on_files.append((i, until_file))
+
+    def _power_on_due(self) -> None:
+        for i, path in [e for e in self._power_on_files if os.path.exists(e[1])]:
+            self._power_on_files.remove((i, path))
+            d = self.drives[i]
+            d.mute(False)
+            d.on_nmt(bytes([0x81, d.node_id]), self.t)   # a power-on: the drive's own boot
+        if self._any_raw:
+            self._flush()
 
     def jam(self, i: int, force_n: float) -> None:
         """Carriage i stuck where it is (``RobotPlant.jam``): its drive's force goes into the stop."""
@@ -380,6 +401,8 @@ class SimPlant(StandaloneLoop):
         once per SYNC seen. Returns the number of frames handled."""
         if not self._started:
             self.start()
+        if self._power_on_files:
+            self._power_on_due()
         before = self.frames
         self._drain(self.t)
         if self._steps_due:

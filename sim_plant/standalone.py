@@ -68,6 +68,8 @@ class StandaloneLoop:
             wall = mono()
             if wall >= end or stopped():
                 return
+            if self._power_on_files:      # drives powered off until a file exists (power_off)
+                self._power_on_due()
             handle(self._keep_time(), end - wall)
 
     def _frame_pass(self):

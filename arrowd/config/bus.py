@@ -11,6 +11,7 @@ drivers' own settings (:mod:`drivers.settings`). :func:`network_settings` joins 
       sdo_timeout_ms: 300          # start-up, wall clock: per SDO reply, for every boot-up, to
       boot_timeout_ms: 2000        #   reach a CiA 402 state (a slow machine or a long bus needs more)
       state_timeout_ms: 1000
+      boot_wait_s: null            # drives that have not booted: awaited indefinitely (or N s), socket served
       channels:
         - {name: arrow0, interface: virtual, channel: arrow0, bitrate: 1000000, fd: false,
            data_bitrate: 5000000, record: null}        # record: a .blf/.asc/.log bus recording
@@ -67,8 +68,14 @@ class BusesConfig:
     master_heartbeat_ms: int
     load_warning: float
     sdo_timeout_s: float = 0.3
+    #: after NMT reset node, the wait for the boot-ups of the drives that are powered; a drive
+    #: still silent then is awaited as boot_wait_s says
     boot_timeout_s: float = 2.0
     state_timeout_s: float = 1.0
+    #: how long from the NMT reset the start-up waits for drives that have not booted (a cabinet
+    #: powered after the PC), serving the socket meanwhile; null: indefinitely (a service); 0: no
+    #: longer than boot_timeout_ms; then the start-up fails naming them
+    boot_wait_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -117,6 +124,7 @@ def parse_buses(sec: Section) -> BusesConfig:
         sdo_timeout_s=sec.float("sdo_timeout_ms", 300.0, above=0.0) * 1e-3,
         boot_timeout_s=sec.float("boot_timeout_ms", 2000.0, above=0.0) * 1e-3,
         state_timeout_s=sec.float("state_timeout_ms", 1000.0, above=0.0) * 1e-3,
+        boot_wait_s=sec.float("boot_wait_s", None, minval=0.0),
     )
     sec.check_unused()
     return cfg
@@ -287,7 +295,7 @@ def network_settings(cfg: Any) -> NetworkSettings:
                               master_heartbeat_ms=buses.master_heartbeat_ms,
                               load_warning=buses.load_warning, eds=drives.eds,
                               sdo_timeout_s=buses.sdo_timeout_s, boot_timeout_s=buses.boot_timeout_s,
-                              state_timeout_s=buses.state_timeout_s)
+                              state_timeout_s=buses.state_timeout_s, boot_wait_s=buses.boot_wait_s)
     except ValueError as exc:
         raise ConfigError(f"{cfg.source}: {exc}") from None
     return _against_eds(net, drives)

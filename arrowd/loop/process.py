@@ -20,8 +20,8 @@ import traceback
 
 from arrowd.errors import ArrowdError
 from arrowd.logsetup import configure_logging
-from arrowd.loop.messages import Exit, Reply, Request, Shutdown, Up
-from arrowd.states import BUSY, ReferenceMode
+from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
+from arrowd.states import BUSY, EventTopic, ReferenceMode
 
 log = logging.getLogger("arrowd.cycle")
 
@@ -148,6 +148,8 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
         status = StatusBlock(name=status_name)
         ring = TelemetryRing.attach(ring_name, producer=True)
         hw = build_hardware(cfg, model)
+        # drives powered on late: the supervisor serves the socket meanwhile and lists them
+        hw.on_awaiting_drives = lambda drives: conn.send(Event(EventTopic.AWAITING_DRIVES, {"drives": drives}))
         cycle = Cycle(cfg, model, hw, status=status, telemetry=ring)
         cycle.plan_home_move_in_cycle = False        # the supervisor plans it: no stall in the cycle
         lc = cfg.loop

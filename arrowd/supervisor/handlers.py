@@ -78,6 +78,7 @@ class RequestHandlers:
                       "pacing": self.cfg.loop.pacing},
             "telemetry_dropped_rows": int(self.ring.lost) if hasattr(self.ring, "lost") else 0,
             "live": self.live_server.address if self.live_server is not None else None,
+            "awaiting_drives": list(self.awaiting_drives),
         }
 
     def _measured_pose(self, snap: dict) -> list | None:

@@ -10,6 +10,12 @@ daemon's signal handler): a compile in this process is abandoned where it is, an
 ends at its next step, and :meth:`CycleLifecycle.stop` then terminates a cycle process that has
 not reported up yet (it abandons its own compile or commissioning and closes the hardware).  A
 second stop request while stopping shortens the cycle's controlled stop to its quick stop.
+
+Drives powered on late (``buses.boot_wait_s``): the cycle process, waiting on the bus for their
+boot-ups, reports the drives it awaits (an ``awaiting_drives`` event); the supervisor then serves
+the socket and sends READY=1 with a STATUS naming them, while the start goes on (state
+``awaiting_drives``; requests that need the drives are refused until the cycle is up).  The cycle
+process keeps the wait's limit; a stop ends the start as at any other stage.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from arrowd.loop.process import cycle_main
 from arrowd.loop.shared import StatusBlock
 from arrowd.server import Failed, FaultActive, StateRefused, TrajectoryRefused
 from arrowd.server.lock import InheritedFd, shm_name, sweep_stale_blocks
-from arrowd.states import CONTROLLER_NAMES, LATCHED, DaemonState as S, ReplyCode
+from arrowd.states import CONTROLLER_NAMES, LATCHED, DaemonState as S, EventTopic as T, ReplyCode
 from arrowd.telemetry import TelemetryRing, TelemetryWriter
 from arrowd.trajectory.stream import warm_up
 
@@ -62,6 +68,9 @@ class CycleLifecycle:
     #: a second stop request: the cycle's quick stop, once its controlled stop was asked for
     _quick = False
     _shutdown_sent = False
+    #: the drives the cycle process still awaits at start-up (``buses.boot_wait_s``): name, node, bus
+    awaiting_drives: tuple[dict, ...] = ()
+    _unserved = None                 #: the command socket, until it is served
 
     def request_stop(self) -> None:
         """A stop signal (called in the main thread, by the daemon's handler).  During the start:
@@ -124,15 +133,43 @@ class CycleLifecycle:
         flight_rows = int(round(self.cfg.daemon.flight_recorder_s / self.dt))
         self.writer = TelemetryWriter(self.ring, self.layout, on_rows=self._on_rows,
                                       flight_rows=flight_rows, flight_dir=self.runs_dir / "flight")
+        self._unserved = server
         self._start_cycle()
         self._go_on("after the cycle's start")
+        if self.server is None:
+            self._serve()
+        else:                            # served since the cycle reported drives it awaited
+            self.notifier.status(f"state {self.state}")
+
+    def _serve(self) -> None:
+        """The live view, the command socket served, READY=1: at the end of the start, or as soon
+        as the cycle process reports drives it awaits (a cabinet may be powered hours later)."""
         self._start_live()               # after the fork: the SDK's threads stay out of the cycle
-        self.server = server
+        self.server = self._unserved
         self._register()
         self.server.start()
         threading.Thread(target=self._progress_loop, name="arrowd-progress", daemon=True).start()
         log.info("serving on %s", self.socket_path)
-        self.notifier.ready(f"state {self.state}")
+        self.notifier.ready(self._awaiting_text() or f"state {self.state}")
+
+    def _on_awaiting(self, drives: list[dict]) -> None:
+        """The cycle process's report of the drives it still awaits at start-up (``[]``: every
+        one has booted, commissioning goes on): the state, and systemd's STATUS naming them."""
+        self.awaiting_drives = tuple(drives)
+        if drives and self.state != S.AWAITING_DRIVES:
+            self._on_event(T.STATE, {"state": str(S.AWAITING_DRIVES), "previous": str(self.state)})
+        elif not drives and self.state == S.AWAITING_DRIVES:
+            self._on_event(T.STATE, {"state": str(S.INIT), "previous": str(S.AWAITING_DRIVES)})
+        self.notifier.status(self._awaiting_text() or "every drive has booted: commissioning")
+
+    def _awaiting_names(self) -> str:
+        """``q3 (node 3 on bus arrow0), ...``: the drives awaited ("" when none is)."""
+        return ", ".join(f"{d['name']} (node {d['node']} on bus {d['bus']})" for d in self.awaiting_drives)
+
+    def _awaiting_text(self) -> str:
+        """systemd's STATUS while drives are awaited: ``awaiting drives: q3 (node 3 on bus
+        arrow0)``, or "" when none is."""
+        return f"awaiting drives: {self._awaiting_names()}" if self.awaiting_drives else ""
 
     def _start_live(self) -> None:
         """The live channels' publisher when the SDK is installed (an MCAP recording logs them
@@ -227,13 +264,19 @@ class CycleLifecycle:
         start_s = self.cfg.loop.start_timeout_s          # a slow machine needs more
         deadline = time.monotonic() + start_s
         self.notifier.status("starting the cycle process (compiling or loading its kernels)")
-        extend_at = 0.0
+        extend_at = beat_at = 0.0
         while time.monotonic() < deadline:
+            now = time.monotonic()
+            if self.awaiting_drives:     # the cycle process keeps buses.boot_wait_s itself
+                deadline = now + start_s
+            if self.server is not None and self.notifier.watchdog_interval_s and now >= beat_at:
+                self.notifier.watchdog()  # READY=1 went out: systemd's watchdog runs
+                beat_at = now + self.notifier.watchdog_interval_s
             if self._starting:
                 self._go_on("while the cycle process started")
-                if time.monotonic() >= extend_at:  # it may be compiling: systemd is told to wait
+                if self.server is None and now >= extend_at:  # it may be compiling: systemd waits
                     self.notifier.extend_timeout(EXTEND_S)
-                    extend_at = time.monotonic() + EXTEND_S / 3
+                    extend_at = now + EXTEND_S / 3
             if parent.poll(0.1):
                 msg = parent.recv()
                 if isinstance(msg, Up):
@@ -247,6 +290,8 @@ class CycleLifecycle:
                     raise RuntimeError(f"the cycle process failed to start: {msg.info.get('error')}"
                                        + (f"\n{tb}" if tb else ""))
                 self._handle_message(msg)
+                if self.awaiting_drives and self._starting and self.server is None:
+                    self._serve()
             elif not self._process.is_alive():
                 raise RuntimeError("the cycle process exited during start-up "
                                    f"(code {self._process.exitcode})")
@@ -361,6 +406,8 @@ class CycleLifecycle:
             if slot is not None:
                 slot[1] = (msg.ok, msg.result)
                 slot[0].set()
+        elif isinstance(msg, Event) and msg.topic == T.AWAITING_DRIVES:
+            self._on_awaiting(msg.payload["drives"])
         elif isinstance(msg, Event):
             self._on_event(msg.topic, msg.payload)
         elif isinstance(msg, Exit):
@@ -370,6 +417,10 @@ class CycleLifecycle:
                           msg.info.get("traceback", ""))
 
     def _request(self, method: str, params: dict | None = None, timeout: float | None = None):
+        if self._starting and not self._cycle_up:      # served early: drives still awaited
+            awaiting = self._awaiting_names()
+            raise StateRefused("the drives are not all up yet: "
+                               + (f"awaiting {awaiting}" if awaiting else "commissioning them"))
         if self._process is None or not self._process.is_alive():
             raise FaultActive("the cycle process is not running (see the fault); reset restarts it")
         if timeout is None:
