@@ -36,3 +36,25 @@ def test_a_start_up_that_cannot_go_on_exits_within_a_second_of_knowing_it(tmp_pa
     # the daemon's own clock, both lines: from the cause known to the last line before exit
     assert (stamp_of(log, "stopped: the start-up cannot go on") - known).total_seconds() < 1.0
     assert "Traceback" not in log
+
+
+def test_drives_still_silent_after_boot_wait_s_end_the_start_up_naming_them(tmp_path):
+    # q3 and q5 never powered on (the soft plant's powered_off without a file): awaited, the socket
+    # served meanwhile, until buses.boot_wait_s from the reset; then exit 1 naming both
+    directory = short_dir(tmp_path)
+    d = Daemon(directory, write_config(directory, "buses:\n  boot_timeout_ms: 500\n  boot_wait_s: 2\n"
+                                       "plant:\n  faults:\n    - {at: 0, drive: 3, kind: powered_off}\n"
+                                       "    - {at: 0, drive: 5, kind: powered_off}\n"))
+    try:
+        assert d.wait_exit() == 1
+        d.assert_nothing_left()
+    finally:
+        d.kill()
+    log = d.log()
+    cause = ("no boot-up within 2 s after NMT reset node from q3 (node 3), q5 (node 5) "
+             "(buses.boot_wait_s)")
+    assert "awaiting the boot-up of q3 (node 3 on bus arrow0), q5 (node 5 on bus arrow0)" in log
+    assert "serving on" in log
+    assert f"start-up failed: the cycle process failed to start: {cause}" in log
+    assert (stamp_of(log, "stopped: the start-up cannot go on") - stamp_of(log, cause)).total_seconds() < 1.0
+    assert "Traceback" not in log

@@ -17,11 +17,11 @@ import socket
 import threading
 
 import pytest
+from test_can_support import Rig, network
 
 from arrowd.config.bus import network_settings
 from arrowd.server import RpcError
 from drivers import DriveTimeoutError
-from test_can_support import Rig, network
 
 import waiting
 from daemonhelp import ENV, Daemon, short_dir, write_config

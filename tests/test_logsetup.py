@@ -69,7 +69,8 @@ def test_arrowd_under_a_journal_stream_prefixes_its_lines_and_its_cycle_processe
     # the daemon on a cell whose drives never boot: both processes log the failure at ERROR
     err = tmp_path / "stderr"
     cfg = tmp_path / "cell.yaml"               # include: the shipped arrow.yaml (none next to it)
-    cfg.write_text(f"include: arrow.yaml\ndaemon:\n  socket: {tmp_path / 'd.sock'}\n")
+    cfg.write_text(f"include: arrow.yaml\ndaemon:\n  socket: {tmp_path / 'd.sock'}\n"
+                   "buses:\n  boot_wait_s: 0\n")            # no wait beyond boot_timeout_ms
     with open(err, "w") as f:
         st = os.fstat(f.fileno())
         env = dict(os.environ, JOURNAL_STREAM=f"{st.st_dev}:{st.st_ino}", OPENBLAS_NUM_THREADS="1")

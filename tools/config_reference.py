@@ -49,6 +49,7 @@ PROBES = (
     "plant: {faults: [{at: 1.0, drive: 3, kind: encoder_jump, metres: 0.005}]}",
     "plant: {faults: [{at: 1.0, drive: 3, kind: blocked, force_n: 1000.0}]}",
     "plant: {faults: [{at: 1.0, kind: payload, kg: 2.0}]}",
+    "plant: {faults: [{at: 0, drive: 3, kind: powered_off, until_file: /run/power-q3}]}",
     "plant: {initial_pose: [0.0, 0.0, -0.3, 0.0], encoder: {offsets_m: [0, 0, 0, 0, 0, 0]}}",
     "control: {extended_l1_friction: {xi: [50, 100, 25, 60, 3000, 100]}}",
 )
