@@ -20,6 +20,7 @@ import pytest
 from test_can_support import Rig, network
 
 from arrowd.config.bus import network_settings
+from arrowd.errors import ConfigError
 from arrowd.server import RpcError
 from drivers import DriveTimeoutError
 
@@ -69,6 +70,24 @@ def test_the_master_gives_up_after_boot_wait_naming_the_silent_drive():
         r.close()
 
 
+def test_arrow_sim_powers_a_drive_on_once_its_file_exists(tmp_path):
+    """The stand-alone plant's loop (``arrow-sim``) checks the file on each pass, as the
+    in-process plant does at each ``process_pending``."""
+    r = Rig(net=network(n=2), start=False)
+    try:
+        power = tmp_path / "power-q2"
+        r.plant.power_off(1, str(power))
+        r.frames()
+        r.plant.run_forever(duration_s=0.01)
+        assert r.plant.drives[1].muted
+        assert [m for m in r.frames() if m.arbitration_id == 0x702] == []     # still off
+        power.write_text("")
+        r.plant.run_forever(duration_s=0.01)            # one pass: the file is seen at its start
+        assert [bytes(m.data) for m in r.frames() if m.arbitration_id == 0x702] == [b"\x00"]   # boot-up
+    finally:
+        r.close()
+
+
 def test_boot_wait_s_is_indefinite_unless_given(tmp_path):
     from arrowd.config import load_config
 
@@ -76,7 +95,7 @@ def test_boot_wait_s_is_indefinite_unless_given(tmp_path):
     assert network_settings(load_config(cfg)).boot_wait_s is None
     cfg = write_config(tmp_path, "buses:\n  boot_wait_s: 30\n", name="b.yaml")
     assert network_settings(load_config(cfg)).boot_wait_s == 30.0
-    with pytest.raises(Exception, match=r"boot_wait_s: must be at least 0"):
+    with pytest.raises(ConfigError, match=r"boot_wait_s: must be at least 0"):
         load_config(write_config(tmp_path, "buses:\n  boot_wait_s: -1\n", name="c.yaml"))
 
 
