@@ -3,7 +3,8 @@
 ``--print-config`` writes a shipped configuration (or the simulated drive's EDS) to stdout, the
 start of a cell's own file; without a name it lists them.  ``--dump-drives`` boots the drives of a
 configuration (NMT reset, boot-up, device type, identity, supported modes: the checks of a start)
-without configuring them, reads every readable object of each by SDO and writes one DCF per drive,
+without configuring them (a drive that has not booted within ``buses.boot_timeout_ms`` fails it,
+unless ``buses.boot_wait_s`` gives a longer wait), reads every readable object of each by SDO and writes one DCF per drive,
 ``DIR/<name>-node<N>.dcf`` (:func:`drivers.commissioning.dump_drive`): what the drive holds after
 its own boot, which canopen's ``import_od`` reads back and ``drives.*.dcf`` can apply.  On a
 configuration with the in-process soft plant the simulated drives answer.
@@ -53,6 +54,8 @@ def dump_drives(config_path: str, out_dir: str | Path) -> list[tuple[Path, int, 
         if hw.plant is not None:
             hw.plant.start()
         master = hw.master
+        if master.BOOT_WAIT_S is None:     # a one-shot command: no indefinite wait for a service
+            master.BOOT_WAIT_S = 0.0
         master.boot()
         for i, d in enumerate(master.drives):
             path = Path(out_dir) / f"{d.name}-node{d.node_id}.dcf"
@@ -71,6 +74,9 @@ def dump_drives_main(config_path: str, out_dir: str) -> int:
     except (ArrowdError, CanopenError) as exc:
         print(f"arrowd: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("arrowd: --dump-drives interrupted", file=sys.stderr)
+        return 130
     for path, n, refused in dumped:
         note = f", {len(refused)} refused to be read" if refused else ""
         print(f"{path}: {n} objects{note}")

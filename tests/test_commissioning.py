@@ -260,8 +260,9 @@ def test_dump_drives_of_the_six_simulated_drives_reads_back_with_canopen(tmp_pat
 
 def test_dump_drives_names_a_drive_that_does_not_boot(tmp_path):
     cfg = tmp_path / "cell.yaml"
-    # a virtual bus, no plant; boot_wait_s: 0, no wait beyond boot_timeout_ms for a drive never powered
-    cfg.write_text(f"include: {ROOT / 'config' / 'arrow.yaml'}\nbuses:\n  boot_wait_s: 0\n")
+    # a virtual bus, no plant; buses.boot_wait_s as shipped (a service's indefinite wait): a
+    # one-shot dump waits no longer than boot_timeout_ms for a drive never powered
+    cfg.write_text(f"include: {ROOT / 'config' / 'arrow.yaml'}\n")
     p = subprocess.run([sys.executable, "-m", "arrowd", "--config", str(cfg), "--dump-drives",
                         str(tmp_path / "dump")], capture_output=True, text=True, timeout=120)
     assert p.returncode == 1

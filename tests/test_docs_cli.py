@@ -84,6 +84,7 @@ def test_captured_status_lines_are_lines_arrowctl_prints():
     status = {"state": "ready", "homed": True, "controller": "l1", "pose": [0, 0, -0.3, 0],
               "pose_measured": [0, 0, -0.3, 0], "fault": {"kind": "emcy", "drive": 3, "message": "m"},
               "progress": {"done": 1, "total": 2},
+              "awaiting_drives": [{"name": "q3", "node": 3, "bus": "can2"}],
               "cycle": {"rate_hz": 5000.0, "cycles": 1, "overruns": 0, "missed_feedback": 0,
                         "compute_us": {"p50": 1, "p99": 2, "max": 3}, "latency_us": {"p50": 1, "p99": 2, "max": 3}}}
     labels = {line[:12] for line in format_status(status).splitlines()}

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import os
 import socket
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -158,6 +160,10 @@ def test_status_lists_the_awaited_drive_while_the_socket_serves(late):
     assert "STATUS=awaiting drives: q3 (node 3 on bus arrow0)" in ready, ready
     assert "awaiting the boot-up of q3 (node 3 on bus arrow0) (buses.boot_wait_s: indefinitely)" in d.log()
     notes.wait_for(lambda g: "WATCHDOG=1" in g, "a watchdog ping while waiting")   # WatchdogSec runs
+    shown = subprocess.run([sys.executable, "-m", "arrowd.cli", "--socket", str(d.socket), "status"],
+                           env=ENV, capture_output=True, text=True, timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    assert "awaiting    q3 (node 3 on bus arrow0)" in shown.stdout.splitlines(), shown.stdout
 
 
 def test_requests_that_need_the_drives_are_refused_while_waiting(late):

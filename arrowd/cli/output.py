@@ -39,6 +39,10 @@ def format_status(st: dict) -> str:
                      + f": {fault.get('message', '')}")
     else:
         lines.append("fault       none")
+    awaiting = st.get("awaiting_drives")
+    if awaiting:
+        lines.append("awaiting    " + ", ".join(f"{d.get('name', '?')} (node {d.get('node', '?')} on bus "
+                                                f"{d.get('bus', '?')})" for d in awaiting))
     prog = st.get("progress")
     if isinstance(prog, dict) and prog.get("total"):
         lines.append(f"progress    {prog.get('done', 0)}/{prog['total']}")
