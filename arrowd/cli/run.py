@@ -3,13 +3,16 @@ recording copied back.  Imported only for ``run``: the trajectory files need num
 
 A CSV file is uploaded while it is read (:func:`send_csv`): each block of
 :data:`UPLOAD_CHUNK_SAMPLES` samples goes out as soon as the sample after it is read, so the
-daemon checks the first chunks while the rest is read and parsed.  The whole file is checked
+daemon checks the first chunks while the rest is read and parsed; a block's numbers go as the file
+writes them when JSON can read them so (encoding every float again is most of a long file's
+time).  The whole file is checked
 before ``run`` is sent; a file refused past its first chunk leaves that upload to the daemon's
 idle timeout (:mod:`arrowd.trajectory.uploads`).  With ``--config`` the file is read and checked
 against the robot whole first, then sent."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
@@ -81,23 +84,35 @@ def send_csv(client, path) -> tuple[parse.Samples, dict]:
     trajectory part of ``run``'s parameters.
 
     :raises TrajectoryFileError: the file is refused (file, line and column named)."""
-    stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES)
+    stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES, json_text=True)
     token, last = None, None
     for block in files.iter_csv(path, stream):
         if stream.finished:
             last = block
         else:
-            token = _upload(client, token, parse.columns_to_params(block))
+            token = _upload(client, token, _block_chunk(block))
     traj = stream.samples(fill=False)
     if token is None:
         return traj, parse.to_run_params(traj)
-    return traj, {"upload": _upload(client, token, parse.columns_to_params(last))}
+    return traj, {"upload": _upload(client, token, _block_chunk(last))}
 
 
-def _upload(client, token: str | None, chunk: dict) -> str:
-    """One ``upload`` request (a new upload when ``token`` is None); its token."""
-    return call(client, "upload", {"samples": chunk} if token is None
-                else {"upload": token, "samples": chunk})["upload"]
+def _block_chunk(block: tuple[dict, str | None]) -> dict | str:
+    """A CSV block's ``samples`` object: the JSON text of its numbers as the file writes them
+    when there is one (no float encoded again), else its columns' floats."""
+    columns, text = block
+    return parse.columns_to_params(columns) if text is None else text
+
+
+def _upload(client, token: str | None, chunk: dict | str) -> str:
+    """One ``upload`` request (a new upload when ``token`` is None) of a ``samples`` object, or
+    of its JSON text; its token."""
+    if isinstance(chunk, str):
+        head = "" if token is None else f'"upload":{json.dumps(token)},'
+        params: dict | str = f'{{{head}"samples":{chunk}}}'
+    else:
+        params = {"samples": chunk} if token is None else {"upload": token, "samples": chunk}
+    return call(client, "upload", params)["upload"]
 
 
 def daemon_record_name(out: Path) -> str:

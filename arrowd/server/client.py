@@ -95,10 +95,12 @@ class Client:
                 raise Unreachable(f"arrowd at {self.path} closed the connection")
             self._buf += data
 
-    def call(self, method: str, params: dict | None = None, *, timeout: float | None = None,
-             **kw: Any) -> Any:
+    def call(self, method: str, params: dict | str | None = None, *,
+             timeout: float | None = None, **kw: Any) -> Any:
         """Call ``method`` and return its result; raise RpcError for an error reply.
 
+        :param params: an object, or its JSON text already encoded (an upload's numbers as its
+            file writes them: :func:`arrowd.trajectory.parse.rows_to_params_text`).
         :param timeout: seconds to wait for this reply (default: the client's timeout).
         :raises Unreachable: no reply in time, or the connection is lost.
         """
@@ -107,9 +109,14 @@ class Client:
         rid = self._next_id
         self._next_id += 1
         msg: dict[str, Any] = {"jsonrpc": "2.0", "id": rid, "method": method}
-        if params:
-            msg["params"] = params
-        self.send_raw(json.dumps(msg, separators=(",", ":")).encode() + b"\n")
+        if isinstance(params, str):
+            # the same bytes json.dumps makes of the object, the params' text put in as it is
+            line = json.dumps(msg, separators=(",", ":"))[:-1] + ',"params":' + params + "}"
+        else:
+            if params:
+                msg["params"] = params
+            line = json.dumps(msg, separators=(",", ":"))
+        self.send_raw(line.encode() + b"\n")
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
             reply = self.read_message(max(0.0, deadline - time.monotonic()))

@@ -187,6 +187,62 @@ def columns_to_params(cols: dict[str, np.ndarray]) -> dict[str, list]:
     return {c: cols[c].tolist() for c in ALL_COLUMNS if c in cols}
 
 
+_NUMBER_BYTES = b"0123456789eE.,+-"
+#: the longest text of one block's numbers sent as written (a longer one is encoded from floats)
+MAX_TEXT_CHARS = 512 * 1024
+
+
+def rows_to_params_text(rows: list[str], header: list[str]) -> str | None:
+    """The ``samples`` object of ``upload`` for CSV rows (``header``'s columns; rows that numpy
+    read as finite numbers), as JSON text with each number written as the file writes it: what
+    :func:`columns_to_params` and ``json.dumps`` make of the same rows, without turning every
+    number into a float and back (the receiver's ``json`` reads the same float64 from either:
+    both readers round correctly).  None when a cell is not also a JSON number (a space, ``+1``,
+    ``.5``, ``1.``, ``007``) or the text is long: then the floats are encoded.
+
+    An integer ``-0`` goes as ``-0.0`` (JSON reads ``-0`` as the integer 0, without its sign)."""
+    width = len(header)
+    text = "," + ",".join(rows) + ","
+    if len(text) > MAX_TEXT_CHARS:
+        return None
+    negative_zeros = _json_numbers(text)
+    if negative_zeros is None:
+        return None
+    cells = text[1:-1].split(",")
+    if len(cells) != width * len(rows):       # numpy read every row as `width` cells
+        return None
+    for k in negative_zeros.tolist():
+        cells[k] = "-0.0"
+    order = [header.index(c) for c in ALL_COLUMNS if c in header]
+    return "{" + ",".join(f'"{header[i]}":[{",".join(cells[i::width])}]' for i in order) + "}"
+
+
+def _json_numbers(text: str) -> np.ndarray | None:
+    """Whether the cells of ``,a,b,...,z,`` (each a number as ``float`` reads it: numpy's reader
+    took them) are JSON numbers too: only digits and ``eE.+-``, no empty cell, no ``+`` but an
+    exponent's, a ``.`` between two digits, no leading zero before a digit.  The indices of the
+    cells that are ``-0`` (to be sent as ``-0.0``) when they are, else None."""
+    raw = text.encode()
+    if raw.translate(None, _NUMBER_BYTES):
+        return None
+    b = np.frombuffer(raw, np.uint8)
+    digit = (b >= 0x30) & (b <= 0x39)
+    comma = b == 0x2C
+    if np.any(comma[:-1] & comma[1:]):                                  # an empty cell
+        return None
+    if np.any((b[1:-1] == 0x2E) & ~(digit[:-2] & digit[2:])):           # 1. .5 1.e5
+        return None
+    if np.any((b[1:] == 0x2B) & ~((b[:-1] == 0x65) | (b[:-1] == 0x45))):  # +1
+        return None
+    minus = b == 0x2D
+    start = comma[:-1] | (minus[:-1] & np.concatenate(([False], comma[:-2])))
+    if np.any(start[:-1] & (b[1:-1] == 0x30) & digit[2:]):              # 007, -01
+        return None
+    # "-0" between two commas: the cell that starts after the comma at position p
+    at = np.flatnonzero(comma[:-3] & minus[1:-2] & (b[2:-1] == 0x30) & comma[3:])
+    return np.searchsorted(np.flatnonzero(comma), at) if at.size else at
+
+
 def params_to_samples(params: Any, source: str = "samples") -> Samples:
     """Check the ``samples`` object of ``run`` and rebuild :class:`Samples` (derivatives filled).
 
@@ -305,6 +361,7 @@ def to_run_params(traj: Samples | Moves) -> dict:
 
 
 __all__ = ["Samples", "Moves", "TrajectoryFileError", "make_samples", "spline_derivatives",
-           "locate", "samples_to_params", "columns_to_params", "params_to_samples",
+           "locate", "samples_to_params", "columns_to_params", "rows_to_params_text",
+           "params_to_samples",
            "params_to_columns", "columns_to_samples", "chunk_params", "moves_to_params",
            "params_to_moves", "to_run_params"]
