@@ -269,5 +269,7 @@ class Configurator:
         """NMT reset node to every drive, not waiting for the boot-ups: after a start-up that
         stopped half-way, each drive returns to what it holds after its own boot (arrowd never
         stores a configuration, 0x1010), the bus as the daemon found it."""
+        log.info("the drives' start stopped half-way: NMT reset node to every drive (each back "
+                 "in PRE-OPERATIONAL with the values of its own boot)")
         self.events.stop()
         self.link.nmt(NMT_RESET_NODE)

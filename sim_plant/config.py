@@ -77,7 +77,7 @@ FAULT_KINDS: dict[str, tuple[str, ...]] = {
     "tpdo_drop": ("count", "rate"),    # the next `count` SYNCs unanswered, or each with probability `rate`
     "position_freeze": (),             # the position in the TPDO stays at its value at `at`
     "encoder_jump": ("metres",),       # the position jumps by `metres` (a miscount)
-    "sdo_silent": (),                  # SDO requests go unanswered
+    "sdo_silent": ("count",),          # SDO requests go unanswered (after its first `count` answers)
     "bus_off": (),                     # every frame of the drive's bus lost, both ways
     "blocked": ("force_n",),           # the carriage jams where it is (a stop up to force_n, default 1e5 N)
     "payload": ("kg",),                # a mass added to the platform (no drive)
@@ -125,6 +125,8 @@ def parse_fault(sec: Section, n_drives: int = 6) -> PlantFault:
             kw["count"] = sec.int("count", minval=1)
         else:
             kw["rate"] = sec.float("rate", above=0.0, maxval=1.0)
+    elif kind == "sdo_silent" and sec.has("count"):
+        kw["count"] = sec.int("count", minval=1)
     elif kind == "encoder_jump":
         kw["metres"] = sec.float("metres", minval=-1.0, maxval=1.0)
         if kw["metres"] == 0.0:

@@ -17,12 +17,13 @@ its brake (:attr:`SimDrive.braked`). Faults: over-current (force saturated at 0x
 in homing mode), software position limit (0x607D, once homed), lost master heartbeat (0x1016:01,
 then 0x6007: none, fault, disable voltage or quick stop).  Injected faults (``sim_plant.faults``):
 :meth:`SimDrive.inject_emcy`, ``heartbeat_silent``, :meth:`SimDrive.drop_tpdos`,
-:meth:`SimDrive.freeze_position`, :meth:`SimDrive.jump_position`, ``sdo_silent``, :meth:`SimDrive.mute`
+:meth:`SimDrive.freeze_position`, :meth:`SimDrive.jump_position`, :meth:`SimDrive.silence_sdo`, :meth:`SimDrive.mute`
 (its bus off), ``switch_dead``; :meth:`SimDrive.clear_faults` undoes them.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 from typing import Callable
@@ -32,6 +33,8 @@ import can
 from drivers.cia402 import State
 from drivers.settings import DriveSettings
 from sim_plant.drive_objects import DriveObjects
+
+log = logging.getLogger(__name__)
 
 _SW = {
     State.NOT_READY_TO_SWITCH_ON: 0x00, State.SWITCH_ON_DISABLED: 0x40,
@@ -75,6 +78,8 @@ class SimDrive(DriveObjects):
         # injected faults (sim_plant.faults): they survive an NMT reset, as a broken part would
         self.heartbeat_silent = False
         self.sdo_silent = False
+        self.sdo_unanswered = False        # an SDO request went unanswered (sdo_silent)
+        self._sdo_answers_left = 0         # answers before sdo_silent holds (silence_sdo)
         self.switch_dead = False
         self.muted = False
         self._drop_count = 0           # SYNCs whose TPDOs are dropped, from the next one on
@@ -153,6 +158,10 @@ class SimDrive(DriveObjects):
     # ------------------------------------------------------------------ NMT
     def boot(self, now: float) -> None:
         """Power-on or NMT reset: boot-up message, PRE-OPERATIONAL."""
+        if self.sdo_unanswered:          # the master gave up the configuration it was waiting in
+            log.info("node %d: reset with its SDO request unanswered: PRE-OPERATIONAL",
+                     self.node_id)
+            self.sdo_unanswered = False
         self.nmt_state = NMT_PRE_OPERATIONAL
         self._send(can.Message(arbitration_id=0x700 + self.node_id, data=b"\x00", is_extended_id=False))
         self._hb_next = now + self._hb_period_s
@@ -183,8 +192,18 @@ class SimDrive(DriveObjects):
 
     # ------------------------------------------------------------------ frames
     def on_sdo(self, data: bytes) -> None:
-        if self.nmt_state in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL) and not self.sdo_silent:
-            self.node.sdo.on_request(0x600 + self.node_id, data, 0.0)
+        if self.nmt_state not in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL):
+            return
+        if self.sdo_silent:
+            if self._sdo_answers_left <= 0:
+                if not self.sdo_unanswered:
+                    # said once: the master now waits for this answer (a test's sign that the
+                    # daemon is inside the drives' boot or configuration, held by this fault)
+                    log.info("node %d: an SDO request left unanswered (sdo_silent)", self.node_id)
+                    self.sdo_unanswered = True
+                return
+            self._sdo_answers_left -= 1
+        self.node.sdo.on_request(0x600 + self.node_id, data, 0.0)
 
     def handles_rpdo(self, cob: int) -> bool:
         return cob in self._rpdo
@@ -215,6 +234,11 @@ class SimDrive(DriveObjects):
         """Leave the next ``count`` SYNCs unanswered, or each SYNC with probability ``rate`` drawn
         from ``rng`` (a ``random.Random``: a run is reproducible from its seed)."""
         self._drop_count, self._drop_rate, self._drop_rng = int(count), float(rate), rng
+
+    def silence_sdo(self, after: int = 0) -> None:
+        """SDO requests go unanswered from now on, after ``after`` more answers."""
+        self.sdo_silent = True
+        self._sdo_answers_left = int(after)
 
     def freeze_position(self) -> None:
         """The encoder reads its present value from now on."""

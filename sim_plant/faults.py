@@ -13,7 +13,8 @@ from power-on.  :class:`FaultInjector` applies each one at its SYNC, before the 
                     probability ``rate`` (seeded by the drive's number)
 ``position_freeze`` the drive's encoder reads the value it had at ``at`` from then on
 ``encoder_jump``    the drive's encoder reading jumps by ``metres`` (a miscount)
-``sdo_silent``      SDO requests to the drive go unanswered
+``sdo_silent``      SDO requests to the drive go unanswered (after its first ``count`` answers, when
+                    given: a start held inside the drives' configuration)
 ``bus_off``         every frame of the drive's bus is lost, both ways
 ``blocked``         the carriage jams where it is (a stop holding up to ``force_n``, default 1e5 N)
 ``payload``         ``kg`` added to the platform
@@ -109,7 +110,7 @@ class FaultInjector:
         elif kind == "encoder_jump":
             d.jump_position(f.metres)
         elif kind == "sdo_silent":
-            d.sdo_silent = True
+            d.silence_sdo(f.count)
         elif kind == "bus_off":
             p.bus_off(p.port_of(i))
         elif kind == "blocked":

@@ -138,3 +138,21 @@ def test_a_second_sigterm_while_stopping_is_the_quick_stop(place):
     assert "a second SIGTERM while stopping: quick stop" in log
     _, state, ref, speed = DISABLING.findall(log)[-1]
     assert float(speed) > 1e-3, (state, ref, speed)          # cut short: still moving
+
+
+def test_a_signal_while_the_drives_are_commissioned_ends_their_configuration(place):
+    """Drive 1 answers the two SDO reads of the boot's check (device type, supported modes) and
+    then no SDO request (``sdo_silent`` after ``count`` answers), and the master waits up to 10
+    minutes for each answer: the daemon is held inside the drives' configuration once the plant
+    says a request went unanswered.  SIGTERM there ends the start within the bound, the drives
+    reset to PRE-OPERATIONAL (never started, never enabled)."""
+    d = place(write_config(place.dir, "buses:\n  sdo_timeout_ms: 600000\nplant:\n  faults:\n"
+                                      "    - {at: 0, drive: 1, kind: sdo_silent, count: 2}\n"))
+    d.wait_log("node 1: an SDO request left unanswered (sdo_silent)")
+    d.term()
+    log = stopped_cleanly(d)
+    assert "is still starting: ending its start" in log, log[-3000:]
+    assert "start-up abandoned (SIGTERM during start-up)" in log, log[-3000:]
+    assert "NMT reset node to every drive" in log, log[-3000:]
+    assert "node 1: reset with its SDO request unanswered: PRE-OPERATIONAL" in log, log[-3000:]
+    assert "serving on" not in log and "no SDO reply" not in log, log[-3000:]
