@@ -3,8 +3,9 @@
 Standard library only (no numpy), so that ``arrowctl`` imports it fast.
 """
 
+import importlib
+
 from arrowd.server.client import Client, Unreachable
-from arrowd.server.core import Server
 from arrowd.server.errors import (
     CODE_NAMES,
     ErrorCode,
@@ -18,10 +19,23 @@ from arrowd.server.errors import (
     TrajectoryRefused,
     error_from_exception,
 )
-from arrowd.server.jsonrpc import encode
-from arrowd.server.notifications import DEFAULT_TOPICS, STREAM_TOPICS
-from arrowd.server.request import Request
-from arrowd.server.transport import DEFAULT_SOCKET
+
+#: the command socket when neither the configuration nor ``--socket`` names one
+DEFAULT_SOCKET = "/run/arrowd/arrowd.sock"
+
+#: the server's own modules load when first named (arrowctl needs only the client and the errors)
+_LAZY = {"Server": "arrowd.server.core", "encode": "arrowd.server.jsonrpc",
+         "DEFAULT_TOPICS": "arrowd.server.notifications",
+         "STREAM_TOPICS": "arrowd.server.notifications", "Request": "arrowd.server.request"}
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'arrowd.server' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_LAZY[name]), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "Server", "Client", "Unreachable", "Request", "encode", "DEFAULT_SOCKET", "DEFAULT_TOPICS",

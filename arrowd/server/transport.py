@@ -27,6 +27,7 @@ import traceback
 from pathlib import Path
 from typing import Callable
 
+from arrowd.server import DEFAULT_SOCKET  # noqa: F401 - the server's default, named here too
 from arrowd.server.access import AccessPolicy, group_name
 from arrowd.server.admission import Admission
 from arrowd.server.connection import Connection
@@ -36,7 +37,6 @@ from arrowd.server.socketfile import check_mode, unlink_own
 
 log = logging.getLogger("arrowd.server")
 
-DEFAULT_SOCKET = "/run/arrowd/arrowd.sock"
 SOCKET_MODE = 0o660
 MAX_LINE_BYTES = 1024 * 1024        #: daemon.max_line_bytes: about 10 000 samples of a ``run``
 MAX_CLIENTS = 256                   #: daemon.max_clients
