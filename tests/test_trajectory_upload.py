@@ -28,6 +28,7 @@ class FakeDaemon:
     def __init__(self, on_upload=None):
         self.calls: list[tuple[str, dict]] = []
         self.texts: list[str] = []
+        self.replies: list[dict] = []
         self.on_upload = on_upload
 
     def call(self, method, params, timeout=None):
@@ -39,6 +40,14 @@ class FakeDaemon:
             self.on_upload(len(self.calls))
         n = sum(len(p["samples"]["t"]) for m, p in self.calls if m == "upload")
         return {"upload": "0123456789abcdef", "samples": n}
+
+    def send(self, method, params):
+        """A request sent, its reply kept for :meth:`reply` (the order of the calls kept)."""
+        self.replies.append(self.call(method, params))
+        return len(self.replies) - 1
+
+    def reply(self, rid, method="request", timeout=None):
+        return self.replies[rid]
 
     def uploads(self) -> list[dict]:
         return [p["samples"] for m, p in self.calls if m == "upload"]
@@ -240,3 +249,41 @@ def test_the_client_sends_params_text_as_the_encoded_object(tmp_path):
     server.close()
     assert lines[0] == lines[1].replace(b'"id":2', b'"id":1')
     assert json.loads(lines[1]) == {"jsonrpc": "2.0", "id": 2, "method": "upload", "params": params}
+
+
+def test_the_next_block_is_read_while_the_daemon_takes_one_and_the_chunks_stay_in_order(
+        tmp_path, monkeypatch):
+    """Each upload after the first is sent, then the next block read, then its reply awaited
+    before the next upload goes (one request at a time: the daemon may serve a connection's
+    requests in any order)."""
+    events: list[str] = []
+    block = files.CsvStream._block
+    monkeypatch.setattr(files.CsvStream, "_block",
+                        lambda self: events.append("read") or block(self))
+
+    class Ordered(FakeDaemon):
+        outstanding = 0
+
+        def send(self, method, params):
+            assert self.outstanding == 0, events           # one request at a time
+            self.outstanding += 1
+            events.append("sent")
+            return super().send(method, params)
+
+        def reply(self, rid, method="request", timeout=None):
+            self.outstanding -= 1
+            events.append("replied")
+            return super().reply(rid, method, timeout)
+
+        def call(self, method, params, timeout=None):
+            if events[-1] != "sent":
+                assert self.outstanding == 0, events
+                events.append(f"called {method}")
+            return super().call(method, params, timeout)
+
+    path = _write(tmp_path, ["t,x,y,z,theta"] + _rows(4 * CHUNK + 5))
+    client = Ordered()
+    traj, params = run.send_csv(client, path)
+    assert [len(c["t"]) for c in client.uploads()] == [CHUNK] * 4 + [5]
+    assert events == ["read", "called upload", "read", "sent", "read", "replied", "sent", "read",
+                      "replied", "sent", "read", "replied", "called upload"], events

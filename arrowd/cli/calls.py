@@ -39,8 +39,17 @@ def connect(args) -> Client:
 
 
 def call(client, method: str, params: dict | None = None, timeout: float | None = None) -> Any:
+    return reply(client, None, method, params, timeout)
+
+
+def reply(client, rid: int | None, method: str, params: dict | str | None = None,
+          timeout: float | None = None) -> Any:
+    """The reply to request ``rid`` sent before (``client.send``), or with ``rid`` None to
+    ``method`` called now; an error reply as :class:`CommandFailed`."""
     try:
-        return client.call(method, params or {}, timeout=timeout)
+        if rid is None:
+            return client.call(method, params or {}, timeout=timeout)
+        return client.reply(rid, method, timeout=timeout)
     except RpcError as exc:
         raise CommandFailed(exc.message, {"code": exc.code, "message": exc.message,
                                           "data": exc.data}) from None

@@ -18,7 +18,7 @@ import shutil
 import time
 from pathlib import Path
 
-from arrowd.cli.calls import CommandFailed, call, finish_motion
+from arrowd.cli.calls import CommandFailed, call, finish_motion, reply
 from arrowd.errors import ArrowdError
 from arrowd.trajectory import files, parse
 
@@ -83,14 +83,24 @@ def send_csv(client, path) -> tuple[parse.Samples, dict]:
     block goes out.  The samples (derivatives as given: the daemon fills the rest) and the
     trajectory part of ``run``'s parameters.
 
+    The next block is read while the daemon takes the one sent (its reply is awaited just before
+    the next upload: the chunks arrive one after the other, in order).
+
     :raises TrajectoryFileError: the file is refused (file, line and column named)."""
     stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES, json_text=True)
-    token, last = None, None
+    token, pending, last = None, None, None
     for block in files.iter_csv(path, stream):
         if stream.finished:
             last = block
+            continue
+        if pending is not None:
+            token = reply(client, pending, "upload")["upload"]
+        if token is None:                     # the first chunk: its reply names the upload
+            token = _upload(client, None, _block_chunk(block))
         else:
-            token = _upload(client, token, _block_chunk(block))
+            pending = client.send("upload", _upload_params(token, _block_chunk(block)))
+    if pending is not None:
+        token = reply(client, pending, "upload")["upload"]
     traj = stream.samples(fill=False)
     if token is None:
         return traj, parse.to_run_params(traj)
@@ -104,15 +114,18 @@ def _block_chunk(block: tuple[dict, str | None]) -> dict | str:
     return parse.columns_to_params(columns) if text is None else text
 
 
-def _upload(client, token: str | None, chunk: dict | str) -> str:
-    """One ``upload`` request (a new upload when ``token`` is None) of a ``samples`` object, or
-    of its JSON text; its token."""
+def _upload_params(token: str | None, chunk: dict | str) -> dict | str:
+    """The parameters of an ``upload`` request (a new upload when ``token`` is None) of a
+    ``samples`` object, or their JSON text when the chunk is text."""
     if isinstance(chunk, str):
         head = "" if token is None else f'"upload":{json.dumps(token)},'
-        params: dict | str = f'{{{head}"samples":{chunk}}}'
-    else:
-        params = {"samples": chunk} if token is None else {"upload": token, "samples": chunk}
-    return call(client, "upload", params)["upload"]
+        return f'{{{head}"samples":{chunk}}}'
+    return {"samples": chunk} if token is None else {"upload": token, "samples": chunk}
+
+
+def _upload(client, token: str | None, chunk: dict | str) -> str:
+    """One ``upload`` request, its reply awaited; its token."""
+    return call(client, "upload", _upload_params(token, chunk))["upload"]
 
 
 def daemon_record_name(out: Path) -> str:

@@ -104,8 +104,13 @@ class Client:
         :param timeout: seconds to wait for this reply (default: the client's timeout).
         :raises Unreachable: no reply in time, or the connection is lost.
         """
-        if params is None:
-            params = kw
+        return self.reply(self.send(method, kw if params is None else params), method,
+                          timeout=timeout)
+
+    def send(self, method: str, params: dict | str | None = None) -> int:
+        """Send a request without waiting for its reply (:meth:`reply` takes it); its id.  The
+        daemon may serve one connection's requests in any order: send the next one only after
+        this one's reply when the order matters."""
         rid = self._next_id
         self._next_id += 1
         msg: dict[str, Any] = {"jsonrpc": "2.0", "id": rid, "method": method}
@@ -117,6 +122,13 @@ class Client:
                 msg["params"] = params
             line = json.dumps(msg, separators=(",", ":"))
         self.send_raw(line.encode() + b"\n")
+        return rid
+
+    def reply(self, rid: int, method: str = "request", *, timeout: float | None = None) -> Any:
+        """The result of request ``rid`` (:meth:`send`); RpcError for an error reply.
+
+        :raises Unreachable: no reply in time, or the connection is lost.
+        """
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
             reply = self.read_message(max(0.0, deadline - time.monotonic()))
