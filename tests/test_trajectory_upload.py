@@ -215,6 +215,9 @@ def test_numbers_sent_as_written_are_the_floats_bit_for_bit(tmp_path):
         assert math.copysign(1.0, x[0]) == -1.0 and math.copysign(1.0, x[1]) == 1.0
     assert parse.rows_to_params_text(["0,-0,-0,-0,0"], ["t", "x", "y", "z", "theta"]) == \
         '{"t":[0],"x":[-0.0],"y":[-0.0],"z":[-0.0],"theta":[0]}'
+    long = "0." + "1" * 40              # a block longer than any floats' repr would be: floats
+    assert parse.rows_to_params_text([",".join([long] * 5)], ["t", "x", "y", "z", "theta"]) is None
+    assert parse.rows_to_params_text([",".join([long[:24]] * 5)], ["t", "x", "y", "z", "theta"])
     for cell in NOT_JSON:
         assert parse.rows_to_params_text([f"0,{cell},0,0,0"], ["t", "x", "y", "z", "theta"]) \
             is None, cell

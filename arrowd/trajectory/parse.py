@@ -188,8 +188,10 @@ def columns_to_params(cols: dict[str, np.ndarray]) -> dict[str, list]:
 
 
 _NUMBER_BYTES = b"0123456789eE.,+-"
-#: the longest text of one block's numbers sent as written (a longer one is encoded from floats)
-MAX_TEXT_CHARS = 512 * 1024
+#: the longest a float64's shortest repr can be (``-1.2345678901234567e-308``): a block's text
+#: longer than this per cell goes as floats, so that no chunk is longer than its floats would be
+#: (the daemon's line limit was sized for those)
+MAX_REPR_CHARS = 24
 
 
 def rows_to_params_text(rows: list[str], header: list[str]) -> str | None:
@@ -198,12 +200,13 @@ def rows_to_params_text(rows: list[str], header: list[str]) -> str | None:
     :func:`columns_to_params` and ``json.dumps`` make of the same rows, without turning every
     number into a float and back (the receiver's ``json`` reads the same float64 from either:
     both readers round correctly).  None when a cell is not also a JSON number (a space, ``+1``,
-    ``.5``, ``1.``, ``007``) or the text is long: then the floats are encoded.
+    ``.5``, ``1.``, ``007``) or the text is longer than the floats' would be at most: then the
+    floats are encoded.
 
     An integer ``-0`` goes as ``-0.0`` (JSON reads ``-0`` as the integer 0, without its sign)."""
     width = len(header)
     text = "," + ",".join(rows) + ","
-    if len(text) > MAX_TEXT_CHARS:
+    if len(text) > (MAX_REPR_CHARS + 1) * width * len(rows) + 1:
         return None
     negative_zeros = _json_numbers(text)
     if negative_zeros is None:
