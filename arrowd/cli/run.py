@@ -3,19 +3,22 @@ recording copied back.  Imported only for ``run``: the trajectory files need num
 
 A CSV file is uploaded while it is read (:func:`send_csv`): each block of
 :data:`UPLOAD_CHUNK_SAMPLES` samples goes out as soon as the sample after it is read, so the
-daemon checks the first chunks while the rest is read and parsed.  The whole file is checked
+daemon checks the first chunks while the rest is read and parsed; a block's numbers go as the file
+writes them when JSON can read them so (encoding every float again is most of a long file's
+time).  The whole file is checked
 before ``run`` is sent; a file refused past its first chunk leaves that upload to the daemon's
 idle timeout (:mod:`arrowd.trajectory.uploads`).  With ``--config`` the file is read and checked
 against the robot whole first, then sent."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
 from pathlib import Path
 
-from arrowd.cli.calls import CommandFailed, call, finish_motion
+from arrowd.cli.calls import CommandFailed, call, finish_motion, reply
 from arrowd.errors import ArrowdError
 from arrowd.trajectory import files, parse
 
@@ -80,24 +83,49 @@ def send_csv(client, path) -> tuple[parse.Samples, dict]:
     block goes out.  The samples (derivatives as given: the daemon fills the rest) and the
     trajectory part of ``run``'s parameters.
 
+    The next block is read while the daemon takes the one sent (its reply is awaited just before
+    the next upload: the chunks arrive one after the other, in order).
+
     :raises TrajectoryFileError: the file is refused (file, line and column named)."""
-    stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES)
-    token, last = None, None
+    stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES, json_text=True)
+    token, pending, last = None, None, None
     for block in files.iter_csv(path, stream):
         if stream.finished:
             last = block
+            continue
+        if pending is not None:
+            token = reply(client, pending, "upload")["upload"]
+        if token is None:                     # the first chunk: its reply names the upload
+            token = _upload(client, None, _block_chunk(block))
         else:
-            token = _upload(client, token, parse.columns_to_params(block))
+            pending = client.send("upload", _upload_params(token, _block_chunk(block)))
+    if pending is not None:
+        token = reply(client, pending, "upload")["upload"]
     traj = stream.samples(fill=False)
     if token is None:
         return traj, parse.to_run_params(traj)
-    return traj, {"upload": _upload(client, token, parse.columns_to_params(last))}
+    return traj, {"upload": _upload(client, token, _block_chunk(last))}
 
 
-def _upload(client, token: str | None, chunk: dict) -> str:
-    """One ``upload`` request (a new upload when ``token`` is None); its token."""
-    return call(client, "upload", {"samples": chunk} if token is None
-                else {"upload": token, "samples": chunk})["upload"]
+def _block_chunk(block: tuple[dict, str | None]) -> dict | str:
+    """A CSV block's ``samples`` object: the JSON text of its numbers as the file writes them
+    when there is one (no float encoded again), else its columns' floats."""
+    columns, text = block
+    return parse.columns_to_params(columns) if text is None else text
+
+
+def _upload_params(token: str | None, chunk: dict | str) -> dict | str:
+    """The parameters of an ``upload`` request (a new upload when ``token`` is None) of a
+    ``samples`` object, or their JSON text when the chunk is text."""
+    if isinstance(chunk, str):
+        head = "" if token is None else f'"upload":{json.dumps(token)},'
+        return f'{{{head}"samples":{chunk}}}'
+    return {"samples": chunk} if token is None else {"upload": token, "samples": chunk}
+
+
+def _upload(client, token: str | None, chunk: dict | str) -> str:
+    """One ``upload`` request, its reply awaited; its token."""
+    return call(client, "upload", _upload_params(token, chunk))["upload"]
 
 
 def daemon_record_name(out: Path) -> str:
