@@ -182,9 +182,10 @@ class CyclicCodec:
                 group.tpdos.append((lane.at, d.tpdo_cob_id(t.number), i, size, objects, feedback, slot))
                 lane.handlers[d.tpdo_cob_id(t.number)] = (K_TPDO, i)
                 lane.n_feedback += feedback
-            for r in d.rpdos:
+            for r in d.rpdos:                # the extras' constants in the data once, here
                 size = fd_length(r.size) if lane.fd else r.size
-                group.rpdos.append((lane.at, d.rpdo_cob_id(r.number), i, size, _offsets(r, r.objects)))
+                own = [(o, off) for o, off in _offsets(r, r.objects) if o in PDO_OBJECTS]
+                group.rpdos.append((lane.at, d.rpdo_cob_id(r.number), i, size, own, r.constant_data()))
                 if group is frames:
                     frame, buf, off = lane.port.frame(d.rpdo_cob_id(r.number), size, lane.fd)
                     self._rpdo.append((lane.port.send, frame, buf, off, size))

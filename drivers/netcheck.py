@@ -7,8 +7,9 @@ The daemon's start-up and ``arrowd --check`` both call :func:`network_problems` 
 - every object the master configures that the drive lacks and the configuration needs
   (:func:`drivers.configuration.plan`, e.g. 0x6098 with a ``homing_method``);
 - every PDO's mapping: each object in the EDS, PDO-mappable there, readable for a TPDO and
-  writable for an RPDO, an extra TPDO object (one the cycle does not consume) of a type the codec
-  decodes, and the PDO within one frame of its bus (8 bytes classic, 64 CAN FD).
+  writable for an RPDO, an extra object (one the cycle does not consume or send) of a type the
+  codec decodes or encodes, an extra RPDO object's constant given and within its type's range,
+  and the PDO within one frame of its bus (8 bytes classic, 64 CAN FD).
 """
 
 from __future__ import annotations
@@ -18,7 +19,14 @@ from pathlib import Path
 from canopen.objectdictionary import ObjectDictionary
 
 from drivers.configuration import od_entry, plan
-from drivers.settings import EXTRA_TYPES, PDO_OBJECTS, DriveSettings, NetworkSettings, PdoSettings
+from drivers.settings import (
+    EXTRA_TYPES,
+    PDO_OBJECTS,
+    TYPE_RANGES,
+    DriveSettings,
+    NetworkSettings,
+    PdoSettings,
+)
 
 #: data bytes of one frame: classic CAN, CAN FD
 CLASSIC_BYTES, FD_BYTES = 8, 64
@@ -41,7 +49,10 @@ def pdo_problems(d: DriveSettings, p: PdoSettings, kind: str, od: ObjectDictiona
                        f"{'readable' if kind == 'TPDO' else 'writable'})")
         elif index not in PDO_OBJECTS and var.data_type not in EXTRA_TYPES:
             out.append(f"{kind} {p.number} maps 0x{index:04X} ({var.name}), whose data type 0x{var.data_type:04X} "
-                       "arrowd does not decode (BOOLEAN, INTEGER8/16/32, UNSIGNED8/16/32, REAL32)")
+                       f"arrowd does not {'decode' if kind == 'TPDO' else 'encode'} "
+                       "(BOOLEAN, INTEGER8/16/32, UNSIGNED8/16/32, REAL32)")
+        elif kind == "RPDO" and index not in PDO_OBJECTS:
+            out += value_problems(p, index, var.name, var.data_type)
     limit = FD_BYTES if fd else CLASSIC_BYTES
     if p.typed and p.size > limit:
         frame = "a CAN FD frame" if fd else "a classic CAN frame"
@@ -49,6 +60,23 @@ def pdo_problems(d: DriveSettings, p: PdoSettings, kind: str, od: ObjectDictiona
                    f"({', '.join(f'0x{i:04X}' for i in p.objects)}); {frame} on bus {bus!r} carries at "
                    f"most {limit}" + ("" if fd else " (fd: true on the bus carries 64)"))
     return out
+
+
+def value_problems(p: PdoSettings, index: int, name: str, data_type: int) -> list[str]:
+    """The line of an RPDO's extra object ``index`` whose constant is missing, no number of its
+    type (an integer but for REAL32) or outside the type's range; none when it is sendable."""
+    value = p.value(index)
+    type_name, lo, hi = TYPE_RANGES[data_type]
+    where = f"RPDO {p.number} maps 0x{index:04X} ({name})"
+    if value is None:
+        return [f"{where} with no value: an RPDO's extra object sends a constant, "
+                f"{{object: 0x{index:04X}, value: V}} in its objects"]
+    if data_type != 0x8 and not isinstance(value, int):
+        return [f"{where} = {value!r}: its type {type_name} takes an integer ({lo}..{hi})"]
+    if not lo <= value <= hi:
+        rng = f"{lo:g}..{hi:g}" if data_type == 0x8 else f"{lo}..{hi}"
+        return [f"{where} = {value!r}: out of the range of its type {type_name} ({rng})"]
+    return []
 
 
 def drive_problems(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary, eds_name: str = "") -> list[str]:

@@ -26,6 +26,11 @@ TPDO_OBJECTS = (0x6041, 0x6064, 0x606C, 0x6077, 0x60FD)
 #: does not consume, carried into telemetry and status): BOOLEAN, INTEGER8/16/32,
 #: UNSIGNED8/16/32, REAL32
 EXTRA_TYPES: dict[int, str] = {0x1: "B", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I", 0x8: "f"}
+#: each of those types' CiA 301 name and the range of its values (an extra RPDO object's constant)
+TYPE_RANGES: dict[int, tuple[str, float, float]] = {
+    0x1: ("BOOLEAN", 0, 1), 0x2: ("INTEGER8", -2**7, 2**7 - 1), 0x3: ("INTEGER16", -2**15, 2**15 - 1),
+    0x4: ("INTEGER32", -2**31, 2**31 - 1), 0x5: ("UNSIGNED8", 0, 2**8 - 1), 0x6: ("UNSIGNED16", 0, 2**16 - 1),
+    0x7: ("UNSIGNED32", 0, 2**32 - 1), 0x8: ("REAL32", -3.4028234663852886e38, 3.4028234663852886e38)}
 
 #: 0x1018 sub-index -> (configuration key, CiA 301 name) of the identity entries arrowd checks
 IDENTITY_OBJECTS: dict[int, tuple[str, str]] = {1: ("vendor_id", "Vendor-ID"), 2: ("product_code", "Product code"),
@@ -77,12 +82,15 @@ class BusSettings:
 @dataclass(frozen=True)
 class PdoSettings:
     number: int                     #: 1..4 (RPDOn / TPDOn)
-    objects: tuple[int, ...]        #: mapped object indexes (sub-index 0, full length); a TPDO maps any PDO-mappable EDS object (extras: docs/CANOPEN.md)
+    objects: tuple[int, ...]        #: mapped object indexes (sub-index 0, full length); any PDO-mappable EDS object, in an RPDO as {object: INDEX, value: V} (extras: docs/CANOPEN.md)
     every: int = 1                  #: transmission type 1..240: every n-th SYNC (TPDO); RPDO: 1
-    #: the objects outside :data:`PDO_OBJECTS` (extras, TPDOs only): (index, struct code, EDS
-    #: ParameterName), from the drive's EDS (arrowd.config.bus); code and name empty for one the
-    #: EDS cannot type (``--check`` names why: not in the EDS, not mappable, a type a PDO cannot carry)
+    #: the objects outside :data:`PDO_OBJECTS` (extras): (index, struct code, EDS ParameterName),
+    #: from the drive's EDS (arrowd.config.bus); code and name empty for one the EDS cannot type
+    #: (``--check`` names why: not in the EDS, not mappable, a type a PDO cannot carry)
     extras: tuple[tuple[int, str, str], ...] = ()
+    #: an RPDO's constants: (index, value) of each extra it sends, the same value in every frame
+    #: (an integer, or a float for REAL32; its range is a line of ``--check``, drivers.netcheck)
+    values: tuple[tuple[int, int | float], ...] = ()
 
     def __post_init__(self) -> None:
         if not 1 <= self.number <= 4:
@@ -98,6 +106,10 @@ class PdoSettings:
                 raise ValueError(f"PDO {self.number}: extra object 0x{index:04X} ({code!r}) is not one of its "
                                  "mapped objects outside arrowd's own with a PDO type")
         known = {e[0] for e in self.extras}
+        for index, value in self.values:
+            if index not in known or isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"PDO {self.number}: the value {value!r} of 0x{index:04X} is not a number "
+                                 "for one of its extra objects")
         unknown = [i for i in self.objects if i not in PDO_OBJECTS and i not in known]
         if unknown:
             raise ValueError(f"objects {', '.join(f'0x{i:04X}' for i in unknown)} are not mappable without "
@@ -125,6 +137,17 @@ class PdoSettings:
     def size(self) -> int:
         """Data bytes of the PDO (every object typed: :attr:`typed`)."""
         return sum(struct.calcsize("<" + self.code(i)) for i in self.objects)
+
+    def value(self, index: int) -> int | float | None:
+        """The constant an RPDO sends in extra object ``index`` (None: the configuration gives none)."""
+        return next((v for i, v in self.values if i == index), None)
+
+    def constant_data(self) -> bytes:
+        """An RPDO's data with its constants in place and zeros where arrowd's own objects go (the
+        cycle writes those): encoded once, at start-up.  Every extra typed and given a value in
+        its type's range (what ``--check`` passes)."""
+        return struct.pack("<" + "".join(self.code(i) for i in self.objects),
+                           *(0 if i in PDO_OBJECTS else self.value(i) for i in self.objects))
 
 
 @dataclass(frozen=True)
@@ -182,12 +205,15 @@ class DriveSettings:
         if not 0 < self.max_force_n / self.rated_force_n * 1000 <= 32767:
             raise ValueError(f"drive {self.name}: max_force_n / rated_force_n out of range")
         mapped_r = [i for p in self.rpdos for i in p.objects]
-        if sorted(mapped_r) != sorted(RPDO_OBJECTS):
+        own_r = [i for i in mapped_r if i in PDO_OBJECTS]
+        if sorted(own_r) != sorted(RPDO_OBJECTS):
             raise ValueError(f"drive {self.name}: the RPDOs must map 0x6040 and 0x6071 once each, "
-                             f"got {', '.join(f'0x{i:04X}' for i in mapped_r)}")
-        for p in self.rpdos:
-            if p.extras or any(i not in PDO_OBJECTS for i in p.objects):
-                raise ValueError(f"drive {self.name}: RPDO {p.number} maps an object arrowd does not send")
+                             f"got {', '.join(f'0x{i:04X}' for i in own_r)}")
+        if len(set(mapped_r)) != len(mapped_r):
+            raise ValueError(f"drive {self.name}: an object is mapped into two RPDOs")
+        for p in self.tpdos:
+            if p.values:
+                raise ValueError(f"drive {self.name}: TPDO {p.number} gives values (only an RPDO sends constants)")
         mapped_t = [i for p in self.tpdos for i in p.objects]
         for i in mapped_t:
             if i in PDO_OBJECTS and i not in TPDO_OBJECTS:

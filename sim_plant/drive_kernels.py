@@ -27,8 +27,9 @@ Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arra
   0x6098, 0x607C);
 - ``rx`` uint8 (n, MAX_RPDO, 128): per RPDO the pending data (0..63) and the latched one's (64..127);
 - ``rpdo`` int64 (n, MAX_RPDO, RP_COLS): per RPDO its COB-ID (-1: unused), length, number of
-  decoded objects, pending and latched lengths (-1: none) and their order of reception, and per
-  object its byte offset, size, whether it is signed and its target column (``RPDO_TARGET``);
+  decoded objects, pending and latched lengths (-1: none) and their order of reception, whether
+  one was applied since the mapping, and per object its byte offset, size, whether it is signed
+  and its target column (``RPDO_TARGET``);
 - ``mt`` int64 (n, MT_WORDS): the drop rate's generator, MT19937's 624 words and its position;
 - ``tpdo`` int64 (n, MAX_TPDO, T_COLS): per TPDO whether it is used, transmission type, COB-ID, data
   length, CAN FD flags, whether it is CAN FD, the number of objects and per object its code
@@ -71,10 +72,11 @@ TPDO_OBJECT = {0x6041: O_STATUSWORD, 0x6064: O_POSITION, 0x606C: O_VELOCITY, 0x6
 MAX_TPDO = 4
 #: RPDOs of one drive at most (0x1400..0x1403); a receiver's lookup value is drive << RPDO_SHIFT | RPDO
 MAX_RPDO, RPDO_SHIFT = 4, 2
-(RP_COB, RP_SIZE, RP_NOBJ, RP_PLEN, RP_LLEN, RP_PSEQ, RP_LSEQ, RP_OBJ) = range(8)
+(RP_COB, RP_SIZE, RP_NOBJ, RP_PLEN, RP_LLEN, RP_PSEQ, RP_LSEQ, RP_SEEN, RP_OBJ) = range(9)
 RP_COLS = RP_OBJ + 4 * MAX_OBJ
 #: the column an RPDO's object is decoded into (the controlword's: through the 402 state machine);
-#: the drive ignores the other objects an RPDO maps
+#: the other objects an RPDO maps stay in its latched data, an SDO upload reads them there
+#: (``RP_SEEN``: the RPDO was applied once since its mapping)
 RPDO_TARGET = {0x6040: C_CW, 0x6071: C_TT}
 RX_LATCHED = 64
 #: MT19937: state words, then the position of the next (``random.Random.getstate()[1]``)
@@ -279,6 +281,7 @@ def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, me
                         continue
                     if rpdo[i, j, RP_LLEN] < rpdo[i, j, RP_SIZE]:
                         continue                # shorter than its mapping: ignored
+                    rpdo[i, j, RP_SEEN] = 1
                     for o in range(rpdo[i, j, RP_NOBJ]):
                         at = RP_OBJ + 4 * o
                         base, size = RX_LATCHED + rpdo[i, j, at], rpdo[i, j, at + 1]

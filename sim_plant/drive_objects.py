@@ -25,7 +25,7 @@ from drivers.busload import fd_length
 from drivers.settings import DriveSettings
 
 #: struct format of each data type a PDO may map
-_FMT = {0x1: "?", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I"}
+_FMT = {0x1: "?", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I", 0x8: "f"}
 
 
 class _Net:

@@ -16,7 +16,7 @@ arrays (descriptors), so everything else of the drive stays the Python of ``SimD
 reads of 0x6041, 0x6064, ... see the arrays), NMT, heartbeat, EMCY injection, the faults of
 ``sim_plant.faults``.  At NMT start a drive's PDO mappings become the bank's tables: per RPDO the
 byte offset, size, sign and target column of each object it maps (``drive_kernels.RPDO_TARGET``;
-the drive ignores the others), per TPDO the live object of each entry (``drive_kernels.TPDO_OBJECT``).
+the others it keeps as received: an SDO upload reads them), per TPDO the live object of each entry (``drive_kernels.TPDO_OBJECT``).
 The parameter row the kernel reads at every SYNC (0x605A, 0x607D:01/02, 0x6065, 0x6098, 0x607C) is
 read again whenever the drive's parameters change (SDO download, NMT reset); an EDS without one of
 them is refused when the drive is built, naming the drive and the object.
@@ -154,6 +154,8 @@ class BankDrive(SimDrive):
         self._ist_view = memoryview(self._ist)
         #: COB-ID -> the bank's RPDO (slot) it is stored in
         self._rpdo_slot: dict[int, int] = {}
+        #: object index -> (slot, offset, struct format) of each RPDO object the drive only stores
+        self._rpdo_stored: dict[int, tuple[int, int, str]] = {}
         self._ist[K.C_NODE] = settings.node_id
         self._ist[K.C_SWMASK], self._ist[K.C_SWINV] = settings.home_switch_mask, settings.home_switch_invert
         bank.direction[index] = settings.direction
@@ -180,6 +182,7 @@ class BankDrive(SimDrive):
         super()._reset_application()
         rp = self._rp
         rp[:, K.RP_PLEN] = rp[:, K.RP_LLEN] = -1
+        rp[:, K.RP_SEEN] = 0                    # the dictionary's values again
         self._ist[K.C_RSEQ] = self._ist[K.C_NLATCHED] = 0
         self._bank_pdos()
 
@@ -194,10 +197,11 @@ class BankDrive(SimDrive):
         old = {cob: (rp[j].copy(), rx[j].copy()) for cob, j in self._rpdo_slot.items()}
         rp[:] = 0
         rp[:, K.RP_COB] = rp[:, K.RP_PLEN] = rp[:, K.RP_LLEN] = -1
-        self._rpdo_slot = {}
+        self._rpdo_slot, self._rpdo_stored = {}, {}
         for j, (cob, objs) in enumerate(self._rpdo.items()):
             if cob in old:
                 rp[j], rx[j] = old[cob]
+                rp[j, K.RP_SEEN] = 0            # the stored objects: the dictionary's until applied
             rp[j, K.RP_COB] = cob
             at, n = 0, 0
             for index, f in objs:
@@ -206,6 +210,8 @@ class BankDrive(SimDrive):
                 if target >= 0:
                     rp[j, K.RP_OBJ + 4 * n:K.RP_OBJ + 4 * n + 4] = (at, size, f.islower(), target)
                     n += 1
+                else:                           # kept as received, for an SDO upload
+                    self._rpdo_stored[index] = (j, at, f)
                 at += size
             rp[j, K.RP_SIZE], rp[j, K.RP_NOBJ] = at, n
             self._rpdo_slot[cob] = j
@@ -226,6 +232,15 @@ class BankDrive(SimDrive):
                 size = struct.calcsize("<" + f)
                 tp[j, K.T_OBJ + 3 * o:K.T_OBJ + 3 * o + 3] = (K.TPDO_OBJECT[index], at, size)
                 at += size
+
+    def _on_read(self, index: int, subindex: int, od, **kw):
+        """An object an RPDO maps and the drive does not act on: the value last received (the
+        dictionary's until an RPDO with it was applied)."""
+        stored = self._rpdo_stored.get(index) if subindex == 0 else None
+        if stored is not None and self._rp[stored[0], K.RP_SEEN]:
+            j, at, f = stored
+            return struct.unpack_from("<" + f, self._rx[j], K.RX_LATCHED + at)[0]
+        return super()._on_read(index, subindex, od, **kw)
 
     # ---------------------------------------------------------------- RPDOs in the bank's rows
     def on_rpdo(self, cob: int, data: bytes) -> None:

@@ -41,6 +41,8 @@ from drivers.settings import (
     EXTRA_TYPES,
     IDENTITY_OBJECTS,
     PDO_OBJECTS,
+    RPDO_OBJECTS,
+    TPDO_OBJECTS,
     BusSettings,
     DriveSettings,
     NetworkSettings,
@@ -131,32 +133,49 @@ def parse_buses(sec: Section) -> BusesConfig:
     return cfg
 
 
-def _objects(sec: Section, key: str, allowed: tuple[int, ...] | None) -> tuple[int, ...]:
-    """The object indexes of a PDO; ``allowed`` None: any index (a TPDO: objects outside arrowd's
-    own are extras, checked against the EDS by :mod:`drivers.netcheck`)."""
+def _objects(sec: Section, key: str, own: tuple[int, ...],
+             valued: bool) -> tuple[tuple[int, ...], tuple[tuple[int, int | float], ...]]:
+    """The object indexes of a PDO and, for an RPDO (``valued``), the constants of its extras: an
+    entry is an index, or ``{object: INDEX, value: V}`` (an RPDO's extra, the value it sends in
+    every frame).  Of arrowd's own objects only ``own`` may be mapped here; any other index is an
+    extra, checked against the EDS by :mod:`drivers.netcheck`."""
     value = sec.raw(key)
-    if not isinstance(value, list) or not value or not all(isinstance(v, int) and not isinstance(v, bool)
-                                                           for v in value):
-        raise sec.error(key, f"expected a list of object indexes such as [0x6041, 0x6064], got {value!r}")
+    example = "[0x6040, 0x6071, {object: 0x6060, value: 10}]" if valued else "[0x6041, 0x6064]"
+    if not isinstance(value, list) or not value:
+        raise sec.error(key, f"expected a list of object indexes such as {example}, got {value!r}")
+    indexes, values = [], []
     for v in value:
-        if allowed is None:
-            if not 0x1000 <= v <= 0xFFFF:
-                raise sec.error(key, f"0x{v:X} is no object index (0x1000..0xFFFF)")
-        elif v not in allowed:
-            raise sec.error(key, f"0x{v:04X} cannot be mapped here (allowed: "
-                                 f"{', '.join(f'0x{a:04X} {PDO_OBJECTS[a][1]}' for a in allowed)})")
-    return tuple(value)
+        if isinstance(v, dict) and valued:
+            if set(v) != {"object", "value"} or not isinstance(v["object"], int) or isinstance(v["object"], bool):
+                raise sec.error(key, f"an object with its value is {{object: INDEX, value: V}}, got {v!r}")
+            if isinstance(v["value"], bool) or not isinstance(v["value"], (int, float)):
+                raise sec.error(key, f"the value of 0x{v['object']:04X} must be a number, got {v['value']!r}")
+            if v["object"] in PDO_OBJECTS:
+                raise sec.error(key, f"0x{v['object']:04X} ({PDO_OBJECTS[v['object']][1]}) is arrowd's own: "
+                                     "the cycle sends it, it takes no value")
+            values.append((v["object"], v["value"]))
+            v = v["object"]
+        elif not isinstance(v, int) or isinstance(v, bool):
+            raise sec.error(key, f"expected a list of object indexes such as {example}, got {value!r}")
+        if not 0x1000 <= v <= 0xFFFF:
+            raise sec.error(key, f"0x{v:X} is no object index (0x1000..0xFFFF)")
+        if v in PDO_OBJECTS and v not in own:
+            raise sec.error(key, f"0x{v:04X} cannot be mapped here (arrowd's own here: "
+                                 f"{', '.join(f'0x{a:04X} {PDO_OBJECTS[a][1]}' for a in own)}; "
+                                 "or an object of the EDS)")
+        indexes.append(v)
+    return tuple(indexes), tuple(values)
 
 
-def _pdos(sec: Section, key: str, allowed: tuple[int, ...] | None) -> tuple[PdoSettings, ...]:
+def _pdos(sec: Section, key: str, own: tuple[int, ...]) -> tuple[PdoSettings, ...]:
     """The PDOs under ``key``; an object outside arrowd's own an untyped extra until the EDS is
     read (:func:`_typed_extras`)."""
     out = []
     for p in sec.sections(key, min_len=1):
         number = p.int("number", minval=1, maxval=4)
-        objects = _objects(p, "objects", allowed)
+        objects, values = _objects(p, "objects", own, key == "rpdos")
         pdo = PdoSettings(number=number, objects=objects, every=p.int("every", 1, minval=1, maxval=240),
-                          extras=tuple((i, "", "") for i in objects if i not in PDO_OBJECTS))
+                          extras=tuple((i, "", "") for i in objects if i not in PDO_OBJECTS), values=values)
         p.check_unused()
         out.append(pdo)
     return tuple(out)
@@ -205,9 +224,9 @@ def _drive_fields(sec: Section, base: dict[str, Any]) -> dict[str, Any]:
     if sec.has("abort_connection"):
         f["abort_connection"] = sec.str("abort_connection", choices=ABORT_CONNECTION)
     if sec.has("rpdos"):
-        f["rpdos"] = _pdos(sec, "rpdos", (0x6040, 0x6071))
+        f["rpdos"] = _pdos(sec, "rpdos", RPDO_OBJECTS)
     if sec.has("tpdos"):
-        f["tpdos"] = _pdos(sec, "tpdos", None)
+        f["tpdos"] = _pdos(sec, "tpdos", TPDO_OBJECTS + RPDO_OBJECTS)
     if sec.has("identity"):
         ident = sec.section("identity")
         f["identity"] = tuple((sub, ident.int(key, minval=0, maxval=0xFFFFFFFF))
@@ -256,10 +275,12 @@ def parse_drives(sec: Section) -> DrivesConfig:
         axis_wheres.append(f"{axis.where()}: drives.axes[{k}] ({fields['name']})")
     eds = shipped_or_local(sec, "eds", "EDS") if sec.has("eds") else str(shipped.path(DEFAULT_EDS_NAME))
     sec.check_unused()
-    typed = iter(_typed_extras([f["tpdos"] for f in drives if "tpdos" in f], eds))
+    for key in ("rpdos", "tpdos"):
+        typed = iter(_typed_extras([f[key] for f in drives if key in f], eds, key == "rpdos"))
+        for fields in drives:
+            if key in fields:
+                fields[key] = next(typed)
     for k, (fields, axis) in enumerate(zip(drives, axes, strict=True)):
-        if "tpdos" in fields:
-            fields["tpdos"] = next(typed)
         try:
             drives[k] = DriveSettings(**fields)
         except ValueError as exc:
@@ -270,11 +291,13 @@ def parse_drives(sec: Section) -> DrivesConfig:
                         where=tuple(axis_wheres))
 
 
-def _typed_extras(tpdos: list[tuple[PdoSettings, ...]], eds: str) -> list[tuple[PdoSettings, ...]]:
-    """Each TPDO's extra objects (outside :data:`drivers.settings.PDO_OBJECTS`) typed from the EDS:
-    struct code and ParameterName of each that the EDS holds, PDO-mappable, of a type a PDO can
-    carry (:data:`drivers.settings.EXTRA_TYPES`); the others stay untyped for
-    :mod:`drivers.netcheck`'s lines.  The EDS is read only when a TPDO maps an extra."""
+def _typed_extras(tpdos: list[tuple[PdoSettings, ...]], eds: str,
+                  rpdo: bool = False) -> list[tuple[PdoSettings, ...]]:
+    """Each PDO's extra objects (outside :data:`drivers.settings.PDO_OBJECTS`) typed from the EDS:
+    struct code and ParameterName of each that the EDS holds, PDO-mappable, readable (a TPDO's)
+    or writable (an RPDO's, ``rpdo``), of a type a PDO can carry
+    (:data:`drivers.settings.EXTRA_TYPES`); the others stay untyped for :mod:`drivers.netcheck`'s
+    lines.  The EDS is read only when a PDO maps an extra."""
     if not any(i not in PDO_OBJECTS for pdos in tpdos for p in pdos for i in p.objects):
         return tpdos
     import canopen  # heavy: only a mapping with extras needs the EDS here
@@ -291,7 +314,8 @@ def _typed_extras(tpdos: list[tuple[PdoSettings, ...]], eds: str) -> list[tuple[
                 if i in PDO_OBJECTS:
                     continue
                 var = od_entry(od, i, 0)
-                if var is not None and var.pdo_mappable and var.readable and var.data_type in EXTRA_TYPES:
+                if (var is not None and var.pdo_mappable and (var.writable if rpdo else var.readable)
+                        and var.data_type in EXTRA_TYPES):
                     extras.append((i, EXTRA_TYPES[var.data_type], var.name))
                 else:
                     extras.append((i, "", ""))

@@ -140,7 +140,7 @@ def warm_up_tables() -> dict:
     """The tables of one drive on one bus, for running each kernel once on dummy buses (the
     lanes' warm-up)."""
     return dict(n=1, tpdos=[(0, 0x181, 0, 6, [(0x6041, 0), (0x6064, 2)], True, 0)],
-                rpdos=[(0, 0x201, 0, 4, [(0x6040, 0), (0x6071, 2)])], others=[[0x701]],
+                rpdos=[(0, 0x201, 0, 4, [(0x6040, 0), (0x6071, 2)], bytes(4))], others=[[0x701]],
                 lane_init=[(1, 1)], feedback=_DummyFeedback(1), counts=np.zeros((2, 1), np.int64),
                 m_per_count=np.ones(1), permille_per_n=np.ones(1), max_permille=np.ones(1),
                 last_cw=np.zeros(1, np.int64), torque=np.zeros(1, np.int64),

@@ -157,8 +157,8 @@ class LaneTables:
     :param tpdos: ``(bus, cob_id, drive, size, [(object, offset)], feedback, slot)`` per TPDO; an
         extra object (one the cycle does not consume) as ``(object, offset, struct code, slot in
         extras)``.
-    :param rpdos: ``(bus, cob_id, drive, size, [(object, offset)])`` per RPDO; their data in
-        :attr:`tx_frames` from :attr:`rpdo_data` (in the order given).
+    :param rpdos: ``(bus, cob_id, drive, size, [(object, offset)], constant data)`` per RPDO (the
+        data with its extras' values, written once); their data in :attr:`tx_frames` from :attr:`rpdo_data`.
     :param others: per bus the COB-IDs that go to Python (heartbeat, EMCY, SDO reply).
     :param lane_init: per bus (TPDOs on every SYNC, TPDOs mapping 0x6064).
     :param feedback: the codec's :class:`drivers.cyclic.Feedback`; ``counts``: (2, n) int64,
@@ -202,7 +202,8 @@ class LaneTables:
             if j < 0:
                 FD_HEADER.pack_into(self.tx_frames, at, cob_id, 0, 0)
             else:
-                _, _, drive, size, objects = rpdos[j]
+                _, _, drive, size, objects, const = rpdos[j]
+                self.tx_frames[at + DATA_OFFSET:at + mtu][:len(const)] = np.frombuffer(const, np.uint8)
                 FD_HEADER.pack_into(self.tx_frames, at, cob_id, size, CANFD_FDF | CANFD_BRS if fds[lane] else 0)
                 self.rtab[q, R_DRIVE], self.rtab[q, R_DATA], self.rtab[q, R_NOBJ] = (
                     drive, at + DATA_OFFSET, len(objects))

@@ -19,7 +19,7 @@ import numpy as np
 from drivers.busload import fd_length
 from drivers.canframe import CAN_ERR_FLAG, CAN_MTU, DATA_OFFSET, HEADER
 from drivers.cyclic import K_BUS_ERROR, K_EMCY, K_HEARTBEAT, K_SDO, K_TPDO
-from drivers.settings import PDO_OBJECTS, DriveSettings
+from drivers.settings import DriveSettings
 
 TARGETS = {0x6041: "statusword", 0x6064: "position", 0x606C: "velocity", 0x6077: "torque_permille",
            0x60FD: "digital_inputs"}
@@ -56,7 +56,7 @@ class ReferenceCodec:
         #: per bus, can_id -> (drive, Struct, objects, feedback, every SYNC)
         self.tpdos: list[dict] = [{} for _ in fds]
         self.handlers: list[dict] = [{} for _ in fds]    # can_id -> (kind, drive)
-        self.rpdos: list[tuple] = []                     # (can_id, drive, Struct, objects, size)
+        self.rpdos: list[tuple] = []                     # (can_id, drive, Struct, objects, size, {extra: value})
         self.every_sync = [0] * len(fds)
         self.n_feedback = [0] * len(fds)
         for i, d in enumerate(drives):
@@ -72,9 +72,9 @@ class ReferenceCodec:
                 self.every_sync[k] += t.every == 1
                 self.n_feedback[k] += 0x6064 in t.objects
             for r in d.rpdos:
-                st = struct.Struct("<" + "".join(PDO_OBJECTS[o][0] for o in r.objects))
+                st = struct.Struct("<" + "".join(r.code(o) for o in r.objects))
                 size = fd_length(st.size) if fds[k] else st.size
-                self.rpdos.append((d.rpdo_cob_id(r.number), i, st, r.objects, size))
+                self.rpdos.append((d.rpdo_cob_id(r.number), i, st, r.objects, size, dict(r.values)))
         self.m_per_count = np.array([d.direction / d.counts_per_m for d in drives])
         self.permille_per_n = np.array([d.direction * d.permille_per_n for d in drives])
         self.max_permille = np.array([float(d.max_torque_permille) for d in drives])
@@ -162,7 +162,8 @@ class ReferenceCodec:
         self.torque[:] = torque_permille(force_n, self.permille_per_n, self.max_permille)
         self.last_cw[:] = np.asarray(controlword, dtype=np.int64) & 0xFFFF
         out = {}
-        for cid, i, st, objects, size in self.rpdos:
-            values = [int(self.last_cw[i]) if o == 0x6040 else int(self.torque[i]) for o in objects]
+        for cid, i, st, objects, size, constants in self.rpdos:
+            values = [int(self.last_cw[i]) if o == 0x6040 else int(self.torque[i]) if o == 0x6071
+                      else constants[o] for o in objects]
             out[cid] = st.pack(*values).ljust(size, b"\0")
         return out
