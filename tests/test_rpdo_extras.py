@@ -9,16 +9,21 @@ in its ``objects``) that every RPDO frame carries: typed and range-checked from 
 from __future__ import annotations
 
 import struct
+from dataclasses import replace
 
+import canopen
 import numpy as np
 import pytest
 from canopen.objectdictionary import ODVariable, datatypes
 from edsvariants import with_objects
 from test_batchio import Rig
 
+from arrowd import daemon
 from arrowd.config.bus import network_settings
 from arrowd.errors import ConfigError
-from drivers.settings import DriveSettings, PdoSettings
+from drivers.master import DEFAULT_EDS
+from drivers.netcheck import drive_problems, value_problems
+from drivers.settings import TYPE_RANGES, BusSettings, DriveSettings, NetworkSettings, PdoSettings
 
 from cyclehelp import run_until, sim_config
 from oracles.drivers_cyclic import ReferenceCodec, datagram_fields
@@ -85,12 +90,6 @@ def test_a_tpdo_entry_takes_no_value():
 
 
 def test_an_rpdo_type_no_pdo_encodes_and_a_frame_too_long_are_lines_of_the_check():
-    import canopen
-
-    from drivers.master import DEFAULT_EDS
-    from drivers.netcheck import drive_problems
-    from drivers.settings import BusSettings, NetworkSettings
-
     od = canopen.import_od(DEFAULT_EDS)
     od[0x1008].pdo_mappable, od[0x1008].access_type = True, "rw"      # VISIBLE_STRING, mappable here
     big = PdoSettings(1, (0x6040, 0x6071, 0x6072, 0x6060, 0x607C), extras=(
@@ -105,14 +104,23 @@ def test_an_rpdo_type_no_pdo_encodes_and_a_frame_too_long_are_lines_of_the_check
         "carries at most 8 (fd: true on the bus carries 64)",
         "RPDO 2 maps 0x1008 (Manufacturer device name), whose data type 0x0009 arrowd does not encode "
         "(BOOLEAN, INTEGER8/16/32, UNSIGNED8/16/32, REAL32)"]
-    fd = NetworkSettings(buses=(BusSettings("b0", fd=True),), drives=(replace_rpdos(d, (big,)),))
-    assert [p for p in drive_problems(fd.drives[0], fd, od) if "RPDO" in p] == []
+    fd = NetworkSettings(buses=(BusSettings("b0", fd=True),), drives=(replace(d, rpdos=(big,)),))
+    assert [p for p in drive_problems(fd.drives[0], fd, od) if "RPDO" in p] == []       # 64 bytes in CAN FD
 
 
-def replace_rpdos(d, rpdos):
-    from dataclasses import replace
+@pytest.mark.parametrize("data_type", sorted(TYPE_RANGES))
+def test_a_value_at_its_types_limits_passes_and_one_past_them_is_a_line(data_type):
+    name, lo, hi = TYPE_RANGES[data_type]
+    step = 1e32 if data_type == 0x8 else 1
 
-    return replace(d, rpdos=rpdos)
+    def problems(value):
+        p = PdoSettings(2, (0x2000,), extras=((0x2000, "f", "x"),), values=((0x2000, value),))
+        return value_problems(p, 0x2000, "x", data_type)
+
+    assert problems(lo) == problems(hi) == []
+    for value in (lo - step, hi + step):
+        assert problems(value) == [f"RPDO 2 maps 0x2000 (x) = {value!r}: out of the range of its type {name} "
+                                   f"({f'{lo:g}..{hi:g}' if data_type == 0x8 else f'{lo}..{hi}'})"]
 
 
 def test_settings_refuse_an_object_in_two_rpdos_and_a_value_for_no_extra():
@@ -213,3 +221,17 @@ def test_the_simulated_drives_store_the_values_the_rpdos_send(rpdo_cycle):
         assert _upload(drive, 0x60B2) == -1234 and _upload(drive, 0x2100) is True
         assert _upload(drive, 0x2101) == 2.5 and _upload(drive, 0x6060) == 10
         assert _upload(drive, 0x6061) == 10                   # the mode: CST, as configured
+
+
+def test_arrowd_check_names_an_rpdo_value_out_of_range_and_passes_one_in_range(capsys, tmp_path):
+    bad = sim_config(_rpdos("[{number: 1, objects: [0x6040, 0x6071, {object: 0x6060, value: -129}]}]"))
+    path = tmp_path / "rpdo.yaml"
+    path.write_text(open(bad.source).read())
+    assert daemon.main(["--config", str(path), "--check"]) == 1
+    out = capsys.readouterr()
+    assert "configuration valid" not in out.out and "Traceback" not in out.err
+    assert out.err.startswith("arrowd: ") and ("(q1): node 1: RPDO 1 maps 0x6060 (Modes of operation) = -129: "
+                                               "out of the range of its type INTEGER8 (-128..127)") in out.err
+    path.write_text(open(bad.source).read().replace("value: -129", "value: -128"))
+    assert daemon.main(["--config", str(path), "--check"]) == 0
+    assert "configuration valid" in capsys.readouterr().out
