@@ -17,6 +17,7 @@ import foxglove
 from foxglove import channels as fc, messages as fm
 
 from arrowd.live.geometry import RobotDrawing, yaw_quaternion
+from arrowd.live.wire import Wire, stamp_parts
 
 TOPICS = ("/joint_states", "/tf", "/arrow/scene", "/arrow/tracking", "/arrow/estimates",
           "/arrow/state", "/arrow/log")
@@ -56,8 +57,7 @@ _IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 
 
 def _stamp(t: float) -> foxglove.messages.Timestamp:
-    sec = int(t // 1.0)
-    return fm.Timestamp(sec, int(round((t - sec) * 1e9)) % 1_000_000_000)
+    return fm.Timestamp(*stamp_parts(t))
 
 
 def _pose(x: float, y: float, z: float, theta: float) -> fm.Pose:
@@ -65,14 +65,21 @@ def _pose(x: float, y: float, z: float, theta: float) -> fm.Pose:
     return fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw))
 
 
+def _protobuf(topic: str, message, context: foxglove.Context | None) -> foxglove.Channel:
+    return foxglove.Channel(topic, schema=message.get_schema(), message_encoding="protobuf",
+                            context=context)
+
+
 class LiveChannels:
     """The seven live channels in ``context`` (None: the SDK's default context)."""
 
     def __init__(self, context: foxglove.Context | None):
         self.context = context
-        self.joint_states = fc.JointStatesChannel("/joint_states", context=context)
-        self.tf = fc.FrameTransformsChannel("/tf", context=context)
-        self.scene = fc.SceneUpdateChannel("/arrow/scene", context=context)
+        # the per-instant messages are logged as bytes (arrowd.live.wire), with the schemas the
+        # SDK's typed channels advertise
+        self.joint_states = _protobuf("/joint_states", fm.JointStates, context)
+        self.tf = _protobuf("/tf", fm.FrameTransforms, context)
+        self.scene = _protobuf("/arrow/scene", fm.SceneUpdate, context)
         self.log = fc.LogChannel("/arrow/log", context=context)
         self.json = {topic: foxglove.Channel(topic, schema=schema, context=context)
                      for topic, schema in JSON_SCHEMAS.items()}
@@ -90,65 +97,30 @@ class LiveChannels:
 
 
 class RowMessages:
-    """The live messages of one instant, built once and logged to every channel set (None, or
-    no scene: not built, nothing listens to that channel)."""
+    """The live messages of one instant, encoded once and logged to every channel set (None, or
+    no scene: not encoded, nothing listens to that channel)."""
 
-    def __init__(self, t: float, joints, tf, scenes: list, json_texts: dict):
-        self.t = t
-        self.log_time = int(round(t * 1e9))
+    __slots__ = ("log_time", "joints", "tf", "scenes", "json")
+
+    def __init__(self, log_time: int, joints: bytes | None, tf: bytes | None, scenes: list,
+                 json_texts: dict):
+        self.log_time = log_time
         self.joints, self.tf, self.scenes = joints, tf, scenes
-        self.json = {topic: text.encode() for topic, text in json_texts.items()}
+        self.json = json_texts
 
     def log_to(self, ch: LiveChannels) -> None:
+        log_time = self.log_time
         if self.joints is not None:
-            ch.joint_states.log(self.joints, log_time=self.log_time)
+            ch.joint_states.base.log(self.joints, log_time)
         if self.tf is not None:
-            ch.tf.log(self.tf, log_time=self.log_time)
+            ch.tf.base.log(self.tf, log_time)
         for scene in self.scenes:
-            ch.scene.log(scene, log_time=self.log_time)
+            ch.scene.base.log(scene, log_time)
         for topic, data in self.json.items():
-            ch.json[topic].base.log(data, self.log_time)
-
-
-def joint_states(t: float, q: list, qdot: list, force: list) -> fm.JointStates:
-    """``/joint_states``: carriage positions (m), velocities (m/s), commanded forces (N)."""
-    JS = fm.JointState
-    return fm.JointStates(timestamp=_stamp(t), joints=[
-        JS(name=_JOINT_NAMES[i], position=q[i], velocity=qdot[i], effort=force[i])
-        for i in range(len(q))])
-
-
-_JOINT_NAMES = tuple(f"q{i}" for i in range(1, 33))
-
-
-def frame_transforms(t: float, drawing: RobotDrawing, q: list, pose: list) -> fm.FrameTransforms:
-    """``/tf``: ``world`` -> ``platform`` (the measured pose), ``world`` -> ``carriage_i``."""
-    ts = _stamp(t)
-    FT, V = fm.FrameTransform, fm.Vector3
-    qx, qy, qz, qw = yaw_quaternion(pose[3])
-    out = [FT(timestamp=ts, parent_frame_id="world", child_frame_id="platform",
-              translation=V(x=pose[0], y=pose[1], z=pose[2]),
-              rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw))]
-    yz = _rail_yz(drawing)
-    for i in range(len(q)):
-        out.append(FT(timestamp=ts, parent_frame_id="world", child_frame_id=_CARRIAGE_FRAMES[i],
-                      translation=V(x=q[i], y=yz[i][0], z=yz[i][1]), rotation=_IDENTITY))
-    return fm.FrameTransforms(transforms=out)
+            ch.json[topic].base.log(data, log_time)
 
 
 _CARRIAGE_FRAMES = tuple(f"carriage_{i}" for i in range(1, 33))
-
-
-def _arm_lines(a: list, b: list, colour: fm.Color) -> fm.LinePrimitive:
-    """The arms from the carriages ``a`` (n lists x, y, z) to their attachments ``b``: one line
-    list, a segment per arm."""
-    P = fm.Point3
-    points = []
-    for i in range(len(a)):
-        points.append(P(x=a[i][0], y=a[i][1], z=a[i][2]))
-        points.append(P(x=b[i][0], y=b[i][1], z=b[i][2]))
-    return fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.01, points=points,
-                            color=colour)
 
 
 @functools.lru_cache(maxsize=8)
@@ -158,9 +130,9 @@ def _plate(drawing: RobotDrawing) -> fm.Vector3:
     return fm.Vector3(x=2 * float(h[0]), y=2 * float(h[1]), z=max(2 * float(h[2]), 0.02))
 
 
-@functools.lru_cache(maxsize=8)
-def _rail_yz(drawing: RobotDrawing) -> list:
-    return drawing.chain_rail_yz.tolist()
+def wire(drawing: RobotDrawing) -> Wire:
+    """The per-instant messages' encoder of ``drawing``, in this module's colours."""
+    return Wire(drawing, _ARM, _GHOST, _plate(drawing))
 
 
 def scene_fixed(t: float, drawing: RobotDrawing) -> fm.SceneUpdate:
@@ -186,18 +158,6 @@ def scene_fixed(t: float, drawing: RobotDrawing) -> fm.SceneUpdate:
     return fm.SceneUpdate(entities=entities)
 
 
-def scene_update(t: float, drawing: RobotDrawing, a: list, b: list, pose_d: list) -> fm.SceneUpdate:
-    """``/arrow/scene`` in ``world``, what moves: the arms from the carriages ``a`` to their
-    attachments ``b`` (:func:`arrowd.live.geometry.carriages`, :func:`~arrowd.live.geometry.
-    attachments`), and the platform at the desired pose as a ghost (entity ``desired``)."""
-    ts = _stamp(t)
-    ghost = fm.CubePrimitive(pose=_pose(*pose_d), size=_plate(drawing), color=_GHOST)
-    return fm.SceneUpdate(entities=[
-        fm.SceneEntity(timestamp=ts, frame_id="world", id="arms", lines=[_arm_lines(a, b, _ARM)]),
-        fm.SceneEntity(timestamp=ts, frame_id="world", id="desired", cubes=[ghost]),
-    ])
-
-
 _LEVELS = {10: fm.LogLevel.Debug, 20: fm.LogLevel.Info, 30: fm.LogLevel.Warning,
            40: fm.LogLevel.Error, 50: fm.LogLevel.Fatal}
 
@@ -208,5 +168,4 @@ def log_message(t: float, level: int, message: str, name: str, file: str, line: 
                   message=message, name=name, file=file, line=line)
 
 
-__all__ = ["TOPICS", "JSON_SCHEMAS", "LiveChannels", "RowMessages", "joint_states",
-           "frame_transforms", "scene_fixed", "scene_update", "log_message"]
+__all__ = ["TOPICS", "JSON_SCHEMAS", "LiveChannels", "RowMessages", "wire", "scene_fixed", "log_message"]

@@ -16,16 +16,9 @@ from typing import Callable
 
 import numpy as np
 
-from arrowd.live.channels import (
-    LiveChannels,
-    RowMessages,
-    frame_transforms,
-    joint_states,
-    log_message,
-    scene_fixed,
-    scene_update,
-)
-from arrowd.live.geometry import RunningRms, attachments, carriages, measured_poses, robot_drawing
+from arrowd.live.channels import LiveChannels, RowMessages, log_message, scene_fixed, wire
+from arrowd.live.geometry import RunningRms, attachments, measured_poses, robot_drawing, yaw_quaternion
+from arrowd.live.wire import timestamp_field
 from arrowd.telemetry.ring import ESTIMATE_NAMES
 
 #: instants published together (80 ms at 250 Hz): what a viewer waits at most for the newest
@@ -43,6 +36,7 @@ class LivePublisher:
                  state: Callable[[], dict]):
         self.model = model
         self.drawing = robot_drawing(robot_config)
+        self.wire = wire(self.drawing)
         self.layout = layout
         self.dt = dt
         self.every = max(1, int(round(1.0 / (dt * rate_hz))))   #: rows per live message
@@ -57,8 +51,9 @@ class LivePublisher:
         self._prev: np.ndarray | None = None     #: the last instant published
         self._pending: list[np.ndarray] = []     #: the rows kept, not published yet
         self._pending_rows = 0
-        self._theta_names = ESTIMATE_NAMES       #: the telemetry's est columns
         self._model_json = json.dumps(dict(zip(ESTIMATE_NAMES, model.theta_true.tolist())))
+        #: ``/arrow/estimates``' Theta_hat object, a float's repr per name (its JSON)
+        self._theta_format = "{{" + ", ".join(f'"{n}": {{!r}}' for n in ESTIMATE_NAMES) + "}}"
         #: the scene's fixed parts once a second (:func:`arrowd.live.channels.scene_fixed`)
         self._fixed_every = max(1, int(round(rate_hz)))
 
@@ -130,37 +125,46 @@ class LivePublisher:
         state = json.dumps({"state": str(st["state"]), "controller": st.get("controller"),
                             "homed": bool(st.get("homed")), "fault": st.get("fault")})[1:]
         rms = f'"rms_j_m": {self.rms.rms_j_m!r}, "rms_rows": {self.rms.rows}}}'
-        names = self._theta_names
-        ql, fl, qdotl, ecl = q.tolist(), f.tolist(), qdot.tolist(), ec.tolist()
-        posel, eql, xdl = poses.tolist(), (qd - q).tolist(), xd.tolist()
-        d = self.drawing
-        a, b = carriages(d, q).tolist(), attachments(d, poses).tolist()
-        # only the messages some sink listens to are built (a client's panels subscribe)
+        ecl, eql = ec.tolist(), (qd - q).tolist()
+        d, w = self.drawing, self.wire
+        # only the messages some sink listens to are encoded (a client's panels subscribe), a
+        # batch at a time (arrowd.live.wire)
         need = {name: any(getattr(c, name).has_sinks() for c in sets)
                 for name in ("joint_states", "tf", "scene")}
-        for k in range(sel.shape[0]):
-            tk = float(t[k])
+        n = sel.shape[0]
+        tl = t.tolist()
+        ts = [timestamp_field(tk) for tk in tl]
+        none = [None] * n
+        js = w.joint_states_batch(ts, q, qdot, f) if need["joint_states"] else none
+        tf = none
+        if need["tf"]:
+            quats = np.array([yaw_quaternion(th)[2:] for th in poses[:, 3].tolist()]).reshape(n, 2)
+            tf = w.frame_transforms_batch(ts, q, poses, quats)
+        scene = none
+        if need["scene"]:
+            quats_d = np.array([yaw_quaternion(th)[2:] for th in xd[:, 3].tolist()]).reshape(n, 2)
+            scene = w.scene_update_batch(ts, q, attachments(d, poses), xd, quats_d)
+        theta_format, model_json = self._theta_format, self._model_json
+        for k in range(n):
+            tk = tl[k]
             e = ecl[k]
             # the JSON channels' texts (arrowd.live.channels.JSON_SCHEMAS), written directly: a
             # float's repr is its JSON
             texts = {
-                "/arrow/tracking": f'{{"t": {tk!r}, "e_q_m": {eql[k]!r}, "e_x_m": {e[0]!r}, '
-                                   f'"e_y_m": {e[1]!r}, "e_z_m": {e[2]!r}, "e_theta_rad": {e[3]!r}, '
-                                   + rms,
-                "/arrow/estimates": f'{{"t": {tk!r}, "theta_hat": {{'
-                                    + ", ".join(f'"{n}": {v!r}' for n, v in zip(names, est[k]))
-                                    + f'}}, "model": {self._model_json}, "l1_theta_hat": {th[k]!r}, '
-                                    f'"l1_sigma_hat": {sg[k]!r}}}',
-                "/arrow/state": f'{{"t": {tk!r}, ' + state,
+                "/arrow/tracking": (f'{{"t": {tk!r}, "e_q_m": {eql[k]!r}, "e_x_m": {e[0]!r}, '
+                                    f'"e_y_m": {e[1]!r}, "e_z_m": {e[2]!r}, "e_theta_rad": {e[3]!r}, '
+                                    + rms).encode(),
+                "/arrow/estimates": (f'{{"t": {tk!r}, "theta_hat": ' + theta_format.format(*est[k])
+                                     + f', "model": {model_json}, "l1_theta_hat": {th[k]!r}, '
+                                     f'"l1_sigma_hat": {sg[k]!r}}}').encode(),
+                "/arrow/state": (f'{{"t": {tk!r}, ' + state).encode(),
             }
             scenes = []
             if need["scene"]:
-                scenes.append(scene_update(tk, d, a[k], b[k], xdl[k]))
+                scenes.append(scene[k])
                 if self.published % self._fixed_every == 0:
-                    scenes.append(scene_fixed(tk, d))
-            msgs = RowMessages(tk, joint_states(tk, ql[k], qdotl[k], fl[k]) if need["joint_states"] else None,
-                               frame_transforms(tk, d, ql[k], posel[k]) if need["tf"] else None,
-                               scenes, texts)
+                    scenes.append(scene_fixed(tk, d).encode())
+            msgs = RowMessages(int(round(tk * 1e9)), js[k], tf[k], scenes, texts)
             for channels in sets:
                 msgs.log_to(channels)
             self.published += 1
