@@ -22,6 +22,9 @@ from arrowd.live.wire import Wire, stamp_parts
 TOPICS = ("/joint_states", "/tf", "/arrow/scene", "/arrow/tracking", "/arrow/estimates",
           "/arrow/state", "/arrow/log")
 
+#: the live server's ``/arrow/state`` while it does not change: an instant every this many seconds
+STATE_EVERY_S = 0.1
+
 _NUM = {"type": "number"}
 _NUMS = {"type": "array", "items": _NUM}
 JSON_SCHEMAS = {
@@ -71,10 +74,15 @@ def _protobuf(topic: str, message, context: foxglove.Context | None) -> foxglove
 
 
 class LiveChannels:
-    """The seven live channels in ``context`` (None: the SDK's default context)."""
+    """The seven live channels in ``context`` (None: the SDK's default context).
 
-    def __init__(self, context: foxglove.Context | None):
+    ``every_instant``: ``/arrow/state`` at every instant (a recording: the channels at
+    ``live.rate_hz``); else on a change and every :data:`STATE_EVERY_S` (the live server: a
+    state that did not change is not resent at every instant)."""
+
+    def __init__(self, context: foxglove.Context | None, every_instant: bool = True):
         self.context = context
+        self.every_instant = every_instant
         # the per-instant messages are logged as bytes (arrowd.live.wire), with the schemas the
         # SDK's typed channels advertise
         self.joint_states = _protobuf("/joint_states", fm.JointStates, context)
@@ -98,15 +106,17 @@ class LiveChannels:
 
 class RowMessages:
     """The live messages of one instant, encoded once and logged to every channel set (None, or
-    no scene: not encoded, nothing listens to that channel)."""
+    no scene: not encoded, nothing listens to that channel); ``state_due``: ``/arrow/state``
+    goes to the sets that take it only on a change too."""
 
-    __slots__ = ("log_time", "joints", "tf", "scenes", "json")
+    __slots__ = ("log_time", "joints", "tf", "scenes", "json", "state_due")
 
     def __init__(self, log_time: int, joints: bytes | None, tf: bytes | None, scenes: list,
-                 json_texts: dict):
+                 json_texts: dict, state_due: bool = True):
         self.log_time = log_time
         self.joints, self.tf, self.scenes = joints, tf, scenes
         self.json = json_texts
+        self.state_due = state_due
 
     def log_to(self, ch: LiveChannels) -> None:
         log_time = self.log_time
@@ -116,8 +126,10 @@ class RowMessages:
             ch.tf.base.log(self.tf, log_time)
         for scene in self.scenes:
             ch.scene.base.log(scene, log_time)
+        state_due = self.state_due or ch.every_instant
         for topic, data in self.json.items():
-            ch.json[topic].base.log(data, log_time)
+            if state_due or topic != "/arrow/state":
+                ch.json[topic].base.log(data, log_time)
 
 
 _CARRIAGE_FRAMES = tuple(f"carriage_{i}" for i in range(1, 33))
@@ -168,4 +180,4 @@ def log_message(t: float, level: int, message: str, name: str, file: str, line: 
                   message=message, name=name, file=file, line=line)
 
 
-__all__ = ["TOPICS", "JSON_SCHEMAS", "LiveChannels", "RowMessages", "wire", "scene_fixed", "log_message"]
+__all__ = ["TOPICS", "JSON_SCHEMAS", "STATE_EVERY_S", "LiveChannels", "RowMessages", "wire", "scene_fixed", "log_message"]

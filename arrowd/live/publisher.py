@@ -16,7 +16,15 @@ from typing import Callable
 
 import numpy as np
 
-from arrowd.live.channels import LiveChannels, RowMessages, log_message, scene_fixed, wire
+from arrowd.live.channels import (
+    JSON_SCHEMAS,
+    STATE_EVERY_S,
+    LiveChannels,
+    RowMessages,
+    log_message,
+    scene_fixed,
+    wire,
+)
 from arrowd.live.geometry import RunningRms, attachments, measured_poses, robot_drawing, yaw_quaternion
 from arrowd.live.wire import timestamp_field
 from arrowd.telemetry.ring import ESTIMATE_NAMES
@@ -56,6 +64,9 @@ class LivePublisher:
         self._theta_format = "{{" + ", ".join(f'"{n}": {{!r}}' for n in ESTIMATE_NAMES) + "}}"
         #: the scene's fixed parts once a second (:func:`arrowd.live.channels.scene_fixed`)
         self._fixed_every = max(1, int(round(rate_hz)))
+        #: ``/arrow/state`` on a change, and every this many instants (the live server's)
+        self._state_every = max(1, int(round(rate_hz * STATE_EVERY_S)))
+        self._state_sent: str | None = None
 
     # ------------------------------------------------------------------ channel sets
     def attach(self, channels: LiveChannels) -> None:
@@ -131,6 +142,7 @@ class LivePublisher:
         # batch at a time (arrowd.live.wire)
         need = {name: any(getattr(c, name).has_sinks() for c in sets)
                 for name in ("joint_states", "tf", "scene")}
+        need.update({topic: any(c.json[topic].has_sinks() for c in sets) for topic in JSON_SCHEMAS})
         n = sel.shape[0]
         tl = t.tolist()
         ts = [timestamp_field(tk) for tk in tl]
@@ -145,26 +157,33 @@ class LivePublisher:
             quats_d = np.array([yaw_quaternion(th)[2:] for th in xd[:, 3].tolist()]).reshape(n, 2)
             scene = w.scene_update_batch(ts, q, attachments(d, poses), xd, quats_d)
         theta_format, model_json = self._theta_format, self._model_json
+        changed = state != self._state_sent
+        every_instant = any(c.every_instant for c in sets)
+        self._state_sent = state
         for k in range(n):
             tk = tl[k]
             e = ecl[k]
             # the JSON channels' texts (arrowd.live.channels.JSON_SCHEMAS), written directly: a
             # float's repr is its JSON
-            texts = {
-                "/arrow/tracking": (f'{{"t": {tk!r}, "e_q_m": {eql[k]!r}, "e_x_m": {e[0]!r}, '
-                                    f'"e_y_m": {e[1]!r}, "e_z_m": {e[2]!r}, "e_theta_rad": {e[3]!r}, '
-                                    + rms).encode(),
-                "/arrow/estimates": (f'{{"t": {tk!r}, "theta_hat": ' + theta_format.format(*est[k])
-                                     + f', "model": {model_json}, "l1_theta_hat": {th[k]!r}, '
-                                     f'"l1_sigma_hat": {sg[k]!r}}}').encode(),
-                "/arrow/state": (f'{{"t": {tk!r}, ' + state).encode(),
-            }
+            texts = {}
+            if need["/arrow/tracking"]:
+                texts["/arrow/tracking"] = (
+                    f'{{"t": {tk!r}, "e_q_m": {eql[k]!r}, "e_x_m": {e[0]!r}, "e_y_m": {e[1]!r}, '
+                    f'"e_z_m": {e[2]!r}, "e_theta_rad": {e[3]!r}, ' + rms).encode()
+            if need["/arrow/estimates"]:
+                texts["/arrow/estimates"] = (
+                    f'{{"t": {tk!r}, "theta_hat": ' + theta_format.format(*est[k])
+                    + f', "model": {model_json}, "l1_theta_hat": {th[k]!r}, "l1_sigma_hat": {sg[k]!r}}}'
+                ).encode()
+            due = (changed and k == 0) or self.published % self._state_every == 0
+            if need["/arrow/state"] and (due or every_instant):
+                texts["/arrow/state"] = (f'{{"t": {tk!r}, ' + state).encode()
             scenes = []
             if need["scene"]:
                 scenes.append(scene[k])
                 if self.published % self._fixed_every == 0:
                     scenes.append(scene_fixed(tk, d).encode())
-            msgs = RowMessages(int(round(tk * 1e9)), js[k], tf[k], scenes, texts)
+            msgs = RowMessages(int(round(tk * 1e9)), js[k], tf[k], scenes, texts, due)
             for channels in sets:
                 msgs.log_to(channels)
             self.published += 1

@@ -35,7 +35,7 @@ class LiveServer:
             the key.
         """
         self.context = foxglove.Context()
-        self.channels = LiveChannels(self.context)
+        self.channels = LiveChannels(self.context, every_instant=False)
         try:
             self._server = foxglove.start_server(name="arrowd", host=self.cfg.host,
                                                  port=self.cfg.port, context=self.context,
