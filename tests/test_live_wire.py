@@ -83,9 +83,7 @@ def test_a_batch_s_instants_from_templates_are_the_sdk_s_bytes(drawing):
     b = attachments(drawing, poses)
     ts = [wire.timestamp_field(x) for x in t]
     for _ in range(2):
-        js = w.joint_states_batch(ts, q, qdot, f)
-        tf = w.frame_transforms_batch(ts, q, poses, quats)
-        scene = w.scene_update_batch(ts, q, b, poses, quats)
+        js, tf, scene = w.batch(ts, q, qdot, f, poses, quats, b, poses, quats)
         for k in range(len(rows)):
             assert js[k] == oracle.joint_states(t[k], *(x[k].tolist() for x in (q, qdot, f))).encode(), k
             assert tf[k] == oracle.frame_transforms(t[k], drawing, q[k].tolist(), poses[k].tolist()).encode(), k

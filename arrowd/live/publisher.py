@@ -147,15 +147,12 @@ class LivePublisher:
         tl = t.tolist()
         ts = [timestamp_field(tk) for tk in tl]
         none = [None] * n
-        js = w.joint_states_batch(ts, q, qdot, f) if need["joint_states"] else none
-        tf = none
-        if need["tf"]:
+        js = tf = scene = none
+        if need["joint_states"] or need["tf"] or need["scene"]:
             quats = np.array([yaw_quaternion(th)[2:] for th in poses[:, 3].tolist()]).reshape(n, 2)
-            tf = w.frame_transforms_batch(ts, q, poses, quats)
-        scene = none
-        if need["scene"]:
             quats_d = np.array([yaw_quaternion(th)[2:] for th in xd[:, 3].tolist()]).reshape(n, 2)
-            scene = w.scene_update_batch(ts, q, attachments(d, poses), xd, quats_d)
+            js, tf, scene = w.batch(ts, q, qdot, f, poses, quats, attachments(d, poses), xd, quats_d)
+            js, tf = (js if need["joint_states"] else none), (tf if need["tf"] else none)
         theta_format, model_json = self._theta_format, self._model_json
         changed = state != self._state_sent
         every_instant = any(c.every_instant for c in sets)

@@ -96,78 +96,86 @@ def _marker(i: int) -> float:
 
 
 class Template:
-    """Instants of one message written from templates: ``encode(ts, values)`` is the message
-    (``ts`` its :func:`timestamp_field`, ``values`` its k doubles); ``omits_zeros``: a value of
-    0 is left out (its layout differs), else every value is written whatever it is."""
+    """Instants of several messages written together from templates; ``parts``: per message
+    ``(encode, k, omits_zeros)``, ``encode(ts, values)`` its bytes (``ts`` its
+    :func:`timestamp_field`, ``values`` its k doubles), ``omits_zeros``: a value of 0 is left
+    out (its layout differs), else every value is written whatever it is."""
 
     MAX_LAYOUTS = 256            #: templates kept (a layout per timestamp length and zero set)
 
-    def __init__(self, encode: Callable[[bytes, list], bytes], k: int, omits_zeros: bool):
-        self._encode = encode
-        self.k = k
-        self.omits_zeros = omits_zeros
+    def __init__(self, parts: list[tuple[Callable[[bytes, list], bytes], int, bool]]):
+        self._parts = parts
+        self.k = sum(k for _, k, _ in parts)
+        #: the values whose 0 changes the layout
+        self._omitted = np.concatenate([np.full(k, omits) for _, k, omits in parts])
         self._layouts: dict = {}
 
     def _layout(self, ts_len: int, nonzero: tuple) -> tuple:
-        """(template bytes as uint8, indices of the doubles' bytes (k' * 8,), indices of the
-        timestamps' bytes) of a layout; ``nonzero``: which values are written."""
+        """(template bytes as uint8, indices of the written doubles' bytes, indices of the
+        timestamps' bytes, the timestamps' count, the messages' ends) of a layout; ``nonzero``:
+        which values are written."""
         markers = [_marker(i) if keep else 0.0 for i, keep in enumerate(nonzero)]
         ts = bytes(range(0xC0, 0xC0 + ts_len))
-        out = self._encode(ts, markers)
+        pieces, v = [], 0
+        for encode, k, _ in self._parts:
+            pieces.append(encode(ts, markers[v:v + k]))
+            v += k
+        out = b"".join(pieces)
         places = []
         for i, keep in enumerate(nonzero):
             if keep:
                 mark = struct.pack("<d", markers[i])
                 at = out.find(mark)
                 if at < 0 or out.find(mark, at + 1) >= 0:
-                    raise AssertionError(f"value {i}: not once in the message")
+                    raise AssertionError(f"value {i}: not once in the messages")
                 places.append(np.arange(at, at + 8))
         ts_at, at = [], out.find(ts)
         while at >= 0:
             ts_at.append(np.arange(at, at + ts_len))
             at = out.find(ts, at + ts_len)
         empty = np.zeros(0, dtype=np.intp)
+        ends = np.cumsum([len(p) for p in pieces]).tolist()
         return (np.frombuffer(out, dtype=np.uint8), np.concatenate(places) if places else empty,
-                np.concatenate(ts_at) if ts_at else empty, len(ts_at))
+                np.concatenate(ts_at) if ts_at else empty, len(ts_at), ends)
 
-    def encode(self, ts: list[bytes], values: np.ndarray) -> list[bytes]:
-        """The messages of instants with timestamps ``ts`` and doubles ``values`` (n, k)."""
+    def encode(self, ts: list[bytes], values: np.ndarray) -> list[list[bytes]]:
+        """Per message, the bytes of instants with timestamps ``ts`` and doubles ``values``
+        (n, k: the messages' values side by side)."""
         values = np.ascontiguousarray(values, dtype=float)
         n = values.shape[0]
-        nonzero = values != 0.0 if self.omits_zeros else np.ones(values.shape, dtype=bool)
-        lengths = np.fromiter(map(len, ts), dtype=np.intp, count=n)
+        nonzero = (values != 0.0) | ~self._omitted
+        lengths = [len(x) for x in ts]
         # instants of one layout together: mostly one or two (a timestamp a byte longer)
         groups: dict = {}
-        for ts_len in np.unique(lengths).tolist():
-            rows = np.flatnonzero(lengths == ts_len)
-            same = (nonzero[rows] == nonzero[rows[0]]).all(axis=1)
-            if same.all():
+        for ts_len in sorted(set(lengths)):
+            rows = [i for i in range(n) if lengths[i] == ts_len]
+            if (nonzero[rows] == nonzero[rows[0]]).all():
                 groups[(ts_len, nonzero[rows[0]].tobytes())] = rows
                 continue
-            for i in rows.tolist():
+            for i in rows:
                 groups.setdefault((ts_len, nonzero[i].tobytes()), []).append(i)
-        out: list = [None] * n
+        out: list = [[None] * n for _ in self._parts]
         layouts = self._layouts
         for key, rows in groups.items():
-            rows = np.asarray(rows, dtype=np.intp)
             mask = nonzero[rows[0]]
             layout = layouts.get(key)
             if layout is None:
                 if len(layouts) >= self.MAX_LAYOUTS:
                     layouts.clear()
                 layout = layouts[key] = self._layout(key[0], tuple(mask.tolist()))
-            template, at_values, at_ts, ts_times = layout
-            m, size = rows.shape[0], template.shape[0]
+            template, at_values, at_ts, ts_times, ends = layout
+            m, size = len(rows), template.shape[0]
             block = np.empty((m, size), dtype=np.uint8)
             block[:] = template
             picked = values[rows] if mask.all() else values[np.ix_(rows, np.flatnonzero(mask))]
             block[:, at_values] = np.ascontiguousarray(picked).view(np.uint8)
             if ts_times:
-                stamps = np.frombuffer(b"".join([ts[i] for i in rows.tolist()]), dtype=np.uint8)
+                stamps = np.frombuffer(b"".join([ts[i] for i in rows]), dtype=np.uint8)
                 block[:, at_ts] = np.tile(stamps.reshape(m, -1), ts_times)
             data = block.tobytes()
-            for j, i in enumerate(rows.tolist()):
-                out[i] = data[j * size:(j + 1) * size]
+            for part, (start, end) in zip(out, zip([0, *ends[:-1]], ends)):
+                for j, i in enumerate(rows):
+                    part[i] = data[j * size + start:j * size + end]
         return out
 
 
@@ -192,12 +200,11 @@ class Wire:
         self._line_tail = fm.LinePrimitive(color=arm_colour).encode()
         self._cube_tail = fm.CubePrimitive(size=plate, color=ghost_colour).encode()
         self._rail = rail
-        #: a batch's instants of each message (:meth:`batch`)
-        self._joint_states = Template(lambda ts, v: joint_states(ts, v[:n], v[n:2 * n], v[2 * n:]),
-                                      3 * n, omits_zeros=False)
-        self._tf = Template(lambda ts, v: self.frame_transforms(ts, v[5:], v[:3], (0.0, 0.0, v[3], v[4])),
-                            5 + n, omits_zeros=True)
-        self._scene = Template(self._scene_of_values, 4 * n + 5, omits_zeros=True)
+        #: a batch's instants of the three messages (:meth:`batch`)
+        self._template = Template([
+            (lambda ts, v: joint_states(ts, v[:n], v[n:2 * n], v[2 * n:]), 3 * n, False),
+            (lambda ts, v: self.frame_transforms(ts, v[5:], v[:3], (0.0, 0.0, v[3], v[4])), 5 + n, True),
+            (self._scene_of_values, 4 * n + 5, True)])
 
     def _scene_of_values(self, ts: bytes, v: list) -> bytes:
         """:meth:`scene_update` of the values q (n), B (n x 3), the desired x, y, z and yaw
@@ -206,19 +213,6 @@ class Wire:
         a = [[v[i], *self._rail[i]] for i in range(n)]
         b = [v[n + 3 * i:n + 3 * i + 3] for i in range(n)]
         return self.scene_update(ts, a, b, v[4 * n:4 * n + 3], (0.0, 0.0, v[4 * n + 3], v[4 * n + 4]))
-
-    def joint_states_batch(self, ts: list[bytes], q, qdot, force) -> list[bytes]:
-        """:func:`joint_states` of instants (``q``, ``qdot``, ``force`` (n, joints))."""
-        return self._joint_states.encode(ts, np.hstack([q, qdot, force]))
-
-    def frame_transforms_batch(self, ts: list[bytes], q, poses, quats) -> list[bytes]:
-        """:meth:`frame_transforms` of instants (``quats`` (n, 2): the yaw quaternions' z, w)."""
-        return self._tf.encode(ts, np.hstack([poses[:, :3], quats, q]))
-
-    def scene_update_batch(self, ts: list[bytes], q, b, poses_d, quats_d) -> list[bytes]:
-        """:meth:`scene_update` of instants: carriages at ``q`` (n, joints), attachments ``b``
-        (n, joints, 3), desired poses ``poses_d`` (n, 4) with yaw quaternions ``quats_d`` (z, w)."""
-        return self._scene.encode(ts, np.hstack([q, b.reshape(b.shape[0], -1), poses_d[:, :3], quats_d]))
 
     def frame_transforms(self, ts: bytes, q: list, pose: list, quat: tuple) -> bytes:
         """``/tf`` at ``ts``: ``world`` -> ``platform`` at ``pose`` (x, y, z, theta; ``quat``
@@ -245,6 +239,16 @@ class Wire:
         cube = _field(b"\x42", pose + self._cube_tail)
         return (_field(b"\x12", ts + self._arms_entity + line)
                 + _field(b"\x12", ts + self._ghost_entity + cube))
+
+
+    def batch(self, ts: list[bytes], q, qdot, force, poses, quats, b, poses_d, quats_d) -> list[list[bytes]]:
+        """``[joint_states, frame_transforms, scene_update]``, each a list of the instants'
+        bytes (:func:`joint_states`, :meth:`frame_transforms`, :meth:`scene_update`): at
+        ``ts``, the carriages at ``q`` (n, joints) moving at ``qdot`` with forces ``force``,
+        the measured poses ``poses`` (n, 4) with yaw quaternions ``quats`` (n, 2: z, w), the
+        attachments ``b`` (n, joints, 3), the desired poses ``poses_d`` with ``quats_d``."""
+        return self._template.encode(ts, np.hstack([q, qdot, force, poses[:, :3], quats, q,
+                                                    q, b.reshape(b.shape[0], -1), poses_d[:, :3], quats_d]))
 
 
 __all__ = ["stamp_parts", "timestamp_field", "joint_states", "Template", "Wire"]
