@@ -25,7 +25,13 @@ from arrowd.live.channels import (
     scene_fixed,
     wire,
 )
-from arrowd.live.geometry import RunningRms, attachments, measured_poses, robot_drawing, yaw_quaternion
+from arrowd.live.geometry import (
+    RunningRms,
+    attachments,
+    measured_poses,
+    robot_drawing,
+    yaw_quaternion,
+)
 from arrowd.live.wire import timestamp_field
 from arrowd.telemetry.ring import ESTIMATE_NAMES
 
