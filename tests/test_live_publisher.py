@@ -1,6 +1,7 @@
 """The live publisher (arrowd.live.publisher) without a daemon, its channel sets in MCAP
-contexts: a recording gets ``/arrow/state`` at every live instant, the live server's set only on a
-change of the state and every ``STATE_EVERY_S``; the other channels at every instant in both."""
+contexts: a recording gets every channel at every live instant; the live server's set gets
+``/arrow/state`` only on a change of the state and every ``STATE_EVERY_S``, ``/arrow/estimates``
+every ``ESTIMATES_EVERY_S``, the other channels at every instant."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 pytest.importorskip("foxglove")
 
 from arrowd.config import load_config, load_model
-from arrowd.live.channels import STATE_EVERY_S, LiveChannels
+from arrowd.live.channels import ESTIMATES_EVERY_S, STATE_EVERY_S, LiveChannels
 from arrowd.live.publisher import LivePublisher
 from arrowd.telemetry import DEFAULT_LAYOUT as L
 from arrowd.telemetry.mcap import McapRun
@@ -27,7 +28,7 @@ def read(path, topic):
         return [(m.log_time, m.data) for _, _, m in make_reader(fh).iter_messages(topics=[topic])]
 
 
-def test_the_live_server_s_state_goes_on_a_change_and_at_a_lower_rate(tmp_path):
+def test_the_live_server_s_state_goes_on_a_change_and_its_estimates_at_a_lower_rate(tmp_path):
     cfg = load_config(CONFIG)
     state = {"state": "running", "controller": "extended_l1", "homed": True, "fault": None}
     pub = LivePublisher(load_model(cfg), cfg.robot, L, 2e-4, 250.0, lambda: dict(state))
@@ -56,5 +57,10 @@ def test_the_live_server_s_state_goes_on_a_change_and_at_a_lower_rate(tmp_path):
     assert [s["state"] for s in sent] == ["running"] * 4 + ["ready"] * 5
     assert sent[4]["t"] == rows[1900, L.column("t")]
     assert all(s in recorded for s in sent)                   # the same texts
-    for topic in ("/joint_states", "/tf", "/arrow/tracking", "/arrow/estimates"):
+    # /arrow/estimates: every 5th instant (50 Hz), the recording's texts
+    assert round(250.0 * ESTIMATES_EVERY_S) == 5
+    recorded_estimates = read(tmp_path / "rec.mcap", "/arrow/estimates")
+    assert len(recorded_estimates) == 200
+    assert read(tmp_path / "served.mcap", "/arrow/estimates") == recorded_estimates[::5]
+    for topic in ("/joint_states", "/tf", "/arrow/tracking", "/arrow/scene"):
         assert read(tmp_path / "served.mcap", topic) == read(tmp_path / "rec.mcap", topic), topic

@@ -24,6 +24,8 @@ TOPICS = ("/joint_states", "/tf", "/arrow/scene", "/arrow/tracking", "/arrow/est
 
 #: the live server's ``/arrow/state`` while it does not change: an instant every this many seconds
 STATE_EVERY_S = 0.1
+#: the live server's ``/arrow/estimates`` (Theta_hat moves slowly): an instant every this many seconds
+ESTIMATES_EVERY_S = 0.02
 
 _NUM = {"type": "number"}
 _NUMS = {"type": "array", "items": _NUM}
@@ -76,9 +78,10 @@ def _protobuf(topic: str, message, context: foxglove.Context | None) -> foxglove
 class LiveChannels:
     """The seven live channels in ``context`` (None: the SDK's default context).
 
-    ``every_instant``: ``/arrow/state`` at every instant (a recording: the channels at
-    ``live.rate_hz``); else on a change and every :data:`STATE_EVERY_S` (the live server: a
-    state that did not change is not resent at every instant)."""
+    ``every_instant``: every channel at every instant (a recording: the channels at
+    ``live.rate_hz``); else ``/arrow/state`` on a change and every :data:`STATE_EVERY_S`, and
+    ``/arrow/estimates`` every :data:`ESTIMATES_EVERY_S` (the live server: what does not change,
+    or changes slowly, is not resent at every instant)."""
 
     def __init__(self, context: foxglove.Context | None, every_instant: bool = True):
         self.context = context
@@ -106,17 +109,17 @@ class LiveChannels:
 
 class RowMessages:
     """The live messages of one instant, encoded once and logged to every channel set (None, or
-    no scene: not encoded, nothing listens to that channel); ``state_due``: ``/arrow/state``
-    goes to the sets that take it only on a change too."""
+    no scene: not encoded, nothing listens to that channel); ``sparse``: the JSON channels
+    that the sets not taking every instant (the live server's) skip at this one."""
 
-    __slots__ = ("log_time", "joints", "tf", "scenes", "json", "state_due")
+    __slots__ = ("log_time", "joints", "tf", "scenes", "json", "sparse")
 
     def __init__(self, log_time: int, joints: bytes | None, tf: bytes | None, scenes: list,
-                 json_texts: dict, state_due: bool = True):
+                 json_texts: dict, sparse: tuple = ()):
         self.log_time = log_time
         self.joints, self.tf, self.scenes = joints, tf, scenes
         self.json = json_texts
-        self.state_due = state_due
+        self.sparse = sparse
 
     def log_to(self, ch: LiveChannels) -> None:
         log_time = self.log_time
@@ -126,9 +129,9 @@ class RowMessages:
             ch.tf.base.log(self.tf, log_time)
         for scene in self.scenes:
             ch.scene.base.log(scene, log_time)
-        state_due = self.state_due or ch.every_instant
+        skip = () if ch.every_instant else self.sparse
         for topic, data in self.json.items():
-            if state_due or topic != "/arrow/state":
+            if topic not in skip:
                 ch.json[topic].base.log(data, log_time)
 
 
@@ -180,4 +183,4 @@ def log_message(t: float, level: int, message: str, name: str, file: str, line: 
                   message=message, name=name, file=file, line=line)
 
 
-__all__ = ["TOPICS", "JSON_SCHEMAS", "STATE_EVERY_S", "LiveChannels", "RowMessages", "wire", "scene_fixed", "log_message"]
+__all__ = ["TOPICS", "JSON_SCHEMAS", "STATE_EVERY_S", "ESTIMATES_EVERY_S", "LiveChannels", "RowMessages", "wire", "scene_fixed", "log_message"]

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from arrowd.live.channels import (
+    ESTIMATES_EVERY_S,
     JSON_SCHEMAS,
     STATE_EVERY_S,
     LiveChannels,
@@ -73,6 +74,8 @@ class LivePublisher:
         #: ``/arrow/state`` on a change, and every this many instants (the live server's)
         self._state_every = max(1, int(round(rate_hz * STATE_EVERY_S)))
         self._state_sent: str | None = None
+        #: ``/arrow/estimates`` every this many instants (the live server's)
+        self._estimates_every = max(1, int(round(rate_hz * ESTIMATES_EVERY_S)))
 
     # ------------------------------------------------------------------ channel sets
     def attach(self, channels: LiveChannels) -> None:
@@ -173,20 +176,23 @@ class LivePublisher:
                 texts["/arrow/tracking"] = (
                     f'{{"t": {tk!r}, "e_q_m": {eql[k]!r}, "e_x_m": {e[0]!r}, "e_y_m": {e[1]!r}, '
                     f'"e_z_m": {e[2]!r}, "e_theta_rad": {e[3]!r}, ' + rms).encode()
-            if need["/arrow/estimates"]:
+            published = self.published
+            estimates_due = published % self._estimates_every == 0
+            if need["/arrow/estimates"] and (estimates_due or every_instant):
                 texts["/arrow/estimates"] = (
                     f'{{"t": {tk!r}, "theta_hat": ' + theta_format.format(*est[k])
                     + f', "model": {model_json}, "l1_theta_hat": {th[k]!r}, "l1_sigma_hat": {sg[k]!r}}}'
                 ).encode()
-            due = (changed and k == 0) or self.published % self._state_every == 0
-            if need["/arrow/state"] and (due or every_instant):
+            state_due = (changed and k == 0) or published % self._state_every == 0
+            if need["/arrow/state"] and (state_due or every_instant):
                 texts["/arrow/state"] = (f'{{"t": {tk!r}, ' + state).encode()
+            sparse = (() if estimates_due else ("/arrow/estimates",)) + (() if state_due else ("/arrow/state",))
             scenes = []
             if need["scene"]:
                 scenes.append(scene[k])
                 if self.published % self._fixed_every == 0:
                     scenes.append(scene_fixed(tk, d).encode())
-            msgs = RowMessages(int(round(tk * 1e9)), js[k], tf[k], scenes, texts, due)
+            msgs = RowMessages(int(round(tk * 1e9)), js[k], tf[k], scenes, texts, sparse)
             for channels in sets:
                 msgs.log_to(channels)
             self.published += 1

@@ -5,8 +5,9 @@ moves on ``/arrow/scene`` (``foxglove.SceneUpdate``: the arms, the desired pose'
 Building the SDK's message objects (dozens per instant, at ``live.rate_hz``) would be most of
 what the live view costs the supervisor; these functions write the bytes the SDK writes for the
 same messages instead: proto3 fields in the schema's order, a scalar at its default (0.0) left
-out unless the schema makes it optional, a sub-message that is set written even when empty.  The parts that never change (names, frames,
-colours, the line's type and thickness) are encoded once, by the SDK, from its message objects.
+out unless the schema makes it optional, a sub-message that is set written even when empty.  The
+parts that never change (names, frames, colours, the line's type and thickness) are encoded
+once, by the SDK, from its message objects.
 
 The per-instant functions (:func:`joint_states`, :meth:`Wire.frame_transforms`,
 :meth:`Wire.scene_update`) are the encoding; a live batch's instants are written by
@@ -110,16 +111,20 @@ class Template:
         self._omitted = np.concatenate([np.full(k, omits) for _, k, omits in parts])
         self._layouts: dict = {}
 
+    def _encode_all(self, ts: bytes, values: list) -> list[bytes]:
+        pieces, v = [], 0
+        for encode, k, _ in self._parts:
+            pieces.append(encode(ts, values[v:v + k]))
+            v += k
+        return pieces
+
     def _layout(self, ts_len: int, nonzero: tuple) -> tuple:
         """(template bytes as uint8, indices of the written doubles' bytes, indices of the
         timestamps' bytes, the timestamps' count, the messages' ends) of a layout; ``nonzero``:
         which values are written."""
         markers = [_marker(i) if keep else 0.0 for i, keep in enumerate(nonzero)]
         ts = bytes(range(0xC0, 0xC0 + ts_len))
-        pieces, v = [], 0
-        for encode, k, _ in self._parts:
-            pieces.append(encode(ts, markers[v:v + k]))
-            v += k
+        pieces = self._encode_all(ts, markers)
         out = b"".join(pieces)
         places = []
         for i, keep in enumerate(nonzero):
@@ -133,6 +138,14 @@ class Template:
         while at >= 0:
             ts_at.append(np.arange(at, at + ts_len))
             at = out.find(ts, at + ts_len)
+        # the timestamps' places hold another timestamp as the messages do (no constant that
+        # happens to read as the marker)
+        other = bytes(range(0x40, 0x40 + ts_len))
+        check = bytearray(out)
+        for at in ts_at:
+            check[at[0]:at[0] + ts_len] = other
+        if bytes(check) != b"".join(self._encode_all(other, markers)):
+            raise AssertionError("the timestamps' places are not the messages' own")
         empty = np.zeros(0, dtype=np.intp)
         ends = np.cumsum([len(p) for p in pieces]).tolist()
         return (np.frombuffer(out, dtype=np.uint8), np.concatenate(places) if places else empty,
