@@ -168,24 +168,24 @@ class LivePublisher:
         self._state_sent = state
         for k in range(n):
             tk = tl[k]
-            e = ecl[k]
+            tr, e = repr(tk), ecl[k]
             # the JSON channels' texts (arrowd.live.channels.JSON_SCHEMAS), written directly: a
             # float's repr is its JSON
             texts = {}
             if need["/arrow/tracking"]:
                 texts["/arrow/tracking"] = (
-                    f'{{"t": {tk!r}, "e_q_m": {eql[k]!r}, "e_x_m": {e[0]!r}, "e_y_m": {e[1]!r}, '
+                    f'{{"t": {tr}, "e_q_m": {eql[k]!r}, "e_x_m": {e[0]!r}, "e_y_m": {e[1]!r}, '
                     f'"e_z_m": {e[2]!r}, "e_theta_rad": {e[3]!r}, ' + rms).encode()
             published = self.published
             estimates_due = published % self._estimates_every == 0
             if need["/arrow/estimates"] and (estimates_due or every_instant):
                 texts["/arrow/estimates"] = (
-                    f'{{"t": {tk!r}, "theta_hat": ' + theta_format.format(*est[k])
+                    f'{{"t": {tr}, "theta_hat": ' + theta_format.format(*est[k])
                     + f', "model": {model_json}, "l1_theta_hat": {th[k]!r}, "l1_sigma_hat": {sg[k]!r}}}'
                 ).encode()
             state_due = (changed and k == 0) or published % self._state_every == 0
             if need["/arrow/state"] and (state_due or every_instant):
-                texts["/arrow/state"] = (f'{{"t": {tk!r}, ' + state).encode()
+                texts["/arrow/state"] = (f'{{"t": {tr}, ' + state).encode()
             sparse = (() if estimates_due else ("/arrow/estimates",)) + (() if state_due else ("/arrow/state",))
             scenes = []
             if need["scene"]:

@@ -19,6 +19,7 @@ length, which doubles are 0 and so left out) with the doubles written in by nump
 
 from __future__ import annotations
 
+import functools
 import struct
 from typing import Callable
 
@@ -70,11 +71,21 @@ def _yaw(theta_z: float, theta_w: float) -> bytes:
     return _d(_D3, theta_z) + _d(_D4, theta_w)
 
 
+@functools.lru_cache(maxsize=4096)
+def _seconds(sec: int) -> bytes:
+    return b"\x08" + _varint(sec) if sec else b""
+
+
+@functools.lru_cache(maxsize=4096)
+def _nanoseconds(nsec: int) -> bytes:
+    """(the live instants' nanoseconds repeat from one second to the next: kept)"""
+    return b"\x10" + _varint(nsec) if nsec else b""
+
+
 def timestamp_field(t: float) -> bytes:
     """Field 1, the ``Timestamp`` of every message here."""
     sec, nsec = stamp_parts(t)
-    body = (b"\x08" + _varint(sec) if sec else b"") + (b"\x10" + _varint(nsec) if nsec else b"")
-    return _field(b"\x0a", body)
+    return _field(b"\x0a", _seconds(sec) + _nanoseconds(nsec))
 
 
 _JOINT_NAMES = tuple(_field(b"\x0a", f"q{i}".encode()) for i in range(1, 33))
