@@ -1,8 +1,8 @@
 """What the live view draws, as numbers: where the carriages, the arms' ends and the platform are
 for a telemetry row, from the configuration's ``robot`` section (so that another robot built like
 ARROW, rails parallel to x and fixed-length arms, draws right), and the tracking figures of the
-channel ``/arrow/tracking``.  Pure numpy in SI units; :mod:`arrowd.live.messages` turns it into
-Foxglove messages.
+channel ``/arrow/tracking``.  Pure numpy in SI units; :mod:`arrowd.live.channels` and
+:mod:`arrowd.live.wire` turn it into Foxglove messages.
 
 Frames: ``world`` (x along the rails, z up: docs/GEOMETRY.md), ``platform`` at the pose
 (x, y, z, theta about z), ``carriage_i`` at A_i = (q_i, y_i, z_i).  The measured pose is the
