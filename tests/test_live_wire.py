@@ -1,7 +1,8 @@
 """The live view's per-instant protobuf bytes (arrowd.live.wire) equal the SDK's encoding of the
 same messages (tests/oracles/live_messages.py), byte for byte: ordinary values, exact zeros (left
 out, as proto3 does), -0.0, the times' edge cases (0, a whole second, seconds beyond one varint
-byte), and another robot's drawing (a rail at z = 0, its zero left out)."""
+byte), another robot's drawing (a rail at z = 0, its zero left out); a batch written from the
+templates, and a batch whose layouts have none."""
 
 from __future__ import annotations
 
@@ -89,3 +90,22 @@ def test_a_batch_s_instants_from_templates_are_the_sdk_s_bytes(drawing):
             assert tf[k] == oracle.frame_transforms(t[k], drawing, q[k].tolist(), poses[k].tolist()).encode(), k
             a = carriages(drawing, q[k]).tolist()
             assert scene[k] == oracle.scene_update(t[k], drawing, a, b[k].tolist(), poses[k].tolist()).encode(), k
+
+
+def test_a_layout_without_a_template_is_encoded_instant_by_instant(drawing):
+    """A layout whose markers cannot be placed (here: every template refused) still gives the
+    SDK's bytes, from the per-instant functions."""
+    w = wire_of(drawing)
+    w._template._layout = lambda ts_len, nonzero: None
+    rows = list(instants(6, 5))
+    t = [r[0] for r in rows]
+    q, qdot, f = (np.array([r[k] for r in rows]) for k in (1, 2, 3))
+    poses = np.array([r[4] for r in rows])
+    quats = np.array([yaw_quaternion(p[3])[2:] for p in poses.tolist()])
+    b = attachments(drawing, poses)
+    js, tf, scene = w.batch([wire.timestamp_field(x) for x in t], q, qdot, f, poses, quats, b, poses, quats)
+    for k in range(len(rows)):
+        assert js[k] == oracle.joint_states(t[k], *(x[k].tolist() for x in (q, qdot, f))).encode(), k
+        assert tf[k] == oracle.frame_transforms(t[k], drawing, q[k].tolist(), poses[k].tolist()).encode(), k
+        a = carriages(drawing, q[k]).tolist()
+        assert scene[k] == oracle.scene_update(t[k], drawing, a, b[k].tolist(), poses[k].tolist()).encode(), k

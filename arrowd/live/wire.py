@@ -129,10 +129,11 @@ class Template:
             v += k
         return pieces
 
-    def _layout(self, ts_len: int, nonzero: tuple) -> tuple:
+    def _layout(self, ts_len: int, nonzero: tuple) -> tuple | None:
         """(template bytes as uint8, indices of the written doubles' bytes, indices of the
         timestamps' bytes, the timestamps' count, the messages' ends) of a layout; ``nonzero``:
-        which values are written."""
+        which values are written.  None: a marker is not found once in the messages (its
+        instants are then encoded one by one)."""
         markers = [_marker(i) if keep else 0.0 for i, keep in enumerate(nonzero)]
         ts = bytes(range(0xC0, 0xC0 + ts_len))
         pieces = self._encode_all(ts, markers)
@@ -143,7 +144,7 @@ class Template:
                 mark = struct.pack("<d", markers[i])
                 at = out.find(mark)
                 if at < 0 or out.find(mark, at + 1) >= 0:
-                    raise AssertionError(f"value {i}: not once in the messages")
+                    return None
                 places.append(np.arange(at, at + 8))
         ts_at, at = [], out.find(ts)
         while at >= 0:
@@ -156,7 +157,7 @@ class Template:
         for at in ts_at:
             check[at[0]:at[0] + ts_len] = other
         if bytes(check) != b"".join(self._encode_all(other, markers)):
-            raise AssertionError("the timestamps' places are not the messages' own")
+            return None
         empty = np.zeros(0, dtype=np.intp)
         ends = np.cumsum([len(p) for p in pieces]).tolist()
         return (np.frombuffer(out, dtype=np.uint8), np.concatenate(places) if places else empty,
@@ -182,11 +183,16 @@ class Template:
         layouts = self._layouts
         for key, rows in groups.items():
             mask = nonzero[rows[0]]
-            layout = layouts.get(key)
-            if layout is None:
+            if key not in layouts:
                 if len(layouts) >= self.MAX_LAYOUTS:
                     layouts.clear()
-                layout = layouts[key] = self._layout(key[0], tuple(mask.tolist()))
+                layouts[key] = self._layout(key[0], tuple(mask.tolist()))
+            layout = layouts[key]
+            if layout is None:
+                for i in rows:
+                    for part, data in zip(out, self._encode_all(ts[i], values[i].tolist())):
+                        part[i] = data
+                continue
             template, at_values, at_ts, ts_times, ends = layout
             m, size = len(rows), template.shape[0]
             block = np.empty((m, size), dtype=np.uint8)
