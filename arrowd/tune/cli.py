@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     # Optuna, the executors and the cycle are imported only once the options are known good
     from arrowd.config import load_config
     from arrowd.tune import cellfiles, outputs, study as st
-    from arrowd.tune.executors import make_executor
+    from arrowd.tune.executors import make_executor, warm_worker
 
     try:
         cfg = load_config(args.config)
@@ -98,13 +98,14 @@ def main(argv: list[str] | None = None) -> int:
     cancel = False
     try:
         shared = executor.share(bundle)
+        executor.warm(warm_worker, shared)
         base = st.baseline(executor, shared, spec)
         progress = st.Progress(spec.trials, done, sys.stdout)
 
         def write_csv(s):
             outputs.write_trials_csv(spec, s, out / "trials.csv")
 
-        st.optimize(spec, executor, shared, study, progress, on_batch=write_csv)
+        st.optimize(spec, executor, shared, study, progress, on_told=write_csv)
         text = outputs.write_all(spec, study, base)
     except KeyboardInterrupt:
         cancel = True

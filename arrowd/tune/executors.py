@@ -4,7 +4,10 @@ A task is one plant of one trial (:func:`run_task`: the cell's files, the trial'
 plant variation's, the controller; every trajectory run in turn after one homing), so a trial's
 plants run side by side.  Both executors answer :meth:`submit` with a future whose ``result()``
 is the task's list of run figures, and take the same tasks, so a study gives the same trials and
-scores on either.  Dask is optional (the ``tune`` extra) and imported only when asked for.
+scores on either.  Before the study, :meth:`warm` has every worker run :func:`warm_worker` once
+(the bundle written, the run's kernels loaded from numba's cache), all workers side by side: no trial
+waits for a worker's start, and each worker's start is paid once, in parallel, not in the first
+trials.  Dask is optional (the ``tune`` extra) and imported only when asked for.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from dataclasses import asdict
 from arrowd.config import load_config_with
 from arrowd.errors import ArrowdError
 from arrowd.tune.cellfiles import Bundle, materialize
-from arrowd.tune.lockstep import RunResult, run_variation
+from arrowd.tune.lockstep import RunResult, run_variation, warm_up
 
 
 def run_task(bundle: Bundle, overrides: dict, controller: str) -> list[dict]:
@@ -37,6 +40,37 @@ def run_task(bundle: Bundle, overrides: dict, controller: str) -> list[dict]:
     return [asdict(r) for r in results]
 
 
+def warm_worker(bundle: Bundle) -> int:
+    """A worker made ready for its first task: ``bundle`` written to its directory, and the
+    kernels of a run of the bundle's configuration loaded from numba's cache (the cycle and its
+    soft plant started and shut down); the worker's pid.  A configuration that does not load or
+    start is left for the tasks to report."""
+    logging.getLogger("arrowd").setLevel(logging.WARNING)
+    logging.getLogger("canopen").setLevel(logging.WARNING)
+    where = materialize(bundle)
+    try:
+        warm_up(load_config_with(where / bundle.config, {}))
+    except (ArrowdError, RuntimeError):
+        pass
+    return os.getpid()
+
+
+#: seconds a pool's worker waits for the others to start (:meth:`PoolExecutor.warm`)
+START_TIMEOUT_S = 300.0
+_STARTED = None          #: the pool's barrier, in each of its workers
+
+
+def _keep_barrier(barrier) -> None:
+    global _STARTED
+    _STARTED = barrier
+
+
+def _once_per_worker(fn, args):
+    # a worker holds its task until every worker holds one: each runs exactly one
+    _STARTED.wait(timeout=START_TIMEOUT_S)
+    return fn(*args)
+
+
 class PoolExecutor:
     """``workers`` local processes (started fresh, not forked from this one)."""
 
@@ -45,10 +79,19 @@ class PoolExecutor:
     def __init__(self, workers: int):
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         self.workers = workers
-        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        ctx = mp.get_context("spawn")
+        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                            initializer=_keep_barrier,
+                                            initargs=(ctx.Barrier(workers),))
 
     def share(self, bundle: Bundle):
         return bundle
+
+    def warm(self, fn, *args) -> list:
+        """``fn(*args)`` once in every worker, all started now (the pool starts a worker for
+        each task submitted while none is idle); their results."""
+        futures = [self._pool.submit(_once_per_worker, fn, args) for _ in range(self.workers)]
+        return [f.result() for f in futures]
 
     def submit(self, fn, *args):
         return self._pool.submit(fn, *args)
@@ -92,6 +135,14 @@ class DaskExecutor:
     def share(self, bundle: Bundle):
         """The bundle sent once to every worker (tasks then name it)."""
         return self._client.scatter(bundle, broadcast=True, hash=False)
+
+    def warm(self, fn, *args) -> list:
+        """``fn(*args)`` once on every worker of the cluster (a task bound to each); their
+        results."""
+        futures = [self._client.submit(fn, *args, workers=[w], allow_other_workers=False,
+                                       pure=False)
+                   for w in self._client.scheduler_info()["workers"]]
+        return [f.result() for f in futures]
 
     def submit(self, fn, *args):
         return self._client.submit(fn, *args, pure=False)

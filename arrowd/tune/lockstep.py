@@ -90,6 +90,21 @@ def _fault_result(cyc: Cycle, during: str) -> RunResult:
     return RunResult("fault", f"fault during {during}: {text}")
 
 
+def warm_up(cfg) -> None:
+    """The cycle and the soft plant of ``cfg`` built and started as a run starts them, then shut
+    down: every kernel a run calls loaded (from numba's cache), nothing run."""
+    model = load_model(cfg)
+    ring = TelemetryRing.create(TelemetryLayout(model.n_joints), capacity=RING_ROWS)
+    rows = _Rows(ring)
+    cyc = Cycle(cfg, model, CanopenHardware.from_config(cfg, model), telemetry=ring)
+    try:
+        cyc.open()
+        _step_until(cyc, rows, lambda c: c.state == "disabled", int(round(1.0 / cyc.dt)), "start")
+    finally:
+        cyc.shutdown()
+        ring.close()
+
+
 def run_variation(cfg, controller: str, trajectory_paths) -> list[RunResult]:
     """Home once, then for each trajectory in turn: select ``controller``, settle, run it (as the
     demo makes its runs one after the other on one daemon); one :class:`RunResult` each.  A fault

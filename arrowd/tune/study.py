@@ -1,15 +1,18 @@
 """An ``arrow-tune`` study: Optuna asks for trials, the executor runs their plants, Optuna is told.
 
-Trials are asked in batches of one per worker and told in their order once the whole batch is in,
-so the trials a seed gives depend on the seed and the batch alone, never on which run finished
-first: the same seed and workers give the same trials and scores on the pool and on Dask.  The
+One trial per worker is in flight: trial ``n`` is asked once trial ``n - workers`` is told, and
+trials are told in the order they were asked, so what the sampler knows when it draws a trial
+depends on the seed and the number of workers alone, never on which run finished first: the same
+seed and workers give the same trials and scores on the pool and on Dask.  A worker that ends its
+trial starts the next one as soon as the trial before it in the order is told, not when a whole
+batch is in.  The
 sampler is TPE for one objective, NSGA-II for two (``rms_j,peak_force``), seeded with the seed
 plus the trials already in the study, so a resumed study does not draw its first trials again.
 
 The study lives in its storage (a SQLite file in the output directory unless ``--storage`` names
 another URL, or ``journal:FILE`` for Optuna's journal file): each trial is stored when it is asked
 (running, with this host and process) and when it is told.  A study stopped by Ctrl-C or killed
-leaves its batch running; the next start finds those trials (this host's, their process gone),
+leaves its trials in flight running; the next start finds those trials (this host's, their process gone),
 marks them ``interrupted`` and asks for their values again, so no trial is lost and none is run
 twice.  The config's own values run once too (the baseline the report compares with), kept in
 ``baseline.json``.
@@ -22,6 +25,7 @@ import math
 import os
 import socket
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,7 +135,7 @@ def score(spec: StudySpec, runs: list[list[dict]]) -> tuple[str, str, list[float
 
 
 class Progress:
-    """One line per batch: trials done, the best so far, the rate and the time left (rewritten
+    """One line per trial told: trials done, the best so far, the rate and the time left (rewritten
     in place on a terminal)."""
 
     def __init__(self, total: int, start: int, stream):
@@ -182,27 +186,30 @@ def baseline(executor, shared, spec: StudySpec) -> list[list[dict]]:
 
 
 def optimize(spec: StudySpec, executor, shared, study: optuna.Study, progress: Progress,
-             on_batch=None) -> None:
-    """Ask, run and tell batches until ``spec.trials`` trials are told."""
+             on_told=None) -> None:
+    """Ask, run and tell until ``spec.trials`` trials are told, ``executor.workers`` in flight
+    (``on_told(study)`` after each)."""
     dists = distributions(spec)
     host, pid = socket.gethostname(), os.getpid()
-    while (done := len(finished(study))) < spec.trials:
-        batch = []
-        for _ in range(min(executor.workers, spec.trials - done)):
+    asked = len(finished(study))
+    in_flight: deque = deque()
+    while asked < spec.trials or in_flight:
+        while asked < spec.trials and len(in_flight) < executor.workers:
             trial = study.ask(dists)
             trial.set_user_attr("host", host)
             trial.set_user_attr("pid", pid)
-            batch.append((trial, _submit_plants(executor, shared, spec, trial.params)))
-        for trial, futures in batch:
-            runs = [f.result() for f in futures]
-            status, reason, values = score(spec, runs)
-            trial.set_user_attr("runs", runs)
-            trial.set_user_attr("status", status)
-            trial.set_user_attr("reason", reason)
-            if values is None:
-                study.tell(trial, state=optuna.trial.TrialState.FAIL)
-            else:
-                study.tell(trial, values)
+            in_flight.append((trial, _submit_plants(executor, shared, spec, trial.params)))
+            asked += 1
+        trial, futures = in_flight.popleft()
+        runs = [f.result() for f in futures]
+        status, reason, values = score(spec, runs)
+        trial.set_user_attr("runs", runs)
+        trial.set_user_attr("status", status)
+        trial.set_user_attr("reason", reason)
+        if values is None:
+            study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        else:
+            study.tell(trial, values)
         progress.update(len(finished(study)), _best_text(study, spec))
-        if on_batch is not None:
-            on_batch(study)
+        if on_told is not None:
+            on_told(study)
