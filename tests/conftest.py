@@ -62,6 +62,7 @@ TIERS = {
         "test_udpcan.py::test_udp_can_in_a_private_network_namespace",
         "test_can_crossprocess.py",
         "test_chaos.py",
+        "test_tune_dask_tcp.py",
     ],
     # more than about 2.5 s each on the shared 2-core machine (pytest --durations), or a module
     # fixture that long: long lockstep runs, a wheel and a venv, arrowctl against a fake daemon

@@ -1,7 +1,7 @@
 """End to end: ``arrow-tune`` studies of a few trials on the short example trajectory (a cell with a
 quicker homing), on the local pool of two workers and on a Dask ``LocalCluster`` of two worker
 processes; the same seed gives the same trials and scores on both.  The pool's study is killed
-while its second batch runs and resumed: no trial lost, none run twice.  A plant variation that
+while its last two trials run and resumed: no trial lost, none run twice.  A plant variation that
 faults makes the trial a failed one with its reason (in this process: the study's own loop with
 each task run at once).  The best trial's ``best.yaml``, included
 into a cell, passes ``arrowd --check``, and ``make demo``'s run (the daemon, on that cell) prints
@@ -80,7 +80,7 @@ def told_and_running(out: Path) -> bool:
 
 @pytest.fixture(scope="module")
 def pool(tmp_path_factory):
-    """A pool study of 4 trials killed while its second batch runs, then resumed."""
+    """A pool study of 4 trials killed while its last two run (the first two told), then resumed."""
     d = tmp_path_factory.mktemp("pool")
     cell, out = write_cell(d), d / "out"
     cmd = tune_cmd(cell, out, 4, "--workers", "2")
@@ -88,7 +88,7 @@ def pool(tmp_path_factory):
                              text=True, start_new_session=True)
     try:
         wait_for(lambda: told_and_running(out) or first.poll() is not None,
-                 "the first batch told and the second running", 600, poll_s=0.2)
+                 "the first two trials told and the last two running", 600, poll_s=0.2)
     finally:
         os.killpg(first.pid, signal.SIGKILL)           # the study and its workers, as a crash would
         first.communicate()

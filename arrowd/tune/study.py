@@ -1,20 +1,21 @@
 """An ``arrow-tune`` study: Optuna asks for trials, the executor runs their plants, Optuna is told.
 
-One trial per worker is in flight: trial ``n`` is asked once trial ``n - workers`` is told, and
-trials are told in the order they were asked, so what the sampler knows when it draws a trial
-depends on the seed and the number of workers alone, never on which run finished first: the same
-seed and workers give the same trials and scores on the pool and on Dask.  A worker that ends its
-trial starts the next one as soon as the trial before it in the order is told, not when a whole
-batch is in.  The
-sampler is TPE for one objective, NSGA-II for two (``rms_j,peak_force``), seeded with the seed
-plus the trials already in the study, so a resumed study does not draw its first trials again.
+One trial more than there are workers is in flight: trial ``n`` is asked once trial
+``n - workers - 1`` is told, and trials are told in the order they were asked, so what the
+sampler knows when it draws a trial depends on the seed and the number of workers alone, never on
+which run finished first: the same seed and workers give the same trials and scores on the pool
+and on Dask.  The trial beyond one per worker waits for the first worker free, so that no worker
+waits while this process tells a trial and asks the next (Optuna's storage is read and written
+then), nor for a whole batch to end.  The sampler is TPE for one objective, NSGA-II for two
+(``rms_j,peak_force``), seeded with the seed plus the trials already in the study, so a resumed
+study does not draw its first trials again.
 
 The study lives in its storage (a SQLite file in the output directory unless ``--storage`` names
 another URL, or ``journal:FILE`` for Optuna's journal file): each trial is stored when it is asked
 (running, with this host and process) and when it is told.  A study stopped by Ctrl-C or killed
-leaves its trials in flight running; the next start finds those trials (this host's, their process gone),
-marks them ``interrupted`` and asks for their values again, so no trial is lost and none is run
-twice.  The config's own values run once too (the baseline the report compares with), kept in
+leaves its trials in flight running; the next start finds those trials (this host's, their
+process gone), marks them ``interrupted`` and asks for their values again, so no trial is lost
+and none is run twice.  The config's own values run once too (the baseline the report compares with), kept in
 ``baseline.json``.
 """
 
@@ -160,8 +161,8 @@ class Progress:
         self.stream.flush()
 
 
-def _best_text(study: optuna.Study, spec: StudySpec) -> str:
-    ok = [t for t in finished(study) if t.state == optuna.trial.TrialState.COMPLETE]
+def _best_text(study: optuna.Study, spec: StudySpec, told: list) -> str:
+    ok = [t for t in told if t.state == optuna.trial.TrialState.COMPLETE]
     if not ok:
         return "none yet"
     if len(spec.objectives) == 1:
@@ -187,14 +188,14 @@ def baseline(executor, shared, spec: StudySpec) -> list[list[dict]]:
 
 def optimize(spec: StudySpec, executor, shared, study: optuna.Study, progress: Progress,
              on_told=None) -> None:
-    """Ask, run and tell until ``spec.trials`` trials are told, ``executor.workers`` in flight
-    (``on_told(study)`` after each)."""
+    """Ask, run and tell until ``spec.trials`` trials are told, ``executor.workers + 1`` in
+    flight (``on_told(study)`` after each)."""
     dists = distributions(spec)
     host, pid = socket.gethostname(), os.getpid()
     asked = len(finished(study))
     in_flight: deque = deque()
     while asked < spec.trials or in_flight:
-        while asked < spec.trials and len(in_flight) < executor.workers:
+        while asked < spec.trials and len(in_flight) < executor.workers + 1:
             trial = study.ask(dists)
             trial.set_user_attr("host", host)
             trial.set_user_attr("pid", pid)
@@ -210,6 +211,7 @@ def optimize(spec: StudySpec, executor, shared, study: optuna.Study, progress: P
             study.tell(trial, state=optuna.trial.TrialState.FAIL)
         else:
             study.tell(trial, values)
-        progress.update(len(finished(study)), _best_text(study, spec))
+        told = finished(study)
+        progress.update(len(told), _best_text(study, spec, told))
         if on_told is not None:
             on_told(study)
