@@ -2,15 +2,25 @@
 """How ``arrow-tune`` scales: trials per minute with 1 and 2 workers, on the local process pool and
 on a Dask ``LocalCluster``.
 
-Each setting runs one study of ``--trials`` trials (the seed fixed, so every setting runs the same
-trials) on the same cell and trajectory, in a fresh output directory; the executor's start and the
-workers' first run (the kernels loaded from numba's cache, the baseline of the config's own
-values) come before the clock starts.  Prints trials per minute, the speed-up of 2 workers over 1
-on each executor, and Dask's time per trial against the pool's with the same workers (its
-overhead: scheduling, the task's arguments and results through the scheduler).
+Each setting runs one study of ``--trials`` trials (the seed fixed, so every setting with the same
+workers runs the same trials) on the same cell and trajectory, in a fresh output directory, as
+``arrow-tune`` runs it: the executor started, every worker warmed (``executor.warm``), then the
+trials, ``workers`` of them in flight.  Two figures per setting, both printed:
+
+- **whole**: trials per minute over the whole wall time, from the executor's start (processes
+  started, packages imported, kernels loaded) to the last trial told;
+- **steady**: trials per minute once the executor is up, i.e. the executor's start and the
+  workers' warm-up excluded: the rate a long study runs at.
+
+and where the time went: each task's start and end on its worker (the workers' busy share of the
+steady window, the mean task time), so a worker waiting on the parent shows.  The speed-up of 2
+workers over 1 and Dask's time per trial against the pool's are given on the steady rate.
+``--rounds R`` runs every setting R times, alternating the order (one round pool first, the next
+Dask first, ...) so that a change of the machine's load falls on both; the load average is read
+before and after each setting.
 
     bench/tune_scaling.py [--config FILE] [--trajectory FILE] [--controller NAME] [--trials N]
-                          [--workers 1 2] [--json FILE]
+                          [--workers 1 2] [--rounds R] [--json FILE]
 
 The default cell is ``config/tune.yaml`` (its parameters and extended L1's first gain, merged; no
 variation) with a quicker homing, and the short example trajectory: a trial of a few simulated
@@ -21,9 +31,12 @@ A benchmark: prints figures, never fails on a time.
 from __future__ import annotations
 
 import argparse
+import datetime
 import io
 import json
 import os
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -36,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 
 from arrowd.config import load_config  # noqa: E402
 from arrowd.tune import cellfiles, study as st  # noqa: E402
-from arrowd.tune.executors import DaskExecutor, PoolExecutor  # noqa: E402
+from arrowd.tune.executors import DaskExecutor, PoolExecutor, warm_worker  # noqa: E402
 
 QUICK_CELL = """include: {base}
 homing: {{search_speed_m_s: 0.02, latch_speed_m_s: 0.002, home_move_s: 0.3}}
@@ -48,27 +61,91 @@ tune:
 """
 
 
+def timed_call(fn, *args):
+    """``fn(*args)`` in a worker, with the worker's pid and the task's start and end (the
+    system's monotonic clock, one for every process of the machine)."""
+    start = time.monotonic()
+    result = fn(*args)
+    return os.getpid(), start, time.monotonic(), result
+
+
+class _Timed:
+    def __init__(self, future, log: list):
+        self.future, self.log = future, log
+
+    def result(self):
+        pid, start, end, result = self.future.result()
+        self.log.append((pid, start, end))
+        return result
+
+
+class TimedExecutor:
+    """An executor whose tasks' start and end on their worker are logged (``tasks``)."""
+
+    def __init__(self, executor):
+        self.executor, self.tasks = executor, []
+        self.kind, self.workers = executor.kind, executor.workers
+
+    def submit(self, fn, *args):
+        return _Timed(self.executor.submit(timed_call, fn, *args), self.tasks)
+
+
+def busy_figures(tasks: list, window: tuple, workers: int) -> dict:
+    """The workers' busy share of ``window`` and the mean task time, from the tasks' log."""
+    busy = sum(end - start for _, start, end in tasks)
+    t0, t1 = window
+    return {"tasks": len(tasks), "task_s_mean": busy / len(tasks),
+            "workers_seen": len({pid for pid, _, _ in tasks}),
+            "busy_share": busy / (workers * (t1 - t0))}
+
+
 def one_setting(kind: str, workers: int, config: str, trajectory: str, controller: str,
                 trials: int) -> dict:
     cfg = load_config(config)
     out = Path(tempfile.mkdtemp(prefix=f"tune-scaling-{kind}{workers}-"))
     spec = st.StudySpec(config, cfg.tune, controller, (trajectory,), trials, out, seed=5)
+    load_before = os.getloadavg()[0]
+    study = st.open_study(spec)
+    t0 = time.monotonic()
     executor = PoolExecutor(workers) if kind == "pool" else DaskExecutor("local", workers)
     try:
         shared = executor.share(cellfiles.collect(config, cfg, [trajectory]))
-        # every worker's first run (kernels from the cache) before the clock
-        for f in [executor.submit(st.run_task, shared, {}, controller) for _ in range(workers)]:
-            f.result()
-        study = st.open_study(spec)
-        t0 = time.perf_counter()
-        st.optimize(spec, executor, shared, study, st.Progress(trials, 0, io.StringIO()))
-        wall = time.perf_counter() - t0
+        executor.warm(warm_worker, shared)
+        ready = time.monotonic()
+        timed = TimedExecutor(executor)
+        st.optimize(spec, timed, shared, study, st.Progress(trials, 0, io.StringIO()))
+        end = time.monotonic()
     finally:
         executor.close()
     scores = [t.values[0] for t in st.finished(study) if t.values]
-    return {"executor": kind, "workers": workers, "trials": trials, "wall_s": wall,
-            "s_per_trial": wall / trials, "trials_per_min": trials / wall * 60.0,
-            "best_rms_j_mm": min(scores) if scores else None}
+    steady = end - ready
+    return {"executor": kind, "workers": workers, "trials": trials,
+            "start_s": ready - t0, "whole_s": end - t0, "steady_s": steady,
+            "whole_trials_per_min": trials / (end - t0) * 60.0,
+            "steady_trials_per_min": trials / steady * 60.0,
+            "steady_s_per_trial": steady / trials,
+            **busy_figures(timed.tasks, (ready, end), workers),
+            "best_rms_j_mm": min(scores) if scores else None,
+            "load_average_before": load_before, "load_average_after": os.getloadavg()[0]}
+
+
+def summary(results: list, workers: list) -> dict:
+    """Speed-ups and Dask's overhead on the steady rate (each setting's median over the rounds)."""
+    def median(kind, k, key):
+        return statistics.median(r[key] for r in results if (r["executor"], r["workers"]) == (kind, k))
+
+    lo, hi = min(workers), max(workers)
+    out = {"speedup_steady": {}, "speedup_whole": {}, "dask_overhead_pct_steady": {}}
+    for kind in ("pool", "dask"):
+        if lo != hi:
+            out["speedup_steady"][kind] = (median(kind, hi, "steady_trials_per_min")
+                                           / median(kind, lo, "steady_trials_per_min"))
+            out["speedup_whole"][kind] = (median(kind, hi, "whole_trials_per_min")
+                                          / median(kind, lo, "whole_trials_per_min"))
+    for k in workers:
+        pool, dask = median("pool", k, "steady_s_per_trial"), median("dask", k, "steady_s_per_trial")
+        out["dask_overhead_pct_steady"][str(k)] = 100.0 * (dask - pool) / pool
+    return out
 
 
 def main(argv=None) -> int:
@@ -79,6 +156,8 @@ def main(argv=None) -> int:
     ap.add_argument("--controller", default="extended_l1")
     ap.add_argument("--trials", type=int, default=6)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--rounds", type=int, default=1, help="every setting this many times, the "
+                                                          "order alternated")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     config = args.config
@@ -86,32 +165,34 @@ def main(argv=None) -> int:
         d = Path(tempfile.mkdtemp(prefix="tune-scaling-"))
         config = str(d / "cell.yaml")
         Path(config).write_text(QUICK_CELL.format(base=ROOT / "config" / "tune.yaml"))
+    settings = [(kind, k) for kind in ("pool", "dask") for k in args.workers]
     results = []
-    for kind in ("pool", "dask"):
-        for k in args.workers:
+    for rnd in range(args.rounds):
+        for kind, k in settings if rnd % 2 == 0 else settings[::-1]:
             r = one_setting(kind, k, config, args.trajectory, args.controller, args.trials)
+            r["round"] = rnd
             results.append(r)
-            print(f"{kind:5s} {k} worker(s): {r['trials']} trials in {r['wall_s']:6.1f} s, "
-                  f"{r['trials_per_min']:6.2f} trials/min, {r['s_per_trial']:5.2f} s per trial",
-                  flush=True)
-    by = {(r["executor"], r["workers"]): r for r in results}
-    speedup = {kind: by[(kind, max(args.workers))]["trials_per_min"]
-               / by[(kind, min(args.workers))]["trials_per_min"]
-               for kind in ("pool", "dask") if len(args.workers) > 1}
-    overhead = {k: 100.0 * (by[("dask", k)]["s_per_trial"] - by[("pool", k)]["s_per_trial"])
-                / by[("pool", k)]["s_per_trial"] for k in args.workers}
-    for kind, s in speedup.items():
+            print(f"{kind:5s} {k} worker(s): {r['trials']} trials; whole {r['whole_s']:6.1f} s "
+                  f"({r['whole_trials_per_min']:5.2f}/min, the start {r['start_s']:4.1f} s); "
+                  f"steady {r['steady_trials_per_min']:5.2f}/min ({r['steady_s_per_trial']:4.2f} s "
+                  f"per trial); workers busy {100 * r['busy_share']:3.0f} %, task "
+                  f"{r['task_s_mean']:4.2f} s; load {r['load_average_before']:.2f} -> "
+                  f"{r['load_average_after']:.2f}", flush=True)
+    figures = summary(results, args.workers)
+    for kind, s in figures["speedup_steady"].items():
         print(f"{kind}: {max(args.workers)} workers run {s:.2f} times the trials of "
-              f"{min(args.workers)} per minute")
-    for k, o in overhead.items():
-        print(f"dask against the pool, {k} worker(s): {o:+.1f} % time per trial")
-    print(f"on {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end")
+              f"{min(args.workers)} per minute once started "
+              f"({figures['speedup_whole'][kind]:.2f} times over the whole wall time)")
+    for k, o in figures["dask_overhead_pct_steady"].items():
+        print(f"dask against the pool, {k} worker(s): {o:+.1f} % time per trial once started")
+    print(f"on {os.cpu_count()} cores (medians over {args.rounds} round(s))")
     if args.json:
-        Path(args.json).write_text(json.dumps({"settings": results, "speedup": speedup,
-                                               "dask_overhead_pct": overhead,
-                                               "cores": os.cpu_count(),
-                                               "load_average_end": os.getloadavg()[0]},
-                                              indent=2) + "\n")
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                                capture_output=True, text=True).stdout.strip()
+        Path(args.json).write_text(json.dumps({
+            "bench": "bench/tune_scaling.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "date": datetime.date.today().isoformat(), "commit": commit,
+            "cores": os.cpu_count(), "settings": results, **figures}, indent=1) + "\n")
     return 0
 
 

@@ -4,10 +4,10 @@ A task is one plant of one trial (:func:`run_task`: the cell's files, the trial'
 plant variation's, the controller; every trajectory run in turn after one homing), so a trial's
 plants run side by side.  Both executors answer :meth:`submit` with a future whose ``result()``
 is the task's list of run figures, and take the same tasks, so a study gives the same trials and
-scores on either.  Before the study, :meth:`warm` has every worker run :func:`warm_worker` once
-(the bundle written, the run's kernels loaded from numba's cache), all workers side by side: no trial
-waits for a worker's start, and each worker's start is paid once, in parallel, not in the first
-trials.  Dask is optional (the ``tune`` extra) and imported only when asked for.
+scores on either.  Before the study, :meth:`warm` has every worker run :func:`warm_worker`
+once (the bundle written, the run's kernels loaded from numba's cache), all workers side by side:
+no trial waits for a worker's start, and each worker's start is paid once, in parallel, not in
+the first trials.  Dask is optional (the ``tune`` extra) and imported only when asked for.
 """
 
 from __future__ import annotations
