@@ -4,9 +4,10 @@ One trial more than there are workers is in flight: trial ``n`` is asked once tr
 ``n - workers - 1`` is told, and trials are told in the order they were asked, so what the
 sampler knows when it draws a trial depends on the seed and the number of workers alone, never on
 which run finished first: the same seed and workers give the same trials and scores on the pool
-and on Dask.  The trial beyond one per worker waits for the first worker free, so that no worker
-waits while this process tells a trial and asks the next (Optuna's storage is read and written
-then), nor for a whole batch to end.  The sampler is TPE for one objective, NSGA-II for two
+and on Dask.  One trial per worker runs; the one beyond is asked ahead and submitted the moment
+the oldest trial's runs are in, so that no worker waits while this process tells a trial and
+asks the next (Optuna's storage is read and written then), nor for a whole batch to end, and no
+task waits in a busy worker's queue.  The sampler is TPE for one objective, NSGA-II for two
 (``rms_j,peak_force``), seeded with the seed plus the trials already in the study, so a resumed
 study does not draw its first trials again.
 
@@ -188,21 +189,32 @@ def baseline(executor, shared, spec: StudySpec) -> list[list[dict]]:
 
 def optimize(spec: StudySpec, executor, shared, study: optuna.Study, progress: Progress,
              on_told=None) -> None:
-    """Ask, run and tell until ``spec.trials`` trials are told, ``executor.workers + 1`` in
-    flight (``on_told(study)`` after each)."""
+    """Ask, run and tell until ``spec.trials`` trials are told: ``executor.workers`` running and
+    the next one asked, submitted as soon as the oldest trial's runs are in (``on_told(study)``
+    after each trial told)."""
     dists = distributions(spec)
     host, pid = socket.gethostname(), os.getpid()
     asked = len(finished(study))
+
+    def ask():
+        nonlocal asked
+        trial = study.ask(dists)
+        trial.set_user_attr("host", host)
+        trial.set_user_attr("pid", pid)
+        asked += 1
+        return trial
+
     in_flight: deque = deque()
-    while asked < spec.trials or in_flight:
-        while asked < spec.trials and len(in_flight) < executor.workers + 1:
-            trial = study.ask(dists)
-            trial.set_user_attr("host", host)
-            trial.set_user_attr("pid", pid)
-            in_flight.append((trial, _submit_plants(executor, shared, spec, trial.params)))
-            asked += 1
+    while asked < spec.trials and len(in_flight) < executor.workers:
+        trial = ask()
+        in_flight.append((trial, _submit_plants(executor, shared, spec, trial.params)))
+    held = ask() if asked < spec.trials else None
+    while in_flight:
         trial, futures = in_flight.popleft()
         runs = [f.result() for f in futures]
+        if held is not None:          # to the worker just freed, before this trial is told
+            in_flight.append((held, _submit_plants(executor, shared, spec, held.params)))
+            held = None
         status, reason, values = score(spec, runs)
         trial.set_user_attr("runs", runs)
         trial.set_user_attr("status", status)
@@ -211,6 +223,8 @@ def optimize(spec: StudySpec, executor, shared, study: optuna.Study, progress: P
             study.tell(trial, state=optuna.trial.TrialState.FAIL)
         else:
             study.tell(trial, values)
+        if asked < spec.trials:
+            held = ask()
         told = finished(study)
         progress.update(len(told), _best_text(study, spec, told))
         if on_told is not None:
