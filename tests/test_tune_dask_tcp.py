@@ -14,8 +14,10 @@ file is the part inside the namespace.
 from __future__ import annotations
 
 import csv
+import ctypes
 import os
 import shlex
+import signal
 import socket
 import subprocess
 import sys
@@ -56,6 +58,12 @@ def rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def die_with_parent() -> None:
+    """In a cluster process before its exec: SIGKILLed when this script ends, however it ends
+    (PR_SET_PDEATHSIG), so that a study cut short leaves no scheduler or worker behind."""
+    ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))
+
+
 def cluster_study(cell_dir: Path, work: Path) -> int:
     """Inside the namespace: the scheduler, the workers (the cell's directory hidden from each),
     then the study against the scheduler's address; arrow-tune's exit code."""
@@ -69,6 +77,7 @@ def cluster_study(cell_dir: Path, work: Path) -> int:
     logs.mkdir(parents=True)
     procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1",
                                "--port", str(port), "--no-dashboard"], cwd=work, env=ENV,
+                              preexec_fn=die_with_parent,
                               stdout=(logs / "scheduler.log").open("w"), stderr=subprocess.STDOUT)]
     for i in range(WORKERS):
         home = work / f"worker{i}"
@@ -79,7 +88,7 @@ def cluster_study(cell_dir: Path, work: Path) -> int:
                 f"test ! -e {shlex.quote(str(cell_dir / 'cell.yaml'))} && "
                 f"exec {' '.join(shlex.quote(a) for a in worker)}")
         procs.append(subprocess.Popen(["unshare", "-m", "sh", "-c", hide], cwd=home,
-                                      env=dict(ENV, TMPDIR=str(home)),
+                                      env=dict(ENV, TMPDIR=str(home)), preexec_fn=die_with_parent,
                                       stdout=(logs / f"worker{i}.log").open("w"),
                                       stderr=subprocess.STDOUT))
     try:
