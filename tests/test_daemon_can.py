@@ -135,7 +135,8 @@ def test_real_drives_have_no_inject_request():
     from arrowd.canopen_hw import CanopenHardware
     from arrowd.loop.requests import RequestHandlers
 
-    hw = CanopenHardware(SimpleNamespace(n=6, feedback=SimpleNamespace(position_m=None, home_switch=None)))
+    hw = CanopenHardware(SimpleNamespace(n=6, feedback=SimpleNamespace(position_m=None, home_switch=None,
+                                                                          extras=None)))
     assert hw.extra_requests() == {}
     handlers = RequestHandlers(SimpleNamespace(hw=hw))
     assert "inject" not in handlers.table and "enable" in handlers.table
