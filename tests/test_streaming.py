@@ -205,6 +205,31 @@ def test_start_check_goes_ahead_only_when_a_slower_check_still_gains(setup):
         slow.close()
 
 
+def test_start_check_ends_early_only_when_its_outcome_is_certain(setup):
+    cfg, model = setup
+    plan = long_plan(model, 40.0)                         # 200 blocks of 1000 samples
+    nb = n_blocks(plan.n_samples, 1000)
+    # 0.005 s of this clock per block (40 x real time): the whole check takes 1 s
+    early = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=4,
+                               start_budget_s=0.25, ahead_margin=4.0, clock=SteppedClock(0.005))
+    whole = TrajectoryStreamer(model, plan, limits(model, cfg), block_samples=1000, slots=4,
+                               start_budget_s=1.2, ahead_margin=4.0, clock=SteppedClock(0.005))
+    try:
+        r = early.prepare()
+        # the clock is read once per block from the ring's 4th on: a fifth of the budget (0.05 s)
+        # is 13 blocks in (14 with the clock's rounding), 0.93 s of check left, over twice the
+        # 0.2 s of budget left, and the check gains on the robot by the margin: the start goes
+        # on, the rest checked ahead (with the whole budget waited out: 53 blocks)
+        assert r.ahead and 13 <= early.checked_blocks <= 14 and early.next_ring_block == 4
+        assert r.check_s <= 0.065
+        # a budget of 1.2 s holds the whole check (1 s): it is never cut short
+        r = whole.prepare()
+        assert not r.ahead and r.checked == plan.n_samples and whole.checked_blocks == nb
+    finally:
+        early.close()
+        whole.close()
+
+
 def test_a_refusal_found_ahead_never_reaches_the_ring(setup):
     cfg, model = setup
     X0 = np.array(model.home_pose)

@@ -9,7 +9,10 @@ once checked, so memory is a few blocks for any length.
 
 **Start** (:meth:`TrajectoryStreamer.prepare`): blocks are checked from sample 0 until the whole
 trajectory is checked or ``start_budget_s`` has passed (the first ``slots`` blocks go into the ring
-on the way).  If the rest is left, the rate of that check decides: the rest is checked *ahead of the
+on the way), or earlier once the outcome is certain: after a fifth of the budget, when the rest
+could not be checked within the budget even at twice the rate so far and the check gains on the
+robot as below (a long file's start does not wait out a budget that only lengthens the part
+checked before the start).  If the rest is left, the rate of that check decides: the rest is checked *ahead of the
 motion* only when the check, even ``ahead_margin`` times slower than measured, gains on the robot
 (it covers more samples per second than the cycle takes, and the part already checked is longer
 than the ring); otherwise the whole trajectory is checked before the start, and the report says how
@@ -38,6 +41,10 @@ from arrowd.trajectory.plan import CartesianPlan, block_ranges, joint_block
 from arrowd.trajectory.ring import TrajectoryRing, block_arrays
 
 log = logging.getLogger(__name__)
+
+#: the share of ``start_budget_s`` after which the start check may end early, its outcome certain
+#: (:meth:`TrajectoryStreamer._ahead_is_certain`): the rate over that long is the measure
+DECIDE_AFTER = 0.2
 
 
 @dataclass
@@ -115,6 +122,17 @@ class TrajectoryStreamer:
         self._block(b, self.ring.begin(b))
         self.ring.publish(b)
 
+    def _ahead_is_certain(self, spent: float) -> bool:
+        """After ``spent`` s of the start check: the rest would not be checked within the budget
+        even at twice the rate so far, and the check gains on the robot by the margin (the
+        outcome at the budget's end is an ahead-check already: the start need not wait it out)."""
+        nb, S = len(self.blocks), self.ring.S
+        checked = self.blocks[self.checked_blocks - 1][2]
+        rate = checked / max(spent, 1e-9)
+        rest_s = (self.plan.n_samples - checked) / rate
+        return (self.checked_blocks < nb and rest_s > 2.0 * (self.start_budget_s - spent)
+                and rate / self.ahead_margin > 1.0 / self.plan.dt and checked > S * self.B)
+
     def prepare(self) -> StartReport:
         """Check before the start (see the module), fill the ring's first slots.
 
@@ -129,8 +147,11 @@ class TrajectoryStreamer:
             else:
                 self._block(b)
             self.checked_blocks = b + 1
-            if self.checked_blocks >= S and self.clock() - t0 >= self.start_budget_s:
-                break
+            if self.checked_blocks >= S:
+                spent = self.clock() - t0
+                if spent >= self.start_budget_s or (spent >= DECIDE_AFTER * self.start_budget_s
+                                                    and self._ahead_is_certain(spent)):
+                    break
         elapsed = max(self.clock() - t0, 1e-9)
         checked = self.blocks[self.checked_blocks - 1][2]
         rate = checked / elapsed
