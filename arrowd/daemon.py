@@ -23,6 +23,7 @@ from arrowd.logsetup import configure_logging
 from arrowd.plugins import soft_plant_builder
 from arrowd.realtime import keep_off_cpus
 from arrowd.rtcheck.report import warn_unready
+from arrowd.signalsafe import in_finalizer
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -153,12 +154,16 @@ class StopSignals:
     def __init__(self, log: logging.Logger):
         self.log = log
         self.supervisor = None
+        self.early = False               #: a stop noted before the supervisor existed
 
-    def __call__(self, signum, _frame) -> None:
+    def __call__(self, signum, frame) -> None:
         self.log.info("%s received", signal.Signals(signum).name)
         if self.supervisor is None:
-            raise StoppedEarly("stopped while reading the configuration")
-        self.supervisor.request_stop()
+            self.early = True
+            if not in_finalizer(frame):  # raised there it would be printed and lost
+                raise StoppedEarly("stopped while reading the configuration")
+            return
+        self.supervisor.request_stop(in_finalizer(frame))
 
 
 def _start_resource_tracker_ignoring_sighup() -> None:
@@ -220,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
         from arrowd.supervisor.lifecycle import StartStopped
 
         sup = Supervisor(args.config, args.socket)
+        if signals.early:                # noted inside a finalizer: not raised there
+            raise StoppedEarly("stopped while reading the configuration")
         signals.supervisor = sup
     except StoppedEarly:
         log.info("stopped")

@@ -21,6 +21,7 @@ import traceback
 from arrowd.errors import ArrowdError
 from arrowd.logsetup import configure_logging
 from arrowd.loop.messages import Event, Exit, Reply, Request, Shutdown, Up
+from arrowd.signalsafe import in_finalizer
 from arrowd.states import BUSY, EventTopic, ReferenceMode
 
 log = logging.getLogger("arrowd.cycle")
@@ -55,15 +56,26 @@ class StopSignals:
         self.starting = True
         self.requested = False
         self.quick = False
+        self._abandon = False              #: noted in a finalizer, for :meth:`go_on` to raise
 
     def __call__(self, signum=None, frame=None) -> None:
         if self.starting:
             self.starting = False          # a second SIGTERM during the clean-up does not raise
             self.requested = True
+            if in_finalizer(frame):        # raised there it would be printed and lost
+                self._abandon = True
+                return
             raise StartAbandoned("SIGTERM during start-up")
         if self.requested:
             self.quick = True
         self.requested = True
+
+    def go_on(self) -> None:
+        """Between two stages of the start: :class:`StartAbandoned` for a SIGTERM whose handler
+        ran inside a finalizer (:func:`arrowd.signalsafe.in_finalizer`)."""
+        if self._abandon:
+            self._abandon = False
+            raise StartAbandoned("SIGTERM during start-up")
 
 
 def _at_rest(cycle) -> bool:
@@ -144,11 +156,13 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
 
         cfg = load_config(config_path)
         warm_s = _compile(cfg)
+        stop.go_on()
         model = load_model(cfg)
         logging.getLogger("canopen").setLevel(logging.WARNING)
         status = StatusBlock(name=status_name, extras=len(extra_columns(cfg.drives.drives)) if cfg.drives else 0)
         ring = TelemetryRing.attach(ring_name, producer=True)
         hw = build_hardware(cfg, model)
+        stop.go_on()
         # drives powered on late: the supervisor serves the socket meanwhile and lists them
         hw.on_awaiting_drives = lambda drives: conn.send(Event(EventTopic.AWAITING_DRIVES, {"drives": drives}))
         cycle = Cycle(cfg, model, hw, status=status, telemetry=ring)
@@ -159,7 +173,9 @@ def cycle_main(config_path: str, status_name: str, ring_name: str, conn, log_lev
             warnings = apply_realtime_settings(lc.priority, list(lc.cpus), lc.lock_memory, lc.idle_latency_us)
         pacer = make_pacer(lc.pacing, lc.period_s, lc.spin_s)
         freeze_gc()
+        stop.go_on()
         cycle.open()
+        stop.go_on()
         stop.starting = False            # from here SIGTERM is the controlled stop
         conn.send(Up({"pid": os.getpid(), "warnings": warnings, "pacing": lc.pacing,
                       "warm_up_s": warm_s}))

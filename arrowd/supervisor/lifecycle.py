@@ -72,11 +72,13 @@ class CycleLifecycle:
     awaiting_drives: tuple[dict, ...] = ()
     _unserved = None                 #: the command socket, until it is served
 
-    def request_stop(self) -> None:
+    def request_stop(self, in_finalizer: bool = False) -> None:
         """A stop signal (called in the main thread, by the daemon's handler).  During the start:
         noted, and raised as :class:`StartStopped` where the start may be abandoned at once (a
         compile here); serving: the controlled stop, in a thread; while stopping already: the
-        cycle's quick stop (its second SIGTERM)."""
+        cycle's quick stop (its second SIGTERM).  ``in_finalizer``: the signal's handler runs
+        inside an object's finalizer, where a raise would be lost: the request is only noted, for
+        the start's next stage (:meth:`_go_on`)."""
         if self._stop_requested or self._stopping.is_set():
             log.warning("stop requested again while stopping: quick stop")
             self._quick = True
@@ -85,7 +87,7 @@ class CycleLifecycle:
             return
         self._stop_requested = True
         if self._starting:
-            if self._abandonable:
+            if self._abandonable and not in_finalizer:
                 raise StartStopped("stopped while compiling")
             return
         threading.Thread(target=self.stop, name="arrowd-stop", daemon=True).start()
