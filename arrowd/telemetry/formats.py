@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from arrowd.telemetry import mcap
+import arrowd.telemetry.mcap as mcap
 from arrowd.telemetry.ring import DEFAULT_LAYOUT, TelemetryLayout
 
 #: run file formats another module writes and reads (its ``write_rows`` and ``read_rows``)
