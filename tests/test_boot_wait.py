@@ -22,15 +22,20 @@ def stamp_of(log: str, text: str) -> datetime:
     raise AssertionError(f"no line with {text!r} in:\n{log[-3000:]}")
 
 
-def test_a_start_up_that_cannot_go_on_exits_within_a_second_of_knowing_it(tmp_path):
+def failed_start(tmp_path, extra: str) -> str:
+    """The log of a daemon on the quick config plus ``extra`` that exits 1, nothing left behind."""
     directory = short_dir(tmp_path)
-    d = Daemon(directory, write_config(directory, "drives:\n  defaults:\n    identity: {vendor_id: 5}\n"))
+    d = Daemon(directory, write_config(directory, extra))
     try:
         assert d.wait_exit() == 1
         d.assert_nothing_left()
     finally:
         d.kill()
-    log = d.log()
+    return d.log()
+
+
+def test_a_start_up_that_cannot_go_on_exits_within_a_second_of_knowing_it(tmp_path):
+    log = failed_start(tmp_path, "drives:\n  defaults:\n    identity: {vendor_id: 5}\n")
     known = stamp_of(log, "expected 0x00000005 (identity.vendor_id of q1)")
     assert "start-up failed: the cycle process failed to start: node 1: 0x1018:01" in log
     # the daemon's own clock, both lines: from the cause known to the last line before exit
@@ -41,16 +46,9 @@ def test_a_start_up_that_cannot_go_on_exits_within_a_second_of_knowing_it(tmp_pa
 def test_drives_still_silent_after_boot_wait_s_end_the_start_up_naming_them(tmp_path):
     # q3 and q5 never powered on (the soft plant's powered_off without a file): awaited, the socket
     # served meanwhile, until buses.boot_wait_s from the reset; then exit 1 naming both
-    directory = short_dir(tmp_path)
-    d = Daemon(directory, write_config(directory, "buses:\n  boot_timeout_ms: 500\n  boot_wait_s: 2\n"
-                                       "plant:\n  faults:\n    - {at: 0, drive: 3, kind: powered_off}\n"
-                                       "    - {at: 0, drive: 5, kind: powered_off}\n"))
-    try:
-        assert d.wait_exit() == 1
-        d.assert_nothing_left()
-    finally:
-        d.kill()
-    log = d.log()
+    log = failed_start(tmp_path, "buses:\n  boot_timeout_ms: 500\n  boot_wait_s: 2\n"
+                                 "plant:\n  faults:\n    - {at: 0, drive: 3, kind: powered_off}\n"
+                                 "    - {at: 0, drive: 5, kind: powered_off}\n")
     cause = ("no boot-up within 2 s after NMT reset node from q3 (node 3), q5 (node 5) "
              "(buses.boot_wait_s)")
     assert "awaiting the boot-up of q3 (node 3 on bus arrow0), q5 (node 5 on bus arrow0)" in log

@@ -24,20 +24,13 @@ import sys
 from pathlib import Path
 
 import pytest
+from tunecell import CELL
 
 from sim_plant import netns
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 WORKERS = 2
-#: the cell of tests/test_tune_study.py: the shipped soft plant with a quicker homing
-CELL = """include: sim.yaml
-homing: {search_speed_m_s: 0.02, latch_speed_m_s: 0.002, home_move_s: 0.3}
-tune:
-  parameters:
-    control.extended_l1.xi[0]: {low: 10.0, high: 200.0, log: true}
-    control.l1.filter_omega_n: {low: 6.0, high: 30.0}
-"""
 
 
 def tune_cmd(cell_dir: Path, *where: str) -> list[str]:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import optuna
 import pytest
+from tunecell import CELL
 
 from conftest import ROOT
 from waiting import wait_for
@@ -30,14 +31,6 @@ TUNE = [sys.executable, "-m", "arrowd.tune.cli"]
 DEMO_RMS = re.compile(r"run, extended L1 [^\n]*\n\s+RMS_J ([0-9.]+) mm")
 
 
-#: the cell of docs/tuning.md's walk-through: the shipped soft plant with a quicker homing
-CELL = """include: sim.yaml
-homing: {search_speed_m_s: 0.02, latch_speed_m_s: 0.002, home_move_s: 0.3}
-tune:
-  parameters:
-    control.extended_l1.xi[0]: {low: 10.0, high: 200.0, log: true}
-    control.l1.filter_omega_n: {low: 6.0, high: 30.0}
-"""
 #: its command, run in the directory of cell.yaml and short.csv
 COMMAND = ("arrow-tune --config cell.yaml --controller extended_l1 --trajectory short.csv "
            "--trials 2 --out out --seed 3 --dask local --workers 2")
