@@ -21,6 +21,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -29,7 +30,9 @@ from tunecell import CELL
 from sim_plant import netns
 
 ROOT = Path(__file__).resolve().parent.parent
-ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1",
+           # a worker's connection to the scheduler on a loaded machine: distributed's 30 s is short
+           DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT="300s")
 WORKERS = 2
 
 
@@ -57,6 +60,19 @@ def die_with_parent() -> None:
     ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))
 
 
+def listening(port: int, proc: subprocess.Popen, timeout: float = 600.0) -> None:
+    """Once the scheduler accepts connections on ``port`` (a loaded machine may take long)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        assert proc.poll() is None, f"the scheduler exited with {proc.returncode}"
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=5).close()
+            return
+        except OSError:
+            assert time.monotonic() < deadline, f"the scheduler not listening within {timeout} s"
+            time.sleep(0.1)
+
+
 def cluster_study(cell_dir: Path, work: Path) -> int:
     """Inside the namespace: the scheduler, the workers (the cell's directory hidden from each),
     then the study against the scheduler's address; arrow-tune's exit code."""
@@ -72,6 +88,7 @@ def cluster_study(cell_dir: Path, work: Path) -> int:
                                "--port", str(port), "--no-dashboard"], cwd=work, env=ENV,
                               preexec_fn=die_with_parent,
                               stdout=(logs / "scheduler.log").open("w"), stderr=subprocess.STDOUT)]
+    listening(port, procs[0])            # a worker started before gives up connecting after 30 s
     for i in range(WORKERS):
         home = work / f"worker{i}"
         home.mkdir()
