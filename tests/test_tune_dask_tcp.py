@@ -111,7 +111,11 @@ def cluster_study(cell_dir: Path, work: Path) -> int:
         for p in procs[::-1]:
             p.terminate()
         for p in procs:
-            p.wait(timeout=60)
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:  # a worker's graceful close can outlast a loaded minute
+                p.kill()
+                p.wait(timeout=60)
 
 
 @pytest.fixture(scope="module")
