@@ -107,7 +107,8 @@ def one_setting(kind: str, workers: int, config: str, trajectory: str, controlle
     load_before = os.getloadavg()[0]
     study = st.open_study(spec)
     t0 = time.monotonic()
-    executor = PoolExecutor(workers) if kind == "pool" else DaskExecutor("local", workers)
+    executor = (PoolExecutor(workers) if kind == "pool" else
+                DaskExecutor("local", workers, {} if kind == "dask_defaults" else None))
     try:
         shared = executor.share(cellfiles.collect(config, cfg, [trajectory]))
         executor.warm(warm_worker, shared)
@@ -130,21 +131,26 @@ def one_setting(kind: str, workers: int, config: str, trajectory: str, controlle
 
 
 def summary(results: list, workers: list) -> dict:
-    """Speed-ups and Dask's overhead on the steady rate (each setting's median over the rounds)."""
+    """Speed-ups and each Dask setting's overhead against the pool on the steady rate (each
+    setting's median over the rounds)."""
     def median(kind, k, key):
         return statistics.median(r[key] for r in results if (r["executor"], r["workers"]) == (kind, k))
 
+    kinds = list(dict.fromkeys(r["executor"] for r in results))
     lo, hi = min(workers), max(workers)
     out = {"speedup_steady": {}, "speedup_whole": {}, "dask_overhead_pct_steady": {}}
-    for kind in ("pool", "dask"):
+    for kind in kinds:
         if lo != hi:
             out["speedup_steady"][kind] = (median(kind, hi, "steady_trials_per_min")
                                            / median(kind, lo, "steady_trials_per_min"))
             out["speedup_whole"][kind] = (median(kind, hi, "whole_trials_per_min")
                                           / median(kind, lo, "whole_trials_per_min"))
-    for k in workers:
-        pool, dask = median("pool", k, "steady_s_per_trial"), median("dask", k, "steady_s_per_trial")
-        out["dask_overhead_pct_steady"][str(k)] = 100.0 * (dask - pool) / pool
+    for kind in (k for k in kinds if k != "pool" and "pool" in kinds):
+        table = out["dask_overhead_pct_steady"] if kind == "dask" else \
+            out.setdefault(f"{kind}_overhead_pct_steady", {})
+        for k in workers:
+            pool, other = median("pool", k, "steady_s_per_trial"), median(kind, k, "steady_s_per_trial")
+            table[str(k)] = 100.0 * (other - pool) / pool
     return out
 
 
@@ -158,6 +164,10 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--rounds", type=int, default=1, help="every setting this many times, the "
                                                           "order alternated")
+    ap.add_argument("--executors", nargs="+", default=["pool", "dask"],
+                    choices=["pool", "dask", "dask_defaults"],
+                    help="dask_defaults: the LocalCluster with distributed's own settings rather "
+                         "than arrow-tune's (QUIET_WORKERS)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     config = args.config
@@ -165,7 +175,7 @@ def main(argv=None) -> int:
         d = Path(tempfile.mkdtemp(prefix="tune-scaling-"))
         config = str(d / "cell.yaml")
         Path(config).write_text(QUICK_CELL.format(base=ROOT / "config" / "tune.yaml"))
-    settings = [(kind, k) for kind in ("pool", "dask") for k in args.workers]
+    settings = [(kind, k) for kind in args.executors for k in args.workers]
     results = []
     for rnd in range(args.rounds):
         for kind, k in settings if rnd % 2 == 0 else settings[::-1]:
@@ -183,8 +193,10 @@ def main(argv=None) -> int:
         print(f"{kind}: {max(args.workers)} workers run {s:.2f} times the trials of "
               f"{min(args.workers)} per minute once started "
               f"({figures['speedup_whole'][kind]:.2f} times over the whole wall time)")
-    for k, o in figures["dask_overhead_pct_steady"].items():
-        print(f"dask against the pool, {k} worker(s): {o:+.1f} % time per trial once started")
+    for kind in args.executors:
+        key = "dask_overhead_pct_steady" if kind == "dask" else f"{kind}_overhead_pct_steady"
+        for k, o in figures.get(key, {}).items():
+            print(f"{kind} against the pool, {k} worker(s): {o:+.1f} % time per trial once started")
     print(f"on {os.cpu_count()} cores (medians over {args.rounds} round(s))")
     if args.json:
         commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],

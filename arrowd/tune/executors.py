@@ -107,14 +107,16 @@ class PoolExecutor:
 
 
 class DaskExecutor:
-    """A Dask cluster: ``local`` a ``LocalCluster`` of ``workers`` processes of one thread each,
-    or the address of a running cluster's scheduler (``tcp://HOST:PORT``)."""
+    """A Dask cluster: ``local`` a ``LocalCluster`` of ``workers`` processes of one thread each
+    (:data:`QUIET_WORKERS` unless ``settings`` gives others), or the address of a running cluster's scheduler (``tcp://HOST:PORT``;
+    its workers' settings are the cluster's own: docs/tuning.md gives the same ones)."""
 
     kind = "dask"
 
-    def __init__(self, address: str, workers: int):
+    def __init__(self, address: str, workers: int, settings: dict | None = None):
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         # distributed is optional (the tune extra) and slow to import: only a Dask study needs it
+        import dask
         from distributed import Client, LocalCluster
 
         self._cluster = None
@@ -122,9 +124,10 @@ class DaskExecutor:
             # on loopback, no dashboard; the scheduler's HTTP routes take a free port when
             # another cluster holds distributed's default one (and say so: a warning not needed)
             warnings.filterwarnings("ignore", message="Port .* is already in use")
-            self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                         host="127.0.0.1", dashboard_address=None,
-                                         silence_logs=logging.ERROR)
+            with dask.config.set(QUIET_WORKERS if settings is None else settings):
+                self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1,
+                                             processes=True, host="127.0.0.1",
+                                             dashboard_address=None, silence_logs=logging.ERROR)
             self._client = Client(self._cluster)
             self.workers = workers
         else:
@@ -151,6 +154,18 @@ class DaskExecutor:
         self._client.close()
         if self._cluster is not None:
             self._cluster.close()
+
+
+#: a LocalCluster's settings for tasks of seconds of one CPU each: distributed's statistical
+#: profiler samples every thread's stack every 10 ms and its event loop wakes every 20 ms to time
+#: itself (and the memory and system monitors more often than a task of seconds needs); each takes
+#: the GIL and a core from the run beside it, the run's time Dask adds over the pool
+QUIET_WORKERS = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
 
 
 def make_executor(workers: int | None, dask: str | None):
