@@ -238,21 +238,16 @@ def daemon_cases(paths: dict) -> dict:
 def _run_cases(proc, c, paths: dict, motion_s: float = 3.0) -> dict:
     """Home, then each file of ``paths`` run for ``motion_s`` and stopped: start, upload and the
     memory during the motion, per file."""
-    from arrowd.trajectory import files, parse
+    from arrowd.cli.run import send_trajectory
+    from arrowd.trajectory import files
 
     out = {}
     c.call("home", {"wait": True})
     for name, path in paths.items():
-        params = parse.to_run_params(files.load_trajectory(path))
+        traj = files.load_trajectory(path)
         t0 = time.perf_counter()
-        if "samples" in params:                  # as arrowctl sends a long file
-            from arrowd.cli.run import UPLOAD_CHUNK_SAMPLES
-
-            token = None
-            for chunk in parse.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
-                token = c.call("upload", {"samples": chunk} if token is None
-                               else {"upload": token, "samples": chunk})["upload"]
-            params.update(upload=token, approach=True)
+        params = send_trajectory(c, traj)          # as arrowctl sends a file read whole
+        params["approach"] = traj.kind == "samples"
         upload_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         reply = c.call("run", params)

@@ -35,6 +35,7 @@ from arrowd.server.client import Client
 from arrowd.server.errors import RpcError
 from arrowd.server.lock import blocks_of
 from arrowd.telemetry import load_run
+from arrowd.trajectory import parse
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -585,6 +586,10 @@ def test_motion_faster_than_the_cycle_or_too_long_is_refused(homed):
     # two samples 4000 s apart: refused before anything is interpolated
     long = {"t": [0.0, 4000.0], "x": [0.0, 0.001], "y": [0.0] * 2, "z": [-0.3] * 2, "theta": [0.0] * 2}
     err = rpc_error(homed, "run", {"samples": long})
+    assert err.code == -32602 and err.data == {"param": "samples"}, err.message
+    assert "would last 4000 s, above safety.max_trajectory_s = 3600 s" in err.message
+    binary = parse.columns_to_params({k: np.array(v) for k, v in long.items()}, binary=True)
+    err = rpc_error(homed, "run", {"samples": binary})          # as arrowctl sends them
     assert err.code == -32602 and err.data == {"param": "samples"}, err.message
     assert "would last 4000 s, above safety.max_trajectory_s = 3600 s" in err.message
     err = rpc_error(homed, "run", {"moves": [{"to": X0, "duration": 1800.0}, {"to": X0, "duration": 1800.0}]})

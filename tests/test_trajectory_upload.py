@@ -1,12 +1,11 @@
 """``arrowctl run`` of a CSV file uploads it while it reads it (arrowd.cli.run.send_csv): the
-chunks are those of the whole file read first, their numbers sent as the file writes them give the
-daemon the same float64 bit for bit, the first one leaves before the file is read to its end, and
-a refusal still names the file's line and column."""
+chunks are those of the whole file read first, their binary columns give the daemon the float64
+arrowctl read bit for bit, the first one leaves before the file is read to its end, and a refusal
+still names the file's line and column."""
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import threading
 
@@ -17,8 +16,6 @@ from arrowd.cli import run
 from arrowd.cli.calls import CommandFailed
 from arrowd.trajectory import files, parse
 
-from daemonhelp import short_dir
-
 CHUNK = run.UPLOAD_CHUNK_SAMPLES
 
 
@@ -27,18 +24,15 @@ class FakeDaemon:
 
     def __init__(self, on_upload=None):
         self.calls: list[tuple[str, dict]] = []
-        self.texts: list[str] = []
         self.replies: list[dict] = []
         self.on_upload = on_upload
 
     def call(self, method, params, timeout=None):
-        if isinstance(params, str):          # an upload's JSON text, its numbers as written
-            self.texts.append(params)
-            params = json.loads(params)
+        params = json.loads(json.dumps(params))     # what the socket carries
         self.calls.append((method, params))
         if self.on_upload is not None:
             self.on_upload(len(self.calls))
-        n = sum(len(p["samples"]["t"]) for m, p in self.calls if m == "upload")
+        n = sum(len(c["t"]) for c in self.uploads())
         return {"upload": "0123456789abcdef", "samples": n}
 
     def send(self, method, params):
@@ -50,7 +44,8 @@ class FakeDaemon:
         return self.replies[rid]
 
     def uploads(self) -> list[dict]:
-        return [p["samples"] for m, p in self.calls if m == "upload"]
+        """Each upload's columns, as the daemon reads them."""
+        return [parse.params_to_columns(p["samples"]) for m, p in self.calls if m == "upload"]
 
 
 def _rows(n: int, start: int = 0, velocities: bool = False) -> list[str]:
@@ -100,7 +95,8 @@ def test_a_file_of_one_chunk_goes_in_the_run_request(tmp_path, n, uploads):
         assert params == {"upload": "0123456789abcdef"}
         assert client.calls[1][1]["upload"] == "0123456789abcdef"     # appended to the first
     else:
-        assert params == parse.to_run_params(files.load_trajectory(path)) and not client.calls
+        assert params == parse.to_run_params(files.load_trajectory(path), binary=True)
+        assert not client.calls
 
 
 def test_the_first_upload_leaves_before_the_file_is_read_to_its_end(tmp_path):
@@ -180,78 +176,50 @@ def test_arrowctl_run_reports_a_refusal_with_its_line(tmp_path):
 
 
 def _bits(chunk: dict) -> dict:
-    return {k: np.array(v, dtype=float).view(np.int64).tolist() for k, v in chunk.items()}
+    return {k: np.asarray(v, dtype=float).view(np.int64).tolist() for k, v in chunk.items()}
 
 
-#: cells as a file may write them: JSON numbers (sent as written) and those JSON cannot read
-AS_JSON = ["0", "-0", "-0.0", "5", "-7", "1e-07", "-4.58792526e-07", "1E+3", "2.5e0", "0.1",
-           "0.1000000000000000055511151231257827", "123456789012345678901", "9.999e99",
-           "-0.30000221", "1e-320"]
-NOT_JSON = ["+1", ".5", "-.5", "1.", "1.e3", "007", "-01", " 1", "inf"]
+#: cells as a file may write them, JSON numbers or not
+CELLS = ["0", "-0", "-0.0", "5", "-7", "1e-07", "-4.58792526e-07", "1E+3", "2.5e0", "0.1",
+         "0.1000000000000000055511151231257827", "123456789012345678901", "9.999e99",
+         "-0.30000221", "1e-320", "+1", ".5", "-.5", "1.", "1.e3", "007", "-01", " 1"]
 
 
-def test_numbers_sent_as_written_are_the_floats_bit_for_bit(tmp_path):
-    """Every block of plain JSON numbers goes as the file's text (no float encoded), and what the
-    daemon's JSON reader makes of it is, bit for bit, the float64 numpy read and the encoded
-    floats give; a block with a cell JSON cannot read (``+1``, ``.5``, ``007``, a space, ...) is
-    encoded from the floats as before."""
+def test_the_daemon_reads_the_floats_arrowctl_read_bit_for_bit(tmp_path):
+    """Every cell numpy reads (JSON numbers or not: ``+1``, ``.5``, ``007``, a space; ``-0`` with
+    its sign; a subnormal) reaches the daemon's reader (``params_to_columns``) as the same float64,
+    bit for bit, in every block and in the file read whole; lists of numbers read as the same."""
     rng = np.random.default_rng(3)
     lines = ["t,x,y,z,theta"]
-    n = 3 * CHUNK + 10
-    odd = {CHUNK + 17 + j: cell for j, cell in enumerate(NOT_JSON[:-1])}   # in the 2nd block
-    for k in range(n):
-        cells = [f"{0.02 * k:.9g}"] + [AS_JSON[int(i)] for i in rng.integers(len(AS_JSON), size=4)]
-        cells[1] = odd.get(k, cells[1])
-        lines.append(",".join(cells))
+    for k in range(3 * CHUNK + 10):
+        lines.append(",".join([f"{0.02 * k:.9g}"] + [CELLS[int(i)] for i in
+                                                     rng.integers(len(CELLS), size=4)]))
     path = _write(tmp_path, lines)
     streamed, whole = FakeDaemon(), FakeDaemon()
-    run.send_csv(streamed, path)
+    traj, _ = run.send_csv(streamed, path)
     run.send_trajectory(whole, files.load_trajectory(path))
-    assert len(streamed.texts) == 3                # blocks 1, 3 and 4 as text; block 2 encoded
+    read = np.loadtxt(path, delimiter=",", skiprows=1)
+    got = {k: np.concatenate([c[k] for c in streamed.uploads()]) for k in ("t", "x", "y", "z", "theta")}
+    assert _bits(got) == _bits({k: read[:, i] for i, k in enumerate(("t", "x", "y", "z", "theta"))})
     assert [_bits(c) for c in streamed.uploads()] == [_bits(c) for c in whole.uploads()]
-    for cell in AS_JSON[1:3]:                      # -0 keeps its sign: sent as -0.0
-        x = json.loads(parse.rows_to_params_text([f"0,{cell},0,0,0", "1,0,0,0,0"],
-                                                 ["t", "x", "y", "z", "theta"]))["x"]
-        assert math.copysign(1.0, x[0]) == -1.0 and math.copysign(1.0, x[1]) == 1.0
-    assert parse.rows_to_params_text(["0,-0,-0,-0,0"], ["t", "x", "y", "z", "theta"]) == \
-        '{"t":[0],"x":[-0.0],"y":[-0.0],"z":[-0.0],"theta":[0]}'
-    long = "0." + "1" * 40              # a block longer than any floats' repr would be: floats
-    assert parse.rows_to_params_text([",".join([long] * 5)], ["t", "x", "y", "z", "theta"]) is None
-    assert parse.rows_to_params_text([",".join([long[:24]] * 5)], ["t", "x", "y", "z", "theta"])
-    for cell in NOT_JSON:
-        assert parse.rows_to_params_text([f"0,{cell},0,0,0"], ["t", "x", "y", "z", "theta"]) \
-            is None, cell
-    # the columns in the protocol's order, whatever the file's
-    assert parse.rows_to_params_text(["1,2,3,4,5"], ["x", "t", "theta", "y", "z"]) == \
-        '{"t":[2],"x":[1],"y":[4],"z":[5],"theta":[3]}'
+    assert np.signbit(got["x"]).sum() == np.signbit(read[:, 1]).sum() > 0      # -0 kept
+    as_lists = parse.params_to_columns(parse.columns_to_params(got))
+    assert _bits(as_lists) == _bits(got)
 
 
-def test_the_client_sends_params_text_as_the_encoded_object(tmp_path):
-    """``Client.call`` with the params' JSON text puts the same bytes on the socket as with the
-    object (a text upload is, on the wire, an ordinary request)."""
-    import socket
-
-    from arrowd.server.client import Client
-
-    path = str(short_dir(tmp_path) / "s.sock")
-    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    server.bind(path)
-    server.listen(1)
-    params = {"upload": "0123456789abcdef", "samples": {"t": [0.0, 0.02], "x": [-0.0, 1e-07]}}
-    with Client(path, timeout=30) as c:
-        conn, _ = server.accept()
-        lines = []
-        for sent in (params, json.dumps(params, separators=(",", ":"))):
-            conn.sendall(b'{"jsonrpc":"2.0","id":%d,"result":{"upload":"x"}}\n' % c._next_id)
-            assert c.call("upload", sent) == {"upload": "x"}
-            data = b""
-            while not data.endswith(b"\n"):
-                data += conn.recv(65536)
-            lines.append(data)
-        conn.close()
-    server.close()
-    assert lines[0] == lines[1].replace(b'"id":2', b'"id":1')
-    assert json.loads(lines[1]) == {"jsonrpc": "2.0", "id": 2, "method": "upload", "params": params}
+@pytest.mark.parametrize("column, message", [
+    ("not base64!", "samples.x: not base64 text"),
+    ("AAAA", "samples.x: 3 bytes of base64 data, not a whole number of float64 values"),
+    (parse.columns_to_params({"x": np.zeros(3)}, binary=True)["x"], "samples.x: 3 values, but t has 2"),
+    (7, "samples.x: expected a list of numbers, or the base64 text of little-endian float64"),
+])
+def test_a_bad_binary_column_is_refused_naming_it(column, message):
+    params = parse.columns_to_params({k: np.zeros(2) for k in ("t", "x", "y", "z", "theta")},
+                                     binary=True)
+    params["x"] = column
+    with pytest.raises(parse.TrajectoryFileError) as ei:
+        parse.params_to_columns(params)
+    assert str(ei.value).startswith(message), str(ei.value)
 
 
 def test_the_next_block_is_read_while_the_daemon_takes_one_and_the_chunks_stay_in_order(

@@ -3,16 +3,15 @@ recording copied back.  Imported only for ``run``: the trajectory files need num
 
 A CSV file is uploaded while it is read (:func:`send_csv`): each block of
 :data:`UPLOAD_CHUNK_SAMPLES` samples goes out as soon as the sample after it is read, so the
-daemon checks the first chunks while the rest is read and parsed; a block's numbers go as the file
-writes them when JSON can read them so (encoding every float again is most of a long file's
-time).  The whole file is checked
-before ``run`` is sent; a file refused past its first chunk leaves that upload to the daemon's
-idle timeout (:mod:`arrowd.trajectory.uploads`).  With ``--config`` the file is read and checked
-against the robot whole first, then sent."""
+daemon takes the first chunks while the rest is read and parsed.  Samples go as the base64 text of
+their float64 columns (``arrowd.trajectory.parse.columns_to_params``): the daemon gets the floats
+arrowctl read, bit for bit, and neither side writes or reads a number as decimal text again.  The
+whole file is checked before ``run`` is sent; a file refused past its first chunk leaves that
+upload to the daemon's idle timeout (:mod:`arrowd.trajectory.uploads`).  With ``--config`` the
+file is read and checked against the robot whole first, then sent."""
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -67,14 +66,13 @@ def cmd_run(client, args) -> int:
 def send_trajectory(client, traj) -> dict:
     """The trajectory part of ``run``'s parameters for a file read whole: its samples or moves, or
     the token of the upload its samples went to in chunks (when longer than one chunk)."""
-    params = parse.to_run_params(traj)
-    if "samples" in params and len(params["samples"]["t"]) > UPLOAD_CHUNK_SAMPLES:
-        # longer than one request line may be: sent in pieces, then run by its token
-        token = None
-        for chunk in parse.chunk_params(params.pop("samples"), UPLOAD_CHUNK_SAMPLES):
-            token = _upload(client, token, chunk)
-        params["upload"] = token
-    return params
+    if traj.kind != "samples" or len(traj.t) <= UPLOAD_CHUNK_SAMPLES:
+        return parse.to_run_params(traj, binary=True)
+    # longer than one request line may be: sent in pieces, then run by its token
+    token = None
+    for cols in parse.chunk_params(parse.samples_to_columns(traj), UPLOAD_CHUNK_SAMPLES):
+        token = _upload(client, token, cols)
+    return {"upload": token}
 
 
 def send_csv(client, path) -> tuple[parse.Samples, dict]:
@@ -87,7 +85,7 @@ def send_csv(client, path) -> tuple[parse.Samples, dict]:
     the next upload: the chunks arrive one after the other, in order).
 
     :raises TrajectoryFileError: the file is refused (file, line and column named)."""
-    stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES, json_text=True)
+    stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES)
     token, pending, last = None, None, None
     for block in files.iter_csv(path, stream):
         if stream.finished:
@@ -96,36 +94,27 @@ def send_csv(client, path) -> tuple[parse.Samples, dict]:
         if pending is not None:
             token = reply(client, pending, "upload")["upload"]
         if token is None:                     # the first chunk: its reply names the upload
-            token = _upload(client, None, _block_chunk(block))
+            token = _upload(client, None, block)
         else:
-            pending = client.send("upload", _upload_params(token, _block_chunk(block)))
+            pending = client.send("upload", _upload_params(token, block))
     if pending is not None:
         token = reply(client, pending, "upload")["upload"]
     traj = stream.samples(fill=False)
     if token is None:
-        return traj, parse.to_run_params(traj)
-    return traj, {"upload": _upload(client, token, _block_chunk(last))}
+        return traj, parse.to_run_params(traj, binary=True)
+    return traj, {"upload": _upload(client, token, last)}
 
 
-def _block_chunk(block: tuple[dict, str | None]) -> dict | str:
-    """A CSV block's ``samples`` object: the JSON text of its numbers as the file writes them
-    when there is one (no float encoded again), else its columns' floats."""
-    columns, text = block
-    return parse.columns_to_params(columns) if text is None else text
-
-
-def _upload_params(token: str | None, chunk: dict | str) -> dict | str:
-    """The parameters of an ``upload`` request (a new upload when ``token`` is None) of a
-    ``samples`` object, or their JSON text when the chunk is text."""
-    if isinstance(chunk, str):
-        head = "" if token is None else f'"upload":{json.dumps(token)},'
-        return f'{{{head}"samples":{chunk}}}'
+def _upload_params(token: str | None, cols: dict) -> dict:
+    """The parameters of an ``upload`` request (a new upload when ``token`` is None) of a block's
+    columns."""
+    chunk = parse.columns_to_params(cols, binary=True)
     return {"samples": chunk} if token is None else {"upload": token, "samples": chunk}
 
 
-def _upload(client, token: str | None, chunk: dict | str) -> str:
-    """One ``upload`` request, its reply awaited; its token."""
-    return call(client, "upload", _upload_params(token, chunk))["upload"]
+def _upload(client, token: str | None, cols: dict) -> str:
+    """One ``upload`` request of a block's columns, its reply awaited; its token."""
+    return call(client, "upload", _upload_params(token, cols))["upload"]
 
 
 def daemon_record_name(out: Path) -> str:

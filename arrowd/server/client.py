@@ -95,32 +95,27 @@ class Client:
                 raise Unreachable(f"arrowd at {self.path} closed the connection")
             self._buf += data
 
-    def call(self, method: str, params: dict | str | None = None, *,
+    def call(self, method: str, params: dict | None = None, *,
              timeout: float | None = None, **kw: Any) -> Any:
         """Call ``method`` and return its result; raise RpcError for an error reply.
 
-        :param params: an object, or its JSON text already encoded (an upload's numbers as its
-            file writes them: :func:`arrowd.trajectory.parse.rows_to_params_text`).
+        :param params: the parameters (default: the keyword arguments).
         :param timeout: seconds to wait for this reply (default: the client's timeout).
         :raises Unreachable: no reply in time, or the connection is lost.
         """
         return self.reply(self.send(method, kw if params is None else params), method,
                           timeout=timeout)
 
-    def send(self, method: str, params: dict | str | None = None) -> int:
+    def send(self, method: str, params: dict | None = None) -> int:
         """Send a request without waiting for its reply (:meth:`reply` takes it); its id.  The
         daemon may serve one connection's requests in any order: send the next one only after
         this one's reply when the order matters."""
         rid = self._next_id
         self._next_id += 1
         msg: dict[str, Any] = {"jsonrpc": "2.0", "id": rid, "method": method}
-        if isinstance(params, str):
-            # the same bytes json.dumps makes of the object, the params' text put in as it is
-            line = json.dumps(msg, separators=(",", ":"))[:-1] + ',"params":' + params + "}"
-        else:
-            if params:
-                msg["params"] = params
-            line = json.dumps(msg, separators=(",", ":"))
+        if params:
+            msg["params"] = params
+        line = json.dumps(msg, separators=(",", ":"))
         self.send_raw(line.encode() + b"\n")
         return rid
 

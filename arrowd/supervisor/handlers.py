@@ -219,8 +219,10 @@ class RequestHandlers:
         why = None
         try:
             sampled = name in ("samples", "upload")
-            if sampled and isinstance(raw, dict) and isinstance(raw.get("t"), list):
-                t = raw["t"]
+            t = raw.get("t") if sampled and isinstance(raw, dict) else None
+            if isinstance(t, str):                 # a binary column (parse.columns_to_params)
+                t = parse.binary_column(t, f"{name}.t")
+            if isinstance(t, (list, np.ndarray)):
                 why = size_refusal(self.cfg.safety, samples=len(t))
                 ends = (t[0], t[-1]) if len(t) >= 2 else ()
                 if why is None and ends and all(isinstance(v, (int, float)) for v in ends):
@@ -232,7 +234,7 @@ class RequestHandlers:
                                 + float(0.25 if m.get("rest") is None else m["rest"])
                                 for m in raw if isinstance(m, dict))
                     why = size_refusal(self.cfg.safety, duration_s=total)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, TrajectoryError):
             return                       # malformed: the full check names what is wrong
         if why is not None:
             raise InvalidParams(f"parameter {name!r}: {why}", name)

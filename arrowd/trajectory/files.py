@@ -39,7 +39,6 @@ from arrowd.trajectory.parse import (
     Samples,
     TrajectoryFileError,
     make_samples,
-    rows_to_params_text,
 )
 
 #: a trajectory file larger than this is refused before it is read (config: trajectory.max_file_mb)
@@ -173,16 +172,11 @@ class CsvStream:
     that is not finite, is read again a cell at a time (:meth:`_parse_rows`, Python's ``float``),
     which names the first bad line and column, so a refusal is the same whichever reader found
     it, and a cell numpy refuses but ``float`` reads (``1_0``) is read as it always was.
+"""
 
-    With ``json_text`` each block comes as ``(columns, text)``: ``text`` is the block's
-    ``samples`` object as JSON, its numbers as the file writes them
-    (:func:`arrowd.trajectory.parse.rows_to_params_text`; None where they must be encoded from
-    the floats), what arrowctl uploads."""
-
-    def __init__(self, source: str, block_samples: int = 4096, json_text: bool = False):
+    def __init__(self, source: str, block_samples: int = 4096):
         self.source = source
         self.block_samples = int(block_samples)
-        self.json_text = json_text
         self.header: list[str] | None = None
         self.header_line = 0
         self.lineno = 0                            # lines fed so far
@@ -244,16 +238,12 @@ class CsvStream:
             good = data.shape == (len(rows), width) and bool(np.isfinite(data).all())
         except ValueError:
             good = False
-        text = None
         if not good:
             data = self._parse_rows(rows, row_lines)
-        elif self.json_text:
-            text = rows_to_params_text(rows, self.header)
         self.blocks.append(data)
         self.lines.extend(row_lines)
         self.n += len(rows)
-        cols = {name: data[:, i] for i, name in enumerate(self.header)}
-        return (cols, text) if self.json_text else cols
+        return {name: data[:, i] for i, name in enumerate(self.header)}
 
     def _parse_rows(self, rows: list[str], row_lines: list[int]) -> np.ndarray:
         """The rows a cell at a time: the first bad one refused, naming its line and column."""

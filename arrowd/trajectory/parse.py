@@ -12,13 +12,16 @@ accelerations, the accelerations are the second derivative of the cubic Hermite 
 (X, Xdot) (consistent with both).
 
 The JSON shape of the ``run`` method is made by :func:`samples_to_params` (a block of a file's
-columns by :func:`columns_to_params`) / :func:`moves_to_params` and read back (and checked again)
+columns by :func:`columns_to_params`; a column a list of numbers, or the base64 text of its float64
+values) / :func:`moves_to_params` and read back (and checked again)
 by :func:`params_to_samples` / :func:`params_to_moves`; an upload's chunks by
 :func:`params_to_columns`, joined by :func:`columns_to_samples`.
 """
 
 from __future__ import annotations
 
+import base64
+import binascii
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -164,11 +167,12 @@ def locate(traj: Samples | Moves, index: int | None) -> str | None:
 
 
 # ------------------------------------------------------------------ the JSON shape of `run`
-def samples_to_params(traj: Samples, *, derivatives: bool | None = None) -> dict:
-    """``{"t": [...], "x": [...], ..., "theta": [...]}`` plus ``vx..vtheta``/``ax..atheta``.
+def samples_to_columns(traj: Samples, *, derivatives: bool | None = None) -> dict[str, np.ndarray]:
+    """The columns of ``run``'s ``samples`` object (``{name: (n,) array}``): t, x..theta, plus
+    ``vx..vtheta``/``ax..atheta``.
 
-    :param derivatives: send the derivatives too; by default only those the source gave (the
-        daemon fills the others with the same spline, so both sides see the same trajectory).
+    :param derivatives: the derivatives too; by default only those the source gave (the daemon
+        fills the others with the same spline, so both sides see the same trajectory).
     """
     cols = {"t": traj.t}
     cols.update((c, traj.X[:, j]) for j, c in enumerate(POSE_COLUMNS))
@@ -178,72 +182,26 @@ def samples_to_params(traj: Samples, *, derivatives: bool | None = None) -> dict
         cols.update((c, traj.Xdot[:, j]) for j, c in enumerate(VELOCITY_COLUMNS))
     if send_a:
         cols.update((c, traj.Xddot[:, j]) for j, c in enumerate(ACCELERATION_COLUMNS))
-    return columns_to_params(cols)
+    return cols
 
 
-def columns_to_params(cols: dict[str, np.ndarray]) -> dict[str, list]:
-    """Columns (``{name: (n,) array}``) as the ``samples`` object of ``run`` or ``upload``: lists
-    of floats in the order t, x..theta, vx..vtheta, ax..atheta (the columns given only)."""
+def samples_to_params(traj: Samples, *, derivatives: bool | None = None,
+                      binary: bool = False) -> dict:
+    """``run``'s ``samples`` object of ``traj`` (:func:`samples_to_columns`,
+    :func:`columns_to_params`)."""
+    return columns_to_params(samples_to_columns(traj, derivatives=derivatives), binary=binary)
+
+
+def columns_to_params(cols: dict[str, np.ndarray], binary: bool = False) -> dict[str, list | str]:
+    """Columns (``{name: (n,) array}``) as the ``samples`` object of ``run`` or ``upload``, in the
+    order t, x..theta, vx..vtheta, ax..atheta (the columns given only): each a list of floats,
+    or with ``binary`` the base64 text of its float64 values, little-endian (what arrowctl sends:
+    no float is written as decimal text and read back, and the daemon gets the same float64 bit
+    for bit, -0.0 and all)."""
+    if binary:
+        return {c: base64.b64encode(np.ascontiguousarray(cols[c], dtype="<f8").tobytes()).decode()
+                for c in ALL_COLUMNS if c in cols}
     return {c: cols[c].tolist() for c in ALL_COLUMNS if c in cols}
-
-
-_NUMBER_BYTES = b"0123456789eE.,+-"
-#: the longest a float64's shortest repr can be (``-1.2345678901234567e-308``): a block's text
-#: longer than this per cell goes as floats, so that no chunk is longer than its floats would be
-#: (the daemon's line limit was sized for those)
-MAX_REPR_CHARS = 24
-
-
-def rows_to_params_text(rows: list[str], header: list[str]) -> str | None:
-    """The ``samples`` object of ``upload`` for CSV rows (``header``'s columns; rows that numpy
-    read as finite numbers), as JSON text with each number written as the file writes it: what
-    :func:`columns_to_params` and ``json.dumps`` make of the same rows, without turning every
-    number into a float and back (the receiver's ``json`` reads the same float64 from either:
-    both readers round correctly).  None when a cell is not also a JSON number (a space, ``+1``,
-    ``.5``, ``1.``, ``007``) or the text is longer than the floats' would be at most: then the
-    floats are encoded.
-
-    An integer ``-0`` goes as ``-0.0`` (JSON reads ``-0`` as the integer 0, without its sign)."""
-    width = len(header)
-    text = "," + ",".join(rows) + ","
-    if len(text) > (MAX_REPR_CHARS + 1) * width * len(rows) + 1:
-        return None
-    negative_zeros = _json_numbers(text)
-    if negative_zeros is None:
-        return None
-    cells = text[1:-1].split(",")
-    if len(cells) != width * len(rows):       # numpy read every row as `width` cells
-        return None
-    for k in negative_zeros.tolist():
-        cells[k] = "-0.0"
-    order = [header.index(c) for c in ALL_COLUMNS if c in header]
-    return "{" + ",".join(f'"{header[i]}":[{",".join(cells[i::width])}]' for i in order) + "}"
-
-
-def _json_numbers(text: str) -> np.ndarray | None:
-    """Whether the cells of ``,a,b,...,z,`` (each a number as ``float`` reads it: numpy's reader
-    took them) are JSON numbers too: only digits and ``eE.+-``, no empty cell, no ``+`` but an
-    exponent's, a ``.`` between two digits, no leading zero before a digit.  The indices of the
-    cells that are ``-0`` (to be sent as ``-0.0``) when they are, else None."""
-    raw = text.encode()
-    if raw.translate(None, _NUMBER_BYTES):
-        return None
-    b = np.frombuffer(raw, np.uint8)
-    digit = (b >= 0x30) & (b <= 0x39)
-    comma = b == 0x2C
-    if np.any(comma[:-1] & comma[1:]):                                  # an empty cell
-        return None
-    if np.any((b[1:-1] == 0x2E) & ~(digit[:-2] & digit[2:])):           # 1. .5 1.e5
-        return None
-    if np.any((b[1:] == 0x2B) & ~((b[:-1] == 0x65) | (b[:-1] == 0x45))):  # +1
-        return None
-    minus = b == 0x2D
-    start = comma[:-1] | (minus[:-1] & np.concatenate(([False], comma[:-2])))
-    if np.any(start[:-1] & (b[1:-1] == 0x30) & digit[2:]):              # 007, -01
-        return None
-    # "-0" between two commas: the cell that starts after the comma at position p
-    at = np.flatnonzero(comma[:-3] & minus[1:-2] & (b[2:-1] == 0x30) & comma[3:])
-    return np.searchsorted(np.flatnonzero(comma), at) if at.size else at
 
 
 def params_to_samples(params: Any, source: str = "samples") -> Samples:
@@ -275,8 +233,17 @@ def params_to_columns(params: Any, source: str = "samples",
     n = None
     cols: dict[str, np.ndarray] = {}
     for key, values in params.items():
+        if isinstance(values, str):
+            column = binary_column(values, f"{source}.{key}")
+            if n is None:
+                n = len(column)
+            elif len(column) != n:
+                raise TrajectoryFileError(f"{source}.{key}: {len(column)} values, but t has {n}")
+            cols[key] = column
+            continue
         if not isinstance(values, list):
-            raise TrajectoryFileError(f"{source}.{key}: expected a list of numbers")
+            raise TrajectoryFileError(f"{source}.{key}: expected a list of numbers, or the base64 "
+                                      "text of little-endian float64 values")
         if not set(map(type, values)) <= _NUMBER_TYPES:      # JSON's numbers: int and float only
             for i, v in enumerate(values):
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -297,6 +264,20 @@ def params_to_columns(params: Any, source: str = "samples",
     return cols
 
 
+def binary_column(text: str, where: str) -> np.ndarray:
+    """A column sent as the base64 text of little-endian float64 values (:func:`columns_to_params`
+    with ``binary``), as float64 (NaN and Inf pass here: :func:`make_samples` names the sample)."""
+    try:
+        raw = base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError):
+        raise TrajectoryFileError(f"{where}: not base64 text (expected a list of numbers, or the "
+                                  "base64 text of little-endian float64 values)") from None
+    if len(raw) % 8:
+        raise TrajectoryFileError(f"{where}: {len(raw)} bytes of base64 data, not a whole number "
+                                  "of float64 values (8 bytes each)")
+    return np.frombuffer(raw, dtype="<f8").astype(float)
+
+
 def columns_to_samples(cols: dict[str, np.ndarray], source: str = "samples") -> Samples:
     """:class:`Samples` from checked columns (:func:`params_to_columns`), derivatives filled."""
     X = np.stack([cols[c] for c in POSE_COLUMNS], axis=1)
@@ -306,8 +287,9 @@ def columns_to_samples(cols: dict[str, np.ndarray], source: str = "samples") -> 
 
 
 def chunk_params(params: dict, samples_per_chunk: int) -> list[dict]:
-    """A ``samples`` object cut into objects of at most ``samples_per_chunk`` samples each (the
-    ``upload`` method takes a long trajectory that would not fit in one request line)."""
+    """A ``samples`` object (lists) or its columns (arrays) cut into pieces of at most
+    ``samples_per_chunk`` samples each (the ``upload`` method takes a long trajectory that would
+    not fit in one request line)."""
     n = len(params["t"])
     return [{k: v[a:a + samples_per_chunk] for k, v in params.items()}
             for a in range(0, n, samples_per_chunk)]
@@ -356,15 +338,16 @@ def _finite_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def to_run_params(traj: Samples | Moves) -> dict:
-    """The trajectory part of the ``run`` parameters: ``{"samples": ...}`` or ``{"moves": ...}``."""
+def to_run_params(traj: Samples | Moves, binary: bool = False) -> dict:
+    """The trajectory part of the ``run`` parameters: ``{"samples": ...}`` (``binary``: its
+    columns as base64 float64, :func:`columns_to_params`) or ``{"moves": ...}``."""
     if isinstance(traj, Samples):
-        return {"samples": samples_to_params(traj)}
+        return {"samples": samples_to_params(traj, binary=binary)}
     return {"moves": moves_to_params(traj)}
 
 
 __all__ = ["Samples", "Moves", "TrajectoryFileError", "make_samples", "spline_derivatives",
-           "locate", "samples_to_params", "columns_to_params", "rows_to_params_text",
+           "locate", "samples_to_columns", "samples_to_params", "columns_to_params",
            "params_to_samples",
-           "params_to_columns", "columns_to_samples", "chunk_params", "moves_to_params",
+           "params_to_columns", "binary_column", "columns_to_samples", "chunk_params", "moves_to_params",
            "params_to_moves", "to_run_params"]
