@@ -116,7 +116,7 @@ def latency_test(args) -> int:
 def check(config_path: str) -> int:
     # numpy, the model and the bus budget: heavy (see the module's text)
     from arrowd.config import load_config
-    from arrowd.config.bus import bus_load_report, network_settings
+    from arrowd.config.bus import bus_load_report, extra_columns_line, network_settings
     from arrowd.model import model_from_robot_config
     from arrowd.report import model_summary
 
@@ -132,6 +132,8 @@ def check(config_path: str) -> int:
         return 1
     print(f"{config_path}: configuration valid")
     print(model_summary(model))
+    if (columns := extra_columns_line(cfg)) is not None:     # the drives' extra TPDO objects
+        print(columns)
     try:
         text, rc = bus_load_report(cfg)
     except ArrowdError as exc:

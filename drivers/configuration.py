@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
-from canopen.objectdictionary import ObjectDictionary, ODVariable
+from canopen.objectdictionary import ObjectDictionary, ODArray, ODVariable
 
 from drivers.commissioning import (
     apply_parameters,
@@ -33,7 +33,7 @@ from drivers.commissioning import (
 from drivers.errors import CommissioningError, DriveError, DriveTimeoutError
 from drivers.events import DriveEvents
 from drivers.sdo import SdoAccess
-from drivers.settings import ABORT_CONNECTION, DriveSettings, NetworkSettings
+from drivers.settings import ABORT_CONNECTION, DriveSettings, NetworkSettings, mapping_entry
 
 NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL, NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x01, 0x02, 0x80, 0x81, 0x82
 MODE_HOMING, MODE_CST = 6, 10
@@ -88,8 +88,8 @@ def entries(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary) -> lis
             cfg.append(Entry(base_map + number - 1, 0, 0, "mapping: clear", key))
             for k, obj in enumerate(p.objects, start=1):
                 bits = 8 * struct.calcsize("<" + p.code(obj))
-                cfg.append(Entry(base_map + number - 1, k, obj << 16 | bits, f"mapping: {p.object_name(obj)}",
-                                 key))
+                cfg.append(Entry(base_map + number - 1, k, mapping_entry(obj, bits),
+                                 f"mapping: {p.object_name(obj)}", key))
             cfg.append(Entry(base_map + number - 1, 0, len(p.objects), "mapping: count", key))
             cfg.append(Entry(comm, 1, cob(number), "PDO on", key))
     lo, hi = sorted((d.counts(d.position_limits_m[0]), d.counts(d.position_limits_m[1])))
@@ -128,12 +128,17 @@ def entries(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary) -> lis
 
 
 def od_entry(od: ObjectDictionary, index: int, subindex: int) -> ODVariable | None:
-    """The EDS's variable ``index:subindex``, or None when the drive lacks it."""
+    """The EDS's variable ``index:subindex``, or None when the drive lacks it (an array's entry
+    past its highest sub-index, which canopen would make up from sub-index 1, too)."""
     if index not in od:
         return None
     obj = od[index]
     if isinstance(obj, ODVariable):
         return obj if subindex == 0 else None
+    if isinstance(obj, ODArray) and subindex not in obj.subindices and 0 in obj.subindices:
+        highest = obj.subindices[0].default
+        if highest is not None and subindex > highest:
+            return None
     try:
         return obj[subindex]
     except KeyError:

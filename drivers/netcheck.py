@@ -6,10 +6,12 @@ The daemon's start-up and ``arrowd --check`` both call :func:`network_problems` 
 
 - every object the master configures that the drive lacks and the configuration needs
   (:func:`drivers.configuration.plan`, e.g. 0x6098 with a ``homing_method``);
-- every PDO's mapping: each object in the EDS, PDO-mappable there, readable for a TPDO and
-  writable for an RPDO, an extra object (one the cycle does not consume or send) of a type the
-  codec decodes or encodes, an extra RPDO object's constant given and within its type's range,
-  and the PDO within one frame of its bus (8 bytes classic, 64 CAN FD).
+- every PDO's mapping: each object (an index, or a sub-entry named ``0x60FE:01``) in the EDS,
+  PDO-mappable there, readable for a TPDO and writable for an RPDO, an extra object (one the
+  cycle does not consume or send) of a type the codec decodes or encodes, an extra RPDO object's
+  constant given and within its type's range, and the PDO within one frame of its bus (8 bytes
+  classic, 64 CAN FD);
+- no two extra TPDO objects of a drive on one telemetry column.
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ from drivers.settings import (
     DriveSettings,
     NetworkSettings,
     PdoSettings,
+    extra_columns,
+    object_index,
+    object_label,
 )
 
 #: data bytes of one frame: classic CAN, CAN FD
@@ -37,18 +42,19 @@ def pdo_problems(d: DriveSettings, p: PdoSettings, kind: str, od: ObjectDictiona
     """The problems of one PDO (``kind``: ``TPDO`` or ``RPDO``) of drive ``d`` on bus ``bus``."""
     out = []
     for index in p.objects:
-        var = od_entry(od, index, 0)
+        var = od_entry(od, *object_index(index))
+        label = object_label(index)
         if var is None:
-            out.append(f"{kind} {p.number} maps 0x{index:04X}, which is not in the drive's EDS")
+            out.append(f"{kind} {p.number} maps {label}, which is not in the drive's EDS")
         elif not var.pdo_mappable:
-            out.append(f"{kind} {p.number} maps 0x{index:04X} ({var.name}), which the EDS does not mark "
+            out.append(f"{kind} {p.number} maps {label} ({var.name}), which the EDS does not mark "
                        "PDO-mappable")
         elif kind == "TPDO" and not var.readable or kind == "RPDO" and not var.writable:
-            out.append(f"{kind} {p.number} maps 0x{index:04X} ({var.name}), which is {var.access_type} "
+            out.append(f"{kind} {p.number} maps {label} ({var.name}), which is {var.access_type} "
                        f"(a{'' if kind == 'TPDO' else 'n'} {kind} needs it "
                        f"{'readable' if kind == 'TPDO' else 'writable'})")
         elif index not in PDO_OBJECTS and var.data_type not in EXTRA_TYPES:
-            out.append(f"{kind} {p.number} maps 0x{index:04X} ({var.name}), whose data type 0x{var.data_type:04X} "
+            out.append(f"{kind} {p.number} maps {label} ({var.name}), whose data type 0x{var.data_type:04X} "
                        f"arrowd does not {'decode' if kind == 'TPDO' else 'encode'} "
                        "(BOOLEAN, INTEGER8/16/32, UNSIGNED8/16/32, REAL32)")
         elif kind == "RPDO" and index not in PDO_OBJECTS:
@@ -57,7 +63,7 @@ def pdo_problems(d: DriveSettings, p: PdoSettings, kind: str, od: ObjectDictiona
     if p.typed and p.size > limit:
         frame = "a CAN FD frame" if fd else "a classic CAN frame"
         out.append(f"{kind} {p.number} maps {p.size} bytes "
-                   f"({', '.join(f'0x{i:04X}' for i in p.objects)}); {frame} on bus {bus!r} carries at "
+                   f"({', '.join(object_label(i) for i in p.objects)}); {frame} on bus {bus!r} carries at "
                    f"most {limit}" + ("" if fd else " (fd: true on the bus carries 64)"))
     return out
 
@@ -67,10 +73,12 @@ def value_problems(p: PdoSettings, index: int, name: str, data_type: int) -> lis
     type (an integer but for REAL32) or outside the type's range; none when it is sendable."""
     value = p.value(index)
     type_name, lo, hi = TYPE_RANGES[data_type]
-    where = f"RPDO {p.number} maps 0x{index:04X} ({name})"
+    label = object_label(index)
+    where = f"RPDO {p.number} maps {label} ({name})"
     if value is None:
+        shown = label if object_index(index)[1] == 0 else f'"{label}"'
         return [f"{where} with no value: an RPDO's extra object sends a constant, "
-                f"{{object: 0x{index:04X}, value: V}} in its objects"]
+                f"{{object: {shown}, value: V}} in its objects"]
     if data_type != 0x8 and not isinstance(value, int):
         return [f"{where} = {value!r}: its type {type_name} takes an integer ({lo}..{hi})"]
     if not lo <= value <= hi:
@@ -86,7 +94,18 @@ def drive_problems(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary,
     for kind, pdos in (("RPDO", d.rpdos), ("TPDO", d.tpdos)):
         for p in pdos:
             out += pdo_problems(d, p, kind, od, fd, d.bus)
-    return out
+    return out + column_problems(d)
+
+
+def column_problems(d: DriveSettings) -> list[str]:
+    """One line per telemetry column two extra TPDO objects of drive ``d`` would share (their EDS
+    names alike even with a sub-entry's parent named, :func:`drivers.settings.extra_columns`)."""
+    by_column: dict[str, list[int]] = {}
+    for _, key, _, _, column in extra_columns((d,)):
+        by_column.setdefault(column, []).append(key)
+    return [f"TPDO objects {', '.join(object_label(k) for k in keys)} would share the telemetry column "
+            f"{column!r} (their EDS names give the same column): map one of them"
+            for column, keys in by_column.items() if len(keys) > 1]
 
 
 def network_problems(net: NetworkSettings, od: list[ObjectDictionary], eds: str | None = None) -> list[list[str]]:

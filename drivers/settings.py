@@ -41,6 +41,51 @@ ABORT_CONNECTION = {"none": 0, "fault": 1, "disable_voltage": 2, "quick_stop": 3
 
 CAN_FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
+#: a mapped object ``INDEX:SUB`` as written in a configuration: ``0x60FE:01`` (index 4 hex digits
+#: at most, sub-index 1 or 2 hex digits, CiA 301's notation; ``0x60FE:0x01`` too)
+_OBJECT_TEXT = re.compile(r"^0x([0-9A-Fa-f]{1,4}):(?:0x)?([0-9A-Fa-f]{1,2})$")
+
+
+# A PDO's object is one int key: the index itself for sub-index 0 (0x6060, as every PDO mapped
+# before sub-indexes could be), ``index << 8 | sub`` for a sub-entry (0x60FE:01 -> 0x60FE01).  An
+# index is 0x1000..0xFFFF, so a sub-entry's key (0x100001 and above) is never an index: arrowd's own
+# objects, the codec's and the soft plant's tables stay keyed by index, and a mapping with no
+# sub-entry is the one it always was.
+def object_key(index: int, sub: int = 0) -> int:
+    """The key of object ``index:sub`` in :attr:`PdoSettings.objects`."""
+    return index if sub == 0 else index << 8 | sub
+
+
+def object_index(key: int) -> tuple[int, int]:
+    """(index, sub-index) of a PDO object's key (:func:`object_key`)."""
+    return (key, 0) if key <= 0xFFFF else (key >> 8, key & 0xFF)
+
+
+def object_label(key: int) -> str:
+    """A PDO object as lines name it: ``0x6060`` (sub-index 0), ``0x60FE:01``."""
+    index, sub = object_index(key)
+    return f"0x{index:04X}" if sub == 0 else f"0x{index:04X}:{sub:02X}"
+
+
+def is_object_key(key: int) -> bool:
+    """``key`` is an index 0x1000..0xFFFF, or a sub-entry 1..255 of one (:func:`object_key`)."""
+    index, sub = object_index(key)
+    return 0x1000 <= index <= 0xFFFF and (key <= 0xFFFF or sub >= 1)
+
+
+def parse_object(text: str) -> int | None:
+    """The key of ``"0xIIII:SS"`` (sub-index in hex, :data:`_OBJECT_TEXT`), or None when malformed."""
+    m = _OBJECT_TEXT.match(text.strip())
+    if m is None:
+        return None
+    return object_key(int(m.group(1), 16), int(m.group(2), 16))
+
+
+def mapping_entry(key: int, bits: int) -> int:
+    """A PDO mapping object's entry (0x1600/0x1A00 sub n): ``index << 16 | sub << 8 | bits``."""
+    index, sub = object_index(key)
+    return index << 16 | sub << 8 | bits
+
 
 def object_size(index: int) -> int:
     return struct.calcsize("<" + PDO_OBJECTS[index][0])
@@ -82,13 +127,16 @@ class BusSettings:
 @dataclass(frozen=True)
 class PdoSettings:
     number: int                     #: 1..4 (RPDOn / TPDOn)
-    objects: tuple[int, ...]        #: mapped object indexes (sub-index 0, full length); any PDO-mappable EDS object, in an RPDO as {object: INDEX, value: V} (extras: docs/CANOPEN.md)
+    #: mapped objects (full length), each its :func:`object_key`: the index (sub-index 0) or
+    #: ``index << 8 | sub``; any PDO-mappable EDS object, in an RPDO as {object: INDEX, value: V}
+    #: (extras: docs/CANOPEN.md)
+    objects: tuple[int, ...]
     every: int = 1                  #: transmission type 1..240: every n-th SYNC (TPDO); RPDO: 1
-    #: the objects outside :data:`PDO_OBJECTS` (extras): (index, struct code, EDS ParameterName),
+    #: the objects outside :data:`PDO_OBJECTS` (extras): (object key, struct code, EDS ParameterName),
     #: from the drive's EDS (arrowd.config.bus); code and name empty for one the EDS cannot type
     #: (``--check`` names why: not in the EDS, not mappable, a type a PDO cannot carry)
     extras: tuple[tuple[int, str, str], ...] = ()
-    #: an RPDO's constants: (index, value) of each extra it sends, the same value in every frame
+    #: an RPDO's constants: (object key, value) of each extra it sends, the same value in every frame
     #: (an integer, or a float for REAL32; its range is a line of ``--check``, drivers.netcheck)
     values: tuple[tuple[int, int | float], ...] = ()
 
@@ -97,22 +145,22 @@ class PdoSettings:
             raise ValueError(f"PDO number must be 1..4, got {self.number}")
         if not 1 <= self.every <= 240:
             raise ValueError(f"PDO transmission type must be 1..240, got {self.every}")
-        bad = [i for i in self.objects if not 0x1000 <= i <= 0xFFFF]
+        bad = [i for i in self.objects if not is_object_key(i)]
         if bad:
-            raise ValueError(f"objects {', '.join(f'0x{i:X}' for i in bad)} are no object indexes "
-                             "(0x1000..0xFFFF)")
+            raise ValueError(f"objects {', '.join(f'0x{i:X}' for i in bad)} are no object keys "
+                             "(index 0x1000..0xFFFF, or index << 8 | sub-index 1..255)")
         for index, code, _ in self.extras:
             if index in PDO_OBJECTS or index not in self.objects or code not in ("", *EXTRA_TYPES.values()):
-                raise ValueError(f"PDO {self.number}: extra object 0x{index:04X} ({code!r}) is not one of its "
-                                 "mapped objects outside arrowd's own with a PDO type")
+                raise ValueError(f"PDO {self.number}: extra object {object_label(index)} ({code!r}) is not one "
+                                 "of its mapped objects outside arrowd's own with a PDO type")
         known = {e[0] for e in self.extras}
         for index, value in self.values:
             if index not in known or isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"PDO {self.number}: the value {value!r} of 0x{index:04X} is not a number "
-                                 "for one of its extra objects")
+                raise ValueError(f"PDO {self.number}: the value {value!r} of {object_label(index)} is not a "
+                                 "number for one of its extra objects")
         unknown = [i for i in self.objects if i not in PDO_OBJECTS and i not in known]
         if unknown:
-            raise ValueError(f"objects {', '.join(f'0x{i:04X}' for i in unknown)} are not mappable without "
+            raise ValueError(f"objects {', '.join(object_label(i) for i in unknown)} are not mappable without "
                              f"their type from the EDS (extras; arrowd's own: "
                              f"{', '.join(f'0x{i:04X}' for i in PDO_OBJECTS)})")
 
@@ -208,7 +256,7 @@ class DriveSettings:
         own_r = [i for i in mapped_r if i in PDO_OBJECTS]
         if sorted(own_r) != sorted(RPDO_OBJECTS):
             raise ValueError(f"drive {self.name}: the RPDOs must map 0x6040 and 0x6071 once each, "
-                             f"got {', '.join(f'0x{i:04X}' for i in own_r)}")
+                             f"got {', '.join(object_label(i) for i in own_r)}")
         if len(set(mapped_r)) != len(mapped_r):
             raise ValueError(f"drive {self.name}: an object is mapped into two RPDOs")
         for p in self.tpdos:
@@ -217,7 +265,7 @@ class DriveSettings:
         mapped_t = [i for p in self.tpdos for i in p.objects]
         for i in mapped_t:
             if i in PDO_OBJECTS and i not in TPDO_OBJECTS:
-                raise ValueError(f"drive {self.name}: 0x{i:04X} cannot be mapped into a TPDO")
+                raise ValueError(f"drive {self.name}: {object_label(i)} cannot be mapped into a TPDO")
         if len(set(mapped_t)) != len(mapped_t):
             raise ValueError(f"drive {self.name}: an object is mapped into two TPDOs")
         if 0x6041 not in mapped_t or 0x6064 not in mapped_t:
@@ -231,7 +279,7 @@ class DriveSettings:
 
     @property
     def extra_objects(self) -> tuple[tuple[int, str, str], ...]:
-        """The extra TPDO objects (index, struct code, EDS ParameterName), in mapping order: what
+        """The extra TPDO objects (object key, struct code, EDS ParameterName), in mapping order: what
         the codec decodes into its extras and the cycle carries into telemetry and status (the
         typed ones: an untyped one never passes the EDS check)."""
         return tuple(e for p in self.tpdos for i in p.objects for e in p.extras if e[0] == i and e[1])
@@ -311,8 +359,10 @@ class NetworkSettings:
 
 def extra_columns(drives) -> list[tuple[str, int, str, str, str]]:
     """Every drive's extra TPDO objects in order, as the codec's extras array holds them: (drive
-    name, object index, struct code, EDS ParameterName, telemetry column ``<drive>_<name>``, e.g.
-    ``q1_modes_of_operation_display``: lower case, digits and single underscores, a valid field
-    name of the MCAP recording's ros2msg schema too)."""
+    name, object key (:func:`object_key`), struct code, EDS ParameterName, telemetry column
+    ``<drive>_<name>``, e.g. ``q1_modes_of_operation_display``, ``q1_physical_outputs`` for
+    0x60FE:01: lower case, digits and single underscores, a valid field name of the MCAP
+    recording's ros2msg schema too).  A sub-entry's name is its own ParameterName, or, when another
+    extra of the drive has the same column, ``<parent> <sub-entry>`` (arrowd.config.bus)."""
     return [(d.name, index, code, name, f"{column_name(d.name)}_{column_name(name)}")
             for d in drives for index, code, name in d.extra_objects]

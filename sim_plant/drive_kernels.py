@@ -7,9 +7,11 @@ each other inline, and numba's cache knows a callee in another module as it was 
 
 At each SYNC, per drive: the RPDOs received since the last SYNC latched and decoded (each RPDO's
 objects by a table of byte offset, size, sign and target column; the controlword through the 402
-state machine), the 402 state machine, homing on the current position, the software position
+state machine, the mode of operation 0x6060 by :func:`request_mode`, as an SDO download of it),
+the 402 state machine, homing on the current position, the software position
 limit, following error and over-current monitors, the position in counts (or the held reading of a
-frozen encoder), and the TPDOs (any of the live objects ``TPDO_OBJECT``, up to ``MAX_OBJ`` per PDO)
+frozen encoder), and the TPDOs (any of the live objects ``TPDO_OBJECT``, or a stored object of the
+dictionary, ``O_STORED``, up to ``MAX_OBJ`` per PDO)
 and EMCYs packed as SocketCAN frames into the rows of the plant's raw batch
 (``sim_plant.rawbatch.RawBatch``) or of the bank's own buffer.  Injected faults are columns too: a
 muted drive's frames are not written; a drop counter, or a drop rate drawn from the drive's
@@ -24,7 +26,7 @@ Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arra
 - ``fst`` float64 (n, N_FLOAT): ``F_SAT`` seconds at saturation, ``F_CPM`` counts per metre times
   the direction, ``F_RATED`` rated force in N, ``F_DROP_RATE`` the probability of a dropped SYNC;
 - ``par`` int64 (n, N_PAR): the parameters read on every SYNC (0x605A, 0x607D:1/2, 0x6065,
-  0x6098, 0x607C);
+  0x6098, 0x607C) and the supported drive modes 0x6502 (what a mode request is checked against);
 - ``rx`` uint8 (n, MAX_RPDO, 128): per RPDO the pending data (0..63) and the latched one's (64..127);
 - ``rpdo`` int64 (n, MAX_RPDO, RP_COLS): per RPDO its COB-ID (-1: unused), length, number of
   decoded objects, pending and latched lengths (-1: none) and their order of reception, whether
@@ -33,7 +35,9 @@ Layouts (one row per drive; :class:`sim_plant.drivebank.DriveBank` owns the arra
 - ``mt`` int64 (n, MT_WORDS): the drop rate's generator, MT19937's 624 words and its position;
 - ``tpdo`` int64 (n, MAX_TPDO, T_COLS): per TPDO whether it is used, transmission type, COB-ID, data
   length, CAN FD flags, whether it is CAN FD, the number of objects and per object its code
-  (``O_*``), byte offset and size.
+  (``O_*``), byte offset, size and, for a stored object (``O_STORED``), its dictionary value (the
+  little-endian bytes as an integer) and the RPDO data it was last received in (``rpdo << 8 |
+  byte offset``, -1: no RPDO maps it), which holds once that RPDO was applied (``RP_SEEN``).
 """
 
 from __future__ import annotations
@@ -56,16 +60,21 @@ SW_BY_CODE = np.array([0x00, 0x40, 0x31, 0x33, 0x37, 0x17, 0x1F, 0x08], dtype=np
 N_INT = 29
 F_SAT, F_CPM, F_RATED, F_DROP_RATE = range(4)
 N_FLOAT = 4
-P_QSO, P_LIM_LO, P_LIM_HI, P_FOLLOW, P_METHOD, P_HOME_OFFSET = range(6)
-N_PAR = 6
+P_QSO, P_LIM_LO, P_LIM_HI, P_FOLLOW, P_METHOD, P_HOME_OFFSET, P_MODES = range(7)
+N_PAR = 7
 #: objects of one PDO at most (CiA 301: 0x1600/0x1A00 sub-index 0 up to 8)
 MAX_OBJ = 8
 T_USED, T_EVERY, T_COB, T_LEN, T_FLAGS, T_FD, T_NOBJ, T_OBJ = range(8)
-T_COLS = T_OBJ + 3 * MAX_OBJ
+#: columns per TPDO object: code, byte offset, size, dictionary value, RPDO source (O_STORED)
+T_PER = 5
+T_COLS = T_OBJ + T_PER * MAX_OBJ
 #: TPDO object codes: statusword, position, velocity, torque actual, digital inputs, mode display,
 #: error register, error code, controlword (the objects a drive serves live, SimDrive._live)
 (O_STATUSWORD, O_POSITION, O_VELOCITY, O_TORQUE, O_INPUTS, O_MODE, O_ERROR_REGISTER, O_ERROR_CODE,
  O_CONTROLWORD) = range(1, 10)
+#: a TPDO object the drive holds as written (its dictionary's value, or the RPDO's that last
+#: carried it), e.g. the digital outputs 0x60FE:01
+O_STORED = 10
 TPDO_OBJECT = {0x6041: O_STATUSWORD, 0x6064: O_POSITION, 0x606C: O_VELOCITY, 0x6077: O_TORQUE,
                0x60FD: O_INPUTS, 0x6061: O_MODE, 0x1001: O_ERROR_REGISTER, 0x603F: O_ERROR_CODE,
                0x6040: O_CONTROLWORD}
@@ -74,10 +83,11 @@ MAX_TPDO = 4
 MAX_RPDO, RPDO_SHIFT = 4, 2
 (RP_COB, RP_SIZE, RP_NOBJ, RP_PLEN, RP_LLEN, RP_PSEQ, RP_LSEQ, RP_SEEN, RP_OBJ) = range(9)
 RP_COLS = RP_OBJ + 4 * MAX_OBJ
-#: the column an RPDO's object is decoded into (the controlword's: through the 402 state machine);
+#: the column an RPDO's object is decoded into (the controlword's: through the 402 state machine;
+#: the mode's: through :func:`request_mode`);
 #: the other objects an RPDO maps stay in its latched data, an SDO upload reads them there
 #: (``RP_SEEN``: the RPDO was applied once since its mapping)
-RPDO_TARGET = {0x6040: C_CW, 0x6071: C_TT}
+RPDO_TARGET = {0x6040: C_CW, 0x6071: C_TT, 0x6060: C_MODE}
 RX_LATCHED = 64
 #: MT19937: state words, then the position of the next (``random.Random.getstate()[1]``)
 MT_N, MT_M = 624, 397
@@ -242,6 +252,23 @@ def _controlword(ist, fst, par, i, cw, rows, iov, cnt, fd, hdr_address, st):
 
 
 @_jit
+def request_mode(ist, par, i, mode):
+    """Drive ``i`` asked for mode of operation ``mode`` by an RPDO's 0x6060: a mode it announces in
+    0x6502 (6 homing, bit 5; 10 cyclic synchronous torque, bit 9) becomes its mode (0x6061), a new
+    one with the homing reset and the position held where it is, as an SDO download of 0x6060 does
+    (``SimDrive._request_mode``); any other is refused (False), the mode kept, as that download
+    is refused."""
+    modes = par[i, P_MODES]
+    if not ((mode == 6 and modes >> 5 & 1) or (mode == 10 and modes >> 9 & 1)):
+        return False
+    if mode != ist[i, C_MODE]:
+        ist[i, C_MODE] = mode
+        ist[i, C_HOMING] = 0
+        ist[i, C_HOLD] = ist[i, C_RAW] + ist[i, C_SHIFT]
+    return True
+
+
+@_jit
 def _put(r, at, v, nbytes):
     for b in range(nbytes):
         r[at + b] = (v >> (8 * b)) & 0xFF
@@ -298,6 +325,8 @@ def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, me
                         if target == C_CW:
                             if not _controlword(ist, fst, par, i, v, rows, iov, cnt, fd, hdr_address, st):
                                 return -1
+                        elif target == C_MODE:
+                            request_mode(ist, par, i, v)
                         else:
                             ist[i, target] = v
             for j in range(nr):
@@ -377,8 +406,9 @@ def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, me
             _header(r, tpdo[i, j, T_COB], n, tpdo[i, j, T_FLAGS], is_fd, iov, k)
             used = 0
             for o in range(tpdo[i, j, T_NOBJ]):
-                code = tpdo[i, j, T_OBJ + 3 * o]
-                size = tpdo[i, j, T_OBJ + 3 * o + 2]
+                at = T_OBJ + T_PER * o
+                code = tpdo[i, j, at]
+                size = tpdo[i, j, at + 2]
                 if code == O_STATUSWORD:
                     s = ist[i, C_STATE]
                     v = SW_BY_CODE[s] | 0x0200
@@ -401,9 +431,18 @@ def sync_drives(drives, ist, fst, par, rx, rpdo, tpdo, mt, dt, overcurrent_s, me
                     v = ist[i, C_ERRR]
                 elif code == O_ERROR_CODE:
                     v = ist[i, C_ERRC]
+                elif code == O_STORED:
+                    src = tpdo[i, j, at + 4]
+                    if src >= 0 and rpdo[i, src >> 8, RP_SEEN]:
+                        base = RX_LATCHED + (src & 0xFF)
+                        v = 0
+                        for b in range(size):
+                            v |= np.int64(rx[i, src >> 8, base + b]) << (8 * b)
+                    else:
+                        v = tpdo[i, j, at + 3]
                 else:
                     v = ist[i, C_CW]
-                _put(r, DATA_OFFSET + tpdo[i, j, T_OBJ + 3 * o + 1], v, size)
+                _put(r, DATA_OFFSET + tpdo[i, j, at + 1], v, size)
                 used += size
             for b in range(DATA_OFFSET + used, DATA_OFFSET + n):
                 r[b] = 0

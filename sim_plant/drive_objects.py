@@ -5,10 +5,15 @@ canopen's ``LocalNode`` holds the dictionary built from the EDS and answers SDO 
 :class:`DriveObjects` checks each download (range, mappable objects, the PDO's length), keeps the
 decoded parameters the per-SYNC work reads, serves the live objects (0x6041, 0x6064, ...) from the
 drive's state and reads the PDO mappings at NMT start (COB-ID, transmission type, the objects and
-their formats; the drive bank compiles them into its tables, :mod:`sim_plant.drivebank`).  A TPDO
-may map only an object the drive holds live (``_live``): any other is refused at the mapping's
-download with the abort a real drive gives (0x06040041, not mappable).  The state those callbacks
-act on (controlword, mode, ...) is the CiA 402 side, :class:`SimDrive`.
+their formats, each object keyed as the master keys it, :func:`drivers.settings.object_key`; the
+drive bank compiles them into its tables, :mod:`sim_plant.drivebank`).  A TPDO may map an object
+the drive holds live (``_live``) or one it holds as written (a PDO-mappable object it does not act
+on, e.g. the digital outputs 0x60FE:01, sent as the dictionary or the last RPDO has it); the
+objects it acts on but does not send (:data:`ACTED_ON`) are refused at the mapping's download with
+the abort a real drive gives (0x06040041, not mappable).  The mode of operation 0x6060 is the
+drive's mode (0x6061) whether an SDO download or an RPDO sets it (:meth:`SimDrive._request_mode`,
+the kernel's ``request_mode``); an SDO upload of it reads the mode in force.  The state those
+callbacks act on (controlword, mode, ...) is the CiA 402 side, :class:`SimDrive`.
 """
 
 from __future__ import annotations
@@ -22,10 +27,14 @@ from canopen.objectdictionary import ODVariable
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.busload import fd_length
-from drivers.settings import DriveSettings
+from drivers.settings import DriveSettings, object_key
 
 #: struct format of each data type a PDO may map
 _FMT = {0x1: "?", 0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I", 0x8: "f"}
+#: PDO-mappable objects the drive acts on and a TPDO does not send (it sends what the drive made of
+#: them: 0x6061 the mode in force, 0x6077 the force applied): modes of operation, target torque,
+#: max torque
+ACTED_ON = (0x6060, 0x6071, 0x6072)
 
 
 class _Net:
@@ -97,7 +106,19 @@ class DriveObjects:
         self._param_cache[key] = value
         return value
 
+    def sendable(self, index: int, sub: int) -> bool:
+        """A TPDO of this drive may carry ``index:sub``: held live, or held as written."""
+        if sub == 0 and index in self._live:
+            return True
+        try:
+            var = self._var(index, sub)
+        except KeyError:
+            return False
+        return var.pdo_mappable and var.readable and index not in ACTED_ON
+
     def _on_read(self, index: int, subindex: int, od: ODVariable, **_: object):
+        if index == 0x6060:                     # the mode in force, however it was set
+            return self.mode
         live = self._live.get(index)
         return live() if live is not None else None
 
@@ -122,7 +143,7 @@ class DriveObjects:
                 except KeyError:
                     raise SdoAbortedError(0x06020000) from None
                 if (not var.pdo_mappable or len(var) != value & 0xFF
-                        or (index >= 0x1A00 and obj_index not in self._live)):
+                        or (index >= 0x1A00 and not self.sendable(obj_index, obj_sub))):
                     raise SdoAbortedError(0x06040041)
         elif index == 0x6040:
             self.controlword_sdo = value
@@ -130,12 +151,8 @@ class DriveObjects:
         elif index == 0x6071:
             self.target_torque = value
         elif index == 0x6060:
-            if value not in (6, 10) or not int(self.get(0x6502)) >> (5 if value == 6 else 9) & 1:
+            if not self._request_mode(value):
                 raise SdoAbortedError(0x06090030)      # a mode the drive does not announce (0x6502)
-            if value != self.mode:
-                self.mode = value
-                self._homing = 0
-                self._hold_counts = self.position_counts
         elif index == 0x1016 and subindex == 1:
             self._master_id, self._master_timeout_s = value >> 16 & 0x7F, (value & 0xFFFF) * 1e-3
         elif index == 0x1017:
@@ -143,8 +160,9 @@ class DriveObjects:
 
     # ------------------------------------------------------------------ PDO mapping
     def _compile_pdos(self) -> None:
-        """At NMT start: the RPDOs by COB-ID (``{cob: ((index, format), ...)}``) and the TPDOs
-        (``[(cob, transmission type, ((index, format), ...), data length)]``), as mapped now."""
+        """At NMT start: the RPDOs by COB-ID (``{cob: ((key, format), ...)}``) and the TPDOs
+        (``[(cob, transmission type, ((key, format), ...), data length)]``), as mapped now (``key``:
+        :func:`drivers.settings.object_key`)."""
         self._rpdo, self._tpdo = {}, []
         self._rated_n = float(self.get(0x6076)) * 1e-3
         self._max_permille = int(self.get(0x6072))
@@ -169,5 +187,5 @@ class DriveObjects:
         for k in range(1, int(self.get(index, 0)) + 1):
             entry = int(self.get(index, k))
             var = self._var(entry >> 16, entry >> 8 & 0xFF)
-            out.append((entry >> 16, _FMT[var.data_type]))
+            out.append((object_key(entry >> 16, entry >> 8 & 0xFF), _FMT[var.data_type]))
         return tuple(out)

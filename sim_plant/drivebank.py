@@ -16,10 +16,13 @@ arrays (descriptors), so everything else of the drive stays the Python of ``SimD
 reads of 0x6041, 0x6064, ... see the arrays), NMT, heartbeat, EMCY injection, the faults of
 ``sim_plant.faults``.  At NMT start a drive's PDO mappings become the bank's tables: per RPDO the
 byte offset, size, sign and target column of each object it maps (``drive_kernels.RPDO_TARGET``;
-the others it keeps as received: an SDO upload reads them), per TPDO the live object of each entry (``drive_kernels.TPDO_OBJECT``).
-The parameter row the kernel reads at every SYNC (0x605A, 0x607D:01/02, 0x6065, 0x6098, 0x607C) is
-read again whenever the drive's parameters change (SDO download, NMT reset); an EDS without one of
-them is refused when the drive is built, naming the drive and the object.
+the others it keeps as received: an SDO upload reads them), per TPDO the live object of each entry
+(``drive_kernels.TPDO_OBJECT``) or, for an object the drive holds as written (``O_STORED``, e.g.
+0x60FE:01), its dictionary value and the RPDO data that last carried it.  Objects are keyed as the
+master keys them (:func:`drivers.settings.object_key`: the index, or ``index << 8 | sub``).
+The parameter row the kernel reads at every SYNC (0x605A, 0x607D:01/02, 0x6065, 0x6098, 0x607C,
+0x6502) and the stored objects' dictionary values are read again whenever the drive's parameters
+change (SDO download, NMT reset); an object the EDS lacks reads 0.
 
 The receive side of a raw bus (``recvmmsg``, RPDOs stored and SYNCs answered in the kernel) is
 :class:`sim_plant.rawreceiver.RawReceiver`; :func:`step_context` is the context of the kernel that
@@ -38,6 +41,7 @@ import numpy as np
 from drivers import batchio
 from drivers.canframe import CANFD_BRS, CANFD_FDF
 from drivers.cia402 import State
+from drivers.settings import object_index, object_key, object_label
 from sim_plant import drive_kernels as K, kernels
 from sim_plant.drives import NMT_OPERATIONAL, SimDrive
 from sim_plant.rawreceiver import RawReceiver
@@ -47,7 +51,7 @@ _STATES = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.READY_T
            State.FAULT_REACTION_ACTIVE, State.FAULT)
 _CODE = {id(s): k for k, s in enumerate(_STATES)}
 #: SimDrive.get arguments of the parameter columns (sim_plant.drive_kernels.P_*)
-_PARAMS = ((0x605A, 0), (0x607D, 1), (0x607D, 2), (0x6065, 0), (0x6098, 0), (0x607C, 0))
+_PARAMS = ((0x605A, 0), (0x607D, 1), (0x607D, 2), (0x6065, 0), (0x6098, 0), (0x607C, 0), (0x6502, 0))
 
 
 class _Int:
@@ -154,8 +158,10 @@ class BankDrive(SimDrive):
         self._ist_view = memoryview(self._ist)
         #: COB-ID -> the bank's RPDO (slot) it is stored in
         self._rpdo_slot: dict[int, int] = {}
-        #: object index -> (slot, offset, struct format) of each RPDO object the drive only stores
+        #: object key -> (slot, offset, struct format) of each RPDO object the drive only stores
         self._rpdo_stored: dict[int, tuple[int, int, str]] = {}
+        #: (TPDO, object, key) of each stored object a TPDO sends (its dictionary value in the table)
+        self._tpdo_stored: list[tuple[int, int, int]] = []
         self._ist[K.C_NODE] = settings.node_id
         self._ist[K.C_SWMASK], self._ist[K.C_SWINV] = settings.home_switch_mask, settings.home_switch_invert
         bank.direction[index] = settings.direction
@@ -219,24 +225,42 @@ class BankDrive(SimDrive):
         self._bank.routes_changed = True
         tp = self._bank.tpdo[self._i]
         tp[:] = 0
+        self._tpdo_stored = []
         for j, (cob, every, objs, length) in enumerate(self._tpdo):
-            for index, _ in objs:
-                if index not in K.TPDO_OBJECT:          # an EDS default (downloads are refused)
-                    raise ValueError(f"drive {self.node_id}: TPDO {j + 1} maps 0x{index:04X}, which "
-                                     "the simulated drive does not hold live (not mappable)")
+            for key, _ in objs:
+                if not self.sendable(*object_index(key)):     # an EDS default (downloads are refused)
+                    raise ValueError(f"drive {self.node_id}: TPDO {j + 1} maps {object_label(key)}, which "
+                                     "the simulated drive does not send (not mappable)")
             fd = self.fd
             tp[j, :K.T_OBJ] = (1, every, cob, length, (CANFD_FDF | CANFD_BRS) if fd else 0,
                                1 if fd else 0, len(objs))
             at = 0
-            for o, (index, f) in enumerate(objs):
+            for o, (key, f) in enumerate(objs):
                 size = struct.calcsize("<" + f)
-                tp[j, K.T_OBJ + 3 * o:K.T_OBJ + 3 * o + 3] = (K.TPDO_OBJECT[index], at, size)
+                col = K.T_OBJ + K.T_PER * o
+                if key in K.TPDO_OBJECT:
+                    tp[j, col:col + 3] = (K.TPDO_OBJECT[key], at, size)
+                else:                                   # held as written: the dictionary's, or an RPDO's
+                    src = self._rpdo_stored.get(key)
+                    tp[j, col:col + K.T_PER] = (K.O_STORED, at, size, 0,
+                                                -1 if src is None else src[0] << 8 | src[1])
+                    self._tpdo_stored.append((j, o, key))
                 at += size
+        self.stored_values()
+
+    def stored_values(self) -> None:
+        """The dictionary values of the stored objects the TPDOs send, into the bank's table (at
+        a mapping, and whenever the drive's parameters change)."""
+        tp = self._bank.tpdo[self._i]
+        for j, o, key in self._tpdo_stored:
+            index, sub = object_index(key)
+            var = self._var(index, sub)
+            tp[j, K.T_OBJ + K.T_PER * o + 3] = int.from_bytes(var.encode_raw(self.get(index, sub)), "little")
 
     def _on_read(self, index: int, subindex: int, od, **kw):
         """An object an RPDO maps and the drive does not act on: the value last received (the
         dictionary's until an RPDO with it was applied)."""
-        stored = self._rpdo_stored.get(index) if subindex == 0 else None
+        stored = self._rpdo_stored.get(object_key(index, subindex))
         if stored is not None and self._rp[stored[0], K.RP_SEEN]:
             j, at, f = stored
             return struct.unpack_from("<" + f, self._rx[j], K.RX_LATCHED + at)[0]
@@ -321,6 +345,7 @@ class DriveBank:
         An object the drive's EDS lacks reads 0 (:meth:`DriveObjects.get`: a drive without homing
         has no homing objects)."""
         self.par[drive._i] = [int(drive.get(index, sub)) for index, sub in _PARAMS]
+        drive.stored_values()
 
     def sample(self, dyn):
         """(measured positions, home switches, all finite) of ``dyn`` as float and bool arrays."""

@@ -300,6 +300,21 @@ class SimDrive(DriveObjects):
                     self.state = State.SWITCH_ON_DISABLED
 
     # ------------------------------------------------------------------ CiA 402
+    def _request_mode(self, mode: int) -> bool:
+        """Modes of operation 0x6060 = ``mode`` by SDO: a mode the drive announces in 0x6502 (6
+        homing, bit 5; 10 CST, bit 9) becomes its mode, a new one with the homing reset and the
+        position held where it is; any other is refused (False: the download's abort), the mode
+        kept.  An RPDO's 0x6060 is the same rule in the SYNC's kernel
+        (``sim_plant.drive_kernels.request_mode``), held to this one by tests/test_drive_bank.py."""
+        modes = int(self.get(0x6502))
+        if not (mode == 6 and modes >> 5 & 1 or mode == 10 and modes >> 9 & 1):
+            return False
+        if mode != self.mode:
+            self.mode = mode
+            self._homing = 0
+            self._hold_counts = self.position_counts
+        return True
+
     def _apply_controlword(self, cw: int) -> None:
         edge_reset = bool(cw & 0x80) and not self.controlword & 0x80
         edge_homing = bool(cw & 0x10) and not self.controlword & 0x10

@@ -11,6 +11,7 @@ default) and by ``SimPlant._on_sync``.  On a python-can bus the same against the
 frozen encoder and the injected faults' columns; and the drops and the freeze held to their
 definitions directly."""
 
+import struct
 from dataclasses import replace
 
 import can
@@ -323,7 +324,7 @@ EIGHT = (0x6041, 0x6064, 0x6077, 0x60FD, 0x6061, 0x1001, 0x603F, 0x6040)
 
 def _layout_frames(monkeypatch, kernel: bool):
     """Drives on a CAN FD python-can bus with the target torque and the controlword in two RPDOs
-    (0x200 + n, 0x300 + n), a third RPDO of the mode (ignored) and the target torque
+    (0x200 + n, 0x300 + n), a third RPDO of the mode (switching it, or refused) and the target torque
     (0x400 + n), and TPDO 3 of eight objects (0x380 + n); RPDOs sent in every order, twice in a
     SYNC, shorter than their mapping, through enable, saturation and over-current, a fault reset,
     a quick stop, with a muted drive, drops by rate and by count and a frozen encoder."""
@@ -371,6 +372,20 @@ def _layout_frames(monkeypatch, kernel: bool):
             m.write_object(i, 0x1A02, 0, len(EIGHT))
             m.write_object(i, 0x1802, 2, 1)
             m.write_object(i, 0x1802, 1, 0x380 + nid)
+            # RPDO 4 the digital outputs 0x60FE:01, TPDO 4 them and the bit mask 0x60FE:02, both
+            # held as written (the RPDO's value once applied, the dictionary's before and for :02)
+            m.write_object(i, 0x1403, 1, 0x500 + nid)
+            m.write_object(i, 0x1603, 0, 0)
+            m.write_object(i, 0x1603, 1, 0x60FE0120)
+            m.write_object(i, 0x1603, 0, 1)
+            m.write_object(i, 0x60FE, 2, 0x5500 + nid)
+            m.write_object(i, 0x1803, 1, 0x80000000 | (0x480 + nid))
+            m.write_object(i, 0x1A03, 0, 0)
+            m.write_object(i, 0x1A03, 1, 0x60FE0120)
+            m.write_object(i, 0x1A03, 2, 0x60FE0220)
+            m.write_object(i, 0x1A03, 0, 2)
+            m.write_object(i, 0x1803, 2, 1)
+            m.write_object(i, 0x1803, 1, 0x480 + nid)
         m.nmt(0x01)
         plant.process_pending()
         frames.extend((f.arbitration_id, bytes(f.data), f.is_fd) for f in rig.frames())
@@ -381,8 +396,8 @@ def _layout_frames(monkeypatch, kernel: bool):
         def tq(nid, permille):
             return 0x200 + nid, permille.to_bytes(2, "little", signed=True)
 
-        def mode_tq(nid, permille, length=3):
-            return 0x400 + nid, (bytes([6]) + permille.to_bytes(2, "little", signed=True))[:length]
+        def mode_tq(nid, permille, length=3, mode=10):
+            return 0x400 + nid, (bytes([mode]) + permille.to_bytes(2, "little", signed=True))[:length]
 
         ids = range(1, n + 1)
         for word in (0x06, 0x07, 0x0F):
@@ -404,12 +419,13 @@ def _layout_frames(monkeypatch, kernel: bool):
                     frames_k += [tq(nid, 40 * nid), cw(nid, 0x0F)]
                 elif pattern == 1:
                     frames_k += [cw(nid, 0x0F), tq(nid, -30 * nid)]
-                elif pattern == 2:                          # the later RPDO's torque applies
-                    frames_k += [mode_tq(nid, -50), tq(nid, 25)]
+                elif pattern == 2:                          # the later RPDO's torque applies; the
+                    # RPDO's mode switches the drive as an SDO download does: homing mode a while
+                    frames_k += [mode_tq(nid, -50, mode=6 if 30 <= k < 45 else 10), tq(nid, 25)]
                 elif pattern == 3:                          # twice: the second, in the first's place
                     frames_k += [tq(nid, 700), mode_tq(nid, 10, length=2), tq(nid, 650)]
-                else:
-                    frames_k += [tq(nid, 15), mode_tq(nid, 700)]
+                else:                                       # a mode the drive lacks: refused, kept
+                    frames_k += [tq(nid, 15), mode_tq(nid, 700, mode=1)]
             if k in (60, 135):                              # fault reset (0x80 edge), then enable
                 frames_k += [cw(nid, 0x80) for nid in ids]
             if k in (61, 136):
@@ -418,6 +434,8 @@ def _layout_frames(monkeypatch, kernel: bool):
                 frames_k += [cw(nid, 0x07) for nid in ids]
             if k in (20, 150):
                 frames_k += [cw(1, 0x02)]                   # drive 1: quick stop
+            if k >= 10 and k % 7 == 3:                      # the outputs, now and then
+                frames_k += [(0x500 + nid, (k << 16 | nid).to_bytes(4, "little")) for nid in ids]
             sync(frames_k)
         drives = [(d.state, d.error_code, d.error_register, d.position_counts, d.target_torque,
                    d.controlword) for d in plant.drives]
@@ -439,6 +457,10 @@ def test_pdo_layouts_and_faults_on_a_python_can_bus_give_the_frames_of_the_oracl
     assert len(frames) == len(ref_frames)
     assert np.array_equal(q, ref_q)
     assert np.ptp(ref_q, axis=0).max() > 1e-4                     # the carriages moved
+    outputs = [struct.unpack("<II", d) for cid, d, _ in ref_frames if cid == 0x482]
+    assert outputs[0] == (0, 0x5502) and outputs[-1] == (199 << 16 | 2, 0x5502), outputs[-1]
+    modes = {d[12] for cid, d, _ in ref_frames if cid == 0x382}   # 0x6061 in TPDO 3
+    assert modes == {6, 10}                                       # switched by RPDO, 1 refused
     assert drives == ref_drives
 
 
@@ -473,7 +495,7 @@ def test_a_tpdo_mapping_of_an_object_the_drive_does_not_hold_live_is_refused_as_
     for entry in (0x60600008, 0x60710010, 0x60720010):      # mode, target torque, max torque
         assert _download(d, sent, 0x1A00, 1, entry) == 0x06040041
     assert _download(d, sent, 0x1A00, 1, 0x60770010) == 0       # torque actual: live
-    assert _download(d, sent, 0x1600, 1, 0x60600008) == 0       # an RPDO may map it (ignored)
+    assert _download(d, sent, 0x1600, 1, 0x60600008) == 0       # an RPDO may map it (the mode)
 
 
 def test_an_eds_without_the_homing_objects_gives_a_drive_whose_sync_reads_them_as_0(tmp_path):

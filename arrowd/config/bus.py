@@ -47,6 +47,12 @@ from drivers.settings import (
     DriveSettings,
     NetworkSettings,
     PdoSettings,
+    column_name,
+    extra_columns,
+    is_object_key,
+    object_index,
+    object_label,
+    parse_object,
 )
 
 #: the simulated drive's EDS, shipped with arrowd (``drives.eds`` when the file names none)
@@ -133,12 +139,31 @@ def parse_buses(sec: Section) -> BusesConfig:
     return cfg
 
 
+def _object(sec: Section, key: str, v: Any, example: str, whole: Any) -> int:
+    """One mapped object of ``sec[key]``: an index (sub-index 0) or the string ``"0xIIII:SS"``, as
+    its key (:func:`drivers.settings.object_key`)."""
+    if isinstance(v, str):
+        parsed = parse_object(v)
+        if parsed is None:
+            raise sec.error(key, f"{v!r} is no object: an index such as 0x6061 or \"INDEX:SUB\" with the "
+                                 "sub-index in hex, such as \"0x60FE:01\"")
+        if not is_object_key(parsed):
+            raise sec.error(key, f"{v!r}: 0x{object_index(parsed)[0]:X} is no object index (0x1000..0xFFFF)")
+        return parsed
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise sec.error(key, f"expected a list of object indexes such as {example}, got {whole!r}")
+    if not 0x1000 <= v <= 0xFFFF:
+        raise sec.error(key, f"0x{v:X} is no object index (0x1000..0xFFFF)")
+    return v
+
+
 def _objects(sec: Section, key: str, own: tuple[int, ...],
              valued: bool) -> tuple[tuple[int, ...], tuple[tuple[int, int | float], ...]]:
-    """The object indexes of a PDO and, for an RPDO (``valued``), the constants of its extras: an
-    entry is an index, or ``{object: INDEX, value: V}`` (an RPDO's extra, the value it sends in
-    every frame).  Of arrowd's own objects only ``own`` may be mapped here; any other index is an
-    extra, checked against the EDS by :mod:`drivers.netcheck`."""
+    """The objects of a PDO and, for an RPDO (``valued``), the constants of its extras: an entry is
+    an index, ``"INDEX:SUB"`` (a sub-entry, e.g. ``"0x60FE:01"``), or ``{object: INDEX or
+    "INDEX:SUB", value: V}`` (an RPDO's extra, the value it sends in every frame); each as its key
+    (:func:`drivers.settings.object_key`).  Of arrowd's own objects only ``own`` may be mapped
+    here; any other object is an extra, checked against the EDS by :mod:`drivers.netcheck`."""
     value = sec.raw(key)
     example = "[0x6040, 0x6071, {object: 0x6060, value: 10}]" if valued else "[0x6041, 0x6064]"
     if not isinstance(value, list) or not value:
@@ -146,19 +171,19 @@ def _objects(sec: Section, key: str, own: tuple[int, ...],
     indexes, values = [], []
     for v in value:
         if isinstance(v, dict) and valued:
-            if set(v) != {"object", "value"} or not isinstance(v["object"], int) or isinstance(v["object"], bool):
+            if set(v) != {"object", "value"} or isinstance(v["object"], bool) \
+                    or not isinstance(v["object"], (int, str)):
                 raise sec.error(key, f"an object with its value is {{object: INDEX, value: V}}, got {v!r}")
+            obj = _object(sec, key, v["object"], example, value)
             if isinstance(v["value"], bool) or not isinstance(v["value"], (int, float)):
-                raise sec.error(key, f"the value of 0x{v['object']:04X} must be a number, got {v['value']!r}")
-            if v["object"] in PDO_OBJECTS:
-                raise sec.error(key, f"0x{v['object']:04X} ({PDO_OBJECTS[v['object']][1]}) is arrowd's own: "
+                raise sec.error(key, f"the value of {object_label(obj)} must be a number, got {v['value']!r}")
+            if obj in PDO_OBJECTS:
+                raise sec.error(key, f"{object_label(obj)} ({PDO_OBJECTS[obj][1]}) is arrowd's own: "
                                      "the cycle sends it, it takes no value")
-            values.append((v["object"], v["value"]))
-            v = v["object"]
-        elif not isinstance(v, int) or isinstance(v, bool):
-            raise sec.error(key, f"expected a list of object indexes such as {example}, got {value!r}")
-        if not 0x1000 <= v <= 0xFFFF:
-            raise sec.error(key, f"0x{v:X} is no object index (0x1000..0xFFFF)")
+            values.append((obj, v["value"]))
+            v = obj
+        else:
+            v = _object(sec, key, v, example, value)
         if v in PDO_OBJECTS and v not in own:
             raise sec.error(key, f"0x{v:04X} cannot be mapped here (arrowd's own here: "
                                  f"{', '.join(f'0x{a:04X} {PDO_OBJECTS[a][1]}' for a in own)}; "
@@ -294,10 +319,12 @@ def parse_drives(sec: Section) -> DrivesConfig:
 def _typed_extras(tpdos: list[tuple[PdoSettings, ...]], eds: str,
                   rpdo: bool = False) -> list[tuple[PdoSettings, ...]]:
     """Each PDO's extra objects (outside :data:`drivers.settings.PDO_OBJECTS`) typed from the EDS:
-    struct code and ParameterName of each that the EDS holds, PDO-mappable, readable (a TPDO's)
-    or writable (an RPDO's, ``rpdo``), of a type a PDO can carry
-    (:data:`drivers.settings.EXTRA_TYPES`); the others stay untyped for :mod:`drivers.netcheck`'s
-    lines.  The EDS is read only when a PDO maps an extra."""
+    struct code and ParameterName of each that the EDS holds (``od[index][sub]`` for a record's or
+    an array's sub-entry), PDO-mappable, readable (a TPDO's) or writable (an RPDO's, ``rpdo``), of
+    a type a PDO can carry (:data:`drivers.settings.EXTRA_TYPES`); the others stay untyped for
+    :mod:`drivers.netcheck`'s lines.  A TPDO's sub-entry whose name gives the telemetry column of
+    another extra of the same drive is named ``<parent> <sub-entry>`` (``Digital outputs Physical
+    outputs``) instead.  The EDS is read only when a PDO maps an extra."""
     if not any(i not in PDO_OBJECTS for pdos in tpdos for p in pdos for i in p.objects):
         return tpdos
     import canopen  # heavy: only a mapping with extras needs the EDS here
@@ -307,21 +334,35 @@ def _typed_extras(tpdos: list[tuple[PdoSettings, ...]], eds: str,
     od = canopen.import_od(eds)
     out = []
     for pdos in tpdos:
-        typed = []
+        typed, found = [], {}
         for p in pdos:
             extras = []
             for i in p.objects:
                 if i in PDO_OBJECTS:
                     continue
-                var = od_entry(od, i, 0)
+                var = od_entry(od, *object_index(i))
                 if (var is not None and var.pdo_mappable and (var.writable if rpdo else var.readable)
                         and var.data_type in EXTRA_TYPES):
                     extras.append((i, EXTRA_TYPES[var.data_type], var.name))
+                    found[i] = var
                 else:
                     extras.append((i, "", ""))
             typed.append(replace(p, extras=tuple(extras)))
-        out.append(tuple(typed))
+        out.append(tuple(typed) if rpdo else _distinct_names(tuple(typed), found))
     return out
+
+
+def _distinct_names(pdos: tuple[PdoSettings, ...], found: dict) -> tuple[PdoSettings, ...]:
+    """``pdos`` (one drive's TPDOs) with each sub-entry whose column another extra of the drive has
+    too named ``<parent's ParameterName> <its own>``; a column still shared is a line of
+    :mod:`drivers.netcheck`."""
+    columns = [column_name(name) for p in pdos for _, code, name in p.extras if code]
+    shared = {c for c in columns if columns.count(c) > 1}
+    if not shared:
+        return pdos
+    return tuple(replace(p, extras=tuple(
+        (i, code, f"{found[i].parent.name} {name}" if code and object_index(i)[1] and column_name(name) in shared
+         else name) for i, code, name in p.extras)) for p in pdos)
 
 
 def _check_parameter_files(drives: list[DriveSettings], wheres: list[str | None], eds: str) -> None:
@@ -397,6 +438,14 @@ def _against_eds(net: NetworkSettings, drives: DrivesConfig) -> NetworkSettings:
     if lines:
         raise ConfigError("\n".join(lines))
     return net
+
+
+def extra_columns_line(cfg: Any) -> str | None:
+    """``arrowd --check``'s line of the telemetry columns the drives' extra TPDO objects add, in
+    the row's order (:func:`drivers.settings.extra_columns`, what the daemon's telemetry layout
+    holds), e.g. ``telemetry: extra columns q1_modes_of_operation_display, ...``; None without."""
+    columns = [c[4] for c in extra_columns(cfg.drives.drives)] if cfg.drives is not None else []
+    return f"telemetry: extra columns {', '.join(columns)}" if columns else None
 
 
 def bus_load_report(cfg: Any) -> tuple[str, int]:

@@ -19,12 +19,14 @@ from __future__ import annotations
 import struct
 
 from drivers.master import CopyableMessage
+from drivers.settings import object_index
 from sim_plant import drives as D, plant as plant_module
 from sim_plant.drivebank import BankDrive, DriveBank
 from sim_plant.rawreceiver import RawReceiver
 
-#: RPDO objects the drive acts on: 1 controlword, 2 target torque (anything else: 0, ignored)
-RPDO_KIND = {0x6040: 1, 0x6071: 2}
+#: RPDO objects the drive acts on: 1 controlword, 2 target torque, 3 modes of operation (anything
+#: else: 0, held as received)
+RPDO_KIND = {0x6040: 1, 0x6071: 2, 0x6060: 3}
 
 
 class OracleDrive(BankDrive):
@@ -45,7 +47,10 @@ class OracleDrive(BankDrive):
         self._rpdo_st = {}
         for cob, objs in self._rpdo.items():
             st = struct.Struct("<" + "".join(f for _, f in objs))
-            self._rpdo_st[cob] = (st, st.size, tuple(RPDO_KIND.get(i, 0) for i, _ in objs))
+            self._rpdo_st[cob] = (st, st.size, tuple(RPDO_KIND.get(i, 0) for i, _ in objs),
+                                  tuple(i for i, _ in objs))
+        #: the objects held as received: the value of the last RPDO applied with each, by key
+        self._held: dict[int, object] = {}
         self._tpdo_py = []
         for cob, every, objs, length in self._tpdo:
             st = struct.Struct("<" + "".join(f for _, f in objs))
@@ -73,14 +78,18 @@ class OracleDrive(BankDrive):
         latched = self._latched
         if latched:
             for cob, data in latched.items():
-                st, size, kinds = self._rpdo_st[cob]
+                st, size, kinds, keys = self._rpdo_st[cob]
                 if len(data) < size:
                     continue
-                for kind, value in zip(kinds, st.unpack_from(data)):
+                for kind, key, value in zip(kinds, keys, st.unpack_from(data)):
                     if kind == 1:
                         self._apply_controlword(value)
                     elif kind == 2:
                         self.target_torque = value
+                    elif kind == 3:
+                        self._request_mode(value)
+                    else:
+                        self._held[key] = value
             latched.clear()
         state = self.state
         if state is D._FRA:
@@ -118,8 +127,14 @@ class OracleDrive(BankDrive):
         for every, pack_into, buf, objs, msg in self._tpdo_py:
             if every != 1 and count % every:
                 continue
-            pack_into(buf, 0, *[self._live[i]() for i in objs])
+            pack_into(buf, 0, *[self._live[i]() if i in self._live else self._stored(i) for i in objs])
             self._send(msg)
+
+    def _stored(self, key: int):
+        """A TPDO's object held as written: the last RPDO's value, else the dictionary's."""
+        if key in self._held:
+            return self._held[key]
+        return self.get(*object_index(key))
 
     def _drop_this_sync(self) -> bool:
         if self._drop_count > 0:
