@@ -127,9 +127,9 @@ class BusSettings:
 @dataclass(frozen=True)
 class PdoSettings:
     number: int                     #: 1..4 (RPDOn / TPDOn)
-    #: mapped objects (full length), each its :func:`object_key`: the index (sub-index 0) or
-    #: ``index << 8 | sub``; any PDO-mappable EDS object, in an RPDO as {object: INDEX, value: V}
-    #: (extras: docs/CANOPEN.md)
+    #: mapped objects (full length): an index (sub-index 0) or "INDEX:SUB" (a sub-entry, "0x60FE:01"),
+    #: any PDO-mappable EDS object, in an RPDO as {object: INDEX or "INDEX:SUB", value: V} (extras:
+    #: docs/CANOPEN.md); each held as its object_key (the index, or index << 8 | sub)
     objects: tuple[int, ...]
     every: int = 1                  #: transmission type 1..240: every n-th SYNC (TPDO); RPDO: 1
     #: the objects outside :data:`PDO_OBJECTS` (extras): (object key, struct code, EDS ParameterName),
