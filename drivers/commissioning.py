@@ -34,8 +34,8 @@ from drivers.errors import (
     DriveTimeoutError,
     SdoAbortError,
 )
-from drivers.sdo import SdoAccess, od_variable
-from drivers.settings import IDENTITY_OBJECTS, DriveSettings
+from drivers.sdo import SdoAccess, od_entry, od_variable
+from drivers.settings import IDENTITY_OBJECTS, DriveSettings, object_index, parse_object
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +174,9 @@ def check_position_factor(sdo: SdoAccess, d: DriveSettings) -> None:
 
 
 # ------------------------------------------------------------------ vendor parameters
-_LINE = re.compile(r"^(0x[0-9A-Fa-f]{1,4})(?::(0x[0-9A-Fa-f]{1,2}|\d{1,3}))?\s*=\s*(\S.*?)\s*$")
+#: a parameter line: ``0xIIII = value`` or ``0xIIII:SS = value``, the sub-index in hex as
+#: everywhere in arrowd (``drivers.settings.parse_object``: ``0x6099:01``, ``0x1016:0A``)
+_LINE = re.compile(r"^(0x[0-9A-Fa-f]{1,4}(?::\S+?)?)\s*=\s*(\S.*?)\s*$")
 
 
 def variables(od: ObjectDictionary) -> Iterator[ODVariable]:
@@ -238,20 +240,21 @@ def parameters_od(path: str | Path, eds: str, node_id: int) -> ObjectDictionary:
             continue
         where = f"{path}:{n}"
         m = _LINE.match(text)
-        if m is None:
-            raise ValueError(f"{where}: expected '0xIIII = value' or '0xIIII:SS = value', got {line.strip()!r}")
-        index, sub = int(m.group(1), 16), int(m.group(2), 0) if m.group(2) else 0
-        try:
-            obj = od[index]
-            var = obj if isinstance(obj, ODVariable) else obj[sub]
-        except KeyError:
-            raise ValueError(f"{where}: 0x{index:04X}:{sub:02X} is not in the drive's EDS ({Path(eds).name})") from None
+        key = None if m is None else (parse_object(m.group(1)) if ":" in m.group(1)
+                                      else int(m.group(1), 16))
+        if key is None:
+            raise ValueError(f"{where}: expected '0xIIII = value' or '0xIIII:SS = value' (SS in "
+                             f"hex), got {line.strip()!r}")
+        index, sub = object_index(key)
+        var = od_entry(od, index, sub)
+        if var is None:
+            raise ValueError(f"{where}: 0x{index:04X}:{sub:02X} is not in the drive's EDS ({Path(eds).name})")
         if (index, sub) in seen:
             raise ValueError(f"{where}: 0x{index:04X}:{sub:02X} is already set on line {seen[(index, sub)]}")
         seen[(index, sub)] = n
         if not var.writable:
             raise ValueError(f"{where}: 0x{index:04X}:{sub:02X} ({var.name}) is not writable ({var.access_type})")
-        var.value = _parse_value(var, m.group(3), where)
+        var.value = _parse_value(var, m.group(2), where)
     return od
 
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
-from canopen.objectdictionary import ObjectDictionary, ODArray, ODVariable
+from canopen.objectdictionary import ObjectDictionary
 
 from drivers.commissioning import (
     apply_parameters,
@@ -32,7 +32,7 @@ from drivers.commissioning import (
 )
 from drivers.errors import CommissioningError, DriveError, DriveTimeoutError
 from drivers.events import DriveEvents
-from drivers.sdo import SdoAccess
+from drivers.sdo import SdoAccess, od_entry
 from drivers.settings import ABORT_CONNECTION, DriveSettings, NetworkSettings, mapping_entry
 
 NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL, NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x01, 0x02, 0x80, 0x81, 0x82
@@ -125,24 +125,6 @@ def entries(d: DriveSettings, net: NetworkSettings, od: ObjectDictionary) -> lis
         cfg.append(Entry(0x607E, 0, POLARITY_VALUES[d.polarity], f"polarity: {d.polarity}", "polarity",
                          optional=True))
     return cfg
-
-
-def od_entry(od: ObjectDictionary, index: int, subindex: int) -> ODVariable | None:
-    """The EDS's variable ``index:subindex``, or None when the drive lacks it (an array's entry
-    past its highest sub-index, which canopen would make up from sub-index 1, too)."""
-    if index not in od:
-        return None
-    obj = od[index]
-    if isinstance(obj, ODVariable):
-        return obj if subindex == 0 else None
-    if isinstance(obj, ODArray) and subindex not in obj.subindices and 0 in obj.subindices:
-        highest = obj.subindices[0].default
-        if highest is not None and subindex > highest:
-            return None
-    try:
-        return obj[subindex]
-    except KeyError:
-        return None
 
 
 @dataclass

@@ -20,7 +20,8 @@ from pathlib import Path
 
 from canopen.objectdictionary import ObjectDictionary
 
-from drivers.configuration import od_entry, plan
+from drivers.configuration import plan
+from drivers.sdo import od_entry
 from drivers.settings import (
     EXTRA_TYPES,
     PDO_OBJECTS,

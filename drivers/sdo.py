@@ -14,7 +14,7 @@ import time
 from typing import Callable
 
 import can
-from canopen.objectdictionary import ObjectDictionary, ODVariable
+from canopen.objectdictionary import ObjectDictionary, ODArray, ODVariable
 from canopen.sdo.client import SdoClient
 from canopen.sdo.constants import RESPONSE_ABORTED
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
@@ -70,13 +70,31 @@ class PumpedSdoClient(SdoClient):
         return response
 
 
-def od_variable(od: ObjectDictionary, node_id: int, index: int, subindex: int) -> ODVariable:
-    """The EDS entry of ``index:subindex``; a missing one is a :class:`DriveError`."""
+def od_entry(od: ObjectDictionary, index: int, subindex: int) -> ODVariable | None:
+    """The EDS's variable ``index:subindex``, or None when the drive lacks it (an array's entry
+    past its highest sub-index, which canopen would make up from sub-index 1, too)."""
+    if index not in od:
+        return None
+    obj = od[index]
+    if isinstance(obj, ODVariable):
+        return obj if subindex == 0 else None
+    if isinstance(obj, ODArray) and subindex not in obj.subindices and 0 in obj.subindices:
+        highest = obj.subindices[0].default
+        if highest is not None and subindex > highest:
+            return None
     try:
-        obj = od[index]
-        return obj if isinstance(obj, ODVariable) else obj[subindex]
+        return obj[subindex]
     except KeyError:
-        raise DriveError(node_id, f"object 0x{index:04X}:{subindex:02X} is not in the drive's EDS") from None
+        return None
+
+
+def od_variable(od: ObjectDictionary, node_id: int, index: int, subindex: int) -> ODVariable:
+    """The EDS entry of ``index:subindex`` (:func:`od_entry`); a missing one is a
+    :class:`DriveError`."""
+    var = od_entry(od, index, subindex)
+    if var is None:
+        raise DriveError(node_id, f"object 0x{index:04X}:{subindex:02X} is not in the drive's EDS")
+    return var
 
 
 class SdoAccess:

@@ -127,6 +127,7 @@ def test_parameter_list_is_applied_after_arrowds_objects_read_back_and_logged(tm
     params.write_text("# the vendor's tuning of drive 2\n"
                       "0x2001 = 1500          ; current loop bandwidth, Hz\n"
                       "0x2002:00 = 30000\n"
+                      "0x60FE:02 = 0x10000    ; digital outputs' bit mask (sub-index in hex)\n"
                       "0x6072 = 4000          # arrowd writes 0x6072 itself: not applied\n")
     rig = Rig(with_drive_at(network(3), 1, dcf=str(params)), start=False)
     try:
@@ -134,17 +135,20 @@ def test_parameter_list_is_applied_after_arrowds_objects_read_back_and_logged(tm
         rig.master.start()
         drive = rig.plant.drives[1]
         assert drive.get(0x2001) == 1500 and drive.get(0x2002) == 30000
+        assert drive.get(0x60FE, 2) == 0x10000 and drive.get(0x60FE, 1) == 0
         assert drive.get(0x6072) == 3250                       # the configuration's max force stays
         assert rig.plant.drives[0].get(0x2001) == 2000         # drive 1 has no parameter file
         # order on the bus: arrowd's own objects, then the file's, each download then its upload
         sdo = [m for m in rig.frames() if m.arbitration_id == 0x602]
         downloads = [int.from_bytes(m.data[1:3], "little") for m in sdo if m.data[0] & 0xE0 == 0x20]
-        assert downloads[-2:] == [0x2001, 0x2002] and downloads[0] == 0x6060
+        assert downloads[-3:] == [0x2001, 0x2002, 0x60FE] and downloads[0] == 0x6060
         last = sdo[-1]
-        assert last.data[0] == 0x40 and int.from_bytes(last.data[1:3], "little") == 0x2002   # read back
+        assert last.data[0] == 0x40 and int.from_bytes(last.data[1:3], "little") == 0x60FE   # read back
+        assert last.data[3] == 2
         lines = [r.getMessage() for r in caplog.records]
         assert "node 2: 0x2001:00 (Current loop bandwidth) = 1500" in lines
         assert "node 2: 0x2002:00 (Motor pole pitch) = 30000" in lines
+        assert any(ln.startswith("node 2: 0x60FE:02 (") and ln.endswith(" = 65536") for ln in lines), lines
         assert ("node 2: 0x6072:00 (Max torque) = 4000 in vendor.txt not applied: arrowd's "
                 "configuration writes 3250") in lines
         assert rig.master.nmt_state == ["OPERATIONAL"] * 3
@@ -212,7 +216,10 @@ def test_configuration_reads_identity_and_parameter_files(tmp_path):
 
 
 @pytest.mark.parametrize("line,message", [
-    ("0x2001 1500", r"q2.txt:2: expected '0xIIII = value' or '0xIIII:SS = value', got '0x2001 1500'"),
+    ("0x2001 1500", r"q2.txt:2: expected '0xIIII = value' or '0xIIII:SS = value' \(SS in hex\), "
+                    r"got '0x2001 1500'"),
+    ("0x6099:1x = 5", r"q2.txt:2: expected '0xIIII = value' or '0xIIII:SS = value'"),
+    ("0x1016:0B = 5", r"q2.txt:2: 0x1016:0B is not in the drive's EDS"),
     ("0x2003 = 1", r"q2.txt:2: 0x2003:00 is not in the drive's EDS \(arrow-drive.eds\)"),
     ("0x2001 = fast", r"q2.txt:2: 0x2001:00 \(Current loop bandwidth\): 'fast' is not a valid value of its type"),
     ("0x6041 = 6", r"q2.txt:2: 0x6041:00 \(Statusword\) is not writable \(ro\)"),

@@ -329,7 +329,7 @@ def _typed_extras(tpdos: list[tuple[PdoSettings, ...]], eds: str,
         return tpdos
     import canopen  # heavy: only a mapping with extras needs the EDS here
 
-    from drivers.configuration import od_entry
+    from drivers.sdo import od_entry
 
     od = canopen.import_od(eds)
     out = []
