@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from arrowd.cli.calls import CommandFailed
 from arrowd.trajectory import files, parse
 
 CHUNK = run.UPLOAD_CHUNK_SAMPLES
+ROOT = Path(__file__).resolve().parents[1]
 
 
 class FakeDaemon:
@@ -173,6 +175,55 @@ def test_arrowctl_run_reports_a_refusal_with_its_line(tmp_path):
         run.cmd_run(client, Args)
     assert str(ei.value) == f"{path}:1102: column z: nan is not a finite number"
     assert len(client.uploads()) == 1 and not any(m == "run" for m, _ in client.calls)
+
+
+def test_a_chunk_the_daemon_refuses_is_named_by_its_file_line(tmp_path):
+    """The daemon refuses an upload's sample by its index in the upload (``data.index``, the
+    chunk's reachability: arrowd.trajectory.check.check_reachable_chunk): arrowctl adds the file's
+    line of that sample, a CSV streamed or a file read whole; nothing more is sent."""
+    from arrowd.server.errors import RpcError
+
+    class Refusing(FakeDaemon):
+        """Refuses the second upload, in its reply (sent ahead or not)."""
+
+        def call(self, method, params, timeout=None):
+            result = super().call(method, params, timeout)
+            if method == "upload" and len(self.uploads()) == 2:
+                raise RpcError("upload: sample 1500 (t = 30 s): pose z = -0.45 m is outside the "
+                               "workspace", -32002, {"index": 1500, "limit": "workspace"})
+            return result
+
+        def send(self, method, params):
+            try:
+                return super().send(method, params)
+            except RpcError as exc:            # the error comes with the reply
+                self.replies.append(exc)
+                return len(self.replies) - 1
+
+        def reply(self, rid, method="request", timeout=None):
+            if isinstance(self.replies[rid], RpcError):
+                raise self.replies[rid]
+            return self.replies[rid]
+
+    rows = _rows(2500)
+    path = _write(tmp_path, ["# comment", "t,x,y,z,theta", ""] + rows, "far.csv")
+
+    class Args:
+        config, file, approach, record = None, str(path), False, None
+        timeout, no_wait, json = 10, True, False
+
+    client = Refusing()
+    with pytest.raises(CommandFailed) as ei:
+        run.cmd_run(client, Args)
+    assert str(ei.value).endswith(f"outside the workspace ({path}:1504)"), str(ei.value)
+    assert ei.value.error["code"] == -32002
+    assert len(client.uploads()) == 2 and not any(m == "run" for m, _ in client.calls)
+    Args.config = str(ROOT / "config" / "sim.yaml")     # read whole and checked first, then sent
+    client = Refusing()
+    with pytest.raises(CommandFailed) as ei:
+        run.cmd_run(client, Args)
+    assert str(ei.value).endswith(f"outside the workspace ({path}:1504)"), str(ei.value)
+    assert len(client.uploads()) == 2 and not any(m == "run" for m, _ in client.calls)
 
 
 def _bits(chunk: dict) -> dict:

@@ -39,7 +39,10 @@ def cmd_run(client, args) -> int:
             traj, params = send_csv(client, args.file)
         else:
             traj = files.load_trajectory(args.file, model)
-            params = send_trajectory(client, traj)
+            try:
+                params = send_trajectory(client, traj)
+            except CommandFailed as exc:
+                raise with_line(exc, lambda k: parse.locate(traj, k)) from None
     except parse.TrajectoryFileError as exc:
         raise CommandFailed(str(exc)) from None
     params["approach"] = bool(args.approach)
@@ -52,15 +55,20 @@ def cmd_run(client, args) -> int:
     try:
         result = call(client, "run", params, timeout=args.timeout + 2 * _duration_s(traj))
     except CommandFailed as exc:
-        data = (exc.error or {}).get("data") or {}
-        where = parse.locate(traj, data.get("index")) if isinstance(data, dict) else None
-        if where:
-            raise CommandFailed(f"{exc} ({where})", exc.error) from None
-        raise
+        raise with_line(exc, lambda k: parse.locate(traj, k)) from None
     if out is not None and args.no_wait and not args.json:
         print(f"run: recording to the daemon's {result.get('record')} (with --no-wait it stays there)")
     after = None if out is None else (lambda st: fetch_record(result, st, out))
     return finish_motion(client, args, "run", result, after=after)
+
+
+def with_line(exc: CommandFailed, locate) -> CommandFailed:
+    """A daemon's refusal naming a sample by its index (``data.index``: ``run``'s and
+    ``upload``'s) with the file line of that sample added (``locate(index)``: ``FILE:LINE`` or
+    None)."""
+    data = (exc.error or {}).get("data") or {}
+    where = locate(data.get("index")) if isinstance(data, dict) else None
+    return CommandFailed(f"{exc} ({where})", exc.error) if where else exc
 
 
 def send_trajectory(client, traj) -> dict:
@@ -87,22 +95,25 @@ def send_csv(client, path) -> tuple[parse.Samples, dict]:
     :raises TrajectoryFileError: the file is refused (file, line and column named)."""
     stream = files.CsvStream(str(path), UPLOAD_CHUNK_SAMPLES)
     token, pending, last = None, None, None
-    for block in files.iter_csv(path, stream):
-        if stream.finished:
-            last = block
-            continue
+    try:
+        for block in files.iter_csv(path, stream):
+            if stream.finished:
+                last = block
+                continue
+            if pending is not None:
+                token = reply(client, pending, "upload")["upload"]
+            if token is None:                     # the first chunk: its reply names the upload
+                token = _upload(client, None, block)
+            else:
+                pending = client.send("upload", _upload_params(token, block))
         if pending is not None:
             token = reply(client, pending, "upload")["upload"]
-        if token is None:                     # the first chunk: its reply names the upload
-            token = _upload(client, None, block)
-        else:
-            pending = client.send("upload", _upload_params(token, block))
-    if pending is not None:
-        token = reply(client, pending, "upload")["upload"]
-    traj = stream.samples(fill=False)
-    if token is None:
-        return traj, parse.to_run_params(traj, binary=True)
-    return traj, {"upload": _upload(client, token, last)}
+        traj = stream.samples(fill=False)
+        if token is None:
+            return traj, parse.to_run_params(traj, binary=True)
+        return traj, {"upload": _upload(client, token, last)}
+    except CommandFailed as exc:          # a chunk refused: its sample's line in the file
+        raise with_line(exc, stream.locate) from None
 
 
 def _upload_params(token: str | None, cols: dict) -> dict:

@@ -17,7 +17,7 @@ from arrowd.errors import KinematicsError, TrajectoryError
 from arrowd.server import Failed, FaultActive, InvalidParams, StateRefused, TrajectoryRefused
 from arrowd.states import BUSY, CONTROLLER_NAMES, LATCHED, DaemonState as S, motion_refusal
 from arrowd.trajectory import parse
-from arrowd.trajectory.check import check_reachable, size_refusal
+from arrowd.trajectory.check import check_reachable, check_reachable_chunk, size_refusal
 from arrowd.trajectory.plan import move_to_plan, run_plan
 from arrowd.trajectory.uploads import UploadError
 
@@ -161,11 +161,17 @@ class RequestHandlers:
         """Append a chunk of samples to an upload (a new one without ``upload``): see
         :mod:`arrowd.trajectory.uploads`; ``run {upload: TOKEN}`` runs it."""
         token = req.str("upload", None)
+        first = self.uploads.count(token)
         try:
-            cols = parse.params_to_columns(req.raw("samples"), first=self.uploads.count(token))
-            token, n = self.uploads.append(token, cols)
+            cols = parse.params_to_columns(req.raw("samples"), first=first)
         except parse.TrajectoryFileError as exc:
             raise InvalidParams(str(exc), "samples") from exc
+        try:
+            check_reachable_chunk(cols, self.model, first)   # the run does not check them again
+        except TrajectoryError as exc:
+            raise TrajectoryRefused(str(exc), data=refusal_data(exc)) from exc
+        try:
+            token, n = self.uploads.append(token, cols)
         except UploadError as exc:
             raise InvalidParams(str(exc), "upload") from exc
         return {"upload": token, "samples": n}
@@ -186,13 +192,11 @@ class RequestHandlers:
         start = self._current_pose()
         try:
             given = self._parse_run(req, has_m, has_u)
-            check_reachable(given, self.model)     # names the given sample or move, not the plan's
+            if not has_u:                          # an upload's chunks were checked as they came
+                check_reachable(given, self.model)  # names the given sample or move, not the plan's
             plan = run_plan(self.model, given, start, self.dt, approach=approach)
         except TrajectoryError as exc:
-            # index/limit of the given sample or move, so that arrowctl can name the file's line
-            data = {k: getattr(exc, k) for k in ("index", "limit")
-                    if getattr(exc, k, None) is not None}
-            raise TrajectoryRefused(str(exc), data=data or None) from exc
+            raise TrajectoryRefused(str(exc), data=refusal_data(exc)) from exc
         streamer = self._check_plan(plan)
         return self._stream_run(streamer, record, wait, {"method": "run"})
 
@@ -271,6 +275,13 @@ class RequestHandlers:
         if result.error:
             raise Failed(f"recording {result.path}: {result.error}", data=self.last_record)
         return self.last_record
+
+
+def refusal_data(exc: TrajectoryError) -> dict | None:
+    """A refusal's ``data``: the index and limit of the given sample or move it names, so that
+    arrowctl can name the file's line."""
+    data = {k: getattr(exc, k) for k in ("index", "limit") if getattr(exc, k, None) is not None}
+    return data or None
 
 
 def drive_object_values(columns, values) -> dict:

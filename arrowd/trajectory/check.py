@@ -12,7 +12,7 @@ import numpy as np
 
 from arrowd.errors import TrajectoryError
 from arrowd.trajectory.joint import JointTrajectory
-from arrowd.trajectory.parse import Moves, Samples, TrajectoryFileError
+from arrowd.trajectory.parse import POSE_COLUMNS, Moves, Samples, TrajectoryFileError
 
 
 def check_limits(model, traj: JointTrajectory, safety_cfg, force_limit_n: float,
@@ -123,25 +123,43 @@ def size_refusal(safety_cfg, *, duration_s: float | None = None, samples: int | 
 CHECK_BLOCK = 4096
 
 
-def check_reachable(traj: Samples | Moves, model: Any) -> None:
-    """Refuse the first sample (or move target) ``model.first_violation`` rejects, naming its line;
-    :data:`CHECK_BLOCK` samples at a time (the model's check holds each sample's regressor)."""
-    if isinstance(traj, Samples):
-        Xs = traj.X
-    else:
-        Xs = traj.targets()
+def first_unreachable(model: Any, Xs: np.ndarray) -> tuple[int, str, str] | None:
+    """(index, limit, message) of the first pose of ``Xs`` (n, 4) that ``model.first_violation``
+    rejects, else None; :data:`CHECK_BLOCK` poses at a time (the model's check holds each pose's
+    regressor)."""
     for k0 in range(0, len(Xs), CHECK_BLOCK):
         bad = model.first_violation(Xs[k0:k0 + CHECK_BLOCK])
         if bad is not None:
-            break
-    else:
+            k, limit, message = bad
+            return k + k0, limit, message
+    return None
+
+
+def check_reachable(traj: Samples | Moves, model: Any) -> None:
+    """Refuse the first sample (or move target) the model rejects (:func:`first_unreachable`),
+    naming its line."""
+    bad = first_unreachable(model, traj.X if isinstance(traj, Samples) else traj.targets())
+    if bad is None:
         return
     k, limit, message = bad
-    k += k0
     ln = traj.line_of(k)
     where = f"{traj.source}:{ln}" if ln else traj.source
-    if isinstance(traj, Samples):
-        label = f"sample {k} (t = {traj.t[k]:.6g} s)"
-    else:
-        label = f"move {k + 1} (target)"
+    label = _sample_label(k, traj.t[k]) if isinstance(traj, Samples) else f"move {k + 1} (target)"
     raise TrajectoryFileError(f"{where}: {label}: {message}", index=k, line=ln, limit=limit)
+
+
+def check_reachable_chunk(cols: dict[str, np.ndarray], model: Any, first: int,
+                          source: str = "upload") -> None:
+    """An upload's chunk (checked columns, :func:`arrowd.trajectory.parse.params_to_columns`;
+    its sample 0 the upload's sample ``first``) refused as :func:`check_reachable` refuses the
+    whole, so that a run of the upload need not check its samples again."""
+    bad = first_unreachable(model, np.stack([cols[c] for c in POSE_COLUMNS], axis=1))
+    if bad is None:
+        return
+    k, limit, message = bad
+    raise TrajectoryFileError(f"{source}: {_sample_label(first + k, cols['t'][k])}: {message}",
+                              index=first + k, limit=limit)
+
+
+def _sample_label(k: int, t: float) -> str:
+    return f"sample {k} (t = {t:.6g} s)"

@@ -245,6 +245,12 @@ class CsvStream:
         self.n += len(rows)
         return {name: data[:, i] for i, name in enumerate(self.header)}
 
+    def locate(self, index: int | None) -> str | None:
+        """``file:line`` of sample ``index`` of the blocks read so far (None: not read)."""
+        if not isinstance(index, int) or not 0 <= index < len(self.lines):
+            return None
+        return f"{self.source}:{self.lines[index]}"
+
     def _parse_rows(self, rows: list[str], row_lines: list[int]) -> np.ndarray:
         """The rows a cell at a time: the first bad one refused, naming its line and column."""
         source, header = self.source, self.header
