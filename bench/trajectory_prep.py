@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import datetime
 import json
 import os
 import resource
@@ -339,6 +340,16 @@ def command_cases(paths: dict, repeat: int = 5, poll_s: float = 0.005,
     return out
 
 
+def write_json(path: str, cases: dict, argv) -> None:
+    """The figures as JSON, with the command that printed them, the date and the commit."""
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                            capture_output=True, text=True).stdout.strip()
+    args = argv if argv is not None else sys.argv[1:]
+    Path(path).write_text(json.dumps({"bench": "bench/trajectory_prep.py " + " ".join(args),
+                                      "date": datetime.date.today().isoformat(),
+                                      "commit": commit, **cases}, indent=2) + "\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--durations", type=float, nargs="+", default=[2.0, 60.0, 600.0])
@@ -390,7 +401,7 @@ def main(argv=None) -> int:
             cases.setdefault(name, {})["command"] = r
     if args.only_command:
         if args.json:
-            Path(args.json).write_text(json.dumps(cases, indent=2))
+            write_json(args.json, cases, argv)
         return 0
     print("trajectory preparation (config/sim.yaml, 5 kHz; each case in a fresh process)")
     print(f"{'case':16s} {'samples':>9s} {'prepare_s':>9s} {'x RT':>6s} {'start_s':>8s} {'ahead':>6s} "
@@ -419,7 +430,7 @@ def main(argv=None) -> int:
                   f"(state {r['state']}{', fault ' + r['fault'] if r['fault'] else ''})")
         cases["lock_memory"] = locked
     if args.json:
-        Path(args.json).write_text(json.dumps(cases, indent=2))
+        write_json(args.json, cases, argv)
     return 0
 
 
