@@ -19,8 +19,16 @@ workers over 1 and Dask's time per trial against the pool's are given on the ste
 Dask first, ...) so that a change of the machine's load falls on both; the load average is read
 before and after each setting.
 
+``--paired ROUNDS`` measures Dask's overhead per trial instead, paired: every executor of
+``--executors`` started with the same workers and warmed, then ROUNDS rounds of one study of
+``--trials`` trials on each in turn (order alternated), so that each round's figures are minutes
+closer together than the settings above; the median over the rounds of each executor's time per
+trial against the pool's in the same round.  ``dask_defaults`` is the LocalCluster with
+distributed's own settings instead of arrow-tune's (``QUIET_WORKERS``).
+
     bench/tune_scaling.py [--config FILE] [--trajectory FILE] [--controller NAME] [--trials N]
-                          [--workers 1 2] [--rounds R] [--json FILE]
+                          [--workers 1 2] [--rounds R] [--executors pool dask dask_defaults]
+                          [--paired ROUNDS] [--json FILE]
 
 The default cell is ``config/tune.yaml`` (its parameters and extended L1's first gain, merged; no
 variation) with a quicker homing, and the short example trajectory: a trial of a few simulated
@@ -107,8 +115,7 @@ def one_setting(kind: str, workers: int, config: str, trajectory: str, controlle
     load_before = os.getloadavg()[0]
     study = st.open_study(spec)
     t0 = time.monotonic()
-    executor = (PoolExecutor(workers) if kind == "pool" else
-                DaskExecutor("local", workers, {} if kind == "dask_defaults" else None))
+    executor = _executor(kind, workers)
     try:
         shared = executor.share(cellfiles.collect(config, cfg, [trajectory]))
         executor.warm(warm_worker, shared)
@@ -128,6 +135,48 @@ def one_setting(kind: str, workers: int, config: str, trajectory: str, controlle
             **busy_figures(timed.tasks, (ready, end), workers),
             "best_rms_j_mm": min(scores) if scores else None,
             "load_average_before": load_before, "load_average_after": os.getloadavg()[0]}
+
+
+def _executor(kind: str, workers: int):
+    return (PoolExecutor(workers) if kind == "pool" else
+            DaskExecutor("local", workers, {} if kind == "dask_defaults" else None))
+
+
+def paired(kinds: list, workers: int, config: str, trajectory: str, controller: str,
+           trials: int, rounds: int) -> dict:
+    """Every executor of ``kinds`` started with ``workers`` workers and warmed, then ``rounds``
+    rounds of one study of ``trials`` trials on each in turn (the order alternated; the same seed,
+    so the same trials): each executor's time per trial in a round is measured within a minute or
+    so of the others', where the settings above are minutes apart and the machine's speed drifts in
+    between.  The median over the rounds of each executor's time per trial and of its ratio to
+    the pool's in the same round."""
+    cfg = load_config(config)
+    bundle = cellfiles.collect(config, cfg, [trajectory])
+    executors, shared = {}, {}
+    try:
+        for kind in kinds:
+            executors[kind] = _executor(kind, workers)
+            shared[kind] = executors[kind].share(bundle)
+            executors[kind].warm(warm_worker, shared[kind])
+        per_trial: dict[str, list] = {k: [] for k in kinds}
+        for rnd in range(rounds):
+            for kind in kinds if rnd % 2 == 0 else kinds[::-1]:
+                out = Path(tempfile.mkdtemp(prefix=f"tune-paired-{kind}{workers}-"))
+                spec = st.StudySpec(config, cfg.tune, controller, (trajectory,), trials, out, seed=5)
+                study = st.open_study(spec)
+                t0 = time.monotonic()
+                st.optimize(spec, executors[kind], shared[kind], study,
+                            st.Progress(trials, 0, io.StringIO()))
+                per_trial[kind].append((time.monotonic() - t0) / trials)
+    finally:
+        for ex in executors.values():
+            ex.close()
+    pool = per_trial.get("pool")
+    return {"workers": workers, "trials_per_round": trials, "rounds": rounds,
+            "s_per_trial": per_trial,
+            "s_per_trial_median": {k: statistics.median(v) for k, v in per_trial.items()},
+            "overhead_pct_median": {k: 100.0 * (statistics.median(a / b for a, b in zip(v, pool)) - 1)
+                                    for k, v in per_trial.items() if pool and k != "pool"}}
 
 
 def summary(results: list, workers: list) -> dict:
@@ -168,6 +217,9 @@ def main(argv=None) -> int:
                     choices=["pool", "dask", "dask_defaults"],
                     help="dask_defaults: the LocalCluster with distributed's own settings rather "
                          "than arrow-tune's (QUIET_WORKERS)")
+    ap.add_argument("--paired", type=int, metavar="ROUNDS", default=0,
+                    help="instead: every executor started at once, ROUNDS rounds of a study of "
+                         "--trials trials on each in turn (Dask's overhead, paired by round)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     config = args.config
@@ -175,6 +227,8 @@ def main(argv=None) -> int:
         d = Path(tempfile.mkdtemp(prefix="tune-scaling-"))
         config = str(d / "cell.yaml")
         Path(config).write_text(QUICK_CELL.format(base=ROOT / "config" / "tune.yaml"))
+    if args.paired:
+        return main_paired(args, argv, config)
     settings = [(kind, k) for kind in args.executors for k in args.workers]
     results = []
     for rnd in range(args.rounds):
@@ -199,13 +253,36 @@ def main(argv=None) -> int:
             print(f"{kind} against the pool, {k} worker(s): {o:+.1f} % time per trial once started")
     print(f"on {os.cpu_count()} cores (medians over {args.rounds} round(s))")
     if args.json:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                                capture_output=True, text=True).stdout.strip()
-        Path(args.json).write_text(json.dumps({
-            "bench": "bench/tune_scaling.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "date": datetime.date.today().isoformat(), "commit": commit,
-            "cores": os.cpu_count(), "settings": results, **figures}, indent=1) + "\n")
+        _write(args.json, argv, {"settings": results, **figures})
     return 0
+
+
+def main_paired(args, argv, config) -> int:
+    figures = []
+    for k in args.workers:
+        r = paired(args.executors, k, config, args.trajectory, args.controller, args.trials,
+                   args.paired)
+        figures.append(r)
+        for kind, v in r["s_per_trial"].items():
+            print(f"{kind:13s} {k} worker(s): {r['s_per_trial_median'][kind]:.3f} s per trial "
+                  f"(median of {len(v)} rounds of {args.trials} trials: "
+                  f"{', '.join(f'{x:.2f}' for x in v)})", flush=True)
+        for kind, o in r["overhead_pct_median"].items():
+            print(f"{kind} against the pool, {k} worker(s): {o:+.1f} % time per trial (median of "
+                  f"the rounds' ratios)", flush=True)
+    print(f"on {os.cpu_count()} cores")
+    if args.json:
+        _write(args.json, argv, {"paired": figures})
+    return 0
+
+
+def _write(path: str, argv, figures: dict) -> None:
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                            capture_output=True, text=True).stdout.strip()
+    Path(path).write_text(json.dumps({
+        "bench": "bench/tune_scaling.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "date": datetime.date.today().isoformat(), "commit": commit,
+        "cores": os.cpu_count(), **figures}, indent=1) + "\n")
 
 
 if __name__ == "__main__":
