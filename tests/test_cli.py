@@ -18,6 +18,7 @@ import pytest
 from arrowd.config import load_model
 from arrowd.server import Server, StateRefused, TrajectoryRefused
 from arrowd.telemetry import DEFAULT_LAYOUT, save_run
+from arrowd.trajectory import parse
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -118,8 +119,10 @@ class FakeDaemon:
         if not self.homed:
             raise StateRefused("not homed")
         samples = params.get("samples")
+        if samples:                               # read as the daemon reads them (binary or lists)
+            samples = parse.params_to_columns(samples)
         if samples and max(samples["z"]) > -0.2:
-            k = int(np.argmax(np.array(samples["z"]) > -0.2))
+            k = int(np.argmax(samples["z"] > -0.2))
             raise TrajectoryRefused(f"sample {k}: pose z outside the workspace", data={"index": k, "limit": "box.z"})
         fault = None
         if self.fail_next_run:
@@ -251,8 +254,10 @@ def test_run_csv_sends_samples_records_and_waits(daemon, tmp_path):
     assert params["record"].startswith("arrowctl/run-") and params["record"].endswith(".csv")
     assert out.read_text() == "t,q1\n0,0\n"
     assert (daemon.runs_dir / params["record"]).exists()
-    assert params["samples"]["z"] == [-0.3, -0.31, -0.32, -0.3]
-    assert params["samples"]["t"] == pytest.approx([0.0, 0.1, 0.2, 0.3])
+    samples = parse.params_to_columns(params["samples"])          # binary columns on the wire
+    assert isinstance(params["samples"]["z"], str)
+    assert samples["z"].tolist() == [-0.3, -0.31, -0.32, -0.3]
+    assert samples["t"].tolist() == [0.1 * i for i in range(4)]     # the file's floats, exactly
 
 
 def test_run_yaml_converts_degrees(daemon, tmp_path):

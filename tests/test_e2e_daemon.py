@@ -903,7 +903,7 @@ def test_run_rpc_samples_and_moves(homed):
     token = rpc(homed, "upload", {"samples": ok})["upload"]
     far = dict(ok, t=[0.2, 0.3, 0.4], x=[0.0] * 3, y=[0.0] * 3, z=[-0.3, -0.45, -0.3], theta=[0.0] * 3)
     err = rpc_error(homed, "upload", {"upload": token, "samples": far})
-    assert err.code == -32002 and err.data == {"index": 3, "limit": "workspace"}, (err.message, err.data)
+    assert err.code == -32002 and err.data == {"index": 3, "limit": "box.z"}, (err.message, err.data)
     assert err.message.startswith("upload: sample 3 (t = 0.3 s): ") and "outside the workspace" in err.message
     assert rpc(homed, "upload", {"upload": token, "samples": ok})["samples"] == 4   # the upload stays
     assert assert_serving(homed, "ready")["pose"] == pytest.approx(X0, abs=2e-5)
