@@ -120,6 +120,7 @@ class DaskExecutor:
         from distributed import Client, LocalCluster
 
         self._cluster = None
+        self._placed: dict[str, list] = {}      #: this executor's tasks by the worker chosen
         if address == "local":
             # on loopback, no dashboard; the scheduler's HTTP routes take a free port when
             # another cluster holds distributed's default one (and say so: a warning not needed)
@@ -148,7 +149,19 @@ class DaskExecutor:
         return [f.result() for f in futures]
 
     def submit(self, fn, *args):
-        return self._client.submit(fn, *args, pure=False)
+        """``fn(*args)`` on the worker with the fewest of this executor's tasks not yet done (the
+        first such in the scheduler's order), other workers allowed if it is lost.  The scheduler
+        alone may place a task on a busy worker while another idles: with a running task past
+        its estimated duration both look free, and the task waits until work stealing moves it
+        (most of a second) or the busy worker is done."""
+        workers = list(self._client.scheduler_info()["workers"])
+        pending = {w: sum(1 for f in fs if not f.done()) for w, fs in self._placed.items()}
+        worker = min(workers, key=lambda w: pending.get(w, 0))
+        future = self._client.submit(fn, *args, pure=False, workers=[worker],
+                                     allow_other_workers=True)
+        self._placed.setdefault(worker, []).append(future)
+        self._placed[worker] = [f for f in self._placed[worker] if not f.done()]
+        return future
 
     def close(self, cancel: bool = False) -> None:
         self._client.close()
