@@ -49,6 +49,21 @@ def close_all() -> None:
         OPEN.pop().shutdown()
 
 
+def telemetry_cycle(cfg, capacity: int):
+    """The cycle of ``cfg`` over CAN on the soft plant (seed 7), opened, writing a telemetry ring of
+    the config's layout (its drives' extra objects included): (cycle, hardware, ring, layout).  The
+    caller shuts the cycle down and closes the ring."""
+    from arrowd.telemetry import TelemetryLayout, TelemetryRing, drive_object_groups
+
+    model = load_model(cfg)
+    layout = TelemetryLayout(model.n_joints, drive_object_groups(cfg))
+    ring = TelemetryRing.create(layout, capacity=capacity)
+    hw = CanopenHardware.from_config(cfg, model, seed=7)
+    cyc = Cycle(cfg, model, hw, telemetry=ring)
+    cyc.open()
+    return cyc, hw, ring, layout
+
+
 def run_until(cyc, pred, max_cycles: int) -> int:
     for k in range(max_cycles):
         cyc.step()

@@ -19,10 +19,10 @@ from test_batchio import Rig, frame
 from arrowd.config.bus import network_settings
 from arrowd.errors import ConfigError
 from arrowd.supervisor.handlers import drive_object_values
-from arrowd.telemetry import DEFAULT_LAYOUT, TelemetryLayout, TelemetryRing, drive_object_groups
+from arrowd.telemetry import DEFAULT_LAYOUT, TelemetryLayout, drive_object_groups
 from drivers.settings import DriveSettings, PdoSettings, column_name, extra_columns
 
-from cyclehelp import run_until, sim_config
+from cyclehelp import run_until, sim_config, telemetry_cycle
 from oracles.drivers_cyclic import ReferenceCodec
 
 #: one extra of every type the codec decodes, on three classic TPDOs (index, struct code, name)
@@ -159,17 +159,7 @@ def test_status_values_are_integers_or_floats_under_the_eds_names():
 @pytest.fixture(scope="module")
 def extras_cycle():
     """The cycle over CAN on the soft plant with 0x6061, 0x1001 and 0x603F mapped, writing telemetry."""
-    from arrowd.canopen_hw import CanopenHardware
-    from arrowd.config import load_model
-    from arrowd.loop.cycle import Cycle
-
-    cfg = sim_config(EXTRAS_YAML)
-    model = load_model(cfg)
-    layout = TelemetryLayout(model.n_joints, drive_object_groups(cfg))
-    ring = TelemetryRing.create(layout, capacity=4096)
-    hw = CanopenHardware.from_config(cfg, model, seed=7)
-    cyc = Cycle(cfg, model, hw, telemetry=ring)
-    cyc.open()
+    cyc, _, ring, layout = telemetry_cycle(sim_config(EXTRAS_YAML), capacity=4096)
     yield cyc, ring, layout
     cyc.shutdown()
     ring.close()

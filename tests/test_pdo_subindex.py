@@ -19,12 +19,11 @@ from arrowd import daemon
 from arrowd.config.bus import extra_columns_line, network_settings
 from arrowd.errors import ConfigError
 from arrowd.supervisor.handlers import drive_object_values
-from arrowd.telemetry import TelemetryLayout, TelemetryRing, drive_object_groups
 from drivers.configuration import configuration
 from drivers.master import DEFAULT_EDS
 from drivers.settings import extra_columns, object_index, object_key, object_label, parse_object
 
-from cyclehelp import run_until, sim_config
+from cyclehelp import run_until, sim_config, telemetry_cycle
 
 RPDOS = ('rpdos: [{number: 1, objects: [0x6040, 0x6071]}, '
          '{number: 2, objects: [{object: "0x60FE:01", value: 0x10000}, {object: 0x6060, value: 10}]}]')
@@ -222,17 +221,7 @@ def test_a_tpdo_sends_the_outputs_as_the_dictionary_holds_them():
 def subidx_cycle():
     """The cycle over CAN on the soft plant: RPDO 2 = 0x60FE:01 (0x10000) + 0x6060 (10), TPDO 2 =
     0x60FD + 0x60FE:01, TPDO 3 = 0x6061 + 0x60FE:02, writing telemetry."""
-    from arrowd.canopen_hw import CanopenHardware
-    from arrowd.config import load_model
-    from arrowd.loop.cycle import Cycle
-
-    cfg = sim_config(YAML)
-    model = load_model(cfg)
-    layout = TelemetryLayout(model.n_joints, drive_object_groups(cfg))
-    ring = TelemetryRing.create(layout, capacity=256)
-    hw = CanopenHardware.from_config(cfg, model, seed=7)
-    cyc = Cycle(cfg, model, hw, telemetry=ring)
-    cyc.open()
+    cyc, hw, ring, layout = telemetry_cycle(sim_config(YAML), capacity=256)
     run_until(cyc, lambda c: c.state == "disabled", 10)
     yield cyc, hw, ring, layout
     cyc.shutdown()

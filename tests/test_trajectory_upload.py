@@ -59,6 +59,14 @@ def _rows(n: int, start: int = 0, velocities: bool = False) -> list[str]:
     return out
 
 
+def _run_args(path):
+    """``arrowctl run PATH --no-wait``'s arguments, as cmd_run takes them."""
+    class Args:
+        config, file, approach, record = None, str(path), False, None
+        timeout, no_wait, json = 10, True, False
+    return Args
+
+
 def _write(tmp_path, lines: list[str], name="long.csv"):
     p = tmp_path / name
     p.write_text("\n".join(lines) + "\n")
@@ -166,10 +174,7 @@ def test_arrowctl_run_reports_a_refusal_with_its_line(tmp_path):
     """cmd_run turns the refusal into arrowctl's message (exit 1): file, line and column."""
     path = _write(tmp_path, ["t,x,y,z,theta"] + _rows(1200)[:1100] + ["22,0,0,nan,0"], "nan.csv")
 
-    class Args:
-        config, file, approach, record = None, str(path), False, None
-        timeout, no_wait, json = 10, True, False
-
+    Args = _run_args(path)
     client = FakeDaemon()
     with pytest.raises(CommandFailed) as ei:
         run.cmd_run(client, Args)
@@ -208,10 +213,7 @@ def test_a_chunk_the_daemon_refuses_is_named_by_its_file_line(tmp_path):
     rows = _rows(2500)
     path = _write(tmp_path, ["# comment", "t,x,y,z,theta", ""] + rows, "far.csv")
 
-    class Args:
-        config, file, approach, record = None, str(path), False, None
-        timeout, no_wait, json = 10, True, False
-
+    Args = _run_args(path)
     client = Refusing()
     with pytest.raises(CommandFailed) as ei:
         run.cmd_run(client, Args)
